@@ -1,0 +1,389 @@
+"""SO(3) and SE(3) for the on-manifold filter (paper section 2, eqs. [1]-[6]).
+
+Conventions (docs/conventions.md): se(3) vectors are ``xi = [rho; phi]`` with the
+translation first; uncertain poses use the *left* perturbation ``T = exp(eps^) T_bar``
+(eq. [5]). Every function broadcasts over leading batch axes: ``(..., 6)`` maps to
+``(..., 4, 4)`` and back, so the Monte Carlo runs hundreds of filters through the same
+code as the live service.
+
+Invalid input (wrong trailing shape, NaN/inf, a matrix that is not a rotation where one is
+required) raises ``ValueError`` that names the argument and the defect.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "so3_hat", "so3_vee", "so3_exp", "so3_log", "so3_left_jacobian", "so3_left_jacobian_inv",
+    "hat", "vee", "odot", "se3_exp", "se3_log", "se3_inverse", "adjoint",
+    "se3_left_jacobian", "se3_left_jacobian_inv", "make_transform", "transform_points",
+    "rotation_to_quaternion", "quaternion_to_rotation", "rotation_to_euler_zyx",
+    "euler_zyx_to_rotation", "check_rotation", "check_transform", "project_to_rotation",
+]
+
+# Below these angles the closed forms lose digits to cancellation; Taylor series take over.
+_SMALL_EXP = 1e-5      # theta for sin(t)/t (series through t^4: error < t^6/5040)
+_SMALL_JAC = 0.1       # theta for the Jacobian coefficients (series through t^6)
+ROTATION_TOL = 1e-6    # |R R^T - 1| and |det R - 1| accepted as a rotation
+
+
+# --------------------------------------------------------------------------- validation
+def _as_array(x, tail: tuple[int, ...], name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim < len(tail) or a.shape[a.ndim - len(tail):] != tail:
+        raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, tail))}), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains non-finite values (NaN or inf)")
+    return a
+
+
+def check_rotation(R, name: str = "R", tol: float = ROTATION_TOL) -> np.ndarray:
+    """Return ``R`` as float array (..., 3, 3) after checking it is a rotation matrix."""
+    R = _as_array(R, (3, 3), name)
+    err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(initial=0.0)
+    if err > tol:
+        raise ValueError(f"{name}: not a rotation matrix (|R R^T - 1| = {err:.3g} > {tol:g})")
+    det = np.linalg.det(R)
+    if np.any(det < 0):
+        raise ValueError(f"{name}: not a rotation matrix (determinant {det.min():.3g} < 0, a reflection)")
+    return R
+
+
+def check_transform(T, name: str = "T", tol: float = ROTATION_TOL) -> np.ndarray:
+    """Return ``T`` (..., 4, 4) after checking it is an SE(3) matrix."""
+    T = _as_array(T, (4, 4), name)
+    bottom = np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
+    if bottom > tol:
+        raise ValueError(f"{name}: last row must be [0, 0, 0, 1] (off by {bottom:.3g})")
+    check_rotation(T[..., :3, :3], f"{name}[:3, :3]", tol)
+    return T
+
+
+def project_to_rotation(R) -> np.ndarray:
+    """Nearest rotation matrix (SVD), for re-orthonormalising accumulated products."""
+    R = _as_array(R, (3, 3), "R")
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+# --------------------------------------------------------------------------- so(3)
+def so3_hat(phi) -> np.ndarray:
+    """phi (..., 3) -> skew-symmetric phi^ (..., 3, 3), eq. [3b]."""
+    phi = _as_array(phi, (3,), "phi")
+    out = np.zeros(phi.shape[:-1] + (3, 3))
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    out[..., 0, 1], out[..., 0, 2] = -z, y
+    out[..., 1, 0], out[..., 1, 2] = z, -x
+    out[..., 2, 0], out[..., 2, 1] = -y, x
+    return out
+
+
+def so3_vee(Phi) -> np.ndarray:
+    """(..., 3, 3) skew matrix -> (..., 3). The antisymmetric part is used."""
+    Phi = _as_array(Phi, (3, 3), "Phi")
+    return 0.5 * np.stack([Phi[..., 2, 1] - Phi[..., 1, 2],
+                           Phi[..., 0, 2] - Phi[..., 2, 0],
+                           Phi[..., 1, 0] - Phi[..., 0, 1]], axis=-1)
+
+
+def _coeffs_exp(theta: np.ndarray):
+    """A = sin(t)/t, B = (1-cos t)/t^2 without cancellation."""
+    small = theta < _SMALL_EXP
+    t2 = theta * theta
+    safe = np.where(small, 1.0, theta)
+    A = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(safe) / safe)
+    half = np.sin(0.5 * safe) / safe
+    B = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 2.0 * half * half)
+    return A, B
+
+
+def _coeff_C(theta: np.ndarray):
+    """C = (t - sin t)/t^3."""
+    small = theta < _SMALL_JAC
+    t2 = theta * theta
+    safe = np.where(small, 1.0, theta)
+    series = 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0 - t2 ** 3 / 362880.0
+    return np.where(small, series, (safe - np.sin(safe)) / safe ** 3)
+
+
+def _coeff_D(theta: np.ndarray):
+    """D = 1/t^2 - cot(t/2)/(2t), the phi^2 coefficient of J_l^-1 (finite up to t = pi)."""
+    small = theta < _SMALL_JAC
+    t2 = theta * theta
+    safe = np.where(small, 1.0, theta)
+    half = 0.5 * safe
+    series = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0 + t2 ** 3 / 1209600.0
+    return np.where(small, series, 1.0 / safe ** 2 - np.cos(half) / (2.0 * safe * np.sin(half)))
+
+
+def so3_exp(phi) -> np.ndarray:
+    """Rodrigues: phi (..., 3) -> C (..., 3, 3)."""
+    phi = _as_array(phi, (3,), "phi")
+    theta = np.linalg.norm(phi, axis=-1)
+    A, B = _coeffs_exp(theta)
+    P = so3_hat(phi)
+    return np.eye(3) + A[..., None, None] * P + B[..., None, None] * (P @ P)
+
+
+def rotation_to_quaternion(R, validate: bool = True) -> np.ndarray:
+    """Rotation (..., 3, 3) -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
+    R = check_rotation(R) if validate else np.asarray(R, dtype=float)
+    shape = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    d = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], axis=-1)
+    k = np.argmax(d, axis=-1)
+    q = np.empty((R.shape[0], 4))
+    r = R
+    # Branch on the largest of (w, x, y, z) for accuracy everywhere, including near pi.
+    for case in range(4):
+        m = k == case
+        if not np.any(m):
+            continue
+        Rm = r[m]
+        if case == 0:
+            s = 2.0 * np.sqrt(1.0 + tr[m])
+            q[m] = np.stack([0.25 * s, (Rm[:, 2, 1] - Rm[:, 1, 2]) / s,
+                             (Rm[:, 0, 2] - Rm[:, 2, 0]) / s, (Rm[:, 1, 0] - Rm[:, 0, 1]) / s], -1)
+        elif case == 1:
+            s = 2.0 * np.sqrt(1.0 + Rm[:, 0, 0] - Rm[:, 1, 1] - Rm[:, 2, 2])
+            q[m] = np.stack([(Rm[:, 2, 1] - Rm[:, 1, 2]) / s, 0.25 * s,
+                             (Rm[:, 0, 1] + Rm[:, 1, 0]) / s, (Rm[:, 0, 2] + Rm[:, 2, 0]) / s], -1)
+        elif case == 2:
+            s = 2.0 * np.sqrt(1.0 + Rm[:, 1, 1] - Rm[:, 0, 0] - Rm[:, 2, 2])
+            q[m] = np.stack([(Rm[:, 0, 2] - Rm[:, 2, 0]) / s, (Rm[:, 0, 1] + Rm[:, 1, 0]) / s,
+                             0.25 * s, (Rm[:, 1, 2] + Rm[:, 2, 1]) / s], -1)
+        else:
+            s = 2.0 * np.sqrt(1.0 + Rm[:, 2, 2] - Rm[:, 0, 0] - Rm[:, 1, 1])
+            q[m] = np.stack([(Rm[:, 1, 0] - Rm[:, 0, 1]) / s, (Rm[:, 0, 2] + Rm[:, 2, 0]) / s,
+                             (Rm[:, 1, 2] + Rm[:, 2, 1]) / s, 0.25 * s], -1)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q.reshape(shape + (4,))
+
+
+def quaternion_to_rotation(q) -> np.ndarray:
+    """Quaternion (w, x, y, z) (..., 4) -> rotation (..., 3, 3). Normalised first; zero norm is an error."""
+    q = _as_array(q, (4,), "q")
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(n < 1e-12):
+        raise ValueError("q: quaternion of zero norm")
+    w, x, y, z = np.moveaxis(q / n, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def so3_log(R, validate: bool = True) -> np.ndarray:
+    """C (..., 3, 3) -> phi (..., 3) with |phi| <= pi, accurate near 0 and near pi.
+
+    Goes through the quaternion: theta = 2 atan2(|v|, w) keeps full precision at both ends,
+    where arccos((tr C - 1)/2) loses half of the digits.
+    """
+    q = rotation_to_quaternion(R, validate=validate)
+    w, v = q[..., 0], q[..., 1:]
+    n = np.linalg.norm(v, axis=-1)
+    small = n < 1e-8
+    safe_n = np.where(small, 1.0, n)
+    safe_w = np.where(small, np.maximum(w, 1e-300), 1.0)
+    scale = np.where(small, 2.0 / safe_w * (1.0 - n * n / (3.0 * safe_w * safe_w)),
+                     2.0 * np.arctan2(n, w) / safe_n)
+    return scale[..., None] * v
+
+
+def so3_left_jacobian(phi) -> np.ndarray:
+    """J_l(phi) = 1 + B phi^ + C phi^2 (..., 3, 3)."""
+    phi = _as_array(phi, (3,), "phi")
+    theta = np.linalg.norm(phi, axis=-1)
+    _, B = _coeffs_exp(theta)
+    C = _coeff_C(theta)
+    P = so3_hat(phi)
+    return np.eye(3) + B[..., None, None] * P + C[..., None, None] * (P @ P)
+
+
+def so3_left_jacobian_inv(phi) -> np.ndarray:
+    """J_l(phi)^-1 = 1 - phi^/2 + D phi^2 (..., 3, 3), valid for |phi| < 2 pi."""
+    phi = _as_array(phi, (3,), "phi")
+    theta = np.linalg.norm(phi, axis=-1)
+    D = _coeff_D(theta)
+    P = so3_hat(phi)
+    return np.eye(3) - 0.5 * P + D[..., None, None] * (P @ P)
+
+
+# --------------------------------------------------------------------------- se(3)
+def hat(xi) -> np.ndarray:
+    """xi = [rho; phi] (..., 6) -> xi^ (..., 4, 4), eq. [3b] (bottom row zero)."""
+    xi = _as_array(xi, (6,), "xi")
+    out = np.zeros(xi.shape[:-1] + (4, 4))
+    out[..., :3, :3] = so3_hat(xi[..., 3:])
+    out[..., :3, 3] = xi[..., :3]
+    return out
+
+
+def vee(X) -> np.ndarray:
+    """(..., 4, 4) se(3) matrix -> [rho; phi] (..., 6)."""
+    X = _as_array(X, (4, 4), "X")
+    return np.concatenate([X[..., :3, 3], so3_vee(X[..., :3, :3])], axis=-1)
+
+
+def odot(p) -> np.ndarray:
+    """Dot operator of eq. [3c]: p^odot (..., 4, 6) with xi^ p = p^odot xi.
+
+    ``p`` is homogeneous (..., 4) = [eps; eta]; a (..., 3) point is taken with eta = 1.
+    """
+    p = np.asarray(p, dtype=float)
+    if p.shape[-1:] == (3,):
+        p = np.concatenate([p, np.ones(p.shape[:-1] + (1,))], axis=-1)
+    p = _as_array(p, (4,), "p")
+    out = np.zeros(p.shape[:-1] + (4, 6))
+    out[..., :3, :3] = p[..., 3, None, None] * np.eye(3)
+    out[..., :3, 3:] = -so3_hat(p[..., :3])
+    return out
+
+
+def make_transform(R, t) -> np.ndarray:
+    """Build (..., 4, 4) from rotation (..., 3, 3) and translation (..., 3)."""
+    R = _as_array(R, (3, 3), "R")
+    t = _as_array(t, (3,), "t")
+    shape = np.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    T = np.zeros(shape + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def transform_points(T, p) -> np.ndarray:
+    """Apply T (..., 4, 4) to 3-D points p (..., 3)."""
+    T = np.asarray(T, dtype=float)
+    p = np.asarray(p, dtype=float)
+    return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
+
+
+def se3_exp(xi) -> np.ndarray:
+    """exp(xi^) (..., 4, 4) in closed form: [[C, J_l(phi) rho], [0, 1]] (eq. [3a])."""
+    xi = _as_array(xi, (6,), "xi")
+    rho, phi = xi[..., :3], xi[..., 3:]
+    theta = np.linalg.norm(phi, axis=-1)
+    A, B = _coeffs_exp(theta)
+    C = _coeff_C(theta)
+    P = so3_hat(phi)
+    P2 = P @ P
+    eye = np.eye(3)
+    R = eye + A[..., None, None] * P + B[..., None, None] * P2
+    V = eye + B[..., None, None] * P + C[..., None, None] * P2
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = np.einsum("...ij,...j->...i", V, rho)
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def se3_log(T, validate: bool = True) -> np.ndarray:
+    """ln(T)^vee (..., 6), eq. [4]: phi = log(C), rho = J_l(phi)^-1 r."""
+    T = check_transform(T) if validate else np.asarray(T, dtype=float)
+    phi = so3_log(T[..., :3, :3], validate=False)
+    rho = np.einsum("...ij,...j->...i", so3_left_jacobian_inv(phi), T[..., :3, 3])
+    return np.concatenate([rho, phi], axis=-1)
+
+
+def se3_inverse(T, validate: bool = True) -> np.ndarray:
+    """T^-1 = [[C^T, -C^T r], [0, 1]]."""
+    T = check_transform(T) if validate else np.asarray(T, dtype=float)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def adjoint(T, validate: bool = True) -> np.ndarray:
+    """Ad(T) (..., 6, 6) = [[C, r^ C], [0, C]], eq. [6]; T xi^ T^-1 = (Ad(T) xi)^."""
+    T = check_transform(T) if validate else np.asarray(T, dtype=float)
+    R = T[..., :3, :3]
+    out = np.zeros(T.shape[:-2] + (6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., :3, 3:] = so3_hat(T[..., :3, 3]) @ R
+    return out
+
+
+def _barfoot_Q(rho: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Top-right block of the SE(3) left Jacobian (Barfoot 2017, eq. 7.86b)."""
+    theta = np.linalg.norm(phi, axis=-1)
+    small = theta < _SMALL_JAC
+    t = np.where(small, 1.0, theta)
+    t2 = theta * theta
+    c1 = _coeff_C(theta)
+    c2 = np.where(small, 1.0 / 24.0 - t2 / 720.0 + t2 * t2 / 40320.0 - t2 ** 3 / 3628800.0,
+                  (t * t + 2.0 * np.cos(t) - 2.0) / (2.0 * t ** 4))
+    c3 = np.where(small, 1.0 / 120.0 - t2 / 2520.0 + t2 * t2 / 120960.0 - t2 ** 3 / 9979200.0,
+                  (2.0 * t - 3.0 * np.sin(t) + t * np.cos(t)) / (2.0 * t ** 5))
+    Rh, Ph = so3_hat(rho), so3_hat(phi)
+    PR, RP = Ph @ Rh, Rh @ Ph
+    PRP = PR @ Ph
+    PP = Ph @ Ph
+    e = lambda c: c[..., None, None]  # noqa: E731
+    return (0.5 * Rh + e(c1) * (PR + RP + PRP) + e(c2) * (PP @ Rh + RP @ Ph - 3.0 * PRP)
+            + e(c3) * (PRP @ Ph + PP @ RP))
+
+
+def se3_left_jacobian(xi) -> np.ndarray:
+    """J_l(xi) (..., 6, 6) = [[J, Q], [0, J]] with J the SO(3) left Jacobian."""
+    xi = _as_array(xi, (6,), "xi")
+    J = so3_left_jacobian(xi[..., 3:])
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    out[..., :3, :3] = J
+    out[..., 3:, 3:] = J
+    out[..., :3, 3:] = _barfoot_Q(xi[..., :3], xi[..., 3:])
+    return out
+
+
+def se3_left_jacobian_inv(xi) -> np.ndarray:
+    """J_l(xi)^-1 (..., 6, 6) = [[J^-1, -J^-1 Q J^-1], [0, J^-1]]."""
+    xi = _as_array(xi, (6,), "xi")
+    Ji = so3_left_jacobian_inv(xi[..., 3:])
+    out = np.zeros(xi.shape[:-1] + (6, 6))
+    out[..., :3, :3] = Ji
+    out[..., 3:, 3:] = Ji
+    out[..., :3, 3:] = -Ji @ _barfoot_Q(xi[..., :3], xi[..., 3:]) @ Ji
+    return out
+
+
+# --------------------------------------------------------------------------- Euler angles
+def euler_zyx_to_rotation(roll, pitch, yaw) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (aerospace ZYX; body FRD w.r.t. NED in MAVLink)."""
+    roll, pitch, yaw = (np.asarray(a, dtype=float) for a in (roll, pitch, yaw))
+    for name, a in (("roll", roll), ("pitch", pitch), ("yaw", yaw)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: contains non-finite values (NaN or inf)")
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    cr, sr, cp, sp, cy, sy = np.broadcast_arrays(cr, sr, cp, sp, cy, sy)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+
+
+def rotation_to_euler_zyx(R, validate: bool = True) -> np.ndarray:
+    """Rotation (..., 3, 3) -> (roll, pitch, yaw) (..., 3), inverse of ``euler_zyx_to_rotation``.
+
+    At gimbal lock (|pitch| = 90 deg) roll and yaw are not separable: roll is set to 0 and
+    the whole rotation about the vertical goes to yaw, so the result still reproduces R.
+    """
+    R = check_rotation(R) if validate else np.asarray(R, dtype=float)
+    # atan2 keeps pitch accurate near +-90 deg, where arcsin(-R20) loses digits.
+    cp = np.hypot(R[..., 0, 0], R[..., 1, 0])
+    pitch = np.arctan2(-R[..., 2, 0], cp)
+    lock = cp < 1e-9
+    roll = np.where(lock, 0.0, np.arctan2(R[..., 2, 1], R[..., 2, 2]))
+    # Locked, with roll = 0: R01 = -sin(yaw), R11 = cos(yaw) for either sign of pitch.
+    yaw = np.where(lock, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0]))
+    return np.stack([roll, pitch, yaw], axis=-1)

@@ -1,0 +1,1 @@
+"""TagNav link: everything that touches the outside (MAVLink, video, Zenoh, fake vehicle)."""

@@ -1,0 +1,1 @@
+"""A SITL-free simulated drone: scripted flight, rendered video, MAVLink autopilot side."""
