@@ -1,0 +1,45 @@
+"""Shared test helpers: the one finite-difference Jacobian checker of the project.
+
+Every analytic Jacobian (Lie group, measurement model, covariance transforms) is checked
+with :func:`numerical_jacobian`, on vector spaces or on SE(3) through a left perturbation.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from estimator import lie
+
+
+def numerical_jacobian(f, x, eps: float = 1e-6, perturb=None) -> np.ndarray:
+    """Central-difference Jacobian of ``f`` at ``x``.
+
+    ``perturb(x, d)`` applies a tangent step ``d`` (default: ``x + d``); for a pose use
+    :func:`left_se3` so that the Jacobian is over the left perturbation ``exp(d^) T``.
+    ``f`` returns an array; its flattened output gives the rows.
+    """
+    perturb = perturb or (lambda x0, d: x0 + d)
+    x = np.asarray(x, dtype=float)
+    n = 6 if (x.shape[-2:] == (4, 4)) else x.size
+    cols = []
+    for k in range(n):
+        d = np.zeros(n)
+        d[k] = eps
+        fp = np.asarray(f(perturb(x, d)), dtype=float).ravel()
+        fm = np.asarray(f(perturb(x, -d)), dtype=float).ravel()
+        cols.append((fp - fm) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def left_se3(T, d):
+    """Left perturbation of a pose: exp(d^) T."""
+    return lie.se3_exp(d) @ T
+
+
+def right_se3(T, d):
+    """Right perturbation of a pose: T exp(d^)."""
+    return T @ lie.se3_exp(d)
+
+
+def random_pose(rng, trans_scale: float = 2.0) -> np.ndarray:
+    xi = np.concatenate([rng.normal(scale=trans_scale, size=3), rng.uniform(-1, 1, 3)])
+    return lie.se3_exp(xi)
