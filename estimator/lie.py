@@ -40,12 +40,16 @@ def _as_array(x, tail: tuple[int, ...], name: str) -> np.ndarray:
 def check_rotation(R, name: str = "R", tol: float = ROTATION_TOL) -> np.ndarray:
     """Return ``R`` as float array (..., 3, 3) after checking it is a rotation matrix."""
     R = _as_array(R, (3, 3), name)
-    err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(initial=0.0)
+    r0, r1, r2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]
+    # Rows orthonormal (R R^T = 1) and right-handed (det = r0 . (r1 x r2) = +1), elementwise.
+    gram = np.stack([(r0 * r0).sum(-1) - 1, (r1 * r1).sum(-1) - 1, (r2 * r2).sum(-1) - 1,
+                     (r0 * r1).sum(-1), (r0 * r2).sum(-1), (r1 * r2).sum(-1)], -1)
+    err = np.abs(gram).max(initial=0.0)
     if err > tol:
         raise ValueError(f"{name}: not a rotation matrix (|R R^T - 1| = {err:.3g} > {tol:g})")
-    det = np.linalg.det(R)
+    det = (r0 * _cross(r1, r2)).sum(-1)
     if np.any(det < 0):
-        raise ValueError(f"{name}: not a rotation matrix (determinant {det.min():.3g} < 0, a reflection)")
+        raise ValueError(f"{name}: not a rotation matrix (determinant {np.min(det):.3g} < 0, a reflection)")
     return R
 
 
@@ -70,6 +74,13 @@ def project_to_rotation(R) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- so(3)
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross costs ~20 us of overhead per call)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def so3_hat(phi) -> np.ndarray:
     """phi (..., 3) -> skew-symmetric phi^ (..., 3, 3), eq. [3b]."""
     phi = _as_array(phi, (3,), "phi")
@@ -122,10 +133,9 @@ def _coeff_D(theta: np.ndarray):
 def so3_exp(phi) -> np.ndarray:
     """Rodrigues: phi (..., 3) -> C (..., 3, 3)."""
     phi = _as_array(phi, (3,), "phi")
-    theta = np.linalg.norm(phi, axis=-1)
+    theta = np.sqrt((phi * phi).sum(-1))
     A, B = _coeffs_exp(theta)
-    P = so3_hat(phi)
-    return np.eye(3) + A[..., None, None] * P + B[..., None, None] * (P @ P)
+    return _rotation_from_coeffs(phi, theta, A, B)
 
 
 def rotation_to_quaternion(R, validate: bool = True) -> np.ndarray:
@@ -182,18 +192,26 @@ def quaternion_to_rotation(q) -> np.ndarray:
 def so3_log(R, validate: bool = True) -> np.ndarray:
     """C (..., 3, 3) -> phi (..., 3) with |phi| <= pi, accurate near 0 and near pi.
 
-    Goes through the quaternion: theta = 2 atan2(|v|, w) keeps full precision at both ends,
-    where arccos((tr C - 1)/2) loses half of the digits.
+    theta = atan2(|s|, c) with s = vee(C - C^T)/2 = sin(theta) a and c = cos(theta) keeps
+    full precision near 0; within ~8 deg of pi, where s carries no digits of the axis, the
+    quaternion (Shepperd's method) of those elements gives it instead.
     """
-    q = rotation_to_quaternion(R, validate=validate)
-    w, v = q[..., 0], q[..., 1:]
-    n = np.linalg.norm(v, axis=-1)
-    small = n < 1e-8
-    safe_n = np.where(small, 1.0, n)
-    safe_w = np.where(small, np.maximum(w, 1e-300), 1.0)
-    scale = np.where(small, 2.0 / safe_w * (1.0 - n * n / (3.0 * safe_w * safe_w)),
-                     2.0 * np.arctan2(n, w) / safe_n)
-    return scale[..., None] * v
+    R = check_rotation(R) if validate else np.asarray(R, dtype=float)
+    s = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                        R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
+    n = np.sqrt((s * s).sum(-1))
+    theta = np.arctan2(n, c)
+    small = n < 1e-6
+    scale = np.where(small, 1.0 + n * n / 6.0, theta / np.where(small, 1.0, n))
+    phi = scale[..., None] * s
+    near_pi = c < -0.99
+    if np.any(near_pi):
+        q = rotation_to_quaternion(R[near_pi], validate=False)
+        w, v = q[..., 0], q[..., 1:]
+        vn = np.linalg.norm(v, axis=-1)
+        phi[near_pi] = (2.0 * np.arctan2(vn, w) / vn)[..., None] * v
+    return phi
 
 
 def so3_left_jacobian(phi) -> np.ndarray:
@@ -265,21 +283,36 @@ def transform_points(T, p) -> np.ndarray:
     return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
 
 
+def _rotation_from_coeffs(phi, theta, A, B) -> np.ndarray:
+    """C = 1 + A phi^ + B phi^2, written with phi^2 = phi phi^T - theta^2 1 (no matmul)."""
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    d = 1.0 - B * theta * theta
+    R = np.empty(phi.shape[:-1] + (3, 3))
+    Bx, By, Bz = B * x, B * y, B * z
+    R[..., 0, 0] = d + Bx * x
+    R[..., 1, 1] = d + By * y
+    R[..., 2, 2] = d + Bz * z
+    R[..., 0, 1] = Bx * y - A * z
+    R[..., 1, 0] = Bx * y + A * z
+    R[..., 0, 2] = Bx * z + A * y
+    R[..., 2, 0] = Bx * z - A * y
+    R[..., 1, 2] = By * z - A * x
+    R[..., 2, 1] = By * z + A * x
+    return R
+
+
 def se3_exp(xi) -> np.ndarray:
     """exp(xi^) (..., 4, 4) in closed form: [[C, J_l(phi) rho], [0, 1]] (eq. [3a])."""
     xi = _as_array(xi, (6,), "xi")
     rho, phi = xi[..., :3], xi[..., 3:]
-    theta = np.linalg.norm(phi, axis=-1)
+    theta = np.sqrt((phi * phi).sum(-1))
     A, B = _coeffs_exp(theta)
     C = _coeff_C(theta)
-    P = so3_hat(phi)
-    P2 = P @ P
-    eye = np.eye(3)
-    R = eye + A[..., None, None] * P + B[..., None, None] * P2
-    V = eye + B[..., None, None] * P + C[..., None, None] * P2
     T = np.zeros(xi.shape[:-1] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = np.einsum("...ij,...j->...i", V, rho)
+    T[..., :3, :3] = _rotation_from_coeffs(phi, theta, A, B)
+    # V rho = rho + B phi x rho + C phi x (phi x rho)
+    pxr = _cross(phi, rho)
+    T[..., :3, 3] = rho + B[..., None] * pxr + C[..., None] * _cross(phi, pxr)
     T[..., 3, 3] = 1.0
     return T
 
@@ -307,10 +340,12 @@ def adjoint(T, validate: bool = True) -> np.ndarray:
     """Ad(T) (..., 6, 6) = [[C, r^ C], [0, C]], eq. [6]; T xi^ T^-1 = (Ad(T) xi)^."""
     T = check_transform(T) if validate else np.asarray(T, dtype=float)
     R = T[..., :3, :3]
+    r = T[..., :3, 3]
     out = np.zeros(T.shape[:-2] + (6, 6))
     out[..., :3, :3] = R
     out[..., 3:, 3:] = R
-    out[..., :3, 3:] = so3_hat(T[..., :3, 3]) @ R
+    # (r^ C) column j = r x C[:, j]
+    out[..., :3, 3:] = np.swapaxes(_cross(r[..., None, :], np.swapaxes(R, -1, -2)), -1, -2)
     return out
 
 
