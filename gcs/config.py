@@ -1,0 +1,306 @@
+"""Service configuration: one TOML file, validated strictly (``tagnav check-config FILE``).
+
+The schema below is the single source of truth: defaults, types, and the text of
+docs/configuration.md (``python -m gcs.config --markdown`` regenerates it). A key that is not
+in the schema is an error (a typo must not be silently ignored); every error names the file,
+the dotted key and what was expected. Relative paths resolve against the config file.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import sys
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = ROOT / "configs" / "default.toml"
+
+
+class ConfigError(ValueError):
+    """A config problem: ``str(err)`` is '<file>: <key>: <what was wrong>; expected <what>'."""
+
+
+@dataclass(frozen=True)
+class Opt:
+    kind: str          # "str", "int", "float", "bool", "path", "list[str]", "vec3", "choice", "table", "rates"
+    default: Any
+    doc: str
+    choices: tuple = ()
+    minimum: float | None = None
+    maximum: float | None = None
+    optional: bool = False  # None / "" allowed (feature off)
+
+
+SCHEMA: dict[str, dict[str, Opt]] = {
+    "service": {
+        "vehicle_id": Opt("str", "drone1", "Name of this vehicle on the bus: keys are `tagnav/v1/<vehicle_id>/...`."),
+        "log_format": Opt("choice", "plain", "Log lines on stderr: `plain` text or `json` (one object per line).", ("plain", "json")),
+        "log_level": Opt("choice", "info", "Least severe level logged.", ("debug", "info", "warning", "error")),
+        "record": Opt("path", "", "If set, record video frames and telemetry of the run to this file (see `tagnav record`).", optional=True),
+    },
+    "mavlink": {
+        "url": Opt("str", "udpin:127.0.0.1:14550", "Connection to the autopilot: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcp:HOST:PORT`, `tcpin:HOST:PORT` or a serial device `/dev/ttyUSB0,921600`."),
+        "system_id": Opt("int", 0, "Our MAVLink system id; 0 takes the vehicle's own (learned from its heartbeat).", minimum=0, maximum=255),
+        "component_id": Opt("int", 197, "Our component id (197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY).", minimum=1, maximum=255),
+        "signing_key_file": Opt("path", "", "File with the 32-byte MAVLink 2 signing key (raw or 64 hex characters). With a key set, unsigned input is rejected.", optional=True),
+        "attitude_rate_hz": Opt("float", 50.0, "Rate requested for ATTITUDE (MAV_CMD_SET_MESSAGE_INTERVAL).", minimum=1.0, maximum=500.0),
+        "local_position_rate_hz": Opt("float", 50.0, "Rate requested for LOCAL_POSITION_NED (body velocity input).", minimum=1.0, maximum=500.0),
+        "imu_rate_hz": Opt("float", 50.0, "Rate requested for HIGHRES_IMU (0 = do not request).", minimum=0.0, maximum=1000.0),
+        "send_odometry": Opt("bool", False, "Also send ODOMETRY (331) for each estimate (PX4 prefers it)."),
+        "send_speed": Opt("bool", False, "Also send VISION_SPEED_ESTIMATE."),
+        "origin_lat_deg": Opt("float", None, "If set (with lon/alt), send SET_GPS_GLOBAL_ORIGIN and SET_HOME_POSITION once at start (ArduPilot needs an origin without GPS).", optional=True, minimum=-90, maximum=90),
+        "origin_lon_deg": Opt("float", None, "Origin longitude, degrees.", optional=True, minimum=-180, maximum=180),
+        "origin_alt_m": Opt("float", None, "Origin altitude (AMSL), metres.", optional=True),
+    },
+    "video": {
+        "source": Opt("str", "udp://127.0.0.1:5600", "Video URI: `udp://HOST:PORT` (H.264 in MPEG-TS), `rtp://HOST:PORT`, `file:PATH`, `v4l2:/dev/video0`, `zenoh:KEY`."),
+        "timestamps": Opt("choice", "stream", "Capture time from the stream's timestamps on the vehicle clock (`stream`) or arrival time minus `latency_ms` (`arrival`).", ("stream", "arrival")),
+        "latency_ms": Opt("float", 0.0, "Capture-to-arrival latency assumed with `timestamps = \"arrival\"`.", minimum=0.0, maximum=2000.0),
+    },
+    "camera": {
+        "calibration": Opt("path", "cameras/bebop2.yaml", "Camera calibration file: OpenCV FileStorage YAML/XML, ROS camera_info YAML or Kalibr camchain YAML."),
+        "position": Opt("vec3", [0.0, 0.0, 0.0], "Camera position in the vehicle body frame (FRD), metres."),
+        "rpy_deg": Opt("vec3", [0.0, 0.0, 0.0], "Camera orientation w.r.t. the vehicle as ZYX roll, pitch, yaw (degrees); zeros = looking forward, pitch -20 = tilted 20 degrees down."),
+    },
+    "map": {
+        "file": Opt("path", "maps/lab3.toml", "Tag map (TOML, ArUco/PX4 marker-map text or AprilTag bundle YAML), see docs/tag-map.md."),
+        "ned_rotation": Opt("str", "enu", "Map -> NED rotation: `enu` (x_ned = y_map, y_ned = x_map, z_ned = -z_map) or `ned` (the map is already NED)."),
+        "ned_offset": Opt("vec3", [0.0, 0.0, 0.0], "Position of the map origin in NED, metres."),
+        "yaw_deg": Opt("float", 0.0, "Extra rotation of the map about the vertical before the NED swap (map heading), degrees."),
+    },
+    "detector": {
+        "backend": Opt("choice", "opencv", "AprilTag detector: `opencv` (ArUco module) or `apriltag3` (pupil-apriltags, install `tagnav[apriltag3]`).", ("opencv", "apriltag3")),
+        "refine": Opt("bool", True, "Sub-pixel corner refinement."),
+    },
+    "filter": {
+        "mode": Opt("choice", "tie", "`tie`: TIE-EKF (tag installation error in the noise, eq. [19]); `ekf`: the plain EKF baseline (Sigma_tau = 0).", ("tie", "ekf", "schmidt", "augmented")),
+        "sigma_px": Opt("float", 1.0, "Pixel noise of a detected corner, pixels (1 sigma).", minimum=0.01, maximum=50.0),
+        "sigma_v": Opt("float", 0.05, "Noise of the body velocity input, m/s per axis.", minimum=0.0, maximum=10.0),
+        "sigma_w_deg": Opt("float", 0.5, "Noise of the body rate input, deg/s per axis.", minimum=0.0, maximum=100.0),
+        "gating": Opt("bool", True, "Reject a tag whose normalised innovation fails the chi-square test."),
+        "gate_prob": Opt("float", 0.999, "Chi-square gate probability (8 degrees of freedom per tag).", minimum=0.5, maximum=0.999999),
+        "max_age_ms": Opt("float", 150.0, "Never send an estimate older than this after the frame's capture.", minimum=1.0, maximum=1000.0),
+        "max_coast_s": Opt("float", 2.0, "Coasting (no tag in view) longer than this -> lost: stop sending vision.", minimum=0.0, maximum=60.0),
+        "max_position_sigma_m": Opt("float", 0.5, "Position 1-sigma (largest axis) above this -> lost.", minimum=0.001, maximum=100.0),
+        "telemetry_timeout_s": Opt("float", 0.5, "Twist inputs older than this are not held: the prediction assumes no motion with inflated noise.", minimum=0.01, maximum=10.0),
+        "stale_sigma_v": Opt("float", 1.0, "Velocity noise (m/s) used while telemetry is stale.", minimum=0.0, maximum=100.0),
+    },
+    "bus": {
+        "enabled": Opt("bool", True, "Publish on Zenoh."),
+        "mode": Opt("choice", "peer", "Zenoh session mode.", ("peer", "client", "router")),
+        "listen": Opt("list[str]", [], "Zenoh listen endpoints, e.g. `tcp/127.0.0.1:7447`."),
+        "connect": Opt("list[str]", [], "Zenoh endpoints to connect to (a router, other peers)."),
+        "multicast_scouting": Opt("bool", False, "Zenoh multicast scouting (off: only explicit endpoints)."),
+        "publish_detections": Opt("bool", True, "Publish each frame's detections."),
+        "publish_telemetry": Opt("bool", True, "Publish the twist inputs (decimated to 10 Hz)."),
+    },
+}
+
+
+def _expected(opt: Opt) -> str:
+    if opt.kind == "choice":
+        return "one of " + ", ".join(repr(c) for c in opt.choices)
+    rng = ""
+    if opt.minimum is not None or opt.maximum is not None:
+        rng = f" in [{opt.minimum if opt.minimum is not None else '-inf'}, {opt.maximum if opt.maximum is not None else 'inf'}]"
+    return {"str": "a string", "path": "a file path (string)", "int": "an integer", "float": "a number",
+            "bool": "true or false", "list[str]": "a list of strings", "vec3": "a list of 3 numbers"}[opt.kind] + rng
+
+
+def _coerce(value, opt: Opt, where: str):
+    def fail(msg: str = ""):
+        raise ConfigError(f"{where}: {msg or f'got {value!r}'}; expected {_expected(opt)}")
+
+    if value is None or (opt.optional and value == ""):
+        if opt.optional:
+            return None
+        fail()
+    k = opt.kind
+    if k in ("str", "path"):
+        if not isinstance(value, str):
+            fail()
+        return value
+    if k == "choice":
+        if value not in opt.choices:
+            fail()
+        return value
+    if k == "bool":
+        if not isinstance(value, bool):
+            fail()
+        return value
+    if k == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail()
+    if k == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            fail()
+        value = float(value)
+    if k in ("int", "float"):
+        if (opt.minimum is not None and value < opt.minimum) or (opt.maximum is not None and value > opt.maximum):
+            fail(f"{value!r} is out of range")
+        return value
+    if k == "list[str]":
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            fail()
+        return list(value)
+    if k == "vec3":
+        if (not isinstance(value, list) or len(value) != 3
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+            fail()
+        return [float(v) for v in value]
+    raise AssertionError(k)  # pragma: no cover
+
+
+class Config:
+    """A validated config: ``cfg.section.key`` (attribute access) plus ``cfg.path``."""
+
+    def __init__(self, values: dict, path: Path | None):
+        self._values = values
+        self.path = path
+        for section, entries in values.items():
+            setattr(self, section, _Section(entries))
+
+    def as_dict(self) -> dict:
+        return copy.deepcopy(self._values)
+
+    def resolve(self, value: str | None) -> Path | None:
+        """A path from the config, relative to the config file's folder."""
+        if not value:
+            return None
+        p = Path(value).expanduser()
+        base = self.path.parent if self.path else ROOT / "configs"
+        return p if p.is_absolute() else (base / p)
+
+
+class _Section:
+    def __init__(self, entries: dict):
+        self.__dict__.update(entries)
+
+    def __repr__(self):  # pragma: no cover
+        return f"Section({self.__dict__})"
+
+
+def validate(data: dict, source: str = "<config>", base: Path | None = None, check_files: bool = True) -> dict:
+    """Merge ``data`` over the defaults, checking every key; returns the plain nested dict."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: the top level must be a table")
+    out: dict[str, dict] = {}
+    for section, opts in SCHEMA.items():
+        out[section] = {k: copy.deepcopy(o.default) for k, o in opts.items()}
+    for section, table in data.items():
+        if section not in SCHEMA:
+            raise ConfigError(f"{source}: [{section}]: unknown section; expected one of {', '.join(SCHEMA)}")
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: {section}: must be a table [{section}]")
+        for key, value in table.items():
+            where = f"{source}: {section}.{key}"
+            opt = SCHEMA[section].get(key)
+            if opt is None:
+                close = [k for k in SCHEMA[section] if _similar(k, key)]
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise ConfigError(f"{where}: unknown key{hint}; expected one of {', '.join(SCHEMA[section])}")
+            out[section][key] = _coerce(value, opt, where)
+    origin = [out["mavlink"][k] for k in ("origin_lat_deg", "origin_lon_deg", "origin_alt_m")]
+    if any(v is not None for v in origin) and not all(v is not None for v in origin):
+        raise ConfigError(f"{source}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: set all three or none")
+    if out["map"]["ned_rotation"] not in ("enu", "ned"):
+        raise ConfigError(f"{source}: map.ned_rotation: got {out['map']['ned_rotation']!r}; expected 'enu' or 'ned'")
+    if check_files:
+        base = base or ROOT / "configs"
+        for section, key in (("camera", "calibration"), ("map", "file"), ("mavlink", "signing_key_file")):
+            v = out[section][key]
+            if v:
+                p = Path(v).expanduser()
+                p = p if p.is_absolute() else base / p
+                if not p.is_file():
+                    raise ConfigError(f"{source}: {section}.{key}: file {str(p)!r} does not exist; expected an existing file")
+    return out
+
+
+def _similar(a: str, b: str) -> bool:
+    import difflib
+
+    return difflib.SequenceMatcher(None, a, b).ratio() > 0.75
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None, check_files: bool = True) -> Config:
+    """Read and validate a config file (default: configs/default.toml)."""
+    p = Path(path) if path else DEFAULT_CONFIG
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or exc})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    for dotted, value in (overrides or {}).items():
+        section, key = dotted.split(".", 1)
+        data.setdefault(section, {})[key] = value
+    values = validate(data, source=str(p), base=p.parent, check_files=check_files)
+    return Config(values, p.resolve())
+
+
+def markdown() -> str:
+    """docs/configuration.md, generated from the schema."""
+    lines = ["# Configuration", "",
+             "The service reads one TOML file (`tagnav run --config FILE`; default `configs/default.toml`).",
+             "Every key is optional and has the default shown; an unknown key is an error. Relative paths",
+             "resolve against the folder of the config file. Validate a file without starting anything:",
+             "", "```bash", "tagnav check-config my-site.toml", "```", "",
+             "This page is generated from the schema in `gcs/config.py` (`python -m gcs.config --markdown`).", ""]
+    for section, opts in SCHEMA.items():
+        lines += [f"## [{section}]", "", "| key | default | meaning |", "|---|---|---|"]
+        for k, o in opts.items():
+            d = "(unset)" if o.default in (None, "") else repr(o.default).replace("'", '"').replace("True", "true").replace("False", "false")
+            lines.append(f"| `{k}` | `{d}` | {o.doc} Expected: {_expected(o)}. |")
+        lines.append("")
+    lines += ["## Autopilot parameters", "",
+              "ArduPilot (EKF3 with external vision): `VISO_TYPE = 1` (MAVLink), `EK3_SRC1_POSXY = 6`,",
+              "`EK3_SRC1_POSZ = 6` (or 1 to keep the barometer), `EK3_SRC1_YAW = 6`, `VISO_DELAY_MS` = the",
+              "median end-to-end latency that `tagnav demo` or `tools/bench_service.py` reports (≤ 250 ms),",
+              "and send an origin (`mavlink.origin_*`). PX4 (EKF2): `EKF2_EV_CTRL` = 15 (horizontal and",
+              "vertical position, velocity, yaw), `EKF2_HGT_REF = 3` (vision), `EKF2_EV_DELAY` = that latency,",
+              "and enable `mavlink.send_odometry`. Both autopilots drop vision that stops for 300-400 ms: the",
+              "service sends at every processed frame and never sends data older than `filter.max_age_ms`.", ""]
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- CLI
+def configure(parser) -> None:
+    parser.add_argument("file", nargs="?", default=str(DEFAULT_CONFIG), help="config file (default: configs/default.toml)")
+
+
+def run(args) -> int:
+    try:
+        cfg = load_config(args.file)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{cfg.path}: ok")
+    try:  # deeper checks: the calibration and the tag map load
+        from estimator.camera import load_camera
+        from estimator.tagmap import load_tagmap
+
+        cam = load_camera(cfg.resolve(cfg.camera.calibration))
+        tags = load_tagmap(cfg.resolve(cfg.map.file))
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"  camera {cam.width}x{cam.height} fx={cam.K[0, 0]:.1f}, map {len(tags)} tags ({tags.family}), "
+          f"filter {cfg.filter.mode}, video {cfg.video.source}, mavlink {cfg.mavlink.url}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    if "--markdown" in sys.argv:
+        print(markdown())
+    else:
+        import argparse
+
+        ap = argparse.ArgumentParser(prog="python -m gcs.config")
+        configure(ap)
+        sys.exit(run(ap.parse_args()))
