@@ -132,3 +132,196 @@ class Camera:
         S[..., 1, 1] = iz
         S[..., 1, 2] = -Y * iz * iz
         return np.einsum("ij,...jk->...ik", self.K[:2, :], S)
+
+
+# =============================================================================== loading
+# Parsers take the file *text*; only :func:`load_camera` touches the file system.
+
+class CameraError(ValueError):
+    """A calibration that cannot be used; the message names the file and the key."""
+
+
+def _cfail(source: str, key: str, msg: str):
+    raise CameraError(f"{source}: {key}: {msg}")
+
+
+def _make_camera(source: str, K, width, height, dist, model, name) -> Camera:
+    try:
+        return Camera(K=K, width=width, height=height, dist=dist, model=model, name=name)
+    except ValueError as exc:
+        raise CameraError(f"{source}: {exc}") from None
+
+
+def _model_from_name(name, source: str, key: str, n_coeffs: int) -> str:
+    aliases = {"radtan": "radtan", "plumb_bob": "radtan", "rational_polynomial": "radtan",
+               "pinhole": "radtan", "fisheye": "fisheye", "equidistant": "fisheye",
+               "kannala_brandt": "fisheye", "none": "none"}
+    if not isinstance(name, str) or name.lower() not in aliases:
+        _cfail(source, key, f"unsupported distortion model {name!r}; expected radtan/plumb_bob/"
+               "rational_polynomial or equidistant/fisheye")
+    model = aliases[name.lower()]
+    if model == "radtan" and n_coeffs == 0:
+        model = "none"
+    return model
+
+
+def parse_camera_opencv(text: str, source: str = "<string>", fmt: str = "yaml") -> Camera:
+    """OpenCV ``FileStorage`` YAML/XML (calibration sample's output): ``camera_matrix`` (3x3),
+    ``distortion_coefficients`` (4, 5, 8 radtan or 4 fisheye), ``image_width``,
+    ``image_height``; fisheye when ``distortion_model`` is fisheye/equidistant or
+    ``fisheye_model`` is non-zero."""
+    import cv2
+
+    if fmt == "yaml" and not text.lstrip().startswith("%YAML"):
+        text = "%YAML:1.0\n" + text
+    try:
+        fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY
+                             | (cv2.FILE_STORAGE_FORMAT_XML if fmt == "xml" else cv2.FILE_STORAGE_FORMAT_YAML))
+    except cv2.error as exc:
+        raise CameraError(f"{source}: not a valid OpenCV FileStorage {fmt.upper()} file: {str(exc).strip()[-200:]}") from None
+    try:
+        if not fs.isOpened():
+            raise CameraError(f"{source}: not a valid OpenCV FileStorage {fmt.upper()} file")
+
+        def node(key):
+            n = fs.getNode(key)
+            return None if n.empty() or n.isNone() else n
+
+        def mat(key, required=True):
+            n = node(key)
+            if n is None:
+                if required:
+                    _cfail(source, key, "missing key")
+                return None
+            m = n.mat()
+            if m is None:
+                if n.isSeq():
+                    m = np.array([n.at(i).real() for i in range(n.size())])
+                else:
+                    _cfail(source, key, "expected an opencv-matrix")
+            return np.asarray(m, dtype=float)
+
+        def integer(key):
+            n = node(key)
+            if n is None:
+                _cfail(source, key, "missing key")
+            if not (n.isInt() or n.isReal()):
+                _cfail(source, key, "expected an integer")
+            return int(n.real())
+
+        K = mat("camera_matrix")
+        if K.shape != (3, 3):
+            _cfail(source, "camera_matrix", f"expected a 3x3 matrix, got shape {K.shape}")
+        dist = mat("distortion_coefficients")
+        dist = dist.ravel()
+        width, height = integer("image_width"), integer("image_height")
+        model_node = node("distortion_model")
+        if model_node is not None:
+            model = _model_from_name(model_node.string(), source, "distortion_model", dist.size)
+        else:
+            fish = node("fisheye_model")
+            model = "fisheye" if fish is not None and int(fish.real()) else ("radtan" if dist.size else "none")
+        name_node = node("camera_name")
+        name = name_node.string() if name_node is not None else source
+    finally:
+        fs.release()
+    return _make_camera(source, K, width, height, dist, model, name)
+
+
+def _yaml_doc(text: str, source: str) -> dict:
+    import yaml
+
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise CameraError(f"{source}: not valid YAML: {exc}") from None
+    if not isinstance(doc, dict):
+        raise CameraError(f"{source}: expected a YAML mapping at the top level")
+    return doc
+
+
+def _numbers(value, source: str, key: str, n=None) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float).ravel()
+    except (TypeError, ValueError):
+        _cfail(source, key, f"expected numbers, got {value!r}")
+    if n is not None and a.size != n:
+        _cfail(source, key, f"expected {n} numbers, got {a.size}")
+    if not np.all(np.isfinite(a)):
+        _cfail(source, key, "non-finite value")
+    return a
+
+
+def parse_camera_ros(text: str, source: str = "<string>") -> Camera:
+    """ROS ``camera_info`` YAML (camera_calibration's output): ``image_width``,
+    ``image_height``, ``camera_matrix.data`` (9), ``distortion_model`` (plumb_bob,
+    rational_polynomial, equidistant), ``distortion_coefficients.data``."""
+    doc = _yaml_doc(text, source)
+    for key in ("image_width", "image_height", "camera_matrix", "distortion_coefficients"):
+        if key not in doc:
+            _cfail(source, key, "missing key")
+    for key in ("camera_matrix", "distortion_coefficients"):
+        if not isinstance(doc[key], dict) or "data" not in doc[key]:
+            _cfail(source, f"{key}.data", "missing key")
+    K = _numbers(doc["camera_matrix"]["data"], source, "camera_matrix.data", 9).reshape(3, 3)
+    dist = _numbers(doc["distortion_coefficients"]["data"], source, "distortion_coefficients.data")
+    model = _model_from_name(doc.get("distortion_model", "plumb_bob"), source, "distortion_model", dist.size)
+    if model == "radtan" and dist.size in (5, 8) and not np.any(dist):
+        model = "none"
+    try:
+        width, height = int(doc["image_width"]), int(doc["image_height"])
+    except (TypeError, ValueError):
+        _cfail(source, "image_width/image_height", "expected integers")
+    return _make_camera(source, K, width, height, dist, model, str(doc.get("camera_name", source)))
+
+
+def parse_camera_kalibr(text: str, source: str = "<string>", cam: str = "cam0") -> Camera:
+    """Kalibr ``camchain`` YAML, camera ``cam`` (default cam0): ``camera_model: pinhole``,
+    ``intrinsics: [fu, fv, pu, pv]``, ``distortion_model`` (radtan, equidistant),
+    ``distortion_coeffs``, ``resolution: [w, h]``."""
+    doc = _yaml_doc(text, source)
+    if cam not in doc or not isinstance(doc[cam], dict):
+        _cfail(source, cam, f"missing camera (cameras in file: {sorted(doc)})")
+    c = doc[cam]
+    for key in ("camera_model", "intrinsics", "distortion_model", "distortion_coeffs", "resolution"):
+        if key not in c:
+            _cfail(source, f"{cam}.{key}", "missing key")
+    if c["camera_model"] != "pinhole":
+        _cfail(source, f"{cam}.camera_model", f"unsupported camera model {c['camera_model']!r}; expected 'pinhole'")
+    fu, fv, pu, pv = _numbers(c["intrinsics"], source, f"{cam}.intrinsics", 4)
+    dist = _numbers(c["distortion_coeffs"], source, f"{cam}.distortion_coeffs")
+    model = _model_from_name(c["distortion_model"], source, f"{cam}.distortion_model", dist.size)
+    w, h = _numbers(c["resolution"], source, f"{cam}.resolution", 2)
+    K = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
+    return _make_camera(source, K, int(w), int(h), dist, model, f"{source}:{cam}")
+
+
+def parse_camera(text: str, source: str = "<string>") -> Camera:
+    """Detect the calibration format from the text and parse it."""
+    head = text.lstrip()
+    if head.startswith("<?xml") or head.startswith("<opencv_storage"):
+        return parse_camera_opencv(text, source, "xml")
+    if head.startswith("%YAML") or "!!opencv-matrix" in text:
+        return parse_camera_opencv(text, source, "yaml")
+    doc = _yaml_doc(text, source)
+    if "cam0" in doc:
+        return parse_camera_kalibr(text, source)
+    if "camera_matrix" in doc:
+        return parse_camera_ros(text, source)
+    raise CameraError(f"{source}: unknown calibration format: expected OpenCV FileStorage "
+                      "(camera_matrix as !!opencv-matrix), ROS camera_info (camera_matrix.data) "
+                      "or Kalibr camchain (cam0)")
+
+
+def load_camera(path) -> Camera:
+    """Read a calibration file: OpenCV FileStorage YAML/XML, ROS camera_info YAML or Kalibr
+    camchain YAML (its cam0)."""
+    import os
+
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise CameraError(f"{path}: cannot read calibration: {exc.strerror}") from None
+    return parse_camera(text, source=path)
