@@ -1,0 +1,91 @@
+"""``tagnav run``: the localization daemon.
+
+Exit codes: 0 stopped by SIGINT/SIGTERM (clean), 2 configuration error, 3 could not start
+(a port in use, a device missing), 1 unexpected failure.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+
+EXIT_OK, EXIT_FAILURE, EXIT_CONFIG, EXIT_START = 0, 1, 2, 3
+
+
+class _JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out = dict(time=round(record.created, 3), level=record.levelname.lower(), logger=record.name,
+                   message=record.getMessage())
+        if record.exc_info:
+            out["exception"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
+def setup_logging(fmt: str = "plain", level: str = "info") -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_JsonFormatter() if fmt == "json" else
+                         logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+
+
+def configure(parser) -> None:
+    parser.add_argument("--config", default=None, help="config file (default: configs/default.toml)")
+    parser.add_argument("--log-format", choices=["plain", "json"], default=None, help="override service.log_format")
+    parser.add_argument("--duration", type=float, default=None, help="stop by itself after this many seconds")
+
+
+def run(args) -> int:
+    from gcs.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    setup_logging(args.log_format or cfg.service.log_format, cfg.service.log_level)
+    log = logging.getLogger("tagnav")
+    stop = threading.Event()
+
+    def _on_signal(signum, _frame):
+        log.info("signal %s: shutting down", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    from gcs.service import Service
+
+    try:
+        recorder = None
+        if cfg.service.record:
+            from gcs.record import Recorder
+
+            recorder = Recorder(cfg.resolve(cfg.service.record), cfg)
+        svc = Service(cfg, recorder=recorder)
+    except (ValueError, OSError) as exc:  # a calibration or map that does not load
+        log.error("%s", exc)
+        return EXIT_CONFIG
+    try:
+        svc.start()
+    except OSError as exc:
+        log.error("cannot start: %s", exc)
+        svc.stop()
+        return EXIT_START
+    t_end = None if args.duration is None else time.monotonic() + args.duration
+    try:
+        while not stop.is_set():
+            stop.wait(0.2)
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+    except Exception:  # pragma: no cover
+        log.exception("unexpected failure")
+        svc.stop()
+        return EXIT_FAILURE
+    t0 = time.monotonic()
+    svc.stop(timeout=1.5)
+    log.info("stopped in %.2f s; final status: %s", time.monotonic() - t0, json.dumps(svc.status(), default=str))
+    return EXIT_OK

@@ -1,0 +1,260 @@
+"""The per-frame estimation core of the service: twist buffer, state machine, TIE-EKF.
+
+It is deterministic and free of threads and sockets: the live service (gcs/service.py)
+feeds it twists and frames in arrival order, ``tagnav replay`` feeds it the same events
+from a recording, and both get the same estimates.
+
+States (docs/service.md): waiting_for_link -> initializing -> tracking <-> coasting -> lost
+-> initializing (re-initialised with reset_counter + 1).
+"""
+from __future__ import annotations
+
+import bisect
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimator import lie
+from estimator.ekf import FilterConfig, TagEKF, init_from_pnp, pose_outputs
+from link.types import Twist, VisionEstimate
+
+WAITING = "waiting_for_link"
+INITIALIZING = "initializing"
+TRACKING = "tracking"
+COASTING = "coasting"
+LOST = "lost"
+STATES = (WAITING, INITIALIZING, TRACKING, COASTING, LOST)
+
+
+class TwistBuffer:
+    """Time-ordered body twists on the vehicle clock, integrated as a zero-order hold."""
+
+    def __init__(self, horizon_s: float = 5.0):
+        self._t: list[int] = []
+        self._tw: list[Twist] = []
+        self.horizon_us = int(horizon_s * 1e6)
+        self.out_of_order = 0
+
+    def add(self, tw: Twist) -> None:
+        if self._t and tw.time_us < self._t[-1]:
+            self.out_of_order += 1
+        i = bisect.bisect_right(self._t, tw.time_us)
+        self._t.insert(i, tw.time_us)
+        self._tw.insert(i, tw)
+
+    def latest_time(self) -> int | None:
+        return self._t[-1] if self._t else None
+
+    def prune(self, before_us: int) -> None:
+        """Drop samples no longer needed to integrate from ``before_us`` on (keep one before)."""
+        i = bisect.bisect_right(self._t, before_us - self.horizon_us)
+        i = min(i, max(0, bisect.bisect_right(self._t, before_us) - 1))
+        if i > 0:
+            del self._t[:i]
+            del self._tw[:i]
+
+    def segments(self, t0_us: int, t1_us: int, timeout_us: int):
+        """Piecewise-constant twists over [t0, t1]: list of (dt_s, v, w, stale).
+
+        Each piece uses the latest sample at or before its start; a sample older than
+        ``timeout_us`` at that point is not held (stale: no motion assumed, the caller
+        inflates the noise).
+        """
+        if t1_us <= t0_us:
+            return []
+        cuts = [t0_us] + [t for t in self._t if t0_us < t < t1_us] + [t1_us]
+        out = []
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            i = bisect.bisect_right(self._t, a) - 1
+            if i >= 0 and a - self._t[i] <= timeout_us:
+                tw = self._tw[i]
+                out.append(((b - a) * 1e-6, tw.v_body, tw.w_body, False))
+            else:
+                out.append(((b - a) * 1e-6, np.zeros(3), np.zeros(3), True))
+        return out
+
+
+@dataclass
+class FrameResult:
+    """What one frame produced."""
+
+    seq: int
+    capture_time_us: int
+    state: str
+    estimate: VisionEstimate | None      # None: nothing trustworthy to send
+    pose: dict | None                     # pose_outputs() of the filter after this frame
+    detections: list                      # [{id, corners, used, gated, nis}]
+    n_unknown: int = 0
+    stale_telemetry: bool = False
+    events: list[str] = field(default_factory=list)   # state changes, for STATUSTEXT and logs
+    timing_ms: dict = field(default_factory=dict)
+
+
+class EstimatorCore:
+    """Twists + frames in, estimates out. One instance per vehicle."""
+
+    def __init__(self, camera, tagmap, T_cv, T_ned_map, filter_cfg: dict, detector=None):
+        self.camera = camera
+        self.tagmap = tagmap
+        self.T_cv = np.asarray(T_cv, dtype=float)
+        self.T_ned_map = np.asarray(T_ned_map, dtype=float)
+        self.cfg = dict(filter_cfg)
+        mode = self.cfg["mode"]
+        self.fcfg = FilterConfig(mode=mode, sigma_px=self.cfg["sigma_px"],
+                                 gate_prob=self.cfg["gate_prob"], gating=self.cfg["gating"])
+        self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
+        self.detector = detector
+        self.twists = TwistBuffer()
+        sv, sw = self.cfg["sigma_v"], np.radians(self.cfg["sigma_w_deg"])
+        self.Sigma_w = np.diag([sv * sv] * 3 + [sw * sw] * 3)
+        ss = self.cfg["stale_sigma_v"]
+        self.Sigma_w_stale = np.diag([ss * ss] * 3 + [max(sw, np.radians(30.0)) ** 2] * 3)
+        self.state = INITIALIZING
+        self.reset_counter = 0
+        self._initialised_once = False
+        self.t_filter_us: int | None = None
+        self.last_tag_time_us: int | None = None
+        self.last_seq: int | None = None
+        self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
+                             tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
+                             stale_predictions=0, diverged=0)
+        self.tag_stats: dict[int, dict] = {}
+
+    # ---------------------------------------------------------------- inputs
+    def add_twist(self, tw: Twist) -> None:
+        self.twists.add(tw)
+
+    def _set_state(self, new: str, events: list[str], why: str = "") -> None:
+        if new != self.state:
+            events.append(f"{self.state} -> {new}" + (f": {why}" if why else ""))
+            self.state = new
+
+    def process_frame(self, image, capture_time_us: int, seq: int, detections=None) -> FrameResult:
+        """Detect (unless ``detections`` are given), predict to the capture time, update."""
+        t_start = time.perf_counter()
+        events: list[str] = []
+        timing = {}
+        if self.last_seq is not None and seq == self.last_seq:
+            self.counters["frames_repeated"] += 1
+            return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
+        if self.t_filter_us is not None and capture_time_us <= self.t_filter_us:
+            self.counters["frames_late"] += 1  # older than the filter: cannot be used causally
+            return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
+        self.last_seq = seq
+        self.counters["frames"] += 1
+        if detections is None:
+            detections = self.detector.detect(image, camera=self.camera)
+        timing["detect"] = (time.perf_counter() - t_start) * 1e3
+        self.counters["detections"] += len(detections)
+        known = [d for d in detections if int(d.tag_id) in self.tagmap]
+        n_unknown = len(detections) - len(known)
+        self.counters["tags_unknown"] += n_unknown
+        det_out = [dict(id=int(d.tag_id), corners=np.asarray(d.corners).round(3).tolist(), used=False,
+                        gated=False, nis=None, known=int(d.tag_id) in self.tagmap) for d in detections]
+        stale = False
+        t1 = time.perf_counter()
+
+        if self.state in (INITIALIZING, LOST, WAITING):
+            if known:
+                init = init_from_pnp(self.camera, self.tagmap, self.T_cv, [int(d.tag_id) for d in known],
+                                     np.stack([np.asarray(d.corners, dtype=float) for d in known]), self.fcfg)
+                if init is not None:
+                    T_vi, P = init
+                    self.filter.initialize(T_vi, P)
+                    self.t_filter_us = capture_time_us
+                    self.last_tag_time_us = capture_time_us
+                    self.counters["inits"] += 1
+                    if self._initialised_once:
+                        self.reset_counter += 1
+                        self.counters["resets"] += 1
+                    self._initialised_once = True
+                    self._set_state(TRACKING, events, f"initialised from {len(known)} tag(s) by PnP"
+                                    + (f", reset_counter {self.reset_counter}" if self.reset_counter else ""))
+                    for d in det_out:
+                        d["used"] = d["known"]
+        else:
+            # Predict from the filter's time to this frame's capture time with the buffered twists.
+            for dt, v, w, is_stale in self.twists.segments(self.t_filter_us, capture_time_us,
+                                                             int(self.cfg["telemetry_timeout_s"] * 1e6)):
+                self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
+                stale |= is_stale
+            if stale:
+                self.counters["stale_predictions"] += 1
+            self.t_filter_us = capture_time_us
+            self.twists.prune(capture_time_us)
+            timing["predict"] = (time.perf_counter() - t1) * 1e3
+            t2 = time.perf_counter()
+            n_used = 0
+            if known:
+                res = self.filter.update_detections(known)
+                used = np.asarray(res.used).reshape(-1)
+                gated = np.asarray(res.gated).reshape(-1)
+                nis = np.asarray(res.nis).reshape(-1)
+                n_used = int(used.sum())
+                self.counters["tags_used"] += n_used
+                self.counters["tags_gated"] += int(gated.sum())
+                by_id = {int(d.tag_id): k for k, d in enumerate(known)}
+                for d in det_out:
+                    k = by_id.get(d["id"])
+                    if k is not None:
+                        d.update(used=bool(used[k]), gated=bool(gated[k]), nis=float(nis[k]))
+                        st = self.tag_stats.setdefault(d["id"], dict(seen=0, gated=0, recent=[]))
+                        st["seen"] += 1
+                        st["gated"] += int(gated[k])
+                        st["recent"] = (st["recent"] + [bool(gated[k])])[-30:]
+            timing["update"] = (time.perf_counter() - t2) * 1e3
+            if n_used:
+                self.last_tag_time_us = capture_time_us
+                self._set_state(TRACKING, events)
+            else:
+                self._set_state(COASTING, events, "no known tag accepted in view")
+
+        pose = None
+        estimate = None
+        if self.state in (TRACKING, COASTING):
+            P = self.filter.P[0]
+            if not (np.all(np.isfinite(P)) and np.all(np.isfinite(self.filter.T_vi[0]))):
+                self.counters["diverged"] += 1
+                self._lose(events, "filter diverged (non-finite state)")
+            else:
+                pose = pose_outputs(self.filter.T_vi[0], P, self.T_ned_map[:3, :3], self.T_ned_map[:3, 3])
+                cov = np.asarray(pose["cov_xyz_rpy_ned"])
+                sigma_pos = float(np.sqrt(np.max(np.diag(cov)[:3])))
+                coast_s = (capture_time_us - self.last_tag_time_us) * 1e-6
+                if coast_s > self.cfg["max_coast_s"]:
+                    self._lose(events, f"coasting for {coast_s:.1f} s > filter.max_coast_s")
+                elif sigma_pos > self.cfg["max_position_sigma_m"]:
+                    self._lose(events, f"position sigma {sigma_pos:.2f} m > filter.max_position_sigma_m")
+                else:
+                    quality = int(np.clip(round(100 * (1 - sigma_pos / self.cfg["max_position_sigma_m"])), 0, 100))
+                    estimate = VisionEstimate(time_us=int(capture_time_us),
+                                              position_ned=np.asarray(pose["position_ned"], dtype=float),
+                                              rpy=np.asarray(pose["rpy_ned"], dtype=float), covariance=cov,
+                                              reset_counter=self.reset_counter, quality=quality)
+                    self.counters["estimates"] += 1
+        timing["total"] = (time.perf_counter() - t_start) * 1e3
+        return FrameResult(seq, capture_time_us, self.state, estimate, pose, det_out, n_unknown, stale, events, timing)
+
+    def _lose(self, events: list[str], why: str) -> None:
+        self.counters["lost"] += 1
+        self._set_state(LOST, events, why)
+
+    def tags_looking_moved(self, min_seen: int = 15, share: float = 0.5) -> list[int]:
+        """Tags gated in more than ``share`` of their last (up to 30) sightings."""
+        out = []
+        for tid, st in self.tag_stats.items():
+            r = st["recent"]
+            if len(r) >= min_seen and sum(r) > share * len(r):
+                out.append(tid)
+        return sorted(out)
+
+
+def ned_from_config(map_cfg: dict) -> np.ndarray:
+    """T_ned_map (4, 4) from the [map] section: rotation preset, heading, offset."""
+    from estimator.frames import R_NED_MAP_ENU
+
+    base = R_NED_MAP_ENU if map_cfg["ned_rotation"] == "enu" else np.eye(3)
+    yaw = np.radians(map_cfg["yaw_deg"])
+    Rz = lie.euler_zyx_to_rotation(0.0, 0.0, yaw)  # map heading, about the map's vertical
+    return lie.make_transform(base @ Rz, np.asarray(map_cfg["ned_offset"], dtype=float))

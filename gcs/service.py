@@ -1,0 +1,253 @@
+"""The live service: MAVLink, video and bus wired to the estimation core.
+
+One owner per resource: the MAVLink link runs its own I/O thread (link/mavlink.py), the
+video source its own decoding thread (link/video.py), and the estimator thread here owns
+the filter: it takes the newest frame, feeds the twists that arrived before it, runs the
+core, and sends the estimate at once. Faults it can survive (no video, no telemetry, bad
+packets, unknown tags) are counted and shown in the status, never fatal.
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+
+import numpy as np
+
+from estimator import lie
+from estimator.camera import load_camera
+from estimator.detect import Detector
+from estimator.frames import camera_mount
+from estimator.tagmap import load_tagmap
+from gcs.pipeline import COASTING, INITIALIZING, LOST, TRACKING, WAITING, EstimatorCore, ned_from_config
+
+log = logging.getLogger("tagnav.service")
+
+# MAVLink STATUSTEXT severities
+SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+
+
+class Service:
+    """``tagnav run``: start(), then stop() (or run_forever())."""
+
+    def __init__(self, cfg, recorder=None):
+        self.cfg = cfg
+        self.camera = load_camera(cfg.resolve(cfg.camera.calibration))
+        self.tagmap = load_tagmap(cfg.resolve(cfg.map.file))
+        self.T_cv = camera_mount(cfg.camera.position, cfg.camera.rpy_deg)
+        self.T_ned_map = ned_from_config(vars(cfg.map))
+        self.detector = Detector(family=self.tagmap.family, backend=cfg.detector.backend, refine=cfg.detector.refine)
+        self.core = EstimatorCore(self.camera, self.tagmap, self.T_cv, self.T_ned_map, vars(cfg.filter), self.detector)
+        self.core.state = WAITING
+        self.recorder = recorder
+        self._twists: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.link = None
+        self.video = None
+        self.bus = None
+        self.sent = 0
+        self.not_sent = dict(too_old=0, no_clock=0, lost=0)
+        self.latencies_ms: list[float] = []      # capture -> sent, on the vehicle clock
+        self.proc_ms: list[float] = []            # frame taken -> estimate sent
+        self.errors: list[str] = []
+        self.started = time.monotonic()
+        self._last_status = 0.0
+        self._last_telemetry = 0.0
+        self._state_published = None
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        from link.mavlink import MavlinkLink
+        from link.video import VideoSource
+
+        c = self.cfg
+        rates = {"ATTITUDE": c.mavlink.attitude_rate_hz, "LOCAL_POSITION_NED": c.mavlink.local_position_rate_hz}
+        if c.mavlink.imu_rate_hz > 0:
+            rates["HIGHRES_IMU"] = c.mavlink.imu_rate_hz
+        key = c.resolve(c.mavlink.signing_key_file)
+        self.link = MavlinkLink(c.mavlink.url, system_id=c.mavlink.system_id or None,
+                                component_id=c.mavlink.component_id,
+                                signing_key_file=str(key) if key else None, request_rates=rates,
+                                on_twist=self._on_twist, on_event=lambda s: log.info("mavlink: %s", s))
+        self.link.start()
+        if c.mavlink.origin_lat_deg is not None:
+            self.link.set_origin(c.mavlink.origin_lat_deg, c.mavlink.origin_lon_deg, c.mavlink.origin_alt_m)
+        if c.bus.enabled:
+            self._start_bus()
+        self.video = VideoSource(c.video.source, timestamps=c.video.timestamps, latency_ms=c.video.latency_ms,
+                                 clock=self.link)
+        self.video.start()
+        self._thread = threading.Thread(target=self._loop, name="tagnav-estimator", daemon=True)
+        self._thread.start()
+        log.info("service started: video %s, mavlink %s, filter %s, map %s (%d tags)", c.video.source,
+                 c.mavlink.url, c.filter.mode, self.cfg.map.file, len(self.tagmap))
+
+    def _start_bus(self) -> None:
+        from link.bus import Bus, BusConfig
+
+        b = self.cfg.bus
+        try:
+            self.bus = Bus(BusConfig(mode=b.mode, listen=b.listen, connect=b.connect,
+                                     multicast_scouting=b.multicast_scouting), self.cfg.service.vehicle_id)
+            self.bus.serve("status", self.status)
+            self.bus.serve("map", self._map_payload)
+            self.bus.liveliness_token("service")
+        except Exception as exc:  # the bus is an output; the vehicle still gets its vision
+            self._error(f"bus: cannot open Zenoh session ({exc}); continuing without the bus")
+            self.bus = None
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        deadline = time.monotonic() + timeout
+        if self._thread:
+            self._thread.join(max(0.1, deadline - time.monotonic()))
+        for part in (self.video, self.link):
+            if part is not None:
+                try:
+                    part.stop(timeout=max(0.1, deadline - time.monotonic()))
+                except Exception as exc:  # pragma: no cover - best effort on the way out
+                    log.warning("stop: %s", exc)
+        if self.bus is not None:
+            try:
+                self.bus.publish("status", self.status())
+                self.bus.close(timeout=max(0.1, deadline - time.monotonic()))
+            except Exception as exc:  # pragma: no cover
+                log.warning("bus close: %s", exc)
+        if self.recorder is not None:
+            self.recorder.close()
+
+    # ---------------------------------------------------------------- inputs
+    def _on_twist(self, tw) -> None:  # MAVLink I/O thread
+        self._twists.put(tw)
+
+    def _drain_twists(self) -> None:
+        while True:
+            try:
+                tw = self._twists.get_nowait()
+            except queue.Empty:
+                return
+            self.core.add_twist(tw)
+            if self.recorder is not None:
+                self.recorder.twist(tw)
+            if self.bus is not None and self.cfg.bus.publish_telemetry and time.monotonic() - self._last_telemetry > 0.1:
+                self._last_telemetry = time.monotonic()
+                self._publish("telemetry", dict(time_us=tw.time_us, v_body=tw.v_body.tolist(),
+                                                w_body=tw.w_body.tolist(), source=tw.source))
+
+    # ---------------------------------------------------------------- the estimator thread
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._step()
+            except Exception as exc:  # survive and say so; a bug must not take the vision feed down silently
+                log.exception("estimator step failed")
+                self._error(f"estimator: {type(exc).__name__}: {exc}")
+                time.sleep(0.05)
+
+    def _step(self) -> None:
+        frame = self.video.latest(timeout=0.1)
+        self._drain_twists()
+        now = time.monotonic()
+        if self.core.state == WAITING:
+            if not self.link.connected or self.link.vehicle_time_us() is None:
+                self._periodic(now)
+                return  # no estimate without the autopilot's clock to stamp it
+            self._on_events([f"{WAITING} -> {INITIALIZING}: autopilot heartbeat and time sync"])
+            self.core.state = INITIALIZING
+        if frame is None:
+            self._periodic(now)
+            return
+        t_taken = time.perf_counter()
+        if self.recorder is not None:
+            self.recorder.frame(frame)
+        res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq)
+        self._on_events(res.events)
+        if res.estimate is not None:
+            vnow = self.link.vehicle_time_us()
+            if vnow is None:
+                self.not_sent["no_clock"] += 1
+            else:
+                age_ms = (vnow - res.estimate.time_us) * 1e-3
+                if age_ms > self.cfg.filter.max_age_ms:
+                    self.not_sent["too_old"] += 1
+                else:
+                    self.link.send_vision(res.estimate, odometry=self.cfg.mavlink.send_odometry,
+                                          speed=self.cfg.mavlink.send_speed)
+                    self.sent += 1
+                    self.latencies_ms.append(age_ms)
+                    self.proc_ms.append((time.perf_counter() - t_taken) * 1e3)
+                    del self.latencies_ms[:-2000], self.proc_ms[:-2000]
+        elif res.state == LOST:
+            self.not_sent["lost"] += 1
+        if self.bus is not None:
+            if res.pose is not None:
+                self._publish("pose", self._pose_payload(res))
+            if self.cfg.bus.publish_detections:
+                self._publish("detections", dict(time_us=res.capture_time_us, frame_seq=res.seq,
+                                                 detections=res.detections))
+        self._periodic(now)
+
+    def _periodic(self, now: float) -> None:
+        if self.bus is not None and (now - self._last_status > 1.0 or self._state_published != self.core.state):
+            self._last_status = now
+            self._state_published = self.core.state
+            self._publish("status", self.status())
+
+    def _on_events(self, events) -> None:
+        for ev in events:
+            log.info("state %s", ev)
+            new = ev.split(" -> ", 1)[1].split(":", 1)[0]
+            sev = {LOST: SEV_CRITICAL, COASTING: SEV_WARNING, TRACKING: SEV_INFO}.get(new, SEV_NOTICE)
+            try:
+                self.link.send_statustext(f"TagNav {ev}"[:50], sev)
+            except Exception as exc:  # pragma: no cover
+                self._error(f"statustext: {exc}")
+
+    def _publish(self, topic: str, payload: dict) -> None:
+        try:
+            self.bus.publish(topic, payload)
+        except Exception as exc:
+            self._error(f"bus publish {topic}: {exc}")
+
+    def _error(self, msg: str) -> None:
+        log.warning(msg)
+        self.errors = (self.errors + [msg])[-20:]
+
+    # ---------------------------------------------------------------- outputs
+    def _pose_payload(self, res) -> dict:
+        p = res.pose
+        R_ned_body = lie.euler_zyx_to_rotation(*p["rpy_ned"])
+        return dict(time_us=res.capture_time_us, frame_seq=res.seq, state=res.state,
+                    reset_counter=self.core.reset_counter,
+                    position_map=np.asarray(p["position_map"]).tolist(),
+                    position_ned=np.asarray(p["position_ned"]).tolist(),
+                    rpy_ned=np.asarray(p["rpy_ned"]).tolist(),
+                    q_ned=lie.rotation_to_quaternion(R_ned_body).tolist(),
+                    covariance_ned=np.asarray(p["cov_xyz_rpy_ned"]).tolist(),
+                    sent=res.estimate is not None,
+                    tags_used=[d["id"] for d in res.detections if d["used"]])
+
+    def _map_payload(self) -> dict:
+        return dict(family=self.tagmap.family, tags=[
+            dict(id=t.id, size=t.size, T_it=np.asarray(t.T_it).tolist(), Sigma=np.asarray(t.Sigma).tolist())
+            for t in self.tagmap.tags.values()])
+
+    def status(self) -> dict:
+        """What the service is doing, for the bus, logs and tests."""
+        lat = np.array(self.latencies_ms[-300:]) if self.latencies_ms else None
+        return dict(
+            state=self.core.state, reset_counter=self.core.reset_counter, mode=self.cfg.filter.mode,
+            uptime_s=round(time.monotonic() - self.started, 3), link_connected=bool(self.link and self.link.connected),
+            estimates_sent=self.sent, estimates_not_sent=dict(self.not_sent), core=dict(self.core.counters),
+            latency_ms_p50=None if lat is None else float(np.percentile(lat, 50)),
+            latency_ms_p95=None if lat is None else float(np.percentile(lat, 95)),
+            video=self.video.counters() if self.video else None, video_state=getattr(self.video, "state", None),
+            mavlink=self.link.counters() if self.link else None,
+            tags_looking_moved=self.core.tags_looking_moved(), errors=list(self.errors[-5:]),
+        )
+
+    def run_forever(self, stop_event: threading.Event) -> None:
+        while not stop_event.is_set() and not self._stop.is_set():
+            stop_event.wait(0.2)
