@@ -1,0 +1,184 @@
+"""Typed messages shared by link/ and gcs/ (no pymavlink types leak out of link/mavlink.py).
+
+Times are integers in microseconds on the VEHICLE's clock (microseconds since the
+autopilot's boot, the clock of its own time_boot_ms / time_usec fields), see
+docs/conventions.md "MAVLink output".
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+def cov_to_upper(C, n: int = 6) -> list[float]:
+    """(n, n) symmetric covariance -> upper triangle row-major (n(n+1)/2 floats) for MAVLink."""
+    C = np.asarray(C, dtype=float)
+    if C.shape != (n, n):
+        raise ValueError(f"covariance: expected shape ({n}, {n}), got {C.shape}")
+    iu = np.triu_indices(n)
+    return [float(v) for v in C[iu]]
+
+
+def upper_to_cov(u, n: int = 6) -> np.ndarray:
+    """Upper triangle row-major (n(n+1)/2 floats) -> symmetric (n, n); inverse of cov_to_upper."""
+    u = np.asarray(u, dtype=float).ravel()
+    m = n * (n + 1) // 2
+    if u.size != m:
+        raise ValueError(f"covariance: expected {m} floats (upper triangle of {n}x{n}), got {u.size}")
+    C = np.zeros((n, n))
+    iu = np.triu_indices(n)
+    C[iu] = u
+    C.T[iu] = u
+    return C
+
+
+def _vec3(x, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float).reshape(-1)
+    if a.shape != (3,):
+        raise ValueError(f"{name}: expected 3 values, got shape {np.shape(x)}")
+    return a
+
+
+@dataclass(frozen=True)
+class Twist:
+    """Body twist input for the motion model (eqs. [8]-[9]): v, omega in the vehicle frame FRD.
+
+    time_us: vehicle clock; v_body (3,) m/s; w_body (3,) rad/s; source: which messages made it
+    (e.g. "LOCAL_POSITION_NED+ATTITUDE" or "ODOMETRY").
+    """
+
+    time_us: int
+    v_body: np.ndarray
+    w_body: np.ndarray
+    source: str
+
+    def __post_init__(self):
+        object.__setattr__(self, "v_body", _vec3(self.v_body, "Twist.v_body"))
+        object.__setattr__(self, "w_body", _vec3(self.w_body, "Twist.w_body"))
+
+
+@dataclass(frozen=True)
+class Attitude:
+    """ATTITUDE from the autopilot: ZYX Euler angles of body FRD w.r.t. NED, body rates (p, q, r)."""
+
+    time_us: int
+    roll: float
+    pitch: float
+    yaw: float
+    rates: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "rates", _vec3(self.rates, "Attitude.rates"))
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """HIGHRES_IMU: specific force (3,) m/s^2 and gyro (3,) rad/s in body FRD."""
+
+    time_us: int
+    accel: np.ndarray
+    gyro: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "accel", _vec3(self.accel, "ImuSample.accel"))
+        object.__setattr__(self, "gyro", _vec3(self.gyro, "ImuSample.gyro"))
+
+
+@dataclass(frozen=True)
+class VisionEstimate:
+    """One pose estimate for the autopilot (VISION_POSITION_ESTIMATE / ODOMETRY).
+
+    time_us: time of validity (frame capture time) on the vehicle clock; position_ned (3,);
+    rpy (3,) ZYX roll, pitch, yaw of body FRD w.r.t. NED; covariance (6, 6) of
+    (x, y, z, roll, pitch, yaw); reset_counter: increments on every re-initialisation;
+    quality 0-100; velocity_ned (3,) or None; velocity_covariance (3, 3) or None.
+    """
+
+    time_us: int
+    position_ned: np.ndarray
+    rpy: np.ndarray
+    covariance: np.ndarray
+    reset_counter: int = 0
+    quality: int = 100
+    velocity_ned: np.ndarray | None = None
+    velocity_covariance: np.ndarray | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.time_us, (int, np.integer)) or self.time_us < 0:
+            raise ValueError(f"VisionEstimate.time_us: expected a vehicle-clock time in us (int >= 0), "
+                             f"got {self.time_us!r}")
+        object.__setattr__(self, "position_ned", _vec3(self.position_ned, "VisionEstimate.position_ned"))
+        object.__setattr__(self, "rpy", _vec3(self.rpy, "VisionEstimate.rpy"))
+        C = np.asarray(self.covariance, dtype=float)
+        if C.shape != (6, 6):
+            raise ValueError(f"VisionEstimate.covariance: expected (6, 6), got {C.shape}")
+        object.__setattr__(self, "covariance", C)
+        if self.velocity_ned is not None:
+            object.__setattr__(self, "velocity_ned", _vec3(self.velocity_ned, "VisionEstimate.velocity_ned"))
+        if self.velocity_covariance is not None:
+            V = np.asarray(self.velocity_covariance, dtype=float)
+            if V.shape != (3, 3):
+                raise ValueError(f"VisionEstimate.velocity_covariance: expected (3, 3), got {V.shape}")
+            object.__setattr__(self, "velocity_covariance", V)
+        if not 0 <= int(self.quality) <= 100:
+            raise ValueError(f"VisionEstimate.quality: expected 0-100, got {self.quality}")
+        if not 0 <= int(self.reset_counter) <= 255:
+            raise ValueError(f"VisionEstimate.reset_counter: expected 0-255 (uint8), got {self.reset_counter}")
+
+
+@dataclass
+class LinkCounters:
+    """What a MAVLink link saw and did; dict-able for the service's status.
+
+    rx_messages counts every frame that decoded with a valid CRC (any system); the
+    rx_* error counters each count one parser event (a datagram can hold several).
+    """
+
+    rx_bytes: int = 0
+    rx_datagrams: int = 0
+    rx_messages: int = 0
+    rx_bad_crc: int = 0
+    rx_malformed: int = 0          # bad prefix / length / flags / truncated frame
+    rx_unknown: int = 0            # message id not in the dialect
+    rx_mavlink1: int = 0           # valid MAVLink 1 frames: ignored (MAVLink 2 only)
+    rx_other_system: int = 0       # valid frames from a system that is not our vehicle
+    rx_unsigned_rejected: int = 0  # signing on, frame unsigned
+    rx_bad_signature: int = 0      # signing on, signature wrong or replayed
+    rx_handled: int = 0            # frames from our vehicle that were used
+    tx_messages: int = 0
+    tx_errors: int = 0
+    tx_dropped: int = 0            # outgoing queue full
+    timesync_samples: int = 0
+    timesync_rejected: int = 0     # round trip too long
+    timesync_resets: int = 0       # clock jumps detected
+    rate_requests_acked: int = 0
+    rate_requests_failed: int = 0
+    twists: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+    def rx_errors(self) -> int:
+        return (self.rx_bad_crc + self.rx_malformed + self.rx_unknown + self.rx_mavlink1
+                + self.rx_unsigned_rejected + self.rx_bad_signature)
+
+
+@dataclass(frozen=True)
+class VisionReport:
+    """The fake vehicle's verdict on one received estimate, against the truth at its time of validity.
+
+    kind: "VISION_POSITION_ESTIMATE" or "ODOMETRY"; estimate: the decoded message as our type;
+    position_error (3,) m estimate - truth (NED); rotation_error_rad: angle of R_true^T R_est.
+    """
+
+    kind: str
+    estimate: VisionEstimate
+    truth_position_ned: np.ndarray
+    truth_rpy: np.ndarray
+    position_error: np.ndarray
+    rotation_error_rad: float
+    fields: dict = field(default_factory=dict)  # the raw decoded fields (MAVSDK JSON)
+
+
+__all__ = ["cov_to_upper", "upper_to_cov", "Twist", "Attitude", "ImuSample", "VisionEstimate",
+           "LinkCounters", "VisionReport"]

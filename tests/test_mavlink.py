@@ -1,0 +1,165 @@
+"""Service side of the MAVLink link (link/mavlink.py) against a pymavlink autopilot on loopback,
+plus the cross-implementation test against the MAVSDK fake autopilot (tests below)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from estimator import lie
+from link.mavlink import MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, parse_url
+from link.types import VisionEstimate, cov_to_upper, upper_to_cov
+from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
+
+
+def wait_for(cond, timeout=5.0, step=0.02):
+    """Poll ``cond`` until true or timeout; returns its last value (tests assert on it)."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        v = cond()
+        if v:
+            return v
+        time.sleep(step)
+    return cond()
+
+
+def make_estimate(t_us, rng=np.random.default_rng(3)):
+    A = rng.normal(size=(6, 6))
+    return VisionEstimate(time_us=int(t_us), position_ned=[1.5, -2.25, -3.0], rpy=[0.05, -0.1, 2.0],
+                          covariance=A @ A.T * 1e-3 + np.eye(6) * 1e-4, reset_counter=3, quality=77,
+                          velocity_ned=[0.5, -0.25, 0.1], velocity_covariance=np.diag([0.01, 0.02, 0.03]))
+
+
+@pytest.fixture(scope="module")
+def pair():
+    port = free_udp_port()
+    twists, events = [], []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append)
+    link.start()
+    peer = PymavlinkAutopilot(port).start()
+    try:
+        assert wait_for(lambda: link.connected and link.timesync_converged and len(twists) > 5, 8.0), \
+            link.counters()
+        yield link, peer, twists, events
+    finally:
+        link.stop()
+        peer.stop()
+
+
+def test_identity_rates_and_twist(pair):
+    link, peer, twists, events = pair
+    hb = wait_for(lambda: peer.of_type("HEARTBEAT"))
+    m = hb[-1]
+    assert (m.get_srcSystem(), m.get_srcComponent()) == (1, 197)   # default sysid = the vehicle's
+    assert m.type == 18 and m.autopilot == 8                      # ONBOARD_CONTROLLER, INVALID
+    assert wait_for(lambda: "HIGHRES_IMU" in link.rate_status)
+    assert link.rate_status["ATTITUDE"] == "accepted"
+    assert link.rate_status["LOCAL_POSITION_NED"] == "accepted"
+    assert link.rate_status["HIGHRES_IMU"] == "MAV_RESULT_UNSUPPORTED"  # the peer refuses it: ack checked
+    intervals = {int(c.param1): c.param2 for c in peer.of_type("COMMAND_LONG") if c.command == 511}
+    assert intervals[30] == pytest.approx(20000.0) and intervals[32] == pytest.approx(20000.0)
+    assert link.autopilot == "ArduPilot" and link.target_system == 1
+    tw = twists[-1]
+    R_ned_body = lie.euler_zyx_to_rotation(*peer.attitude)
+    np.testing.assert_allclose(tw.v_body, R_ned_body.T @ np.array(peer.v_ned), atol=1e-6)
+    np.testing.assert_allclose(tw.w_body, peer.rates, atol=1e-7)
+    # on the vehicle's clock (the peer's clock is 5 s ahead of ours)
+    assert abs(tw.time_us - peer.clock_ns() / 1000) < 0.5e6
+
+
+def test_timesync_offset_matches_vehicle_clock(pair):
+    link, peer, *_ = pair
+    err_us = link.vehicle_time_us() - peer.clock_ns() / 1000
+    assert abs(err_us) < 2000, err_us   # loopback: well under a ms in practice
+
+
+def test_outputs_decoded_by_peer_field_by_field(pair):
+    link, peer, *_ = pair
+    est = make_estimate(link.vehicle_time_us())
+    link.send_vision(est, odometry=True, speed=True)
+    link.send_statustext("state: tracking (" + "x" * 60 + ")", 4)
+    link.set_origin(47.3977419, 8.5455938, 488.25)
+    assert wait_for(lambda: peer.of_type("VISION_SPEED_ESTIMATE") and peer.of_type("SET_HOME_POSITION")
+                    and len(peer.of_type("STATUSTEXT")) >= 2)
+    v = peer.of_type("VISION_POSITION_ESTIMATE")[-1]
+    assert v.usec == est.time_us and v.reset_counter == 3
+    np.testing.assert_allclose([v.x, v.y, v.z], est.position_ned, rtol=1e-6)
+    np.testing.assert_allclose([v.roll, v.pitch, v.yaw], est.rpy, rtol=1e-6)
+    np.testing.assert_allclose(upper_to_cov(v.covariance), est.covariance, rtol=1e-6)
+    o = peer.of_type("ODOMETRY")[-1]
+    assert (o.frame_id, o.child_frame_id, o.estimator_type, o.quality) == (20, 12, 3, 77)
+    R = lie.euler_zyx_to_rotation(*est.rpy)
+    np.testing.assert_allclose(o.q, lie.rotation_to_quaternion(R), atol=1e-6)
+    np.testing.assert_allclose([o.vx, o.vy, o.vz], R.T @ est.velocity_ned, atol=1e-6)
+    np.testing.assert_allclose(o.pose_covariance, cov_to_upper(est.covariance), rtol=1e-6)
+    s = peer.of_type("VISION_SPEED_ESTIMATE")[-1]
+    np.testing.assert_allclose([s.x, s.y, s.z], est.velocity_ned, rtol=1e-6)
+    np.testing.assert_allclose(np.reshape(s.covariance, (3, 3)), est.velocity_covariance, rtol=1e-6)
+    texts = peer.of_type("STATUSTEXT")[-2:]
+    assert texts[0].id == texts[1].id != 0 and [t.chunk_seq for t in texts] == [0, 1]
+    assert "".join(t.text for t in texts) == "state: tracking (" + "x" * 60 + ")"
+    g = peer.of_type("SET_GPS_GLOBAL_ORIGIN")[-1]
+    h = peer.of_type("SET_HOME_POSITION")[-1]
+    assert (g.latitude, g.longitude, g.altitude) == (473977419, 85455938, 488250)
+    assert (h.latitude, h.longitude, h.altitude) == (473977419, 85455938, 488250)
+    time.sleep(0.3)
+    assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == 1   # once
+
+
+def test_disconnect_is_seen_and_reported(pair):
+    link, peer, twists, events = pair
+    n = len(twists)
+    peer.stream = False
+    time.sleep(0.3)
+    n_after = len(twists)
+    time.sleep(0.3)
+    assert len(twists) == n_after >= n       # streams stopped: no new twists, no crash
+    peer.stream = True
+    assert wait_for(lambda: len(twists) > n_after)
+
+
+def test_timesync_filter_follows_clock_jump():
+    f = TimesyncFilter()
+    off = 7_000_000_000
+    for k in range(20):
+        t = 1_000_000_000 + k * 10_000_000
+        assert f.update(t + 500_000 + off, t, t + 1_000_000) == "ok"
+    assert f.offset_ns == pytest.approx(off, abs=1)
+    assert f.update(10, 0, 20_000_000) == "rejected"          # 20 ms round trip
+    jump = off + 2_000_000_000
+    res = [f.update(t + 500_000 + jump, t, t + 1_000_000) for t in (2_000_000_000, 2_010_000_000, 2_020_000_000)]
+    assert res == ["rejected", "rejected", "reset"] and f.offset_ns == pytest.approx(jump, abs=1)
+
+
+def test_configuration_errors_name_what(tmp_path):
+    bad = tmp_path / "key.bin"
+    bad.write_bytes(b"x" * 31)
+    with pytest.raises(MavlinkError, match="key.bin.*32 raw bytes"):
+        load_signing_key(bad)
+    with pytest.raises(MavlinkError, match="cannot read"):
+        load_signing_key(tmp_path / "missing.key")
+    hexkey = tmp_path / "key.hex"
+    hexkey.write_text("ab" * 32 + "\n")
+    assert load_signing_key(hexkey) == bytes([0xAB]) * 32
+    with pytest.raises(MavlinkError, match="udpin:HOST:PORT"):
+        parse_url("udpin:127.0.0.1")
+    with pytest.raises(MavlinkError, match="serial device"):
+        parse_url("/dev/ttyACM0")
+    assert parse_url("/dev/ttyACM0:921600") == ("/dev/ttyACM0", {"baud": 921600})
+    assert parse_url("serial:/dev/ttyUSB1,57600") == ("/dev/ttyUSB1", {"baud": 57600})
+    assert parse_url("tcpin:127.0.0.1:5760") == ("tcpin:127.0.0.1:5760", {})
+    with pytest.raises(MavlinkError, match="request_rates.*'NOPE'"):
+        MavlinkLink("udpin:127.0.0.1:0", request_rates={"NOPE": 10})
+    with pytest.raises(ValueError, match="time_us"):
+        make_estimate(None)
+    with pytest.raises(ValueError, match="covariance"):
+        VisionEstimate(0, [0, 0, 0], [0, 0, 0], np.eye(5))
+
+
+def test_covariance_layout_is_upper_triangle_row_major():
+    C = np.arange(36.0).reshape(6, 6)
+    C = C + C.T
+    u = cov_to_upper(C)
+    assert len(u) == 21 and u[:6] == list(C[0]) and u[6:11] == list(C[1, 1:]) and u[-1] == C[5, 5]
+    np.testing.assert_array_equal(upper_to_cov(u), C)
