@@ -26,7 +26,7 @@ def wait_for(cond, timeout=5.0, step=0.02):
 
 def make_estimate(t_us, rng=np.random.default_rng(3)):
     A = rng.normal(size=(6, 6))
-    return VisionEstimate(time_us=int(t_us), position_ned=[1.5, -2.25, -3.0], rpy=[0.05, -0.1, 2.0],
+    return VisionEstimate(time_us=t_us, position_ned=[1.5, -2.25, -3.0], rpy=[0.05, -0.1, 2.0],
                           covariance=A @ A.T * 1e-3 + np.eye(6) * 1e-4, reset_counter=3, quality=77,
                           velocity_ned=[0.5, -0.25, 0.1], velocity_covariance=np.diag([0.01, 0.02, 0.03]))
 
