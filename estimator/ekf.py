@@ -1,0 +1,552 @@
+"""The tag installation error-aware on-manifold EKF (TIE-EKF, paper eqs. [8]-[20]).
+
+State: ``T_vi`` (map -> vehicle) in SE(3) with the 6x6 covariance ``P`` of the *left*
+perturbation ``T_vi = exp(dxi^) T_bar_vi`` (vehicle frame, [rho; phi]); docs/conventions.md.
+
+Measurements are the four corners of each visible tag in *ideal* pinhole pixels (undistort
+first, :meth:`estimator.camera.Camera.undistort`). Each tag contributes an 8x8 noise block
+``R_j = E'_j Sigma_tau_j E'_j^T + sigma_px^2 1`` (eq. [19]) that keeps the correlation of its
+corners through their common installation error; ``mode="ekf"`` is the plain EKF of
+Kayhani et al. 2022 (Sigma_tau = 0) with the same code.
+
+Everything is batched: ``TagEKF(batch=B)`` runs B independent filters (the Monte Carlo's
+iterations) with per-filter visibility masks; B = 1 is the live service. Arrays are
+``(B, ...)``; there is no Python loop over the batch.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimator import lie
+from estimator.camera import Camera
+from estimator.tagmap import TagMap, tag_corners
+
+MODES = ("tie", "ekf")
+#: Default map -> NED rotation: the map is ENU-like (x_ned = y_map, y_ned = x_map, z_ned = -z_map).
+R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+# =============================================================================== helpers
+def chi2_ppf_even(p: float, dof: int) -> float:
+    """Quantile of the chi-square distribution with an even number of degrees of freedom.
+
+    For even k the CDF is closed form, 1 - exp(-x/2) sum_{i<k/2} (x/2)^i / i!, so bisection
+    gives the gate without depending on scipy at run time.
+    """
+    if dof <= 0 or dof % 2:
+        raise ValueError(f"chi2_ppf_even: dof must be a positive even integer, got {dof}")
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"chi2_ppf_even: probability must be in (0, 1), got {p}")
+
+    def cdf(x: float) -> float:
+        h = 0.5 * x
+        term, s = 1.0, 1.0
+        for i in range(1, dof // 2):
+            term *= h / i
+            s += term
+        return 1.0 - math.exp(-h) * s
+
+    lo, hi = 0.0, float(dof)
+    while cdf(hi) < p:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if cdf(mid) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-12 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+def _sym(A: np.ndarray) -> np.ndarray:
+    return 0.5 * (A + np.swapaxes(A, -1, -2))
+
+
+def _project_and_jacobian(R_vi, t_vi, p_map, R_cv, t_cv, K):
+    """Core of eqs. [10]-[14]: map points p_map (..., 3) seen from T_vi.
+
+    Returns ideal pixels y (..., 2), depth Z (...), and G (..., 2, 6) = S_k Z_k with
+    Z_k = D^T T_cv (T_vi p)^odot = R_cv [1 | -q^] (q = T_vi p in the vehicle frame).
+    With A = S_k R_cv (2x3), a row a of A gives the row [a, q x a] of G since
+    -a q^ = (q x a)^T. Shapes broadcast: R_vi (..., 3, 3), t_vi (..., 3).
+    """
+    q = np.einsum("...ij,...j->...i", R_vi, p_map) + t_vi
+    z = q @ R_cv.T + t_cv
+    X, Y, Zc = z[..., 0], z[..., 1], z[..., 2]
+    iz = 1.0 / np.where(np.abs(Zc) > 1e-12, Zc, 1e-12)
+    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    xn, yn = X * iz, Y * iz
+    y = np.stack([fx * xn + s * yn + cx, fy * yn + cy], axis=-1)
+    # S_k = D_p K S (eq. [14a]) as two rows
+    zero = np.zeros_like(iz)
+    S = np.stack([np.stack([fx * iz, s * iz, -(fx * xn + s * yn) * iz], -1),
+                  np.stack([zero, fy * iz, -fy * yn * iz], -1)], -2)
+    A = S @ R_cv                                              # (..., 2, 3)
+    qb = np.broadcast_to(q[..., None, :], A.shape)
+    G = np.concatenate([A, np.cross(qb, A)], axis=-1)         # (..., 2, 6)
+    return y, Zc, G
+
+
+# =============================================================================== public model
+def measurement_model(T_vi, T_cv, camera: Camera, T_it, size):
+    """Predicted ideal-pixel corners and Jacobians of one tag, eqs. [12]-[18].
+
+    T_vi (..., 4, 4), T_it (..., 4, 4) (broadcast), size scalar or (...).
+    Returns ``y`` (..., 4, 2) corners in convention order, ``G`` (..., 8, 6) = d y / d dxi
+    (eq. [13]: G = S Z) and ``Eprime`` (..., 8, 6) = d y / d eps_tau (eq. [18b]:
+    E' = S D^T T_cv T_vi (T_it P_n)^odot). Rows are (u0, v0, u1, v1, ...).
+    E' equals G Ad(T_vi) because T_vi exp(eps^) = exp((Ad(T_vi) eps)^) T_vi.
+    """
+    T_vi = np.asarray(T_vi, dtype=float)
+    T_it = np.asarray(T_it, dtype=float)
+    T_cv = np.asarray(T_cv, dtype=float)
+    size = np.asarray(size, dtype=float)
+    P = tag_corners(1.0) * size[..., None, None]                      # (..., 4, 3)
+    p_map = np.einsum("...ij,...nj->...ni", T_it[..., :3, :3], P) + T_it[..., None, :3, 3]
+    y, _, G = _project_and_jacobian(T_vi[..., None, :3, :3], T_vi[..., None, :3, 3], p_map,
+                                    T_cv[:3, :3], T_cv[:3, 3], camera.K)
+    G = G.reshape(G.shape[:-3] + (8, 6))
+    Ad = lie.adjoint(T_vi, validate=False)
+    Eprime = G @ Ad
+    return y, G, Eprime
+
+
+def tag_noise_block(Eprime, Sigma_tau, sigma_px: float) -> np.ndarray:
+    """R_j = E'_j Sigma_tau E'_j^T + sigma_px^2 1_8 (eq. [19]); (..., 8, 6) -> (..., 8, 8)."""
+    Eprime = np.asarray(Eprime, dtype=float)
+    R = Eprime @ np.asarray(Sigma_tau, dtype=float) @ np.swapaxes(Eprime, -1, -2)
+    R = _sym(R)
+    R = R + (float(sigma_px) ** 2) * np.eye(Eprime.shape[-2])
+    return R
+
+
+# =============================================================================== filter
+@dataclass
+class FilterConfig:
+    """Filter options. ``mode``: "tie" (TIE-EKF) or "ekf" (Sigma_tau = 0); ``sigma_px``: pixel
+    noise std of a corner (ideal pixels); ``gate_prob``: chi-square probability of the
+    per-tag innovation gate (8 dof); ``min_depth``: a tag with a corner closer than this (m)
+    in front of the camera, or behind it, is not used."""
+
+    mode: str = "tie"
+    sigma_px: float = 1.0
+    gate_prob: float = 0.999
+    gating: bool = True
+    min_depth: float = 0.05
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"FilterConfig.mode: unknown mode {self.mode!r}; expected 'tie' or 'ekf'")
+        if not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
+            raise ValueError(f"FilterConfig.sigma_px: must be > 0, got {self.sigma_px}")
+        if not 0.0 < self.gate_prob < 1.0:
+            raise ValueError(f"FilterConfig.gate_prob: must be in (0, 1), got {self.gate_prob}")
+        if not self.min_depth >= 0:
+            raise ValueError(f"FilterConfig.min_depth: must be >= 0, got {self.min_depth}")
+
+    @property
+    def gate(self) -> float:
+        return chi2_ppf_even(self.gate_prob, 8)
+
+
+@dataclass
+class UpdateResult:
+    """What one update did, per filter b and tag j: ``used`` (fed to the filter), ``gated``
+    (dropped by the chi-square gate), ``behind`` (a corner behind/too close to the camera at
+    the prior, dropped), ``nis`` (normalized innovation squared of the tag, NaN if not
+    evaluated); ``n_unknown``: detections of ids not in the map (ignored);
+    ``n_duplicate``: ids detected twice in one frame (both ignored); ``initialized``: this
+    call initialized the filter from PnP."""
+
+    used: np.ndarray
+    gated: np.ndarray
+    nis: np.ndarray
+    behind: np.ndarray = None
+    n_unknown: int = 0
+    n_duplicate: int = 0
+    initialized: bool = False
+    ids: list = field(default_factory=list)
+
+
+class TagEKF:
+    """B independent TIE-EKFs over the same camera, mount and tag map (eqs. [8]-[20])."""
+
+    def __init__(self, camera: Camera, tagmap: TagMap, T_cv, config: FilterConfig | None = None,
+                 batch: int = 1):
+        if int(batch) < 1:
+            raise ValueError(f"TagEKF: batch must be >= 1, got {batch}")
+        self.camera = camera
+        self.tagmap = tagmap
+        self.T_cv = lie.check_transform(T_cv, "T_cv").copy()
+        self.config = config if config is not None else FilterConfig()
+        self.batch = int(batch)
+        self._gate = self.config.gate
+        self.T_vi = np.broadcast_to(np.eye(4), (self.batch, 4, 4)).copy()
+        self.P = np.broadcast_to(np.eye(6), (self.batch, 6, 6)).copy()
+        self.initialized = False
+        # counters of survived faults, for status reporting
+        self.n_resets = 0
+        self.n_updates = 0
+        self.n_gated = 0
+        self.n_unknown = 0
+        self.n_behind = 0
+        self._cache: dict[tuple, tuple] = {}
+
+    # ------------------------------------------------------------------ state
+    def initialize(self, T_vi, P) -> None:
+        """Set the state: T_vi (B, 4, 4) or (4, 4), P (B, 6, 6) or (6, 6)."""
+        T = lie.check_transform(T_vi, "T_vi")
+        Pm = np.asarray(P, dtype=float)
+        if Pm.shape[-2:] != (6, 6) or Pm.ndim not in (2, 3) or not np.all(np.isfinite(Pm)):
+            raise ValueError(f"initialize: P must be finite (6, 6) or (B, 6, 6), got shape {Pm.shape}")
+        if T.ndim not in (2, 3) or (T.ndim == 3 and T.shape[0] != self.batch) or (
+                Pm.ndim == 3 and Pm.shape[0] != self.batch):
+            raise ValueError(f"initialize: expected leading batch {self.batch}, got T_vi {T.shape}, P {Pm.shape}")
+        if np.abs(Pm - np.swapaxes(Pm, -1, -2)).max() > 1e-9 * max(np.abs(Pm).max(), 1e-300):
+            raise ValueError("initialize: P is not symmetric")
+        self.T_vi = np.broadcast_to(T, (self.batch, 4, 4)).copy()
+        self.P = np.broadcast_to(_sym(Pm), (self.batch, 6, 6)).copy()
+        self.initialized = True
+        self.n_resets += 1
+
+    # ------------------------------------------------------------------ predict
+    def predict(self, dt: float, v, w, Sigma_w) -> None:
+        """Motion model, eqs. [8]-[9] and [20a]: T <- Xi T, P <- F P F^T + Q.
+
+        ``v``, ``w``: body-frame (FRD) linear velocity (m/s) and angular rate (rad/s), (3,)
+        or (B, 3), constant over ``dt``; Xi = exp(-dt [v; w]^), F = Ad(Xi) and
+        Q = dt^2 Sigma_w with ``Sigma_w`` (6, 6) or (B, 6, 6) the twist noise covariance
+        in [v; w] order (first order in dt; docs/conventions.md).
+        """
+        dt = float(dt)
+        if not (dt >= 0.0 and math.isfinite(dt)):
+            raise ValueError(f"predict: dt must be finite and >= 0, got {dt}")
+        xi = np.concatenate([np.broadcast_to(np.asarray(v, dtype=float), (self.batch, 3)),
+                             np.broadcast_to(np.asarray(w, dtype=float), (self.batch, 3))], axis=-1)
+        Xi = lie.se3_exp(-dt * xi)          # also rejects non-finite twists, naming xi
+        Sw = np.asarray(Sigma_w, dtype=float)
+        if Sw.shape not in ((6, 6), (self.batch, 6, 6)):
+            raise ValueError(f"predict: Sigma_w must be (6, 6) or ({self.batch}, 6, 6), got {Sw.shape}")
+        F = lie.adjoint(Xi, validate=False)
+        self.T_vi = Xi @ self.T_vi
+        self.P = _sym(F @ self.P @ np.swapaxes(F, -1, -2) + (dt * dt) * Sw)
+
+    # ------------------------------------------------------------------ update
+    def _tag_arrays(self, ids: tuple):
+        """Map-frame corners (M, 4, 3) and Sigma_tau (M, 6, 6) of ``ids``, cached."""
+        hit = self._cache.get(ids)
+        if hit is None:
+            missing = [i for i in ids if i not in self.tagmap]
+            if missing:
+                raise ValueError(f"update: tag id {missing[0]} is not in the tag map {self.tagmap.name!r}")
+            T_it, Sigma, sizes = self.tagmap.arrays(ids)
+            P = tag_corners(1.0)[None] * sizes[:, None, None]
+            p_map = np.einsum("mij,mnj->mni", T_it[:, :3, :3], P) + T_it[:, None, :3, 3]
+            hit = (p_map, Sigma, bool(np.any(Sigma != 0)))
+            if len(self._cache) > 256:
+                self._cache.clear()
+            self._cache[ids] = hit
+        return hit
+
+    def update(self, ids, corners, mask=None) -> UpdateResult:
+        """Correction with all visible tags at once, eqs. [10]-[20].
+
+        ``ids``: M tag ids (each must be in the map, else ValueError naming it; no repeats);
+        ``corners``: (B, M, 4, 2) or (M, 4, 2) ideal pixels in convention order;
+        ``mask``: (B, M) or (M,) visibility (default all visible). Entries not visible may
+        hold anything (NaN included). A tag is used when visible, in front of the camera
+        and, with gating, its NIS passes the 8-dof chi-square gate; the update equals that
+        of each filter run alone with only its used tags. Joseph-form covariance.
+        """
+        ids = tuple(int(i) for i in ids)
+        B, M = self.batch, len(ids)
+        if len(set(ids)) != M:
+            dup = next(i for i in ids if ids.count(i) > 1)
+            raise ValueError(f"update: tag id {dup} appears twice in one update")
+        y_meas = np.asarray(corners, dtype=float)
+        if y_meas.shape == (M, 4, 2):
+            y_meas = np.broadcast_to(y_meas, (B, M, 4, 2))
+        elif y_meas.shape != (B, M, 4, 2):
+            raise ValueError(f"update: corners must be ({M}, 4, 2) or ({B}, {M}, 4, 2) for {M} tag ids, got {y_meas.shape}")
+        if mask is None:
+            vis = np.ones((B, M), dtype=bool)
+        else:
+            vis = np.asarray(mask)
+            if vis.shape == (M,):
+                vis = np.broadcast_to(vis, (B, M))
+            if vis.shape != (B, M):
+                raise ValueError(f"update: mask must be ({M},) or ({B}, {M}), got {vis.shape}")
+            vis = vis.astype(bool)
+        nan = np.full((B, M), np.nan)
+        empty = np.zeros((B, M), dtype=bool)
+        if M == 0:
+            return UpdateResult(empty, empty, nan, empty, ids=list(ids))
+        finite = np.isfinite(y_meas).all(axis=(-1, -2))
+        bad = vis & ~finite
+        if bad.any():
+            b, j = np.argwhere(bad)[0]
+            raise ValueError(f"update: corners of tag id {ids[j]} (filter {b}) are not finite")
+        p_map, Sigma, has_sigma = self._tag_arrays(ids)
+        cfg = self.config
+
+        # Predicted corners and Jacobians at the prior (eqs. [12]-[14]).
+        R_vi = self.T_vi[:, None, None, :3, :3]
+        t_vi = self.T_vi[:, None, None, :3, 3]
+        y_pred, Zc, G = _project_and_jacobian(R_vi, t_vi, p_map[None], self.T_cv[:3, :3],
+                                              self.T_cv[:3, 3], self.camera.K)
+        front = (Zc > cfg.min_depth).all(axis=-1)                       # (B, M)
+        behind = vis & ~front
+        cand = vis & front
+        G = G.reshape(B, M, 8, 6) * cand[..., None, None]
+        nu = np.where(cand[..., None, None], y_meas - y_pred, 0.0).reshape(B, M, 8)
+
+        # Noise blocks R_j (eq. [19]); E' = G Ad(T_vi).
+        sig2 = cfg.sigma_px ** 2
+        eye8 = np.eye(8)
+        if cfg.mode == "tie" and has_sigma:
+            Ad = lie.adjoint(self.T_vi, validate=False)                  # (B, 6, 6)
+            Sigma_v = Ad[:, None] @ Sigma[None] @ np.swapaxes(Ad, -1, -2)[:, None]   # (B, M, 6, 6)
+            R = _sym(G @ Sigma_v @ np.swapaxes(G, -1, -2)) + sig2 * eye8
+        else:
+            R = np.broadcast_to(sig2 * eye8, (B, M, 8, 8))
+
+        # Per-tag gate on the normalized innovation (8 dof).
+        PG = np.einsum("bij,bmkj->bmik", self.P, G)                     # P G_j^T (B, M, 6, 8)
+        S_jj = G @ PG + R
+        nis_all = np.einsum("bmi,bmi->bm", nu, np.linalg.solve(S_jj, nu[..., None])[..., 0])
+        nis = np.where(cand, nis_all, np.nan)
+        gated = cand & (nis_all > self._gate) if cfg.gating else empty
+        used = cand & ~gated
+
+        # Stacked update over the used tags; unused rows are zero, their R block identity,
+        # so they decouple exactly (S is block-diagonal between used and unused rows).
+        u = used[..., None, None]
+        G = G * u
+        nu = nu * used[..., None]
+        R = np.where(u, R, eye8)
+        Gs = G.reshape(B, 8 * M, 6)
+        nus = nu.reshape(B, 8 * M)
+        Rs = np.zeros((B, M, 8, M, 8))
+        idx = np.arange(M)
+        Rs[:, idx, :, idx, :] = np.moveaxis(R, 1, 0)
+        Rs = Rs.reshape(B, 8 * M, 8 * M)
+        GP = Gs @ self.P                                                 # (B, 8M, 6)
+        S = GP @ np.swapaxes(Gs, -1, -2) + Rs
+        Kt = np.linalg.solve(S, GP)                                      # K^T (B, 8M, 6), eq. [20b]
+        Kg = np.swapaxes(Kt, -1, -2)
+        dxi = np.einsum("bij,bj->bi", Kg, nus)
+        A = np.eye(6) - Kg @ Gs
+        P_new = A @ self.P @ np.swapaxes(A, -1, -2) + Kg @ Rs @ Kt       # Joseph form of eq. [20c]
+        self.P = _sym(P_new)
+        self.T_vi = lie.se3_exp(dxi) @ self.T_vi
+        self.n_updates += 1
+        self.n_gated += int(gated.sum())
+        self.n_behind += int(behind.sum())
+        return UpdateResult(used, gated, nis, behind, ids=list(ids))
+
+    def update_detections(self, detections) -> UpdateResult:
+        """Batch-1 update from detector output: objects with ``.tag_id`` and ``.corners``
+        (4, 2) ideal pixels. Unknown ids are ignored and counted; an id seen twice in one
+        frame is ambiguous and both are ignored. Before the filter is initialized, this
+        initializes it by PnP (:func:`init_from_pnp`) instead of updating."""
+        if self.batch != 1:
+            raise ValueError(f"update_detections: only for batch 1 (this filter has batch {self.batch})")
+        seen: dict[int, np.ndarray] = {}
+        dups: set[int] = set()
+        n_unknown = 0
+        for k, det in enumerate(detections):
+            try:
+                tid = int(det.tag_id)
+                c = np.asarray(det.corners, dtype=float)
+            except (AttributeError, TypeError, ValueError):
+                raise ValueError(f"update_detections: detection {k} needs an integer .tag_id and "
+                                 "(4, 2) .corners") from None
+            if c.shape != (4, 2):
+                raise ValueError(f"update_detections: tag id {tid}: corners must be (4, 2), got {c.shape}")
+            if not np.all(np.isfinite(c)):
+                raise ValueError(f"update_detections: tag id {tid}: corners are not finite")
+            if tid not in self.tagmap:
+                n_unknown += 1
+                continue
+            if tid in seen:
+                dups.add(tid)
+            seen[tid] = c
+        for tid in dups:
+            del seen[tid]
+        self.n_unknown += n_unknown
+        ids = sorted(seen)
+        corners = np.stack([seen[i] for i in ids]) if ids else np.zeros((0, 4, 2))
+        if not self.initialized:
+            init = init_from_pnp(self.camera, self.tagmap, self.T_cv, ids, corners, self.config) if ids else None
+            M = len(ids)
+            res = UpdateResult(np.zeros((1, M), bool), np.zeros((1, M), bool), np.full((1, M), np.nan),
+                               np.zeros((1, M), bool), n_unknown, len(dups), False, ids)
+            if init is not None:
+                self.initialize(*init)
+                res.used[:] = True
+                res.initialized = True
+            return res
+        res = self.update(ids, corners)
+        res.n_unknown = n_unknown
+        res.n_duplicate = len(dups)
+        return res
+
+
+# =============================================================================== initialization
+def init_from_pnp(camera: Camera, tagmap: TagMap, T_cv, ids, corners, config: FilterConfig | None = None,
+                  iterations: int = 10):
+    """Initial (T_vi (4, 4), P (6, 6)) from one frame, or None.
+
+    PnP over the corners of all known tags among ``ids`` (corners (M, 4, 2) ideal pixels):
+    OpenCV IPPE for a single tag (its two planar solutions are both tried), SQPNP for
+    several; then Gauss-Newton on the same weighted residual as the filter, with the noise
+    blocks R_j of eq. [19] (installation error included in "tie" mode), and
+    P = (sum_j G_j^T R_j^-1 G_j)^-1. None when no known tag is given, PnP fails, a corner
+    ends up behind the camera, or (with gating) the weighted residual fails the chi-square
+    test with 8M - 6 degrees of freedom.
+    """
+    import cv2
+
+    config = config if config is not None else FilterConfig()
+    T_cv = lie.check_transform(T_cv, "T_cv")
+    ids = [int(i) for i in ids]
+    corners = np.asarray(corners, dtype=float)
+    if corners.shape != (len(ids), 4, 2):
+        raise ValueError(f"init_from_pnp: corners must be ({len(ids)}, 4, 2), got {corners.shape}")
+    keep = [j for j, i in enumerate(ids) if i in tagmap]
+    if not keep:
+        return None
+    ids_k = [ids[j] for j in keep]
+    y_meas = corners[keep]
+    if not np.all(np.isfinite(y_meas)):
+        raise ValueError("init_from_pnp: corners are not finite")
+    T_it, Sigma, sizes = tagmap.arrays(ids_k)
+    if config.mode == "ekf":
+        Sigma = np.zeros_like(Sigma)
+    M = len(ids_k)
+    obj = np.concatenate([tagmap[i].corners_map() for i in ids_k]).astype(np.float64)
+    img = y_meas.reshape(-1, 2).astype(np.float64)
+    flags = cv2.SOLVEPNP_IPPE if M == 1 else cv2.SOLVEPNP_SQPNP
+    try:
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, camera.K, None, flags=flags)
+    except cv2.error:
+        n = 0
+    if not n and M > 1:  # SQPNP can fail on degenerate layouts; all-coplanar tags suit IPPE
+        try:
+            n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, camera.K, None, flags=cv2.SOLVEPNP_IPPE)
+        except cv2.error:
+            n = 0
+    if not n:
+        return None
+    T_vc = lie.se3_inverse(T_cv)
+    best = None
+    for rvec, tvec in zip(rvecs, tvecs):
+        R_ci, _ = cv2.Rodrigues(rvec)
+        T_vi = T_vc @ lie.make_transform(R_ci, np.asarray(tvec, dtype=float).ravel())
+        T_vi[:3, :3] = lie.project_to_rotation(T_vi[:3, :3])
+        for _ in range(iterations):
+            y, G, Ep = measurement_model(T_vi, T_cv, camera, T_it, sizes)
+            R = tag_noise_block(Ep, Sigma, config.sigma_px)
+            r = (y_meas - y).reshape(M, 8)
+            W = np.linalg.inv(R)
+            H = np.einsum("mki,mkl,mlj->ij", G, W, G)
+            g = np.einsum("mki,mkl,ml->i", G, W, r)
+            try:
+                d = np.linalg.solve(H, g)
+            except np.linalg.LinAlgError:
+                break
+            T_vi = lie.se3_exp(d) @ T_vi
+            if np.linalg.norm(d) < 1e-12:
+                break
+        y, G, Ep = measurement_model(T_vi, T_cv, camera, T_it, sizes)
+        z = lie.transform_points(T_cv @ T_vi, np.concatenate([tagmap[i].corners_map() for i in ids_k]))
+        if np.any(z[:, 2] <= config.min_depth):
+            continue
+        R = tag_noise_block(Ep, Sigma, config.sigma_px)
+        r = (y_meas - y).reshape(M, 8)
+        W = np.linalg.inv(R)
+        cost = float(np.einsum("mk,mkl,ml->", r, W, r))
+        H = np.einsum("mki,mkl,mlj->ij", G, W, G)
+        if best is None or cost < best[0]:
+            best = (cost, T_vi, H)
+    if best is None:
+        return None
+    cost, T_vi, H = best
+    if config.gating and cost > chi2_ppf_even(config.gate_prob, 8 * M - 6):
+        return None
+    try:
+        P = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(P)):
+        return None
+    return T_vi, _sym(P)
+
+
+# =============================================================================== outputs
+def _euler_rate_inverse(rpy: np.ndarray) -> np.ndarray:
+    """d(roll, pitch, yaw)/d theta for R = R_bar exp(theta^) (body-frame rotation), ZYX."""
+    r, p = rpy[..., 0], rpy[..., 1]
+    sr, cr, tp = np.sin(r), np.cos(r), np.tan(p)
+    icp = 1.0 / np.cos(p)
+    z, o = np.zeros_like(r), np.ones_like(r)
+    return np.stack([np.stack([o, sr * tp, cr * tp], -1),
+                     np.stack([z, cr, -sr], -1),
+                     np.stack([z, sr * icp, cr * icp], -1)], -2)
+
+
+def pose_output_jacobian(T_vi, R_out_map=None) -> np.ndarray:
+    """J (..., 6, 6) = d(x, y, z, roll, pitch, yaw)/d dxi of the vehicle pose in an output
+    frame o (position R_om p_map + t, attitude of the body w.r.t. o, ZYX Euler).
+
+    With T_vi = exp(dxi^) T_bar_vi, T_iv = T_bar_iv exp(-dxi^): the position moves by
+    -C_iv rho and the attitude by a body-frame rotation -phi, hence
+    J = [[-R_om C_iv, 0], [0, -E^-1]] with E^-1 the ZYX Euler-rate matrix.
+    """
+    T_vi = np.asarray(T_vi, dtype=float)
+    R_om = np.eye(3) if R_out_map is None else np.asarray(R_out_map, dtype=float)
+    C_iv = np.swapaxes(T_vi[..., :3, :3], -1, -2)
+    R_ob = R_om @ C_iv
+    rpy = lie.rotation_to_euler_zyx(R_ob, validate=False)
+    J = np.zeros(T_vi.shape[:-2] + (6, 6))
+    J[..., :3, :3] = -R_ob
+    J[..., 3:, 3:] = -_euler_rate_inverse(rpy)
+    return J
+
+
+def pose_outputs(T_vi, P, R_ned_map=None, t_ned_map=None) -> dict:
+    """Vehicle pose in the map frame and in NED, with 6x6 covariances of
+    (x, y, z, roll, pitch, yaw) transformed from the se(3) covariance P (J P J^T, see
+    :func:`pose_output_jacobian`), as VISION_POSITION_ESTIMATE needs it.
+
+    ``R_ned_map`` (3, 3) defaults to the ENU -> NED swap, ``t_ned_map`` (3,) to zero.
+    Returns position_map (..., 3), R_map_body (..., 3, 3), rpy_map, position_ned,
+    R_ned_body, rpy_ned (..., 3), q_ned (..., 4) (w, x, y, z), cov_xyz_rpy_map and
+    cov_xyz_rpy_ned (..., 6, 6). Euler angles are ZYX of body FRD w.r.t. the frame.
+    """
+    T_vi = np.asarray(T_vi, dtype=float)
+    P = np.asarray(P, dtype=float)
+    R_nm = R_NED_ENU if R_ned_map is None else lie.check_rotation(R_ned_map, "R_ned_map")
+    t_nm = np.zeros(3) if t_ned_map is None else np.asarray(t_ned_map, dtype=float)
+    C_iv = np.swapaxes(T_vi[..., :3, :3], -1, -2)
+    p_map = -np.einsum("...ij,...j->...i", C_iv, T_vi[..., :3, 3])
+    R_nb = R_nm @ C_iv
+    J_map = pose_output_jacobian(T_vi)
+    J_ned = pose_output_jacobian(T_vi, R_nm)
+    Jt = lambda J: np.swapaxes(J, -1, -2)  # noqa: E731
+    return {
+        "position_map": p_map,
+        "R_map_body": C_iv,
+        "rpy_map": lie.rotation_to_euler_zyx(C_iv, validate=False),
+        "position_ned": p_map @ R_nm.T + t_nm,
+        "R_ned_body": R_nb,
+        "rpy_ned": lie.rotation_to_euler_zyx(R_nb, validate=False),
+        "q_ned": lie.rotation_to_quaternion(R_nb, validate=False),
+        "cov_xyz_rpy_map": _sym(J_map @ P @ Jt(J_map)),
+        "cov_xyz_rpy_ned": _sym(J_ned @ P @ Jt(J_ned)),
+    }
