@@ -1,0 +1,266 @@
+"""The fake vehicle's camera link: H.264 encoder + UDP sender.
+
+Frames are encoded with FFmpeg (PyAV, libx264 when the build has it) in low-delay mode
+(``tune=zerolatency``, ``preset=ultrafast``, no B-frames) and sent to one UDP address as
+
+- ``container="mpegts"``: MPEG-TS (ISO/IEC 13818-1), 7 TS packets (1316 bytes) a datagram,
+  the convention of drone video links on port 5600;
+- ``container="rtp"``: RTP with the H.264 payload format of RFC 6184 (single NAL units and
+  FU-A fragments, payload type 96), ``sdp()`` gives the matching session description.
+
+The capture time on the vehicle clock travels in the stream's own timestamps: the PES PTS
+(90 kHz, 33-bit wrap) for MPEG-TS, the RTP timestamp (90 kHz, 32-bit wrap) for RTP, so the
+receiver (``link.video``) recovers it exactly (to 1/90 ms) without a side channel.
+
+Fault injection (used by the fake vehicle's dropout scenarios): while ``muted`` is true frames
+are encoded but not transmitted, as in a radio dropout, so the receiver sees a real gap in
+continuity counters / sequence numbers; ``loss_rate`` drops single datagrams at random.
+"""
+from __future__ import annotations
+
+import random
+import socket
+from fractions import Fraction
+from urllib.parse import urlparse
+
+import av
+import numpy as np
+
+TS_PACKET = 188
+TS_PER_DATAGRAM = 7  # 1316 bytes: fits one Ethernet MTU, the usual choice of TS-over-UDP
+RTP_PAYLOAD_TYPE = 96
+RTP_MTU = 1400  # RTP payload bytes per datagram (header excluded)
+
+PTS_HZ = 90_000
+
+
+def capture_us_to_pts(capture_time_us: int) -> int:
+    """Vehicle-clock microseconds -> 90 kHz stream ticks (unwrapped; the wire keeps 33/32 bits)."""
+    return (int(capture_time_us) * 9 + 50) // 100  # nearest tick
+
+
+def pick_h264_encoder() -> str:
+    """The H.264 encoder this PyAV build offers: libx264 first (software, always low-delay)."""
+    available = av.codecs_available
+    for name in ("libx264", "h264_nvenc", "h264_qsv", "h264_amf", "h264_v4l2m2m"):
+        if name in available:
+            return name
+    raise RuntimeError(
+        "no H.264 encoder in this PyAV/FFmpeg build (looked for libx264, h264_nvenc, h264_qsv, "
+        "h264_amf, h264_v4l2m2m in av.codecs_available)"
+    )
+
+
+def _parse_udp_url(url: str) -> tuple[str, int]:
+    u = urlparse(url)
+    if u.scheme not in ("udp", "rtp") or not u.hostname or not u.port:
+        raise ValueError(f"streamer url {url!r}: expected udp://HOST:PORT or rtp://HOST:PORT")
+    return u.hostname, u.port
+
+
+def split_annexb(data: bytes) -> list[bytes]:
+    """Split an H.264 Annex-B byte stream into NAL units (start codes removed)."""
+    nals: list[bytes] = []
+    i = data.find(b"\x00\x00\x01")
+    while i >= 0:
+        start = i + 3
+        j = data.find(b"\x00\x00\x01", start)
+        end = len(data) if j < 0 else j
+        nal = data[start:end]
+        # a 4-byte start code leaves a trailing zero on the previous NAL
+        if j >= 0 and nal.endswith(b"\x00"):
+            nal = nal.rstrip(b"\x00")
+        if nal:
+            nals.append(nal)
+        i = j
+    return nals
+
+
+class _DatagramWriter:
+    """File-like sink for the MPEG-TS muxer: slices its output into TS-aligned datagrams."""
+
+    def __init__(self, streamer: "H264Streamer"):
+        self._streamer = streamer
+
+    def write(self, data) -> int:
+        data = bytes(data)
+        step = TS_PACKET * TS_PER_DATAGRAM
+        for k in range(0, len(data), step):
+            self._streamer._transmit(data[k:k + step])
+        return len(data)
+
+    def flush(self) -> None:  # datagrams leave in write()
+        pass
+
+
+class H264Streamer:
+    """Encode frames to H.264 and send them over UDP with the capture time as timestamp.
+
+    ``send(image, capture_time_us)``: image (H, W) uint8 gray or (H, W, 3) uint8 BGR of the
+    configured size; capture times must increase. Counters: ``frames_sent``,
+    ``frames_muted``, ``datagrams_sent``, ``datagrams_lost`` (injected), ``bytes_sent``.
+    """
+
+    def __init__(
+        self,
+        url: str = "udp://127.0.0.1:5600",
+        width: int = 856,
+        height: int = 480,
+        fps: float = 30,
+        bitrate: int = 4_000_000,
+        container: str = "mpegts",
+        gop: int | None = None,
+        loss_rate: float = 0.0,
+        seed: int | None = None,
+    ):
+        if container not in ("mpegts", "rtp"):
+            raise ValueError(f"H264Streamer container {container!r}: expected 'mpegts' or 'rtp'")
+        if width % 2 or height % 2 or width <= 0 or height <= 0:
+            raise ValueError(f"H264Streamer size {width}x{height}: width and height must be even and > 0")
+        self.url = url
+        self.host, self.port = _parse_udp_url(url)
+        self.width, self.height, self.fps = int(width), int(height), float(fps)
+        self.container = container
+        self.muted = False
+        self.loss_rate = float(loss_rate)
+        self._rng = random.Random(seed)
+        self.frames_sent = self.frames_muted = 0
+        self.datagrams_sent = self.datagrams_lost = self.bytes_sent = 0
+        self._last_pts: int | None = None
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+        self._muting_frame = False
+        self.encoder = pick_h264_encoder()
+        gop = int(gop if gop is not None else round(self.fps))  # one IDR a second bounds recovery
+        opts = {"preset": "ultrafast", "tune": "zerolatency"} if self.encoder == "libx264" else {}
+        self._rtp_seq = self._rng.randrange(1 << 16)
+        self._rtp_ssrc = self._rng.randrange(1, 1 << 32)
+        if container == "mpegts":
+            self._out = av.open(
+                _DatagramWriter(self), "w", format="mpegts",
+                # copyts: no 0.7 s mux delay added to PTS; PES length set when it fits (the
+                # receiver then emits a frame as soon as its last byte arrives)
+                options={"mpegts_copyts": "1", "omit_video_pes_length": "0", "flush_packets": "1"},
+                buffer_size=TS_PACKET * TS_PER_DATAGRAM * 8,
+            )
+            self._stream = self._out.add_stream(self.encoder, rate=Fraction(self.fps).limit_denominator(1001))
+            self._stream.time_base = Fraction(1, PTS_HZ)
+            ctx = self._stream.codec_context
+        else:
+            self._out = None
+            ctx = av.CodecContext.create(self.encoder, "w")
+            ctx.framerate = Fraction(self.fps).limit_denominator(1001)
+        ctx.width, ctx.height, ctx.pix_fmt = self.width, self.height, "yuv420p"
+        ctx.time_base = Fraction(1, PTS_HZ)
+        ctx.bit_rate = int(bitrate)
+        ctx.gop_size = gop
+        ctx.max_b_frames = 0
+        ctx.options = opts
+        self._ctx = ctx
+        if container == "rtp":
+            ctx.open()
+        self._closed = False
+
+    # -- sending ----------------------------------------------------------------------
+    def send(self, image: np.ndarray, capture_time_us: int) -> None:
+        """Encode one frame, PTS = capture time on the vehicle clock (90 kHz), and send it."""
+        if self._closed:
+            raise RuntimeError("H264Streamer.send after close()")
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.shape[:2] != (self.height, self.width) or image.ndim not in (2, 3) or (
+            image.ndim == 3 and image.shape[2] != 3
+        ):
+            raise ValueError(
+                f"H264Streamer.send image: shape {image.shape} dtype {image.dtype}, expected uint8 "
+                f"({self.height}, {self.width}) gray or ({self.height}, {self.width}, 3) BGR"
+            )
+        pts = capture_us_to_pts(capture_time_us)
+        if self._last_pts is not None and pts <= self._last_pts:
+            raise ValueError(
+                f"H264Streamer.send capture_time_us={capture_time_us}: not after the previous frame "
+                f"(stream timestamps must increase by >= 1/90 ms)"
+            )
+        self._last_pts = pts
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="gray" if image.ndim == 2 else "bgr24")
+        frame = frame.reformat(format="yuv420p")
+        frame.pts = pts
+        frame.time_base = Fraction(1, PTS_HZ)
+        self._muting_frame = self.muted
+        if self.muted:
+            self.frames_muted += 1
+        else:
+            self.frames_sent += 1
+        self._emit(self._ctx.encode(frame) if self._out is None else self._stream.encode(frame))
+
+    def _emit(self, packets) -> None:
+        for packet in packets:
+            if self._out is not None:
+                self._out.mux(packet)
+            else:
+                self._send_rtp(bytes(packet), int(packet.pts))
+
+    def _send_rtp(self, au: bytes, pts: int) -> None:
+        """RFC 6184 packetization: single NAL unit packets, FU-A for NALs above the MTU."""
+        ts = pts & 0xFFFFFFFF
+        payloads: list[bytes] = []
+        for nal in split_annexb(au):
+            if len(nal) <= RTP_MTU:
+                payloads.append(nal)
+                continue
+            indicator = (nal[0] & 0xE0) | 28
+            nal_type = nal[0] & 0x1F
+            body = nal[1:]
+            for k in range(0, len(body), RTP_MTU - 2):
+                first, last = k == 0, k + RTP_MTU - 2 >= len(body)
+                fu_header = (0x80 if first else 0) | (0x40 if last else 0) | nal_type
+                payloads.append(bytes((indicator, fu_header)) + body[k:k + RTP_MTU - 2])
+        for n, payload in enumerate(payloads):
+            marker = 0x80 if n == len(payloads) - 1 else 0
+            header = bytes((0x80, marker | RTP_PAYLOAD_TYPE)) + self._rtp_seq.to_bytes(2, "big") + ts.to_bytes(
+                4, "big") + self._rtp_ssrc.to_bytes(4, "big")
+            self._rtp_seq = (self._rtp_seq + 1) & 0xFFFF
+            self._transmit(header + payload)
+
+    def _transmit(self, datagram: bytes) -> None:
+        if self._muting_frame:
+            return
+        if self.loss_rate > 0 and self._rng.random() < self.loss_rate:
+            self.datagrams_lost += 1
+            return
+        try:
+            self._sock.sendto(datagram, (self.host, self.port))
+        except OSError:
+            # nobody listening (ICMP port unreachable) is a survivable link fault
+            self.datagrams_lost += 1
+            return
+        self.datagrams_sent += 1
+        self.bytes_sent += len(datagram)
+
+    def sdp(self) -> str:
+        """Session description for ``rtp`` (what ffplay/VLC/GStreamer need to play it)."""
+        return (
+            "v=0\r\no=- 0 0 IN IP4 {h}\r\ns=TagNav fake vehicle\r\nc=IN IP4 {h}\r\nt=0 0\r\n"
+            "m=video {p} RTP/AVP {pt}\r\na=rtpmap:{pt} H264/90000\r\n"
+            "a=fmtp:{pt} packetization-mode=1\r\n"
+        ).format(h=self.host, p=self.port, pt=RTP_PAYLOAD_TYPE)
+
+    def close(self) -> None:
+        """Flush the encoder, close the muxer and the socket (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._muting_frame = self.muted
+            if self._out is not None:
+                self._emit(self._stream.encode(None))
+                self._out.close()
+            else:
+                self._emit(self._ctx.encode(None))
+        finally:
+            self._sock.close()
+
+    def __enter__(self) -> "H264Streamer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

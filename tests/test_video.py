@@ -1,0 +1,276 @@
+"""H.264 over UDP (fake-vehicle streamer -> link.video), files, V4L2 errors, image payloads.
+
+Every stream runs over real UDP sockets on 127.0.0.1 with ephemeral ports; the "vehicle
+clock" is this host's monotonic clock in microseconds, so latency = arrival - capture.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts, split_annexb
+from link.video import (RTPDepacketizer, TSDemuxer, Unwrapper, VideoSource, has_idr, open_video,
+                        pack_image, parse_sdp_payload_type, unpack_image)
+
+W, H = 856, 480
+
+
+def scene(i: int) -> np.ndarray:
+    """A textured frame with moving content (smooth noise + rectangles), like a render."""
+    rng = np.random.default_rng(7)
+    tex = rng.integers(0, 255, (H // 8 + 2, (W + 400) // 8 + 2)).astype(np.uint8)
+    tex = np.kron(tex, np.ones((8, 8), np.uint8))[:H, : W + 400]
+    img = tex[:, 3 * i: 3 * i + W].copy()
+    img[120:240, 100 + 4 * i: 260 + 4 * i] = 255
+    img[300:380, 500:600 - i % 50] = 0
+    return img
+
+
+def now_us() -> int:
+    return int(time.monotonic() * 1e6)
+
+
+def stream(src: VideoSource, st: H264Streamer, n: int, first: int = 0, fps: float = 30.0, take: bool = True,
+           wait: float = 0.15):
+    """Send n frames at fps, taking the newest frame after each; returns (sent, got) lists."""
+    sent, got = {}, []
+    t_next = time.monotonic()
+    for i in range(first, first + n):
+        t = now_us()
+        st.send(scene(i), t)
+        sent[t] = i
+        if take:
+            f = src.latest(wait)
+            if f is not None:
+                got.append(f)
+        t_next += 1.0 / fps
+        time.sleep(max(0.0, t_next - time.monotonic()))
+    return sent, got
+
+
+def match(sent: dict, f) -> int:
+    """The index of the sent frame whose capture time is the frame's (to the 90 kHz tick)."""
+    t = min(sent, key=lambda s: abs(s - f.capture_time_us))
+    assert abs(t - f.capture_time_us) <= 6, (t, f.capture_time_us)
+    return sent[t]
+
+
+def assert_image(f, i: int) -> None:
+    err = np.abs(f.image.astype(int) - scene(i).astype(int)).mean()
+    assert f.image.shape == (H, W) and f.image.dtype == np.uint8
+    assert err < 4.0, f"frame {i}: mean abs error {err:.1f} grey levels"
+
+
+@pytest.mark.parametrize("container,scheme", [("mpegts", "udp"), ("rtp", "rtp")])
+def test_frames_arrive_decoded_with_capture_time_within_100ms(container, scheme):
+    with open_video(f"{scheme}://127.0.0.1:0") as src:
+        port = src.local_address[1]
+        with H264Streamer(f"udp://127.0.0.1:{port}", W, H, container=container) as st:
+            sent, got = stream(src, st, 45)
+    assert len(got) >= 40
+    lat_ms = []
+    for f in got:
+        i = match(sent, f)
+        assert_image(f, i)
+        lat_ms.append((f.arrival_time * 1e6 - f.capture_time_us) / 1e3)
+    lat_ms = np.array(lat_ms[1:])  # the first frame includes encoder/decoder start-up
+    assert (lat_ms >= 0).all()
+    assert np.median(lat_ms) <= 100 and np.mean(lat_ms <= 100) >= 0.9, lat_ms
+    seqs = [f.seq for f in got]
+    assert seqs == sorted(set(seqs))  # never the same frame twice, never backwards
+    c = src.counters()
+    assert c["corrupt"] == 0 and c["decoded"] == 45 and c["reconnects"] == 0
+
+
+def test_interrupted_stream_recovers_after_2s():
+    with open_video("udp://127.0.0.1:0", stall_timeout=0.5) as src:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H, gop=15) as st:
+            stream(src, st, 15)
+            st.muted = True  # radio dropout: frames encoded, not transmitted
+            sent_gap, got_gap = stream(src, st, 60, first=15, wait=0.0)
+            assert src.state == "stalled" and not got_gap
+            st.muted = False
+            sent, got = stream(src, st, 30, first=75)
+    assert src.state == "streaming"
+    assert len(got) >= 10
+    for f in got:  # after the gap: right times and clean images (decoding resumed at an IDR)
+        assert_image(f, match(sent, f))
+    c = src.counters()
+    assert c["reconnects"] == 1
+    assert c["corrupt"] >= 1  # the first unit after the gap references lost frames
+    assert c["decoded"] < 105
+
+
+def test_sender_restart_and_packet_loss_are_survived():
+    with open_video("rtp://127.0.0.1:0") as src:
+        url = f"udp://127.0.0.1:{src.local_address[1]}"
+        with H264Streamer(url, W, H, container="rtp", gop=10, loss_rate=0.01, seed=3) as st:
+            sent, got = stream(src, st, 40, wait=0.05)
+            assert st.datagrams_lost > 0
+        for f in got:  # damaged units are never shown
+            assert_image(f, match(sent, f))
+        assert src.counters()["corrupt"] >= 1
+        with H264Streamer(url, W, H, container="rtp") as st:  # new SSRC, new sequence numbers
+            sent, got = stream(src, st, 10, first=40)
+        assert got and all(match(sent, f) >= 40 for f in got)
+
+
+def test_latest_hands_out_only_the_newest_and_counts_dropped():
+    with open_video("udp://127.0.0.1:0") as src:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H) as st:
+            sent, _ = stream(src, st, 10, take=False)
+            time.sleep(0.2)
+        f = src.latest(0.5)
+        assert f is not None and match(sent, f) == 9
+        assert src.latest(0.1) is None  # not the same frame twice
+        assert src.counters()["dropped"] == 9
+
+
+class AheadClock:
+    """A clock model whose vehicle clock runs `offset_s` ahead of the local monotonic clock."""
+
+    def __init__(self, offset_s: float):
+        self.offset_s = offset_s
+
+    def to_vehicle_us(self, t: float) -> int:
+        return int((t + self.offset_s) * 1e6)
+
+
+def test_frames_older_than_max_age_are_late_and_withheld():
+    # the vehicle clock is 1 s ahead: every stream-stamped frame looks 1 s old
+    with open_video("udp://127.0.0.1:0", clock=AheadClock(1.0), max_age_ms=250) as src:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H) as st:
+            _, got = stream(src, st, 10)
+    assert not got
+    c = src.counters()
+    assert c["late"] == c["decoded"] == 10
+
+
+def test_arrival_timestamps_go_through_the_clock_model():
+    clock = AheadClock(5.0)
+    with open_video("udp://127.0.0.1:0", timestamps="arrival", latency_ms=40, clock=clock, max_age_ms=1e9) as src:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H) as st:
+            sent, got = stream(src, st, 10)
+    assert len(got) >= 8
+    for f in got[1:]:
+        # capture = arrival of the first datagram - 40 ms, on the vehicle clock (+5 s)
+        t_true = min(sent, key=lambda s: abs(s + 5_000_000 - 40_000 - f.capture_time_us))
+        assert abs(t_true + 5_000_000 - 40_000 - f.capture_time_us) < 30_000
+
+
+def test_pts_wraps_at_33_bits_without_a_jump():
+    wrap_us = (1 << 33) * 100 // 9  # 26.5 h of vehicle clock
+    with open_video("udp://127.0.0.1:0") as src:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H) as st:
+            times = []
+            for i in range(12):
+                t = wrap_us - 200_000 + i * 33_333
+                st.send(scene(i), t)
+                times.append(t)
+                f = src.latest(0.3)
+                assert f is not None
+                assert abs(f.capture_time_us - t) <= 6, (i, f.capture_time_us - t)
+    assert times[0] < wrap_us < times[-1]
+
+
+def test_unwrapper_and_pts_rounding():
+    u = Unwrapper(33)
+    assert u((1 << 33) - 10) == (1 << 33) - 10
+    assert u(5) == (1 << 33) + 5
+    assert u((1 << 33) - 3) == (1 << 33) - 3  # a late, pre-wrap value goes back, not forward
+    assert capture_us_to_pts(1_000_000) == 90_000
+    assert capture_us_to_pts(11) == 1 and capture_us_to_pts(5) == 0
+
+
+def test_rtp_depacketizer_rebuilds_fu_a_and_flags_gaps():
+    nal_idr = bytes([0x65]) + bytes(range(256)) * 20
+    sps = bytes([0x67, 1, 2, 3])
+
+    def rtp(seq, ts, payload, marker=False):
+        return bytes([0x80, (0x80 if marker else 0) | 96]) + seq.to_bytes(2, "big") + ts.to_bytes(4, "big") + \
+            (1234).to_bytes(4, "big") + payload
+
+    body = nal_idr[1:]
+    frags = [body[k:k + 1000] for k in range(0, len(body), 1000)]
+    pkts = [rtp(0, 9000, sps)]
+    for n, fr in enumerate(frags):
+        fu = (0x80 if n == 0 else 0) | (0x40 if n == len(frags) - 1 else 0) | 5
+        pkts.append(rtp(n + 1, 9000, bytes([0x60 | 28, fu]) + fr, marker=n == len(frags) - 1))
+    d = RTPDepacketizer(96)
+    units = [u for p in pkts for u in d.feed(p, 0.0)]
+    assert len(units) == 1 and not units[0].corrupt and units[0].pts == 9000
+    assert split_annexb(units[0].data) == [sps, nal_idr] and has_idr(units[0].data)
+    d = RTPDepacketizer(96)
+    units = [u for k, p in enumerate(pkts) if k != 2 for u in d.feed(p, 0.0)]
+    assert len(units) == 1 and units[0].corrupt and d.seq_errors == 1
+
+
+def test_ts_demuxer_ignores_garbage_and_counts_cc_errors():
+    d = TSDemuxer()
+    assert d.feed(b"\x00" * 188 * 3, 0.0) == [] and d.sync_errors == 3
+
+
+def test_file_source_reads_all_frames_with_their_times(tmp_path):
+    import av
+    from fractions import Fraction
+
+    path = tmp_path / "clip.mkv"
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.options = {"preset": "ultrafast", "tune": "zerolatency"}
+        for i in range(12):
+            fr = av.VideoFrame.from_ndarray(scene(i), format="gray").reformat(format="yuv420p")
+            fr.pts, fr.time_base = i, Fraction(1, 30)
+            for p in s.encode(fr):
+                out.mux(p)
+        for p in s.encode(None):
+            out.mux(p)
+    got = []
+    src = open_video(f"file:{path}", realtime=False, on_frame=got.append, max_age_ms=1e9)
+    with src:
+        deadline = time.monotonic() + 5
+        while src.state != "ended" and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert src.state == "ended" and len(got) == 12
+    for i, f in enumerate(got):
+        assert abs(f.capture_time_us - round(i * 1e6 / 30)) <= 1000  # mkv stamps in ms
+        assert_image(f, i)
+
+
+def test_missing_v4l2_device_is_retried_not_fatal():
+    with open_video("v4l2:/dev/video-does-not-exist") as src:
+        time.sleep(0.3)
+        assert src.latest(0.05) is None
+        c = src.counters()
+    assert c["open_errors"] >= 1 and c["state"] == "waiting"
+    assert "video-does-not-exist" in src.last_error
+
+
+def test_bad_uris_and_sdp_are_named():
+    for uri, word in [("udp://127.0.0.1", "HOST:PORT"), ("http://x/y", "unknown scheme"), ("zenoh:a/@b", "@")]:
+        with pytest.raises(ValueError, match=word):
+            open_video(uri)
+    with pytest.raises(ValueError, match="timestamps"):
+        open_video("udp://127.0.0.1:0", timestamps="wall")
+    assert parse_sdp_payload_type("m=video 5600 RTP/AVP 97\na=rtpmap:97 H264/90000\n") == 97
+    with pytest.raises(ValueError, match="cam.sdp.*rtpmap"):
+        parse_sdp_payload_type("m=video 5600 RTP/AVP 97\n", "cam.sdp")
+    with pytest.raises(ValueError, match="shape"):
+        H264Streamer("udp://127.0.0.1:9", W, H).send(np.zeros((10, 10), np.uint8), 1)
+
+
+def test_image_payload_roundtrip_and_errors():
+    img = scene(3)
+    raw, enc = pack_image(img, 123456789, 7, jpeg_quality=None)
+    out, t, seq = unpack_image(raw)
+    assert enc == "application/octet-stream" and (out == img).all() and t == 123456789 and seq == 7
+    jpg, enc = pack_image(img, 5, 8)
+    out, t, seq = unpack_image(jpg)
+    assert enc == "image/jpeg" and len(jpg) < len(raw) and np.abs(out.astype(int) - img).mean() < 3
+    with pytest.raises(ValueError, match="magic"):
+        unpack_image(b"XXXX" + raw[4:])
+    with pytest.raises(ValueError, match="raw body"):
+        unpack_image(raw[:-1])
