@@ -1,15 +1,170 @@
-"""``tagnav demo``: fake vehicle + service on loopback, then a summary."""
+"""``tagnav demo``: the fake vehicle and the service against each other on loopback.
+
+The fake vehicle runs as its own process (MAVSDK autopilot side, rendered H.264 video);
+the service runs here with the default config pointed at free loopback ports. At the end
+it prints what the autopilot saw (errors against the truth, rates, latency) and what the
+service did, and draws the flight.
+"""
 from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
 
 
 def configure(parser) -> None:
     parser.add_argument("--scenario", default="sls", help="sls, 3dc, sll or a scenario TOML file")
-    parser.add_argument("--duration", type=float, default=None, help="seconds to fly (default: the whole scenario)")
+    parser.add_argument("--duration", type=float, default=20.0, help="seconds to fly (default 20)")
     parser.add_argument("--mode", choices=["tie", "ekf"], default="tie", help="filter: TIE-EKF or the plain EKF")
+    parser.add_argument("--install", default=None, help="perturb the tags with an install level of the scenario (e.g. all-high)")
+    parser.add_argument("--config", default=None, help="service config to start from (default: configs/default.toml)")
+    parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", dest="json_out", default=None, help="also write the summary as JSON to this file")
+    parser.add_argument("--plot", default="tagnav-demo.png", help="PNG of the flight (empty string: no plot)")
+
+
+def free_port(kind=socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
+        config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
+        startup_timeout: float = 30.0, log=print) -> dict:
+    """Run one demo flight; returns dict(vehicle=summary, trace=..., service=status, ...)."""
+    from gcs.config import load_config
+    from gcs.service import Service
+
+    mav_port, video_port, bus_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
+    ov = {"mavlink.url": f"udpin:127.0.0.1:{mav_port}", "video.source": f"udp://127.0.0.1:{video_port}",
+          "filter.mode": mode, "bus.listen": [f"tcp/127.0.0.1:{bus_port}"]}
+    ov.update(overrides or {})
+    cfg = load_config(config, overrides=ov)
+    svc = Service(cfg)
+    svc.start()
+    report = Path(tempfile.mkdtemp(prefix="tagnav-demo-")) / "vehicle.json"
+    cmd = [sys.executable, "-m", "gcs.cli", "fake-vehicle", "--scenario", scenario, "--duration", str(duration),
+           "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--video", f"udp://127.0.0.1:{video_port}",
+           "--seed", str(seed), "--report", str(report), "--vehicle-id", cfg.service.vehicle_id,
+           "--bus-connect", f"tcp/127.0.0.1:{bus_port}", *vehicle_args]
+    if install:
+        cmd += ["--install", install]
+    log(f"flying {scenario} for {duration:.0f} s with the {mode} filter (fake vehicle pid follows) ...")
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        out, err = proc.communicate(timeout=duration + startup_timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        svc.stop()
+        raise RuntimeError(f"fake vehicle did not finish within {duration + startup_timeout:.0f} s:\n{err[-2000:]}")
+    status = svc.status()
+    svc.stop()
+    if proc.returncode != 0 or not report.is_file():
+        raise RuntimeError(f"fake vehicle failed (exit {proc.returncode}):\n{err[-3000:]}")
+    data = json.loads(report.read_text())
+    return dict(vehicle=data["summary"], trace=data["trace"], service=status, wall_s=time.monotonic() - t0,
+                scenario=scenario, mode=mode, install=install, duration=duration)
+
+
+def summary_table(res: dict) -> str:
+    v, s = res["vehicle"], res["service"]
+    vid = s.get("video") or {}
+
+    def f(x, fmt="{:.3f}"):
+        return "n/a" if x is None else fmt.format(x)
+
+    rows = [
+        ("scenario / filter", f"{res['scenario']} / {res['mode']}" + (f" (tags: {res['install']})" if res["install"] else "")),
+        ("position RMSE (autopilot side)", f(v.get("position_rmse_m"), "{:.3f} m")),
+        ("position error max", f(v.get("position_error_max_m"), "{:.3f} m")),
+        ("yaw error RMS / max", f"{f(v.get('yaw_error_rms_deg'), '{:.2f}')} / {f(v.get('yaw_error_max_deg'), '{:.2f}')} deg"),
+        ("estimates sent / received", f"{s['estimates_sent']} / {v.get('estimates', 0)} "
+                                      f"({100 * v.get('estimate_ratio', 0):.0f} % of {v['frames_sent']} frames)"),
+        ("estimate rate", f(v.get("rate_hz"), "{:.1f} Hz")),
+        ("latency capture -> autopilot p50 / p95", f"{f(v.get('latency_ms_p50'), '{:.1f}')} / {f(v.get('latency_ms_p95'), '{:.1f}')} ms"),
+        ("estimates within 2 sigma (per axis)", f(v.get("within_2sigma"), "{:.0%}")),
+        ("frames decoded / dropped / corrupt", f"{vid.get('decoded', 'n/a')} / {vid.get('dropped', 'n/a')} / {vid.get('corrupt', 'n/a')}"),
+        ("tags used / gated / unknown", f"{s['core']['tags_used']} / {s['core']['tags_gated']} / {s['core']['tags_unknown']}"),
+        ("final state, resets", f"{s['state']}, reset_counter {s['reset_counter']}"),
+    ]
+    w = max(len(r[0]) for r in rows)
+    return "\n".join(f"  {k.ljust(w)}  {val}" for k, val in rows)
+
+
+def plot(res: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from estimator.frames import map_to_ned
+    from link.fakevehicle.scenario import load_scenario
+
+    tr = res["trace"]
+    if not tr["t"]:
+        return
+    t = np.array(tr["t"])
+    est, truth, sig = np.array(tr["est"]), np.array(tr["truth"]), np.array(tr["sigma"])
+    sc = load_scenario(res["scenario"])
+    R_nm = map_to_ned()[:3, :3]
+    fig = plt.figure(figsize=(12, 6.5))
+    ax = fig.add_subplot(1, 2, 1)
+    # top view in the map frame (x east along the wall, y toward the wall)
+    e_map, t_map = est @ R_nm, truth @ R_nm
+    ax.plot(t_map[:, 0], t_map[:, 1], "k-", lw=1.5, label="truth")
+    ax.plot(e_map[:, 0], e_map[:, 1], "C1.", ms=2, label="estimate (sent to the autopilot)")
+    for tag in sc.tagmap.tags.values():
+        c = tag.corners_map()
+        ax.plot(c[[0, 1], 0], c[[0, 1], 1], "C0-", lw=4)
+        ax.annotate(f"tag {tag.id}", tag.T_it[:2, 3], textcoords="offset points", xytext=(0, 6), ha="center")
+    ax.set_xlabel("map x [m]")
+    ax.set_ylabel("map y [m]")
+    ax.set_aspect("equal")
+    ax.set_title(f"{res['scenario']} top view")
+    ax.legend(loc="lower right", fontsize=8)
+    for k, name in enumerate("NED"):
+        a = fig.add_subplot(3, 2, 2 * (k + 1))
+        e = (est[:, k] - truth[:, k]) * 100
+        a.plot(t, e, "C1", lw=1, label="error")
+        a.fill_between(t, -200 * sig[:, k], 200 * sig[:, k], color="C0", alpha=0.25, label="±2σ sent")
+        a.set_ylabel(f"{name} error [cm]")
+        if k == 0:
+            a.set_title(f"errors as the autopilot saw them ({res['mode']})")
+            a.legend(loc="upper right", fontsize=8)
+    a.set_xlabel("flight time [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def run(args) -> int:
-    print(f"tagnav demo: would fly scenario {args.scenario!r} with the {args.mode} filter "
-          "(fake vehicle + service on loopback); the service is not built yet.")
+    import logging
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed)
+    except (RuntimeError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"\nTagNav demo: {res['scenario']}, {res['duration']:.0f} s, filter {res['mode']}\n")
+    print(summary_table(res))
+    if args.plot:
+        plot(res, args.plot)
+        print(f"\n  flight plot: {args.plot}")
+    if args.json_out:
+        keys = dict(res)
+        keys.pop("trace")
+        Path(args.json_out).write_text(json.dumps(keys, indent=1, default=str))
+        print(f"  summary JSON: {args.json_out}")
     return 0
