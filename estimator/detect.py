@@ -1,0 +1,326 @@
+"""AprilTag detection: tag ids and the four corner pixels y_n of P_n (paper eqs. [10]-[12]).
+
+Two backends behind one interface:
+- ``"opencv"``: OpenCV's ArUco detector with its AprilTag dictionaries (tag16h5, tag25h9,
+  tag36h10, tag36h11) and sub-pixel corner refinement (``cv2.cornerSubPix``);
+- ``"apriltag3"``: the AprilTag 3 reference library through ``pupil-apriltags`` (the
+  ``tagnav[apriltag3]`` extra; tag16h5, tag25h9, tag36h11).
+
+Corners are returned in the conventions order (docs/conventions.md): top-left, top-right,
+bottom-right, bottom-left of the printed tag as the reference library draws it. Neither
+backend uses that order natively; the mappings (``OPENCV_TO_CONVENTION`` in
+estimator.tagfamily, ``APRILTAG3_TO_CONVENTION`` here) are proven by tests/test_detect.py,
+which projects P_n of rendered tags and compares.
+
+Undistortion happens here and only here: ``detect(image)`` returns raw image pixels (as in
+the distorted image); ``detect(image, camera=cam)`` returns ideal pinhole pixels, undistorted
+once by ``cam.undistort`` -- what the filter's measurement model (eq. [12]) expects.
+
+The quality figure is computed identically for both backends: the corner homography samples
+every cell centre of the reference bitmap; with the threshold halfway between the black
+border and the white ring, ``quality`` = mean |data cell - threshold| / 127.5, in [0, 1]
+(high for a sharp, well exposed tag), and ``hamming`` = data cells that disagree with the
+decoded id's code (0 for a clean decode; the apriltag3 backend reports its own).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from estimator.camera import Camera
+from estimator.tagfamily import OPENCV_TO_CONVENTION, data_bits, family_info, opencv_dictionary
+
+BACKENDS = ("opencv", "apriltag3")
+APRILTAG3_FAMILIES = ("tag16h5", "tag25h9", "tag36h11")
+# pupil-apriltags corner k -> our corner index. Its corners follow the reference
+# homography of the ideal tag (-1, 1), (1, 1), (1, -1), (-1, -1) with the tag's y axis
+# pointing DOWN the printed image, i.e. bottom-left, bottom-right, top-right, top-left of
+# the printed tag (counter-clockwise in the image, clockwise as seen with y up).
+APRILTAG3_TO_CONVENTION = (3, 2, 1, 0)
+APRILTAG3_PIXEL_OFFSET = 0.5   # measured: AprilTag 3 corners are (+0.5, +0.5) px off ours
+EDGE_SAMPLES = 10      # samples along each side for the edge refinement
+EDGE_STEPS = 9         # samples across each edge
+MIN_IMAGE_SIDE = 8     # smaller frames cannot hold a tag: empty result
+
+
+class DetectionError(ValueError):
+    """The input cannot be interpreted as an image (says what was wrong)."""
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected tag.
+
+    ``corners``: (4, 2) float64 pixels of P_0..P_3 (top-left, top-right, bottom-right,
+    bottom-left); raw image pixels, or ideal pinhole pixels when the detector was given a
+    camera. ``quality`` in [0, 1] and ``hamming`` as in the module doc.
+    """
+
+    tag_id: int
+    corners: np.ndarray
+    quality: float
+    hamming: int
+
+    @property
+    def center(self) -> np.ndarray:
+        """Intersection of the diagonals (2,) (the projected tag centre)."""
+        c = self.corners
+        d1, d2 = c[2] - c[0], c[3] - c[1]
+        A = np.column_stack([d1, -d2])
+        if abs(np.linalg.det(A)) < 1e-12:
+            return c.mean(axis=0)
+        s = np.linalg.solve(A, c[1] - c[0])[0]
+        return c[0] + s * d1
+
+
+def to_gray(image) -> np.ndarray:
+    """Any frame -> contiguous (H, W) uint8 grayscale.
+
+    Accepts (H, W), (H, W, 1), BGR (H, W, 3) or BGRA (H, W, 4) arrays of uint8, uint16
+    (scaled by 1/257) or float in [0, 1]; or encoded bytes (JPEG, PNG, ...) decoded with
+    OpenCV. Anything else raises DetectionError naming the defect.
+    """
+    if isinstance(image, (bytes, bytearray, memoryview)):
+        buf = np.frombuffer(image, dtype=np.uint8)
+        if buf.size == 0:
+            raise DetectionError("image: empty byte string")
+        dec = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        if dec is None:
+            raise DetectionError(f"image: {buf.size} bytes could not be decoded as an image (truncated or not an image?)")
+        return dec
+    if not isinstance(image, np.ndarray):
+        raise DetectionError(f"image: expected a numpy array or encoded bytes, got {type(image).__name__}")
+    a = image
+    if a.size == 0:
+        raise DetectionError(f"image: empty array of shape {a.shape}")
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] not in (3, 4)):
+        raise DetectionError(f"image: expected shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {a.shape}")
+    if a.dtype == np.uint8:
+        pass
+    elif a.dtype == np.uint16:
+        a = (a.astype(np.uint32) // 257).astype(np.uint8)
+    elif np.issubdtype(a.dtype, np.floating):
+        if not np.all(np.isfinite(a)):
+            raise DetectionError("image: float image contains NaN or inf")
+        if a.min() < 0 or a.max() > 1:
+            raise DetectionError(f"image: float images must be in [0, 1], got range [{a.min():.3g}, {a.max():.3g}]")
+        a = np.round(a * 255).astype(np.uint8)
+    else:
+        raise DetectionError(f"image: unsupported dtype {a.dtype} (expected uint8, uint16 or float)")
+    if a.ndim == 3:
+        a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_BGR2GRAY if a.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    return np.ascontiguousarray(a)
+
+
+class _CellSampler:
+    """Cell-centre sampling of a detected tag through its corner homography (module doc)."""
+
+    def __init__(self, family: str):
+        info = family_info(family)
+        wb, n = info.width_at_border, info.total_width
+        ring = (n - wb) // 2
+        # Normalised tag plane: black square = [-1, 1]^2, +y up; cell j of the whole image
+        # has its centre at -1 + (j - ring + 0.5) * 2 / wb.
+        c = -1 + (np.arange(n) - ring + 0.5) * 2.0 / wb
+        X, Y = np.meshgrid(c, -c)
+        self.points = np.stack([X, Y, np.ones_like(X)], axis=-1).reshape(-1, 3)
+        j = np.arange(n)
+        jj, ii = np.meshgrid(j, j)
+        dist = np.minimum.reduce([ii, jj, n - 1 - ii, n - 1 - jj]).ravel()
+        self.white_ring = dist < ring
+        self.black_ring = dist == ring
+        self.data = dist > ring
+        self.family = family
+        self.src = np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]], np.float32)
+
+    def measure(self, gray: np.ndarray, corners: np.ndarray, tag_id: int) -> tuple[float, int]:
+        H = cv2.getPerspectiveTransform(self.src, corners.astype(np.float32))
+        q = self.points @ H.T
+        uv = (q[:, :2] / q[:, 2:]).astype(np.float32).reshape(1, -1, 2)
+        v = cv2.remap(gray, uv, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(float)
+        black, white = np.median(v[self.black_ring]), np.median(v[self.white_ring])
+        if white - black < 1:
+            return 0.0, int(self.data.sum())
+        thr = 0.5 * (black + white)
+        bits = v[self.data] > thr
+        expected = data_bits(self.family, tag_id).ravel()
+        quality = float(np.clip(np.mean(np.abs(v[self.data] - thr)) / 127.5, 0.0, 1.0))
+        return quality, int(np.count_nonzero(bits != expected))
+
+
+def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``gray`` at pixel points (..., 2) (integer = pixel centre)."""
+    flat = pts.reshape(1, -1, 2).astype(np.float32)
+    v = cv2.remap(gray, flat, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return v.reshape(pts.shape[:-1]).astype(np.float64)
+
+
+def _ideal_to_raw(camera: Camera, uv: np.ndarray) -> np.ndarray:
+    """Ideal pinhole pixels -> distorted pixels (the forward model of Camera.project)."""
+    K = camera.K
+    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
+    x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return camera.project(np.stack([x, y, np.ones_like(x)], axis=-1))
+
+
+def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
+                   camera: Camera | None = None, iterations: int = 2):
+    """Sub-pixel corners from the four black-square edges (the refine_edges idea of AprilTag).
+
+    ``corners`` (n, 4, 2) in convention order, good to ~1 px. Along each side, profiles
+    across the edge (within half a cell, where only the black ring / white ring edge is)
+    give edge points as the centroid of the black-to-white gradient; a weighted line fit
+    per side and the intersection of adjacent sides give the corners. With ``camera``, the
+    edge points are undistorted first, so the lines are straight and the corners come out
+    in ideal pixels directly (the only undistortion). Returns (raw (n, 4, 2), ideal or None).
+    """
+    c = np.asarray(corners, dtype=np.float64).copy()
+    n = c.shape[0]
+    t_along = np.linspace(0.12, 0.88, EDGE_SAMPLES)
+    u_across = np.linspace(-1.0, 1.0, EDGE_STEPS)
+    ideal = None
+    for it in range(iterations):
+        P0, P1 = c, np.roll(c, -1, axis=1)                      # side k: corner k -> k+1
+        d = P1 - P0
+        length = np.linalg.norm(d, axis=-1, keepdims=True)
+        d = d / np.maximum(length, 1e-9)
+        normal = np.stack([d[..., 1], -d[..., 0]], axis=-1)    # outward for clockwise TL,TR,BR,BL
+        half = np.clip(0.45 * length / width_at_border, 0.8, 4.0)   # (n, 4, 1) px
+        base = P0[:, :, None, :] + t_along[None, None, :, None] * (P1 - P0)[:, :, None, :]
+        offs = half[..., None] * u_across                      # (n, 4, 1, S)
+        pts = base[:, :, :, None, :] + offs[:, :, :, :, None] * normal[:, :, None, None, :]
+        prof = _sample(gray, pts)                               # (n, 4, A, S)
+        grad = np.clip(np.diff(prof, axis=-1), 0, None)
+        mid = 0.5 * (offs[..., 1:] + offs[..., :-1])
+        wsum = grad.sum(axis=-1)
+        edge = (grad * mid).sum(axis=-1) / np.maximum(wsum, 1e-9)   # (n, 4, A)
+        q = base + edge[..., None] * normal[:, :, None, :]
+        w = wsum
+        if camera is not None and it == iterations - 1:
+            q = camera.undistort(q)
+        # Weighted total-least-squares line per side: centroid + principal direction.
+        W = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-9)
+        m = (W[..., None] * q).sum(axis=-2)
+        r = q - m[..., None, :]
+        C = np.einsum("...a,...ai,...aj->...ij", W, r, r)
+        _, vecs = np.linalg.eigh(C)
+        dirs = vecs[..., :, 1]                                  # largest eigenvalue
+        # Corner k = side (k-1) x side k.
+        m_prev, d_prev = np.roll(m, 1, axis=1), np.roll(dirs, 1, axis=1)
+        A = np.stack([dirs, -d_prev], axis=-1)                  # m + a d = m_prev + b d_prev
+        det = np.linalg.det(A)
+        ok = (np.abs(det) > 1e-6) & (w.sum(axis=-1) > 0) & np.roll(w.sum(axis=-1) > 0, 1, axis=1)
+        A_safe = np.where(ok[..., None, None], A, np.eye(2))
+        ab = np.linalg.solve(A_safe, (m_prev - m)[..., None])[..., 0]
+        new = m + ab[..., :1] * dirs
+        last_ideal = camera is not None and it == iterations - 1
+        prev = camera.undistort(c) if last_ideal else c
+        # A refinement that moves a corner by more than a cell is a failure: keep the old.
+        moved = np.linalg.norm(new - prev, axis=-1)
+        ok &= moved < np.maximum(length[..., 0] / width_at_border, 1.0)
+        if last_ideal:
+            ideal = np.where(ok[..., None], new, prev)
+            c = _ideal_to_raw(camera, ideal)     # for the quality sampling in the raw image
+        else:
+            c = np.where(ok[..., None], new, c)
+    return c, ideal
+
+
+class Detector:
+    """Detect one AprilTag family in frames (module doc).
+
+    ``refine``: sub-pixel corner refinement (OpenCV: cornerSubPix; AprilTag 3: refine_edges).
+    ``quad_decimate``: AprilTag 3 only; 1.0 = full resolution (most accurate).
+    ``nthreads``: AprilTag 3 only. ``max_hamming``: detections whose sampled hamming distance
+    exceeds this are dropped (opencv backend; AprilTag 3 applies its own limit of 2).
+    """
+
+    def __init__(self, family: str = "tag36h11", backend: str = "opencv", refine: bool = True,
+                 quad_decimate: float = 1.0, nthreads: int = 1, max_hamming: int = 2,
+                 ):
+        info = family_info(family)
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown detector backend {backend!r}; expected one of {BACKENDS}")
+        self.family, self.backend, self.refine = info.name, backend, bool(refine)
+        self.max_hamming = int(max_hamming)
+        self._sampler = _CellSampler(self.family)
+        if backend == "opencv":
+            params = cv2.aruco.DetectorParameters()
+            # Corner refinement is ours (refine_corners): OpenCV's methods measured 0.35-0.8 px
+            # median error on rendered tags, an edge fit ~0.1 px.
+            params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
+            # Two threshold windows cover tags of ~10-300 px; OpenCV's default of three
+            # costs a third more for no gain on these tag sizes.
+            params.adaptiveThreshWinSizeMin = 5
+            params.adaptiveThreshWinSizeMax = 25
+            params.adaptiveThreshWinSizeStep = 20
+            self._aruco = cv2.aruco.ArucoDetector(opencv_dictionary(self.family), params)
+            self._order = np.array(OPENCV_TO_CONVENTION)
+        else:
+            if self.family not in APRILTAG3_FAMILIES:
+                raise ValueError(f"backend 'apriltag3' does not know family {family!r}; "
+                                 f"expected one of {APRILTAG3_FAMILIES}")
+            try:
+                import pupil_apriltags
+            except ImportError as exc:  # pragma: no cover - depends on the install
+                raise ImportError("backend 'apriltag3' needs pupil-apriltags: pip install 'tagnav[apriltag3]'") from exc
+            if not quad_decimate >= 1.0:
+                raise ValueError(f"quad_decimate must be >= 1, got {quad_decimate}")
+            self._at = pupil_apriltags.Detector(families=self.family, nthreads=int(nthreads),
+                                                quad_decimate=float(quad_decimate), quad_sigma=0.0,
+                                                refine_edges=int(self.refine))
+            self._order = np.array(APRILTAG3_TO_CONVENTION)
+
+    def detect(self, image, camera: Camera | None = None) -> list[Detection]:
+        """Detections in ``image`` (see to_gray for accepted inputs), sorted by tag id.
+
+        With ``camera``, corners are undistorted once to ideal pinhole pixels; the frame
+        must then have the camera's size.
+        """
+        gray = to_gray(image)
+        if camera is not None and gray.shape != (camera.height, camera.width):
+            raise DetectionError(f"image is {gray.shape[1]}x{gray.shape[0]} but camera {camera.name!r} "
+                                 f"is calibrated for {camera.width}x{camera.height}")
+        if min(gray.shape) < MIN_IMAGE_SIDE:
+            return []
+        raw = self._detect_opencv(gray, camera) if self.backend == "opencv" else self._detect_apriltag3(gray)
+        out = []
+        for tag_id, raw_corners, hamming, ideal_corners in raw:
+            quality, sampled_hamming = self._sampler.measure(gray, raw_corners, tag_id)
+            if hamming is None:
+                hamming = sampled_hamming
+                if hamming > self.max_hamming:
+                    continue
+            if camera is None:
+                corners = raw_corners
+            elif ideal_corners is not None:     # already undistorted by the edge refinement
+                corners = ideal_corners
+            else:
+                corners = camera.undistort(raw_corners)
+            out.append(Detection(int(tag_id), np.asarray(corners, dtype=np.float64), quality, int(hamming)))
+        out.sort(key=lambda d: d.tag_id)
+        return out
+
+    def _detect_opencv(self, gray: np.ndarray, camera: Camera | None):
+        corners, ids, _ = self._aruco.detectMarkers(gray)
+        if ids is None or len(ids) == 0:
+            return []
+        c = np.stack([np.asarray(k, dtype=np.float64).reshape(4, 2) for k in corners])[:, np.argsort(self._order)]
+        ideal = [None] * len(c)
+        if self.refine:
+            c, c_ideal = refine_corners(gray, c, family_info(self.family).width_at_border, camera)
+            if c_ideal is not None:
+                ideal = list(c_ideal)
+        return [(int(i), k, None, kk) for k, kk, i in zip(c, ideal, ids.ravel())]
+
+    def _detect_apriltag3(self, gray: np.ndarray):
+        res = []
+        for d in self._at.detect(gray):
+            c = np.asarray(d.corners, dtype=np.float64).reshape(4, 2)
+            # The reference library puts pixel centres at half-integers; ours are integers.
+            res.append((int(d.tag_id), c[np.argsort(self._order)] - APRILTAG3_PIXEL_OFFSET, int(d.hamming), None))
+        return res

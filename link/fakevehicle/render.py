@@ -1,0 +1,270 @@
+"""Synthetic camera frames of a tag scene, for the fake vehicle and the detector tests.
+
+A camera at ``T_ci = T_cv T_vi`` sees tag j at ``T_ct = T_ci T_it``. A planar tag maps to
+ideal pinhole pixels by the exact homography ``H = K [r1 r2 t]`` (paper eqs. [10]-[12]
+restricted to the tag plane z = 0), so each tag's reference bitmap (estimator.tagfamily,
+bit-for-bit the AprilTag reference image incl. its white ring) is warped by H into its
+bounding box only. Lens distortion is applied afterwards by one precomputed ``cv2.remap``
+from the ideal canvas to the distorted image (maps from ``Camera.undistort``), so a detected
+corner undistorted once with the same camera lands on ``Camera.project_ideal`` of P_n.
+
+Anti-aliasing: each tag keeps a power-of-two pyramid of exact bitmaps (k pixels per cell);
+the level with k <= projected pixels per cell is sampled bilinearly, so edges are ramps of
+1-2 px centred on the true edge (an unbiased edge, like a real lens' blur) without the
+aliasing of minifying a large texture.
+
+Pixel convention (OpenCV's, and Camera's): integer coordinates are pixel centres.
+
+Simplifications: the background is a fixed texture in image space (it does not move with
+the camera); tags crossing the near plane or seen from behind are not drawn.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from estimator.camera import Camera
+from estimator.tagfamily import bitmap_width, family_info, tag_bitmap
+from estimator.tagmap import Tag, TagMap, tag_corners
+
+NEAR_M = 0.05          # tags with any bitmap corner closer than this (camera z) are skipped
+MAX_CELL_PX = 64       # finest pyramid level: pixels per cell
+
+
+@dataclass(frozen=True)
+class _SceneTag:
+    tag_id: int
+    size: float
+    T_it: np.ndarray
+    pyramid: tuple      # pyramid[L]: bitmap with 2**L pixels per cell
+    width: float        # edge of the whole bitmap (m)
+
+
+def _as_pose(T, what: str) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"{what}: expected a finite (4, 4) transform, got shape {T.shape}")
+    R = T[:3, :3]
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or abs(np.linalg.det(R) - 1) > 1e-6 or np.any(T[3] != [0, 0, 0, 1]):
+        raise ValueError(f"{what}: not a rigid transform (rotation block not orthonormal or bad last row)")
+    return T
+
+
+def _background(kind, height: int, width: int, rng: np.random.Generator) -> np.ndarray:
+    if isinstance(kind, np.ndarray):
+        bg = np.asarray(kind)
+        if bg.shape != (height, width) or bg.dtype != np.uint8:
+            raise ValueError(f"background image must be uint8 of shape {(height, width)}, got {bg.dtype} {bg.shape}")
+        return bg.copy()
+    if kind == "flat":
+        return np.full((height, width), 128, np.uint8)
+    if kind != "texture":
+        raise ValueError(f"background must be 'texture', 'flat' or a uint8 image, got {kind!r}")
+    # A wall-like texture: band-limited noise at a few scales, mid-grey, low contrast so that it
+    # does not form tag-like quads.
+    acc = np.zeros((height, width), np.float32)
+    for sigma, weight in ((40.0, 1.0), (10.0, 0.6), (2.5, 0.35), (0.8, 0.2)):
+        n = rng.standard_normal((height, width), dtype=np.float32)
+        n = cv2.GaussianBlur(n, (0, 0), sigma)
+        acc += weight * n / (n.std() + 1e-9)
+    acc = 125.0 + 25.0 * acc / (acc.std() + 1e-9)
+    return np.clip(acc, 50, 200).astype(np.uint8)
+
+
+class Renderer:
+    """Render what a camera at ``T_cv T_vi`` sees of a tag scene (see module doc).
+
+    ``tags``: a TagMap, a list of Tag, or a list of ``(tag_id, size, T_it)`` with the TRUE tag
+    poses (4, 4) (tag -> map). ``black``/``white`` are the printed ink and paper intensities
+    at exposure 1. ``blur`` is the lens' Gaussian sigma (px); ``noise_sigma`` the sensor noise
+    (grey levels, Gaussian).
+    """
+
+    def __init__(self, camera: Camera, tags, family: str = "tag36h11", T_cv=None, seed: int = 0,
+                 background="texture", noise_sigma: float = 0.0, blur: float = 0.0,
+                 black: int = 25, white: int = 225):
+        if not isinstance(camera, Camera):
+            raise TypeError(f"camera must be an estimator.camera.Camera, got {type(camera).__name__}")
+        self.camera = camera
+        if isinstance(tags, TagMap):
+            family = tags.family
+            tags = list(tags.tags.values())
+        family_info(family)
+        self.family = family
+        self.T_cv = np.eye(4) if T_cv is None else _as_pose(T_cv, "T_cv")
+        self.noise_sigma = float(noise_sigma)
+        self.blur = float(blur)
+        if self.noise_sigma < 0 or self.blur < 0:
+            raise ValueError("noise_sigma and blur must be >= 0")
+        if not (0 <= black < white <= 255):
+            raise ValueError(f"need 0 <= black < white <= 255, got black={black}, white={white}")
+        self._rng = np.random.default_rng(seed)
+        # The bitmaps are drawn in the "ink" grey levels directly: 0 -> black, 255 -> white.
+        lut = np.where(np.arange(256) > 127, white, black).astype(np.uint8)
+        self.tags: list[_SceneTag] = []
+        seen = set()
+        for k, t in enumerate(tags):
+            if isinstance(t, Tag):
+                tag_id, size, T_it = t.id, t.size, t.T_it
+            else:
+                try:
+                    tag_id, size, T_it = t
+                except (TypeError, ValueError):
+                    raise ValueError(f"tags[{k}]: expected a Tag or (tag_id, size, T_it), got {t!r}") from None
+            if int(tag_id) in seen:
+                raise ValueError(f"tags[{k}]: tag id {tag_id} appears twice in the scene")
+            seen.add(int(tag_id))
+            if not (np.isfinite(size) and size > 0):
+                raise ValueError(f"tag {tag_id}: size must be a positive length (m), got {size}")
+            cells = lut[tag_bitmap(family, int(tag_id))]
+            pyramid = []
+            L = 0
+            while 2 ** L <= MAX_CELL_PX:
+                pyramid.append(np.kron(cells, np.ones((2 ** L, 2 ** L), np.uint8)) if L else cells)
+                L += 1
+            self.tags.append(_SceneTag(int(tag_id), float(size), _as_pose(T_it, f"tag {tag_id}: T_it"),
+                                       tuple(pyramid), bitmap_width(family, size)))
+        self._setup_canvas()
+        self.background = _background(background, self._canvas_h, self._canvas_w, self._rng)
+
+    # ------------------------------------------------------------------ geometry
+    def _setup_canvas(self) -> None:
+        cam = self.camera
+        W, H = cam.width, cam.height
+        if not cam.has_distortion:
+            self._offset = np.zeros(2)
+            self._canvas_w, self._canvas_h = W, H
+            self._maps = None
+            return
+        # Each distorted output pixel samples the ideal canvas at undistort(pixel).
+        u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+        ideal = cam.undistort(np.stack([u, v], axis=-1))
+        if not np.all(np.isfinite(ideal)):
+            raise ValueError(f"camera {cam.name!r}: distortion model not invertible over the image")
+        lo = np.floor(ideal.reshape(-1, 2).min(axis=0)) - 2
+        hi = np.ceil(ideal.reshape(-1, 2).max(axis=0)) + 2
+        # Guard against extreme fisheye corners producing a huge canvas.
+        lo = np.maximum(lo, [-2 * W, -2 * H])
+        hi = np.minimum(hi, [3 * W, 3 * H])
+        self._offset = lo
+        self._canvas_w, self._canvas_h = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
+        self._maps = cv2.convertMaps((ideal[..., 0] - lo[0]).astype(np.float32),
+                                     (ideal[..., 1] - lo[1]).astype(np.float32), cv2.CV_16SC2)
+
+    def T_ci(self, T_vi) -> np.ndarray:
+        """Map -> camera: T_cv T_vi (4, 4)."""
+        return self.T_cv @ _as_pose(T_vi, "T_vi")
+
+    def project_corners(self, T_vi, ideal: bool = False) -> dict[int, np.ndarray]:
+        """Exact pixels (4, 2) of P_n (convention order) of every tag in front of the camera:
+        distorted (what the sensor sees) unless ``ideal``. Tags behind the camera are omitted;
+        corners may lie outside the image (check with Camera.in_image)."""
+        T_ci = self.T_ci(T_vi)
+        out = {}
+        for t in self.tags:
+            T_ct = T_ci @ t.T_it
+            p = tag_corners(t.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
+            if np.any(p[:, 2] < NEAR_M):
+                continue
+            out[t.tag_id] = self.camera.project_ideal(p) if ideal else self.camera.project(p)
+        return out
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, T_vi, exposure: float = 1.0, motion_blur=None, noise_sigma: float | None = None) -> np.ndarray:
+        """One frame (H, W) uint8 of the scene seen from vehicle pose ``T_vi`` (map -> vehicle).
+
+        ``exposure`` scales all intensities (saturating at 255); ``motion_blur`` is the image
+        motion during the exposure as a pixel vector ``(dx, dy)`` (a line kernel);
+        ``noise_sigma`` overrides the constructor's sensor noise for this frame.
+        """
+        T_ci = self.T_ci(T_vi)
+        if not (np.isfinite(exposure) and exposure > 0):
+            raise ValueError(f"exposure must be a positive number, got {exposure}")
+        canvas = self.background.copy()
+        K = self.camera.K.copy()
+        K[0, 2] -= self._offset[0]
+        K[1, 2] -= self._offset[1]
+        draws = []
+        for t in self.tags:
+            T_ct = T_ci @ t.T_it
+            R, p = T_ct[:3, :3], T_ct[:3, 3]
+            if R[:, 2] @ p >= 0:        # seen from behind: the printed face points away
+                continue
+            h = 0.5 * t.width
+            corners = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]]) @ R.T + p
+            if np.any(corners[:, 2] < NEAR_M):
+                continue
+            draws.append((p[2], t, R, p))
+        # Far tags first so that nearer ones occlude them.
+        for _, t, R, p in sorted(draws, key=lambda d: -d[0]):
+            self._draw_tag(canvas, t, R, p, K)
+        if self._maps is not None:
+            img = cv2.remap(canvas, self._maps[0], self._maps[1], cv2.INTER_LINEAR)
+        else:
+            img = canvas
+        if self.blur > 0:
+            img = cv2.GaussianBlur(img, (0, 0), self.blur)
+        if motion_blur is not None:
+            img = self._motion_blur(img, motion_blur)
+        sigma = self.noise_sigma if noise_sigma is None else float(noise_sigma)
+        if exposure != 1.0 or sigma > 0:
+            f = img.astype(np.float32)
+            if exposure != 1.0:
+                f *= np.float32(exposure)
+            if sigma > 0:
+                f += self._rng.standard_normal(f.shape, dtype=np.float32) * np.float32(sigma)
+            img = np.clip(f, 0, 255).astype(np.uint8) if sigma > 0 else cv2.convertScaleAbs(img, alpha=exposure)
+        return img
+
+    def _draw_tag(self, canvas: np.ndarray, t: _SceneTag, R: np.ndarray, p: np.ndarray, K: np.ndarray) -> None:
+        # H_img_from_tag maps tag-plane (X, Y, 1) to canvas pixels: K [r1 r2 t].
+        H_tag = K @ np.column_stack([R[:, 0], R[:, 1], p])
+        h = 0.5 * t.width
+        quad = np.array([[-h, h, 1], [h, h, 1], [h, -h, 1], [-h, -h, 1]]) @ H_tag.T
+        quad = quad[:, :2] / quad[:, 2:]
+        edge = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1).max()
+        cell_px = edge / t.pyramid[0].shape[0]
+        level = int(np.clip(np.floor(np.log2(max(cell_px, 1.0))), 0, len(t.pyramid) - 1))
+        tex = t.pyramid[level]
+        n = tex.shape[0]
+        # Texel centres at integers: texel u spans X in [u, u+1) * w/n - w/2, row 0 at the top (+Y).
+        s = t.width / n
+        A = np.array([[s, 0, 0.5 * s - h], [0, -s, h - 0.5 * s], [0, 0, 1]])
+        H_ch, H_cw = canvas.shape
+        x0 = max(int(np.floor(quad[:, 0].min())) - 1, 0)
+        y0 = max(int(np.floor(quad[:, 1].min())) - 1, 0)
+        x1 = min(int(np.ceil(quad[:, 0].max())) + 2, H_cw)
+        y1 = min(int(np.ceil(quad[:, 1].max())) + 2, H_ch)
+        if x1 <= x0 or y1 <= y0:
+            return
+        M = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], float) @ H_tag @ A
+        roi = canvas[y0:y1, x0:x1]
+        # BORDER_TRANSPARENT keeps the background where the bitmap does not reach.
+        warped = roi.copy()
+        cv2.warpPerspective(tex, M, (x1 - x0, y1 - y0), dst=warped, flags=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_TRANSPARENT)
+        roi[...] = warped
+
+    @staticmethod
+    def _motion_blur(img: np.ndarray, motion) -> np.ndarray:
+        dx, dy = (float(v) for v in np.asarray(motion, dtype=float).ravel()[:2])
+        length = float(np.hypot(dx, dy))
+        if not np.isfinite(length):
+            raise ValueError(f"motion_blur must be a finite pixel vector (dx, dy), got {motion!r}")
+        if length < 0.5:
+            return img
+        r = int(np.ceil(length / 2)) + 1
+        kernel = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
+        steps = max(int(np.ceil(length * 4)), 2)
+        for a in np.linspace(-0.5, 0.5, steps):
+            x, y = r + a * dx, r + a * dy
+            xi, yi = int(np.floor(x)), int(np.floor(y))
+            fx, fy = x - xi, y - yi
+            kernel[yi, xi] += (1 - fx) * (1 - fy)
+            kernel[yi, xi + 1] += fx * (1 - fy)
+            kernel[yi + 1, xi] += (1 - fx) * fy
+            kernel[yi + 1, xi + 1] += fx * fy
+        kernel /= kernel.sum()
+        return cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REPLICATE)

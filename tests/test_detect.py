@@ -1,0 +1,195 @@
+"""Render -> detect round trips: ids, corner order vs the projection of P_n, corner errors."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimator.camera import Camera
+from estimator.detect import Detection, DetectionError, Detector, to_gray
+from estimator.lie import make_transform
+from estimator.tagfamily import FAMILIES, data_bits, tag_bitmap
+from link.fakevehicle.render import Renderer
+
+K = np.array([[537.29, 0, 427.33], [0, 537.29, 240.18], [0, 0, 1]])
+CAM = Camera(K=K, width=856, height=480)
+# Wall at y = 0 of a z-up map, tags facing -y: tag x = +x_map, y = +z_map, z = -y_map.
+R_IT = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
+SIZE = 0.16
+TAGS = [(i, SIZE, make_transform(R_IT, np.array([0.4 * (k - 1), 0.0, 1.5]))) for k, i in enumerate((3, 17, 42))]
+
+
+def look_at(cam_pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """T_ci of an optical frame at cam_pos looking at target, image x to the right."""
+    z = target - cam_pos
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R_ic = np.column_stack([x, y, z])
+    return make_transform(R_ic.T, -R_ic.T @ cam_pos)
+
+
+def random_views(n, seed=1, d_range=(0.5, 5.0), max_angle=60.0):
+    """Camera poses T_ci at distances d_range from the middle tag, view angles up to max_angle."""
+    rng = np.random.default_rng(seed)
+    target = np.array([0.0, 0.0, 1.5])
+    normal = np.array([0.0, -1.0, 0.0])
+    for _ in range(n):
+        d = rng.uniform(*d_range)
+        ang = np.deg2rad(rng.uniform(0, max_angle))
+        az = rng.uniform(0, 2 * np.pi)
+        dirn = np.cos(ang) * normal + np.sin(ang) * (np.cos(az) * np.array([1.0, 0, 0]) + np.sin(az) * np.array([0, 0, 1.0]))
+        yield d, np.rad2deg(ang), look_at(target + d * dirn, target + rng.uniform(-0.05, 0.05, 3))
+
+
+def round_trip(detector, renderer, views, camera_arg=None, margin=4):
+    """Per-corner errors vs the exact projection, for tags fully inside the image."""
+    errors, missed = [], []
+    ideal = camera_arg is not None
+    for d, ang, T_ci in views:
+        img = renderer.render(T_ci)
+        truth = renderer.project_corners(T_ci, ideal=ideal)
+        raw_truth = renderer.project_corners(T_ci)
+        dets = {x.tag_id: x for x in detector.detect(img, camera=camera_arg)}
+        assert set(dets) <= set(truth), f"unknown ids {set(dets) - set(truth)} at d={d:.2f} angle={ang:.0f}"
+        for tag_id, uv in raw_truth.items():
+            if not renderer.camera.in_image(uv, margin).all():
+                continue
+            if tag_id not in dets:
+                missed.append((tag_id, d, ang))
+                continue
+            errors.append(np.linalg.norm(dets[tag_id].corners - truth[tag_id], axis=1))
+    return np.concatenate(errors), missed
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    return Renderer(CAM, TAGS, T_cv=np.eye(4), seed=0)
+
+
+def test_bitmaps_are_the_reference_images():
+    """Our bitmaps = the reference library's code tables drawn as apriltag_to_image does."""
+    pupil = pytest.importorskip("pupil_apriltags")
+    import ctypes
+    from pathlib import Path
+
+    from pupil_apriltags import bindings
+
+    lib_path = next((Path(bindings.__file__).parent / "lib64").glob("libapriltag.so*"), None) \
+        or next((Path(bindings.__file__).parent / "lib").glob("libapriltag*"))
+    lib = ctypes.CDLL(str(lib_path))
+    for fam in ("tag16h5", "tag25h9", "tag36h11"):
+        create = getattr(lib, fam + "_create")
+        create.restype = ctypes.POINTER(bindings._ApriltagFamily)
+        f = create().contents
+        assert f.ncodes == FAMILIES[fam].ncodes
+        assert (f.width_at_border, f.total_width) == (FAMILIES[fam].width_at_border, FAMILIES[fam].total_width)
+        border = (f.total_width - f.width_at_border) // 2
+        for idx in range(f.ncodes):
+            ref = np.zeros((f.total_width, f.total_width), np.uint8)
+            ref[:, :] = 0
+            ref[[0, -1], :] = 255
+            ref[:, [0, -1]] = 255
+            code = f.codes[idx]
+            for i in range(f.nbits):
+                if code & (1 << (f.nbits - i - 1)):
+                    ref[f.bit_y[i] + border, f.bit_x[i] + border] = 255
+            assert np.array_equal(tag_bitmap(fam, idx), ref), f"{fam} id {idx}"
+    assert pupil is not None
+
+
+def test_round_trip_opencv_ids_order_and_accuracy(renderer):
+    errors, missed = round_trip(Detector(), renderer, list(random_views(40)))
+    print(f"\nopencv corner error px: median {np.median(errors):.3f} p90 {np.percentile(errors, 90):.3f} "
+          f"p99 {np.percentile(errors, 99):.3f} max {errors.max():.3f} (n={errors.size}), missed {missed}")
+    # Misses are only the smallest tags (~5 m at ~45-60 deg: cells of ~1.5 px).
+    assert len(missed) <= 0.05 * (errors.size / 4 + len(missed))
+    assert all(d > 4 or ang > 50 for _, d, ang in missed)
+    assert np.median(errors) <= 0.25
+    # A wrong corner order would put errors at the tag's size (tens of pixels).
+    assert np.percentile(errors, 99) < 1.5
+
+
+def test_round_trip_with_distortion_undistorts_once():
+    cam = Camera(K=K, width=856, height=480, dist=np.array([-0.12, 0.05, 0.001, -0.0005]), model="radtan")
+    rend = Renderer(cam, TAGS, T_cv=np.eye(4), seed=2)
+    views = list(random_views(15, seed=3))
+    errors, missed = round_trip(Detector(), rend, views, camera_arg=cam)
+    assert len(missed) <= 1 and np.median(errors) <= 0.25
+    # Raw pixels without a camera match the distorted projection instead.
+    raw_errors, _ = round_trip(Detector(), rend, views)
+    assert np.median(raw_errors) <= 0.25
+
+
+def test_apriltag3_agrees_with_opencv(renderer):
+    pytest.importorskip("pupil_apriltags")
+    ours, at3 = Detector(), Detector(backend="apriltag3")
+    errors3, missed3 = round_trip(at3, renderer, list(random_views(25, seed=5)))
+    print(f"\napriltag3 corner error px: median {np.median(errors3):.3f} p99 {np.percentile(errors3, 99):.3f}")
+    assert len(missed3) <= 2 and np.median(errors3) <= 0.25
+    diffs = []
+    for d, ang, T_ci in random_views(25, seed=5):
+        img = renderer.render(T_ci)
+        a = {x.tag_id: x.corners for x in ours.detect(img)}
+        b = {x.tag_id: x.corners for x in at3.detect(img)}
+        for tag_id in set(a) & set(b):
+            if CAM.in_image(renderer.project_corners(T_ci)[tag_id], 4).all():
+                diffs.append(np.linalg.norm(a[tag_id] - b[tag_id], axis=1))
+    diffs = np.concatenate(diffs)
+    assert diffs.size >= 100 and np.median(diffs) <= 0.5 and np.percentile(diffs, 95) <= 0.5
+
+
+def test_quality_hamming_and_colour_input(renderer):
+    T_ci = look_at(np.array([0.3, -1.5, 1.6]), np.array([0.0, 0.0, 1.5]))
+    img = renderer.render(T_ci)
+    gray = Detector().detect(img)
+    assert [x.tag_id for x in gray] == [3, 17, 42]
+    assert all(x.hamming == 0 and 0.4 < x.quality <= 1 for x in gray)
+    bgr = np.repeat(img[..., None], 3, axis=2)
+    colour = Detector().detect(bgr)
+    assert [x.tag_id for x in colour] == [3, 17, 42]
+    np.testing.assert_allclose(colour[0].corners, gray[0].corners, atol=1e-9)
+    dim = Detector().detect(renderer.render(T_ci, exposure=0.3))
+    assert [x.tag_id for x in dim] == [3, 17, 42] and dim[0].quality < gray[0].quality
+    # Any size, including a crop that cuts all tags, or one with a single tag.
+    assert Detector().detect(img[:50, :60]) == []
+    assert isinstance(gray[0], Detection)
+
+
+def test_other_families_round_trip():
+    for fam in ("tag16h5", "tag25h9", "tag36h10"):
+        rend = Renderer(CAM, [(1, SIZE, TAGS[1][2])], family=fam, seed=0)
+        errors, missed = round_trip(Detector(family=fam), rend, list(random_views(6, seed=7, d_range=(0.5, 2.5))))
+        assert not missed and np.median(errors) <= 0.25, fam
+
+
+def test_bad_inputs_give_clear_errors():
+    det = Detector()
+    for bad, words in [(np.zeros((0, 0), np.uint8), "empty"), (b"", "empty"), (b"\xff\xd8\xff\xe0" + b"\0" * 20, "decoded"),
+                       ("frame.png", "numpy array"), (np.zeros((10, 10, 2), np.uint8), "shape"),
+                       (np.zeros((4, 4), np.int32), "dtype"), (np.full((20, 20), np.nan), "NaN"),
+                       (np.full((20, 20), 3.0), "[0, 1]"), (np.zeros(100, np.uint8), "shape")]:
+        with pytest.raises(DetectionError, match=None) as info:
+            det.detect(bad)
+        assert words in str(info.value), (words, str(info.value))
+    with pytest.raises(DetectionError, match="calibrated for 856x480"):
+        det.detect(np.zeros((100, 100), np.uint8), camera=CAM)
+    with pytest.raises(ValueError, match="unknown tag family"):
+        Detector(family="tag99h1")
+    with pytest.raises(ValueError, match="backend"):
+        Detector(backend="magic")
+    with pytest.raises(ValueError, match="tag36h10"):
+        Detector(family="tag36h10", backend="apriltag3")
+    # Tiny, blank, noisy and uint16 / float frames are not errors: empty results.
+    rng = np.random.default_rng(0)
+    assert det.detect(np.zeros((3, 3), np.uint8)) == []
+    assert det.detect(rng.integers(0, 256, (480, 856), dtype=np.uint8)) == []
+    assert det.detect(np.zeros((120, 160), np.uint16)) == []
+    assert det.detect(np.zeros((120, 160), np.float32)) == []
+    assert to_gray(np.full((5, 5), 65535, np.uint16)).max() == 255
+
+
+def test_data_bits_shape():
+    assert data_bits("tag36h11", 0).shape == (6, 6)
+    with pytest.raises(ValueError, match="out of range"):
+        tag_bitmap("tag36h11", 587)
