@@ -112,7 +112,7 @@ class Camera:
             out = cv2.fisheye.undistortPoints(pts, self.K, self.dist, P=self.K)
         else:
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-            out = cv2.undistortPointsIter(pts, self.K, self.dist, None, self.K, crit)
+            out = cv2.undistortPoints(pts, self.K, self.dist, None, None, self.K, crit)  # cv2 5.x: no undistortPointsIter
         return out.reshape(uv.shape)
 
     def in_image(self, uv, margin: float = 0.0) -> np.ndarray:
