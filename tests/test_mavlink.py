@@ -163,3 +163,101 @@ def test_covariance_layout_is_upper_triangle_row_major():
     u = cov_to_upper(C)
     assert len(u) == 21 and u[:6] == list(C[0]) and u[6:11] == list(C[1, 1:]) and u[-1] == C[5, 5]
     np.testing.assert_array_equal(upper_to_cov(u), C)
+
+
+# ---------------------------------------------------------------------- pymavlink <-> MAVSDK
+def moving_truth(t):
+    """A slow circle with yaw drift: position, velocity NED, rpy, body rates, accel NED."""
+    return (np.array([np.sin(t), 2.0 + np.cos(t), -1.5]), np.array([np.cos(t), -np.sin(t), 0.1]),
+            np.array([0.1, -0.05, 0.5 + 0.1 * t]), np.array([0.01, 0.02, 0.1]),
+            np.array([-np.sin(t), -np.cos(t), 0.0]))
+
+
+@pytest.fixture(scope="module")
+def mavsdk_pair():
+    from link.fakevehicle.autopilot import FakeAutopilot
+    port = free_udp_port()
+    twists, events, imu = [], [], []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
+                       on_imu=imu.append)
+    link.start()
+    fake = FakeAutopilot(f"udpout://127.0.0.1:{port}", truth=moving_truth, flavour="px4").start()
+    try:
+        assert wait_for(lambda: link.connected and link.timesync_converged and len(twists) > 5 and imu, 8.0), \
+            link.counters()
+        yield link, fake, twists, events, imu
+    finally:
+        link.stop()
+        fake.stop()
+
+
+def test_mavsdk_streams_decoded_by_pymavlink(mavsdk_pair):
+    link, fake, twists, events, imu = mavsdk_pair
+    assert link.autopilot == "PX4"
+    assert wait_for(lambda: len(link.rate_status) == 3)
+    assert link.rate_status == {"ATTITUDE": "accepted", "LOCAL_POSITION_NED": "accepted", "HIGHRES_IMU": "accepted"}
+    assert all(dt == pytest.approx(0.02) for dt in fake.intervals_s.values())
+    hb = [h for h in fake.of_type("HEARTBEAT") if h["_component_id"] == 197][-1]
+    assert (hb["type"], hb["autopilot"]) == (18, 8)
+    tw = twists[-1]
+    p, v, rpy, w, _ = moving_truth(tw.time_us / 1e6)
+    # LOCAL_POSITION_NED and ATTITUDE are sampled up to a stream period apart: 20 ms of motion
+    np.testing.assert_allclose(tw.v_body, lie.euler_zyx_to_rotation(*rpy).T @ v, atol=0.03)
+    np.testing.assert_allclose(tw.w_body, w, atol=1e-6)
+    s = imu[-1]
+    p, v, rpy, w, a = moving_truth(s.time_us / 1e6)
+    np.testing.assert_allclose(s.gyro, w, atol=1e-6)
+    np.testing.assert_allclose(s.accel, lie.euler_zyx_to_rotation(*rpy).T @ (a - [0, 0, 9.80665]), atol=1e-4)
+    assert abs(link.vehicle_time_us() - fake.vehicle_time_us()) < 2000
+
+
+def test_pymavlink_outputs_decoded_by_mavsdk(mavsdk_pair):
+    link, fake, *_ = mavsdk_pair
+    t = link.vehicle_time_us()
+    p, v, rpy, *_ = moving_truth(t / 1e6)
+    A = np.random.default_rng(1).normal(size=(6, 6))
+    est = VisionEstimate(t, p, rpy, A @ A.T * 1e-3, reset_counter=4, quality=66, velocity_ned=v)
+    n0 = len(fake.reports)
+    link.send_vision(est, odometry=True, speed=True)
+    link.send_statustext("TagNav: tracking", 6)
+    link.set_origin(-33.8688197, 151.2092955, 12.5)
+    assert wait_for(lambda: len(fake.reports) >= n0 + 2 and fake.of_type("SET_HOME_POSITION")
+                    and fake.of_type("VISION_SPEED_ESTIMATE"))
+    by_kind = {r.kind: r for r in fake.reports[n0:]}
+    for kind, r in by_kind.items():
+        assert r.estimate.time_us == t and r.estimate.reset_counter == 4
+        np.testing.assert_allclose(r.position_error, 0, atol=1e-6)     # float32 on the wire
+        assert r.rotation_error_rad < 1e-6
+        np.testing.assert_allclose(r.estimate.covariance, est.covariance, rtol=1e-6, atol=1e-9)
+    assert set(by_kind) == {"VISION_POSITION_ESTIMATE", "ODOMETRY"}
+    o = by_kind["ODOMETRY"].fields
+    assert (o["frame_id"], o["child_frame_id"], o["estimator_type"], o["quality"]) == (20, 12, 3, 66)
+    np.testing.assert_allclose(by_kind["ODOMETRY"].estimate.velocity_ned, v, atol=1e-6)
+    assert o["velocity_covariance"][0] is None                           # NaN: unknown
+    sp = fake.of_type("VISION_SPEED_ESTIMATE")[-1]
+    np.testing.assert_allclose([sp["x"], sp["y"], sp["z"]], v, rtol=1e-6)
+    assert sp["usec"] == t and sp["reset_counter"] == 4
+    st = fake.of_type("STATUSTEXT")[-1]
+    assert (st["text"], st["severity"]) == ("TagNav: tracking", 6)
+    g, h = fake.of_type("SET_GPS_GLOBAL_ORIGIN")[-1], fake.of_type("SET_HOME_POSITION")[-1]
+    for m in (g, h):
+        assert (m["latitude"], m["longitude"], m["altitude"], m["target_system"]) == (-338688197, 1512092955, 12500, 1)
+    assert h["q"] == [1.0, 0.0, 0.0, 0.0]
+
+
+def test_mavsdk_faults_clock_jump_and_telemetry_loss(mavsdk_pair):
+    link, fake, twists, events, _ = mavsdk_pair
+    fake.set_clock_offset(5.0)
+    assert wait_for(lambda: link.counters()["timesync_resets"] >= 1, 6.0)
+    assert any("clock jumped" in e for e in events)
+    assert abs(link.vehicle_time_us() - fake.vehicle_time_us()) < 2000
+    fake.inject_garbage(200, seed=5)
+    fake.set_telemetry_loss(True)
+    assert wait_for(lambda: not link.connected, 5.0)
+    assert wait_for(lambda: any("lost" in e for e in events), 1.0)
+    c = link.counters()
+    assert c["rx_bad_crc"] + c["rx_malformed"] + c["rx_unknown"] >= 200 and link.running
+    fake.set_telemetry_loss(False)
+    n = len(twists)
+    assert wait_for(lambda: link.connected and len(twists) > n, 5.0)
+    fake.set_clock_offset(0.0)

@@ -1,0 +1,315 @@
+"""The fake vehicle's autopilot side, on MAVSDK 4.x's C++ stack (ctypes binding, no gRPC).
+
+A second, independent MAVLink implementation facing link/mavlink.py (pymavlink): MAVSDK's
+server component with its MavlinkDirectServer plugin (messages as JSON by field name)
+sends HEARTBEAT as component 1 of an ArduPilot or PX4 quadrotor, answers
+MAV_CMD_SET_MESSAGE_INTERVAL with COMMAND_ACK and streams ATTITUDE, LOCAL_POSITION_NED and
+HIGHRES_IMU at the requested rates, answers TIMESYNC on its own clock, and decodes every
+VISION_POSITION_ESTIMATE / ODOMETRY it receives into a :class:`VisionReport` holding the
+error against the truth at the estimate's time of validity.
+
+MAVSDK facts this relies on (read from the installed 4.1 source and checked on loopback):
+the server component always sends its own generic heartbeat too (MAV_TYPE_GENERIC,
+MAV_AUTOPILOT_GENERIC), the C API has no MAVLink 2 signing, and it does not answer TIMESYNC
+with a settable clock, so TIMESYNC is answered here through MavlinkDirectServer.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimator import lie
+from link.types import VisionEstimate, VisionReport, upper_to_cov
+
+log = logging.getLogger(__name__)
+
+MSG_ID = {"ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "HIGHRES_IMU": 105, "ODOMETRY": 331}
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED = 0, 2, 3
+MAV_TYPE_QUADROTOR = 2
+AUTOPILOT = {"ardupilot": 3, "px4": 12}  # MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4
+GRAVITY_NED = np.array([0.0, 0.0, 9.80665])
+TICK_S = 0.002
+
+
+def hover_truth(t_s: float):
+    """Default truth: hovering 1.5 m up, yaw 30 deg, still."""
+    z = np.zeros(3)
+    return np.array([0.0, 0.0, -1.5]), z, np.array([0.0, 0.0, math.radians(30)]), z, z
+
+
+def _nan(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
+@dataclass
+class AutopilotCounters:
+    tx_messages: int = 0
+    tx_errors: int = 0
+    tx_suppressed: int = 0       # telemetry loss fault
+    rx_messages: int = 0
+    rx_decode_errors: int = 0
+    garbage_sent: int = 0
+    by_name: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
+
+
+class FakeAutopilot:
+    """MAVSDK-based autopilot of the fake vehicle.
+
+    url: MAVSDK connection URL towards the service, e.g. ``udpout://127.0.0.1:14550`` for a
+    service on ``udpin:127.0.0.1:14550``. truth(t_s) -> (position_ned (3,), velocity_ned (3,),
+    rpy (3,), body rates (3,), accel_ned (3,) or omitted) at true vehicle time t_s.
+    clock() -> true vehicle time in us (default: us since start()). Messages carry the
+    vehicle's *reported* clock, which is the true one plus set_clock_offset()'s fault.
+    """
+
+    def __init__(self, url: str = "udpout://127.0.0.1:14550", system_id: int = 1, flavour: str = "ardupilot",
+                 truth: Callable[[float], tuple] | None = None, clock: Callable[[], int] | None = None,
+                 on_vision: Callable[[VisionReport], None] | None = None,
+                 supported_streams: tuple[str, ...] = ("ATTITUDE", "LOCAL_POSITION_NED", "HIGHRES_IMU")):
+        if flavour not in AUTOPILOT:
+            raise ValueError(f"FakeAutopilot flavour: expected one of {sorted(AUTOPILOT)}, got {flavour!r}")
+        if "://" not in url:
+            raise ValueError(f"FakeAutopilot url: expected a MAVSDK URL such as udpout://127.0.0.1:14550, got {url!r}")
+        self.url, self.system_id, self.flavour = url, int(system_id), flavour
+        self.truth = truth or hover_truth
+        self._t0 = None
+        self.clock = clock or (lambda: (time.monotonic_ns() - self._t0) // 1000)
+        self.on_vision = on_vision
+        self.supported = set(supported_streams)
+        self.intervals_s: dict[str, float] = {}
+        self.reports: list[VisionReport] = []
+        self.received: dict[str, list[dict]] = {}
+        self.counters = AutopilotCounters()
+        self._lock = threading.Lock()
+        self._loss = False
+        self._offset_us = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._sdk = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "FakeAutopilot":
+        from mavsdk import Configuration, Mavsdk
+        from mavsdk.plugins.mavlink_direct_server import MavlinkDirectServer
+
+        self._t0 = time.monotonic_ns()
+        cfg = Configuration.create_manual(self.system_id, 1, False)
+        self._sdk = Mavsdk(cfg)
+        cfg.destroy()
+        try:
+            self._conn_handle = self._sdk.add_any_connection_with_handle(self.url)
+        except Exception as e:
+            self._sdk.destroy()
+            raise ConnectionError(f"FakeAutopilot: MAVSDK cannot open {self.url!r}: {e}") from e
+        self._server = self._sdk.server_component()
+        self._direct = MavlinkDirectServer(self._server)
+        self._direct.subscribe_message("", self._on_message)
+        self._direct.subscribe_command(MAV_CMD_SET_MESSAGE_INTERVAL, self._on_set_interval)
+        self._thread = threading.Thread(target=self._run, name="fake-autopilot", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        if self._sdk is not None:
+            self._sdk.destroy()
+            self._sdk = None
+
+    # ------------------------------------------------------------------ faults
+    def set_telemetry_loss(self, lost: bool) -> None:
+        """Radio link down: MAVSDK's connection is removed (its own heartbeat stops too), then re-added."""
+        lost = bool(lost)
+        if lost == self._loss or self._sdk is None:
+            return
+        self._loss = lost
+        if lost:
+            self._sdk.remove_connection(self._conn_handle)
+        else:
+            self._conn_handle = self._sdk.add_any_connection_with_handle(self.url)
+
+    def set_clock_offset(self, dt_s: float) -> None:
+        """Clock jump: the reported vehicle clock becomes true clock + dt_s."""
+        self._offset_us = int(round(dt_s * 1e6))
+
+    def inject_garbage(self, count: int, seed: int = 0) -> int:
+        """Corrupted packets: ``count`` junk datagrams (random bytes, 0xFD-prefixed junk) to the service's port."""
+        host, port = self._peer_address()
+        rng = random.Random(seed)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            for k in range(count):
+                body = bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 80)))
+                s.sendto((b"\xfd" + body) if k % 2 else body, (host, port))
+        self.counters.garbage_sent += count
+        return count
+
+    def _peer_address(self) -> tuple[str, int]:
+        scheme, _, rest = self.url.partition("://")
+        host, _, port = rest.rpartition(":")
+        if scheme != "udpout" or not port.isdigit():
+            raise ValueError(f"inject_garbage needs a udpout://HOST:PORT url, got {self.url!r}")
+        return host, int(port)
+
+    # ------------------------------------------------------------------ time
+    def vehicle_time_us(self) -> int:
+        """The clock the vehicle reports (true clock + injected offset)."""
+        return int(self.clock()) + self._offset_us
+
+    # ------------------------------------------------------------------ sending
+    def _send(self, name: str, fields: dict, target: tuple[int, int] = (0, 0)) -> None:
+        from mavsdk.plugins.mavlink_direct_server import MavlinkMessage
+        if self._loss:
+            self.counters.tx_suppressed += 1
+            return
+        msg = MavlinkMessage(message_name=name, system_id=self.system_id, component_id=1,
+                             target_system_id=target[0], target_component_id=target[1],
+                             fields_json=json.dumps(fields))
+        try:
+            self._direct.send_message(msg)
+            self.counters.tx_messages += 1
+        except Exception as e:  # MavlinkDirectServerError or a destroyed plugin during stop
+            self.counters.tx_errors += 1
+            log.debug("fake autopilot send %s failed: %s", name, e)
+
+    def _truth_now(self):
+        t_true_us = int(self.clock())
+        out = self.truth(t_true_us / 1e6)
+        p, v, rpy, w = (np.asarray(out[i], dtype=float) for i in range(4))
+        a = np.asarray(out[4], dtype=float) if len(out) > 4 else np.zeros(3)
+        return t_true_us + self._offset_us, p, v, rpy, w, a
+
+    def _stream(self, name: str) -> None:
+        t_us, p, v, rpy, w, a = self._truth_now()
+        if name == "ATTITUDE":
+            self._send(name, {"time_boot_ms": t_us // 1000, "roll": rpy[0], "pitch": rpy[1], "yaw": rpy[2],
+                              "rollspeed": w[0], "pitchspeed": w[1], "yawspeed": w[2]})
+        elif name == "LOCAL_POSITION_NED":
+            self._send(name, {"time_boot_ms": t_us // 1000, "x": p[0], "y": p[1], "z": p[2],
+                              "vx": v[0], "vy": v[1], "vz": v[2]})
+        elif name == "HIGHRES_IMU":
+            R_ned_body = lie.euler_zyx_to_rotation(*rpy)
+            f_body = R_ned_body.T @ (a - GRAVITY_NED)  # specific force: an IMU at rest reads -g
+            self._send(name, {"time_usec": t_us, "xacc": f_body[0], "yacc": f_body[1], "zacc": f_body[2],
+                              "xgyro": w[0], "ygyro": w[1], "zgyro": w[2], "xmag": 0.2, "ymag": 0.0,
+                              "zmag": 0.4, "abs_pressure": 1013.25, "diff_pressure": 0.0,
+                              "pressure_alt": -p[2], "temperature": 20.0, "fields_updated": 0x1FFF, "id": 0})
+        elif name == "ODOMETRY":
+            R = lie.euler_zyx_to_rotation(*rpy)
+            vb = R.T @ v
+            self._send(name, {"time_usec": t_us, "frame_id": 1, "child_frame_id": 12, "x": p[0], "y": p[1],
+                              "z": p[2], "q": [float(c) for c in lie.rotation_to_quaternion(R)],
+                              "vx": vb[0], "vy": vb[1], "vz": vb[2], "rollspeed": w[0], "pitchspeed": w[1],
+                              "yawspeed": w[2], "pose_covariance": [0.0] * 21, "velocity_covariance": [0.0] * 21,
+                              "reset_counter": 0, "estimator_type": 2, "quality": 100})
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        last: dict[str, float] = {}
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 1.0
+                self._send("HEARTBEAT", {"type": MAV_TYPE_QUADROTOR, "autopilot": AUTOPILOT[self.flavour],
+                                         "base_mode": 0, "custom_mode": 0, "system_status": 4,
+                                         "mavlink_version": 3})
+            with self._lock:
+                intervals = dict(self.intervals_s)
+            for name, dt in intervals.items():
+                if now - last.get(name, -1e9) >= dt:
+                    last[name] = now
+                    try:
+                        self._stream(name)
+                    except Exception:  # a bad truth sample must not stop the vehicle
+                        log.exception("fake autopilot: streaming %s failed", name)
+            self._stop.wait(TICK_S)
+
+    # ------------------------------------------------------------------ receiving (MAVSDK callback thread)
+    def _on_set_interval(self, msg, _ud=None) -> None:
+        f = json.loads(msg.fields_json)
+        msg_id, interval_us = int(round(f["param1"])), float(f["param2"])
+        name = next((n for n, i in MSG_ID.items() if i == msg_id), None)
+        if name is None or name not in self.supported:
+            result = MAV_RESULT_UNSUPPORTED
+        elif interval_us == -1:      # -1 disables, 0 = default rate
+            result = MAV_RESULT_ACCEPTED
+            with self._lock:
+                self.intervals_s.pop(name, None)
+        elif interval_us >= 0:
+            result = MAV_RESULT_ACCEPTED
+            with self._lock:
+                self.intervals_s[name] = interval_us / 1e6 if interval_us > 0 else 0.1
+        else:
+            result = MAV_RESULT_DENIED
+        self._send("COMMAND_ACK", {"command": MAV_CMD_SET_MESSAGE_INTERVAL, "result": result, "progress": 0,
+                                   "result_param2": 0, "target_system": msg.system_id,
+                                   "target_component": msg.component_id}, (msg.system_id, msg.component_id))
+
+    def _on_message(self, msg, _ud=None) -> None:
+        name = msg.message_name
+        try:
+            f = json.loads(msg.fields_json)
+        except ValueError:
+            self.counters.rx_decode_errors += 1
+            return
+        f["_system_id"], f["_component_id"] = msg.system_id, msg.component_id
+        self.counters.rx_messages += 1
+        self.counters.by_name[name] = self.counters.by_name.get(name, 0) + 1
+        with self._lock:
+            self.received.setdefault(name, []).append(f)
+        try:
+            if name == "TIMESYNC" and int(f["tc1"]) == 0:
+                self._send("TIMESYNC", {"tc1": self.vehicle_time_us() * 1000, "ts1": int(f["ts1"]),
+                                        "target_system": msg.system_id, "target_component": msg.component_id},
+                           (msg.system_id, msg.component_id))
+            elif name in ("VISION_POSITION_ESTIMATE", "ODOMETRY"):
+                self._report(name, f)
+        except (KeyError, ValueError, TypeError):
+            self.counters.rx_decode_errors += 1
+
+    def of_type(self, name: str) -> list[dict]:
+        with self._lock:
+            return list(self.received.get(name, []))
+
+    def _report(self, name: str, f: dict) -> None:
+        if name == "VISION_POSITION_ESTIMATE":
+            est = VisionEstimate(time_us=int(f["usec"]), position_ned=[f["x"], f["y"], f["z"]],
+                                 rpy=[f["roll"], f["pitch"], f["yaw"]],
+                                 covariance=upper_to_cov([_nan(c) for c in f["covariance"]]),
+                                 reset_counter=int(f["reset_counter"]))
+            R_est = lie.euler_zyx_to_rotation(*est.rpy)
+        else:
+            q = np.array([_nan(c) for c in f["q"]])
+            R_est = lie.quaternion_to_rotation(q / np.linalg.norm(q))
+            R_ned_body = R_est
+            vb = np.array([_nan(f["vx"]), _nan(f["vy"]), _nan(f["vz"])])
+            est = VisionEstimate(time_us=int(f["time_usec"]), position_ned=[f["x"], f["y"], f["z"]],
+                                 rpy=lie.rotation_to_euler_zyx(R_est),
+                                 covariance=upper_to_cov([_nan(c) for c in f["pose_covariance"]]),
+                                 reset_counter=int(f["reset_counter"]), quality=int(f["quality"]),
+                                 velocity_ned=None if not np.isfinite(vb).all() else R_ned_body @ vb)
+        # time of validity on the reported clock -> true time
+        t_true_s = (est.time_us - self._offset_us) / 1e6
+        p, _, rpy, *_ = self.truth(t_true_s)
+        p, rpy = np.asarray(p, float), np.asarray(rpy, float)
+        R_true = lie.euler_zyx_to_rotation(*rpy)
+        rot_err = float(np.linalg.norm(lie.so3_log(lie.project_to_rotation(R_true.T @ R_est))))
+        rep = VisionReport(kind=name, estimate=est, truth_position_ned=p, truth_rpy=rpy,
+                           position_error=est.position_ned - p, rotation_error_rad=rot_err, fields=f)
+        with self._lock:
+            self.reports.append(rep)
+        if self.on_vision is not None:
+            self.on_vision(rep)
