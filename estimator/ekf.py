@@ -27,6 +27,7 @@ from estimator.tagmap import TagMap, tag_corners
 MODES = ("tie", "ekf")
 #: Default map -> NED rotation: the map is ENU-like (x_ned = y_map, y_ned = x_map, z_ned = -z_map).
 R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_EYE6 = np.eye(6)
 
 
 # =============================================================================== helpers
@@ -67,6 +68,50 @@ def _sym(A: np.ndarray) -> np.ndarray:
     return 0.5 * (A + np.swapaxes(A, -1, -2))
 
 
+def _exp_coeffs(th2: float):
+    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3, series for small t."""
+    if th2 < 1e-8:
+        return 1.0 - th2 / 6.0 + th2 * th2 / 120.0, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, \
+            1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0
+    th = math.sqrt(th2)
+    sn, cs = math.sin(th), math.cos(th)
+    return sn / th, (1.0 - cs) / th2, (th - sn) / (th2 * th)
+
+
+def se3_exp_adjoint(xi, with_adjoint: bool = True):
+    """exp(xi^) (B, 4, 4) and Ad(exp(xi^)) (B, 6, 6) for xi (B, 6), the filter's hot path.
+
+    Same closed form as :func:`estimator.lie.se3_exp` (eq. [3a]) and eq. [6]; without input
+    validation (the caller checks once) and, for B = 1, in scalar arithmetic, where numpy's
+    per-call overhead would dominate.
+    """
+    xi = np.asarray(xi, dtype=float)
+    B = xi.shape[0]
+    if B == 1:
+        r0, r1, r2, p0, p1, p2 = xi[0].tolist()
+        th2 = p0 * p0 + p1 * p1 + p2 * p2
+        a, b, c = _exp_coeffs(th2)
+        # Phi^2 = phi phi^T - th2 1
+        R = [[1.0 + b * (p0 * p0 - th2), -a * p2 + b * p0 * p1, a * p1 + b * p0 * p2],
+             [a * p2 + b * p0 * p1, 1.0 + b * (p1 * p1 - th2), -a * p0 + b * p1 * p2],
+             [-a * p1 + b * p0 * p2, a * p0 + b * p1 * p2, 1.0 + b * (p2 * p2 - th2)]]
+        V = [[1.0 + c * (p0 * p0 - th2), -b * p2 + c * p0 * p1, b * p1 + c * p0 * p2],
+             [b * p2 + c * p0 * p1, 1.0 + c * (p1 * p1 - th2), -b * p0 + c * p1 * p2],
+             [-b * p1 + c * p0 * p2, b * p0 + c * p1 * p2, 1.0 + c * (p2 * p2 - th2)]]
+        t = [V[i][0] * r0 + V[i][1] * r1 + V[i][2] * r2 for i in range(3)]
+        T = np.array([[R[0][0], R[0][1], R[0][2], t[0]], [R[1][0], R[1][1], R[1][2], t[1]],
+                      [R[2][0], R[2][1], R[2][2], t[2]], [0.0, 0.0, 0.0, 1.0]])[None]
+        if not with_adjoint:
+            return T, None
+        tx = [[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]
+        tR = [[tx[i][0] * R[0][j] + tx[i][1] * R[1][j] + tx[i][2] * R[2][j] for j in range(3)] for i in range(3)]
+        z = [0.0, 0.0, 0.0]
+        Ad = np.array([R[0] + tR[0], R[1] + tR[1], R[2] + tR[2], z + R[0], z + R[1], z + R[2]])[None]
+        return T, Ad
+    T = lie.se3_exp(xi)
+    return T, (lie.adjoint(T, validate=False) if with_adjoint else None)
+
+
 def _project_and_jacobian(R_vi, t_vi, p_map, R_cv, t_cv, K):
     """Core of eqs. [10]-[14]: map points p_map (..., 3) seen from T_vi.
 
@@ -75,20 +120,19 @@ def _project_and_jacobian(R_vi, t_vi, p_map, R_cv, t_cv, K):
     With A = S_k R_cv (2x3), a row a of A gives the row [a, q x a] of G since
     -a q^ = (q x a)^T. Shapes broadcast: R_vi (..., 3, 3), t_vi (..., 3).
     """
-    q = np.einsum("...ij,...j->...i", R_vi, p_map) + t_vi
+    q = (R_vi @ p_map[..., None])[..., 0] + t_vi
     z = q @ R_cv.T + t_cv
-    X, Y, Zc = z[..., 0], z[..., 1], z[..., 2]
+    Zc = z[..., 2]
     iz = 1.0 / np.where(np.abs(Zc) > 1e-12, Zc, 1e-12)
-    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    xn, yn = X * iz, Y * iz
-    y = np.stack([fx * xn + s * yn + cx, fy * yn + cy], axis=-1)
-    # S_k = D_p K S (eq. [14a]) as two rows
-    zero = np.zeros_like(iz)
-    S = np.stack([np.stack([fx * iz, s * iz, -(fx * xn + s * yn) * iz], -1),
-                  np.stack([zero, fy * iz, -fy * yn * iz], -1)], -2)
-    A = S @ R_cv                                              # (..., 2, 3)
-    qb = np.broadcast_to(q[..., None, :], A.shape)
-    G = np.concatenate([A, np.cross(qb, A)], axis=-1)         # (..., 2, 6)
+    # With Kp = [[fx, s, 0], [0, fy, 0]] and c = (cx, cy): y = Kp z / Z + c and
+    # S_k = (Kp - (y - c) e3^T) / Z (eq. [14a]), so A = S_k R_cv needs only Kp R_cv, R_cv[2].
+    Kp = np.array([[K[0, 0], K[0, 1], 0.0], [0.0, K[1, 1], 0.0]])
+    m = (z @ Kp.T) * iz[..., None]
+    y = m + K[:2, 2]
+    A = iz[..., None, None] * ((Kp @ R_cv) - m[..., :, None] * R_cv[2])     # (..., 2, 3)
+    q0, q1, q2 = q[..., None, 0], q[..., None, 1], q[..., None, 2]
+    a0, a1, a2 = A[..., 0], A[..., 1], A[..., 2]
+    G = np.concatenate([A, np.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0], -1)], -1)
     return y, Zc, G
 
 
@@ -226,13 +270,21 @@ class TagEKF:
         dt = float(dt)
         if not (dt >= 0.0 and math.isfinite(dt)):
             raise ValueError(f"predict: dt must be finite and >= 0, got {dt}")
-        xi = np.concatenate([np.broadcast_to(np.asarray(v, dtype=float), (self.batch, 3)),
-                             np.broadcast_to(np.asarray(w, dtype=float), (self.batch, 3))], axis=-1)
-        Xi = lie.se3_exp(-dt * xi)          # also rejects non-finite twists, naming xi
+        v = np.asarray(v, dtype=float)
+        w = np.asarray(w, dtype=float)
+        B = self.batch
+        if v.shape not in ((3,), (B, 3)) or w.shape not in ((3,), (B, 3)):
+            raise ValueError(f"predict: v and w must be (3,) or ({B}, 3), got {v.shape} and {w.shape}")
+        xi = np.empty((B, 6))
+        xi[:, :3] = v
+        xi[:, 3:] = w
+        xi *= -dt
+        if not np.isfinite(xi).all():
+            raise ValueError("predict: v or w is not finite")
         Sw = np.asarray(Sigma_w, dtype=float)
-        if Sw.shape not in ((6, 6), (self.batch, 6, 6)):
-            raise ValueError(f"predict: Sigma_w must be (6, 6) or ({self.batch}, 6, 6), got {Sw.shape}")
-        F = lie.adjoint(Xi, validate=False)
+        if Sw.shape not in ((6, 6), (B, 6, 6)):
+            raise ValueError(f"predict: Sigma_w must be (6, 6) or ({B}, 6, 6), got {Sw.shape}")
+        Xi, F = se3_exp_adjoint(xi)
         self.T_vi = Xi @ self.T_vi
         self.P = _sym(F @ self.P @ np.swapaxes(F, -1, -2) + (dt * dt) * Sw)
 
@@ -247,7 +299,10 @@ class TagEKF:
             T_it, Sigma, sizes = self.tagmap.arrays(ids)
             P = tag_corners(1.0)[None] * sizes[:, None, None]
             p_map = np.einsum("mij,mnj->mni", T_it[:, :3, :3], P) + T_it[:, None, :3, 3]
-            hit = (p_map, Sigma, bool(np.any(Sigma != 0)))
+            # Sigma_tau = L L^T (eigen-factor: PSD, possibly singular as in eq. [15])
+            lam, V = np.linalg.eigh(Sigma)
+            L_tau = V * np.sqrt(np.clip(lam, 0.0, None))[:, None, :]
+            hit = (p_map, L_tau, bool(np.any(Sigma != 0)))
             if len(self._cache) > 256:
                 self._cache.clear()
             self._cache[ids] = hit
@@ -291,59 +346,73 @@ class TagEKF:
         if bad.any():
             b, j = np.argwhere(bad)[0]
             raise ValueError(f"update: corners of tag id {ids[j]} (filter {b}) are not finite")
-        p_map, Sigma, has_sigma = self._tag_arrays(ids)
+        p_map, L_tau, has_sigma = self._tag_arrays(ids)
         cfg = self.config
 
         # Predicted corners and Jacobians at the prior (eqs. [12]-[14]).
-        R_vi = self.T_vi[:, None, None, :3, :3]
-        t_vi = self.T_vi[:, None, None, :3, 3]
-        y_pred, Zc, G = _project_and_jacobian(R_vi, t_vi, p_map[None], self.T_cv[:3, :3],
-                                              self.T_cv[:3, 3], self.camera.K)
+        T = self.T_vi
+        y_pred, Zc, G = _project_and_jacobian(T[:, None, None, :3, :3], T[:, None, None, :3, 3],
+                                              p_map[None], self.T_cv[:3, :3], self.T_cv[:3, 3],
+                                              self.camera.K)
         front = (Zc > cfg.min_depth).all(axis=-1)                       # (B, M)
         behind = vis & ~front
         cand = vis & front
         G = G.reshape(B, M, 8, 6) * cand[..., None, None]
         nu = np.where(cand[..., None, None], y_meas - y_pred, 0.0).reshape(B, M, 8)
 
-        # Noise blocks R_j (eq. [19]); E' = G Ad(T_vi).
-        sig2 = cfg.sigma_px ** 2
-        eye8 = np.eye(8)
-        if cfg.mode == "tie" and has_sigma:
-            Ad = lie.adjoint(self.T_vi, validate=False)                  # (B, 6, 6)
-            Sigma_v = Ad[:, None] @ Sigma[None] @ np.swapaxes(Ad, -1, -2)[:, None]   # (B, M, 6, 6)
-            R = _sym(G @ Sigma_v @ np.swapaxes(G, -1, -2)) + sig2 * eye8
+        # Everything below works on 6x6 per-tag quantities: with R_j = s2 1 + (E'L)(E'L)^T,
+        # E' = G Ad(T_vi) and Sigma_tau = L L^T, Woodbury turns the 8x8 inverses into 6x6 ones.
+        s2 = cfg.sigma_px ** 2
+        Gt = np.swapaxes(G, -1, -2)
+        H = Gt @ G                                                       # G_j^T G_j (B, M, 6, 6)
+        b = (Gt @ nu[..., None])[..., 0]                                 # G_j^T nu_j (B, M, 6)
+        nn = (nu * nu).sum(-1)
+        tie = cfg.mode == "tie" and has_sigma
+        if tie:
+            Ad = lie.adjoint(T, validate=False)
+            Mj = Ad[:, None] @ L_tau[None]                               # Ad L (B, M, 6, 6)
+            Sigma_v = Mj @ np.swapaxes(Mj, -1, -2)                       # Ad Sigma_tau Ad^T
+            C = self.P[:, None] + Sigma_v
         else:
-            R = np.broadcast_to(sig2 * eye8, (B, M, 8, 8))
-
-        # Per-tag gate on the normalized innovation (8 dof).
-        PG = np.einsum("bij,bmkj->bmik", self.P, G)                     # P G_j^T (B, M, 6, 8)
-        S_jj = G @ PG + R
-        nis_all = np.einsum("bmi,bmi->bm", nu, np.linalg.solve(S_jj, nu[..., None])[..., 0])
+            C = np.broadcast_to(self.P[:, None], (B, M, 6, 6))
+        # NIS_j = nu^T (G C G^T + s2 1)^-1 nu = (nu^T nu - b^T C (s2 1 + H C)^-1 b) / s2
+        Snis = s2 * _EYE6 + H @ C
+        if tie:
+            # Per-tag information Lambda_j = G^T R_j^-1 G, beta_j = G^T R_j^-1 nu (eq. [19])
+            # needs W^-1, W = s2 1 + M^T H M; one solve call serves both systems.
+            MjT = np.swapaxes(Mj, -1, -2)
+            HM = H @ Mj
+            W = s2 * _EYE6 + MjT @ HM
+            rhs = np.concatenate([np.swapaxes(HM, -1, -2), (MjT @ b[..., None])], axis=-1)
+            rhs_nis = np.zeros_like(rhs)
+            rhs_nis[..., 6] = b
+            sol = np.linalg.solve(np.stack([Snis, W]), np.stack([rhs_nis, rhs]))
+            X, Y = sol[0, ..., 6], sol[1]
+        else:
+            X = np.linalg.solve(Snis, b[..., None])[..., 0]
+        nis_all = (nn - np.einsum("bmi,bmij,bmj->bm", b, C, X)) / s2
         nis = np.where(cand, nis_all, np.nan)
         gated = cand & (nis_all > self._gate) if cfg.gating else empty
         used = cand & ~gated
 
-        # Stacked update over the used tags; unused rows are zero, their R block identity,
-        # so they decouple exactly (S is block-diagonal between used and unused rows).
-        u = used[..., None, None]
-        G = G * u
-        nu = nu * used[..., None]
-        R = np.where(u, R, eye8)
-        Gs = G.reshape(B, 8 * M, 6)
-        nus = nu.reshape(B, 8 * M)
-        Rs = np.zeros((B, M, 8, M, 8))
-        idx = np.arange(M)
-        Rs[:, idx, :, idx, :] = np.moveaxis(R, 1, 0)
-        Rs = Rs.reshape(B, 8 * M, 8 * M)
-        GP = Gs @ self.P                                                 # (B, 8M, 6)
-        S = GP @ np.swapaxes(Gs, -1, -2) + Rs
-        Kt = np.linalg.solve(S, GP)                                      # K^T (B, 8M, 6), eq. [20b]
-        Kg = np.swapaxes(Kt, -1, -2)
-        dxi = np.einsum("bij,bj->bi", Kg, nus)
-        A = np.eye(6) - Kg @ Gs
-        P_new = A @ self.P @ np.swapaxes(A, -1, -2) + Kg @ Rs @ Kt       # Joseph form of eq. [20c]
-        self.P = _sym(P_new)
-        self.T_vi = lie.se3_exp(dxi) @ self.T_vi
+        if tie:
+            Lam = (H - HM @ Y[..., :6]) / s2
+            beta = (b - (HM @ Y[..., 6:])[..., 0]) / s2
+        else:
+            Lam = H / s2
+            beta = b / s2
+        # Tags not used contribute exact zeros: the update equals that without them.
+        Lam = np.where(used[..., None, None], Lam, 0.0).sum(1)
+        beta = np.where(used[..., None], beta, 0.0).sum(1)
+        # Eqs. [20b]-[20c] with the stacked G, R: K G = P (1 + Lam P)^-1 Lam... Written with
+        # A = 1 - K G = (1 + P Lam)^-1, K nu = A P beta and the Joseph form
+        # (1 - K G) P (1 - K G)^T + K R K^T = A (P + P Lam P) A^T, all 6x6.
+        P = self.P
+        PL = P @ Lam
+        A = np.linalg.inv(_EYE6 + PL)
+        dxi = (A @ (P @ beta[..., None]))[..., 0]
+        self.P = _sym(A @ (P + PL @ P) @ np.swapaxes(A, -1, -2))
+        self.T_vi = se3_exp_adjoint(dxi, with_adjoint=False)[0] @ T
         self.n_updates += 1
         self.n_gated += int(gated.sum())
         self.n_behind += int(behind.sum())
