@@ -41,3 +41,10 @@ def map_to_ned(R_ned_map=None, t_ned_map=None) -> np.ndarray:
     R = R_NED_MAP_ENU if R_ned_map is None else lie.check_rotation(R_ned_map, "R_ned_map")
     t = np.zeros(3) if t_ned_map is None else np.asarray(t_ned_map, dtype=float)
     return lie.make_transform(R, t)
+
+
+def mount_parameters(T_cv) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :func:`camera_mount`: (position (3,) m, rpy_deg (3,)) of a mount T_cv."""
+    T_vc = lie.se3_inverse(T_cv)
+    R_vcb = T_vc[:3, :3] @ R_BODY_OPTICAL.T
+    return T_vc[:3, 3].copy(), np.degrees(lie.rotation_to_euler_zyx(R_vcb))

@@ -82,6 +82,8 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "sigma_w_deg": Opt("float", 0.5, "Noise of the body rate input, deg/s per axis.", minimum=0.0, maximum=100.0),
         "gating": Opt("bool", True, "Reject a tag whose normalised innovation fails the chi-square test."),
         "gate_prob": Opt("float", 0.999, "Chi-square gate probability (8 degrees of freedom per tag).", minimum=0.5, maximum=0.999999),
+        "init_min_tags": Opt("int", 2, "Initialise by PnP only from a frame with at least this many known tags: one small tag has two nearly equally good poses (the planar ambiguity).", minimum=1, maximum=20),
+        "init_wait_s": Opt("float", 3.0, "After this long with fewer tags in view than `init_min_tags`, initialise from what is seen.", minimum=0.0, maximum=600.0),
         "max_age_ms": Opt("float", 150.0, "Never send an estimate older than this after the frame's capture.", minimum=1.0, maximum=1000.0),
         "max_coast_s": Opt("float", 2.0, "Coasting (no tag in view) longer than this -> lost: stop sending vision.", minimum=0.0, maximum=60.0),
         "max_position_sigma_m": Opt("float", 0.5, "Position 1-sigma (largest axis) above this -> lost.", minimum=0.001, maximum=100.0),

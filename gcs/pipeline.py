@@ -114,6 +114,7 @@ class EstimatorCore:
         self.reset_counter = 0
         self._initialised_once = False
         self.t_filter_us: int | None = None
+        self._init_first_seen_us: int | None = None   # first frame with a known tag while not tracking
         self.last_tag_time_us: int | None = None
         self.last_seq: int | None = None
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
@@ -156,7 +157,10 @@ class EstimatorCore:
         t1 = time.perf_counter()
 
         if self.state in (INITIALIZING, LOST, WAITING):
-            if known:
+            if known and self._init_first_seen_us is None:
+                self._init_first_seen_us = capture_time_us
+            waited = 0.0 if self._init_first_seen_us is None else (capture_time_us - self._init_first_seen_us) * 1e-6
+            if known and (len(known) >= self.cfg["init_min_tags"] or waited >= self.cfg["init_wait_s"]):
                 init = init_from_pnp(self.camera, self.tagmap, self.T_cv, [int(d.tag_id) for d in known],
                                      np.stack([np.asarray(d.corners, dtype=float) for d in known]), self.fcfg)
                 if init is not None:
@@ -169,6 +173,7 @@ class EstimatorCore:
                         self.reset_counter += 1
                         self.counters["resets"] += 1
                     self._initialised_once = True
+                    self._init_first_seen_us = None
                     self._set_state(TRACKING, events, f"initialised from {len(known)} tag(s) by PnP"
                                     + (f", reset_counter {self.reset_counter}" if self.reset_counter else ""))
                     for d in det_out:

@@ -1,0 +1,136 @@
+"""The service's estimation core, offline: twists + simulated tag corners in, estimates out.
+
+Uses the scenario module's truth and measurement simulator (no sockets), so that the state
+machine, the twist buffer and the filter wiring are checked against ground truth.
+"""
+from collections import namedtuple
+
+import numpy as np
+import pytest
+
+from estimator.frames import map_to_ned
+from gcs.config import SCHEMA
+from gcs.pipeline import COASTING, INITIALIZING, LOST, TRACKING, EstimatorCore, TwistBuffer
+from link.fakevehicle.scenario import load_scenario, simulate_measurements
+from link.types import Twist
+
+Det = namedtuple("Det", "tag_id corners")
+
+
+def _filter_cfg(**kw):
+    cfg = {k: o.default for k, o in SCHEMA["filter"].items()}
+    cfg.update(kw)
+    return cfg
+
+
+def _fly(core, sc, t_end, rng, dropout=(), extra_tag=False, twist_rate=50.0):
+    """Feed the core like the service does: twists at twist_rate, frames at 30 Hz."""
+    tags = sc.tagmap.ids
+    T_it = np.stack([sc.tagmap[i].T_it for i in tags])
+    sizes = np.array([sc.tagmap[i].size for i in tags])
+    boot_us = 5_000_000  # the vehicle clock does not start at the flight's t = 0
+    t_tw = 0.0
+    results = []
+    for t in np.arange(0.0, t_end, 1.0 / 30.0):
+        while t_tw <= t:
+            v, w = sc.trajectory.twist(t_tw)
+            core.add_twist(Twist(boot_us + int(t_tw * 1e6), v + rng.normal(scale=sc.sigma_v, size=3),
+                                 w + rng.normal(scale=sc.sigma_w, size=3), "test"))
+            t_tw += 1.0 / twist_rate
+        if any(a <= t < b for a, b in dropout):
+            continue
+        T_vi = sc.trajectory.pose(t)
+        uv, vis = simulate_measurements(sc.camera, sc.T_cv, T_vi, T_it, sizes, sc.sigma_px, rng)
+        dets = [Det(i, uv[k]) for k, i in enumerate(tags) if vis[k]]
+        if extra_tag:
+            dets.append(Det(99, uv[0] + 40.0))  # a tag that is not in the map
+        res = core.process_frame(None, boot_us + int(t * 1e6), seq=len(results) + 1, detections=dets)
+        results.append((t, res, T_vi))
+    return results
+
+
+def _core(sc, **kw):
+    return EstimatorCore(sc.camera, sc.tagmap, sc.T_cv, map_to_ned(), _filter_cfg(**kw))
+
+
+def test_tracks_sls_and_reports_ned():
+    sc = load_scenario("sls")
+    rng = np.random.default_rng(0)
+    core = _core(sc)
+    out = _fly(core, sc, 12.0, rng, extra_tag=True)
+    # Starts at the end of the line with one tag in view: waits for a second one (no planar
+    # ambiguity), then tracks through the single-tag stretches.
+    k0 = next(k for k, (_, res, _) in enumerate(out) if res.state == TRACKING)
+    first = out[k0][1]
+    assert first.events[0].startswith(f"{INITIALIZING} -> {TRACKING}")
+    assert sum(d["used"] for d in first.detections) >= 2
+    assert all(res.estimate is None for _, res, _ in out[:k0])
+    R_nm = map_to_ned()[:3, :3]
+    err = []
+    for t, res, T_vi in out[k0 + 15:]:
+        assert res.estimate is not None and res.state == TRACKING
+        p_map = -T_vi[:3, :3].T @ T_vi[:3, 3]
+        err.append(res.estimate.position_ned - R_nm @ p_map)
+    err = np.array(err)
+    rmse = np.sqrt(np.mean(np.sum(err ** 2, axis=1)))
+    assert rmse < 0.03, rmse
+    assert core.counters["tags_unknown"] == len(out)  # tag 99, every frame, never fed to the filter
+    assert core.reset_counter == 0
+
+
+def test_coasting_then_lost_then_reinitialised_with_reset_counter():
+    sc = load_scenario("sls")
+    rng = np.random.default_rng(1)
+    core = _core(sc, max_coast_s=1.0)
+
+    class NoTags:  # frames still arrive during the "dropout" but show no tag
+        pass
+
+    tags = sc.tagmap.ids
+    T_it = np.stack([sc.tagmap[i].T_it for i in tags])
+    sizes = np.array([sc.tagmap[i].size for i in tags])
+    states = []
+    for k, t in enumerate(np.arange(0.0, 9.0, 1.0 / 30.0)):
+        v, w = sc.trajectory.twist(t)
+        core.add_twist(Twist(int(t * 1e6), v, w, "test"))
+        T_vi = sc.trajectory.pose(t)
+        uv, vis = simulate_measurements(sc.camera, sc.T_cv, T_vi, T_it, sizes, 1.0, rng)
+        blind = 5.0 <= t < 7.0
+        dets = [] if blind else [Det(i, uv[j]) for j, i in enumerate(tags) if vis[j]]
+        res = core.process_frame(None, int(t * 1e6), seq=k, detections=dets)
+        states.append((t, res.state, res.estimate is not None))
+    seq = [s for _, s, _ in states]
+    assert COASTING in seq and LOST in seq
+    first_coast = next(t for t, s, _ in states if s == COASTING)
+    first_lost = next(t for t, s, _ in states if s == LOST)
+    assert 5.0 <= first_coast < 5.1 and 6.0 <= first_lost < 6.15
+    assert all(not sent for t, s, sent in states if s == LOST)
+    assert any(sent for t, s, sent in states if s == COASTING)  # trusted while coasting briefly
+    assert states[-1][1] == TRACKING and core.reset_counter == 1
+
+
+def test_repeated_and_late_frames_are_not_processed_twice():
+    sc = load_scenario("sls")
+    core = _core(sc)
+    rng = np.random.default_rng(2)
+    _fly(core, sc, 4.0, rng)
+    assert core.t_filter_us is not None
+    n = core.counters["frames"]
+    res = core.process_frame(None, 10, seq=999, detections=[])  # older than the filter
+    assert res.estimate is None and core.counters["frames_late"] == 1
+    res = core.process_frame(None, 2_000_000_000, seq=999, detections=[])
+    res2 = core.process_frame(None, 2_000_100_000, seq=999, detections=[])  # same frame seq again
+    assert res2.estimate is None and core.counters["frames_repeated"] == 1 and core.counters["frames"] == n + 1
+
+
+def test_twist_buffer_zero_order_hold_and_staleness():
+    buf = TwistBuffer()
+    buf.add(Twist(1_000_000, [1, 0, 0], [0, 0, 0.1], "a"))
+    buf.add(Twist(1_500_000, [2, 0, 0], [0, 0, 0.2], "a"))
+    buf.add(Twist(1_200_000, [9, 0, 0], [0, 0, 0], "late"))  # arrives out of order
+    assert buf.out_of_order == 1
+    segs = buf.segments(1_100_000, 1_600_000, timeout_us=500_000)
+    assert [round(s[0], 6) for s in segs] == [0.1, 0.3, 0.1]
+    assert [s[1][0] for s in segs] == [1, 9, 2]
+    stale = buf.segments(2_000_001, 2_100_000, timeout_us=500_000)
+    assert stale[0][3] and not np.any(stale[0][1])
