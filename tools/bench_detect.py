@@ -1,0 +1,93 @@
+"""Detection time and corner accuracy on rendered frames, OpenCV vs AprilTag 3.
+
+    python tools/bench_detect.py [--frames 40] [--threads 1]
+
+Median / p95 time per frame (ms) and median / p95 corner error (px, vs the exact projection
+of P_n) for 856x480 and 1280x720 frames with 1, 3 and 10 tags, both backends in one run.
+Also the render time per frame (the fake vehicle needs >= 60 fps at 856x480).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+
+from estimator.camera import Camera
+from estimator.detect import Detector
+from estimator.lie import make_transform
+from link.fakevehicle.render import Renderer
+
+R_IT = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])   # wall y = 0, tags facing -y
+
+
+def scene(n_tags: int, size: float = 0.16):
+    cols = min(n_tags, 5)
+    return [(k, size, make_transform(R_IT, np.array([0.4 * (k % cols - (cols - 1) / 2), 0.0, 1.5 + 0.4 * (k // cols)])))
+            for k in range(n_tags)]
+
+
+def views(n: int, n_tags: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    centre = np.array([0.0, 0.0, 1.5 + 0.2 * (n_tags > 5)])
+    for _ in range(n):
+        d = rng.uniform(1.0 if n_tags > 3 else 0.7, 3.5)
+        ang = np.deg2rad(rng.uniform(0, 45))
+        az = rng.uniform(0, 2 * np.pi)
+        dirn = np.cos(ang) * np.array([0, -1.0, 0]) + np.sin(ang) * np.array([np.cos(az), 0, np.sin(az)])
+        pos = centre + d * dirn
+        z = centre - pos
+        z /= np.linalg.norm(z)
+        x = np.cross(z, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        R_ic = np.column_stack([x, np.cross(z, x), z])
+        yield make_transform(R_ic.T, -R_ic.T @ pos)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--threads", type=int, default=1, help="cv2.setNumThreads for the run")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(args.threads)
+    backends = {"opencv": Detector()}
+    try:
+        backends["apriltag3"] = Detector(backend="apriltag3", nthreads=args.threads)
+        backends["apriltag3 dec2"] = Detector(backend="apriltag3", nthreads=args.threads, quad_decimate=2.0)
+    except ImportError:
+        print("pupil-apriltags not installed: AprilTag 3 rows skipped")
+    print(f"{'frame':>9} {'tags':>4} {'backend':>14} {'det/frame':>9} {'t med ms':>8} {'t p95 ms':>8} "
+          f"{'err med px':>10} {'err p95 px':>10} {'render ms':>9}")
+    for (w, h, f) in ((856, 480, 537.29), (1280, 720, 537.29 * 1280 / 856)):
+        cam = Camera(K=np.array([[f, 0, w / 2 - 0.67], [0, f, h / 2 + 0.18], [0, 0, 1]]), width=w, height=h)
+        for n_tags in (1, 3, 10):
+            rend = Renderer(cam, scene(n_tags), seed=1, noise_sigma=1.0)
+            frames, render_t = [], []
+            for T_ci in views(args.frames, n_tags):
+                t0 = time.perf_counter()
+                img = rend.render(T_ci)
+                render_t.append(time.perf_counter() - t0)
+                truth = {i: c for i, c in rend.project_corners(T_ci).items() if cam.in_image(c, 4).all()}
+                frames.append((img, truth))
+            for name, det in backends.items():
+                times, errs, found, total = [], [], 0, 0
+                for img, truth in frames:
+                    t0 = time.perf_counter()
+                    dets = det.detect(img)
+                    times.append(time.perf_counter() - t0)
+                    total += len(truth)
+                    for d in dets:
+                        if d.tag_id in truth:
+                            found += 1
+                            errs.extend(np.linalg.norm(d.corners - truth[d.tag_id], axis=1))
+                t_ms = 1e3 * np.array(times)
+                e = np.array(errs) if errs else np.array([np.nan])
+                print(f"{w}x{h:<5} {n_tags:>4} {name:>14} {found / len(frames):>5.1f}/{total / len(frames):<3.1f} "
+                      f"{np.median(t_ms):>8.2f} {np.percentile(t_ms, 95):>8.2f} {np.median(e):>10.3f} "
+                      f"{np.percentile(e, 95):>10.3f} {1e3 * np.median(render_t):>9.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
