@@ -326,12 +326,7 @@ def parse_marker_map(text: str, source: str = "<string>", family: str = "tag36h1
             continue
         where = f"line {lineno}"
         fields = line.split()
-        frame = None
-        if len(fields) > 2:
-            try:
-                float(fields[-1])
-            except ValueError:
-                frame = fields.pop()
+        frame = fields.pop() if len(fields) == 9 else None   # the optional 9th column
         if len(fields) < 2 or len(fields) > 8:
             _fail(source, where, f"expected 'id length [x y z yaw pitch roll] [frame]', got {raw.strip()!r}")
         try:
