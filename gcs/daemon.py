@@ -39,7 +39,7 @@ def configure(parser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="stop by itself after this many seconds")
 
 
-def run(args) -> int:
+def run(args, record_to=None) -> int:
     from gcs.config import ConfigError, load_config
 
     try:
@@ -61,10 +61,11 @@ def run(args) -> int:
 
     try:
         recorder = None
-        if cfg.service.record:
+        target = record_to or (cfg.resolve(cfg.service.record) if cfg.service.record else None)
+        if target:
             from gcs.record import Recorder
 
-            recorder = Recorder(cfg.resolve(cfg.service.record), cfg)
+            recorder = Recorder(target, cfg)
         svc = Service(cfg, recorder=recorder)
     except (ValueError, OSError) as exc:  # a calibration or map that does not load
         log.error("%s", exc)

@@ -164,6 +164,8 @@ class Service:
             self.recorder.frame(frame)
         res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq)
         self._on_events(res.events)
+        if self.recorder is not None and res.estimate is not None:
+            self.recorder.estimate(res.seq, res.estimate)
         if res.estimate is not None:
             vnow = self.link.vehicle_time_us()
             if vnow is None:

@@ -1,0 +1,102 @@
+"""``tagnav replay FILE``: run a recorded flight through the estimation core offline.
+
+The core sees the recorded twists and frames in the recorded order, so its estimates are
+those of the live run; the replay says how far they are from the estimates recorded live
+(zero, up to floating-point noise) and how much faster than real time it ran.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def core_from_meta(meta: dict, mode: str | None = None):
+    """An EstimatorCore built exactly as the live service built it (files from the recording)."""
+    from estimator.camera import load_camera
+    from estimator.detect import Detector
+    from estimator.frames import camera_mount
+    from estimator.tagmap import load_tagmap
+    from gcs.pipeline import EstimatorCore, ned_from_config
+
+    cfg = meta["config"]
+    tmp = Path(tempfile.mkdtemp(prefix="tagnav-replay-"))
+    paths = {}
+    for key, f in meta["files"].items():
+        p = tmp / (key.replace(".", "_") + Path(f["path"]).suffix)
+        p.write_text(f["text"])
+        paths[key] = p
+    camera = load_camera(paths["camera.calibration"])
+    tagmap = load_tagmap(paths["map.file"])
+    fcfg = dict(cfg["filter"])
+    if mode:
+        fcfg["mode"] = mode
+    det = Detector(family=tagmap.family, backend=cfg["detector"]["backend"], refine=cfg["detector"]["refine"])
+    return EstimatorCore(camera, tagmap, camera_mount(cfg["camera"]["position"], cfg["camera"]["rpy_deg"]),
+                         ned_from_config(cfg["map"]), fcfg, det)
+
+
+def replay(path, mode: str | None = None, on_result=None) -> dict:
+    import cv2
+
+    from gcs.record import RecordError, read_records
+    from link.types import Twist
+
+    core = None
+    live: dict[int, dict] = {}
+    results = {}
+    t0 = time.perf_counter()
+    first_us = last_us = None
+    for kind, h, payload in read_records(path):
+        if kind == "M":
+            core = core_from_meta(h, mode)
+            continue
+        if core is None:
+            raise RecordError(f"{path}: the first record must be the meta record")
+        if kind == "T":
+            core.add_twist(Twist(h["time_us"], h["v_body"], h["w_body"], h["source"]))
+        elif kind == "F":
+            img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise RecordError(f"{path}: frame {h['seq']} does not decode")
+            res = core.process_frame(img, h["capture_time_us"], h["seq"])
+            first_us = first_us if first_us is not None else h["capture_time_us"]
+            last_us = h["capture_time_us"]
+            if res.estimate is not None:
+                results[h["seq"]] = res.estimate
+            if on_result:
+                on_result(res)
+        elif kind == "E":
+            live[h["seq"]] = h
+    wall = time.perf_counter() - t0
+    common = sorted(set(live) & set(results))
+    dpos = [float(np.max(np.abs(results[s].position_ned - np.asarray(live[s]["position_ned"])))) for s in common]
+    span = 0.0 if first_us is None else (last_us - first_us) * 1e-6
+    return dict(frames=core.counters["frames"] if core else 0, estimates=len(results), live_estimates=len(live),
+                compared=len(common), max_position_difference_m=max(dpos) if dpos else None,
+                only_live=len(set(live) - set(results)), only_replay=len(set(results) - set(live)) if live else None,
+                flight_s=span, wall_s=wall, speedup=span / wall if wall > 0 else None, final_state=core.state if core else None)
+
+
+def configure(parser) -> None:
+    parser.add_argument("file", help="recording (.tnrec) written by tagnav record or service.record")
+    parser.add_argument("--mode", choices=["tie", "ekf"], default=None, help="replay with another filter than the live one")
+    parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
+
+
+def run(args) -> int:
+    from gcs.record import RecordError
+
+    try:
+        out = replay(args.file, args.mode)
+    except (RecordError, OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, indent=1))
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(out, indent=1))
+    return 0
