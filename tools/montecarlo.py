@@ -1,0 +1,475 @@
+"""The paper's Monte Carlo study (sections 6-7): TIE-EKF vs EKF on common random numbers.
+
+``tagnav montecarlo --experiment SLS --scenario all-high --iterations 200 --seed 7 --out DIR``
+runs one cell; ``tagnav montecarlo --paper --out DIR`` runs every experiment x scenario of
+the paper plus the extreme case (12 x 200 + 400 iterations). Each cell runs all its
+iterations as one batch through :class:`estimator.ekf.TagEKF` (the filter the service runs),
+once with ``mode="tie"`` (Sigma_tau = the scenario's true installation covariance) and once
+with ``mode="ekf"`` (Sigma_tau = 0), both from the same initial state and on the same
+twist inputs and corner measurements.
+
+Per iteration: the tags' true poses are sampled once from eq. [16]; the vehicle flies the
+scenario's trajectory (``link.fakevehicle.scenario``); the filters get noisy body twists
+(motion model eqs. [8]-[9]) and noisy ideal-pixel corners of the visible tags (eqs. [10]-[12a]).
+
+Outputs in DIR: ``results.json`` (schema in docs/results.md), ``results.csv`` (one row per
+cell x iteration x filter), ``series.npz`` (per-step averages for the figures) and the
+figures of :mod:`tools.figures`. The same seed gives the same numbers, whatever the number
+of worker processes: every cell draws from its own stream, keyed by (seed, experiment, scenario).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+EXPERIMENTS = {"SLS": "sls", "3DC": "3dc", "SLL": "sll"}
+PAPER_LEVELS = ("single-low", "single-high", "all-low", "all-high")
+DIVERGENCE_M = 5.0          # the paper's divergence threshold on the position RMSE
+SCHEMA = "tagnav-montecarlo/1"
+CHUNK = 100                 # steps of measurements simulated at once (fixed: part of the RNG stream layout)
+
+
+# =========================================================================== cells
+@dataclass(frozen=True)
+class CellSpec:
+    """One cell of the study: an experiment (scenario file) x installation-error level."""
+
+    experiment: str                 # "SLS" | "3DC" | "SLL" or a scenario file path
+    scenario: str                   # installation-error level: single-low ... extreme
+    iterations: int = 200
+    seed: int = 7
+    duration: float | None = None   # override the scenario's duration (tests)
+    gating: bool = False            # the paper's filters have no outlier gate
+    sigma_px_assumed: float | None = None   # what the filters assume (default: the true sigma_px)
+    pnp: bool = False               # also run the per-frame PnP baseline
+    tag: str = ""                   # extra label (sweeps), part of the cell's identity
+
+    @property
+    def key(self) -> str:
+        return f"{self.experiment}/{self.scenario}" + (f"/{self.tag}" if self.tag else "")
+
+
+def paper_cells(seed: int = 7, iterations: int = 200, extreme_iterations: int = 400, **kw) -> list[CellSpec]:
+    cells = [CellSpec(e, lv, iterations, seed, **kw) for e in EXPERIMENTS for lv in PAPER_LEVELS]
+    cells.append(CellSpec("3DC", "extreme", extreme_iterations, seed, **kw))
+    return cells
+
+
+def sweep_cells(seed: int = 7, iterations: int = 200, values=(1.0, 3.0, 8.0), **kw) -> list[CellSpec]:
+    """Beyond the paper: filters assuming sigma_px in ``values`` (truth stays 1 px)."""
+    return [CellSpec(e, lv, iterations, seed, sigma_px_assumed=float(s), tag=f"sigma_px={s:g}", **kw)
+            for e in EXPERIMENTS for lv in ("single-low", "all-high") for s in values]
+
+
+def _stream(spec: CellSpec) -> np.random.SeedSequence:
+    """Per-cell random stream: independent of the other cells and of the worker count. The
+    assumed sigma_px is deliberately not part of the key: a sweep sees the same truth."""
+    name = spec.experiment.upper() if spec.experiment.upper() in EXPERIMENTS else Path(spec.experiment).stem.upper()
+    return np.random.SeedSequence(int(spec.seed), spawn_key=(zlib.crc32(name.encode()),
+                                                            zlib.crc32(spec.scenario.encode())))
+
+
+def _load(spec: CellSpec):
+    from link.fakevehicle.scenario import load_scenario
+
+    sc = load_scenario(EXPERIMENTS.get(spec.experiment.upper(), spec.experiment))
+    if spec.scenario not in sc.install:
+        raise ValueError(f"experiment {spec.experiment}: unknown scenario {spec.scenario!r}; "
+                         f"{sc.path} defines {sorted(sc.install)}")
+    return sc
+
+
+# =========================================================================== one cell
+def _position(T_vi: np.ndarray) -> np.ndarray:
+    """r_iv (..., 3) of T_vi (..., 4, 4): -C_vi^T r_vi."""
+    return -np.einsum("...ji,...j->...i", T_vi[..., :3, :3], T_vi[..., :3, 3])
+
+
+def _pnp_positions(camera, T_cv, tagmap, ids, corners, vis) -> np.ndarray:
+    """Per-frame PnP baseline: vehicle position from the visible tags of one frame alone
+    (OpenCV SQPNP for several tags, IPPE for one; no filter, no motion model). NaN if no tag."""
+    import cv2
+
+    from estimator import lie
+
+    T_vc = lie.se3_inverse(T_cv)
+    obj_all = np.stack([tagmap[i].corners_map() for i in ids])             # (M, 4, 3)
+    out = np.full(corners.shape[:-3] + (3,), np.nan)
+    flat_c = corners.reshape(-1, len(ids), 4, 2)
+    flat_v = vis.reshape(-1, len(ids))
+    flat_o = out.reshape(-1, 3)
+    for n in range(flat_c.shape[0]):
+        m = flat_v[n]
+        if not m.any():
+            continue
+        obj = obj_all[m].reshape(-1, 3)
+        img = flat_c[n][m].reshape(-1, 2)
+        flag = cv2.SOLVEPNP_IPPE if m.sum() == 1 else cv2.SOLVEPNP_SQPNP
+        ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, None, flags=flag)
+        if not ok:
+            continue
+        R_ci, _ = cv2.Rodrigues(rvec)
+        T_vi = T_vc @ lie.make_transform(R_ci, tvec.ravel())
+        flat_o[n] = _position(T_vi)
+    return out
+
+
+def run_cell(spec: CellSpec, progress=None) -> dict:
+    """Run one cell; returns per-iteration metrics and per-step series (see docs/results.md).
+
+    ``progress(n_steps)`` is called as filter steps complete (for the progress bar).
+    """
+    from estimator import lie
+    from estimator.ekf import FilterConfig, TagEKF
+    from link.fakevehicle.scenario import sample_tag_poses, simulate_measurements, tagmap_with_install
+
+    t_start = time.perf_counter()
+    sc = _load(spec)
+    inst = sc.install[spec.scenario]
+    N = int(spec.iterations)
+    if N < 1:
+        raise ValueError(f"cell {spec.key}: iterations must be >= 1, got {N}")
+    duration = sc.duration if spec.duration is None else float(spec.duration)
+    K = int(round(duration * sc.rate_hz))
+    dt = 1.0 / sc.rate_hz
+    n_sub = sc.twist_rate_hz / sc.rate_hz
+    if abs(n_sub - round(n_sub)) > 1e-9 or n_sub < 1:
+        raise ValueError(f"{sc.path}: twist_rate_hz must be an integer multiple of rate_hz for the Monte Carlo")
+    n_sub = int(round(n_sub))
+    t = np.arange(K + 1) * dt
+    rng_tags, rng_init, rng_twist, rng_px = (np.random.default_rng(s) for s in _stream(spec).spawn(4))
+
+    # ---- truth, common to both filters (common random numbers)
+    ids = sc.tagmap.ids
+    T_bar, _, sizes = sc.tagmap.arrays(ids)
+    T_tags = np.broadcast_to(T_bar, (N,) + T_bar.shape).copy()              # (N, M, 4, 4)
+    cols = [ids.index(i) for i in inst.ids]
+    T_tags[:, cols] = sample_tag_poses(sc.tagmap, inst.ids, inst.Sigma, rng_tags, N)   # eq. [16]
+    T_true = sc.trajectory.pose(t)                                          # (K+1, 4, 4)
+    p_true = _position(T_true)
+    t_mid = t[:-1, None] + (np.arange(n_sub) + 0.5) * (dt / n_sub)           # (K, n_sub)
+    v_true, w_true = sc.trajectory.twist(t_mid)
+    noise = rng_twist.standard_normal((K, n_sub, N, 6))
+    v_meas = v_true[:, :, None] + sc.sigma_v * noise[..., :3]
+    w_meas = w_true[:, :, None] + sc.sigma_w * noise[..., 3:]
+    w0, V0 = np.linalg.eigh(sc.P0)
+    delta0 = rng_init.standard_normal((N, 6)) @ (V0 * np.sqrt(np.clip(w0, 0, None))).T
+    T0 = lie.se3_exp(delta0) @ T_true[0]                                    # same start for both filters
+
+    # ---- filters
+    sigma_f = sc.sigma_px if spec.sigma_px_assumed is None else float(spec.sigma_px_assumed)
+    maps = {"tie": tagmap_with_install(sc.tagmap, inst), "ekf": tagmap_with_install(sc.tagmap, None)}
+    filters = {}
+    for mode in ("tie", "ekf"):
+        f = TagEKF(sc.camera, maps[mode], sc.T_cv, FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating),
+                   batch=N)
+        f.initialize(T0, np.broadcast_to(sc.P0, (N, 6, 6)))
+        filters[mode] = f
+    Sigma_w = sc.Sigma_twist
+    p_est = {m: np.empty((K + 1, N, 3)) for m in filters}
+    sig_p = {m: np.empty((K + 1, N, 3)) for m in filters}
+    nees = {m: np.empty((K + 1, N)) for m in filters}
+    n_used = {m: 0 for m in filters}
+    n_gated = {m: 0 for m in filters}
+
+    def record(k):
+        for m, f in filters.items():
+            T = f.T_vi
+            p_est[m][k] = _position(T)
+            C_iv = np.swapaxes(T[:, :3, :3], -1, -2)
+            cov_p = C_iv @ f.P[:, :3, :3] @ T[:, :3, :3]                    # map-frame position covariance
+            sig_p[m][k] = np.sqrt(np.clip(np.diagonal(cov_p, axis1=-2, axis2=-1), 0, None))
+            # NEES of the 6-dof pose with the filter's own left, vehicle-frame error: T_true = exp(e^) T_est
+            e = lie.se3_log(T_true[k] @ lie.se3_inverse(T, validate=False), validate=False)
+            nees[m][k] = np.einsum("bi,bi->b", e, np.linalg.solve(f.P, e[..., None])[..., 0])
+
+    record(0)
+    pnp = np.full((K + 1, N, 3), np.nan) if spec.pnp else None
+    for k0 in range(1, K + 1, CHUNK):
+        k1 = min(k0 + CHUNK, K + 1)
+        corners, vis = simulate_measurements(sc.camera, sc.T_cv_true, T_true[k0:k1, None], T_tags[None], sizes,
+                                             sc.sigma_px, rng_px)            # (C, N, M, 4, 2), (C, N, M)
+        if pnp is not None:
+            pnp[k0:k1] = _pnp_positions(sc.camera, sc.T_cv, sc.tagmap, ids, corners, vis)
+        for k in range(k0, k1):
+            for m, f in filters.items():
+                for s in range(n_sub):
+                    f.predict(dt / n_sub, v_meas[k - 1, s], w_meas[k - 1, s], Sigma_w)
+                res = f.update(ids, corners[k - k0], vis[k - k0])
+                n_used[m] += int(res.used.sum())
+                n_gated[m] += int(res.gated.sum())
+            record(k)
+        if progress is not None:
+            progress((k1 - k0) * N * len(filters))
+
+    # ---- metrics: RMSE over the steps after the first update (k = 1..K)
+    out = {"spec": asdict(spec), "key": spec.key, "experiment": sc.name, "scenario": spec.scenario,
+           "iterations": N, "steps": K, "rate_hz": sc.rate_hz, "duration_s": duration,
+           "sigma_px_true": sc.sigma_px, "sigma_px_assumed": sigma_f, "gating": spec.gating,
+           "imperfections": list(sc.imperfections), "per_iteration": {}, "series": {}}
+    for m in filters:
+        err = p_est[m][1:] - p_true[1:, None]                                # (K, N, 3)
+        rmse = np.sqrt(np.mean(np.sum(err ** 2, axis=-1), axis=0))
+        rmse = np.where(np.isfinite(rmse), rmse, np.inf)
+        out["per_iteration"][m] = {"rmse": rmse, "diverged": rmse > DIVERGENCE_M,
+                                   "nees": np.mean(nees[m][1:], axis=0)}
+        full_err = p_est[m] - p_true[:, None]
+        out["series"][m] = {"nees_mean": nees[m].mean(axis=1), "err_mean": full_err.mean(axis=1),
+                            "err_std": full_err.std(axis=1), "sigma_rms": np.sqrt((sig_p[m] ** 2).mean(axis=1))}
+        out[f"used_{m}"] = n_used[m]
+        out[f"gated_{m}"] = n_gated[m]
+    if pnp is not None:
+        err = pnp[1:] - p_true[1:, None]
+        ok = np.isfinite(err[..., 0])
+        se = np.where(ok, np.sum(np.where(ok[..., None], err, 0.0) ** 2, axis=-1), 0.0)
+        rmse = np.sqrt(se.sum(0) / np.maximum(ok.sum(0), 1))
+        out["per_iteration"]["pnp"] = {"rmse": rmse, "diverged": rmse > DIVERGENCE_M,
+                                       "nees": np.full(N, np.nan), "frames_without_tag": int((~ok).sum())}
+    out["time_axis"] = t
+    out["elapsed_s"] = time.perf_counter() - t_start
+    out["filter_steps"] = K * N * len(filters)
+    return out
+
+
+# =========================================================================== statistics
+def summarize(rmse: np.ndarray, diverged: np.ndarray, nees: np.ndarray) -> dict:
+    r = np.asarray(rmse, dtype=float)
+    q1, med, q3 = np.percentile(r, [25, 50, 75])
+    finite_nees = nees[np.isfinite(nees)]
+    return {"median": float(med), "max": float(r.max()), "min": float(r.min()), "q1": float(q1), "q3": float(q3),
+            "iqr": float(q3 - q1), "mean": float(r.mean()), "diverged": int(np.sum(diverged)),
+            "diverged_pct": 100.0 * float(np.mean(diverged)),
+            "nees_mean": float(finite_nees.mean()) if finite_nees.size else None,
+            "nees_median": float(np.median(finite_nees)) if finite_nees.size else None}
+
+
+def improvement_pct(ekf: dict, tie: dict) -> dict:
+    """100 (EKF - TIE) / EKF for the median, max, IQR and mean RMSE: > 0 means TIE-EKF is better."""
+    return {k: (100.0 * (ekf[k] - tie[k]) / ekf[k] if ekf[k] > 0 else 0.0) for k in ("median", "max", "iqr", "mean")}
+
+
+def chi2_band(dof_per_run: int, runs: int, prob: float = 0.95) -> tuple[float, float]:
+    """Band of the average NEES over ``runs`` runs: chi2.ppf([(1-p)/2, (1+p)/2], dof*runs) / runs."""
+    lo_p, hi_p = 0.5 * (1 - prob), 0.5 * (1 + prob)
+    k = dof_per_run * runs
+    try:
+        from scipy.stats import chi2
+        return float(chi2.ppf(lo_p, k) / runs), float(chi2.ppf(hi_p, k) / runs)
+    except ImportError:  # Wilson-Hilferty: relative error < 1e-3 already for k = 6
+        from statistics import NormalDist
+        def q(p):
+            z = NormalDist().inv_cdf(p)
+            return k * (1 - 2 / (9 * k) + z * math.sqrt(2 / (9 * k))) ** 3
+        return q(lo_p) / runs, q(hi_p) / runs
+
+
+def _jsonable(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def cell_record(res: dict, with_iterations: bool = True) -> dict:
+    filters = list(res["per_iteration"])
+    rec = {k: res[k] for k in ("key", "experiment", "scenario", "iterations", "steps", "rate_hz", "duration_s",
+                               "sigma_px_true", "sigma_px_assumed", "gating", "imperfections", "elapsed_s",
+                               "filter_steps")}
+    rec["seed"] = res["spec"]["seed"]
+    rec["tag"] = res["spec"]["tag"]
+    rec["summary"] = {m: summarize(res["per_iteration"][m]["rmse"], res["per_iteration"][m]["diverged"],
+                                   res["per_iteration"][m]["nees"]) for m in filters}
+    rec["improvement_pct"] = improvement_pct(rec["summary"]["ekf"], rec["summary"]["tie"])
+    rec["nees_band_95"] = list(chi2_band(6, res["iterations"]))
+    rec["updates"] = {m: {"tags_used": res.get(f"used_{m}", 0), "tags_gated": res.get(f"gated_{m}", 0)}
+                      for m in ("tie", "ekf")}
+    if with_iterations:
+        its = []
+        for n in range(res["iterations"]):
+            its.append({"index": n, **{m: {"rmse": _jsonable(float(res["per_iteration"][m]["rmse"][n])),
+                                           "diverged": bool(res["per_iteration"][m]["diverged"][n]),
+                                           "nees": _jsonable(float(res["per_iteration"][m]["nees"][n]))}
+                                       for m in filters}})
+        rec["per_iteration"] = its
+    return rec
+
+
+# =========================================================================== running
+class Progress:
+    """A plain stderr progress bar (filter steps done / total, rate, ETA)."""
+
+    def __init__(self, total: int, enabled: bool = True, stream=sys.stderr):
+        self.total, self.done, self.enabled, self.stream = max(int(total), 1), 0, enabled, stream
+        self.t0 = time.perf_counter()
+        self._last = -1.0
+
+    def __call__(self, n: int) -> None:
+        self.done += int(n)
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self._last < 0.5 and self.done < self.total:
+            return
+        self._last = now
+        frac = min(self.done / self.total, 1.0)
+        el = now - self.t0
+        rate = self.done / el if el > 0 else 0.0
+        eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\rmontecarlo [{bar:<30}] {100 * frac:5.1f}%  {rate / 1e3:7.1f} k filter-steps/s  "
+                          f"elapsed {el:5.0f} s  eta {eta:5.0f} s")
+        if self.done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+_QUEUE = None
+
+
+def _init_worker(q):
+    global _QUEUE
+    _QUEUE = q
+
+
+def _worker(spec: CellSpec) -> dict:
+    return run_cell(spec, progress=(lambda n: _QUEUE.put(n)) if _QUEUE is not None else None)
+
+
+def _cell_work(spec: CellSpec) -> int:
+    sc = _load(spec)
+    duration = sc.duration if spec.duration is None else spec.duration
+    return int(round(duration * sc.rate_hz)) * spec.iterations * 2
+
+
+def run_cells(cells: list[CellSpec], workers: int = 1, show_progress: bool = True) -> list[dict]:
+    """Run cells (in parallel processes when ``workers`` > 1); results in the order of ``cells``."""
+    for c in cells:
+        _load(c)                       # fail fast on a bad experiment / scenario name
+    prog = Progress(sum(_cell_work(c) for c in cells), enabled=show_progress)
+    if workers <= 1 or len(cells) == 1:
+        return [run_cell(c, progress=prog) for c in cells]
+    import multiprocessing as mp
+    import queue as _q
+    from concurrent.futures import ProcessPoolExecutor, wait, FIRST_COMPLETED
+
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    q = ctx.Queue()
+    order = sorted(range(len(cells)), key=lambda i: -_cell_work(cells[i]))   # biggest first balances the load
+    results: dict[int, dict] = {}
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(q,)) as ex:
+        futs = {ex.submit(_worker, cells[i]): i for i in order}
+        pending = set(futs)
+        while pending:
+            done, pending = wait(pending, timeout=0.3, return_when=FIRST_COMPLETED)
+            while True:
+                try:
+                    prog(q.get_nowait())
+                except _q.Empty:
+                    break
+            for fu in done:
+                results[futs[fu]] = fu.result()
+    return [results[i] for i in range(len(cells))]
+
+
+def write_outputs(results: list[dict], out: Path, command: str, seed: int, figures: bool = True) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"schema": SCHEMA, "command": command, "seed": seed, "divergence_threshold_m": DIVERGENCE_M,
+           "rmse": "3D position RMSE over the steps k = 1..K (after the first update), metres",
+           "nees": "6-dof pose NEES e^T P^-1 e, e = log(T_true T_est^-1) (vehicle-frame left error), "
+                   "averaged over the steps k = 1..K",
+           "improvement_pct": "100 (EKF - TIE) / EKF",
+           "cells": [cell_record(r) for r in results]}
+    (out / "results.json").write_text(json.dumps(doc, indent=1, allow_nan=False))
+    with open(out / "results.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["experiment", "scenario", "tag", "iteration", "filter", "rmse_m", "diverged", "nees"])
+        for r in results:
+            for m, d in r["per_iteration"].items():
+                for n in range(r["iterations"]):
+                    w.writerow([r["experiment"], r["scenario"], r["spec"]["tag"], n, m, f"{d['rmse'][n]:.6g}",
+                                int(d["diverged"][n]), f"{d['nees'][n]:.6g}"])
+    series = {"time": results[0]["time_axis"]} if results else {}
+    for r in results:
+        for m, s in r["series"].items():
+            for name, arr in s.items():
+                series[f"{r['key']}|{m}|{name}"] = arr
+    np.savez_compressed(out / "series.npz", **series)
+    if figures:
+        from tools import figures as figs
+        doc["figures"] = [str(p.name) for p in figs.make_figures(out)]
+    return doc
+
+
+def print_table(doc: dict, stream=sys.stdout) -> None:
+    stream.write(f"{'cell':<34} {'N':>4}  {'EKF med/max/IQR (m)':>24}  {'TIE med/max/IQR (m)':>24}  "
+                 f"{'impr med %':>10}  {'div E/T':>8}\n")
+    for c in doc["cells"]:
+        e, t = c["summary"]["ekf"], c["summary"]["tie"]
+        stream.write(f"{c['key']:<34} {c['iterations']:>4}  {e['median']:7.3f} {e['max']:7.3f} {e['iqr']:7.3f}   "
+                     f"{t['median']:7.3f} {t['max']:7.3f} {t['iqr']:7.3f}   {c['improvement_pct']['median']:9.1f}  "
+                     f"{e['diverged']:>3}/{t['diverged']:<3}\n")
+
+
+# =========================================================================== CLI
+def configure(parser) -> None:
+    parser.add_argument("--paper", action="store_true",
+                        help="every experiment x scenario of the paper plus the extreme case (12 x 200 + 400 iterations)")
+    parser.add_argument("--experiment", default="SLS", help="SLS, 3DC, SLL (comma-separated), 'all', or a scenario file")
+    parser.add_argument("--scenario", default="all-high",
+                        help="installation-error level(s): single-low, single-high, all-low, all-high, extreme "
+                             "(comma-separated) or 'all' (the paper's four)")
+    parser.add_argument("--iterations", type=int, default=200, help="Monte Carlo iterations per cell")
+    parser.add_argument("--extreme-iterations", type=int, default=400, help="iterations of the extreme case (--paper)")
+    parser.add_argument("--seed", type=int, default=7, help="random seed (same seed, same numbers)")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--duration", type=float, default=None, help="override the trajectories' duration (s)")
+    parser.add_argument("--gating", action="store_true", help="enable the filters' chi-square gate (off in the paper)")
+    parser.add_argument("--sigma-px-assumed", type=float, default=None,
+                        help="pixel noise the filters assume (default: the true 1 px)")
+    parser.add_argument("--sweep", action="store_true",
+                        help="beyond the paper: also run single-low and all-high with filters assuming sigma_px = 1, 3, 8")
+    parser.add_argument("--pnp", action="store_true", help="beyond the paper: also run the per-frame PnP baseline")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _split(s: str, all_values) -> list[str]:
+    items = [x.strip() for x in s.split(",") if x.strip()]
+    return list(all_values) if items == ["all"] else items
+
+
+def run(args) -> int:
+    kw = dict(duration=args.duration, gating=args.gating, sigma_px_assumed=args.sigma_px_assumed, pnp=args.pnp)
+    if args.paper:
+        cells = paper_cells(args.seed, args.iterations, args.extreme_iterations, **kw)
+    else:
+        cells = [CellSpec(e, lv, args.iterations, args.seed, **kw)
+                 for e in _split(args.experiment, EXPERIMENTS) for lv in _split(args.scenario, PAPER_LEVELS)]
+    if args.sweep:
+        skw = dict(kw, sigma_px_assumed=None)
+        cells += sweep_cells(args.seed, args.iterations, **{k: v for k, v in skw.items() if k != "sigma_px_assumed"})
+    try:
+        t0 = time.perf_counter()
+        results = run_cells(cells, workers=args.workers, show_progress=not args.quiet)
+        elapsed = time.perf_counter() - t0
+    except (ValueError, KeyError) as exc:
+        print(f"tagnav montecarlo: {exc}", file=sys.stderr)
+        return 2
+    command = "tagnav montecarlo " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "montecarlo"
+                                              else sys.argv[1:])
+    doc = write_outputs(results, Path(args.out), command, args.seed, figures=not args.no_figures)
+    print_table(doc)
+    steps = sum(r["filter_steps"] for r in results)
+    print(f"{len(cells)} cells, {steps} filter steps in {elapsed:.1f} s ({steps / elapsed / 1e3:.0f} k steps/s); "
+          f"results in {args.out}")
+    return 0
