@@ -185,3 +185,60 @@ def test_close_is_bounded_and_idempotent():
     b.close(timeout=2.0)
     b.close()
     assert time.monotonic() - t < 2.5 and b.session.is_closed()
+
+
+def _tagnav(*argv: str):
+    import subprocess
+    import sys
+
+    return subprocess.Popen([sys.executable, "-m", "gcs.cli", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def test_echo_cli_prints_samples_from_the_bus():
+    port = free_port()
+    pub = Bus(loopback_config(listen_port=port), "uav1")
+    proc = _tagnav("echo", "--vehicle", "uav1", "pose", "--connect", f"tcp/127.0.0.1:{port}",
+                   "--count", "2", "--duration", "20")
+    try:
+        deadline = time.monotonic() + 20
+        while proc.poll() is None and time.monotonic() < deadline:
+            pub.publish("pose", {"time_us": 42})
+            pub.publish("status", {"state": "x"})  # another topic: must not be printed
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=5)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=5)
+        pub.close()
+    assert proc.returncode == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 2
+    for line in lines:
+        key, body = line.split(" ", 1)
+        assert key == "tagnav/v1/uav1/pose" and json.loads(body)["time_us"] == 42
+
+
+def test_router_cli_lets_two_clients_meet():
+    port = free_port()
+    proc = _tagnav("router", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "20")
+    c1 = c2 = None
+    try:
+        assert proc.stdout.readline().startswith("router ")  # the session is up
+        c1 = Bus(loopback_config(mode="client", connect_ports=[port]), "uav1")
+        c2 = Bus(loopback_config(mode="client", connect_ports=[port]), "gcs")
+        c1.serve("status", lambda: {"up": True})
+        assert wait_for(lambda: c2.query("tagnav/v1/uav1/status", timeout=0.5), 5.0)
+    finally:
+        for c in (c1, c2):
+            if c is not None:
+                c.close()
+        proc.terminate()
+        proc.communicate(timeout=5)
+
+
+def test_echo_cli_reports_a_bad_endpoint():
+    proc = _tagnav("echo", "--connect", "nonsense/xyz", "--duration", "1")
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 1 and "tagnav echo" in err
