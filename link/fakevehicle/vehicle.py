@@ -26,6 +26,14 @@ from link.fakevehicle.scenario import Scenario, sample_tag_poses
 log = logging.getLogger("tagnav.fakevehicle")
 
 
+def _mavsdk_url(url: str) -> str:
+    """pymavlink-style ``udpout:HOST:PORT`` -> MAVSDK's ``udpout://HOST:PORT`` (either is accepted)."""
+    if "://" in url:
+        return url
+    scheme, _, rest = url.partition(":")
+    return f"{scheme}://{rest}"
+
+
 def _wrap(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
@@ -99,7 +107,6 @@ class FakeVehicle:
         self.autopilot = None
         self.streamer = None
         self.received = dict(VISION_POSITION_ESTIMATE=0, ODOMETRY=0, VISION_SPEED_ESTIMATE=0, STATUSTEXT=0)
-        self.statustexts: list[str] = []
         self.render_ms: list[float] = []
 
     def _renderer(self, T_it: dict) -> Renderer:
@@ -108,8 +115,12 @@ class FakeVehicle:
                         seed=self.opt.seed, noise_sigma=self.opt.noise_sigma)
 
     # ---------------------------------------------------------------- clocks and truth
+    def true_clock_us(self) -> int:
+        return int((time.monotonic() - self._boot) * 1e6)
+
     def vehicle_time_us(self) -> int:
-        return int((time.monotonic() - self._boot) * 1e6) + self._clock_offset_us
+        """The clock the vehicle reports (true clock plus any injected jump)."""
+        return self.true_clock_us() + self._clock_offset_us
 
     def flight_time(self, vehicle_us: int | None = None) -> float:
         if self._t0 is None:
@@ -131,6 +142,11 @@ class FakeVehicle:
                     velocity_ned=R_ned_body @ v_body, rpy=lie.rotation_to_euler_zyx(R_ned_body, validate=False),
                     rates=np.asarray(w_body, dtype=float), v_body=np.asarray(v_body, dtype=float))
 
+    def _autopilot_truth(self, t_true_s: float):
+        """FakeAutopilot's truth callback: its state at true vehicle time t (with sensor noise)."""
+        st = self.autopilot_state(t_true_s - (self._t0 - self._boot) if self._t0 else 0.0)
+        return st["position_ned"], st["velocity_ned"], st["rpy"], st["rates"]
+
     def autopilot_state(self, t: float | None = None) -> dict:
         """What the autopilot believes: the truth plus the scenario's velocity and rate noise."""
         tr = self.truth(self.flight_time() if t is None else t)
@@ -145,8 +161,8 @@ class FakeVehicle:
 
         cam = self.sc.camera
         self.streamer = H264Streamer(self.opt.video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz)
-        self.autopilot = FakeAutopilot(self.opt.mavlink_url, system_id=1, flavour=self.opt.flavour,
-                                       truth=lambda _t_s=None: self.autopilot_state(), clock=self.vehicle_time_us,
+        self.autopilot = FakeAutopilot(_mavsdk_url(self.opt.mavlink_url), system_id=1, flavour=self.opt.flavour,
+                                       truth=self._autopilot_truth, clock=self.true_clock_us,
                                        on_vision=self._on_vision)
         self.autopilot.start()
         self._t0 = time.monotonic()
@@ -228,6 +244,7 @@ class FakeVehicle:
             while jumps and jumps[0][0] <= t:
                 _, dt = jumps.pop(0)
                 self._clock_offset_us += int(dt * 1e6)
+                self.autopilot.set_clock_offset(self._clock_offset_us * 1e-6)
                 log.info("clock jump of %+.3f s at t = %.1f s", dt, t)
             if sock is not None and t >= next_corrupt:
                 n = max(1, int(f.corrupt_packet_rate * 0.05))
@@ -247,26 +264,22 @@ class FakeVehicle:
             sock.close()
 
     # ---------------------------------------------------------------- what comes back
-    def _on_vision(self, msg) -> None:
-        """Called by the autopilot side for every message the service sends it (decoded by MAVSDK)."""
-        name = getattr(msg, "name", None) or msg.get("name")
+    def _on_vision(self, report) -> None:
+        """Called by the autopilot side for every estimate the service sends (decoded by MAVSDK)."""
+        name = report.kind
+        est = report.estimate
         with self._lock:
             self.received[name] = self.received.get(name, 0) + 1
-        if name == "STATUSTEXT":
-            self.statustexts.append(getattr(msg, "text", "") if not isinstance(msg, dict) else msg.get("text", ""))
-            return
-        if name not in ("VISION_POSITION_ESTIMATE", "ODOMETRY"):
-            return
-        usec = int(msg.time_us)
+        usec = int(est.time_us)
         now = self.vehicle_time_us()
         t = self.flight_time(usec)
         tr = self.truth(t)
-        pos = np.asarray(msg.position_ned, dtype=float)
-        yaw_err = math.degrees(float(_wrap(msg.rpy[2] - tr["rpy"][2])))
-        cov = np.asarray(msg.covariance, dtype=float) if getattr(msg, "covariance", None) is not None else np.full((6, 6), np.nan)
+        pos = np.asarray(est.position_ned, dtype=float)
+        yaw_err = math.degrees(float(_wrap(est.rpy[2] - tr["rpy"][2])))
+        cov = np.asarray(est.covariance, dtype=float) if est.covariance is not None else np.full((6, 6), np.nan)
         chk = Check(t=t, usec=usec, position_ned=pos, true_position_ned=tr["position_ned"], yaw_error_deg=yaw_err,
                     latency_ms=(now - usec) * 1e-3, sigma_ned=np.sqrt(np.abs(np.diag(cov)[:3])),
-                    reset_counter=int(getattr(msg, "reset_counter", 0) or 0), message=name)
+                    reset_counter=int(est.reset_counter or 0), message=name)
         with self._lock:
             self.checks.append(chk)
         if self.opt.bus is not None and name == "VISION_POSITION_ESTIMATE":
@@ -289,7 +302,7 @@ class FakeVehicle:
         out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
                    frames_sent=self.frames_sent, frames_dropped_by_fault=self.frames_dropped_by_fault,
                    received=dict(self.received), corrupt_packets_sent=self.corrupt_sent,
-                   statustexts=self.statustexts[-20:],
+                   statustexts=self._statustexts()[-20:],
                    render_ms_p50=float(np.median(self.render_ms)) if self.render_ms else None)
         if not checks:
             out.update(estimates=0, estimate_ratio=0.0)
@@ -313,6 +326,10 @@ class FakeVehicle:
             settle_s=settle_s,
         )
         return out
+
+    def _statustexts(self) -> list[str]:
+        msgs = self.autopilot.of_type("STATUSTEXT") if self.autopilot is not None else []
+        return [m.get("text", "") if isinstance(m, dict) else str(m) for m in msgs]
 
     def trace(self) -> dict:
         """Per-estimate arrays for plots: flight time, estimate, truth, 1-sigma (NED)."""
