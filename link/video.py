@@ -9,17 +9,20 @@ their capture time on the vehicle clock:
   ``clock.stream_to_vehicle_us(us)`` when the clock model has it (identity otherwise: the fake
   vehicle writes vehicle time into the PTS);
 - ``timestamps="arrival"``: arrival time of the frame's first datagram minus ``latency_ms``,
-  through ``clock.to_vehicle_us(local_monotonic_s)`` (local monotonic µs without a clock).
+  through ``clock.to_vehicle_us`` (local monotonic seconds, or nanoseconds when its first
+  parameter is named ``*_ns`` as in ``link.mavlink``; local monotonic µs without a clock).
 
 UDP sources own their socket (recv with timeouts) and do the MPEG-TS demux / RTP depacketizing
 here, so there is no blocking FFmpeg read that can hang; FFmpeg (PyAV) decodes the H.264 with
 low-delay settings. Counters (``counters()``): received (datagrams or packets), decoded, dropped
 (superseded before ``latest`` took them), late (older than ``max_age_ms``, never handed out),
 corrupt (damaged access units or decode errors; decoding resumes at the next IDR), skipped
-(frames waiting for that IDR), reconnects (stalled -> streaming), open_errors.
+(frames waiting for that IDR), reconnects (stalled -> streaming), open_errors, no_clock
+(arrival-stamped frames withheld because the clock model has not converged).
 """
 from __future__ import annotations
 
+import inspect
 import socket
 import struct
 import threading
@@ -353,6 +356,7 @@ class VideoSource:
         self.timestamps = timestamps
         self.latency_ms = float(latency_ms)
         self.clock = clock
+        self._to_vehicle = _vehicle_clock(clock)
         self.on_frame = on_frame
         self.max_age_ms = float(max_age_ms)
         self.stall_timeout = float(stall_timeout)
@@ -364,7 +368,7 @@ class VideoSource:
         self.state = "waiting"
         self.last_error: str | None = None
         self._counts = dict(received=0, decoded=0, dropped=0, late=0, corrupt=0, skipped=0, reconnects=0,
-                            open_errors=0, callback_errors=0)
+                            open_errors=0, callback_errors=0, no_clock=0)
         self._cond = threading.Condition()
         self._slot: VideoFrame | None = None
         self._taken_seq = -1
@@ -452,23 +456,27 @@ class VideoSource:
         with self._cond:
             self._counts[key] += n
 
-    def _capture_us(self, stream_us: int | None, first_arrival: float) -> int:
+    def _capture_us(self, stream_us: int | None, first_arrival: float) -> int | None:
         if self.timestamps == "stream" and stream_us is not None:
             f = getattr(self.clock, "stream_to_vehicle_us", None)
             return int(f(stream_us)) if f else int(stream_us)
         t = first_arrival - self.latency_ms / 1000.0
-        f = getattr(self.clock, "to_vehicle_us", None)
-        return int(f(t)) if f else int(round(t * 1e6))
+        if self._to_vehicle is None:
+            return int(round(t * 1e6))
+        return self._to_vehicle(t)
 
     def _deliver(self, image: np.ndarray, stream_us: int | None, source_pts: int | None, first_arrival: float) -> None:
         now = time.monotonic()
         capture = self._capture_us(stream_us, first_arrival)
-        to_vehicle = getattr(self.clock, "to_vehicle_us", None)
-        if to_vehicle is not None:
-            age_ms = (to_vehicle(now) - capture) / 1000.0
+        self._note_frame(now)
+        if capture is None:  # arrival stamps need the clock model, which has not converged yet
+            self._count("no_clock")
+            return
+        vnow = self._to_vehicle(now) if self._to_vehicle is not None else None
+        if vnow is not None:
+            age_ms = (vnow - capture) / 1000.0
         else:  # only the local part of the delay is measurable without a clock model
             age_ms = (now - first_arrival) * 1000.0 + self.latency_ms
-        self._note_frame(now)
         if age_ms > self.max_age_ms:
             self._count("late")
             return
@@ -643,6 +651,25 @@ class VideoSource:
     def _run_watchdog(self) -> None:
         while not self._stop.wait(0.05):
             self._check_stall()
+
+
+def _vehicle_clock(clock: Any) -> Callable[[float], int | None] | None:
+    """``clock.to_vehicle_us`` as a function of local monotonic seconds.
+
+    The clock model may take seconds (``to_vehicle_us(local_monotonic_s)``) or, like
+    ``link.mavlink.MavlinkLink``, nanoseconds (first parameter named ``*_ns``); time.monotonic()
+    and time.monotonic_ns() read the same clock. It returns None until it has converged.
+    """
+    f = getattr(clock, "to_vehicle_us", None)
+    if f is None:
+        return None
+    try:
+        first = next(iter(inspect.signature(f).parameters))
+    except (StopIteration, TypeError, ValueError):
+        first = ""
+    if first.endswith("_ns"):
+        return lambda t: (lambda v: None if v is None else int(v))(f(int(round(t * 1e9))))
+    return lambda t: (lambda v: None if v is None else int(v))(f(t))
 
 
 def _make_decoder(av):

@@ -274,3 +274,26 @@ def test_image_payload_roundtrip_and_errors():
         unpack_image(b"XXXX" + raw[4:])
     with pytest.raises(ValueError, match="raw body"):
         unpack_image(raw[:-1])
+
+
+class NsClock:
+    """Like link.mavlink.MavlinkLink: nanosecond input, None until time sync converged."""
+
+    def __init__(self):
+        self.synced = False
+
+    def to_vehicle_us(self, local_monotonic_ns: int):
+        return int(local_monotonic_ns / 1000 + 2_000_000) if self.synced else None
+
+
+def test_nanosecond_clock_and_unsynced_clock_withhold_arrival_frames():
+    clock = NsClock()
+    with open_video("udp://127.0.0.1:0", timestamps="arrival", clock=clock) as src:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H) as st:
+            _, got = stream(src, st, 5, wait=0.05)
+            assert not got and src.counters()["no_clock"] >= 4
+            clock.synced = True
+            sent, got = stream(src, st, 8, first=5)
+    assert len(got) >= 6
+    for f in got[1:]:  # vehicle clock = local + 2 s
+        assert min(abs(f.capture_time_us - 2_000_000 - t) for t in sent) < 30_000
