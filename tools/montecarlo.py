@@ -473,3 +473,23 @@ def run(args) -> int:
     print(f"{len(cells)} cells, {steps} filter steps in {elapsed:.1f} s ({steps / elapsed / 1e3:.0f} k steps/s); "
           f"results in {args.out}")
     return 0
+
+
+def markdown_table(doc: dict) -> str:
+    """The results table of docs/results.md (RMSE in metres, improvement of TIE-EKF over EKF in %)."""
+    has_pnp = any("pnp" in c["summary"] for c in doc["cells"])
+    head = ("| experiment | scenario | N | EKF median | EKF max | EKF IQR | TIE median | TIE max | TIE IQR "
+            "| min EKF / TIE | impr. median % | impr. max % | impr. IQR % | diverged EKF / TIE | NEES EKF / TIE |"
+            + (" PnP median |" if has_pnp else ""))
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for c in doc["cells"]:
+        e, t, i = c["summary"]["ekf"], c["summary"]["tie"], c["improvement_pct"]
+        name = c["scenario"] + (f" ({c['tag']})" if c["tag"] else "")
+        row = (f"| {c['experiment']} | {name} | {c['iterations']} | {e['median']:.3f} | {e['max']:.3f} | {e['iqr']:.3f} "
+               f"| {t['median']:.3f} | {t['max']:.3f} | {t['iqr']:.3f} | {e['min']:.3f} / {t['min']:.3f} "
+               f"| {i['median']:.1f} | {i['max']:.1f} | {i['iqr']:.1f} | {e['diverged']} / {t['diverged']} "
+               f"| {e['nees_mean']:.3g} / {t['nees_mean']:.3g} |")
+        if has_pnp:
+            row += f" {c['summary']['pnp']['median']:.3f} |" if "pnp" in c["summary"] else " |"
+        lines.append(row)
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,129 @@
+"""Monte Carlo runner: schema, figures, reproducibility, and numbers against the truth."""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tools import montecarlo as mc
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _args(out, **kw):
+    p = argparse.ArgumentParser()
+    mc.configure(p)
+    argv = ["--out", str(out), "--quiet"]
+    for k, v in kw.items():
+        flag = "--" + k.replace("_", "-")
+        argv += [flag] if v is True else [flag, str(v)]
+    return p.parse_args(argv)
+
+
+def _numbers(doc):
+    """Everything numeric of the results except timings."""
+    return [{k: v for k, v in c.items() if k not in ("elapsed_s",)} for c in doc["cells"]]
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mc") / "run"
+    rc = mc.run(_args(out, experiment="SLS", scenario="all-high,single-low", iterations=20, duration=10,
+                      seed=5, workers=2))
+    assert rc == 0
+    return out
+
+
+def test_small_run_writes_the_documented_schema_and_figures(small_run):
+    doc = json.loads((small_run / "results.json").read_text())
+    assert doc["schema"] == mc.SCHEMA and doc["seed"] == 5 and doc["divergence_threshold_m"] == 5.0
+    assert [c["key"] for c in doc["cells"]] == ["SLS/all-high", "SLS/single-low"]
+    for c in doc["cells"]:
+        assert c["iterations"] == 20 and c["steps"] == 300 and c["rate_hz"] == 30.0 and c["gating"] is False
+        assert len(c["per_iteration"]) == 20
+        for m in ("tie", "ekf"):
+            s = c["summary"][m]
+            r = np.array([it[m]["rmse"] for it in c["per_iteration"]])
+            assert s["median"] == pytest.approx(np.median(r)) and s["max"] == pytest.approx(r.max())
+            assert s["min"] == pytest.approx(r.min())
+            assert s["iqr"] == pytest.approx(np.subtract(*np.percentile(r, [75, 25])))
+            assert s["diverged"] == sum(it[m]["diverged"] for it in c["per_iteration"]) == int(np.sum(r > 5))
+            assert all(it[m]["nees"] > 0 for it in c["per_iteration"])
+            assert s["nees_mean"] == pytest.approx(np.mean([it[m]["nees"] for it in c["per_iteration"]]))
+        e, t = c["summary"]["ekf"]["median"], c["summary"]["tie"]["median"]
+        assert c["improvement_pct"]["median"] == pytest.approx(100 * (e - t) / e)
+        lo, hi = c["nees_band_95"]
+        assert lo < 6 < hi
+    rows = list(csv.DictReader(open(small_run / "results.csv")))
+    assert len(rows) == 2 * 20 * 2 and {r["filter"] for r in rows} == {"tie", "ekf"}
+    first = doc["cells"][0]["per_iteration"][3]["tie"]["rmse"]
+    assert float(next(r for r in rows if r["iteration"] == "3" and r["filter"] == "tie")["rmse_m"]) == \
+        pytest.approx(first, rel=1e-5)
+    for name in ("fig2_rmse_boxplots.png", "fig3_extreme_histogram.png", "fig4_extreme_errors.png", "nees.png"):
+        data = (small_run / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+
+
+def test_same_seed_same_numbers_any_worker_count(small_run, tmp_path):
+    doc1 = json.loads((small_run / "results.json").read_text())
+    # one worker, one cell: the cell's stream depends on (seed, experiment, scenario) only
+    rc = mc.run(_args(tmp_path / "again", experiment="SLS", scenario="all-high", iterations=20, duration=10,
+                      seed=5, workers=1, no_figures=True))
+    assert rc == 0
+    doc2 = json.loads((tmp_path / "again" / "results.json").read_text())
+    assert _numbers(doc2)[0] == _numbers(doc1)[0]
+    other = mc.run_cell(mc.CellSpec("SLS", "all-high", 20, 6, duration=10.0))
+    assert not np.allclose(other["per_iteration"]["tie"]["rmse"],
+                           [it["tie"]["rmse"] for it in doc1["cells"][0]["per_iteration"]])
+
+
+def test_perfect_map_filters_agree_and_are_consistent(tmp_path):
+    """With zero installation error TIE-EKF is the EKF, the error is small and the NEES is chi2(6)."""
+    text = (REPO / "configs/scenarios/sls.toml").read_text()
+    text = text.replace('"../maps/lab3.toml"', f'"{REPO}/configs/maps/lab3.toml"')
+    text = text.replace('"../cameras/bebop2.yaml"', f'"{REPO}/configs/cameras/bebop2.yaml"')
+    text += '\n[install.perfect]\nids = [1]\nsigma_xyz = [0.0, 0.0, 0.0]\nsigma_rpy_deg = [0.0, 0.0, 0.0]\n'
+    f = tmp_path / "perfect.toml"
+    f.write_text(text)
+    N = 60
+    res = mc.run_cell(mc.CellSpec(str(f), "perfect", N, 1, duration=8.0))
+    tie, ekf = res["per_iteration"]["tie"], res["per_iteration"]["ekf"]
+    np.testing.assert_allclose(tie["rmse"], ekf["rmse"], rtol=1e-9)
+    assert np.median(tie["rmse"]) < 0.05 and not tie["diverged"].any()
+    # average NEES over runs and steps: inside the 95 % band of chi2(6 N K) / (N K)-ish limits
+    band = mc.chi2_band(6, N)
+    per_step = res["series"]["tie"]["nees_mean"][30:]
+    assert band[0] < np.mean(per_step) < band[1] * 1.2, np.mean(per_step)
+    assert np.mean((per_step > band[0]) & (per_step < band[1])) > 0.8
+
+
+def test_installation_error_hurts_the_ekf_more():
+    """all-high: the EKF's RMSE grows well beyond the TIE-EKF's on the same truth."""
+    res = mc.run_cell(mc.CellSpec("SLS", "all-high", 30, 2, duration=8.0))
+    tie, ekf = res["per_iteration"]["tie"]["rmse"], res["per_iteration"]["ekf"]["rmse"]
+    assert np.median(ekf) > 1.5 * np.median(tie)
+    assert np.median(ekf) > 0.1                    # 5 cm / 5 deg tags do move the EKF by decimetres
+
+
+def test_chi2_band():
+    lo, hi = mc.chi2_band(6, 1)
+    assert lo == pytest.approx(1.2373, abs=1e-3) and hi == pytest.approx(14.449, abs=1e-3)
+    lo, hi = mc.chi2_band(6, 200)
+    assert lo == pytest.approx(5.52, abs=0.02) and hi == pytest.approx(6.49, abs=0.02)
+
+
+def test_bad_names_fail_clearly(tmp_path, capsys):
+    assert mc.run(_args(tmp_path / "x", experiment="SLS", scenario="extreme", iterations=2)) == 2
+    assert "unknown scenario 'extreme'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no such file"):
+        mc.run_cell(mc.CellSpec("XYZ", "all-high", 2))
+
+
+def test_paper_cell_list():
+    cells = mc.paper_cells(seed=7)
+    assert len(cells) == 13 and sum(c.iterations for c in cells) == 12 * 200 + 400
+    assert cells[-1].key == "3DC/extreme" and not any(c.gating for c in cells)
