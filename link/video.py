@@ -16,8 +16,9 @@ UDP sources own their socket (recv with timeouts) and do the MPEG-TS demux / RTP
 here, so there is no blocking FFmpeg read that can hang; FFmpeg (PyAV) decodes the H.264 with
 low-delay settings. Counters (``counters()``): received (datagrams or packets), decoded, dropped
 (superseded before ``latest`` took them), late (older than ``max_age_ms``, never handed out),
-corrupt (damaged access units or decode errors; decoding resumes at the next IDR), skipped
-(frames waiting for that IDR), reconnects (stalled -> streaming), open_errors, no_clock
+corrupt (damaged access units or decode errors; decoding resumes at the next IDR), gaps
+(data lost between units: resume at the next IDR, which may be this unit), skipped (frames
+waiting for that IDR), reconnects (stalled -> streaming), open_errors, no_clock
 (arrival-stamped frames withheld because the clock model has not converged).
 """
 from __future__ import annotations
@@ -60,6 +61,7 @@ class AccessUnit:
     pts: int | None  # raw wire timestamp (90 kHz, wrapped)
     corrupt: bool
     first_arrival: float
+    after_gap: bool = False  # intact, but data before it was lost: decodable only if an IDR
 
 
 # --------------------------------------------------------------------------------------
@@ -75,6 +77,7 @@ class TSDemuxer:
         self._pes: bytearray | None = None
         self._pes_len = 0  # expected total PES bytes, 0 = unknown (ends at next unit start)
         self._corrupt = False
+        self._after_gap = False
         self._arrival = 0.0
         self.cc_errors = 0
         self.sync_errors = 0
@@ -111,7 +114,7 @@ class TSDemuxer:
             elif pid == self.pmt_pid and pusi:
                 self._parse_pmt(payload)
             elif pid == self.video_pid:
-                # any loss breaks the reference chain: the unit it hit and the next one are marked
+                # a loss damages the unit it hit and breaks the reference chain of the next one
                 gap = self._cc is not None and not discontinuity and cc != (self._cc + 1) & 0xF and cc != self._cc
                 if gap:
                     self.cc_errors += 1
@@ -121,7 +124,7 @@ class TSDemuxer:
                     au = self._finish()
                     if au:
                         out.append(au)
-                    self._corrupt = gap
+                    self._after_gap = gap
                     self._pes = bytearray(payload)
                     self._arrival = arrival
                     if len(payload) >= 6 and payload[:3] == b"\x00\x00\x01":
@@ -146,11 +149,12 @@ class TSDemuxer:
         return [au] if au else []
 
     def reset(self) -> None:
-        self._pes, self._cc, self._corrupt = None, None, False
+        self._pes, self._cc, self._corrupt, self._after_gap = None, None, False, False
 
     def _finish(self) -> AccessUnit | None:
         pes, self._pes = self._pes, None
         corrupt, self._corrupt = self._corrupt, False
+        after_gap, self._after_gap = self._after_gap, False
         if pes is None:
             return None
         if self._pes_len and len(pes) < self._pes_len:
@@ -163,7 +167,7 @@ class TSDemuxer:
             p = pes[9:14]
             pts = (((p[0] >> 1) & 0x7) << 30) | (p[1] << 22) | ((p[2] >> 1) << 15) | (p[3] << 7) | (p[4] >> 1)
         end = self._pes_len if self._pes_len else len(pes)
-        return AccessUnit(bytes(pes[9 + hlen:end]), pts, corrupt, self._arrival)
+        return AccessUnit(bytes(pes[9 + hlen:end]), pts, corrupt, self._arrival, after_gap)
 
     @staticmethod
     def _section(payload: bytes) -> bytes | None:
@@ -214,6 +218,7 @@ class RTPDepacketizer:
         self._au = bytearray()
         self._corrupt = False
         self._in_fu = False
+        self._after_gap = False
         self._arrival = 0.0
         self.seq_errors = 0
         self.bad_packets = 0
@@ -248,14 +253,15 @@ class RTPDepacketizer:
         gap = self._seq is not None and seq != (self._seq + 1) & 0xFFFF
         if gap:
             self.seq_errors += 1
-            self._corrupt = True
+            if self._ts is not None:
+                self._corrupt = True  # the pending unit lost its tail or a middle part
         self._seq = seq
         if self._ts is not None and ts != self._ts:
             out += self.flush()  # marker of the previous unit was lost
+            self._corrupt = False  # ...and the loss may lie before this unit: after_gap below
         if self._ts is None:
-            # loss between units: this unit may reference a lost frame
-            self._corrupt = self._corrupt or gap
             self._ts, self._arrival = ts, arrival
+            self._after_gap = gap
         payload = pkt[pos:end]
         nal_type = payload[0] & 0x1F
         if 1 <= nal_type <= 23:
@@ -286,8 +292,8 @@ class RTPDepacketizer:
     def flush(self) -> list[AccessUnit]:
         if self._ts is None:
             return []
-        au = AccessUnit(bytes(self._au), self._ts, self._corrupt or self._in_fu, self._arrival)
-        self._au, self._ts, self._corrupt, self._in_fu = bytearray(), None, False, False
+        au = AccessUnit(bytes(self._au), self._ts, self._corrupt or self._in_fu, self._arrival, self._after_gap)
+        self._au, self._ts, self._corrupt, self._in_fu, self._after_gap = bytearray(), None, False, False, False
         return [au] if au.data else []
 
 
@@ -368,7 +374,7 @@ class VideoSource:
         self.state = "waiting"
         self.last_error: str | None = None
         self._counts = dict(received=0, decoded=0, dropped=0, late=0, corrupt=0, skipped=0, reconnects=0,
-                            open_errors=0, callback_errors=0, no_clock=0)
+                            open_errors=0, callback_errors=0, no_clock=0, gaps=0)
         self._cond = threading.Condition()
         self._slot: VideoFrame | None = None
         self._taken_seq = -1
@@ -540,6 +546,9 @@ class VideoSource:
                     self._count("corrupt")
                     need_idr = True
                     continue
+                if au.after_gap:
+                    self._count("gaps")
+                    need_idr = True
                 if need_idr:
                     if not has_idr(au.data):
                         self._count("skipped")

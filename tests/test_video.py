@@ -89,18 +89,18 @@ def test_interrupted_stream_recovers_after_2s():
         with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H, gop=15) as st:
             stream(src, st, 15)
             st.muted = True  # radio dropout: frames encoded, not transmitted
-            sent_gap, got_gap = stream(src, st, 60, first=15, wait=0.0)
+            sent_gap, got_gap = stream(src, st, 62, first=15, wait=0.0)  # 2 s, resume mid-GOP
             assert src.state == "stalled" and not got_gap
             st.muted = False
-            sent, got = stream(src, st, 30, first=75)
+            sent, got = stream(src, st, 30, first=77)
     assert src.state == "streaming"
     assert len(got) >= 10
     for f in got:  # after the gap: right times and clean images (decoding resumed at an IDR)
         assert_image(f, match(sent, f))
     c = src.counters()
     assert c["reconnects"] == 1
-    assert c["corrupt"] >= 1  # the first unit after the gap references lost frames
-    assert c["decoded"] < 105
+    assert c["gaps"] == 1 and c["skipped"] >= 1  # P-frames after the gap reference lost frames
+    assert c["decoded"] < 107
 
 
 def test_sender_restart_and_packet_loss_are_survived():
@@ -114,7 +114,8 @@ def test_sender_restart_and_packet_loss_are_survived():
         assert src.counters()["corrupt"] >= 1
         with H264Streamer(url, W, H, container="rtp") as st:  # new SSRC, new sequence numbers
             sent, got = stream(src, st, 10, first=40)
-        assert got and all(match(sent, f) >= 40 for f in got)
+        # the restarted sender's first frame is an IDR: decoded despite the sequence gap
+        assert got and all(match(sent, f) >= 40 for f in got) and match(sent, got[0]) <= 41
 
 
 def test_latest_hands_out_only_the_newest_and_counts_dropped():
