@@ -61,11 +61,10 @@ def run(args, record_to=None) -> int:
 
     try:
         recorder = None
-        target = record_to or (cfg.resolve(cfg.service.record) if cfg.service.record else None)
-        if target:
+        if record_to:  # tagnav record; otherwise the service honours service.record itself
             from gcs.record import Recorder
 
-            recorder = Recorder(target, cfg)
+            recorder = Recorder(record_to, cfg)
         svc = Service(cfg, recorder=recorder)
     except (ValueError, OSError) as exc:  # a calibration or map that does not load
         log.error("%s", exc)

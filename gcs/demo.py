@@ -14,6 +14,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -36,21 +37,51 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
         return s.getsockname()[1]
 
 
+def tagmap_toml(tagmap) -> str:
+    """A tag map as native TOML (world-frame covariance matrices), readable by load_tagmap."""
+    lines = [f'family = "{tagmap.family}"', f'name = "{tagmap.name}"', ""]
+    for t in tagmap.tags.values():
+        R, p = np.asarray(t.T_it)[:3, :3], np.asarray(t.T_it)[:3, 3]
+        lines += ["[[tags]]", f"id = {t.id}", f"size = {t.size!r}", f"position = {p.tolist()!r}",
+                  f"rotation = {R.tolist()!r}"]
+        if np.any(np.asarray(t.Sigma) != 0):
+            lines += ["[tags.covariance]", 'frame = "world"', f"matrix = {np.asarray(t.Sigma).tolist()!r}"]
+        lines.append("")
+    return "\n".join(lines)
+
+
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
         config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
         startup_timeout: float = 30.0, log=print) -> dict:
-    """Run one demo flight; returns dict(vehicle=summary, trace=..., service=status, ...)."""
+    """Run one demo flight; returns dict(vehicle=summary, trace=..., service=status, ...).
+
+    The service gets the scenario's nominal camera, mount and map; with ``install`` the map
+    carries that level's Sigma_tau (what a TIE-EKF user would write into the site map),
+    while the fake vehicle's camera sees tags perturbed by a sample of it.
+    """
+    from estimator.frames import mount_parameters
     from gcs.config import load_config
     from gcs.service import Service
+    from link.fakevehicle.scenario import load_scenario, tagmap_with_install
 
+    sc = load_scenario(scenario)
+    work = Path(tempfile.mkdtemp(prefix="tagnav-demo-"))
+    if install and install not in sc.install:
+        raise ValueError(f"scenario {sc.name}: no install level {install!r}; expected one of {', '.join(sc.install)}")
+    map_file = work / "map.toml"
+    map_file.write_text(tagmap_toml(tagmap_with_install(sc.tagmap, sc.install[install] if install else None)))
+    camera_file = sc.path.parent / tomllib.loads(sc.path.read_text())["camera"]
+    position, rpy_deg = mount_parameters(sc.T_cv)
     mav_port, video_port, bus_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
     ov = {"mavlink.url": f"udpin:127.0.0.1:{mav_port}", "video.source": f"udp://127.0.0.1:{video_port}",
-          "filter.mode": mode, "bus.listen": [f"tcp/127.0.0.1:{bus_port}"]}
+          "filter.mode": mode, "bus.listen": [f"tcp/127.0.0.1:{bus_port}"], "map.file": str(map_file),
+          "camera.position": [float(x) for x in position], "camera.rpy_deg": [float(x) for x in rpy_deg]}
+    ov["camera.calibration"] = str(camera_file)
     ov.update(overrides or {})
     cfg = load_config(config, overrides=ov)
     svc = Service(cfg)
     svc.start()
-    report = Path(tempfile.mkdtemp(prefix="tagnav-demo-")) / "vehicle.json"
+    report = work / "vehicle.json"
     cmd = [sys.executable, "-m", "gcs.cli", "fake-vehicle", "--scenario", scenario, "--duration", str(duration),
            "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--video", f"udp://127.0.0.1:{video_port}",
            "--seed", str(seed), "--report", str(report), "--vehicle-id", cfg.service.vehicle_id,

@@ -119,7 +119,7 @@ class EstimatorCore:
         self.last_seq: int | None = None
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
-                             stale_predictions=0, diverged=0)
+                             stale_predictions=0, diverged=0, coast_predictions=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
@@ -215,6 +215,12 @@ class EstimatorCore:
             else:
                 self._set_state(COASTING, events, "no known tag accepted in view")
 
+        pose, estimate = self._output(capture_time_us, events)
+        timing["total"] = (time.perf_counter() - t_start) * 1e3
+        return FrameResult(seq, capture_time_us, self.state, estimate, pose, det_out, n_unknown, stale, events, timing)
+
+    def _output(self, time_us: int, events: list[str]):
+        """Pose outputs and the estimate to send, or (pose, None) when it is not trustworthy."""
         pose = None
         estimate = None
         if self.state in (TRACKING, COASTING):
@@ -226,20 +232,40 @@ class EstimatorCore:
                 pose = pose_outputs(self.filter.T_vi[0], P, self.T_ned_map[:3, :3], self.T_ned_map[:3, 3])
                 cov = np.asarray(pose["cov_xyz_rpy_ned"])
                 sigma_pos = float(np.sqrt(np.max(np.diag(cov)[:3])))
-                coast_s = (capture_time_us - self.last_tag_time_us) * 1e-6
+                coast_s = (time_us - self.last_tag_time_us) * 1e-6
                 if coast_s > self.cfg["max_coast_s"]:
                     self._lose(events, f"coasting for {coast_s:.1f} s > filter.max_coast_s")
                 elif sigma_pos > self.cfg["max_position_sigma_m"]:
                     self._lose(events, f"position sigma {sigma_pos:.2f} m > filter.max_position_sigma_m")
                 else:
                     quality = int(np.clip(round(100 * (1 - sigma_pos / self.cfg["max_position_sigma_m"])), 0, 100))
-                    estimate = VisionEstimate(time_us=int(capture_time_us),
+                    estimate = VisionEstimate(time_us=int(time_us),
                                               position_ned=np.asarray(pose["position_ned"], dtype=float),
                                               rpy=np.asarray(pose["rpy_ned"], dtype=float), covariance=cov,
                                               reset_counter=self.reset_counter, quality=quality)
                     self.counters["estimates"] += 1
-        timing["total"] = (time.perf_counter() - t_start) * 1e3
-        return FrameResult(seq, capture_time_us, self.state, estimate, pose, det_out, n_unknown, stale, events, timing)
+        return pose, estimate
+
+    def coast(self, time_us: int) -> FrameResult | None:
+        """No frame is coming (video dropout): predict to ``time_us`` on the twists alone.
+
+        Keeps the autopilot's external vision alive through short video gaps with honest,
+        growing covariance; after ``max_coast_s`` without a tag the state goes to lost.
+        """
+        if self.state not in (TRACKING, COASTING) or self.t_filter_us is None or time_us <= self.t_filter_us:
+            return None
+        events: list[str] = []
+        stale = False
+        for dt, v, w, is_stale in self.twists.segments(self.t_filter_us, time_us,
+                                                         int(self.cfg["telemetry_timeout_s"] * 1e6)):
+            self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
+            stale |= is_stale
+        self.t_filter_us = time_us
+        self.twists.prune(time_us)
+        self.counters["coast_predictions"] += 1
+        self._set_state(COASTING, events, "no video")
+        pose, estimate = self._output(time_us, events)
+        return FrameResult(-1, time_us, self.state, estimate, pose, [], 0, stale, events)
 
     def _lose(self, events: list[str], why: str) -> None:
         self.counters["lost"] += 1

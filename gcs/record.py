@@ -9,12 +9,14 @@ Format (little endian): the magic ``b"TNREC1\\n"``, then records of
 - ``M`` meta: config values, resolved calibration/map paths and their text;
 - ``T`` twist: time_us, v_body, w_body, source;
 - ``F`` frame: seq, capture_time_us; payload = the decoded grey image as PNG (lossless);
+- ``C`` coast: time_us (a video gap: the core predicted to it on the twists alone);
 - ``E`` estimate sent live: seq, time_us, position_ned, rpy, covariance, reset_counter.
 The order of records is the order in which the core saw them, so a replay is exact.
 """
 from __future__ import annotations
 
 import json
+import queue
 import struct
 import threading
 from pathlib import Path
@@ -29,11 +31,17 @@ class RecordError(ValueError):
 
 
 class Recorder:
+    """Writes records in call order from its own thread, so PNG encoding and disk writes
+    stay off the estimator's per-frame path."""
+
     def __init__(self, path, cfg):
         self.path = Path(path)
         self._f = open(self.path, "wb")
         self._lock = threading.Lock()
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._f.write(MAGIC)
+        self._thread = threading.Thread(target=self._writer, name="tagnav-recorder", daemon=True)
+        self._thread.start()
         files = {}
         for section, key in (("camera", "calibration"), ("map", "file")):
             p = cfg.resolve(getattr(getattr(cfg, section), key))
@@ -41,11 +49,23 @@ class Recorder:
         self._write(b"M", dict(config=cfg.as_dict(), files=files))
         self.frames = 0
 
-    def _write(self, kind: bytes, header: dict, payload: bytes = b"") -> None:
-        h = json.dumps(header).encode()
-        with self._lock:
-            if self._f.closed:
+    def _write(self, kind: bytes, header: dict, payload=b"") -> None:
+        self._q.put((kind, header, payload))
+
+    def _writer(self) -> None:
+        import cv2
+
+        while True:
+            item = self._q.get()
+            if item is None:
                 return
+            kind, header, payload = item
+            if isinstance(payload, np.ndarray):  # a frame: encode here, losslessly
+                ok, png = cv2.imencode(".png", payload, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                if not ok:
+                    continue
+                payload = png.tobytes()
+            h = json.dumps(header).encode()
             self._f.write(kind + struct.pack("<I", len(h)) + h + struct.pack("<I", len(payload)) + payload)
 
     def twist(self, tw) -> None:
@@ -53,22 +73,24 @@ class Recorder:
                                source=tw.source))
 
     def frame(self, frame) -> None:
-        import cv2
+        self.frames += 1
+        self._write(b"F", dict(seq=int(frame.seq), capture_time_us=int(frame.capture_time_us)), frame.image)
 
-        ok, png = cv2.imencode(".png", frame.image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        if ok:
-            self.frames += 1
-            self._write(b"F", dict(seq=int(frame.seq), capture_time_us=int(frame.capture_time_us)), png.tobytes())
+    def coast(self, time_us: int) -> None:
+        self._write(b"C", dict(time_us=int(time_us)))
 
     def estimate(self, seq: int, est) -> None:
         self._write(b"E", dict(seq=int(seq), time_us=int(est.time_us), position_ned=np.asarray(est.position_ned).tolist(),
                                rpy=np.asarray(est.rpy).tolist(), covariance=np.asarray(est.covariance).tolist(),
                                reset_counter=int(est.reset_counter)))
 
-    def close(self) -> None:
+    def close(self, timeout: float = 10.0) -> None:
         with self._lock:
-            if not self._f.closed:
-                self._f.close()
+            if self._f.closed:
+                return
+            self._q.put(None)
+            self._thread.join(timeout)
+            self._f.close()
 
 
 def read_records(path):
@@ -91,7 +113,7 @@ def read_records(path):
                     raise EOFError
             except (struct.error, EOFError, json.JSONDecodeError, UnicodeDecodeError):
                 raise RecordError(f"{path}: record at byte {offset} is truncated or corrupt") from None
-            if kind not in (b"M", b"T", b"F", b"E"):
+            if kind not in (b"M", b"T", b"F", b"C", b"E"):
                 raise RecordError(f"{path}: unknown record type {kind!r} at byte {offset}")
             offset = f.tell()
             yield kind.decode(), header, payload

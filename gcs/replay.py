@@ -70,6 +70,8 @@ def replay(path, mode: str | None = None, on_result=None) -> dict:
                 results[h["seq"]] = res.estimate
             if on_result:
                 on_result(res)
+        elif kind == "C":
+            core.coast(h["time_us"])
         elif kind == "E":
             live[h["seq"]] = h
     wall = time.perf_counter() - t0

@@ -40,6 +40,10 @@ class Service:
         self.detector = Detector(family=self.tagmap.family, backend=cfg.detector.backend, refine=cfg.detector.refine)
         self.core = EstimatorCore(self.camera, self.tagmap, self.T_cv, self.T_ned_map, vars(cfg.filter), self.detector)
         self.core.state = WAITING
+        if recorder is None and cfg.service.record:
+            from gcs.record import Recorder
+
+            recorder = Recorder(cfg.resolve(cfg.service.record), cfg)
         self.recorder = recorder
         self._twists: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -56,6 +60,8 @@ class Service:
         self._last_status = 0.0
         self._last_telemetry = 0.0
         self._state_published = None
+        self._last_frame_at = time.monotonic()
+        self._last_coast_at = 0.0
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -157,8 +163,10 @@ class Service:
             self._on_events([f"{WAITING} -> {INITIALIZING}: autopilot heartbeat and time sync"])
             self.core.state = INITIALIZING
         if frame is None:
+            self._coast_if_video_gap(now)
             self._periodic(now)
             return
+        self._last_frame_at = now
         t_taken = time.perf_counter()
         if self.recorder is not None:
             self.recorder.frame(frame)
@@ -166,6 +174,25 @@ class Service:
         self._on_events(res.events)
         if self.recorder is not None and res.estimate is not None:
             self.recorder.estimate(res.seq, res.estimate)
+        self._send(res, t_taken)
+        self._periodic(now)
+
+    def _coast_if_video_gap(self, now: float) -> None:
+        """No frame for a while: keep the autopilot fed with twist-only predictions (15 Hz)."""
+        if now - self._last_frame_at < 0.25 or now - self._last_coast_at < 1.0 / 15.0:
+            return
+        t = self.core.twists.latest_time()
+        if t is None:
+            return
+        self._last_coast_at = now
+        if self.recorder is not None:
+            self.recorder.coast(t)
+        res = self.core.coast(t)
+        if res is not None:
+            self._on_events(res.events)
+            self._send(res, time.perf_counter())
+
+    def _send(self, res, t_taken: float) -> None:
         if res.estimate is not None:
             vnow = self.link.vehicle_time_us()
             if vnow is None:
@@ -186,10 +213,9 @@ class Service:
         if self.bus is not None:
             if res.pose is not None:
                 self._publish("pose", self._pose_payload(res))
-            if self.cfg.bus.publish_detections:
+            if self.cfg.bus.publish_detections and res.seq >= 0:
                 self._publish("detections", dict(time_us=res.capture_time_us, frame_seq=res.seq,
                                                  detections=res.detections))
-        self._periodic(now)
 
     def _periodic(self, now: float) -> None:
         if self.bus is not None and (now - self._last_status > 1.0 or self._state_published != self.core.state):

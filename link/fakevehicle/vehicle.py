@@ -108,6 +108,7 @@ class FakeVehicle:
         self.streamer = None
         self.received = dict(VISION_POSITION_ESTIMATE=0, ODOMETRY=0, VISION_SPEED_ESTIMATE=0, STATUSTEXT=0)
         self.render_ms: list[float] = []
+        self.frame_times: list[float] = []   # flight times of the frames streamed
 
     def _renderer(self, T_it: dict) -> Renderer:
         tags = [(i, self.sc.tagmap[i].size, T_it[i]) for i in self.sc.tagmap.ids]
@@ -218,6 +219,7 @@ class FakeVehicle:
             try:
                 self.streamer.send(img, capture_us)
                 self.frames_sent += 1
+                self.frame_times.append(t)
             except OSError as exc:  # nobody listening yet (ICMP unreachable): a real link drops it too
                 log.debug("video send: %s", exc)
             if self.opt.bus is not None and k % 3 == 0:
@@ -247,7 +249,8 @@ class FakeVehicle:
                 self.autopilot.set_clock_offset(self._clock_offset_us * 1e-6)
                 log.info("clock jump of %+.3f s at t = %.1f s", dt, t)
             if sock is not None and t >= next_corrupt:
-                n = max(1, int(f.corrupt_packet_rate * 0.05))
+                # corrupt_packet_rate: junk datagrams per telemetry message (~150 messages/s)
+                n = max(1, int(round(f.corrupt_packet_rate * 150 * 0.05)))
                 for _ in range(n):
                     rng = self._fault_rng
                     junk = bytes(rng.integers(0, 256, size=int(rng.integers(1, 280)), dtype=np.uint8))
@@ -313,8 +316,12 @@ class FakeVehicle:
         lat = np.array([c.latency_ms for c in checks])
         sig = np.array([c.sigma_ned for c in use])
         span = max(1e-9, checks[-1].t - checks[0].t)
+        t_first = checks[0].t
+        after = sum(1 for ft in self.frame_times if ft >= t_first - 1e-6)
         out.update(
             estimates=len(checks), estimate_ratio=len(checks) / max(1, expected),
+            first_estimate_t=t_first,
+            estimate_ratio_after_init=sum(1 for c in checks if c.usec >= 0) / max(1, after),
             rate_hz=(len(checks) - 1) / span if len(checks) > 1 else 0.0,
             position_rmse_m=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
             position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),

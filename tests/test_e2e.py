@@ -1,0 +1,125 @@
+"""End to end on loopback: the fake vehicle (MAVSDK autopilot, rendered H.264 over UDP, Zenoh)
+against the service (pymavlink, PyAV decoding, TIE-EKF), errors measured by the vehicle's
+autopilot side against its ground truth at each estimate's time of validity."""
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gcs.demo import fly
+from gcs.replay import replay
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def perfect(tmp_path_factory):
+    rec = tmp_path_factory.mktemp("rec") / "sls.tnrec"
+    res = fly("sls", duration=20.0, mode="tie", overrides={"service.record": str(rec)}, log=lambda *_: None)
+    res["recording"] = rec
+    return res
+
+
+def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
+    v, s = perfect["vehicle"], perfect["service"]
+    print(json.dumps(v, indent=1))
+    assert v["position_rmse_m"] <= 0.03
+    assert v["yaw_error_max_deg"] <= 1.0
+    # The service waits for two tags before its first estimate (single-tag PnP is ambiguous);
+    # from then on at least 90 % of the frames produce an estimate at the autopilot.
+    assert v["first_estimate_t"] < 4.0
+    assert v["estimate_ratio_after_init"] >= 0.9
+    assert v["received"]["VISION_POSITION_ESTIMATE"] == v["estimates"] >= 0.9 * s["estimates_sent"]
+    assert v["received"]["ODOMETRY"] >= 0.9 * s["estimates_sent"]  # send_odometry is on by default
+    assert v["reset_counter_max"] == 0 and s["state"] in ("tracking", "coasting")
+    assert v["within_2sigma"] >= 0.8  # the covariance sent is honest
+
+
+def test_replay_reproduces_the_live_estimates(perfect):
+    out = replay(perfect["recording"])
+    assert out["compared"] >= 0.9 * out["live_estimates"] > 100
+    assert out["only_live"] == 0 and out["only_replay"] == 0
+    assert out["max_position_difference_m"] < 1e-9
+    assert out["speedup"] > 1.0
+
+
+def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
+    res = fly("sls", duration=20.0, mode="tie", install="all-high", seed=3, log=lambda *_: None)
+    v, p = res["vehicle"], perfect["vehicle"]
+    print(json.dumps(dict(all_high=v, perfect=p), indent=1))
+    assert res["service"]["core"]["lost"] == 0 and res["service"]["core"]["diverged"] == 0
+    assert v["estimate_ratio_after_init"] >= 0.9
+    assert v["position_rmse_m"] < 0.5
+    # Installation error makes the position worse, and the TIE-EKF's covariance grows with it
+    # (eq. [19]); it does not grow enough to cover the error, because the TIE-EKF treats a
+    # tag's fixed misplacement as fresh noise at every frame (see docs/service.md).
+    assert v["position_rmse_m"] > 2 * p["position_rmse_m"]
+    grow = sum(v["sigma_ned_median_m"]) / sum(p["sigma_ned_median_m"])
+    print(f"all-high: RMSE {v['position_rmse_m']:.4f} m, sigma {v['sigma_ned_median_m']}, "
+          f"within 2 sigma {v['within_2sigma']:.0%}; perfect: RMSE {p['position_rmse_m']:.4f} m, "
+          f"sigma {p['sigma_ned_median_m']}, within 2 sigma {p['within_2sigma']:.0%}; sigma grew x{grow:.2f}")
+    assert grow > 1.2
+
+
+def test_faults_dropout_telemetry_loss_moved_tag_junk():
+    res = fly("faults", duration=30.0, mode="tie", log=lambda *_: None)
+    v, s = res["vehicle"], res["service"]
+    print(json.dumps(dict(vehicle=v, service=s), indent=1, default=str))
+    texts = " | ".join(v["statustexts"])
+    # 3 s video dropout: coasting on the twists, lost after max_coast_s, re-initialised
+    # without a restart (reset_counter 1), and tracking again.
+    assert "coasting: no video" in texts and "lost" in texts
+    assert s["core"]["coast_predictions"] > 0 and s["reset_counter"] == 1 and v["reset_counter_max"] == 1
+    # The moved tag (id 2, 15 cm at t = 18 s) is gated, counted and reported.
+    assert s["core"]["tags_gated"] > 30 and s["tags_looking_moved"] == [2]
+    # Junk datagrams are counted, never fatal; telemetry loss made the twists stale.
+    mav = s["mavlink"]
+    assert v["corrupt_packets_sent"] > 100
+    assert mav["rx_bad_crc"] + mav["rx_malformed"] + mav["rx_unknown"] > 0.5 * v["corrupt_packets_sent"]
+    assert s["core"]["stale_predictions"] > 0
+    # Through all of it the estimates stay good.
+    assert v["position_rmse_m"] < 0.05 and v["estimate_ratio_after_init"] > 0.8
+
+
+def test_bad_config_exits_with_the_documented_error(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[filter]\nmode = 'tie'\nsigma_pix = 2.0\n")
+    out = subprocess.run([sys.executable, "-m", "gcs.cli", "run", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert f"{bad}: filter.sigma_pix: unknown key (did you mean 'sigma_px'?)" in out.stderr
+
+
+def test_daemon_stops_cleanly_on_sigterm(tmp_path):
+    from gcs.demo import free_port
+
+    cfg = tmp_path / "svc.toml"
+    base = (ROOT / "configs" / "default.toml").read_text()
+    base = base.replace("calibration = \"cameras/bebop2.yaml\"", f"calibration = \"{ROOT}/configs/cameras/bebop2.yaml\"")
+    base = base.replace("file = \"maps/lab3.toml\"", f"file = \"{ROOT}/configs/maps/lab3.toml\"")
+    base = base.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{free_port()}")
+    base = base.replace("udp://127.0.0.1:5600", f"udp://127.0.0.1:{free_port()}")
+    base = base.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{free_port(1)}")
+    cfg.write_text(base)
+    proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "--config", str(cfg), "--log-format", "json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        line = ""
+        while "service started" not in line and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+        assert "service started" in line, line
+        json.loads(line)  # JSON log lines
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=10)
+        stopped_in = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert rc == 0
+    assert stopped_in < 2.5, stopped_in  # the documented bound is 2 s; slack for a loaded CI machine
