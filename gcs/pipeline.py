@@ -203,7 +203,7 @@ class EstimatorCore:
                 for d in det_out:
                     k = by_id.get(d["id"])
                     if k is not None:
-                        d.update(used=bool(used[k]), gated=bool(gated[k]), nis=float(nis[k]))
+                        d.update(used=bool(used[k]), gated=bool(gated[k]), nis=float(nis[k]) if np.isfinite(nis[k]) else None)
                         st = self.tag_stats.setdefault(d["id"], dict(seen=0, gated=0, recent=[]))
                         st["seen"] += 1
                         st["gated"] += int(gated[k])
