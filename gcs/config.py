@@ -192,6 +192,9 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
     out: dict[str, dict] = {}
     for section, opts in SCHEMA.items():
         out[section] = {k: copy.deepcopy(o.default) for k, o in opts.items()}
+        for k, o in opts.items():  # default files are the shipped ones, wherever the config is
+            if o.kind == "path" and o.default:
+                out[section][k] = str(ROOT / "configs" / o.default)
     for section, table in data.items():
         if section not in SCHEMA:
             raise ConfigError(f"{source}: [{section}]: unknown section; expected one of {', '.join(SCHEMA)}")
