@@ -9,6 +9,12 @@ first, :meth:`estimator.camera.Camera.undistort`). Each tag contributes an 8x8 n
 corners through their common installation error; ``mode="ekf"`` is the plain EKF of
 Kayhani et al. 2022 (Sigma_tau = 0) with the same code.
 
+Beyond the paper (docs/schmidt.md): ``mode="schmidt"`` augments the state with the
+installation error eps_tau of each tag in view as a *consider* state (cross-covariances
+propagated and updated, the tag errors' mean and covariance kept at the map's prior), so
+repeated views of a misplaced tag are correlated; ``mode="augmented"`` estimates eps_tau as
+well (full gain), for the tag audit. Both keep ``P`` as the 6x6 pose block.
+
 Everything is batched: ``TagEKF(batch=B)`` runs B independent filters (the Monte Carlo's
 iterations) with per-filter visibility masks; B = 1 is the live service. Arrays are
 ``(B, ...)``; there is no Python loop over the batch.
@@ -24,7 +30,9 @@ from estimator import lie
 from estimator.camera import Camera
 from estimator.tagmap import TagMap, tag_corners
 
-MODES = ("tie", "ekf")
+MODES = ("tie", "ekf", "schmidt", "augmented")
+#: Modes whose state is augmented with per-tag installation errors (docs/schmidt.md).
+JOINT_MODES = ("schmidt", "augmented")
 #: Default map -> NED rotation: the map is ENU-like (x_ned = y_map, y_ned = x_map, z_ned = -z_map).
 R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _EYE6 = np.eye(6)
@@ -175,17 +183,22 @@ class FilterConfig:
     """Filter options. ``mode``: "tie" (TIE-EKF) or "ekf" (Sigma_tau = 0); ``sigma_px``: pixel
     noise std of a corner (ideal pixels); ``gate_prob``: chi-square probability of the
     per-tag innovation gate (8 dof); ``min_depth``: a tag with a corner closer than this (m)
-    in front of the camera, or behind it, is not used."""
+    in front of the camera, or behind it, is not used. "schmidt" / "augmented": the consider /
+    fully augmented filters of docs/schmidt.md; ``max_tags``: how many tag errors their state
+    holds at most (least recently seen tags are marginalised out first)."""
 
     mode: str = "tie"
     sigma_px: float = 1.0
     gate_prob: float = 0.999
     gating: bool = True
     min_depth: float = 0.05
+    max_tags: int = 8
 
     def __post_init__(self):
         if self.mode not in MODES:
-            raise ValueError(f"FilterConfig.mode: unknown mode {self.mode!r}; expected 'tie' or 'ekf'")
+            raise ValueError(f"FilterConfig.mode: unknown mode {self.mode!r}; expected one of {', '.join(MODES)}")
+        if isinstance(self.max_tags, bool) or not isinstance(self.max_tags, (int, np.integer)) or self.max_tags < 1:
+            raise ValueError(f"FilterConfig.max_tags: must be an integer >= 1, got {self.max_tags!r}")
         if not (np.isfinite(self.sigma_px) and self.sigma_px > 0):
             raise ValueError(f"FilterConfig.sigma_px: must be > 0, got {self.sigma_px}")
         if not 0.0 < self.gate_prob < 1.0:
@@ -230,6 +243,19 @@ class TagEKF:
         self.config = config if config is not None else FilterConfig()
         self.batch = int(batch)
         self._gate = self.config.gate
+        self.joint = self.config.mode in JOINT_MODES
+        if self.joint:
+            # Fixed-size joint state [dxi; eps_1 .. eps_N] per filter; empty slots hold zero
+            # rows/columns, so every filter of the batch runs the same array code.
+            self.n_slots = max(1, min(int(self.config.max_tags), len(tagmap)))
+            D = 6 + 6 * self.n_slots
+            self.P_joint = np.zeros((self.batch, D, D))
+            self.slot_ids = np.full((self.batch, self.n_slots), -1, dtype=np.int64)
+            self.slot_seen = np.zeros((self.batch, self.n_slots), dtype=np.int64)
+            # Tag mean poses exp(eps_hat^) T_bar_it per slot (stay T_bar_it in "schmidt").
+            self.T_it_hat = np.broadcast_to(np.eye(4), (self.batch, self.n_slots, 4, 4)).copy()
+            self.n_marginalised = 0
+            self._step = 0
         self.T_vi = np.broadcast_to(np.eye(4), (self.batch, 4, 4)).copy()
         self.P = np.broadcast_to(np.eye(6), (self.batch, 6, 6)).copy()
         self.initialized = False
@@ -242,8 +268,21 @@ class TagEKF:
         self._cache: dict[tuple, tuple] = {}
 
     # ------------------------------------------------------------------ state
+    @property
+    def P(self) -> np.ndarray:
+        """Pose covariance (B, 6, 6) of dxi; in the joint modes a view of P_joint's pose block."""
+        return self.P_joint[:, :6, :6] if self.joint else self._P
+
+    @P.setter
+    def P(self, value) -> None:
+        if self.joint:
+            self.P_joint[:, :6, :6] = value
+        else:
+            self._P = value
+
     def initialize(self, T_vi, P) -> None:
-        """Set the state: T_vi (B, 4, 4) or (4, 4), P (B, 6, 6) or (6, 6)."""
+        """Set the state: T_vi (B, 4, 4) or (4, 4), P (B, 6, 6) or (6, 6). In the joint modes
+        the tag errors leave the state (they re-enter at their prior when next seen)."""
         T = lie.check_transform(T_vi, "T_vi")
         Pm = np.asarray(P, dtype=float)
         if Pm.shape[-2:] != (6, 6) or Pm.ndim not in (2, 3) or not np.all(np.isfinite(Pm)):
@@ -254,6 +293,11 @@ class TagEKF:
         if np.abs(Pm - np.swapaxes(Pm, -1, -2)).max() > 1e-9 * max(np.abs(Pm).max(), 1e-300):
             raise ValueError("initialize: P is not symmetric")
         self.T_vi = np.broadcast_to(T, (self.batch, 4, 4)).copy()
+        if self.joint:
+            self.P_joint[:] = 0.0
+            self.slot_ids[:] = -1
+            self.slot_seen[:] = 0
+            self.T_it_hat[:] = np.eye(4)
         self.P = np.broadcast_to(_sym(Pm), (self.batch, 6, 6)).copy()
         self.initialized = True
         self.n_resets += 1
@@ -286,6 +330,13 @@ class TagEKF:
             raise ValueError(f"predict: Sigma_w must be (6, 6) or ({B}, 6, 6), got {Sw.shape}")
         Xi, F = se3_exp_adjoint(xi)
         self.T_vi = Xi @ self.T_vi
+        if self.joint:
+            # Tag errors are constant: P_pp <- F P_pp F^T + Q, P_pe <- F P_pe, P_ee unchanged.
+            Pj = self.P_joint
+            Pj[:, :6, :] = F @ Pj[:, :6, :]
+            Pj[:, :, :6] = Pj[:, :, :6] @ np.swapaxes(F, -1, -2)
+            Pj[:, :6, :6] = _sym(Pj[:, :6, :6] + (dt * dt) * Sw)
+            return
         self.P = _sym(F @ self.P @ np.swapaxes(F, -1, -2) + (dt * dt) * Sw)
 
     # ------------------------------------------------------------------ update
@@ -346,6 +397,8 @@ class TagEKF:
         if bad.any():
             b, j = np.argwhere(bad)[0]
             raise ValueError(f"update: corners of tag id {ids[j]} (filter {b}) are not finite")
+        if self.joint:
+            return self._update_joint(ids, y_meas, vis)
         p_map, L_tau, has_sigma = self._tag_arrays(ids)
         cfg = self.config
 
@@ -417,6 +470,146 @@ class TagEKF:
         self.n_gated += int(gated.sum())
         self.n_behind += int(behind.sum())
         return UpdateResult(used, gated, nis, behind, ids=list(ids))
+
+    # ------------------------------------------------------------------ joint (schmidt / augmented)
+    def _joint_tag_arrays(self, ids: tuple):
+        """T_bar_it (M, 4, 4), Sigma_tau (M, 6, 6), corners in the tag frame (M, 4, 3), cached."""
+        key = ("joint",) + ids
+        hit = self._cache.get(key)
+        if hit is None:
+            missing = [i for i in ids if i not in self.tagmap]
+            if missing:
+                raise ValueError(f"update: tag id {missing[0]} is not in the tag map {self.tagmap.name!r}")
+            T_bar, Sigma, sizes = self.tagmap.arrays(ids)
+            hit = (T_bar, Sigma, tag_corners(1.0)[None] * sizes[:, None, None])
+            if len(self._cache) > 256:
+                self._cache.clear()
+            self._cache[key] = hit
+        return hit
+
+    def _find_slots(self, ids) -> np.ndarray:
+        """Slot (B, M) of each tag in each filter's state, -1 if not in it."""
+        slot = np.full((self.batch, len(ids)), -1, dtype=np.int64)
+        for j, tid in enumerate(ids):
+            match = self.slot_ids == tid
+            slot[:, j] = np.where(match.any(1), match.argmax(1), -1)
+        return slot
+
+    def _enter_tags(self, ids, slot, want, T_bar, Sigma) -> np.ndarray:
+        """Give a slot to each wanted tag not yet in the state: an empty one, else that of the
+        least recently seen tag not in this frame (marginalised out: its rows and columns are
+        dropped). The new tag enters at its prior: P_ee = Sigma_tau, P_pe = 0, mean T_bar.
+        Returns ``want`` restricted to tags that have a slot."""
+        prot = np.zeros(self.slot_ids.shape, dtype=bool)
+        for j, tid in enumerate(ids):
+            prot |= (self.slot_ids == tid) & want[:, j:j + 1]
+        rows = np.arange(self.batch)
+        for j in range(len(ids)):
+            need = want[:, j] & (slot[:, j] < 0)
+            if not need.any():
+                continue
+            score = np.where(self.slot_ids < 0, -1.0, self.slot_seen.astype(float))
+            score[prot] = np.inf
+            s = score.argmin(1)
+            ok = need & np.isfinite(score[rows, s])
+            want[need & ~ok, j] = False              # more tags in view than slots: not used
+            b, s = rows[ok], s[ok]
+            if b.size == 0:
+                continue
+            self.n_marginalised += int((self.slot_ids[b, s] >= 0).sum())
+            idx = 6 + 6 * s[:, None] + np.arange(6)                    # (n, 6) state indices
+            self.P_joint[b[:, None], idx, :] = 0.0
+            self.P_joint[b[:, None], :, idx] = 0.0
+            self.P_joint[b[:, None, None], idx[:, :, None], idx[:, None, :]] = Sigma[j]
+            self.slot_ids[b, s] = ids[j]
+            self.T_it_hat[b, s] = T_bar[j]
+            slot[b, j] = s
+            prot[b, s] = True
+        return want
+
+    def _update_joint(self, ids: tuple, y_meas, vis) -> UpdateResult:
+        """Consider (Schmidt) or fully augmented update on the joint error [dxi; eps_tau].
+
+        For tag j: H_j = [G_j, E'_j] on (pose, slot of j) (eqs. [13], [18b]);
+        S = H P H^T + sigma_px^2 1, K = P H^T S^-1 with, in "schmidt", the tag rows of K set
+        to zero (the Schmidt-Kalman gain: the map's prior is never "corrected" by one flight);
+        Joseph form P <- (1 - K H) P (1 - K H)^T + K R K^T with that gain, so P_ee stays at
+        the prior and P_pe is updated. Per-tag NIS nu_j^T (H_j P H_j^T + R_j)^-1 nu_j for the
+        8-dof gate, as in the TIE-EKF but with the pose-tag correlation.
+        """
+        B, M, N = self.batch, len(ids), self.n_slots
+        cfg = self.config
+        T_bar, Sigma, P_tag = self._joint_tag_arrays(ids)
+        slot = self._find_slots(ids)
+        rows = np.arange(B)[:, None]
+        # Tag mean poses: the state's where the tag is in it, the map's otherwise.
+        T_hat = np.where((slot >= 0)[..., None, None], self.T_it_hat[rows, np.maximum(slot, 0)], T_bar[None])
+        p_map = np.einsum("bmij,mnj->bmni", T_hat[..., :3, :3], P_tag) + T_hat[..., None, :3, 3]
+        T = self.T_vi
+        y_pred, Zc, G = _project_and_jacobian(T[:, None, None, :3, :3], T[:, None, None, :3, 3], p_map,
+                                              self.T_cv[:3, :3], self.T_cv[:3, 3], self.camera.K)
+        front = (Zc > cfg.min_depth).all(axis=-1)
+        behind = vis & ~front
+        cand = self._enter_tags(ids, slot, vis & front, T_bar, Sigma)
+        G = G.reshape(B, M, 8, 6) * cand[..., None, None]
+        nu = np.where(cand[..., None, None], y_meas - y_pred, 0.0).reshape(B, M, 8)
+        Ep = G @ lie.adjoint(T, validate=False)[:, None]                  # E' = G Ad(T_vi)
+        H = np.zeros((B, M, 8, 1 + N, 6))
+        H[:, :, :, 0] = G
+        b_i, j_i = np.nonzero(cand)
+        H[b_i, j_i, :, 1 + slot[b_i, j_i]] = Ep[b_i, j_i]
+        H = H.reshape(B, M, 8, 6 + 6 * N)
+        Pj = self.P_joint
+        s2 = cfg.sigma_px ** 2
+        eye8 = np.eye(8)
+        PHt = Pj[:, None] @ np.swapaxes(H, -1, -2)                       # (B, M, D, 8)
+        S_j = H @ PHt + s2 * eye8
+        nis_all = np.einsum("bmi,bmi->bm", nu, np.linalg.solve(S_j, nu[..., None])[..., 0])
+        nis = np.where(cand, nis_all, np.nan)
+        empty = np.zeros((B, M), dtype=bool)
+        gated = cand & (nis_all > self._gate) if cfg.gating else empty
+        used = cand & ~gated
+        self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
+        self._step += 1
+
+        # Stacked update over the used tags; unused tags have zero rows and zero innovation,
+        # so they contribute nothing (each filter updates as if run alone).
+        Hs = (H * used[..., None, None]).reshape(B, 8 * M, -1)
+        nus = (nu * used[..., None]).reshape(B, 8 * M)
+        PHs = Pj @ np.swapaxes(Hs, -1, -2)                                # (B, D, 8M)
+        S = Hs @ PHs + s2 * np.eye(8 * M)
+        K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHs, -1, -2)), -1, -2)   # P H^T S^-1 (S symmetric)
+        if cfg.mode == "schmidt":
+            K[:, 6:] = 0.0
+        IKH = np.eye(Pj.shape[-1]) - K @ Hs
+        self.P_joint = _sym(IKH @ Pj @ np.swapaxes(IKH, -1, -2) + s2 * (K @ np.swapaxes(K, -1, -2)))
+        dx = (K @ nus[..., None])[..., 0]
+        self.T_vi = se3_exp_adjoint(dx[:, :6], with_adjoint=False)[0] @ T
+        if cfg.mode == "augmented":
+            de = dx[:, 6:].reshape(B * N, 6)
+            self.T_it_hat = (lie.se3_exp(de) @ self.T_it_hat.reshape(B * N, 4, 4)).reshape(B, N, 4, 4)
+        self.n_updates += 1
+        self.n_gated += int(gated.sum())
+        self.n_behind += int(behind.sum())
+        return UpdateResult(used, gated, nis, behind, ids=list(ids))
+
+    def tag_states(self, b: int = 0) -> dict:
+        """The tag errors filter ``b`` holds: ``{tag_id: dict(eps (6,), Sigma_eps (6, 6),
+        P_pe (6, 6), last_seen)}`` with eps = log(T_hat_it T_bar_it^-1) the world-frame left
+        error of eq. [16] (zero in "schmidt") and Sigma_eps its covariance (the prior in
+        "schmidt"). Empty outside the joint modes."""
+        if not self.joint:
+            return {}
+        out = {}
+        for s, tid in enumerate(self.slot_ids[b].tolist()):
+            if tid < 0:
+                continue
+            i = 6 + 6 * s
+            T_bar = self.tagmap[tid].T_it
+            eps = lie.se3_log(self.T_it_hat[b, s] @ lie.se3_inverse(T_bar), validate=False)
+            out[tid] = dict(eps=eps, Sigma_eps=self.P_joint[b, i:i + 6, i:i + 6].copy(),
+                            P_pe=self.P_joint[b, :6, i:i + 6].copy(), last_seen=int(self.slot_seen[b, s]))
+        return out
 
     def update_detections(self, detections) -> UpdateResult:
         """Batch-1 update from detector output: objects with ``.tag_id`` and ``.corners``

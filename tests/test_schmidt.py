@@ -1,0 +1,167 @@
+"""Consider (Schmidt) and augmented TIE filters: equivalences, batching, marginalisation, NEES."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimator import lie
+from estimator.ekf import FilterConfig, TagEKF, measurement_model
+from link.fakevehicle.scenario import load_scenario, sample_tag_poses, simulate_measurements, tagmap_with_install
+
+SC = load_scenario("sls")
+IDS = SC.tagmap.ids
+T_BAR, _, SIZES = SC.tagmap.arrays(IDS)
+DT = 1.0 / SC.rate_hz
+
+
+def _flight(n_steps, B, level="all-high", seed=0, t0=0.0):
+    """Truth, noisy twists and corners of B simulated flights of the SLS scenario."""
+    rng = np.random.default_rng(seed)
+    inst = SC.install[level]
+    T_tags = np.broadcast_to(T_BAR, (B,) + T_BAR.shape).copy()
+    cols = [IDS.index(i) for i in inst.ids]
+    T_tags[:, cols] = sample_tag_poses(SC.tagmap, inst.ids, inst.Sigma, rng, B)
+    t = t0 + np.arange(n_steps + 1) * DT
+    T_true = SC.trajectory.pose(t)
+    v, w = SC.trajectory.twist(t[:-1] + 0.5 * DT)
+    v = v[:, None] + SC.sigma_v * rng.standard_normal((n_steps, B, 3))
+    w = w[:, None] + SC.sigma_w * rng.standard_normal((n_steps, B, 3))
+    c, vis = simulate_measurements(SC.camera, SC.T_cv, T_true[1:, None], T_tags[None], SIZES, SC.sigma_px, rng)
+    d0 = rng.standard_normal((B, 6)) @ np.linalg.cholesky(SC.P0).T
+    return dict(T_true=T_true, T_tags=T_tags, v=v, w=w, c=c, vis=vis, T0=lie.se3_exp(d0) @ T_true[0],
+                tagmap=tagmap_with_install(SC.tagmap, inst))
+
+
+def _run(f, fl, steps=None, drop=None):
+    f.initialize(fl["T0"], np.broadcast_to(SC.P0, (f.batch, 6, 6)))
+    for k in range(steps or len(fl["v"])):
+        f.predict(DT, fl["v"][k], fl["w"][k], SC.Sigma_twist)
+        vis = fl["vis"][k] if drop is None else fl["vis"][k] & drop[k]
+        f.update(IDS, fl["c"][k], vis)
+    return f
+
+
+def test_mode_names_and_max_tags_validated():
+    for m in ("schmidt", "augmented"):
+        assert FilterConfig(mode=m).mode == m
+    with pytest.raises(ValueError, match="mode"):
+        FilterConfig(mode="consider")
+    with pytest.raises(ValueError, match="max_tags"):
+        FilterConfig(mode="schmidt", max_tags=0)
+
+
+def test_schmidt_with_zero_sigma_equals_plain_ekf():
+    fl = _flight(90, 4, seed=1)
+    rng = np.random.default_rng(2)
+    drop = rng.random(fl["vis"].shape) > 0.3
+    m0 = tagmap_with_install(SC.tagmap, None)
+    a = _run(TagEKF(SC.camera, m0, SC.T_cv, FilterConfig(mode="ekf"), batch=4), fl, drop=drop)
+    b = _run(TagEKF(SC.camera, m0, SC.T_cv, FilterConfig(mode="schmidt"), batch=4), fl, drop=drop)
+    np.testing.assert_allclose(b.T_vi, a.T_vi, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(b.P, a.P, rtol=1e-8, atol=1e-14)
+    assert np.all(b.P_joint[:, 6:, :] == 0.0)
+
+
+@pytest.mark.parametrize("mode", ["schmidt", "augmented"])
+def test_batched_equals_per_filter_runs_with_masks_and_marginalisation(mode):
+    B = 4
+    fl = _flight(60, B, seed=3)
+    rng = np.random.default_rng(4)
+    drop = rng.random(fl["vis"].shape) > 0.4
+    cfg = FilterConfig(mode=mode, max_tags=1)        # 2-3 tags in view, 1 slot: tags get marginalised
+    fb = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=B), fl, drop=drop)
+    assert fb.n_marginalised > 0 and fb.P_joint.shape == (B, 12, 12)
+    for b in range(B):
+        one = {k: (x[b:b + 1] if k in ("T0",) else x) for k, x in fl.items()}
+        one.update(v=fl["v"][:, b], w=fl["w"][:, b], c=fl["c"][:, b], vis=fl["vis"][:, b])
+        f1 = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=1), one, drop=drop[:, b])
+        np.testing.assert_allclose(f1.T_vi[0], fb.T_vi[b], atol=1e-9)
+        np.testing.assert_allclose(f1.P_joint[0], fb.P_joint[b], atol=1e-9)
+        assert f1.slot_ids[0].tolist() == fb.slot_ids[b].tolist()
+
+
+def test_schmidt_update_equals_hand_built_consider_update():
+    """One update against the textbook Schmidt-Kalman equations on explicitly stacked H = [G, E']."""
+    fl = _flight(1, 1, seed=5)
+    f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="schmidt", gating=False), batch=1)
+    f.initialize(fl["T0"], SC.P0)
+    f.update(IDS, fl["c"][0], np.ones((1, 3), bool))        # tags enter (P_pe = 0), then one update
+    P0 = f.P_joint[0].copy()
+    T0 = f.T_vi[0].copy()
+    slots = [f.slot_ids[0].tolist().index(i) for i in IDS]
+    f.predict(DT, fl["v"][0, 0], fl["w"][0, 0], SC.Sigma_twist)
+    Xi = lie.se3_exp(-DT * np.concatenate([fl["v"][0, 0], fl["w"][0, 0]]))
+    F = np.eye(P0.shape[0])
+    F[:6, :6] = lie.adjoint(Xi)
+    Q = np.zeros_like(P0)
+    Q[:6, :6] = DT ** 2 * SC.Sigma_twist
+    P = F @ P0 @ F.T + Q
+    T = Xi @ T0
+    np.testing.assert_allclose(f.P_joint[0], P, atol=1e-15)
+    y, G, E = measurement_model(T, SC.T_cv, SC.camera, T_BAR, SIZES)
+    H = np.zeros((24, P.shape[0]))
+    for j, s in enumerate(slots):
+        H[8 * j:8 * j + 8, :6] = G[j]
+        H[8 * j:8 * j + 8, 6 + 6 * s:12 + 6 * s] = E[j]
+    nu = (fl["c"][0, 0] - y).ravel()
+    R = np.eye(24)
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    K[6:] = 0.0
+    A = np.eye(P.shape[0]) - K @ H
+    f.update(IDS, fl["c"][0, 0], np.ones(3, bool))
+    np.testing.assert_allclose(f.P_joint[0], A @ P @ A.T + K @ R @ K.T, atol=1e-12)
+    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(K[:6] @ nu) @ T, atol=1e-12)
+    np.testing.assert_array_equal(f.P_joint[0, 6:, 6:], P0[6:, 6:])      # the prior is never corrected
+    st = f.tag_states()
+    assert sorted(st) == IDS
+    for i in IDS:
+        np.testing.assert_allclose(st[i]["eps"], 0.0, atol=1e-12)
+        np.testing.assert_allclose(st[i]["Sigma_eps"], fl["tagmap"][i].Sigma)
+
+
+def test_augmented_estimates_a_misplaced_tag():
+    """Hover-like start of SLS, tag 1 displaced by 6 cm in the wall plane: the augmented
+    filter's estimate of its installation error converges near the truth, within its 3 sigma."""
+    fl = _flight(300, 1, level="single-high", seed=6)
+    eps_true = np.array([0.06, 0.0, -0.03, 0.0, np.radians(3.0), 0.0])
+    fl["T_tags"][0, 1] = lie.se3_exp(eps_true) @ T_BAR[1]
+    rng = np.random.default_rng(7)
+    t = np.arange(301) * DT
+    c, vis = simulate_measurements(SC.camera, SC.T_cv, fl["T_true"][1:, None], fl["T_tags"][None], SIZES,
+                                   SC.sigma_px, rng)
+    fl.update(c=c, vis=vis)
+    f = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="augmented"), batch=1), fl)
+    st = f.tag_states()[1]
+    err = st["eps"] - eps_true
+    sig = np.sqrt(np.diag(st["Sigma_eps"]))
+    assert np.all(np.abs(err)[[0, 2, 4]] < 3 * sig[[0, 2, 4]] + 1e-9)
+    assert abs(err[0]) < 0.02 and abs(err[2]) < 0.02
+    assert t[-1] > 9.9
+
+
+def test_nees_schmidt_consistent_where_tie_is_overconfident():
+    """The motivating case: long views of misplaced tags. 60 runs of 300 steps, all-low
+    level (where the first-order model holds): the TIE-EKF's average NEES is far above the
+    6-dof 95 % band, the Schmidt filter's inside it (or below its top), and its RMSE smaller."""
+    B, n = 60, 300
+    fl = _flight(n, B, level="all-low", seed=8)
+    res = {}
+    for mode in ("tie", "schmidt"):
+        f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode=mode), batch=B)
+        f.initialize(fl["T0"], np.broadcast_to(SC.P0, (B, 6, 6)))
+        nees = np.zeros(B)
+        se = np.zeros(B)
+        for k in range(n):
+            f.predict(DT, fl["v"][k], fl["w"][k], SC.Sigma_twist)
+            f.update(IDS, fl["c"][k], fl["vis"][k])
+            T = fl["T_true"][k + 1]
+            e = lie.se3_log(T @ lie.se3_inverse(f.T_vi))
+            nees += np.einsum("bi,bi->b", e, np.linalg.solve(f.P, e[..., None])[..., 0])
+            p_est = -np.einsum("bji,bj->bi", f.T_vi[:, :3, :3], f.T_vi[:, :3, 3])
+            se += ((p_est - (-T[:3, :3].T @ T[:3, 3])) ** 2).sum(-1)
+        res[mode] = (float((nees / n).mean()), float(np.sqrt(se / n).mean()))
+    # 95 % band of the mean of B chi2(6) (per-run averages are at most chi2(6)-like): 6 +- 2 sqrt(12 / B)
+    hi = 6.0 + 2.0 * np.sqrt(12.0 / B)
+    assert res["tie"][0] > 3 * hi
+    assert res["schmidt"][0] < hi
+    assert res["schmidt"][1] < res["tie"][1]
