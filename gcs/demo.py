@@ -52,7 +52,7 @@ def tagmap_toml(tagmap) -> str:
 
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
         config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
-        startup_timeout: float = 30.0, log=print) -> dict:
+        startup_timeout: float = 30.0, log=print, monitor=None) -> dict:
     """Run one demo flight; returns dict(vehicle=summary, trace=..., service=status, ...).
 
     The service gets the scenario's nominal camera, mount and map; with ``install`` the map
@@ -88,24 +88,32 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
            "--bus-connect", f"tcp/127.0.0.1:{bus_port}", *vehicle_args]
     if install:
         cmd += ["--install", install]
-    log(f"flying {scenario} for {duration:.0f} s with the {mode} filter (fake vehicle pid follows) ...")
+    log(f"flying {scenario} for {duration:.0f} s with the {mode} filter ...")
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    out_f, err_f = open(work / "vehicle.out", "w+"), open(work / "vehicle.err", "w+")
+    proc = subprocess.Popen(cmd, stdout=out_f, stderr=err_f, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    deadline = t0 + duration + startup_timeout
     try:
-        out, err = proc.communicate(timeout=duration + startup_timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
+        while proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+            if monitor is not None:
+                monitor(svc)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+            raise RuntimeError(f"fake vehicle did not finish within {duration + startup_timeout:.0f} s:\n"
+                               f"{(work / 'vehicle.err').read_text()[-2000:]}")
+        status = svc.status()
+        timing = dict(proc_ms=list(svc.proc_ms), pipeline_ms=list(svc.pipeline_ms), detect_ms=list(svc.detect_ms))
+    finally:
         svc.stop()
-        raise RuntimeError(f"fake vehicle did not finish within {duration + startup_timeout:.0f} s:\n{err[-2000:]}")
-    status = svc.status()
-    svc.stop()
+        out_f.close()
+        err_f.close()
     if proc.returncode != 0 or not report.is_file():
-        raise RuntimeError(f"fake vehicle failed (exit {proc.returncode}):\n{err[-3000:]}")
+        raise RuntimeError(f"fake vehicle failed (exit {proc.returncode}):\n{(work / 'vehicle.err').read_text()[-3000:]}")
     data = json.loads(report.read_text())
     return dict(vehicle=data["summary"], trace=data["trace"], service=status, wall_s=time.monotonic() - t0,
-                scenario=scenario, mode=mode, install=install, duration=duration)
+                scenario=scenario, mode=mode, install=install, duration=duration, timing=timing)
 
 
 def summary_table(res: dict) -> str:
@@ -196,6 +204,7 @@ def run(args) -> int:
     if args.json_out:
         keys = dict(res)
         keys.pop("trace")
+        keys.pop("timing")
         Path(args.json_out).write_text(json.dumps(keys, indent=1, default=str))
         print(f"  summary JSON: {args.json_out}")
     return 0

@@ -55,6 +55,8 @@ class Service:
         self.not_sent = dict(too_old=0, no_clock=0, lost=0)
         self.latencies_ms: list[float] = []      # capture -> sent, on the vehicle clock
         self.proc_ms: list[float] = []            # frame taken -> estimate sent
+        self.pipeline_ms: list[float] = []        # decoded frame available -> estimate sent
+        self.detect_ms: list[float] = []
         self.errors: list[str] = []
         self.started = time.monotonic()
         self._last_status = 0.0
@@ -174,7 +176,9 @@ class Service:
         self._on_events(res.events)
         if self.recorder is not None and res.estimate is not None:
             self.recorder.estimate(res.seq, res.estimate)
-        self._send(res, t_taken)
+        self._send(res, t_taken, arrival=frame.arrival_time)
+        self.detect_ms.append(res.timing_ms.get("detect", 0.0))
+        del self.detect_ms[:-2000]
         self._periodic(now)
 
     def _coast_if_video_gap(self, now: float) -> None:
@@ -192,7 +196,7 @@ class Service:
             self._on_events(res.events)
             self._send(res, time.perf_counter())
 
-    def _send(self, res, t_taken: float) -> None:
+    def _send(self, res, t_taken: float, arrival: float | None = None) -> None:
         if res.estimate is not None:
             vnow = self.link.vehicle_time_us()
             if vnow is None:
@@ -207,7 +211,9 @@ class Service:
                     self.sent += 1
                     self.latencies_ms.append(age_ms)
                     self.proc_ms.append((time.perf_counter() - t_taken) * 1e3)
-                    del self.latencies_ms[:-2000], self.proc_ms[:-2000]
+                    if arrival is not None:  # decoded frame available -> estimate sent
+                        self.pipeline_ms.append((time.monotonic() - arrival) * 1e3)
+                    del self.latencies_ms[:-2000], self.proc_ms[:-2000], self.pipeline_ms[:-2000]
         elif res.state == LOST:
             self.not_sent["lost"] += 1
         if self.bus is not None:

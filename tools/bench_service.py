@@ -1,0 +1,103 @@
+"""Benchmark the whole service against the fake vehicle on loopback.
+
+    python tools/bench_service.py [--duration 30] [--resolutions 856x480,1280x720]
+
+Per resolution, one SLS flight at 30 fps: per-frame processing time in the service
+(frame taken -> estimate sent: detect, predict, update, send; and decoded frame available
+-> sent), end-to-end latency (capture at the fake vehicle -> estimate received by its
+autopilot side, on the vehicle clock), the estimate rate, and the service process's memory
+(RSS) at the start and end of the steady part of the flight. Use ``--duration 600`` for
+the 10-minute soak. Targets on a 2-core machine: processing <= 8 ms median, end to end
+<= 50 ms median, sustained 30 fps, no memory growth.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _rss_mb() -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def scenario_at(width: int, height: int, work: Path) -> str:
+    """SLS with the Bebop 2 camera scaled to width x height (same field of view)."""
+    from estimator.camera import load_camera
+
+    sls = (ROOT / "configs" / "scenarios" / "sls.toml").read_text()
+    if (width, height) == (856, 480):
+        return str(ROOT / "configs" / "scenarios" / "sls.toml")
+    cam = load_camera(ROOT / "configs" / "cameras" / "bebop2.yaml")
+    K = cam.K.copy()
+    K[:2] *= width / cam.width
+    dist = cam.dist.tolist()
+    cam_file = work / f"cam{width}x{height}.yaml"
+    cam_file.write_text(
+        "%YAML:1.0\n---\n"
+        f"image_width: {width}\nimage_height: {height}\n"
+        f"camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: {K.ravel().tolist()}\n"
+        f"distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: {len(dist)}\n   dt: d\n   data: {list(dist)}\n")
+    sc = sls.replace('map = "../maps/lab3.toml"', f'map = "{ROOT / "configs" / "maps" / "lab3.toml"}"')
+    sc = sc.replace('camera = "../cameras/bebop2.yaml"', f'camera = "{cam_file}"')
+    path = work / f"sls{width}x{height}.toml"
+    path.write_text(sc)
+    return str(path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--resolutions", default="856x480,1280x720")
+    ap.add_argument("--mode", default="tie")
+    args = ap.parse_args(argv)
+    from gcs.demo import fly
+
+    rows = []
+    work = Path(tempfile.mkdtemp(prefix="tagnav-bench-"))
+    for res_s in args.resolutions.split(","):
+        w, h = (int(x) for x in res_s.lower().split("x"))
+        mem = []
+        elapsed = [0.0]
+
+        def monitor(_svc):
+            elapsed[0] += 0.5
+            mem.append((elapsed[0], _rss_mb()))
+
+        print(f"flying {args.duration:.0f} s at {w}x{h} ...", file=sys.stderr)
+        r = fly(scenario_at(w, h, work), duration=args.duration, mode=args.mode, log=lambda *_: None, monitor=monitor)
+        t = r["timing"]
+        v = r["vehicle"]
+        steady = [m for (tt, m) in mem if tt >= min(10.0, args.duration / 3)]
+        rows.append(dict(
+            res=f"{w}x{h}", frames=v["frames_sent"], est=v.get("estimates", 0), rate=v.get("rate_hz", 0.0),
+            proc50=np.median(t["proc_ms"]), proc95=np.percentile(t["proc_ms"], 95),
+            pipe50=np.median(t["pipeline_ms"]), det50=np.median(t["detect_ms"]),
+            e2e50=v.get("latency_ms_p50"), e2e95=v.get("latency_ms_p95"),
+            mem0=steady[0] if steady else float("nan"), mem1=steady[-1] if steady else float("nan"),
+            rmse=v.get("position_rmse_m")))
+    print(f"\nservice benchmark, SLS, {args.duration:.0f} s per resolution, filter {args.mode}\n")
+    hdr = (f"{'resolution':>10} {'frames':>6} {'estim.':>6} {'rate Hz':>7} {'detect ms':>9} {'proc ms p50/p95':>15} "
+           f"{'decoded->sent':>13} {'e2e ms p50/p95':>14} {'RSS MB start/end':>16} {'RMSE m':>7}")
+    print(hdr)
+    for r in rows:
+        print(f"{r['res']:>10} {r['frames']:6d} {r['est']:6d} {r['rate']:7.1f} {r['det50']:9.2f} "
+              f"{r['proc50']:7.2f}/{r['proc95']:<7.2f} {r['pipe50']:13.2f} {r['e2e50']:6.1f}/{r['e2e95']:<7.1f} "
+              f"{r['mem0']:7.0f}/{r['mem1']:<8.0f} {r['rmse']:7.4f}")
+    print("\ntargets: proc <= 8 ms median, e2e <= 50 ms median, 30 fps sustained, RSS flat")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
