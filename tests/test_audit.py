@@ -1,0 +1,139 @@
+"""Tag audit: batch smoother and augmented filter find the one tag that was moved."""
+import math
+
+import numpy as np
+import pytest
+
+from estimator import lie
+from estimator.smoother import (AuditFrame, OnlineAudit, _solve_arrow, audit_flight, chi2_sf, significance,
+                                tag_motion)
+from link.fakevehicle.scenario import load_scenario, simulate_measurements, tagmap_with_install
+
+SC = load_scenario("sls")
+IDS = SC.tagmap.ids
+T_BAR, _, SIZES = SC.tagmap.arrays(IDS)
+MAP = tagmap_with_install(SC.tagmap, SC.install["all-low"])       # 1 cm / 1 deg stated tolerance
+
+
+def moved_pose(T_bar, d, angle_deg):
+    """The tag displaced by d (map frame) and turned by angle about its own normal (tag z)."""
+    R = T_bar[:3, :3] @ lie.so3_exp(np.array([0.0, 0.0, math.radians(angle_deg)]))
+    return lie.make_transform(R, T_bar[:3, 3] + d)
+
+
+def simulated_flight(T_tags, duration=30.0, rate=15.0, seed=0):
+    """AuditFrames of SLS without video: ideal-pixel corners + noise, twists + noise."""
+    rng = np.random.default_rng(seed)
+    n_sub = 2
+    dt = 1.0 / rate
+    t = np.arange(int(duration * rate) + 1) * dt
+    T_true = SC.trajectory.pose(t)
+    c, vis = simulate_measurements(SC.camera, SC.T_cv, T_true[:, None], T_tags[None], SIZES, SC.sigma_px, rng)
+    frames = []
+    for k in range(len(t)):
+        segs = []
+        if k:
+            for s in range(n_sub):
+                v, w = SC.trajectory.twist(t[k - 1] + (s + 0.5) * dt / n_sub)
+                segs.append((dt / n_sub, v + SC.sigma_v * rng.standard_normal(3),
+                             w + SC.sigma_w * rng.standard_normal(3)))
+        dets = [(IDS[j], c[k, 0, j]) for j in range(len(IDS)) if vis[k, 0, j]]
+        frames.append(AuditFrame(float(t[k]), segs, dets))
+    return frames, T_true
+
+
+def test_chi2_sf_matches_scipy():
+    from scipy import stats
+    for dof in (1, 3, 6):
+        for x in (0.1, 2.0, 12.6, 40.0):
+            assert chi2_sf(x, dof) == pytest.approx(stats.chi2.sf(x, dof), rel=1e-9, abs=1e-12)
+
+
+def test_arrow_solver_equals_dense_solve():
+    rng = np.random.default_rng(1)
+    K, n = 7, 12
+    J = rng.normal(size=(60, 6 * K + n))
+    H = J.T @ J + np.eye(6 * K + n)
+    for k in range(K):          # make the pose part block tridiagonal
+        for l in range(K):
+            if abs(k - l) > 1:
+                H[6 * k:6 * k + 6, 6 * l:6 * l + 6] = 0.0
+    H += (6 * K + n) * np.eye(6 * K + n)
+    g = rng.normal(size=6 * K + n)
+    A = np.stack([H[6 * k:6 * k + 6, 6 * k:6 * k + 6] for k in range(K)])
+    E = np.stack([np.zeros((6, 6))] + [H[6 * k:6 * k + 6, 6 * k - 6:6 * k] for k in range(1, K)])
+    C = np.stack([H[6 * k:6 * k + 6, 6 * K:] for k in range(K)])
+    x_p, x_t, cov = _solve_arrow(A, E, C, H[6 * K:, 6 * K:], g[:6 * K].reshape(K, 6), g[6 * K:])
+    x = np.linalg.solve(H, g)
+    np.testing.assert_allclose(np.concatenate([x_p.ravel(), x_t]), x, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(cov, np.linalg.inv(H)[6 * K:, 6 * K:], rtol=1e-9, atol=1e-14)
+
+
+def test_audit_flags_the_moved_tag_only_and_measures_it():
+    """Issue acceptance: one tag displaced by 10 cm and rotated by 5 deg, the others where the
+    map says; the audit flags that tag and only that tag, displacement within 2 cm."""
+    d = np.array([0.06, 0.0, -0.08])                     # 10 cm in the wall plane
+    T_tags = T_BAR.copy()
+    T_tags[1] = moved_pose(T_BAR[1], d, 5.0)
+    frames, T_true = simulated_flight(T_tags)
+    res = audit_flight(SC.camera, MAP, SC.T_cv, frames, SC.Sigma_twist, SC.sigma_px, level=0.01)
+    assert res.flagged == [1]
+    a = res.tags[1]
+    assert np.linalg.norm(a.displacement - d) < 0.02
+    assert abs(a.rotation_deg - 5.0) < 1.0
+    for i in (0, 2):
+        assert not res.tags[i].flagged and np.linalg.norm(res.tags[i].displacement) < 0.01
+    # the corrected map puts tag 1 where it really is, with a posterior covariance
+    cm = res.corrected_map(MAP)
+    assert np.linalg.norm(cm[1].T_it[:3, 3] - T_tags[1][:3, 3]) < 0.02
+    assert np.all(np.linalg.eigvalsh(cm[1].Sigma) > 0)
+    # smoothed trajectory vs truth (after the moved tag is released): centimetre level
+    p_s = -np.einsum("kji,kj->ki", res.smoother.T_vi[:, :3, :3], res.smoother.T_vi[:, :3, 3])
+    p_t = -np.einsum("kji,kj->ki", T_true[:, :3, :3], T_true[:, :3, 3])
+    assert np.sqrt(np.mean(np.sum((p_s - p_t[-len(p_s):]) ** 2, -1))) < 0.02
+
+
+def test_audit_of_a_perfect_site_flags_nothing():
+    frames, _ = simulated_flight(T_BAR.copy(), duration=20.0, seed=3)
+    res = audit_flight(SC.camera, MAP, SC.T_cv, frames, SC.Sigma_twist, SC.sigma_px, level=0.01)
+    assert res.flagged == [] and sorted(res.tags) == IDS
+    for a in res.tags.values():
+        assert np.linalg.norm(a.displacement) < 0.01
+
+
+def test_online_audit_reports_the_moved_tag():
+    d = np.array([0.06, 0.0, -0.08])
+    T_tags = T_BAR.copy()
+    T_tags[1] = moved_pose(T_BAR[1], d, 5.0)
+    frames, _ = simulated_flight(T_tags, duration=24.0, seed=4)
+    oa = OnlineAudit(SC.camera, MAP, SC.T_cv, SC.Sigma_twist, SC.sigma_px, level=0.001, window_s=15.0,
+                     every_s=8.0)
+    payloads = [p for fr in frames if (p := oa.add_frame(fr.time, fr.segments, fr.detections)) is not None]
+    assert len(payloads) == 3 and oa.n_runs == 3
+    assert all(p["moved"] == [1] for p in payloads) and oa.moved == [1]
+    t1 = next(t for t in payloads[-1]["tags"] if t["id"] == 1)
+    assert np.linalg.norm(np.array(t1["displacement_m"]) - d) < 0.02
+    assert payloads[-1]["frames"] <= 15.0 * 15 + 1
+
+
+def test_bad_input_is_named():
+    frames, _ = simulated_flight(T_BAR.copy(), duration=1.0)
+    frames[3].detections.append((1, np.zeros((3, 2))))
+    with pytest.raises(ValueError, match="frame 3.*tag id 1"):
+        audit_flight(SC.camera, MAP, SC.T_cv, frames, SC.Sigma_twist)
+    with pytest.raises(ValueError, match="level"):
+        audit_flight(SC.camera, MAP, SC.T_cv, frames, SC.Sigma_twist, level=1.5)
+    with pytest.raises(ValueError, match="no frame"):
+        audit_flight(SC.camera, MAP, SC.T_cv, [AuditFrame(0.0)], SC.Sigma_twist)
+
+
+def test_significance_and_motion_helpers():
+    S = np.diag([1e-4] * 3 + [1e-4] * 3)
+    assert significance(np.zeros(6), 0.5 * S, S)[2] == pytest.approx(1.0)
+    d2, dof, p = significance(np.full(6, 0.1), 0.5 * S, S)
+    assert dof == 6 and d2 == pytest.approx(6 * 0.01 / 0.5e-4) and p < 1e-12
+    T = moved_pose(T_BAR[0], np.array([0.01, 0.02, 0.03]), 3.0)
+    eps = lie.se3_log(T @ lie.se3_inverse(T_BAR[0]))
+    disp, rot = tag_motion(T_BAR[0], eps)
+    np.testing.assert_allclose(disp, [0.01, 0.02, 0.03], atol=1e-12)
+    assert rot == pytest.approx(3.0)
