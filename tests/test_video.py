@@ -156,9 +156,12 @@ def test_arrival_timestamps_go_through_the_clock_model():
             sent, got = stream(src, st, 10)
     assert len(got) >= 8
     for f in got[1:]:
-        # capture = arrival of the first datagram - 40 ms, on the vehicle clock (+5 s)
-        t_true = min(sent, key=lambda s: abs(s + 5_000_000 - 40_000 - f.capture_time_us))
-        assert abs(t_true + 5_000_000 - 40_000 - f.capture_time_us) < 30_000
+        # capture = arrival of the frame's first datagram - 40 ms, on the vehicle clock (+5 s):
+        # after the frame was sent and before it was decoded (no bound on the machine's load).
+        t_sent = f.source_pts * 100 // 9  # the stream's 90 kHz stamp: the send time (local monotonic us)
+        lo = min(sent, key=lambda s: abs(s - t_sent)) + 5_000_000 - 40_000
+        hi = clock.to_vehicle_us(f.arrival_time) - 40_000
+        assert lo - 1000 <= f.capture_time_us <= hi + 1000
 
 
 def test_pts_wraps_at_33_bits_without_a_jump():
