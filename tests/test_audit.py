@@ -137,3 +137,23 @@ def test_significance_and_motion_helpers():
     disp, rot = tag_motion(T_BAR[0], eps)
     np.testing.assert_allclose(disp, [0.01, 0.02, 0.03], atol=1e-12)
     assert rot == pytest.approx(3.0)
+
+
+def test_audit_outputs_corrected_map_png_and_json(tmp_path):
+    import json as _json
+
+    from estimator.tagmap import parse_tagmap_toml
+    from tools.audit import report_table, write_outputs
+    T_tags = T_BAR.copy()
+    T_tags[2] = moved_pose(T_BAR[2], np.array([-0.05, 0.0, 0.05]), -3.0)
+    frames, _ = simulated_flight(T_tags, duration=20.0, seed=5)
+    res = audit_flight(SC.camera, MAP, SC.T_cv, frames, SC.Sigma_twist, SC.sigma_px, level=0.01)
+    assert res.flagged == [2]
+    write_outputs(res, MAP, tmp_path / "m.toml", tmp_path / "a.png", tmp_path / "a.json")
+    cm = parse_tagmap_toml((tmp_path / "m.toml").read_text(), "m.toml")
+    assert np.linalg.norm(cm[2].T_it[:3, 3] - T_tags[2][:3, 3]) < 0.02
+    np.testing.assert_allclose(cm[2].Sigma, res.tags[2].cov, rtol=1e-8, atol=1e-14)
+    assert (tmp_path / "a.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rep = _json.loads((tmp_path / "a.json").read_text())
+    assert rep["flagged"] == [2] and [t["id"] for t in rep["tags"]] == IDS
+    assert "MOVED" in report_table(res).splitlines()[3]
