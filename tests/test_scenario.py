@@ -145,7 +145,7 @@ def test_sampled_installation_errors_have_the_configured_covariance():
 
 def test_paper_levels_as_configured():
     sc = load_scenario("sls")
-    assert sorted(sc.install) == ["all-high", "all-low", "single-high", "single-low"]
+    assert {"all-high", "all-low", "single-high", "single-low"} <= set(sc.install)
     assert sc.install["single-low"].ids == (1,) and sc.install["all-high"].ids == (0, 1, 2)
     np.testing.assert_allclose(np.sqrt(np.diag(sc.install["all-high"].Sigma[0])),
                                [0.05, 0, 0.05, 0, np.radians(5), 0], atol=1e-15)
@@ -154,6 +154,18 @@ def test_paper_levels_as_configured():
     assert np.all(sc.tagmap[1].Sigma == 0)      # the nominal map is not modified
     ext = load_scenario("3dc").install["extreme"]
     np.testing.assert_allclose(np.sqrt(np.diag(ext.Sigma[2])), [0.05] * 3 + [np.radians(5)] * 3)
+
+
+def test_tag_frame_levels_are_about_the_tag_centre():
+    """frame = "tag": sampled errors move each tag about its own centre, in its own axes."""
+    sc = load_scenario("sls")
+    spec = sc.install["all-high-tag"]
+    T = sample_tag_poses(sc.tagmap, spec.ids, spec.Sigma, np.random.default_rng(0), 4000)
+    for k, i in enumerate(spec.ids):
+        T_bar = sc.tagmap[i].T_it
+        eps_t = lie.se3_log(lie.se3_inverse(T_bar) @ T[:, k])      # right, tag-frame error
+        sd = eps_t.std(axis=0)
+        np.testing.assert_allclose(sd, [0.05, 0.05, 0, 0, 0, np.radians(5)], rtol=0.05, atol=1e-9)
 
 
 def test_sll_truth_mount_differs_from_nominal():

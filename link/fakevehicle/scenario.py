@@ -26,7 +26,7 @@ import numpy as np
 from estimator import lie
 from estimator.camera import Camera, load_camera
 from estimator.frames import camera_mount
-from estimator.tagmap import TagMap, load_tagmap, tag_corners
+from estimator.tagmap import TagMap, covariance_tag_to_world, load_tagmap, tag_corners
 
 __all__ = [
     "Scenario", "InstallSpec", "FaultSpec", "ScenarioError", "Trajectory", "LineTrajectory",
@@ -531,13 +531,18 @@ def parse_scenario(text: str, path) -> Scenario:
             if i not in tagmap:
                 raise t.err("ids", f"tag id {i} is not in the map {map_path} (ids {tagmap.ids})")
         frame = t.get("frame", "world", str)
-        if frame != "world":
-            raise t.err("frame", f"only 'world' (eq. [16], map axes) is supported, got {frame!r}")
+        if frame not in ("world", "tag"):
+            raise t.err("frame", f"expected 'world' (eq. [16], map axes about the map origin) or 'tag' "
+                                 f"(the tag's own axes, about its centre), got {frame!r}")
         sx, sr = t.vec("sigma_xyz", 3), t.vec("sigma_rpy_deg", 3)
         if np.any(sx < 0) or np.any(sr < 0):
             raise t.err("sigma_xyz", "standard deviations must be >= 0")
         S = install_sigma(sx, sr)
-        install[level] = InstallSpec(level, tuple(ids), np.repeat(S[None], len(ids), axis=0))
+        if frame == "tag":  # right perturbation T_bar exp(eps_t^) as the left one of eq. [16]
+            Sig = np.stack([covariance_tag_to_world(tagmap[i].T_it, S) for i in ids])
+        else:
+            Sig = np.repeat(S[None], len(ids), axis=0)
+        install[level] = InstallSpec(level, tuple(ids), 0.5 * (Sig + np.swapaxes(Sig, -1, -2)))
         t.done()
     inst.done()
 
