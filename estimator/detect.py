@@ -275,11 +275,13 @@ class Detector:
                                                 refine_edges=int(self.refine))
             self._order = np.array(APRILTAG3_TO_CONVENTION)
 
-    def detect(self, image, camera: Camera | None = None) -> list[Detection]:
+    def detect(self, image, camera: Camera | None = None, rois=None) -> list[Detection]:
         """Detections in ``image`` (see to_gray for accepted inputs), sorted by tag id.
 
         With ``camera``, corners are undistorted once to ideal pinhole pixels; the frame
-        must then have the camera's size.
+        must then have the camera's size. ``rois``: optional boxes (x0, y0, x1, y1) in image
+        pixels; only they are searched (a tracker that knows where its tags are saves the
+        full-frame search), corners are refined on the whole image as usual.
         """
         gray = to_gray(image)
         if camera is not None and gray.shape != (camera.height, camera.width):
@@ -287,7 +289,23 @@ class Detector:
                                  f"is calibrated for {camera.width}x{camera.height}")
         if min(gray.shape) < MIN_IMAGE_SIDE:
             return []
-        raw = self._detect_opencv(gray, camera) if self.backend == "opencv" else self._detect_apriltag3(gray)
+        if rois is None:
+            raw = self._detect_opencv(gray, camera) if self.backend == "opencv" else self._detect_apriltag3(gray)
+        else:
+            raw, seen = [], set()
+            H, W = gray.shape
+            for box in rois:
+                x0, y0, x1, y1 = (int(round(v)) for v in box)
+                x0, y0, x1, y1 = max(0, x0), max(0, y0), min(W, x1), min(H, y1)
+                if x1 - x0 < MIN_IMAGE_SIDE or y1 - y0 < MIN_IMAGE_SIDE:
+                    continue
+                crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
+                found = (self._detect_opencv(crop, None, full=gray, offset=(x0, y0), camera_full=camera)
+                         if self.backend == "opencv" else self._detect_apriltag3(crop, offset=(x0, y0)))
+                for item in found:
+                    if item[0] not in seen:  # overlapping boxes: keep the first sighting
+                        seen.add(item[0])
+                        raw.append(item)
         out = []
         for tag_id, raw_corners, hamming, ideal_corners in raw:
             quality, sampled_hamming = self._sampler.measure(gray, raw_corners, tag_id)
@@ -305,11 +323,15 @@ class Detector:
         out.sort(key=lambda d: d.tag_id)
         return out
 
-    def _detect_opencv(self, gray: np.ndarray, camera: Camera | None):
+    def _detect_opencv(self, gray: np.ndarray, camera: Camera | None, full=None, offset=(0, 0), camera_full=None):
+        """``gray`` may be a crop of ``full`` at ``offset``: corners come back in full-image pixels."""
         corners, ids, _ = self._aruco.detectMarkers(gray)
         if ids is None or len(ids) == 0:
             return []
         c = np.stack([np.asarray(k, dtype=np.float64).reshape(4, 2) for k in corners])[:, np.argsort(self._order)]
+        if full is not None:
+            c = c + np.asarray(offset, dtype=np.float64)
+            gray, camera = full, camera_full
         ideal = [None] * len(c)
         if self.refine:
             c, c_ideal = refine_corners(gray, c, family_info(self.family).width_at_border, camera)
@@ -317,10 +339,10 @@ class Detector:
                 ideal = list(c_ideal)
         return [(int(i), k, None, kk) for k, kk, i in zip(c, ideal, ids.ravel())]
 
-    def _detect_apriltag3(self, gray: np.ndarray):
+    def _detect_apriltag3(self, gray: np.ndarray, offset=(0, 0)):
         res = []
         for d in self._at.detect(gray):
-            c = np.asarray(d.corners, dtype=np.float64).reshape(4, 2)
+            c = np.asarray(d.corners, dtype=np.float64).reshape(4, 2) + np.asarray(offset, dtype=np.float64)
             # The reference library puts pixel centres at half-integers; ours are integers.
             res.append((int(d.tag_id), c[np.argsort(self._order)] - APRILTAG3_PIXEL_OFFSET, int(d.hamming), None))
         return res

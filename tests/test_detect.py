@@ -193,3 +193,31 @@ def test_data_bits_shape():
     assert data_bits("tag36h11", 0).shape == (6, 6)
     with pytest.raises(ValueError, match="out of range"):
         tag_bitmap("tag36h11", 587)
+
+
+@pytest.mark.parametrize("backend", ["opencv", "apriltag3"])
+def test_search_in_boxes_finds_the_same_corners(renderer, backend):
+    """Detection restricted to boxes around the tags (what the service's tracker asks for)
+    returns the full-frame corners exactly, and nothing outside the boxes."""
+    if backend == "apriltag3":
+        pytest.importorskip("pupil_apriltags")
+    det = Detector(backend=backend)
+    _, _, T_ci = next(random_views(1, seed=5, d_range=(1.5, 1.6), max_angle=10.0))
+    img = renderer.render(T_ci)
+    full = {d.tag_id: d for d in det.detect(img)}
+    assert len(full) == 3
+    truth = renderer.project_corners(T_ci)
+    keep = sorted(full)[:2]
+    boxes = []
+    for i in keep:
+        lo, hi = truth[i].min(axis=0), truth[i].max(axis=0)
+        m = 0.5 * (hi - lo).max()
+        boxes.append((lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m))
+    boxed = {d.tag_id: d for d in det.detect(img, rois=boxes + [boxes[0]])}   # overlap: reported once
+    assert sorted(boxed) == keep
+    # OpenCV's corners are refined by our edge fit on the whole image: identical. AprilTag 3
+    # refines edges inside what it is given, so a crop moves them by a few hundredths.
+    tol = 1e-6 if backend == "opencv" else 0.1
+    for i in keep:
+        np.testing.assert_allclose(boxed[i].corners, full[i].corners, atol=tol)
+    assert det.detect(img, rois=[(0, 0, 5, 5), (-50, -50, 10, 10)]) == []
