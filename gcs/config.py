@@ -74,6 +74,8 @@ SCHEMA: dict[str, dict[str, Opt]] = {
     "detector": {
         "backend": Opt("choice", "opencv", "AprilTag detector: `opencv` (ArUco module) or `apriltag3` (pupil-apriltags, install `tagnav[apriltag3]`).", ("opencv", "apriltag3")),
         "refine": Opt("bool", True, "Sub-pixel corner refinement."),
+        "roi_tracking": Opt("bool", True, "While tracking, search only around the tags where the filter predicts them (the whole frame every `full_frame_every` frames and after a miss)."),
+        "full_frame_every": Opt("int", 15, "Search the whole frame at least every this many frames while tracking (new tags come into view).", minimum=1, maximum=1000),
     },
     "filter": {
         "mode": Opt("choice", "tie", "`tie`: TIE-EKF (tag installation error in the noise, eq. [19]); `ekf`: the plain EKF baseline (Sigma_tau = 0).", ("tie", "ekf", "schmidt", "augmented")),

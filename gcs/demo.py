@@ -23,7 +23,8 @@ import numpy as np
 def configure(parser) -> None:
     parser.add_argument("--scenario", default="sls", help="sls, 3dc, sll or a scenario TOML file")
     parser.add_argument("--duration", type=float, default=20.0, help="seconds to fly (default 20)")
-    parser.add_argument("--mode", choices=["tie", "ekf"], default="tie", help="filter: TIE-EKF or the plain EKF")
+    parser.add_argument("--mode", choices=["tie", "ekf", "schmidt"], default="tie",
+                        help="filter: TIE-EKF, the plain EKF, or the Schmidt consider TIE filter")
     parser.add_argument("--install", default=None, help="perturb the tags with an install level of the scenario (e.g. all-high)")
     parser.add_argument("--config", default=None, help="service config to start from (default: configs/default.toml)")
     parser.add_argument("--seed", type=int, default=0)

@@ -17,6 +17,7 @@ import numpy as np
 
 from estimator import lie
 from estimator.ekf import FilterConfig, TagEKF, init_from_pnp, pose_outputs
+from estimator.tagmap import tag_corners
 from link.types import Twist, VisionEstimate
 
 WAITING = "waiting_for_link"
@@ -94,7 +95,8 @@ class FrameResult:
 class EstimatorCore:
     """Twists + frames in, estimates out. One instance per vehicle."""
 
-    def __init__(self, camera, tagmap, T_cv, T_ned_map, filter_cfg: dict, detector=None):
+    def __init__(self, camera, tagmap, T_cv, T_ned_map, filter_cfg: dict, detector=None,
+                 roi_tracking: bool = True, full_frame_every: int = 15):
         self.camera = camera
         self.tagmap = tagmap
         self.T_cv = np.asarray(T_cv, dtype=float)
@@ -105,6 +107,10 @@ class EstimatorCore:
                                  gate_prob=self.cfg["gate_prob"], gating=self.cfg["gating"])
         self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
         self.detector = detector
+        self.roi_tracking = bool(roi_tracking)
+        self.full_frame_every = max(1, int(full_frame_every))
+        self._frames_since_full = 0
+        self._prev_ids: set[int] = set()   # known tags found in the previous frame
         self.twists = TwistBuffer()
         sv, sw = self.cfg["sigma_v"], np.radians(self.cfg["sigma_w_deg"])
         self.Sigma_w = np.diag([sv * sv] * 3 + [sw * sw] * 3)
@@ -119,12 +125,70 @@ class EstimatorCore:
         self.last_seq: int | None = None
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
-                             stale_predictions=0, diverged=0, coast_predictions=0)
+                             stale_predictions=0, diverged=0, coast_predictions=0,
+                             detect_full=0, detect_boxes=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
     def add_twist(self, tw: Twist) -> None:
         self.twists.add(tw)
+
+    def _predict_to(self, time_us: int) -> bool:
+        """Predict the filter from its time to ``time_us`` on the buffered twists; True if stale."""
+        stale = False
+        for dt, v, w, is_stale in self.twists.segments(self.t_filter_us, time_us,
+                                                         int(self.cfg["telemetry_timeout_s"] * 1e6)):
+            self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
+            stale |= is_stale
+        self.t_filter_us = time_us
+        self.twists.prune(time_us)
+        return stale
+
+    def search_boxes(self, margin_px: float = 20.0, grow: float = 0.5):
+        """Where the filter expects its tags in the (distorted) image: (x0, y0, x1, y1) boxes,
+        each tag's box grown by ``grow`` of its size plus ``margin_px``; None when a tag is
+        predicted across the image border (search the full frame instead)."""
+        T_ci = self.T_cv @ self.filter.T_vi[0]
+        boxes = []
+        for tag in self.tagmap.tags.values():
+            T_ct = T_ci @ tag.T_it
+            p_c = tag_corners(tag.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
+            if np.any(p_c[:, 2] < 0.05) or -np.dot(T_ct[:3, 2], T_ct[:3, 3]) <= 0:
+                continue  # behind the camera or seen from the back: not visible
+            uv = self.camera.project(p_c)
+            lo, hi = uv.min(axis=0), uv.max(axis=0)
+            if hi[0] < 0 or hi[1] < 0 or lo[0] > self.camera.width - 1 or lo[1] > self.camera.height - 1:
+                continue  # outside the image
+            if not (self.camera.in_image(lo) and self.camera.in_image(hi)):
+                return None  # entering or leaving the image: the full frame decides
+            m = grow * float((hi - lo).max()) + margin_px
+            boxes.append((tag.id, (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)))
+        return boxes
+
+    def _detect(self, image):
+        """Full-frame detection, or, while tracking, only around the tags of the previous frame
+        where the filter now predicts them. Every ``full_frame_every``-th frame, and after one
+        of those tags was not found again, the whole frame is searched (new tags come in)."""
+        boxes = None
+        if (self.roi_tracking and self.state in (TRACKING, COASTING) and self._prev_ids
+                and self._frames_since_full < self.full_frame_every - 1):
+            boxes = self.search_boxes()
+            if boxes is not None:
+                boxes = [(i, b) for i, b in boxes if i in self._prev_ids]
+        if not boxes:
+            self._frames_since_full = 0
+            self.counters["detect_full"] += 1
+            dets = self.detector.detect(image, camera=self.camera)
+            self._prev_ids = {int(d.tag_id) for d in dets if int(d.tag_id) in self.tagmap}
+            return dets
+        self._frames_since_full += 1
+        self.counters["detect_boxes"] += 1
+        dets = self.detector.detect(image, camera=self.camera, rois=[b for _, b in boxes])
+        found = {int(d.tag_id) for d in dets}
+        # A tag lost from its box (occluded, left the image, or the prediction is off): say so
+        # by leaving the set empty, so the next frame searches everywhere.
+        self._prev_ids = found if {i for i, _ in boxes} <= found else set()
+        return dets
 
     def _set_state(self, new: str, events: list[str], why: str = "") -> None:
         if new != self.state:
@@ -132,7 +196,7 @@ class EstimatorCore:
             self.state = new
 
     def process_frame(self, image, capture_time_us: int, seq: int, detections=None) -> FrameResult:
-        """Detect (unless ``detections`` are given), predict to the capture time, update."""
+        """Predict to the capture time, detect (unless ``detections`` are given), update."""
         t_start = time.perf_counter()
         events: list[str] = []
         timing = {}
@@ -144,19 +208,25 @@ class EstimatorCore:
             return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
         self.last_seq = seq
         self.counters["frames"] += 1
+        stale = False
+        tracking = self.state in (TRACKING, COASTING)
+        if tracking:  # predict first: the prediction also says where to look for the tags
+            stale = self._predict_to(capture_time_us)
+            if stale:
+                self.counters["stale_predictions"] += 1
+            timing["predict"] = (time.perf_counter() - t_start) * 1e3
+        t1 = time.perf_counter()
         if detections is None:
-            detections = self.detector.detect(image, camera=self.camera)
-        timing["detect"] = (time.perf_counter() - t_start) * 1e3
+            detections = self._detect(image)
+        timing["detect"] = (time.perf_counter() - t1) * 1e3
         self.counters["detections"] += len(detections)
         known = [d for d in detections if int(d.tag_id) in self.tagmap]
         n_unknown = len(detections) - len(known)
         self.counters["tags_unknown"] += n_unknown
         det_out = [dict(id=int(d.tag_id), corners=np.asarray(d.corners).round(3).tolist(), used=False,
                         gated=False, nis=None, known=int(d.tag_id) in self.tagmap) for d in detections]
-        stale = False
-        t1 = time.perf_counter()
 
-        if self.state in (INITIALIZING, LOST, WAITING):
+        if not tracking:
             if known and self._init_first_seen_us is None:
                 self._init_first_seen_us = capture_time_us
             waited = 0.0 if self._init_first_seen_us is None else (capture_time_us - self._init_first_seen_us) * 1e-6
@@ -179,16 +249,6 @@ class EstimatorCore:
                     for d in det_out:
                         d["used"] = d["known"]
         else:
-            # Predict from the filter's time to this frame's capture time with the buffered twists.
-            for dt, v, w, is_stale in self.twists.segments(self.t_filter_us, capture_time_us,
-                                                             int(self.cfg["telemetry_timeout_s"] * 1e6)):
-                self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
-                stale |= is_stale
-            if stale:
-                self.counters["stale_predictions"] += 1
-            self.t_filter_us = capture_time_us
-            self.twists.prune(capture_time_us)
-            timing["predict"] = (time.perf_counter() - t1) * 1e3
             t2 = time.perf_counter()
             n_used = 0
             if known:
@@ -255,13 +315,7 @@ class EstimatorCore:
         if self.state not in (TRACKING, COASTING) or self.t_filter_us is None or time_us <= self.t_filter_us:
             return None
         events: list[str] = []
-        stale = False
-        for dt, v, w, is_stale in self.twists.segments(self.t_filter_us, time_us,
-                                                         int(self.cfg["telemetry_timeout_s"] * 1e6)):
-            self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
-            stale |= is_stale
-        self.t_filter_us = time_us
-        self.twists.prune(time_us)
+        stale = self._predict_to(time_us)
         self.counters["coast_predictions"] += 1
         self._set_state(COASTING, events, "no video")
         pose, estimate = self._output(time_us, events)

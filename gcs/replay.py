@@ -36,8 +36,10 @@ def core_from_meta(meta: dict, mode: str | None = None):
     if mode:
         fcfg["mode"] = mode
     det = Detector(family=tagmap.family, backend=cfg["detector"]["backend"], refine=cfg["detector"]["refine"])
+    d = cfg["detector"]
     return EstimatorCore(camera, tagmap, camera_mount(cfg["camera"]["position"], cfg["camera"]["rpy_deg"]),
-                         ned_from_config(cfg["map"]), fcfg, det)
+                         ned_from_config(cfg["map"]), fcfg, det, roi_tracking=d["roi_tracking"],
+                         full_frame_every=d["full_frame_every"])
 
 
 def replay(path, mode: str | None = None, on_result=None) -> dict:
@@ -86,7 +88,7 @@ def replay(path, mode: str | None = None, on_result=None) -> dict:
 
 def configure(parser) -> None:
     parser.add_argument("file", help="recording (.tnrec) written by tagnav record or service.record")
-    parser.add_argument("--mode", choices=["tie", "ekf"], default=None, help="replay with another filter than the live one")
+    parser.add_argument("--mode", choices=["tie", "ekf", "schmidt", "augmented"], default=None, help="replay with another filter than the live one")
     parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
 
 

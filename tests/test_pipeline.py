@@ -134,3 +134,27 @@ def test_twist_buffer_zero_order_hold_and_staleness():
     assert [s[1][0] for s in segs] == [1, 9, 2]
     stale = buf.segments(2_000_001, 2_100_000, timeout_us=500_000)
     assert stale[0][3] and not np.any(stale[0][1])
+
+
+def test_tracking_search_boxes_match_full_frame_detection():
+    """With rendered frames: searching only around the predicted tags gives the estimates of
+    full-frame detection, and it is actually used."""
+    from estimator.detect import Detector
+    from link.fakevehicle.render import Renderer
+
+    sc = load_scenario("sls")
+    ren = Renderer(sc.camera, sc.tagmap, T_cv=sc.T_cv, seed=0, noise_sigma=1.0)
+    cores = {roi: EstimatorCore(sc.camera, sc.tagmap, sc.T_cv, map_to_ned(), _filter_cfg(),
+                                Detector(), roi_tracking=roi, full_frame_every=10) for roi in (True, False)}
+    out = {True: [], False: []}
+    for k, t in enumerate(np.arange(2.0, 6.0, 1.0 / 30.0)):
+        img = ren.render(sc.trajectory.pose(t))
+        v, w = sc.trajectory.twist(t)
+        for roi, core in cores.items():
+            core.add_twist(Twist(int(t * 1e6) - 1000, v, w, "test"))
+            res = core.process_frame(img, int(t * 1e6), seq=k)
+            out[roi].append(None if res.estimate is None else res.estimate.position_ned)
+    assert cores[True].counters["detect_boxes"] > 60 and cores[False].counters["detect_boxes"] == 0
+    pairs = [(a, b) for a, b in zip(out[True], out[False]) if a is not None or b is not None]
+    assert len(pairs) > 100 and all(a is not None and b is not None for a, b in pairs)
+    assert max(np.abs(a - b).max() for a, b in pairs) < 1e-6
