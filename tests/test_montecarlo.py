@@ -45,7 +45,8 @@ def test_small_run_writes_the_documented_schema_and_figures(small_run):
     for c in doc["cells"]:
         assert c["iterations"] == 20 and c["steps"] == 300 and c["rate_hz"] == 30.0 and c["gating"] is False
         assert len(c["per_iteration"]) == 20
-        for m in ("tie", "ekf"):
+        assert c["filters"] == ["ekf", "tie", "schmidt"]
+        for m in ("tie", "ekf", "schmidt"):
             s = c["summary"][m]
             r = np.array([it[m]["rmse"] for it in c["per_iteration"]])
             assert s["median"] == pytest.approx(np.median(r)) and s["max"] == pytest.approx(r.max())
@@ -54,15 +55,22 @@ def test_small_run_writes_the_documented_schema_and_figures(small_run):
             assert s["diverged"] == sum(it[m]["diverged"] for it in c["per_iteration"]) == int(np.sum(r > 5))
             assert all(it[m]["nees"] > 0 for it in c["per_iteration"])
             assert s["nees_mean"] == pytest.approx(np.mean([it[m]["nees"] for it in c["per_iteration"]]))
-        e, t = c["summary"]["ekf"]["median"], c["summary"]["tie"]["median"]
+        e, t, h = (c["summary"][m]["median"] for m in ("ekf", "tie", "schmidt"))
         assert c["improvement_pct"]["median"] == pytest.approx(100 * (e - t) / e)
+        assert c["improvement_schmidt_pct"]["median"] == pytest.approx(100 * (t - h) / t)
+        # the consider filter does not over-trust the tags: its NEES is far below the TIE-EKF's
+        assert c["summary"]["schmidt"]["nees_mean"] < 0.5 * c["summary"]["tie"]["nees_mean"]
+        assert c["updates"]["schmidt"]["tags_used"] == c["updates"]["tie"]["tags_used"] > 0
         lo, hi = c["nees_band_95"]
         assert lo < 6 < hi
     rows = list(csv.DictReader(open(small_run / "results.csv")))
-    assert len(rows) == 2 * 20 * 2 and {r["filter"] for r in rows} == {"tie", "ekf"}
-    first = doc["cells"][0]["per_iteration"][3]["tie"]["rmse"]
-    assert float(next(r for r in rows if r["iteration"] == "3" and r["filter"] == "tie")["rmse_m"]) == \
-        pytest.approx(first, rel=1e-5)
+    assert len(rows) == 2 * 20 * 3 and {r["filter"] for r in rows} == {"tie", "ekf", "schmidt"}
+    for m in ("tie", "schmidt"):
+        first = doc["cells"][0]["per_iteration"][3][m]["rmse"]
+        assert float(next(r for r in rows if r["iteration"] == "3" and r["filter"] == m)["rmse_m"]) == \
+            pytest.approx(first, rel=1e-5)
+    table = mc.markdown_table(doc)
+    assert "Schmidt median" in table and "Schmidt/TIE impr. median %" in table and table.count("\n") == 4
     for name in ("fig2_rmse_boxplots.png", "fig3_extreme_histogram.png", "fig4_extreme_errors.png", "nees.png"):
         data = (small_run / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
@@ -81,6 +89,49 @@ def test_same_seed_same_numbers_any_worker_count(small_run, tmp_path):
                            [it["tie"]["rmse"] for it in doc1["cells"][0]["per_iteration"]])
 
 
+def test_filter_subset_sees_the_same_truth(small_run, tmp_path):
+    """--filters ekf,tie (the paper's pair) gives the same EKF and TIE-EKF numbers as all three."""
+    doc1 = json.loads((small_run / "results.json").read_text())
+    rc = mc.run(_args(tmp_path / "pair", experiment="SLS", scenario="all-high", iterations=20, duration=10,
+                      seed=5, workers=1, no_figures=True, filters="tie,ekf"))
+    assert rc == 0
+    doc2 = json.loads((tmp_path / "pair" / "results.json").read_text())
+    c1, c2 = doc1["cells"][0], doc2["cells"][0]
+    assert c2["filters"] == ["ekf", "tie"] and "schmidt" not in c2["summary"]
+    assert c2["improvement_schmidt_pct"] is None
+    for m in ("ekf", "tie"):
+        assert c2["summary"][m] == c1["summary"][m]
+    assert c2["improvement_pct"] == c1["improvement_pct"]
+
+
+def test_bad_filter_name_fails_clearly(tmp_path, capsys):
+    assert mc.run(_args(tmp_path / "x", iterations=2, filters="ekf,consider")) == 2
+    err = capsys.readouterr().err
+    assert "--filters" in err and "consider" in err and "schmidt" in err
+
+
+def test_truth_corners_match_the_fake_vehicle_simulation():
+    """The Monte Carlo's vectorised truth = link.fakevehicle.scenario.simulate_measurements, draw for draw."""
+    from link.fakevehicle.scenario import load_scenario, sample_tag_poses, simulate_measurements
+
+    sc = load_scenario("3dc")
+    inst = sc.install["extreme"]
+    ids = sc.tagmap.ids
+    T_bar, _, sizes = sc.tagmap.arrays(ids)
+    N = 7
+    T_tags = np.broadcast_to(T_bar, (N,) + T_bar.shape).copy()
+    T_tags[:, [ids.index(i) for i in inst.ids]] = sample_tag_poses(sc.tagmap, inst.ids, inst.Sigma,
+                                                                   np.random.default_rng(3), N)
+    T_true = sc.trajectory.pose(np.linspace(0.0, sc.duration, 50))
+    ref_c, ref_v = simulate_measurements(sc.camera, sc.T_cv_true, T_true[10:40, None], T_tags[None], sizes, 1.0,
+                                         np.random.default_rng(9))
+    c, v = mc._TruthCorners(sc.camera, sc.T_cv_true, T_true, T_tags, sizes).measure(10, 40, 1.0,
+                                                                                  np.random.default_rng(9))
+    assert 0.2 < ref_v.mean() < 1.0                  # some tags in view, some not
+    np.testing.assert_array_equal(v, ref_v)
+    np.testing.assert_allclose(c, ref_c, rtol=0, atol=1e-9)
+
+
 def test_perfect_map_filters_agree_and_are_consistent(tmp_path):
     """With zero installation error TIE-EKF is the EKF, the error is small and the NEES is chi2(6)."""
     text = (REPO / "configs/scenarios/sls.toml").read_text()
@@ -93,6 +144,7 @@ def test_perfect_map_filters_agree_and_are_consistent(tmp_path):
     res = mc.run_cell(mc.CellSpec(str(f), "perfect", N, 1, duration=8.0))
     tie, ekf = res["per_iteration"]["tie"], res["per_iteration"]["ekf"]
     np.testing.assert_allclose(tie["rmse"], ekf["rmse"], rtol=1e-9)
+    np.testing.assert_allclose(res["per_iteration"]["schmidt"]["rmse"], ekf["rmse"], rtol=1e-9)
     assert np.median(tie["rmse"]) < 0.05 and not tie["diverged"].any()
     # average NEES over runs and steps: inside the 95 % band of chi2(6 N K) / (N K)-ish limits
     band = mc.chi2_band(6, N)
@@ -103,7 +155,7 @@ def test_perfect_map_filters_agree_and_are_consistent(tmp_path):
 
 def test_installation_error_hurts_the_ekf_more():
     """all-high: the EKF's RMSE grows well beyond the TIE-EKF's on the same truth."""
-    res = mc.run_cell(mc.CellSpec("SLS", "all-high", 30, 2, duration=8.0))
+    res = mc.run_cell(mc.CellSpec("SLS", "all-high", 30, 2, duration=8.0, filters=("ekf", "tie")))
     tie, ekf = res["per_iteration"]["tie"]["rmse"], res["per_iteration"]["ekf"]["rmse"]
     assert np.median(ekf) > 1.5 * np.median(tie)
     assert np.median(ekf) > 0.1                    # 5 cm / 5 deg tags do move the EKF by decimetres

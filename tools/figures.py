@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-COLORS = {"ekf": "tab:red", "tie": "tab:blue", "pnp": "tab:gray"}
-LABELS = {"ekf": "EKF", "tie": "TIE-EKF", "pnp": "per-frame PnP"}
+COLORS = {"ekf": "tab:red", "tie": "tab:blue", "schmidt": "tab:green", "pnp": "tab:gray"}
+LABELS = {"ekf": "EKF", "tie": "TIE-EKF", "schmidt": "Schmidt (consider) TIE", "pnp": "per-frame PnP"}
+FILTERS = ("ekf", "tie", "schmidt")
 LEVEL_ORDER = ["single-low", "single-high", "all-low", "all-high", "extreme"]
 
 
@@ -35,6 +36,11 @@ def _rmse(cell, m):
     return np.array([it[m]["rmse"] if it[m]["rmse"] is not None else np.inf for it in cell["per_iteration"]])
 
 
+def _methods(cell, candidates=FILTERS):
+    """The filters of ``candidates`` that a cell ran, in table order."""
+    return [m for m in candidates if m in cell["per_iteration"][0]]
+
+
 def _focus(cells):
     ext = [c for c in cells if c["scenario"] == "extreme" and not c["tag"]]
     return ext[0] if ext else cells[0]
@@ -48,7 +54,7 @@ def boxplots(cells, path: Path):
     for ax, e in zip(axes[0], exps):
         cs = sorted([c for c in main if c["experiment"] == e], key=lambda c: LEVEL_ORDER.index(c["scenario"])
                     if c["scenario"] in LEVEL_ORDER else 99)
-        methods = [m for m in ("ekf", "tie", "pnp") if m in cs[0]["per_iteration"][0]]
+        methods = _methods(cs[0], FILTERS + ("pnp",))
         w = 0.8 / len(methods)
         for j, m in enumerate(methods):
             data = [np.clip(_rmse(c, m), 0, 1e3) for c in cs]
@@ -64,7 +70,7 @@ def boxplots(cells, path: Path):
         ax.set_ylabel("position RMSE (m)")
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("RMSE of the 3D position, TIE-EKF vs EKF (cf. paper Fig. 2)")
+    fig.suptitle("RMSE of the 3D position per filter (cf. paper Fig. 2)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -84,7 +90,7 @@ def histogram(cell, path: Path, limit: float = 5.0):
     bins = np.linspace(0, limit, 51)
     width = bins[1] - bins[0]
     grid = np.linspace(0, limit, 400)
-    for m in ("ekf", "tie"):
+    for m in _methods(cell):
         r = _rmse(cell, m)
         n_over = int(np.sum(r > limit))
         counts, _ = np.histogram(r[r <= limit], bins=bins)
@@ -109,7 +115,7 @@ def errors_over_time(cell, series, path: Path):
     t = series["time"][: cell["steps"] + 1]
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for a, ax in enumerate(axes):
-        for m in ("ekf", "tie"):
+        for m in _methods(cell):
             mean = series[f"{cell['key']}|{m}|err_mean"][:, a]
             sd = series[f"{cell['key']}|{m}|err_std"][:, a]
             sig = series[f"{cell['key']}|{m}|sigma_rms"][:, a]
@@ -137,7 +143,7 @@ def nees(cells, series, path: Path):
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), squeeze=False, sharex=True)
     for ax, c in zip(axes.ravel(), main):
         t = series["time"][: c["steps"] + 1]
-        for m in ("ekf", "tie"):
+        for m in _methods(c):
             ax.semilogy(t, np.maximum(series[f"{c['key']}|{m}|nees_mean"], 1e-3), color=COLORS[m], lw=0.8,
                         label=LABELS[m])
         lo, hi = c["nees_band_95"]
@@ -161,7 +167,7 @@ def sweep(cells, path: Path):
     for ax, (e, lv) in zip(axes[0], groups):
         cs = sorted([c for c in sw if (c["experiment"], c["scenario"]) == (e, lv)], key=lambda c: c["sigma_px_assumed"])
         s = [c["sigma_px_assumed"] for c in cs]
-        for m in ("ekf", "tie"):
+        for m in [m for m in FILTERS if m in cs[0]["summary"]]:
             ax.plot(s, [c["summary"][m]["median"] for c in cs], "o-", color=COLORS[m], label=LABELS[m])
         ax.set_xscale("log")
         ax.set_xticks(s, [f"{v:g}" for v in s])

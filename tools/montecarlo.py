@@ -1,12 +1,15 @@
-"""The paper's Monte Carlo study (sections 6-7): TIE-EKF vs EKF on common random numbers.
+"""The paper's Monte Carlo study (sections 6-7): TIE-EKF vs EKF (and, beyond the paper, the
+consider / Schmidt TIE filter) on common random numbers.
 
 ``tagnav montecarlo --experiment SLS --scenario all-high --iterations 200 --seed 7 --out DIR``
 runs one cell; ``tagnav montecarlo --paper --out DIR`` runs every experiment x scenario of
 the paper plus the extreme case (12 x 200 + 400 iterations). Each cell runs all its
 iterations as one batch through :class:`estimator.ekf.TagEKF` (the filter the service runs),
-once with ``mode="tie"`` (Sigma_tau = the scenario's true installation covariance) and once
-with ``mode="ekf"`` (Sigma_tau = 0), both from the same initial state and on the same
-twist inputs and corner measurements.
+once per filter of ``--filters`` (default ``ekf,tie,schmidt``): ``mode="ekf"`` (Sigma_tau = 0),
+``mode="tie"`` (Sigma_tau = the scenario's true installation covariance) and ``mode="schmidt"``
+(the same map as the TIE-EKF; docs/schmidt.md), all from the same initial state and on the
+same twist inputs and corner measurements. The filter list is not part of the random stream:
+``--filters ekf,tie`` gives the same EKF and TIE-EKF numbers as the default.
 
 Per iteration: the tags' true poses are sampled once from eq. [16]; the vehicle flies the
 scenario's trajectory (``link.fakevehicle.scenario``); the filters get noisy body twists
@@ -34,6 +37,10 @@ import numpy as np
 EXPERIMENTS = {"SLS": "sls", "3DC": "3dc", "SLL": "sll"}
 PAPER_LEVELS = ("single-low", "single-high", "all-low", "all-high")
 DIVERGENCE_M = 5.0          # the paper's divergence threshold on the position RMSE
+#: Filters a cell can run, in table order: the plain EKF (Sigma_tau = 0), the TIE-EKF (eq. [19])
+#: and, beyond the paper, the consider (Schmidt) TIE filter of docs/schmidt.md.
+FILTERS = ("ekf", "tie", "schmidt")
+FILTER_LABELS = {"ekf": "EKF", "tie": "TIE", "schmidt": "Schmidt", "pnp": "PnP"}
 SCHEMA = "tagnav-montecarlo/1"
 CHUNK = 100                 # steps of measurements simulated at once (fixed: part of the RNG stream layout)
 
@@ -52,6 +59,15 @@ class CellSpec:
     sigma_px_assumed: float | None = None   # what the filters assume (default: the true sigma_px)
     pnp: bool = False               # also run the per-frame PnP baseline
     tag: str = ""                   # extra label (sweeps), part of the cell's identity
+    filters: tuple = FILTERS        # which filters run (not part of the random stream: same truth)
+
+    def __post_init__(self):
+        bad = [m for m in self.filters if m not in FILTERS]
+        if bad or not self.filters or len(set(self.filters)) != len(self.filters):
+            raise ValueError(f"cell {self.key}: filters must be distinct names out of {', '.join(FILTERS)}, "
+                             f"got {', '.join(self.filters) or 'none'}")
+        # canonical order, so tables and CSV rows do not depend on how the user listed them
+        object.__setattr__(self, "filters", tuple(m for m in FILTERS if m in self.filters))
 
     @property
     def key(self) -> str:
@@ -123,6 +139,62 @@ def _pnp_positions(camera, T_cv, tagmap, ids, corners, vis) -> np.ndarray:
     return out
 
 
+def _state_metrics(T_est, P, T_true):
+    """Map-frame position (..., 3), its per-axis sigma (..., 3) and the 6-dof NEES (...) of
+    filter states T_est (..., 4, 4), P (..., 6, 6) against T_true (broadcast). The NEES uses the
+    filter's own left, vehicle-frame error T_true = exp(e^) T_est: e^T P^-1 e."""
+    from estimator import lie
+
+    C_iv = np.swapaxes(T_est[..., :3, :3], -1, -2)
+    p = -(C_iv @ T_est[..., :3, 3:])[..., 0]
+    cov_p = C_iv @ P[..., :3, :3] @ T_est[..., :3, :3]                    # map-frame position covariance
+    sig = np.sqrt(np.clip(np.diagonal(cov_p, axis1=-2, axis2=-1), 0, None))
+    T_true = np.broadcast_to(T_true, T_est.shape)
+    e = lie.se3_log(T_true @ lie.se3_inverse(T_est, validate=False), validate=False)
+    return p, sig, np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
+
+
+class _TruthCorners:
+    """Noisy ideal-pixel corners of every tag of every iteration along the true trajectory,
+    eqs. [10]-[12a]; what :func:`link.fakevehicle.scenario.simulate_measurements` computes
+    (same visibility rule, same random draws), with the per-iteration tag geometry computed
+    once per cell and one matrix product per step instead of one per step x iteration x tag."""
+
+    MIN_DEPTH = 0.1          # as simulate_measurements
+
+    def __init__(self, camera, T_cv_true, T_true, T_tags, sizes):
+        from estimator.tagmap import tag_corners
+
+        self.camera = camera
+        N, M = T_tags.shape[:2]
+        P = np.stack([tag_corners(s) for s in np.asarray(sizes, dtype=float)])          # (M, 4, 3)
+        p_map = np.einsum("nmij,mcj->nmci", T_tags[..., :3, :3], P) + T_tags[..., None, :3, 3]
+        self.shape = (N, M, 4)
+        self.p_flat = p_map.reshape(-1, 3)                                               # (N M 4, 3)
+        self.normal = T_tags[..., :3, 2]                                                 # tag z in the map
+        self.t_tag = T_tags[..., :3, 3]
+        T_ci = np.asarray(T_cv_true, dtype=float) @ T_true                               # (K+1, 4, 4)
+        self.R_ci, self.t_ci = T_ci[:, :3, :3], T_ci[:, :3, 3]
+        self.c_i = -np.einsum("kji,kj->ki", self.R_ci, self.t_ci)                        # camera in the map
+
+    def measure(self, k0: int, k1: int, sigma_px: float, rng: np.random.Generator):
+        """corners (C, N, M, 4, 2) with N(0, sigma_px^2) noise and visible (C, N, M), steps k0..k1-1."""
+        C = k1 - k0
+        p_c = (self.p_flat @ np.swapaxes(self.R_ci[k0:k1], -1, -2) + self.t_ci[k0:k1, None]).reshape(
+            (C,) + self.shape + (3,))
+        Z = p_c[..., 2]
+        front = Z > self.MIN_DEPTH
+        iz = 1.0 / np.where(front, Z, 1.0)
+        x, y = p_c[..., 0] * iz, p_c[..., 1] * iz
+        K = self.camera.K
+        uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=-1)
+        # camera on the printed side: the tag's normal points toward the camera centre
+        facing = np.einsum("nmi,cnmi->cnm", self.normal, self.c_i[k0:k1, None, None] - self.t_tag) > 0.0
+        visible = np.all(front & self.camera.in_image(uv), axis=-1) & facing
+        uv += sigma_px * rng.standard_normal(uv.shape)
+        return np.where(visible[..., None, None], uv, 0.0), visible
+
+
 def run_cell(spec: CellSpec, progress=None) -> dict:
     """Run one cell; returns per-iteration metrics and per-step series (see docs/results.md).
 
@@ -130,7 +202,7 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     """
     from estimator import lie
     from estimator.ekf import FilterConfig, TagEKF
-    from link.fakevehicle.scenario import sample_tag_poses, simulate_measurements, tagmap_with_install
+    from link.fakevehicle.scenario import sample_tag_poses, tagmap_with_install
 
     t_start = time.perf_counter()
     sc = _load(spec)
@@ -148,7 +220,7 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     t = np.arange(K + 1) * dt
     rng_tags, rng_init, rng_twist, rng_px = (np.random.default_rng(s) for s in _stream(spec).spawn(4))
 
-    # ---- truth, common to both filters (common random numbers)
+    # ---- truth, common to all filters (common random numbers)
     ids = sc.tagmap.ids
     T_bar, _, sizes = sc.tagmap.arrays(ids)
     T_tags = np.broadcast_to(T_bar, (N,) + T_bar.shape).copy()              # (N, M, 4, 4)
@@ -163,13 +235,14 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     w_meas = w_true[:, :, None] + sc.sigma_w * noise[..., 3:]
     w0, V0 = np.linalg.eigh(sc.P0)
     delta0 = rng_init.standard_normal((N, 6)) @ (V0 * np.sqrt(np.clip(w0, 0, None))).T
-    T0 = lie.se3_exp(delta0) @ T_true[0]                                    # same start for both filters
+    T0 = lie.se3_exp(delta0) @ T_true[0]                                    # same start for every filter
 
-    # ---- filters
+    # ---- filters: the Schmidt filter gets the TIE-EKF's map (same Sigma_tau), the EKF Sigma_tau = 0
     sigma_f = sc.sigma_px if spec.sigma_px_assumed is None else float(spec.sigma_px_assumed)
-    maps = {"tie": tagmap_with_install(sc.tagmap, inst), "ekf": tagmap_with_install(sc.tagmap, None)}
+    tie_map = tagmap_with_install(sc.tagmap, inst)
+    maps = {"tie": tie_map, "schmidt": tie_map, "ekf": tagmap_with_install(sc.tagmap, None)}
     filters = {}
-    for mode in ("tie", "ekf"):
+    for mode in spec.filters:
         f = TagEKF(sc.camera, maps[mode], sc.T_cv, FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating),
                    batch=N)
         f.initialize(T0, np.broadcast_to(sc.P0, (N, 6, 6)))
@@ -180,24 +253,23 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     nees = {m: np.empty((K + 1, N)) for m in filters}
     n_used = {m: 0 for m in filters}
     n_gated = {m: 0 for m in filters}
+    # per-chunk buffers of the filters' states; metrics are computed once per chunk, vectorised
+    T_buf = {m: np.empty((CHUNK, N, 4, 4)) for m in filters}
+    P_buf = {m: np.empty((CHUNK, N, 6, 6)) for m in filters}
 
-    def record(k):
-        for m, f in filters.items():
-            T = f.T_vi
-            p_est[m][k] = _position(T)
-            C_iv = np.swapaxes(T[:, :3, :3], -1, -2)
-            cov_p = C_iv @ f.P[:, :3, :3] @ T[:, :3, :3]                    # map-frame position covariance
-            sig_p[m][k] = np.sqrt(np.clip(np.diagonal(cov_p, axis1=-2, axis2=-1), 0, None))
-            # NEES of the 6-dof pose with the filter's own left, vehicle-frame error: T_true = exp(e^) T_est
-            e = lie.se3_log(T_true[k] @ lie.se3_inverse(T, validate=False), validate=False)
-            nees[m][k] = np.einsum("bi,bi->b", e, np.linalg.solve(f.P, e[..., None])[..., 0])
+    def record(k0, k1):
+        for m in filters:
+            p_est[m][k0:k1], sig_p[m][k0:k1], nees[m][k0:k1] = _state_metrics(
+                T_buf[m][:k1 - k0], P_buf[m][:k1 - k0], T_true[k0:k1, None])
 
-    record(0)
+    for m, f in filters.items():
+        T_buf[m][0], P_buf[m][0] = f.T_vi, f.P
+    record(0, 1)
+    truth = _TruthCorners(sc.camera, sc.T_cv_true, T_true, T_tags, sizes)
     pnp = np.full((K + 1, N, 3), np.nan) if spec.pnp else None
     for k0 in range(1, K + 1, CHUNK):
         k1 = min(k0 + CHUNK, K + 1)
-        corners, vis = simulate_measurements(sc.camera, sc.T_cv_true, T_true[k0:k1, None], T_tags[None], sizes,
-                                             sc.sigma_px, rng_px)            # (C, N, M, 4, 2), (C, N, M)
+        corners, vis = truth.measure(k0, k1, sc.sigma_px, rng_px)            # (C, N, M, 4, 2), (C, N, M)
         if pnp is not None:
             pnp[k0:k1] = _pnp_positions(sc.camera, sc.T_cv, sc.tagmap, ids, corners, vis)
         for k in range(k0, k1):
@@ -205,9 +277,10 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
                 for s in range(n_sub):
                     f.predict(dt / n_sub, v_meas[k - 1, s], w_meas[k - 1, s], Sigma_w)
                 res = f.update(ids, corners[k - k0], vis[k - k0])
-                n_used[m] += int(res.used.sum())
-                n_gated[m] += int(res.gated.sum())
-            record(k)
+                n_used[m] += int(np.count_nonzero(res.used))
+                n_gated[m] += int(np.count_nonzero(res.gated))
+                T_buf[m][k - k0], P_buf[m][k - k0] = f.T_vi, f.P
+        record(k0, k1)
         if progress is not None:
             progress((k1 - k0) * N * len(filters))
 
@@ -252,9 +325,10 @@ def summarize(rmse: np.ndarray, diverged: np.ndarray, nees: np.ndarray) -> dict:
             "nees_median": float(np.median(finite_nees)) if finite_nees.size else None}
 
 
-def improvement_pct(ekf: dict, tie: dict) -> dict:
-    """100 (EKF - TIE) / EKF for the median, max, IQR and mean RMSE: > 0 means TIE-EKF is better."""
-    return {k: (100.0 * (ekf[k] - tie[k]) / ekf[k] if ekf[k] > 0 else 0.0) for k in ("median", "max", "iqr", "mean")}
+def improvement_pct(ref: dict, new: dict) -> dict:
+    """100 (ref - new) / ref for the median, max, IQR and mean RMSE: > 0 means ``new`` is better
+    (ref = EKF, new = TIE-EKF in the paper's comparison; ref = TIE-EKF, new = Schmidt beyond it)."""
+    return {k: (100.0 * (ref[k] - new[k]) / ref[k] if ref[k] > 0 else 0.0) for k in ("median", "max", "iqr", "mean")}
 
 
 def chi2_band(dof_per_run: int, runs: int, prob: float = 0.95) -> tuple[float, float]:
@@ -287,10 +361,15 @@ def cell_record(res: dict, with_iterations: bool = True) -> dict:
     rec["tag"] = res["spec"]["tag"]
     rec["summary"] = {m: summarize(res["per_iteration"][m]["rmse"], res["per_iteration"][m]["diverged"],
                                    res["per_iteration"][m]["nees"]) for m in filters}
-    rec["improvement_pct"] = improvement_pct(rec["summary"]["ekf"], rec["summary"]["tie"])
+    rec["filters"] = [m for m in filters if m in FILTERS]
+    sm = rec["summary"]
+    # improvement_pct: TIE-EKF over EKF (the paper's); improvement_schmidt_pct: Schmidt over TIE-EKF
+    rec["improvement_pct"] = improvement_pct(sm["ekf"], sm["tie"]) if "ekf" in sm and "tie" in sm else None
+    rec["improvement_schmidt_pct"] = (improvement_pct(sm["tie"], sm["schmidt"])
+                                      if "tie" in sm and "schmidt" in sm else None)
     rec["nees_band_95"] = list(chi2_band(6, res["iterations"]))
     rec["updates"] = {m: {"tags_used": res.get(f"used_{m}", 0), "tags_gated": res.get(f"gated_{m}", 0)}
-                      for m in ("tie", "ekf")}
+                      for m in rec["filters"]}
     if with_iterations:
         its = []
         for n in range(res["iterations"]):
@@ -346,7 +425,7 @@ def _worker(spec: CellSpec) -> dict:
 def _cell_work(spec: CellSpec) -> int:
     sc = _load(spec)
     duration = sc.duration if spec.duration is None else spec.duration
-    return int(round(duration * sc.rate_hz)) * spec.iterations * 2
+    return int(round(duration * sc.rate_hz)) * spec.iterations * len(spec.filters)
 
 
 def run_cells(cells: list[CellSpec], workers: int = 1, show_progress: bool = True) -> list[dict]:
@@ -387,6 +466,7 @@ def write_outputs(results: list[dict], out: Path, command: str, seed: int, figur
            "nees": "6-dof pose NEES e^T P^-1 e, e = log(T_true T_est^-1) (vehicle-frame left error), "
                    "averaged over the steps k = 1..K",
            "improvement_pct": "100 (EKF - TIE) / EKF",
+           "improvement_schmidt_pct": "100 (TIE - Schmidt) / TIE",
            "cells": [cell_record(r) for r in results]}
     (out / "results.json").write_text(json.dumps(doc, indent=1, allow_nan=False))
     with open(out / "results.csv", "w", newline="") as fh:
@@ -410,13 +490,22 @@ def write_outputs(results: list[dict], out: Path, command: str, seed: int, figur
 
 
 def print_table(doc: dict, stream=sys.stdout) -> None:
-    stream.write(f"{'cell':<34} {'N':>4}  {'EKF med/max/IQR (m)':>24}  {'TIE med/max/IQR (m)':>24}  "
-                 f"{'impr med %':>10}  {'div E/T':>8}\n")
+    """Console table: med/max/IQR RMSE (m) per filter, improvements, divergences."""
+    filters = [m for m in FILTERS if any(m in c["summary"] for c in doc["cells"])]
+    head = f"{'cell':<34} {'N':>4}"
+    for m in filters:
+        head += f"  {FILTER_LABELS[m] + ' med/max/IQR (m)':>24}"
+    head += f"  {'TIE/EKF %':>9}  {'Sch/TIE %':>9}  {'diverged':>10}\n"
+    stream.write(head)
     for c in doc["cells"]:
-        e, t = c["summary"]["ekf"], c["summary"]["tie"]
-        stream.write(f"{c['key']:<34} {c['iterations']:>4}  {e['median']:7.3f} {e['max']:7.3f} {e['iqr']:7.3f}   "
-                     f"{t['median']:7.3f} {t['max']:7.3f} {t['iqr']:7.3f}   {c['improvement_pct']['median']:9.1f}  "
-                     f"{e['diverged']:>3}/{t['diverged']:<3}\n")
+        row = f"{c['key']:<34} {c['iterations']:>4}"
+        for m in filters:
+            e = c["summary"].get(m)
+            row += (f"  {e['median']:7.3f} {e['max']:7.3f} {e['iqr']:7.3f} " if e else f"  {'-':>24}")
+        i, j = c.get("improvement_pct"), c.get("improvement_schmidt_pct")
+        row += f"  {i['median'] if i else float('nan'):9.1f}  {j['median'] if j else float('nan'):9.1f}"
+        row += "  " + "/".join(str(c["summary"][m]["diverged"]) for m in filters if m in c["summary"]) + "\n"
+        stream.write(row)
 
 
 # =========================================================================== CLI
@@ -438,6 +527,9 @@ def configure(parser) -> None:
     parser.add_argument("--sweep", action="store_true",
                         help="beyond the paper: also run single-low and all-high with filters assuming sigma_px = 1, 3, 8")
     parser.add_argument("--pnp", action="store_true", help="beyond the paper: also run the per-frame PnP baseline")
+    parser.add_argument("--filters", default=",".join(FILTERS),
+                        help="filters to run, comma-separated out of ekf, tie, schmidt (default all three; "
+                             "'ekf,tie' is the paper's pair)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -449,7 +541,14 @@ def _split(s: str, all_values) -> list[str]:
 
 
 def run(args) -> int:
-    kw = dict(duration=args.duration, gating=args.gating, sigma_px_assumed=args.sigma_px_assumed, pnp=args.pnp)
+    try:
+        filters = tuple(_split(args.filters, FILTERS))
+        kw = dict(duration=args.duration, gating=args.gating, sigma_px_assumed=args.sigma_px_assumed, pnp=args.pnp,
+                  filters=filters)
+        CellSpec("SLS", "all-high", filters=filters)          # validates the filter names
+    except ValueError as exc:
+        print(f"tagnav montecarlo: --filters: {exc}", file=sys.stderr)
+        return 2
     if args.paper:
         cells = paper_cells(args.seed, args.iterations, args.extreme_iterations, **kw)
     else:
@@ -476,20 +575,40 @@ def run(args) -> int:
 
 
 def markdown_table(doc: dict) -> str:
-    """The results table of docs/results.md (RMSE in metres, improvement of TIE-EKF over EKF in %)."""
+    """The results table of docs/results.md: RMSE in metres per filter, improvement of TIE-EKF
+    over EKF and of Schmidt over TIE-EKF in %, divergences and average NEES."""
+    filters = [m for m in FILTERS if any(m in c["summary"] for c in doc["cells"])]
     has_pnp = any("pnp" in c["summary"] for c in doc["cells"])
-    head = ("| experiment | scenario | N | EKF median | EKF max | EKF IQR | TIE median | TIE max | TIE IQR "
-            "| min EKF / TIE | impr. median % | impr. max % | impr. IQR % | diverged EKF / TIE | NEES EKF / TIE |"
-            + (" PnP median |" if has_pnp else ""))
+    L = FILTER_LABELS
+    names = " / ".join(L[m] for m in filters)
+    head = "| experiment | scenario | N |"
+    for m in filters:
+        head += f" {L[m]} median | {L[m]} max | {L[m]} IQR |"
+    head += f" min {names} |"
+    if "ekf" in filters and "tie" in filters:
+        head += " TIE/EKF impr. median % | max % | IQR % |"
+    if "tie" in filters and "schmidt" in filters:
+        head += " Schmidt/TIE impr. median % | max % | IQR % |"
+    head += f" diverged {names} | NEES {names} |" + (" PnP median |" if has_pnp else "")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
+
+    def pct(i):
+        return f" {i['median']:.1f} | {i['max']:.1f} | {i['iqr']:.1f} |" if i else " | | |"
+
     for c in doc["cells"]:
-        e, t, i = c["summary"]["ekf"], c["summary"]["tie"], c["improvement_pct"]
+        sm = c["summary"]
         name = c["scenario"] + (f" ({c['tag']})" if c["tag"] else "")
-        row = (f"| {c['experiment']} | {name} | {c['iterations']} | {e['median']:.3f} | {e['max']:.3f} | {e['iqr']:.3f} "
-               f"| {t['median']:.3f} | {t['max']:.3f} | {t['iqr']:.3f} | {e['min']:.3f} / {t['min']:.3f} "
-               f"| {i['median']:.1f} | {i['max']:.1f} | {i['iqr']:.1f} | {e['diverged']} / {t['diverged']} "
-               f"| {e['nees_mean']:.3g} / {t['nees_mean']:.3g} |")
+        row = f"| {c['experiment']} | {name} | {c['iterations']} |"
+        for m in filters:
+            row += f" {sm[m]['median']:.3f} | {sm[m]['max']:.3f} | {sm[m]['iqr']:.3f} |"
+        row += " " + " / ".join(f"{sm[m]['min']:.3f}" for m in filters) + " |"
+        if "ekf" in filters and "tie" in filters:
+            row += pct(c.get("improvement_pct"))
+        if "tie" in filters and "schmidt" in filters:
+            row += pct(c.get("improvement_schmidt_pct"))
+        row += " " + " / ".join(str(sm[m]["diverged"]) for m in filters) + " |"
+        row += " " + " / ".join(f"{sm[m]['nees_mean']:.3g}" for m in filters) + " |"
         if has_pnp:
-            row += f" {c['summary']['pnp']['median']:.3f} |" if "pnp" in c["summary"] else " |"
+            row += f" {sm['pnp']['median']:.3f} |" if "pnp" in sm else " |"
         lines.append(row)
     return "\n".join(lines) + "\n"
