@@ -116,8 +116,7 @@ def se3_exp_adjoint(xi, with_adjoint: bool = True):
         z = [0.0, 0.0, 0.0]
         Ad = np.array([R[0] + tR[0], R[1] + tR[1], R[2] + tR[2], z + R[0], z + R[1], z + R[2]])[None]
         return T, Ad
-    T = lie.se3_exp(xi)
-    return T, (lie.adjoint(T, validate=False) if with_adjoint else None)
+    return _se3_exp_batch(xi, with_adjoint)
 
 
 def _project_and_jacobian(R_vi, t_vi, p_map, R_cv, t_cv, K):
@@ -142,6 +141,146 @@ def _project_and_jacobian(R_vi, t_vi, p_map, R_cv, t_cv, K):
     a0, a1, a2 = A[..., 0], A[..., 1], A[..., 2]
     G = np.concatenate([A, np.stack([q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0], -1)], -1)
     return y, Zc, G
+
+
+def _project_flat(R_vi, t_vi, p_flat, R_cv, t_cv, K):
+    """:func:`_project_and_jacobian` for B poses R_vi (B, 3, 3), t_vi (B, 3) and one set of
+    map points p_flat (P, 3): y (B, P, 2), Z (B, P), G (B, P, 2, 6). The point transforms are
+    two (P, 3) x (3, 3) products per pose, the rest scalar formulas on (B, P) arrays."""
+    q = p_flat @ np.swapaxes(R_vi, -1, -2) + t_vi[:, None]                 # vehicle frame (B, P, 3)
+    z = q @ R_cv.T + t_cv
+    Zc = z[..., 2]
+    iz = 1.0 / np.where(np.abs(Zc) > 1e-12, Zc, 1e-12)
+    fx, sk, fy = K[0, 0], K[0, 1], K[1, 1]
+    m0 = (fx * z[..., 0] + sk * z[..., 1]) * iz
+    m1 = (fy * z[..., 1]) * iz
+    y = np.stack([m0 + K[0, 2], m1 + K[1, 2]], axis=-1)
+    # A = S_k R_cv (eq. [14a]): row r is ((Kp R_cv)_r - m_r R_cv[2]) / Z; G row = [a, q x a]
+    KpR = np.array([[fx, sk, 0.0], [0.0, fy, 0.0]]) @ R_cv
+    r2 = R_cv[2]
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    rows = []
+    for r, m in ((0, m0), (1, m1)):
+        miz = m * iz
+        a0, a1, a2 = (KpR[r, 0] * iz - r2[0] * miz, KpR[r, 1] * iz - r2[1] * miz, KpR[r, 2] * iz - r2[2] * miz)
+        rows += [a0, a1, a2, q1 * a2 - q2 * a1, q2 * a0 - q0 * a2, q0 * a1 - q1 * a0]
+    G = np.stack(rows, axis=-1).reshape(Zc.shape + (2, 6))
+    return y, Zc, G
+
+
+def _se3_exp_batch(xi, with_adjoint: bool = True):
+    """exp(xi^) (B, 4, 4) and Ad (B, 6, 6) for B > 1, eq. [3a] and [6], on (B,) scalar arrays."""
+    rho, phi = xi[:, :3], xi[:, 3:]
+    x, y, z = phi[:, 0], phi[:, 1], phi[:, 2]
+    th2 = x * x + y * y + z * z
+    small = th2 < 1e-8
+    ts2 = np.where(small, 1.0, th2)
+    th = np.sqrt(ts2)
+    sn, cs = np.sin(th), np.cos(th)
+    a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, sn / th)
+    b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, (1.0 - cs) / ts2)
+    c = np.where(small, 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0, (th - sn) / (ts2 * th))
+    B = xi.shape[0]
+    T = np.zeros((B, 4, 4))
+    R = T[:, :3, :3]
+    bx, by, bz = b * x, b * y, b * z
+    d = 1.0 - b * th2
+    R[:, 0, 0] = d + bx * x
+    R[:, 1, 1] = d + by * y
+    R[:, 2, 2] = d + bz * z
+    R[:, 0, 1] = bx * y - a * z
+    R[:, 1, 0] = bx * y + a * z
+    R[:, 0, 2] = bx * z + a * y
+    R[:, 2, 0] = bx * z - a * y
+    R[:, 1, 2] = by * z - a * x
+    R[:, 2, 1] = by * z + a * x
+    # V rho = rho + b phi x rho + c phi x (phi x rho)
+    r0, r1, r2 = rho[:, 0], rho[:, 1], rho[:, 2]
+    u0, u1, u2 = y * r2 - z * r1, z * r0 - x * r2, x * r1 - y * r0
+    w0, w1, w2 = y * u2 - z * u1, z * u0 - x * u2, x * u1 - y * u0
+    T[:, 0, 3] = r0 + b * u0 + c * w0
+    T[:, 1, 3] = r1 + b * u1 + c * w1
+    T[:, 2, 3] = r2 + b * u2 + c * w2
+    T[:, 3, 3] = 1.0
+    if not with_adjoint:
+        return T, None
+    t0, t1, t2 = T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]
+    Ad = np.zeros((B, 6, 6))
+    Ad[:, :3, :3] = R
+    Ad[:, 3:, 3:] = R
+    # t^ R, row by row: (t x R[:, j]) for each column j
+    R0, R1, R2 = R[:, 0], R[:, 1], R[:, 2]                                 # rows (B, 3)
+    Ad[:, 0, 3:] = t1[:, None] * R2 - t2[:, None] * R1
+    Ad[:, 1, 3:] = t2[:, None] * R0 - t0[:, None] * R2
+    Ad[:, 2, 3:] = t0[:, None] * R1 - t1[:, None] * R0
+    return T, Ad
+
+
+def _to_entries(A):
+    """(..., n, k) -> (n, k, prod(...)) contiguous: each matrix entry one vector over the batch."""
+    n, k = A.shape[-2:]
+    return np.ascontiguousarray(np.moveaxis(A.reshape(-1, n, k), 0, -1))
+
+
+def _from_entries(X, batch_shape):
+    return np.moveaxis(X, -1, 0).reshape(tuple(batch_shape) + X.shape[:2])
+
+
+def _cholesky_entries(At):
+    """Lower Cholesky factor of SPD matrices given as entries At (n, n, batch) (:func:`_to_entries`).
+
+    Unrolled over the n(n+1)/2 entries, each a vector operation over the whole batch: for the
+    filter's many small matrices (n <= 8, batch ~10^3) this is several times faster than
+    np.linalg's per-matrix LAPACK calls. Returns (L, inv_diag) with L[i][j] (batch,) for j <= i.
+    Not positive definite -> NaN (the caller checks)."""
+    n = At.shape[0]
+    L = [[None] * n for _ in range(n)]
+    inv_d = [None] * n
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for j in range(n):
+            s = At[j, j]
+            for k in range(j):
+                s = s - L[j][k] * L[j][k]
+            d = np.sqrt(np.where(s > 0.0, s, np.nan))
+            L[j][j] = d
+            inv_d[j] = 1.0 / d
+            for i in range(j + 1, n):
+                s = At[i, j]
+                for k in range(j):
+                    s = s - L[i][k] * L[j][k]
+                L[i][j] = s * inv_d[j]
+    return L, inv_d
+
+
+def _forward_entries(L, inv_d, Bt):
+    """X = L^-1 B for B given as entries (n, k, batch); returns (n, k, batch)."""
+    n = len(L)
+    X = np.empty_like(Bt)
+    for i in range(n):
+        r = Bt[i]
+        for j in range(i):
+            r = r - L[i][j] * X[j]
+        X[i] = r * inv_d[i]
+    return X
+
+
+def _whiten(A, Bm):
+    """(L^-1 B, ok) with A = L L^T SPD (..., n, n), B (..., n, k); ok (...) false where A is not
+    positive definite. The Cholesky-based solve of the update (see :func:`_cholesky_entries`)."""
+    shape = A.shape[:-2]
+    L, inv_d = _cholesky_entries(_to_entries(A))
+    X = _forward_entries(L, inv_d, _to_entries(np.broadcast_to(Bm, shape + Bm.shape[-2:])))
+    ok = np.isfinite(inv_d[-1]).reshape(shape) if shape else np.isfinite(inv_d[-1][0])
+    return _from_entries(X, shape), ok
+
+
+def _cholesky(A):
+    """Lower Cholesky factor (..., n, n) of SPD A (LAPACK) and ok: False if any A of the
+    batch is not positive definite (then the factor is not usable)."""
+    try:
+        return np.linalg.cholesky(A), True
+    except np.linalg.LinAlgError:
+        return None, False
 
 
 # =============================================================================== public model
@@ -185,7 +324,9 @@ class FilterConfig:
     per-tag innovation gate (8 dof); ``min_depth``: a tag with a corner closer than this (m)
     in front of the camera, or behind it, is not used. "schmidt" / "augmented": the consider /
     fully augmented filters of docs/schmidt.md; ``max_tags``: how many tag errors their state
-    holds at most (least recently seen tags are marginalised out first)."""
+    holds at most (least recently seen tags are marginalised out first). ``nis``: compute the
+    per-tag NIS of :class:`UpdateResult` also when not gating (False: NaN there, a faster update
+    for batch runs that do not look at it, such as the Monte Carlo; with gating it is computed)."""
 
     mode: str = "tie"
     sigma_px: float = 1.0
@@ -193,6 +334,7 @@ class FilterConfig:
     gating: bool = True
     min_depth: float = 0.05
     max_tags: int = 8
+    nis: bool = True
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -353,7 +495,12 @@ class TagEKF:
             # Sigma_tau = L L^T (eigen-factor: PSD, possibly singular as in eq. [15])
             lam, V = np.linalg.eigh(Sigma)
             L_tau = V * np.sqrt(np.clip(lam, 0.0, None))[:, None, :]
-            hit = (p_map, L_tau, bool(np.any(Sigma != 0)))
+            # The fast update only needs the r columns of L with non-zero eigenvalues (eigh sorts
+            # them ascending): r = 3 at the paper's single/all levels, 6 in the extreme case.
+            tol = 1e-12 * max(float(lam.max()), 1e-300)
+            r = int((lam > tol).sum(-1).max()) if lam.size else 0
+            L_r = np.ascontiguousarray(L_tau[..., 6 - r:])
+            hit = (p_map, L_tau, bool(np.any(Sigma != 0)), p_map.reshape(-1, 3), L_r)
             if len(self._cache) > 256:
                 self._cache.clear()
             self._cache[ids] = hit
@@ -399,7 +546,91 @@ class TagEKF:
             raise ValueError(f"update: corners of tag id {ids[j]} (filter {b}) are not finite")
         if self.joint:
             return self._update_joint(ids, y_meas, vis)
-        p_map, L_tau, has_sigma = self._tag_arrays(ids)
+        fast = self._update_fast(ids, y_meas, vis)
+        if fast is not None:
+            return fast
+        return self._update_reference(ids, y_meas, vis)
+
+    def _update_fast(self, ids: tuple, y_meas, vis):
+        """The update of :meth:`update` (eqs. [10]-[20], TIE-EKF / EKF) in square-root
+        information form, all per-tag algebra on 6x6 (or r x r) SPD matrices solved by the
+        batched Cholesky of :func:`_cholesky_entries`:
+
+        - R_j^-1 by Woodbury with Sigma_tau = L L^T (rank r) and U = G Ad(T_vi) L:
+          W = s2 1_r + U^T U = L_w L_w^T, Y = L_w^-1 [U^T G | U^T nu]; then
+          Lambda_j = G^T R_j^-1 G = (G^T G - Y_G^T Y_G) / s2, beta_j = G^T R_j^-1 nu likewise,
+          nu^T R_j^-1 nu = (nu^T nu - |Y_nu|^2) / s2 (eq. [19]);
+        - NIS_j = nu^T (G P G^T + R_j)^-1 nu = nu^T R_j^-1 nu - |L_n^-1 L_p^T beta_j|^2 with
+          P = L_p L_p^T and 1 + L_p^T Lambda_j L_p = L_n L_n^T (Woodbury again);
+        - with Lambda, beta summed over the used tags and 1 + L_p^T Lambda L_p = L_N L_N^T,
+          X = L_N^-1 L_p^T: P+ = X^T X = (P^-1 + Lambda)^-1, which is what the Joseph form
+          (1 - K G) P (1 - K G)^T + K R K^T of eq. [20c] equals with the optimal gain, and
+          dxi = K nu = P+ beta (eq. [20b]).
+
+        Returns None (the caller falls back to :meth:`_update_reference`) when P is not
+        positive definite, so a singular P behaves exactly as before."""
+        B, M = self.batch, len(ids)
+        p_map, L_tau, has_sigma, p_flat, L_r = self._tag_arrays(ids)
+        cfg = self.config
+        Lp, ok = _cholesky(self.P)
+        if not ok:
+            return None
+        T = self.T_vi
+        y_pred, Zc, G = _project_flat(T[:, :3, :3], T[:, :3, 3], p_flat, self.T_cv[:3, :3], self.T_cv[:3, 3],
+                                      self.camera.K)
+        front = (Zc.reshape(B, M, 4) > cfg.min_depth).all(axis=-1)        # (B, M)
+        behind = vis & ~front
+        cand = vis & front
+        G = G.reshape(B, M, 8, 6) * cand[..., None, None]
+        nu = np.where(cand[..., None], (y_meas - y_pred.reshape(B, M, 4, 2)).reshape(B, M, 8), 0.0)
+        s2 = cfg.sigma_px ** 2
+        Gt = np.ascontiguousarray(np.swapaxes(G, -1, -2))                 # contiguous: a faster matmul
+        H = Gt @ G                                                          # G^T G (B, M, 6, 6)
+        b = (Gt @ nu[..., None])[..., 0]                                    # G^T nu (B, M, 6)
+        nn = np.einsum("bmi,bmi->bm", nu, nu)
+        r = L_r.shape[-1]
+        if cfg.mode == "tie" and has_sigma and r > 0:
+            U = lie.adjoint(T, validate=False)[:, None] @ L_r[None]          # Ad L (B, M, 6, r)
+            Ut = np.swapaxes(U, -1, -2)
+            UH = Ut @ H                                                     # (G U)^T G
+            W = s2 * np.eye(r) + UH @ U
+            rhs = np.concatenate([UH, (Ut @ b[..., None])], axis=-1)        # (B, M, r, 7)
+            Y, _ = _whiten(W, rhs)
+            YG, Yn = Y[..., :6], Y[..., 6]
+            Lam = (H - np.swapaxes(YG, -1, -2) @ YG) / s2
+            beta = (b - np.einsum("bmri,bmr->bmi", YG, Yn)) / s2
+            nRn = (nn - np.einsum("bmr,bmr->bm", Yn, Yn)) / s2
+        else:
+            Lam, beta, nRn = H / s2, b / s2, nn / s2
+        LpT = np.swapaxes(Lp, -1, -2)
+        if cfg.gating or cfg.nis:
+            Nj = _EYE6 + LpT[:, None] @ Lam @ Lp[:, None]
+            z, _ = _whiten(Nj, (LpT[:, None] @ beta[..., None]))
+            nis_all = nRn - np.einsum("bmi,bmi->bm", z[..., 0], z[..., 0])
+            nis = np.where(cand, nis_all, np.nan)
+        else:
+            nis = np.full((B, M), np.nan)
+        gated = cand & (nis_all > self._gate) if cfg.gating else np.zeros((B, M), dtype=bool)
+        used = cand & ~gated
+        # Tags not used contribute exact zeros: the update equals that without them.
+        Lam = np.where(used[..., None, None], Lam, 0.0).sum(1)
+        beta = np.where(used[..., None], beta, 0.0).sum(1)
+        X, _ = _whiten(_EYE6 + LpT @ Lam @ Lp, LpT)                         # L_N^-1 L_p^T
+        Xt = np.swapaxes(X, -1, -2)
+        self.P = Xt @ X
+        dxi = (Xt @ (X @ beta[..., None]))[..., 0]
+        self.T_vi = se3_exp_adjoint(dxi, with_adjoint=False)[0] @ T
+        self.n_updates += 1
+        self.n_gated += int(np.count_nonzero(gated))
+        self.n_behind += int(np.count_nonzero(behind))
+        return UpdateResult(used, gated, nis, behind, ids=list(ids))
+
+    def _update_reference(self, ids: tuple, y_meas, vis) -> UpdateResult:
+        """The update of :meth:`update` with np.linalg solves (any PSD P, including singular);
+        the reference the fast path is tested against."""
+        B, M = self.batch, len(ids)
+        empty = np.zeros((B, M), dtype=bool)
+        p_map, L_tau, has_sigma = self._tag_arrays(ids)[:3]
         cfg = self.config
 
         # Predicted corners and Jacobians at the prior (eqs. [12]-[14]).

@@ -243,8 +243,9 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     maps = {"tie": tie_map, "schmidt": tie_map, "ekf": tagmap_with_install(sc.tagmap, None)}
     filters = {}
     for mode in spec.filters:
-        f = TagEKF(sc.camera, maps[mode], sc.T_cv, FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating),
-                   batch=N)
+        # the per-tag NIS is only needed for the gate
+        cfg = FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating, nis=spec.gating)
+        f = TagEKF(sc.camera, maps[mode], sc.T_cv, cfg, batch=N)
         f.initialize(T0, np.broadcast_to(sc.P0, (N, 6, 6)))
         filters[mode] = f
     Sigma_w = sc.Sigma_twist
