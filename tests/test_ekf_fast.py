@@ -1,0 +1,89 @@
+"""The fast (square-root information) TIE-EKF update equals the np.linalg reference update."""
+import numpy as np
+import pytest
+
+from estimator import lie
+from estimator.ekf import FilterConfig, TagEKF, _whiten
+from link.fakevehicle.scenario import load_scenario, sample_tag_poses, simulate_measurements, tagmap_with_install
+
+SC = load_scenario("3dc")
+IDS = SC.tagmap.ids
+T_BAR, _, SIZES = SC.tagmap.arrays(IDS)
+
+
+def _frames(level, B, n, seed):
+    rng = np.random.default_rng(seed)
+    inst = SC.install[level]
+    T_tags = np.broadcast_to(T_BAR, (B,) + T_BAR.shape).copy()
+    T_tags[:, [IDS.index(i) for i in inst.ids]] = sample_tag_poses(SC.tagmap, inst.ids, inst.Sigma, rng, B)
+    t = np.linspace(0.0, 20.0, n)
+    T_true = SC.trajectory.pose(t)
+    c, vis = simulate_measurements(SC.camera, SC.T_cv_true, T_true[:, None], T_tags[None], SIZES, 1.0, rng)
+    d0 = rng.standard_normal((n, B, 6)) * 0.02                    # priors scattered around the truth
+    return lie.se3_exp(d0) @ T_true[:, None], c, vis, tagmap_with_install(SC.tagmap, inst)
+
+
+@pytest.mark.parametrize("mode,level", [("tie", "all-high"), ("tie", "extreme"), ("tie", "single-low"),
+                                        ("ekf", "all-high")])
+def test_fast_update_equals_reference(mode, level):
+    B = 16
+    T0, c, vis, tm = _frames(level, B, 12, seed=4)
+    rng = np.random.default_rng(5)
+    assert 0.2 < vis.mean() < 1.0
+    for k in range(len(T0)):
+        A = rng.standard_normal((B, 6, 6)) * 0.02
+        P = A @ np.swapaxes(A, -1, -2) + 1e-5 * np.eye(6)
+        fa = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(mode=mode, gating=True, gate_prob=0.99), batch=B)
+        fb = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(mode=mode, gating=True, gate_prob=0.99), batch=B)
+        for f in (fa, fb):
+            f.initialize(T0[k], P)
+        ra = fa.update(IDS, c[k], vis[k])
+        rb = fb._update_reference(tuple(IDS), c[k], vis[k])
+        np.testing.assert_array_equal(ra.used, rb.used)
+        np.testing.assert_array_equal(ra.gated, rb.gated)
+        np.testing.assert_allclose(ra.nis, rb.nis, rtol=1e-8, atol=1e-8)
+        np.testing.assert_allclose(fa.T_vi, fb.T_vi, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(fa.P, fb.P, rtol=0, atol=1e-9 * np.abs(fb.P).max())
+    assert fa.n_gated == fb.n_gated
+
+
+def test_nis_off_skips_only_the_nis():
+    B = 8
+    T0, c, vis, tm = _frames("all-high", B, 3, seed=6)
+    fa = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False), batch=B)
+    fb = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False, nis=False), batch=B)
+    for f in (fa, fb):
+        f.initialize(T0[1], SC.P0)
+    ra, rb = fa.update(IDS, c[1], vis[1]), fb.update(IDS, c[1], vis[1])
+    assert np.isfinite(ra.nis[ra.used]).all() and ra.used.any() and np.isnan(rb.nis).all()
+    np.testing.assert_array_equal(fa.T_vi, fb.T_vi)
+    np.testing.assert_array_equal(fa.P, fb.P)
+
+
+def test_singular_prior_falls_back_to_the_reference():
+    """A positive semi-definite (singular) P is still accepted, as before the fast path."""
+    B = 4
+    T0, c, vis, tm = _frames("all-low", B, 3, seed=7)
+    P = np.diag([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 0.0])
+    fa = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False), batch=B)
+    fb = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False), batch=B)
+    for f in (fa, fb):
+        f.initialize(T0[2], P)
+    ra = fa.update(IDS, c[2], vis[2])
+    fb._update_reference(tuple(IDS), c[2], vis[2])
+    assert ra.used.any()
+    np.testing.assert_array_equal(fa.T_vi, fb.T_vi)
+    np.testing.assert_array_equal(fa.P, fb.P)
+
+
+def test_batched_cholesky_whitening():
+    rng = np.random.default_rng(1)
+    for n, k in ((3, 7), (6, 1), (8, 4)):
+        A = rng.standard_normal((5, 2, n, n))
+        A = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(n)
+        Bm = rng.standard_normal((5, 2, n, k))
+        X, ok = _whiten(A, Bm)
+        assert ok.all()
+        np.testing.assert_allclose(np.linalg.cholesky(A) @ X, Bm, atol=1e-10)
+    A[0, 1] = -np.eye(n)
+    assert not _whiten(A, Bm)[1][0, 1] and _whiten(A, Bm)[1][1].all()
