@@ -92,6 +92,14 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "telemetry_timeout_s": Opt("float", 0.5, "Twist inputs older than this are not held: the prediction assumes no motion with inflated noise.", minimum=0.01, maximum=10.0),
         "stale_sigma_v": Opt("float", 1.0, "Velocity noise (m/s) used while telemetry is stale.", minimum=0.0, maximum=100.0),
     },
+    "audit": {
+        "enabled": Opt("bool", True, "Live tag audit: every `every_s` seconds, re-estimate the installation error of the tags seen in the last `window_s` seconds (augmented filter + smoother, off the per-frame path), publish it on `tagnav/v1/<id>/audit` and list moved tags in the status."),
+        "level": Opt("float", 0.001, "Significance level at which a tag is flagged as moved.", minimum=1e-9, maximum=0.5),
+        "window_s": Opt("float", 30.0, "Length of flight the live audit looks at, seconds.", minimum=2.0, maximum=3600.0),
+        "every_s": Opt("float", 5.0, "How often the live audit runs, seconds.", minimum=0.5, maximum=3600.0),
+        "tolerance_m": Opt("float", 0.01, "For tags whose map gives no installation covariance: the installation tolerance the audit tests against (1 sigma, each axis of the tag frame), metres.", minimum=1e-4, maximum=1.0),
+        "tolerance_deg": Opt("float", 1.0, "The same, for rotation about each tag axis, degrees.", minimum=0.01, maximum=45.0),
+    },
     "bus": {
         "enabled": Opt("bool", True, "Publish on Zenoh."),
         "mode": Opt("choice", "peer", "Zenoh session mode.", ("peer", "client", "router")),

@@ -53,8 +53,11 @@ def tagmap_toml(tagmap) -> str:
 
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
         config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
-        startup_timeout: float = 30.0, log=print, monitor=None) -> dict:
+        startup_timeout: float = 30.0, log=print, monitor=None, subscribe=()) -> dict:
     """Run one demo flight; returns dict(vehicle=summary, trace=..., service=status, ...).
+
+    ``subscribe``: bus topics to collect, from a separate Zenoh client session connected to
+    the service, as ``result["bus"][topic]`` (lists of payloads).
 
     The service gets the scenario's nominal camera, mount and map; with ``install`` the map
     carries that level's Sigma_tau (what a TIE-EKF user would write into the site map),
@@ -82,6 +85,14 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     cfg = load_config(config, overrides=ov)
     svc = Service(cfg)
     svc.start()
+    heard: dict[str, list] = {t: [] for t in subscribe}
+    listener = None
+    if subscribe:
+        from link.bus import Bus, BusConfig
+
+        listener = Bus(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{bus_port}"]), cfg.service.vehicle_id)
+        for topic in subscribe:
+            listener.subscribe(topic, lambda key, payload, _t=topic: heard[_t].append(payload))
     report = work / "vehicle.json"
     cmd = [sys.executable, "-m", "gcs.cli", "fake-vehicle", "--scenario", scenario, "--duration", str(duration),
            "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--video", f"udp://127.0.0.1:{video_port}",
@@ -108,13 +119,15 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
         timing = dict(proc_ms=list(svc.proc_ms), pipeline_ms=list(svc.pipeline_ms), detect_ms=list(svc.detect_ms))
     finally:
         svc.stop()
+        if listener is not None:
+            listener.close()
         out_f.close()
         err_f.close()
     if proc.returncode != 0 or not report.is_file():
         raise RuntimeError(f"fake vehicle failed (exit {proc.returncode}):\n{(work / 'vehicle.err').read_text()[-3000:]}")
     data = json.loads(report.read_text())
     return dict(vehicle=data["summary"], trace=data["trace"], service=status, wall_s=time.monotonic() - t0,
-                scenario=scenario, mode=mode, install=install, duration=duration, timing=timing)
+                scenario=scenario, mode=mode, install=install, duration=duration, timing=timing, bus=heard)
 
 
 def summary_table(res: dict) -> str:
@@ -206,6 +219,7 @@ def run(args) -> int:
         keys = dict(res)
         keys.pop("trace")
         keys.pop("timing")
+        keys.pop("bus")
         Path(args.json_out).write_text(json.dumps(keys, indent=1, default=str))
         print(f"  summary JSON: {args.json_out}")
     return 0

@@ -90,6 +90,7 @@ class FrameResult:
     stale_telemetry: bool = False
     events: list[str] = field(default_factory=list)   # state changes, for STATUSTEXT and logs
     timing_ms: dict = field(default_factory=dict)
+    known: list = field(default_factory=list)         # the known tags' detections (ideal pixels)
 
 
 class EstimatorCore:
@@ -111,6 +112,7 @@ class EstimatorCore:
         self.full_frame_every = max(1, int(full_frame_every))
         self._frames_since_full = 0
         self._prev_ids: set[int] = set()   # known tags found in the previous frame
+        self.last_segments: list = []
         self.twists = TwistBuffer()
         sv, sw = self.cfg["sigma_v"], np.radians(self.cfg["sigma_w_deg"])
         self.Sigma_w = np.diag([sv * sv] * 3 + [sw * sw] * 3)
@@ -136,10 +138,11 @@ class EstimatorCore:
     def _predict_to(self, time_us: int) -> bool:
         """Predict the filter from its time to ``time_us`` on the buffered twists; True if stale."""
         stale = False
-        for dt, v, w, is_stale in self.twists.segments(self.t_filter_us, time_us,
-                                                         int(self.cfg["telemetry_timeout_s"] * 1e6)):
+        segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
+        for dt, v, w, is_stale in segs:
             self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
             stale |= is_stale
+        self.last_segments = [(dt, v, w) for dt, v, w, _ in segs]   # for the live tag audit
         self.t_filter_us = time_us
         self.twists.prune(time_us)
         return stale
@@ -227,6 +230,7 @@ class EstimatorCore:
                         gated=False, nis=None, known=int(d.tag_id) in self.tagmap) for d in detections]
 
         if not tracking:
+            self.last_segments = []
             if known and self._init_first_seen_us is None:
                 self._init_first_seen_us = capture_time_us
             waited = 0.0 if self._init_first_seen_us is None else (capture_time_us - self._init_first_seen_us) * 1e-6
@@ -277,7 +281,8 @@ class EstimatorCore:
 
         pose, estimate = self._output(capture_time_us, events)
         timing["total"] = (time.perf_counter() - t_start) * 1e3
-        return FrameResult(seq, capture_time_us, self.state, estimate, pose, det_out, n_unknown, stale, events, timing)
+        return FrameResult(seq, capture_time_us, self.state, estimate, pose, det_out, n_unknown, stale, events, timing,
+                           known=known)
 
     def _output(self, time_us: int, events: list[str]):
         """Pose outputs and the estimate to send, or (pose, None) when it is not trustworthy."""

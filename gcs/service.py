@@ -46,6 +46,23 @@ class Service:
 
             recorder = Recorder(cfg.resolve(cfg.service.record), cfg)
         self.recorder = recorder
+        self.audit = None
+        self._audit_q: queue.Queue | None = None
+        if cfg.audit.enabled:
+            from estimator.smoother import OnlineAudit
+
+            a = cfg.audit
+            # A tag "moved" means: off by more than its installation tolerance. Tags the map
+            # states as exact are tested against audit.tolerance_* instead of zero.
+            exact = [t.id for t in self.tagmap.tags.values() if not np.any(t.Sigma)]
+            tol = np.diag([a.tolerance_m ** 2] * 3 + [np.radians(a.tolerance_deg) ** 2] * 3)
+            audit_map = self.tagmap.with_sigma(tol, ids=exact, frame="tag") if exact else self.tagmap
+            self.audit = OnlineAudit(self.camera, audit_map, self.T_cv, self.core.Sigma_w, cfg.filter.sigma_px,
+                                     level=cfg.audit.level, window_s=cfg.audit.window_s, every_s=cfg.audit.every_s)
+            self._audit_q = queue.Queue(maxsize=300)
+        self.audit_dropped = 0
+        self.step_failures = 0
+        self._last_failure = ""
         self._twists: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -90,6 +107,9 @@ class Service:
         self.video.start()
         self._thread = threading.Thread(target=self._loop, name="tagnav-estimator", daemon=True)
         self._thread.start()
+        if self.audit is not None:
+            self._audit_thread = threading.Thread(target=self._audit_loop, name="tagnav-audit", daemon=True)
+            self._audit_thread.start()
         log.info("service started: video %s, mavlink %s, filter %s, map %s (%d tags)", c.video.source,
                  c.mavlink.url, c.filter.mode, self.cfg.map.file, len(self.tagmap))
 
@@ -110,8 +130,9 @@ class Service:
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()
         deadline = time.monotonic() + timeout
-        if self._thread:
-            self._thread.join(max(0.1, deadline - time.monotonic()))
+        for th in (self._thread, getattr(self, "_audit_thread", None)):
+            if th is not None:
+                th.join(max(0.1, deadline - time.monotonic()))
         for part in (self.video, self.link):
             if part is not None:
                 try:
@@ -151,8 +172,12 @@ class Service:
             try:
                 self._step()
             except Exception as exc:  # survive and say so; a bug must not take the vision feed down silently
-                log.exception("estimator step failed")
-                self._error(f"estimator: {type(exc).__name__}: {exc}")
+                msg = f"estimator: {type(exc).__name__}: {exc}"
+                self.step_failures += 1
+                if msg != self._last_failure:  # the traceback once, then only the count
+                    log.exception("estimator step failed")
+                    self._last_failure = msg
+                self._error(msg, quiet=True)
                 time.sleep(0.05)
 
     def _step(self) -> None:
@@ -178,6 +203,12 @@ class Service:
         if self.recorder is not None and res.estimate is not None:
             self.recorder.estimate(res.seq, res.estimate)
         self._send(res, t_taken, arrival=frame.arrival_time)
+        if self._audit_q is not None and res.state in (TRACKING, COASTING):
+            try:  # stale telemetry: the twists are not the motion, so the audit starts a new window
+                self._audit_q.put_nowait((res.capture_time_us * 1e-6, list(self.core.last_segments), res.known,
+                                          res.stale_telemetry))
+            except queue.Full:  # the audit is behind: it skips frames, the vision feed does not wait
+                self.audit_dropped += 1
         self.detect_ms.append(res.timing_ms.get("detect", 0.0))
         del self.detect_ms[:-2000]
         self._periodic(now)
@@ -224,6 +255,27 @@ class Service:
                 self._publish("detections", dict(time_us=res.capture_time_us, frame_seq=res.seq,
                                                  detections=res.detections))
 
+    def _audit_loop(self) -> None:
+        """The live tag audit, in its own thread (a run takes ~0.3 s every audit.every_s)."""
+        while not self._stop.is_set():
+            try:
+                t_s, segments, dets, stale = self._audit_q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if stale:
+                self.audit.frames.clear()
+                continue
+            try:
+                payload = self.audit.add_frame(t_s, segments, dets)
+            except Exception as exc:  # survive and say so
+                self._error(f"audit: {type(exc).__name__}: {exc}")
+                continue
+            if payload is not None:
+                if payload.get("moved"):
+                    log.warning("audit at t = %.1f s: tag(s) %s look moved", t_s, payload["moved"])
+                if self.bus is not None:
+                    self._publish("audit", payload)
+
     def _periodic(self, now: float) -> None:
         if self.bus is not None and (now - self._last_status > 1.0 or self._state_published != self.core.state):
             self._last_status = now
@@ -246,9 +298,11 @@ class Service:
         except Exception as exc:
             self._error(f"bus publish {topic}: {exc}")
 
-    def _error(self, msg: str) -> None:
-        log.warning(msg)
-        self.errors = (self.errors + [msg])[-20:]
+    def _error(self, msg: str, quiet: bool = False) -> None:
+        if not quiet:
+            log.warning(msg)
+        if not self.errors or self.errors[-1] != msg:
+            self.errors = (self.errors + [msg])[-20:]
 
     # ---------------------------------------------------------------- outputs
     def _pose_payload(self, res) -> dict:
@@ -280,7 +334,10 @@ class Service:
             latency_ms_p95=None if lat is None else float(np.percentile(lat, 95)),
             video=self.video.counters() if self.video else None, video_state=getattr(self.video, "state", None),
             mavlink=self.link.counters() if self.link else None,
-            tags_looking_moved=self.core.tags_looking_moved(), errors=list(self.errors[-5:]),
+            tags_looking_moved=sorted(set(self.core.tags_looking_moved()) | set(self.audit.moved if self.audit else [])),
+            audit=None if self.audit is None else dict(runs=self.audit.n_runs, failed=self.audit.n_failed,
+                                                      frames_skipped=self.audit_dropped, moved=self.audit.moved),
+            errors=list(self.errors[-5:]), step_failures=self.step_failures,
         )
 
     def run_forever(self, stop_event: threading.Event) -> None:

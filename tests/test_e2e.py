@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def perfect(tmp_path_factory):
     rec = tmp_path_factory.mktemp("rec") / "sls.tnrec"
-    res = fly("sls", duration=20.0, mode="tie", overrides={"service.record": str(rec)}, log=lambda *_: None)
+    res = fly("sls", duration=20.0, mode="tie", overrides={"service.record": str(rec)}, log=lambda *_: None,
+              subscribe=("pose", "status", "audit", "truth"))
     res["recording"] = rec
     return res
 
@@ -37,6 +38,27 @@ def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
     assert v["received"]["ODOMETRY"] >= 0.9 * s["estimates_sent"]  # send_odometry is on by default
     assert v["reset_counter_max"] == 0 and s["state"] in ("tracking", "coasting")
     assert v["within_2sigma"] >= 0.8  # the covariance sent is honest
+
+
+def test_bus_carries_pose_status_audit_and_truth(perfect):
+    """A separate Zenoh session hears what the service and the fake vehicle publish."""
+    bus, s = perfect["bus"], perfect["service"]
+    poses = bus["pose"]
+    assert len(poses) >= 0.9 * s["estimates_sent"]
+    p = poses[-1]
+    assert p["schema"] == "tagnav/pose/1" and len(p["covariance_ned"]) == 6 and p["state"] in ("tracking", "coasting")
+    # the pose on the bus is the one the autopilot got: same time of validity, same NED
+    # position (float32 on the MAVLink wire)
+    got = dict(zip(perfect["trace"]["usec"], perfect["trace"]["est"]))
+    both = [(p["position_ned"], got[p["time_us"]]) for p in poses if p["sent"] and p["time_us"] in got]
+    assert len(both) >= 0.9 * len(got)
+    assert max(max(abs(a - b) for a, b in zip(x, y)) for x, y in both) < 1e-5
+    states = [m["state"] for m in bus["status"]]
+    assert "tracking" in states and bus["status"][-1]["estimates_sent"] > 0
+    # the live audit ran on the clean flight and flagged nothing
+    assert s["audit"]["runs"] >= 2 and s["audit"]["moved"] == [] and bus["audit"]
+    assert all(a["moved"] == [] for a in bus["audit"])
+    assert len(bus["truth"]) > 50 and len(bus["truth"][-1]["position_ned"]) == 3
 
 
 def test_replay_reproduces_the_live_estimates(perfect):
@@ -74,8 +96,10 @@ def test_faults_dropout_telemetry_loss_moved_tag_junk():
     # without a restart (reset_counter 1), and tracking again.
     assert "coasting: no video" in texts and "lost" in texts
     assert s["core"]["coast_predictions"] > 0 and s["reset_counter"] == 1 and v["reset_counter_max"] == 1
-    # The moved tag (id 2, 15 cm at t = 18 s) is gated, counted and reported.
-    assert s["core"]["tags_gated"] > 30 and s["tags_looking_moved"] == [2]
+    # The moved tag (id 2, 15 cm at t = 18 s) is gated, counted and reported; the live audit
+    # names it too (an audit window that straddles the move may also blame a neighbour).
+    assert s["core"]["tags_gated"] > 30 and 2 in s["tags_looking_moved"]
+    assert 2 in s["audit"]["moved"]
     # Junk datagrams are counted, never fatal; telemetry loss made the twists stale.
     mav = s["mavlink"]
     assert v["corrupt_packets_sent"] > 100

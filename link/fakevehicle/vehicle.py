@@ -342,7 +342,7 @@ class FakeVehicle:
         """Per-estimate arrays for plots: flight time, estimate, truth, 1-sigma (NED)."""
         with self._lock:
             checks = [c for c in self.checks if c.message == "VISION_POSITION_ESTIMATE"]
-        return dict(t=[c.t for c in checks], est=[c.position_ned.tolist() for c in checks],
+        return dict(t=[c.t for c in checks], usec=[c.usec for c in checks], est=[c.position_ned.tolist() for c in checks],
                     truth=[c.true_position_ned.tolist() for c in checks], sigma=[c.sigma_ned.tolist() for c in checks],
                     latency_ms=[c.latency_ms for c in checks])
 
