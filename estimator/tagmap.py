@@ -89,6 +89,21 @@ class TagMap:
         return TagMap(self.family, tags, self.name)
 
 
+def tagmap_to_toml(tagmap: TagMap) -> str:
+    """The native TOML text (docs/tag-map.md) of ``tagmap``; covariances as world-frame
+    matrices. :func:`parse_tagmap_toml` reads it back to the same map."""
+    lines = [f'family = "{tagmap.family}"', f'name = "{tagmap.name}"', ""]
+    fmt = lambda a: "[" + ", ".join(f"{float(x):.17g}" for x in a) + "]"   # noqa: E731
+    for i in tagmap.ids:
+        t = tagmap[i]
+        lines += ["[[tags]]", f"id = {i}", f"size = {t.size:.17g}", f"position = {fmt(t.T_it[:3, 3])}",
+                  "rotation = [" + ", ".join(fmt(r) for r in t.T_it[:3, :3]) + "]   # rows of R_it"]
+        if np.any(t.Sigma != 0):
+            lines += ['covariance = { frame = "world", matrix = [' + ", ".join(fmt(r) for r in t.Sigma) + "] }"]
+        lines.append("")
+    return "\n".join(lines)
+
+
 # =============================================================================== loading
 # Everything below turns the text of a map file into a validated TagMap. Parsers take the
 # file *text* (pure computation); only :func:`load_tagmap` reads a path.

@@ -38,19 +38,6 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
         return s.getsockname()[1]
 
 
-def tagmap_toml(tagmap) -> str:
-    """A tag map as native TOML (world-frame covariance matrices), readable by load_tagmap."""
-    lines = [f'family = "{tagmap.family}"', f'name = "{tagmap.name}"', ""]
-    for t in tagmap.tags.values():
-        R, p = np.asarray(t.T_it)[:3, :3], np.asarray(t.T_it)[:3, 3]
-        lines += ["[[tags]]", f"id = {t.id}", f"size = {t.size!r}", f"position = {p.tolist()!r}",
-                  f"rotation = {R.tolist()!r}"]
-        if np.any(np.asarray(t.Sigma) != 0):
-            lines += ["[tags.covariance]", 'frame = "world"', f"matrix = {np.asarray(t.Sigma).tolist()!r}"]
-        lines.append("")
-    return "\n".join(lines)
-
-
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
         config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
         startup_timeout: float = 30.0, log=print, monitor=None, subscribe=()) -> dict:
@@ -64,6 +51,7 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     while the fake vehicle's camera sees tags perturbed by a sample of it.
     """
     from estimator.frames import mount_parameters
+    from estimator.tagmap import tagmap_to_toml
     from gcs.config import load_config
     from gcs.service import Service
     from link.fakevehicle.scenario import load_scenario, tagmap_with_install
@@ -73,7 +61,7 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     if install and install not in sc.install:
         raise ValueError(f"scenario {sc.name}: no install level {install!r}; expected one of {', '.join(sc.install)}")
     map_file = work / "map.toml"
-    map_file.write_text(tagmap_toml(tagmap_with_install(sc.tagmap, sc.install[install] if install else None)))
+    map_file.write_text(tagmap_to_toml(tagmap_with_install(sc.tagmap, sc.install[install] if install else None)))
     camera_file = sc.path.parent / tomllib.loads(sc.path.read_text())["camera"]
     position, rpy_deg = mount_parameters(sc.T_cv)
     mav_port, video_port, bus_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)

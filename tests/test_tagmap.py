@@ -164,3 +164,22 @@ def test_bundle_errors():
 
 def test_tag_corners_order():
     np.testing.assert_allclose(tag_corners(2.0), [[-1, 1, 0], [1, 1, 0], [1, -1, 0], [-1, -1, 0]])
+
+
+def test_toml_writer_round_trips_poses_and_covariances():
+    from estimator.tagmap import Tag, TagMap, parse_tagmap_toml, tagmap_to_toml
+
+    from tests.helpers import random_pose
+
+    rng = np.random.default_rng(3)
+    tags = {}
+    for i in (4, 9):
+        A = rng.normal(size=(6, 6))
+        tags[i] = Tag(i, 0.1 + 0.05 * i, random_pose(rng), A @ A.T * 1e-4)
+    m = TagMap("tag36h11", tags, "written")
+    back = parse_tagmap_toml(tagmap_to_toml(m), "<written>")
+    assert back.ids == m.ids and back.family == m.family
+    for i in m.ids:
+        np.testing.assert_allclose(back[i].T_it, m[i].T_it, atol=1e-12)
+        np.testing.assert_allclose(back[i].Sigma, m[i].Sigma, atol=1e-15)
+        assert back[i].size == m[i].size

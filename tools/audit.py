@@ -19,6 +19,7 @@ import numpy as np
 
 from estimator import lie
 from estimator.smoother import AuditFrame, AuditResult, audit_flight
+from estimator.tagmap import tagmap_to_toml
 
 
 def frames_from_recording(path):
@@ -58,20 +59,6 @@ def frames_from_recording(path):
     if core is None:
         raise RecordError(f"{path}: no meta record")
     return core.camera, core.tagmap, core.T_cv, core.Sigma_w, float(core.cfg["sigma_px"]), frames
-
-
-def tagmap_to_toml(tagmap) -> str:
-    """The native TOML map (docs/tag-map.md) of ``tagmap``, covariances as world-frame matrices."""
-    lines = [f'family = "{tagmap.family}"', f'name = "{tagmap.name}"', ""]
-    fmt = lambda a: "[" + ", ".join(f"{float(x):.10g}" for x in a) + "]"   # noqa: E731
-    for i in tagmap.ids:
-        t = tagmap[i]
-        lines += ["[[tags]]", f"id = {i}", f"size = {t.size:.10g}", f"position = {fmt(t.T_it[:3, 3])}",
-                  "rotation = [" + ", ".join(fmt(r) for r in t.T_it[:3, :3]) + "]"]
-        if np.any(t.Sigma != 0):
-            lines += ['covariance = { frame = "world", matrix = [' + ", ".join(fmt(r) for r in t.Sigma) + "] }"]
-        lines.append("")
-    return "\n".join(lines)
 
 
 def centre_covariance(T_bar_it, cov_eps) -> np.ndarray:
