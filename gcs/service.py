@@ -96,7 +96,7 @@ class Service:
         self.link = MavlinkLink(c.mavlink.url, system_id=c.mavlink.system_id or None,
                                 component_id=c.mavlink.component_id,
                                 signing_key_file=str(key) if key else None, request_rates=rates,
-                                on_twist=self._on_twist, on_event=lambda s: log.info("mavlink: %s", s))
+                                on_twist=self._on_twist)  # the link logs its own events
         self.link.start()
         if c.mavlink.origin_lat_deg is not None:
             self.link.set_origin(c.mavlink.origin_lat_deg, c.mavlink.origin_lon_deg, c.mavlink.origin_alt_m)
