@@ -774,11 +774,18 @@ class TagEKF:
         slot = self._find_slots(ids)
         rows = np.arange(B)[:, None]
         # Tag mean poses: the state's where the tag is in it, the map's otherwise.
-        T_hat = np.where((slot >= 0)[..., None, None], self.T_it_hat[rows, np.maximum(slot, 0)], T_bar[None])
-        p_map = np.einsum("bmij,mnj->bmni", T_hat[..., :3, :3], P_tag) + T_hat[..., None, :3, 3]
         T = self.T_vi
-        y_pred, Zc, G = _project_and_jacobian(T[:, None, None, :3, :3], T[:, None, None, :3, 3], p_map,
-                                              self.T_cv[:3, :3], self.T_cv[:3, 3], self.camera.K)
+        if cfg.mode == "schmidt":
+            # the tag means stay at the map's T_bar: one set of map points for the whole batch
+            p_flat = (np.einsum("mij,mnj->mni", T_bar[:, :3, :3], P_tag) + T_bar[:, None, :3, 3]).reshape(-1, 3)
+            y_pred, Zc, G = _project_flat(T[:, :3, :3], T[:, :3, 3], p_flat, self.T_cv[:3, :3], self.T_cv[:3, 3],
+                                          self.camera.K)
+            y_pred, Zc, G = y_pred.reshape(B, M, 4, 2), Zc.reshape(B, M, 4), G.reshape(B, M, 4, 2, 6)
+        else:
+            T_hat = np.where((slot >= 0)[..., None, None], self.T_it_hat[rows, np.maximum(slot, 0)], T_bar[None])
+            p_map = np.einsum("bmij,mnj->bmni", T_hat[..., :3, :3], P_tag) + T_hat[..., None, :3, 3]
+            y_pred, Zc, G = _project_and_jacobian(T[:, None, None, :3, :3], T[:, None, None, :3, 3], p_map,
+                                                  self.T_cv[:3, :3], self.T_cv[:3, 3], self.camera.K)
         front = (Zc > cfg.min_depth).all(axis=-1)
         behind = vis & ~front
         cand = self._enter_tags(ids, slot, vis & front, T_bar, Sigma)
@@ -793,15 +800,25 @@ class TagEKF:
         Pj = self.P_joint
         s2 = cfg.sigma_px ** 2
         eye8 = np.eye(8)
-        PHt = Pj[:, None] @ np.swapaxes(H, -1, -2)                       # (B, M, D, 8)
-        S_j = H @ PHt + s2 * eye8
-        nis_all = np.einsum("bmi,bmi->bm", nu, np.linalg.solve(S_j, nu[..., None])[..., 0])
-        nis = np.where(cand, nis_all, np.nan)
         empty = np.zeros((B, M), dtype=bool)
+        if cfg.gating or cfg.nis or cfg.mode != "schmidt":
+            PHt = Pj[:, None] @ np.swapaxes(H, -1, -2)                   # (B, M, D, 8)
+            S_j = H @ PHt + s2 * eye8
+            w, _ = _whiten(S_j, nu[..., None])                           # NIS = |L_S^-1 nu|^2
+            nis_all = np.einsum("bmi,bmi->bm", w[..., 0], w[..., 0])
+            nis = np.where(cand, nis_all, np.nan)
+        else:
+            nis = np.full((B, M), np.nan)
         gated = cand & (nis_all > self._gate) if cfg.gating else empty
         used = cand & ~gated
         self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
         self._step += 1
+        if cfg.mode == "schmidt":
+            self._schmidt_sequential(G, Ep, nu, slot, used, s2)
+            self.n_updates += 1
+            self.n_gated += int(gated.sum())
+            self.n_behind += int(behind.sum())
+            return UpdateResult(used, gated, nis, behind, ids=list(ids))
 
         # Stacked update over the used tags; unused tags have zero rows and zero innovation,
         # so they contribute nothing (each filter updates as if run alone).
@@ -823,6 +840,44 @@ class TagEKF:
         self.n_gated += int(gated.sum())
         self.n_behind += int(behind.sum())
         return UpdateResult(used, gated, nis, behind, ids=list(ids))
+
+    def _schmidt_sequential(self, G, Ep, nu, slot, used, s2: float) -> None:
+        """The stacked Schmidt update of :meth:`_update_joint`, computed tag by tag.
+
+        The Schmidt gain's pose rows are the optimal gain's, so its Joseph form equals the
+        optimal (Kalman) update for P_pp and P_pe, with the tag errors' mean and P_ee then put
+        back to the prior. The optimal update of independent measurement blocks (R = s2 1) can
+        be processed one tag at a time with H fixed at the prior (nu_j - H_j dx of the tags
+        already processed): per tag an 8x8 S_j = H_j P H_j^T + s2 1 = L L^T, Z = L^-1 [H_j P |
+        nu_j - H_j dx], P <- P - Z^T Z, dx <- dx + Z^T z_nu; at the end P_ee <- P_ee(prior),
+        the tags' dx is dropped. Same result as the 8M x 8M stacked solve, at 8x8 cost."""
+        B, M = used.shape
+        Pj = self.P_joint.copy()
+        D = Pj.shape[-1]
+        Pee0 = self.P_joint[:, 6:, 6:]
+        dx = np.zeros((B, D))
+        bidx = np.arange(B)[:, None]
+        eye8 = s2 * np.eye(8)
+        for j in range(M):
+            u = used[:, j]
+            if not u.any():
+                continue
+            s_idx = 6 + 6 * np.maximum(slot[:, j], 0)[:, None] + np.arange(6)       # (B, 6)
+            Gj = G[:, j] * u[:, None, None]
+            Ej = Ep[:, j] * u[:, None, None]
+            EjT = np.swapaxes(Ej, -1, -2)
+            C = Gj @ Pj[:, :6] + Ej @ Pj[bidx, s_idx]                                 # H_j P (B, 8, D)
+            C_s = np.take_along_axis(C, np.broadcast_to(s_idx[:, None, :], (B, 8, 6)), axis=2)
+            S = C[:, :, :6] @ np.swapaxes(Gj, -1, -2) + C_s @ EjT + eye8
+            innov = np.where(u[:, None], nu[:, j], 0.0) - (Gj @ dx[:, :6, None])[..., 0] \
+                - (Ej @ np.take_along_axis(dx, s_idx, axis=1)[..., None])[..., 0]
+            Z, _ = _whiten(S, np.concatenate([C, innov[..., None]], axis=-1))        # (B, 8, D + 1)
+            Zc = Z[..., :D]
+            Pj -= np.swapaxes(Zc, -1, -2) @ Zc
+            dx += np.einsum("bki,bk->bi", Zc, Z[..., D])
+        Pj[:, 6:, 6:] = Pee0
+        self.P_joint = _sym(Pj)
+        self.T_vi = se3_exp_adjoint(dx[:, :6], with_adjoint=False)[0] @ self.T_vi
 
     def tag_states(self, b: int = 0) -> dict:
         """The tag errors filter ``b`` holds: ``{tag_id: dict(eps (6,), Sigma_eps (6, 6),
