@@ -132,6 +132,8 @@ def summary_table(res: dict) -> str:
         ("yaw error RMS / max", f"{f(v.get('yaw_error_rms_deg'), '{:.2f}')} / {f(v.get('yaw_error_max_deg'), '{:.2f}')} deg"),
         ("estimates sent / received", f"{s['estimates_sent']} / {v.get('estimates', 0)} "
                                       f"({100 * v.get('estimate_ratio', 0):.0f} % of {v['frames_sent']} frames)"),
+        ("first estimate / frames with one after it", f"{f(v.get('first_estimate_t'), '{:.1f} s')} / "
+                                                      f"{f(v.get('estimate_ratio_after_init'), '{:.0%}')}"),
         ("estimate rate", f(v.get("rate_hz"), "{:.1f} Hz")),
         ("latency capture -> autopilot p50 / p95", f"{f(v.get('latency_ms_p50'), '{:.1f}')} / {f(v.get('latency_ms_p95'), '{:.1f}')} ms"),
         ("estimates within 2 sigma (per axis)", f(v.get("within_2sigma"), "{:.0%}")),
