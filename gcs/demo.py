@@ -88,7 +88,8 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
            "--bus-connect", f"tcp/127.0.0.1:{bus_port}", *vehicle_args]
     if install:
         cmd += ["--install", install]
-    log(f"flying {scenario} for {duration:.0f} s with the {mode} filter ...")
+    log(f"flying {scenario} for {duration:.0f} s with the {mode} filter ... "
+        f"(watch it: tagnav echo --connect tcp/127.0.0.1:{bus_port} pose)")
     t0 = time.monotonic()
     out_f, err_f = open(work / "vehicle.out", "w+"), open(work / "vehicle.err", "w+")
     proc = subprocess.Popen(cmd, stdout=out_f, stderr=err_f, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
