@@ -50,7 +50,6 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "local_position_rate_hz": Opt("float", 50.0, "Rate requested for LOCAL_POSITION_NED (body velocity input).", minimum=1.0, maximum=500.0),
         "imu_rate_hz": Opt("float", 50.0, "Rate requested for HIGHRES_IMU (0 = do not request).", minimum=0.0, maximum=1000.0),
         "send_odometry": Opt("bool", False, "Also send ODOMETRY (331) for each estimate (PX4 prefers it)."),
-        "send_speed": Opt("bool", False, "Also send VISION_SPEED_ESTIMATE."),
         "origin_lat_deg": Opt("float", None, "If set (with lon/alt), send SET_GPS_GLOBAL_ORIGIN and SET_HOME_POSITION once at start (ArduPilot needs an origin without GPS).", optional=True, minimum=-90, maximum=90),
         "origin_lon_deg": Opt("float", None, "Origin longitude, degrees.", optional=True, minimum=-180, maximum=180),
         "origin_alt_m": Opt("float", None, "Origin altitude (AMSL), metres.", optional=True),

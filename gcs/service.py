@@ -238,8 +238,9 @@ class Service:
                 if age_ms > self.cfg.filter.max_age_ms:
                     self.not_sent["too_old"] += 1
                 else:
-                    self.link.send_vision(res.estimate, odometry=self.cfg.mavlink.send_odometry,
-                                          speed=self.cfg.mavlink.send_speed)
+                    # The filter's state is the pose alone: no velocity of its own to send as
+                    # VISION_SPEED_ESTIMATE (echoing the autopilot's would be circular).
+                    self.link.send_vision(res.estimate, odometry=self.cfg.mavlink.send_odometry)
                     self.sent += 1
                     self.latencies_ms.append(age_ms)
                     self.proc_ms.append((time.perf_counter() - t_taken) * 1e3)
