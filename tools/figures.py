@@ -147,7 +147,7 @@ def nees(cells, series, path: Path):
             ax.semilogy(t, np.maximum(series[f"{c['key']}|{m}|nees_mean"], 1e-3), color=COLORS[m], lw=0.8,
                         label=LABELS[m])
         lo, hi = c["nees_band_95"]
-        ax.axhspan(lo, hi, color="tab:green", alpha=0.3, label="95 % band")
+        ax.axhspan(lo, hi, color="0.55", alpha=0.35, label="95 % band")
         ax.set_title(c["key"], fontsize=9)
         ax.grid(alpha=0.3)
     for ax in axes.ravel()[n:]:
