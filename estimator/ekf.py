@@ -36,6 +36,9 @@ JOINT_MODES = ("schmidt", "augmented")
 #: Default map -> NED rotation: the map is ENU-like (x_ned = y_map, y_ned = x_map, z_ned = -z_map).
 R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _EYE6 = np.eye(6)
+#: Smallest batch for the entry-wise (vectorised over the batch) update paths; below it the
+#: np.linalg per-matrix path is faster (tools/bench_filter.py: single vs batched).
+_FAST_MIN_BATCH = 8
 
 
 # =============================================================================== helpers
@@ -568,8 +571,12 @@ class TagEKF:
           dxi = K nu = P+ beta (eq. [20b]).
 
         Returns None (the caller falls back to :meth:`_update_reference`) when P is not
-        positive definite, so a singular P behaves exactly as before."""
+        positive definite, so a singular P behaves exactly as before, and for batches smaller
+        than ``_FAST_MIN_BATCH`` (the live service's B = 1), where the entry-wise Cholesky's
+        per-operation overhead costs more than np.linalg's per-matrix calls."""
         B, M = self.batch, len(ids)
+        if B < _FAST_MIN_BATCH:
+            return None
         p_map, L_tau, has_sigma, p_flat, L_r = self._tag_arrays(ids)
         cfg = self.config
         Lp, ok = _cholesky(self.P)
@@ -801,11 +808,14 @@ class TagEKF:
         s2 = cfg.sigma_px ** 2
         eye8 = np.eye(8)
         empty = np.zeros((B, M), dtype=bool)
-        if cfg.gating or cfg.nis or cfg.mode != "schmidt":
+        if cfg.gating or cfg.nis or cfg.mode != "schmidt" or B < _FAST_MIN_BATCH:
             PHt = Pj[:, None] @ np.swapaxes(H, -1, -2)                   # (B, M, D, 8)
             S_j = H @ PHt + s2 * eye8
-            w, _ = _whiten(S_j, nu[..., None])                           # NIS = |L_S^-1 nu|^2
-            nis_all = np.einsum("bmi,bmi->bm", w[..., 0], w[..., 0])
+            if B >= _FAST_MIN_BATCH:
+                w, _ = _whiten(S_j, nu[..., None])                       # NIS = |L_S^-1 nu|^2
+                nis_all = np.einsum("bmi,bmi->bm", w[..., 0], w[..., 0])
+            else:
+                nis_all = np.einsum("bmi,bmi->bm", nu, np.linalg.solve(S_j, nu[..., None])[..., 0])
             nis = np.where(cand, nis_all, np.nan)
         else:
             nis = np.full((B, M), np.nan)
@@ -813,7 +823,7 @@ class TagEKF:
         used = cand & ~gated
         self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
         self._step += 1
-        if cfg.mode == "schmidt":
+        if cfg.mode == "schmidt" and B >= _FAST_MIN_BATCH:
             self._schmidt_sequential(G, Ep, nu, slot, used, s2)
             self.n_updates += 1
             self.n_gated += int(gated.sum())

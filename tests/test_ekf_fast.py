@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, _whiten
+from estimator.ekf import _FAST_MIN_BATCH, FilterConfig, TagEKF, _whiten
 from link.fakevehicle.scenario import load_scenario, sample_tag_poses, simulate_measurements, tagmap_with_install
 
 SC = load_scenario("3dc")
@@ -27,6 +27,7 @@ def _frames(level, B, n, seed):
                                         ("ekf", "all-high")])
 def test_fast_update_equals_reference(mode, level):
     B = 16
+    assert B >= _FAST_MIN_BATCH
     T0, c, vis, tm = _frames(level, B, 12, seed=4)
     rng = np.random.default_rng(5)
     assert 0.2 < vis.mean() < 1.0
@@ -49,6 +50,7 @@ def test_fast_update_equals_reference(mode, level):
 
 def test_nis_off_skips_only_the_nis():
     B = 8
+    assert B >= _FAST_MIN_BATCH
     T0, c, vis, tm = _frames("all-high", B, 3, seed=6)
     fa = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False), batch=B)
     fb = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False, nis=False), batch=B)
@@ -62,7 +64,8 @@ def test_nis_off_skips_only_the_nis():
 
 def test_singular_prior_falls_back_to_the_reference():
     """A positive semi-definite (singular) P is still accepted, as before the fast path."""
-    B = 4
+    B = 8
+    assert B >= _FAST_MIN_BATCH                                   # the fast path is tried first
     T0, c, vis, tm = _frames("all-low", B, 3, seed=7)
     P = np.diag([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 0.0])
     fa = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False), batch=B)
@@ -87,3 +90,42 @@ def test_batched_cholesky_whitening():
         np.testing.assert_allclose(np.linalg.cholesky(A) @ X, Bm, atol=1e-10)
     A[0, 1] = -np.eye(n)
     assert not _whiten(A, Bm)[1][0, 1] and _whiten(A, Bm)[1][1].all()
+
+
+@pytest.mark.parametrize("max_tags", [8, 1])
+def test_schmidt_tag_by_tag_equals_stacked_update(max_tags):
+    """Batched Schmidt (tag-by-tag form) = the stacked 8M x 8M Joseph update of a batch-1 filter,
+    over a flight with dropped detections and, with 1 slot, marginalised tags."""
+    B, n = _FAST_MIN_BATCH, 40
+    sc = load_scenario("sls")
+    ids = sc.tagmap.ids
+    T_bar, _, sizes = sc.tagmap.arrays(ids)
+    rng = np.random.default_rng(11)
+    inst = sc.install["all-high"]
+    T_tags = np.broadcast_to(T_bar, (B,) + T_bar.shape).copy()
+    T_tags[:] = sample_tag_poses(sc.tagmap, inst.ids, inst.Sigma, rng, B)
+    t = np.arange(n + 1) / sc.rate_hz + 3.0
+    T_true = sc.trajectory.pose(t)
+    v, w = sc.trajectory.twist(t[:-1] + 0.5 / sc.rate_hz)
+    v = v[:, None] + sc.sigma_v * rng.standard_normal((n, B, 3))
+    w = w[:, None] + sc.sigma_w * rng.standard_normal((n, B, 3))
+    c, vis = simulate_measurements(sc.camera, sc.T_cv, T_true[1:, None], T_tags[None], sizes, 1.0, rng)
+    vis = vis & (rng.random(vis.shape) > 0.3)
+    T0 = lie.se3_exp(rng.standard_normal((B, 6)) * 0.02) @ T_true[0]
+    tm = tagmap_with_install(sc.tagmap, inst)
+    cfg = FilterConfig(mode="schmidt", gating=False, nis=False, max_tags=max_tags)
+
+    def run(batch, sl):
+        f = TagEKF(sc.camera, tm, sc.T_cv, cfg, batch=batch)
+        f.initialize(T0[sl], sc.P0)
+        for k in range(n):
+            f.predict(1.0 / sc.rate_hz, v[k, sl], w[k, sl], sc.Sigma_twist)
+            f.update(ids, c[k, sl], vis[k, sl])
+        return f
+
+    fb = run(B, slice(None))
+    assert vis.mean() > 0.3 and (max_tags == 8 or fb.n_marginalised > 0)
+    for b in (0, B // 2, B - 1):
+        f1 = run(1, slice(b, b + 1))
+        np.testing.assert_allclose(fb.T_vi[b], f1.T_vi[0], atol=1e-10)
+        np.testing.assert_allclose(fb.P_joint[b], f1.P_joint[0], atol=1e-12)

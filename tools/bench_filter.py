@@ -1,4 +1,4 @@
-"""Benchmark of the TIE-EKF: predict and update (1 and 3 tags), single and batched.
+"""Benchmark of the TIE-EKF, the EKF and the Schmidt filter: predict and update (1 and 3 tags), single and batched.
 
     python tools/bench_filter.py [--batch 200] [--repeat 2000]
 
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     y = measurement_model(T_vi, T_cv, cam, T_it, sizes)[0]
     Sw = np.eye(6) * 1e-4
     rows = []
-    for mode in ("tie", "ekf"):
+    for mode in ("tie", "ekf", "schmidt"):
         res = {}
         for B in (1, args.batch):
             f = TagEKF(cam, tm, T_cv, FilterConfig(mode=mode, gating=True), batch=B)
