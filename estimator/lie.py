@@ -42,12 +42,12 @@ def check_rotation(R, name: str = "R", tol: float = ROTATION_TOL) -> np.ndarray:
     R = _as_array(R, (3, 3), name)
     r0, r1, r2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]
     # Rows orthonormal (R R^T = 1) and right-handed (det = r0 . (r1 x r2) = +1), elementwise.
-    gram = np.stack([(r0 * r0).sum(-1) - 1, (r1 * r1).sum(-1) - 1, (r2 * r2).sum(-1) - 1,
-                     (r0 * r1).sum(-1), (r0 * r2).sum(-1), (r1 * r2).sum(-1)], -1)
+    gram = np.stack([_dot3(r0, r0) - 1, _dot3(r1, r1) - 1, _dot3(r2, r2) - 1,
+                     _dot3(r0, r1), _dot3(r0, r2), _dot3(r1, r2)], -1)
     err = np.abs(gram).max(initial=0.0)
     if err > tol:
         raise ValueError(f"{name}: not a rotation matrix (|R R^T - 1| = {err:.3g} > {tol:g})")
-    det = (r0 * _cross(r1, r2)).sum(-1)
+    det = _dot3(r0, _cross(r1, r2))
     if np.any(det < 0):
         raise ValueError(f"{name}: not a rotation matrix (determinant {np.min(det):.3g} < 0, a reflection)")
     return R
@@ -74,6 +74,11 @@ def project_to_rotation(R) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- so(3)
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a . b over a last axis of 3 (a numpy reduction over 3 elements is slow for big batches)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b over the last axis (np.cross costs ~20 us of overhead per call)."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
@@ -133,7 +138,7 @@ def _coeff_D(theta: np.ndarray):
 def so3_exp(phi) -> np.ndarray:
     """Rodrigues: phi (..., 3) -> C (..., 3, 3)."""
     phi = _as_array(phi, (3,), "phi")
-    theta = np.sqrt((phi * phi).sum(-1))
+    theta = np.sqrt(_dot3(phi, phi))
     A, B = _coeffs_exp(theta)
     return _rotation_from_coeffs(phi, theta, A, B)
 
@@ -200,7 +205,7 @@ def so3_log(R, validate: bool = True) -> np.ndarray:
     s = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
                         R[..., 1, 0] - R[..., 0, 1]], axis=-1)
     c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
-    n = np.sqrt((s * s).sum(-1))
+    n = np.sqrt(_dot3(s, s))
     theta = np.arctan2(n, c)
     small = n < 1e-6
     scale = np.where(small, 1.0 + n * n / 6.0, theta / np.where(small, 1.0, n))
@@ -217,7 +222,7 @@ def so3_log(R, validate: bool = True) -> np.ndarray:
 def so3_left_jacobian(phi) -> np.ndarray:
     """J_l(phi) = 1 + B phi^ + C phi^2 (..., 3, 3)."""
     phi = _as_array(phi, (3,), "phi")
-    theta = np.linalg.norm(phi, axis=-1)
+    theta = np.sqrt(_dot3(phi, phi))
     _, B = _coeffs_exp(theta)
     C = _coeff_C(theta)
     P = so3_hat(phi)
@@ -227,7 +232,7 @@ def so3_left_jacobian(phi) -> np.ndarray:
 def so3_left_jacobian_inv(phi) -> np.ndarray:
     """J_l(phi)^-1 = 1 - phi^/2 + D phi^2 (..., 3, 3), valid for |phi| < 2 pi."""
     phi = _as_array(phi, (3,), "phi")
-    theta = np.linalg.norm(phi, axis=-1)
+    theta = np.sqrt(_dot3(phi, phi))
     D = _coeff_D(theta)
     P = so3_hat(phi)
     return np.eye(3) - 0.5 * P + D[..., None, None] * (P @ P)
@@ -305,7 +310,7 @@ def se3_exp(xi) -> np.ndarray:
     """exp(xi^) (..., 4, 4) in closed form: [[C, J_l(phi) rho], [0, 1]] (eq. [3a])."""
     xi = _as_array(xi, (6,), "xi")
     rho, phi = xi[..., :3], xi[..., 3:]
-    theta = np.sqrt((phi * phi).sum(-1))
+    theta = np.sqrt(_dot3(phi, phi))
     A, B = _coeffs_exp(theta)
     C = _coeff_C(theta)
     T = np.zeros(xi.shape[:-1] + (4, 4))
@@ -321,7 +326,11 @@ def se3_log(T, validate: bool = True) -> np.ndarray:
     """ln(T)^vee (..., 6), eq. [4]: phi = log(C), rho = J_l(phi)^-1 r."""
     T = check_transform(T) if validate else np.asarray(T, dtype=float)
     phi = so3_log(T[..., :3, :3], validate=False)
-    rho = np.einsum("...ij,...j->...i", so3_left_jacobian_inv(phi), T[..., :3, 3])
+    r = T[..., :3, 3]
+    # J_l(phi)^-1 r = r - phi x r / 2 + D phi x (phi x r), without building the matrix
+    theta = np.sqrt(_dot3(phi, phi))
+    pxr = _cross(phi, r)
+    rho = r - 0.5 * pxr + _coeff_D(theta)[..., None] * _cross(phi, pxr)
     return np.concatenate([rho, phi], axis=-1)
 
 
@@ -344,14 +353,18 @@ def adjoint(T, validate: bool = True) -> np.ndarray:
     out = np.zeros(T.shape[:-2] + (6, 6))
     out[..., :3, :3] = R
     out[..., 3:, 3:] = R
-    # (r^ C) column j = r x C[:, j]
-    out[..., :3, 3:] = np.swapaxes(_cross(r[..., None, :], np.swapaxes(R, -1, -2)), -1, -2)
+    # r^ C row by row: r^ = [[0, -r2, r1], [r2, 0, -r0], [-r1, r0, 0]]
+    r0, r1, r2 = r[..., 0, None], r[..., 1, None], r[..., 2, None]
+    R0, R1, R2 = R[..., 0, :], R[..., 1, :], R[..., 2, :]
+    out[..., 0, 3:] = r1 * R2 - r2 * R1
+    out[..., 1, 3:] = r2 * R0 - r0 * R2
+    out[..., 2, 3:] = r0 * R1 - r1 * R0
     return out
 
 
 def _barfoot_Q(rho: np.ndarray, phi: np.ndarray) -> np.ndarray:
     """Top-right block of the SE(3) left Jacobian (Barfoot 2017, eq. 7.86b)."""
-    theta = np.linalg.norm(phi, axis=-1)
+    theta = np.sqrt(_dot3(phi, phi))
     small = theta < _SMALL_JAC
     t = np.where(small, 1.0, theta)
     t2 = theta * theta
