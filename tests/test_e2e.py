@@ -85,6 +85,17 @@ def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
           f"within 2 sigma {v['within_2sigma']:.0%}; perfect: RMSE {p['position_rmse_m']:.4f} m, "
           f"sigma {p['sigma_ned_median_m']}, within 2 sigma {p['within_2sigma']:.0%}; sigma grew x{grow:.2f}")
     assert grow > 1.2
+    assert v["within_2sigma"] < 0.5  # the TIE-EKF is over-confident here ...
+
+
+def test_all_high_schmidt_sends_a_covariance_that_covers_the_error():
+    """... the consider (Schmidt) filter, which knows a misplaced tag stays misplaced, is not."""
+    res = fly("sls", duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None)
+    v = res["vehicle"]
+    print(json.dumps(v, indent=1))
+    assert res["service"]["core"]["lost"] == 0 and v["estimate_ratio_after_init"] >= 0.9
+    assert v["position_rmse_m"] < 0.5
+    assert v["within_2sigma"] >= 0.8
 
 
 def test_faults_dropout_telemetry_loss_moved_tag_junk():
