@@ -456,6 +456,17 @@ def audit_flight(camera, tagmap: TagMap, T_cv, frames, Sigma_w, sigma_px: float 
 
 
 # =============================================================================== online
+def with_tolerance(tagmap: TagMap, tolerance_m: float, tolerance_deg: float) -> TagMap:
+    """The map to audit against: tags the map states as exact (Sigma_tau = 0) get the site's
+    installation tolerance (1 sigma on each axis of the tag's own frame), so that "moved"
+    means "off by more than the tolerance", not "off by anything at all"."""
+    exact = [t.id for t in tagmap.tags.values() if not np.any(t.Sigma)]
+    if not exact:
+        return tagmap
+    tol = np.diag([float(tolerance_m) ** 2] * 3 + [np.radians(float(tolerance_deg)) ** 2] * 3)
+    return tagmap.with_sigma(tol, ids=exact, frame="tag")
+
+
 class OnlineAudit:
     """Live tag audit for the service: the offline audit (:func:`audit_flight`, smoother and
     prior-release loop) re-run every ``every_s`` seconds over the last ``window_s`` seconds

@@ -42,29 +42,42 @@ def core_from_meta(meta: dict, mode: str | None = None):
                          full_frame_every=d["full_frame_every"])
 
 
-def replay(path, mode: str | None = None, on_result=None) -> dict:
+def core_events(path, mode: str | None = None):
+    """Rebuild the core from a recording and feed it the recorded twists; yields
+    ``(core, kind, header, data)`` for the other records in order: ``"F"`` frames (data: the
+    decoded grey image), ``"C"`` coast steps and ``"E"`` live estimates (data: None)."""
     import cv2
 
     from gcs.record import RecordError, read_records
     from link.types import Twist
 
     core = None
-    live: dict[int, dict] = {}
-    results = {}
-    t0 = time.perf_counter()
-    first_us = last_us = None
     for kind, h, payload in read_records(path):
         if kind == "M":
             core = core_from_meta(h, mode)
-            continue
-        if core is None:
+        elif core is None:
             raise RecordError(f"{path}: the first record must be the meta record")
-        if kind == "T":
+        elif kind == "T":
             core.add_twist(Twist(h["time_us"], h["v_body"], h["w_body"], h["source"]))
         elif kind == "F":
             img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_GRAYSCALE)
             if img is None:
                 raise RecordError(f"{path}: frame {h['seq']} does not decode")
+            yield core, kind, h, img
+        else:
+            yield core, kind, h, None
+    if core is None:
+        raise RecordError(f"{path}: no meta record")
+
+
+def replay(path, mode: str | None = None, on_result=None) -> dict:
+    core = None
+    live: dict[int, dict] = {}
+    results = {}
+    t0 = time.perf_counter()
+    first_us = last_us = None
+    for core, kind, h, img in core_events(path, mode):
+        if kind == "F":
             res = core.process_frame(img, h["capture_time_us"], h["seq"])
             first_us = first_us if first_us is not None else h["capture_time_us"]
             last_us = h["capture_time_us"]

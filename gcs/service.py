@@ -49,14 +49,10 @@ class Service:
         self.audit = None
         self._audit_q: queue.Queue | None = None
         if cfg.audit.enabled:
-            from estimator.smoother import OnlineAudit
+            from estimator.smoother import OnlineAudit, with_tolerance
 
             a = cfg.audit
-            # A tag "moved" means: off by more than its installation tolerance. Tags the map
-            # states as exact are tested against audit.tolerance_* instead of zero.
-            exact = [t.id for t in self.tagmap.tags.values() if not np.any(t.Sigma)]
-            tol = np.diag([a.tolerance_m ** 2] * 3 + [np.radians(a.tolerance_deg) ** 2] * 3)
-            audit_map = self.tagmap.with_sigma(tol, ids=exact, frame="tag") if exact else self.tagmap
+            audit_map = with_tolerance(self.tagmap, a.tolerance_m, a.tolerance_deg)
             self.audit = OnlineAudit(self.camera, audit_map, self.T_cv, self.core.Sigma_w, cfg.filter.sigma_px,
                                      level=cfg.audit.level, window_s=cfg.audit.window_s, every_s=cfg.audit.every_s)
             self._audit_q = queue.Queue(maxsize=300)

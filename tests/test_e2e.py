@@ -158,3 +158,33 @@ def test_daemon_stops_cleanly_on_sigterm(tmp_path):
             proc.kill()
     assert rc == 0
     assert stopped_in < 2.5, stopped_in  # the documented bound is 2 s; slack for a loaded CI machine
+
+
+def test_audit_of_a_recorded_flight_finds_the_displaced_tag(tmp_path):
+    """Tag 1 installed 10 cm / 5 deg off (configs/scenarios/displaced.toml), unknown to the
+    service: the audit of the recording flags that tag and only that tag, and its estimated
+    displacement is within 2 cm of the truth."""
+    import numpy as np
+
+    from estimator.smoother import audit_flight, with_tolerance
+    from tools.audit import frames_from_recording
+
+    rec = tmp_path / "displaced.tnrec"
+    fly("displaced", duration=20.0, mode="tie", overrides={"service.record": str(rec), "audit.enabled": False},
+        log=lambda *_: None)
+    camera, tagmap, T_cv, Sigma_w, sigma_px, frames = frames_from_recording(rec)
+    res = audit_flight(camera, with_tolerance(tagmap, 0.01, 1.0), T_cv, frames, Sigma_w, sigma_px, level=0.01)
+    true_d = np.array([0.0564, 0.0, 0.0825])
+    print({i: (np.round(a.displacement * 100, 2).tolist(), round(a.rotation_deg, 2), a.p_value) for i, a in res.tags.items()})
+    assert res.flagged == [1]
+    assert np.linalg.norm(res.tags[1].displacement - true_d) < 0.02
+    assert abs(res.tags[1].rotation_deg - 5.0) < 2.0
+    # the command line on the same recording: exit 1 (a tag flagged), a corrected map and a PNG
+    out = subprocess.run([sys.executable, "-m", "gcs.cli", "audit", str(rec), "--out-map", str(tmp_path / "m.toml"),
+                          "--png", str(tmp_path / "a.png")], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1, out.stderr
+    assert "MOVED" in out.stdout and (tmp_path / "a.png").stat().st_size > 10_000
+    from estimator.tagmap import load_tagmap
+
+    fixed = load_tagmap(tmp_path / "m.toml")
+    assert np.linalg.norm(fixed[1].T_it[:3, 3] - tagmap[1].T_it[:3, 3] - true_d) < 0.02

@@ -18,46 +18,35 @@ from pathlib import Path
 import numpy as np
 
 from estimator import lie
-from estimator.smoother import AuditFrame, AuditResult, audit_flight
+from estimator.smoother import AuditFrame, AuditResult, audit_flight, with_tolerance
 from estimator.tagmap import tagmap_to_toml
 
 
 def frames_from_recording(path):
     """(camera, tagmap, T_cv, Sigma_w, sigma_px, [AuditFrame]) from a recording."""
-    import cv2
-
-    from gcs.record import RecordError, read_records
-    from gcs.replay import core_from_meta
-    from link.types import Twist
+    from gcs.replay import core_events
 
     core = None
     frames = []
     t_prev = None
-    for kind, h, payload in read_records(path):
-        if kind == "M":
-            core = core_from_meta(h)
+    for core, kind, h, img in core_events(path):
+        if kind != "F":
             continue
-        if core is None:
-            raise RecordError(f"{path}: the first record must be the meta record")
-        if kind == "T":
-            core.add_twist(Twist(h["time_us"], h["v_body"], h["w_body"], h["source"]))
-        elif kind == "F":
-            t_us = int(h["capture_time_us"])
-            if t_prev is not None and t_us <= t_prev:
-                continue                                  # late or repeated frame, as the core does
-            img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise RecordError(f"{path}: frame {h.get('seq')} does not decode")
-            dets = core.detector.detect(img, camera=core.camera)
-            segs = []
-            if t_prev is not None:
-                timeout = int(core.cfg["telemetry_timeout_s"] * 1e6)
-                segs = [(dt, v, w) for dt, v, w, _ in core.twists.segments(t_prev, t_us, timeout)]
-            core.twists.prune(t_us)
-            frames.append(AuditFrame(t_us * 1e-6, segs, [(int(d.tag_id), np.asarray(d.corners)) for d in dets]))
-            t_prev = t_us
-    if core is None:
-        raise RecordError(f"{path}: no meta record")
+        t_us = int(h["capture_time_us"])
+        if t_prev is not None and t_us <= t_prev:
+            continue                                  # late or repeated frame, as the core does
+        dets = core.detector.detect(img, camera=core.camera)
+        segs = []
+        if t_prev is not None:
+            timeout = int(core.cfg["telemetry_timeout_s"] * 1e6)
+            segs = [(dt, v, w) for dt, v, w, _ in core.twists.segments(t_prev, t_us, timeout)]
+        core.twists.prune(t_us)
+        frames.append(AuditFrame(t_us * 1e-6, segs, [(int(d.tag_id), np.asarray(d.corners)) for d in dets]))
+        t_prev = t_us
+    if not frames:
+        from gcs.record import RecordError
+
+        raise RecordError(f"{path}: the recording holds no frames")
     return core.camera, core.tagmap, core.T_cv, core.Sigma_w, float(core.cfg["sigma_px"]), frames
 
 
@@ -127,6 +116,9 @@ def write_outputs(result: AuditResult, tagmap, out_map=None, png=None, json_out=
 def configure(parser) -> None:
     parser.add_argument("file", help="recording (.tnrec) written by tagnav record or service.record")
     parser.add_argument("--level", type=float, default=0.01, help="significance level of the per-tag test (default 0.01)")
+    parser.add_argument("--tolerance-m", type=float, default=0.01,
+                        help="installation tolerance (1 sigma per tag axis, m) for tags the map gives as exact")
+    parser.add_argument("--tolerance-deg", type=float, default=1.0, help="the same for rotation, degrees")
     parser.add_argument("--out-map", default=None, help="write the corrected tag map (TOML) here")
     parser.add_argument("--png", default=None, help="write the map with flagged tags and error ellipses here")
     parser.add_argument("--json", dest="json_out", default=None, help="write the audit report as JSON here")
@@ -137,6 +129,7 @@ def run(args) -> int:
 
     try:
         camera, tagmap, T_cv, Sigma_w, sigma_px, frames = frames_from_recording(args.file)
+        tagmap = with_tolerance(tagmap, args.tolerance_m, args.tolerance_deg)
         result = audit_flight(camera, tagmap, T_cv, frames, Sigma_w, sigma_px, level=args.level)
     except (RecordError, OSError, ValueError, KeyError) as exc:
         print(f"error: {exc}", file=sys.stderr)
