@@ -259,6 +259,8 @@ class Detector:
             params.adaptiveThreshWinSizeMax = 25
             params.adaptiveThreshWinSizeStep = 20
             self._aruco = cv2.aruco.ArucoDetector(opencv_dictionary(self.family), params)
+            self._params = params
+            self._min_perimeter_rate = float(params.minMarkerPerimeterRate)
             self._order = np.array(OPENCV_TO_CONVENTION)
         else:
             if self.family not in APRILTAG3_FAMILIES:
@@ -325,7 +327,19 @@ class Detector:
 
     def _detect_opencv(self, gray: np.ndarray, camera: Camera | None, full=None, offset=(0, 0), camera_full=None):
         """``gray`` may be a crop of ``full`` at ``offset``: corners come back in full-image pixels."""
-        corners, ids, _ = self._aruco.detectMarkers(gray)
+        if full is not None:
+            # OpenCV's smallest marker is a fraction of the image's larger side: keep it the
+            # full frame's in pixels, or a small crop searches every speck of texture (a
+            # 150 px crop took as long as the whole 856x480 frame, 2.9 ms; scaled, 0.3 ms).
+            self._params.minMarkerPerimeterRate = self._min_perimeter_rate * max(full.shape) / max(gray.shape)
+            self._aruco.setDetectorParameters(self._params)
+            try:
+                corners, ids, _ = self._aruco.detectMarkers(gray)
+            finally:
+                self._params.minMarkerPerimeterRate = self._min_perimeter_rate
+                self._aruco.setDetectorParameters(self._params)
+        else:
+            corners, ids, _ = self._aruco.detectMarkers(gray)
         if ids is None or len(ids) == 0:
             return []
         c = np.stack([np.asarray(k, dtype=np.float64).reshape(4, 2) for k in corners])[:, np.argsort(self._order)]
