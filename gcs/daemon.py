@@ -69,11 +69,13 @@ def run(args, record_to=None) -> int:
     except (ValueError, OSError) as exc:  # a calibration or map that does not load
         log.error("%s", exc)
         return EXIT_CONFIG
+    from link.mavlink import MavlinkError
+
     try:
         svc.start()
-    except OSError as exc:
+    except (OSError, ValueError, MavlinkError) as exc:  # a port in use, a device missing, a bad URI
         log.error("cannot start: %s", exc)
-        svc.stop()
+        svc.stop(timeout=1.0)
         return EXIT_START
     t_end = None if args.duration is None else time.monotonic() + args.duration
     try:

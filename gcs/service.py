@@ -62,6 +62,7 @@ class Service:
         self._twists: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._audit_thread: threading.Thread | None = None
         self.link = None
         self.video = None
         self.bus = None
@@ -126,7 +127,7 @@ class Service:
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()
         deadline = time.monotonic() + timeout
-        for th in (self._thread, getattr(self, "_audit_thread", None)):
+        for th in (self._thread, self._audit_thread):
             if th is not None:
                 th.join(max(0.1, deadline - time.monotonic()))
         for part in (self.video, self.link):

@@ -188,3 +188,20 @@ def test_audit_of_a_recorded_flight_finds_the_displaced_tag(tmp_path):
 
     fixed = load_tagmap(tmp_path / "m.toml")
     assert np.linalg.norm(fixed[1].T_it[:3, 3] - tagmap[1].T_it[:3, 3] - true_d) < 0.02
+
+
+def test_port_in_use_exits_with_the_start_error(tmp_path):
+    import socket
+
+    from gcs.demo import free_port
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        cfg = tmp_path / "busy.toml"
+        cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{port}"\n[video]\nsource = "udp://127.0.0.1:{free_port()}"\n'
+                       f'[bus]\nlisten = ["tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"]\n')
+        out = subprocess.run([sys.executable, "-m", "gcs.cli", "run", "--config", str(cfg), "--duration", "5"],
+                             capture_output=True, text=True, timeout=60)
+    assert out.returncode == 3, out.stderr
+    assert f"udpin:127.0.0.1:{port}" in out.stderr and "Address already in use" in out.stderr
