@@ -310,6 +310,14 @@ def measurement_model(T_vi, T_cv, camera: Camera, T_it, size):
     return y, G, Eprime
 
 
+def mount_jacobian(G, T_cv) -> np.ndarray:
+    """d y / d e_m (..., 8, 6) of the corners for a camera-mount error T_cv_true = exp(e_m^) T_cv
+    (left perturbation in the camera frame): S D^T (T_cv T_vi p)^odot, eq. [13] with the
+    camera-frame point. Equal to G Ad(T_cv)^-1 since T_cv exp(dxi^) = exp((Ad(T_cv) dxi)^) T_cv;
+    G (..., 8, 6) from :func:`measurement_model`."""
+    return np.asarray(G, dtype=float) @ lie.adjoint(lie.se3_inverse(lie.check_transform(T_cv, "T_cv")))
+
+
 def tag_noise_block(Eprime, Sigma_tau, sigma_px: float) -> np.ndarray:
     """R_j = E'_j Sigma_tau E'_j^T + sigma_px^2 1_8 (eq. [19]); (..., 8, 6) -> (..., 8, 8)."""
     Eprime = np.asarray(Eprime, dtype=float)
@@ -329,7 +337,12 @@ class FilterConfig:
     fully augmented filters of docs/schmidt.md; ``max_tags``: how many tag errors their state
     holds at most (least recently seen tags are marginalised out first). ``nis``: compute the
     per-tag NIS of :class:`UpdateResult` also when not gating (False: NaN there, a faster update
-    for batch runs that do not look at it, such as the Monte Carlo; with gating it is computed)."""
+    for batch runs that do not look at it, such as the Monte Carlo; with gating it is computed).
+    ``Sigma_mount`` (6, 6), "schmidt" only: prior covariance of the camera-mount error e_m,
+    ``T_cv_true = exp(e_m^) T_cv`` (left perturbation in the camera frame, [rho; phi]), carried
+    as one more consider state (docs/schmidt.md). None (default): no mount state, the filter
+    assumes a perfect mount (as before); zeros: the state is there with zero covariance,
+    which gives the same numbers."""
 
     mode: str = "tie"
     sigma_px: float = 1.0
@@ -338,6 +351,7 @@ class FilterConfig:
     min_depth: float = 0.05
     max_tags: int = 8
     nis: bool = True
+    Sigma_mount: np.ndarray | None = None
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -350,6 +364,19 @@ class FilterConfig:
             raise ValueError(f"FilterConfig.gate_prob: must be in (0, 1), got {self.gate_prob}")
         if not self.min_depth >= 0:
             raise ValueError(f"FilterConfig.min_depth: must be >= 0, got {self.min_depth}")
+        if self.Sigma_mount is not None:
+            if self.mode != "schmidt":
+                raise ValueError(f"FilterConfig.Sigma_mount: the mount consider state is for mode 'schmidt' only, "
+                                 f"got mode {self.mode!r}")
+            S = np.array(self.Sigma_mount, dtype=float)
+            if S.shape != (6, 6) or not np.all(np.isfinite(S)):
+                raise ValueError(f"FilterConfig.Sigma_mount: must be a finite (6, 6) covariance, got shape {S.shape}")
+            if np.abs(S - S.T).max() > 1e-12 * max(np.abs(S).max(), 1e-300):
+                raise ValueError("FilterConfig.Sigma_mount: not symmetric")
+            if np.linalg.eigvalsh(S).min() < -1e-12 * max(np.abs(S).max(), 1e-300):
+                raise ValueError("FilterConfig.Sigma_mount: not positive semi-definite")
+            S.setflags(write=False)
+            self.Sigma_mount = S
 
     @property
     def gate(self) -> float:
@@ -393,7 +420,12 @@ class TagEKF:
             # Fixed-size joint state [dxi; eps_1 .. eps_N] per filter; empty slots hold zero
             # rows/columns, so every filter of the batch runs the same array code.
             self.n_slots = max(1, min(int(self.config.max_tags), len(tagmap)))
-            D = 6 + 6 * self.n_slots
+            # Optional mount error e_m after the tag slots: [dxi; eps_1 .. eps_N; e_m].
+            self.has_mount = self.config.Sigma_mount is not None
+            self.mount_index = 6 + 6 * self.n_slots
+            # d y / d e_m = G Ad(T_cv)^-1, since exp(e_m^) T_cv = T_cv exp((Ad(T_cv)^-1 e_m)^)
+            self._Ad_vc = lie.adjoint(lie.se3_inverse(self.T_cv))                     # see mount_jacobian
+            D = 6 + 6 * self.n_slots + (6 if self.has_mount else 0)
             self.P_joint = np.zeros((self.batch, D, D))
             self.slot_ids = np.full((self.batch, self.n_slots), -1, dtype=np.int64)
             self.slot_seen = np.zeros((self.batch, self.n_slots), dtype=np.int64)
@@ -427,7 +459,8 @@ class TagEKF:
 
     def initialize(self, T_vi, P) -> None:
         """Set the state: T_vi (B, 4, 4) or (4, 4), P (B, 6, 6) or (6, 6). In the joint modes
-        the tag errors leave the state (they re-enter at their prior when next seen)."""
+        the tag errors leave the state (they re-enter at their prior when next seen); the mount
+        error (``Sigma_mount``) is reset to its prior, uncorrelated with the pose."""
         T = lie.check_transform(T_vi, "T_vi")
         Pm = np.asarray(P, dtype=float)
         if Pm.shape[-2:] != (6, 6) or Pm.ndim not in (2, 3) or not np.all(np.isfinite(Pm)):
@@ -443,6 +476,9 @@ class TagEKF:
             self.slot_ids[:] = -1
             self.slot_seen[:] = 0
             self.T_it_hat[:] = np.eye(4)
+            if self.has_mount:
+                m = self.mount_index
+                self.P_joint[:, m:, m:] = self.config.Sigma_mount      # P_mm = prior, P_pm = 0
         self.P = np.broadcast_to(_sym(Pm), (self.batch, 6, 6)).copy()
         self.initialized = True
         self.n_resets += 1
@@ -476,7 +512,8 @@ class TagEKF:
         Xi, F = se3_exp_adjoint(xi)
         self.T_vi = Xi @ self.T_vi
         if self.joint:
-            # Tag errors are constant: P_pp <- F P_pp F^T + Q, P_pe <- F P_pe, P_ee unchanged.
+            # Tag (and mount) errors are constant: P_pp <- F P_pp F^T + Q, P_pe <- F P_pe
+            # (P_pm <- F P_pm), P_ee (P_em, P_mm) unchanged.
             Pj = self.P_joint
             Pj[:, :6, :] = F @ Pj[:, :6, :]
             Pj[:, :, :6] = Pj[:, :, :6] @ np.swapaxes(F, -1, -2)
@@ -774,6 +811,9 @@ class TagEKF:
         Joseph form P <- (1 - K H) P (1 - K H)^T + K R K^T with that gain, so P_ee stays at
         the prior and P_pe is updated. Per-tag NIS nu_j^T (H_j P H_j^T + R_j)^-1 nu_j for the
         8-dof gate, as in the TIE-EKF but with the pose-tag correlation.
+        With ``Sigma_mount``, H_j = [G_j, E'_j, M_j] on (pose, slot of j, mount), M_j =
+        d y / d e_m = S D^T (T_cv T_vi p)^odot = G_j Ad(T_cv)^-1 (eq. [13] with the camera-frame
+        point); the mount rows of K are zero as well (a consider state like the tags).
         """
         B, M, N = self.batch, len(ids), self.n_slots
         cfg = self.config
@@ -799,11 +839,15 @@ class TagEKF:
         G = G.reshape(B, M, 8, 6) * cand[..., None, None]
         nu = np.where(cand[..., None, None], y_meas - y_pred, 0.0).reshape(B, M, 8)
         Ep = G @ lie.adjoint(T, validate=False)[:, None]                  # E' = G Ad(T_vi)
-        H = np.zeros((B, M, 8, 1 + N, 6))
+        Em = G @ self._Ad_vc if self.has_mount else None                  # d y / d e_m (B, M, 8, 6)
+        nm = 1 if self.has_mount else 0
+        H = np.zeros((B, M, 8, 1 + N + nm, 6))
         H[:, :, :, 0] = G
         b_i, j_i = np.nonzero(cand)
         H[b_i, j_i, :, 1 + slot[b_i, j_i]] = Ep[b_i, j_i]
-        H = H.reshape(B, M, 8, 6 + 6 * N)
+        if nm:
+            H[:, :, :, 1 + N] = Em
+        H = H.reshape(B, M, 8, 6 + 6 * (N + nm))
         Pj = self.P_joint
         s2 = cfg.sigma_px ** 2
         eye8 = np.eye(8)
@@ -824,7 +868,7 @@ class TagEKF:
         self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
         self._step += 1
         if cfg.mode == "schmidt" and B >= _FAST_MIN_BATCH:
-            self._schmidt_sequential(G, Ep, nu, slot, used, s2)
+            self._schmidt_sequential(G, Ep, Em, nu, slot, used, s2)
             self.n_updates += 1
             self.n_gated += int(gated.sum())
             self.n_behind += int(behind.sum())
@@ -851,7 +895,7 @@ class TagEKF:
         self.n_behind += int(behind.sum())
         return UpdateResult(used, gated, nis, behind, ids=list(ids))
 
-    def _schmidt_sequential(self, G, Ep, nu, slot, used, s2: float) -> None:
+    def _schmidt_sequential(self, G, Ep, Em, nu, slot, used, s2: float) -> None:
         """The stacked Schmidt update of :meth:`_update_joint`, computed tag by tag.
 
         The Schmidt gain's pose rows are the optimal gain's, so its Joseph form equals the
@@ -860,7 +904,9 @@ class TagEKF:
         be processed one tag at a time with H fixed at the prior (nu_j - H_j dx of the tags
         already processed): per tag an 8x8 S_j = H_j P H_j^T + s2 1 = L L^T, Z = L^-1 [H_j P |
         nu_j - H_j dx], P <- P - Z^T Z, dx <- dx + Z^T z_nu; at the end P_ee <- P_ee(prior),
-        the tags' dx is dropped. Same result as the 8M x 8M stacked solve, at 8x8 cost."""
+        the tags' dx is dropped. Same result as the 8M x 8M stacked solve, at 8x8 cost. With the
+        mount state (``Em`` not None) H_j gains the block M_j = Em_j on the mount's columns,
+        which are reset to the prior with the tags'."""
         B, M = used.shape
         Pj = self.P_joint.copy()
         D = Pj.shape[-1]
@@ -868,6 +914,7 @@ class TagEKF:
         dx = np.zeros((B, D))
         bidx = np.arange(B)[:, None]
         eye8 = s2 * np.eye(8)
+        m = self.mount_index
         for j in range(M):
             u = used[:, j]
             if not u.any():
@@ -877,10 +924,16 @@ class TagEKF:
             Ej = Ep[:, j] * u[:, None, None]
             EjT = np.swapaxes(Ej, -1, -2)
             C = Gj @ Pj[:, :6] + Ej @ Pj[bidx, s_idx]                                 # H_j P (B, 8, D)
-            C_s = np.take_along_axis(C, np.broadcast_to(s_idx[:, None, :], (B, 8, 6)), axis=2)
-            S = C[:, :, :6] @ np.swapaxes(Gj, -1, -2) + C_s @ EjT + eye8
             innov = np.where(u[:, None], nu[:, j], 0.0) - (Gj @ dx[:, :6, None])[..., 0] \
                 - (Ej @ np.take_along_axis(dx, s_idx, axis=1)[..., None])[..., 0]
+            if Em is not None:
+                Mj = Em[:, j] * u[:, None, None]
+                C = C + Mj @ Pj[:, m:m + 6]
+                innov = innov - (Mj @ dx[:, m:m + 6, None])[..., 0]
+            C_s = np.take_along_axis(C, np.broadcast_to(s_idx[:, None, :], (B, 8, 6)), axis=2)
+            S = C[:, :, :6] @ np.swapaxes(Gj, -1, -2) + C_s @ EjT + eye8                 # H_j P H_j^T + s2 1
+            if Em is not None:
+                S = S + C[:, :, m:m + 6] @ np.swapaxes(Mj, -1, -2)
             Z, _ = _whiten(S, np.concatenate([C, innov[..., None]], axis=-1))        # (B, 8, D + 1)
             Zc = Z[..., :D]
             Pj -= np.swapaxes(Zc, -1, -2) @ Zc
@@ -906,6 +959,14 @@ class TagEKF:
             out[tid] = dict(eps=eps, Sigma_eps=self.P_joint[b, i:i + 6, i:i + 6].copy(),
                             P_pe=self.P_joint[b, :6, i:i + 6].copy(), last_seen=int(self.slot_seen[b, s]))
         return out
+
+    def mount_state(self, b: int = 0) -> dict | None:
+        """The camera-mount consider state of filter ``b``: ``dict(Sigma_m (6, 6), P_pm (6, 6))``
+        (Sigma_m stays at ``FilterConfig.Sigma_mount``), or None without a mount state."""
+        if not (self.joint and self.has_mount):
+            return None
+        m = self.mount_index
+        return dict(Sigma_m=self.P_joint[b, m:, m:].copy(), P_pm=self.P_joint[b, :6, m:].copy())
 
     def update_detections(self, detections) -> UpdateResult:
         """Batch-1 update from detector output: objects with ``.tag_id`` and ``.corners``

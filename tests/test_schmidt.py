@@ -165,3 +165,124 @@ def test_nees_schmidt_consistent_where_tie_is_overconfident():
     assert res["tie"][0] > 3 * hi
     assert res["schmidt"][0] < hi
     assert res["schmidt"][1] < res["tie"][1]
+
+
+# ----------------------------------------------------------------------------- mount consider state
+SIGMA_MOUNT = np.diag([0.01 ** 2] * 3 + [np.radians(1.0) ** 2] * 3)
+
+
+def _mount_flight(n_steps, B, level, seed, Sigma_m=SIGMA_MOUNT):
+    """_flight with a camera-mount error e_m ~ N(0, Sigma_m) per run in the truth:
+    T_cv_true = exp(e_m^) T_cv (the filters get the nominal T_cv)."""
+    fl = _flight(n_steps, B, level=level, seed=seed)
+    rng = np.random.default_rng(seed + 1000)
+    e_m = rng.standard_normal((B, 6)) @ np.linalg.cholesky(Sigma_m + 1e-300 * np.eye(6)).T
+    T_cv_true = lie.se3_exp(e_m) @ SC.T_cv                                   # (B, 4, 4)
+    c, vis = simulate_measurements(SC.camera, T_cv_true, fl["T_true"][1:, None], fl["T_tags"][None], SIZES,
+                                   SC.sigma_px, rng)
+    fl.update(c=c, vis=vis, e_m=e_m)
+    return fl
+
+
+def test_mount_jacobian_matches_finite_differences():
+    """d y / d e_m for T_cv_true = exp(e_m^) T_cv: S D^T (T_cv T_vi p)^odot = G Ad(T_cv)^-1."""
+    from estimator.ekf import mount_jacobian
+    from tests.helpers import left_se3, numerical_jacobian
+
+    T_vi = SC.trajectory.pose(np.array([3.0]))[0]
+    _, G, _ = measurement_model(T_vi, SC.T_cv, SC.camera, T_BAR, SIZES)
+    num = numerical_jacobian(lambda T_cv: measurement_model(T_vi, T_cv, SC.camera, T_BAR, SIZES)[0],
+                             SC.T_cv, perturb=left_se3)                     # (3 * 8, 6)
+    np.testing.assert_allclose(mount_jacobian(G, SC.T_cv).reshape(-1, 6), num, rtol=1e-6, atol=1e-5)
+
+
+def test_sigma_mount_validated():
+    with pytest.raises(ValueError, match="Sigma_mount.*schmidt"):
+        FilterConfig(mode="tie", Sigma_mount=SIGMA_MOUNT)
+    with pytest.raises(ValueError, match="Sigma_mount.*6, 6"):
+        FilterConfig(mode="schmidt", Sigma_mount=np.eye(3))
+    with pytest.raises(ValueError, match="Sigma_mount.*semi-definite"):
+        FilterConfig(mode="schmidt", Sigma_mount=-np.eye(6))
+
+
+@pytest.mark.parametrize("B", [1, 8])           # B = 1: stacked update; B = 8: tag-by-tag fast path
+def test_zero_sigma_mount_equals_filter_without_mount_state(B):
+    fl = _mount_flight(90, B, "all-low", seed=11)
+    rng = np.random.default_rng(12)
+    drop = rng.random(fl["vis"].shape) > 0.3
+    a = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="schmidt"), batch=B), fl, drop=drop)
+    b = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="schmidt", Sigma_mount=np.zeros((6, 6))),
+                    batch=B), fl, drop=drop)
+    assert b.P_joint.shape[-1] == a.P_joint.shape[-1] + 6 and a.mount_state() is None
+    np.testing.assert_allclose(b.T_vi, a.T_vi, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(b.P_joint[:, :-6, :-6], a.P_joint, rtol=0, atol=1e-12)
+    assert np.all(b.P_joint[:, -6:, :] == 0.0) and np.all(b.P_joint[:, :, -6:] == 0.0)
+
+
+def test_mount_batched_equals_per_filter_and_hand_built_update():
+    """Tag-by-tag fast path (B = 8) = stacked path per filter (B = 1); and one update of the
+    stacked path against the textbook Schmidt-Kalman update on H = [G, E', M]."""
+    B = 8
+    fl = _mount_flight(100, B, "all-low", seed=13)
+    cfg = FilterConfig(mode="schmidt", Sigma_mount=SIGMA_MOUNT, gating=False, nis=False)
+    fb = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=B), fl)
+    for b in (0, 5):
+        one = dict(fl, T0=fl["T0"][b:b + 1], v=fl["v"][:, b], w=fl["w"][:, b], c=fl["c"][:, b], vis=fl["vis"][:, b])
+        f1 = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=1), one)
+        np.testing.assert_allclose(f1.T_vi[0], fb.T_vi[b], atol=1e-9)
+        np.testing.assert_allclose(f1.P_joint[0], fb.P_joint[b], atol=1e-9)
+    np.testing.assert_array_equal(fb.mount_state(3)["Sigma_m"], SIGMA_MOUNT)     # the prior is kept
+    assert np.abs(fb.mount_state(3)["P_pm"]).max() > 1e-6                         # and correlated
+
+    f = f1                                          # filter 5 after 100 steps: one more update by hand
+    P = f.P_joint[0].copy()
+    T = f.T_vi[0].copy()
+    ids = [i for i in IDS if i in f.slot_ids[0].tolist()]                      # tags held (seen before)
+    assert len(ids) >= 2
+    sel = [IDS.index(i) for i in ids]
+    slots = [f.slot_ids[0].tolist().index(i) for i in ids]
+    y, G, E = measurement_model(T, SC.T_cv, SC.camera, T_BAR[sel], SIZES[sel])
+    H = np.zeros((8 * len(ids), P.shape[0]))
+    for j, s in enumerate(slots):
+        H[8 * j:8 * j + 8, :6] = G[j]
+        H[8 * j:8 * j + 8, 6 + 6 * s:12 + 6 * s] = E[j]
+        H[8 * j:8 * j + 8, -6:] = G[j] @ lie.adjoint(lie.se3_inverse(SC.T_cv))
+    c = y + 0.5                                     # any measurement: the update is linear in nu
+    nu = (c - y).ravel()
+    R = np.eye(H.shape[0])
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    K[6:] = 0.0
+    A = np.eye(P.shape[0]) - K @ H
+    f.update(ids, c, np.ones(len(ids), bool))
+    np.testing.assert_allclose(f.P_joint[0], A @ P @ A.T + K @ R @ K.T, atol=1e-12)
+    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(K[:6] @ nu) @ T, atol=1e-12)
+
+
+def test_nees_consistent_with_mount_consider_state():
+    """100 runs of 150 steps (SLS, all-low tags) with a mount error e_m ~ N(0, Sigma_m) in the
+    truth: the Schmidt filter told Sigma_m has its average NEES inside the 95 % band of 100
+    runs, the one that assumes a perfect mount is above it; and its RMSE is not worse."""
+    from tools.montecarlo import chi2_band
+
+    B, n = 100, 150
+    fl = _mount_flight(n, B, "all-low", seed=21)
+    res = {}
+    for name, Sm in (("perfect mount", None), ("mount consider", SIGMA_MOUNT)):
+        cfg = FilterConfig(mode="schmidt", Sigma_mount=Sm, gating=False, nis=False)
+        f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=B)
+        f.initialize(fl["T0"], np.broadcast_to(SC.P0, (B, 6, 6)))
+        nees = np.zeros(B)
+        se = np.zeros(B)
+        for k in range(n):
+            f.predict(DT, fl["v"][k], fl["w"][k], SC.Sigma_twist)
+            f.update(IDS, fl["c"][k], fl["vis"][k])
+            T = fl["T_true"][k + 1]
+            e = lie.se3_log(T @ lie.se3_inverse(f.T_vi))
+            nees += np.einsum("bi,bi->b", e, np.linalg.solve(f.P, e[..., None])[..., 0])
+            p_est = -np.einsum("bji,bj->bi", f.T_vi[:, :3, :3], f.T_vi[:, :3, 3])
+            se += ((p_est - (-T[:3, :3].T @ T[:3, 3])) ** 2).sum(-1)
+        res[name] = (float((nees / n).mean()), float(np.sqrt(se / n).mean()))
+    lo, hi = chi2_band(6, B)
+    assert res["perfect mount"][0] > hi, res
+    assert lo < res["mount consider"][0] < hi, res
+    assert res["mount consider"][1] <= res["perfect mount"][1] * 1.02, res
