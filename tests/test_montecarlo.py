@@ -179,3 +179,22 @@ def test_paper_cell_list():
     cells = mc.paper_cells(seed=7)
     assert len(cells) == 13 and sum(c.iterations for c in cells) == 12 * 200 + 400
     assert cells[-1].key == "3DC/extreme" and not any(c.gating for c in cells)
+
+
+def test_schmidt_gets_the_scenario_mount_error_as_consider_state():
+    """3DC carries a fixed mount error: the Schmidt filter is given diag(mount_error^2) (SLS has
+    none: no mount state); with it its NEES drops well below that of the perfect-mount Schmidt
+    filter on the same truth, and the EKF / TIE-EKF numbers do not change."""
+    from link.fakevehicle.scenario import load_scenario
+
+    sc = load_scenario("3dc")
+    np.testing.assert_allclose(mc.mount_covariance(sc), np.diag(sc.mount_error ** 2))
+    assert np.all(sc.mount_error != 0) and mc.mount_covariance(load_scenario("sls")) is None
+    kw = dict(duration=4.0, filters=("tie", "schmidt"))
+    a = mc.run_cell(mc.CellSpec("3DC", "single-low", 20, 3, mount_consider=True, **kw))
+    b = mc.run_cell(mc.CellSpec("3DC", "single-low", 20, 3, mount_consider=False, **kw))
+    np.testing.assert_allclose(a["schmidt_mount_sigma"], np.abs(sc.mount_error))
+    assert b["schmidt_mount_sigma"] is None
+    np.testing.assert_array_equal(a["per_iteration"]["tie"]["rmse"], b["per_iteration"]["tie"]["rmse"])
+    n_a, n_b = (np.mean(r["per_iteration"]["schmidt"]["nees"]) for r in (a, b))
+    assert n_a < 0.3 * n_b, (n_a, n_b)

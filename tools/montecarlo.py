@@ -7,7 +7,8 @@ the paper plus the extreme case (12 x 200 + 400 iterations). Each cell runs all 
 iterations as one batch through :class:`estimator.ekf.TagEKF` (the filter the service runs),
 once per filter of ``--filters`` (default ``ekf,tie,schmidt``): ``mode="ekf"`` (Sigma_tau = 0),
 ``mode="tie"`` (Sigma_tau = the scenario's true installation covariance) and ``mode="schmidt"``
-(the same map as the TIE-EKF; docs/schmidt.md), all from the same initial state and on the
+(the same map as the TIE-EKF and, where the scenario has a camera-mount error, that error as a
+consider state: :func:`mount_covariance`; docs/schmidt.md), all from the same initial state and on the
 same twist inputs and corner measurements. The filter list is not part of the random stream:
 ``--filters ekf,tie`` gives the same EKF and TIE-EKF numbers as the default.
 
@@ -60,6 +61,7 @@ class CellSpec:
     pnp: bool = False               # also run the per-frame PnP baseline
     tag: str = ""                   # extra label (sweeps), part of the cell's identity
     filters: tuple = FILTERS        # which filters run (not part of the random stream: same truth)
+    mount_consider: bool = True     # Schmidt: the scenario's mount error as a consider state (if it has one)
 
     def __post_init__(self):
         bad = [m for m in self.filters if m not in FILTERS]
@@ -195,6 +197,15 @@ class _TruthCorners:
         return np.where(visible[..., None, None], uv, 0.0), visible
 
 
+def mount_covariance(sc) -> np.ndarray | None:
+    """Sigma_mount the Schmidt filter is given for scenario ``sc``: diag(mount_error^2), or None
+    when the scenario has no mount error. The scenario's mount error is one fixed vector (the
+    same in every iteration, not sampled), so this is a 1-sigma equal to the actual error per
+    axis, not the distribution it was drawn from (docs/results.md)."""
+    e = np.asarray(sc.mount_error, dtype=float)
+    return np.diag(e * e) if np.any(e != 0) else None
+
+
 def run_cell(spec: CellSpec, progress=None) -> dict:
     """Run one cell; returns per-iteration metrics and per-step series (see docs/results.md).
 
@@ -241,10 +252,12 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     sigma_f = sc.sigma_px if spec.sigma_px_assumed is None else float(spec.sigma_px_assumed)
     tie_map = tagmap_with_install(sc.tagmap, inst)
     maps = {"tie": tie_map, "schmidt": tie_map, "ekf": tagmap_with_install(sc.tagmap, None)}
+    Sigma_mount = mount_covariance(sc) if spec.mount_consider else None
     filters = {}
     for mode in spec.filters:
         # the per-tag NIS is only needed for the gate
-        cfg = FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating, nis=spec.gating)
+        cfg = FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating, nis=spec.gating,
+                           Sigma_mount=Sigma_mount if mode == "schmidt" else None)
         f = TagEKF(sc.camera, maps[mode], sc.T_cv, cfg, batch=N)
         f.initialize(T0, np.broadcast_to(sc.P0, (N, 6, 6)))
         filters[mode] = f
@@ -289,7 +302,9 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     out = {"spec": asdict(spec), "key": spec.key, "experiment": sc.name, "scenario": spec.scenario,
            "iterations": N, "steps": K, "rate_hz": sc.rate_hz, "duration_s": duration,
            "sigma_px_true": sc.sigma_px, "sigma_px_assumed": sigma_f, "gating": spec.gating,
-           "imperfections": list(sc.imperfections), "per_iteration": {}, "series": {}}
+           "imperfections": list(sc.imperfections), "per_iteration": {}, "series": {},
+           "schmidt_mount_sigma": (np.sqrt(np.diag(Sigma_mount)).tolist()
+                                   if Sigma_mount is not None and "schmidt" in filters else None)}
     for m in filters:
         err = p_est[m][1:] - p_true[1:, None]                                # (K, N, 3)
         rmse = np.sqrt(np.mean(np.sum(err ** 2, axis=-1), axis=0))
@@ -357,7 +372,7 @@ def cell_record(res: dict, with_iterations: bool = True) -> dict:
     filters = list(res["per_iteration"])
     rec = {k: res[k] for k in ("key", "experiment", "scenario", "iterations", "steps", "rate_hz", "duration_s",
                                "sigma_px_true", "sigma_px_assumed", "gating", "imperfections", "elapsed_s",
-                               "filter_steps")}
+                               "filter_steps", "schmidt_mount_sigma")}
     rec["seed"] = res["spec"]["seed"]
     rec["tag"] = res["spec"]["tag"]
     rec["summary"] = {m: summarize(res["per_iteration"][m]["rmse"], res["per_iteration"][m]["diverged"],
@@ -531,6 +546,9 @@ def configure(parser) -> None:
     parser.add_argument("--filters", default=",".join(FILTERS),
                         help="filters to run, comma-separated out of ekf, tie, schmidt (default all three; "
                              "'ekf,tie' is the paper's pair)")
+    parser.add_argument("--no-mount-consider", action="store_true",
+                        help="Schmidt filter without the camera-mount consider state (by default it gets "
+                             "Sigma_mount = diag(mount_error^2) where the scenario has a mount error)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -545,7 +563,7 @@ def run(args) -> int:
     try:
         filters = tuple(_split(args.filters, FILTERS))
         kw = dict(duration=args.duration, gating=args.gating, sigma_px_assumed=args.sigma_px_assumed, pnp=args.pnp,
-                  filters=filters)
+                  filters=filters, mount_consider=not args.no_mount_consider)
         CellSpec("SLS", "all-high", filters=filters)          # validates the filter names
     except ValueError as exc:
         print(f"tagnav montecarlo: --filters: {exc}", file=sys.stderr)
