@@ -63,6 +63,8 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "calibration": Opt("path", "cameras/bebop2.yaml", "Camera calibration file: OpenCV FileStorage YAML/XML, ROS camera_info YAML or Kalibr camchain YAML."),
         "position": Opt("vec3", [0.0, 0.0, 0.0], "Camera position in the vehicle body frame (FRD), metres."),
         "rpy_deg": Opt("vec3", [0.0, 0.0, 0.0], "Camera orientation w.r.t. the vehicle as ZYX roll, pitch, yaw (degrees); zeros = looking forward, pitch -20 = tilted 20 degrees down."),
+        "mount_sigma_m": Opt("float", 0.0, "Uncertainty of the mount's position (1 sigma per axis of the camera frame), metres. With `filter.mode = \"schmidt\"` the filter carries it as a consider state, so a mount that is a little off does not make it over-confident (docs/schmidt.md).", minimum=0.0, maximum=0.5),
+        "mount_sigma_deg": Opt("float", 0.0, "The same for the mount's orientation, degrees.", minimum=0.0, maximum=30.0),
     },
     "map": {
         "file": Opt("path", "maps/lab3.toml", "Tag map (TOML, ArUco/PX4 marker-map text or AprilTag bundle YAML), see docs/tag-map.md."),

@@ -97,15 +97,19 @@ class EstimatorCore:
     """Twists + frames in, estimates out. One instance per vehicle."""
 
     def __init__(self, camera, tagmap, T_cv, T_ned_map, filter_cfg: dict, detector=None,
-                 roi_tracking: bool = True, full_frame_every: int = 15):
+                 roi_tracking: bool = True, full_frame_every: int = 15, mount_sigma=(0.0, 0.0)):
         self.camera = camera
         self.tagmap = tagmap
         self.T_cv = np.asarray(T_cv, dtype=float)
         self.T_ned_map = np.asarray(T_ned_map, dtype=float)
         self.cfg = dict(filter_cfg)
         mode = self.cfg["mode"]
-        self.fcfg = FilterConfig(mode=mode, sigma_px=self.cfg["sigma_px"],
-                                 gate_prob=self.cfg["gate_prob"], gating=self.cfg["gating"])
+        s_m, s_deg = (float(x) for x in mount_sigma)
+        # The camera-mount calibration error as a consider state (Schmidt filter only).
+        Sigma_mount = (np.diag([s_m ** 2] * 3 + [np.radians(s_deg) ** 2] * 3)
+                       if mode == "schmidt" and (s_m > 0 or s_deg > 0) else None)
+        self.fcfg = FilterConfig(mode=mode, sigma_px=self.cfg["sigma_px"], gate_prob=self.cfg["gate_prob"],
+                                 gating=self.cfg["gating"], Sigma_mount=Sigma_mount)
         self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
         self.detector = detector
         self.roi_tracking = bool(roi_tracking)

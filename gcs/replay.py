@@ -39,7 +39,8 @@ def core_from_meta(meta: dict, mode: str | None = None):
     d = cfg["detector"]
     return EstimatorCore(camera, tagmap, camera_mount(cfg["camera"]["position"], cfg["camera"]["rpy_deg"]),
                          ned_from_config(cfg["map"]), fcfg, det, roi_tracking=d["roi_tracking"],
-                         full_frame_every=d["full_frame_every"])
+                         full_frame_every=d["full_frame_every"],
+                         mount_sigma=(cfg["camera"]["mount_sigma_m"], cfg["camera"]["mount_sigma_deg"]))
 
 
 def core_events(path, mode: str | None = None):

@@ -39,7 +39,8 @@ class Service:
         self.T_ned_map = ned_from_config(vars(cfg.map))
         self.detector = Detector(family=self.tagmap.family, backend=cfg.detector.backend, refine=cfg.detector.refine)
         self.core = EstimatorCore(self.camera, self.tagmap, self.T_cv, self.T_ned_map, vars(cfg.filter), self.detector,
-                                  roi_tracking=cfg.detector.roi_tracking, full_frame_every=cfg.detector.full_frame_every)
+                                  roi_tracking=cfg.detector.roi_tracking, full_frame_every=cfg.detector.full_frame_every,
+                                  mount_sigma=(cfg.camera.mount_sigma_m, cfg.camera.mount_sigma_deg))
         self.core.state = WAITING
         if recorder is None and cfg.service.record:
             from gcs.record import Recorder

@@ -158,3 +158,20 @@ def test_tracking_search_boxes_match_full_frame_detection():
     pairs = [(a, b) for a, b in zip(out[True], out[False]) if a is not None or b is not None]
     assert len(pairs) > 100 and all(a is not None and b is not None for a, b in pairs)
     assert max(np.abs(a - b).max() for a, b in pairs) < 1e-6
+
+
+def test_schmidt_with_mount_uncertainty_runs_in_the_core():
+    """camera.mount_sigma_* reach the Schmidt filter as a consider state: same track,
+    a wider (honest) covariance than without."""
+    sc = load_scenario("sls")
+    out = {}
+    for sig in ((0.0, 0.0), (0.02, 2.0)):
+        core = EstimatorCore(sc.camera, sc.tagmap, sc.T_cv, map_to_ned(), _filter_cfg(mode="schmidt"),
+                             mount_sigma=sig)
+        res = _fly(core, sc, 6.0, np.random.default_rng(4))
+        t, r, T_vi = [x for x in res if x[1].estimate is not None][-1]
+        truth = map_to_ned()[:3, :3] @ (-T_vi[:3, :3].T @ T_vi[:3, 3])
+        out[sig] = (np.linalg.norm(r.estimate.position_ned - truth), np.sqrt(np.diag(r.estimate.covariance)[:3]))
+    (e0, s0), (e1, s1) = out[(0.0, 0.0)], out[(0.02, 2.0)]
+    assert e0 < 0.03 and e1 < 0.03
+    assert np.all(s1 > 1.5 * s0)
