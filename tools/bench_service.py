@@ -86,15 +86,18 @@ def main(argv=None) -> int:
             pipe50=np.median(t["pipeline_ms"]), det50=np.median(t["detect_ms"]),
             e2e50=v.get("latency_ms_p50"), e2e95=v.get("latency_ms_p95"),
             mem0=steady[0] if steady else float("nan"), mem1=steady[-1] if steady else float("nan"),
+            mem_half=steady[len(steady) // 2] if steady else float("nan"),
+            slope=(steady[-1] - steady[len(steady) // 2]) / max(1e-9, (len(steady) - 1 - len(steady) // 2) * 0.5 / 60)
+            if len(steady) > 4 else float("nan"),
             rmse=v.get("position_rmse_m")))
     print(f"\nservice benchmark, SLS, {args.duration:.0f} s per resolution, filter {args.mode}\n")
     hdr = (f"{'resolution':>10} {'frames':>6} {'estim.':>6} {'rate Hz':>7} {'detect ms':>9} {'proc ms p50/p95':>15} "
-           f"{'decoded->sent':>13} {'e2e ms p50/p95':>14} {'RSS MB start/end':>16} {'RMSE m':>7}")
+           f"{'decoded->sent':>13} {'e2e ms p50/p95':>14} {'RSS MB start/mid/end':>20} {'MB/min 2nd half':>15} {'RMSE m':>7}")
     print(hdr)
     for r in rows:
         print(f"{r['res']:>10} {r['frames']:6d} {r['est']:6d} {r['rate']:7.1f} {r['det50']:9.2f} "
               f"{r['proc50']:7.2f}/{r['proc95']:<7.2f} {r['pipe50']:13.2f} {r['e2e50']:6.1f}/{r['e2e95']:<7.1f} "
-              f"{r['mem0']:7.0f}/{r['mem1']:<8.0f} {r['rmse']:7.4f}")
+              f"{r['mem0']:7.0f}/{r['mem_half']:.0f}/{r['mem1']:<7.0f} {r['slope']:15.2f} {r['rmse']:7.4f}")
     print("\ntargets: proc <= 8 ms median, e2e <= 50 ms median, 30 fps sustained, RSS flat")
     return 0
 
