@@ -41,6 +41,23 @@ def _run(f, fl, steps=None, drop=None):
     return f
 
 
+def _nees_and_rmse(cfg, fl, B, n):
+    """Average NEES (6-dof pose) and mean position RMSE of B filters flown through ``fl``."""
+    f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=B)
+    f.initialize(fl["T0"], np.broadcast_to(SC.P0, (B, 6, 6)))
+    nees = np.zeros(B)
+    se = np.zeros(B)
+    for k in range(n):
+        f.predict(DT, fl["v"][k], fl["w"][k], SC.Sigma_twist)
+        f.update(IDS, fl["c"][k], fl["vis"][k])
+        T = fl["T_true"][k + 1]
+        e = lie.se3_log(T @ lie.se3_inverse(f.T_vi))
+        nees += np.einsum("bi,bi->b", e, np.linalg.solve(f.P, e[..., None])[..., 0])
+        p_est = -np.einsum("bji,bj->bi", f.T_vi[:, :3, :3], f.T_vi[:, :3, 3])
+        se += ((p_est - (-T[:3, :3].T @ T[:3, 3])) ** 2).sum(-1)
+    return float((nees / n).mean()), float(np.sqrt(se / n).mean())
+
+
 def test_mode_names_and_max_tags_validated():
     for m in ("schmidt", "augmented"):
         assert FilterConfig(mode=m).mode == m
@@ -147,19 +164,7 @@ def test_nees_schmidt_consistent_where_tie_is_overconfident():
     fl = _flight(n, B, level="all-low", seed=8)
     res = {}
     for mode in ("tie", "schmidt"):
-        f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode=mode), batch=B)
-        f.initialize(fl["T0"], np.broadcast_to(SC.P0, (B, 6, 6)))
-        nees = np.zeros(B)
-        se = np.zeros(B)
-        for k in range(n):
-            f.predict(DT, fl["v"][k], fl["w"][k], SC.Sigma_twist)
-            f.update(IDS, fl["c"][k], fl["vis"][k])
-            T = fl["T_true"][k + 1]
-            e = lie.se3_log(T @ lie.se3_inverse(f.T_vi))
-            nees += np.einsum("bi,bi->b", e, np.linalg.solve(f.P, e[..., None])[..., 0])
-            p_est = -np.einsum("bji,bj->bi", f.T_vi[:, :3, :3], f.T_vi[:, :3, 3])
-            se += ((p_est - (-T[:3, :3].T @ T[:3, 3])) ** 2).sum(-1)
-        res[mode] = (float((nees / n).mean()), float(np.sqrt(se / n).mean()))
+        res[mode] = _nees_and_rmse(FilterConfig(mode=mode), fl, B, n)
     # 95 % band of the mean of B chi2(6) (per-run averages are at most chi2(6)-like): 6 +- 2 sqrt(12 / B)
     hi = 6.0 + 2.0 * np.sqrt(12.0 / B)
     assert res["tie"][0] > 3 * hi
@@ -268,20 +273,7 @@ def test_nees_consistent_with_mount_consider_state():
     fl = _mount_flight(n, B, "all-low", seed=21)
     res = {}
     for name, Sm in (("perfect mount", None), ("mount consider", SIGMA_MOUNT)):
-        cfg = FilterConfig(mode="schmidt", Sigma_mount=Sm, gating=False, nis=False)
-        f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=B)
-        f.initialize(fl["T0"], np.broadcast_to(SC.P0, (B, 6, 6)))
-        nees = np.zeros(B)
-        se = np.zeros(B)
-        for k in range(n):
-            f.predict(DT, fl["v"][k], fl["w"][k], SC.Sigma_twist)
-            f.update(IDS, fl["c"][k], fl["vis"][k])
-            T = fl["T_true"][k + 1]
-            e = lie.se3_log(T @ lie.se3_inverse(f.T_vi))
-            nees += np.einsum("bi,bi->b", e, np.linalg.solve(f.P, e[..., None])[..., 0])
-            p_est = -np.einsum("bji,bj->bi", f.T_vi[:, :3, :3], f.T_vi[:, :3, 3])
-            se += ((p_est - (-T[:3, :3].T @ T[:3, 3])) ** 2).sum(-1)
-        res[name] = (float((nees / n).mean()), float(np.sqrt(se / n).mean()))
+        res[name] = _nees_and_rmse(FilterConfig(mode="schmidt", Sigma_mount=Sm, gating=False, nis=False), fl, B, n)
     lo, hi = chi2_band(6, B)
     assert res["perfect mount"][0] > hi, res
     assert lo < res["mount consider"][0] < hi, res
