@@ -28,13 +28,12 @@ import numpy as np
 
 from estimator import lie
 from estimator.camera import Camera
+from estimator.frames import R_NED_MAP_ENU
 from estimator.tagmap import TagMap, tag_corners
 
 MODES = ("tie", "ekf", "schmidt", "augmented")
 #: Modes whose state is augmented with per-tag installation errors (docs/schmidt.md).
 JOINT_MODES = ("schmidt", "augmented")
-#: Default map -> NED rotation: the map is ENU-like (x_ned = y_map, y_ned = x_map, z_ned = -z_map).
-R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 _EYE6 = np.eye(6)
 #: Smallest batch for the entry-wise (vectorised over the batch) update paths; below it the
 #: np.linalg per-matrix path is faster (tools/bench_filter.py: single vs batched).
@@ -1150,7 +1149,7 @@ def pose_outputs(T_vi, P, R_ned_map=None, t_ned_map=None) -> dict:
     """
     T_vi = np.asarray(T_vi, dtype=float)
     P = np.asarray(P, dtype=float)
-    R_nm = R_NED_ENU if R_ned_map is None else lie.check_rotation(R_ned_map, "R_ned_map")
+    R_nm = R_NED_MAP_ENU if R_ned_map is None else lie.check_rotation(R_ned_map, "R_ned_map")
     t_nm = np.zeros(3) if t_ned_map is None else np.asarray(t_ned_map, dtype=float)
     C_iv = np.swapaxes(T_vi[..., :3, :3], -1, -2)
     p_map = -np.einsum("...ij,...j->...i", C_iv, T_vi[..., :3, 3])
