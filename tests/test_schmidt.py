@@ -1,12 +1,12 @@
 """Consider (Schmidt) and augmented TIE filters: equivalences, batching, marginalisation, NEES."""
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from estimator import lie
 from estimator.ekf import FilterConfig, TagEKF, measurement_model
-from link.fakevehicle.scenario import load_scenario, sample_tag_poses, simulate_measurements, tagmap_with_install
+from link.fakevehicle.scenario import load_scenario, simulate_measurements, tagmap_with_install
+from tools.nees_diagnostics import nees_and_rmse, simulate_flights
 
 SC = load_scenario("sls")
 IDS = SC.tagmap.ids
@@ -16,20 +16,7 @@ DT = 1.0 / SC.rate_hz
 
 def _flight(n_steps, B, level="all-high", seed=0, t0=0.0):
     """Truth, noisy twists and corners of B simulated flights of the SLS scenario."""
-    rng = np.random.default_rng(seed)
-    inst = SC.install[level]
-    T_tags = np.broadcast_to(T_BAR, (B,) + T_BAR.shape).copy()
-    cols = [IDS.index(i) for i in inst.ids]
-    T_tags[:, cols] = sample_tag_poses(SC.tagmap, inst.ids, inst.Sigma, rng, B)
-    t = t0 + np.arange(n_steps + 1) * DT
-    T_true = SC.trajectory.pose(t)
-    v, w = SC.trajectory.twist(t[:-1] + 0.5 * DT)
-    v = v[:, None] + SC.sigma_v * rng.standard_normal((n_steps, B, 3))
-    w = w[:, None] + SC.sigma_w * rng.standard_normal((n_steps, B, 3))
-    c, vis = simulate_measurements(SC.camera, SC.T_cv, T_true[1:, None], T_tags[None], SIZES, SC.sigma_px, rng)
-    d0 = rng.standard_normal((B, 6)) @ np.linalg.cholesky(SC.P0).T
-    return dict(T_true=T_true, T_tags=T_tags, v=v, w=w, c=c, vis=vis, T0=lie.se3_exp(d0) @ T_true[0],
-                tagmap=tagmap_with_install(SC.tagmap, inst))
+    return simulate_flights(SC, SC.install[level], n_steps, B, seed, t0)
 
 
 def _run(f, fl, steps=None, drop=None):
@@ -43,19 +30,8 @@ def _run(f, fl, steps=None, drop=None):
 
 def _nees_and_rmse(cfg, fl, B, n):
     """Average NEES (6-dof pose) and mean position RMSE of B filters flown through ``fl``."""
-    f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=B)
-    f.initialize(fl["T0"], np.broadcast_to(SC.P0, (B, 6, 6)))
-    nees = np.zeros(B)
-    se = np.zeros(B)
-    for k in range(n):
-        f.predict(DT, fl["v"][k], fl["w"][k], SC.Sigma_twist)
-        f.update(IDS, fl["c"][k], fl["vis"][k])
-        T = fl["T_true"][k + 1]
-        e = lie.se3_log(T @ lie.se3_inverse(f.T_vi))
-        nees += np.einsum("bi,bi->b", e, np.linalg.solve(f.P, e[..., None])[..., 0])
-        p_est = -np.einsum("bji,bj->bi", f.T_vi[:, :3, :3], f.T_vi[:, :3, 3])
-        se += ((p_est - (-T[:3, :3].T @ T[:3, 3])) ** 2).sum(-1)
-    return float((nees / n).mean()), float(np.sqrt(se / n).mean())
+    assert fl["T0"].shape[0] == B and len(fl["v"]) == n
+    return nees_and_rmse(SC, cfg, fl)
 
 
 def test_mode_names_and_max_tags_validated():
