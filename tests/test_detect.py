@@ -69,7 +69,7 @@ def renderer():
 
 def test_bitmaps_are_the_reference_images():
     """Our bitmaps = the reference library's code tables drawn as apriltag_to_image does."""
-    pupil = pytest.importorskip("pupil_apriltags")
+    pytest.importorskip("pupil_apriltags")
     import ctypes
     from pathlib import Path
 
@@ -95,7 +95,6 @@ def test_bitmaps_are_the_reference_images():
                 if code & (1 << (f.nbits - i - 1)):
                     ref[f.bit_y[i] + border, f.bit_x[i] + border] = 255
             assert np.array_equal(tag_bitmap(fam, idx), ref), f"{fam} id {idx}"
-    assert pupil is not None
 
 
 def test_round_trip_opencv_ids_order_and_accuracy(renderer):

@@ -164,14 +164,12 @@ def test_euler_quaternion_roundtrip_and_gimbal_lock():
 def test_quaternion_matches_scipy():
     from scipy.spatial.transform import Rotation
 
-    rng = np.random.default_rng(7)
     R = Rotation.random(50, random_state=8).as_matrix()
     q = lie.rotation_to_quaternion(R)
     xyzw = Rotation.from_matrix(R).as_quat()
     ref = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
     ref *= np.sign(ref[:, :1])
     np.testing.assert_allclose(q, ref, atol=1e-12)
-    assert rng is not None
 
 
 @pytest.mark.parametrize("bad, match", [
