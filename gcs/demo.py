@@ -140,7 +140,7 @@ def summary_table(res: dict) -> str:
         ("estimates within 2 sigma (per axis)", f(v.get("within_2sigma"), "{:.0%}")),
         ("frames decoded / dropped / corrupt", f"{vid.get('decoded', 'n/a')} / {vid.get('dropped', 'n/a')} / {vid.get('corrupt', 'n/a')}"),
         ("tags used / gated / unknown", f"{s['core']['tags_used']} / {s['core']['tags_gated']} / {s['core']['tags_unknown']}"),
-        ("final state, resets", f"{s['state']}, reset_counter {s['reset_counter']}"),
+        ("state after the last frame, resets", f"{s['state']}, reset_counter {s['reset_counter']}"),
     ]
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"  {k.ljust(w)}  {val}" for k, val in rows)
@@ -176,7 +176,7 @@ def plot(res: dict, path: str) -> None:
     ax.set_ylabel("map y [m]")
     ax.set_aspect("equal")
     ax.set_title(f"{res['scenario']} top view")
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="center", fontsize=8)  # the middle of the view is empty (between wall and path)
     for k, name in enumerate("NED"):
         a = fig.add_subplot(3, 2, 2 * (k + 1))
         e = (est[:, k] - truth[:, k]) * 100
