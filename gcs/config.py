@@ -265,7 +265,9 @@ def markdown() -> str:
     lines = ["# Configuration", "",
              "The service reads one TOML file (`tagnav run --config FILE`; default `configs/default.toml`).",
              "Every key is optional and has the default shown; an unknown key is an error. Relative paths",
-             "resolve against the folder of the config file. Validate a file without starting anything:",
+             "resolve against the folder of the config file; a file key left unset is the shipped file",
+             "under `configs/` (the Bebop 2 calibration, the lab map). Validate a file without starting",
+             "anything:",
              "", "```bash", "tagnav check-config my-site.toml", "```", "",
              "This page is generated from the schema in `gcs/config.py` (`python -m gcs.config --markdown`).", ""]
     for section, opts in SCHEMA.items():
