@@ -521,13 +521,16 @@ class TagEKF:
         self.P = _sym(F @ self.P @ np.swapaxes(F, -1, -2) + (dt * dt) * Sw)
 
     # ------------------------------------------------------------------ update
+    def _check_known(self, ids) -> None:
+        missing = [i for i in ids if i not in self.tagmap]
+        if missing:
+            raise ValueError(f"update: tag id {missing[0]} is not in the tag map {self.tagmap.name!r}")
+
     def _tag_arrays(self, ids: tuple):
         """Map-frame corners (M, 4, 3) and Sigma_tau (M, 6, 6) of ``ids``, cached."""
         hit = self._cache.get(ids)
         if hit is None:
-            missing = [i for i in ids if i not in self.tagmap]
-            if missing:
-                raise ValueError(f"update: tag id {missing[0]} is not in the tag map {self.tagmap.name!r}")
+            self._check_known(ids)
             T_it, Sigma, sizes = self.tagmap.arrays(ids)
             P = tag_corners(1.0)[None] * sizes[:, None, None]
             p_map = np.einsum("mij,mnj->mni", T_it[:, :3, :3], P) + T_it[:, None, :3, 3]
@@ -751,9 +754,7 @@ class TagEKF:
         key = ("joint",) + ids
         hit = self._cache.get(key)
         if hit is None:
-            missing = [i for i in ids if i not in self.tagmap]
-            if missing:
-                raise ValueError(f"update: tag id {missing[0]} is not in the tag map {self.tagmap.name!r}")
+            self._check_known(ids)
             T_bar, Sigma, sizes = self.tagmap.arrays(ids)
             hit = (T_bar, Sigma, tag_corners(1.0)[None] * sizes[:, None, None])
             if len(self._cache) > 256:

@@ -14,7 +14,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -62,13 +61,12 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
         raise ValueError(f"scenario {sc.name}: no install level {install!r}; expected one of {', '.join(sc.install)}")
     map_file = work / "map.toml"
     map_file.write_text(tagmap_to_toml(tagmap_with_install(sc.tagmap, sc.install[install] if install else None)))
-    camera_file = sc.path.parent / tomllib.loads(sc.path.read_text())["camera"]
     position, rpy_deg = mount_parameters(sc.T_cv)
     mav_port, video_port, bus_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
     ov = {"mavlink.url": f"udpin:127.0.0.1:{mav_port}", "video.source": f"udp://127.0.0.1:{video_port}",
           "filter.mode": mode, "bus.listen": [f"tcp/127.0.0.1:{bus_port}"], "map.file": str(map_file),
           "camera.position": [float(x) for x in position], "camera.rpy_deg": [float(x) for x in rpy_deg]}
-    ov["camera.calibration"] = str(camera_file)
+    ov["camera.calibration"] = str(sc.camera_path)
     ov.update(overrides or {})
     cfg = load_config(config, overrides=ov)
     svc = Service(cfg)

@@ -151,13 +151,13 @@ class EstimatorCore:
         self.twists.prune(time_us)
         return stale
 
-    def search_boxes(self, margin_px: float = 20.0, grow: float = 0.5):
-        """Where the filter expects its tags in the (distorted) image: (x0, y0, x1, y1) boxes,
-        each tag's box grown by ``grow`` of its size plus ``margin_px``; None when a tag is
+    def search_boxes(self, ids, margin_px: float = 20.0, grow: float = 0.5):
+        """Where the filter expects tags ``ids`` in the (distorted) image: (id, (x0, y0, x1, y1))
+        boxes, each grown by ``grow`` of its size plus ``margin_px``; None when a tag is
         predicted across the image border (search the full frame instead)."""
         T_ci = self.T_cv @ self.filter.T_vi[0]
         boxes = []
-        for tag in self.tagmap.tags.values():
+        for tag in (self.tagmap[i] for i in sorted(ids)):
             T_ct = T_ci @ tag.T_it
             p_c = tag_corners(tag.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
             if np.any(p_c[:, 2] < 0.05) or -np.dot(T_ct[:3, 2], T_ct[:3, 3]) <= 0:
@@ -179,9 +179,7 @@ class EstimatorCore:
         boxes = None
         if (self.roi_tracking and self.state in (TRACKING, COASTING) and self._prev_ids
                 and self._frames_since_full < self.full_frame_every - 1):
-            boxes = self.search_boxes()
-            if boxes is not None:
-                boxes = [(i, b) for i, b in boxes if i in self._prev_ids]
+            boxes = self.search_boxes(self._prev_ids)
         if not boxes:
             self._frames_since_full = 0
             self.counters["detect_full"] += 1
@@ -346,9 +344,8 @@ class EstimatorCore:
 
 def ned_from_config(map_cfg: dict) -> np.ndarray:
     """T_ned_map (4, 4) from the [map] section: rotation preset, heading, offset."""
-    from estimator.frames import R_NED_MAP_ENU
+    from estimator.frames import R_NED_MAP_ENU, map_to_ned
 
     base = R_NED_MAP_ENU if map_cfg["ned_rotation"] == "enu" else np.eye(3)
-    yaw = np.radians(map_cfg["yaw_deg"])
-    Rz = lie.euler_zyx_to_rotation(0.0, 0.0, yaw)  # map heading, about the map's vertical
-    return lie.make_transform(base @ Rz, np.asarray(map_cfg["ned_offset"], dtype=float))
+    Rz = lie.euler_zyx_to_rotation(0.0, 0.0, np.radians(map_cfg["yaw_deg"]))  # map heading, about its vertical
+    return map_to_ned(base @ Rz, map_cfg["ned_offset"])

@@ -15,7 +15,6 @@ import time
 
 import numpy as np
 
-from estimator import lie
 from estimator.camera import load_camera
 from estimator.detect import Detector
 from estimator.frames import camera_mount
@@ -306,13 +305,12 @@ class Service:
     # ---------------------------------------------------------------- outputs
     def _pose_payload(self, res) -> dict:
         p = res.pose
-        R_ned_body = lie.euler_zyx_to_rotation(*p["rpy_ned"])
         return dict(time_us=res.capture_time_us, frame_seq=res.seq, state=res.state,
                     reset_counter=self.core.reset_counter,
                     position_map=np.asarray(p["position_map"]).tolist(),
                     position_ned=np.asarray(p["position_ned"]).tolist(),
                     rpy_ned=np.asarray(p["rpy_ned"]).tolist(),
-                    q_ned=lie.rotation_to_quaternion(R_ned_body).tolist(),
+                    q_ned=np.asarray(p["q_ned"]).tolist(),
                     covariance_ned=np.asarray(p["cov_xyz_rpy_ned"]).tolist(),
                     sent=res.estimate is not None,
                     tags_used=[d["id"] for d in res.detections if d["used"]])

@@ -306,6 +306,8 @@ class Scenario:
     mount_error: np.ndarray = field(default_factory=lambda: np.zeros(6))
     P0: np.ndarray = field(default_factory=lambda: np.diag([0.05 ** 2] * 3 + [math.radians(2.0) ** 2] * 3))
     imperfections: tuple[str, ...] = ()
+    map_path: Path | None = None       # the files the map and camera came from
+    camera_path: Path | None = None
 
     @property
     def T_cv_true(self) -> np.ndarray:
@@ -575,7 +577,8 @@ def parse_scenario(text: str, path) -> Scenario:
     return Scenario(name=name, path=path, description=description, tagmap=tagmap, camera=camera, T_cv=T_cv,
                     trajectory=trajectory, duration=duration, rate_hz=rate_hz, twist_rate_hz=twist_rate_hz,
                     sigma_v=sigma_v, sigma_w=sigma_w, sigma_px=sigma_px, install=install, faults=faults,
-                    mount_error=mount_error, P0=np.diag(p0 * p0), imperfections=tuple(imperfections))
+                    mount_error=mount_error, P0=np.diag(p0 * p0), imperfections=tuple(imperfections),
+                    map_path=map_path, camera_path=cam_path)
 
 
 # =========================================================================== truth sampling

@@ -213,8 +213,9 @@ class FakeVehicle:
                 self.frames_dropped_by_fault += 1
                 continue
             renderer = [r for (tm, r) in self._renderers if tm <= t][-1]
+            tr = self.truth(t)
             t_r = time.perf_counter()
-            img = renderer.render(self.truth(t)["T_vi"])
+            img = renderer.render(tr["T_vi"])
             self.render_ms.append((time.perf_counter() - t_r) * 1e3)
             try:
                 self.streamer.send(img, capture_us)
@@ -223,7 +224,6 @@ class FakeVehicle:
             except OSError as exc:  # nobody listening yet (ICMP unreachable): a real link drops it too
                 log.debug("video send: %s", exc)
             if self.opt.bus is not None and k % 3 == 0:
-                tr = self.truth(t)
                 self._publish("truth", dict(time_us=capture_us, t=t, position_ned=tr["position_ned"].tolist(),
                                             rpy_ned=tr["rpy"].tolist(), velocity_ned=tr["velocity_ned"].tolist()))
 
