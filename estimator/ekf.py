@@ -34,6 +34,8 @@ from estimator.tagmap import TagMap, tag_corners
 MODES = ("tie", "ekf", "schmidt", "augmented")
 #: Modes whose state is augmented with per-tag installation errors (docs/schmidt.md).
 JOINT_MODES = ("schmidt", "augmented")
+#: What a tag's consider state is in "schmidt" (FilterConfig.consider).
+CONSIDER = ("corners", "pose")
 _EYE6 = np.eye(6)
 #: Smallest batch for the entry-wise (vectorised over the batch) update paths; below it the
 #: np.linalg per-matrix path is faster (tools/bench_filter.py: single vs batched).
@@ -326,6 +328,47 @@ def tag_noise_block(Eprime, Sigma_tau, sigma_px: float) -> np.ndarray:
     return R
 
 
+def _tag_corner_quadratic(eps, p):
+    """Second-order term q(eps) = (eps^)^2 p = phi x (phi x p + rho) of exp(eps^) p, eps
+    (..., 6) = [rho; phi], p (..., 3)."""
+    rho, phi = eps[..., :3], eps[..., 3:]
+    return np.cross(phi, np.cross(phi, p) + rho)
+
+
+def corner_displacement_moments(T_it, Sigma_tau, size):
+    """Mean (..., 4, 3) and covariance (..., 12, 12) of the world displacements
+    d_k = exp(eps^) p_k - p_k of a tag's four corners p_k = T_it P_k (convention order),
+    eps ~ N(0, Sigma_tau) the world-frame left installation error of eq. [16].
+
+    To second order, d_k = A_k eps + q_k(eps) / 2 with A_k = [1 | -p_k^] and
+    q_k(eps) = phi x (phi x p_k + rho), a quadratic form eps^T Q_ki eps per component i.
+    For Gaussian eps (odd moments zero, Isserlis): E[d] = tr(Q Sigma) / 2 and
+    Cov(d) = A Sigma A^T + tr(Q_i Sigma Q_j Sigma) / 2. The mean is the tag pulled toward
+    its centre of rotation (a rotated square's corners lie on a circle, not on its tangent),
+    the second term the spread of that pull; both are what the first-order model of eq. [18]
+    leaves out. The third-order remainder is below theta^3 |p| / 6 (0.2 mm for 5 deg at 2 m)."""
+    T_it = np.asarray(T_it, dtype=float)
+    Sigma = np.asarray(Sigma_tau, dtype=float)
+    size = np.asarray(size, dtype=float)
+    P = tag_corners(1.0) * size[..., None, None]
+    p = np.einsum("...ij,...nj->...ni", T_it[..., :3, :3], P) + T_it[..., None, :3, 3]     # (..., 4, 3)
+    A = np.zeros(p.shape[:-1] + (3, 6))
+    A[..., :3] = np.eye(3)
+    A[..., 3:] = -lie.so3_hat(p)
+    A = A.reshape(p.shape[:-2] + (12, 6))
+    # Q by polarisation of the quadratic q: Q_ab = (q(e_a + e_b) - q(e_a) - q(e_b)) / 2, exact.
+    E = np.eye(6)
+    pp = p[..., None, None, :, :]                                                         # (..., 1, 1, 4, 3)
+    qa = _tag_corner_quadratic(E[:, None, :], p[..., None, :, :])                         # (..., 6, 4, 3)
+    qab = _tag_corner_quadratic((E[:, None, None, :] + E[None, :, None, :]), pp)          # (..., 6, 6, 4, 3)
+    Q = 0.5 * (qab - qa[..., :, None, :, :] - qa[..., None, :, :, :])
+    Q = np.moveaxis(Q.reshape(Q.shape[:-2] + (12,)), -1, -3)                              # (..., 12, 6, 6)
+    QS = Q @ Sigma[..., None, :, :]
+    mean = 0.5 * np.trace(QS, axis1=-2, axis2=-1).reshape(p.shape)
+    cov = A @ Sigma @ np.swapaxes(A, -1, -2) + 0.5 * np.einsum("...xab,...yba->...xy", QS, QS)
+    return mean, _sym(cov)
+
+
 # =============================================================================== filter
 @dataclass
 class FilterConfig:
@@ -341,7 +384,13 @@ class FilterConfig:
     ``T_cv_true = exp(e_m^) T_cv`` (left perturbation in the camera frame, [rho; phi]), carried
     as one more consider state (docs/schmidt.md). None (default): no mount state, the filter
     assumes a perfect mount (as before); zeros: the state is there with zero covariance,
-    which gives the same numbers."""
+    which gives the same numbers. ``consider``, "schmidt" only: what each tag's consider state
+    is. "corners" (default): the world displacements of its four corners (12 per tag), mean
+    and covariance of exp(eps^) p - p to second order in eps (:func:`corner_displacement_moments`);
+    "pose": eps_tau itself (6 per tag), the first-order model of eq. [18b]. At 5 deg the
+    second-order pull of the corners toward the centre of rotation (0.4 % of the tag's size
+    for a turn about its centre) is a bias the first-order filter has no variance for and
+    grows over-confident about (docs/schmidt.md, "Why corners")."""
 
     mode: str = "tie"
     sigma_px: float = 1.0
@@ -351,6 +400,7 @@ class FilterConfig:
     max_tags: int = 8
     nis: bool = True
     Sigma_mount: np.ndarray | None = None
+    consider: str = "corners"
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -363,6 +413,8 @@ class FilterConfig:
             raise ValueError(f"FilterConfig.gate_prob: must be in (0, 1), got {self.gate_prob}")
         if not self.min_depth >= 0:
             raise ValueError(f"FilterConfig.min_depth: must be >= 0, got {self.min_depth}")
+        if self.consider not in CONSIDER:
+            raise ValueError(f"FilterConfig.consider: unknown {self.consider!r}; expected one of {', '.join(CONSIDER)}")
         if self.Sigma_mount is not None:
             if self.mode != "schmidt":
                 raise ValueError(f"FilterConfig.Sigma_mount: the mount consider state is for mode 'schmidt' only, "
@@ -419,12 +471,16 @@ class TagEKF:
             # Fixed-size joint state [dxi; eps_1 .. eps_N] per filter; empty slots hold zero
             # rows/columns, so every filter of the batch runs the same array code.
             self.n_slots = max(1, min(int(self.config.max_tags), len(tagmap)))
+            # A slot holds eps_tau (6) or, in "schmidt" with consider="corners", the world
+            # displacements of the tag's four corners (12).
+            self.corners = self.config.mode == "schmidt" and self.config.consider == "corners"
+            self.slot_dim = 12 if self.corners else 6
             # Optional mount error e_m after the tag slots: [dxi; eps_1 .. eps_N; e_m].
             self.has_mount = self.config.Sigma_mount is not None
-            self.mount_index = 6 + 6 * self.n_slots
+            self.mount_index = 6 + self.slot_dim * self.n_slots
             # d y / d e_m = G Ad(T_cv)^-1, since exp(e_m^) T_cv = T_cv exp((Ad(T_cv)^-1 e_m)^)
             self._Ad_vc = lie.adjoint(lie.se3_inverse(self.T_cv))                     # see mount_jacobian
-            D = 6 + 6 * self.n_slots + (6 if self.has_mount else 0)
+            D = self.mount_index + (6 if self.has_mount else 0)
             self.P_joint = np.zeros((self.batch, D, D))
             self.slot_ids = np.full((self.batch, self.n_slots), -1, dtype=np.int64)
             self.slot_seen = np.zeros((self.batch, self.n_slots), dtype=np.int64)
@@ -750,13 +806,21 @@ class TagEKF:
 
     # ------------------------------------------------------------------ joint (schmidt / augmented)
     def _joint_tag_arrays(self, ids: tuple):
-        """T_bar_it (M, 4, 4), Sigma_tau (M, 6, 6), corners in the tag frame (M, 4, 3), cached."""
+        """T_bar_it (M, 4, 4), the slot prior (M, d, d) (Sigma_tau, or the corner displacements'
+        covariance with consider="corners"), corners in the tag frame (M, 4, 3) and the mean
+        map-frame corners (M, 4, 3) the "schmidt" prediction uses (T_bar_it's, plus the mean
+        displacement with consider="corners"), cached."""
         key = ("joint",) + ids
         hit = self._cache.get(key)
         if hit is None:
             self._check_known(ids)
             T_bar, Sigma, sizes = self.tagmap.arrays(ids)
-            hit = (T_bar, Sigma, tag_corners(1.0)[None] * sizes[:, None, None])
+            P_tag = tag_corners(1.0)[None] * sizes[:, None, None]
+            p_mean = np.einsum("mij,mnj->mni", T_bar[:, :3, :3], P_tag) + T_bar[:, None, :3, 3]
+            if self.corners:
+                mu, Sigma = corner_displacement_moments(T_bar, Sigma, sizes)
+                p_mean = p_mean + mu
+            hit = (T_bar, Sigma, P_tag, p_mean)
             if len(self._cache) > 256:
                 self._cache.clear()
             self._cache[key] = hit
@@ -792,7 +856,7 @@ class TagEKF:
             if b.size == 0:
                 continue
             self.n_marginalised += int((self.slot_ids[b, s] >= 0).sum())
-            idx = 6 + 6 * s[:, None] + np.arange(6)                    # (n, 6) state indices
+            idx = 6 + self.slot_dim * s[:, None] + np.arange(self.slot_dim)      # (n, d) state indices
             self.P_joint[b[:, None], idx, :] = 0.0
             self.P_joint[b[:, None], :, idx] = 0.0
             self.P_joint[b[:, None, None], idx[:, :, None], idx[:, None, :]] = Sigma[j]
@@ -817,14 +881,14 @@ class TagEKF:
         """
         B, M, N = self.batch, len(ids), self.n_slots
         cfg = self.config
-        T_bar, Sigma, P_tag = self._joint_tag_arrays(ids)
+        T_bar, Sigma, P_tag, p_mean = self._joint_tag_arrays(ids)
         slot = self._find_slots(ids)
         rows = np.arange(B)[:, None]
         # Tag mean poses: the state's where the tag is in it, the map's otherwise.
         T = self.T_vi
         if cfg.mode == "schmidt":
-            # the tag means stay at the map's T_bar: one set of map points for the whole batch
-            p_flat = (np.einsum("mij,mnj->mni", T_bar[:, :3, :3], P_tag) + T_bar[:, None, :3, 3]).reshape(-1, 3)
+            # the tag means stay at the prior: one set of map points for the whole batch
+            p_flat = p_mean.reshape(-1, 3)
             y_pred, Zc, G = _project_flat(T[:, :3, :3], T[:, :3, 3], p_flat, self.T_cv[:3, :3], self.T_cv[:3, 3],
                                           self.camera.K)
             y_pred, Zc, G = y_pred.reshape(B, M, 4, 2), Zc.reshape(B, M, 4), G.reshape(B, M, 4, 2, 6)
@@ -838,16 +902,26 @@ class TagEKF:
         cand = self._enter_tags(ids, slot, vis & front, T_bar, Sigma)
         G = G.reshape(B, M, 8, 6) * cand[..., None, None]
         nu = np.where(cand[..., None, None], y_meas - y_pred, 0.0).reshape(B, M, 8)
-        Ep = G @ lie.adjoint(T, validate=False)[:, None]                  # E' = G Ad(T_vi)
+        if self.corners:
+            # d y / d d (B, M, 8, 12): corner k's 2x3 block d y_k / d p_k = G_k[:, :3] R_vi
+            # (G's first three columns are d y / d q of the vehicle-frame point q = T_vi p).
+            Ac = G.reshape(B, M, 4, 2, 6)[..., :3] @ T[:, None, None, :3, :3]
+            Ep = np.zeros((B, M, 4, 2, 4, 3))
+            for k in range(4):
+                Ep[:, :, k, :, k] = Ac[:, :, k]
+            Ep = Ep.reshape(B, M, 8, 12)
+        else:
+            Ep = G @ lie.adjoint(T, validate=False)[:, None]              # E' = G Ad(T_vi)
         Em = G @ self._Ad_vc if self.has_mount else None                  # d y / d e_m (B, M, 8, 6)
-        nm = 1 if self.has_mount else 0
-        H = np.zeros((B, M, 8, 1 + N + nm, 6))
-        H[:, :, :, 0] = G
+        ds = self.slot_dim
+        D = self.P_joint.shape[-1]
+        H = np.zeros((B, M, 8, D))
+        H[..., :6] = G
         b_i, j_i = np.nonzero(cand)
-        H[b_i, j_i, :, 1 + slot[b_i, j_i]] = Ep[b_i, j_i]
-        if nm:
-            H[:, :, :, 1 + N] = Em
-        H = H.reshape(B, M, 8, 6 + 6 * (N + nm))
+        cols = 6 + ds * slot[b_i, j_i, None] + np.arange(ds)              # (n, ds)
+        H[b_i[:, None, None], j_i[:, None, None], np.arange(8)[None, :, None], cols[:, None, :]] = Ep[b_i, j_i]
+        if self.has_mount:
+            H[..., self.mount_index:] = Em
         Pj = self.P_joint
         s2 = cfg.sigma_px ** 2
         eye8 = np.eye(8)
@@ -915,11 +989,12 @@ class TagEKF:
         bidx = np.arange(B)[:, None]
         eye8 = s2 * np.eye(8)
         m = self.mount_index
+        ds = self.slot_dim
         for j in range(M):
             u = used[:, j]
             if not u.any():
                 continue
-            s_idx = 6 + 6 * np.maximum(slot[:, j], 0)[:, None] + np.arange(6)       # (B, 6)
+            s_idx = 6 + ds * np.maximum(slot[:, j], 0)[:, None] + np.arange(ds)      # (B, ds)
             Gj = G[:, j] * u[:, None, None]
             Ej = Ep[:, j] * u[:, None, None]
             EjT = np.swapaxes(Ej, -1, -2)
@@ -930,7 +1005,7 @@ class TagEKF:
                 Mj = Em[:, j] * u[:, None, None]
                 C = C + Mj @ Pj[:, m:m + 6]
                 innov = innov - (Mj @ dx[:, m:m + 6, None])[..., 0]
-            C_s = np.take_along_axis(C, np.broadcast_to(s_idx[:, None, :], (B, 8, 6)), axis=2)
+            C_s = np.take_along_axis(C, np.broadcast_to(s_idx[:, None, :], (B, 8, ds)), axis=2)
             S = C[:, :, :6] @ np.swapaxes(Gj, -1, -2) + C_s @ EjT + eye8                 # H_j P H_j^T + s2 1
             if Em is not None:
                 S = S + C[:, :, m:m + 6] @ np.swapaxes(Mj, -1, -2)
@@ -946,18 +1021,25 @@ class TagEKF:
         """The tag errors filter ``b`` holds: ``{tag_id: dict(eps (6,), Sigma_eps (6, 6),
         P_pe (6, 6), last_seen)}`` with eps = log(T_hat_it T_bar_it^-1) the world-frame left
         error of eq. [16] (zero in "schmidt") and Sigma_eps its covariance (the prior in
-        "schmidt"). Empty outside the joint modes."""
+        "schmidt"). With consider="corners" the slot holds the corners' world displacements
+        instead: ``dict(d (4, 3), Sigma_d (12, 12), P_pd (6, 12), last_seen)``, d their mean
+        (the prior's). Empty outside the joint modes."""
         if not self.joint:
             return {}
         out = {}
+        ds = self.slot_dim
         for s, tid in enumerate(self.slot_ids[b].tolist()):
             if tid < 0:
                 continue
-            i = 6 + 6 * s
+            i = 6 + ds * s
+            cov, cross = self.P_joint[b, i:i + ds, i:i + ds].copy(), self.P_joint[b, :6, i:i + ds].copy()
             T_bar = self.tagmap[tid].T_it
+            if self.corners:
+                mu, _ = corner_displacement_moments(T_bar, self.tagmap[tid].Sigma, self.tagmap[tid].size)
+                out[tid] = dict(d=mu, Sigma_d=cov, P_pd=cross, last_seen=int(self.slot_seen[b, s]))
+                continue
             eps = lie.se3_log(self.T_it_hat[b, s] @ lie.se3_inverse(T_bar), validate=False)
-            out[tid] = dict(eps=eps, Sigma_eps=self.P_joint[b, i:i + 6, i:i + 6].copy(),
-                            P_pe=self.P_joint[b, :6, i:i + 6].copy(), last_seen=int(self.slot_seen[b, s]))
+            out[tid] = dict(eps=eps, Sigma_eps=cov, P_pe=cross, last_seen=int(self.slot_seen[b, s]))
         return out
 
     def mount_state(self, b: int = 0) -> dict | None:

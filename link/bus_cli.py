@@ -57,6 +57,8 @@ def run(args: argparse.Namespace) -> int:
 
     def emit(line: str) -> None:
         with lock:
+            if done.is_set():           # --count reached: samples arriving before close are not printed
+                return
             print(line, flush=True)
             seen[0] += 1
             if args.count and seen[0] >= args.count:

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, measurement_model
+from estimator.ekf import FilterConfig, TagEKF, corner_displacement_moments, measurement_model
 from link.fakevehicle.scenario import load_scenario, simulate_measurements, tagmap_with_install
-from tools.nees_diagnostics import nees_and_rmse, simulate_flights
+from tests.helpers import left_se3, numerical_jacobian
+from tools.nees_diagnostics import CASES, nees_and_rmse, simulate_flights, tag_frame_level
 
 SC = load_scenario("sls")
 IDS = SC.tagmap.ids
@@ -41,6 +42,8 @@ def test_mode_names_and_max_tags_validated():
         FilterConfig(mode="consider")
     with pytest.raises(ValueError, match="max_tags"):
         FilterConfig(mode="schmidt", max_tags=0)
+    with pytest.raises(ValueError, match="consider.*'corner'"):
+        FilterConfig(mode="schmidt", consider="corner")
 
 
 def test_schmidt_with_zero_sigma_equals_plain_ekf():
@@ -55,15 +58,16 @@ def test_schmidt_with_zero_sigma_equals_plain_ekf():
     assert np.all(b.P_joint[:, 6:, :] == 0.0)
 
 
-@pytest.mark.parametrize("mode", ["schmidt", "augmented"])
-def test_batched_equals_per_filter_runs_with_masks_and_marginalisation(mode):
+@pytest.mark.parametrize("mode,consider,dim", [("schmidt", "corners", 12), ("schmidt", "pose", 6),
+                                               ("augmented", "corners", 6)])
+def test_batched_equals_per_filter_runs_with_masks_and_marginalisation(mode, consider, dim):
     B = 4
     fl = _flight(60, B, seed=3)
     rng = np.random.default_rng(4)
     drop = rng.random(fl["vis"].shape) > 0.4
-    cfg = FilterConfig(mode=mode, max_tags=1)        # 2-3 tags in view, 1 slot: tags get marginalised
+    cfg = FilterConfig(mode=mode, max_tags=1, consider=consider)   # 2-3 tags in view, 1 slot: marginalised
     fb = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=B), fl, drop=drop)
-    assert fb.n_marginalised > 0 and fb.P_joint.shape == (B, 12, 12)
+    assert fb.n_marginalised > 0 and fb.P_joint.shape == (B, 6 + dim, 6 + dim)
     for b in range(B):
         one = {k: (x[b:b + 1] if k in ("T0",) else x) for k, x in fl.items()}
         one.update(v=fl["v"][:, b], w=fl["w"][:, b], c=fl["c"][:, b], vis=fl["vis"][:, b])
@@ -73,10 +77,98 @@ def test_batched_equals_per_filter_runs_with_masks_and_marginalisation(mode):
         assert f1.slot_ids[0].tolist() == fb.slot_ids[b].tolist()
 
 
-def test_schmidt_update_equals_hand_built_consider_update():
-    """One update against the textbook Schmidt-Kalman equations on explicitly stacked H = [G, E']."""
+def _project_world(T_vi, p):
+    """Ideal pixels (..., 2) of map points p (..., 3) seen from T_vi: the pinhole of eqs. [10]-[12]."""
+    T_ci = SC.T_cv @ T_vi
+    z = p @ T_ci[:3, :3].T + T_ci[:3, 3]
+    return (z @ SC.camera.K.T)[..., :2] / z[..., 2:]
+
+
+def _corner_jacobian_fd(T_vi, p_world, h=1e-6):
+    """d y / d d (8, 12) of one tag's corners at world positions p_world (4, 3), by central
+    differences: corner k's pixels depend on its own displacement only."""
+    J = np.zeros((8, 12))
+    for k in range(4):
+        for a in range(3):
+            e = np.zeros(3)
+            e[a] = h
+            J[2 * k:2 * k + 2, 3 * k + a] = (_project_world(T_vi, p_world[k] + e)
+                                             - _project_world(T_vi, p_world[k] - e)) / (2 * h)
+    return J
+
+
+def test_schmidt_corners_update_equals_hand_built_consider_update():
+    """consider="corners": one update against the textbook Schmidt-Kalman equations on
+    H = [G, J_d], J_d the corners' pixel Jacobian by finite differences, the prediction at
+    the mean corners p_bar + E[d] and the slot prior the moments' covariance."""
     fl = _flight(1, 1, seed=5)
     f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="schmidt", gating=False), batch=1)
+    f.initialize(fl["T0"], SC.P0)
+    f.update(IDS, fl["c"][0], np.ones((1, 3), bool))        # tags enter (P_pd = 0), then one update
+    P = f.P_joint[0].copy()
+    T = f.T_vi[0].copy()
+    slots = [f.slot_ids[0].tolist().index(i) for i in IDS]
+    Sig = np.stack([fl["tagmap"][i].Sigma for i in IDS])
+    mu, C = corner_displacement_moments(T_BAR, Sig, SIZES)
+    for j, s in enumerate(slots):
+        np.testing.assert_array_equal(P[6 + 12 * s:18 + 12 * s, 6 + 12 * s:18 + 12 * s], C[j])
+    y0, G, _ = measurement_model(T, SC.T_cv, SC.camera, T_BAR, SIZES)
+    p_bar = np.stack([(T_BAR[j][:3, :3] @ (SIZES[j] * np.array(
+        [[-0.5, 0.5, 0], [0.5, 0.5, 0], [0.5, -0.5, 0], [-0.5, -0.5, 0]])).T).T + T_BAR[j][:3, 3] for j in range(3)])
+    np.testing.assert_allclose(_project_world(T, p_bar).reshape(3, 8), y0.reshape(3, 8), atol=1e-9)  # corner order
+    y = _project_world(T, p_bar + mu)
+    H = np.zeros((24, P.shape[0]))
+    for j, s in enumerate(slots):
+        H[8 * j:8 * j + 8, :6] = numerical_jacobian(lambda Tv: _project_world(Tv, p_bar[j] + mu[j]), T,
+                                                    perturb=left_se3)
+        H[8 * j:8 * j + 8, 6 + 12 * s:18 + 12 * s] = _corner_jacobian_fd(T, p_bar[j] + mu[j])
+    nu = (fl["c"][0, 0] - y).ravel()
+    R = np.eye(24)
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    K[6:] = 0.0
+    A = np.eye(P.shape[0]) - K @ H
+    f.update(IDS, fl["c"][0, 0], np.ones(3, bool))
+    P_ref = A @ P @ A.T + K @ R @ K.T
+    np.testing.assert_allclose(f.P_joint[0], P_ref, rtol=0, atol=1e-6 * np.abs(P_ref).max())
+    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(K[:6] @ nu) @ T, atol=1e-7)
+    np.testing.assert_array_equal(f.P_joint[0, 6:, 6:], P[6:, 6:])      # the prior is never corrected
+    st = f.tag_states()
+    assert sorted(st) == IDS
+    for j, i in enumerate(IDS):
+        np.testing.assert_allclose(st[i]["d"], mu[j], atol=1e-15)
+        np.testing.assert_allclose(st[i]["Sigma_d"], C[j])
+
+
+def test_corner_displacement_moments_match_sampling_of_the_exact_map():
+    """Mean and covariance of exp(eps^) p - p for a tag off the origin with a 5 cm / 5 deg
+    full-rank Sigma_tau, against 200 000 samples of the exact exponential: the mean within
+    5 standard errors, the covariance's second-order part (the one beyond A Sigma A^T) to 5 %."""
+    rng = np.random.default_rng(0)
+    T = lie.make_transform(lie.so3_exp(np.array([1.2, 0.3, -0.4])), np.array([1.0, 0.2, 1.5]))
+    L = rng.standard_normal((6, 6)) * np.array([0.05] * 3 + [np.radians(5.0)] * 3)
+    S = L @ L.T / 6
+    mu, C = corner_displacement_moments(T, S, 0.165)
+    n = 200_000
+    eps = rng.standard_normal((n, 6)) @ np.linalg.cholesky(S).T
+    Te = lie.se3_exp(eps)
+    p = (T[:3, :3] @ (0.165 * np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [0.5, -0.5, 0], [-0.5, -0.5, 0]])).T).T \
+        + T[:3, 3]
+    d = (np.einsum("nij,kj->nki", Te[:, :3, :3], p) + Te[:, None, :3, 3] - p).reshape(n, 12)
+    se = d.std(0) / np.sqrt(n)
+    assert np.all(np.abs(mu.ravel() - d.mean(0)) < 5 * se)
+    assert np.abs(mu).max() > 10 * se.max()                    # the mean is really off zero
+    A = np.concatenate([np.broadcast_to(np.eye(3), (4, 3, 3)), -lie.so3_hat(p)], -1).reshape(12, 6)
+    lin = eps @ A.T
+    second = np.cov((d - lin).T)                               # what the first-order model misses
+    np.testing.assert_allclose(C - A @ S @ A.T, second, atol=0.05 * np.abs(second).max())
+
+
+def test_schmidt_update_equals_hand_built_consider_update():
+    """consider="pose": one update against the textbook Schmidt-Kalman equations on
+    explicitly stacked H = [G, E']."""
+    fl = _flight(1, 1, seed=5)
+    f = TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="schmidt", gating=False, consider="pose"),
+               batch=1)
     f.initialize(fl["T0"], SC.P0)
     f.update(IDS, fl["c"][0], np.ones((1, 3), bool))        # tags enter (P_pe = 0), then one update
     P0 = f.P_joint[0].copy()
@@ -132,6 +224,23 @@ def test_augmented_estimates_a_misplaced_tag():
     assert t[-1] > 9.9
 
 
+@pytest.mark.parametrize("case", ["about the normal 5 deg", "in-plane 5 cm + 5 deg"])
+def test_nees_corner_consider_consistent_where_first_order_is_not(case):
+    """100 runs of 600 steps, every tag turned by 5 deg about its normal (and shifted 5 cm in
+    its plane): Schmidt with consider="pose" (first order, eq. [18b]) is above the 95 % band,
+    with consider="corners" (second-order moments of the corners) inside it."""
+    from tools.montecarlo import chi2_band
+
+    B, n = 100, 600
+    fl = simulate_flights(SC, tag_frame_level(SC, *CASES[case]), n, B, seed=5)
+    lo, hi = chi2_band(6, B)
+    nees = {c: _nees_and_rmse(FilterConfig(mode="schmidt", consider=c, gating=False, nis=False), fl, B, n)
+            for c in ("pose", "corners")}
+    assert nees["pose"][0] > hi, nees
+    assert lo < nees["corners"][0] < hi, nees
+    assert nees["corners"][1] <= nees["pose"][1], nees
+
+
 def test_nees_schmidt_consistent_where_tie_is_overconfident():
     """The motivating case: long views of misplaced tags. 60 runs of 300 steps, all-low
     level (where the first-order model holds): the TIE-EKF's average NEES is far above the
@@ -168,7 +277,6 @@ def _mount_flight(n_steps, B, level, seed, Sigma_m=SIGMA_MOUNT):
 def test_mount_jacobian_matches_finite_differences():
     """d y / d e_m for T_cv_true = exp(e_m^) T_cv: S D^T (T_cv T_vi p)^odot = G Ad(T_cv)^-1."""
     from estimator.ekf import mount_jacobian
-    from tests.helpers import left_se3, numerical_jacobian
 
     T_vi = SC.trajectory.pose(np.array([3.0]))[0]
     _, G, _ = measurement_model(T_vi, SC.T_cv, SC.camera, T_BAR, SIZES)
@@ -200,12 +308,14 @@ def test_zero_sigma_mount_equals_filter_without_mount_state(B):
     assert np.all(b.P_joint[:, -6:, :] == 0.0) and np.all(b.P_joint[:, :, -6:] == 0.0)
 
 
-def test_mount_batched_equals_per_filter_and_hand_built_update():
-    """Tag-by-tag fast path (B = 8) = stacked path per filter (B = 1); and one update of the
-    stacked path against the textbook Schmidt-Kalman update on H = [G, E', M]."""
+@pytest.mark.parametrize("consider", ["pose", "corners"])
+def test_mount_batched_equals_per_filter_and_hand_built_update(consider):
+    """Tag-by-tag fast path (B = 8) = stacked path per filter (B = 1), for both kinds of tag
+    consider state; and ("pose") one update of the stacked path against the textbook
+    Schmidt-Kalman update on H = [G, E', M]."""
     B = 8
-    fl = _mount_flight(100, B, "all-low", seed=13)
-    cfg = FilterConfig(mode="schmidt", Sigma_mount=SIGMA_MOUNT, gating=False, nis=False)
+    fl = _mount_flight(100, B, "all-high", seed=13)
+    cfg = FilterConfig(mode="schmidt", Sigma_mount=SIGMA_MOUNT, gating=False, nis=False, consider=consider)
     fb = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=B), fl)
     for b in (0, 5):
         one = dict(fl, T0=fl["T0"][b:b + 1], v=fl["v"][:, b], w=fl["w"][:, b], c=fl["c"][:, b], vis=fl["vis"][:, b])
@@ -214,6 +324,8 @@ def test_mount_batched_equals_per_filter_and_hand_built_update():
         np.testing.assert_allclose(f1.P_joint[0], fb.P_joint[b], atol=1e-9)
     np.testing.assert_array_equal(fb.mount_state(3)["Sigma_m"], SIGMA_MOUNT)     # the prior is kept
     assert np.abs(fb.mount_state(3)["P_pm"]).max() > 1e-6                         # and correlated
+    if consider == "corners":
+        return
 
     f = f1                                          # filter 5 after 100 steps: one more update by hand
     P = f.P_joint[0].copy()

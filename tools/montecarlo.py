@@ -62,6 +62,7 @@ class CellSpec:
     tag: str = ""                   # extra label (sweeps), part of the cell's identity
     filters: tuple = FILTERS        # which filters run (not part of the random stream: same truth)
     mount_consider: bool = True     # Schmidt: the scenario's mount error as a consider state (if it has one)
+    schmidt_consider: str = "corners"   # Schmidt: tag consider states (FilterConfig.consider)
 
     def __post_init__(self):
         bad = [m for m in self.filters if m not in FILTERS]
@@ -257,7 +258,8 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     for mode in spec.filters:
         # the per-tag NIS is only needed for the gate
         cfg = FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating, nis=spec.gating,
-                           Sigma_mount=Sigma_mount if mode == "schmidt" else None)
+                           Sigma_mount=Sigma_mount if mode == "schmidt" else None,
+                           consider=spec.schmidt_consider)
         f = TagEKF(sc.camera, maps[mode], sc.T_cv, cfg, batch=N)
         f.initialize(T0, np.broadcast_to(sc.P0, (N, 6, 6)))
         filters[mode] = f
@@ -549,6 +551,9 @@ def configure(parser) -> None:
     parser.add_argument("--no-mount-consider", action="store_true",
                         help="Schmidt filter without the camera-mount consider state (by default it gets "
                              "Sigma_mount = diag(mount_error^2) where the scenario has a mount error)")
+    parser.add_argument("--schmidt-consider", choices=("corners", "pose"), default="corners",
+                        help="Schmidt filter's tag consider states: the corners' displacements to second order "
+                             "(default) or eps_tau to first order (docs/schmidt.md)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -563,7 +568,8 @@ def run(args) -> int:
     try:
         filters = tuple(_split(args.filters, FILTERS))
         kw = dict(duration=args.duration, gating=args.gating, sigma_px_assumed=args.sigma_px_assumed, pnp=args.pnp,
-                  filters=filters, mount_consider=not args.no_mount_consider)
+                  filters=filters, mount_consider=not args.no_mount_consider,
+                  schmidt_consider=args.schmidt_consider)
         CellSpec("SLS", "all-high", filters=filters)          # validates the filter names
     except ValueError as exc:
         print(f"tagnav montecarlo: --filters: {exc}", file=sys.stderr)

@@ -4,9 +4,11 @@
 
 SLS flights (no video: simulated corners), B runs each, tags perturbed once per run by one
 kind of installation error at a time (stated in each tag's own frame, about its centre),
-then TIE-EKF, Schmidt and the fully augmented filter on the same numbers. Prints the
-average 6-dof NEES (95 % band about 5.5-6.5 for 100 runs), its position and rotation
-3-dof parts (expected 3 each) and the mean position RMSE.
+then TIE-EKF, Schmidt with first-order tag consider states (``schmidt-pose``: eps_tau, eq.
+[18b]), Schmidt with the corners' second-order moments (``schmidt``, the default) and the
+fully augmented filter on the same numbers. Prints the average 6-dof NEES (95 % band about
+5.5-6.5 for 100 runs), its position and rotation 3-dof parts (expected 3 each) and the mean
+position RMSE.
 """
 from __future__ import annotations
 
@@ -81,6 +83,10 @@ def tag_frame_level(sc, sigma_xyz, sigma_rpy_deg) -> InstallSpec:
     return InstallSpec("diag", ids, np.stack([covariance_tag_to_world(sc.tagmap[i].T_it, S) for i in ids]))
 
 
+#: The filters compared, by name: FilterConfig keywords.
+FILTERS = {"tie": dict(mode="tie"), "schmidt-pose": dict(mode="schmidt", consider="pose"),
+           "schmidt": dict(mode="schmidt"), "augmented": dict(mode="augmented")}
+
 CASES = {
     "in-plane 5 cm": ([0.05, 0.05, 0.0], [0.0, 0.0, 0.0]),
     "out of plane 5 cm": ([0.0, 0.0, 0.05], [0.0, 0.0, 0.0]),
@@ -96,10 +102,14 @@ def main(argv=None) -> int:
     ap.add_argument("--runs", type=int, default=100)
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--seed", type=int, default=5)
-    ap.add_argument("--modes", default="tie,schmidt,augmented")
+    ap.add_argument("--modes", default=",".join(FILTERS),
+                    help=f"comma-separated out of {', '.join(FILTERS)}")
     args = ap.parse_args(argv)
     sc = load_scenario("sls")
     modes = args.modes.split(",")
+    bad = [m for m in modes if m not in FILTERS]
+    if bad:
+        ap.error(f"--modes: unknown filter {bad[0]!r}; expected some of {', '.join(FILTERS)}")
     print(f"SLS, {args.runs} runs x {args.steps} steps, errors in the tag frame; "
           "NEES 6-dof (position 3-dof / rotation 3-dof), mean RMSE m")
     print(f"{'error':28s}" + "".join(f"{m:>30s}" for m in modes))
@@ -107,7 +117,7 @@ def main(argv=None) -> int:
         fl = simulate_flights(sc, tag_frame_level(sc, sx, sr), args.steps, args.runs, args.seed)
         cells = []
         for m in modes:
-            n6, rmse, npos, nrot = nees_and_rmse(sc, FilterConfig(mode=m, gating=False), fl, split=True)
+            n6, rmse, npos, nrot = nees_and_rmse(sc, FilterConfig(gating=False, **FILTERS[m]), fl, split=True)
             cells.append(f"{n6:7.2f} ({npos:5.2f}/{nrot:5.2f}) {rmse:6.4f}")
         print(f"{name:28s}" + "".join(f"{c:>30s}" for c in cells), flush=True)
     return 0
