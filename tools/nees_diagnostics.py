@@ -1,6 +1,7 @@
 """Where does the filters' remaining over-confidence come from? NEES by error kind.
 
-    python tools/nees_diagnostics.py [--runs 100] [--steps 600] [--seed 5]
+    python tools/nees_diagnostics.py [--runs 100] [--steps 600] [--seed 5] [--modes ...]
+    python tools/nees_diagnostics.py --variants [--scenario 3dc] [--level extreme] [--runs 400] [--steps 1800]
 
 SLS flights (no video: simulated corners), B runs each, tags perturbed once per run by one
 kind of installation error at a time (stated in each tag's own frame, about its centre),
@@ -9,6 +10,14 @@ then TIE-EKF, Schmidt with first-order tag consider states (``schmidt-pose``: ep
 fully augmented filter on the same numbers. Prints the average 6-dof NEES (95 % band about
 5.5-6.5 for 100 runs), its position and rotation 3-dof parts (expected 3 each) and the mean
 position RMSE.
+
+``--variants``: one scenario and installation level, the truth or the filter changed one
+way at a time to take one nonlinearity out (``VARIANTS``): the tags moved to first order
+(corners p + A eps, the model of eq. [18b]); the corner pixels linear in the corners'
+displacement at the true pose (no projection curvature in d); which tags are measured
+decided from the nominal map (no selection by the displacement); the filter's Jacobians
+taken at the true pose (an oracle: no linearisation error in the pose, nor in the pose x tag
+cross term). Diagnostics only: the oracle needs the truth.
 """
 from __future__ import annotations
 
@@ -17,8 +26,8 @@ import argparse
 import numpy as np
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF
-from estimator.tagmap import covariance_tag_to_world
+from estimator.ekf import FilterConfig, TagEKF, _project_flat
+from estimator.tagmap import covariance_tag_to_world, tag_corners
 from link.fakevehicle.scenario import (InstallSpec, install_sigma, load_scenario, sample_tag_poses,
                                        simulate_measurements, tagmap_with_install)
 
@@ -44,14 +53,35 @@ def simulate_flights(sc, install: InstallSpec, n_steps: int, B: int, seed: int =
                 tagmap=tagmap_with_install(sc.tagmap, install))
 
 
-def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False):
+class _OracleEKF(TagEKF):
+    """A Schmidt filter whose update is linearised at the true pose ``T_star`` (B, 4, 4), set
+    before each update: prediction h(T*) + G* log(T_hat T*^-1), Jacobians G*, E'* at T*, the
+    correction applied to the filter's own pose. Diagnostics only (it needs the truth)."""
+
+    T_star = None
+
+    def _update_joint(self, ids, y_meas, vis):
+        T_hat, Ts = self.T_vi.copy(), self.T_star
+        B, M = self.batch, len(ids)
+        p_mean = self._joint_tag_arrays(ids)[3]
+        G = _project_flat(Ts[:, :3, :3], Ts[:, :3, 3], p_mean.reshape(-1, 3), self.T_cv[:3, :3], self.T_cv[:3, 3],
+                          self.camera.K)[2].reshape(B, M, 4, 2, 6)
+        delta = lie.se3_log(T_hat @ lie.se3_inverse(Ts))
+        self.T_vi = Ts.copy()
+        res = super()._update_joint(ids, y_meas - np.einsum("bmkij,bj->bmki", G, delta), vis)
+        self.T_vi = lie.se3_exp(lie.se3_log(self.T_vi @ lie.se3_inverse(Ts))) @ T_hat
+        return res
+
+
+def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, oracle: bool = False):
     """(average 6-dof NEES, mean position RMSE) of the B filters of ``fl``; with ``split``
-    also the position and rotation 3-dof NEES."""
+    also the position and rotation 3-dof NEES; ``oracle``: Jacobians at the true pose
+    (:class:`_OracleEKF`, "schmidt" only)."""
     B = fl["T0"].shape[0]
     n = len(fl["v"])
     ids = sc.tagmap.ids
     dt = 1.0 / sc.rate_hz
-    f = TagEKF(sc.camera, fl["tagmap"], sc.T_cv, cfg, batch=B)
+    f = (_OracleEKF if oracle else TagEKF)(sc.camera, fl["tagmap"], sc.T_cv, cfg, batch=B)
     f.initialize(fl["T0"], np.broadcast_to(sc.P0, (B, 6, 6)))
     nees, nees_p, nees_r, se = np.zeros(B), np.zeros(B), np.zeros(B), np.zeros(B)
 
@@ -60,8 +90,10 @@ def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False):
 
     for k in range(n):
         f.predict(dt, fl["v"][k], fl["w"][k], sc.Sigma_twist)
-        f.update(ids, fl["c"][k], fl["vis"][k])
         T = fl["T_true"][k + 1]
+        if oracle:
+            f.T_star = np.broadcast_to(T, (B, 4, 4)).copy()
+        f.update(ids, fl["c"][k], fl["vis"][k])
         e = lie.se3_log(T @ lie.se3_inverse(f.T_vi))
         P = f.P
         nees += q(e, P)
@@ -97,6 +129,76 @@ CASES = {
 }
 
 
+def _true_corners(sc, fl):
+    """World corners (B, M, 4, 3) of the true tags of ``fl`` and their nominal ones (M, 4, 3)."""
+    T_bar, _, sizes = sc.tagmap.arrays(sc.tagmap.ids)
+    P = tag_corners(1.0)[None] * sizes[:, None, None]
+    p_true = np.einsum("bmij,mnj->bmni", fl["T_tags"][..., :3, :3], P) + fl["T_tags"][..., None, :3, 3]
+    return p_true, np.einsum("mij,mnj->mni", T_bar[:, :3, :3], P) + T_bar[:, None, :3, 3]
+
+
+def _pixels(sc, T_vi, p):
+    """Ideal pixels (..., 2) and camera-frame points of map points p seen from T_vi (broadcast)."""
+    T_ci = sc.T_cv @ T_vi
+    z = np.einsum("...ij,...j->...i", T_ci[..., :3, :3], p) + T_ci[..., :3, 3]
+    return (z @ sc.camera.K.T)[..., :2] / z[..., 2:], z
+
+
+def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
+    """The flights of ``fl`` with one nonlinearity taken out of the truth each (VARIANTS):
+    name -> (flights, oracle)."""
+    from estimator.ekf import corner_displacement_moments
+
+    rng = np.random.default_rng(seed + 17)
+    T_true = fl["T_true"][1:, None, None, None]                                  # (n, 1, 1, 1, 4, 4)
+    p_true, p_bar = _true_corners(sc, fl)
+    out = {"as simulated": (fl, False)}
+    # tags moved to first order: p + A eps (eps = log(T_it T_bar^-1)), the model of eq. [18b]
+    T_bar = sc.tagmap.arrays(sc.tagmap.ids)[0]
+    eps = lie.se3_log(fl["T_tags"] @ lie.se3_inverse(T_bar)[None])              # (B, M, 6)
+    p_lin = p_bar + eps[..., None, :3] + np.cross(eps[..., None, 3:], p_bar)
+    uv, _ = _pixels(sc, T_true, p_lin[None])
+    noise = sc.sigma_px * rng.standard_normal(uv.shape)
+    out["tags moved to first order"] = (dict(fl, c=np.where(fl["vis"][..., None, None], uv + noise, 0.0)), False)
+    # corner pixels linear in the displacement d at the true pose, about the filter's mean corners
+    _, _, sizes = sc.tagmap.arrays(sc.tagmap.ids)
+    mu, _ = corner_displacement_moments(T_bar, fl["tagmap"].arrays(sc.tagmap.ids)[1], sizes)
+    pm = p_bar + mu
+    y0, z0 = _pixels(sc, fl["T_true"][1:, None, None], pm[None])                  # (n, M, 4, 2)
+    Jz = (sc.camera.K[None, None, None, :2, :3] - y0[..., :, None] * np.array([0.0, 0.0, 1.0])) / z0[..., 2, None, None]
+    J = Jz @ (sc.T_cv @ fl["T_true"][1:])[:, None, None, :3, :3]                  # d pixel / d p (n, M, 4, 2, 3)
+    ylin = y0[:, None] + np.einsum("nmkij,bmkj->nbmki", J, p_true - pm)
+    out["pixels linear in d"] = (dict(fl, c=np.where(fl["vis"][..., None, None], ylin + noise, 0.0)), False)
+    # which tags are measured decided by the nominal map (corners outside the image kept)
+    _, vis_nom = simulate_measurements(sc.camera, sc.T_cv, fl["T_true"][1:, None], T_bar[None, None], sizes, 0.0, rng)
+    uv, _ = _pixels(sc, T_true, p_true[None])
+    out["visibility from the nominal map"] = (dict(fl, c=uv + noise, vis=np.broadcast_to(vis_nom, fl["vis"].shape)),
+                                              False)
+    out["Jacobians at the true pose"] = (fl, True)
+    out["pixels linear in d + Jacobians at the true pose"] = (out["pixels linear in d"][0], True)
+    return out
+
+
+def run_variants(args) -> int:
+    sc = load_scenario(args.scenario)
+    if args.level not in sc.install:
+        print(f"nees_diagnostics: --level: {sc.path} has no level {args.level!r} (has {sorted(sc.install)})")
+        return 2
+    modes = [m for m in args.modes.split(",") if m in ("schmidt", "schmidt-pose")] or ["schmidt"]
+    fl = simulate_flights(sc, sc.install[args.level], args.steps, args.runs, args.seed)
+    print(f"{sc.name} {args.level}, {args.runs} runs x {args.steps} steps; "
+          "NEES 6-dof (position 3-dof / rotation 3-dof), mean RMSE m")
+    print(f"{'variant':48s}" + "".join(f"{m:>30s}" for m in modes))
+    for name, (f, oracle) in variant_flights(sc, fl, args.seed).items():
+        cells = []
+        for m in modes:
+            n6, rmse, npos, nrot = nees_and_rmse(sc, FilterConfig(gating=False, nis=False, **FILTERS[m]), f,
+                                                 split=True, oracle=oracle)
+            cells.append(f"{n6:7.2f} ({npos:5.2f}/{nrot:5.2f}) {rmse:6.4f}")
+        print(f"{name:48s}" + "".join(f"{c:>30s}" for c in cells), flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=100)
@@ -104,7 +206,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--modes", default=",".join(FILTERS),
                     help=f"comma-separated out of {', '.join(FILTERS)}")
+    ap.add_argument("--variants", action="store_true",
+                    help="one scenario and level, one nonlinearity taken out at a time (Schmidt filters only)")
+    ap.add_argument("--scenario", default="3dc", help="with --variants: scenario name (default 3dc)")
+    ap.add_argument("--level", default="extreme", help="with --variants: installation level (default extreme)")
     args = ap.parse_args(argv)
+    if args.variants:
+        return run_variants(args)
     sc = load_scenario("sls")
     modes = args.modes.split(",")
     bad = [m for m in modes if m not in FILTERS]
