@@ -376,9 +376,13 @@ def audit_prior(tag: Tag) -> np.ndarray:
 
 
 def audit_flight(camera, tagmap: TagMap, T_cv, frames, Sigma_w, sigma_px: float = 1.0, level: float = 0.01,
-                 max_released: int | None = None, iterations: int = 10) -> AuditResult:
+                 max_released: int | None = None, iterations: int = 10, suspects=()) -> AuditResult:
     """Estimate every observed tag's installation error over a flight and flag the tags whose
     error is significant at ``level`` (see the module docstring).
+
+    ``suspects``: tags other evidence says moved (the live filter's gate, which saw the site
+    before the move): among the significant tags they get their prior released first. With
+    two tags in view that disagree, the flight alone cannot tell which one moved.
 
     ``frames``: sequence of :class:`AuditFrame` in time order; ``Sigma_w`` (6, 6) twist noise
     as for :meth:`TagEKF.predict`. The augmented filter starts at the first frame whose tags
@@ -443,7 +447,8 @@ def audit_flight(camera, tagmap: TagMap, T_cv, frames, Sigma_w, sigma_px: float 
         cand = [i for i in stats if i not in released and stats[i][2] < level]
         if not cand or len(released) >= limit:
             break
-        released.append(min(cand, key=lambda i: (stats[i][2], -stats[i][0])))
+        sus = set(int(i) for i in suspects)
+        released.append(min(cand, key=lambda i: (i not in sus, stats[i][2], -stats[i][0])))
         T_init, eps_init = sm.T_vi, sm.eps
     out = {}
     for i in sorted(sm.eps):
@@ -490,10 +495,27 @@ class OnlineAudit:
         self.last: dict | None = None
         self.n_runs = 0
         self.n_failed = 0
+        self.n_restarts = 0
+        self._moved_hint: set[int] = set()
 
-    def add_frame(self, time_s: float, segments, detections) -> dict | None:
+    def add_frame(self, time_s: float, segments, detections, looking_moved=()) -> dict | None:
         """Add one frame; returns a fresh payload when an audit ran, else None. A frame
-        after a gap or reset simply starts a new window (its first frame re-initialises)."""
+        after a gap or reset simply starts a new window (its first frame re-initialises).
+
+        ``looking_moved``: ids the filter's gate now rejects most of the time (the service's
+        ``tags_looking_moved``). When a new id appears there, a tag has most likely just been
+        moved: the smoother assumes tags that stay put within a window, and a window holding
+        views from before and after the move spreads the move over the tags that hold the map
+        frame. So the window restarts at this frame and the last result, which may blame a
+        neighbour, is dropped; the next audit sees the site as it is now, with those ids as
+        its first suspects (``audit_flight(suspects=...)``)."""
+        new = set(int(i) for i in looking_moved) - self._moved_hint
+        if new:
+            self._moved_hint |= new
+            self.frames.clear()
+            self.last = None
+            self.last_run = float(time_s)
+            self.n_restarts += 1
         dets = [(d.tag_id, d.corners) if hasattr(d, "tag_id") else d for d in detections]
         self.frames.append(AuditFrame(float(time_s), list(segments), dets))
         while self.frames and self.frames[0].time < time_s - self.window_s:
@@ -505,7 +527,7 @@ class OnlineAudit:
         self.last_run = float(time_s)
         try:
             res = audit_flight(self.camera, self.tagmap, self.T_cv, self.frames, self.Sigma_w, self.sigma_px,
-                               self.level)
+                               self.level, suspects=sorted(self._moved_hint))
         except (ValueError, np.linalg.LinAlgError):
             self.n_failed += 1          # e.g. no tag in the window: survived, counted
             return None

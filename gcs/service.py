@@ -203,7 +203,7 @@ class Service:
         if self._audit_q is not None and res.state in (TRACKING, COASTING):
             try:  # stale telemetry: the twists are not the motion, so the audit starts a new window
                 self._audit_q.put_nowait((res.capture_time_us * 1e-6, list(self.core.last_segments), res.known,
-                                          res.stale_telemetry))
+                                          res.stale_telemetry, self.core.tags_looking_moved()))
             except queue.Full:  # the audit is behind: it skips frames, the vision feed does not wait
                 self.audit_dropped += 1
         self.detect_ms.append(res.timing_ms.get("detect", 0.0))
@@ -257,14 +257,14 @@ class Service:
         """The live tag audit, in its own thread (a run takes ~0.3 s every audit.every_s)."""
         while not self._stop.is_set():
             try:
-                t_s, segments, dets, stale = self._audit_q.get(timeout=0.2)
+                t_s, segments, dets, stale, looking_moved = self._audit_q.get(timeout=0.2)
             except queue.Empty:
                 continue
             if stale:
                 self.audit.frames.clear()
                 continue
             try:
-                payload = self.audit.add_frame(t_s, segments, dets)
+                payload = self.audit.add_frame(t_s, segments, dets, looking_moved)
             except Exception as exc:  # survive and say so
                 self._error(f"audit: {type(exc).__name__}: {exc}")
                 continue
@@ -333,6 +333,7 @@ class Service:
             mavlink=self.link.counters() if self.link else None,
             tags_looking_moved=sorted(set(self.core.tags_looking_moved()) | set(self.audit.moved if self.audit else [])),
             audit=None if self.audit is None else dict(runs=self.audit.n_runs, failed=self.audit.n_failed,
+                                                      restarts=self.audit.n_restarts,
                                                       frames_skipped=self.audit_dropped, moved=self.audit.moved),
             errors=list(self.errors[-5:]), step_failures=self.step_failures,
         )

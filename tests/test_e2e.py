@@ -108,9 +108,10 @@ def test_faults_dropout_telemetry_loss_moved_tag_junk():
     assert "coasting: no video" in texts and "lost" in texts
     assert s["core"]["coast_predictions"] > 0 and s["reset_counter"] == 1 and v["reset_counter_max"] == 1
     # The moved tag (id 2, 15 cm at t = 18 s) is gated, counted and reported; the live audit
-    # names it too (an audit window that straddles the move may also blame a neighbour).
+    # restarts its window when the gate starts rejecting it, and its next run names that tag
+    # and only it (a window straddling the move would blame a neighbour too).
     assert s["core"]["tags_gated"] > 30 and 2 in s["tags_looking_moved"]
-    assert 2 in s["audit"]["moved"]
+    assert s["audit"]["restarts"] == 1 and s["audit"]["moved"] == [2]
     # Junk datagrams are counted, never fatal; telemetry loss made the twists stale.
     mav = s["mavlink"]
     assert v["corrupt_packets_sent"] > 100
