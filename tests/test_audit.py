@@ -119,20 +119,25 @@ def test_online_audit_reports_the_moved_tag():
 def test_online_audit_restarts_its_window_when_a_tag_starts_looking_moved():
     """Tag 1 is moved 12 cm at t = 12 s of a 30 s flight; from t = 12.5 s the service's gate says
     it looks moved. The window restarts there (the straddling result is dropped) and every
-    later audit sees only the moved site: it flags tag 1 alone, its displacement within 2 cm."""
+    later audit sees only the moved site: it flags tag 1 alone, its displacement within 2 cm.
+    Without the hint, windows that straddle the move flag other tags."""
     d = np.array([0.12, 0.0, 0.0])
     T_moved = T_BAR.copy()
     T_moved[1] = moved_pose(T_BAR[1], d, 0.0)
     before, _ = simulated_flight(T_BAR.copy(), duration=30.0, seed=5)
     after, _ = simulated_flight(T_moved, duration=30.0, seed=5)
     frames = [b if b.time < 12.0 else a for b, a in zip(before, after)]
-    oa = OnlineAudit(SC.camera, MAP, SC.T_cv, SC.Sigma_twist, SC.sigma_px, level=0.001, window_s=15.0,
-                     every_s=5.0)
-    payloads = []
-    for fr in frames:
-        p = oa.add_frame(fr.time, fr.segments, fr.detections, looking_moved=[1] if fr.time >= 12.5 else [])
-        if p is not None:
-            payloads.append(p)
+    def run(hint):
+        oa = OnlineAudit(SC.camera, MAP, SC.T_cv, SC.Sigma_twist, SC.sigma_px, level=0.001, window_s=15.0,
+                         every_s=5.0)
+        out = [oa.add_frame(fr.time, fr.segments, fr.detections,
+                            looking_moved=[1] if hint and fr.time >= 12.5 else []) for fr in frames]
+        return oa, [p for p in out if p is not None]
+
+    # why: without the restart, the windows that straddle the move blame other tags too
+    _, straddling = run(hint=False)
+    assert any(p["moved"] not in ([], [1]) for p in straddling), [p["moved"] for p in straddling]
+    oa, payloads = run(hint=True)
     assert oa.n_restarts == 1
     later = [p for p in payloads if p["time_s"] > 12.5]
     assert len(later) >= 2

@@ -366,3 +366,25 @@ def test_nees_consistent_with_mount_consider_state():
     assert res["perfect mount"][0] > hi, res
     assert lo < res["mount consider"][0] < hi, res
     assert res["mount consider"][1] <= res["perfect mount"][1] * 1.02, res
+
+
+def test_nees_variants_name_the_first_order_tag_model_as_the_cause():
+    """tools/nees_diagnostics.py --variants on SLS all-high-tag (5 cm in the wall plane, 5 deg
+    about the normal, each tag about its centre), 40 runs x 600 steps: the first-order Schmidt
+    filter is over-confident as simulated and about right once the truth's tags move by its own
+    first-order model; the corner filter is right as simulated; the oracle (Jacobians at the
+    true pose) changes little."""
+    from tools.nees_diagnostics import FILTERS, variant_flights
+
+    fl = simulate_flights(SC, SC.install["all-high-tag"], 600, 40, seed=3)
+    v = variant_flights(SC, fl, 3)
+
+    def nees(name, m, oracle=False):
+        return nees_and_rmse(SC, FilterConfig(gating=False, nis=False, **FILTERS[m]), v[name][0], oracle=oracle)[0]
+
+    first, first_lin = nees("as simulated", "schmidt-pose"), nees("tags moved to first order", "schmidt-pose")
+    corners = nees("as simulated", "schmidt")
+    assert first > 10.0 and first_lin < 8.0 and 5.0 < corners < 7.0, (first, first_lin, corners)
+    assert abs(nees("Jacobians at the true pose", "schmidt", oracle=True) - corners) < 1.0
+    with pytest.raises(ValueError, match="oracle"):
+        nees_and_rmse(SC, FilterConfig(gating=False), fl, oracle=True)

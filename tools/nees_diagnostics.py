@@ -77,6 +77,8 @@ def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, oracle: 
     """(average 6-dof NEES, mean position RMSE) of the B filters of ``fl``; with ``split``
     also the position and rotation 3-dof NEES; ``oracle``: Jacobians at the true pose
     (:class:`_OracleEKF`, "schmidt" only)."""
+    if oracle and cfg.mode != "schmidt":
+        raise ValueError(f"nees_and_rmse: the oracle is a Schmidt filter, got mode {cfg.mode!r}")
     B = fl["T0"].shape[0]
     n = len(fl["v"])
     ids = sc.tagmap.ids
