@@ -97,6 +97,16 @@ def _corner_jacobian_fd(T_vi, p_world, h=1e-6):
     return J
 
 
+def _textbook_schmidt(P, H, nu):
+    """The Schmidt-Kalman update with R = 1 (px^2): gain K = P H^T S^-1 with the consider rows
+    (all after the pose) zero, Joseph form. Returns (P+, pose correction K nu)."""
+    R = np.eye(H.shape[0])
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    K[6:] = 0.0
+    A = np.eye(P.shape[0]) - K @ H
+    return A @ P @ A.T + K @ R @ K.T, K[:6] @ nu
+
+
 def test_schmidt_corners_update_equals_hand_built_consider_update():
     """consider="corners": one update against the textbook Schmidt-Kalman equations on
     H = [G, J_d], J_d the corners' pixel Jacobian by finite differences, the prediction at
@@ -122,15 +132,10 @@ def test_schmidt_corners_update_equals_hand_built_consider_update():
         H[8 * j:8 * j + 8, :6] = numerical_jacobian(lambda Tv: _project_world(Tv, p_bar[j] + mu[j]), T,
                                                     perturb=left_se3)
         H[8 * j:8 * j + 8, 6 + 12 * s:18 + 12 * s] = _corner_jacobian_fd(T, p_bar[j] + mu[j])
-    nu = (fl["c"][0, 0] - y).ravel()
-    R = np.eye(24)
-    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
-    K[6:] = 0.0
-    A = np.eye(P.shape[0]) - K @ H
+    P_ref, dx = _textbook_schmidt(P, H, (fl["c"][0, 0] - y).ravel())
     f.update(IDS, fl["c"][0, 0], np.ones(3, bool))
-    P_ref = A @ P @ A.T + K @ R @ K.T
     np.testing.assert_allclose(f.P_joint[0], P_ref, rtol=0, atol=1e-6 * np.abs(P_ref).max())
-    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(K[:6] @ nu) @ T, atol=1e-7)
+    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(dx) @ T, atol=1e-7)
     np.testing.assert_array_equal(f.P_joint[0, 6:, 6:], P[6:, 6:])      # the prior is never corrected
     st = f.tag_states()
     assert sorted(st) == IDS
@@ -188,14 +193,10 @@ def test_schmidt_update_equals_hand_built_consider_update():
     for j, s in enumerate(slots):
         H[8 * j:8 * j + 8, :6] = G[j]
         H[8 * j:8 * j + 8, 6 + 6 * s:12 + 6 * s] = E[j]
-    nu = (fl["c"][0, 0] - y).ravel()
-    R = np.eye(24)
-    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
-    K[6:] = 0.0
-    A = np.eye(P.shape[0]) - K @ H
+    P_ref, dx = _textbook_schmidt(P, H, (fl["c"][0, 0] - y).ravel())
     f.update(IDS, fl["c"][0, 0], np.ones(3, bool))
-    np.testing.assert_allclose(f.P_joint[0], A @ P @ A.T + K @ R @ K.T, atol=1e-12)
-    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(K[:6] @ nu) @ T, atol=1e-12)
+    np.testing.assert_allclose(f.P_joint[0], P_ref, atol=1e-12)
+    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(dx) @ T, atol=1e-12)
     np.testing.assert_array_equal(f.P_joint[0, 6:, 6:], P0[6:, 6:])      # the prior is never corrected
     st = f.tag_states()
     assert sorted(st) == IDS
@@ -341,14 +342,10 @@ def test_mount_batched_equals_per_filter_and_hand_built_update(consider):
         H[8 * j:8 * j + 8, 6 + 6 * s:12 + 6 * s] = E[j]
         H[8 * j:8 * j + 8, -6:] = G[j] @ lie.adjoint(lie.se3_inverse(SC.T_cv))
     c = y + 0.5                                     # any measurement: the update is linear in nu
-    nu = (c - y).ravel()
-    R = np.eye(H.shape[0])
-    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
-    K[6:] = 0.0
-    A = np.eye(P.shape[0]) - K @ H
+    P_ref, dx = _textbook_schmidt(P, H, (c - y).ravel())
     f.update(ids, c, np.ones(len(ids), bool))
-    np.testing.assert_allclose(f.P_joint[0], A @ P @ A.T + K @ R @ K.T, atol=1e-12)
-    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(K[:6] @ nu) @ T, atol=1e-12)
+    np.testing.assert_allclose(f.P_joint[0], P_ref, atol=1e-12)
+    np.testing.assert_allclose(f.T_vi[0], lie.se3_exp(dx) @ T, atol=1e-12)
 
 
 def test_nees_consistent_with_mount_consider_state():
