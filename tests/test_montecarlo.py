@@ -198,3 +198,15 @@ def test_schmidt_gets_the_scenario_mount_error_as_consider_state():
     np.testing.assert_array_equal(a["per_iteration"]["tie"]["rmse"], b["per_iteration"]["tie"]["rmse"])
     n_a, n_b = (np.mean(r["per_iteration"]["schmidt"]["nees"]) for r in (a, b))
     assert n_a < 0.3 * n_b, (n_a, n_b)
+
+
+def test_augmented_filter_runs_in_the_same_monte_carlo():
+    """--filters all adds the fully augmented filter (docs/schmidt.md) on the same truth: the
+    TIE-EKF's numbers do not change, and the augmented filter tracks (RMSE of the same order)."""
+    kw = dict(duration=4.0, iterations=12, seed=3)
+    both = mc.run_cell(mc.CellSpec("SLS", "all-high", filters=tuple(mc._split("all", mc.FILTERS)), **kw))
+    alone = mc.run_cell(mc.CellSpec("SLS", "all-high", filters=("tie",), **kw))
+    assert mc.CellSpec("SLS", "all-high", filters=("augmented", "tie")).filters == ("tie", "augmented")
+    np.testing.assert_array_equal(both["per_iteration"]["tie"]["rmse"], alone["per_iteration"]["tie"]["rmse"])
+    r_aug, r_tie = both["per_iteration"]["augmented"]["rmse"], both["per_iteration"]["tie"]["rmse"]
+    assert np.all(np.isfinite(r_aug)) and np.median(r_aug) < 2.0 * np.median(r_tie)

@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-COLORS = {"ekf": "tab:red", "tie": "tab:blue", "schmidt": "tab:green", "pnp": "tab:gray"}
-LABELS = {"ekf": "EKF", "tie": "TIE-EKF", "schmidt": "Schmidt (consider) TIE", "pnp": "per-frame PnP"}
-FILTERS = ("ekf", "tie", "schmidt")
+COLORS = {"ekf": "tab:red", "tie": "tab:blue", "schmidt": "tab:green", "augmented": "tab:purple", "pnp": "tab:gray"}
+LABELS = {"ekf": "EKF", "tie": "TIE-EKF", "schmidt": "Schmidt (consider) TIE", "augmented": "augmented TIE",
+          "pnp": "per-frame PnP"}
+FILTERS = ("ekf", "tie", "schmidt", "augmented")
 LEVEL_ORDER = ["single-low", "single-high", "all-low", "all-high", "extreme"]
 
 

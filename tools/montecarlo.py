@@ -39,9 +39,12 @@ EXPERIMENTS = {"SLS": "sls", "3DC": "3dc", "SLL": "sll"}
 PAPER_LEVELS = ("single-low", "single-high", "all-low", "all-high")
 DIVERGENCE_M = 5.0          # the paper's divergence threshold on the position RMSE
 #: Filters a cell can run, in table order: the plain EKF (Sigma_tau = 0), the TIE-EKF (eq. [19])
-#: and, beyond the paper, the consider (Schmidt) TIE filter of docs/schmidt.md.
-FILTERS = ("ekf", "tie", "schmidt")
-FILTER_LABELS = {"ekf": "EKF", "tie": "TIE", "schmidt": "Schmidt", "pnp": "PnP"}
+#: and, beyond the paper, the consider (Schmidt) TIE filter and the fully augmented filter
+#: (it estimates the tag errors, for the audit) of docs/schmidt.md.
+FILTERS = ("ekf", "tie", "schmidt", "augmented")
+#: What runs unless --filters says otherwise (the table of docs/results.md).
+DEFAULT_FILTERS = ("ekf", "tie", "schmidt")
+FILTER_LABELS = {"ekf": "EKF", "tie": "TIE", "schmidt": "Schmidt", "augmented": "Augmented", "pnp": "PnP"}
 SCHEMA = "tagnav-montecarlo/1"
 CHUNK = 100                 # steps of measurements simulated at once (fixed: part of the RNG stream layout)
 
@@ -60,7 +63,7 @@ class CellSpec:
     sigma_px_assumed: float | None = None   # what the filters assume (default: the true sigma_px)
     pnp: bool = False               # also run the per-frame PnP baseline
     tag: str = ""                   # extra label (sweeps), part of the cell's identity
-    filters: tuple = FILTERS        # which filters run (not part of the random stream: same truth)
+    filters: tuple = DEFAULT_FILTERS    # which filters run (not part of the random stream: same truth)
     mount_consider: bool = True     # Schmidt: the scenario's mount error as a consider state (if it has one)
     schmidt_consider: str = "corners"   # Schmidt: tag consider states (FilterConfig.consider)
 
@@ -252,7 +255,7 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     # ---- filters: the Schmidt filter gets the TIE-EKF's map (same Sigma_tau), the EKF Sigma_tau = 0
     sigma_f = sc.sigma_px if spec.sigma_px_assumed is None else float(spec.sigma_px_assumed)
     tie_map = tagmap_with_install(sc.tagmap, inst)
-    maps = {"tie": tie_map, "schmidt": tie_map, "ekf": tagmap_with_install(sc.tagmap, None)}
+    maps = {"tie": tie_map, "schmidt": tie_map, "augmented": tie_map, "ekf": tagmap_with_install(sc.tagmap, None)}
     Sigma_mount = mount_covariance(sc) if spec.mount_consider else None
     filters = {}
     for mode in spec.filters:
@@ -545,9 +548,9 @@ def configure(parser) -> None:
     parser.add_argument("--sweep", action="store_true",
                         help="beyond the paper: also run single-low and all-high with filters assuming sigma_px = 1, 3, 8")
     parser.add_argument("--pnp", action="store_true", help="beyond the paper: also run the per-frame PnP baseline")
-    parser.add_argument("--filters", default=",".join(FILTERS),
-                        help="filters to run, comma-separated out of ekf, tie, schmidt (default all three; "
-                             "'ekf,tie' is the paper's pair)")
+    parser.add_argument("--filters", default=",".join(DEFAULT_FILTERS),
+                        help="filters to run, comma-separated out of ekf, tie, schmidt, augmented, or 'all' "
+                             "(default ekf,tie,schmidt; 'ekf,tie' is the paper's pair)")
     parser.add_argument("--no-mount-consider", action="store_true",
                         help="Schmidt filter without the camera-mount consider state (by default it gets "
                              "Sigma_mount = diag(mount_error^2) where the scenario has a mount error)")
