@@ -4,6 +4,9 @@
 
 Prints a table of microseconds per call (median of 5 rounds). Targets on a 2-core machine:
 predict <= 30 us and a 3-tag update <= 200 us single; 200 batched 3-tag updates <= 20x one.
+Then the live service's case for the joint filters: one filter on a 24-tag wall with all
+``max_tags`` = 8 slots held, predict + 3-tag update, TIE-EKF against Schmidt with first-order
+(eps, 6 per tag) and corner (12 per tag) consider states.
 """
 from __future__ import annotations
 
@@ -16,6 +19,7 @@ import numpy as np
 from estimator import lie
 from estimator.camera import load_camera
 from estimator.ekf import FilterConfig, TagEKF, measurement_model
+from estimator.tagmap import Tag, TagMap
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,6 +66,29 @@ def main(argv=None) -> int:
     print(f"{'mode':<5} {'operation':<14} {'single us':>10} {f'batch {args.batch} us':>14} {'batch/single':>13}")
     for mode, op, s, b, r in rows:
         print(f"{mode:<5} {op:<14} {s:>10.1f} {b:>14.1f} {r:>13.1f}")
+
+    # a site-sized map: 24 tags 0.5 m apart on the lab wall, 8 of them held by the joint filters
+    t0 = tm[0]
+    wall = TagMap(tm.family, {i: Tag(i, t0.size, lie.make_transform(t0.T_it[:3, :3], [-6.0 + 0.5 * i, 0.0, 1.5]))
+                              for i in range(24)}, "wall24").with_sigma(
+        np.diag([0.02, 0.02, 0.0, 0.0, 0.0, np.deg2rad(2.0)]) ** 2, frame="tag")
+    seen = [list(range(k, k + 3)) for k in range(0, 24, 3)]
+    view = [11, 12, 13]
+    y_view = measurement_model(T_vi, T_cv, cam, *wall.arrays(view)[::2])[0]
+    print("\none filter, 24-tag map, 8 tags held: predict + 3-tag update")
+    print(f"{'filter':<28} {'state':>6} {'us':>8}")
+    for label, kw in (("tie", dict(mode="tie")), ("schmidt, consider=pose", dict(mode="schmidt", consider="pose")),
+                      ("schmidt, consider=corners", dict(mode="schmidt"))):
+        f = TagEKF(cam, wall, T_cv, FilterConfig(**kw), batch=1)
+        f.initialize(T_vi, np.eye(6) * 1e-4)
+        for ids in seen:                                    # fill the slots
+            f.update(ids, measurement_model(T_vi, T_cv, cam, *wall.arrays(ids)[::2])[0])
+
+        def step():
+            f.predict(1 / 30, np.zeros(3), np.zeros(3), Sw)
+            f.update(view, y_view)
+        us = _time(step, max(20, args.repeat // 4))
+        print(f"{label:<28} {(f.P_joint.shape[-1] if f.joint else 6):>6} {us:>8.0f}")
     return 0
 
 
