@@ -328,45 +328,45 @@ def tag_noise_block(Eprime, Sigma_tau, sigma_px: float) -> np.ndarray:
     return R
 
 
-def _tag_corner_quadratic(eps, p):
-    """Second-order term q(eps) = (eps^)^2 p = phi x (phi x p + rho) of exp(eps^) p, eps
-    (..., 6) = [rho; phi], p (..., 3)."""
-    rho, phi = eps[..., :3], eps[..., 3:]
-    return np.cross(phi, np.cross(phi, p) + rho)
+def corner_displacement_moments(T_it, Sigma_tau, size, points: int = 5):
+    """Mean (M, 4, 3) and covariance (M, 12, 12) of the world displacements
+    d_k = exp(eps^) p_k - p_k of each tag's four corners p_k = T_it P_k (convention order),
+    eps ~ N(0, Sigma_tau) the world-frame left installation error of eq. [16]; T_it (M, 4, 4)
+    or (4, 4), Sigma_tau (M, 6, 6) or (6, 6), size (M,) or scalar.
 
-
-def corner_displacement_moments(T_it, Sigma_tau, size):
-    """Mean (..., 4, 3) and covariance (..., 12, 12) of the world displacements
-    d_k = exp(eps^) p_k - p_k of a tag's four corners p_k = T_it P_k (convention order),
-    eps ~ N(0, Sigma_tau) the world-frame left installation error of eq. [16].
-
-    To second order, d_k = A_k eps + q_k(eps) / 2 with A_k = [1 | -p_k^] and
-    q_k(eps) = phi x (phi x p_k + rho), a quadratic form eps^T Q_ki eps per component i.
-    For Gaussian eps (odd moments zero, Isserlis): E[d] = tr(Q Sigma) / 2 and
-    Cov(d) = A Sigma A^T + tr(Q_i Sigma Q_j Sigma) / 2. The mean is the tag pulled toward
-    its centre of rotation (a rotated square's corners lie on a circle, not on its tangent),
-    the second term the spread of that pull; both are what the first-order model of eq. [18]
-    leaves out. The third-order remainder is below theta^3 |p| / 6 (0.2 mm for 5 deg at 2 m)."""
+    Computed on the exact map by Gauss-Hermite quadrature over the range of Sigma_tau
+    (eps = L z, z ~ N(0, 1_r), r = rank; ``points`` nodes per axis, 5: exact for polynomials
+    of degree 9 in each z). To first order d_k = [1 | -p_k^] eps (eq. [18b]); to second order
+    the corners are also pulled toward the centre of rotation by phi x (phi x p_k) / 2 (a
+    rotated square's corners lie on a circle, not on its tangents), which is the mean the
+    first-order model leaves out. The covariance's terms of fourth order in eps (that pull's
+    spread, and the third-order term's correlation with the first) partly cancel, so a
+    truncated expansion gets them wrong; the quadrature does not truncate."""
     T_it = np.asarray(T_it, dtype=float)
     Sigma = np.asarray(Sigma_tau, dtype=float)
-    size = np.asarray(size, dtype=float)
-    P = tag_corners(1.0) * size[..., None, None]
-    p = np.einsum("...ij,...nj->...ni", T_it[..., :3, :3], P) + T_it[..., None, :3, 3]     # (..., 4, 3)
-    A = np.zeros(p.shape[:-1] + (3, 6))
-    A[..., :3] = np.eye(3)
-    A[..., 3:] = -lie.so3_hat(p)
-    A = A.reshape(p.shape[:-2] + (12, 6))
-    # Q by polarisation of the quadratic q: Q_ab = (q(e_a + e_b) - q(e_a) - q(e_b)) / 2, exact.
-    E = np.eye(6)
-    pp = p[..., None, None, :, :]                                                         # (..., 1, 1, 4, 3)
-    qa = _tag_corner_quadratic(E[:, None, :], p[..., None, :, :])                         # (..., 6, 4, 3)
-    qab = _tag_corner_quadratic((E[:, None, None, :] + E[None, :, None, :]), pp)          # (..., 6, 6, 4, 3)
-    Q = 0.5 * (qab - qa[..., :, None, :, :] - qa[..., None, :, :, :])
-    Q = np.moveaxis(Q.reshape(Q.shape[:-2] + (12,)), -1, -3)                              # (..., 12, 6, 6)
-    QS = Q @ Sigma[..., None, :, :]
-    mean = 0.5 * np.trace(QS, axis1=-2, axis2=-1).reshape(p.shape)
-    cov = A @ Sigma @ np.swapaxes(A, -1, -2) + 0.5 * np.einsum("...xab,...yba->...xy", QS, QS)
-    return mean, _sym(cov)
+    single = T_it.ndim == 2
+    T_it, Sigma = T_it.reshape(-1, 4, 4), Sigma.reshape(-1, 6, 6)
+    size = np.broadcast_to(np.asarray(size, dtype=float), (len(T_it),))
+    x, w = np.polynomial.hermite_e.hermegauss(int(points))
+    w = w / w.sum()
+    mean, cov = np.zeros((len(T_it), 4, 3)), np.zeros((len(T_it), 12, 12))
+    for m in range(len(T_it)):
+        lam, V = np.linalg.eigh(_sym(Sigma[m]))
+        keep = lam > 1e-12 * max(lam.max(), 0.0)
+        if not keep.any():
+            continue
+        L = V[:, keep] * np.sqrt(lam[keep])
+        r = L.shape[1]
+        z = np.stack(np.meshgrid(*([x] * r), indexing="ij"), -1).reshape(-1, r)
+        wz = np.prod(np.stack(np.meshgrid(*([w] * r), indexing="ij"), -1).reshape(-1, r), axis=1)
+        E = lie.se3_exp(z @ L.T)                                                  # (n, 4, 4)
+        p = tag_corners(size[m]) @ T_it[m, :3, :3].T + T_it[m, :3, 3]               # (4, 3)
+        d = (np.einsum("nij,kj->nki", E[:, :3, :3], p) + E[:, None, :3, 3] - p).reshape(-1, 12)
+        mu = wz @ d
+        dc = d - mu
+        mean[m] = mu.reshape(4, 3)
+        cov[m] = _sym((dc * wz[:, None]).T @ dc)
+    return (mean[0], cov[0]) if single else (mean, cov)
 
 
 # =============================================================================== filter
@@ -498,6 +498,7 @@ class TagEKF:
         self.n_unknown = 0
         self.n_behind = 0
         self._cache: dict[tuple, tuple] = {}
+        self._moments: dict[int, tuple] = {}
 
     # ------------------------------------------------------------------ state
     @property
@@ -818,12 +819,21 @@ class TagEKF:
             P_tag = tag_corners(1.0)[None] * sizes[:, None, None]
             p_mean = np.einsum("mij,mnj->mni", T_bar[:, :3, :3], P_tag) + T_bar[:, None, :3, 3]
             if self.corners:
-                mu, Sigma = corner_displacement_moments(T_bar, Sigma, sizes)
+                mu, Sigma = (np.stack(x) for x in zip(*(self._corner_moments(i) for i in ids)))
                 p_mean = p_mean + mu
             hit = (T_bar, Sigma, P_tag, p_mean)
             if len(self._cache) > 256:
                 self._cache.clear()
             self._cache[key] = hit
+        return hit
+
+    def _corner_moments(self, tag_id: int):
+        """Mean (4, 3) and covariance (12, 12) of tag ``tag_id``'s corner displacements, cached
+        per tag (:func:`corner_displacement_moments`)."""
+        hit = self._moments.get(tag_id)
+        if hit is None:
+            t = self.tagmap[tag_id]
+            hit = self._moments[tag_id] = corner_displacement_moments(t.T_it, t.Sigma, t.size)
         return hit
 
     def _find_slots(self, ids) -> np.ndarray:
@@ -1033,12 +1043,11 @@ class TagEKF:
                 continue
             i = 6 + ds * s
             cov, cross = self.P_joint[b, i:i + ds, i:i + ds].copy(), self.P_joint[b, :6, i:i + ds].copy()
-            T_bar = self.tagmap[tid].T_it
             if self.corners:
-                mu, _ = corner_displacement_moments(T_bar, self.tagmap[tid].Sigma, self.tagmap[tid].size)
-                out[tid] = dict(d=mu, Sigma_d=cov, P_pd=cross, last_seen=int(self.slot_seen[b, s]))
+                out[tid] = dict(d=self._corner_moments(tid)[0].copy(), Sigma_d=cov, P_pd=cross,
+                                last_seen=int(self.slot_seen[b, s]))
                 continue
-            eps = lie.se3_log(self.T_it_hat[b, s] @ lie.se3_inverse(T_bar), validate=False)
+            eps = lie.se3_log(self.T_it_hat[b, s] @ lie.se3_inverse(self.tagmap[tid].T_it), validate=False)
             out[tid] = dict(eps=eps, Sigma_eps=cov, P_pe=cross, last_seen=int(self.slot_seen[b, s]))
         return out
 

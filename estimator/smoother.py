@@ -496,7 +496,8 @@ class OnlineAudit:
         self.n_runs = 0
         self.n_failed = 0
         self.n_restarts = 0
-        self._moved_hint: set[int] = set()
+        self._hint_seen: dict[int, float] = {}   # id -> last time it was in looking_moved
+        self._suspects: list[int] = []
 
     def add_frame(self, time_s: float, segments, detections, looking_moved=()) -> dict | None:
         """Add one frame; returns a fresh payload when an audit ran, else None. A frame
@@ -507,11 +508,17 @@ class OnlineAudit:
         moved: the smoother assumes tags that stay put within a window, and a window holding
         views from before and after the move spreads the move over the tags that hold the map
         frame. So the window restarts at this frame and the last result, which may blame a
-        neighbour, is dropped; the next audit sees the site as it is now, with those ids as
-        its first suspects (``audit_flight(suspects=...)``)."""
-        new = set(int(i) for i in looking_moved) - self._moved_hint
+        neighbour, is dropped; the next audit sees the site as it is now, with the ids of the
+        latest frame as its first suspects (``audit_flight(suspects=...)``). An id that has not
+        been there for ``window_s`` is forgotten, so its return restarts the window again."""
+        cur = {int(i) for i in looking_moved}
+        new = cur - set(self._hint_seen)
+        for i in cur:
+            self._hint_seen[i] = float(time_s)
+        for i in [i for i, t in self._hint_seen.items() if t < time_s - self.window_s]:
+            del self._hint_seen[i]
+        self._suspects = sorted(cur)
         if new:
-            self._moved_hint |= new
             self.frames.clear()
             self.last = None
             self.last_run = float(time_s)
@@ -527,7 +534,7 @@ class OnlineAudit:
         self.last_run = float(time_s)
         try:
             res = audit_flight(self.camera, self.tagmap, self.T_cv, self.frames, self.Sigma_w, self.sigma_px,
-                               self.level, suspects=sorted(self._moved_hint))
+                               self.level, suspects=self._suspects)
         except (ValueError, np.linalg.LinAlgError):
             self.n_failed += 1          # e.g. no tag in the window: survived, counted
             return None
@@ -538,4 +545,5 @@ class OnlineAudit:
     @property
     def moved(self) -> list:
         """Ids of the tags the last audit flagged (for the service's status)."""
-        return [] if self.last is None else list(self.last["moved"])
+        last = self.last            # set by the audit thread, read by the service's threads
+        return [] if last is None else list(last["moved"])

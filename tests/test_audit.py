@@ -188,3 +188,24 @@ def test_audit_outputs_corrected_map_png_and_json(tmp_path):
     rep = _json.loads((tmp_path / "a.json").read_text())
     assert rep["flagged"] == [2] and [t["id"] for t in rep["tags"]] == IDS
     assert "MOVED" in report_table(res).splitlines()[3]
+
+
+def test_online_audit_forgets_a_hint_after_a_window_and_restarts_on_its_return():
+    """A tag in looking_moved restarts the window once while it stays there; gone for longer
+    than window_s, its return restarts the window again (the tag may have been moved twice)."""
+    frames, _ = simulated_flight(T_BAR.copy(), duration=30.0, seed=6)
+
+    def restarts(hinted):
+        oa = OnlineAudit(SC.camera, MAP, SC.T_cv, SC.Sigma_twist, SC.sigma_px, level=0.001, window_s=8.0,
+                         every_s=100.0)
+        when = []
+        for fr in frames:
+            n = oa.n_restarts
+            oa.add_frame(fr.time, fr.segments, fr.detections, looking_moved=[2] if hinted(fr.time) else [])
+            if oa.n_restarts > n:
+                when.append(fr.time)
+        return when
+
+    assert restarts(lambda t: t >= 2.0) == [2.0]                               # stays: one restart
+    assert restarts(lambda t: 2.0 <= t < 5.0 or t >= 20.0) == [2.0, 20.0]      # gone > 8 s, back
+    assert restarts(lambda t: 2.0 <= t < 5.0 or t >= 10.0) == [2.0]            # gone < 8 s: same episode

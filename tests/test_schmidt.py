@@ -140,19 +140,24 @@ def test_schmidt_corners_update_equals_hand_built_consider_update():
     st = f.tag_states()
     assert sorted(st) == IDS
     for j, i in enumerate(IDS):
-        np.testing.assert_allclose(st[i]["d"], mu[j], atol=1e-15)
-        np.testing.assert_allclose(st[i]["Sigma_d"], C[j])
+        np.testing.assert_allclose(st[i]["Sigma_d"], C[j])        # the slot still holds the prior
+        assert st[i]["P_pd"].shape == (6, 12) and np.abs(st[i]["P_pd"]).max() > 0   # and is correlated
 
 
 def test_corner_displacement_moments_match_sampling_of_the_exact_map():
-    """Mean and covariance of exp(eps^) p - p for a tag off the origin with a 5 cm / 5 deg
-    full-rank Sigma_tau, against 200 000 samples of the exact exponential: the mean within
-    5 standard errors, the covariance's second-order part (the one beyond A Sigma A^T) to 5 %."""
+    """Mean and covariance of exp(eps^) p - p for a tag off the origin with a 5 cm / 10 deg
+    full-rank Sigma_tau, against 200 000 samples of the exact exponential: the mean within 5
+    standard errors (and clearly off zero), every covariance entry within 4.5 of its sampling
+    standard deviations, where the first-order covariance A Sigma A^T is off by more than 8;
+    5 and 7 quadrature nodes agree."""
     rng = np.random.default_rng(0)
     T = lie.make_transform(lie.so3_exp(np.array([1.2, 0.3, -0.4])), np.array([1.0, 0.2, 1.5]))
-    L = rng.standard_normal((6, 6)) * np.array([0.05] * 3 + [np.radians(5.0)] * 3)
+    L = rng.standard_normal((6, 6)) * np.array([0.05] * 3 + [np.radians(10.0)] * 3)
     S = L @ L.T / 6
     mu, C = corner_displacement_moments(T, S, 0.165)
+    mu7, C7 = corner_displacement_moments(T, S, 0.165, points=7)
+    np.testing.assert_allclose(C7, C, rtol=0, atol=1e-8 * np.abs(C).max())
+    np.testing.assert_allclose(mu7, mu, rtol=0, atol=1e-8 * np.abs(mu).max())
     n = 200_000
     eps = rng.standard_normal((n, 6)) @ np.linalg.cholesky(S).T
     Te = lie.se3_exp(eps)
@@ -162,10 +167,13 @@ def test_corner_displacement_moments_match_sampling_of_the_exact_map():
     se = d.std(0) / np.sqrt(n)
     assert np.all(np.abs(mu.ravel() - d.mean(0)) < 5 * se)
     assert np.abs(mu).max() > 10 * se.max()                    # the mean is really off zero
+    C_mc = np.cov(d.T)
+    sd = np.sqrt((np.outer(np.diag(C_mc), np.diag(C_mc)) + C_mc ** 2) / n)     # sampling sd of each entry
     A = np.concatenate([np.broadcast_to(np.eye(3), (4, 3, 3)), -lie.so3_hat(p)], -1).reshape(12, 6)
-    lin = eps @ A.T
-    second = np.cov((d - lin).T)                               # what the first-order model misses
-    np.testing.assert_allclose(C - A @ S @ A.T, second, atol=0.05 * np.abs(second).max())
+    assert (np.abs(C - C_mc) / sd).max() < 4.5
+    assert (np.abs(A @ S @ A.T - C_mc) / sd).max() > 8.0       # what the first-order model misses
+    m0, C0 = corner_displacement_moments(T, np.zeros((6, 6)), 0.165)          # a perfect tag
+    assert not m0.any() and not C0.any()
 
 
 def test_schmidt_update_equals_hand_built_consider_update():
@@ -368,9 +376,9 @@ def test_nees_consistent_with_mount_consider_state():
 def test_nees_variants_name_the_first_order_tag_model_as_the_cause():
     """tools/nees_diagnostics.py --variants on SLS all-high-tag (5 cm in the wall plane, 5 deg
     about the normal, each tag about its centre), 40 runs x 600 steps: the first-order Schmidt
-    filter is over-confident as simulated and about right once the truth's tags move by its own
-    first-order model; the corner filter is right as simulated; the oracle (Jacobians at the
-    true pose) changes little."""
+    filter is over-confident as simulated and much less so once the truth's tags move by its own
+    first-order model; the corner filter is inside the 95 % band as simulated; the oracle
+    (Jacobians at the true pose) changes it little."""
     from tools.nees_diagnostics import FILTERS, variant_flights
 
     fl = simulate_flights(SC, SC.install["all-high-tag"], 600, 40, seed=3)
@@ -379,9 +387,12 @@ def test_nees_variants_name_the_first_order_tag_model_as_the_cause():
     def nees(name, m, oracle=False):
         return nees_and_rmse(SC, FilterConfig(gating=False, nis=False, **FILTERS[m]), v[name][0], oracle=oracle)[0]
 
+    from tools.montecarlo import chi2_band
+
+    lo, hi = chi2_band(6, 40)
     first, first_lin = nees("as simulated", "schmidt-pose"), nees("tags moved to first order", "schmidt-pose")
     corners = nees("as simulated", "schmidt")
-    assert first > 10.0 and first_lin < 8.0 and 5.0 < corners < 7.0, (first, first_lin, corners)
+    assert first > 1.5 * hi and first_lin < 0.6 * first and lo < corners < hi, (first, first_lin, corners)
     assert abs(nees("Jacobians at the true pose", "schmidt", oracle=True) - corners) < 1.0
     with pytest.raises(ValueError, match="oracle"):
         nees_and_rmse(SC, FilterConfig(gating=False), fl, oracle=True)

@@ -72,6 +72,9 @@ class CellSpec:
         if bad or not self.filters or len(set(self.filters)) != len(self.filters):
             raise ValueError(f"cell {self.key}: filters must be distinct names out of {', '.join(FILTERS)}, "
                              f"got {', '.join(self.filters) or 'none'}")
+        if self.schmidt_consider not in ("corners", "pose"):
+            raise ValueError(f"cell {self.key}: schmidt_consider must be 'corners' or 'pose', "
+                             f"got {self.schmidt_consider!r}")
         # canonical order, so tables and CSV rows do not depend on how the user listed them
         object.__setattr__(self, "filters", tuple(m for m in FILTERS if m in self.filters))
 
