@@ -385,8 +385,8 @@ class FilterConfig:
     as one more consider state (docs/schmidt.md). None (default): no mount state, the filter
     assumes a perfect mount (as before); zeros: the state is there with zero covariance,
     which gives the same numbers. ``consider``, "schmidt" only: what each tag's consider state
-    is. "corners" (default): the world displacements of its four corners (12 per tag), mean
-    and covariance of exp(eps^) p - p to second order in eps (:func:`corner_displacement_moments`);
+    is. "corners" (default): the world displacements of its four corners (12 per tag), with
+    the mean and covariance of the exact exp(eps^) p - p (:func:`corner_displacement_moments`);
     "pose": eps_tau itself (6 per tag), the first-order model of eq. [18b]. At 5 deg the
     second-order pull of the corners toward the centre of rotation (0.4 % of the tag's size
     for a turn about its centre) is a bias the first-order filter has no variance for and
@@ -468,8 +468,8 @@ class TagEKF:
         self._gate = self.config.gate
         self.joint = self.config.mode in JOINT_MODES
         if self.joint:
-            # Fixed-size joint state [dxi; eps_1 .. eps_N] per filter; empty slots hold zero
-            # rows/columns, so every filter of the batch runs the same array code.
+            # Fixed-size joint state [dxi; s_1 .. s_N] per filter (s_j: tag j's slot); empty
+            # slots hold zero rows/columns, so every filter of the batch runs the same array code.
             self.n_slots = max(1, min(int(self.config.max_tags), len(tagmap)))
             # A slot holds eps_tau (6) or, in "schmidt" with consider="corners", the world
             # displacements of the tag's four corners (12).

@@ -438,6 +438,7 @@ def audit_flight(camera, tagmap: TagMap, T_cv, frames, Sigma_w, sigma_px: float 
     priors = {i: audit_prior(tagmap[i]) for i in seen}
     eps_init = {i: fstates[i]["eps"] for i in seen if i in fstates}
     released: list[int] = []
+    sus = {int(i) for i in suspects}
     limit = max(0, len(seen) - 1) if max_released is None else min(int(max_released), max(0, len(seen) - 1))
     T_init = np.stack(poses)
     while True:
@@ -447,7 +448,6 @@ def audit_flight(camera, tagmap: TagMap, T_cv, frames, Sigma_w, sigma_px: float 
         cand = [i for i in stats if i not in released and stats[i][2] < level]
         if not cand or len(released) >= limit:
             break
-        sus = set(int(i) for i in suspects)
         released.append(min(cand, key=lambda i: (i not in sus, stats[i][2], -stats[i][0])))
         T_init, eps_init = sm.T_vi, sm.eps
     out = {}
