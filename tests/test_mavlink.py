@@ -250,7 +250,10 @@ def test_mavsdk_faults_clock_jump_and_telemetry_loss(mavsdk_pair):
     fake.set_clock_offset(5.0)
     assert wait_for(lambda: link.counters()["timesync_resets"] >= 1, 6.0)
     assert any("clock jumped" in e for e in events)
-    assert abs(link.vehicle_time_us() - fake.vehicle_time_us()) < 2000
+    # the filter restarts from one round trip and re-converges on the next ones (loopback
+    # jitter under load can put a single sample a few ms off)
+    assert wait_for(lambda: link.timesync_converged
+                    and abs(link.vehicle_time_us() - fake.vehicle_time_us()) < 2000, 5.0)
     fake.inject_garbage(200, seed=5)
     fake.set_telemetry_loss(True)
     assert wait_for(lambda: not link.connected, 5.0)
