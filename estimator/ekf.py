@@ -336,8 +336,8 @@ def corner_displacement_moments(T_it, Sigma_tau, size, points: int = 4):
 
     Computed on the exact map by Gauss-Hermite quadrature over the range of Sigma_tau
     (eps = L z, z ~ N(0, 1_r), r = rank; ``points`` nodes per axis, 4: exact for polynomials
-    of degree 7 in each z, 4^6 = 4096 points and about 5 ms at full rank, once per tag; against
-    7 nodes the covariance differs by 3e-9 of its size at 5 deg, 2e-6 at 10 deg). To first
+    of degree 7 in each z, 4^6 = 4096 points and about 5 ms at full rank, once per tag; within
+    1e-5 of 7 nodes at 10 deg, tests/test_schmidt.py). To first
     order d_k = [1 | -p_k^] eps (eq. [18b]); to second order the corners are also pulled toward the centre of rotation by phi x (phi x p_k) / 2 (a
     rotated square's corners lie on a circle, not on its tangents), which is the mean the
     first-order model leaves out. The covariance's terms of fourth order in eps (that pull's

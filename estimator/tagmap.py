@@ -249,6 +249,16 @@ def _check_id(value, source: str, where: str) -> int:
     return int(value)
 
 
+def _entry_id(entry, source: str, where: str, expected: str) -> tuple[int, str]:
+    """The tag id of one map entry (a table / mapping) and ``where`` with it, or a clear error."""
+    if not isinstance(entry, dict):
+        _fail(source, where, f"expected {expected}")
+    if "id" not in entry:
+        _fail(source, f"{where}.id", "missing key")
+    tid = _check_id(entry["id"], source, f"{where}.id")
+    return tid, _where(where, tid)
+
+
 def _add_tag(tags: dict, tag: Tag, source: str, where: str, first_where: dict):
     if tag.id in tags:
         _fail(source, where, f"duplicate tag id {tag.id} (first defined at {first_where[tag.id]})")
@@ -282,13 +292,7 @@ def parse_tagmap_toml(text: str, source: str = "<string>") -> TagMap:
     first: dict[int, str] = {}
     tag_keys = {"id", "size", "position", "rotation", "quaternion", "rpy_deg", "covariance"}
     for k, entry in enumerate(entries):
-        key = f"tags[{k}]"
-        if not isinstance(entry, dict):
-            _fail(source, key, "expected a table")
-        if "id" not in entry:
-            _fail(source, f"{key}.id", "missing key")
-        tid = _check_id(entry["id"], source, f"{key}.id")
-        w = _where(key, tid)
+        tid, w = _entry_id(entry, source, f"tags[{k}]", "a table")
         bad = set(entry) - tag_keys
         if bad:
             _fail(source, f"{w}.{sorted(bad)[0]}", f"unknown key; expected {', '.join(sorted(tag_keys))}")
@@ -408,13 +412,7 @@ def parse_apriltag_bundle_yaml(text: str, source: str = "<string>", family: str 
     tags: dict[int, Tag] = {}
     first: dict[int, str] = {}
     for k, e in enumerate(layout):
-        w = f"{key}[{k}]"
-        if not isinstance(e, dict):
-            _fail(source, w, "expected a mapping {id, size, x, y, z, qw, qx, qy, qz}")
-        if "id" not in e:
-            _fail(source, f"{w}.id", "missing key")
-        tid = _check_id(e["id"], source, f"{w}.id")
-        w = _where(w, tid)
+        tid, w = _entry_id(e, source, f"{key}[{k}]", "a mapping {id, size, x, y, z, qw, qx, qy, qz}")
         for need in ("size", "x", "y", "z", "qw", "qx", "qy", "qz"):
             if need not in e:
                 _fail(source, f"{w}.{need}", "missing key")

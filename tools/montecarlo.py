@@ -72,8 +72,10 @@ class CellSpec:
         if bad or not self.filters or len(set(self.filters)) != len(self.filters):
             raise ValueError(f"cell {self.key}: filters must be distinct names out of {', '.join(FILTERS)}, "
                              f"got {', '.join(self.filters) or 'none'}")
-        if self.schmidt_consider not in ("corners", "pose"):
-            raise ValueError(f"cell {self.key}: schmidt_consider must be 'corners' or 'pose', "
+        from estimator.ekf import CONSIDER
+
+        if self.schmidt_consider not in CONSIDER:
+            raise ValueError(f"cell {self.key}: schmidt_consider must be one of {', '.join(CONSIDER)}, "
                              f"got {self.schmidt_consider!r}")
         # canonical order, so tables and CSV rows do not depend on how the user listed them
         object.__setattr__(self, "filters", tuple(m for m in FILTERS if m in self.filters))
@@ -558,8 +560,8 @@ def configure(parser) -> None:
                         help="Schmidt filter without the camera-mount consider state (by default it gets "
                              "Sigma_mount = diag(mount_error^2) where the scenario has a mount error)")
     parser.add_argument("--schmidt-consider", choices=("corners", "pose"), default="corners",
-                        help="Schmidt filter's tag consider states: the corners' displacements to second order "
-                             "(default) or eps_tau to first order (docs/schmidt.md)")
+                        help="Schmidt filter's tag consider states: the corners' displacements with the moments "
+                             "of the exact map (default) or eps_tau to first order (docs/schmidt.md)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -6,13 +6,13 @@
 SLS flights (no video: simulated corners), B runs each, tags perturbed once per run by one
 kind of installation error at a time (stated in each tag's own frame, about its centre),
 then TIE-EKF, Schmidt with first-order tag consider states (``schmidt-pose``: eps_tau, eq.
-[18b]), Schmidt with the corners' second-order moments (``schmidt``, the default) and the
-fully augmented filter on the same numbers. Prints the average 6-dof NEES (95 % band about
-5.5-6.5 for 100 runs), its position and rotation 3-dof parts (expected 3 each) and the mean
-position RMSE.
+[18b]), Schmidt with corner consider states (``schmidt``, the default: the moments of the
+exact corner displacements) and the fully augmented filter on the same numbers (``FILTERS``).
+Prints the average 6-dof NEES (95 % band 5.34-6.70 for 100 runs), its position and rotation
+3-dof parts (expected 3 each) and the mean position RMSE.
 
 ``--variants``: one scenario and installation level, the truth or the filter changed one
-way at a time to take one nonlinearity out (``VARIANTS``): the tags moved to first order
+way at a time to take one nonlinearity out (:func:`variant_flights`): the tags moved to first order
 (corners p + A eps, the model of eq. [18b]); the corner pixels linear in the corners'
 displacement at the true pose (no projection curvature in d); which tags are measured
 decided from the nominal map (no selection by the displacement); the filter's Jacobians
@@ -140,10 +140,8 @@ def _true_corners(sc, fl):
 
 
 def _pixels(sc, T_vi, p):
-    """Ideal pixels (..., 2) and camera-frame points of map points p seen from T_vi (broadcast)."""
-    T_ci = sc.T_cv @ T_vi
-    z = np.einsum("...ij,...j->...i", T_ci[..., :3, :3], p) + T_ci[..., :3, 3]
-    return (z @ sc.camera.K.T)[..., :2] / z[..., 2:], z
+    """Ideal pixels (..., 2) of map points p seen from T_vi (broadcast), as the simulator does."""
+    return sc.camera.project_ideal(lie.transform_points(sc.T_cv @ T_vi, p))
 
 
 def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
@@ -159,21 +157,23 @@ def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
     T_bar = sc.tagmap.arrays(sc.tagmap.ids)[0]
     eps = lie.se3_log(fl["T_tags"] @ lie.se3_inverse(T_bar)[None])              # (B, M, 6)
     p_lin = p_bar + eps[..., None, :3] + np.cross(eps[..., None, 3:], p_bar)
-    uv, _ = _pixels(sc, T_true, p_lin[None])
+    uv = _pixels(sc, T_true, p_lin[None])
     noise = sc.sigma_px * rng.standard_normal(uv.shape)
     out["tags moved to first order"] = (dict(fl, c=np.where(fl["vis"][..., None, None], uv + noise, 0.0)), False)
-    # corner pixels linear in the displacement d at the true pose, about the filter's mean corners
-    _, _, sizes = sc.tagmap.arrays(sc.tagmap.ids)
-    mu, _ = corner_displacement_moments(T_bar, fl["tagmap"].arrays(sc.tagmap.ids)[1], sizes)
-    pm = p_bar + mu
-    y0, z0 = _pixels(sc, fl["T_true"][1:, None, None], pm[None])                  # (n, M, 4, 2)
-    Jz = (sc.camera.K[None, None, None, :2, :3] - y0[..., :, None] * np.array([0.0, 0.0, 1.0])) / z0[..., 2, None, None]
-    J = Jz @ (sc.T_cv @ fl["T_true"][1:])[:, None, None, :3, :3]                  # d pixel / d p (n, M, 4, 2, 3)
-    ylin = y0[:, None] + np.einsum("nmkij,bmkj->nbmki", J, p_true - pm)
+    # corner pixels linear in the displacement d at the true pose, about the filter's mean
+    # corners: y(p + d) = y(p) + (d y / d q) R_vi d, d y / d q the first columns of the filter's G
+    _, Sigma, sizes = fl["tagmap"].arrays(sc.tagmap.ids)
+    pm = p_bar + corner_displacement_moments(T_bar, Sigma, sizes)[0]
+    Tt = fl["T_true"][1:]
+    y0, _, G = _project_flat(Tt[:, :3, :3], Tt[:, :3, 3], pm.reshape(-1, 3), sc.T_cv[:3, :3], sc.T_cv[:3, 3],
+                             sc.camera.K)
+    n, M = len(Tt), len(p_bar)
+    J = (G[..., :3] @ Tt[:, None, :3, :3]).reshape(n, M, 4, 2, 3)                 # d pixel / d p
+    ylin = y0.reshape(n, 1, M, 4, 2) + np.einsum("nmkij,bmkj->nbmki", J, p_true - pm)
     out["pixels linear in d"] = (dict(fl, c=np.where(fl["vis"][..., None, None], ylin + noise, 0.0)), False)
     # which tags are measured decided by the nominal map (corners outside the image kept)
     _, vis_nom = simulate_measurements(sc.camera, sc.T_cv, fl["T_true"][1:, None], T_bar[None, None], sizes, 0.0, rng)
-    uv, _ = _pixels(sc, T_true, p_true[None])
+    uv = _pixels(sc, T_true, p_true[None])
     out["visibility from the nominal map"] = (dict(fl, c=uv + noise, vis=np.broadcast_to(vis_nom, fl["vis"].shape)),
                                               False)
     out["Jacobians at the true pose"] = (fl, True)
