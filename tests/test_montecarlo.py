@@ -132,6 +132,34 @@ def test_truth_corners_match_the_fake_vehicle_simulation():
     np.testing.assert_allclose(c, ref_c, rtol=0, atol=1e-9)
 
 
+def test_mount_draws_per_iteration():
+    """--mount-draws: iteration n's corners are the fake vehicle's seen through its own mount
+    exp(e_n^) T_cv, e_n ~ N(0, diag(mount_error^2)), and the runs differ from the fixed mount's."""
+    from estimator import lie
+    from link.fakevehicle.scenario import load_scenario, simulate_measurements
+
+    sc = load_scenario("3dc")
+    T_cv = mc.mount_draws(sc, 20000, np.random.default_rng(1))
+    e = lie.se3_log(T_cv @ lie.se3_inverse(sc.T_cv))
+    np.testing.assert_allclose(e.std(0), np.abs(sc.mount_error), rtol=0.03)
+    assert np.abs(e.mean(0)).max() < 0.05 * np.abs(sc.mount_error).max()
+    T_bar, _, sizes = sc.tagmap.arrays(sc.tagmap.ids)
+    N = 5
+    T_tags = np.broadcast_to(T_bar, (N,) + T_bar.shape)
+    T_true = sc.trajectory.pose(np.linspace(0.0, sc.duration, 50))
+    c, v = mc._TruthCorners(sc.camera, T_cv[:N], T_true, T_tags, sizes).measure(10, 40, 0.0, np.random.default_rng(9))
+    for n in range(N):
+        ref_c, ref_v = simulate_measurements(sc.camera, T_cv[n], T_true[10:40, None], T_tags[None, n], sizes, 0.0,
+                                             np.random.default_rng(9))
+        np.testing.assert_array_equal(v[:, n], ref_v[:, 0])
+        np.testing.assert_allclose(c[:, n], ref_c[:, 0], rtol=0, atol=1e-9)
+    assert v.mean() > 0.3 and np.abs(c[:, 0] - c[:, 1])[v[:, 0] & v[:, 1]].max() > 1.0   # mounts differ
+    kw = dict(duration=2.0, filters=("tie",))
+    fixed = mc.run_cell(mc.CellSpec("3DC", "single-low", 8, 3, **kw))
+    drawn = mc.run_cell(mc.CellSpec("3DC", "single-low", 8, 3, mount_draws=True, **kw))
+    assert np.all(fixed["per_iteration"]["tie"]["rmse"] != drawn["per_iteration"]["tie"]["rmse"])
+
+
 def test_perfect_map_filters_agree_and_are_consistent(tmp_path):
     """With zero installation error TIE-EKF is the EKF, the error is small and the NEES is chi2(6)."""
     text = (REPO / "configs/scenarios/sls.toml").read_text()

@@ -384,8 +384,8 @@ def test_nees_variants_name_the_first_order_tag_model_as_the_cause():
     fl = simulate_flights(SC, SC.install["all-high-tag"], 600, 40, seed=3)
     v = variant_flights(SC, fl, 3)
 
-    def nees(name, m, oracle=False):
-        return nees_and_rmse(SC, FilterConfig(gating=False, nis=False, **FILTERS[m]), v[name][0], oracle=oracle)[0]
+    def nees(name, m, update="linear"):
+        return nees_and_rmse(SC, FilterConfig(gating=False, nis=False, **FILTERS[m]), v[name][0], update=update)[0]
 
     from tools.montecarlo import chi2_band
 
@@ -393,6 +393,32 @@ def test_nees_variants_name_the_first_order_tag_model_as_the_cause():
     first, first_lin = nees("as simulated", "schmidt-pose"), nees("tags moved to first order", "schmidt-pose")
     corners = nees("as simulated", "schmidt")
     assert first > 1.5 * hi and first_lin < 0.6 * first and lo < corners < hi, (first, first_lin, corners)
-    assert abs(nees("Jacobians at the true pose", "schmidt", oracle=True) - corners) < 1.0
+    assert abs(nees("Jacobians at the true pose", "schmidt", update="oracle") - corners) < 1.0
     with pytest.raises(ValueError, match="oracle"):
-        nees_and_rmse(SC, FilterConfig(gating=False), fl, oracle=True)
+        nees_and_rmse(SC, FilterConfig(gating=False), fl, update="oracle")
+
+
+def test_diagnostic_updates_match_the_filter_where_the_model_is_nearly_linear():
+    """tools/nees_diagnostics.py's alternative Schmidt updates: one Gauss-Newton pass is the
+    filter's own update, and the divided-difference (DD2) update, run on SLS single-low (1 cm,
+    1 deg: nearly linear), ends within 1 mm / 0.05 deg of the Jacobian filter in every run
+    (the runs' position errors: up to 16 mm), its variances within 1 %."""
+    from tools.nees_diagnostics import UPDATES
+
+    fl = _flight(150, 6, level="single-low", seed=11)
+    cfg = FilterConfig(mode="schmidt", gating=False, nis=False)
+    tm = fl["tagmap"]
+
+    class OnePass(UPDATES["iterated"]):
+        iterations = 1
+
+    lin = _run(TagEKF(SC.camera, tm, SC.T_cv, cfg, batch=6), fl)
+    one = _run(OnePass(SC.camera, tm, SC.T_cv, cfg, batch=6), fl)
+    dd2 = _run(UPDATES["dd2"](SC.camera, tm, SC.T_cv, cfg, batch=6), fl)
+    np.testing.assert_allclose(one.T_vi, lin.T_vi, atol=1e-12)
+    np.testing.assert_allclose(one.P_joint, lin.P_joint, atol=1e-12)
+    d = lie.se3_log(dd2.T_vi @ lie.se3_inverse(lin.T_vi))
+    assert np.abs(d[:, :3]).max() < 1e-3 and np.degrees(np.abs(d[:, 3:]).max()) < 0.05, d
+    np.testing.assert_allclose(np.diagonal(dd2.P, axis1=1, axis2=2), np.diagonal(lin.P, axis1=1, axis2=2), rtol=0.01)
+    with pytest.raises(ValueError, match="update must be one of"):
+        nees_and_rmse(SC, cfg, fl, update="unscented")

@@ -66,6 +66,7 @@ class CellSpec:
     filters: tuple = DEFAULT_FILTERS    # which filters run (not part of the random stream: same truth)
     mount_consider: bool = True     # Schmidt: the scenario's mount error as a consider state (if it has one)
     schmidt_consider: str = "corners"   # Schmidt: tag consider states (FilterConfig.consider)
+    mount_draws: bool = False       # truth: a mount error per iteration from N(0, diag(error^2)), not the fixed one
 
     def __post_init__(self):
         bad = [m for m in self.filters if m not in FILTERS]
@@ -174,6 +175,7 @@ class _TruthCorners:
     MIN_DEPTH = 0.1          # as simulate_measurements
 
     def __init__(self, camera, T_cv_true, T_true, T_tags, sizes):
+        """``T_cv_true`` (4, 4), or (N, 4, 4): one mount per iteration."""
         from estimator.tagmap import tag_corners
 
         self.camera = camera
@@ -184,15 +186,30 @@ class _TruthCorners:
         self.p_flat = p_map.reshape(-1, 3)                                               # (N M 4, 3)
         self.normal = T_tags[..., :3, 2]                                                 # tag z in the map
         self.t_tag = T_tags[..., :3, 3]
-        T_ci = np.asarray(T_cv_true, dtype=float) @ T_true                               # (K+1, 4, 4)
+        T_cv_true = np.asarray(T_cv_true, dtype=float)
+        self.per_iteration = T_cv_true.ndim == 3
+        if self.per_iteration:
+            # one mount per iteration: the map points of iteration n seen through mount n
+            self.p_map = p_map.reshape(N, M * 4, 3)
+            T_ci = T_cv_true[None] @ T_true[:, None]                                     # (K+1, N, 4, 4)
+            self.R_ci, self.t_ci = T_ci[..., :3, :3], T_ci[..., :3, 3]
+            self.c_i = -np.einsum("knji,knj->kni", self.R_ci, self.t_ci)                 # (K+1, N, 3)
+            return
+        T_ci = T_cv_true @ T_true                                                        # (K+1, 4, 4)
         self.R_ci, self.t_ci = T_ci[:, :3, :3], T_ci[:, :3, 3]
         self.c_i = -np.einsum("kji,kj->ki", self.R_ci, self.t_ci)                        # camera in the map
 
     def measure(self, k0: int, k1: int, sigma_px: float, rng: np.random.Generator):
         """corners (C, N, M, 4, 2) with N(0, sigma_px^2) noise and visible (C, N, M), steps k0..k1-1."""
         C = k1 - k0
-        p_c = (self.p_flat @ np.swapaxes(self.R_ci[k0:k1], -1, -2) + self.t_ci[k0:k1, None]).reshape(
-            (C,) + self.shape + (3,))
+        if self.per_iteration:
+            p_c = (self.p_map[None] @ np.swapaxes(self.R_ci[k0:k1], -1, -2) + self.t_ci[k0:k1, :, None]).reshape(
+                (C,) + self.shape + (3,))
+            c_i = self.c_i[k0:k1, :, None]                                               # (C, N, 1, 3)
+        else:
+            p_c = (self.p_flat @ np.swapaxes(self.R_ci[k0:k1], -1, -2) + self.t_ci[k0:k1, None]).reshape(
+                (C,) + self.shape + (3,))
+            c_i = self.c_i[k0:k1, None, None]
         Z = p_c[..., 2]
         front = Z > self.MIN_DEPTH
         iz = 1.0 / np.where(front, Z, 1.0)
@@ -200,7 +217,7 @@ class _TruthCorners:
         K = self.camera.K
         uv = np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=-1)
         # camera on the printed side: the tag's normal points toward the camera centre
-        facing = np.einsum("nmi,cnmi->cnm", self.normal, self.c_i[k0:k1, None, None] - self.t_tag) > 0.0
+        facing = np.einsum("nmi,cnmi->cnm", self.normal, c_i - self.t_tag) > 0.0
         visible = np.all(front & self.camera.in_image(uv), axis=-1) & facing
         uv += sigma_px * rng.standard_normal(uv.shape)
         return np.where(visible[..., None, None], uv, 0.0), visible
@@ -213,6 +230,18 @@ def mount_covariance(sc) -> np.ndarray | None:
     axis, not the distribution it was drawn from (docs/results.md)."""
     e = np.asarray(sc.mount_error, dtype=float)
     return np.diag(e * e) if np.any(e != 0) else None
+
+
+def mount_draws(sc, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` true mounts exp(e^) T_cv (n, 4, 4), e ~ N(0, :func:`mount_covariance`): the truth of
+    ``--mount-draws``, where the mount error is drawn per iteration from the distribution the
+    Schmidt filter is told, so the NEES band applies to it (a fixed error shared by all
+    iterations is one draw the average cannot average out). No mount error: n nominal mounts."""
+    from estimator import lie
+
+    S = mount_covariance(sc)
+    e = np.zeros((n, 6)) if S is None else rng.standard_normal((n, 6)) * np.sqrt(np.diag(S))
+    return lie.se3_exp(e) @ sc.T_cv
 
 
 def run_cell(spec: CellSpec, progress=None) -> dict:
@@ -289,7 +318,10 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     for m, f in filters.items():
         T_buf[m][0], P_buf[m][0] = f.T_vi, f.P
     record(0, 1)
-    truth = _TruthCorners(sc.camera, sc.T_cv_true, T_true, T_tags, sizes)
+    # the 5th child stream exists only for --mount-draws: the default run's numbers are unchanged
+    T_cv_true = mount_draws(sc, N, np.random.default_rng(_stream(spec).spawn(5)[4])) if spec.mount_draws \
+        else sc.T_cv_true
+    truth = _TruthCorners(sc.camera, T_cv_true, T_true, T_tags, sizes)
     pnp = np.full((K + 1, N, 3), np.nan) if spec.pnp else None
     for k0 in range(1, K + 1, CHUNK):
         k1 = min(k0 + CHUNK, K + 1)
@@ -559,6 +591,9 @@ def configure(parser) -> None:
     parser.add_argument("--no-mount-consider", action="store_true",
                         help="Schmidt filter without the camera-mount consider state (by default it gets "
                              "Sigma_mount = diag(mount_error^2) where the scenario has a mount error)")
+    parser.add_argument("--mount-draws", action="store_true",
+                        help="truth: a camera-mount error per iteration from N(0, diag(mount_error^2)), what the "
+                             "Schmidt filter is told, instead of the scenario's one fixed error (docs/results.md)")
     parser.add_argument("--schmidt-consider", choices=("corners", "pose"), default="corners",
                         help="Schmidt filter's tag consider states: the corners' displacements with the moments "
                              "of the exact map (default) or eps_tau to first order (docs/schmidt.md)")
@@ -577,7 +612,7 @@ def run(args) -> int:
         filters = tuple(_split(args.filters, FILTERS))
         kw = dict(duration=args.duration, gating=args.gating, sigma_px_assumed=args.sigma_px_assumed, pnp=args.pnp,
                   filters=filters, mount_consider=not args.no_mount_consider,
-                  schmidt_consider=args.schmidt_consider)
+                  schmidt_consider=args.schmidt_consider, mount_draws=args.mount_draws)
         CellSpec("SLS", "all-high", filters=filters)          # validates the filter names
     except ValueError as exc:
         print(f"tagnav montecarlo: --filters: {exc}", file=sys.stderr)

@@ -17,7 +17,9 @@ way at a time to take one nonlinearity out (:func:`variant_flights`): the tags m
 displacement at the true pose (no projection curvature in d); which tags are measured
 decided from the nominal map (no selection by the displacement); the filter's Jacobians
 taken at the true pose (an oracle: no linearisation error in the pose, nor in the pose x tag
-cross term). Diagnostics only: the oracle needs the truth.
+cross term; diagnostics only: the oracle needs the truth). Two more rows keep the truth and
+change the update: iterated in the pose (Gauss-Newton, :class:`_IteratedEKF`) and the
+second-order divided-difference update (:class:`_DividedDifferenceEKF`, corner filter only).
 """
 from __future__ import annotations
 
@@ -26,7 +28,7 @@ import argparse
 import numpy as np
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, _project_flat
+from estimator.ekf import FilterConfig, TagEKF, UpdateResult, _project_flat
 from estimator.tagmap import covariance_tag_to_world, tag_corners
 from link.fakevehicle.scenario import (InstallSpec, install_sigma, load_scenario, sample_tag_poses,
                                        simulate_measurements, tagmap_with_install)
@@ -73,17 +75,101 @@ class _OracleEKF(TagEKF):
         return res
 
 
-def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, oracle: bool = False):
+class _IteratedEKF(_OracleEKF):
+    """A Schmidt filter whose update is iterated in the pose (Gauss-Newton, ``iterations``
+    linearisations): each pass is :class:`_OracleEKF`'s update from the same prior, linearised
+    at the previous pass's posterior pose instead of the truth; the corners stay at their
+    prior mean (re-linearising them at one frame's posterior was tried: far worse)."""
+
+    iterations = 3
+    _STATE = ("P_joint", "T_vi", "slot_ids", "slot_seen", "_step", "n_updates", "n_gated", "n_behind",
+              "n_marginalised")
+
+    def _update_joint(self, ids, y_meas, vis):
+        prior = {k: np.copy(getattr(self, k)) for k in self._STATE}
+        self.T_star = self.T_vi.copy()
+        for i in range(self.iterations):
+            if i:
+                for k, v in prior.items():
+                    setattr(self, k, np.copy(v) if isinstance(v, np.ndarray) else v.item())
+            res = super()._update_joint(ids, y_meas, vis)
+            self.T_star = self.T_vi.copy()
+        return res
+
+
+class _DividedDifferenceEKF(TagEKF):
+    """A Schmidt filter (corner consider states, no mount state) with the second-order
+    divided-difference update (DD2, Norgaard et al. 2000) in place of the Jacobians: 2D + 1
+    points x_0 +- h L_i (P_joint = L L^T, h^2 = 3) over the whole joint state, the pose
+    perturbed as exp(dxi^) T_hat and the corners as p + E[d] + dd; predicted mean
+    y_0 + sum_i (y_i+ + y_i- - 2 y_0) / (2 h^2), P_yy = S1 S1^T + S2 S2^T with
+    S1_i = (y_i+ - y_i-) / (2h) and S2_i = sqrt(h^2 - 1) (y_i+ + y_i- - 2 y_0) / (2 h^2), P_xy = L S1.
+    The Schmidt step as in the filter: the optimal update of P_pp and P_pe, P_ee put back to
+    the prior, only the pose moved. Stacked over the tags, no gating (diagnostics only)."""
+
+    h2 = 3.0
+
+    def _update_joint(self, ids, y_meas, vis):
+        if not self.corners or self.has_mount:
+            raise ValueError("_DividedDifferenceEKF: corner consider states without a mount state only")
+        B, M = self.batch, len(ids)
+        T_bar, Sigma, _, p_mean = self._joint_tag_arrays(ids)
+        slot = self._find_slots(ids)
+        T = self.T_vi
+        Z = lie.transform_points(self.T_cv @ T[:, None, None], p_mean[None])[..., 2]     # (B, M, 4)
+        front = (Z > self.config.min_depth).all(-1)
+        cand = self._enter_tags(ids, slot, vis & front, T_bar, Sigma)
+        self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
+        self._step += 1
+        Pj = self.P_joint
+        D = Pj.shape[-1]
+        h = np.sqrt(self.h2)
+        Lt = np.swapaxes(np.linalg.cholesky(Pj + 1e-12 * np.eye(D)), -1, -2)          # rows: columns of L
+        dev = np.concatenate([np.zeros((B, 1, D)), h * Lt, -h * Lt], axis=1)           # (B, 2D + 1, D)
+        n = dev.shape[1]
+        Tp = lie.se3_exp(dev[..., :6].reshape(-1, 6)).reshape(B, n, 4, 4) @ T[:, None]
+        cols = 6 + 12 * np.maximum(slot, 0)[..., None] + np.arange(12)                # (B, M, 12)
+        dd = np.take_along_axis(dev[:, :, None, :], cols[:, None], axis=3).reshape(B, n, M, 4, 3)
+        y = self.camera.project_ideal(lie.transform_points((self.T_cv @ Tp)[:, :, None, None],
+                                                           p_mean + dd)).reshape(B, n, M, 8)
+        y0, yp, ym = y[:, 0], y[:, 1:D + 1], y[:, D + 1:]
+        c = cand[:, None, :, None]
+        curv = yp + ym - 2.0 * y0[:, None]
+        S1 = np.where(c, (yp - ym) / (2.0 * h), 0.0).reshape(B, D, 8 * M)
+        S2 = np.where(c, curv * np.sqrt(self.h2 - 1.0) / (2.0 * self.h2), 0.0).reshape(B, D, 8 * M)
+        y_bar = y0 + curv.sum(1) / (2.0 * self.h2)
+        S = np.swapaxes(S1, -1, -2) @ S1 + np.swapaxes(S2, -1, -2) @ S2 + self.config.sigma_px ** 2 * np.eye(8 * M)
+        Pxy = np.swapaxes(Lt, -1, -2) @ S1
+        K = np.swapaxes(np.linalg.solve(S, np.swapaxes(Pxy, -1, -2)), -1, -2)
+        nu = np.where(cand[..., None], y_meas.reshape(B, M, 8) - y_bar, 0.0).reshape(B, 8 * M)
+        P_new = Pj - K @ np.swapaxes(Pxy, -1, -2)
+        P_new[:, 6:, 6:] = Pj[:, 6:, 6:]
+        self.P_joint = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
+        self.T_vi = lie.se3_exp((K[:, :6] @ nu[..., None])[..., 0]) @ T
+        self.n_updates += 1
+        return UpdateResult(cand, np.zeros_like(cand), np.full((B, M), np.nan), vis & ~front, ids=list(ids))
+
+
+#: Schmidt update variants of :func:`nees_and_rmse`: "linear" is the filter's own.
+UPDATES = {"linear": TagEKF, "oracle": _OracleEKF, "iterated": _IteratedEKF, "dd2": _DividedDifferenceEKF}
+
+
+def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, update: str = "linear"):
     """(average 6-dof NEES, mean position RMSE) of the B filters of ``fl``; with ``split``
-    also the position and rotation 3-dof NEES; ``oracle``: Jacobians at the true pose
-    (:class:`_OracleEKF`, "schmidt" only)."""
-    if oracle and cfg.mode != "schmidt":
-        raise ValueError(f"nees_and_rmse: the oracle is a Schmidt filter, got mode {cfg.mode!r}")
+    also the position and rotation 3-dof NEES; ``update`` (:data:`UPDATES`, all but "linear"
+    "schmidt" only): "oracle" Jacobians at the true pose (:class:`_OracleEKF`), "iterated"
+    Gauss-Newton in the pose (:class:`_IteratedEKF`), "dd2" the divided-difference update
+    (:class:`_DividedDifferenceEKF`)."""
+    if update not in UPDATES:
+        raise ValueError(f"nees_and_rmse: update must be one of {', '.join(UPDATES)}, got {update!r}")
+    if update != "linear" and cfg.mode != "schmidt":
+        raise ValueError(f"nees_and_rmse: the {update} update is a Schmidt filter's, got mode {cfg.mode!r}")
+    oracle = update == "oracle"
     B = fl["T0"].shape[0]
     n = len(fl["v"])
     ids = sc.tagmap.ids
     dt = 1.0 / sc.rate_hz
-    f = (_OracleEKF if oracle else TagEKF)(sc.camera, fl["tagmap"], sc.T_cv, cfg, batch=B)
+    f = UPDATES[update](sc.camera, fl["tagmap"], sc.T_cv, cfg, batch=B)
     f.initialize(fl["T0"], np.broadcast_to(sc.P0, (B, 6, 6)))
     nees, nees_p, nees_r, se = np.zeros(B), np.zeros(B), np.zeros(B), np.zeros(B)
 
@@ -146,20 +232,21 @@ def _pixels(sc, T_vi, p):
 
 def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
     """The flights of ``fl`` with one nonlinearity taken out of the truth each (VARIANTS):
-    name -> (flights, oracle)."""
+    name -> (flights, update), ``update`` a key of :data:`UPDATES`; the last rows keep the
+    truth and change the filter's update instead."""
     from estimator.ekf import corner_displacement_moments
 
     rng = np.random.default_rng(seed + 17)
     T_true = fl["T_true"][1:, None, None, None]                                  # (n, 1, 1, 1, 4, 4)
     p_true, p_bar = _true_corners(sc, fl)
-    out = {"as simulated": (fl, False)}
+    out = {"as simulated": (fl, "linear")}
     # tags moved to first order: p + A eps (eps = log(T_it T_bar^-1)), the model of eq. [18b]
     T_bar = sc.tagmap.arrays(sc.tagmap.ids)[0]
     eps = lie.se3_log(fl["T_tags"] @ lie.se3_inverse(T_bar)[None])              # (B, M, 6)
     p_lin = p_bar + eps[..., None, :3] + np.cross(eps[..., None, 3:], p_bar)
     uv = _pixels(sc, T_true, p_lin[None])
     noise = sc.sigma_px * rng.standard_normal(uv.shape)
-    out["tags moved to first order"] = (dict(fl, c=np.where(fl["vis"][..., None, None], uv + noise, 0.0)), False)
+    out["tags moved to first order"] = (dict(fl, c=np.where(fl["vis"][..., None, None], uv + noise, 0.0)), "linear")
     # corner pixels linear in the displacement d at the true pose, about the filter's mean
     # corners: y(p + d) = y(p) + (d y / d q) R_vi d, d y / d q the first columns of the filter's G
     _, Sigma, sizes = fl["tagmap"].arrays(sc.tagmap.ids)
@@ -170,14 +257,16 @@ def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
     n, M = len(Tt), len(p_bar)
     J = (G[..., :3] @ Tt[:, None, :3, :3]).reshape(n, M, 4, 2, 3)                 # d pixel / d p
     ylin = y0.reshape(n, 1, M, 4, 2) + np.einsum("nmkij,bmkj->nbmki", J, p_true - pm)
-    out["pixels linear in d"] = (dict(fl, c=np.where(fl["vis"][..., None, None], ylin + noise, 0.0)), False)
+    out["pixels linear in d"] = (dict(fl, c=np.where(fl["vis"][..., None, None], ylin + noise, 0.0)), "linear")
     # which tags are measured decided by the nominal map (corners outside the image kept)
     _, vis_nom = simulate_measurements(sc.camera, sc.T_cv, fl["T_true"][1:, None], T_bar[None, None], sizes, 0.0, rng)
     uv = _pixels(sc, T_true, p_true[None])
     out["visibility from the nominal map"] = (dict(fl, c=uv + noise, vis=np.broadcast_to(vis_nom, fl["vis"].shape)),
-                                              False)
-    out["Jacobians at the true pose"] = (fl, True)
-    out["pixels linear in d + Jacobians at the true pose"] = (out["pixels linear in d"][0], True)
+                                              "linear")
+    out["Jacobians at the true pose"] = (fl, "oracle")
+    out["pixels linear in d + Jacobians at the true pose"] = (out["pixels linear in d"][0], "oracle")
+    out["update iterated in the pose (3 linearisations)"] = (fl, "iterated")
+    out["divided-difference update (DD2)"] = (fl, "dd2")
     return out
 
 
@@ -191,11 +280,14 @@ def run_variants(args) -> int:
     print(f"{sc.name} {args.level}, {args.runs} runs x {args.steps} steps; "
           "NEES 6-dof (position 3-dof / rotation 3-dof), mean RMSE m")
     print(f"{'variant':48s}" + "".join(f"{m:>30s}" for m in modes))
-    for name, (f, oracle) in variant_flights(sc, fl, args.seed).items():
+    for name, (f, update) in variant_flights(sc, fl, args.seed).items():
         cells = []
         for m in modes:
+            if update == "dd2" and m != "schmidt":
+                cells.append("-")
+                continue
             n6, rmse, npos, nrot = nees_and_rmse(sc, FilterConfig(gating=False, nis=False, **FILTERS[m]), f,
-                                                 split=True, oracle=oracle)
+                                                 split=True, update=update)
             cells.append(f"{n6:7.2f} ({npos:5.2f}/{nrot:5.2f}) {rmse:6.4f}")
         print(f"{name:48s}" + "".join(f"{c:>30s}" for c in cells), flush=True)
     return 0
