@@ -134,30 +134,45 @@ def test_truth_corners_match_the_fake_vehicle_simulation():
 
 def test_mount_draws_per_iteration():
     """--mount-draws: iteration n's corners are the fake vehicle's seen through its own mount
-    exp(e_n^) T_cv, e_n ~ N(0, diag(mount_error^2)), and the runs differ from the fixed mount's."""
+    exp(e_n^) T_cv, e_n ~ N(0, diag(mount_error^2)); without a mount error (SLS) the run is the
+    fixed-mount run, draw for draw."""
     from estimator import lie
     from link.fakevehicle.scenario import load_scenario, simulate_measurements
 
     sc = load_scenario("3dc")
-    T_cv = mc.mount_draws(sc, 20000, np.random.default_rng(1))
+    T_cv = mc.draw_mounts(sc, 20000, np.random.default_rng(1))
     e = lie.se3_log(T_cv @ lie.se3_inverse(sc.T_cv))
     np.testing.assert_allclose(e.std(0), np.abs(sc.mount_error), rtol=0.03)
     assert np.abs(e.mean(0)).max() < 0.05 * np.abs(sc.mount_error).max()
+    # per-iteration truth = the fake vehicle's, with mounts far apart (up to 70 deg about the
+    # optical axis and 0.4 m); the last one puts the camera 2.5 m behind the wall looking back
+    # (same pixels mirrored, but the tags' backs): each iteration's own camera centre decides
+    # what faces it
     T_bar, _, sizes = sc.tagmap.arrays(sc.tagmap.ids)
     N = 5
+    mounts = lie.se3_exp(np.array([[0.5 * n / N, 0.0, 0.0, 0.0, 0.0, np.radians(70.0) * (n - 2) / 2]
+                                   for n in range(N)])) @ sc.T_cv
+    behind = np.diag([-1.0, 1.0, -1.0, 1.0])
+    behind[2, 3] = 5.0
+    mounts[4] = behind @ sc.T_cv
     T_tags = np.broadcast_to(T_bar, (N,) + T_bar.shape)
     T_true = sc.trajectory.pose(np.linspace(0.0, sc.duration, 50))
-    c, v = mc._TruthCorners(sc.camera, T_cv[:N], T_true, T_tags, sizes).measure(10, 40, 0.0, np.random.default_rng(9))
+    c, v = mc._TruthCorners(sc.camera, mounts, T_true, T_tags, sizes).measure(10, 40, 0.0, np.random.default_rng(9))
     for n in range(N):
-        ref_c, ref_v = simulate_measurements(sc.camera, T_cv[n], T_true[10:40, None], T_tags[None, n], sizes, 0.0,
+        ref_c, ref_v = simulate_measurements(sc.camera, mounts[n], T_true[10:40, None], T_tags[None, n], sizes, 0.0,
                                              np.random.default_rng(9))
         np.testing.assert_array_equal(v[:, n], ref_v[:, 0])
         np.testing.assert_allclose(c[:, n], ref_c[:, 0], rtol=0, atol=1e-9)
-    assert v.mean() > 0.3 and np.abs(c[:, 0] - c[:, 1])[v[:, 0] & v[:, 1]].max() > 1.0   # mounts differ
+    assert v[:, 2].mean() > 0.3 and 0 < v[:, 0].mean() < v[:, 2].mean()        # the turned mounts see less
+    assert not v[:, 4].any()                                                     # backs of the tags
+    p_c = lie.transform_points((mounts[4] @ T_true[10:40, None]) @ T_tags[4][None], np.zeros(3))
+    assert np.mean((p_c[..., 2] > 0) & sc.camera.in_image(sc.camera.project_ideal(p_c))) > 0.3  # but in view
     kw = dict(duration=2.0, filters=("tie",))
     fixed = mc.run_cell(mc.CellSpec("3DC", "single-low", 8, 3, **kw))
     drawn = mc.run_cell(mc.CellSpec("3DC", "single-low", 8, 3, mount_draws=True, **kw))
     assert np.all(fixed["per_iteration"]["tie"]["rmse"] != drawn["per_iteration"]["tie"]["rmse"])
+    sls = [mc.run_cell(mc.CellSpec("SLS", "single-low", 8, 3, mount_draws=d, **kw)) for d in (False, True)]
+    np.testing.assert_array_equal(sls[0]["per_iteration"]["tie"]["rmse"], sls[1]["per_iteration"]["tie"]["rmse"])
 
 
 def test_perfect_map_filters_agree_and_are_consistent(tmp_path):

@@ -422,3 +422,99 @@ def test_diagnostic_updates_match_the_filter_where_the_model_is_nearly_linear():
     np.testing.assert_allclose(np.diagonal(dd2.P, axis1=1, axis2=2), np.diagonal(lin.P, axis1=1, axis2=2), rtol=0.01)
     with pytest.raises(ValueError, match="update must be one of"):
         nees_and_rmse(SC, cfg, fl, update="unscented")
+
+
+def test_iterated_update_restarts_from_the_prior_each_pass():
+    """Three Gauss-Newton passes: each from the same prior (state restored), so the filter
+    counts one update per frame and its variances stay those of the one-pass filter to a
+    few per cent (SLS single-low, nearly linear); without the restore they would shrink by
+    half, and the pose moves toward the last pass's linearisation point."""
+    from tools.nees_diagnostics import UPDATES
+
+    fl = _flight(150, 6, level="single-low", seed=11)
+    cfg = FilterConfig(mode="schmidt", gating=False, nis=False)
+    lin = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=6), fl)
+    it3 = _run(UPDATES["iterated"](SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=6), fl)
+    assert it3.n_updates == lin.n_updates == 150 and isinstance(it3._step, int)
+    r = np.diagonal(it3.P, axis1=1, axis2=2) / np.diagonal(lin.P, axis1=1, axis2=2)
+    assert np.all(np.abs(r - 1.0) < 0.03), r
+    d = lie.se3_log(it3.T_vi @ lie.se3_inverse(lin.T_vi))
+    assert 1e-7 < np.abs(d).max() < 1e-2, d
+    with pytest.raises(ValueError, match="Schmidt"):
+        _run(UPDATES["iterated"](SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="augmented"), batch=6), fl, 2)
+
+
+def _dd2_reference(f, ids, y_meas, vis):
+    """One DD2 Schmidt update written out per filter, loop by loop (on a copy of ``f``)."""
+    B, M = f.batch, len(ids)
+    T_bar, Sigma, _, p_mean = f._joint_tag_arrays(ids)
+    slot = f._find_slots(ids)
+    T = f.T_vi.copy()
+    front = np.array([[np.all(lie.transform_points(f.T_cv @ T[b], p_mean[j])[:, 2] > f.config.min_depth)
+                       for j in range(M)] for b in range(B)])
+    cand = f._enter_tags(ids, slot, vis & front, T_bar, Sigma)
+    D = f.P_joint.shape[-1]
+    h = np.sqrt(3.0)
+    T_out, P_out = [], []
+    for b in range(B):
+        js = [j for j in range(M) if cand[b, j]]
+
+        def y(x):
+            Tp = lie.se3_exp(x[:6]) @ T[b]
+            return np.concatenate([SC.camera.project_ideal(lie.transform_points(
+                f.T_cv @ Tp, p_mean[j] + x[6 + 12 * slot[b, j]:18 + 12 * slot[b, j]].reshape(4, 3))).ravel()
+                for j in js] + [np.zeros(0)])
+
+        P = f.P_joint[b]
+        L = np.linalg.cholesky(P + 1e-12 * np.eye(D))
+        y0 = y(np.zeros(D))
+        ys = [(y(h * L[:, i]), y(-h * L[:, i])) for i in range(D)]
+        S1 = np.stack([(a - c) / (2 * h) for a, c in ys], 1)
+        S2 = np.stack([np.sqrt(2.0) / 6.0 * (a + c - 2 * y0) for a, c in ys], 1)
+        y_bar = y0 + sum(a + c - 2 * y0 for a, c in ys) / 6.0
+        S = S1 @ S1.T + S2 @ S2.T + f.config.sigma_px ** 2 * np.eye(y0.size)
+        K = L @ S1.T @ np.linalg.inv(S)
+        Pn = P - K @ S @ K.T
+        Pn[6:, 6:] = P[6:, 6:]
+        P_out.append(Pn)
+        nu = np.concatenate([y_meas[b, j].ravel() for j in js] + [np.zeros(0)])
+        T_out.append(lie.se3_exp(K[:6] @ (nu - y_bar)) @ T[b])
+    return np.array(T_out), np.array(P_out)
+
+
+def test_divided_difference_update_matches_a_per_filter_reference():
+    """tools/nees_diagnostics.py's batched DD2 update = the same update written per filter, at
+    SLS all-high (where the second-order terms matter), with the filters holding the tags in
+    different slots (each first sees a different tag) and some tags masked."""
+    import copy
+
+    from tools.nees_diagnostics import UPDATES
+
+    B = 3
+    fl = _flight(60, B, level="all-high", seed=4)
+    f = UPDATES["dd2"](SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="schmidt", gating=False, nis=False),
+                       batch=B)
+    f.initialize(fl["T0"], np.broadcast_to(SC.P0, (B, 6, 6)))
+    rng = np.random.default_rng(0)
+    err = [0.0, 0.0, 0.0]
+    for k in range(60):
+        f.predict(DT, fl["v"][k], fl["w"][k], SC.Sigma_twist)
+        vis = fl["vis"][k].copy()
+        if k < 12:
+            only = np.zeros_like(vis)
+            only[np.arange(B), (np.arange(B) + k // 4) % 3] = True
+            vis &= only
+        else:
+            vis &= rng.random(vis.shape) < 0.7
+        if k >= 40:
+            T_ref, P_ref = _dd2_reference(copy.deepcopy(f), tuple(IDS), fl["c"][k], vis)
+        f.update(IDS, fl["c"][k], vis)
+        if k >= 40:
+            d = lie.se3_log(f.T_vi @ lie.se3_inverse(T_ref))
+            err = [max(err[0], np.abs(d).max()), max(err[1], np.abs(f.P_joint - P_ref).max() / np.abs(P_ref).max())]
+    assert len({tuple(r) for r in f.slot_ids}) == B                  # same tags, different slots
+    assert err[0] < 1e-12 and err[1] < 1e-12, err
+    # the second-order terms are there: the update differs from the Jacobian filter's
+    lin = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="schmidt", gating=False, nis=False),
+                      batch=B), fl)
+    assert np.abs(lie.se3_log(lin.T_vi @ lie.se3_inverse(f.T_vi))).max() > 1e-4

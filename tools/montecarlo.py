@@ -232,15 +232,15 @@ def mount_covariance(sc) -> np.ndarray | None:
     return np.diag(e * e) if np.any(e != 0) else None
 
 
-def mount_draws(sc, n: int, rng: np.random.Generator) -> np.ndarray:
+def draw_mounts(sc, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` true mounts exp(e^) T_cv (n, 4, 4), e ~ N(0, :func:`mount_covariance`): the truth of
     ``--mount-draws``, where the mount error is drawn per iteration from the distribution the
     Schmidt filter is told, so the NEES band applies to it (a fixed error shared by all
     iterations is one draw the average cannot average out). No mount error: n nominal mounts."""
     from estimator import lie
 
-    S = mount_covariance(sc)
-    e = np.zeros((n, 6)) if S is None else rng.standard_normal((n, 6)) * np.sqrt(np.diag(S))
+    sigma = np.abs(np.asarray(sc.mount_error, dtype=float))      # mount_covariance = diag(sigma^2)
+    e = rng.standard_normal((n, 6)) * sigma if np.any(sigma != 0) else np.zeros((n, 6))
     return lie.se3_exp(e) @ sc.T_cv
 
 
@@ -319,7 +319,7 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
         T_buf[m][0], P_buf[m][0] = f.T_vi, f.P
     record(0, 1)
     # the 5th child stream exists only for --mount-draws: the default run's numbers are unchanged
-    T_cv_true = mount_draws(sc, N, np.random.default_rng(_stream(spec).spawn(5)[4])) if spec.mount_draws \
+    T_cv_true = draw_mounts(sc, N, np.random.default_rng(_stream(spec).spawn(5)[4])) if spec.mount_draws \
         else sc.T_cv_true
     truth = _TruthCorners(sc.camera, T_cv_true, T_true, T_tags, sizes)
     pnp = np.full((K + 1, N, 3), np.nan) if spec.pnp else None
@@ -592,8 +592,9 @@ def configure(parser) -> None:
                         help="Schmidt filter without the camera-mount consider state (by default it gets "
                              "Sigma_mount = diag(mount_error^2) where the scenario has a mount error)")
     parser.add_argument("--mount-draws", action="store_true",
-                        help="truth: a camera-mount error per iteration from N(0, diag(mount_error^2)), what the "
-                             "Schmidt filter is told, instead of the scenario's one fixed error (docs/results.md)")
+                        help="truth: a camera-mount error per iteration from N(0, diag(mount_error^2)) (the "
+                             "Schmidt filter's Sigma_mount unless --no-mount-consider) instead of the scenario's "
+                             "one fixed error (docs/results.md)")
     parser.add_argument("--schmidt-consider", choices=("corners", "pose"), default="corners",
                         help="Schmidt filter's tag consider states: the corners' displacements with the moments "
                              "of the exact map (default) or eps_tau to first order (docs/schmidt.md)")

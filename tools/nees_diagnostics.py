@@ -1,7 +1,9 @@
 """Where does the filters' remaining over-confidence come from? NEES by error kind.
 
     python tools/nees_diagnostics.py [--runs 100] [--steps 600] [--seed 5] [--modes ...]
-    python tools/nees_diagnostics.py --variants [--scenario 3dc] [--level extreme] [--runs 400] [--steps 1800]
+    python tools/nees_diagnostics.py --variants [--scenario 3dc] [--level extreme] [--runs 100] [--steps 600]
+
+(docs/results.md runs the variants with --runs 400 --steps 1800, the Monte Carlo's size.)
 
 SLS flights (no video: simulated corners), B runs each, tags perturbed once per run by one
 kind of installation error at a time (stated in each tag's own frame, about its centre),
@@ -24,11 +26,12 @@ second-order divided-difference update (:class:`_DividedDifferenceEKF`, corner f
 from __future__ import annotations
 
 import argparse
+import copy
 
 import numpy as np
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, UpdateResult, _project_flat
+from estimator.ekf import FilterConfig, TagEKF, UpdateResult, _project_flat, _sym
 from estimator.tagmap import covariance_tag_to_world, tag_corners
 from link.fakevehicle.scenario import (InstallSpec, install_sigma, load_scenario, sample_tag_poses,
                                        simulate_measurements, tagmap_with_install)
@@ -82,16 +85,19 @@ class _IteratedEKF(_OracleEKF):
     prior mean (re-linearising them at one frame's posterior was tried: far worse)."""
 
     iterations = 3
-    _STATE = ("P_joint", "T_vi", "slot_ids", "slot_seen", "_step", "n_updates", "n_gated", "n_behind",
-              "n_marginalised")
+    # everything the joint update changes (TagEKF._update_joint, _enter_tags)
+    _STATE = ("P_joint", "T_vi", "T_it_hat", "slot_ids", "slot_seen", "_step", "n_updates", "n_gated",
+              "n_behind", "n_marginalised")
 
     def _update_joint(self, ids, y_meas, vis):
-        prior = {k: np.copy(getattr(self, k)) for k in self._STATE}
+        if self.config.mode != "schmidt":
+            raise ValueError(f"_IteratedEKF: a Schmidt filter, got mode {self.config.mode!r}")
+        prior = {k: copy.deepcopy(getattr(self, k)) for k in self._STATE}
         self.T_star = self.T_vi.copy()
         for i in range(self.iterations):
             if i:
                 for k, v in prior.items():
-                    setattr(self, k, np.copy(v) if isinstance(v, np.ndarray) else v.item())
+                    setattr(self, k, copy.deepcopy(v))
             res = super()._update_joint(ids, y_meas, vis)
             self.T_star = self.T_vi.copy()
         return res
@@ -110,20 +116,22 @@ class _DividedDifferenceEKF(TagEKF):
     h2 = 3.0
 
     def _update_joint(self, ids, y_meas, vis):
-        if not self.corners or self.has_mount:
-            raise ValueError("_DividedDifferenceEKF: corner consider states without a mount state only")
+        if not self.corners or self.has_mount or self.config.gating:
+            raise ValueError("_DividedDifferenceEKF: corner consider states, no mount state, no gating only")
         B, M = self.batch, len(ids)
         T_bar, Sigma, _, p_mean = self._joint_tag_arrays(ids)
         slot = self._find_slots(ids)
         T = self.T_vi
-        Z = lie.transform_points(self.T_cv @ T[:, None, None], p_mean[None])[..., 2]     # (B, M, 4)
-        front = (Z > self.config.min_depth).all(-1)
+        Z = _project_flat(T[:, :3, :3], T[:, :3, 3], p_mean.reshape(-1, 3), self.T_cv[:3, :3], self.T_cv[:3, 3],
+                          self.camera.K)[1]
+        front = (Z.reshape(B, M, 4) > self.config.min_depth).all(-1)
         cand = self._enter_tags(ids, slot, vis & front, T_bar, Sigma)
         self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
         self._step += 1
         Pj = self.P_joint
         D = Pj.shape[-1]
         h = np.sqrt(self.h2)
+        # a corner block has rank 6 of 12 (four corners of one rigid tag): 1e-12 (1 um^2) jitter
         Lt = np.swapaxes(np.linalg.cholesky(Pj + 1e-12 * np.eye(D)), -1, -2)          # rows: columns of L
         dev = np.concatenate([np.zeros((B, 1, D)), h * Lt, -h * Lt], axis=1)           # (B, 2D + 1, D)
         n = dev.shape[1]
@@ -144,9 +152,10 @@ class _DividedDifferenceEKF(TagEKF):
         nu = np.where(cand[..., None], y_meas.reshape(B, M, 8) - y_bar, 0.0).reshape(B, 8 * M)
         P_new = Pj - K @ np.swapaxes(Pxy, -1, -2)
         P_new[:, 6:, 6:] = Pj[:, 6:, 6:]
-        self.P_joint = 0.5 * (P_new + np.swapaxes(P_new, -1, -2))
+        self.P_joint = _sym(P_new)
         self.T_vi = lie.se3_exp((K[:, :6] @ nu[..., None])[..., 0]) @ T
         self.n_updates += 1
+        self.n_behind += int((vis & ~front).sum())
         return UpdateResult(cand, np.zeros_like(cand), np.full((B, M), np.nan), vis & ~front, ids=list(ids))
 
 
@@ -159,7 +168,7 @@ def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, update: 
     also the position and rotation 3-dof NEES; ``update`` (:data:`UPDATES`, all but "linear"
     "schmidt" only): "oracle" Jacobians at the true pose (:class:`_OracleEKF`), "iterated"
     Gauss-Newton in the pose (:class:`_IteratedEKF`), "dd2" the divided-difference update
-    (:class:`_DividedDifferenceEKF`)."""
+    (:class:`_DividedDifferenceEKF`: corner consider states, no mount state, no gating)."""
     if update not in UPDATES:
         raise ValueError(f"nees_and_rmse: update must be one of {', '.join(UPDATES)}, got {update!r}")
     if update != "linear" and cfg.mode != "schmidt":
