@@ -19,7 +19,9 @@ way at a time to take one nonlinearity out (:func:`variant_flights`): the tags m
 displacement at the true pose (no projection curvature in d); which tags are measured
 decided from the nominal map (no selection by the displacement); the filter's Jacobians
 taken at the true pose (an oracle: no linearisation error in the pose, nor in the pose x tag
-cross term; diagnostics only: the oracle needs the truth). Two more rows keep the truth and
+cross term; diagnostics only: the oracle needs the truth); the linear pixels and the oracle
+together, then also with the nominal map's visibility (a truth linear in pose and
+displacement, measured regardless of the displacement). Two more rows keep the truth and
 change the update: iterated in the pose (Gauss-Newton, :class:`_IteratedEKF`) and the
 second-order divided-difference update (:class:`_DividedDifferenceEKF`, corner filter only).
 """
@@ -274,6 +276,9 @@ def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
                                               "linear")
     out["Jacobians at the true pose"] = (fl, "oracle")
     out["pixels linear in d + Jacobians at the true pose"] = (out["pixels linear in d"][0], "oracle")
+    vis_n = out["visibility from the nominal map"][0]["vis"]
+    out["... + visibility from the nominal map"] = (dict(fl, c=np.where(vis_n[..., None, None], ylin + noise, 0.0),
+                                                         vis=vis_n), "oracle")
     out["update iterated in the pose (3 linearisations)"] = (fl, "iterated")
     out["divided-difference update (DD2)"] = (fl, "dd2")
     return out
