@@ -348,26 +348,38 @@ def corner_displacement_moments(T_it, Sigma_tau, size, points: int = 4):
     single = T_it.ndim == 2
     T_it, Sigma = T_it.reshape(-1, 4, 4), Sigma.reshape(-1, 6, 6)
     size = np.broadcast_to(np.asarray(size, dtype=float), (len(T_it),))
-    x, w = np.polynomial.hermite_e.hermegauss(int(points))
-    w = w / w.sum()
     mean, cov = np.zeros((len(T_it), 4, 3)), np.zeros((len(T_it), 12, 12))
     for m in range(len(T_it)):
-        lam, V = np.linalg.eigh(_sym(Sigma[m]))
-        keep = lam > 1e-12 * max(lam.max(), 0.0)
-        if not keep.any():
+        nodes = corner_displacement_nodes(T_it[m], Sigma[m], size[m], points)
+        if nodes is None:
             continue
-        L = V[:, keep] * np.sqrt(lam[keep])
-        r = L.shape[1]
-        z = np.stack(np.meshgrid(*([x] * r), indexing="ij"), -1).reshape(-1, r)
-        wz = np.prod(np.stack(np.meshgrid(*([w] * r), indexing="ij"), -1).reshape(-1, r), axis=1)
-        E = lie.se3_exp(z @ L.T)                                                  # (n, 4, 4)
-        p = tag_corners(size[m]) @ T_it[m, :3, :3].T + T_it[m, :3, 3]               # (4, 3)
-        d = (np.einsum("nij,kj->nki", E[:, :3, :3], p) + E[:, None, :3, 3] - p).reshape(-1, 12)
+        d, wz = nodes[0].reshape(-1, 12), nodes[1]
         mu = wz @ d
         dc = d - mu
         mean[m] = mu.reshape(4, 3)
         cov[m] = _sym((dc * wz[:, None]).T @ dc)
     return (mean[0], cov[0]) if single else (mean, cov)
+
+
+def corner_displacement_nodes(T_it, Sigma_tau, size, points: int = 4):
+    """The quadrature of :func:`corner_displacement_moments` for one tag: the corner
+    displacements d (n, 4, 3) = exp(eps^) p_k - p_k at the Gauss-Hermite nodes eps = L z
+    (``points`` per axis over the r = rank(Sigma_tau) directions, n = points^r) and their
+    weights (n,) (sum 1); None when Sigma_tau = 0."""
+    lam, V = np.linalg.eigh(_sym(np.asarray(Sigma_tau, dtype=float)))
+    keep = lam > 1e-12 * max(lam.max(), 0.0)
+    if not keep.any():
+        return None
+    x, w = np.polynomial.hermite_e.hermegauss(int(points))
+    w = w / w.sum()
+    L = V[:, keep] * np.sqrt(lam[keep])
+    r = L.shape[1]
+    z = np.stack(np.meshgrid(*([x] * r), indexing="ij"), -1).reshape(-1, r)
+    wz = np.prod(np.stack(np.meshgrid(*([w] * r), indexing="ij"), -1).reshape(-1, r), axis=1)
+    E = lie.se3_exp(z @ L.T)                                                      # (n, 4, 4)
+    T_it = np.asarray(T_it, dtype=float)
+    p = tag_corners(float(size)) @ T_it[:3, :3].T + T_it[:3, 3]                     # (4, 3)
+    return np.einsum("nij,kj->nki", E[:, :3, :3], p) + E[:, None, :3, 3] - p, wz
 
 
 # =============================================================================== filter

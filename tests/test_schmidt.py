@@ -518,3 +518,41 @@ def test_divided_difference_update_matches_a_per_filter_reference():
     lin = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, FilterConfig(mode="schmidt", gating=False, nis=False),
                       batch=B), fl)
     assert np.abs(lie.se3_log(lin.T_vi @ lie.se3_inverse(f.T_vi))).max() > 1e-4
+
+
+def test_quadratic_consider_pieces_and_perfect_map():
+    """tools/nees_diagnostics.py's quadratic consider states: the pinhole Hessian is the
+    finite-difference one; the moments of [dd; vech(dd dd^T) - S] are those of 200 000 samples
+    of the exact map (10 deg, 5 cm); with a perfect map the filter is the Schmidt filter."""
+    from tools.nees_diagnostics import UPDATES, _VECH, pinhole_hessian, quadratic_corner_moments
+
+    T_ci = SC.T_cv @ lie.se3_inverse(SC.trajectory.pose(np.array([3.0]))[0])
+    p = T_BAR[1, :3, 3] + np.array([0.05, 0.02, -0.03])
+    H = pinhole_hessian(SC.camera.K, T_ci, p)
+    grad = lambda q: numerical_jacobian(lambda x: SC.camera.project_ideal(lie.transform_points(T_ci, x)), q, 1e-4)
+    H_fd = numerical_jacobian(lambda q: grad(q), p, 1e-4).reshape(2, 3, 3)
+    np.testing.assert_allclose(H, H_fd, rtol=1e-4, atol=1e-4 * np.abs(H).max())
+
+    S = np.diag([0.05, 0.05, 0.05, *np.radians([10.0, 10.0, 10.0])]) ** 2
+    mu, S_k, C = quadratic_corner_moments(T_BAR[1], S, 0.165)
+    rng = np.random.default_rng(2)
+    eps = rng.standard_normal((200000, 6)) * np.sqrt(np.diag(S))
+    from estimator.tagmap import tag_corners
+
+    pc = tag_corners(0.165) @ T_BAR[1, :3, :3].T + T_BAR[1, :3, 3]
+    d = np.einsum("nij,kj->nki", lie.se3_exp(eps)[:, :3, :3], pc) + lie.se3_exp(eps)[:, None, :3, 3] - pc
+    dd = d - d.mean(0)
+    z = np.stack([dd[..., a] * dd[..., b] - (dd[..., a] * dd[..., b]).mean(0) for a, b in _VECH], -1)
+    x = np.concatenate([dd.reshape(-1, 12), z.reshape(-1, 24)], 1)
+    C_mc = np.cov(x.T)
+    se = np.sqrt((np.einsum("ni,nj->nij", x, x) ** 2).mean(0) / len(x))      # sampling sd of each entry (roughly)
+    np.testing.assert_allclose(mu, d.mean(0), atol=4 * d.std(0).max() / np.sqrt(len(d)))
+    assert np.all(np.abs(C - C_mc) < 5 * se + 1e-12), np.abs(C - C_mc).max()
+
+    fl = simulate_flights(SC, SC.install["all-high"], 100, 8, seed=1)
+    perfect = tagmap_with_install(SC.tagmap, None)
+    cfg = FilterConfig(mode="schmidt", gating=False, nis=False)
+    q = _run(UPDATES["quadratic"](SC.camera, perfect, SC.T_cv, cfg, batch=8), fl)
+    lin = _run(TagEKF(SC.camera, perfect, SC.T_cv, cfg, batch=8), fl)
+    np.testing.assert_allclose(q.T_vi, lin.T_vi, atol=1e-10)
+    np.testing.assert_allclose(q.P, lin.P, rtol=1e-8, atol=1e-14)

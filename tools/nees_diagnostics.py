@@ -22,8 +22,9 @@ taken at the true pose (an oracle: no linearisation error in the pose, nor in th
 cross term; diagnostics only: the oracle needs the truth); the linear pixels and the oracle
 together, then also with the nominal map's visibility (a truth linear in pose and
 displacement, measured regardless of the displacement). Two more rows keep the truth and
-change the update: iterated in the pose (Gauss-Newton, :class:`_IteratedEKF`) and the
-second-order divided-difference update (:class:`_DividedDifferenceEKF`, corner filter only).
+change the update: iterated in the pose (Gauss-Newton, :class:`_IteratedEKF`), the
+second-order divided-difference update (:class:`_DividedDifferenceEKF`) and consider states
+quadratic in the displacement (:class:`_QuadraticConsiderEKF`; both corner filter only).
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ import copy
 import numpy as np
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, UpdateResult, _project_flat, _sym
+from estimator.ekf import FilterConfig, TagEKF, UpdateResult, _project_flat, _sym, corner_displacement_nodes
 from estimator.tagmap import covariance_tag_to_world, tag_corners
 from link.fakevehicle.scenario import (InstallSpec, install_sigma, load_scenario, sample_tag_poses,
                                        simulate_measurements, tagmap_with_install)
@@ -161,8 +162,117 @@ class _DividedDifferenceEKF(TagEKF):
         return UpdateResult(cand, np.zeros_like(cand), np.full((B, M), np.nan), vis & ~front, ids=list(ids))
 
 
+#: vech order of a corner's 3x3 displacement outer product
+_VECH = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def quadratic_corner_moments(T_it, Sigma_tau, size, points: int = 5):
+    """Per tag: E[d] (4, 3), the corners' displacement covariances S_k (4, 3, 3), and the
+    covariance (36, 36) of s = [dd (12); z (24)], dd = d - E[d], z_k = vech(dd_k dd_k^T - S_k)
+    (:data:`_VECH` order, corner by corner), on the exact map by the quadrature of
+    :func:`estimator.ekf.corner_displacement_nodes` (``points`` per axis: z is of degree 2)."""
+    nodes = corner_displacement_nodes(T_it, Sigma_tau, size, points)
+    if nodes is None:
+        return np.zeros((4, 3)), np.zeros((4, 3, 3)), np.zeros((36, 36))
+    d, wz = nodes
+    mu = np.einsum("n,nki->ki", wz, d)
+    dd = d - mu
+    S_k = np.einsum("n,nki,nkj->kij", wz, dd, dd)
+    z = np.stack([dd[..., a] * dd[..., b] - S_k[None, :, a, b] for a, b in _VECH], -1)       # (n, 4, 6)
+    x = np.concatenate([dd.reshape(-1, 12), z.reshape(-1, 24)], axis=1)
+    return mu, S_k, _sym((x * wz[:, None]).T @ x)
+
+
+def pinhole_hessian(K, T_ci, p) -> np.ndarray:
+    """Second derivatives (..., 2, 3, 3) of the ideal pixel of world point p (..., 3) seen
+    from T_ci (..., 4, 4) (broadcast): with c = R_ci p + t_ci, u = (fx c_x + s c_y) / c_z + cx
+    and v = fy c_y / c_z + cy, H = R_ci^T (d^2 [u, v] / dc^2) R_ci."""
+    T_ci = np.asarray(T_ci, dtype=float)
+    R = T_ci[..., :3, :3]
+    c = lie.transform_points(T_ci, p)
+    iz2, iz3 = 1.0 / c[..., 2] ** 2, 1.0 / c[..., 2] ** 3
+    H = np.zeros(c.shape[:-1] + (2, 3, 3))
+    for r, terms in ((0, ((0, K[0, 0]), (1, K[0, 1]))), (1, ((1, K[1, 1]),))):
+        for a, f in terms:                              # f c_a / c_z: d2 / dc_a dc_z and d2 / dc_z^2
+            H[..., r, a, 2] -= f * iz2
+            H[..., r, 2, a] -= f * iz2
+            H[..., r, 2, 2] += 2.0 * f * c[..., a] * iz3
+    return np.einsum("...ai,...rac,...cj->...rij", R, H, R)
+
+
+class _QuadraticConsiderEKF(TagEKF):
+    """A Schmidt filter whose consider slot carries, besides a tag's corner displacements dd
+    (12), their squares z_k = vech(dd_k dd_k^T - S_k) (24; :func:`quadratic_corner_moments`):
+    the pixels to second order in the displacement, y_k = pi(p_k + E[d_k]) + 1/2 tr(H_k S_k)
+    + J_k dd_k + Hz_k z_k, with H_k = R_ci^T (d^2 pi / dc^2) R_ci the pinhole's Hessian in the
+    world point, are linear in (dd, z), and z is as fixed over the flight as dd, so the
+    curvature term is a consider state like the displacement instead of fresh noise. Stacked
+    update, no gating, no mount state (diagnostics only)."""
+
+    SLOT = 36
+
+    def __init__(self, camera, tagmap, T_cv, config=None, batch: int = 1):
+        super().__init__(camera, tagmap, T_cv, config, batch)
+        if not self.corners or self.has_mount or self.config.gating:
+            raise ValueError("_QuadraticConsiderEKF: corner consider states, no mount state, no gating only")
+        self.slot_dim = self.SLOT
+        D = 6 + self.SLOT * self.n_slots
+        self.P_joint = np.zeros((self.batch, D, D))
+        self._quad: dict[int, tuple] = {}
+
+    def _quadratic(self, tag_id: int):
+        hit = self._quad.get(tag_id)
+        if hit is None:
+            t = self.tagmap[tag_id]
+            hit = self._quad[tag_id] = quadratic_corner_moments(t.T_it, t.Sigma, t.size)
+        return hit
+
+    def _update_joint(self, ids, y_meas, vis):
+        B, M = self.batch, len(ids)
+        T_bar, _, _, p_mean = self._joint_tag_arrays(ids)             # p_mean: nominal + E[d]
+        S_k = np.stack([self._quadratic(i)[1] for i in ids])           # (M, 4, 3, 3)
+        Sigma = np.stack([self._quadratic(i)[2] for i in ids])         # (M, 36, 36)
+        slot = self._find_slots(ids)
+        T = self.T_vi
+        y0, Z, G = _project_flat(T[:, :3, :3], T[:, :3, 3], p_mean.reshape(-1, 3), self.T_cv[:3, :3],
+                                 self.T_cv[:3, 3], self.camera.K)
+        front = (Z.reshape(B, M, 4) > self.config.min_depth).all(-1)
+        cand = self._enter_tags(ids, slot, vis & front, T_bar, Sigma)
+        self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
+        self._step += 1
+        Hp = pinhole_hessian(self.camera.K, (self.T_cv @ T)[:, None, None], p_mean[None])  # (B, M, 4, 2, 3, 3)
+        y_pred = y0.reshape(B, M, 4, 2) + 0.5 * np.einsum("bmkrij,mkij->bmkr", Hp, S_k)
+        J = G.reshape(B, M, 4, 2, 6)[..., :3] @ T[:, None, None, :3, :3]                  # d y_k / d p_k
+        Hz = np.stack([(0.5 if a == b else 1.0) * Hp[..., a, b] for a, b in _VECH], -1)    # (B, M, 4, 2, 6)
+        E = np.zeros((B, M, 4, 2, self.SLOT))
+        for k in range(4):
+            E[:, :, k, :, 3 * k:3 * k + 3] = J[:, :, k]
+            E[:, :, k, :, 12 + 6 * k:18 + 6 * k] = Hz[:, :, k]
+        D = self.P_joint.shape[-1]
+        Hs = np.zeros((B, M, 8, D))
+        Hs[..., :6] = G.reshape(B, M, 8, 6)
+        b_i, j_i = np.nonzero(cand)
+        cols = 6 + self.SLOT * slot[b_i, j_i, None] + np.arange(self.SLOT)
+        Hs[b_i[:, None, None], j_i[:, None, None], np.arange(8)[None, :, None], cols[:, None, :]] = \
+            E.reshape(B, M, 8, self.SLOT)[b_i, j_i]
+        Hs = (Hs * cand[..., None, None]).reshape(B, 8 * M, D)
+        nu = np.where(cand[..., None], y_meas.reshape(B, M, 8) - y_pred.reshape(B, M, 8), 0.0).reshape(B, 8 * M)
+        Pj = self.P_joint
+        PHt = Pj @ np.swapaxes(Hs, -1, -2)
+        S = Hs @ PHt + self.config.sigma_px ** 2 * np.eye(8 * M)
+        Kg = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)
+        P_new = Pj - Kg @ np.swapaxes(PHt, -1, -2)
+        P_new[:, 6:, 6:] = Pj[:, 6:, 6:]
+        self.P_joint = _sym(P_new)
+        self.T_vi = lie.se3_exp((Kg[:, :6] @ nu[..., None])[..., 0]) @ T
+        self.n_updates += 1
+        self.n_behind += int((vis & ~front).sum())
+        return UpdateResult(cand, np.zeros_like(cand), np.full((B, M), np.nan), vis & ~front, ids=list(ids))
+
+
 #: Schmidt update variants of :func:`nees_and_rmse`: "linear" is the filter's own.
-UPDATES = {"linear": TagEKF, "oracle": _OracleEKF, "iterated": _IteratedEKF, "dd2": _DividedDifferenceEKF}
+UPDATES = {"linear": TagEKF, "oracle": _OracleEKF, "iterated": _IteratedEKF, "dd2": _DividedDifferenceEKF,
+           "quadratic": _QuadraticConsiderEKF}
 
 
 def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, update: str = "linear"):
@@ -170,7 +280,9 @@ def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, update: 
     also the position and rotation 3-dof NEES; ``update`` (:data:`UPDATES`, all but "linear"
     "schmidt" only): "oracle" Jacobians at the true pose (:class:`_OracleEKF`), "iterated"
     Gauss-Newton in the pose (:class:`_IteratedEKF`), "dd2" the divided-difference update
-    (:class:`_DividedDifferenceEKF`: corner consider states, no mount state, no gating)."""
+    (:class:`_DividedDifferenceEKF`: corner consider states, no mount state, no gating),
+    "quadratic" consider states quadratic in the displacement (:class:`_QuadraticConsiderEKF`,
+    same restrictions)."""
     if update not in UPDATES:
         raise ValueError(f"nees_and_rmse: update must be one of {', '.join(UPDATES)}, got {update!r}")
     if update != "linear" and cfg.mode != "schmidt":
@@ -281,6 +393,7 @@ def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
                                                          vis=vis_n), "oracle")
     out["update iterated in the pose (3 linearisations)"] = (fl, "iterated")
     out["divided-difference update (DD2)"] = (fl, "dd2")
+    out["quadratic consider states (second order in d, fixed)"] = (fl, "quadratic")
     return out
 
 
@@ -297,7 +410,7 @@ def run_variants(args) -> int:
     for name, (f, update) in variant_flights(sc, fl, args.seed).items():
         cells = []
         for m in modes:
-            if update == "dd2" and m != "schmidt":
+            if update in ("dd2", "quadratic") and m != "schmidt":
                 cells.append("-")
                 continue
             n6, rmse, npos, nrot = nees_and_rmse(sc, FilterConfig(gating=False, nis=False, **FILTERS[m]), f,
