@@ -106,6 +106,21 @@ class _IteratedEKF(_OracleEKF):
         return res
 
 
+def _schmidt_step(f: TagEKF, Pxy, S, nu, used, behind, ids) -> UpdateResult:
+    """The stacked Schmidt step of the diagnostic updates, given the joint state's cross
+    covariance with the stacked pixels Pxy (B, D, m), their covariance S (B, m, m) and the
+    innovation nu (B, m): the optimal update of P_pp and P_pe, P_ee put back to the prior, the
+    pose moved by the gain's pose rows (the filter's left perturbation)."""
+    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(Pxy, -1, -2)), -1, -2)
+    P = f.P_joint - K @ np.swapaxes(Pxy, -1, -2)
+    P[:, 6:, 6:] = f.P_joint[:, 6:, 6:]
+    f.P_joint = _sym(P)
+    f.T_vi = lie.se3_exp((K[:, :6] @ nu[..., None])[..., 0]) @ f.T_vi
+    f.n_updates += 1
+    f.n_behind += int(behind.sum())
+    return UpdateResult(used, np.zeros_like(used), np.full(used.shape, np.nan), behind, ids=list(ids))
+
+
 class _DividedDifferenceEKF(TagEKF):
     """A Schmidt filter (corner consider states, no mount state) with the second-order
     divided-difference update (DD2, Norgaard et al. 2000) in place of the Jacobians: 2D + 1
@@ -150,16 +165,8 @@ class _DividedDifferenceEKF(TagEKF):
         S2 = np.where(c, curv * np.sqrt(self.h2 - 1.0) / (2.0 * self.h2), 0.0).reshape(B, D, 8 * M)
         y_bar = y0 + curv.sum(1) / (2.0 * self.h2)
         S = np.swapaxes(S1, -1, -2) @ S1 + np.swapaxes(S2, -1, -2) @ S2 + self.config.sigma_px ** 2 * np.eye(8 * M)
-        Pxy = np.swapaxes(Lt, -1, -2) @ S1
-        K = np.swapaxes(np.linalg.solve(S, np.swapaxes(Pxy, -1, -2)), -1, -2)
         nu = np.where(cand[..., None], y_meas.reshape(B, M, 8) - y_bar, 0.0).reshape(B, 8 * M)
-        P_new = Pj - K @ np.swapaxes(Pxy, -1, -2)
-        P_new[:, 6:, 6:] = Pj[:, 6:, 6:]
-        self.P_joint = _sym(P_new)
-        self.T_vi = lie.se3_exp((K[:, :6] @ nu[..., None])[..., 0]) @ T
-        self.n_updates += 1
-        self.n_behind += int((vis & ~front).sum())
-        return UpdateResult(cand, np.zeros_like(cand), np.full((B, M), np.nan), vis & ~front, ids=list(ids))
+        return _schmidt_step(self, np.swapaxes(Lt, -1, -2) @ S1, S, nu, cand, vis & ~front, ids)
 
 
 #: vech order of a corner's 3x3 displacement outer product
@@ -257,17 +264,9 @@ class _QuadraticConsiderEKF(TagEKF):
             E.reshape(B, M, 8, self.SLOT)[b_i, j_i]
         Hs = (Hs * cand[..., None, None]).reshape(B, 8 * M, D)
         nu = np.where(cand[..., None], y_meas.reshape(B, M, 8) - y_pred.reshape(B, M, 8), 0.0).reshape(B, 8 * M)
-        Pj = self.P_joint
-        PHt = Pj @ np.swapaxes(Hs, -1, -2)
-        S = Hs @ PHt + self.config.sigma_px ** 2 * np.eye(8 * M)
-        Kg = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)
-        P_new = Pj - Kg @ np.swapaxes(PHt, -1, -2)
-        P_new[:, 6:, 6:] = Pj[:, 6:, 6:]
-        self.P_joint = _sym(P_new)
-        self.T_vi = lie.se3_exp((Kg[:, :6] @ nu[..., None])[..., 0]) @ T
-        self.n_updates += 1
-        self.n_behind += int((vis & ~front).sum())
-        return UpdateResult(cand, np.zeros_like(cand), np.full((B, M), np.nan), vis & ~front, ids=list(ids))
+        PHt = self.P_joint @ np.swapaxes(Hs, -1, -2)
+        return _schmidt_step(self, PHt, Hs @ PHt + self.config.sigma_px ** 2 * np.eye(8 * M), nu, cand,
+                             vis & ~front, ids)
 
 
 #: Schmidt update variants of :func:`nees_and_rmse`: "linear" is the filter's own.
