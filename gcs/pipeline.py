@@ -29,7 +29,12 @@ STATES = (WAITING, INITIALIZING, TRACKING, COASTING, LOST)
 
 
 class TwistBuffer:
-    """Time-ordered body twists on the vehicle clock, integrated as a zero-order hold."""
+    """Time-ordered body twists on the vehicle clock, integrated as a zero-order hold.
+
+    The estimator prunes what it has integrated (:meth:`prune`); while it is not tracking
+    (waiting for tags, lost) nothing is integrated, so :meth:`add` itself keeps no more than
+    ``2 horizon_s`` behind the newest sample (plus the one held at that cut): telemetry
+    streaming for hours with no tag in view takes bounded memory."""
 
     def __init__(self, horizon_s: float = 5.0):
         self._t: list[int] = []
@@ -43,6 +48,10 @@ class TwistBuffer:
         i = bisect.bisect_right(self._t, tw.time_us)
         self._t.insert(i, tw.time_us)
         self._tw.insert(i, tw)
+        i = bisect.bisect_right(self._t, self._t[-1] - 2 * self.horizon_us) - 1
+        if i > 0:
+            del self._t[:i]
+            del self._tw[:i]
 
     def latest_time(self) -> int | None:
         return self._t[-1] if self._t else None

@@ -136,6 +136,20 @@ def test_twist_buffer_zero_order_hold_and_staleness():
     assert stale[0][3] and not np.any(stale[0][1])
 
 
+def test_twist_buffer_stays_bounded_without_pruning():
+    """Ten minutes of 50 Hz telemetry with the estimator never integrating (no tag in view):
+    the buffer keeps the last 2 horizons (10 s) plus the sample held at the cut, and still
+    integrates the recent past."""
+    buf = TwistBuffer()
+    for k in range(30000):
+        buf.add(Twist(1_000_000 + 20_000 * k, [k * 1e-4, 0, 0], [0, 0, 0], "a"))
+    assert len(buf._t) <= 502 and buf._t[0] <= buf._t[-1] - 2 * buf.horizon_us
+    t_end = buf.latest_time()
+    segs = buf.segments(t_end - 1_000_000, t_end, timeout_us=100_000)
+    assert len(segs) == 50 and not any(s[3] for s in segs)
+    assert abs(segs[0][1][0] - (29999 - 50) * 1e-4) < 1e-12
+
+
 def test_tracking_search_boxes_match_full_frame_detection():
     """With rendered frames: searching only around the predicted tags gives the estimates of
     full-frame detection, and it is actually used."""

@@ -8,7 +8,10 @@ Per resolution, one SLS flight at 30 fps: per-frame processing time in the servi
 autopilot side, on the vehicle clock), the estimate rate, and the service process's memory
 (RSS) at the start and end of the steady part of the flight. Use ``--duration 600`` for
 the 10-minute soak. Targets on a 2-core machine: processing <= 8 ms median, end to end
-<= 50 ms median, sustained 30 fps, no memory growth.
+<= 50 ms median, sustained 30 fps, no memory growth. ``--trace-memory`` also traces Python's
+own allocations (tracemalloc, which slows the service down: timings are then not
+representative) and prints the traced heap at 25 % and 95 % of the flight and where it grew,
+to tell growth of Python objects from growth in native libraries.
 """
 from __future__ import annotations
 
@@ -61,7 +64,12 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--resolutions", default="856x480,1280x720")
     ap.add_argument("--mode", default="tie")
+    ap.add_argument("--trace-memory", action="store_true", help="trace Python allocations (tracemalloc)")
     args = ap.parse_args(argv)
+    if args.trace_memory:
+        import tracemalloc
+
+        tracemalloc.start()
     from gcs.demo import fly
 
     rows = []
@@ -70,15 +78,27 @@ def main(argv=None) -> int:
         w, h = (int(x) for x in res_s.lower().split("x"))
         mem = []
         elapsed = [0.0]
+        snaps = {}
 
         def monitor(_svc):
             elapsed[0] += 0.5
             mem.append((elapsed[0], _rss_mb()))
+            if args.trace_memory:
+                for mark in (0.25 * args.duration, 0.95 * args.duration):
+                    if mark not in snaps and elapsed[0] >= mark:
+                        snaps[mark] = tracemalloc.take_snapshot()
 
         print(f"flying {args.duration:.0f} s at {w}x{h} ...", file=sys.stderr)
         r = fly(scenario_at(w, h, work), duration=args.duration, mode=args.mode, log=lambda *_: None, monitor=monitor)
         t = r["timing"]
         v = r["vehicle"]
+        if len(snaps) == 2:
+            (t0, a), (t1, b) = sorted(snaps.items())
+            traced = [sum(st.size for st in x.statistics("filename")) / 1e6 for x in (a, b)]
+            print(f"\n{w}x{h}: Python heap (tracemalloc) {traced[0]:.1f} MB at {t0:.0f} s, {traced[1]:.1f} MB at "
+                  f"{t1:.0f} s; largest changes:")
+            for st in b.compare_to(a, "lineno")[:5]:
+                print(f"  {st.size_diff / 1e3:+8.0f} kB  {st.traceback[0]}")
         steady = [m for (tt, m) in mem if tt >= min(10.0, args.duration / 3)]
         rows.append(dict(
             res=f"{w}x{h}", frames=v["frames_sent"], est=v.get("estimates", 0), rate=v.get("rate_hz", 0.0),
