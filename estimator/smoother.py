@@ -496,6 +496,7 @@ class OnlineAudit:
         self.n_runs = 0
         self.n_failed = 0
         self.n_restarts = 0
+        self.n_gaps = 0
         self._hint_seen: dict[int, float] = {}   # id -> last time it was in looking_moved
         self._suspects: list[int] = []
 
@@ -510,7 +511,11 @@ class OnlineAudit:
         frame. So the window restarts at this frame and the last result, which may blame a
         neighbour, is dropped; the next audit sees the site as it is now, with the ids of the
         latest frame as its first suspects (``audit_flight(suspects=...)``). An id that has not
-        been there for ``window_s`` is forgotten, so its return restarts the window again."""
+        been there for ``window_s`` is forgotten, so its return restarts the window again.
+
+        A frame whose ``segments`` do not span the time since the window's last frame (to 1 ms)
+        also starts a new window (``n_gaps``): frames the service skipped, a re-initialisation
+        or a coasting stretch in between would otherwise be read as an interval without motion."""
         cur = {int(i) for i in looking_moved}
         new = cur - set(self._hint_seen)
         for i in cur:
@@ -523,6 +528,12 @@ class OnlineAudit:
             self.last = None
             self.last_run = float(time_s)
             self.n_restarts += 1
+        if self.frames and abs(sum(float(seg[0]) for seg in segments) - (time_s - self.frames[-1].time)) > 1e-3:
+            # the segments do not cover the time since the window's last frame (frames the
+            # service skipped, a re-initialisation, coasting in between): the smoother would
+            # take the missing interval for no motion, so a new window starts here
+            self.frames.clear()
+            self.n_gaps += 1
         dets = [(d.tag_id, d.corners) if hasattr(d, "tag_id") else d for d in detections]
         self.frames.append(AuditFrame(float(time_s), list(segments), dets))
         while self.frames and self.frames[0].time < time_s - self.window_s:

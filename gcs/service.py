@@ -333,7 +333,7 @@ class Service:
             mavlink=self.link.counters() if self.link else None,
             tags_looking_moved=sorted(set(self.core.tags_looking_moved()) | set(self.audit.moved if self.audit else [])),
             audit=None if self.audit is None else dict(runs=self.audit.n_runs, failed=self.audit.n_failed,
-                                                      restarts=self.audit.n_restarts,
+                                                      restarts=self.audit.n_restarts, gaps=self.audit.n_gaps,
                                                       frames_skipped=self.audit_dropped, moved=self.audit.moved),
             errors=list(self.errors[-5:]), step_failures=self.step_failures,
         )

@@ -209,3 +209,24 @@ def test_online_audit_forgets_a_hint_after_a_window_and_restarts_on_its_return()
     assert restarts(lambda t: t >= 2.0) == [2.0]                               # stays: one restart
     assert restarts(lambda t: 2.0 <= t < 5.0 or t >= 20.0) == [2.0, 20.0]      # gone > 8 s, back
     assert restarts(lambda t: 2.0 <= t < 5.0 or t >= 10.0) == [2.0]            # gone < 8 s: same episode
+
+
+def test_online_audit_starts_a_new_window_across_skipped_frames():
+    """Frames the service skips (audit queue full, an overloaded machine) leave intervals the
+    next frame's segments do not cover. A window straddling them reads those intervals as no
+    motion and blames the perfect map's tags; the online audit starts a new window at each
+    gap instead (``n_gaps``) and flags nothing."""
+    frames, _ = simulated_flight(T_BAR.copy(), duration=30.0, seed=7)
+    kept = [fr for k, fr in enumerate(frames) if not (100 <= k < 130 or 250 <= k < 290)]
+    straddling = audit_flight(SC.camera, MAP, SC.T_cv, kept[:200], SC.Sigma_twist, SC.sigma_px, 0.001)
+    assert straddling.flagged, "why: the window across the gaps flags tags of a perfect map"
+    oa = OnlineAudit(SC.camera, MAP, SC.T_cv, SC.Sigma_twist, SC.sigma_px, level=0.001, window_s=15.0,
+                     every_s=5.0)
+    payloads = [p for fr in kept if (p := oa.add_frame(fr.time, fr.segments, fr.detections)) is not None]
+    assert oa.n_gaps == 2 and len(payloads) >= 3
+    assert all(p["moved"] == [] for p in payloads) and oa.moved == []
+    oa2 = OnlineAudit(SC.camera, MAP, SC.T_cv, SC.Sigma_twist, SC.sigma_px, level=0.001, window_s=15.0,
+                      every_s=5.0)
+    for fr in frames:
+        oa2.add_frame(fr.time, fr.segments, fr.detections)
+    assert oa2.n_gaps == 0                                   # a continuous flight has none
