@@ -97,7 +97,8 @@ def main(argv=None) -> int:
             traced = [sum(st.size for st in x.statistics("filename")) / 1e6 for x in (a, b)]
             print(f"\n{w}x{h}: Python heap (tracemalloc) {traced[0]:.1f} MB at {t0:.0f} s, {traced[1]:.1f} MB at "
                   f"{t1:.0f} s; largest changes:")
-            for st in b.compare_to(a, "lineno")[:5]:
+            own = [tracemalloc.Filter(False, tracemalloc.__file__)]        # not tracemalloc's own records
+            for st in b.filter_traces(own).compare_to(a.filter_traces(own), "lineno")[:5]:
                 print(f"  {st.size_diff / 1e3:+8.0f} kB  {st.traceback[0]}")
         steady = [m for (tt, m) in mem if tt >= min(10.0, args.duration / 3)]
         rows.append(dict(

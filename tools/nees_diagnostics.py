@@ -106,6 +106,24 @@ class _IteratedEKF(_OracleEKF):
         return res
 
 
+def _enter_frame(f: TagEKF, ids, vis, Sigma):
+    """What the diagnostic Schmidt updates do before their algebra, as TagEKF._update_joint:
+    the mean corners p_mean (M, 4, 3), the tags' slots (B, M) (tags entering take one, at
+    prior ``Sigma``), which tags are in front of the camera and used, and the projection
+    (y0 (B, M*4, 2), G (B, M*4, 2, 6)) at the filter's pose."""
+    B, M = f.batch, len(ids)
+    T_bar, _, _, p_mean = f._joint_tag_arrays(ids)
+    slot = f._find_slots(ids)
+    T = f.T_vi
+    y0, Z, G = _project_flat(T[:, :3, :3], T[:, :3, 3], p_mean.reshape(-1, 3), f.T_cv[:3, :3], f.T_cv[:3, 3],
+                             f.camera.K)
+    front = (Z.reshape(B, M, 4) > f.config.min_depth).all(-1)
+    cand = f._enter_tags(ids, slot, vis & front, T_bar, Sigma)
+    f.slot_seen[np.nonzero(cand)[0], slot[cand]] = f._step + 1
+    f._step += 1
+    return p_mean, slot, front, cand, (y0, G)
+
+
 def _schmidt_step(f: TagEKF, Pxy, S, nu, used, behind, ids) -> UpdateResult:
     """The stacked Schmidt step of the diagnostic updates, given the joint state's cross
     covariance with the stacked pixels Pxy (B, D, m), their covariance S (B, m, m) and the
@@ -137,15 +155,8 @@ class _DividedDifferenceEKF(TagEKF):
         if not self.corners or self.has_mount or self.config.gating:
             raise ValueError("_DividedDifferenceEKF: corner consider states, no mount state, no gating only")
         B, M = self.batch, len(ids)
-        T_bar, Sigma, _, p_mean = self._joint_tag_arrays(ids)
-        slot = self._find_slots(ids)
+        p_mean, slot, front, cand, _ = _enter_frame(self, ids, vis, self._joint_tag_arrays(ids)[1])
         T = self.T_vi
-        Z = _project_flat(T[:, :3, :3], T[:, :3, 3], p_mean.reshape(-1, 3), self.T_cv[:3, :3], self.T_cv[:3, 3],
-                          self.camera.K)[1]
-        front = (Z.reshape(B, M, 4) > self.config.min_depth).all(-1)
-        cand = self._enter_tags(ids, slot, vis & front, T_bar, Sigma)
-        self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
-        self._step += 1
         Pj = self.P_joint
         D = Pj.shape[-1]
         h = np.sqrt(self.h2)
@@ -236,17 +247,10 @@ class _QuadraticConsiderEKF(TagEKF):
 
     def _update_joint(self, ids, y_meas, vis):
         B, M = self.batch, len(ids)
-        T_bar, _, _, p_mean = self._joint_tag_arrays(ids)             # p_mean: nominal + E[d]
         S_k = np.stack([self._quadratic(i)[1] for i in ids])           # (M, 4, 3, 3)
         Sigma = np.stack([self._quadratic(i)[2] for i in ids])         # (M, 36, 36)
-        slot = self._find_slots(ids)
+        p_mean, slot, front, cand, (y0, G) = _enter_frame(self, ids, vis, Sigma)   # p_mean: nominal + E[d]
         T = self.T_vi
-        y0, Z, G = _project_flat(T[:, :3, :3], T[:, :3, 3], p_mean.reshape(-1, 3), self.T_cv[:3, :3],
-                                 self.T_cv[:3, 3], self.camera.K)
-        front = (Z.reshape(B, M, 4) > self.config.min_depth).all(-1)
-        cand = self._enter_tags(ids, slot, vis & front, T_bar, Sigma)
-        self.slot_seen[np.nonzero(cand)[0], slot[cand]] = self._step + 1
-        self._step += 1
         Hp = pinhole_hessian(self.camera.K, (self.T_cv @ T)[:, None, None], p_mean[None])  # (B, M, 4, 2, 3, 3)
         y_pred = y0.reshape(B, M, 4, 2) + 0.5 * np.einsum("bmkrij,mkij->bmkr", Hp, S_k)
         J = G.reshape(B, M, 4, 2, 6)[..., :3] @ T[:, None, None, :3, :3]                  # d y_k / d p_k
