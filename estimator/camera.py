@@ -324,4 +324,6 @@ def load_camera(path) -> Camera:
             text = fh.read()
     except OSError as exc:
         raise CameraError(f"{path}: cannot read calibration: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise CameraError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected a calibration") from None
     return parse_camera(text, source=path)

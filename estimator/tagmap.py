@@ -427,6 +427,18 @@ def parse_apriltag_bundle_yaml(text: str, source: str = "<string>", family: str 
     return TagMap(family, tags, source)
 
 
+_PARSERS = {".toml": parse_tagmap_toml, ".txt": parse_marker_map, ".map": parse_marker_map,
+            ".yaml": parse_apriltag_bundle_yaml, ".yml": parse_apriltag_bundle_yaml}
+
+
+def parse_tagmap(text: str, ext: str, source: str = "<string>", **kwargs) -> TagMap:
+    """Parse a tag map's text in the format its file extension names (``load_tagmap``)."""
+    ext = str(ext).lower()
+    if ext not in _PARSERS:
+        raise TagMapError(f"{source}: unknown tag map format {ext!r}; expected .toml, .txt, .map, .yaml or .yml")
+    return _PARSERS[ext](text, source=source, **kwargs)
+
+
 def load_tagmap(path, **kwargs) -> TagMap:
     """Read a tag map file: ``.toml`` native, ``.txt``/``.map`` marker map, ``.yaml``/``.yml``
     AprilTag bundle. Keyword arguments go to the format's parser (e.g. ``family``)."""
@@ -434,13 +446,13 @@ def load_tagmap(path, **kwargs) -> TagMap:
 
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
-    parsers = {".toml": parse_tagmap_toml, ".txt": parse_marker_map, ".map": parse_marker_map,
-               ".yaml": parse_apriltag_bundle_yaml, ".yml": parse_apriltag_bundle_yaml}
-    if ext not in parsers:
+    if ext not in _PARSERS:
         raise TagMapError(f"{path}: unknown tag map format {ext!r}; expected .toml, .txt, .map, .yaml or .yml")
     try:
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
     except OSError as exc:
         raise TagMapError(f"{path}: cannot read tag map: {exc.strerror}") from None
-    return parsers[ext](text, source=path, **kwargs)
+    except UnicodeDecodeError as exc:
+        raise TagMapError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected a tag map") from None
+    return parse_tagmap(text, ext, source=path, **kwargs)

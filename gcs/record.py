@@ -12,6 +12,10 @@ Format (little endian): the magic ``b"TNREC1\\n"``, then records of
 - ``C`` coast: time_us (a video gap: the core predicted to it on the twists alone);
 - ``E`` estimate sent live: seq, time_us, position_ned, rpy, covariance, reset_counter.
 The order of records is the order in which the core saw them, so a replay is exact.
+
+A recording is input from outside like any other: ``read_records`` bounds every length
+before reading it, checks every header, and nothing in a file is used as a path (the meta
+record's file texts are parsed from memory, ``gcs.replay.core_from_meta``).
 """
 from __future__ import annotations
 
@@ -93,28 +97,129 @@ class Recorder:
             self._f.close()
 
 
-def read_records(path):
-    """Yield (kind, header, payload) from a recording; a truncated tail ends the stream cleanly."""
+# Bounds on what a recording may ask the reader to allocate: the meta header carries the
+# calibration and map texts, a frame payload one PNG image; anything larger is not ours.
+MAX_META_HEADER = 16 << 20
+MAX_HEADER = 64 << 10
+MAX_FRAME_PAYLOAD = 64 << 20
+MAX_IMAGE_SIDE = 8192
+KINDS = {b"M": "meta", b"T": "twist", b"F": "frame", b"C": "coast", b"E": "estimate"}
+META_FILES = ("camera.calibration", "map.file")
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a number JSON allows")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and -(1 << 63) <= v < (1 << 63)
+
+
+def _is_vec(v, n: int) -> bool:
+    return (isinstance(v, list) and len(v) == n
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
+
+
+def check_record(kind: bytes, header, payload: bytes) -> str | None:
+    """What is wrong with one record (None: nothing), so that no field of a file reaches the
+    core, the file system or an allocation unchecked."""
+    if not isinstance(header, dict):
+        return f"header is a JSON {type(header).__name__}, expected an object"
+    ints = {b"T": ("time_us",), b"F": ("seq", "capture_time_us"), b"C": ("time_us",),
+            b"E": ("seq", "time_us", "reset_counter")}.get(kind, ())
+    for k in ints:
+        if not _is_int(header.get(k)):
+            return f"{k}: got {header.get(k)!r}, expected a 64-bit integer"
+    if kind == b"T":
+        for k in ("v_body", "w_body"):
+            if not _is_vec(header.get(k), 3):
+                return f"{k}: got {header.get(k)!r}, expected a list of 3 finite numbers"
+        if not isinstance(header.get("source"), str):
+            return f"source: got {header.get('source')!r}, expected a string"
+    elif kind == b"E":
+        for k, n in (("position_ned", 3), ("rpy", 3)):
+            if not _is_vec(header.get(k), n):
+                return f"{k}: got {header.get(k)!r}, expected a list of {n} finite numbers"
+    elif kind == b"F":
+        if payload[:8] != _PNG_MAGIC or len(payload) < 24:
+            return "payload is not a PNG image"
+        w, h = struct.unpack(">II", payload[16:24])
+        if not (0 < w <= MAX_IMAGE_SIDE and 0 < h <= MAX_IMAGE_SIDE):
+            return f"image of {w} x {h} pixels; expected each side in [1, {MAX_IMAGE_SIDE}]"
+    elif kind == b"M":
+        if not isinstance(header.get("config"), dict):
+            return "config: expected a table of config values"
+        files = header.get("files")
+        if not isinstance(files, dict) or set(files) != set(META_FILES):
+            got = sorted(files) if isinstance(files, dict) else files
+            return f"files: got keys {got!r}, expected exactly {list(META_FILES)}"
+        for k, f in files.items():
+            if not (isinstance(f, dict) and isinstance(f.get("path"), str) and isinstance(f.get("text"), str)):
+                return f"files[{k!r}]: expected an object with string 'path' and 'text'"
+    return None
+
+
+def read_records(path, warn=None):
+    """Yield (kind, header, payload) from a recording, every record checked (``check_record``).
+
+    A file that ends inside a record (the recorder was killed mid-write) ends the stream
+    cleanly after the last whole record, with one warning through ``warn(msg)`` (default: the
+    ``tagnav.record`` logger). Anything else malformed raises RecordError naming the file, the
+    byte offset, the record type and what is wrong."""
+    import logging
+
     path = Path(path)
+    warn = warn or logging.getLogger("tagnav.record").warning
     with open(path, "rb") as f:
         if f.read(len(MAGIC)) != MAGIC:
             raise RecordError(f"{path}: not a TagNav recording (bad magic)")
         offset = len(MAGIC)
+
+        def truncated(what: str) -> None:
+            warn(f"{path}: truncated at byte {offset} (inside a record's {what}): "
+                 "the recording ends after the last complete record")
+
         while True:
             kind = f.read(1)
             if not kind:
                 return
+            if kind not in KINDS:
+                raise RecordError(f"{path}: record at byte {offset}: unknown record type {kind!r}; "
+                                  f"expected one of {', '.join(k.decode() for k in KINDS)}")
+            name = KINDS[kind]
+
+            def fail(msg: str):
+                raise RecordError(f"{path}: {name} record at byte {offset}: {msg}") from None
+
+            raw = f.read(4)
+            if len(raw) < 4:
+                return truncated("header length")
+            (hl,) = struct.unpack("<I", raw)
+            limit = MAX_META_HEADER if kind == b"M" else MAX_HEADER
+            if hl > limit:
+                fail(f"header of {hl} bytes; at most {limit} allowed")
+            hb = f.read(hl)
+            if len(hb) < hl:
+                return truncated("header")
+            raw = f.read(4)
+            if len(raw) < 4:
+                return truncated("payload length")
+            (pl,) = struct.unpack("<I", raw)
+            limit = MAX_FRAME_PAYLOAD if kind == b"F" else 0
+            if pl > limit:
+                fail(f"payload of {pl} bytes; at most {limit} allowed" if limit else
+                     f"a {name} record carries no payload, got {pl} bytes")
+            payload = f.read(pl)
+            if len(payload) < pl:
+                return truncated("payload")
             try:
-                (hl,) = struct.unpack("<I", f.read(4))
-                header = json.loads(f.read(hl))
-                (pl,) = struct.unpack("<I", f.read(4))
-                payload = f.read(pl)
-                if len(payload) != pl:
-                    raise EOFError
-            except (struct.error, EOFError, json.JSONDecodeError, UnicodeDecodeError):
-                raise RecordError(f"{path}: record at byte {offset} is truncated or corrupt") from None
-            if kind not in (b"M", b"T", b"F", b"C", b"E"):
-                raise RecordError(f"{path}: unknown record type {kind!r} at byte {offset}")
+                header = json.loads(hb.decode("utf-8"), parse_constant=_reject_constant)
+            except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+                fail(f"header is not valid JSON ({exc})")
+            problem = check_record(kind, header, payload)
+            if problem:
+                fail(problem)
             offset = f.tell()
             yield kind.decode(), header, payload
 

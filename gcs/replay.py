@@ -8,42 +8,46 @@ from __future__ import annotations
 
 import json
 import sys
-import tempfile
 import time
-from pathlib import Path
+from pathlib import Path, PurePath
 
 import numpy as np
 
 
-def core_from_meta(meta: dict, mode: str | None = None):
-    """An EstimatorCore built exactly as the live service built it (files from the recording)."""
-    from estimator.camera import load_camera
+def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recording>"):
+    """An EstimatorCore built exactly as the live service built it, from the meta record.
+
+    The recorded config goes through the same validation as a config file, and the recorded
+    calibration and map texts are parsed from memory: a path in the file is only a label in
+    messages (its extension picks the map format), never a place to read or write."""
+    from estimator.camera import parse_camera
     from estimator.detect import Detector
     from estimator.frames import camera_mount
-    from estimator.tagmap import load_tagmap
+    from estimator.tagmap import parse_tagmap
+    from gcs.config import validate
     from gcs.pipeline import EstimatorCore, ned_from_config
 
-    cfg = meta["config"]
-    tmp = Path(tempfile.mkdtemp(prefix="tagnav-replay-"))
-    paths = {}
-    for key, f in meta["files"].items():
-        p = tmp / (key.replace(".", "_") + Path(f["path"]).suffix)
-        p.write_text(f["text"])
-        paths[key] = p
-    camera = load_camera(paths["camera.calibration"])
-    tagmap = load_tagmap(paths["map.file"])
+    cfg = validate(meta["config"], source=f"{source}: meta.config", check_files=False)
+    files = meta["files"]
+
+    def label(key: str) -> str:
+        return f"{source}: meta.files[{key!r}] (recorded from {files[key]['path']!r})"
+
+    camera = parse_camera(files["camera.calibration"]["text"], source=label("camera.calibration"))
+    tagmap = parse_tagmap(files["map.file"]["text"], PurePath(files["map.file"]["path"]).suffix,
+                          source=label("map.file"))
     fcfg = dict(cfg["filter"])
     if mode:
         fcfg["mode"] = mode
-    det = Detector(family=tagmap.family, backend=cfg["detector"]["backend"], refine=cfg["detector"]["refine"])
     d = cfg["detector"]
+    det = Detector(family=tagmap.family, backend=d["backend"], refine=d["refine"])
     return EstimatorCore(camera, tagmap, camera_mount(cfg["camera"]["position"], cfg["camera"]["rpy_deg"]),
                          ned_from_config(cfg["map"]), fcfg, det, roi_tracking=d["roi_tracking"],
                          full_frame_every=d["full_frame_every"],
                          mount_sigma=(cfg["camera"]["mount_sigma_m"], cfg["camera"]["mount_sigma_deg"]))
 
 
-def core_events(path, mode: str | None = None):
+def core_events(path, mode: str | None = None, warn=None):
     """Rebuild the core from a recording and feed it the recorded twists; yields
     ``(core, kind, header, data)`` for the other records in order: ``"F"`` frames (data: the
     decoded grey image), ``"C"`` coast steps and ``"E"`` live estimates (data: None)."""
@@ -53,9 +57,11 @@ def core_events(path, mode: str | None = None):
     from link.types import Twist
 
     core = None
-    for kind, h, payload in read_records(path):
+    for kind, h, payload in read_records(path, warn=warn):
         if kind == "M":
-            core = core_from_meta(h, mode)
+            if core is not None:
+                raise RecordError(f"{path}: a second meta record")
+            core = core_from_meta(h, mode, source=str(path))
         elif core is None:
             raise RecordError(f"{path}: the first record must be the meta record")
         elif kind == "T":
@@ -71,13 +77,22 @@ def core_events(path, mode: str | None = None):
         raise RecordError(f"{path}: no meta record")
 
 
-def replay(path, mode: str | None = None, on_result=None) -> dict:
+def replay(path, mode: str | None = None, on_result=None, warn=None) -> dict:
+    """Run the recording through the core; the summary says how it compares with the live run
+    (``warnings``: e.g. a truncated tail, which ends the replay at the last complete record)."""
+    warnings: list[str] = []
+
+    def on_warning(msg: str) -> None:
+        warnings.append(msg)
+        if warn:
+            warn(msg)
+
     core = None
     live: dict[int, dict] = {}
     results = {}
     t0 = time.perf_counter()
     first_us = last_us = None
-    for core, kind, h, img in core_events(path, mode):
+    for core, kind, h, img in core_events(path, mode, warn=on_warning):
         if kind == "F":
             res = core.process_frame(img, h["capture_time_us"], h["seq"])
             first_us = first_us if first_us is not None else h["capture_time_us"]
@@ -97,7 +112,8 @@ def replay(path, mode: str | None = None, on_result=None) -> dict:
     return dict(frames=core.counters["frames"] if core else 0, estimates=len(results), live_estimates=len(live),
                 compared=len(common), max_position_difference_m=max(dpos) if dpos else None,
                 only_live=len(set(live) - set(results)), only_replay=len(set(results) - set(live)) if live else None,
-                flight_s=span, wall_s=wall, speedup=span / wall if wall > 0 else None, final_state=core.state if core else None)
+                flight_s=span, wall_s=wall, speedup=span / wall if wall > 0 else None, final_state=core.state if core else None,
+                warnings=warnings)
 
 
 def configure(parser) -> None:
@@ -110,7 +126,7 @@ def run(args) -> int:
     from gcs.record import RecordError
 
     try:
-        out = replay(args.file, args.mode)
+        out = replay(args.file, args.mode, warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     except (RecordError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

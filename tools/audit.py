@@ -22,14 +22,15 @@ from estimator.smoother import AuditFrame, AuditResult, audit_flight, with_toler
 from estimator.tagmap import tagmap_to_toml
 
 
-def frames_from_recording(path):
-    """(camera, tagmap, T_cv, Sigma_w, sigma_px, [AuditFrame]) from a recording."""
+def frames_from_recording(path, warn=None):
+    """(camera, tagmap, T_cv, Sigma_w, sigma_px, [AuditFrame]) from a recording (``warn(msg)``:
+    e.g. a truncated tail, after which the audit uses the frames before it)."""
     from gcs.replay import core_events
 
     core = None
     frames = []
     t_prev = None
-    for core, kind, h, img in core_events(path):
+    for core, kind, h, img in core_events(path, warn=warn):
         if kind != "F":
             continue
         t_us = int(h["capture_time_us"])
@@ -128,7 +129,8 @@ def run(args) -> int:
     from gcs.record import RecordError
 
     try:
-        camera, tagmap, T_cv, Sigma_w, sigma_px, frames = frames_from_recording(args.file)
+        camera, tagmap, T_cv, Sigma_w, sigma_px, frames = frames_from_recording(
+            args.file, warn=lambda m: print(f"warning: {m}", file=sys.stderr))
         tagmap = with_tolerance(tagmap, args.tolerance_m, args.tolerance_deg)
         result = audit_flight(camera, tagmap, T_cv, frames, Sigma_w, sigma_px, level=args.level)
     except (RecordError, OSError, ValueError, KeyError) as exc:

@@ -1,0 +1,236 @@
+"""Recordings (.tnrec) from outside: nothing in a file is a path, every length is bounded,
+every malformed file is a clear error (exit 2), a truncated tail ends the stream cleanly,
+and replay / audit leave no temporary files behind."""
+from __future__ import annotations
+
+import json
+import struct
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from estimator.camera import load_camera
+from gcs.cli import main
+from gcs.config import load_config
+from gcs.record import MAGIC, Recorder, read_records
+from gcs.replay import replay
+from link.types import Twist
+
+ROOT = Path(__file__).resolve().parents[1]
+N_FRAMES = 5
+
+
+def record(path: Path, n_frames: int = N_FRAMES) -> Path:
+    """A real recording through the Recorder: twists and grey frames of the camera's size."""
+    cfg = load_config()
+    cam = load_camera(cfg.resolve(cfg.camera.calibration))
+    rng = np.random.default_rng(0)
+    rec = Recorder(path, cfg)
+    for i in range(n_frames):
+        t = 1_000_000 + i * 66_000
+        rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
+        img = rng.integers(0, 255, (cam.height, cam.width), dtype=np.uint8)
+        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=img))
+    rec.close()
+    return path
+
+
+def raw_records(path: Path) -> list[list]:
+    """[[kind, header bytes, payload bytes], ...] of a well-formed recording."""
+    data = path.read_bytes()
+    assert data.startswith(MAGIC)
+    out, i = [], len(MAGIC)
+    while i < len(data):
+        kind = data[i:i + 1]
+        (hl,) = struct.unpack("<I", data[i + 1:i + 5])
+        h = data[i + 5:i + 5 + hl]
+        (pl,) = struct.unpack("<I", data[i + 5 + hl:i + 9 + hl])
+        out.append([kind, h, data[i + 9 + hl:i + 9 + hl + pl]])
+        i += 9 + hl + pl
+    return out
+
+
+def pack(kind: bytes, header: bytes, payload: bytes = b"", hl: int | None = None, pl: int | None = None) -> bytes:
+    return (kind + struct.pack("<I", len(header) if hl is None else hl) + header
+            + struct.pack("<I", len(payload) if pl is None else pl) + payload)
+
+
+def write(path: Path, records: list, tail: bytes = b"", magic: bytes = MAGIC) -> Path:
+    path.write_bytes(magic + b"".join(pack(*r) for r in records) + tail)
+    return path
+
+
+@pytest.fixture(scope="module")
+def good(tmp_path_factory) -> Path:
+    return record(tmp_path_factory.mktemp("rec") / "flight.tnrec")
+
+
+@pytest.fixture
+def private_tmp(tmp_path, monkeypatch) -> Path:
+    """tempfile's directory for this test only, to see what replay/audit leave there."""
+    t = tmp_path / "tmpdir"
+    t.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(t))
+    return t
+
+
+def test_a_good_recording_replays_every_frame_and_leaves_no_temp_dir(good, private_tmp):
+    out = replay(good)
+    assert out["frames"] == N_FRAMES and out["warnings"] == []
+    assert main(["replay", str(good)]) == 0
+    assert list(private_tmp.iterdir()) == []
+
+
+@pytest.mark.parametrize("bad_key", ["ABS", "../../escaped.yaml", "camera/../../../escaped2"])
+def test_meta_file_keys_are_never_paths(good, tmp_path, private_tmp, capsys, bad_key):
+    """A meta.files key (absolute, with ..) must not write anything anywhere."""
+    target = tmp_path / "outside" / "pwned"
+    key = str(target) if bad_key == "ABS" else bad_key
+    recs = raw_records(good)
+    meta = json.loads(recs[0][1])
+    meta["files"][key] = dict(path="x.toml", text="written by a recording\n")
+    recs[0][1] = json.dumps(meta).encode()
+    bad = write(tmp_path / "hostile.tnrec", recs)
+    for cmd in ("replay", "audit"):
+        assert main([cmd, str(bad)]) == 2
+        err = capsys.readouterr().err
+        assert str(bad) in err and "meta record at byte 7: files" in err, err
+    written = [p for p in tmp_path.rglob("*") if p.is_file() and p != bad]
+    assert written == [], written
+    assert not (tmp_path.parent / "escaped.yaml").exists()
+    assert list(private_tmp.iterdir()) == []
+
+
+def test_the_recorded_path_of_a_file_is_only_a_label(good, tmp_path, private_tmp):
+    """The recorded calibration path points at a file that is not the recorded text: the text wins."""
+    recs = raw_records(good)
+    meta = json.loads(recs[0][1])
+    meta["files"]["camera.calibration"]["path"] = str(tmp_path / "nonexistent" / "cam.yaml")
+    meta["files"]["map.file"]["path"] = "/../../etc/lab3.toml"
+    recs[0][1] = json.dumps(meta).encode()
+    out = replay(write(tmp_path / "relabelled.tnrec", recs))
+    assert out["frames"] == N_FRAMES
+    assert not (tmp_path / "nonexistent").exists() and list(private_tmp.iterdir()) == []
+
+
+def _mutations(recs):
+    """name -> (records, tail, magic, what the error must say)."""
+    meta = json.loads(recs[0][1])
+    twist_i = next(i for i, r in enumerate(recs) if r[0] == b"T")
+    frame_i = next(i for i, r in enumerate(recs) if r[0] == b"F")
+
+    def with_meta(**change):
+        m = json.loads(json.dumps(meta))
+        for dotted, v in change.items():
+            d = m
+            *path, last = dotted.split("__")
+            for p in path:
+                d = d[p]
+            d[last] = v
+        return [[b"M", json.dumps(m).encode(), b""]] + recs[1:]
+
+    def replace(i, header=None, payload=None, **lens):
+        out = [list(r) for r in recs]
+        if header is not None:
+            out[i][1] = header
+        if payload is not None:
+            out[i][2] = payload
+        out[i] = out[i] + [lens.get("hl"), lens.get("pl")]
+        return out
+
+    big_png = bytearray(recs[frame_i][2])
+    big_png[16:24] = struct.pack(">II", 100_000, 100_000)
+    return {
+        "bad magic": (recs, b"", b"TNREC9\n", "not a TagNav recording"),
+        "unknown record type": (recs, pack(b"Z", b"{}"), MAGIC, "unknown record type b'Z'"),
+        "huge header length": (replace(twist_i, hl=0xFFFF_FFF0), b"", MAGIC, "at most 65536 allowed"),
+        "huge payload length": (replace(frame_i, pl=0xFFFF_FFF0), b"", MAGIC, "at most 67108864 allowed"),
+        "header not JSON": (replace(twist_i, header=b"\xff\xfe{not json"), b"", MAGIC, "twist record at byte"),
+        "header a list": (replace(twist_i, header=b"[1, 2]"), b"", MAGIC, "header is a JSON list"),
+        "NaN in a twist": (replace(twist_i, header=b'{"time_us": 1, "v_body": [NaN, 0, 0], "w_body": [0, 0, 0], '
+                                                   b'"source": "x"}'), b"", MAGIC, "not a number JSON allows"),
+        "twist without v_body": (replace(twist_i, header=b'{"time_us": 1, "w_body": [0, 0, 0], "source": "x"}'),
+                                 b"", MAGIC, "v_body: got None"),
+        "frame time a string": (replace(frame_i, header=b'{"seq": 1, "capture_time_us": "soon"}'), b"", MAGIC,
+                                "capture_time_us: got 'soon'"),
+        "frame not a PNG": (replace(frame_i, payload=b"\xff\xd8\xff\xe0JFIF" + bytes(100)), b"", MAGIC,
+                            "payload is not a PNG image"),
+        "frame PNG of 100000 x 100000": (replace(frame_i, payload=bytes(big_png)), b"", MAGIC,
+                                         "image of 100000 x 100000 pixels"),
+        "payload on a twist": (replace(twist_i, payload=b"xx"), b"", MAGIC, "carries no payload"),
+        "meta without config": ([[b"M", json.dumps({"files": meta["files"]}).encode(), b""]] + recs[1:], b"", MAGIC,
+                                "config: expected a table"),
+        "meta config with a bad value": (with_meta(config__filter__sigma_px="one"), b"", MAGIC,
+                                         "meta.config: filter.sigma_px: got 'one'"),
+        "meta config missing a section": (with_meta(config__detector=7), b"", MAGIC, "detector: must be a table"),
+        "calibration text garbage": (with_meta(**{"files__camera.calibration__text": "\x00\x01garbage: ["}), b"",
+                                     MAGIC, "meta.files['camera.calibration']"),
+        "map text wrong": (with_meta(**{"files__map.file__text": "family = 3\n"}), b"", MAGIC,
+                           "meta.files['map.file']"),
+        "first record not meta": (recs[1:], b"", MAGIC, "the first record must be the meta record"),
+        "two meta records": (recs[:1] + recs, b"", MAGIC, "a second meta record"),
+    }
+
+
+MUTATIONS = ["bad magic", "unknown record type", "huge header length", "huge payload length", "header not JSON",
+             "header a list", "NaN in a twist", "twist without v_body", "frame time a string", "frame not a PNG",
+             "frame PNG of 100000 x 100000", "payload on a twist", "meta without config",
+             "meta config with a bad value", "meta config missing a section", "calibration text garbage",
+             "map text wrong", "first record not meta", "two meta records"]
+
+
+@pytest.fixture(scope="module")
+def mutations(good):
+    m = _mutations(raw_records(good))
+    assert sorted(m) == sorted(MUTATIONS)
+    return m
+
+
+@pytest.mark.parametrize("name", MUTATIONS)
+def test_a_malformed_recording_is_a_clear_error_with_exit_2(mutations, tmp_path, private_tmp, capsys, name):
+    recs, tail, magic, needle = mutations[name]
+    bad = write(tmp_path / "bad.tnrec", recs, tail, magic)
+    for cmd in ("replay", "audit"):
+        assert main([cmd, str(bad)]) == 2, cmd
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and str(bad) in err and needle in err, (cmd, err)
+        assert "Traceback" not in err
+    assert list(private_tmp.iterdir()) == []
+
+
+@pytest.mark.parametrize("cut", ["kind only", "in header length", "in header", "in payload length", "in payload"])
+def test_a_truncated_tail_ends_the_stream_cleanly_with_one_warning(good, tmp_path, capsys, cut):
+    data = good.read_bytes()
+    recs = raw_records(good)
+    last = pack(*recs[-1])
+    assert recs[-1][0] == b"F"
+    start = len(data) - len(last)
+    hl = len(recs[-1][1])
+    at = {"kind only": 1, "in header length": 3, "in header": 5 + hl // 2, "in payload length": 5 + hl + 2,
+          "in payload": len(last) - 10}[cut]
+    short = tmp_path / "short.tnrec"
+    short.write_bytes(data[:start + at])
+    warnings = []
+    kinds = [k for k, _, _ in read_records(short, warn=warnings.append)]
+    assert kinds.count("F") == N_FRAMES - 1 and len(warnings) == 1
+    assert str(short) in warnings[0] and f"truncated at byte {start}" in warnings[0]
+    out = replay(short)
+    assert out["frames"] == N_FRAMES - 1 and len(out["warnings"]) == 1
+    assert main(["replay", str(short)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and "truncated" in err
+
+
+def test_cli_exit_code_and_message_without_traceback(tmp_path):
+    bad = tmp_path / "junk.tnrec"
+    bad.write_bytes(MAGIC + b"T" + struct.pack("<I", 2) + b"[]" + struct.pack("<I", 0))
+    for cmd in ("replay", "audit"):
+        out = subprocess.run([sys.executable, "-m", "gcs.cli", cmd, str(bad)], capture_output=True, text=True,
+                             timeout=120, cwd=ROOT)
+        assert out.returncode == 2, out.stderr
+        assert str(bad) in out.stderr and "Traceback" not in out.stderr
