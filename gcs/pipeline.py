@@ -10,6 +10,7 @@ States (docs/service.md): waiting_for_link -> initializing -> tracking <-> coast
 from __future__ import annotations
 
 import bisect
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -323,18 +324,31 @@ class EstimatorCore:
         return pose, estimate
 
     def coast(self, time_us: int) -> FrameResult | None:
-        """No frame is coming (video dropout): predict to ``time_us`` on the twists alone.
+        """No frame for a while: the estimate at ``time_us`` predicted on the twists alone.
 
-        Keeps the autopilot's external vision alive through short video gaps with honest,
-        growing covariance; after ``max_coast_s`` without a tag the state goes to lost.
+        A forecast, not a step: the filter stays at its last frame, so a frame captured
+        before ``time_us`` that is still on its way is used as usual when it arrives, and a
+        replay that skips the forecasts gets the same frame estimates. The covariance grows
+        with the prediction (stale telemetry inflates it); after ``max_coast_s`` without a
+        tag, judged at ``time_us`` (the caller's clock, so also when telemetry stops), the
+        state goes to lost.
         """
         if self.state not in (TRACKING, COASTING) or self.t_filter_us is None or time_us <= self.t_filter_us:
             return None
         events: list[str] = []
-        stale = self._predict_to(time_us)
-        self.counters["coast_predictions"] += 1
-        self._set_state(COASTING, events, "no video")
-        pose, estimate = self._output(time_us, events)
+        real, t_real, segs_real = self.filter, self.t_filter_us, self.last_segments
+        self.filter = copy.deepcopy(real, memo={id(real.camera): real.camera, id(real.tagmap): real.tagmap})
+        try:
+            segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
+            stale = False
+            for dt, v, w, is_stale in segs:
+                self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
+                stale |= is_stale
+            self.counters["coast_predictions"] += 1
+            self._set_state(COASTING, events, "no video")
+            pose, estimate = self._output(time_us, events)
+        finally:
+            self.filter, self.t_filter_us, self.last_segments = real, t_real, segs_real
         return FrameResult(-1, time_us, self.state, estimate, pose, [], 0, stale, events)
 
     def _lose(self, events: list[str], why: str) -> None:

@@ -25,6 +25,7 @@ log = logging.getLogger("tagnav.service")
 
 # MAVLink STATUSTEXT severities
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+COAST_RATE_HZ = 25.0     # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
 
 
 class Service:
@@ -79,6 +80,7 @@ class Service:
         self._state_published = None
         self._last_frame_at = time.monotonic()
         self._last_coast_at = 0.0
+        self._frame_interval_s = 1.0 / 30.0   # running estimate of the time between frames
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -178,7 +180,7 @@ class Service:
                 time.sleep(0.05)
 
     def _step(self) -> None:
-        frame = self.video.latest(timeout=0.1)
+        frame = self.video.latest(timeout=0.01)
         self._drain_twists()
         now = time.monotonic()
         if self.core.state == WAITING:
@@ -191,6 +193,8 @@ class Service:
             self._coast_if_video_gap(now)
             self._periodic(now)
             return
+        if self._last_frame_at is not None and 0.0 < now - self._last_frame_at < 0.5:
+            self._frame_interval_s += 0.05 * (now - self._last_frame_at - self._frame_interval_s)
         self._last_frame_at = now
         t_taken = time.perf_counter()
         if self.recorder is not None:
@@ -211,17 +215,27 @@ class Service:
         self._periodic(now)
 
     def _coast_if_video_gap(self, now: float) -> None:
-        """No frame for a while: keep the autopilot fed with twist-only predictions (15 Hz)."""
-        if now - self._last_frame_at < 0.25 or now - self._last_coast_at < 1.0 / 15.0:
+        """No frame for a while: keep the autopilot fed with forecasts on the twists.
+
+        Both autopilots call vision unhealthy after 200-300 ms without a sample, so the first
+        forecast goes out once a frame is clearly overdue (2.5 frame intervals, 50-90 ms) and
+        then at ``COAST_RATE_HZ``. A forecast is valid at the vehicle's "now" less the
+        pipeline's usual latency (so ArduPilot's constant VISO_DELAY_MS fits it as it fits
+        the frame estimates) and is judged on that clock: with telemetry stopped too, the
+        state still goes to lost after ``filter.max_coast_s``."""
+        gap_s = min(0.09, max(0.05, 2.5 * self._frame_interval_s))
+        if now - self._last_frame_at < gap_s or now - self._last_coast_at < 1.0 / COAST_RATE_HZ:
             return
-        t = self.core.twists.latest_time()
-        if t is None:
+        vnow = self.link.vehicle_time_us() if self.link is not None else None
+        if vnow is None:
             return
+        lat_us = int(np.median(self.latencies_ms[-30:]) * 1e3) if self.latencies_ms else 0
+        t = vnow - lat_us
         self._last_coast_at = now
-        if self.recorder is not None:
-            self.recorder.coast(t)
         res = self.core.coast(t)
         if res is not None:
+            if self.recorder is not None:
+                self.recorder.coast(t)
             self._on_events(res.events)
             self._send(res, time.perf_counter())
 

@@ -189,3 +189,48 @@ def test_schmidt_with_mount_uncertainty_runs_in_the_core():
     (e0, s0), (e1, s1) = out[(0.0, 0.0)], out[(0.02, 2.0)]
     assert e0 < 0.03 and e1 < 0.03
     assert np.all(s1 > 1.5 * s0)
+
+
+def test_coast_forecasts_leave_the_filter_at_its_last_frame_and_lose_on_the_callers_clock():
+    """During a video gap the service sends forecasts; a frame captured before them that is
+    still on its way is used when it comes, and with telemetry gone too the state goes to
+    lost after max_coast_s judged on the clock the caller gives."""
+    sc = load_scenario("sls")
+    rng = np.random.default_rng(4)
+    core = _core(sc, max_coast_s=1.0)
+    out = _fly(core, sc, 6.0, rng)
+    assert out[-1][1].state == TRACKING
+    boot_us = 5_000_000
+    t_last = out[-1][0]
+    t_filter, P_before = core.t_filter_us, core.filter.P[0].copy()
+    errs, sig = [], []
+    for dt in np.arange(0.05, 0.5, 0.04):  # forecasts, with the twists still coming in
+        t = t_last + dt
+        v, w = sc.trajectory.twist(t)
+        core.add_twist(Twist(boot_us + int(t * 1e6), v, w, "test"))
+        res = core.coast(boot_us + int(t * 1e6))
+        assert res.state == COASTING and res.estimate is not None
+        true_ned = map_to_ned()[:3, :3] @ np.linalg.inv(sc.trajectory.pose(t))[:3, 3]
+        errs.append(res.estimate.position_ned - true_ned)
+        sig.append(np.sqrt(np.diag(res.estimate.covariance)[:3]))
+    assert core.t_filter_us == t_filter and np.array_equal(core.filter.P[0], P_before)  # not moved
+    errs, sig = np.array(errs), np.array(sig)
+    assert np.all(np.abs(errs) < 3 * sig) and np.max(np.linalg.norm(errs, axis=1)) < 0.05
+    assert np.all(np.diff(sig[:, 0]) >= 0)  # the covariance grows with the forecast
+    # A frame captured at t_last + 0.1 s (before the forecasts above) arrives now: it is used.
+    tags = sc.tagmap.ids
+    T_it = np.stack([sc.tagmap[i].T_it for i in tags])
+    sizes = np.array([sc.tagmap[i].size for i in tags])
+    t = t_last + 0.1
+    uv, vis = simulate_measurements(sc.camera, sc.T_cv, sc.trajectory.pose(t), T_it, sizes, sc.sigma_px, rng)
+    res = core.process_frame(None, boot_us + int(t * 1e6), seq=10_000,
+                             detections=[Det(i, uv[k]) for k, i in enumerate(tags) if vis[k]])
+    assert res.state == TRACKING and res.estimate is not None and core.counters["frames_late"] == 0
+    # Video and telemetry both stop: forecasts on the caller's clock alone go to lost.
+    states = []
+    for dt in np.arange(0.1, 1.6, 0.1):
+        res = core.coast(boot_us + int((t + dt) * 1e6))
+        states.append(None if res is None else (res.state, res.estimate is not None))
+    assert states[0] == (COASTING, True)
+    k = states.index((LOST, False))
+    assert 8 <= k <= 10 and all(s is None for s in states[k + 1:])  # 1.0 s after the last tag; nothing after
