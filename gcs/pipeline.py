@@ -142,7 +142,7 @@ class EstimatorCore:
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
                              stale_predictions=0, diverged=0, coast_predictions=0,
-                             detect_full=0, detect_boxes=0)
+                             detect_full=0, detect_boxes=0, clock_resets=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
@@ -350,6 +350,24 @@ class EstimatorCore:
         finally:
             self.filter, self.t_filter_us, self.last_segments = real, t_real, segs_real
         return FrameResult(-1, time_us, self.state, estimate, pose, [], 0, stale, events)
+
+    def reset(self, why: str) -> list[str]:
+        """The vehicle's clock was reset (a reboot) or jumped: nothing of the old clock may
+        reach the filter or the autopilot again. Drops the filter, the buffered twists and
+        the last frame, and re-initialises from the next frames (reset_counter + 1 then).
+        Returns the state-change events."""
+        events: list[str] = []
+        self.twists = TwistBuffer(self.twists.horizon_us * 1e-6)
+        self.t_filter_us = None
+        self.last_seq = None
+        self.last_tag_time_us = None
+        self._init_first_seen_us = None
+        self._prev_ids = set()
+        self.last_segments = []
+        self.counters["clock_resets"] += 1
+        if self.state in (TRACKING, COASTING, LOST, INITIALIZING):
+            self._set_state(INITIALIZING, events, why)
+        return events
 
     def _lose(self, events: list[str], why: str) -> None:
         self.counters["lost"] += 1

@@ -23,15 +23,15 @@ def _filter_cfg(**kw):
     return cfg
 
 
-def _fly(core, sc, t_end, rng, dropout=(), extra_tag=False, twist_rate=50.0):
-    """Feed the core like the service does: twists at twist_rate, frames at 30 Hz."""
+def _fly(core, sc, t_end, rng, dropout=(), extra_tag=False, twist_rate=50.0, boot_us=5_000_000, t_start=0.0):
+    """Feed the core like the service does: twists at twist_rate, frames at 30 Hz; the
+    vehicle clock reads ``boot_us`` at the flight's t = 0 (it does not start there)."""
     tags = sc.tagmap.ids
     T_it = np.stack([sc.tagmap[i].T_it for i in tags])
     sizes = np.array([sc.tagmap[i].size for i in tags])
-    boot_us = 5_000_000  # the vehicle clock does not start at the flight's t = 0
-    t_tw = 0.0
+    t_tw = t_start
     results = []
-    for t in np.arange(0.0, t_end, 1.0 / 30.0):
+    for t in np.arange(t_start, t_end, 1.0 / 30.0):
         while t_tw <= t:
             v, w = sc.trajectory.twist(t_tw)
             core.add_twist(Twist(boot_us + int(t_tw * 1e6), v + rng.normal(scale=sc.sigma_v, size=3),
@@ -234,3 +234,22 @@ def test_coast_forecasts_leave_the_filter_at_its_last_frame_and_lose_on_the_call
     assert states[0] == (COASTING, True)
     k = states.index((LOST, False))
     assert 8 <= k <= 10 and all(s is None for s in states[k + 1:])  # 1.0 s after the last tag; nothing after
+
+
+def test_a_vehicle_clock_reset_drops_the_old_clock_and_reinitialises():
+    """A reboot: the vehicle clock starts again near 0. After reset() nothing of the old clock
+    is used (old twists would be 'in the future' of every new frame), the next frames
+    re-initialise with reset_counter + 1, and the estimates on the new clock are right."""
+    sc = load_scenario("sls")
+    rng = np.random.default_rng(5)
+    core = _core(sc)
+    out = _fly(core, sc, 8.0, rng, boot_us=600_000_000)
+    assert out[-1][1].state == TRACKING and core.reset_counter == 0
+    events = core.reset("vehicle clock reset")
+    assert events == ["tracking -> initializing: vehicle clock reset"] and core.twists.latest_time() is None
+    out = _fly(core, sc, 14.0, rng, boot_us=-7_000_000, t_start=8.0)  # t = 8 s is 1 s after the reboot
+    k0 = next(k for k, (_, res, _) in enumerate(out) if res.estimate is not None)
+    assert out[k0][0] - 8.0 < 0.2 and core.reset_counter == 1 and core.counters["frames_late"] == 0
+    err = [np.linalg.norm(res.estimate.position_ned - map_to_ned()[:3, :3] @ np.linalg.inv(T_vi)[:3, 3])
+           for _, res, T_vi in out[k0:] if res.estimate is not None]
+    assert max(err) < 0.05 and all(res.estimate.time_us < 7_000_000 for _, res, _ in out[k0:] if res.estimate)
