@@ -6,14 +6,27 @@ connection; other threads talk to it through a queue (outputs) and callbacks (in
 
 Wire formats: docs/conventions.md "MAVLink output". Time: every input and output is on
 the vehicle's clock, through a TIMESYNC offset filter (MAVLink timesync service).
+
+What the link trusts (docs/service.md "Threat model"): one vehicle, pinned by system id,
+component id and (UDP) source address from its first autopilot heartbeat or from the
+configuration; everything else is counted and ignored. Its telemetry passes plausibility
+gates before it reaches the motion model. Outputs go only to the vehicle's address and to
+destinations the configuration names, never to whoever sent a datagram.
 """
 from __future__ import annotations
 
+import functools
+import hashlib
+import hmac
 import logging
 import os
 import queue
+import select
+import socket
+import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,25 +43,45 @@ from link.types import (Attitude, ImuSample, LinkCounters, Twist, VisionEstimate
 log = logging.getLogger(__name__)
 
 COMP_ID_VIO = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY  # 197
-DEFAULT_RATES = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0, "HIGHRES_IMU": 50.0}
+# What the motion model uses: ATTITUDE (rates, attitude) + LOCAL_POSITION_NED (velocity).
+# HIGHRES_IMU is requested only when a consumer asks for it (on_imu + a rate): at 50 Hz it
+# alone is ~30 kbit/s, which with the two above does not fit a 57.6 kbit/s telemetry radio.
+DEFAULT_RATES = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0}
 HEARTBEAT_TIMEOUT_S = 3.0
 RECV_TIMEOUT_S = 0.02          # every receive waits at most this long
 ACK_TIMEOUT_S = 0.5            # per SET_MESSAGE_INTERVAL attempt
 ACK_ATTEMPTS = 5
 TIMESYNC_PERIOD_S = 1.0
-TIMESYNC_FAST_PERIOD_S = 0.1   # until the filter has converged
-TIMESYNC_MAX_RTT_NS = 10_000_000    # PX4's timesync rejects round trips > 10 ms
-TIMESYNC_JUMP_NS = 100_000_000      # a deviation this large is a clock jump, not noise
-TIMESYNC_JUMP_SAMPLES = 3           # consecutive such samples before the filter resets
-TIMESYNC_CONVERGED = 10             # samples at the fast gain before the slow one
+TIMESYNC_FAST_PERIOD_S = 0.1   # until the filter has converged, and while the clock looks wrong
+TIMESYNC_MAX_RTT_MS = 1000.0   # default limit of an accepted round trip (WiFi, telemetry radios)
+TIMESYNC_WINDOW = 32           # samples in the clock filter's sliding window
+TIMESYNC_CONVERGED = 10        # samples since the last reset before the offset counts as converged
+TIMESYNC_JUMP_MARGIN_NS = 20_000_000   # beyond a sample's own error bound: a clock jump, not noise
+TIMESYNC_JUMP_SAMPLES = 3      # consecutive such samples, agreeing among themselves, reset the filter
+TIMESYNC_MAX_DRIFT = 5e-4      # |d offset / dt| bound (crystals are ~50 ppm)
+TIMESYNC_DRIFT_MIN_SPAN_NS = 10_000_000_000   # drift is fitted only over at least 10 s of samples
+TIMESYNC_PENDING = 64          # outstanding requests remembered (answers must echo one of them)
+STREAM_BACK_US = 500_000       # a stream's boot time going back by more than this ...
+STREAM_BACK_SAMPLES = 2        # ... in this many consecutive samples is a vehicle reboot
+TWIST_FUTURE_US = 200_000      # a twist later than the vehicle's "now" + this (+ sync uncertainty)
+TWIST_MAX_AGE_US = 1_000_000   # or older than this is not used
+DEFAULT_MAX_SPEED = 50.0       # m/s, |v| of a plausible twist (configurable)
+DEFAULT_MAX_RATE = np.radians(2000.0)  # rad/s per axis: the usual gyro full scale
+ESTIMATE_FUTURE_US = 50_000    # an estimate stamped later than now + this is never sent
 STATUSTEXT_LEN = 50
+STATUSTEXT_MIN_INTERVAL_S = 1.0
+ORIGIN_RESEND_S = 1.0
+MAVLINK1_NOTICE_FRAMES = 5     # MAVLink 1 frames and not one MAVLink 2 frame: say so
 QUEUE_SIZE = 256
+MAVLINK1_ADVICE = ("vehicle speaks MAVLink 1 only; TagNav needs MAVLink 2: set SERIALn_PROTOCOL=2 "
+                   "(ArduPilot) or MAV_PROTO_VER=2 (PX4)")
 
 # Heartbeat types that are not an autopilot (never learnt as the target vehicle).
 _NOT_AUTOPILOT_TYPES = {mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
                         mavlink2.MAV_TYPE_CAMERA, mavlink2.MAV_TYPE_GIMBAL, mavlink2.MAV_TYPE_ADSB}
 _AUTOPILOT_NAMES = {mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA: "ArduPilot", mavlink2.MAV_AUTOPILOT_PX4: "PX4",
                     mavlink2.MAV_AUTOPILOT_GENERIC: "generic"}
+_SIGN_TS = struct.Struct("<IH")
 
 
 class MavlinkError(Exception):
@@ -97,43 +130,171 @@ def parse_url(url: str) -> tuple[str, dict]:
                        "or a serial device with a baud rate, e.g. /dev/ttyACM0:921600")
 
 
-class TimesyncFilter:
-    """Offset of the vehicle clock w.r.t. ours, from TIMESYNC round trips (MAVLink timesync service).
+def parse_destination(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` of an extra UDP destination (an IPv4 address: nothing is resolved per packet)."""
+    host, _, port = str(text).rpartition(":")
+    try:
+        socket.inet_aton(host)
+        ok = port.isdigit() and 0 < int(port) < 65536 and host.count(".") == 3
+    except OSError:
+        ok = False
+    if not ok:
+        raise MavlinkError(f"MAVLink destination {text!r}: expected IPV4:PORT, e.g. 127.0.0.1:14551")
+    return host, int(port)
 
-    offset = tc1 - (ts1 + t_now) / 2, assuming a symmetric path; exponentially filtered
-    (fast gain until converged, then slow), samples with a long round trip rejected, and
-    reset after several consecutive samples that disagree by more than a clock jump.
+
+def message_bytes(name: str) -> int:
+    """Bytes of one MAVLink 2 frame of this message at full payload (unsigned): header 10 + CRC 2."""
+    cls = mavlink2.mavlink_map[getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")]
+    return cls.unpacker.size + 12
+
+
+class TimesyncFilter:
+    """Offset of the vehicle clock w.r.t. ours, from TIMESYNC round trips (NTP's clock filter).
+
+    Each answered request gives a sample theta = tc1 - (ts1 + t_now) / 2 with round trip
+    delta = t_now - ts1; on any path whose one-way delays are >= 0 the true offset lies in
+    [theta - delta/2, theta + delta/2], so the samples with the smallest delta are the most
+    accurate (RFC 5905 section 10, the clock filter). The estimate is the mean of the lowest-delay
+    quarter of a sliding window of TIMESYNC_WINDOW samples, plus a drift (a line fitted
+    through them once they span 10 s, bounded to 500 ppm). Its uncertainty is half the best round
+    trip in the window. A sample outside its own error bound around the estimate is a suspect;
+    TIMESYNC_JUMP_SAMPLES consecutive suspects that agree among themselves are a clock jump
+    and restart the filter from them.
+
+    Times are nanoseconds: tc1 on the vehicle clock, ts1 / now on ours (time.monotonic_ns).
     """
 
-    def __init__(self):
-        self.offset_ns: float | None = None
-        self.samples = 0
-        self._jumps = 0
+    def __init__(self, max_rtt_ns: int = int(TIMESYNC_MAX_RTT_MS * 1e6), window: int = TIMESYNC_WINDOW):
+        if not max_rtt_ns > 0:
+            raise ValueError(f"TimesyncFilter: max_rtt_ns must be > 0, got {max_rtt_ns}")
+        self.max_rtt_ns = int(max_rtt_ns)
+        self.window = int(window)
+        self._samples: deque[tuple[int, float, int]] = deque(maxlen=self.window)  # (t_mid, theta, rtt)
+        self._suspects: list[tuple[int, float, int]] = []
+        self._rtts: deque[int] = deque(maxlen=64)   # every answered round trip, for the status
+        self._a = 0.0          # offset at _t_ref
+        self._b = 0.0          # drift (ns per ns)
+        self._t_ref = 0
+        self.samples = 0       # accepted since the last reset
+        self.resets = 0
 
-    def update(self, tc1_ns: int, ts1_ns: int, now_ns: int) -> str:
-        """Feed one answered request; returns "ok", "rejected" or "reset"."""
-        rtt = now_ns - ts1_ns
-        if rtt < 0 or rtt > TIMESYNC_MAX_RTT_NS:
-            return "rejected"
-        sample = tc1_ns - (ts1_ns + now_ns) / 2.0
-        if self.offset_ns is None:
-            self.offset_ns, self.samples = sample, 1
-            return "ok"
-        if abs(sample - self.offset_ns) > TIMESYNC_JUMP_NS:
-            self._jumps += 1
-            if self._jumps < TIMESYNC_JUMP_SAMPLES:
-                return "rejected"
-            self.offset_ns, self.samples, self._jumps = sample, 1, 0
-            return "reset"
-        self._jumps = 0
-        alpha = 0.3 if self.samples < TIMESYNC_CONVERGED else 0.05
-        self.offset_ns += alpha * (sample - self.offset_ns)
-        self.samples += 1
-        return "ok"
+    def reset(self) -> None:
+        """Forget the vehicle clock (a reboot): offset unknown until the next sample."""
+        self._samples.clear()
+        self._suspects.clear()
+        self._a, self._b, self.samples = 0.0, 0.0, 0
+
+    @property
+    def offset_ns(self) -> float | None:
+        """Offset (vehicle - ours) at the newest sample, None before the first one."""
+        return None if not self._samples else self._a
+
+    def offset_at(self, local_ns: int) -> float | None:
+        if not self._samples:
+            return None
+        return self._a + self._b * (local_ns - self._t_ref)
+
+    @property
+    def drift_ppm(self) -> float:
+        return self._b * 1e6
 
     @property
     def converged(self) -> bool:
         return self.samples >= TIMESYNC_CONVERGED
+
+    @property
+    def uncertainty_ns(self) -> float | None:
+        """About half the best round trip in the window (the selected samples' error bound)."""
+        if not self._samples:
+            return None
+        return min(r for _, _, r in self._samples) / 2.0
+
+    def rtt_percentiles_ms(self) -> tuple[float | None, float | None]:
+        if not self._rtts:
+            return None, None
+        r = np.asarray(self._rtts, dtype=float) / 1e6
+        return float(np.percentile(r, 50)), float(np.percentile(r, 95))
+
+    def update(self, tc1_ns: int, ts1_ns: int, now_ns: int) -> str:
+        """Feed one answered request; returns "ok", "rejected" (round trip), "suspect" or "reset"."""
+        rtt = int(now_ns) - int(ts1_ns)
+        if rtt < 0:
+            return "rejected"
+        self._rtts.append(rtt)
+        if rtt > self.max_rtt_ns:
+            return "rejected"
+        t_mid = (int(ts1_ns) + int(now_ns)) // 2
+        sample = (t_mid, float(tc1_ns) - (float(ts1_ns) + float(now_ns)) / 2.0, rtt)
+        if self._samples:
+            best = min(r for _, _, r in self._samples)
+            dev = sample[1] - self.offset_at(t_mid)
+            bound = (rtt + best) / 2.0 + TIMESYNC_JUMP_MARGIN_NS + TIMESYNC_MAX_DRIFT * abs(t_mid - self._t_ref)
+            if abs(dev) > bound:
+                self._suspects.append(sample)
+                del self._suspects[:-TIMESYNC_JUMP_SAMPLES]
+                if len(self._suspects) < TIMESYNC_JUMP_SAMPLES or not self._agree(self._suspects):
+                    return "suspect"
+                fresh = list(self._suspects)
+                self.reset()
+                self.resets += 1
+                self._samples.extend(fresh)
+                self.samples = len(fresh)
+                self._fit()
+                return "reset"
+        self._suspects.clear()
+        self._samples.append(sample)
+        self.samples += 1
+        self._fit()
+        return "ok"
+
+    @staticmethod
+    def _agree(samples) -> bool:
+        """The suspects bound one offset: their error intervals overlap (up to the margin)."""
+        lo = max(th - r / 2.0 for _, th, r in samples)
+        hi = min(th + r / 2.0 for _, th, r in samples)
+        return lo <= hi + TIMESYNC_JUMP_MARGIN_NS
+
+    def _fit(self) -> None:
+        s = sorted(self._samples, key=lambda x: x[2])
+        sel = s[:max(3, len(s) // 4)]
+        t = np.array([x[0] for x in sel], dtype=float)
+        th = np.array([x[1] for x in sel], dtype=float)
+        self._t_ref = max(x[0] for x in self._samples)
+        dt = t - self._t_ref
+        if len(self._samples) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
+            A = np.column_stack([np.ones_like(dt), dt])
+            _, b = np.linalg.lstsq(A, th, rcond=None)[0]
+            self._b = float(np.clip(b, -TIMESYNC_MAX_DRIFT, TIMESYNC_MAX_DRIFT))
+        self._a = float(np.mean(th - self._b * dt))
+
+
+def _check_signature_first(mav, msgbuf, srcSystem: int, srcComponent: int, note: Callable[[str], None]) -> bool:
+    """pymavlink's ``MAVLink.check_signature`` with the order fixed: HMAC first, timestamp second.
+
+    pymavlink (dialects/v20 ``MAVLink.check_signature``) stores a frame's signing timestamp
+    for its (link id, system, component) stream *before* comparing the signature, so one
+    forged frame with a timestamp near 2^48 makes every later genuine frame "old". Here
+    nothing about the stream changes unless the SHA-256 signature (MAVLink 2 signing
+    spec: first 6 bytes of sha256(key + frame without the signature)) is right.
+    """
+    s = mav.signing
+    digest = hashlib.sha256(s.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+        note("bad_signature")
+        return False
+    tlow, thigh = _SIGN_TS.unpack(bytes(msgbuf[-12:-6]))
+    timestamp = tlow + (thigh << 32)
+    stream = (msgbuf[-13], srcSystem, srcComponent)
+    last = s.stream_timestamps.get(stream)
+    # the same replay rules as pymavlink: a known stream must move forward, a new one may
+    # be at most a minute behind our own timestamp (10 us units)
+    if (last is not None and timestamp <= last) or (last is None and timestamp + 6_000_000 < s.timestamp):
+        note("replayed")
+        return False
+    s.stream_timestamps[stream] = timestamp
+    s.timestamp = max(s.timestamp, timestamp)
+    return True
 
 
 def _f32(x) -> float:
@@ -141,13 +302,19 @@ def _f32(x) -> float:
 
 
 class MavlinkLink:
-    """Service side of the MAVLink link (issue 6).
+    """Service side of the MAVLink link.
 
     Heartbeat 1 Hz as component 197; requests telemetry with MAV_CMD_SET_MESSAGE_INTERVAL
     (acks checked); turns ATTITUDE + LOCAL_POSITION_NED (or ODOMETRY) into :class:`Twist`
     inputs for the motion model (eqs. [8]-[9]) on the vehicle clock; sends
     VISION_POSITION_ESTIMATE (+ ODOMETRY, VISION_SPEED_ESTIMATE), STATUSTEXT and the
     origin. With a signing key, unsigned or wrongly signed input is rejected and counted.
+
+    The vehicle: ``target_system`` / ``target_component`` (None = the first autopilot
+    heartbeat's, then pinned). A vehicle reboot or clock jump (boot time going back in a
+    stream, TIMESYNC far off for several samples) bumps :attr:`clock_epoch` and calls
+    ``on_clock_reset(epoch, reason)``: everything stamped on the old clock is void, and
+    :meth:`vehicle_time_us` is None until the new clock is synchronised.
     """
 
     def __init__(self, url: str, system_id: int | None = None, component_id: int = COMP_ID_VIO,
@@ -157,11 +324,18 @@ class MavlinkLink:
                  on_event: Callable[[str], None] | None = None,
                  on_attitude: Callable[[Attitude], None] | None = None,
                  on_imu: Callable[[ImuSample], None] | None = None,
-                 target_component: int = mavlink2.MAV_COMP_ID_AUTOPILOT1,
-                 signing_link_id: int = 0):
+                 target_component: int | None = None,
+                 signing_link_id: int = 0,
+                 destinations: list[str] | tuple = (),
+                 timesync_max_rtt_ms: float = TIMESYNC_MAX_RTT_MS,
+                 max_speed_m_s: float = DEFAULT_MAX_SPEED,
+                 max_rate_rad_s: float = DEFAULT_MAX_RATE,
+                 origin_confirm_timeout_s: float = 30.0,
+                 on_clock_reset: Callable[[int, str], None] | None = None):
         self.device, self._kwargs = parse_url(url)
         self.url = url
-        for name, v in (("system_id", system_id), ("target_system", target_system)):
+        for name, v in (("system_id", system_id), ("target_system", target_system),
+                        ("target_component", target_component)):
             if v is not None and not 1 <= int(v) <= 255:
                 raise MavlinkError(f"MAVLink {name}: expected 1-255, got {v}")
         if not 1 <= int(component_id) <= 255:
@@ -172,14 +346,25 @@ class MavlinkLink:
                 raise MavlinkError(f"MAVLink request_rates: unknown message {name!r}")
             if not (hz > 0 and np.isfinite(hz)):
                 raise MavlinkError(f"MAVLink request_rates[{name!r}]: expected a rate > 0 Hz, got {hz}")
+        for name, v in (("timesync_max_rtt_ms", timesync_max_rtt_ms), ("max_speed_m_s", max_speed_m_s),
+                        ("max_rate_rad_s", max_rate_rad_s), ("origin_confirm_timeout_s", origin_confirm_timeout_s)):
+            if not (np.isfinite(v) and v > 0):
+                raise MavlinkError(f"MAVLink {name}: expected a number > 0, got {v}")
         self.request_rates = rates
         self.system_id = None if system_id is None else int(system_id)
         self.component_id = int(component_id)
         self.target_system = None if target_system is None else int(target_system)
-        self.target_component = int(target_component)
+        self.target_component = None if target_component is None else int(target_component)
+        self._config_system = self.target_system
+        self._config_component = self.target_component
         self._key = load_signing_key(signing_key_file) if signing_key_file else None
         self._link_id = int(signing_link_id)
+        self.destinations = [parse_destination(d) for d in destinations]
+        self.max_speed = float(max_speed_m_s)
+        self.max_rate = float(max_rate_rad_s)
+        self.origin_confirm_timeout_s = float(origin_confirm_timeout_s)
         self.on_twist, self.on_event, self.on_attitude, self.on_imu = on_twist, on_event, on_attitude, on_imu
+        self.on_clock_reset = on_clock_reset
 
         self._counters = LinkCounters()
         self._lock = threading.Lock()        # guards counters and the small shared state below
@@ -187,15 +372,32 @@ class MavlinkLink:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._conn = None
-        self._timesync = TimesyncFilter()
+        self._udp = self.device.startswith("udp")
+        self._udpout_addr: tuple[str, int] | None = None
+        self._sig_reason: str | None = None
+        self._timesync = TimesyncFilter(max_rtt_ns=int(timesync_max_rtt_ms * 1e6))
+        self._pending_ts: dict[int, None] = {}   # ts1 of outstanding TIMESYNC requests (insertion order)
+        self._ts_fast_until = 0.0
+        self.clock_epoch = 0
+        self.last_clock_reset: str | None = None
+        self._stream_last: dict[str, int] = {}
+        self._stream_back: dict[str, int] = {}
         self._last_hb_local: float | None = None
         self._was_connected = False
+        self.vehicle_address: tuple[str, int] | None = None
+        self.vehicle_pinned_by: str | None = "config" if self.target_system is not None else None
         self.autopilot: str | None = None
         self.rate_status: dict[str, str] = {}
         self._origin: tuple[float, float, float] | None = None
-        self._origin_sent = False
+        self._origin_state = "none"
+        self._origin_sends = 0
+        self._origin_first = self._origin_next = 0.0
         self._attitude: Attitude | None = None
         self._statustext_id = 0
+        self._statustext_last = -1e9
+        self._statustext_pending: tuple[str, int] | None = None
+        self._said: set[str] = set()           # warnings logged once
+        self.protocol_warning: str | None = None
         self.last_error: str | None = None
 
     # ------------------------------------------------------------------ public API
@@ -217,8 +419,18 @@ class MavlinkLink:
         if self._key is not None:
             conn.setup_signing(self._key, sign_outgoing=True, allow_unsigned_callback=lambda m, i: False,
                                link_id=self._link_id)
+            conn.mav.check_signature = functools.partial(_check_signature_first, conn.mav,
+                                                         note=self._note_signature)
+        if self._udp:
+            # pymavlink's mavudp (mavutil.py) in udpin mode adds every datagram's source to
+            # `clients` forever and write() sends to all of them: any sender would receive the
+            # estimates, and thousands of senders delay them. Replace the write path: frames go
+            # to the vehicle's address and to the configured destinations only.
+            conn.write = self._udp_write
+            if not conn.udp_server:
+                self._udpout_addr = conn.destination_addr
         self._conn = conn
-        self._udp = self.device.startswith("udp")
+        self._check_bandwidth()
         self._thread = threading.Thread(target=self._run, name="mavlink-io", daemon=True)
         self._thread.start()
 
@@ -255,13 +467,22 @@ class MavlinkLink:
         except (AttributeError, OSError):
             return None
 
+    @property
+    def recipients(self) -> list[tuple[str, int]]:
+        """Where a UDP link sends: the vehicle's address (or the udpout destination) + configured ones."""
+        if not self._udp:
+            return []
+        first = self._udpout_addr or self.vehicle_address
+        out = [first] if first is not None else []
+        return out + [d for d in self.destinations if d not in out]
+
     def vehicle_time_us(self) -> int | None:
         """Current vehicle clock estimate (us since autopilot boot), None before the first TIMESYNC."""
         return self.to_vehicle_us(time.monotonic_ns())
 
     def to_vehicle_us(self, local_monotonic_ns: int) -> int | None:
         """Convert a time.monotonic_ns() stamp (e.g. a frame's capture time) to the vehicle clock."""
-        off = self._timesync.offset_ns
+        off = self._timesync.offset_at(local_monotonic_ns)
         if off is None:
             return None
         return int(round((local_monotonic_ns + off) / 1000.0))
@@ -270,34 +491,78 @@ class MavlinkLink:
     def timesync_converged(self) -> bool:
         return self._timesync.converged
 
+    @property
+    def timesync_uncertainty_us(self) -> float | None:
+        u = self._timesync.uncertainty_ns
+        return None if u is None else u / 1e3
+
+    @property
+    def origin_state(self) -> str:
+        """"none", "sending", "confirmed" (the vehicle reported it back) or "unconfirmed" (gave up)."""
+        return self._origin_state
+
     def counters(self) -> dict:
         with self._lock:
             d = self._counters.as_dict()
+        ts = self._timesync
+        p50, p95 = ts.rtt_percentiles_ms()
         d.update(connected=self.connected, target_system=self.target_system,
                  autopilot=self.autopilot, rates=dict(self.rate_status),
-                 timesync_offset_us=None if self._timesync.offset_ns is None else self._timesync.offset_ns / 1e3)
+                 vehicle=dict(system_id=self.target_system, component_id=self.target_component,
+                              address=None if self.vehicle_address is None else f"{self.vehicle_address[0]}:"
+                                                                                 f"{self.vehicle_address[1]}",
+                              pinned_by=self.vehicle_pinned_by),
+                 recipients=[f"{h}:{p}" for h, p in self.recipients],
+                 timesync_offset_us=None if ts.offset_ns is None else ts.offset_ns / 1e3,
+                 timesync_uncertainty_us=self.timesync_uncertainty_us,
+                 timesync_converged=ts.converged, timesync_drift_ppm=round(ts.drift_ppm, 3),
+                 rtt_ms_p50=p50, rtt_ms_p95=p95,
+                 clock_epoch=self.clock_epoch, last_clock_reset=self.last_clock_reset,
+                 origin=self._origin_state, origin_sends=self._origin_sends,
+                 requested_bytes_per_s=self.requested_bytes_per_s(),
+                 protocol_warning=self.protocol_warning)
         return d
 
-    def send_vision(self, est: VisionEstimate, odometry: bool = False, speed: bool = False) -> None:
-        """Queue one estimate: VISION_POSITION_ESTIMATE, optionally ODOMETRY and VISION_SPEED_ESTIMATE."""
+    def requested_bytes_per_s(self) -> float:
+        """Telemetry this link asks the vehicle for, in bytes/s (full payloads, unsigned)."""
+        extra = 13 if self._key is not None else 0
+        return float(sum(hz * (message_bytes(n) + extra) for n, hz in self.request_rates.items()))
+
+    def send_vision(self, est: VisionEstimate, odometry: bool = False, speed: bool = False,
+                    max_age_ms: float | None = None) -> None:
+        """Queue one estimate: VISION_POSITION_ESTIMATE, optionally ODOMETRY and VISION_SPEED_ESTIMATE.
+
+        Checked again when it leaves: not sent (counted) when the vehicle clock changed epoch
+        since it was queued, when its time is later than the vehicle's now + 50 ms, or when it
+        is older than ``max_age_ms`` by then.
+        """
         if not isinstance(est, VisionEstimate):
             raise TypeError(f"send_vision: expected VisionEstimate, got {type(est).__name__}")
         if not (np.all(np.isfinite(est.position_ned)) and np.all(np.isfinite(est.rpy))):
             raise ValueError(f"send_vision: non-finite pose at time_us={est.time_us}")
-        self._put(("vision", est, bool(odometry), bool(speed)))
+        self._put(("vision", est, bool(odometry), bool(speed), max_age_ms, self.clock_epoch))
 
     def send_statustext(self, text: str, severity: int = mavlink2.MAV_SEVERITY_INFO) -> None:
-        """Queue a STATUSTEXT (split into 50-character chunks when longer)."""
+        """Queue a STATUSTEXT (split into 50-character chunks when longer).
+
+        At most one text a second reaches the autopilot (its GCS shows every one): a text that
+        arrives sooner waits, replaced by any newer one; replaced texts are counted, not sent.
+        """
         if not 0 <= int(severity) <= 7:
             raise ValueError(f"send_statustext: severity must be a MAV_SEVERITY 0-7, got {severity}")
         self._put(("statustext", str(text), int(severity)))
 
     def set_origin(self, lat_deg: float, lon_deg: float, alt_m: float) -> None:
-        """Send SET_GPS_GLOBAL_ORIGIN + SET_HOME_POSITION once, as soon as the vehicle is known."""
+        """Send SET_GPS_GLOBAL_ORIGIN + SET_HOME_POSITION every second until the vehicle reports the origin.
+
+        Confirmed by a GPS_GLOBAL_ORIGIN that matches (ArduPilot sends one after it set the
+        origin; it is also requested with MAV_CMD_REQUEST_MESSAGE); after
+        ``origin_confirm_timeout_s`` without one the link stops and says "unconfirmed".
+        """
         if not (-90 <= lat_deg <= 90 and -180 <= lon_deg <= 180 and np.isfinite(alt_m)):
             raise ValueError(f"set_origin: invalid lat/lon/alt {lat_deg}, {lon_deg}, {alt_m}")
         self._origin = (float(lat_deg), float(lon_deg), float(alt_m))
-        self._origin_sent = False
+        self._origin_state, self._origin_sends, self._origin_next = "sending", 0, 0.0
 
     # ------------------------------------------------------------------ internals
     def _put(self, item) -> None:
@@ -310,18 +575,24 @@ class MavlinkLink:
         with self._lock:
             setattr(self._counters, name, getattr(self._counters, name) + n)
 
-    def _event(self, text: str) -> None:
-        log.info("mavlink: %s", text)
+    def _event(self, text: str, level: int = logging.INFO) -> None:
+        log.log(level, "mavlink: %s", text)
         if self.on_event is not None:
             try:
                 self.on_event(text)
             except Exception:  # a faulty callback must not kill the I/O thread
                 log.exception("on_event callback failed")
 
-    def _call(self, cb, arg) -> None:
+    def _once(self, key: str, text: str) -> None:
+        """A warning for an event that may repeat at the packet rate: logged the first time only."""
+        if key not in self._said:
+            self._said.add(key)
+            self._event(text + " (counted from now on, logged once)", logging.WARNING)
+
+    def _call(self, cb, *args) -> None:
         if cb is not None:
             try:
-                cb(arg)
+                cb(*args)
             except Exception:
                 log.exception("mavlink callback failed")
 
@@ -333,6 +604,24 @@ class MavlinkLink:
             self.last_error = f"send {getattr(fn, '__name__', fn)}: {e}"
             self._count("tx_errors")
 
+    def _udp_write(self, buf) -> None:
+        for addr in self.recipients:
+            try:
+                self._conn.port.sendto(buf, addr)
+            except OSError as e:  # ECONNREFUSED from an ICMP of a previous datagram, buffer full
+                self.last_error = f"sendto {addr[0]}:{addr[1]}: {e}"
+
+    def _note_signature(self, reason: str) -> None:
+        self._sig_reason = reason
+
+    def _check_bandwidth(self) -> None:
+        """On a serial link the baud rate is known: say when the requested telemetry does not fit."""
+        baud = self._kwargs.get("baud")
+        need = self.requested_bytes_per_s()
+        if baud and need > 0.5 * baud / 10.0:
+            self._event(f"requested telemetry {need:.0f} B/s is more than half of what {baud} baud carries "
+                        f"({baud / 10:.0f} B/s): lower mavlink.*_rate_hz", logging.WARNING)
+
     def _run(self) -> None:
         conn = self._conn
         next_hb = next_ts = 0.0
@@ -342,7 +631,7 @@ class MavlinkLink:
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
-                ready = self.target_system is not None
+                ready = self.target_system is not None and (not self._udp or self.recipients)
                 if ready and self.system_id is None:
                     self.system_id = self.target_system
                     conn.mav.srcSystem = self.system_id
@@ -351,9 +640,14 @@ class MavlinkLink:
                         next_hb = now + 1.0
                         self._send(conn.mav.heartbeat_send, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
                                    mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE)
-                    if now >= next_ts:
-                        next_ts = now + (TIMESYNC_PERIOD_S if self._timesync.converged else TIMESYNC_FAST_PERIOD_S)
-                        self._send(conn.mav.timesync_send, 0, time.monotonic_ns())
+                    fast = not self._timesync.converged or now < self._ts_fast_until
+                    if now >= next_ts or (fast and next_ts - now > TIMESYNC_FAST_PERIOD_S):
+                        next_ts = now + (TIMESYNC_FAST_PERIOD_S if fast else TIMESYNC_PERIOD_S)
+                        ts1 = time.monotonic_ns()
+                        self._pending_ts[ts1] = None
+                        while len(self._pending_ts) > TIMESYNC_PENDING:
+                            del self._pending_ts[next(iter(self._pending_ts))]
+                        self._send(conn.mav.timesync_send, 0, ts1)
                     # One SET_MESSAGE_INTERVAL outstanding at a time: COMMAND_ACK does not say which message.
                     if self.connected and (rate_todo or self._pending_rate) and now >= rate_deadline:
                         if self._pending_rate is not None and rate_attempt >= ACK_ATTEMPTS:
@@ -366,14 +660,14 @@ class MavlinkLink:
                             rate_attempt = 0
                         if self._pending_rate is not None:
                             msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{self._pending_rate}")
-                            self._send(conn.mav.command_long_send, self.target_system, self.target_component,
+                            self._send(conn.mav.command_long_send, self.target_system, self._target_comp(),
                                        mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL, rate_attempt, msg_id,
                                        1e6 / self._pending_hz, 0, 0, 0, 0, 0)
                             rate_attempt += 1
                             rate_deadline = now + ACK_TIMEOUT_S
-                    if self._origin is not None and not self._origin_sent:
-                        self._send_origin(conn)
-                self._drain_queue(conn)
+                    if self._origin_state == "sending" and now >= self._origin_next:
+                        self._send_origin(conn, now)
+                self._drain_queue(conn, now, ready)
                 self._receive(conn)
                 connected = self.connected
                 if connected != self._was_connected:
@@ -385,23 +679,50 @@ class MavlinkLink:
             log.exception("mavlink I/O thread failed")
             self._event(f"MAVLink I/O thread failed: {e!r}")
 
-    def _drain_queue(self, conn) -> None:
+    def _target_comp(self) -> int:
+        return self.target_component if self.target_component is not None else mavlink2.MAV_COMP_ID_AUTOPILOT1
+
+    def _drain_queue(self, conn, now: float, ready: bool) -> None:
         for _ in range(QUEUE_SIZE):
             try:
                 item = self._queue.get_nowait()
             except queue.Empty:
-                return
-            if self.target_system is None and item[0] != "statustext":
-                continue  # nowhere to send yet; the estimate would be stale anyway
+                break
             kind = item[0]
+            if not ready:
+                self._count("tx_no_vehicle")
+                continue  # nowhere to send yet; the estimate would be stale anyway
             try:
                 if kind == "vision":
-                    self._send_vision(conn, *item[1:])
+                    self._send_vision_checked(conn, *item[1:])
                 elif kind == "statustext":
-                    self._send_statustext(conn, item[1], item[2])
+                    if self._statustext_pending is not None:
+                        self._count("statustext_suppressed")
+                    self._statustext_pending = (item[1], item[2])
             except (ValueError, TypeError, OverflowError) as e:  # a bad item is dropped, not fatal
                 self.last_error = f"send {kind}: {e}"
                 self._count("tx_errors")
+        if self._statustext_pending is not None and now - self._statustext_last >= STATUSTEXT_MIN_INTERVAL_S:
+            text, sev = self._statustext_pending
+            self._statustext_pending, self._statustext_last = None, now
+            self._send_statustext(conn, text, sev)
+
+    def _send_vision_checked(self, conn, est: VisionEstimate, odometry: bool, speed: bool,
+                             max_age_ms: float | None, epoch: int) -> None:
+        vnow = self.vehicle_time_us()
+        if epoch != self.clock_epoch or vnow is None:
+            self._count("tx_old_clock")
+            return
+        unc = self.timesync_uncertainty_us or 0.0
+        if est.time_us > vnow + ESTIMATE_FUTURE_US + unc:
+            self._count("tx_future")
+            self._once("tx_future", f"estimate stamped {(est.time_us - vnow) / 1e3:.0f} ms after the vehicle's "
+                                    "now: not sent")
+            return
+        if max_age_ms is not None and vnow - est.time_us > max_age_ms * 1e3:
+            self._count("tx_too_old")
+            return
+        self._send_vision(conn, est, odometry, speed)
 
     def _send_vision(self, conn, est: VisionEstimate, odometry: bool, speed: bool) -> None:
         """VISION_POSITION_ESTIMATE (102), ODOMETRY (331), VISION_SPEED_ESTIMATE (103)."""
@@ -436,6 +757,7 @@ class MavlinkLink:
 
     def _send_statustext(self, conn, text: str, severity: int) -> None:
         raw = text.encode("utf-8", "replace")
+        self._count("statustext_sent")
         if len(raw) <= STATUSTEXT_LEN:
             self._send(conn.mav.statustext_send, severity, raw, 0, 0)
             return
@@ -444,23 +766,49 @@ class MavlinkLink:
         for seq, chunk in enumerate(chunks[:256]):
             self._send(conn.mav.statustext_send, severity, chunk, self._statustext_id, seq)
 
-    def _send_origin(self, conn) -> None:
+    def _origin_ints(self) -> tuple[int, int, int]:
         lat, lon, alt = self._origin
-        lat_e7, lon_e7, alt_mm = int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000))
+        return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000))
+
+    def _send_origin(self, conn, now: float) -> None:
+        if self._origin_sends == 0:
+            self._origin_first = now
+        elif now - self._origin_first > self.origin_confirm_timeout_s:
+            self._origin_state = "unconfirmed"
+            self._event(f"origin not confirmed by the vehicle (no matching GPS_GLOBAL_ORIGIN) after "
+                        f"{self._origin_sends} sends in {self.origin_confirm_timeout_s:.0f} s", logging.WARNING)
+            return
+        lat_e7, lon_e7, alt_mm = self._origin_ints()
         t_us = self.vehicle_time_us() or 0
         self._send(conn.mav.set_gps_global_origin_send, self.target_system, lat_e7, lon_e7, alt_mm, t_us)
         self._send(conn.mav.set_home_position_send, self.target_system, lat_e7, lon_e7, alt_mm,
                    0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us)
-        self._origin_sent = True
-        self._event(f"origin sent: lat {lat:.7f} lon {lon:.7f} alt {alt:.2f} m")
+        self._send(conn.mav.command_long_send, self.target_system, self._target_comp(),
+                   mavlink2.MAV_CMD_REQUEST_MESSAGE, 0, mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)
+        self._origin_sends += 1
+        self._origin_next = now + ORIGIN_RESEND_S
+        if self._origin_sends == 1:
+            lat, lon, alt = self._origin
+            self._event(f"origin sent: lat {lat:.7f} lon {lon:.7f} alt {alt:.2f} m (resent every "
+                        f"{ORIGIN_RESEND_S:.0f} s until the vehicle reports it)")
 
     # ------------------------------------------------------------------ receive side
     def _receive(self, conn) -> None:
         """Wait at most RECV_TIMEOUT_S for bytes, then parse every frame they hold."""
+        addr = None
         try:
-            if not conn.select(RECV_TIMEOUT_S):
-                return
-            data = conn.recv(65535)
+            if self._udp:
+                # straight from the socket: mavudp.recv would add the sender to its recipients
+                r, _, _ = select.select([conn.port], [], [], RECV_TIMEOUT_S)
+                if not r:
+                    return
+                data, addr = conn.port.recvfrom(65535)
+            else:
+                if not conn.select(RECV_TIMEOUT_S):
+                    return
+                data = conn.recv(65535)
+        except (BlockingIOError, InterruptedError):
+            return
         except OSError as e:
             self.last_error = f"recv: {e}"
             time.sleep(RECV_TIMEOUT_S)
@@ -471,6 +819,7 @@ class MavlinkLink:
             self._counters.rx_bytes += len(data)
             self._counters.rx_datagrams += 1
         mav = conn.mav
+        self._sig_reason = None
         try:
             msgs = mav.parse_buffer(data) or []
         except Exception as e:  # robust_parsing should catch all; never let a frame kill the link
@@ -484,9 +833,9 @@ class MavlinkLink:
             mav.buf, mav.buf_index = bytearray(), 0
             mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         for m in msgs:
-            self._classify(m)
+            self._classify(m, addr)
 
-    def _classify(self, m) -> None:
+    def _classify(self, m, addr) -> None:
         t = m.get_type()
         if t == "BAD_DATA":
             reason = getattr(m, "reason", "")
@@ -494,7 +843,12 @@ class MavlinkLink:
                 self._count("rx_bad_crc")
             elif reason == "Invalid signature":
                 signed = len(m.data) > 2 and m.data[0] == 0xFD and (m.data[2] & 0x01)
-                self._count("rx_bad_signature" if signed else "rx_unsigned_rejected")
+                if not signed:
+                    self._count("rx_unsigned_rejected")
+                elif self._sig_reason == "replayed":
+                    self._count("rx_replayed")
+                else:
+                    self._count("rx_bad_signature")
             else:
                 self._count("rx_malformed")
             return
@@ -503,24 +857,69 @@ class MavlinkLink:
             return
         if m.get_msgbuf()[0] != 0xFD:
             self._count("rx_mavlink1")
+            c = self._counters
+            if (self.protocol_warning is None and c.rx_messages == 0
+                    and c.rx_mavlink1 >= MAVLINK1_NOTICE_FRAMES):
+                self.protocol_warning = MAVLINK1_ADVICE
+                self._event(f"{c.rx_mavlink1} MAVLink 1 frames and no MAVLink 2 frame: {MAVLINK1_ADVICE}",
+                            logging.WARNING)
             return
         self._count("rx_messages")
+        if self.protocol_warning == MAVLINK1_ADVICE:
+            self.protocol_warning = None
         src, comp = m.get_srcSystem(), m.get_srcComponent()
-        if t == "HEARTBEAT" and self.target_system is None:
-            if m.autopilot != mavlink2.MAV_AUTOPILOT_INVALID and m.type not in _NOT_AUTOPILOT_TYPES:
-                self.target_system, self.target_component = src, comp
-                self._event(f"learnt target system {src} component {comp} from its heartbeat")
+        if t == "HEARTBEAT":
+            self._maybe_pin(m, src, comp, addr)
         if src != self.target_system or (src == self.system_id and comp == self.component_id):
             self._count("rx_other_system")
+            return
+        if self.target_component is not None and comp != self.target_component:
+            self._count("rx_other_component")
+            return
+        if addr is not None and self.vehicle_address is not None and addr != self.vehicle_address:
+            self._count("rx_other_address")
+            self._once("addr", f"frames claiming to be system {src} component {comp} from "
+                               f"{addr[0]}:{addr[1]}, not the vehicle's {self.vehicle_address[0]}:"
+                               f"{self.vehicle_address[1]}: ignored")
+            return
+        if self._udp and self.vehicle_address is None:
+            self._count("rx_other_address")   # the vehicle's own heartbeat has not told us where it is
             return
         self._count("rx_handled")
         handler = getattr(self, f"_on_{t}", None)
         if handler is not None:
             try:
                 handler(m)
-            except (ValueError, TypeError, AttributeError) as e:
+            except (ValueError, TypeError, AttributeError, OverflowError) as e:
                 self.last_error = f"{t} from {src}/{comp}: {e}"
                 self._count("rx_malformed")
+
+    def _maybe_pin(self, m, src: int, comp: int, addr) -> None:
+        """The vehicle: the first autopilot heartbeat matching the configured ids, then pinned.
+
+        Its address (UDP) is re-learnt only after the vehicle fell silent for 3 s (a reconnect
+        from a new port), never while it is connected.
+        """
+        if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID or m.type in _NOT_AUTOPILOT_TYPES:
+            return
+        if self._config_system is not None and src != self._config_system:
+            return
+        if self._config_component is not None and comp != self._config_component:
+            return
+        if self.target_system is None or self.target_component is None \
+                or (self._udp and self.vehicle_address is None):
+            if self.target_system is None:
+                self.vehicle_pinned_by = "heartbeat"
+            self.target_system, self.target_component = src, comp
+            self.vehicle_address = addr
+            where = "" if addr is None else f" at {addr[0]}:{addr[1]}"
+            self._event(f"vehicle: system {src} component {comp}{where} (from its heartbeat; pinned)")
+            return
+        if (src, comp) == (self.target_system, self.target_component) and addr is not None \
+                and addr != self.vehicle_address and not self.connected:
+            old = self.vehicle_address
+            self.vehicle_address = addr
+            self._event(f"vehicle address {old[0]}:{old[1]} -> {addr[0]}:{addr[1]} (after 3 s of silence)")
 
     def _on_HEARTBEAT(self, m) -> None:
         if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID or m.type in _NOT_AUTOPILOT_TYPES:
@@ -531,20 +930,75 @@ class MavlinkLink:
         if self.autopilot in (None, "generic"):
             self.autopilot = name
 
+    # ------------------------------------------------------------------ time
     def _on_TIMESYNC(self, m) -> None:
         now = time.monotonic_ns()
-        if m.tc1 == 0:  # a request from the vehicle: answer with our clock
-            self._send(self._conn.mav.timesync_send, now, m.ts1)
+        if m.tc1 == 0:
+            # A request from the vehicle (PX4 sends them at 10 Hz, Timesync.cpp): answer on the
+            # vehicle's clock, the clock every estimate is stamped on, so that PX4's own offset
+            # stays ~0 and its sync_stamp(usec) keeps our time of validity. Before we know that
+            # clock there is no consistent answer, so none.
+            v_ns = self.to_vehicle_ns(now)
+            if v_ns is not None:
+                self._send(self._conn.mav.timesync_send, int(v_ns), m.ts1)
             return
-        r = self._timesync.update(int(m.tc1), int(m.ts1), now)
+        ts1 = int(m.ts1)
+        if ts1 not in self._pending_ts:   # an answer to nothing we asked (or asked twice)
+            self._count("timesync_unsolicited")
+            return
+        del self._pending_ts[ts1]
+        r = self._timesync.update(int(m.tc1), ts1, now)
         if r == "rejected":
             self._count("timesync_rejected")
-        else:
-            self._count("timesync_samples")
-            if r == "reset":
-                self._count("timesync_resets")
-                self._event("vehicle clock jumped: timesync offset reset")
+            return
+        self._count("timesync_samples")
+        if r == "suspect":
+            self._count("timesync_suspect")
+            self._ts_fast_until = time.monotonic() + 2.0   # decide quickly whether the clock jumped
+        elif r == "reset":
+            self._clock_reset("vehicle clock jumped: TIMESYNC off by more than its round trip "
+                              f"in {TIMESYNC_JUMP_SAMPLES} samples; timesync offset reset", keep_timesync=True)
 
+    def to_vehicle_ns(self, local_monotonic_ns: int) -> float | None:
+        off = self._timesync.offset_at(local_monotonic_ns)
+        return None if off is None else local_monotonic_ns + off
+
+    def _clock_reset(self, reason: str, keep_timesync: bool = False) -> None:
+        """The vehicle clock changed under us: void everything stamped on the old one."""
+        self.clock_epoch += 1
+        self.last_clock_reset = reason
+        self._count("timesync_resets")
+        if not keep_timesync:
+            self._timesync.reset()
+        self._pending_ts.clear()          # answers in flight are on the old clock
+        self._ts_fast_until = time.monotonic() + 2.0
+        self._stream_last.clear()
+        self._stream_back.clear()
+        self._attitude = None
+        self._event(f"{reason} (clock epoch {self.clock_epoch})", logging.WARNING)
+        self._call(self.on_clock_reset, self.clock_epoch, reason)
+
+    def _stream_time(self, stream: str, t_us: int) -> bool:
+        """Track a stream's boot time; False when the sample is not on the current clock.
+
+        Boot time going back by more than STREAM_BACK_US in STREAM_BACK_SAMPLES consecutive
+        samples of one stream is a reboot (a single old frame is a replay or reordering and is dropped).
+        """
+        last = self._stream_last.get(stream)
+        if last is not None and t_us < last - STREAM_BACK_US:
+            n = self._stream_back.get(stream, 0) + 1
+            self._stream_back[stream] = n
+            self._count("rx_time_back")
+            if n >= STREAM_BACK_SAMPLES:
+                self._clock_reset(f"vehicle reboot: {stream} boot time went back {(last - t_us) / 1e6:.1f} s")
+                self._stream_last[stream] = t_us
+            return False
+        self._stream_back.pop(stream, None)
+        if last is None or t_us > last:
+            self._stream_last[stream] = t_us
+        return True
+
+    # ------------------------------------------------------------------ telemetry
     def _on_COMMAND_ACK(self, m) -> None:
         if m.command != mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL or self._pending_rate is None:
             return
@@ -559,20 +1013,42 @@ class MavlinkLink:
             self._event(f"SET_MESSAGE_INTERVAL for {name} refused: {self.rate_status[name]}")
         self._pending_rate = None
 
+    def _on_GPS_GLOBAL_ORIGIN(self, m) -> None:
+        if self._origin is None or self._origin_state == "confirmed":
+            return
+        lat_e7, lon_e7, alt_mm = self._origin_ints()
+        if abs(m.latitude - lat_e7) <= 1 and abs(m.longitude - lon_e7) <= 1 and abs(m.altitude - alt_mm) <= 10:
+            self._origin_state = "confirmed"
+            self._event(f"origin confirmed by the vehicle (GPS_GLOBAL_ORIGIN) after {self._origin_sends} send(s)")
+        else:
+            self._once("origin_mismatch", f"vehicle reports origin {m.latitude / 1e7:.7f}, {m.longitude / 1e7:.7f}, "
+                                          f"{m.altitude / 1e3:.2f} m, not the configured one")
+
     def _on_ATTITUDE(self, m) -> None:
         a = Attitude(time_us=int(m.time_boot_ms) * 1000, roll=float(m.roll), pitch=float(m.pitch),
                      yaw=float(m.yaw), rates=(m.rollspeed, m.pitchspeed, m.yawspeed))
         if not (np.isfinite([a.roll, a.pitch, a.yaw]).all() and np.isfinite(a.rates).all()):
             raise ValueError("ATTITUDE: non-finite angle or rate")
+        if not self._stream_time("ATTITUDE", a.time_us):
+            return
+        if np.max(np.abs(a.rates)) > self.max_rate:
+            self._reject_twist("rate", f"ATTITUDE body rate {np.max(np.abs(a.rates)):.1f} rad/s above "
+                                       f"{self.max_rate:.1f}")
+            return
         self._attitude = a
         self._call(self.on_attitude, a)
 
     def _on_HIGHRES_IMU(self, m) -> None:
+        if not self._stream_time("HIGHRES_IMU", int(m.time_usec)):
+            return
         self._call(self.on_imu, ImuSample(time_us=int(m.time_usec), accel=(m.xacc, m.yacc, m.zacc),
                                           gyro=(m.xgyro, m.ygyro, m.zgyro)))
 
     def _on_LOCAL_POSITION_NED(self, m) -> None:
         """v_body = R_ned_body^T v_ned, R_ned_body = euler_zyx_to_rotation(ATTITUDE); w_body = (p, q, r)."""
+        t_us = int(m.time_boot_ms) * 1000
+        if not self._stream_time("LOCAL_POSITION_NED", t_us):
+            return
         a = self._attitude
         if a is None:
             return
@@ -580,7 +1056,7 @@ class MavlinkLink:
         if not np.isfinite(v_ned).all():
             raise ValueError("LOCAL_POSITION_NED: non-finite velocity")
         R_ned_body = lie.euler_zyx_to_rotation(a.roll, a.pitch, a.yaw)
-        self._emit_twist(Twist(time_us=int(m.time_boot_ms) * 1000, v_body=R_ned_body.T @ v_ned,
+        self._emit_twist(Twist(time_us=t_us, v_body=R_ned_body.T @ v_ned,
                                w_body=a.rates, source="LOCAL_POSITION_NED+ATTITUDE"))
 
     def _on_ODOMETRY(self, m) -> None:
@@ -589,8 +1065,36 @@ class MavlinkLink:
         v, w = np.array([m.vx, m.vy, m.vz], float), np.array([m.rollspeed, m.pitchspeed, m.yawspeed], float)
         if not (np.isfinite(v).all() and np.isfinite(w).all()):
             return
+        if not self._stream_time("ODOMETRY", int(m.time_usec)):
+            return
         self._emit_twist(Twist(time_us=int(m.time_usec), v_body=v, w_body=w, source="ODOMETRY"))
 
+    def _reject_twist(self, why: str, text: str) -> None:
+        self._count("twists_rejected")
+        self._count(f"twists_rejected_{why}")
+        self._once(f"twist_{why}", f"implausible telemetry not used: {text}")
+
     def _emit_twist(self, tw: Twist) -> None:
+        """Plausibility gates before the motion model: speed, rates, time against the vehicle's now."""
+        speed = float(np.linalg.norm(tw.v_body))
+        if speed > self.max_speed:
+            self._reject_twist("speed", f"{tw.source} speed {speed:.1f} m/s above {self.max_speed:.1f} m/s")
+            return
+        if float(np.max(np.abs(tw.w_body))) > self.max_rate:
+            self._reject_twist("rate", f"{tw.source} body rate above {self.max_rate:.1f} rad/s")
+            return
+        vnow = self.vehicle_time_us()
+        if vnow is None:
+            self._count("twists_no_clock")   # nothing to judge its time against, nothing to use it for
+            return
+        unc = self.timesync_uncertainty_us or 0.0
+        if tw.time_us > vnow + TWIST_FUTURE_US + unc:
+            self._ts_fast_until = time.monotonic() + 2.0   # the clock may have jumped forward: check it
+            self._reject_twist("future", f"{tw.source} stamped {(tw.time_us - vnow) / 1e6:.3f} s after the "
+                                         "vehicle's now")
+            return
+        if tw.time_us < vnow - TWIST_MAX_AGE_US - unc:
+            self._reject_twist("age", f"{tw.source} {(vnow - tw.time_us) / 1e6:.3f} s old")
+            return
         self._count("twists")
         self._call(self.on_twist, tw)

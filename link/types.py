@@ -90,7 +90,8 @@ class VisionEstimate:
 
     time_us: time of validity (frame capture time) on the vehicle clock; position_ned (3,);
     rpy (3,) ZYX roll, pitch, yaw of body FRD w.r.t. NED; covariance (6, 6) of
-    (x, y, z, roll, pitch, yaw); reset_counter: increments on every re-initialisation;
+    (x, y, z, roll, pitch, yaw); reset_counter: increments on every re-initialisation, taken
+    modulo 256 (a uint8 on the wire; PX4 and ArduPilot look for a change, not a value);
     quality 0-100; velocity_ned (3,) or None; velocity_covariance (3, 3) or None.
     """
 
@@ -122,8 +123,10 @@ class VisionEstimate:
             object.__setattr__(self, "velocity_covariance", V)
         if not 0 <= int(self.quality) <= 100:
             raise ValueError(f"VisionEstimate.quality: expected 0-100, got {self.quality}")
-        if not 0 <= int(self.reset_counter) <= 255:
-            raise ValueError(f"VisionEstimate.reset_counter: expected 0-255 (uint8), got {self.reset_counter}")
+        if isinstance(self.reset_counter, bool) or not isinstance(self.reset_counter, (int, np.integer)) \
+                or self.reset_counter < 0:
+            raise ValueError(f"VisionEstimate.reset_counter: expected a count (int >= 0), got {self.reset_counter!r}")
+        object.__setattr__(self, "reset_counter", int(self.reset_counter) % 256)
 
 
 @dataclass
@@ -142,25 +145,43 @@ class LinkCounters:
     rx_unknown: int = 0            # message id not in the dialect
     rx_mavlink1: int = 0           # valid MAVLink 1 frames: ignored (MAVLink 2 only)
     rx_other_system: int = 0       # valid frames from a system that is not our vehicle
+    rx_other_component: int = 0    # the vehicle's system id, another component
+    rx_other_address: int = 0      # the vehicle's ids from another UDP address (or before its heartbeat)
     rx_unsigned_rejected: int = 0  # signing on, frame unsigned
-    rx_bad_signature: int = 0      # signing on, signature wrong or replayed
+    rx_bad_signature: int = 0      # signing on, signature wrong
+    rx_replayed: int = 0           # signing on, signature right, timestamp not newer (replay)
+    rx_time_back: int = 0          # a stream's boot time went back (replay, reorder, or a reboot)
     rx_handled: int = 0            # frames from our vehicle that were used
     tx_messages: int = 0
     tx_errors: int = 0
     tx_dropped: int = 0            # outgoing queue full
+    tx_no_vehicle: int = 0         # queued before the vehicle (and its address) was known
+    tx_old_clock: int = 0          # estimate stamped before a vehicle clock reset, or with no clock
+    tx_future: int = 0             # estimate stamped after the vehicle's now: never sent
+    tx_too_old: int = 0            # estimate older than max_age_ms when it would have left
+    statustext_sent: int = 0
+    statustext_suppressed: int = 0  # replaced by a newer text within the 1 s rate limit
     timesync_samples: int = 0
-    timesync_rejected: int = 0     # round trip too long
-    timesync_resets: int = 0       # clock jumps detected
+    timesync_rejected: int = 0     # round trip above the limit
+    timesync_suspect: int = 0      # outside its error bound around the estimate
+    timesync_unsolicited: int = 0  # an answer to no request of ours
+    timesync_resets: int = 0       # vehicle clock resets (jumps, reboots): see clock_epoch
     rate_requests_acked: int = 0
     rate_requests_failed: int = 0
     twists: int = 0
+    twists_no_clock: int = 0       # before the vehicle clock was known
+    twists_rejected: int = 0       # failed a plausibility gate (the sum of the next four)
+    twists_rejected_speed: int = 0
+    twists_rejected_rate: int = 0
+    twists_rejected_future: int = 0
+    twists_rejected_age: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
 
     def rx_errors(self) -> int:
         return (self.rx_bad_crc + self.rx_malformed + self.rx_unknown + self.rx_mavlink1
-                + self.rx_unsigned_rejected + self.rx_bad_signature)
+                + self.rx_unsigned_rejected + self.rx_bad_signature + self.rx_replayed)
 
 
 @dataclass(frozen=True)

@@ -31,11 +31,15 @@ def make_estimate(t_us, rng=np.random.default_rng(3)):
                           velocity_ned=[0.5, -0.25, 0.1], velocity_covariance=np.diag([0.01, 0.02, 0.03]))
 
 
+ALL_RATES = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0, "HIGHRES_IMU": 50.0}
+
+
 @pytest.fixture(scope="module")
 def pair():
     port = free_udp_port()
     twists, events = [], []
-    link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append)
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
+                       request_rates=ALL_RATES)
     link.start()
     peer = PymavlinkAutopilot(port).start()
     try:
@@ -103,8 +107,11 @@ def test_outputs_decoded_by_peer_field_by_field(pair):
     h = peer.of_type("SET_HOME_POSITION")[-1]
     assert (g.latitude, g.longitude, g.altitude) == (473977419, 85455938, 488250)
     assert (h.latitude, h.longitude, h.altitude) == (473977419, 85455938, 488250)
-    time.sleep(0.3)
-    assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == 1   # once
+    assert wait_for(lambda: link.origin_state == "confirmed")   # the peer echoed GPS_GLOBAL_ORIGIN
+    n = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN"))
+    time.sleep(1.3)
+    assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == n <= 2   # confirmed: no more resends
+    assert link.counters()["origin"] == "confirmed"
 
 
 def test_disconnect_is_seen_and_reported(pair):
@@ -120,16 +127,33 @@ def test_disconnect_is_seen_and_reported(pair):
 
 
 def test_timesync_filter_follows_clock_jump():
-    f = TimesyncFilter()
+    f = TimesyncFilter(max_rtt_ns=1_000_000_000)
     off = 7_000_000_000
     for k in range(20):
         t = 1_000_000_000 + k * 10_000_000
         assert f.update(t + 500_000 + off, t, t + 1_000_000) == "ok"
     assert f.offset_ns == pytest.approx(off, abs=1)
-    assert f.update(10, 0, 20_000_000) == "rejected"          # 20 ms round trip
+    assert f.update(10, 0, 1_200_000_000) == "rejected"          # 1.2 s round trip
     jump = off + 2_000_000_000
     res = [f.update(t + 500_000 + jump, t, t + 1_000_000) for t in (2_000_000_000, 2_010_000_000, 2_020_000_000)]
-    assert res == ["rejected", "rejected", "reset"] and f.offset_ns == pytest.approx(jump, abs=1)
+    assert res == ["suspect", "suspect", "reset"] and f.offset_ns == pytest.approx(jump, abs=1)
+
+
+def test_default_rates_request_only_what_is_used_and_fit_a_radio():
+    link = MavlinkLink("udpin:127.0.0.1:0")
+    assert set(link.request_rates) == {"ATTITUDE", "LOCAL_POSITION_NED"}   # no HIGHRES_IMU by default
+    # a 57.6 kbit/s radio carries ~5760 B/s; the requested telemetry must leave room for the rest
+    assert link.requested_bytes_per_s() < 0.75 * 57600 / 10
+    assert MavlinkLink("udpin:127.0.0.1:0", request_rates=ALL_RATES).requested_bytes_per_s() > 57600 / 10
+
+
+def test_reset_counter_wraps_modulo_256():
+    assert make_estimate(0).reset_counter == 3
+    e = VisionEstimate(0, [0, 0, 0], [0, 0, 0], np.eye(6), reset_counter=256 + 7)
+    assert e.reset_counter == 7
+    assert VisionEstimate(0, [0, 0, 0], [0, 0, 0], np.eye(6), reset_counter=255).reset_counter == 255
+    with pytest.raises(ValueError, match="reset_counter"):
+        VisionEstimate(0, [0, 0, 0], [0, 0, 0], np.eye(6), reset_counter=-1)
 
 
 def test_configuration_errors_name_what(tmp_path):
@@ -179,7 +203,7 @@ def mavsdk_pair():
     port = free_udp_port()
     twists, events, imu = [], [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
-                       on_imu=imu.append)
+                       on_imu=imu.append, request_rates=ALL_RATES)
     link.start()
     fake = FakeAutopilot(f"udpout://127.0.0.1:{port}", truth=moving_truth, flavour="px4").start()
     try:

@@ -13,6 +13,7 @@ import socket
 import numpy as np
 
 from link.mavlink import MavlinkLink
+from tests.mavlink_peer import RawVehicle
 from tests.test_mavlink import wait_for
 
 os.environ["MAVLINK20"] = "1"
@@ -90,14 +91,21 @@ def test_fuzz_10000_frames_leave_link_running_and_counted():
         assert not twists and link.running
         assert sent == N_CRC + N_TRUNC + N_FLIP + N_RANDOM + N_OTHER == 10_000
 
-        # still alive and decoding: a valid ATTITUDE + LOCAL_POSITION_NED from our vehicle -> a twist
-        enc = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
-        sock.sendto(bytes(enc.attitude_encode(10, 0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.3).pack(enc)), dest)
-        sock.sendto(bytes(enc.local_position_ned_encode(10, 0, 0, 0, 1.0, 0.0, 0.0).pack(enc)), dest)
+        assert link.recipients == []   # nobody of the 10 000 became a recipient
+
+        # still alive and decoding: our vehicle's heartbeat pins its address, one TIMESYNC round
+        # trip gives the clock, then ATTITUDE + LOCAL_POSITION_NED -> a twist
+        veh = RawVehicle(link.port)
+        veh.heartbeat()
+        assert wait_for(lambda: (veh.pump(0.05), link.vehicle_time_us())[1] is not None, 3.0), link.counters()
+        t_ms = veh.clock_us() // 1000
+        veh.send(veh.enc.attitude_encode(t_ms, 0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.3))
+        veh.send(veh.enc.local_position_ned_encode(t_ms, 0, 0, 0, 1.0, 0.0, 0.0))
         assert wait_for(lambda: twists, 2.0)
         np.testing.assert_allclose(twists[0].v_body, [0.0, -1.0, 0.0], atol=1e-6)  # north, seen facing east
         np.testing.assert_allclose(twists[0].w_body, [0.0, 0.0, 0.3], atol=1e-7)
-        assert link.counters()["rx_handled"] == 2
+        assert link.recipients == [veh.address]
+        veh.close()
     finally:
         sock.close()
         link.stop()
