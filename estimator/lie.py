@@ -11,6 +11,8 @@ required) raises ``ValueError`` that names the argument and the defect.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -19,6 +21,7 @@ __all__ = [
     "se3_left_jacobian", "se3_left_jacobian_inv", "make_transform", "transform_points",
     "rotation_to_quaternion", "quaternion_to_rotation", "rotation_to_euler_zyx",
     "euler_zyx_to_rotation", "check_rotation", "check_transform", "project_to_rotation",
+    "se3_exp_adjoint",
 ]
 
 # Below these angles the closed forms lose digits to cancellation; Taylor series take over.
@@ -435,3 +438,95 @@ def rotation_to_euler_zyx(R, validate: bool = True) -> np.ndarray:
     # Locked, with roll = 0: R01 = -sin(yaw), R11 = cos(yaw) for either sign of pitch.
     yaw = np.where(lock, np.arctan2(-R[..., 0, 1], R[..., 1, 1]), np.arctan2(R[..., 1, 0], R[..., 0, 0]))
     return np.stack([roll, pitch, yaw], axis=-1)
+
+
+# --------------------------------------------------------------------------- filter hot path
+def _exp_coeffs(th2: float):
+    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3, series for small t."""
+    if th2 < 1e-8:
+        return 1.0 - th2 / 6.0 + th2 * th2 / 120.0, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, \
+            1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0
+    th = math.sqrt(th2)
+    sn, cs = math.sin(th), math.cos(th)
+    return sn / th, (1.0 - cs) / th2, (th - sn) / (th2 * th)
+
+
+def se3_exp_adjoint(xi, with_adjoint: bool = True):
+    """exp(xi^) (B, 4, 4) and Ad(exp(xi^)) (B, 6, 6) for xi (B, 6), the filter's hot path.
+
+    Same closed form as :func:`se3_exp` (eq. [3a]) and eq. [6]; without input validation (the
+    caller checks once) and, for B = 1, in scalar arithmetic, where numpy's per-call overhead
+    would dominate.
+    """
+    xi = np.asarray(xi, dtype=float)
+    B = xi.shape[0]
+    if B == 1:
+        r0, r1, r2, p0, p1, p2 = xi[0].tolist()
+        th2 = p0 * p0 + p1 * p1 + p2 * p2
+        a, b, c = _exp_coeffs(th2)
+        # Phi^2 = phi phi^T - th2 1
+        R = [[1.0 + b * (p0 * p0 - th2), -a * p2 + b * p0 * p1, a * p1 + b * p0 * p2],
+             [a * p2 + b * p0 * p1, 1.0 + b * (p1 * p1 - th2), -a * p0 + b * p1 * p2],
+             [-a * p1 + b * p0 * p2, a * p0 + b * p1 * p2, 1.0 + b * (p2 * p2 - th2)]]
+        V = [[1.0 + c * (p0 * p0 - th2), -b * p2 + c * p0 * p1, b * p1 + c * p0 * p2],
+             [b * p2 + c * p0 * p1, 1.0 + c * (p1 * p1 - th2), -b * p0 + c * p1 * p2],
+             [-b * p1 + c * p0 * p2, b * p0 + c * p1 * p2, 1.0 + c * (p2 * p2 - th2)]]
+        t = [V[i][0] * r0 + V[i][1] * r1 + V[i][2] * r2 for i in range(3)]
+        T = np.array([[R[0][0], R[0][1], R[0][2], t[0]], [R[1][0], R[1][1], R[1][2], t[1]],
+                      [R[2][0], R[2][1], R[2][2], t[2]], [0.0, 0.0, 0.0, 1.0]])[None]
+        if not with_adjoint:
+            return T, None
+        tx = [[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]
+        tR = [[tx[i][0] * R[0][j] + tx[i][1] * R[1][j] + tx[i][2] * R[2][j] for j in range(3)] for i in range(3)]
+        z = [0.0, 0.0, 0.0]
+        Ad = np.array([R[0] + tR[0], R[1] + tR[1], R[2] + tR[2], z + R[0], z + R[1], z + R[2]])[None]
+        return T, Ad
+    return _se3_exp_adjoint_batch(xi, with_adjoint)
+
+
+def _se3_exp_adjoint_batch(xi, with_adjoint: bool = True):
+    """exp(xi^) (B, 4, 4) and Ad (B, 6, 6) for B > 1, eq. [3a] and [6], on (B,) scalar arrays."""
+    rho, phi = xi[:, :3], xi[:, 3:]
+    x, y, z = phi[:, 0], phi[:, 1], phi[:, 2]
+    th2 = x * x + y * y + z * z
+    small = th2 < 1e-8
+    ts2 = np.where(small, 1.0, th2)
+    th = np.sqrt(ts2)
+    sn, cs = np.sin(th), np.cos(th)
+    a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, sn / th)
+    b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, (1.0 - cs) / ts2)
+    c = np.where(small, 1.0 / 6.0 - th2 / 120.0 + th2 * th2 / 5040.0, (th - sn) / (ts2 * th))
+    B = xi.shape[0]
+    T = np.zeros((B, 4, 4))
+    R = T[:, :3, :3]
+    bx, by, bz = b * x, b * y, b * z
+    d = 1.0 - b * th2
+    R[:, 0, 0] = d + bx * x
+    R[:, 1, 1] = d + by * y
+    R[:, 2, 2] = d + bz * z
+    R[:, 0, 1] = bx * y - a * z
+    R[:, 1, 0] = bx * y + a * z
+    R[:, 0, 2] = bx * z + a * y
+    R[:, 2, 0] = bx * z - a * y
+    R[:, 1, 2] = by * z - a * x
+    R[:, 2, 1] = by * z + a * x
+    # V rho = rho + b phi x rho + c phi x (phi x rho)
+    r0, r1, r2 = rho[:, 0], rho[:, 1], rho[:, 2]
+    u0, u1, u2 = y * r2 - z * r1, z * r0 - x * r2, x * r1 - y * r0
+    w0, w1, w2 = y * u2 - z * u1, z * u0 - x * u2, x * u1 - y * u0
+    T[:, 0, 3] = r0 + b * u0 + c * w0
+    T[:, 1, 3] = r1 + b * u1 + c * w1
+    T[:, 2, 3] = r2 + b * u2 + c * w2
+    T[:, 3, 3] = 1.0
+    if not with_adjoint:
+        return T, None
+    t0, t1, t2 = T[:, 0, 3], T[:, 1, 3], T[:, 2, 3]
+    Ad = np.zeros((B, 6, 6))
+    Ad[:, :3, :3] = R
+    Ad[:, 3:, 3:] = R
+    # t^ R, row by row: (t x R[:, j]) for each column j
+    R0, R1, R2 = R[:, 0], R[:, 1], R[:, 2]                                 # rows (B, 3)
+    Ad[:, 0, 3:] = t1[:, None] * R2 - t2[:, None] * R1
+    Ad[:, 1, 3:] = t2[:, None] * R0 - t0[:, None] * R2
+    Ad[:, 2, 3:] = t0[:, None] * R1 - t1[:, None] * R0
+    return T, Ad

@@ -3,7 +3,7 @@
 Two estimators of each tag's installation error eps_tau (the world-frame left error of
 eq. [16], ``T_it = exp(eps^) T_bar_it``):
 
-- the fully augmented filter (:class:`estimator.ekf.TagEKF` with ``mode="augmented"``), run
+- the fully augmented filter (:class:`estimator.filter.TagEKF` with ``mode="augmented"``), run
   forward over the flight; it also gives the linearisation point of
 - a batch smoother: Gauss-Newton over all vehicle poses T_vi(k) and all tag errors at once,
   with the motion factors of eqs. [8]-[9] (Xi_k, Q_k), the corner factors of eqs. [10]-[18]
@@ -29,7 +29,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, init_from_pnp, se3_exp_adjoint
+from estimator.filter import FilterConfig, TagEKF, project_and_jacobian
+from estimator.init import init_from_pnp
+from estimator.lie import se3_exp_adjoint
+from estimator.stats import chi2_sf
 from estimator.tagmap import Tag, TagMap, tag_corners
 
 #: Floor added to each tag's prior covariance in the audit (m, rad): the map's "exactly known"
@@ -40,28 +43,6 @@ RELEASED_PRIOR = (1.0, 1.0)
 
 
 # =============================================================================== statistics
-def chi2_sf(x: float, dof: int) -> float:
-    """Survival function 1 - F(x) of the chi-square distribution with ``dof`` degrees of freedom
-    (series of the regularized lower incomplete gamma function; no scipy at run time)."""
-    if dof < 1:
-        raise ValueError(f"chi2_sf: dof must be >= 1, got {dof}")
-    x = float(x)
-    if not x > 0:
-        return 1.0
-    a, h = 0.5 * dof, 0.5 * x
-    if h > a + 40.0 * math.sqrt(a) + 40.0:
-        return 0.0
-    term = 1.0 / a
-    s = term
-    n = 1
-    while term > 1e-17 * s and n < 100000:
-        term *= h / (a + n)
-        s += term
-        n += 1
-    lower = math.exp(a * math.log(h) - h - math.lgamma(a)) * s
-    return float(min(max(1.0 - lower, 0.0), 1.0))
-
-
 def _psd_pinv(A: np.ndarray, rel: float = 1e-9):
     """Pseudo-inverse of a symmetric PSD matrix and its numerical rank."""
     lam, V = np.linalg.eigh(0.5 * (A + A.T))
@@ -249,10 +230,9 @@ def smooth_flight(camera, tagmap: TagMap, T_cv, times, motions, observations, T_
         gt = np.zeros((n_t, 6))
         cost = 0.0
         if len(obs_k):
-            from estimator.ekf import _project_and_jacobian
             Tk, Tj = T[obs_k], T_tag[obs_j]
             p_map = np.einsum("oij,onj->oni", Tj[:, :3, :3], P_tag[obs_j]) + Tj[:, None, :3, 3]
-            y, _, G = _project_and_jacobian(Tk[:, None, :3, :3], Tk[:, None, :3, 3], p_map, T_cv[:3, :3],
+            y, _, G = project_and_jacobian(Tk[:, None, :3, :3], Tk[:, None, :3, 3], p_map, T_cv[:3, :3],
                                             T_cv[:3, 3], camera.K)
             G = G.reshape(-1, 8, 6)
             Ep = G @ lie.adjoint(Tk, validate=False)
@@ -386,7 +366,7 @@ def audit_flight(camera, tagmap: TagMap, T_cv, frames, Sigma_w, sigma_px: float 
 
     ``frames``: sequence of :class:`AuditFrame` in time order; ``Sigma_w`` (6, 6) twist noise
     as for :meth:`TagEKF.predict`. The augmented filter starts at the first frame whose tags
-    give a PnP solution (:func:`estimator.ekf.init_from_pnp`); earlier frames are skipped.
+    give a PnP solution (:func:`estimator.init.init_from_pnp`); earlier frames are skipped.
     """
     if not 0.0 < level < 1.0:
         raise ValueError(f"audit_flight: level must be in (0, 1), got {level}")

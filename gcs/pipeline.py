@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, init_from_pnp, pose_outputs
+from estimator.filter import FilterConfig, TagEKF
+from estimator.init import init_from_pnp
+from estimator.outputs import pose_outputs
 from estimator.tagmap import tag_corners
 from link.types import Twist, VisionEstimate
 

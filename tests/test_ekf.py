@@ -8,8 +8,11 @@ from scipy import stats
 
 from estimator import lie
 from estimator.camera import load_camera
-from estimator.ekf import (FilterConfig, TagEKF, chi2_ppf_even, init_from_pnp, measurement_model,
-                           pose_output_jacobian, pose_outputs, se3_exp_adjoint, tag_noise_block)
+from estimator.filter import FilterConfig, TagEKF, measurement_model, tag_noise_block
+from estimator.init import init_from_pnp
+from estimator.lie import se3_exp_adjoint
+from estimator.outputs import pose_output_jacobian, pose_outputs
+from estimator.stats import chi2_cdf, chi2_ppf, nees_band
 from estimator.tagmap import load_tagmap, parse_tagmap_toml
 from tests.helpers import left_se3, numerical_jacobian
 
@@ -73,9 +76,18 @@ def test_fast_exp_adjoint_matches_lie():
 
 
 def test_chi2_quantile():
-    for p in (0.5, 0.95, 0.999):
-        for k in (2, 8, 18):
-            assert chi2_ppf_even(p, k) == pytest.approx(stats.chi2.ppf(p, k), rel=1e-9)
+    # even dof (the gate's 8, PnP's 8M - 6) by the closed form, odd and large by the series
+    for p in (0.025, 0.5, 0.95, 0.999):
+        for k in (1, 2, 3, 7, 8, 18, 101, 1200, 12000):
+            assert chi2_ppf(p, k) == pytest.approx(stats.chi2.ppf(p, k), rel=1e-9)
+    for x in (0.3, 4.0, 30.0):
+        for k in (1, 6, 8, 9):
+            assert chi2_cdf(x, k) == pytest.approx(stats.chi2.cdf(x, k), rel=1e-10)
+    assert nees_band(6, 200) == pytest.approx(tuple(stats.chi2.ppf([0.025, 0.975], 1200) / 200), rel=1e-10)
+    with pytest.raises(ValueError, match="dof"):
+        chi2_ppf(0.5, 0)
+    with pytest.raises(ValueError, match="probability"):
+        chi2_ppf(1.0, 8)
 
 
 def test_noise_block_matches_monte_carlo_of_installation_error():

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from estimator import lie
-from estimator.ekf import _FAST_MIN_BATCH, FilterConfig, TagEKF, _whiten
+from estimator.filter import FAST_MIN_BATCH, FilterConfig, TagEKF
+from estimator.linalg import whiten
 from link.fakevehicle.scenario import load_scenario, sample_tag_poses, simulate_measurements, tagmap_with_install
 
 SC = load_scenario("3dc")
@@ -27,7 +28,7 @@ def _frames(level, B, n, seed):
                                         ("ekf", "all-high")])
 def test_fast_update_equals_reference(mode, level):
     B = 16
-    assert B >= _FAST_MIN_BATCH
+    assert B >= FAST_MIN_BATCH
     T0, c, vis, tm = _frames(level, B, 12, seed=4)
     rng = np.random.default_rng(5)
     assert 0.2 < vis.mean() < 1.0
@@ -39,7 +40,7 @@ def test_fast_update_equals_reference(mode, level):
         for f in (fa, fb):
             f.initialize(T0[k], P)
         ra = fa.update(IDS, c[k], vis[k])
-        rb = fb._update_reference(tuple(IDS), c[k], vis[k])
+        rb = fb.update_reference(tuple(IDS), c[k], vis[k])
         np.testing.assert_array_equal(ra.used, rb.used)
         np.testing.assert_array_equal(ra.gated, rb.gated)
         np.testing.assert_allclose(ra.nis, rb.nis, rtol=1e-8, atol=1e-8)
@@ -50,7 +51,7 @@ def test_fast_update_equals_reference(mode, level):
 
 def test_nis_off_skips_only_the_nis():
     B = 8
-    assert B >= _FAST_MIN_BATCH
+    assert B >= FAST_MIN_BATCH
     T0, c, vis, tm = _frames("all-high", B, 3, seed=6)
     fa = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False), batch=B)
     fb = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False, nis=False), batch=B)
@@ -65,7 +66,7 @@ def test_nis_off_skips_only_the_nis():
 def test_singular_prior_falls_back_to_the_reference():
     """A positive semi-definite (singular) P is still accepted, as before the fast path."""
     B = 8
-    assert B >= _FAST_MIN_BATCH                                   # the fast path is tried first
+    assert B >= FAST_MIN_BATCH                                   # the fast path is tried first
     T0, c, vis, tm = _frames("all-low", B, 3, seed=7)
     P = np.diag([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 0.0])
     fa = TagEKF(SC.camera, tm, SC.T_cv, FilterConfig(gating=False), batch=B)
@@ -73,7 +74,7 @@ def test_singular_prior_falls_back_to_the_reference():
     for f in (fa, fb):
         f.initialize(T0[2], P)
     ra = fa.update(IDS, c[2], vis[2])
-    fb._update_reference(tuple(IDS), c[2], vis[2])
+    fb.update_reference(tuple(IDS), c[2], vis[2])
     assert ra.used.any()
     np.testing.assert_array_equal(fa.T_vi, fb.T_vi)
     np.testing.assert_array_equal(fa.P, fb.P)
@@ -85,18 +86,18 @@ def test_batched_cholesky_whitening():
         A = rng.standard_normal((5, 2, n, n))
         A = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(n)
         Bm = rng.standard_normal((5, 2, n, k))
-        X, ok = _whiten(A, Bm)
+        X, ok = whiten(A, Bm)
         assert ok.all()
         np.testing.assert_allclose(np.linalg.cholesky(A) @ X, Bm, atol=1e-10)
     A[0, 1] = -np.eye(n)
-    assert not _whiten(A, Bm)[1][0, 1] and _whiten(A, Bm)[1][1].all()
+    assert not whiten(A, Bm)[1][0, 1] and whiten(A, Bm)[1][1].all()
 
 
 @pytest.mark.parametrize("max_tags", [8, 1])
 def test_schmidt_tag_by_tag_equals_stacked_update(max_tags):
     """Batched Schmidt (tag-by-tag form) = the stacked 8M x 8M Joseph update of a batch-1 filter,
     over a flight with dropped detections and, with 1 slot, marginalised tags."""
-    B, n = _FAST_MIN_BATCH, 40
+    B, n = FAST_MIN_BATCH, 40
     sc = load_scenario("sls")
     ids = sc.tagmap.ids
     T_bar, _, sizes = sc.tagmap.arrays(ids)

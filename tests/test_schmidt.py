@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, corner_displacement_moments, measurement_model
+from estimator.filter import FilterConfig, TagEKF, corner_displacement_moments, measurement_model
 from link.fakevehicle.scenario import load_scenario, simulate_measurements, tagmap_with_install
 from tests.helpers import left_se3, numerical_jacobian
 from tools.nees_diagnostics import CASES, nees_and_rmse, simulate_flights, tag_frame_level
@@ -285,7 +285,7 @@ def _mount_flight(n_steps, B, level, seed, Sigma_m=SIGMA_MOUNT):
 
 def test_mount_jacobian_matches_finite_differences():
     """d y / d e_m for T_cv_true = exp(e_m^) T_cv: S D^T (T_cv T_vi p)^odot = G Ad(T_cv)^-1."""
-    from estimator.ekf import mount_jacobian
+    from estimator.filter import mount_jacobian
 
     T_vi = SC.trajectory.pose(np.array([3.0]))[0]
     _, G, _ = measurement_model(T_vi, SC.T_cv, SC.camera, T_BAR, SIZES)
@@ -435,7 +435,7 @@ def test_iterated_update_restarts_from_the_prior_each_pass():
     cfg = FilterConfig(mode="schmidt", gating=False, nis=False)
     lin = _run(TagEKF(SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=6), fl)
     it3 = _run(UPDATES["iterated"](SC.camera, fl["tagmap"], SC.T_cv, cfg, batch=6), fl)
-    assert it3.n_updates == lin.n_updates == 150 and isinstance(it3._step, int)
+    assert it3.n_updates == lin.n_updates == 150 and isinstance(it3.step_count, int)
     r = np.diagonal(it3.P, axis1=1, axis2=2) / np.diagonal(lin.P, axis1=1, axis2=2)
     assert np.all(np.abs(r - 1.0) < 0.03), r
     d = lie.se3_log(it3.T_vi @ lie.se3_inverse(lin.T_vi))
@@ -447,12 +447,12 @@ def test_iterated_update_restarts_from_the_prior_each_pass():
 def _dd2_reference(f, ids, y_meas, vis):
     """One DD2 Schmidt update written out per filter, loop by loop (on a copy of ``f``)."""
     B, M = f.batch, len(ids)
-    T_bar, Sigma, _, p_mean = f._joint_tag_arrays(ids)
-    slot = f._find_slots(ids)
+    T_bar, Sigma, _, p_mean = f.joint_tag_arrays(ids)
+    slot = f.find_slots(ids)
     T = f.T_vi.copy()
     front = np.array([[np.all(lie.transform_points(f.T_cv @ T[b], p_mean[j])[:, 2] > f.config.min_depth)
                        for j in range(M)] for b in range(B)])
-    cand = f._enter_tags(ids, slot, vis & front, T_bar, Sigma)
+    cand = f.enter_tags(ids, slot, vis & front, T_bar, Sigma)
     D = f.P_joint.shape[-1]
     h = np.sqrt(3.0)
     T_out, P_out = [], []

@@ -18,7 +18,7 @@ import numpy as np
 
 from estimator import lie
 from estimator.camera import load_camera
-from estimator.ekf import FilterConfig, TagEKF, measurement_model
+from estimator.filter import FilterConfig, TagEKF, measurement_model
 from estimator.tagmap import Tag, TagMap
 
 ROOT = Path(__file__).resolve().parents[1]

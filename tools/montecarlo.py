@@ -4,7 +4,7 @@ consider / Schmidt TIE filter) on common random numbers.
 ``tagnav montecarlo --experiment SLS --scenario all-high --iterations 200 --seed 7 --out DIR``
 runs one cell; ``tagnav montecarlo --paper --out DIR`` runs every experiment x scenario of
 the paper plus the extreme case (12 x 200 + 400 iterations). Each cell runs all its
-iterations as one batch through :class:`estimator.ekf.TagEKF` (the filter the service runs),
+iterations as one batch through :class:`estimator.filter.TagEKF` (the filter the service runs),
 once per filter of ``--filters`` (default ``ekf,tie,schmidt``): ``mode="ekf"`` (Sigma_tau = 0),
 ``mode="tie"`` (Sigma_tau = the scenario's true installation covariance) and ``mode="schmidt"``
 (the same map as the TIE-EKF and, where the scenario has a camera-mount error, that error as a
@@ -73,7 +73,7 @@ class CellSpec:
         if bad or not self.filters or len(set(self.filters)) != len(self.filters):
             raise ValueError(f"cell {self.key}: filters must be distinct names out of {', '.join(FILTERS)}, "
                              f"got {', '.join(self.filters) or 'none'}")
-        from estimator.ekf import CONSIDER
+        from estimator.filter import CONSIDER
 
         if self.schmidt_consider not in CONSIDER:
             raise ValueError(f"cell {self.key}: schmidt_consider must be one of {', '.join(CONSIDER)}, "
@@ -250,7 +250,7 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     ``progress(n_steps)`` is called as filter steps complete (for the progress bar).
     """
     from estimator import lie
-    from estimator.ekf import FilterConfig, TagEKF
+    from estimator.filter import FilterConfig, TagEKF
     from link.fakevehicle.scenario import sample_tag_poses, tagmap_with_install
 
     t_start = time.perf_counter()
@@ -390,18 +390,10 @@ def improvement_pct(ref: dict, new: dict) -> dict:
 
 
 def chi2_band(dof_per_run: int, runs: int, prob: float = 0.95) -> tuple[float, float]:
-    """Band of the average NEES over ``runs`` runs: chi2.ppf([(1-p)/2, (1+p)/2], dof*runs) / runs."""
-    lo_p, hi_p = 0.5 * (1 - prob), 0.5 * (1 + prob)
-    k = dof_per_run * runs
-    try:
-        from scipy.stats import chi2
-        return float(chi2.ppf(lo_p, k) / runs), float(chi2.ppf(hi_p, k) / runs)
-    except ImportError:  # Wilson-Hilferty: relative error < 1e-3 already for k = 6
-        from statistics import NormalDist
-        def q(p):
-            z = NormalDist().inv_cdf(p)
-            return k * (1 - 2 / (9 * k) + z * math.sqrt(2 / (9 * k))) ** 3
-        return q(lo_p) / runs, q(hi_p) / runs
+    """Band of the average NEES over ``runs`` runs: chi2.ppf([(1-p)/2, (1+p)/2], dof*runs) / runs
+    (:func:`estimator.stats.nees_band`)."""
+    from estimator.stats import nees_band
+    return nees_band(dof_per_run, runs, prob)
 
 
 def _jsonable(x):

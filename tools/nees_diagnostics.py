@@ -30,11 +30,14 @@ from __future__ import annotations
 
 import argparse
 import copy
+from dataclasses import replace
 
 import numpy as np
 
 from estimator import lie
-from estimator.ekf import FilterConfig, TagEKF, UpdateResult, _project_flat, _sym, corner_displacement_nodes
+from estimator.filter import (FilterConfig, TagEKF, UpdateResult, corner_displacement_moments,
+                              corner_displacement_nodes, project_flat)
+from estimator.linalg import sym
 from estimator.tagmap import covariance_tag_to_world, tag_corners
 from link.fakevehicle.scenario import (InstallSpec, install_sigma, load_scenario, sample_tag_poses,
                                        simulate_measurements, tagmap_with_install)
@@ -68,15 +71,15 @@ class _OracleEKF(TagEKF):
 
     T_star = None
 
-    def _update_joint(self, ids, y_meas, vis):
+    def update_joint(self, ids, y_meas, vis):
         T_hat, Ts = self.T_vi.copy(), self.T_star
         B, M = self.batch, len(ids)
-        p_mean = self._joint_tag_arrays(ids)[3]
-        G = _project_flat(Ts[:, :3, :3], Ts[:, :3, 3], p_mean.reshape(-1, 3), self.T_cv[:3, :3], self.T_cv[:3, 3],
+        p_mean = self.joint_tag_arrays(ids)[3]
+        G = project_flat(Ts[:, :3, :3], Ts[:, :3, 3], p_mean.reshape(-1, 3), self.T_cv[:3, :3], self.T_cv[:3, 3],
                           self.camera.K)[2].reshape(B, M, 4, 2, 6)
         delta = lie.se3_log(T_hat @ lie.se3_inverse(Ts))
         self.T_vi = Ts.copy()
-        res = super()._update_joint(ids, y_meas - np.einsum("bmkij,bj->bmki", G, delta), vis)
+        res = super().update_joint(ids, y_meas - np.einsum("bmkij,bj->bmki", G, delta), vis)
         self.T_vi = lie.se3_exp(lie.se3_log(self.T_vi @ lie.se3_inverse(Ts))) @ T_hat
         return res
 
@@ -88,11 +91,11 @@ class _IteratedEKF(_OracleEKF):
     prior mean (re-linearising them at one frame's posterior was tried: far worse)."""
 
     iterations = 3
-    # everything the joint update changes (TagEKF._update_joint, _enter_tags)
-    _STATE = ("P_joint", "T_vi", "T_it_hat", "slot_ids", "slot_seen", "_step", "n_updates", "n_gated",
+    # everything the joint update changes (TagEKF.update_joint, enter_tags)
+    _STATE = ("P_joint", "T_vi", "T_it_hat", "slot_ids", "slot_seen", "step_count", "n_updates", "n_gated",
               "n_behind", "n_marginalised")
 
-    def _update_joint(self, ids, y_meas, vis):
+    def update_joint(self, ids, y_meas, vis):
         if self.config.mode != "schmidt":
             raise ValueError(f"_IteratedEKF: a Schmidt filter, got mode {self.config.mode!r}")
         prior = {k: copy.deepcopy(getattr(self, k)) for k in self._STATE}
@@ -101,26 +104,26 @@ class _IteratedEKF(_OracleEKF):
             if i:
                 for k, v in prior.items():
                     setattr(self, k, copy.deepcopy(v))
-            res = super()._update_joint(ids, y_meas, vis)
+            res = super().update_joint(ids, y_meas, vis)
             self.T_star = self.T_vi.copy()
         return res
 
 
 def _enter_frame(f: TagEKF, ids, vis, Sigma):
-    """What the diagnostic Schmidt updates do before their algebra, as TagEKF._update_joint:
+    """What the diagnostic Schmidt updates do before their algebra, as TagEKF.update_joint:
     the mean corners p_mean (M, 4, 3), the tags' slots (B, M) (tags entering take one, at
     prior ``Sigma``), which tags are in front of the camera and used, and the projection
     (y0 (B, M*4, 2), G (B, M*4, 2, 6)) at the filter's pose."""
     B, M = f.batch, len(ids)
-    T_bar, _, _, p_mean = f._joint_tag_arrays(ids)
-    slot = f._find_slots(ids)
+    T_bar, _, _, p_mean = f.joint_tag_arrays(ids)
+    slot = f.find_slots(ids)
     T = f.T_vi
-    y0, Z, G = _project_flat(T[:, :3, :3], T[:, :3, 3], p_mean.reshape(-1, 3), f.T_cv[:3, :3], f.T_cv[:3, 3],
+    y0, Z, G = project_flat(T[:, :3, :3], T[:, :3, 3], p_mean.reshape(-1, 3), f.T_cv[:3, :3], f.T_cv[:3, 3],
                              f.camera.K)
     front = (Z.reshape(B, M, 4) > f.config.min_depth).all(-1)
-    cand = f._enter_tags(ids, slot, vis & front, T_bar, Sigma)
-    f.slot_seen[np.nonzero(cand)[0], slot[cand]] = f._step + 1
-    f._step += 1
+    cand = f.enter_tags(ids, slot, vis & front, T_bar, Sigma)
+    f.slot_seen[np.nonzero(cand)[0], slot[cand]] = f.step_count + 1
+    f.step_count += 1
     return p_mean, slot, front, cand, (y0, G)
 
 
@@ -131,8 +134,9 @@ def _schmidt_step(f: TagEKF, Pxy, S, nu, used, behind, ids) -> UpdateResult:
     pose moved by the gain's pose rows (the filter's left perturbation)."""
     K = np.swapaxes(np.linalg.solve(S, np.swapaxes(Pxy, -1, -2)), -1, -2)
     P = f.P_joint - K @ np.swapaxes(Pxy, -1, -2)
-    P[:, 6:, 6:] = f.P_joint[:, 6:, 6:]
-    f.P_joint = _sym(P)
+    c0 = f.n_est
+    P[:, c0:, c0:] = f.P_joint[:, c0:, c0:]
+    f.P_joint = sym(P)
     f.T_vi = lie.se3_exp((K[:, :6] @ nu[..., None])[..., 0]) @ f.T_vi
     f.n_updates += 1
     f.n_behind += int(behind.sum())
@@ -151,11 +155,11 @@ class _DividedDifferenceEKF(TagEKF):
 
     h2 = 3.0
 
-    def _update_joint(self, ids, y_meas, vis):
+    def update_joint(self, ids, y_meas, vis):
         if not self.corners or self.has_mount or self.config.gating:
             raise ValueError("_DividedDifferenceEKF: corner consider states, no mount state, no gating only")
         B, M = self.batch, len(ids)
-        p_mean, slot, front, cand, _ = _enter_frame(self, ids, vis, self._joint_tag_arrays(ids)[1])
+        p_mean, slot, front, cand, _ = _enter_frame(self, ids, vis, self.joint_tag_arrays(ids)[1])
         T = self.T_vi
         Pj = self.P_joint
         D = Pj.shape[-1]
@@ -165,7 +169,7 @@ class _DividedDifferenceEKF(TagEKF):
         dev = np.concatenate([np.zeros((B, 1, D)), h * Lt, -h * Lt], axis=1)           # (B, 2D + 1, D)
         n = dev.shape[1]
         Tp = lie.se3_exp(dev[..., :6].reshape(-1, 6)).reshape(B, n, 4, 4) @ T[:, None]
-        cols = 6 + 12 * np.maximum(slot, 0)[..., None] + np.arange(12)                # (B, M, 12)
+        cols = self.layout.slot_columns(np.maximum(slot, 0))                           # (B, M, 12)
         dd = np.take_along_axis(dev[:, :, None, :], cols[:, None], axis=3).reshape(B, n, M, 4, 3)
         y = self.camera.project_ideal(lie.transform_points((self.T_cv @ Tp)[:, :, None, None],
                                                            p_mean + dd)).reshape(B, n, M, 8)
@@ -188,7 +192,7 @@ def quadratic_corner_moments(T_it, Sigma_tau, size, points: int = 5):
     """Per tag: E[d] (4, 3), the corners' displacement covariances S_k (4, 3, 3), and the
     covariance (36, 36) of s = [dd (12); z (24)], dd = d - E[d], z_k = vech(dd_k dd_k^T - S_k)
     (:data:`_VECH` order, corner by corner), on the exact map by the quadrature of
-    :func:`estimator.ekf.corner_displacement_nodes` (``points`` per axis: z is of degree 2)."""
+    :func:`estimator.filter.corner_displacement_nodes` (``points`` per axis: z is of degree 2)."""
     nodes = corner_displacement_nodes(T_it, Sigma_tau, size, points)
     if nodes is None:
         return np.zeros((4, 3)), np.zeros((4, 3, 3)), np.zeros((36, 36))
@@ -198,7 +202,7 @@ def quadratic_corner_moments(T_it, Sigma_tau, size, points: int = 5):
     S_k = np.einsum("n,nki,nkj->kij", wz, dd, dd)
     z = np.stack([dd[..., a] * dd[..., b] - S_k[None, :, a, b] for a, b in _VECH], -1)       # (n, 4, 6)
     x = np.concatenate([dd.reshape(-1, 12), z.reshape(-1, 24)], axis=1)
-    return mu, S_k, _sym((x * wz[:, None]).T @ x)
+    return mu, S_k, sym((x * wz[:, None]).T @ x)
 
 
 def pinhole_hessian(K, T_ci, p) -> np.ndarray:
@@ -234,7 +238,8 @@ class _QuadraticConsiderEKF(TagEKF):
         if not self.corners or self.has_mount or self.config.gating:
             raise ValueError("_QuadraticConsiderEKF: corner consider states, no mount state, no gating only")
         self.slot_dim = self.SLOT
-        D = 6 + self.SLOT * self.n_slots
+        self.layout = replace(self.layout, slot_dim=self.SLOT)
+        D = self.layout.dim
         self.P_joint = np.zeros((self.batch, D, D))
         self._quad: dict[int, tuple] = {}
 
@@ -245,7 +250,7 @@ class _QuadraticConsiderEKF(TagEKF):
             hit = self._quad[tag_id] = quadratic_corner_moments(t.T_it, t.Sigma, t.size)
         return hit
 
-    def _update_joint(self, ids, y_meas, vis):
+    def update_joint(self, ids, y_meas, vis):
         B, M = self.batch, len(ids)
         S_k = np.stack([self._quadratic(i)[1] for i in ids])           # (M, 4, 3, 3)
         Sigma = np.stack([self._quadratic(i)[2] for i in ids])         # (M, 36, 36)
@@ -263,7 +268,7 @@ class _QuadraticConsiderEKF(TagEKF):
         Hs = np.zeros((B, M, 8, D))
         Hs[..., :6] = G.reshape(B, M, 8, 6)
         b_i, j_i = np.nonzero(cand)
-        cols = 6 + self.SLOT * slot[b_i, j_i, None] + np.arange(self.SLOT)
+        cols = self.layout.slot_columns(slot[b_i, j_i])
         Hs[b_i[:, None, None], j_i[:, None, None], np.arange(8)[None, :, None], cols[:, None, :]] = \
             E.reshape(B, M, 8, self.SLOT)[b_i, j_i]
         Hs = (Hs * cand[..., None, None]).reshape(B, 8 * M, D)
@@ -360,7 +365,6 @@ def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
     """The flights of ``fl`` with one nonlinearity taken out of the truth each (VARIANTS):
     name -> (flights, update), ``update`` a key of :data:`UPDATES`; the last rows keep the
     truth and change the filter's update instead."""
-    from estimator.ekf import corner_displacement_moments
 
     rng = np.random.default_rng(seed + 17)
     T_true = fl["T_true"][1:, None, None, None]                                  # (n, 1, 1, 1, 4, 4)
@@ -378,7 +382,7 @@ def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
     _, Sigma, sizes = fl["tagmap"].arrays(sc.tagmap.ids)
     pm = p_bar + corner_displacement_moments(T_bar, Sigma, sizes)[0]
     Tt = fl["T_true"][1:]
-    y0, _, G = _project_flat(Tt[:, :3, :3], Tt[:, :3, 3], pm.reshape(-1, 3), sc.T_cv[:3, :3], sc.T_cv[:3, 3],
+    y0, _, G = project_flat(Tt[:, :3, :3], Tt[:, :3, 3], pm.reshape(-1, 3), sc.T_cv[:3, :3], sc.T_cv[:3, 3],
                              sc.camera.K)
     n, M = len(Tt), len(p_bar)
     J = (G[..., :3] @ Tt[:, None, :3, :3]).reshape(n, M, 4, 2, 3)                 # d pixel / d p
