@@ -4,9 +4,19 @@ The filter works on *ideal pinhole pixels* (same K, no distortion): detected cor
 undistorted once with :meth:`Camera.undistort` and then the paper's model is exact.
 
 Distortion models (OpenCV's definitions):
-- ``"radtan"``: radial-tangential, coefficients (k1, k2, p1, p2[, k3]);
-- ``"fisheye"``: equidistant, coefficients (k1, k2, k3, k4);
+- ``"radtan"``: radial-tangential with OpenCV's rational terms, coefficients
+  (k1, k2, p1, p2[, k3[, k4, k5, k6]]); OpenCV's 12 / 14 coefficient vectors add thin-prism
+  (s1..s4) and tilt (taux, tauy) terms, accepted when those are zero, refused otherwise;
+- ``"fisheye"``: equidistant (OpenCV fisheye = Kannala-Brandt with 4 terms), (k1, k2, k3, k4);
 - ``"none"``: ideal pinhole.
+
+A model is only invertible where its radial map r -> r_d increases: past that radius two
+angles give the same pixel. :meth:`Camera.undistort` returns NaN for pixels outside that
+field (and for pixels its iteration cannot invert to 1e-3 px) instead of a wrong point;
+``np.isfinite`` is the mask.
+
+The image size may be unknown (``width = height = None``, a calibration file without it):
+the stream's first frame gives it through :meth:`Camera.for_frame`.
 """
 from __future__ import annotations
 
@@ -17,13 +27,20 @@ import numpy as np
 DISTORTION_MODELS = ("none", "radtan", "fisheye")
 
 
+# Plausible intrinsics: a focal length outside [0.04, 50] x the larger image side is a field
+# of view beyond ~170 degrees or below ~1 degree, i.e. a unit mistake, not a camera.
+MAX_IMAGE_SIDE = 16384
+FOCAL_PER_SIDE = (0.04, 50.0)
+
+
 @dataclass(frozen=True)
 class Camera:
-    """Intrinsics ``K`` (3x3), distortion ``dist`` and image size in pixels."""
+    """Intrinsics ``K`` (3x3), distortion ``dist`` and image size in pixels (None: unknown
+    until the first frame, see :meth:`for_frame`)."""
 
     K: np.ndarray
-    width: int
-    height: int
+    width: int | None
+    height: int | None
     dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
     model: str = "none"
     name: str = "camera"
@@ -40,9 +57,16 @@ class Camera:
         if not np.all(np.isfinite(d)):
             raise ValueError(f"camera {self.name!r}: distortion coefficients must be finite")
         if self.model == "radtan":
-            if d.size not in (4, 5, 8):
-                raise ValueError(f"camera {self.name!r}: radtan needs 4, 5 or 8 coefficients (k1 k2 p1 p2 [k3 [k4 k5 k6]]), got {d.size}")
-            d = np.concatenate([d, np.zeros(8 - d.size)])
+            if d.size not in (4, 5, 8, 12, 14):
+                raise ValueError(f"camera {self.name!r}: radtan needs 4, 5, 8, 12 or 14 coefficients "
+                                 f"(k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [taux tauy]]]]), got {d.size}")
+            extra = d[8:]
+            if np.any(extra != 0):
+                names = ("s1", "s2", "s3", "s4", "taux", "tauy")
+                bad = ", ".join(f"{n} = {v:g}" for n, v in zip(names, extra) if v != 0)
+                raise ValueError(f"camera {self.name!r}: thin-prism / tilted-sensor distortion terms are not "
+                                 f"supported ({bad}); recalibrate without CALIB_THIN_PRISM_MODEL / CALIB_TILTED_MODEL")
+            d = np.concatenate([d[:8], np.zeros(8 - min(d.size, 8))])
         elif self.model == "fisheye":
             if d.size != 4:
                 raise ValueError(f"camera {self.name!r}: fisheye needs 4 coefficients (k1 k2 k3 k4), got {d.size}")
@@ -50,17 +74,58 @@ class Camera:
             if d.size and np.any(d != 0):
                 raise ValueError(f"camera {self.name!r}: model 'none' takes no distortion coefficients")
             d = np.zeros(0)
-        if int(self.width) <= 0 or int(self.height) <= 0:
-            raise ValueError(f"camera {self.name!r}: image size must be positive, got {self.width}x{self.height}")
+        if (self.width is None) != (self.height is None):
+            raise ValueError(f"camera {self.name!r}: give both image sides or neither, got {self.width}x{self.height}")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "dist", d)
+        if self.width is None:
+            return
+        if not (0 < int(self.width) <= MAX_IMAGE_SIDE and 0 < int(self.height) <= MAX_IMAGE_SIDE):
+            raise ValueError(f"camera {self.name!r}: image size {self.width}x{self.height} is out of range; "
+                             f"expected each side in [1, {MAX_IMAGE_SIDE}] pixels")
+        side = max(int(self.width), int(self.height))
+        for name, f in (("fx", K[0, 0]), ("fy", K[1, 1])):  # field of view between ~1 and ~175 degrees
+            if not FOCAL_PER_SIDE[0] * side <= f <= FOCAL_PER_SIDE[1] * side:
+                raise ValueError(f"camera {self.name!r}: focal length {name} = {f:.6g} px is out of range for a "
+                                 f"{self.width}x{self.height} image; expected [{FOCAL_PER_SIDE[0] * side:g}, "
+                                 f"{FOCAL_PER_SIDE[1] * side:g}] px")
+        for name, c, n in (("cx", K[0, 2], int(self.width)), ("cy", K[1, 2], int(self.height))):
+            if not -0.5 * n <= c <= 1.5 * n:
+                raise ValueError(f"camera {self.name!r}: principal point {name} = {c:.6g} px is out of range; "
+                                 f"expected [{-0.5 * n:g}, {1.5 * n:g}] px (near the image)")
         object.__setattr__(self, "width", int(self.width))
         object.__setattr__(self, "height", int(self.height))
+
+    # ---------------------------------------------------------------- image size
+    @property
+    def size_known(self) -> bool:
+        return self.width is not None
+
+    def for_frame(self, width: int, height: int) -> "Camera":
+        """This camera for frames of ``width`` x ``height``: itself when the sizes agree, a copy
+        with that size when the calibration gave none; ValueError when they disagree (a
+        calibration made at another resolution would project every tag wrong)."""
+        if self.size_known:
+            if (self.width, self.height) != (int(width), int(height)):
+                raise ValueError(f"camera {self.name!r}: frames are {int(width)}x{int(height)} but the calibration "
+                                 f"is for {self.width}x{self.height}; calibrate at the stream's resolution")
+            return self
+        return Camera(K=self.K, width=int(width), height=int(height), dist=self.dist, model=self.model, name=self.name)
 
     # ---------------------------------------------------------------- projection
     @property
     def has_distortion(self) -> bool:
         return self.model != "none" and bool(np.any(self.dist != 0))
+
+    @property
+    def max_distorted_radius(self) -> float:
+        """Largest distorted normalised radius the model inverts uniquely (inf: everywhere);
+        for fisheye the angle is also kept below 90 degrees (in front of the camera)."""
+        cached = self.__dict__.get("_rd_max")
+        if cached is None:
+            cached = _max_distorted_radius(self)
+            object.__setattr__(self, "_rd_max", cached)
+        return cached
 
     def project_ideal(self, p_c) -> np.ndarray:
         """Camera-frame points (..., 3) -> ideal pinhole pixels (..., 2): D_p K z / Z."""
@@ -101,19 +166,28 @@ class Camera:
                          K[1, 1] * xd[..., 1] + K[1, 2]], axis=-1)
 
     def undistort(self, uv) -> np.ndarray:
-        """Distorted pixels (..., 2) -> ideal pinhole pixels (same K), via OpenCV."""
+        """Distorted pixels (..., 2) -> ideal pinhole pixels (same K); NaN for pixels outside
+        the model's valid field (module doc), so ``np.isfinite(out).all(-1)`` is the mask."""
         uv = np.asarray(uv, dtype=float)
         if not self.has_distortion:
             return uv.copy()
-        import cv2
-
-        pts = uv.reshape(-1, 1, 2).astype(np.float64)
+        K = self.K
+        yd = (uv[..., 1] - K[1, 2]) / K[1, 1]
+        xd = (uv[..., 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        xdn = np.stack([xd, yd], axis=-1)
+        rd = np.hypot(xd, yd)
         if self.model == "fisheye":
-            out = cv2.fisheye.undistortPoints(pts, self.K, self.dist, P=self.K)
+            xn = _undistort_fisheye(self.dist, xdn, rd, self.max_distorted_radius)
         else:
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-            out = cv2.undistortPoints(pts, self.K, self.dist, None, None, self.K, crit)  # cv2 5.x: no undistortPointsIter
-        return out.reshape(uv.shape)
+            xn = _undistort_radtan(self, xdn)
+            # Inside the invertible field only: past it the iteration converges to the fold.
+            r = np.hypot(xn[..., 0], xn[..., 1])
+            xn[r > self.__dict__.get("_r_max", _radtan_r_max(self))] = np.nan
+        # Accept only what maps back onto the input (1e-3 px): never a wrong point.
+        back = self.distort_normalized(xn)
+        err = np.hypot(back[..., 0] - xd, back[..., 1] - yd) * max(K[0, 0], K[1, 1])
+        xn[~(err < 1e-3)] = np.nan
+        return np.stack([K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2], K[1, 1] * xn[..., 1] + K[1, 2]], axis=-1)
 
     def in_image(self, uv, margin: float = 0.0) -> np.ndarray:
         """Boolean mask (...,) of pixels inside the image, ``margin`` pixels from the border."""
@@ -134,8 +208,86 @@ class Camera:
         return np.einsum("ij,...jk->...ik", self.K[:2, :], S)
 
 
+# ============================================================================ valid field
+_R_SCAN = np.linspace(0.0, 20.0, 20001)        # normalised radius up to ~87 deg off-axis
+_TH_SCAN = np.linspace(0.0, np.pi / 2, 20001)
+
+
+def _radtan_radial(dist, r):
+    k1, k2, p1, p2, k3, k4, k5, k6 = dist
+    r2 = r * r
+    return r * (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+
+
+def _radtan_r_max(cam: "Camera") -> float:
+    """Undistorted radius where r * radial(r) stops increasing (the fold), or the scan's end."""
+    rd = _radtan_radial(cam.dist, _R_SCAN)
+    bad = np.flatnonzero((np.diff(rd) <= 0) | ~np.isfinite(rd[1:]))
+    r_max = float(_R_SCAN[bad[0]]) if bad.size else float(_R_SCAN[-1])
+    object.__setattr__(cam, "_r_max", r_max)
+    return r_max
+
+
+def _fisheye_theta_d(dist, th):
+    k1, k2, k3, k4 = dist
+    t2 = th * th
+    return th * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+
+def _max_distorted_radius(cam: "Camera") -> float:
+    if not cam.has_distortion:
+        return float("inf")
+    if cam.model == "fisheye":
+        td = _fisheye_theta_d(cam.dist, _TH_SCAN[:-1])    # theta < 90 deg: in front of the camera
+        bad = np.flatnonzero(np.diff(td) <= 0)
+        return float(td[bad[0]] if bad.size else td[-1])
+    return float(_radtan_radial(cam.dist, np.array([_radtan_r_max(cam)]))[0])
+
+
+def _undistort_fisheye(dist, xdn, rd, rd_max):
+    """Equidistant inverse: solve theta_d(theta) = r_d by Newton on the increasing branch
+    (cv2.fisheye.undistortPoints has no such guard and folds back past it)."""
+    ok = rd <= rd_max
+    th = np.where(ok, np.minimum(rd, np.pi / 2 - 1e-6), 0.0)
+    k1, k2, k3, k4 = dist
+    for _ in range(30):
+        t2 = th * th
+        f = _fisheye_theta_d(dist, th) - rd
+        df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+        th = np.clip(th - f / np.where(np.abs(df) > 1e-12, df, 1e-12), 0.0, np.pi / 2 - 1e-9)
+    scale = np.where(rd > 1e-12, np.tan(th) / np.where(rd > 1e-12, rd, 1.0), 1.0)
+    xn = xdn * scale[..., None]
+    xn[~ok] = np.nan
+    return xn
+
+
+def _undistort_radtan(cam: "Camera", xdn):
+    """OpenCV's fixed-point start, then Newton steps on the full model (numerical Jacobian)."""
+    import cv2
+
+    flat = xdn.reshape(-1, 1, 2).astype(np.float64)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
+    x = cv2.undistortPoints(flat, np.eye(3), cam.dist, None, None, np.eye(3), crit).reshape(-1, 2)
+    target = xdn.reshape(-1, 2)
+    h = 1e-7
+    for _ in range(4):
+        f = cam.distort_normalized(x) - target
+        jx = (cam.distort_normalized(x + [h, 0.0]) - cam.distort_normalized(x - [h, 0.0])) / (2 * h)
+        jy = (cam.distort_normalized(x + [0.0, h]) - cam.distort_normalized(x - [0.0, h])) / (2 * h)
+        J = np.stack([jx, jy], axis=-1)
+        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        good = np.abs(det) > 1e-12
+        det = np.where(good, det, 1.0)
+        dx = (J[:, 1, 1] * f[:, 0] - J[:, 0, 1] * f[:, 1]) / det
+        dy = (-J[:, 1, 0] * f[:, 0] + J[:, 0, 0] * f[:, 1]) / det
+        x = x - np.where(good[:, None], np.stack([dx, dy], axis=-1), 0.0)
+    return x.reshape(xdn.shape)
+
+
 # =============================================================================== loading
-# Parsers take the file *text*; only :func:`load_camera` touches the file system.
+# Parsers take the file *text*; only :func:`load_camera` touches the file system. A text is
+# read into a plain tree (PyYAML, then OpenCV FileStorage for what PyYAML refuses, such as
+# ORB-SLAM's ``data:[`` or XML), then each known layout is tried on the tree in turn.
 
 class CameraError(ValueError):
     """A calibration that cannot be used; the message names the file and the key."""
@@ -152,95 +304,115 @@ def _make_camera(source: str, K, width, height, dist, model, name) -> Camera:
         raise CameraError(f"{source}: {exc}") from None
 
 
+#: What each layout is recognised by (named in the error when nothing matches).
+FORMATS = (
+    "OpenCV FileStorage YAML/XML (camera_matrix or Camera_Matrix)",
+    "ROS camera_info (camera_matrix.data)",
+    "Kalibr / OpenVINS camchain (cam0.intrinsics)",
+    "ORB-SLAM2/3 settings (Camera.fx or Camera1.fx)",
+)
+
+_MODEL_ALIASES = {"radtan": "radtan", "plumb_bob": "radtan", "rational_polynomial": "radtan",
+                  "pinhole": "radtan", "fisheye": "fisheye", "equidistant": "fisheye",
+                  "kannala_brandt": "fisheye", "kannalabrandt8": "fisheye", "none": "none"}
+
+
 def _model_from_name(name, source: str, key: str, n_coeffs: int) -> str:
-    aliases = {"radtan": "radtan", "plumb_bob": "radtan", "rational_polynomial": "radtan",
-               "pinhole": "radtan", "fisheye": "fisheye", "equidistant": "fisheye",
-               "kannala_brandt": "fisheye", "none": "none"}
-    if not isinstance(name, str) or name.lower() not in aliases:
+    if not isinstance(name, str) or name.lower() not in _MODEL_ALIASES:
         _cfail(source, key, f"unsupported distortion model {name!r}; expected radtan/plumb_bob/"
-               "rational_polynomial or equidistant/fisheye")
-    model = aliases[name.lower()]
+               "rational_polynomial or equidistant/fisheye/kannala_brandt")
+    model = _MODEL_ALIASES[name.lower()]
     if model == "radtan" and n_coeffs == 0:
         model = "none"
     return model
 
 
-def parse_camera_opencv(text: str, source: str = "<string>", fmt: str = "yaml") -> Camera:
-    """OpenCV ``FileStorage`` YAML/XML (calibration sample's output): ``camera_matrix`` (3x3),
-    ``distortion_coefficients`` (4, 5, 8 radtan or 4 fisheye), ``image_width``,
-    ``image_height``; fisheye when ``distortion_model`` is fisheye/equidistant or
-    ``fisheye_model`` is non-zero."""
-    import cv2
+def _yaml_tree(text: str):
+    """PyYAML with OpenCV's dialect: the ``%YAML:1.0`` directive (not YAML 1.1 syntax, so it
+    is dropped) and ``!!opencv-matrix`` nodes (read as arrays)."""
+    import re
 
-    if fmt == "yaml" and not text.lstrip().startswith("%YAML"):
-        text = "%YAML:1.0\n" + text
-    try:
-        fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY
-                             | (cv2.FILE_STORAGE_FORMAT_XML if fmt == "xml" else cv2.FILE_STORAGE_FORMAT_YAML))
-    except cv2.error as exc:
-        raise CameraError(f"{source}: not a valid OpenCV FileStorage {fmt.upper()} file: {str(exc).strip()[-200:]}") from None
-    try:
-        if not fs.isOpened():
-            raise CameraError(f"{source}: not a valid OpenCV FileStorage {fmt.upper()} file")
-
-        def node(key):
-            n = fs.getNode(key)
-            return None if n.empty() or n.isNone() else n
-
-        def mat(key, required=True):
-            n = node(key)
-            if n is None:
-                if required:
-                    _cfail(source, key, "missing key")
-                return None
-            m = n.mat()
-            if m is None:
-                if n.isSeq():
-                    m = np.array([n.at(i).real() for i in range(n.size())])
-                else:
-                    _cfail(source, key, "expected an opencv-matrix")
-            return np.asarray(m, dtype=float)
-
-        def integer(key):
-            n = node(key)
-            if n is None:
-                _cfail(source, key, "missing key")
-            if not (n.isInt() or n.isReal()):
-                _cfail(source, key, "expected an integer")
-            return int(n.real())
-
-        K = mat("camera_matrix")
-        if K.shape != (3, 3):
-            _cfail(source, "camera_matrix", f"expected a 3x3 matrix, got shape {K.shape}")
-        dist = mat("distortion_coefficients")
-        dist = dist.ravel()
-        width, height = integer("image_width"), integer("image_height")
-        model_node = node("distortion_model")
-        if model_node is not None:
-            model = _model_from_name(model_node.string(), source, "distortion_model", dist.size)
-        else:
-            fish = node("fisheye_model")
-            model = "fisheye" if fish is not None and int(fish.real()) else ("radtan" if dist.size else "none")
-        name_node = node("camera_name")
-        name = name_node.string() if name_node is not None else source
-    finally:
-        fs.release()
-    return _make_camera(source, K, width, height, dist, model, name)
-
-
-def _yaml_doc(text: str, source: str) -> dict:
     import yaml
 
+    class Loader(yaml.SafeLoader):
+        pass
+
+    def cvmat(loader, node):
+        m = loader.construct_mapping(node, deep=True)
+        a = np.asarray(m.get("data", []), dtype=float)
+        rows, cols = int(m.get("rows", 1)), int(m.get("cols", a.size))
+        return a.reshape(rows, cols, -1).squeeze(-1) if a.size == rows * cols else a.reshape(rows, cols, -1)
+
+    Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", cvmat)
+    body = re.sub(r"\A\s*%YAML[: ]\s*\d\.\d[^\n]*\n", "", text)
+    return yaml.load(body, Loader=Loader)   # noqa: S506 - a SafeLoader subclass
+
+
+def _fs_value(n):
+    """cv2.FileNode -> plain Python (dicts, lists, numbers, strings, arrays for matrices)."""
+    if n.isMap():
+        keys = list(n.keys())
+        if {"rows", "cols", "data"} <= set(keys):
+            m = n.mat()
+            if m is not None:
+                return np.asarray(m, dtype=float)
+        return {k: _fs_value(n.getNode(k)) for k in keys}
+    if n.isSeq():
+        return [_fs_value(n.at(i)) for i in range(n.size())]
+    if n.isInt():
+        return int(n.real())
+    if n.isReal():
+        return float(n.real())
+    if n.isString():
+        return n.string()
+    return None
+
+
+def _fs_tree(text: str, xml: bool):
+    import cv2
+
+    if not xml and not text.lstrip().startswith("%YAML"):
+        text = "%YAML:1.0\n" + text
+    flags = cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY | (
+        cv2.FILE_STORAGE_FORMAT_XML if xml else cv2.FILE_STORAGE_FORMAT_YAML)
+    fs = cv2.FileStorage(text, flags)
     try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise CameraError(f"{source}: not valid YAML: {exc}") from None
-    if not isinstance(doc, dict):
-        raise CameraError(f"{source}: expected a YAML mapping at the top level")
-    return doc
+        if not fs.isOpened():
+            raise ValueError("cannot be opened")
+        return _fs_value(fs.root())
+    finally:
+        fs.release()
+
+
+def _read_tree(text: str, source: str) -> dict:
+    import yaml
+
+    head = text.lstrip()
+    errors = []
+    if head.startswith("<"):
+        try:
+            tree = _fs_tree(text, xml=True)
+        except Exception as exc:   # cv2.error or ValueError: say what the reader said
+            raise CameraError(f"{source}: not a valid OpenCV FileStorage XML file: {str(exc).strip()[-200:]}") from None
+    else:
+        try:
+            tree = _yaml_tree(text)
+        except yaml.YAMLError as exc:
+            errors.append(f"YAML: {str(exc).splitlines()[0]} {getattr(exc, 'problem_mark', '') or ''}".strip())
+            try:
+                tree = _fs_tree(text, xml=False)
+            except Exception as exc2:   # noqa: BLE001 - cv2.error: report both readers
+                errors.append(f"OpenCV FileStorage: {str(exc2).strip().splitlines()[-1][-160:]}")
+                raise CameraError(f"{source}: not valid YAML ({'; '.join(errors)})") from None
+    if not isinstance(tree, dict):
+        raise CameraError(f"{source}: expected a YAML/XML mapping at the top level; "
+                          f"tried {', '.join(FORMATS)}")
+    return tree
 
 
 def _numbers(value, source: str, key: str, n=None) -> np.ndarray:
+    if isinstance(value, dict) and "data" in value:   # ROS {rows, cols, data}
+        value = value["data"]
     try:
         a = np.asarray(value, dtype=float).ravel()
     except (TypeError, ValueError):
@@ -252,38 +424,88 @@ def _numbers(value, source: str, key: str, n=None) -> np.ndarray:
     return a
 
 
-def parse_camera_ros(text: str, source: str = "<string>") -> Camera:
-    """ROS ``camera_info`` YAML (camera_calibration's output): ``image_width``,
-    ``image_height``, ``camera_matrix.data`` (9), ``distortion_model`` (plumb_bob,
-    rational_polynomial, equidistant), ``distortion_coefficients.data``."""
-    doc = _yaml_doc(text, source)
-    for key in ("image_width", "image_height", "camera_matrix", "distortion_coefficients"):
-        if key not in doc:
-            _cfail(source, key, "missing key")
-    for key in ("camera_matrix", "distortion_coefficients"):
-        if not isinstance(doc[key], dict) or "data" not in doc[key]:
-            _cfail(source, f"{key}.data", "missing key")
-    K = _numbers(doc["camera_matrix"]["data"], source, "camera_matrix.data", 9).reshape(3, 3)
-    dist = _numbers(doc["distortion_coefficients"]["data"], source, "distortion_coefficients.data")
-    model = _model_from_name(doc.get("distortion_model", "plumb_bob"), source, "distortion_model", dist.size)
-    if model == "radtan" and dist.size in (5, 8) and not np.any(dist):
-        model = "none"
-    try:
-        width, height = int(doc["image_width"]), int(doc["image_height"])
-    except (TypeError, ValueError):
-        _cfail(source, "image_width/image_height", "expected integers")
-    return _make_camera(source, K, width, height, dist, model, str(doc.get("camera_name", source)))
+def _text(value) -> str:
+    """A name: OpenCV XML reads ``<camera_name>front cam</camera_name>`` as two words."""
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+        return " ".join(value)
+    return str(value)
 
 
-def parse_camera_kalibr(text: str, source: str = "<string>", cam: str = "cam0") -> Camera:
-    """Kalibr ``camchain`` YAML, camera ``cam`` (default cam0): ``camera_model: pinhole``,
-    ``intrinsics: [fu, fv, pu, pv]``, ``distortion_model`` (radtan, equidistant),
-    ``distortion_coeffs``, ``resolution: [w, h]``."""
-    doc = _yaml_doc(text, source)
-    if cam not in doc or not isinstance(doc[cam], dict):
-        _cfail(source, cam, f"missing camera (cameras in file: {sorted(doc)})")
-    c = doc[cam]
-    for key in ("camera_model", "intrinsics", "distortion_model", "distortion_coeffs", "resolution"):
+def _int(tree: dict, key: str, source: str):
+    v = tree.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not float(v).is_integer():
+        _cfail(source, key, f"expected an integer, got {v!r}")
+    return int(v)
+
+
+def _size(tree: dict, wkey: str, hkey: str, source: str, where: str = ""):
+    """(width, height), or (None, None) when the file gives neither: the stream's frames
+    then give the size (Camera.for_frame)."""
+    has_w, has_h = wkey in tree, hkey in tree
+    if not has_w and not has_h:
+        return None, None
+    if has_w != has_h:
+        _cfail(source, where + (hkey if has_w else wkey), "missing key (the other image side is given)")
+    return _int(tree, wkey, source), _int(tree, hkey, source)
+
+
+def _check_name(requested, found: str, source: str):
+    """A one-camera file: ``camera.name`` may only repeat the file's own name."""
+    if requested is not None and requested != found:
+        _cfail(source, "camera.name", f"this file holds one camera, named {found!r}, not {requested!r}; "
+               "leave camera.name unset or set it to that name")
+
+
+def _camera_opencv_ros(tree: dict, source: str, name) -> Camera | None:
+    """OpenCV FileStorage (calibration sample: ``camera_matrix``, ``distortion_coefficients``,
+    ``image_width``; tutorial sample: ``Camera_Matrix``, ``Distortion_Coefficients``,
+    ``image_Width``) and ROS camera_info (the same names, matrices as ``{rows, cols, data}``)."""
+    keys = {k.lower(): k for k in tree if isinstance(k, str)}
+    if "camera_matrix" not in keys:
+        return None
+    kK = keys["camera_matrix"]
+    ros = isinstance(tree[kK], dict)
+    if ros and "data" not in tree[kK]:
+        _cfail(source, f"{kK}.data", "missing key")
+    K = _numbers(tree[kK], source, f"{kK}.data" if ros else kK)
+    if K.size != 9:
+        _cfail(source, f"{kK}.data" if ros else kK, f"expected 9 numbers (a 3x3 matrix), got {K.size}")
+    kd = keys.get("distortion_coefficients")
+    if kd is None:
+        _cfail(source, "distortion_coefficients", "missing key")
+    if isinstance(tree[kd], dict) and "data" not in tree[kd]:
+        _cfail(source, f"{kd}.data", "missing key")
+    dist = _numbers(tree[kd], source, f"{kd}.data" if isinstance(tree[kd], dict) else kd)
+    kw, kh = keys.get("image_width", "image_width"), keys.get("image_height", "image_height")
+    width, height = _size(tree, kw, kh, source)
+    if "distortion_model" in keys:
+        model = _model_from_name(tree[keys["distortion_model"]], source, keys["distortion_model"], dist.size)
+    elif "fisheye_model" in keys and tree[keys["fisheye_model"]]:
+        model = "fisheye"
+    else:
+        model = "radtan" if dist.size else "none"
+    if model == "radtan" and not np.any(dist):
+        model, dist = "none", np.zeros(0)
+    found = _text(tree[keys["camera_name"]]) if "camera_name" in keys else source
+    _check_name(name, found, source)
+    return _make_camera(source, K.reshape(3, 3), width, height, dist, model, found)
+
+
+def _camera_kalibr(tree: dict, source: str, name) -> Camera | None:
+    """Kalibr camchain / OpenVINS ``kalibr_imucam_chain.yaml``: ``camN: {camera_model: pinhole,
+    intrinsics: [fu, fv, pu, pv], distortion_model, distortion_coeffs, resolution: [w, h]}``."""
+    import re
+
+    cams = sorted(k for k, v in tree.items() if isinstance(k, str) and re.fullmatch(r"cam\d+", k)
+                  and isinstance(v, dict))
+    if not cams:
+        return None
+    cam = "cam0" if name is None else name
+    if cam not in cams:
+        _cfail(source, "camera.name" if name is not None else cam,
+               f"no camera {cam!r} in this camchain (cameras: {', '.join(cams)})")
+    c = tree[cam]
+    for key in ("camera_model", "intrinsics", "distortion_model", "distortion_coeffs"):
         if key not in c:
             _cfail(source, f"{cam}.{key}", "missing key")
     if c["camera_model"] != "pinhole":
@@ -291,39 +513,108 @@ def parse_camera_kalibr(text: str, source: str = "<string>", cam: str = "cam0") 
     fu, fv, pu, pv = _numbers(c["intrinsics"], source, f"{cam}.intrinsics", 4)
     dist = _numbers(c["distortion_coeffs"], source, f"{cam}.distortion_coeffs")
     model = _model_from_name(c["distortion_model"], source, f"{cam}.distortion_model", dist.size)
-    w, h = _numbers(c["resolution"], source, f"{cam}.resolution", 2)
+    if "resolution" in c:
+        w, h = _numbers(c["resolution"], source, f"{cam}.resolution", 2)
+        w, h = int(w), int(h)
+    else:
+        w = h = None
     K = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
-    return _make_camera(source, K, int(w), int(h), dist, model, f"{source}:{cam}")
+    return _make_camera(source, K, w, h, dist, model, cam)
 
 
-def parse_camera(text: str, source: str = "<string>") -> Camera:
-    """Detect the calibration format from the text and parse it."""
-    head = text.lstrip()
-    if head.startswith("<?xml") or head.startswith("<opencv_storage"):
-        return parse_camera_opencv(text, source, "xml")
-    if head.startswith("%YAML") or "!!opencv-matrix" in text:
-        return parse_camera_opencv(text, source, "yaml")
-    doc = _yaml_doc(text, source)
-    if "cam0" in doc:
-        return parse_camera_kalibr(text, source)
-    if "camera_matrix" in doc:
-        return parse_camera_ros(text, source)
-    raise CameraError(f"{source}: unknown calibration format: expected OpenCV FileStorage "
-                      "(camera_matrix as !!opencv-matrix), ROS camera_info (camera_matrix.data) "
-                      "or Kalibr camchain (cam0)")
+def _camera_orbslam(tree: dict, source: str, name) -> Camera | None:
+    """ORB-SLAM2 (``Camera.fx`` ... ``Camera.k1 k2 p1 p2 [k3]``) and ORB-SLAM3 settings, old
+    (``Camera.*``) and ``File.version: "1.0"`` (``Camera1.*``, ``Camera2.*`` for the second
+    camera of a stereo rig); ``Camera.type``: PinHole (radtan), KannalaBrandt8 (equidistant
+    k1..k4, OpenCV's fisheye model), Rectified (no distortion). Reference:
+    ORB_SLAM3 src/Settings.cc (readCamera1 / readCamera2)."""
+    prefixes = [p for p in ("Camera1", "Camera2", "Camera") if f"{p}.fx" in tree]
+    if not prefixes:
+        return None
+    if name is None:
+        pre = "Camera1" if "Camera1" in prefixes else "Camera"
+    elif name in prefixes:
+        pre = name
+    else:
+        _cfail(source, "camera.name", f"no camera {name!r} in these ORB-SLAM settings (cameras: {', '.join(prefixes)})")
+    ctype = tree.get("Camera.type", "PinHole")
+    ctype = ctype.strip('"') if isinstance(ctype, str) else ctype
+    if ctype not in ("PinHole", "KannalaBrandt8", "Rectified"):
+        _cfail(source, "Camera.type", f"unsupported camera type {ctype!r}; expected PinHole, KannalaBrandt8 or Rectified")
+
+    def num(key, default=None):
+        full = f"{pre}.{key}"
+        if full not in tree:
+            if default is None:
+                _cfail(source, full, "missing key")
+            return default
+        return float(_numbers(tree[full], source, full, 1)[0])
+
+    K = np.array([[num("fx"), 0.0, num("cx")], [0.0, num("fy"), num("cy")], [0.0, 0.0, 1.0]])
+    if ctype == "KannalaBrandt8":
+        dist, model = np.array([num(k) for k in ("k1", "k2", "k3", "k4")]), "fisheye"
+    elif ctype == "Rectified":
+        dist, model = np.zeros(0), "none"
+    else:
+        dist = np.array([num("k1", 0.0), num("k2", 0.0), num("p1", 0.0), num("p2", 0.0), num("k3", 0.0)])
+        model = "radtan" if np.any(dist) else "none"
+    width, height = _size(tree, "Camera.width", "Camera.height", source)
+    if width is None and f"{pre}.width" in tree:
+        width, height = _size(tree, f"{pre}.width", f"{pre}.height", source)
+    return _make_camera(source, K, width, height, dist, model, pre)
 
 
-def load_camera(path) -> Camera:
-    """Read a calibration file: OpenCV FileStorage YAML/XML, ROS camera_info YAML or Kalibr
-    camchain YAML (its cam0)."""
+_LAYOUTS = (_camera_opencv_ros, _camera_kalibr, _camera_orbslam)
+
+
+def parse_camera(text: str, source: str = "<string>", name: str | None = None) -> Camera:
+    """Parse a calibration text of any known layout (``FORMATS``); ``name`` picks one camera
+    of a multi-camera file (Kalibr ``cam1``, ORB-SLAM3 ``Camera2``)."""
+    tree = _read_tree(text, source)
+    for layout in _LAYOUTS:
+        cam = layout(tree, source, name)
+        if cam is not None:
+            return cam
+    raise CameraError(f"{source}: unknown calibration format: tried {'; '.join(FORMATS)}; "
+                      f"top-level keys are {', '.join(map(str, list(tree)[:8]))}")
+
+
+# Kept as named entry points: each parses its own layout only.
+def parse_camera_opencv(text: str, source: str = "<string>", fmt: str = "yaml") -> Camera:
+    """OpenCV FileStorage YAML or XML (``fmt``)."""
+    tree = _fs_tree(text, xml=fmt == "xml") if fmt == "xml" else _read_tree(text, source)
+    cam = _camera_opencv_ros(tree, source, None)
+    if cam is None:
+        _cfail(source, "camera_matrix", "missing key")
+    return cam
+
+
+def parse_camera_ros(text: str, source: str = "<string>") -> Camera:
+    """ROS ``camera_info`` YAML (camera_calibration's output)."""
+    return parse_camera_opencv(text, source)
+
+
+def parse_camera_kalibr(text: str, source: str = "<string>", cam: str = "cam0") -> Camera:
+    """Kalibr camchain YAML, camera ``cam``."""
+    c = _camera_kalibr(_read_tree(text, source), source, cam)
+    if c is None:
+        _cfail(source, cam, "missing camera (no camN entries in the file)")
+    return c
+
+
+def load_camera(path, name: str | None = None) -> Camera:
+    """Read a calibration file of any layout in ``FORMATS``; ``name``: see :func:`parse_camera`."""
     import os
 
     path = os.fspath(path)
     try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
+        with open(path, "rb") as fh:
+            raw = fh.read()
     except OSError as exc:
         raise CameraError(f"{path}: cannot read calibration: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise CameraError(f"{path}: not a text file (byte {exc.start} is not UTF-8); expected a calibration") from None
-    return parse_camera(text, source=path)
+        raise CameraError(f"{path}: not a text file (byte {exc.start} is not UTF-8); "
+                          f"expected one of {'; '.join(FORMATS)}") from None
+    return parse_camera(text, source=path, name=name)
