@@ -8,6 +8,12 @@ HIGHRES_IMU at the requested rates, answers TIMESYNC on its own clock, and decod
 VISION_POSITION_ESTIMATE / ODOMETRY it receives into a :class:`VisionReport` holding the
 error against the truth at the estimate's time of validity.
 
+``time_rules`` (:mod:`link.fakevehicle.timerules`) says at which time on its clock the
+autopilot fuses each estimate: ``ideal`` (the sender's usec as is), ``px4`` (PX4's
+Timesync: it also sends TIMESYNC requests at 10 Hz and stamps with ``sync_stamp``) or
+``ardupilot`` (jitter correction and VISO_DELAY_MS). Each report's ``fields`` carry
+``_arrival_us`` and ``_assigned_us`` (the vehicle clock at arrival, the fusion time).
+
 MAVSDK facts this relies on (read from the installed 4.1 source and checked on loopback):
 the server component always sends its own generic heartbeat too (MAV_TYPE_GENERIC,
 MAV_AUTOPILOT_GENERIC), the C API has no MAVLink 2 signing, and it does not answer TIMESYNC
@@ -28,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import lie
+from link.fakevehicle.timerules import PX4_TIMESYNC_RATE_HZ, TimeRules
 from link.types import VisionEstimate, VisionReport, upper_to_cov
 
 log = logging.getLogger(__name__)
@@ -59,6 +66,8 @@ class AutopilotCounters:
     rx_messages: int = 0
     rx_decode_errors: int = 0
     garbage_sent: int = 0
+    timesync_requests: int = 0   # PX4 rules: requests sent
+    timesync_answers: int = 0    # answers to them received
     by_name: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -78,7 +87,8 @@ class FakeAutopilot:
     def __init__(self, url: str = "udpout://127.0.0.1:14550", system_id: int = 1, flavour: str = "ardupilot",
                  truth: Callable[[float], tuple] | None = None, clock: Callable[[], int] | None = None,
                  on_vision: Callable[[VisionReport], None] | None = None,
-                 supported_streams: tuple[str, ...] = ("ATTITUDE", "LOCAL_POSITION_NED", "HIGHRES_IMU")):
+                 supported_streams: tuple[str, ...] = ("ATTITUDE", "LOCAL_POSITION_NED", "HIGHRES_IMU"),
+                 time_rules: str = "ideal", ev_delay_ms: float | None = None):
         if flavour not in AUTOPILOT:
             raise ValueError(f"FakeAutopilot flavour: expected one of {sorted(AUTOPILOT)}, got {flavour!r}")
         if "://" not in url:
@@ -99,6 +109,8 @@ class FakeAutopilot:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._sdk = None
+        self.rules = TimeRules(time_rules, ev_delay_ms)
+        self.rules_converged_at_us: int | None = None   # vehicle clock when PX4's filter converged
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "FakeAutopilot":
@@ -145,6 +157,13 @@ class FakeAutopilot:
     def set_clock_offset(self, dt_s: float) -> None:
         """Clock jump: the reported vehicle clock becomes true clock + dt_s."""
         self._offset_us = int(round(dt_s * 1e6))
+
+    def reboot(self, dt_s: float) -> None:
+        """A reboot: the clock offset becomes dt_s (boot time back to 0) and the time filters start afresh."""
+        with self._lock:
+            self._offset_us = int(round(dt_s * 1e6))
+            self.rules.reboot()
+            self.rules_converged_at_us = None
 
     def inject_garbage(self, count: int, seed: int = 0) -> int:
         """Corrupted packets: ``count`` junk datagrams (random bytes, 0xFD-prefixed junk) to the service's port."""
@@ -218,9 +237,17 @@ class FakeAutopilot:
 
     def _run(self) -> None:
         next_hb = 0.0
+        next_ts = 0.0
         last: dict[str, float] = {}
         while not self._stop.is_set():
             now = time.monotonic()
+            if self.rules.sends_timesync and now >= next_ts:
+                # PX4 onboard mode streams TIMESYNC requests (tc1 = 0, ts1 = its time in ns) at 10 Hz
+                next_ts = now + 1.0 / PX4_TIMESYNC_RATE_HZ
+                if not self._loss:
+                    self.counters.timesync_requests += 1
+                self._send("TIMESYNC", {"tc1": 0, "ts1": self.vehicle_time_us() * 1000,
+                                        "target_system": 0, "target_component": 0})
             if now >= next_hb:
                 next_hb = now + 1.0
                 self._send("HEARTBEAT", {"type": MAV_TYPE_QUADROTOR, "autopilot": AUTOPILOT[self.flavour],
@@ -259,6 +286,7 @@ class FakeAutopilot:
                                    "target_component": msg.component_id}, (msg.system_id, msg.component_id))
 
     def _on_message(self, msg, _ud=None) -> None:
+        arrival_us = self.vehicle_time_us()
         name = msg.message_name
         try:
             f = json.loads(msg.fields_json)
@@ -275,10 +303,28 @@ class FakeAutopilot:
                 self._send("TIMESYNC", {"tc1": self.vehicle_time_us() * 1000, "ts1": int(f["ts1"]),
                                         "target_system": msg.system_id, "target_component": msg.component_id},
                            (msg.system_id, msg.component_id))
+            elif name == "TIMESYNC" and self.rules.sends_timesync:
+                # an answer to one of our requests (MavlinkTimesync::handle_message, tc1 > 0)
+                self.counters.timesync_answers += 1
+                with self._lock:
+                    self.rules.timesync.update(arrival_us, int(f["tc1"]), int(f["ts1"]))
+                    if self.rules.converged and self.rules_converged_at_us is None:
+                        self.rules_converged_at_us = arrival_us
             elif name in ("VISION_POSITION_ESTIMATE", "ODOMETRY"):
+                usec = int(f["usec"] if name == "VISION_POSITION_ESTIMATE" else f["time_usec"])
+                with self._lock:
+                    f["_assigned_us"] = self.rules.assign_us(usec, arrival_us)
+                f["_arrival_us"] = arrival_us
                 self._report(name, f)
         except (KeyError, ValueError, TypeError):
             self.counters.rx_decode_errors += 1
+
+    def time_status(self) -> dict:
+        """The time rules' state: flavour, EV delay, PX4's timesync filter or ArduPilot's lag offset."""
+        with self._lock:
+            out = self.rules.status()
+        out["converged_at_us"] = self.rules_converged_at_us
+        return out
 
     def of_type(self, name: str) -> list[dict]:
         with self._lock:

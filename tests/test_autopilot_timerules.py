@@ -1,0 +1,189 @@
+"""The fake autopilot's time rules, as PX4's Timesync and ArduPilot's JitterCorrection apply them.
+
+The filters are replayed on simulated time (deterministic); one loopback test checks the
+MAVSDK autopilot sends PX4's TIMESYNC requests on its clock and stamps what it receives
+with the rules.
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from link.fakevehicle.timerules import (
+    PX4_CONVERGENCE_WINDOW, JitterCorrection, Px4Timesync, TimeRules,
+)
+
+RNG = np.random.default_rng(11)
+
+
+def _px4_exchange(ts: Px4Timesync, n: int, remote_minus_px4_us: int, rtt_ms=(2.0, 6.0), t0_us=1_000_000,
+                  period_us=100_000, jump_at: int | None = None, jump_us: int = 0):
+    """n TIMESYNC requests from PX4 at 10 Hz answered by a remote whose clock is PX4's + offset."""
+    results = []
+    for k in range(n):
+        off = remote_minus_px4_us + (jump_us if jump_at is not None and k >= jump_at else 0)
+        t_req = t0_us + k * period_us
+        rtt = int(RNG.uniform(*rtt_ms) * 1000)
+        t_remote = t_req + rtt // 2 + off              # symmetric path
+        results.append(ts.update(t_req + rtt, t_remote * 1000, t_req * 1000))
+    return results
+
+
+def test_px4_converges_after_500_used_samples_and_stamps_arrival_before():
+    ts = Px4Timesync()
+    D = 7_654_321  # remote clock ahead of PX4's by 7.65 s
+    _px4_exchange(ts, PX4_CONVERGENCE_WINDOW - 1, D)
+    assert not ts.converged
+    assert ts.sync_stamp(123, now_us=999_999) == 999_999        # arrival time, the usec is ignored
+    _px4_exchange(ts, 1, D, t0_us=60_000_000)
+    assert ts.converged and ts.sequence == PX4_CONVERGENCE_WINDOW
+    usec = 50_000_000 + D                                      # remote time of validity
+    assert abs(ts.sync_stamp(usec, now_us=0) - 50_000_000) < 1000   # PX4 clock, within 1 ms
+
+
+def test_px4_ignores_round_trips_of_10_ms_and_more():
+    ts = Px4Timesync()
+    res = _px4_exchange(ts, 600, 1_000_000, rtt_ms=(10.0, 80.0))
+    assert set(res) == {"rtt"} and ts.rejected_rtt == 600
+    assert not ts.converged and ts.sequence == 0
+    assert ts.sync_stamp(5, now_us=42) == 42
+
+
+def test_px4_resets_after_more_than_10_samples_off_by_100_ms():
+    ts = Px4Timesync()
+    res = _px4_exchange(ts, 520, 3_000_000, jump_at=510, jump_us=-2_000_000)
+    assert res[510:520] == ["deviation"] * 10
+    res = _px4_exchange(ts, 1, 1_000_000, t0_us=100_000_000)
+    assert res == ["reset"] and ts.resets == 1 and not ts.converged and ts.sequence == 0
+    _px4_exchange(ts, PX4_CONVERGENCE_WINDOW, 1_000_000, t0_us=200_000_000)
+    assert ts.converged and abs(ts.offset_us + 1_000_000) < 1000
+
+
+def test_px4_applies_the_offset_a_second_time_when_timesync_and_stamps_are_on_different_clocks():
+    """A companion that answers TIMESYNC with its own clock but stamps on the vehicle clock."""
+    ts = Px4Timesync()
+    companion_minus_px4 = -40_000_000
+    _px4_exchange(ts, PX4_CONVERGENCE_WINDOW, companion_minus_px4, t0_us=100_000_000)
+    capture_on_px4_clock = 90_000_000
+    assigned = ts.sync_stamp(capture_on_px4_clock, now_us=0)
+    assert abs((assigned - capture_on_px4_clock) - (-companion_minus_px4)) < 1000   # 40 s off
+    # answering on the clock it stamps with: the capture time itself
+    ts2 = Px4Timesync()
+    _px4_exchange(ts2, PX4_CONVERGENCE_WINDOW, 0)
+    assert abs(ts2.sync_stamp(capture_on_px4_clock, 0) - capture_on_px4_clock) < 1000
+
+
+def test_ardupilot_maps_any_epoch_by_the_smallest_lag():
+    jc = JitterCorrection()
+    epoch = 3_600_000_000_000          # sender clock: an hour-plus epoch, unrelated to ArduPilot's
+    base_lag = 45_000                  # processing + link: vanishes into the offset
+    errs = []
+    for k in range(400):
+        t_local_capture = 10_000_000 + k * 33_333
+        arrival = t_local_capture + base_lag + int(RNG.exponential(8_000))
+        est = jc.correct(t_local_capture + epoch, arrival)
+        errs.append(est - t_local_capture)
+    errs = np.array(errs[100:])
+    # after the first block the estimate is the capture time + the least lag seen
+    assert np.all(errs >= base_lag) and np.all(errs <= base_lag + 3_000)
+    rules = TimeRules("ardupilot", ev_delay_ms=base_lag / 1000)
+    for k in range(300):
+        cap = 10_000_000 + k * 33_333
+        assigned = rules.assign_us(cap + epoch, cap + base_lag + int(RNG.exponential(8_000)))
+    assert abs(assigned - cap) <= 3_000   # VISO_DELAY_MS = the measured least latency puts it at capture
+
+
+def test_ardupilot_follows_drift_by_reanchoring_every_100_samples():
+    jc = JitterCorrection()
+    worst = 0
+    for k in range(3000):
+        t = 1_000_000 + k * 33_333
+        sender = int(t * (1 + 200e-6))                   # sender clock 200 ppm fast
+        est = jc.correct(sender, t + 20_000 + int(RNG.exponential(2_000)))
+        if k > 200:
+            worst = max(worst, abs(est - t - 20_000))
+    assert worst < 3_000     # 100 samples x 33 ms x 200 ppm = 0.7 ms of drift per block
+
+
+def test_ardupilot_clamps_lag_above_500_ms():
+    jc = JitterCorrection()
+    first = jc.correct(1_000_000, 1_000_000 + 800_000)    # first sample: its lag becomes the offset
+    assert first == 1_800_000 and jc.clamped == 0
+    est = jc.correct(2_000_000, 2_000_000 + 2_000_000)    # 2 s lag: more than 500 ms behind, clamped
+    assert est == 2_000_000 + 2_000_000 - 500_000 and jc.clamped == 1
+
+
+def test_time_rules_flavours():
+    assert TimeRules("ideal").assign_us(123_456, 999_999) == 123_456
+    px4 = TimeRules("px4", ev_delay_ms=30)
+    assert px4.sends_timesync and px4.assign_us(5, 1_000_000) == 1_000_000 - 30_000
+    ap = TimeRules("ardupilot")
+    assert ap.ev_delay_ms == 10 and not ap.sends_timesync
+    assert ap.assign_us(1_234_567, 2_000_999) % 1000 == 0       # ms resolution
+    with pytest.raises(ValueError, match="time rules 'apm'"):
+        TimeRules("apm")
+    with pytest.raises(ValueError, match="ev_delay_ms"):
+        TimeRules("px4", ev_delay_ms=-5)
+
+
+@pytest.fixture()
+def companion():
+    """A pymavlink companion on udpin that answers TIMESYNC on (vehicle clock + D) if told to."""
+    os.environ["MAVLINK20"] = "1"
+    from pymavlink import mavutil
+
+    from tests.mavlink_peer import free_udp_port
+
+    port = free_udp_port()
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=197,
+                                      dialect="common")
+    state = dict(requests=[], clock=None, stop=threading.Event())
+
+    def run():
+        while not state["stop"].is_set():
+            m = conn.recv_match(type="TIMESYNC", blocking=True, timeout=0.1)
+            if m is None or m.tc1 != 0:
+                continue
+            state["requests"].append((m.ts1, time.monotonic_ns()))
+            if state["clock"] is not None:
+                conn.mav.timesync_send(state["clock"](), m.ts1)
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    yield port, conn, state
+    state["stop"].set()
+    th.join(2)
+    conn.close()
+
+
+def test_mavsdk_px4_rules_send_timesync_on_its_clock_and_stamp_arrival_before_convergence(companion):
+    from link.fakevehicle.autopilot import FakeAutopilot
+
+    port, conn, state = companion
+    fake = FakeAutopilot(f"udpout://127.0.0.1:{port}", flavour="px4", time_rules="px4").start()
+    D_ns = 2_500_000_000
+    try:
+        state["clock"] = lambda: fake.vehicle_time_us() * 1000 + D_ns
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end and fake.time_status()["timesync_samples"] < 8:
+            time.sleep(0.05)
+        st = fake.time_status()
+        assert len(state["requests"]) >= 8 and st["timesync_samples"] >= 8, (st, fake.counters.as_dict())
+        ts1, got_ns = state["requests"][-1]
+        assert abs(ts1 / 1e3 - fake.vehicle_time_us()) < 2e6      # ts1 is the vehicle clock in ns
+        assert abs(st["timesync_offset_us"] + D_ns / 1e3) < 5_000  # PX4 clock - companion clock
+        assert not st["timesync_converged"]
+        n0 = len(fake.reports)
+        usec = fake.vehicle_time_us() + D_ns // 1000 - 30_000
+        conn.mav.vision_position_estimate_send(usec, 0.0, 0.0, -1.5, 0.0, 0.0, 0.5, [float("nan")] * 21, 0)
+        t_end = time.monotonic() + 5
+        while time.monotonic() < t_end and len(fake.reports) == n0:
+            time.sleep(0.02)
+        f = fake.reports[-1].fields
+        assert f["_assigned_us"] == f["_arrival_us"]               # not converged: arrival time
+    finally:
+        fake.stop()
