@@ -112,10 +112,12 @@ def test_sender_restart_and_packet_loss_are_survived():
         for f in got:  # damaged units are never shown
             assert_image(f, match(sent, f))
         assert src.counters()["corrupt"] >= 1
+        time.sleep(src.relock_s)  # the pinned stream is silent long enough: another sender may take its place
         with H264Streamer(url, W, H, container="rtp") as st:  # new SSRC, new sequence numbers
             sent, got = stream(src, st, 10, first=40)
         # the restarted sender's first frame is an IDR: decoded despite the sequence gap
         assert got and all(match(sent, f) >= 40 for f in got) and match(sent, got[0]) <= 41
+        assert src.counters()["relocks"] == 1
 
 
 def test_latest_hands_out_only_the_newest_and_counts_dropped():

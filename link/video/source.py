@@ -1,341 +1,40 @@
-"""Video sources for the service: H.264 over UDP (MPEG-TS or RTP), files, V4L2, Zenoh images.
-
-``open_video(uri, ...)`` returns a ``VideoSource``; ``start()`` runs it in a thread and
-``latest(timeout)`` hands out the newest decoded frame, never the same one twice. Frames carry
-their capture time on the vehicle clock:
-
-- ``timestamps="stream"``: the stream's own timestamps (MPEG-TS PES PTS, 33-bit wrap; RTP
-  timestamp, 32-bit wrap; both 90 kHz), unwrapped and converted to microseconds, then through
-  ``clock.stream_to_vehicle_us(us)`` when the clock model has it (identity otherwise: the fake
-  vehicle writes vehicle time into the PTS);
-- ``timestamps="arrival"``: arrival time of the frame's first datagram minus ``latency_ms``,
-  through ``clock.to_vehicle_us`` (local monotonic seconds, or nanoseconds when its first
-  parameter is named ``*_ns`` as in ``link.mavlink``; local monotonic µs without a clock).
-
-UDP sources own their socket (recv with timeouts) and do the MPEG-TS demux / RTP depacketizing
-here, so there is no blocking FFmpeg read that can hang; FFmpeg (PyAV) decodes the H.264 with
-low-delay settings. Counters (``counters()``): received (datagrams or packets), decoded, dropped
-(superseded before ``latest`` took them), late (older than ``max_age_ms``, never handed out),
-corrupt (damaged access units or decode errors; decoding resumes at the next IDR), gaps
-(data lost between units: resume at the next IDR, which may be this unit), skipped (frames
-waiting for that IDR), reconnects (stalled -> streaming), open_errors, no_clock
-(arrival-stamped frames withheld because the clock model has not converged).
-"""
+"""The video source: a UDP socket (MPEG-TS or RTP), a file, a V4L2 device or Zenoh images,
+decoded in a background thread; see ``link.video`` for what it guarantees."""
 from __future__ import annotations
 
-import inspect
+import logging
 import socket
-import struct
 import threading
 import time
-from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any, Callable
 from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
-PTS_HZ = 90_000
-STATES = ("waiting", "streaming", "stalled", "ended")
+from link.video.clock import REANCHOR, REFUSED, PtsClockMap, PtsTracker, vehicle_clock
+from link.video.diagnose import Diagnosis
+from link.video.frames import VideoFrame
+from link.video.image import MAX_IMAGE_PIXELS, ImageTooLarge, unpack_image
+from link.video.pin import StreamPin
+from link.video.rtp import RTPDepacketizer, has_idr, parse_sdp_payload_type
+from link.video.ts import TSDemuxer
+
+log = logging.getLogger("tagnav.video")
+
+TIMESTAMPS = ("stream", "arrival", "mapped")
+UNUSABLE_AFTER_S = 1.5  # data but no frame for this long: say why (a GOP of up to 1.5 s is normal)
 
 
-@dataclass(frozen=True)
-class VideoFrame:
-    """One decoded frame. image: (H, W) uint8 gray; capture_time_us on the vehicle clock;
-    seq: per-source frame counter; arrival_time: time.monotonic() when the decoded frame became
-    available; source_pts: the unwrapped stream timestamp (90 kHz ticks for UDP, else the
-    container's units) or None."""
-
-    image: np.ndarray
-    capture_time_us: int
-    seq: int
-    arrival_time: float
-    source_pts: int | None
-
-
-@dataclass
-class AccessUnit:
-    """One H.264 access unit (Annex-B bytes) from a demuxer/depacketizer."""
-
-    data: bytes
-    pts: int | None  # raw wire timestamp (90 kHz, wrapped)
-    corrupt: bool
-    first_arrival: float
-    after_gap: bool = False  # intact, but data before it was lost: decodable only if an IDR
-
-
-# --------------------------------------------------------------------------------------
-# MPEG-TS demux (ISO/IEC 13818-1): PAT -> PMT -> the H.264 elementary stream (type 0x1B)
-# --------------------------------------------------------------------------------------
-class TSDemuxer:
-    """Reassemble H.264 PES packets from 188-byte TS packets; flags continuity-counter gaps."""
-
-    def __init__(self) -> None:
-        self.pmt_pid: int | None = None
-        self.video_pid: int | None = None
-        self._cc: int | None = None
-        self._pes: bytearray | None = None
-        self._pes_len = 0  # expected total PES bytes, 0 = unknown (ends at next unit start)
-        self._corrupt = False
-        self._after_gap = False
-        self._arrival = 0.0
-        self.cc_errors = 0
-        self.sync_errors = 0
-
-    def pending_unbounded(self) -> bool:
-        return self._pes is not None and self._pes_len == 0
-
-    def feed(self, data: bytes, arrival: float) -> list[AccessUnit]:
-        out: list[AccessUnit] = []
-        if len(data) % 188:
-            self.sync_errors += 1
-        for k in range(0, len(data) - 187, 188):
-            pkt = data[k:k + 188]
-            if pkt[0] != 0x47:
-                self.sync_errors += 1
-                self._corrupt = self._pes is not None
-                continue
-            pid = ((pkt[1] & 0x1F) << 8) | pkt[2]
-            pusi = bool(pkt[1] & 0x40)
-            afc = (pkt[3] >> 4) & 0x3
-            cc = pkt[3] & 0xF
-            pos = 4
-            discontinuity = False
-            if afc & 0x2:
-                alen = pkt[4]
-                if alen > 0:
-                    discontinuity = bool(pkt[5] & 0x80)
-                pos = 5 + alen
-            if not afc & 0x1 or pos >= 188:
-                continue
-            payload = pkt[pos:]
-            if pid == 0 and pusi:
-                self._parse_pat(payload)
-            elif pid == self.pmt_pid and pusi:
-                self._parse_pmt(payload)
-            elif pid == self.video_pid:
-                # a loss damages the unit it hit and breaks the reference chain of the next one
-                gap = self._cc is not None and not discontinuity and cc != (self._cc + 1) & 0xF and cc != self._cc
-                if gap:
-                    self.cc_errors += 1
-                    self._corrupt = True
-                self._cc = cc
-                if pusi:
-                    au = self._finish()
-                    if au:
-                        out.append(au)
-                    self._after_gap = gap
-                    self._pes = bytearray(payload)
-                    self._arrival = arrival
-                    if len(payload) >= 6 and payload[:3] == b"\x00\x00\x01":
-                        n = (payload[4] << 8) | payload[5]
-                        self._pes_len = n + 6 if n else 0
-                    else:
-                        self._pes_len = 0
-                        self._corrupt = True
-                elif self._pes is not None:
-                    self._pes += payload
-                else:
-                    continue  # joined mid-PES: wait for the next unit start
-                if self._pes_len and len(self._pes) >= self._pes_len:
-                    au = self._finish()
-                    if au:
-                        out.append(au)
-        return out
-
-    def flush(self) -> list[AccessUnit]:
-        """Emit a pending PES of unknown length (the sender went quiet: the frame is complete)."""
-        au = self._finish()
-        return [au] if au else []
-
-    def reset(self) -> None:
-        self._pes, self._cc, self._corrupt, self._after_gap = None, None, False, False
-
-    def _finish(self) -> AccessUnit | None:
-        pes, self._pes = self._pes, None
-        corrupt, self._corrupt = self._corrupt, False
-        after_gap, self._after_gap = self._after_gap, False
-        if pes is None:
-            return None
-        if self._pes_len and len(pes) < self._pes_len:
-            corrupt = True
-        if len(pes) < 9 or pes[:3] != b"\x00\x00\x01":
-            return AccessUnit(b"", None, True, self._arrival)
-        flags, hlen = pes[7], pes[8]
-        pts = None
-        if flags & 0x80 and hlen >= 5:
-            p = pes[9:14]
-            pts = (((p[0] >> 1) & 0x7) << 30) | (p[1] << 22) | ((p[2] >> 1) << 15) | (p[3] << 7) | (p[4] >> 1)
-        end = self._pes_len if self._pes_len else len(pes)
-        return AccessUnit(bytes(pes[9 + hlen:end]), pts, corrupt, self._arrival, after_gap)
-
-    @staticmethod
-    def _section(payload: bytes) -> bytes | None:
-        ptr = payload[0]
-        sec = payload[1 + ptr:]
-        if len(sec) < 8:
-            return None
-        length = ((sec[1] & 0x0F) << 8) | sec[2]
-        return sec[:3 + length] if len(sec) >= 3 + length else None
-
-    def _parse_pat(self, payload: bytes) -> None:
-        sec = self._section(payload)
-        if sec is None or sec[0] != 0x00:
-            return
-        for k in range(8, len(sec) - 4, 4):
-            program = (sec[k] << 8) | sec[k + 1]
-            if program != 0:
-                self.pmt_pid = ((sec[k + 2] & 0x1F) << 8) | sec[k + 3]
-                return
-
-    def _parse_pmt(self, payload: bytes) -> None:
-        sec = self._section(payload)
-        if sec is None or sec[0] != 0x02:
-            return
-        k = 12 + (((sec[10] & 0x0F) << 8) | sec[11])
-        while k + 5 <= len(sec) - 4:
-            stream_type = sec[k]
-            pid = ((sec[k + 1] & 0x1F) << 8) | sec[k + 2]
-            if stream_type == 0x1B:  # H.264
-                if pid != self.video_pid:
-                    self.video_pid = pid
-                    self.reset()
-                return
-            k += 5 + (((sec[k + 3] & 0x0F) << 8) | sec[k + 4])
-
-
-# --------------------------------------------------------------------------------------
-# RTP H.264 depacketizer (RFC 3550 + RFC 6184: single NAL, STAP-A, FU-A)
-# --------------------------------------------------------------------------------------
-class RTPDepacketizer:
-    """Reassemble access units from RTP packets; a sequence gap marks the unit corrupt."""
-
-    def __init__(self, payload_type: int | None = None) -> None:
-        self.payload_type = payload_type
-        self._seq: int | None = None
-        self._ssrc: int | None = None
-        self._ts: int | None = None
-        self._au = bytearray()
-        self._corrupt = False
-        self._in_fu = False
-        self._after_gap = False
-        self._arrival = 0.0
-        self.seq_errors = 0
-        self.bad_packets = 0
-
-    def pending_unbounded(self) -> bool:
-        return self._ts is not None and bool(self._au)
-
-    def feed(self, pkt: bytes, arrival: float) -> list[AccessUnit]:
-        out: list[AccessUnit] = []
-        if len(pkt) < 12 or pkt[0] >> 6 != 2:
-            self.bad_packets += 1
-            return out
-        pt = pkt[1] & 0x7F
-        if self.payload_type is not None and pt != self.payload_type:
-            self.bad_packets += 1
-            return out
-        marker = bool(pkt[1] & 0x80)
-        seq, ts, ssrc = struct.unpack_from("!HII", pkt, 2)
-        pos = 12 + 4 * (pkt[0] & 0x0F)
-        if pkt[0] & 0x10:  # header extension
-            if len(pkt) < pos + 4:
-                self.bad_packets += 1
-                return out
-            pos += 4 + 4 * struct.unpack_from("!H", pkt, pos + 2)[0]
-        end = len(pkt) - (pkt[-1] if pkt[0] & 0x20 else 0)
-        if pos >= end:
-            self.bad_packets += 1
-            return out
-        if ssrc != self._ssrc:  # a new sender: start over
-            out += self.flush()
-            self._ssrc, self._seq = ssrc, None
-        gap = self._seq is not None and seq != (self._seq + 1) & 0xFFFF
-        if gap:
-            self.seq_errors += 1
-            if self._ts is not None:
-                self._corrupt = True  # the pending unit lost its tail or a middle part
-        self._seq = seq
-        if self._ts is not None and ts != self._ts:
-            out += self.flush()  # marker of the previous unit was lost
-            self._corrupt = False  # ...and the loss may lie before this unit: after_gap below
-        if self._ts is None:
-            self._ts, self._arrival = ts, arrival
-            self._after_gap = gap
-        payload = pkt[pos:end]
-        nal_type = payload[0] & 0x1F
-        if 1 <= nal_type <= 23:
-            self._au += b"\x00\x00\x00\x01" + payload
-        elif nal_type == 24:  # STAP-A
-            k = 1
-            while k + 2 <= len(payload):
-                n = struct.unpack_from("!H", payload, k)[0]
-                self._au += b"\x00\x00\x00\x01" + payload[k + 2:k + 2 + n]
-                k += 2 + n
-        elif nal_type == 28 and len(payload) >= 2:  # FU-A
-            fu = payload[1]
-            if fu & 0x80:
-                self._au += b"\x00\x00\x00\x01" + bytes(((payload[0] & 0xE0) | (fu & 0x1F),))
-                self._in_fu = True
-            elif not self._in_fu:
-                self._corrupt = True  # the start fragment was lost
-                return out
-            self._au += payload[2:]
-            if fu & 0x40:
-                self._in_fu = False
-        else:
-            self.bad_packets += 1
-        if marker:
-            out += self.flush()
-        return out
-
-    def flush(self) -> list[AccessUnit]:
-        if self._ts is None:
-            return []
-        au = AccessUnit(bytes(self._au), self._ts, self._corrupt or self._in_fu, self._arrival, self._after_gap)
-        self._au, self._ts, self._corrupt, self._in_fu, self._after_gap = bytearray(), None, False, False, False
-        return [au] if au.data else []
-
-
-def has_idr(annexb: bytes) -> bool:
-    """True if the access unit holds an IDR slice (NAL type 5): decoding can (re)start there."""
-    i = annexb.find(b"\x00\x00\x01")
-    while 0 <= i < len(annexb) - 3:
-        t = annexb[i + 3] & 0x1F
-        if t == 5:
-            return True
-        if t == 1:
-            return False
-        i = annexb.find(b"\x00\x00\x01", i + 3)
-    return False
-
-
-class Unwrapper:
-    """Unwrap a counter that wraps at 2**bits (33 for TS PTS, 32 for RTP) around its last value."""
-
-    def __init__(self, bits: int) -> None:
-        self.modulus = 1 << bits
-        self.last: int | None = None
-
-    def __call__(self, raw: int) -> int:
-        if self.last is None:
-            self.last = raw
-        else:
-            half = self.modulus // 2
-            self.last += (raw - self.last + half) % self.modulus - half
-        return self.last
-
-
-# --------------------------------------------------------------------------------------
-# The source
-# --------------------------------------------------------------------------------------
 class VideoSource:
-    """A video stream decoded in a background thread; see the module docstring.
+    """A video stream decoded in a background thread; see ``link.video``.
 
     uri: ``udp://HOST:PORT`` (MPEG-TS), ``rtp://HOST:PORT[?pt=96][&sdp=FILE]``,
     ``file:PATH`` or a plain path (``realtime`` paces it at its native rate),
     ``v4l2:/dev/videoN`` (``options`` passed to FFmpeg's v4l2 demuxer), ``zenoh:KEY``
-    (frames published with ``pack_image``; needs ``bus`` or ``bus_config``).
+    (frames published with ``pack_image``; ``bus``: a ``link.bus.Bus`` or a ``zenoh.Session``
+    to subscribe with, else ``bus_config``: a ``link.bus.BusConfig`` or a ``zenoh.Config`` for
+    a session of its own).
     """
 
     def __init__(
@@ -354,15 +53,19 @@ class VideoSource:
         bus_config: Any = None,
         vehicle_id: str = "fleet",
         rcvbuf: int = 8 << 20,
+        relock_s: float = 1.0,
+        max_jump_s: float = 2.0,
+        future_ms: float = 50.0,
+        max_image_pixels: int = MAX_IMAGE_PIXELS,
     ):
-        if timestamps not in ("stream", "arrival"):
-            raise ValueError(f"VideoSource timestamps={timestamps!r}: expected 'stream' or 'arrival'")
+        if timestamps not in TIMESTAMPS:
+            raise ValueError(f"VideoSource timestamps={timestamps!r}: expected one of {', '.join(TIMESTAMPS)}")
         self.uri = uri
         self.kind, self.target, self.query = _parse_uri(uri)
         self.timestamps = timestamps
         self.latency_ms = float(latency_ms)
         self.clock = clock
-        self._to_vehicle = _vehicle_clock(clock)
+        self._to_vehicle = vehicle_clock(clock)
         self.on_frame = on_frame
         self.max_age_ms = float(max_age_ms)
         self.stall_timeout = float(stall_timeout)
@@ -371,10 +74,17 @@ class VideoSource:
         self._bus, self._bus_config, self._vehicle_id = bus, bus_config, vehicle_id
         self._own_bus = False
         self.rcvbuf = rcvbuf
+        self.relock_s = float(relock_s)
+        self.max_jump_s = float(max_jump_s)
+        self.future_ms = float(future_ms)
+        self.max_image_pixels = int(max_image_pixels)
+        self.payload_type = _rtp_payload_type(self.query, uri) if self.kind == "rtp" else None
         self.state = "waiting"
         self.last_error: str | None = None
+        self.video_error: str | None = None  # why the data received does not decode, while it does not
         self._counts = dict(received=0, decoded=0, dropped=0, late=0, corrupt=0, skipped=0, reconnects=0,
-                            open_errors=0, callback_errors=0, no_clock=0, gaps=0)
+                            open_errors=0, callback_errors=0, no_clock=0, gaps=0, foreign_packets=0, relocks=0,
+                            pts_refused=0, pts_reanchors=0, frames_future=0, oversize=0, unusable=0)
         self._cond = threading.Condition()
         self._slot: VideoFrame | None = None
         self._taken_seq = -1
@@ -384,6 +94,8 @@ class VideoSource:
         self._thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
         self._sub = None
+        self._mapper = PtsClockMap(self.latency_ms * 1000.0)
+        self._future_logged = False
         self.local_address: tuple[str, int] | None = None
         if self.kind in ("udp", "rtp"):
             # bind now, so that a sender started right after open_video() is not lost
@@ -455,6 +167,11 @@ class VideoSource:
         with self._cond:
             c = dict(self._counts)
         c["state"] = self.state
+        c["video_error"] = self.video_error
+        if self.timestamps == "mapped":
+            off = self._mapper.offset_us(0)
+            c["clock_map"] = dict(drift_ppm=self._mapper.drift_ppm, resets=self._mapper.resets,
+                                  offset_s=None if off is None else off / 1e6)
         return c
 
     # -- frame delivery -------------------------------------------------------------------
@@ -462,30 +179,48 @@ class VideoSource:
         with self._cond:
             self._counts[key] += n
 
+    def _vehicle_us(self, t: float) -> int | None:
+        """Local monotonic seconds on the vehicle clock (local µs without a clock model)."""
+        return int(round(t * 1e6)) if self._to_vehicle is None else self._to_vehicle(t)
+
     def _capture_us(self, stream_us: int | None, first_arrival: float) -> int | None:
-        if self.timestamps == "stream" and stream_us is not None:
+        if stream_us is not None and self.timestamps == "stream":
             f = getattr(self.clock, "stream_to_vehicle_us", None)
             return int(f(stream_us)) if f else int(stream_us)
-        t = first_arrival - self.latency_ms / 1000.0
-        if self._to_vehicle is None:
-            return int(round(t * 1e6))
-        return self._to_vehicle(t)
+        if stream_us is not None and self.timestamps == "mapped":
+            arrival_us = self._vehicle_us(first_arrival)
+            if arrival_us is None:
+                return None
+            self._mapper.add(stream_us, arrival_us)
+            return self._mapper.capture_us(stream_us, arrival_us)
+        return self._vehicle_us(first_arrival - self.latency_ms / 1000.0)
 
-    def _deliver(self, image: np.ndarray, stream_us: int | None, source_pts: int | None, first_arrival: float) -> None:
+    def _deliver(self, image: np.ndarray, stream_us: int | None, source_pts: int | None, first_arrival: float) -> str:
+        """Stamp and hand out a decoded frame; returns "used", "late", "future" or "no_clock"."""
         now = time.monotonic()
         capture = self._capture_us(stream_us, first_arrival)
         self._note_frame(now)
         if capture is None:  # arrival stamps need the clock model, which has not converged yet
             self._count("no_clock")
-            return
-        vnow = self._to_vehicle(now) if self._to_vehicle is not None else None
+            return "no_clock"
+        # without a clock model, stream stamps are on an unknown epoch (a file's media time)
+        vnow = self._vehicle_us(now) if (self._to_vehicle is not None or self.timestamps != "stream") else None
+        if vnow is not None and capture > vnow + self.future_ms * 1000.0:
+            # a capture time ahead of the vehicle is a lie: used, it would make every real frame after it look old
+            self._count("frames_future")
+            if not self._future_logged:
+                log.warning("video %s: frame stamped %.3f s in the future of the vehicle clock: not used, counted "
+                            "(frames_future)", self.uri, (capture - vnow) / 1e6)
+                self._future_logged = True
+            return "future"
+        self._future_logged = False
         if vnow is not None:
             age_ms = (vnow - capture) / 1000.0
         else:  # only the local part of the delay is measurable without a clock model
             age_ms = (now - first_arrival) * 1000.0 + self.latency_ms
         if age_ms > self.max_age_ms:
             self._count("late")
-            return
+            return "late"
         with self._cond:
             frame = VideoFrame(image, capture, self._seq, now, source_pts)
             self._seq += 1
@@ -499,6 +234,7 @@ class VideoSource:
             except Exception as exc:  # a consumer bug must not kill the video thread
                 self.last_error = f"on_frame: {exc!r}"
                 self._count("callback_errors")
+        return "used"
 
     def _note_frame(self, now: float) -> None:
         if self.state == "stalled":
@@ -511,36 +247,78 @@ class VideoSource:
                 time.monotonic() - self._last_frame_time > self.stall_timeout:
             self.state = "stalled"
 
+    def _set_video_error(self, msg: str | None) -> None:
+        if msg == self.video_error:
+            return
+        if msg is None:
+            log.info("video %s: decoding again", self.uri)
+        else:
+            self._count("unusable")
+            self.last_error = msg
+            log.error("video %s: unusable video: %s", self.uri, msg)
+        self.video_error = msg
+
     # -- UDP (MPEG-TS / RTP) --------------------------------------------------------------
+    def _new_stream(self):
+        """Demuxer and timestamp tracker for a newly pinned stream."""
+        if self.kind == "udp":
+            return TSDemuxer(), PtsTracker(33, max_forward_s=self.max_jump_s)
+        return RTPDepacketizer(self.payload_type), PtsTracker(32, max_forward_s=self.max_jump_s)
+
     def _run_udp(self) -> None:
         import av
 
         sock = self._sock
-        if self.kind == "udp":
-            demux: TSDemuxer | RTPDepacketizer = TSDemuxer()
-            unwrap = Unwrapper(33)
-        else:
-            demux = RTPDepacketizer(_rtp_payload_type(self.query, self.uri))
-            unwrap = Unwrapper(32)
+        pin = StreamPin(self.kind, self.payload_type, relock_s=self.relock_s)
+        diag = Diagnosis(self.kind, self.payload_type)
+        demux, tracker = self._new_stream()
         decoder = _make_decoder(av)
         need_idr = True
+        bad_since: float | None = None  # first datagram since the last decoded frame
+        decode_errors, skipped = 0, 0
+        foreign_logged = refused_logged = False
         while not self._stop.is_set():
             # a frame of unknown length ends when the sender goes quiet: wait only briefly then
             sock.settimeout(0.004 if demux.pending_unbounded() else 0.05)
+            now = time.monotonic()
             try:
-                data = sock.recv(65536)
+                data, addr = sock.recvfrom(65536)
             except socket.timeout:
                 units = demux.flush() if demux.pending_unbounded() else []
                 self._check_stall()
-                if not units:
-                    continue
             except OSError:
                 if self._stop.is_set():
                     return
                 raise
             else:
+                now = time.monotonic()
                 self._count("received")
-                units = demux.feed(data, time.monotonic())
+                diag.datagram(data)
+                if bad_since is None:
+                    bad_since = now
+                datagrams, relocked = pin.admit(data, addr, now)
+                if relocked:
+                    log.warning("video %s: the pinned stream was silent for %.1f s: re-locked onto %s", self.uri,
+                                self.relock_s, pin.describe())
+                    demux, tracker = self._new_stream()
+                    self._mapper.reset()
+                    decoder, need_idr = _make_decoder(av), True
+                    foreign_logged = False
+                    self._count("relocks")
+                if not datagrams and not foreign_logged and pin.pinned is not None:
+                    log.warning("video %s: datagrams from %s:%d that are not the pinned stream (%s): dropped, "
+                                "counted (foreign_packets)", self.uri, addr[0], addr[1], pin.describe())
+                    foreign_logged = True
+                with self._cond:
+                    self._counts["foreign_packets"] = pin.foreign
+                units = [u for d, t in datagrams for u in demux.feed(d, t)]
+            if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S:
+                msg = diag.describe(demux, decode_errors, self.last_error, skipped, self._counts["decoded"])
+                if pin.foreign:
+                    msg += f"; {pin.foreign} datagrams so far from streams other than the pinned one"
+                self._set_video_error(msg)
+                bad_since, decode_errors, skipped = None, 0, 0
+                diag.reset()
             for au in units:
                 if au.corrupt:
                     self._count("corrupt")
@@ -552,25 +330,51 @@ class VideoSource:
                 if need_idr:
                     if not has_idr(au.data):
                         self._count("skipped")
+                        skipped += 1
                         continue
                     need_idr = False
-                pts = unwrap(au.pts) if au.pts is not None else None
                 try:
+                    # the raw wire stamp: it is unwrapped only for a frame that decodes (PtsTracker)
                     packet = av.Packet(au.data)
-                    packet.pts = pts
+                    packet.pts = au.pts
                     frames = decoder.decode(packet)
                 except av.FFmpegError as exc:
                     self.last_error = f"decode: {exc}"
                     self._count("corrupt")
+                    decode_errors += 1
                     need_idr = True
                     continue
                 for frame in frames:
                     self._count("decoded")
-                    fpts = frame.pts if frame.pts is not None else pts
-                    stream_us = None if fpts is None else (fpts * 100 + 4) // 9  # round to nearest µs
-                    self._deliver(frame.to_ndarray(format="gray"), stream_us, fpts, au.first_arrival)
+                    bad_since, decode_errors, skipped = None, 0, 0
+                    diag.reset()
+                    self._set_video_error(None)
+                    raw = frame.pts if frame.pts is not None else au.pts
+                    if raw is None:
+                        self._deliver(frame.to_ndarray(format="gray"), None, None, au.first_arrival)
+                        continue
+                    pts, verdict = tracker.propose(int(raw), au.first_arrival)
+                    if verdict == REFUSED:
+                        self._count("pts_refused")
+                        if not refused_logged:
+                            log.warning("video %s: timestamp step of %+.3f s in the pinned stream: frames refused "
+                                        "until %d in a row agree (pts_refused)", self.uri, tracker.last_jump_s,
+                                        tracker.confirm_frames)
+                            refused_logged = True
+                        continue
+                    refused_logged = False
+                    if verdict == REANCHOR:
+                        self._mapper.reset()
+                    stream_us = (pts * 100 + 4) // 9  # round to nearest µs
+                    outcome = self._deliver(frame.to_ndarray(format="gray"), stream_us, pts, au.first_arrival)
+                    if outcome != "future":
+                        if verdict == REANCHOR:
+                            self._count("pts_reanchors")
+                            log.warning("video %s: timestamps re-anchored after a step of %+.3f s that persisted "
+                                        "for %d frames (pts_reanchors)", self.uri, tracker.last_jump_s,
+                                        tracker.confirm_frames)
+                        tracker.commit()
 
-    # -- files and V4L2 through FFmpeg's demuxers -----------------------------------------
     def _run_av(self) -> None:
         import av
 
@@ -636,12 +440,25 @@ class VideoSource:
 
     # -- Zenoh images ---------------------------------------------------------------------
     def _start_zenoh(self) -> None:
-        if self._bus is None:
-            from link.bus import Bus, BusConfig
+        bus = self._bus
+        if bus is None:
+            cfg = self._bus_config
+            if cfg is not None and not hasattr(cfg, "to_zenoh_json"):  # a zenoh.Config
+                import zenoh
 
-            self._bus = Bus(self._bus_config or BusConfig(), self._vehicle_id)
-            self._own_bus = True
-        self._sub = self._bus.subscribe(self.target, self._on_zenoh)
+                bus = zenoh.open(cfg)
+            else:
+                from link.bus import Bus, BusConfig
+
+                bus = Bus(cfg or BusConfig(), self._vehicle_id)
+            self._bus, self._own_bus = bus, True
+        if hasattr(bus, "subscribe"):  # link.bus.Bus
+            self._sub = bus.subscribe(self.target, self._on_zenoh)
+        else:  # a zenoh.Session
+            def on_sample(sample) -> None:
+                self._on_zenoh(str(sample.key_expr), sample.payload.to_bytes())
+
+            self._sub = bus.declare_subscriber(self.target, on_sample)
 
     def _on_zenoh(self, key: str, payload) -> None:
         arrival = time.monotonic()
@@ -649,7 +466,13 @@ class VideoSource:
         try:
             if not isinstance(payload, (bytes, bytearray)):
                 raise ValueError("not an image payload")
-            image, capture_us, _seq = unpack_image(bytes(payload))
+            image, capture_us, _seq = unpack_image(bytes(payload), self.max_image_pixels)
+        except ImageTooLarge as exc:
+            self.last_error = f"{key}: {exc}"
+            if not self._counts["oversize"]:
+                log.warning("video %s: %s: refused before decoding, counted (oversize)", self.uri, self.last_error)
+            self._count("oversize")
+            return
         except ValueError as exc:
             self.last_error = f"{key}: {exc}"
             self._count("corrupt")
@@ -660,25 +483,6 @@ class VideoSource:
     def _run_watchdog(self) -> None:
         while not self._stop.wait(0.05):
             self._check_stall()
-
-
-def _vehicle_clock(clock: Any) -> Callable[[float], int | None] | None:
-    """``clock.to_vehicle_us`` as a function of local monotonic seconds.
-
-    The clock model may take seconds (``to_vehicle_us(local_monotonic_s)``) or, like
-    ``link.mavlink.MavlinkLink``, nanoseconds (first parameter named ``*_ns``); time.monotonic()
-    and time.monotonic_ns() read the same clock. It returns None until it has converged.
-    """
-    f = getattr(clock, "to_vehicle_us", None)
-    if f is None:
-        return None
-    try:
-        first = next(iter(inspect.signature(f).parameters))
-    except (StopIteration, TypeError, ValueError):
-        first = ""
-    if first.endswith("_ns"):
-        return lambda t: (lambda v: None if v is None else int(v))(f(int(round(t * 1e9))))
-    return lambda t: (lambda v: None if v is None else int(v))(f(t))
 
 
 def _make_decoder(av):
@@ -715,7 +519,13 @@ def _parse_uri(uri: str) -> tuple[str, Any, dict]:
 
 def _rtp_payload_type(query: dict, uri: str) -> int | None:
     if "pt" in query:
-        return int(query["pt"][0])
+        try:
+            pt = int(query["pt"][0])
+        except ValueError:
+            pt = -1
+        if not 0 <= pt <= 127:
+            raise ValueError(f"video uri {uri!r}: pt={query['pt'][0]!r}, expected an RTP payload type 0..127")
+        return pt
     if "sdp" in query:
         path = query["sdp"][0]
         try:
@@ -724,69 +534,6 @@ def _rtp_payload_type(query: dict, uri: str) -> int | None:
             raise ValueError(f"video uri {uri!r}: cannot read sdp file {path!r}: {exc}") from exc
         return parse_sdp_payload_type(text, path)
     return None
-
-
-def parse_sdp_payload_type(text: str, where: str = "sdp") -> int:
-    """The payload type of the first ``a=rtpmap:<pt> H264/90000`` line of an SDP."""
-    for line in text.splitlines():
-        line = line.strip()
-        if line.startswith("a=rtpmap:") and "H264/" in line.upper():
-            return int(line[9:].split()[0])
-    raise ValueError(f"{where}: no 'a=rtpmap:<pt> H264/90000' line (only H.264 RTP is supported)")
-
-
-# --------------------------------------------------------------------------------------
-# Images on the bus: 24-byte header + body (docs/bus.md, topic "video")
-# --------------------------------------------------------------------------------------
-IMAGE_MAGIC = b"TNI1"
-_IMAGE_HEADER = struct.Struct("<4sHHBBxxQI")  # magic, width, height, format, channels, capture_us, seq
-FORMAT_RAW, FORMAT_JPEG = 0, 1
-
-
-def pack_image(image: np.ndarray, capture_time_us: int, seq: int, jpeg_quality: int | None = 90) -> tuple[bytes, str]:
-    """Frame -> (payload, encoding) for the ``video`` topic; JPEG unless jpeg_quality is None."""
-    image = np.ascontiguousarray(image)
-    if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
-        raise ValueError(f"pack_image: shape {image.shape} dtype {image.dtype}, expected uint8 (H, W) or (H, W, 3)")
-    h, w = image.shape[:2]
-    ch = 1 if image.ndim == 2 else 3
-    if jpeg_quality is None:
-        body, fmt, encoding = image.tobytes(), FORMAT_RAW, "application/octet-stream"
-    else:
-        import cv2
-
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-        if not ok:
-            raise ValueError("pack_image: JPEG encoding failed")
-        body, fmt, encoding = buf.tobytes(), FORMAT_JPEG, "image/jpeg"
-    return _IMAGE_HEADER.pack(IMAGE_MAGIC, w, h, fmt, ch, int(capture_time_us), int(seq) & 0xFFFFFFFF) + body, encoding
-
-
-def unpack_image(payload: bytes) -> tuple[np.ndarray, int, int]:
-    """``pack_image`` payload -> (gray image (H, W) uint8, capture_time_us, seq)."""
-    if len(payload) < _IMAGE_HEADER.size:
-        raise ValueError(f"image payload of {len(payload)} bytes: shorter than its {_IMAGE_HEADER.size}-byte header")
-    magic, w, h, fmt, ch, capture_us, seq = _IMAGE_HEADER.unpack_from(payload)
-    if magic != IMAGE_MAGIC:
-        raise ValueError(f"image payload: magic {magic!r}, expected {IMAGE_MAGIC!r}")
-    body = payload[_IMAGE_HEADER.size:]
-    if fmt == FORMAT_RAW:
-        if len(body) != w * h * ch:
-            raise ValueError(f"image payload: raw body of {len(body)} bytes, expected {w}x{h}x{ch}")
-        image = np.frombuffer(body, np.uint8).reshape((h, w, ch) if ch == 3 else (h, w))
-    elif fmt == FORMAT_JPEG:
-        import cv2
-
-        image = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_UNCHANGED)
-        if image is None or image.shape[:2] != (h, w):
-            raise ValueError(f"image payload: JPEG body does not decode to {w}x{h}")
-    else:
-        raise ValueError(f"image payload: unknown format {fmt} (0 raw, 1 JPEG)")
-    if image.ndim == 3:
-        import cv2
-
-        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-    return image, capture_us, seq
 
 
 def open_video(uri: str, **kwargs) -> VideoSource:

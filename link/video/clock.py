@@ -1,0 +1,202 @@
+"""Stream timestamps -> capture times on the vehicle clock.
+
+- ``Unwrapper``: a 90 kHz counter (33-bit TS PTS, 32-bit RTP timestamp) unwrapped around its
+  last value.
+- ``PtsTracker``: the same, with a plausibility bound. A step beyond ``max_forward_s`` (plus
+  the time that passed since the last frame) or back beyond ``max_backward_s`` is taken only
+  when the following ``confirm_frames`` frames agree with it (a camera restart, a vehicle
+  reboot); until then the frames are refused. One crafted timestamp therefore cannot move the
+  unwrapping by a wrap, as happens when the unwrapper simply follows every value.
+- ``PtsClockMap``: PTS on any epoch (GStreamer starts at 0, IP cameras at their own epoch) ->
+  vehicle clock. The offset is the lower envelope of (arrival on the vehicle clock - PTS):
+  the frame that travelled fastest shows the offset plus the link's fixed latency. Minima per
+  1 s bucket over a sliding window, a straight line through them tracks the camera clock's
+  drift (crystals: tens of ppm). The same idea as NTP's clock filter (RFC 5905 section 10:
+  the sample with the least delay is the most accurate) and ArduPilot's jitter correction
+  (``AP_RTC``/``JitterCorrection::correct_offboard_timestamp_usec``, which maps a sender's
+  clock onto its own by the smallest observed lag).
+"""
+from __future__ import annotations
+
+import inspect
+from typing import Any, Callable
+
+from link.video.frames import PTS_HZ
+
+
+class Unwrapper:
+    """Unwrap a counter that wraps at 2**bits (33 for TS PTS, 32 for RTP) around its last value."""
+
+    def __init__(self, bits: int) -> None:
+        self.modulus = 1 << bits
+        self.last: int | None = None
+
+    def __call__(self, raw: int) -> int:
+        if self.last is None:
+            self.last = raw
+        else:
+            half = self.modulus // 2
+            self.last += (raw - self.last + half) % self.modulus - half
+        return self.last
+
+
+OK, REFUSED, REANCHOR = "ok", "refused", "reanchor"
+
+
+class PtsTracker:
+    """Unwrap 90 kHz timestamps with a bound on jumps (see the module docstring).
+
+    ``propose(raw, arrival_s)`` -> (unwrapped ticks or None, verdict); only ``commit()`` makes
+    the proposal the new reference, so a frame the caller does not use (in the future of the
+    vehicle clock, say) leaves no trace. Counters: ``refused`` frames, ``reanchors``.
+    """
+
+    def __init__(self, bits: int, max_forward_s: float = 2.0, max_backward_s: float = 0.25,
+                 confirm_frames: int = 5) -> None:
+        self.modulus = 1 << bits
+        self.max_forward = int(max_forward_s * PTS_HZ)
+        self.max_backward = int(max_backward_s * PTS_HZ)
+        self.confirm_frames = int(confirm_frames)
+        self.last: int | None = None  # unwrapped ticks of the last committed frame
+        self._last_raw = 0
+        self._last_arrival = 0.0
+        self._cand: tuple[int, int, float, int] | None = None  # (raw, unwrapped, arrival, frames agreeing)
+        self._proposal: tuple[int, int, float, str] | None = None
+        self.refused = 0
+        self.reanchors = 0
+        self.last_jump_s = 0.0  # size of the last step that was refused or re-anchored, seconds
+
+    def _step(self, raw: int, ref_raw: int) -> int:
+        half = self.modulus // 2
+        return (raw - ref_raw + half) % self.modulus - half
+
+    def _plausible(self, d: int, elapsed_s: float) -> bool:
+        # a sender that went quiet for 20 s resumes 20 s later: the bound grows with the wall time
+        return -self.max_backward <= d <= self.max_forward + int(max(0.0, elapsed_s) * 1.1 * PTS_HZ)
+
+    def propose(self, raw: int, arrival_s: float) -> tuple[int | None, str]:
+        if self.last is None:
+            self._proposal = (raw, raw, arrival_s, OK)
+            return raw, OK
+        d = self._step(raw, self._last_raw)
+        if self._plausible(d, arrival_s - self._last_arrival):
+            value = self.last + d
+            self._proposal = (raw, value, arrival_s, OK)
+            return value, OK
+        self.last_jump_s = d / PTS_HZ
+        if self._cand is not None:
+            c_raw, c_value, c_arrival, n = self._cand
+            dc = self._step(raw, c_raw)
+            if self._plausible(dc, arrival_s - c_arrival):
+                self._cand = (raw, c_value + dc, arrival_s, n + 1)
+            else:
+                self._cand = (raw, self.last + d, arrival_s, 1)
+        else:
+            self._cand = (raw, self.last + d, arrival_s, 1)
+        raw_c, value, _, n = self._cand
+        if n >= self.confirm_frames:
+            self._proposal = (raw, value, arrival_s, REANCHOR)
+            return value, REANCHOR
+        self._proposal = None
+        self.refused += 1
+        return None, REFUSED
+
+    def commit(self) -> None:
+        """Make the last proposal the reference (the caller used the frame, or it was only late)."""
+        if self._proposal is None:
+            return
+        raw, value, arrival, verdict = self._proposal
+        self._proposal = None
+        self.last, self._last_raw, self._last_arrival = value, raw, arrival
+        if verdict == REANCHOR:
+            self.reanchors += 1
+            self._cand = None
+        elif verdict == OK:
+            self._cand = None  # the old timeline goes on: a half-confirmed jump was noise
+
+
+class PtsClockMap:
+    """Map stream time (µs, any epoch) onto the vehicle clock (see the module docstring).
+
+    ``add(pts_us, arrival_us)`` with the arrival of the frame's first datagram on the vehicle
+    clock, then ``capture_us(pts_us, arrival_us)`` = pts + offset(pts) - latency, never later
+    than arrival - latency. ``reset()`` on a PTS discontinuity (the new epoch is unrelated).
+    """
+
+    def __init__(self, latency_us: float = 0.0, window_s: float = 30.0, bucket_s: float = 1.0,
+                 max_drift_ppm: float = 200.0) -> None:
+        self.latency_us = float(latency_us)
+        self.window = max(1, int(round(window_s / bucket_s)))
+        self.bucket_us = int(bucket_s * 1e6)
+        self.max_drift = max_drift_ppm * 1e-6
+        self.resets = 0
+        self.reset(count=False)
+
+    def reset(self, count: bool = True) -> None:
+        self._buckets: dict[int, tuple[float, float]] = {}  # bucket -> (pts_us at the minimum, min lag)
+        self._fit: tuple[float, float, float] | None = None  # (pts_ref, lag at pts_ref, drift)
+        self.resets += count
+
+    def add(self, pts_us: int, arrival_us: int) -> None:
+        lag = float(arrival_us - pts_us)
+        b = int(pts_us // self.bucket_us)
+        old = self._buckets.get(b)
+        if old is None or lag < old[1]:
+            self._buckets[b] = (float(pts_us), lag)
+        if old is None:
+            for k in [k for k in self._buckets if k <= b - self.window]:
+                del self._buckets[k]
+        self._fit = self._refit() if old is None or lag < old[1] else self._fit
+
+    def _refit(self) -> tuple[float, float, float]:
+        pts = sorted(self._buckets.values())
+        ref = pts[-1][0]
+        # the bucket still filling may not have seen its fast frame yet: fit on the complete ones
+        done = pts[:-1] if len(pts) > 3 else pts
+        if len(done) < 3:
+            return ref, min(v for _, v in pts), 0.0
+        n = len(done)
+        mx = sum(p for p, _ in done) / n
+        my = sum(v for _, v in done) / n
+        sxx = sum((p - mx) ** 2 for p, _ in done)
+        drift = sum((p - mx) * (v - my) for p, v in done) / sxx if sxx > 0 else 0.0
+        drift = min(self.max_drift, max(-self.max_drift, drift))
+        # the line through the bucket minima, lowered to touch the lowest of them (lower envelope)
+        base = min(v - drift * (p - ref) for p, v in done)
+        return ref, base, drift
+
+    @property
+    def drift_ppm(self) -> float | None:
+        return None if self._fit is None else self._fit[2] * 1e6
+
+    def offset_us(self, pts_us: int) -> float | None:
+        """Vehicle time - stream time at pts_us, latency included; None before the first sample."""
+        if self._fit is None:
+            return None
+        ref, base, drift = self._fit
+        return base + drift * (pts_us - ref)
+
+    def capture_us(self, pts_us: int, arrival_us: int) -> int:
+        off = self.offset_us(pts_us)
+        lag = float(arrival_us - pts_us)
+        off = lag if off is None else min(off, lag)  # a frame never arrives before it was captured
+        return int(round(pts_us + off - self.latency_us))
+
+
+def vehicle_clock(clock: Any) -> Callable[[float], int | None] | None:
+    """``clock.to_vehicle_us`` as a function of local monotonic seconds.
+
+    The clock model may take seconds (``to_vehicle_us(local_monotonic_s)``) or, like
+    ``link.mavlink.MavlinkLink``, nanoseconds (first parameter named ``*_ns``); time.monotonic()
+    and time.monotonic_ns() read the same clock. It returns None until it has converged.
+    """
+    f = getattr(clock, "to_vehicle_us", None)
+    if f is None:
+        return None
+    try:
+        first = next(iter(inspect.signature(f).parameters))
+    except (StopIteration, TypeError, ValueError):
+        first = ""
+    if first.endswith("_ns"):
+        return lambda t: (lambda v: None if v is None else int(v))(f(int(round(t * 1e9))))
+    return lambda t: (lambda v: None if v is None else int(v))(f(t))

@@ -1,0 +1,134 @@
+"""RTP H.264 depacketizer (RFC 3550 + RFC 6184: single NAL, STAP-A, FU-A) and SDP payload types."""
+from __future__ import annotations
+
+import struct
+
+from link.video.frames import AccessUnit
+
+
+def rtp_header(pkt: bytes) -> tuple[int, int, int, int] | None:
+    """(payload type, sequence number, timestamp, SSRC) of an RTP version 2 packet, else None."""
+    if len(pkt) < 12 or pkt[0] >> 6 != 2:
+        return None
+    seq, ts, ssrc = struct.unpack_from("!HII", pkt, 2)
+    return pkt[1] & 0x7F, seq, ts, ssrc
+
+
+class RTPDepacketizer:
+    """Reassemble access units from RTP packets; a sequence gap marks the unit corrupt."""
+
+    def __init__(self, payload_type: int | None = None) -> None:
+        self.payload_type = payload_type
+        self._seq: int | None = None
+        self._ssrc: int | None = None
+        self._ts: int | None = None
+        self._au = bytearray()
+        self._corrupt = False
+        self._in_fu = False
+        self._after_gap = False
+        self._arrival = 0.0
+        self.seq_errors = 0
+        self.bad_packets = 0
+        self.payload_types: dict[int, int] = {}  # payload type -> packets, for diagnosing a stream without H.264
+        self.nal_types: dict[int, int] = {}  # first NAL header byte type -> packets
+
+    def pending_unbounded(self) -> bool:
+        return self._ts is not None and bool(self._au)
+
+    def feed(self, pkt: bytes, arrival: float) -> list[AccessUnit]:
+        out: list[AccessUnit] = []
+        if len(pkt) < 12 or pkt[0] >> 6 != 2:
+            self.bad_packets += 1
+            return out
+        pt = pkt[1] & 0x7F
+        if pt in self.payload_types or len(self.payload_types) < 8:
+            self.payload_types[pt] = self.payload_types.get(pt, 0) + 1
+        if self.payload_type is not None and pt != self.payload_type:
+            self.bad_packets += 1
+            return out
+        marker = bool(pkt[1] & 0x80)
+        seq, ts, ssrc = struct.unpack_from("!HII", pkt, 2)
+        pos = 12 + 4 * (pkt[0] & 0x0F)
+        if pkt[0] & 0x10:  # header extension
+            if len(pkt) < pos + 4:
+                self.bad_packets += 1
+                return out
+            pos += 4 + 4 * struct.unpack_from("!H", pkt, pos + 2)[0]
+        end = len(pkt) - (pkt[-1] if pkt[0] & 0x20 else 0)
+        if pos >= end:
+            self.bad_packets += 1
+            return out
+        if ssrc != self._ssrc:  # a new sender: start over
+            out += self.flush()
+            self._ssrc, self._seq = ssrc, None
+        gap = self._seq is not None and seq != (self._seq + 1) & 0xFFFF
+        if gap:
+            self.seq_errors += 1
+            if self._ts is not None:
+                self._corrupt = True  # the pending unit lost its tail or a middle part
+        self._seq = seq
+        if self._ts is not None and ts != self._ts:
+            out += self.flush()  # marker of the previous unit was lost
+            self._corrupt = False  # ...and the loss may lie before this unit: after_gap below
+        if self._ts is None:
+            self._ts, self._arrival = ts, arrival
+            self._after_gap = gap
+        payload = pkt[pos:end]
+        nal_type = payload[0] & 0x1F
+        self.nal_types[nal_type] = self.nal_types.get(nal_type, 0) + 1
+        if 1 <= nal_type <= 23:
+            self._au += b"\x00\x00\x00\x01" + payload
+        elif nal_type == 24:  # STAP-A
+            k = 1
+            while k + 2 <= len(payload):
+                n = struct.unpack_from("!H", payload, k)[0]
+                self._au += b"\x00\x00\x00\x01" + payload[k + 2:k + 2 + n]
+                k += 2 + n
+        elif nal_type == 28 and len(payload) >= 2:  # FU-A
+            fu = payload[1]
+            if fu & 0x80:
+                self._au += b"\x00\x00\x00\x01" + bytes(((payload[0] & 0xE0) | (fu & 0x1F),))
+                self._in_fu = True
+            elif not self._in_fu:
+                self._corrupt = True  # the start fragment was lost
+                return out
+            self._au += payload[2:]
+            if fu & 0x40:
+                self._in_fu = False
+        else:
+            self.bad_packets += 1
+        if marker:
+            out += self.flush()
+        return out
+
+    def flush(self) -> list[AccessUnit]:
+        if self._ts is None:
+            return []
+        au = AccessUnit(bytes(self._au), self._ts, self._corrupt or self._in_fu, self._arrival, self._after_gap)
+        self._au, self._ts, self._corrupt, self._in_fu, self._after_gap = bytearray(), None, False, False, False
+        return [au] if au.data else []
+
+
+def has_idr(annexb: bytes) -> bool:
+    """True if the access unit holds an IDR slice (NAL type 5): decoding can (re)start there."""
+    i = annexb.find(b"\x00\x00\x01")
+    while 0 <= i < len(annexb) - 3:
+        t = annexb[i + 3] & 0x1F
+        if t == 5:
+            return True
+        if t == 1:
+            return False
+        i = annexb.find(b"\x00\x00\x01", i + 3)
+    return False
+
+
+
+def parse_sdp_payload_type(text: str, where: str = "sdp") -> int:
+    """The payload type of the first ``a=rtpmap:<pt> H264/90000`` line of an SDP."""
+    for line in text.splitlines():
+        line = line.strip()
+        if line.startswith("a=rtpmap:") and "H264/" in line.upper():
+            return int(line[9:].split()[0])
+    raise ValueError(f"{where}: no 'a=rtpmap:<pt> H264/90000' line (only H.264 RTP is supported)")
+
+

@@ -1,0 +1,152 @@
+"""MPEG-TS demux (ISO/IEC 13818-1): PAT -> PMT -> the H.264 elementary stream (type 0x1B)."""
+from __future__ import annotations
+
+from link.video.frames import AccessUnit
+
+# PMT stream types worth naming when a stream carries no H.264 (ISO/IEC 13818-1 table 2-34)
+STREAM_TYPE_NAMES = {0x01: "MPEG-1 video", 0x02: "MPEG-2 video", 0x03: "MPEG-1 audio", 0x04: "MPEG-2 audio",
+                     0x0F: "AAC audio", 0x10: "MPEG-4 part 2 video", 0x1B: "H.264", 0x24: "H.265/HEVC",
+                     0x33: "H.266/VVC", 0x06: "private data (e.g. JPEG, Opus)", 0x15: "metadata (KLV)"}
+
+
+class TSDemuxer:
+    """Reassemble H.264 PES packets from 188-byte TS packets; flags continuity-counter gaps."""
+
+    def __init__(self) -> None:
+        self.pmt_pid: int | None = None
+        self.video_pid: int | None = None
+        self._cc: int | None = None
+        self._pes: bytearray | None = None
+        self._pes_len = 0  # expected total PES bytes, 0 = unknown (ends at next unit start)
+        self._corrupt = False
+        self._after_gap = False
+        self._arrival = 0.0
+        self.cc_errors = 0
+        self.sync_errors = 0
+        self.stream_types: dict[int, int] = {}  # PID -> PMT stream type, for diagnosing a stream without H.264
+
+    def pending_unbounded(self) -> bool:
+        return self._pes is not None and self._pes_len == 0
+
+    def feed(self, data: bytes, arrival: float) -> list[AccessUnit]:
+        out: list[AccessUnit] = []
+        if len(data) % 188:
+            self.sync_errors += 1
+        for k in range(0, len(data) - 187, 188):
+            pkt = data[k:k + 188]
+            if pkt[0] != 0x47:
+                self.sync_errors += 1
+                self._corrupt = self._pes is not None
+                continue
+            pid = ((pkt[1] & 0x1F) << 8) | pkt[2]
+            pusi = bool(pkt[1] & 0x40)
+            afc = (pkt[3] >> 4) & 0x3
+            cc = pkt[3] & 0xF
+            pos = 4
+            discontinuity = False
+            if afc & 0x2:
+                alen = pkt[4]
+                if alen > 0:
+                    discontinuity = bool(pkt[5] & 0x80)
+                pos = 5 + alen
+            if not afc & 0x1 or pos >= 188:
+                continue
+            payload = pkt[pos:]
+            if pid == 0 and pusi:
+                self._parse_pat(payload)
+            elif pid == self.pmt_pid and pusi:
+                self._parse_pmt(payload)
+            elif pid == self.video_pid:
+                # a loss damages the unit it hit and breaks the reference chain of the next one
+                gap = self._cc is not None and not discontinuity and cc != (self._cc + 1) & 0xF and cc != self._cc
+                if gap:
+                    self.cc_errors += 1
+                    self._corrupt = True
+                self._cc = cc
+                if pusi:
+                    au = self._finish()
+                    if au:
+                        out.append(au)
+                    self._after_gap = gap
+                    self._pes = bytearray(payload)
+                    self._arrival = arrival
+                    if len(payload) >= 6 and payload[:3] == b"\x00\x00\x01":
+                        n = (payload[4] << 8) | payload[5]
+                        self._pes_len = n + 6 if n else 0
+                    else:
+                        self._pes_len = 0
+                        self._corrupt = True
+                elif self._pes is not None:
+                    self._pes += payload
+                else:
+                    continue  # joined mid-PES: wait for the next unit start
+                if self._pes_len and len(self._pes) >= self._pes_len:
+                    au = self._finish()
+                    if au:
+                        out.append(au)
+        return out
+
+    def flush(self) -> list[AccessUnit]:
+        """Emit a pending PES of unknown length (the sender went quiet: the frame is complete)."""
+        au = self._finish()
+        return [au] if au else []
+
+    def reset(self) -> None:
+        self._pes, self._cc, self._corrupt, self._after_gap = None, None, False, False
+
+    def _finish(self) -> AccessUnit | None:
+        pes, self._pes = self._pes, None
+        corrupt, self._corrupt = self._corrupt, False
+        after_gap, self._after_gap = self._after_gap, False
+        if pes is None:
+            return None
+        if self._pes_len and len(pes) < self._pes_len:
+            corrupt = True
+        if len(pes) < 9 or pes[:3] != b"\x00\x00\x01":
+            return AccessUnit(b"", None, True, self._arrival)
+        flags, hlen = pes[7], pes[8]
+        pts = None
+        if flags & 0x80 and hlen >= 5:
+            p = pes[9:14]
+            pts = (((p[0] >> 1) & 0x7) << 30) | (p[1] << 22) | ((p[2] >> 1) << 15) | (p[3] << 7) | (p[4] >> 1)
+        end = self._pes_len if self._pes_len else len(pes)
+        return AccessUnit(bytes(pes[9 + hlen:end]), pts, corrupt, self._arrival, after_gap)
+
+    @staticmethod
+    def _section(payload: bytes) -> bytes | None:
+        ptr = payload[0]
+        sec = payload[1 + ptr:]
+        if len(sec) < 8:
+            return None
+        length = ((sec[1] & 0x0F) << 8) | sec[2]
+        return sec[:3 + length] if len(sec) >= 3 + length else None
+
+    def _parse_pat(self, payload: bytes) -> None:
+        sec = self._section(payload)
+        if sec is None or sec[0] != 0x00:
+            return
+        for k in range(8, len(sec) - 4, 4):
+            program = (sec[k] << 8) | sec[k + 1]
+            if program != 0:
+                if self.pmt_pid is None:
+                    self.pmt_pid = ((sec[k + 2] & 0x1F) << 8) | sec[k + 3]
+                return
+
+    def _parse_pmt(self, payload: bytes) -> None:
+        sec = self._section(payload)
+        if sec is None or sec[0] != 0x02:
+            return
+        k = 12 + (((sec[10] & 0x0F) << 8) | sec[11])
+        while k + 5 <= len(sec) - 4:
+            stream_type = sec[k]
+            pid = ((sec[k + 1] & 0x1F) << 8) | sec[k + 2]
+            if len(self.stream_types) < 16:
+                self.stream_types[pid] = stream_type
+            if stream_type == 0x1B:  # H.264
+                if self.video_pid is None:  # pinned: a later PMT cannot move the stream to another PID
+                    self.video_pid = pid
+                    self.reset()
+                return
+            k += 5 + (((sec[k + 3] & 0x0F) << 8) | sec[k + 4])
+
+
