@@ -983,7 +983,13 @@ class MavlinkLink:
 
         Boot time going back by more than STREAM_BACK_US in STREAM_BACK_SAMPLES consecutive
         samples of one stream is a reboot (a single old frame is a replay or reordering and is dropped).
+        A sample later than the vehicle's now is refused before it can become the stream's newest.
         """
+        vnow = self.vehicle_time_us()
+        if vnow is not None and t_us > vnow + TWIST_FUTURE_US + (self.timesync_uncertainty_us or 0.0):
+            self._ts_fast_until = time.monotonic() + 2.0   # the clock may have jumped forward: check it
+            self._reject_twist("future", f"{stream} stamped {(t_us - vnow) / 1e6:.3f} s after the vehicle's now")
+            return False
         last = self._stream_last.get(stream)
         if last is not None and t_us < last - STREAM_BACK_US:
             n = self._stream_back.get(stream, 0) + 1

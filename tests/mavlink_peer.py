@@ -43,7 +43,8 @@ class PymavlinkAutopilot:
 
     @property
     def address(self) -> tuple[str, int]:
-        return self.conn.port.getsockname()
+        """Where its datagrams come from (its socket is bound to the wildcard on the first send)."""
+        return "127.0.0.1", self.conn.port.getsockname()[1]
 
     def clock_ns(self) -> int:
         return time.monotonic_ns() + self.offset_ns

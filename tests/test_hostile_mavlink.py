@@ -1,0 +1,316 @@
+"""Hostile peers against the service's MAVLink link on loopback UDP.
+
+Each test runs one attack with real sockets: a pymavlink autopilot (tests/mavlink_peer.py) is
+the vehicle, and the attacker is another socket sending crafted MAVLink 2 bytes. What must
+hold: the attacker receives nothing, cannot lock the vehicle out, cannot move the clock or
+the twists the motion model sees, and every such event is counted and logged once.
+"""
+from __future__ import annotations
+
+import logging
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from link.mavlink import MavlinkLink
+from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle, free_udp_port
+from tests.test_mavlink import make_estimate, wait_for
+
+KEY = bytes(range(32))
+RATES = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0}
+
+
+def start_pair(peer_kw=None, **link_kw):
+    port = free_udp_port()
+    twists, events = [], []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
+                       request_rates=RATES, **link_kw)
+    link.start()
+    peer = PymavlinkAutopilot(port, **(peer_kw or {})).start()
+    ok = wait_for(lambda: link.connected and link.timesync_converged and len(twists) > 5, 8.0)
+    if not ok:
+        link.stop()
+        peer.stop()
+        raise AssertionError(f"pair did not come up: {link.counters()}")
+    return link, peer, twists, events
+
+
+def received_nothing(sock: socket.socket, seconds: float) -> bool:
+    sock.settimeout(seconds)
+    try:
+        sock.recvfrom(65535)
+    except (TimeoutError, socket.timeout, BlockingIOError):
+        return True
+    return False
+
+
+def test_junk_senders_never_become_recipients():
+    link, peer, twists, events = start_pair()
+    junk = RawVehicle(link.port, system_id=200, component_id=190)   # a "GCS" that says hello
+    try:
+        junk.send(junk.enc.heartbeat_encode(6, 8, 0, 0, 4))
+        junk.sock.sendto(b"\x00hello", junk.dest)
+        many = []
+        for _ in range(2000):   # 2000 one-datagram senders (pymavlink's udpin would keep them all)
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.sendto(b"\xfd\x01", ("127.0.0.1", link.port))
+            many.append(s)
+        assert wait_for(lambda: link.counters()["rx_datagrams"] > 2000, 5.0)
+        n0 = len(peer.of_type("VISION_POSITION_ESTIMATE"))
+        for _ in range(5):
+            link.send_vision(make_estimate(link.vehicle_time_us()))
+        assert wait_for(lambda: len(peer.of_type("VISION_POSITION_ESTIMATE")) >= n0 + 5, 3.0)
+        assert received_nothing(junk.sock, 1.0)            # no heartbeat, no estimate, nothing
+        assert sum(received_nothing(s, 0.0) for s in many[:50]) == 50
+        assert link.recipients == [peer.address]
+        assert link.counters()["recipients"] == ["%s:%d" % peer.address]
+        for s in many:
+            s.close()
+    finally:
+        junk.close()
+        link.stop()
+        peer.stop()
+
+
+def test_configured_destination_gets_a_copy():
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(("127.0.0.1", 0))
+    dest = "127.0.0.1:%d" % listener.getsockname()[1]
+    link, peer, *_ = start_pair(destinations=[dest])
+    try:
+        link.send_vision(make_estimate(link.vehicle_time_us()))
+        mon = RawVehicle(1)   # only its decoder
+        listener.settimeout(2.0)
+        kinds = set()
+        t_end = time.monotonic() + 3.0
+        while "VISION_POSITION_ESTIMATE" not in kinds and time.monotonic() < t_end:
+            data, _ = listener.recvfrom(65535)
+            kinds |= {m.get_type() for m in mon.dec.parse_buffer(data) or []}
+        assert "VISION_POSITION_ESTIMATE" in kinds and "HEARTBEAT" in kinds
+        assert link.recipients == [peer.address, listener.getsockname()]
+        mon.close()
+    finally:
+        listener.close()
+        link.stop()
+        peer.stop()
+
+
+def test_forged_signature_with_huge_timestamp_does_not_lock_out(tmp_path):
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(KEY)
+    link, peer, twists, events = start_pair(peer_kw=dict(key=KEY, link_id=1), signing_key_file=str(key_file))
+    forger = RawVehicle(link.port, key=bytes(32), link_id=1)   # the vehicle's ids and link id, wrong key
+    try:
+        forger.enc.signing.timestamp = 2 ** 48 - 100
+        forger.heartbeat()
+        assert wait_for(lambda: link.counters()["rx_bad_signature"] == 1, 2.0)
+        n = len(twists)
+        # the genuine autopilot (timestamps ~ now since 2015, far below 2^48) keeps getting in
+        assert wait_for(lambda: len(twists) > n + 20, 3.0), link.counters()
+        c = link.counters()
+        assert c["connected"] and c["rx_bad_signature"] == 1 and c["rx_replayed"] == 0
+    finally:
+        forger.close()
+        link.stop()
+        peer.stop()
+
+
+def test_replayed_signed_frame_is_rejected(tmp_path):
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(KEY)
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", signing_key_file=str(key_file), request_rates={})
+    link.start()
+    veh = RawVehicle(port, key=KEY, link_id=3)
+    try:
+        veh.enc.signing.timestamp = int((time.time() - 1420070400) * 1e5)   # 10 us since 2015, as pymavlink
+        frame = bytes(veh.enc.heartbeat_encode(2, 3, 0, 0, 4).pack(veh.enc))
+        veh.sock.sendto(frame, veh.dest)
+        veh.sock.sendto(frame, veh.dest)      # the same signed bytes again
+        assert wait_for(lambda: link.counters()["rx_datagrams"] == 2, 2.0)
+        c = link.counters()
+        assert c["rx_handled"] == 1 and c["rx_replayed"] == 1 and c["rx_bad_signature"] == 0
+    finally:
+        veh.close()
+        link.stop()
+
+
+def test_vehicle_ids_from_config_and_other_components_ignored():
+    port = free_udp_port()
+    twists, events = [], []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", target_system=2, target_component=1, on_twist=twists.append,
+                       on_event=events.append, request_rates={})
+    link.start()
+    other = RawVehicle(port, system_id=1)             # an autopilot, but not ours
+    veh = RawVehicle(port, system_id=2)
+    sibling = RawVehicle(port, system_id=2, component_id=42)   # our system id, another component
+    try:
+        other.heartbeat()
+        sibling.heartbeat()
+        assert wait_for(lambda: link.counters()["rx_messages"] == 2, 2.0)
+        assert link.target_system == 2 and link.vehicle_address is None and not link.connected
+        veh.heartbeat()
+        assert wait_for(lambda: (veh.pump(0.05), link.vehicle_time_us())[1] is not None, 3.0)
+        sibling.twist(v_ned=(3.0, 0.0, 0.0), t_us=veh.clock_us())
+        veh.twist(v_ned=(1.0, 0.0, 0.0))
+        assert wait_for(lambda: twists, 2.0)
+        time.sleep(0.2)
+        assert [round(float(t.v_body[0]), 3) for t in twists] == [1.0]   # never the sibling's 3 m/s
+        c = link.counters()
+        assert c["vehicle"] == dict(system_id=2, component_id=1, address="%s:%d" % veh.address, pinned_by="config")
+        assert c["rx_other_system"] >= 1 and c["rx_other_component"] >= 3
+    finally:
+        for v in (other, veh, sibling):
+            v.close()
+        link.stop()
+
+
+def test_second_autopilot_with_same_ids_and_a_clock_100s_ahead(caplog):
+    caplog.set_level(logging.WARNING, logger="link.mavlink")
+    link, peer, twists, events = start_pair()
+    impostor = RawVehicle(link.port, system_id=1, component_id=1,
+                          offset_us=peer.offset_ns // 1000 + 100_000_000)
+    try:
+        n0 = len(twists)
+        for _ in range(40):
+            impostor.heartbeat()
+            impostor.twist(v_ned=(9.0, 0.0, 0.0))
+            # unsolicited TIMESYNC answers +100 s, with ts1 guessed as "about now"
+            impostor.send(impostor.enc.timesync_encode(impostor.clock_us() * 1000, time.monotonic_ns()))
+            time.sleep(0.01)
+        assert wait_for(lambda: len(twists) > n0 + 20, 3.0)
+        assert all(abs(tw.time_us - peer.clock_ns() / 1000) < 1e6 for tw in twists)
+        assert all(abs(tw.v_body[0]) < 5 for tw in twists)
+        assert abs(link.vehicle_time_us() - peer.clock_ns() / 1000) < 5000
+        c = link.counters()
+        assert c["rx_other_address"] >= 120 and c["timesync_resets"] == 0 and c["clock_epoch"] == 0
+        assert received_nothing(impostor.sock, 0.5)
+        said = [r.message for r in caplog.records if "not the vehicle's" in r.message]
+        assert len(said) == 1, said                                      # logged once, then counted
+    finally:
+        impostor.close()
+        link.stop()
+        peer.stop()
+
+
+def vehicle_link(**kw):
+    port = free_udp_port()
+    twists, events = [], []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
+                       request_rates={}, **kw)
+    link.start()
+    veh = RawVehicle(port)
+    veh.heartbeat()
+    if not wait_for(lambda: (veh.pump(0.05), link.timesync_converged)[1], 5.0):
+        link.stop()
+        veh.close()
+        raise AssertionError(f"no clock: {link.counters()}")
+    return link, veh, twists, events
+
+
+def test_implausible_twists_are_refused_counted_and_logged_once(caplog):
+    caplog.set_level(logging.WARNING, logger="link.mavlink")
+    link, veh, twists, events = vehicle_link()
+    try:
+        for _ in range(5):
+            veh.twist(v_ned=(1000.0, 0.0, 0.0))          # 1000 m/s
+            veh.pump(0.02)
+        veh.twist(rates=(0.0, 0.0, 100.0))                # 100 rad/s yaw rate
+        # ODOMETRY stamped 2^62 us: would make the twist buffer's newest sample ~146 000 years out
+        veh.send(veh.enc.odometry_encode(2 ** 62, 20, 12, 0, 0, 0, [1, 0, 0, 0], 1.0, 0, 0, 0, 0, 0,
+                                         [float("nan")] + [0.0] * 20, [float("nan")] + [0.0] * 20, 0, 3, 100))
+        veh.twist(v_ned=(1.0, 0.0, 0.0), t_us=veh.clock_us() - 5_000_000)   # 5 s old
+        veh.pump(0.1)
+        for _ in range(5):                                  # then ordinary telemetry: still used
+            veh.twist(v_ned=(1.0, 0.0, 0.0))
+            veh.send(veh.enc.odometry_encode(veh.clock_us(), 20, 12, 0, 0, 0, [1, 0, 0, 0], 1.0, 0, 0, 0, 0, 0,
+                                             [float("nan")] + [0.0] * 20, [float("nan")] + [0.0] * 20, 0, 3, 100))
+            veh.pump(0.02)
+        assert wait_for(lambda: len(twists) >= 10, 2.0), link.counters()
+        now = link.vehicle_time_us()
+        assert all(np.linalg.norm(t.v_body) < 2 and np.abs(t.w_body).max() < 1 for t in twists)
+        assert all(now - 2e6 < t.time_us <= now for t in twists)
+        c = link.counters()
+        assert c["twists_rejected_speed"] == 5 and c["twists_rejected_rate"] >= 1
+        assert c["twists_rejected_future"] == 1
+        assert c["twists_rejected_age"] + c["rx_time_back"] >= 1 and c["clock_epoch"] == 0
+        for word in ("speed", "body rate", "after the vehicle's now"):
+            said = [r.message for r in caplog.records if word in r.message]
+            assert len(said) == 1, (word, said)
+    finally:
+        veh.close()
+        link.stop()
+
+
+def test_estimates_stale_or_in_the_future_are_not_sent():
+    link, veh, *_ = vehicle_link()
+    try:
+        now = link.vehicle_time_us()
+        link.send_vision(make_estimate(now - 2_000_000), max_age_ms=200)   # 2 s old
+        link.send_vision(make_estimate(now + 1_000_000))                   # 1 s ahead
+        link.send_vision(make_estimate(now), max_age_ms=200)
+        veh.pump(0.5)
+        got = [m for m in veh.received if m.get_type() == "VISION_POSITION_ESTIMATE"]
+        assert [m.usec for m in got] == [now]
+        c = link.counters()
+        assert c["tx_too_old"] == 1 and c["tx_future"] == 1
+    finally:
+        veh.close()
+        link.stop()
+
+
+def test_statustext_at_most_one_a_second():
+    link, veh, *_ = vehicle_link()
+    try:
+        veh.pump(0.0)
+        veh.received.clear()
+        for k in range(30):
+            link.send_statustext(f"TagNav state {k}")
+            veh.pump(0.02)
+        veh.pump(1.5)
+        texts = [m.text for m in veh.received if m.get_type() == "STATUSTEXT"]
+        assert 1 <= len(texts) <= 3 and texts[-1] == "TagNav state 29"   # the newest always gets out
+        c = link.counters()
+        assert c["statustext_sent"] == len(texts) and c["statustext_suppressed"] == 30 - len(texts)
+    finally:
+        veh.close()
+        link.stop()
+
+
+def test_mavlink1_only_vehicle_is_reported_once(caplog):
+    caplog.set_level(logging.WARNING, logger="link.mavlink")
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
+    link.start()
+    veh = RawVehicle(port, mavlink1=True)
+    try:
+        for _ in range(12):
+            veh.heartbeat()
+        assert wait_for(lambda: link.counters()["rx_mavlink1"] == 12, 2.0)
+        c = link.counters()
+        assert "SERIALn_PROTOCOL=2" in c["protocol_warning"] and "MAV_PROTO_VER" in c["protocol_warning"]
+        assert len([r for r in caplog.records if "MAVLink 1" in r.message]) == 1
+        assert c["target_system"] is None and not c["connected"]
+    finally:
+        veh.close()
+        link.stop()
+
+
+@pytest.mark.parametrize("echo", [False])
+def test_origin_resent_until_confirmed_or_timeout(echo):
+    link, peer, *_ = start_pair(peer_kw=dict(echo_origin=echo), origin_confirm_timeout_s=2.5)
+    try:
+        link.set_origin(47.3977419, 8.5455938, 488.25)
+        assert wait_for(lambda: len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) >= 2, 3.0)
+        assert link.origin_state == "sending"
+        assert wait_for(lambda: link.origin_state == "unconfirmed", 5.0)
+        n = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN"))
+        time.sleep(1.2)
+        assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == n and 2 <= n <= 4
+        reqs = [c for c in peer.of_type("COMMAND_LONG") if c.command == 512 and int(c.param1) == 49]
+        assert len(reqs) == n                          # GPS_GLOBAL_ORIGIN asked for with each send
+    finally:
+        link.stop()
+        peer.stop()
