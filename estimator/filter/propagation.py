@@ -78,26 +78,28 @@ class TwistBiasPropagation(TwistPropagation):
     def initial(self, batch: int):
         return np.zeros((batch, 3)), (self.sigma ** 2) * np.eye(3)
 
-    def predict(self, f, dt: float, xi, Sigma_w) -> None:
-        b = f.bias                                                        # (B, 3) NED
-        C = f.T_vi[:, :3, :3] @ self.R_map_ned                            # NED -> vehicle (B, 3, 3)
+    def transition(self, T_vi, b, dt: float, xi):
+        """Mean and error-state transition over ``dt``: (T_vi+ (B, 4, 4), b+ (B, 3), Phi (B, 9, 9))
+        from T_vi (B, 4, 4), b (B, 3) and xi = -dt [v_input; w] (B, 6)."""
+        C = T_vi[:, :3, :3] @ self.R_map_ned                              # NED -> vehicle (B, 3, 3)
         Cb = (C @ b[..., None])[..., 0]
         xi = xi.copy()
-        xi[:, :3] += dt * Cb                                              # -dt (v - C b)
+        xi[:, :3] += dt * Cb                                              # -dt (v_input - C b)
         Xi, F = lie.se3_exp_adjoint(xi)
         a = math.exp(-dt / self.tau)
-        B = f.batch
-        Phi = np.zeros((B, 9, 9))
+        Phi = np.zeros((len(T_vi), 9, 9))
         Phi[:, :6, :6] = F
         Phi[:, :3, 3:6] -= dt * lie.so3_hat(Cb)
         Phi[:, :3, 6:9] = dt * C
         Phi[:, 6:9, 6:9] = a * np.eye(3)
-        f.T_vi = Xi @ f.T_vi
-        f.bias = a * b
+        return Xi @ T_vi, a * b, Phi
+
+    def predict(self, f, dt: float, xi, Sigma_w) -> None:
+        f.T_vi, f.bias, Phi = self.transition(f.T_vi, f.bias, dt, xi)
         Pj = f.P_joint
         Pj[:, :9, :] = Phi @ Pj[:, :9, :]
         Pj[:, :, :9] = Pj[:, :, :9] @ np.swapaxes(Phi, -1, -2)
-        Q = np.zeros((B, 9, 9) if Sigma_w.ndim == 3 else (9, 9))
+        Q = np.zeros((f.batch, 9, 9) if Sigma_w.ndim == 3 else (9, 9))
         Q[..., :6, :6] = (dt * dt) * Sigma_w
         Q[..., 6:9, 6:9] = (self.sigma ** 2) * (-math.expm1(-2.0 * dt / self.tau)) * np.eye(3)
         Pj[:, :9, :9] = sym(Pj[:, :9, :9] + Q)
