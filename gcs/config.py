@@ -92,6 +92,9 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "max_position_sigma_m": Opt("float", 0.5, "Position 1-sigma (largest axis) above this -> lost.", minimum=0.001, maximum=100.0),
         "telemetry_timeout_s": Opt("float", 0.5, "Twist inputs older than this are not held: the prediction assumes no motion with inflated noise.", minimum=0.01, maximum=10.0),
         "stale_sigma_v": Opt("float", 1.0, "Velocity noise (m/s) used while telemetry is stale.", minimum=0.0, maximum=100.0),
+        "propagation": Opt("choice", "twist", "Motion model between frames: `twist` predicts with the autopilot's body velocity and rates as given (white noise `sigma_v`, `sigma_w_deg`); `twist-bias` also estimates the velocity input's error in the autopilot's local NED frame as a filter state (first-order Gauss-Markov, `velocity_bias_tau_s`, `velocity_bias_sigma`), for an autopilot whose velocity is its own estimate and drifts without GPS.", ("twist", "twist-bias")),
+        "velocity_bias_tau_s": Opt("float", 20.0, "`twist-bias`: correlation time of the velocity input's error, seconds.", minimum=0.1, maximum=3600.0),
+        "velocity_bias_sigma": Opt("float", 1.0, "`twist-bias`: standard deviation of the velocity input's error, m/s per NED axis (its prior at initialisation, and with `velocity_bias_tau_s` a random walk of sigma sqrt(2 / tau) m/s/sqrt(s) over short times).", minimum=0.001, maximum=20.0),
     },
     "audit": {
         "enabled": Opt("bool", True, "Live tag audit: every `every_s` seconds, re-estimate the installation error of the tags seen in the last `window_s` seconds (augmented filter + smoother, off the per-frame path), publish it on `tagnav/v1/<id>/audit` and list moved tags in the status."),

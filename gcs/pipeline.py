@@ -121,7 +121,11 @@ class EstimatorCore:
         Sigma_mount = (np.diag([s_m ** 2] * 3 + [np.radians(s_deg) ** 2] * 3)
                        if mode == "schmidt" and (s_m > 0 or s_deg > 0) else None)
         self.fcfg = FilterConfig(mode=mode, sigma_px=self.cfg["sigma_px"], gate_prob=self.cfg["gate_prob"],
-                                 gating=self.cfg["gating"], Sigma_mount=Sigma_mount)
+                                 gating=self.cfg["gating"], Sigma_mount=Sigma_mount,
+                                 propagation=self.cfg.get("propagation", "twist"),
+                                 velocity_bias_tau_s=self.cfg.get("velocity_bias_tau_s", 20.0),
+                                 velocity_bias_sigma=self.cfg.get("velocity_bias_sigma", 1.0),
+                                 R_ned_map=self.T_ned_map[:3, :3])
         self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
         self.detector = detector
         self.roi_tracking = bool(roi_tracking)

@@ -1,0 +1,75 @@
+"""The user examples run against the real thing: examples/subscribe_pose.py receives, from a
+real Zenoh session on 127.0.0.1, the pose payload the service builds, and prints its numbers."""
+from __future__ import annotations
+
+import math
+import re
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from gcs.service import Service
+from link.bus import Bus, loopback_config
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "subscribe_pose.py"
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _service_pose_payload(k: int) -> dict:
+    """The service's own payload builder (``Service._pose_payload``) on a made-up estimate."""
+    yaw = math.radians(10.0 + k)
+    cov = np.diag([0.02 ** 2, 0.03 ** 2, 0.01 ** 2, 1e-4, 1e-4, 1e-4])
+    res = SimpleNamespace(
+        capture_time_us=5_000_000 + 50_000 * k, seq=k, state="tracking", estimate=object(),
+        detections=[dict(id=0, used=True), dict(id=7, used=False), dict(id=2, used=True)],
+        pose=dict(position_map=[0.1, 0.2, 1.0], position_ned=[1.25 + k, -0.5, -1.5],
+                  rpy_ned=[0.0, 0.0, yaw], q_ned=[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)],
+                  cov_xyz_rpy_ned=cov))
+    return Service._pose_payload(SimpleNamespace(core=SimpleNamespace(reset_counter=3)), res)
+
+
+def test_subscribe_pose_example_prints_the_published_pose():
+    port = free_port()
+    pub = Bus(loopback_config(listen_port=port), "uav7")
+    proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--connect", f"tcp/127.0.0.1:{port}",
+                             "--vehicle", "uav7", "--count", "3"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        k = 0
+        deadline = time.monotonic() + 60.0   # bounded: the example is killed below if it hangs
+        while proc.poll() is None and time.monotonic() < deadline:
+            pub.publish("pose", _service_pose_payload(k % 5))
+            k += 1
+            time.sleep(0.05)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        pub.close()
+    assert proc.returncode == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 3, (out, err)
+    for line in lines:
+        m = re.match(r"uav7 t=(\S+)s tracking N=(\S+) E=(\S+) D=(\S+) m yaw=(\S+) deg sigma=(\S+) m "
+                     r"sent=True tags=\[0, 2\]$", line)
+        assert m, line
+        t, n, e, d, yaw, sigma = map(float, m.groups())
+        j = round((t - 5.0) / 0.05)          # which of the published poses this line is
+        assert 0 <= j < 5 and math.isclose(t, 5.0 + 0.05 * j, abs_tol=1e-6), line
+        assert (n, e, d) == (1.25 + j, -0.5, -1.5), line
+        assert math.isclose(yaw, 10.0 + j, abs_tol=0.05), line
+        assert math.isclose(sigma, 0.03, abs_tol=5e-4), line   # the largest position sigma (east)
