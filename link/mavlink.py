@@ -54,12 +54,12 @@ ACK_ATTEMPTS = 5
 TIMESYNC_PERIOD_S = 1.0
 TIMESYNC_FAST_PERIOD_S = 0.1   # until the filter has converged, and while the clock looks wrong
 TIMESYNC_MAX_RTT_MS = 1000.0   # default limit of an accepted round trip (WiFi, telemetry radios)
-TIMESYNC_WINDOW = 32           # samples in the clock filter's sliding window
+TIMESYNC_WINDOW = 256          # samples in the sliding window: ~4 min at 1 Hz, for the drift
 TIMESYNC_CONVERGED = 10        # samples since the last reset before the offset counts as converged
 TIMESYNC_JUMP_MARGIN_NS = 20_000_000   # beyond a sample's own error bound: a clock jump, not noise
 TIMESYNC_JUMP_SAMPLES = 3      # consecutive such samples, agreeing among themselves, reset the filter
 TIMESYNC_MAX_DRIFT = 5e-4      # |d offset / dt| bound (crystals are ~50 ppm)
-TIMESYNC_DRIFT_MIN_SPAN_NS = 10_000_000_000   # drift is fitted only over at least 10 s of samples
+TIMESYNC_DRIFT_MIN_SPAN_NS = 30_000_000_000   # drift is fitted only over at least 30 s of samples
 TIMESYNC_PENDING = 64          # outstanding requests remembered (answers must echo one of them)
 STREAM_BACK_US = 500_000       # a stream's boot time going back by more than this ...
 STREAM_BACK_SAMPLES = 2        # ... in this many consecutive samples is a vehicle reboot
@@ -155,10 +155,9 @@ class TimesyncFilter:
     Each answered request gives a sample theta = tc1 - (ts1 + t_now) / 2 with round trip
     delta = t_now - ts1; on any path whose one-way delays are >= 0 the true offset lies in
     [theta - delta/2, theta + delta/2], so the samples with the smallest delta are the most
-    accurate (RFC 5905 section 10, the clock filter). The estimate is the mean of the lowest-delay
-    quarter of a sliding window of TIMESYNC_WINDOW samples, plus a drift (a line fitted
-    through them once they span 10 s, bounded to 500 ppm). Its uncertainty is half the best round
-    trip in the window. A sample outside its own error bound around the estimate is a suspect;
+    trustworthy (RFC 5905 section 10, the clock filter). The estimate comes from the lower-delay
+    half of a sliding window of TIMESYNC_WINDOW samples (see _fit), with the drift tracked.
+    Its uncertainty is half the best round trip in the window. A sample outside its own error bound around the estimate is a suspect;
     TIMESYNC_JUMP_SAMPLES consecutive suspects that agree among themselves are a clock jump
     and restart the filter from them.
 
@@ -256,17 +255,23 @@ class TimesyncFilter:
         return lo <= hi + TIMESYNC_JUMP_MARGIN_NS
 
     def _fit(self) -> None:
-        s = sorted(self._samples, key=lambda x: x[2])
-        sel = s[:max(3, len(s) // 4)]
-        t = np.array([x[0] for x in sel], dtype=float)
+        """The lower-delay half of the window: their mean offset, or once they span 30 s a line
+        through them (offset at the newest sample and drift, bounded to 500 ppm).
+
+        Why half and not NTP's single best sample: with symmetric jitter the error (up - down) / 2
+        does not depend on the round trip up + down, so averaging many samples is what helps;
+        dropping the slower half still removes the queueing bursts that make a sample lopsided.
+        """
+        allv = list(self._samples)
+        self._t_ref = allv[-1][0]
+        sel = sorted(allv, key=lambda x: x[2])[:max(3, (len(allv) + 1) // 2)]
+        t = np.array([x[0] for x in sel], dtype=float) - self._t_ref
         th = np.array([x[1] for x in sel], dtype=float)
-        self._t_ref = max(x[0] for x in self._samples)
-        dt = t - self._t_ref
-        if len(self._samples) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
-            A = np.column_stack([np.ones_like(dt), dt])
+        if len(sel) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
+            A = np.column_stack([np.ones_like(t), t])
             _, b = np.linalg.lstsq(A, th, rcond=None)[0]
             self._b = float(np.clip(b, -TIMESYNC_MAX_DRIFT, TIMESYNC_MAX_DRIFT))
-        self._a = float(np.mean(th - self._b * dt))
+        self._a = float(np.mean(th - self._b * t))
 
 
 def _check_signature_first(mav, msgbuf, srcSystem: int, srcComponent: int, note: Callable[[str], None]) -> bool:

@@ -1,0 +1,235 @@
+"""Time sync for real links: the clock filter on simulated time, then the link on loopback UDP.
+
+The simulated link draws each one-way delay from N(30 ms, 8 ms) (a 60 +/- 16 ms round trip,
+WiFi-like), loses 2 % of the datagrams each way, and the vehicle clock runs at an offset with
+a drift. The real-socket tests use a vehicle that answers TIMESYNC after the same delays, and a
+vehicle that reboots or whose clock jumps.
+"""
+from __future__ import annotations
+
+import heapq
+import random
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from link.mavlink import MavlinkLink, TimesyncFilter
+from tests.mavlink_peer import RawVehicle, free_udp_port
+from tests.test_mavlink import wait_for
+
+MS = 1_000_000
+
+
+class SimLink:
+    """TIMESYNC round trips on simulated time (ns): ours starts at t0, the vehicle's is offset and drifts."""
+
+    def __init__(self, seed=0, offset_ns=123_456_789_000, drift=50e-6, d_mean=30 * MS, d_sd=8 * MS, loss=0.02,
+                 t0=1_000_000_000_000):
+        self.rng = np.random.default_rng(seed)
+        self.offset, self.drift, self.d_mean, self.d_sd, self.loss = offset_ns, drift, d_mean, d_sd, loss
+        self.t0 = self.t = t0
+
+    def vehicle(self, t_ns):
+        return t_ns + self.offset + self.drift * (t_ns - self.t0)
+
+    def true_offset(self, t_ns):
+        return self.vehicle(t_ns) - t_ns
+
+    def delay(self):
+        return max(1 * MS, self.rng.normal(self.d_mean, self.d_sd))
+
+    def run(self, f: TimesyncFilter, seconds: float, period_s: float = 0.1):
+        """Requests every period_s for seconds; yields (result, now) for every answer that arrives."""
+        for _ in range(int(round(seconds / period_s))):
+            self.t += int(period_s * 1e9)
+            ts1 = self.t
+            if self.rng.random() < self.loss:
+                continue
+            up, down = self.delay(), self.delay()
+            tc1 = int(self.vehicle(ts1 + up))
+            if self.rng.random() < self.loss:
+                continue
+            now = int(ts1 + up + down)
+            yield f.update(tc1, ts1, now), now
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_converges_within_5s_at_60ms_rtt_with_2pc_loss(seed):
+    sim, f = SimLink(seed), TimesyncFilter()
+    results = [r for r, _ in sim.run(f, 5.0)]
+    now = sim.t
+    err_ms = (f.offset_at(now) - sim.true_offset(now)) / MS
+    assert f.converged and results.count("ok") >= 40 and "reset" not in results
+    assert abs(err_ms) < 3.0, err_ms
+    unc_ms = f.uncertainty_ns / MS
+    assert 10 < unc_ms < 35 and abs(err_ms) < unc_ms      # about half the best round trip, and it holds
+    p50, p95 = f.rtt_percentiles_ms()
+    assert 50 < p50 < 70 and p50 < p95 < 100
+
+
+def test_tracks_drift_over_minutes_at_one_request_a_second():
+    sim, f = SimLink(seed=11, drift=50e-6), TimesyncFilter()
+    list(sim.run(f, 5.0))
+    errs = np.array([abs(f.offset_at(now) - sim.true_offset(now)) / MS for _, now in sim.run(f, 300.0, period_s=1.0)])
+    # 50 ppm is 15 ms over those 5 minutes; a single sample is off by 5.7 ms (1 sigma) here
+    assert errs.max() < 8.0 and np.median(errs) < 2.0, (errs.max(), np.median(errs))
+    assert f.drift_ppm == pytest.approx(50.0, abs=20.0)
+    # between samples (1 s apart) the drift term carries the estimate
+    t = sim.t + 900 * MS
+    assert abs(f.offset_at(t) - sim.true_offset(t)) / MS < 5.0
+
+
+def test_heavy_tailed_delays_never_look_like_a_jump():
+    sim, f = SimLink(seed=3), TimesyncFilter()
+    base = sim.delay
+    sim.delay = lambda: base() + sim.rng.exponential(60 * MS)       # queueing bursts, up to ~0.5 s
+    results = [r for r, _ in sim.run(f, 200.0)]
+    assert "reset" not in results and f.resets == 0
+    assert results.count("rejected") < 0.02 * len(results)          # round trips above 1 s only
+    assert abs(f.offset_at(sim.t) - sim.true_offset(sim.t)) < f.uncertainty_ns
+
+
+@pytest.mark.parametrize("jump_s", [10.0, -3.0, 0.5])
+def test_clock_jump_resets_on_the_third_sample(jump_s):
+    sim, f = SimLink(seed=4, loss=0.0), TimesyncFilter()
+    list(sim.run(f, 3.0))
+    sim.offset += int(jump_s * 1e9)
+    results = [r for r, _ in sim.run(f, 0.3)]
+    assert results == ["suspect", "suspect", "reset"]             # 0.3 s at the 10 Hz of a suspect clock
+    assert abs(f.offset_at(sim.t) - sim.true_offset(sim.t)) < f.uncertainty_ns + 20 * MS
+    assert f.resets == 1 and not f.converged                      # starts over from the three samples
+
+
+def test_round_trip_limit_is_configurable():
+    f = TimesyncFilter(max_rtt_ns=100 * MS)
+    assert f.update(5 * 10 ** 9, 0, 150 * MS) == "rejected" and f.offset_ns is None
+    assert f.update(5 * 10 ** 9, 0, 90 * MS) == "ok" and f.offset_ns == pytest.approx(5e9 - 45 * MS)
+    assert TimesyncFilter().max_rtt_ns == 1000 * MS
+
+
+# ----------------------------------------------------------------------------- real sockets
+class DelayingVehicle(threading.Thread):
+    """A vehicle behind a slow link: each TIMESYNC request is 'received' d_up after it arrives and
+    answered d_down later (both N(30, 8) ms), 2 % lost each way; heartbeats at 2 Hz."""
+
+    def __init__(self, port, offset_us=7_000_000, seed=1, loss=0.02):
+        super().__init__(daemon=True)
+        self.veh = RawVehicle(port, offset_us=offset_us)
+        self.veh.sock.settimeout(0.005)
+        self.rng, self.loss = random.Random(seed), loss
+        self._stop_ev = threading.Event()
+
+    def delay(self):
+        return max(0.001, self.rng.gauss(0.030, 0.008))
+
+    def run(self):
+        out, next_hb = [], 0.0
+        while not self._stop_ev.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                next_hb = now + 0.5
+                self.veh.heartbeat()
+            while out and out[0][0] <= now:
+                _, _, msg = heapq.heappop(out)
+                self.veh.send(msg)
+            for m in self.veh.pump(0.0, answer_timesync=False):
+                if m.get_type() == "TIMESYNC" and m.tc1 == 0 and self.rng.random() > 2 * self.loss:
+                    up, down = self.delay(), self.delay()
+                    tc1 = (self.veh.clock_us() + int(up * 1e6)) * 1000
+                    heapq.heappush(out, (now + up + down, id(m), self.veh.enc.timesync_encode(tc1, m.ts1)))
+
+    def stop(self):
+        self._stop_ev.set()
+        self.join(2.0)
+        self.veh.close()
+
+
+def test_real_link_60ms_rtt_converges_and_reports_its_quality():
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
+    link.start()
+    veh = DelayingVehicle(port)
+    veh.start()
+    try:
+        assert wait_for(lambda: link.timesync_converged, 10.0), link.counters()
+        # a few more samples into the window, then the offset against the vehicle's true clock
+        assert wait_for(lambda: link.counters()["timesync_samples"] >= 12, 10.0)
+        err_ms = (link.vehicle_time_us() - veh.veh.clock_us()) / 1e3
+        c = link.counters()
+        assert abs(err_ms) < 10.0, (err_ms, c)
+        assert 45 < c["rtt_ms_p50"] < 120 and c["rtt_ms_p95"] >= c["rtt_ms_p50"]
+        assert 10_000 < c["timesync_uncertainty_us"] < 60_000
+        assert c["timesync_rejected"] == 0 and c["clock_epoch"] == 0
+    finally:
+        veh.stop()
+        link.stop()
+
+
+def clocked_link():
+    port = free_udp_port()
+    twists, resets = [], []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_twist=twists.append,
+                       on_clock_reset=lambda epoch, why: resets.append((epoch, why)))
+    link.start()
+    veh = RawVehicle(port, offset_us=100_000_000)       # up for 100 s
+    veh.heartbeat()
+    if not wait_for(lambda: (veh.pump(0.05), link.timesync_converged)[1], 5.0):
+        link.stop()
+        raise AssertionError(link.counters())
+    return link, veh, twists, resets
+
+
+def test_vehicle_reboot_is_detected_from_the_streams_and_reported():
+    link, veh, twists, resets = clocked_link()
+    try:
+        for _ in range(5):
+            veh.twist()
+            veh.pump(0.02)
+        assert wait_for(lambda: len(twists) == 5, 2.0)
+        veh.offset_us = 2_000_000 - time.monotonic_ns() // 1000     # rebooted: boot clock at 2 s
+        veh.twist()                      # ATTITUDE, LOCAL_POSITION_NED back 98 s: suspicious ...
+        assert wait_for(lambda: link.counters()["rx_time_back"] == 2, 2.0)
+        assert resets == [] and link.clock_epoch == 0
+        veh.twist()                      # ... the second ATTITUDE on the new clock: a reboot
+        assert wait_for(lambda: resets, 2.0)
+        assert resets[0][0] == 1 == link.clock_epoch and "reboot" in resets[0][1]
+        # the new clock is synchronised again (fast requests) and its twists are used
+        assert wait_for(lambda: (veh.pump(0.05), link.timesync_converged)[1], 5.0)
+        assert abs(link.vehicle_time_us() - veh.clock_us()) < 5000
+        n = len(twists)
+        veh.twist()
+        assert wait_for(lambda: len(twists) == n + 1, 2.0)
+        assert abs(twists[-1].time_us - veh.clock_us()) < 1e6 and len(resets) == 1
+    finally:
+        veh.close()
+        link.stop()
+
+
+def test_one_old_frame_is_not_a_reboot():
+    link, veh, twists, resets = clocked_link()
+    try:
+        veh.twist()
+        veh.twist(t_us=veh.clock_us() - 30_000_000)      # a replayed/reordered frame from 30 s ago
+        veh.twist()
+        veh.pump(0.2)
+        assert wait_for(lambda: len(twists) == 2, 2.0)
+        assert resets == [] and link.clock_epoch == 0 and link.counters()["rx_time_back"] == 2
+    finally:
+        veh.close()
+        link.stop()
+
+
+def test_timesync_far_off_for_three_samples_resets_the_clock():
+    link, veh, twists, resets = clocked_link()
+    try:
+        veh.offset_us += 10_000_000                        # the vehicle clock jumps 10 s forward
+        assert wait_for(lambda: (veh.pump(0.05), resets)[1], 5.0), link.counters()
+        c = link.counters()
+        assert resets[0][0] == 1 and "TIMESYNC" in resets[0][1]
+        assert c["timesync_suspect"] == 2                  # reset on the third far-off answer
+        assert abs(link.vehicle_time_us() - veh.clock_us()) < 20_000
+    finally:
+        veh.close()
+        link.stop()
