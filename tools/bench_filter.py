@@ -1,12 +1,14 @@
-"""Benchmark of the TIE-EKF, the EKF and the Schmidt filter: predict and update (1 and 3 tags), single and batched.
+"""Benchmark of the TIE-EKF, the EKF and the Schmidt filter with each propagation model: predict and update (1 and 3 tags), single and batched.
 
     python tools/bench_filter.py [--batch 200] [--repeat 2000]
 
-Prints a table of microseconds per call (median of 5 rounds). Targets on a 2-core machine:
-predict <= 30 us and a 3-tag update <= 200 us single; 200 batched 3-tag updates <= 20x one.
-Then the live service's case for the joint filters: one filter on a 24-tag wall with all
-``max_tags`` = 8 slots held, predict + 3-tag update, TIE-EKF against Schmidt with first-order
-(eps, 6 per tag) and corner (12 per tag) consider states.
+Prints a table of microseconds per call (median of 5 rounds) for every mode and propagation
+model (``FilterConfig.propagation``), with the cost per frame (one predict and a 3-tag
+update). Targets on a 2-core machine: predict <= 30 us and a 3-tag update <= 200 us single;
+200 batched 3-tag updates <= 20x one. Then the live service's case for the joint filters: one
+filter on a 24-tag wall with all ``max_tags`` = 8 slots held, predict + 3-tag update, TIE-EKF
+against Schmidt with first-order (eps, 6 per tag) and corner (12 per tag) consider states,
+for each propagation model.
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ import numpy as np
 
 from estimator import lie
 from estimator.camera import load_camera
-from estimator.filter import FilterConfig, TagEKF, measurement_model
+from estimator.filter import PROPAGATIONS, FilterConfig, TagEKF, measurement_model
 from estimator.tagmap import Tag, TagMap
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,22 +52,27 @@ def main(argv=None) -> int:
     y = measurement_model(T_vi, T_cv, cam, T_it, sizes)[0]
     Sw = np.eye(6) * 1e-4
     rows = []
+    ops = ("predict", "update 1 tag", "update 3 tags", "frame")
     for mode in ("tie", "ekf", "schmidt"):
-        res = {}
-        for B in (1, args.batch):
-            f = TagEKF(cam, tm, T_cv, FilterConfig(mode=mode, gating=True), batch=B)
-            f.initialize(T_vi, np.eye(6) * 1e-4)
-            rep = max(20, args.repeat // (1 if B == 1 else 20))
-            v, w = np.zeros((B, 3)), np.zeros((B, 3))
-            res[B, "predict"] = _time(lambda: f.predict(0.05, v, w, Sw), rep)
-            res[B, "update 1 tag"] = _time(lambda: f.update([1], y[1:2]), rep)
-            res[B, "update 3 tags"] = _time(lambda: f.update([0, 1, 2], y), rep)
-        for op in ("predict", "update 1 tag", "update 3 tags"):
-            s, b = res[1, op], res[args.batch, op]
-            rows.append((mode, op, s, b, b / s))
-    print(f"{'mode':<5} {'operation':<14} {'single us':>10} {f'batch {args.batch} us':>14} {'batch/single':>13}")
-    for mode, op, s, b, r in rows:
-        print(f"{mode:<5} {op:<14} {s:>10.1f} {b:>14.1f} {r:>13.1f}")
+        for prop in PROPAGATIONS:
+            res = {}
+            for B in (1, args.batch):
+                f = TagEKF(cam, tm, T_cv, FilterConfig(mode=mode, gating=True, propagation=prop), batch=B)
+                f.initialize(T_vi, np.eye(6) * 1e-4)
+                rep = max(20, args.repeat // (1 if B == 1 else 20))
+                v, w = np.zeros((B, 3)), np.zeros((B, 3))
+                res[B, "predict"] = _time(lambda: f.predict(0.05, v, w, Sw), rep)
+                res[B, "update 1 tag"] = _time(lambda: f.update([1], y[1:2]), rep)
+                res[B, "update 3 tags"] = _time(lambda: f.update([0, 1, 2], y), rep)
+                res[B, "frame"] = res[B, "predict"] + res[B, "update 3 tags"]
+            for op in ops:
+                s, b = res[1, op], res[args.batch, op]
+                rows.append((mode, prop, op, s, b, b / s))
+    print(f"{'mode':<8} {'propagation':<11} {'operation':<14} {'single us':>10} {f'batch {args.batch} us':>14} "
+          f"{'batch/single':>13}")
+    for mode, prop, op, s, b, r in rows:
+        print(f"{mode:<8} {prop:<11} {op:<14} {s:>10.1f} {b:>14.1f} {r:>13.1f}")
+    print("('frame' = predict + update 3 tags: the cost per video frame)")
 
     # a site-sized map: 24 tags 0.5 m apart on the lab wall, 8 of them held by the joint filters
     t0 = tm[0]
@@ -76,10 +83,12 @@ def main(argv=None) -> int:
     view = [11, 12, 13]
     y_view = measurement_model(T_vi, T_cv, cam, *wall.arrays(view)[::2])[0]
     print("\none filter, 24-tag map, 8 tags held: predict + 3-tag update")
-    print(f"{'filter':<28} {'state':>6} {'us':>8}")
-    for label, kw in (("tie", dict(mode="tie")), ("schmidt, consider=pose", dict(mode="schmidt", consider="pose")),
-                      ("schmidt, consider=corners", dict(mode="schmidt"))):
-        f = TagEKF(cam, wall, T_cv, FilterConfig(**kw), batch=1)
+    print(f"{'filter':<28} {'propagation':<11} {'state':>6} {'us':>8}")
+    for (label, kw), prop in ((c, p) for c in (("tie", dict(mode="tie")),
+                                               ("schmidt, consider=pose", dict(mode="schmidt", consider="pose")),
+                                               ("schmidt, consider=corners", dict(mode="schmidt")))
+                              for p in PROPAGATIONS):
+        f = TagEKF(cam, wall, T_cv, FilterConfig(**kw, propagation=prop), batch=1)
         f.initialize(T_vi, np.eye(6) * 1e-4)
         for ids in seen:                                    # fill the slots
             f.update(ids, measurement_model(T_vi, T_cv, cam, *wall.arrays(ids)[::2])[0])
@@ -88,7 +97,7 @@ def main(argv=None) -> int:
             f.predict(1 / 30, np.zeros(3), np.zeros(3), Sw)
             f.update(view, y_view)
         us = _time(step, max(20, args.repeat // 4))
-        print(f"{label:<28} {(f.P_joint.shape[-1] if f.joint else 6):>6} {us:>8.0f}")
+        print(f"{label:<28} {prop:<11} {f.P_joint.shape[-1]:>6} {us:>8.0f}")
     return 0
 
 
