@@ -95,6 +95,13 @@ class Service:
         self.link = MavlinkLink(c.mavlink.url, system_id=c.mavlink.system_id or None,
                                 component_id=c.mavlink.component_id,
                                 signing_key_file=str(key) if key else None, request_rates=rates,
+                                target_system=c.mavlink.vehicle_system_id or None,
+                                target_component=c.mavlink.vehicle_component_id or None,
+                                destinations=c.mavlink.destinations,
+                                timesync_max_rtt_ms=c.mavlink.timesync_max_rtt_ms,
+                                max_speed_m_s=c.mavlink.max_speed_m_s,
+                                max_rate_rad_s=np.radians(c.mavlink.max_rate_deg_s),
+                                origin_confirm_timeout_s=c.mavlink.origin_confirm_s,
                                 on_twist=self._on_twist)  # the link logs its own events
         self.link.start()
         if c.mavlink.origin_lat_deg is not None:
@@ -251,7 +258,8 @@ class Service:
                 else:
                     # The filter's state is the pose alone: no velocity of its own to send as
                     # VISION_SPEED_ESTIMATE (echoing the autopilot's would be circular).
-                    self.link.send_vision(res.estimate, odometry=self.cfg.mavlink.send_odometry)
+                    self.link.send_vision(res.estimate, odometry=self.cfg.mavlink.send_odometry,
+                                          max_age_ms=self.cfg.filter.max_age_ms)  # checked again on the wire
                     self.sent += 1
                     self.latencies_ms.append(age_ms)
                     self.proc_ms.append((time.perf_counter() - t_taken) * 1e3)
