@@ -160,7 +160,7 @@ class EstimatorCore:
         stale = False
         segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
         for dt, v, w, is_stale in segs:
-            self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
+            self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w, measured=not is_stale)
             stale |= is_stale
         self.last_segments = [(dt, v, w) for dt, v, w, _ in segs]   # for the live tag audit
         self.t_filter_us = time_us
@@ -348,7 +348,7 @@ class EstimatorCore:
             segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
             stale = False
             for dt, v, w, is_stale in segs:
-                self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w)
+                self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w, measured=not is_stale)
                 stale |= is_stale
             self.counters["coast_predictions"] += 1
             self._set_state(COASTING, events, "no video")

@@ -75,6 +75,25 @@ def test_bias_is_subtracted_in_the_autopilots_frame():
     assert ref.bias_state() is None
 
 
+def test_stale_input_carries_no_bias():
+    """A stand-in twist (stale telemetry, measured=False) is not the autopilot's velocity: the
+    bias neither moves the pose nor couples to it; it only decays."""
+    f = TagEKF(SC.camera, SC.tagmap, SC.T_cv, FilterConfig(propagation="twist-bias", velocity_bias_tau_s=2.0))
+    g = TagEKF(SC.camera, SC.tagmap, SC.T_cv)
+    for h in (f, g):
+        h.initialize(lie.se3_inverse(lie.make_transform(np.eye(3), [1.0, 2.0, 1.5])), SC.P0)
+    f.bias[:] = [0.5, 0.0, 0.0]
+    for _ in range(10):
+        f.predict(0.1, np.zeros(3), np.zeros(3), SC.Sigma_twist, measured=False)
+        g.predict(0.1, np.zeros(3), np.zeros(3), SC.Sigma_twist)
+    np.testing.assert_array_equal(f.T_vi, g.T_vi)
+    np.testing.assert_allclose(f.P, g.P, rtol=1e-12)
+    np.testing.assert_array_equal(f.P_joint[0, :6, 6:], 0.0)
+    np.testing.assert_allclose(f.bias[0], [0.5 * np.exp(-0.5), 0.0, 0.0], rtol=1e-12)
+    f.predict(0.1, np.zeros(3), np.zeros(3), SC.Sigma_twist)                  # measured: the bias moves it
+    assert np.abs(f.T_vi - g.T_vi).max() > 1e-3
+
+
 def _run_pair(walk: float, B: int = 24, duration: float = 20.0, seed: int = 2, tau: float = 100.0):
     """The twist and twist-bias TIE-EKFs (perfect map) on the same truth, velocity input
     v + C b + white noise with b a NED random walk of ``walk`` m/s/sqrt(s); the twist-bias

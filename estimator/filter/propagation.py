@@ -43,8 +43,9 @@ class TwistPropagation:
         """Mean (B, n) and covariance (n, n) of the model's states at (re-)initialisation."""
         return np.zeros((batch, 0)), np.zeros((0, 0))
 
-    def predict(self, f, dt: float, xi, Sigma_w) -> None:
-        """T <- Xi T, P_nav <- F P_nav F^T + dt^2 Sigma_w on filter ``f``; xi = -dt [v; w] (B, 6)."""
+    def predict(self, f, dt: float, xi, Sigma_w, measured: bool = True) -> None:
+        """T <- Xi T, P_nav <- F P_nav F^T + dt^2 Sigma_w on filter ``f``; xi = -dt [v; w] (B, 6).
+        ``measured``: whether the twist is the autopilot's (the twist model does not care)."""
         Xi, F = lie.se3_exp_adjoint(xi)
         f.T_vi = Xi @ f.T_vi
         Pj = f.P_joint
@@ -78,24 +79,29 @@ class TwistBiasPropagation(TwistPropagation):
     def initial(self, batch: int):
         return np.zeros((batch, 3)), (self.sigma ** 2) * np.eye(3)
 
-    def transition(self, T_vi, b, dt: float, xi):
+    def transition(self, T_vi, b, dt: float, xi, measured: bool = True):
         """Mean and error-state transition over ``dt``: (T_vi+ (B, 4, 4), b+ (B, 3), Phi (B, 9, 9))
-        from T_vi (B, 4, 4), b (B, 3) and xi = -dt [v_input; w] (B, 6)."""
-        C = T_vi[:, :3, :3] @ self.R_map_ned                              # NED -> vehicle (B, 3, 3)
-        Cb = (C @ b[..., None])[..., 0]
-        xi = xi.copy()
-        xi[:, :3] += dt * Cb                                              # -dt (v_input - C b)
-        Xi, F = lie.se3_exp_adjoint(xi)
+        from T_vi (B, 4, 4), b (B, 3) and xi = -dt [v_input; w] (B, 6). ``measured`` False: the
+        twist is not the autopilot's (stale telemetry, no motion assumed), so its error b does
+        not enter the motion; b only evolves."""
+        xi_in = xi
         a = math.exp(-dt / self.tau)
         Phi = np.zeros((len(T_vi), 9, 9))
+        if measured:
+            C = T_vi[:, :3, :3] @ self.R_map_ned                          # NED -> vehicle (B, 3, 3)
+            Cb = (C @ b[..., None])[..., 0]
+            xi_in = xi.copy()
+            xi_in[:, :3] += dt * Cb                                       # -dt (v_input - C b)
+        Xi, F = lie.se3_exp_adjoint(xi_in)
         Phi[:, :6, :6] = F
-        Phi[:, :3, 3:6] -= dt * lie.so3_hat(Cb)
-        Phi[:, :3, 6:9] = dt * C
+        if measured:
+            Phi[:, :3, 3:6] -= dt * lie.so3_hat(Cb)
+            Phi[:, :3, 6:9] = dt * C
         Phi[:, 6:9, 6:9] = a * np.eye(3)
         return Xi @ T_vi, a * b, Phi
 
-    def predict(self, f, dt: float, xi, Sigma_w) -> None:
-        f.T_vi, f.bias, Phi = self.transition(f.T_vi, f.bias, dt, xi)
+    def predict(self, f, dt: float, xi, Sigma_w, measured: bool = True) -> None:
+        f.T_vi, f.bias, Phi = self.transition(f.T_vi, f.bias, dt, xi, measured)
         Pj = f.P_joint
         Pj[:, :9, :] = Phi @ Pj[:, :9, :]
         Pj[:, :, :9] = Pj[:, :, :9] @ np.swapaxes(Phi, -1, -2)

@@ -157,13 +157,15 @@ class TagEKF:
         self.n_resets += 1
 
     # ------------------------------------------------------------------ predict
-    def predict(self, dt: float, v, w, Sigma_w) -> None:
+    def predict(self, dt: float, v, w, Sigma_w, measured: bool = True) -> None:
         """Motion model over ``dt`` (eqs. [8]-[9] and [20a]) by the propagation model of
         ``FilterConfig.propagation`` (:mod:`estimator.filter.propagation`).
 
         ``v``, ``w``: body-frame (FRD) linear velocity (m/s) and angular rate (rad/s), (3,)
         or (B, 3), constant over ``dt``; ``Sigma_w`` (6, 6) or (B, 6, 6) the white twist noise
         covariance in [v; w] order; Q = dt^2 Sigma_w (first order in dt; docs/conventions.md).
+        ``measured`` False: the twist is a stand-in, not the autopilot's (stale telemetry), so
+        a model of the input's error ("twist-bias") does not apply it.
         """
         dt = float(dt)
         if not (dt >= 0.0 and math.isfinite(dt)):
@@ -182,7 +184,7 @@ class TagEKF:
         Sw = np.asarray(Sigma_w, dtype=float)
         if Sw.shape not in ((6, 6), (B, 6, 6)):
             raise ValueError(f"predict: Sigma_w must be (6, 6) or ({B}, 6, 6), got {Sw.shape}")
-        self.propagation.predict(self, dt, xi, Sw)
+        self.propagation.predict(self, dt, xi, Sw, bool(measured))
 
     # ------------------------------------------------------------------ update
     def _check_known(self, ids) -> None:
