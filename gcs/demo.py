@@ -29,6 +29,12 @@ def configure(parser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", dest="json_out", default=None, help="also write the summary as JSON to this file")
     parser.add_argument("--plot", default="tagnav-demo.png", help="PNG of the flight (empty string: no plot)")
+    parser.add_argument("--link", choices=["none", "wifi", "radio", "lossy"], default="none",
+                        help="emulated link between vehicle and service: wifi (30 +/- 8 ms, 1 %% loss), radio "
+                             "(57.6 kbit/s telemetry, 150 ms, 3 %% loss; video on 20 ms WiFi), lossy (10 %% bursts)")
+    parser.add_argument("--flavour", choices=["ardupilot", "px4"], default=None,
+                        help="fake autopilot with this autopilot's time rules (default: ArduPilot heartbeat, "
+                             "estimates fused at their own timestamp)")
 
 
 def free_port(kind=socket.SOCK_DGRAM) -> int:
@@ -39,8 +45,12 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
 
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
         config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
-        startup_timeout: float = 30.0, log=print, monitor=None, subscribe=()) -> dict:
+        startup_timeout: float = 30.0, log=print, monitor=None, subscribe=(), link: str | None = None,
+        flavour: str | None = None) -> dict:
     """Run one demo flight; returns dict(vehicle=summary, trace=..., service=status, ...).
+
+    ``link``: an emulated link profile (link.fakevehicle.netem) between vehicle and service;
+    ``flavour``: the fake autopilot's heartbeat and time rules (None: ideal time rules).
 
     ``subscribe``: bus topics to collect, from a separate Zenoh client session connected to
     the service, as ``result["bus"][topic]`` (lists of payloads).
@@ -86,6 +96,10 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
            "--bus-connect", f"tcp/127.0.0.1:{bus_port}", *vehicle_args]
     if install:
         cmd += ["--install", install]
+    if link and link != "none":
+        cmd += ["--link", link]
+    if flavour:
+        cmd += ["--flavour", flavour, "--time-rules", flavour]
     log(f"flying {scenario} for {duration:.0f} s with the {mode} filter ... "
         f"(watch it: tagnav echo --connect tcp/127.0.0.1:{bus_port} pose)")
     t0 = time.monotonic()
@@ -140,6 +154,14 @@ def summary_table(res: dict) -> str:
         ("tags used / gated / unknown", f"{s['core']['tags_used']} / {s['core']['tags_gated']} / {s['core']['tags_unknown']}"),
         ("state after the last frame, resets", f"{s['state']}, reset_counter {s['reset_counter']}"),
     ]
+    ap, ln = v.get("autopilot") or {}, v.get("link")
+    if ap and ap.get("time_rules") != "ideal":
+        rows.append((f"at the autopilot's time ({ap['time_rules']}): RMSE / wrong time",
+                     f"{f(ap.get('position_rmse_m'), '{:.3f} m')} / {ap.get('wrong_time')} of {v.get('estimates', 0)}"))
+    if ln:
+        m = ln["mavlink"]
+        rows.append((f"link {ln['profile']}: telemetry up / down", f"{m['up']['bytes_per_s_in']:.0f} / "
+                     f"{m['down']['bytes_per_s_in']:.0f} B/s, lost {m['up']['lost'] + m['down']['lost']}"))
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"  {k.ljust(w)}  {val}" for k, val in rows)
 
@@ -195,7 +217,8 @@ def run(args) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed)
+        res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
+                  link=args.link, flavour=args.flavour)
     except (RuntimeError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

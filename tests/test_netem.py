@@ -198,6 +198,7 @@ def test_answers_go_back_to_the_sender_through_the_down_link():
     th = threading.Thread(target=echo, daemon=True)
     th.start()
     client = _sink()
+    client.settimeout(1.0)
     rtts = []
     with UdpRelay(server.getsockname(), LinkModel(delay_ms=20.0), LinkModel(delay_ms=40.0), seed=7) as relay:
         for k in range(20):
@@ -250,3 +251,16 @@ def test_emulated_link_relays_video_and_mavlink():
     assert len(got_v) == st["video"]["up"]["forwarded"] >= 180
     d = np.array([(r - s) * 1e3 for _, s, r, _ in got_v])
     assert d.min() >= 30.0 - 5 * 8.0 and np.median(d) >= 25.0
+
+
+def test_jitter_is_the_same_for_dense_and_sparse_streams():
+    """Correlated jitter: the FIFO does not make a busy direction slower than a quiet one."""
+    m = LinkModel(delay_ms=30.0, jitter_ms=8.0)
+    for period_s in (0.005, 0.25):
+        ch = _Channel(m, random.Random(9))
+        d = np.array([(ch.schedule(60, k * period_s) - k * period_s) * 1e3 for k in range(4000)])
+        assert 28.0 <= d.mean() <= 33.5, (period_s, d.mean())
+        assert 5.0 <= d.std() <= 10.0
+    ind = _Channel(LinkModel(delay_ms=30.0, jitter_ms=8.0, jitter_tau_ms=0.0), random.Random(9))
+    d = np.array([(ind.schedule(60, k * 0.005) - k * 0.005) * 1e3 for k in range(4000)])
+    assert d.mean() > 32.0       # independent jitter behind a FIFO: a dense stream waits for the slower ones

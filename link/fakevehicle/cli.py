@@ -15,7 +15,23 @@ def configure(parser) -> None:
     parser.add_argument("--video", default="udp://127.0.0.1:5600", help="where the H.264 stream goes")
     parser.add_argument("--duration", type=float, default=None, help="seconds to fly (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot")
+    parser.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot", help="the heartbeat's autopilot")
+    parser.add_argument("--time-rules", choices=["ideal", "px4", "ardupilot"], default="ideal",
+                        help="when the autopilot fuses an estimate: ideal (its usec as is), px4 (Timesync, "
+                             "TIMESYNC requests at 10 Hz), ardupilot (jitter correction, VISO_DELAY_MS)")
+    parser.add_argument("--ev-delay-ms", type=float, default=None,
+                        help="EKF2_EV_DELAY (px4, default 0) or VISO_DELAY_MS (ardupilot, default 10)")
+    parser.add_argument("--link", choices=["none", "wifi", "radio", "lossy"], default="none",
+                        help="emulate this link between vehicle and service (loopback relay)")
+    parser.add_argument("--camera-pts-offset", type=float, default=None, metavar="S",
+                        help="camera PTS = vehicle clock + S seconds (e.g. 3600)")
+    parser.add_argument("--camera-pts-start", type=float, default=None, metavar="S",
+                        help="camera PTS on its own clock starting at S at the first frame (0: like GStreamer)")
+    parser.add_argument("--camera-drift-ppm", type=float, default=None, help="camera clock drift against the vehicle's")
+    parser.add_argument("--reboot", type=float, action="append", default=[], metavar="T",
+                        help="reboot the autopilot at flight time T (boot clock back to 0); repeatable")
+    parser.add_argument("--reboot-silence", type=float, default=0.5, metavar="S",
+                        help="seconds without telemetry or video after a reboot")
     parser.add_argument("--bus-connect", action="append", default=[], help="Zenoh endpoint to publish truth on (e.g. tcp/127.0.0.1:7447)")
     parser.add_argument("--vehicle-id", default="drone1")
     parser.add_argument("--report", default=None, help="write the summary and per-estimate trace as JSON here")
@@ -39,7 +55,11 @@ def run(args) -> int:
     host_port = args.mavlink.split(":", 1)[1].rsplit(":", 1)
     opts = VehicleOptions(mavlink_url=args.mavlink, video_url=args.video, install_level=args.install, seed=args.seed,
                           flavour=args.flavour, duration=args.duration, vehicle_id=args.vehicle_id, bus=bus,
-                          corrupt_target=(host_port[0], int(host_port[1])))
+                          corrupt_target=(host_port[0], int(host_port[1])), time_rules=args.time_rules,
+                          ev_delay_ms=args.ev_delay_ms, link=None if args.link == "none" else args.link,
+                          camera_pts_offset_s=args.camera_pts_offset, camera_pts_start_s=args.camera_pts_start,
+                          camera_drift_ppm=args.camera_drift_ppm, reboots=tuple(args.reboot),
+                          reboot_silence_s=args.reboot_silence)
     try:
         fv = FakeVehicle(sc, opts)
     except ValueError as exc:

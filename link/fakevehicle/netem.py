@@ -9,8 +9,13 @@ MAVLink flows both ways through one relay; video only flows up).
 
 Each direction has its own :class:`LinkModel`:
 
-- ``delay_ms`` + ``jitter_ms``: one-way propagation delay, normal around the mean,
-  clipped at 0 (``tc netem delay 30ms 8ms distribution normal``);
+- ``delay_ms`` + ``jitter_ms``: one-way delay, normal around the mean, clipped at 0
+  (``tc netem delay 30ms 8ms distribution normal``). The jitter is correlated in time
+  (a Gauss-Markov process with time constant ``jitter_tau_ms``, like the ``correlation``
+  of netem but per second rather than per packet): datagrams close in time see about the
+  same delay, so a dense stream (telemetry at 150 messages/s) and a sparse one (a few
+  commands a second) have the same mean delay, as on a real link where the jitter comes
+  from the medium, not from each datagram. ``jitter_tau_ms`` 0: independent per datagram;
 - ``loss``: independent datagram loss, or Gilbert-Elliott bursts with ``burst_loss``
   (loss probability in the bad state) and ``burst_len`` (mean datagrams a burst lasts):
   the mean loss is then ``loss`` and bursts have the given length;
@@ -46,6 +51,7 @@ class LinkModel:
 
     delay_ms: float = 0.0
     jitter_ms: float = 0.0
+    jitter_tau_ms: float = 50.0
     loss: float = 0.0
     burst_len: float = 0.0         # > 1: losses come in Gilbert-Elliott bursts of this mean length
     burst_loss: float = 1.0        # loss probability inside a burst
@@ -56,7 +62,7 @@ class LinkModel:
     reorder_gap_ms: float = 20.0
 
     def __post_init__(self):
-        for name in ("delay_ms", "jitter_ms", "rate_bps", "queue_ms", "reorder_gap_ms", "burst_len"):
+        for name in ("delay_ms", "jitter_ms", "jitter_tau_ms", "rate_bps", "queue_ms", "reorder_gap_ms", "burst_len"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"LinkModel.{name}: expected a finite number >= 0, got {v!r}")
@@ -142,6 +148,8 @@ class _Channel:
         self._tokens = float(model.burst_bytes)
         self._bucket_t: float | None = None
         self._last_due = -math.inf
+        self._jit = 0.0              # the jitter process, ms
+        self._jit_t: float | None = None
         # Gilbert-Elliott: P(bad -> good) = 1 / burst_len; P(good -> bad) such that the stationary
         # loss is m.loss = pi_bad * burst_loss.
         if model.burst_len:
@@ -159,6 +167,17 @@ class _Channel:
                 self._bad = True
             return self._bad and self.rng.random() < m.burst_loss
         return m.loss > 0 and self.rng.random() < m.loss
+
+    def _jitter(self, now: float) -> float:
+        """Gauss-Markov (Ornstein-Uhlenbeck) jitter sampled at ``now``: stationary sd ``jitter_ms``."""
+        m = self.m
+        if not m.jitter_tau_ms or self._jit_t is None:
+            self._jit = self.rng.gauss(0.0, m.jitter_ms)
+        else:
+            a = math.exp(-max(0.0, now - self._jit_t) * 1e3 / m.jitter_tau_ms)
+            self._jit = a * self._jit + m.jitter_ms * math.sqrt(max(0.0, 1.0 - a * a)) * self.rng.gauss(0.0, 1.0)
+        self._jit_t = now
+        return self._jit
 
     def schedule(self, size: int, now: float) -> float | None:
         """Departure time of a datagram of ``size`` bytes arriving at ``now`` (s), None when dropped."""
@@ -183,7 +202,7 @@ class _Channel:
             self._tokens -= size     # may go negative: the debt is the queue in front of the next one
             st.max_queue_ms = max(st.max_queue_ms, wait * 1e3)
             t = now + wait
-        d = m.delay_ms + (self.rng.gauss(0.0, m.jitter_ms) if m.jitter_ms else 0.0)
+        d = m.delay_ms + (self._jitter(now) if m.jitter_ms else 0.0)
         due = t + max(0.0, d) * 1e-3
         if m.reorder and self.rng.random() < m.reorder:
             st.reordered += 1

@@ -276,6 +276,17 @@ class FaultSpec:
     tag_moves: tuple[tuple[float, int, np.ndarray], ...] = ()   # (t, tag_id, xi (6,) world, left)
     corrupt_packet_rate: float = 0.0
     clock_jumps: tuple[tuple[float, float], ...] = ()           # (t, dt): vehicle clock jumps by dt
+    reboots: tuple[float, ...] = ()                              # t: the autopilot reboots, boot clock back to 0
+
+
+@dataclass(frozen=True)
+class CameraClockSpec:
+    """The camera's PTS clock (link.fakevehicle.streamer.CameraClock): offset from the vehicle clock,
+    or an independent clock starting at ``start_s``, drifting by ``drift_ppm``."""
+
+    offset_s: float = 0.0
+    start_s: float | None = None
+    drift_ppm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -303,6 +314,7 @@ class Scenario:
     sigma_px: float = 1.0
     install: dict[str, InstallSpec] = field(default_factory=dict)
     faults: FaultSpec = field(default_factory=FaultSpec)
+    camera_clock: CameraClockSpec = field(default_factory=CameraClockSpec)
     mount_error: np.ndarray = field(default_factory=lambda: np.zeros(6))
     P0: np.ndarray = field(default_factory=lambda: np.diag([0.05 ** 2] * 3 + [math.radians(2.0) ** 2] * 3))
     imperfections: tuple[str, ...] = ()
@@ -570,14 +582,27 @@ def parse_scenario(text: str, path) -> Scenario:
     rate = f.get("corrupt_packet_rate", 0.0, float)
     if not 0.0 <= rate <= 1.0:
         raise f.err("corrupt_packet_rate", f"must be in [0, 1], got {rate}")
+    reboots = f.get("reboots", [])
+    if not (isinstance(reboots, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                and 0 < x < duration for x in reboots)):
+        raise f.err("reboots", f"expected a list of flight times in (0, duration = {duration}), got {reboots!r}")
     faults = FaultSpec(_intervals(f, "video_dropouts", duration), _intervals(f, "telemetry_losses", duration),
-                       tuple(moves), rate, tuple(jumps))
+                       tuple(moves), rate, tuple(jumps), tuple(sorted(float(x) for x in reboots)))
     f.done()
+    cc = top.sub("camera_clock")
+    start = cc.get("start_s", None)
+    if start is not None and not (isinstance(start, (int, float)) and not isinstance(start, bool) and start >= 0):
+        raise cc.err("start_s", f"expected a time >= 0 (s), got {start!r}")
+    drift = cc.get("drift_ppm", 0.0, float)
+    if abs(drift) > 1000:
+        raise cc.err("drift_ppm", f"expected within +/-1000 ppm, got {drift}")
+    camera_clock = CameraClockSpec(cc.get("offset_s", 0.0, float), None if start is None else float(start), drift)
+    cc.done()
     top.done()
     return Scenario(name=name, path=path, description=description, tagmap=tagmap, camera=camera, T_cv=T_cv,
                     trajectory=trajectory, duration=duration, rate_hz=rate_hz, twist_rate_hz=twist_rate_hz,
                     sigma_v=sigma_v, sigma_w=sigma_w, sigma_px=sigma_px, install=install, faults=faults,
-                    mount_error=mount_error, P0=np.diag(p0 * p0), imperfections=tuple(imperfections),
+                    camera_clock=camera_clock, mount_error=mount_error, P0=np.diag(p0 * p0), imperfections=tuple(imperfections),
                     map_path=map_path, camera_path=cam_path)
 
 

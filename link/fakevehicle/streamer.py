@@ -8,9 +8,12 @@ Frames are encoded with FFmpeg (PyAV, libx264 when the build has it) in low-dela
 - ``container="rtp"``: RTP with the H.264 payload format of RFC 6184 (single NAL units and
   FU-A fragments, payload type 96), ``sdp()`` gives the matching session description.
 
-The capture time on the vehicle clock travels in the stream's own timestamps: the PES PTS
-(90 kHz, 33-bit wrap) for MPEG-TS, the RTP timestamp (90 kHz, 32-bit wrap) for RTP, so the
-receiver (``link.video``) recovers it exactly (to 1/90 ms) without a side channel.
+The capture time travels in the stream's own timestamps: the PES PTS (90 kHz, 33-bit wrap)
+for MPEG-TS, the RTP timestamp (90 kHz, 32-bit wrap) for RTP. By default it is the capture
+time on the vehicle clock, so the receiver (``link.video``) recovers it exactly (to 1/90 ms)
+without a side channel. A :class:`CameraClock` puts it on a camera's own clock instead, as
+real cameras do: another epoch (GStreamer starts at 0, IP cameras at their own) and an
+oscillator that drifts (ppm) against the vehicle's.
 
 Fault injection (used by the fake vehicle's dropout scenarios): while ``muted`` is true frames
 are encoded but not transmitted, as in a radio dropout, so the receiver sees a real gap in
@@ -37,6 +40,45 @@ PTS_HZ = 90_000
 def capture_us_to_pts(capture_time_us: int) -> int:
     """Vehicle-clock microseconds -> 90 kHz stream ticks (unwrapped; the wire keeps 33/32 bits)."""
     return (int(capture_time_us) * 9 + 50) // 100  # nearest tick
+
+
+class CameraClock:
+    """The clock a camera stamps PTS with, as a function of the vehicle's.
+
+    ``offset_s``: PTS = vehicle clock + offset (e.g. +3600 s); ``start_s``: an independent
+    clock that reads ``start_s`` at the first frame (0: GStreamer's running time) and keeps
+    running through vehicle clock jumps and reboots; ``drift_ppm``: the camera's
+    oscillator runs that much fast (negative: slow) against the true time since the first
+    frame. All zero / None: PTS is the vehicle clock itself.
+    """
+
+    def __init__(self, offset_s: float = 0.0, start_s: float | None = None, drift_ppm: float = 0.0):
+        for name, v in (("offset_s", offset_s), ("drift_ppm", drift_ppm)) + ((("start_s", start_s),) if start_s is not None else ()):
+            if not (isinstance(v, (int, float)) and np.isfinite(v)):
+                raise ValueError(f"CameraClock {name}: expected a finite number, got {v!r}")
+        if start_s is not None and start_s < 0:
+            raise ValueError(f"CameraClock start_s: expected >= 0 (PTS cannot be negative), got {start_s!r}")
+        if abs(drift_ppm) > 1000:
+            raise ValueError(f"CameraClock drift_ppm: expected within +/-1000 ppm, got {drift_ppm!r}")
+        self.offset_us = int(round(offset_s * 1e6))
+        self.start_us = None if start_s is None else int(round(start_s * 1e6))
+        self.drift = float(drift_ppm) * 1e-6
+        self._true0: int | None = None
+
+    @property
+    def independent(self) -> bool:
+        """True when PTS does not follow the vehicle clock (its jumps and reboots)."""
+        return self.start_us is not None
+
+    def pts_time_us(self, vehicle_us: int, true_us: int) -> int:
+        """PTS time (us) of a frame captured at ``vehicle_us`` on the vehicle clock / ``true_us`` true time."""
+        if self._true0 is None:
+            self._true0 = int(true_us)
+        elapsed = int(true_us) - self._true0
+        drift_us = int(round(elapsed * self.drift))
+        if self.start_us is not None:
+            return self.start_us + elapsed + drift_us
+        return int(vehicle_us) + self.offset_us + drift_us
 
 
 def pick_h264_encoder() -> str:

@@ -2,12 +2,26 @@
 like a real drone, and checks every estimate the service sends back against the truth.
 
 Clocks: the vehicle clock is microseconds since this object's "boot" (plus any injected
-clock jump); flight time t = 0 at :meth:`FakeVehicle.start`. Video frames carry their capture
-time on the vehicle clock in the stream timestamps; the autopilot side (MAVSDK) stamps its
-messages with the same clock and answers TIMESYNC with it.
+clock jump; a reboot sets it back to 0); flight time t = 0 at :meth:`FakeVehicle.start`.
+Video frames carry their capture time in the stream timestamps, on the vehicle clock or on a
+camera clock of its own (``camera_clock`` in the scenario, ``camera_*`` options: another
+epoch, drift); the autopilot side (MAVSDK) stamps its messages with the vehicle clock and
+answers TIMESYNC with it.
+
+Scoring: every estimate is checked at two times, the sender's time of validity (``usec``
+read on the vehicle clock) and the time the autopilot fuses it at under its time rules
+(``time_rules``: ``ideal``, ``px4``, ``ardupilot``, see :mod:`link.fakevehicle.timerules`).
+An estimate is *at a wrong time* when that fusion time is more than ``wrong_time_ms`` off
+its true time of validity: the capture time of the frame its ``usec`` points at (the
+nearest frame within half a frame period; a coasting estimate between frames counts at its
+own ``usec``), or when its ``usec`` lies after its arrival (from the future).
+
+Link: with ``link`` (a :mod:`link.fakevehicle.netem` profile) MAVLink and video go through
+an emulated link on loopback (delay, jitter, loss, bandwidth) towards the given URLs.
 """
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import math
@@ -22,6 +36,7 @@ from estimator import lie
 from estimator.frames import map_to_ned
 from link.fakevehicle.render import Renderer
 from link.fakevehicle.scenario import Scenario, sample_tag_poses
+from link.fakevehicle.streamer import CameraClock
 
 log = logging.getLogger("tagnav.fakevehicle")
 
@@ -51,6 +66,22 @@ class Check:
     sigma_ned: np.ndarray    # 1-sigma of x, y, z from the sent covariance
     reset_counter: int
     message: str
+    t_assigned: float = math.nan       # flight time the autopilot fuses it at
+    t_arrival: float = math.nan
+    t_capture: float | None = None     # capture time of the frame usec points at
+    time_error_ms: float = 0.0         # fusion time - true time of validity
+    wrong_time: bool = False
+    assigned_position_error: np.ndarray | None = None   # estimate - truth at the fusion time
+    assigned_latency_ms: float = 0.0   # arrival - fusion time, what the autopilot compensates
+
+
+def _url_target(url: str, what: str) -> tuple[str, int]:
+    """``udpout:HOST:PORT``, ``udpout://HOST:PORT`` or ``udp://HOST:PORT`` -> (HOST, PORT)."""
+    rest = url.split("://", 1)[1] if "://" in url else url.split(":", 1)[1]
+    host, _, port = rest.rpartition(":")
+    if not port.isdigit() or not host:
+        raise ValueError(f"fake vehicle {what} url {url!r}: expected SCHEME:HOST:PORT or SCHEME://HOST:PORT")
+    return host, int(port)
 
 
 @dataclass
@@ -65,6 +96,15 @@ class VehicleOptions:
     vehicle_id: str = "drone1"
     bus: object | None = None                     # a link.bus.Bus to publish truth and checks on
     corrupt_target: tuple[str, int] | None = None  # where corrupted packets go (the service's port)
+    time_rules: str = "ideal"                     # when the autopilot fuses an estimate: ideal, px4, ardupilot
+    ev_delay_ms: float | None = None              # EKF2_EV_DELAY / VISO_DELAY_MS (default: the autopilot's)
+    wrong_time_ms: float = 20.0                   # fusion time this far off the truth: "at a wrong time"
+    link: str | None = None                       # emulated link profile (netem.PROFILES) or None
+    camera_pts_offset_s: float | None = None      # camera clock: None = the scenario's
+    camera_pts_start_s: float | None = None
+    camera_drift_ppm: float | None = None
+    reboots: tuple[float, ...] = ()               # flight times of extra reboots (with the scenario's)
+    reboot_silence_s: float = 0.5                 # the vehicle sends nothing for this long after a reboot
 
 
 class FakeVehicle:
@@ -109,6 +149,25 @@ class FakeVehicle:
         self.received = dict(VISION_POSITION_ESTIMATE=0, ODOMETRY=0, VISION_SPEED_ESTIMATE=0, STATUSTEXT=0)
         self.render_ms: list[float] = []
         self.frame_times: list[float] = []   # flight times of the frames streamed
+        cc = scenario.camera_clock
+        o = self.opt
+        self.camera_clock = CameraClock(
+            offset_s=cc.offset_s if o.camera_pts_offset_s is None else o.camera_pts_offset_s,
+            start_s=cc.start_s if o.camera_pts_start_s is None else o.camera_pts_start_s,
+            drift_ppm=cc.drift_ppm if o.camera_drift_ppm is None else o.camera_drift_ppm)
+        from link.fakevehicle.timerules import TimeRules
+        TimeRules(o.time_rules, o.ev_delay_ms)   # validate before anything starts
+        if o.link is not None:
+            from link.fakevehicle.netem import profile
+            profile(o.link)
+        if not o.reboot_silence_s >= 0:
+            raise ValueError(f"reboot_silence_s: expected >= 0, got {o.reboot_silence_s!r}")
+        self.reboot_plan = sorted(set(scenario.faults.reboots) | {float(t) for t in o.reboots})
+        self.reboot_times: list[float] = []   # flight times the reboots happened at
+        self._silent_until = -1.0
+        self._stream_lock = threading.Lock()
+        self.frames_dropped_by_reboot = 0
+        self.link = None
 
     def _renderer(self, T_it: dict) -> Renderer:
         tags = [(i, self.sc.tagmap[i].size, T_it[i]) for i in self.sc.tagmap.ids]
@@ -156,15 +215,33 @@ class FakeVehicle:
         return tr
 
     # ---------------------------------------------------------------- lifecycle
-    def start(self) -> None:
-        from link.fakevehicle.autopilot import FakeAutopilot
+    def _new_streamer(self):
         from link.fakevehicle.streamer import H264Streamer
 
         cam = self.sc.camera
-        self.streamer = H264Streamer(self.opt.video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz)
-        self.autopilot = FakeAutopilot(_mavsdk_url(self.opt.mavlink_url), system_id=1, flavour=self.opt.flavour,
+        return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz)
+
+    def start(self) -> None:
+        from link.fakevehicle.autopilot import FakeAutopilot
+
+        self._video_url = self.opt.video_url
+        mav_url = _mavsdk_url(self.opt.mavlink_url)
+        if self.opt.link is not None:
+            from link.fakevehicle.netem import EmulatedLink, profile
+
+            self.link = EmulatedLink(profile(self.opt.link), _url_target(self.opt.mavlink_url, "mavlink"),
+                                     _url_target(self.opt.video_url, "video"), seed=self.opt.seed).start()
+            scheme = mav_url.split("://", 1)[0]
+            mav_url = f"{scheme}://127.0.0.1:{self.link.mavlink_address[1]}"
+            vs = self.opt.video_url.split("://", 1)[0]
+            self._video_url = f"{vs}://127.0.0.1:{self.link.video_address[1]}"
+            log.info("link %s: MAVLink via 127.0.0.1:%d, video via 127.0.0.1:%d", self.opt.link,
+                     self.link.mavlink_address[1], self.link.video_address[1])
+        self.streamer = self._new_streamer()
+        self.autopilot = FakeAutopilot(mav_url, system_id=1, flavour=self.opt.flavour,
                                        truth=self._autopilot_truth, clock=self.true_clock_us,
-                                       on_vision=self._on_vision)
+                                       on_vision=self._on_vision, time_rules=self.opt.time_rules,
+                                       ev_delay_ms=self.opt.ev_delay_ms)
         self.autopilot.start()
         self._t0 = time.monotonic()
         self._threads = [threading.Thread(target=self._camera_loop, name="fake-camera", daemon=True),
@@ -190,7 +267,10 @@ class FakeVehicle:
         if self.autopilot is not None:
             self.autopilot.stop(timeout=timeout)
         if self.streamer is not None:
-            self.streamer.close()
+            with self._stream_lock:
+                self.streamer.close()
+        if self.link is not None:
+            self.link.stop()
 
     # ---------------------------------------------------------------- loops
     def _in(self, intervals, t: float) -> bool:
@@ -208,9 +288,13 @@ class FakeVehicle:
             if t > self.duration:
                 break
             k = int(t / period) + 1  # skip frames we are late for, as a real camera would
+            true_us = self.true_clock_us()
             capture_us = self.vehicle_time_us()
             if self._in(self.sc.faults.video_dropouts, t):
                 self.frames_dropped_by_fault += 1
+                continue
+            if t < self._silent_until:
+                self.frames_dropped_by_reboot += 1
                 continue
             renderer = [r for (tm, r) in self._renderers if tm <= t][-1]
             tr = self.truth(t)
@@ -218,9 +302,11 @@ class FakeVehicle:
             img = renderer.render(tr["T_vi"])
             self.render_ms.append((time.perf_counter() - t_r) * 1e3)
             try:
-                self.streamer.send(img, capture_us)
+                with self._stream_lock:
+                    self.streamer.send(img, self.camera_clock.pts_time_us(capture_us, true_us))
                 self.frames_sent += 1
-                self.frame_times.append(t)
+                with self._lock:
+                    self.frame_times.append(t)
             except OSError as exc:  # nobody listening yet (ICMP unreachable): a real link drops it too
                 log.debug("video send: %s", exc)
             if self.opt.bus is not None and k % 3 == 0:
@@ -235,11 +321,15 @@ class FakeVehicle:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         loss_on = False
         next_corrupt = 0.0
+        reboots = list(self.reboot_plan)
         while not self._stop.is_set():
             t = self.flight_time()
             if t > self.duration:
                 break
-            loss = self._in(f.telemetry_losses, t)
+            while reboots and reboots[0] <= t:
+                reboots.pop(0)
+                self._reboot(t)
+            loss = self._in(f.telemetry_losses, t) or t < self._silent_until
             if loss != loss_on and self.autopilot is not None:
                 self.autopilot.set_telemetry_loss(loss)
                 loss_on = loss
@@ -266,6 +356,20 @@ class FakeVehicle:
         if sock is not None:
             sock.close()
 
+    def _reboot(self, t: float) -> None:
+        """Autopilot reboot at flight time t: boot clock back to 0, time filters reset, silent for a while."""
+        self._silent_until = t + self.opt.reboot_silence_s
+        self._clock_offset_us = -self.true_clock_us()
+        self.autopilot.reboot(self._clock_offset_us * 1e-6)
+        if not self.camera_clock.independent:
+            # PTS on the vehicle clock goes back with it: the camera pipeline restarts (new stream)
+            with self._stream_lock:
+                old, self.streamer = self.streamer, self._new_streamer()
+            old.close()
+        with self._lock:
+            self.reboot_times.append(t)
+        log.info("reboot at t = %.1f s: vehicle clock back to 0, silent for %.1f s", t, self.opt.reboot_silence_s)
+
     # ---------------------------------------------------------------- what comes back
     def _on_vision(self, report) -> None:
         """Called by the autopilot side for every estimate the service sends (decoded by MAVSDK)."""
@@ -280,14 +384,35 @@ class FakeVehicle:
         pos = np.asarray(est.position_ned, dtype=float)
         yaw_err = math.degrees(float(_wrap(est.rpy[2] - tr["rpy"][2])))
         cov = np.asarray(est.covariance, dtype=float) if est.covariance is not None else np.full((6, 6), np.nan)
+        arrival_us = int(report.fields.get("_arrival_us", now))
+        assigned_us = int(report.fields.get("_assigned_us", usec))
+        t_arr, t_asg = self.flight_time(arrival_us), self.flight_time(assigned_us)
+        t_cap = self._capture_near(t)
+        t_ref = t if t_cap is None else t_cap
+        time_err_ms = (t_asg - t_ref) * 1e3
+        wrong = abs(time_err_ms) > self.opt.wrong_time_ms or t > t_arr + 1e-3
         chk = Check(t=t, usec=usec, position_ned=pos, true_position_ned=tr["position_ned"], yaw_error_deg=yaw_err,
                     latency_ms=(now - usec) * 1e-3, sigma_ned=np.sqrt(np.abs(np.diag(cov)[:3])),
-                    reset_counter=int(est.reset_counter or 0), message=name)
+                    reset_counter=int(est.reset_counter or 0), message=name, t_assigned=t_asg, t_arrival=t_arr,
+                    t_capture=t_cap, time_error_ms=time_err_ms, wrong_time=bool(wrong),
+                    assigned_position_error=pos - self.truth(t_asg)["position_ned"],
+                    assigned_latency_ms=(arrival_us - assigned_us) * 1e-3)
         with self._lock:
             self.checks.append(chk)
         if self.opt.bus is not None and name == "VISION_POSITION_ESTIMATE":
             self._publish("check", dict(time_us=usec, t=t, error_m=float(np.linalg.norm(pos - tr["position_ned"])),
                                         yaw_error_deg=yaw_err, latency_ms=chk.latency_ms))
+
+    def _capture_near(self, t: float) -> float | None:
+        """Flight time of the streamed frame nearest t, if within half a frame period."""
+        with self._lock:
+            ft = self.frame_times
+            i = bisect.bisect_left(ft, t)
+            near = [ft[j] for j in (i - 1, i) if 0 <= j < len(ft)]
+        if not near:
+            return None
+        best = min(near, key=lambda x: abs(x - t))
+        return best if abs(best - t) <= 0.5 / self.sc.rate_hz + 1e-3 else None
 
     def _publish(self, topic: str, payload: dict) -> None:
         try:
@@ -302,11 +427,23 @@ class FakeVehicle:
             checks = [c for c in self.checks if c.message == "VISION_POSITION_ESTIMATE"]
         flown = min(self.duration, self.flight_time()) if self._t0 else 0.0
         expected = self.frames_sent
+        cc = self.camera_clock
         out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
                    frames_sent=self.frames_sent, frames_dropped_by_fault=self.frames_dropped_by_fault,
+                   frames_dropped_by_reboot=self.frames_dropped_by_reboot,
                    received=dict(self.received), corrupt_packets_sent=self.corrupt_sent,
                    statustexts=self._statustexts()[-20:],
-                   render_ms_p50=float(np.median(self.render_ms)) if self.render_ms else None)
+                   render_ms_p50=float(np.median(self.render_ms)) if self.render_ms else None,
+                   flavour=self.opt.flavour, time_rules=self.opt.time_rules,
+                   camera_clock=dict(offset_s=cc.offset_us / 1e6, start_s=None if cc.start_us is None else cc.start_us / 1e6,
+                                     drift_ppm=cc.drift * 1e6),
+                   # the vehicle clock is CLOCK_MONOTONIC - boot + offset: lets a peer on this machine
+                   # compute the true offset of its own monotonic clock to the vehicle's
+                   clock=dict(boot_monotonic_s=self._boot, t0_monotonic_s=self._t0, offset_us=self._clock_offset_us),
+                   link=self.link.stats() if self.link is not None else None,
+                   reboot_times=list(self.reboot_times))
+        if self.autopilot is not None:
+            out["autopilot_counters"] = self.autopilot.counters.as_dict()
         if not checks:
             out.update(estimates=0, estimate_ratio=0.0)
             return out
@@ -332,6 +469,44 @@ class FakeVehicle:
             reset_counter_max=int(max(c.reset_counter for c in checks)),
             settle_s=settle_s,
         )
+        out["autopilot"] = self._autopilot_summary(checks, use)
+        out["reboots"] = self._reboot_summary(checks)
+        return out
+
+    def _autopilot_summary(self, checks: list, use: list) -> dict:
+        """Errors as the autopilot fuses them: at its time (time rules), wrong times, its latency."""
+        err = np.array([c.assigned_position_error for c in use])
+        terr = np.abs([c.time_error_ms for c in checks])
+        lat = np.array([c.assigned_latency_ms for c in checks])
+        wrong = sum(c.wrong_time for c in checks)
+        ts = self.autopilot.time_status() if self.autopilot is not None else {}
+        conv = ts.get("converged_at_us")
+        return dict(
+            time_rules=self.opt.time_rules, wrong_time_ms=self.opt.wrong_time_ms,
+            position_rmse_m=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
+            position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
+            wrong_time=int(wrong), wrong_time_ratio=wrong / len(checks),
+            from_the_future=int(sum(c.t > c.t_arrival + 1e-3 for c in checks)),
+            time_error_ms_p50=float(np.percentile(terr, 50)), time_error_ms_p95=float(np.percentile(terr, 95)),
+            latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
+            converged_at_s=None if conv is None else self.flight_time(conv), **{
+                k: v for k, v in ts.items() if k not in ("converged_at_us", "flavour")})
+
+    def _reboot_summary(self, checks: list) -> list[dict]:
+        """Per reboot: the first estimate on the new clock (s after the reboot), the worst error in the next 5 s."""
+        out = []
+        with self._lock:
+            times = list(self.reboot_times)
+        for k, t_r in enumerate(times):
+            t_next = times[k + 1] if k + 1 < len(times) else math.inf
+            after = [c for c in checks if t_r <= c.t_arrival < t_next]
+            new_clock = [c for c in after if t_r <= c.t <= c.t_arrival + 1e-3]
+            window = [c for c in after if c.t_arrival < t_r + 5.0]
+            errs = [float(np.linalg.norm(c.assigned_position_error)) for c in window]
+            out.append(dict(t=t_r, first_estimate_s=(new_clock[0].t_arrival - t_r) if new_clock else None,
+                            estimates_in_5s=len(window), old_clock_estimates=len(after) - len(new_clock),
+                            wrong_time_in_5s=int(sum(c.wrong_time for c in window)),
+                            max_error_5s_m=max(errs) if errs else None))
         return out
 
     def _statustexts(self) -> list[str]:
@@ -344,7 +519,8 @@ class FakeVehicle:
             checks = [c for c in self.checks if c.message == "VISION_POSITION_ESTIMATE"]
         return dict(t=[c.t for c in checks], usec=[c.usec for c in checks], est=[c.position_ned.tolist() for c in checks],
                     truth=[c.true_position_ned.tolist() for c in checks], sigma=[c.sigma_ned.tolist() for c in checks],
-                    latency_ms=[c.latency_ms for c in checks])
+                    latency_ms=[c.latency_ms for c in checks], t_assigned=[c.t_assigned for c in checks],
+                    time_error_ms=[c.time_error_ms for c in checks], wrong_time=[c.wrong_time for c in checks])
 
     def write_report(self, path) -> None:
         with open(path, "w") as f:
