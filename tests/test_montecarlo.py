@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator.stats import nees_band
 from tools import montecarlo as mc
 
 REPO = Path(__file__).resolve().parents[1]
@@ -190,7 +191,7 @@ def test_perfect_map_filters_agree_and_are_consistent(tmp_path):
     np.testing.assert_allclose(res["per_iteration"]["schmidt"]["rmse"], ekf["rmse"], rtol=1e-9)
     assert np.median(tie["rmse"]) < 0.05 and not tie["diverged"].any()
     # average NEES over runs and steps: inside the 95 % band of chi2(6 N K) / (N K)-ish limits
-    band = mc.chi2_band(6, N)
+    band = nees_band(6, N)
     per_step = res["series"]["tie"]["nees_mean"][30:]
     assert band[0] < np.mean(per_step) < band[1] * 1.2, np.mean(per_step)
     assert np.mean((per_step > band[0]) & (per_step < band[1])) > 0.8
@@ -204,10 +205,10 @@ def test_installation_error_hurts_the_ekf_more():
     assert np.median(ekf) > 0.1                    # 5 cm / 5 deg tags do move the EKF by decimetres
 
 
-def test_chi2_band():
-    lo, hi = mc.chi2_band(6, 1)
+def test_nees_band():
+    lo, hi = nees_band(6, 1)
     assert lo == pytest.approx(1.2373, abs=1e-3) and hi == pytest.approx(14.449, abs=1e-3)
-    lo, hi = mc.chi2_band(6, 200)
+    lo, hi = nees_band(6, 200)
     assert lo == pytest.approx(5.52, abs=0.02) and hi == pytest.approx(6.49, abs=0.02)
 
 

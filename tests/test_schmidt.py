@@ -238,11 +238,11 @@ def test_nees_corner_consider_consistent_where_first_order_is_not(case):
     """100 runs of 600 steps, every tag turned by 5 deg about its normal (and shifted 5 cm in
     its plane): Schmidt with consider="pose" (first order, eq. [18b]) is above the 95 % band,
     with consider="corners" (second-order moments of the corners) inside it."""
-    from tools.montecarlo import chi2_band
+    from estimator.stats import nees_band
 
     B, n = 100, 600
     fl = simulate_flights(SC, tag_frame_level(SC, *CASES[case]), n, B, seed=5)
-    lo, hi = chi2_band(6, B)
+    lo, hi = nees_band(6, B)
     nees = {c: _nees_and_rmse(FilterConfig(mode="schmidt", consider=c, gating=False, nis=False), fl, B, n)
             for c in ("pose", "corners")}
     assert nees["pose"][0] > hi, nees
@@ -360,14 +360,14 @@ def test_nees_consistent_with_mount_consider_state():
     """100 runs of 150 steps (SLS, all-low tags) with a mount error e_m ~ N(0, Sigma_m) in the
     truth: the Schmidt filter told Sigma_m has its average NEES inside the 95 % band of 100
     runs, the one that assumes a perfect mount is above it; and its RMSE is not worse."""
-    from tools.montecarlo import chi2_band
+    from estimator.stats import nees_band
 
     B, n = 100, 150
     fl = _mount_flight(n, B, "all-low", seed=21)
     res = {}
     for name, Sm in (("perfect mount", None), ("mount consider", SIGMA_MOUNT)):
         res[name] = _nees_and_rmse(FilterConfig(mode="schmidt", Sigma_mount=Sm, gating=False, nis=False), fl, B, n)
-    lo, hi = chi2_band(6, B)
+    lo, hi = nees_band(6, B)
     assert res["perfect mount"][0] > hi, res
     assert lo < res["mount consider"][0] < hi, res
     assert res["mount consider"][1] <= res["perfect mount"][1] * 1.02, res
@@ -387,9 +387,9 @@ def test_nees_variants_name_the_first_order_tag_model_as_the_cause():
     def nees(name, m, update="linear"):
         return nees_and_rmse(SC, FilterConfig(gating=False, nis=False, **FILTERS[m]), v[name][0], update=update)[0]
 
-    from tools.montecarlo import chi2_band
+    from estimator.stats import nees_band
 
-    lo, hi = chi2_band(6, 40)
+    lo, hi = nees_band(6, 40)
     first, first_lin = nees("as simulated", "schmidt-pose"), nees("tags moved to first order", "schmidt-pose")
     corners = nees("as simulated", "schmidt")
     assert first > 1.5 * hi and first_lin < 0.6 * first and lo < corners < hi, (first, first_lin, corners)

@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from estimator.stats import nees_band
+
 EXPERIMENTS = {"SLS": "sls", "3DC": "3dc", "SLL": "sll"}
 PAPER_LEVELS = ("single-low", "single-high", "all-low", "all-high")
 DIVERGENCE_M = 5.0          # the paper's divergence threshold on the position RMSE
@@ -389,13 +391,6 @@ def improvement_pct(ref: dict, new: dict) -> dict:
     return {k: (100.0 * (ref[k] - new[k]) / ref[k] if ref[k] > 0 else 0.0) for k in ("median", "max", "iqr", "mean")}
 
 
-def chi2_band(dof_per_run: int, runs: int, prob: float = 0.95) -> tuple[float, float]:
-    """Band of the average NEES over ``runs`` runs: chi2.ppf([(1-p)/2, (1+p)/2], dof*runs) / runs
-    (:func:`estimator.stats.nees_band`)."""
-    from estimator.stats import nees_band
-    return nees_band(dof_per_run, runs, prob)
-
-
 def _jsonable(x):
     if isinstance(x, float) and not math.isfinite(x):
         return None
@@ -417,7 +412,7 @@ def cell_record(res: dict, with_iterations: bool = True) -> dict:
     rec["improvement_pct"] = improvement_pct(sm["ekf"], sm["tie"]) if "ekf" in sm and "tie" in sm else None
     rec["improvement_schmidt_pct"] = (improvement_pct(sm["tie"], sm["schmidt"])
                                       if "tie" in sm and "schmidt" in sm else None)
-    rec["nees_band_95"] = list(chi2_band(6, res["iterations"]))
+    rec["nees_band_95"] = list(nees_band(6, res["iterations"]))
     rec["updates"] = {m: {"tags_used": res.get(f"used_{m}", 0), "tags_gated": res.get(f"gated_{m}", 0)}
                       for m in rec["filters"]}
     if with_iterations:
