@@ -233,7 +233,7 @@ def smooth_flight(camera, tagmap: TagMap, T_cv, times, motions, observations, T_
             Tk, Tj = T[obs_k], T_tag[obs_j]
             p_map = np.einsum("oij,onj->oni", Tj[:, :3, :3], P_tag[obs_j]) + Tj[:, None, :3, 3]
             y, _, G = project_and_jacobian(Tk[:, None, :3, :3], Tk[:, None, :3, 3], p_map, T_cv[:3, :3],
-                                            T_cv[:3, 3], camera.K)
+                                           T_cv[:3, 3], camera.K)
             G = G.reshape(-1, 8, 6)
             Ep = G @ lie.adjoint(Tk, validate=False)
             nu = y_obs - y.reshape(-1, 8)
@@ -378,7 +378,6 @@ def audit_flight(camera, tagmap: TagMap, T_cv, frames, Sigma_w, sigma_px: float 
     filt = TagEKF(camera, tagmap, T_cv, cfg, batch=1)
     times, poses, motions, observations = [], [], [], []
     seen: dict[int, int] = {}
-    pending = []
     for k, fr in enumerate(frames):
         if not isinstance(fr, AuditFrame):
             raise ValueError(f"audit_flight: frame {k} is a {type(fr).__name__}, expected AuditFrame")

@@ -76,7 +76,7 @@ class _OracleEKF(TagEKF):
         B, M = self.batch, len(ids)
         p_mean = self.joint_tag_arrays(ids)[3]
         G = project_flat(Ts[:, :3, :3], Ts[:, :3, 3], p_mean.reshape(-1, 3), self.T_cv[:3, :3], self.T_cv[:3, 3],
-                          self.camera.K)[2].reshape(B, M, 4, 2, 6)
+                         self.camera.K)[2].reshape(B, M, 4, 2, 6)
         delta = lie.se3_log(T_hat @ lie.se3_inverse(Ts))
         self.T_vi = Ts.copy()
         res = super().update_joint(ids, y_meas - np.einsum("bmkij,bj->bmki", G, delta), vis)
@@ -119,7 +119,7 @@ def _enter_frame(f: TagEKF, ids, vis, Sigma):
     slot = f.find_slots(ids)
     T = f.T_vi
     y0, Z, G = project_flat(T[:, :3, :3], T[:, :3, 3], p_mean.reshape(-1, 3), f.T_cv[:3, :3], f.T_cv[:3, 3],
-                             f.camera.K)
+                            f.camera.K)
     front = (Z.reshape(B, M, 4) > f.config.min_depth).all(-1)
     cand = f.enter_tags(ids, slot, vis & front, T_bar, Sigma)
     f.slot_seen[np.nonzero(cand)[0], slot[cand]] = f.step_count + 1
@@ -383,7 +383,7 @@ def variant_flights(sc, fl: dict, seed: int = 0) -> dict:
     pm = p_bar + corner_displacement_moments(T_bar, Sigma, sizes)[0]
     Tt = fl["T_true"][1:]
     y0, _, G = project_flat(Tt[:, :3, :3], Tt[:, :3, 3], pm.reshape(-1, 3), sc.T_cv[:3, :3], sc.T_cv[:3, 3],
-                             sc.camera.K)
+                            sc.camera.K)
     n, M = len(Tt), len(p_bar)
     J = (G[..., :3] @ Tt[:, None, :3, :3]).reshape(n, M, 4, 2, 3)                 # d pixel / d p
     ylin = y0.reshape(n, 1, M, 4, 2) + np.einsum("nmkij,bmkj->nbmki", J, p_true - pm)

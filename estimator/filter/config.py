@@ -32,7 +32,7 @@ class FilterConfig:
     ``Sigma_mount`` (6, 6), "schmidt" only: prior covariance of the camera-mount error e_m,
     ``T_cv_true = exp(e_m^) T_cv`` (left perturbation in the camera frame, [rho; phi]), carried
     as one more consider state (docs/schmidt.md). None (default): no mount state, the filter
-    assumes a perfect mount (as before); zeros: the state is there with zero covariance,
+    assumes a perfect mount; zeros: the state is there with zero covariance,
     which gives the same numbers. ``consider``, "schmidt" only: what each tag's consider state
     is. "corners" (default): the world displacements of its four corners (12 per tag), with
     the mean and covariance of the exact exp(eps^) p - p (:func:`corner_displacement_moments`);

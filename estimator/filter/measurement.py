@@ -82,7 +82,7 @@ def measurement_model(T_vi, T_cv, camera: Camera, T_it, size):
     P = tag_corners(1.0) * size[..., None, None]                      # (..., 4, 3)
     p_map = np.einsum("...ij,...nj->...ni", T_it[..., :3, :3], P) + T_it[..., None, :3, 3]
     y, _, G = project_and_jacobian(T_vi[..., None, :3, :3], T_vi[..., None, :3, 3], p_map,
-                                    T_cv[:3, :3], T_cv[:3, 3], camera.K)
+                                   T_cv[:3, :3], T_cv[:3, 3], camera.K)
     G = G.reshape(G.shape[:-3] + (8, 6))
     Ad = lie.adjoint(T_vi, validate=False)
     Eprime = G @ Ad

@@ -280,10 +280,12 @@ class TagEKF:
         - with Lambda, beta summed over the used tags and 1 + L_p^T Lambda L_p = L_N L_N^T,
           X = L_N^-1 L_p^T: P+ = X^T X = (P^-1 + Lambda)^-1, which is what the Joseph form
           (1 - K G) P (1 - K G)^T + K R K^T of eq. [20c] equals with the optimal gain, and
-          dxi = K nu = P+ beta (eq. [20b]).
+          dxi = K nu = P+ beta (eq. [20b]);
+        - with propagation states (D > 6) the last step runs on the whole state's factor
+          P = L_x L_x^T, whose first six rows L_6 carry the pose: 1 + L_6^T Lambda L_6 (D x D).
 
         Returns None (the caller falls back to :meth:`update_reference`) when P is not
-        positive definite, so a singular P behaves exactly as before, and for batches smaller
+        positive definite, so a singular P takes the np.linalg path, and for batches smaller
         than ``FAST_MIN_BATCH`` (the live service's B = 1), where the entry-wise Cholesky's
         per-operation overhead costs more than np.linalg's per-matrix calls."""
         B, M = self.batch, len(ids)
@@ -303,7 +305,7 @@ class TagEKF:
             L_x = Lp
         T = self.T_vi
         y_pred, Zc, G = project_flat(T[:, :3, :3], T[:, :3, 3], p_flat, self.T_cv[:3, :3], self.T_cv[:3, 3],
-                                      self.camera.K)
+                                     self.camera.K)
         front = (Zc.reshape(B, M, 4) > cfg.min_depth).all(axis=-1)        # (B, M)
         behind = vis & ~front
         cand = vis & front
@@ -367,8 +369,8 @@ class TagEKF:
         # Predicted corners and Jacobians at the prior (eqs. [12]-[14]).
         T = self.T_vi
         y_pred, Zc, G = project_and_jacobian(T[:, None, None, :3, :3], T[:, None, None, :3, 3],
-                                              p_map[None], self.T_cv[:3, :3], self.T_cv[:3, 3],
-                                              self.camera.K)
+                                             p_map[None], self.T_cv[:3, :3], self.T_cv[:3, 3],
+                                             self.camera.K)
         front = (Zc > cfg.min_depth).all(axis=-1)                       # (B, M)
         behind = vis & ~front
         cand = vis & front
@@ -537,13 +539,13 @@ class TagEKF:
             # the tag means stay at the prior: one set of map points for the whole batch
             p_flat = p_mean.reshape(-1, 3)
             y_pred, Zc, G = project_flat(T[:, :3, :3], T[:, :3, 3], p_flat, self.T_cv[:3, :3], self.T_cv[:3, 3],
-                                          self.camera.K)
+                                         self.camera.K)
             y_pred, Zc, G = y_pred.reshape(B, M, 4, 2), Zc.reshape(B, M, 4), G.reshape(B, M, 4, 2, 6)
         else:
             T_hat = np.where((slot >= 0)[..., None, None], self.T_it_hat[rows, np.maximum(slot, 0)], T_bar[None])
             p_map = np.einsum("bmij,mnj->bmni", T_hat[..., :3, :3], P_tag) + T_hat[..., None, :3, 3]
             y_pred, Zc, G = project_and_jacobian(T[:, None, None, :3, :3], T[:, None, None, :3, 3], p_map,
-                                                  self.T_cv[:3, :3], self.T_cv[:3, 3], self.camera.K)
+                                                 self.T_cv[:3, :3], self.T_cv[:3, 3], self.camera.K)
         front = (Zc > cfg.min_depth).all(axis=-1)
         behind = vis & ~front
         cand = self.enter_tags(ids, slot, vis & front, T_bar, Sigma)
@@ -560,7 +562,6 @@ class TagEKF:
         else:
             Ep = G @ lie.adjoint(T, validate=False)[:, None]              # E' = G Ad(T_vi)
         Em = G @ self._Ad_vc if self.has_mount else None                  # d y / d e_m (B, M, 8, 6)
-        ds = self.slot_dim
         D = self.P_joint.shape[-1]
         H = np.zeros((B, M, 8, D))
         H[..., :6] = G
