@@ -1,10 +1,13 @@
 """AprilTag detection: tag ids and the four corner pixels y_n of P_n (paper eqs. [10]-[12]).
 
-Two backends behind one interface:
+Two backends behind one interface (which families each detects: estimator.tagfamily,
+the one registry):
 - ``"opencv"``: OpenCV's ArUco detector with its AprilTag dictionaries (tag16h5, tag25h9,
-  tag36h10, tag36h11) and sub-pixel corner refinement (``cv2.cornerSubPix``);
+  tag36h10, tag36h11) and its ArUco dictionaries (DICT_4X4_50 ...), corners refined on the
+  black-square edges (:func:`refine_corners`);
 - ``"apriltag3"``: the AprilTag 3 reference library through ``pupil-apriltags`` (the
-  ``tagnav[apriltag3]`` extra; tag16h5, tag25h9, tag36h11).
+  ``tagnav[apriltag3]`` extra; tag16h5, tag25h9, tag36h11 and the AprilTag 3 families
+  tagStandard41h12, tagStandard52h13, tagCircle21h7, tagCircle49h12, tagCustom48h12).
 
 Corners are returned in the conventions order (docs/conventions.md): top-left, top-right,
 bottom-right, bottom-left of the printed tag as the reference library draws it. Neither
@@ -17,23 +20,28 @@ the distorted image); ``detect(image, camera=cam)`` returns ideal pinhole pixels
 once by ``cam.undistort`` -- what the filter's measurement model (eq. [12]) expects.
 
 The quality figure is computed identically for both backends: the corner homography samples
-every cell centre of the reference bitmap; with the threshold halfway between the black
-border and the white ring, ``quality`` = mean |data cell - threshold| / 127.5, in [0, 1]
-(high for a sharp, well exposed tag), and ``hamming`` = data cells that disagree with the
-decoded id's code (0 for a clean decode; the apriltag3 backend reports its own).
+every cell centre of the reference bitmap; with the threshold halfway between the two rings
+on either side of the detected square's edge (black and white), ``quality`` = mean
+|data cell - threshold| / 127.5, in [0, 1] (high for a sharp, well exposed tag), and
+``hamming`` = data cells that disagree with the decoded id's bitmap (0 for a clean decode;
+the apriltag3 backend reports its own).
+
+Undistorted corners outside the camera model's valid field (``Camera.undistort`` returns
+NaN there) would be wrong measurements: such detections are dropped and counted in
+``Detector.outside_model``.
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from estimator.camera import Camera
-from estimator.tagfamily import OPENCV_TO_CONVENTION, data_bits, family_info, opencv_dictionary
+from estimator.tagfamily import BACKENDS, FAMILIES, check_backend, family_info, opencv_dictionary, tag_bitmap
 
-BACKENDS = ("opencv", "apriltag3")
-APRILTAG3_FAMILIES = ("tag16h5", "tag25h9", "tag36h11")
+APRILTAG3_FAMILIES = tuple(k for k, f in FAMILIES.items() if f.apriltag3)
 # pupil-apriltags corner k -> our corner index. Its corners follow the reference
 # homography of the ideal tag (-1, 1), (1, 1), (1, -1), (-1, -1) with the tag's y axis
 # pointing DOWN the printed image, i.e. bottom-left, bottom-right, top-right, top-left of
@@ -43,6 +51,12 @@ APRILTAG3_PIXEL_OFFSET = 0.5   # measured: AprilTag 3 corners are (+0.5, +0.5) p
 EDGE_SAMPLES = 10      # samples along each side for the edge refinement
 EDGE_STEPS = 9         # samples across each edge
 MIN_IMAGE_SIDE = 8     # smaller frames cannot hold a tag: empty result
+
+
+def _clear_apriltag_families(at) -> None:
+    ptr = getattr(at, "tag_detector_ptr", None)
+    if ptr is not None:
+        at.libc.apriltag_detector_clear_families(ptr)   # its __del__ then frees the families safely
 
 
 class DetectionError(ValueError):
@@ -123,7 +137,7 @@ class _CellSampler:
         info = family_info(family)
         wb, n = info.width_at_border, info.total_width
         ring = (n - wb) // 2
-        # Normalised tag plane: black square = [-1, 1]^2, +y up; cell j of the whole image
+        # Normalised tag plane: detected square = [-1, 1]^2, +y up; cell j of the whole image
         # has its centre at -1 + (j - ring + 0.5) * 2 / wb.
         c = -1 + (np.arange(n) - ring + 0.5) * 2.0 / wb
         X, Y = np.meshgrid(c, -c)
@@ -131,10 +145,12 @@ class _CellSampler:
         j = np.arange(n)
         jj, ii = np.meshgrid(j, j)
         dist = np.minimum.reduce([ii, jj, n - 1 - ii, n - 1 - jj]).ravel()
-        self.white_ring = dist < ring
-        self.black_ring = dist == ring
-        self.data = dist > ring
-        self.family = family
+        # The rings just outside and just inside the square's edge are fixed colours in every
+        # family (white/black for the classic ones, black/white for the reversed-border
+        # AprilTag 3 families); every other cell carries data.
+        self.edge_rings = (dist == ring - 1) | (dist == ring)
+        self.data = ~self.edge_rings
+        self.family = info.name
         self.src = np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]], np.float32)
 
     def measure(self, gray: np.ndarray, corners: np.ndarray, tag_id: int) -> tuple[float, int]:
@@ -142,14 +158,15 @@ class _CellSampler:
         q = self.points @ H.T
         uv = (q[:, :2] / q[:, 2:]).astype(np.float32).reshape(1, -1, 2)
         v = cv2.remap(gray, uv, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(float)
-        black, white = np.median(v[self.black_ring]), np.median(v[self.white_ring])
+        expected = tag_bitmap(self.family, tag_id).ravel() > 127
+        rings = self.edge_rings
+        black, white = np.median(v[rings & ~expected]), np.median(v[rings & expected])
         if white - black < 1:
             return 0.0, int(self.data.sum())
         thr = 0.5 * (black + white)
         bits = v[self.data] > thr
-        expected = data_bits(self.family, tag_id).ravel()
         quality = float(np.clip(np.mean(np.abs(v[self.data] - thr)) / 127.5, 0.0, 1.0))
-        return quality, int(np.count_nonzero(bits != expected))
+        return quality, int(np.count_nonzero(bits != expected[self.data]))
 
 
 def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -202,6 +219,9 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         w = wsum
         if camera is not None and it == iterations - 1:
             q = camera.undistort(q)
+            outside = ~np.isfinite(q).all(axis=-1)   # past the model's valid field: no weight
+            w = np.where(outside, 0.0, w)
+            q = np.where(outside[..., None], 0.0, q)
         # Weighted total-least-squares line per side: centroid + principal direction.
         W = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-9)
         m = (W[..., None] * q).sum(axis=-2)
@@ -243,10 +263,10 @@ class Detector:
                  quad_decimate: float = 1.0, nthreads: int = 1, max_hamming: int = 2,
                  ):
         info = family_info(family)
-        if backend not in BACKENDS:
-            raise ValueError(f"unknown detector backend {backend!r}; expected one of {BACKENDS}")
+        check_backend(info.name, backend)
         self.family, self.backend, self.refine = info.name, backend, bool(refine)
         self.max_hamming = int(max_hamming)
+        self.outside_model = 0   # detections dropped: corners outside the camera model's valid field
         self._sampler = _CellSampler(self.family)
         if backend == "opencv":
             params = cv2.aruco.DetectorParameters()
@@ -261,11 +281,8 @@ class Detector:
             self._aruco = cv2.aruco.ArucoDetector(opencv_dictionary(self.family), params)
             self._params = params
             self._min_perimeter_rate = float(params.minMarkerPerimeterRate)
-            self._order = np.array(OPENCV_TO_CONVENTION)
+            self._order = np.array(info.opencv_to_convention)
         else:
-            if self.family not in APRILTAG3_FAMILIES:
-                raise ValueError(f"backend 'apriltag3' does not know family {family!r}; "
-                                 f"expected one of {APRILTAG3_FAMILIES}")
             try:
                 import pupil_apriltags
             except ImportError as exc:  # pragma: no cover - depends on the install
@@ -276,6 +293,11 @@ class Detector:
                                                 quad_decimate=float(quad_decimate), quad_sigma=0.0,
                                                 refine_edges=int(self.refine))
             self._order = np.array(APRILTAG3_TO_CONVENTION)
+            # pupil-apriltags' __del__ destroys the families before the detector, whose
+            # destroy then un-initialises their decode tables (use after free: random aborts
+            # once several families were used). Clearing them first, while alive, is the
+            # reference library's own order (apriltag_detector_clear_families).
+            weakref.finalize(self, _clear_apriltag_families, self._at)
 
     def detect(self, image, camera: Camera | None = None, rois=None) -> list[Detection]:
         """Detections in ``image`` (see to_gray for accepted inputs), sorted by tag id.
@@ -286,7 +308,7 @@ class Detector:
         full-frame search), corners are refined on the whole image as usual.
         """
         gray = to_gray(image)
-        if camera is not None and gray.shape != (camera.height, camera.width):
+        if camera is not None and camera.size_known and gray.shape != (camera.height, camera.width):
             raise DetectionError(f"image is {gray.shape[1]}x{gray.shape[0]} but camera {camera.name!r} "
                                  f"is calibrated for {camera.width}x{camera.height}")
         if min(gray.shape) < MIN_IMAGE_SIDE:
@@ -310,17 +332,20 @@ class Detector:
                         raw.append(item)
         out = []
         for tag_id, raw_corners, hamming, ideal_corners in raw:
-            quality, sampled_hamming = self._sampler.measure(gray, raw_corners, tag_id)
-            if hamming is None:
-                hamming = sampled_hamming
-                if hamming > self.max_hamming:
-                    continue
             if camera is None:
                 corners = raw_corners
             elif ideal_corners is not None:     # already undistorted by the edge refinement
                 corners = ideal_corners
             else:
                 corners = camera.undistort(raw_corners)
+            if not (np.all(np.isfinite(corners)) and np.all(np.isfinite(raw_corners))):
+                self.outside_model += 1
+                continue
+            quality, sampled_hamming = self._sampler.measure(gray, raw_corners, tag_id)
+            if hamming is None:
+                hamming = sampled_hamming
+                if hamming > self.max_hamming:
+                    continue
             out.append(Detection(int(tag_id), np.asarray(corners, dtype=np.float64), quality, int(hamming)))
         out.sort(key=lambda d: d.tag_id)
         return out

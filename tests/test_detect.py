@@ -220,3 +220,57 @@ def test_search_in_boxes_finds_the_same_corners(renderer, backend):
     for i in keep:
         np.testing.assert_allclose(boxed[i].corners, full[i].corners, atol=tol)
     assert det.detect(img, rois=[(0, 0, 5, 5), (-50, -50, 10, 10)]) == []
+
+
+@pytest.mark.parametrize("family, backend", [
+    ("tagStandard41h12", "apriltag3"), ("tagStandard52h13", "apriltag3"), ("tagCircle21h7", "apriltag3"),
+    ("DICT_4X4_250", "opencv"), ("DICT_6X6_1000", "opencv"), ("DICT_ARUCO_ORIGINAL", "opencv"),
+])
+def test_registry_families_round_trip_on_their_backend(family, backend):
+    """Every family of the registry: rendered from its reference bitmap, found by the backend
+    the registry names, with the right ids and corners in the conventions order."""
+    if backend == "apriltag3":
+        pytest.importorskip("pupil_apriltags")
+    ids = (0, 7, 21)
+    tags = [(i, SIZE, T) for i, (_, _, T) in zip(ids, TAGS)]
+    rend = Renderer(CAM, tags, family=family, T_cv=np.eye(4), seed=5)
+    det = Detector(family=family, backend=backend)
+    errors, missed = round_trip(det, rend, list(random_views(12, seed=4, d_range=(0.6, 2.5), max_angle=45)))
+    assert not missed
+    # A wrong corner order or a half-pixel offset would show here (errors of a tag's size or 0.5 px).
+    assert np.median(errors) < 0.25 and errors.max() < 1.5
+
+
+def test_backend_without_the_family_is_refused_with_the_one_that_has_it():
+    with pytest.raises(ValueError, match=r"backend 'opencv' does not detect family 'tagStandard41h12'; use detector\.backend = \"apriltag3\""):
+        Detector(family="tagStandard41h12", backend="opencv")
+    with pytest.raises(ValueError, match=r"backend 'apriltag3' does not detect family 'DICT_4X4_250'; use detector\.backend = \"opencv\""):
+        Detector(family="DICT_4X4_250", backend="apriltag3")
+    with pytest.raises(ValueError, match=r"unknown tag family 'tag99h1'"):
+        Detector(family="tag99h1")
+
+
+def test_reference_library_geometry_matches_the_registry():
+    pytest.importorskip("pupil_apriltags")
+    from estimator.tagfamily import FAMILIES, reference_family
+
+    for name, info in FAMILIES.items():
+        if info.apriltag3:
+            f = reference_family(name).contents
+            assert (f.ncodes, f.width_at_border, f.total_width) == (info.ncodes, info.width_at_border, info.total_width)
+
+
+def test_corners_outside_the_fisheye_field_are_dropped_and_counted():
+    """A calibration whose valid field ends inside the image: tags there are not returned
+    with made-up corners, they are counted in Detector.outside_model."""
+    cam = Camera(K=K, width=856, height=480, dist=np.array([-0.05, -0.08, 0.0, 0.0]), model="fisheye")
+    # Same projection, but a model that folds at a small radius (0.3 in normalised units).
+    folded = Camera(K=K, width=856, height=480, dist=np.array([-3.0, 0.0, 0.0, 0.0]), model="fisheye")
+    rend = Renderer(cam, TAGS, T_cv=np.eye(4), seed=2)
+    det = Detector()
+    img = rend.render(look_at(np.array([0.0, -1.2, 1.5]), np.array([0.0, 0.0, 1.5])))
+    assert len(det.detect(img, camera=cam)) == 3
+    kept = det.detect(img, camera=folded)
+    assert det.outside_model >= 1 and len(kept) + det.outside_model == 3
+    for d in kept:
+        assert np.all(np.isfinite(d.corners))
