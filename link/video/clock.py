@@ -167,7 +167,8 @@ class PtsClockMap:
 
     @property
     def drift_ppm(self) -> float | None:
-        return None if self._fit is None else self._fit[2] * 1e6
+        """How fast the camera's clock runs against the vehicle's (ppm; the lag shrinks as it gains)."""
+        return None if self._fit is None else -self._fit[2] * 1e6
 
     def offset_us(self, pts_us: int) -> float | None:
         """Vehicle time - stream time at pts_us, latency included; None before the first sample."""

@@ -64,7 +64,8 @@ class Diagnosis:
         self.other += 1
         self.first_bytes = bytes(data[:8])
 
-    def describe(self, demux, decode_errors: int, last_decode_error: str | None, skipped: int, decoded: int) -> str:
+    def describe(self, demux, decode_errors: int, last_decode_error: str | None, skipped: int, fed: int) -> str:
+        """What arrived since the last decoded frame; fed: access units given to the decoder."""
         n = f"{self.datagrams} datagrams ({self.bytes} bytes)"
         if self.kind == "udp":
             if self.ts:
@@ -75,7 +76,7 @@ class Diagnosis:
                                            for pid, t in sorted(types.items()))
                         return f"MPEG-TS without an H.264 stream: {n}, PMT lists {listed}"
                     return f"MPEG-TS without PAT/PMT or an H.264 stream: {n}"
-                return self._h264(n, decode_errors, last_decode_error, skipped)
+                return self._h264(n, decode_errors, last_decode_error, skipped, fed)
             if self.rtp:
                 return f"RTP, not MPEG-TS: {n} (payload types {sorted(self.rtp_pts)}); use an rtp:// source"
             if self.jpeg:
@@ -92,7 +93,7 @@ class Diagnosis:
                 return f"H.265/HEVC NAL units in RTP (RFC 7798), not H.264: {n}"
             if self.jpeg * 2 > self.rtp:
                 return f"JPEG in RTP (MJPEG), not H.264: {n}"
-            return self._h264(n, decode_errors, last_decode_error, skipped)
+            return self._h264(n, decode_errors, last_decode_error, skipped, fed)
         if self.ts:
             return f"MPEG-TS, not RTP: {n}; use a udp:// source"
         if self.jpeg:
@@ -100,9 +101,11 @@ class Diagnosis:
         return f"unrecognised data, neither RTP nor MPEG-TS: {n}, first bytes {self.first_bytes.hex(' ')}"
 
     @staticmethod
-    def _h264(n: str, decode_errors: int, last_decode_error: str | None, skipped: int) -> str:
-        if decode_errors:
-            return f"H.264 that does not decode: {n}, {decode_errors} decode errors (last: {last_decode_error})"
+    def _h264(n: str, decode_errors: int, last_decode_error: str | None, skipped: int, fed: int) -> str:
+        if decode_errors or fed:
+            last = f" (last: {last_decode_error})" if decode_errors and last_decode_error else ""
+            return (f"H.264 that does not decode: {n}, {fed} access units gave no picture, "
+                    f"{decode_errors} decode errors{last}")
         if skipped:
             return f"H.264 without a decodable key frame: {n}, {skipped} access units skipped waiting for an IDR"
-        return f"no decodable H.264 access unit: {n}"
+        return f"no complete H.264 access unit: {n}"

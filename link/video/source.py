@@ -248,15 +248,16 @@ class VideoSource:
             self.state = "stalled"
 
     def _set_video_error(self, msg: str | None) -> None:
-        if msg == self.video_error:
-            return
+        """The status carries the newest description; the log and ``unusable`` count each kind of trouble once."""
+        old, self.video_error = self.video_error, msg
         if msg is None:
-            log.info("video %s: decoding again", self.uri)
-        else:
+            if old is not None:
+                log.info("video %s: decoding again", self.uri)
+            return
+        self.last_error = msg
+        if old is None or old.split(":")[0] != msg.split(":")[0]:
             self._count("unusable")
-            self.last_error = msg
             log.error("video %s: unusable video: %s", self.uri, msg)
-        self.video_error = msg
 
     # -- UDP (MPEG-TS / RTP) --------------------------------------------------------------
     def _new_stream(self):
@@ -275,7 +276,7 @@ class VideoSource:
         decoder = _make_decoder(av)
         need_idr = True
         bad_since: float | None = None  # first datagram since the last decoded frame
-        decode_errors, skipped = 0, 0
+        decode_errors, skipped, fed = 0, 0, 0
         foreign_logged = refused_logged = False
         while not self._stop.is_set():
             # a frame of unknown length ends when the sender goes quiet: wait only briefly then
@@ -313,11 +314,11 @@ class VideoSource:
                     self._counts["foreign_packets"] = pin.foreign
                 units = [u for d, t in datagrams for u in demux.feed(d, t)]
             if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S:
-                msg = diag.describe(demux, decode_errors, self.last_error, skipped, self._counts["decoded"])
+                msg = diag.describe(demux, decode_errors, self.last_error, skipped, fed)
                 if pin.foreign:
                     msg += f"; {pin.foreign} datagrams so far from streams other than the pinned one"
                 self._set_video_error(msg)
-                bad_since, decode_errors, skipped = None, 0, 0
+                bad_since, decode_errors, skipped, fed = None, 0, 0, 0
                 diag.reset()
             for au in units:
                 if au.corrupt:
@@ -337,6 +338,7 @@ class VideoSource:
                     # the raw wire stamp: it is unwrapped only for a frame that decodes (PtsTracker)
                     packet = av.Packet(au.data)
                     packet.pts = au.pts
+                    fed += 1
                     frames = decoder.decode(packet)
                 except av.FFmpegError as exc:
                     self.last_error = f"decode: {exc}"
@@ -346,9 +348,10 @@ class VideoSource:
                     continue
                 for frame in frames:
                     self._count("decoded")
-                    bad_since, decode_errors, skipped = None, 0, 0
+                    bad_since, decode_errors, skipped, fed = None, 0, 0, 0
                     diag.reset()
-                    self._set_video_error(None)
+                    if self.video_error is not None:
+                        self._set_video_error(None)
                     raw = frame.pts if frame.pts is not None else au.pts
                     if raw is None:
                         self._deliver(frame.to_ndarray(format="gray"), None, None, au.first_arrival)

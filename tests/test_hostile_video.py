@@ -1,0 +1,495 @@
+"""Hostile and broken video input: other senders, crafted timestamps, camera clocks, unusable streams.
+
+Real UDP sockets on 127.0.0.1, real H.264 from the fake vehicle's streamer (PyAV/libx264);
+the attacks are crafted datagrams sent from a second socket or, where the attacker is assumed
+to share the camera's address, from the streamer's own socket. The vehicle clock is this
+host's monotonic clock (``LocalClock``), so a capture time can be checked against "now".
+"""
+from __future__ import annotations
+
+import logging
+import random
+import socket
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
+from link.video import (ImageTooLarge, PtsClockMap, PtsTracker, jpeg_size, open_video, pack_image,
+                        unpack_image)
+
+W, H = 320, 240
+VIDEO_PID = 0x100  # FFmpeg's mpegts muxer: the first elementary stream
+
+
+class LocalClock:
+    """The vehicle clock is the local monotonic clock (µs)."""
+
+    def to_vehicle_us(self, t: float) -> int:
+        return int(round(t * 1e6))
+
+
+def now_us() -> int:
+    return int(time.monotonic() * 1e6)
+
+
+def scene(i: int) -> np.ndarray:
+    rng = np.random.default_rng(11)
+    tex = np.kron(rng.integers(0, 255, (H // 8 + 2, (W + 400) // 8 + 2)).astype(np.uint8), np.ones((8, 8), np.uint8))
+    img = tex[:H, 3 * (i % 100): 3 * (i % 100) + W].copy()
+    img[60:120, 40 + i % 100: 120 + i % 100] = 255
+    return img
+
+
+def attacker() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def rtp_packet(seq: int, ts: int, ssrc: int, payload: bytes, marker: bool = True, pt: int = 96) -> bytes:
+    return bytes((0x80, (0x80 if marker else 0) | pt)) + struct.pack("!HII", seq & 0xFFFF, ts & 0xFFFFFFFF,
+                                                                       ssrc) + payload
+
+
+def pes_pts(pts: int) -> bytes:
+    pts &= (1 << 33) - 1
+    return bytes((0x21 | ((pts >> 29) & 0x0E), (pts >> 22) & 0xFF, 0x01 | ((pts >> 14) & 0xFE), (pts >> 7) & 0xFF,
+                  0x01 | ((pts << 1) & 0xFE)))
+
+
+def ts_packet_discontinuity(pid: int, pts: int, cc: int, rng: random.Random) -> bytes:
+    """A TS packet on `pid` that starts a PES with `pts`, its adaptation field flagging a discontinuity."""
+    pes = b"\x00\x00\x01\xe0\x00\x00\x80\x80\x05" + pes_pts(pts) + b"\x00\x00\x00\x01\x65" + rng.randbytes(60)
+    af = bytes((0x80,))  # discontinuity_indicator
+    head = bytes((0x47, 0x40 | (pid >> 8), pid & 0xFF, 0x30 | (cc & 0xF)))
+    stuffing = 188 - 4 - 1 - len(af) - len(pes)
+    return head + bytes((len(af) + stuffing,)) + af + b"\xff" * stuffing + pes
+
+
+class Run:
+    """Stream frames stamped with the local clock; collect every frame the source hands out."""
+
+    def __init__(self, container: str = "rtp", gop: int = 10, **kw):
+        self.got: list = []
+        self.sent: dict[int, int] = {}
+        scheme = "rtp" if container == "rtp" else "udp"
+        kw.setdefault("clock", LocalClock())
+        kw.setdefault("max_age_ms", 1e9)  # these tests are about times, not the machine's speed
+        self.src = open_video(f"{scheme}://127.0.0.1:0", on_frame=self.got.append, **kw)
+        self.port = self.src.local_address[1]
+        self.st = H264Streamer(f"udp://127.0.0.1:{self.port}", W, H, container=container, gop=gop)
+        self.i = 0
+
+    def __enter__(self) -> "Run":
+        self.src.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.st.close()
+        time.sleep(0.2)
+        self.src.stop()
+
+    def frames(self, n: int, fps: float = 30.0, between=None, stamp=None) -> None:
+        t_next = time.monotonic()
+        for _ in range(n):
+            t = now_us()
+            self.st.send(scene(self.i), t if stamp is None else stamp(t))
+            self.sent[t if stamp is None else stamp(t)] = self.i
+            if between is not None:
+                between(self.i)
+            self.i += 1
+            t_next += 1.0 / fps
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        time.sleep(0.2)
+
+    def check_times(self, since_index: int = 0) -> list:
+        """Frames handed out for sent index >= since_index; each carries its own capture time exactly."""
+        out = []
+        for f in self.got:
+            t = min(self.sent, key=lambda s: abs(s - f.capture_time_us))
+            assert abs(t - f.capture_time_us) <= 6, f"frame stamped {(f.capture_time_us - t) / 1e6:+.3f} s off"
+            assert f.capture_time_us <= f.arrival_time * 1e6 + 50_000, "a frame stamped in the future was handed out"
+            if self.sent[t] >= since_index:
+                out.append(f)
+        return out
+
+
+# --------------------------------------------------------------------------------------
+# 1. the stream is pinned: other senders cannot move its timestamps or cut it
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("same_address", [False, True])
+def test_crafted_rtp_packets_with_random_ssrc_do_not_shift_timestamps(same_address):
+    rng = random.Random(1)
+    with Run("rtp") as run:
+        evil = run.st._sock if same_address else attacker()
+        run.frames(15)
+        base = capture_us_to_pts(now_us()) + (1 << 30)
+        for k in range(4):  # timestamps stepping 2**30 from the stream's: four of them are one 32-bit wrap
+            pkt = rtp_packet(rng.randrange(1 << 16), base + k * (1 << 30), rng.randrange(1, 1 << 32),
+                             b"\x65" + rng.randbytes(200))
+            evil.sendto(pkt, ("127.0.0.1", run.port))
+        run.frames(30)
+        after = run.check_times(since_index=15)
+        c = run.src.counters()
+    assert len(after) >= 20, c
+    assert c["foreign_packets"] >= 4 and c["relocks"] == 0
+
+
+@pytest.mark.parametrize("same_address", [False, True])
+def test_ts_discontinuity_packets_stepping_2_31_do_not_shift_timestamps(same_address):
+    rng = random.Random(2)
+    with Run("mpegts", gop=10) as run:
+        evil = run.st._sock if same_address else attacker()
+        run.frames(15)
+        base = capture_us_to_pts(now_us()) + (1 << 31)
+        for k in range(4):  # PTS stepping 2**31 from the stream's: four of them are one 33-bit wrap
+            evil.sendto(ts_packet_discontinuity(VIDEO_PID, base + k * (1 << 31), rng.randrange(16), rng),
+                        ("127.0.0.1", run.port))
+            time.sleep(0.03)
+        run.frames(40)
+        after = run.check_times(since_index=15)
+        c = run.src.counters()
+    assert len(after) >= 20, c  # decoding resumes at the next IDR (every 10 frames) at worst
+    if not same_address:
+        assert c["foreign_packets"] == 4
+
+
+@pytest.mark.parametrize("container", ["rtp", "mpegts"])
+def test_random_datagrams_before_and_during_the_stream_change_nothing(container):
+    rng = random.Random(3)
+    evil = attacker()
+    with Run(container) as run:
+        for _ in range(1000):  # before the camera starts: nothing to pin yet
+            evil.sendto(rng.randbytes(rng.randrange(12, 1400)), ("127.0.0.1", run.port))
+
+        def junk(i):
+            for _ in range(17):
+                evil.sendto(rng.randbytes(rng.randrange(12, 1400)), ("127.0.0.1", run.port))
+
+        run.frames(60, between=junk)
+        got = run.check_times()
+        c = run.src.counters()
+    assert len(got) >= 45, c
+    assert c["foreign_packets"] >= 1900  # all 2000, but a few may find the socket buffer full
+
+
+def test_sixty_random_ssrc_packets_a_second_do_not_cut_delivery():
+    rng = random.Random(4)
+    with Run("rtp") as run:
+        sock = run.st._sock  # from the camera's own address: only the SSRC tells them apart
+
+        def flood(i):
+            for _ in range(2):  # 2 a frame at 30 fps
+                sock.sendto(rtp_packet(rng.randrange(1 << 16), rng.randrange(1 << 32), rng.randrange(1, 1 << 32),
+                                       b"\x41" + rng.randbytes(100)), ("127.0.0.1", run.port))
+
+        run.frames(90, between=flood)
+        got = run.check_times()
+        c = run.src.counters()
+    assert len(got) >= 0.8 * 90, c  # not one a second (a new SSRC used to restart the depacketizer)
+    assert c["foreign_packets"] >= 170
+
+
+@pytest.mark.parametrize("container", ["rtp", "mpegts"])
+def test_a_second_sender_one_hour_ahead_is_never_used(container):
+    with Run(container) as run:
+        other = H264Streamer(f"udp://127.0.0.1:{run.port}", W, H, container=container)
+        try:
+            run.frames(10)
+
+            def ahead(i):
+                if i < 13:
+                    other.send(scene(i), now_us() + 3600 * 1_000_000)
+
+            run.frames(40, between=ahead)
+        finally:
+            other.close()
+        got = run.check_times(since_index=13)
+        c = run.src.counters()
+    assert len(got) >= 30, c
+    assert c["foreign_packets"] >= 3 and c["frames_future"] == 0  # dropped before decoding
+
+
+class WarpStreamer(H264Streamer):
+    """A camera whose clock may step back (the streamer itself refuses stamps that do not increase)."""
+
+    def send(self, image, capture_time_us):
+        self._last_pts = None
+        super().send(image, capture_time_us)
+
+
+def test_one_future_frame_of_the_pinned_stream_does_not_make_later_frames_late():
+    with Run("rtp") as run:
+        run.st.close()
+        run.st = WarpStreamer(f"udp://127.0.0.1:{run.port}", W, H, container="rtp", gop=10)
+        run.frames(10)
+        run.frames(1, stamp=lambda t: t + 1_000_000)  # within the jump bound, but 1 s ahead of the vehicle
+        run.frames(1, stamp=lambda t: t + 3600 * 1_000_000)  # beyond it
+        run.frames(30)
+        got = run.check_times(since_index=12)
+        c = run.src.counters()
+    assert len(got) >= 25, c
+    assert c["frames_future"] == 1 and c["pts_refused"] == 1 and c["pts_reanchors"] == 0 and c["late"] == 0
+
+
+def test_a_persistent_step_of_the_pinned_stream_reanchors_and_future_frames_are_counted(caplog):
+    caplog.set_level(logging.WARNING, logger="tagnav.video")
+    with Run("rtp") as run:
+        run.frames(10)
+        run.frames(20, stamp=lambda t: t + 3600 * 1_000_000)  # the camera's clock stepped an hour ahead
+        got = run.check_times()
+        c = run.src.counters()
+    assert len(got) >= 7 and not run.check_times(since_index=10)
+    assert c["pts_refused"] == 4  # the 5th frame of the new timeline confirms it...
+    assert c["frames_future"] >= 14 and c["pts_reanchors"] == 0  # ...but it lies in the future: never used
+    future_logs = [r for r in caplog.records if "future" in r.getMessage()]
+    assert len(future_logs) == 1
+
+
+def test_pts_tracker_refuses_wrap_attacks_and_follows_a_reboot():
+    t = PtsTracker(33)
+    arrival = 0.0
+
+    def feed(raw):
+        nonlocal arrival
+        arrival += 1 / 30
+        v, verdict = t.propose(raw, arrival)
+        if v is not None:
+            t.commit()
+        return v
+
+    base = 5_000_000_000
+    assert [feed(base + 3000 * k) for k in range(3)] == [base, base + 3000, base + 6000]
+    for k in range(4):  # 4 stamps stepping 2**31 (from a random start): never 5 in a row that agree
+        assert feed(base + 6000 + 10 ** 9 + k * (1 << 31)) is None
+    assert feed(base + 9000) == base + 9000 and t.reanchors == 0 and t.refused == 4
+    reboot = [feed(3000 * k) for k in range(6)]  # the vehicle rebooted: its clock starts again
+    assert reboot[:4] == [None] * 4 and reboot[4] is not None and t.reanchors == 1
+    assert reboot[5] - reboot[4] == 3000
+    # a sender quiet for 20 s resumes 20 s on: plausible, not a jump
+    arrival += 20.0
+    last = reboot[5]
+    assert feed((last + 20 * 90_000) % (1 << 33)) == last + 20 * 90_000
+
+
+# --------------------------------------------------------------------------------------
+# 3. camera clocks: PTS on another epoch, drifting, mapped onto the vehicle clock
+# --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("drift_ppm", [50.0, -50.0])
+def test_clock_map_recovers_capture_times_on_another_epoch_with_drift(drift_ppm):
+    rng = np.random.default_rng(5)
+    m = PtsClockMap(latency_us=20_000)
+    epoch = 3600e6 + 123_456.0  # the camera's PTS: vehicle boot time + 3600 s
+    errs = []
+    for k in range(30 * 180):  # 3 minutes at 30 fps: 9 ms of drift
+        truth = 10e6 + k * 33_333.3
+        pts = int(epoch + truth * (1 + drift_ppm * 1e-6))
+        # the link: 20 ms fixed, exponential jitter (mean 6 ms), a 200 ms stall now and then
+        delay = 20_000 + rng.exponential(6_000) + (200_000 if rng.random() < 0.01 else 0)
+        arrival = int(truth + delay)
+        m.add(pts, arrival)
+        errs.append(m.capture_us(pts, arrival) - truth)
+    errs = np.array(errs[30 * 5:]) / 1000  # after 5 s
+    assert np.abs(errs).max() < 3.0, (errs.min(), errs.max())
+    assert abs(np.median(errs)) < 1.0
+    assert abs(m.drift_ppm - drift_ppm) < 15
+
+
+def test_clock_map_reset_follows_a_new_epoch():
+    m = PtsClockMap()
+    for k in range(100):
+        m.add(1_000_000 + k * 33_333, 50_000_000 + k * 33_333)
+    m.reset()
+    m.add(7, 60_000_000)
+    assert m.capture_us(7 + 33_333, 60_033_333) == 60_033_333 and m.resets == 1
+
+
+@pytest.mark.parametrize("container", ["rtp", "mpegts"])
+def test_mapped_timestamps_put_a_camera_an_hour_ahead_on_the_vehicle_clock(container):
+    epoch_us = 3600 * 1_000_000
+    with Run(container, timestamps="mapped", latency_ms=0.0) as run:
+        run.frames(60, stamp=lambda t: t + epoch_us)
+        c = run.src.counters()
+    assert len(run.got) >= 50 and c["frames_future"] == 0, c
+    errs_ms = []
+    for f in run.got:
+        truth = min((s - epoch_us for s in run.sent), key=lambda s: abs(s + epoch_us - f.source_pts * 100 / 9))
+        errs_ms.append((f.capture_time_us - truth) / 1000)
+    errs_ms = np.array(errs_ms[10:])
+    # the capture time of the fastest frames' lag (encode + loopback): milliseconds, not an hour
+    assert errs_ms.min() >= -1.0 and np.median(errs_ms) <= 15.0, errs_ms
+
+
+def test_stream_timestamps_an_hour_ahead_are_refused_as_future():
+    with Run("rtp") as run:
+        run.frames(20, stamp=lambda t: t + 3600 * 1_000_000)
+        c = run.src.counters()
+    assert not run.got and c["frames_future"] >= 18
+
+
+# --------------------------------------------------------------------------------------
+# 4. unusable video is reported, not ignored
+# --------------------------------------------------------------------------------------
+def _wait_error(src, seconds: float = 6.0) -> str | None:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and src.video_error is None:
+        time.sleep(0.05)
+    return src.video_error
+
+
+def _hevc_ts_datagrams(n: int) -> list[bytes]:
+    import av
+
+    out: list[bytes] = []
+
+    class Sink:
+        def write(self, b):
+            out.append(bytes(b))
+            return len(b)
+
+    with av.open(Sink(), "w", format="mpegts") as c:
+        s = c.add_stream("libx265", rate=30)
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.options = {"preset": "ultrafast", "x265-params": "log-level=none"}
+        for i in range(n):
+            fr = av.VideoFrame.from_ndarray(scene(i), format="gray").reformat(format="yuv420p")
+            fr.pts = i
+            for p in s.encode(fr):
+                c.mux(p)
+    data = b"".join(out)
+    data = data[: len(data) // 1316 * 1316]
+    return [data[k:k + 1316] for k in range(0, len(data), 1316)]
+
+
+def _jpeg(i: int) -> bytes:
+    import cv2
+
+    return cv2.imencode(".jpg", scene(i))[1].tobytes()
+
+
+@pytest.mark.parametrize("case,uri,expect", [
+    ("hevc_ts", "udp", "H.265/HEVC"),
+    ("mjpeg_udp", "udp", "JPEG"),
+    ("mjpeg_rtp", "rtp", "payload type 26"),
+    ("garbage", "rtp", "unrecognised"),
+    ("bad_h264", "rtp", "H.264 that does not decode"),
+    ("rtp_on_udp", "udp", "use an rtp://"),
+])
+def test_unusable_video_is_reported_with_what_was_received(case, uri, expect, caplog):
+    caplog.set_level(logging.ERROR, logger="tagnav.video")
+    rng = random.Random(6)
+    sock = attacker()
+    with open_video(f"{uri}://127.0.0.1:0") as src:
+        dest = ("127.0.0.1", src.local_address[1])
+        if case == "hevc_ts":
+            datagrams = _hevc_ts_datagrams(45)
+        elif case == "mjpeg_udp":
+            datagrams = [_jpeg(i)[:60000] for i in range(45)]
+        elif case == "mjpeg_rtp":  # RFC 2435: 8-byte JPEG header + scan data, payload type 26
+            datagrams = [rtp_packet(i, i * 3000, 77, b"\x00" * 8 + _jpeg(i)[600:1800], pt=26) for i in range(45)]
+        elif case == "garbage":
+            datagrams = [bytes((0x13,)) + rng.randbytes(800) for _ in range(45)]
+        elif case == "bad_h264":  # well-formed RTP and NAL headers, slices that are noise
+            datagrams = [rtp_packet(i, i * 3000, 99, (b"\x67\x42\x00\x1f" + rng.randbytes(30)) if i % 15 == 0 else
+                                    b"\x65" + rng.randbytes(900)) for i in range(45)]
+        else:
+            datagrams = [rtp_packet(i, i * 3000, 5, b"\x65" + rng.randbytes(900)) for i in range(45)]
+        t_end = time.monotonic() + 2.5
+        k = 0
+        while time.monotonic() < t_end:  # a camera keeps sending
+            sock.sendto(datagrams[k % len(datagrams)], dest)
+            k += 1
+            time.sleep(0.02)
+        err = _wait_error(src)
+        c = src.counters()
+    assert err is not None and expect in err, err
+    assert c["video_error"] == err and c["unusable"] == 1 and c["decoded"] == 0
+    logged = [r.getMessage() for r in caplog.records if "unusable video" in r.getMessage()]
+    assert len(logged) == 1 and expect in logged[0]
+
+
+def test_video_error_clears_when_a_real_stream_arrives():
+    sock = attacker()
+    with Run("mpegts") as run:
+        for _ in range(100):
+            sock.sendto(b"\xff\xd8\xff" + bytes(500), ("127.0.0.1", run.port))
+            time.sleep(0.02)
+        assert _wait_error(run.src) is not None
+        time.sleep(1.1)  # the JPEG sender went quiet: the camera may take the port
+        run.frames(30)
+        c = run.src.counters()
+    assert len(run.got) >= 20 and c["video_error"] is None and c["relocks"] == 0, c
+
+
+# --------------------------------------------------------------------------------------
+# 5. Zenoh images: the caller's session, and a bound on image size
+# --------------------------------------------------------------------------------------
+def _giant_jpeg_payload(claim_header: bool = True) -> bytes:
+    """A real 16x16 JPEG whose frame header says 12000 x 12000 (a decoder would allocate 144 MB)."""
+    data, _ = pack_image(scene(0)[:16, :16], 5, 1)
+    hdr, body = bytearray(data[:24]), bytearray(data[24:])
+    k = body.find(b"\xff\xc0")
+    struct.pack_into(">HH", body, k + 5, 12000, 12000)
+    if claim_header:
+        struct.pack_into("<HH", hdr, 4, 12000, 12000)
+    return bytes(hdr + body)
+
+
+def test_oversized_images_are_refused_from_their_headers():
+    big = _giant_jpeg_payload()
+    assert jpeg_size(big[24:]) == (12000, 12000)
+    with pytest.raises(ImageTooLarge, match="12000x12000"):
+        unpack_image(big)
+    with pytest.raises(ImageTooLarge, match="JPEG of 12000x12000"):  # our header says 16x16: the JPEG's is read too
+        unpack_image(_giant_jpeg_payload(claim_header=False))
+    img, t, seq = unpack_image(pack_image(scene(1), 9, 2)[0])
+    assert img.shape == (H, W) and t == 9 and seq == 2
+
+
+def _zenoh_pair():
+    import json
+
+    import zenoh
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    pub_cfg = {"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+               "scouting": {"multicast": {"enabled": False}}}
+    sub_cfg = {"mode": "peer", "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+               "scouting": {"multicast": {"enabled": False}}}
+    pub = zenoh.open(zenoh.Config.from_json5(json.dumps(pub_cfg)))
+    return pub, zenoh.Config.from_json5(json.dumps(sub_cfg))
+
+
+@pytest.mark.parametrize("give", ["session", "config"])
+def test_zenoh_source_uses_the_callers_session_and_refuses_giant_images(give):
+    import zenoh
+
+    pub, sub_cfg = _zenoh_pair()
+    session = zenoh.open(sub_cfg) if give == "session" else None
+    key = "tagnav/v1/uav1/video"
+    got = []
+    try:
+        kw = dict(bus=session) if give == "session" else dict(bus_config=sub_cfg)
+        with open_video(f"zenoh:{key}", on_frame=got.append, max_age_ms=1e9, **kw) as src:
+            time.sleep(0.3)
+            for i in range(40):
+                pub.put(key, _giant_jpeg_payload())
+                pub.put(key, pack_image(scene(i), 1_000_000 + i, i)[0])
+                time.sleep(0.02)
+                if got and src.counters()["oversize"]:
+                    break
+            c = src.counters()
+        assert got and got[0].image.shape == (H, W) and 1_000_000 <= got[0].capture_time_us < 1_000_040
+        assert c["oversize"] >= 1 and c["corrupt"] == 0
+        if session is not None:  # the caller's session is the caller's to close
+            session.put(key, b"still open")
+    finally:
+        if session is not None:
+            session.close()
+        pub.close()
