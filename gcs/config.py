@@ -63,8 +63,9 @@ SCHEMA: dict[str, dict[str, Opt]] = {
     },
     "video": {
         "source": Opt("str", "udp://127.0.0.1:5600", "Video URI: `udp://HOST:PORT` (H.264 in MPEG-TS), `rtp://HOST:PORT`, `file:PATH`, `v4l2:/dev/video0`, `zenoh:KEY`."),
-        "timestamps": Opt("choice", "stream", "Capture time from the stream's timestamps on the vehicle clock (`stream`) or arrival time minus `latency_ms` (`arrival`).", ("stream", "arrival")),
-        "latency_ms": Opt("float", 0.0, "Capture-to-arrival latency assumed with `timestamps = \"arrival\"`.", minimum=0.0, maximum=2000.0),
+        "timestamps": Opt("choice", "stream", "Where a frame's capture time comes from. `stream`: the stream's timestamps are the vehicle's clock (the fake vehicle, a companion computer that stamps PTS with the autopilot's time). `mapped`: the stream's timestamps on the camera's own clock, any epoch (GStreamer's 0, an IP camera's), mapped onto the vehicle clock by the lower envelope of arrival - PTS, drift tracked, minus `latency_ms`; the mode for third-party cameras. `arrival`: arrival time minus `latency_ms` (a stream without timestamps).", ("stream", "mapped", "arrival")),
+        "latency_ms": Opt("float", 0.0, "With `timestamps = \"mapped\"` or `\"arrival\"`: the fixed part of the capture-to-arrival latency (exposure, encoding, the link's least delay); `mapped` measures everything above it.", minimum=0.0, maximum=2000.0),
+        "max_image_pixels": Opt("int", 16777216, "`zenoh:` sources: a bus image whose header (or JPEG frame header) says more pixels is refused before decoding and counted (`oversize`).", minimum=1, maximum=268435456),
     },
     "camera": {
         "calibration": Opt("path", "cameras/bebop2.yaml", "Camera calibration file: OpenCV FileStorage YAML/XML, ROS camera_info YAML or Kalibr camchain YAML."),

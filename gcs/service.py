@@ -109,7 +109,7 @@ class Service:
         if c.bus.enabled:
             self._start_bus()
         self.video = VideoSource(c.video.source, timestamps=c.video.timestamps, latency_ms=c.video.latency_ms,
-                                 clock=self.link)
+                                 clock=self.link, max_image_pixels=c.video.max_image_pixels, **self._video_bus())
         self.video.start()
         self._thread = threading.Thread(target=self._loop, name="tagnav-estimator", daemon=True)
         self._thread.start()
@@ -119,13 +119,25 @@ class Service:
         log.info("service started: video %s, mavlink %s, filter %s, map %s (%d tags)", c.video.source,
                  c.mavlink.url, c.filter.mode, self.cfg.map.file, len(self.tagmap))
 
-    def _start_bus(self) -> None:
-        from link.bus import Bus, BusConfig
+    def _bus_config(self):
+        from link.bus import BusConfig
 
         b = self.cfg.bus
+        return BusConfig(mode=b.mode, listen=b.listen, connect=b.connect, multicast_scouting=b.multicast_scouting)
+
+    def _video_bus(self) -> dict:
+        """A ``zenoh:`` video source subscribes on the service's bus session, or on one opened from ``[bus]``."""
+        if not self.cfg.video.source.startswith("zenoh:"):
+            return {}
+        if self.bus is not None:
+            return dict(bus=self.bus)
+        return dict(bus_config=self._bus_config(), vehicle_id=self.cfg.service.vehicle_id)
+
+    def _start_bus(self) -> None:
+        from link.bus import Bus
+
         try:
-            self.bus = Bus(BusConfig(mode=b.mode, listen=b.listen, connect=b.connect,
-                                     multicast_scouting=b.multicast_scouting), self.cfg.service.vehicle_id)
+            self.bus = Bus(self._bus_config(), self.cfg.service.vehicle_id)
             self.bus.serve("status", self.status)
             self.bus.serve("map", self._map_payload)
             self.bus.liveliness_token("service")

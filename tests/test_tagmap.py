@@ -81,7 +81,7 @@ def test_matrix_covariance_and_formats_agree():
     m = parse_tagmap_toml(toml(tag0=f"covariance = {{ matrix = [{rows}] }}"))
     np.testing.assert_allclose(m[0].Sigma, S)
     txt = "# id length x y z yaw pitch roll\n0 0.165 -1 0 1.5 0 0 1.5707963267948966\n\n1 0.165 0 0 1.5 0 0 1.5707963267948966 map # wall\n"
-    mm = parse_marker_map(txt)
+    mm = parse_marker_map(txt, family="tag36h11")
     c = float(np.cos(np.pi / 4))
     yml = f"""
 standalone_tags: [{{id: 9, size: 0.1}}]
@@ -108,7 +108,10 @@ tag_bundles:
 def test_load_by_extension(tmp_path):
     p = tmp_path / "m.txt"
     p.write_text("5 0.2 1 2 3\n")
-    m = load_tagmap(p)
+    with pytest.raises(TagMapError, match=r"m\.txt: map\.family: a marker map \(\.txt\) does not name its tag family"):
+        load_tagmap(p)
+    m = load_tagmap(p, family="4x4_250")
+    assert m.family == "DICT_4X4_250"
     np.testing.assert_allclose(m[5].T_it, lie.make_transform(np.eye(3), [1, 2, 3]))
     with pytest.raises(TagMapError, match="unknown tag map format"):
         load_tagmap(tmp_path / "m.json")
@@ -148,18 +151,38 @@ def test_toml_errors_name_key_and_tag(text, match):
 ])
 def test_marker_map_errors_name_line(text, match):
     with pytest.raises(TagMapError, match=match):
-        parse_marker_map(text, source="map.txt")
+        parse_marker_map(text, source="map.txt", family="DICT_4X4_250")
 
 
-def test_bundle_errors():
-    with pytest.raises(TagMapError, match=r"tag_bundles\[0\]\.layout\[0\] \(tag id 3\)\.qz: missing key"):
-        parse_apriltag_bundle_yaml("tag_bundles: [{name: a, layout: [{id: 3, size: 0.1, x: 0, y: 0, z: 0, qw: 1, qx: 0, qy: 0}]}]")
+def test_bundle_errors_and_documented_defaults():
+    # apriltag_ros documents x, y, z = 0 and qw = 1, qx = qy = qz = 0 when omitted.
+    m = parse_apriltag_bundle_yaml("tag_bundles: [{name: a, layout: [{id: 3, size: 0.1, x: 0.5}, {id: 4, size: 0.1, y: 0.2, qw: 0, qz: 1}]}]")
+    np.testing.assert_allclose(m[3].T_it, lie.make_transform(np.eye(3), [0.5, 0, 0]))
+    np.testing.assert_allclose(m[4].T_it, lie.make_transform(np.diag([-1.0, -1.0, 1.0]), [0, 0.2, 0]), atol=1e-15)
+    with pytest.raises(TagMapError, match=r"tag_bundles\[0\]\.layout\[0\] \(tag id 3\)\.size: missing key"):
+        parse_apriltag_bundle_yaml("tag_bundles: [{name: a, layout: [{id: 3, x: 0}]}]")
     with pytest.raises(TagMapError, match="not a unit quaternion"):
         parse_apriltag_bundle_yaml("layout: [{id: 3, size: 0.1, x: 0, y: 0, z: 0, qw: 2, qx: 0, qy: 0, qz: 0}]")
-    with pytest.raises(TagMapError, match="choose one with bundle="):
+    with pytest.raises(TagMapError, match=r"tag_bundles: 2 bundles \(a, b\); choose one with map\.bundle"):
         parse_apriltag_bundle_yaml("tag_bundles: [{name: a, layout: []}, {name: b, layout: []}]")
+    with pytest.raises(TagMapError, match=r"map\.bundle: no bundle or standalone tag named 'c'"):
+        parse_apriltag_bundle_yaml("tag_bundles: [{name: a, layout: []}, {name: b, layout: []}]", bundle="c")
     with pytest.raises(TagMapError, match="unknown tag family"):
         parse_apriltag_bundle_yaml("layout: []", family="aruco")
+
+
+def test_shared_pose_warns():
+    m = parse_marker_map("1 0.2 0 0 0\n2 0.2 1 0 0\n3 0.2 1 0 0.0004\n", family="DICT_4X4_50")
+    assert len(m.warnings) == 1 and m.warnings[0].startswith("tags 2 and 3 share one pose (centres 0.4 mm apart")
+    assert parse_marker_map("1 0.2 0 0 0\n2 0.2 1 0 0\n", family="DICT_4X4_50").warnings == ()
+
+
+def test_family_spellings_and_config_agreement():
+    assert parse_tagmap_toml(toml(), family="36h11").family == "tag36h11"
+    with pytest.raises(TagMapError, match=r"map\.family: the map says family 'tag36h11', the config 'tag25h9'"):
+        parse_tagmap_toml(toml(), source="site.toml", family="tag25h9")
+    with pytest.raises(TagMapError, match=r"map\.bundle: a native TOML map has no bundles"):
+        parse_tagmap_toml(toml(), source="site.toml", bundle="wall")
 
 
 def test_tag_corners_order():
