@@ -68,14 +68,17 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "max_image_pixels": Opt("int", 16777216, "`zenoh:` sources: a bus image whose header (or JPEG frame header) says more pixels is refused before decoding and counted (`oversize`).", minimum=1, maximum=268435456),
     },
     "camera": {
-        "calibration": Opt("path", "cameras/bebop2.yaml", "Camera calibration file: OpenCV FileStorage YAML/XML, ROS camera_info YAML or Kalibr camchain YAML."),
+        "calibration": Opt("path", "cameras/bebop2.yaml", "Camera calibration file: OpenCV FileStorage YAML/XML, ROS camera_info YAML, Kalibr / OpenVINS camchain YAML or ORB-SLAM2/3 settings (docs/calibration.md)."),
+        "name": Opt("str", "", "Which camera of a multi-camera calibration: `cam1` of a Kalibr / OpenVINS chain, `Camera2` of ORB-SLAM3 settings. Unset: the first (`cam0`, `Camera1`).", optional=True),
         "position": Opt("vec3", [0.0, 0.0, 0.0], "Camera position in the vehicle body frame (FRD), metres."),
         "rpy_deg": Opt("vec3", [0.0, 0.0, 0.0], "Camera orientation w.r.t. the vehicle as ZYX roll, pitch, yaw (degrees); zeros = looking forward, pitch -20 = tilted 20 degrees down."),
         "mount_sigma_m": Opt("float", 0.0, "Uncertainty of the mount's position (1 sigma per axis of the camera frame), metres. With `filter.mode = \"schmidt\"` the filter carries it as a consider state, so a mount that is a little off does not make it over-confident (docs/schmidt.md).", minimum=0.0, maximum=0.5),
         "mount_sigma_deg": Opt("float", 0.0, "The same for the mount's orientation, degrees.", minimum=0.0, maximum=30.0),
     },
     "map": {
-        "file": Opt("path", "maps/lab3.toml", "Tag map (TOML, ArUco/PX4 marker-map text or AprilTag bundle YAML), see docs/tag-map.md."),
+        "file": Opt("path", "maps/lab3.toml", "Tag map: native TOML, ArUco marker-map text (Clover `aruco_pose`), apriltag_ros 1/2 YAML or TagSLAM YAML, see docs/tag-map.md."),
+        "family": Opt("str", "", "Tag family for maps that do not name it: an AprilTag family (`tag36h11`, `tagStandard41h12`, ...) or an OpenCV ArUco dictionary (`DICT_4X4_250`, Clover's). Required for marker-map text; for apriltag_ros 1 and TagSLAM the default is `tag36h11`; a map that names its family must agree.", optional=True),
+        "bundle": Opt("str", "", "Which part of a YAML map is the map: an apriltag_ros bundle (or a standalone tag's name), a TagSLAM body. Unset: the only one (or TagSLAM's `default_body`).", optional=True),
         "ned_rotation": Opt("str", "enu", "Map -> NED rotation: `enu` (x_ned = y_map, y_ned = x_map, z_ned = -z_map) or `ned` (the map is already NED)."),
         "ned_offset": Opt("vec3", [0.0, 0.0, 0.0], "Position of the map origin in NED, metres."),
         "yaw_deg": Opt("float", 0.0, "Extra rotation of the map about the vertical before the NED swap (map heading), degrees."),
@@ -314,12 +317,21 @@ def run(args) -> int:
         from estimator.camera import load_camera
         from estimator.tagmap import load_tagmap
 
-        cam = load_camera(cfg.resolve(cfg.camera.calibration))
-        tags = load_tagmap(cfg.resolve(cfg.map.file))
+        from estimator.tagfamily import check_backend
+
+        cam = load_camera(cfg.resolve(cfg.camera.calibration), name=cfg.camera.name or None)
+        tags = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
+        try:
+            check_backend(tags.family, cfg.detector.backend)
+        except ValueError as exc:
+            raise ValueError(f"{cfg.path}: detector.backend: {exc} (map {cfg.map.file})") from None
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"  camera {cam.width}x{cam.height} fx={cam.K[0, 0]:.1f}, map {len(tags)} tags ({tags.family}), "
+    for w in tags.warnings:
+        print(f"warning: {cfg.map.file}: {w}", file=sys.stderr)
+    size = f"{cam.width}x{cam.height}" if cam.size_known else "size from the stream"
+    print(f"  camera {size} fx={cam.K[0, 0]:.1f}, map {len(tags)} tags ({tags.family}), "
           f"filter {cfg.filter.mode}, video {cfg.video.source}, mavlink {cfg.mavlink.url}")
     return 0
 

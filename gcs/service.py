@@ -33,8 +33,10 @@ class Service:
 
     def __init__(self, cfg, recorder=None):
         self.cfg = cfg
-        self.camera = load_camera(cfg.resolve(cfg.camera.calibration))
-        self.tagmap = load_tagmap(cfg.resolve(cfg.map.file))
+        self.camera = load_camera(cfg.resolve(cfg.camera.calibration), name=cfg.camera.name or None)
+        self.tagmap = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
+        for warning in self.tagmap.warnings:
+            log.warning("map %s: %s", cfg.map.file, warning)
         self.T_cv = camera_mount(cfg.camera.position, cfg.camera.rpy_deg)
         self.T_ned_map = ned_from_config(vars(cfg.map))
         self.detector = Detector(family=self.tagmap.family, backend=cfg.detector.backend, refine=cfg.detector.refine)
