@@ -10,7 +10,6 @@ from estimator import lie
 from estimator.camera import load_camera
 from estimator.filter import FilterConfig, TagEKF, measurement_model, tag_noise_block
 from estimator.init import init_from_pnp
-from estimator.lie import se3_exp_adjoint
 from estimator.outputs import pose_output_jacobian, pose_outputs
 from estimator.stats import chi2_cdf, chi2_ppf, nees_band
 from estimator.tagmap import load_tagmap, parse_tagmap_toml
@@ -65,14 +64,6 @@ def test_pose_output_jacobian_against_finite_differences():
     np.testing.assert_allclose(o["q_ned"], [1, 0, 0, 0], atol=1e-12)
     J = pose_output_jacobian(T_VI0, o["R_ned_body"] @ o["R_map_body"].T)
     np.testing.assert_allclose(o["cov_xyz_rpy_ned"], J @ P @ J.T)
-
-
-def test_fast_exp_adjoint_matches_lie():
-    rng = np.random.default_rng(3)
-    for xi in (rng.normal(size=(1, 6)), rng.normal(size=(4, 6)), np.full((1, 6), 1e-9), np.zeros((1, 6))):
-        T, Ad = se3_exp_adjoint(xi)
-        np.testing.assert_allclose(T, lie.se3_exp(xi), atol=1e-14)
-        np.testing.assert_allclose(Ad, lie.adjoint(lie.se3_exp(xi)), atol=1e-14)
 
 
 def test_chi2_quantile():

@@ -196,3 +196,12 @@ def test_bad_matrices():
         lie.quaternion_to_rotation(np.zeros(4))
     with pytest.raises(ValueError, match="roll"):
         lie.euler_zyx_to_rotation(np.inf, 0, 0)
+
+
+def test_fast_exp_adjoint_matches_lie():
+    """The filter's hot path (scalar for B = 1, entry-wise for B > 1) against se3_exp / adjoint."""
+    rng = np.random.default_rng(3)
+    for xi in (rng.normal(size=(1, 6)), rng.normal(size=(4, 6)), np.full((1, 6), 1e-9), np.zeros((1, 6))):
+        T, Ad = lie.se3_exp_adjoint(xi)
+        np.testing.assert_allclose(T, lie.se3_exp(xi), atol=1e-14)
+        np.testing.assert_allclose(Ad, lie.adjoint(lie.se3_exp(xi)), atol=1e-14)
