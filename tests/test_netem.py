@@ -82,7 +82,7 @@ def _blast(addr, n, size=64, period_s=0.0):
 def test_delay_and_jitter_per_datagram():
     sink = _sink()
     col = Collector(sink)
-    with UdpRelay(sink.getsockname(), LinkModel(delay_ms=50.0, jitter_ms=6.0), seed=1) as relay:
+    with UdpRelay(sink.getsockname(), LinkModel(delay_ms=50.0, jitter_ms=6.0, jitter_tau_ms=0.0), seed=1) as relay:
         _blast(relay.address, 300, period_s=0.003)
         got = col.wait(300)
     sink.close()
@@ -209,6 +209,7 @@ def test_answers_go_back_to_the_sender_through_the_down_link():
                 continue
             assert addr == relay.address
             rtts.append((time.monotonic() - HDR.unpack_from(data)[1]) * 1e3)
+        time.sleep(0.2)   # the relay counts a datagram after its sendto returns
         st = relay.stats()
     stop.set()
     th.join(1)
@@ -250,7 +251,8 @@ def test_emulated_link_relays_video_and_mavlink():
     assert len(got_m) == st["mavlink"]["up"]["forwarded"] >= 180
     assert len(got_v) == st["video"]["up"]["forwarded"] >= 180
     d = np.array([(r - s) * 1e3 for _, s, r, _ in got_v])
-    assert d.min() >= 30.0 - 5 * 8.0 and np.median(d) >= 25.0
+    # correlated jitter (50 ms): over 0.4 s of datagrams the median wanders by ~4 ms
+    assert d.min() >= 0.0 and np.median(d) >= 15.0
 
 
 def test_jitter_is_the_same_for_dense_and_sparse_streams():
