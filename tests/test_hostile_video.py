@@ -298,6 +298,18 @@ def test_clock_map_recovers_capture_times_on_another_epoch_with_drift(drift_ppm)
     assert abs(m.drift_ppm - drift_ppm) < 15
 
 
+@pytest.mark.parametrize("jump_s", [-100.0, 100.0])
+def test_clock_map_follows_a_vehicle_clock_jump(jump_s):
+    m = PtsClockMap()
+    caps = []
+    for k in range(300):
+        truth = 5e6 + k * 33_333 + (jump_s * 1e6 if k >= 150 else 0)  # the vehicle clock steps at frame 150
+        pts = 1_000_000 + k * 33_333
+        m.add(pts, int(truth + 4_000))
+        caps.append(m.capture_us(pts, int(truth + 4_000)) - truth)
+    assert m.resets == 1 and np.abs(caps[160:]).max() <= 4_000
+
+
 def test_clock_map_reset_follows_a_new_epoch():
     m = PtsClockMap()
     for k in range(100):
@@ -314,6 +326,7 @@ def test_mapped_timestamps_put_a_camera_an_hour_ahead_on_the_vehicle_clock(conta
         run.frames(60, stamp=lambda t: t + epoch_us)
         c = run.src.counters()
     assert len(run.got) >= 50 and c["frames_future"] == 0, c
+    assert abs(c["clock_map"]["offset_s"] + 3600) < 0.05  # vehicle - camera time, in the status
     errs_ms = []
     for f in run.got:
         truth = min((s - epoch_us for s in run.sent), key=lambda s: abs(s + epoch_us - f.source_pts * 100 / 9))

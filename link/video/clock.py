@@ -124,21 +124,34 @@ class PtsClockMap:
     """
 
     def __init__(self, latency_us: float = 0.0, window_s: float = 30.0, bucket_s: float = 1.0,
-                 max_drift_ppm: float = 200.0) -> None:
+                 max_drift_ppm: float = 200.0, jump_s: float = 1.0, confirm_frames: int = 5) -> None:
         self.latency_us = float(latency_us)
+        self.jump_us = jump_s * 1e6
+        self.confirm_frames = int(confirm_frames)
         self.window = max(1, int(round(window_s / bucket_s)))
         self.bucket_us = int(bucket_s * 1e6)
         self.max_drift = max_drift_ppm * 1e-6
         self.resets = 0
+        self.last_pts_us: int | None = None
         self.reset(count=False)
 
     def reset(self, count: bool = True) -> None:
         self._buckets: dict[int, tuple[float, float]] = {}  # bucket -> (pts_us at the minimum, min lag)
         self._fit: tuple[float, float, float] | None = None  # (pts_ref, lag at pts_ref, drift)
+        self._above = 0  # frames in a row that lag the envelope by more than jump_s
         self.resets += count
 
     def add(self, pts_us: int, arrival_us: int) -> None:
+        self.last_pts_us = pts_us
         lag = float(arrival_us - pts_us)
+        predicted = self.offset_us(pts_us)
+        if predicted is not None:
+            # the vehicle clock jumped (a reboot, time sync re-converged): the old envelope is void.
+            # Back: no frame arrives before it was sent, so at once; ahead: only once it persists,
+            # a link that stalls for a second delays a few frames by as much.
+            self._above = self._above + 1 if lag > predicted + self.jump_us else 0
+            if lag < predicted - self.jump_us or self._above >= self.confirm_frames:
+                self.reset()
         b = int(pts_us // self.bucket_us)
         old = self._buckets.get(b)
         if old is None or lag < old[1]:

@@ -168,10 +168,11 @@ class VideoSource:
             c = dict(self._counts)
         c["state"] = self.state
         c["video_error"] = self.video_error
-        if self.timestamps == "mapped":
-            off = self._mapper.offset_us(0)
-            c["clock_map"] = dict(drift_ppm=self._mapper.drift_ppm, resets=self._mapper.resets,
-                                  offset_s=None if off is None else off / 1e6)
+        if self.timestamps == "mapped":  # vehicle time - camera time now, and the camera's drift
+            m = self._mapper
+            off = None if m.last_pts_us is None else m.offset_us(m.last_pts_us)
+            c["clock_map"] = dict(offset_s=None if off is None else round(off / 1e6, 6),
+                                  drift_ppm=None if m.drift_ppm is None else round(m.drift_ppm, 1), resets=m.resets)
         return c
 
     # -- frame delivery -------------------------------------------------------------------
