@@ -278,6 +278,12 @@ class Detector:
             params.adaptiveThreshWinSizeMin = 5
             params.adaptiveThreshWinSizeMax = 25
             params.adaptiveThreshWinSizeStep = 20
+            # Small, blurred tags (10-20 px across) decode with 4-5 flipped bits: OpenCV's
+            # default (0.6 of the family's correctable bits) lost 5 of the 60 tags AprilTag 3
+            # finds on the real photos (tools/bench_detect.py --real), all of them (1.0) lose
+            # one, with no wrong id: the sampled hamming check below (max_hamming on the
+            # refined corners) still rejects what is not the tag.
+            params.errorCorrectionRate = 1.0
             self._aruco = cv2.aruco.ArucoDetector(opencv_dictionary(self.family), params)
             self._params = params
             self._min_perimeter_rate = float(params.minMarkerPerimeterRate)

@@ -1,6 +1,12 @@
 """Detection time and corner accuracy on rendered frames, OpenCV vs AprilTag 3.
 
     python tools/bench_detect.py [--frames 40] [--threads 1]
+    python tools/bench_detect.py --real [--repeat 5]
+
+``--real``: on the real photos of tests/data/real (tests/data/SOURCES), recall of each
+backend against AprilTag 3 at full resolution with refine_edges (the reference: every tag
+it finds counts as present), ids it reports that the reference does not (wrong ids), and
+the median time per photo.
 
 Median / p95 time per frame (ms) and median / p95 corner error (px, vs the exact projection
 of P_n) for 856x480 and 1280x720 frames with 1, 3 and 10 tags, both backends in one run.
@@ -45,12 +51,67 @@ def views(n: int, n_tags: int, seed: int = 0):
         yield make_transform(R_ic.T, -R_ic.T @ pos)
 
 
+REAL_DIR = __import__("pathlib").Path(__file__).resolve().parents[1] / "tests" / "data" / "real"
+
+
+def real_photos():
+    """(name, gray image) of every photo in tests/data/real."""
+    return [(p.name, cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)) for p in sorted(REAL_DIR.glob("*.png"))]
+
+
+def bench_real(threads: int = 1, repeat: int = 5, family: str = "tag36h11") -> dict:
+    """Recall / wrong ids / time per backend on the real photos; prints the table, returns it."""
+    photos = real_photos()
+    backends = {"opencv (default)": Detector(family=family)}
+    try:
+        backends["apriltag3"] = Detector(family=family, backend="apriltag3", nthreads=threads)
+        backends["apriltag3 dec2"] = Detector(family=family, backend="apriltag3", nthreads=threads, quad_decimate=2.0)
+    except ImportError:
+        print("pupil-apriltags not installed: no reference, nothing to compare")
+        return {}
+    ref = {name: {d.tag_id for d in backends["apriltag3"].detect(img)} for name, img in photos}
+    n_ref = sum(len(v) for v in ref.values())
+    rows = {}
+    print(f"{len(photos)} photos, {n_ref} tags found by the reference (apriltag3, decimate 1, refine_edges)")
+    print(f"{'backend':>18} {'recall':>8} {'found':>7} {'wrong ids':>9} {'t med ms':>9} {'t total ms':>10} {'vs at3':>7}")
+    for bname, det in backends.items():
+        found = wrong = 0
+        per_photo_ms = []
+        misses = []
+        for name, img in photos:
+            times = []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                ids = {d.tag_id for d in det.detect(img)}
+                times.append(time.perf_counter() - t0)
+            per_photo_ms.append(1e3 * min(times))
+            found += len(ids & ref[name])
+            wrong += len(ids - ref[name])
+            if ref[name] - ids:
+                misses.append(f"{name}: {sorted(ref[name] - ids)}")
+        rows[bname] = dict(recall=found / max(n_ref, 1), found=found, wrong=wrong,
+                           t_med_ms=float(np.median(per_photo_ms)), t_total_ms=float(np.sum(per_photo_ms)), misses=misses)
+    t_ref = rows["apriltag3"]["t_total_ms"]
+    for bname, r in rows.items():
+        print(f"{bname:>18} {100 * r['recall']:>7.1f}% {r['found']:>3}/{n_ref:<3} {r['wrong']:>9} {r['t_med_ms']:>9.2f} "
+              f"{r['t_total_ms']:>10.1f} {r['t_total_ms'] / t_ref:>6.2f}x")
+    for bname, r in rows.items():
+        for m in r["misses"]:
+            print(f"  {bname} misses {m}")
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--threads", type=int, default=1, help="cv2.setNumThreads for the run")
+    ap.add_argument("--real", action="store_true", help="recall and time on the real photos of tests/data/real")
+    ap.add_argument("--repeat", type=int, default=5, help="--real: runs per photo (the fastest counts)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(args.threads)
+    if args.real:
+        bench_real(args.threads, args.repeat)
+        return 0
     backends = {"opencv": Detector()}
     try:
         backends["apriltag3"] = Detector(backend="apriltag3", nthreads=args.threads)
