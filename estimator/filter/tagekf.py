@@ -12,14 +12,14 @@ Measurements are the four corners of each visible tag in *ideal* pinhole pixels
 corners through their common installation error; ``mode="ekf"`` is the plain EKF of
 Kayhani et al. 2022 (Sigma_tau = 0) with the same code. In these modes the measurement acts
 on the pose only, as the information (Lambda, beta) it adds to the pose block; the update
-applies that information to the whole state.
+(:mod:`estimator.filter.update`) applies that information to the whole state.
 
 Beyond the paper (docs/schmidt.md): ``mode="schmidt"`` augments the state with the
 installation error eps_tau of each tag in view as a *consider* state (cross-covariances
 propagated and updated, the tag errors' mean and covariance kept at the map's prior), so
 repeated views of a misplaced tag are correlated; ``mode="augmented"`` estimates eps_tau as
 well (full gain), for the tag audit. The measurement Jacobian is then H_j = [G_j, 0, E'_j, M_j]
-over the layout.
+over the layout, and the update the (Schmidt-)Kalman one of :mod:`estimator.filter.update`.
 
 Everything is batched: ``TagEKF(batch=B)`` runs B independent filters (the Monte Carlo's
 iterations) with per-filter visibility masks; B = 1 is the live service. Arrays are
@@ -38,6 +38,8 @@ from estimator.filter.consider import corner_displacement_moments
 from estimator.filter.measurement import project_and_jacobian, project_flat
 from estimator.filter.propagation import make_propagation
 from estimator.filter.state import StateLayout
+from estimator.filter.update import (information_update, information_update_sqrt, kalman_update,
+                                     schmidt_update_sequential)
 from estimator.init import init_from_pnp
 from estimator.linalg import cholesky, sym, whiten
 from estimator.tagmap import TagMap, tag_corners
@@ -343,15 +345,7 @@ class TagEKF:
         # Tags not used contribute exact zeros: the update equals that without them.
         Lam = np.where(used[..., None, None], Lam, 0.0).sum(1)
         beta = np.where(used[..., None], beta, 0.0).sum(1)
-        # The measurement informs the pose rows only: with P = L_x L_x^T and L_6 = L_x's first
-        # six rows, P+ = (P^-1 + E Lam E^T)^-1 = X^T X, X = L_N^-1 L_x^T, 1 + L_6^T Lam L_6 = L_N L_N^T
-        # (E = [1_6; 0]); for D = 6, L_6 = L_x = L_p.
-        L6 = L_x[:, :6, :]
-        L6T = np.swapaxes(L6, -1, -2)
-        X, _ = whiten((_EYE6 if D == 6 else np.eye(D)) + L6T @ Lam @ L6, np.swapaxes(L_x, -1, -2))
-        Xt = np.swapaxes(X, -1, -2)
-        self.P_joint = Xt @ X
-        dx = (Xt @ (X[:, :, :6] @ beta[..., None]))[..., 0]
+        self.P_joint, dx = information_update_sqrt(L_x, Lam, beta)
         self._apply_correction(dx, T)
         self.n_updates += 1
         self.n_gated += int(np.count_nonzero(gated))
@@ -421,23 +415,7 @@ class TagEKF:
         # Tags not used contribute exact zeros: the update equals that without them.
         Lam = np.where(used[..., None, None], Lam, 0.0).sum(1)
         beta = np.where(used[..., None], beta, 0.0).sum(1)
-        # Eqs. [20b]-[20c] with the stacked G, R: K G = P (1 + Lam P)^-1 Lam... Written with
-        # A = 1 - K G = (1 + P Lam)^-1, K nu = A P beta and the Joseph form
-        # (1 - K G) P (1 - K G)^T + K R K^T = A (P + P Lam P) A^T, all 6x6.
-        # On the whole state (the measurement informs the pose rows, E = [1_6; 0]):
-        # A = (1 + P E Lam E^T)^-1, dx = A P E beta, P+ = A (P + P E Lam E^T P) A^T.
-        P = self.P_joint
-        D = P.shape[-1]
-        Pp = P[:, :, :6]
-        PL = Pp @ Lam
-        if D == 6:
-            A = np.linalg.inv(_EYE6 + PL)
-        else:
-            IPL = np.broadcast_to(np.eye(D), P.shape).copy()
-            IPL[:, :, :6] += PL
-            A = np.linalg.inv(IPL)
-        dx = (A @ (Pp @ beta[..., None]))[..., 0]
-        self.P_joint = sym(A @ (P + PL @ P[:, :6, :]) @ np.swapaxes(A, -1, -2))
+        self.P_joint, dx = information_update(self.P_joint, Lam, beta)
         self._apply_correction(dx, T)
         self.n_updates += 1
         self.n_gated += int(gated.sum())
@@ -600,14 +578,7 @@ class TagEKF:
         # so they contribute nothing (each filter updates as if run alone).
         Hs = (H * used[..., None, None]).reshape(B, 8 * M, -1)
         nus = (nu * used[..., None]).reshape(B, 8 * M)
-        PHs = Pj @ np.swapaxes(Hs, -1, -2)                                # (B, D, 8M)
-        S = Hs @ PHs + s2 * np.eye(8 * M)
-        K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHs, -1, -2)), -1, -2)   # P H^T S^-1 (S symmetric)
-        if cfg.mode == "schmidt":
-            K[:, self.n_est:] = 0.0
-        IKH = np.eye(Pj.shape[-1]) - K @ Hs
-        self.P_joint = sym(IKH @ Pj @ np.swapaxes(IKH, -1, -2) + s2 * (K @ np.swapaxes(K, -1, -2)))
-        dx = (K @ nus[..., None])[..., 0]
+        self.P_joint, dx = kalman_update(Pj, Hs, nus, s2, consider_from=self.n_est if cfg.mode == "schmidt" else None)
         self._apply_correction(dx, T)
         if cfg.mode == "augmented":
             de = dx[:, self.layout.slot0:self.layout.mount_index].reshape(B * N, 6)
@@ -618,52 +589,11 @@ class TagEKF:
         return UpdateResult(used, gated, nis, behind, ids=list(ids))
 
     def _schmidt_sequential(self, G, Ep, Em, nu, slot, used, s2: float) -> None:
-        """The stacked Schmidt update of :meth:`update_joint`, computed tag by tag.
-
-        The Schmidt gain's pose rows are the optimal gain's, so its Joseph form equals the
-        optimal (Kalman) update for P_pp and P_pe, with the tag errors' mean and P_ee then put
-        back to the prior. The optimal update of independent measurement blocks (R = s2 1) can
-        be processed one tag at a time with H fixed at the prior (nu_j - H_j dx of the tags
-        already processed): per tag an 8x8 S_j = H_j P H_j^T + s2 1 = L L^T, Z = L^-1 [H_j P |
-        nu_j - H_j dx], P <- P - Z^T Z, dx <- dx + Z^T z_nu; at the end P_ee <- P_ee(prior),
-        the tags' dx is dropped. Same result as the 8M x 8M stacked solve, at 8x8 cost. With the
-        mount state (``Em`` not None) H_j gains the block M_j = Em_j on the mount's columns,
-        which are reset to the prior with the tags'."""
-        B, M = used.shape
-        Pj = self.P_joint.copy()
-        D = Pj.shape[-1]
-        c0 = self.n_est
-        Pee0 = self.P_joint[:, c0:, c0:]
-        dx = np.zeros((B, D))
-        bidx = np.arange(B)[:, None]
-        eye8 = s2 * np.eye(8)
-        m = self.mount_index
-        ds = self.slot_dim
-        for j in range(M):
-            u = used[:, j]
-            if not u.any():
-                continue
-            s_idx = self.layout.slot_columns(np.maximum(slot[:, j], 0))               # (B, ds)
-            Gj = G[:, j] * u[:, None, None]
-            Ej = Ep[:, j] * u[:, None, None]
-            EjT = np.swapaxes(Ej, -1, -2)
-            C = Gj @ Pj[:, :6] + Ej @ Pj[bidx, s_idx]                                 # H_j P (B, 8, D)
-            innov = np.where(u[:, None], nu[:, j], 0.0) - (Gj @ dx[:, :6, None])[..., 0] \
-                - (Ej @ np.take_along_axis(dx, s_idx, axis=1)[..., None])[..., 0]
-            if Em is not None:
-                Mj = Em[:, j] * u[:, None, None]
-                C = C + Mj @ Pj[:, m:m + 6]
-                innov = innov - (Mj @ dx[:, m:m + 6, None])[..., 0]
-            C_s = np.take_along_axis(C, np.broadcast_to(s_idx[:, None, :], (B, 8, ds)), axis=2)
-            S = C[:, :, :6] @ np.swapaxes(Gj, -1, -2) + C_s @ EjT + eye8                 # H_j P H_j^T + s2 1
-            if Em is not None:
-                S = S + C[:, :, m:m + 6] @ np.swapaxes(Mj, -1, -2)
-            Z, _ = whiten(S, np.concatenate([C, innov[..., None]], axis=-1))        # (B, 8, D + 1)
-            Zc = Z[..., :D]
-            Pj -= np.swapaxes(Zc, -1, -2) @ Zc
-            dx += np.einsum("bki,bk->bi", Zc, Z[..., D])
-        Pj[:, c0:, c0:] = Pee0
-        self.P_joint = sym(Pj)
+        """The stacked Schmidt update of :meth:`update_joint`, tag by tag
+        (:func:`estimator.filter.update.schmidt_update_sequential`)."""
+        cols = self.layout.slot_columns(np.maximum(slot, 0))                          # (B, M, ds)
+        self.P_joint, dx = schmidt_update_sequential(self.P_joint, G, Ep, Em, nu, cols, used, s2, self.n_est,
+                                                     self.mount_index)
         self._apply_correction(dx, self.T_vi)
 
     def tag_states(self, b: int = 0) -> dict:
