@@ -73,3 +73,55 @@ def test_subscribe_pose_example_prints_the_published_pose():
         assert (n, e, d) == (1.25 + j, -0.5, -1.5), line
         assert math.isclose(yaw, 10.0 + j, abs_tol=0.05), line
         assert math.isclose(sigma, 0.03, abs_tol=5e-4), line   # the largest position sigma (east)
+
+
+def test_ffmpeg_mpegts_udp_command_of_the_video_docs_decodes_in_mapped_mode():
+    """docs/video-pipelines.md's FFmpeg sender (H.264, no B-frames, GOP 30, MPEG-TS to
+    ``udp://...?pkt_size=1316``) through FFmpeg's own muxer and UDP protocol (PyAV): every frame
+    decodes in ``mapped`` mode, its PTS on FFmpeg's epoch (1.4 s at start), not the vehicle's."""
+    import threading
+
+    import av
+
+    from link.video.source import VideoSource
+
+    port = free_port()
+    src = VideoSource(f"udp://127.0.0.1:{port}", timestamps="mapped", latency_ms=20.0).start()
+    n_frames = 60
+
+    def send() -> None:
+        out = av.open(f"udp://127.0.0.1:{port}?pkt_size=1316", "w", format="mpegts")
+        st = out.add_stream("libx264", rate=30)
+        st.width, st.height, st.pix_fmt = 640, 360, "yuv420p"
+        st.options = {"tune": "zerolatency", "preset": "ultrafast", "g": "30", "bf": "0"}
+        t0 = time.monotonic()
+        for i in range(n_frames):
+            img = np.zeros((360, 640, 3), np.uint8)
+            img[:, (i * 7) % 640:] = 255
+            frame = av.VideoFrame.from_ndarray(img, format="rgb24")
+            frame.pts = i
+            for pkt in st.encode(frame):
+                out.mux(pkt)
+            time.sleep(max(0.0, t0 + (i + 1) / 30 - time.monotonic()))
+        for pkt in st.encode(None):
+            out.mux(pkt)
+        out.close()
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    captures = []
+    deadline = time.monotonic() + 30.0
+    try:
+        while time.monotonic() < deadline and (sender.is_alive() or len(captures) == 0):
+            fr = src.latest(0.2)
+            if fr is not None:
+                captures.append(fr.capture_time_us)
+        sender.join(10)
+        time.sleep(0.3)   # the last datagrams
+    finally:
+        src.stop()
+    c = src.counters()
+    assert c["corrupt"] == 0 and c["gaps"] == 0, c
+    assert c["decoded"] >= n_frames - 2, c      # the encoder may hold the last one or two at close
+    assert c["clock_map"]["offset_s"] is not None, c
+    assert captures and all(b > a for a, b in zip(captures, captures[1:])), captures
