@@ -55,3 +55,43 @@ def test_unknown_id_is_named(tmp_path):
     tm = TagMap("tag36h11", {1: Tag(1, 0.1, np.eye(4))}, name="m")
     with pytest.raises(ValueError, match="tag id 4 is not in map 'm'"):
         write_sheets(tm, tmp_path / "x.pdf", ids=[4])
+
+
+@pytest.mark.parametrize("family", ["DICT_4X4_250", "tagStandard41h12"])
+def test_registry_families_print_their_reference_bitmap(family):
+    if family.startswith("tag"):
+        pytest.importorskip("pupil_apriltags")
+    from estimator.tagfamily import family_info
+
+    info = family_info(family)
+    tag = Tag(3, 0.1, np.eye(4))
+    fig = tag_page_figure(tag, family, "a4", "site")
+    cells = [p for p in fig.axes[0].patches if p.get_gid() == "tagcell"]
+    x = np.array([[p.get_x(), p.get_y(), p.get_x() + p.get_width(), p.get_y() + p.get_height()] for p in cells])
+    cell = 100.0 / info.width_at_border          # the detected square is the tag's 100 mm
+    ref = tag_bitmap(family, 3)
+    n = ref.shape[0]
+    black_rows = np.flatnonzero((ref < 128).any(axis=1))
+    black_cols = np.flatnonzero((ref < 128).any(axis=0))
+    top = x[:, 3].max() + black_rows[0] * cell
+    left = x[:, 0].min() - black_cols[0] * cell
+    grid = np.full((n, n), 255, np.uint8)
+    for a, b, c, d in x:
+        r = int(round((top - d) / cell))
+        grid[r, int(round((a - left) / cell)):int(round((c - left) / cell))] = 0
+    np.testing.assert_array_equal(grid, ref)
+
+
+def test_cli_marker_map_needs_and_takes_the_family(tmp_path, capsys):
+    from pathlib import Path
+
+    clover = Path(__file__).resolve().parent / "data" / "maps" / "clover_map.txt"
+    out = tmp_path / "aruco.pdf"
+    assert main(["tags", "--map", str(clover), "--out", str(out)]) == 2
+    assert "does not name its tag family" in capsys.readouterr().err
+    assert main(["tags", "--map", str(clover), "--out", str(out), "--family", "DICT_4X4_250", "--ids", "1"]) == 2
+    assert "tag 1: 440.0 mm image (black square 330.0 mm) does not fit on A4" in capsys.readouterr().err
+    small = tmp_path / "m.txt"
+    small.write_text("1 0.1 0 0 0\n2 0.1 1 0 0\n")
+    assert main(["tags", "--map", str(small), "--out", str(out), "--family", "DICT_4X4_250", "--ids", "1"]) == 0
+    assert len(re.findall(rb"/Type\s*/Page\b", out.read_bytes())) == 1

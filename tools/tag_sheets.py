@@ -1,8 +1,8 @@
 """Printable AprilTag sheets for a tag map: ``tagnav tags --map MAP --out tags.pdf``.
 
 One page per tag (A4 or Letter), the tag at its exact printed size: the reference image
-(estimator.tagfamily, bit-for-bit the AprilTag reference library's image incl. its white
-ring) drawn as vector squares, so no printer or viewer resampling can shift an edge. Each
+(estimator.tagfamily, the family registry: bit-for-bit the AprilTag reference library's
+image incl. its white ring, or OpenCV's ArUco marker plus a white ring) drawn as vector squares, so no printer or viewer resampling can shift an edge. Each
 page carries the id and family, the black-square edge s, a 100 mm scale bar to check the
 printer (print at 100 % / "actual size"), a cutting outline outside the white ring, and
 the map's intended pose of the tag as text for the installers.
@@ -38,7 +38,7 @@ def tag_page_figure(tag, family: str, paper: str = "a4", map_name: str = "map"):
     info = family_info(family)
     W, H = PAPER_MM[paper]
     edge = 1000.0 * bitmap_width(family, tag.size)            # whole image incl. white ring, mm
-    black = 1000.0 * tag.size
+    black = 1000.0 * tag.size        # the detected square (the black square of the classic families)
     # The white ring may reach the unprintable margin (the paper is white), the black square not.
     gap = (W - edge) / 2                                      # paper left of the image
     if edge > W or black > W - 2 * PRINT_MARGIN_MM or max(gap, 0) + edge + TEXT_MM > H:
@@ -86,7 +86,8 @@ def tag_page_figure(tag, family: str, paper: str = "a4", map_name: str = "map"):
     sig = np.sqrt(np.clip(np.diag(tag.Sigma), 0, None)) if getattr(tag, "Sigma", None) is not None else np.zeros(6)
     lines = [
         f"{family}  id {tag.id}",
-        f"black square s = {1000 * tag.size:.1f} mm  (image with white ring {edge:.1f} mm, {info.total_width} cells)",
+        f"{'black' if info.kind == 'aruco' or info.data_width else 'detected'} square s = {1000 * tag.size:.1f} mm  "
+        f"(image with white ring {edge:.1f} mm, {info.total_width} cells)",
         f"map '{map_name}': centre at x = {T[0, 3]:.3f}, y = {T[1, 3]:.3f}, z = {T[2, 3]:.3f} m",
         f"orientation (ZYX, deg, tag -> map): roll {rpy[0]:.1f}, pitch {rpy[1]:.1f}, yaw {rpy[2]:.1f}",
         "tag axes in the map:  x (right) = [{:.2f} {:.2f} {:.2f}]   y (up) = [{:.2f} {:.2f} {:.2f}]   "
@@ -120,13 +121,15 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output PDF")
     parser.add_argument("--paper", choices=sorted(PAPER_MM), default="a4")
     parser.add_argument("--ids", type=int, nargs="*", help="only these tag ids (default: all)")
+    parser.add_argument("--family", help="tag family for maps that do not name it (map.family, e.g. DICT_4X4_250)")
+    parser.add_argument("--bundle", help="bundle / body of a YAML map (map.bundle)")
 
 
 def run(args) -> int:
     from estimator.tagmap import load_tagmap
 
     try:
-        tagmap = load_tagmap(args.map)
+        tagmap = load_tagmap(args.map, family=getattr(args, "family", None), bundle=getattr(args, "bundle", None))
         pages = write_sheets(tagmap, args.out, args.paper, args.ids)
     except (ValueError, OSError) as exc:
         print(f"tagnav tags: {exc}", file=sys.stderr)
