@@ -235,12 +235,20 @@ telemetry_losses = [[3.0, 3.4], [5, 6]]
 tag_moves = [{ t = 4.0, tag = 2, xi = [0.1, 0, 0, 0, 0, 0] }]
 corrupt_packet_rate = 0.01
 clock_jumps = [[6.0, -0.5]]
+reboots = [7.5, 2]
+
+[camera_clock]
+start_s = 0
+drift_ppm = 50
 """)
     sc = load_scenario(f)
     assert sc.name == "MINE" and sc.tagmap.ids == [0, 1, 2] and sc.camera.width == 856
     assert sc.faults.video_dropouts == ((2.0, 2.5),) and sc.faults.telemetry_losses[1] == (5.0, 6.0)
     assert sc.faults.tag_moves[0][:2] == (4.0, 2) and sc.faults.clock_jumps == ((6.0, -0.5),)
     assert sc.faults.corrupt_packet_rate == 0.01
+    assert sc.faults.reboots == (2.0, 7.5)
+    assert (sc.camera_clock.offset_s, sc.camera_clock.start_s, sc.camera_clock.drift_ppm) == (0.0, 0.0, 50.0)
+    assert load_scenario("sls").camera_clock.start_s is None     # default: PTS on the vehicle clock
 
     bad = {
         "unknown top key": (base + "speed = 3\n", "speed"),
@@ -252,6 +260,10 @@ clock_jumps = [[6.0, -0.5]]
         "bad rate": (base + "[faults]\ncorrupt_packet_rate = 2.0\n", "faults.corrupt_packet_rate"),
         "bad move": (base + "[faults]\ntag_moves = [{ t = 1.0, tag = 9, xi = [0,0,0,0,0,0] }]\n",
                      "faults.tag_moves[0].tag"),
+        "reboot after the flight": (base + "[faults]\nreboots = [12.0]\n", "faults.reboots"),
+        "negative camera start": (base + "[camera_clock]\nstart_s = -1\n", "camera_clock.start_s"),
+        "absurd drift": (base + "[camera_clock]\ndrift_ppm = 5000\n", "camera_clock.drift_ppm"),
+        "unknown camera clock key": (base + "[camera_clock]\nepoch = 3\n", "camera_clock.epoch"),
         "missing map": (base.replace("m/lab.toml", "nowhere.toml"), "map"),
         "bad kind": (base.replace('"hover"', '"zigzag"'), "trajectory.kind"),
         "short vector": (base.replace("[0.0, -2.0, 1.5]", "[0.0, -2.0]"), "trajectory.position"),
@@ -271,3 +283,21 @@ def test_sample_tag_poses_rejects_bad_input():
         sample_tag_poses(sc.tagmap, [9], np.zeros((1, 6, 6)), rng, 2)
     with pytest.raises(ValueError, match="Sigma"):
         sample_tag_poses(sc.tagmap, [0, 1], np.zeros((1, 6, 6)), rng, 2)
+
+
+def test_camera_clock_offset_own_epoch_and_drift():
+    from link.fakevehicle.streamer import CameraClock
+
+    vehicle = CameraClock()
+    assert vehicle.pts_time_us(5_000_000, 77) == 5_000_000 and not vehicle.independent
+    ahead = CameraClock(offset_s=3600.0)
+    assert ahead.pts_time_us(5_000_000, 77) == 3_605_000_000
+    gst = CameraClock(start_s=0.0, drift_ppm=50.0)
+    assert gst.independent
+    assert gst.pts_time_us(9_000_000, 1_000_000) == 0                       # first frame: its epoch
+    # 100 s later the camera clock has gained 5 ms; vehicle clock jumps do not move it
+    assert gst.pts_time_us(-1, 101_000_000) == 100_000_000 + 5_000
+    with pytest.raises(ValueError, match="drift_ppm"):
+        CameraClock(drift_ppm=2000)
+    with pytest.raises(ValueError, match="start_s"):
+        CameraClock(start_s=-1.0)

@@ -122,6 +122,7 @@ class DirectionStats:
     lost: int = 0                 # by the loss model
     dropped_queue: int = 0        # the token bucket's queue was full
     reordered: int = 0            # held back on purpose
+    blackout: int = 0             # dropped while the link was down (set_blackout)
     bytes_in: int = 0
     bytes_out: int = 0
     max_queue_ms: float = 0.0
@@ -248,6 +249,15 @@ class UdpRelay:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
+        self.blackout = False
+
+    def set_blackout(self, down: bool) -> None:
+        """Link down (True): every datagram either way is dropped until it comes back (False).
+
+        The relay keeps its sockets, so the far side sees the same source address afterwards,
+        as with a radio modem or router that stays up while the link or the vehicle behind it
+        is down."""
+        self.blackout = bool(down)
 
     @property
     def address(self) -> tuple[str, int]:
@@ -310,6 +320,9 @@ class UdpRelay:
                 if self._peer is None:   # nobody to answer to yet
                     return
                 ch, sock, dest = self.down, self._front, self._peer
+            if self.blackout:
+                ch.stats.blackout += 1
+                return
             due = ch.schedule(len(data), now)
             if due is None:
                 return

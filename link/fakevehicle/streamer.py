@@ -154,6 +154,7 @@ class H264Streamer:
         gop: int | None = None,
         loss_rate: float = 0.0,
         seed: int | None = None,
+        sock: socket.socket | None = None,
     ):
         if container not in ("mpegts", "rtp"):
             raise ValueError(f"H264Streamer container {container!r}: expected 'mpegts' or 'rtp'")
@@ -169,8 +170,12 @@ class H264Streamer:
         self.frames_sent = self.frames_muted = 0
         self.datagrams_sent = self.datagrams_lost = self.bytes_sent = 0
         self._last_pts: int | None = None
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+        # ``sock``: keep sending from a previous streamer's socket (same source address), e.g. when
+        # the encoder restarts after a reboot; the caller then owns it
+        self._own_sock = sock is None
+        self._sock = sock if sock is not None else socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if self._own_sock:
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
         self._muting_frame = False
         self.encoder = pick_h264_encoder()
         gop = int(gop if gop is not None else round(self.fps))  # one IDR a second bounds recovery
@@ -299,7 +304,8 @@ class H264Streamer:
             else:
                 self._emit(self._ctx.encode(None))
         finally:
-            self._sock.close()
+            if self._own_sock:
+                self._sock.close()
 
     def __enter__(self) -> "H264Streamer":
         return self

@@ -16,8 +16,10 @@ its true time of validity: the capture time of the frame its ``usec`` points at 
 nearest frame within half a frame period; a coasting estimate between frames counts at its
 own ``usec``), or when its ``usec`` lies after its arrival (from the future).
 
-Link: with ``link`` (a :mod:`link.fakevehicle.netem` profile) MAVLink and video go through
-an emulated link on loopback (delay, jitter, loss, bandwidth) towards the given URLs.
+Link: MAVLink always leaves through a relay on loopback (:mod:`link.fakevehicle.netem`),
+the vehicle's radio: its address stays the same through telemetry losses and reboots, as a
+radio modem's or a router's does. With ``link`` (a netem profile) that relay, and one for
+the video, emulate the link's delay, jitter, loss and bandwidth; without, it is ideal.
 """
 from __future__ import annotations
 
@@ -168,6 +170,7 @@ class FakeVehicle:
         self._stream_lock = threading.Lock()
         self.frames_dropped_by_reboot = 0
         self.link = None
+        self._radio = None
 
     def _renderer(self, T_it: dict) -> Renderer:
         tags = [(i, self.sc.tagmap[i].size, T_it[i]) for i in self.sc.tagmap.ids]
@@ -215,29 +218,38 @@ class FakeVehicle:
         return tr
 
     # ---------------------------------------------------------------- lifecycle
-    def _new_streamer(self):
+    def _new_streamer(self, sock=None):
         from link.fakevehicle.streamer import H264Streamer
 
         cam = self.sc.camera
-        return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz)
+        return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz, sock=sock)
 
     def start(self) -> None:
         from link.fakevehicle.autopilot import FakeAutopilot
 
         self._video_url = self.opt.video_url
         mav_url = _mavsdk_url(self.opt.mavlink_url)
-        if self.opt.link is not None:
-            from link.fakevehicle.netem import EmulatedLink, profile
+        from link.fakevehicle.netem import EmulatedLink, LinkModel, UdpRelay, profile
 
-            self.link = EmulatedLink(profile(self.opt.link), _url_target(self.opt.mavlink_url, "mavlink"),
-                                     _url_target(self.opt.video_url, "video"), seed=self.opt.seed).start()
-            scheme = mav_url.split("://", 1)[0]
-            mav_url = f"{scheme}://127.0.0.1:{self.link.mavlink_address[1]}"
+        scheme = mav_url.split("://", 1)[0]
+        if scheme != "udpout":
+            raise ValueError(f"fake vehicle mavlink url {self.opt.mavlink_url!r}: expected udpout:HOST:PORT "
+                             f"(the service's udpin)")
+        mav_target = _url_target(self.opt.mavlink_url, "mavlink")
+        if self.opt.link is not None:
+            self.link = EmulatedLink(profile(self.opt.link), mav_target, _url_target(self.opt.video_url, "video"),
+                                     seed=self.opt.seed).start()
+            self._radio = self.link.mavlink
             vs = self.opt.video_url.split("://", 1)[0]
             self._video_url = f"{vs}://127.0.0.1:{self.link.video_address[1]}"
             log.info("link %s: MAVLink via 127.0.0.1:%d, video via 127.0.0.1:%d", self.opt.link,
                      self.link.mavlink_address[1], self.link.video_address[1])
-        self.streamer = self._new_streamer()
+        else:
+            self._radio = UdpRelay(mav_target, LinkModel(), LinkModel(), name="radio").start()
+        mav_url = f"udpout://127.0.0.1:{self._radio.port}"
+        self._video_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._video_sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+        self.streamer = self._new_streamer(self._video_sock)
         self.autopilot = FakeAutopilot(mav_url, system_id=1, flavour=self.opt.flavour,
                                        truth=self._autopilot_truth, clock=self.true_clock_us,
                                        on_vision=self._on_vision, time_rules=self.opt.time_rules,
@@ -269,8 +281,11 @@ class FakeVehicle:
         if self.streamer is not None:
             with self._stream_lock:
                 self.streamer.close()
+            self._video_sock.close()
         if self.link is not None:
             self.link.stop()
+        elif self._radio is not None:
+            self._radio.stop()
 
     # ---------------------------------------------------------------- loops
     def _in(self, intervals, t: float) -> bool:
@@ -330,8 +345,8 @@ class FakeVehicle:
                 reboots.pop(0)
                 self._reboot(t)
             loss = self._in(f.telemetry_losses, t) or t < self._silent_until
-            if loss != loss_on and self.autopilot is not None:
-                self.autopilot.set_telemetry_loss(loss)
+            if loss != loss_on and self._radio is not None:
+                self._radio.set_blackout(loss)
                 loss_on = loss
             while jumps and jumps[0][0] <= t:
                 _, dt = jumps.pop(0)
@@ -362,10 +377,10 @@ class FakeVehicle:
         self._clock_offset_us = -self.true_clock_us()
         self.autopilot.reboot(self._clock_offset_us * 1e-6)
         if not self.camera_clock.independent:
-            # PTS on the vehicle clock goes back with it: the camera pipeline restarts (new stream)
+            # PTS on the vehicle clock goes back with it: the encoder restarts (same source address)
             with self._stream_lock:
-                old, self.streamer = self.streamer, self._new_streamer()
-            old.close()
+                old, self.streamer = self.streamer, self._new_streamer(self._video_sock)
+                old.close()
         with self._lock:
             self.reboot_times.append(t)
         log.info("reboot at t = %.1f s: vehicle clock back to 0, silent for %.1f s", t, self.opt.reboot_silence_s)
