@@ -131,6 +131,7 @@ class PtsClockMap:
         self.window = max(1, int(round(window_s / bucket_s)))
         self.bucket_us = int(bucket_s * 1e6)
         self.max_drift = max_drift_ppm * 1e-6
+        self.min_drift_span_us = 10e6
         self.resets = 0
         self.last_pts_us: int | None = None
         self.reset(count=False)
@@ -166,8 +167,8 @@ class PtsClockMap:
         ref = pts[-1][0]
         # the bucket still filling may not have seen its fast frame yet: fit on the complete ones
         done = pts[:-1] if len(pts) > 3 else pts
-        if len(done) < 3:
-            return ref, min(v for _, v in pts), 0.0
+        if len(done) < 3 or done[-1][0] - done[0][0] < self.min_drift_span_us:
+            return ref, min(v for _, v in pts), 0.0  # too short a baseline: the slope would be the jitter's
         n = len(done)
         mx = sum(p for p, _ in done) / n
         my = sum(v for _, v in done) / n

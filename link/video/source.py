@@ -295,7 +295,7 @@ class VideoSource:
             else:
                 now = time.monotonic()
                 self._count("received")
-                diag.datagram(data)
+                diag.datagram(data, now)
                 if bad_since is None:
                     bad_since = now
                 datagrams, relocked = pin.admit(data, addr, now)
@@ -314,10 +314,12 @@ class VideoSource:
                 with self._cond:
                     self._counts["foreign_packets"] = pin.foreign
                 units = [u for d, t in datagrams for u in demux.feed(d, t)]
-            if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S:
+            # a sender that stops mid-frame is a stall, not unusable video: only data that keeps coming counts
+            if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S and diag.datagrams >= 8 and \
+                    now - diag.last_arrival < 0.5:
                 msg = diag.describe(demux, decode_errors, self.last_error, skipped, fed)
-                if pin.foreign:
-                    msg += f"; {pin.foreign} datagrams so far from streams other than the pinned one"
+                if pin.foreign and pin.pinned is not None:
+                    msg += f"; {pin.foreign} datagrams so far from streams other than the pinned {pin.describe()}"
                 self._set_video_error(msg)
                 bad_since, decode_errors, skipped, fed = None, 0, 0, 0
                 diag.reset()
