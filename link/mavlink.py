@@ -49,6 +49,7 @@ COMP_ID_VIO = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY  # 197
 DEFAULT_RATES = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0}
 HEARTBEAT_TIMEOUT_S = 3.0
 RECV_TIMEOUT_S = 0.02          # every receive waits at most this long
+RECV_BURST = 64                # UDP datagrams read per loop turn at most
 ACK_TIMEOUT_S = 0.5            # per SET_MESSAGE_INTERVAL attempt
 ACK_ATTEMPTS = 5
 TIMESYNC_PERIOD_S = 1.0
@@ -799,27 +800,44 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------ receive side
     def _receive(self, conn) -> None:
-        """Wait at most RECV_TIMEOUT_S for bytes, then parse every frame they hold."""
-        addr = None
-        try:
-            if self._udp:
-                # straight from the socket: mavudp.recv would add the sender to its recipients
-                r, _, _ = select.select([conn.port], [], [], RECV_TIMEOUT_S)
-                if not r:
-                    return
-                data, addr = conn.port.recvfrom(65535)
-            else:
+        """Wait at most RECV_TIMEOUT_S for bytes, then parse every frame they hold.
+
+        UDP: up to RECV_BURST datagrams per call, so that a flood of junk does not make the
+        vehicle's own frames wait one loop turn each behind it.
+        """
+        if not self._udp:
+            try:
                 if not conn.select(RECV_TIMEOUT_S):
                     return
                 data = conn.recv(65535)
-        except (BlockingIOError, InterruptedError):
+            except OSError as e:
+                self.last_error = f"recv: {e}"
+                time.sleep(RECV_TIMEOUT_S)
+                return
+            if data:
+                self._datagram(conn, data, None)
             return
-        except OSError as e:
+        try:
+            # straight from the socket: mavudp.recv would add the sender to its recipients
+            r, _, _ = select.select([conn.port], [], [], RECV_TIMEOUT_S)
+        except (OSError, ValueError) as e:
             self.last_error = f"recv: {e}"
             time.sleep(RECV_TIMEOUT_S)
             return
-        if not data:
+        if not r:
             return
+        for _ in range(RECV_BURST):
+            try:
+                data, addr = conn.port.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:   # ECONNREFUSED: an ICMP for an earlier datagram of ours
+                self.last_error = f"recv: {e}"
+                return
+            if data:
+                self._datagram(conn, data, addr)
+
+    def _datagram(self, conn, data: bytes, addr) -> None:
         with self._lock:
             self._counters.rx_bytes += len(data)
             self._counters.rx_datagrams += 1

@@ -53,17 +53,22 @@ def test_junk_senders_never_become_recipients():
         junk.send(junk.enc.heartbeat_encode(6, 8, 0, 0, 4))
         junk.sock.sendto(b"\x00hello", junk.dest)
         many = []
-        for _ in range(2000):   # 2000 one-datagram senders (pymavlink's udpin would keep them all)
+        for k in range(2000):   # 2000 one-datagram senders (pymavlink's udpin would keep them all)
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             s.sendto(b"\xfd\x01", ("127.0.0.1", link.port))
-            many.append(s)
+            if k < 50:
+                many.append(s)    # these 50 listen for anything sent back
+            else:
+                s.close()
+            if k % 100 == 99:     # paced, so that the kernel never drops one
+                assert wait_for(lambda: link.counters()["rx_datagrams"] > k + 2, 5.0, 0.002)
         assert wait_for(lambda: link.counters()["rx_datagrams"] > 2000, 5.0)
         n0 = len(peer.of_type("VISION_POSITION_ESTIMATE"))
         for _ in range(5):
             link.send_vision(make_estimate(link.vehicle_time_us()))
         assert wait_for(lambda: len(peer.of_type("VISION_POSITION_ESTIMATE")) >= n0 + 5, 3.0)
         assert received_nothing(junk.sock, 1.0)            # no heartbeat, no estimate, nothing
-        assert sum(received_nothing(s, 0.0) for s in many[:50]) == 50
+        assert sum(received_nothing(s, 0.0) for s in many) == 50
         assert link.recipients == [peer.address]
         assert link.counters()["recipients"] == ["%s:%d" % peer.address]
         for s in many:
@@ -173,7 +178,7 @@ def test_second_autopilot_with_same_ids_and_a_clock_100s_ahead(caplog):
     impostor = RawVehicle(link.port, system_id=1, component_id=1,
                           offset_us=peer.offset_ns // 1000 + 100_000_000)
     try:
-        n0 = len(twists)
+        n0, t_begin = len(twists), peer.clock_ns() / 1000
         for _ in range(40):
             impostor.heartbeat()
             impostor.twist(v_ned=(9.0, 0.0, 0.0))
@@ -181,8 +186,10 @@ def test_second_autopilot_with_same_ids_and_a_clock_100s_ahead(caplog):
             impostor.send(impostor.enc.timesync_encode(impostor.clock_us() * 1000, time.monotonic_ns()))
             time.sleep(0.01)
         assert wait_for(lambda: len(twists) > n0 + 20, 3.0)
-        assert all(abs(tw.time_us - peer.clock_ns() / 1000) < 1e6 for tw in twists)
-        assert all(abs(tw.v_body[0]) < 5 for tw in twists)
+        t_end = peer.clock_ns() / 1000
+        times = [tw.time_us for tw in twists[n0:]]
+        assert all(t_begin - 0.5e6 < t <= t_end for t in times), (t_begin, t_end, times)   # none 100 s on
+        assert all(abs(tw.v_body[0]) < 5 for tw in twists), [tw.v_body for tw in twists]
         assert abs(link.vehicle_time_us() - peer.clock_ns() / 1000) < 5000
         c = link.counters()
         assert c["rx_other_address"] >= 120 and c["timesync_resets"] == 0 and c["clock_epoch"] == 0
@@ -266,12 +273,15 @@ def test_statustext_at_most_one_a_second():
     try:
         veh.pump(0.0)
         veh.received.clear()
+        t0 = time.monotonic()
         for k in range(30):
             link.send_statustext(f"TagNav state {k}")
             veh.pump(0.02)
+        elapsed = time.monotonic() - t0
         veh.pump(1.5)
         texts = [m.text for m in veh.received if m.get_type() == "STATUSTEXT"]
-        assert 1 <= len(texts) <= 3 and texts[-1] == "TagNav state 29"   # the newest always gets out
+        # one at once, then at most one per started second; the newest always gets out
+        assert 1 <= len(texts) <= 2 + int(elapsed) and texts[-1] == "TagNav state 29", (texts, elapsed)
         c = link.counters()
         assert c["statustext_sent"] == len(texts) and c["statustext_suppressed"] == 30 - len(texts)
     finally:
