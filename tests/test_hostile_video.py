@@ -213,6 +213,22 @@ def test_a_second_sender_one_hour_ahead_is_never_used(container):
     assert c["foreign_packets"] >= 3 and c["frames_future"] == 0  # dropped before decoding
 
 
+def test_an_encoder_restarted_on_the_same_socket_is_followed_at_once():
+    with Run("rtp") as run:
+        run.frames(15)
+        old = run.st
+        new = H264Streamer(f"udp://127.0.0.1:{run.port}", W, H, container="rtp", gop=10)  # a new SSRC
+        new._sock.close()
+        new._sock, old._sock = old._sock, socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the same source address
+        old.close()
+        run.st = new
+        time.sleep(0.2)  # the new SSRC takes over once the old one is quiet for a few frames, not 1 s
+        run.frames(15)
+        got = run.check_times(since_index=15)
+        c = run.src.counters()
+    assert c["relocks"] == 1 and len(got) >= 12, c
+
+
 class WarpStreamer(H264Streamer):
     """A camera whose clock may step back (the streamer itself refuses stamps that do not increase)."""
 

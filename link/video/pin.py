@@ -9,8 +9,10 @@ can neither end the pinned stream's access units nor touch its timestamps.
 A stream is a candidate until it proves to be one: RTP needs ``confirm_packets`` packets of
 one SSRC with consecutive sequence numbers (random datagrams never do that), MPEG-TS a datagram
 of whole 188-byte packets that all start with the sync byte. A candidate replaces the pinned
-stream only after the pinned one has been silent for ``relock_s`` (a camera restart); its most
-recent packets are kept meanwhile and handed over at the switch, so no key frame is lost.
+stream only after the pinned one has been silent for ``relock_s`` (a camera restart), or for
+``relock_same_address_s`` when it comes from the pinned stream's own address with a new SSRC
+(an encoder restarted on the same socket); its most recent packets are kept meanwhile and
+handed over at the switch, so no key frame is lost.
 """
 from __future__ import annotations
 
@@ -42,10 +44,11 @@ class StreamPin:
     """
 
     def __init__(self, kind: str, payload_type: int | None = None, relock_s: float = 1.0, confirm_packets: int = 3,
-                 keep_packets: int = 64, max_candidates: int = 8) -> None:
+                 keep_packets: int = 64, max_candidates: int = 8, relock_same_address_s: float = 0.15) -> None:
         self.kind = kind
         self.payload_type = payload_type
         self.relock_s = float(relock_s)
+        self.relock_same_address_s = min(float(relock_same_address_s), self.relock_s)
         self.confirm_packets = int(confirm_packets)
         self.keep_packets = int(keep_packets)
         self.max_candidates = int(max_candidates)
@@ -95,7 +98,11 @@ class StreamPin:
             cand.run = 1
         cand.seq, cand.last_seen = seq, now
         cand.buffer.append((data, now))
-        pinned_silent = self.pinned is None or now - self._pinned_seen >= self.relock_s
+        if self.pinned is None:
+            pinned_silent = True
+        else:
+            same = self.kind == "rtp" and key[0] == self.pinned[0]
+            pinned_silent = now - self._pinned_seen >= (self.relock_same_address_s if same else self.relock_s)
         if cand.run >= self.confirm_packets and pinned_silent:
             relocked = self.pinned is not None
             self.relocks += relocked
