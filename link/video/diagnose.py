@@ -39,8 +39,10 @@ class Diagnosis:
         self.rtp_pts: dict[int, int] = {}
         self.hevc = 0
         self.first_bytes = b""
+        self.last_arrival = 0.0
 
-    def datagram(self, data: bytes) -> None:
+    def datagram(self, data: bytes, arrival: float = 0.0) -> None:
+        self.last_arrival = arrival
         self.datagrams += 1
         self.bytes += len(data)
         if is_ts_datagram(data):
