@@ -6,9 +6,10 @@ Topics (schemas in ``docs/bus.md``): ``pose``, ``status``, ``detections``, ``tel
 (``link.video.pack_image`` bytes). Queryables under the same prefix (``status``, ``map``).
 Liveliness tokens: ``tagnav/v1/<vehicle_id>/alive/<name>``.
 
-``BusConfig`` becomes Zenoh's own JSON5 config (mode, listen/connect endpoints, multicast
-scouting off by default, gossip, TLS and user/password auth passed through; ``extra`` is
-deep-merged last), so everything Zenoh can do stays reachable without new code here.
+``BusConfig`` becomes Zenoh's own JSON5 config (mode, listen/connect endpoints, no listener
+unless one is given, multicast scouting off by default, gossip, TLS, user/password auth, a
+fixed session id; ``extra`` is deep-merged last) or is a Zenoh config file, so everything
+Zenoh can do stays reachable without new code here.
 """
 from __future__ import annotations
 
@@ -33,29 +34,51 @@ class BusError(RuntimeError):
 
 @dataclass
 class BusConfig:
-    """What ``Bus`` needs to open a Zenoh session (see ``to_zenoh_json``)."""
+    """What ``Bus`` needs to open a Zenoh session (see ``to_zenoh_json``).
+
+    ``listen`` empty means no listener at all (Zenoh's own default would listen on every
+    interface on a random port). ``tls`` (``transport.link.tls``: ``root_ca_certificate``,
+    ``listen_certificate``, ``listen_private_key``, ``connect_certificate``,
+    ``connect_private_key``, ``enable_mtls``) requires every endpoint to be ``tls/``.
+    ``user``/``password`` authenticate this session to the ones it connects to, ``users_file``
+    (``user:password`` lines, Zenoh's ``dictionary_file``) lists who may connect to it.
+    ``session_id`` fixes the Zenoh id (hex) so that consumers can pin it. ``config_file`` is a
+    Zenoh JSON5 file that is the whole session configuration (the other fields must then be
+    left at their defaults)."""
 
     mode: str = "peer"
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)
     multicast_scouting: bool = False
     gossip: bool | None = None  # None: Zenoh's default
-    tls: dict | None = None  # -> transport.link.tls (root_ca_certificate, connect_certificate, ...)
-    user: str | None = None  # -> transport.auth.usrpwd.user
+    tls: dict | None = None
+    user: str | None = None
     password: str | None = None
+    users_file: str | None = None
+    session_id: str | None = None
+    config_file: str | None = None
     extra: dict = field(default_factory=dict)  # deep-merged into the Zenoh config last
 
     def to_zenoh_json(self) -> dict:
-        """The Zenoh JSON5 config as a dict (checked: mode, endpoint strings)."""
+        """The Zenoh JSON5 config as a dict (checked: mode, endpoints, TLS, auth, id); errors
+        are ValueErrors that start with the field's name."""
+        if self.config_file:
+            raise ValueError(f"config_file: the session configuration is the file {self.config_file!r}; "
+                             "use zenoh_config()")
         if self.mode not in MODES:
-            raise ValueError(f"bus config mode={self.mode!r}: expected one of {', '.join(MODES)}")
+            raise ValueError(f"mode: got {self.mode!r}; expected one of {', '.join(MODES)}")
         for name in ("listen", "connect"):
             eps = getattr(self, name)
             if isinstance(eps, str) or not all(isinstance(e, str) and "/" in e for e in eps):
-                raise ValueError(f"bus config {name}={eps!r}: expected a list of endpoints like 'tcp/127.0.0.1:7447'")
-        cfg: dict[str, Any] = {"mode": self.mode, "scouting": {"multicast": {"enabled": bool(self.multicast_scouting)}}}
-        if self.listen:
-            cfg["listen"] = {"endpoints": list(self.listen)}
+                raise ValueError(f"{name}: got {eps!r}; expected a list of endpoints like 'tcp/127.0.0.1:7447'")
+            if self.tls:
+                plain = [e for e in eps if not e.startswith(("tls/", "quic/"))]
+                if plain:
+                    raise ValueError(f"{name}: {plain[0]!r} is not encrypted while TLS is configured; "
+                                     "expected tls/HOST:PORT endpoints only")
+        cfg: dict[str, Any] = {"mode": self.mode, "scouting": {"multicast": {"enabled": bool(self.multicast_scouting)}},
+                               # explicit, even when empty: Zenoh's default is every interface
+                               "listen": {"endpoints": list(self.listen)}}
         if self.connect:
             cfg["connect"] = {"endpoints": list(self.connect)}
         if self.gossip is not None:
@@ -64,9 +87,39 @@ class BusConfig:
             cfg.setdefault("transport", {}).setdefault("link", {})["tls"] = dict(self.tls)
         if self.user is not None or self.password is not None:
             if not (self.user and self.password):
-                raise ValueError("bus config: user and password must be given together")
-            cfg.setdefault("transport", {})["auth"] = {"usrpwd": {"user": self.user, "password": self.password}}
+                raise ValueError("user: user and password must be given together")
+        if self.user or self.users_file:
+            usrpwd: dict[str, Any] = {}
+            if self.user:
+                usrpwd.update(user=self.user, password=self.password)
+            if self.users_file:
+                usrpwd["dictionary_file"] = str(self.users_file)
+            cfg.setdefault("transport", {})["auth"] = {"usrpwd": usrpwd}
+        if self.session_id is not None:
+            sid = str(self.session_id).lower()
+            if not (1 <= len(sid) <= 32 and all(c in "0123456789abcdef" for c in sid) and sid[0] != "0"):
+                raise ValueError(f"session_id: got {self.session_id!r}; expected 1-32 hex digits, not starting with 0")
+            cfg["id"] = sid
         return _deep_merge(cfg, self.extra)
+
+    def zenoh_config(self):
+        """A ``zenoh.Config`` (from ``config_file`` or from ``to_zenoh_json``)."""
+        import zenoh
+
+        if self.config_file:
+            changed = [f for f in self.__dataclass_fields__ if f != "config_file"
+                       and getattr(self, f) != getattr(_DEFAULT, f)]
+            if changed:
+                raise ValueError(f"{changed[0]}: set while config_file {self.config_file!r} is the whole Zenoh "
+                                 "configuration; expected one or the other")
+            try:
+                return zenoh.Config.from_file(str(self.config_file))
+            except Exception as exc:  # zenoh.ZError: unreadable file, bad JSON5, unknown key
+                raise ValueError(f"config_file: {self.config_file!r}: {exc}") from None
+        try:
+            return zenoh.Config.from_json5(json.dumps(self.to_zenoh_json()))
+        except zenoh.ZError as exc:
+            raise ValueError(f"extra: Zenoh refuses the configuration: {exc}") from None
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "bus") -> "BusConfig":
@@ -76,8 +129,11 @@ class BusConfig:
         if unknown:
             raise ValueError(f"{where}: unknown key(s) {sorted(unknown)}; expected {sorted(known)}")
         cfg = cls(**d)
-        cfg.to_zenoh_json()  # validate now, with the location
+        cfg.zenoh_config()  # validate now, with the location
         return cfg
+
+
+_DEFAULT = BusConfig()
 
 
 def loopback_config(mode: str = "peer", listen_port: int | None = None, connect_ports: list[int] = (),
@@ -130,17 +186,19 @@ class Bus:
             raise ValueError(f"bus vehicle_id {vehicle_id!r}: must be one key chunk (no / * $ ? # @ or spaces)")
         self.config = config
         self.vehicle_id = vehicle_id
-        cfg_json = json.dumps(config.to_zenoh_json())
+        zcfg = config.zenoh_config()
         try:
-            self.session = zenoh.open(zenoh.Config.from_json5(cfg_json))
+            self.session = zenoh.open(zcfg)
         except Exception as exc:  # zenoh.ZError: bad endpoint, port in use, TLS files...
-            raise BusError(f"cannot open Zenoh session (mode {config.mode}, listen {config.listen}, "
-                           f"connect {config.connect}): {exc}") from exc
+            where = (f"config file {config.config_file}" if config.config_file else
+                     f"mode {config.mode}, listen {config.listen}, connect {config.connect}")
+            raise BusError(f"cannot open Zenoh session ({where}): {exc}") from exc
+        self.zid = str(self.session.zid())
         self._lock = threading.Lock()
         self._publishers: dict[str, Any] = {}
         self._handles: list[Any] = []
         self.counters = {"published": 0, "received": 0, "bad_payloads": 0, "callback_errors": 0,
-                         "queries_served": 0, "query_errors": 0}
+                         "queries_served": 0, "query_errors": 0, "foreign_replies": 0}
         self.last_error: str | None = None
         self._closed = False
 
@@ -236,12 +294,28 @@ class Bus:
         self._handles.append(q)
         return q
 
-    def query(self, key_expr: str, timeout: float = 2.0) -> list[tuple[str, dict | bytes]]:
-        """Replies from the matching queryables within ``timeout`` s (error replies raise BusError)."""
+    def query(self, key_expr: str, timeout: float = 2.0, replier: str | None = None) -> list[tuple[str, dict | bytes]]:
+        """Replies from the matching queryables within ``timeout`` s (error replies raise BusError).
+
+        Any session on the bus can declare a queryable on any key, and Zenoh's default target
+        answers from one of them. With ``replier`` (a Zenoh id, e.g. the ``bus.zid`` a
+        vehicle's status carries or its pinned ``session_id``) every queryable is asked and
+        only that session's replies count; the others are counted as ``foreign_replies``."""
+        zenoh = self._zenoh
         ke = self.key_expr(key_expr)
         out: list[tuple[str, dict | bytes]] = []
         errors: list[str] = []
-        for reply in self.session.get(ke, timeout=float(timeout)):
+        kw = {}
+        if replier is not None:
+            replier = str(replier).lower()
+            kw = dict(target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
+        for reply in self.session.get(ke, timeout=float(timeout), **kw):
+            rid = reply.replier_id
+            zid = str(rid.zid) if rid is not None else None
+            if replier is not None and zid != replier:
+                self.counters["foreign_replies"] += 1
+                errors.append(f"reply from session {zid} ignored (expected {replier})")
+                continue
             if reply.ok is not None:
                 s = reply.ok
                 key = str(s.key_expr)
@@ -255,6 +329,10 @@ class Bus:
         if errors and not out:
             raise BusError(f"query {ke!r}: {'; '.join(errors)}")
         return out
+
+    def info(self) -> dict:
+        """For the status: this session's Zenoh id and the counters."""
+        return dict(zid=self.zid, **self.counters)
 
     # -- liveliness -----------------------------------------------------------------------
     def liveliness_token(self, name: str = "service"):
@@ -311,8 +389,9 @@ def router_session(listen: list[str], extra: dict | None = None):
     import zenoh
 
     cfg = BusConfig(mode="router", listen=list(listen), extra=extra or {})
+    zcfg = cfg.zenoh_config()
     try:
-        return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg.to_zenoh_json())))
+        return zenoh.open(zcfg)
     except Exception as exc:
         raise BusError(f"cannot open Zenoh router on {listen}: {exc}") from exc
 

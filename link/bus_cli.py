@@ -1,7 +1,8 @@
 """``tagnav echo [--vehicle ID] [TOPIC]``: print what is on the Zenoh bus, one line a sample.
 
 JSON samples print as ``<key> <json>``, others as ``<key> <N bytes, encoding>``; with
-``--alive`` liveliness tokens print as ``<key> ALIVE`` / ``<key> GONE``.
+``--alive`` liveliness tokens print as ``<key> ALIVE`` / ``<key> GONE``. ``--query status
+--zid ZID`` asks a queryable once and prints only the replies of session ZID.
 """
 from __future__ import annotations
 
@@ -22,6 +23,31 @@ def add_session_arguments(parser: argparse.ArgumentParser, default_mode: str = "
                         help="endpoint to listen on (repeatable)")
     parser.add_argument("--multicast", action="store_true",
                         help="enable multicast scouting (off by default: nothing leaves the given endpoints)")
+    parser.add_argument("--tls-root-ca", default=None, metavar="PEM",
+                        help="CA that signed the other side's certificate (turns TLS on: tls/ endpoints only)")
+    parser.add_argument("--tls-certificate", default=None, metavar="PEM", help="this session's certificate (mutual TLS)")
+    parser.add_argument("--tls-private-key", default=None, metavar="PEM", help="its private key")
+    parser.add_argument("--user", default=None, help="user name for Zenoh user/password authentication")
+    parser.add_argument("--password", default=None, help="password for --user")
+    parser.add_argument("--zenoh-config", default=None, metavar="FILE",
+                        help="a Zenoh JSON5 config file as the whole session configuration")
+
+
+def session_config(args: argparse.Namespace, default_mode: str = "peer"):
+    """The BusConfig the session options describe."""
+    from link.bus import BusConfig
+
+    if args.zenoh_config:
+        return BusConfig(config_file=args.zenoh_config)
+    tls = None
+    if args.tls_root_ca:
+        tls = {"root_ca_certificate": args.tls_root_ca}
+        if args.tls_certificate:
+            tls.update(connect_certificate=args.tls_certificate, connect_private_key=args.tls_private_key,
+                       listen_certificate=args.tls_certificate, listen_private_key=args.tls_private_key)
+    mode = args.mode or ("client" if args.connect else default_mode)
+    return BusConfig(mode=mode, listen=args.listen, connect=args.connect, multicast_scouting=args.multicast,
+                     tls=tls, user=args.user, password=args.password)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -31,6 +57,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--count", type=int, default=0, help="exit after this many samples (0: never)")
     parser.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: never)")
     parser.add_argument("--alive", action="store_true", help="also print liveliness tokens (services up/down)")
+    parser.add_argument("--query", default=None, metavar="NAME",
+                        help="ask the queryable NAME (status, map) of --vehicle once, print the replies and exit")
+    parser.add_argument("--zid", default=None,
+                        help="with --query: accept replies only from this Zenoh session id (the vehicle's bus.zid)")
     add_session_arguments(parser)
 
 
@@ -41,16 +71,16 @@ def format_sample(key: str, payload) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from link.bus import KEY_ROOT, Bus, BusConfig, BusError
+    from link.bus import KEY_ROOT, Bus, BusError
 
-    mode = args.mode or ("client" if args.connect else "peer")
-    cfg = BusConfig(mode=mode, listen=args.listen, connect=args.connect, multicast_scouting=args.multicast)
     key_expr = f"{KEY_ROOT}/{args.vehicle}/{args.topic}"
     try:
-        bus = Bus(cfg, "echo")
+        bus = Bus(session_config(args), "echo")
     except (BusError, ValueError) as exc:
         print(f"tagnav echo: {exc}", file=sys.stderr)
         return 1
+    if args.query:
+        return _query(bus, f"{KEY_ROOT}/{args.vehicle}/{args.query}", args)
     done = threading.Event()
     lock = threading.Lock()
     seen = [0]
@@ -82,4 +112,31 @@ def run(args: argparse.Namespace) -> int:
         return 1
     finally:
         bus.close()
+    return 0
+
+
+def _query(bus, key_expr: str, args: argparse.Namespace) -> int:
+    """One query; with --zid only that session's replies are printed (docs/bus.md)."""
+    from link.bus import BusError
+
+    timeout = args.duration if args.duration > 0 else 2.0
+    try:
+        # the route to a just-connected session takes a moment: ask until a reply or the deadline
+        deadline = time.monotonic() + timeout
+        replies = []
+        while not replies and time.monotonic() < deadline:
+            replies = bus.query(key_expr, timeout=min(1.0, max(0.1, deadline - time.monotonic())), replier=args.zid)
+        for key, payload in replies:
+            print(format_sample(key, payload), flush=True)
+    except (BusError, ValueError) as exc:
+        print(f"tagnav echo: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        foreign = bus.counters["foreign_replies"]
+        bus.close()
+    if foreign:
+        print(f"# {foreign} replies from other sessions than {args.zid} ignored", file=sys.stderr)
+    if not replies:
+        print(f"tagnav echo: no reply to {key_expr} within {timeout:g} s", file=sys.stderr)
+        return 1
     return 0
