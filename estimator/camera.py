@@ -182,7 +182,8 @@ class Camera:
             xn = _undistort_radtan(self, xdn)
             # Inside the invertible field only: past it the iteration converges to the fold.
             r = np.hypot(xn[..., 0], xn[..., 1])
-            xn[r > self.__dict__.get("_r_max", _radtan_r_max(self))] = np.nan
+            r_max = self.__dict__.get("_r_max")
+            xn[r > (_radtan_r_max(self) if r_max is None else r_max)] = np.nan
         # Accept only what maps back onto the input (1e-3 px): never a wrong point.
         back = self.distort_normalized(xn)
         err = np.hypot(back[..., 0] - xd, back[..., 1] - yd) * max(K[0, 0], K[1, 1])

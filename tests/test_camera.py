@@ -244,3 +244,20 @@ def test_undistort_refuses_points_outside_the_valid_field(cam):
     # Every refused pixel is beyond the model's invertible radius.
     rd = np.hypot((uv[~ok, 0] - K[0, 2]) / K[0, 0], (uv[~ok, 1] - K[1, 2]) / K[1, 1])
     assert rd.min() >= 0.999 * cam.max_distorted_radius
+
+
+@pytest.mark.parametrize("coeffs, model, n", [
+    ("0.003, -0.0095, 0.001, 0.002", "plumb_bob", 4),
+    ("0.003, -0.0095, 0.001, 0.002, 0.0004", "plumb_bob", 5),
+    ("0.003, -0.0095, 0.001, 0.002, 0.0004, 0.1, -0.02, 0.003", "rational_polynomial", 8),
+    ("0.003, -0.0095, 0.001, 0.002, 0.0004, 0.1, -0.02, 0.003, 0, 0, 0, 0", "rational_polynomial", 12),
+    ("0.003, -0.0095, 0.001, 0.002, 0.0004, 0.1, -0.02, 0.003, 0, 0, 0, 0, 0, 0", "rational_polynomial", 14),
+    ("0.003, -0.0095, 0.001, 0.002", "equidistant", 4),
+])
+def test_ros_coefficient_counts(coeffs, model, n):
+    text = ROS.replace("plumb_bob", model).replace("0.0030, -0.0095, 0.0, 0.0, 0.0", coeffs).replace("cols: 5", f"cols: {n}")
+    cam = parse_camera(text, "ros.yaml")
+    given = np.array([float(v) for v in coeffs.split(",")])
+    assert cam.model == ("fisheye" if model == "equidistant" else "radtan")
+    np.testing.assert_array_equal(cam.dist[:min(n, 8)], given[:8])
+    assert not np.any(cam.dist[min(n, 8):])
