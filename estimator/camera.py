@@ -583,7 +583,9 @@ def parse_camera(text: str, source: str = "<string>", name: str | None = None) -
 # Kept as named entry points: each parses its own layout only.
 def parse_camera_opencv(text: str, source: str = "<string>", fmt: str = "yaml") -> Camera:
     """OpenCV FileStorage YAML or XML (``fmt``)."""
-    tree = _fs_tree(text, xml=fmt == "xml") if fmt == "xml" else _read_tree(text, source)
+    if fmt == "xml" and not text.lstrip().startswith("<"):
+        raise CameraError(f"{source}: not a valid OpenCV FileStorage XML file (no XML markup)")
+    tree = _read_tree(text, source)
     cam = _camera_opencv_ros(tree, source, None)
     if cam is None:
         _cfail(source, "camera_matrix", "missing key")
