@@ -35,7 +35,7 @@ def test_cli_help_and_version():
 
 
 def test_estimator_imports_nothing_of_ours_but_itself():
-    for path in (ROOT / "estimator").glob("*.py"):
+    for path in (ROOT / "estimator").rglob("*.py"):
         src = path.read_text()
         assert not re.search(r"^\s*(from|import)\s+(gcs|link|tools)\b", src, flags=re.M), path
     for path in (ROOT / "link").rglob("*.py"):
