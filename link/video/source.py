@@ -300,8 +300,8 @@ class VideoSource:
                     bad_since = now
                 datagrams, relocked = pin.admit(data, addr, now)
                 if relocked:
-                    log.warning("video %s: the pinned stream was silent for %.1f s: re-locked onto %s", self.uri,
-                                self.relock_s, pin.describe())
+                    log.warning("video %s: the pinned stream fell silent: re-locked onto %s (relocks)", self.uri,
+                                pin.describe())
                     demux, tracker = self._new_stream()
                     self._mapper.reset()
                     decoder, need_idr = _make_decoder(av), True
