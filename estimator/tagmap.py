@@ -608,7 +608,8 @@ def _tagslam_pose(pose, source: str, where: str):
     """TagSLAM pose: position {x,y,z} (m), rotation {x,y,z} a rotation vector (rad, TagSLAM
     src/geometry.cpp make_transform: AngleAxis(|r|, r/|r|)), position_noise and
     rotation_noise {x,y,z}: standard deviations of a gtsam Pose3 prior (src/pose_noise.cpp
-    PoseNoise::make squares them). gtsam perturbs a Pose3 on the right, T exp(xi), so the
+    PoseNoise::make squares them), or ``R``: its square-root information matrix (6x6,
+    column-major, [rot; pos]). gtsam perturbs a Pose3 on the right, T exp(xi), so the
     noise is in the tag's own frame: Sigma_tag = diag(pos^2, rot^2) in our [rho; phi] order."""
     from estimator import lie
 
@@ -619,7 +620,15 @@ def _tagslam_pose(pose, source: str, where: str):
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = lie.so3_exp(r), t
     Sigma_tag = None
-    if "position_noise" in pose or "rotation_noise" in pose:
+    if "R" in pose:   # the square-root information form (TagSLAM src/xml.cpp, PoseNoise::makeFromR)
+        Rsq = _vector(np.asarray(pose["R"], dtype=float).ravel(), 36, source, f"{where}.R").reshape(6, 6).T  # Eigen: column-major
+        try:
+            S_gtsam = np.linalg.inv(Rsq.T @ Rsq)
+        except np.linalg.LinAlgError:
+            _fail(source, f"{where}.R", "singular square-root information matrix")
+        order = [3, 4, 5, 0, 1, 2]              # gtsam [rot; pos] -> our [rho; phi]
+        Sigma_tag = check_covariance(S_gtsam[np.ix_(order, order)], source, f"{where}.R")
+    elif "position_noise" in pose or "rotation_noise" in pose:
         pn = _xyz(pose.get("position_noise"), source, f"{where}.position_noise", default=[0, 0, 0])
         rn = _xyz(pose.get("rotation_noise"), source, f"{where}.rotation_noise", default=[0, 0, 0])
         if np.any(pn < 0) or np.any(rn < 0):

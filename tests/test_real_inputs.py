@@ -217,3 +217,23 @@ def test_check_config_refuses_a_backend_without_the_family(tmp_path, capsys):
     cfg.write_text('[map]\nfile = "map.txt"\nfamily = "DICT_4X4_250"\n')
     assert run(type("A", (), {"file": str(cfg)})) == 0
     assert "map 4 tags (DICT_4X4_250)" in capsys.readouterr().out
+
+
+def test_tagslam_square_root_information_noise():
+    # R with R^T R = Sigma^-1 in gtsam's [rot; pos] order: here sigmas rot 0.01..0.03, pos 0.1..0.3.
+    sig = np.array([0.01, 0.02, 0.03, 0.1, 0.2, 0.3])
+    R = np.diag(1 / sig)
+    flat = ", ".join(repr(float(v)) for v in R.T.ravel())
+    text = f"""bodies:
+ - lab:
+     is_static: true
+     tags:
+     - id: 1
+       size: 0.1
+       pose:
+         position: {{x: 0, y: 0, z: 0}}
+         rotation: {{x: 0, y: 0, z: 0}}
+         R: [{flat}]
+"""
+    t = parse_tagmap_yaml(text, "poses.yaml")[1]
+    np.testing.assert_allclose(np.sqrt(np.diag(t.Sigma)), [0.1, 0.2, 0.3, 0.01, 0.02, 0.03])
