@@ -237,3 +237,10 @@ def test_tagslam_square_root_information_noise():
 """
     t = parse_tagmap_yaml(text, "poses.yaml")[1]
     np.testing.assert_allclose(np.sqrt(np.diag(t.Sigma)), [0.1, 0.2, 0.3, 0.01, 0.02, 0.03])
+
+
+def test_opencv_sample_file_without_image_size():
+    c = load_camera(CAL / "opencv_tutorial_camera_params.yml")
+    np.testing.assert_array_equal(c.K, [[628.158, 0, 324.099], [0, 628.156, 260.908], [0, 0, 1]])
+    np.testing.assert_array_equal(c.dist[:5], [0.0995485, -0.206384, 0.00754589, 0.00336531, 0])
+    assert not c.size_known and c.for_frame(640, 480).size_known
