@@ -118,9 +118,18 @@ SCHEMA: dict[str, dict[str, Opt]] = {
     "bus": {
         "enabled": Opt("bool", True, "Publish on Zenoh."),
         "mode": Opt("choice", "peer", "Zenoh session mode.", ("peer", "client", "router")),
-        "listen": Opt("list[str]", [], "Zenoh listen endpoints, e.g. `tcp/127.0.0.1:7447`."),
+        "listen": Opt("list[str]", [], "Zenoh listen endpoints, e.g. `tcp/127.0.0.1:7447` (`configs/default.toml`). Empty: no listener, the session only connects (never Zenoh's own default, every interface on a random port)."),
         "connect": Opt("list[str]", [], "Zenoh endpoints to connect to (a router, other peers)."),
         "multicast_scouting": Opt("bool", False, "Zenoh multicast scouting (off: only explicit endpoints)."),
+        "tls_root_ca": Opt("path", "", "PEM certificate of the CA that signed the certificates of the sessions this one talks to (Zenoh `root_ca_certificate`). Setting it turns TLS on: every `listen`/`connect` endpoint must then be `tls/HOST:PORT`, and a certificate must name the host it is reached at (e.g. `IP:127.0.0.1`).", optional=True),
+        "tls_certificate": Opt("path", "", "PEM certificate of this session, presented when it listens (and when it connects, with `tls_mutual`).", optional=True),
+        "tls_private_key": Opt("path", "", "PEM private key of `tls_certificate`.", optional=True),
+        "tls_mutual": Opt("bool", False, "Mutual TLS: sessions that connect must present a certificate signed by `tls_root_ca` (Zenoh `enable_mtls`)."),
+        "user": Opt("str", "", "User name this session authenticates with to the sessions it connects to (Zenoh `usrpwd`; with `password`).", optional=True),
+        "password": Opt("str", "", "Password for `user`.", optional=True),
+        "users_file": Opt("path", "", "File of `user:password` lines: only these may connect to this session (Zenoh `dictionary_file`). Without it, and without `tls_mutual`, any process that reaches a listen endpoint joins the bus.", optional=True),
+        "session_id": Opt("str", "", "Fixed Zenoh session id (1-32 hex digits, not starting with 0), so that consumers can pin the session that answers for this vehicle (docs/bus.md); unset: a random id, published in the status as `bus.zid`.", optional=True),
+        "config_file": Opt("path", "", "A Zenoh JSON5 config file that is the whole session configuration (access control, QUIC, ...); the other session keys of this table must then be left unset.", optional=True),
         "publish_detections": Opt("bool", True, "Publish each frame's detections."),
         "publish_telemetry": Opt("bool", True, "Publish the twist inputs (decimated to 10 Hz)."),
     },
@@ -238,16 +247,129 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
         raise ConfigError(f"{source}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: set all three or none")
     if out["map"]["ned_rotation"] not in ("enu", "ned"):
         raise ConfigError(f"{source}: map.ned_rotation: got {out['map']['ned_rotation']!r}; expected 'enu' or 'ned'")
+    _check_endpoints(out, source)
     if check_files:
         base = base or ROOT / "configs"
-        for section, key in (("camera", "calibration"), ("map", "file"), ("mavlink", "signing_key_file")):
+        for section, key in (("camera", "calibration"), ("map", "file"), ("mavlink", "signing_key_file"),
+                             *_extra_file_keys(out)):
             v = out[section][key]
             if v:
                 p = Path(v).expanduser()
                 p = p if p.is_absolute() else base / p
                 if not p.is_file():
                     raise ConfigError(f"{source}: {section}.{key}: file {str(p)!r} does not exist; expected an existing file")
+        key_file = out["mavlink"]["signing_key_file"]
+        if key_file:
+            from link.mavlink import MavlinkError, load_signing_key
+
+            p = Path(key_file).expanduser()
+            try:
+                load_signing_key(p if p.is_absolute() else base / p)
+            except MavlinkError as exc:
+                raise ConfigError(f"{source}: mavlink.signing_key_file: {exc}") from None
+    if out["bus"]["enabled"]:
+        _check_bus(out["bus"], source, base or ROOT / "configs", check_files)
     return out
+
+
+BUS_FILE_KEYS = ("tls_root_ca", "tls_certificate", "tls_private_key", "users_file", "config_file")
+
+
+def _extra_file_keys(out: dict) -> list[tuple[str, str]]:
+    """File keys of [bus] (TLS certificates, Zenoh config file) that are set."""
+    return [("bus", k) for k in BUS_FILE_KEYS if out["bus"].get(k)]
+
+
+def bus_config(bus: dict, resolve=lambda v: v):
+    """``link.bus.BusConfig`` from the ``[bus]`` values (``resolve``: config-relative paths)."""
+    from link.bus import BusConfig
+
+    tls = None
+    if bus.get("tls_root_ca") or bus.get("tls_certificate"):
+        tls = {}
+        if bus.get("tls_root_ca"):
+            tls["root_ca_certificate"] = str(resolve(bus["tls_root_ca"]))
+        if bus.get("tls_certificate"):
+            cert, key = str(resolve(bus["tls_certificate"])), str(resolve(bus["tls_private_key"]))
+            tls.update(listen_certificate=cert, listen_private_key=key)
+            if bus.get("tls_mutual"):
+                tls.update(connect_certificate=cert, connect_private_key=key)
+        if bus.get("tls_mutual"):
+            tls["enable_mtls"] = True
+    users = bus.get("users_file")
+    cfile = bus.get("config_file")
+    return BusConfig(mode=bus["mode"], listen=bus["listen"], connect=bus["connect"],
+                     multicast_scouting=bus["multicast_scouting"], tls=tls, user=bus.get("user") or None,
+                     password=bus.get("password") or None, users_file=str(resolve(users)) if users else None,
+                     session_id=bus.get("session_id") or None, config_file=str(resolve(cfile)) if cfile else None)
+
+
+def _check_bus(bus: dict, source: str, base: Path, check_files: bool) -> None:
+    """[bus] as a whole: TLS and auth keys that belong together, endpoints, and with files
+    checked, PEM files that are PEM and a Zenoh config file that Zenoh accepts."""
+    def fail(key: str, msg: str):
+        raise ConfigError(f"{source}: bus.{key}: {msg}")
+
+    if bool(bus.get("tls_certificate")) != bool(bus.get("tls_private_key")):
+        fail("tls_private_key" if bus.get("tls_certificate") else "tls_certificate",
+             "tls_certificate and tls_private_key go together; expected both or neither")
+    if bus.get("tls_certificate") and not bus.get("tls_root_ca"):
+        fail("tls_root_ca", "a certificate without the CA that checks the other side; expected a PEM file")
+    if bus.get("tls_mutual") and not bus.get("tls_certificate"):
+        fail("tls_mutual", "mutual TLS needs this session's tls_certificate and tls_private_key")
+    if bool(bus.get("user")) != bool(bus.get("password")):
+        fail("password" if bus.get("user") else "user", "user and password go together; expected both or neither")
+    if bus.get("config_file"):
+        set_too = [k for k in ("listen", "connect", "tls_root_ca", "tls_certificate", "user", "users_file", "session_id")
+                   if bus.get(k)] + (["mode"] if bus["mode"] != "peer" else []) \
+            + (["multicast_scouting"] if bus["multicast_scouting"] else [])
+        if set_too:
+            fail(set_too[0], "set while bus.config_file is the whole Zenoh configuration; expected one or the other")
+
+    def resolve(v):
+        p = Path(v).expanduser()
+        return p if p.is_absolute() else base / p
+
+    if check_files:
+        for key in ("tls_root_ca", "tls_certificate", "tls_private_key"):
+            if bus.get(key):
+                head = resolve(bus[key]).read_bytes()[:4096]
+                if b"-----BEGIN " not in head:
+                    fail(key, f"file {str(resolve(bus[key]))!r} is not PEM; expected a '-----BEGIN ...' block")
+    elif bus.get("config_file"):
+        return  # nothing to check without reading it
+    try:
+        bus_config(bus, resolve).zenoh_config()
+    except ValueError as exc:
+        msg = str(exc)
+        key = msg.split(":", 1)[0]
+        key = {"tls": "tls_root_ca", "extra": "config_file"}.get(key, key)
+        fail(key, msg.split(":", 1)[1].strip() if ":" in msg else msg)
+
+
+def parse_video_uri(uri: str):
+    """(kind, target, query) of a video URI, by the parser VideoSource opens it with."""
+    try:
+        from link.video import parse_uri
+    except ImportError:
+        from link.video.source import _parse_uri as parse_uri
+    return parse_uri(uri)
+
+
+def _check_endpoints(out: dict, source: str) -> None:
+    """The MAVLink URL and the video URI through the parsers the service opens them with,
+    so that check-config refuses exactly what ``run`` would (a port out of range, a missing
+    port, an unknown scheme)."""
+    from link.mavlink import MavlinkError, parse_url
+
+    try:
+        parse_url(out["mavlink"]["url"])
+    except MavlinkError as exc:
+        raise ConfigError(f"{source}: mavlink.url: {exc}") from None
+    try:
+        parse_video_uri(out["video"]["source"])
+    except ValueError as exc:
+        raise ConfigError(f"{source}: video.source: {exc}") from None
 
 
 def _similar(a: str, b: str) -> bool:
@@ -260,9 +382,11 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None, c
     """Read and validate a config file (default: configs/default.toml)."""
     p = Path(path) if path else DEFAULT_CONFIG
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not a text file (byte {exc.start} is not UTF-8); expected a TOML config") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -319,8 +443,14 @@ def run(args) -> int:
 
         from estimator.tagfamily import check_backend
 
-        cam = load_camera(cfg.resolve(cfg.camera.calibration), name=cfg.camera.name or None)
-        tags = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
+        try:
+            cam = load_camera(cfg.resolve(cfg.camera.calibration), name=cfg.camera.name or None)
+        except ValueError as exc:
+            raise ValueError(f"{cfg.path}: camera.calibration: {exc}") from None
+        try:
+            tags = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
+        except ValueError as exc:
+            raise ValueError(f"{cfg.path}: map.file: {exc}") from None
         try:
             check_backend(tags.family, cfg.detector.backend)
         except ValueError as exc:

@@ -33,6 +33,40 @@ def setup_logging(fmt: str = "plain", level: str = "info") -> None:
     root.setLevel(level.upper())
 
 
+def ports_in_use(cfg) -> str | None:
+    """Which UDP port of ``mavlink.url`` (udpin) or ``video.source`` (udp://, rtp://) another
+    process holds, if any. pymavlink and the video socket bind with SO_REUSEADDR, with which
+    Linux lets a second UDP socket share the port and steal its datagrams; a probe bound
+    without it fails while any socket holds the port. Checked just before the sockets open."""
+    import errno
+    import socket
+
+    from gcs.config import parse_video_uri
+    from link.mavlink import parse_url
+
+    wanted = []
+    device, _ = parse_url(cfg.mavlink.url)
+    scheme, _, rest = device.partition(":")
+    if scheme == "udpin":
+        host, _, port = rest.rpartition(":")
+        wanted.append(("mavlink.url", cfg.mavlink.url, host, int(port)))
+    kind, target, _ = parse_video_uri(cfg.video.source)
+    if kind in ("udp", "rtp"):
+        wanted.append(("video.source", cfg.video.source, target[0], int(target[1])))
+    for key, value, host, port in wanted:
+        if port == 0:
+            continue
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            probe.bind((host, port))
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                return f"{key} {value!r}: UDP port {port} is already in use (another TagNav service?)"
+        finally:
+            probe.close()
+    return None
+
+
 def configure(parser) -> None:
     parser.add_argument("--config", default=None, help="config file (default: configs/default.toml)")
     parser.add_argument("--log-format", choices=["plain", "json"], default=None, help="override service.log_format")
@@ -71,6 +105,11 @@ def run(args, record_to=None) -> int:
         return EXIT_CONFIG
     from link.mavlink import MavlinkError
 
+    busy = ports_in_use(cfg)
+    if busy:
+        log.error("cannot start: %s", busy)
+        svc.stop(timeout=1.0)
+        return EXIT_START
     try:
         svc.start()
     except (OSError, ValueError, MavlinkError) as exc:  # a port in use, a device missing, a bad URI

@@ -33,9 +33,11 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     def label(key: str) -> str:
         return f"{source}: meta.files[{key!r}] (recorded from {files[key]['path']!r})"
 
-    camera = parse_camera(files["camera.calibration"]["text"], source=label("camera.calibration"))
+    camera = parse_camera(files["camera.calibration"]["text"], source=label("camera.calibration"),
+                          name=cfg["camera"].get("name") or None)
     tagmap = parse_tagmap(files["map.file"]["text"], PurePath(files["map.file"]["path"]).suffix,
-                          source=label("map.file"))
+                          source=label("map.file"), family=cfg["map"].get("family") or None,
+                          bundle=cfg["map"].get("bundle") or None)
     fcfg = dict(cfg["filter"])
     if mode:
         fcfg["mode"] = mode

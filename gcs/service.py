@@ -122,10 +122,9 @@ class Service:
                  c.mavlink.url, c.filter.mode, self.cfg.map.file, len(self.tagmap))
 
     def _bus_config(self):
-        from link.bus import BusConfig
+        from gcs.config import bus_config
 
-        b = self.cfg.bus
-        return BusConfig(mode=b.mode, listen=b.listen, connect=b.connect, multicast_scouting=b.multicast_scouting)
+        return bus_config(vars(self.cfg.bus), self.cfg.resolve)
 
     def _video_bus(self) -> dict:
         """A ``zenoh:`` video source subscribes on the service's bus session, or on one opened from ``[bus]``."""
@@ -143,6 +142,7 @@ class Service:
             self.bus.serve("status", self.status)
             self.bus.serve("map", self._map_payload)
             self.bus.liveliness_token("service")
+            log.info("bus: Zenoh session %s (status and map queries are answered by this id only)", self.bus.zid)
         except Exception as exc:  # the bus is an output; the vehicle still gets its vision
             self._error(f"bus: cannot open Zenoh session ({exc}); continuing without the bus")
             self.bus = None
@@ -363,6 +363,8 @@ class Service:
             state=self.core.state, reset_counter=self.core.reset_counter, mode=self.cfg.filter.mode,
             uptime_s=round(time.monotonic() - self.started, 3), link_connected=bool(self.link and self.link.connected),
             estimates_sent=self.sent, estimates_not_sent=dict(self.not_sent), core=dict(self.core.counters),
+            # the least latency: what ArduPilot's jitter correction anchors on (VISO_DELAY_MS, docs/setup-ardupilot.md)
+            latency_ms_min=None if lat is None else float(lat.min()),
             latency_ms_p50=None if lat is None else float(np.percentile(lat, 50)),
             latency_ms_p95=None if lat is None else float(np.percentile(lat, 95)),
             video=self.video.counters() if self.video else None, video_state=getattr(self.video, "state", None),
@@ -372,6 +374,7 @@ class Service:
                                                       restarts=self.audit.n_restarts, gaps=self.audit.n_gaps,
                                                       frames_skipped=self.audit_dropped, moved=self.audit.moved),
             errors=list(self.errors[-5:]), step_failures=self.step_failures,
+            bus=self.bus.info() if self.bus is not None else None,
         )
 
     def run_forever(self, stop_event: threading.Event) -> None:
