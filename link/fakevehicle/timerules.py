@@ -47,6 +47,7 @@ that stamps on the vehicle clock means, and what no real autopilot does.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 # PX4 src/lib/timesync/Timesync.hpp
@@ -77,6 +78,8 @@ class Px4Timesync:
         self.rejected_rtt = 0
         self.rejected_deviation = 0
         self.last_rtt_us: int | None = None
+        # every answer, used or not: (arrival us, observed offset us, rtt us), to judge the remote's clock
+        self.observed: deque[tuple[int, int, int]] = deque(maxlen=600)
 
     def reset_filter(self) -> None:
         self.sequence = 0
@@ -101,6 +104,7 @@ class Px4Timesync:
         offset_us = int((originate_timestamp_ns // 1000 + now_us - (remote_timestamp_ns // 1000) * 2) / 2)
         rtt_us = now_us - originate_timestamp_ns // 1000
         self.last_rtt_us = rtt_us
+        self.observed.append((int(now_us), offset_us, rtt_us))
         if not rtt_us < PX4_MAX_RTT_SAMPLE_US:
             self.rejected_rtt += 1
             return "rtt"
@@ -223,10 +227,22 @@ class TimeRules:
         ts = self.timesync
         out = dict(flavour=self.flavour, ev_delay_ms=self.ev_delay_ms)
         if self.flavour == "px4":
+            last = list(ts.observed)[-50:]
             out.update(timesync_converged=ts.converged, timesync_samples=ts.sequence, timesync_offset_us=ts.offset_us,
                        timesync_rejected_rtt=ts.rejected_rtt, timesync_resets=ts.resets,
-                       timesync_last_rtt_us=ts.last_rtt_us)
+                       timesync_last_rtt_us=ts.last_rtt_us, timesync_answers=len(ts.observed),
+                       # how far the remote's TIMESYNC answers are from PX4's clock (0: the same clock)
+                       answer_offset_ms_p50=_median([abs(o) / 1e3 for _, o, _ in last]),
+                       answer_rtt_ms_p50=_median([r / 1e3 for _, _, r in last]))
         elif self.flavour == "ardupilot":
             out.update(lag_offset_us=self.jitter.link_offset_usec if self.jitter.initialised else None,
                        lag_clamped=self.jitter.clamped)
         return out
+
+
+def _median(x: list) -> float | None:
+    if not x:
+        return None
+    y = sorted(x)
+    n = len(y)
+    return y[n // 2] if n % 2 else 0.5 * (y[n // 2 - 1] + y[n // 2])

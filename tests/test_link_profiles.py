@@ -1,0 +1,173 @@
+"""End to end over emulated links (link.fakevehicle.netem), scored as each autopilot fuses the estimates.
+
+One short SLS flight per test (<= 20 s) through the real service, fake vehicle (MAVSDK,
+H.264) and a loopback relay per link. The assertions are on what a loaded machine does not
+change: counts decided by the relay, clocks compared with the true offset, errors against
+the truth at the time the autopilot's rules assign, never durations.
+
+Several of these need the service side's time rules for real links (TIMESYNC over round
+trips up to 1 s, answers on the clock the estimates are stamped with, rates that fit a
+57.6 kbit/s radio, video that survives datagram loss); each says which in its docstring
+("Needs:"). They fail until that lands: that is the point of them.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gcs.demo import fly
+
+RADIO_BYTES_S = 57_600 / 8
+
+
+def _fly(link, flavour=None, duration=20.0, vehicle_args=(), overrides=None):
+    return fly("sls", duration=duration, log=lambda *_: None, link=link, flavour=flavour,
+               vehicle_args=list(vehicle_args), overrides=overrides or {})
+
+
+def _true_offset_us(vehicle: dict) -> float:
+    """Vehicle clock - CLOCK_MONOTONIC (the service's own clock), from the vehicle's report."""
+    c = vehicle["clock"]
+    return -c["boot_monotonic_s"] * 1e6 + c["offset_us"]
+
+
+def _after_init_ratio(v: dict) -> float:
+    return v.get("estimate_ratio_after_init") or 0.0
+
+
+def _assert_timesync_matches_truth(res):
+    """The service's vehicle-clock estimate is within its own stated uncertainty (+2 ms) of the truth."""
+    m = res["service"]["mavlink"]
+    off, unc = m.get("timesync_offset_us"), m.get("timesync_uncertainty_us")
+    assert off is not None and unc is not None, {k: m.get(k) for k in m if "timesync" in k or "rtt" in k}
+    err_us = abs(off - _true_offset_us(res["vehicle"]))
+    assert err_us <= unc + 2000, (err_us, unc)
+
+
+def test_wifi_estimates_on_the_vehicle_clock():
+    """WiFi (30 +/- 8 ms each way, 1 % loss): time sync over 60 ms round trips, estimates at their capture time.
+
+    Needs: the service's time sync for real links (round trips above 10 ms accepted) and video
+    that keeps decoding through 1 % datagram loss.
+    """
+    res = _fly("wifi")
+    v = res["vehicle"]
+    ln = v["link"]
+    # the emulated link was really in the way
+    assert ln["mavlink"]["up"]["lost"] > 0 and ln["video"]["up"]["lost"] > 0
+    assert v.get("estimates", 0) > 0, res["service"]["state"]
+    _assert_timesync_matches_truth(res)
+    ap = v["autopilot"]
+    assert ap["from_the_future"] == 0 and ap["wrong_time"] == 0, ap
+    assert ap["position_rmse_m"] <= 0.03
+    assert _after_init_ratio(v) >= 0.5, v
+
+
+def test_wifi_px4_timesync_answers_are_on_the_vehicle_clock():
+    """PX4 over WiFi: its 10 Hz TIMESYNC requests are answered on the clock TagNav stamps with.
+
+    PX4's own filter never converges here (every round trip is above its 10 ms gate), so it
+    stamps every estimate on arrival; what TagNav controls is that its answers carry the
+    vehicle clock (offset about 0, within half a round trip), so that ``sync_stamp`` gives the
+    capture time once PX4 does converge, instead of adding the offset a second time.
+
+    Needs: the service answering TIMESYNC requests with its vehicle-clock estimate.
+    """
+    res = _fly("wifi", flavour="px4")
+    ap = res["vehicle"]["autopilot"]
+    assert ap["timesync_answers"] >= 50, ap
+    assert ap["timesync_samples"] == 0 and ap["timesync_rejected_rtt"] >= 50    # PX4's 10 ms gate
+    assert ap["answer_offset_ms_p50"] <= ap["answer_rtt_ms_p50"] / 2 + 5.0, ap
+    v = res["vehicle"]
+    assert v.get("estimates", 0) > 0
+    assert v["position_rmse_m"] <= 0.03       # at the sender's time of validity
+
+
+def test_radio_requested_rates_and_estimates_fit_57k6():
+    """Radio (57.6 kbit/s, 150 ms, 3 % loss; video on its own WiFi) with ArduPilot's time rules.
+
+    What TagNav asks the autopilot to stream, and what it sends back, fit the radio: no
+    datagram waits in the radio's queue long enough to be dropped either way, telemetry up
+    under 80 % of the link. ArduPilot maps the estimates by the smallest lag it saw; the
+    lag is in its status.
+
+    Needs: stream rates chosen for the link (ATTITUDE / LOCAL_POSITION_NED at 50 Hz and an
+    unused HIGHRES_IMU do not fit), estimate output that fits the radio, time sync over
+    300+ ms round trips.
+    """
+    res = _fly("radio", flavour="ardupilot")
+    v = res["vehicle"]
+    m = v["link"]["mavlink"]
+    assert m["up"]["bytes_per_s_in"] <= 0.8 * RADIO_BYTES_S, m["up"]
+    assert m["up"]["dropped_queue"] == 0 and m["down"]["dropped_queue"] == 0, m
+    assert v.get("estimates", 0) > 0
+    _assert_timesync_matches_truth(res)
+    ap = v["autopilot"]
+    assert ap["from_the_future"] == 0
+    assert v["position_rmse_m"] <= 0.03
+    assert ap["lag_offset_us"] is not None and ap["lag_offset_us"] > 150_000    # at least the one-way delay
+
+
+def test_lossy_link_keeps_estimating():
+    """10 % loss in bursts both ways: estimates keep coming, none stamped in the future.
+
+    Needs: time sync over a lossy 60 ms link and video that recovers from lost datagrams.
+    """
+    res = _fly("lossy")
+    v = res["vehicle"]
+    assert v["link"]["mavlink"]["up"]["lost"] > 0.05 * v["link"]["mavlink"]["up"]["received"]
+    assert v.get("estimates", 0) > 0, res["service"]["state"]
+    ap = v["autopilot"]
+    assert ap["from_the_future"] == 0 and ap["wrong_time"] == 0, ap
+    assert v["position_rmse_m"] <= 0.05
+    assert _after_init_ratio(v) >= 0.25
+
+
+def test_camera_on_its_own_epoch_with_mapped_timestamps():
+    """A camera whose PTS is the vehicle clock + 1 h drifting 50 ppm, with ``video.timestamps = "mapped"``.
+
+    No estimate is stamped an hour ahead; each one's time is its frame's capture time
+    within the 20 ms the scoring allows. Runs on the service's mapped timestamps mode.
+    """
+    res = _fly(None, duration=15.0, vehicle_args=["--camera-pts-offset", "3600", "--camera-drift-ppm", "50"],
+               overrides={"video.timestamps": "mapped", "video.latency_ms": 10.0})
+    v = res["vehicle"]
+    assert v["camera_clock"]["offset_s"] == 3600.0
+    assert v.get("estimates", 0) > 0, res["service"]["video"]
+    ap = v["autopilot"]
+    assert ap["from_the_future"] == 0 and ap["wrong_time"] == 0, ap
+    assert v["position_rmse_m"] <= 0.03
+
+
+def test_reboot_first_estimate_on_the_new_clock():
+    """Autopilot reboot at 8 s (boot clock back to 0, 0.5 s silent): estimates resume on the new clock.
+
+    Needs: the service's reboot handling (detected within 1 s, estimator reset, first
+    estimate on the new clock within 3 s, nothing from the old clock sent after it).
+    """
+    res = _fly(None, duration=18.0, vehicle_args=["--reboot", "8"])
+    v = res["vehicle"]
+    (rb,) = v["reboots"]
+    assert rb["first_estimate_s"] is not None and rb["first_estimate_s"] <= 3.0 + 0.5, rb
+    assert rb["old_clock_estimates"] == 0 and rb["max_error_5s_m"] <= 0.5, rb
+    assert np.isfinite(v["position_rmse_m"])
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+def test_no_link_time_rules_score_at_the_fusion_time(flavour):
+    """On loopback, each autopilot's rules: PX4 before convergence fuses at arrival, ArduPilot at the
+    smallest lag minus VISO_DELAY_MS; the fake vehicle scores at that time, not at usec."""
+    res = _fly(None, flavour=flavour, duration=12.0)
+    v = res["vehicle"]
+    ap = v["autopilot"]
+    assert v.get("estimates", 0) > 0
+    assert ap["time_rules"] == flavour
+    if flavour == "px4":
+        # not converged after 12 s (500 samples at 10 Hz): every estimate fused at its arrival
+        assert ap["timesync_converged"] is False and ap["latency_ms_p95"] == pytest.approx(0.0, abs=1e-3)
+        # the loopback round trip passes PX4's gate, and the answers are on the vehicle clock
+        assert ap["timesync_samples"] > 0 and ap["answer_offset_ms_p50"] <= ap["answer_rtt_ms_p50"] / 2 + 2.0
+    else:
+        assert ap["lag_offset_us"] is not None and ap["lag_offset_us"] > 0
+    # fused at a time later than the capture by the latency: scored there, errors differ from usec's
+    assert ap["time_error_ms_p50"] > 0
