@@ -10,10 +10,10 @@ the one registry):
   tagStandard41h12, tagStandard52h13, tagCircle21h7, tagCircle49h12, tagCustom48h12).
 
 Corners are returned in the conventions order (docs/conventions.md): top-left, top-right,
-bottom-right, bottom-left of the printed tag as the reference library draws it. Neither
-backend uses that order natively; the mappings (``OPENCV_TO_CONVENTION`` in
-estimator.tagfamily, ``APRILTAG3_TO_CONVENTION`` here) are proven by tests/test_detect.py,
-which projects P_n of rendered tags and compares.
+bottom-right, bottom-left of the printed tag as the family's reference draws it. The
+mappings from each backend's order (``FamilyInfo.opencv_to_convention`` in
+estimator.tagfamily, ``APRILTAG3_TO_CONVENTION`` here, the same for every AprilTag 3 family)
+are proven by tests/test_detect.py, which projects P_n of rendered tags and compares.
 
 Undistortion happens here and only here: ``detect(image)`` returns raw image pixels (as in
 the distorted image); ``detect(image, camera=cam)`` returns ideal pinhole pixels, undistorted
