@@ -142,7 +142,7 @@ class Service:
             self.bus.serve("status", self.status)
             self.bus.serve("map", self._map_payload)
             self.bus.liveliness_token("service")
-            log.info("bus: Zenoh session %s (status and map queries are answered by this id only)", self.bus.zid)
+            log.info("bus: Zenoh session id %s (consumers check query replies against it, docs/bus.md)", self.bus.zid)
         except Exception as exc:  # the bus is an output; the vehicle still gets its vision
             self._error(f"bus: cannot open Zenoh session ({exc}); continuing without the bus")
             self.bus = None
