@@ -39,7 +39,7 @@ import cv2
 import numpy as np
 
 from estimator.camera import Camera
-from estimator.tagfamily import BACKENDS, FAMILIES, check_backend, family_info, opencv_dictionary, tag_bitmap
+from estimator.tagfamily import BACKENDS, FAMILIES, check_backend, family_info, opencv_dictionary, tag_bitmap  # noqa: F401 (BACKENDS re-exported)
 
 APRILTAG3_FAMILIES = tuple(k for k, f in FAMILIES.items() if f.apriltag3)
 # pupil-apriltags corner k -> our corner index. Its corners follow the reference
