@@ -403,6 +403,7 @@ class MavlinkLink:
         self._statustext_last = -1e9
         self._statustext_pending: tuple[str, int] | None = None
         self._said: set[str] = set()           # warnings logged once
+        self._tx_age_us: deque[int] = deque(maxlen=300)   # estimate age when it left, vehicle clock
         self.protocol_warning: str | None = None
         self.last_error: str | None = None
 
@@ -512,6 +513,7 @@ class MavlinkLink:
             d = self._counters.as_dict()
         ts = self._timesync
         p50, p95 = ts.rtt_percentiles_ms()
+        ages = np.asarray(list(self._tx_age_us), dtype=float) / 1e3   # capture -> on the wire
         d.update(connected=self.connected, target_system=self.target_system,
                  autopilot=self.autopilot, rates=dict(self.rate_status),
                  vehicle=dict(system_id=self.target_system, component_id=self.target_component,
@@ -523,6 +525,8 @@ class MavlinkLink:
                  timesync_uncertainty_us=self.timesync_uncertainty_us,
                  timesync_converged=ts.converged, timesync_drift_ppm=round(ts.drift_ppm, 3),
                  rtt_ms_p50=p50, rtt_ms_p95=p95,
+                 tx_age_ms_p50=None if not ages.size else float(np.percentile(ages, 50)),
+                 tx_age_ms_p95=None if not ages.size else float(np.percentile(ages, 95)),
                  clock_epoch=self.clock_epoch, last_clock_reset=self.last_clock_reset,
                  origin=self._origin_state, origin_sends=self._origin_sends,
                  requested_bytes_per_s=self.requested_bytes_per_s(),
@@ -728,6 +732,7 @@ class MavlinkLink:
         if max_age_ms is not None and vnow - est.time_us > max_age_ms * 1e3:
             self._count("tx_too_old")
             return
+        self._tx_age_us.append(vnow - est.time_us)
         self._send_vision(conn, est, odometry, speed)
 
     def _send_vision(self, conn, est: VisionEstimate, odometry: bool, speed: bool) -> None:

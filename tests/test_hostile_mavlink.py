@@ -221,6 +221,7 @@ def test_implausible_twists_are_refused_counted_and_logged_once(caplog):
     caplog.set_level(logging.WARNING, logger="link.mavlink")
     link, veh, twists, events = vehicle_link()
     try:
+        t_begin = veh.clock_us()
         for _ in range(5):
             veh.twist(v_ned=(1000.0, 0.0, 0.0))          # 1000 m/s
             veh.pump(0.02)
@@ -238,7 +239,7 @@ def test_implausible_twists_are_refused_counted_and_logged_once(caplog):
         assert wait_for(lambda: len(twists) >= 10, 2.0), link.counters()
         now = link.vehicle_time_us()
         assert all(np.linalg.norm(t.v_body) < 2 and np.abs(t.w_body).max() < 1 for t in twists)
-        assert all(now - 2e6 < t.time_us <= now for t in twists)
+        assert all(t_begin - 1e6 < t.time_us <= now for t in twists)   # neither 2^62 nor 5 s old
         c = link.counters()
         assert c["twists_rejected_speed"] == 5 and c["twists_rejected_rate"] >= 1
         assert c["twists_rejected_future"] == 1
@@ -263,6 +264,7 @@ def test_estimates_stale_or_in_the_future_are_not_sent():
         assert [m.usec for m in got] == [now]
         c = link.counters()
         assert c["tx_too_old"] == 1 and c["tx_future"] == 1
+        assert 0 <= c["tx_age_ms_p50"] < 500       # the age of what did leave, measured as it left
     finally:
         veh.close()
         link.stop()

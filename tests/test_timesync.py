@@ -233,3 +233,23 @@ def test_timesync_far_off_for_three_samples_resets_the_clock():
     finally:
         veh.close()
         link.stop()
+
+
+def test_vehicle_timesync_requests_are_answered_on_the_vehicle_clock():
+    """PX4 (Timesync.cpp) estimates its own offset from our answers and adds it to every usec we
+    send (sync_stamp): answered on the clock the estimates are stamped on, that offset is ~0."""
+    link, veh, twists, resets = clocked_link()
+    try:
+        veh.pump(0.0)
+        veh.received.clear()
+        t_req = veh.clock_us() * 1000
+        veh.send(veh.enc.timesync_encode(0, t_req))
+        assert wait_for(lambda: [m for m in veh.pump(0.05, answer_timesync=False) + veh.received
+                                 if m.get_type() == "TIMESYNC" and m.ts1 == t_req], 2.0)
+        t_back = veh.clock_us() * 1000
+        ans = [m for m in veh.received if m.get_type() == "TIMESYNC" and m.ts1 == t_req][0]
+        # PX4's offset estimate: (ts1 + now) / 2 - tc1, here within the round trip of 0
+        assert abs((t_req + t_back) / 2 - ans.tc1) <= (t_back - t_req) / 2 + 2_000_000
+    finally:
+        veh.close()
+        link.stop()
