@@ -384,11 +384,14 @@ class Bus:
         self.close()
 
 
-def router_session(listen: list[str], extra: dict | None = None):
-    """A bare Zenoh router session (``tagnav router``): the meeting point of a fleet."""
+def router_session(listen: list[str], extra: dict | None = None, config: BusConfig | None = None):
+    """A bare Zenoh router session (``tagnav router``): the meeting point of a fleet.
+    ``config``: TLS, users file, ... (its mode and listen endpoints are set here)."""
+    import dataclasses
+
     import zenoh
 
-    cfg = BusConfig(mode="router", listen=list(listen), extra=extra or {})
+    cfg = dataclasses.replace(config or BusConfig(), mode="router", listen=list(listen), extra=extra or {})
     zcfg = cfg.zenoh_config()
     try:
         return zenoh.open(zcfg)

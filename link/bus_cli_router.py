@@ -1,7 +1,8 @@
 """``tagnav router``: open a Zenoh router session for a fleet (services, vehicles, echo) to meet at.
 
 Listens on ``tcp/127.0.0.1:7447`` by default; give ``--listen tcp/0.0.0.0:7447`` to accept
-clients over the network. Prints the router's id, then each session that comes or goes.
+clients over the network, and secure it (``--tls-*`` with ``tls/`` endpoints, ``--users-file``;
+docs/bus.md). Prints the router's id, then each session that comes or goes.
 """
 from __future__ import annotations
 
@@ -16,15 +17,28 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                         help="another router to connect to (repeatable)")
     parser.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: never)")
+    parser.add_argument("--tls-root-ca", default=None, metavar="PEM",
+                        help="CA of the sessions' certificates (turns TLS on: tls/ endpoints only)")
+    parser.add_argument("--tls-certificate", default=None, metavar="PEM", help="the router's certificate")
+    parser.add_argument("--tls-private-key", default=None, metavar="PEM", help="its private key")
+    parser.add_argument("--tls-mutual", action="store_true", help="admit only sessions with a certificate of that CA")
+    parser.add_argument("--users-file", default=None, metavar="FILE",
+                        help="user:password lines: only these may connect (Zenoh usrpwd dictionary)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from link.bus import BusError, router_session
+    from link.bus import BusConfig, BusError, router_session
 
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     extra = {"connect": {"endpoints": args.connect}} if args.connect else {}
+    tls = None
+    if args.tls_root_ca or args.tls_certificate:
+        tls = {k: v for k, v in (("root_ca_certificate", args.tls_root_ca), ("listen_certificate", args.tls_certificate),
+                                 ("listen_private_key", args.tls_private_key)) if v}
+        if args.tls_mutual:
+            tls["enable_mtls"] = True
     try:
-        session = router_session(listen, extra=extra)
+        session = router_session(listen, extra=extra, config=BusConfig(tls=tls, users_file=args.users_file))
     except (BusError, ValueError) as exc:
         print(f"tagnav router: {exc}", file=sys.stderr)
         return 1

@@ -272,3 +272,31 @@ def test_a_fixed_session_id_is_the_zid(tmp_path):
         assert bus.zid == "7a6e" and bus.info()["zid"] == "7a6e"
     finally:
         bus.close()
+
+
+def test_router_cli_with_users_file_admits_only_those_users(tmp_path):
+    port = free_port()
+    (tmp_path / "users.txt").write_text("uav1:pw1\ngcs:pw2\n")
+    proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "router", "--listen", f"tcp/127.0.0.1:{port}",
+                             "--users-file", str(tmp_path / "users.txt"), "--duration", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    sessions = []
+    try:
+        assert proc.stdout.readline().startswith("router "), proc.stderr.read()
+
+        def client(vid, user, password):
+            b = Bus(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"], user=user, password=password), vid)
+            sessions.append(b)
+            return b
+
+        vehicle, gcs = client("uav1", "uav1", "pw1"), client("gcs", "gcs", "pw2")
+        vehicle.serve("status", lambda: {"up": True})
+        assert wait_for(lambda: gcs.query("tagnav/v1/uav1/status", timeout=0.5, replier=vehicle.zid), 10.0)
+        for user, password in (("gcs", "pw1"), (None, None)):
+            with pytest.raises(BusError):
+                client("evil", user, password)
+    finally:
+        for b in sessions:
+            b.close()
+        proc.terminate()
+        proc.communicate(timeout=10)
