@@ -218,6 +218,71 @@ def test_ts_demuxer_ignores_garbage_and_counts_cc_errors():
     assert d.feed(b"\x00" * 188 * 3, 0.0) == [] and d.sync_errors == 3
 
 
+def test_ffmpeg_default_udp_datagrams_split_ts_packets_and_still_decode():
+    """FFmpeg's udp:// output without pkt_size sends 1472-byte datagrams: TS packets straddle them."""
+    import threading
+
+    import av
+
+    n = 45
+    with open_video("udp://127.0.0.1:0", timestamps="mapped", max_age_ms=1e9) as src:
+        port = src.local_address[1]
+
+        def send():
+            out = av.open(f"udp://127.0.0.1:{port}", "w", format="mpegts")
+            st = out.add_stream("libx264", rate=30)
+            st.width, st.height, st.pix_fmt = W, H, "yuv420p"
+            st.options = {"tune": "zerolatency", "preset": "ultrafast", "g": "15", "bf": "0"}
+            t0 = time.monotonic()
+            for i in range(n):
+                fr = av.VideoFrame.from_ndarray(scene(i), format="gray").reformat(format="yuv420p")
+                fr.pts = i
+                for pkt in st.encode(fr):
+                    out.mux(pkt)
+                time.sleep(max(0.0, t0 + (i + 1) / 30 - time.monotonic()))
+            for pkt in st.encode(None):
+                out.mux(pkt)
+            out.close()
+
+        th = threading.Thread(target=send, daemon=True)
+        th.start()
+        th.join(30)
+        time.sleep(0.3)
+        c = src.counters()
+    assert c["decoded"] >= n - 2 and c["corrupt"] == 0 and c["gaps"] == 0, c
+
+
+def test_ts_demuxer_joins_packets_split_across_datagrams_and_resyncs_after_a_loss():
+    import av
+
+    chunks: list[bytes] = []
+
+    class Sink:
+        def write(self, b):
+            chunks.append(bytes(b))
+            return len(b)
+
+    with av.open(Sink(), "w", format="mpegts", options={"omit_video_pes_length": "0"}) as out:
+        s = out.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.options = {"preset": "ultrafast", "tune": "zerolatency", "g": "5"}
+        for i in range(20):
+            fr = av.VideoFrame.from_ndarray(scene(i), format="gray").reformat(format="yuv420p")
+            fr.pts = i
+            for p in s.encode(fr):
+                out.mux(p)
+    data = b"".join(chunks)
+    datagrams = [data[k:k + 1472] for k in range(0, len(data), 1472)]
+    d = TSDemuxer()
+    units = [u for g in datagrams for u in d.feed(g, 0.0)] + d.flush()
+    assert len(units) == 20 and not any(u.corrupt for u in units) and d.sync_errors == 0
+    d = TSDemuxer()
+    lost = [g for k, g in enumerate(datagrams) if k != len(datagrams) // 2]
+    units = [u for g in lost for u in d.feed(g, 0.0)] + d.flush()
+    assert 17 <= len(units) <= 20 and sum(u.corrupt for u in units) >= 1 and d.sync_errors >= 1
+    assert sum(not u.corrupt and not u.after_gap for u in units) >= 16  # the loss hurt only where it fell
+
+
 def test_file_source_reads_all_frames_with_their_times(tmp_path):
     import av
     from fractions import Fraction

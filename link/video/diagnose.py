@@ -3,9 +3,8 @@ transport, garbage, or H.264 the decoder refuses. The message goes to the status
 (``video_error``) and the log, so a wrong camera setting is not a silent "no frames"."""
 from __future__ import annotations
 
-from link.video.pin import is_ts_datagram
 from link.video.rtp import rtp_header
-from link.video.ts import STREAM_TYPE_NAMES
+from link.video.ts import STREAM_TYPE_NAMES, looks_like_ts
 
 # RTP static payload types (RFC 3551 table 5) a camera might send instead of H.264
 RTP_STATIC = {26: "JPEG (RFC 2435, MJPEG)", 32: "MPEG-1/2 video", 33: "MPEG-2 TS (RFC 2250)", 34: "H.263"}
@@ -45,7 +44,7 @@ class Diagnosis:
         self.last_arrival = arrival
         self.datagrams += 1
         self.bytes += len(data)
-        if is_ts_datagram(data):
+        if looks_like_ts(data):
             self.ts += 1
             return
         if _looks_jpeg(data):

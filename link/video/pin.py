@@ -8,7 +8,8 @@ can neither end the pinned stream's access units nor touch its timestamps.
 
 A stream is a candidate until it proves to be one: RTP needs ``confirm_packets`` packets of
 one SSRC with consecutive sequence numbers (random datagrams never do that), MPEG-TS a datagram
-of whole 188-byte packets that all start with the sync byte. A candidate replaces the pinned
+of 188-byte packets that all start with the sync byte (``ts.looks_like_ts``). A candidate
+replaces the pinned
 stream only after the pinned one has been silent for ``relock_s`` (a camera restart), or for
 ``relock_same_address_s`` when it comes from the pinned stream's own address with a new SSRC
 (an encoder restarted on the same socket); its most recent packets are kept meanwhile and
@@ -19,10 +20,7 @@ from __future__ import annotations
 from collections import OrderedDict, deque
 
 from link.video.rtp import rtp_header
-
-
-def is_ts_datagram(data: bytes) -> bool:
-    return len(data) >= 188 and len(data) % 188 == 0 and all(data[k] == 0x47 for k in range(0, len(data), 188))
+from link.video.ts import looks_like_ts
 
 
 class _Candidate:
@@ -65,7 +63,7 @@ class StreamPin:
             if h is None or (self.payload_type is not None and h[0] != self.payload_type):
                 return None, None
             return (addr, h[3]), h[1]
-        return ((addr,), None) if is_ts_datagram(data) else (None, None)
+        return ((addr,), None) if looks_like_ts(data) else (None, None)
 
     def _of_pinned(self, data: bytes, addr) -> bool:
         if self.kind == "rtp":

@@ -9,6 +9,28 @@ STREAM_TYPE_NAMES = {0x01: "MPEG-1 video", 0x02: "MPEG-2 video", 0x03: "MPEG-1 a
                      0x33: "H.266/VVC", 0x06: "private data (e.g. JPEG, Opus)", 0x15: "metadata (KLV)"}
 
 
+def ts_sync_offset(data: bytes) -> int | None:
+    """Offset of the first TS packet: a sync byte (0x47) followed by sync bytes every 188 bytes
+    as far as the data goes (at least one more when the data holds one); None if there is none."""
+    n = len(data)
+    for o in range(min(188, n)):
+        if data[o] != 0x47:
+            continue
+        if o + 188 >= n:
+            return o if o == 0 else None  # a lone packet (or its start) is trusted only at offset 0
+        if all(data[k] == 0x47 for k in range(o + 188, n, 188)):
+            return o
+    return None
+
+
+def looks_like_ts(data: bytes) -> bool:
+    """Whole TS packets, or a run of them split at the datagram's ends: >= 3 sync bytes 188 apart."""
+    if len(data) >= 188 and len(data) % 188 == 0 and all(data[k] == 0x47 for k in range(0, len(data), 188)):
+        return True
+    o = ts_sync_offset(data)
+    return o is not None and len(range(o, len(data), 188)) >= 3
+
+
 class TSDemuxer:
     """Reassemble H.264 PES packets from 188-byte TS packets; flags continuity-counter gaps."""
 
@@ -24,16 +46,35 @@ class TSDemuxer:
         self.cc_errors = 0
         self.sync_errors = 0
         self.stream_types: dict[int, int] = {}  # PID -> PMT stream type, for diagnosing a stream without H.264
+        self._carry = b""  # the start of a packet that continues in the next datagram
 
     def pending_unbounded(self) -> bool:
         return self._pes is not None and self._pes_len == 0
 
     def feed(self, data: bytes, arrival: float) -> list[AccessUnit]:
+        """TS bytes of one datagram. Packets may straddle datagrams (FFmpeg's udp:// sends 1472-byte
+        datagrams unless told ``pkt_size=1316``): a partial packet at the end waits for the next."""
         out: list[AccessUnit] = []
-        if len(data) % 188:
+        buf, self._carry = (self._carry + data, b"") if self._carry else (data, b"")
+        if len(buf) > 188 and buf[188] != 0x47 and len(buf) > len(data):
+            buf = data  # the carried part does not continue here: a datagram was lost in between
             self.sync_errors += 1
-        for k in range(0, len(data) - 187, 188):
-            pkt = data[k:k + 188]
+        start = ts_sync_offset(buf)
+        if start is None:
+            self.sync_errors += max(1, len(buf) // 188)
+            self._corrupt = self._pes is not None
+            return out
+        if start:
+            self.sync_errors += 1
+            self._corrupt = self._pes is not None
+        end = start + (len(buf) - start) // 188 * 188
+        if end < len(buf):
+            if buf[end] == 0x47 and len(buf) - end < 188:
+                self._carry = bytes(buf[end:])
+            else:
+                self.sync_errors += 1
+        for k in range(start, end, 188):
+            pkt = buf[k:k + 188]
             if pkt[0] != 0x47:
                 self.sync_errors += 1
                 self._corrupt = self._pes is not None
