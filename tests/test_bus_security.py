@@ -300,3 +300,29 @@ def test_router_cli_with_users_file_admits_only_those_users(tmp_path):
             b.close()
         proc.terminate()
         proc.communicate(timeout=10)
+
+
+def test_the_service_opens_its_bus_from_the_config_with_tls_and_a_pinned_id(tmp_path, pki):
+    """The service's own session: TLS from [bus], its fixed id in the status, and a consumer
+    that pins that id gets the service's answer."""
+    from gcs.service import Service
+
+    port = free_port()
+    cfg = _config(tmp_path, f'listen = ["tls/127.0.0.1:{port}"]\ntls_root_ca = "{pki}/ca.pem"\n'
+                            f'tls_certificate = "{pki}/vehicle.pem"\ntls_private_key = "{pki}/vehicle.key"\n'
+                            'session_id = "7a6e"\n[service]\nvehicle_id = "uav1"\n[audit]\nenabled = false\n')
+    svc = Service(cfg)
+    svc._start_bus()
+    assert svc.bus is not None, svc.errors
+    consumer = Bus(BusConfig(mode="client", connect=[f"tls/127.0.0.1:{port}"],
+                             tls={"root_ca_certificate": str(pki / "ca.pem")}), "gcs")
+    try:
+        alive = []
+        consumer.watch_liveliness("tagnav/v1/uav1/alive/**", lambda k, a: alive.append((k, a)))
+        assert wait_for(lambda: consumer.query("tagnav/v1/uav1/status", timeout=0.5, replier="7a6e"), 10.0)
+        ((_, status),) = consumer.query("tagnav/v1/uav1/status", timeout=1.0, replier="7a6e")
+        assert status["bus"]["zid"] == "7a6e" and status["state"] == "waiting_for_link"
+        assert wait_for(lambda: ("tagnav/v1/uav1/alive/service", True) in alive)
+    finally:
+        consumer.close()
+        svc.stop(timeout=2.0)
