@@ -229,6 +229,28 @@ def test_an_encoder_restarted_on_the_same_socket_is_followed_at_once():
     assert c["relocks"] == 1 and len(got) >= 12, c
 
 
+def test_stream_pin_on_simulated_time():
+    from link.video import StreamPin
+
+    cam, evil = ("127.0.0.1", 5000), ("127.0.0.1", 6000)
+    pin = StreamPin("rtp", payload_type=96)
+    rng = random.Random(8)
+    assert pin.admit(rng.randbytes(300), evil, 0.0) == ([], False)  # not RTP: never pinned
+    assert pin.admit(rtp_packet(1, 0, 7, b"\x41"), cam, 0.01)[0] == []  # held until it proves to be a stream
+    assert pin.admit(rtp_packet(2, 0, 7, b"\x41"), cam, 0.02)[0] == []
+    out, relocked = pin.admit(rtp_packet(3, 0, 7, b"\x41"), cam, 0.03)
+    assert [t for _, t in out] == [0.01, 0.02, 0.03] and not relocked and pin.describe() == "127.0.0.1:5000 SSRC 0x00000007"
+    for k in range(3):  # another sender's proper stream while the camera talks: dropped
+        assert pin.admit(rtp_packet(k, 0, 8, b"\x41"), evil, 0.04 + k / 100)[0] == []
+        assert pin.admit(rtp_packet(4 + k, 0, 7, b"\x41"), cam, 0.04 + k / 100)[0]
+    # the camera falls silent: the other stream takes over after relock_s, with its recent packets
+    assert pin.admit(rtp_packet(3, 0, 8, b"\x41"), evil, 0.5)[0] == []
+    out, relocked = pin.admit(rtp_packet(4, 0, 8, b"\x41"), evil, 1.1)
+    assert relocked and len(out) == 5 and pin.relocks == 1
+    assert pin.foreign == 1  # dropped for good: the junk; the new stream's held packets were handed over
+    assert pin.admit(rtp_packet(5, 0, 8, b"\x41", pt=97), evil, 1.2)[0]  # the pinned stream's own bad packets go on
+
+
 class WarpStreamer(H264Streamer):
     """A camera whose clock may step back (the streamer itself refuses stamps that do not increase)."""
 
