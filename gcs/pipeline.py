@@ -133,6 +133,8 @@ class EstimatorCore:
         self._frames_since_full = 0
         self._prev_ids: set[int] = set()   # known tags found in the previous frame
         self.last_segments: list = []
+        self._frame_shape: tuple | None = None   # (height, width) of the frames the camera was checked for
+        self.frame_size_error: str | None = None
         self.twists = TwistBuffer()
         sv, sw = self.cfg["sigma_v"], np.radians(self.cfg["sigma_w_deg"])
         self.Sigma_w = np.diag([sv * sv] * 3 + [sw * sw] * 3)
@@ -148,7 +150,7 @@ class EstimatorCore:
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
                              stale_predictions=0, diverged=0, coast_predictions=0,
-                             detect_full=0, detect_boxes=0, clock_resets=0)
+                             detect_full=0, detect_boxes=0, clock_resets=0, frames_wrong_size=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
@@ -221,6 +223,16 @@ class EstimatorCore:
         t_start = time.perf_counter()
         events: list[str] = []
         timing = {}
+        if image is not None and image.shape[:2] != self._frame_shape:
+            try:  # a calibration without an image size takes the stream's; another size is refused
+                cam = self.camera.for_frame(image.shape[1], image.shape[0])
+            except ValueError as exc:
+                self.counters["frames_wrong_size"] += 1
+                self.frame_size_error = str(exc)   # the service reports it (status errors, log)
+                return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
+            self.camera = self.filter.camera = cam
+            self._frame_shape = image.shape[:2]
+            self.frame_size_error = None
         if self.last_seq is not None and seq == self.last_seq:
             self.counters["frames_repeated"] += 1
             return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)

@@ -222,6 +222,8 @@ class Service:
             self.recorder.frame(frame)
         res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq)
         self._on_events(res.events)
+        if self.core.frame_size_error and self.core.frame_size_error not in self.errors:
+            self._error(f"video: {self.core.frame_size_error}")
         if self.recorder is not None and res.estimate is not None:
             self.recorder.estimate(res.seq, res.estimate)
         self._send(res, t_taken, arrival=frame.arrival_time)

@@ -253,3 +253,21 @@ def test_a_vehicle_clock_reset_drops_the_old_clock_and_reinitialises():
     err = [np.linalg.norm(res.estimate.position_ned - map_to_ned()[:3, :3] @ np.linalg.inv(T_vi)[:3, 3])
            for _, res, T_vi in out[k0:] if res.estimate is not None]
     assert max(err) < 0.05 and all(res.estimate.time_us < 7_000_000 for _, res, _ in out[k0:] if res.estimate)
+
+
+def test_frame_size_taken_from_the_stream_or_a_mismatch_refused():
+    """A calibration without an image size takes the first frame's; a frame of another size
+    than the calibration's is refused (counted, said once), never projected with the wrong K."""
+    from estimator.camera import Camera
+
+    sc = load_scenario("sls")
+    cam = sc.camera
+    unsized = Camera(K=cam.K, width=None, height=None, dist=cam.dist, model=cam.model, name="no size")
+    core = EstimatorCore(unsized, sc.tagmap, sc.T_cv, map_to_ned(), _filter_cfg())
+    img = np.zeros((cam.height, cam.width), np.uint8)
+    core.process_frame(img, 1_000_000, seq=1, detections=[])
+    assert (core.camera.width, core.camera.height) == (cam.width, cam.height) and core.filter.camera is core.camera
+    core = _core(sc)
+    res = core.process_frame(np.zeros((cam.height // 2, cam.width // 2), np.uint8), 1_000_000, seq=1, detections=[])
+    assert res.estimate is None and core.counters["frames_wrong_size"] == 1 and core.counters["frames"] == 0
+    assert f"{cam.width // 2}x{cam.height // 2}" in core.frame_size_error
