@@ -12,7 +12,6 @@ import socket
 import time
 
 import numpy as np
-import pytest
 
 from link.mavlink import MavlinkLink
 from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle, free_udp_port
@@ -310,9 +309,9 @@ def test_mavlink1_only_vehicle_is_reported_once(caplog):
         link.stop()
 
 
-@pytest.mark.parametrize("echo", [False])
-def test_origin_resent_until_confirmed_or_timeout(echo):
-    link, peer, *_ = start_pair(peer_kw=dict(echo_origin=echo), origin_confirm_timeout_s=2.5)
+def test_origin_resent_until_confirmed_or_timeout():
+    """A vehicle that never reports GPS_GLOBAL_ORIGIN back (test_mavlink covers the one that does)."""
+    link, peer, *_ = start_pair(peer_kw=dict(echo_origin=False), origin_confirm_timeout_s=2.5)
     try:
         link.set_origin(47.3977419, 8.5455938, 488.25)
         assert wait_for(lambda: len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) >= 2, 3.0)
