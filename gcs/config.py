@@ -436,12 +436,10 @@ def run(args) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"{cfg.path}: ok")
-    try:  # deeper checks: the calibration and the tag map load
+    try:  # deeper checks: the calibration and the tag map load, the service builds
         from estimator.camera import load_camera
-        from estimator.tagmap import load_tagmap
-
         from estimator.tagfamily import check_backend
+        from estimator.tagmap import load_tagmap
 
         try:
             cam = load_camera(cfg.resolve(cfg.camera.calibration), name=cfg.camera.name or None)
@@ -455,9 +453,15 @@ def run(args) -> int:
             check_backend(tags.family, cfg.detector.backend)
         except ValueError as exc:
             raise ValueError(f"{cfg.path}: detector.backend: {exc} (map {cfg.map.file})") from None
-    except (ValueError, OSError) as exc:
+        from gcs.service import Service
+
+        # What `run` builds before it opens any socket (filter, detector, audit), by the same
+        # code; recorder=False: check-config writes no recording file.
+        Service(cfg, recorder=False)
+    except (ValueError, OSError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    print(f"{cfg.path}: ok")
     for w in tags.warnings:
         print(f"warning: {cfg.map.file}: {w}", file=sys.stderr)
     size = f"{cam.width}x{cam.height}" if cam.size_known else "size from the stream"

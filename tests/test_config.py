@@ -191,3 +191,10 @@ def test_a_second_service_on_the_same_mavlink_or_video_port_exits_3(tmp_path):
         first.terminate()
         first.communicate(timeout=30)
     assert first.returncode == 0
+
+
+def test_check_config_builds_the_service_but_writes_no_recording(tmp_path):
+    p = _write(tmp_path, "[service]\nrecord = 'flight.tnrec'\n")
+    out = _check_config(p)
+    assert out.returncode == 0 and f"{p}: ok" in out.stdout, out.stderr
+    assert not (tmp_path / "flight.tnrec").exists()
