@@ -4,7 +4,9 @@ Needs only the Zenoh Python package (``pip install eclipse-zenoh``), not TagNav 
 
     python examples/subscribe_pose.py --connect tcp/127.0.0.1:7447 --vehicle drone1
 
-``--connect`` is an endpoint the service (its ``bus.listen``) or a Zenoh router listens on.
+``--connect`` is an endpoint the service (its ``bus.listen``) or a Zenoh router listens on;
+for a secured bus (TLS, user and password: docs/bus.md) pass a whole Zenoh JSON5 config with
+``--zenoh-config FILE`` instead.
 The payload is the ``pose`` topic of docs/bus.md: ``tagnav/v1/<vehicle_id>/pose``, JSON.
 Each line: vehicle time (s), state, NED position (m), yaw (deg), the largest position
 1-sigma (m), whether it went to the autopilot, and the tags used.
@@ -38,6 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447, "
                          "the listen endpoint of configs/default.toml)")
+    ap.add_argument("--zenoh-config", metavar="FILE", help="a Zenoh JSON5 config file: the whole session "
+                    "configuration (TLS, authentication); replaces --connect")
     ap.add_argument("--vehicle", default="*", help="vehicle id (service.vehicle_id; default: every vehicle)")
     ap.add_argument("--count", type=int, default=0, help="exit after this many poses (0: run until Ctrl-C)")
     ap.add_argument("--json", action="store_true", help="print the raw JSON instead")
@@ -47,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     # endpoints is contacted (as the service's own [bus] defaults).
     conf = {"mode": "client", "connect": {"endpoints": args.connect or ["tcp/127.0.0.1:7447"]},
             "scouting": {"multicast": {"enabled": False}}}
+    if args.zenoh_config and args.connect:
+        ap.error("--zenoh-config is the whole session configuration: put the endpoints there, not in --connect")
+    zconf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config.from_json5(json.dumps(conf))
     key = f"tagnav/v1/{args.vehicle}/pose"
     done = threading.Event()
     lock = threading.Lock()
@@ -68,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.count and seen >= args.count:
                 done.set()
 
-    with zenoh.open(zenoh.Config.from_json5(json.dumps(conf))) as session:
+    with zenoh.open(zconf) as session:
         session.declare_subscriber(key, on_sample)
         print(f"# listening on {key}", file=sys.stderr, flush=True)
         try:

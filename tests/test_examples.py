@@ -12,6 +12,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from gcs.service import Service
 from link.bus import Bus, loopback_config
@@ -41,11 +42,18 @@ def _service_pose_payload(k: int) -> dict:
     return Service._pose_payload(SimpleNamespace(core=SimpleNamespace(reset_counter=3)), res)
 
 
-def test_subscribe_pose_example_prints_the_published_pose():
+@pytest.mark.parametrize("session", ["connect", "zenoh_config"])
+def test_subscribe_pose_example_prints_the_published_pose(session, tmp_path):
     port = free_port()
     pub = Bus(loopback_config(listen_port=port), "uav7")
-    proc = subprocess.Popen([sys.executable, str(EXAMPLE), "--connect", f"tcp/127.0.0.1:{port}",
-                             "--vehicle", "uav7", "--count", "3"],
+    if session == "connect":
+        how = ["--connect", f"tcp/127.0.0.1:{port}"]
+    else:   # a whole Zenoh config file, as for a secured bus
+        cfg = tmp_path / "zenoh.json5"
+        cfg.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:%d"] }, '
+                       'scouting: { multicast: { enabled: false } } }' % port)
+        how = ["--zenoh-config", str(cfg)]
+    proc = subprocess.Popen([sys.executable, str(EXAMPLE), *how, "--vehicle", "uav7", "--count", "3"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         k = 0
