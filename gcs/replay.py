@@ -130,7 +130,8 @@ def run(args) -> int:
     try:
         out = replay(args.file, args.mode, warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     except (RecordError, OSError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        msg = str(exc) if str(args.file) in str(exc) else f"{args.file}: {exc}"
+        print(f"error: {msg}", file=sys.stderr)
         return 2
     print(json.dumps(out, indent=1))
     if args.json_out:

@@ -234,3 +234,29 @@ def test_cli_exit_code_and_message_without_traceback(tmp_path):
                              timeout=120, cwd=ROOT)
         assert out.returncode == 2, out.stderr
         assert str(bad) in out.stderr and "Traceback" not in out.stderr
+
+
+def test_random_damage_is_a_clean_replay_or_exit_2(good, tmp_path, private_tmp, capsys):
+    """Flipped bytes anywhere (lengths, headers, meta texts, PNG data) and cuts anywhere:
+    replay and audit either run or refuse with exit 2 and a message; never a traceback."""
+    data = bytearray(good.read_bytes())
+    rng = np.random.default_rng(13)
+    outcomes = {0: 0, 1: 0, 2: 0}
+    for i in range(40):
+        bad = bytearray(data)
+        if i % 4 == 3:
+            bad = bad[:int(rng.integers(len(MAGIC), len(bad)))]
+        else:
+            for pos in rng.integers(len(MAGIC), len(bad), size=int(rng.integers(1, 4))):
+                bad[pos] ^= int(rng.integers(1, 256))
+        p = tmp_path / f"damaged{i}.tnrec"
+        p.write_bytes(bytes(bad))
+        cmd = "audit" if i % 5 == 0 else "replay"
+        rc = main([cmd, str(p)])
+        err = capsys.readouterr().err
+        assert rc in ((0, 2) if cmd == "replay" else (0, 1, 2)), (i, cmd, rc, err)
+        errors = [line for line in err.splitlines() if line.startswith("error: ")]
+        assert rc != 2 or (len(errors) == 1 and str(p) in errors[0]), (i, err)
+        outcomes[rc] += 1
+    assert outcomes[2] > 0 and outcomes[0] > 0, outcomes
+    assert list(private_tmp.iterdir()) == []

@@ -134,7 +134,8 @@ def run(args) -> int:
         tagmap = with_tolerance(tagmap, args.tolerance_m, args.tolerance_deg)
         result = audit_flight(camera, tagmap, T_cv, frames, Sigma_w, sigma_px, level=args.level)
     except (RecordError, OSError, ValueError, KeyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        msg = str(exc) if str(args.file) in str(exc) else f"{args.file}: {exc}"
+        print(f"error: {msg}", file=sys.stderr)
         return 2
     print(f"{args.file}: {result.n_frames} frames, {result.n_observations} tag views, level {args.level:g}")
     print(report_table(result))
