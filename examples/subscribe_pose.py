@@ -53,7 +53,12 @@ def main(argv: list[str] | None = None) -> int:
             "scouting": {"multicast": {"enabled": False}}}
     if args.zenoh_config and args.connect:
         ap.error("--zenoh-config is the whole session configuration: put the endpoints there, not in --connect")
-    zconf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config.from_json5(json.dumps(conf))
+    try:
+        zconf = (zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config
+                 else zenoh.Config.from_json5(json.dumps(conf)))
+    except Exception as exc:  # zenoh.ZError: unreadable file, bad JSON5, unknown key
+        print(f"subscribe_pose: Zenoh config {args.zenoh_config or conf}: {exc}", file=sys.stderr)
+        return 2
     key = f"tagnav/v1/{args.vehicle}/pose"
     done = threading.Event()
     lock = threading.Lock()
@@ -63,10 +68,10 @@ def main(argv: list[str] | None = None) -> int:
         nonlocal seen
         try:
             pose = json.loads(sample.payload.to_bytes())
-        except ValueError as exc:
-            print(f"{sample.key_expr}: not JSON ({exc})", file=sys.stderr)
+            line = json.dumps(pose) if args.json else format_pose(str(sample.key_expr), pose)
+        except (ValueError, TypeError, AttributeError, IndexError) as exc:
+            print(f"{sample.key_expr}: not a tagnav/pose/1 payload ({exc})", file=sys.stderr)
             return
-        line = json.dumps(pose) if args.json else format_pose(str(sample.key_expr), pose)
         with lock:
             if done.is_set():
                 return
@@ -75,7 +80,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.count and seen >= args.count:
                 done.set()
 
-    with zenoh.open(zconf) as session:
+    try:
+        session = zenoh.open(zconf)
+    except Exception as exc:  # zenoh.ZError: no route to any endpoint, TLS files, ...
+        print(f"subscribe_pose: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        return 1
+    with session:
         session.declare_subscriber(key, on_sample)
         print(f"# listening on {key}", file=sys.stderr, flush=True)
         try:
