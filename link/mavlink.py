@@ -401,7 +401,7 @@ class MavlinkLink:
         self._attitude: Attitude | None = None
         self._statustext_id = 0
         self._statustext_last = -1e9
-        self._statustext_pending: tuple[str, int] | None = None
+        self._statustext_pending: list[tuple[str, int]] = []
         self._said: set[str] = set()           # warnings logged once
         self._tx_age_us: deque[int] = deque(maxlen=300)   # estimate age when it left, vehicle clock
         self.protocol_warning: str | None = None
@@ -556,7 +556,8 @@ class MavlinkLink:
         """Queue a STATUSTEXT (split into 50-character chunks when longer).
 
         At most one text a second reaches the autopilot (its GCS shows every one): a text that
-        arrives sooner waits, replaced by any newer one; replaced texts are counted, not sent.
+        arrives sooner waits, replaced by any newer one that is as severe or more; replaced
+        texts are counted, not sent.
         """
         if not 0 <= int(severity) <= 7:
             raise ValueError(f"send_statustext: severity must be a MAV_SEVERITY 0-7, got {severity}")
@@ -706,16 +707,26 @@ class MavlinkLink:
                 if kind == "vision":
                     self._send_vision_checked(conn, *item[1:])
                 elif kind == "statustext":
-                    if self._statustext_pending is not None:
-                        self._count("statustext_suppressed")
-                    self._statustext_pending = (item[1], item[2])
+                    self._queue_statustext(item[1], item[2])
             except (ValueError, TypeError, OverflowError) as e:  # a bad item is dropped, not fatal
                 self.last_error = f"send {kind}: {e}"
                 self._count("tx_errors")
-        if self._statustext_pending is not None and now - self._statustext_last >= STATUSTEXT_MIN_INTERVAL_S:
-            text, sev = self._statustext_pending
-            self._statustext_pending, self._statustext_last = None, now
+        if self._statustext_pending and now - self._statustext_last >= STATUSTEXT_MIN_INTERVAL_S:
+            text, sev = self._statustext_pending.pop(0)
+            self._statustext_last = now
             self._send_statustext(conn, text, sev)
+
+    def _queue_statustext(self, text: str, severity: int) -> None:
+        """A newer text replaces a waiting one, unless the waiting one is more severe (a "lost"
+        must not vanish behind the "initializing" that follows it): then both wait, at most two."""
+        p = self._statustext_pending
+        while p and p[-1][1] >= severity:   # MAV_SEVERITY: lower is more severe
+            p.pop()
+            self._count("statustext_suppressed")
+        p.append((text, severity))
+        if len(p) > 2:
+            del p[1:-1]
+            self._count("statustext_suppressed")
 
     def _send_vision_checked(self, conn, est: VisionEstimate, odometry: bool, speed: bool,
                              max_age_ms: float | None, epoch: int) -> None:

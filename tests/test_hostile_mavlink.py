@@ -290,6 +290,24 @@ def test_statustext_at_most_one_a_second():
         link.stop()
 
 
+def test_statustext_rate_limit_keeps_the_severe_text():
+    link, veh, *_ = vehicle_link()
+    try:
+        veh.pump(0.0)
+        link.send_statustext("TagNav warming up", 6)            # goes out at once, opens the 1 s window
+        assert wait_for(lambda: [m for m in veh.pump(0.02) + veh.received if m.get_type() == "STATUSTEXT"], 2.0)
+        link.send_statustext("TagNav coasting -> lost", 2)      # critical: waits for the window
+        for k in range(5):
+            link.send_statustext(f"TagNav lost -> initializing {k}", 5)
+        veh.pump(3.5)
+        texts = [m.text for m in veh.received if m.get_type() == "STATUSTEXT"]
+        assert texts == ["TagNav warming up", "TagNav coasting -> lost", "TagNav lost -> initializing 4"], texts
+        assert link.counters()["statustext_suppressed"] == 4
+    finally:
+        veh.close()
+        link.stop()
+
+
 def test_mavlink1_only_vehicle_is_reported_once(caplog):
     caplog.set_level(logging.WARNING, logger="link.mavlink")
     port = free_udp_port()
