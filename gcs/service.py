@@ -142,6 +142,7 @@ class Service:
             self.bus.serve("status", self.status)
             self.bus.serve("map", self._map_payload)
             self.bus.liveliness_token("service")
+            self.bus.guard(on_impostor=self._error)  # another session answering for us: logged once, in the status
             log.info("bus: Zenoh session id %s (consumers check query replies against it, docs/bus.md)", self.bus.zid)
         except Exception as exc:  # the bus is an output; the vehicle still gets its vision
             self._error(f"bus: cannot open Zenoh session ({exc}); continuing without the bus")

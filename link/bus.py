@@ -198,7 +198,9 @@ class Bus:
         self._publishers: dict[str, Any] = {}
         self._handles: list[Any] = []
         self.counters = {"published": 0, "received": 0, "bad_payloads": 0, "callback_errors": 0,
-                         "queries_served": 0, "query_errors": 0, "foreign_replies": 0}
+                         "queries_served": 0, "query_errors": 0, "foreign_replies": 0, "impostor_replies": 0}
+        self.impostors: list[str] = []
+        self._guard_wake = threading.Event()
         self.last_error: str | None = None
         self._closed = False
 
@@ -330,9 +332,43 @@ class Bus:
             raise BusError(f"query {ke!r}: {'; '.join(errors)}")
         return out
 
+    def guard(self, topics=("status", "map"), every_s: float = 5.0, on_impostor: Callable[[str], None] | None = None):
+        """Watch for other sessions answering on this vehicle's queryables: every ``every_s``
+        ask each ``key(topic)`` of all queryables and note any replier that is not this
+        session (an impostor, or a second service with the same vehicle_id). Each such
+        session is reported once through ``on_impostor(message)`` and listed in ``info()``."""
+        zenoh = self._zenoh
+        keys = [self.key(t) for t in topics]
+
+        def run() -> None:
+            while not self._closed:
+                for key in keys:
+                    try:
+                        replies = list(self.session.get(key, timeout=1.0, target=zenoh.QueryTarget.ALL,
+                                                        consolidation=zenoh.ConsolidationMode.NONE))
+                    except Exception:  # the session is closing
+                        return
+                    for reply in replies:
+                        zid = str(reply.replier_id.zid) if reply.replier_id is not None else "?"
+                        if zid == self.zid:
+                            continue
+                        self.counters["impostor_replies"] += 1
+                        if zid not in self.impostors:
+                            self.impostors.append(zid)
+                            msg = (f"bus: session {zid} also answers {key} (another process claims vehicle "
+                                   f"{self.vehicle_id!r}; consumers that check the replier ignore it, docs/bus.md)")
+                            self.last_error = msg
+                            if on_impostor is not None:
+                                on_impostor(msg)
+                self._guard_wake.wait(every_s)
+
+        t = threading.Thread(target=run, name="bus-guard", daemon=True)
+        t.start()
+        return t
+
     def info(self) -> dict:
-        """For the status: this session's Zenoh id and the counters."""
-        return dict(zid=self.zid, **self.counters)
+        """For the status: this session's Zenoh id, the counters and the impostors seen."""
+        return dict(zid=self.zid, impostors=list(self.impostors), **self.counters)
 
     # -- liveliness -----------------------------------------------------------------------
     def liveliness_token(self, name: str = "service"):
@@ -362,6 +398,7 @@ class Bus:
         if self._closed:
             return
         self._closed = True
+        self._guard_wake.set()
 
         def _close() -> None:
             for h in list(self._publishers.values()) + self._handles:

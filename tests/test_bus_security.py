@@ -326,3 +326,16 @@ def test_the_service_opens_its_bus_from_the_config_with_tls_and_a_pinned_id(tmp_
     finally:
         consumer.close()
         svc.stop(timeout=2.0)
+
+
+def test_the_vehicle_notices_another_session_answering_for_it_and_says_so_once(fleet):
+    port, (vehicle, impostor, gcs) = fleet
+    vehicle.serve("status", lambda: {"state": "tracking"})
+    reports = []
+    vehicle.guard(every_s=0.2, on_impostor=reports.append)
+    time.sleep(0.5)
+    assert reports == [] and vehicle.info()["impostors"] == []  # alone on its keys: nothing to say
+    impostor.serve("status", lambda: {"state": "lost"})
+    assert wait_for(lambda: vehicle.info()["impostors"] == [impostor.zid], 10.0)
+    assert wait_for(lambda: vehicle.info()["impostor_replies"] >= 3, 10.0)
+    assert len(reports) == 1 and impostor.zid in reports[0] and "tagnav/v1/uav1/status" in reports[0]
