@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from estimator.camera import MAX_IMAGE_SIDE
+
 MAGIC = b"TNREC1\n"
 
 
@@ -102,7 +104,6 @@ class Recorder:
 MAX_META_HEADER = 16 << 20
 MAX_HEADER = 64 << 10
 MAX_FRAME_PAYLOAD = 64 << 20
-MAX_IMAGE_SIDE = 8192
 KINDS = {b"M": "meta", b"T": "twist", b"F": "frame", b"C": "coast", b"E": "estimate"}
 META_FILES = ("camera.calibration", "map.file")
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
