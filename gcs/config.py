@@ -415,13 +415,15 @@ def markdown() -> str:
             lines.append(f"| `{k}` | `{d}` | {o.doc} Expected: {_expected(o)}. |")
         lines.append("")
     lines += ["## Autopilot parameters", "",
+              "Every parameter, with why: `docs/setup-ardupilot.md` and `docs/setup-px4.md`. In short,",
               "ArduPilot (EKF3 with external vision): `VISO_TYPE = 1` (MAVLink), `EK3_SRC1_POSXY = 6`,",
               "`EK3_SRC1_POSZ = 6` (or 1 to keep the barometer), `EK3_SRC1_YAW = 6`, `VISO_DELAY_MS` = the",
-              "median end-to-end latency that `tagnav demo` or `tools/bench_service.py` reports (≤ 250 ms),",
-              "and send an origin (`mavlink.origin_*`). PX4 (EKF2): `EKF2_EV_CTRL` = 15 (horizontal and",
-              "vertical position, velocity, yaw), `EKF2_HGT_REF = 3` (vision), `EKF2_EV_DELAY` = that latency,",
-              "and enable `mavlink.send_odometry`. Both autopilots drop vision that stops for 300-400 ms: the",
-              "service sends at every processed frame and never sends data older than `filter.max_age_ms`.", ""]
+              "status' `latency_ms_min` plus the link's one-way time (its jitter correction anchors on the",
+              "least lag), and an origin (`mavlink.origin_*`). PX4 (EKF2): `EKF2_EV_CTRL = 11` (horizontal",
+              "and vertical position, yaw), `EKF2_HGT_REF = 3` (vision), `EKF2_EV_DELAY` = 0 once PX4's",
+              "TIMESYNC has converged (round trips under 10 ms), else `latency_ms_p50` plus the one-way time.",
+              "Both autopilots drop vision that stops for 300-400 ms: the service sends at every processed",
+              "frame and never sends data older than `filter.max_age_ms`.", ""]
     return "\n".join(lines)
 
 
