@@ -320,8 +320,17 @@ def test_missing_v4l2_device_is_retried_not_fatal():
     assert "video-does-not-exist" in src.last_error
 
 
+def test_a_second_source_on_the_same_port_is_refused():
+    with open_video("udp://127.0.0.1:0") as src:
+        port = src.local_address[1]
+        with pytest.raises(ValueError, match=f"cannot bind UDP 127.0.0.1:{port}"):
+            open_video(f"rtp://127.0.0.1:{port}")
+    open_video(f"udp://127.0.0.1:{port}").stop()  # free again once the first one closed
+
+
 def test_bad_uris_and_sdp_are_named():
-    for uri, word in [("udp://127.0.0.1", "HOST:PORT"), ("http://x/y", "unknown scheme"), ("zenoh:a/@b", "@")]:
+    for uri, word in [("udp://127.0.0.1", "HOST:PORT"), ("http://x/y", "unknown scheme"), ("zenoh:a/@b", "@"),
+                      ("udp://127.0.0.1:99999", "port 0..65535"), ("rtp://127.0.0.1:5600?pt=300", "payload type")]:
         with pytest.raises(ValueError, match=word):
             open_video(uri)
     with pytest.raises(ValueError, match="timestamps"):

@@ -42,10 +42,10 @@ from link.video.image import FORMAT_JPEG, FORMAT_RAW, IMAGE_MAGIC, MAX_IMAGE_PIX
     pack_image, unpack_image
 from link.video.pin import StreamPin
 from link.video.rtp import RTPDepacketizer, has_idr, parse_sdp_payload_type
-from link.video.source import TIMESTAMPS, VideoSource, open_video
+from link.video.source import TIMESTAMPS, VideoSource, open_video, parse_uri
 from link.video.ts import TSDemuxer
 
 __all__ = ["AccessUnit", "FORMAT_JPEG", "FORMAT_RAW", "IMAGE_MAGIC", "ImageTooLarge", "MAX_IMAGE_PIXELS", "PTS_HZ",
            "PtsClockMap", "PtsTracker", "RTPDepacketizer", "STATES", "StreamPin", "TIMESTAMPS", "TSDemuxer",
            "Unwrapper", "VideoFrame", "VideoSource", "has_idr", "jpeg_size", "open_video", "pack_image",
-           "parse_sdp_payload_type", "unpack_image"]
+           "parse_sdp_payload_type", "parse_uri", "unpack_image"]

@@ -61,7 +61,7 @@ class VideoSource:
         if timestamps not in TIMESTAMPS:
             raise ValueError(f"VideoSource timestamps={timestamps!r}: expected one of {', '.join(TIMESTAMPS)}")
         self.uri = uri
-        self.kind, self.target, self.query = _parse_uri(uri)
+        self.kind, self.target, self.query = parse_uri(uri)
         self.timestamps = timestamps
         self.latency_ms = float(latency_ms)
         self.clock = clock
@@ -99,8 +99,8 @@ class VideoSource:
         self.local_address: tuple[str, int] | None = None
         if self.kind in ("udp", "rtp"):
             # bind now, so that a sender started right after open_video() is not lost
+            # no SO_REUSEADDR: with it Linux lets a second process bind the port and take a share of the datagrams
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
             host, port = self.target
             try:
@@ -499,7 +499,8 @@ def _make_decoder(av):
     return ctx
 
 
-def _parse_uri(uri: str) -> tuple[str, Any, dict]:
+def parse_uri(uri: str) -> tuple[str, Any, dict]:
+    """(kind, target, query) of a video URI; ValueError naming the URI and what was expected."""
     if uri.startswith(("udp://", "rtp://")):
         u = urlparse(uri)
         try:
@@ -507,8 +508,11 @@ def _parse_uri(uri: str) -> tuple[str, Any, dict]:
         except ValueError:
             port = None
         if not u.hostname or port is None:
-            raise ValueError(f"video uri {uri!r}: expected {u.scheme}://HOST:PORT")
-        return u.scheme, (u.hostname, port), parse_qs(u.query)
+            raise ValueError(f"video uri {uri!r}: expected {u.scheme}://HOST:PORT (port 0..65535)")
+        query = parse_qs(u.query)
+        if u.scheme == "rtp" and "pt" in query:
+            _rtp_payload_type({"pt": query["pt"]}, uri)
+        return u.scheme, (u.hostname, port), query
     if uri.startswith("v4l2:"):
         return "v4l2", uri[5:] or "/dev/video0", {}
     if uri.startswith("zenoh:"):
@@ -540,6 +544,9 @@ def _rtp_payload_type(query: dict, uri: str) -> int | None:
             raise ValueError(f"video uri {uri!r}: cannot read sdp file {path!r}: {exc}") from exc
         return parse_sdp_payload_type(text, path)
     return None
+
+
+_parse_uri = parse_uri
 
 
 def open_video(uri: str, **kwargs) -> VideoSource:
