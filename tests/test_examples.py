@@ -83,10 +83,12 @@ def test_subscribe_pose_example_prints_the_published_pose(session, tmp_path):
         assert math.isclose(sigma, 0.03, abs_tol=5e-4), line   # the largest position sigma (east)
 
 
-def test_ffmpeg_mpegts_udp_command_of_the_video_docs_decodes_in_mapped_mode():
-    """docs/video-pipelines.md's FFmpeg sender (H.264, no B-frames, GOP 30, MPEG-TS to
-    ``udp://...?pkt_size=1316``) through FFmpeg's own muxer and UDP protocol (PyAV): every frame
-    decodes in ``mapped`` mode, its PTS on FFmpeg's epoch (1.4 s at start), not the vehicle's."""
+@pytest.mark.parametrize("fmt, scheme, query", [("mpegts", "udp", "?pkt_size=1316"), ("rtp", "rtp", "?pkt_size=1200")])
+def test_ffmpeg_senders_of_the_video_docs_decode_in_mapped_mode(fmt, scheme, query):
+    """docs/video-pipelines.md's FFmpeg senders (H.264, no B-frames, GOP 30; MPEG-TS to
+    ``udp://...?pkt_size=1316``, or RTP) through FFmpeg's own muxers and UDP protocol (PyAV):
+    every frame decodes in ``mapped`` mode, on FFmpeg's timestamp epoch (MPEG-TS from 1.4 s, RTP
+    from a random value), not the vehicle's."""
     import threading
 
     import av
@@ -94,11 +96,11 @@ def test_ffmpeg_mpegts_udp_command_of_the_video_docs_decodes_in_mapped_mode():
     from link.video.source import VideoSource
 
     port = free_port()
-    src = VideoSource(f"udp://127.0.0.1:{port}", timestamps="mapped", latency_ms=20.0).start()
+    src = VideoSource(f"{scheme}://127.0.0.1:{port}", timestamps="mapped", latency_ms=20.0).start()
     n_frames = 60
 
     def send() -> None:
-        out = av.open(f"udp://127.0.0.1:{port}?pkt_size=1316", "w", format="mpegts")
+        out = av.open(f"{scheme}://127.0.0.1:{port}{query}", "w", format=fmt)
         st = out.add_stream("libx264", rate=30)
         st.width, st.height, st.pix_fmt = 640, 360, "yuv420p"
         st.options = {"tune": "zerolatency", "preset": "ultrafast", "g": "30", "bf": "0"}
