@@ -527,6 +527,10 @@ class MavlinkLink:
                  rtt_ms_p50=p50, rtt_ms_p95=p95,
                  tx_age_ms_p50=None if not ages.size else float(np.percentile(ages, 50)),
                  tx_age_ms_p95=None if not ages.size else float(np.percentile(ages, 95)),
+                 # capture -> arrival at the vehicle: what ArduPilot's VISO_DELAY_MS should be (its
+                 # jitter correction folds a constant latency into the clock offset)
+                 capture_to_vehicle_ms=None if not ages.size or ts.uncertainty_ns is None
+                 else round(float(np.percentile(ages, 50)) + ts.uncertainty_ns / 1e6, 1),
                  clock_epoch=self.clock_epoch, last_clock_reset=self.last_clock_reset,
                  origin=self._origin_state, origin_sends=self._origin_sends,
                  requested_bytes_per_s=self.requested_bytes_per_s(),

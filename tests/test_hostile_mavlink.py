@@ -264,6 +264,7 @@ def test_estimates_stale_or_in_the_future_are_not_sent():
         c = link.counters()
         assert c["tx_too_old"] == 1 and c["tx_future"] == 1
         assert 0 <= c["tx_age_ms_p50"] < 500       # the age of what did leave, measured as it left
+        assert c["capture_to_vehicle_ms"] >= c["tx_age_ms_p50"]   # plus the one-way link (half the best RTT)
     finally:
         veh.close()
         link.stop()
