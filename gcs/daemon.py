@@ -61,7 +61,8 @@ def ports_in_use(cfg) -> str | None:
             probe.bind((host, port))
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                return f"{key} {value!r}: UDP port {port} is already in use (another TagNav service?)"
+                return (f"{key} {value!r}: UDP port {port} is already in use ({exc.strerror}: another "
+                        "process holds it, e.g. a second TagNav service)")
         finally:
             probe.close()
     return None
