@@ -344,3 +344,26 @@ def test_origin_resent_until_confirmed_or_timeout():
     finally:
         link.stop()
         peer.stop()
+
+
+def test_vehicle_address_relearnt_only_after_3s_of_silence():
+    """A vehicle that reconnects from a new port (a radio bridge restarting) is followed, but only
+    once its old address fell silent: while it is heard, the same ids elsewhere are an impostor."""
+    link, veh, twists, events = vehicle_link()
+    moved = RawVehicle(link.port)                    # same ids, another socket
+    try:
+        moved.heartbeat()
+        veh.heartbeat()
+        veh.pump(0.3)
+        assert link.vehicle_address == veh.address and link.counters()["rx_other_address"] >= 1
+        assert received_nothing(moved.sock, 0.3)
+        # the old address stops; after 3 s without a heartbeat the link is disconnected ...
+        assert wait_for(lambda: not link.connected, 6.0)
+        moved.heartbeat()                            # ... and the vehicle's next heartbeat moves it
+        assert wait_for(lambda: link.vehicle_address == moved.address, 2.0)
+        assert wait_for(lambda: any(m.get_type() == "HEARTBEAT" for m in moved.pump(0.1)), 3.0)
+        assert any("vehicle address" in e and "after 3 s of silence" in e for e in events)
+    finally:
+        moved.close()
+        veh.close()
+        link.stop()
