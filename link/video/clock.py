@@ -10,11 +10,12 @@
 - ``PtsClockMap``: PTS on any epoch (GStreamer starts at 0, IP cameras at their own epoch) ->
   vehicle clock. The offset is the lower envelope of (arrival on the vehicle clock - PTS):
   the frame that travelled fastest shows the offset plus the link's fixed latency. Minima per
-  1 s bucket over a sliding window, a straight line through them tracks the camera clock's
-  drift (crystals: tens of ppm). The same idea as NTP's clock filter (RFC 5905 section 10:
-  the sample with the least delay is the most accurate) and ArduPilot's jitter correction
-  (``AP_RTC``/``JitterCorrection::correct_offboard_timestamp_usec``, which maps a sender's
-  clock onto its own by the smallest observed lag).
+  1 s bucket over a sliding 30 s window; the drift of the camera's crystal (tens of ppm) from
+  the fastest frame of each half of the window, the offset from the lowest of the last 10 s.
+  The same idea as NTP's clock filter (RFC 5905 section 10: the sample with the least delay is
+  the most accurate) and ArduPilot's jitter correction (libraries/AP_RTC/JitterCorrection.cpp,
+  ``JitterCorrection::correct_offboard_timestamp_usec``: the offset of the message with the
+  least lag, re-taken from the minimum of each ``convergence_loops`` samples for drift).
 """
 from __future__ import annotations
 
@@ -124,14 +125,15 @@ class PtsClockMap:
     """
 
     def __init__(self, latency_us: float = 0.0, window_s: float = 30.0, bucket_s: float = 1.0,
-                 max_drift_ppm: float = 200.0, jump_s: float = 1.0, confirm_frames: int = 5) -> None:
+                 max_drift_ppm: float = 100.0, jump_s: float = 1.0, confirm_frames: int = 5) -> None:
         self.latency_us = float(latency_us)
         self.jump_us = jump_s * 1e6
         self.confirm_frames = int(confirm_frames)
         self.window = max(1, int(round(window_s / bucket_s)))
         self.bucket_us = int(bucket_s * 1e6)
         self.max_drift = max_drift_ppm * 1e-6
-        self.min_drift_span_us = 10e6
+        self.min_drift_span_us = 20e6  # a shorter baseline measures the link's jitter, not the crystal
+        self.envelope_buckets = 10
         self.resets = 0
         self.last_pts_us: int | None = None
         self.reset(count=False)
@@ -167,16 +169,18 @@ class PtsClockMap:
         ref = pts[-1][0]
         # the bucket still filling may not have seen its fast frame yet: fit on the complete ones
         done = pts[:-1] if len(pts) > 3 else pts
-        if len(done) < 3 or done[-1][0] - done[0][0] < self.min_drift_span_us:
-            return ref, min(v for _, v in pts), 0.0  # too short a baseline: the slope would be the jitter's
-        n = len(done)
-        mx = sum(p for p, _ in done) / n
-        my = sum(v for _, v in done) / n
-        sxx = sum((p - mx) ** 2 for p, _ in done)
-        drift = sum((p - mx) * (v - my) for p, v in done) / sxx if sxx > 0 else 0.0
-        drift = min(self.max_drift, max(-self.max_drift, drift))
-        # the line through the bucket minima, lowered to touch the lowest of them (lower envelope)
-        base = min(v - drift * (p - ref) for p, v in done)
+        drift = 0.0
+        if len(done) >= 4 and done[-1][0] - done[0][0] >= self.min_drift_span_us:
+            # drift: from the fastest frame of each half of the window to the other's. Minima are what
+            # the link's jitter cannot inflate; a least-squares line through all buckets would follow it.
+            half = len(done) // 2
+            p1, v1 = min(done[:half], key=lambda b: b[1])
+            p2, v2 = min(done[half:], key=lambda b: b[1])
+            if p2 - p1 >= self.min_drift_span_us / 2:
+                drift = min(self.max_drift, max(-self.max_drift, (v2 - v1) / (p2 - p1)))
+        # the envelope: the lowest recent lag, each carried to the newest frame along the drift
+        recent = pts[-self.envelope_buckets:]
+        base = min(v - drift * (p - ref) for p, v in recent)
         return ref, base, drift
 
     @property
