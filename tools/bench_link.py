@@ -75,7 +75,7 @@ def run_one(profile: str, flavour: str, duration: float, seed: int, reboot_at: f
     return dict(profile=profile, flavour=flavour, estimates=v.get("estimates", 0), frames=v["frames_sent"],
                 rmse=ap.get("position_rmse_m"), rmse_sender=v.get("position_rmse_m"),
                 wrong=ap.get("wrong_time"), future=ap.get("from_the_future"),
-                terr95=ap.get("time_error_ms_p95"), lat50=ap.get("latency_ms_p50"), e2e50=v.get("latency_ms_p50"),
+                terr50=ap.get("time_error_ms_p50"), terr95=ap.get("time_error_ms_p95"), lat50=ap.get("latency_ms_p50"), e2e50=v.get("latency_ms_p50"),
                 ts_conv=conv, off_err_ms=off_err_ms, rtt50=rtt[0], rtt95=rtt[1],
                 ap_conv=ap.get("converged_at_s"), ap_samples=ap.get("timesync_samples"),
                 up_bps=(mav.get("up") or {}).get("bytes_per_s_in"), down_bps=(mav.get("down") or {}).get("bytes_per_s_in"),
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
         rows.append(row)
     print(f"\nlink benchmark, SLS, {args.duration:.0f} s per flight; errors and times as the autopilot fuses them\n")
     hdr = (f"{'link':>13} {'flavour':>9} {'est.':>5} {'RMSE cm':>7} {'(usec)':>7} {'wrong t':>7} {'future':>6} "
-           f"{'|dt| p95 ms':>11} {'lat p50 ms':>10} {'e2e p50':>7} {'ts conv s':>9} {'off err ms':>10} "
+           f"{'|dt| p50/95 ms':>14} {'lat p50 ms':>10} {'e2e p50':>7} {'ts conv s':>9} {'off err ms':>10} "
            f"{'RTT p50/95 ms':>13} {'AP conv s':>9} {'tlm B/s up/down':>15} {'reboot 1st s / max m':>20} {'state':>10}")
     print(hdr)
     for r in rows:
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
             continue
         print(f"{r['label']:>13} {r['flavour']:>9} {r['estimates']:5d} {_f(r['rmse'] and r['rmse'] * 100, '{:7.2f}')} "
               f"{_f(r['rmse_sender'] and r['rmse_sender'] * 100, '{:7.2f}')} {_f(r['wrong'], '{:7d}')} "
-              f"{_f(r['future'], '{:6d}')} {_f(r['terr95'], '{:11.1f}')} {_f(r['lat50'], '{:10.1f}')} "
+              f"{_f(r['future'], '{:6d}')} {_f(r['terr50'], '{:6.1f}')}/{_f(r['terr95'], '{:<7.1f}')} {_f(r['lat50'], '{:10.1f}')} "
               f"{_f(r['e2e50'], '{:7.1f}')} {_f(r['ts_conv'], '{:9.1f}')} {_f(r['off_err_ms'], '{:10.2f}')} "
               f"{_f(r['rtt50'], '{:6.1f}')}/{_f(r['rtt95'], '{:<6.1f}')} {_f(r['ap_conv'], '{:9.1f}')} "
               f"{_f(r['up_bps'], '{:7.0f}')}/{_f(r['down_bps'], '{:<7.0f}')} "
