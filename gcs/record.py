@@ -42,17 +42,21 @@ class Recorder:
 
     def __init__(self, path, cfg):
         self.path = Path(path)
+        files = {}
+        for section, key in (("camera", "calibration"), ("map", "file")):
+            p = cfg.resolve(getattr(getattr(cfg, section), key))
+            files[f"{section}.{key}"] = dict(path=str(p), text=Path(p).read_text())
+        meta = dict(config=cfg.as_dict(), files=files)
+        if len(json.dumps(meta).encode()) > MAX_META_HEADER:  # a reader would refuse it: say so before the flight
+            raise RecordError(f"{self.path}: the calibration and map texts exceed {MAX_META_HEADER} bytes; "
+                              "a recording cannot hold them")
         self._f = open(self.path, "wb")
         self._lock = threading.Lock()
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._f.write(MAGIC)
         self._thread = threading.Thread(target=self._writer, name="tagnav-recorder", daemon=True)
         self._thread.start()
-        files = {}
-        for section, key in (("camera", "calibration"), ("map", "file")):
-            p = cfg.resolve(getattr(getattr(cfg, section), key))
-            files[f"{section}.{key}"] = dict(path=str(p), text=Path(p).read_text())
-        self._write(b"M", dict(config=cfg.as_dict(), files=files))
+        self._write(b"M", meta)
         self.frames = 0
 
     def _write(self, kind: bytes, header: dict, payload=b"") -> None:
