@@ -38,7 +38,8 @@ def _true_offset_us(vehicle: dict) -> float:
 
 
 def run_one(profile: str, flavour: str, duration: float, seed: int, reboot_at: float | None = None,
-            camera_offset: float | None = None, camera_timestamps: str | None = None) -> dict:
+            camera_offset: float | None = None, camera_timestamps: str | None = None,
+            ev_delay_ms: float | None = None) -> dict:
     from gcs.demo import fly
 
     samples = []
@@ -55,6 +56,8 @@ def run_one(profile: str, flavour: str, duration: float, seed: int, reboot_at: f
     if reboot_at is not None:
         vargs += ["--reboot", str(reboot_at)]
     overrides = {}
+    if ev_delay_ms is not None:
+        vargs += ["--ev-delay-ms", f"{ev_delay_ms:.1f}"]
     if camera_offset is not None:
         vargs += ["--camera-pts-offset", str(camera_offset)]
         if camera_timestamps:
@@ -75,13 +78,14 @@ def run_one(profile: str, flavour: str, duration: float, seed: int, reboot_at: f
     return dict(profile=profile, flavour=flavour, estimates=v.get("estimates", 0), frames=v["frames_sent"],
                 rmse=ap.get("position_rmse_m"), rmse_sender=v.get("position_rmse_m"),
                 wrong=ap.get("wrong_time"), future=ap.get("from_the_future"),
-                terr50=ap.get("time_error_ms_p50"), terr95=ap.get("time_error_ms_p95"), lat50=ap.get("latency_ms_p50"), e2e50=v.get("latency_ms_p50"),
+                terr50=ap.get("time_error_ms_p50"), terr95=ap.get("time_error_ms_p95"),
+                lat50=ap.get("latency_ms_p50"), e2e50=v.get("latency_ms_p50"),
                 ts_conv=conv, off_err_ms=off_err_ms, rtt50=rtt[0], rtt95=rtt[1],
                 ap_conv=ap.get("converged_at_s"), ap_samples=ap.get("timesync_samples"),
                 up_bps=(mav.get("up") or {}).get("bytes_per_s_in"), down_bps=(mav.get("down") or {}).get("bytes_per_s_in"),
                 queue_drops=(mav.get("up") or {}).get("dropped_queue"),
                 reboot_first=reb and reb.get("first_estimate_s"), reboot_max=reb and reb.get("max_error_5s_m"),
-                state=r["service"].get("state"))
+                state=r["service"].get("state"), ev_delay=ap.get("ev_delay_ms"))
 
 
 def _f(x, fmt):
@@ -97,6 +101,10 @@ def main(argv=None) -> int:
     ap.add_argument("--camera-offset", type=float, default=None, help="also fly wifi with PTS = vehicle clock + S")
     ap.add_argument("--camera-timestamps", default=None, help="video.timestamps for the camera-offset rows")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tune", action="store_true",
+                    help="fly each profile/flavour again with EKF2_EV_DELAY = the measured capture-to-arrival "
+                         "latency (PX4, arrival stamping) or VISO_DELAY_MS = 10 + the measured fusion-time error "
+                         "(ArduPilot, at most 250)")
     args = ap.parse_args(argv)
     runs = [(p, fl, {}) for p in args.profiles.split(",") for fl in args.flavours.split(",")]
     if args.reboot_at is not None:
@@ -114,6 +122,15 @@ def main(argv=None) -> int:
             row = dict(profile=p, flavour=fl, error=str(exc).splitlines()[0][:80])
         row["label"] = label
         rows.append(row)
+        if args.tune and not kw and "error" not in row and row.get("e2e50") is not None:
+            ev = row["e2e50"] if fl == "px4" else min(250.0, 10.0 + (row["terr50"] or 0.0))
+            print(f"flying {args.duration:.0f} s: {label} / {fl}, EV delay {ev:.0f} ms ...", file=sys.stderr)
+            try:
+                tuned = run_one(p, fl, args.duration, args.seed, ev_delay_ms=ev)
+            except (RuntimeError, ValueError, OSError) as exc:
+                tuned = dict(profile=p, flavour=fl, error=str(exc).splitlines()[0][:80])
+            tuned["label"] = f"{p} d={ev:.0f}"
+            rows.append(tuned)
     print(f"\nlink benchmark, SLS, {args.duration:.0f} s per flight; errors and times as the autopilot fuses them\n")
     hdr = (f"{'link':>13} {'flavour':>9} {'est.':>5} {'RMSE cm':>7} {'(usec)':>7} {'wrong t':>7} {'future':>6} "
            f"{'|dt| p50/95 ms':>14} {'lat p50 ms':>10} {'e2e p50':>7} {'ts conv s':>9} {'off err ms':>10} "
@@ -125,7 +142,8 @@ def main(argv=None) -> int:
             continue
         print(f"{r['label']:>13} {r['flavour']:>9} {r['estimates']:5d} {_f(r['rmse'] and r['rmse'] * 100, '{:7.2f}')} "
               f"{_f(r['rmse_sender'] and r['rmse_sender'] * 100, '{:7.2f}')} {_f(r['wrong'], '{:7d}')} "
-              f"{_f(r['future'], '{:6d}')} {_f(r['terr50'], '{:6.1f}')}/{_f(r['terr95'], '{:<7.1f}')} {_f(r['lat50'], '{:10.1f}')} "
+              f"{_f(r['future'], '{:6d}')} {_f(r['terr50'], '{:6.1f}')}/{_f(r['terr95'], '{:<7.1f}')} "
+              f"{_f(r['lat50'], '{:10.1f}')} "
               f"{_f(r['e2e50'], '{:7.1f}')} {_f(r['ts_conv'], '{:9.1f}')} {_f(r['off_err_ms'], '{:10.2f}')} "
               f"{_f(r['rtt50'], '{:6.1f}')}/{_f(r['rtt95'], '{:<6.1f}')} {_f(r['ap_conv'], '{:9.1f}')} "
               f"{_f(r['up_bps'], '{:7.0f}')}/{_f(r['down_bps'], '{:<7.0f}')} "

@@ -53,7 +53,8 @@ class CameraClock:
     """
 
     def __init__(self, offset_s: float = 0.0, start_s: float | None = None, drift_ppm: float = 0.0):
-        for name, v in (("offset_s", offset_s), ("drift_ppm", drift_ppm)) + ((("start_s", start_s),) if start_s is not None else ()):
+        checks = [("offset_s", offset_s), ("drift_ppm", drift_ppm)] + ([("start_s", start_s)] if start_s is not None else [])
+        for name, v in checks:
             if not (isinstance(v, (int, float)) and np.isfinite(v)):
                 raise ValueError(f"CameraClock {name}: expected a finite number, got {v!r}")
         if start_s is not None and start_s < 0:
