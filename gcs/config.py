@@ -360,12 +360,17 @@ def _check_endpoints(out: dict, source: str) -> None:
     """The MAVLink URL and the video URI through the parsers the service opens them with,
     so that check-config refuses exactly what ``run`` would (a port out of range, a missing
     port, an unknown scheme)."""
-    from link.mavlink import MavlinkError, parse_url
+    from link.mavlink import MavlinkError, parse_destination, parse_url
 
     try:
         parse_url(out["mavlink"]["url"])
     except MavlinkError as exc:
         raise ConfigError(f"{source}: mavlink.url: {exc}") from None
+    for i, dest in enumerate(out["mavlink"].get("destinations") or []):
+        try:
+            parse_destination(dest)
+        except MavlinkError as exc:
+            raise ConfigError(f"{source}: mavlink.destinations[{i}]: {exc}") from None
     try:
         parse_video_uri(out["video"]["source"])
     except ValueError as exc:

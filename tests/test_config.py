@@ -82,6 +82,7 @@ def _check_config(path):
     ("[video]\nsource = 'http://127.0.0.1:8080/stream'\n", "video.source: video uri 'http://127.0.0.1:8080/stream'"),
     ("[mavlink]\nsigning_key_file = 'key10'\n", "mavlink.signing_key_file: signing key file"),
     ("[mavlink]\nsigning_key_file = 'hex63'\n", "expected exactly 32 raw bytes or 64 hex characters"),
+    ("[mavlink]\ndestinations = ['127.0.0.1:70000']\n", "mavlink.destinations[0]: MAVLink destination '127.0.0.1:70000'"),
     ("[filter]\nsigma_px = 1e3\n", "filter.sigma_px: 1000.0 is out of range"),
     ("[filter]\nsigma_px = 1e150\n", "filter.sigma_px: 1e+150 is out of range"),
 ])
