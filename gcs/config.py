@@ -349,10 +349,8 @@ def _check_bus(bus: dict, source: str, base: Path, check_files: bool) -> None:
 
 def parse_video_uri(uri: str):
     """(kind, target, query) of a video URI, by the parser VideoSource opens it with."""
-    try:
-        from link.video import parse_uri
-    except ImportError:
-        from link.video.source import _parse_uri as parse_uri
+    from link.video import parse_uri
+
     return parse_uri(uri)
 
 
