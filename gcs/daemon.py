@@ -35,9 +35,9 @@ def setup_logging(fmt: str = "plain", level: str = "info") -> None:
 
 def ports_in_use(cfg) -> str | None:
     """Which UDP port of ``mavlink.url`` (udpin) or ``video.source`` (udp://, rtp://) another
-    process holds, if any. pymavlink and the video socket bind with SO_REUSEADDR, with which
-    Linux lets a second UDP socket share the port and steal its datagrams; a probe bound
-    without it fails while any socket holds the port. Checked just before the sockets open."""
+    process holds, if any. pymavlink binds with SO_REUSEADDR, with which Linux lets a second
+    UDP socket share the port and steal its datagrams; a probe bound without it fails while
+    any socket holds the port. Checked just before the sockets open."""
     import errno
     import socket
 
