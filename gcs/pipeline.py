@@ -369,7 +369,7 @@ class EstimatorCore:
             self.filter, self.t_filter_us, self.last_segments = real, t_real, segs_real
         return FrameResult(-1, time_us, self.state, estimate, pose, [], 0, stale, events)
 
-    def reset(self, why: str) -> list[str]:
+    def reset(self, why: str, to_state: str = INITIALIZING) -> list[str]:
         """The vehicle's clock was reset (a reboot) or jumped: nothing of the old clock may
         reach the filter or the autopilot again. Drops the filter, the buffered twists and
         the last frame, and re-initialises from the next frames (reset_counter + 1 then).
@@ -383,8 +383,7 @@ class EstimatorCore:
         self._prev_ids = set()
         self.last_segments = []
         self.counters["clock_resets"] += 1
-        if self.state in (TRACKING, COASTING, LOST, INITIALIZING):
-            self._set_state(INITIALIZING, events, why)
+        self._set_state(to_state, events, why)
         return events
 
     def _lose(self, events: list[str], why: str) -> None:

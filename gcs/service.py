@@ -12,6 +12,7 @@ import logging
 import queue
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,6 +27,14 @@ log = logging.getLogger("tagnav.service")
 # MAVLink STATUSTEXT severities
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 COAST_RATE_HZ = 25.0     # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
+
+
+@dataclass(frozen=True)
+class _ClockReset:
+    """Marker in the twist queue: the vehicle clock was reset (epoch, why, monotonic time)."""
+    epoch: int
+    reason: str
+    at: float
 
 
 class Service:
@@ -83,6 +92,9 @@ class Service:
         self._last_frame_at = time.monotonic()
         self._last_coast_at = 0.0
         self._frame_interval_s = 1.0 / 30.0   # running estimate of the time between frames
+        self._clock_reset_at = float("-inf")    # monotonic time of the last vehicle clock reset
+        self.clock_resets = 0
+        self.frames_before_clock_reset = 0
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -104,7 +116,8 @@ class Service:
                                 max_speed_m_s=c.mavlink.max_speed_m_s,
                                 max_rate_rad_s=np.radians(c.mavlink.max_rate_deg_s),
                                 origin_confirm_timeout_s=c.mavlink.origin_confirm_s,
-                                on_twist=self._on_twist)  # the link logs its own events
+                                on_twist=self._on_twist,  # the link logs its own events
+                                on_clock_reset=self._on_clock_reset)
         self.link.start()
         if c.mavlink.origin_lat_deg is not None:
             self.link.set_origin(c.mavlink.origin_lat_deg, c.mavlink.origin_lon_deg, c.mavlink.origin_alt_m)
@@ -173,12 +186,25 @@ class Service:
     def _on_twist(self, tw) -> None:  # MAVLink I/O thread
         self._twists.put(tw)
 
+    def _on_clock_reset(self, epoch: int, reason: str) -> None:  # MAVLink I/O thread
+        # In the twist queue, so the estimator sees it exactly between the old clock's
+        # twists and the new one's.
+        self._twists.put(_ClockReset(epoch, reason, time.monotonic()))
+
     def _drain_twists(self) -> None:
         while True:
             try:
                 tw = self._twists.get_nowait()
             except queue.Empty:
                 return
+            if isinstance(tw, _ClockReset):
+                # Nothing stamped on the old clock may reach the filter or the autopilot: drop
+                # the filter and its twists, and frames that arrived before the reset; wait
+                # for the link to synchronise the new clock, then re-initialise.
+                self._clock_reset_at = tw.at
+                self.clock_resets += 1
+                self._on_events(self.core.reset(f"vehicle clock reset ({tw.reason})"[:120], to_state=WAITING))
+                continue
             self.core.add_twist(tw)
             if self.recorder is not None:
                 self.recorder.twist(tw)
@@ -211,6 +237,9 @@ class Service:
                 return  # no estimate without the autopilot's clock to stamp it
             self._on_events([f"{WAITING} -> {INITIALIZING}: autopilot heartbeat and time sync"])
             self.core.state = INITIALIZING
+        if frame is not None and frame.arrival_time < self._clock_reset_at:
+            self.frames_before_clock_reset += 1   # its capture time is on the old clock
+            frame = None
         if frame is None:
             self._coast_if_video_gap(now)
             self._periodic(now)
@@ -376,6 +405,7 @@ class Service:
             audit=None if self.audit is None else dict(runs=self.audit.n_runs, failed=self.audit.n_failed,
                                                       restarts=self.audit.n_restarts, gaps=self.audit.n_gaps,
                                                       frames_skipped=self.audit_dropped, moved=self.audit.moved),
+            clock_resets=self.clock_resets, frames_before_clock_reset=self.frames_before_clock_reset,
             errors=list(self.errors[-5:]), step_failures=self.step_failures,
             bus=self.bus.info() if self.bus is not None else None,
         )
