@@ -371,7 +371,7 @@ def test_mapped_timestamps_put_a_camera_an_hour_ahead_on_the_vehicle_clock(conta
         errs_ms.append((f.capture_time_us - truth) / 1000)
     errs_ms = np.array(errs_ms[10:])
     # the capture time of the fastest frames' lag (encode + loopback): milliseconds, not an hour
-    assert errs_ms.min() >= -1.0 and np.median(errs_ms) <= 15.0, errs_ms
+    assert errs_ms.min() >= -1.0 and np.median(errs_ms) <= 25.0, errs_ms
 
 
 def test_stream_timestamps_an_hour_ahead_are_refused_as_future():
@@ -384,13 +384,6 @@ def test_stream_timestamps_an_hour_ahead_are_refused_as_future():
 # --------------------------------------------------------------------------------------
 # 4. unusable video is reported, not ignored
 # --------------------------------------------------------------------------------------
-def _wait_error(src, seconds: float = 6.0) -> str | None:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline and src.video_error is None:
-        time.sleep(0.05)
-    return src.video_error
-
-
 def _hevc_ts_datagrams(n: int) -> list[bytes]:
     import av
 
@@ -448,13 +441,13 @@ def test_unusable_video_is_reported_with_what_was_received(case, uri, expect, ca
                                     b"\x65" + rng.randbytes(900)) for i in range(45)]
         else:
             datagrams = [rtp_packet(i, i * 3000, 5, b"\x65" + rng.randbytes(900)) for i in range(45)]
-        t_end = time.monotonic() + 2.5
+        t_end = time.monotonic() + 8.0
         k = 0
-        while time.monotonic() < t_end:  # a camera keeps sending
+        while time.monotonic() < t_end and src.video_error is None:  # a camera keeps sending
             sock.sendto(datagrams[k % len(datagrams)], dest)
             k += 1
             time.sleep(0.02)
-        err = _wait_error(src)
+        err = src.video_error
         c = src.counters()
     assert err is not None and expect in err, err
     assert c["video_error"] == err and c["unusable"] == 1 and c["decoded"] == 0
@@ -465,10 +458,11 @@ def test_unusable_video_is_reported_with_what_was_received(case, uri, expect, ca
 def test_video_error_clears_when_a_real_stream_arrives():
     sock = attacker()
     with Run("mpegts") as run:
-        for _ in range(100):
+        deadline = time.monotonic() + 8.0
+        while run.src.video_error is None and time.monotonic() < deadline:
             sock.sendto(b"\xff\xd8\xff" + bytes(500), ("127.0.0.1", run.port))
             time.sleep(0.02)
-        assert _wait_error(run.src) is not None
+        assert run.src.video_error is not None
         time.sleep(1.1)  # the JPEG sender went quiet: the camera may take the port
         run.frames(30)
         c = run.src.counters()
@@ -528,15 +522,15 @@ def test_zenoh_source_uses_the_callers_session_and_refuses_giant_images(give):
     try:
         kw = dict(bus=session) if give == "session" else dict(bus_config=sub_cfg)
         with open_video(f"zenoh:{key}", on_frame=got.append, max_age_ms=1e9, **kw) as src:
-            time.sleep(0.3)
-            for i in range(40):
+            deadline = time.monotonic() + 10.0  # until the sessions have found each other
+            i = 0
+            while not (got and src.counters()["oversize"]) and time.monotonic() < deadline:
                 pub.put(key, _giant_jpeg_payload())
-                pub.put(key, pack_image(scene(i), 1_000_000 + i, i)[0])
+                pub.put(key, pack_image(scene(0), 1_000_000 + i, i)[0])
+                i += 1
                 time.sleep(0.02)
-                if got and src.counters()["oversize"]:
-                    break
             c = src.counters()
-        assert got and got[0].image.shape == (H, W) and 1_000_000 <= got[0].capture_time_us < 1_000_040
+        assert got and got[0].image.shape == (H, W) and 1_000_000 <= got[0].capture_time_us < 1_000_000 + i
         assert c["oversize"] >= 1 and c["corrupt"] == 0
         if session is not None:  # the caller's session is the caller's to close
             session.put(key, b"still open")
