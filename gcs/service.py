@@ -343,6 +343,11 @@ class Service:
                     self._publish("audit", payload)
 
     def _periodic(self, now: float) -> None:
+        err = getattr(self.video, "video_error", None)  # data arrives but does not decode (link.video logs it)
+        kind = None if err is None else err.split(":")[0]
+        if kind is not None and kind != getattr(self, "_video_error_kind", None):
+            self._error(f"video: {err}", quiet=True)
+        self._video_error_kind = kind
         if self.bus is not None and (now - self._last_status > 1.0 or self._state_published != self.core.state):
             self._last_status = now
             self._state_published = self.core.state

@@ -538,3 +538,42 @@ def test_zenoh_source_uses_the_callers_session_and_refuses_giant_images(give):
         if session is not None:
             session.close()
         pub.close()
+
+
+def test_the_service_reports_h265_video_in_its_status_errors(tmp_path):
+    """The service's status names unusable video (the camera set to H.265) among its errors."""
+    from pathlib import Path
+
+    from gcs.config import load_config
+    from gcs.service import Service
+
+    def free_udp_port() -> int:
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        s.close()
+        return port
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    video_port = free_udp_port()
+    p = tmp_path / "site.toml"
+    p.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_udp_port()}"\n[video]\nsource = "udp://127.0.0.1:{video_port}"\n'
+                 f'[camera]\ncalibration = "{root}/cameras/bebop2.yaml"\n[map]\nfile = "{root}/maps/lab3.toml"\n'
+                 '[bus]\nenabled = false\n[audit]\nenabled = false\n')
+    svc = Service(load_config(p))
+    svc.start()
+    sock = attacker()
+    try:
+        datagrams = _hevc_ts_datagrams(30)
+        deadline = time.monotonic() + 10.0
+        k = 0
+        while time.monotonic() < deadline and not any(e.startswith("video:") for e in svc.status()["errors"]):
+            sock.sendto(datagrams[k % len(datagrams)], ("127.0.0.1", video_port))
+            k += 1
+            time.sleep(0.02)
+        st = svc.status()
+    finally:
+        svc.stop(timeout=2.0)
+    errors = [e for e in st["errors"] if e.startswith("video:")]
+    assert len(errors) == 1 and "H.265/HEVC" in errors[0], st["errors"]
+    assert "H.265/HEVC" in st["video"]["video_error"] and st["video"]["unusable"] == 1
