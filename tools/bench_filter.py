@@ -4,7 +4,7 @@
 
 Prints a table of microseconds per call (median of 5 rounds) for every mode and propagation
 model (``FilterConfig.propagation``), with the cost per frame (one predict and a 3-tag
-update). Targets on a 2-core machine: predict <= 30 us and a 3-tag update <= 200 us single;
+update; for "imu" the predict integrates one interval's 200 Hz IMU samples). Targets on a 2-core machine: predict <= 30 us and a 3-tag update <= 200 us single;
 200 batched 3-tag updates <= 20x one. Then the live service's case for the joint filters: one
 filter on a 24-tag wall with all ``max_tags`` = 8 slots held, predict + 3-tag update, TIE-EKF
 against Schmidt with first-order (eps, 6 per tag) and corner (12 per tag) consider states,
@@ -21,6 +21,7 @@ import numpy as np
 from estimator import lie
 from estimator.camera import load_camera
 from estimator.filter import PROPAGATIONS, FilterConfig, TagEKF, measurement_model
+from estimator.imu import GRAVITY, ImuSamples
 from estimator.tagmap import Tag, TagMap
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,6 +35,26 @@ def _time(fn, repeat: int) -> float:
             fn()
         rounds.append((time.perf_counter() - t0) / repeat)
     return float(np.median(rounds)) * 1e6
+
+
+def _predictor(f, prop: str, Sw, dt: float = 0.05, imu_rate: float = 200.0):
+    """One predict over ``dt``: the twist models' ``predict``, or for "imu" ``predict_imu`` over
+    that interval's IMU samples (hover: specific force (0, 0, -g)), the filter anchored first."""
+    B = f.batch
+    if prop != "imu":
+        v, w = np.zeros((B, 3)), np.zeros((B, 3))
+        return lambda: f.predict(dt, v, w, Sw)
+    n = int(np.ceil(dt * imu_rate)) + 1
+    acc = np.broadcast_to([0.0, 0.0, -GRAVITY], (n, B, 3)).copy()
+    gyro = np.zeros((n, B, 3))
+    clock = {"t": 0.0}
+    f.predict_imu(0.0, ImuSamples(np.array([0.0]), acc[:1], gyro[:1]))
+
+    def step():
+        t0 = clock["t"]
+        clock["t"] = t0 + dt
+        f.predict_imu(t0 + dt, ImuSamples(t0 + np.arange(n) / imu_rate, acc, gyro))
+    return step
 
 
 def main(argv=None) -> int:
@@ -58,10 +79,10 @@ def main(argv=None) -> int:
             res = {}
             for B in (1, args.batch):
                 f = TagEKF(cam, tm, T_cv, FilterConfig(mode=mode, gating=True, propagation=prop), batch=B)
+                predict = _predictor(f, prop, Sw)
                 f.initialize(T_vi, np.eye(6) * 1e-4)
                 rep = max(20, args.repeat // (1 if B == 1 else 20))
-                v, w = np.zeros((B, 3)), np.zeros((B, 3))
-                res[B, "predict"] = _time(lambda: f.predict(0.05, v, w, Sw), rep)
+                res[B, "predict"] = _time(predict, rep)
                 res[B, "update 1 tag"] = _time(lambda: f.update([1], y[1:2]), rep)
                 res[B, "update 3 tags"] = _time(lambda: f.update([0, 1, 2], y), rep)
                 res[B, "frame"] = res[B, "predict"] + res[B, "update 3 tags"]
@@ -89,12 +110,13 @@ def main(argv=None) -> int:
                                                ("schmidt, consider=corners", dict(mode="schmidt")))
                               for p in PROPAGATIONS):
         f = TagEKF(cam, wall, T_cv, FilterConfig(**kw, propagation=prop), batch=1)
+        predict = _predictor(f, prop, Sw, dt=1 / 30)
         f.initialize(T_vi, np.eye(6) * 1e-4)
         for ids in seen:                                    # fill the slots
             f.update(ids, measurement_model(T_vi, T_cv, cam, *wall.arrays(ids)[::2])[0])
 
         def step():
-            f.predict(1 / 30, np.zeros(3), np.zeros(3), Sw)
+            predict()
             f.update(view, y_view)
         us = _time(step, max(20, args.repeat // 4))
         print(f"{label:<28} {prop:<11} {f.P_joint.shape[-1]:>6} {us:>8.0f}")

@@ -7,11 +7,12 @@ from estimator.filter.config import CONSIDER, JOINT_MODES, MODES, PROPAGATIONS, 
 from estimator.filter.consider import corner_displacement_moments, corner_displacement_nodes
 from estimator.filter.measurement import (measurement_model, mount_jacobian, project_and_jacobian, project_flat,
                                           tag_noise_block)
-from estimator.filter.propagation import TwistBiasPropagation, TwistPropagation, make_propagation
+from estimator.filter.propagation import ImuPropagation, TwistBiasPropagation, TwistPropagation, make_propagation
 from estimator.filter.state import StateLayout
 from estimator.filter.tagekf import FAST_MIN_BATCH, TagEKF
 
 __all__ = ["CONSIDER", "JOINT_MODES", "MODES", "PROPAGATIONS", "FilterConfig", "UpdateResult", "TagEKF",
-           "FAST_MIN_BATCH", "StateLayout", "TwistPropagation", "TwistBiasPropagation", "make_propagation",
+           "FAST_MIN_BATCH", "StateLayout", "TwistPropagation", "TwistBiasPropagation", "ImuPropagation",
+           "make_propagation",
            "measurement_model", "mount_jacobian", "project_and_jacobian", "project_flat", "tag_noise_block",
            "corner_displacement_moments", "corner_displacement_nodes"]

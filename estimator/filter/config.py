@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import lie
+from estimator.imu import ImuNoise
 from estimator.stats import chi2_ppf
 
 __all__ = ["MODES", "JOINT_MODES", "CONSIDER", "PROPAGATIONS", "FilterConfig", "UpdateResult"]
@@ -16,7 +17,7 @@ JOINT_MODES = ("schmidt", "augmented")
 #: What a tag's consider state is in "schmidt" (FilterConfig.consider).
 CONSIDER = ("corners", "pose")
 #: Propagation models (FilterConfig.propagation, estimator.filter.propagation).
-PROPAGATIONS = ("twist", "twist-bias")
+PROPAGATIONS = ("twist", "twist-bias", "imu")
 
 
 @dataclass
@@ -47,7 +48,10 @@ class FilterConfig:
     local (NED) frame, a first-order Gauss-Markov process with time constant
     ``velocity_bias_tau_s`` (s) and stationary standard deviation ``velocity_bias_sigma``
     (m/s per axis); ``R_ned_map`` (3, 3), the map -> NED rotation that frame needs (None:
-    the ENU default of docs/conventions.md)."""
+    the ENU default of docs/conventions.md). "imu" propagates with the IMU's specific force and
+    rate (``TagEKF.predict_imu``) and estimates velocity, gyro and accelerometer biases and the
+    camera-IMU time offset; ``imu`` (:class:`estimator.imu.ImuNoise`, None: the ICM-42688-P
+    defaults) its noise and priors."""
 
     mode: str = "tie"
     sigma_px: float = 1.0
@@ -62,8 +66,11 @@ class FilterConfig:
     velocity_bias_tau_s: float = 20.0
     velocity_bias_sigma: float = 1.0
     R_ned_map: np.ndarray | None = None
+    imu: ImuNoise | None = None
 
     def __post_init__(self):
+        if self.imu is not None and not isinstance(self.imu, ImuNoise):
+            raise ValueError(f"FilterConfig.imu: must be an estimator.imu.ImuNoise, got {type(self.imu).__name__}")
         if self.propagation not in PROPAGATIONS:
             raise ValueError(f"FilterConfig.propagation: unknown {self.propagation!r}; expected one of "
                              f"{', '.join(PROPAGATIONS)}")

@@ -40,6 +40,7 @@ from estimator.filter.propagation import make_propagation
 from estimator.filter.state import StateLayout
 from estimator.filter.update import (information_update, information_update_sqrt, kalman_update,
                                      schmidt_update_sequential)
+from estimator.imu import ImuSamples
 from estimator.init import init_from_pnp
 from estimator.linalg import cholesky, sym, whiten
 from estimator.tagmap import TagMap, tag_corners
@@ -102,6 +103,7 @@ class TagEKF:
         self.n_behind = 0
         self._cache: dict[tuple, tuple] = {}
         self._moments: dict[int, tuple] = {}
+        self._capture = None        # (u, index) while an update runs in capture-time coordinates
 
     # ------------------------------------------------------------------ state
     @property
@@ -188,6 +190,32 @@ class TagEKF:
             raise ValueError(f"predict: Sigma_w must be (6, 6) or ({B}, 6, 6), got {Sw.shape}")
         self.propagation.predict(self, dt, xi, Sw, bool(measured))
 
+    def predict_imu(self, t_frame: float, samples: ImuSamples) -> None:
+        """Propagate to the frame stamped ``t_frame`` (s) with IMU ``samples``
+        (:class:`estimator.imu.ImuSamples`, same clock) by the "imu" model
+        (:class:`estimator.filter.propagation.ImuPropagation`): each filter from the IMU time
+        of its state to t_frame + its time-offset estimate. The samples should span that
+        interval (the first and last are held beyond it). Before initialisation this records
+        the frame's time only."""
+        if not hasattr(self.propagation, "predict_imu"):
+            raise ValueError(f"predict_imu: FilterConfig.propagation is {self.config.propagation!r}, not 'imu'")
+        t = float(t_frame)
+        if not math.isfinite(t):
+            raise ValueError(f"predict_imu: t_frame must be finite, got {t_frame}")
+        if not isinstance(samples, ImuSamples):
+            raise ValueError(f"predict_imu: samples must be an estimator.imu.ImuSamples, got {type(samples).__name__}")
+        for name, x in (("acc", samples.acc), ("gyro", samples.gyro)):
+            if x.ndim == 3 and x.shape[1] != self.batch:
+                raise ValueError(f"predict_imu: samples.{name} is for a batch of {x.shape[1]}, "
+                                 f"this filter has batch {self.batch}")
+        self.propagation.predict_imu(self, t, samples)
+
+    def _shift_pose_error(self, u, c: int) -> None:
+        """P <- B P B^T for the change of variables dxi' = dxi + u x_c (B = 1 + e_pose u^T e_c^T)."""
+        Pj = self.P_joint
+        Pj[:, :6, :] += u[:, :, None] * Pj[:, c:c + 1, :]
+        Pj[:, :, :6] += Pj[:, :, c:c + 1] * u[:, None, :]
+
     # ------------------------------------------------------------------ update
     def _check_known(self, ids) -> None:
         missing = [i for i in ids if i not in self.tagmap]
@@ -254,16 +282,36 @@ class TagEKF:
         if bad.any():
             b, j = np.argwhere(bad)[0]
             raise ValueError(f"update: corners of tag id {ids[j]} (filter {b}) are not finite")
-        if self.joint:
-            return self.update_joint(ids, y_meas, vis)
-        fast = self._update_fast(ids, y_meas, vis)
-        if fast is not None:
-            return fast
-        return self.update_reference(ids, y_meas, vis)
+        # A model with a camera time offset: the update runs on the frame's pose error
+        # dxi' = dxi + u dt_d (a change of variables, undone in _apply_correction).
+        shift = self.propagation.capture_shift(self)
+        if shift is not None:
+            self._shift_pose_error(*shift)
+            self._capture = shift
+        try:
+            if self.joint:
+                return self.update_joint(ids, y_meas, vis)
+            fast = self._update_fast(ids, y_meas, vis)
+            if fast is not None:
+                return fast
+            return self.update_reference(ids, y_meas, vis)
+        finally:
+            if self._capture is not None:              # no correction was applied
+                u, c = self._capture
+                self._capture = None
+                self._shift_pose_error(-u, c)
 
     def _apply_correction(self, dx, T) -> None:
         """Move the estimated states by the correction dx (B, >= n_est): the pose
-        T <- exp(dxi^) T (the left perturbation) and the propagation states additively."""
+        T <- exp(dxi^) T (the left perturbation) and the propagation states additively.
+        After an update in capture-time coordinates (:meth:`update`), dx and the posterior
+        ``P_joint`` are first mapped back to the state's time."""
+        if self._capture is not None:
+            u, c = self._capture
+            self._capture = None
+            dx = dx.copy()
+            dx[:, :6] -= u * dx[:, c:c + 1]
+            self._shift_pose_error(-u, c)
         self.T_vi = lie.se3_exp_adjoint(dx[:, :6], with_adjoint=False)[0] @ T
         if self.layout.n_bias:
             self.bias = self.bias + dx[:, self.layout.bias]

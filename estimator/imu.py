@@ -1,0 +1,174 @@
+"""Inertial measurements for the filter's "imu" propagation (:class:`estimator.filter.propagation.ImuPropagation`).
+
+An IMU sample is the specific force ``acc`` (m/s^2) and angular rate ``gyro`` (rad/s) in the
+vehicle body frame FRD at time ``t`` (s), as MAVLink's HIGHRES_IMU carries them (xacc..zacc,
+xgyro..zgyro; SCALED_IMU / RAW_IMU once scaled to SI). At rest and level, acc = (0, 0, -g).
+The map frame is z up (docs/conventions.md), so gravity is g_map = (0, 0, -g) and the
+specific force is f = C_vi (a_map - g_map).
+
+Measurement model (the one OpenVINS' ``Propagator`` and Forster et al. 2017 use):
+acc = f + b_a + n_a, gyro = w + b_g + n_g with n white (continuous densities sigma_a, sigma_g)
+and the biases random walks (densities sigma_ba, sigma_bg).
+
+:class:`ImuNoise` holds those densities, the prior of the biases and of the camera-IMU time
+offset, and gravity. Its defaults are a TDK InvenSense ICM-42688-P (datasheet DS-000347
+rev 1.7, section 3.1 gyroscope / 3.2 accelerometer specifications, low-noise mode):
+
+- gyro rate noise spectral density 2.8 mdps/sqrt(Hz) -> sigma_g = 4.887e-5 rad/s/sqrt(Hz);
+- accelerometer noise spectral density 70 ug/sqrt(Hz) -> sigma_a = 6.865e-4 m/s^2/sqrt(Hz);
+- the datasheet gives no Allan bias instability; what it gives is the initial zero-rate
+  output tolerance (+-0.5 dps) and zero-g level (+-20 mg), used as the biases' prior standard
+  deviations (8.73e-3 rad/s, 0.196 m/s^2), and their temperature coefficients (ZRO variation
+  +-0.005 dps/degC, zero-g change +-0.15 mg/degC). The bias random walk is taken as that
+  drift for a 1 degC change every 100 s: sigma_bg = 0.005 dps / sqrt(100 s) = 8.7e-6
+  rad/s/sqrt(s), sigma_ba = 0.15 mg / sqrt(100 s) = 1.5e-4 m/s^2/sqrt(s) (an assumption, not a
+  datasheet figure; configurable).
+
+A white density sigma (unit/sqrt(Hz)) sampled at rate r has per-sample standard deviation
+sigma sqrt(r) (:meth:`ImuNoise.sample_std`), what a simulator adds to each sample.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ImuNoise", "ImuSamples", "GRAVITY", "ICM42688P"]
+
+#: Standard gravity (m/s^2).
+GRAVITY = 9.80665
+_DEG = math.pi / 180.0
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """IMU noise, bias and time-offset priors (SI units; densities per sqrt(Hz) = per sqrt(s)
+    for random walks). ``gyro_noise`` rad/s/sqrt(Hz), ``accel_noise`` m/s^2/sqrt(Hz),
+    ``gyro_bias_walk`` rad/s/sqrt(s), ``accel_bias_walk`` m/s^2/sqrt(s); ``gyro_bias_sigma``
+    (rad/s) and ``accel_bias_sigma`` (m/s^2): prior std of each bias axis; ``velocity_sigma``
+    (m/s): prior std of the velocity at (re-)initialisation (zero mean); ``time_offset_s`` and
+    ``time_offset_sigma_s``: prior mean and std of the camera-IMU offset t_d with
+    t_imu = t_camera_stamp + t_d (OpenVINS' ``calib_dt_CAMtoIMU``); ``time_offset_velocity_gate``
+    (m/s): t_d is estimated once the velocity's std is below this on every axis;
+    ``gravity`` (m/s^2)."""
+
+    gyro_noise: float = 2.8e-3 * _DEG
+    accel_noise: float = 70e-6 * GRAVITY
+    gyro_bias_walk: float = 0.005 * _DEG / 10.0
+    accel_bias_walk: float = 0.15e-3 * GRAVITY / 10.0
+    gyro_bias_sigma: float = 0.5 * _DEG
+    accel_bias_sigma: float = 20e-3 * GRAVITY
+    velocity_sigma: float = 1.0
+    time_offset_s: float = 0.0
+    time_offset_sigma_s: float = 0.05
+    time_offset_velocity_gate: float = 0.05
+    gravity: float = GRAVITY
+
+    def __post_init__(self):
+        for name in ("gyro_noise", "accel_noise", "gyro_bias_walk", "accel_bias_walk", "gyro_bias_sigma",
+                     "accel_bias_sigma", "velocity_sigma", "time_offset_sigma_s", "time_offset_velocity_gate",
+                     "gravity"):
+            x = getattr(self, name)
+            if not (isinstance(x, (int, float)) and math.isfinite(x) and x > 0):
+                raise ValueError(f"ImuNoise.{name}: must be a finite number > 0, got {x!r}")
+        if not math.isfinite(self.time_offset_s):
+            raise ValueError(f"ImuNoise.time_offset_s: must be finite, got {self.time_offset_s!r}")
+
+    def sample_std(self, rate_hz: float) -> tuple[float, float]:
+        """Per-sample white-noise std (gyro rad/s, accel m/s^2) at ``rate_hz``."""
+        s = math.sqrt(float(rate_hz))
+        return self.gyro_noise * s, self.accel_noise * s
+
+    @property
+    def g_map(self) -> np.ndarray:
+        """Gravity in the map frame (z up): (0, 0, -g)."""
+        return np.array([0.0, 0.0, -self.gravity])
+
+
+#: The defaults: TDK InvenSense ICM-42688-P (see the module docstring for the figures' source).
+ICM42688P = ImuNoise()
+
+
+@dataclass(frozen=True)
+class ImuSamples:
+    """A run of IMU samples: ``t`` (N,) increasing times (s, on the clock the frames are stamped
+    with), ``acc`` and ``gyro`` (N, 3), or (N, B, 3) for a batch of B filters, body FRD,
+    specific force (m/s^2) and rate (rad/s)."""
+
+    t: np.ndarray
+    acc: np.ndarray
+    gyro: np.ndarray
+
+    def __post_init__(self):
+        t = np.asarray(self.t, dtype=float)
+        acc = np.asarray(self.acc, dtype=float)
+        gyro = np.asarray(self.gyro, dtype=float)
+        if t.ndim != 1 or t.size == 0:
+            raise ValueError(f"ImuSamples.t: must be a non-empty (N,) array, got shape {t.shape}")
+        N = t.size
+        for name, x in (("acc", acc), ("gyro", gyro)):
+            if x.ndim not in (2, 3) or x.shape[0] != N or x.shape[-1] != 3:
+                raise ValueError(f"ImuSamples.{name}: must be ({N}, 3) or ({N}, B, 3), got shape {x.shape}")
+            if not np.isfinite(x).all():
+                k = int(np.argwhere(~np.isfinite(x))[0][0])
+                raise ValueError(f"ImuSamples.{name}: sample {k} (t = {t[k]}) is not finite")
+        if not np.isfinite(t).all() or (N > 1 and not np.all(np.diff(t) > 0)):
+            raise ValueError("ImuSamples.t: times must be finite and strictly increasing")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "acc", acc)
+        object.__setattr__(self, "gyro", gyro)
+
+    def __len__(self) -> int:
+        return self.t.size
+
+    def at(self, t) -> np.ndarray:
+        """(acc, gyro) linearly interpolated at times t (B,), held beyond the run: (B, 3) each."""
+        t = np.asarray(t, dtype=float)
+        N = self.t.size
+        k = np.clip(np.searchsorted(self.t, t, side="right"), 1, max(N - 1, 1))
+        if N == 1:
+            lam, i, j = np.zeros(t.shape), np.zeros(t.shape, dtype=int), np.zeros(t.shape, dtype=int)
+        else:
+            i, j = k - 1, k
+            lam = np.clip((t - self.t[i]) / (self.t[j] - self.t[i]), 0.0, 1.0)
+        return tuple(_pick(x, i, j, lam) for x in (self.acc, self.gyro))
+
+    def intervals(self, t0: np.ndarray, t1: np.ndarray):
+        """The input over [t0_b, t1_b] for each filter b, one piece per interval between
+        consecutive samples: yields (dt (B,), acc (B, 3), gyro (B, 3)) with the samples linearly
+        interpolated at the middle of each filter's piece of the interval (the mean of the
+        interpolated end values, as OpenVINS' ``select_imu_readings`` / ``interpolate_data``
+        and its discrete mean), the first and last samples held before and after the run.
+        Intervals that no filter overlaps are skipped; dt is 0 for filters they do not concern."""
+        t = self.t
+        t0 = np.asarray(t0, dtype=float)
+        t1 = np.asarray(t1, dtype=float)
+        lo, hi = float(np.min(t0)), float(np.max(t1))
+        N = t.size
+        # interval k spans (t[k-1], t[k]) with t[-1] = -inf, t[N] = +inf: those overlapping (lo, hi)
+        k_lo = int(np.searchsorted(t, lo, side="right"))
+        k_hi = int(np.searchsorted(t, hi, side="left"))
+        for k in range(k_lo, min(k_hi, N) + 1):
+            a = t[k - 1] if k > 0 else -np.inf
+            b = t[k] if k < N else np.inf
+            start, end = np.maximum(a, t0), np.minimum(b, t1)
+            dt = np.clip(end - start, 0.0, None)
+            if not np.any(dt > 0):
+                continue
+            i, j = max(k - 1, 0), min(k, N - 1)
+            if i == j:                                       # before the first / after the last sample
+                lam = np.zeros(dt.shape)
+            else:
+                lam = np.clip((0.5 * (start + end) - a) / (b - a), 0.0, 1.0)
+            ii, jj = np.full(dt.shape, i), np.full(dt.shape, j)
+            yield dt, _pick(self.acc, ii, jj, lam), _pick(self.gyro, ii, jj, lam)
+
+
+def _pick(x, i, j, lam):
+    """(1 - lam) x[i] + lam x[j] per filter b: x (N, 3) or (N, B, 3), i, j, lam (B,) -> (B, 3)."""
+    lam = lam[:, None]
+    if x.ndim == 2:
+        return (1.0 - lam) * x[i] + lam * x[j]
+    b = np.arange(i.shape[0])
+    return (1.0 - lam) * x[i, b] + lam * x[j, b]
