@@ -408,6 +408,35 @@ def _hevc_ts_datagrams(n: int) -> list[bytes]:
     return [data[k:k + 1316] for k in range(0, len(data), 1316)]
 
 
+def _hevc_rtp_datagrams(n: int) -> list[bytes]:
+    """H.265 in RTP as RFC 7798 packs it: single NAL units, FU (type 49) above 1400 bytes."""
+    import av
+
+    from link.fakevehicle.streamer import split_annexb
+
+    ctx = av.CodecContext.create("libx265", "w")
+    ctx.width, ctx.height, ctx.pix_fmt = W, H, "yuv420p"
+    ctx.options = {"preset": "ultrafast", "tune": "zerolatency", "x265-params": "log-level=none"}
+    out, seq = [], 0
+    for i in range(n):
+        fr = av.VideoFrame.from_ndarray(scene(i), format="gray").reformat(format="yuv420p")
+        fr.pts = i
+        for pkt in ctx.encode(fr):
+            for nal in split_annexb(bytes(pkt)):
+                if len(nal) <= 1400:
+                    parts = [nal]
+                else:
+                    hdr = bytes(((49 << 1) | (nal[0] & 0x81), nal[1]))
+                    body = nal[2:]
+                    parts = [hdr + bytes(((0x80 if k == 0 else 0) | (0x40 if k + 1398 >= len(body) else 0) |
+                                          ((nal[0] >> 1) & 0x3F),)) + body[k:k + 1398]
+                             for k in range(0, len(body), 1398)]
+                for part in parts:
+                    out.append(rtp_packet(seq, i * 3000, 0x265, part))
+                    seq += 1
+    return out
+
+
 def _jpeg(i: int) -> bytes:
     import cv2
 
@@ -416,6 +445,7 @@ def _jpeg(i: int) -> bytes:
 
 @pytest.mark.parametrize("case,uri,expect", [
     ("hevc_ts", "udp", "H.265/HEVC"),
+    ("hevc_rtp", "rtp", "H.265/HEVC"),
     ("mjpeg_udp", "udp", "JPEG"),
     ("mjpeg_rtp", "rtp", "payload type 26"),
     ("garbage", "rtp", "unrecognised"),
@@ -430,6 +460,8 @@ def test_unusable_video_is_reported_with_what_was_received(case, uri, expect, ca
         dest = ("127.0.0.1", src.local_address[1])
         if case == "hevc_ts":
             datagrams = _hevc_ts_datagrams(45)
+        elif case == "hevc_rtp":
+            datagrams = _hevc_rtp_datagrams(45)
         elif case == "mjpeg_udp":
             datagrams = [_jpeg(i)[:60000] for i in range(45)]
         elif case == "mjpeg_rtp":  # RFC 2435: 8-byte JPEG header + scan data, payload type 26
