@@ -249,6 +249,8 @@ def test_stream_pin_on_simulated_time():
     assert relocked and len(out) == 5 and pin.relocks == 1
     assert pin.foreign == 1  # dropped for good: the junk; the new stream's held packets were handed over
     assert pin.admit(rtp_packet(5, 0, 8, b"\x41", pt=97), evil, 1.2)[0]  # the pinned stream's own bad packets go on
+    rtcp_rr = bytes((0x81, 201)) + struct.pack("!HII", 7, 8, 99) + bytes(20)  # a receiver report
+    assert pin.admit(rtcp_rr, cam, 1.3) == ([], False) and pin.foreign == 1
 
 
 class WarpStreamer(H264Streamer):

@@ -73,6 +73,8 @@ class StreamPin:
         return (addr,) == self.pinned
 
     def admit(self, data: bytes, addr, now: float) -> tuple[list[tuple[bytes, float]], bool]:
+        if self.kind == "rtp" and len(data) >= 8 and data[0] >> 6 == 2 and 72 <= data[1] & 0x7F <= 76:
+            return [], False  # RTCP multiplexed on the RTP port (RFC 5761 section 4): not video, not foreign
         if self.pinned is not None and self._of_pinned(data, addr):
             self._pinned_seen = now
             return [(data, now)], False
