@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     print(f"\nlink benchmark, SLS, {args.duration:.0f} s per flight; errors and times as the autopilot fuses them\n")
     hdr = (f"{'link':>13} {'flavour':>9} {'est.':>5} {'RMSE cm':>7} {'(usec)':>7} {'wrong t':>7} {'future':>6} "
            f"{'|dt| p50/95 ms':>14} {'lat p50 ms':>10} {'e2e p50':>7} {'ts conv s':>9} {'off err ms':>10} "
-           f"{'RTT p50/95 ms':>13} {'AP conv s':>9} {'tlm B/s up/down':>15} {'reboot 1st s / max m':>20} {'state':>10}")
+           f"{'RTT p50/95 ms':>13} {'AP conv s / n':>13} {'tlm B/s up/down':>15} {'reboot 1st s / max m':>20} {'state':>10}")
     print(hdr)
     for r in rows:
         if "error" in r:
@@ -145,13 +145,14 @@ def main(argv=None) -> int:
               f"{_f(r['future'], '{:6d}')} {_f(r['terr50'], '{:6.1f}')}/{_f(r['terr95'], '{:<7.1f}')} "
               f"{_f(r['lat50'], '{:10.1f}')} "
               f"{_f(r['e2e50'], '{:7.1f}')} {_f(r['ts_conv'], '{:9.1f}')} {_f(r['off_err_ms'], '{:10.2f}')} "
-              f"{_f(r['rtt50'], '{:6.1f}')}/{_f(r['rtt95'], '{:<6.1f}')} {_f(r['ap_conv'], '{:9.1f}')} "
+              f"{_f(r['rtt50'], '{:6.1f}')}/{_f(r['rtt95'], '{:<6.1f}')} {_f(r['ap_conv'], '{:7.1f}')} / {_f(r['ap_samples'], '{:<3d}')} "
               f"{_f(r['up_bps'], '{:7.0f}')}/{_f(r['down_bps'], '{:<7.0f}')} "
               f"{_f(r['reboot_first'], '{:9.2f}')} / {_f(r['reboot_max'], '{:<8.3f}')} {str(r['state']):>10}")
     print("\nRMSE cm: at the autopilot's fusion time (usec: at the sender's own time of validity); wrong t: "
           "fusion time > 20 ms off the capture time or from the future; lat: arrival - fusion time; "
           "e2e: arrival - usec; ts conv: the service's timesync converged (s after the flight start); "
-          "off err: its offset against the true one at the end; AP conv: PX4's own filter converged")
+          "off err: its offset against the true one at the end; AP conv / n: PX4's own filter converged "
+          "(s after the flight start) / the TIMESYNC samples it used (500 to converge)")
     return 0
 
 
