@@ -131,6 +131,16 @@ def _fail(source: str, where: str, msg: str):
     raise TagMapError(f"{source}: {where}: {msg}")
 
 
+def _fail_unknown(source: str, prefix: str, unknown: set, allowed) -> None:
+    """Refuse the first unknown key, with the allowed key it was most likely meant to be."""
+    import difflib
+
+    key = sorted(unknown)[0]
+    close = difflib.get_close_matches(key, sorted(allowed), n=1, cutoff=0.75)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    _fail(source, f"{prefix}{key}", f"unknown key{hint}; expected {', '.join(sorted(allowed))}")
+
+
 def _where(key: str, tag_id=None) -> str:
     return key if tag_id is None else f"{key} (tag id {tag_id})"
 
@@ -199,7 +209,7 @@ def parse_covariance(spec, T_it, source: str = "<string>", where: str = "covaria
         _fail(source, where, f"expected a table with 'matrix' or 'sigma_xyz'/'sigma_rot_deg', got {spec!r}")
     unknown = set(spec) - {"frame", "matrix", "sigma_xyz", "sigma_rot_deg"}
     if unknown:
-        _fail(source, f"{where}.{sorted(unknown)[0]}", "unknown key; expected frame, matrix, sigma_xyz, sigma_rot_deg")
+        _fail_unknown(source, f"{where}.", unknown, ("frame", "matrix", "sigma_xyz", "sigma_rot_deg"))
     frame = spec.get("frame", "world")
     if frame not in COVARIANCE_FRAMES:
         _fail(source, f"{where}.frame", f"unknown frame {frame!r}; expected 'world' or 'tag'")
@@ -310,7 +320,7 @@ def parse_tagmap_toml(text: str, source: str = "<string>", family: str | None = 
     top = {"family", "name", "default_size", "default_covariance", "tags"}
     unknown = set(doc) - top
     if unknown:
-        _fail(source, sorted(unknown)[0], f"unknown key; expected {', '.join(sorted(top))}")
+        _fail_unknown(source, "", unknown, top)
     if "family" not in doc:
         _fail(source, "family", "missing key (e.g. family = \"tag36h11\")")
     wanted = family
@@ -332,7 +342,7 @@ def parse_tagmap_toml(text: str, source: str = "<string>", family: str | None = 
         tid, w = _entry_id(entry, source, f"tags[{k}]", "a table")
         bad = set(entry) - tag_keys
         if bad:
-            _fail(source, f"{w}.{sorted(bad)[0]}", f"unknown key; expected {', '.join(sorted(tag_keys))}")
+            _fail_unknown(source, f"{w}.", bad, tag_keys)
         if "size" in entry:
             size = _check_size(entry["size"], source, f"{w}.size")
         elif default_size is not None:

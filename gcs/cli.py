@@ -3,14 +3,37 @@
 Each subcommand lives in its own module, which exposes ``configure(parser)`` (add its
 arguments; keep heavy imports out of module scope) and ``run(args) -> int`` (the exit code).
 The table below is the only place that lists them.
+
+Every command reports a problem as one ``tagnav: error: <what, where>`` line on stderr and
+exits with the code of its kind (EXIT_* below, listed in ``tagnav --help``).
 """
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
+import traceback
 
 from gcs import __version__
+
+# One meaning per code in every command (gcs/daemon.py uses the same numbers for `run`).
+EXIT_OK = 0
+EXIT_FAILURE = 1   # the command ran and failed (audit: tags flagged; echo --query: no reply) or a bug
+EXIT_USAGE = 2     # bad arguments, a bad config / map / camera / recording file, a file missing
+EXIT_START = 3     # cannot start: a port in use, a device or peer that cannot be reached
+
+ERROR_PREFIX = "tagnav: error: "
+
+EPILOG = f"""exit codes (the same in every command):
+  {EXIT_OK}  success
+  {EXIT_FAILURE}  the command ran and failed (audit: a tag flagged as moved; echo --query: no
+     reply), or an unexpected error (a bug: the traceback is printed)
+  {EXIT_USAGE}  bad usage or bad input: an argument, a config, camera, map, scenario or
+     recording file that is missing or invalid
+  {EXIT_START}  cannot start: a port in use, a device or Zenoh peer that cannot be reached
+
+errors print one line on stderr: {ERROR_PREFIX}<what was wrong, where>
+'tagnav COMMAND --help' describes a command."""
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -28,6 +51,39 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def error(message: str, code: int = EXIT_USAGE) -> int:
+    """Print ``tagnav: error: message`` on stderr; returns ``code`` for ``return error(...)``."""
+    print(f"{ERROR_PREFIX}{message}", file=sys.stderr, flush=True)
+    return code
+
+
+def describe_os_error(exc: OSError, path=None) -> str:
+    """'<file>: no such file or directory' instead of Python's "[Errno 2] ...: '<file>'"."""
+    name = exc.filename if exc.filename is not None else path
+    what = (exc.strerror or str(exc)).lower() if exc.strerror else str(exc)
+    return f"{name}: {what}" if name is not None else what
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (durations, rates)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"{text} must be a number above 0")
+    return value
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with the one error prefix: ``tagnav: error: <command>: <message>``, exit 2."""
+
+    def error(self, message: str):
+        self.print_usage(sys.stderr)
+        command = self.prog.split(" ", 1)[1] if " " in self.prog else ""
+        self.exit(EXIT_USAGE, f"{ERROR_PREFIX}{command + ': ' if command else ''}{message}\n")
+
+
 def _load(module: str):
     try:
         return importlib.import_module(module)
@@ -38,12 +94,13 @@ def _load(module: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="tagnav",
         description="TagNav: AprilTag-based localization for drones without GPS (TIE-EKF, MAVLink, Zenoh).",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"tagnav {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name, (module, help_text) in COMMANDS.items():
         mod = _load(module)
         if mod is None:
@@ -57,10 +114,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if not getattr(args, "_run", None):
-        parser.print_help()
-        return 0 if args.command is None else 2
-    return int(args._run(args) or 0)
+    if not getattr(args, "_run", None):  # no command: a usage error, with the help to fix it
+        parser.print_help(sys.stderr)
+        return EXIT_USAGE
+    try:
+        return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:  # a bug: keep the traceback for the report, end with the one error line
+        traceback.print_exc()
+        return error(f"unexpected {type(exc).__name__} in '{args.command}': {exc}", EXIT_FAILURE)
 
 
 if __name__ == "__main__":  # pragma: no cover

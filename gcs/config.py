@@ -432,14 +432,21 @@ def markdown() -> str:
 
 # --------------------------------------------------------------------------- CLI
 def configure(parser) -> None:
-    parser.add_argument("file", nargs="?", default=str(DEFAULT_CONFIG), help="config file (default: configs/default.toml)")
+    parser.add_argument("file", nargs="?", default=None, help="config file (default: configs/default.toml)")
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="the same as FILE, as `tagnav run` and `tagnav record` take it")
 
 
 def run(args) -> int:
+    file, flag = args.file, getattr(args, "config", None)
+    if file and flag and file != flag:
+        print(f"tagnav: error: check-config: two config files given ({file} and --config {flag}); give one",
+              file=sys.stderr)
+        return 2
     try:
-        cfg = load_config(args.file)
+        cfg = load_config(flag or file or str(DEFAULT_CONFIG))
     except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"tagnav: error: {exc}", file=sys.stderr)
         return 2
     try:  # deeper checks: the calibration and the tag map load, the service builds
         from estimator.camera import load_camera
@@ -464,7 +471,7 @@ def run(args) -> int:
         # code; recorder=False: check-config writes no recording file.
         Service(cfg, recorder=False)
     except (ValueError, OSError, ImportError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"tagnav: error: {exc}", file=sys.stderr)
         return 2
     print(f"{cfg.path}: ok")
     for w in tags.warnings:

@@ -80,7 +80,7 @@ def run(args, record_to=None) -> int:
     try:
         cfg = load_config(args.config)
     except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"tagnav: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     setup_logging(args.log_format or cfg.service.log_format, cfg.service.log_level)
     log = logging.getLogger("tagnav")

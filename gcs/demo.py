@@ -20,13 +20,16 @@ import numpy as np
 
 
 def configure(parser) -> None:
+    from gcs.cli import positive_float
+
     parser.add_argument("--scenario", default="sls", help="sls, 3dc, sll or a scenario TOML file")
-    parser.add_argument("--duration", type=float, default=20.0, help="seconds to fly (default 20)")
+    parser.add_argument("--duration", type=positive_float, default=20.0, help="seconds to fly (> 0, default 20)")
     parser.add_argument("--mode", choices=["tie", "ekf", "schmidt"], default="tie",
                         help="filter: TIE-EKF, the plain EKF, or the Schmidt consider TIE filter")
     parser.add_argument("--install", default=None, help="perturb the tags with an install level of the scenario (e.g. all-high)")
     parser.add_argument("--config", default=None, help="service config to start from (default: configs/default.toml)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the fake vehicle's noise and tag perturbation (same seed, same flight; default 0)")
     parser.add_argument("--json", dest="json_out", default=None, help="also write the summary as JSON to this file")
     parser.add_argument("--plot", default="tagnav-demo.png", help="PNG of the flight (empty string: no plot)")
     parser.add_argument("--link", choices=["none", "wifi", "radio", "lossy"], default="none",
@@ -138,6 +141,12 @@ def summary_table(res: dict) -> str:
     def f(x, fmt="{:.3f}"):
         return "n/a" if x is None else fmt.format(x)
 
+    # The vehicle's ratio (all estimates received / frames streamed from the first estimate's
+    # time of validity on) is not bounded by 1: 3 s flights have printed 104 %. A share of the
+    # frames is at most 100 %.
+    after_init = v.get("estimate_ratio_after_init")
+    after_init = None if after_init is None else min(1.0, after_init)
+
     rows = [
         ("scenario / filter", f"{res['scenario']} / {res['mode']}" + (f" (tags: {res['install']})" if res["install"] else "")),
         ("position RMSE (autopilot side)", f(v.get("position_rmse_m"), "{:.3f} m")),
@@ -146,7 +155,7 @@ def summary_table(res: dict) -> str:
         ("estimates sent / received", f"{s['estimates_sent']} / {v.get('estimates', 0)} "
                                       f"({100 * v.get('estimate_ratio', 0):.0f} % of {v['frames_sent']} frames)"),
         ("first estimate / frames with one after it", f"{f(v.get('first_estimate_t'), '{:.1f} s')} / "
-                                                      f"{f(v.get('estimate_ratio_after_init'), '{:.0%}')}"),
+                                                      f"{f(after_init, '{:.0%}')}"),
         ("estimate rate", f(v.get("rate_hz"), "{:.1f} Hz")),
         ("latency capture -> autopilot p50 / p95", f"{f(v.get('latency_ms_p50'), '{:.1f}')} / {f(v.get('latency_ms_p95'), '{:.1f}')} ms"),
         ("estimates within 2 sigma (per axis)", f(v.get("within_2sigma"), "{:.0%}")),
@@ -215,14 +224,23 @@ def plot(res: dict, path: str) -> None:
 def run(args) -> int:
     import logging
 
+    from gcs.cli import EXIT_FAILURE, EXIT_START, EXIT_USAGE, describe_os_error, error
+    from link.bus import BusError
+    from link.mavlink import MavlinkError
+
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
                   link=args.link, flavour=args.flavour)
-    except (RuntimeError, ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print(f"\nTagNav demo: {res['scenario']}, {res['duration']:.0f} s, filter {res['mode']}\n")
+    except ValueError as exc:        # a scenario, install level or config that does not load
+        return error(str(exc), EXIT_USAGE)
+    except OSError as exc:           # a port or device the service cannot open
+        return error(f"cannot start: {describe_os_error(exc)}", EXIT_START)
+    except (BusError, MavlinkError) as exc:
+        return error(f"cannot start: {exc}", EXIT_START)
+    except RuntimeError as exc:      # the flight itself failed (the fake vehicle's stderr follows)
+        return error(str(exc), EXIT_FAILURE)
+    print(f"\nTagNav demo: {res['scenario']}, {res['duration']:g} s, filter {res['mode']}\n")
     print(summary_table(res))
     if args.plot:
         plot(res, args.plot)

@@ -130,9 +130,10 @@ def run(args) -> int:
     try:
         out = replay(args.file, args.mode, warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     except (RecordError, OSError, ValueError) as exc:
-        msg = str(exc) if str(args.file) in str(exc) else f"{args.file}: {exc}"
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
+        from gcs.cli import EXIT_USAGE, describe_os_error, error
+
+        msg = describe_os_error(exc, args.file) if isinstance(exc, OSError) else str(exc)
+        return error(msg if str(args.file) in msg else f"{args.file}: {msg}", EXIT_USAGE)
     print(json.dumps(out, indent=1))
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(out, indent=1))

@@ -8,18 +8,47 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import threading
 import time
+
+# Zenoh locators: <protocol>/<address>[?metadata][#config] (zenoh-protocol's EndPoint); the IP
+# transports take HOST:PORT with HOST a name, an IPv4 address or a bracketed IPv6 address.
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_OTHER_PROTOCOLS = ("unixsock-stream", "unixpipe", "serial", "vsock")
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(\d{1,5})$")
+# Zenoh's errors end with the Rust source location ("... at /root/.cargo/.../orchestrator.rs:447.")
+_RUST_LOCATION = re.compile(r"\s+at \S+\.rs:\d+\.?")
+
+
+def endpoint(text: str) -> str:
+    """argparse type: a Zenoh endpoint such as ``tcp/127.0.0.1:7447`` (refused with the form expected)."""
+    proto, sep, address = text.partition("/")
+    address = address.split("?", 1)[0].split("#", 1)[0]
+    if not sep or proto not in _IP_PROTOCOLS + _OTHER_PROTOCOLS or not address:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447 "
+                                         f"(protocols {', '.join(_IP_PROTOCOLS + _OTHER_PROTOCOLS)})")
+    if proto in _IP_PROTOCOLS:
+        m = _HOST_PORT.match(address)
+        if not m or int(m.group(2)) > 65535:
+            raise argparse.ArgumentTypeError(f"{text!r}: expected {proto}/HOST:PORT with PORT 0-65535, "
+                                             f"e.g. {proto}/127.0.0.1:7447")
+    return text
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """A Zenoh error without the Rust source paths it carries."""
+    return _RUST_LOCATION.sub("", str(exc)).strip()
 
 
 def add_session_arguments(parser: argparse.ArgumentParser, default_mode: str = "peer") -> None:
     """Endpoint options shared by the bus commands."""
     parser.add_argument("--mode", choices=("peer", "client", "router"), default=None,
                         help=f"Zenoh mode (default: client if --connect is given, else {default_mode})")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                         help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                         help="endpoint to listen on (repeatable)")
     parser.add_argument("--multicast", action="store_true",
                         help="enable multicast scouting (off by default: nothing leaves the given endpoints)")
@@ -61,6 +90,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="ask the queryable NAME (status, map) of --vehicle once, print the replies and exit")
     parser.add_argument("--zid", default=None,
                         help="with --query: accept replies only from this Zenoh session id (the vehicle's bus.zid)")
+    parser.add_argument("--wait", type=float, default=10.0, metavar="S",
+                        help="give up (exit 3) if no other Zenoh session is reachable and nothing arrived within "
+                             "S seconds (default 10; 0: wait for ever)")
     add_session_arguments(parser)
 
 
@@ -75,10 +107,16 @@ def run(args: argparse.Namespace) -> int:
 
     key_expr = f"{KEY_ROOT}/{args.vehicle}/{args.topic}"
     try:
-        bus = Bus(session_config(args), "echo")
-    except (BusError, ValueError) as exc:
-        print(f"tagnav echo: {exc}", file=sys.stderr)
-        return 1
+        cfg = session_config(args)
+    except ValueError as exc:
+        return error(str(exc), EXIT_USAGE)
+    try:
+        bus = Bus(cfg, "echo")
+    except ValueError as exc:
+        return error(zenoh_message(exc), EXIT_USAGE)
+    except BusError as exc:             # nothing listens at --connect, a port in use, a TLS file
+        hint = " (is the service running? --connect takes its bus.listen endpoint)" if args.connect else ""
+        return error(f"{zenoh_message(exc)}{hint}", EXIT_START)
     if args.query:
         return _query(bus, f"{KEY_ROOT}/{args.vehicle}/{args.query}", args)
     done = threading.Event()
@@ -100,19 +138,43 @@ def run(args: argparse.Namespace) -> int:
             bus.watch_liveliness(f"{KEY_ROOT}/{args.vehicle}/alive/**",
                                  lambda k, alive: emit(f"{k} {'ALIVE' if alive else 'GONE'}"))
         print(f"# listening on {key_expr}", file=sys.stderr, flush=True)
-        deadline = time.monotonic() + args.duration if args.duration > 0 else None
+        t0 = time.monotonic()
+        deadline = t0 + args.duration if args.duration > 0 else None
         while not done.is_set():
-            if deadline is not None and time.monotonic() >= deadline:
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
                 break
+            if args.wait > 0 and now - t0 >= args.wait and not seen[0] and not _has_peer(bus):
+                where = ", ".join(args.connect + args.listen) or (
+                    "multicast scouting" if args.multicast else "no --connect or --listen endpoint given")
+                return error(f"no Zenoh session reachable within {args.wait:g} s ({where}); give the service's "
+                              "bus.listen endpoint with --connect, e.g. --connect tcp/127.0.0.1:7447", EXIT_START)
             done.wait(0.1)
     except KeyboardInterrupt:
         pass
     except (BusError, ValueError) as exc:
-        print(f"tagnav echo: {exc}", file=sys.stderr)
-        return 1
+        return error(zenoh_message(exc), EXIT_FAILURE)
     finally:
         bus.close()
     return 0
+
+
+EXIT_FAILURE, EXIT_USAGE, EXIT_START = 1, 2, 3   # gcs/cli.py's codes (link/ does not import gcs/)
+
+
+def error(message: str, code: int) -> int:
+    """The one error line of every tagnav command (gcs.cli.error)."""
+    print(f"tagnav: error: {message}", file=sys.stderr, flush=True)
+    return code
+
+
+def _has_peer(bus) -> bool:
+    """Another Zenoh session (router or peer) is connected to this one."""
+    try:
+        info = bus.session.info
+        return bool(list(info.routers_zid()) or list(info.peers_zid()))
+    except Exception:  # a closed session: nothing reachable
+        return False
 
 
 def _query(bus, key_expr: str, args: argparse.Namespace) -> int:
@@ -129,14 +191,12 @@ def _query(bus, key_expr: str, args: argparse.Namespace) -> int:
         for key, payload in replies:
             print(format_sample(key, payload), flush=True)
     except (BusError, ValueError) as exc:
-        print(f"tagnav echo: {exc}", file=sys.stderr)
-        return 1
+        return error(zenoh_message(exc), EXIT_FAILURE)
     finally:
         foreign = bus.counters["foreign_replies"]
         bus.close()
     if foreign:
         print(f"# {foreign} replies from other sessions than {args.zid} ignored", file=sys.stderr)
     if not replies:
-        print(f"tagnav echo: no reply to {key_expr} within {timeout:g} s", file=sys.stderr)
-        return 1
+        return error(f"no reply to {key_expr} within {timeout:g} s", EXIT_FAILURE)
     return 0

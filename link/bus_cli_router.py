@@ -7,7 +7,6 @@ docs/bus.md). Prints the router's id, then each session that comes or goes.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 
@@ -40,8 +39,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         session = router_session(listen, extra=extra, config=BusConfig(tls=tls, users_file=args.users_file))
     except (BusError, ValueError) as exc:
-        print(f"tagnav router: {exc}", file=sys.stderr)
-        return 1
+        from link.bus_cli import EXIT_START, EXIT_USAGE, error, zenoh_message
+
+        return error(zenoh_message(exc), EXIT_USAGE if isinstance(exc, ValueError) else EXIT_START)
     print(f"router {session.zid()} listening on {', '.join(listen)}", flush=True)
     known: set[str] = set()
     deadline = time.monotonic() + args.duration if args.duration > 0 else None

@@ -241,4 +241,4 @@ def test_router_cli_lets_two_clients_meet():
 def test_echo_cli_reports_a_bad_endpoint():
     proc = _tagnav("echo", "--connect", "nonsense/xyz", "--duration", "1")
     out, err = proc.communicate(timeout=20)
-    assert proc.returncode == 1 and "tagnav echo" in err
+    assert proc.returncode == 2 and "tagnav: error: echo: argument --connect" in err

@@ -198,7 +198,7 @@ def test_a_malformed_recording_is_a_clear_error_with_exit_2(mutations, tmp_path,
     for cmd in ("replay", "audit"):
         assert main([cmd, str(bad)]) == 2, cmd
         err = capsys.readouterr().err
-        assert err.startswith("error: ") and str(bad) in err and needle in err, (cmd, err)
+        assert err.startswith("tagnav: error: ") and str(bad) in err and needle in err, (cmd, err)
         assert "Traceback" not in err
     assert list(private_tmp.iterdir()) == []
 
@@ -255,7 +255,7 @@ def test_random_damage_is_a_clean_replay_or_exit_2(good, tmp_path, private_tmp, 
         rc = main([cmd, str(p)])
         err = capsys.readouterr().err
         assert rc in ((0, 2) if cmd == "replay" else (0, 1, 2)), (i, cmd, rc, err)
-        errors = [line for line in err.splitlines() if line.startswith("error: ")]
+        errors = [line for line in err.splitlines() if line.startswith("tagnav: error: ")]
         assert rc != 2 or (len(errors) == 1 and str(p) in errors[0]), (i, err)
         outcomes[rc] += 1
     assert outcomes[2] > 0 and outcomes[0] > 0, outcomes

@@ -1,6 +1,6 @@
 """``tagnav audit``: each tag's installation error from a recorded flight (docs/schmidt.md).
 
-    tagnav audit flight.tnrec --level 0.01 --out-map audited.toml --png audit.png --json audit.json
+    tagnav audit flight.tnrec --level 0.001 --out-map audited.toml --png audit.png --json audit.json
 
 Reads a recording (gcs/record.py), rebuilds the camera, map, mount and detector exactly as the
 live service had them (gcs.replay.core_from_meta), detects the tags of every frame, and runs
@@ -115,28 +115,37 @@ def write_outputs(result: AuditResult, tagmap, out_map=None, png=None, json_out=
 
 
 def configure(parser) -> None:
+    from gcs.config import SCHEMA
+
+    # the live audit's settings are the defaults: one source (gcs/config.py SCHEMA, [audit])
+    audit = SCHEMA["audit"]
     parser.add_argument("file", help="recording (.tnrec) written by tagnav record or service.record")
-    parser.add_argument("--level", type=float, default=0.01, help="significance level of the per-tag test (default 0.01)")
-    parser.add_argument("--tolerance-m", type=float, default=0.01,
-                        help="installation tolerance (1 sigma per tag axis, m) for tags the map gives as exact")
-    parser.add_argument("--tolerance-deg", type=float, default=1.0, help="the same for rotation, degrees")
+    parser.add_argument("--level", type=float, default=audit["level"].default,
+                        help=f"significance level of the per-tag test (default {audit['level'].default:g}, audit.level)")
+    parser.add_argument("--tolerance-m", type=float, default=audit["tolerance_m"].default,
+                        help="installation tolerance (1 sigma per tag axis, m) for tags the map gives as exact "
+                             f"(default {audit['tolerance_m'].default:g}, audit.tolerance_m)")
+    parser.add_argument("--tolerance-deg", type=float, default=audit["tolerance_deg"].default,
+                        help=f"the same for rotation, degrees (default {audit['tolerance_deg'].default:g})")
     parser.add_argument("--out-map", default=None, help="write the corrected tag map (TOML) here")
     parser.add_argument("--png", default=None, help="write the map with flagged tags and error ellipses here")
     parser.add_argument("--json", dest="json_out", default=None, help="write the audit report as JSON here")
 
 
 def run(args) -> int:
+    from gcs.cli import EXIT_USAGE, describe_os_error, error
     from gcs.record import RecordError
 
+    if not Path(args.file).is_file():
+        return error(f"{args.file}: {'not a file' if Path(args.file).exists() else 'no such file'}", EXIT_USAGE)
     try:
         camera, tagmap, T_cv, Sigma_w, sigma_px, frames = frames_from_recording(
             args.file, warn=lambda m: print(f"warning: {m}", file=sys.stderr))
         tagmap = with_tolerance(tagmap, args.tolerance_m, args.tolerance_deg)
         result = audit_flight(camera, tagmap, T_cv, frames, Sigma_w, sigma_px, level=args.level)
     except (RecordError, OSError, ValueError, KeyError) as exc:
-        msg = str(exc) if str(args.file) in str(exc) else f"{args.file}: {exc}"
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
+        msg = describe_os_error(exc, args.file) if isinstance(exc, OSError) else str(exc)
+        return error(msg if str(args.file) in msg else f"{args.file}: {msg}", EXIT_USAGE)
     print(f"{args.file}: {result.n_frames} frames, {result.n_observations} tag views, level {args.level:g}")
     print(report_table(result))
     write_outputs(result, tagmap, args.out_map, args.png, args.json_out)

@@ -603,7 +603,7 @@ def run(args) -> int:
                   schmidt_consider=args.schmidt_consider, mount_draws=args.mount_draws)
         CellSpec("SLS", "all-high", filters=filters)          # validates the filter names
     except ValueError as exc:
-        print(f"tagnav montecarlo: --filters: {exc}", file=sys.stderr)
+        print(f"tagnav: error: --filters: {exc}", file=sys.stderr)
         return 2
     if args.paper:
         cells = paper_cells(args.seed, args.iterations, args.extreme_iterations, **kw)
@@ -618,7 +618,7 @@ def run(args) -> int:
         results = run_cells(cells, workers=args.workers, show_progress=not args.quiet)
         elapsed = time.perf_counter() - t0
     except (ValueError, KeyError) as exc:
-        print(f"tagnav montecarlo: {exc}", file=sys.stderr)
+        print(f"tagnav: error: {exc}", file=sys.stderr)
         return 2
     command = "tagnav montecarlo " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "montecarlo"
                                               else sys.argv[1:])

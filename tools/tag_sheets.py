@@ -10,7 +10,6 @@ the map's intended pose of the tag as text for the installers.
 from __future__ import annotations
 
 import argparse
-import sys
 
 import numpy as np
 
@@ -119,7 +118,11 @@ def write_sheets(tagmap, out, paper: str = "a4", ids=None) -> int:
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", required=True, help="tag map file (e.g. configs/maps/lab3.toml)")
     parser.add_argument("--out", required=True, help="output PDF")
-    parser.add_argument("--paper", choices=sorted(PAPER_MM), default="a4")
+    parser.add_argument("--paper-size", choices=sorted(PAPER_MM), default="a4",
+                        help="paper the sheets are printed on, one tag a page (default a4)")
+    # the earlier name, kept working (`tagnav montecarlo --paper` is the paper's study)
+    parser.add_argument("--paper", dest="paper_size", choices=sorted(PAPER_MM), default=argparse.SUPPRESS,
+                        help=argparse.SUPPRESS)
     parser.add_argument("--ids", type=int, nargs="*", help="only these tag ids (default: all)")
     parser.add_argument("--family", help="tag family for maps that do not name it (map.family, e.g. DICT_4X4_250)")
     parser.add_argument("--bundle", help="bundle / body of a YAML map (map.bundle)")
@@ -127,12 +130,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from estimator.tagmap import load_tagmap
+    from gcs.cli import EXIT_USAGE, describe_os_error, error
 
     try:
         tagmap = load_tagmap(args.map, family=getattr(args, "family", None), bundle=getattr(args, "bundle", None))
-        pages = write_sheets(tagmap, args.out, args.paper, args.ids)
-    except (ValueError, OSError) as exc:
-        print(f"tagnav tags: {exc}", file=sys.stderr)
-        return 2
-    print(f"wrote {pages} page(s) of {tagmap.family} tags from {args.map} to {args.out} ({args.paper.upper()})")
+        pages = write_sheets(tagmap, args.out, args.paper_size, args.ids)
+    except OSError as exc:
+        return error(describe_os_error(exc, args.map), EXIT_USAGE)
+    except ValueError as exc:
+        return error(str(exc), EXIT_USAGE)
+    print(f"wrote {pages} page(s) of {tagmap.family} tags from {args.map} to {args.out} ({args.paper_size.upper()})")
     return 0

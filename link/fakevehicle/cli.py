@@ -14,8 +14,11 @@ def configure(parser) -> None:
     parser.add_argument("--mavlink", default="udpout:127.0.0.1:14550", help="where the autopilot side sends (the service's udpin)")
     parser.add_argument("--video", default="udp://127.0.0.1:5600", help="where the H.264 stream goes")
     parser.add_argument("--duration", type=float, default=None, help="seconds to fly (default: the scenario's)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot", help="the heartbeat's autopilot")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="seed of the sensor noise and of the tag perturbation (same seed, same flight; default 0)")
+    parser.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot",
+                        help="autopilot the HEARTBEAT announces (MAV_AUTOPILOT_ARDUPILOTMEGA or _PX4; default ardupilot); "
+                             "--time-rules picks how it fuses estimates")
     parser.add_argument("--time-rules", choices=["ideal", "px4", "ardupilot"], default="ideal",
                         help="when the autopilot fuses an estimate: ideal (its usec as is), px4 (Timesync, "
                              "TIMESYNC requests at 10 Hz), ardupilot (jitter correction, VISO_DELAY_MS)")
@@ -32,8 +35,10 @@ def configure(parser) -> None:
                         help="reboot the autopilot at flight time T (boot clock back to 0); repeatable")
     parser.add_argument("--reboot-silence", type=float, default=0.5, metavar="S",
                         help="seconds without telemetry or video after a reboot")
-    parser.add_argument("--bus-connect", action="append", default=[], help="Zenoh endpoint to publish truth on (e.g. tcp/127.0.0.1:7447)")
-    parser.add_argument("--vehicle-id", default="drone1")
+    parser.add_argument("--bus-connect", action="append", default=[], metavar="ENDPOINT",
+                        help="Zenoh endpoint to publish truth on (e.g. tcp/127.0.0.1:7447; repeatable)")
+    parser.add_argument("--vehicle-id", default="drone1",
+                        help="vehicle id of the truth it publishes on the bus: tagnav/v1/<id>/truth (default drone1)")
     parser.add_argument("--report", default=None, help="write the summary and per-estimate trace as JSON here")
 
 
@@ -45,7 +50,7 @@ def run(args) -> int:
     try:
         sc = load_scenario(args.scenario)
     except (ScenarioError, ValueError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"tagnav: error: {exc}", file=sys.stderr)
         return 2
     bus = None
     if args.bus_connect:
@@ -63,7 +68,7 @@ def run(args) -> int:
     try:
         fv = FakeVehicle(sc, opts)
     except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"tagnav: error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
