@@ -1,0 +1,206 @@
+"""The tagnav command line as a user meets it: help, one error line, one exit code per kind of error.
+
+Each command runs as ``python -m gcs.cli ...`` in a subprocess with a timeout; its exit code and
+stderr are what a user (or a systemd unit, or a script) sees.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gcs import cli
+from gcs.config import SCHEMA
+
+ROOT = Path(__file__).resolve().parents[1]
+PREFIX = "tagnav: error: "
+
+
+def tagnav(*argv, timeout: float = 90.0, cwd=ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "gcs.cli", *map(str, argv)], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd)
+
+
+def error_lines(out: subprocess.CompletedProcess) -> list[str]:
+    return [line for line in out.stderr.splitlines() if "error" in line.lower()]
+
+
+def assert_one_error(out: subprocess.CompletedProcess, code: int, *needles: str) -> str:
+    """Exit ``code``, exactly one error line, with the prefix, carrying every needle; no traceback."""
+    assert out.returncode == code, (out.returncode, out.stderr)
+    lines = error_lines(out)
+    assert len(lines) == 1 and lines[0].startswith(PREFIX), out.stderr
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    assert "Traceback" not in out.stderr and "[Errno" not in out.stderr, out.stderr
+    return lines[0]
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def subparsers() -> dict[str, argparse.ArgumentParser]:
+    parser = cli.build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(action.choices)
+
+
+# ------------------------------------------------------------------------------ help
+def test_no_command_prints_the_help_and_exits_2():
+    out = tagnav()
+    assert out.returncode == 2
+    assert "usage: tagnav" in out.stderr and "check-config" in out.stderr
+
+
+def test_help_lists_the_exit_codes_the_commands_use():
+    out = tagnav("--help")
+    assert out.returncode == 0
+    codes = dict(re.findall(r"^  ([0-9])  (.+)$", out.stdout, flags=re.M))
+    assert sorted(codes) == ["0", "1", "2", "3"] and codes["0"] == "success"
+    assert "bad usage or bad input" in codes["2"] and "cannot start" in codes["3"]
+    assert (cli.EXIT_OK, cli.EXIT_FAILURE, cli.EXIT_USAGE, cli.EXIT_START) == (0, 1, 2, 3)
+    from gcs import daemon
+
+    assert (daemon.EXIT_FAILURE, daemon.EXIT_CONFIG, daemon.EXIT_START) == (cli.EXIT_FAILURE, cli.EXIT_USAGE,
+                                                                          cli.EXIT_START)
+
+
+def test_every_option_of_every_command_has_help():
+    missing = []
+    for name, parser in subparsers().items():
+        for action in parser._actions:
+            if action.help == argparse.SUPPRESS:
+                continue
+            if not (action.help or "").strip():
+                missing.append(f"tagnav {name} {'/'.join(action.option_strings) or action.dest}")
+    assert missing == []
+
+
+def test_tags_takes_paper_size_and_montecarlo_keeps_paper_for_the_study():
+    sub = subparsers()
+    tags_help = sub["tags"].format_help()
+    assert "--paper-size" in tags_help and not re.search(r"--paper\b(?!-)", tags_help)
+    ns = cli.build_parser().parse_args(["tags", "--map", "m.toml", "--out", "o.pdf", "--paper-size", "letter"])
+    assert ns.paper_size == "letter"
+    ns = cli.build_parser().parse_args(["tags", "--map", "m.toml", "--out", "o.pdf", "--paper", "letter"])
+    assert ns.paper_size == "letter"             # the earlier spelling still works, unlisted
+    assert cli.build_parser().parse_args(["tags", "--map", "m", "--out", "o"]).paper_size == "a4"
+    assert cli.build_parser().parse_args(["montecarlo", "--paper", "--out", "x"]).paper is True
+
+
+def test_audit_level_defaults_to_the_config_schema():
+    ns = cli.build_parser().parse_args(["audit", "flight.tnrec"])
+    audit = SCHEMA["audit"]
+    assert ns.level == audit["level"].default
+    assert (ns.tolerance_m, ns.tolerance_deg) == (audit["tolerance_m"].default, audit["tolerance_deg"].default)
+
+
+# ------------------------------------------------------------------------------ check-config
+def test_check_config_takes_config_like_run_and_record(tmp_path):
+    default = ROOT / "configs" / "default.toml"
+    for argv in (["check-config", default], ["check-config", "--config", default]):
+        out = tagnav(*argv)
+        assert out.returncode == 0 and f"{default}: ok" in out.stdout, out.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[video]\nsorce = 'udp://127.0.0.1:5600'\n")
+    assert_one_error(tagnav("check-config", "--config", bad), 2, str(bad), "video.sorce", "did you mean 'source'")
+    assert_one_error(tagnav("check-config", default, "--config", bad), 2, "two config files")
+
+
+# ------------------------------------------------------------------------------ one error line, one exit code
+def test_a_missing_file_is_exit_2_naming_it_in_every_command(tmp_path):
+    missing = tmp_path / "nowhere" / "missing"
+    cases = [
+        ("replay", f"{missing}.tnrec"),
+        ("audit", f"{missing}.tnrec"),
+        ("check-config", f"{missing}.toml"),
+        ("check-config", "--config", f"{missing}.toml"),
+        ("run", "--config", f"{missing}.toml"),
+        ("record", "--config", f"{missing}.toml", "--out", tmp_path / "x.tnrec"),
+        ("tags", "--map", f"{missing}.toml", "--out", tmp_path / "x.pdf"),
+    ]
+    for argv in cases:
+        out = tagnav(*argv)
+        line = assert_one_error(out, 2, str(missing))
+        assert "no such file" in line.lower(), line
+
+
+def test_a_bad_scenario_is_the_same_exit_2_and_line_in_demo_and_fake_vehicle():
+    lines = [assert_one_error(tagnav(cmd, "--scenario", "nope", "--duration", "1"), 2, "scenario 'nope'")
+             for cmd in ("demo", "fake-vehicle")]
+    assert lines[0] == lines[1]
+
+
+@pytest.mark.parametrize("duration", ["-5", "0", "nan", "soon"])
+def test_demo_refuses_a_duration_that_is_not_above_zero(duration):
+    out = tagnav("demo", "--duration", duration, "--plot", "")
+    assert_one_error(out, 2, "demo: argument --duration", duration)
+    assert "usage: tagnav demo" in out.stderr
+
+
+def test_usage_errors_carry_the_prefix_and_the_command():
+    assert_one_error(tagnav("tags", "--out", "x.pdf"), 2, "tags: ", "--map")
+    assert_one_error(tagnav("montecarlo", "--out", "x", "--filters", "nope"), 2, "--filters", "nope")
+    assert_one_error(tagnav("nosuchcommand"), 2, "invalid choice: 'nosuchcommand'")
+
+
+def test_a_typo_in_a_map_key_gets_a_did_you_mean(tmp_path):
+    m = tmp_path / "map.toml"
+    m.write_text('family = "tag36h11"\ndefault_size = 0.16\n\n[[tags]]\nid = 0\npostion = [0, 0, 1]\n'
+                 'rpy_deg = [90, 0, 0]\n')
+    assert_one_error(tagnav("tags", "--map", m, "--out", tmp_path / "t.pdf"), 2,
+                     str(m), "postion", "did you mean 'position'")
+    m.write_text('famly = "tag36h11"\n')
+    assert_one_error(tagnav("tags", "--map", m, "--out", tmp_path / "t.pdf"), 2, "famly", "did you mean 'family'")
+
+
+# ------------------------------------------------------------------------------ the bus commands
+def test_echo_without_a_service_says_so_and_exits_3():
+    port = free_tcp_port()                  # nothing listens there
+    out = tagnav("echo", "--connect", f"tcp/127.0.0.1:{port}", "pose", timeout=60)
+    assert_one_error(out, 3, f"tcp/127.0.0.1:{port}", "is the service running")
+    assert ".rs:" not in out.stderr and ".cargo" not in out.stderr, out.stderr
+    # peer mode with no endpoint: nobody can reach it; it gives up after --wait
+    out = tagnav("echo", "--wait", "1", "pose", timeout=60)
+    assert_one_error(out, 3, "no Zenoh session reachable within 1 s", "--connect")
+
+
+@pytest.mark.parametrize("endpoint", ["nonsense/xyz", "tcp/127.0.0.1", "tcp/127.0.0.1:99999", "127.0.0.1:7447"])
+def test_echo_and_router_refuse_a_malformed_endpoint_with_exit_2(endpoint):
+    assert_one_error(tagnav("echo", "--connect", endpoint, timeout=60), 2, "echo: argument --connect", endpoint)
+
+
+def test_a_port_in_use_is_exit_3_for_the_router_and_echo():
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        for argv in (["router", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "1"],
+                     ["echo", "--listen", f"tcp/127.0.0.1:{port}", "--duration", "1"]):
+            out = tagnav(*argv, timeout=60)
+            assert_one_error(out, 3, f"tcp/127.0.0.1:{port}")
+            assert ".rs:" not in out.stderr, out.stderr
+
+
+# ------------------------------------------------------------------------------ demo summary
+def test_demo_summary_never_shows_more_than_all_frames():
+    from gcs.demo import summary_table
+
+    vehicle = dict(estimates=52, estimate_ratio=0.58, frames_sent=90, first_estimate_t=1.2,
+                   estimate_ratio_after_init=1.04)
+    service = dict(estimates_sent=52, video={}, core=dict(tags_used=3, tags_gated=0, tags_unknown=0),
+                   state="tracking", reset_counter=0)
+    res = dict(vehicle=vehicle, service=service, scenario="sls", mode="tie", install=None)
+    row = next(line for line in summary_table(res).splitlines() if "frames with one after it" in line)
+    assert row.rstrip().endswith("1.2 s / 100%"), row
+    vehicle["estimate_ratio_after_init"] = 0.875
+    row = next(line for line in summary_table(res).splitlines() if "frames with one after it" in line)
+    assert row.rstrip().endswith("/ 88%"), row
