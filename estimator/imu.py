@@ -26,6 +26,21 @@ rev 1.7, section 3.1 gyroscope / 3.2 accelerometer specifications, low-noise mod
 
 A white density sigma (unit/sqrt(Hz)) sampled at rate r has per-sample standard deviation
 sigma sqrt(r) (:meth:`ImuNoise.sample_std`), what a simulator adds to each sample.
+
+Use with the filter (``FilterConfig(propagation="imu", imu=ImuNoise(...))``):
+
+- keep the vehicle's IMU messages (HIGHRES_IMU: xacc.., xgyro..; SCALED_IMU / RAW_IMU scaled
+  to m/s^2 and rad/s), stamped on the clock the frames are stamped with, in a buffer;
+- for every frame stamped t (capture or arrival time): ``f.predict_imu(t, ImuSamples(...))``
+  with the samples around [t_prev - margin, t + margin] (the first and last samples are held
+  beyond them; 100 ms either side covers t_d within its prior), then
+  ``f.update(...)`` / ``f.update_detections(...)`` as with the twist models. Each filter is
+  propagated to t + t_d_hat, so with arrival stamps the latency is estimated, not configured;
+- before the filter is initialised ``predict_imu`` only records t: the PnP initialisation of
+  ``update_detections`` then starts the state at that frame, with velocity 0 +- ``velocity_sigma``,
+  biases 0 +- their priors and t_d at ``time_offset_s`` +- ``time_offset_sigma_s`` (a vehicle
+  hovering at the start is the easy case; a moving one converges within a second or two of
+  frames). The states are read with ``f.propagation.nav_state(f)``.
 """
 from __future__ import annotations
 
@@ -62,13 +77,14 @@ class ImuNoise:
     velocity_sigma: float = 1.0
     time_offset_s: float = 0.0
     time_offset_sigma_s: float = 0.05
-    time_offset_velocity_gate: float = 0.05
+    time_offset_velocity_gate: float = 0.1
+    time_offset_accel_bias_gate: float = 0.02
     gravity: float = GRAVITY
 
     def __post_init__(self):
         for name in ("gyro_noise", "accel_noise", "gyro_bias_walk", "accel_bias_walk", "gyro_bias_sigma",
                      "accel_bias_sigma", "velocity_sigma", "time_offset_sigma_s", "time_offset_velocity_gate",
-                     "gravity"):
+                     "time_offset_accel_bias_gate", "gravity"):
             x = getattr(self, name)
             if not (isinstance(x, (int, float)) and math.isfinite(x) and x > 0):
                 raise ValueError(f"ImuNoise.{name}: must be a finite number > 0, got {x!r}")

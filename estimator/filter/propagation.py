@@ -51,8 +51,9 @@ class TwistPropagation:
 
     def capture_shift(self, f):
         """The pose error at the frame's capture time is dxi + u t_d_error: (u (B, 6), index of
-        t_d in the state), or None when the model has no time offset (the state is at the
-        frame's time)."""
+        t_d in the state, extra pose covariance (B, 6, 6) for the update, filters (B,) whose
+        t_d is a consider state in it), or None when the model has no time offset (the state
+        is at the frame's time)."""
         return None
 
     def predict(self, f, dt: float, xi, Sigma_w, measured: bool = True) -> None:
@@ -305,19 +306,32 @@ class ImuPropagation(TwistPropagation):
         Pj[:, :16, :16] = sym(Pj[:, :16, :16] + Q)
 
     def capture_shift(self, f):
-        """u = -[v_b; w] (B, 6): the frame's pose error is dxi + u dt_d (see the class docstring).
+        """(u, index of t_d, extra, consider): the frame's pose error is dxi + u dt_d with
+        u = -[v_b; w] (B, 6) (see the class docstring); ``extra`` (B, 6, 6) the covariance of
+        what that first-order term leaves out, added to the pose block for the update;
+        ``consider`` (B,) the filters whose t_d is a consider state in this update.
 
-        Zero for a filter whose velocity is not settled yet (any axis' std above
-        ``ImuNoise.time_offset_velocity_gate``): the EKF drops the product of the velocity and
-        offset errors (1 m/s x 50 ms = 5 cm right after initialisation), and a u evaluated at a
-        velocity that is still mostly prior would make it "learn" t_d from its own velocity
-        error and lock it there."""
+        The EKF drops the product of the velocity / rate errors and the offset error
+        (1 m/s x 50 ms = 5 cm right after initialisation); its variance sigma_td^2 Sigma_u,
+        Sigma_u = blockdiag(C_vi Sigma_v C_vi^T, Sigma_bg), is carried instead. And until a
+        filter's velocity and accelerometer bias are settled (every axis' std below
+        ``ImuNoise.time_offset_velocity_gate`` / ``time_offset_accel_bias_gate``), t_d is a
+        consider state (Schmidt: the pose covariance accounts for it, its own mean and variance
+        are not updated): from rest, an accelerometer-bias or tilt error of 2 mg makes the
+        same pose drift as tens of ms of offset, and t_d would be "learned" from them."""
         u = np.empty((f.batch, 6))
-        u[:, :3] = -(f.T_vi[:, :3, :3] @ f.bias[:, 0:3, None])[..., 0]        # body velocity C_vi v
+        C_vi = f.T_vi[:, :3, :3]
+        u[:, :3] = -(C_vi @ f.bias[:, 0:3, None])[..., 0]                     # body velocity C_vi v
         u[:, 3:] = -self.w_last
-        var_v = np.einsum("bii->bi", f.P_joint[:, 6:9, 6:9])
-        u[var_v.max(-1) > self.noise.time_offset_velocity_gate ** 2] = 0.0
-        return u, 6 + self.TIME_OFFSET
+        Pj = f.P_joint
+        c = 6 + self.TIME_OFFSET
+        extra = np.zeros((f.batch, 6, 6))
+        extra[:, :3, :3] = C_vi @ Pj[:, 6:9, 6:9] @ np.swapaxes(C_vi, -1, -2)
+        extra[:, 3:, 3:] = Pj[:, 9:12, 9:12]
+        n = self.noise
+        consider = (np.einsum("bii->bi", Pj[:, 6:9, 6:9]).max(-1) > n.time_offset_velocity_gate ** 2) | (
+            np.einsum("bii->bi", Pj[:, 12:15, 12:15]).max(-1) > n.time_offset_accel_bias_gate ** 2)
+        return u, c, Pj[:, c, c][:, None, None] * extra, consider
 
     def nav_state(self, f, b: int = 0) -> dict:
         """Filter ``b``'s model states with their standard deviations: v (map, m/s), b_g (rad/s),

@@ -7,7 +7,7 @@ over the error state
 
 with dxi the pose's left perturbation in the vehicle frame ([rho; phi], docs/conventions.md),
 b the propagation model's own states (:mod:`estimator.filter.propagation`: none for "twist",
-the velocity input's error for "twist-bias"), s_j the consider (Schmidt) or estimated
+the velocity input's error for "twist-bias", [v; b_g; b_a; t_d] (10) for "imu"), s_j the consider (Schmidt) or estimated
 (augmented) error of the tag in slot j, and e_m the camera-mount consider state. The pose and
 b are estimated; what follows them is the consider part in "schmidt". With "tie" / "ekf" and
 "twist" D = 6 and ``P_joint`` is the pose covariance itself. As in OpenVINS' ``State`` /

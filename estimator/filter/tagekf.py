@@ -283,11 +283,14 @@ class TagEKF:
             b, j = np.argwhere(bad)[0]
             raise ValueError(f"update: corners of tag id {ids[j]} (filter {b}) are not finite")
         # A model with a camera time offset: the update runs on the frame's pose error
-        # dxi' = dxi + u dt_d (a change of variables, undone in _apply_correction).
+        # dxi' = dxi + u dt_d (a change of variables, undone in _apply_correction), whose
+        # covariance also carries what the first-order term leaves out (kept: conservative).
         shift = self.propagation.capture_shift(self)
         if shift is not None:
-            self._shift_pose_error(*shift)
-            self._capture = shift
+            u, c, extra, consider = shift
+            self._shift_pose_error(u, c)
+            self.P_joint[:, :6, :6] += extra
+            self._capture = (u, c, consider, self.P_joint[:, c, c].copy())
         try:
             if self.joint:
                 return self.update_joint(ids, y_meas, vis)
@@ -297,7 +300,7 @@ class TagEKF:
             return self.update_reference(ids, y_meas, vis)
         finally:
             if self._capture is not None:              # no correction was applied
-                u, c = self._capture
+                u, c = self._capture[:2]
                 self._capture = None
                 self._shift_pose_error(-u, c)
 
@@ -307,9 +310,13 @@ class TagEKF:
         After an update in capture-time coordinates (:meth:`update`), dx and the posterior
         ``P_joint`` are first mapped back to the state's time."""
         if self._capture is not None:
-            u, c = self._capture
+            u, c, consider, var_c = self._capture
             self._capture = None
             dx = dx.copy()
+            # a consider t_d (Schmidt): the optimal update's other rows are the Schmidt gain's;
+            # its own mean and variance go back to the prior
+            dx[consider, c] = 0.0
+            self.P_joint[consider, c, c] = var_c[consider]
             dx[:, :6] -= u * dx[:, c:c + 1]
             self._shift_pose_error(-u, c)
         self.T_vi = lie.se3_exp_adjoint(dx[:, :6], with_adjoint=False)[0] @ T
