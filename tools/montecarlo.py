@@ -16,7 +16,7 @@ Per iteration: the tags' true poses are sampled once from eq. [16]; the vehicle 
 scenario's trajectory (``link.fakevehicle.scenario``); the filters get noisy body twists
 (motion model eqs. [8]-[9]) and noisy ideal-pixel corners of the visible tags (eqs. [10]-[12a]).
 
-Outputs in DIR: ``results.json`` (schema in docs/results.md), ``results.csv`` (one row per
+Outputs in DIR: ``results.json`` (schema in docs/design/results.md), ``results.csv`` (one row per
 cell x iteration x filter), ``series.npz`` (per-step averages for the figures) and the
 figures of :mod:`tools.figures`. The same seed gives the same numbers, whatever the number
 of worker processes: every cell draws from its own stream, keyed by (seed, experiment, scenario).
@@ -44,7 +44,7 @@ DIVERGENCE_M = 5.0          # the paper's divergence threshold on the position R
 #: and, beyond the paper, the consider (Schmidt) TIE filter and the fully augmented filter
 #: (it estimates the tag errors, for the audit) of docs/schmidt.md.
 FILTERS = ("ekf", "tie", "schmidt", "augmented")
-#: What runs unless --filters says otherwise (the table of docs/results.md).
+#: What runs unless --filters says otherwise (the table of docs/design/results.md).
 DEFAULT_FILTERS = ("ekf", "tie", "schmidt")
 FILTER_LABELS = {"ekf": "EKF", "tie": "TIE", "schmidt": "Schmidt", "augmented": "Augmented", "pnp": "PnP"}
 SCHEMA = "tagnav-montecarlo/1"
@@ -229,7 +229,7 @@ def mount_covariance(sc) -> np.ndarray | None:
     """Sigma_mount the Schmidt filter is given for scenario ``sc``: diag(mount_error^2), or None
     when the scenario has no mount error. The scenario's mount error is one fixed vector (the
     same in every iteration, not sampled), so this is a 1-sigma equal to the actual error per
-    axis, not the distribution it was drawn from (docs/results.md)."""
+    axis, not the distribution it was drawn from (docs/design/results.md)."""
     e = np.asarray(sc.mount_error, dtype=float)
     return np.diag(e * e) if np.any(e != 0) else None
 
@@ -247,7 +247,7 @@ def draw_mounts(sc, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def run_cell(spec: CellSpec, progress=None) -> dict:
-    """Run one cell; returns per-iteration metrics and per-step series (see docs/results.md).
+    """Run one cell; returns per-iteration metrics and per-step series (see docs/design/results.md).
 
     ``progress(n_steps)`` is called as filter steps complete (for the progress bar).
     """
@@ -581,7 +581,7 @@ def configure(parser) -> None:
     parser.add_argument("--mount-draws", action="store_true",
                         help="truth: a camera-mount error per iteration from N(0, diag(mount_error^2)) (the "
                              "Schmidt filter's Sigma_mount unless --no-mount-consider) instead of the scenario's "
-                             "one fixed error (docs/results.md)")
+                             "one fixed error (docs/design/results.md)")
     parser.add_argument("--schmidt-consider", choices=("corners", "pose"), default="corners",
                         help="Schmidt filter's tag consider states: the corners' displacements with the moments "
                              "of the exact map (default) or eps_tau to first order (docs/schmidt.md)")
@@ -631,7 +631,7 @@ def run(args) -> int:
 
 
 def markdown_table(doc: dict) -> str:
-    """The results table of docs/results.md: RMSE in metres per filter, improvement of TIE-EKF
+    """The results table of docs/design/results.md: RMSE in metres per filter, improvement of TIE-EKF
     over EKF and of Schmidt over TIE-EKF in %, divergences and average NEES."""
     filters = [m for m in FILTERS if any(m in c["summary"] for c in doc["cells"])]
     has_pnp = any("pnp" in c["summary"] for c in doc["cells"])

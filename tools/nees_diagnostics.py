@@ -3,7 +3,7 @@
     python tools/nees_diagnostics.py [--runs 100] [--steps 600] [--seed 5] [--modes ...]
     python tools/nees_diagnostics.py --variants [--scenario 3dc] [--level extreme] [--runs 100] [--steps 600]
 
-(docs/results.md runs the variants with --runs 400 --steps 1800, the Monte Carlo's size.)
+(docs/design/results.md runs the variants with --runs 400 --steps 1800, the Monte Carlo's size.)
 
 SLS flights (no video: simulated corners), B runs each, tags perturbed once per run by one
 kind of installation error at a time (stated in each tag's own frame, about its centre),
