@@ -85,7 +85,8 @@ def run_one(profile: str, flavour: str, duration: float, seed: int, reboot_at: f
                 up_bps=(mav.get("up") or {}).get("bytes_per_s_in"), down_bps=(mav.get("down") or {}).get("bytes_per_s_in"),
                 queue_drops=(mav.get("up") or {}).get("dropped_queue"),
                 reboot_first=reb and reb.get("first_estimate_s"), reboot_max=reb and reb.get("max_error_5s_m"),
-                state=r["service"].get("state"), ev_delay=ap.get("ev_delay_ms"))
+                state=r["service"].get("state"), ev_delay=ap.get("ev_delay_ms"),
+                after_conv=ap.get("after_convergence"))
 
 
 def _f(x, fmt):
@@ -148,6 +149,12 @@ def main(argv=None) -> int:
               f"{_f(r['rtt50'], '{:6.1f}')}/{_f(r['rtt95'], '{:<6.1f}')} {_f(r['ap_conv'], '{:7.1f}')} / {_f(r['ap_samples'], '{:<3d}')} "
               f"{_f(r['up_bps'], '{:7.0f}')}/{_f(r['down_bps'], '{:<7.0f}')} "
               f"{_f(r['reboot_first'], '{:9.2f}')} / {_f(r['reboot_max'], '{:<8.3f}')} {str(r['state']):>10}")
+    for r in rows:
+        a = r.get("after_conv")
+        if a:
+            print(f"{r['label']} / {r['flavour']} after PX4's timesync converged: {a['estimates']} estimates, "
+                  f"{a['wrong_time']} at a wrong time, RMSE {a['position_rmse_m'] * 100:.2f} cm, "
+                  f"|dt| p95 {a['time_error_ms_p95']:.1f} ms")
     print("\nRMSE cm: at the autopilot's fusion time (usec: at the sender's own time of validity); wrong t: "
           "fusion time > 20 ms off the capture time or from the future; lat: arrival - fusion time; "
           "e2e: arrival - usec; ts conv: the service's timesync converged (s after the flight start); "

@@ -496,6 +496,14 @@ class FakeVehicle:
         wrong = sum(c.wrong_time for c in checks)
         ts = self.autopilot.time_status() if self.autopilot is not None else {}
         conv = ts.get("converged_at_us")
+        t_conv = None if conv is None else self.flight_time(conv)
+        after = [c for c in checks if t_conv is not None and c.t_arrival >= t_conv]
+        if after:   # PX4 once its own timesync converged: sync_stamp instead of arrival
+            e = np.array([c.assigned_position_error for c in after])
+            ts["after_convergence"] = dict(estimates=len(after), wrong_time=int(sum(c.wrong_time for c in after)),
+                                           position_rmse_m=float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
+                                           time_error_ms_p95=float(np.percentile(
+                                               np.abs([c.time_error_ms for c in after]), 95)))
         return dict(
             time_rules=self.opt.time_rules, wrong_time_ms=self.opt.wrong_time_ms,
             position_rmse_m=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
@@ -504,7 +512,7 @@ class FakeVehicle:
             from_the_future=int(sum(c.t > c.t_arrival + 1e-3 for c in checks)),
             time_error_ms_p50=float(np.percentile(terr, 50)), time_error_ms_p95=float(np.percentile(terr, 95)),
             latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
-            converged_at_s=None if conv is None else self.flight_time(conv), **{
+            converged_at_s=t_conv, **{
                 k: v for k, v in ts.items() if k not in ("converged_at_us", "flavour")})
 
     def _reboot_summary(self, checks: list) -> list[dict]:
