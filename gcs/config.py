@@ -434,7 +434,7 @@ def markdown() -> str:
 def configure(parser) -> None:
     parser.add_argument("file", nargs="?", default=None, help="config file (default: configs/default.toml)")
     parser.add_argument("--config", default=None, metavar="FILE",
-                        help="the same as FILE, as `tagnav run` and `tagnav record` take it")
+                        help="config file, as `tagnav run --config` takes it (the same as the positional file)")
 
 
 def run(args) -> int:

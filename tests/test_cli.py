@@ -103,6 +103,19 @@ def test_audit_level_defaults_to_the_config_schema():
     assert (ns.tolerance_m, ns.tolerance_deg) == (audit["tolerance_m"].default, audit["tolerance_deg"].default)
 
 
+def test_an_unexpected_failure_is_exit_1_with_the_traceback_and_the_one_line(monkeypatch, capsys):
+    import types
+
+    boom = types.ModuleType("tagnav_test_boom")
+    boom.configure = lambda parser: None
+    boom.run = lambda args: {}["missing"]              # a bug: KeyError
+    monkeypatch.setitem(sys.modules, "tagnav_test_boom", boom)
+    monkeypatch.setitem(cli.COMMANDS, "boom", ("tagnav_test_boom", "fails"))
+    assert cli.main(["boom"]) == cli.EXIT_FAILURE
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.strip().splitlines()[-1] == f"{PREFIX}unexpected KeyError in 'boom': 'missing'"
+
+
 # ------------------------------------------------------------------------------ check-config
 def test_check_config_takes_config_like_run_and_record(tmp_path):
     default = ROOT / "configs" / "default.toml"
@@ -188,6 +201,19 @@ def test_a_port_in_use_is_exit_3_for_the_router_and_echo():
             out = tagnav(*argv, timeout=60)
             assert_one_error(out, 3, f"tcp/127.0.0.1:{port}")
             assert ".rs:" not in out.stderr, out.stderr
+
+
+def test_a_port_in_use_is_exit_3_for_the_service_too(tmp_path):
+    cfg = tmp_path / "site.toml"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("127.0.0.1", 0))
+        port = holder.getsockname()[1]
+        cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{port}"\n[video]\nsource = "udp://127.0.0.1:{free_tcp_port()}"\n'
+                       f'[camera]\ncalibration = "{ROOT}/configs/cameras/bebop2.yaml"\n'
+                       f'[map]\nfile = "{ROOT}/configs/maps/lab3.toml"\n[bus]\nenabled = false\n')
+        out = tagnav("run", "--config", cfg, "--duration", "5", timeout=60)
+    # the service reports through its log (service.log_format), the exit code is the shared one
+    assert out.returncode == 3 and f"cannot start: mavlink.url 'udpin:127.0.0.1:{port}'" in out.stderr, out.stderr
 
 
 # ------------------------------------------------------------------------------ demo summary
