@@ -208,7 +208,8 @@ def test_a_port_in_use_is_exit_3_for_the_service_too(tmp_path):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
         holder.bind(("127.0.0.1", 0))
         port = holder.getsockname()[1]
-        cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{port}"\n[video]\nsource = "udp://127.0.0.1:{free_tcp_port()}"\n'
+        cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{port}"\n'
+                       f'[video]\nsource = "udp://127.0.0.1:{free_tcp_port()}"\n'
                        f'[camera]\ncalibration = "{ROOT}/configs/cameras/bebop2.yaml"\n'
                        f'[map]\nfile = "{ROOT}/configs/maps/lab3.toml"\n[bus]\nenabled = false\n')
         out = tagnav("run", "--config", cfg, "--duration", "5", timeout=60)
