@@ -124,6 +124,26 @@ class TwistBiasPropagation(TwistPropagation):
         Pj[:, :9, :9] = sym(Pj[:, :9, :9] + Q)
 
 
+def _so3_exp_right_jacobian(phi):
+    """Exp(phi) and the right Jacobian J_r(phi) = J_l(-phi) (n, 3, 3) of phi (n, 3) in one
+    pass (Rodrigues, :mod:`estimator.lie`'s coefficients; Taylor series below theta = 1e-3),
+    the IMU step's hot path."""
+    t2 = np.einsum("ni,ni->n", phi, phi)
+    small = t2 < 1e-6
+    th = np.sqrt(np.where(small, 1.0, t2))
+    sn = np.sin(th)
+    A = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, sn / th)
+    Bc = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(th)) / (th * th))
+    Cc = np.where(small, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0, (th - sn) / (th * th * th))
+    P = np.zeros((phi.shape[0], 3, 3))
+    P[:, 0, 1], P[:, 0, 2], P[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
+    P[:, 1, 0], P[:, 2, 0], P[:, 2, 1] = phi[:, 2], -phi[:, 1], phi[:, 0]
+    P2 = P @ P
+    eye = np.eye(3)
+    return (eye + A[:, None, None] * P + Bc[:, None, None] * P2,
+            eye - Bc[:, None, None] * P + Cc[:, None, None] * P2)
+
+
 # Index map of the IMU model's error in its own working coordinates (:meth:`ImuPropagation.step`):
 # [dp (map), dth (body, right), dv (map), db_g, db_a, dt_d].
 _P, _TH, _V, _BG, _BA, _TD = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15), 15
@@ -204,10 +224,8 @@ class ImuPropagation(TwistPropagation):
         a = acc - ba
         dtc = dt[:, None]
         phi = w * dtc
-        R = lie.so3_exp(phi)
-        Jr = lie.so3_left_jacobian(-phi)                       # right Jacobian J_r(phi) = J_l(-phi)
-        Rh = lie.so3_exp(0.5 * phi)
-        Jh = lie.so3_left_jacobian(-0.5 * phi)
+        Rs, Js = _so3_exp_right_jacobian(np.concatenate([phi, 0.5 * phi]))   # full and half step
+        R, Rh, Jr, Jh = Rs[:B], Rs[B:], Js[:B], Js[B:]
         Cm = C @ Rh
         acc_map = self.g + (Cm @ a[..., None])[..., 0]
         p1 = p + v * dtc + 0.5 * acc_map * dtc * dtc
