@@ -26,6 +26,7 @@ log = logging.getLogger("tagnav.service")
 
 # MAVLink STATUSTEXT severities
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+WAIT_LOG_S = 5.0         # while not sending vision, say what is missing this often
 COAST_RATE_HZ = 25.0     # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
 
 
@@ -92,6 +93,7 @@ class Service:
         self._last_frame_at = time.monotonic()
         self._last_coast_at = 0.0
         self._frame_interval_s = 1.0 / 30.0   # running estimate of the time between frames
+        self._last_wait_log = time.monotonic()
         self._clock_reset_at = float("-inf")    # monotonic time of the last vehicle clock reset
         self.clock_resets = 0
         self.frames_before_clock_reset = 0
@@ -342,7 +344,30 @@ class Service:
                 if self.bus is not None:
                     self._publish("audit", payload)
 
+    def waiting_for(self) -> list[str]:
+        """What the service still waits for before it can send vision (empty when it sends)."""
+        if self.core.state in (TRACKING, COASTING):
+            return []
+        out = []
+        if self.link is None or not self.link.connected:
+            out.append(f"an autopilot heartbeat on {self.cfg.mavlink.url}")
+        elif self.link.vehicle_time_us() is None:
+            out.append("time sync with the vehicle (TIMESYNC answers)")
+        vc = self.video.counters() if self.video is not None else {}
+        if not vc.get("decoded"):
+            out.append(f"video on {self.cfg.video.source}" + (f" ({vc['video_error']})" if vc.get("video_error") else ""))
+        elif self.core.state == INITIALIZING:
+            out.append(f"a frame with {self.cfg.filter.init_min_tags} known tag(s) of the map in view")
+        elif self.core.state == LOST:
+            out.append("tags in view to re-initialise")
+        return out
+
     def _periodic(self, now: float) -> None:
+        if now - self._last_wait_log >= WAIT_LOG_S:
+            self._last_wait_log = now
+            waits = self.waiting_for()
+            if waits:
+                log.info("%s: waiting for %s", self.core.state, "; ".join(waits))
         err = getattr(self.video, "video_error", None)  # data arrives but does not decode (link.video logs it)
         kind = None if err is None else err.split(":")[0]
         if kind is not None and kind != getattr(self, "_video_error_kind", None):
@@ -397,7 +422,8 @@ class Service:
         """What the service is doing, for the bus, logs and tests."""
         lat = np.array(self.latencies_ms[-300:]) if self.latencies_ms else None
         return dict(
-            state=self.core.state, reset_counter=self.core.reset_counter, mode=self.cfg.filter.mode,
+            state=self.core.state, waiting_for=self.waiting_for(), reset_counter=self.core.reset_counter,
+            mode=self.cfg.filter.mode,
             uptime_s=round(time.monotonic() - self.started, 3), link_connected=bool(self.link and self.link.connected),
             estimates_sent=self.sent, estimates_not_sent=dict(self.not_sent), core=dict(self.core.counters),
             # the least latency: what ArduPilot's jitter correction anchors on (VISO_DELAY_MS, docs/setup-ardupilot.md)
