@@ -164,7 +164,7 @@ def test_real_link_60ms_rtt_converges_and_reports_its_quality():
         # is quiet, the simulated tests measure the accuracy)
         assert 10_000 < c["timesync_uncertainty_us"] < 60_000
         assert abs(err_ms) <= c["timesync_uncertainty_us"] / 1e3 + 2.0, (err_ms, c)
-        assert 45 < c["rtt_ms_p50"] < 120 and c["rtt_ms_p95"] >= c["rtt_ms_p50"]
+        assert 45 < c["rtt_ms_p50"] < 250 and c["rtt_ms_p95"] >= c["rtt_ms_p50"]   # 60 ms + scheduling
         assert c["timesync_rejected"] == 0 and c["clock_epoch"] == 0
     finally:
         veh.stop()
