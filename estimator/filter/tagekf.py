@@ -103,7 +103,7 @@ class TagEKF:
         self.n_behind = 0
         self._cache: dict[tuple, tuple] = {}
         self._moments: dict[int, tuple] = {}
-        self._capture = None        # (u, index) while an update runs in capture-time coordinates
+        self._capture = None        # (u, t_d index, consider, var) while an update runs at capture time
 
     # ------------------------------------------------------------------ state
     @property
@@ -121,9 +121,10 @@ class TagEKF:
         return self.layout.n_est
 
     def bias_state(self, b: int = 0) -> dict | None:
-        """The propagation model's state of filter ``b``: ``dict(b (3,), Sigma_b (3, 3),
-        P_pb (6, 3))`` for "twist-bias" (the velocity input's error in local NED, m/s), None
-        for "twist"."""
+        """The propagation model's state of filter ``b``: ``dict(b (n,), Sigma_b (n, n),
+        P_pb (6, n))``: for "twist-bias" the velocity input's error in local NED (m/s, n = 3),
+        for "imu" [v; b_g; b_a; t_d] (n = 10; named in ``propagation.nav_state``); None for
+        "twist"."""
         if not self.layout.n_bias:
             return None
         s = self.layout.bias
