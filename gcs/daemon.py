@@ -97,9 +97,9 @@ def run(args, record_to=None) -> int:
     try:
         recorder = None
         if record_to:  # tagnav record; otherwise the service honours service.record itself
-            from gcs.record import Recorder
+            from gcs.record import open_recorder, recorder_video
 
-            recorder = Recorder(record_to, cfg)
+            recorder = open_recorder(record_to, cfg, video=recorder_video(cfg.video.source))
         svc = Service(cfg, recorder=recorder)
     except (ValueError, OSError) as exc:  # a calibration or map that does not load
         log.error("%s", exc)

@@ -38,6 +38,8 @@ def configure(parser) -> None:
     parser.add_argument("--flavour", choices=["ardupilot", "px4"], default=None,
                         help="fake autopilot with this autopilot's time rules (default: ArduPilot heartbeat, "
                              "estimates fused at their own timestamp)")
+    parser.add_argument("--record", default=None,
+                        help="record the service side to this file (.mcap or .tnrec; replay it with tagnav replay)")
 
 
 def free_port(kind=socket.SOCK_DGRAM) -> int:
@@ -231,7 +233,8 @@ def run(args) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
-                  link=args.link, flavour=args.flavour)
+                  link=args.link, flavour=args.flavour,
+                  overrides={"service.record": str(Path(args.record).resolve())} if args.record else None)
     except ValueError as exc:        # a scenario, install level or config that does not load
         return error(str(exc), EXIT_USAGE)
     except OSError as exc:           # a port or device the service cannot open
@@ -245,6 +248,8 @@ def run(args) -> int:
     if args.plot:
         plot(res, args.plot)
         print(f"\n  flight plot: {args.plot}")
+    if args.record:
+        print(f"  recording: {args.record} (tagnav replay {args.record})")
     if args.json_out:
         keys = dict(res)
         keys.pop("trace")

@@ -94,6 +94,12 @@ class Recorder:
                                rpy=np.asarray(est.rpy).tolist(), covariance=np.asarray(est.covariance).tolist(),
                                reset_counter=int(est.reset_counter)))
 
+    def detections(self, res) -> None:  # .tnrec keeps the core's inputs and estimates only
+        pass
+
+    def status(self, status: dict) -> None:
+        pass
+
     def close(self, timeout: float = 10.0) -> None:
         with self._lock:
             if self._f.closed:
@@ -101,6 +107,30 @@ class Recorder:
             self._q.put(None)
             self._thread.join(timeout)
             self._f.close()
+
+
+RECORD_FORMATS = (".tnrec", ".mcap")
+
+
+def recorder_video(source: str) -> str:
+    """How an MCAP recording keeps the frames of this video source: the H.264 access units
+    for UDP (MPEG-TS) and RTP, which hand them over (``VideoSource(on_access_unit=...)``);
+    else each processed frame as PNG (files, V4L2 and Zenoh images are decoded elsewhere)."""
+    return "h264" if source.startswith(("udp://", "rtp://")) else "png"
+
+
+def open_recorder(path, cfg, video: str = "png"):
+    """A recorder for ``path``, its format chosen by the extension: ``.mcap`` (gcs/mcap_record.py;
+    ``video="h264"`` when the video source hands over its access units) or ``.tnrec``."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".mcap":
+        from gcs.mcap_record import McapRecorder
+
+        return McapRecorder(path, cfg, video=video)
+    if suffix == ".tnrec":
+        return Recorder(path, cfg)
+    raise RecordError(f"service.record = {str(path)!r}: unknown recording format {suffix!r}; "
+                      f"expected a file ending in {' or '.join(RECORD_FORMATS)}")
 
 
 # Bounds on what a recording may ask the reader to allocate: the meta header carries the
@@ -146,7 +176,7 @@ def check_record(kind: bytes, header, payload: bytes) -> str | None:
         for k, n in (("position_ned", 3), ("rpy", 3)):
             if not _is_vec(header.get(k), n):
                 return f"{k}: got {header.get(k)!r}, expected a list of {n} finite numbers"
-    elif kind == b"F":
+    elif kind == b"F" and payload is not None:  # None: an MCAP frame record, its image elsewhere
         if payload[:8] != _PNG_MAGIC or len(payload) < 24:
             return "payload is not a PNG image"
         w, h = struct.unpack(">II", payload[16:24])
@@ -231,7 +261,7 @@ def read_records(path, warn=None):
 
 def configure(parser) -> None:
     parser.add_argument("--config", default=None, help="service config (default: configs/default.toml)")
-    parser.add_argument("--out", required=True, help="recording file to write (.tnrec)")
+    parser.add_argument("--out", required=True, help="recording file to write (.mcap or .tnrec)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
 
 

@@ -50,16 +50,20 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
 
 
 def core_events(path, mode: str | None = None, warn=None):
-    """Rebuild the core from a recording and feed it the recorded twists; yields
-    ``(core, kind, header, data)`` for the other records in order: ``"F"`` frames (data: the
-    decoded grey image), ``"C"`` coast steps and ``"E"`` live estimates (data: None)."""
+    """Rebuild the core from a recording (``.tnrec`` or MCAP, told apart by their magic) and
+    feed it the recorded twists; yields ``(core, kind, header, data)`` for the other records in
+    order: ``"F"`` frames (data: the decoded grey image), ``"C"`` coast steps and ``"E"`` live
+    estimates (data: None)."""
     import cv2
 
+    from gcs.mcap_record import is_mcap
+    from gcs.mcap_record import records as mcap_records
     from gcs.record import RecordError, read_records
     from link.types import Twist
 
     core = None
-    for kind, h, payload in read_records(path, warn=warn):
+    source = mcap_records(path, warn=warn) if is_mcap(path) else read_records(path, warn=warn)
+    for kind, h, payload in source:
         if kind == "M":
             if core is not None:
                 raise RecordError(f"{path}: a second meta record")
@@ -69,6 +73,9 @@ def core_events(path, mode: str | None = None, warn=None):
         elif kind == "T":
             core.add_twist(Twist(h["time_us"], h["v_body"], h["w_body"], h["source"]))
         elif kind == "F":
+            if isinstance(payload, np.ndarray):  # MCAP: decoded already
+                yield core, kind, h, payload
+                continue
             img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_GRAYSCALE)
             if img is None:
                 raise RecordError(f"{path}: frame {h['seq']} does not decode")
@@ -119,7 +126,7 @@ def replay(path, mode: str | None = None, on_result=None, warn=None) -> dict:
 
 
 def configure(parser) -> None:
-    parser.add_argument("file", help="recording (.tnrec) written by tagnav record or service.record")
+    parser.add_argument("file", help="recording (.mcap or .tnrec) written by tagnav record or service.record")
     parser.add_argument("--mode", choices=["tie", "ekf", "schmidt", "augmented"], default=None, help="replay with another filter than the live one")
     parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
 

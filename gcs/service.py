@@ -55,10 +55,11 @@ class Service:
                                   mount_sigma=(cfg.camera.mount_sigma_m, cfg.camera.mount_sigma_deg))
         self.core.state = WAITING
         if recorder is None and cfg.service.record:
-            from gcs.record import Recorder
+            from gcs.record import open_recorder, recorder_video
 
-            recorder = Recorder(cfg.resolve(cfg.service.record), cfg)
+            recorder = open_recorder(cfg.resolve(cfg.service.record), cfg, video=recorder_video(cfg.video.source))
         self.recorder = recorder
+        self._last_record_status = 0.0
         self.audit = None
         self._audit_q: queue.Queue | None = None
         if cfg.audit.enabled:
@@ -126,7 +127,9 @@ class Service:
         if c.bus.enabled:
             self._start_bus()
         self.video = VideoSource(c.video.source, timestamps=c.video.timestamps, latency_ms=c.video.latency_ms,
-                                 clock=self.link, max_image_pixels=c.video.max_image_pixels, **self._video_bus())
+                                 clock=self.link, max_image_pixels=c.video.max_image_pixels,
+                                 on_access_unit=getattr(self.recorder, "access_unit", None),  # MCAP keeps the H.264
+                                 **self._video_bus())
         self.video.start()
         self._thread = threading.Thread(target=self._loop, name="tagnav-estimator", daemon=True)
         self._thread.start()
@@ -256,8 +259,10 @@ class Service:
         self._on_events(res.events)
         if self.core.frame_size_error and self.core.frame_size_error not in self.errors:
             self._error(f"video: {self.core.frame_size_error}")
-        if self.recorder is not None and res.estimate is not None:
-            self.recorder.estimate(res.seq, res.estimate)
+        if self.recorder is not None:
+            if res.estimate is not None:
+                self.recorder.estimate(res.seq, res.estimate)
+            self.recorder.detections(res)
         self._send(res, t_taken, arrival=frame.arrival_time)
         if self._audit_q is not None and res.state in (TRACKING, COASTING):
             try:  # stale telemetry: the twists are not the motion, so the audit starts a new window
@@ -377,6 +382,9 @@ class Service:
             self._last_status = now
             self._state_published = self.core.state
             self._publish("status", self.status())
+        if self.recorder is not None and now - self._last_record_status >= 1.0:
+            self._last_record_status = now
+            self.recorder.status(self.status())
 
     def _on_events(self, events) -> None:
         for ev in events:

@@ -57,6 +57,7 @@ class VideoSource:
         max_jump_s: float = 2.0,
         future_ms: float = 50.0,
         max_image_pixels: int = MAX_IMAGE_PIXELS,
+        on_access_unit: Callable[[bytes, int | None, int | None, list, int], None] | None = None,
     ):
         if timestamps not in TIMESTAMPS:
             raise ValueError(f"VideoSource timestamps={timestamps!r}: expected one of {', '.join(TIMESTAMPS)}")
@@ -67,6 +68,10 @@ class VideoSource:
         self.clock = clock
         self._to_vehicle = vehicle_clock(clock)
         self.on_frame = on_frame
+        # udp:// and rtp:// only: every H.264 access unit fed to the decoder, as
+        # (annex_b_bytes, wire_pts, capture_time_us, seqs of the frames it yielded, decoder epoch),
+        # so that a recording can re-decode exactly the frames the service saw (gcs/mcap_record.py)
+        self.on_access_unit = on_access_unit
         self.max_age_ms = float(max_age_ms)
         self.stall_timeout = float(stall_timeout)
         self.realtime = realtime
@@ -274,7 +279,7 @@ class VideoSource:
         pin = StreamPin(self.kind, self.payload_type, relock_s=self.relock_s)
         diag = Diagnosis(self.kind, self.payload_type)
         demux, tracker = self._new_stream()
-        decoder = _make_decoder(av)
+        decoder, epoch = _make_decoder(av), 0
         need_idr = True
         bad_since: float | None = None  # first datagram since the last decoded frame
         decode_errors, skipped, fed = 0, 0, 0
@@ -305,6 +310,7 @@ class VideoSource:
                     demux, tracker = self._new_stream()
                     self._mapper.reset()
                     decoder, need_idr = _make_decoder(av), True
+                    epoch += 1
                     foreign_logged = False
                     self._count("relocks")
                 if not datagrams and not foreign_logged and pin.pinned is not None:
@@ -342,12 +348,14 @@ class VideoSource:
                     packet = av.Packet(au.data)
                     packet.pts = au.pts
                     fed += 1
+                    seq0 = self._seq
                     frames = decoder.decode(packet)
                 except av.FFmpegError as exc:
                     self.last_error = f"decode: {exc}"
                     self._count("corrupt")
                     decode_errors += 1
                     need_idr = True
+                    self._access_unit(au, seq0, epoch)
                     continue
                 for frame in frames:
                     self._count("decoded")
@@ -380,6 +388,20 @@ class VideoSource:
                                         "for %d frames (pts_reanchors)", self.uri, tracker.last_jump_s,
                                         tracker.confirm_frames)
                         tracker.commit()
+                self._access_unit(au, seq0, epoch)
+
+    def _access_unit(self, au, seq0: int, epoch: int) -> None:
+        """``on_access_unit`` for an AU the decoder was fed; its frames are seq0 .. the newest
+        (only this thread hands out seqs)."""
+        if self.on_access_unit is None:
+            return
+        seqs = list(range(seq0, self._seq))
+        capture = self._slot.capture_time_us if seqs and self._slot is not None else None
+        try:
+            self.on_access_unit(bytes(au.data), au.pts, capture, seqs, epoch)
+        except Exception as exc:  # a consumer bug must not kill the video thread
+            self.last_error = f"on_access_unit: {exc!r}"
+            self._count("callback_errors")
 
     def _run_av(self) -> None:
         import av

@@ -1,0 +1,562 @@
+"""Flight recordings as MCAP: the estimation core's inputs and the live outputs, viewable in
+Foxglove and replayable exactly (``service.record = "flight.mcap"``, ``tagnav replay``).
+
+Channels (JSON message encoding, JSON-schema schemas; the ``foxglove.*`` ones are Foxglove's
+well-known schemas, docs.foxglove.dev "Message schemas"):
+
+| topic | schema | what |
+|---|---|---|
+| ``/camera/h264`` | ``foxglove.CompressedVideo`` | every H.264 access unit the service's decoder was fed (Annex B, format ``h264``) |
+| ``/tagnav/video/au`` | ``tagnav.AccessUnit`` | per access unit: its index, the decoder epoch and the seqs of the frames it yielded |
+| ``/camera/image`` | ``foxglove.CompressedImage`` | a processed frame as PNG, for sources that are not H.264 over UDP/RTP |
+| ``/camera/annotations`` | ``foxglove.ImageAnnotations`` | the detected tags of each processed frame (used: green, else red) |
+| ``/tagnav/pose`` | ``foxglove.PoseInFrame`` | each estimate sent, in frame ``ned`` |
+| ``/tagnav/estimate`` | ``tagnav.Estimate`` | the same with its 6x6 covariance and reset counter (the replay's reference) |
+| ``/tagnav/twist`` ``/tagnav/frame`` ``/tagnav/coast`` | ``tagnav.Twist`` ``tagnav.Frame`` ``tagnav.Coast`` | the core's inputs |
+| ``/tagnav/status`` | ``tagnav.Status`` | the service status, 1 Hz |
+
+The metadata record ``tagnav.meta`` carries the config (JSON) and the calibration and map
+texts, also attached as files for a viewer. Messages are written in the order the core saw
+them (log times strictly increasing); the replay reads the core's channels in file order
+and decodes the video channel alongside with a decoder made as the live one
+(``link.video.source._make_decoder``), so it feeds the core the very pixels it had live.
+
+A recording is input from outside: :func:`iter_messages` bounds every record before reading
+it, checks chunk sizes before decompressing, checks every channel's schema and every message
+against what TagNav writes, and a file cut short ends after its last complete record with a
+warning. Nothing in a file is used as a path.
+"""
+from __future__ import annotations
+
+import base64
+import io
+import json
+import logging
+import queue
+import struct
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gcs.record import MAX_FRAME_PAYLOAD, MAX_HEADER, MAX_META_HEADER, META_FILES, RecordError, check_record
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+PROFILE = ""          # no ROS profile: plain JSON channels
+META_NAME = "tagnav.meta"
+
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0},
+                                          "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+_VEC2 = {"type": "object", "properties": {k: {"type": "number"} for k in "xy"}}
+_COLOR = {"type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
+_NUMS = {"type": "array", "items": {"type": "number"}}
+
+SCHEMAS = {
+    "foxglove.CompressedVideo": {"type": "object", "properties": {
+        "timestamp": _TIME, "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"}, "format": {"type": "string"}}},
+    "foxglove.CompressedImage": {"type": "object", "properties": {
+        "timestamp": _TIME, "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"}, "format": {"type": "string"}}},
+    "foxglove.PoseInFrame": {"type": "object", "properties": {
+        "timestamp": _TIME, "frame_id": {"type": "string"},
+        "pose": {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}}},
+    "foxglove.ImageAnnotations": {"type": "object", "properties": {
+        "circles": {"type": "array", "items": {"type": "object"}},
+        "points": {"type": "array", "items": {"type": "object", "properties": {
+            "timestamp": _TIME, "type": {"type": "integer"}, "points": {"type": "array", "items": _VEC2},
+            "outline_color": _COLOR, "outline_colors": {"type": "array", "items": _COLOR},
+            "fill_color": _COLOR, "thickness": {"type": "number"}}}},
+        "texts": {"type": "array", "items": {"type": "object", "properties": {
+            "timestamp": _TIME, "position": _VEC2, "text": {"type": "string"}, "font_size": {"type": "number"},
+            "text_color": _COLOR, "background_color": _COLOR}}}}},
+    "tagnav.AccessUnit": {"type": "object", "properties": {
+        "index": {"type": "integer"}, "epoch": {"type": "integer"}, "pts": {"type": ["integer", "null"]},
+        "seqs": {"type": "array", "items": {"type": "integer"}}}},
+    "tagnav.Twist": {"type": "object", "properties": {
+        "time_us": {"type": "integer"}, "v_body": _NUMS, "w_body": _NUMS, "source": {"type": "string"}}},
+    "tagnav.Frame": {"type": "object", "properties": {
+        "seq": {"type": "integer"}, "capture_time_us": {"type": "integer"},
+        "video": {"type": "string", "enum": ["h264", "png"]}}},
+    "tagnav.Coast": {"type": "object", "properties": {"time_us": {"type": "integer"}}},
+    "tagnav.Estimate": {"type": "object", "properties": {
+        "seq": {"type": "integer"}, "time_us": {"type": "integer"}, "position_ned": _NUMS, "rpy": _NUMS,
+        "covariance": {"type": "array", "items": _NUMS}, "reset_counter": {"type": "integer"}}},
+    "tagnav.Status": {"type": "object", "description": "the service status (docs/service.md)"},
+}
+
+TOPICS = {
+    "/camera/h264": "foxglove.CompressedVideo",
+    "/tagnav/video/au": "tagnav.AccessUnit",
+    "/camera/image": "foxglove.CompressedImage",
+    "/camera/annotations": "foxglove.ImageAnnotations",
+    "/tagnav/pose": "foxglove.PoseInFrame",
+    "/tagnav/estimate": "tagnav.Estimate",
+    "/tagnav/twist": "tagnav.Twist",
+    "/tagnav/frame": "tagnav.Frame",
+    "/tagnav/coast": "tagnav.Coast",
+    "/tagnav/status": "tagnav.Status",
+}
+# the core's channels, with the .tnrec record kind whose checks (gcs.record.check_record) they share
+CORE_TOPICS = {"/tagnav/twist": b"T", "/tagnav/frame": b"F", "/tagnav/coast": b"C", "/tagnav/estimate": b"E"}
+VIDEO_TOPICS = ("/camera/h264", "/tagnav/video/au")
+
+# bounds on what a file may make the reader allocate
+MAX_RECORD = MAX_FRAME_PAYLOAD + (1 << 20)      # one record (a chunk, an attachment, the metadata)
+MAX_CHUNK_UNCOMPRESSED = 128 << 20
+MAX_MESSAGE = 2 * MAX_FRAME_PAYLOAD              # base64 of a PNG or an access unit, plus JSON
+MAX_CHANNELS = 256
+
+
+def _stamp(us: int | None, fallback_ns: int) -> dict:
+    ns = fallback_ns if us is None else int(us) * 1000
+    ns = max(ns, 0)
+    return dict(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+
+def _quat_from_rpy(rpy) -> dict:
+    """ZYX Euler angles (the MAVLink attitude convention) as a unit quaternion."""
+    r, p, y = (float(a) / 2 for a in rpy)
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return dict(w=cr * cp * cy + sr * sp * sy, x=sr * cp * cy - cr * sp * sy,
+                y=cr * sp * cy + sr * cp * sy, z=cr * cp * sy - sr * sp * cy)
+
+
+class McapRecorder:
+    """The MCAP twin of ``gcs.record.Recorder`` (same calls, in the same places of the
+    service), plus ``access_unit`` (the video source's hook), ``detections`` and ``status``.
+
+    video: ``"h264"`` when the service's video source hands over its access units
+    (``on_access_unit``), else ``"png"``: each processed frame is stored as a PNG image.
+    All encoding and writing happens in the recorder's own thread, in call order."""
+
+    def __init__(self, path, cfg, video: str = "h264"):
+        from mcap.writer import CompressionType, Writer
+
+        if video not in ("h264", "png"):
+            raise ValueError(f"McapRecorder video={video!r}: expected 'h264' or 'png'")
+        self.path = Path(path)
+        self.video = video
+        files = {}
+        for section, key in (("camera", "calibration"), ("map", "file")):
+            p = cfg.resolve(getattr(getattr(cfg, section), key))
+            files[f"{section}.{key}"] = dict(path=str(p), text=Path(p).read_text())
+        self._meta = {"config": json.dumps(cfg.as_dict())}
+        for k, f in files.items():
+            self._meta[f"{k}.path"] = f["path"]
+            self._meta[f"{k}.text"] = f["text"]
+        if sum(len(v.encode()) for v in self._meta.values()) > MAX_META_HEADER:
+            raise RecordError(f"{self.path}: the calibration and map texts exceed {MAX_META_HEADER} bytes; "
+                              "a recording cannot hold them")
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f, compression=CompressionType.ZSTD)
+        self._w.start(profile=PROFILE, library="tagnav")
+        self._channels = {}
+        for topic, schema in TOPICS.items():
+            sid = self._w.register_schema(schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode())
+            self._channels[topic] = self._w.register_channel(topic, "json", sid)
+        # metadata and attachments first: the replay needs the meta before any message
+        self._w.add_metadata(META_NAME, self._meta)
+        now = time.time_ns()
+        for k, f in files.items():
+            self._w.add_attachment(now, now, f"{k}{Path(f['path']).suffix}", "text/plain", f["text"].encode())
+        self._lock = threading.Lock()
+        self._last_ns = 0
+        self._seq = 0
+        self._au_index = 0
+        self.frames = 0
+        self.errors = 0
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._writer, name="tagnav-mcap-recorder", daemon=True)
+        self._thread.start()
+
+    # -- calls from the service's threads: stamp and queue ------------------------------------
+    def _put(self, topic: str, msg, png=None) -> None:
+        with self._lock:  # log times strictly increasing in queue order, across threads
+            ns = max(time.time_ns(), self._last_ns + 1)
+            self._last_ns = ns
+            self._q.put((topic, msg, ns, png))
+
+    def access_unit(self, data: bytes, pts, capture_time_us, seqs, epoch: int) -> None:
+        """``link.video.VideoSource(on_access_unit=...)``: one AU fed to the live decoder."""
+        if self.video != "h264":
+            return
+        with self._lock:
+            index = self._au_index
+            self._au_index += 1
+        self._put("/camera/h264", dict(capture_time_us=capture_time_us, data=bytes(data)))
+        self._put("/tagnav/video/au", dict(index=index, epoch=int(epoch), pts=None if pts is None else int(pts),
+                                           seqs=[int(s) for s in seqs]))
+
+    def twist(self, tw) -> None:
+        self._put("/tagnav/twist", dict(time_us=int(tw.time_us), v_body=tw.v_body.tolist(),
+                                        w_body=tw.w_body.tolist(), source=tw.source))
+
+    def frame(self, frame) -> None:
+        self.frames += 1
+        h = dict(seq=int(frame.seq), capture_time_us=int(frame.capture_time_us), video=self.video)
+        if self.video == "png":  # the image just before its frame record: the replay pairs them
+            self._put("/camera/image", dict(capture_time_us=h["capture_time_us"]), png=frame.image)
+        self._put("/tagnav/frame", h)
+
+    def coast(self, time_us: int) -> None:
+        self._put("/tagnav/coast", dict(time_us=int(time_us)))
+
+    def estimate(self, seq: int, est) -> None:
+        e = dict(seq=int(seq), time_us=int(est.time_us), position_ned=np.asarray(est.position_ned).tolist(),
+                 rpy=np.asarray(est.rpy).tolist(), covariance=np.asarray(est.covariance).tolist(),
+                 reset_counter=int(est.reset_counter))
+        self._put("/tagnav/estimate", e)
+        pos = e["position_ned"]
+        self._put("/tagnav/pose", dict(timestamp=_stamp(e["time_us"], 0), frame_id="ned", pose=dict(
+            position=dict(x=pos[0], y=pos[1], z=pos[2]), orientation=_quat_from_rpy(e["rpy"]))))
+
+    def detections(self, res) -> None:
+        """The tags detected in a processed frame, as image annotations on the video."""
+        if res.seq < 0:
+            return
+        ts = _stamp(res.capture_time_us, 0)
+        green, red = dict(r=0.1, g=0.9, b=0.2, a=1.0), dict(r=0.95, g=0.2, b=0.1, a=1.0)
+        points, texts = [], []
+        for d in res.detections:
+            c = d["corners"]
+            col = green if d.get("used") else red
+            points.append(dict(timestamp=ts, type=2, points=[dict(x=float(x), y=float(y)) for x, y in c],
+                               outline_color=col, outline_colors=[], fill_color=dict(r=0, g=0, b=0, a=0),
+                               thickness=2.0))
+            texts.append(dict(timestamp=ts, position=dict(x=float(c[0][0]), y=float(c[0][1]) - 4.0),
+                              text=f"tag {d['id']}", font_size=14.0, text_color=col,
+                              background_color=dict(r=0, g=0, b=0, a=0.5)))
+        self._put("/camera/annotations", dict(circles=[], points=points, texts=texts))
+
+    def status(self, status: dict) -> None:
+        self._put("/tagnav/status", status)
+
+    # -- the writer thread ----------------------------------------------------------------
+    def _writer(self) -> None:
+        import cv2
+
+        while True:
+            item = self._q.get()
+            if item is None:
+                return
+            topic, msg, ns, png = item
+            try:
+                if topic in ("/camera/h264", "/camera/image"):
+                    if png is not None:
+                        ok, buf = cv2.imencode(".png", png, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                        if not ok:
+                            raise ValueError("PNG encoding failed")
+                        data, fmt = buf.tobytes(), "png"
+                    else:
+                        data, fmt = msg["data"], "h264"
+                    msg = dict(timestamp=_stamp(msg["capture_time_us"], ns), frame_id="camera",
+                               data=base64.b64encode(data).decode("ascii"), format=fmt)
+                raw = json.dumps(msg, default=str, allow_nan=False).encode()
+            except (ValueError, TypeError):
+                self.errors += 1   # e.g. a non-finite number in a status: that message only
+                continue
+            self._seq += 1
+            self._w.add_message(self._channels[topic], log_time=ns, publish_time=ns, data=raw, sequence=self._seq)
+
+    def close(self, timeout: float = 10.0) -> None:
+        with self._lock:
+            if self._f.closed:
+                return
+            self._q.put(None)
+        self._thread.join(timeout)
+        self._w.finish()
+        self._f.close()
+
+
+# ---------------------------------------------------------------------------- reading
+
+
+def is_mcap(path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+
+
+def iter_messages(path, topics=None, warn=None):
+    """Yield ``(topic, message, log_time_ns)`` in file order, ``message`` the parsed JSON,
+    from an MCAP recording TagNav wrote; ``("meta", meta, 0)`` first, the meta in the shape
+    of a ``.tnrec`` meta record (checked by ``gcs.record.check_record``).
+
+    Every record length is bounded before it is read and every chunk's size before it is
+    decompressed; channels must carry TagNav's topics with their schemas. A file that ends
+    inside a record ends the stream after the last complete one, with one ``warn(msg)``.
+    Anything else malformed raises RecordError naming the file, the byte offset and what."""
+    import zstandard
+    from mcap import records as R
+    from mcap.data_stream import ReadDataStream
+    from mcap.exceptions import McapError
+    from mcap.stream_reader import CRCValidationError, breakup_chunk
+
+    path = Path(path)
+    warn = warn or logging.getLogger("tagnav.record").warning
+    size = path.stat().st_size
+    parsers = {0x01: R.Header, 0x02: R.Footer, 0x03: R.Schema, 0x04: R.Channel, 0x05: R.Message,
+               0x06: R.Chunk, 0x09: R.Attachment, 0x0C: R.Metadata, 0x0F: R.DataEnd}
+    schemas: dict[int, object] = {}
+    channels: dict[int, str] = {}
+    meta_seen = False
+    with open(path, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise RecordError(f"{path}: not an MCAP file (bad magic)")
+        offset = len(MCAP_MAGIC)
+
+        def fail(msg: str):
+            raise RecordError(f"{path}: MCAP record at byte {offset}: {msg}") from None
+
+        def message(rec):
+            nonlocal meta_seen
+            topic = channels.get(rec.channel_id)
+            if topic is None:
+                fail(f"message on channel {rec.channel_id}, which no channel record declared")
+            if not meta_seen:
+                fail(f"message on {topic} before the {META_NAME} metadata record")
+            if topics is not None and topic not in topics:
+                return None
+            if len(rec.data) > MAX_MESSAGE:
+                fail(f"{topic}: message of {len(rec.data)} bytes; at most {MAX_MESSAGE} allowed")
+            try:
+                msg = json.loads(rec.data.decode("utf-8"), parse_constant=_reject_constant)
+            except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+                fail(f"{topic}: message is not valid JSON ({exc})")
+            problem = check_message(topic, msg)
+            if problem:
+                fail(f"{topic}: {problem}")
+            return topic, msg, int(rec.log_time)
+
+        def parse(records):
+            nonlocal meta_seen
+            for rec in records:
+                if isinstance(rec, R.Schema):
+                    if rec.name not in SCHEMAS or rec.encoding != "jsonschema":
+                        fail(f"schema {rec.name!r} ({rec.encoding!r}): not one TagNav writes")
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, R.Channel):
+                    want = TOPICS.get(rec.topic)
+                    if want is None or schemas.get(rec.schema_id) != want or rec.message_encoding != "json":
+                        fail(f"channel {rec.topic!r} (schema {schemas.get(rec.schema_id)!r}, "
+                             f"{rec.message_encoding!r}): expected one of TagNav's topics with its JSON schema")
+                    if len(channels) >= MAX_CHANNELS and rec.id not in channels:
+                        fail(f"more than {MAX_CHANNELS} channels")
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, R.Metadata) and rec.name == META_NAME:
+                    if meta_seen:
+                        fail(f"a second {META_NAME} metadata record")
+                    meta = meta_from_metadata(rec.metadata, fail)
+                    meta_seen = True
+                    yield "meta", meta, 0
+                elif isinstance(rec, R.Message):
+                    out = message(rec)
+                    if out is not None:
+                        yield out
+
+        while True:
+            head = f.read(9)
+            if not head:
+                return warn(f"{path}: ends at byte {offset} without an MCAP footer: "
+                            "the recording ends after the last complete record")
+            if len(head) < 9:
+                return _truncated(warn, path, offset, "record header")
+            op, length = struct.unpack("<BQ", head)
+            if length > MAX_RECORD:
+                fail(f"record (opcode 0x{op:02x}) of {length} bytes; at most {MAX_RECORD} allowed")
+            if length > size - offset - 9:
+                return _truncated(warn, path, offset, f"record (opcode 0x{op:02x})")
+            body = f.read(length)
+            cls = parsers.get(op)
+            try:
+                if cls is R.Footer:
+                    return
+                if cls is None:     # indexes, statistics, summary offsets: not needed in file order
+                    recs = []
+                else:
+                    stream = ReadDataStream(io.BytesIO(body))
+                    rec = cls.read(stream, length) if cls is R.Message else cls.read(stream)
+                    if isinstance(rec, R.Chunk):
+                        if rec.compression not in ("", "zstd"):
+                            fail(f"chunk compression {rec.compression!r}; expected zstd or none")
+                        if rec.uncompressed_size > MAX_CHUNK_UNCOMPRESSED:
+                            fail(f"chunk of {rec.uncompressed_size} bytes uncompressed; "
+                                 f"at most {MAX_CHUNK_UNCOMPRESSED} allowed")
+                        recs = breakup_chunk(rec, validate_crc=True)
+                    else:
+                        recs = [rec]
+                yield from parse(recs)
+            except (McapError, CRCValidationError, struct.error, UnicodeDecodeError, zstandard.ZstdError,
+                    ValueError, KeyError, IndexError) as exc:
+                if isinstance(exc, RecordError):
+                    raise
+                fail(f"malformed (opcode 0x{op:02x}): {type(exc).__name__}: {exc}")
+            offset += 9 + length
+
+
+def _truncated(warn, path, offset: int, what: str) -> None:
+    warn(f"{path}: truncated at byte {offset} (inside a {what}): "
+         "the recording ends after the last complete record")
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a number JSON allows")
+
+
+def meta_from_metadata(md: dict, fail) -> dict:
+    """The ``.tnrec``-shaped meta (config, files) from the ``tagnav.meta`` metadata, checked."""
+    if sum(len(k) + len(v) for k, v in md.items()) > MAX_META_HEADER:
+        fail(f"{META_NAME}: more than {MAX_META_HEADER} bytes")
+    try:
+        config = json.loads(md.get("config", ""), parse_constant=_reject_constant)
+    except (ValueError, RecursionError) as exc:
+        fail(f"{META_NAME}: config is not valid JSON ({exc})")
+    files = {}
+    for k in META_FILES:
+        if not (isinstance(md.get(f"{k}.path"), str) and isinstance(md.get(f"{k}.text"), str)):
+            fail(f"{META_NAME}: expected the keys {k}.path and {k}.text")
+        files[k] = dict(path=md[f"{k}.path"], text=md[f"{k}.text"])
+    meta = dict(config=config, files=files)
+    problem = check_record(b"M", meta, b"")
+    if problem:
+        fail(f"{META_NAME}: {problem}")
+    return meta
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and -(1 << 63) <= v < (1 << 63)
+
+
+def check_message(topic: str, msg) -> str | None:
+    """What is wrong with a message TagNav reads back (None: nothing)."""
+    if not isinstance(msg, dict):
+        return f"message is a JSON {type(msg).__name__}, expected an object"
+    kind = CORE_TOPICS.get(topic)
+    if kind is not None:
+        if kind == b"F" and msg.get("video") not in ("h264", "png"):
+            return f"video: got {msg.get('video')!r}, expected 'h264' or 'png'"
+        return check_record(kind, msg, None)
+    if topic in ("/camera/h264", "/camera/image"):
+        if not isinstance(msg.get("data"), str) or not isinstance(msg.get("format"), str):
+            return "expected string 'data' (base64) and 'format'"
+        want = "h264" if topic == "/camera/h264" else "png"
+        if msg["format"] != want:
+            return f"format: got {msg['format']!r}, expected {want!r}"
+    elif topic == "/tagnav/video/au":
+        seqs = msg.get("seqs")
+        if not (_is_int(msg.get("index")) and _is_int(msg.get("epoch"))):
+            return "expected integer 'index' and 'epoch'"
+        if not (isinstance(seqs, list) and len(seqs) <= 64 and all(_is_int(s) for s in seqs)):
+            return f"seqs: got {seqs!r}, expected a list of at most 64 integers"
+    return None
+
+
+def _decode_b64(s: str, what: str, limit: int) -> bytes:
+    if len(s) > limit * 4 // 3 + 4:
+        raise RecordError(f"{what}: more than {limit} bytes")
+    try:
+        return base64.b64decode(s, validate=True)
+    except ValueError as exc:
+        raise RecordError(f"{what}: data is not base64 ({exc})") from None
+
+
+def video_frames(path, warn=None):
+    """Yield ``(seq, grey image)`` for the frames of the recorded H.264, decoded in order with
+    a decoder made as the live one, so the pixels are those the service processed."""
+    import av
+
+    from estimator.camera import MAX_IMAGE_SIDE
+    from link.video.source import _make_decoder
+
+    decoder, epoch, pending, n = None, None, None, 0
+    for topic, msg, _ in iter_messages(path, topics=VIDEO_TOPICS, warn=warn or (lambda m: None)):
+        if topic == "/camera/h264":
+            pending = _decode_b64(msg["data"], f"{path}: /camera/h264 message {n}", MAX_FRAME_PAYLOAD)
+            continue
+        if topic != "/tagnav/video/au":
+            continue
+        if pending is None:
+            raise RecordError(f"{path}: /tagnav/video/au {msg['index']} without its /camera/h264 message")
+        if decoder is None or msg["epoch"] != epoch:
+            decoder, epoch = _make_decoder(av), msg["epoch"]
+        packet = av.Packet(pending)
+        packet.pts = msg["pts"]
+        pending, n = None, n + 1
+        try:
+            frames = decoder.decode(packet)
+        except av.FFmpegError:
+            frames = []       # as live: an AU that does not decode yields nothing
+        if msg["seqs"] and len(frames) < len(msg["seqs"]):
+            raise RecordError(f"{path}: access unit {msg['index']} decodes to {len(frames)} frame(s); "
+                              f"the live decoder yielded {len(msg['seqs'])} (seqs {msg['seqs']})")
+        # frames beyond the seqs were refused live (late, stamps): decoded, not handed out
+        for seq, fr in zip(msg["seqs"], frames[len(frames) - len(msg["seqs"]):] if msg["seqs"] else []):
+            if not (0 < fr.width <= MAX_IMAGE_SIDE and 0 < fr.height <= MAX_IMAGE_SIDE):
+                raise RecordError(f"{path}: frame {seq}: {fr.width} x {fr.height} pixels; expected each side "
+                                  f"in [1, {MAX_IMAGE_SIDE}]")
+            yield seq, fr.to_ndarray(format="gray")
+
+
+def records(path, warn=None):
+    """Yield ``(kind, header, image)`` like ``gcs.record.read_records`` (kinds M, T, F, C, E;
+    image: the decoded grey frame of an F record, else None)."""
+    import cv2
+
+    frames = None
+    png = None
+    for topic, msg, _ in iter_messages(path, topics=set(CORE_TOPICS) | {"/camera/image"}, warn=warn):
+        if topic == "meta":
+            yield "M", msg, None
+        elif topic == "/camera/image":
+            png = _decode_b64(msg["data"], f"{path}: /camera/image", MAX_FRAME_PAYLOAD)
+        elif topic == "/tagnav/frame":
+            seq = msg["seq"]
+            if msg["video"] == "png":
+                img = None if png is None else cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+                png = None
+                if img is None:
+                    raise RecordError(f"{path}: frame {seq}: no PNG image that decodes before it on /camera/image")
+            else:
+                if frames is None:
+                    frames = video_frames(path)
+                img = None
+                for s, im in frames:
+                    if s == seq:
+                        img = im
+                        break
+                    if s > seq:
+                        raise RecordError(f"{path}: frame {seq} is not in the recorded video (next: {s})")
+                if img is None:  # the video ends first: a recording cut short
+                    (warn or logging.getLogger("tagnav.record").warning)(
+                        f"{path}: the recorded video ends before frame {seq}: the replay ends there")
+                    return
+            yield "F", msg, img
+        else:
+            yield CORE_TOPICS[topic].decode(), msg, None
+
+
+def validate(path) -> dict:
+    """Read the whole file with the ``mcap`` package's own reader (the summary section and
+    every message): counts per topic and schema; McapError/RecordError if it is not sound."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        if summary is None:
+            raise RecordError(f"{path}: no MCAP summary section")
+        counts: dict[str, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema is None or TOPICS.get(channel.topic) != schema.name or channel.message_encoding != "json":
+                raise RecordError(f"{path}: channel {channel.topic!r} with schema "
+                                  f"{getattr(schema, 'name', None)!r}: not TagNav's")
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+        stats = summary.statistics
+        metadata = [m.name for m in reader.iter_metadata()]
+        attachments = [a.name for a in reader.iter_attachments()]
+    return dict(messages=counts, message_count=stats.message_count if stats else None,
+                channels={c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()},
+                metadata=metadata, attachments=attachments)
