@@ -216,8 +216,9 @@ class TimesyncFilter:
         r = np.asarray(self._rtts, dtype=float) / 1e6
         return float(np.percentile(r, 50)), float(np.percentile(r, 95))
 
-    def update(self, tc1_ns: int, ts1_ns: int, now_ns: int) -> str:
-        """Feed one answered request; returns "ok", "rejected" (round trip), "suspect" or "reset"."""
+    def update(self, tc1_ns: int, ts1_ns: int, now_ns: int, allow_reset: bool = True) -> str:
+        """Feed one answered request; returns "ok", "rejected" (round trip), "suspect" or "reset"
+        (only with ``allow_reset``; otherwise suspects stay suspects)."""
         rtt = int(now_ns) - int(ts1_ns)
         if rtt < 0:
             return "rejected"
@@ -233,7 +234,8 @@ class TimesyncFilter:
             if abs(dev) > bound:
                 self._suspects.append(sample)
                 del self._suspects[:-TIMESYNC_JUMP_SAMPLES]
-                if len(self._suspects) < TIMESYNC_JUMP_SAMPLES or not self._agree(self._suspects):
+                if (len(self._suspects) < TIMESYNC_JUMP_SAMPLES or not self._agree(self._suspects)
+                        or not allow_reset):
                     return "suspect"
                 fresh = list(self._suspects)
                 self.reset()
@@ -256,8 +258,9 @@ class TimesyncFilter:
         return lo <= hi + TIMESYNC_JUMP_MARGIN_NS
 
     def _fit(self) -> None:
-        """The lower-delay half of the window: their mean offset, or once they span 30 s a line
-        through them (offset at the newest sample and drift, bounded to 500 ppm).
+        """The lower-delay half of the window (and none slower than twice the best round trip):
+        their mean offset, or once they span 30 s a line through them (offset at the newest
+        sample and drift, bounded to 500 ppm).
 
         Why half and not NTP's single best sample: with symmetric jitter the error (up - down) / 2
         does not depend on the round trip up + down, so averaging many samples is what helps;
@@ -265,7 +268,14 @@ class TimesyncFilter:
         """
         allv = list(self._samples)
         self._t_ref = allv[-1][0]
-        sel = sorted(allv, key=lambda x: x[2])[:max(3, (len(allv) + 1) // 2)]
+        by_rtt = sorted(allv, key=lambda x: x[2])
+        # at most twice the best round trip (+2 ms): with a few fast samples among slow ones
+        # (a busy peer answering late) only the fast ones count, so the error stays within
+        # about the best round trip whatever the rest do
+        limit = min(by_rtt[(len(by_rtt) - 1) // 2][2], 2 * by_rtt[0][2] + 2_000_000)
+        sel = [x for x in by_rtt if x[2] <= limit]
+        if len(sel) < 3:
+            sel = by_rtt[:3]
         t = np.array([x[0] for x in sel], dtype=float) - self._t_ref
         th = np.array([x[1] for x in sel], dtype=float)
         if len(sel) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
@@ -383,6 +393,8 @@ class MavlinkLink:
         self._sig_reason: str | None = None
         self._timesync = TimesyncFilter(max_rtt_ns=int(timesync_max_rtt_ms * 1e6))
         self._pending_ts: dict[int, None] = {}   # ts1 of outstanding TIMESYNC requests (insertion order)
+        self._answered: dict[int, tuple[float, int]] = {}   # ts1 -> (offset sample, rtt) of answered ones
+        self._ts_conflict_until = 0.0
         self._ts_fast_until = 0.0
         self.clock_epoch = 0
         self.last_clock_reset: str | None = None
@@ -985,12 +997,30 @@ class MavlinkLink:
             if v_ns is not None:
                 self._send(self._conn.mav.timesync_send, int(v_ns), m.ts1)
             return
-        ts1 = int(m.ts1)
-        if ts1 not in self._pending_ts:   # an answer to nothing we asked (or asked twice)
+        ts1, tc1 = int(m.ts1), int(m.tc1)
+        theta, rtt = tc1 - (ts1 + now) / 2.0, now - ts1
+        if ts1 in self._pending_ts:
+            del self._pending_ts[ts1]
+            self._answered[ts1] = (theta, rtt)
+            while len(self._answered) > TIMESYNC_PENDING:
+                del self._answered[next(iter(self._answered))]
+        elif ts1 in self._answered:
+            # A second answer to one request: behind a MAVLink router two systems with the
+            # vehicle's ids may both answer. Two clocks: say so, and let no answer reset the
+            # clock for a while (the filter keeps the clock it has; the streams still see a reboot).
+            self._count("timesync_duplicates")
+            theta0, rtt0 = self._answered[ts1]
+            if abs(theta - theta0) > (rtt + rtt0) / 2.0 + TIMESYNC_JUMP_MARGIN_NS:
+                self._count("timesync_conflicts")
+                self._ts_conflict_until = time.monotonic() + 10.0
+                self._once("ts_conflict", f"two systems answer TIMESYNC as the vehicle, clocks "
+                                          f"{(theta - theta0) / 1e9:+.3f} s apart (a second autopilot or a "
+                                          "spoofer on the vehicle's address); no TIMESYNC clock reset for 10 s")
+        else:   # an answer to nothing we asked
             self._count("timesync_unsolicited")
             return
-        del self._pending_ts[ts1]
-        r = self._timesync.update(int(m.tc1), ts1, now)
+        allow_reset = time.monotonic() >= self._ts_conflict_until
+        r = self._timesync.update(tc1, ts1, now, allow_reset=allow_reset)
         if r == "rejected":
             self._count("timesync_rejected")
             return
@@ -1014,6 +1044,7 @@ class MavlinkLink:
         if not keep_timesync:
             self._timesync.reset()
         self._pending_ts.clear()          # answers in flight are on the old clock
+        self._answered.clear()
         self._ts_fast_until = time.monotonic() + 2.0
         self._stream_last.clear()
         self._stream_back.clear()

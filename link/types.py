@@ -165,6 +165,8 @@ class LinkCounters:
     timesync_rejected: int = 0     # round trip above the limit
     timesync_suspect: int = 0      # outside its error bound around the estimate
     timesync_unsolicited: int = 0  # an answer to no request of ours
+    timesync_duplicates: int = 0   # a second answer to one request (a router with two answerers)
+    timesync_conflicts: int = 0    # ... on another clock: two systems claim to be the vehicle
     timesync_resets: int = 0       # vehicle clock resets (jumps, reboots): see clock_epoch
     rate_requests_acked: int = 0
     rate_requests_failed: int = 0

@@ -367,3 +367,33 @@ def test_vehicle_address_relearnt_only_after_3s_of_silence():
         moved.close()
         veh.close()
         link.stop()
+
+
+def test_two_clocks_answering_as_the_vehicle_behind_one_address():
+    """Behind a MAVLink router a second autopilot with the vehicle's ids, 100 s ahead, shares the
+    vehicle's address and answers every TIMESYNC request first: the clock stays the vehicle's."""
+    port = free_udp_port()
+    twists, resets = [], []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_twist=twists.append,
+                       on_clock_reset=lambda *a: resets.append(a))
+    link.start()
+    veh = RawVehicle(port)
+    try:
+        veh.heartbeat()
+        assert wait_for(lambda: (veh.pump(0.05), link.timesync_converged)[1], 5.0)
+        for _ in range(60):          # 3 s: the impostor answers first, the vehicle second
+            for m in veh.pump(0.05, answer_timesync=False):
+                if m.get_type() == "TIMESYNC" and m.tc1 == 0:
+                    veh.send(veh.enc.timesync_encode((veh.clock_us() + 100_000_000) * 1000, m.ts1))
+                    veh.send(veh.enc.timesync_encode(veh.clock_us() * 1000, m.ts1))
+            veh.twist(v_ned=(9.0, 0.0, 0.0), t_us=veh.clock_us() + 100_000_000)   # the impostor's
+            veh.twist(v_ned=(1.0, 0.0, 0.0))
+        err_us = abs(link.vehicle_time_us() - veh.clock_us())
+        assert err_us <= link.timesync_uncertainty_us + 2000, err_us     # the vehicle's clock, not +100 s
+        assert resets == [] and link.clock_epoch == 0
+        assert twists and all(abs(t.v_body[0] - 1.0) < 1e-6 for t in twists)
+        c = link.counters()
+        assert c["timesync_conflicts"] >= 3 and c["twists_rejected_future"] >= 30
+    finally:
+        veh.close()
+        link.stop()
