@@ -132,6 +132,13 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "config_file": Opt("path", "", "A Zenoh JSON5 config file that is the whole session configuration (access control, QUIC, ...); the other session keys of this table must then be left unset.", optional=True),
         "publish_detections": Opt("bool", True, "Publish each frame's detections."),
         "publish_telemetry": Opt("bool", True, "Publish the twist inputs (decimated to 10 Hz)."),
+        "ros2": Opt("list[str]", [], "ROS 2 messages published besides the JSON, CDR-encoded (docs/bus.md, \"ROS 2\"): `pose` (`geometry_msgs/msg/PoseWithCovarianceStamped` on `/tagnav/pose`), `odometry` (`nav_msgs/msg/Odometry` on `/tagnav/odom`). Empty: JSON only."),
+        "ros2_keys": Opt("list[str]", ["bridge", "rmw_zenoh"], "Key layouts of the ROS 2 messages: `bridge` (zenoh-bridge-ros2dds: `<ros2_namespace>/tagnav/pose`), `rmw_zenoh` (`<ros2_domain_id>/<ros2_namespace>/tagnav/pose/<type>/<type hash>` with rmw_zenoh's attachment and graph tokens)."),
+        "ros2_namespace": Opt("str", "", "ROS 2 namespace, e.g. `/uav1`: the bridge's `namespace` option (the bridge's ROS nodes see `/tagnav/pose`), and with rmw_zenoh the topic becomes `/uav1/tagnav/pose`.", optional=True),
+        "ros2_domain_id": Opt("int", 0, "`ROS_DOMAIN_ID` of the rmw_zenoh keys.", minimum=0, maximum=232),
+        "ros2_stamp": Opt("choice", "unix", "Clock of the ROS 2 header stamp, always the frame's capture time: `unix` (mapped from the vehicle clock to this host's UNIX time, what ROS tools and tf expect; no message before the clock mapping exists) or `vehicle` (the vehicle's boot clock, as MAVLink `usec`).", ("unix", "vehicle")),
+        "ros2_frame_id": Opt("str", "map", "Header `frame_id`: the ENU frame of the autopilot's local NED (REP 103/105)."),
+        "ros2_child_frame_id": Opt("str", "base_link", "Odometry `child_frame_id`: the body, FLU."),
     },
 }
 
@@ -319,6 +326,21 @@ def _check_bus(bus: dict, source: str, base: Path, check_files: bool) -> None:
         fail("tls_mutual", "mutual TLS needs this session's tls_certificate and tls_private_key")
     if bool(bus.get("user")) != bool(bus.get("password")):
         fail("password" if bus.get("user") else "user", "user and password go together; expected both or neither")
+    from link import ros2
+
+    for key, allowed in (("ros2", ros2.TOPICS), ("ros2_keys", ros2.LAYOUTS)):
+        bad = [v for v in bus.get(key) or [] if v not in allowed]
+        if bad:
+            fail(key, f"unknown {bad[0]!r}; expected some of {', '.join(repr(a) for a in allowed)}")
+    if bus.get("ros2") and not bus.get("ros2_keys"):
+        fail("ros2_keys", "empty while bus.ros2 asks for messages; expected 'bridge' and/or 'rmw_zenoh'")
+    try:
+        ros2.check_namespace(bus.get("ros2_namespace") or "")
+    except ValueError as exc:
+        fail("ros2_namespace", str(exc).split(": ", 1)[1])
+    for key in ("ros2_frame_id", "ros2_child_frame_id"):
+        if not bus.get(key):
+            fail(key, "empty; expected a frame name")
     if bus.get("config_file"):
         set_too = [k for k in ("listen", "connect", "tls_root_ca", "tls_certificate", "user", "users_file", "session_id")
                    if bus.get(k)] + (["mode"] if bus["mode"] != "peer" else []) \

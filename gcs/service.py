@@ -80,6 +80,7 @@ class Service:
         self.link = None
         self.video = None
         self.bus = None
+        self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
         self.sent = 0
         self.not_sent = dict(too_old=0, no_clock=0, lost=0)
         self.latencies_ms: list[float] = []      # capture -> sent, on the vehicle clock
@@ -165,6 +166,20 @@ class Service:
         except Exception as exc:  # the bus is an output; the vehicle still gets its vision
             self._error(f"bus: cannot open Zenoh session ({exc}); continuing without the bus")
             self.bus = None
+            return
+        b = self.cfg.bus
+        if b.ros2:
+            from link.ros2 import Ros2Publisher
+
+            try:
+                self.ros2 = Ros2Publisher(self.bus, b.ros2, b.ros2_keys, namespace=b.ros2_namespace or "",
+                                          domain_id=b.ros2_domain_id, frame_id=b.ros2_frame_id,
+                                          child_frame_id=b.ros2_child_frame_id)
+            except Exception as exc:  # the JSON bus stays up
+                self._error(f"bus: ROS 2 publisher: {exc}; continuing with JSON only")
+                return
+            log.info("bus: ROS 2 %s on %s", ", ".join(b.ros2),
+                     ", ".join(k for ks in self.ros2.info()["keys"].values() for k in ks))
 
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()
@@ -323,7 +338,10 @@ class Service:
             self.not_sent["lost"] += 1
         if self.bus is not None:
             if res.pose is not None:
-                self._publish("pose", self._pose_payload(res))
+                payload = self._pose_payload(res)
+                self._publish("pose", payload)
+                if self.ros2 is not None:
+                    self._publish_ros2(payload)
             if self.cfg.bus.publish_detections and res.seq >= 0:
                 self._publish("detections", dict(time_us=res.capture_time_us, frame_seq=res.seq,
                                                  detections=res.detections))
@@ -402,6 +420,21 @@ class Service:
         except Exception as exc:
             self._error(f"bus publish {topic}: {exc}")
 
+    def _publish_ros2(self, pose: dict) -> None:
+        """The pose as ROS 2 messages, stamped with the capture time on the clock of
+        ``bus.ros2_stamp`` (``unix``: the vehicle clock mapped through this host's now)."""
+        t_us = pose["time_us"]
+        if self.cfg.bus.ros2_stamp == "vehicle":
+            stamp_ns = int(t_us) * 1000
+        else:
+            vnow = self.link.vehicle_time_us() if self.link is not None else None
+            stamp_ns = None if vnow is None else time.time_ns() - (int(vnow) - int(t_us)) * 1000
+        try:
+            self.ros2.publish(pose, stamp_ns)
+        except Exception as exc:
+            self.ros2.counters["errors"] += 1
+            self._error(f"bus publish ROS 2 pose: {exc}")
+
     def _error(self, msg: str, quiet: bool = False) -> None:
         if not quiet:
             log.warning(msg)
@@ -447,6 +480,7 @@ class Service:
             clock_resets=self.clock_resets, frames_before_clock_reset=self.frames_before_clock_reset,
             errors=list(self.errors[-5:]), step_failures=self.step_failures,
             bus=self.bus.info() if self.bus is not None else None,
+            ros2=self.ros2.info() if self.ros2 is not None else None,
         )
 
     def run_forever(self, stop_event: threading.Event) -> None:

@@ -237,6 +237,18 @@ class Bus:
         self._publisher(topic, encoding).put(bytes(data))
         self.counters["published"] += 1
 
+    def publish_key(self, key_expr: str, data: bytes, encoding: str, attachment: bytes | None = None) -> None:
+        """Raw sample on an absolute key outside ``tagnav/v1`` (the ROS 2 keys of
+        ``link.ros2``), with an optional Zenoh attachment."""
+        with self._lock:
+            pub = self._publishers.get(("key", key_expr, encoding))
+            if pub is None:
+                _check_chunks(key_expr)
+                pub = self.session.declare_publisher(key_expr, encoding=encoding)
+                self._publishers[("key", key_expr, encoding)] = pub
+        pub.put(bytes(data), attachment=None if attachment is None else bytes(attachment))
+        self.counters["published"] += 1
+
     # -- subscribe ------------------------------------------------------------------------
     def _decode(self, key: str, sample_payload, encoding: str):
         data = sample_payload.to_bytes()
@@ -374,6 +386,12 @@ class Bus:
     def liveliness_token(self, name: str = "service"):
         """Declare ``tagnav/v1/<vehicle_id>/alive/<name>``; it vanishes when the session ends."""
         tok = self.session.liveliness().declare_token(self.key(f"alive/{name}"))
+        self._handles.append(tok)
+        return tok
+
+    def declare_token(self, key_expr: str):
+        """A liveliness token on an absolute key (e.g. rmw_zenoh's ``@ros2_lv/...`` graph)."""
+        tok = self.session.liveliness().declare_token(key_expr)
         self._handles.append(tok)
         return tok
 
