@@ -214,6 +214,10 @@ def test_a_zenoh_subscriber_decodes_the_json_pose_as_ros2_messages():
         # the ROS heading is 90 deg minus the NED yaw, independently of the conversion code
         yaw_ros = Rotation.from_quat(q_exp).as_euler("xyz")[2]
         assert np.isclose(np.cos(yaw_ros - (np.pi / 2 - js["rpy_ned"][2])), 1.0)
+        # with the default tag map (ENU -> NED swap) ROS's map is the tag map frame itself
+        assert np.allclose(p_exp, js["position_map"])
+        R_map_frd = np.linalg.inv(T_vi)[:3, :3]
+        assert np.allclose(Rotation.from_quat(q_exp).as_matrix(), R_map_frd @ np.diag([1.0, -1.0, -1.0]))
         for key, (data, encoding, att) in got.items():
             ros_type = ros2.ODOM_TYPE if "odom" in key else ros2.POSE_TYPE
             assert encoding == f"application/cdr;{ros_type}"
