@@ -38,6 +38,11 @@ def configure(parser) -> None:
     parser.add_argument("--flavour", choices=["ardupilot", "px4"], default=None,
                         help="fake autopilot with this autopilot's time rules (default: ArduPilot heartbeat, "
                              "estimates fused at their own timestamp)")
+    parser.add_argument("--autopilot", choices=["ideal", "gps-denied"], default="ideal",
+                        help="fake autopilot: ideal (truth + white noise, default) or gps-denied (its INS fed "
+                             "by its IMU and the estimates it receives)")
+    parser.add_argument("--propagation", choices=["twist", "twist-bias", "imu"], default=None,
+                        help="the service's filter.propagation (default: the config's)")
     parser.add_argument("--record", default=None,
                         help="record the service side to this file (.mcap or .tnrec; replay it with tagnav replay)")
 
@@ -51,11 +56,13 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
         config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
         startup_timeout: float = 30.0, log=print, monitor=None, subscribe=(), link: str | None = None,
-        flavour: str | None = None) -> dict:
+        flavour: str | None = None, autopilot: str = "ideal", propagation: str | None = None) -> dict:
     """Run one demo flight; returns dict(vehicle=summary, trace=..., service=status, ...).
 
     ``link``: an emulated link profile (link.fakevehicle.netem) between vehicle and service;
-    ``flavour``: the fake autopilot's heartbeat and time rules (None: ideal time rules).
+    ``flavour``: the fake autopilot's heartbeat and time rules (None: ideal time rules);
+    ``autopilot``: ``ideal`` or ``gps-denied`` (link.fakevehicle.vehicle.AUTOPILOTS);
+    ``propagation``: the service's ``filter.propagation`` (None: the config's).
 
     ``subscribe``: bus topics to collect, from a separate Zenoh client session connected to
     the service, as ``result["bus"][topic]`` (lists of payloads).
@@ -82,6 +89,8 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
           "filter.mode": mode, "bus.listen": [f"tcp/127.0.0.1:{bus_port}"], "map.file": str(map_file),
           "camera.position": [float(x) for x in position], "camera.rpy_deg": [float(x) for x in rpy_deg]}
     ov["camera.calibration"] = str(sc.camera_path)
+    if propagation:
+        ov["filter.propagation"] = propagation
     ov.update(overrides or {})
     cfg = load_config(config, overrides=ov)
     svc = Service(cfg)
@@ -105,6 +114,8 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
         cmd += ["--link", link]
     if flavour:
         cmd += ["--flavour", flavour, "--time-rules", flavour]
+    if autopilot != "ideal":
+        cmd += ["--autopilot", autopilot]
     log(f"flying {scenario} for {duration:.0f} s with the {mode} filter ... "
         f"(watch it: tagnav echo --connect tcp/127.0.0.1:{bus_port} pose)")
     t0 = time.monotonic()
@@ -133,7 +144,8 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
         raise RuntimeError(f"fake vehicle failed (exit {proc.returncode}):\n{(work / 'vehicle.err').read_text()[-3000:]}")
     data = json.loads(report.read_text())
     return dict(vehicle=data["summary"], trace=data["trace"], service=status, wall_s=time.monotonic() - t0,
-                scenario=scenario, mode=mode, install=install, duration=duration, timing=timing, bus=heard)
+                scenario=scenario, mode=mode, install=install, duration=duration, timing=timing, bus=heard,
+                autopilot=autopilot, propagation=cfg.filter.propagation)
 
 
 def summary_table(res: dict) -> str:
@@ -160,11 +172,18 @@ def summary_table(res: dict) -> str:
                                                       f"{f(after_init, '{:.0%}')}"),
         ("estimate rate", f(v.get("rate_hz"), "{:.1f} Hz")),
         ("latency capture -> autopilot p50 / p95", f"{f(v.get('latency_ms_p50'), '{:.1f}')} / {f(v.get('latency_ms_p95'), '{:.1f}')} ms"),
-        ("estimates within 2 sigma (per axis)", f(v.get("within_2sigma"), "{:.0%}")),
+        ("estimates within 2 / 3 sigma (all axes)", f"{f(v.get('within_2sigma'), '{:.0%}')} / "
+                                                    f"{f(v.get('within_3sigma'), '{:.0%}')}"),
         ("frames decoded / dropped / corrupt", f"{vid.get('decoded', 'n/a')} / {vid.get('dropped', 'n/a')} / {vid.get('corrupt', 'n/a')}"),
         ("tags used / gated / unknown", f"{s['core']['tags_used']} / {s['core']['tags_gated']} / {s['core']['tags_unknown']}"),
         ("state after the last frame, resets", f"{s['state']}, reset_counter {s['reset_counter']}"),
     ]
+    if res.get("autopilot", "ideal") != "ideal" or res.get("propagation", "twist") != "twist":
+        rows.insert(1, ("autopilot / propagation", f"{res.get('autopilot', 'ideal')} / {res.get('propagation')}"))
+    ins = v.get("ins")
+    if ins and ins.get("velocity_rmse_m_s") is not None:
+        rows.append(("autopilot INS velocity / position RMSE", f"{ins['velocity_rmse_m_s']:.3f} m/s / "
+                                                               f"{ins['position_rmse_m']:.3f} m"))
     ap, ln = v.get("autopilot") or {}, v.get("link")
     if ap and ap.get("time_rules") != "ideal":
         rows.append((f"at the autopilot's time ({ap['time_rules']}): RMSE / wrong time",
@@ -233,7 +252,7 @@ def run(args) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
-                  link=args.link, flavour=args.flavour,
+                  link=args.link, flavour=args.flavour, autopilot=args.autopilot, propagation=args.propagation,
                   overrides={"service.record": str(Path(args.record).resolve())} if args.record else None)
     except ValueError as exc:        # a scenario, install level or config that does not load
         return error(str(exc), EXIT_USAGE)

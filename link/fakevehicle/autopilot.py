@@ -82,19 +82,28 @@ class FakeAutopilot:
     rpy (3,), body rates (3,), accel_ned (3,) or omitted) at true vehicle time t_s.
     clock() -> true vehicle time in us (default: us since start()). Messages carry the
     vehicle's *reported* clock, which is the true one plus set_clock_offset()'s fault.
+    nav(t_s): what the autopilot believes, same tuple as truth, streamed in ATTITUDE,
+    LOCAL_POSITION_NED, ODOMETRY (default: truth; estimates are always scored against truth).
+    imu(after_us, until_us) -> [(t_us, acc (3,), gyro (3,))]: the IMU samples on the true clock
+    in (after_us, until_us]; with it HIGHRES_IMU carries those samples (decimated to the
+    requested interval, each with its own time_usec) instead of one made from truth.
     """
 
     def __init__(self, url: str = "udpout://127.0.0.1:14550", system_id: int = 1, flavour: str = "ardupilot",
                  truth: Callable[[float], tuple] | None = None, clock: Callable[[], int] | None = None,
                  on_vision: Callable[[VisionReport], None] | None = None,
                  supported_streams: tuple[str, ...] = ("ATTITUDE", "LOCAL_POSITION_NED", "HIGHRES_IMU"),
-                 time_rules: str = "ideal", ev_delay_ms: float | None = None):
+                 time_rules: str = "ideal", ev_delay_ms: float | None = None,
+                 nav: Callable[[float], tuple] | None = None,
+                 imu: Callable[[int, int], list] | None = None):
         if flavour not in AUTOPILOT:
             raise ValueError(f"FakeAutopilot flavour: expected one of {sorted(AUTOPILOT)}, got {flavour!r}")
         if "://" not in url:
             raise ValueError(f"FakeAutopilot url: expected a MAVSDK URL such as udpout://127.0.0.1:14550, got {url!r}")
         self.url, self.system_id, self.flavour = url, int(system_id), flavour
         self.truth = truth or hover_truth
+        self.nav, self.imu = nav, imu
+        self._imu_last_us: int | None = None
         self._t0 = None
         self.clock = clock or (lambda: (time.monotonic_ns() - self._t0) // 1000)
         self.on_vision = on_vision
@@ -206,12 +215,33 @@ class FakeAutopilot:
 
     def _truth_now(self):
         t_true_us = int(self.clock())
-        out = self.truth(t_true_us / 1e6)
+        out = (self.nav or self.truth)(t_true_us / 1e6)
         p, v, rpy, w = (np.asarray(out[i], dtype=float) for i in range(4))
         a = np.asarray(out[4], dtype=float) if len(out) > 4 else np.zeros(3)
         return t_true_us + self._offset_us, p, v, rpy, w, a
 
+    def _stream_imu(self, interval_s: float) -> None:
+        """HIGHRES_IMU from the IMU samples since the last one sent, one per requested interval."""
+        now_us = int(self.clock())
+        step_us = interval_s * 1e6
+        if self._imu_last_us is None:
+            self._imu_last_us = int(now_us - step_us)
+        for t_us, acc, gyro in self.imu(self._imu_last_us, now_us):
+            if t_us - self._imu_last_us < step_us - 500:      # decimate to the requested rate
+                continue
+            self._imu_last_us = int(t_us)
+            self._send("HIGHRES_IMU", {"time_usec": int(t_us) + self._offset_us, "xacc": acc[0], "yacc": acc[1],
+                                       "zacc": acc[2], "xgyro": gyro[0], "ygyro": gyro[1], "zgyro": gyro[2],
+                                       "xmag": 0.2, "ymag": 0.0, "zmag": 0.4, "abs_pressure": 1013.25,
+                                       "diff_pressure": 0.0, "pressure_alt": 0.0, "temperature": 20.0,
+                                       "fields_updated": 0x003F, "id": 0})
+
     def _stream(self, name: str) -> None:
+        if name == "HIGHRES_IMU" and self.imu is not None:
+            with self._lock:
+                interval = self.intervals_s.get(name, 0.1)
+            self._stream_imu(interval)
+            return
         t_us, p, v, rpy, w, a = self._truth_now()
         if name == "ATTITUDE":
             self._send(name, {"time_boot_ms": t_us // 1000, "roll": rpy[0], "pitch": rpy[1], "yaw": rpy[2],

@@ -19,6 +19,10 @@ def configure(parser) -> None:
     parser.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot",
                         help="autopilot the HEARTBEAT announces (MAV_AUTOPILOT_ARDUPILOTMEGA or _PX4; default ardupilot); "
                              "--time-rules picks how it fuses estimates")
+    parser.add_argument("--autopilot", choices=["ideal", "gps-denied"], default="ideal",
+                        help="what the autopilot reports: ideal (truth + white noise, default) or gps-denied "
+                             "(its INS: a simulated ICM-42688-P IMU fused with the vision it receives; "
+                             "HIGHRES_IMU carries the IMU samples)")
     parser.add_argument("--time-rules", choices=["ideal", "px4", "ardupilot"], default="ideal",
                         help="when the autopilot fuses an estimate: ideal (its usec as is), px4 (Timesync, "
                              "TIMESYNC requests at 10 Hz), ardupilot (jitter correction, VISO_DELAY_MS)")
@@ -64,7 +68,7 @@ def run(args) -> int:
                           ev_delay_ms=args.ev_delay_ms, link=None if args.link == "none" else args.link,
                           camera_pts_offset_s=args.camera_pts_offset, camera_pts_start_s=args.camera_pts_start,
                           camera_drift_ppm=args.camera_drift_ppm, reboots=tuple(args.reboot),
-                          reboot_silence_s=args.reboot_silence)
+                          reboot_silence_s=args.reboot_silence, autopilot=args.autopilot)
     try:
         fv = FakeVehicle(sc, opts)
     except ValueError as exc:

@@ -42,6 +42,11 @@ from link.fakevehicle.streamer import CameraClock
 
 log = logging.getLogger("tagnav.fakevehicle")
 
+#: What the autopilot reports: ``ideal`` the truth plus the scenario's white velocity and rate
+#: noise (the paper's setting); ``gps-denied`` its INS (link/fakevehicle/ins.py) fed by its IMU
+#: and the vision estimates it receives, and its IMU samples in HIGHRES_IMU.
+AUTOPILOTS = ("ideal", "gps-denied")
+
 
 def _mavsdk_url(url: str) -> str:
     """pymavlink-style ``udpout:HOST:PORT`` -> MAVSDK's ``udpout://HOST:PORT`` (either is accepted)."""
@@ -107,6 +112,7 @@ class VehicleOptions:
     camera_drift_ppm: float | None = None
     reboots: tuple[float, ...] = ()               # flight times of extra reboots (with the scenario's)
     reboot_silence_s: float = 0.5                 # the vehicle sends nothing for this long after a reboot
+    autopilot: str = "ideal"                      # ideal: truth + white noise; gps-denied: its INS (ins.py)
 
 
 class FakeVehicle:
@@ -171,6 +177,14 @@ class FakeVehicle:
         self.frames_dropped_by_reboot = 0
         self.link = None
         self._radio = None
+        # gps-denied: what the autopilot reports is its INS (IMU + the vision it receives)
+        if o.autopilot not in AUTOPILOTS:
+            raise ValueError(f"fake vehicle autopilot: expected one of {', '.join(AUTOPILOTS)}, got {o.autopilot!r}")
+        self.ins = None
+        self._ins_checks: list[tuple] = []   # (t, INS position error, velocity error) at each vision fused
+        if o.autopilot == "gps-denied":
+            from link.fakevehicle.ins import GpsDeniedIns
+            self.ins = GpsDeniedIns(scenario.trajectory, self.duration, self.T_ned_map, seed=o.seed)
 
     def _renderer(self, T_it: dict) -> Renderer:
         tags = [(i, self.sc.tagmap[i].size, T_it[i]) for i in self.sc.tagmap.ids]
@@ -209,6 +223,26 @@ class FakeVehicle:
         """FakeAutopilot's truth callback: its state at true vehicle time t (with sensor noise)."""
         st = self.autopilot_state(t_true_s - (self._t0 - self._boot) if self._t0 else 0.0)
         return st["position_ned"], st["velocity_ned"], st["rpy"], st["rates"]
+
+    def _true_flight_s(self, t_true_s: float) -> float:
+        return t_true_s - (self._t0 - self._boot) if self._t0 else 0.0
+
+    def _ground_truth(self, t_true_s: float):
+        tr = self.truth(self._true_flight_s(t_true_s))
+        return tr["position_ned"], tr["velocity_ned"], tr["rpy"], tr["rates"]
+
+    def _ins_nav(self, t_true_s: float):
+        """The gps-denied autopilot's belief: its INS advanced to now (t_true_s is now)."""
+        self.ins.advance_to(min(self._true_flight_s(t_true_s), self.duration))
+        st = self.ins.state()
+        return st["position_ned"], st["velocity_ned"], st["rpy"], st["rates"]
+
+    def _ins_imu(self, after_us: int, until_us: int) -> list:
+        """Its IMU samples in (after_us, until_us] on the true clock."""
+        base = (self._t0 - self._boot) if self._t0 else 0.0
+        self.ins.advance_to(min(until_us * 1e-6 - base, self.duration))
+        return [(int(round((base + t) * 1e6)), a, g) for t, a, g in self.ins.imu_since(after_us * 1e-6 - base)
+                if (base + t) * 1e6 <= until_us]
 
     def autopilot_state(self, t: float | None = None) -> dict:
         """What the autopilot believes: the truth plus the scenario's velocity and rate noise."""
@@ -250,10 +284,14 @@ class FakeVehicle:
         self._video_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._video_sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
         self.streamer = self._new_streamer(self._video_sock)
+        gps_denied = self.ins is not None
         self.autopilot = FakeAutopilot(mav_url, system_id=1, flavour=self.opt.flavour,
-                                       truth=self._autopilot_truth, clock=self.true_clock_us,
+                                       truth=self._ground_truth if gps_denied else self._autopilot_truth,
+                                       clock=self.true_clock_us,
                                        on_vision=self._on_vision, time_rules=self.opt.time_rules,
-                                       ev_delay_ms=self.opt.ev_delay_ms)
+                                       ev_delay_ms=self.opt.ev_delay_ms,
+                                       nav=self._ins_nav if gps_denied else None,
+                                       imu=self._ins_imu if gps_denied else None)
         self.autopilot.start()
         self._t0 = time.monotonic()
         self._threads = [threading.Thread(target=self._camera_loop, name="fake-camera", daemon=True),
@@ -414,6 +452,15 @@ class FakeVehicle:
                     assigned_latency_ms=(arrival_us - assigned_us) * 1e-3)
         with self._lock:
             self.checks.append(chk)
+        if self.ins is not None and name == "VISION_POSITION_ESTIMATE":
+            # the autopilot fuses it at its own time of validity (its time rules), then reports the result
+            self.ins.advance_to(min(self.flight_time(), self.duration))
+            self.ins.fuse_vision(t_asg, pos, est.rpy, cov, int(est.reset_counter or 0))
+            st = self.ins.state()
+            tn = self.truth(st["t"])
+            with self._lock:
+                self._ins_checks.append((st["t"], st["position_ned"] - tn["position_ned"],
+                                         st["velocity_ned"] - tn["velocity_ned"]))
         if self.opt.bus is not None and name == "VISION_POSITION_ESTIMATE":
             self._publish("check", dict(time_us=usec, t=t, error_m=float(np.linalg.norm(pos - tr["position_ned"])),
                                         yaw_error_deg=yaw_err, latency_ms=chk.latency_ms))
@@ -481,10 +528,13 @@ class FakeVehicle:
             latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
             sigma_ned_median_m=np.median(sig, axis=0).tolist(),
             within_2sigma=float(np.mean(np.all(np.abs(err) <= 2 * sig, axis=1))),
+            within_3sigma=float(np.mean(np.all(np.abs(err) <= 3 * sig, axis=1))),
             reset_counter_max=int(max(c.reset_counter for c in checks)),
             settle_s=settle_s,
         )
         out["autopilot"] = self._autopilot_summary(checks, use)
+        if self.ins is not None:
+            out["ins"] = self._ins_summary(settle_s)
         out["reboots"] = self._reboot_summary(checks)
         return out
 
@@ -514,6 +564,19 @@ class FakeVehicle:
             latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
             converged_at_s=t_conv, **{
                 k: v for k, v in ts.items() if k not in ("converged_at_us", "flavour")})
+
+    def _ins_summary(self, settle_s: float) -> dict:
+        """The gps-denied autopilot's own errors (what it reports) right after each vision it fused."""
+        with self._lock:
+            rows = [r for r in self._ins_checks if r[0] >= settle_s]
+        out = dict(counters={k: v for k, v in self.ins.counters.as_dict().items() if k != "last"},
+                   imu_rate_hz=self.ins.opt.imu_rate_hz)
+        if rows:
+            pe, ve = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+            out.update(position_rmse_m=float(np.sqrt(np.mean(np.sum(pe ** 2, axis=1)))),
+                       velocity_rmse_m_s=float(np.sqrt(np.mean(np.sum(ve ** 2, axis=1)))),
+                       velocity_error_max_m_s=float(np.max(np.linalg.norm(ve, axis=1))))
+        return out
 
     def _reboot_summary(self, checks: list) -> list[dict]:
         """Per reboot: the first estimate on the new clock (s after the reboot), the worst error in the next 5 s."""
