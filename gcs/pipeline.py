@@ -18,10 +18,11 @@ import numpy as np
 
 from estimator import lie
 from estimator.filter import FilterConfig, TagEKF
+from estimator.imu import ImuNoise, ImuSamples
 from estimator.init import init_from_pnp
 from estimator.outputs import pose_outputs
 from estimator.tagmap import tag_corners
-from link.types import Twist, VisionEstimate
+from link.types import ImuSample, Twist, VisionEstimate
 
 WAITING = "waiting_for_link"
 INITIALIZING = "initializing"
@@ -88,6 +89,55 @@ class TwistBuffer:
         return out
 
 
+class ImuBuffer:
+    """Time-ordered IMU samples on the vehicle clock for the ``imu`` propagation, bounded like
+    :class:`TwistBuffer`: :meth:`add` keeps at most ``2 horizon_s`` behind the newest sample,
+    :meth:`prune` drops what the filter no longer needs (it keeps ``keep_s`` before the filter's
+    time: the time-offset estimate may move the state's IMU time back a little)."""
+
+    def __init__(self, horizon_s: float = 2.0, keep_s: float = 0.2):
+        self._t: list[int] = []
+        self._s: list[ImuSample] = []
+        self.horizon_us = int(horizon_s * 1e6)
+        self.keep_us = int(keep_s * 1e6)
+        self.out_of_order = 0
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, s: ImuSample) -> None:
+        if self._t and s.time_us <= self._t[-1]:
+            self.out_of_order += 1
+            if s.time_us in self._t[-8:]:
+                return            # a repeated sample: ImuSamples needs strictly increasing times
+        i = bisect.bisect_right(self._t, s.time_us)
+        self._t.insert(i, s.time_us)
+        self._s.insert(i, s)
+        i = bisect.bisect_right(self._t, self._t[-1] - 2 * self.horizon_us) - 1
+        if i > 0:
+            del self._t[:i]
+            del self._s[:i]
+
+    def latest_time(self) -> int | None:
+        return self._t[-1] if self._t else None
+
+    def prune(self, before_us: int) -> None:
+        i = bisect.bisect_right(self._t, before_us - self.keep_us) - 1
+        if i > 0:
+            del self._t[:i]
+            del self._s[:i]
+
+    def window(self, t0_us: int, t1_us: int) -> ImuSamples | None:
+        """The samples over [t0, t1] plus one either side (held beyond the run), in seconds; None if empty."""
+        if not self._t:
+            return None
+        i = max(0, bisect.bisect_left(self._t, t0_us) - 1)
+        j = min(len(self._t), bisect.bisect_right(self._t, t1_us) + 1)
+        sel = self._s[i:j] or self._s[-1:]
+        return ImuSamples(np.array([x.time_us for x in sel], dtype=float) * 1e-6,
+                          np.stack([x.accel for x in sel]), np.stack([x.gyro for x in sel]))
+
+
 @dataclass
 class FrameResult:
     """What one frame produced."""
@@ -125,7 +175,10 @@ class EstimatorCore:
                                  propagation=self.cfg.get("propagation", "twist"),
                                  velocity_bias_tau_s=self.cfg.get("velocity_bias_tau_s", 20.0),
                                  velocity_bias_sigma=self.cfg.get("velocity_bias_sigma", 1.0),
-                                 R_ned_map=self.T_ned_map[:3, :3])
+                                 R_ned_map=self.T_ned_map[:3, :3],
+                                 imu=ImuNoise() if self.cfg.get("propagation") == "imu" else None)
+        self.use_imu = self.fcfg.propagation == "imu"
+        self.imu = ImuBuffer()
         self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
         self.detector = detector
         self.roi_tracking = bool(roi_tracking)
@@ -157,8 +210,37 @@ class EstimatorCore:
     def add_twist(self, tw: Twist) -> None:
         self.twists.add(tw)
 
+    def add_imu(self, s: ImuSample) -> None:
+        """An IMU sample on the vehicle clock (``imu`` propagation; ignored by the others)."""
+        if self.use_imu:
+            self.imu.add(s)
+
+    # IMU samples either side of the interval: the state's IMU time is the frame's plus the
+    # time-offset estimate (its prior is 50 ms), and the first and last samples are held beyond.
+    IMU_MARGIN_US = 100_000
+
+    def _predict_imu(self, time_us: int, t_from_us: int | None) -> bool:
+        """``predict_imu`` to the frame stamped ``time_us``; True if the IMU is stale (no sample
+        within ``telemetry_timeout_s`` of the frame: the last one is held)."""
+        t0 = time_us if t_from_us is None else t_from_us
+        samples = self.imu.window(t0 - self.IMU_MARGIN_US, time_us + self.IMU_MARGIN_US)
+        if samples is None:
+            return True
+        self.filter.predict_imu(time_us * 1e-6, samples)
+        return time_us - self.imu.latest_time() > self.cfg["telemetry_timeout_s"] * 1e6
+
     def _predict_to(self, time_us: int) -> bool:
-        """Predict the filter from its time to ``time_us`` on the buffered twists; True if stale."""
+        """Predict the filter from its time to ``time_us`` on the buffered twists (or IMU
+        samples with the ``imu`` propagation); True if stale."""
+        if self.use_imu:
+            stale = self._predict_imu(time_us, self.t_filter_us)
+            # the twists still describe the motion for the live tag audit
+            self.last_segments = [(dt, v, w) for dt, v, w, _ in self.twists.segments(
+                self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))]
+            self.t_filter_us = time_us
+            self.twists.prune(time_us)
+            self.imu.prune(time_us)
+            return stale
         stale = False
         segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
         for dt, v, w, is_stale in segs:
@@ -269,6 +351,9 @@ class EstimatorCore:
                                      np.stack([np.asarray(d.corners, dtype=float) for d in known]), self.fcfg)
                 if init is not None:
                     T_vi, P = init
+                    if self.use_imu:   # the IMU state starts at this frame (records its time)
+                        self.filter = TagEKF(self.camera, self.tagmap, self.T_cv, self.fcfg, batch=1)
+                        self._predict_imu(capture_time_us, None)
                     self.filter.initialize(T_vi, P)
                     self.t_filter_us = capture_time_us
                     self.last_tag_time_us = capture_time_us
@@ -357,11 +442,15 @@ class EstimatorCore:
         real, t_real, segs_real = self.filter, self.t_filter_us, self.last_segments
         self.filter = copy.deepcopy(real, memo={id(real.camera): real.camera, id(real.tagmap): real.tagmap})
         try:
-            segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
-            stale = False
-            for dt, v, w, is_stale in segs:
-                self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w, measured=not is_stale)
-                stale |= is_stale
+            if self.use_imu:
+                stale = self._predict_imu(time_us, self.t_filter_us)
+            else:
+                segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
+                stale = False
+                for dt, v, w, is_stale in segs:
+                    self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w,
+                                        measured=not is_stale)
+                    stale |= is_stale
             self.counters["coast_predictions"] += 1
             self._set_state(COASTING, events, "no video")
             pose, estimate = self._output(time_us, events)
@@ -376,6 +465,7 @@ class EstimatorCore:
         Returns the state-change events."""
         events: list[str] = []
         self.twists = TwistBuffer(self.twists.horizon_us * 1e-6)
+        self.imu = ImuBuffer()
         self.t_filter_us = None
         self.last_seq = None
         self.last_tag_time_us = None

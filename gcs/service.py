@@ -21,8 +21,12 @@ from estimator.detect import Detector
 from estimator.frames import camera_mount
 from estimator.tagmap import load_tagmap
 from gcs.pipeline import COASTING, INITIALIZING, LOST, TRACKING, WAITING, EstimatorCore, ned_from_config
+from link.types import ImuSample
 
 log = logging.getLogger("tagnav.service")
+
+#: HIGHRES_IMU rate requested for the imu propagation when mavlink.imu_rate_hz is 0.
+IMU_RATE_HZ = 200.0
 
 # MAVLink STATUSTEXT severities
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
@@ -107,8 +111,9 @@ class Service:
 
         c = self.cfg
         rates = {"ATTITUDE": c.mavlink.attitude_rate_hz, "LOCAL_POSITION_NED": c.mavlink.local_position_rate_hz}
-        if c.mavlink.imu_rate_hz > 0:
-            rates["HIGHRES_IMU"] = c.mavlink.imu_rate_hz
+        use_imu = c.filter.propagation == "imu"
+        if c.mavlink.imu_rate_hz > 0 or use_imu:   # the imu propagation needs 100-200 Hz
+            rates["HIGHRES_IMU"] = c.mavlink.imu_rate_hz or IMU_RATE_HZ
         key = c.resolve(c.mavlink.signing_key_file)
         self.link = MavlinkLink(c.mavlink.url, system_id=c.mavlink.system_id or None,
                                 component_id=c.mavlink.component_id,
@@ -121,6 +126,7 @@ class Service:
                                 max_rate_rad_s=np.radians(c.mavlink.max_rate_deg_s),
                                 origin_confirm_timeout_s=c.mavlink.origin_confirm_s,
                                 on_twist=self._on_twist,  # the link logs its own events
+                                on_imu=self._on_imu if use_imu else None,
                                 on_clock_reset=self._on_clock_reset)
         self.link.start()
         if c.mavlink.origin_lat_deg is not None:
@@ -206,6 +212,9 @@ class Service:
     def _on_twist(self, tw) -> None:  # MAVLink I/O thread
         self._twists.put(tw)
 
+    def _on_imu(self, sample) -> None:  # MAVLink I/O thread; in the twist queue, ordered with clock resets
+        self._twists.put(sample)
+
     def _on_clock_reset(self, epoch: int, reason: str) -> None:  # MAVLink I/O thread
         # In the twist queue, so the estimator sees it exactly between the old clock's
         # twists and the new one's.
@@ -224,6 +233,9 @@ class Service:
                 self._clock_reset_at = tw.at
                 self.clock_resets += 1
                 self._on_events(self.core.reset(f"vehicle clock reset ({tw.reason})"[:120], to_state=WAITING))
+                continue
+            if isinstance(tw, ImuSample):
+                self.core.add_imu(tw)
                 continue
             self.core.add_twist(tw)
             if self.recorder is not None:

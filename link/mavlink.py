@@ -48,6 +48,9 @@ COMP_ID_VIO = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY  # 197
 # alone is ~30 kbit/s, which with the two above does not fit a 57.6 kbit/s telemetry radio.
 DEFAULT_RATES = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0}
 HEARTBEAT_TIMEOUT_S = 3.0
+IMU_SOURCES = ("HIGHRES_IMU", "SCALED_IMU", "RAW_IMU")   # preferred first
+IMU_SOURCE_TIMEOUT_S = 1.0
+MG = 9.80665e-3                # m/s^2 per milli-g
 RECV_TIMEOUT_S = 0.02          # every receive waits at most this long
 RECV_BURST = 64                # UDP datagrams read per loop turn at most
 ACK_TIMEOUT_S = 0.5            # per SET_MESSAGE_INTERVAL attempt
@@ -411,6 +414,8 @@ class MavlinkLink:
         self._origin_sends = 0
         self._origin_first = self._origin_next = 0.0
         self._attitude: Attitude | None = None
+        self._imu_source: tuple[str, float] | None = None   # (message, monotonic time) of the IMU stream used
+        self.imu_duplicates = 0                # samples of a lesser IMU stream not used
         self._statustext_id = 0
         self._statustext_last = -1e9
         self._statustext_pending: list[tuple[str, int]] = []
@@ -1119,10 +1124,34 @@ class MavlinkLink:
         self._call(self.on_attitude, a)
 
     def _on_HIGHRES_IMU(self, m) -> None:
-        if not self._stream_time("HIGHRES_IMU", int(m.time_usec)):
+        self._emit_imu("HIGHRES_IMU", int(m.time_usec), (m.xacc, m.yacc, m.zacc), (m.xgyro, m.ygyro, m.zgyro))
+
+    def _on_SCALED_IMU(self, m) -> None:
+        """mg and mrad/s (common.xml), time since boot in ms."""
+        self._emit_imu("SCALED_IMU", int(m.time_boot_ms) * 1000, np.array([m.xacc, m.yacc, m.zacc]) * MG,
+                       np.array([m.xgyro, m.ygyro, m.zgyro]) * 1e-3)
+
+    def _on_RAW_IMU(self, m) -> None:
+        """RAW_IMU scaled as ArduPilot fills it (GCS_Common.cpp ``send_raw_imu``: accel * 1000 / g,
+        gyro * 1000): mg and mrad/s like SCALED_IMU; time_usec since boot."""
+        self._emit_imu("RAW_IMU", int(m.time_usec), np.array([m.xacc, m.yacc, m.zacc]) * MG,
+                       np.array([m.xgyro, m.ygyro, m.zgyro]) * 1e-3)
+
+    def _emit_imu(self, kind: str, t_us: int, accel, gyro) -> None:
+        """One IMU sample to ``on_imu``, from the best stream the vehicle sends: HIGHRES_IMU, else
+        SCALED_IMU, else RAW_IMU (a lesser one is used only while the better one is silent for
+        IMU_SOURCE_TIMEOUT_S, so a vehicle streaming several does not send each sample twice)."""
+        now = time.monotonic()
+        best = self._imu_source
+        rank = IMU_SOURCES.index(kind)
+        if best is not None and best[0] != kind and IMU_SOURCES.index(best[0]) < rank \
+                and now - best[1] < IMU_SOURCE_TIMEOUT_S:
+            self.imu_duplicates += 1
             return
-        self._call(self.on_imu, ImuSample(time_us=int(m.time_usec), accel=(m.xacc, m.yacc, m.zacc),
-                                          gyro=(m.xgyro, m.ygyro, m.zgyro)))
+        if not self._stream_time(kind, t_us):
+            return
+        self._imu_source = (kind, now)
+        self._call(self.on_imu, ImuSample(time_us=t_us, accel=accel, gyro=gyro))
 
     def _on_LOCAL_POSITION_NED(self, m) -> None:
         """v_body = R_ned_body^T v_ned, R_ned_body = euler_zyx_to_rotation(ATTITUDE); w_body = (p, q, r)."""
