@@ -119,8 +119,12 @@ def test_lossy_link_keeps_estimating():
     assert v.get("estimates", 0) > 0, res["service"]["state"]
     ap = v["autopilot"]
     assert ap["from_the_future"] == 0 and ap["wrong_time"] == 0, ap
-    assert v["position_rmse_m"] <= 0.05
-    assert _after_init_ratio(v) >= 0.25
+    assert v["position_rmse_m"] <= 0.05, {k: v.get(k) for k in ("position_rmse_m", "within_2sigma", "estimates",
+                                                                 "sigma_ned_median_m", "position_error_max_m")}
+    # keeps estimating: no 5 s stretch without an estimate after the first one
+    t = np.sort(np.array(res["trace"]["t"]))
+    gaps = np.diff(np.concatenate([t, [min(res["duration"], v["duration_s"]) - 0.5]]))
+    assert gaps.max() < 5.0, gaps.max()
 
 
 def test_camera_on_its_own_epoch_with_mapped_timestamps():
