@@ -66,7 +66,8 @@ class Collector:
         return list(self.got)
 
 
-def _blast(addr, n, size=64, period_s=0.0):
+def _blast(addr, n, size=64, period_s=0.0, catch_up=True):
+    """n datagrams, period_s apart; catch_up=False: never faster than the period (a stall delays the rest)."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     pad = b"x" * max(0, size - HDR.size)
     t0 = time.monotonic()
@@ -75,6 +76,8 @@ def _blast(addr, n, size=64, period_s=0.0):
             dt = t0 + k * period_s - time.monotonic()
             if dt > 0:
                 time.sleep(dt)
+            elif not catch_up:
+                t0 -= dt
         s.sendto(HDR.pack(k, time.monotonic()) + pad, addr)
     s.close()
 
@@ -161,7 +164,7 @@ def test_rate_limited_link_below_its_rate_adds_no_queue():
     col = Collector(sink)
     m = LinkModel(rate_bps=57_600, burst_bytes=512, queue_ms=500.0)
     with UdpRelay(sink.getsockname(), m, seed=5) as relay:
-        _blast(relay.address, 40, size=60, period_s=0.02)    # 3 kB/s on a 7.2 kB/s link
+        _blast(relay.address, 40, size=60, period_s=0.02, catch_up=False)    # 3 kB/s on a 7.2 kB/s link
         got = col.wait(40)
         st = relay.stats()["up"]
     sink.close()
