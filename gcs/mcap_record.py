@@ -505,9 +505,17 @@ def records(path, warn=None):
     image: the decoded grey frame of an F record, else None)."""
     import cv2
 
+    warn = warn or logging.getLogger("tagnav.record").warning
+    cut = []
+
+    def on_warning(msg: str) -> None:
+        cut.append(msg)
+        warn(msg)
+
     frames = None
     png = None
-    for topic, msg, _ in iter_messages(path, topics=set(CORE_TOPICS) | {"/camera/image"}, warn=warn):
+    stream = iter_messages(path, topics=set(CORE_TOPICS) | {"/camera/image"}, warn=on_warning)
+    for topic, msg, _ in stream:
         if topic == "meta":
             yield "M", msg, None
         elif topic == "/camera/image":
@@ -529,9 +537,11 @@ def records(path, warn=None):
                         break
                     if s > seq:
                         raise RecordError(f"{path}: frame {seq} is not in the recorded video (next: {s})")
-                if img is None:  # the video ends first: a recording cut short
-                    (warn or logging.getLogger("tagnav.record").warning)(
-                        f"{path}: the recorded video ends before frame {seq}: the replay ends there")
+                if img is None:  # the video ends first: a recording cut short, which the rest tells
+                    for _ in stream:
+                        pass
+                    if not cut:
+                        warn(f"{path}: the recorded video ends before frame {seq}: the replay ends there")
                     return
             yield "F", msg, img
         else:

@@ -50,7 +50,7 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
 
 
 def core_events(path, mode: str | None = None, warn=None):
-    """Rebuild the core from a recording (``.tnrec`` or MCAP, told apart by their magic) and
+    """Rebuild the core from a recording (``.tnrec`` or MCAP, told apart by magic or name) and
     feed it the recorded twists; yields ``(core, kind, header, data)`` for the other records in
     order: ``"F"`` frames (data: the decoded grey image), ``"C"`` coast steps and ``"E"`` live
     estimates (data: None)."""
@@ -62,7 +62,8 @@ def core_events(path, mode: str | None = None, warn=None):
     from link.types import Twist
 
     core = None
-    source = mcap_records(path, warn=warn) if is_mcap(path) else read_records(path, warn=warn)
+    mcap = is_mcap(path) or Path(path).suffix.lower() == ".mcap"
+    source = mcap_records(path, warn=warn) if mcap else read_records(path, warn=warn)
     for kind, h, payload in source:
         if kind == "M":
             if core is not None:

@@ -2,8 +2,8 @@
 
     tagnav audit flight.tnrec --level 0.001 --out-map audited.toml --png audit.png --json audit.json
 
-Reads a recording (gcs/record.py), rebuilds the camera, map, mount and detector exactly as the
-live service had them (gcs.replay.core_from_meta), detects the tags of every frame, and runs
+Reads a recording (.tnrec: gcs/record.py; .mcap: gcs/mcap_record.py), rebuilds the camera, map,
+mount and detector exactly as the live service had them (gcs.replay.core_from_meta), detects the tags of every frame, and runs
 :func:`estimator.smoother.audit_flight` (augmented filter + batch smoother, prior-release loop).
 Prints a table, writes the corrected tag map (TOML, world-frame posterior Sigma_tau), a PNG of
 the map with the flagged tags and their error ellipses, and a JSON report. Exit code 0 when no
@@ -119,7 +119,7 @@ def configure(parser) -> None:
 
     # the live audit's settings are the defaults: one source (gcs/config.py SCHEMA, [audit])
     audit = SCHEMA["audit"]
-    parser.add_argument("file", help="recording (.tnrec) written by tagnav record or service.record")
+    parser.add_argument("file", help="recording (.mcap or .tnrec) written by tagnav record or service.record")
     parser.add_argument("--level", type=float, default=audit["level"].default,
                         help=f"significance level of the per-tag test (default {audit['level'].default:g}, audit.level)")
     parser.add_argument("--tolerance-m", type=float, default=audit["tolerance_m"].default,

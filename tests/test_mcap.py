@@ -1,0 +1,223 @@
+"""MCAP recordings of a real demo flight (gcs/mcap_record.py): the replay reproduces the live
+estimates from the recorded H.264, the file reads back with the mcap package's own reader as
+Foxglove's schemas, and a damaged file is a clear error (exit 2) or, cut short, a clean end."""
+from __future__ import annotations
+
+import base64
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from gcs.cli import main
+from gcs.mcap_record import MCAP_MAGIC, TOPICS, iter_messages, validate
+from gcs.record import RecordError
+from gcs.replay import replay
+
+FLIGHT_S = 10.0
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    from gcs.demo import fly
+
+    path = tmp_path_factory.mktemp("mcap") / "flight.mcap"
+    res = fly("sls", duration=FLIGHT_S, seed=2, overrides={"service.record": str(path)}, log=lambda *_: None)
+    return dict(path=path, res=res, live=replay(path))
+
+
+def top_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of the top-level records of an MCAP file."""
+    out, i = [], len(MCAP_MAGIC)
+    while i + 9 <= len(data) - len(MCAP_MAGIC):
+        op, length = struct.unpack("<BQ", data[i:i + 9])
+        out.append((i, op, length))
+        i += 9 + length
+    return out
+
+
+def test_replay_of_the_recorded_h264_reproduces_the_live_estimates(flight):
+    out = flight["live"]
+    assert out["warnings"] == []
+    assert out["compared"] == out["live_estimates"] > 50
+    assert out["only_live"] == 0 and out["only_replay"] == 0
+    assert out["max_position_difference_m"] < 1e-9
+    # the core saw every frame it took live (the status was read just before the service stopped)
+    assert out["frames"] >= flight["res"]["service"]["core"]["frames"] > 50
+
+
+def test_the_mcap_reader_reads_every_message_as_foxglove_schemas(flight):
+    from mcap.reader import make_reader
+
+    path = flight["path"]
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()} == TOPICS
+        assert all(s.encoding == "jsonschema" and json.loads(s.data)["type"] == "object"
+                   for s in summary.schemas.values())
+        msgs: dict[str, list] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            assert channel.message_encoding == "json" and schema.name == TOPICS[channel.topic]
+            msgs.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = {a.name: a.data for a in reader.iter_attachments()}
+    assert summary.statistics.message_count == sum(map(len, msgs.values()))
+    log_times = sorted(t for v in msgs.values() for t, _ in v)
+    assert len(set(log_times)) == len(log_times)  # strictly increasing in write order
+    # the meta: config as JSON, calibration and map as texts, also attached
+    m = meta["tagnav.meta"]
+    assert json.loads(m["config"])["filter"]["mode"] == "tie"
+    assert attachments["map.file.toml"].decode() == m["map.file.text"] and "tags" in m["map.file.text"]
+    assert attachments["camera.calibration.yaml"].decode() == m["camera.calibration.text"]
+    # video: Annex B access units; every keyframe carries its SPS; PyAV decodes them at 856 x 480
+    import av
+
+    aus = [base64.b64decode(v["data"]) for _, v in msgs["/camera/h264"]]
+    assert all(v["format"] == "h264" and v["frame_id"] == "camera" for _, v in msgs["/camera/h264"])
+    assert all(a.startswith((b"\x00\x00\x01", b"\x00\x00\x00\x01")) for a in aus)
+
+    def nal_types(au):
+        return {au[i + 3] & 0x1F for i in range(len(au) - 3) if au[i:i + 3] == b"\x00\x00\x01"}
+
+    idr = [a for a in aus if 5 in nal_types(a)]
+    assert idr and all(7 in nal_types(a) for a in idr)
+    dec = av.CodecContext.create("h264", "r")
+    shapes = {(fr.height, fr.width) for a in aus for fr in dec.decode(av.Packet(a))}
+    assert shapes == {(480, 856)}
+    # poses: the estimates sent, unit quaternions, in the NED frame
+    est = {e["time_us"]: e for _, e in msgs["/tagnav/estimate"]}
+    poses = [p for _, p in msgs["/tagnav/pose"]]
+    assert len(poses) == len(est) == flight["live"]["live_estimates"]
+    for p in poses:
+        t_us = p["timestamp"]["sec"] * 1_000_000 + p["timestamp"]["nsec"] // 1000
+        pos, q = p["pose"]["position"], p["pose"]["orientation"]
+        assert p["frame_id"] == "ned" and [pos["x"], pos["y"], pos["z"]] == est[t_us]["position_ned"]
+        assert abs(sum(q[k] ** 2 for k in "xyzw") - 1.0) < 1e-9
+        assert np.asarray(est[t_us]["covariance"]).shape == (6, 6)
+    # detections: one annotation set per processed frame, a closed quadrilateral per tag seen
+    ann = [a for _, a in msgs["/camera/annotations"]]
+    assert len(ann) == len(msgs["/tagnav/frame"])
+    quads = [q for a in ann for q in a["points"]]
+    assert quads and all(q["type"] == 2 and len(q["points"]) == 4 for q in quads)
+    assert all(0 <= pt["x"] < 856 and 0 <= pt["y"] < 480 for q in quads for pt in q["points"])
+    # the status at 1 Hz
+    status = [s for _, s in msgs["/tagnav/status"]]
+    assert FLIGHT_S - 3 <= len(status) and status[-1]["estimates_sent"] > 0
+    assert validate(path)["messages"] == {k: len(v) for k, v in msgs.items()}
+
+
+def test_audit_reads_the_mcap_recording(flight, tmp_path, capsys):
+    report = tmp_path / "audit.json"
+    rc = main(["audit", str(flight["path"]), "--json", str(report)])
+    out = capsys.readouterr().out
+    assert rc == 0, out  # a clean flight over a perfect map: no tag flagged
+    r = json.loads(report.read_text())
+    assert r["frames"] > 50 and r["flagged"] == [] and r["tags"]
+
+
+# ------------------------------------------------------------------ hostile files
+
+@pytest.mark.parametrize("where", ["in a record header", "in a chunk", "in the last chunk", "in the summary"])
+def test_a_truncated_mcap_ends_cleanly_at_its_last_complete_record(flight, tmp_path, capsys, where):
+    data = flight["path"].read_bytes()
+    recs = top_records(data)
+    chunks = [r for r in recs if r[1] == 0x06]
+    mid = chunks[len(chunks) // 2]
+    off, _, length = {"in a record header": mid, "in a chunk": mid,
+                      "in the last chunk": chunks[-1], "in the summary": recs[-1]}[where]
+    cut = off + 5 if where == "in a record header" else off + 9 + length // 2
+    short = tmp_path / "short.mcap"
+    short.write_bytes(data[:cut])
+    out = replay(short)
+    assert len(out["warnings"]) == 1 and str(short) in out["warnings"][0]
+    if where == "in the summary":  # every message survived
+        assert out["compared"] == flight["live"]["compared"]
+    else:
+        assert 0 < out["compared"] < flight["live"]["compared"]
+    assert out["only_replay"] == 0 and (out["max_position_difference_m"] or 0.0) < 1e-9
+    assert main(["replay", str(short)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and str(short) in err
+
+
+def _patched(data: bytes, at: int, new: bytes) -> bytes:
+    return data[:at] + new + data[at + len(new):]
+
+
+def _mutations(data: bytes) -> dict:
+    """name -> (bytes, what the error must say)."""
+    recs = top_records(data)
+    chunk = next(r for r in recs if r[1] == 0x06)
+    meta = next(r for r in recs if r[1] == 0x0C)
+    # a chunk's body: start, end times (8+8), uncompressed size (8), crc (4), compression (4 + n), records
+    usize_at = chunk[0] + 9 + 16
+    comp_len = struct.unpack("<I", data[usize_at + 12:usize_at + 16])[0]
+    payload_at = usize_at + 16 + comp_len + 8
+    return {
+        "bad magic": (b"\x89MCAP9\r\n" + data[8:], "not an MCAP file"),
+        "huge record length": (_patched(data, chunk[0] + 1, struct.pack("<Q", 1 << 40)), "at most"),
+        "huge uncompressed chunk": (_patched(data, usize_at, struct.pack("<Q", 1 << 33)), "uncompressed"),
+        "damaged chunk data": (_patched(data, payload_at + 40, bytes(16)), f"record at byte {chunk[0]}"),
+        "damaged metadata": (_patched(data, meta[0] + 9, struct.pack("<I", 0xFFFF_FF00)), f"record at byte {meta[0]}"),
+        "message before the meta": (data[:meta[0]] + data[meta[0] + 9 + meta[2]:], "before the tagnav.meta"),
+    }
+
+
+MUTATIONS = ["bad magic", "huge record length", "huge uncompressed chunk", "damaged chunk data", "damaged metadata",
+             "message before the meta"]
+
+
+@pytest.mark.parametrize("name", MUTATIONS)
+def test_a_malformed_mcap_is_a_clear_error_with_exit_2(flight, tmp_path, capsys, name):
+    data, needle = _mutations(flight["path"].read_bytes())[name]
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(data)
+    with pytest.raises(RecordError, match="bad.mcap"):
+        for _ in iter_messages(bad):
+            pass
+    for cmd in ("replay", "audit"):
+        assert main([cmd, str(bad)]) == 2, cmd
+        err = capsys.readouterr().err
+        assert err.startswith("tagnav: error: ") and str(bad) in err and needle in err, (cmd, err)
+        assert "Traceback" not in err
+
+
+def test_a_foreign_mcap_is_refused_by_name(tmp_path, capsys):
+    """An MCAP file that is not TagNav's (another schema on a TagNav topic) says so."""
+    from mcap.writer import Writer
+
+    p = tmp_path / "other.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema("foxglove.Log", "jsonschema", b'{"type": "object"}')
+        w.register_channel("/tagnav/twist", "json", sid)
+        w.finish()
+    assert main(["replay", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert str(p) in err and "schema 'foxglove.Log'" in err
+
+
+def test_random_damage_is_a_clean_replay_or_exit_2(flight, tmp_path, capsys):
+    data = bytearray(flight["path"].read_bytes())
+    rng = np.random.default_rng(5)
+    outcomes = {0: 0, 2: 0}
+    for i in range(12):
+        bad = bytearray(data)
+        if i % 3 == 2:
+            bad = bad[:int(rng.integers(len(MCAP_MAGIC), len(bad)))]
+        else:
+            for pos in rng.integers(len(MCAP_MAGIC), len(bad), size=int(rng.integers(1, 4))):
+                bad[pos] ^= int(rng.integers(1, 256))
+        p = tmp_path / f"damaged{i}.mcap"
+        p.write_bytes(bytes(bad))
+        rc = main(["replay", str(p)])
+        err = capsys.readouterr().err
+        assert rc in (0, 2), (i, rc, err)
+        errors = [line for line in err.splitlines() if line.startswith("tagnav: error: ")]
+        assert rc != 2 or (len(errors) == 1 and str(p) in errors[0]), (i, err)
+        assert "Traceback" not in err
+        outcomes[rc] += 1
+    assert outcomes[0] > 0 and outcomes[2] > 0, outcomes
