@@ -56,6 +56,7 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "max_speed_m_s": Opt("float", 50.0, "Telemetry faster than this (|velocity|) is implausible: not used, counted and logged once.", minimum=0.1, maximum=1000.0),
         "max_rate_deg_s": Opt("float", 2000.0, "Body rates above this (any axis) are implausible: not used, counted and logged once.", minimum=1.0, maximum=10000.0),
         "origin_confirm_s": Opt("float", 30.0, "The origin is resent every second until the vehicle reports it back (GPS_GLOBAL_ORIGIN) or for this long; the status says `confirmed` or `unconfirmed`.", minimum=1.0, maximum=3600.0),
+        "link_kbit_s": Opt("float", 0.0, "Capacity of the telemetry link (a SiK radio's air rate, e.g. 57.6 or 64), kbit/s; 0 = not limited. The requested streams are scaled to use at most half of it, the estimates limited to what fits in 60 % (ODOMETRY left out first), so nothing queues in the radio.", minimum=0.0, maximum=100000.0),
         "send_odometry": Opt("bool", False, "Also send ODOMETRY (331) for each estimate (PX4 prefers it)."),
         "origin_lat_deg": Opt("float", None, "If set (with lon/alt), send SET_GPS_GLOBAL_ORIGIN and SET_HOME_POSITION at start, until the vehicle confirms it (ArduPilot needs an origin without GPS).", optional=True, minimum=-90, maximum=90),
         "origin_lon_deg": Opt("float", None, "Origin longitude, degrees.", optional=True, minimum=-180, maximum=180),

@@ -91,6 +91,12 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     ov["camera.calibration"] = str(sc.camera_path)
     if propagation:
         ov["filter.propagation"] = propagation
+    if link and link != "none":
+        from link.fakevehicle.netem import profile
+
+        rate = profile(link).mavlink_down.rate_bps
+        if rate:   # a telemetry radio: the service is told its capacity, as a user sets it
+            ov["mavlink.link_kbit_s"] = rate / 1000.0
     ov.update(overrides or {})
     cfg = load_config(config, overrides=ov)
     svc = Service(cfg)

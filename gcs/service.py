@@ -42,6 +42,36 @@ class _ClockReset:
     at: float
 
 
+# MAVLink 2 frame sizes for the link budget: header 10 + checksum 2 (+ 13 when signed) +
+# payload (common.xml, extensions included; pymavlink's unpacker sizes).
+MAVLINK2_OVERHEAD, SIGNATURE_LEN = 12, 13
+PAYLOAD_BYTES = dict(VISION_POSITION_ESTIMATE=117, ODOMETRY=233, ATTITUDE=28, LOCAL_POSITION_NED=28, HIGHRES_IMU=63,
+                     TIMESYNC=16, HEARTBEAT=9, STATUSTEXT=54)
+UPLINK_SHARE, DOWNLINK_SHARE = 0.5, 0.6   # of a radio's capacity: room for retries, parameters, a GCS
+
+
+def link_budget(kbit_s: float, rates: dict[str, float], odometry: bool, signed: bool):
+    """Requested stream rates and vision output that fit a telemetry radio of ``kbit_s``.
+
+    Returns (rates, max_vision_hz, odometry): the streams scaled down together to use at most
+    ``UPLINK_SHARE`` of the link, and the estimates limited to ``DOWNLINK_SHARE`` after the
+    heartbeat, TIMESYNC (PX4 asks at 10 Hz; ours) and STATUSTEXT (<= 1/s); ODOMETRY is dropped
+    first when both would fall below 15 Hz. ``kbit_s`` 0: no limit."""
+    if not kbit_s:
+        return dict(rates), 0.0, odometry
+    cap = kbit_s * 1000.0 / 8.0
+    frame = {k: v + MAVLINK2_OVERHEAD + (SIGNATURE_LEN if signed else 0) for k, v in PAYLOAD_BYTES.items()}
+    up = sum(r * frame[k] for k, r in rates.items())
+    scale = min(1.0, UPLINK_SHARE * cap / up) if up > 0 else 1.0
+    fitted = {k: r * scale for k, r in rates.items()}
+    fixed = frame["HEARTBEAT"] + 12.0 * frame["TIMESYNC"] + frame["STATUSTEXT"]
+    room = max(0.0, DOWNLINK_SHARE * cap - fixed)
+    per = frame["VISION_POSITION_ESTIMATE"] + (frame["ODOMETRY"] if odometry else 0)
+    if odometry and room / per < 15.0:
+        odometry, per = False, frame["VISION_POSITION_ESTIMATE"]
+    return fitted, room / per, odometry
+
+
 class Service:
     """``tagnav run``: start(), then stop() (or run_forever())."""
 
@@ -86,7 +116,9 @@ class Service:
         self.bus = None
         self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
         self.sent = 0
-        self.not_sent = dict(too_old=0, no_clock=0, lost=0)
+        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0)
+        self.max_vision_hz, self.send_odometry = 0.0, bool(cfg.mavlink.send_odometry)
+        self._last_vision_at = float("-inf")
         self.latencies_ms: list[float] = []      # capture -> sent, on the vehicle clock
         self.proc_ms: list[float] = []            # frame taken -> estimate sent
         self.pipeline_ms: list[float] = []        # decoded frame available -> estimate sent
@@ -115,6 +147,13 @@ class Service:
         if c.mavlink.imu_rate_hz > 0 or use_imu:   # the imu propagation needs 100-200 Hz
             rates["HIGHRES_IMU"] = c.mavlink.imu_rate_hz or IMU_RATE_HZ
         key = c.resolve(c.mavlink.signing_key_file)
+        rates, self.max_vision_hz, self.send_odometry = link_budget(c.mavlink.link_kbit_s, rates,
+                                                                    c.mavlink.send_odometry, key is not None)
+        if c.mavlink.link_kbit_s:
+            log.info("telemetry link %.1f kbit/s: streams requested at %s, estimates at most %.1f Hz%s",
+                     c.mavlink.link_kbit_s, ", ".join(f"{k} {r:.0f} Hz" for k, r in rates.items()),
+                     self.max_vision_hz, "" if self.send_odometry or not c.mavlink.send_odometry
+                     else " (no ODOMETRY: it does not fit)")
         self.link = MavlinkLink(c.mavlink.url, system_id=c.mavlink.system_id or None,
                                 component_id=c.mavlink.component_id,
                                 signing_key_file=str(key) if key else None, request_rates=rates,
@@ -335,10 +374,13 @@ class Service:
                 age_ms = (vnow - res.estimate.time_us) * 1e-3
                 if age_ms > self.cfg.filter.max_age_ms:
                     self.not_sent["too_old"] += 1
+                elif self.max_vision_hz and time.monotonic() - self._last_vision_at < 0.9 / self.max_vision_hz:
+                    self.not_sent["link_budget"] += 1   # the telemetry radio would queue it
                 else:
                     # The filter's state is the pose alone: no velocity of its own to send as
                     # VISION_SPEED_ESTIMATE (echoing the autopilot's would be circular).
-                    self.link.send_vision(res.estimate, odometry=self.cfg.mavlink.send_odometry,
+                    self._last_vision_at = time.monotonic()
+                    self.link.send_vision(res.estimate, odometry=self.send_odometry,
                                           max_age_ms=self.cfg.filter.max_age_ms)  # checked again on the wire
                     self.sent += 1
                     self.latencies_ms.append(age_ms)
