@@ -47,6 +47,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("link.bus_cli_router", "open a Zenoh router for a fleet to meet at"),
     "record": ("gcs.record", "record a flight's video and telemetry to a file"),
     "replay": ("gcs.replay", "replay a recorded flight through the estimator offline"),
+    "convert": ("gcs.mcap_record", "convert a .tnrec recording to MCAP (Foxglove)"),
     "audit": ("tools.audit", "estimate each tag's installation error from a flight"),
 }
 

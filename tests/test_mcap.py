@@ -221,3 +221,66 @@ def test_random_damage_is_a_clean_replay_or_exit_2(flight, tmp_path, capsys):
         assert "Traceback" not in err
         outcomes[rc] += 1
     assert outcomes[0] > 0 and outcomes[2] > 0, outcomes
+
+
+# ------------------------------------------------------------------ tagnav convert
+
+@pytest.fixture(scope="module")
+def tnrec(tmp_path_factory):
+    """A .tnrec of a few frames through its Recorder: textured grey images, twists, estimates."""
+    from types import SimpleNamespace
+
+    from estimator.camera import load_camera
+    from gcs.config import load_config
+    from gcs.record import Recorder
+    from link.types import Twist
+
+    cfg = load_config()
+    cam = load_camera(cfg.resolve(cfg.camera.calibration))
+    path = tmp_path_factory.mktemp("tnrec") / "old.tnrec"
+    rec = Recorder(path, cfg)
+    rng = np.random.default_rng(1)
+    base = (rng.random((cam.height // 8, cam.width // 8)) * 255).astype(np.uint8)
+    frames = []
+    for i in range(12):
+        t = 1_000_000 + i * 33_333
+        rec.twist(Twist(t - 1000, [0.2, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
+        img = np.kron(np.roll(base, i, axis=1), np.ones((8, 8), np.uint8))[:cam.height, :cam.width]
+        frames.append(img)
+        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=img))
+        rec.estimate(i, SimpleNamespace(time_us=t, position_ned=[1.0, 2.0, -1.5 - i * 0.01], rpy=[0.0, 0.1, 1.2],
+                                        covariance=np.eye(6) * 1e-4, reset_counter=0))
+    rec.coast(1_000_000 + 12 * 33_333)
+    rec.close()
+    return path, frames
+
+
+@pytest.mark.parametrize("video", ["png", "h264"])
+def test_convert_writes_the_tnrec_as_a_valid_mcap(tnrec, tmp_path, capsys, video):
+    from gcs.mcap_record import records
+
+    src, frames = tnrec
+    dst = tmp_path / "old.mcap"
+    assert main(["convert", str(src), str(dst), "--video", video]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == len(frames)
+    v = validate(dst)
+    assert v["messages"]["/tagnav/frame"] == len(frames) and v["messages"]["/tagnav/estimate"] == len(frames)
+    assert v["messages"].get("/camera/h264", 0) == (len(frames) if video == "h264" else 0)
+    got = [(h, img) for kind, h, img in records(dst) if kind == "F"]
+    assert [h["seq"] for h, _ in got] == list(range(len(frames)))
+    err = [np.abs(img.astype(int) - f.astype(int)) for (_, img), f in zip(got, frames)]
+    if video == "png":  # lossless: the replay of the converted file is exact
+        assert all(e.max() == 0 for e in err)
+    else:               # re-encoded near-lossless (qp 4, and the grey <-> YUV range conversion)
+        assert max(e.mean() for e in err) < 1.0 and max(e.max() for e in err) <= 12
+    est = [h for kind, h, _ in records(dst) if kind == "E"]
+    assert [e["position_ned"][2] for e in est] == [-1.5 - i * 0.01 for i in range(len(frames))]
+
+
+def test_convert_refuses_what_it_cannot_write(tnrec, tmp_path, capsys):
+    src, _ = tnrec
+    assert main(["convert", str(src), str(tmp_path / "out.tnrec")]) == 2
+    assert "expected a file ending in .mcap" in capsys.readouterr().err
+    assert main(["convert", str(tmp_path / "missing.tnrec"), str(tmp_path / "out.mcap")]) == 2
+    assert "missing.tnrec: no such file" in capsys.readouterr().err
+    assert not (tmp_path / "out.mcap").exists()
