@@ -389,7 +389,9 @@ def test_two_clocks_answering_as_the_vehicle_behind_one_address():
             veh.twist(v_ned=(9.0, 0.0, 0.0), t_us=veh.clock_us() + 100_000_000)   # the impostor's
             veh.twist(v_ned=(1.0, 0.0, 0.0))
         err_us = abs(link.vehicle_time_us() - veh.clock_us())
-        assert err_us <= link.timesync_uncertainty_us + 2000, err_us     # the vehicle's clock, not +100 s
+        # the vehicle's clock, not +100 s: within the error bound of the samples it uses (no
+        # round trip above twice the best, so about twice the stated uncertainty)
+        assert err_us <= 2 * link.timesync_uncertainty_us + 2000, err_us
         assert resets == [] and link.clock_epoch == 0
         assert twists and all(abs(t.v_body[0] - 1.0) < 1e-6 for t in twists)
         c = link.counters()
