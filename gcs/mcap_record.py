@@ -14,6 +14,7 @@ well-known schemas, docs.foxglove.dev "Message schemas"):
 | ``/tagnav/estimate`` | ``tagnav.Estimate`` | the same with its 6x6 covariance and reset counter (the replay's reference) |
 | ``/tagnav/twist`` ``/tagnav/frame`` ``/tagnav/coast`` | ``tagnav.Twist`` ``tagnav.Frame`` ``tagnav.Coast`` | the core's inputs |
 | ``/tagnav/status`` | ``tagnav.Status`` | the service status, 1 Hz |
+| ``/mavlink/in`` | ``tagnav.MavlinkBytes`` | the MAVLink bytes received from the vehicle, as received (``MavlinkLink(on_raw=...)``) |
 
 The metadata record ``tagnav.meta`` carries the config (JSON) and the calibration and map
 texts, also attached as files for a viewer. Messages are written in the order the core saw
@@ -87,6 +88,9 @@ SCHEMAS = {
         "seq": {"type": "integer"}, "time_us": {"type": "integer"}, "position_ned": _NUMS, "rpy": _NUMS,
         "covariance": {"type": "array", "items": _NUMS}, "reset_counter": {"type": "integer"}}},
     "tagnav.Status": {"type": "object", "description": "the service status (docs/service.md)"},
+    "tagnav.MavlinkBytes": {"type": "object", "description": "MAVLink bytes as the service received them "
+                            "(one UDP datagram or serial read)", "properties": {
+        "timestamp": _TIME, "data": {"type": "string", "contentEncoding": "base64"}}},
 }
 
 TOPICS = {
@@ -100,6 +104,7 @@ TOPICS = {
     "/tagnav/frame": "tagnav.Frame",
     "/tagnav/coast": "tagnav.Coast",
     "/tagnav/status": "tagnav.Status",
+    "/mavlink/in": "tagnav.MavlinkBytes",
 }
 # the core's channels, with the .tnrec record kind whose checks (gcs.record.check_record) they share
 CORE_TOPICS = {"/tagnav/twist": b"T", "/tagnav/frame": b"F", "/tagnav/coast": b"C", "/tagnav/estimate": b"E"}
@@ -239,6 +244,10 @@ class McapRecorder:
     def status(self, status: dict) -> None:
         self._put("/tagnav/status", status)
 
+    def mavlink(self, data: bytes) -> None:
+        """``link.mavlink.MavlinkLink(on_raw=...)``: bytes received from the vehicle."""
+        self._put("/mavlink/in", dict(data=bytes(data)))
+
     # -- the writer thread ----------------------------------------------------------------
     def _writer(self) -> None:
         import cv2
@@ -249,7 +258,9 @@ class McapRecorder:
                 return
             topic, msg, ns, png = item
             try:
-                if topic in ("/camera/h264", "/camera/image"):
+                if topic == "/mavlink/in":
+                    msg = dict(timestamp=_stamp(None, ns), data=base64.b64encode(msg["data"]).decode("ascii"))
+                elif topic in ("/camera/h264", "/camera/image"):
                     if png is not None:
                         ok, buf = cv2.imencode(".png", png, [cv2.IMWRITE_PNG_COMPRESSION, 1])
                         if not ok:

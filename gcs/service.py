@@ -166,7 +166,8 @@ class Service:
                                 origin_confirm_timeout_s=c.mavlink.origin_confirm_s,
                                 on_twist=self._on_twist,  # the link logs its own events
                                 on_imu=self._on_imu if use_imu else None,
-                                on_clock_reset=self._on_clock_reset)
+                                on_clock_reset=self._on_clock_reset,
+                                on_raw=getattr(self.recorder, "mavlink", None))  # MCAP keeps the raw frames
         self.link.start()
         if c.mavlink.origin_lat_deg is not None:
             self.link.set_origin(c.mavlink.origin_lat_deg, c.mavlink.origin_lon_deg, c.mavlink.origin_alt_m)

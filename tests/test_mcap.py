@@ -105,6 +105,13 @@ def test_the_mcap_reader_reads_every_message_as_foxglove_schemas(flight):
     # the status at 1 Hz
     status = [s for _, s in msgs["/tagnav/status"]]
     assert FLIGHT_S - 3 <= len(status) and status[-1]["estimates_sent"] > 0
+    # the MAVLink the service received: whole frames pymavlink parses, the vehicle's heartbeats among them
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    mav = mavlink2.MAVLink(None)
+    mav.robust_parsing = True
+    types = [m.get_type() for _, r in msgs["/mavlink/in"] for m in mav.parse_buffer(base64.b64decode(r["data"])) or []]
+    assert types.count("HEARTBEAT") >= FLIGHT_S - 3 and "ATTITUDE" in types and "BAD_DATA" not in types
     assert validate(path)["messages"] == {k: len(v) for k, v in msgs.items()}
 
 
