@@ -393,6 +393,7 @@ class MavlinkLink:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._conn = None
+        self._wake_r = self._wake_w = None
         self._udp = self.device.startswith("udp")
         self._udpout_addr: tuple[str, int] | None = None
         self._sig_reason: str | None = None
@@ -456,6 +457,11 @@ class MavlinkLink:
             if not conn.udp_server:
                 self._udpout_addr = conn.destination_addr
         self._conn = conn
+        # queued output wakes the I/O thread out of its receive wait: an estimate leaves at once,
+        # not up to RECV_TIMEOUT_S later (it is checked against max_age_ms as it leaves)
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
         self._check_bandwidth()
         self._thread = threading.Thread(target=self._run, name="mavlink-io", daemon=True)
         self._thread.start()
@@ -474,6 +480,10 @@ class MavlinkLink:
             except OSError:
                 pass
             self._conn = None
+        for s in (self._wake_r, self._wake_w):
+            if s is not None:
+                s.close()
+        self._wake_r = self._wake_w = None
 
     @property
     def running(self) -> bool:
@@ -604,6 +614,13 @@ class MavlinkLink:
             self._queue.put_nowait(item)
         except queue.Full:
             self._count("tx_dropped")
+            return
+        w = self._wake_w
+        if w is not None:
+            try:
+                w.send(b"\0")
+            except OSError:   # full (the thread is behind anyway) or closed by stop()
+                pass
 
     def _count(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -858,13 +875,18 @@ class MavlinkLink:
             return
         try:
             # straight from the socket: mavudp.recv would add the sender to its recipients
-            r, _, _ = select.select([conn.port], [], [], RECV_TIMEOUT_S)
+            r, _, _ = select.select([conn.port, self._wake_r], [], [], RECV_TIMEOUT_S)
         except (OSError, ValueError) as e:
             self.last_error = f"recv: {e}"
             time.sleep(RECV_TIMEOUT_S)
             return
-        if not r:
-            return
+        if self._wake_r in r:
+            try:
+                self._wake_r.recv(4096)
+            except OSError:
+                pass
+            if conn.port not in r:
+                return   # output waiting: back to the loop, which sends it
         for _ in range(RECV_BURST):
             try:
                 data, addr = conn.port.recvfrom(65535)
