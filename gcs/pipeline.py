@@ -179,6 +179,7 @@ class EstimatorCore:
                                  imu=ImuNoise() if self.cfg.get("propagation") == "imu" else None)
         self.use_imu = self.fcfg.propagation == "imu"
         self.imu = ImuBuffer()
+        self._coast_cache = None   # imu: (filter key, time, forecast filter) of the last forecast
         self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
         self.detector = detector
         self.roi_tracking = bool(roi_tracking)
@@ -203,7 +204,7 @@ class EstimatorCore:
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
                              stale_predictions=0, diverged=0, coast_predictions=0,
-                             detect_full=0, detect_boxes=0, clock_resets=0, frames_wrong_size=0)
+                             detect_full=0, detect_boxes=0, clock_resets=0, frames_wrong_size=0, init_refused=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
@@ -348,7 +349,10 @@ class EstimatorCore:
             waited = 0.0 if self._init_first_seen_us is None else (capture_time_us - self._init_first_seen_us) * 1e-6
             if known and (len(known) >= self.cfg["init_min_tags"] or waited >= self.cfg["init_wait_s"]):
                 init = init_from_pnp(self.camera, self.tagmap, self.T_cv, [int(d.tag_id) for d in known],
-                                     np.stack([np.asarray(d.corners, dtype=float) for d in known]), self.fcfg)
+                                     np.stack([np.asarray(d.corners, dtype=float) for d in known]), self.fcfg,
+                                     reject_ambiguous=True)
+                if init is None:
+                    self.counters["init_refused"] += 1   # no PnP, a failed test, or two poses that both fit
                 if init is not None:
                     T_vi, P = init
                     if self.use_imu:   # the IMU state starts at this frame (records its time)
@@ -440,10 +444,19 @@ class EstimatorCore:
             return None
         events: list[str] = []
         real, t_real, segs_real = self.filter, self.t_filter_us, self.last_segments
-        self.filter = copy.deepcopy(real, memo={id(real.camera): real.camera, id(real.tagmap): real.tagmap})
+        # imu: a forecast continues the previous one while the filter has not moved (the same
+        # forecast, cheaper: a gap's IMU samples are integrated once, not again at every forecast)
+        key = (id(real), t_real, self.counters["frames"], self.reset_counter)
+        cache = self._coast_cache if self.use_imu else None
+        if cache is not None and cache[0] == key and cache[1] <= time_us:
+            self.filter, t_from = cache[2], cache[1]
+        else:
+            self.filter = copy.deepcopy(real, memo={id(real.camera): real.camera, id(real.tagmap): real.tagmap})
+            t_from = t_real
         try:
             if self.use_imu:
-                stale = self._predict_imu(time_us, self.t_filter_us)
+                stale = self._predict_imu(time_us, t_from)
+                self._coast_cache = (key, time_us, self.filter)
             else:
                 segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
                 stale = False
@@ -466,6 +479,7 @@ class EstimatorCore:
         events: list[str] = []
         self.twists = TwistBuffer(self.twists.horizon_us * 1e-6)
         self.imu = ImuBuffer()
+        self._coast_cache = None
         self.t_filter_us = None
         self.last_seq = None
         self.last_tag_time_us = None

@@ -4,6 +4,7 @@ Offline: the estimation core fed simulated IMU samples (link/fakevehicle/ins.py'
 ICM-42688-P model) and tag corners on the vehicle clock. Live: one short flight of the fake
 vehicle's gps-denied autopilot (its INS, its IMU in HIGHRES_IMU) against the service.
 """
+import copy
 from collections import namedtuple
 
 import numpy as np
@@ -79,6 +80,14 @@ def test_core_with_imu_propagation_tracks_sls_and_coasts_on_a_copy():
     assert after.estimate is not None and after.state == TRACKING
     # bounded buffer: what the filter no longer needs is gone
     assert len(core.imu) <= 200 * 0.4
+    # a forecast that continues the previous one is the forecast made afresh
+    fresh = copy.deepcopy(core)
+    t_last = frames[-1][1].capture_time_us
+    core.coast(t_last + 150_000)
+    a, b = core.coast(t_last + 300_000), fresh.coast(t_last + 300_000)
+    assert np.allclose(a.estimate.position_ned, b.estimate.position_ned, atol=1e-5)
+    Pa, Pb = a.estimate.covariance, b.estimate.covariance
+    assert np.max(np.abs(Pa - Pb)) <= 1e-3 * np.max(np.abs(Pb))   # the split intervals differ to second order
 
 
 def test_imu_buffer_orders_drops_repeats_and_bounds():
