@@ -15,7 +15,7 @@ __all__ = ["init_from_pnp"]
 
 
 def init_from_pnp(camera: Camera, tagmap: TagMap, T_cv, ids, corners, config: FilterConfig | None = None,
-                  iterations: int = 10):
+                  iterations: int = 10, reject_ambiguous: bool = False):
     """Initial (T_vi (4, 4), P (6, 6)) from one frame, or None.
 
     PnP over the corners of all known tags among ``ids`` (corners (M, 4, 2) ideal pixels):
@@ -25,6 +25,10 @@ def init_from_pnp(camera: Camera, tagmap: TagMap, T_cv, ids, corners, config: Fi
     P = (sum_j G_j^T R_j^-1 G_j)^-1. None when no known tag is given, PnP fails, a corner
     ends up behind the camera, or (with gating) the weighted residual fails the chi-square
     test with 8M - 6 degrees of freedom.
+
+    ``reject_ambiguous``: also None when another PnP solution passes that test too (one
+    small tag's planar ambiguity: two poses, often a metre apart, that both explain the
+    corners); the caller then waits for a frame that tells them apart.
     """
     import cv2
 
@@ -61,6 +65,7 @@ def init_from_pnp(camera: Camera, tagmap: TagMap, T_cv, ids, corners, config: Fi
         return None
     T_vc = lie.se3_inverse(T_cv)
     best = None
+    costs = []
     for rvec, tvec in zip(rvecs, tvecs):
         R_ci, _ = cv2.Rodrigues(rvec)
         T_vi = T_vc @ lie.make_transform(R_ci, np.asarray(tvec, dtype=float).ravel())
@@ -88,12 +93,16 @@ def init_from_pnp(camera: Camera, tagmap: TagMap, T_cv, ids, corners, config: Fi
         W = np.linalg.inv(R)
         cost = float(np.einsum("mk,mkl,ml->", r, W, r))
         H = np.einsum("mki,mkl,mlj->ij", G, W, G)
+        costs.append(cost)
         if best is None or cost < best[0]:
             best = (cost, T_vi, H)
     if best is None:
         return None
     cost, T_vi, H = best
-    if config.gating and cost > chi2_ppf(config.gate_prob, 8 * M - 6):
+    gate = chi2_ppf(config.gate_prob, 8 * M - 6)
+    if config.gating and cost > gate:
+        return None
+    if reject_ambiguous and sum(c <= gate for c in costs) > 1:
         return None
     try:
         P = np.linalg.inv(H)
