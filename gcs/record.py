@@ -3,6 +3,7 @@
 ``tagnav record --config FILE --out flight.tnrec [--duration S]`` runs the service and
 records; ``service.record = "flight.tnrec"`` in a config does the same for ``tagnav run``.
 ``tagnav replay flight.tnrec`` runs the recorded inputs through the same core offline.
+A name ending in ``.mcap`` records MCAP instead (gcs/mcap_record.py, :func:`open_recorder`).
 
 Format (little endian): the magic ``b"TNREC1\\n"``, then records of
 ``type (1 byte) | header length (u32) | JSON header | payload length (u32) | payload``:
