@@ -129,6 +129,9 @@ def test_latest_hands_out_only_the_newest_and_counts_dropped():
         with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H) as st:
             sent, _ = stream(src, st, 10, take=False)
         wait_decoded(src, 10)
+        deadline = time.monotonic() + 10.0   # "decoded" is counted just before the frame is handed over
+        while src.counters()["dropped"] < 9 and time.monotonic() < deadline:
+            time.sleep(0.02)
         f = src.latest(0.5)
         assert f is not None and match(sent, f) == 9
         assert src.latest(0.1) is None  # not the same frame twice
