@@ -4,17 +4,21 @@ Foxglove and replayable exactly (``service.record = "flight.mcap"``, ``tagnav re
 Channels (JSON message encoding, JSON-schema schemas; the ``foxglove.*`` ones are Foxglove's
 well-known schemas, docs.foxglove.dev "Message schemas"):
 
-| topic | schema | what |
-|---|---|---|
-| ``/camera/h264`` | ``foxglove.CompressedVideo`` | every H.264 access unit the service's decoder was fed (Annex B, format ``h264``) |
-| ``/tagnav/video/au`` | ``tagnav.AccessUnit`` | per access unit: its index, the decoder epoch and the seqs of the frames it yielded |
-| ``/camera/image`` | ``foxglove.CompressedImage`` | a processed frame as PNG, for sources that are not H.264 over UDP/RTP |
-| ``/camera/annotations`` | ``foxglove.ImageAnnotations`` | the detected tags of each processed frame (used: green, else red) |
-| ``/tagnav/pose`` | ``foxglove.PoseInFrame`` | each estimate sent, in frame ``ned`` |
-| ``/tagnav/estimate`` | ``tagnav.Estimate`` | the same with its 6x6 covariance and reset counter (the replay's reference) |
-| ``/tagnav/twist`` ``/tagnav/frame`` ``/tagnav/coast`` | ``tagnav.Twist`` ``tagnav.Frame`` ``tagnav.Coast`` | the core's inputs |
-| ``/tagnav/status`` | ``tagnav.Status`` | the service status, 1 Hz |
-| ``/mavlink/in`` | ``tagnav.MavlinkBytes`` | the MAVLink bytes received from the vehicle, as received (``MavlinkLink(on_raw=...)``) |
+- ``/camera/h264`` (``foxglove.CompressedVideo``): every H.264 access unit the service's
+  decoder was fed (Annex B, format ``h264``);
+- ``/tagnav/video/au`` (``tagnav.AccessUnit``): per access unit its index, the decoder epoch
+  and the seqs of the frames it yielded;
+- ``/camera/image`` (``foxglove.CompressedImage``): a processed frame as PNG, for sources that
+  are not H.264 over UDP/RTP;
+- ``/camera/annotations`` (``foxglove.ImageAnnotations``): the tags detected in each processed
+  frame (used: green, else red);
+- ``/tagnav/pose`` (``foxglove.PoseInFrame``): each estimate sent, in frame ``ned``;
+- ``/tagnav/estimate`` (``tagnav.Estimate``): the same with its 6x6 covariance and reset
+  counter (the replay's reference);
+- ``/tagnav/twist``, ``/tagnav/frame``, ``/tagnav/coast``: the core's inputs;
+- ``/tagnav/status`` (``tagnav.Status``): the service status, 1 Hz;
+- ``/mavlink/in`` (``tagnav.MavlinkBytes``): the MAVLink bytes received from the vehicle, as
+  received (``MavlinkLink(on_raw=...)``).
 
 The metadata record ``tagnav.meta`` carries the config (JSON) and the calibration and map
 texts, also attached as files for a viewer. Messages are written in the order the core saw
@@ -42,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.record import MAX_FRAME_PAYLOAD, MAX_HEADER, MAX_META_HEADER, META_FILES, RecordError, check_record
+from gcs.record import MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, RecordError, check_record
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = ""          # no ROS profile: plain JSON channels
@@ -283,6 +287,11 @@ class McapRecorder:
                 return
             self._q.put(None)
         self._thread.join(timeout)
+        if self._thread.is_alive():  # finishing now would race the writer: the file ends without its summary
+            logging.getLogger("tagnav.record").warning(
+                "%s: the recorder did not catch up within %.0f s; the recording ends without its MCAP summary "
+                "(replay reads it to its last complete chunk)", self.path, timeout)
+            return
         self._w.finish()
         self._f.close()
 
@@ -641,6 +650,8 @@ def convert(src, dst, video: str = "h264", warn=None) -> dict:
 
 
 def _encoder(shape, src):
+    from fractions import Fraction
+
     import av
 
     h, w = shape
@@ -648,7 +659,7 @@ def _encoder(shape, src):
         raise RecordError(f"{src}: frames of {w} x {h} pixels; H.264 needs even sides (use --video png)")
     enc = av.CodecContext.create("libx264", "w")
     enc.width, enc.height, enc.pix_fmt = w, h, "yuv420p"
-    enc.time_base = __import__("fractions").Fraction(1, 90000)
+    enc.time_base = Fraction(1, 90000)
     # one access unit out per frame in (no lookahead, no B-frames), a keyframe with its SPS each second
     enc.options = {"tune": "zerolatency", "preset": "veryfast", "qp": "4", "g": "30", "bf": "0"}
     enc.open()
