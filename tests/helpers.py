@@ -1,9 +1,13 @@
-"""Shared test helpers: the one finite-difference Jacobian checker of the project.
+"""Shared test helpers: the one finite-difference Jacobian checker of the project, and the
+loopback plumbing the socket tests share (a free TCP port, waiting for a condition).
 
 Every analytic Jacobian (Lie group, measurement model, covariance transforms) is checked
 with :func:`numerical_jacobian`, on vector spaces or on SE(3) through a left perturbation.
 """
 from __future__ import annotations
+
+import socket
+import time
 
 import numpy as np
 
@@ -43,3 +47,24 @@ def right_se3(T, d):
 def random_pose(rng, trans_scale: float = 2.0) -> np.ndarray:
     xi = np.concatenate([rng.normal(scale=trans_scale, size=3), rng.uniform(-1, 1, 3)])
     return lie.se3_exp(xi)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def wait_for(pred, timeout: float = 5.0, step: float = 0.02):
+    """Poll ``pred`` until it is true or ``timeout`` s passed; returns its last value, for the
+    test to assert on (a loaded machine is late, not never: wait on a condition, not a sleep)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        time.sleep(step)
+    return pred()

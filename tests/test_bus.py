@@ -2,30 +2,13 @@
 from __future__ import annotations
 
 import json
-import socket
 import time
 
 import numpy as np
 import pytest
 
 from link.bus import Bus, BusConfig, BusError, encode_json, loopback_config, router_session
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-def wait_for(pred, timeout: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
+from tests.helpers import free_port, wait_for
 
 
 @pytest.fixture

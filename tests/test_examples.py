@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -16,17 +15,10 @@ import pytest
 
 from gcs.service import Service
 from link.bus import Bus, loopback_config
+from tests.helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "subscribe_pose.py"
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _service_pose_payload(k: int) -> dict:

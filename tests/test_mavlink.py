@@ -10,18 +10,8 @@ import pytest
 from estimator import lie
 from link.mavlink import MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, parse_url
 from link.types import VisionEstimate, cov_to_upper, upper_to_cov
+from tests.helpers import wait_for
 from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
-
-
-def wait_for(cond, timeout=5.0, step=0.02):
-    """Poll ``cond`` until true or timeout; returns its last value (tests assert on it)."""
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        v = cond()
-        if v:
-            return v
-        time.sleep(step)
-    return cond()
 
 
 def make_estimate(t_us, rng=np.random.default_rng(3)):
