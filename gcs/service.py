@@ -31,7 +31,8 @@ IMU_RATE_HZ = 200.0
 # MAVLink STATUSTEXT severities
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 WAIT_LOG_S = 5.0         # while not sending vision, say what is missing this often
-COAST_RATE_HZ = 25.0     # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
+COAST_RATE_HZ = 25.0      # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
+FORECAST_SILENCE_S = 0.2  # no forecast sent after this long without telemetry (50 Hz: 10 messages)
 
 
 @dataclass(frozen=True)
@@ -116,7 +117,8 @@ class Service:
         self.bus = None
         self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
         self.sent = 0
-        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0)
+        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0, vehicle_silent=0)
+        self._last_twist_at = float("-inf")   # monotonic time the newest twist reached the estimator
         self.max_vision_hz, self.send_odometry = 0.0, bool(cfg.mavlink.send_odometry)
         self._last_vision_at = float("-inf")
         self.latencies_ms: list[float] = []      # capture -> sent, on the vehicle clock
@@ -278,6 +280,7 @@ class Service:
                 self.core.add_imu(tw)
                 continue
             self.core.add_twist(tw)
+            self._last_twist_at = time.monotonic()
             if self.recorder is not None:
                 self.recorder.twist(tw)
             if self.bus is not None and self.cfg.bus.publish_telemetry and time.monotonic() - self._last_telemetry > 0.1:
@@ -364,6 +367,12 @@ class Service:
             if self.recorder is not None:
                 self.recorder.coast(t)
             self._on_events(res.events)
+            if res.estimate is not None and now - self._last_twist_at > FORECAST_SILENCE_S:
+                # Neither video nor telemetry: the vehicle may be rebooting, and a forecast
+                # stamped on a clock it no longer has would reach it as it comes back. The
+                # state machine still runs (lost after max_coast_s); nothing is sent.
+                self.not_sent["vehicle_silent"] += 1
+                res.estimate = None
             self._send(res, time.perf_counter())
 
     def _send(self, res, t_taken: float, arrival: float | None = None) -> None:

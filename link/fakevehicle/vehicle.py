@@ -175,6 +175,7 @@ class FakeVehicle:
         self._silent_until = -1.0
         self._stream_lock = threading.Lock()
         self.frames_dropped_by_reboot = 0
+        self.received_while_booting = 0   # estimates that reached the autopilot while it rebooted
         self.link = None
         self._radio = None
         # gps-denied: what the autopilot reports is its INS (IMU + the vision it receives)
@@ -341,8 +342,10 @@ class FakeVehicle:
             if t > self.duration:
                 break
             k = int(t / period) + 1  # skip frames we are late for, as a real camera would
-            true_us = self.true_clock_us()
-            capture_us = self.vehicle_time_us()
+            with self._stream_lock:   # the clock and the encoder it stamps for, together
+                true_us = self.true_clock_us()
+                capture_us = self.vehicle_time_us()
+                streamer_at_capture = self.streamer
             if self._in(self.sc.faults.video_dropouts, t):
                 self.frames_dropped_by_fault += 1
                 continue
@@ -356,6 +359,11 @@ class FakeVehicle:
             self.render_ms.append((time.perf_counter() - t_r) * 1e3)
             try:
                 with self._stream_lock:
+                    if streamer_at_capture is not self.streamer:
+                        # a reboot restarted the encoder while this frame rendered: its capture
+                        # time is on the old clock, as a real camera's frame in flight would be
+                        self.frames_dropped_by_reboot += 1
+                        continue
                     self.streamer.send(img, self.camera_clock.pts_time_us(capture_us, true_us))
                 self.frames_sent += 1
                 with self._lock:
@@ -412,13 +420,13 @@ class FakeVehicle:
     def _reboot(self, t: float) -> None:
         """Autopilot reboot at flight time t: boot clock back to 0, time filters reset, silent for a while."""
         self._silent_until = t + self.opt.reboot_silence_s
-        self._clock_offset_us = -self.true_clock_us()
-        self.autopilot.reboot(self._clock_offset_us * 1e-6)
-        if not self.camera_clock.independent:
-            # PTS on the vehicle clock goes back with it: the encoder restarts (same source address)
-            with self._stream_lock:
+        with self._stream_lock:   # the camera reads the clock and its encoder under this lock
+            self._clock_offset_us = -self.true_clock_us()
+            if not self.camera_clock.independent:
+                # PTS on the vehicle clock goes back with it: the encoder restarts (same source address)
                 old, self.streamer = self.streamer, self._new_streamer(self._video_sock)
                 old.close()
+        self.autopilot.reboot(self._clock_offset_us * 1e-6)
         with self._lock:
             self.reboot_times.append(t)
         log.info("reboot at t = %.1f s: vehicle clock back to 0, silent for %.1f s", t, self.opt.reboot_silence_s)
@@ -428,6 +436,12 @@ class FakeVehicle:
         """Called by the autopilot side for every estimate the service sends (decoded by MAVSDK)."""
         name = report.kind
         est = report.estimate
+        if self._t0 is not None and self.flight_time() < self._silent_until:
+            # rebooting: an autopilot's MAVLink is not up while it boots, so what was in
+            # flight at the reboot is never fused
+            with self._lock:
+                self.received_while_booting += 1
+            return
         with self._lock:
             self.received[name] = self.received.get(name, 0) + 1
         usec = int(est.time_us)
@@ -492,7 +506,7 @@ class FakeVehicle:
         cc = self.camera_clock
         out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
                    frames_sent=self.frames_sent, frames_dropped_by_fault=self.frames_dropped_by_fault,
-                   frames_dropped_by_reboot=self.frames_dropped_by_reboot,
+                   frames_dropped_by_reboot=self.frames_dropped_by_reboot, received_while_booting=self.received_while_booting,
                    received=dict(self.received), corrupt_packets_sent=self.corrupt_sent,
                    statustexts=self._statustexts()[-20:],
                    render_ms_p50=float(np.median(self.render_ms)) if self.render_ms else None,
