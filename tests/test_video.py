@@ -386,3 +386,40 @@ def test_nanosecond_clock_and_unsynced_clock_withhold_arrival_frames():
     for f in got:  # vehicle clock = local + 2 s: captured (arrived) after it was sent, before it was decoded
         t_sent = f.source_pts * 100 // 9
         assert t_sent - 1000 <= f.capture_time_us - 2_000_000 <= f.arrival_time * 1e6 + 1000
+
+
+def test_a_loss_the_continuity_counter_wraps_over_is_still_caught():
+    """Exactly 16 TS packets lost across a frame boundary leave the 4-bit continuity counter
+    in step: the unit before loses its tail and the next its start. The demuxer must still
+    flag it (a unit overrunning its PES length, or data outside any unit), so the decoder
+    waits for a key frame instead of decoding one frame's bytes as another's."""
+    import socket
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    with H264Streamer(f"udp://127.0.0.1:{rx.getsockname()[1]}", W, H) as st:
+        for i in range(12):
+            st.send(scene(i), 1_000_000 + i * 33_333)
+    data = b""
+    try:
+        while True:
+            data += rx.recv(65536)
+    except socket.timeout:
+        pass
+    rx.close()
+    pkts = [data[k:k + 188] for k in range(0, len(data), 188)]
+    vpid = None
+    starts = []
+    for k, p in enumerate(pkts):
+        pid = ((p[1] & 0x1F) << 8) | p[2]
+        if p[1] & 0x40 and p[4:7] == b"\x00\x00\x01" if not p[3] & 0x20 else False:
+            vpid = pid if vpid is None and pid > 0x20 else vpid
+        if vpid is not None and pid == vpid and p[1] & 0x40:
+            starts.append(k)
+    clean = TSDemuxer().feed(b"".join(pkts), 0.0)
+    assert len(clean) >= 10 and not any(u.corrupt or u.after_gap for u in clean[1:])
+    hit = starts[6]                       # the start of a P frame in the middle of the GOP
+    lossy = pkts[:hit - 8] + pkts[hit + 8:]
+    units = TSDemuxer().feed(b"".join(lossy), 0.0)
+    assert any(u.corrupt or u.after_gap for u in units[4:8]), [(u.corrupt, u.after_gap) for u in units]

@@ -41,6 +41,8 @@ class TSDemuxer:
         self._pes: bytearray | None = None
         self._pes_len = 0  # expected total PES bytes, 0 = unknown (ends at next unit start)
         self._corrupt = False
+        self._stray = False      # data seen outside a unit since the last unit start
+        self._cc_seen = False    # a video packet was seen (so stray data means a loss)
         self._after_gap = False
         self._arrival = 0.0
         self.cc_errors = 0
@@ -108,7 +110,8 @@ class TSDemuxer:
                     au = self._finish()
                     if au:
                         out.append(au)
-                    self._after_gap = gap
+                    self._after_gap = gap or self._stray
+                    self._stray = False
                     self._pes = bytearray(payload)
                     self._arrival = arrival
                     if len(payload) >= 6 and payload[:3] == b"\x00\x00\x01":
@@ -120,7 +123,17 @@ class TSDemuxer:
                 elif self._pes is not None:
                     self._pes += payload
                 else:
-                    continue  # joined mid-PES: wait for the next unit start
+                    # mid-PES data with no unit open: joined mid-stream, or (after a unit
+                    # completed) a loss the 4-bit counter wrapped over: the next unit's
+                    # references are not to be trusted
+                    self._stray = self._stray or self._cc_seen
+                    self._cc_seen = True
+                    continue
+                self._cc_seen = True
+                if self._pes_len and len(self._pes) > self._pes_len:
+                    # a PES ends at a packet boundary (stuffing in the adaptation field): bytes
+                    # beyond its length are another unit's, joined over a loss the counter missed
+                    self._corrupt = True
                 if self._pes_len and len(self._pes) >= self._pes_len:
                     au = self._finish()
                     if au:
@@ -134,6 +147,7 @@ class TSDemuxer:
 
     def reset(self) -> None:
         self._pes, self._cc, self._corrupt, self._after_gap = None, None, False, False
+        self._stray = self._cc_seen = False
 
     def _finish(self) -> AccessUnit | None:
         pes, self._pes = self._pes, None
