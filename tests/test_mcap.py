@@ -143,7 +143,9 @@ def test_a_truncated_mcap_ends_cleanly_at_its_last_complete_record(flight, tmp_p
         assert out["compared"] == flight["live"]["compared"]
     else:
         assert 0 < out["compared"] < flight["live"]["compared"]
-    assert out["only_replay"] == 0 and (out["max_position_difference_m"] or 0.0) < 1e-9
+    # the cut can fall between the last frame and its estimate: that one estimate is only in the replay
+    assert out["only_replay"] <= (0 if where == "in the summary" else 1)
+    assert (out["max_position_difference_m"] or 0.0) < 1e-9
     assert main(["replay", str(short)]) == 0
     err = capsys.readouterr().err
     assert err.count("warning:") == 1 and str(short) in err
