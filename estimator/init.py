@@ -63,6 +63,17 @@ def init_from_pnp(camera: Camera, tagmap: TagMap, T_cv, ids, corners, config: Fi
             n = 0
     if not n:
         return None
+    if reject_ambiguous and M > 1 and flags != cv2.SOLVEPNP_IPPE:
+        # tags on one plane (a wall) far away keep the planar ambiguity that one tag has;
+        # SQPNP returns one pose, IPPE both: test them all
+        centred = obj - obj.mean(axis=0)
+        if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-6 * max(1.0, float(np.abs(centred).max())):
+            try:
+                n2, rv2, tv2, _ = cv2.solvePnPGeneric(obj, img, camera.K, None, flags=cv2.SOLVEPNP_IPPE)
+            except cv2.error:
+                n2 = 0
+            if n2:
+                rvecs, tvecs = list(rvecs) + list(rv2), list(tvecs) + list(tv2)
     T_vc = lie.se3_inverse(T_cv)
     best = None
     costs = []
@@ -93,7 +104,7 @@ def init_from_pnp(camera: Camera, tagmap: TagMap, T_cv, ids, corners, config: Fi
         W = np.linalg.inv(R)
         cost = float(np.einsum("mk,mkl,ml->", r, W, r))
         H = np.einsum("mki,mkl,mlj->ij", G, W, G)
-        costs.append(cost)
+        costs.append((cost, T_vi))
         if best is None or cost < best[0]:
             best = (cost, T_vi, H)
     if best is None:
@@ -102,8 +113,12 @@ def init_from_pnp(camera: Camera, tagmap: TagMap, T_cv, ids, corners, config: Fi
     gate = chi2_ppf(config.gate_prob, 8 * M - 6)
     if config.gating and cost > gate:
         return None
-    if reject_ambiguous and sum(c <= gate for c in costs) > 1:
-        return None
+    if reject_ambiguous:
+        # another pose, distinct from the best (5 cm or 2 degrees), that fits as well
+        for c, T in costs:
+            d = lie.se3_log(T @ lie.se3_inverse(T_vi))
+            if c <= gate and (np.linalg.norm(d[:3]) > 0.05 or np.linalg.norm(d[3:]) > np.radians(2.0)):
+                return None
     try:
         P = np.linalg.inv(H)
     except np.linalg.LinAlgError:

@@ -187,6 +187,7 @@ class EstimatorCore:
         self._frames_since_full = 0
         self._prev_ids: set[int] = set()   # known tags found in the previous frame
         self.last_segments: list = []
+        self._confirm_pending = False   # initialised, not yet confirmed by a second frame
         self._frame_shape: tuple | None = None   # (height, width) of the frames the camera was checked for
         self.frame_size_error: str | None = None
         self.twists = TwistBuffer()
@@ -204,7 +205,7 @@ class EstimatorCore:
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
                              stale_predictions=0, diverged=0, coast_predictions=0,
-                             detect_full=0, detect_boxes=0, clock_resets=0, frames_wrong_size=0, init_refused=0)
+                             detect_full=0, detect_boxes=0, clock_resets=0, frames_wrong_size=0, init_refused=0, init_unconfirmed=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
@@ -366,6 +367,7 @@ class EstimatorCore:
                         self.reset_counter += 1
                         self.counters["resets"] += 1
                     self._initialised_once = True
+                    self._confirm_pending = True   # no estimate is sent until a second frame agrees
                     self._init_first_seen_us = None
                     self._set_state(TRACKING, events, f"initialised from {len(known)} tag(s) by PnP"
                                     + (f", reset_counter {self.reset_counter}" if self.reset_counter else ""))
@@ -392,10 +394,19 @@ class EstimatorCore:
                         st["gated"] += int(gated[k])
                         st["recent"] = (st["recent"] + [bool(gated[k])])[-30:]
             timing["update"] = (time.perf_counter() - t2) * 1e3
-            if n_used:
+            if self._confirm_pending and known:
+                if n_used:
+                    self._confirm_pending = False   # a second frame agrees with the initial pose
+                else:
+                    # every tag of the frame after the initialisation fails the gate: the
+                    # initial pose was wrong (a damaged frame, a misread id); start again
+                    self.counters["init_unconfirmed"] += 1
+                    self._set_state(INITIALIZING, events, "initial pose not confirmed by the next frame")
+                    n_used = -1
+            if n_used > 0:
                 self.last_tag_time_us = capture_time_us
                 self._set_state(TRACKING, events)
-            else:
+            elif n_used == 0:
                 self._set_state(COASTING, events, "no known tag accepted in view")
 
         pose, estimate = self._output(capture_time_us, events)
@@ -419,6 +430,8 @@ class EstimatorCore:
                 coast_s = (time_us - self.last_tag_time_us) * 1e-6
                 if coast_s > self.cfg["max_coast_s"]:
                     self._lose(events, f"coasting for {coast_s:.1f} s > filter.max_coast_s")
+                elif self._confirm_pending:
+                    pass   # one frame is not enough evidence to send: pose published, no estimate
                 elif sigma_pos > self.cfg["max_position_sigma_m"]:
                     self._lose(events, f"position sigma {sigma_pos:.2f} m > filter.max_position_sigma_m")
                 else:

@@ -301,6 +301,15 @@ def test_single_tag_init_refused_while_its_two_planar_poses_both_fit():
 
                 d = lie.se3_log(T_vi @ lie.se3_inverse(strict[0]))
                 assert d @ np.linalg.solve(strict[1], d) < 27.9, (t, d)   # chi-square 6 dof, 1e-4
+        vis_k = list(np.flatnonzero(vis))
+        if len(vis_k) >= 2:   # two tags on one wall far away keep the ambiguity
+            ids, c = [tags[k] for k in vis_k[:2]], uv[vis_k[:2]]
+            strict = init_from_pnp(sc.camera, sc.tagmap, sc.T_cv, ids, c, core.fcfg, reject_ambiguous=True)
+            if strict is not None:
+                from estimator import lie
+
+                d = lie.se3_log(T_vi @ lie.se3_inverse(strict[0]))
+                assert d @ np.linalg.solve(strict[1], d) < 27.9, (t, d)
     assert n_amb > 10 and n_wrong > 0      # the trap is real in SLS
     # the core: a one-tag frame that is ambiguous is refused, then a two-tag frame initialises
     T_vi = sc.trajectory.pose(0.0)
