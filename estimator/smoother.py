@@ -19,7 +19,7 @@ eps_L^T (Sigma_a + P_L)^-1 eps_L of the linear case. A moved tag would otherwise
 map frame (all tags' priors fix the gauge), so the most significant tag has its prior
 released and the smoother is re-run, repeatedly, until no tag that keeps its prior is
 significant (iterative outlier testing). Pure computation: the flight comes in as
-:class:`AuditFrame` objects; reading recordings and writing files is tools/audit.py.
+:class:`AuditFrame` objects; reading recordings and writing files is gcs/study/audit.py.
 """
 from __future__ import annotations
 

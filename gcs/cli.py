@@ -41,14 +41,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("gcs.daemon", "run the localization service (the daemon)"),
     "check-config": ("gcs.config", "validate a service config file without starting anything"),
     "fake-vehicle": ("link.fakevehicle.cli", "run the simulated drone (video + MAVLink autopilot)"),
-    "montecarlo": ("tools.montecarlo", "run the paper's Monte Carlo study (TIE-EKF vs EKF)"),
-    "tags": ("tools.tag_sheets", "write printable AprilTag sheets (PDF) for a tag map"),
+    "montecarlo": ("gcs.study.montecarlo", "run the paper's Monte Carlo study (TIE-EKF vs EKF)"),
+    "tags": ("gcs.study.tag_sheets", "write printable AprilTag sheets (PDF) for a tag map"),
     "echo": ("link.bus_cli", "print what is on the Zenoh bus"),
     "router": ("link.bus_cli_router", "open a Zenoh router for a fleet to meet at"),
     "record": ("gcs.record", "record a flight's video and telemetry to a file"),
     "replay": ("gcs.replay", "replay a recorded flight through the estimator offline"),
     "convert": ("gcs.mcap_record", "convert a .tnrec recording to MCAP (Foxglove)"),
-    "audit": ("tools.audit", "estimate each tag's installation error from a flight"),
+    "audit": ("gcs.study.audit", "estimate each tag's installation error from a flight"),
 }
 
 

@@ -543,6 +543,10 @@ class MavlinkLink:
         ts = self._timesync
         p50, p95 = ts.rtt_percentiles_ms()
         ages = np.asarray(list(self._tx_age_us), dtype=float) / 1e3   # capture -> on the wire
+        # ages in ms to the microsecond, all from the same percentile (a coarser rounding of one
+        # would order them wrongly)
+        age_p50 = None if not ages.size else round(float(np.percentile(ages, 50)), 3)
+        age_p95 = None if not ages.size else round(float(np.percentile(ages, 95)), 3)
         d.update(connected=self.connected, target_system=self.target_system,
                  autopilot=self.autopilot, rates=dict(self.rate_status),
                  vehicle=dict(system_id=self.target_system, component_id=self.target_component,
@@ -554,12 +558,11 @@ class MavlinkLink:
                  timesync_uncertainty_us=self.timesync_uncertainty_us,
                  timesync_converged=ts.converged, timesync_drift_ppm=round(ts.drift_ppm, 3),
                  rtt_ms_p50=p50, rtt_ms_p95=p95,
-                 tx_age_ms_p50=None if not ages.size else float(np.percentile(ages, 50)),
-                 tx_age_ms_p95=None if not ages.size else float(np.percentile(ages, 95)),
+                 tx_age_ms_p50=age_p50, tx_age_ms_p95=age_p95,
                  # capture -> arrival at the vehicle: what ArduPilot's VISO_DELAY_MS should be (its
                  # jitter correction folds a constant latency into the clock offset)
-                 capture_to_vehicle_ms=None if not ages.size or ts.uncertainty_ns is None
-                 else round(float(np.percentile(ages, 50)) + ts.uncertainty_ns / 1e6, 1),
+                 capture_to_vehicle_ms=None if age_p50 is None or ts.uncertainty_ns is None
+                 else round(age_p50 + ts.uncertainty_ns / 1e6, 3),
                  clock_epoch=self.clock_epoch, last_clock_reset=self.last_clock_reset,
                  origin=self._origin_state, origin_sends=self._origin_sends,
                  requested_bytes_per_s=self.requested_bytes_per_s(),

@@ -174,7 +174,7 @@ def test_audit_outputs_corrected_map_png_and_json(tmp_path):
     import json as _json
 
     from estimator.tagmap import parse_tagmap_toml
-    from tools.audit import report_table, write_outputs
+    from gcs.study.audit import report_table, write_outputs
     T_tags = T_BAR.copy()
     T_tags[2] = moved_pose(T_BAR[2], np.array([-0.05, 0.0, 0.05]), -3.0)
     frames, _ = simulated_flight(T_tags, duration=20.0, seed=5)

@@ -192,7 +192,7 @@ def test_audit_of_a_recorded_flight_finds_the_displaced_tag(tmp_path):
     service: the audit of the recording flags that tag and only that tag, and its estimated
     displacement is within 2 cm of the truth."""
     from estimator.smoother import audit_flight, with_tolerance
-    from tools.audit import frames_from_recording
+    from gcs.study.audit import frames_from_recording
 
     rec = tmp_path / "displaced.tnrec"
     fly("displaced", duration=20.0, mode="tie", overrides={"service.record": str(rec), "audit.enabled": False},

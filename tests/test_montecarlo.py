@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from estimator.stats import nees_band
-from tools import montecarlo as mc
+from gcs.study import montecarlo as mc
 
 REPO = Path(__file__).resolve().parents[1]
 

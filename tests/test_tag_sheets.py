@@ -10,7 +10,7 @@ from estimator.lie import make_transform
 from estimator.tagfamily import tag_bitmap
 from estimator.tagmap import Tag, TagMap
 from gcs.cli import main
-from tools.tag_sheets import tag_page_figure, write_sheets
+from gcs.study.tag_sheets import tag_page_figure, write_sheets
 
 R_IT = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
 

@@ -19,7 +19,7 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tools import montecarlo as mc  # noqa: E402
+from gcs.study import montecarlo as mc  # noqa: E402
 
 
 def _run(spec):

@@ -8,7 +8,7 @@
 - ``nees.png``: average NEES over runs with its 95 % chi-square band (beyond the paper);
 - ``sweep_sigma_px.png``: median RMSE vs the sigma_px the filters assume, if the run has a sweep.
 
-Without an extreme cell, Figs. 3 and 4 show the first cell. ``python -m tools.figures DIR``.
+Without an extreme cell, Figs. 3 and 4 show the first cell. ``python -m gcs.study.figures DIR``.
 """
 from __future__ import annotations
 

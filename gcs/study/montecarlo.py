@@ -18,7 +18,7 @@ scenario's trajectory (``link.fakevehicle.scenario``); the filters get noisy bod
 
 Outputs in DIR: ``results.json`` (schema in docs/design/results.md), ``results.csv`` (one row per
 cell x iteration x filter), ``series.npz`` (per-step averages for the figures) and the
-figures of :mod:`tools.figures`. The same seed gives the same numbers, whatever the number
+figures of :mod:`gcs.study.figures`. The same seed gives the same numbers, whatever the number
 of worker processes: every cell draws from its own stream, keyed by (seed, experiment, scenario).
 """
 from __future__ import annotations
@@ -529,7 +529,7 @@ def write_outputs(results: list[dict], out: Path, command: str, seed: int, figur
                 series[f"{r['key']}|{m}|{name}"] = arr
     np.savez_compressed(out / "series.npz", **series)
     if figures:
-        from tools import figures as figs
+        from gcs.study import figures as figs
         doc["figures"] = [str(p.name) for p in figs.make_figures(out)]
     return doc
 
