@@ -21,6 +21,7 @@ from estimator.detect import Detector
 from estimator.frames import camera_mount
 from estimator.tagmap import load_tagmap
 from gcs.pipeline import COASTING, INITIALIZING, LOST, TRACKING, WAITING, EstimatorCore, ned_from_config
+from link.mavlink import MAVLINK2_OVERHEAD, SIGNATURE_LEN, payload_bytes
 from link.types import ImuSample
 
 log = logging.getLogger("tagnav.service")
@@ -44,10 +45,9 @@ class _ClockReset:
 
 
 # MAVLink 2 frame sizes for the link budget: header 10 + checksum 2 (+ 13 when signed) +
-# payload (common.xml, extensions included; pymavlink's unpacker sizes).
-MAVLINK2_OVERHEAD, SIGNATURE_LEN = 12, 13
-PAYLOAD_BYTES = dict(VISION_POSITION_ESTIMATE=117, ODOMETRY=233, ATTITUDE=28, LOCAL_POSITION_NED=28, HIGHRES_IMU=63,
-                     TIMESYNC=16, HEARTBEAT=9, STATUSTEXT=54)
+# payload (common.xml, extensions included; pymavlink's unpacker sizes, from link.mavlink).
+PAYLOAD_BYTES = {n: payload_bytes(n) for n in ("VISION_POSITION_ESTIMATE", "ODOMETRY", "ATTITUDE", "LOCAL_POSITION_NED",
+                                               "HIGHRES_IMU", "TIMESYNC", "HEARTBEAT", "STATUSTEXT")}
 UPLINK_SHARE, DOWNLINK_SHARE = 0.5, 0.6   # of a radio's capacity: room for retries, parameters, a GCS
 
 

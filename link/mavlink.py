@@ -147,10 +147,21 @@ def parse_destination(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+MAVLINK2_OVERHEAD = 12         # header 10 + checksum 2
+SIGNATURE_LEN = 13             # link id 1 + timestamp 6 + signature 6
+
+
+def payload_bytes(name: str) -> int:
+    """Full payload of a MAVLink 2 message in bytes, extensions included (pymavlink's unpacker size)."""
+    msg_id = getattr(mavlink2, f"MAVLINK_MSG_ID_{name}", None)
+    if msg_id is None:
+        raise MavlinkError(f"MAVLink message {name!r}: not in the common dialect")
+    return mavlink2.mavlink_map[msg_id].unpacker.size
+
+
 def message_bytes(name: str) -> int:
     """Bytes of one MAVLink 2 frame of this message at full payload (unsigned): header 10 + CRC 2."""
-    cls = mavlink2.mavlink_map[getattr(mavlink2, f"MAVLINK_MSG_ID_{name}")]
-    return cls.unpacker.size + 12
+    return payload_bytes(name) + MAVLINK2_OVERHEAD
 
 
 class TimesyncFilter:
