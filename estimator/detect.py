@@ -196,7 +196,6 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
     in ideal pixels directly (the only undistortion). Returns (raw (n, 4, 2), ideal or None).
     """
     c = np.asarray(corners, dtype=np.float64).copy()
-    n = c.shape[0]
     t_along = np.linspace(0.12, 0.88, EDGE_SAMPLES)
     u_across = np.linspace(-1.0, 1.0, EDGE_STEPS)
     ideal = None

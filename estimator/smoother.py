@@ -148,7 +148,7 @@ def _solve_arrow(A, E, C, Dm, gp, gt):
     """Solve [[A, C], [C^T, Dm]] [x_p; x_t] = [gp; gt] with A block tridiagonal: diagonal
     blocks A (K, 6, 6), sub-diagonal blocks E[k] = H[k, k-1] (K, 6, 6); C (K, 6, n).
     Returns x_p (K, 6), x_t (n,) and the tags' marginal covariance (n, n)."""
-    K, n = A.shape[0], Dm.shape[0]
+    K = A.shape[0]
     X = np.concatenate([gp[..., None], C], axis=-1)                      # (K, 6, 1 + n)
     Linv = np.empty((K, 6, 6))
     W = np.zeros((K, 6, 6))

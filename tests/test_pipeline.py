@@ -6,7 +6,6 @@ machine, the twist buffer and the filter wiring are checked against ground truth
 from collections import namedtuple
 
 import numpy as np
-import pytest
 
 from estimator.frames import map_to_ned
 from gcs.config import SCHEMA
