@@ -15,8 +15,24 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tagnav_configs import shipped, shipped_dir
+
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_CONFIG = ROOT / "configs" / "default.toml"
+SHIPPED = shipped_dir()                  # the installed configs/ folder (package tagnav_configs)
+DEFAULT_CONFIG = shipped("default.toml")
+
+
+def resolve_path(value: str, base: Path | None) -> Path:
+    """A file named in a config: absolute as given; relative against ``base`` (the config
+    file's folder), and where nothing of that name is there, the shipped file of that name
+    (``cameras/bebop2.yaml`` of a copied default.toml) if there is one."""
+    p = Path(value).expanduser()
+    if p.is_absolute():
+        return p
+    beside = (base or SHIPPED) / p
+    if not beside.exists() and (SHIPPED / p).is_file():
+        return SHIPPED / p
+    return beside
 
 
 class ConfigError(ValueError):
@@ -214,9 +230,7 @@ class Config:
         """A path from the config, relative to the config file's folder."""
         if not value:
             return None
-        p = Path(value).expanduser()
-        base = self.path.parent if self.path else ROOT / "configs"
-        return p if p.is_absolute() else (base / p)
+        return resolve_path(value, self.path.parent if self.path else None)
 
 
 class _Section:
@@ -236,7 +250,7 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
         out[section] = {k: copy.deepcopy(o.default) for k, o in opts.items()}
         for k, o in opts.items():  # default files are the shipped ones, wherever the config is
             if o.kind == "path" and o.default:
-                out[section][k] = str(ROOT / "configs" / o.default)
+                out[section][k] = str(shipped(o.default))
     for section, table in data.items():
         if section not in SCHEMA:
             raise ConfigError(f"{source}: [{section}]: unknown section; expected one of {', '.join(SCHEMA)}")
@@ -257,26 +271,24 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
         raise ConfigError(f"{source}: map.ned_rotation: got {out['map']['ned_rotation']!r}; expected 'enu' or 'ned'")
     _check_endpoints(out, source)
     if check_files:
-        base = base or ROOT / "configs"
+        base = base or SHIPPED
         for section, key in (("camera", "calibration"), ("map", "file"), ("mavlink", "signing_key_file"),
                              *_extra_file_keys(out)):
             v = out[section][key]
             if v:
-                p = Path(v).expanduser()
-                p = p if p.is_absolute() else base / p
+                p = resolve_path(v, base)
                 if not p.is_file():
                     raise ConfigError(f"{source}: {section}.{key}: file {str(p)!r} does not exist; expected an existing file")
         key_file = out["mavlink"]["signing_key_file"]
         if key_file:
             from link.mavlink import MavlinkError, load_signing_key
 
-            p = Path(key_file).expanduser()
             try:
-                load_signing_key(p if p.is_absolute() else base / p)
+                load_signing_key(resolve_path(key_file, base))
             except MavlinkError as exc:
                 raise ConfigError(f"{source}: mavlink.signing_key_file: {exc}") from None
     if out["bus"]["enabled"]:
-        _check_bus(out["bus"], source, base or ROOT / "configs", check_files)
+        _check_bus(out["bus"], source, base or SHIPPED, check_files)
     return out
 
 
@@ -350,8 +362,7 @@ def _check_bus(bus: dict, source: str, base: Path, check_files: bool) -> None:
             fail(set_too[0], "set while bus.config_file is the whole Zenoh configuration; expected one or the other")
 
     def resolve(v):
-        p = Path(v).expanduser()
-        return p if p.is_absolute() else base / p
+        return resolve_path(v, base)
 
     if check_files:
         for key in ("tls_root_ca", "tls_certificate", "tls_private_key"):

@@ -27,6 +27,7 @@ from estimator import lie
 from estimator.camera import Camera, load_camera
 from estimator.frames import camera_mount
 from estimator.tagmap import TagMap, covariance_tag_to_world, load_tagmap, tag_corners
+from tagnav_configs import shipped
 
 __all__ = [
     "Scenario", "InstallSpec", "FaultSpec", "ScenarioError", "Trajectory", "LineTrajectory",
@@ -35,7 +36,7 @@ __all__ = [
     "install_sigma", "R_IV_FACING_WALL", "SCENARIO_DIR",
 ]
 
-SCENARIO_DIR = Path(__file__).resolve().parents[2] / "configs" / "scenarios"
+SCENARIO_DIR = shipped("scenarios")   # configs/scenarios, installed as the package tagnav_configs
 
 # Vehicle facing the wall (+y_map): columns forward (0,1,0), right (1,0,0), down (0,0,-1).
 R_IV_FACING_WALL = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
