@@ -74,6 +74,7 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "origin_confirm_s": Opt("float", 30.0, "The origin is resent every second until the vehicle reports it back (GPS_GLOBAL_ORIGIN) or for this long; the status says `confirmed` or `unconfirmed`.", minimum=1.0, maximum=3600.0),
         "link_kbit_s": Opt("float", 0.0, "Capacity of the telemetry link (a SiK radio's air rate, e.g. 57.6 or 64), kbit/s; 0 = not limited. The requested streams are scaled to use at most half of it, the estimates limited to what fits in 60 % (ODOMETRY left out first), so nothing queues in the radio.", minimum=0.0, maximum=100000.0),
         "send_odometry": Opt("bool", False, "Also send ODOMETRY (331) for each estimate (PX4 prefers it)."),
+        "send_delay_ms": Opt("float", 0.0, "Hold every estimate until its capture time + this (vehicle clock) before it is sent, so that it reaches the autopilot a constant time after the capture whatever the pipeline took (slower ones leave at once; status `mavlink.hold`). 0 = send at once. Over WiFi or a radio PX4 stamps estimates on arrival: set it to the pipeline's p95 (status `mavlink.queued_age_ms_p95`) and `EKF2_EV_DELAY` to what `mavlink.time_advice` says; ArduPilot needs less (its p50). Must be below `filter.max_age_ms` (docs/setup-px4.md, docs/setup-ardupilot.md).", minimum=0.0, maximum=1000.0),
         "origin_lat_deg": Opt("float", None, "If set (with lon/alt), send SET_GPS_GLOBAL_ORIGIN and SET_HOME_POSITION at start, until the vehicle confirms it (ArduPilot needs an origin without GPS).", optional=True, minimum=-90, maximum=90),
         "origin_lon_deg": Opt("float", None, "Origin longitude, degrees.", optional=True, minimum=-180, maximum=180),
         "origin_alt_m": Opt("float", None, "Origin altitude (AMSL), metres.", optional=True),
@@ -160,6 +161,17 @@ SCHEMA: dict[str, dict[str, Opt]] = {
 }
 
 
+#: A ``[[camera]]`` entry (several cameras on one vehicle): its own keys, its ``mount`` table
+#: (the keys of [camera] that place it on the vehicle) and its ``video`` table (the keys of
+#: [video]; a key left out takes the [video] table's value).
+CAMERA_ENTRY: dict[str, Opt] = {
+    "name": Opt("str", "", "The camera's name in the status and logs (`forward`, `down`); unique among the entries. Required."),
+    "calibration": SCHEMA["camera"]["calibration"],
+    "calibration_name": Opt("str", "", "Which camera of a multi-camera calibration (what `camera.name` is in the one-camera form). Unset: the first.", optional=True),
+}
+CAMERA_MOUNT_KEYS = ("position", "rpy_deg", "mount_sigma_m", "mount_sigma_deg")
+
+
 def _expected(opt: Opt) -> str:
     if opt.kind == "choice":
         return "one of " + ", ".join(repr(c) for c in opt.choices)
@@ -221,10 +233,24 @@ class Config:
         self._values = values
         self.path = path
         for section, entries in values.items():
-            setattr(self, section, _Section(entries))
+            if section != "cameras":
+                setattr(self, section, _Section(entries))
+        entries = values.get("cameras") or [dict(
+            name=values["camera"]["name"] or "camera", calibration=values["camera"]["calibration"],
+            calibration_name=values["camera"]["name"], mount={k: values["camera"][k] for k in CAMERA_MOUNT_KEYS},
+            video=dict(values["video"]))]
+        #: The vehicle's cameras: ``name``, ``calibration``, ``calibration_name``, the mount keys
+        #: (``position``, ``rpy_deg``, ``mount_sigma_m``, ``mount_sigma_deg``) and ``video`` (the
+        #: [video] keys); one entry for the one-camera form ([camera] + [video]).
+        self.cameras = [_Section(dict({k: v for k, v in e.items() if k not in ("mount", "video")}, **e["mount"],
+                                      video=_Section(dict(e["video"])))) for e in entries]
 
     def as_dict(self) -> dict:
-        return copy.deepcopy(self._values)
+        """The values as a config that validates again (several cameras as the [[camera]] list)."""
+        out = copy.deepcopy(self._values)
+        if "cameras" in out:
+            out["camera"] = out.pop("cameras")
+        return out
 
     def resolve(self, value: str | None) -> Path | None:
         """A path from the config, relative to the config file's folder."""
@@ -245,6 +271,8 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
     """Merge ``data`` over the defaults, checking every key; returns the plain nested dict."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the top level must be a table")
+    data = dict(data)
+    entries = data.pop("camera") if isinstance(data.get("camera"), list) else None
     out: dict[str, dict] = {}
     for section, opts in SCHEMA.items():
         out[section] = {k: copy.deepcopy(o.default) for k, o in opts.items()}
@@ -264,21 +292,31 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
                 raise ConfigError(f"{where}: unknown key{hint}; expected one of {', '.join(SCHEMA[section])}")
             out[section][key] = _coerce(value, opt, where)
+    if entries is not None:
+        out["cameras"] = _camera_entries(entries, out, source)
+        first = out["cameras"][0]
+        out["camera"] = dict(calibration=first["calibration"], name=first["calibration_name"], **first["mount"])
+        out["video"] = dict(first["video"])
     origin = [out["mavlink"][k] for k in ("origin_lat_deg", "origin_lon_deg", "origin_alt_m")]
     if any(v is not None for v in origin) and not all(v is not None for v in origin):
         raise ConfigError(f"{source}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: set all three or none")
+    if out["mavlink"]["send_delay_ms"] and out["mavlink"]["send_delay_ms"] >= out["filter"]["max_age_ms"]:
+        raise ConfigError(f"{source}: mavlink.send_delay_ms: {out['mavlink']['send_delay_ms']} ms would make every "
+                          f"estimate older than filter.max_age_ms ({out['filter']['max_age_ms']} ms); expected less")
     if out["map"]["ned_rotation"] not in ("enu", "ned"):
         raise ConfigError(f"{source}: map.ned_rotation: got {out['map']['ned_rotation']!r}; expected 'enu' or 'ned'")
     _check_endpoints(out, source)
     if check_files:
         base = base or SHIPPED
-        for section, key in (("camera", "calibration"), ("map", "file"), ("mavlink", "signing_key_file"),
-                             *_extra_file_keys(out)):
-            v = out[section][key]
+        files = [(f"{section}.{key}", out[section][key]) for section, key in (
+            ("camera", "calibration"), ("map", "file"), ("mavlink", "signing_key_file"), *_extra_file_keys(out))]
+        if "cameras" in out:
+            files[0:1] = [(f"camera[{i}].calibration", e["calibration"]) for i, e in enumerate(out["cameras"])]
+        for where, v in files:
             if v:
                 p = resolve_path(v, base)
                 if not p.is_file():
-                    raise ConfigError(f"{source}: {section}.{key}: file {str(p)!r} does not exist; expected an existing file")
+                    raise ConfigError(f"{source}: {where}: file {str(p)!r} does not exist; expected an existing file")
         key_file = out["mavlink"]["signing_key_file"]
         if key_file:
             from link.mavlink import MavlinkError, load_signing_key
@@ -290,6 +328,66 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
     if out["bus"]["enabled"]:
         _check_bus(out["bus"], source, base or SHIPPED, check_files)
     return out
+
+
+def _camera_entries(entries, out: dict, source: str) -> list[dict]:
+    """The ``[[camera]]`` list, each entry complete: name, calibration, calibration_name,
+    mount (the [camera] mount keys) and video (the [video] keys, defaulting to that table's)."""
+    if not entries or not all(isinstance(e, dict) for e in entries):
+        raise ConfigError(f"{source}: camera: got {entries!r}; expected one [camera] table or [[camera]] tables")
+    sections = {"mount": {k: SCHEMA["camera"][k] for k in CAMERA_MOUNT_KEYS}, "video": SCHEMA["video"]}
+    cams: list[dict] = []
+    for i, entry in enumerate(entries):
+        here = f"{source}: camera[{i}]"
+        cam = {k: copy.deepcopy(o.default) for k, o in CAMERA_ENTRY.items()}
+        cam["calibration"] = str(ROOT / "configs" / CAMERA_ENTRY["calibration"].default)
+        cam["mount"] = {k: copy.deepcopy(o.default) for k, o in sections["mount"].items()}
+        cam["video"] = copy.deepcopy(out["video"])
+        for key, value in entry.items():
+            if key in sections:
+                if not isinstance(value, dict):
+                    raise ConfigError(f"{here}.{key}: got {value!r}; expected a table ({key} = {{ ... }} or [camera.{key}])")
+                for k, v in value.items():
+                    opt = sections[key].get(k)
+                    if opt is None:
+                        close = [c for c in sections[key] if _similar(c, k)]
+                        hint = f" (did you mean {close[0]!r}?)" if close else ""
+                        raise ConfigError(f"{here}.{key}.{k}: unknown key{hint}; expected one of {', '.join(sections[key])}")
+                    cam[key][k] = _coerce(v, opt, f"{here}.{key}.{k}")
+                continue
+            opt = CAMERA_ENTRY.get(key)
+            if opt is None:
+                allowed = [*CAMERA_ENTRY, *sections]
+                close = [c for c in allowed if _similar(c, key)]
+                if key in CAMERA_MOUNT_KEYS:
+                    close = ["mount"]
+                elif key in SCHEMA["video"]:
+                    close = ["video"]
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise ConfigError(f"{here}.{key}: unknown key{hint}; expected one of {', '.join(allowed)}")
+            cam[key] = _coerce(value, opt, f"{here}.{key}")
+        if not cam["name"]:
+            raise ConfigError(f"{here}.name: missing; expected the camera's name (a non-empty string, e.g. \"down\")")
+        for j, other in enumerate(cams):
+            if other["name"] == cam["name"]:
+                raise ConfigError(f"{here}.name: {cam['name']!r} is also camera[{j}]'s; expected a unique name")
+            if other["video"]["source"] == cam["video"]["source"]:
+                raise ConfigError(f"{here}.video.source: {cam['video']['source']!r} is also camera[{j}]'s; "
+                                  "expected one video source per camera")
+        try:
+            parse_video_uri(cam["video"]["source"])
+        except ValueError as exc:
+            raise ConfigError(f"{here}.video.source: {exc}") from None
+        if len(entries) > 1:
+            for k in ("mount_sigma_m", "mount_sigma_deg"):
+                if cam["mount"][k]:
+                    raise ConfigError(f"{here}.mount.{k}: the mount consider state is carried for one camera only; "
+                                      "expected 0 with several cameras")
+        cams.append(cam)
+    if len(cams) > 1 and out["service"]["record"]:
+        raise ConfigError(f"{source}: service.record: a recording keeps one camera's video; expected unset "
+                          f"with several [[camera]] entries ({len(cams)})")
+    return cams
 
 
 BUS_FILE_KEYS = ("tls_root_ca", "tls_certificate", "tls_private_key", "users_file", "config_file")
@@ -429,7 +527,13 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None, c
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     for dotted, value in (overrides or {}).items():
+        if dotted == "camera" and isinstance(value, list):   # the whole [[camera]] list
+            data["camera"] = value
+            continue
         section, key = dotted.split(".", 1)
+        if section == "camera" and isinstance(data.get(section), list):
+            raise ConfigError(f"{p}: override camera.{key}: the file has [[camera]] entries; override the "
+                              "whole list ('camera')")
         data.setdefault(section, {})[key] = value
     values = validate(data, source=str(p), base=p.parent, check_files=check_files)
     return Config(values, p.resolve())
@@ -487,10 +591,13 @@ def run(args) -> int:
         from estimator.tagfamily import check_backend
         from estimator.tagmap import load_tagmap
 
-        try:
-            cam = load_camera(cfg.resolve(cfg.camera.calibration), name=cfg.camera.name or None)
-        except ValueError as exc:
-            raise ValueError(f"{cfg.path}: camera.calibration: {exc}") from None
+        many = len(cfg.cameras) > 1
+        for i, entry in enumerate(cfg.cameras):
+            try:
+                c = load_camera(cfg.resolve(entry.calibration), name=entry.calibration_name or None)
+            except ValueError as exc:
+                raise ValueError(f"{cfg.path}: camera{f'[{i}]' if many else ''}.calibration: {exc}") from None
+            cam = c if i == 0 else cam
         try:
             tags = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
         except ValueError as exc:
@@ -513,6 +620,8 @@ def run(args) -> int:
     size = f"{cam.width}x{cam.height}" if cam.size_known else "size from the stream"
     print(f"  camera {size} fx={cam.K[0, 0]:.1f}, map {len(tags)} tags ({tags.family}), "
           f"filter {cfg.filter.mode}, video {cfg.video.source}, mavlink {cfg.mavlink.url}")
+    if many:
+        print("  cameras: " + ", ".join(f"{e.name} ({e.video.source})" for e in cfg.cameras))
     return 0
 
 

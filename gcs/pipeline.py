@@ -4,6 +4,12 @@ It is deterministic and free of threads and sockets: the live service (gcs/servi
 feeds it twists and frames in arrival order, ``tagnav replay`` feeds it the same events
 from a recording, and both get the same estimates.
 
+A vehicle with several cameras has one core and one filter: each frame names the camera
+that took it (:class:`CameraChannel`: calibration, mount T_cv, its own detection state and
+counters) and updates the filter through that camera's model. Frames are fused in capture
+order; one older than the last fused frame cannot be used (the filter keeps no past states)
+and is counted late for its camera.
+
 States (docs/service.md): waiting_for_link -> initializing -> tracking <-> coasting -> lost
 -> initializing (re-initialised with reset_counter + 1).
 """
@@ -155,14 +161,47 @@ class FrameResult:
     known: list = field(default_factory=list)         # the known tags' detections (ideal pixels)
 
 
+#: How long a camera's last frame with a tag accepted keeps the core tracking while another
+#: camera's frames have none (a few frame periods: cameras take turns, none is required).
+SEEING_US = 200_000
+
+
+@dataclass
+class CameraChannel:
+    """One camera of the vehicle: its model, mount (T_cv, vehicle -> camera), what its last
+    frames found (ROI tracking) and its counters."""
+
+    name: str
+    camera: object
+    T_cv: np.ndarray
+    prev_ids: set = field(default_factory=set)   # known tags found in its previous frame
+    frames_since_full: int = 0
+    frame_shape: tuple | None = None              # (height, width) the camera was checked for
+    frame_size_error: str | None = None
+    last_seq: int | None = None
+    last_seen_us: int | None = None               # capture time of its last frame with a tag accepted
+    counters: dict = field(default_factory=lambda: dict(frames=0, frames_late=0, frames_repeated=0, detections=0,
+                                                        tags_used=0, tags_gated=0, frames_wrong_size=0))
+
+
 class EstimatorCore:
-    """Twists + frames in, estimates out. One instance per vehicle."""
+    """Twists + frames in, estimates out. One instance per vehicle.
+
+    ``camera``, ``T_cv``: the (first) camera and its mount; ``extra_cameras``: (name, camera,
+    T_cv) of the vehicle's other cameras, whose frames :meth:`process_frame` takes with
+    ``camera=k`` (1, 2, ...; 0 is the first, named ``camera_name``)."""
 
     def __init__(self, camera, tagmap, T_cv, T_ned_map, filter_cfg: dict, detector=None,
-                 roi_tracking: bool = True, full_frame_every: int = 15, mount_sigma=(0.0, 0.0)):
+                 roi_tracking: bool = True, full_frame_every: int = 15, mount_sigma=(0.0, 0.0),
+                 extra_cameras=(), camera_name: str = "camera"):
         self.camera = camera
         self.tagmap = tagmap
         self.T_cv = np.asarray(T_cv, dtype=float)
+        self.channels = [CameraChannel(camera_name, camera, self.T_cv)] + [
+            CameraChannel(str(n), c, np.asarray(T, dtype=float)) for n, c, T in extra_cameras]
+        names = [ch.name for ch in self.channels]
+        if len(set(names)) != len(names):
+            raise ValueError(f"EstimatorCore: camera names must be unique, got {names}")
         self.T_ned_map = np.asarray(T_ned_map, dtype=float)
         self.cfg = dict(filter_cfg)
         mode = self.cfg["mode"]
@@ -184,12 +223,10 @@ class EstimatorCore:
         self.detector = detector
         self.roi_tracking = bool(roi_tracking)
         self.full_frame_every = max(1, int(full_frame_every))
-        self._frames_since_full = 0
-        self._prev_ids: set[int] = set()   # known tags found in the previous frame
         self.last_segments: list = []
         self._confirm_pending = False   # initialised, not yet confirmed by a second frame
-        self._frame_shape: tuple | None = None   # (height, width) of the frames the camera was checked for
         self.frame_size_error: str | None = None
+        self._last_channel: CameraChannel | None = None   # the camera of the last frame fused
         self.twists = TwistBuffer()
         sv, sw = self.cfg["sigma_v"], np.radians(self.cfg["sigma_w_deg"])
         self.Sigma_w = np.diag([sv * sv] * 3 + [sw * sw] * 3)
@@ -253,48 +290,52 @@ class EstimatorCore:
         self.twists.prune(time_us)
         return stale
 
-    def search_boxes(self, ids, margin_px: float = 20.0, grow: float = 0.5):
-        """Where the filter expects tags ``ids`` in the (distorted) image: (id, (x0, y0, x1, y1))
-        boxes, each grown by ``grow`` of its size plus ``margin_px``; None when a tag is
-        predicted across the image border (search the full frame instead)."""
-        T_ci = self.T_cv @ self.filter.T_vi[0]
+    def search_boxes(self, ids, margin_px: float = 20.0, grow: float = 0.5, camera: int = 0):
+        """Where the filter expects tags ``ids`` in the (distorted) image of camera ``camera``:
+        (id, (x0, y0, x1, y1)) boxes, each grown by ``grow`` of its size plus ``margin_px``;
+        None when a tag is predicted across the image border (search the full frame instead)."""
+        ch = self.channels[camera]
+        cam = ch.camera
+        T_ci = ch.T_cv @ self.filter.T_vi[0]
         boxes = []
         for tag in (self.tagmap[i] for i in sorted(ids)):
             T_ct = T_ci @ tag.T_it
             p_c = tag_corners(tag.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
             if np.any(p_c[:, 2] < 0.05) or -np.dot(T_ct[:3, 2], T_ct[:3, 3]) <= 0:
                 continue  # behind the camera or seen from the back: not visible
-            uv = self.camera.project(p_c)
+            uv = cam.project(p_c)
             lo, hi = uv.min(axis=0), uv.max(axis=0)
-            if hi[0] < 0 or hi[1] < 0 or lo[0] > self.camera.width - 1 or lo[1] > self.camera.height - 1:
+            if hi[0] < 0 or hi[1] < 0 or lo[0] > cam.width - 1 or lo[1] > cam.height - 1:
                 continue  # outside the image
-            if not (self.camera.in_image(lo) and self.camera.in_image(hi)):
+            if not (cam.in_image(lo) and cam.in_image(hi)):
                 return None  # entering or leaving the image: the full frame decides
             m = grow * float((hi - lo).max()) + margin_px
             boxes.append((tag.id, (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)))
         return boxes
 
-    def _detect(self, image):
-        """Full-frame detection, or, while tracking, only around the tags of the previous frame
-        where the filter now predicts them. Every ``full_frame_every``-th frame, and after one
-        of those tags was not found again, the whole frame is searched (new tags come in)."""
+    def _detect(self, image, k: int = 0):
+        """Full-frame detection, or, while tracking, only around the tags of camera ``k``'s
+        previous frame where the filter now predicts them. Every ``full_frame_every``-th frame,
+        and after one of those tags was not found again, the whole frame is searched (new tags
+        come in)."""
+        ch = self.channels[k]
         boxes = None
-        if (self.roi_tracking and self.state in (TRACKING, COASTING) and self._prev_ids
-                and self._frames_since_full < self.full_frame_every - 1):
-            boxes = self.search_boxes(self._prev_ids)
+        if (self.roi_tracking and self.state in (TRACKING, COASTING) and ch.prev_ids
+                and ch.frames_since_full < self.full_frame_every - 1):
+            boxes = self.search_boxes(ch.prev_ids, camera=k)
         if not boxes:
-            self._frames_since_full = 0
+            ch.frames_since_full = 0
             self.counters["detect_full"] += 1
-            dets = self.detector.detect(image, camera=self.camera)
-            self._prev_ids = {int(d.tag_id) for d in dets if int(d.tag_id) in self.tagmap}
+            dets = self.detector.detect(image, camera=ch.camera)
+            ch.prev_ids = {int(d.tag_id) for d in dets if int(d.tag_id) in self.tagmap}
             return dets
-        self._frames_since_full += 1
+        ch.frames_since_full += 1
         self.counters["detect_boxes"] += 1
-        dets = self.detector.detect(image, camera=self.camera, rois=[b for _, b in boxes])
+        dets = self.detector.detect(image, camera=ch.camera, rois=[b for _, b in boxes])
         found = {int(d.tag_id) for d in dets}
         # A tag lost from its box (occluded, left the image, or the prediction is off): say so
         # by leaving the set empty, so the next frame searches everywhere.
-        self._prev_ids = found if {i for i, _ in boxes} <= found else set()
+        ch.prev_ids = found if {i for i, _ in boxes} <= found else set()
         return dets
 
     def _set_state(self, new: str, events: list[str], why: str = "") -> None:
@@ -302,29 +343,44 @@ class EstimatorCore:
             events.append(f"{self.state} -> {new}" + (f": {why}" if why else ""))
             self.state = new
 
-    def process_frame(self, image, capture_time_us: int, seq: int, detections=None) -> FrameResult:
-        """Predict to the capture time, detect (unless ``detections`` are given), update."""
+    def process_frame(self, image, capture_time_us: int, seq: int, detections=None, camera: int = 0) -> FrameResult:
+        """Predict to the capture time, detect (unless ``detections`` are given), update.
+        ``camera``: which of the vehicle's cameras took the frame (index into ``channels``)."""
         t_start = time.perf_counter()
         events: list[str] = []
         timing = {}
-        if image is not None and image.shape[:2] != self._frame_shape:
+        k = int(camera)
+        ch = self.channels[k]
+        if image is not None and image.shape[:2] != ch.frame_shape:
             try:  # a calibration without an image size takes the stream's; another size is refused
-                cam = self.camera.for_frame(image.shape[1], image.shape[0])
+                cam = ch.camera.for_frame(image.shape[1], image.shape[0])
             except ValueError as exc:
                 self.counters["frames_wrong_size"] += 1
-                self.frame_size_error = str(exc)   # the service reports it (status errors, log)
+                ch.counters["frames_wrong_size"] += 1
+                # the service reports it (status errors, log)
+                ch.frame_size_error = self.frame_size_error = (f"camera {ch.name}: {exc}" if k else str(exc))
                 return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
-            self.camera = self.filter.camera = cam
-            self._frame_shape = image.shape[:2]
-            self.frame_size_error = None
-        if self.last_seq is not None and seq == self.last_seq:
+            ch.camera = cam
+            if k == 0:
+                self.camera = self.filter.camera = cam
+            ch.frame_shape = image.shape[:2]
+            ch.frame_size_error = None
+            self.frame_size_error = next((c.frame_size_error for c in self.channels if c.frame_size_error), None)
+        if ch.last_seq is not None and seq == ch.last_seq:
             self.counters["frames_repeated"] += 1
+            ch.counters["frames_repeated"] += 1
             return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
-        if self.t_filter_us is not None and capture_time_us <= self.t_filter_us:
-            self.counters["frames_late"] += 1  # older than the filter: cannot be used causally
+        if self.t_filter_us is not None and (capture_time_us < self.t_filter_us or (
+                capture_time_us == self.t_filter_us and ch is self._last_channel)):
+            # older than the filter: cannot be used causally (another camera's frame at the
+            # same capture time can: the prediction between them is zero)
+            self.counters["frames_late"] += 1
+            ch.counters["frames_late"] += 1
             return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
-        self.last_seq = seq
+        ch.last_seq = self.last_seq = seq
+        self._last_channel = ch
         self.counters["frames"] += 1
+        ch.counters["frames"] += 1
         stale = False
         tracking = self.state in (TRACKING, COASTING)
         if tracking:  # predict first: the prediction also says where to look for the tags
@@ -334,9 +390,10 @@ class EstimatorCore:
             timing["predict"] = (time.perf_counter() - t_start) * 1e3
         t1 = time.perf_counter()
         if detections is None:
-            detections = self._detect(image)
+            detections = self._detect(image, k)
         timing["detect"] = (time.perf_counter() - t1) * 1e3
         self.counters["detections"] += len(detections)
+        ch.counters["detections"] += len(detections)
         known = [d for d in detections if int(d.tag_id) in self.tagmap]
         n_unknown = len(detections) - len(known)
         self.counters["tags_unknown"] += n_unknown
@@ -349,7 +406,7 @@ class EstimatorCore:
                 self._init_first_seen_us = capture_time_us
             waited = 0.0 if self._init_first_seen_us is None else (capture_time_us - self._init_first_seen_us) * 1e-6
             if known and (len(known) >= self.cfg["init_min_tags"] or waited >= self.cfg["init_wait_s"]):
-                init = init_from_pnp(self.camera, self.tagmap, self.T_cv, [int(d.tag_id) for d in known],
+                init = init_from_pnp(ch.camera, self.tagmap, ch.T_cv, [int(d.tag_id) for d in known],
                                      np.stack([np.asarray(d.corners, dtype=float) for d in known]), self.fcfg,
                                      reject_ambiguous=True)
                 if init is None:
@@ -361,7 +418,7 @@ class EstimatorCore:
                         self._predict_imu(capture_time_us, None)
                     self.filter.initialize(T_vi, P)
                     self.t_filter_us = capture_time_us
-                    self.last_tag_time_us = capture_time_us
+                    self.last_tag_time_us = ch.last_seen_us = capture_time_us
                     self.counters["inits"] += 1
                     if self._initialised_once:
                         self.reset_counter += 1
@@ -370,6 +427,7 @@ class EstimatorCore:
                     self._confirm_pending = True   # no estimate is sent until a second frame agrees
                     self._init_first_seen_us = None
                     self._set_state(TRACKING, events, f"initialised from {len(known)} tag(s) by PnP"
+                                    + (f" (camera {ch.name})" if len(self.channels) > 1 else "")
                                     + (f", reset_counter {self.reset_counter}" if self.reset_counter else ""))
                     for d in det_out:
                         d["used"] = d["known"]
@@ -377,13 +435,16 @@ class EstimatorCore:
             t2 = time.perf_counter()
             n_used = 0
             if known:
-                res = self.filter.update_detections(known)
+                view = dict(camera=ch.camera, T_cv=ch.T_cv) if k else {}
+                res = self.filter.update_detections(known, **view)
                 used = np.asarray(res.used).reshape(-1)
                 gated = np.asarray(res.gated).reshape(-1)
                 nis = np.asarray(res.nis).reshape(-1)
                 n_used = int(used.sum())
                 self.counters["tags_used"] += n_used
                 self.counters["tags_gated"] += int(gated.sum())
+                ch.counters["tags_used"] += n_used
+                ch.counters["tags_gated"] += int(gated.sum())
                 by_id = {int(d.tag_id): k for k, d in enumerate(known)}
                 for d in det_out:
                     k = by_id.get(d["id"])
@@ -404,9 +465,11 @@ class EstimatorCore:
                     self._set_state(INITIALIZING, events, "initial pose not confirmed by the next frame")
                     n_used = -1
             if n_used > 0:
-                self.last_tag_time_us = capture_time_us
+                self.last_tag_time_us = ch.last_seen_us = capture_time_us
                 self._set_state(TRACKING, events)
-            elif n_used == 0:
+            elif n_used == 0 and not any(
+                    c is not ch and c.last_seen_us is not None and 0 <= capture_time_us - c.last_seen_us <= SEEING_US
+                    for c in self.channels):   # another camera that sees tags keeps it tracking
                 self._set_state(COASTING, events, "no known tag accepted in view")
 
         pose, estimate = self._output(capture_time_us, events)
@@ -497,7 +560,9 @@ class EstimatorCore:
         self.last_seq = None
         self.last_tag_time_us = None
         self._init_first_seen_us = None
-        self._prev_ids = set()
+        for ch in self.channels:
+            ch.prev_ids, ch.last_seq, ch.last_seen_us = set(), None, None
+        self._last_channel = None
         self.last_segments = []
         self.counters["clock_resets"] += 1
         self._set_state(to_state, events, why)

@@ -27,6 +27,7 @@ iterations) with per-filter visibility masks; B = 1 is the live service. Arrays 
 """
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -245,8 +246,36 @@ class TagEKF:
             self._cache[ids] = hit
         return hit
 
-    def update(self, ids, corners, mask=None) -> UpdateResult:
+    @contextlib.contextmanager
+    def viewpoint(self, camera: Camera | None = None, T_cv=None):
+        """Within the block, measurements are those of ``camera`` mounted at ``T_cv`` (None: the
+        filter's own): a vehicle with several cameras runs one filter and updates it with each
+        camera's frames. The mount consider state (``Sigma_mount``) is the filter's own
+        camera's, so another mount is refused while it is carried."""
+        if camera is None and T_cv is None:
+            yield
+            return
+        saved = self.camera, self.T_cv, getattr(self, "_Ad_vc", None)
+        T = saved[1] if T_cv is None else lie.check_transform(T_cv, "T_cv")
+        if self.has_mount and not np.array_equal(T, saved[1]):
+            raise ValueError("update: the mount consider state (FilterConfig.Sigma_mount) is this filter's "
+                             "camera's; an update through another mount would be charged to it")
+        self.camera = saved[0] if camera is None else camera
+        self.T_cv = T
+        if self.joint:
+            self._Ad_vc = lie.adjoint(lie.se3_inverse(T))
+        try:
+            yield
+        finally:
+            self.camera, self.T_cv = saved[0], saved[1]
+            if self.joint:
+                self._Ad_vc = saved[2]
+
+    def update(self, ids, corners, mask=None, camera: Camera | None = None, T_cv=None) -> UpdateResult:
         """Correction with all visible tags at once, eqs. [10]-[20].
+
+        ``camera``, ``T_cv``: the camera whose frame the corners come from and its mount
+        (default: the filter's own; :meth:`viewpoint`).
 
         ``ids``: M tag ids (each must be in the map, else ValueError naming it; no repeats);
         ``corners``: (B, M, 4, 2) or (M, 4, 2) ideal pixels in convention order;
@@ -255,6 +284,10 @@ class TagEKF:
         and, with gating, its NIS passes the 8-dof chi-square gate; the update equals that
         of each filter run alone with only its used tags. Joseph-form covariance.
         """
+        with self.viewpoint(camera, T_cv):
+            return self._update(ids, corners, mask)
+
+    def _update(self, ids, corners, mask) -> UpdateResult:
         ids = tuple(int(i) for i in ids)
         B, M = self.batch, len(ids)
         if len(set(ids)) != M:
@@ -684,11 +717,16 @@ class TagEKF:
         m = self.mount_index
         return dict(Sigma_m=self.P_joint[b, m:, m:].copy(), P_pm=self.P_joint[b, :6, m:].copy())
 
-    def update_detections(self, detections) -> UpdateResult:
+    def update_detections(self, detections, camera: Camera | None = None, T_cv=None) -> UpdateResult:
         """Batch-1 update from detector output: objects with ``.tag_id`` and ``.corners``
         (4, 2) ideal pixels. Unknown ids are ignored and counted; an id seen twice in one
         frame is ambiguous and both are ignored. Before the filter is initialized, this
-        initializes it by PnP (:func:`estimator.init.init_from_pnp`) instead of updating."""
+        initializes it by PnP (:func:`estimator.init.init_from_pnp`) instead of updating.
+        ``camera``, ``T_cv``: the camera that took the frame (default: the filter's own)."""
+        with self.viewpoint(camera, T_cv):
+            return self._update_detections(detections)
+
+    def _update_detections(self, detections) -> UpdateResult:
         if self.batch != 1:
             raise ValueError(f"update_detections: only for batch 1 (this filter has batch {self.batch})")
         seen: dict[int, np.ndarray] = {}
