@@ -198,7 +198,7 @@ def test_unwrapper_and_pts_rounding():
 
 
 def test_rtp_depacketizer_rebuilds_fu_a_and_flags_gaps():
-    nal_idr = bytes([0x65]) + bytes(range(256)) * 20
+    nal_idr = bytes([0x65, 0x88]) + bytes(range(256)) * 20   # first_mb_in_slice 0
     sps = bytes([0x67, 1, 2, 3])
 
     def rtp(seq, ts, payload, marker=False):
@@ -218,6 +218,49 @@ def test_rtp_depacketizer_rebuilds_fu_a_and_flags_gaps():
     d = RTPDepacketizer(96)
     units = [u for k, p in enumerate(pkts) if k != 2 for u in d.feed(p, 0.0)]
     assert len(units) == 1 and units[0].corrupt and d.seq_errors == 1
+
+
+def test_an_idr_that_lost_its_first_slice_is_not_a_restart_point():
+    """x264 cuts frames into slices; a loss just before an IDR may take its first slice only.
+    The rest is intact and of NAL type 5, but decoding from it conceals the missing rows and
+    every later frame references them: decoding restarts only at an IDR whose first slice
+    starts at macroblock 0."""
+    from fractions import Fraction
+
+    import av
+
+    ctx = av.CodecContext.create("libx264", "w")
+    ctx.width, ctx.height, ctx.pix_fmt = W, H, "yuv420p"
+    ctx.time_base, ctx.framerate, ctx.gop_size, ctx.max_b_frames = Fraction(1, 90000), Fraction(30), 30, 0
+    ctx.options = {"preset": "ultrafast", "tune": "zerolatency", "x264-params": "slices=2"}
+    ctx.open()
+    frame = av.VideoFrame.from_ndarray(scene(0), format="gray").reformat(format="yuv420p")
+    frame.pts = 0
+    au = b"".join(bytes(p) for p in ctx.encode(frame))
+    nals = split_annexb(au)
+    assert [n[0] & 0x1F for n in nals].count(5) == 2 and has_idr(au)
+
+    def packets(start_seq):  # one RTP packet per NAL, FU-A for the large ones
+        out, seq = [], start_seq
+        for k, nal in enumerate(nals):
+            frags = [nal[1:][j:j + 1200] for j in range(0, len(nal) - 1, 1200)]
+            for n, fr in enumerate(frags):
+                fu = (0x80 if n == 0 else 0) | (0x40 if n == len(frags) - 1 else 0) | (nal[0] & 0x1F)
+                last = k == len(nals) - 1 and n == len(frags) - 1
+                out.append((k, bytes([0x80, (0x80 if last else 0) | 96]) + seq.to_bytes(2, "big")
+                            + (3000).to_bytes(4, "big") + (77).to_bytes(4, "big")
+                            + bytes([(nal[0] & 0xE0) | 28, fu]) + fr))
+                seq += 1
+        return out
+
+    first_slice = next(k for k, n in enumerate(nals) if n[0] & 0x1F == 5)
+    d = RTPDepacketizer(96)
+    d.feed(bytes([0x80, 0x80 | 96]) + (9).to_bytes(2, "big") + (0).to_bytes(4, "big") + (77).to_bytes(4, "big")
+           + bytes([0x41, 0x9A]), 0.0)  # the frame before, complete (marker set)
+    units = [u for k, p in packets(10) if k > first_slice - 1 and k != first_slice for u in d.feed(p, 0.0)]
+    assert len(units) == 1 and units[0].after_gap and not units[0].corrupt
+    assert [n[0] & 0x1F for n in split_annexb(units[0].data)] == [5]   # the second IDR slice, intact
+    assert not has_idr(units[0].data)
 
 
 def test_ts_demuxer_ignores_garbage_and_counts_cc_errors():

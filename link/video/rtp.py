@@ -110,17 +110,24 @@ class RTPDepacketizer:
 
 
 def has_idr(annexb: bytes) -> bool:
-    """True if the access unit holds an IDR slice (NAL type 5): decoding can (re)start there."""
+    """True if decoding can (re)start at this access unit: its first slice is an IDR slice (NAL
+    type 5) that starts at macroblock 0.
+
+    An encoder may cut a frame into several slices (x264's sliced threads do). After a loss
+    that ends just before a unit, the unit may lack its first slices: its remaining IDR slices
+    would decode into a concealed, partly wrong picture, and every frame after it would
+    reference that picture. ``first_mb_in_slice`` is the slice header's first field, an
+    Exp-Golomb code whose value 0 is the single bit 1.
+    """
     i = annexb.find(b"\x00\x00\x01")
     while 0 <= i < len(annexb) - 3:
         t = annexb[i + 3] & 0x1F
         if t == 5:
-            return True
-        if t == 1:
+            return i + 4 < len(annexb) and bool(annexb[i + 4] & 0x80)
+        if 1 <= t <= 4:
             return False
         i = annexb.find(b"\x00\x00\x01", i + 3)
     return False
-
 
 
 def parse_sdp_payload_type(text: str, where: str = "sdp") -> int:
