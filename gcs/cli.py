@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("gcs.demo", "fly the fake vehicle against the service on loopback and print a summary"),
     "run": ("gcs.daemon", "run the localization service (the daemon)"),
     "check-config": ("gcs.config", "validate a service config file without starting anything"),
+    "init": ("gcs.init", "write a site config, camera calibration and tag map to start from"),
     "fake-vehicle": ("link.fakevehicle.cli", "run the simulated drone (video + MAVLink autopilot)"),
     "montecarlo": ("gcs.study.montecarlo", "run the paper's Monte Carlo study (TIE-EKF vs EKF)"),
     "tags": ("gcs.study.tag_sheets", "write printable AprilTag sheets (PDF) for a tag map"),
