@@ -15,6 +15,18 @@ aliasing of minifying a large texture.
 
 Pixel convention (OpenCV's, and Camera's): integer coordinates are pixel centres.
 
+Camera realism (:meth:`Renderer.render_at`, off unless asked for; :meth:`Renderer.render` is
+the global-shutter, zero-exposure camera): the scene is rendered from a pose *function of
+time*. Each canvas pixel gets its time ``t + (row - (H-1)/2) * line_time + o``: ``row`` the
+sensor row it lands on after distortion (a rolling shutter reads the rows one after the other;
+the frame's time is the middle row's, so the shutter bends the image without delaying it), and
+``o`` the offset of one of ``subframes`` sub-exposures spread evenly over ``exposure`` (centred
+on the row's time); the frame is their average (motion blur from the true motion, not a
+kernel). The pose is sampled at key times at most 1 ms apart over the span these times cover,
+and each tag's inverse homography is interpolated linearly between keys per pixel (exact to
+well below 1e-3 px at flight speeds). ``gain`` scales signal and sensor noise together, then
+the sensor clips at 0 and 255.
+
 Simplifications: the background is a fixed texture in image space (it does not move with
 the camera); tags crossing the near plane or seen from behind are not drawn.
 """
@@ -31,6 +43,76 @@ from estimator.tagmap import Tag, TagMap, tag_corners
 
 NEAR_M = 0.05          # tags with any bitmap corner closer than this (camera z) are skipped
 MAX_CELL_PX = 64       # finest pyramid level: pixels per cell
+KEY_DT_S = 1e-3        # render_at: pose key times at most this far apart
+
+
+@dataclass(frozen=True)
+class CameraRealism:
+    """What a real camera adds to the rendered frames and their stream (all off by default).
+
+    ``bitrate_kbit_s``: the H.264 encoder's bitrate cap (None: the streamer's default rate
+    control); ``line_time_us``: rolling-shutter row period (0: global shutter);
+    ``exposure_ms`` and ``subframes``: the exposure averaged over that many sub-exposures
+    (motion blur; ``subframes`` 1: none); ``gain_curve``: ``((t, gain), ...)`` sorted by flight
+    time t (s), gain interpolated linearly between them and held outside (empty: gain 1).
+    """
+
+    bitrate_kbit_s: float | None = None
+    line_time_us: float = 0.0
+    exposure_ms: float = 0.0
+    subframes: int = 1
+    gain_curve: tuple = ()
+
+    def __post_init__(self):
+        def num(name, v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+                raise ValueError(f"camera_realism.{name}: expected a finite number, got {v!r}")
+            return float(v)
+
+        if self.bitrate_kbit_s is not None and not 50 <= num("bitrate_kbit_s", self.bitrate_kbit_s) <= 100_000:
+            raise ValueError(f"camera_realism.bitrate_kbit_s: expected 50..100000 kbit/s, got {self.bitrate_kbit_s!r}")
+        if not 0 <= num("line_time_us", self.line_time_us) <= 1000:
+            raise ValueError(f"camera_realism.line_time_us: expected 0..1000 us per row, got {self.line_time_us!r}")
+        if not 0 <= num("exposure_ms", self.exposure_ms) <= 100:
+            raise ValueError(f"camera_realism.exposure_ms: expected 0..100 ms, got {self.exposure_ms!r}")
+        if isinstance(self.subframes, bool) or not isinstance(self.subframes, int) or not 1 <= self.subframes <= 64:
+            raise ValueError(f"camera_realism.subframes: expected an integer 1..64, got {self.subframes!r}")
+        try:
+            curve = tuple((float(t), float(g)) for t, g in self.gain_curve)
+        except (TypeError, ValueError):
+            raise ValueError(f"camera_realism.gain_curve: expected a list of [t_s, gain] pairs, "
+                             f"got {self.gain_curve!r}") from None
+        ts = [t for t, _ in curve]
+        if not all(np.isfinite(t) and np.isfinite(g) and 0 < g <= 16 for t, g in curve) or ts != sorted(set(ts)):
+            raise ValueError(f"camera_realism.gain_curve: expected [t_s, gain] pairs with increasing t and "
+                             f"0 < gain <= 16, got {self.gain_curve!r}")
+        object.__setattr__(self, "gain_curve", curve)
+
+    @classmethod
+    def from_table(cls, table: dict) -> "CameraRealism":
+        """From a scenario's ``[camera_realism]`` table (ValueError names the key)."""
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = sorted(set(table) - known)
+        if unknown:
+            raise ValueError(f"camera_realism.{unknown[0]}: unknown key (expected {', '.join(sorted(known))})")
+        return cls(**table)
+
+    @property
+    def renders(self) -> bool:
+        """True when frames need :meth:`Renderer.render_at` (a shutter, exposure or gain effect)."""
+        return self.line_time_us > 0 or self.subframes > 1 or bool(self.gain_curve)
+
+    def gain_at(self, t: float) -> float:
+        if not self.gain_curve:
+            return 1.0
+        ts, gs = zip(*self.gain_curve)
+        return float(np.interp(t, ts, gs))
+
+    def render(self, renderer: "Renderer", pose_at, t: float, noise_sigma: float | None = None) -> np.ndarray:
+        """One frame at flight time ``t`` with these effects (``pose_at(t) -> T_vi``)."""
+        return renderer.render_at(pose_at, t, line_time_s=self.line_time_us * 1e-6,
+                                  exposure_s=self.exposure_ms * 1e-3, subframes=self.subframes,
+                                  gain=self.gain_at(t), noise_sigma=noise_sigma)
 
 
 @dataclass(frozen=True)
@@ -170,6 +252,151 @@ class Renderer:
                 continue
             out[t.tag_id] = self.camera.project_ideal(p) if ideal else self.camera.project(p)
         return out
+
+    def _canvas_rows(self) -> np.ndarray:
+        """Sensor row (float32) each canvas pixel lands on: (canvas_h, 1) without distortion,
+        (canvas_h, canvas_w) with (rows beyond the sensor clipped to it)."""
+        rows = getattr(self, "_rows", None)
+        if rows is not None:
+            return rows
+        cam = self.camera
+        if self._maps is None:
+            rows = np.arange(self._canvas_h, dtype=np.float32)[:, None]
+        else:
+            u, v = np.meshgrid(np.arange(self._canvas_w, dtype=float) + self._offset[0],
+                               np.arange(self._canvas_h, dtype=float) + self._offset[1])
+            K = cam.K
+            xn = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+            with np.errstate(all="ignore"):
+                r = cam.project(xn)[..., 1]
+            rows = np.clip(np.nan_to_num(r, nan=(cam.height - 1) / 2), 0, cam.height - 1).astype(np.float32)
+        self._rows = rows
+        return rows
+
+    def render_at(self, pose_at, t: float, line_time_s: float = 0.0, exposure_s: float = 0.0, subframes: int = 1,
+                  gain: float = 1.0, noise_sigma: float | None = None) -> np.ndarray:
+        """One frame (H, W) uint8 at time ``t`` of a moving camera: ``pose_at(time) -> T_vi``.
+
+        Rolling shutter (``line_time_s`` per row, the middle row at ``t``), ``subframes``
+        sub-exposures over ``exposure_s`` averaged (motion blur), then lens blur, sensor noise
+        (``noise_sigma``, default the constructor's) and ``gain`` on both, clipped to 0..255.
+        See the module doc.
+        """
+        if not callable(pose_at):
+            raise TypeError(f"pose_at must be a function of time returning T_vi, got {type(pose_at).__name__}")
+        for name, v in (("t", t), ("line_time_s", line_time_s), ("exposure_s", exposure_s), ("gain", gain)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)) or not np.isfinite(v):
+                raise ValueError(f"render_at {name}: expected a finite number, got {v!r}")
+        if line_time_s < 0 or exposure_s < 0 or gain <= 0:
+            raise ValueError(f"render_at: need line_time_s >= 0, exposure_s >= 0, gain > 0 "
+                             f"(got {line_time_s}, {exposure_s}, {gain})")
+        if isinstance(subframes, bool) or not isinstance(subframes, (int, np.integer)) or subframes < 1:
+            raise ValueError(f"render_at subframes: expected an integer >= 1, got {subframes!r}")
+        H = self.camera.height
+        rows = self._canvas_rows()
+        row_dt = ((rows - np.float32((H - 1) / 2)) * np.float32(line_time_s)) if line_time_s > 0 else None
+        offsets = ((np.arange(subframes) + 0.5) / subframes - 0.5) * exposure_s if subframes > 1 else np.zeros(1)
+        half_span = (H - 1) / 2 * line_time_s
+        lo, hi = -half_span + offsets[0], half_span + offsets[-1]
+        n_keys = max(2, int(np.ceil((hi - lo) / KEY_DT_S)) + 1)
+        key_dt = (hi - lo) / (n_keys - 1)
+        T_ci = [self.T_ci(pose_at(t + lo + k * key_dt)) for k in range(n_keys)]
+        key_dt = key_dt if key_dt > 0 else 1.0     # one instant: every pixel on key 0
+        K = self.camera.K.copy()
+        K[0, 2] -= self._offset[0]
+        K[1, 2] -= self._offset[1]
+        draws = []
+        mid = n_keys // 2
+        for tg in self.tags:
+            Ms, ok = [], True
+            for T in T_ci:
+                T_ct = T @ tg.T_it
+                R, p = T_ct[:3, :3], T_ct[:3, 3]
+                h = 0.5 * tg.width
+                corners = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]]) @ R.T + p
+                if R[:, 2] @ p >= 0 or np.any(corners[:, 2] < NEAR_M):
+                    ok = False
+                    break
+                Ms.append(K @ np.column_stack([R[:, 0], R[:, 1], p]))
+            if ok:
+                draws.append(((T_ci[mid] @ tg.T_it)[2, 3], tg, np.stack(Ms)))
+        draws.sort(key=lambda d: -d[0])
+        canvas = self.background.copy()
+        # Every sub-exposure draws the tags into the same boxes (they span all key times), so
+        # only the union box differs from the background and is averaged.
+        boxes = [self._draw_tag_timed(canvas, tg, Hs, lo, key_dt, rows, row_dt, float(offsets[0]))
+                 for _, tg, Hs in draws]
+        boxes = [b for b in boxes if b is not None]
+        if subframes > 1 and boxes:
+            x0, y0 = min(b[0] for b in boxes), min(b[1] for b in boxes)
+            x1, y1 = max(b[2] for b in boxes), max(b[3] for b in boxes)
+            acc = canvas[y0:y1, x0:x1].astype(np.float32)
+            for o in offsets[1:]:
+                canvas[y0:y1, x0:x1] = self.background[y0:y1, x0:x1]
+                for _, tg, Hs in draws:
+                    self._draw_tag_timed(canvas, tg, Hs, lo, key_dt, rows, row_dt, float(o))
+                acc += canvas[y0:y1, x0:x1]
+            canvas[y0:y1, x0:x1] = np.rint(acc / np.float32(subframes)).astype(np.uint8)
+        img = cv2.remap(canvas, self._maps[0], self._maps[1], cv2.INTER_LINEAR) if self._maps is not None else canvas
+        if self.blur > 0:
+            img = cv2.GaussianBlur(img, (0, 0), self.blur)
+        sigma = self.noise_sigma if noise_sigma is None else float(noise_sigma)
+        if gain != 1.0 or sigma > 0:
+            f = img.astype(np.float32)
+            if sigma > 0:
+                f += self._rng.standard_normal(f.shape, dtype=np.float32) * np.float32(sigma)
+            if gain != 1.0:
+                f *= np.float32(gain)
+            img = np.clip(np.rint(f), 0, 255).astype(np.uint8)
+        return img
+
+    def _draw_tag_timed(self, canvas, t: _SceneTag, Hs, t_lo: float, key_dt: float, rows, row_dt, offset: float):
+        """Draw one tag whose canvas homography ``Hs[k]`` (tag plane -> canvas) holds at key time
+        ``t_lo + k key_dt``; each pixel samples the texture through the inverse homography at
+        its own time (row time + ``offset``), interpolated between keys. Returns the box drawn
+        into, (x0, y0, x1, y1), the same for every offset (None: off the canvas)."""
+        h = 0.5 * t.width
+        quads = np.einsum("kij,nj->kni", Hs, np.array([[-h, h, 1], [h, h, 1], [h, -h, 1], [-h, -h, 1]]))
+        quads = quads[..., :2] / quads[..., 2:]
+        q = quads[len(quads) // 2]
+        edge = np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1).max()
+        cell_px = edge / t.pyramid[0].shape[0]
+        level = int(np.clip(np.floor(np.log2(max(cell_px, 1.0))), 0, len(t.pyramid) - 1))
+        tex = t.pyramid[level]
+        n = tex.shape[0]
+        s = t.width / n
+        A = np.array([[s, 0, 0.5 * s - h], [0, -s, h - 0.5 * s], [0, 0, 1]])
+        H_ch, H_cw = canvas.shape
+        x0 = max(int(np.floor(quads[..., 0].min())) - 1, 0)
+        y0 = max(int(np.floor(quads[..., 1].min())) - 1, 0)
+        x1 = min(int(np.ceil(quads[..., 0].max())) + 2, H_cw)
+        y1 = min(int(np.ceil(quads[..., 1].max())) + 2, H_ch)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        Minv = np.linalg.inv(Hs @ A).astype(np.float64)          # canvas pixel -> texel, per key
+        # time of each ROI pixel, as a fractional key index
+        if row_dt is None:
+            kf = np.full((1, 1), (offset - t_lo) / key_dt, np.float32)
+        else:
+            rd = row_dt[y0:y1] if row_dt.shape[1] == 1 else row_dt[y0:y1, x0:x1]
+            kf = (rd + np.float32(offset - t_lo)) / np.float32(key_dt)
+        k = np.clip(np.floor(kf), 0, len(Minv) - 2).astype(np.intp)
+        w = (kf - k).astype(np.float32)
+        u = np.arange(x0, x1, dtype=np.float32)[None, :]
+        v = np.arange(y0, y1, dtype=np.float32)[:, None]
+        out = []
+        for i in range(3):
+            a = [Minv[k, i, j].astype(np.float32) + w * (Minv[k + 1, i, j] - Minv[k, i, j]).astype(np.float32)
+                 for j in range(3)]
+            out.append(a[0] * u + a[1] * v + a[2])
+        shape = (y1 - y0, x1 - x0)
+        mapx = np.broadcast_to(out[0] / out[2], shape).astype(np.float32)
+        mapy = np.broadcast_to(out[1] / out[2], shape).astype(np.float32)
+        roi = canvas[y0:y1, x0:x1]
+        warped = roi.copy()
+        cv2.remap(tex, mapx, mapy, cv2.INTER_LINEAR, dst=warped, borderMode=cv2.BORDER_TRANSPARENT)
+        roi[...] = warped
+        return x0, y0, x1, y1
 
     # ------------------------------------------------------------------ rendering
     def render(self, T_vi, exposure: float = 1.0, motion_blur=None, noise_sigma: float | None = None) -> np.ndarray:

@@ -27,6 +27,7 @@ from estimator import lie
 from estimator.camera import Camera, load_camera
 from estimator.frames import camera_mount
 from estimator.tagmap import TagMap, covariance_tag_to_world, load_tagmap, tag_corners
+from link.fakevehicle.render import CameraRealism
 from tagnav_configs import shipped
 
 __all__ = [
@@ -316,6 +317,7 @@ class Scenario:
     install: dict[str, InstallSpec] = field(default_factory=dict)
     faults: FaultSpec = field(default_factory=FaultSpec)
     camera_clock: CameraClockSpec = field(default_factory=CameraClockSpec)
+    camera_realism: CameraRealism = field(default_factory=CameraRealism)   # [camera_realism]: shutter, blur, gain, bitrate
     mount_error: np.ndarray = field(default_factory=lambda: np.zeros(6))
     P0: np.ndarray = field(default_factory=lambda: np.diag([0.05 ** 2] * 3 + [math.radians(2.0) ** 2] * 3))
     imperfections: tuple[str, ...] = ()
@@ -599,11 +601,16 @@ def parse_scenario(text: str, path) -> Scenario:
         raise cc.err("drift_ppm", f"expected within +/-1000 ppm, got {drift}")
     camera_clock = CameraClockSpec(cc.get("offset_s", 0.0, float), None if start is None else float(start), drift)
     cc.done()
+    cr = top.sub("camera_realism")
+    try:
+        camera_realism = CameraRealism.from_table(cr.data)
+    except ValueError as exc:
+        raise ScenarioError(f"{file}: {exc}") from None
     top.done()
     return Scenario(name=name, path=path, description=description, tagmap=tagmap, camera=camera, T_cv=T_cv,
                     trajectory=trajectory, duration=duration, rate_hz=rate_hz, twist_rate_hz=twist_rate_hz,
                     sigma_v=sigma_v, sigma_w=sigma_w, sigma_px=sigma_px, install=install, faults=faults,
-                    camera_clock=camera_clock, mount_error=mount_error, P0=np.diag(p0 * p0), imperfections=tuple(imperfections),
+                    camera_clock=camera_clock, camera_realism=camera_realism, mount_error=mount_error, P0=np.diag(p0 * p0), imperfections=tuple(imperfections),
                     map_path=map_path, camera_path=cam_path)
 
 

@@ -15,6 +15,12 @@ without a side channel. A :class:`CameraClock` puts it on a camera's own clock i
 real cameras do: another epoch (GStreamer starts at 0, IP cameras at their own) and an
 oscillator that drifts (ppm) against the vehicle's.
 
+Rate control: by default libx264's average bitrate (``bitrate``, 4 Mbit/s) with no cap on
+single frames. ``bitrate_kbit_s`` sets a camera link's budget instead: that average and a
+VBV cap (``maxrate`` = the bitrate, ``bufsize`` = half a second of it), so an IDR frame
+cannot burst past what the radio carries; the encoder then raises the quantiser.
+``encoded_bytes`` counts the H.264 bytes produced (what the bitrate is measured on).
+
 Fault injection (used by the fake vehicle's dropout scenarios): while ``muted`` is true frames
 are encoded but not transmitted, as in a radio dropout, so the receiver sees a real gap in
 continuity counters / sequence numbers; ``loss_rate`` drops single datagrams at random.
@@ -141,7 +147,8 @@ class H264Streamer:
 
     ``send(image, capture_time_us)``: image (H, W) uint8 gray or (H, W, 3) uint8 BGR of the
     configured size; capture times must increase. Counters: ``frames_sent``,
-    ``frames_muted``, ``datagrams_sent``, ``datagrams_lost`` (injected), ``bytes_sent``.
+    ``frames_muted``, ``datagrams_sent``, ``datagrams_lost`` (injected), ``bytes_sent``,
+    ``encoded_bytes`` (H.264 access units, muted frames included).
     """
 
     def __init__(
@@ -156,6 +163,7 @@ class H264Streamer:
         loss_rate: float = 0.0,
         seed: int | None = None,
         sock: socket.socket | None = None,
+        bitrate_kbit_s: float | None = None,
     ):
         if container not in ("mpegts", "rtp"):
             raise ValueError(f"H264Streamer container {container!r}: expected 'mpegts' or 'rtp'")
@@ -170,6 +178,7 @@ class H264Streamer:
         self._rng = random.Random(seed)
         self.frames_sent = self.frames_muted = 0
         self.datagrams_sent = self.datagrams_lost = self.bytes_sent = 0
+        self.encoded_bytes = 0
         self._last_pts: int | None = None
         # ``sock``: keep sending from a previous streamer's socket (same source address), e.g. when
         # the encoder restarts after a reboot; the caller then owns it
@@ -181,6 +190,12 @@ class H264Streamer:
         self.encoder = pick_h264_encoder()
         gop = int(gop if gop is not None else round(self.fps))  # one IDR a second bounds recovery
         opts = {"preset": "ultrafast", "tune": "zerolatency"} if self.encoder == "libx264" else {}
+        if bitrate_kbit_s is not None:
+            if isinstance(bitrate_kbit_s, bool) or not (isinstance(bitrate_kbit_s, (int, float))
+                                                        and 50 <= bitrate_kbit_s <= 100_000):
+                raise ValueError(f"H264Streamer bitrate_kbit_s: expected 50..100000 kbit/s, got {bitrate_kbit_s!r}")
+            bitrate = int(round(bitrate_kbit_s * 1000))
+            opts = dict(opts, maxrate=str(bitrate), bufsize=str(bitrate // 2))
         self._rtp_seq = self._rng.randrange(1 << 16)
         self._rtp_ssrc = self._rng.randrange(1, 1 << 32)
         if container == "mpegts":
@@ -242,6 +257,7 @@ class H264Streamer:
 
     def _emit(self, packets) -> None:
         for packet in packets:
+            self.encoded_bytes += packet.size
             if self._out is not None:
                 self._out.mux(packet)
             else:

@@ -257,7 +257,8 @@ class FakeVehicle:
         from link.fakevehicle.streamer import H264Streamer
 
         cam = self.sc.camera
-        return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz, sock=sock)
+        return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz, sock=sock,
+                            bitrate_kbit_s=self.sc.camera_realism.bitrate_kbit_s)
 
     def start(self) -> None:
         from link.fakevehicle.autopilot import FakeAutopilot
@@ -355,7 +356,9 @@ class FakeVehicle:
             renderer = [r for (tm, r) in self._renderers if tm <= t][-1]
             tr = self.truth(t)
             t_r = time.perf_counter()
-            img = renderer.render(tr["T_vi"])
+            cr = self.sc.camera_realism   # rolling shutter, exposure, gain: rendered from the pose of time
+            img = cr.render(renderer, lambda s: self.sc.trajectory.pose(min(max(s, 0.0), self.duration)), t) \
+                if cr.renders else renderer.render(tr["T_vi"])
             self.render_ms.append((time.perf_counter() - t_r) * 1e3)
             try:
                 with self._stream_lock:
