@@ -17,7 +17,6 @@ from typing import Any
 
 from tagnav_configs import shipped, shipped_dir
 
-ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = shipped_dir()                  # the installed configs/ folder (package tagnav_configs)
 DEFAULT_CONFIG = shipped("default.toml")
 
@@ -340,7 +339,7 @@ def _camera_entries(entries, out: dict, source: str) -> list[dict]:
     for i, entry in enumerate(entries):
         here = f"{source}: camera[{i}]"
         cam = {k: copy.deepcopy(o.default) for k, o in CAMERA_ENTRY.items()}
-        cam["calibration"] = str(ROOT / "configs" / CAMERA_ENTRY["calibration"].default)
+        cam["calibration"] = str(shipped(CAMERA_ENTRY["calibration"].default))
         cam["mount"] = {k: copy.deepcopy(o.default) for k, o in sections["mount"].items()}
         cam["video"] = copy.deepcopy(out["video"])
         for key, value in entry.items():
@@ -597,7 +596,8 @@ def run(args) -> int:
                 c = load_camera(cfg.resolve(entry.calibration), name=entry.calibration_name or None)
             except ValueError as exc:
                 raise ValueError(f"{cfg.path}: camera{f'[{i}]' if many else ''}.calibration: {exc}") from None
-            cam = c if i == 0 else cam
+            if i == 0:
+                cam = c          # the first camera's, for the summary line
         try:
             tags = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
         except ValueError as exc:
