@@ -544,9 +544,15 @@ def markdown() -> str:
              "The service reads one TOML file (`tagnav run --config FILE`; default `configs/default.toml`).",
              "Every key is optional and has the default shown; an unknown key is an error. Relative paths",
              "resolve against the folder of the config file; a file key left unset is the shipped file",
-             "under `configs/` (the Bebop 2 calibration, the lab map). Validate a file without starting",
-             "anything:",
+             "under `configs/` (the Bebop 2 calibration, the lab map), and so is a relative name with no",
+             "file of that name beside the config but a shipped one (`cameras/bebop2.yaml`, `maps/lab3.toml`),",
+             "so a copy of `configs/default.toml` validates anywhere. The shipped files are installed with",
+             "the package (`tagnav_configs`), so this holds for a wheel too. Validate a file without",
+             "starting anything:",
              "", "```bash", "tagnav check-config my-site.toml", "```", "",
+             "`tagnav init DIR` writes a site folder to start from: `site.toml` (these defaults) naming",
+             "`camera.yaml` and `map.toml` beside it (copies of the shipped calibration and map), so the",
+             "folder validates where it is and wherever it is copied.", "",
              "This page is generated from the schema in `gcs/config.py` (`python -m gcs.config --markdown`).", ""]
     for section, opts in SCHEMA.items():
         lines += [f"## [{section}]", "", "| key | default | meaning |", "|---|---|---|"]
