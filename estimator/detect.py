@@ -216,8 +216,12 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         edge = (grad * mid).sum(axis=-1) / np.maximum(wsum, 1e-9)   # (n, 4, A)
         q = base + edge[..., None] * normal[:, :, None, :]
         w = wsum
-        if camera is not None and it == iterations - 1:
-            q = camera.undistort(q)
+        last_ideal = camera is not None and it == iterations - 1
+        if last_ideal:
+            # one undistortion for the edge points and the corners it started from (it is
+            # per point, and its fixed cost per call dominates at these sizes)
+            both = camera.undistort(np.concatenate([q.reshape(-1, 2), c.reshape(-1, 2)]))
+            q, prev = both[:q[..., 0].size].reshape(q.shape), both[q[..., 0].size:].reshape(c.shape)
             outside = ~np.isfinite(q).all(axis=-1)   # past the model's valid field: no weight
             w = np.where(outside, 0.0, w)
             q = np.where(outside[..., None], 0.0, q)
@@ -236,8 +240,8 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         A_safe = np.where(ok[..., None, None], A, np.eye(2))
         ab = np.linalg.solve(A_safe, (m_prev - m)[..., None])[..., 0]
         new = m + ab[..., :1] * dirs
-        last_ideal = camera is not None and it == iterations - 1
-        prev = camera.undistort(c) if last_ideal else c
+        if not last_ideal:
+            prev = c
         # A refinement that moves a corner by more than a cell is a failure: keep the old.
         moved = np.linalg.norm(new - prev, axis=-1)
         ok &= moved < np.maximum(length[..., 0] / width_at_border, 1.0)
@@ -329,12 +333,18 @@ class Detector:
                 if x1 - x0 < MIN_IMAGE_SIDE or y1 - y0 < MIN_IMAGE_SIDE:
                     continue
                 crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-                found = (self._detect_opencv(crop, None, full=gray, offset=(x0, y0), camera_full=camera)
+                found = (self._detect_opencv(crop, None, full=gray, offset=(x0, y0), refine=False)
                          if self.backend == "opencv" else self._detect_apriltag3(crop, offset=(x0, y0)))
                 for item in found:
                     if item[0] not in seen:  # overlapping boxes: keep the first sighting
                         seen.add(item[0])
                         raw.append(item)
+            if self.backend == "opencv" and self.refine and raw:
+                # the tags of all boxes refined together on the whole image (per tag, the
+                # same numbers as one at a time, for a fraction of the calls)
+                c, c_ideal = refine_corners(gray, np.stack([k for _, k, _, _ in raw]),
+                                            family_info(self.family).width_at_border, camera)
+                raw = [(i, c[n], h, None if c_ideal is None else c_ideal[n]) for n, (i, _, h, _) in enumerate(raw)]
         out = []
         for tag_id, raw_corners, hamming, ideal_corners in raw:
             if camera is None:
@@ -355,8 +365,10 @@ class Detector:
         out.sort(key=lambda d: d.tag_id)
         return out
 
-    def _detect_opencv(self, gray: np.ndarray, camera: Camera | None, full=None, offset=(0, 0), camera_full=None):
-        """``gray`` may be a crop of ``full`` at ``offset``: corners come back in full-image pixels."""
+    def _detect_opencv(self, gray: np.ndarray, camera: Camera | None, full=None, offset=(0, 0), camera_full=None,
+                       refine: bool = True):
+        """``gray`` may be a crop of ``full`` at ``offset``: corners come back in full-image pixels
+        (``refine`` False: unrefined, for the caller to refine on the full image)."""
         if full is not None:
             # OpenCV's smallest marker is a fraction of the image's larger side: keep it the
             # full frame's in pixels, or a small crop searches every speck of texture (a
@@ -377,7 +389,7 @@ class Detector:
             c = c + np.asarray(offset, dtype=np.float64)
             gray, camera = full, camera_full
         ideal = [None] * len(c)
-        if self.refine:
+        if self.refine and refine:
             c, c_ideal = refine_corners(gray, c, family_info(self.family).width_at_border, camera)
             if c_ideal is not None:
                 ideal = list(c_ideal)
