@@ -37,16 +37,15 @@ import base64
 import io
 import json
 import logging
-import queue
 import struct
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from gcs.record import MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, RecordError, check_record
+from gcs.record import (MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError, check_record,
+                        is_int, recording_meta, reject_constant)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = ""          # no ROS profile: plain JSON channels
@@ -135,7 +134,7 @@ def _quat_from_rpy(rpy) -> dict:
                 y=cr * sp * cy + sr * cp * sy, z=cr * cp * sy - sr * sp * cy)
 
 
-class McapRecorder:
+class McapRecorder(QueuedWriter):
     """The MCAP twin of ``gcs.record.Recorder`` (same calls, in the same places of the
     service), plus ``access_unit`` (the video source's hook), ``detections`` and ``status``.
 
@@ -151,11 +150,7 @@ class McapRecorder:
         self.path = Path(path)
         self.video = video
         if meta is None:
-            files = {}
-            for section, key in (("camera", "calibration"), ("map", "file")):
-                p = cfg.resolve(getattr(getattr(cfg, section), key))
-                files[f"{section}.{key}"] = dict(path=str(p), text=Path(p).read_text())
-            meta = dict(config=cfg.as_dict(), files=files)
+            meta = recording_meta(cfg)
         files = meta["files"]  # (a converted .tnrec hands over its checked meta record)
         self._meta = {"config": json.dumps(meta["config"])}
         for k, f in files.items():
@@ -176,15 +171,12 @@ class McapRecorder:
         now = time.time_ns()
         for k, f in files.items():
             self._w.add_attachment(now, now, f"{k}{Path(f['path']).suffix}", "text/plain", f["text"].encode())
-        self._lock = threading.Lock()
         self._last_ns = 0
         self._seq = 0
         self._au_index = 0
         self.frames = 0
         self.errors = 0
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._writer, name="tagnav-mcap-recorder", daemon=True)
-        self._thread.start()
+        self._start_writer()
 
     # -- calls from the service's threads: stamp and queue ------------------------------------
     def _put(self, topic: str, msg, png=None) -> None:
@@ -281,17 +273,10 @@ class McapRecorder:
             self._seq += 1
             self._w.add_message(self._channels[topic], log_time=ns, publish_time=ns, data=raw, sequence=self._seq)
 
-    def close(self, timeout: float = 10.0) -> None:
-        with self._lock:
-            if self._f.closed:
-                return
-            self._q.put(None)
-        self._thread.join(timeout)
-        if self._thread.is_alive():  # finishing now would race the writer: the file ends without its summary
-            logging.getLogger("tagnav.record").warning(
-                "%s: the recorder did not catch up within %.0f s; the recording ends without its MCAP summary "
-                "(replay reads it to its last complete chunk)", self.path, timeout)
-            return
+    thread_name = "tagnav-mcap-recorder"
+    unfinished = "the recording ends without its MCAP summary (replay reads it to its last complete chunk)"
+
+    def _finish(self) -> None:
         self._w.finish()
         self._f.close()
 
@@ -347,7 +332,7 @@ def iter_messages(path, topics=None, warn=None):
             if len(rec.data) > MAX_MESSAGE:
                 fail(f"{topic}: message of {len(rec.data)} bytes; at most {MAX_MESSAGE} allowed")
             try:
-                msg = json.loads(rec.data.decode("utf-8"), parse_constant=_reject_constant)
+                msg = json.loads(rec.data.decode("utf-8"), parse_constant=reject_constant)
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 fail(f"{topic}: message is not valid JSON ({exc})")
             problem = check_message(topic, msg)
@@ -426,16 +411,12 @@ def _truncated(warn, path, offset: int, what: str) -> None:
          "the recording ends after the last complete record")
 
 
-def _reject_constant(name: str):
-    raise ValueError(f"{name} is not a number JSON allows")
-
-
 def meta_from_metadata(md: dict, fail) -> dict:
     """The ``.tnrec``-shaped meta (config, files) from the ``tagnav.meta`` metadata, checked."""
     if sum(len(k) + len(v) for k, v in md.items()) > MAX_META_HEADER:
         fail(f"{META_NAME}: more than {MAX_META_HEADER} bytes")
     try:
-        config = json.loads(md.get("config", ""), parse_constant=_reject_constant)
+        config = json.loads(md.get("config", ""), parse_constant=reject_constant)
     except (ValueError, RecursionError) as exc:
         fail(f"{META_NAME}: config is not valid JSON ({exc})")
     files = {}
@@ -448,10 +429,6 @@ def meta_from_metadata(md: dict, fail) -> dict:
     if problem:
         fail(f"{META_NAME}: {problem}")
     return meta
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and -(1 << 63) <= v < (1 << 63)
 
 
 def check_message(topic: str, msg) -> str | None:
@@ -471,9 +448,9 @@ def check_message(topic: str, msg) -> str | None:
             return f"format: got {msg['format']!r}, expected {want!r}"
     elif topic == "/tagnav/video/au":
         seqs = msg.get("seqs")
-        if not (_is_int(msg.get("index")) and _is_int(msg.get("epoch"))):
+        if not (is_int(msg.get("index")) and is_int(msg.get("epoch"))):
             return "expected integer 'index' and 'epoch'"
-        if not (isinstance(seqs, list) and len(seqs) <= 64 and all(_is_int(s) for s in seqs)):
+        if not (isinstance(seqs, list) and len(seqs) <= 64 and all(is_int(s) for s in seqs)):
             return f"seqs: got {seqs!r}, expected a list of at most 64 integers"
     return None
 

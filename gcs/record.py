@@ -21,6 +21,7 @@ record's file texts are parsed from memory, ``gcs.replay.core_from_meta``).
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import struct
 import threading
@@ -37,26 +38,64 @@ class RecordError(ValueError):
     pass
 
 
-class Recorder:
-    """Writes records in call order from its own thread, so PNG encoding and disk writes
-    stay off the estimator's per-frame path."""
+def recording_meta(cfg) -> dict:
+    """What a recording keeps to replay a flight: the config and the texts of its calibration
+    and map (never their paths as paths: a replay reads the texts)."""
+    files = {}
+    for section, key in (("camera", "calibration"), ("map", "file")):
+        p = cfg.resolve(getattr(getattr(cfg, section), key))
+        files[f"{section}.{key}"] = dict(path=str(p), text=Path(p).read_text())
+    return dict(config=cfg.as_dict(), files=files)
+
+
+class QueuedWriter:
+    """Drains a queue in call order from its own thread, so encoding and disk writes stay off
+    the estimator's per-frame path. A subclass opens ``self._f``, defines ``_writer`` (return
+    on ``None``) and may define ``_finish``; ``close`` ends the thread within a timeout."""
+
+    thread_name = "tagnav-recorder"
+    #: what a file whose writer did not catch up ends without
+    unfinished = "the recording ends with its last complete record"
+
+    def _start_writer(self) -> None:
+        self._lock = threading.Lock()
+        self._closing = False
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._writer, name=self.thread_name, daemon=True)
+        self._thread.start()
+
+    def _writer(self) -> None:  # pragma: no cover - every subclass has one
+        raise NotImplementedError
+
+    def _finish(self) -> None:
+        self._f.close()
+
+    def close(self, timeout: float = 10.0) -> None:
+        with self._lock:
+            if self._closing:
+                return
+            self._closing = True
+            self._q.put(None)
+        self._thread.join(timeout)
+        if self._thread.is_alive():  # finishing now would race the writer
+            logging.getLogger("tagnav.record").warning(
+                "%s: the recorder did not catch up within %.0f s; %s", self.path, timeout, self.unfinished)
+            return
+        self._finish()
+
+
+class Recorder(QueuedWriter):
+    """Writes ``.tnrec`` records (a PNG per frame) in call order from its own thread."""
 
     def __init__(self, path, cfg):
         self.path = Path(path)
-        files = {}
-        for section, key in (("camera", "calibration"), ("map", "file")):
-            p = cfg.resolve(getattr(getattr(cfg, section), key))
-            files[f"{section}.{key}"] = dict(path=str(p), text=Path(p).read_text())
-        meta = dict(config=cfg.as_dict(), files=files)
+        meta = recording_meta(cfg)
         if len(json.dumps(meta).encode()) > MAX_META_HEADER:  # a reader would refuse it: say so before the flight
             raise RecordError(f"{self.path}: the calibration and map texts exceed {MAX_META_HEADER} bytes; "
                               "a recording cannot hold them")
         self._f = open(self.path, "wb")
-        self._lock = threading.Lock()
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._f.write(MAGIC)
-        self._thread = threading.Thread(target=self._writer, name="tagnav-recorder", daemon=True)
-        self._thread.start()
+        self._start_writer()
         self._write(b"M", meta)
         self.frames = 0
 
@@ -101,13 +140,6 @@ class Recorder:
     def status(self, status: dict) -> None:
         pass
 
-    def close(self, timeout: float = 10.0) -> None:
-        with self._lock:
-            if self._f.closed:
-                return
-            self._q.put(None)
-            self._thread.join(timeout)
-            self._f.close()
 
 
 RECORD_FORMATS = (".tnrec", ".mcap")
@@ -144,11 +176,12 @@ META_FILES = ("camera.calibration", "map.file")
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _reject_constant(name: str):
+def reject_constant(name: str):
     raise ValueError(f"{name} is not a number JSON allows")
 
 
-def _is_int(v) -> bool:
+def is_int(v) -> bool:
+    """An int (not a bool) that fits 64 bits signed."""
     return isinstance(v, int) and not isinstance(v, bool) and -(1 << 63) <= v < (1 << 63)
 
 
@@ -165,7 +198,7 @@ def check_record(kind: bytes, header, payload: bytes) -> str | None:
     ints = {b"T": ("time_us",), b"F": ("seq", "capture_time_us"), b"C": ("time_us",),
             b"E": ("seq", "time_us", "reset_counter")}.get(kind, ())
     for k in ints:
-        if not _is_int(header.get(k)):
+        if not is_int(header.get(k)):
             return f"{k}: got {header.get(k)!r}, expected a 64-bit integer"
     if kind == b"T":
         for k in ("v_body", "w_body"):
@@ -250,7 +283,7 @@ def read_records(path, warn=None):
             if len(payload) < pl:
                 return truncated("payload")
             try:
-                header = json.loads(hb.decode("utf-8"), parse_constant=_reject_constant)
+                header = json.loads(hb.decode("utf-8"), parse_constant=reject_constant)
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 fail(f"header is not valid JSON ({exc})")
             problem = check_record(kind, header, payload)
