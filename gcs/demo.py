@@ -89,6 +89,8 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
           "filter.mode": mode, "bus.listen": [f"tcp/127.0.0.1:{bus_port}"], "map.file": str(map_file),
           "camera.position": [float(x) for x in position], "camera.rpy_deg": [float(x) for x in rpy_deg]}
     ov["camera.calibration"] = str(sc.camera_path)
+    if sc.extra_cameras:   # several cameras: one [[camera]] entry each, streaming to its port
+        ov["camera"] = sc.service_cameras(video_port)
     if propagation:
         ov["filter.propagation"] = propagation
     if link and link != "none":
@@ -100,6 +102,15 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     ov.update(overrides or {})
     cfg = load_config(config, overrides=ov)
     svc = Service(cfg)
+    state_log: list[tuple[int | None, str]] = []   # (vehicle time us, "a -> b: why") for the plot
+    on_events = svc._on_events
+
+    def log_events(events) -> None:
+        vnow = svc.link.vehicle_time_us() if svc.link is not None else None
+        state_log.extend((vnow, ev) for ev in events)
+        on_events(events)
+
+    svc._on_events = log_events
     svc.start()
     heard: dict[str, list] = {t: [] for t in subscribe}
     listener = None
@@ -150,8 +161,32 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
         raise RuntimeError(f"fake vehicle failed (exit {proc.returncode}):\n{(work / 'vehicle.err').read_text()[-3000:]}")
     data = json.loads(report.read_text())
     return dict(vehicle=data["summary"], trace=data["trace"], service=status, wall_s=time.monotonic() - t0,
+                states=state_changes(state_log, data["trace"]),
                 scenario=scenario, mode=mode, install=install, duration=duration, timing=timing, bus=heard,
                 autopilot=autopilot, propagation=cfg.filter.propagation)
+
+
+def state_changes(log: list[tuple[int | None, str]], trace: dict) -> list[tuple[float, str]]:
+    """The service's state changes on the flight's time axis: (flight time s, "a -> b: why").
+    Vehicle time maps to flight time by the estimates' pairs (``usec``, ``t``) of the trace
+    (the median offset; a reboot or clock jump moves the later ones)."""
+    if not trace.get("t"):
+        return []
+    offset_s = float(np.median(np.array(trace["usec"]) / 1e6 - np.array(trace["t"])))
+    return [(vnow / 1e6 - offset_s, ev) for vnow, ev in log if vnow is not None]
+
+
+def mount_note(sc, install: str | None) -> str | None:
+    """One line for a scenario whose camera mount is off while the map is perfect: the filter
+    is not told of the mount error, so its sigma does not cover it (docs/design/results.md)."""
+    err = np.asarray(sc.mount_error, dtype=float)
+    if install or not np.any(err):
+        return None
+    xyz_cm = ", ".join(f"{100 * x:g}" for x in np.round(err[:3], 4))
+    rpy_deg = ", ".join(f"{x:g}" for x in np.round(np.degrees(err[3:]), 2))
+    return (f"note: {sc.name}'s camera mount is off by [{xyz_cm}] cm and [{rpy_deg}] deg (its [mount] error_xyz, "
+            "error_rpy_deg) and the filter is not told, so few estimates within 2 sigma is expected "
+            "(docs/design/results.md)")
 
 
 def summary_table(res: dict) -> str:
@@ -166,6 +201,7 @@ def summary_table(res: dict) -> str:
     # frames is at most 100 %.
     after_init = v.get("estimate_ratio_after_init")
     after_init = None if after_init is None else min(1.0, after_init)
+    ratio = min(1.0, v.get("estimate_ratio", 0))
 
     rows = [
         ("scenario / filter", f"{res['scenario']} / {res['mode']}" + (f" (tags: {res['install']})" if res["install"] else "")),
@@ -173,7 +209,7 @@ def summary_table(res: dict) -> str:
         ("position error max", f(v.get("position_error_max_m"), "{:.3f} m")),
         ("yaw error RMS / max", f"{f(v.get('yaw_error_rms_deg'), '{:.2f}')} / {f(v.get('yaw_error_max_deg'), '{:.2f}')} deg"),
         ("estimates sent / received", f"{s['estimates_sent']} / {v.get('estimates', 0)} "
-                                      f"({100 * v.get('estimate_ratio', 0):.0f} % of {v['frames_sent']} frames)"),
+                                      f"({100 * ratio:.0f} % of {v['frames_sent']} frames)"),
         ("first estimate / frames with one after it", f"{f(v.get('first_estimate_t'), '{:.1f} s')} / "
                                                       f"{f(after_init, '{:.0%}')}"),
         ("estimate rate", f(v.get("rate_hz"), "{:.1f} Hz")),
@@ -202,7 +238,33 @@ def summary_table(res: dict) -> str:
     return "\n".join(f"  {k.ljust(w)}  {val}" for k, val in rows)
 
 
-def plot(res: dict, path: str) -> None:
+STATE_COLOURS = {"tracking": "C2", "coasting": "C1", "lost": "C3"}
+
+
+def timeline_marks(states, faults) -> list[tuple[float, float | None, str, str]]:
+    """What the error plots mark, as (t0, t1 or None for a line, label, colour): the service's
+    state changes (``states``: (flight time, "a -> b: why")) and the scenario's faults."""
+    marks = [(float(t), None, "→ " + ev.split(" -> ", 1)[-1].split(":", 1)[0],
+              STATE_COLOURS.get(ev.split(" -> ", 1)[-1].split(":", 1)[0], "0.4")) for t, ev in states]
+    if faults is not None:
+        marks += [(a, b, "video dropout", "C4") for a, b in faults.video_dropouts]
+        marks += [(a, b, "telemetry lost", "C5") for a, b in faults.telemetry_losses]
+        marks += [(t, None, f"tag {tag} moved", "k") for t, tag, _ in faults.tag_moves]
+        marks += [(t, None, f"clock jump {dt:+g} s", "k") for t, dt in faults.clock_jumps]
+        marks += [(t, None, "autopilot reboot", "k") for t in faults.reboots]
+    return sorted(marks, key=lambda m: m[0])
+
+
+def settled_time(t: np.ndarray, sigma: np.ndarray) -> float:
+    """End of the start-up: the first estimate whose largest sigma is within twice the
+    flight's median (before it, the initialisation's wide sigma would set the y range)."""
+    s = sigma.max(axis=1)
+    return float(t[int(np.argmax(s <= 2.0 * np.median(s)))])
+
+
+def plot(res: dict, path: str) -> dict:
+    """Draw the flight to ``path``; returns what the error panels show (``marks``: labels of
+    the state changes and faults, ``settled_s``, ``ylim_cm`` per NED axis)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,7 +275,7 @@ def plot(res: dict, path: str) -> None:
 
     tr = res["trace"]
     if not tr["t"]:
-        return
+        return dict(marks=[], settled_s=None, ylim_cm=[])
     t = np.array(tr["t"])
     est, truth, sig = np.array(tr["est"]), np.array(tr["truth"]), np.array(tr["sigma"])
     sc = load_scenario(res["scenario"])
@@ -233,19 +295,37 @@ def plot(res: dict, path: str) -> None:
     ax.set_aspect("equal")
     ax.set_title(f"{res['scenario']} top view")
     ax.legend(loc="center", fontsize=8)  # the middle of the view is empty (between wall and path)
+    t_settled = settled_time(t, sig)
+    settled = t >= t_settled
+    marks = timeline_marks(res.get("states") or [], sc.faults)
+    ylims = []
     for k, name in enumerate("NED"):
         a = fig.add_subplot(3, 2, 2 * (k + 1))
         e = (est[:, k] - truth[:, k]) * 100
         a.plot(t, e, "C1", lw=1, label="error")
         a.fill_between(t, -200 * sig[:, k], 200 * sig[:, k], color="C0", alpha=0.25, label="±2σ sent")
+        if t_settled > t[0]:   # the y range is the settled part's: the start-up's wide sigma is cut off
+            a.axvspan(t[0], t_settled, color="0.88", zorder=0, label="start-up (y range set after it)")
+        lim = 1.2 * max(float(np.abs(e[settled]).max()), float(np.percentile(200 * sig[settled, k], 95)), 0.5)
+        a.set_ylim(-lim, lim)
+        ylims.append((-lim, lim))
+        for t0, t1, label, colour in marks:
+            if t1 is None:
+                a.axvline(t0, color=colour, ls="--", lw=0.8)
+            else:
+                a.axvspan(t0, t1, color=colour, alpha=0.15, lw=0)
+            if k == 0:   # labels once, along the top panel's lines
+                a.annotate(label, (t0, 0.97), xycoords=("data", "axes fraction"), rotation=90, fontsize=6,
+                           va="top", ha="right", color=colour)
         a.set_ylabel(f"{name} error [cm]")
         if k == 0:
             a.set_title(f"errors as the autopilot saw them ({res['mode']})")
-            a.legend(loc="upper right", fontsize=8)
+            a.legend(loc="lower right", fontsize=7)
     a.set_xlabel("flight time [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return dict(marks=[m[2] for m in marks], settled_s=t_settled, ylim_cm=ylims)
 
 
 def run(args) -> int:
@@ -270,6 +350,11 @@ def run(args) -> int:
         return error(str(exc), EXIT_FAILURE)
     print(f"\nTagNav demo: {res['scenario']}, {res['duration']:g} s, filter {res['mode']}\n")
     print(summary_table(res))
+    from link.fakevehicle.scenario import load_scenario
+
+    note = mount_note(load_scenario(res["scenario"]), res["install"])
+    if note:
+        print(f"\n  {note}")
     if args.plot:
         plot(res, args.plot)
         print(f"\n  flight plot: {args.plot}")

@@ -1,9 +1,9 @@
 """The live service: MAVLink, video and bus wired to the estimation core.
 
-One owner per resource: the MAVLink link runs its own I/O thread (link/mavlink.py), the
-video source its own decoding thread (link/video.py), and the estimator thread here owns
-the filter: it takes the newest frame, feeds the twists that arrived before it, runs the
-core, and sends the estimate at once. Faults it can survive (no video, no telemetry, bad
+One owner per resource: the MAVLink link runs its own I/O thread (link/mavlink.py), each
+video source (one per camera) its own decoding thread (link/video.py), and the estimator
+thread here owns the filter: it takes the newest frame of each camera, feeds the twists that
+arrived before them, runs the core on them in capture order, and sends each estimate at once. Faults it can survive (no video, no telemetry, bad
 packets, unknown tags) are counted and shown in the status, never fatal.
 """
 from __future__ import annotations
@@ -78,16 +78,27 @@ class Service:
 
     def __init__(self, cfg, recorder=None):
         self.cfg = cfg
-        self.camera = load_camera(cfg.resolve(cfg.camera.calibration), name=cfg.camera.name or None)
+        many = len(cfg.cameras) > 1
+        # (name, Camera, T_cv) of each camera; the first is also self.camera / self.T_cv
+        self.cameras = []
+        for i, e in enumerate(cfg.cameras):
+            try:
+                cam = load_camera(cfg.resolve(e.calibration), name=e.calibration_name or None)
+            except ValueError as exc:
+                if not many:
+                    raise
+                raise ValueError(f"camera[{i}] ({e.name}): {exc}") from None
+            self.cameras.append((e.name, cam, camera_mount(e.position, e.rpy_deg)))
+        self.camera, self.T_cv = self.cameras[0][1], self.cameras[0][2]
         self.tagmap = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
         for warning in self.tagmap.warnings:
             log.warning("map %s: %s", cfg.map.file, warning)
-        self.T_cv = camera_mount(cfg.camera.position, cfg.camera.rpy_deg)
         self.T_ned_map = ned_from_config(vars(cfg.map))
         self.detector = Detector(family=self.tagmap.family, backend=cfg.detector.backend, refine=cfg.detector.refine)
         self.core = EstimatorCore(self.camera, self.tagmap, self.T_cv, self.T_ned_map, vars(cfg.filter), self.detector,
                                   roi_tracking=cfg.detector.roi_tracking, full_frame_every=cfg.detector.full_frame_every,
-                                  mount_sigma=(cfg.camera.mount_sigma_m, cfg.camera.mount_sigma_deg))
+                                  mount_sigma=(cfg.camera.mount_sigma_m, cfg.camera.mount_sigma_deg),
+                                  extra_cameras=self.cameras[1:], camera_name=self.cameras[0][0])
         self.core.state = WAITING
         if recorder is None and cfg.service.record:
             from gcs.record import open_recorder, recorder_video
@@ -97,7 +108,10 @@ class Service:
         self._last_record_status = 0.0
         self.audit = None
         self._audit_q: queue.Queue | None = None
-        if cfg.audit.enabled:
+        if cfg.audit.enabled and many:
+            # the audit's smoother models one camera between consecutive frames
+            log.info("live tag audit off: it runs with one camera (%d configured)", len(cfg.cameras))
+        elif cfg.audit.enabled:
             from estimator.smoother import OnlineAudit, with_tolerance
 
             a = cfg.audit
@@ -113,7 +127,9 @@ class Service:
         self._thread: threading.Thread | None = None
         self._audit_thread: threading.Thread | None = None
         self.link = None
-        self.video = None
+        self.video = None     # the first camera's source
+        self.videos: list = []   # one per camera, in the order of self.cameras
+        self._video_error_kinds: dict[int, str | None] = {}
         self.bus = None
         self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
         self.sent = 0
@@ -175,17 +191,22 @@ class Service:
             self.link.set_origin(c.mavlink.origin_lat_deg, c.mavlink.origin_lon_deg, c.mavlink.origin_alt_m)
         if c.bus.enabled:
             self._start_bus()
-        self.video = VideoSource(c.video.source, timestamps=c.video.timestamps, latency_ms=c.video.latency_ms,
-                                 clock=self.link, max_image_pixels=c.video.max_image_pixels,
-                                 on_access_unit=getattr(self.recorder, "access_unit", None),  # MCAP keeps the H.264
-                                 **self._video_bus())
-        self.video.start()
+        for e in c.cameras:
+            v = e.video
+            src = VideoSource(v.source, timestamps=v.timestamps, latency_ms=v.latency_ms,
+                              clock=self.link, max_image_pixels=v.max_image_pixels,
+                              on_access_unit=getattr(self.recorder, "access_unit", None),  # MCAP keeps the H.264
+                              **self._video_bus(v.source))
+            self.videos.append(src)
+            src.start()
+        self.video = self.videos[0]
         self._thread = threading.Thread(target=self._loop, name="tagnav-estimator", daemon=True)
         self._thread.start()
         if self.audit is not None:
             self._audit_thread = threading.Thread(target=self._audit_loop, name="tagnav-audit", daemon=True)
             self._audit_thread.start()
-        log.info("service started: video %s, mavlink %s, filter %s, map %s (%d tags)", c.video.source,
+        log.info("service started: video %s, mavlink %s, filter %s, map %s (%d tags)",
+                 ", ".join(f"{e.name} {e.video.source}" for e in c.cameras) if len(c.cameras) > 1 else c.video.source,
                  c.mavlink.url, c.filter.mode, self.cfg.map.file, len(self.tagmap))
 
     def _bus_config(self):
@@ -193,9 +214,9 @@ class Service:
 
         return bus_config(vars(self.cfg.bus), self.cfg.resolve)
 
-    def _video_bus(self) -> dict:
+    def _video_bus(self, source: str | None = None) -> dict:
         """A ``zenoh:`` video source subscribes on the service's bus session, or on one opened from ``[bus]``."""
-        if not self.cfg.video.source.startswith("zenoh:"):
+        if not (source or self.cfg.video.source).startswith("zenoh:"):
             return {}
         if self.bus is not None:
             return dict(bus=self.bus)
@@ -235,7 +256,7 @@ class Service:
         for th in (self._thread, self._audit_thread):
             if th is not None:
                 th.join(max(0.1, deadline - time.monotonic()))
-        for part in (self.video, self.link):
+        for part in (*self.videos, self.link):
             if part is not None:
                 try:
                     part.stop(timeout=max(0.1, deadline - time.monotonic()))
@@ -303,6 +324,9 @@ class Service:
                 time.sleep(0.05)
 
     def _step(self) -> None:
+        if len(self.videos) > 1:
+            self._step_cameras()
+            return
         frame = self.video.latest(timeout=0.01)
         self._drain_twists()
         now = time.monotonic()
@@ -319,13 +343,42 @@ class Service:
             self._coast_if_video_gap(now)
             self._periodic(now)
             return
+        self._frame(frame, 0, now)
+        self._periodic(now)
+
+    def _step_cameras(self) -> None:
+        """:meth:`_step` with several cameras: the newest frame of each, fused in capture order
+        (a frame captured before the last one fused is counted late by the core)."""
+        first = self.videos[0].latest(timeout=0.005)
+        frames = [(first, 0)] if first is not None else []
+        frames += [(f, k) for k, src in enumerate(self.videos[1:], 1) if (f := src.latest(timeout=0.0)) is not None]
+        if not frames:
+            time.sleep(0.002)
+        self._drain_twists()
+        now = time.monotonic()
+        if self.core.state == WAITING:
+            if not self.link.connected or self.link.vehicle_time_us() is None:
+                self._periodic(now)
+                return
+            self._on_events([f"{WAITING} -> {INITIALIZING}: autopilot heartbeat and time sync"])
+            self.core.state = INITIALIZING
+        fresh = [(f, k) for f, k in frames if f.arrival_time >= self._clock_reset_at]
+        self.frames_before_clock_reset += len(frames) - len(fresh)   # their capture times are on the old clock
+        if not fresh:
+            self._coast_if_video_gap(now)
+        for f, k in sorted(fresh, key=lambda fk: (fk[0].capture_time_us, fk[1])):
+            self._frame(f, k, now)
+        self._periodic(now)
+
+    def _frame(self, frame, k: int, now: float) -> None:
+        """One frame of camera ``k``: the core, the estimate out, the audit."""
         if self._last_frame_at is not None and 0.0 < now - self._last_frame_at < 0.5:
             self._frame_interval_s += 0.05 * (now - self._last_frame_at - self._frame_interval_s)
         self._last_frame_at = now
         t_taken = time.perf_counter()
         if self.recorder is not None:
             self.recorder.frame(frame)
-        res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq)
+        res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq, camera=k)
         self._on_events(res.events)
         if self.core.frame_size_error and self.core.frame_size_error not in self.errors:
             self._error(f"video: {self.core.frame_size_error}")
@@ -342,7 +395,6 @@ class Service:
                 self.audit_dropped += 1
         self.detect_ms.append(res.timing_ms.get("detect", 0.0))
         del self.detect_ms[:-2000]
-        self._periodic(now)
 
     def _coast_if_video_gap(self, now: float) -> None:
         """No frame for a while: keep the autopilot fed with forecasts on the twists.
@@ -440,12 +492,16 @@ class Service:
             out.append(f"an autopilot heartbeat on {self.cfg.mavlink.url}")
         elif self.link.vehicle_time_us() is None:
             out.append("time sync with the vehicle (TIMESYNC answers)")
-        vc = self.video.counters() if self.video is not None else {}
-        if not vc.get("decoded"):
-            out.append(f"video on {self.cfg.video.source}" + (f" ({vc['video_error']})" if vc.get("video_error") else ""))
-        elif self.core.state == INITIALIZING:
+        decoded = False
+        for e, src in zip(self.cfg.cameras, self.videos or [None]):
+            vc = src.counters() if src is not None else {}
+            decoded |= bool(vc.get("decoded"))
+            if not vc.get("decoded"):
+                out.append(f"video on {e.video.source}" + (f" (camera {e.name})" if len(self.cfg.cameras) > 1 else "")
+                           + (f" ({vc['video_error']})" if vc.get("video_error") else ""))
+        if decoded and self.core.state == INITIALIZING:
             out.append(f"a frame with {self.cfg.filter.init_min_tags} known tag(s) of the map in view")
-        elif self.core.state == LOST:
+        elif decoded and self.core.state == LOST:
             out.append("tags in view to re-initialise")
         return out
 
@@ -455,11 +511,13 @@ class Service:
             waits = self.waiting_for()
             if waits:
                 log.info("%s: waiting for %s", self.core.state, "; ".join(waits))
-        err = getattr(self.video, "video_error", None)  # data arrives but does not decode (link.video logs it)
-        kind = None if err is None else err.split(":")[0]
-        if kind is not None and kind != getattr(self, "_video_error_kind", None):
-            self._error(f"video: {err}", quiet=True)
-        self._video_error_kind = kind
+        for k, src in enumerate(self.videos):
+            err = getattr(src, "video_error", None)  # data arrives but does not decode (link.video logs it)
+            kind = None if err is None else err.split(":")[0]
+            if kind is not None and kind != self._video_error_kinds.get(k):
+                name = f" (camera {self.cameras[k][0]})" if len(self.videos) > 1 else ""
+                self._error(f"video{name}: {err}", quiet=True)
+            self._video_error_kinds[k] = kind
         if self.bus is not None and (now - self._last_status > 1.0 or self._state_published != self.core.state):
             self._last_status = now
             self._state_published = self.core.state
@@ -536,6 +594,10 @@ class Service:
             latency_ms_p50=None if lat is None else float(np.percentile(lat, 50)),
             latency_ms_p95=None if lat is None else float(np.percentile(lat, 95)),
             video=self.video.counters() if self.video else None, video_state=getattr(self.video, "state", None),
+            cameras=[dict(name=ch.name, source=e.video.source, core=dict(ch.counters),
+                          video=self.videos[k].counters() if k < len(self.videos) else None,
+                          errors=[ch.frame_size_error] if ch.frame_size_error else [])
+                     for k, (ch, e) in enumerate(zip(self.core.channels, self.cfg.cameras))],
             mavlink=self.link.counters() if self.link else None,
             tags_looking_moved=sorted(set(self.core.tags_looking_moved()) | set(self.audit.moved if self.audit else [])),
             audit=None if self.audit is None else dict(runs=self.audit.n_runs, failed=self.audit.n_failed,

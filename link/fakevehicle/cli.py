@@ -13,6 +13,9 @@ def configure(parser) -> None:
     parser.add_argument("--install", default=None, help="perturb the tags with this install level of the scenario (e.g. all-high)")
     parser.add_argument("--mavlink", default="udpout:127.0.0.1:14550", help="where the autopilot side sends (the service's udpin)")
     parser.add_argument("--video", default="udp://127.0.0.1:5600", help="where the H.264 stream goes")
+    parser.add_argument("--camera-video", action="append", default=[], metavar="NAME=URL",
+                        help="where the scenario's extra camera NAME streams (default: the --video port + its "
+                             "port_offset); repeatable")
     parser.add_argument("--duration", type=float, default=None, help="seconds to fly (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the sensor noise and of the tag perturbation (same seed, same flight; default 0)")
@@ -56,6 +59,14 @@ def run(args) -> int:
     except (ScenarioError, ValueError, OSError) as exc:
         print(f"tagnav: error: {exc}", file=sys.stderr)
         return 2
+    videos = {}
+    for item in args.camera_video:
+        name, sep, url = item.partition("=")
+        if not sep or not name or not url:
+            print(f"tagnav: error: --camera-video {item!r}: expected NAME=URL (e.g. down=udp://127.0.0.1:5601)",
+                  file=sys.stderr)
+            return 2
+        videos[name] = url
     bus = None
     if args.bus_connect:
         from link.bus import Bus, BusConfig
@@ -68,7 +79,7 @@ def run(args) -> int:
                           ev_delay_ms=args.ev_delay_ms, link=None if args.link == "none" else args.link,
                           camera_pts_offset_s=args.camera_pts_offset, camera_pts_start_s=args.camera_pts_start,
                           camera_drift_ppm=args.camera_drift_ppm, reboots=tuple(args.reboot),
-                          reboot_silence_s=args.reboot_silence, autopilot=args.autopilot)
+                          reboot_silence_s=args.reboot_silence, autopilot=args.autopilot, camera_videos=videos)
     try:
         fv = FakeVehicle(sc, opts)
     except ValueError as exc:

@@ -31,7 +31,7 @@ from link.fakevehicle.render import CameraRealism
 from tagnav_configs import shipped
 
 __all__ = [
-    "Scenario", "InstallSpec", "FaultSpec", "ScenarioError", "Trajectory", "LineTrajectory",
+    "Scenario", "InstallSpec", "FaultSpec", "ExtraCamera", "ScenarioError", "Trajectory", "LineTrajectory",
     "CircleTrajectory", "HoverTrajectory", "WaypointTrajectory", "load_scenario", "parse_scenario",
     "scenario_path", "sample_tag_poses", "simulate_measurements", "tagmap_with_install",
     "install_sigma", "R_IV_FACING_WALL", "SCENARIO_DIR",
@@ -292,6 +292,24 @@ class CameraClockSpec:
 
 
 @dataclass(frozen=True)
+class ExtraCamera:
+    """A camera of the vehicle besides the scenario's first one (``[[cameras]]``): its model,
+    nominal mount T_cv, the mount error the simulated camera really has, and where its stream
+    goes (the vehicle's video port + ``port_offset``)."""
+
+    name: str
+    camera: Camera
+    T_cv: np.ndarray
+    port_offset: int
+    mount_error: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    camera_path: Path | None = None
+
+    @property
+    def T_cv_true(self) -> np.ndarray:
+        return lie.se3_exp(self.mount_error) @ self.T_cv
+
+
+@dataclass(frozen=True)
 class Scenario:
     """Everything needed to fly (fake vehicle) or simulate (Monte Carlo) one experiment.
 
@@ -323,6 +341,22 @@ class Scenario:
     imperfections: tuple[str, ...] = ()
     map_path: Path | None = None       # the files the map and camera came from
     camera_path: Path | None = None
+    camera_name: str = "camera"        # the first camera's name ([[cameras]] name the others)
+    extra_cameras: tuple[ExtraCamera, ...] = ()
+
+    def service_cameras(self, video_port: int, host: str = "127.0.0.1") -> list[dict]:
+        """The service's ``[[camera]]`` entries for this vehicle's cameras (nominal calibration
+        and mount), the first streaming to ``host:video_port``, the others to their port offsets."""
+        from estimator.frames import mount_parameters
+
+        out = []
+        for name, path, T_cv, offset in [(self.camera_name, self.camera_path, self.T_cv, 0)] + [
+                (c.name, c.camera_path, c.T_cv, c.port_offset) for c in self.extra_cameras]:
+            position, rpy_deg = mount_parameters(T_cv)
+            out.append(dict(name=name, calibration=str(path),
+                            mount=dict(position=[float(x) for x in position], rpy_deg=[float(x) for x in rpy_deg]),
+                            video=dict(source=f"udp://{host}:{int(video_port) + offset}")))
+        return out
 
     @property
     def T_cv_true(self) -> np.ndarray:
@@ -518,6 +552,33 @@ def parse_scenario(text: str, path) -> Scenario:
     mount_error = np.concatenate([mount.vec("error_xyz", 3, (0.0, 0.0, 0.0)),
                                   np.radians(mount.vec("error_rpy_deg", 3, (0.0, 0.0, 0.0)))])
     mount.done()
+    camera_name = top.get("camera_name", "camera", str)
+    extra = []
+    raw = top.get("cameras", [])
+    if not (isinstance(raw, list) and all(isinstance(c, dict) for c in raw)):
+        raise top.err("cameras", "expected [[cameras]] tables (name, position, rpy_deg, port_offset, camera)")
+    names = {camera_name}
+    for n, entry in enumerate(raw):
+        ct = _Table(entry, f"cameras[{n}]", file)
+        cname = ct.get("name", kind=str)
+        if not cname or cname in names:
+            raise ct.err("name", f"expected a name not used by another camera, got {cname!r}")
+        names.add(cname)
+        own = ct.get("camera", None, str)   # default: the scenario's camera
+        cpath = cam_path if own is None else base / own
+        if not cpath.is_file():
+            raise ct.err("camera", f"file not found: {cpath}")
+        offset = ct.get("port_offset", n + 1, int)
+        if not 1 <= offset <= 100:
+            raise ct.err("port_offset", f"expected 1..100 (its stream goes to the video port + this), got {offset}")
+        if offset in [c.port_offset for c in extra]:
+            raise ct.err("port_offset", f"{offset} is another camera's; expected one port per camera")
+        extra.append(ExtraCamera(
+            name=cname, camera=load_camera(cpath), port_offset=offset, camera_path=cpath,
+            T_cv=camera_mount(ct.vec("position", 3, (0.0, 0.0, 0.0)), ct.vec("rpy_deg", 3, (0.0, 0.0, 0.0))),
+            mount_error=np.concatenate([ct.vec("error_xyz", 3, (0.0, 0.0, 0.0)),
+                                        np.radians(ct.vec("error_rpy_deg", 3, (0.0, 0.0, 0.0)))])))
+        ct.done()
 
     noise = top.sub("noise")
     sigma_v = noise.get("sigma_v", 0.05, float)
@@ -611,7 +672,7 @@ def parse_scenario(text: str, path) -> Scenario:
                     trajectory=trajectory, duration=duration, rate_hz=rate_hz, twist_rate_hz=twist_rate_hz,
                     sigma_v=sigma_v, sigma_w=sigma_w, sigma_px=sigma_px, install=install, faults=faults,
                     camera_clock=camera_clock, camera_realism=camera_realism, mount_error=mount_error, P0=np.diag(p0 * p0), imperfections=tuple(imperfections),
-                    map_path=map_path, camera_path=cam_path)
+                    map_path=map_path, camera_path=cam_path, camera_name=camera_name, extra_cameras=tuple(extra))
 
 
 # =========================================================================== truth sampling

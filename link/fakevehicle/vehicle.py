@@ -16,6 +16,11 @@ its true time of validity: the capture time of the frame its ``usec`` points at 
 nearest frame within half a frame period; a coasting estimate between frames counts at its
 own ``usec``), or when its ``usec`` lies after its arrival (from the future).
 
+Cameras: a scenario's extra cameras (``[[cameras]]``) are rendered at the same capture
+instants as the first one, each from its own mount, and each streamed on its own UDP port
+(the video port + its ``port_offset``, or ``camera_videos``), straight to the service
+(the link emulation carries the first camera's stream only).
+
 Link: MAVLink always leaves through a relay on loopback (:mod:`link.fakevehicle.netem`),
 the vehicle's radio: its address stays the same through telemetry losses and reboots, as a
 radio modem's or a router's does. With ``link`` (a netem profile) that relay, and one for
@@ -30,7 +35,7 @@ import math
 import socket
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -113,6 +118,7 @@ class VehicleOptions:
     reboots: tuple[float, ...] = ()               # flight times of extra reboots (with the scenario's)
     reboot_silence_s: float = 0.5                 # the vehicle sends nothing for this long after a reboot
     autopilot: str = "ideal"                      # ideal: truth + white noise; gps-denied: its INS (ins.py)
+    camera_videos: dict = field(default_factory=dict)  # extra camera name -> stream URL (default: port + offset)
 
 
 class FakeVehicle:
@@ -136,12 +142,23 @@ class FakeVehicle:
             Sig = np.stack([spec.Sigma_of(i) for i in ids])
             T = sample_tag_poses(scenario.tagmap, ids, Sig, self.rng, 1)[0]
             self.true_T_it = {i: T[k] for k, i in enumerate(ids)}
-        self._renderers = [(0.0, self._renderer(self.true_T_it))]
+        unknown = sorted(set(self.opt.camera_videos) - {c.name for c in scenario.extra_cameras})
+        if unknown:
+            raise ValueError(f"scenario {scenario.name}: no extra camera {unknown[0]!r}; expected one of "
+                             f"{', '.join(c.name for c in scenario.extra_cameras) or '(none)'}")
+        # per camera (the first, then the extra ones): (flight time from which it holds, Renderer)
+        self._cam_renderers: list[list] = [[(0.0, self._renderer(self.true_T_it, k))]
+                                           for k in range(1 + len(scenario.extra_cameras))]
         moved = dict(self.true_T_it)
         for (t_move, tag_id, xi) in sorted(scenario.faults.tag_moves, key=lambda m: m[0]):
             moved = dict(moved)
             moved[int(tag_id)] = lie.se3_exp(np.asarray(xi, dtype=float)) @ moved[int(tag_id)]
-            self._renderers.append((float(t_move), self._renderer(moved)))
+            for k, rs in enumerate(self._cam_renderers):
+                rs.append((float(t_move), self._renderer(moved, k)))
+        self._renderers = self._cam_renderers[0]
+        self.extra_streamers: list = []
+        self._extra_socks: list = []
+        self.frames_sent_by_camera = {c: 0 for c in [scenario.camera_name] + [c.name for c in scenario.extra_cameras]}
         self._boot = time.monotonic()
         self._t0: float | None = None
         self._clock_offset_us = 0
@@ -187,10 +204,12 @@ class FakeVehicle:
             from link.fakevehicle.ins import GpsDeniedIns
             self.ins = GpsDeniedIns(scenario.trajectory, self.duration, self.T_ned_map, seed=o.seed)
 
-    def _renderer(self, T_it: dict) -> Renderer:
+    def _renderer(self, T_it: dict, k: int = 0) -> Renderer:
+        """What camera ``k`` (0: the first, then the scenario's extra cameras) sees of the tags at ``T_it``."""
         tags = [(i, self.sc.tagmap[i].size, T_it[i]) for i in self.sc.tagmap.ids]
-        return Renderer(self.sc.camera, tags, family=self.sc.tagmap.family, T_cv=self.sc.T_cv_true,
-                        seed=self.opt.seed, noise_sigma=self.opt.noise_sigma)
+        cam = self.sc if k == 0 else self.sc.extra_cameras[k - 1]
+        return Renderer(cam.camera, tags, family=self.sc.tagmap.family, T_cv=cam.T_cv_true,
+                        seed=self.opt.seed + 1000 * k, noise_sigma=self.opt.noise_sigma)
 
     # ---------------------------------------------------------------- clocks and truth
     def true_clock_us(self) -> int:
@@ -260,6 +279,20 @@ class FakeVehicle:
         return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz, sock=sock,
                             bitrate_kbit_s=self.sc.camera_realism.bitrate_kbit_s)
 
+    def extra_video_url(self, k: int) -> str:
+        """Where extra camera ``k`` (0-based in the scenario's [[cameras]]) streams to."""
+        c = self.sc.extra_cameras[k]
+        if c.name in self.opt.camera_videos:
+            return self.opt.camera_videos[c.name]
+        host, port = _url_target(self.opt.video_url, "video")
+        return f"{self.opt.video_url.split('://', 1)[0]}://{host}:{port + c.port_offset}"
+
+    def _new_extra_streamers(self, socks) -> list:
+        from link.fakevehicle.streamer import H264Streamer
+
+        return [H264Streamer(self.extra_video_url(k), width=c.camera.width, height=c.camera.height,
+                             fps=self.sc.rate_hz, sock=socks[k]) for k, c in enumerate(self.sc.extra_cameras)]
+
     def start(self) -> None:
         from link.fakevehicle.autopilot import FakeAutopilot
 
@@ -286,6 +319,10 @@ class FakeVehicle:
         self._video_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._video_sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
         self.streamer = self._new_streamer(self._video_sock)
+        self._extra_socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in self.sc.extra_cameras]
+        for sk in self._extra_socks:
+            sk.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+        self.extra_streamers = self._new_extra_streamers(self._extra_socks)
         gps_denied = self.ins is not None
         self.autopilot = FakeAutopilot(mav_url, system_id=1, flavour=self.opt.flavour,
                                        truth=self._ground_truth if gps_denied else self._autopilot_truth,
@@ -321,7 +358,11 @@ class FakeVehicle:
         if self.streamer is not None:
             with self._stream_lock:
                 self.streamer.close()
+                for st in self.extra_streamers:
+                    st.close()
             self._video_sock.close()
+            for sk in self._extra_socks:
+                sk.close()
         if self.link is not None:
             self.link.stop()
         elif self._radio is not None:
@@ -347,6 +388,7 @@ class FakeVehicle:
                 true_us = self.true_clock_us()
                 capture_us = self.vehicle_time_us()
                 streamer_at_capture = self.streamer
+                extra_at_capture = list(self.extra_streamers)
             if self._in(self.sc.faults.video_dropouts, t):
                 self.frames_dropped_by_fault += 1
                 continue
@@ -369,10 +411,22 @@ class FakeVehicle:
                         continue
                     self.streamer.send(img, self.camera_clock.pts_time_us(capture_us, true_us))
                 self.frames_sent += 1
+                self.frames_sent_by_camera[self.sc.camera_name] += 1
                 with self._lock:
                     self.frame_times.append(t)
             except OSError as exc:  # nobody listening yet (ICMP unreachable): a real link drops it too
                 log.debug("video send: %s", exc)
+            for k, st in enumerate(extra_at_capture):   # the other cameras, same capture time
+                c = self.sc.extra_cameras[k]
+                img_k = [r for (tm, r) in self._cam_renderers[k + 1] if tm <= t][-1].render(tr["T_vi"])
+                try:
+                    with self._stream_lock:
+                        if st is not self.extra_streamers[k]:
+                            continue   # restarted by a reboot while it rendered
+                        st.send(img_k, self.camera_clock.pts_time_us(capture_us, true_us))
+                    self.frames_sent_by_camera[c.name] += 1
+                except OSError as exc:
+                    log.debug("video send (camera %s): %s", c.name, exc)
             if self.opt.bus is not None and k % 3 == 0:
                 self._publish("truth", dict(time_us=capture_us, t=t, position_ned=tr["position_ned"].tolist(),
                                             rpy_ned=tr["rpy"].tolist(), velocity_ned=tr["velocity_ned"].tolist()))
@@ -429,6 +483,9 @@ class FakeVehicle:
                 # PTS on the vehicle clock goes back with it: the encoder restarts (same source address)
                 old, self.streamer = self.streamer, self._new_streamer(self._video_sock)
                 old.close()
+                olds, self.extra_streamers = self.extra_streamers, self._new_extra_streamers(self._extra_socks)
+                for st in olds:
+                    st.close()
         self.autopilot.reboot(self._clock_offset_us * 1e-6)
         with self._lock:
             self.reboot_times.append(t)
@@ -508,7 +565,8 @@ class FakeVehicle:
         expected = self.frames_sent
         cc = self.camera_clock
         out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
-                   frames_sent=self.frames_sent, frames_dropped_by_fault=self.frames_dropped_by_fault,
+                   frames_sent=self.frames_sent, frames_sent_by_camera=dict(self.frames_sent_by_camera),
+                   frames_dropped_by_fault=self.frames_dropped_by_fault,
                    frames_dropped_by_reboot=self.frames_dropped_by_reboot, received_while_booting=self.received_while_booting,
                    received=dict(self.received), corrupt_packets_sent=self.corrupt_sent,
                    statustexts=self._statustexts()[-20:],
