@@ -1,17 +1,18 @@
-"""Video sources for the service: H.264 over UDP (MPEG-TS or RTP), files, V4L2, Zenoh images.
+"""Video sources for the service: H.264 over UDP (MPEG-TS or RTP), RTSP, files, V4L2, Zenoh images.
 
 ``open_video(uri, ...)`` returns a ``VideoSource``; ``start()`` runs it in a thread and
 ``latest(timeout)`` hands out the newest decoded frame, never the same one twice. Frames carry
 their capture time on the vehicle clock:
 
-- ``timestamps="stream"``: the stream's own timestamps (MPEG-TS PES PTS, 33-bit wrap; RTP
-  timestamp, 32-bit wrap; both 90 kHz), unwrapped and converted to microseconds, then through
-  ``clock.stream_to_vehicle_us(us)`` when the clock model has it (identity otherwise: the fake
-  vehicle writes vehicle time into the PTS);
+- ``timestamps="stream"`` (the default, except for ``rtsp://``, which refuses it): the stream's
+  own timestamps (MPEG-TS PES PTS, 33-bit wrap; RTP timestamp, 32-bit wrap; both 90 kHz),
+  unwrapped and converted to microseconds, then through ``clock.stream_to_vehicle_us(us)`` when
+  the clock model has it (identity otherwise: the fake vehicle writes vehicle time into the PTS);
 - ``timestamps="mapped"``: the stream's timestamps on any epoch (a third-party camera),
   mapped onto the vehicle clock by the lower envelope of (arrival - PTS), drift tracked, minus
   ``latency_ms`` (the link's fixed latency: capture to the first datagram's arrival of the
-  fastest frames), see ``clock.PtsClockMap``;
+  fastest frames), see ``clock.PtsClockMap``; the default for ``rtsp://`` (an RTSP session's
+  RTP timestamps start at a random value);
 - ``timestamps="arrival"``: arrival time of the frame's first datagram minus ``latency_ms``,
   through ``clock.to_vehicle_us`` (local monotonic seconds, or nanoseconds when its first
   parameter is named ``*_ns`` as in ``link.mavlink``; local monotonic µs without a clock).
@@ -24,7 +25,13 @@ vehicle clock is never used; data that does not decode is described in ``video_e
 
 UDP sources own their socket (recv with timeouts) and do the MPEG-TS demux (``ts``) / RTP
 depacketizing (``rtp``) here, so there is no blocking FFmpeg read that can hang; FFmpeg (PyAV)
-decodes the H.264 with low-delay settings. Counters (``counters()``): received (datagrams or
+decodes the H.264 with low-delay settings. ``udp://`` tells MPEG-TS from RTP by the first
+datagrams (a datagram of 188-byte packets that start with 0x47, or three consecutive RTP
+version 2 packets of a dynamic payload type) and says which in ``counters()["transport"]``.
+``rtsp://`` sources are played by TagNav's own RTSP client (``rtsp``: every request with a
+timeout, a lost session opened again each second, what went wrong in ``video_error``); its RTP
+goes through the same pinning, depacketizing and decoding, with the SDP's SPS/PPS put before
+key frames that come without them. Counters (``counters()``): received (datagrams or
 packets), decoded, dropped (superseded before ``latest`` took them), late (older than
 ``max_age_ms``, never handed out), corrupt (damaged access units or decode errors; decoding
 resumes at the next IDR), gaps (data lost between units: resume at the next IDR, which may be
@@ -42,10 +49,11 @@ from link.video.image import FORMAT_JPEG, FORMAT_RAW, IMAGE_MAGIC, MAX_IMAGE_PIX
     pack_image, unpack_image
 from link.video.pin import StreamPin
 from link.video.rtp import RTPDepacketizer, has_idr, parse_sdp_payload_type
+from link.video.rtsp import RTSPClient, RTSPError
 from link.video.source import TIMESTAMPS, VideoSource, open_video, parse_uri
 from link.video.ts import TSDemuxer
 
 __all__ = ["AccessUnit", "FORMAT_JPEG", "FORMAT_RAW", "IMAGE_MAGIC", "ImageTooLarge", "MAX_IMAGE_PIXELS", "PTS_HZ",
-           "PtsClockMap", "PtsTracker", "RTPDepacketizer", "STATES", "StreamPin", "TIMESTAMPS", "TSDemuxer",
-           "Unwrapper", "VideoFrame", "VideoSource", "has_idr", "jpeg_size", "open_video", "pack_image",
-           "parse_sdp_payload_type", "parse_uri", "unpack_image"]
+           "PtsClockMap", "PtsTracker", "RTPDepacketizer", "RTSPClient", "RTSPError", "STATES", "StreamPin",
+           "TIMESTAMPS", "TSDemuxer", "Unwrapper", "VideoFrame", "VideoSource", "has_idr", "jpeg_size", "open_video",
+           "pack_image", "parse_sdp_payload_type", "parse_uri", "unpack_image"]

@@ -26,9 +26,10 @@ def _looks_jpeg(data: bytes) -> bool:
 class Diagnosis:
     """Tally of the datagrams received since the last decoded frame."""
 
-    def __init__(self, kind: str, payload_type: int | None) -> None:
-        self.kind = kind
+    def __init__(self, kind: str, payload_type: int | None, auto: bool = False) -> None:
+        self.kind = kind  # "udp" (MPEG-TS) or "rtp": what the source takes the datagrams for
         self.payload_type = payload_type
+        self.auto = auto  # udp:// telling MPEG-TS from RTP by the datagrams: neither was found
         self.reset()
 
     def reset(self) -> None:
@@ -78,6 +79,12 @@ class Diagnosis:
                         return f"MPEG-TS without an H.264 stream: {n}, PMT lists {listed}"
                     return f"MPEG-TS without PAT/PMT or an H.264 stream: {n}"
                 return self._h264(n, decode_errors, last_decode_error, skipped, fed)
+            if self.rtp and self.auto:
+                pts = sorted(self.rtp_pts, key=lambda p: -self.rtp_pts[p])
+                static = [p for p in pts if p in RTP_STATIC]
+                what = f"payload type {static[0]} {RTP_STATIC[static[0]]}, not H.264" if static else \
+                    f"payload types {sorted(pts)}, none dynamic (96-127, where H.264 is sent)"
+                return f"RTP of {what}: {n}; if it is H.264, use an rtp://HOST:PORT?pt=N source"
             if self.rtp:
                 return f"RTP, not MPEG-TS: {n} (payload types {sorted(self.rtp_pts)}); use an rtp:// source"
             if self.jpeg:

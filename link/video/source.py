@@ -1,5 +1,5 @@
-"""The video source: a UDP socket (MPEG-TS or RTP), a file, a V4L2 device or Zenoh images,
-decoded in a background thread; see ``link.video`` for what it guarantees."""
+"""The video source: a UDP socket (MPEG-TS or RTP), an RTSP session, a file, a V4L2 device or
+Zenoh images, decoded in a background thread; see ``link.video`` for what it guarantees."""
 from __future__ import annotations
 
 import logging
@@ -17,20 +17,27 @@ from link.video.diagnose import Diagnosis
 from link.video.frames import VideoFrame
 from link.video.image import MAX_IMAGE_PIXELS, ImageTooLarge, unpack_image
 from link.video.pin import StreamPin
-from link.video.rtp import RTPDepacketizer, has_idr, parse_sdp_payload_type
-from link.video.ts import TSDemuxer
+from link.video.frames import AccessUnit
+from link.video.rtp import RTPDepacketizer, has_idr, parse_sdp_payload_type, rtp_header
+from link.video.rtsp import RTSPClient, RTSPError, split_rtsp_uri
+from link.video.ts import TSDemuxer, looks_like_ts
 
 log = logging.getLogger("tagnav.video")
 
 TIMESTAMPS = ("stream", "arrival", "mapped")
 UNUSABLE_AFTER_S = 1.5  # data but no frame for this long: say why (a GOP of up to 1.5 s is normal)
+UDP_FORMATS = {"ts": "mpegts", "mpegts": "mpegts", "rtp": "rtp"}  # udp://...?format=
+RTSP_RETRY_S = 1.0
 
 
 class VideoSource:
     """A video stream decoded in a background thread; see ``link.video``.
 
-    uri: ``udp://HOST:PORT`` (MPEG-TS), ``rtp://HOST:PORT[?pt=96][&sdp=FILE]``,
-    ``file:PATH`` or a plain path (``realtime`` paces it at its native rate),
+    uri: ``udp://HOST:PORT`` (MPEG-TS or RTP, told apart by the first datagrams;
+    ``?format=ts`` or ``?format=rtp`` fixes it), ``rtp://HOST:PORT[?pt=96][&sdp=FILE]``,
+    ``rtsp://[USER:PASS@]HOST[:PORT]/PATH[?transport=udp|tcp]`` (TagNav is the RTSP client,
+    ``link.video.rtsp``; ``rtsp_timeout`` bounds each request), ``file:PATH`` or a plain path
+    (``realtime`` paces it at its native rate),
     ``v4l2:/dev/videoN`` (``options`` passed to FFmpeg's v4l2 demuxer), ``zenoh:KEY``
     (frames published with ``pack_image``; ``bus``: a ``link.bus.Bus`` or a ``zenoh.Session``
     to subscribe with, else ``bus_config``: a ``link.bus.BusConfig`` or a ``zenoh.Config`` for
@@ -40,7 +47,7 @@ class VideoSource:
     def __init__(
         self,
         uri: str,
-        timestamps: str = "stream",
+        timestamps: str | None = None,
         latency_ms: float = 0.0,
         clock: Any = None,
         on_frame: Callable[[VideoFrame], None] | None = None,
@@ -58,11 +65,14 @@ class VideoSource:
         future_ms: float = 50.0,
         max_image_pixels: int = MAX_IMAGE_PIXELS,
         on_access_unit: Callable[[bytes, int | None, int | None, list, int], None] | None = None,
+        rtsp_timeout: float = 2.0,
     ):
-        if timestamps not in TIMESTAMPS:
+        if timestamps is not None and timestamps not in TIMESTAMPS:
             raise ValueError(f"VideoSource timestamps={timestamps!r}: expected one of {', '.join(TIMESTAMPS)}")
         self.uri = uri
         self.kind, self.target, self.query = parse_uri(uri)
+        timestamps = default_timestamps(uri) if timestamps is None else timestamps
+        check_timestamps(uri, timestamps)
         self.timestamps = timestamps
         self.latency_ms = float(latency_ms)
         self.clock = clock
@@ -84,6 +94,12 @@ class VideoSource:
         self.future_ms = float(future_ms)
         self.max_image_pixels = int(max_image_pixels)
         self.payload_type = _rtp_payload_type(self.query, uri) if self.kind == "rtp" else None
+        # what the UDP datagrams carry: "mpegts", "rtp", or None until the first ones tell
+        self.transport: str | None = {"rtp": "rtp", "rtsp": "rtp"}.get(self.kind)
+        if self.kind == "udp" and "format" in self.query:
+            self.transport = UDP_FORMATS[self.query["format"][0].lower()]
+        self.rtsp_timeout = float(rtsp_timeout)
+        self._sprop = b""  # SPS/PPS an RTSP camera gave in its SDP, put before IDRs that lack them
         self.state = "waiting"
         self.last_error: str | None = None
         self.video_error: str | None = None  # why the data received does not decode, while it does not
@@ -122,8 +138,8 @@ class VideoSource:
         self._stop.clear()
         if self.kind == "zenoh":
             self._start_zenoh()
-        target = {"udp": self._run_udp, "rtp": self._run_udp, "file": self._run_av, "v4l2": self._run_av,
-                  "zenoh": self._run_watchdog}[self.kind]
+        target = {"udp": self._run_udp, "rtp": self._run_udp, "rtsp": self._run_rtsp, "file": self._run_av,
+                  "v4l2": self._run_av, "zenoh": self._run_watchdog}[self.kind]
         self._thread = threading.Thread(target=target, name=f"video:{self.uri}", daemon=True)
         self._thread.start()
         return self
@@ -173,6 +189,10 @@ class VideoSource:
             c = dict(self._counts)
         c["state"] = self.state
         c["video_error"] = self.video_error
+        if self.kind in ("udp", "rtp"):  # what the datagrams turned out to carry
+            c["transport"] = self.transport or "detecting"
+        elif self.kind == "rtsp":
+            c["transport"] = "rtsp/" + split_rtsp_uri(self.uri)[1]
         if self.timestamps == "mapped":  # vehicle time - camera time now, and the camera's drift
             m = self._mapper
             off = None if m.last_pts_us is None else m.offset_us(m.last_pts_us)
@@ -268,17 +288,23 @@ class VideoSource:
     # -- UDP (MPEG-TS / RTP) --------------------------------------------------------------
     def _new_stream(self):
         """Demuxer and timestamp tracker for a newly pinned stream."""
-        if self.kind == "udp":
+        if self.transport == "mpegts":
             return TSDemuxer(), PtsTracker(33, max_forward_s=self.max_jump_s)
         return RTPDepacketizer(self.payload_type), PtsTracker(32, max_forward_s=self.max_jump_s)
 
-    def _run_udp(self) -> None:
+    def _run_udp(self, rtsp: RTSPClient | None = None) -> None:
+        """Demux, depacketize and decode what the UDP socket (or the RTSP session) receives."""
         import av
 
         sock = self._sock
-        pin = StreamPin(self.kind, self.payload_type, relock_s=self.relock_s)
-        diag = Diagnosis(self.kind, self.payload_type)
-        demux, tracker = self._new_stream()
+        # udp:// without ?format=: both pins listen until one confirms a stream (an RTP one only of a
+        # dynamic payload type, where H.264 is), which decides the transport
+        pins = {t: StreamPin("udp" if t == "mpegts" else "rtp", self.payload_type, relock_s=self.relock_s)
+                for t in ((self.transport,) if self.transport else ("mpegts", "rtp"))}
+        pin = pins[self.transport] if self.transport else None
+        diag = Diagnosis("udp" if self.transport != "rtp" else "rtp", self.payload_type, auto=self.transport is None)
+        demux, tracker = self._new_stream() if self.transport else (_Undecided(), None)
+        detected = self.transport is None
         decoder, epoch = _make_decoder(av), 0
         need_idr = True
         bad_since: float | None = None  # first datagram since the last decoded frame
@@ -286,10 +312,14 @@ class VideoSource:
         foreign_logged = refused_logged = False
         while not self._stop.is_set():
             # a frame of unknown length ends when the sender goes quiet: wait only briefly then
-            sock.settimeout(0.004 if demux.pending_unbounded() else 0.05)
+            wait = 0.004 if demux.pending_unbounded() else 0.05
             now = time.monotonic()
             try:
-                data, addr = sock.recvfrom(65536)
+                if rtsp is not None:
+                    data, addr = rtsp.recv(wait)
+                else:
+                    sock.settimeout(wait)
+                    data, addr = sock.recvfrom(65536)
             except socket.timeout:
                 units = demux.flush() if demux.pending_unbounded() else []
                 self._check_stall()
@@ -303,7 +333,20 @@ class VideoSource:
                 diag.datagram(data, now)
                 if bad_since is None:
                     bad_since = now
-                datagrams, relocked = pin.admit(data, addr, now)
+                if rtsp is not None and addr[0] != rtsp.server_ip:
+                    datagrams, relocked = [], False  # not the camera we play from
+                    if pin.pinned is not None:
+                        pin.foreign += 1
+                elif pin is None:
+                    datagrams, relocked = self._detect(pins, data, addr, now)
+                    if datagrams:
+                        pin = pins[self.transport]
+                        diag.kind = "udp" if self.transport == "mpegts" else "rtp"
+                        demux, tracker = self._new_stream()
+                        log.info("video %s: %s from %s", self.uri, "MPEG-TS" if self.transport == "mpegts" else
+                                 "RTP", pin.describe())
+                else:
+                    datagrams, relocked = pin.admit(data, addr, now)
                 if relocked:
                     log.warning("video %s: the pinned stream fell silent: re-locked onto %s (relocks)", self.uri,
                                 pin.describe())
@@ -313,23 +356,29 @@ class VideoSource:
                     epoch += 1
                     foreign_logged = False
                     self._count("relocks")
-                if not datagrams and not foreign_logged and pin.pinned is not None:
+                if not datagrams and not foreign_logged and pin is not None and pin.pinned is not None:
                     log.warning("video %s: datagrams from %s:%d that are not the pinned stream (%s): dropped, "
                                 "counted (foreign_packets)", self.uri, addr[0], addr[1], pin.describe())
                     foreign_logged = True
                 with self._cond:
-                    self._counts["foreign_packets"] = pin.foreign
+                    self._counts["foreign_packets"] = pin.foreign if pin is not None else 0
                 units = [u for d, t in datagrams for u in demux.feed(d, t)]
             # a sender that stops mid-frame is a stall, not unusable video: only data that keeps coming counts
             if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S and diag.datagrams >= 8 and \
                     now - diag.last_arrival < 0.5:
                 msg = diag.describe(demux, decode_errors, self.last_error, skipped, fed)
-                if pin.foreign and pin.pinned is not None:
+                if detected and not msg.startswith(("RTP", "MPEG-TS")):  # say what udp:// took it for
+                    msg = ("RTP (told from the datagrams; use an rtp:// source to take only RTP): "
+                           if self.transport == "rtp" else
+                           "MPEG-TS (told from the datagrams; use ?format=ts to take only MPEG-TS): ") + msg
+                if pin is not None and pin.foreign and pin.pinned is not None:
                     msg += f"; {pin.foreign} datagrams so far from streams other than the pinned {pin.describe()}"
                 self._set_video_error(msg)
                 bad_since, decode_errors, skipped, fed = None, 0, 0, 0
                 diag.reset()
             for au in units:
+                if self._sprop and not au.corrupt and has_idr(au.data) and not _has_sps(au.data):
+                    au = AccessUnit(self._sprop + au.data, au.pts, au.corrupt, au.first_arrival, au.after_gap)
                 if au.corrupt:
                     self._count("corrupt")
                     need_idr = True
@@ -389,6 +438,50 @@ class VideoSource:
                                         tracker.confirm_frames)
                         tracker.commit()
                 self._access_unit(au, seq0, epoch)
+
+    def _detect(self, pins: dict, data: bytes, addr, now: float) -> tuple[list, bool]:
+        """udp:// without ?format=: offer a datagram to the MPEG-TS and RTP pins; the first that
+        pins a stream sets ``self.transport`` and gets its datagrams."""
+        h = rtp_header(data)
+        for transport, p in pins.items():
+            if transport == "rtp" and (h is None or not 96 <= h[0] <= 127 or looks_like_ts(data)):
+                continue
+            datagrams, _ = p.admit(data, addr, now)
+            if datagrams:
+                self.transport = transport
+                return datagrams, False
+        return [], False
+
+    def _run_rtsp(self) -> None:
+        """Play the RTSP session; a lost one is opened again every ``RTSP_RETRY_S``."""
+        sessions = 0
+        while not self._stop.is_set():
+            client = RTSPClient(self.uri, timeout=self.rtsp_timeout, rcvbuf=self.rcvbuf)
+            try:
+                client.open()
+            except RTSPError as exc:
+                self._count("open_errors")
+                self._set_video_error(str(exc))
+                if self.state == "streaming":
+                    self.state = "stalled"
+                self._stop.wait(RTSP_RETRY_S)
+                continue
+            self.payload_type, self._sprop = client.payload_type, client.sprop
+            if sessions:
+                self._mapper.reset()  # a new session: a new random timestamp base
+            sessions += 1
+            log.info("video %s: playing over %s (payload type %d)", self.uri, client.transport.upper(),
+                     client.payload_type)
+            try:
+                self._run_udp(client)
+            except RTSPError as exc:
+                self._count("open_errors")
+                self._set_video_error(str(exc))
+                if self.state == "streaming":
+                    self.state = "stalled"
+            finally:
+                client.close()
+            self._stop.wait(0.2)
 
     def _access_unit(self, au, seq0: int, epoch: int) -> None:
         """``on_access_unit`` for an AU the decoder was fed; its frames are seq0 .. the newest
@@ -513,6 +606,45 @@ class VideoSource:
             self._check_stall()
 
 
+class _Undecided:
+    """The demuxer while ``udp://`` has not told MPEG-TS from RTP yet."""
+
+    def pending_unbounded(self) -> bool:
+        return False
+
+    def flush(self) -> list:
+        return []
+
+    def feed(self, data: bytes, arrival: float) -> list:
+        return []
+
+
+def _has_sps(annexb: bytes) -> bool:
+    """True if an SPS (NAL type 7) comes before the access unit's first slice."""
+    i = annexb.find(b"\x00\x00\x01")
+    while 0 <= i < len(annexb) - 3:
+        t = annexb[i + 3] & 0x1F
+        if t == 7:
+            return True
+        if 1 <= t <= 5:
+            return False
+        i = annexb.find(b"\x00\x00\x01", i + 3)
+    return False
+
+
+def default_timestamps(uri: str) -> str:
+    """``timestamps`` when none is given: ``mapped`` for RTSP (a camera's own clock), else ``stream``."""
+    return "mapped" if uri.startswith("rtsp://") else "stream"
+
+
+def check_timestamps(uri: str, timestamps: str) -> None:
+    """ValueError for a ``timestamps`` mode the source cannot have."""
+    if uri.startswith("rtsp://") and timestamps == "stream":
+        raise ValueError(f"video source {uri!r}: timestamps 'stream' cannot be used with RTSP: an RTSP session's "
+                         f"RTP timestamps start at a random value (RFC 3550 section 5.1), never on the vehicle "
+                         f"clock; use 'mapped' (the default for rtsp://) or 'arrival'")
+
+
 def _make_decoder(av):
     ctx = av.CodecContext.create("h264", "r")
     ctx.thread_type = "SLICE"  # frame threading delays output by thread_count - 1 frames
@@ -534,7 +666,13 @@ def parse_uri(uri: str) -> tuple[str, Any, dict]:
         query = parse_qs(u.query)
         if u.scheme == "rtp" and "pt" in query:
             _rtp_payload_type({"pt": query["pt"]}, uri)
+        if u.scheme == "udp" and "format" in query and query["format"][0].lower() not in UDP_FORMATS:
+            raise ValueError(f"video uri {uri!r}: format={query['format'][0]!r}, expected ts or rtp (leave it out "
+                             f"to tell them apart by the first datagrams)")
         return u.scheme, (u.hostname, port), query
+    if uri.startswith("rtsp://"):
+        _, transport, address, _, _ = split_rtsp_uri(uri)
+        return "rtsp", address, {"transport": [transport]}
     if uri.startswith("v4l2:"):
         return "v4l2", uri[5:] or "/dev/video0", {}
     if uri.startswith("zenoh:"):
@@ -545,7 +683,7 @@ def parse_uri(uri: str) -> tuple[str, Any, dict]:
     if uri.startswith("file:"):
         return "file", uri[5:], {}
     if "://" in uri:
-        raise ValueError(f"video uri {uri!r}: unknown scheme (udp://, rtp://, file:, v4l2:, zenoh:)")
+        raise ValueError(f"video uri {uri!r}: unknown scheme (udp://, rtp://, rtsp://, file:, v4l2:, zenoh:)")
     return "file", uri, {}
 
 

@@ -1,0 +1,340 @@
+"""A minimal RTSP client (RFC 2326) for H.264 cameras: the RTP it receives goes through the same
+pinning, depacketizing and decoding as an ``rtp://`` source (``link.video.source``).
+
+OPTIONS, DESCRIBE (the SDP's H.264 payload type, control URL and ``sprop-parameter-sets``),
+SETUP (UDP unicast on a socket of our own, or TCP interleaved on the control connection), PLAY,
+GET_PARAMETER keep-alives at half the session timeout, TEARDOWN on close. Basic and Digest
+(RFC 2617, MD5) authentication from the URL's ``user:password@``. Every request has a timeout:
+a server that refuses, never answers or stops streaming raises ``RTSPError`` saying which,
+never a hang.
+"""
+from __future__ import annotations
+
+import base64
+import hashlib
+import select
+import socket
+import struct
+import time
+from urllib.parse import parse_qs, urlencode, urlparse, urlunparse
+
+from link.video.rtp import parse_sdp_payload_type
+
+DEFAULT_PORT = 554
+TRANSPORTS = ("udp", "tcp")
+
+
+class RTSPError(OSError):
+    """An RTSP session could not be opened or was lost; the message says what happened."""
+
+
+def split_rtsp_uri(uri: str) -> tuple[str, str, tuple[str, int], str | None, str | None]:
+    """(URL sent to the camera, transport, (host, port), user, password) of an
+    ``rtsp://[USER:PASS@]HOST[:PORT]/PATH[?transport=udp|tcp]`` source; the ``transport``
+    query parameter is ours and removed, any other goes to the camera."""
+    u = urlparse(uri)
+    try:
+        port = u.port or DEFAULT_PORT
+    except ValueError:
+        port = None
+    if u.scheme != "rtsp" or not u.hostname or port is None:
+        raise ValueError(f"video uri {uri!r}: expected rtsp://HOST[:PORT]/PATH (port 1..65535)")
+    query = parse_qs(u.query, keep_blank_values=True)
+    transport = (query.pop("transport", ["udp"])[0] or "udp").lower()
+    if transport not in TRANSPORTS:
+        raise ValueError(f"video uri {uri!r}: transport={transport!r}, expected udp or tcp")
+    netloc = u.hostname if u.port is None else f"{u.hostname}:{u.port}"
+    url = urlunparse(("rtsp", netloc, u.path or "/", u.params, urlencode(query, doseq=True), ""))
+    return url, transport, (u.hostname, port), u.username, u.password
+
+
+def _sdp_fmtp(sdp: str, pt: int) -> dict[str, str]:
+    for line in sdp.splitlines():
+        line = line.strip()
+        if line.startswith(f"a=fmtp:{pt} "):
+            return {k.strip().lower(): v.strip() for k, _, v in
+                    (p.partition("=") for p in line.split(" ", 1)[1].split(";")) if k.strip()}
+    return {}
+
+
+def sprop_annexb(value: str) -> bytes:
+    """``sprop-parameter-sets`` (base64 SPS,PPS,...) as Annex-B bytes; undecodable parts skipped."""
+    out = b""
+    for part in value.split(","):
+        try:
+            nal = base64.b64decode(part.strip() + "=" * (-len(part.strip()) % 4), validate=True)
+        except ValueError:
+            continue
+        if nal:
+            out += b"\x00\x00\x00\x01" + nal
+    return out
+
+
+def _resolve(control: str | None, base: str) -> str:
+    if control is None or control == "*":
+        return base
+    if "://" in control:
+        return control
+    return base.rstrip("/") + "/" + control
+
+
+def sdp_controls(sdp: str, base: str) -> tuple[str, str]:
+    """(session URL for PLAY, URL of the first video media for SETUP) of an SDP (RFC 2326
+    appendix C.1.1: ``a=control`` relative to the Content-Base, ``*`` the base itself)."""
+    section, session, video = "session", None, None
+    for line in sdp.splitlines():
+        line = line.strip()
+        if line.startswith("m="):
+            section = "video" if line.startswith("m=video") and video is None and section != "done" else \
+                ("done" if section == "video" else "other")
+        elif line.startswith("a=control:"):
+            if section == "session":
+                session = line[10:].strip()
+            elif section == "video":
+                video = line[10:].strip()
+    return _resolve(session, base), _resolve(video, base)
+
+
+class RTSPClient:
+    """One RTSP session. ``open()`` plays it; ``recv(timeout)`` -> (RTP packet, source address)
+    or ``socket.timeout``; ``close()``. ``transport``: "udp" or "tcp" (interleaved)."""
+
+    def __init__(self, uri: str, timeout: float = 2.0, rcvbuf: int = 8 << 20, silence_s: float = 5.0):
+        self.uri = uri
+        self.url, self.transport, self.address, self._user, self._password = split_rtsp_uri(uri)
+        self.timeout = float(timeout)
+        self.rcvbuf = rcvbuf
+        self.silence_s = float(silence_s)
+        self.payload_type: int | None = None
+        self.sprop = b""  # SPS/PPS of the SDP, Annex-B
+        self.server_ip: str | None = None
+        self.session: str | None = None
+        self.session_timeout = 60.0
+        self._cseq = 0
+        self._tcp: socket.socket | None = None
+        self._udp: socket.socket | None = None
+        self._buf = b""
+        self._auth: tuple[str, dict] | None = None
+        self._control = self._aggregate = self.url
+        self._last_keepalive = 0.0
+        self._last_rtp = 0.0
+        self._rtp_channel = 0
+
+    # -- requests --------------------------------------------------------------------------
+    def _read_exact(self, n: int, deadline: float) -> bytes:
+        while len(self._buf) < n:
+            self._fill(deadline)
+        out, self._buf = self._buf[:n], self._buf[n:]
+        return out
+
+    def _fill(self, deadline: float) -> None:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise socket.timeout()
+        self._tcp.settimeout(left)
+        try:
+            chunk = self._tcp.recv(65536)
+        except socket.timeout:
+            raise
+        except OSError as exc:
+            raise RTSPError(f"RTSP {self.url}: connection lost: {exc}") from exc
+        if not chunk:
+            raise RTSPError(f"RTSP {self.url}: the server closed the connection")
+        self._buf += chunk
+
+    def _read_response(self, deadline: float, what: str) -> tuple[int, dict, str, list[bytes]]:
+        """(status, headers, body, interleaved packets met on the way)."""
+        packets: list[bytes] = []
+        while True:
+            try:
+                while self._buf[:1] == b"$":
+                    head = self._read_exact(4, deadline)
+                    n = struct.unpack_from("!H", head, 2)[0]
+                    pkt = self._read_exact(n, deadline)
+                    if head[1] == self._rtp_channel:
+                        packets.append(pkt)
+                end = self._buf.find(b"\r\n\r\n")
+                if end >= 0 and not self._buf.startswith(b"$"):
+                    break
+                self._fill(deadline)
+            except socket.timeout:
+                raise RTSPError(f"RTSP {self.url}: no answer to {what} within {self.timeout:g} s") from None
+        head, self._buf = self._buf[:end].decode("latin-1"), self._buf[end + 4:]
+        lines = head.split("\r\n")
+        parts = lines[0].split(" ", 2)
+        if len(parts) < 2 or not parts[0].startswith("RTSP/") or not parts[1].isdigit():
+            raise RTSPError(f"RTSP {self.url}: {what}: not an RTSP response: {lines[0][:80]!r}")
+        headers: dict[str, str] = {}
+        for line in lines[1:]:
+            k, _, v = line.partition(":")
+            headers[k.strip().lower()] = v.strip()
+        n = int(headers.get("content-length", "0") or 0)
+        if n > 1 << 20:
+            raise RTSPError(f"RTSP {self.url}: {what}: a {n}-byte body, expected a session description")
+        try:
+            body = self._read_exact(n, deadline).decode("utf-8", "replace")
+        except socket.timeout:
+            raise RTSPError(f"RTSP {self.url}: {what}: the answer's body did not arrive within "
+                            f"{self.timeout:g} s") from None
+        return int(parts[1]), headers, body, packets
+
+    def _authorization(self, method: str, url: str) -> list[str]:
+        if self._auth is None:
+            return []
+        scheme, p = self._auth
+        user, pw = self._user or "", self._password or ""
+        if scheme == "basic":
+            return ["Authorization: Basic " + base64.b64encode(f"{user}:{pw}".encode()).decode()]
+        ha1 = hashlib.md5(f"{user}:{p.get('realm', '')}:{pw}".encode()).hexdigest()
+        ha2 = hashlib.md5(f"{method}:{url}".encode()).hexdigest()
+        resp = hashlib.md5(f"{ha1}:{p.get('nonce', '')}:{ha2}".encode()).hexdigest()
+        return [f'Authorization: Digest username="{user}", realm="{p.get("realm", "")}", '
+                f'nonce="{p.get("nonce", "")}", uri="{url}", response="{resp}"']
+
+    def request(self, method: str, url: str, headers: list[str] | None = None,
+                expect_ok: bool = True) -> tuple[int, dict, str]:
+        for attempt in range(2):
+            self._cseq += 1
+            lines = [f"{method} {url} RTSP/1.0", f"CSeq: {self._cseq}", "User-Agent: TagNav"]
+            lines += list(headers or []) + self._authorization(method, url)
+            if self.session:
+                lines.append(f"Session: {self.session}")
+            try:
+                self._tcp.sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
+            except OSError as exc:
+                raise RTSPError(f"RTSP {self.url}: {method}: cannot send: {exc}") from exc
+            code, h, body, _ = self._read_response(time.monotonic() + self.timeout, method)
+            if code == 401 and attempt == 0 and self._user is not None and "www-authenticate" in h:
+                scheme, _, rest = h["www-authenticate"].partition(" ")
+                params = {k.strip().lower(): v.strip().strip('"') for k, _, v in
+                          (p.partition("=") for p in rest.split(","))}
+                self._auth = (scheme.lower(), params)
+                continue
+            break
+        if expect_ok and code != 200:
+            hint = " (give user:password@ in the URL)" if code == 401 and self._user is None else ""
+            raise RTSPError(f"RTSP {self.url}: {method} answered {code}{hint}")
+        return code, h, body
+
+    # -- the session -----------------------------------------------------------------------
+    def open(self) -> "RTSPClient":
+        host, port = self.address
+        try:
+            self._tcp = socket.create_connection((host, port), timeout=self.timeout)
+        except socket.timeout:
+            raise RTSPError(f"RTSP {self.url}: cannot connect to {host}:{port}: no answer within "
+                            f"{self.timeout:g} s") from None
+        except OSError as exc:
+            raise RTSPError(f"RTSP {self.url}: cannot connect to {host}:{port}: {exc.strerror or exc}") from None
+        self._tcp.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.server_ip = self._tcp.getpeername()[0]
+        try:
+            self._setup()
+        except BaseException:
+            self.close(teardown=False)
+            raise
+        return self
+
+    def _setup(self) -> None:
+        self.request("OPTIONS", self.url, expect_ok=False)
+        _, h, sdp = self.request("DESCRIBE", self.url, ["Accept: application/sdp"])
+        try:
+            self.payload_type = parse_sdp_payload_type(sdp, f"RTSP {self.url}: DESCRIBE")
+        except ValueError as exc:
+            raise RTSPError(str(exc)) from None
+        self.sprop = sprop_annexb(_sdp_fmtp(sdp, self.payload_type).get("sprop-parameter-sets", ""))
+        base = h.get("content-base") or h.get("content-location") or self.url
+        self._aggregate, self._control = sdp_controls(sdp, base)
+        if self.transport == "udp":
+            self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf)
+            self._udp.bind((self._tcp.getsockname()[0], 0))
+            p = self._udp.getsockname()[1]
+            transport = f"RTP/AVP;unicast;client_port={p}-{p + 1}"
+        else:
+            transport = "RTP/AVP/TCP;unicast;interleaved=0-1"
+        _, h, _ = self.request("SETUP", self._control, [f"Transport: {transport}"])
+        session = h.get("session", "")
+        if not session:
+            raise RTSPError(f"RTSP {self.url}: SETUP answered without a Session header")
+        self.session, _, rest = session.partition(";")
+        self.session = self.session.strip()
+        if "timeout=" in rest:
+            try:
+                self.session_timeout = max(2.0, float(rest.split("timeout=")[1].split(";")[0]))
+            except ValueError:
+                pass
+        answered = h.get("transport", "")
+        if self.transport == "tcp" and "interleaved=" in answered:
+            try:
+                self._rtp_channel = int(answered.split("interleaved=")[1].split("-")[0].split(";")[0])
+            except ValueError:
+                pass
+        self.request("PLAY", self._aggregate, ["Range: npt=0.000-"])
+        self._last_keepalive = self._last_rtp = time.monotonic()
+
+    def recv(self, timeout: float) -> tuple[bytes, tuple]:
+        """The next RTP packet and where it came from; ``socket.timeout`` after ``timeout`` s."""
+        now = time.monotonic()
+        if now - self._last_keepalive > self.session_timeout / 2:
+            self._keepalive()
+        if now - self._last_rtp > self.silence_s:
+            raise RTSPError(f"RTSP {self.url}: no RTP for {self.silence_s:g} s")
+        if self.transport == "udp":
+            r, _, _ = select.select([self._udp, self._tcp], [], [], timeout)
+            if self._tcp in r:  # a keep-alive answer, or the server went away
+                try:
+                    chunk = self._tcp.recv(65536)
+                except OSError as exc:
+                    raise RTSPError(f"RTSP {self.url}: connection lost: {exc}") from exc
+                if not chunk:
+                    raise RTSPError(f"RTSP {self.url}: the server closed the connection")
+                self._buf = b""  # only keep-alive answers come on it while playing
+            if self._udp not in r:
+                raise socket.timeout()
+            data, addr = self._udp.recvfrom(65536)
+            self._last_rtp = time.monotonic()
+            return data, addr
+        deadline = time.monotonic() + timeout
+        while True:
+            while self._buf and self._buf[:1] != b"$":  # a keep-alive answer: skip it
+                end = self._buf.find(b"\r\n\r\n")
+                if end < 0:
+                    self._fill(deadline)
+                    continue
+                head = self._buf[:end].decode("latin-1").lower()
+                n = int(head.split("content-length:")[1].split("\r\n")[0]) if "content-length:" in head else 0
+                self._read_exact(end + 4 + n, deadline)
+            # take a packet only once it is whole: a timeout half-way leaves the buffer as it was
+            while len(self._buf) < 4 or len(self._buf) < 4 + struct.unpack_from("!H", self._buf, 2)[0]:
+                self._fill(deadline)
+            n = struct.unpack_from("!H", self._buf, 2)[0]
+            channel, pkt, self._buf = self._buf[1], self._buf[4:4 + n], self._buf[4 + n:]
+            if channel == self._rtp_channel:
+                self._last_rtp = time.monotonic()
+                return pkt, (self.server_ip, self.address[1])
+
+    def _keepalive(self) -> None:
+        self._last_keepalive = time.monotonic()
+        self._cseq += 1
+        lines = [f"GET_PARAMETER {self.url} RTSP/1.0", f"CSeq: {self._cseq}", f"Session: {self.session}"]
+        lines += self._authorization("GET_PARAMETER", self.url)
+        try:
+            self._tcp.sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
+        except OSError as exc:
+            raise RTSPError(f"RTSP {self.url}: keep-alive: {exc}") from exc
+
+    def close(self, teardown: bool = True) -> None:
+        if self._tcp is not None:
+            if teardown and self.session:
+                self._cseq += 1
+                try:
+                    self._tcp.sendall((f"TEARDOWN {self.url} RTSP/1.0\r\nCSeq: {self._cseq}\r\n"
+                                       f"Session: {self.session}\r\n\r\n").encode("latin-1"))
+                except OSError:
+                    pass
+            self._tcp.close()
+            self._tcp = None
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
