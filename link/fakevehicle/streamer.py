@@ -100,6 +100,18 @@ def pick_h264_encoder() -> str:
     )
 
 
+def encoder_options(encoder: str, bitrate: int = 4_000_000, bitrate_kbit_s: float | None = None) -> tuple[int, dict]:
+    """(bit_rate, codec options) of the fake camera's encoder: low delay; with ``bitrate_kbit_s``
+    that average and a VBV cap of the same rate over half a second (module doc)."""
+    opts = {"preset": "ultrafast", "tune": "zerolatency"} if encoder == "libx264" else {}
+    if bitrate_kbit_s is None:
+        return int(bitrate), opts
+    if isinstance(bitrate_kbit_s, bool) or not (isinstance(bitrate_kbit_s, (int, float)) and 50 <= bitrate_kbit_s <= 100_000):
+        raise ValueError(f"H264Streamer bitrate_kbit_s: expected 50..100000 kbit/s, got {bitrate_kbit_s!r}")
+    bitrate = int(round(bitrate_kbit_s * 1000))
+    return bitrate, dict(opts, maxrate=str(bitrate), bufsize=str(bitrate // 2))
+
+
 def _parse_udp_url(url: str) -> tuple[str, int]:
     u = urlparse(url)
     if u.scheme not in ("udp", "rtp") or not u.hostname or not u.port:
@@ -189,13 +201,7 @@ class H264Streamer:
         self._muting_frame = False
         self.encoder = pick_h264_encoder()
         gop = int(gop if gop is not None else round(self.fps))  # one IDR a second bounds recovery
-        opts = {"preset": "ultrafast", "tune": "zerolatency"} if self.encoder == "libx264" else {}
-        if bitrate_kbit_s is not None:
-            if isinstance(bitrate_kbit_s, bool) or not (isinstance(bitrate_kbit_s, (int, float))
-                                                        and 50 <= bitrate_kbit_s <= 100_000):
-                raise ValueError(f"H264Streamer bitrate_kbit_s: expected 50..100000 kbit/s, got {bitrate_kbit_s!r}")
-            bitrate = int(round(bitrate_kbit_s * 1000))
-            opts = dict(opts, maxrate=str(bitrate), bufsize=str(bitrate // 2))
+        bitrate, opts = encoder_options(self.encoder, bitrate, bitrate_kbit_s)
         self._rtp_seq = self._rng.randrange(1 << 16)
         self._rtp_ssrc = self._rng.randrange(1, 1 << 32)
         if container == "mpegts":
