@@ -1,4 +1,4 @@
-"""``tagnav echo [--vehicle ID] [TOPIC]``: print what is on the Zenoh bus, one line a sample.
+"""``tagnav echo [--vehicle ID] [TOPIC | KEY_EXPR]``: print what is on the Zenoh bus, one line a sample.
 
 JSON samples print as ``<key> <json>``, others as ``<key> <N bytes, encoding>``; with
 ``--alive`` liveliness tokens print as ``<key> ALIVE`` / ``<key> GONE``. ``--query status
@@ -81,7 +81,8 @@ def session_config(args: argparse.Namespace, default_mode: str = "peer"):
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("topic", nargs="?", default="**",
-                        help="topic or key expression under tagnav/v1/<vehicle>/ (default: everything)")
+                        help="topic or key expression under tagnav/v1/<vehicle>/ (default: everything), or a "
+                             "whole key expression such as 'tagnav/v1/*/pose' (every vehicle's pose)")
     parser.add_argument("--vehicle", default="*", help="vehicle id (default: all vehicles)")
     parser.add_argument("--count", type=int, default=0, help="exit after this many samples (0: never)")
     parser.add_argument("--duration", type=float, default=0.0, help="exit after this many seconds (0: never)")
@@ -105,7 +106,8 @@ def format_sample(key: str, payload) -> str:
 def run(args: argparse.Namespace) -> int:
     from link.bus import KEY_ROOT, Bus, BusError
 
-    key_expr = f"{KEY_ROOT}/{args.vehicle}/{args.topic}"
+    # a whole key expression (``tagnav/v1/*/pose``: every vehicle's pose) or a topic of --vehicle
+    key_expr = args.topic if args.topic.startswith(f"{KEY_ROOT}/") else f"{KEY_ROOT}/{args.vehicle}/{args.topic}"
     try:
         cfg = session_config(args)
     except ValueError as exc:
