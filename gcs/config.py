@@ -79,8 +79,8 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "origin_alt_m": Opt("float", None, "Origin altitude (AMSL), metres.", optional=True),
     },
     "video": {
-        "source": Opt("str", "udp://127.0.0.1:5600", "Video URI: `udp://HOST:PORT` (H.264 in MPEG-TS), `rtp://HOST:PORT`, `file:PATH`, `v4l2:/dev/video0`, `zenoh:KEY`."),
-        "timestamps": Opt("choice", "stream", "Where a frame's capture time comes from. `stream`: the stream's timestamps are the vehicle's clock (the fake vehicle, a companion computer that stamps PTS with the autopilot's time). `mapped`: the stream's timestamps on the camera's own clock, any epoch (GStreamer's 0, an IP camera's), mapped onto the vehicle clock by the lower envelope of arrival - PTS, drift tracked, minus `latency_ms`; the mode for third-party cameras. `arrival`: arrival time minus `latency_ms` (a stream without timestamps).", ("stream", "mapped", "arrival")),
+        "source": Opt("str", "udp://127.0.0.1:5600", "Video URI: `udp://HOST:PORT` (H.264 in MPEG-TS or RTP, told apart by the first datagrams; `?format=ts` or `?format=rtp` fixes it), `rtp://HOST:PORT`, `rtsp://[USER:PASS@]HOST[:PORT]/PATH[?transport=udp|tcp]` (an IP camera; TagNav is the RTSP client, UDP by default), `file:PATH`, `v4l2:/dev/video0`, `zenoh:KEY`."),
+        "timestamps": Opt("choice", "stream", "Where a frame's capture time comes from. `stream`: the stream's timestamps are the vehicle's clock (the fake vehicle, a companion computer that stamps PTS with the autopilot's time). `mapped`: the stream's timestamps on the camera's own clock, any epoch (GStreamer's 0, an IP camera's), mapped onto the vehicle clock by the lower envelope of arrival - PTS, drift tracked, minus `latency_ms`; the mode for third-party cameras, and the default for an `rtsp://` source, which refuses `stream` (an RTSP session's RTP timestamps start at a random value). `arrival`: arrival time minus `latency_ms` (a stream without timestamps).", ("stream", "mapped", "arrival")),
         "latency_ms": Opt("float", 0.0, "With `timestamps = \"mapped\"` or `\"arrival\"`: the fixed part of the capture-to-arrival latency (exposure, encoding, the link's least delay); `mapped` measures everything above it.", minimum=0.0, maximum=2000.0),
         "max_image_pixels": Opt("int", 16777216, "`zenoh:` sources: a bus image whose header (or JPEG frame header) says more pixels is refused before decoding and counted (`oversize`).", minimum=1, maximum=268435456),
     },
@@ -305,6 +305,7 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
     if out["map"]["ned_rotation"] not in ("enu", "ned"):
         raise ConfigError(f"{source}: map.ned_rotation: got {out['map']['ned_rotation']!r}; expected 'enu' or 'ned'")
     _check_endpoints(out, source)
+    _check_video_timestamps(out, data, source)
     if check_files:
         base = base or SHIPPED
         files = [(f"{section}.{key}", out[section][key]) for section, key in (
@@ -504,6 +505,19 @@ def _check_endpoints(out: dict, source: str) -> None:
         parse_video_uri(out["video"]["source"])
     except ValueError as exc:
         raise ConfigError(f"{source}: video.source: {exc}") from None
+
+
+def _check_video_timestamps(out: dict, data: dict, source: str) -> None:
+    """``video.timestamps`` for the source: ``mapped`` for rtsp:// when not given, never ``stream``."""
+    from link.video.source import check_timestamps, default_timestamps
+
+    uri = out["video"]["source"]
+    if "timestamps" not in (data.get("video") or {}):
+        out["video"]["timestamps"] = default_timestamps(uri)
+    try:
+        check_timestamps(uri, out["video"]["timestamps"])
+    except ValueError as exc:
+        raise ConfigError(f"{source}: video.timestamps: {exc}") from None
 
 
 def _similar(a: str, b: str) -> bool:

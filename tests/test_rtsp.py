@@ -1,0 +1,151 @@
+"""RTSP sources against the fake camera's RTSP server on loopback, and udp:// telling MPEG-TS from RTP.
+
+The server (link/fakevehicle/rtsp.py) stamps RTP with the capture time plus a base of its own,
+as a camera does; the source maps it onto the "vehicle clock" (this host's monotonic clock)."""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from gcs.config import ConfigError, load_config
+from link.fakevehicle.rtsp import RTSPServer
+from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
+from link.video import open_video
+from link.video.rtsp import sdp_controls, split_rtsp_uri, sprop_annexb
+from tests.helpers import free_port, wait_for
+
+W, H = 320, 240
+TS_BASE = 0x9ABC_DEF0  # the camera's RTP timestamp at capture time 0: hours away from the vehicle clock
+
+
+class LocalClock:
+    def to_vehicle_us(self, t: float) -> int:
+        return int(round(t * 1e6))
+
+
+def scene(i: int) -> np.ndarray:
+    rng = np.random.default_rng(3)
+    tex = np.kron(rng.integers(0, 255, (H // 8 + 2, (W + 400) // 8 + 2)).astype(np.uint8), np.ones((8, 8), np.uint8))
+    img = tex[:H, 3 * i: 3 * i + W].copy()
+    img[60:120, 40 + 2 * i: 120 + 2 * i] = 255
+    return img
+
+
+class Camera:
+    """Frames at 30 fps into ``send(image, capture_us)``; ``sent``: RTP timestamp (32 bits) -> (index, capture µs)."""
+
+    def __init__(self, send, ts_base: int = 0, frames: int = 130):
+        self.send, self.ts_base, self.frames = send, ts_base, frames
+        self.sent: dict[int, tuple[int, int]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        t_next = time.monotonic()
+        for i in range(self.frames):
+            if self._stop.is_set():
+                return
+            t = int(time.monotonic() * 1e6)
+            self.sent[(capture_us_to_pts(t) + self.ts_base) & 0xFFFFFFFF] = (i, t)
+            self.send(scene(i), t)
+            t_next += 1 / 30
+            time.sleep(max(0.0, t_next - time.monotonic()))
+
+    def __enter__(self) -> "Camera":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(10)
+
+
+def take(src, n: int, timeout: float = 10.0) -> list:
+    got, deadline = [], time.monotonic() + timeout
+    while len(got) < n and time.monotonic() < deadline:
+        f = src.latest(0.2)
+        if f is not None:
+            got.append(f)
+    return got
+
+
+def assert_frames(got: list, cam: Camera, capture_bound_us: float | None) -> None:
+    """Each frame is the image sent with its RTP timestamp; its capture time within the bound of the truth."""
+    assert len(got) >= 10, f"only {len(got)} frames"
+    for f in got:
+        i, t = cam.sent[f.source_pts & 0xFFFFFFFF]
+        err = np.abs(f.image.astype(int) - scene(i).astype(int)).mean()
+        assert f.image.shape == (H, W) and err < 4.0, f"frame {i}: mean abs error {err:.1f} grey levels"
+        if capture_bound_us is None:
+            assert abs(f.capture_time_us - t) <= 6, (i, f.capture_time_us - t)  # the stream's own stamps
+        else:
+            # mapped: truth + the least capture-to-arrival delay seen (encoding, loopback), never earlier
+            assert -20 <= f.capture_time_us - t <= capture_bound_us, (i, f.capture_time_us - t)
+
+
+@pytest.mark.parametrize("transport", ["udp", "tcp"])
+def test_rtsp_frames_decoded_with_mapped_capture_time(transport):
+    with RTSPServer(width=W, height=H, gop=10, rtp_ts_base=TS_BASE) as srv, \
+            Camera(srv.send, TS_BASE) as cam:
+        with open_video(f"{srv.url}?transport={transport}", clock=LocalClock(), max_age_ms=1e9) as src:
+            got = take(src, 25)
+            c = src.counters()
+    assert c["transport"] == f"rtsp/{transport}" and c["video_error"] is None and c["corrupt"] == 0
+    assert_frames(got, cam, capture_bound_us=300_000)
+
+
+def test_rtsp_dead_or_hung_server_is_reported_not_hung():
+    with open_video(f"rtsp://127.0.0.1:{free_port()}/video", rtsp_timeout=1.0) as src:
+        assert wait_for(lambda: src.video_error is not None, timeout=8.0)
+        err, c = src.video_error, src.counters()
+    assert "cannot connect" in err and "refused" in err.lower(), err
+    assert c["open_errors"] >= 1 and c["decoded"] == 0 and c["unusable"] == 1
+    with RTSPServer(answer=False) as srv:  # accepts the connection, never answers
+        with open_video(srv.url, rtsp_timeout=1.0) as src:
+            assert wait_for(lambda: src.video_error is not None, timeout=8.0)
+            err = src.video_error
+    assert "no answer to OPTIONS within 1 s" in err, err
+
+
+@pytest.mark.parametrize("container,transport", [("rtp", "rtp"), ("mpegts", "mpegts")])
+def test_udp_tells_rtp_from_mpegts(container, transport):
+    with open_video("udp://127.0.0.1:0", clock=LocalClock(), max_age_ms=1e9) as src:
+        assert src.counters()["transport"] == "detecting"
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H, container=container, gop=10) as st, \
+                Camera(st.send, frames=60) as cam:
+            got = take(src, 12)
+        c = src.counters()
+    assert c["transport"] == transport and c["video_error"] is None
+    if container == "mpegts":  # TS PTS: 33 bits, the table is keyed by 32
+        got = [f.__class__(f.image, f.capture_time_us, f.seq, f.arrival_time, f.source_pts & 0xFFFFFFFF) for f in got]
+    assert_frames(got, cam, capture_bound_us=None)
+
+
+def test_rtsp_uri_config_and_sdp():
+    assert split_rtsp_uri("rtsp://u:p@cam:8554/live/ch0?transport=tcp&ch=1") == \
+        ("rtsp://cam:8554/live/ch0?ch=1", "tcp", ("cam", 8554), "u", "p")
+    assert split_rtsp_uri("rtsp://10.0.0.2/s")[1:3] == ("udp", ("10.0.0.2", 554))
+    for bad, word in [("rtsp://cam:8554/x?transport=sctp", "udp or tcp"), ("rtsp:///x", "HOST")]:
+        with pytest.raises(ValueError, match=word):
+            open_video(bad)
+    with pytest.raises(ValueError, match="'stream' cannot be used with RTSP"):
+        open_video("rtsp://cam/x", timestamps="stream")
+    assert open_video("rtsp://cam/x").timestamps == "mapped"
+    with pytest.raises(ValueError, match="format='h265'"):
+        open_video("udp://127.0.0.1:0?format=h265")
+    sdp = ("v=0\r\na=control:*\r\nm=audio 0 RTP/AVP 0\r\na=control:a\r\nm=video 0 RTP/AVP 96\r\n"
+           "a=control:trackID=1\r\n")
+    assert sdp_controls(sdp, "rtsp://cam/x/") == ("rtsp://cam/x/", "rtsp://cam/x/trackID=1")
+    assert sprop_annexb("Z0LAHtoFB+hAAAADAEAAAA8jxgyo,aM48gA==").startswith(b"\x00\x00\x00\x01\x67\x42")
+
+
+def test_rtsp_config_defaults_to_mapped_and_refuses_stream(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('[video]\nsource = "rtsp://127.0.0.1:8554/video"\n')
+    assert load_config(p, check_files=False).video.timestamps == "mapped"
+    p.write_text('[video]\nsource = "rtsp://127.0.0.1:8554/video"\ntimestamps = "stream"\n')
+    with pytest.raises(ConfigError, match=r"c.toml: video.timestamps: .*'stream' cannot be used with RTSP"):
+        load_config(p, check_files=False)
