@@ -314,14 +314,22 @@ def plot(res: dict, path: str) -> dict:
                 a.axvline(t0, color=colour, ls="--", lw=0.8)
             else:
                 a.axvspan(t0, t1, color=colour, alpha=0.15, lw=0)
-            if k == 0:   # labels once, along the top panel's lines
-                a.annotate(label, (t0, 0.97), xycoords=("data", "axes fraction"), rotation=90, fontsize=6,
-                           va="top", ha="right", color=colour)
+        if k == 0:   # labels once, along the top panel's lines; marks close together share one
+            groups: list[list] = []
+            for t0, _, label, colour in marks:
+                if groups and t0 - groups[-1][0] < 0.02 * max(t[-1] - t[0], 1.0):
+                    groups[-1][1].append(label)
+                else:
+                    groups.append([t0, [label], colour])
+            for t0, labels, colour in groups:
+                a.annotate(", ".join(dict.fromkeys(labels)), (t0, 0.97), xycoords=("data", "axes fraction"), rotation=90,
+                           fontsize=6, va="top", ha="right", color=colour)
         a.set_ylabel(f"{name} error [cm]")
         if k == 0:
             a.set_title(f"errors as the autopilot saw them ({res['mode']})")
-            a.legend(loc="lower right", fontsize=7)
+            handles, names = a.get_legend_handles_labels()
     a.set_xlabel("flight time [s]")
+    a.legend(handles, names, loc="upper center", bbox_to_anchor=(0.5, -0.45), ncol=3, fontsize=7, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

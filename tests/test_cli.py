@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gcs import cli
@@ -231,3 +232,75 @@ def test_demo_summary_never_shows_more_than_all_frames():
     vehicle["estimate_ratio_after_init"] = 0.875
     row = next(line for line in summary_table(res).splitlines() if "frames with one after it" in line)
     assert row.rstrip().endswith("/ 88%"), row
+    vehicle["estimate_ratio"] = 1.04
+    row = next(line for line in summary_table(res).splitlines() if "estimates sent / received" in line)
+    assert "(100 % of 90 frames)" in row, row
+
+
+# ------------------------------------------------------------------------------ demo plot and notes
+def test_demo_plot_marks_state_changes_and_faults_and_sets_y_after_the_start_up(tmp_path):
+    from gcs.demo import plot, state_changes
+
+    t = np.arange(0.0, 20.0, 1 / 25)
+    rng = np.random.default_rng(1)
+    truth = np.zeros((t.size, 3))
+    est = truth + rng.normal(0.0, 0.003, truth.shape)
+    sigma = np.where(t[:, None] < 1.0, 0.5, 0.004) * np.ones((1, 3))      # 1 m wide 2-sigma band at start
+    usec = (t * 1e6 + 7.5e6).astype(int).tolist()                          # vehicle clock = flight time + 7.5 s
+    log = [(int(7.5e6 + 0.1e6), "waiting_for_link -> initializing: autopilot heartbeat and time sync"),
+           (int(7.5e6 + 8.1e6), "tracking -> coasting: no video"),
+           (int(7.5e6 + 10.1e6), "coasting -> lost: coasting for 2.0 s > filter.max_coast_s"), (None, "x -> y")]
+    states = state_changes(log, dict(t=t.tolist(), usec=usec))
+    assert [round(s, 3) for s, _ in states] == [0.1, 8.1, 10.1]
+    res = dict(trace=dict(t=t.tolist(), est=est.tolist(), truth=truth.tolist(), sigma=sigma.tolist()),
+               scenario="faults", mode="tie", states=states)
+    png = tmp_path / "flight.png"
+    shown = plot(res, str(png))
+    assert png.stat().st_size > 10_000
+    # configs/scenarios/faults.toml: video 8-11 s, telemetry 14-15.5 s, tag 2 moved at 18 s
+    assert shown["marks"] == ["→ initializing", "video dropout", "→ coasting", "→ lost", "telemetry lost",
+                              "tag 2 moved"], shown["marks"]
+    assert abs(shown["settled_s"] - 1.0) < 0.05
+    for lo, hi in shown["ylim_cm"]:        # the settled errors (<= ~1.2 cm) and 2-sigma (0.8 cm), not 100 cm
+        assert lo == -hi and 0.9 < hi < 3.0, shown["ylim_cm"]
+
+
+def test_demo_note_on_a_mount_error_the_filter_is_not_told():
+    from gcs.demo import mount_note
+    from link.fakevehicle.scenario import load_scenario
+
+    sc = load_scenario("3dc")
+    note = mount_note(sc, None)
+    assert note is not None and "\n" not in note
+    for needle in ("3DC", "[1, -0.5, 1] cm", "[0.5, -1, 0.5] deg", "filter is not told", "2 sigma",
+                   "docs/design/results.md"):
+        assert needle in note, (needle, note)
+    assert mount_note(sc, "all-high") is None        # a perturbed map: the numbers say something else
+    assert mount_note(load_scenario("sls"), None) is None
+
+
+# ------------------------------------------------------------------------------ init, a copied default
+def test_init_writes_a_site_folder_that_validates_where_it_is_and_copied(tmp_path):
+    site = tmp_path / "site"
+    out = tagnav("init", site, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert sorted(p.name for p in site.iterdir()) == ["camera.yaml", "map.toml", "site.toml"]
+    text = (site / "site.toml").read_text()
+    assert 'calibration = "camera.yaml"' in text and 'file = "map.toml"' in text
+    out = tagnav("check-config", site / "site.toml", cwd=tmp_path)
+    assert out.returncode == 0 and f"{site / 'site.toml'}: ok" in out.stdout, out.stderr
+    moved = tmp_path / "elsewhere" / "site"
+    moved.parent.mkdir()
+    site.rename(moved)
+    out = tagnav("check-config", "site.toml", cwd=moved)
+    assert out.returncode == 0 and "camera 856x480" in out.stdout and "map 3 tags" in out.stdout, out.stderr
+    (moved / "map.toml").unlink()                   # the copy's own files are what it uses
+    assert_one_error(tagnav("check-config", "site.toml", cwd=moved), 2, "map.file", "map.toml")
+    assert_one_error(tagnav("init", moved, cwd=tmp_path), 2, str(moved / "site.toml"), "exists", "--force")
+    assert tagnav("init", moved, "--force", cwd=tmp_path).returncode == 0 and (moved / "map.toml").is_file()
+
+
+def test_a_copied_default_config_finds_the_shipped_camera_and_map(tmp_path):
+    (tmp_path / "site.toml").write_text((ROOT / "configs" / "default.toml").read_text())
+    out = tagnav("check-config", "site.toml", cwd=tmp_path)
+    assert out.returncode == 0 and "map 3 tags (tag36h11)" in out.stdout, out.stderr
