@@ -287,6 +287,7 @@ class Detector:
             # one, with no wrong id: the sampled hamming check below (max_hamming on the
             # refined corners) still rejects what is not the tag.
             params.errorCorrectionRate = 1.0
+            params.markerBorderBits = info.border_bits   # 2: Kalibr's aprilgrid (estimator.tagfamily)
             self._aruco = cv2.aruco.ArucoDetector(opencv_dictionary(self.family), params)
             self._params = params
             self._min_perimeter_rate = float(params.minMarkerPerimeterRate)

@@ -21,6 +21,15 @@ tag16h5, tag25h9 and tag36h11 in tests/test_detect.py). So a reference bitmap is
 marker rotated by 180 degrees plus the white ring, and OpenCV's detected corner k is our
 corner (k + 2) mod 4.
 
+Kalibr's aprilgrid (``aprilgrid36h11``): the calibration target of ethz-asl/kalibr
+(``kalibr_create_target_pdf --type apriltag``) prints tag36h11 codes with a black border two
+cells wide (``borderBits=2``, and its detector's ``blackTagBorder = 2``), so the black square
+is 10 cells and the tag36h11 detectors (8-cell square) find none of them. Its ids are the
+tag36h11 ids (the same code table, drawn upright: our reference bitmaps), and Kalibr's
+``tagSize`` and corners are the *outer* edge of that 10-cell black square
+(GridCalibrationTargetAprilgrid::createGridPoints), which is what this family detects:
+``width_at_border`` 10, OpenCV's dictionary with ``markerBorderBits = 2``.
+
 ArUco dictionaries (``DICT_4X4_50`` ... ``DICT_7X7_1000``, ``DICT_ARUCO_ORIGINAL``,
 ``DICT_ARUCO_MIP_36h12``) are OpenCV's own: the reference image is
 ``generateImageMarker`` (1-cell black border) plus a 1-cell white ring, unrotated, and
@@ -51,6 +60,7 @@ class FamilyInfo:
     total_width: int          # whole image incl. the white ring (10 for 36h11)
     ncodes: int
     opencv_to_convention: tuple = (2, 3, 0, 1)   # OpenCV corner k -> our corner index
+    border_bits: int = 1      # black border width in cells (2: Kalibr's aprilgrid)
 
     @property
     def backends(self) -> tuple[str, ...]:
@@ -69,6 +79,7 @@ FAMILIES: dict[str, FamilyInfo] = {f.name: f for f in (
     FamilyInfo("tag25h9", "apriltag", "DICT_APRILTAG_25h9", True, 5, 7, 9, 35),
     FamilyInfo("tag36h10", "apriltag", "DICT_APRILTAG_36h10", False, 6, 8, 10, 2320),
     FamilyInfo("tag36h11", "apriltag", "DICT_APRILTAG_36h11", True, 6, 8, 10, 587),
+    FamilyInfo("aprilgrid36h11", "apriltag", "DICT_APRILTAG_36h11", False, 6, 10, 12, 587, border_bits=2),
     FamilyInfo("tagCircle21h7", "apriltag", None, True, 0, 5, 9, 38),
     FamilyInfo("tagCircle49h12", "apriltag", None, True, 0, 5, 11, 65535),
     FamilyInfo("tagCustom48h12", "apriltag", None, True, 0, 6, 10, 42211),
@@ -181,7 +192,8 @@ def _tag_cells(family: str, tag_id: int) -> np.ndarray:
     if info.opencv_dict is not None:
         import cv2
 
-        marker = cv2.aruco.generateImageMarker(opencv_dictionary(info.name), tag_id, info.width_at_border, borderBits=1)
+        marker = cv2.aruco.generateImageMarker(opencv_dictionary(info.name), tag_id, info.width_at_border,
+                                               borderBits=info.border_bits)
         if info.kind == "apriltag":
             marker = np.rot90(marker, 2)
         cells = np.pad(marker, (info.total_width - info.width_at_border) // 2, constant_values=255)
