@@ -254,3 +254,232 @@ def test_augmented_filter_runs_in_the_same_monte_carlo():
     np.testing.assert_array_equal(both["per_iteration"]["tie"]["rmse"], alone["per_iteration"]["tie"]["rmse"])
     r_aug, r_tie = both["per_iteration"]["augmented"]["rmse"], both["per_iteration"]["tie"]["rmse"]
     assert np.all(np.isfinite(r_aug)) and np.median(r_aug) < 2.0 * np.median(r_tie)
+
+
+# ------------------------------------------------------------------ propagation study
+def _prop_spec(**kw):
+    base = dict(filters=("tie",), propagation=("twist", "twist-bias", "imu"), duration=2.0)
+    base.update(kw)
+    return mc.CellSpec(base.pop("experiment", "SLS"), base.pop("scenario", "single-low"), base.pop("iterations", 6),
+                       base.pop("seed", 11), **base)
+
+
+def test_propagation_models_see_the_same_truth(monkeypatch):
+    """Every run of a cell is fed the same initial state and the same corners at every step, the
+    two twist models on one input the same twists, and the INSs and the imu model the same IMU;
+    the twist model on the ideal input gives the filter study's numbers to the last digit."""
+    from estimator import filter as filt
+    from estimator import imusim
+
+    seen = {"init": [], "update": [], "predict": [], "imu": [], "ins_steps": []}
+
+    class Spy(filt.TagEKF):
+        def initialize(self, T_vi, P):
+            seen["init"].append((self.config.propagation, np.array(T_vi), np.array(P)))
+            super().initialize(T_vi, P)
+
+        def update(self, ids, corners, mask=None, **kw):
+            seen["update"].append((id(self), np.array(corners), np.array(mask)))
+            return super().update(ids, corners, mask, **kw)
+
+        def predict(self, dt, v, w, Sigma_w, measured=True):
+            seen["predict"].append((id(self), np.array(v), np.array(w)))
+            super().predict(dt, v, w, Sigma_w, measured)
+
+        def predict_imu(self, t_frame, samples):
+            seen["imu"].append(samples)
+            super().predict_imu(t_frame, samples)
+
+    class InsSpy(imusim.BatchIns):
+        def step(self, t, acc, gyro):
+            seen["ins_steps"].append((id(self), t, np.array(acc), np.array(gyro)))
+            super().step(t, acc, gyro)
+
+    monkeypatch.setattr(filt, "TagEKF", Spy)
+    monkeypatch.setattr(imusim, "BatchIns", InsSpy)
+    spec = _prop_spec()
+    res = mc.run_cell(spec)
+    labels = [r[0] for r in spec.runs]
+    assert labels == ["twist/ideal", "twist-bias/ideal", "twist/gps-denied", "twist-bias/gps-denied", "imu"]
+    assert len(seen["init"]) == 5
+    for _, T, P in seen["init"][1:]:
+        assert np.array_equal(T, seen["init"][0][1]) and np.array_equal(P, seen["init"][0][2])
+    # corners: per step, the 5 runs in order, identical
+    ups = seen["update"]
+    assert len(ups) == 5 * res["steps"]
+    for k in range(res["steps"]):
+        step = ups[5 * k: 5 * k + 5]
+        assert len({u[0] for u in step}) == 5
+        for u in step[1:]:
+            assert np.array_equal(u[1], step[0][1]) and np.array_equal(u[2], step[0][2])
+    by_filter: dict = {}
+    for fid, v, w in seen["predict"]:
+        by_filter.setdefault(fid, []).append((v, w))
+    # in run order: the two ideal-input filters, then the two GPS-denied ones; the ideal pair's twists identical
+    seqs = list(by_filter.values())
+    assert len(seqs) == 4
+    for a, b in ((seqs[0], seqs[1]), (seqs[2], seqs[3])):
+        assert len(a) == len(b) == res["steps"]
+    assert all(np.array_equal(x[0], y[0]) and np.array_equal(x[1], y[1]) for x, y in zip(seqs[0], seqs[1]))
+    # the two INSs read the same IMU samples, which are the ones the imu model propagates with
+    steps: dict = {}
+    for iid, t, acc, gyro in seen["ins_steps"]:
+        steps.setdefault(iid, []).append((t, acc, gyro))
+    a, b = steps.values()
+    assert len(a) == len(b) > 0
+    assert all(x[0] == y[0] and np.array_equal(x[1], y[1]) and np.array_equal(x[2], y[2]) for x, y in zip(a, b))
+    s = seen["imu"][0]
+    assert all(si is s for si in seen["imu"])
+    j = [int(round(t * spec.imu_rate_hz)) for t, _, _ in a]
+    assert np.array_equal(np.stack([x[1] for x in a]), s.acc[j]) and np.array_equal(np.stack([x[2] for x in a]), s.gyro[j])
+    # the twist model on the paper's input is the filter study's filter on the same draws
+    paper = mc.run_cell(mc.CellSpec("SLS", "single-low", 6, 11, duration=2.0, filters=("tie",)))
+    assert np.array_equal(paper["per_iteration"]["tie"]["rmse"], res["per_iteration"]["twist/ideal"]["rmse"])
+    assert np.array_equal(paper["per_iteration"]["tie"]["nees"], res["per_iteration"]["twist/ideal"]["nees"])
+
+
+def test_propagation_models_track_the_truth():
+    """A perfect-ish map (single-low) over 4 s: every model stays within a few cm and a degree of
+    the truth and mostly within its 3 sigma; the GPS-denied INS's velocity stays within tens of
+    cm/s of the truth, the twist-bias model's loop keeping it lower than the plain twist's."""
+    res = mc.run_cell(_prop_spec(duration=4.0, iterations=8))
+    rec = mc.propagation_record(res)
+    for label, d in res["per_iteration"].items():
+        assert np.all(d["rmse"] < 0.12), (label, d["rmse"])
+        assert np.median(d["rmse"]) < 0.06, label
+        assert np.all(d["yaw_rmse_deg"] < 2.0), label
+        assert np.mean(d["within_3sigma"]) > 0.5, label
+        assert not np.any(d["diverged"])
+    s = rec["summary"]
+    # the ideal input is truth + 5 cm/s per axis (8.7 cm/s as a vector) and 0.5 deg/s per axis
+    assert s["twist/ideal"]["twist_v_rms"] == pytest.approx(0.05 * np.sqrt(3), rel=0.1)
+    assert s["twist/ideal"]["twist_w_rms_deg"] == pytest.approx(0.5 * np.sqrt(3), rel=0.1)
+    assert 0.005 < s["twist-bias/gps-denied"]["twist_v_rms"] < 0.3
+    assert s["twist-bias/gps-denied"]["ins_fused"] > 0.9 * 8 * res["steps"]
+    lo, hi = rec["nees_band_95"]
+    assert lo < 6 < hi
+
+
+def _circle():
+    from link.fakevehicle.scenario import load_scenario
+
+    return load_scenario("3dc")
+
+
+def test_imu_simulator_integrates_back_to_the_trajectory():
+    """Strapdown integration of the simulated IMU (the INS without vision, started at the truth
+    with the true biases) returns to the 3DC trajectory: within 1 mm over 3 s when the noise is
+    negligible (gravity, frames, specific force), within its noise with the datasheet's; the
+    sample noise and the bias walk have the datasheet's statistics."""
+    from estimator.frames import map_to_ned
+    from estimator.imu import ICM42688P, ImuNoise
+    from estimator.imusim import BatchIns, simulate_imu
+
+    sc = _circle()
+    T_nm = map_to_ned()
+    R_nm = T_nm[:3, :3]
+    dur = 3.0
+
+    def integrate(noise, B, seed):
+        imu = simulate_imu(sc.trajectory, 30.0, 200.0, B, np.random.default_rng(seed), noise, bias_scale=1.0)
+        T0 = sc.trajectory.pose(np.array([0.0]))[0]
+        v0, _ = sc.trajectory.twist(np.array([0.0]))
+        C0 = R_nm @ T0[:3, :3].T
+        p0 = R_nm @ mc._position(T0)
+        ins = BatchIns(0.0, imu.acc[0], imu.gyro[0], p0, C0 @ v0[0], C0, imu.b_a[0], imu.b_g[0], np.eye(15),
+                       np.zeros(15), np.zeros(15), 0.01, 0.01, 5.0, 1.0)
+        n = int(dur * 200)
+        for j in range(1, n + 1):
+            ins.step(imu.t[j], imu.acc[j], imu.gyro[j])
+        T1 = sc.trajectory.pose(np.array([imu.t[n]]))[0]
+        return imu, ins.p - R_nm @ mc._position(T1), ins.C - R_nm @ T1[:3, :3].T
+
+    tiny = ImuNoise(gyro_noise=1e-12, accel_noise=1e-12, gyro_bias_walk=1e-12, accel_bias_walk=1e-12)
+    _, dp, dC = integrate(tiny, 2, 1)
+    assert np.abs(dp).max() < 1e-3 and np.abs(dC).max() < 1e-4
+    imu, dp, _ = integrate(ICM42688P, 8, 2)
+    # white accel 6.9e-4 m/s^2/sqrt(Hz), gyro 4.9e-5 rad/s/sqrt(Hz), bias walks: a few mm in 3 s
+    assert np.linalg.norm(dp, axis=1).max() < 0.03
+    sg, sa = ICM42688P.sample_std(200.0)
+    white_a = imu.acc - imu.f_true[:, None] - imu.b_a
+    white_g = imu.gyro - imu.w_true[:, None] - imu.b_g
+    assert white_a.std() == pytest.approx(sa, rel=0.03) and white_g.std() == pytest.approx(sg, rel=0.03)
+    assert np.diff(imu.b_g, axis=0).std() == pytest.approx(ICM42688P.gyro_bias_walk * np.sqrt(1 / 200), rel=0.03)
+    # at rest and level the accelerometer reads -g on body z (FRD)
+    hover = type("Hover", (), {"pose": lambda self, t: np.broadcast_to(np.diag([1.0, -1.0, -1.0, 1.0]),
+                                                                       (len(t), 4, 4)).copy(),
+                               "twist": lambda self, t: (np.zeros((len(t), 3)), np.zeros((len(t), 3)))})()
+    still = simulate_imu(hover, 1.0, 100.0, 1, np.random.default_rng(0), tiny, bias_scale=0.0)
+    assert np.allclose(still.acc[:, 0], [0.0, 0.0, -ICM42688P.gravity], atol=1e-6)
+
+
+def test_batch_ins_is_the_fake_vehicles_ins():
+    """estimator.imusim.BatchIns, set up by montecarlo.autopilot_ins, follows
+    link.fakevehicle.ins.GpsDeniedIns on the same IMU samples and the same vision to 1e-9."""
+    from estimator.frames import map_to_ned
+    from estimator.imusim import SimulatedImu
+    from link.fakevehicle.ins import GpsDeniedIns
+
+    sc = _circle()
+    T_nm = map_to_ned()
+    ref = GpsDeniedIns(sc.trajectory, 10.0, T_nm, seed=4)
+    for k in range(1, 61):                  # its noise draws depend on how it is advanced: as below
+        ref.advance_to(k / 30)
+    raw = ref.imu_since(-1.0)
+    t = np.array([r[0] for r in raw])
+    acc, gyro = np.stack([r[1] for r in raw])[:, None], np.stack([r[2] for r in raw])[:, None]
+    s0 = GpsDeniedIns(sc.trajectory, 10.0, T_nm, seed=4).state()
+    imu = SimulatedImu(t, acc, gyro, np.zeros_like(acc), np.broadcast_to(s0["b_g"], acc.shape), acc[:, 0], gyro[:, 0])
+    ref = GpsDeniedIns(sc.trajectory, 10.0, T_nm, seed=4)
+    v0, _ = sc.trajectory.twist(np.array([0.0]))
+    ins = mc.autopilot_ins(ref.opt, imu, T_nm, sc.trajectory.pose(np.array([0.0]))[0], v0[0], np.zeros((1, 3)))
+    ap = mc._Autopilot(ins, imu)
+    rng = np.random.default_rng(0)
+    for k in range(1, 61):
+        tk = k / 30
+        ref.advance_to(tk)
+        ap.advance_to(tk)
+        st = ref.state()
+        assert ins.t == st["t"]
+        pos = st["position_ned"] + rng.normal(scale=0.02, size=3)
+        rpy = st["rpy"] + [0.0, 0.0, rng.normal(scale=0.02)]
+        cov = np.diag(rng.uniform(1e-5, 1e-3, 6))
+        r = ref.fuse_vision(st["t"], pos, rpy, cov)
+        ok = ins.fuse_vision(pos[None], rpy[None, 2], cov[None])
+        assert (r == "fused") == bool(ok[0])
+    st = ref.state()
+    assert np.abs(st["position_ned"] - ins.p[0]).max() < 1e-9 and np.abs(st["velocity_ned"] - ins.v[0]).max() < 1e-9
+    assert np.abs(st["C_nb"] - ins.C[0]).max() < 1e-9 and np.abs(st["P"] - ins.P[0]).max() < 1e-9
+    v, w = ins.body_twist()
+    assert np.allclose(w[0], st["rates"], atol=1e-12)
+    assert np.allclose(v[0], st["C_nb"].T @ st["velocity_ned"], atol=1e-9)
+
+
+def test_propagation_cli_writes_tables_and_figures_and_repeats(tmp_path, capsys):
+    out = tmp_path / "prop"
+    argv = dict(propagation="all", experiment="SLS", scenario="single-low", iterations=3, duration=1, seed=2,
+                workers=1)
+    assert mc.run(_args(out, **argv)) == 0
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["schema"] == mc.SCHEMA_PROPAGATION and len(doc["cells"]) == 1
+    c = doc["cells"][0]
+    assert c["filter"] == "tie" and [r[0] for r in c["runs"]][-1] == "imu" and len(c["per_iteration"]) == 3
+    for label, s in c["summary"].items():
+        r = [it[label]["rmse"] for it in c["per_iteration"]]
+        assert s["rmse"]["median"] == pytest.approx(np.median(r)) and 0 <= s["within_3sigma"] <= 1
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert len(rows) == 3 * 5 and {r["twist_input"] for r in rows} == {"ideal", "gps-denied", ""}
+    table = mc.propagation_markdown(doc)
+    assert table.count("\n") == 2 + 5 and "| SLS | single-low | twist-bias | gps-denied | 3 |" in table
+    for name in ("propagation_rmse.png", "propagation_yaw.png", "propagation_errors.png"):
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+    assert mc.run(_args(tmp_path / "again", no_figures=True, **argv)) == 0
+    again = json.loads((tmp_path / "again" / "results.json").read_text())
+    strip = lambda d: [{k: v for k, v in c.items() if k != "elapsed_s"} for c in d["cells"]]  # noqa: E731
+    assert strip(again) == strip(doc)
+    capsys.readouterr()
+    assert mc.run(_args(tmp_path / "bad", propagation="twist,gyro")) == 2
+    assert "gyro" in capsys.readouterr().err
+    assert mc.run(_args(tmp_path / "bad", propagation="imu", filters="ekf,tie")) == 2
+    assert "one filter" in capsys.readouterr().err

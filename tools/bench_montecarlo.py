@@ -3,6 +3,7 @@
     python tools/bench_montecarlo.py                     # the 13 paper cells (EKF + TIE-EKF), then 50/200/800 iterations
     python tools/bench_montecarlo.py --filters schmidt   # the same for the consider filter alone
     python tools/bench_montecarlo.py --quick             # 10 s trajectories instead of the scenarios' 60 s
+    python tools/bench_montecarlo.py --propagation --iterations 30   # the propagation study's cells (Schmidt)
 
 A filter step is one predict + one update of one filter of one iteration (every filter run
 counts). Cells run in this process, one after the other; ``tagnav montecarlo --paper`` runs
@@ -28,13 +29,36 @@ def _run(spec):
     return time.perf_counter() - t0, res["filter_steps"]
 
 
+def _propagation(a) -> int:
+    duration = 10.0 if a.quick else None
+    print(f"propagation study, filter {a.propagation_filter}, {a.iterations} iterations per cell")
+    print(f"{'cell':<18} {'steps':>6} {'time (s)':>9} {'s per run':>10} {'k filter-steps/s':>17}")
+    total = 0.0
+    for e in mc.EXPERIMENTS:
+        spec = mc.CellSpec(e, "all-high", a.iterations, 7, duration=duration, filters=(a.propagation_filter,),
+                           propagation=("twist", "twist-bias", "imu"))
+        dt, steps = _run(spec)
+        total += dt
+        print(f"{spec.key:<18} {steps // (len(spec.runs) * a.iterations):>6} {dt:9.2f} {dt / len(spec.runs):10.2f} "
+              f"{steps / dt / 1e3:17.1f}", flush=True)
+    print(f"4 levels x 3 experiments on 2 workers: about {4 * total / 2:.0f} s")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="10 s trajectories")
     p.add_argument("--skip-cells", action="store_true", help="only the scaling table")
     p.add_argument("--scaling", default="50,200,800", help="iteration counts of the scaling table")
     p.add_argument("--filters", default="ekf,tie", help="filters per cell (default the paper's pair ekf,tie)")
+    p.add_argument("--propagation", action="store_true",
+                   help="time the propagation study instead: one all-high cell per experiment, the five runs "
+                        "(twist, twist-bias on both inputs, imu) of the filter --propagation-filter")
+    p.add_argument("--propagation-filter", default="schmidt", help="filter of the propagation study")
+    p.add_argument("--iterations", type=int, default=30, help="iterations per cell of --propagation")
     a = p.parse_args(argv)
+    if a.propagation:
+        return _propagation(a)
     duration = 10.0 if a.quick else None
     filters = tuple(x.strip() for x in a.filters.split(",") if x.strip())
     nf = len(filters)

@@ -9,6 +9,10 @@
 - ``sweep_sigma_px.png``: median RMSE vs the sigma_px the filters assume, if the run has a sweep.
 
 Without an extreme cell, Figs. 3 and 4 show the first cell. ``python -m gcs.study.figures DIR``.
+
+The propagation study (``tagnav montecarlo --propagation``, docs/results.md) has its own:
+``propagation_rmse.png``, ``propagation_yaw.png`` (box plots per model x twist input x
+experiment x level) and ``propagation_errors.png`` (error, 3 sigma and NEES over time).
 """
 from __future__ import annotations
 
@@ -206,6 +210,103 @@ def make_figures(run_dir) -> list[Path]:
     return out
 
 
+# --------------------------------------------------------------------------- propagation study
+RUN_COLORS = {"twist/ideal": "tab:blue", "twist-bias/ideal": "tab:cyan", "twist/gps-denied": "tab:red",
+              "twist-bias/gps-denied": "tab:orange", "imu": "tab:green"}
+
+
+def _run_color(label: str) -> str:
+    return RUN_COLORS.get(label, "tab:gray")
+
+
+def _cells_by_experiment(cells):
+    exps = list(dict.fromkeys(c["experiment"] for c in cells))
+    return exps, {e: sorted([c for c in cells if c["experiment"] == e],
+                            key=lambda c: LEVEL_ORDER.index(c["scenario"]) if c["scenario"] in LEVEL_ORDER else 99)
+                  for e in exps}
+
+
+def propagation_boxplots(cells, path: Path, metric: str = "rmse", ylabel: str = "position RMSE (cm)",
+                         scale: float = 100.0, title: str = "position RMSE per propagation model and twist input"):
+    plt = _plt()
+    exps, by = _cells_by_experiment(cells)
+    fig, axes = plt.subplots(1, len(exps), figsize=(5.2 * len(exps), 4.4), squeeze=False)
+    for ax, e in zip(axes[0], exps):
+        cs = by[e]
+        labels = [r[0] for r in cs[0]["runs"]]
+        w = 0.8 / len(labels)
+        for j, m in enumerate(labels):
+            data = [np.clip([scale * (it[m][metric] if it[m][metric] is not None else np.inf)
+                             for it in c["per_iteration"]], 0, 1e5) for c in cs]
+            pos = np.arange(len(cs)) + (j - (len(labels) - 1) / 2) * w
+            bp = ax.boxplot(data, positions=pos, widths=w * 0.9, patch_artist=True, showfliers=True,
+                            flierprops=dict(markersize=2))
+            for b in bp["boxes"]:
+                b.set_facecolor(_run_color(m))
+                b.set_alpha(0.65)
+            ax.plot([], [], color=_run_color(m), lw=6, alpha=0.65, label=m)
+        ax.set_xticks(np.arange(len(cs)), [c["scenario"] for c in cs], rotation=20)
+        ax.set_yscale("log")
+        ax.set_title(e)
+        ax.set_ylabel(ylabel)
+        ax.grid(axis="y", alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{title} ({cells[0]['filter']} filter, {cells[0]['iterations']} runs per box)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def propagation_errors(cells, series, path: Path, level: str = "all-high"):
+    """Per experiment (columns): RMS position error over the runs vs time, with the filters' RMS
+    3 sigma (dashed), and the average NEES with its 95 % band, for one installation level."""
+    plt = _plt()
+    exps, by = _cells_by_experiment(cells)
+    focus = {e: next((c for c in by[e] if c["scenario"] == level), by[e][-1]) for e in exps}
+    fig, axes = plt.subplots(2, len(exps), figsize=(5.2 * len(exps), 6.4), squeeze=False, sharex="col")
+    for j, e in enumerate(exps):
+        c = focus[e]
+        t = series["time"][: c["steps"] + 1]
+        for m in (r[0] for r in c["runs"]):
+            err = series[f"{c['key']}|{m}|pos_err_rms"]
+            sig = series[f"{c['key']}|{m}|sigma_rms"]
+            axes[0, j].semilogy(t, np.maximum(100 * err, 1e-2), color=_run_color(m), lw=1.0, label=m)
+            axes[0, j].semilogy(t, np.maximum(300 * sig, 1e-2), color=_run_color(m), lw=0.7, ls="--")
+            axes[1, j].semilogy(t, np.maximum(series[f"{c['key']}|{m}|nees_mean"], 1e-2), color=_run_color(m),
+                                lw=0.8, label=m)
+        lo, hi = c["nees_band_95"]
+        axes[1, j].axhspan(lo, hi, color="0.55", alpha=0.35, label="95 % band")
+        axes[0, j].set_title(f"{c['key']}: error (solid), filter 3σ (dashed)", fontsize=9)
+        axes[1, j].set_title(f"{c['key']}: average NEES", fontsize=9)
+        axes[0, j].set_ylabel("position error RMS over runs (cm)")
+        axes[1, j].set_ylabel("NEES (6-dof)")
+        axes[1, j].set_xlabel("time (s)")
+        for ax in axes[:, j]:
+            ax.grid(alpha=0.3, which="both")
+    axes[0, 0].legend(fontsize=7)
+    axes[1, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def make_propagation_figures(run_dir) -> list[Path]:
+    """The propagation study's figures of a run directory (``tagnav montecarlo --propagation``):
+    ``propagation_rmse.png`` (box plots of the position RMSE), ``propagation_yaw.png`` (of the yaw
+    RMSE) and ``propagation_errors.png`` (error and NEES over time, all-high)."""
+    d = Path(run_dir)
+    cells = json.loads((d / "results.json").read_text())["cells"]
+    with np.load(d / "series.npz") as z:
+        series = {k: z[k] for k in z.files}
+    out = [d / "propagation_rmse.png", d / "propagation_yaw.png", d / "propagation_errors.png"]
+    propagation_boxplots(cells, out[0])
+    propagation_boxplots(cells, out[1], metric="yaw_rmse_deg", ylabel="yaw RMSE (deg)", scale=1.0,
+                         title="yaw RMSE per propagation model and twist input")
+    propagation_errors(cells, series, out[2])
+    return out
+
+
 if __name__ == "__main__":  # pragma: no cover
-    for p in make_figures(sys.argv[1]):
+    _doc = json.loads((Path(sys.argv[1]) / "results.json").read_text())
+    for p in (make_propagation_figures if _doc.get("schema", "").endswith("propagation/1") else make_figures)(sys.argv[1]):
         print(p)

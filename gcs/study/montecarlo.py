@@ -20,6 +20,13 @@ Outputs in DIR: ``results.json`` (schema in docs/design/results.md), ``results.c
 cell x iteration x filter), ``series.npz`` (per-step averages for the figures) and the
 figures of :mod:`gcs.study.figures`. The same seed gives the same numbers, whatever the number
 of worker processes: every cell draws from its own stream, keyed by (seed, experiment, scenario).
+
+The propagation study (``--propagation twist,twist-bias,imu``, docs/results.md;
+:func:`run_propagation_cell`) runs one filter with each model of ``FilterConfig.propagation`` on
+the same truth, the twist models on the paper's twist and on a GPS-denied autopilot's (its INS
+fed by the simulated IMU and the estimates: :mod:`estimator.imusim`), the "imu" model on that
+IMU; it writes ``results.json`` (schema ``tagnav-montecarlo-propagation/1``), ``results.csv``,
+``series.npz`` and its own figures.
 """
 from __future__ import annotations
 
@@ -48,6 +55,10 @@ FILTERS = ("ekf", "tie", "schmidt", "augmented")
 DEFAULT_FILTERS = ("ekf", "tie", "schmidt")
 FILTER_LABELS = {"ekf": "EKF", "tie": "TIE", "schmidt": "Schmidt", "augmented": "Augmented", "pnp": "PnP"}
 SCHEMA = "tagnav-montecarlo/1"
+SCHEMA_PROPAGATION = "tagnav-montecarlo-propagation/1"
+#: Twist inputs of the propagation study: the paper's (truth + white noise) and a GPS-denied
+#: autopilot's (its INS, fed by its IMU and the estimates it is sent: estimator.imusim.BatchIns).
+TWIST_INPUTS = ("ideal", "gps-denied")
 CHUNK = 100                 # steps of measurements simulated at once (fixed: part of the RNG stream layout)
 
 
@@ -69,6 +80,11 @@ class CellSpec:
     mount_consider: bool = True     # Schmidt: the scenario's mount error as a consider state (if it has one)
     schmidt_consider: str = "corners"   # Schmidt: tag consider states (FilterConfig.consider)
     mount_draws: bool = False       # truth: a mount error per iteration from N(0, diag(error^2)), not the fixed one
+    # the propagation study (run_propagation_cell): models of FilterConfig.propagation, empty = the filter study
+    propagation: tuple = ()
+    twist_inputs: tuple = TWIST_INPUTS  # what the twist models are fed: the paper's ideal twist, a GPS-denied INS's
+    imu_rate_hz: float = 200.0      # simulated IMU (the "imu" model's input and the INS's)
+    imu_bias_scale: float = 0.25    # turn-on biases / datasheet tolerances (the fake vehicle's InsOptions.bias_scale)
 
     def __post_init__(self):
         bad = [m for m in self.filters if m not in FILTERS]
@@ -82,6 +98,33 @@ class CellSpec:
                              f"got {self.schmidt_consider!r}")
         # canonical order, so tables and CSV rows do not depend on how the user listed them
         object.__setattr__(self, "filters", tuple(m for m in FILTERS if m in self.filters))
+        if self.propagation:
+            from estimator.filter import PROPAGATIONS
+
+            bad = [m for m in self.propagation if m not in PROPAGATIONS]
+            if bad or len(set(self.propagation)) != len(self.propagation):
+                raise ValueError(f"cell {self.key}: propagation must be distinct names out of "
+                                 f"{', '.join(PROPAGATIONS)}, got {', '.join(self.propagation)}")
+            bad = [m for m in self.twist_inputs if m not in TWIST_INPUTS]
+            if bad or not self.twist_inputs or len(set(self.twist_inputs)) != len(self.twist_inputs):
+                raise ValueError(f"cell {self.key}: twist inputs must be distinct names out of "
+                                 f"{', '.join(TWIST_INPUTS)}, got {', '.join(self.twist_inputs) or 'none'}")
+            if len(self.filters) != 1 or self.filters[0] == "augmented":
+                raise ValueError(f"cell {self.key}: the propagation study runs one filter out of ekf, tie, schmidt, "
+                                 f"got {', '.join(self.filters)}")
+            if not (math.isfinite(self.imu_rate_hz) and self.imu_rate_hz > 0):
+                raise ValueError(f"cell {self.key}: imu_rate_hz must be > 0, got {self.imu_rate_hz!r}")
+            if not (math.isfinite(self.imu_bias_scale) and self.imu_bias_scale >= 0):
+                raise ValueError(f"cell {self.key}: imu_bias_scale must be >= 0, got {self.imu_bias_scale!r}")
+            object.__setattr__(self, "propagation", tuple(m for m in PROPAGATIONS if m in self.propagation))
+            object.__setattr__(self, "twist_inputs", tuple(m for m in TWIST_INPUTS if m in self.twist_inputs))
+
+    @property
+    def runs(self) -> list[tuple[str, str, str]]:
+        """(label, propagation model, twist input) of the propagation study, in table order: the
+        twist models once per input, "imu" once (it reads no velocity)."""
+        out = [(f"{m}/{i}", m, i) for i in self.twist_inputs for m in self.propagation if m != "imu"]
+        return out + ([("imu", "imu", "")] if "imu" in self.propagation else [])
 
     @property
     def key(self) -> str:
@@ -246,16 +289,48 @@ def draw_mounts(sc, n: int, rng: np.random.Generator) -> np.ndarray:
     return lie.se3_exp(e) @ sc.T_cv
 
 
-def run_cell(spec: CellSpec, progress=None) -> dict:
-    """Run one cell; returns per-iteration metrics and per-step series (see docs/design/results.md).
+@dataclass
+class _Truth:
+    """What every filter of a cell shares (common random numbers): the tags' true poses
+    (eq. [16]), the trajectory, the noisy twists of the ideal input, the initial state, the
+    pixel-noise stream, and the streams of the IMU and the autopilot's INS. Child streams of
+    :func:`_stream`: 0 tags, 1 initial state, 2 twist noise, 3 pixel noise, 4 mount draws,
+    5 IMU, 6 INS (each used only by what needs it, so a run without them has the same numbers)."""
 
-    ``progress(n_steps)`` is called as filter steps complete (for the progress bar).
-    """
+    spec: CellSpec
+    sc: object
+    inst: object
+    N: int
+    K: int
+    dt: float
+    n_sub: int
+    duration: float
+    t: np.ndarray
+    t_mid: np.ndarray
+    ids: list
+    sizes: np.ndarray
+    T_tags: np.ndarray
+    T_true: np.ndarray
+    p_true: np.ndarray
+    v_true: np.ndarray
+    w_true: np.ndarray
+    v_meas: np.ndarray
+    w_meas: np.ndarray
+    T0: np.ndarray
+    rng_px: np.random.Generator
+
+    def child(self, i: int) -> np.random.Generator:
+        return np.random.default_rng(_stream(self.spec).spawn(7)[i])
+
+    def corners(self) -> "_TruthCorners":
+        T_cv_true = draw_mounts(self.sc, self.N, self.child(4)) if self.spec.mount_draws else self.sc.T_cv_true
+        return _TruthCorners(self.sc.camera, T_cv_true, self.T_true, self.T_tags, self.sizes)
+
+
+def _truth(spec: CellSpec) -> _Truth:
     from estimator import lie
-    from estimator.filter import FilterConfig, TagEKF
-    from link.fakevehicle.scenario import sample_tag_poses, tagmap_with_install
+    from link.fakevehicle.scenario import sample_tag_poses
 
-    t_start = time.perf_counter()
     sc = _load(spec)
     inst = sc.install[spec.scenario]
     N = int(spec.iterations)
@@ -270,8 +345,6 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     n_sub = int(round(n_sub))
     t = np.arange(K + 1) * dt
     rng_tags, rng_init, rng_twist, rng_px = (np.random.default_rng(s) for s in _stream(spec).spawn(4))
-
-    # ---- truth, common to all filters (common random numbers)
     ids = sc.tagmap.ids
     T_bar, _, sizes = sc.tagmap.arrays(ids)
     T_tags = np.broadcast_to(T_bar, (N,) + T_bar.shape).copy()              # (N, M, 4, 4)
@@ -287,6 +360,25 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     w0, V0 = np.linalg.eigh(sc.P0)
     delta0 = rng_init.standard_normal((N, 6)) @ (V0 * np.sqrt(np.clip(w0, 0, None))).T
     T0 = lie.se3_exp(delta0) @ T_true[0]                                    # same start for every filter
+    return _Truth(spec, sc, inst, N, K, dt, n_sub, duration, t, t_mid, ids, sizes, T_tags, T_true, p_true,
+                  np.asarray(v_true), np.asarray(w_true), v_meas, w_meas, T0, rng_px)
+
+
+def run_cell(spec: CellSpec, progress=None) -> dict:
+    """Run one cell; returns per-iteration metrics and per-step series (see docs/design/results.md).
+
+    ``progress(n_steps)`` is called as filter steps complete (for the progress bar).
+    """
+    from estimator.filter import FilterConfig, TagEKF
+    from link.fakevehicle.scenario import tagmap_with_install
+
+    if spec.propagation:
+        return run_propagation_cell(spec, progress)
+    t_start = time.perf_counter()
+    tr = _truth(spec)
+    sc, inst, N, K, dt, n_sub, t = tr.sc, tr.inst, tr.N, tr.K, tr.dt, tr.n_sub, tr.t
+    duration, ids, T_true, p_true = tr.duration, tr.ids, tr.T_true, tr.p_true
+    v_meas, w_meas, T0, rng_px = tr.v_meas, tr.w_meas, tr.T0, tr.rng_px
 
     # ---- filters: the Schmidt filter gets the TIE-EKF's map (same Sigma_tau), the EKF Sigma_tau = 0
     sigma_f = sc.sigma_px if spec.sigma_px_assumed is None else float(spec.sigma_px_assumed)
@@ -321,9 +413,7 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
         T_buf[m][0], P_buf[m][0] = f.T_vi, f.P
     record(0, 1)
     # the 5th child stream exists only for --mount-draws: the default run's numbers are unchanged
-    T_cv_true = draw_mounts(sc, N, np.random.default_rng(_stream(spec).spawn(5)[4])) if spec.mount_draws \
-        else sc.T_cv_true
-    truth = _TruthCorners(sc.camera, T_cv_true, T_true, T_tags, sizes)
+    truth = tr.corners()
     pnp = np.full((K + 1, N, 3), np.nan) if spec.pnp else None
     for k0 in range(1, K + 1, CHUNK):
         k1 = min(k0 + CHUNK, K + 1)
@@ -371,6 +461,292 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
     out["elapsed_s"] = time.perf_counter() - t_start
     out["filter_steps"] = K * N * len(filters)
     return out
+
+
+# =========================================================================== propagation study
+def autopilot_ins(opts, imu, T_ned_map, T_vi0, v_body0, cal_draw):
+    """The GPS-denied autopilots of a batch (:class:`estimator.imusim.BatchIns`), set up as
+    ``link.fakevehicle.ins.GpsDeniedIns`` sets itself up with options ``opts`` (``InsOptions``):
+    at the truth of t = 0 (pose ``T_vi0``, body velocity ``v_body0``), accelerometer bias 0, gyro
+    bias from the boot calibration (the IMU's true bias at t = 0 plus gyro_cal_sigma times
+    ``cal_draw`` (B, 3), standard normal draws), its process noise. ``imu``: the :class:`estimator.imusim.SimulatedImu`
+    it reads (its sample 0 is the starting one)."""
+    from estimator.imusim import BatchIns
+
+    n = opts.noise
+    R_nm = np.asarray(T_ned_map, dtype=float)[:3, :3]
+    C_iv = np.asarray(T_vi0, dtype=float)[:3, :3].T
+    p0 = R_nm @ (-C_iv @ np.asarray(T_vi0, dtype=float)[:3, 3]) + np.asarray(T_ned_map, dtype=float)[:3, 3]
+    C0 = R_nm @ C_iv
+    b_g0 = imu.b_g[0] + opts.gyro_cal_sigma * np.asarray(cal_draw, dtype=float)
+    P0 = np.diag(np.concatenate([
+        [opts.init_pos_sigma_m ** 2] * 3, [opts.init_vel_sigma_m_s ** 2] * 3,
+        [opts.init_att_sigma_rad ** 2] * 2, [opts.init_yaw_sigma_rad ** 2],
+        [max(opts.bias_scale * n.accel_bias_sigma, 1e-3) ** 2] * 3, [max(opts.gyro_cal_sigma, 1e-6) ** 2] * 3]))
+    Qc, Qs = np.zeros(15), np.zeros(15)
+    for sl, std, dens in ((slice(3, 6), opts.acc_process_noise, n.accel_noise),
+                          (slice(6, 9), opts.gyro_process_noise, n.gyro_noise)):
+        if std is None:
+            Qc[sl] = dens ** 2
+        else:
+            Qs[sl] = std ** 2
+    Qc[9:12], Qc[12:15] = n.accel_bias_walk ** 2, n.gyro_bias_walk ** 2
+    Qs[9:12], Qs[12:15] = opts.acc_bias_process_noise ** 2, opts.gyro_bias_process_noise ** 2
+    return BatchIns(float(imu.t[0]), imu.acc[0], imu.gyro[0], p0, C0 @ np.asarray(v_body0, dtype=float), C0,
+                    np.zeros(3), b_g0, P0, Qc, Qs, opts.min_pos_sigma_m, opts.min_yaw_sigma_rad, opts.gate_sigma,
+                    opts.gate_reset_s)
+
+
+class _Autopilot:
+    """One twist run's GPS-denied autopilot: its INS and the next IMU sample it has not read."""
+
+    def __init__(self, ins, imu):
+        self.ins, self.imu, self.j = ins, imu, 1
+
+    def advance_to(self, t: float) -> None:
+        imu, ins = self.imu, self.ins
+        while self.j < imu.t.size and imu.t[self.j] <= t + 1e-9:
+            ins.step(imu.t[self.j], imu.acc[self.j], imu.gyro[self.j])
+            self.j += 1
+
+
+def run_propagation_cell(spec: CellSpec, progress=None) -> dict:
+    """The propagation study's cell: the filter ``spec.filters[0]`` with each propagation model
+    of ``spec.propagation`` on the same truth (tags, initial state, pixel noise; the twist models
+    on each input of ``spec.twist_inputs``):
+
+    - ``ideal``: the paper's twist, truth + white noise (the filter study's draws: the twist model
+      gives the filter study's numbers);
+    - ``gps-denied``: the velocity and rates of the autopilot's INS (:func:`autopilot_ins`, the
+      fake vehicle's ``InsOptions``) reading the simulated IMU and fusing, after every frame, the
+      pose this run's filter sends it (``estimator.outputs.pose_outputs``, NED position, yaw and
+      their covariance): a closed loop per run;
+    - ``imu``: the simulated IMU (:func:`estimator.imusim.simulate_imu` at ``spec.imu_rate_hz``,
+      ICM-42688-P noise, turn-on biases ``spec.imu_bias_scale`` x the datasheet tolerances), the
+      same samples the INS reads.
+
+    Per iteration and run: position RMSE (m) and yaw RMSE (deg) over k = 1..K, the share of steps
+    with all three position errors within 3 sigma, the average 6-dof NEES; per twist run also the
+    RMS error of its velocity and rate input."""
+    from estimator import lie
+    from estimator.filter import FilterConfig, TagEKF
+    from estimator.frames import map_to_ned
+    from estimator.imu import ICM42688P
+    from estimator.imusim import simulate_imu
+    from estimator.outputs import pose_outputs
+    from link.fakevehicle.ins import InsOptions
+    from link.fakevehicle.scenario import tagmap_with_install
+
+    t_start = time.perf_counter()
+    tr = _truth(spec)
+    sc, N, K, dt, n_sub, t = tr.sc, tr.N, tr.K, tr.dt, tr.n_sub, tr.t
+    mode = spec.filters[0]
+    runs = spec.runs
+    T_ned_map = map_to_ned()          # the fake vehicle's
+    R_nm, t_nm = T_ned_map[:3, :3], T_ned_map[:3, 3]
+    imu = simulate_imu(sc.trajectory, tr.duration, spec.imu_rate_hz, N, tr.child(5), ICM42688P,
+                       spec.imu_bias_scale)
+    samples = imu.samples()
+    opts = InsOptions(imu_rate_hz=spec.imu_rate_hz, noise=ICM42688P, bias_scale=spec.imu_bias_scale)
+    cal = tr.child(6).standard_normal((N, 3))        # one boot calibration per vehicle, common to its runs
+    sigma_f = sc.sigma_px if spec.sigma_px_assumed is None else float(spec.sigma_px_assumed)
+    tagmap = tagmap_with_install(sc.tagmap, tr.inst if mode != "ekf" else None)
+    Sigma_mount = mount_covariance(sc) if (spec.mount_consider and mode == "schmidt") else None
+    Sigma_w = sc.Sigma_twist
+    filters, pilots = {}, {}
+    for label, model, inp in runs:
+        cfg = FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating, nis=spec.gating, Sigma_mount=Sigma_mount,
+                           consider=spec.schmidt_consider, propagation=model, R_ned_map=R_nm,
+                           imu=ICM42688P if model == "imu" else None)
+        f = TagEKF(sc.camera, tagmap, sc.T_cv, cfg, batch=N)
+        f.initialize(tr.T0, np.broadcast_to(sc.P0, (N, 6, 6)))
+        if model == "imu":
+            f.predict_imu(float(t[0]), samples)                # anchors the state's IMU time at frame 0
+        filters[label] = f
+        if inp == "gps-denied":
+            v0, _ = sc.trajectory.twist(np.array([0.0]))
+            pilots[label] = _Autopilot(autopilot_ins(opts, imu, T_ned_map, tr.T_true[0], np.asarray(v0)[0], cal), imu)
+    p_est = {m: np.empty((K + 1, N, 3)) for m in filters}
+    sig_p = {m: np.empty((K + 1, N, 3)) for m in filters}
+    nees = {m: np.empty((K + 1, N)) for m in filters}
+    yaw_err = {m: np.empty((K + 1, N)) for m in filters}
+    twist_err = {m: np.zeros((N, 2)) for m, _, inp in runs if inp}      # summed squared v, w input errors
+    T_buf = {m: np.empty((CHUNK, N, 4, 4)) for m in filters}
+    P_buf = {m: np.empty((CHUNK, N, 6, 6)) for m in filters}
+    C_true = np.swapaxes(tr.T_true[:, :3, :3], -1, -2)                 # C_iv
+
+    def record(k0, k1):
+        for m in filters:
+            T_b, P_b = T_buf[m][:k1 - k0], P_buf[m][:k1 - k0]
+            p_est[m][k0:k1], sig_p[m][k0:k1], nees[m][k0:k1] = _state_metrics(T_b, P_b, tr.T_true[k0:k1, None])
+            # heading error: the rotation error's component about the map's vertical
+            dR = C_true[k0:k1, None] @ T_b[..., :3, :3]                    # C_iv,true C_vi,est
+            yaw_err[m][k0:k1] = lie.so3_log(dR, validate=False)[..., 2]
+
+    for m, f in filters.items():
+        T_buf[m][0], P_buf[m][0] = f.T_vi, f.P
+    record(0, 1)
+    truth = tr.corners()
+    for k0 in range(1, K + 1, CHUNK):
+        k1 = min(k0 + CHUNK, K + 1)
+        corners, vis = truth.measure(k0, k1, sc.sigma_px, tr.rng_px)
+        for k in range(k0, k1):
+            for label, model, inp in runs:
+                f = filters[label]
+                if model == "imu":
+                    f.predict_imu(float(t[k]), samples)
+                else:
+                    for s in range(n_sub):
+                        if inp == "ideal":
+                            v, w = tr.v_meas[k - 1, s], tr.w_meas[k - 1, s]
+                        else:
+                            pilots[label].advance_to(tr.t_mid[k - 1, s])
+                            v, w = pilots[label].ins.body_twist()
+                        twist_err[label][:, 0] += np.sum((v - tr.v_true[k - 1, s]) ** 2, axis=-1)
+                        twist_err[label][:, 1] += np.sum((w - tr.w_true[k - 1, s]) ** 2, axis=-1)
+                        f.predict(dt / n_sub, v, w, Sigma_w)
+                f.update(tr.ids, corners[k - k0], vis[k - k0])
+                if inp == "gps-denied":
+                    ap = pilots[label]
+                    ap.advance_to(float(t[k]))
+                    out = pose_outputs(f.T_vi, f.P, R_nm, t_nm)
+                    ap.ins.fuse_vision(out["position_ned"], out["rpy_ned"][:, 2], out["cov_xyz_rpy_ned"])
+                T_buf[label][k - k0], P_buf[label][k - k0] = f.T_vi, f.P
+        record(k0, k1)
+        if progress is not None:
+            progress((k1 - k0) * N * len(runs))
+
+    out = {"spec": asdict(spec), "key": spec.key, "experiment": sc.name, "scenario": spec.scenario,
+           "iterations": N, "steps": K, "rate_hz": sc.rate_hz, "duration_s": tr.duration, "filter": mode,
+           "sigma_px_true": sc.sigma_px, "sigma_px_assumed": sigma_f, "gating": spec.gating,
+           "imu_rate_hz": spec.imu_rate_hz, "imu_bias_scale": spec.imu_bias_scale,
+           "imperfections": list(sc.imperfections), "runs": [list(r) for r in runs],
+           "per_iteration": {}, "series": {}}
+    for m, model, inp in runs:
+        err = p_est[m][1:] - tr.p_true[1:, None]                          # (K, N, 3)
+        rmse = np.sqrt(np.mean(np.sum(err ** 2, axis=-1), axis=0))
+        rmse = np.where(np.isfinite(rmse), rmse, np.inf)
+        yaw = np.degrees(np.sqrt(np.mean(yaw_err[m][1:] ** 2, axis=0)))
+        within = np.mean(np.all(np.abs(err) <= 3.0 * sig_p[m][1:], axis=-1), axis=0)
+        d = {"rmse": rmse, "yaw_rmse_deg": np.where(np.isfinite(yaw), yaw, np.inf), "within_3sigma": within,
+             "diverged": rmse > DIVERGENCE_M, "nees": np.mean(nees[m][1:], axis=0)}
+        if inp:
+            d["twist_v_rms"] = np.sqrt(twist_err[m][:, 0] / (K * n_sub))
+            d["twist_w_rms_deg"] = np.degrees(np.sqrt(twist_err[m][:, 1] / (K * n_sub)))
+        if inp == "gps-denied":
+            d["ins_fused"] = pilots[m].ins.fused.copy()
+            d["ins_gated"] = pilots[m].ins.gated.copy()
+        out["per_iteration"][m] = d
+        full = p_est[m] - tr.p_true[:, None]
+        out["series"][m] = {"pos_err_rms": np.sqrt(np.mean(np.sum(full ** 2, axis=-1), axis=1)),
+                            "sigma_rms": np.sqrt(np.mean(np.sum(sig_p[m] ** 2, axis=-1), axis=1)),
+                            "yaw_err_rms_deg": np.degrees(np.sqrt(np.mean(yaw_err[m] ** 2, axis=1))),
+                            "nees_mean": nees[m].mean(axis=1)}
+    out["time_axis"] = t
+    out["elapsed_s"] = time.perf_counter() - t_start
+    out["filter_steps"] = K * N * len(runs)
+    return out
+
+
+def _summary_stats(x) -> dict:
+    x = np.asarray(x, dtype=float)
+    fin = x[np.isfinite(x)]
+    q1, med, q3 = np.percentile(x, [25, 50, 75])
+    return {"median": float(med), "mean": float(x.mean()) if fin.size == x.size else None, "q1": float(q1),
+            "q3": float(q3), "max": float(x.max()), "min": float(x.min())}
+
+
+def propagation_record(res: dict, with_iterations: bool = True) -> dict:
+    """One propagation cell for results.json: per run, RMSE / yaw / within-3-sigma / NEES
+    statistics over the iterations (and the twist input's RMS error for the twist runs)."""
+    rec = {k: res[k] for k in ("key", "experiment", "scenario", "iterations", "steps", "rate_hz", "duration_s",
+                               "filter", "sigma_px_true", "sigma_px_assumed", "gating", "imu_rate_hz",
+                               "imu_bias_scale", "imperfections", "runs", "elapsed_s", "filter_steps")}
+    rec["seed"] = res["spec"]["seed"]
+    rec["nees_band_95"] = list(nees_band(6, res["iterations"]))
+    rec["summary"] = {}
+    for m, d in res["per_iteration"].items():
+        s = {"rmse": _summary_stats(d["rmse"]), "yaw_rmse_deg": _summary_stats(d["yaw_rmse_deg"]),
+             "within_3sigma": float(np.mean(d["within_3sigma"])), "nees_mean": float(np.mean(d["nees"]))
+             if np.all(np.isfinite(d["nees"])) else None, "diverged": int(np.sum(d["diverged"]))}
+        if "twist_v_rms" in d:
+            s["twist_v_rms"] = float(np.sqrt(np.mean(d["twist_v_rms"] ** 2)))
+            s["twist_w_rms_deg"] = float(np.sqrt(np.mean(d["twist_w_rms_deg"] ** 2)))
+        if "ins_fused" in d:
+            s["ins_fused"], s["ins_gated"] = int(d["ins_fused"].sum()), int(d["ins_gated"].sum())
+        rec["summary"][m] = s
+    if with_iterations:
+        names = ("rmse", "yaw_rmse_deg", "within_3sigma", "nees")
+        rec["per_iteration"] = [{"index": n, **{m: {k: _jsonable(float(d[k][n])) for k in names}
+                                                for m, d in res["per_iteration"].items()}}
+                                for n in range(res["iterations"])]
+    return rec
+
+
+def write_propagation_outputs(results: list[dict], out: Path, command: str, seed: int, figures: bool = True) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"schema": SCHEMA_PROPAGATION, "command": command, "seed": seed, "divergence_threshold_m": DIVERGENCE_M,
+           "rmse": "3D position RMSE over the steps k = 1..K (after the first update), metres",
+           "yaw_rmse_deg": "RMS over k = 1..K of the heading error (rotation error about the map's vertical), deg",
+           "within_3sigma": "share of the steps k = 1..K with all three map-frame position errors within 3 sigma",
+           "nees": "6-dof pose NEES e^T P^-1 e, e = log(T_true T_est^-1), averaged over the steps k = 1..K",
+           "cells": [propagation_record(r) for r in results]}
+    (out / "results.json").write_text(json.dumps(doc, indent=1, allow_nan=False))
+    with open(out / "results.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["experiment", "scenario", "iteration", "run", "model", "twist_input", "rmse_m", "yaw_rmse_deg",
+                    "within_3sigma", "nees", "diverged"])
+        for r in results:
+            for label, model, inp in r["runs"]:
+                d = r["per_iteration"][label]
+                for n in range(r["iterations"]):
+                    w.writerow([r["experiment"], r["scenario"], n, label, model, inp, f"{d['rmse'][n]:.6g}",
+                                f"{d['yaw_rmse_deg'][n]:.6g}", f"{d['within_3sigma'][n]:.4f}", f"{d['nees'][n]:.6g}",
+                                int(d["diverged"][n])])
+    series = {"time": results[0]["time_axis"]} if results else {}
+    for r in results:
+        for m, s in r["series"].items():
+            for name, arr in s.items():
+                series[f"{r['key']}|{m}|{name}"] = arr
+    np.savez_compressed(out / "series.npz", **series)
+    if figures:
+        from gcs.study import figures as figs
+        doc["figures"] = [str(p.name) for p in figs.make_propagation_figures(out)]
+    return doc
+
+
+def print_propagation_table(doc: dict, stream=sys.stdout) -> None:
+    """Console table: per cell and run, median position RMSE (cm), median yaw RMSE (deg), share
+    within 3 sigma, average NEES, divergences."""
+    stream.write(f"{'cell':<18} {'run':<22} {'N':>4} {'RMSE med (cm)':>13} {'yaw med (deg)':>13} "
+                 f"{'within 3s':>9} {'NEES':>8} {'div':>4}\n")
+    for c in doc["cells"]:
+        for label in (r[0] for r in c["runs"]):
+            s = c["summary"][label]
+            nees = f"{s['nees_mean']:8.3g}" if s["nees_mean"] is not None else f"{'-':>8}"
+            stream.write(f"{c['key']:<18} {label:<22} {c['iterations']:>4} {100 * s['rmse']['median']:13.2f} "
+                         f"{s['yaw_rmse_deg']['median']:13.3f} {100 * s['within_3sigma']:8.1f}% {nees} "
+                         f"{s['diverged']:>4}\n")
+
+
+def propagation_markdown(doc: dict) -> str:
+    """The table of docs/results.md: one row per cell x run."""
+    lines = ["| experiment | scenario | model | twist input | N | position RMSE median (cm) | mean (cm) | max (cm) "
+             "| yaw RMSE median (deg) | within 3σ | NEES | twist input error v (cm/s) / ω (deg/s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in doc["cells"]:
+        for label, model, inp in c["runs"]:
+            s = c["summary"][label]
+            r = s["rmse"]
+            mean = f"{100 * r['mean']:.2f}" if r["mean"] is not None else "inf"
+            nees = f"{s['nees_mean']:.3g}" if s["nees_mean"] is not None else "-"
+            tw = (f"{100 * s['twist_v_rms']:.1f} / {s['twist_w_rms_deg']:.2f}" if "twist_v_rms" in s
+                  else "(IMU)")
+            lines.append(f"| {c['experiment']} | {c['scenario']} | {model} | {inp or '-'} | {c['iterations']} | "
+                         f"{100 * r['median']:.2f} | {mean} | {100 * r['max']:.2f} | "
+                         f"{s['yaw_rmse_deg']['median']:.3f} | {100 * s['within_3sigma']:.1f} % | {nees} | {tw} |")
+    return "\n".join(lines) + "\n"
 
 
 # =========================================================================== statistics
@@ -470,7 +846,8 @@ def _worker(spec: CellSpec) -> dict:
 def _cell_work(spec: CellSpec) -> int:
     sc = _load(spec)
     duration = sc.duration if spec.duration is None else spec.duration
-    return int(round(duration * sc.rate_hz)) * spec.iterations * len(spec.filters)
+    return int(round(duration * sc.rate_hz)) * spec.iterations * (len(spec.runs) if spec.propagation
+                                                                  else len(spec.filters))
 
 
 def run_cells(cells: list[CellSpec], workers: int = 1, show_progress: bool = True) -> list[dict]:
@@ -572,9 +949,20 @@ def configure(parser) -> None:
     parser.add_argument("--sweep", action="store_true",
                         help="beyond the paper: also run single-low and all-high with filters assuming sigma_px = 1, 3, 8")
     parser.add_argument("--pnp", action="store_true", help="beyond the paper: also run the per-frame PnP baseline")
-    parser.add_argument("--filters", default=",".join(DEFAULT_FILTERS),
+    parser.add_argument("--filters", default=None,
                         help="filters to run, comma-separated out of ekf, tie, schmidt, augmented, or 'all' "
-                             "(default ekf,tie,schmidt; 'ekf,tie' is the paper's pair)")
+                             "(default ekf,tie,schmidt; 'ekf,tie' is the paper's pair; with --propagation one "
+                             "filter, default tie)")
+    parser.add_argument("--propagation", default=None,
+                        help="the propagation study: models out of twist, twist-bias, imu (comma-separated, or "
+                             "'all') on the same truth, the twist models on each --twist-input (docs/results.md)")
+    parser.add_argument("--twist-input", default=",".join(TWIST_INPUTS),
+                        help="with --propagation: what the twist models are fed, ideal (truth + white noise, the "
+                             "paper's) and/or gps-denied (the velocity of an INS fed the estimates; default both)")
+    parser.add_argument("--imu-rate", type=float, default=200.0, help="with --propagation: simulated IMU rate (Hz)")
+    parser.add_argument("--imu-bias-scale", type=float, default=0.25,
+                        help="with --propagation: IMU turn-on biases as a multiple of the datasheet tolerances "
+                             "(0.5 deg/s, 20 mg; default 0.25 as the fake vehicle's, 1 is the raw sensor)")
     parser.add_argument("--no-mount-consider", action="store_true",
                         help="Schmidt filter without the camera-mount consider state (by default it gets "
                              "Sigma_mount = diag(mount_error^2) where the scenario has a mount error)")
@@ -596,8 +984,12 @@ def _split(s: str, all_values) -> list[str]:
 
 
 def run(args) -> int:
+    from estimator.filter import PROPAGATIONS
+
+    propagation = tuple(_split(args.propagation, PROPAGATIONS)) if args.propagation is not None else ()
+    default_filters = ("tie",) if propagation else DEFAULT_FILTERS
     try:
-        filters = tuple(_split(args.filters, FILTERS))
+        filters = tuple(_split(args.filters, FILTERS)) if args.filters is not None else default_filters
         kw = dict(duration=args.duration, gating=args.gating, sigma_px_assumed=args.sigma_px_assumed, pnp=args.pnp,
                   filters=filters, mount_consider=not args.no_mount_consider,
                   schmidt_consider=args.schmidt_consider, mount_draws=args.mount_draws)
@@ -605,6 +997,8 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"tagnav: error: --filters: {exc}", file=sys.stderr)
         return 2
+    if args.propagation is not None:
+        return _run_propagation(args, propagation, kw)
     if args.paper:
         cells = paper_cells(args.seed, args.iterations, args.extreme_iterations, **kw)
     else:
@@ -624,6 +1018,37 @@ def run(args) -> int:
                                               else sys.argv[1:])
     doc = write_outputs(results, Path(args.out), command, args.seed, figures=not args.no_figures)
     print_table(doc)
+    steps = sum(r["filter_steps"] for r in results)
+    print(f"{len(cells)} cells, {steps} filter steps in {elapsed:.1f} s ({steps / elapsed / 1e3:.0f} k steps/s); "
+          f"results in {args.out}")
+    return 0
+
+
+def _command() -> str:
+    return "tagnav montecarlo " + " ".join(sys.argv[2:] if len(sys.argv) > 2 and sys.argv[1] == "montecarlo"
+                                           else sys.argv[1:])
+
+
+def _run_propagation(args, propagation: tuple, kw: dict) -> int:
+    if args.paper or args.sweep or args.pnp:
+        print("tagnav: error: --propagation: not with --paper, --sweep or --pnp", file=sys.stderr)
+        return 2
+    if not propagation:
+        print("tagnav: error: --propagation: expected models out of twist, twist-bias, imu", file=sys.stderr)
+        return 2
+    kw = dict(kw, pnp=False, propagation=propagation, twist_inputs=tuple(_split(args.twist_input, TWIST_INPUTS)),
+              imu_rate_hz=float(args.imu_rate), imu_bias_scale=float(args.imu_bias_scale))
+    try:
+        cells = [CellSpec(e, lv, args.iterations, args.seed, **kw)
+                 for e in _split(args.experiment, EXPERIMENTS) for lv in _split(args.scenario, PAPER_LEVELS)]
+        t0 = time.perf_counter()
+        results = run_cells(cells, workers=args.workers, show_progress=not args.quiet)
+        elapsed = time.perf_counter() - t0
+    except (ValueError, KeyError) as exc:
+        print(f"tagnav: error: --propagation: {exc}", file=sys.stderr)
+        return 2
+    doc = write_propagation_outputs(results, Path(args.out), _command(), args.seed, figures=not args.no_figures)
+    print_propagation_table(doc)
     steps = sum(r["filter_steps"] for r in results)
     print(f"{len(cells)} cells, {steps} filter steps in {elapsed:.1f} s ({steps / elapsed / 1e3:.0f} k steps/s); "
           f"results in {args.out}")
