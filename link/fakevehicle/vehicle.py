@@ -17,9 +17,9 @@ nearest frame within half a frame period; a coasting estimate between frames cou
 own ``usec``), or when its ``usec`` lies after its arrival (from the future).
 
 Cameras: a scenario's extra cameras (``[[cameras]]``) are rendered at the same capture
-instants as the first one, each from its own mount, and each streamed on its own UDP port
-(the video port + its ``port_offset``, or ``camera_videos``), straight to the service
-(the link emulation carries the first camera's stream only).
+instants as the first one, each from its own mount (with the same camera realism), and each
+streamed on its own UDP port (the video port + its ``port_offset``, or ``camera_videos``),
+straight to the service (the link emulation carries the first camera's stream only).
 
 Link: MAVLink always leaves through a relay on loopback (:mod:`link.fakevehicle.netem`),
 the vehicle's radio: its address stays the same through telemetry losses and reboots, as a
@@ -291,7 +291,8 @@ class FakeVehicle:
         from link.fakevehicle.streamer import H264Streamer
 
         return [H264Streamer(self.extra_video_url(k), width=c.camera.width, height=c.camera.height,
-                             fps=self.sc.rate_hz, sock=socks[k]) for k, c in enumerate(self.sc.extra_cameras)]
+                             fps=self.sc.rate_hz, sock=socks[k], bitrate_kbit_s=self.sc.camera_realism.bitrate_kbit_s)
+                for k, c in enumerate(self.sc.extra_cameras)]
 
     def start(self) -> None:
         from link.fakevehicle.autopilot import FakeAutopilot
@@ -418,7 +419,9 @@ class FakeVehicle:
                 log.debug("video send: %s", exc)
             for k, st in enumerate(extra_at_capture):   # the other cameras, same capture time
                 c = self.sc.extra_cameras[k]
-                img_k = [r for (tm, r) in self._cam_renderers[k + 1] if tm <= t][-1].render(tr["T_vi"])
+                r_k = [r for (tm, r) in self._cam_renderers[k + 1] if tm <= t][-1]
+                img_k = cr.render(r_k, lambda s: self.sc.trajectory.pose(min(max(s, 0.0), self.duration)), t) \
+                    if cr.renders else r_k.render(tr["T_vi"])
                 try:
                     with self._stream_lock:
                         if st is not self.extra_streamers[k]:
