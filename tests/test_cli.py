@@ -280,27 +280,37 @@ def test_demo_note_on_a_mount_error_the_filter_is_not_told():
 
 
 # ------------------------------------------------------------------------------ init, a copied default
-def test_init_writes_a_site_folder_that_validates_where_it_is_and_copied(tmp_path):
+def in_process(capsys, *argv) -> subprocess.CompletedProcess:
+    """``tagnav ARGV`` through cli.main in this process (no interpreter start-up), as a
+    CompletedProcess for assert_one_error."""
+    code = cli.main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess(argv, code, out.out, out.err)
+
+
+def test_init_writes_a_site_folder_that_validates_where_it_is_and_copied(tmp_path, capsys, monkeypatch):
     site = tmp_path / "site"
-    out = tagnav("init", site, cwd=tmp_path)
+    out = in_process(capsys, "init", site)
     assert out.returncode == 0, out.stderr
     assert sorted(p.name for p in site.iterdir()) == ["camera.yaml", "map.toml", "site.toml"]
     text = (site / "site.toml").read_text()
     assert 'calibration = "camera.yaml"' in text and 'file = "map.toml"' in text
-    out = tagnav("check-config", site / "site.toml", cwd=tmp_path)
+    out = in_process(capsys, "check-config", site / "site.toml")
     assert out.returncode == 0 and f"{site / 'site.toml'}: ok" in out.stdout, out.stderr
     moved = tmp_path / "elsewhere" / "site"
     moved.parent.mkdir()
     site.rename(moved)
-    out = tagnav("check-config", "site.toml", cwd=moved)
+    monkeypatch.chdir(moved)
+    out = in_process(capsys, "check-config", "site.toml")
     assert out.returncode == 0 and "camera 856x480" in out.stdout and "map 3 tags" in out.stdout, out.stderr
     (moved / "map.toml").unlink()                   # the copy's own files are what it uses
-    assert_one_error(tagnav("check-config", "site.toml", cwd=moved), 2, "map.file", "map.toml")
-    assert_one_error(tagnav("init", moved, cwd=tmp_path), 2, str(moved / "site.toml"), "exists", "--force")
-    assert tagnav("init", moved, "--force", cwd=tmp_path).returncode == 0 and (moved / "map.toml").is_file()
+    assert_one_error(in_process(capsys, "check-config", "site.toml"), 2, "map.file", "map.toml")
+    assert_one_error(in_process(capsys, "init", moved), 2, str(moved / "site.toml"), "exists", "--force")
+    assert in_process(capsys, "init", moved, "--force").returncode == 0 and (moved / "map.toml").is_file()
 
 
-def test_a_copied_default_config_finds_the_shipped_camera_and_map(tmp_path):
+def test_a_copied_default_config_finds_the_shipped_camera_and_map(tmp_path, capsys, monkeypatch):
     (tmp_path / "site.toml").write_text((ROOT / "configs" / "default.toml").read_text())
-    out = tagnav("check-config", "site.toml", cwd=tmp_path)
+    monkeypatch.chdir(tmp_path)
+    out = in_process(capsys, "check-config", "site.toml")
     assert out.returncode == 0 and "map 3 tags (tag36h11)" in out.stdout, out.stderr

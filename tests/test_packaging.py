@@ -110,10 +110,10 @@ def test_installed_check_config_init_and_demo_from_another_folder(installed):
     assert out.returncode == 0 and "camera 856x480" in out.stdout, out.stderr
 
     # 3DC: the installed scenario, its camera and map, and the note on its mount error
-    out = _run([tagnav, "demo", "--scenario", "3dc", "--duration", "4", "--json", "demo.json"], cwd=run_dir,
+    out = _run([tagnav, "demo", "--scenario", "3dc", "--duration", "3", "--json", "demo.json"], cwd=run_dir,
                env=env, timeout=180)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
-    assert "TagNav demo: 3dc, 4 s, filter tie" in out.stdout and "position RMSE" in out.stdout, out.stdout
+    assert "TagNav demo: 3dc, 3 s, filter tie" in out.stdout and "position RMSE" in out.stdout, out.stdout
     assert "note: 3DC's camera mount is off" in out.stdout, out.stdout
     summary = json.loads((run_dir / "demo.json").read_text())
     assert summary["vehicle"]["estimates"] > 0, summary["vehicle"]
