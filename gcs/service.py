@@ -182,6 +182,7 @@ class Service:
                                 max_speed_m_s=c.mavlink.max_speed_m_s,
                                 max_rate_rad_s=np.radians(c.mavlink.max_rate_deg_s),
                                 origin_confirm_timeout_s=c.mavlink.origin_confirm_s,
+                                send_delay_ms=c.mavlink.send_delay_ms,
                                 on_twist=self._on_twist,  # the link logs its own events
                                 on_imu=self._on_imu if use_imu else None,
                                 on_clock_reset=self._on_clock_reset,

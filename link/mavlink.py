@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import heapq
 import hmac
 import logging
 import os
@@ -72,6 +73,11 @@ TWIST_MAX_AGE_US = 1_000_000   # or older than this is not used
 DEFAULT_MAX_SPEED = 50.0       # m/s, |v| of a plausible twist (configurable)
 DEFAULT_MAX_RATE = np.radians(2000.0)  # rad/s per axis: the usual gyro full scale
 ESTIMATE_FUTURE_US = 50_000    # an estimate stamped later than now + this is never sent
+SEND_DELAY_MAX_MS = 1000.0     # longest configurable hold (mavlink.send_delay_ms)
+HOLD_EARLY_US = 300            # a held estimate leaves when its time is this close (timer granularity)
+LATENCY_WINDOW = 300           # estimates the latency percentiles in the status are taken over
+PX4_MAX_RTT_MS = 10.0          # PX4 uses only TIMESYNC round trips below this (Timesync.hpp MAX_RTT_SAMPLE)
+VISO_DELAY_MAX_MS = 250.0      # ArduPilot: VISO_DELAY_MS range, and EKF3's buffer never reaches further
 STATUSTEXT_LEN = 50
 STATUSTEXT_MIN_INTERVAL_S = 1.0
 ORIGIN_RESEND_S = 1.0
@@ -331,6 +337,101 @@ def _f32(x) -> float:
     return float(np.float32(x))
 
 
+class HoldQueue:
+    """Estimates held until their time of validity + a constant delay D (all times us, vehicle clock).
+
+    Pure bookkeeping, no clock read: :meth:`push` with the current time either keeps the item
+    (due at ``time_us + D``) or says it is already late; :meth:`pop_due` returns what is due,
+    in due order. An item whose due time is within ``HOLD_EARLY_US`` counts as due (the I/O
+    loop cannot wake more precisely than that).
+    """
+
+    def __init__(self, delay_us: int):
+        self.delay_us = int(delay_us)
+        self._heap: list = []
+        self._seq = 0
+        self.held = 0
+        self.late = 0
+        self.late_us: deque[int] = deque(maxlen=LATENCY_WINDOW)      # how late the late ones came
+        self.release_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # held ones: released - due
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    def push(self, time_us: int, item, now_us: int | None) -> bool:
+        """Keep ``item`` (True), or False: it is due already (counted late) and should go now."""
+        due = int(time_us) + self.delay_us
+        if now_us is not None and now_us + HOLD_EARLY_US >= due:
+            self.late += 1
+            self.late_us.append(int(now_us) - due)
+            return False
+        self.held += 1
+        self._seq += 1
+        heapq.heappush(self._heap, (due, self._seq, item))
+        return True
+
+    def pop_due(self, now_us: int | None) -> list:
+        """The items due at ``now_us`` (None: the clock is gone, so all of them, to be judged as they leave)."""
+        out = []
+        while self._heap and (now_us is None or self._heap[0][0] <= now_us + HOLD_EARLY_US):
+            due, _, item = heapq.heappop(self._heap)
+            if now_us is not None:
+                self.release_us.append(int(now_us) - due)
+            out.append(item)
+        return out
+
+    def wait_us(self, now_us: int) -> float:
+        """Microseconds until the next item is due (inf: nothing held)."""
+        return float("inf") if not self._heap else max(0.0, self._heap[0][0] - HOLD_EARLY_US - now_us)
+
+    def clear(self) -> int:
+        n = len(self._heap)
+        self._heap.clear()
+        return n
+
+
+def send_time_advice(autopilot: str | None, send_delay_ms: float, sent_age_ms: tuple | None,
+                     rtt_ms_p50: float | None, rtt_ms_best: float | None) -> dict:
+    """The autopilot's vision delay parameter for what this link measured (docs/setup-px4.md,
+    docs/setup-ardupilot.md).
+
+    ``sent_age_ms``: (min, p50, p95) of capture -> on the wire, vehicle clock; the round
+    trips: TIMESYNC's median and best. One-way times are taken as half a round trip.
+
+    - PX4 converges its TIMESYNC only on round trips under 10 ms; then ``sync_stamp`` gives the
+      time TagNav sent (the capture time) and ``EKF2_EV_DELAY`` is 0. Otherwise every estimate
+      is stamped on arrival: ``EKF2_EV_DELAY`` = the typical capture-to-arrival time, median
+      age on the wire + half the median round trip (with a hold, the age is the hold).
+    - ArduPilot maps each estimate by the least (arrival - usec) of the last 100: ``VISO_DELAY_MS``
+      = the least age on the wire + half the best round trip; above 250 ms it cannot be set.
+    """
+    out: dict = dict(send_delay_ms=send_delay_ms)
+    if sent_age_ms is None or rtt_ms_p50 is None:
+        out["note"] = "no estimate sent yet (or no TIMESYNC answer): nothing measured"
+        return out
+    age_min, age_p50, _ = sent_age_ms
+    best = rtt_ms_best if rtt_ms_best is not None else rtt_ms_p50
+    px4_converges = rtt_ms_p50 < PX4_MAX_RTT_MS
+    ev = 0.0 if px4_converges else age_p50 + rtt_ms_p50 / 2.0
+    viso = age_min + best / 2.0
+    out.update(px4_timesync_converges=px4_converges, ekf2_ev_delay_ms=round(ev, 1), viso_delay_ms=round(viso, 1))
+    notes = []
+    if autopilot in (None, "PX4", "generic") and not px4_converges:
+        notes.append(f"PX4 stamps on arrival (round trip {rtt_ms_p50:.0f} ms >= 10 ms): set EKF2_EV_DELAY = "
+                     f"{ev:.0f} ms" + ("" if send_delay_ms else "; mavlink.send_delay_ms (the pipeline's p95) "
+                                       "makes that latency constant"))
+    if autopilot in (None, "ArduPilot", "generic"):
+        if viso > VISO_DELAY_MAX_MS:
+            notes.append(f"VISO_DELAY_MS would have to be {viso:.0f} ms, above ArduPilot's 250 ms limit: EKF3 fuses "
+                         f"every estimate {viso - VISO_DELAY_MAX_MS:.0f} ms late; lower the latency "
+                         "(a faster link, mavlink.send_delay_ms lower, fewer telemetry streams)")
+        else:
+            notes.append(f"set VISO_DELAY_MS = {viso:.0f} ms")
+    out["note"] = "; ".join(notes) if notes else None
+    out["viso_delay_over_limit"] = viso > VISO_DELAY_MAX_MS
+    return out
+
+
 class MavlinkLink:
     """Service side of the MAVLink link.
 
@@ -345,6 +446,12 @@ class MavlinkLink:
     stream, TIMESYNC far off for several samples) bumps :attr:`clock_epoch` and calls
     ``on_clock_reset(epoch, reason)``: everything stamped on the old clock is void, and
     :meth:`vehicle_time_us` is None until the new clock is synchronised.
+
+    ``send_delay_ms`` D > 0 holds every estimate until the vehicle clock reads its time of
+    validity + D, so that it leaves TagNav a constant time after the capture whatever the
+    pipeline took (one slower than D leaves at once, counted ``hold_late``). An autopilot
+    that stamps on arrival (PX4 before its TIMESYNC converges) then sees only the link's
+    jitter, and ArduPilot's least-lag mapping sees the same lag for every estimate.
     """
 
     def __init__(self, url: str, system_id: int | None = None, component_id: int = COMP_ID_VIO,
@@ -362,7 +469,8 @@ class MavlinkLink:
                  max_rate_rad_s: float = DEFAULT_MAX_RATE,
                  origin_confirm_timeout_s: float = 30.0,
                  on_clock_reset: Callable[[int, str], None] | None = None,
-                 on_raw: Callable[[bytes], None] | None = None):
+                 on_raw: Callable[[bytes], None] | None = None,
+                 send_delay_ms: float = 0.0):
         self.device, self._kwargs = parse_url(url)
         self.url = url
         for name, v in (("system_id", system_id), ("target_system", target_system),
@@ -381,6 +489,10 @@ class MavlinkLink:
                         ("max_rate_rad_s", max_rate_rad_s), ("origin_confirm_timeout_s", origin_confirm_timeout_s)):
             if not (np.isfinite(v) and v > 0):
                 raise MavlinkError(f"MAVLink {name}: expected a number > 0, got {v}")
+        if not (np.isfinite(send_delay_ms) and 0.0 <= send_delay_ms <= SEND_DELAY_MAX_MS):
+            raise MavlinkError(f"MAVLink send_delay_ms: expected 0 (off) to {SEND_DELAY_MAX_MS:.0f} ms, "
+                               f"got {send_delay_ms}")
+        self.send_delay_us = int(round(float(send_delay_ms) * 1000.0))
         self.request_rates = rates
         self.system_id = None if system_id is None else int(system_id)
         self.component_id = int(component_id)
@@ -434,7 +546,10 @@ class MavlinkLink:
         self._statustext_last = -1e9
         self._statustext_pending: list[tuple[str, int]] = []
         self._said: set[str] = set()           # warnings logged once
-        self._tx_age_us: deque[int] = deque(maxlen=300)   # estimate age when it left, vehicle clock
+        self._tx_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # estimate age when it left, vehicle clock
+        self._queued_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # ... when handed to the link
+        self._held = HoldQueue(self.send_delay_us)   # estimates waiting for capture + send_delay
+        self._held_dropped = 0                        # ... dropped by a vehicle clock reset
         self.protocol_warning: str | None = None
         self.last_error: str | None = None
 
@@ -558,6 +673,15 @@ class MavlinkLink:
         # would order them wrongly)
         age_p50 = None if not ages.size else round(float(np.percentile(ages, 50)), 3)
         age_p95 = None if not ages.size else round(float(np.percentile(ages, 95)), 3)
+        age_min = None if not ages.size else round(float(np.min(ages)), 3)
+        queued = np.asarray(list(self._queued_age_us), dtype=float) / 1e3   # capture -> handed to the link
+        late = np.asarray(list(self._held.late_us), dtype=float) / 1e3
+        release = np.asarray(list(self._held.release_us), dtype=float) / 1e3
+        best_rtt = None if ts.uncertainty_ns is None else 2.0 * ts.uncertainty_ns / 1e6
+        advice = send_time_advice(self.autopilot, self.send_delay_us / 1e3,
+                                  None if age_p50 is None else (age_min, age_p50, age_p95), p50, best_rtt)
+        if advice.get("viso_delay_over_limit") and self.autopilot == "ArduPilot" and ages.size >= 100:
+            self._once("viso_limit", advice["note"])
         d.update(connected=self.connected, target_system=self.target_system,
                  autopilot=self.autopilot, rates=dict(self.rate_status),
                  vehicle=dict(system_id=self.target_system, component_id=self.target_component,
@@ -569,9 +693,18 @@ class MavlinkLink:
                  timesync_uncertainty_us=self.timesync_uncertainty_us,
                  timesync_converged=ts.converged, timesync_drift_ppm=round(ts.drift_ppm, 3),
                  rtt_ms_p50=p50, rtt_ms_p95=p95,
-                 tx_age_ms_p50=age_p50, tx_age_ms_p95=age_p95,
-                 # capture -> arrival at the vehicle: what ArduPilot's VISO_DELAY_MS should be (its
-                 # jitter correction folds a constant latency into the clock offset)
+                 tx_age_ms_p50=age_p50, tx_age_ms_p95=age_p95, tx_age_ms_min=age_min,
+                 # capture -> handed to the link, before any hold: what mavlink.send_delay_ms must cover
+                 queued_age_ms_p50=None if not queued.size else round(float(np.percentile(queued, 50)), 3),
+                 queued_age_ms_p95=None if not queued.size else round(float(np.percentile(queued, 95)), 3),
+                 send_delay_ms=self.send_delay_us / 1e3,
+                 hold=dict(held=self._held.held, late=self._held.late, dropped_clock_reset=self._held_dropped),
+                 hold_late_ms_p95=None if not late.size else round(float(np.percentile(late, 95)), 3),
+                 # a held estimate's release after its due time: the I/O thread's wake-up precision
+                 hold_release_ms_p95=None if not release.size else round(float(np.percentile(release, 95)), 3),
+                 time_advice=advice,
+                 # typical capture -> arrival at the vehicle (median age on the wire + half the best
+                 # round trip); the autopilots' delay parameters are in time_advice
                  capture_to_vehicle_ms=None if age_p50 is None or ts.uncertainty_ns is None
                  else round(age_p50 + ts.uncertainty_ns / 1e6, 3),
                  clock_epoch=self.clock_epoch, last_clock_reset=self.last_clock_reset,
@@ -733,7 +866,8 @@ class MavlinkLink:
                     if self._origin_state == "sending" and now >= self._origin_next:
                         self._send_origin(conn, now)
                 self._drain_queue(conn, now, ready)
-                self._receive(conn)
+                wait = self._release_held(conn) if len(self._held) else float("inf")
+                self._receive(conn, min(RECV_TIMEOUT_S, wait))
                 connected = self.connected
                 if connected != self._was_connected:
                     self._was_connected = connected
@@ -758,7 +892,10 @@ class MavlinkLink:
                 self._count("tx_no_vehicle")
                 continue  # nowhere to send yet; the estimate would be stale anyway
             try:
-                if kind == "vision":
+                if kind == "vision" and self.send_delay_us:
+                    self._hold(conn, item)
+                elif kind == "vision":
+                    self._note_queued_age(item[1])
                     self._send_vision_checked(conn, *item[1:])
                 elif kind == "statustext":
                     self._queue_statustext(item[1], item[2])
@@ -769,6 +906,26 @@ class MavlinkLink:
             text, sev = self._statustext_pending.pop(0)
             self._statustext_last = now
             self._send_statustext(conn, text, sev)
+
+    def _note_queued_age(self, est: VisionEstimate) -> int | None:
+        vnow = self.vehicle_time_us()
+        if vnow is None:
+            return None
+        self._queued_age_us.append(vnow - int(est.time_us))
+        return vnow
+
+    def _hold(self, conn, item) -> None:
+        """Keep an estimate until the vehicle clock reads its time + send_delay (or send it now if later)."""
+        vnow = self._note_queued_age(item[1])
+        if not self._held.push(int(item[1].time_us), item, vnow):
+            self._send_vision_checked(conn, *item[1:])
+
+    def _release_held(self, conn) -> float:
+        """Send the held estimates that are due; returns seconds until the next one (inf: none)."""
+        for item in self._held.pop_due(self.vehicle_time_us()):
+            self._send_vision_checked(conn, *item[1:])   # no clock: judged (and dropped) here
+        vnow = self.vehicle_time_us()
+        return float("inf") if vnow is None else self._held.wait_us(vnow) / 1e6
 
     def _queue_statustext(self, text: str, severity: int) -> None:
         """A newer text replaces a waiting one, unless the waiting one is more severe (a "lost"
@@ -869,15 +1026,15 @@ class MavlinkLink:
                         f"{ORIGIN_RESEND_S:.0f} s until the vehicle reports it)")
 
     # ------------------------------------------------------------------ receive side
-    def _receive(self, conn) -> None:
-        """Wait at most RECV_TIMEOUT_S for bytes, then parse every frame they hold.
+    def _receive(self, conn, timeout: float = RECV_TIMEOUT_S) -> None:
+        """Wait at most ``timeout`` (RECV_TIMEOUT_S) for bytes, then parse every frame they hold.
 
         UDP: up to RECV_BURST datagrams per call, so that a flood of junk does not make the
         vehicle's own frames wait one loop turn each behind it.
         """
         if not self._udp:
             try:
-                if not conn.select(RECV_TIMEOUT_S):
+                if not conn.select(timeout):
                     return
                 data = conn.recv(65535)
             except OSError as e:
@@ -889,7 +1046,7 @@ class MavlinkLink:
             return
         try:
             # straight from the socket: mavudp.recv would add the sender to its recipients
-            r, _, _ = select.select([conn.port, self._wake_r], [], [], RECV_TIMEOUT_S)
+            r, _, _ = select.select([conn.port, self._wake_r], [], [], timeout)
         except (OSError, ValueError) as e:
             self.last_error = f"recv: {e}"
             time.sleep(RECV_TIMEOUT_S)
@@ -1089,6 +1246,10 @@ class MavlinkLink:
         if not keep_timesync:
             self._timesync.reset()
         self._pending_ts.clear()          # answers in flight are on the old clock
+        n = self._held.clear()            # estimates held for the old clock: never sent
+        if n:
+            self._held_dropped += n
+            self._count("tx_old_clock", n)
         self._answered.clear()
         self._ts_fast_until = time.monotonic() + 2.0
         self._stream_last.clear()

@@ -187,3 +187,82 @@ def test_mavsdk_px4_rules_send_timesync_on_its_clock_and_stamp_arrival_before_co
         assert f["_assigned_us"] == f["_arrival_us"]               # not converged: arrival time
     finally:
         fake.stop()
+
+
+# ----------------------------------------------------------------------------- a constant-latency sender
+def _fly_sender(flavour: str, send_delay_ms: float, ev_delay_ms: float, seed: int = 3, n: int = 1500):
+    """Frames at 30 Hz through a pipeline of varying latency, TagNav's hold (link.mavlink.HoldQueue),
+    the wifi profile's down link (netem's channel: 30 +/- 8 ms, correlated jitter, 1 % loss) and
+    the autopilot's time rules, all on simulated time (us on the vehicle clock). Returns the
+    fusion time - capture time of every estimate that arrived (ms), and the pipeline's p95."""
+    import random
+
+    from link.fakevehicle.netem import _Channel, profile
+    from link.mavlink import HoldQueue
+
+    rng = np.random.default_rng(seed)
+    ch = _Channel(profile("wifi").mavlink_down, random.Random(seed))
+    rules = TimeRules(flavour, ev_delay_ms=ev_delay_ms)
+    hold = HoldQueue(int(send_delay_ms * 1000))
+    # decode + detection on a busy machine: 45 ms at least, a long tail (p50 ~ 60, p95 ~ 95 ms)
+    pipeline_us = (45_000 + rng.gamma(1.5, 12_000, n)).astype(int)
+    events = sorted((10_000_000 + k * 33_333 + int(pipeline_us[k]), k) for k in range(n))
+    sends = []                                # (send time, capture time)
+    for t_ready, k in events:
+        cap = 10_000_000 + k * 33_333
+        for c in hold.pop_due(t_ready):       # what fell due meanwhile leaves at its due time
+            sends.append((c + hold.delay_us, c))
+        if send_delay_ms == 0 or not hold.push(cap, cap, t_ready):
+            sends.append((t_ready, cap))
+    sends += [(c + hold.delay_us, c) for c in hold.pop_due(None)]
+    dt = []
+    for t_send, cap in sorted(sends):
+        due = ch.schedule(129, t_send / 1e6)  # a VISION_POSITION_ESTIMATE frame
+        if due is None:
+            continue
+        arrival = int(round(due * 1e6))
+        dt.append((rules.assign_us(cap, arrival) - cap) / 1000.0)   # usec = the capture time
+    return np.array(dt), float(np.percentile(pipeline_us, 95)) / 1000.0
+
+
+def test_hold_queue_releases_in_due_order_and_reports_late_items():
+    from link.mavlink import HOLD_EARLY_US, HoldQueue
+
+    q = HoldQueue(50_000)
+    assert q.push(1_000_000, "a", 1_010_000) and q.push(1_005_000, "b", 1_012_000)
+    assert not q.push(900_000, "late", 1_000_000) and q.late == 1 and list(q.late_us) == [50_000]
+    assert q.pop_due(1_049_000) == [] and q.wait_us(1_049_000) == pytest.approx(1_000 - HOLD_EARLY_US)
+    assert q.pop_due(1_050_000) == ["a"] and q.pop_due(1_060_000) == ["b"] and len(q) == 0
+    assert list(q.release_us) == [0, 5_000]
+    q.push(2_000_000, "c", 2_000_000)
+    assert q.pop_due(None) == ["c"]           # the clock is gone: everything leaves, to be judged
+    assert q.wait_us(0) == float("inf")
+
+
+def test_px4_arrival_stamping_sees_only_the_link_jitter_behind_a_hold():
+    """PX4 before convergence stamps arrival - EKF2_EV_DELAY. Sent as soon as ready, the
+    pipeline's varying latency is a time error; held to capture + D (D = the pipeline's p95)
+    with EKF2_EV_DELAY = D + the link's mean one-way time, what is left is the link's jitter."""
+    free, p95 = _fly_sender("px4", 0.0, 0.0)
+    ev_free = float(np.median(free))          # the best a constant EKF2_EV_DELAY can do unheld
+    free, _ = _fly_sender("px4", 0.0, ev_free)
+    d = 5.0 * np.ceil(p95 / 5.0)
+    held, _ = _fly_sender("px4", d, d + 30.0)
+    assert len(held) > 1400 and len(free) > 1400
+    # unheld: the pipeline's spread (gamma tail) stays in; held: 8 ms of link jitter, 95 % within 20 ms
+    assert np.percentile(np.abs(free), 95) > 25.0
+    assert np.percentile(np.abs(held), 95) <= 20.0 and abs(np.median(held)) <= 3.0
+    assert np.mean(np.abs(held) > 20.0) <= 0.06 < np.mean(np.abs(free) > 20.0)
+
+
+def test_ardupilot_behind_a_hold_places_every_estimate_at_its_capture():
+    """ArduPilot maps each estimate by the least lag of the last block: behind a hold every
+    estimate has the lag D + one-way, so VISO_DELAY_MS = D + the least one-way time puts all of
+    them at their capture time, even with D at the pipeline's median (the late ones too)."""
+    _, p95 = _fly_sender("ardupilot", 0.0, 0.0)
+    for d in (60.0, 5.0 * np.ceil(p95 / 5.0)):
+        dt0, _ = _fly_sender("ardupilot", d, 0.0)
+        lag = float(np.median(dt0[200:]))    # what the jitter correction settled on: D + least one-way
+        assert d <= lag <= d + 30.0
+        dt, _ = _fly_sender("ardupilot", d, lag)
+        assert np.all(np.abs(dt[200:]) <= 20.0), (d, np.abs(dt[200:]).max())

@@ -257,3 +257,77 @@ def test_vehicle_timesync_requests_are_answered_on_the_vehicle_clock():
     finally:
         veh.close()
         link.stop()
+
+
+# ----------------------------------------------------------------------------- constant-latency hold
+def _estimate(time_us: int):
+    from link.types import VisionEstimate
+    return VisionEstimate(time_us=int(time_us), position_ned=[1.0, 2.0, -1.5], rpy=[0.0, 0.0, 0.5],
+                          covariance=np.eye(6) * 1e-4, reset_counter=0)
+
+
+def test_held_estimates_leave_at_their_time_plus_the_delay_never_before():
+    """mavlink.send_delay_ms = 300: an estimate handed over 10 ms after its capture waits until
+    capture + 300 ms on the vehicle clock; one handed over after 400 ms leaves at once (late)."""
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, send_delay_ms=300.0)
+    link.start()
+    veh = RawVehicle(port, offset_us=100_000_000)
+    veh.heartbeat()
+    try:
+        assert wait_for(lambda: (veh.pump(0.05), link.timesync_converged)[1], 5.0), link.counters()
+        sent = {}
+        for k in range(5):
+            t = link.vehicle_time_us() - 10_000 - k             # distinct usec per estimate
+            sent[t] = "held"
+            link.send_vision(_estimate(t))
+        t_late = link.vehicle_time_us() - 400_000
+        sent[t_late] = "late"
+        link.send_vision(_estimate(t_late))
+        arrivals = {}
+
+        def collect():
+            for m in veh.pump(0.01, answer_timesync=True):
+                if m.get_type() == "VISION_POSITION_ESTIMATE":
+                    arrivals[m.usec] = veh.clock_us()
+            return len(arrivals) == len(sent)
+        assert wait_for(collect, 5.0), (arrivals, link.counters())
+        c = link.counters()
+        unc_us = c["timesync_uncertainty_us"] + 1000
+        for usec, kind in sent.items():
+            # measured on the vehicle's own clock, after the datagram was read: never before due
+            assert arrivals[usec] - usec >= (300_000 if kind == "held" else 400_000) - 300 - unc_us, (kind, c)
+        assert c["hold"] == dict(held=5, late=1, dropped_clock_reset=0)
+        assert c["tx_age_ms_min"] >= 300.0 - 0.3 and c["send_delay_ms"] == 300.0
+        assert c["queued_age_ms_p50"] < 300.0 - 0.3 <= c["tx_age_ms_p50"]
+        assert c["time_advice"]["viso_delay_ms"] >= 300.0 - 0.3    # the least lag ArduPilot will see
+    finally:
+        veh.close()
+        link.stop()
+
+
+def test_held_estimates_die_with_the_vehicle_clock():
+    """A reboot while estimates are held: they were stamped on the old clock and are never sent."""
+    link = MavlinkLink("udpin:127.0.0.1:0", request_rates={}, send_delay_ms=100.0)   # not started
+    for t in (5_000_000, 5_010_000):
+        link._hold(None, ("vision", _estimate(t), False, False, None, link.clock_epoch))
+    assert len(link._held) == 2
+    link._clock_reset("vehicle reboot: test")
+    c = link.counters()
+    assert len(link._held) == 0 and c["hold"]["dropped_clock_reset"] == 2 and c["tx_old_clock"] == 2
+
+
+def test_send_delay_validation_and_advice():
+    from link.mavlink import MavlinkError, send_time_advice
+    with pytest.raises(MavlinkError, match="send_delay_ms"):
+        MavlinkLink("udpin:127.0.0.1:0", send_delay_ms=-1.0)
+    # WiFi, held at 100 ms: PX4 stamps on arrival -> the hold + half the round trip
+    a = send_time_advice("PX4", 100.0, (99.8, 100.2, 104.0), 60.0, 44.0)
+    assert not a["px4_timesync_converges"] and a["ekf2_ev_delay_ms"] == pytest.approx(130.2)
+    assert "EKF2_EV_DELAY = 130" in a["note"]
+    # a wired link: PX4 converges, its sync_stamp gives the capture time
+    assert send_time_advice("PX4", 0.0, (20.0, 40.0, 60.0), 1.5, 1.0)["ekf2_ev_delay_ms"] == 0.0
+    # ArduPilot on a radio: the least lag is above what VISO_DELAY_MS can hold
+    a = send_time_advice("ArduPilot", 0.0, (120.0, 160.0, 200.0), 300.0, 280.0)
+    assert a["viso_delay_ms"] == 260.0 and a["viso_delay_over_limit"] and "above ArduPilot's 250 ms" in a["note"]
+    assert "no estimate" in send_time_advice("ArduPilot", 0.0, None, None, None)["note"]
