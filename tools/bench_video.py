@@ -6,10 +6,14 @@ The fake vehicle's streamer encodes textured frames at 30 fps; link.video decode
 "vehicle clock" is this host's monotonic clock, so latency = frame.arrival_time - capture.
 Tables:
 
-1. capture -> decoded frame available, MPEG-TS and RTP;
+1. capture -> decoded frame available, MPEG-TS and RTP (and RTP on ``udp://``, told from the
+   datagrams); RTSP from the fake camera's server (link/fakevehicle/rtsp.py) over UDP and TCP
+   interleaved, played by TagNav's client and, for comparison, by FFmpeg's RTSP demuxer with its
+   low-latency options (frames identified by a code in the image);
 2. the pinned stream under attack (random-SSRC flood, random datagrams, a second sender an
    hour ahead): frames delivered, frames at a wrong time (should be 0), datagrams dropped;
-3. unusable video (H.265, MJPEG, garbage, undecodable H.264): time until ``video_error``;
+3. unusable video (H.265, MJPEG, garbage, undecodable H.264, an RTSP server that refuses or
+   never answers): time until ``video_error``;
 4. ``timestamps = "mapped"`` with the camera's PTS 3600 s ahead: capture error against truth;
 5. bus images announcing 12000 x 12000: time to refuse one, memory growth over 100.
 """
@@ -24,6 +28,7 @@ import time
 
 import numpy as np
 
+from link.fakevehicle.rtsp import RTSPServer
 from link.fakevehicle.streamer import H264Streamer
 from link.video import ImageTooLarge, open_video, pack_image, unpack_image
 
@@ -49,8 +54,8 @@ def rtp(seq: int, ts: int, ssrc: int, payload: bytes, pt: int = 96) -> bytes:
     return bytes((0x80, 0x80 | pt)) + struct.pack("!HII", seq & 0xFFFF, ts & 0xFFFFFFFF, ssrc) + payload
 
 
-def run_latency(container: str, frames: int, w: int, h: int) -> dict:
-    scheme = "udp" if container == "mpegts" else "rtp"
+def run_latency(container: str, frames: int, w: int, h: int, scheme: str | None = None) -> dict:
+    scheme = scheme or ("udp" if container == "mpegts" else "rtp")
     lat = []
     with open_video(f"{scheme}://127.0.0.1:0") as src:
         with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", w, h, container=container) as st:
@@ -66,6 +71,111 @@ def run_latency(container: str, frames: int, w: int, h: int) -> dict:
     lat = np.array(lat)
     return dict(container=container, frames=frames, got=len(lat) + 1, p50=np.median(lat), p95=np.percentile(lat, 95),
                 max=lat.max(), kbps=kbps, counters=src.counters())
+
+
+CODE_BITS = 16
+
+
+def coded(i: int, w: int, h: int) -> np.ndarray:
+    """The scene with frame index i in 16 black/white 16x16 blocks along the top."""
+    img = scene(i, w, h)
+    for b in range(CODE_BITS):
+        img[:16, 16 * b:16 * b + 16] = 255 if i >> b & 1 else 0
+    return img
+
+
+def code_of(img: np.ndarray) -> int:
+    return sum(1 << b for b in range(CODE_BITS) if img[4:12, 16 * b + 4:16 * b + 12].mean() > 128)
+
+
+class CodedCamera:
+    """Coded frames at 30 fps into an RTSP server; ``capture[i]``: true capture time (monotonic µs)."""
+
+    def __init__(self, srv: RTSPServer, w: int, h: int, frames: int):
+        import threading
+
+        self.srv, self.w, self.h, self.frames = srv, w, h, frames
+        self.capture: dict[int, int] = {}
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        t_next = time.monotonic()
+        for i in range(self.frames):
+            if self.done.is_set():
+                break
+            t = now_us()
+            self.capture[i] = t
+            self.srv.send(coded(i, self.w, self.h), t)
+            t_next += 1 / 30
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        self.done.set()
+
+
+FFMPEG_LOW_LATENCY = {"fflags": "nobuffer", "flags": "low_delay", "max_delay": "0", "reorder_queue_size": "0",
+                      "timeout": "2000000", "probesize": "32768", "analyzeduration": "0"}
+
+
+def run_rtsp(client: str, transport: str, frames: int, w: int, h: int) -> dict:
+    """Latency capture -> decoded frame of an RTSP stream, TagNav's client or FFmpeg's demuxer."""
+    import av
+
+    lat, first = [], None
+    with RTSPServer(width=w, height=h) as srv:
+        cam = CodedCamera(srv, w, h, frames + 60)
+        t_open = time.monotonic()
+        if client == "tagnav":
+            with open_video(f"{srv.url}?transport={transport}", clock=LocalClock(), max_age_ms=1e9) as src:
+                while not cam.done.is_set() and len(lat) < frames:
+                    f = src.latest(0.2)
+                    if f is None:
+                        continue
+                    first = first if first is not None else f.arrival_time - t_open
+                    i = code_of(f.image)
+                    if i in cam.capture:
+                        lat.append(f.arrival_time * 1e3 - cam.capture[i] / 1e3)
+                counters = src.counters()
+        else:
+            c = av.open(srv.url, options=dict(FFMPEG_LOW_LATENCY, rtsp_transport=transport), timeout=3.0)
+            s = c.streams.video[0]
+            s.thread_type = "SLICE"
+            s.codec_context.thread_count = 1
+            for frame in c.decode(s):
+                t = time.monotonic()
+                first = first if first is not None else t - t_open
+                i = code_of(frame.to_ndarray(format="gray"))
+                if i in cam.capture:
+                    lat.append(t * 1e3 - cam.capture[i] / 1e3)
+                if len(lat) >= frames or cam.done.is_set():
+                    break
+            c.close()
+            counters = {}
+        cam.done.set()
+        cam.thread.join()
+    lat = np.array(lat[30:])  # past the start (FFmpeg probes the stream first)
+    return dict(name=f"rtsp {transport} ({client})", got=len(lat), first_s=first, p50=np.median(lat),
+                p95=np.percentile(lat, 95), max=lat.max(), counters=counters)
+
+
+def run_rtsp_dead(kind: str) -> dict:
+    srv = RTSPServer(answer=False) if kind == "RTSP never answers" else None
+    if srv is None:  # a port nobody listens on
+        probe = socket.socket()
+        probe.bind(("127.0.0.1", 0))
+        url = f"rtsp://127.0.0.1:{probe.getsockname()[1]}/video"
+        probe.close()
+    else:
+        url = srv.url
+    with open_video(url) as src:
+        t0 = time.monotonic()
+        while src.video_error is None and time.monotonic() - t0 < 10.0:
+            time.sleep(0.01)
+        dt = time.monotonic() - t0 if src.video_error else None
+        err = src.video_error or "(none)"
+    if srv is not None:
+        srv.close()
+    return dict(kind=kind, seconds=dt, error=err)
 
 
 def run_attack(name: str, container: str, frames: int, w: int, h: int) -> dict:
@@ -205,11 +315,22 @@ def main() -> None:
     w, h = map(int, a.size.split("x"))
     if not a.skip_latency:
         print(f"{'container':10} {'frames':>6} {'decoded':>7} {'p50 ms':>7} {'p95 ms':>7} {'max ms':>7} {'kbit/s':>7}  corrupt/late/dropped")
-        for c in ("mpegts", "rtp"):
-            r = run_latency(c, a.frames, w, h)
+        for c, scheme in (("mpegts", "udp"), ("rtp", "rtp"), ("rtp", "udp")):
+            r = run_latency(c, a.frames, w, h, scheme)
             k = r["counters"]
-            print(f"{c:10} {r['frames']:6d} {k['decoded']:7d} {r['p50']:7.1f} {r['p95']:7.1f} {r['max']:7.1f} {r['kbps']:7.0f}"
-                  f"  {k['corrupt']}/{k['late']}/{k['dropped']}")
+            name = c if scheme != "udp" or c == "mpegts" else f"{c} (udp://)"
+            print(f"{name:10} {r['frames']:6d} {k['decoded']:7d} {r['p50']:7.1f} {r['p95']:7.1f} {r['max']:7.1f} {r['kbps']:7.0f}"
+                  f"  {k['corrupt']}/{k['late']}/{k['dropped']}  transport {k['transport']}")
+        print()
+        print(f"{'RTSP (client)':20} {'frames':>6} {'first frame s':>13} {'p50 ms':>7} {'p95 ms':>7} {'max ms':>7}"
+              f"  corrupt/skipped")
+        for client in ("tagnav", "ffmpeg"):
+            for transport in ("udp", "tcp"):
+                r = run_rtsp(client, transport, a.frames, w, h)
+                k = r["counters"]
+                extra = f"  {k['corrupt']}/{k['skipped']}" if k else ""
+                print(f"{r['name']:20} {r['got']:6d} {r['first_s']:13.2f} {r['p50']:7.1f} {r['p95']:7.1f} {r['max']:7.1f}"
+                      f"{extra}")
         print()
     n = min(a.frames, 150)
     print(f"{'attack':24} {'container':9} {'frames':>6} {'delivered':>9} {'wrong time':>10} {'foreign':>8} {'future':>6} {'refused':>7}")
@@ -221,6 +342,10 @@ def main() -> None:
     print(f"{'unusable input':20} {'reported after s':>16}  video_error")
     for kind in ("H.265 in MPEG-TS", "MJPEG datagrams", "RTP JPEG (pt 26)", "garbage", "undecodable H.264"):
         r = run_unusable(kind, 320, 240)
+        s = "never" if r["seconds"] is None else f"{r['seconds']:.2f}"
+        print(f"{kind:20} {s:>16}  {r['error'][:110]}")
+    for kind in ("RTSP refused", "RTSP never answers"):
+        r = run_rtsp_dead(kind)
         s = "never" if r["seconds"] is None else f"{r['seconds']:.2f}"
         print(f"{kind:20} {s:>16}  {r['error'][:110]}")
     print()

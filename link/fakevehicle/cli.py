@@ -12,7 +12,8 @@ def configure(parser) -> None:
     parser.add_argument("--scenario", default="sls", help="sls, 3dc, sll or a scenario TOML file")
     parser.add_argument("--install", default=None, help="perturb the tags with this install level of the scenario (e.g. all-high)")
     parser.add_argument("--mavlink", default="udpout:127.0.0.1:14550", help="where the autopilot side sends (the service's udpin)")
-    parser.add_argument("--video", default="udp://127.0.0.1:5600", help="where the H.264 stream goes")
+    parser.add_argument("--video", default="udp://127.0.0.1:5600",
+                        help="where the H.264 stream goes; rtsp://HOST:PORT/PATH serves it over RTSP, as an IP camera")
     parser.add_argument("--camera-video", action="append", default=[], metavar="NAME=URL",
                         help="where the scenario's extra camera NAME streams (default: the --video port + its "
                              "port_offset); repeatable")
@@ -73,7 +74,16 @@ def run(args) -> int:
 
         bus = Bus(BusConfig(mode="client" if args.bus_connect else "peer", connect=args.bus_connect), args.vehicle_id)
     host_port = args.mavlink.split(":", 1)[1].rsplit(":", 1)
-    opts = VehicleOptions(mavlink_url=args.mavlink, video_url=args.video, install_level=args.install, seed=args.seed,
+    rtsp, video_url = None, args.video
+    if video_url.startswith("rtsp://"):  # the camera as an RTSP server (link/fakevehicle/rtsp.py)
+        from link.fakevehicle.rtsp import serve
+
+        try:
+            rtsp, video_url = serve(video_url)
+        except ValueError as exc:
+            print(f"tagnav: error: {exc}", file=sys.stderr)
+            return 2
+    opts = VehicleOptions(mavlink_url=args.mavlink, video_url=video_url, install_level=args.install, seed=args.seed,
                           flavour=args.flavour, duration=args.duration, vehicle_id=args.vehicle_id, bus=bus,
                           corrupt_target=(host_port[0], int(host_port[1])), time_rules=args.time_rules,
                           ev_delay_ms=args.ev_delay_ms, link=None if args.link == "none" else args.link,
@@ -92,6 +102,8 @@ def run(args) -> int:
     while not stop.is_set() and not fv.wait(timeout=0.2):
         pass
     fv.stop()
+    if rtsp is not None:
+        rtsp.close()
     if bus is not None:
         bus.close()
     summary = fv.summary()

@@ -365,3 +365,20 @@ class RTSPServer:
             with self._lock:
                 self._sessions.pop(sid, None)
         return reply(200, "OK")
+
+
+def serve(url: str) -> tuple[RTSPServer, str]:
+    """An RTSP server at ``rtsp://HOST[:PORT]/PATH`` re-serving the MPEG-TS sent to the returned
+    ``udp://`` URL (the fake vehicle's camera stream)."""
+    u = urlparse(url)
+    try:
+        port = u.port if u.port is not None else 554
+    except ValueError:
+        port = None
+    if u.scheme != "rtsp" or not u.hostname or port is None:
+        raise ValueError(f"fake vehicle video {url!r}: expected rtsp://HOST[:PORT]/PATH")
+    try:
+        srv = RTSPServer(u.hostname, port, u.path or "/video")
+    except OSError as exc:
+        raise ValueError(f"fake vehicle video {url!r}: cannot listen on {u.hostname}:{port}: {exc}") from None
+    return srv, f"udp://127.0.0.1:{srv.relay()}"

@@ -88,7 +88,7 @@ class Diagnosis:
             if self.rtp:
                 return f"RTP, not MPEG-TS: {n} (payload types {sorted(self.rtp_pts)}); use an rtp:// source"
             if self.jpeg:
-                return f"JPEG images (MJPEG), not H.264 in MPEG-TS: {n}"
+                return f"JPEG images (MJPEG), not H.264 in MPEG-TS{' or RTP' if self.auto else ''}: {n}"
             return f"unrecognised data, neither MPEG-TS nor RTP: {n}, first bytes {self.first_bytes.hex(' ')}"
         if self.rtp:
             pts = sorted(self.rtp_pts, key=lambda p: -self.rtp_pts[p])

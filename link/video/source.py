@@ -367,7 +367,7 @@ class VideoSource:
             if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S and diag.datagrams >= 8 and \
                     now - diag.last_arrival < 0.5:
                 msg = diag.describe(demux, decode_errors, self.last_error, skipped, fed)
-                if detected and not msg.startswith(("RTP", "MPEG-TS")):  # say what udp:// took it for
+                if detected and self.transport and not msg.startswith(("RTP", "MPEG-TS")):  # what udp:// found
                     msg = ("RTP (told from the datagrams; use an rtp:// source to take only RTP): "
                            if self.transport == "rtp" else
                            "MPEG-TS (told from the datagrams; use ?format=ts to take only MPEG-TS): ") + msg
