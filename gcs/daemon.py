@@ -71,7 +71,10 @@ def ports_in_use(cfg) -> str | None:
 def configure(parser) -> None:
     parser.add_argument("--config", default=None, help="config file (default: configs/default.toml)")
     parser.add_argument("--log-format", choices=["plain", "json"], default=None, help="override service.log_format")
-    parser.add_argument("--duration", type=float, default=None, help="stop by itself after this many seconds")
+    from gcs.cli import positive_float
+
+    parser.add_argument("--duration", type=positive_float, default=None,
+                        help="stop by itself after this many seconds (> 0)")
 
 
 def run(args, record_to=None) -> int:

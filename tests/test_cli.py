@@ -314,3 +314,9 @@ def test_a_copied_default_config_finds_the_shipped_camera_and_map(tmp_path, caps
     monkeypatch.chdir(tmp_path)
     out = in_process(capsys, "check-config", "site.toml")
     assert out.returncode == 0 and "map 3 tags (tag36h11)" in out.stdout, out.stderr
+
+
+def test_run_refuses_a_duration_that_is_not_above_zero(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.build_parser().parse_args(["run", "--duration", "-5"])
+    assert exc.value.code == 2 and "run: argument --duration: -5 must be a number above 0" in capsys.readouterr().err
