@@ -4,6 +4,8 @@ The server (link/fakevehicle/rtsp.py) stamps RTP with the capture time plus a ba
 as a camera does; the source maps it onto the "vehicle clock" (this host's monotonic clock)."""
 from __future__ import annotations
 
+import contextlib
+import socket
 import threading
 import time
 
@@ -108,6 +110,20 @@ def test_rtsp_dead_or_hung_server_is_reported_not_hung():
             assert wait_for(lambda: src.video_error is not None, timeout=8.0)
             err = src.video_error
     assert "no answer to OPTIONS within 1 s" in err, err
+    lst = socket.create_server(("127.0.0.1", 0))  # answers anything with a web page
+
+    def web() -> None:
+        with contextlib.suppress(OSError):
+            conn, _ = lst.accept()
+            conn.sendall(b"HTTP/1.1 200 OK\r\nContent-Length: x\r\n\r\n<html>")
+            time.sleep(3)
+
+    threading.Thread(target=web, daemon=True).start()
+    with open_video(f"rtsp://127.0.0.1:{lst.getsockname()[1]}/video", rtsp_timeout=1.0) as src:
+        assert wait_for(lambda: src.video_error is not None, timeout=8.0)
+        err = src.video_error
+    lst.close()
+    assert "OPTIONS: not an RTSP response: 'HTTP/1.1 200 OK'" in err, err
 
 
 @pytest.mark.parametrize("container,transport", [("rtp", "rtp"), ("mpegts", "mpegts")])
@@ -149,3 +165,13 @@ def test_rtsp_config_defaults_to_mapped_and_refuses_stream(tmp_path):
     p.write_text('[video]\nsource = "rtsp://127.0.0.1:8554/video"\ntimestamps = "stream"\n')
     with pytest.raises(ConfigError, match=r"c.toml: video.timestamps: .*'stream' cannot be used with RTSP"):
         load_config(p, check_files=False)
+
+
+def test_h264_frames_above_max_image_pixels_are_not_used():
+    with open_video("rtp://127.0.0.1:0", max_image_pixels=W * H - 1, max_age_ms=1e9) as src:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H, container="rtp", gop=10) as st, \
+                Camera(st.send, frames=30):
+            assert wait_for(lambda: src.counters()["oversize"] >= 5, timeout=10.0)
+        c = src.counters()
+    assert c["decoded"] == 0 and src.latest(0.0) is None
+    assert c["video_error"] == f"H.264 frames of {W}x{H} pixels, above max_image_pixels = {W * H - 1}: not used (oversize)"

@@ -21,6 +21,7 @@ from urllib.parse import parse_qs, urlencode, urlparse, urlunparse
 from link.video.rtp import parse_sdp_payload_type
 
 DEFAULT_PORT = 554
+MAX_HEADER = 64 << 10  # bytes of an RTSP response header
 TRANSPORTS = ("udp", "tcp")
 
 
@@ -156,6 +157,9 @@ class RTSPClient:
                 end = self._buf.find(b"\r\n\r\n")
                 if end >= 0 and not self._buf.startswith(b"$"):
                     break
+                if len(self._buf) > MAX_HEADER:
+                    raise RTSPError(f"RTSP {self.url}: {what}: {len(self._buf)} bytes without the end of an "
+                                    f"RTSP header")
                 self._fill(deadline)
             except socket.timeout:
                 raise RTSPError(f"RTSP {self.url}: no answer to {what} within {self.timeout:g} s") from None
@@ -168,15 +172,20 @@ class RTSPClient:
         for line in lines[1:]:
             k, _, v = line.partition(":")
             headers[k.strip().lower()] = v.strip()
-        n = int(headers.get("content-length", "0") or 0)
-        if n > 1 << 20:
-            raise RTSPError(f"RTSP {self.url}: {what}: a {n}-byte body, expected a session description")
+        n = self._length(headers.get("content-length", "0"), what)
         try:
             body = self._read_exact(n, deadline).decode("utf-8", "replace")
         except socket.timeout:
             raise RTSPError(f"RTSP {self.url}: {what}: the answer's body did not arrive within "
                             f"{self.timeout:g} s") from None
         return int(parts[1]), headers, body, packets
+
+    def _length(self, value: str, what: str) -> int:
+        """A Content-Length: a number of bytes up to 1 MiB (a session description is a few hundred)."""
+        value = value.strip() or "0"
+        if not value.isdigit() or int(value) > 1 << 20:
+            raise RTSPError(f"RTSP {self.url}: {what}: Content-Length {value[:20]!r}, expected 0 to 1048576 bytes")
+        return int(value)
 
     def _authorization(self, method: str, url: str) -> list[str]:
         if self._auth is None:
@@ -240,8 +249,11 @@ class RTSPClient:
         _, h, sdp = self.request("DESCRIBE", self.url, ["Accept: application/sdp"])
         try:
             self.payload_type = parse_sdp_payload_type(sdp, f"RTSP {self.url}: DESCRIBE")
-        except ValueError as exc:
-            raise RTSPError(str(exc)) from None
+        except (ValueError, IndexError) as exc:
+            raise RTSPError(f"RTSP {self.url}: DESCRIBE: {exc}" if isinstance(exc, IndexError) else str(exc)) from None
+        if not 0 <= self.payload_type <= 127:
+            raise RTSPError(f"RTSP {self.url}: DESCRIBE: H.264 on RTP payload type {self.payload_type}, "
+                            f"expected 0..127")
         self.sprop = sprop_annexb(_sdp_fmtp(sdp, self.payload_type).get("sprop-parameter-sets", ""))
         base = h.get("content-base") or h.get("content-location") or self.url
         self._aggregate, self._control = sdp_controls(sdp, base)
@@ -300,10 +312,14 @@ class RTSPClient:
             while self._buf and self._buf[:1] != b"$":  # a keep-alive answer: skip it
                 end = self._buf.find(b"\r\n\r\n")
                 if end < 0:
+                    if len(self._buf) > MAX_HEADER:
+                        raise RTSPError(f"RTSP {self.url}: {len(self._buf)} bytes that are neither RTP nor an "
+                                        f"RTSP answer")
                     self._fill(deadline)
                     continue
                 head = self._buf[:end].decode("latin-1").lower()
-                n = int(head.split("content-length:")[1].split("\r\n")[0]) if "content-length:" in head else 0
+                n = self._length(head.split("content-length:")[1].split("\r\n")[0] if "content-length:" in head
+                                 else "0", "a keep-alive answer")
                 self._read_exact(end + 4 + n, deadline)
             # take a packet only once it is whole: a timeout half-way leaves the buffer as it was
             while len(self._buf) < 4 or len(self._buf) < 4 + struct.unpack_from("!H", self._buf, 2)[0]:

@@ -407,9 +407,14 @@ class VideoSource:
                     self._access_unit(au, seq0, epoch)
                     continue
                 for frame in frames:
-                    self._count("decoded")
                     bad_since, decode_errors, skipped, fed = None, 0, 0, 0
                     diag.reset()
+                    if frame.width * frame.height > self.max_image_pixels:  # its SPS said so: not used
+                        self._count("oversize")
+                        self._set_video_error(f"H.264 frames of {frame.width}x{frame.height} pixels, above "
+                                              f"max_image_pixels = {self.max_image_pixels}: not used (oversize)")
+                        continue
+                    self._count("decoded")
                     if self.video_error is not None:
                         self._set_video_error(None)
                     raw = frame.pts if frame.pts is not None else au.pts
@@ -459,9 +464,9 @@ class VideoSource:
             client = RTSPClient(self.uri, timeout=self.rtsp_timeout, rcvbuf=self.rcvbuf)
             try:
                 client.open()
-            except RTSPError as exc:
+            except (RTSPError, ValueError, UnicodeError) as exc:  # whatever a camera answers, say what
                 self._count("open_errors")
-                self._set_video_error(str(exc))
+                self._set_video_error(str(exc) if isinstance(exc, RTSPError) else f"RTSP {self.uri}: {exc}")
                 if self.state == "streaming":
                     self.state = "stalled"
                 self._stop.wait(RTSP_RETRY_S)
@@ -474,9 +479,9 @@ class VideoSource:
                      client.payload_type)
             try:
                 self._run_udp(client)
-            except RTSPError as exc:
+            except (RTSPError, ValueError, UnicodeError) as exc:
                 self._count("open_errors")
-                self._set_video_error(str(exc))
+                self._set_video_error(str(exc) if isinstance(exc, RTSPError) else f"RTSP {self.uri}: {exc}")
                 if self.state == "streaming":
                     self.state = "stalled"
             finally:
