@@ -222,7 +222,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
             # per point, and its fixed cost per call dominates at these sizes)
             both = camera.undistort(np.concatenate([q.reshape(-1, 2), c.reshape(-1, 2)]))
             q, prev = both[:q[..., 0].size].reshape(q.shape), both[q[..., 0].size:].reshape(c.shape)
-            outside = ~np.isfinite(q).all(axis=-1)   # past the model's valid field: no weight
+            outside = ~np.all(np.isfinite(q), axis=-1)   # past the model's valid field: no weight
             w = np.where(outside, 0.0, w)
             q = np.where(outside[..., None], 0.0, q)
         # Weighted total-least-squares line per side: centroid + principal direction.
