@@ -23,11 +23,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tls-mutual", action="store_true", help="admit only sessions with a certificate of that CA")
     parser.add_argument("--users-file", default=None, metavar="FILE",
                         help="user:password lines: only these may connect (Zenoh usrpwd dictionary)")
+    parser.add_argument("--config", default=None, metavar="JSON5",
+                        help="a Zenoh router config file as the whole configuration (configs/zenoh-router.json5); "
+                             "the other session options must then be left out")
 
 
 def run(args: argparse.Namespace) -> int:
     from link.bus import BusConfig, BusError, router_session
 
+    if args.config:
+        return _serve_config_file(args)
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     extra = {"connect": {"endpoints": args.connect}} if args.connect else {}
     tls = None
@@ -43,6 +48,41 @@ def run(args: argparse.Namespace) -> int:
 
         return error(zenoh_message(exc), EXIT_USAGE if isinstance(exc, ValueError) else EXIT_START)
     print(f"router {session.zid()} listening on {', '.join(listen)}", flush=True)
+    return _watch(session, args)
+
+
+def _serve_config_file(args: argparse.Namespace) -> int:
+    """``--config``: the file is the router's whole Zenoh configuration (its mode must be router)."""
+    import json
+
+    import zenoh
+
+    from link.bus import BusConfig, BusError
+    from link.bus_cli import EXIT_START, EXIT_USAGE, error, zenoh_message
+
+    others = [f"--{n.replace('_', '-')}" for n in ("listen", "connect", "tls_root_ca", "tls_certificate",
+                                                  "tls_private_key", "users_file") if getattr(args, n)]
+    if others or args.tls_mutual:
+        return error(f"--config {args.config}: the file is the whole configuration; leave out "
+                     f"{', '.join(others or ['--tls-mutual'])}", EXIT_USAGE)
+    try:
+        zcfg = BusConfig(config_file=args.config).zenoh_config()
+        mode = json.loads(zcfg.get_json("mode"))
+    except (ValueError, zenoh.ZError) as exc:
+        return error(zenoh_message(exc), EXIT_USAGE)
+    if mode != "router":
+        return error(f"--config {args.config}: mode is {mode!r}; expected \"router\"", EXIT_USAGE)
+    try:
+        session = zenoh.open(zcfg)
+    except Exception as exc:
+        return error(zenoh_message(BusError(f"cannot open Zenoh router from {args.config}: {exc}")), EXIT_START)
+    listen = json.loads(zcfg.get_json("listen/endpoints"))
+    print(f"router {session.zid()} listening on {', '.join(map(str, listen))} ({args.config})", flush=True)
+    return _watch(session, args)
+
+
+def _watch(session, args: argparse.Namespace) -> int:
+    """Print each session that comes or goes until --duration passes (or Ctrl-C)."""
     known: set[str] = set()
     deadline = time.monotonic() + args.duration if args.duration > 0 else None
     try:
