@@ -95,7 +95,9 @@ def test_rtsp_frames_decoded_with_mapped_capture_time(transport):
         with open_video(f"{srv.url}?transport={transport}", clock=LocalClock(), max_age_ms=1e9) as src:
             got = take(src, 25)
             c = src.counters()
-    assert c["transport"] == f"rtsp/{transport}" and c["video_error"] is None and c["corrupt"] == 0
+    assert c["transport"] == f"rtsp/{transport}" and c["video_error"] is None
+    # UDP on a loaded machine may lose a datagram (the decoder resumes at the next key frame); TCP never
+    assert transport == "udp" or c["corrupt"] == 0
     assert_frames(got, cam, capture_bound_us=300_000)
 
 
