@@ -106,8 +106,9 @@ class _Det:
     corners: np.ndarray
 
 
-def _synthetic_flight(sc, duration: float, seed: int = 0):
-    """Per frame time: every camera's detections (ideal corners + 1 px noise); noisy twists."""
+def _synthetic_flight(sc, duration: float, seed: int = 0, delay_s: float = 0.0):
+    """Per frame time: every camera's detections (ideal corners + 1 px noise); noisy twists.
+    ``delay_s``: the second camera captures this long after the first (not synchronised)."""
     rng = np.random.default_rng(seed)
     ids = sc.tagmap.ids
     T_it = np.stack([sc.tagmap[i].T_it for i in ids])
@@ -115,8 +116,9 @@ def _synthetic_flight(sc, duration: float, seed: int = 0):
     t = np.arange(int(duration * sc.rate_hz) + 1) / sc.rate_hz
     T_vi = sc.trajectory.pose(t)
     dets = []
-    for cam, T_cv in [(sc.camera, sc.T_cv)] + [(c.camera, c.T_cv) for c in sc.extra_cameras]:
-        uv, vis = simulate_measurements(cam, T_cv, T_vi, T_it[None], sizes, sc.sigma_px, rng)
+    for k, (cam, T_cv) in enumerate([(sc.camera, sc.T_cv)] + [(c.camera, c.T_cv) for c in sc.extra_cameras]):
+        T_k = sc.trajectory.pose(t + delay_s) if k else T_vi
+        uv, vis = simulate_measurements(cam, T_cv, T_k, T_it[None], sizes, sc.sigma_px, rng)
         dets.append([[_Det(ids[j], uv[n, j]) for j in np.flatnonzero(vis[n])] for n in range(len(t))])
     tw = []
     for tt in np.arange(int(duration * sc.twist_rate_hz) + 1) / sc.twist_rate_hz:
@@ -126,7 +128,7 @@ def _synthetic_flight(sc, duration: float, seed: int = 0):
     return t, T_vi, dets, tw
 
 
-def _fly_core(sc, use, t, T_vi, dets, tw):
+def _fly_core(sc, use, t, T_vi, dets, tw, delay_s: float = 0.0):
     cams = [(sc.camera_name, sc.camera, sc.T_cv)] + [(c.name, c.camera, c.T_cv) for c in sc.extra_cameras]
     cfg = {k: o.default for k, o in SCHEMA["filter"].items()}
     first = cams[use[0]]
@@ -139,11 +141,15 @@ def _fly_core(sc, use, t, T_vi, dets, tw):
             core.add_twist(tw[i])
             i += 1
         for j, k in enumerate(use):
-            res = core.process_frame(None, t_us, seq=n, detections=dets[k][n], camera=j)
+            res = core.process_frame(None, t_us + int(round(delay_s * 1e6)) * (k > 0), seq=n,
+                                     detections=dets[k][n], camera=j)
             events += res.events
-        if res.estimate is not None:
-            p_true = -T_vi[n, :3, :3].T @ T_vi[n, :3, 3]
-            errors[n] = np.linalg.norm(np.asarray(res.pose["position_map"]) - p_true)
+            # scored after the frame time's last frame (synchronised), or at the first camera's
+            # frames, whose capture time is t
+            scored = j == len(use) - 1 if delay_s == 0 else k == 0
+            if scored and res.estimate is not None:
+                p_true = -T_vi[n, :3, :3].T @ T_vi[n, :3, 3]
+                errors[n] = np.linalg.norm(np.asarray(res.pose["position_map"]) - p_true)
         states.append(core.state)
     return core, errors, float(np.mean(np.array(states) == TRACKING)), events
 
@@ -174,6 +180,18 @@ def test_one_filter_fuses_both_cameras_better_than_either_alone():
     assert fwd.counters["tags_used"] > 100 and down.counters["tags_used"] > 100
     assert both.counters["inits"] == 1 and not any(f"-> {COASTING}" in e for e in events)
     assert fwd.counters["frames_late"] == down.counters["frames_late"] == 0
+
+
+def test_cameras_not_synchronised_are_fused_in_capture_order():
+    sc = load_scenario("two-cameras")
+    delay = 0.5 / sc.rate_hz                      # the downward camera half a frame after the forward one
+    flight = _synthetic_flight(sc, sc.duration, delay_s=delay)
+    both, e_both, track_both, events = _fly_core(sc, [0, 1], *flight, delay_s=delay)
+    fwd, down = both.channels
+    assert fwd.counters["frames_late"] == down.counters["frames_late"] == 0
+    assert fwd.counters["tags_used"] > 100 and down.counters["tags_used"] > 100
+    assert track_both >= 0.97 and both.counters["inits"] == 1
+    assert _rms(e_both) <= 0.02          # scored at the forward camera's frames (the truth is at t)
 
 
 def test_a_frame_older_than_the_last_fused_is_late_for_its_camera():
