@@ -76,6 +76,7 @@ ESTIMATE_FUTURE_US = 50_000    # an estimate stamped later than now + this is ne
 SEND_DELAY_MAX_MS = 1000.0     # longest configurable hold (mavlink.send_delay_ms)
 HOLD_EARLY_US = 300            # a held estimate leaves when its time is this close (timer granularity)
 LATENCY_WINDOW = 300           # estimates the latency percentiles in the status are taken over
+DOWN_WINDOW = 100              # TIMESYNC trips to the vehicle its least one-way time is taken over
 PX4_MAX_RTT_MS = 10.0          # PX4 uses only TIMESYNC round trips below this (Timesync.hpp MAX_RTT_SAMPLE)
 VISO_DELAY_MAX_MS = 250.0      # ArduPilot: VISO_DELAY_MS range, and EKF3's buffer never reaches further
 STATUSTEXT_LEN = 50
@@ -396,14 +397,15 @@ def send_time_advice(autopilot: str | None, send_delay_ms: float, sent_age_ms: t
     docs/setup-ardupilot.md).
 
     ``sent_age_ms``: (min, p50, p95) of capture -> on the wire, vehicle clock; the round
-    trips: TIMESYNC's median and best. One-way times are taken as half a round trip.
+    trips: TIMESYNC's median, and ``rtt_ms_best`` twice the least one-way time to the vehicle
+    (or the best round trip). One-way times are half of these.
 
     - PX4 converges its TIMESYNC only on round trips under 10 ms; then ``sync_stamp`` gives the
       time TagNav sent (the capture time) and ``EKF2_EV_DELAY`` is 0. Otherwise every estimate
       is stamped on arrival: ``EKF2_EV_DELAY`` = the typical capture-to-arrival time, median
       age on the wire + half the median round trip (with a hold, the age is the hold).
     - ArduPilot maps each estimate by the least (arrival - usec) of the last 100: ``VISO_DELAY_MS``
-      = the least age on the wire + half the best round trip; above 250 ms it cannot be set.
+      = the least age on the wire + the least one-way time; above 250 ms it cannot be set.
     """
     out: dict = dict(send_delay_ms=send_delay_ms)
     if sent_age_ms is None or rtt_ms_p50 is None:
@@ -548,6 +550,7 @@ class MavlinkLink:
         self._said: set[str] = set()           # warnings logged once
         self._tx_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # estimate age when it left, vehicle clock
         self._queued_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # ... when handed to the link
+        self._down_ns: deque[float] = deque(maxlen=DOWN_WINDOW)   # one-way times to the vehicle
         self._held = HoldQueue(self.send_delay_us)   # estimates waiting for capture + send_delay
         self._held_dropped = 0                        # ... dropped by a vehicle clock reset
         self.protocol_warning: str | None = None
@@ -677,9 +680,11 @@ class MavlinkLink:
         queued = np.asarray(list(self._queued_age_us), dtype=float) / 1e3   # capture -> handed to the link
         late = np.asarray(list(self._held.late_us), dtype=float) / 1e3
         release = np.asarray(list(self._held.release_us), dtype=float) / 1e3
-        best_rtt = None if ts.uncertainty_ns is None else 2.0 * ts.uncertainty_ns / 1e6
+        down = np.asarray(list(self._down_ns), dtype=float) / 1e6
+        down_min = None if down.size < 10 else max(0.0, float(np.min(down)))
         advice = send_time_advice(self.autopilot, self.send_delay_us / 1e3,
-                                  None if age_p50 is None else (age_min, age_p50, age_p95), p50, best_rtt)
+                                  None if age_p50 is None else (age_min, age_p50, age_p95), p50,
+                                  None if down_min is None else 2.0 * down_min)
         if advice.get("viso_delay_over_limit") and self.autopilot == "ArduPilot" and ages.size >= 100:
             self._once("viso_limit", advice["note"])
         d.update(connected=self.connected, target_system=self.target_system,
@@ -693,6 +698,7 @@ class MavlinkLink:
                  timesync_uncertainty_us=self.timesync_uncertainty_us,
                  timesync_converged=ts.converged, timesync_drift_ppm=round(ts.drift_ppm, 3),
                  rtt_ms_p50=p50, rtt_ms_p95=p95,
+                 one_way_ms_min=None if down_min is None else round(down_min, 3),
                  tx_age_ms_p50=age_p50, tx_age_ms_p95=age_p95, tx_age_ms_min=age_min,
                  # capture -> handed to the link, before any hold: what mavlink.send_delay_ms must cover
                  queued_age_ms_p50=None if not queued.size else round(float(np.percentile(queued, 50)), 3),
@@ -1233,6 +1239,13 @@ class MavlinkLink:
         elif r == "reset":
             self._clock_reset("vehicle clock jumped: TIMESYNC off by more than its round trip "
                               f"in {TIMESYNC_JUMP_SAMPLES} samples; timesync offset reset", keep_timesync=True)
+        else:
+            # our request's trip to the vehicle: tc1 is its arrival on the vehicle clock, so
+            # down = rtt / 2 + (theta - offset); the least of these is what ArduPilot's least-lag
+            # mapping sees on top of an estimate's age (a half round trip overstates it)
+            off = self._timesync.offset_at((ts1 + now) // 2)
+            if off is not None:
+                self._down_ns.append(rtt / 2.0 + (theta - off))
 
     def to_vehicle_ns(self, local_monotonic_ns: int) -> float | None:
         off = self._timesync.offset_at(local_monotonic_ns)
