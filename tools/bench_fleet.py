@@ -11,7 +11,8 @@ as the unit sets it), connected as a Zenoh client to one router (``tagnav router
 subscriber in client mode reads every vehicle's pose on ``tagnav/v1/*/pose``.
 
 Per vehicle it prints the service process's CPU (CPU time / wall time over the steady part of
-the flight, after the first 5 s), the position RMSE and the estimate rate as the vehicle's
+the flight, after the first 5 s), the vehicle process's CPU (the replay and its fake autopilot:
+load on the same cores, not counted per vehicle), the position RMSE and the estimate rate as the vehicle's
 autopilot saw them, the end-to-end latency capture -> autopilot (p50/p95, vehicle clock) and
 capture -> fleet subscriber (p95, through the router), and the poses the subscriber got; the
 last line is ``fleet: N vehicles, X % CPU per vehicle, worst RMSE Y m, worst p95 Z ms`` (the
@@ -221,6 +222,18 @@ def load_average() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
 
+def _not_sent(log_file: Path) -> str:
+    """Estimates the service did not send as too old (its final status, logged at exit)."""
+    for line in reversed(log_file.read_text(errors="replace").splitlines()):
+        if "final status" in line:
+            try:
+                status = json.loads(line.split("final status: ", 1)[1])
+            except ValueError:
+                break
+            return str(status.get("estimates_not_sent", {}).get("too_old", "?"))
+    return "?"
+
+
 # ------------------------------------------------------------------ the bench
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -318,9 +331,11 @@ def main(argv=None) -> int:
         while any(p.poll() is None for p in vehicles.values()):
             now = time.monotonic()
             if cpu0 is None and now >= t_first + SETTLE_S:
-                cpu0 = (now, {v: cpu_seconds(p.pid) for v, p in services.items()})
+                cpu0 = (now, {v: cpu_seconds(p.pid) for v, p in services.items()},
+                        {v: cpu_seconds(p.pid) for v, p in vehicles.items()})
             if cpu0 is not None and now <= t_first + args.duration - 1.0:
-                cpu1 = (now, {v: cpu_seconds(p.pid) for v, p in services.items()})
+                cpu1 = (now, {v: cpu_seconds(p.pid) for v, p in services.items()},
+                        {v: cpu_seconds(p.pid) for v, p in vehicles.items()})
             if now > end:
                 raise RuntimeError(f"vehicles did not finish; logs in {work}")
             time.sleep(0.25)
@@ -353,6 +368,8 @@ def main(argv=None) -> int:
         boot = s["clock"]["boot_monotonic_s"]
         bus_lat = [(t_arr - boot - tu * 1e-6) * 1e3 for (t_arr, tu, sent) in heard[vid] if sent]
         rows.append(dict(vid=vid, cpu=100 * (cpu1[1][vid] - cpu0[1][vid]) / (cpu1[0] - cpu0[0]),
+                         vcpu=100 * (cpu1[2][vid] - cpu0[2][vid]) / (cpu1[0] - cpu0[0]),
+                         not_sent=_not_sent(work / f"service-{vid}.log"),
                          rmse=s.get("position_rmse_m", float("nan")), rate=s.get("rate_hz", 0.0),
                          est=s.get("estimates", 0), frames=s["frames_sent"],
                          p50=s.get("latency_ms_p50", float("nan")), p95=s.get("latency_ms_p95", float("nan")),
@@ -362,10 +379,11 @@ def main(argv=None) -> int:
           f"process each, router + fleet subscriber; CPU over {window:.0f} s; load average {load_before} before, "
           f"{load_after} after ({os.cpu_count()} cores)\n")
     print(f"{'vehicle':>8} {'sysid':>5} {'CPU %':>6} {'frames':>6} {'estim.':>6} {'est/s':>6} {'RMSE m':>7} "
-          f"{'e2e ms p50/p95':>14} {'bus poses':>9} {'bus p95 ms':>10}")
+          f"{'e2e ms p50/p95':>14} {'bus poses':>9} {'bus p95 ms':>10} {'too old':>7} {'vehicle CPU %':>13}")
     for k, r in enumerate(rows):
         print(f"{r['vid']:>8} {k + 2:5d} {r['cpu']:6.1f} {r['frames']:6d} {r['est']:6d} {r['rate']:6.1f} "
-              f"{r['rmse']:7.4f} {r['p50']:6.1f}/{r['p95']:<7.1f} {r['bus_n']:9d} {r['bus95']:10.1f}")
+              f"{r['rmse']:7.4f} {r['p50']:6.1f}/{r['p95']:<7.1f} {r['bus_n']:9d} {r['bus95']:10.1f} "
+              f"{r['not_sent']:>7} {r['vcpu']:13.1f}")
     print(f"\nrouter CPU: {100 * router_cpu / max(1e-9, time.monotonic() - t_start):.1f} % over the run")
     cpu = float(np.mean([r["cpu"] for r in rows]))
     worst_rmse = max(r["rmse"] for r in rows)

@@ -6,7 +6,8 @@ Per resolution, one SLS flight at 30 fps: per-frame processing time in the servi
 (frame taken -> estimate sent: detect, predict, update, send; and decoded frame available
 -> sent), end-to-end latency (capture at the fake vehicle -> estimate received by its
 autopilot side, on the vehicle clock), the estimate rate, and the service process's memory
-(RSS) at the start and end of the steady part of the flight. Use ``--duration 600`` for
+(RSS) at the start and end of the steady part of the flight, and the service's CPU (its
+process's CPU time / wall time; the fake vehicle runs in a process of its own). Use ``--duration 600`` for
 the 10-minute soak. Targets on a 2-core machine: processing <= 8 ms median, end to end
 <= 50 ms median, sustained 30 fps, no memory growth. ``--trace-memory`` also traces Python's
 own allocations (tracemalloc, which slows the service down: timings are then not
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -77,12 +79,14 @@ def main(argv=None) -> int:
     for res_s in args.resolutions.split(","):
         w, h = (int(x) for x in res_s.lower().split("x"))
         mem = []
+        cpu = []
         elapsed = [0.0]
         snaps = {}
 
         def monitor(_svc):
             elapsed[0] += 0.5
             mem.append((elapsed[0], _rss_mb()))
+            cpu.append((elapsed[0], time.monotonic(), time.process_time()))
             if args.trace_memory:
                 for mark in (0.25 * args.duration, 0.95 * args.duration):
                     if mark not in snaps and elapsed[0] >= mark:
@@ -101,6 +105,9 @@ def main(argv=None) -> int:
             for st in b.filter_traces(own).compare_to(a.filter_traces(own), "lineno")[:5]:
                 print(f"  {st.size_diff / 1e3:+8.0f} kB  {st.traceback[0]}")
         steady = [m for (tt, m) in mem if tt >= min(10.0, args.duration / 3)]
+        # the service's CPU (this process: the fake vehicle is another) over the flight after 5 s
+        busy = [(w, c) for (tt, w, c) in cpu if min(5.0, args.duration / 4) <= tt <= args.duration - 0.5]
+        cpu_pct = 100 * (busy[-1][1] - busy[0][1]) / (busy[-1][0] - busy[0][0]) if len(busy) > 1 else float("nan")
         rows.append(dict(
             res=f"{w}x{h}", frames=v["frames_sent"], est=v.get("estimates", 0), rate=v.get("rate_hz", 0.0),
             proc50=np.median(t["proc_ms"]), proc95=np.percentile(t["proc_ms"], 95),
@@ -110,16 +117,19 @@ def main(argv=None) -> int:
             mem_half=steady[len(steady) // 2] if steady else float("nan"),
             slope=(steady[-1] - steady[len(steady) // 2]) / max(1e-9, (len(steady) - 1 - len(steady) // 2) * 0.5 / 60)
             if len(steady) > 4 else float("nan"),
-            rmse=v.get("position_rmse_m")))
+            rmse=v.get("position_rmse_m"), cpu=cpu_pct))
     print(f"\nservice benchmark, SLS, {args.duration:.0f} s per resolution, filter {args.mode}\n")
     hdr = (f"{'resolution':>10} {'frames':>6} {'estim.':>6} {'rate Hz':>7} {'detect ms':>9} {'proc ms p50/p95':>15} "
-           f"{'decoded->sent':>13} {'e2e ms p50/p95':>14} {'RSS MB start/mid/end':>20} {'MB/min 2nd half':>15} {'RMSE m':>7}")
+           f"{'decoded->sent':>13} {'e2e ms p50/p95':>14} {'RSS MB start/mid/end':>20} {'MB/min 2nd half':>15} {'RMSE m':>7} "
+           f"{'CPU %':>6}")
     print(hdr)
     for r in rows:
         print(f"{r['res']:>10} {r['frames']:6d} {r['est']:6d} {r['rate']:7.1f} {r['det50']:9.2f} "
               f"{r['proc50']:7.2f}/{r['proc95']:<7.2f} {r['pipe50']:13.2f} {r['e2e50']:6.1f}/{r['e2e95']:<7.1f} "
-              f"{r['mem0']:7.0f}/{r['mem_half']:.0f}/{r['mem1']:<7.0f} {r['slope']:15.2f} {r['rmse']:7.4f}")
-    print("\ntargets: proc <= 8 ms median, e2e <= 50 ms median, 30 fps sustained, RSS flat")
+              f"{r['mem0']:7.0f}/{r['mem_half']:.0f}/{r['mem1']:<7.0f} {r['slope']:15.2f} {r['rmse']:7.4f} {r['cpu']:6.1f}")
+    print(f"\nCPU: the service's process CPU time / wall time after the first 5 s (100 % = one core); "
+          f"load average {' '.join(Path('/proc/loadavg').read_text().split()[:3])}")
+    print("targets: proc <= 8 ms median, e2e <= 50 ms median, 30 fps sustained, RSS flat")
     return 0
 
 
