@@ -311,8 +311,11 @@ class VideoSource:
         decode_errors, skipped, fed = 0, 0, 0
         foreign_logged = refused_logged = False
         while not self._stop.is_set():
-            # a frame of unknown length ends when the sender goes quiet: wait only briefly then
-            wait = 0.004 if demux.pending_unbounded() else 0.05
+            # an MPEG-TS frame of unknown length ends when the sender goes quiet: wait only briefly then. An
+            # RTP frame ends at its marker bit (or the next timestamp): a pause within it is no end, a paced
+            # sender's or a loaded camera's, and without its last packet it would be incomplete anyway
+            unbounded = self.transport == "mpegts" and demux.pending_unbounded()
+            wait = 0.004 if unbounded else 0.05
             now = time.monotonic()
             try:
                 if rtsp is not None:
@@ -321,7 +324,7 @@ class VideoSource:
                     sock.settimeout(wait)
                     data, addr = sock.recvfrom(65536)
             except socket.timeout:
-                units = demux.flush() if demux.pending_unbounded() else []
+                units = demux.flush() if unbounded else []
                 self._check_stall()
             except OSError:
                 if self._stop.is_set():
