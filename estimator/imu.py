@@ -138,7 +138,7 @@ class ImuSamples:
     def __len__(self) -> int:
         return self.t.size
 
-    def at(self, t) -> np.ndarray:
+    def at(self, t) -> tuple[np.ndarray, np.ndarray]:
         """(acc, gyro) linearly interpolated at times t (B,), held beyond the run: (B, 3) each."""
         t = np.asarray(t, dtype=float)
         N = self.t.size
@@ -148,7 +148,7 @@ class ImuSamples:
         else:
             i, j = k - 1, k
             lam = np.clip((t - self.t[i]) / (self.t[j] - self.t[i]), 0.0, 1.0)
-        return tuple(_pick(x, i, j, lam) for x in (self.acc, self.gyro))
+        return _pick(self.acc, i, j, lam), _pick(self.gyro, i, j, lam)
 
     def intervals(self, t0: np.ndarray, t1: np.ndarray):
         """The input over [t0_b, t1_b] for each filter b, one piece per interval between

@@ -5,7 +5,9 @@ A tag's true pose is ``T_it = exp(eps^) T_bar_it`` with ``eps ~ N(0, Sigma_tau)`
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NoReturn
 
 import numpy as np
 
@@ -127,7 +129,7 @@ class TagMapError(ValueError):
     """A tag map that cannot be used; the message names the file, the key or line, and the tag id."""
 
 
-def _fail(source: str, where: str, msg: str):
+def _fail(source: str, where: str, msg: str) -> NoReturn:
     raise TagMapError(f"{source}: {where}: {msg}")
 
 
@@ -722,7 +724,7 @@ def parse_apriltag_bundle_yaml(text: str, source: str = "<string>", family: str 
     return parse_tagmap_yaml(text, source, family, bundle, Sigma_tau)
 
 
-_PARSERS = {".toml": parse_tagmap_toml, ".txt": parse_marker_map, ".map": parse_marker_map,
+_PARSERS: dict[str, Callable[..., TagMap]] = {".toml": parse_tagmap_toml, ".txt": parse_marker_map, ".map": parse_marker_map,
             ".yaml": parse_tagmap_yaml, ".yml": parse_tagmap_yaml}
 
 
