@@ -180,7 +180,9 @@ def h264_round_trip(frames, fps: float, kbit: float) -> tuple[list, float]:
     return out, nbytes * 8 / (len(frames) / fps) / 1e3
 
 
-def score(det, frames, truths) -> dict:
+def score(det, frames, truths, scene_ids) -> dict:
+    """Recall over the tags wholly in the image; wrong = ids not in the scene at all (a tag
+    cut by the image border may be found, and counts neither way)."""
     found = total = wrong = 0
     sq = []
     for img, truth in zip(frames, truths):
@@ -189,7 +191,7 @@ def score(det, frames, truths) -> dict:
             if d.tag_id in truth:
                 found += 1
                 sq.extend(np.sum((d.corners - truth[d.tag_id]) ** 2, axis=1))
-            else:
+            elif d.tag_id not in scene_ids:
                 wrong += 1
     return dict(recall=found / max(total, 1), wrong=wrong,
                 rms=float(np.sqrt(np.mean(sq))) if sq else float("nan"),
@@ -225,7 +227,7 @@ def bench_realism(n_frames: int = 90, threads: int = 1, fps: float = 30.0, bitra
                     videos.append((f"h264 {kbit // 1000}M", measured, dec))
             for video, measured, frames in videos:
                 for bname, det in backends.items():
-                    r = score(det, frames, truths)
+                    r = score(det, frames, truths, {t.tag_id for t in rend.tags})
                     rows.append(dict(frame=f"{w}x{h}", effect=effect, video=video, kbit_s=measured, backend=bname, **r))
                     kb = f"{measured:7.0f}" if measured is not None else f"{'-':>7}"
                     print(f"{w}x{h:<5} {effect:>14} {video:>8} {kb} {bname:>10} {100 * r['recall']:>6.1f}% "
