@@ -294,9 +294,11 @@ def read_records(path, warn=None):
 
 
 def configure(parser) -> None:
+    from gcs.cli import positive_float
+
     parser.add_argument("--config", default=None, help="service config (default: configs/default.toml)")
     parser.add_argument("--out", required=True, help="recording file to write (.mcap or .tnrec)")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    parser.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
 
 
 def run(args) -> int:

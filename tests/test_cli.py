@@ -160,6 +160,13 @@ def test_demo_refuses_a_duration_that_is_not_above_zero(duration):
     assert "usage: tagnav demo" in out.stderr
 
 
+@pytest.mark.parametrize("cmd", [("run",), ("record", "--out", "never.mcap")])
+def test_run_and_record_refuse_a_duration_that_is_not_above_zero(cmd, tmp_path):
+    out = tagnav(*cmd, "--duration", "-3", cwd=tmp_path)
+    assert_one_error(out, 2, f"{cmd[0]}: argument --duration", "-3")
+    assert not (tmp_path / "never.mcap").exists()
+
+
 def test_usage_errors_carry_the_prefix_and_the_command():
     assert_one_error(tagnav("tags", "--out", "x.pdf"), 2, "tags: ", "--map")
     assert_one_error(tagnav("montecarlo", "--out", "x", "--filters", "nope"), 2, "--filters", "nope")
