@@ -185,7 +185,7 @@ def test_one_filter_fuses_both_cameras_better_than_either_alone():
 def test_cameras_not_synchronised_are_fused_in_capture_order():
     sc = load_scenario("two-cameras")
     delay = 0.5 / sc.rate_hz                      # the downward camera half a frame after the forward one
-    flight = _synthetic_flight(sc, sc.duration, delay_s=delay)
+    flight = _synthetic_flight(sc, 10.0, delay_s=delay)          # the leg out: wall, both, floor tags
     both, e_both, track_both, events = _fly_core(sc, [0, 1], *flight, delay_s=delay)
     fwd, down = both.channels
     assert fwd.counters["frames_late"] == down.counters["frames_late"] == 0
@@ -196,7 +196,7 @@ def test_cameras_not_synchronised_are_fused_in_capture_order():
 
 def test_a_frame_older_than_the_last_fused_is_late_for_its_camera():
     sc = load_scenario("two-cameras")
-    t, T_vi, dets, tw = _synthetic_flight(sc, 8.0)
+    t, T_vi, dets, tw = _synthetic_flight(sc, 3.0)
     core, *_ = _fly_core(sc, [0, 1], t, T_vi, dets, tw)
     n = len(t) - 1
     t_us = int(round(t[n] * 1e6))
@@ -227,3 +227,39 @@ def test_two_h264_streams_one_estimate_stream():
     assert v["frames_sent_by_camera"]["down"] > 0
     assert v["estimates"] > 0 and v["position_rmse_m"] <= 0.05
     assert v["reset_counter_max"] == 0
+
+
+# --------------------------------------------------------------------------- scenario
+@pytest.mark.parametrize("extra, key, what", [
+    ('[[cameras]]\nname = "forward"\n', "cameras[0].name", "not used by another camera"),
+    ('[[cameras]]\nname = "down"\nport_offset = 0\n', "cameras[0].port_offset", "expected 1..100"),
+    ('[[cameras]]\nname = "a"\n[[cameras]]\nname = "b"\nport_offset = 1\n', "cameras[1].port_offset",
+     "another camera's"),
+    ('[[cameras]]\nname = "down"\npositon = [0, 0, 0]\n', "cameras[0].positon", "unknown key"),
+    ('[[cameras]]\nname = "down"\ncamera = "no-such.yaml"\n', "cameras[0].camera", "file not found"),
+])
+def test_scenario_extra_camera_errors_name_the_key(tmp_path, extra, key, what):
+    from link.fakevehicle.scenario import SCENARIO_DIR, ScenarioError, parse_scenario
+
+    text = (SCENARIO_DIR / "two-cameras.toml").read_text()
+    head, _, tail = text.partition("[[cameras]]")
+    tail = tail.split("\n[noise]", 1)[1]
+    with pytest.raises(ScenarioError) as exc:
+        parse_scenario(head + extra + "\n[noise]" + tail, SCENARIO_DIR / "two-cameras.toml")
+    assert f"'{key}'" in str(exc.value) and what in str(exc.value), str(exc.value)
+
+
+def test_fake_vehicle_extra_camera_streams():
+    from link.fakevehicle.vehicle import FakeVehicle, VehicleOptions, extra_video_url
+
+    sc = load_scenario("two-cameras")
+    assert extra_video_url(sc, VehicleOptions(video_url="udp://127.0.0.1:5700"), 0) == "udp://127.0.0.1:5701"
+    assert extra_video_url(sc, VehicleOptions(camera_videos={"down": "udp://127.0.0.1:6000"}), 0) == \
+        "udp://127.0.0.1:6000"
+    with pytest.raises(ValueError, match="no extra camera 'side'"):
+        FakeVehicle(sc, VehicleOptions(camera_videos={"side": "udp://127.0.0.1:6000"}))
+    # the service's entries: the nominal mounts, the first on the video port, the other on its offset
+    fwd, down = sc.service_cameras(5700)
+    assert (fwd["name"], fwd["video"]["source"]) == ("forward", "udp://127.0.0.1:5700")
+    assert (down["name"], down["video"]["source"]) == ("down", "udp://127.0.0.1:5701")
+    np.testing.assert_allclose(down["mount"]["rpy_deg"], [0.0, -90.0, 0.0], atol=1e-9)

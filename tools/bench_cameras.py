@@ -10,13 +10,22 @@ estimates the service would send (against the truth at their capture time), the 
 error, the share of the flight's frame times tracking (a tag accepted in the latest frame
 of some camera) and with an estimate sent, and the initialisations.
 
-    python tools/bench_cameras.py [--scenario two-cameras] [--duration S] [--seed N]
+``--live`` flies the real loop instead, three times (``gcs.demo.fly``: the fake vehicle's
+H.264 streams and MAVLink against the service): the scenario with all its cameras, then
+rewritten with only its first camera, then only its second. Printed: the position RMSE the
+autopilot side measured, the share of the flight the service was tracking (its state
+changes on the flight's time axis) and the estimates received.
+
+    python tools/bench_cameras.py [--scenario two-cameras] [--duration S] [--seed N] [--live]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -106,16 +115,94 @@ def run_core(sc, use: list[int], times, dets, tws, cfg: dict) -> dict:
                 tags_used={ch.name: ch.counters["tags_used"] for ch in core.channels})
 
 
+def _toml(d: dict, prefix: str = "") -> list[str]:
+    """TOML lines of a scenario table (strings, numbers, lists, tables, arrays of tables)."""
+    lines, tables, arrays = [], [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            arrays.append((k, v))
+        else:
+            lines.append(f"{k} = {json.dumps(v)}")
+    for k, v in tables:
+        lines += ["", f"[{prefix}{k}]"] + _toml(v, f"{prefix}{k}.")
+    for k, v in arrays:
+        for e in v:
+            lines += ["", f"[[{prefix}{k}]]"] + _toml(e, f"{prefix}{k}.")
+    return lines
+
+
+def one_camera_scenarios(path: Path, out: Path) -> list[tuple[str, Path]]:
+    """The scenario file with all its cameras, and rewritten with each camera alone (files in ``out``)."""
+    data = tomllib.loads(path.read_text())
+    base = path.parent
+    for key in ("map", "camera"):
+        data[key] = str((base / data[key]).resolve())
+    extra = data.pop("cameras", [])
+    runs = []
+    for k, cam in enumerate([None] + extra):
+        d = json.loads(json.dumps(data))
+        if cam is not None:   # the extra camera becomes the only one
+            d["camera_name"] = cam["name"]
+            if "camera" in cam:
+                d["camera"] = str((base / cam["camera"]).resolve())
+            d["mount"] = {m: cam[m] for m in ("position", "rpy_deg", "error_xyz", "error_rpy_deg") if m in cam}
+        f = out / f"{path.stem}-{k}.toml"
+        f.write_text("\n".join(_toml(d)) + "\n")
+        runs.append((d.get("camera_name", "camera"), f))
+    both = out / f"{path.stem}-all.toml"
+    both.write_text("\n".join(_toml(dict(data, cameras=extra))) + "\n")
+    return [(" + ".join(n for n, _ in runs), both)] + runs
+
+
+def tracking_share(states: list, duration: float) -> float:
+    """Share of [0, duration] the service was tracking, from its state changes (flight time, "a -> b: why")."""
+    state, t_prev, total = "waiting_for_link", 0.0, 0.0
+    for t, ev in sorted(states):
+        t = min(max(float(t), 0.0), duration)
+        total += (t - t_prev) * (state == TRACKING)
+        state, t_prev = ev.split(" -> ", 1)[1].split(":", 1)[0], t
+    return (total + (duration - t_prev) * (state == TRACKING)) / duration
+
+
+def live(args, sc) -> int:
+    from gcs.demo import fly
+    from link.fakevehicle.scenario import scenario_path
+
+    duration = float(args.duration or sc.duration)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="bench-cameras-") as tmp:
+        for name, f in one_camera_scenarios(scenario_path(args.scenario).resolve(), Path(tmp)):
+            print(f"  flying {name} ({duration:g} s) ...", flush=True)
+            res = fly(str(f), duration=duration, seed=args.seed, log=lambda *_: None)
+            v, st = res["vehicle"], res["service"]
+            rows.append((name, v.get("position_rmse_m"), tracking_share(res.get("states") or [], duration),
+                         v.get("estimates", 0), v.get("first_estimate_t"),
+                         sum(c["core"]["frames_late"] for c in st.get("cameras") or [])))
+    print()
+    print("| cameras (live) | position RMSE (autopilot side) | time tracking | estimates received | first estimate "
+          "| frames late |")
+    print("|---|---|---|---|---|---|")
+    for name, rmse, share, n, first, late in rows:
+        print(f"| {name} | {'n/a' if rmse is None else f'{100 * rmse:.2f} cm'} | {100 * share:.0f} % | {n} "
+              f"| {'n/a' if first is None else f'{first:.1f} s'} | {late} |")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenario", default="two-cameras")
     ap.add_argument("--duration", type=float, default=None, help="seconds of flight (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--live", action="store_true", help="fly the real loop (fake vehicle + service) three times")
     args = ap.parse_args(argv)
     sc = load_scenario(args.scenario)
     if not sc.extra_cameras:
         print(f"scenario {sc.name} has one camera; this compares several", file=sys.stderr)
         return 2
+    if args.live:
+        return live(args, sc)
     duration = float(args.duration or sc.duration)
     print(f"{sc.name}: {duration:g} s at {sc.rate_hz:g} Hz, cameras "
           + ", ".join(n for n, *_ in cameras_of(sc)) + f", seed {args.seed}")

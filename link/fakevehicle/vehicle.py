@@ -96,6 +96,16 @@ def _url_target(url: str, what: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def extra_video_url(scenario: Scenario, options: "VehicleOptions", k: int) -> str:
+    """Where the scenario's extra camera ``k`` (0-based in its [[cameras]]) streams to: its
+    ``options.camera_videos`` entry, else the first camera's URL with the port + its offset."""
+    c = scenario.extra_cameras[k]
+    if c.name in options.camera_videos:
+        return options.camera_videos[c.name]
+    host, port = _url_target(options.video_url, "video")
+    return f"{options.video_url.split('://', 1)[0]}://{host}:{port + c.port_offset}"
+
+
 @dataclass
 class VehicleOptions:
     mavlink_url: str = "udpout:127.0.0.1:14550"   # where the autopilot sends (the service's udpin)
@@ -281,11 +291,7 @@ class FakeVehicle:
 
     def extra_video_url(self, k: int) -> str:
         """Where extra camera ``k`` (0-based in the scenario's [[cameras]]) streams to."""
-        c = self.sc.extra_cameras[k]
-        if c.name in self.opt.camera_videos:
-            return self.opt.camera_videos[c.name]
-        host, port = _url_target(self.opt.video_url, "video")
-        return f"{self.opt.video_url.split('://', 1)[0]}://{host}:{port + c.port_offset}"
+        return extra_video_url(self.sc, self.opt, k)
 
     def _new_extra_streamers(self, socks) -> list:
         from link.fakevehicle.streamer import H264Streamer
