@@ -133,7 +133,8 @@ class Service:
         self.bus = None
         self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
         self.sent = 0
-        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0, vehicle_silent=0)
+        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0, vehicle_silent=0, same_time=0)
+        self._last_frame_sent_us: int | None = None   # time of validity of the last frame estimate sent
         self._last_twist_at = float("-inf")   # monotonic time the newest twist reached the estimator
         self.max_vision_hz, self.send_odometry = 0.0, bool(cfg.mavlink.send_odometry)
         self._last_vision_at = float("-inf")
@@ -367,12 +368,16 @@ class Service:
         self.frames_before_clock_reset += len(frames) - len(fresh)   # their capture times are on the old clock
         if not fresh:
             self._coast_if_video_gap(now)
-        for f, k in sorted(fresh, key=lambda fk: (fk[0].capture_time_us, fk[1])):
-            self._frame(f, k, now)
+        order = sorted(fresh, key=lambda fk: (fk[0].capture_time_us, fk[1]))
+        for i, (f, k) in enumerate(order):
+            # cameras that capture together: one estimate, after the last of their frames
+            last = i + 1 == len(order) or order[i + 1][0].capture_time_us != f.capture_time_us
+            self._frame(f, k, now, send=last)
         self._periodic(now)
 
-    def _frame(self, frame, k: int, now: float) -> None:
-        """One frame of camera ``k``: the core, the estimate out, the audit."""
+    def _frame(self, frame, k: int, now: float, send: bool = True) -> None:
+        """One frame of camera ``k``: the core, the estimate out (unless ``send`` is False: a
+        frame of another camera with the same capture time follows), the audit."""
         if self._last_frame_at is not None and 0.0 < now - self._last_frame_at < 0.5:
             self._frame_interval_s += 0.05 * (now - self._last_frame_at - self._frame_interval_s)
         self._last_frame_at = now
@@ -387,6 +392,9 @@ class Service:
             if res.estimate is not None:
                 self.recorder.estimate(res.seq, res.estimate)
             self.recorder.detections(res)
+        if not send and res.estimate is not None:
+            self.not_sent["same_time"] += 1
+            res.estimate = None
         self._send(res, t_taken, arrival=frame.arrival_time)
         if self._audit_q is not None and res.state in (TRACKING, COASTING):
             try:  # stale telemetry: the twists are not the motion, so the audit starts a new window
@@ -429,6 +437,11 @@ class Service:
             self._send(res, time.perf_counter())
 
     def _send(self, res, t_taken: float, arrival: float | None = None) -> None:
+        if res.estimate is not None and res.seq >= 0 and res.estimate.time_us == self._last_frame_sent_us:
+            # another camera's frame of the same capture time, after that estimate went out: the
+            # autopilot gets one estimate per time of validity (this frame's tags are in the next)
+            self.not_sent["same_time"] += 1
+            res.estimate = None
         if res.estimate is not None:
             vnow = self.link.vehicle_time_us()
             if vnow is None:
@@ -443,6 +456,8 @@ class Service:
                     # The filter's state is the pose alone: no velocity of its own to send as
                     # VISION_SPEED_ESTIMATE (echoing the autopilot's would be circular).
                     self._last_vision_at = time.monotonic()
+                    if res.seq >= 0:
+                        self._last_frame_sent_us = res.estimate.time_us
                     self.link.send_vision(res.estimate, odometry=self.send_odometry,
                                           max_age_ms=self.cfg.filter.max_age_ms)  # checked again on the wire
                     self.sent += 1
