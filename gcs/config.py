@@ -305,7 +305,7 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
     if out["map"]["ned_rotation"] not in ("enu", "ned"):
         raise ConfigError(f"{source}: map.ned_rotation: got {out['map']['ned_rotation']!r}; expected 'enu' or 'ned'")
     _check_endpoints(out, source)
-    _check_video_timestamps(out, data, source)
+    _check_video_timestamps(out, data, source, entries)
     if check_files:
         base = base or SHIPPED
         files = [(f"{section}.{key}", out[section][key]) for section, key in (
@@ -507,17 +507,25 @@ def _check_endpoints(out: dict, source: str) -> None:
         raise ConfigError(f"{source}: video.source: {exc}") from None
 
 
-def _check_video_timestamps(out: dict, data: dict, source: str) -> None:
-    """``video.timestamps`` for the source: ``mapped`` for rtsp:// when not given, never ``stream``."""
+def _check_video_timestamps(out: dict, data: dict, source: str, entries: list | None = None) -> None:
+    """``timestamps`` for each video source: ``mapped`` for rtsp:// when not given, never ``stream``."""
     from link.video.source import check_timestamps, default_timestamps
 
-    uri = out["video"]["source"]
-    if "timestamps" not in (data.get("video") or {}):
-        out["video"]["timestamps"] = default_timestamps(uri)
-    try:
-        check_timestamps(uri, out["video"]["timestamps"])
-    except ValueError as exc:
-        raise ConfigError(f"{source}: video.timestamps: {exc}") from None
+    shared = "timestamps" in (data.get("video") or {})
+    tables = [("video", out["video"], shared)]
+    if out.get("cameras"):
+        tables = [(f"camera[{i}].video", cam["video"], shared or "timestamps" in ((entries or [{}] * (i + 1))[i]
+                                                                                   .get("video") or {}))
+                  for i, cam in enumerate(out["cameras"])]
+    for where, video, given in tables:
+        if not given:
+            video["timestamps"] = default_timestamps(video["source"])
+        try:
+            check_timestamps(video["source"], video["timestamps"])
+        except ValueError as exc:
+            raise ConfigError(f"{source}: {where}.timestamps: {exc}") from None
+    if out.get("cameras"):
+        out["video"] = dict(out["cameras"][0]["video"])
 
 
 def _similar(a: str, b: str) -> bool:

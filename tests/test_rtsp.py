@@ -167,6 +167,13 @@ def test_rtsp_config_defaults_to_mapped_and_refuses_stream(tmp_path):
     p.write_text('[video]\nsource = "rtsp://127.0.0.1:8554/video"\ntimestamps = "stream"\n')
     with pytest.raises(ConfigError, match=r"c.toml: video.timestamps: .*'stream' cannot be used with RTSP"):
         load_config(p, check_files=False)
+    p.write_text('[video]\nlatency_ms = 5\n[[camera]]\nname = "fwd"\nvideo = { source = "udp://127.0.0.1:5600" }\n'
+                 '[[camera]]\nname = "ip"\nvideo = { source = "rtsp://127.0.0.1:8554/video" }\n')
+    assert [c.video.timestamps for c in load_config(p, check_files=False).cameras] == ["stream", "mapped"]
+    p.write_text('[video]\ntimestamps = "stream"\n[[camera]]\nname = "fwd"\nvideo = { source = "udp://127.0.0.1:5600" }\n'
+                 '[[camera]]\nname = "ip"\nvideo = { source = "rtsp://127.0.0.1:8554/video" }\n')
+    with pytest.raises(ConfigError, match=r"camera\[1\].video.timestamps: .*'stream' cannot be used with RTSP"):
+        load_config(p, check_files=False)
 
 
 def test_h264_frames_above_max_image_pixels_are_not_used():
