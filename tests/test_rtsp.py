@@ -112,20 +112,37 @@ def test_rtsp_dead_or_hung_server_is_reported_not_hung():
             assert wait_for(lambda: src.video_error is not None, timeout=8.0)
             err = src.video_error
     assert "no answer to OPTIONS within 1 s" in err, err
-    lst = socket.create_server(("127.0.0.1", 0))  # answers anything with a web page
+    web = b"HTTP/1.1 200 OK\r\nContent-Length: x\r\n\r\n<html>"
+    assert "OPTIONS: not an RTSP response: 'HTTP/1.1 200 OK'" in answered_by(lambda req: web)
+    hevc = "v=0\r\nm=video 0 RTP/AVP 98\r\na=rtpmap:98 H265/90000\r\n"
+    err = answered_by(lambda req: f"RTSP/1.0 200 OK\r\nCSeq: {req['cseq']}\r\nContent-Length: "
+                      f"{len(hevc) if req['method'] == 'DESCRIBE' else 0}\r\n\r\n"
+                      f"{hevc if req['method'] == 'DESCRIBE' else ''}".encode())
+    assert "only H.264 RTP is supported); the camera offers H265/90000" in err, err
 
-    def web() -> None:
+
+def answered_by(answer) -> str:
+    """video_error of an rtsp:// source whose server answers each request with answer({method, cseq})."""
+    lst = socket.create_server(("127.0.0.1", 0))
+
+    def serve() -> None:
         with contextlib.suppress(OSError):
             conn, _ = lst.accept()
-            conn.sendall(b"HTTP/1.1 200 OK\r\nContent-Length: x\r\n\r\n<html>")
-            time.sleep(3)
+            buf = b""
+            while chunk := conn.recv(4096):
+                buf += chunk
+                while b"\r\n\r\n" in buf:
+                    head, buf = buf.split(b"\r\n\r\n", 1)
+                    lines = head.decode().split("\r\n")
+                    cseq = next(v for k, _, v in (x.partition(":") for x in lines) if k.lower() == "cseq")
+                    conn.sendall(answer(dict(method=lines[0].split()[0], cseq=cseq.strip())))
 
-    threading.Thread(target=web, daemon=True).start()
+    threading.Thread(target=serve, daemon=True).start()
     with open_video(f"rtsp://127.0.0.1:{lst.getsockname()[1]}/video", rtsp_timeout=1.0) as src:
         assert wait_for(lambda: src.video_error is not None, timeout=8.0)
         err = src.video_error
     lst.close()
-    assert "OPTIONS: not an RTSP response: 'HTTP/1.1 200 OK'" in err, err
+    return err
 
 
 @pytest.mark.parametrize("container,transport", [("rtp", "rtp"), ("mpegts", "mpegts")])

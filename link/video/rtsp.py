@@ -250,7 +250,11 @@ class RTSPClient:
         try:
             self.payload_type = parse_sdp_payload_type(sdp, f"RTSP {self.url}: DESCRIBE")
         except (ValueError, IndexError) as exc:
-            raise RTSPError(f"RTSP {self.url}: DESCRIBE: {exc}" if isinstance(exc, IndexError) else str(exc)) from None
+            offered = sorted({line.split(None, 1)[1].strip() for line in sdp.splitlines()
+                              if line.startswith("a=rtpmap:") and len(line.split(None, 1)) == 2})
+            listed = f"; the camera offers {', '.join(offered)[:200]}" if offered else ""
+            raise RTSPError((f"RTSP {self.url}: DESCRIBE: {exc}" if isinstance(exc, IndexError) else str(exc))
+                            + listed) from None
         if not 0 <= self.payload_type <= 127:
             raise RTSPError(f"RTSP {self.url}: DESCRIBE: H.264 on RTP payload type {self.payload_type}, "
                             f"expected 0..127")
