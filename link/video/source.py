@@ -100,6 +100,7 @@ class VideoSource:
             self.transport = UDP_FORMATS[self.query["format"][0].lower()]
         self.rtsp_timeout = float(rtsp_timeout)
         self._sprop = b""  # SPS/PPS an RTSP camera gave in its SDP, put before IDRs that lack them
+        self._epoch = 0  # decoder epoch handed to on_access_unit: +1 at each relock and RTSP session
         self.state = "waiting"
         self.last_error: str | None = None
         self.video_error: str | None = None  # why the data received does not decode, while it does not
@@ -305,7 +306,7 @@ class VideoSource:
         diag = Diagnosis("udp" if self.transport != "rtp" else "rtp", self.payload_type, auto=self.transport is None)
         demux, tracker = self._new_stream() if self.transport else (_Undecided(), None)
         detected = self.transport is None
-        decoder, epoch = _make_decoder(av), 0
+        decoder, epoch = _make_decoder(av), self._epoch  # a new RTSP session starts a new decoder epoch
         need_idr = True
         bad_since: float | None = None  # first datagram since the last decoded frame
         decode_errors, skipped, fed = 0, 0, 0
@@ -356,7 +357,7 @@ class VideoSource:
                     demux, tracker = self._new_stream()
                     self._mapper.reset()
                     decoder, need_idr = _make_decoder(av), True
-                    epoch += 1
+                    epoch = self._epoch = epoch + 1
                     foreign_logged = False
                     self._count("relocks")
                 if not datagrams and not foreign_logged and pin is not None and pin.pinned is not None:
@@ -477,6 +478,7 @@ class VideoSource:
             self.payload_type, self._sprop = client.payload_type, client.sprop
             if sessions:
                 self._mapper.reset()  # a new session: a new random timestamp base
+                self._epoch += 1
             sessions += 1
             log.info("video %s: playing over %s (payload type %d)", self.uri, client.transport.upper(),
                      client.payload_type)
@@ -616,6 +618,9 @@ class VideoSource:
 
 class _Undecided:
     """The demuxer while ``udp://`` has not told MPEG-TS from RTP yet."""
+
+    video_pid = None
+    stream_types: dict = {}
 
     def pending_unbounded(self) -> bool:
         return False
