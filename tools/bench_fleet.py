@@ -5,7 +5,7 @@
 The vehicles' video is rendered and encoded once, before the clock starts (their own rendering
 does not count): each vehicle is a process of its own that replays the recorded H.264 datagrams
 at their capture times and runs the fake autopilot (MAVLink telemetry from the ground truth,
-its own system id and ports) in real time. Each vehicle has its own service (``tagnav run``, one
+interpolated in a 1 kHz table computed with the frames; its own system id and ports) in real time. Each vehicle has its own service (``tagnav run``, one
 process per vehicle as ``configs/tagnav@.service`` deploys it, with ``OPENCV_FOR_THREADS_NUM=1``
 as the unit sets it), connected as a Zenoh client to one router (``tagnav router``); a fleet
 subscriber in client mode reads every vehicle's pose on ``tagnav/v1/*/pose``.
@@ -41,6 +41,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 BASE_S = 3.0          # vehicle clock at the first frame: the vehicle process is up well before
 SETTLE_S = 5.0        # CPU is measured from this long after the first frame
+TRUTH_DT = 1e-3       # step of the truth table the vehicles interpolate
 
 
 def free_port(kind=socket.SOCK_DGRAM) -> int:
@@ -82,8 +83,18 @@ def encode_flight(scenario: str, duration: float, seed: int, out: Path) -> dict:
         streamer.send(renderer.render(fv.truth(t)["T_vi"]), int(round((BASE_S + t) * 1e6)))
         frames.append((t, cap.frames[-1]))
     streamer.close()   # what the encoder flushes goes with the last frame
+    # the truth at 1 kHz, for the vehicles to interpolate: the scenario's trajectory costs a
+    # vehicle ~10 % of a core at the autopilot's 150 messages/s, and the interpolation error
+    # (< 1e-6 m, < 1e-6 rad) is far below what is measured
+    ts = np.arange(0.0, duration + 2 * TRUTH_DT, TRUTH_DT)
+    rows = []
+    for t in ts:
+        tr = fv.truth(t)
+        rows.append(np.concatenate([tr["position_ned"], tr["velocity_ned"], tr["rpy"], tr["rates"], tr["v_body"]]))
+    table = np.array(rows)
+    table[:, 6:9] = np.unwrap(table[:, 6:9], axis=0)
     with open(out, "wb") as f:
-        pickle.dump(frames, f)
+        pickle.dump(dict(frames=frames, truth=table), f)
     return dict(frames=len(frames), seconds=time.perf_counter() - t0,
                 megabytes=sum(len(d) for _, ds in frames for d in ds) / 1e6)
 
@@ -95,11 +106,25 @@ def _replay_vehicle_class():
         """A fake vehicle whose camera sends pre-encoded datagrams at their capture times, with
         its autopilot on ``system_id``; its first frame is at vehicle time BASE_S."""
 
-        def __init__(self, scenario, options, frames, system_id: int):
+        def __init__(self, scenario, options, frames, system_id: int, truth_table=None):
             super().__init__(scenario, options)
             self.replay_frames = frames
             self.system_id = int(system_id)
             self._ready = threading.Event()
+            self._truth_table = truth_table
+
+        def truth(self, t: float) -> dict:
+            """The flight's truth, interpolated in the table (no T_vi: the frames are rendered)."""
+            tab = self._truth_table
+            if tab is None:
+                return super().truth(t)
+            t = float(np.clip(t, 0.0, self.duration))
+            i = min(int(t / TRUTH_DT), len(tab) - 2)
+            f = t / TRUTH_DT - i
+            row = tab[i] * (1.0 - f) + tab[i + 1] * f
+            rpy = (row[6:9] + np.pi) % (2 * np.pi) - np.pi
+            return dict(t=t, T_vi=None, position_ned=row[0:3], velocity_ned=row[3:6], rpy=rpy, rates=row[9:12],
+                        v_body=row[12:15])
 
         def start(self) -> None:
             import link.fakevehicle.autopilot as ap
@@ -155,11 +180,11 @@ def vehicle_main(spec_file: str) -> int:
     logging.basicConfig(level=logging.WARNING)
     spec = json.loads(Path(spec_file).read_text())
     with open(spec["frames"], "rb") as f:
-        frames = pickle.load(f)
+        flight = pickle.load(f)
     sc = load_scenario(spec["scenario"])
     opts = VehicleOptions(mavlink_url=spec["mavlink"], video_url=spec["video"], seed=spec["seed"],
                           duration=spec["duration"], vehicle_id=spec["vehicle_id"])
-    fv = _replay_vehicle_class()(sc, opts, frames, spec["system_id"])
+    fv = _replay_vehicle_class()(sc, opts, flight["frames"], spec["system_id"], flight["truth"])
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     fv.start()
