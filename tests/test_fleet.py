@@ -170,3 +170,52 @@ def test_three_vehicles_through_one_router(tmp_path):
                                     ["position_ned"]) for p in poses]
                 assert np.median(d) > 0.2, (vid, ids[j], np.median(d))
     assert {key.split("/")[2] for key, _ in heard} == set(ids)
+
+
+def test_echo_reads_every_vehicle_through_the_router_config(tmp_path):
+    """``tagnav router --config configs/zenoh-router.json5`` (on a free port) and ``tagnav echo
+    'tagnav/v1/*/pose'``: the poses of two vehicles, nothing of their other topics."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from link.bus import Bus, BusConfig
+
+    port = free_port()
+    text = (Path(__file__).resolve().parents[1] / "configs" / "zenoh-router.json5").read_text()
+    assert "tcp/127.0.0.1:7447" in text
+    cfg = tmp_path / "router.json5"
+    cfg.write_text(text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}"))
+    ep = f"tcp/127.0.0.1:{port}"
+
+    def tagnav(*argv):
+        return subprocess.Popen([sys.executable, "-m", "gcs.cli", *argv], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+
+    router = tagnav("router", "--config", str(cfg), "--duration", "30")
+    echo = pubs = None
+    try:
+        assert router.stdout.readline().startswith("router ")
+        pubs = [Bus(BusConfig(mode="client", connect=[ep]), v) for v in ("uav1", "uav2")]
+        echo = tagnav("echo", "tagnav/v1/*/pose", "--connect", ep, "--count", "6", "--duration", "25")
+        deadline = time.monotonic() + 25
+        n = 0
+        while echo.poll() is None and time.monotonic() < deadline:
+            for b in pubs:
+                b.publish("pose", {"time_us": n})
+                b.publish("status", {"state": "tracking"})   # another topic: not printed
+            n += 1
+            time.sleep(0.05)
+        out, err = echo.communicate(timeout=5)
+    finally:
+        for p in (echo, router):
+            if p is not None and p.poll() is None:
+                p.terminate()
+                p.communicate(timeout=5)
+        for b in pubs or []:
+            b.close()
+    assert echo.returncode == 0, err
+    keys = [line.split(" ", 1)[0] for line in out.strip().splitlines()]
+    assert len(keys) == 6 and set(keys) == {"tagnav/v1/uav1/pose", "tagnav/v1/uav2/pose"}, out
+    assert all("time_us" in json.loads(line.split(" ", 1)[1]) for line in out.strip().splitlines())
