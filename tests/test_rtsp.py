@@ -101,6 +101,19 @@ def test_rtsp_frames_decoded_with_mapped_capture_time(transport):
     assert_frames(got, cam, capture_bound_us=300_000)
 
 
+def test_rtsp_digest_authentication():
+    with RTSPServer(width=W, height=H, gop=10, user="admin", password="s3cret") as srv, Camera(srv.send):
+        url = srv.url.replace("rtsp://", "rtsp://admin:s3cret@")
+        with open_video(f"{url}?transport=tcp", clock=LocalClock(), max_age_ms=1e9) as src:
+            assert len(take(src, 3)) == 3
+        with open_video(srv.url, rtsp_timeout=1.0) as src:
+            assert wait_for(lambda: src.video_error is not None, timeout=8.0)
+            assert "DESCRIBE answered 401 (give user:password@ in the URL)" in src.video_error, src.video_error
+        with open_video(url.replace("s3cret", "guess"), rtsp_timeout=1.0) as src:
+            assert wait_for(lambda: src.video_error is not None, timeout=8.0)
+            assert "DESCRIBE answered 401" in src.video_error, src.video_error
+
+
 def test_rtsp_dead_or_hung_server_is_reported_not_hung():
     with open_video(f"rtsp://127.0.0.1:{free_port()}/video", rtsp_timeout=1.0) as src:
         assert wait_for(lambda: src.video_error is not None, timeout=8.0)

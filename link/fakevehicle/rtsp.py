@@ -19,6 +19,7 @@ Access units come from
 from __future__ import annotations
 
 import base64
+import hashlib
 import logging
 import random
 import socket
@@ -139,18 +140,23 @@ class RTSPServer:
     ``url`` is where clients find it. ``width``/``height``/``fps``/``bitrate``/``gop`` configure the
     encoder ``send`` uses. ``rtp_ts_base``: the RTP timestamp of capture time 0 (random by default).
     ``answer``: False makes a server that accepts connections and never answers (a hung camera).
+    ``user``/``password``: requests other than OPTIONS need Digest authentication (RFC 2617, as
+    IP cameras ask it).
     Counters: ``access_units``, ``packets_sent``, ``sessions_played``.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, path: str = "/video", *, width: int = 856,
                  height: int = 480, fps: float = 30, bitrate: int = 4_000_000, gop: int | None = None,
-                 rtp_ts_base: int | None = None, answer: bool = True):
+                 rtp_ts_base: int | None = None, answer: bool = True, user: str | None = None,
+                 password: str = ""):
         self.path = "/" + path.strip("/")
         self._encoder_args = dict(width=width, height=height, fps=fps, bitrate=bitrate, gop=gop)
         self._encoder: _Encoder | None = None
         self.ts_base = random.randrange(1 << 32) if rtp_ts_base is None else int(rtp_ts_base) & 0xFFFFFFFF
         self.ssrc = random.randrange(1, 1 << 32)
         self.answer = answer
+        self.user, self.password = user, password
+        self.nonce = f"{random.randrange(1 << 64):016x}"
         self._listen = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._listen.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._listen.bind((host, port))
@@ -301,6 +307,15 @@ class RTSPServer:
                 f"a=fmtp:{pt} packetization-mode=1;profile-level-id={sps[1:4].hex()};sprop-parameter-sets={sprop}\r\n"
                 f"a=control:trackID=0\r\n")
 
+    def _authorized(self, method: str, url: str, h: dict) -> bool:
+        scheme, _, rest = h.get("authorization", "").partition(" ")
+        p = {k.strip().lower(): v.strip().strip('"') for k, _, v in (x.partition("=") for x in rest.split(","))}
+        if scheme.lower() != "digest" or p.get("username") != self.user or p.get("nonce") != self.nonce:
+            return False
+        md5 = lambda text: hashlib.md5(text.encode()).hexdigest()  # noqa: E731
+        ha1, ha2 = md5(f"{self.user}:TagNav:{self.password}"), md5(f"{method}:{p.get('uri', url)}")
+        return p.get("response") == md5(f"{ha1}:{self.nonce}:{ha2}")
+
     def _answer(self, conn: _Connection, request_line: str, h: dict) -> bytes:
         parts = request_line.split()
         method, url = (parts[0], parts[1]) if len(parts) >= 3 else ("", "")
@@ -315,6 +330,9 @@ class RTSPServer:
             return ("\r\n".join(head) + "\r\n\r\n" + body).encode("latin-1")
 
         path = urlparse(url).path if "://" in url else url
+        if self.user is not None and method != "OPTIONS" and not self._authorized(method, url, h):
+            extra.append(f'WWW-Authenticate: Digest realm="TagNav", nonce="{self.nonce}"')
+            return reply(401, "Unauthorized")
         if method == "OPTIONS":
             extra.append(f"Public: {PUBLIC}")
             return reply(200, "OK")
