@@ -104,7 +104,7 @@ class TagEKF:
         self.n_behind = 0
         self._cache: dict[tuple, tuple] = {}
         self._moments: dict[int, tuple] = {}
-        self._capture = None        # (u, t_d index, consider, var) while an update runs at capture time
+        self._capture: tuple | None = None   # (u, t_d index, consider, var) while an update runs at capture time
 
     # ------------------------------------------------------------------ state
     @property
@@ -622,10 +622,10 @@ class TagEKF:
             # d y / d d (B, M, 8, 12): corner k's 2x3 block d y_k / d p_k = G_k[:, :3] R_vi
             # (G's first three columns are d y / d q of the vehicle-frame point q = T_vi p).
             Ac = G.reshape(B, M, 4, 2, 6)[..., :3] @ T[:, None, None, :3, :3]
-            Ep = np.zeros((B, M, 4, 2, 4, 3))
+            blocks = np.zeros((B, M, 4, 2, 4, 3))
             for k in range(4):
-                Ep[:, :, k, :, k] = Ac[:, :, k]
-            Ep = Ep.reshape(B, M, 8, 12)
+                blocks[:, :, k, :, k] = Ac[:, :, k]
+            Ep = blocks.reshape(B, M, 8, 12)
         else:
             Ep = G @ lie.adjoint(T, validate=False)[:, None]              # E' = G Ad(T_vi)
         Em = G @ self._Ad_vc if self.has_mount else None                  # d y / d e_m (B, M, 8, 6)
