@@ -147,9 +147,9 @@ RECORD_FORMATS = (".tnrec", ".mcap")
 
 def recorder_video(source: str) -> str:
     """How an MCAP recording keeps the frames of this video source: the H.264 access units
-    for UDP (MPEG-TS) and RTP, which hand them over (``VideoSource(on_access_unit=...)``);
+    for UDP (MPEG-TS or RTP), RTP and RTSP, which hand them over (``VideoSource(on_access_unit=...)``);
     else each processed frame as PNG (files, V4L2 and Zenoh images are decoded elsewhere)."""
-    return "h264" if source.startswith(("udp://", "rtp://")) else "png"
+    return "h264" if source.startswith(("udp://", "rtp://", "rtsp://")) else "png"
 
 
 def open_recorder(path, cfg, video: str = "png"):
