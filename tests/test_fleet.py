@@ -9,6 +9,7 @@ that vehicle's truth; each autopilot must get estimates of its own flight only.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -67,6 +68,7 @@ def replay_vehicle(sc, options, frames, system_id: int, shift_s: float):
             self._ready = threading.Event()
             # the vehicle clock reads shift_s at start: frame t (PTS BASE_S + t) is due at t - shift_s
             self._boot = time.monotonic() - shift_s
+            self._silent_until = -math.inf   # flight time < 0 before the first frame: the radio stays up
             ap.FakeAutopilot = Pinned
             try:
                 super().start()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import pickle
 import signal
@@ -137,6 +138,8 @@ def _replay_vehicle_class():
                     super().__init__(*a, **k)
 
             self._boot = time.monotonic()
+            # flight time is negative until the first frame: not a reboot's silence (the radio stays up)
+            self._silent_until = -math.inf
             ap.FakeAutopilot = Pinned
             try:
                 super().start()
