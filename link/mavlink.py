@@ -79,6 +79,8 @@ LATENCY_WINDOW = 300           # estimates the latency percentiles in the status
 DOWN_WINDOW = 100              # TIMESYNC trips to the vehicle its least one-way time is taken over
 PX4_MAX_RTT_MS = 10.0          # PX4 uses only TIMESYNC round trips below this (Timesync.hpp MAX_RTT_SAMPLE)
 VISO_DELAY_MAX_MS = 250.0      # ArduPilot: VISO_DELAY_MS range, and EKF3's buffer never reaches further
+VEHICLE_SILENT_S = 0.25        # no estimate to a vehicle silent this long (and 10 of its usual gaps)
+VEHICLE_RESUME_S = 0.2         # ... nor in this long after it is heard again (a reboot shows in 2 samples)
 STATUSTEXT_LEN = 50
 STATUSTEXT_MIN_INTERVAL_S = 1.0
 ORIGIN_RESEND_S = 1.0
@@ -551,6 +553,10 @@ class MavlinkLink:
         self._tx_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # estimate age when it left, vehicle clock
         self._queued_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # ... when handed to the link
         self._down_ns: deque[float] = deque(maxlen=DOWN_WINDOW)   # one-way times to the vehicle
+        self._last_rx_local: float | None = None   # monotonic time of the vehicle's last frame
+        self._rx_gap_s: float | None = None
+        self._resumed_at = -1e9                    # when the vehicle was heard again after a silence
+        self.tx_vehicle_silent = 0                 # estimates withheld from a silent vehicle
         self._held = HoldQueue(self.send_delay_us)   # estimates waiting for capture + send_delay
         self._held_dropped = 0                        # ... dropped by a vehicle clock reset
         self.protocol_warning: str | None = None
@@ -685,8 +691,10 @@ class MavlinkLink:
         advice = send_time_advice(self.autopilot, self.send_delay_us / 1e3,
                                   None if age_p50 is None else (age_min, age_p50, age_p95), p50,
                                   None if down_min is None else 2.0 * down_min)
-        if advice.get("viso_delay_over_limit") and self.autopilot == "ArduPilot" and ages.size >= 100:
-            self._once("viso_limit", advice["note"])
+        if advice.get("viso_delay_over_limit") and self.autopilot == "ArduPilot" and ages.size >= 100 \
+                and "viso_limit" not in self._said:
+            self._said.add("viso_limit")
+            self._event(advice["note"], logging.WARNING)
         d.update(connected=self.connected, target_system=self.target_system,
                  autopilot=self.autopilot, rates=dict(self.rate_status),
                  vehicle=dict(system_id=self.target_system, component_id=self.target_component,
@@ -703,7 +711,7 @@ class MavlinkLink:
                  # capture -> handed to the link, before any hold: what mavlink.send_delay_ms must cover
                  queued_age_ms_p50=None if not queued.size else round(float(np.percentile(queued, 50)), 3),
                  queued_age_ms_p95=None if not queued.size else round(float(np.percentile(queued, 95)), 3),
-                 send_delay_ms=self.send_delay_us / 1e3,
+                 send_delay_ms=self.send_delay_us / 1e3, tx_vehicle_silent=self.tx_vehicle_silent,
                  hold=dict(held=self._held.held, late=self._held.late, dropped_clock_reset=self._held_dropped),
                  hold_late_ms_p95=None if not late.size else round(float(np.percentile(late, 95)), 3),
                  # a held estimate's release after its due time: the I/O thread's wake-up precision
@@ -960,8 +968,26 @@ class MavlinkLink:
         if max_age_ms is not None and vnow - est.time_us > max_age_ms * 1e3:
             self._count("tx_too_old")
             return
+        if self._vehicle_silent():
+            # Rebooting, or the link is down: an estimate on the clock it had would reach a vehicle
+            # that boots on a new one, and ArduPilot's jitter correction would take its lag (hugely
+            # negative) as the least one, placing every later estimate 500 ms back for 100 samples.
+            self.tx_vehicle_silent += 1
+            return
         self._tx_age_us.append(vnow - est.time_us)
         self._send_vision(conn, est, odometry, speed)
+
+    def _vehicle_silent(self, now: float | None = None) -> bool:
+        """Nothing from the vehicle for VEHICLE_SILENT_S and for 10 of its usual gaps between frames,
+        or heard again less than VEHICLE_RESUME_S ago (time to see a reboot in its streams)."""
+        now = time.monotonic() if now is None else now
+        return self._silence_s(now) > 0 or now - self._resumed_at < VEHICLE_RESUME_S
+
+    def _silence_s(self, now: float) -> float:
+        """How far the time since the vehicle's last frame is beyond what counts as silent (<= 0: not silent)."""
+        if self._last_rx_local is None or self._rx_gap_s is None:
+            return 0.0
+        return now - self._last_rx_local - max(VEHICLE_SILENT_S, 10.0 * self._rx_gap_s)
 
     def _send_vision(self, conn, est: VisionEstimate, odometry: bool, speed: bool) -> None:
         """VISION_POSITION_ESTIMATE (102), ODOMETRY (331), VISION_SPEED_ESTIMATE (103)."""
@@ -1149,6 +1175,13 @@ class MavlinkLink:
             self._count("rx_other_address")   # the vehicle's own heartbeat has not told us where it is
             return
         self._count("rx_handled")
+        now = time.monotonic()
+        if self._last_rx_local is not None:   # the vehicle's usual gap between frames (EWMA)
+            if self._silence_s(now) > 0:
+                self._resumed_at = now        # back after a silence: maybe on a new clock
+            gap = min(now - self._last_rx_local, 1.0)
+            self._rx_gap_s = gap if self._rx_gap_s is None else 0.95 * self._rx_gap_s + 0.05 * gap
+        self._last_rx_local = now
         handler = getattr(self, f"_on_{t}", None)
         if handler is not None:
             try:

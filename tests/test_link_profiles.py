@@ -72,11 +72,12 @@ def test_wifi_px4_timesync_answers_are_on_the_vehicle_clock():
     PX4's own filter never converges here (every round trip is above its 10 ms gate), so it
     stamps every estimate on arrival; what TagNav controls is that its answers carry the
     vehicle clock (offset about 0, within half a round trip), so that ``sync_stamp`` gives the
-    capture time once PX4 does converge, instead of adding the offset a second time.
+    capture time once PX4 does converge, instead of adding the offset a second time, and
+    that each estimate leaves a constant time after its capture (``mavlink.send_delay_ms``).
 
     Needs: the service answering TIMESYNC requests with its vehicle-clock estimate.
     """
-    res = _fly("wifi", flavour="px4")
+    res = _fly("wifi", flavour="px4", overrides={"mavlink.send_delay_ms": 120.0})
     ap = res["vehicle"]["autopilot"]
     assert ap["timesync_answers"] >= 50, ap
     assert ap["timesync_samples"] == 0 and ap["timesync_rejected_rtt"] >= 50    # PX4's 10 ms gate
@@ -84,6 +85,13 @@ def test_wifi_px4_timesync_answers_are_on_the_vehicle_clock():
     v = res["vehicle"]
     assert v.get("estimates", 0) > 0
     assert v["position_rmse_m"] <= 0.03       # at the sender's time of validity
+    # held to capture + 120 ms (mavlink.send_delay_ms): none left earlier, and the status says
+    # what EKF2_EV_DELAY must be for PX4's arrival stamps (the hold + the link's one-way time)
+    m = res["service"]["mavlink"]
+    assert m["hold"]["held"] + m["hold"]["late"] >= v["estimates"] and m["tx_age_ms_min"] >= 120.0 - 0.3, m["hold"]
+    adv = m["time_advice"]
+    assert not adv["px4_timesync_converges"] and adv["ekf2_ev_delay_ms"] >= 120.0 + 15.0, adv
+    assert "EKF2_EV_DELAY" in adv["note"]
 
 
 def test_radio_requested_rates_and_estimates_fit_57k6():

@@ -287,6 +287,7 @@ def test_held_estimates_leave_at_their_time_plus_the_delay_never_before():
         arrivals = {}
 
         def collect():
+            veh.heartbeat()                       # a vehicle that keeps talking (not a silent one)
             for m in veh.pump(0.01, answer_timesync=True):
                 if m.get_type() == "VISION_POSITION_ESTIMATE":
                     arrivals[m.usec] = veh.clock_us()
@@ -331,3 +332,33 @@ def test_send_delay_validation_and_advice():
     a = send_time_advice("ArduPilot", 0.0, (120.0, 160.0, 200.0), 300.0, 280.0)
     assert a["viso_delay_ms"] == 260.0 and a["viso_delay_over_limit"] and "above ArduPilot's 250 ms" in a["note"]
     assert "no estimate" in send_time_advice("ArduPilot", 0.0, None, None, None)["note"]
+
+
+def test_no_estimate_reaches_a_silent_vehicle():
+    """A vehicle that stops talking (rebooting, link down) gets no estimate: one stamped on its old
+    clock would reach it booted on a new one (ArduPilot would take its lag as the least)."""
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
+    link.start()
+    veh = RawVehicle(port, offset_us=100_000_000)
+    try:
+        def talk():
+            veh.heartbeat()
+            veh.twist()
+            veh.pump(0.02)
+            return link.timesync_converged
+        assert wait_for(talk, 5.0), link.counters()
+        for _ in range(20):
+            talk()
+        link.send_vision(_estimate(link.vehicle_time_us() - 5_000))
+        assert wait_for(lambda: [m for m in veh.pump(0.02) if m.get_type() == "VISION_POSITION_ESTIMATE"], 2.0)
+        time.sleep(1.5)                            # silent: nothing sent, TIMESYNC unanswered
+        veh.sock.settimeout(0.001)
+        while veh.pump(0.0, answer_timesync=False):
+            pass
+        link.send_vision(_estimate(link.vehicle_time_us() - 5_000))
+        assert wait_for(lambda: link.counters()["tx_vehicle_silent"] == 1, 2.0), link.counters()
+        assert not [m for m in veh.pump(0.1, answer_timesync=False) if m.get_type() == "VISION_POSITION_ESTIMATE"]
+    finally:
+        veh.close()
+        link.stop()
