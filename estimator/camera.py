@@ -115,7 +115,11 @@ class Camera:
     # ---------------------------------------------------------------- projection
     @property
     def has_distortion(self) -> bool:
-        return self.model != "none" and bool(np.any(self.dist != 0))
+        cached = self.__dict__.get("_has_dist")
+        if cached is None:
+            cached = self.model != "none" and bool(np.any(self.dist != 0))
+            object.__setattr__(self, "_has_dist", cached)
+        return cached
 
     @property
     def max_distorted_radius(self) -> float:
@@ -262,27 +266,50 @@ def _undistort_fisheye(dist, xdn, rd, rd_max):
     return xn
 
 
+def _radtan_and_jacobian(dist, x, y):
+    """The radtan model at normalised (x, y) (1-D arrays): distorted (xd, yd) and the entries
+    of its Jacobian d(xd, yd)/d(x, y), which is symmetric: (jxx, jxy, jyy)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = dist
+    r2 = x * x + y * y
+    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    radial = num / den
+    # d radial / d r2 (quotient rule), and d r2 / dx = 2 x, d r2 / dy = 2 y
+    drad = ((k1 + r2 * (2 * k2 + 3 * k3 * r2)) - radial * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / den
+    xy = x * y
+    xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * xy
+    jxx = radial + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+    jxy = 2 * xy * drad + 2 * p1 * x + 2 * p2 * y
+    jyy = radial + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+    return xd, yd, jxx, jxy, jyy
+
+
 def _undistort_radtan(cam: "Camera", xdn):
-    """OpenCV's fixed-point start, then Newton steps on the full model (numerical Jacobian)."""
+    """OpenCV's fixed-point start, then Newton steps on the full model (analytic Jacobian,
+    all points at once) until no point moves by more than 1e-15 (at most 4 steps)."""
     import cv2
 
     flat = xdn.reshape(-1, 1, 2).astype(np.float64)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-12)
-    x = cv2.undistortPoints(flat, np.eye(3), cam.dist, None, None, np.eye(3), crit).reshape(-1, 2)
+    start = cv2.undistortPoints(flat, np.eye(3), cam.dist, None, None, np.eye(3), crit).reshape(-1, 2)
     target = xdn.reshape(-1, 2)
-    h = 1e-7
+    tx, ty = target[:, 0], target[:, 1]
+    x, y = start[:, 0].copy(), start[:, 1].copy()
+    dist = tuple(float(v) for v in cam.dist)
     for _ in range(4):
-        f = cam.distort_normalized(x) - target
-        jx = (cam.distort_normalized(x + [h, 0.0]) - cam.distort_normalized(x - [h, 0.0])) / (2 * h)
-        jy = (cam.distort_normalized(x + [0.0, h]) - cam.distort_normalized(x - [0.0, h])) / (2 * h)
-        J = np.stack([jx, jy], axis=-1)
-        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        xd, yd, jxx, jxy, jyy = _radtan_and_jacobian(dist, x, y)
+        fx, fy = xd - tx, yd - ty
+        det = jxx * jyy - jxy * jxy
         good = np.abs(det) > 1e-12
         det = np.where(good, det, 1.0)
-        dx = (J[:, 1, 1] * f[:, 0] - J[:, 0, 1] * f[:, 1]) / det
-        dy = (-J[:, 1, 0] * f[:, 0] + J[:, 0, 0] * f[:, 1]) / det
-        x = x - np.where(good[:, None], np.stack([dx, dy], axis=-1), 0.0)
-    return x.reshape(xdn.shape)
+        dx = np.where(good, (jyy * fx - jxy * fy) / det, 0.0)
+        dy = np.where(good, (jxx * fy - jxy * fx) / det, 0.0)
+        x -= dx
+        y -= dy
+        if not ((np.abs(dx) > 1e-15) | (np.abs(dy) > 1e-15)).any():   # NaN counts as settled
+            break
+    return np.stack([x, y], axis=-1).reshape(xdn.shape)
 
 
 # =============================================================================== loading
