@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from link.fakevehicle.netem import PROFILES, EmulatedLink, LinkModel, UdpRelay, _Channel, profile
+from tests.helpers import wait_for
 
 HDR = struct.Struct("!Id")  # sequence number, send time (monotonic s)
 
@@ -269,3 +270,21 @@ def test_jitter_is_the_same_for_dense_and_sparse_streams():
     ind = _Channel(LinkModel(delay_ms=30.0, jitter_ms=8.0, jitter_tau_ms=0.0), random.Random(9))
     d = np.array([(ind.schedule(60, k * 0.005) - k * 0.005) * 1e3 for k in range(4000)])
     assert d.mean() > 32.0       # independent jitter behind a FIFO: a dense stream waits for the slower ones
+
+
+def test_blackout_also_drops_what_is_on_the_way():
+    """A link that goes down loses what was on the air: a datagram accepted before the blackout
+    but due during it never arrives (a rebooting vehicle must not receive it as it boots)."""
+    sink = _sink()
+    col = Collector(sink)
+    with UdpRelay(sink.getsockname(), LinkModel(delay_ms=1500.0), seed=1) as relay:
+        _blast(relay.address, 3)
+        assert wait_for(lambda: relay.stats()["queued"] == 3, 1.4)   # accepted, not yet due
+        relay.set_blackout(True)
+        time.sleep(1.6)                       # due while the link is down
+        relay.set_blackout(False)
+        _blast(relay.address, 1)              # the link is back: this one arrives
+        got = col.wait(1, quiet_s=2.0, limit_s=5.0)
+        st = relay.stats()["up"]
+    sink.close()
+    assert len(got) == 1 and st["blackout"] == 3 and st["forwarded"] == 1, st

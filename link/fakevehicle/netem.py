@@ -252,7 +252,9 @@ class UdpRelay:
         self.blackout = False
 
     def set_blackout(self, down: bool) -> None:
-        """Link down (True): every datagram either way is dropped until it comes back (False).
+        """Link down (True): every datagram either way is dropped until it comes back (False),
+        those already on their way too (what was on the air when a radio or the vehicle behind
+        it went down never arrives).
 
         The relay keeps its sockets, so the far side sees the same source address afterwards,
         as with a radio modem or router that stays up while the link or the vehicle behind it
@@ -335,6 +337,9 @@ class UdpRelay:
                 if not self._heap or self._heap[0][0] > now:
                     return
                 _, _, sock, dest, data, ch = heapq.heappop(self._heap)
+                if self.blackout:
+                    ch.stats.blackout += 1
+                    continue
             try:
                 sock.sendto(data, dest)
             except OSError:  # receiver not up yet: a real link drops it too
