@@ -34,6 +34,7 @@ SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 WAIT_LOG_S = 5.0         # while not sending vision, say what is missing this often
 COAST_RATE_HZ = 25.0      # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
 FORECAST_SILENCE_S = 0.2  # no forecast sent after this long without telemetry (50 Hz: 10 messages)
+AUDIT_RATE_HZ = 15.0      # frames a second the live audit takes (its run time grows with its window's frames)
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,8 @@ class Service:
                                      level=cfg.audit.level, window_s=cfg.audit.window_s, every_s=cfg.audit.every_s)
             self._audit_q = queue.Queue(maxsize=300)
         self.audit_dropped = 0
+        self._audit_pending: list = []          # segments of the frames left out since the last fed
+        self._audit_last: tuple | None = None   # (time s, ids looking moved) of the last frame fed
         self.step_failures = 0
         self._last_failure = ""
         self._twists: queue.SimpleQueue = queue.SimpleQueue()
@@ -396,14 +399,33 @@ class Service:
             self.not_sent["same_time"] += 1
             res.estimate = None
         self._send(res, t_taken, arrival=frame.arrival_time)
-        if self._audit_q is not None and res.state in (TRACKING, COASTING):
-            try:  # stale telemetry: the twists are not the motion, so the audit starts a new window
-                self._audit_q.put_nowait((res.capture_time_us * 1e-6, list(self.core.last_segments), res.known,
-                                          res.stale_telemetry, self.core.tags_looking_moved()))
-            except queue.Full:  # the audit is behind: it skips frames, the vision feed does not wait
-                self.audit_dropped += 1
+        if self._audit_q is not None:
+            self._feed_audit(res)
         self.detect_ms.append(res.timing_ms.get("detect", 0.0))
         del self.detect_ms[:-2000]
+
+    def _feed_audit(self, res) -> None:
+        """Hand a tracking or coasting frame to the audit, at most AUDIT_RATE_HZ a second: a frame
+        left out passes its prediction segments on to the next one fed, so the segments still
+        span the time between the frames the audit gets. Always fed: a frame with stale
+        telemetry and one where a tag starts looking moved (both restart the audit's window)."""
+        if res.state not in (TRACKING, COASTING):
+            self._audit_pending = []    # the next frame fed starts a new window (a gap), as it should
+            return
+        t_s = res.capture_time_us * 1e-6
+        segments = self._audit_pending + list(self.core.last_segments)
+        moved = self.core.tags_looking_moved()
+        last = self._audit_last
+        if (last is not None and not res.stale_telemetry and 0.0 <= t_s - last[0] < 0.75 / AUDIT_RATE_HZ
+                and set(moved) <= last[1]):
+            self._audit_pending = segments
+            return
+        self._audit_pending = []
+        self._audit_last = (t_s, set(moved))
+        try:  # stale telemetry: the twists are not the motion, so the audit starts a new window
+            self._audit_q.put_nowait((t_s, segments, res.known, res.stale_telemetry, moved))
+        except queue.Full:  # the audit is behind: it skips frames, the vision feed does not wait
+            self.audit_dropped += 1
 
     def _coast_if_video_gap(self, now: float) -> None:
         """No frame for a while: keep the autopilot fed with forecasts on the twists.
