@@ -971,7 +971,7 @@ class MavlinkLink:
         if self._vehicle_silent():
             # Rebooting, or the link is down: an estimate on the clock it had would reach a vehicle
             # that boots on a new one, and ArduPilot's jitter correction would take its lag (hugely
-            # negative) as the least one, placing every later estimate 500 ms back for 100 samples.
+            # negative) as the least one, placing every later estimate 500 ms back for two blocks of 100.
             self.tx_vehicle_silent += 1
             return
         self._tx_age_us.append(vnow - est.time_us)

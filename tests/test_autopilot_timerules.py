@@ -266,3 +266,19 @@ def test_ardupilot_behind_a_hold_places_every_estimate_at_its_capture():
         assert d <= lag <= d + 30.0
         dt, _ = _fly_sender("ardupilot", d, lag)
         assert np.all(np.abs(dt[200:]) <= 20.0), (d, np.abs(dt[200:]).max())
+
+
+def test_ardupilot_one_estimate_on_the_old_clock_after_a_boot_puts_the_next_200_half_a_second_back():
+    """Why TagNav sends nothing to a silent (rebooting) vehicle: the first sample after ArduPilot's
+    boot sets its least lag; one stamped on the old clock (60 s ahead) makes that lag -59.5 s, so
+    every later sample is clamped to the 500 ms maximum lag, and the block minimum it re-anchors
+    on after 100 samples is that same -59.5 s: two blocks fused half a second early."""
+    rules = TimeRules("ardupilot", ev_delay_ms=200.0)
+    lag = 200_000                                        # D + one way: what VISO_DELAY_MS covers
+    rules.assign_us(60_000_000, 500_000)                 # old clock: usec 60 s, arrived 0.5 s after boot
+    caps = range(600_000, 600_000 + 260 * 33_333, 33_333)
+    dts = np.array([rules.assign_us(cap, cap + lag) - cap for cap in caps])
+    assert np.all(np.abs(dts[:199] + 500_000) <= 1000)   # 199 estimates 500 ms early
+    assert np.all(np.abs(dts[199:]) <= 1000)             # then at their capture again
+    clean = TimeRules("ardupilot", ev_delay_ms=200.0)
+    assert all(abs(clean.assign_us(cap, cap + lag) - cap) <= 1000 for cap in caps)
