@@ -184,6 +184,11 @@ def _ideal_to_raw(camera: Camera, uv: np.ndarray) -> np.ndarray:
     return camera.project(np.stack([x, y, np.ones_like(x)], axis=-1))
 
 
+_NEXT, _PREV = [1, 2, 3, 0], [3, 0, 1, 2]   # corner / side k -> k + 1, k - 1 (np.roll by -1, 1)
+_T_ALONG = np.linspace(0.12, 0.88, EDGE_SAMPLES)   # where along a side the profiles are
+_U_ACROSS = np.linspace(-1.0, 1.0, EDGE_STEPS)     # samples across the edge, in half-widths
+
+
 def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
                    camera: Camera | None = None, iterations: int = 2):
     """Sub-pixel corners from the four black-square edges (the refine_edges idea of AprilTag).
@@ -196,11 +201,10 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
     in ideal pixels directly (the only undistortion). Returns (raw (n, 4, 2), ideal or None).
     """
     c = np.asarray(corners, dtype=np.float64).copy()
-    t_along = np.linspace(0.12, 0.88, EDGE_SAMPLES)
-    u_across = np.linspace(-1.0, 1.0, EDGE_STEPS)
+    t_along, u_across = _T_ALONG, _U_ACROSS
     ideal = None
     for it in range(iterations):
-        P0, P1 = c, np.roll(c, -1, axis=1)                      # side k: corner k -> k+1
+        P0, P1 = c, c[:, _NEXT]                                # side k: corner k -> k+1
         d = P1 - P0
         length = np.linalg.norm(d, axis=-1, keepdims=True)
         d = d / np.maximum(length, 1e-9)
@@ -233,10 +237,10 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         _, vecs = np.linalg.eigh(C)
         dirs = vecs[..., :, 1]                                  # largest eigenvalue
         # Corner k = side (k-1) x side k.
-        m_prev, d_prev = np.roll(m, 1, axis=1), np.roll(dirs, 1, axis=1)
+        m_prev, d_prev = m[:, _PREV], dirs[:, _PREV]
         A = np.stack([dirs, -d_prev], axis=-1)                  # m + a d = m_prev + b d_prev
         det = np.linalg.det(A)
-        ok = (np.abs(det) > 1e-6) & (w.sum(axis=-1) > 0) & np.roll(w.sum(axis=-1) > 0, 1, axis=1)
+        ok = (np.abs(det) > 1e-6) & (w.sum(axis=-1) > 0) & (w.sum(axis=-1) > 0)[:, _PREV]
         A_safe = np.where(ok[..., None, None], A, np.eye(2))
         ab = np.linalg.solve(A_safe, (m_prev - m)[..., None])[..., 0]
         new = m + ab[..., :1] * dirs
