@@ -683,6 +683,23 @@ def propagation_record(res: dict, with_iterations: bool = True) -> dict:
     return rec
 
 
+def _write_series_and_figures(out: Path, results: list[dict], doc: dict, figures: bool, make: str) -> dict:
+    """series.npz (every cell's time series, keyed cell|run|name) and, with ``figures``, the
+    PNGs that ``gcs.study.figures.<make>(out)`` draws from the files written (their names go
+    into ``doc``)."""
+    series = {"time": results[0]["time_axis"]} if results else {}
+    for r in results:
+        for m, s in r["series"].items():
+            for name, arr in s.items():
+                series[f"{r['key']}|{m}|{name}"] = arr
+    np.savez_compressed(out / "series.npz", **series)
+    if figures:
+        from gcs.study import figures as figs
+
+        doc["figures"] = [str(p.name) for p in getattr(figs, make)(out)]
+    return doc
+
+
 def write_propagation_outputs(results: list[dict], out: Path, command: str, seed: int, figures: bool = True) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -704,16 +721,7 @@ def write_propagation_outputs(results: list[dict], out: Path, command: str, seed
                     w.writerow([r["experiment"], r["scenario"], n, label, model, inp, f"{d['rmse'][n]:.6g}",
                                 f"{d['yaw_rmse_deg'][n]:.6g}", f"{d['within_3sigma'][n]:.4f}", f"{d['nees'][n]:.6g}",
                                 int(d["diverged"][n])])
-    series = {"time": results[0]["time_axis"]} if results else {}
-    for r in results:
-        for m, s in r["series"].items():
-            for name, arr in s.items():
-                series[f"{r['key']}|{m}|{name}"] = arr
-    np.savez_compressed(out / "series.npz", **series)
-    if figures:
-        from gcs.study import figures as figs
-        doc["figures"] = [str(p.name) for p in figs.make_propagation_figures(out)]
-    return doc
+    return _write_series_and_figures(out, results, doc, figures, "make_propagation_figures")
 
 
 def print_propagation_table(doc: dict, stream=sys.stdout) -> None:
@@ -899,16 +907,7 @@ def write_outputs(results: list[dict], out: Path, command: str, seed: int, figur
                 for n in range(r["iterations"]):
                     w.writerow([r["experiment"], r["scenario"], r["spec"]["tag"], n, m, f"{d['rmse'][n]:.6g}",
                                 int(d["diverged"][n]), f"{d['nees'][n]:.6g}"])
-    series = {"time": results[0]["time_axis"]} if results else {}
-    for r in results:
-        for m, s in r["series"].items():
-            for name, arr in s.items():
-                series[f"{r['key']}|{m}|{name}"] = arr
-    np.savez_compressed(out / "series.npz", **series)
-    if figures:
-        from gcs.study import figures as figs
-        doc["figures"] = [str(p.name) for p in figs.make_figures(out)]
-    return doc
+    return _write_series_and_figures(out, results, doc, figures, "make_figures")
 
 
 def print_table(doc: dict, stream=sys.stdout) -> None:
