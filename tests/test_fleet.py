@@ -18,7 +18,7 @@ import numpy as np
 from tests.helpers import free_port, wait_for
 
 FPS = 15.0            # every other frame of the 30 fps scenario: a light test
-FLIGHT_S = 5.0
+FLIGHT_S = 8.0           # each vehicle: time sync, initialisation and tracking, also on a starved machine
 SHIFTS_S = (0.0, 2.5, 5.0)
 BASE_S = 1.5          # vehicle clock at the first frame
 

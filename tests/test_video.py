@@ -263,9 +263,87 @@ def test_an_idr_that_lost_its_first_slice_is_not_a_restart_point():
     assert not has_idr(units[0].data)
 
 
+def test_a_unit_of_which_only_a_fragment_tail_arrived_is_still_a_loss():
+    """Frames 50 and 51 lost but the last FU-A fragment of 51: nothing of 51 is usable, and the
+    loss must still reach the decoder's gate, or frame 52 (a P-frame) decodes on missing references."""
+    def rtp(seq, ts, payload, marker=False):
+        return bytes([0x80, (0x80 if marker else 0) | 96]) + seq.to_bytes(2, "big") + ts.to_bytes(4, "big") + \
+            (1234).to_bytes(4, "big") + payload
+
+    d = RTPDepacketizer(96)
+    units = d.feed(rtp(1, 3000, b"\x41\x9a" + bytes(50), marker=True), 0.0)        # frame 49, complete
+    units += d.feed(rtp(9, 9000, bytes([0x5C, 0x41]) + bytes(50), marker=True), 0.0)  # tail of 51's slice
+    units += d.feed(rtp(10, 12000, b"\x41\x9a" + bytes(50), marker=True), 0.0)      # frame 52, intact
+    assert [u.pts for u in units] == [3000, 9000, 12000]
+    assert not units[0].corrupt and units[1].corrupt and not units[2].corrupt
+
+
 def test_ts_demuxer_ignores_garbage_and_counts_cc_errors():
     d = TSDemuxer()
     assert d.feed(b"\x00" * 188 * 3, 0.0) == [] and d.sync_errors == 3
+
+
+def test_a_ts_frame_of_unknown_length_is_not_cut_by_a_pause_of_its_sender():
+    """A video PES above 64 KiB carries no length (nor does any frame of a muxer that omits it):
+    it ends where the next one starts. A loaded sender pauses in the middle of such a frame;
+    cut there, the frame would decode concealed (and, an IDR, be every later frame's reference)."""
+    import socket
+
+    class Capture:
+        def __init__(self):
+            self.frames: list[list[bytes]] = []
+
+        def sendto(self, data, _addr):
+            self.frames[-1].append(bytes(data))
+            return len(data)
+
+    cap = Capture()
+    st = H264Streamer("udp://127.0.0.1:9", W, H, sock=cap)   # encode now, send below
+    t0 = now_us() + 200_000
+    for i in range(32):
+        cap.frames.append([])
+        st.send(scene(i), t0 + i * 33_333)
+    st.close()
+
+    def unbounded(datagrams) -> bool:  # the frame's PES has PES_packet_length 0
+        for d in datagrams:
+            for k in range(0, len(d), 188):
+                p = d[k:k + 188]
+                if p[1] & 0x40 and ((p[1] & 0x1F) << 8 | p[2]) != 0:
+                    pos = 5 + p[4] if (p[3] >> 4) & 2 else 4
+                    if p[pos:pos + 3] == b"\x00\x00\x01" and p[pos + 4:pos + 6] == b"\x00\x00" and p[pos + 3] >= 0xE0:
+                        return True
+        return False
+
+    big = [i for i in range(32) if unbounded(cap.frames[i])]
+    assert 30 in big, big   # the second IDR (rate control gives it > 64 KiB)
+    sent = {t0 + i * 33_333: i for i in range(32)}
+    got = []
+    with open_video("udp://127.0.0.1:0", max_age_ms=1e9) as src:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        dest = ("127.0.0.1", src.local_address[1])
+        try:
+            for i in range(32):
+                dgs = cap.frames[i]
+                if i == 30:  # the sender is preempted half-way through the frame
+                    for d in dgs[:len(dgs) // 2]:
+                        tx.sendto(d, dest)
+                    f = src.latest(0.12)
+                    if f is not None:
+                        got.append(f)
+                    dgs = dgs[len(dgs) // 2:]
+                for d in dgs:
+                    tx.sendto(d, dest)
+                    time.sleep(0.0002)
+                f = src.latest(0.1)
+                if f is not None:
+                    got.append(f)
+        finally:
+            tx.close()
+        c = wait_decoded(src, 32)
+    assert c["decoded"] == 32 and c["corrupt"] == 0
+    for f in got:
+        assert_image(f, match(sent, f))
 
 
 def test_ffmpeg_default_udp_datagrams_split_ts_packets_and_still_decode():

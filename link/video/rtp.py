@@ -106,7 +106,11 @@ class RTPDepacketizer:
             return []
         au = AccessUnit(bytes(self._au), self._ts, self._corrupt or self._in_fu, self._arrival, self._after_gap)
         self._au, self._ts, self._corrupt, self._in_fu, self._after_gap = bytearray(), None, False, False, False
-        return [au] if au.data else []
+        if not au.data:
+            # nothing usable arrived of this unit (e.g. only the tail of a fragmented NAL after a
+            # loss): it is still a loss, which the next unit's references depend on
+            return [AccessUnit(b"", au.pts, True, au.first_arrival, True)] if (au.corrupt or au.after_gap) else []
+        return [au]
 
 
 def has_idr(annexb: bytes) -> bool:

@@ -28,6 +28,11 @@ TIMESTAMPS = ("stream", "arrival", "mapped")
 UNUSABLE_AFTER_S = 1.5  # data but no frame for this long: say why (a GOP of up to 1.5 s is normal)
 UDP_FORMATS = {"ts": "mpegts", "mpegts": "mpegts", "rtp": "rtp"}  # udp://...?format=
 RTSP_RETRY_S = 1.0
+# An MPEG-TS video PES of unknown length (PES_packet_length 0: frames above 64 KiB, and every
+# frame of muxers that omit it) ends where the next one starts. Only a sender silent this long
+# ends it otherwise (the last frame of a stream): a sender preempted in the middle of a frame
+# (a loaded camera or companion computer pauses for tens of milliseconds) must not cut it.
+TS_UNBOUNDED_QUIET_S = 0.25
 
 
 class VideoSource:
@@ -311,12 +316,14 @@ class VideoSource:
         bad_since: float | None = None  # first datagram since the last decoded frame
         decode_errors, skipped, fed = 0, 0, 0
         foreign_logged = refused_logged = False
+        last_rx = time.monotonic()  # the newest datagram's arrival
         while not self._stop.is_set():
-            # an MPEG-TS frame of unknown length ends when the sender goes quiet: wait only briefly then. An
-            # RTP frame ends at its marker bit (or the next timestamp): a pause within it is no end, a paced
-            # sender's or a loaded camera's, and without its last packet it would be incomplete anyway
+            # an MPEG-TS frame of unknown length ends at the next frame's start, or after the sender was
+            # quiet for TS_UNBOUNDED_QUIET_S (a shorter pause is a preempted sender, and the frame cut
+            # there would decode concealed). An RTP frame ends at its marker bit (or the next timestamp):
+            # a pause within it is no end either, and without its last packet it would be incomplete
             unbounded = self.transport == "mpegts" and demux.pending_unbounded()
-            wait = 0.004 if unbounded else 0.05
+            wait = 0.05
             now = time.monotonic()
             try:
                 if rtsp is not None:
@@ -325,14 +332,15 @@ class VideoSource:
                     sock.settimeout(wait)
                     data, addr = sock.recvfrom(65536)
             except socket.timeout:
-                units = demux.flush() if unbounded else []
+                quiet = unbounded and time.monotonic() - last_rx >= TS_UNBOUNDED_QUIET_S
+                units = demux.flush() if quiet else []
                 self._check_stall()
             except OSError:
                 if self._stop.is_set():
                     return
                 raise
             else:
-                now = time.monotonic()
+                now = last_rx = time.monotonic()
                 self._count("received")
                 diag.datagram(data, now)
                 if bad_since is None:

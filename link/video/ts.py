@@ -141,7 +141,8 @@ class TSDemuxer:
         return out
 
     def flush(self) -> list[AccessUnit]:
-        """Emit a pending PES of unknown length (the sender went quiet: the frame is complete)."""
+        """Emit a pending PES of unknown length (the sender has been quiet long enough that the
+        frame is taken as complete: ``TS_UNBOUNDED_QUIET_S`` in link/video/source.py)."""
         au = self._finish()
         return [au] if au else []
 
