@@ -46,6 +46,19 @@ MAX_CELL_PX = 64       # finest pyramid level: pixels per cell
 KEY_DT_S = 1e-3        # render_at: pose key times at most this far apart
 
 
+def _texture_level(t, quad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The mip level of tag ``t``'s texture for its image quad (4, 2), and A: texel (u, v, 1)
+    -> tag plane (X, Y, 1). Texel centres at integers: texel u spans X in [u, u+1) * w/n - w/2,
+    row 0 at the top (+Y)."""
+    h = 0.5 * t.width
+    edge = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1).max()
+    cell_px = edge / t.pyramid[0].shape[0]
+    level = int(np.clip(np.floor(np.log2(max(cell_px, 1.0))), 0, len(t.pyramid) - 1))
+    tex = t.pyramid[level]
+    s = t.width / tex.shape[0]
+    return tex, np.array([[s, 0, 0.5 * s - h], [0, -s, h - 0.5 * s], [0, 0, 1]])
+
+
 @dataclass(frozen=True)
 class CameraRealism:
     """What a real camera adds to the rendered frames and their stream (all off by default).
@@ -358,14 +371,7 @@ class Renderer:
         h = 0.5 * t.width
         quads = np.einsum("kij,nj->kni", Hs, np.array([[-h, h, 1], [h, h, 1], [h, -h, 1], [-h, -h, 1]]))
         quads = quads[..., :2] / quads[..., 2:]
-        q = quads[len(quads) // 2]
-        edge = np.linalg.norm(np.roll(q, -1, axis=0) - q, axis=1).max()
-        cell_px = edge / t.pyramid[0].shape[0]
-        level = int(np.clip(np.floor(np.log2(max(cell_px, 1.0))), 0, len(t.pyramid) - 1))
-        tex = t.pyramid[level]
-        n = tex.shape[0]
-        s = t.width / n
-        A = np.array([[s, 0, 0.5 * s - h], [0, -s, h - 0.5 * s], [0, 0, 1]])
+        tex, A = _texture_level(t, quads[len(quads) // 2])
         H_ch, H_cw = canvas.shape
         x0 = max(int(np.floor(quads[..., 0].min())) - 1, 0)
         y0 = max(int(np.floor(quads[..., 1].min())) - 1, 0)
@@ -451,14 +457,7 @@ class Renderer:
         h = 0.5 * t.width
         quad = np.array([[-h, h, 1], [h, h, 1], [h, -h, 1], [-h, -h, 1]]) @ H_tag.T
         quad = quad[:, :2] / quad[:, 2:]
-        edge = np.linalg.norm(np.roll(quad, -1, axis=0) - quad, axis=1).max()
-        cell_px = edge / t.pyramid[0].shape[0]
-        level = int(np.clip(np.floor(np.log2(max(cell_px, 1.0))), 0, len(t.pyramid) - 1))
-        tex = t.pyramid[level]
-        n = tex.shape[0]
-        # Texel centres at integers: texel u spans X in [u, u+1) * w/n - w/2, row 0 at the top (+Y).
-        s = t.width / n
-        A = np.array([[s, 0, 0.5 * s - h], [0, -s, h - 0.5 * s], [0, 0, 1]])
+        tex, A = _texture_level(t, quad)
         H_ch, H_cw = canvas.shape
         x0 = max(int(np.floor(quad[:, 0].min())) - 1, 0)
         y0 = max(int(np.floor(quad[:, 1].min())) - 1, 0)
