@@ -15,11 +15,13 @@ destinations the configuration names, never to whoever sent a datagram.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import heapq
 import hmac
 import logging
+import math
 import os
 import queue
 import select
@@ -75,6 +77,10 @@ DEFAULT_MAX_RATE = np.radians(2000.0)  # rad/s per axis: the usual gyro full sca
 ESTIMATE_FUTURE_US = 50_000    # an estimate stamped later than now + this is never sent
 SEND_DELAY_MAX_MS = 1000.0     # longest configurable hold (mavlink.send_delay_ms)
 HOLD_EARLY_US = 300            # a held estimate leaves when its time is this close (timer granularity)
+ARRIVAL_LATE_MAX_US = 10_000   # to an autopilot that stamps on arrival, a held estimate later than its slot
+                               # by more than this is not sent (it would be fused that much late)
+JITTER_MIN_SAMPLES = 10        # one-way trips before their spread counts as the link's jitter
+AP_LAG_BLOCK = 100             # ArduPilot's JitterCorrection convergence_loops: samples before its least lag settles
 LATENCY_WINDOW = 300           # estimates the latency percentiles in the status are taken over
 DOWN_WINDOW = 100              # TIMESYNC trips to the vehicle its least one-way time is taken over
 PX4_MAX_RTT_MS = 10.0          # PX4 uses only TIMESYNC round trips below this (Timesync.hpp MAX_RTT_SAMPLE)
@@ -374,13 +380,16 @@ class HoldQueue:
         return True
 
     def pop_due(self, now_us: int | None) -> list:
-        """The items due at ``now_us`` (None: the clock is gone, so all of them, to be judged as they leave)."""
+        """``(item, late_us)`` for the items due at ``now_us``, in due order: ``late_us`` is how far
+        after its due time it leaves (None: the clock is gone, so all of them, to be judged as they leave)."""
         out = []
         while self._heap and (now_us is None or self._heap[0][0] <= now_us + HOLD_EARLY_US):
             due, _, item = heapq.heappop(self._heap)
+            late = None
             if now_us is not None:
-                self.release_us.append(int(now_us) - due)
-            out.append(item)
+                late = int(now_us) - due
+                self.release_us.append(late)
+            out.append((item, late))
         return out
 
     def wait_us(self, now_us: int) -> float:
@@ -391,6 +400,26 @@ class HoldQueue:
         n = len(self._heap)
         self._heap.clear()
         return n
+
+
+def time_uncertainty_covariance(cov: np.ndarray, rpy, v_body, w_body, sigma_t_s: float) -> np.ndarray:
+    """``cov`` (6x6, x y z roll pitch yaw, NED) plus what a time-of-validity error of standard
+    deviation ``sigma_t_s`` costs: the autopilot fuses the pose at t + dt, where the vehicle has
+    moved by v dt and turned by (Euler rates) dt, so ``J J^T sigma_t^2`` is added with J the
+    time derivative of the pose: v_ned = R_ned_body v_body, and the ZYX Euler rates from the
+    body rates w_body."""
+    out = np.array(cov, dtype=float, copy=True)
+    if not (sigma_t_s > 0 and np.isfinite(sigma_t_s)):
+        return out
+    roll, pitch, yaw = (float(a) for a in rpy)
+    v_ned = lie.euler_zyx_to_rotation(roll, pitch, yaw) @ np.asarray(v_body, dtype=float)
+    p, q, r = (float(w) for w in w_body)
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp = max(abs(math.cos(pitch)), 1e-3)   # gimbal lock: bounded, not infinite
+    tp = math.sin(pitch) / cp
+    euler_rates = np.array([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp])
+    J = np.concatenate([v_ned, euler_rates])
+    return out + np.outer(J, J) * float(sigma_t_s) ** 2
 
 
 def send_time_advice(autopilot: str | None, send_delay_ms: float, sent_age_ms: tuple | None,
@@ -553,6 +582,11 @@ class MavlinkLink:
         self._tx_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # estimate age when it left, vehicle clock
         self._queued_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # ... when handed to the link
         self._down_ns: deque[float] = deque(maxlen=DOWN_WINDOW)   # one-way times to the vehicle
+        self._jitter_us = 0.0                  # spread of the one-way time to the vehicle (see _update_jitter)
+        self._rtt_p50_ms: float | None = None
+        self._last_twist: Twist | None = None    # the newest plausible twist: how fast the pose moves
+        self._time_sigma_us: deque[float] = deque(maxlen=LATENCY_WINDOW)   # sigma_t folded into sent estimates
+        self._sent_on_clock = 0                # timestamped messages sent on the current vehicle clock
         self._last_rx_local: float | None = None   # monotonic time of the vehicle's last frame
         self._rx_gap_s: float | None = None
         self._resumed_at = -1e9                    # when the vehicle was heard again after a silence
@@ -717,6 +751,10 @@ class MavlinkLink:
                  # a held estimate's release after its due time: the I/O thread's wake-up precision
                  hold_release_ms_p95=None if not release.size else round(float(np.percentile(release, 95)), 3),
                  time_advice=advice,
+                 # how well the autopilot will place an estimate in time (folded into its covariance)
+                 stamps_on_arrival=self.stamps_on_arrival, one_way_jitter_ms=round(self._jitter_us / 1e3, 3),
+                 time_sigma_ms_p95=None if not self._time_sigma_us else round(
+                     float(np.percentile(np.asarray(self._time_sigma_us), 95)) / 1e3, 3),
                  # typical capture -> arrival at the vehicle (median age on the wire + half the best
                  # round trip); the autopilots' delay parameters are in time_advice
                  capture_to_vehicle_ms=None if age_p50 is None or ts.uncertainty_ns is None
@@ -932,12 +970,13 @@ class MavlinkLink:
         """Keep an estimate until the vehicle clock reads its time + send_delay (or send it now if later)."""
         vnow = self._note_queued_age(item[1])
         if not self._held.push(int(item[1].time_us), item, vnow):
-            self._send_vision_checked(conn, *item[1:])
+            late = None if vnow is None else vnow - (int(item[1].time_us) + self.send_delay_us)
+            self._send_vision_checked(conn, *item[1:], late_us=late)
 
     def _release_held(self, conn) -> float:
         """Send the held estimates that are due; returns seconds until the next one (inf: none)."""
-        for item in self._held.pop_due(self.vehicle_time_us()):
-            self._send_vision_checked(conn, *item[1:])   # no clock: judged (and dropped) here
+        for item, late in self._held.pop_due(self.vehicle_time_us()):
+            self._send_vision_checked(conn, *item[1:], late_us=late)   # no clock: judged (and dropped) here
         vnow = self.vehicle_time_us()
         return float("inf") if vnow is None else self._held.wait_us(vnow) / 1e6
 
@@ -954,7 +993,8 @@ class MavlinkLink:
             self._count("statustext_suppressed")
 
     def _send_vision_checked(self, conn, est: VisionEstimate, odometry: bool, speed: bool,
-                             max_age_ms: float | None, epoch: int) -> None:
+                             max_age_ms: float | None, epoch: int, late_us: int | None = None) -> None:
+        """Judge an estimate as it leaves; ``late_us``: how far after its hold slot it leaves (None: no hold)."""
         vnow = self.vehicle_time_us()
         if epoch != self.clock_epoch or vnow is None:
             self._count("tx_old_clock")
@@ -974,8 +1014,67 @@ class MavlinkLink:
             # negative) as the least one, placing every later estimate 500 ms back for two blocks of 100.
             self.tx_vehicle_silent += 1
             return
+        arrival = self.stamps_on_arrival
+        if arrival and late_us is not None and late_us > ARRIVAL_LATE_MAX_US:
+            # PX4 would fuse it at its arrival - EKF2_EV_DELAY: this much after its capture time
+            self._count("tx_missed_slot")
+            self._once("tx_missed_slot", f"estimate {late_us / 1e3:.0f} ms after its slot (capture + "
+                                         f"send_delay_ms) not sent: the autopilot stamps on arrival and would "
+                                         "fuse it that late (raise mavlink.send_delay_ms above the pipeline's p95)")
+            return
+        sigma_t_us = self._time_sigma(vnow, late_us if arrival else None)
+        tw = self._last_twist
+        if sigma_t_us > 0 and tw is not None and abs(vnow - tw.time_us) <= TWIST_MAX_AGE_US:
+            est = dataclasses.replace(est, covariance=time_uncertainty_covariance(
+                est.covariance, est.rpy, tw.v_body, tw.w_body, sigma_t_us * 1e-6))
+        self._time_sigma_us.append(sigma_t_us)
         self._tx_age_us.append(vnow - est.time_us)
+        self._sent_on_clock += 1 + bool(odometry) + bool(speed and est.velocity_ned is not None)
         self._send_vision(conn, est, odometry, speed)
+
+    @property
+    def stamps_on_arrival(self) -> bool:
+        """PX4 whose round trips are 10 ms or more: its TIMESYNC never converges (Timesync.hpp
+        MAX_RTT_SAMPLE), so sync_stamp() gives the arrival time, not the usec sent."""
+        return self.autopilot == "PX4" and self._rtt_p50_ms is not None and self._rtt_p50_ms >= PX4_MAX_RTT_MS
+
+    def _time_sigma(self, vnow: int, late_us: int | None) -> float:
+        """Standard deviation (us) of the time the autopilot will fuse an estimate at, about its capture time.
+
+        - The link's one-way jitter, always: PX4 on arrival sees it whole; ArduPilot's least lag
+          of 100 samples moves with it from block to block.
+        - To PX4 on arrival, a known lateness behind the hold slot (up to ARRIVAL_LATE_MAX_US).
+        - To ArduPilot, for its first AP_LAG_BLOCK samples on a clock, twice the jitter more: its
+          least lag is then the least of the few seen so far, up to ~2.5 jitters above the one it
+          settles on (JitterCorrection.cpp; seen: 27 ms late at 8 ms jitter in the first second).
+        - To an autopilot that keeps the usec sent (PX4 converged, a generic one), the
+          uncertainty of our own vehicle clock (half the best round trip).
+        """
+        var = self._jitter_us ** 2
+        if late_us is not None:
+            var += float(max(0, late_us)) ** 2
+        elif self.autopilot == "ArduPilot":
+            if self._sent_on_clock < AP_LAG_BLOCK:
+                var += (2.0 * self._jitter_us) ** 2
+        elif not self.stamps_on_arrival:
+            var += (self.timesync_uncertainty_us or 0.0) ** 2
+        return math.sqrt(var)
+
+    def _update_jitter(self) -> None:
+        """The one-way jitter to the vehicle: half the 16-84 % spread of the one-way times (their
+        standard deviation for a normal jitter, robust to the odd queued trip), or while fewer
+        than JITTER_MIN_SAMPLES are in, of the round trips over sqrt 2 (up and down jitter alike)."""
+        down = np.asarray(self._down_ns, dtype=float)
+        rtts = np.asarray(self._timesync._rtts, dtype=float)
+        if down.size >= JITTER_MIN_SAMPLES:
+            lo, hi = np.percentile(down, [16, 84])
+            self._jitter_us = float(hi - lo) / 2e3
+        elif rtts.size >= 3:
+            lo, hi = np.percentile(rtts, [16, 84])
+            self._jitter_us = float(hi - lo) / 2e3 / math.sqrt(2.0)
+        elif rtts.size:
+            self._jitter_us = float(rtts[-1]) / 2e3   # one trip: at most its half either way
+        self._rtt_p50_ms = None if not rtts.size else float(np.median(rtts)) / 1e6
 
     def _vehicle_silent(self, now: float | None = None) -> bool:
         """Nothing from the vehicle for VEHICLE_SILENT_S and for 10 of its usual gaps between frames,
@@ -1279,6 +1378,7 @@ class MavlinkLink:
             off = self._timesync.offset_at((ts1 + now) // 2)
             if off is not None:
                 self._down_ns.append(rtt / 2.0 + (theta - off))
+        self._update_jitter()
 
     def to_vehicle_ns(self, local_monotonic_ns: int) -> float | None:
         off = self._timesync.offset_at(local_monotonic_ns)
@@ -1301,6 +1401,8 @@ class MavlinkLink:
         self._stream_last.clear()
         self._stream_back.clear()
         self._attitude = None
+        self._last_twist = None
+        self._sent_on_clock = 0
         self._event(f"{reason} (clock epoch {self.clock_epoch})", logging.WARNING)
         self._call(self.on_clock_reset, self.clock_epoch, reason)
 
@@ -1453,4 +1555,5 @@ class MavlinkLink:
             self._reject_twist("age", f"{tw.source} {(vnow - tw.time_us) / 1e6:.3f} s old")
             return
         self._count("twists")
+        self._last_twist = tw
         self._call(self.on_twist, tw)

@@ -159,6 +159,7 @@ class LinkCounters:
     tx_old_clock: int = 0          # estimate stamped before a vehicle clock reset, or with no clock
     tx_future: int = 0             # estimate stamped after the vehicle's now: never sent
     tx_too_old: int = 0            # estimate older than max_age_ms when it would have left
+    tx_missed_slot: int = 0        # held estimate too late for its slot, to an autopilot that stamps on arrival
     statustext_sent: int = 0
     statustext_suppressed: int = 0  # replaced by a newer text within the 1 s rate limit
     timesync_samples: int = 0

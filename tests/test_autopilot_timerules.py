@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pytest
 
+from estimator import lie
 from link.fakevehicle.timerules import (
     PX4_CONVERGENCE_WINDOW, JitterCorrection, Px4Timesync, TimeRules,
 )
@@ -190,11 +191,14 @@ def test_mavsdk_px4_rules_send_timesync_on_its_clock_and_stamp_arrival_before_co
 
 
 # ----------------------------------------------------------------------------- a constant-latency sender
-def _fly_sender(flavour: str, send_delay_ms: float, ev_delay_ms: float, seed: int = 3, n: int = 1500):
+def _fly_sender(flavour: str, send_delay_ms: float, ev_delay_ms: float, seed: int = 3, n: int = 1500,
+                drop_late_us: int | None = None, lateness: list | None = None):
     """Frames at 30 Hz through a pipeline of varying latency, TagNav's hold (link.mavlink.HoldQueue),
     the wifi profile's down link (netem's channel: 30 +/- 8 ms, correlated jitter, 1 % loss) and
     the autopilot's time rules, all on simulated time (us on the vehicle clock). Returns the
-    fusion time - capture time of every estimate that arrived (ms), and the pipeline's p95."""
+    fusion time - capture time of every estimate that arrived (ms), and the pipeline's p95.
+    ``drop_late_us``: a held estimate leaving later than its slot by more is not sent (the link's
+    rule for an autopilot that stamps on arrival); ``lateness`` collects each arrival's lateness (us)."""
     import random
 
     from link.fakevehicle.netem import _Channel, profile
@@ -207,21 +211,26 @@ def _fly_sender(flavour: str, send_delay_ms: float, ev_delay_ms: float, seed: in
     # decode + detection on a busy machine: 45 ms at least, a long tail (p50 ~ 60, p95 ~ 95 ms)
     pipeline_us = (45_000 + rng.gamma(1.5, 12_000, n)).astype(int)
     events = sorted((10_000_000 + k * 33_333 + int(pipeline_us[k]), k) for k in range(n))
-    sends = []                                # (send time, capture time)
+    sends = []                                # (send time, capture time, lateness behind the slot)
     for t_ready, k in events:
         cap = 10_000_000 + k * 33_333
-        for c in hold.pop_due(t_ready):       # what fell due meanwhile leaves at its due time
-            sends.append((c + hold.delay_us, c))
+        for c, _late in hold.pop_due(t_ready):   # what fell due meanwhile leaves at its due time
+            sends.append((c + hold.delay_us, c, 0))
         if send_delay_ms == 0 or not hold.push(cap, cap, t_ready):
-            sends.append((t_ready, cap))
-    sends += [(c + hold.delay_us, c) for c in hold.pop_due(None)]
+            late = t_ready - cap - hold.delay_us
+            if send_delay_ms and drop_late_us is not None and late > drop_late_us:
+                continue
+            sends.append((t_ready, cap, max(0, late) if send_delay_ms else 0))
+    sends += [(c + hold.delay_us, c, 0) for c, _late in hold.pop_due(None)]
     dt = []
-    for t_send, cap in sorted(sends):
+    for t_send, cap, late in sorted(sends):
         due = ch.schedule(129, t_send / 1e6)  # a VISION_POSITION_ESTIMATE frame
         if due is None:
             continue
         arrival = int(round(due * 1e6))
         dt.append((rules.assign_us(cap, arrival) - cap) / 1000.0)   # usec = the capture time
+        if lateness is not None:
+            lateness.append(late)
     return np.array(dt), float(np.percentile(pipeline_us, 95)) / 1000.0
 
 
@@ -232,10 +241,10 @@ def test_hold_queue_releases_in_due_order_and_reports_late_items():
     assert q.push(1_000_000, "a", 1_010_000) and q.push(1_005_000, "b", 1_012_000)
     assert not q.push(900_000, "late", 1_000_000) and q.late == 1 and list(q.late_us) == [50_000]
     assert q.pop_due(1_049_000) == [] and q.wait_us(1_049_000) == pytest.approx(1_000 - HOLD_EARLY_US)
-    assert q.pop_due(1_050_000) == ["a"] and q.pop_due(1_060_000) == ["b"] and len(q) == 0
+    assert q.pop_due(1_050_000) == [("a", 0)] and q.pop_due(1_060_000) == [("b", 5_000)] and len(q) == 0
     assert list(q.release_us) == [0, 5_000]
     q.push(2_000_000, "c", 2_000_000)
-    assert q.pop_due(None) == ["c"]           # the clock is gone: everything leaves, to be judged
+    assert q.pop_due(None) == [("c", None)]   # the clock is gone: everything leaves, to be judged
     assert q.wait_us(0) == float("inf")
 
 
@@ -253,6 +262,47 @@ def test_px4_arrival_stamping_sees_only_the_link_jitter_behind_a_hold():
     assert np.percentile(np.abs(free), 95) > 25.0
     assert np.percentile(np.abs(held), 95) <= 20.0 and abs(np.median(held)) <= 3.0
     assert np.mean(np.abs(held) > 20.0) <= 0.06 < np.mean(np.abs(free) > 20.0)
+
+
+def test_px4_on_arrival_a_late_estimate_is_dropped_and_the_rest_have_an_honest_time_sigma():
+    """With D at the pipeline's median, half the estimates are late for their slot; PX4 on arrival
+    fuses each one that much late. The link drops those later than ARRIVAL_LATE_MAX_US and folds
+    sigma_t = sqrt(jitter^2 + lateness^2) into the rest (link.mavlink._time_sigma): the time
+    errors left are then within 3 sigma_t, as a covariance that says so must be."""
+    from link.mavlink import ARRIVAL_LATE_MAX_US
+
+    _, p95 = _fly_sender("px4", 0.0, 0.0)
+    d = 60.0                                   # about the pipeline's median: many late ones
+    late_sent: list = []
+    kept, _ = _fly_sender("px4", d, d + 30.0, lateness=late_sent)
+    late_drop: list = []
+    dropped, _ = _fly_sender("px4", d, d + 30.0, drop_late_us=ARRIVAL_LATE_MAX_US, lateness=late_drop)
+    assert np.percentile(np.abs(kept), 99) > 40.0                       # sent late: fused late
+    assert 0.3 * len(kept) < len(dropped) < 0.9 * len(kept)
+    assert np.max(late_drop) <= ARRIVAL_LATE_MAX_US
+    jitter_ms = 8.0                            # the wifi profile's one-way jitter (what the link measures)
+    sigma = np.sqrt(jitter_ms ** 2 + (np.asarray(late_drop) / 1e3) ** 2)
+    dt0 = dropped - np.median(dropped)         # EKF2_EV_DELAY set to the median, as time_advice says
+    assert np.mean(np.abs(dt0) <= 3 * sigma) >= 0.99
+    assert np.percentile(np.abs(dropped), 95) < np.percentile(np.abs(kept), 95)
+
+
+def test_time_uncertainty_covariance_is_the_pose_motion_over_sigma_t():
+    """sigma_t^2 J J^T with J the pose's time derivative: checked against the pose a moving vehicle
+    has dt later (finite differences on the ZYX Euler angles of R(t) = R0 exp(w dt))."""
+    from link.mavlink import time_uncertainty_covariance
+
+    rpy = np.array([0.3, -0.4, 2.5])
+    v_body, w_body = np.array([1.0, -0.5, 0.2]), np.array([0.2, -0.3, 0.5])
+    R0 = lie.euler_zyx_to_rotation(*rpy)
+    h = 1e-6
+    R1 = R0 @ lie.so3_exp(w_body * h)
+    rpy1 = np.array(lie.rotation_to_euler_zyx(R1))
+    J = np.concatenate([R0 @ v_body, (rpy1 - rpy) / h])
+    C0 = np.diag([1e-4] * 3 + [1e-5] * 3)
+    C = time_uncertainty_covariance(C0, rpy, v_body, w_body, 0.02)
+    np.testing.assert_allclose(C - C0, np.outer(J, J) * 0.02 ** 2, rtol=1e-4, atol=1e-12)
+    np.testing.assert_array_equal(time_uncertainty_covariance(C0, rpy, v_body, w_body, 0.0), C0)
 
 
 def test_ardupilot_behind_a_hold_places_every_estimate_at_its_capture():

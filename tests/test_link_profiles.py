@@ -92,6 +92,12 @@ def test_wifi_px4_timesync_answers_are_on_the_vehicle_clock():
     adv = m["time_advice"]
     assert not adv["px4_timesync_converges"] and adv["ekf2_ev_delay_ms"] >= 120.0 + 15.0, adv
     assert "EKF2_EV_DELAY" in adv["note"]
+    # PX4 places each estimate within the link's one-way jitter (8 ms in the profile) of its
+    # capture: the sigma sent says so (the time sigma folded in), and covers the error at the
+    # time PX4 fuses it
+    assert m["stamps_on_arrival"] and 3.0 <= m["one_way_jitter_ms"] <= 20.0, m["one_way_jitter_ms"]
+    assert m["time_sigma_ms_p95"] >= m["one_way_jitter_ms"]
+    assert ap["within_3sigma"] >= 0.9, ap
 
 
 def test_radio_requested_rates_and_estimates_fit_57k6():

@@ -21,6 +21,17 @@ def make_estimate(t_us, rng=np.random.default_rng(3)):
                           velocity_ned=[0.5, -0.25, 0.1], velocity_covariance=np.diag([0.01, 0.02, 0.03]))
 
 
+def assert_cov_plus_time_term(decoded, sent, max_sigma_t_s=0.05, max_rate=3.0):
+    """What left is what was sent plus the time-of-validity term (link.mavlink.time_uncertainty_covariance):
+    a symmetric rank-1 PSD addition J J^T sigma_t^2, bounded by a speed/rate of ``max_rate`` and ``max_sigma_t_s``."""
+    D = np.asarray(decoded, float) - np.asarray(sent, float)
+    scale = 1e-6 * np.max(np.abs(sent))                      # float32 on the wire
+    np.testing.assert_allclose(D, D.T, atol=scale)
+    w = np.linalg.eigvalsh(0.5 * (D + D.T))
+    assert w[0] >= -scale and w[-2] <= scale, w              # PSD, one direction only
+    assert w[-1] <= 6 * (max_rate * max_sigma_t_s) ** 2 + scale, w
+
+
 ALL_RATES = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0, "HIGHRES_IMU": 50.0}
 
 
@@ -80,13 +91,13 @@ def test_outputs_decoded_by_peer_field_by_field(pair):
     assert v.usec == est.time_us and v.reset_counter == 3
     np.testing.assert_allclose([v.x, v.y, v.z], est.position_ned, rtol=1e-6)
     np.testing.assert_allclose([v.roll, v.pitch, v.yaw], est.rpy, rtol=1e-6)
-    np.testing.assert_allclose(upper_to_cov(v.covariance), est.covariance, rtol=1e-6)
+    assert_cov_plus_time_term(upper_to_cov(v.covariance), est.covariance)
     o = peer.of_type("ODOMETRY")[-1]
     assert (o.frame_id, o.child_frame_id, o.estimator_type, o.quality) == (20, 12, 3, 77)
     R = lie.euler_zyx_to_rotation(*est.rpy)
     np.testing.assert_allclose(o.q, lie.rotation_to_quaternion(R), atol=1e-6)
     np.testing.assert_allclose([o.vx, o.vy, o.vz], R.T @ est.velocity_ned, atol=1e-6)
-    np.testing.assert_allclose(o.pose_covariance, cov_to_upper(est.covariance), rtol=1e-6)
+    np.testing.assert_allclose(o.pose_covariance, v.covariance, rtol=1e-6)   # the same pose, the same covariance
     s = peer.of_type("VISION_SPEED_ESTIMATE")[-1]
     np.testing.assert_allclose([s.x, s.y, s.z], est.velocity_ned, rtol=1e-6)
     np.testing.assert_allclose(np.reshape(s.covariance, (3, 3)), est.velocity_covariance, rtol=1e-6)
@@ -242,7 +253,7 @@ def test_pymavlink_outputs_decoded_by_mavsdk(mavsdk_pair):
         assert r.estimate.time_us == t and r.estimate.reset_counter == 4
         np.testing.assert_allclose(r.position_error, 0, atol=1e-6)     # float32 on the wire
         assert r.rotation_error_rad < 1e-6
-        np.testing.assert_allclose(r.estimate.covariance, est.covariance, rtol=1e-6, atol=1e-9)
+        assert_cov_plus_time_term(r.estimate.covariance, est.covariance)
     assert set(by_kind) == {"VISION_POSITION_ESTIMATE", "ODOMETRY"}
     o = by_kind["ODOMETRY"].fields
     assert (o["frame_id"], o["child_frame_id"], o["estimator_type"], o["quality"]) == (20, 12, 3, 66)
@@ -278,3 +289,22 @@ def test_mavsdk_faults_clock_jump_and_telemetry_loss(mavsdk_pair):
     n = len(twists)
     assert wait_for(lambda: link.connected and len(twists) > n, 5.0)
     fake.set_clock_offset(0.0)
+
+
+def test_time_sigma_follows_each_autopilots_time_rules():
+    """What the link folds into an estimate's covariance as its time-of-validity sigma
+    (link.mavlink.MavlinkLink._time_sigma), per autopilot, from the one-way jitter it measured."""
+    link = MavlinkLink("udpin:127.0.0.1:0")          # not started: no socket
+    link._jitter_us, link._rtt_p50_ms = 8_000.0, 62.0
+    link._timesync._samples.append((0, 0.0, 60_000_000))   # best round trip 60 ms: uncertainty 30 ms
+    link.autopilot = "PX4"                            # 62 ms round trips: PX4 stamps on arrival
+    assert link.stamps_on_arrival
+    assert link._time_sigma(0, None) == pytest.approx(8_000.0)        # its own clock does not matter
+    assert link._time_sigma(0, 6_000) == pytest.approx(10_000.0)      # a known lateness adds
+    link._rtt_p50_ms = 4.0                            # a wired link: PX4 converges, keeps our usec
+    assert not link.stamps_on_arrival
+    assert link._time_sigma(0, None) == pytest.approx((8_000.0 ** 2 + 30_000.0 ** 2) ** 0.5)
+    link.autopilot, link._rtt_p50_ms = "ArduPilot", 62.0   # least lag: any sender clock
+    assert link._time_sigma(0, None) == pytest.approx(8_000.0 * 5 ** 0.5)   # its first block of 100
+    link._sent_on_clock = 100
+    assert link._time_sigma(0, None) == pytest.approx(8_000.0)

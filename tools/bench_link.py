@@ -118,7 +118,9 @@ def run_one(profile: str, flavour: str, duration: float, seed: int, reboot_at: f
     n_hold = (hold.get("held") or 0) + (hold.get("late") or 0)
     return dict(profile=profile, flavour=flavour, estimates=v.get("estimates", 0), frames=v["frames_sent"],
                 rmse=ap.get("position_rmse_m"), rmse_sender=v.get("position_rmse_m"),
-                wrong=ap.get("wrong_time"), future=ap.get("from_the_future"),
+                wrong=ap.get("wrong_time"), future=ap.get("from_the_future"), within3=ap.get("within_3sigma"),
+                missed=sm.get("tx_missed_slot"), time_sigma95=sm.get("time_sigma_ms_p95"),
+                jitter=sm.get("one_way_jitter_ms"),
                 terr50=ap.get("time_error_ms_p50"), terr95=ap.get("time_error_ms_p95"),
                 terrmax=float(np.nanmax(terr)), dt5=float(np.nanpercentile(dt, 5)), dt50=float(np.nanmedian(dt)),
                 dt95=float(np.nanpercentile(dt, 95)),
@@ -188,7 +190,7 @@ def main(argv=None) -> int:
     print(f"\nlink benchmark, SLS, {args.duration:.0f} s per flight{extra}; errors and times as the autopilot "
           "fuses them\n")
     hdr = (f"{'link':>6} {'flavour':>9} {'D ms':>4} {'EV ms':>5} {'est.':>5} {'RMSE cm':>7} {'(usec)':>6} "
-           f"{'wrong t':>7} {'dt p5/50/95 ms':>17} {'|dt| max':>8} {'lat p50':>7} {'queued p50/95':>13} {'late':>5} "
+           f"{'wrong t':>7} {'3sig':>4} {'sig_t':>5} {'missed':>6} {'dt p5/50/95 ms':>17} {'|dt| max':>8} {'lat p50':>7} {'queued p50/95':>13} {'late':>5} "
            f"{'advised EV px4/ap':>17} {'RTT p50 ms':>10} {'AP conv s / n':>13} {'tlm B/s up/down':>15} "
            f"{'reboot 1st s / max m':>20}")
     print(hdr)
@@ -199,6 +201,8 @@ def main(argv=None) -> int:
         print(f"{r['profile']:>6} {r['flavour']:>9} {r['send_delay']:4.0f} {_f(r['ev_delay'], '{:5.0f}')} "
               f"{r['estimates']:5d} {_f(r['rmse'] and r['rmse'] * 100, '{:7.2f}')} "
               f"{_f(r['rmse_sender'] and r['rmse_sender'] * 100, '{:6.2f}')} {_f(r['wrong'], '{:7d}')} "
+              f"{_f(r['within3'] and r['within3'] * 100, '{:3.0f}%')} {_f(r['time_sigma95'], '{:5.1f}')} "
+              f"{_f(r['missed'], '{:6d}')} "
               f"{_f(r['dt5'], '{:5.0f}')}/{_f(r['dt50'], '{:5.0f}')}/{_f(r['dt95'], '{:<5.0f}')} "
               f"{_f(r['terrmax'], '{:8.0f}')} {_f(r['lat50'], '{:7.1f}')} "
               f"{_f(r['queued50'], '{:6.1f}')}/{_f(r['queued95'], '{:<6.1f}')} "
@@ -220,7 +224,9 @@ def main(argv=None) -> int:
             print(f"{r['profile']} / {r['flavour']} status advice: {r['advice']}")
     print("\nD: mavlink.send_delay_ms; EV: EKF2_EV_DELAY (px4) / VISO_DELAY_MS (ardupilot); RMSE cm: at the "
           "autopilot's fusion time (usec: at the sender's own time of validity); wrong t: fusion time > 20 ms off "
-          "the capture time or from the future; dt: fusion time - capture time (percentiles, signed); lat: arrival - fusion time; "
+          "the capture time or from the future; 3sig: error at the fusion time within the sent 3 sigma; sig_t: "
+          "the time sigma folded into the sent covariance (p95, ms); missed: held estimates too late for their "
+          "slot to an autopilot that stamps on arrival, not sent; dt: fusion time - capture time (percentiles, signed); lat: arrival - fusion time; "
           "queued: capture -> handed to the link (the pipeline); late: share of estimates the pipeline gave later "
           "than D; advised EV: the service's status (mavlink.time_advice); AP conv / n: PX4's own filter converged "
           "(s after the flight start) / the TIMESYNC samples it used (500 to converge)")

@@ -91,6 +91,11 @@ class LinkProfile:
     mavlink_down: LinkModel
     video_up: LinkModel
     description: str = ""
+    # How a camera is set up for this link's video loss (when the scenario does not say): a lost
+    # datagram voids every frame up to the next IDR, and an IDR of n datagrams arrives whole with
+    # (1 - loss)^n, so lossy links want short key-frame intervals and a lower bitrate (small IDRs).
+    camera_keyframe_s: float | None = None
+    camera_bitrate_kbit_s: float | None = None
 
 
 _WIFI = LinkModel(delay_ms=30.0, jitter_ms=8.0, loss=0.01)
@@ -101,10 +106,13 @@ _VIDEO_WIFI_20 = LinkModel(delay_ms=20.0, jitter_ms=4.0, loss=0.005)
 _LOSSY = LinkModel(delay_ms=30.0, jitter_ms=8.0, loss=0.10, burst_len=8.0, burst_loss=0.9)
 
 PROFILES: dict[str, LinkProfile] = {
-    "wifi": LinkProfile("wifi", _WIFI, _WIFI, _WIFI, "WiFi: 30 +/- 8 ms each way, 1 % loss, both links"),
+    "wifi": LinkProfile("wifi", _WIFI, _WIFI, _WIFI, "WiFi: 30 +/- 8 ms each way, 1 % loss, both links",
+                        camera_keyframe_s=1 / 3, camera_bitrate_kbit_s=2000.0),
     "radio": LinkProfile("radio", _RADIO, _RADIO, _VIDEO_WIFI_20,
-                         "telemetry radio 57.6 kbit/s, 150 ms, 3 % loss; video on its own 20 ms WiFi"),
-    "lossy": LinkProfile("lossy", _LOSSY, _LOSSY, _LOSSY, "30 +/- 8 ms, 10 % loss in bursts of ~8 datagrams"),
+                         "telemetry radio 57.6 kbit/s, 150 ms, 3 % loss; video on its own 20 ms WiFi",
+                         camera_keyframe_s=0.5, camera_bitrate_kbit_s=2000.0),
+    "lossy": LinkProfile("lossy", _LOSSY, _LOSSY, _LOSSY, "30 +/- 8 ms, 10 % loss in bursts of ~8 datagrams",
+                         camera_keyframe_s=1 / 3, camera_bitrate_kbit_s=2000.0),
 }
 
 

@@ -12,9 +12,12 @@ Scoring: every estimate is checked at two times, the sender's time of validity (
 read on the vehicle clock) and the time the autopilot fuses it at under its time rules
 (``time_rules``: ``ideal``, ``px4``, ``ardupilot``, see :mod:`link.fakevehicle.timerules`).
 An estimate is *at a wrong time* when that fusion time is more than ``wrong_time_ms`` off
-its true time of validity: the capture time of the frame its ``usec`` points at (the
-nearest frame within half a frame period; a coasting estimate between frames counts at its
-own ``usec``), or when its ``usec`` lies after its arrival (from the future).
+its true time of validity: the capture time of the frame its ``usec`` points at (a streamed
+frame within ``capture_match_ms``, 3 ms, of it), else its own ``usec`` (a forecast between
+frames, which the service sends while frames are missing, is valid at its own time; matched
+to a frame up to half a frame period away it was scored up to 16 ms off), or when its
+``usec`` lies after its arrival (from the future). A time-of-validity error of TagNav's own
+beyond 3 ms shows in the position error at ``usec``.
 
 Cameras: a scenario's extra cameras (``[[cameras]]``) are rendered at the same capture
 instants as the first one, each from its own mount (with the same camera realism), and each
@@ -121,6 +124,7 @@ class VehicleOptions:
     time_rules: str = "ideal"                     # when the autopilot fuses an estimate: ideal, px4, ardupilot
     ev_delay_ms: float | None = None              # EKF2_EV_DELAY / VISO_DELAY_MS (default: the autopilot's)
     wrong_time_ms: float = 20.0                   # fusion time this far off the truth: "at a wrong time"
+    capture_match_ms: float = 3.0                 # an estimate this close to a frame's capture is that frame's
     link: str | None = None                       # emulated link profile (netem.PROFILES) or None
     camera_pts_offset_s: float | None = None      # camera clock: None = the scenario's
     camera_pts_start_s: float | None = None
@@ -287,7 +291,19 @@ class FakeVehicle:
 
         cam = self.sc.camera
         return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz, sock=sock,
-                            bitrate_kbit_s=self.sc.camera_realism.bitrate_kbit_s)
+                            **self._encoder_settings())
+
+    def _encoder_settings(self) -> dict:
+        """The camera's bitrate and key-frame interval: the scenario's [camera_realism], else what the
+        emulated link's profile says a camera on that link is set to, else the streamer's defaults."""
+        cr = self.sc.camera_realism
+        lp = None
+        if self.opt.link is not None:
+            from link.fakevehicle.netem import profile
+            lp = profile(self.opt.link)
+        rate = cr.bitrate_kbit_s if cr.bitrate_kbit_s is not None else (lp and lp.camera_bitrate_kbit_s)
+        key_s = cr.keyframe_s if cr.keyframe_s is not None else (lp and lp.camera_keyframe_s)
+        return dict(bitrate_kbit_s=rate, gop=None if not key_s else max(1, round(key_s * self.sc.rate_hz)))
 
     def extra_video_url(self, k: int) -> str:
         """Where extra camera ``k`` (0-based in the scenario's [[cameras]]) streams to."""
@@ -297,7 +313,7 @@ class FakeVehicle:
         from link.fakevehicle.streamer import H264Streamer
 
         return [H264Streamer(self.extra_video_url(k), width=c.camera.width, height=c.camera.height,
-                             fps=self.sc.rate_hz, sock=socks[k], bitrate_kbit_s=self.sc.camera_realism.bitrate_kbit_s)
+                             fps=self.sc.rate_hz, sock=socks[k], **self._encoder_settings())
                 for k, c in enumerate(self.sc.extra_cameras)]
 
     def start(self) -> None:
@@ -549,7 +565,7 @@ class FakeVehicle:
                                         yaw_error_deg=yaw_err, latency_ms=chk.latency_ms))
 
     def _capture_near(self, t: float) -> float | None:
-        """Flight time of the streamed frame nearest t, if within half a frame period."""
+        """Flight time of the streamed frame nearest t, if within ``capture_match_ms``."""
         with self._lock:
             ft = self.frame_times
             i = bisect.bisect_left(ft, t)
@@ -557,7 +573,7 @@ class FakeVehicle:
         if not near:
             return None
         best = min(near, key=lambda x: abs(x - t))
-        return best if abs(best - t) <= 0.5 / self.sc.rate_hz + 1e-3 else None
+        return best if abs(best - t) <= self.opt.capture_match_ms * 1e-3 else None
 
     def _publish(self, topic: str, payload: dict) -> None:
         try:
@@ -638,9 +654,13 @@ class FakeVehicle:
                                            position_rmse_m=float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
                                            time_error_ms_p95=float(np.percentile(
                                                np.abs([c.time_error_ms for c in after]), 95)))
+        sig = np.array([c.sigma_ned for c in use])
         return dict(
             time_rules=self.opt.time_rules, wrong_time_ms=self.opt.wrong_time_ms,
             position_rmse_m=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
+            # the sent sigma against the error at the fusion time: does it cover the time error too?
+            within_2sigma=float(np.mean(np.all(np.abs(err) <= 2 * sig, axis=1))),
+            within_3sigma=float(np.mean(np.all(np.abs(err) <= 3 * sig, axis=1))),
             position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
             wrong_time=int(wrong), wrong_time_ratio=wrong / len(checks),
             from_the_future=int(sum(c.t > c.t_arrival + 1e-3 for c in checks)),
