@@ -50,12 +50,23 @@ def random_pose(rng, trans_scale: float = 2.0) -> np.ndarray:
 
 
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+    """A port on 127.0.0.1 that nothing uses right now, for TCP and for UDP alike: tests hand
+    these to UDP sockets (MAVLink, video) as well as to Zenoh's TCP endpoints, and a port free
+    for TCP can still be held by a UDP socket (seen: a service refusing its MAVLink port)."""
+    for _ in range(100):
+        t = socket.socket()
+        u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            t.bind(("127.0.0.1", 0))
+            port = t.getsockname()[1]
+            u.bind(("127.0.0.1", port))
+            return port
+        except OSError:
+            continue
+        finally:
+            t.close()
+            u.close()
+    raise RuntimeError("no port free for both TCP and UDP on 127.0.0.1 in 100 tries")
 
 
 def wait_for(pred, timeout: float = 5.0, step: float = 0.02):

@@ -77,7 +77,9 @@ def test_wifi_px4_timesync_answers_are_on_the_vehicle_clock():
 
     Needs: the service answering TIMESYNC requests with its vehicle-clock estimate.
     """
-    res = _fly("wifi", flavour="px4", overrides={"mavlink.send_delay_ms": 120.0})
+    # EKF2_EV_DELAY = D + the profile's 30 ms one way, what time_advice says (checked below)
+    res = _fly("wifi", flavour="px4", overrides={"mavlink.send_delay_ms": 120.0},
+               vehicle_args=["--ev-delay-ms", "150"])
     ap = res["vehicle"]["autopilot"]
     assert ap["timesync_answers"] >= 50, ap
     assert ap["timesync_samples"] == 0 and ap["timesync_rejected_rtt"] >= 50    # PX4's 10 ms gate
@@ -93,8 +95,8 @@ def test_wifi_px4_timesync_answers_are_on_the_vehicle_clock():
     assert not adv["px4_timesync_converges"] and adv["ekf2_ev_delay_ms"] >= 120.0 + 15.0, adv
     assert "EKF2_EV_DELAY" in adv["note"]
     # PX4 places each estimate within the link's one-way jitter (8 ms in the profile) of its
-    # capture: the sigma sent says so (the time sigma folded in), and covers the error at the
-    # time PX4 fuses it
+    # capture once EKF2_EV_DELAY is set: the sigma sent says so (the time sigma folded in), and
+    # covers the error at the time PX4 fuses it
     assert m["stamps_on_arrival"] and 3.0 <= m["one_way_jitter_ms"] <= 20.0, m["one_way_jitter_ms"]
     assert m["time_sigma_ms_p95"] >= m["one_way_jitter_ms"]
     assert ap["within_3sigma"] >= 0.9, ap
