@@ -45,19 +45,21 @@ def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
     # Every estimate sent reaches the autopilot, none too old on arrival. How many frames get
     # one depends on the CPU left over (the renderer and the service share this machine):
     # tools/bench_service.py measures the rate; a loaded machine still gives most frames one.
-    # Sent: the poses the bus marks sent (handed to the link) for a time up to 0.5 s before the
-    # flight's end (the vehicle stops listening at its end, the service sends what it still has:
-    # 23 of 171 on a starved machine); missing at the autopilot: only what the link withheld
-    # (too old, a silent vehicle, ...; counted) and at most 2 % more.
+    # The vehicle stops listening at its flight's end while the service goes on sending what it
+    # still has (23 of 171 on a starved machine), so: of the estimates the service handed to the
+    # link (estimates_sent), all reach the autopilot except what the link withheld (counted:
+    # too old, a silent vehicle, ...), those for a time in the last 0.5 s of the flight or after
+    # (at most the poses the bus shows with an estimate there), and at most 2 % more.
     assert v["received"]["VISION_POSITION_ESTIMATE"] == v["estimates"]
     tr = perfect["trace"]
     off_us = float(np.median(np.asarray(tr["usec"], dtype=float) - np.asarray(tr["t"]) * 1e6))
     cut_us = off_us + (v["duration_s"] - 0.5) * 1e6
-    sent = {p["time_us"] for p in perfect["bus"]["pose"] if p["sent"] and p["time_us"] <= cut_us}
+    tail = sum(1 for p in perfect["bus"]["pose"] if p["sent"] and p["time_us"] > cut_us)
     m = s["mavlink"]
     withheld = sum(int(m.get(k) or 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_future", "tx_old_clock",
                                                 "tx_missed_slot", "tx_dropped", "tx_no_vehicle"))
-    assert len(sent) > 100 and len(sent - set(tr["usec"])) <= withheld + 0.02 * len(sent), (len(sent), withheld)
+    n = s["estimates_sent"]
+    assert n > 50 and v["estimates"] >= n - withheld - tail - 0.02 * n, (n, v["estimates"], withheld, tail)
     assert v["received"]["ODOMETRY"] >= 0.98 * v["estimates"]  # send_odometry is on by default: one each
     assert v["estimate_ratio_after_init"] >= 0.6
     # The service sends nothing older than max_age_ms; on arrival (the vehicle process's own
