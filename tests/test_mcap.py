@@ -141,6 +141,8 @@ def test_a_truncated_mcap_ends_cleanly_at_its_last_complete_record(flight, tmp_p
     assert len(out["warnings"]) == 1 and str(short) in out["warnings"][0]
     if where == "in the summary":  # every message survived
         assert out["compared"] == flight["live"]["compared"]
+    elif where == "in the last chunk":   # it may hold telemetry only (what a loaded machine wrote last)
+        assert 0 < out["compared"] <= flight["live"]["compared"]
     else:
         assert 0 < out["compared"] < flight["live"]["compared"]
     # the cut can fall between the last frame and its estimate: that one estimate is only in the replay
