@@ -40,6 +40,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from estimator import lie  # noqa: E402
+from estimator.outputs import _euler_rate_inverse as euler_rate_matrix  # noqa: E402
 from link.types import (Attitude, ImuSample, LinkCounters, Twist, VisionEstimate,  # noqa: E402
                         cov_to_upper)
 
@@ -411,13 +412,9 @@ def time_uncertainty_covariance(cov: np.ndarray, rpy, v_body, w_body, sigma_t_s:
     out = np.array(cov, dtype=float, copy=True)
     if not (sigma_t_s > 0 and np.isfinite(sigma_t_s)):
         return out
-    roll, pitch, yaw = (float(a) for a in rpy)
-    v_ned = lie.euler_zyx_to_rotation(roll, pitch, yaw) @ np.asarray(v_body, dtype=float)
-    p, q, r = (float(w) for w in w_body)
-    sr, cr = math.sin(roll), math.cos(roll)
-    cp = max(abs(math.cos(pitch)), 1e-3)   # gimbal lock: bounded, not infinite
-    tp = math.sin(pitch) / cp
-    euler_rates = np.array([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp])
+    rpy = np.asarray(rpy, dtype=float)
+    v_ned = lie.euler_zyx_to_rotation(*rpy) @ np.asarray(v_body, dtype=float)
+    euler_rates = euler_rate_matrix(rpy) @ np.asarray(w_body, dtype=float)
     J = np.concatenate([v_ned, euler_rates])
     return out + np.outer(J, J) * float(sigma_t_s) ** 2
 
@@ -1022,7 +1019,7 @@ class MavlinkLink:
                                          f"send_delay_ms) not sent: the autopilot stamps on arrival and would "
                                          "fuse it that late (raise mavlink.send_delay_ms above the pipeline's p95)")
             return
-        sigma_t_us = self._time_sigma(vnow, late_us if arrival else None)
+        sigma_t_us = self._time_sigma(late_us if arrival else None)
         tw = self._last_twist
         if sigma_t_us > 0 and tw is not None and abs(vnow - tw.time_us) <= TWIST_MAX_AGE_US:
             est = dataclasses.replace(est, covariance=time_uncertainty_covariance(
@@ -1038,7 +1035,7 @@ class MavlinkLink:
         MAX_RTT_SAMPLE), so sync_stamp() gives the arrival time, not the usec sent."""
         return self.autopilot == "PX4" and self._rtt_p50_ms is not None and self._rtt_p50_ms >= PX4_MAX_RTT_MS
 
-    def _time_sigma(self, vnow: int, late_us: int | None) -> float:
+    def _time_sigma(self, late_us: int | None) -> float:
         """Standard deviation (us) of the time the autopilot will fuse an estimate at, about its capture time.
 
         - The link's one-way jitter, always: PX4 on arrival sees it whole; ArduPilot's least lag
@@ -1074,7 +1071,7 @@ class MavlinkLink:
             self._jitter_us = float(hi - lo) / 2e3 / math.sqrt(2.0)
         elif rtts.size:
             self._jitter_us = float(rtts[-1]) / 2e3   # one trip: at most its half either way
-        self._rtt_p50_ms = None if not rtts.size else float(np.median(rtts)) / 1e6
+        self._rtt_p50_ms = self._timesync.rtt_percentiles_ms()[0]
 
     def _vehicle_silent(self, now: float | None = None) -> bool:
         """Nothing from the vehicle for VEHICLE_SILENT_S and for 10 of its usual gaps between frames,

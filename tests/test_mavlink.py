@@ -299,12 +299,12 @@ def test_time_sigma_follows_each_autopilots_time_rules():
     link._timesync._samples.append((0, 0.0, 60_000_000))   # best round trip 60 ms: uncertainty 30 ms
     link.autopilot = "PX4"                            # 62 ms round trips: PX4 stamps on arrival
     assert link.stamps_on_arrival
-    assert link._time_sigma(0, None) == pytest.approx(8_000.0)        # its own clock does not matter
-    assert link._time_sigma(0, 6_000) == pytest.approx(10_000.0)      # a known lateness adds
+    assert link._time_sigma(None) == pytest.approx(8_000.0)        # its own clock does not matter
+    assert link._time_sigma(6_000) == pytest.approx(10_000.0)      # a known lateness adds
     link._rtt_p50_ms = 4.0                            # a wired link: PX4 converges, keeps our usec
     assert not link.stamps_on_arrival
-    assert link._time_sigma(0, None) == pytest.approx((8_000.0 ** 2 + 30_000.0 ** 2) ** 0.5)
+    assert link._time_sigma(None) == pytest.approx((8_000.0 ** 2 + 30_000.0 ** 2) ** 0.5)
     link.autopilot, link._rtt_p50_ms = "ArduPilot", 62.0   # least lag: any sender clock
-    assert link._time_sigma(0, None) == pytest.approx(8_000.0 * 5 ** 0.5)   # its first block of 100
+    assert link._time_sigma(None) == pytest.approx(8_000.0 * 5 ** 0.5)   # its first block of 100
     link._sent_on_clock = 100
-    assert link._time_sigma(0, None) == pytest.approx(8_000.0)
+    assert link._time_sigma(None) == pytest.approx(8_000.0)
