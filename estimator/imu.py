@@ -152,37 +152,38 @@ class ImuSamples:
 
     def intervals(self, t0: np.ndarray, t1: np.ndarray):
         """The input over [t0_b, t1_b] for each filter b, one piece per interval between
-        consecutive samples: yields (dt (B,), acc (B, 3), gyro (B, 3)) with the samples linearly
-        interpolated at the middle of each filter's piece of the interval (the mean of the
-        interpolated end values, as OpenVINS' ``select_imu_readings`` / ``interpolate_data``
-        and its discrete mean), the first and last samples held before and after the run.
-        Intervals that no filter overlaps are skipped; dt is 0 for filters they do not concern."""
+        consecutive samples: (dt (K, B), acc (K, B, 3), gyro (K, B, 3)) for the K intervals
+        some filter overlaps, in time order, with the samples linearly interpolated at the
+        middle of each filter's piece of the interval (the mean of the interpolated end values,
+        as OpenVINS' ``select_imu_readings`` / ``interpolate_data`` and its discrete mean), the
+        first and last samples held before and after the run; dt is 0 for filters an interval
+        does not concern. K may be 0."""
         t = self.t
         t0 = np.asarray(t0, dtype=float)
         t1 = np.asarray(t1, dtype=float)
         lo, hi = float(np.min(t0)), float(np.max(t1))
         N = t.size
         # interval k spans (t[k-1], t[k]) with t[-1] = -inf, t[N] = +inf: those overlapping (lo, hi)
-        k_lo = int(np.searchsorted(t, lo, side="right"))
-        k_hi = int(np.searchsorted(t, hi, side="left"))
-        for k in range(k_lo, min(k_hi, N) + 1):
-            a = t[k - 1] if k > 0 else -np.inf
-            b = t[k] if k < N else np.inf
-            start, end = np.maximum(a, t0), np.minimum(b, t1)
-            dt = np.clip(end - start, 0.0, None)
-            if not np.any(dt > 0):
-                continue
-            i, j = max(k - 1, 0), min(k, N - 1)
-            if i == j:                                       # before the first / after the last sample
-                lam = np.zeros(dt.shape)
-            else:
-                lam = np.clip((0.5 * (start + end) - a) / (b - a), 0.0, 1.0)
-            ii, jj = np.full(dt.shape, i), np.full(dt.shape, j)
-            yield dt, _pick(self.acc, ii, jj, lam), _pick(self.gyro, ii, jj, lam)
+        k = np.arange(int(np.searchsorted(t, lo, side="right")), min(int(np.searchsorted(t, hi, side="left")), N) + 1)
+        i, j = np.maximum(k - 1, 0), np.minimum(k, N - 1)
+        a = np.where(k > 0, t[i], -np.inf)[:, None]
+        b = np.where(k < N, t[j], np.inf)[:, None]
+        start, end = np.maximum(a, t0), np.minimum(b, t1)
+        dt = np.clip(end - start, 0.0, None)
+        keep = np.any(dt > 0, axis=1)
+        i, j, a, b, start, end, dt = i[keep], j[keep], a[keep], b[keep], start[keep], end[keep], dt[keep]
+        inner = (i != j)[:, None]                          # not before the first / after the last sample
+        span = np.where(inner, b - a, 1.0)
+        lam = np.where(inner, np.clip((0.5 * (start + end) - np.where(inner, a, 0.0)) / span, 0.0, 1.0), 0.0)
+        return dt, _pick(self.acc, i, j, lam), _pick(self.gyro, i, j, lam)
 
 
 def _pick(x, i, j, lam):
-    """(1 - lam) x[i] + lam x[j] per filter b: x (N, 3) or (N, B, 3), i, j, lam (B,) -> (B, 3)."""
+    """(1 - lam) x[i] + lam x[j]: x (N, 3) or (N, B, 3) and i, j, lam (B,) -> (B, 3) (sample
+    i_b, j_b of filter b); or i, j (K,) and lam (K, B) -> (K, B, 3) (samples i_k, j_k of every filter)."""
+    if lam.ndim == 2:
+        xi, xj = (x[i][:, None], x[j][:, None]) if x.ndim == 2 else (x[i], x[j])
+        return (1.0 - lam[..., None]) * xi + lam[..., None] * xj
     lam = lam[:, None]
     if x.ndim == 2:
         return (1.0 - lam) * x[i] + lam * x[j]

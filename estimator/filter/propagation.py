@@ -214,28 +214,39 @@ class ImuPropagation(TwistPropagation):
                          "(TagEKF.predict_imu), not by a twist")
 
     # ------------------------------------------------------------------ mean and step Jacobian
-    def step(self, C, p, v, bg, ba, dt, acc, gyro):
-        """One interval: (C+, p+, v+, w (B, 3), Phi_s (B, 16, 16), Q_s (B, 16, 16)) from
-        C = C_iv (B, 3, 3), p, v (B, 3) in the map, the biases (B, 3), dt (B,) and the
-        interval's samples acc, gyro ((3,) or (B, 3)), in the working coordinates (``_P`` ..)."""
+    def steps(self, C, p, v, bg, ba, dt, acc, gyro):
+        """A frame's K intervals at once: (C+, p+, v+ after the last, w (K, B, 3), Phi_s (K, B, 16,
+        16), Q_s (K, B, 16, 16) of each interval) from C = C_iv (B, 3, 3), p, v (B, 3) in the map,
+        the biases (B, 3), dt (K, B) and the intervals' samples acc, gyro (K, B, 3), in the
+        working coordinates (``_P`` ..). Only the attitude is chained interval by interval; the
+        rotations, the velocity and position sums and every Jacobian are one array operation
+        over all K x B pieces (the hot path of the service's imu propagation)."""
         n = self.noise
-        B = C.shape[0]
+        K, B = dt.shape
+        M = K * B
         w = gyro - bg
-        a = acc - ba
-        dtc = dt[:, None]
-        phi = w * dtc
+        a = (acc - ba).reshape(M, 3)
+        d = dt.reshape(M)
+        phi = (w * dt[..., None]).reshape(M, 3)
         Rs, Js = _so3_exp_right_jacobian(np.concatenate([phi, 0.5 * phi]))   # full and half step
-        R, Rh, Jr, Jh = Rs[:B], Rs[B:], Js[:B], Js[B:]
-        Cm = C @ Rh
+        R, Rh, Jr, Jh = Rs[:M], Rs[M:], Js[:M], Js[M:]
+        Cs = np.empty((K + 1, B, 3, 3))
+        Cs[0] = C
+        R_k = R.reshape(K, B, 3, 3)
+        for k in range(K):
+            Cs[k + 1] = Cs[k] @ R_k[k]
+        Cm = Cs[:-1].reshape(M, 3, 3) @ Rh
         acc_map = self.g + (Cm @ a[..., None])[..., 0]
-        p1 = p + v * dtc + 0.5 * acc_map * dtc * dtc
-        v1 = v + acc_map * dtc
-        C1 = C @ R
+        dv = (acc_map * d[:, None]).reshape(K, B, 3)
+        v_start = v + np.cumsum(dv, axis=0) - dv                # the velocity at each interval's start
+        dtc = dt[..., None]
+        p1 = p + np.sum(v_start * dtc + 0.5 * dv * dtc, axis=0)
+        v1 = v + dv.sum(axis=0)
         Ax = Cm @ lie.so3_hat(a)
         dv_dth = -Ax @ np.swapaxes(Rh, -1, -2)                 # d(C_m a) / d dth
-        dv_dbg = 0.5 * dtc[..., None] * (Ax @ Jh)               # d(C_m a) / d db_g (half-step rotation)
-        d1, d2 = dt[:, None, None], 0.5 * (dt * dt)[:, None, None]
-        Phi = np.broadcast_to(np.eye(16), (B, 16, 16)).copy()
+        d1, d2 = d[:, None, None], 0.5 * (d * d)[:, None, None]
+        dv_dbg = 0.5 * d1 * (Ax @ Jh)                           # d(C_m a) / d db_g (half-step rotation)
+        Phi = np.broadcast_to(np.eye(16), (M, 16, 16)).copy()
         Phi[:, _TH, _TH] = np.swapaxes(R, -1, -2)
         Phi[:, _TH, _BG] = -d1 * Jr
         Phi[:, _V, _TH] = d1 * dv_dth
@@ -247,8 +258,8 @@ class ImuPropagation(TwistPropagation):
         Phi[:, _P, _BA] = -d2 * Cm
         # White sample noise enters as the biases do, Phi[:9, bias] n with Var(n) = sigma^2 / dt:
         # Q = sigma^2 dt G G^T with G = Phi[:9, bias] / dt (written without the division).
-        Gg = np.zeros((B, 16, 3))
-        Ga = np.zeros((B, 16, 3))
+        Gg = np.zeros((M, 16, 3))
+        Ga = np.zeros((M, 16, 3))
         Gg[:, _TH] = -Jr
         Gg[:, _V] = dv_dbg
         Gg[:, _P] = 0.5 * d1 * dv_dbg
@@ -257,9 +268,9 @@ class ImuPropagation(TwistPropagation):
         Q = (n.gyro_noise ** 2) * d1 * (Gg @ np.swapaxes(Gg, -1, -2)) \
             + (n.accel_noise ** 2) * d1 * (Ga @ np.swapaxes(Ga, -1, -2))
         i = np.arange(3)
-        Q[:, 9 + i, 9 + i] += (n.gyro_bias_walk ** 2) * dt[:, None]
-        Q[:, 12 + i, 12 + i] += (n.accel_bias_walk ** 2) * dt[:, None]
-        return C1, p1, v1, w, Phi, Q
+        Q[:, 9 + i, 9 + i] += (n.gyro_bias_walk ** 2) * d[:, None]
+        Q[:, 12 + i, 12 + i] += (n.accel_bias_walk ** 2) * d[:, None]
+        return Cs[-1], p1, v1, w, Phi.reshape(K, B, 16, 16), Q.reshape(K, B, 16, 16)
 
     @staticmethod
     def to_working(C_iv):
@@ -286,10 +297,14 @@ class ImuPropagation(TwistPropagation):
         Phi_s = np.broadcast_to(np.eye(16), (B, 16, 16)).copy()
         Q_s = np.zeros((B, 16, 16))
         w_end = None
-        for dt, acc, gyro in samples.intervals(t0, t1):
-            C, p, v, w_end, Phi, Q = self.step(C, p, v, bg, ba, dt, acc, gyro)
-            Phi_s = Phi @ Phi_s
-            Q_s = Phi @ Q_s @ np.swapaxes(Phi, -1, -2) + Q
+        dt, acc, gyro = samples.intervals(t0, t1)
+        if dt.shape[0]:
+            C, p, v, w, Phi, Q = self.steps(C, p, v, bg, ba, dt, acc, gyro)
+            w_end = w[-1]
+            Phi_s, Q_s = Phi[0], Q[0]
+            for Phi_k, Q_k in zip(Phi[1:], Q[1:]):
+                Phi_s = Phi_k @ Phi_s
+                Q_s = Phi_k @ Q_s @ np.swapaxes(Phi_k, -1, -2) + Q_k
         Ainv = self.from_working(C)
         Phi_f = Ainv @ Phi_s @ self.to_working(C0)
         Q_f = Ainv @ Q_s @ np.swapaxes(Ainv, -1, -2)
