@@ -86,7 +86,7 @@ def test_outputs_decoded_by_peer_field_by_field(pair):
     link.send_statustext("state: tracking (" + "x" * 60 + ")", 4)
     link.set_origin(47.3977419, 8.5455938, 488.25)
     assert wait_for(lambda: peer.of_type("VISION_SPEED_ESTIMATE") and peer.of_type("SET_HOME_POSITION")
-                    and len(peer.of_type("STATUSTEXT")) >= 2)
+                    and peer.of_type("SET_GPS_GLOBAL_ORIGIN") and len(peer.of_type("STATUSTEXT")) >= 2, timeout=15.0)
     v = peer.of_type("VISION_POSITION_ESTIMATE")[-1]
     assert v.usec == est.time_us and v.reset_counter == 3
     np.testing.assert_allclose([v.x, v.y, v.z], est.position_ned, rtol=1e-6)
@@ -246,8 +246,10 @@ def test_pymavlink_outputs_decoded_by_mavsdk(mavsdk_pair):
     link.send_vision(est, odometry=True, speed=True)
     link.send_statustext("TagNav: tracking", 6)
     link.set_origin(-33.8688197, 151.2092955, 12.5)
-    assert wait_for(lambda: len(fake.reports) >= n0 + 2 and fake.of_type("SET_HOME_POSITION")
-                    and fake.of_type("VISION_SPEED_ESTIMATE"))
+    # everything sent is waited for: the STATUSTEXT leaves through the link's 1 Hz text queue,
+    # and on a starved machine it reached MAVSDK after the other messages were checked
+    assert wait_for(lambda: len(fake.reports) >= n0 + 2 and all(fake.of_type(t) for t in (
+        "SET_HOME_POSITION", "SET_GPS_GLOBAL_ORIGIN", "VISION_SPEED_ESTIMATE", "STATUSTEXT")), timeout=15.0)
     by_kind = {r.kind: r for r in fake.reports[n0:]}
     for kind, r in by_kind.items():
         assert r.estimate.time_us == t and r.estimate.reset_counter == 4
