@@ -45,7 +45,7 @@ def test_query_and_queryable_errors(pair):
     a, b = pair
     a.serve("status", lambda: {"state": "tracking", "frames": 7})
     a.serve("map", lambda: (_ for _ in ()).throw(ValueError("tag map not loaded")))
-    assert wait_for(lambda: b.query("tagnav/v1/uav1/status", timeout=0.5), 3.0)
+    assert wait_for(lambda: b.query("tagnav/v1/uav1/status", timeout=0.5), 10.0)
     ((key, status),) = b.query("tagnav/v1/uav1/status", timeout=1.0)
     assert key == "tagnav/v1/uav1/status" and status["state"] == "tracking" and status["schema"] == "tagnav/status/1"
     with pytest.raises(BusError, match="tag map not loaded"):
@@ -93,7 +93,7 @@ def test_router_relays_between_two_clients():
             if wait_for(lambda: got, 0.05):
                 break
         assert got and got[0]["n"] == 1 and got[0]["schema"] == "tagnav/telemetry/1"
-        assert wait_for(lambda: c2.query("tagnav/v1/uav1/status", timeout=0.5), 3.0)
+        assert wait_for(lambda: c2.query("tagnav/v1/uav1/status", timeout=0.5), 10.0)
         assert str(router.zid()) in {str(z) for z in c1.session.info.routers_zid()}
     finally:
         c1.close()

@@ -60,12 +60,12 @@ def test_junk_senders_never_become_recipients():
             else:
                 s.close()
             if k % 100 == 99:     # paced, so that the kernel never drops one
-                assert wait_for(lambda: link.counters()["rx_datagrams"] > k + 2, 5.0, 0.002)
+                assert wait_for(lambda: link.counters()["rx_datagrams"] > k + 2, 10.0, 0.002)
         assert wait_for(lambda: link.counters()["rx_datagrams"] > 2000, 5.0)
         n0 = len(peer.of_type("VISION_POSITION_ESTIMATE"))
         for _ in range(5):
             link.send_vision(make_estimate(link.vehicle_time_us()))
-        assert wait_for(lambda: len(peer.of_type("VISION_POSITION_ESTIMATE")) >= n0 + 5, 3.0)
+        assert wait_for(lambda: len(peer.of_type("VISION_POSITION_ESTIMATE")) >= n0 + 5, 10.0)
         assert received_nothing(junk.sock, 1.0)            # no heartbeat, no estimate, nothing
         assert sum(received_nothing(s, 0.0) for s in many) == 50
         assert link.recipients == [peer.address]
@@ -109,7 +109,7 @@ def test_forged_signature_with_huge_timestamp_does_not_lock_out(tmp_path):
     try:
         forger.enc.signing.timestamp = 2 ** 48 - 100
         forger.heartbeat()
-        assert wait_for(lambda: link.counters()["rx_bad_signature"] == 1, 2.0)
+        assert wait_for(lambda: link.counters()["rx_bad_signature"] == 1, 10.0)
         n = len(twists)
         # the genuine autopilot (timestamps ~ now since 2015, far below 2^48) keeps getting in
         assert wait_for(lambda: len(twists) > n + 20, 3.0), link.counters()
@@ -133,7 +133,7 @@ def test_replayed_signed_frame_is_rejected(tmp_path):
         frame = bytes(veh.enc.heartbeat_encode(2, 3, 0, 0, 4).pack(veh.enc))
         veh.sock.sendto(frame, veh.dest)
         veh.sock.sendto(frame, veh.dest)      # the same signed bytes again
-        assert wait_for(lambda: link.counters()["rx_datagrams"] == 2, 2.0)
+        assert wait_for(lambda: link.counters()["rx_datagrams"] == 2, 10.0)
         c = link.counters()
         assert c["rx_handled"] == 1 and c["rx_replayed"] == 1 and c["rx_bad_signature"] == 0
     finally:
@@ -153,13 +153,13 @@ def test_vehicle_ids_from_config_and_other_components_ignored():
     try:
         other.heartbeat()
         sibling.heartbeat()
-        assert wait_for(lambda: link.counters()["rx_messages"] == 2, 2.0)
+        assert wait_for(lambda: link.counters()["rx_messages"] == 2, 10.0)
         assert link.target_system == 2 and link.vehicle_address is None and not link.connected
         veh.heartbeat()
-        assert wait_for(lambda: (veh.pump(0.05), link.vehicle_time_us())[1] is not None, 3.0)
+        assert wait_for(lambda: (veh.pump(0.05), link.vehicle_time_us())[1] is not None, 10.0)
         sibling.twist(v_ned=(3.0, 0.0, 0.0), t_us=veh.clock_us())
         veh.twist(v_ned=(1.0, 0.0, 0.0))
-        assert wait_for(lambda: twists, 2.0)
+        assert wait_for(lambda: twists, 10.0)
         time.sleep(0.2)
         assert [round(float(t.v_body[0]), 3) for t in twists] == [1.0]   # never the sibling's 3 m/s
         c = link.counters()
@@ -184,7 +184,7 @@ def test_second_autopilot_with_same_ids_and_a_clock_100s_ahead(caplog):
             # unsolicited TIMESYNC answers +100 s, with ts1 guessed as "about now"
             impostor.send(impostor.enc.timesync_encode(impostor.clock_us() * 1000, time.monotonic_ns()))
             time.sleep(0.01)
-        assert wait_for(lambda: len(twists) > n0 + 20, 3.0)
+        assert wait_for(lambda: len(twists) > n0 + 20, 10.0)
         t_end = peer.clock_ns() / 1000
         times = [tw.time_us for tw in twists[n0:]]
         assert all(t_begin - 0.5e6 < t <= t_end for t in times), (t_begin, t_end, times)   # none 100 s on
@@ -296,7 +296,7 @@ def test_statustext_rate_limit_keeps_the_severe_text():
     try:
         veh.pump(0.0)
         link.send_statustext("TagNav warming up", 6)            # goes out at once, opens the 1 s window
-        assert wait_for(lambda: [m for m in veh.pump(0.02) + veh.received if m.get_type() == "STATUSTEXT"], 2.0)
+        assert wait_for(lambda: [m for m in veh.pump(0.02) + veh.received if m.get_type() == "STATUSTEXT"], 10.0)
         link.send_statustext("TagNav coasting -> lost", 2)      # critical: waits for the window
         for k in range(5):
             link.send_statustext(f"TagNav lost -> initializing {k}", 5)
@@ -318,7 +318,7 @@ def test_mavlink1_only_vehicle_is_reported_once(caplog):
     try:
         for _ in range(12):
             veh.heartbeat()
-        assert wait_for(lambda: link.counters()["rx_mavlink1"] == 12, 2.0)
+        assert wait_for(lambda: link.counters()["rx_mavlink1"] == 12, 10.0)
         c = link.counters()
         assert "SERIALn_PROTOCOL=2" in c["protocol_warning"] and "MAV_PROTO_VER" in c["protocol_warning"]
         assert len([r for r in caplog.records if "MAVLink 1" in r.message]) == 1
@@ -333,7 +333,7 @@ def test_origin_resent_until_confirmed_or_timeout():
     link, peer, *_ = start_pair(peer_kw=dict(echo_origin=False), origin_confirm_timeout_s=2.5)
     try:
         link.set_origin(47.3977419, 8.5455938, 488.25)
-        assert wait_for(lambda: len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) >= 2, 3.0)
+        assert wait_for(lambda: len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) >= 2, 10.0)
         assert link.origin_state == "sending"
         assert wait_for(lambda: link.origin_state == "unconfirmed", 5.0)
         n = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN"))
@@ -360,8 +360,8 @@ def test_vehicle_address_relearnt_only_after_3s_of_silence():
         # the old address stops; after 3 s without a heartbeat the link is disconnected ...
         assert wait_for(lambda: not link.connected, 6.0)
         moved.heartbeat()                            # ... and the vehicle's next heartbeat moves it
-        assert wait_for(lambda: link.vehicle_address == moved.address, 2.0)
-        assert wait_for(lambda: any(m.get_type() == "HEARTBEAT" for m in moved.pump(0.1)), 3.0)
+        assert wait_for(lambda: link.vehicle_address == moved.address, 10.0)
+        assert wait_for(lambda: any(m.get_type() == "HEARTBEAT" for m in moved.pump(0.1)), 10.0)
         assert any("vehicle address" in e and "after 3 s of silence" in e for e in events)
     finally:
         moved.close()

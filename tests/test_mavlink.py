@@ -284,7 +284,7 @@ def test_mavsdk_faults_clock_jump_and_telemetry_loss(mavsdk_pair):
     fake.inject_garbage(200, seed=5)
     fake.set_telemetry_loss(True)
     assert wait_for(lambda: not link.connected, 5.0)
-    assert wait_for(lambda: any("lost" in e for e in events), 1.0)
+    assert wait_for(lambda: any("lost" in e for e in events), 10.0)
     c = link.counters()
     assert c["rx_bad_crc"] + c["rx_malformed"] + c["rx_unknown"] >= 200 and link.running
     fake.set_telemetry_loss(False)

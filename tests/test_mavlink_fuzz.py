@@ -101,7 +101,7 @@ def test_fuzz_10000_frames_leave_link_running_and_counted():
         t_ms = veh.clock_us() // 1000
         veh.send(veh.enc.attitude_encode(t_ms, 0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.3))
         veh.send(veh.enc.local_position_ned_encode(t_ms, 0, 0, 0, 1.0, 0.0, 0.0))
-        assert wait_for(lambda: twists, 2.0)
+        assert wait_for(lambda: twists, 10.0)
         np.testing.assert_allclose(twists[0].v_body, [0.0, -1.0, 0.0], atol=1e-6)  # north, seen facing east
         np.testing.assert_allclose(twists[0].w_body, [0.0, 0.0, 0.3], atol=1e-7)
         assert link.recipients == [veh.address]

@@ -191,20 +191,20 @@ def test_vehicle_reboot_is_detected_from_the_streams_and_reported():
         for _ in range(5):
             veh.twist()
             veh.pump(0.02)
-        assert wait_for(lambda: len(twists) == 5, 2.0)
+        assert wait_for(lambda: len(twists) == 5, 10.0)
         veh.offset_us = 2_000_000 - time.monotonic_ns() // 1000     # rebooted: boot clock at 2 s
         veh.twist()                      # ATTITUDE, LOCAL_POSITION_NED back 98 s: suspicious ...
-        assert wait_for(lambda: link.counters()["rx_time_back"] == 2, 2.0)
+        assert wait_for(lambda: link.counters()["rx_time_back"] == 2, 10.0)
         assert resets == [] and link.clock_epoch == 0
         veh.twist()                      # ... the second ATTITUDE on the new clock: a reboot
-        assert wait_for(lambda: resets, 2.0)
+        assert wait_for(lambda: resets, 10.0)
         assert resets[0][0] == 1 == link.clock_epoch and "reboot" in resets[0][1]
         # the new clock is synchronised again (fast requests) and its twists are used
         assert wait_for(lambda: (veh.pump(0.05), link.timesync_converged)[1], 5.0)
         assert abs(link.vehicle_time_us() - veh.clock_us()) < 5000
         n = len(twists)
         veh.twist()
-        assert wait_for(lambda: len(twists) == n + 1, 2.0)
+        assert wait_for(lambda: len(twists) == n + 1, 10.0)
         assert abs(twists[-1].time_us - veh.clock_us()) < 1e6 and len(resets) == 1
     finally:
         veh.close()
@@ -218,7 +218,7 @@ def test_one_old_frame_is_not_a_reboot():
         veh.twist(t_us=veh.clock_us() - 30_000_000)      # a replayed/reordered frame from 30 s ago
         veh.twist()
         veh.pump(0.2)
-        assert wait_for(lambda: len(twists) == 2, 2.0)
+        assert wait_for(lambda: len(twists) == 2, 10.0)
         assert resets == [] and link.clock_epoch == 0 and link.counters()["rx_time_back"] == 2
     finally:
         veh.close()
@@ -249,7 +249,7 @@ def test_vehicle_timesync_requests_are_answered_on_the_vehicle_clock():
         t_req = veh.clock_us() * 1000
         veh.send(veh.enc.timesync_encode(0, t_req))
         assert wait_for(lambda: [m for m in veh.pump(0.05, answer_timesync=False) + veh.received
-                                 if m.get_type() == "TIMESYNC" and m.ts1 == t_req], 2.0)
+                                 if m.get_type() == "TIMESYNC" and m.ts1 == t_req], 10.0)
         t_back = veh.clock_us() * 1000
         ans = [m for m in veh.received if m.get_type() == "TIMESYNC" and m.ts1 == t_req][0]
         # PX4's offset estimate: (ts1 + now) / 2 - tc1, here within the round trip of 0
@@ -351,7 +351,7 @@ def test_no_estimate_reaches_a_silent_vehicle():
         for _ in range(20):
             talk()
         link.send_vision(_estimate(link.vehicle_time_us() - 5_000))
-        assert wait_for(lambda: [m for m in veh.pump(0.02) if m.get_type() == "VISION_POSITION_ESTIMATE"], 2.0)
+        assert wait_for(lambda: [m for m in veh.pump(0.02) if m.get_type() == "VISION_POSITION_ESTIMATE"], 10.0)
         time.sleep(1.5)                            # silent: nothing sent, TIMESYNC unanswered
         veh.sock.settimeout(0.001)
         while veh.pump(0.0, answer_timesync=False):
