@@ -139,7 +139,7 @@ def test_gps_denied_autopilot_with_imu_propagation_live():
     assert s["mavlink"]["rates"].get("HIGHRES_IMU") == "accepted"
     ins = v["ins"]
     # how many estimates there are is the CPU left over: on a starved machine most frames are
-    # too old by the time they are ready (not sent, counted): 161 of 297 next to two busy loops
+    # too old by the time they are ready (not sent, counted): 161 next to two busy loops (297 quiet)
     # (114 before the imu predict took all of a frame's intervals in one array pass), 4-17 with
     # the whole suite beside them as well. What must hold is that the INS fuses what it gets.
     assert ins["counters"]["vision_fused"] >= 0.9 * v["estimates"] >= 9
