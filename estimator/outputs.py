@@ -12,8 +12,9 @@ from estimator.linalg import sym
 __all__ = ["pose_output_jacobian", "pose_outputs"]
 
 
-def _euler_rate_inverse(rpy: np.ndarray) -> np.ndarray:
-    """d(roll, pitch, yaw)/d theta for R = R_bar exp(theta^) (body-frame rotation), ZYX."""
+def euler_rate_matrix(rpy: np.ndarray) -> np.ndarray:
+    """d(roll, pitch, yaw)/d theta for R = R_bar exp(theta^) (body-frame rotation), ZYX: the
+    Euler rates of a body rate w are euler_rate_matrix(rpy) @ w."""
     r, p = rpy[..., 0], rpy[..., 1]
     sr, cr, tp = np.sin(r), np.cos(r), np.tan(p)
     icp = 1.0 / np.cos(p)
@@ -38,7 +39,7 @@ def pose_output_jacobian(T_vi, R_out_map=None) -> np.ndarray:
     rpy = lie.rotation_to_euler_zyx(R_ob, validate=False)
     J = np.zeros(T_vi.shape[:-2] + (6, 6))
     J[..., :3, :3] = -R_ob
-    J[..., 3:, 3:] = -_euler_rate_inverse(rpy)
+    J[..., 3:, 3:] = -euler_rate_matrix(rpy)
     return J
 
 

@@ -40,7 +40,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from estimator import lie  # noqa: E402
-from estimator.outputs import _euler_rate_inverse as euler_rate_matrix  # noqa: E402
+from estimator.outputs import euler_rate_matrix  # noqa: E402
 from link.types import (Attitude, ImuSample, LinkCounters, Twist, VisionEstimate,  # noqa: E402
                         cov_to_upper)
 

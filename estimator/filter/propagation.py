@@ -294,9 +294,6 @@ class ImuPropagation(TwistPropagation):
         C0 = np.swapaxes(T_vi[:, :3, :3], -1, -2)
         C, p = C0, -(C0 @ T_vi[:, :3, 3:])[..., 0]
         v, bg, ba = x[:, 0:3], x[:, 3:6], x[:, 6:9]
-        Phi_s = np.broadcast_to(np.eye(16), (B, 16, 16)).copy()
-        Q_s = np.zeros((B, 16, 16))
-        w_end = None
         dt, acc, gyro = samples.intervals(t0, t1)
         if dt.shape[0]:
             C, p, v, w, Phi, Q = self.steps(C, p, v, bg, ba, dt, acc, gyro)
@@ -305,6 +302,10 @@ class ImuPropagation(TwistPropagation):
             for Phi_k, Q_k in zip(Phi[1:], Q[1:]):
                 Phi_s = Phi_k @ Phi_s
                 Q_s = Phi_k @ Q_s @ np.swapaxes(Phi_k, -1, -2) + Q_k
+        else:                                          # no interval crossed: no motion
+            w_end = None
+            Phi_s = np.broadcast_to(np.eye(16), (B, 16, 16)).copy()
+            Q_s = np.zeros((B, 16, 16))
         Ainv = self.from_working(C)
         Phi_f = Ainv @ Phi_s @ self.to_working(C0)
         Q_f = Ainv @ Q_s @ np.swapaxes(Ainv, -1, -2)
