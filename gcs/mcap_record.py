@@ -46,6 +46,7 @@ import numpy as np
 
 from gcs.record import (MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError, check_record,
                         is_int, recording_meta, reject_constant)
+from link.video.gray import to_gray
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = ""          # no ROS profile: plain JSON channels
@@ -498,7 +499,7 @@ def video_frames(path, warn=None):
             if not (0 < fr.width <= MAX_IMAGE_SIDE and 0 < fr.height <= MAX_IMAGE_SIDE):
                 raise RecordError(f"{path}: frame {seq}: {fr.width} x {fr.height} pixels; expected each side "
                                   f"in [1, {MAX_IMAGE_SIDE}]")
-            yield seq, fr.to_ndarray(format="gray")
+            yield seq, to_gray(fr)
 
 
 def records(path, warn=None):

@@ -15,6 +15,7 @@ import numpy as np
 from link.video.clock import REANCHOR, REFUSED, PtsClockMap, PtsTracker, vehicle_clock
 from link.video.diagnose import Diagnosis
 from link.video.frames import VideoFrame
+from link.video.gray import to_gray
 from link.video.image import MAX_IMAGE_PIXELS, ImageTooLarge, unpack_image
 from link.video.pin import StreamPin
 from link.video.frames import AccessUnit
@@ -431,7 +432,7 @@ class VideoSource:
                         self._set_video_error(None)
                     raw = frame.pts if frame.pts is not None else au.pts
                     if raw is None:
-                        self._deliver(frame.to_ndarray(format="gray"), None, None, au.first_arrival)
+                        self._deliver(to_gray(frame), None, None, au.first_arrival)
                         continue
                     pts, verdict = tracker.propose(int(raw), au.first_arrival)
                     if verdict == REFUSED:
@@ -446,7 +447,7 @@ class VideoSource:
                     if verdict == REANCHOR:
                         self._mapper.reset()
                     stream_us = (pts * 100 + 4) // 9  # round to nearest µs
-                    outcome = self._deliver(frame.to_ndarray(format="gray"), stream_us, pts, au.first_arrival)
+                    outcome = self._deliver(to_gray(frame), stream_us, pts, au.first_arrival)
                     if outcome != "future":
                         if verdict == REANCHOR:
                             self._count("pts_reanchors")
@@ -571,7 +572,7 @@ class VideoSource:
                         arrival = time.monotonic()
                     if self.kind == "v4l2" and self.timestamps == "stream":
                         stream_us = None  # V4L2 stamps are the host's clock: treat as arrival
-                    self._deliver(frame.to_ndarray(format="gray"), stream_us, frame.pts, arrival)
+                    self._deliver(to_gray(frame), stream_us, frame.pts, arrival)
         except av.FFmpegError as exc:
             self.last_error = f"read {self.target}: {exc}"
             return False
