@@ -149,6 +149,8 @@ def so3_exp(phi) -> np.ndarray:
 def rotation_to_quaternion(R, validate: bool = True) -> np.ndarray:
     """Rotation (..., 3, 3) -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
     R = check_rotation(R) if validate else np.asarray(R, dtype=float)
+    if R.shape == (3, 3):
+        return _rotation_to_quaternion_one(R)
     shape = R.shape[:-2]
     R = R.reshape(-1, 3, 3)
     tr = np.trace(R, axis1=-2, axis2=-1)
@@ -181,6 +183,31 @@ def rotation_to_quaternion(R, validate: bool = True) -> np.ndarray:
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return q.reshape(shape + (4,))
+
+
+def _rotation_to_quaternion_one(R: np.ndarray) -> np.ndarray:
+    """rotation_to_quaternion of one (3, 3) matrix in Python floats (the same branches; the
+    batch code's numpy overhead is most of its cost for one matrix, as MAVLink sends need)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    tr = r00 + r11 + r22
+    d = (tr, r00, r11, r22)
+    case = d.index(max(d))   # the first largest, as np.argmax
+    if case == 0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif case == 1:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif case == 2:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    out = np.array(q)
+    if out[0] < 0:
+        out = -out
+    return out / np.linalg.norm(out)
 
 
 def quaternion_to_rotation(q) -> np.ndarray:
@@ -410,6 +437,15 @@ def se3_left_jacobian_inv(xi) -> np.ndarray:
 # --------------------------------------------------------------------------- Euler angles
 def euler_zyx_to_rotation(roll, pitch, yaw) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll) (aerospace ZYX; body FRD w.r.t. NED in MAVLink)."""
+    if type(roll) is float and type(pitch) is float and type(yaw) is float:   # one attitude (MAVLink)
+        if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw)):
+            bad = next(n for n, a in (("roll", roll), ("pitch", pitch), ("yaw", yaw)) if not math.isfinite(a))
+            raise ValueError(f"{bad}: contains non-finite values (NaN or inf)")
+        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                         [-sp, cp * sr, cp * cr]])
     roll, pitch, yaw = (np.asarray(a, dtype=float) for a in (roll, pitch, yaw))
     for name, a in (("roll", roll), ("pitch", pitch), ("yaw", yaw)):
         if not np.all(np.isfinite(a)):

@@ -34,7 +34,6 @@ SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 WAIT_LOG_S = 5.0         # while not sending vision, say what is missing this often
 COAST_RATE_HZ = 25.0      # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
 FORECAST_SILENCE_S = 0.2  # no forecast sent after this long without telemetry (50 Hz: 10 messages)
-AUDIT_RATE_HZ = 15.0      # frames a second the live audit takes (its run time grows with its window's frames)
 
 
 @dataclass(frozen=True)
@@ -405,7 +404,7 @@ class Service:
         del self.detect_ms[:-2000]
 
     def _feed_audit(self, res) -> None:
-        """Hand a tracking or coasting frame to the audit, at most AUDIT_RATE_HZ a second: a frame
+        """Hand a tracking or coasting frame to the audit, at most audit.rate_hz a second: a frame
         left out passes its prediction segments on to the next one fed, so the segments still
         span the time between the frames the audit gets. Always fed: a frame with stale
         telemetry and one where a tag starts looking moved (both restart the audit's window)."""
@@ -416,7 +415,7 @@ class Service:
         segments = self._audit_pending + list(self.core.last_segments)
         moved = self.core.tags_looking_moved()
         last = self._audit_last
-        if (last is not None and not res.stale_telemetry and 0.0 <= t_s - last[0] < 0.75 / AUDIT_RATE_HZ
+        if (last is not None and not res.stale_telemetry and 0.0 <= t_s - last[0] < 0.75 / self.cfg.audit.rate_hz
                 and set(moved) <= last[1]):
             self._audit_pending = segments
             return

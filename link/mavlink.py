@@ -1095,7 +1095,7 @@ class MavlinkLink:
                    int(est.reset_counter))
         if odometry:
             R_ned_body = lie.euler_zyx_to_rotation(roll, pitch, yaw)
-            q = [float(v) for v in lie.rotation_to_quaternion(R_ned_body)]
+            q = [float(v) for v in lie.rotation_to_quaternion(R_ned_body, validate=False)]
             nan = float("nan")
             if est.velocity_ned is not None:
                 v_body = R_ned_body.T @ est.velocity_ned  # ODOMETRY velocity is in the child frame

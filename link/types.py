@@ -6,17 +6,24 @@ docs/conventions.md "MAVLink output".
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+
+
+@functools.cache
+def _triu(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row-major upper-triangle indices of an n x n matrix (np.triu_indices, computed once)."""
+    return np.triu_indices(n)
+
 
 def cov_to_upper(C, n: int = 6) -> list[float]:
     """(n, n) symmetric covariance -> upper triangle row-major (n(n+1)/2 floats) for MAVLink."""
     C = np.asarray(C, dtype=float)
     if C.shape != (n, n):
         raise ValueError(f"covariance: expected shape ({n}, {n}), got {C.shape}")
-    iu = np.triu_indices(n)
-    return [float(v) for v in C[iu]]
+    return C[_triu(n)].tolist()
 
 
 def upper_to_cov(u, n: int = 6) -> np.ndarray:
@@ -26,7 +33,7 @@ def upper_to_cov(u, n: int = 6) -> np.ndarray:
     if u.size != m:
         raise ValueError(f"covariance: expected {m} floats (upper triangle of {n}x{n}), got {u.size}")
     C = np.zeros((n, n))
-    iu = np.triu_indices(n)
+    iu = _triu(n)
     C[iu] = u
     C.T[iu] = u
     return C

@@ -205,3 +205,23 @@ def test_fast_exp_adjoint_matches_lie():
         T, Ad = lie.se3_exp_adjoint(xi)
         np.testing.assert_allclose(T, lie.se3_exp(xi), atol=1e-14)
         np.testing.assert_allclose(Ad, lie.adjoint(lie.se3_exp(xi)), atol=1e-14)
+
+
+def test_one_attitude_paths_equal_the_batch_code():
+    """euler_zyx_to_rotation of three floats and rotation_to_quaternion of one matrix take
+    Python-float paths (MAVLink's per-message calls); they give the batch code's numbers."""
+    rng = np.random.default_rng(7)
+    angles = rng.uniform(-np.pi, np.pi, (500, 3))
+    angles[::9, 1] = np.pi / 2
+    angles[1::9, 1] = -np.pi / 2
+    batch_R = lie.euler_zyx_to_rotation(angles[:, 0], angles[:, 1], angles[:, 2])
+    batch_q = lie.rotation_to_quaternion(batch_R)
+    specials = [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]
+    for k, (r, p, y) in enumerate(angles.tolist()):
+        R = lie.euler_zyx_to_rotation(r, p, y)
+        np.testing.assert_array_equal(R, batch_R[k])
+        np.testing.assert_array_equal(lie.rotation_to_quaternion(R), batch_q[k])
+    for R in specials:
+        np.testing.assert_array_equal(lie.rotation_to_quaternion(R), lie.rotation_to_quaternion(R[None])[0])
+    with pytest.raises(ValueError, match="pitch"):
+        lie.euler_zyx_to_rotation(0.0, float("nan"), 0.0)

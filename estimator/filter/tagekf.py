@@ -544,11 +544,8 @@ class TagEKF:
 
     def find_slots(self, ids) -> np.ndarray:
         """Slot (B, M) of each tag in each filter's state, -1 if not in it."""
-        slot = np.full((self.batch, len(ids)), -1, dtype=np.int64)
-        for j, tid in enumerate(ids):
-            match = self.slot_ids == tid
-            slot[:, j] = np.where(match.any(1), match.argmax(1), -1)
-        return slot
+        match = self.slot_ids[:, :, None] == np.asarray(ids, dtype=np.int64).reshape(1, 1, -1)   # (B, S, M)
+        return np.where(match.any(1), match.argmax(1), -1).astype(np.int64)
 
     def enter_tags(self, ids, slot, want, T_bar, Sigma) -> np.ndarray:
         """Give a slot to each wanted tag not yet in the state: an empty one, else that of the
