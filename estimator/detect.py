@@ -190,7 +190,7 @@ _U_ACROSS = np.linspace(-1.0, 1.0, EDGE_STEPS)     # samples across the edge, in
 
 
 def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
-                   camera: Camera | None = None, iterations: int = 2):
+                   camera: Camera | None = None, iterations: int = 2, with_ok: bool = False):
     """Sub-pixel corners from the four black-square edges (the refine_edges idea of AprilTag).
 
     ``corners`` (n, 4, 2) in convention order, good to ~1 px. Along each side, profiles
@@ -198,9 +198,13 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
     give edge points as the centroid of the black-to-white gradient; a weighted line fit
     per side and the intersection of adjacent sides give the corners. With ``camera``, the
     edge points are undistorted first, so the lines are straight and the corners come out
-    in ideal pixels directly (the only undistortion). Returns (raw (n, 4, 2), ideal or None).
+    in ideal pixels directly (the only undistortion). Returns (raw (n, 4, 2), ideal or None),
+    and with ``with_ok`` also (n,) booleans: every corner of the tag refined in every pass (a
+    corner whose fit failed keeps its previous place, which is fine for a detector's corner but
+    not for a predicted one, see Detector.track).
     """
     c = np.asarray(corners, dtype=np.float64).copy()
+    ok_all = np.ones(c.shape[0], dtype=bool)
     t_along, u_across = _T_ALONG, _U_ACROSS
     ideal = None
     for it in range(iterations):
@@ -249,12 +253,13 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         # A refinement that moves a corner by more than a cell is a failure: keep the old.
         moved = np.linalg.norm(new - prev, axis=-1)
         ok &= moved < np.maximum(length[..., 0] / width_at_border, 1.0)
+        ok_all &= ok.all(axis=-1)
         if last_ideal:
             ideal = np.where(ok[..., None], new, prev)
             c = _ideal_to_raw(camera, ideal)     # for the quality sampling in the raw image
         else:
             c = np.where(ok[..., None], new, c)
-    return c, ideal
+    return (c, ideal, ok_all) if with_ok else (c, ideal)
 
 
 class Detector:
@@ -369,6 +374,42 @@ class Detector:
             out.append(Detection(int(tag_id), np.asarray(corners, dtype=np.float64), quality, int(hamming)))
         out.sort(key=lambda d: d.tag_id)
         return out
+
+    def track(self, image, predicted: dict, camera: Camera | None = None) -> tuple[list[Detection], list[int]]:
+        """Tags whose corners a tracker predicts, found without a marker search.
+
+        ``predicted``: tag id -> (4, 2) raw image corners (convention order), good to a
+        pixel or two, as a filter's prior at 30 fps gives them (docs/service.md "CPU per
+        vehicle": p99 1.6 px, max 2.3 px on the SLS flight). The edge refinement starts from
+        them as it would from OpenCV's corners, and a tag counts as found only if every corner
+        refined in both passes and the cells sampled through the refined corners read that
+        tag's code within ``max_hamming`` bits (36h11 codes are 11 bits apart), with the black
+        and white rings told apart: a prediction that is off, an occluded or blurred tag fails
+        that test. Returns (detections, ids not found), the latter for a marker search.
+        Only the opencv backend with ``refine`` tracks; otherwise every id is returned as not
+        found."""
+        ids = sorted(int(i) for i in predicted)
+        if self.backend != "opencv" or not self.refine or not ids:
+            return [], ids
+        gray = to_gray(image)
+        if camera is not None and camera.size_known and gray.shape != (camera.height, camera.width):
+            raise DetectionError(f"image is {gray.shape[1]}x{gray.shape[0]} but camera {camera.name!r} "
+                                 f"is calibrated for {camera.width}x{camera.height}")
+        start = np.stack([np.asarray(predicted[i], dtype=np.float64).reshape(4, 2) for i in ids])
+        c, c_ideal, ok = refine_corners(gray, start, family_info(self.family).width_at_border, camera,
+                                        with_ok=True)
+        out, missed = [], []
+        for n, tag_id in enumerate(ids):
+            corners = c[n] if c_ideal is None else c_ideal[n]
+            if not (ok[n] and np.all(np.isfinite(corners)) and np.all(np.isfinite(c[n]))):
+                missed.append(tag_id)
+                continue
+            quality, hamming = self._sampler.measure(gray, c[n], tag_id)
+            if quality <= 0.0 or hamming > self.max_hamming:
+                missed.append(tag_id)
+                continue
+            out.append(Detection(tag_id, np.asarray(corners, dtype=np.float64), quality, int(hamming)))
+        return out, missed
 
     def _detect_opencv(self, gray: np.ndarray, camera: Camera | None, full=None, offset=(0, 0), camera_full=None,
                        refine: bool = True):

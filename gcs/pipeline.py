@@ -193,7 +193,7 @@ class EstimatorCore:
 
     def __init__(self, camera, tagmap, T_cv, T_ned_map, filter_cfg: dict, detector=None,
                  roi_tracking: bool = True, full_frame_every: int = 15, mount_sigma=(0.0, 0.0),
-                 extra_cameras=(), camera_name: str = "camera"):
+                 extra_cameras=(), camera_name: str = "camera", direct_tracking: bool = True):
         self.camera = camera
         self.tagmap = tagmap
         self.T_cv = np.asarray(T_cv, dtype=float)
@@ -222,6 +222,7 @@ class EstimatorCore:
         self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
         self.detector = detector
         self.roi_tracking = bool(roi_tracking)
+        self.direct_tracking = bool(direct_tracking)
         self.full_frame_every = max(1, int(full_frame_every))
         self.last_segments: list = []
         self._confirm_pending = False   # initialised, not yet confirmed by a second frame
@@ -242,7 +243,7 @@ class EstimatorCore:
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
                              stale_predictions=0, diverged=0, coast_predictions=0,
-                             detect_full=0, detect_boxes=0, clock_resets=0, frames_wrong_size=0, init_refused=0, init_unconfirmed=0)
+                             detect_full=0, detect_boxes=0, detect_tracked=0, clock_resets=0, frames_wrong_size=0, init_refused=0, init_unconfirmed=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
@@ -290,14 +291,15 @@ class EstimatorCore:
         self.twists.prune(time_us)
         return stale
 
-    def search_boxes(self, ids, margin_px: float = 20.0, grow: float = 0.5, camera: int = 0):
+    def predicted_corners(self, ids, camera: int = 0, border: list | None = None):
         """Where the filter expects tags ``ids`` in the (distorted) image of camera ``camera``:
-        (id, (x0, y0, x1, y1)) boxes, each grown by ``grow`` of its size plus ``margin_px``;
-        None when a tag is predicted across the image border (search the full frame instead)."""
+        (id, (4, 2) corners) of those in view. A tag predicted across the image border makes
+        it None (search the full frame instead), or with ``border`` (a list), is appended
+        there instead of to the result."""
         ch = self.channels[camera]
         cam = ch.camera
         T_ci = ch.T_cv @ self.filter.T_vi[0]
-        boxes = []
+        out = []
         for tag in (self.tagmap[i] for i in sorted(ids)):
             T_ct = T_ci @ tag.T_it
             p_c = tag_corners(tag.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
@@ -308,34 +310,67 @@ class EstimatorCore:
             if hi[0] < 0 or hi[1] < 0 or lo[0] > cam.width - 1 or lo[1] > cam.height - 1:
                 continue  # outside the image
             if not (cam.in_image(lo) and cam.in_image(hi)):
-                return None  # entering or leaving the image: the full frame decides
+                if border is None:
+                    return None  # entering or leaving the image: the full frame decides
+                border.append((tag.id, uv))
+                continue
+            out.append((tag.id, uv))
+        return out
+
+    @staticmethod
+    def _boxes(predicted, margin_px: float = 20.0, grow: float = 0.5):
+        """(id, (x0, y0, x1, y1)) around predicted corners, grown by ``grow`` of the size plus ``margin_px``."""
+        boxes = []
+        for tag_id, uv in predicted:
+            lo, hi = uv.min(axis=0), uv.max(axis=0)
             m = grow * float((hi - lo).max()) + margin_px
-            boxes.append((tag.id, (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)))
+            boxes.append((tag_id, (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)))
         return boxes
 
+    def search_boxes(self, ids, margin_px: float = 20.0, grow: float = 0.5, camera: int = 0):
+        """Boxes (id, (x0, y0, x1, y1)) around :meth:`predicted_corners`, each grown by ``grow``
+        of its size plus ``margin_px``; None when a tag is predicted across the image border."""
+        pred = self.predicted_corners(ids, camera)
+        return None if pred is None else self._boxes(pred, margin_px, grow)
+
     def _detect(self, image, k: int = 0):
-        """Full-frame detection, or, while tracking, only around the tags of camera ``k``'s
-        previous frame where the filter now predicts them. Every ``full_frame_every``-th frame,
-        and after one of those tags was not found again, the whole frame is searched (new tags
-        come in)."""
+        """Full-frame detection, or, while tracking, only the tags of camera ``k``'s previous
+        frame where the filter now predicts them: with ``direct_tracking`` refined straight from
+        the predicted corners and checked against their codes (Detector.track), a marker search
+        in a box around each tag that fails that (or around all, without). Every
+        ``full_frame_every``-th frame, and after one of those tags was not found again, the
+        whole frame is searched (new tags come in)."""
         ch = self.channels[k]
-        boxes = None
+        pred = None
+        border: list | None = [] if self.direct_tracking else None
         if (self.roi_tracking and self.state in (TRACKING, COASTING) and ch.prev_ids
                 and ch.frames_since_full < self.full_frame_every - 1):
-            boxes = self.search_boxes(ch.prev_ids, camera=k)
-        if not boxes:
+            pred = self.predicted_corners(ch.prev_ids, camera=k, border=border)
+        if not pred:
             ch.frames_since_full = 0
             self.counters["detect_full"] += 1
             dets = self.detector.detect(image, camera=ch.camera)
             ch.prev_ids = {int(d.tag_id) for d in dets if int(d.tag_id) in self.tagmap}
             return dets
         ch.frames_since_full += 1
-        self.counters["detect_boxes"] += 1
-        dets = self.detector.detect(image, camera=ch.camera, rois=[b for _, b in boxes])
+        if self.direct_tracking:
+            dets, missed = self.detector.track(image, dict(pred), camera=ch.camera)
+            self.counters["detect_tracked"] += len(dets)
+        else:
+            dets, missed = [], [i for i, _ in pred]
+        # a tag leaving the image (predicted across its border) is searched in its box, and
+        # not missed when it is gone: new tags come in with the full frames
+        if missed or border:
+            self.counters["detect_boxes"] += 1
+            boxes = self._boxes([(i, uv) for i, uv in pred if i in set(missed)] + (border or []))
+            have = {d.tag_id for d in dets}
+            dets = dets + [d for d in self.detector.detect(image, camera=ch.camera, rois=[b for _, b in boxes])
+                           if d.tag_id not in have]
+            dets.sort(key=lambda d: d.tag_id)
         found = {int(d.tag_id) for d in dets}
         # A tag lost from its box (occluded, left the image, or the prediction is off): say so
         # by leaving the set empty, so the next frame searches everywhere.
-        ch.prev_ids = found if {i for i, _ in boxes} <= found else set()
+        ch.prev_ids = found if {i for i, _ in pred} <= found else set()
         return dets
 
     def _set_state(self, new: str, events: list[str], why: str = "") -> None:

@@ -97,6 +97,7 @@ class Service:
         self.detector = Detector(family=self.tagmap.family, backend=cfg.detector.backend, refine=cfg.detector.refine)
         self.core = EstimatorCore(self.camera, self.tagmap, self.T_cv, self.T_ned_map, vars(cfg.filter), self.detector,
                                   roi_tracking=cfg.detector.roi_tracking, full_frame_every=cfg.detector.full_frame_every,
+                                  direct_tracking=cfg.detector.direct_tracking,
                                   mount_sigma=(cfg.camera.mount_sigma_m, cfg.camera.mount_sigma_deg),
                                   extra_cameras=self.cameras[1:], camera_name=self.cameras[0][0])
         self.core.state = WAITING

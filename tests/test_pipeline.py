@@ -149,28 +149,89 @@ def test_twist_buffer_stays_bounded_without_pruning():
     assert abs(segs[0][1][0] - (29999 - 50) * 1e-4) < 1e-12
 
 
+def _fly_rendered(cores, sc, t0=2.0, t1=6.0, seed=0):
+    """Rendered SLS frames at 30 fps through several cores; per core the estimates (or None)
+    and the true positions (NED)."""
+    from link.fakevehicle.render import Renderer
+
+    ren = Renderer(sc.camera, sc.tagmap, T_cv=sc.T_cv, seed=seed, noise_sigma=1.0)
+    out = {key: [] for key in cores}
+    truth = []
+    T_nm = map_to_ned()
+    for k, t in enumerate(np.arange(t0, t1, 1.0 / 30.0)):
+        T = sc.trajectory.pose(t)
+        img = ren.render(T)
+        truth.append(T_nm[:3, :3] @ np.linalg.inv(T)[:3, 3])
+        v, w = sc.trajectory.twist(t)
+        for key, core in cores.items():
+            core.add_twist(Twist(int(t * 1e6) - 1000, v, w, "test"))
+            res = core.process_frame(img, int(t * 1e6), seq=k)
+            out[key].append(None if res.estimate is None else res.estimate.position_ned)
+    return out, truth
+
+
 def test_tracking_search_boxes_match_full_frame_detection():
     """With rendered frames: searching only around the predicted tags gives the estimates of
     full-frame detection, and it is actually used."""
+    from estimator.detect import Detector
+
+    sc = load_scenario("sls")
+    cores = {roi: EstimatorCore(sc.camera, sc.tagmap, sc.T_cv, map_to_ned(), _filter_cfg(),
+                                Detector(), roi_tracking=roi, full_frame_every=10, direct_tracking=False)
+             for roi in (True, False)}
+    out, _ = _fly_rendered(cores, sc)
+    assert cores[True].counters["detect_boxes"] > 60 and cores[False].counters["detect_boxes"] == 0
+    pairs = [(a, b) for a, b in zip(out[True], out[False]) if a is not None or b is not None]
+    assert len(pairs) > 100 and all(a is not None and b is not None for a, b in pairs)
+    assert max(np.abs(a - b).max() for a, b in pairs) < 1e-6
+
+
+def test_direct_tracking_finds_the_tags_without_a_marker_search_and_is_as_accurate():
+    """Direct tracking (refinement from the predicted corners, the code checked there) finds
+    every tag the marker search finds on rendered frames, with no box search at all, and its
+    estimates are as close to the truth as full-frame detection's."""
+    from estimator.detect import Detector
+
+    sc = load_scenario("sls")
+    cores = {key: EstimatorCore(sc.camera, sc.tagmap, sc.T_cv, map_to_ned(), _filter_cfg(), Detector(),
+                                roi_tracking=key != "full", full_frame_every=10, direct_tracking=key == "direct")
+             for key in ("direct", "boxes", "full")}
+    out, truth = _fly_rendered(cores, sc)
+    c = cores["direct"].counters
+    assert c["detect_tracked"] > 150 and c["detect_boxes"] == 0
+    assert c["detections"] >= cores["boxes"].counters["detections"]
+    rmse = {}
+    for key, est in out.items():
+        pairs = [(e, p) for e, p in zip(est, truth) if e is not None]
+        assert len(pairs) > 100
+        rmse[key] = float(np.sqrt(np.mean([np.sum((e - p) ** 2) for e, p in pairs])))
+    assert rmse["direct"] < 0.02 and rmse["direct"] <= 1.2 * rmse["full"] + 0.002, rmse
+    both = [(a, b) for a, b in zip(out["direct"], out["full"]) if a is not None and b is not None]
+    assert max(np.abs(a - b).max() for a, b in both) < 0.01
+
+
+def test_direct_tracking_refuses_a_prediction_that_is_off():
+    """Corners predicted a cell away from the tag (or onto another tag's place) do not pass the
+    code check: the tag is reported as not found, for a marker search, never as a detection."""
     from estimator.detect import Detector
     from link.fakevehicle.render import Renderer
 
     sc = load_scenario("sls")
     ren = Renderer(sc.camera, sc.tagmap, T_cv=sc.T_cv, seed=0, noise_sigma=1.0)
-    cores = {roi: EstimatorCore(sc.camera, sc.tagmap, sc.T_cv, map_to_ned(), _filter_cfg(),
-                                Detector(), roi_tracking=roi, full_frame_every=10) for roi in (True, False)}
-    out = {True: [], False: []}
-    for k, t in enumerate(np.arange(2.0, 6.0, 1.0 / 30.0)):
-        img = ren.render(sc.trajectory.pose(t))
-        v, w = sc.trajectory.twist(t)
-        for roi, core in cores.items():
-            core.add_twist(Twist(int(t * 1e6) - 1000, v, w, "test"))
-            res = core.process_frame(img, int(t * 1e6), seq=k)
-            out[roi].append(None if res.estimate is None else res.estimate.position_ned)
-    assert cores[True].counters["detect_boxes"] > 60 and cores[False].counters["detect_boxes"] == 0
-    pairs = [(a, b) for a, b in zip(out[True], out[False]) if a is not None or b is not None]
-    assert len(pairs) > 100 and all(a is not None and b is not None for a, b in pairs)
-    assert max(np.abs(a - b).max() for a, b in pairs) < 1e-6
+    det = Detector()
+    img = ren.render(sc.trajectory.pose(3.0))
+    full = det.detect(img)
+    assert len(full) >= 2
+    a, b = full[0], full[1]
+    got, missed = det.track(img, {a.tag_id: a.corners})
+    assert [d.tag_id for d in got] == [a.tag_id] and missed == []
+    assert np.abs(got[0].corners - a.corners).max() < 0.05
+    side = float(np.linalg.norm(a.corners[1] - a.corners[0]))
+    for shift in (np.array([side / 4, 0.0]), np.array([0.0, side / 3]), np.array([side, side])):
+        got, missed = det.track(img, {a.tag_id: a.corners + shift})
+        assert got == [] and missed == [a.tag_id], shift
+    got, missed = det.track(img, {a.tag_id: b.corners})          # another tag's place
+    assert got == [] and missed == [a.tag_id]
 
 
 def test_schmidt_with_mount_uncertainty_runs_in_the_core():
