@@ -37,6 +37,29 @@ def _rss_mb() -> float:
     return float("nan")
 
 
+def thread_cpu() -> dict:
+    """CPU seconds (user + system) of this process's threads so far, by thread name: Python's
+    names where Python started the thread, the kernel's (``comm``) for the others (OpenCV's
+    pool, Zenoh's runtime, FFmpeg)."""
+    import os
+    import threading
+
+    tick = os.sysconf("SC_CLK_TCK")
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    out: dict[str, float] = {}
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            stat = (task / "stat").read_text()
+            comm = (task / "comm").read_text().strip()
+        except OSError:
+            continue  # the thread ended
+        f = stat[stat.rfind(")") + 2:].split()
+        name = names.get(int(task.name), comm)
+        name = "video" if name.startswith("video:") else name
+        out[name] = out.get(name, 0.0) + (int(f[11]) + int(f[12])) / tick
+    return out
+
+
 def scenario_at(width: int, height: int, work: Path) -> str:
     """SLS with the Bebop 2 camera scaled to width x height (same field of view)."""
     from estimator.camera import load_camera
@@ -83,10 +106,15 @@ def main(argv=None) -> int:
         elapsed = [0.0]
         snaps = {}
 
+        threads = {}
+
         def monitor(_svc):
             elapsed[0] += 0.5
             mem.append((elapsed[0], _rss_mb()))
             cpu.append((elapsed[0], time.monotonic(), time.process_time()))
+            if min(5.0, args.duration / 4) <= elapsed[0] <= args.duration - 0.5:
+                threads.setdefault("first", (time.monotonic(), thread_cpu()))
+                threads["last"] = (time.monotonic(), thread_cpu())
             if args.trace_memory:
                 for mark in (0.25 * args.duration, 0.95 * args.duration):
                     if mark not in snaps and elapsed[0] >= mark:
@@ -117,7 +145,7 @@ def main(argv=None) -> int:
             mem_half=steady[len(steady) // 2] if steady else float("nan"),
             slope=(steady[-1] - steady[len(steady) // 2]) / max(1e-9, (len(steady) - 1 - len(steady) // 2) * 0.5 / 60)
             if len(steady) > 4 else float("nan"),
-            rmse=v.get("position_rmse_m"), cpu=cpu_pct))
+            rmse=v.get("position_rmse_m"), cpu=cpu_pct, threads=threads))
     print(f"\nservice benchmark, SLS, {args.duration:.0f} s per resolution, filter {args.mode}\n")
     hdr = (f"{'resolution':>10} {'frames':>6} {'estim.':>6} {'rate Hz':>7} {'detect ms':>9} {'proc ms p50/p95':>15} "
            f"{'decoded->sent':>13} {'e2e ms p50/p95':>14} {'RSS MB start/mid/end':>20} {'MB/min 2nd half':>15} {'RMSE m':>7} "
@@ -127,6 +155,12 @@ def main(argv=None) -> int:
         print(f"{r['res']:>10} {r['frames']:6d} {r['est']:6d} {r['rate']:7.1f} {r['det50']:9.2f} "
               f"{r['proc50']:7.2f}/{r['proc95']:<7.2f} {r['pipe50']:13.2f} {r['e2e50']:6.1f}/{r['e2e95']:<7.1f} "
               f"{r['mem0']:7.0f}/{r['mem_half']:.0f}/{r['mem1']:<7.0f} {r['slope']:15.2f} {r['rmse']:7.4f} {r['cpu']:6.1f}")
+    for r in rows:
+        th = r["threads"]
+        if "first" in th and th["last"][0] > th["first"][0]:
+            (w0, a), (w1, b) = th["first"], th["last"]
+            per = sorted(((100 * (b[k] - a.get(k, 0.0)) / (w1 - w0), k) for k in b), reverse=True)
+            print(f"{r['res']} CPU by thread: " + ", ".join(f"{k} {p:.1f} %" for p, k in per if p >= 0.05))
     print(f"\nCPU: the service's process CPU time / wall time after the first 5 s (100 % = one core); "
           f"load average {' '.join(Path('/proc/loadavg').read_text().split()[:3])}")
     print("targets: proc <= 8 ms median, e2e <= 50 ms median, 30 fps sustained, RSS flat")
