@@ -152,21 +152,26 @@ class _CellSampler:
         self.data = ~self.edge_rings
         self.family = info.name
         self.src = np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]], np.float32)
+        self._masks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def measure(self, gray: np.ndarray, corners: np.ndarray, tag_id: int) -> tuple[float, int]:
         H = cv2.getPerspectiveTransform(self.src, corners.astype(np.float32))
         q = self.points @ H.T
         uv = (q[:, :2] / q[:, 2:]).astype(np.float32).reshape(1, -1, 2)
         v = cv2.remap(gray, uv, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel().astype(float)
-        expected = tag_bitmap(self.family, tag_id).ravel() > 127
-        rings = self.edge_rings
-        black, white = np.median(v[rings & ~expected]), np.median(v[rings & expected])
+        masks = self._masks.get(tag_id)
+        if masks is None:   # per tag: its black and white ring cells, its data bits
+            expected = tag_bitmap(self.family, tag_id).ravel() > 127
+            masks = self._masks[tag_id] = (self.edge_rings & ~expected, self.edge_rings & expected,
+                                           expected[self.data])
+        black_cells, white_cells, expected_data = masks
+        black, white = np.median(v[black_cells]), np.median(v[white_cells])
         if white - black < 1:
             return 0.0, int(self.data.sum())
         thr = 0.5 * (black + white)
-        bits = v[self.data] > thr
-        quality = float(np.clip(np.mean(np.abs(v[self.data] - thr)) / 127.5, 0.0, 1.0))
-        return quality, int(np.count_nonzero(bits != expected[self.data]))
+        data = v[self.data]
+        quality = float(np.clip(np.mean(np.abs(data - thr)) / 127.5, 0.0, 1.0))
+        return quality, int(np.count_nonzero((data > thr) != expected_data))
 
 
 def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:

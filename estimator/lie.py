@@ -441,11 +441,11 @@ def euler_zyx_to_rotation(roll, pitch, yaw) -> np.ndarray:
         if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw)):
             bad = next(n for n, a in (("roll", roll), ("pitch", pitch), ("yaw", yaw)) if not math.isfinite(a))
             raise ValueError(f"{bad}: contains non-finite values (NaN or inf)")
-        cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
-        cy, sy = math.cos(yaw), math.sin(yaw)
-        return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                         [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                         [-sp, cp * sr, cp * cr]])
+        c_r, s_r, c_p, s_p = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+        c_y, s_y = math.cos(yaw), math.sin(yaw)
+        return np.array([[c_y * c_p, c_y * s_p * s_r - s_y * c_r, c_y * s_p * c_r + s_y * s_r],
+                         [s_y * c_p, s_y * s_p * s_r + c_y * c_r, s_y * s_p * c_r - c_y * s_r],
+                         [-s_p, c_p * s_r, c_p * c_r]])
     roll, pitch, yaw = (np.asarray(a, dtype=float) for a in (roll, pitch, yaw))
     for name, a in (("roll", roll), ("pitch", pitch), ("yaw", yaw)):
         if not np.all(np.isfinite(a)):

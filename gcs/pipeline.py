@@ -298,14 +298,21 @@ class EstimatorCore:
         there instead of to the result."""
         ch = self.channels[camera]
         cam = ch.camera
-        T_ci = ch.T_cv @ self.filter.T_vi[0]
+        tags = [self.tagmap[i] for i in sorted(ids)]
+        if not tags:
+            return []
+        T_ct = (ch.T_cv @ self.filter.T_vi[0]) @ np.stack([t.T_it for t in tags])         # (M, 4, 4)
+        corners = np.stack([tag_corners(t.size) for t in tags])                              # (M, 4, 3)
+        p_c = np.einsum("mij,mkj->mki", T_ct[:, :3, :3], corners) + T_ct[:, None, :3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):   # a tag behind the camera: skipped below
+            uv_all = cam.project(p_c)                                                        # all tags at once
+        # behind the camera or seen from the back: not visible
+        hidden = (p_c[..., 2] < 0.05).any(axis=1) | (np.einsum("mi,mi->m", T_ct[:, :3, 2], T_ct[:, :3, 3]) >= 0)
         out = []
-        for tag in (self.tagmap[i] for i in sorted(ids)):
-            T_ct = T_ci @ tag.T_it
-            p_c = tag_corners(tag.size) @ T_ct[:3, :3].T + T_ct[:3, 3]
-            if np.any(p_c[:, 2] < 0.05) or -np.dot(T_ct[:3, 2], T_ct[:3, 3]) <= 0:
-                continue  # behind the camera or seen from the back: not visible
-            uv = cam.project(p_c)
+        for n, tag in enumerate(tags):
+            if hidden[n]:
+                continue
+            uv = uv_all[n]
             lo, hi = uv.min(axis=0), uv.max(axis=0)
             if hi[0] < 0 or hi[1] < 0 or lo[0] > cam.width - 1 or lo[1] > cam.height - 1:
                 continue  # outside the image

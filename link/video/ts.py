@@ -18,15 +18,18 @@ def ts_sync_offset(data: bytes) -> int | None:
             continue
         if o + 188 >= n:
             return o if o == 0 else None  # a lone packet (or its start) is trusted only at offset 0
-        if all(data[k] == 0x47 for k in range(o + 188, n, 188)):
+        rest = data[o + 188::188]   # the sync bytes of the packets after it
+        if rest.count(0x47) == len(rest):
             return o
     return None
 
 
 def looks_like_ts(data: bytes) -> bool:
     """Whole TS packets, or a run of them split at the datagram's ends: >= 3 sync bytes 188 apart."""
-    if len(data) >= 188 and len(data) % 188 == 0 and all(data[k] == 0x47 for k in range(0, len(data), 188)):
-        return True
+    if len(data) >= 188 and len(data) % 188 == 0:
+        syncs = data[::188]
+        if syncs.count(0x47) == len(syncs):
+            return True
     o = ts_sync_offset(data)
     return o is not None and len(range(o, len(data), 188)) >= 3
 
