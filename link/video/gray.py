@@ -38,16 +38,17 @@ def _probe_table(av, fmt: str, color_range: int) -> np.ndarray | None:
 def to_gray(frame) -> np.ndarray:
     """The frame as a contiguous uint8 (height, width) grey image, as swscale makes it."""
     fmt = frame.format.name
-    if fmt not in LUMA_FORMATS:
+    color_range = getattr(frame, "color_range", None)   # an older PyAV may not expose it
+    if fmt not in LUMA_FORMATS or color_range is None:
         return frame.to_ndarray(format="gray")
-    key = (fmt, int(frame.color_range))
+    key = (fmt, int(color_range))
     if key not in _tables:
         import av
 
         try:
             _tables[key] = _probe_table(av, *key)
-        except (ValueError, av.FFmpegError):
-            _tables[key] = None
+        except (ValueError, AttributeError, TypeError, av.FFmpegError):
+            _tables[key] = None   # swscale as before
     table = _tables[key]
     if table is None:
         return frame.to_ndarray(format="gray")
