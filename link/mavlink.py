@@ -577,6 +577,7 @@ class MavlinkLink:
         self._statustext_pending: list[tuple[str, int]] = []
         self._said: set[str] = set()           # warnings logged once
         self._tx_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # estimate age when it left, vehicle clock
+        self._tx_age_max_us = 0                                     # the oldest that ever left (status)
         self._queued_age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)   # ... when handed to the link
         self._down_ns: deque[float] = deque(maxlen=DOWN_WINDOW)   # one-way times to the vehicle
         self._jitter_us = 0.0                  # spread of the one-way time to the vehicle (see _update_jitter)
@@ -739,6 +740,7 @@ class MavlinkLink:
                  rtt_ms_p50=p50, rtt_ms_p95=p95,
                  one_way_ms_min=None if down_min is None else round(down_min, 3),
                  tx_age_ms_p50=age_p50, tx_age_ms_p95=age_p95, tx_age_ms_min=age_min,
+                 tx_age_ms_max=round(self._tx_age_max_us / 1e3, 3) if ages.size else None,   # since start
                  # capture -> handed to the link, before any hold: what mavlink.send_delay_ms must cover
                  queued_age_ms_p50=None if not queued.size else round(float(np.percentile(queued, 50)), 3),
                  queued_age_ms_p95=None if not queued.size else round(float(np.percentile(queued, 95)), 3),
@@ -1026,6 +1028,7 @@ class MavlinkLink:
                 est.covariance, est.rpy, tw.v_body, tw.w_body, sigma_t_us * 1e-6))
         self._time_sigma_us.append(sigma_t_us)
         self._tx_age_us.append(vnow - est.time_us)
+        self._tx_age_max_us = max(self._tx_age_max_us, vnow - est.time_us)
         self._sent_on_clock += 1 + bool(odometry) + bool(speed and est.velocity_ned is not None)
         self._send_vision(conn, est, odometry, speed)
 

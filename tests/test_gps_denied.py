@@ -12,7 +12,7 @@ import numpy as np
 from estimator.frames import map_to_ned
 from gcs.config import SCHEMA
 from gcs.pipeline import TRACKING, EstimatorCore, ImuBuffer
-from link.fakevehicle.ins import ImuSimulator
+from link.fakevehicle.ins import ImuSimulator, InsOptions
 from link.fakevehicle.scenario import load_scenario, simulate_measurements
 from link.types import ImuSample, Twist
 
@@ -139,17 +139,20 @@ def test_gps_denied_autopilot_with_imu_propagation_live():
     assert s["mavlink"]["rates"].get("HIGHRES_IMU") == "accepted"
     ins = v["ins"]
     c = ins["counters"]
-    print({k: c[k] for k in c if k.startswith("vision")}, v["estimates"], v["position_rmse_m"], v["within_3sigma"])
+    print({k: c[k] for k in c if k.startswith("vision")}, v["estimates"], v["position_rmse_m"], v["within_3sigma"],
+          "callbacks > 0.45 s:", int(np.sum(np.asarray(res["trace"]["latency_ms"]) > 450.0)))
     assert v["position_rmse_m"] <= 0.02
     assert v["within_3sigma"] >= 0.8
     # how many estimates there are is the CPU left over: on a starved machine most frames are
     # too old by the time they are ready (not sent, counted): 161 next to two busy loops (297
     # quiet; 114 before the imu predict took all of a frame's intervals in one array pass), 4-17
     # with the whole suite beside them as well. What must hold is that the INS fuses what it
-    # gets: none refused as bad, hardly any gated, most fused (138 of 154 in one loaded suite
-    # run, which counter took the rest was not kept, hence the print; 221 of 221 next to three
-    # busy loops alone). Late or future ones are the emulated autopilot's verdict on a starved
-    # machine, its MAVLink callback runs late.
+    # gets: none refused as bad, hardly any gated, and all the others fused but those it got
+    # too late for its history (0.5 s). No estimate left TagNav older than filter.max_age_ms
+    # (150 ms), so a late one is the emulated autopilot's own delay on a starved machine: its
+    # MAVLink callback ran that late (49 of 176 in one loaded suite run).
     assert c["vision_bad"] == 0 and c["vision_gated"] <= 0.05 * v["estimates"], c
-    assert c["vision_fused"] >= 0.75 * v["estimates"] >= 9, c
+    assert s["mavlink"]["tx_age_ms_max"] <= 150.0 < 1e3 * InsOptions().history_s
+    on_time = v["estimates"] - c["vision_late"]
+    assert c["vision_fused"] >= 0.9 * on_time and on_time >= 9, c
     assert v["reset_counter_max"] == 0
