@@ -7,7 +7,8 @@ import pytest
 from estimator import lie
 from estimator.smoother import (AuditFrame, OnlineAudit, _solve_arrow, audit_flight, chi2_sf, significance,
                                 tag_motion)
-from link.fakevehicle.scenario import load_scenario, simulate_measurements, tagmap_with_install
+from gcs.study.audit import simulated_flight as gcs_simulated_flight
+from link.fakevehicle.scenario import load_scenario, tagmap_with_install
 
 SC = load_scenario("sls")
 IDS = SC.tagmap.ids
@@ -23,23 +24,7 @@ def moved_pose(T_bar, d, angle_deg):
 
 def simulated_flight(T_tags, duration=30.0, rate=15.0, seed=0):
     """AuditFrames of SLS without video: ideal-pixel corners + noise, twists + noise."""
-    rng = np.random.default_rng(seed)
-    n_sub = 2
-    dt = 1.0 / rate
-    t = np.arange(int(duration * rate) + 1) * dt
-    T_true = SC.trajectory.pose(t)
-    c, vis = simulate_measurements(SC.camera, SC.T_cv, T_true[:, None], T_tags[None], SIZES, SC.sigma_px, rng)
-    frames = []
-    for k in range(len(t)):
-        segs = []
-        if k:
-            for s in range(n_sub):
-                v, w = SC.trajectory.twist(t[k - 1] + (s + 0.5) * dt / n_sub)
-                segs.append((dt / n_sub, v + SC.sigma_v * rng.standard_normal(3),
-                             w + SC.sigma_w * rng.standard_normal(3)))
-        dets = [(IDS[j], c[k, 0, j]) for j in range(len(IDS)) if vis[k, 0, j]]
-        frames.append(AuditFrame(float(t[k]), segs, dets))
-    return frames, T_true
+    return gcs_simulated_flight(SC, T_tags, duration=duration, rate=rate, seed=seed)
 
 
 def test_chi2_sf_matches_scipy():

@@ -22,6 +22,32 @@ from estimator.smoother import AuditFrame, AuditResult, audit_flight, with_toler
 from estimator.tagmap import tagmap_to_toml
 
 
+def simulated_flight(sc, T_tags, duration=30.0, rate=15.0, seed=0, n_sub=2):
+    """AuditFrames of a scenario ``sc`` flown without video: ideal-pixel corners of the tags at
+    ``T_tags`` (the map's order) + noise, twists + noise (``n_sub`` per frame interval);
+    returns (frames, true poses)."""
+    from link.fakevehicle.scenario import simulate_measurements
+
+    ids = sc.tagmap.ids
+    sizes = sc.tagmap.arrays(ids)[2]
+    rng = np.random.default_rng(seed)
+    dt = 1.0 / rate
+    t = np.arange(int(duration * rate) + 1) * dt
+    T_true = sc.trajectory.pose(t)
+    c, vis = simulate_measurements(sc.camera, sc.T_cv, T_true[:, None], T_tags[None], sizes, sc.sigma_px, rng)
+    frames = []
+    for k in range(len(t)):
+        segs = []
+        if k:
+            for s in range(n_sub):
+                v, w = sc.trajectory.twist(t[k - 1] + (s + 0.5) * dt / n_sub)
+                segs.append((dt / n_sub, v + sc.sigma_v * rng.standard_normal(3),
+                             w + sc.sigma_w * rng.standard_normal(3)))
+        dets = [(ids[j], c[k, 0, j]) for j in range(len(ids)) if vis[k, 0, j]]
+        frames.append(AuditFrame(float(t[k]), segs, dets))
+    return frames, T_true
+
+
 def frames_from_recording(path, warn=None):
     """(camera, tagmap, T_cv, Sigma_w, sigma_px, [AuditFrame]) from a recording (``warn(msg)``:
     e.g. a truncated tail, after which the audit uses the frames before it)."""
