@@ -44,8 +44,8 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     d = cfg["detector"]
     det = Detector(family=tagmap.family, backend=d["backend"], refine=d["refine"])
     return EstimatorCore(camera, tagmap, camera_mount(cfg["camera"]["position"], cfg["camera"]["rpy_deg"]),
-                         ned_from_config(cfg["map"]), fcfg, det, roi_tracking=d["roi_tracking"], direct_tracking=d["direct_tracking"],
-                         full_frame_every=d["full_frame_every"],
+                         ned_from_config(cfg["map"]), fcfg, det, roi_tracking=d["roi_tracking"],
+                         full_frame_every=d["full_frame_every"], direct_tracking=d["direct_tracking"],
                          mount_sigma=(cfg["camera"]["mount_sigma_m"], cfg["camera"]["mount_sigma_deg"]))
 
 
