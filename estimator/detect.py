@@ -267,6 +267,15 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
     return (c, ideal, ok_all) if with_ok else (c, ideal)
 
 
+def _frame_gray(image, camera: Camera | None) -> np.ndarray:
+    """``to_gray(image)``, of the camera's size when the camera knows its size."""
+    gray = to_gray(image)
+    if camera is not None and camera.size_known and gray.shape != (camera.height, camera.width):
+        raise DetectionError(f"image is {gray.shape[1]}x{gray.shape[0]} but camera {camera.name!r} "
+                             f"is calibrated for {camera.width}x{camera.height}")
+    return gray
+
+
 class Detector:
     """Detect one AprilTag family in frames (module doc).
 
@@ -331,10 +340,7 @@ class Detector:
         pixels; only they are searched (a tracker that knows where its tags are saves the
         full-frame search), corners are refined on the whole image as usual.
         """
-        gray = to_gray(image)
-        if camera is not None and camera.size_known and gray.shape != (camera.height, camera.width):
-            raise DetectionError(f"image is {gray.shape[1]}x{gray.shape[0]} but camera {camera.name!r} "
-                                 f"is calibrated for {camera.width}x{camera.height}")
+        gray = _frame_gray(image, camera)
         if min(gray.shape) < MIN_IMAGE_SIDE:
             return []
         if rois is None:
@@ -384,8 +390,8 @@ class Detector:
         """Tags whose corners a tracker predicts, found without a marker search.
 
         ``predicted``: tag id -> (4, 2) raw image corners (convention order), good to a
-        pixel or two, as a filter's prior at 30 fps gives them (docs/service.md "CPU per
-        vehicle": p99 1.6 px, max 2.3 px on the SLS flight). The edge refinement starts from
+        pixel or two, as a filter's prior at 30 fps gives them (p99 1.55 px, max 2.34 px on a
+        20 s SLS flight: ``python tools/bench_replay.py``). The edge refinement starts from
         them as it would from OpenCV's corners, and a tag counts as found only if every corner
         refined in both passes and the cells sampled through the refined corners read that
         tag's code within ``max_hamming`` bits (36h11 codes are 11 bits apart), with the black
@@ -396,10 +402,7 @@ class Detector:
         ids = sorted(int(i) for i in predicted)
         if self.backend != "opencv" or not self.refine or not ids:
             return [], ids
-        gray = to_gray(image)
-        if camera is not None and camera.size_known and gray.shape != (camera.height, camera.width):
-            raise DetectionError(f"image is {gray.shape[1]}x{gray.shape[0]} but camera {camera.name!r} "
-                                 f"is calibrated for {camera.width}x{camera.height}")
+        gray = _frame_gray(image, camera)
         start = np.stack([np.asarray(predicted[i], dtype=np.float64).reshape(4, 2) for i in ids])
         c, c_ideal, ok = refine_corners(gray, start, family_info(self.family).width_at_border, camera,
                                         with_ok=True)

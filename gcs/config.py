@@ -104,7 +104,7 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "backend": Opt("choice", "opencv", "AprilTag detector: `opencv` (ArUco module) or `apriltag3` (pupil-apriltags, install `tagnav[apriltag3]`).", ("opencv", "apriltag3")),
         "refine": Opt("bool", True, "Sub-pixel corner refinement."),
         "roi_tracking": Opt("bool", True, "While tracking, search only around the tags where the filter predicts them (the whole frame every `full_frame_every` frames and after a miss)."),
-        "direct_tracking": Opt("bool", True, "With `roi_tracking`: refine each tracked tag straight from the corners the filter predicts and check its code there, with no marker search (one in its box only when that fails); the marker search was 2.6 ms of the 7.5 ms a frame took at 856x480 (docs/service.md \"CPU per vehicle\")."),
+        "direct_tracking": Opt("bool", True, "With `roi_tracking`: refine each tracked tag straight from the corners the filter predicts and check its code there, with no marker search (one in its box only when that fails); `python tools/bench_replay.py` gives the CPU a frame of both on a recorded flight (docs/service.md \"Per frame\")."),
         "full_frame_every": Opt("int", 15, "Search the whole frame at least every this many frames while tracking (new tags come into view).", minimum=1, maximum=1000),
     },
     "filter": {

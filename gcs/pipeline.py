@@ -334,12 +334,6 @@ class EstimatorCore:
             boxes.append((tag_id, (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)))
         return boxes
 
-    def search_boxes(self, ids, margin_px: float = 20.0, grow: float = 0.5, camera: int = 0):
-        """Boxes (id, (x0, y0, x1, y1)) around :meth:`predicted_corners`, each grown by ``grow``
-        of its size plus ``margin_px``; None when a tag is predicted across the image border."""
-        pred = self.predicted_corners(ids, camera)
-        return None if pred is None else self._boxes(pred, margin_px, grow)
-
     def _detect(self, image, k: int = 0):
         """Full-frame detection, or, while tracking, only the tags of camera ``k``'s previous
         frame where the filter now predicts them: with ``direct_tracking`` refined straight from
@@ -369,7 +363,8 @@ class EstimatorCore:
         # not missed when it is gone: new tags come in with the full frames
         if missed or border:
             self.counters["detect_boxes"] += 1
-            boxes = self._boxes([(i, uv) for i, uv in pred if i in set(missed)] + (border or []))
+            lost = set(missed)
+            boxes = self._boxes([(i, uv) for i, uv in pred if i in lost] + (border or []))
             have = {d.tag_id for d in dets}
             dets = dets + [d for d in self.detector.detect(image, camera=ch.camera, rois=[b for _, b in boxes])
                            if d.tag_id not in have]

@@ -152,7 +152,8 @@ def test_gps_denied_autopilot_with_imu_propagation_live():
     # (150 ms), so a late one is the emulated autopilot's own delay on a starved machine: its
     # MAVLink callback ran that late (49 of 176 in one loaded suite run).
     assert c["vision_bad"] == 0 and c["vision_gated"] <= 0.05 * v["estimates"], c
-    assert s["mavlink"]["tx_age_ms_max"] <= 150.0 < 1e3 * InsOptions().history_s
+    max_age_ms = SCHEMA["filter"]["max_age_ms"].default
+    assert s["mavlink"]["tx_age_ms_max"] <= max_age_ms < 1e3 * InsOptions().history_s
     on_time = v["estimates"] - c["vision_late"]
     assert c["vision_fused"] >= 0.9 * on_time and on_time >= 9, c
     assert v["reset_counter_max"] == 0

@@ -545,7 +545,7 @@ class TagEKF:
     def find_slots(self, ids) -> np.ndarray:
         """Slot (B, M) of each tag in each filter's state, -1 if not in it."""
         match = self.slot_ids[:, :, None] == np.asarray(ids, dtype=np.int64).reshape(1, 1, -1)   # (B, S, M)
-        return np.where(match.any(1), match.argmax(1), -1).astype(np.int64)
+        return np.where(match.any(1), match.argmax(1), -1)
 
     def enter_tags(self, ids, slot, want, T_bar, Sigma) -> np.ndarray:
         """Give a slot to each wanted tag not yet in the state: an empty one, else that of the
