@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from estimator.linalg import pair
+
 DISTORTION_MODELS = ("none", "radtan", "fisheye")
 
 
@@ -122,6 +124,15 @@ class Camera:
         return cached
 
     @property
+    def dist_floats(self) -> tuple:
+        """``dist`` as a tuple of Python floats (unpacked per call on the hot paths)."""
+        cached = self.__dict__.get("_dist_floats")
+        if cached is None:
+            cached = tuple(float(v) for v in self.dist)
+            object.__setattr__(self, "_dist_floats", cached)
+        return cached
+
+    @property
     def max_distorted_radius(self) -> float:
         """Largest distorted normalised radius the model inverts uniquely (inf: everywhere);
         for fisheye the angle is also kept below 90 degrees (in front of the camera)."""
@@ -137,7 +148,7 @@ class Camera:
         x = p[..., 0] / p[..., 2]
         y = p[..., 1] / p[..., 2]
         K = self.K
-        return np.stack([K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2]], axis=-1)
+        return pair(K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2])
 
     def distort_normalized(self, xn) -> np.ndarray:
         """Normalised image coordinates (..., 2) -> distorted normalised coordinates."""
@@ -146,28 +157,27 @@ class Camera:
             return xn
         x, y = xn[..., 0], xn[..., 1]
         if self.model == "radtan":
-            k1, k2, p1, p2, k3, k4, k5, k6 = self.dist
+            k1, k2, p1, p2, k3, k4, k5, k6 = self.dist_floats
             r2 = x * x + y * y
             radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
             xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
             yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            return np.stack([xd, yd], axis=-1)
+            return pair(xd, yd)
         k1, k2, k3, k4 = self.dist
         r = np.hypot(x, y)
         th = np.arctan(r)
         th2 = th * th
         thd = th * (1 + th2 * (k1 + th2 * (k2 + th2 * (k3 + th2 * k4))))
         scale = np.where(r > 1e-12, thd / np.where(r > 1e-12, r, 1.0), 1.0)
-        return np.stack([x * scale, y * scale], axis=-1)
+        return pair(x * scale, y * scale)
 
     def project(self, p_c) -> np.ndarray:
         """Camera-frame points (..., 3) -> distorted pixels (..., 2), what the sensor sees."""
         p = np.asarray(p_c, dtype=float)
-        xn = np.stack([p[..., 0] / p[..., 2], p[..., 1] / p[..., 2]], axis=-1)
+        xn = pair(p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
         xd = self.distort_normalized(xn)
         K = self.K
-        return np.stack([K[0, 0] * xd[..., 0] + K[0, 1] * xd[..., 1] + K[0, 2],
-                         K[1, 1] * xd[..., 1] + K[1, 2]], axis=-1)
+        return pair(K[0, 0] * xd[..., 0] + K[0, 1] * xd[..., 1] + K[0, 2], K[1, 1] * xd[..., 1] + K[1, 2])
 
     def undistort(self, uv) -> np.ndarray:
         """Distorted pixels (..., 2) -> ideal pinhole pixels (same K); NaN for pixels outside
@@ -178,7 +188,7 @@ class Camera:
         K = self.K
         yd = (uv[..., 1] - K[1, 2]) / K[1, 1]
         xd = (uv[..., 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
-        xdn = np.stack([xd, yd], axis=-1)
+        xdn = pair(xd, yd)
         rd = np.hypot(xd, yd)
         if self.model == "fisheye":
             xn = _undistort_fisheye(self.dist, xdn, rd, self.max_distorted_radius)
@@ -192,7 +202,7 @@ class Camera:
         back = self.distort_normalized(xn)
         err = np.hypot(back[..., 0] - xd, back[..., 1] - yd) * max(K[0, 0], K[1, 1])
         xn[~(err < 1e-3)] = np.nan
-        return np.stack([K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2], K[1, 1] * xn[..., 1] + K[1, 2]], axis=-1)
+        return pair(K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2], K[1, 1] * xn[..., 1] + K[1, 2])
 
     def in_image(self, uv, margin: float = 0.0) -> np.ndarray:
         """Boolean mask (...,) of pixels inside the image, ``margin`` pixels from the border."""
@@ -296,7 +306,7 @@ def _undistort_radtan(cam: "Camera", xdn):
     target = xdn.reshape(-1, 2)
     tx, ty = target[:, 0], target[:, 1]
     x, y = start[:, 0].copy(), start[:, 1].copy()
-    dist = tuple(float(v) for v in cam.dist)
+    dist = cam.dist_floats
     for _ in range(4):
         xd, yd, jxx, jxy, jyy = _radtan_and_jacobian(dist, x, y)
         fx, fy = xd - tx, yd - ty
@@ -309,7 +319,7 @@ def _undistort_radtan(cam: "Camera", xdn):
         y -= dy
         if not ((np.abs(dx) > 1e-15) | (np.abs(dy) > 1e-15)).any():   # NaN counts as settled
             break
-    return np.stack([x, y], axis=-1).reshape(xdn.shape)
+    return pair(x, y).reshape(xdn.shape)
 
 
 # =============================================================================== loading

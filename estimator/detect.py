@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 
 from estimator.camera import Camera
+from estimator.linalg import pair
 from estimator.tagfamily import BACKENDS, FAMILIES, check_backend, family_info, opencv_dictionary, tag_bitmap  # noqa: F401 (BACKENDS re-exported)
 
 APRILTAG3_FAMILIES = tuple(k for k, f in FAMILIES.items() if f.apriltag3)
@@ -165,13 +166,22 @@ class _CellSampler:
             masks = self._masks[tag_id] = (self.edge_rings & ~expected, self.edge_rings & expected,
                                            expected[self.data])
         black_cells, white_cells, expected_data = masks
-        black, white = np.median(v[black_cells]), np.median(v[white_cells])
+        black, white = _median(v[black_cells]), _median(v[white_cells])
         if white - black < 1:
             return 0.0, int(self.data.sum())
         thr = 0.5 * (black + white)
         data = v[self.data]
-        quality = float(np.clip(np.mean(np.abs(data - thr)) / 127.5, 0.0, 1.0))
+        quality = min(max(float(np.abs(data - thr).mean()) / 127.5, 0.0), 1.0)
         return quality, int(np.count_nonzero((data > thr) != expected_data))
+
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array, by one sort (np.median's own checks cost more than the
+    sort on the few dozen cells of a ring; the value is the same: the middle, or the mean of
+    the two middle ones)."""
+    s = np.sort(x)
+    n = s.size
+    return float(s[n // 2]) if n % 2 else 0.5 * (float(s[n // 2 - 1]) + float(s[n // 2]))
 
 
 def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -217,13 +227,13 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         d = P1 - P0
         length = np.linalg.norm(d, axis=-1, keepdims=True)
         d = d / np.maximum(length, 1e-9)
-        normal = np.stack([d[..., 1], -d[..., 0]], axis=-1)    # outward for clockwise TL,TR,BR,BL
-        half = np.clip(0.45 * length / width_at_border, 0.8, 4.0)   # (n, 4, 1) px
+        normal = pair(d[..., 1], -d[..., 0])                  # outward for clockwise TL,TR,BR,BL
+        half = np.minimum(np.maximum(0.45 * length / width_at_border, 0.8), 4.0)   # (n, 4, 1) px
         base = P0[:, :, None, :] + t_along[None, None, :, None] * (P1 - P0)[:, :, None, :]
         offs = half[..., None] * u_across                      # (n, 4, 1, S)
         pts = base[:, :, :, None, :] + offs[:, :, :, :, None] * normal[:, :, None, None, :]
         prof = _sample(gray, pts)                               # (n, 4, A, S)
-        grad = np.clip(np.diff(prof, axis=-1), 0, None)
+        grad = np.maximum(prof[..., 1:] - prof[..., :-1], 0.0)
         mid = 0.5 * (offs[..., 1:] + offs[..., :-1])
         wsum = grad.sum(axis=-1)
         edge = (grad * mid).sum(axis=-1) / np.maximum(wsum, 1e-9)   # (n, 4, A)
@@ -238,21 +248,24 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
             outside = ~np.all(np.isfinite(q), axis=-1)   # past the model's valid field: no weight
             w = np.where(outside, 0.0, w)
             q = np.where(outside[..., None], 0.0, q)
-        # Weighted total-least-squares line per side: centroid + principal direction.
-        W = w / np.maximum(w.sum(axis=-1, keepdims=True), 1e-9)
+        # Weighted total-least-squares line per side: centroid + principal direction, the
+        # eigenvector of the largest eigenvalue of the 2x2 scatter [[a, b], [b, c]], at the
+        # angle 0.5 atan2(2b, a - c) (its sign does not matter to the intersection below).
+        wsum_side = w.sum(axis=-1)
+        W = w / np.maximum(wsum_side, 1e-9)[..., None]
         m = (W[..., None] * q).sum(axis=-2)
         r = q - m[..., None, :]
-        C = np.einsum("...a,...ai,...aj->...ij", W, r, r)
-        _, vecs = np.linalg.eigh(C)
-        dirs = vecs[..., :, 1]                                  # largest eigenvalue
-        # Corner k = side (k-1) x side k.
-        m_prev, d_prev = m[:, _PREV], dirs[:, _PREV]
-        A = np.stack([dirs, -d_prev], axis=-1)                  # m + a d = m_prev + b d_prev
-        det = np.linalg.det(A)
-        ok = (np.abs(det) > 1e-6) & (w.sum(axis=-1) > 0) & (w.sum(axis=-1) > 0)[:, _PREV]
-        A_safe = np.where(ok[..., None, None], A, np.eye(2))
-        ab = np.linalg.solve(A_safe, (m_prev - m)[..., None])[..., 0]
-        new = m + ab[..., :1] * dirs
+        rx, ry = r[..., 0], r[..., 1]
+        a, b, cc = (W * rx * rx).sum(-1), (W * rx * ry).sum(-1), (W * ry * ry).sum(-1)
+        ang = 0.5 * np.arctan2(2.0 * b, a - cc)
+        dx, dy = np.cos(ang), np.sin(ang)
+        # Corner k = side (k-1) x side k: m + s d = m_prev + t d_prev, by Cramer's rule.
+        mx, my = m[..., 0], m[..., 1]
+        px, py = dx[:, _PREV], dy[:, _PREV]
+        det = px * dy - dx * py                                  # det [d, -d_prev]
+        ok = (np.abs(det) > 1e-6) & (wsum_side > 0) & (wsum_side > 0)[:, _PREV]
+        s_along = ((m[:, _PREV, 0] - mx) * -py + px * (m[:, _PREV, 1] - my)) / np.where(ok, det, 1.0)
+        new = pair(mx + s_along * dx, my + s_along * dy)
         if not last_ideal:
             prev = c
         # A refinement that moves a corner by more than a cell is a failure: keep the old.

@@ -466,6 +466,12 @@ def rotation_to_euler_zyx(R, validate: bool = True) -> np.ndarray:
     the whole rotation about the vertical goes to yaw, so the result still reproduces R.
     """
     R = check_rotation(R) if validate else np.asarray(R, dtype=float)
+    if R.shape == (3, 3):   # one attitude (the estimate sent per frame), in Python floats
+        (r00, r01, _), (r10, r11, _), (r20, r21, r22) = R.tolist()
+        cp1 = math.hypot(r00, r10)
+        if cp1 < 1e-9:
+            return np.array([0.0, math.atan2(-r20, cp1), math.atan2(-r01, r11)])
+        return np.array([math.atan2(r21, r22), math.atan2(-r20, cp1), math.atan2(r10, r00)])
     # atan2 keeps pitch accurate near +-90 deg, where arcsin(-R20) loses digits.
     cp = np.hypot(R[..., 0, 0], R[..., 1, 0])
     pitch = np.arctan2(-R[..., 2, 0], cp)

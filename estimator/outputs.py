@@ -3,6 +3,8 @@ map and local NED, (x, y, z, roll, pitch, yaw) with the 6x6 covariance transform
 filter's se(3) covariance (VISION_POSITION_ESTIMATE, docs/conventions.md)."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from estimator import lie
@@ -15,6 +17,10 @@ __all__ = ["pose_output_jacobian", "pose_outputs"]
 def euler_rate_matrix(rpy: np.ndarray) -> np.ndarray:
     """d(roll, pitch, yaw)/d theta for R = R_bar exp(theta^) (body-frame rotation), ZYX: the
     Euler rates of a body rate w are euler_rate_matrix(rpy) @ w."""
+    if np.shape(rpy) == (3,):   # one attitude (per frame and per estimate sent), in Python floats
+        r1, p1 = float(rpy[0]), float(rpy[1])
+        s1, c1, t1, i1 = math.sin(r1), math.cos(r1), math.tan(p1), 1.0 / math.cos(p1)
+        return np.array([[1.0, s1 * t1, c1 * t1], [0.0, c1, -s1], [0.0, s1 * i1, c1 * i1]])
     r, p = rpy[..., 0], rpy[..., 1]
     sr, cr, tp = np.sin(r), np.cos(r), np.tan(p)
     icp = 1.0 / np.cos(p)
@@ -58,7 +64,7 @@ def pose_outputs(T_vi, P, R_ned_map=None, t_ned_map=None) -> dict:
     R_nm = R_NED_MAP_ENU if R_ned_map is None else lie.check_rotation(R_ned_map, "R_ned_map")
     t_nm = np.zeros(3) if t_ned_map is None else np.asarray(t_ned_map, dtype=float)
     C_iv = np.swapaxes(T_vi[..., :3, :3], -1, -2)
-    p_map = -np.einsum("...ij,...j->...i", C_iv, T_vi[..., :3, 3])
+    p_map = -(C_iv @ T_vi[..., :3, 3:])[..., 0]
     R_nb = R_nm @ C_iv
     J_map = pose_output_jacobian(T_vi)
     J_ned = pose_output_jacobian(T_vi, R_nm)

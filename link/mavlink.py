@@ -206,6 +206,7 @@ class TimesyncFilter:
         self._a = 0.0          # offset at _t_ref
         self._b = 0.0          # drift (ns per ns)
         self._t_ref = 0
+        self._uncertainty_ns: float | None = None   # half the window's best round trip (set by _fit)
         self.samples = 0       # accepted since the last reset
         self.resets = 0
 
@@ -214,6 +215,7 @@ class TimesyncFilter:
         self._samples.clear()
         self._suspects.clear()
         self._a, self._b, self.samples = 0.0, 0.0, 0
+        self._uncertainty_ns = None
 
     @property
     def offset_ns(self) -> float | None:
@@ -235,10 +237,9 @@ class TimesyncFilter:
 
     @property
     def uncertainty_ns(self) -> float | None:
-        """About half the best round trip in the window (the selected samples' error bound)."""
-        if not self._samples:
-            return None
-        return min(r for _, _, r in self._samples) / 2.0
+        """About half the best round trip in the window (the selected samples' error bound);
+        kept by :meth:`_fit` (every message the link judges asks for it)."""
+        return self._uncertainty_ns if self._samples else None
 
     def rtt_percentiles_ms(self) -> tuple[float | None, float | None]:
         if not self._rtts:
@@ -298,6 +299,7 @@ class TimesyncFilter:
         """
         allv = list(self._samples)
         self._t_ref = allv[-1][0]
+        self._uncertainty_ns = min(r for _, _, r in allv) / 2.0
         by_rtt = sorted(allv, key=lambda x: x[2])
         # at most twice the best round trip (+2 ms): with a few fast samples among slow ones
         # (a busy peer answering late) only the fast ones count, so the error stays within
@@ -1460,14 +1462,14 @@ class MavlinkLink:
 
     def _on_ATTITUDE(self, m) -> None:
         a = Attitude(time_us=int(m.time_boot_ms) * 1000, roll=float(m.roll), pitch=float(m.pitch),
-                     yaw=float(m.yaw), rates=(m.rollspeed, m.pitchspeed, m.yawspeed))
-        if not (np.isfinite([a.roll, a.pitch, a.yaw]).all() and np.isfinite(a.rates).all()):
+                     yaw=float(m.yaw), rates=(float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed)))
+        if not all(math.isfinite(v) for v in (a.roll, a.pitch, a.yaw, *a.rates)):
             raise ValueError("ATTITUDE: non-finite angle or rate")
         if not self._stream_time("ATTITUDE", a.time_us):
             return
-        if np.max(np.abs(a.rates)) > self.max_rate:
-            self._reject_twist("rate", f"ATTITUDE body rate {np.max(np.abs(a.rates)):.1f} rad/s above "
-                                       f"{self.max_rate:.1f}")
+        rate = max(abs(v) for v in a.rates)
+        if rate > self.max_rate:
+            self._reject_twist("rate", f"ATTITUDE body rate {rate:.1f} rad/s above {self.max_rate:.1f}")
             return
         self._attitude = a
         self._call(self.on_attitude, a)
@@ -1510,9 +1512,10 @@ class MavlinkLink:
         a = self._attitude
         if a is None:
             return
-        v_ned = np.array([m.vx, m.vy, m.vz], dtype=float)
-        if not np.isfinite(v_ned).all():
+        vx, vy, vz = float(m.vx), float(m.vy), float(m.vz)
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
             raise ValueError("LOCAL_POSITION_NED: non-finite velocity")
+        v_ned = np.array([vx, vy, vz])
         R_ned_body = lie.euler_zyx_to_rotation(a.roll, a.pitch, a.yaw)
         self._emit_twist(Twist(time_us=t_us, v_body=R_ned_body.T @ v_ned,
                                w_body=a.rates, source="LOCAL_POSITION_NED+ATTITUDE"))
@@ -1534,11 +1537,11 @@ class MavlinkLink:
 
     def _emit_twist(self, tw: Twist) -> None:
         """Plausibility gates before the motion model: speed, rates, time against the vehicle's now."""
-        speed = float(np.linalg.norm(tw.v_body))
+        speed = math.hypot(*(float(v) for v in tw.v_body))
         if speed > self.max_speed:
             self._reject_twist("speed", f"{tw.source} speed {speed:.1f} m/s above {self.max_speed:.1f} m/s")
             return
-        if float(np.max(np.abs(tw.w_body))) > self.max_rate:
+        if max(abs(float(v)) for v in tw.w_body) > self.max_rate:
             self._reject_twist("rate", f"{tw.source} body rate above {self.max_rate:.1f} rad/s")
             return
         vnow = self.vehicle_time_us()

@@ -225,3 +225,24 @@ def test_one_attitude_paths_equal_the_batch_code():
         np.testing.assert_array_equal(lie.rotation_to_quaternion(R), lie.rotation_to_quaternion(R[None])[0])
     with pytest.raises(ValueError, match="pitch"):
         lie.euler_zyx_to_rotation(0.0, float("nan"), 0.0)
+
+
+def test_one_matrix_euler_paths_agree_with_the_batch_code():
+    """rotation_to_euler_zyx of one matrix and euler_rate_matrix of one attitude take
+    Python-float paths (the estimate sent per frame); they agree with the batch code to an ulp
+    (math.hypot may round the last bit differently from np.hypot), gimbal lock included."""
+    from estimator.outputs import euler_rate_matrix
+
+    rng = np.random.default_rng(11)
+    angles = rng.uniform(-np.pi, np.pi, (600, 3))
+    angles[:, 1] /= 2.0
+    angles[::9, 1] = np.pi / 2
+    angles[1::9, 1] = -np.pi / 2
+    R = lie.euler_zyx_to_rotation(angles[:, 0], angles[:, 1], angles[:, 2])
+    batch = lie.rotation_to_euler_zyx(R)
+    one = np.array([lie.rotation_to_euler_zyx(r) for r in R])
+    np.testing.assert_allclose(one, batch, rtol=0, atol=4e-16)
+    np.testing.assert_allclose(lie.euler_zyx_to_rotation(*one.T), R, rtol=0, atol=1e-15)
+    ok = np.abs(np.abs(batch[:, 1]) - np.pi / 2) > 1e-3     # tan(pitch) blows up at the lock
+    E = euler_rate_matrix(batch[ok])
+    np.testing.assert_array_equal(np.array([euler_rate_matrix(a) for a in batch[ok]]), E)

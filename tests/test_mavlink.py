@@ -299,6 +299,7 @@ def test_time_sigma_follows_each_autopilots_time_rules():
     link = MavlinkLink("udpin:127.0.0.1:0")          # not started: no socket
     link._jitter_us, link._rtt_p50_ms = 8_000.0, 62.0
     link._timesync._samples.append((0, 0.0, 60_000_000))   # best round trip 60 ms: uncertainty 30 ms
+    link._timesync._fit()
     link.autopilot = "PX4"                            # 62 ms round trips: PX4 stamps on arrival
     assert link.stamps_on_arrival
     assert link._time_sigma(None) == pytest.approx(8_000.0)        # its own clock does not matter

@@ -544,3 +544,86 @@ def test_a_loss_the_continuity_counter_wraps_over_is_still_caught():
     lossy = pkts[:hit - 8] + pkts[hit + 8:]
     units = TSDemuxer().feed(b"".join(lossy), 0.0)
     assert any(u.corrupt or u.after_gap for u in units[4:8]), [(u.corrupt, u.after_gap) for u in units]
+
+
+def _muxed_ts(bounded_pes: bool, n: int = 12) -> bytes:
+    """n frames of H.264 in MPEG-TS from FFmpeg's muxer; ``bounded_pes``: video PES with their
+    lengths (FFmpeg leaves them 0, unbounded, by default)."""
+    import av
+
+    chunks: list[bytes] = []
+
+    class Sink:
+        def write(self, b):
+            chunks.append(bytes(b))
+            return len(b)
+
+    with av.open(Sink(), "w", format="mpegts", options={"omit_video_pes_length": "0" if bounded_pes else "1"}) as out:
+        s = out.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.options = {"preset": "ultrafast", "tune": "zerolatency", "g": "5"}
+        for i in range(n):
+            fr = av.VideoFrame.from_ndarray(scene(i), format="gray").reformat(format="yuv420p")
+            fr.pts = i
+            for p in s.encode(fr):
+                out.mux(p)
+    return b"".join(chunks)
+
+
+@pytest.mark.parametrize("bounded_pes", [False, True])
+def test_ts_demuxer_one_pass_path_gives_what_packet_by_packet_gives(bounded_pes, monkeypatch):
+    """TSDemuxer.feed takes a datagram that only continues the open PES in one pass
+    (``_continues``); on FFmpeg's TS cut into 7-packet datagrams, then damaged (datagrams lost,
+    repeated, swapped, truncated, bytes flipped in headers and payloads), it gives the units,
+    flags and error counts the packet-by-packet path gives."""
+    data = _muxed_ts(bounded_pes)
+    clean = [data[k:k + 1316] for k in range(0, len(data), 1316)]
+
+    def run(datagrams, one_pass: bool):
+        d = TSDemuxer()
+        if not one_pass:
+            monkeypatch.setattr(d, "_continues", lambda data: None)
+        took = 0
+        if one_pass:
+            orig = d._continues
+
+            def spy(b):
+                nonlocal took
+                r = orig(b)
+                took += r is not None
+                return r
+            monkeypatch.setattr(d, "_continues", spy)
+        units = [u for g in datagrams for u in d.feed(g, 0.0)] + d.flush()
+        return [(u.data, u.pts, u.corrupt, u.after_gap) for u in units], d.cc_errors, d.sync_errors, took
+
+    rng = np.random.default_rng(3)
+    cases = [clean]
+    for _ in range(60):
+        g = list(clean)
+        for _ in range(int(rng.integers(1, 4))):
+            k = int(rng.integers(0, len(g)))
+            kind = int(rng.integers(0, 5))
+            if kind == 0:
+                del g[k]
+            elif kind == 1:
+                g.insert(k, g[k])
+            elif kind == 2 and k + 1 < len(g):
+                g[k], g[k + 1] = g[k + 1], g[k]
+            elif kind == 3:
+                g[k] = g[k][:int(rng.integers(1, len(g[k])))]
+            else:
+                b = bytearray(g[k])
+                pos = int(rng.integers(0, 4)) + 188 * int(rng.integers(0, len(b) // 188)) if rng.random() < 0.7 \
+                    else int(rng.integers(0, len(b)))
+                b[pos] ^= 1 << int(rng.integers(0, 8))
+                g[k] = bytes(b)
+        cases.append(g)
+    fast_total = 0
+    for g in cases:
+        a, b = run(g, False), run(g, True)
+        assert a[:3] == b[:3]
+        fast_total += b[3]
+    ref = run(clean, True)
+    assert len(ref[0]) == 12 and not any(c or gap for _, _, c, gap in ref[0])
+    assert ref[3] > len(clean) // 2          # most datagrams took the one pass
+    assert fast_total > 0

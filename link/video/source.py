@@ -342,7 +342,6 @@ class VideoSource:
                 raise
             else:
                 now = last_rx = time.monotonic()
-                self._count("received")
                 diag.datagram(data, now)
                 if bad_since is None:
                     bad_since = now
@@ -373,7 +372,8 @@ class VideoSource:
                     log.warning("video %s: datagrams from %s:%d that are not the pinned stream (%s): dropped, "
                                 "counted (foreign_packets)", self.uri, addr[0], addr[1], pin.describe())
                     foreign_logged = True
-                with self._cond:
+                with self._cond:   # one lock a datagram
+                    self._counts["received"] += 1
                     self._counts["foreign_packets"] = pin.foreign if pin is not None else 0
                 units = [u for d, t in datagrams for u in demux.feed(d, t)]
             # a sender that stops mid-frame is a stall, not unusable video: only data that keeps coming counts

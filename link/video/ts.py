@@ -59,6 +59,9 @@ class TSDemuxer:
     def feed(self, data: bytes, arrival: float) -> list[AccessUnit]:
         """TS bytes of one datagram. Packets may straddle datagrams (FFmpeg's udp:// sends 1472-byte
         datagrams unless told ``pkt_size=1316``): a partial packet at the end waits for the next."""
+        fast = self._continues(data)
+        if fast is not None:
+            return fast
         out: list[AccessUnit] = []
         buf, self._carry = (self._carry + data, b"") if self._carry else (data, b"")
         if len(buf) > 188 and buf[188] != 0x47 and len(buf) > len(data):
@@ -142,6 +145,34 @@ class TSDemuxer:
                     if au:
                         out.append(au)
         return out
+
+    def _continues(self, data: bytes) -> list[AccessUnit] | None:
+        """The common datagram in one pass: whole packets of the video PID that only continue the
+        open PES (no unit start, no adaptation field, each continuity counter one more than the
+        last) and do not complete it before the last one. Appends their payloads and returns what
+        :meth:`feed` returns; None for anything else, which takes the packet-by-packet path (the
+        same result for these datagrams, tests/test_video.py)."""
+        n, rem = divmod(len(data), 188)
+        pid = self.video_pid
+        if rem or not n or self._carry or self._pes is None or pid is None or self._cc is None:
+            return None
+        if data[0::188] != b"\x47" * n or data[1::188] != bytes([pid >> 8]) * n \
+                or data[2::188] != bytes([pid & 0xFF]) * n:
+            return None
+        cc = self._cc
+        if data[3::188] != bytes(0x10 | ((cc + 1 + i) & 0xF) for i in range(n)):
+            return None
+        if self._pes_len and len(self._pes) + 184 * (n - 1) >= self._pes_len:
+            return None   # it would complete before its last packet
+        self._pes += b"".join([data[k + 4:k + 188] for k in range(0, 188 * n, 188)])
+        self._cc = (cc + n) & 0xF
+        self._cc_seen = True
+        if self._pes_len and len(self._pes) > self._pes_len:
+            self._corrupt = True
+        if self._pes_len and len(self._pes) >= self._pes_len:
+            au = self._finish()
+            return [au] if au else []
+        return []
 
     def flush(self) -> list[AccessUnit]:
         """Emit a pending PES of unknown length (the sender has been quiet long enough that the
