@@ -437,7 +437,9 @@ def se3_left_jacobian_inv(xi) -> np.ndarray:
 # --------------------------------------------------------------------------- Euler angles
 def euler_zyx_to_rotation(roll, pitch, yaw) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll) (aerospace ZYX; body FRD w.r.t. NED in MAVLink)."""
-    if type(roll) is float and type(pitch) is float and type(yaw) is float:   # one attitude (MAVLink)
+    if isinstance(roll, float) and isinstance(pitch, float) and isinstance(yaw, float):
+        # one attitude (MAVLink; np.float64 is a float too), in Python floats
+        roll, pitch, yaw = float(roll), float(pitch), float(yaw)
         if not (math.isfinite(roll) and math.isfinite(pitch) and math.isfinite(yaw)):
             bad = next(n for n, a in (("roll", roll), ("pitch", pitch), ("yaw", yaw)) if not math.isfinite(a))
             raise ValueError(f"{bad}: contains non-finite values (NaN or inf)")

@@ -15,7 +15,6 @@ destinations the configuration names, never to whoever sent a datagram.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import hashlib
 import heapq
@@ -1025,14 +1024,14 @@ class MavlinkLink:
             return
         sigma_t_us = self._time_sigma(late_us if arrival else None)
         tw = self._last_twist
+        cov = est.covariance
         if sigma_t_us > 0 and tw is not None and abs(vnow - tw.time_us) <= TWIST_MAX_AGE_US:
-            est = dataclasses.replace(est, covariance=time_uncertainty_covariance(
-                est.covariance, est.rpy, tw.v_body, tw.w_body, sigma_t_us * 1e-6))
+            cov = time_uncertainty_covariance(cov, est.rpy, tw.v_body, tw.w_body, sigma_t_us * 1e-6)
         self._time_sigma_us.append(sigma_t_us)
         self._tx_age_us.append(vnow - est.time_us)
         self._tx_age_max_us = max(self._tx_age_max_us, vnow - est.time_us)
         self._sent_on_clock += 1 + bool(odometry) + bool(speed and est.velocity_ned is not None)
-        self._send_vision(conn, est, odometry, speed)
+        self._send_vision(conn, est, odometry, speed, cov)
 
     @property
     def stamps_on_arrival(self) -> bool:
@@ -1090,17 +1089,19 @@ class MavlinkLink:
             return 0.0
         return now - self._last_rx_local - max(VEHICLE_SILENT_S, 10.0 * self._rx_gap_s)
 
-    def _send_vision(self, conn, est: VisionEstimate, odometry: bool, speed: bool) -> None:
-        """VISION_POSITION_ESTIMATE (102), ODOMETRY (331), VISION_SPEED_ESTIMATE (103)."""
+    def _send_vision(self, conn, est: VisionEstimate, odometry: bool, speed: bool, covariance=None) -> None:
+        """VISION_POSITION_ESTIMATE (102), ODOMETRY (331), VISION_SPEED_ESTIMATE (103); the pose
+        covariance sent is ``covariance`` (6, 6) when given (the estimate's with its time sigma
+        folded in), else the estimate's."""
         x, y, z = (float(v) for v in est.position_ned)
         roll, pitch, yaw = (float(v) for v in est.rpy)
-        cov = cov_to_upper(est.covariance)
+        cov = cov_to_upper(est.covariance if covariance is None else covariance)
         usec = int(est.time_us)
         self._send(conn.mav.vision_position_estimate_send, usec, x, y, z, roll, pitch, yaw, cov,
                    int(est.reset_counter))
         if odometry:
             R_ned_body = lie.euler_zyx_to_rotation(roll, pitch, yaw)
-            q = [float(v) for v in lie.rotation_to_quaternion(R_ned_body, validate=False)]
+            q = lie.rotation_to_quaternion(R_ned_body, validate=False).tolist()
             nan = float("nan")
             if est.velocity_ned is not None:
                 v_body = R_ned_body.T @ est.velocity_ned  # ODOMETRY velocity is in the child frame

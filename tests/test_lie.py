@@ -220,6 +220,7 @@ def test_one_attitude_paths_equal_the_batch_code():
     for k, (r, p, y) in enumerate(angles.tolist()):
         R = lie.euler_zyx_to_rotation(r, p, y)
         np.testing.assert_array_equal(R, batch_R[k])
+        np.testing.assert_array_equal(lie.euler_zyx_to_rotation(*angles[k]), batch_R[k])   # np.float64 scalars
         np.testing.assert_array_equal(lie.rotation_to_quaternion(R), batch_q[k])
     for R in specials:
         np.testing.assert_array_equal(lie.rotation_to_quaternion(R), lie.rotation_to_quaternion(R[None])[0])
