@@ -130,7 +130,7 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "level": Opt("float", 0.001, "Significance level at which a tag is flagged as moved.", minimum=1e-9, maximum=0.5),
         "window_s": Opt("float", 30.0, "Length of flight the live audit looks at, seconds.", minimum=2.0, maximum=3600.0),
         "every_s": Opt("float", 5.0, "How often the live audit runs, seconds.", minimum=0.5, maximum=3600.0),
-        "rate_hz": Opt("float", 5.0, "Frames a second the live audit takes (its run time grows with its window's frames: `python tools/bench_audit.py` gave 0.23-0.43 s a run at 5 against 0.6-1.06 s at 15 for a 30 s window, with the same flags and displacements; consecutive views of a tag add little that the map and the motion do not fix).", minimum=0.5, maximum=120.0),
+        "rate_hz": Opt("float", 3.0, "Frames a second the live audit takes (its run time grows with its window's frames: `python tools/bench_audit.py --rates 5,3,2 --seeds 3` gave 0.13-0.14 s a run at 3 against 0.27-0.36 s at 5, and 0.6-1.06 s at 15, for a 30 s window, with the same flags and displacements; consecutive views of a tag add little that the map and the motion do not fix). It needs about 5 s of frames before its first run (6 x `rate_hz` frames).", minimum=0.5, maximum=120.0),
         "tolerance_m": Opt("float", 0.01, "For tags whose map gives no installation covariance: the installation tolerance the audit tests against (1 sigma, each axis of the tag frame), metres.", minimum=1e-4, maximum=1.0),
         "tolerance_deg": Opt("float", 1.0, "The same, for rotation about each tag axis, degrees.", minimum=0.01, maximum=45.0),
     },

@@ -118,7 +118,8 @@ class Service:
             a = cfg.audit
             audit_map = with_tolerance(self.tagmap, a.tolerance_m, a.tolerance_deg)
             self.audit = OnlineAudit(self.camera, audit_map, self.T_cv, self.core.Sigma_w, cfg.filter.sigma_px,
-                                     level=cfg.audit.level, window_s=cfg.audit.window_s, every_s=cfg.audit.every_s)
+                                     level=cfg.audit.level, window_s=cfg.audit.window_s, every_s=cfg.audit.every_s,
+                                     min_frames=max(10, round(6.0 * cfg.audit.rate_hz)))   # about 5 s of frames
             self._audit_q = queue.Queue(maxsize=300)
         self.audit_dropped = 0
         self._audit_pending: list = []          # segments of the frames left out since the last fed
