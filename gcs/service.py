@@ -33,6 +33,8 @@ IMU_RATE_HZ = 200.0
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 WAIT_LOG_S = 5.0         # while not sending vision, say what is missing this often
 COAST_RATE_HZ = 25.0      # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
+IDLE_WAIT_S = 0.01        # the estimator thread's wait for a frame when a forecast is due or cannot go out
+IDLE_WAIT_MAX_S = 0.05    # ... and at most, so status and stop are seen
 FORECAST_SILENCE_S = 0.2  # no forecast sent after this long without telemetry (50 Hz: 10 messages)
 
 
@@ -333,7 +335,7 @@ class Service:
         if len(self.videos) > 1:
             self._step_cameras()
             return
-        frame = self.video.latest(timeout=0.01)
+        frame = self.video.latest(timeout=self._frame_wait_s())
         self._drain_twists()
         now = time.monotonic()
         if self.core.state == WAITING:
@@ -428,6 +430,19 @@ class Service:
         except queue.Full:  # the audit is behind: it skips frames, the vision feed does not wait
             self.audit_dropped += 1
 
+    def _coast_gap_s(self) -> float:
+        """How long after the last frame the first forecast goes out (2.5 frame intervals, 50-90 ms)."""
+        return min(0.09, max(0.05, 2.5 * self._frame_interval_s))
+
+    def _frame_wait_s(self) -> float:
+        """How long the estimator thread waits for a frame: until a forecast would be due
+        (:meth:`_coast_if_video_gap`), at most IDLE_WAIT_MAX_S; IDLE_WAIT_S when one is due
+        already (or cannot go out). A frame ends the wait at once, so while frames flow the
+        thread wakes once a frame, not every IDLE_WAIT_S."""
+        due = max(self._last_frame_at + self._coast_gap_s(), self._last_coast_at + 1.0 / COAST_RATE_HZ)
+        wait = due - time.monotonic()
+        return IDLE_WAIT_S if wait < 1e-3 else min(IDLE_WAIT_MAX_S, wait)
+
     def _coast_if_video_gap(self, now: float) -> None:
         """No frame for a while: keep the autopilot fed with forecasts on the twists.
 
@@ -437,8 +452,7 @@ class Service:
         pipeline's usual latency (so ArduPilot's constant VISO_DELAY_MS fits it as it fits
         the frame estimates) and is judged on that clock: with telemetry stopped too, the
         state still goes to lost after ``filter.max_coast_s``."""
-        gap_s = min(0.09, max(0.05, 2.5 * self._frame_interval_s))
-        if now - self._last_frame_at < gap_s or now - self._last_coast_at < 1.0 / COAST_RATE_HZ:
+        if now - self._last_frame_at < self._coast_gap_s() or now - self._last_coast_at < 1.0 / COAST_RATE_HZ:
             return
         vnow = self.link.vehicle_time_us() if self.link is not None else None
         if vnow is None:
