@@ -12,6 +12,8 @@ Then how far the estimates of the two differ, and how far the corners the filter
 refined (pixels, the largest of a tag's four). ``--gap-ms``: sleep this long before each frame,
 as the service idles between frames (its cost per frame grows with the gap: the core comes
 back to cold caches; ``docs/service.md`` "CPU per vehicle"); negative: busy-wait instead.
+``--sweep-mb``: read through that many MB of memory before each frame instead (what other
+threads do to the caches between two frames).
 """
 from __future__ import annotations
 
@@ -33,7 +35,8 @@ def _frames(rec: str) -> dict:
     return {h["seq"]: img for _, kind, h, img in core_events(rec) if kind == "F"}
 
 
-def run_pass(rec: str, images: dict, direct: bool, gap_s: float = 0.0, corner_errors: list | None = None):
+def run_pass(rec: str, images: dict, direct: bool, gap_s: float = 0.0, corner_errors: list | None = None,
+             sweep: np.ndarray | None = None):
     """One pass: (ms of thread CPU a frame, counters, {seq: position NED}). With
     ``corner_errors`` (a list), appends for each tracked view how far the predicted corners
     were from the refined ones (px, the worst corner)."""
@@ -59,6 +62,8 @@ def run_pass(rec: str, images: dict, direct: bool, gap_s: float = 0.0, corner_er
         for core, kind, h, _ in replay.core_events(rec):
             core.direct_tracking = direct
             if kind == "F":
+                if sweep is not None:
+                    sweep.sum()
                 if gap_s > 0:
                     time.sleep(gap_s)
                 elif gap_s < 0:
@@ -99,6 +104,7 @@ def main(argv=None) -> int:
     ap.add_argument("recording", nargs="?", help=".tnrec or .mcap (default: fly and record 20 s of SLS)")
     ap.add_argument("--passes", type=int, default=3, help="passes of each (the fastest counts)")
     ap.add_argument("--gap-ms", type=float, default=0.0, help="sleep before each frame (negative: busy-wait)")
+    ap.add_argument("--sweep-mb", type=float, default=0.0, help="read through this much memory before each frame")
     args = ap.parse_args(argv)
     rec = args.recording
     if rec is None:
@@ -107,13 +113,15 @@ def main(argv=None) -> int:
         subprocess.run([sys.executable, "-m", "gcs.cli", "demo", "--duration", "20", "--record", rec, "--plot", ""],
                        check=True, stdout=subprocess.DEVNULL)
     images = _frames(rec)
-    print(f"{rec}: {len(images)} frames; gap before each frame {args.gap_ms:g} ms\n")
+    sweep = np.ones(int(args.sweep_mb * 2 ** 20) // 8) if args.sweep_mb > 0 else None
+    print(f"{rec}: {len(images)} frames; gap before each frame {args.gap_ms:g} ms, memory read before each "
+          f"{args.sweep_mb:g} MB\n")
     print(f"{'direct tracking':>15} {'CPU ms/frame':>12} {'full':>5} {'boxes':>5} {'tracked':>7} {'detections':>10} "
           f"{'estimates':>9}")
     best: dict = {}
     for p in range(args.passes):
         for direct in (False, True):
-            ms, c, est = run_pass(rec, images, direct, args.gap_ms * 1e-3)
+            ms, c, est = run_pass(rec, images, direct, args.gap_ms * 1e-3, sweep=sweep)
             best[direct] = (min(ms, best[direct][0]) if direct in best else ms, c, est)
             print(f"{str(direct):>15} {ms:12.2f} {c.get('detect_full', 0):5d} {c.get('detect_boxes', 0):5d} "
                   f"{c.get('detect_tracked', 0):7d} {c.get('detections', 0):10d} {c.get('estimates', 0):9d}")
