@@ -179,6 +179,16 @@ class Camera:
         K = self.K
         return pair(K[0, 0] * xd[..., 0] + K[0, 1] * xd[..., 1] + K[0, 2], K[1, 1] * xd[..., 1] + K[1, 2])
 
+    def distort(self, uv) -> np.ndarray:
+        """Ideal pinhole pixels (..., 2) -> distorted pixels (same K): where a point of the
+        undistorted image is in the sensor's image (the inverse of :meth:`undistort`)."""
+        uv = np.asarray(uv, dtype=float)
+        K = self.K
+        y = (uv[..., 1] - K[1, 2]) / K[1, 1]
+        x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        xd = self.distort_normalized(pair(x, y))
+        return pair(K[0, 0] * xd[..., 0] + K[0, 1] * xd[..., 1] + K[0, 2], K[1, 1] * xd[..., 1] + K[1, 2])
+
     def undistort(self, uv) -> np.ndarray:
         """Distorted pixels (..., 2) -> ideal pinhole pixels (same K); NaN for pixels outside
         the model's valid field (module doc), so ``np.isfinite(out).all(-1)`` is the mask."""

@@ -191,14 +191,6 @@ def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return v.reshape(pts.shape[:-1]).astype(np.float64)
 
 
-def _ideal_to_raw(camera: Camera, uv: np.ndarray) -> np.ndarray:
-    """Ideal pinhole pixels -> distorted pixels (the forward model of Camera.project)."""
-    K = camera.K
-    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
-    x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    return camera.project(np.stack([x, y, np.ones_like(x)], axis=-1))
-
-
 _NEXT, _PREV = [1, 2, 3, 0], [3, 0, 1, 2]   # corner / side k -> k + 1, k - 1 (np.roll by -1, 1)
 _T_ALONG = np.linspace(0.12, 0.88, EDGE_SAMPLES)   # where along a side the profiles are
 _U_ACROSS = np.linspace(-1.0, 1.0, EDGE_STEPS)     # samples across the edge, in half-widths
@@ -274,7 +266,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         ok_all &= ok.all(axis=-1)
         if last_ideal:
             ideal = np.where(ok[..., None], new, prev)
-            c = _ideal_to_raw(camera, ideal)     # for the quality sampling in the raw image
+            c = camera.distort(ideal)            # for the quality sampling in the raw image
         else:
             c = np.where(ok[..., None], new, c)
     return (c, ideal, ok_all) if with_ok else (c, ideal)

@@ -11,7 +11,7 @@ well-known schemas, docs.foxglove.dev "Message schemas"):
 - ``/camera/image`` (``foxglove.CompressedImage``): a processed frame as PNG, for sources that
   are not H.264 over UDP/RTP;
 - ``/camera/annotations`` (``foxglove.ImageAnnotations``): the tags detected in each processed
-  frame (used: green, else red);
+  frame, in the video's (distorted) pixels (used: green, else red);
 - ``/tagnav/pose`` (``foxglove.PoseInFrame``): each estimate sent, in frame ``ned``;
 - ``/tagnav/estimate`` (``tagnav.Estimate``): the same with its 6x6 covariance and reset
   counter (the replay's reference);
@@ -157,6 +157,17 @@ class McapRecorder(QueuedWriter):
         for k, f in files.items():
             self._meta[f"{k}.path"] = f["path"]
             self._meta[f"{k}.text"] = f["text"]
+        # the annotations are drawn on the video: the detections' ideal corners back to its pixels
+        cal = files.get("camera.calibration")
+        self._camera = None
+        if cal is not None:
+            from estimator.camera import parse_camera
+
+            try:
+                self._camera = parse_camera(cal["text"], source=cal["path"],
+                                            name=(meta["config"].get("camera") or {}).get("name") or None)
+            except ValueError:
+                pass   # the service refuses such a calibration before it records
         if sum(len(v.encode()) for v in self._meta.values()) > MAX_META_HEADER:
             raise RecordError(f"{self.path}: the calibration and map texts exceed {MAX_META_HEADER} bytes; "
                               "a recording cannot hold them")
@@ -228,7 +239,7 @@ class McapRecorder(QueuedWriter):
         green, red = dict(r=0.1, g=0.9, b=0.2, a=1.0), dict(r=0.95, g=0.2, b=0.1, a=1.0)
         points, texts = [], []
         for d in res.detections:
-            c = d["corners"]
+            c = d["corners"] if self._camera is None else self._camera.distort(d["corners"]).tolist()
             col = green if d.get("used") else red
             points.append(dict(timestamp=ts, type=2, points=[dict(x=float(x), y=float(y)) for x, y in c],
                                outline_color=col, outline_colors=[], fill_color=dict(r=0, g=0, b=0, a=0),

@@ -176,6 +176,7 @@ class CameraChannel:
     T_cv: np.ndarray
     prev_ids: set = field(default_factory=set)   # known tags found in its previous frame
     frames_since_full: int = 0
+    full_pending: bool = False                    # the periodic full-frame search is due (search_new_tags)
     frame_shape: tuple | None = None              # (height, width) the camera was checked for
     frame_size_error: str | None = None
     last_seq: int | None = None
@@ -243,7 +244,8 @@ class EstimatorCore:
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
                              stale_predictions=0, diverged=0, coast_predictions=0,
-                             detect_full=0, detect_boxes=0, detect_tracked=0, clock_resets=0, frames_wrong_size=0, init_refused=0, init_unconfirmed=0)
+                             detect_full=0, detect_boxes=0, detect_tracked=0, detect_full_after=0, clock_resets=0,
+                             frames_wrong_size=0, init_refused=0, init_unconfirmed=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
@@ -338,17 +340,24 @@ class EstimatorCore:
         """Full-frame detection, or, while tracking, only the tags of camera ``k``'s previous
         frame where the filter now predicts them: with ``direct_tracking`` refined straight from
         the predicted corners and checked against their codes (Detector.track), a marker search
-        in a box around each tag that fails that (or around all, without). Every
-        ``full_frame_every``-th frame, and after one of those tags was not found again, the
-        whole frame is searched (new tags come in)."""
+        in a box around each tag that fails that (or around all, without). After one of those
+        tags was not found again, the whole frame is searched; and every ``full_frame_every``-th
+        frame, for new tags: with direct tracking after the frame's estimate is out
+        (:meth:`search_new_tags`), else in its place."""
         ch = self.channels[k]
         pred = None
         border: list | None = [] if self.direct_tracking else None
-        if (self.roi_tracking and self.state in (TRACKING, COASTING) and ch.prev_ids
-                and ch.frames_since_full < self.full_frame_every - 1):
+        tracking = self.roi_tracking and self.state in (TRACKING, COASTING) and bool(ch.prev_ids)
+        due = ch.frames_since_full >= self.full_frame_every - 1
+        if tracking and due and self.direct_tracking and not ch.full_pending:
+            # the periodic search for new tags waits until this frame's estimate is out
+            # (search_new_tags); for a caller that does not ask for it, it is the next frame's
+            ch.full_pending, due = True, False
+        if tracking and not due:
             pred = self.predicted_corners(ch.prev_ids, camera=k, border=border)
         if not pred:
             ch.frames_since_full = 0
+            ch.full_pending = False
             self.counters["detect_full"] += 1
             dets = self.detector.detect(image, camera=ch.camera)
             ch.prev_ids = {int(d.tag_id) for d in dets if int(d.tag_id) in self.tagmap}
@@ -374,6 +383,27 @@ class EstimatorCore:
         # by leaving the set empty, so the next frame searches everywhere.
         ch.prev_ids = found if {i for i, _ in pred} <= found else set()
         return dets
+
+    def search_new_tags(self, image, camera: int = 0) -> int:
+        """The periodic full-frame search of a tracking camera, after its frame's estimate is out
+        (call it after :meth:`process_frame` with the same image; the service and the replay
+        do): with direct tracking, the frame that is due for it is tracked like the others, and
+        the known tags this search finds that the camera does not track yet are tracked from the
+        next frame on. The full-frame search (6-8 ms at 856x480) stays off the estimate's
+        latency. Returns how many tags it added; does nothing when no search is due."""
+        ch = self.channels[camera]
+        if not ch.full_pending:
+            return 0
+        ch.full_pending = False
+        ch.frames_since_full = 0
+        if image is None or self.state not in (TRACKING, COASTING) or not ch.prev_ids:
+            return 0        # lost meanwhile: the next frame searches the whole frame anyway
+        self.counters["detect_full"] += 1
+        self.counters["detect_full_after"] += 1
+        found = {int(d.tag_id) for d in self.detector.detect(image, camera=ch.camera)}
+        new = {i for i in found if i in self.tagmap} - ch.prev_ids
+        ch.prev_ids |= new
+        return len(new)
 
     def _set_state(self, new: str, events: list[str], why: str = "") -> None:
         if new != self.state:
@@ -599,6 +629,7 @@ class EstimatorCore:
         self._init_first_seen_us = None
         for ch in self.channels:
             ch.prev_ids, ch.last_seq, ch.last_seen_us = set(), None, None
+            ch.full_pending = False
         self._last_channel = None
         self.last_segments = []
         self.counters["clock_resets"] += 1

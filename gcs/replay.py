@@ -105,6 +105,7 @@ def replay(path, mode: str | None = None, on_result=None, warn=None) -> dict:
     for core, kind, h, img in core_events(path, mode, warn=on_warning):
         if kind == "F":
             res = core.process_frame(img, h["capture_time_us"], h["seq"])
+            core.search_new_tags(img)   # as the service does after each frame
             first_us = first_us if first_us is not None else h["capture_time_us"]
             last_us = h["capture_time_us"]
             if res.estimate is not None:

@@ -404,6 +404,7 @@ class Service:
         self._send(res, t_taken, arrival=frame.arrival_time)
         if self._audit_q is not None:
             self._feed_audit(res)
+        self.core.search_new_tags(frame.image, k)   # the periodic full-frame search, off the estimate's latency
         self.detect_ms.append(res.timing_ms.get("detect", 0.0))
         del self.detect_ms[:-2000]
 

@@ -90,6 +90,9 @@ def test_undistort_inverts_projection(cam):
     uv = cam.project(p)
     np.testing.assert_allclose(cam.undistort(uv), cam.project_ideal(p), atol=1e-6)
     assert cam.undistort(uv.reshape(10, 20, 2)).shape == (10, 20, 2)
+    # distort: ideal pixels back to the sensor's, the projection's own model
+    np.testing.assert_allclose(cam.distort(cam.project_ideal(p)), uv, atol=1e-9)
+    np.testing.assert_allclose(cam.distort(cam.undistort(uv)), uv, atol=1e-6)
 
 
 def test_projection_jacobian_fd():

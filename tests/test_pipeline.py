@@ -210,6 +210,43 @@ def test_direct_tracking_finds_the_tags_without_a_marker_search_and_is_as_accura
     assert max(np.abs(a - b).max() for a, b in both) < 0.01
 
 
+def test_the_periodic_full_frame_search_comes_after_the_estimate_and_adds_the_tags_it_finds():
+    """With direct tracking the frame due for the full-frame search is tracked like the others
+    and the search runs after it (search_new_tags, as the service and the replay call it): a
+    tag the camera stopped tracking is found there and tracked from the next frame on. A
+    caller that does not call it still gets the search, at the next frame."""
+    from estimator.detect import Detector
+    from link.fakevehicle.render import Renderer
+
+    sc = load_scenario("sls")
+    ren = Renderer(sc.camera, sc.tagmap, T_cv=sc.T_cv, seed=0, noise_sigma=1.0)
+    cores = {key: EstimatorCore(sc.camera, sc.tagmap, sc.T_cv, map_to_ned(), _filter_cfg(), Detector(),
+                                full_frame_every=10) for key in ("after", "inline")}
+    dropped, seen = {}, {}
+    for k, t in enumerate(np.arange(2.0, 5.0, 1.0 / 30.0)):
+        img = ren.render(sc.trajectory.pose(t))
+        v, w = sc.trajectory.twist(t)
+        for key, core in cores.items():
+            core.add_twist(Twist(int(t * 1e6) - 1000, v, w, "test"))
+            ch = core.channels[0]
+            if core.state == TRACKING and len(ch.prev_ids) >= 2 and key not in dropped and ch.frames_since_full == 2:
+                dropped[key] = (k, max(ch.prev_ids))      # the camera forgets one of its tags
+                ch.prev_ids.discard(dropped[key][1])
+            full_before, tracking = core.counters["detect_full"], core.state in (TRACKING, COASTING) and ch.prev_ids
+            res = core.process_frame(img, int(t * 1e6), seq=k)
+            if key == "after":
+                assert not (tracking and core.counters["detect_full"] > full_before)   # never in the frame's time
+                core.search_new_tags(img)
+            if key in dropped and dropped[key][1] in {d.tag_id for d in res.known}:
+                seen.setdefault(key, k)
+    after, inline = cores["after"].counters, cores["inline"].counters
+    assert after["detect_full_after"] >= 5 and inline["detect_full_after"] == 0 and inline["detect_full"] >= 5
+    # the dropped tag came back with the next periodic search, a frame later without the call
+    assert dropped["after"][0] < seen["after"] <= dropped["after"][0] + 10
+    assert dropped["inline"][0] < seen["inline"] <= dropped["inline"][0] + 11
+    assert after["detect_tracked"] > inline["detect_tracked"]      # its search frames were tracked
+
+
 def test_direct_tracking_refuses_a_prediction_that_is_off():
     """Corners predicted a cell away from the tag (or onto another tag's place) do not pass the
     code check: the tag is reported as not found, for a marker search, never as a detection."""

@@ -73,6 +73,7 @@ def run_pass(rec: str, images: dict, direct: bool, gap_s: float = 0.0, corner_er
                 predicted.clear()
                 t0 = time.thread_time()
                 res = core.process_frame(images[h["seq"]], h["capture_time_us"], h["seq"])
+                core.search_new_tags(images[h["seq"]])   # as the service does after each frame
                 cpu += time.thread_time() - t0
                 n += 1
                 if res.estimate is not None:
@@ -91,10 +92,7 @@ def _corner_errors(cam, predicted: dict, res) -> list:
     out = []
     for d in res.known or []:
         if d.tag_id in predicted:    # ideal pixels back to raw ones, where the prediction is
-            K = cam.K
-            y = (d.corners[:, 1] - K[1, 2]) / K[1, 1]
-            x = (d.corners[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-            raw = cam.project(np.stack([x, y, np.ones(4)], axis=-1))
+            raw = cam.distort(d.corners)
             out.append(float(np.linalg.norm(predicted[d.tag_id] - raw, axis=1).max()))
     return out
 
