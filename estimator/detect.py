@@ -400,8 +400,8 @@ class Detector:
         them as it would from OpenCV's corners, and a tag counts as found only if every corner
         refined in both passes and the cells sampled through the refined corners read that
         tag's code within ``max_hamming`` bits (36h11 codes are 11 bits apart), with the black
-        and white rings told apart: a prediction that is off, an occluded or blurred tag fails
-        that test. Returns (detections, ids not found), the latter for a marker search.
+        and white rings told apart, and none refined past the image's border: a prediction that
+        is off, an occluded or blurred tag fails that test. Returns (detections, ids not found), the latter for a marker search.
         Only the opencv backend with ``refine`` tracks; otherwise every id is returned as not
         found."""
         ids = sorted(int(i) for i in predicted)
@@ -414,7 +414,9 @@ class Detector:
         out, missed = [], []
         for n, tag_id in enumerate(ids):
             corners = c[n] if c_ideal is None else c_ideal[n]
-            if not (ok[n] and np.all(np.isfinite(corners)) and np.all(np.isfinite(c[n]))):
+            if not (ok[n] and np.all(np.isfinite(corners)) and np.all(np.isfinite(c[n]))
+                    and (c[n] >= 0).all() and (c[n][:, 0] <= gray.shape[1] - 1).all()
+                    and (c[n][:, 1] <= gray.shape[0] - 1).all()):   # refined past the image's border
                 missed.append(tag_id)
                 continue
             quality, hamming = self._sampler.measure(gray, c[n], tag_id)

@@ -165,6 +165,10 @@ class FrameResult:
 #: camera's frames have none (a few frame periods: cameras take turns, none is required).
 SEEING_US = 200_000
 
+#: Direct tracking takes a tag whose predicted corners are at least this far inside the image
+#: (OpenCV's ArUco minDistanceToBorder, 3 px); one nearer the border is searched in its box.
+TRACK_BORDER_PX = 3.0
+
 
 @dataclass
 class CameraChannel:
@@ -318,7 +322,10 @@ class EstimatorCore:
             lo, hi = uv.min(axis=0), uv.max(axis=0)
             if hi[0] < 0 or hi[1] < 0 or lo[0] > cam.width - 1 or lo[1] > cam.height - 1:
                 continue  # outside the image
-            if not (cam.in_image(lo) and cam.in_image(hi)):
+            # with ``border`` (direct tracking), a tag nearer the border than OpenCV's marker
+            # search takes one (minDistanceToBorder) is left to that search in its box too
+            margin = 0.0 if border is None else TRACK_BORDER_PX
+            if not (cam.in_image(lo, margin) and cam.in_image(hi, margin)):
                 if border is None:
                     return None  # entering or leaving the image: the full frame decides
                 border.append((tag.id, uv))
