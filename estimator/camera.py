@@ -145,9 +145,18 @@ class Camera:
     def project_ideal(self, p_c) -> np.ndarray:
         """Camera-frame points (..., 3) -> ideal pinhole pixels (..., 2): D_p K z / Z."""
         p = np.asarray(p_c, dtype=float)
-        x = p[..., 0] / p[..., 2]
-        y = p[..., 1] / p[..., 2]
+        return self._pixels(pair(p[..., 0] / p[..., 2], p[..., 1] / p[..., 2]))
+
+    def _normalized(self, uv) -> np.ndarray:
+        """Pixels (..., 2) -> normalised image coordinates: K^-1 (skew included)."""
         K = self.K
+        y = (uv[..., 1] - K[1, 2]) / K[1, 1]
+        return pair((uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0], y)
+
+    def _pixels(self, xn) -> np.ndarray:
+        """Normalised image coordinates (..., 2) -> pixels: K."""
+        K = self.K
+        x, y = xn[..., 0], xn[..., 1]
         return pair(K[0, 0] * x + K[0, 1] * y + K[0, 2], K[1, 1] * y + K[1, 2])
 
     def distort_normalized(self, xn) -> np.ndarray:
@@ -174,20 +183,12 @@ class Camera:
     def project(self, p_c) -> np.ndarray:
         """Camera-frame points (..., 3) -> distorted pixels (..., 2), what the sensor sees."""
         p = np.asarray(p_c, dtype=float)
-        xn = pair(p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
-        xd = self.distort_normalized(xn)
-        K = self.K
-        return pair(K[0, 0] * xd[..., 0] + K[0, 1] * xd[..., 1] + K[0, 2], K[1, 1] * xd[..., 1] + K[1, 2])
+        return self._pixels(self.distort_normalized(pair(p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])))
 
     def distort(self, uv) -> np.ndarray:
         """Ideal pinhole pixels (..., 2) -> distorted pixels (same K): where a point of the
         undistorted image is in the sensor's image (the inverse of :meth:`undistort`)."""
-        uv = np.asarray(uv, dtype=float)
-        K = self.K
-        y = (uv[..., 1] - K[1, 2]) / K[1, 1]
-        x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-        xd = self.distort_normalized(pair(x, y))
-        return pair(K[0, 0] * xd[..., 0] + K[0, 1] * xd[..., 1] + K[0, 2], K[1, 1] * xd[..., 1] + K[1, 2])
+        return self._pixels(self.distort_normalized(self._normalized(np.asarray(uv, dtype=float))))
 
     def undistort(self, uv) -> np.ndarray:
         """Distorted pixels (..., 2) -> ideal pinhole pixels (same K); NaN for pixels outside
@@ -196,9 +197,8 @@ class Camera:
         if not self.has_distortion:
             return uv.copy()
         K = self.K
-        yd = (uv[..., 1] - K[1, 2]) / K[1, 1]
-        xd = (uv[..., 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
-        xdn = pair(xd, yd)
+        xdn = self._normalized(uv)
+        xd, yd = xdn[..., 0], xdn[..., 1]
         rd = np.hypot(xd, yd)
         if self.model == "fisheye":
             xn = _undistort_fisheye(self.dist, xdn, rd, self.max_distorted_radius)
@@ -212,7 +212,7 @@ class Camera:
         back = self.distort_normalized(xn)
         err = np.hypot(back[..., 0] - xd, back[..., 1] - yd) * max(K[0, 0], K[1, 1])
         xn[~(err < 1e-3)] = np.nan
-        return pair(K[0, 0] * xn[..., 0] + K[0, 1] * xn[..., 1] + K[0, 2], K[1, 1] * xn[..., 1] + K[1, 2])
+        return self._pixels(xn)
 
     def in_image(self, uv, margin: float = 0.0) -> np.ndarray:
         """Boolean mask (...,) of pixels inside the image, ``margin`` pixels from the border."""

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs.record import (MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError, check_record,
-                        is_int, recording_meta, reject_constant)
+                        is_int, recorded_camera, recording_meta, reject_constant)
 from link.video.gray import to_gray
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -158,16 +158,10 @@ class McapRecorder(QueuedWriter):
             self._meta[f"{k}.path"] = f["path"]
             self._meta[f"{k}.text"] = f["text"]
         # the annotations are drawn on the video: the detections' ideal corners back to its pixels
-        cal = files.get("camera.calibration")
-        self._camera = None
-        if cal is not None:
-            from estimator.camera import parse_camera
-
-            try:
-                self._camera = parse_camera(cal["text"], source=cal["path"],
-                                            name=(meta["config"].get("camera") or {}).get("name") or None)
-            except ValueError:
-                pass   # the service refuses such a calibration before it records
+        try:
+            self._camera = recorded_camera(meta, source=files["camera.calibration"]["path"])
+        except (KeyError, ValueError):   # the service refuses such a calibration before it records
+            self._camera = None
         if sum(len(v.encode()) for v in self._meta.values()) > MAX_META_HEADER:
             raise RecordError(f"{self.path}: the calibration and map texts exceed {MAX_META_HEADER} bytes; "
                               "a recording cannot hold them")

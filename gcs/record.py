@@ -48,6 +48,15 @@ def recording_meta(cfg) -> dict:
     return dict(config=cfg.as_dict(), files=files)
 
 
+def recorded_camera(meta: dict, source: str):
+    """The camera of a recording's meta (its calibration text; the config's ``camera.name``
+    picks one of a multi-camera file); ``source`` names it in errors."""
+    from estimator.camera import parse_camera
+
+    return parse_camera(meta["files"]["camera.calibration"]["text"], source=source,
+                        name=(meta["config"].get("camera") or {}).get("name") or None)
+
+
 class QueuedWriter:
     """Drains a queue in call order from its own thread, so encoding and disk writes stay off
     the estimator's per-frame path. A subclass opens ``self._f``, defines ``_writer`` (return

@@ -20,12 +20,12 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     The recorded config goes through the same validation as a config file, and the recorded
     calibration and map texts are parsed from memory: a path in the file is only a label in
     messages (its extension picks the map format), never a place to read or write."""
-    from estimator.camera import parse_camera
     from estimator.detect import Detector
     from estimator.frames import camera_mount
     from estimator.tagmap import parse_tagmap
     from gcs.config import validate
     from gcs.pipeline import EstimatorCore, ned_from_config
+    from gcs.record import recorded_camera
 
     cfg = validate(meta["config"], source=f"{source}: meta.config", check_files=False)
     files = meta["files"]
@@ -33,8 +33,7 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     def label(key: str) -> str:
         return f"{source}: meta.files[{key!r}] (recorded from {files[key]['path']!r})"
 
-    camera = parse_camera(files["camera.calibration"]["text"], source=label("camera.calibration"),
-                          name=cfg["camera"].get("name") or None)
+    camera = recorded_camera(dict(meta, config=cfg), source=label("camera.calibration"))
     tagmap = parse_tagmap(files["map.file"]["text"], PurePath(files["map.file"]["path"]).suffix,
                           source=label("map.file"), family=cfg["map"].get("family") or None,
                           bundle=cfg["map"].get("bundle") or None)

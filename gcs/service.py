@@ -431,17 +431,18 @@ class Service:
         except queue.Full:  # the audit is behind: it skips frames, the vision feed does not wait
             self.audit_dropped += 1
 
-    def _coast_gap_s(self) -> float:
-        """How long after the last frame the first forecast goes out (2.5 frame intervals, 50-90 ms)."""
-        return min(0.09, max(0.05, 2.5 * self._frame_interval_s))
+    def _coast_due_at(self) -> float:
+        """When the next forecast is due (monotonic s): 2.5 frame intervals (50-90 ms) after the
+        last frame, and at most COAST_RATE_HZ."""
+        gap_s = min(0.09, max(0.05, 2.5 * self._frame_interval_s))
+        return max(self._last_frame_at + gap_s, self._last_coast_at + 1.0 / COAST_RATE_HZ)
 
     def _frame_wait_s(self) -> float:
         """How long the estimator thread waits for a frame: until a forecast would be due
         (:meth:`_coast_if_video_gap`), at most IDLE_WAIT_MAX_S; IDLE_WAIT_S when one is due
         already (or cannot go out). A frame ends the wait at once, so while frames flow the
         thread wakes once a frame, not every IDLE_WAIT_S."""
-        due = max(self._last_frame_at + self._coast_gap_s(), self._last_coast_at + 1.0 / COAST_RATE_HZ)
-        wait = due - time.monotonic()
+        wait = self._coast_due_at() - time.monotonic()
         return IDLE_WAIT_S if wait < 1e-3 else min(IDLE_WAIT_MAX_S, wait)
 
     def _coast_if_video_gap(self, now: float) -> None:
@@ -453,7 +454,7 @@ class Service:
         pipeline's usual latency (so ArduPilot's constant VISO_DELAY_MS fits it as it fits
         the frame estimates) and is judged on that clock: with telemetry stopped too, the
         state still goes to lost after ``filter.max_coast_s``."""
-        if now - self._last_frame_at < self._coast_gap_s() or now - self._last_coast_at < 1.0 / COAST_RATE_HZ:
+        if now < self._coast_due_at():
             return
         vnow = self.link.vehicle_time_us() if self.link is not None else None
         if vnow is None:

@@ -237,8 +237,8 @@ class TimesyncFilter:
     @property
     def uncertainty_ns(self) -> float | None:
         """About half the best round trip in the window (the selected samples' error bound);
-        kept by :meth:`_fit` (every message the link judges asks for it)."""
-        return self._uncertainty_ns if self._samples else None
+        kept by :meth:`_fit` (every message the link judges asks for it), None after a reset."""
+        return self._uncertainty_ns
 
     def rtt_percentiles_ms(self) -> tuple[float | None, float | None]:
         if not self._rtts:
@@ -1089,13 +1089,12 @@ class MavlinkLink:
             return 0.0
         return now - self._last_rx_local - max(VEHICLE_SILENT_S, 10.0 * self._rx_gap_s)
 
-    def _send_vision(self, conn, est: VisionEstimate, odometry: bool, speed: bool, covariance=None) -> None:
-        """VISION_POSITION_ESTIMATE (102), ODOMETRY (331), VISION_SPEED_ESTIMATE (103); the pose
-        covariance sent is ``covariance`` (6, 6) when given (the estimate's with its time sigma
-        folded in), else the estimate's."""
+    def _send_vision(self, conn, est: VisionEstimate, odometry: bool, speed: bool, covariance) -> None:
+        """VISION_POSITION_ESTIMATE (102), ODOMETRY (331), VISION_SPEED_ESTIMATE (103) of ``est``
+        with the pose covariance ``covariance`` (6, 6): the estimate's, its time sigma folded in."""
         x, y, z = (float(v) for v in est.position_ned)
         roll, pitch, yaw = (float(v) for v in est.rpy)
-        cov = cov_to_upper(est.covariance if covariance is None else covariance)
+        cov = cov_to_upper(covariance)
         usec = int(est.time_us)
         self._send(conn.mav.vision_position_estimate_send, usec, x, y, z, roll, pitch, yaw, cov,
                    int(est.reset_counter))
