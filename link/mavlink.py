@@ -86,7 +86,9 @@ DOWN_WINDOW = 100              # TIMESYNC trips to the vehicle its least one-way
 PX4_MAX_RTT_MS = 10.0          # PX4 uses only TIMESYNC round trips below this (Timesync.hpp MAX_RTT_SAMPLE)
 VISO_DELAY_MAX_MS = 250.0      # ArduPilot: VISO_DELAY_MS range, and EKF3's buffer never reaches further
 VEHICLE_SILENT_S = 0.25        # no estimate to a vehicle silent this long (and 10 of its usual gaps)
-VEHICLE_RESUME_S = 0.2         # ... nor in this long after it is heard again (a reboot shows in 2 samples)
+VEHICLE_RESUME_S = 0.2         # ... nor in this long after it is heard again, nor before its clock is
+                               # seen again: STREAM_BACK_SAMPLES samples of one timed stream, or a
+                               # TIMESYNC answer to a request sent after it spoke again
 STATUSTEXT_LEN = 50
 STATUSTEXT_MIN_INTERVAL_S = 1.0
 ORIGIN_RESEND_S = 1.0
@@ -589,6 +591,9 @@ class MavlinkLink:
         self._last_rx_local: float | None = None   # monotonic time of the vehicle's last frame
         self._rx_gap_s: float | None = None
         self._resumed_at = -1e9                    # when the vehicle was heard again after a silence
+        self._resumed_ns = 0                       # ... as monotonic_ns (TIMESYNC requests sent after it)
+        self._clock_unseen = False                 # heard again, but its clock not seen since (a reboot?)
+        self._clock_seen: dict[str, int] = {}      # ... samples per timed stream since it spoke again
         self.tx_vehicle_silent = 0                 # estimates withheld from a silent vehicle
         self._held = HoldQueue(self.send_delay_us)   # estimates waiting for capture + send_delay
         self._held_dropped = 0                        # ... dropped by a vehicle clock reset
@@ -1079,9 +1084,11 @@ class MavlinkLink:
 
     def _vehicle_silent(self, now: float | None = None) -> bool:
         """Nothing from the vehicle for VEHICLE_SILENT_S and for 10 of its usual gaps between frames,
-        or heard again less than VEHICLE_RESUME_S ago (time to see a reboot in its streams)."""
+        or heard again less than VEHICLE_RESUME_S ago, or heard again without its clock seen since
+        (a rebooted vehicle's first frames may be heartbeats: time alone would let an estimate on
+        the old clock out before its timed streams show the reboot, on a loaded machine or a slow link)."""
         now = time.monotonic() if now is None else now
-        return self._silence_s(now) > 0 or now - self._resumed_at < VEHICLE_RESUME_S
+        return self._silence_s(now) > 0 or now - self._resumed_at < VEHICLE_RESUME_S or self._clock_unseen
 
     def _silence_s(self, now: float) -> float:
         """How far the time since the vehicle's last frame is beyond what counts as silent (<= 0: not silent)."""
@@ -1280,6 +1287,9 @@ class MavlinkLink:
         if self._last_rx_local is not None:   # the vehicle's usual gap between frames (EWMA)
             if self._silence_s(now) > 0:
                 self._resumed_at = now        # back after a silence: maybe on a new clock
+                self._resumed_ns = time.monotonic_ns()
+                self._clock_unseen, self._clock_seen = True, {}
+                self._ts_fast_until = now + 2.0   # ask for its clock at once
             gap = min(now - self._last_rx_local, 1.0)
             self._rx_gap_s = gap if self._rx_gap_s is None else 0.95 * self._rx_gap_s + 0.05 * gap
         self._last_rx_local = now
@@ -1380,6 +1390,8 @@ class MavlinkLink:
             off = self._timesync.offset_at((ts1 + now) // 2)
             if off is not None:
                 self._down_ns.append(rtt / 2.0 + (theta - off))
+            if ts1 >= self._resumed_ns:   # asked after the vehicle spoke again, answered on this clock
+                self._clock_unseen = False
         self._update_jitter()
 
     def to_vehicle_ns(self, local_monotonic_ns: int) -> float | None:
@@ -1405,6 +1417,7 @@ class MavlinkLink:
         self._attitude = None
         self._last_twist = None
         self._sent_on_clock = 0
+        self._clock_unseen = False        # a new clock: nothing stamped on the old one is sent
         self._event(f"{reason} (clock epoch {self.clock_epoch})", logging.WARNING)
         self._call(self.on_clock_reset, self.clock_epoch, reason)
 
@@ -1432,6 +1445,9 @@ class MavlinkLink:
         self._stream_back.pop(stream, None)
         if last is None or t_us > last:
             self._stream_last[stream] = t_us
+        if self._clock_unseen:   # back after a silence: enough samples of one stream on this clock
+            n = self._clock_seen[stream] = self._clock_seen.get(stream, 0) + 1
+            self._clock_unseen = n < STREAM_BACK_SAMPLES
         return True
 
     # ------------------------------------------------------------------ telemetry

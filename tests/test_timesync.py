@@ -334,9 +334,11 @@ def test_send_delay_validation_and_advice():
     assert "no estimate" in send_time_advice("ArduPilot", 0.0, None, None, None)["note"]
 
 
-def test_no_estimate_reaches_a_silent_vehicle():
+@pytest.mark.parametrize("shown_by", ["streams", "timesync"])
+def test_no_estimate_reaches_a_silent_vehicle(shown_by):
     """A vehicle that stops talking (rebooting, link down) gets no estimate: one stamped on its old
-    clock would reach it booted on a new one (ArduPilot would take its lag as the least)."""
+    clock would reach it booted on a new one (ArduPilot would take its lag as the least). Nor when
+    it speaks again, until its clock is seen: two samples of a timed stream, or a TIMESYNC answer."""
     port = free_udp_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
     link.start()
@@ -359,6 +361,25 @@ def test_no_estimate_reaches_a_silent_vehicle():
         link.send_vision(_estimate(link.vehicle_time_us() - 5_000))
         assert wait_for(lambda: link.counters()["tx_vehicle_silent"] == 1, 2.0), link.counters()
         assert not [m for m in veh.pump(0.1, answer_timesync=False) if m.get_type() == "VISION_POSITION_ESTIMATE"]
+        # It speaks again, heartbeats only (a rebooting autopilot's first frames), for longer than
+        # VEHICLE_RESUME_S: its clock is not seen yet, so still nothing
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            veh.heartbeat()
+            veh.pump(0.02, answer_timesync=False)
+        link.send_vision(_estimate(link.vehicle_time_us() - 5_000))
+        assert wait_for(lambda: link.counters()["tx_vehicle_silent"] == 2, 2.0), link.counters()
+        assert not [m for m in veh.pump(0.1, answer_timesync=False) if m.get_type() == "VISION_POSITION_ESTIMATE"]
+        # its clock as it was, in two samples of its timed streams or a TIMESYNC answer: estimates go out again
+        for _ in range(3 if shown_by == "streams" else 15):
+            veh.heartbeat()
+            if shown_by == "streams":
+                veh.twist()
+            veh.pump(0.03, answer_timesync=shown_by == "timesync")
+        link.send_vision(_estimate(link.vehicle_time_us() - 5_000))
+        assert wait_for(lambda: [m for m in veh.pump(0.02, answer_timesync=False)
+                                 if m.get_type() == "VISION_POSITION_ESTIMATE"], 5.0), link.counters()
+        assert link.counters()["tx_vehicle_silent"] == 2
     finally:
         veh.close()
         link.stop()

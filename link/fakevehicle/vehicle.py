@@ -693,8 +693,13 @@ class FakeVehicle:
             new_clock = [c for c in after if t_r <= c.t <= c.t_arrival + 1e-3]
             window = [c for c in after if c.t_arrival < t_r + 5.0]
             errs = [float(np.linalg.norm(c.assigned_position_error)) for c in window]
+            stale = [c for c in after if not t_r <= c.t <= c.t_arrival + 1e-3]
             out.append(dict(t=t_r, first_estimate_s=(new_clock[0].t_arrival - t_r) if new_clock else None,
-                            estimates_in_5s=len(window), old_clock_estimates=len(after) - len(new_clock),
+                            estimates_in_5s=len(window), old_clock_estimates=len(stale),
+                            # the first few, to tell an old-clock stamp (t before the reboot or far
+                            # ahead) from a new-clock one a little in the future
+                            old_clock_samples=[dict(message=c.message, usec=c.usec, t=round(c.t, 4),
+                                                    t_arrival=round(c.t_arrival, 4)) for c in stale[:5]],
                             wrong_time_in_5s=int(sum(c.wrong_time for c in window)),
                             max_error_5s_m=max(errs) if errs else None))
         return out
