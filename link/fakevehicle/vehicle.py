@@ -439,14 +439,14 @@ class FakeVehicle:
                     self.frame_times.append(t)
             except OSError as exc:  # nobody listening yet (ICMP unreachable): a real link drops it too
                 log.debug("video send: %s", exc)
-            for k, st in enumerate(extra_at_capture):   # the other cameras, same capture time
-                c = self.sc.extra_cameras[k]
-                r_k = [r for (tm, r) in self._cam_renderers[k + 1] if tm <= t][-1]
+            for j, st in enumerate(extra_at_capture):   # the other cameras, same capture time
+                c = self.sc.extra_cameras[j]
+                r_k = [r for (tm, r) in self._cam_renderers[j + 1] if tm <= t][-1]
                 img_k = cr.render(r_k, lambda s: self.sc.trajectory.pose(min(max(s, 0.0), self.duration)), t) \
                     if cr.renders else r_k.render(tr["T_vi"])
                 try:
                     with self._stream_lock:
-                        if st is not self.extra_streamers[k]:
+                        if st is not self.extra_streamers[j]:
                             continue   # restarted by a reboot while it rendered
                         st.send(img_k, self.camera_clock.pts_time_us(capture_us, true_us))
                     self.frames_sent_by_camera[c.name] += 1
