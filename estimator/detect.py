@@ -52,6 +52,55 @@ APRILTAG3_PIXEL_OFFSET = 0.5   # measured: AprilTag 3 corners are (+0.5, +0.5) p
 EDGE_SAMPLES = 10      # samples along each side for the edge refinement
 EDGE_STEPS = 9         # samples across each edge
 MIN_IMAGE_SIDE = 8     # smaller frames cannot hold a tag: empty result
+#: Largest AprilTag 3 quick-decode table (entries: every code with up to b bits flipped,
+#: ncodes * sum_k<=b C(nbits, k)). pupil-apriltags always asks for b = 2, which for the three
+#: big families (tagCircle49h12, tagStandard52h13, tagCustom48h12: 42-66 thousand codes,
+#: 50-80 million entries) took 21 s and 6 GB to build here; they get the most bits under this
+#: (1: 2.2-3.5 million entries, under a second). The others keep 2 (tagStandard41h12: 1.8 M).
+QUICK_DECODE_MAX_ENTRIES = 5_000_000
+
+
+def apriltag3_corrected_bits(family: str) -> int:
+    """Bits the AprilTag 3 decoder corrects for ``family`` (2, or fewer where its quick-decode
+    table would hold more than QUICK_DECODE_MAX_ENTRIES entries)."""
+    import math
+    import re
+
+    info = family_info(family)
+    m = re.search(r"(\d+)h\d+$", info.name)
+    if m is None:
+        raise ValueError(f"family {family!r}: no <bits>h<distance> in its name")
+    nbits = int(m.group(1))
+    for b in (2, 1):
+        if info.ncodes * sum(math.comb(nbits, k) for k in range(b + 1)) <= QUICK_DECODE_MAX_ENTRIES:
+            return b
+    return 0
+
+
+def _apriltag3_detector(family: str, bits: int, **kw):
+    """pupil_apriltags.Detector for ``family`` correcting ``bits`` bits. pupil-apriltags adds
+    its family with 2; for fewer, the detector is made with the smallest family (tag16h5,
+    30 codes) and that one is swapped for ``family`` through the reference library's own
+    calls (apriltag_detector_clear_families, <family>_create, apriltag_detector_add_family_bits),
+    kept in its ``tag_families`` so that its __del__ frees it."""
+    import ctypes
+
+    import pupil_apriltags
+    from pupil_apriltags import bindings
+
+    if bits >= 2:
+        return pupil_apriltags.Detector(families=family, **kw)
+    at = pupil_apriltags.Detector(families="tag16h5", **kw)
+    lib = at.libc
+    lib.apriltag_detector_clear_families(at.tag_detector_ptr)
+    lib.tag16h5_destroy.restype = None
+    lib.tag16h5_destroy(at.tag_families.pop("tag16h5"))
+    create = getattr(lib, f"{family}_create")
+    create.restype = ctypes.POINTER(bindings._ApriltagFamily)
+    at.tag_families[family] = create()
+    at.params["families"] = [family]
+    lib.apriltag_detector_add_family_bits(at.tag_detector_ptr, at.tag_families[family], int(bits))
+    return at
 
 
 def _clear_apriltag_families(at) -> None:
@@ -287,7 +336,8 @@ class Detector:
     ``refine``: sub-pixel corner refinement (OpenCV: cornerSubPix; AprilTag 3: refine_edges).
     ``quad_decimate``: AprilTag 3 only; 1.0 = full resolution (most accurate).
     ``nthreads``: AprilTag 3 only. ``max_hamming``: detections whose sampled hamming distance
-    exceeds this are dropped (opencv backend; AprilTag 3 applies its own limit of 2).
+    exceeds this are dropped (opencv backend; AprilTag 3 applies its own limit,
+    ``corrected_bits``: 2, 1 for its three biggest families, see QUICK_DECODE_MAX_ENTRIES).
     """
 
     def __init__(self, family: str = "tag36h11", backend: str = "opencv", refine: bool = True,
@@ -298,6 +348,7 @@ class Detector:
         self.family, self.backend, self.refine = info.name, backend, bool(refine)
         self.max_hamming = int(max_hamming)
         self.outside_model = 0   # detections dropped: corners outside the camera model's valid field
+        self.corrected_bits: int | None = None   # AprilTag 3: bits its decoder corrects
         self._sampler = _CellSampler(self.family)
         if backend == "opencv":
             params = cv2.aruco.DetectorParameters()
@@ -322,14 +373,15 @@ class Detector:
             self._order = np.array(info.opencv_to_convention)
         else:
             try:
-                import pupil_apriltags
+                import pupil_apriltags  # noqa: F401 (installed?)
             except ImportError as exc:  # pragma: no cover - depends on the install
                 raise ImportError("backend 'apriltag3' needs pupil-apriltags: pip install 'tagnav[apriltag3]'") from exc
             if not quad_decimate >= 1.0:
                 raise ValueError(f"quad_decimate must be >= 1, got {quad_decimate}")
-            self._at = pupil_apriltags.Detector(families=self.family, nthreads=int(nthreads),
-                                                quad_decimate=float(quad_decimate), quad_sigma=0.0,
-                                                refine_edges=int(self.refine))
+            self.corrected_bits = apriltag3_corrected_bits(self.family)
+            self._at = _apriltag3_detector(self.family, self.corrected_bits, nthreads=int(nthreads),
+                                           quad_decimate=float(quad_decimate), quad_sigma=0.0,
+                                           refine_edges=int(self.refine))
             self._order = np.array(APRILTAG3_TO_CONVENTION)
             # pupil-apriltags' __del__ destroys the families before the detector, whose
             # destroy then un-initialises their decode tables (use after free: random aborts

@@ -241,6 +241,27 @@ def test_registry_families_round_trip_on_their_backend(family, backend):
     assert np.median(errors) < 0.25 and errors.max() < 1.5
 
 
+@pytest.mark.parametrize("family, bits", [("tagStandard41h12", 2), ("tagStandard52h13", 1),
+                                          ("tagCircle49h12", 1), ("tagCustom48h12", 1)])
+def test_apriltag3_corrects_the_bits_it_says(family, bits):
+    """The AprilTag 3 decoder of each family corrects ``corrected_bits`` flipped data cells and
+    no more: 2, 1 for the big families (their 2-bit table took 21 s and 6 GB to build)."""
+    pytest.importorskip("pupil_apriltags")
+    det = Detector(family=family, backend="apriltag3")
+    assert det.corrected_bits == bits
+    a, b = tag_bitmap(family, 0, cell_px=16), tag_bitmap(family, 1, cell_px=16)
+    ys, xs = np.nonzero(a[8::16, 8::16] != b[8::16, 8::16])   # cells where ids 0 and 1 differ: data
+    for flips in range(bits + 2):
+        img = a.copy()
+        for y, x in zip(ys[:flips], xs[:flips]):
+            img[16 * y:16 * y + 16, 16 * x:16 * x + 16] ^= 255
+        found = det.detect(np.pad(img, 48, constant_values=255))
+        if flips <= bits:
+            assert [d.tag_id for d in found] == [0], (flips, found)
+        else:
+            assert found == [], (flips, found)
+
+
 def test_backend_without_the_family_is_refused_with_the_one_that_has_it():
     with pytest.raises(ValueError, match=r"backend 'opencv' does not detect family 'tagStandard41h12'; use detector\.backend = \"apriltag3\""):
         Detector(family="tagStandard41h12", backend="opencv")
