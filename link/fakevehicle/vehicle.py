@@ -589,6 +589,13 @@ class FakeVehicle:
         flown = min(self.duration, self.flight_time()) if self._t0 else 0.0
         expected = self.frames_sent
         cc = self.camera_clock
+        with self._lock:
+            ft = list(self.frame_times)
+        # the camera's longest pause (a starved machine: the vehicle's own thread did not run),
+        # from the flight's start to its first frame, between frames, and from its last to the end
+        edges = [0.0] + ft + [flown]
+        gaps = np.diff(edges) if len(edges) > 1 else np.zeros(1)
+        k_gap = int(np.argmax(gaps))
         out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
                    frames_sent=self.frames_sent, frames_sent_by_camera=dict(self.frames_sent_by_camera),
                    frames_dropped_by_fault=self.frames_dropped_by_fault,
@@ -596,6 +603,7 @@ class FakeVehicle:
                    received=dict(self.received), corrupt_packets_sent=self.corrupt_sent,
                    statustexts=self._statustexts()[-20:],
                    render_ms_p50=float(np.median(self.render_ms)) if self.render_ms else None,
+                   camera_gap_max_s=round(float(gaps[k_gap]), 3), camera_gap_at_s=round(edges[k_gap], 3),
                    flavour=self.opt.flavour, time_rules=self.opt.time_rules,
                    camera_clock=dict(offset_s=cc.offset_us / 1e6, start_s=None if cc.start_us is None else cc.start_us / 1e6,
                                      drift_ppm=cc.drift * 1e6),
