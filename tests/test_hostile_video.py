@@ -376,6 +376,32 @@ def test_mapped_timestamps_put_a_camera_an_hour_ahead_on_the_vehicle_clock(conta
     assert errs_ms.min() >= -1.0 and np.median(errs_ms) <= 25.0, errs_ms
 
 
+class OffsetClock:
+    """A vehicle clock ``offset_us`` ahead of the local monotonic clock."""
+
+    def __init__(self, offset_us: int):
+        self.offset_us = int(offset_us)
+
+    def to_vehicle_us(self, t: float) -> int:
+        return int(round(t * 1e6)) + self.offset_us
+
+
+@pytest.mark.parametrize("container, bits", [("rtp", 32), ("mpegts", 33)])
+def test_a_vehicle_clock_past_the_stamps_wrap_reads_them_as_they_are(container, bits):
+    """A vehicle up for longer than its camera's counter wraps (RTP 13.3 h, TS 26.5 h): the
+    stamps on its clock are read on the wrap nearest to its now, the capture times are the
+    stamps sent, none is taken for another wrap's (far in the past, or in the future)."""
+    wrap_us = (1 << bits) * 100 // 9
+    off = wrap_us + 20_000_000 - now_us()     # the vehicle clock 20 s past a wrap
+    with Run(container, clock=OffsetClock(off)) as run:
+        run.frames(30, stamp=lambda t: t + off)
+        c = run.src.counters()
+    assert len(run.got) >= 25 and c["frames_future"] == 0 and c["pts_refused"] == 0, c
+    for f in run.got:
+        t = min(run.sent, key=lambda s: abs(s - f.capture_time_us))
+        assert abs(t - f.capture_time_us) <= 6, f"frame stamped {(f.capture_time_us - t) / 1e6:+.3f} s off"
+
+
 def test_stream_timestamps_an_hour_ahead_are_refused_as_future():
     with Run("rtp") as run:
         run.frames(20, stamp=lambda t: t + 3600 * 1_000_000)

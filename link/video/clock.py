@@ -6,7 +6,11 @@
   the time that passed since the last frame) or back beyond ``max_backward_s`` is taken only
   when the following ``confirm_frames`` frames agree with it (a camera restart, a vehicle
   reboot); until then the frames are refused. One crafted timestamp therefore cannot move the
-  unwrapping by a wrap, as happens when the unwrapper simply follows every value.
+  unwrapping by a wrap, as happens when the unwrapper simply follows every value. A counter
+  tells its time only modulo its wrap (13.3 h of RTP, 26.5 h of TS PTS): given ``near``, the
+  vehicle's now in the same ticks, the timeline starts (and restarts) on the wrap nearest to
+  it, so that stamps on the vehicle clock of a vehicle up for longer than a wrap are read as
+  the times they are, and a camera's own epoch as the offset nearest to zero.
 - ``PtsClockMap``: PTS on any epoch (GStreamer starts at 0, IP cameras at their own epoch) ->
   vehicle clock. The offset is the lower envelope of (arrival on the vehicle clock - PTS):
   the frame that travelled fastest shows the offset plus the link's fixed latency. Minima per
@@ -63,9 +67,15 @@ class PtsTracker:
         self._last_arrival = 0.0
         self._cand: tuple[int, int, float, int] | None = None  # (raw, unwrapped, arrival, frames agreeing)
         self._proposal: tuple[int, int, float, str] | None = None
+        self._near: int | None = None
         self.refused = 0
         self.reanchors = 0
         self.last_jump_s = 0.0  # size of the last step that was refused or re-anchored, seconds
+        self.anchored = False   # the timeline was placed on the wrap nearest to a ``near``
+
+    def _nearest(self, value: int, near: int) -> int:
+        """``value`` moved by whole wraps to the one nearest to ``near``."""
+        return value + self.modulus * ((near - value + self.modulus // 2) // self.modulus)
 
     def _step(self, raw: int, ref_raw: int) -> int:
         half = self.modulus // 2
@@ -75,13 +85,18 @@ class PtsTracker:
         # a sender that went quiet for 20 s resumes 20 s later: the bound grows with the wall time
         return -self.max_backward <= d <= self.max_forward + int(max(0.0, elapsed_s) * 1.1 * PTS_HZ)
 
-    def propose(self, raw: int, arrival_s: float) -> tuple[int | None, str]:
+    def propose(self, raw: int, arrival_s: float, near: int | None = None) -> tuple[int | None, str]:
+        """``near``: the vehicle's now in ticks, when known (see the module docstring)."""
+        self._near = near
         if self.last is None:
-            self._proposal = (raw, raw, arrival_s, OK)
-            return raw, OK
+            value = raw if near is None else self._nearest(raw, near)
+            self._proposal = (raw, value, arrival_s, OK)
+            return value, OK
         d = self._step(raw, self._last_raw)
         if self._plausible(d, arrival_s - self._last_arrival):
             value = self.last + d
+            if near is not None and not self.anchored:   # started before the vehicle's clock was known
+                value = self._nearest(value, near)
             self._proposal = (raw, value, arrival_s, OK)
             return value, OK
         self.last_jump_s = d / PTS_HZ
@@ -96,6 +111,8 @@ class PtsTracker:
             self._cand = (raw, self.last + d, arrival_s, 1)
         raw_c, value, _, n = self._cand
         if n >= self.confirm_frames:
+            if near is not None:
+                value = self._nearest(value, near)
             self._proposal = (raw, value, arrival_s, REANCHOR)
             return value, REANCHOR
         self._proposal = None
@@ -109,6 +126,7 @@ class PtsTracker:
         raw, value, arrival, verdict = self._proposal
         self._proposal = None
         self.last, self._last_raw, self._last_arrival = value, raw, arrival
+        self.anchored = self.anchored or self._near is not None
         if verdict == REANCHOR:
             self.reanchors += 1
             self._cand = None

@@ -216,6 +216,17 @@ class VideoSource:
         """Local monotonic seconds on the vehicle clock (local µs without a clock model)."""
         return int(round(t * 1e6)) if self._to_vehicle is None else self._to_vehicle(t)
 
+    def _near_ticks(self, first_arrival: float) -> int | None:
+        """The vehicle's clock at a frame's arrival in 90 kHz ticks, to unwrap its stream stamp
+        near (PtsTracker ``near``): None without a clock model, or for stamps that a clock
+        converts itself (``stream_to_vehicle_us``), whose epoch is not the vehicle's."""
+        if self._to_vehicle is None or getattr(self.clock, "stream_to_vehicle_us", None) is not None:
+            return None
+        if self.timestamps not in ("stream", "mapped"):
+            return None
+        v = self._to_vehicle(first_arrival)
+        return None if v is None else (int(v) * 9) // 100
+
     def _capture_us(self, stream_us: int | None, first_arrival: float) -> int | None:
         if stream_us is not None and self.timestamps == "stream":
             f = getattr(self.clock, "stream_to_vehicle_us", None)
@@ -434,7 +445,7 @@ class VideoSource:
                     if raw is None:
                         self._deliver(to_gray(frame), None, None, au.first_arrival)
                         continue
-                    pts, verdict = tracker.propose(int(raw), au.first_arrival)
+                    pts, verdict = tracker.propose(int(raw), au.first_arrival, self._near_ticks(au.first_arrival))
                     if verdict == REFUSED:
                         self._count("pts_refused")
                         if not refused_logged:
