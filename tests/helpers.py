@@ -79,3 +79,27 @@ def wait_for(pred, timeout: float = 5.0, step: float = 0.02):
             return v
         time.sleep(step)
     return pred()
+
+
+#: A fake vehicle whose camera paused this long was not run by the machine (its camera and
+#: its telemetry both stopped: a starved process), not failed by the service.
+VEHICLE_STALL_S = 1.0
+
+
+def fly_steady(*args, **kw):
+    """``gcs.demo.fly``, flown once more when the fake vehicle itself stalled (its camera's longest
+    pause above VEHICLE_STALL_S, from its own report): a steady vehicle is the premise of a
+    flight's accuracy and tracking checks, not something the service under test controls.
+    Seen on a loaded machine: a vehicle process paused 8.8 s mid-flight, its telemetry 8.7 s old
+    at the service. Scenarios with a scheduled video dropout are not for this helper."""
+    import warnings
+
+    from gcs.demo import fly
+
+    res = fly(*args, **kw)
+    gap = res["vehicle"].get("camera_gap_max_s") or 0.0
+    if gap > VEHICLE_STALL_S:
+        warnings.warn(f"the fake vehicle stalled {gap:.1f} s at t = {res['vehicle'].get('camera_gap_at_s')} s "
+                      "(a starved machine): flown again", stacklevel=2)
+        res = fly(*args, **kw)
+    return res

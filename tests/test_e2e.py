@@ -14,6 +14,7 @@ import pytest
 from gcs.config import SCHEMA
 from gcs.demo import fly
 from gcs.replay import replay
+from tests.helpers import fly_steady
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,8 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def perfect(tmp_path_factory):
     rec = tmp_path_factory.mktemp("rec") / "sls.tnrec"
-    res = fly("sls", duration=20.0, mode="tie", overrides={"service.record": str(rec)}, log=lambda *_: None,
-              subscribe=("pose", "status", "audit", "truth"))
+    res = fly_steady("sls", duration=20.0, mode="tie", overrides={"service.record": str(rec)}, log=lambda *_: None,
+                     subscribe=("pose", "status", "audit", "truth"))
     res["recording"] = rec
     return res
 
@@ -102,7 +103,7 @@ def test_replay_reproduces_the_live_estimates(perfect):
 
 
 def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
-    res = fly("sls", duration=20.0, mode="tie", install="all-high", seed=3, log=lambda *_: None)
+    res = fly_steady("sls", duration=20.0, mode="tie", install="all-high", seed=3, log=lambda *_: None)
     v, p = res["vehicle"], perfect["vehicle"]
     print(json.dumps(dict(all_high=v, perfect=p), indent=1))
     assert res["service"]["core"]["lost"] == 0 and res["service"]["core"]["diverged"] == 0
@@ -125,7 +126,7 @@ def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
 
 def test_all_high_schmidt_sends_a_covariance_that_covers_the_error():
     """... the consider (Schmidt) filter, which knows a misplaced tag stays misplaced, is not."""
-    res = fly("sls", duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None)
+    res = fly_steady("sls", duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None)
     v = res["vehicle"]
     print(json.dumps(v, indent=1))
     assert res["service"]["core"]["lost"] == 0 and v["estimate_ratio_after_init"] >= 0.3   # (the CPU left)
@@ -213,8 +214,8 @@ def test_audit_of_a_recorded_flight_finds_the_displaced_tag(tmp_path):
     from gcs.study.audit import frames_from_recording
 
     rec = tmp_path / "displaced.tnrec"
-    fly("displaced", duration=20.0, mode="tie", overrides={"service.record": str(rec), "audit.enabled": False},
-        log=lambda *_: None)
+    fly_steady("displaced", duration=20.0, mode="tie", overrides={"service.record": str(rec), "audit.enabled": False},
+               log=lambda *_: None)
     camera, tagmap, T_cv, Sigma_w, sigma_px, frames = frames_from_recording(rec)
     res = audit_flight(camera, with_tolerance(tagmap, 0.01, 1.0), T_cv, frames, Sigma_w, sigma_px, level=0.01)
     true_d = np.array([0.0564, 0.0, 0.0825])

@@ -15,14 +15,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs.demo import fly
+from tests.helpers import fly_steady
 
 RADIO_BYTES_S = 57_600 / 8
 
 
 def _fly(link, flavour=None, duration=15.0, vehicle_args=(), overrides=None):
-    return fly("sls", duration=duration, log=lambda *_: None, link=link, flavour=flavour,
-               vehicle_args=list(vehicle_args), overrides=overrides or {})
+    return fly_steady("sls", duration=duration, log=lambda *_: None, link=link, flavour=flavour,
+                      vehicle_args=list(vehicle_args), overrides=overrides or {})
 
 
 def _true_offset_us(vehicle: dict) -> float:
