@@ -591,7 +591,6 @@ class MavlinkLink:
         self._last_rx_local: float | None = None   # monotonic time of the vehicle's last frame
         self._rx_gap_s: float | None = None
         self._resumed_at = -1e9                    # when the vehicle was heard again after a silence
-        self._resumed_ns = 0                       # ... as monotonic_ns (TIMESYNC requests sent after it)
         self._clock_unseen = False                 # heard again, but its clock not seen since (a reboot?)
         self._clock_seen: dict[str, int] = {}      # ... samples per timed stream since it spoke again
         self.tx_vehicle_silent = 0                 # estimates withheld from a silent vehicle
@@ -1287,7 +1286,6 @@ class MavlinkLink:
         if self._last_rx_local is not None:   # the vehicle's usual gap between frames (EWMA)
             if self._silence_s(now) > 0:
                 self._resumed_at = now        # back after a silence: maybe on a new clock
-                self._resumed_ns = time.monotonic_ns()
                 self._clock_unseen, self._clock_seen = True, {}
                 self._ts_fast_until = now + 2.0   # ask for its clock at once
             gap = min(now - self._last_rx_local, 1.0)
@@ -1390,7 +1388,7 @@ class MavlinkLink:
             off = self._timesync.offset_at((ts1 + now) // 2)
             if off is not None:
                 self._down_ns.append(rtt / 2.0 + (theta - off))
-            if ts1 >= self._resumed_ns:   # asked after the vehicle spoke again, answered on this clock
+            if ts1 >= self._resumed_at * 1e9:   # asked after the vehicle spoke again (ts1: monotonic_ns)
                 self._clock_unseen = False
         self._update_jitter()
 

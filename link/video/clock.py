@@ -66,8 +66,7 @@ class PtsTracker:
         self._last_raw = 0
         self._last_arrival = 0.0
         self._cand: tuple[int, int, float, int] | None = None  # (raw, unwrapped, arrival, frames agreeing)
-        self._proposal: tuple[int, int, float, str] | None = None
-        self._near: int | None = None
+        self._proposal: tuple[int, int, float, str, bool] | None = None   # ..., placed near the vehicle's now
         self.refused = 0
         self.reanchors = 0
         self.last_jump_s = 0.0  # size of the last step that was refused or re-anchored, seconds
@@ -85,19 +84,22 @@ class PtsTracker:
         # a sender that went quiet for 20 s resumes 20 s later: the bound grows with the wall time
         return -self.max_backward <= d <= self.max_forward + int(max(0.0, elapsed_s) * 1.1 * PTS_HZ)
 
-    def propose(self, raw: int, arrival_s: float, near: int | None = None) -> tuple[int | None, str]:
-        """``near``: the vehicle's now in ticks, when known (see the module docstring)."""
-        self._near = near
+    def propose(self, raw: int, arrival_s: float,
+                near: Callable[[], int | None] | None = None) -> tuple[int | None, str]:
+        """``near()``: the vehicle's now in ticks, or None while unknown (see the module
+        docstring); asked only when the timeline is to be placed, not for every frame."""
         if self.last is None:
-            value = raw if near is None else self._nearest(raw, near)
-            self._proposal = (raw, value, arrival_s, OK)
+            n = near() if near is not None else None
+            value = raw if n is None else self._nearest(raw, n)
+            self._proposal = (raw, value, arrival_s, OK, n is not None)
             return value, OK
         d = self._step(raw, self._last_raw)
         if self._plausible(d, arrival_s - self._last_arrival):
             value = self.last + d
-            if near is not None and not self.anchored:   # started before the vehicle's clock was known
-                value = self._nearest(value, near)
-            self._proposal = (raw, value, arrival_s, OK)
+            n = near() if near is not None and not self.anchored else None   # started before the clock was known
+            if n is not None:
+                value = self._nearest(value, n)
+            self._proposal = (raw, value, arrival_s, OK, n is not None)
             return value, OK
         self.last_jump_s = d / PTS_HZ
         if self._cand is not None:
@@ -111,9 +113,10 @@ class PtsTracker:
             self._cand = (raw, self.last + d, arrival_s, 1)
         raw_c, value, _, n = self._cand
         if n >= self.confirm_frames:
-            if near is not None:
-                value = self._nearest(value, near)
-            self._proposal = (raw, value, arrival_s, REANCHOR)
+            v_now = near() if near is not None else None
+            if v_now is not None:
+                value = self._nearest(value, v_now)
+            self._proposal = (raw, value, arrival_s, REANCHOR, v_now is not None)
             return value, REANCHOR
         self._proposal = None
         self.refused += 1
@@ -123,10 +126,10 @@ class PtsTracker:
         """Make the last proposal the reference (the caller used the frame, or it was only late)."""
         if self._proposal is None:
             return
-        raw, value, arrival, verdict = self._proposal
+        raw, value, arrival, verdict, placed = self._proposal
         self._proposal = None
         self.last, self._last_raw, self._last_arrival = value, raw, arrival
-        self.anchored = self.anchored or self._near is not None
+        self.anchored = self.anchored or placed
         if verdict == REANCHOR:
             self.reanchors += 1
             self._cand = None

@@ -2,6 +2,7 @@
 Zenoh images, decoded in a background thread; see ``link.video`` for what it guarantees."""
 from __future__ import annotations
 
+import functools
 import logging
 import socket
 import threading
@@ -445,7 +446,8 @@ class VideoSource:
                     if raw is None:
                         self._deliver(to_gray(frame), None, None, au.first_arrival)
                         continue
-                    pts, verdict = tracker.propose(int(raw), au.first_arrival, self._near_ticks(au.first_arrival))
+                    pts, verdict = tracker.propose(int(raw), au.first_arrival,
+                                                   functools.partial(self._near_ticks, au.first_arrival))
                     if verdict == REFUSED:
                         self._count("pts_refused")
                         if not refused_logged:
