@@ -59,10 +59,20 @@ def wait_decoded(src: VideoSource, n: int, timeout: float = 10.0) -> dict:
 
 
 def match(sent: dict, f) -> int:
-    """The index of the sent frame whose capture time is the frame's (to the 90 kHz tick)."""
-    t = min(sent, key=lambda s: abs(s - f.capture_time_us))
-    assert abs(t - f.capture_time_us) <= 6, (t, f.capture_time_us)
+    """The index of the sent frame whose stamp is the frame's, to the 90 kHz tick. These sources
+    have no clock model, so a stamp is known only modulo its counter's wrap (RTP's 32 bits:
+    13.3 h; the sent stamps are this host's monotonic clock, past that on a host up that long):
+    the ticks are compared modulo 2**32 (also a whole number of TS's 2**33 wraps apart)."""
+    def off(s: int) -> int:   # ticks from the frame's stamp to s, modulo the wrap, signed
+        return (capture_us_to_pts(s) - f.source_pts + (1 << 31)) % (1 << 32) - (1 << 31)
+
+    t = min(sent, key=lambda s: abs(off(s)))
+    assert off(t) == 0 and abs((f.capture_time_us - t) - round((f.capture_time_us - t) / WRAP32_US) * WRAP32_US) <= 6, \
+        (t, f.capture_time_us, f.source_pts)
     return sent[t]
+
+
+WRAP32_US = (1 << 32) * 100 / 9   # RTP's wrap in microseconds
 
 
 def assert_image(f, i: int) -> None:
