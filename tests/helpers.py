@@ -87,19 +87,22 @@ VEHICLE_STALL_S = 1.0
 
 
 def fly_steady(*args, **kw):
-    """``gcs.demo.fly``, flown once more when the fake vehicle itself stalled (its camera's longest
-    pause above VEHICLE_STALL_S, from its own report): a steady vehicle is the premise of a
-    flight's accuracy and tracking checks, not something the service under test controls.
-    Seen on a loaded machine: a vehicle process paused 8.8 s mid-flight, its telemetry 8.7 s old
-    at the service. Scenarios with a scheduled video dropout are not for this helper."""
-    import warnings
+    """``gcs.demo.fly`` for the flights whose accuracy and tracking checks assume a steady vehicle.
+
+    A flight in which the fake vehicle itself stalled (its camera's longest pause above
+    VEHICLE_STALL_S, from its own report) fails here, loudly and with the vehicle's own numbers:
+    it is not flown again. On two cores a vehicle starved of CPU is what a CPU regression of the
+    service looks like, so a second flight accepted in its place would hide one. Scenarios with
+    a scheduled video dropout are not for this helper."""
+    import pytest
 
     from gcs.demo import fly
 
     res = fly(*args, **kw)
-    gap = res["vehicle"].get("camera_gap_max_s") or 0.0
+    v = res["vehicle"]
+    gap = v.get("camera_gap_max_s") or 0.0
     if gap > VEHICLE_STALL_S:
-        warnings.warn(f"the fake vehicle stalled {gap:.1f} s at t = {res['vehicle'].get('camera_gap_at_s')} s "
-                      "(a starved machine): flown again", stacklevel=2)
-        res = fly(*args, **kw)
+        pytest.fail(f"the fake vehicle's camera paused {gap:.1f} s at t = {v.get('camera_gap_at_s')} s "
+                    f"(> {VEHICLE_STALL_S} s): the machine did not run the vehicle; the service ended "
+                    f"{res.get('service', {}).get('state', '?')}", pytrace=False)
     return res

@@ -231,7 +231,12 @@ def test_one_attitude_paths_equal_the_batch_code():
 def test_one_matrix_euler_paths_agree_with_the_batch_code():
     """rotation_to_euler_zyx of one matrix and euler_rate_matrix of one attitude take
     Python-float paths (the estimate sent per frame); they agree with the batch code to an ulp
-    (math.hypot may round the last bit differently from np.hypot), gimbal lock included."""
+    (math.hypot may round the last bit differently from np.hypot), gimbal lock included.
+
+    Compared in ulps of each angle, not in an absolute tolerance: near +-pi one ulp is 4.4e-16.
+    Pitch is atan2(-r20, hypot(r00, r10)): one ulp of hypot moves it by at most one ulp of the
+    angle (d pitch / d h = -r20 / (r20^2 + h^2), times h's ulp), and atan2 rounds once more, so
+    the two paths may differ by two ulps; roll and yaw take the same atan2 of the same entries."""
     from estimator.outputs import euler_rate_matrix
 
     rng = np.random.default_rng(11)
@@ -242,7 +247,7 @@ def test_one_matrix_euler_paths_agree_with_the_batch_code():
     R = lie.euler_zyx_to_rotation(angles[:, 0], angles[:, 1], angles[:, 2])
     batch = lie.rotation_to_euler_zyx(R)
     one = np.array([lie.rotation_to_euler_zyx(r) for r in R])
-    np.testing.assert_allclose(one, batch, rtol=0, atol=4e-16)
+    np.testing.assert_array_max_ulp(one, batch, maxulp=2)
     np.testing.assert_allclose(lie.euler_zyx_to_rotation(*one.T), R, rtol=0, atol=1e-15)
     ok = np.abs(np.abs(batch[:, 1]) - np.pi / 2) > 1e-3     # tan(pitch) blows up at the lock
     E = euler_rate_matrix(batch[ok])

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from link.fakevehicle.netem import PROFILES
 from tests.helpers import fly_steady
 
 RADIO_BYTES_S = 57_600 / 8
@@ -124,7 +125,14 @@ def test_radio_requested_rates_and_estimates_fit_57k6():
     ap = v["autopilot"]
     assert ap["from_the_future"] == 0
     assert v["position_rmse_m"] <= 0.03
-    assert ap["lag_offset_us"] is not None and ap["lag_offset_us"] > 150_000    # at least the one-way delay
+    # ArduPilot's lag is the least (arrival - usec) it saw, usec being the capture: at least the
+    # video's and the radio's one-way delays less what their normal jitter can take off one
+    # datagram (4 sigma over a flight's few thousand samples), whatever the pipeline's own
+    # latency on this machine adds
+    prof = PROFILES["radio"]
+    least_ms = sum(max(0.0, m.delay_ms - 4 * m.jitter_ms) for m in (prof.video_up, prof.mavlink_down))
+    assert ap["lag_offset_us"] is not None, ap
+    assert ap["lag_offset_us"] >= least_ms * 1e3, (ap["lag_offset_us"], least_ms)
 
 
 def test_lossy_link_stays_honest_and_says_why():
