@@ -1,0 +1,85 @@
+"""The suite's tiers and its slow end.
+
+Every test gets one marker, from what its code (and the module's fixtures it uses) runs:
+
+- ``flight``: a whole loop (fake vehicle, service, links) for seconds of wall time: ``fly``,
+  ``fly_steady``, a ``FakeVehicle``, ``tagnav demo``;
+- ``loopback``: real peers on 127.0.0.1 (sockets, Zenoh sessions, MAVLink links, a service,
+  a subprocess), no flight;
+- ``unit``: computation only.
+
+``pytest -m unit`` is the quick tier (seconds), ``-m "not flight"`` leaves out the flights.
+
+``--busy-loops N`` (or ``TAGNAV_TEST_BUSY_LOOPS=N``) runs N processes that spin for the whole
+session beside the tests: the slow end of machine speed, where the service, the fake vehicle
+and the test share what the busy loops leave. A bound that only holds on an idle or fast
+machine fails there (``tools/speed_ends.py`` runs the flights at both ends).
+"""
+from __future__ import annotations
+
+import inspect
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+
+_FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle)\(")
+_LOOPBACK = re.compile(r"\b(socket|free_port|Service|MavlinkLink|zenoh|subprocess|Popen|open_session|"
+                       r"Ros2Publisher|Bus|RtspServer|serve|in_process|tagnav)\b")
+
+
+def pytest_addoption(parser):
+    parser.addoption("--busy-loops", type=int, default=int(os.environ.get("TAGNAV_TEST_BUSY_LOOPS", "0") or 0),
+                     help="processes that spin beside the tests for the whole session (the slow end of "
+                          "machine speed); default TAGNAV_TEST_BUSY_LOOPS or 0")
+
+
+def pytest_configure(config):
+    for name, text in (("unit", "computation only"),
+                       ("loopback", "real peers on 127.0.0.1, no flight"),
+                       ("flight", "a whole loop of fake vehicle and service, seconds of wall time")):
+        config.addinivalue_line("markers", f"{name}: {text}")
+
+
+def _source(obj) -> str:
+    try:
+        return inspect.getsource(obj)
+    except (OSError, TypeError):
+        return ""
+
+
+def _tier(item) -> str:
+    fn = getattr(item, "function", None)
+    text = _source(fn) if fn is not None else ""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is not None:
+        module = getattr(fn, "__module__", None)
+        for defs in info.name2fixturedefs.values():
+            for d in defs:
+                if getattr(d.func, "__module__", None) == module:     # the test module's own fixtures
+                    text += _source(d.func)
+    if _FLIGHT.search(text):
+        return "flight"
+    if _LOOPBACK.search(text):
+        return "loopback"
+    return "unit"
+
+
+def pytest_itemcollected(item):
+    if not any(any(item.iter_markers(name=n)) for n in ("unit", "loopback", "flight")):
+        item.add_marker(getattr(pytest.mark, _tier(item)))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _busy_loops(request):
+    n = request.config.getoption("--busy-loops")
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(max(0, n))]
+    try:
+        yield len(procs)
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait(timeout=5)
