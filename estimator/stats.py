@@ -1,7 +1,9 @@
-"""Chi-square distribution: CDF, survival function and quantile, without scipy at run time.
+"""Statistics of estimates against truth, and the chi-square distribution without scipy at run time.
 
-The one home of these for the filter's innovation gate and PnP check, the tag audit's
-significance test and the Monte Carlo's NEES band. For an even number of degrees of freedom
+The one home of the error statistics that the fake vehicle's report, the Monte Carlo, the
+benchmarks and the tests compute (:func:`rms_norm`, :func:`within_k_sigma`, :func:`nees`),
+and of the chi-square functions for the filter's innovation gate and PnP check, the tag
+audit's significance test and the Monte Carlo's NEES band. For an even number of degrees of freedom
 k <= :data:`CLOSED_FORM_MAX_DOF` the CDF is closed form,
 1 - exp(-x/2) sum_{i<k/2} (x/2)^i / i!; otherwise it is the regularized lower incomplete
 gamma function P(k/2, x/2) by its power series.
@@ -10,7 +12,31 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["chi2_cdf", "chi2_sf", "chi2_ppf", "nees_band", "CLOSED_FORM_MAX_DOF"]
+import numpy as np
+
+__all__ = ["chi2_cdf", "chi2_sf", "chi2_ppf", "nees_band", "CLOSED_FORM_MAX_DOF",
+           "rms_norm", "within_k_sigma", "nees"]
+
+
+def rms_norm(err, axis: int = 0):
+    """Root mean square of the Euclidean norm of error vectors (the last axis), over ``axis`` of
+    the remaining ones: a position RMSE from errors (N, 3) is ``rms_norm(err)``; over the
+    steps of (K, N, 3) per iteration, ``rms_norm(err, axis=0)``."""
+    e = np.asarray(err, dtype=float)
+    return np.sqrt(np.mean(np.sum(e ** 2, axis=-1), axis=axis))
+
+
+def within_k_sigma(err, sigma, k: float, axis: int = 0):
+    """Share of the error vectors (last axis) whose every component is within ``k`` times its
+    sigma (same shape), over ``axis`` of the remaining ones."""
+    e, s = np.abs(np.asarray(err, dtype=float)), np.asarray(sigma, dtype=float)
+    return np.mean(np.all(e <= k * s, axis=-1), axis=axis)
+
+
+def nees(err, P):
+    """Normalised estimation error squared e^T P^-1 e of errors (..., n) with covariances (..., n, n)."""
+    e = np.asarray(err, dtype=float)
+    return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
 
 #: Largest even dof evaluated by the closed-form sum (its terms stay far from overflow).
 CLOSED_FORM_MAX_DOF = 100

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator.stats import within_k_sigma
 from gcs.config import SCHEMA
 from gcs.demo import fly
 from gcs.replay import replay
@@ -30,10 +31,9 @@ def perfect(tmp_path_factory):
 
 def _within(trace, k: float, settle_s: float = 1.0) -> float:
     """Share of the estimates (after ``settle_s``) whose NED error is within k sigma on every axis."""
-    t = np.asarray(trace["t"])
-    use = t >= settle_s
-    err = np.abs(np.asarray(trace["est"]) - np.asarray(trace["truth"]))[use]
-    return float(np.mean(np.all(err <= k * np.asarray(trace["sigma"])[use], axis=1)))
+    use = np.asarray(trace["t"]) >= settle_s
+    err = np.asarray(trace["est"]) - np.asarray(trace["truth"])
+    return float(within_k_sigma(err[use], np.asarray(trace["sigma"])[use], k))
 
 
 def test_sls_perfect_map_accuracy_rate_and_frames(perfect):

@@ -19,6 +19,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from estimator.stats import within_k_sigma  # noqa: E402
+
 
 def measure(res: dict, t0: float = 8.0, t1: float = 11.0) -> dict:
     tr = res["trace"]
@@ -33,7 +35,7 @@ def measure(res: dict, t0: float = 8.0, t1: float = 11.0) -> dict:
     return dict(first_ms=(gap[0] - before.max()) * 1e3,
                 rate_hz=(len(gap) - 1) / max(1e-9, gap[-1] - gap[0]),
                 sending_s=gap[-1] - before.max(),
-                within_3sigma=float(np.mean(np.all(err[in_gap] <= 3 * sig[in_gap], axis=1))),
+                within_3sigma=float(within_k_sigma(err[in_gap], sig[in_gap], 3)),
                 forecasts=int(len(gap)))
 
 

@@ -42,7 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator.stats import nees_band
+from estimator import stats
+from estimator.stats import nees_band, rms_norm, within_k_sigma
 
 EXPERIMENTS = {"SLS": "sls", "3DC": "3dc", "SLL": "sll"}
 PAPER_LEVELS = ("single-low", "single-high", "all-low", "all-high")
@@ -208,7 +209,7 @@ def _state_metrics(T_est, P, T_true):
     sig = np.sqrt(np.clip(np.diagonal(cov_p, axis1=-2, axis2=-1), 0, None))
     T_true = np.broadcast_to(T_true, T_est.shape)
     e = lie.se3_log(T_true @ lie.se3_inverse(T_est, validate=False), validate=False)
-    return p, sig, np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
+    return p, sig, stats.nees(e, P)
 
 
 class _TruthCorners:
@@ -441,7 +442,7 @@ def run_cell(spec: CellSpec, progress=None) -> dict:
                                    if Sigma_mount is not None and "schmidt" in filters else None)}
     for m in filters:
         err = p_est[m][1:] - p_true[1:, None]                                # (K, N, 3)
-        rmse = np.sqrt(np.mean(np.sum(err ** 2, axis=-1), axis=0))
+        rmse = rms_norm(err, axis=0)
         rmse = np.where(np.isfinite(rmse), rmse, np.inf)
         out["per_iteration"][m] = {"rmse": rmse, "diverged": rmse > DIVERGENCE_M,
                                    "nees": np.mean(nees[m][1:], axis=0)}
@@ -624,10 +625,10 @@ def run_propagation_cell(spec: CellSpec, progress=None) -> dict:
            "per_iteration": {}, "series": {}}
     for m, model, inp in runs:
         err = p_est[m][1:] - tr.p_true[1:, None]                          # (K, N, 3)
-        rmse = np.sqrt(np.mean(np.sum(err ** 2, axis=-1), axis=0))
+        rmse = rms_norm(err, axis=0)
         rmse = np.where(np.isfinite(rmse), rmse, np.inf)
         yaw = np.degrees(np.sqrt(np.mean(yaw_err[m][1:] ** 2, axis=0)))
-        within = np.mean(np.all(np.abs(err) <= 3.0 * sig_p[m][1:], axis=-1), axis=0)
+        within = within_k_sigma(err, sig_p[m][1:], 3.0, axis=0)
         d = {"rmse": rmse, "yaw_rmse_deg": np.where(np.isfinite(yaw), yaw, np.inf), "within_3sigma": within,
              "diverged": rmse > DIVERGENCE_M, "nees": np.mean(nees[m][1:], axis=0)}
         if inp:
@@ -638,8 +639,8 @@ def run_propagation_cell(spec: CellSpec, progress=None) -> dict:
             d["ins_gated"] = pilots[m].ins.gated.copy()
         out["per_iteration"][m] = d
         full = p_est[m] - tr.p_true[:, None]
-        out["series"][m] = {"pos_err_rms": np.sqrt(np.mean(np.sum(full ** 2, axis=-1), axis=1)),
-                            "sigma_rms": np.sqrt(np.mean(np.sum(sig_p[m] ** 2, axis=-1), axis=1)),
+        out["series"][m] = {"pos_err_rms": rms_norm(full, axis=1),
+                            "sigma_rms": rms_norm(sig_p[m], axis=1),
                             "yaw_err_rms_deg": np.degrees(np.sqrt(np.mean(yaw_err[m] ** 2, axis=1))),
                             "nees_mean": nees[m].mean(axis=1)}
     out["time_axis"] = t

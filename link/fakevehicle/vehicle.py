@@ -44,6 +44,7 @@ import numpy as np
 
 from estimator import lie
 from estimator.frames import map_to_ned
+from estimator.stats import rms_norm, within_k_sigma
 from link.fakevehicle.render import Renderer
 from link.fakevehicle.scenario import Scenario, sample_tag_poses
 from link.fakevehicle.streamer import CameraClock
@@ -630,13 +631,13 @@ class FakeVehicle:
             first_estimate_t=t_first,
             estimate_ratio_after_init=sum(1 for c in checks if c.usec >= 0) / max(1, after),
             rate_hz=(len(checks) - 1) / span if len(checks) > 1 else 0.0,
-            position_rmse_m=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
+            position_rmse_m=float(rms_norm(err)),
             position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
             yaw_error_rms_deg=float(np.sqrt(np.mean(yaw ** 2))), yaw_error_max_deg=float(np.max(np.abs(yaw))),
             latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
             sigma_ned_median_m=np.median(sig, axis=0).tolist(),
-            within_2sigma=float(np.mean(np.all(np.abs(err) <= 2 * sig, axis=1))),
-            within_3sigma=float(np.mean(np.all(np.abs(err) <= 3 * sig, axis=1))),
+            within_2sigma=float(within_k_sigma(err, sig, 2)),
+            within_3sigma=float(within_k_sigma(err, sig, 3)),
             reset_counter_max=int(max(c.reset_counter for c in checks)),
             settle_s=settle_s,
         )
@@ -659,16 +660,16 @@ class FakeVehicle:
         if after:   # PX4 once its own timesync converged: sync_stamp instead of arrival
             e = np.array([c.assigned_position_error for c in after])
             ts["after_convergence"] = dict(estimates=len(after), wrong_time=int(sum(c.wrong_time for c in after)),
-                                           position_rmse_m=float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
+                                           position_rmse_m=float(rms_norm(e)),
                                            time_error_ms_p95=float(np.percentile(
                                                np.abs([c.time_error_ms for c in after]), 95)))
         sig = np.array([c.sigma_ned for c in use])
         return dict(
             time_rules=self.opt.time_rules, wrong_time_ms=self.opt.wrong_time_ms,
-            position_rmse_m=float(np.sqrt(np.mean(np.sum(err ** 2, axis=1)))),
+            position_rmse_m=float(rms_norm(err)),
             # the sent sigma against the error at the fusion time: does it cover the time error too?
-            within_2sigma=float(np.mean(np.all(np.abs(err) <= 2 * sig, axis=1))),
-            within_3sigma=float(np.mean(np.all(np.abs(err) <= 3 * sig, axis=1))),
+            within_2sigma=float(within_k_sigma(err, sig, 2)),
+            within_3sigma=float(within_k_sigma(err, sig, 3)),
             position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
             wrong_time=int(wrong), wrong_time_ratio=wrong / len(checks),
             from_the_future=int(sum(c.t > c.t_arrival + 1e-3 for c in checks)),
@@ -685,8 +686,8 @@ class FakeVehicle:
                    imu_rate_hz=self.ins.opt.imu_rate_hz)
         if rows:
             pe, ve = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
-            out.update(position_rmse_m=float(np.sqrt(np.mean(np.sum(pe ** 2, axis=1)))),
-                       velocity_rmse_m_s=float(np.sqrt(np.mean(np.sum(ve ** 2, axis=1)))),
+            out.update(position_rmse_m=float(rms_norm(pe)),
+                       velocity_rmse_m_s=float(rms_norm(ve)),
                        velocity_error_max_m_s=float(np.max(np.linalg.norm(ve, axis=1))))
         return out
 
