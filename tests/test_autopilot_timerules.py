@@ -267,7 +267,7 @@ def test_px4_arrival_stamping_sees_only_the_link_jitter_behind_a_hold():
 def test_px4_on_arrival_a_late_estimate_is_dropped_and_the_rest_have_an_honest_time_sigma():
     """With D at the pipeline's median, half the estimates are late for their slot; PX4 on arrival
     fuses each one that much late. The link drops those later than ARRIVAL_LATE_MAX_US and folds
-    sigma_t = sqrt(jitter^2 + lateness^2) into the rest (link.mavlink._time_sigma): the time
+    sigma_t = sqrt(jitter^2 + lateness^2) into the rest (link.mavlink.vision.VisionOutput.time_sigma): the time
     errors left are then within 3 sigma_t, as a covariance that says so must be."""
     from link.mavlink import ARRIVAL_LATE_MAX_US
 

@@ -1,4 +1,4 @@
-"""Service side of the MAVLink link (link/mavlink.py) against a pymavlink autopilot on loopback,
+"""Service side of the MAVLink link (link/mavlink/) against a pymavlink autopilot on loopback,
 plus the cross-implementation test against the MAVSDK fake autopilot (tests below)."""
 from __future__ import annotations
 
@@ -295,19 +295,34 @@ def test_mavsdk_faults_clock_jump_and_telemetry_loss(mavsdk_pair):
 
 def test_time_sigma_follows_each_autopilots_time_rules():
     """What the link folds into an estimate's covariance as its time-of-validity sigma
-    (link.mavlink.MavlinkLink._time_sigma), per autopilot, from the one-way jitter it measured."""
+    (link.mavlink.vision.VisionOutput.time_sigma), per autopilot, from the one-way jitter it measured."""
     link = MavlinkLink("udpin:127.0.0.1:0")          # not started: no socket
-    link._jitter_us, link._rtt_p50_ms = 8_000.0, 62.0
-    link._timesync._samples.append((0, 0.0, 60_000_000))   # best round trip 60 ms: uncertainty 30 ms
-    link._timesync._fit()
-    link.autopilot = "PX4"                            # 62 ms round trips: PX4 stamps on arrival
+    link.clock.jitter_us, link.clock.rtt_p50_ms = 8_000.0, 62.0
+    link.clock.filter._samples.append((0, 0.0, 60_000_000))   # best round trip 60 ms: uncertainty 30 ms
+    link.clock.filter._fit()
+    link.vehicle.autopilot = "PX4"                    # 62 ms round trips: PX4 stamps on arrival
     assert link.stamps_on_arrival
-    assert link._time_sigma(None) == pytest.approx(8_000.0)        # its own clock does not matter
-    assert link._time_sigma(6_000) == pytest.approx(10_000.0)      # a known lateness adds
-    link._rtt_p50_ms = 4.0                            # a wired link: PX4 converges, keeps our usec
+    assert link.vision.time_sigma(None) == pytest.approx(8_000.0)        # its own clock does not matter
+    assert link.vision.time_sigma(6_000) == pytest.approx(10_000.0)      # a known lateness adds
+    link.clock.rtt_p50_ms = 4.0                            # a wired link: PX4 converges, keeps our usec
     assert not link.stamps_on_arrival
-    assert link._time_sigma(None) == pytest.approx((8_000.0 ** 2 + 30_000.0 ** 2) ** 0.5)
-    link.autopilot, link._rtt_p50_ms = "ArduPilot", 62.0   # least lag: any sender clock
-    assert link._time_sigma(None) == pytest.approx(8_000.0 * 5 ** 0.5)   # its first block of 100
-    link._sent_on_clock = 100
-    assert link._time_sigma(None) == pytest.approx(8_000.0)
+    assert link.vision.time_sigma(None) == pytest.approx((8_000.0 ** 2 + 30_000.0 ** 2) ** 0.5)
+    link.vehicle.autopilot, link.clock.rtt_p50_ms = "ArduPilot", 62.0   # least lag: any sender clock
+    assert link.vision.time_sigma(None) == pytest.approx(8_000.0 * 5 ** 0.5)   # its first block of 100
+    link.vision.sent_on_clock = 100
+    assert link.vision.time_sigma(None) == pytest.approx(8_000.0)
+
+
+def test_each_counter_belongs_to_one_capability_and_the_status_has_them_all():
+    """The link's capabilities count on their own; merged into the status no name may hide another,
+    and every counter the status has always carried (link.types.LinkCounters) is there."""
+    from dataclasses import fields
+
+    from link.types import LinkCounters
+
+    link = MavlinkLink("udpin:127.0.0.1:0")          # not started: no socket
+    names = [n for cap in link._capabilities for n in cap.counters.as_dict()] + list(link.counters_own.as_dict())
+    assert len(names) == len(set(names)), sorted(n for n in names if names.count(n) > 1)
+    status = link.counters()
+    assert {f.name for f in fields(LinkCounters)} <= set(names) <= set(status)
+    assert all(status[n] == 0 for n in names)

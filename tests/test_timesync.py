@@ -311,11 +311,11 @@ def test_held_estimates_die_with_the_vehicle_clock():
     """A reboot while estimates are held: they were stamped on the old clock and are never sent."""
     link = MavlinkLink("udpin:127.0.0.1:0", request_rates={}, send_delay_ms=100.0)   # not started
     for t in (5_000_000, 5_010_000):
-        link._hold(None, ("vision", _estimate(t), False, False, None, link.clock_epoch))
-    assert len(link._held) == 2
-    link._clock_reset("vehicle reboot: test")
+        link.vision.take((_estimate(t), False, False, None, link.clock_epoch))
+    assert len(link.vision.held) == 2
+    link.clock.reset("vehicle reboot: test")
     c = link.counters()
-    assert len(link._held) == 0 and c["hold"]["dropped_clock_reset"] == 2 and c["tx_old_clock"] == 2
+    assert len(link.vision.held) == 0 and c["hold"]["dropped_clock_reset"] == 2 and c["tx_old_clock"] == 2
 
 
 def test_send_delay_validation_and_advice():

@@ -1,6 +1,6 @@
 """The fake vehicle's autopilot side, on MAVSDK 4.x's C++ stack (ctypes binding, no gRPC).
 
-A second, independent MAVLink implementation facing link/mavlink.py (pymavlink): MAVSDK's
+A second, independent MAVLink implementation facing link/mavlink/ (pymavlink): MAVSDK's
 server component with its MavlinkDirectServer plugin (messages as JSON by field name)
 sends HEARTBEAT as component 1 of an ArduPilot or PX4 quadrotor, answers
 MAV_CMD_SET_MESSAGE_INTERVAL with COMMAND_ACK and streams ATTITUDE, LOCAL_POSITION_NED and
