@@ -337,10 +337,14 @@ def test_origin_resent_until_confirmed_or_timeout():
         assert link.origin_state == "sending"
         assert wait_for(lambda: link.origin_state == "unconfirmed", 5.0)
         n = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN"))
-        time.sleep(1.2)
-        assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == n and 2 <= n <= 4
-        reqs = [c for c in peer.of_type("COMMAND_LONG") if c.command == 512 and int(c.param1) == 49]
-        assert len(reqs) == n                          # GPS_GLOBAL_ORIGIN asked for with each send
+
+        def requests() -> int:
+            return sum(1 for c in peer.of_type("COMMAND_LONG") if c.command == 512 and int(c.param1) == 49)
+
+        assert requests() >= n                         # GPS_GLOBAL_ORIGIN asked for with each send ...
+        assert wait_for(lambda: requests() > n + 1, 6.0)   # ... and still, every 2 s, after giving up
+        assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == n and 2 <= n <= 4   # but no more sends
+        assert link.origin_state == "unconfirmed" and link.counters()["origin_reports"] == 0
     finally:
         link.stop()
         peer.stop()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from estimator import lie
-from link.mavlink import MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, parse_url
+from link.mavlink import MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, mavlink2, parse_url
 from link.types import VisionEstimate, cov_to_upper, upper_to_cov
 from tests.helpers import wait_for
 from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
@@ -326,3 +326,83 @@ def test_each_counter_belongs_to_one_capability_and_the_status_has_them_all():
     status = link.counters()
     assert {f.name for f in fields(LinkCounters)} <= set(names) <= set(status)
     assert all(status[n] == 0 for n in names)
+
+
+# ---------------------------------------------------------------------- the EKF origin (issue 30)
+ORIGIN = (47.3977419, 8.5455938, 488.25)
+ORIGIN_E7 = (473977419, 85455938, 488250)
+
+
+def test_origin_wiped_by_the_ekf_start_is_noticed_and_sent_again():
+    """TagNav up before the autopilot boots, the usual order in the field: ArduPilot takes and echoes
+    the origin while EKF3 is starting, and the start discards it. The link sees it go ("EKF3 IMU0
+    initialised" after it was sent), sends it again, and ends confirmed by a vehicle that has it;
+    an origin the vehicle then loses without a word is found gone by asking for it, and sent again."""
+    from link.fakevehicle.autopilot import FakeAutopilot
+    port = free_udp_port()
+    events: list[str] = []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_event=events.append)
+    link.start()
+    link.set_origin(*ORIGIN)
+    fake = None
+    try:
+        assert link.origin_state == "sending" and not link.connected
+        fake = FakeAutopilot(f"udpout://127.0.0.1:{port}", flavour="ardupilot", ekf_start_s=3.0).start()
+
+        def settled() -> bool:
+            st = fake.origin_status()
+            return st["ekf_started"] and st["origin"] is not None and link.origin_state == "confirmed"
+
+        assert wait_for(settled, 20.0), (link.counters(), fake.origin_status())
+        log = [what for _, what in fake.origin_status()["log"]]
+        assert log[:2] == ["set", "wiped"] and "set" in log[2:], log   # taken early, wiped, taken again
+        assert fake.origin == ORIGIN_E7
+        c = link.counters()
+        assert c["origin_losses"] == 1 and "EKF3 IMU0 initialised" in c["origin_lost_reason"], c
+        assert c["origin_confirmations"] == 2 and c["origin_reports"] >= 2 and c["origin_seen_s_ago"] is not None
+        assert any(e.startswith("origin lost: the vehicle says 'EKF3 IMU0 initialised'") for e in events)
+
+        fake.forget_origin()   # gone without a STATUSTEXT: only the periodic request can tell
+        assert wait_for(lambda: link.counters()["origin_losses"] == 2, 15.0), (link.counters(), fake.origin_status())
+        assert "not reported it" in link.counters()["origin_lost_reason"]
+        assert wait_for(lambda: fake.origin == ORIGIN_E7 and link.origin_state == "confirmed", 10.0), \
+            (link.counters(), fake.origin_status())
+    finally:
+        link.stop()
+        if fake is not None:
+            fake.stop()
+
+
+def _wire(msg):
+    """A message as the link receives it: packed by pymavlink as system 1, decoded from the bytes."""
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    return mavlink2.MAVLink(None).decode(bytearray(msg.pack(mav)))
+
+
+def test_origin_state_follows_what_the_vehicle_reports():
+    """Confirmed only by a matching GPS_GLOBAL_ORIGIN (ArduPilot's cm altitude within tolerance);
+    lost on a vehicle clock reset, on another origin, or on an EKF start after it was sent; an EKF
+    start before anything was sent changes nothing."""
+    link = MavlinkLink("udpin:127.0.0.1:0")          # not started: messages fed as decoded bytes
+    assert link.counters()["origin"] == "none"
+    link.set_origin(*ORIGIN)
+    ekf_start = _wire(mavlink2.MAVLink_statustext_message(6, b"EKF3 IMU0 initialised", 0, 0))
+    link._on_STATUSTEXT(ekf_start)
+    assert link.origin_state == "sending" and link.counters()["origin_losses"] == 0
+    link.origin.poll(0.0, 1, 1)                      # one send (no socket: counted as a send error)
+    assert link.counters()["origin_sends"] == 1
+    echo = _wire(mavlink2.MAVLink_gps_global_origin_message(473977419, 85455938, 488250, 0))
+    link._on_GPS_GLOBAL_ORIGIN(echo)
+    assert link.origin_state == "confirmed" and link.counters()["origin_reports"] == 1
+    link.clock.reset("vehicle reboot: test")
+    c = link.counters()
+    assert c["origin"] == "lost" and c["origin_losses"] == 1 and "vehicle reboot: test" in c["origin_lost_reason"]
+    link._on_GPS_GLOBAL_ORIGIN(echo)
+    assert link.origin_state == "confirmed"
+    link._on_GPS_GLOBAL_ORIGIN(_wire(mavlink2.MAVLink_gps_global_origin_message(1, 2, 3, 0)))
+    assert link.origin_state == "lost" and link.counters()["origin_lost_reason"] == "the vehicle reports another origin"
+    link._on_GPS_GLOBAL_ORIGIN(echo)
+    link._on_STATUSTEXT(_wire(mavlink2.MAVLink_statustext_message(6, b"EKF3 IMU0 origin set", 0, 0)))
+    assert link.origin_state == "confirmed"          # its own report of the origin is no loss
+    link._on_STATUSTEXT(ekf_start)
+    assert link.origin_state == "lost" and link.counters()["origin_losses"] == 3

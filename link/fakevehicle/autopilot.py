@@ -40,8 +40,11 @@ from link.types import VisionEstimate, VisionReport, upper_to_cov
 log = logging.getLogger(__name__)
 
 MSG_ID = {"ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "HIGHRES_IMU": 105, "ODOMETRY": 331}
+MSG_ID_GPS_GLOBAL_ORIGIN = 49
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_REQUEST_MESSAGE = 512
 MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED = 0, 2, 3
+MAV_SEVERITY_INFO = 6
 MAV_TYPE_QUADROTOR = 2
 AUTOPILOT = {"ardupilot": 3, "px4": 12}  # MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4
 GRAVITY_NED = np.array([0.0, 0.0, 9.80665])
@@ -87,6 +90,14 @@ class FakeAutopilot:
     imu(after_us, until_us) -> [(t_us, acc (3,), gyro (3,))]: the IMU samples on the true clock
     in (after_us, until_us]; with it HIGHRES_IMU carries those samples (decimated to the
     requested interval, each with its own time_usec) instead of one made from truth.
+
+    The EKF origin, as ArduPilot keeps it: SET_GPS_GLOBAL_ORIGIN is taken only while there is
+    no origin (GCS_Common.cpp ``set_ekf_origin``), with its altitude in cm (``altitude / 10``),
+    said ("EKF3 IMU0 origin set") and echoed as GPS_GLOBAL_ORIGIN; MAV_CMD_REQUEST_MESSAGE for
+    GPS_GLOBAL_ORIGIN is answered only while there is one (``send_ekf_origin``). ``ekf_start_s``:
+    the EKF starts this long after boot ("EKF3 IMU0 initialised") and discards an origin set
+    before it (AP_NavEKF3_core.cpp ``InitialiseVariables``: ``validOrigin = false``); None: it
+    started before anything arrived. A reboot forgets the origin and starts the EKF again.
     """
 
     def __init__(self, url: str = "udpout://127.0.0.1:14550", system_id: int = 1, flavour: str = "ardupilot",
@@ -95,7 +106,8 @@ class FakeAutopilot:
                  supported_streams: tuple[str, ...] = ("ATTITUDE", "LOCAL_POSITION_NED", "HIGHRES_IMU"),
                  time_rules: str = "ideal", ev_delay_ms: float | None = None,
                  nav: Callable[[float], tuple] | None = None,
-                 imu: Callable[[int, int], list] | None = None):
+                 imu: Callable[[int, int], list] | None = None,
+                 ekf_start_s: float | None = None):
         if flavour not in AUTOPILOT:
             raise ValueError(f"FakeAutopilot flavour: expected one of {sorted(AUTOPILOT)}, got {flavour!r}")
         if "://" not in url:
@@ -120,6 +132,13 @@ class FakeAutopilot:
         self._sdk = None
         self.rules = TimeRules(time_rules, ev_delay_ms)
         self.rules_converged_at_us: int | None = None   # vehicle clock when PX4's filter converged
+        if ekf_start_s is not None and not (math.isfinite(ekf_start_s) and ekf_start_s >= 0):
+            raise ValueError(f"FakeAutopilot ekf_start_s: expected None or seconds >= 0, got {ekf_start_s}")
+        self.ekf_start_s = ekf_start_s
+        self.origin: tuple[int, int, int] | None = None   # (lat degE7, lon degE7, alt mm) the EKF has
+        self.origin_log: list[tuple[int, str]] = []       # (true clock us, "set" | "wiped" | "ignored" | "rebooted")
+        self._boot_us = 0                                 # true clock at the last boot
+        self._ekf_started = ekf_start_s is None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "FakeAutopilot":
@@ -127,6 +146,7 @@ class FakeAutopilot:
         from mavsdk.plugins.mavlink_direct_server import MavlinkDirectServer
 
         self._t0 = time.monotonic_ns()
+        self._boot_us = int(self.clock())
         cfg = Configuration.create_manual(self.system_id, 1, False)
         self._sdk = Mavsdk(cfg)
         cfg.destroy()
@@ -139,6 +159,7 @@ class FakeAutopilot:
         self._direct = MavlinkDirectServer(self._server)
         self._direct.subscribe_message("", self._on_message)
         self._direct.subscribe_command(MAV_CMD_SET_MESSAGE_INTERVAL, self._on_set_interval)
+        self._direct.subscribe_command(MAV_CMD_REQUEST_MESSAGE, self._on_request_message)
         self._thread = threading.Thread(target=self._run, name="fake-autopilot", daemon=True)
         self._thread.start()
         return self
@@ -168,11 +189,24 @@ class FakeAutopilot:
         self._offset_us = int(round(dt_s * 1e6))
 
     def reboot(self, dt_s: float) -> None:
-        """A reboot: the clock offset becomes dt_s (boot time back to 0) and the time filters start afresh."""
+        """A reboot: the clock offset becomes dt_s (boot time back to 0), the time filters start afresh,
+        the origin is forgotten and the EKF starts again (after ``ekf_start_s``)."""
         with self._lock:
             self._offset_us = int(round(dt_s * 1e6))
             self.rules.reboot()
             self.rules_converged_at_us = None
+            self._boot_us = int(self.clock())
+            self._ekf_started = self.ekf_start_s is None
+            if self.origin is not None:
+                self.origin = None
+                self.origin_log.append((self._boot_us, "rebooted"))
+
+    def forget_origin(self) -> None:
+        """The EKF loses its origin without a word (what TagNav can only see by asking for it)."""
+        with self._lock:
+            if self.origin is not None:
+                self.origin = None
+                self.origin_log.append((int(self.clock()), "wiped"))
 
     def inject_garbage(self, count: int, seed: int = 0) -> int:
         """Corrupted packets: ``count`` junk datagrams (random bytes, 0xFD-prefixed junk) to the service's port."""
@@ -278,6 +312,7 @@ class FakeAutopilot:
                     self.counters.timesync_requests += 1
                 self._send("TIMESYNC", {"tc1": 0, "ts1": self.vehicle_time_us() * 1000,
                                         "target_system": 0, "target_component": 0})
+            self._ekf_step()
             if now >= next_hb:
                 next_hb = now + 1.0
                 self._send("HEARTBEAT", {"type": MAV_TYPE_QUADROTOR, "autopilot": AUTOPILOT[self.flavour],
@@ -293,6 +328,59 @@ class FakeAutopilot:
                     except Exception:  # a bad truth sample must not stop the vehicle
                         log.exception("fake autopilot: streaming %s failed", name)
             self._stop.wait(TICK_S)
+
+    # ------------------------------------------------------------------ the EKF origin
+    def _ekf_step(self) -> None:
+        """The EKF starts ``ekf_start_s`` after boot and discards an origin set before it."""
+        with self._lock:
+            if self._ekf_started or self.ekf_start_s is None \
+                    or int(self.clock()) - self._boot_us < self.ekf_start_s * 1e6:
+                return
+            self._ekf_started = True
+            if self.origin is not None:
+                self.origin = None
+                self.origin_log.append((int(self.clock()), "wiped"))
+        self._text("EKF3 IMU0 initialised")
+
+    def _text(self, text: str) -> None:
+        self._send("STATUSTEXT", {"severity": MAV_SEVERITY_INFO, "text": text, "id": 0, "chunk_seq": 0})
+
+    def _send_origin(self) -> None:
+        with self._lock:
+            o = self.origin
+        if o is not None:
+            self._send("GPS_GLOBAL_ORIGIN", {"latitude": o[0], "longitude": o[1], "altitude": o[2],
+                                             "time_usec": self.vehicle_time_us()})
+
+    def _on_set_origin(self, f: dict) -> None:
+        lat, lon = int(f["latitude"]), int(f["longitude"])
+        if int(f.get("target_system", 0)) not in (0, self.system_id) \
+                or not (abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000):
+            return
+        with self._lock:
+            if self.origin is not None:   # set_ekf_origin: an origin once set stays
+                self.origin_log.append((int(self.clock()), "ignored"))
+                return
+            alt_cm = int(int(f["altitude"]) / 10)   # C integer division: toward zero
+            self.origin = (lat, lon, alt_cm * 10)
+            self.origin_log.append((int(self.clock()), "set"))
+        self._text("EKF3 IMU0 origin set")
+        self._send_origin()
+
+    def _on_request_message(self, msg, _ud=None) -> None:
+        f = json.loads(msg.fields_json)
+        msg_id = int(round(f["param1"]))
+        ok = msg_id == MSG_ID_GPS_GLOBAL_ORIGIN
+        self._send("COMMAND_ACK", {"command": MAV_CMD_REQUEST_MESSAGE,
+                                   "result": MAV_RESULT_ACCEPTED if ok else MAV_RESULT_UNSUPPORTED, "progress": 0,
+                                   "result_param2": 0, "target_system": msg.system_id,
+                                   "target_component": msg.component_id}, (msg.system_id, msg.component_id))
+        if ok:
+            self._send_origin()
+
+    def origin_status(self) -> dict:
+        with self._lock:
+            return dict(origin=self.origin, ekf_started=self._ekf_started, log=list(self.origin_log))
 
     # ------------------------------------------------------------------ receiving (MAVSDK callback thread)
     def _on_set_interval(self, msg, _ud=None) -> None:
@@ -340,6 +428,8 @@ class FakeAutopilot:
                     self.rules.timesync.update(arrival_us, int(f["tc1"]), int(f["ts1"]))
                     if self.rules.converged and self.rules_converged_at_us is None:
                         self.rules_converged_at_us = arrival_us
+            elif name == "SET_GPS_GLOBAL_ORIGIN":
+                self._on_set_origin(f)
             elif name in ("VISION_POSITION_ESTIMATE", "ODOMETRY"):
                 usec = int(f["usec"] if name == "VISION_POSITION_ESTIMATE" else f["time_usec"])
                 with self._lock:

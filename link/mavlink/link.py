@@ -103,6 +103,7 @@ class MavlinkLink:
         self._handlers: dict[str, Callable] = {
             "HEARTBEAT": self.vehicle.on_HEARTBEAT, "TIMESYNC": self.clock.on_TIMESYNC,
             "COMMAND_ACK": self.rates.on_COMMAND_ACK, "GPS_GLOBAL_ORIGIN": self.origin.on_GPS_GLOBAL_ORIGIN,
+            "STATUSTEXT": self.origin.on_STATUSTEXT,
             **self.telemetry.handlers()}
         self._capabilities = (self.transport, self.vehicle, self.clock, self.telemetry, self.vision,
                               self.rates, self.text)
@@ -184,7 +185,8 @@ class MavlinkLink:
 
     @property
     def origin_state(self) -> str:
-        """"none", "sending", "confirmed" (the vehicle reported it back) or "unconfirmed" (gave up)."""
+        """"none", "sending", "confirmed" (the vehicle keeps reporting it), "lost" (it was, and is gone:
+        sent again) or "unconfirmed" (never reported in ``origin_confirm_timeout_s``: asked for only)."""
         return self.origin.state
 
     @property
@@ -283,8 +285,8 @@ class MavlinkLink:
         self._put(("statustext", (str(text), int(severity))))
 
     def set_origin(self, lat_deg: float, lon_deg: float, alt_m: float) -> None:
-        """Send SET_GPS_GLOBAL_ORIGIN + SET_HOME_POSITION until the vehicle reports the origin
-        (:class:`link.mavlink.text.Origin`)."""
+        """Send SET_GPS_GLOBAL_ORIGIN + SET_HOME_POSITION until the vehicle reports the origin, then
+        keep asking for it and send it again whenever it is gone (:class:`link.mavlink.text.Origin`)."""
         self.origin.set(lat_deg, lon_deg, alt_m)
 
     def __getattr__(self, name: str):

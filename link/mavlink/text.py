@@ -1,8 +1,10 @@
 """Text and origin: STATUSTEXT to the autopilot's GCS (rate-limited, long texts in chunks) and the
-EKF origin (SET_GPS_GLOBAL_ORIGIN + SET_HOME_POSITION until the vehicle reports it back)."""
+EKF origin (sent until the vehicle reports it, then watched, and sent again whenever it is gone)."""
 from __future__ import annotations
 
 import logging
+import re
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -12,7 +14,11 @@ from link.mavlink.wire import Counters, Events, mavlink2
 
 STATUSTEXT_LEN = 50
 STATUSTEXT_MIN_INTERVAL_S = 1.0
-ORIGIN_RESEND_S = 1.0
+ORIGIN_RESEND_S = 1.0        # not confirmed: SET_GPS_GLOBAL_ORIGIN + SET_HOME_POSITION + a request this often
+ORIGIN_CHECK_S = 2.0         # confirmed (or given up): GPS_GLOBAL_ORIGIN asked for this often
+ORIGIN_LOST_S = 5.0          # confirmed, then no matching report for this long (two requests unanswered): lost
+# An EKF (re)starting (AP_NavEKF3_core.cpp InitialiseFilterBootstrap; EKF2 alike): discards the origin
+EKF_START_TEXT = re.compile(r"EKF\d? IMU\d+ initialised")
 
 
 class StatusText:
@@ -60,11 +66,21 @@ class StatusText:
 
 
 class Origin:
-    """SET_GPS_GLOBAL_ORIGIN + SET_HOME_POSITION every second until the vehicle reports the origin.
+    """The EKF origin, confirmed only by what the vehicle keeps reporting.
 
-    Confirmed by a GPS_GLOBAL_ORIGIN that matches (ArduPilot sends one after it set the
-    origin; it is also requested with MAV_CMD_REQUEST_MESSAGE); after ``confirm_timeout_s``
-    without one the link stops and says "unconfirmed".
+    While not confirmed: SET_GPS_GLOBAL_ORIGIN + SET_HOME_POSITION + a request for GPS_GLOBAL_ORIGIN
+    (MAV_CMD_REQUEST_MESSAGE) every ORIGIN_RESEND_S. A matching GPS_GLOBAL_ORIGIN confirms it; once
+    confirmed it is asked for every ORIGIN_CHECK_S, and it is ``lost`` (and sent again) when no
+    matching report came for ORIGIN_LOST_S, when the vehicle reports another origin, when its clock
+    is reset (a reboot), or when it says its EKF started ("EKF3 IMU0 initialised") after the origin
+    was sent: ArduPilot accepts and echoes an origin while EKF3 is starting
+    (GCS_Common.cpp ``handle_set_gps_global_origin`` -> ``set_ekf_origin``), and the start then
+    discards it (AP_NavEKF3_core.cpp ``InitialiseVariables``: ``validOrigin = false``); it sends no
+    GPS_GLOBAL_ORIGIN without an origin (``send_ekf_origin``), and takes a new one only then.
+
+    States: ``none`` (no origin configured), ``sending``, ``confirmed``, ``lost`` (was confirmed,
+    gone, being sent again), ``unconfirmed`` (``sending`` for ``confirm_timeout_s`` without a
+    report: only asked for from then on, and sent again after a reboot or an EKF start).
     """
 
     def __init__(self, events: Events, send: Callable, clock: VehicleClock, confirm_timeout_s: float = 30.0):
@@ -72,55 +88,119 @@ class Origin:
         self.confirm_timeout_s = float(confirm_timeout_s)
         self._origin: tuple[float, float, float] | None = None
         self.state = "none"
-        self.sends = 0
-        self._first = self._next = 0.0
+        self.sends = 0             # SET_GPS_GLOBAL_ORIGIN sent
+        self.reports = 0           # matching GPS_GLOBAL_ORIGIN received
+        self.confirmations = 0     # times it went to confirmed
+        self.losses = 0            # times a confirmed origin was found gone
+        self.lost_reason: str | None = None
+        self._sends_at_confirm = 0
+        self._seen_at: float | None = None   # monotonic time of the last matching report
+        self._first: float | None = None     # when the current attempt began (its first send)
+        self._next = 0.0
+        clock.reset_listeners.append(self._on_clock_reset)
 
     def set(self, lat_deg: float, lon_deg: float, alt_m: float) -> None:
         if not (-90 <= lat_deg <= 90 and -180 <= lon_deg <= 180 and np.isfinite(alt_m)):
             raise ValueError(f"set_origin: invalid lat/lon/alt {lat_deg}, {lon_deg}, {alt_m}")
         self._origin = (float(lat_deg), float(lon_deg), float(alt_m))
-        self.state, self.sends, self._next = "sending", 0, 0.0
+        self.state, self.sends, self._sends_at_confirm = "sending", 0, 0
+        self._first, self._next = None, 0.0
 
     def _ints(self) -> tuple[int, int, int]:
         assert self._origin is not None
         lat, lon, alt = self._origin
         return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000))
 
+    def _again(self, state: str) -> None:
+        """Send it again from the next turn of the I/O loop, in a new attempt."""
+        self.state, self._first, self._next = state, None, 0.0
+
+    def _lose(self, reason: str) -> None:
+        self.losses += 1
+        self.lost_reason = reason
+        self._seen_at = None
+        self._again("lost")
+        self.events.say(f"origin lost: {reason}; sending it again", logging.WARNING)
+
     def poll(self, now: float, target_system: int, target_component: int) -> None:
-        if self.state != "sending" or now < self._next:
+        if self._origin is None or now < self._next:
             return
-        if self.sends == 0:
-            self._first = now
-        elif now - self._first > self.confirm_timeout_s:
-            self.state = "unconfirmed"
-            self.events.say(f"origin not confirmed by the vehicle (no matching GPS_GLOBAL_ORIGIN) after "
-                            f"{self.sends} sends in {self.confirm_timeout_s:.0f} s", logging.WARNING)
-            return
+        if self.state == "confirmed" and self._seen_at is not None and now - self._seen_at > ORIGIN_LOST_S:
+            self._lose(f"the vehicle has not reported it for {now - self._seen_at:.1f} s (GPS_GLOBAL_ORIGIN "
+                       f"asked for every {ORIGIN_CHECK_S:.0f} s)")
+        if self.state in ("sending", "lost"):
+            if self._first is None:
+                self._first = now
+            elif self.state == "sending" and now - self._first > self.confirm_timeout_s:
+                self.state = "unconfirmed"
+                self.events.say(f"origin not confirmed by the vehicle (no matching GPS_GLOBAL_ORIGIN) after "
+                                f"{self.sends} sends in {self.confirm_timeout_s:.0f} s; asking for it every "
+                                f"{ORIGIN_CHECK_S:.0f} s", logging.WARNING)
         lat_e7, lon_e7, alt_mm = self._ints()
-        t_us = self.clock.now_us() or 0
-        self._send("set_gps_global_origin_send", target_system, lat_e7, lon_e7, alt_mm, t_us)
-        self._send("set_home_position_send", target_system, lat_e7, lon_e7, alt_mm,
-                   0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us)
+        if self.state in ("sending", "lost"):
+            t_us = self.clock.now_us() or 0
+            self._send("set_gps_global_origin_send", target_system, lat_e7, lon_e7, alt_mm, t_us)
+            self._send("set_home_position_send", target_system, lat_e7, lon_e7, alt_mm,
+                       0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us)
+            self.sends += 1
+            if self.sends == 1:
+                lat, lon, alt = self._origin
+                self.events.say(f"origin sent: lat {lat:.7f} lon {lon:.7f} alt {alt:.2f} m (resent every "
+                                f"{ORIGIN_RESEND_S:.0f} s until the vehicle reports it, then asked for every "
+                                f"{ORIGIN_CHECK_S:.0f} s)")
+            # a lost origin is sent at the resend period for as long as a first one would be, then slower
+            slow = self._first is not None and now - self._first > self.confirm_timeout_s
+            period = ORIGIN_CHECK_S if slow else ORIGIN_RESEND_S
+        else:
+            period = ORIGIN_CHECK_S
         self._send("command_long_send", target_system, target_component,
                    mavlink2.MAV_CMD_REQUEST_MESSAGE, 0, mavlink2.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0, 0, 0, 0, 0, 0)
-        self.sends += 1
-        self._next = now + ORIGIN_RESEND_S
-        if self.sends == 1:
-            lat, lon, alt = self._origin
-            self.events.say(f"origin sent: lat {lat:.7f} lon {lon:.7f} alt {alt:.2f} m (resent every "
-                            f"{ORIGIN_RESEND_S:.0f} s until the vehicle reports it)")
+        self._next = now + period
 
     def on_GPS_GLOBAL_ORIGIN(self, m) -> None:
-        if self._origin is None or self.state == "confirmed":
+        if self._origin is None:
             return
         lat_e7, lon_e7, alt_mm = self._ints()
+        # ArduPilot keeps the altitude in cm (handle_set_gps_global_origin: altitude / 10)
         if abs(m.latitude - lat_e7) <= 1 and abs(m.longitude - lon_e7) <= 1 and abs(m.altitude - alt_mm) <= 10:
-            self.state = "confirmed"
-            self.events.say(f"origin confirmed by the vehicle (GPS_GLOBAL_ORIGIN) after {self.sends} send(s)")
+            self.reports += 1
+            self._seen_at = time.monotonic()
+            if self.state != "confirmed":
+                self.state = "confirmed"
+                self.confirmations += 1
+                self.events.say(f"origin confirmed by the vehicle (GPS_GLOBAL_ORIGIN) after "
+                                f"{self.sends - self._sends_at_confirm} send(s)")
+                self._sends_at_confirm = self.sends
+            return
+        self.events.once("origin_mismatch", f"vehicle reports origin {m.latitude / 1e7:.7f}, "
+                                            f"{m.longitude / 1e7:.7f}, {m.altitude / 1e3:.2f} m, not the "
+                                            "configured one")
+        if self.state == "confirmed":
+            self._lose("the vehicle reports another origin")
+
+    def on_STATUSTEXT(self, m) -> None:
+        """The vehicle's EKF (re)starting after the origin was sent: the origin it had is gone."""
+        if self._origin is None or not self.sends:
+            return
+        text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+        if not EKF_START_TEXT.match(text):
+            return
+        if self.state == "confirmed":
+            self._lose(f"the vehicle says {text.strip()!r} (its EKF start discards an origin set before)")
         else:
-            self.events.once("origin_mismatch", f"vehicle reports origin {m.latitude / 1e7:.7f}, "
-                                                f"{m.longitude / 1e7:.7f}, {m.altitude / 1e3:.2f} m, not the "
-                                                "configured one")
+            self._again("lost" if self.state == "lost" else "sending")
+
+    def _on_clock_reset(self) -> None:
+        if self._origin is None or not self.sends:
+            return
+        if self.state == "confirmed":
+            self._lose(f"vehicle clock reset ({self.clock.last_reset})")
+        else:
+            self._again("lost" if self.state == "lost" else "sending")
 
     def status(self) -> dict:
-        return dict(origin=self.state, origin_sends=self.sends)
+        seen = self._seen_at
+        return dict(origin=self.state, origin_sends=self.sends, origin_reports=self.reports,
+                    origin_confirmations=self.confirmations, origin_losses=self.losses,
+                    origin_lost_reason=self.lost_reason,
+                    origin_seen_s_ago=None if seen is None else round(time.monotonic() - seen, 3))
