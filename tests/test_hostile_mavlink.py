@@ -163,7 +163,8 @@ def test_vehicle_ids_from_config_and_other_components_ignored():
         time.sleep(0.2)
         assert [round(float(t.v_body[0]), 3) for t in twists] == [1.0]   # never the sibling's 3 m/s
         c = link.counters()
-        assert c["vehicle"] == dict(system_id=2, component_id=1, address="%s:%d" % veh.address, pinned_by="config")
+        assert c["vehicle"] == dict(system_id=2, component_id=1, address="%s:%d" % veh.address, pinned_by="config",
+                                    streams_seen=False, replaced=[])   # one twist: not yet PIN_PROOF_SAMPLES
         assert c["rx_other_system"] >= 1 and c["rx_other_component"] >= 3
     finally:
         for v in (other, veh, sibling):
@@ -403,3 +404,75 @@ def test_two_clocks_answering_as_the_vehicle_behind_one_address():
     finally:
         veh.close()
         link.stop()
+
+
+def _replaced_by_the_autopilot(attacker_heartbeats: bool):
+    """A heartbeat from system 42 before the autopilot (system 1) speaks, with vehicle_system_id = 0;
+    then the real autopilot: heartbeats, TIMESYNC answers, the streams asked for."""
+    port = free_udp_port()
+    twists, events = [], []
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
+                       request_rates=RATES)
+    link.start()
+    spoof = RawVehicle(port, system_id=42)
+    peer = None
+    try:
+        spoof.heartbeat()
+        assert wait_for(lambda: link.target_system == 42, 5.0), link.counters()
+        c = link.counters()["vehicle"]
+        assert c["pinned_by"] == "heartbeat" and not c["streams_seen"] and c["replaced"] == []
+        peer = PymavlinkAutopilot(port).start()
+
+        def real_vehicle_flying() -> bool:
+            if attacker_heartbeats:
+                spoof.heartbeat()
+                spoof.pump(0.1)
+            return link.target_system == 1 and len(twists) > 5 and link.counters()["vehicle"]["streams_seen"]
+
+        assert wait_for(real_vehicle_flying, 20.0), link.counters()
+        c = link.counters()
+        assert c["vehicle"]["address"] == "%s:%d" % peer.address and c["vehicle_repins"] == 1
+        gone = c["vehicle"]["replaced"]
+        assert [(g["system_id"], g["address"]) for g in gone] == [(42, "%s:%d" % spoof.address)]
+        assert c["clock_epoch"] == 1 and c["rates"]["ATTITUDE"] == "accepted"
+        assert any("replaced by system 1" in e for e in events)
+        return link, spoof, peer, gone[0]["reason"]
+    except BaseException:
+        link.stop()
+        spoof.close()
+        if peer is not None:
+            peer.stop()
+        raise
+
+
+def test_a_heartbeat_before_the_autopilot_does_not_keep_it_out():
+    """One unsigned HEARTBEAT from system 42 before the autopilot speaks (issue 27 item 6): the pin it
+    took never saw the telemetry TagNav needs, and yields when the real vehicle arrives."""
+    link, spoof, peer, reason = _replaced_by_the_autopilot(attacker_heartbeats=False)
+    try:
+        assert "no heartbeat from it for 3 s" in reason, reason
+    finally:
+        link.stop()
+        spoof.close()
+        peer.stop()
+
+
+def test_a_heartbeating_spoofer_yields_and_cannot_take_back_a_vehicle_that_streams():
+    """A spoofer that keeps heartbeating as system 42 holds the pin only PIN_PROVE_S without telemetry;
+    once the real vehicle sent its streams, the pin is for good: the spoofer's heartbeats are counted,
+    however long it has been."""
+    from link.mavlink import PIN_PROVE_S
+    link, spoof, peer, reason = _replaced_by_the_autopilot(attacker_heartbeats=True)
+    try:
+        assert "s after it was pinned" in reason and float(reason.split("; ")[-1].split(" s")[0]) >= PIN_PROVE_S
+        link.vehicle._pinned_at -= 100.0            # as if pinned long ago: proof, not age, holds it now
+        n = link.counters()["rx_other_system"]
+        for _ in range(5):
+            spoof.heartbeat()
+        assert wait_for(lambda: link.counters()["rx_other_system"] >= n + 5, 5.0)
+        c = link.counters()
+        assert link.target_system == 1 and c["vehicle_repins"] == 1 and link.connected
+    finally:
+        link.stop()
+        spoof.close()
+        peer.stop()

@@ -31,7 +31,7 @@ from link.mavlink.timesync import (TIMESYNC_CONVERGED, TIMESYNC_DRIFT_MIN_SPAN_N
                                    TIMESYNC_JUMP_SAMPLES, TIMESYNC_MAX_DRIFT, TIMESYNC_MAX_RTT_MS, TIMESYNC_WINDOW,
                                    TimesyncFilter)
 from link.mavlink.transport import MAVLINK1_ADVICE, MAVLINK1_NOTICE_FRAMES, RECV_BURST, RECV_TIMEOUT_S, Transport
-from link.mavlink.vehicle import HEARTBEAT_TIMEOUT_S, Vehicle
+from link.mavlink.vehicle import HEARTBEAT_TIMEOUT_S, PIN_PROOF_SAMPLES, PIN_PROVE_S, Vehicle
 from link.mavlink.vision import (AP_LAG_BLOCK, ARRIVAL_LATE_MAX_US, ESTIMATE_FUTURE_US, HOLD_EARLY_US,
                                  LATENCY_WINDOW, PX4_MAX_RTT_MS, SEND_DELAY_MAX_MS, VISO_DELAY_MAX_MS, HoldQueue,
                                  VisionOutput, send_time_advice, time_uncertainty_covariance)
@@ -43,6 +43,7 @@ __all__ = [
     "DEFAULT_MAX_SPEED", "DEFAULT_RATES", "DOWN_WINDOW", "EKF_START_TEXT", "ESTIMATE_FUTURE_US", "HEARTBEAT_TIMEOUT_S",
     "HOLD_EARLY_US", "IMU_SOURCES", "IMU_SOURCE_TIMEOUT_S", "JITTER_MIN_SAMPLES", "LATENCY_WINDOW",
     "MAVLINK1_ADVICE", "MAVLINK1_NOTICE_FRAMES", "MAVLINK2_OVERHEAD", "MG", "ORIGIN_CHECK_S", "ORIGIN_LOST_S",
+    "PIN_PROOF_SAMPLES", "PIN_PROVE_S",
     "ORIGIN_RESEND_S", "PX4_MAX_RTT_MS",
     "QUEUE_SIZE", "RECV_BURST", "RECV_TIMEOUT_S", "SEND_DELAY_MAX_MS", "SIGNATURE_LEN", "STATUSTEXT_LEN",
     "STATUSTEXT_MIN_INTERVAL_S", "STREAM_BACK_SAMPLES", "STREAM_BACK_US", "TIMESYNC_CONVERGED",

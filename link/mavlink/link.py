@@ -88,7 +88,8 @@ class MavlinkLink:
         self.counters_own = Counters(*self.COUNTERS)
         self.vehicle = Vehicle(self.events, None if system_id is None else int(system_id), int(component_id),
                                None if target_system is None else int(target_system),
-                               None if target_component is None else int(target_component), device.startswith("udp"))
+                               None if target_component is None else int(target_component), device.startswith("udp"),
+                               on_repin=self._on_repin)
         self.transport = Transport(self.events, device, kwargs, url, self.vehicle,
                                    [parse_destination(d) for d in destinations], key, signing_link_id, on_raw)
         send = self.transport.send
@@ -367,6 +368,11 @@ class MavlinkLink:
                 self.transport.counters.count("tx_errors")
         self.text.poll(now)
 
+    def _on_repin(self, reason: str) -> None:
+        """Another vehicle pinned: the old one's clock and rate answers are void."""
+        self.clock.reset(reason)
+        self.rates.restart()
+
     def _on_frame(self, m, t: str, addr) -> None:
         if not self.vehicle.admit(m, t, addr):
             return
@@ -378,3 +384,5 @@ class MavlinkLink:
             except (ValueError, TypeError, AttributeError, OverflowError) as e:
                 self.last_error = f"{t} from {m.get_srcSystem()}/{m.get_srcComponent()}: {e}"
                 self.transport.counters.count("rx_malformed")
+            if not self.vehicle.streams_seen:
+                self.vehicle.note_streams(self.telemetry.used)

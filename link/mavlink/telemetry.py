@@ -45,6 +45,7 @@ class Telemetry:
         self._imu_source: tuple[str, float] | None = None   # (message, monotonic time) of the IMU stream used
         self.imu_duplicates = 0                # samples of a lesser IMU stream not used
         self.seen: dict[str, int] = {}         # samples on the vehicle clock, per stream
+        self.used = 0                          # samples handed to the motion model (twists, IMU) on this clock
         clock.reset_listeners.append(self._on_clock_reset)
 
     def handlers(self) -> dict[str, Callable]:
@@ -53,6 +54,7 @@ class Telemetry:
     def _on_clock_reset(self) -> None:
         self.attitude = None
         self.last_twist = None
+        self.used = 0
 
     def _on_clock(self, stream: str, t_us: int) -> bool:
         if not self.clock.stream_time(stream, t_us, self._reject_future):
@@ -105,6 +107,7 @@ class Telemetry:
         if not self._on_clock(kind, t_us):
             return
         self._imu_source = (kind, now)
+        self.used += 1
         call(self.on_imu, ImuSample(time_us=t_us, accel=accel, gyro=gyro))
 
     def on_LOCAL_POSITION_NED(self, m) -> None:
@@ -161,5 +164,6 @@ class Telemetry:
             self._reject("age", f"{tw.source} {(vnow - tw.time_us) / 1e6:.3f} s old")
             return
         self.counters.count("twists")
+        self.used += 1
         self.last_twist = tw
         call(self.on_twist, tw)

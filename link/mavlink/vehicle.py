@@ -1,13 +1,26 @@
 """Which vehicle the link serves: pinned by system id, component id and (UDP) source address from
 its first autopilot heartbeat or from the configuration; every frame from anyone else is counted
-and ignored (docs/service.md "Threat model")."""
+and ignored (docs/service.md "Threat model").
+
+A pin taken from a heartbeat holds for good once that vehicle has sent the telemetry TagNav needs
+(PIN_PROOF_SAMPLES samples to the motion model); until then it yields to another autopilot's
+heartbeat when it has fallen silent (no heartbeat for HEARTBEAT_TIMEOUT_S) or has had PIN_PROVE_S
+to show its streams: one unsigned heartbeat sent before the autopilot speaks cannot keep the real
+vehicle out (issue 27 item 6). The status lists the pins replaced and why.
+"""
 from __future__ import annotations
 
+import logging
 import time
+from collections import deque
+from collections.abc import Callable
 
-from link.mavlink.wire import Counters, Events, mavlink2
+from link.mavlink.wire import Counters, Events, call, mavlink2
 
 HEARTBEAT_TIMEOUT_S = 3.0
+PIN_PROVE_S = 5.0              # a heartbeat pin without the telemetry TagNav needs yields after this long
+PIN_PROOF_SAMPLES = 3          # ... or holds for good once this many samples reached the motion model
+PIN_REPLACED_KEPT = 4          # replaced pins listed in the status
 
 # Heartbeat types that are not an autopilot (never learnt as the target vehicle).
 NOT_AUTOPILOT_TYPES = {mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
@@ -24,14 +37,20 @@ class Vehicle:
     """The pinned vehicle: ``target_system`` / ``target_component`` (None = the first autopilot
     heartbeat's, then pinned), its address, which autopilot it is, and whether it is connected."""
 
-    COUNTERS = ("rx_other_system", "rx_other_component", "rx_other_address", "rx_handled")
+    COUNTERS = ("rx_other_system", "rx_other_component", "rx_other_address", "rx_handled", "vehicle_repins")
 
     def __init__(self, events: Events, system_id: int | None, component_id: int,
-                 target_system: int | None, target_component: int | None, udp: bool):
+                 target_system: int | None, target_component: int | None, udp: bool,
+                 on_repin: Callable[[str], None] | None = None):
         self.events = events
         self.counters = Counters(*self.COUNTERS)
         self.system_id = system_id             # our own (None: the vehicle's, once known)
+        self._own_id_configured = system_id is not None
         self.component_id = component_id
+        self.on_repin = on_repin               # another vehicle pinned: whatever was learnt of the old one is void
+        self.streams_seen = False              # the pinned vehicle sent the telemetry TagNav needs
+        self._pinned_at: float | None = None
+        self.replaced: deque[dict] = deque(maxlen=PIN_REPLACED_KEPT)
         self.target_system = target_system
         self.target_component = target_component
         self._config_system = target_system
@@ -47,6 +66,19 @@ class Vehicle:
         """An autopilot heartbeat was seen in the last 3 s."""
         t = self._last_hb_local
         return t is not None and time.monotonic() - t < HEARTBEAT_TIMEOUT_S
+
+    @property
+    def provisional(self) -> bool:
+        """Pinned from a heartbeat, and no telemetry TagNav needs seen from it yet."""
+        return self.pinned_by == "heartbeat" and not self.streams_seen
+
+    def note_streams(self, samples: int) -> None:
+        """``samples`` of the pinned vehicle's telemetry reached the motion model on its clock."""
+        if not self.streams_seen and samples >= PIN_PROOF_SAMPLES:
+            self.streams_seen = True
+            if self.pinned_by == "heartbeat":
+                self.events.say(f"vehicle: system {self.target_system} sends the telemetry TagNav needs; "
+                                "pinned for good")
 
     @property
     def component(self) -> int:
@@ -94,8 +126,19 @@ class Vehicle:
                 self.pinned_by = "heartbeat"
             self.target_system, self.target_component = src, comp
             self.address = addr
+            self._pinned_at = time.monotonic()
             where = "" if addr is None else f" at {addr[0]}:{addr[1]}"
             self.events.say(f"vehicle: system {src} component {comp}{where} (from its heartbeat; pinned)")
+            return
+        if (src, comp) != (self.target_system, self.target_component) and self.provisional:
+            now = time.monotonic()
+            if not self.connected:
+                why = f"no heartbeat from it for {HEARTBEAT_TIMEOUT_S:.0f} s"
+            elif self._pinned_at is not None and now - self._pinned_at >= PIN_PROVE_S:
+                why = f"{now - self._pinned_at:.1f} s after it was pinned"
+            else:
+                return
+            self._repin(src, comp, addr, f"never sent the telemetry TagNav needs; {why}")
             return
         if (src, comp) == (self.target_system, self.target_component) and addr is not None \
                 and addr != self.address and not self.connected:
@@ -103,6 +146,25 @@ class Vehicle:
             self.address = addr
             where = "" if old is None else f"{old[0]}:{old[1]} -> "
             self.events.say(f"vehicle address {where}{addr[0]}:{addr[1]} (after 3 s of silence)")
+
+    def _repin(self, src: int, comp: int, addr, reason: str) -> None:
+        old = self.address
+        gone = dict(system_id=self.target_system, component_id=self.target_component,
+                    address=None if old is None else f"{old[0]}:{old[1]}", reason=reason)
+        self.replaced.append(gone)
+        self.counters.count("vehicle_repins")
+        self.target_system, self.target_component, self.address = src, comp, addr
+        self._pinned_at = time.monotonic()
+        self._last_hb_local = None
+        self.autopilot = None
+        self.streams_seen = False
+        if not self._own_id_configured:
+            self.system_id = None              # ours follows the vehicle's (set again when ready)
+        where = "" if addr is None else f" at {addr[0]}:{addr[1]}"
+        text = (f"vehicle: system {gone['system_id']} component {gone['component_id']} replaced by system {src} "
+                f"component {comp}{where}: the first {reason}")
+        self.events.say(text, logging.WARNING)
+        call(self.on_repin, text)
 
     def on_HEARTBEAT(self, m) -> None:
         if not is_autopilot(m):
@@ -116,4 +178,5 @@ class Vehicle:
     def status(self) -> dict:
         a = self.address
         return dict(system_id=self.target_system, component_id=self.target_component,
-                    address=None if a is None else f"{a[0]}:{a[1]}", pinned_by=self.pinned_by)
+                    address=None if a is None else f"{a[0]}:{a[1]}", pinned_by=self.pinned_by,
+                    streams_seen=self.streams_seen, replaced=list(self.replaced))
