@@ -146,8 +146,9 @@ class RawVehicle:
         self.send(self.enc.attitude_encode(t_ms, 0.0, 0.0, 0.0, *rates))
         self.send(self.enc.local_position_ned_encode(t_ms, 0.0, 0.0, 0.0, *v_ned))
 
-    def pump(self, seconds: float = 0.0, answer_timesync: bool = True, tc1_offset_us: int = 0) -> list:
-        """Receive for ``seconds`` (at least one read), answering TIMESYNC requests on our clock."""
+    def pump(self, seconds: float = 0.0, answer_timesync: bool = True, tc1_offset_us=0) -> list:
+        """Receive for ``seconds`` (at least one read), answering TIMESYNC requests on our clock
+        (+ ``tc1_offset_us``: a number, or a callable asked once per answer)."""
         got, t_end = [], time.monotonic() + seconds
         while True:
             try:
@@ -159,7 +160,8 @@ class RawVehicle:
                     continue
                 got.append(m)
                 if m.get_type() == "TIMESYNC" and m.tc1 == 0 and answer_timesync:
-                    self.send(self.enc.timesync_encode((self.clock_us() + tc1_offset_us) * 1000, m.ts1))
+                    off = tc1_offset_us() if callable(tc1_offset_us) else tc1_offset_us
+                    self.send(self.enc.timesync_encode((self.clock_us() + off) * 1000, m.ts1))
             if time.monotonic() >= t_end:
                 break
         self.received += got

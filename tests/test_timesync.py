@@ -332,6 +332,40 @@ def test_send_delay_validation_and_advice():
     a = send_time_advice("ArduPilot", 0.0, (120.0, 160.0, 200.0), 300.0, 280.0)
     assert a["viso_delay_ms"] == 260.0 and a["viso_delay_over_limit"] and "above ArduPilot's 250 ms" in a["note"]
     assert "no estimate" in send_time_advice("ArduPilot", 0.0, None, None, None)["note"]
+    # a least one-way time below zero (our clock estimate ahead of the vehicle's stamps) is added as it is
+    assert send_time_advice("ArduPilot", 0.0, (20.0, 30.0, 40.0), 1.0, -4.0)["viso_delay_ms"] == 18.0
+    assert send_time_advice("ArduPilot", 0.0, (1.0, 30.0, 40.0), 1.0, -4.0)["viso_delay_ms"] == 0.0
+
+
+def test_least_one_way_time_is_not_clipped_at_zero():
+    """A vehicle whose TIMESYNC answers are stamped 10 ms early and late in turn (stamped at its
+    loop's time, not on arrival): the offset sits between them, so the requests it stamped early
+    arrive, on that offset, about 10 ms before they left, and so does what ArduPilot's least lag
+    sees of an estimate stamped on it. The status says so instead of 0.0."""
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
+    link.start()
+    veh = RawVehicle(port)
+    try:
+        veh.heartbeat()
+        answers = 0
+
+        def stamp_error_us() -> int:   # +10 ms, -10 ms, +10 ms, ... one answer each
+            nonlocal answers
+            answers += 1
+            return 10_000 if answers % 2 else -10_000
+
+        assert wait_for(lambda: (veh.pump(0.02, tc1_offset_us=stamp_error_us),
+                                 link.counters()["one_way_ms_min"])[1] is not None, 30.0), link.counters()
+        c = link.counters()
+        assert c["timesync_resets"] == 0 and c["timesync_samples"] >= 10
+        # the second answer (stamped 10 ms early) meets an offset halfway between the first two:
+        # its trip reads about rtt / 2 - 10 ms; none can read below -20 ms (the offset within the
+        # stamps' +-10 ms) less a round trip
+        assert -20.0 - c["rtt_ms_p95"] < c["one_way_ms_min"] < -3.0, c
+    finally:
+        veh.close()
+        link.stop()
 
 
 @pytest.mark.parametrize("shown_by", ["streams", "timesync"])

@@ -260,6 +260,15 @@ class VehicleClock:
                     rtt_ms_p50=p50, rtt_ms_p95=p95)
 
     def one_way_ms_min(self) -> float | None:
-        """The least one-way time to the vehicle of the last DOWN_WINDOW trips (ms), None before 10."""
+        """The least one-way time to the vehicle of the last DOWN_WINDOW trips (ms), None before 10.
+
+        Each is the request's arrival on the vehicle clock (its tc1) less the time it left on our
+        estimate of that clock: the estimate's own error is in it, so it is negative when the
+        estimate runs ahead of the vehicle's stamps by more than the trip (TIMESYNC places the
+        offset in the middle of the round trip; a vehicle that stamps its answer after a variable
+        wait, or a path slower up than down, moves it). Not clipped: an estimate is stamped with
+        the same offset, so this signed time is what ArduPilot's least lag adds to an estimate's
+        age on the wire (docs/setup-ardupilot.md).
+        """
         down = np.asarray(list(self.down_ns), dtype=float) / 1e6
-        return None if down.size < 10 else max(0.0, float(np.min(down)))
+        return None if down.size < 10 else float(np.min(down))

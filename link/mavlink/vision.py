@@ -117,7 +117,8 @@ def send_time_advice(autopilot: str | None, send_delay_ms: float, sent_age_ms: t
       is stamped on arrival: ``EKF2_EV_DELAY`` = the typical capture-to-arrival time, median
       age on the wire + half the median round trip (with a hold, the age is the hold).
     - ArduPilot maps each estimate by the least (arrival - usec) of the last 100: ``VISO_DELAY_MS``
-      = the least age on the wire + the least one-way time; above 250 ms it cannot be set.
+      = the least age on the wire + the least one-way time (signed: measured on the clock the
+      estimates are stamped with), at least 0; above 250 ms it cannot be set.
     """
     out: dict = dict(send_delay_ms=send_delay_ms)
     if sent_age_ms is None or rtt_ms_p50 is None:
@@ -127,7 +128,7 @@ def send_time_advice(autopilot: str | None, send_delay_ms: float, sent_age_ms: t
     best = rtt_ms_best if rtt_ms_best is not None else rtt_ms_p50
     px4_converges = rtt_ms_p50 < PX4_MAX_RTT_MS
     ev = 0.0 if px4_converges else age_p50 + rtt_ms_p50 / 2.0
-    viso = age_min + best / 2.0
+    viso = max(0.0, age_min + best / 2.0)
     out.update(px4_timesync_converges=px4_converges, ekf2_ev_delay_ms=round(ev, 1), viso_delay_ms=round(viso, 1))
     notes = []
     if autopilot in (None, "PX4", "generic") and not px4_converges:
