@@ -69,10 +69,10 @@ class MavlinkLink:
                  send_delay_ms: float = 0.0):
         device, kwargs = parse_url(url)
         self.url = url
-        for name, v in (("system_id", system_id), ("target_system", target_system),
-                        ("target_component", target_component)):
-            if v is not None and not 1 <= int(v) <= 255:
-                raise MavlinkError(f"MAVLink {name}: expected 1-255, got {v}")
+        for name, ident in (("system_id", system_id), ("target_system", target_system),
+                            ("target_component", target_component)):
+            if ident is not None and not 1 <= int(ident) <= 255:
+                raise MavlinkError(f"MAVLink {name}: expected 1-255, got {ident}")
         if not 1 <= int(component_id) <= 255:
             raise MavlinkError(f"MAVLink component_id: expected 1-255, got {component_id}")
         rates = check_rates(request_rates)

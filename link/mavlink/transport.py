@@ -15,6 +15,7 @@ import socket
 import struct
 import time
 from collections.abc import Callable
+from typing import Any
 
 from link.mavlink.vehicle import Vehicle
 from link.mavlink.wire import Counters, Events, MavlinkError, call, mavlink2, mavutil
@@ -77,9 +78,10 @@ class Transport:
         self.on_raw = on_raw  # every datagram / serial read as received, before parsing (recordings)
         self.counters = Counters(*self.COUNTERS)
         self.udp = device.startswith("udp")
-        self.conn = None
+        self.conn: Any = None                  # pymavlink's connection (untyped)
         self._udpout_addr: tuple[str, int] | None = None
-        self._wake_r = self._wake_w = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
         self._sig_reason: str | None = None
         self.protocol_warning: str | None = None
         self.last_error: str | None = None

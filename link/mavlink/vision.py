@@ -188,16 +188,17 @@ class VisionOutput:
         vnow = self.clock.now_us()
         if vnow is not None:
             self._queued_age_us.append(vnow - int(item[0].time_us))
+        est, odometry, speed, max_age_ms, epoch = item
         if not self.send_delay_us:
-            self.send_checked(*item)
-        elif not self.held.push(int(item[0].time_us), item, vnow):
-            late = None if vnow is None else vnow - (int(item[0].time_us) + self.send_delay_us)
-            self.send_checked(*item, late_us=late)
+            self.send_checked(est, odometry, speed, max_age_ms, epoch)
+        elif not self.held.push(int(est.time_us), item, vnow):
+            late = None if vnow is None else vnow - (int(est.time_us) + self.send_delay_us)
+            self.send_checked(est, odometry, speed, max_age_ms, epoch, late_us=late)
 
     def release_held(self) -> float:
         """Send the held estimates that are due; returns seconds until the next one (inf: none)."""
-        for item, late in self.held.pop_due(self.clock.now_us()):
-            self.send_checked(*item, late_us=late)   # no clock: judged (and dropped) here
+        for (est, odometry, speed, max_age_ms, epoch), late in self.held.pop_due(self.clock.now_us()):
+            self.send_checked(est, odometry, speed, max_age_ms, epoch, late_us=late)   # no clock: judged here
         vnow = self.clock.now_us()
         return float("inf") if vnow is None else self.held.wait_us(vnow) / 1e6
 
