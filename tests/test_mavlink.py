@@ -337,7 +337,8 @@ def test_origin_wiped_by_the_ekf_start_is_noticed_and_sent_again():
     """TagNav up before the autopilot boots, the usual order in the field: ArduPilot takes and echoes
     the origin while EKF3 is starting, and the start discards it. The link sees it go ("EKF3 IMU0
     initialised" after it was sent), sends it again, and ends confirmed by a vehicle that has it;
-    an origin the vehicle then loses without a word is found gone by asking for it, and sent again."""
+    an origin the vehicle then loses without a word is found gone by asking for it, and sent again;
+    after a reboot (the vehicle clock reset) it is sent again, and again after the new EKF start."""
     from link.fakevehicle.autopilot import FakeAutopilot
     port = free_udp_port()
     events: list[str] = []
@@ -367,6 +368,15 @@ def test_origin_wiped_by_the_ekf_start_is_noticed_and_sent_again():
         assert "not reported it" in link.counters()["origin_lost_reason"]
         assert wait_for(lambda: fake.origin == ORIGIN_E7 and link.origin_state == "confirmed", 10.0), \
             (link.counters(), fake.origin_status())
+
+        # a reboot: the clock starts again, the origin is gone, and the new EKF start wipes the next one
+        n_log = len(fake.origin_status()["log"])
+        fake.reboot(-fake.clock() / 1e6)
+        assert wait_for(lambda: link.clock_epoch == 1 and settled(), 20.0), (link.counters(), fake.origin_status())
+        log = [what for _, what in fake.origin_status()["log"][n_log:]]
+        assert log[0] == "rebooted" and "wiped" in log and log[-1] == "set", log
+        c = link.counters()
+        assert c["origin_losses"] >= 3 and fake.origin == ORIGIN_E7, c
     finally:
         link.stop()
         if fake is not None:
