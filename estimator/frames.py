@@ -48,3 +48,10 @@ def mount_parameters(T_cv) -> tuple[np.ndarray, np.ndarray]:
     T_vc = lie.se3_inverse(T_cv)
     R_vcb = T_vc[:3, :3] @ R_BODY_OPTICAL.T
     return T_vc[:3, 3].copy(), np.degrees(lie.rotation_to_euler_zyx(R_vcb))
+
+
+def ned_from_config(map_cfg: dict) -> np.ndarray:
+    """T_ned_map (4, 4) from the [map] section: rotation preset, heading, offset."""
+    base = R_NED_MAP_ENU if map_cfg["ned_rotation"] == "enu" else np.eye(3)
+    Rz = lie.euler_zyx_to_rotation(0.0, 0.0, np.radians(map_cfg["yaw_deg"]))  # map heading, about its vertical
+    return map_to_ned(base @ Rz, map_cfg["ned_offset"])

@@ -107,7 +107,7 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
 
     def log_events(events) -> None:
         vnow = svc.link.vehicle_time_us() if svc.link is not None else None
-        state_log.extend((vnow, ev) for ev in events)
+        state_log.extend((vnow, str(ev)) for ev in events)
         on_events(events)
 
     svc._on_events = log_events

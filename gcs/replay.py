@@ -24,7 +24,8 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     from estimator.frames import camera_mount
     from estimator.tagmap import parse_tagmap
     from gcs.config import validate
-    from gcs.pipeline import EstimatorCore, ned_from_config
+    from estimator.core import EstimatorCore
+    from estimator.frames import ned_from_config
     from gcs.record import recorded_camera
 
     cfg = validate(meta["config"], source=f"{source}: meta.config", check_files=False)

@@ -20,9 +20,10 @@ from estimator.camera import load_camera
 from estimator.detect import Detector
 from estimator.frames import camera_mount
 from estimator.tagmap import load_tagmap
-from gcs.pipeline import COASTING, INITIALIZING, LOST, TRACKING, WAITING, EstimatorCore, ned_from_config
+from estimator.core import COASTING, INITIALIZING, LOST, TRACKING, WAITING, EstimatorCore
+from estimator.frames import ned_from_config
+from estimator.types import ImuSample
 from link.mavlink import MAVLINK2_OVERHEAD, SIGNATURE_LEN, payload_bytes
-from link.types import ImuSample
 
 log = logging.getLogger("tagnav.service")
 
@@ -35,7 +36,6 @@ WAIT_LOG_S = 5.0         # while not sending vision, say what is missing this of
 COAST_RATE_HZ = 25.0      # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
 IDLE_WAIT_S = 0.01        # the estimator thread's wait for a frame when a forecast is due or cannot go out
 IDLE_WAIT_MAX_S = 0.05    # ... and at most, so status and stop are seen
-FORECAST_SILENCE_S = 0.2  # no forecast sent after this long without telemetry (50 Hz: 10 messages)
 
 
 @dataclass(frozen=True)
@@ -101,8 +101,8 @@ class Service:
                                   roi_tracking=cfg.detector.roi_tracking, full_frame_every=cfg.detector.full_frame_every,
                                   direct_tracking=cfg.detector.direct_tracking,
                                   mount_sigma=(cfg.camera.mount_sigma_m, cfg.camera.mount_sigma_deg),
-                                  extra_cameras=self.cameras[1:], camera_name=self.cameras[0][0])
-        self.core.state = WAITING
+                                  extra_cameras=self.cameras[1:], camera_name=self.cameras[0][0],
+                                  wait_for_link=True)
         if recorder is None and cfg.service.record:
             from gcs.record import open_recorder, recorder_video
 
@@ -139,9 +139,9 @@ class Service:
         self.bus = None
         self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
         self.sent = 0
-        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0, vehicle_silent=0, same_time=0)
-        self._last_frame_sent_us: int | None = None   # time of validity of the last frame estimate sent
-        self._last_twist_at = float("-inf")   # monotonic time the newest twist reached the estimator
+        # what the service itself withheld; the link counts what it withholds as it sends
+        # (a silent vehicle, an old clock: link.mavlink tx_*), the core what it never made
+        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0)
         self.max_vision_hz, self.send_odometry = 0.0, bool(cfg.mavlink.send_odometry)
         self._last_vision_at = float("-inf")
         self.latencies_ms: list[float] = []      # capture -> sent, on the vehicle clock
@@ -309,7 +309,6 @@ class Service:
                 self.core.add_imu(tw)
                 continue
             self.core.add_twist(tw)
-            self._last_twist_at = time.monotonic()
             if self.recorder is not None:
                 self.recorder.twist(tw)
             if self.bus is not None and self.cfg.bus.publish_telemetry and time.monotonic() - self._last_telemetry > 0.1:
@@ -342,8 +341,7 @@ class Service:
             if not self.link.connected or self.link.vehicle_time_us() is None:
                 self._periodic(now)
                 return  # no estimate without the autopilot's clock to stamp it
-            self._on_events([f"{WAITING} -> {INITIALIZING}: autopilot heartbeat and time sync"])
-            self.core.state = INITIALIZING
+            self._on_events(self.core.link_ready("autopilot heartbeat and time sync"))
         if frame is not None and frame.arrival_time < self._clock_reset_at:
             self.frames_before_clock_reset += 1   # its capture time is on the old clock
             frame = None
@@ -368,8 +366,7 @@ class Service:
             if not self.link.connected or self.link.vehicle_time_us() is None:
                 self._periodic(now)
                 return
-            self._on_events([f"{WAITING} -> {INITIALIZING}: autopilot heartbeat and time sync"])
-            self.core.state = INITIALIZING
+            self._on_events(self.core.link_ready("autopilot heartbeat and time sync"))
         fresh = [(f, k) for f, k in frames if f.arrival_time >= self._clock_reset_at]
         self.frames_before_clock_reset += len(frames) - len(fresh)   # their capture times are on the old clock
         if not fresh:
@@ -377,20 +374,21 @@ class Service:
         order = sorted(fresh, key=lambda fk: (fk[0].capture_time_us, fk[1]))
         for i, (f, k) in enumerate(order):
             # cameras that capture together: one estimate, after the last of their frames
-            last = i + 1 == len(order) or order[i + 1][0].capture_time_us != f.capture_time_us
-            self._frame(f, k, now, send=last)
+            follows = i + 1 < len(order) and order[i + 1][0].capture_time_us == f.capture_time_us
+            self._frame(f, k, now, same_time_follows=follows)
         self._periodic(now)
 
-    def _frame(self, frame, k: int, now: float, send: bool = True) -> None:
-        """One frame of camera ``k``: the core, the estimate out (unless ``send`` is False: a
-        frame of another camera with the same capture time follows), the audit."""
+    def _frame(self, frame, k: int, now: float, same_time_follows: bool = False) -> None:
+        """One frame of camera ``k``: the core, the estimate out (none when ``same_time_follows``:
+        a frame of another camera with the same capture time follows), the audit."""
         if self._last_frame_at is not None and 0.0 < now - self._last_frame_at < 0.5:
             self._frame_interval_s += 0.05 * (now - self._last_frame_at - self._frame_interval_s)
         self._last_frame_at = now
         t_taken = time.perf_counter()
         if self.recorder is not None:
             self.recorder.frame(frame)
-        res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq, camera=k)
+        res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq, camera=k,
+                                      same_time_follows=same_time_follows)
         self._on_events(res.events)
         if self.core.frame_size_error and self.core.frame_size_error not in self.errors:
             self._error(f"video: {self.core.frame_size_error}")
@@ -398,9 +396,6 @@ class Service:
             if res.estimate is not None:
                 self.recorder.estimate(res.seq, res.estimate)
             self.recorder.detections(res)
-        if not send and res.estimate is not None:
-            self.not_sent["same_time"] += 1
-            res.estimate = None
         self._send(res, t_taken, arrival=frame.arrival_time)
         if self._audit_q is not None:
             self._feed_audit(res)
@@ -453,7 +448,9 @@ class Service:
         then at ``COAST_RATE_HZ``. A forecast is valid at the vehicle's "now" less the
         pipeline's usual latency (so ArduPilot's constant VISO_DELAY_MS fits it as it fits
         the frame estimates) and is judged on that clock: with telemetry stopped too, the
-        state still goes to lost after ``filter.max_coast_s``."""
+        state still goes to lost after ``filter.max_coast_s``. A vehicle that fell silent (it
+        may be rebooting: a forecast on the clock it had would reach it as it comes back) gets
+        none: the link withholds every estimate to it (link.mavlink ``tx_vehicle_silent``)."""
         if now < self._coast_due_at():
             return
         vnow = self.link.vehicle_time_us() if self.link is not None else None
@@ -467,20 +464,9 @@ class Service:
             if self.recorder is not None:
                 self.recorder.coast(t)
             self._on_events(res.events)
-            if res.estimate is not None and now - self._last_twist_at > FORECAST_SILENCE_S:
-                # Neither video nor telemetry: the vehicle may be rebooting, and a forecast
-                # stamped on a clock it no longer has would reach it as it comes back. The
-                # state machine still runs (lost after max_coast_s); nothing is sent.
-                self.not_sent["vehicle_silent"] += 1
-                res.estimate = None
             self._send(res, time.perf_counter())
 
     def _send(self, res, t_taken: float, arrival: float | None = None) -> None:
-        if res.estimate is not None and res.seq >= 0 and res.estimate.time_us == self._last_frame_sent_us:
-            # another camera's frame of the same capture time, after that estimate went out: the
-            # autopilot gets one estimate per time of validity (this frame's tags are in the next)
-            self.not_sent["same_time"] += 1
-            res.estimate = None
         if res.estimate is not None:
             vnow = self.link.vehicle_time_us()
             if vnow is None:
@@ -495,8 +481,6 @@ class Service:
                     # The filter's state is the pose alone: no velocity of its own to send as
                     # VISION_SPEED_ESTIMATE (echoing the autopilot's would be circular).
                     self._last_vision_at = time.monotonic()
-                    if res.seq >= 0:
-                        self._last_frame_sent_us = res.estimate.time_us
                     self.link.send_vision(res.estimate, odometry=self.send_odometry,
                                           max_age_ms=self.cfg.filter.max_age_ms)  # checked again on the wire
                     self.sent += 1
@@ -582,12 +566,12 @@ class Service:
             self.recorder.status(self.status())
 
     def _on_events(self, events) -> None:
+        """Log each StateChange and tell the autopilot's GCS (the link splits a long text in chunks)."""
         for ev in events:
             log.info("state %s", ev)
-            new = ev.split(" -> ", 1)[1].split(":", 1)[0]
-            sev = {LOST: SEV_CRITICAL, COASTING: SEV_WARNING, TRACKING: SEV_INFO}.get(new, SEV_NOTICE)
+            sev = {LOST: SEV_CRITICAL, COASTING: SEV_WARNING, TRACKING: SEV_INFO}.get(ev.new, SEV_NOTICE)
             try:
-                self.link.send_statustext(f"TagNav {ev}"[:50], sev)
+                self.link.send_statustext(f"TagNav {ev}", sev)
             except Exception as exc:  # pragma: no cover
                 self._error(f"statustext: {exc}")
 

@@ -7,7 +7,8 @@ import pytest
 
 from estimator.filter import FilterConfig, TagEKF
 from gcs.config import SCHEMA, Config, ConfigError, load_config, validate
-from gcs.pipeline import COASTING, TRACKING, EstimatorCore, ned_from_config
+from estimator.core import COASTING, TRACKING, EstimatorCore
+from estimator.frames import ned_from_config
 from link.fakevehicle.scenario import load_scenario, simulate_measurements
 from link.types import Twist
 
@@ -142,7 +143,8 @@ def _fly_core(sc, use, t, T_vi, dets, tw, delay_s: float = 0.0):
             i += 1
         for j, k in enumerate(use):
             res = core.process_frame(None, t_us + int(round(delay_s * 1e6)) * (k > 0), seq=n,
-                                     detections=dets[k][n], camera=j)
+                                     detections=dets[k][n], camera=j,
+                                     same_time_follows=delay_s == 0 and j < len(use) - 1)   # as the service
             events += res.events
             # scored after the frame time's last frame (synchronised), or at the first camera's
             # frames, whose capture time is t
@@ -178,7 +180,7 @@ def test_one_filter_fuses_both_cameras_better_than_either_alone():
     # both cameras' tags went into the one filter; it never left tracking while one of them saw tags
     fwd, down = both.channels
     assert fwd.counters["tags_used"] > 100 and down.counters["tags_used"] > 100
-    assert both.counters["inits"] == 1 and not any(f"-> {COASTING}" in e for e in events)
+    assert both.counters["inits"] == 1 and not any(e.new == COASTING for e in events)
     assert fwd.counters["frames_late"] == down.counters["frames_late"] == 0
 
 
@@ -204,8 +206,10 @@ def test_a_frame_older_than_the_last_fused_is_late_for_its_camera():
     res = core.process_frame(None, t_us - 10_000, seq=10_000, detections=dets[1][n], camera=1)
     assert res.estimate is None and core.channels[1].counters["frames_late"] == before["frames_late"] + 1
     assert core.channels[0].counters["frames_late"] == 0 and core.counters["frames_late"] == 1
-    # the same capture time as the last frame fused, from the other camera, is used
-    res = core.process_frame(None, t_us + 20_000, seq=10_001, detections=dets[0][n], camera=0)
+    # the same capture time as the last frame fused, from the other camera, is used (and gives
+    # the estimate of that time: the first frame's is held, as the service holds it)
+    res = core.process_frame(None, t_us + 20_000, seq=10_001, detections=dets[0][n], camera=0, same_time_follows=True)
+    assert res.estimate is None and res.pose is not None
     res = core.process_frame(None, t_us + 20_000, seq=10_001, detections=dets[1][n], camera=1)
     assert res.estimate is not None and core.channels[1].counters["frames_late"] == before["frames_late"] + 1
 

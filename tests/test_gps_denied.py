@@ -11,7 +11,8 @@ import numpy as np
 
 from estimator.frames import map_to_ned
 from gcs.config import SCHEMA
-from gcs.pipeline import TRACKING, EstimatorCore, ImuBuffer
+from estimator.buffers import ImuBuffer
+from estimator.core import TRACKING, EstimatorCore
 from link.fakevehicle.ins import ImuSimulator, InsOptions
 from link.fakevehicle.scenario import load_scenario, simulate_measurements
 from link.types import ImuSample, Twist

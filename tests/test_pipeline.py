@@ -9,7 +9,8 @@ import numpy as np
 
 from estimator.frames import map_to_ned
 from gcs.config import SCHEMA
-from gcs.pipeline import COASTING, INITIALIZING, LOST, TRACKING, EstimatorCore, TwistBuffer
+from estimator.buffers import TwistBuffer
+from estimator.core import COASTING, INITIALIZING, LOST, TRACKING, EstimatorCore
 from link.fakevehicle.scenario import load_scenario, simulate_measurements
 from link.types import Twist
 
@@ -61,7 +62,7 @@ def test_tracks_sls_and_reports_ned():
     # ambiguity), then tracks through the single-tag stretches.
     k0 = next(k for k, (_, res, _) in enumerate(out) if res.state == TRACKING)
     first = out[k0][1]
-    assert first.events[0].startswith(f"{INITIALIZING} -> {TRACKING}")
+    assert str(first.events[0]).startswith(f"{INITIALIZING} -> {TRACKING}")
     assert sum(d["used"] for d in first.detections) >= 2
     assert all(res.estimate is None for _, res, _ in out[:k0])
     R_nm = map_to_ned()[:3, :3]
@@ -343,7 +344,7 @@ def test_a_vehicle_clock_reset_drops_the_old_clock_and_reinitialises():
     out = _fly(core, sc, 8.0, rng, boot_us=600_000_000)
     assert out[-1][1].state == TRACKING and core.reset_counter == 0
     events = core.reset("vehicle clock reset")
-    assert events == ["tracking -> initializing: vehicle clock reset"] and core.twists.latest_time() is None
+    assert [str(e) for e in events] == ["tracking -> initializing: vehicle clock reset"] and core.twists.latest_time() is None
     out = _fly(core, sc, 14.0, rng, boot_us=-7_000_000, t_start=8.0)  # t = 8 s is 1 s after the reboot
     k0 = next(k for k, (_, res, _) in enumerate(out) if res.estimate is not None)
     assert out[k0][0] - 8.0 < 0.2 and core.reset_counter == 1 and core.counters["frames_late"] == 0

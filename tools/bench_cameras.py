@@ -4,7 +4,7 @@ The scenario's flight (default ``two-cameras``: a forward camera for the wall ta
 downward one for floor tags, flying past the wall's end) is rendered for every camera at
 each frame time by the fake vehicle's renderer (sensor noise as the fake vehicle's) and
 detected once by the service's detector; the same detections and the same noisy twists
-then go to three estimation cores (gcs.pipeline.EstimatorCore, the service's): both
+then go to three estimation cores (estimator.core.EstimatorCore, the service's): both
 cameras, the first alone, the second alone. Printed per run: position RMSE of the
 estimates the service would send (against the truth at their capture time), the worst
 error, the share of the flight's frame times tracking (a tag accepted in the latest frame
@@ -34,7 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from estimator.detect import Detector  # noqa: E402
 from gcs.config import SCHEMA  # noqa: E402
-from gcs.pipeline import TRACKING, EstimatorCore, ned_from_config  # noqa: E402
+from estimator.core import TRACKING, EstimatorCore  # noqa: E402
+from estimator.frames import ned_from_config  # noqa: E402
 from link.fakevehicle.render import Renderer  # noqa: E402
 from link.fakevehicle.scenario import load_scenario  # noqa: E402
 from link.types import Twist  # noqa: E402
@@ -90,7 +91,6 @@ def run_core(sc, use: list[int], times, dets, tws, cfg: dict) -> dict:
     core = EstimatorCore(first[1], sc.tagmap, first[2], ned_from_config(
         {k: o.default for k, o in SCHEMA["map"].items()}), cfg, detector=None,
         extra_cameras=[(n, c, T) for n, c, T, _ in rest], camera_name=first[0])
-    core.state = "initializing"
     err, tracking, sent, events = {}, 0, 0, 0
     i_tw = 0
     for n, t in enumerate(times):

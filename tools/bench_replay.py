@@ -43,7 +43,7 @@ def run_pass(rec: str, images: dict, direct: bool, gap_s: float = 0.0, corner_er
     import cv2
 
     import gcs.replay as replay
-    from gcs.pipeline import EstimatorCore
+    from estimator.core import EstimatorCore
 
     decode = cv2.imdecode
     cv2.imdecode = lambda *a, **k: np.zeros((1, 1), np.uint8)   # the frames are decoded already

@@ -1,6 +1,6 @@
-"""The per-frame estimation core of the service: twist buffer, state machine, TIE-EKF.
+"""The per-frame estimation core: twist buffer, state machine, TIE-EKF. One per vehicle.
 
-It is deterministic and free of threads and sockets: the live service (gcs/service.py)
+It is deterministic and free of threads, sockets and files: the live service (gcs/service.py)
 feeds it twists and frames in arrival order, ``tagnav replay`` feeds it the same events
 from a recording, and both get the same estimates.
 
@@ -11,137 +11,54 @@ order; one older than the last fused frame cannot be used (the filter keeps no p
 and is counted late for its camera.
 
 States (docs/service.md): waiting_for_link -> initializing -> tracking <-> coasting -> lost
--> initializing (re-initialised with reset_counter + 1).
+-> initializing (re-initialised with reset_counter + 1). Every change is a
+:class:`StateChange` in the result that made it; only the core changes its state (a caller
+asks, :meth:`EstimatorCore.wait_for_link`, :meth:`EstimatorCore.link_ready`, :meth:`EstimatorCore.reset`).
 """
 from __future__ import annotations
 
-import bisect
 import copy
 import time
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
-from estimator import lie
+from estimator.buffers import ImuBuffer, TwistBuffer
+from estimator.camera import Camera
 from estimator.filter import FilterConfig, TagEKF
-from estimator.imu import ImuNoise, ImuSamples
+from estimator.imu import ImuNoise
 from estimator.init import init_from_pnp
 from estimator.outputs import pose_outputs
 from estimator.tagmap import tag_corners
-from link.types import ImuSample, Twist, VisionEstimate
-
-WAITING = "waiting_for_link"
-INITIALIZING = "initializing"
-TRACKING = "tracking"
-COASTING = "coasting"
-LOST = "lost"
-STATES = (WAITING, INITIALIZING, TRACKING, COASTING, LOST)
+from estimator.types import ImuSample, Twist, VisionEstimate
 
 
-class TwistBuffer:
-    """Time-ordered body twists on the vehicle clock, integrated as a zero-order hold.
+class State(StrEnum):
+    """The core's state; its value is the name the status, logs and STATUSTEXT show."""
 
-    The estimator prunes what it has integrated (:meth:`prune`); while it is not tracking
-    (waiting for tags, lost) nothing is integrated, so :meth:`add` itself keeps no more than
-    ``2 horizon_s`` behind the newest sample (plus the one held at that cut): telemetry
-    streaming for hours with no tag in view takes bounded memory."""
-
-    def __init__(self, horizon_s: float = 5.0):
-        self._t: list[int] = []
-        self._tw: list[Twist] = []
-        self.horizon_us = int(horizon_s * 1e6)
-        self.out_of_order = 0
-
-    def add(self, tw: Twist) -> None:
-        if self._t and tw.time_us < self._t[-1]:
-            self.out_of_order += 1
-        i = bisect.bisect_right(self._t, tw.time_us)
-        self._t.insert(i, tw.time_us)
-        self._tw.insert(i, tw)
-        i = bisect.bisect_right(self._t, self._t[-1] - 2 * self.horizon_us) - 1
-        if i > 0:
-            del self._t[:i]
-            del self._tw[:i]
-
-    def latest_time(self) -> int | None:
-        return self._t[-1] if self._t else None
-
-    def prune(self, before_us: int) -> None:
-        """Drop samples no longer needed to integrate from ``before_us`` on (keep one before)."""
-        i = bisect.bisect_right(self._t, before_us - self.horizon_us)
-        i = min(i, max(0, bisect.bisect_right(self._t, before_us) - 1))
-        if i > 0:
-            del self._t[:i]
-            del self._tw[:i]
-
-    def segments(self, t0_us: int, t1_us: int, timeout_us: int):
-        """Piecewise-constant twists over [t0, t1]: list of (dt_s, v, w, stale).
-
-        Each piece uses the latest sample at or before its start; a sample older than
-        ``timeout_us`` at that point is not held (stale: no motion assumed, the caller
-        inflates the noise).
-        """
-        if t1_us <= t0_us:
-            return []
-        cuts = [t0_us] + [t for t in self._t if t0_us < t < t1_us] + [t1_us]
-        out = []
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            i = bisect.bisect_right(self._t, a) - 1
-            if i >= 0 and a - self._t[i] <= timeout_us:
-                tw = self._tw[i]
-                out.append(((b - a) * 1e-6, tw.v_body, tw.w_body, False))
-            else:
-                out.append(((b - a) * 1e-6, np.zeros(3), np.zeros(3), True))
-        return out
+    WAITING = "waiting_for_link"
+    INITIALIZING = "initializing"
+    TRACKING = "tracking"
+    COASTING = "coasting"
+    LOST = "lost"
 
 
-class ImuBuffer:
-    """Time-ordered IMU samples on the vehicle clock for the ``imu`` propagation, bounded like
-    :class:`TwistBuffer`: :meth:`add` keeps at most ``2 horizon_s`` behind the newest sample,
-    :meth:`prune` drops what the filter no longer needs (it keeps ``keep_s`` before the filter's
-    time: the time-offset estimate may move the state's IMU time back a little)."""
+WAITING, INITIALIZING, TRACKING, COASTING, LOST = State
+STATES = tuple(State)
 
-    def __init__(self, horizon_s: float = 2.0, keep_s: float = 0.2):
-        self._t: list[int] = []
-        self._s: list[ImuSample] = []
-        self.horizon_us = int(horizon_s * 1e6)
-        self.keep_us = int(keep_s * 1e6)
-        self.out_of_order = 0
 
-    def __len__(self) -> int:
-        return len(self._t)
+@dataclass(frozen=True)
+class StateChange:
+    """One change of the core's state and why; ``str()`` is the line logs and STATUSTEXT carry
+    (``"tracking -> coasting: no known tag accepted in view"``)."""
 
-    def add(self, s: ImuSample) -> None:
-        if self._t and s.time_us <= self._t[-1]:
-            self.out_of_order += 1
-            if s.time_us in self._t[-8:]:
-                return            # a repeated sample: ImuSamples needs strictly increasing times
-        i = bisect.bisect_right(self._t, s.time_us)
-        self._t.insert(i, s.time_us)
-        self._s.insert(i, s)
-        i = bisect.bisect_right(self._t, self._t[-1] - 2 * self.horizon_us) - 1
-        if i > 0:
-            del self._t[:i]
-            del self._s[:i]
+    old: State
+    new: State
+    why: str = ""
 
-    def latest_time(self) -> int | None:
-        return self._t[-1] if self._t else None
-
-    def prune(self, before_us: int) -> None:
-        i = bisect.bisect_right(self._t, before_us - self.keep_us) - 1
-        if i > 0:
-            del self._t[:i]
-            del self._s[:i]
-
-    def window(self, t0_us: int, t1_us: int) -> ImuSamples | None:
-        """The samples over [t0, t1] plus one either side (held beyond the run), in seconds; None if empty."""
-        if not self._t:
-            return None
-        i = max(0, bisect.bisect_left(self._t, t0_us) - 1)
-        j = min(len(self._t), bisect.bisect_right(self._t, t1_us) + 1)
-        sel = self._s[i:j] or self._s[-1:]
-        return ImuSamples(np.array([x.time_us for x in sel], dtype=float) * 1e-6,
-                          np.stack([x.accel for x in sel]), np.stack([x.gyro for x in sel]))
+    def __str__(self) -> str:
+        return f"{self.old} -> {self.new}" + (f": {self.why}" if self.why else "")
 
 
 @dataclass
@@ -150,13 +67,13 @@ class FrameResult:
 
     seq: int
     capture_time_us: int
-    state: str
+    state: State
     estimate: VisionEstimate | None      # None: nothing trustworthy to send
     pose: dict | None                     # pose_outputs() of the filter after this frame
     detections: list                      # [{id, corners, used, gated, nis}]
     n_unknown: int = 0
     stale_telemetry: bool = False
-    events: list[str] = field(default_factory=list)   # state changes, for STATUSTEXT and logs
+    events: list[StateChange] = field(default_factory=list)   # for STATUSTEXT and logs
     timing_ms: dict = field(default_factory=dict)
     known: list = field(default_factory=list)         # the known tags' detections (ideal pixels)
 
@@ -176,7 +93,7 @@ class CameraChannel:
     frames found (ROI tracking) and its counters."""
 
     name: str
-    camera: object
+    camera: Camera
     T_cv: np.ndarray
     prev_ids: set = field(default_factory=set)   # known tags found in its previous frame
     frames_since_full: int = 0
@@ -194,11 +111,14 @@ class EstimatorCore:
 
     ``camera``, ``T_cv``: the (first) camera and its mount; ``extra_cameras``: (name, camera,
     T_cv) of the vehicle's other cameras, whose frames :meth:`process_frame` takes with
-    ``camera=k`` (1, 2, ...; 0 is the first, named ``camera_name``)."""
+    ``camera=k`` (1, 2, ...; 0 is the first, named ``camera_name``). ``wait_for_link``: start in
+    ``waiting_for_link`` (the live service, until the autopilot's clock is known:
+    :meth:`link_ready`), else in ``initializing`` (a replay)."""
 
     def __init__(self, camera, tagmap, T_cv, T_ned_map, filter_cfg: dict, detector=None,
                  roi_tracking: bool = True, full_frame_every: int = 15, mount_sigma=(0.0, 0.0),
-                 extra_cameras=(), camera_name: str = "camera", direct_tracking: bool = True):
+                 extra_cameras=(), camera_name: str = "camera", direct_tracking: bool = True,
+                 wait_for_link: bool = False):
         self.camera = camera
         self.tagmap = tagmap
         self.T_cv = np.asarray(T_cv, dtype=float)
@@ -223,7 +143,7 @@ class EstimatorCore:
                                  imu=ImuNoise() if self.cfg.get("propagation") == "imu" else None)
         self.use_imu = self.fcfg.propagation == "imu"
         self.imu = ImuBuffer()
-        self._coast_cache = None   # imu: (filter key, time, forecast filter) of the last forecast
+        self._coast_cache: tuple | None = None   # imu: (filter key, time, forecast filter) of the last forecast
         self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
         self.detector = detector
         self.roi_tracking = bool(roi_tracking)
@@ -238,18 +158,19 @@ class EstimatorCore:
         self.Sigma_w = np.diag([sv * sv] * 3 + [sw * sw] * 3)
         ss = self.cfg["stale_sigma_v"]
         self.Sigma_w_stale = np.diag([ss * ss] * 3 + [max(sw, np.radians(30.0)) ** 2] * 3)
-        self.state = INITIALIZING
+        self.state: State = WAITING if wait_for_link else INITIALIZING
         self.reset_counter = 0
         self._initialised_once = False
         self.t_filter_us: int | None = None
         self._init_first_seen_us: int | None = None   # first frame with a known tag while not tracking
         self.last_tag_time_us: int | None = None
         self.last_seq: int | None = None
+        self._last_estimate_us: int | None = None   # time of validity of the last frame estimate out
         self.counters = dict(frames=0, frames_late=0, frames_repeated=0, estimates=0, detections=0,
                              tags_used=0, tags_gated=0, tags_unknown=0, inits=0, resets=0, lost=0,
                              stale_predictions=0, diverged=0, coast_predictions=0,
                              detect_full=0, detect_boxes=0, detect_tracked=0, detect_full_after=0, clock_resets=0,
-                             frames_wrong_size=0, init_refused=0, init_unconfirmed=0)
+                             frames_wrong_size=0, init_refused=0, init_unconfirmed=0, same_time=0)
         self.tag_stats: dict[int, dict] = {}
 
     # ---------------------------------------------------------------- inputs
@@ -412,16 +333,29 @@ class EstimatorCore:
         ch.prev_ids |= new
         return len(new)
 
-    def _set_state(self, new: str, events: list[str], why: str = "") -> None:
+    def _set_state(self, new: State, events: list[StateChange], why: str = "") -> None:
         if new != self.state:
-            events.append(f"{self.state} -> {new}" + (f": {why}" if why else ""))
+            events.append(StateChange(self.state, new, why))
             self.state = new
 
-    def process_frame(self, image, capture_time_us: int, seq: int, detections=None, camera: int = 0) -> FrameResult:
+    def link_ready(self, why: str) -> list[StateChange]:
+        """The autopilot's clock is known (``waiting_for_link`` -> ``initializing``); the events."""
+        events: list[StateChange] = []
+        if self.state == WAITING:
+            self._set_state(INITIALIZING, events, why)
+        return events
+
+    def process_frame(self, image, capture_time_us: int, seq: int, detections=None, camera: int = 0,
+                      same_time_follows: bool = False) -> FrameResult:
         """Predict to the capture time, detect (unless ``detections`` are given), update.
-        ``camera``: which of the vehicle's cameras took the frame (index into ``channels``)."""
+        ``camera``: which of the vehicle's cameras took the frame (index into ``channels``).
+
+        One estimate per time of validity reaches the autopilot: a frame with the capture time
+        of the last frame estimate (another camera's) gives none, and ``same_time_follows``
+        (the caller holds another camera's frame of this capture time, fused next) holds this
+        one's back for the next, which has both frames' tags. Counted ``same_time``."""
         t_start = time.perf_counter()
-        events: list[str] = []
+        events: list[StateChange] = []
         timing = {}
         k = int(camera)
         ch = self.channels[k]
@@ -509,8 +443,8 @@ class EstimatorCore:
             t2 = time.perf_counter()
             n_used = 0
             if known:
-                view = dict(camera=ch.camera, T_cv=ch.T_cv) if k else {}
-                res = self.filter.update_detections(known, **view)
+                res = (self.filter.update_detections(known, camera=ch.camera, T_cv=ch.T_cv) if k
+                       else self.filter.update_detections(known))
                 used = np.asarray(res.used).reshape(-1)
                 gated = np.asarray(res.gated).reshape(-1)
                 nis = np.asarray(res.nis).reshape(-1)
@@ -547,11 +481,17 @@ class EstimatorCore:
                 self._set_state(COASTING, events, "no known tag accepted in view")
 
         pose, estimate = self._output(capture_time_us, events)
+        if estimate is not None and (same_time_follows or capture_time_us == self._last_estimate_us):
+            self.counters["same_time"] += 1
+            estimate = None
+        elif estimate is not None:
+            self._last_estimate_us = capture_time_us
+            self.counters["estimates"] += 1
         timing["total"] = (time.perf_counter() - t_start) * 1e3
         return FrameResult(seq, capture_time_us, self.state, estimate, pose, det_out, n_unknown, stale, events, timing,
                            known=known)
 
-    def _output(self, time_us: int, events: list[str]):
+    def _output(self, time_us: int, events: list[StateChange]):
         """Pose outputs and the estimate to send, or (pose, None) when it is not trustworthy."""
         pose = None
         estimate = None
@@ -577,7 +517,6 @@ class EstimatorCore:
                                               position_ned=np.asarray(pose["position_ned"], dtype=float),
                                               rpy=np.asarray(pose["rpy_ned"], dtype=float), covariance=cov,
                                               reset_counter=self.reset_counter, quality=quality)
-                    self.counters["estimates"] += 1
         return pose, estimate
 
     def coast(self, time_us: int) -> FrameResult | None:
@@ -592,7 +531,7 @@ class EstimatorCore:
         """
         if self.state not in (TRACKING, COASTING) or self.t_filter_us is None or time_us <= self.t_filter_us:
             return None
-        events: list[str] = []
+        events: list[StateChange] = []
         real, t_real, segs_real = self.filter, self.t_filter_us, self.last_segments
         # imu: a forecast continues the previous one while the filter has not moved (the same
         # forecast, cheaper: a gap's IMU samples are integrated once, not again at every forecast)
@@ -617,21 +556,23 @@ class EstimatorCore:
             self.counters["coast_predictions"] += 1
             self._set_state(COASTING, events, "no video")
             pose, estimate = self._output(time_us, events)
+            self.counters["estimates"] += estimate is not None
         finally:
             self.filter, self.t_filter_us, self.last_segments = real, t_real, segs_real
         return FrameResult(-1, time_us, self.state, estimate, pose, [], 0, stale, events)
 
-    def reset(self, why: str, to_state: str = INITIALIZING) -> list[str]:
+    def reset(self, why: str, to_state: State = INITIALIZING) -> list[StateChange]:
         """The vehicle's clock was reset (a reboot) or jumped: nothing of the old clock may
         reach the filter or the autopilot again. Drops the filter, the buffered twists and
         the last frame, and re-initialises from the next frames (reset_counter + 1 then).
         Returns the state-change events."""
-        events: list[str] = []
+        events: list[StateChange] = []
         self.twists = TwistBuffer(self.twists.horizon_us * 1e-6)
         self.imu = ImuBuffer()
         self._coast_cache = None
         self.t_filter_us = None
         self.last_seq = None
+        self._last_estimate_us = None
         self.last_tag_time_us = None
         self._init_first_seen_us = None
         for ch in self.channels:
@@ -643,7 +584,7 @@ class EstimatorCore:
         self._set_state(to_state, events, why)
         return events
 
-    def _lose(self, events: list[str], why: str) -> None:
+    def _lose(self, events: list[StateChange], why: str) -> None:
         self.counters["lost"] += 1
         self._set_state(LOST, events, why)
 
@@ -655,12 +596,3 @@ class EstimatorCore:
             if len(r) >= min_seen and sum(r) > share * len(r):
                 out.append(tid)
         return sorted(out)
-
-
-def ned_from_config(map_cfg: dict) -> np.ndarray:
-    """T_ned_map (4, 4) from the [map] section: rotation preset, heading, offset."""
-    from estimator.frames import R_NED_MAP_ENU, map_to_ned
-
-    base = R_NED_MAP_ENU if map_cfg["ned_rotation"] == "enu" else np.eye(3)
-    Rz = lie.euler_zyx_to_rotation(0.0, 0.0, np.radians(map_cfg["yaw_deg"]))  # map heading, about its vertical
-    return map_to_ned(base @ Rz, map_cfg["ned_offset"])

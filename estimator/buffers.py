@@ -1,0 +1,117 @@
+"""The core's time-ordered input buffers: body twists and IMU samples on the vehicle clock,
+bounded in memory (telemetry may stream for hours with no tag in view).
+"""
+from __future__ import annotations
+
+import bisect
+
+import numpy as np
+
+from estimator.imu import ImuSamples
+from estimator.types import ImuSample, Twist
+
+
+class TwistBuffer:
+    """Time-ordered body twists on the vehicle clock, integrated as a zero-order hold.
+
+    The estimator prunes what it has integrated (:meth:`prune`); while it is not tracking
+    (waiting for tags, lost) nothing is integrated, so :meth:`add` itself keeps no more than
+    ``2 horizon_s`` behind the newest sample (plus the one held at that cut): telemetry
+    streaming for hours with no tag in view takes bounded memory."""
+
+    def __init__(self, horizon_s: float = 5.0):
+        self._t: list[int] = []
+        self._tw: list[Twist] = []
+        self.horizon_us = int(horizon_s * 1e6)
+        self.out_of_order = 0
+
+    def add(self, tw: Twist) -> None:
+        if self._t and tw.time_us < self._t[-1]:
+            self.out_of_order += 1
+        i = bisect.bisect_right(self._t, tw.time_us)
+        self._t.insert(i, tw.time_us)
+        self._tw.insert(i, tw)
+        i = bisect.bisect_right(self._t, self._t[-1] - 2 * self.horizon_us) - 1
+        if i > 0:
+            del self._t[:i]
+            del self._tw[:i]
+
+    def latest_time(self) -> int | None:
+        return self._t[-1] if self._t else None
+
+    def prune(self, before_us: int) -> None:
+        """Drop samples no longer needed to integrate from ``before_us`` on (keep one before)."""
+        i = bisect.bisect_right(self._t, before_us - self.horizon_us)
+        i = min(i, max(0, bisect.bisect_right(self._t, before_us) - 1))
+        if i > 0:
+            del self._t[:i]
+            del self._tw[:i]
+
+    def segments(self, t0_us: int, t1_us: int, timeout_us: int):
+        """Piecewise-constant twists over [t0, t1]: list of (dt_s, v, w, stale).
+
+        Each piece uses the latest sample at or before its start; a sample older than
+        ``timeout_us`` at that point is not held (stale: no motion assumed, the caller
+        inflates the noise).
+        """
+        if t1_us <= t0_us:
+            return []
+        cuts = [t0_us] + [t for t in self._t if t0_us < t < t1_us] + [t1_us]
+        out = []
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            i = bisect.bisect_right(self._t, a) - 1
+            if i >= 0 and a - self._t[i] <= timeout_us:
+                tw = self._tw[i]
+                out.append(((b - a) * 1e-6, tw.v_body, tw.w_body, False))
+            else:
+                out.append(((b - a) * 1e-6, np.zeros(3), np.zeros(3), True))
+        return out
+
+
+class ImuBuffer:
+    """Time-ordered IMU samples on the vehicle clock for the ``imu`` propagation, bounded like
+    :class:`TwistBuffer`: :meth:`add` keeps at most ``2 horizon_s`` behind the newest sample,
+    :meth:`prune` drops what the filter no longer needs (it keeps ``keep_s`` before the filter's
+    time: the time-offset estimate may move the state's IMU time back a little)."""
+
+    def __init__(self, horizon_s: float = 2.0, keep_s: float = 0.2):
+        self._t: list[int] = []
+        self._s: list[ImuSample] = []
+        self.horizon_us = int(horizon_s * 1e6)
+        self.keep_us = int(keep_s * 1e6)
+        self.out_of_order = 0
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, s: ImuSample) -> None:
+        if self._t and s.time_us <= self._t[-1]:
+            self.out_of_order += 1
+            if s.time_us in self._t[-8:]:
+                return            # a repeated sample: ImuSamples needs strictly increasing times
+        i = bisect.bisect_right(self._t, s.time_us)
+        self._t.insert(i, s.time_us)
+        self._s.insert(i, s)
+        i = bisect.bisect_right(self._t, self._t[-1] - 2 * self.horizon_us) - 1
+        if i > 0:
+            del self._t[:i]
+            del self._s[:i]
+
+    def latest_time(self) -> int | None:
+        return self._t[-1] if self._t else None
+
+    def prune(self, before_us: int) -> None:
+        i = bisect.bisect_right(self._t, before_us - self.keep_us) - 1
+        if i > 0:
+            del self._t[:i]
+            del self._s[:i]
+
+    def window(self, t0_us: int, t1_us: int) -> ImuSamples | None:
+        """The samples over [t0, t1] plus one either side (held beyond the run), in seconds; None if empty."""
+        if not self._t:
+            return None
+        i = max(0, bisect.bisect_left(self._t, t0_us) - 1)
+        j = min(len(self._t), bisect.bisect_right(self._t, t1_us) + 1)
+        sel = self._s[i:j] or self._s[-1:]
+        return ImuSamples(np.array([x.time_us for x in sel], dtype=float) * 1e-6,
+                          np.stack([x.accel for x in sel]), np.stack([x.gyro for x in sel]))

@@ -1,0 +1,151 @@
+"""One gate for what leaves, the service side: the core makes one estimate per time of validity
+(two cameras capturing together give one), the link is the one gate that keeps estimates from a
+silent vehicle (the service has none of its own), and a state change's STATUSTEXT reaches the
+autopilot whole (the link splits it in chunks; the service does not cut it)."""
+from __future__ import annotations
+
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from estimator.core import COASTING, TRACKING, EstimatorCore
+from estimator.frames import mount_parameters, ned_from_config
+from estimator.tagmap import tagmap_to_toml
+from gcs.config import SCHEMA, load_config
+from gcs.service import Service
+from link.fakevehicle.scenario import load_scenario, simulate_measurements
+from link.mavlink import MavlinkLink
+from tests.helpers import wait_for
+from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle, free_udp_port
+from tests.test_cameras import _Det, _synthetic_flight
+
+
+def _defaults(section: str) -> dict:
+    return {k: o.default for k, o in SCHEMA[section].items()}
+
+
+def test_two_cameras_capturing_together_give_one_estimate_per_time_of_validity():
+    sc = load_scenario("two-cameras")
+    t, _, dets, tw = _synthetic_flight(sc, 3.0)
+    for hold in (True, False):   # the service holds the first frame of a time; a caller may not
+        core = EstimatorCore(sc.camera, sc.tagmap, sc.T_cv, ned_from_config(_defaults("map")), _defaults("filter"),
+                             extra_cameras=[(c.name, c.camera, c.T_cv) for c in sc.extra_cameras],
+                             camera_name=sc.camera_name)
+        per_time, from_second, i = Counter(), 0, 0
+        for n, tt in enumerate(t):
+            t_us = int(round(tt * 1e6))
+            while i < len(tw) and tw[i].time_us <= t_us:
+                core.add_twist(tw[i])
+                i += 1
+            for k in (0, 1):
+                res = core.process_frame(None, t_us, seq=n, detections=dets[k][n], camera=k,
+                                         same_time_follows=hold and k == 0)
+                if res.estimate is not None:
+                    per_time[res.estimate.time_us] += 1
+                    from_second += k
+        assert max(per_time.values()) == 1, per_time.most_common(3)
+        assert sum(per_time.values()) == core.counters["estimates"] > 0.8 * len(t), core.counters
+        assert core.counters["same_time"] > 0.8 * len(t)
+        if hold:   # the estimate of a time is the one after both cameras' tags
+            assert from_second == sum(per_time.values())
+
+
+def _service(sc, port: int) -> Service:
+    """The service as `tagnav run` builds it for scenario ``sc``'s camera and map (nothing started)."""
+    work = Path(tempfile.mkdtemp(prefix="tagnav-gate-"))
+    (work / "map.toml").write_text(tagmap_to_toml(sc.tagmap))
+    position, rpy_deg = mount_parameters(sc.T_cv)
+    cfg = load_config(None, overrides={"mavlink.url": f"udpin:127.0.0.1:{port}", "map.file": str(work / "map.toml"),
+                                       "camera.calibration": str(sc.camera_path),
+                                       "camera.position": [float(x) for x in position],
+                                       "camera.rpy_deg": [float(x) for x in rpy_deg], "audit.enabled": False})
+    return Service(cfg)
+
+
+def _vision(veh: RawVehicle, seconds: float, answer_timesync: bool = True) -> list:
+    return [m for m in veh.pump(seconds, answer_timesync=answer_timesync) if m.get_type() == "VISION_POSITION_ESTIMATE"]
+
+
+def test_forecasts_to_a_silent_vehicle_are_withheld_by_the_link_alone():
+    """The service tracks on a real link, then its vehicle falls silent: the core still forecasts
+    (the state machine runs), and not one forecast reaches the vehicle: the link's gate holds them,
+    counted there (tx_vehicle_silent); the service counts none of its own."""
+    sc = load_scenario("sls")
+    port = free_udp_port()
+    svc = _service(sc, port)
+    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist)
+    svc.link.start()
+    veh = RawVehicle(port, offset_us=100_000_000)
+    try:
+        def talk():
+            veh.heartbeat()
+            veh.twist(v_ned=(0.0, 0.0, 0.0))
+            veh.pump(0.02)
+            return svc.link.timesync_converged
+        assert wait_for(talk, 5.0), svc.link.counters()
+        for _ in range(10):
+            talk()
+        svc._drain_twists()
+        assert [str(e) for e in svc.core.link_ready("autopilot heartbeat and time sync")] == [
+            "waiting_for_link -> initializing: autopilot heartbeat and time sync"]
+        # two frames of the scenario's tags (the second confirms the first's pose), stamped now
+        rng = np.random.default_rng(1)
+        ids = sc.tagmap.ids
+        T_it = np.stack([sc.tagmap[i].T_it for i in ids])
+        sizes = np.array([sc.tagmap[i].size for i in ids])
+        for t_s in np.arange(0.0, 20.0, 0.25):   # a pose of the flight with two tags in view
+            uv, vis = simulate_measurements(sc.camera, sc.T_cv, sc.trajectory.pose(t_s), T_it, sizes, 0.3, rng)
+            if vis.sum() >= 2:
+                break
+        assert vis.sum() >= 2
+        frame = [_Det(ids[j], uv[j]) for j in np.flatnonzero(vis)]
+        for seq in (1, 2):
+            talk()
+            svc._drain_twists()
+            res = svc.core.process_frame(None, svc.link.vehicle_time_us() - 20_000, seq, detections=frame)
+            svc._send(res, time.perf_counter())
+        assert res.state == TRACKING and res.estimate is not None
+        assert wait_for(lambda: _vision(veh, 0.02), 5.0), svc.link.counters()
+        # silent: no frame, no telemetry, TIMESYNC unanswered
+        time.sleep(0.6)
+        veh.sock.settimeout(0.001)
+        while veh.pump(0.0, answer_timesync=False):
+            pass
+        made = svc.core.counters["estimates"]
+        for _ in range(5):
+            time.sleep(0.05)
+            svc._coast_if_video_gap(time.monotonic())
+        assert svc.core.state == COASTING and svc.core.counters["estimates"] - made >= 3, svc.core.counters
+        assert wait_for(lambda: svc.link.counters()["tx_vehicle_silent"] >= 3, 2.0), svc.link.counters()
+        assert not _vision(veh, 0.2, answer_timesync=False)
+        assert set(svc.status()["estimates_not_sent"]) == {"too_old", "no_clock", "lost", "link_budget"}
+    finally:
+        veh.close()
+        svc.link.stop()
+
+
+def test_a_long_state_change_reaches_the_autopilot_whole():
+    """A state change's STATUSTEXT longer than one message's 50 characters arrives whole at a
+    MAVLink autopilot on loopback, in chunks of one id."""
+    sc = load_scenario("sls")
+    port = free_udp_port()
+    svc = _service(sc, port)
+    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={})
+    svc.link.start()
+    peer = PymavlinkAutopilot(port).start()
+    try:
+        assert wait_for(lambda: svc.link.connected and svc.link.timesync_converged, 8.0), svc.link.counters()
+        events = svc.core.reset("vehicle clock reset (its boot time went back 12.5 s: a reboot)")
+        text = f"TagNav {events[0]}"
+        assert len(text) > 50
+        svc._on_events(events)
+        assert wait_for(lambda: len(peer.of_type("STATUSTEXT")) >= 2, 10.0), svc.link.counters()
+        chunks = peer.of_type("STATUSTEXT")
+        assert len({c.id for c in chunks}) == 1 and [c.chunk_seq for c in chunks] == list(range(len(chunks)))
+        assert "".join(c.text for c in chunks) == text
+    finally:
+        peer.stop()
+        svc.link.stop()
