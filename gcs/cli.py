@@ -39,16 +39,16 @@ errors print one line on stderr: {ERROR_PREFIX}<what was wrong, where>
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("gcs.demo", "fly the fake vehicle against the service on loopback and print a summary"),
     "run": ("gcs.daemon", "run the localization service (the daemon)"),
-    "check-config": ("gcs.config", "validate a service config file without starting anything"),
+    "check-config": ("gcs.check_config", "validate a service config file without starting anything"),
     "init": ("gcs.init", "write a site config, camera calibration and tag map to start from"),
     "fake-vehicle": ("link.fakevehicle.cli", "run the simulated drone (video + MAVLink autopilot)"),
     "montecarlo": ("gcs.study.montecarlo", "run the paper's Monte Carlo study (TIE-EKF vs EKF)"),
     "tags": ("gcs.study.tag_sheets", "write printable AprilTag sheets (PDF) for a tag map"),
     "echo": ("link.bus_cli", "print what is on the Zenoh bus"),
     "router": ("link.bus_cli_router", "open a Zenoh router for a fleet to meet at"),
-    "record": ("gcs.record", "record a flight's video and telemetry to a file"),
+    "record": ("gcs.record_cmd", "record a flight's video and telemetry to a file"),
     "replay": ("gcs.replay", "replay a recorded flight through the estimator offline"),
-    "convert": ("gcs.mcap_record", "convert a .tnrec recording to MCAP (Foxglove)"),
+    "convert": ("gcs.convert", "convert a .tnrec recording to MCAP (Foxglove)"),
     "audit": ("gcs.study.audit", "estimate each tag's installation error from a flight"),
 }
 

@@ -638,70 +638,7 @@ def _camera_entries_markdown(table) -> list[str]:
             "| down alone | 1.03 cm | 53 % | 63 % |", ""]
 
 
-# --------------------------------------------------------------------------- CLI
-def configure(parser) -> None:
-    parser.add_argument("file", nargs="?", default=None, help="config file (default: configs/default.toml)")
-    parser.add_argument("--config", default=None, metavar="FILE",
-                        help="config file, as `tagnav run --config` takes it (the same as the positional file)")
-
-
-def run(args) -> int:
-    file, flag = args.file, getattr(args, "config", None)
-    if file and flag and file != flag:
-        print(f"tagnav: error: check-config: two config files given ({file} and --config {flag}); give one",
-              file=sys.stderr)
-        return 2
-    try:
-        cfg = load_config(flag or file or str(DEFAULT_CONFIG))
-    except ConfigError as exc:
-        print(f"tagnav: error: {exc}", file=sys.stderr)
-        return 2
-    try:  # deeper checks: the calibration and the tag map load, the service builds
-        from estimator.camera import load_camera
-        from estimator.tagfamily import check_backend
-        from estimator.tagmap import load_tagmap
-
-        many = len(cfg.cameras) > 1
-        for i, entry in enumerate(cfg.cameras):
-            try:
-                c = load_camera(cfg.resolve(entry.calibration), name=entry.calibration_name or None)
-            except ValueError as exc:
-                raise ValueError(f"{cfg.path}: camera{f'[{i}]' if many else ''}.calibration: {exc}") from None
-            if i == 0:
-                cam = c          # the first camera's, for the summary line
-        try:
-            tags = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
-        except ValueError as exc:
-            raise ValueError(f"{cfg.path}: map.file: {exc}") from None
-        try:
-            check_backend(tags.family, cfg.detector.backend)
-        except ValueError as exc:
-            raise ValueError(f"{cfg.path}: detector.backend: {exc} (map {cfg.map.file})") from None
-        from gcs.service import Service
-
-        # What `run` builds before it opens any socket (filter, detector, audit), by the same
-        # code; recorder=False: check-config writes no recording file.
-        Service(cfg, recorder=False)
-    except (ValueError, OSError, ImportError) as exc:
-        print(f"tagnav: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"{cfg.path}: ok")
-    for w in tags.warnings:
-        print(f"warning: {cfg.map.file}: {w}", file=sys.stderr)
-    size = f"{cam.width}x{cam.height}" if cam.size_known else "size from the stream"
-    print(f"  camera {size} fx={cam.K[0, 0]:.1f}, map {len(tags)} tags ({tags.family}), "
-          f"filter {cfg.filter.mode}, video {cfg.video.source}, mavlink {cfg.mavlink.url}")
-    if many:
-        print("  cameras: " + ", ".join(f"{e.name} ({e.video.source})" for e in cfg.cameras))
-    return 0
-
-
 if __name__ == "__main__":  # pragma: no cover
-    if "--markdown" in sys.argv:
-        print(markdown())
-    else:
-        import argparse
-
-        ap = argparse.ArgumentParser(prog="python -m gcs.config")
-        configure(ap)
-        sys.exit(run(ap.parse_args()))
+    if "--markdown" not in sys.argv:
+        sys.exit("usage: python -m gcs.config --markdown   (tagnav check-config validates a config file)")
+    print(markdown())

@@ -100,7 +100,8 @@ def run(args, record_to=None) -> int:
     try:
         recorder = None
         if record_to:  # tagnav record; otherwise the service honours service.record itself
-            from gcs.record import open_recorder, recorder_video
+            from gcs.assembly import open_recorder
+            from gcs.recording import recorder_video
 
             recorder = open_recorder(record_to, cfg, video=recorder_video(cfg.video.source))
         svc = Service(cfg, recorder=recorder)

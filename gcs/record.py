@@ -1,9 +1,10 @@
 """Flight recordings: the estimation core's inputs (and the live outputs) in one file.
 
 ``tagnav record --config FILE --out flight.tnrec [--duration S]`` runs the service and
-records; ``service.record = "flight.tnrec"`` in a config does the same for ``tagnav run``.
-``tagnav replay flight.tnrec`` runs the recorded inputs through the same core offline.
-A name ending in ``.mcap`` records MCAP instead (gcs/mcap_record.py, :func:`open_recorder`).
+records (gcs/record_cmd.py); ``service.record = "flight.tnrec"`` in a config does the same for
+``tagnav run``. ``tagnav replay flight.tnrec`` runs the recorded inputs through the same core
+offline. A name ending in ``.mcap`` records MCAP instead (gcs/mcap_record.py, beside this format
+on the shared base gcs/recording.py; ``gcs.assembly.open_recorder`` picks one by the name).
 
 Format (little endian): the magic ``b"TNREC1\\n"``, then records of
 ``type (1 byte) | header length (u32) | JSON header | payload length (u32) | payload``:
@@ -15,82 +16,23 @@ Format (little endian): the magic ``b"TNREC1\\n"``, then records of
 The order of records is the order in which the core saw them, so a replay is exact.
 
 A recording is input from outside like any other: ``read_records`` bounds every length
-before reading it, checks every header, and nothing in a file is used as a path (the meta
-record's file texts are parsed from memory, ``gcs.replay.core_from_meta``).
+before reading it, checks every header (``gcs.recording.check_record``), and nothing in a file
+is used as a path (the meta record's file texts are parsed from memory, ``gcs.replay.core_from_meta``).
 """
 from __future__ import annotations
 
 import json
-import logging
-import queue
 import struct
-import threading
 from pathlib import Path
 
 import numpy as np
 
-from estimator.camera import MAX_IMAGE_SIDE
+from gcs.recording import (MAX_FRAME_PAYLOAD, MAX_HEADER, MAX_META_HEADER, QueuedWriter, RecordError,
+                           check_record, recording_meta, reject_constant)
 
 MAGIC = b"TNREC1\n"
 
-
-class RecordError(ValueError):
-    pass
-
-
-def recording_meta(cfg) -> dict:
-    """What a recording keeps to replay a flight: the config and the texts of its calibration
-    and map (never their paths as paths: a replay reads the texts)."""
-    files = {}
-    for section, key in (("camera", "calibration"), ("map", "file")):
-        p = cfg.resolve(getattr(getattr(cfg, section), key))
-        files[f"{section}.{key}"] = dict(path=str(p), text=Path(p).read_text())
-    return dict(config=cfg.as_dict(), files=files)
-
-
-def recorded_camera(meta: dict, source: str):
-    """The camera of a recording's meta (its calibration text; the config's ``camera.name``
-    picks one of a multi-camera file); ``source`` names it in errors."""
-    from estimator.camera import parse_camera
-
-    return parse_camera(meta["files"]["camera.calibration"]["text"], source=source,
-                        name=(meta["config"].get("camera") or {}).get("name") or None)
-
-
-class QueuedWriter:
-    """Drains a queue in call order from its own thread, so encoding and disk writes stay off
-    the estimator's per-frame path. A subclass opens ``self._f``, defines ``_writer`` (return
-    on ``None``) and may define ``_finish``; ``close`` ends the thread within a timeout."""
-
-    thread_name = "tagnav-recorder"
-    #: what a file whose writer did not catch up ends without
-    unfinished = "the recording ends with its last complete record"
-
-    def _start_writer(self) -> None:
-        self._lock = threading.Lock()
-        self._closing = False
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._writer, name=self.thread_name, daemon=True)
-        self._thread.start()
-
-    def _writer(self) -> None:  # pragma: no cover - every subclass has one
-        raise NotImplementedError
-
-    def _finish(self) -> None:
-        self._f.close()
-
-    def close(self, timeout: float = 10.0) -> None:
-        with self._lock:
-            if self._closing:
-                return
-            self._closing = True
-            self._q.put(None)
-        self._thread.join(timeout)
-        if self._thread.is_alive():  # finishing now would race the writer
-            logging.getLogger("tagnav.record").warning(
-                "%s: the recorder did not catch up within %.0f s; %s", self.path, timeout, self.unfinished)
-            return
-        self._finish()
+KINDS = {b"M": "meta", b"T": "twist", b"F": "frame", b"C": "coast", b"E": "estimate"}
 
 
 class Recorder(QueuedWriter):
@@ -149,93 +91,6 @@ class Recorder(QueuedWriter):
     def status(self, status: dict) -> None:
         pass
 
-
-
-RECORD_FORMATS = (".tnrec", ".mcap")
-
-
-def recorder_video(source: str) -> str:
-    """How an MCAP recording keeps the frames of this video source: the H.264 access units
-    for UDP (MPEG-TS or RTP), RTP and RTSP, which hand them over (``VideoSource(on_access_unit=...)``);
-    else each processed frame as PNG (files, V4L2 and Zenoh images are decoded elsewhere)."""
-    return "h264" if source.startswith(("udp://", "rtp://", "rtsp://")) else "png"
-
-
-def open_recorder(path, cfg, video: str = "png"):
-    """A recorder for ``path``, its format chosen by the extension: ``.mcap`` (gcs/mcap_record.py;
-    ``video="h264"`` when the video source hands over its access units) or ``.tnrec``."""
-    suffix = Path(path).suffix.lower()
-    if suffix == ".mcap":
-        from gcs.mcap_record import McapRecorder
-
-        return McapRecorder(path, cfg, video=video)
-    if suffix == ".tnrec":
-        return Recorder(path, cfg)
-    raise RecordError(f"service.record = {str(path)!r}: unknown recording format {suffix!r}; "
-                      f"expected a file ending in {' or '.join(RECORD_FORMATS)}")
-
-
-# Bounds on what a recording may ask the reader to allocate: the meta header carries the
-# calibration and map texts, a frame payload one PNG image; anything larger is not ours.
-MAX_META_HEADER = 16 << 20
-MAX_HEADER = 64 << 10
-MAX_FRAME_PAYLOAD = 64 << 20
-KINDS = {b"M": "meta", b"T": "twist", b"F": "frame", b"C": "coast", b"E": "estimate"}
-META_FILES = ("camera.calibration", "map.file")
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def reject_constant(name: str):
-    raise ValueError(f"{name} is not a number JSON allows")
-
-
-def is_int(v) -> bool:
-    """An int (not a bool) that fits 64 bits signed."""
-    return isinstance(v, int) and not isinstance(v, bool) and -(1 << 63) <= v < (1 << 63)
-
-
-def _is_vec(v, n: int) -> bool:
-    return (isinstance(v, list) and len(v) == n
-            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
-
-
-def check_record(kind: bytes, header, payload: bytes) -> str | None:
-    """What is wrong with one record (None: nothing), so that no field of a file reaches the
-    core, the file system or an allocation unchecked."""
-    if not isinstance(header, dict):
-        return f"header is a JSON {type(header).__name__}, expected an object"
-    ints = {b"T": ("time_us",), b"F": ("seq", "capture_time_us"), b"C": ("time_us",),
-            b"E": ("seq", "time_us", "reset_counter")}.get(kind, ())
-    for k in ints:
-        if not is_int(header.get(k)):
-            return f"{k}: got {header.get(k)!r}, expected a 64-bit integer"
-    if kind == b"T":
-        for k in ("v_body", "w_body"):
-            if not _is_vec(header.get(k), 3):
-                return f"{k}: got {header.get(k)!r}, expected a list of 3 finite numbers"
-        if not isinstance(header.get("source"), str):
-            return f"source: got {header.get('source')!r}, expected a string"
-    elif kind == b"E":
-        for k, n in (("position_ned", 3), ("rpy", 3)):
-            if not _is_vec(header.get(k), n):
-                return f"{k}: got {header.get(k)!r}, expected a list of {n} finite numbers"
-    elif kind == b"F" and payload is not None:  # None: an MCAP frame record, its image elsewhere
-        if payload[:8] != _PNG_MAGIC or len(payload) < 24:
-            return "payload is not a PNG image"
-        w, h = struct.unpack(">II", payload[16:24])
-        if not (0 < w <= MAX_IMAGE_SIDE and 0 < h <= MAX_IMAGE_SIDE):
-            return f"image of {w} x {h} pixels; expected each side in [1, {MAX_IMAGE_SIDE}]"
-    elif kind == b"M":
-        if not isinstance(header.get("config"), dict):
-            return "config: expected a table of config values"
-        files = header.get("files")
-        if not isinstance(files, dict) or set(files) != set(META_FILES):
-            got = sorted(files) if isinstance(files, dict) else files
-            return f"files: got keys {got!r}, expected exactly {list(META_FILES)}"
-        for k, f in files.items():
-            if not (isinstance(f, dict) and isinstance(f.get("path"), str) and isinstance(f.get("text"), str)):
-                return f"files[{k!r}]: expected an object with string 'path' and 'text'"
-    return None
 
 
 def read_records(path, warn=None):
@@ -300,21 +155,3 @@ def read_records(path, warn=None):
                 fail(problem)
             offset = f.tell()
             yield kind.decode(), header, payload
-
-
-def configure(parser) -> None:
-    from gcs.cli import positive_float
-
-    parser.add_argument("--config", default=None, help="service config (default: configs/default.toml)")
-    parser.add_argument("--out", required=True, help="recording file to write (.mcap or .tnrec)")
-    parser.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
-
-
-def run(args) -> int:
-    """Run the service with recording on (like ``tagnav run``)."""
-    import argparse
-
-    from gcs import daemon
-
-    ns = argparse.Namespace(config=args.config, log_format=None, duration=args.duration)
-    return daemon.run(ns, record_to=args.out)

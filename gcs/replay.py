@@ -20,13 +20,11 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     The recorded config goes through the same validation as a config file, and the recorded
     calibration and map texts are parsed from memory: a path in the file is only a label in
     messages (its extension picks the map format), never a place to read or write."""
-    from estimator.detect import Detector
     from estimator.frames import camera_mount
     from estimator.tagmap import parse_tagmap
+    from gcs.assembly import build_core
     from gcs.config import validate
-    from estimator.core import EstimatorCore
-    from estimator.frames import ned_from_config
-    from gcs.record import recorded_camera
+    from gcs.recording import recorded_camera
 
     cfg = validate(meta["config"], source=f"{source}: meta.config", check_files=False)
     files = meta["files"]
@@ -38,15 +36,8 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     tagmap = parse_tagmap(files["map.file"]["text"], PurePath(files["map.file"]["path"]).suffix,
                           source=label("map.file"), family=cfg["map"].get("family") or None,
                           bundle=cfg["map"].get("bundle") or None)
-    fcfg = dict(cfg["filter"])
-    if mode:
-        fcfg["mode"] = mode
-    d = cfg["detector"]
-    det = Detector(family=tagmap.family, backend=d["backend"], refine=d["refine"])
-    return EstimatorCore(camera, tagmap, camera_mount(cfg["camera"]["position"], cfg["camera"]["rpy_deg"]),
-                         ned_from_config(cfg["map"]), fcfg, det, roi_tracking=d["roi_tracking"],
-                         full_frame_every=d["full_frame_every"], direct_tracking=d["direct_tracking"],
-                         mount_sigma=(cfg["camera"]["mount_sigma_m"], cfg["camera"]["mount_sigma_deg"]))
+    T_cv = camera_mount(cfg["camera"]["position"], cfg["camera"]["rpy_deg"])
+    return build_core(cfg, [(cfg["camera"].get("name") or "camera", camera, T_cv)], tagmap, mode=mode)
 
 
 def core_events(path, mode: str | None = None, warn=None):
@@ -56,10 +47,11 @@ def core_events(path, mode: str | None = None, warn=None):
     estimates (data: None)."""
     import cv2
 
+    from estimator.types import Twist
     from gcs.mcap_record import is_mcap
     from gcs.mcap_record import records as mcap_records
-    from gcs.record import RecordError, read_records
-    from link.types import Twist
+    from gcs.record import read_records
+    from gcs.recording import RecordError
 
     core = None
     mcap = is_mcap(path) or Path(path).suffix.lower() == ".mcap"
@@ -134,7 +126,7 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from gcs.record import RecordError
+    from gcs.recording import RecordError
 
     try:
         out = replay(args.file, args.mode, warn=lambda m: print(f"warning: {m}", file=sys.stderr))

@@ -16,13 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.camera import load_camera
-from estimator.detect import Detector
-from estimator.frames import camera_mount
-from estimator.tagmap import load_tagmap
-from estimator.core import COASTING, INITIALIZING, LOST, TRACKING, WAITING, EstimatorCore
-from estimator.frames import ned_from_config
+from estimator.core import COASTING, INITIALIZING, LOST, TRACKING, WAITING
 from estimator.types import ImuSample
+from gcs.assembly import build_audit, build_core, core_values, load_cameras, load_map, open_recorder
+from gcs.config import bus_config
+from gcs.recording import recorder_video
 from link.mavlink import MAVLINK2_OVERHEAD, SIGNATURE_LEN, payload_bytes
 
 log = logging.getLogger("tagnav.service")
@@ -82,47 +80,18 @@ class Service:
         self.cfg = cfg
         many = len(cfg.cameras) > 1
         # (name, Camera, T_cv) of each camera; the first is also self.camera / self.T_cv
-        self.cameras = []
-        for i, e in enumerate(cfg.cameras):
-            try:
-                cam = load_camera(cfg.resolve(e.calibration), name=e.calibration_name or None)
-            except ValueError as exc:
-                if not many:
-                    raise
-                raise ValueError(f"camera[{i}] ({e.name}): {exc}") from None
-            self.cameras.append((e.name, cam, camera_mount(e.position, e.rpy_deg)))
+        self.cameras = load_cameras(cfg)
         self.camera, self.T_cv = self.cameras[0][1], self.cameras[0][2]
-        self.tagmap = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
-        for warning in self.tagmap.warnings:
-            log.warning("map %s: %s", cfg.map.file, warning)
-        self.T_ned_map = ned_from_config(vars(cfg.map))
-        self.detector = Detector(family=self.tagmap.family, backend=cfg.detector.backend, refine=cfg.detector.refine)
-        self.core = EstimatorCore(self.camera, self.tagmap, self.T_cv, self.T_ned_map, vars(cfg.filter), self.detector,
-                                  roi_tracking=cfg.detector.roi_tracking, full_frame_every=cfg.detector.full_frame_every,
-                                  direct_tracking=cfg.detector.direct_tracking,
-                                  mount_sigma=(cfg.camera.mount_sigma_m, cfg.camera.mount_sigma_deg),
-                                  extra_cameras=self.cameras[1:], camera_name=self.cameras[0][0],
-                                  wait_for_link=True)
+        self.tagmap = load_map(cfg)
+        self.core = build_core(core_values(cfg), self.cameras, self.tagmap, wait_for_link=True)
         if recorder is None and cfg.service.record:
-            from gcs.record import open_recorder, recorder_video
-
             recorder = open_recorder(cfg.resolve(cfg.service.record), cfg, video=recorder_video(cfg.video.source))
         self.recorder = recorder
         self._last_record_status = 0.0
-        self.audit = None
-        self._audit_q: queue.Queue | None = None
+        self.audit = build_audit(cfg, self.core)
+        self._audit_q: queue.Queue | None = None if self.audit is None else queue.Queue(maxsize=300)
         if cfg.audit.enabled and many:
-            # the audit's smoother models one camera between consecutive frames
             log.info("live tag audit off: it runs with one camera (%d configured)", len(cfg.cameras))
-        elif cfg.audit.enabled:
-            from estimator.smoother import OnlineAudit, with_tolerance
-
-            a = cfg.audit
-            audit_map = with_tolerance(self.tagmap, a.tolerance_m, a.tolerance_deg)
-            self.audit = OnlineAudit(self.camera, audit_map, self.T_cv, self.core.Sigma_w, cfg.filter.sigma_px,
-                                     level=cfg.audit.level, window_s=cfg.audit.window_s, every_s=cfg.audit.every_s,
-                                     min_frames=max(10, round(6.0 * cfg.audit.rate_hz)))   # about 5 s of frames
-            self._audit_q = queue.Queue(maxsize=300)
         self.audit_dropped = 0
         self._audit_pending: list = []          # segments of the frames left out since the last fed
         self._audit_last: tuple | None = None   # (time s, ids looking moved) of the last frame fed
@@ -218,8 +187,6 @@ class Service:
                  c.mavlink.url, c.filter.mode, self.cfg.map.file, len(self.tagmap))
 
     def _bus_config(self):
-        from gcs.config import bus_config
-
         return bus_config(vars(self.cfg.bus), self.cfg.resolve)
 
     def _video_bus(self, source: str | None = None) -> dict:

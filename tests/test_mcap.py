@@ -12,7 +12,7 @@ import pytest
 
 from gcs.cli import main
 from gcs.mcap_record import MCAP_MAGIC, TOPICS, iter_messages, validate
-from gcs.record import RecordError
+from gcs.recording import RecordError
 from gcs.replay import replay
 
 FLIGHT_S = 10.0

@@ -205,7 +205,8 @@ def test_real_photos_apriltag3_and_default_detector():
 def test_check_config_refuses_a_backend_without_the_family(tmp_path, capsys):
     import shutil
 
-    from gcs.config import load_config, run
+    from gcs.check_config import run
+    from gcs.config import load_config
 
     shutil.copy(MAPS / "clover_map.txt", tmp_path / "map.txt")
     cfg = tmp_path / "site.toml"

@@ -7,7 +7,7 @@ from estimator import lie
 from estimator.filter import FilterConfig, TagEKF, corner_displacement_moments, measurement_model
 from link.fakevehicle.scenario import load_scenario, simulate_measurements, tagmap_with_install
 from tests.helpers import left_se3, numerical_jacobian
-from tools.nees_diagnostics import CASES, nees_and_rmse, simulate_flights, tag_frame_level
+from gcs.study.nees_diagnostics import CASES, nees_and_rmse, simulate_flights, tag_frame_level
 
 SC = load_scenario("sls")
 IDS = SC.tagmap.ids
@@ -379,7 +379,7 @@ def test_nees_variants_name_the_first_order_tag_model_as_the_cause():
     filter is over-confident as simulated and much less so once the truth's tags move by its own
     first-order model; the corner filter is inside the 95 % band as simulated; the oracle
     (Jacobians at the true pose) changes it little."""
-    from tools.nees_diagnostics import FILTERS, variant_flights
+    from gcs.study.nees_diagnostics import FILTERS, variant_flights
 
     fl = simulate_flights(SC, SC.install["all-high-tag"], 600, 40, seed=3)
     v = variant_flights(SC, fl, 3)
@@ -403,7 +403,7 @@ def test_diagnostic_updates_match_the_filter_where_the_model_is_nearly_linear():
     filter's own update, and the divided-difference (DD2) update, run on SLS single-low (1 cm,
     1 deg: nearly linear), ends within 1 mm / 0.05 deg of the Jacobian filter in every run
     (the runs' position errors: up to 16 mm), its variances within 1 %."""
-    from tools.nees_diagnostics import UPDATES
+    from gcs.study.nees_diagnostics import UPDATES
 
     fl = _flight(150, 6, level="single-low", seed=11)
     cfg = FilterConfig(mode="schmidt", gating=False, nis=False)
@@ -429,7 +429,7 @@ def test_iterated_update_restarts_from_the_prior_each_pass():
     counts one update per frame and its variances stay those of the one-pass filter to a
     few per cent (SLS single-low, nearly linear); without the restore they would shrink by
     half, and the pose moves toward the last pass's linearisation point."""
-    from tools.nees_diagnostics import UPDATES
+    from gcs.study.nees_diagnostics import UPDATES
 
     fl = _flight(150, 6, level="single-low", seed=11)
     cfg = FilterConfig(mode="schmidt", gating=False, nis=False)
@@ -488,7 +488,7 @@ def test_divided_difference_update_matches_a_per_filter_reference():
     different slots (each first sees a different tag) and some tags masked."""
     import copy
 
-    from tools.nees_diagnostics import UPDATES
+    from gcs.study.nees_diagnostics import UPDATES
 
     B = 3
     fl = _flight(60, B, level="all-high", seed=4)
@@ -524,7 +524,7 @@ def test_quadratic_consider_pieces_and_perfect_map():
     """tools/nees_diagnostics.py's quadratic consider states: the pinhole Hessian is the
     finite-difference one; the moments of [dd; vech(dd dd^T) - S] are those of 200 000 samples
     of the exact map (10 deg, 5 cm); with a perfect map the filter is the Schmidt filter."""
-    from tools.nees_diagnostics import UPDATES, _VECH, pinhole_hessian, quadratic_corner_moments
+    from gcs.study.nees_diagnostics import UPDATES, _VECH, pinhole_hessian, quadratic_corner_moments
 
     T_ci = SC.T_cv @ lie.se3_inverse(SC.trajectory.pose(np.array([3.0]))[0])
     p = T_BAR[1, :3, 3] + np.array([0.05, 0.02, -0.03])

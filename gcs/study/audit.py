@@ -71,7 +71,7 @@ def frames_from_recording(path, warn=None):
         frames.append(AuditFrame(t_us * 1e-6, segs, [(int(d.tag_id), np.asarray(d.corners)) for d in dets]))
         t_prev = t_us
     if not frames:
-        from gcs.record import RecordError
+        from gcs.recording import RecordError
 
         raise RecordError(f"{path}: the recording holds no frames")
     return core.camera, core.tagmap, core.T_cv, core.Sigma_w, float(core.cfg["sigma_px"]), frames
