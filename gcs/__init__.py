@@ -1,4 +1,4 @@
-"""TagNav ground-station service: configuration, pipeline and the ``tagnav`` CLI."""
+"""TagNav ground-station service: configuration, assembly, the live service, recordings and the ``tagnav`` CLI."""
 try:
     from importlib.metadata import version as _version
 
