@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs.cli import EXIT_USAGE, describe_os_error, error
 from gcs.mcap_record import McapRecorder
 from gcs.record import read_records
 from gcs.recording import RecordError
@@ -102,8 +103,6 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from gcs.cli import EXIT_USAGE, describe_os_error, error
-
     if Path(args.dst).suffix.lower() != ".mcap":
         return error(f"{args.dst}: expected a file ending in .mcap", EXIT_USAGE)
     try:

@@ -12,6 +12,9 @@ import sys
 import threading
 import time
 
+from gcs.cli import positive_float
+from gcs.config import ConfigError, load_config, parse_video_uri
+
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG, EXIT_START = 0, 1, 2, 3
 
 
@@ -41,7 +44,6 @@ def ports_in_use(cfg) -> str | None:
     import errno
     import socket
 
-    from gcs.config import parse_video_uri
     from link.mavlink import parse_url
 
     wanted = []
@@ -71,15 +73,11 @@ def ports_in_use(cfg) -> str | None:
 def configure(parser) -> None:
     parser.add_argument("--config", default=None, help="config file (default: configs/default.toml)")
     parser.add_argument("--log-format", choices=["plain", "json"], default=None, help="override service.log_format")
-    from gcs.cli import positive_float
-
     parser.add_argument("--duration", type=positive_float, default=None,
                         help="stop by itself after this many seconds (> 0)")
 
 
 def run(args, record_to=None) -> int:
-    from gcs.config import ConfigError, load_config
-
     try:
         cfg = load_config(args.config)
     except ConfigError as exc:

@@ -13,6 +13,10 @@ from pathlib import Path, PurePath
 
 import numpy as np
 
+from gcs.cli import EXIT_USAGE, describe_os_error, error
+from gcs.config import validate
+from gcs.recording import RecordError, recorded_camera
+
 
 def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recording>"):
     """An EstimatorCore built exactly as the live service built it, from the meta record.
@@ -23,8 +27,6 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     from estimator.frames import camera_mount
     from estimator.tagmap import parse_tagmap
     from gcs.assembly import build_core
-    from gcs.config import validate
-    from gcs.recording import recorded_camera
 
     cfg = validate(meta["config"], source=f"{source}: meta.config", check_files=False)
     files = meta["files"]
@@ -51,7 +53,6 @@ def core_events(path, mode: str | None = None, warn=None):
     from gcs.mcap_record import is_mcap
     from gcs.mcap_record import records as mcap_records
     from gcs.record import read_records
-    from gcs.recording import RecordError
 
     core = None
     mcap = is_mcap(path) or Path(path).suffix.lower() == ".mcap"
@@ -126,13 +127,9 @@ def configure(parser) -> None:
 
 
 def run(args) -> int:
-    from gcs.recording import RecordError
-
     try:
         out = replay(args.file, args.mode, warn=lambda m: print(f"warning: {m}", file=sys.stderr))
     except (RecordError, OSError, ValueError) as exc:
-        from gcs.cli import EXIT_USAGE, describe_os_error, error
-
         msg = describe_os_error(exc, args.file) if isinstance(exc, OSError) else str(exc)
         return error(msg if str(args.file) in msg else f"{args.file}: {msg}", EXIT_USAGE)
     print(json.dumps(out, indent=1))

@@ -160,7 +160,7 @@ def configure(parser) -> None:
 
 def run(args) -> int:
     from gcs.cli import EXIT_USAGE, describe_os_error, error
-    from gcs.record import RecordError
+    from gcs.recording import RecordError
 
     if not Path(args.file).is_file():
         return error(f"{args.file}: {'not a file' if Path(args.file).exists() else 'no such file'}", EXIT_USAGE)
