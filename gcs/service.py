@@ -304,11 +304,8 @@ class Service:
         frame = self.video.latest(timeout=self._frame_wait_s())
         self._drain_twists()
         now = time.monotonic()
-        if self.core.state == WAITING:
-            if not self.link.connected or self.link.vehicle_time_us() is None:
-                self._periodic(now)
-                return  # no estimate without the autopilot's clock to stamp it
-            self._on_events(self.core.link_ready("autopilot heartbeat and time sync"))
+        if not self._link_ready(now):
+            return
         if frame is not None and frame.arrival_time < self._clock_reset_at:
             self.frames_before_clock_reset += 1   # its capture time is on the old clock
             frame = None
@@ -318,6 +315,17 @@ class Service:
             return
         self._frame(frame, 0, now)
         self._periodic(now)
+
+    def _link_ready(self, now: float) -> bool:
+        """Whether the core may run: while it waits for the link, the autopilot's heartbeat and
+        clock end the wait (no estimate without the autopilot's clock to stamp it)."""
+        if self.core.state != WAITING:
+            return True
+        if not self.link.connected or self.link.vehicle_time_us() is None:
+            self._periodic(now)
+            return False
+        self._on_events(self.core.link_ready("autopilot heartbeat and time sync"))
+        return True
 
     def _step_cameras(self) -> None:
         """:meth:`_step` with several cameras: the newest frame of each, fused in capture order
@@ -329,11 +337,8 @@ class Service:
             time.sleep(0.002)
         self._drain_twists()
         now = time.monotonic()
-        if self.core.state == WAITING:
-            if not self.link.connected or self.link.vehicle_time_us() is None:
-                self._periodic(now)
-                return
-            self._on_events(self.core.link_ready("autopilot heartbeat and time sync"))
+        if not self._link_ready(now):
+            return
         fresh = [(f, k) for f, k in frames if f.arrival_time >= self._clock_reset_at]
         self.frames_before_clock_reset += len(frames) - len(fresh)   # their capture times are on the old clock
         if not fresh:
