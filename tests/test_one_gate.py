@@ -54,15 +54,79 @@ def test_two_cameras_capturing_together_give_one_estimate_per_time_of_validity()
 
 
 def _service(sc, port: int) -> Service:
-    """The service as `tagnav run` builds it for scenario ``sc``'s camera and map (nothing started)."""
+    """The service as `tagnav run` builds it for scenario ``sc``'s cameras and map (nothing started)."""
     work = Path(tempfile.mkdtemp(prefix="tagnav-gate-"))
     (work / "map.toml").write_text(tagmap_to_toml(sc.tagmap))
     position, rpy_deg = mount_parameters(sc.T_cv)
-    cfg = load_config(None, overrides={"mavlink.url": f"udpin:127.0.0.1:{port}", "map.file": str(work / "map.toml"),
-                                       "camera.calibration": str(sc.camera_path),
-                                       "camera.position": [float(x) for x in position],
-                                       "camera.rpy_deg": [float(x) for x in rpy_deg], "audit.enabled": False})
-    return Service(cfg)
+    ov = {"mavlink.url": f"udpin:127.0.0.1:{port}", "map.file": str(work / "map.toml"),
+          "camera.calibration": str(sc.camera_path), "camera.position": [float(x) for x in position],
+          "camera.rpy_deg": [float(x) for x in rpy_deg], "audit.enabled": False}
+    if sc.extra_cameras:
+        ov["camera"] = sc.service_cameras(free_udp_port())
+    return Service(load_config(None, overrides=ov))
+
+
+def _scene(sc, cameras, min_tags, seed: int = 1):
+    """Detections ([_Det] per camera) of a pose of the flight where camera k sees min_tags[k] tags."""
+    rng = np.random.default_rng(seed)
+    ids = sc.tagmap.ids
+    T_it = np.stack([sc.tagmap[i].T_it for i in ids])
+    sizes = np.array([sc.tagmap[i].size for i in ids])
+    for t_s in np.arange(0.0, 30.0, 0.25):
+        T_vi = sc.trajectory.pose(t_s)
+        seen = [simulate_measurements(cam, T_cv, T_vi, T_it, sizes, 0.3, rng) for cam, T_cv in cameras]
+        if all(vis.sum() >= n for (_, vis), n in zip(seen, min_tags)):
+            return [[_Det(ids[j], uv[j]) for j in np.flatnonzero(vis)] for uv, vis in seen]
+    raise AssertionError(f"scenario {sc.name}: no pose where the cameras see {min_tags} tags")
+
+
+def _talking(svc, veh):
+    """One exchange of the vehicle with the service's link (heartbeat, telemetry, TIMESYNC)."""
+    def talk():
+        veh.heartbeat()
+        veh.twist(v_ned=(0.0, 0.0, 0.0))
+        veh.pump(0.02)
+        svc._drain_twists()
+        return svc.link.timesync_converged
+    return talk
+
+
+def test_one_estimate_per_time_of_validity_reaches_the_vehicle():
+    """Two cameras capture together; whether the service fuses their frames in one step (the
+    first held) or the second arrives in a later step, after the first one's estimate went out,
+    the vehicle gets one VISION_POSITION_ESTIMATE per time of validity."""
+    sc = load_scenario("two-cameras")
+    port = free_udp_port()
+    svc = _service(sc, port)
+    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist)
+    svc.link.start()
+    veh = RawVehicle(port, offset_us=100_000_000)
+    try:
+        talk = _talking(svc, veh)
+        assert wait_for(talk, 5.0), svc.link.counters()
+        svc._on_events(svc.core.link_ready("autopilot heartbeat and time sync"))
+        # (the second camera's frame gives an estimate with or without tags: the first's keep it tracking)
+        frames = _scene(sc, [(sc.camera, sc.T_cv)] + [(c.camera, c.T_cv) for c in sc.extra_cameras], min_tags=(2, 0))
+        times = []
+        for n in range(12):
+            talk()
+            t_us = svc.link.vehicle_time_us() - 20_000
+            times.append(t_us)
+            for k in (0, 1):   # n even: the service's order (first held); odd: two steps
+                res = svc.core.process_frame(None, t_us, n, detections=frames[k], camera=k,
+                                             same_time_follows=k == 0 and n % 2 == 0)
+                svc._send(res, time.perf_counter())
+        def vision():   # all the vehicle received (talk() pumps too)
+            veh.pump(0.05)
+            return [m for m in veh.received if m.get_type() == "VISION_POSITION_ESTIMATE"]
+        assert wait_for(lambda: len(vision()) >= svc.sent, 5.0), (len(vision()), svc.sent)
+        got = vision()
+        usec = Counter(m.usec for m in got)
+        assert svc.sent >= 10 and max(usec.values()) == 1 and set(usec) <= set(times), usec
+        assert svc.core.counters["same_time"] >= 10
+    finally:
+        veh.close()
+        svc.link.stop()
 
 
 def _vision(veh: RawVehicle, seconds: float, answer_timesync: bool = True) -> list:
@@ -80,31 +144,16 @@ def test_forecasts_to_a_silent_vehicle_are_withheld_by_the_link_alone():
     svc.link.start()
     veh = RawVehicle(port, offset_us=100_000_000)
     try:
-        def talk():
-            veh.heartbeat()
-            veh.twist(v_ned=(0.0, 0.0, 0.0))
-            veh.pump(0.02)
-            return svc.link.timesync_converged
+        talk = _talking(svc, veh)
         assert wait_for(talk, 5.0), svc.link.counters()
         for _ in range(10):
             talk()
-        svc._drain_twists()
         assert [str(e) for e in svc.core.link_ready("autopilot heartbeat and time sync")] == [
             "waiting_for_link -> initializing: autopilot heartbeat and time sync"]
         # two frames of the scenario's tags (the second confirms the first's pose), stamped now
-        rng = np.random.default_rng(1)
-        ids = sc.tagmap.ids
-        T_it = np.stack([sc.tagmap[i].T_it for i in ids])
-        sizes = np.array([sc.tagmap[i].size for i in ids])
-        for t_s in np.arange(0.0, 20.0, 0.25):   # a pose of the flight with two tags in view
-            uv, vis = simulate_measurements(sc.camera, sc.T_cv, sc.trajectory.pose(t_s), T_it, sizes, 0.3, rng)
-            if vis.sum() >= 2:
-                break
-        assert vis.sum() >= 2
-        frame = [_Det(ids[j], uv[j]) for j in np.flatnonzero(vis)]
+        (frame,) = _scene(sc, [(sc.camera, sc.T_cv)], min_tags=(2,))
         for seq in (1, 2):
             talk()
-            svc._drain_twists()
             res = svc.core.process_frame(None, svc.link.vehicle_time_us() - 20_000, seq, detections=frame)
             svc._send(res, time.perf_counter())
         assert res.state == TRACKING and res.estimate is not None
