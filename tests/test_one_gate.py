@@ -116,6 +116,7 @@ def test_one_estimate_per_time_of_validity_reaches_the_vehicle():
                 res = svc.core.process_frame(None, t_us, n, detections=frames[k], camera=k,
                                              same_time_follows=k == 0 and n % 2 == 0)
                 svc._send(res, time.perf_counter())
+
         def vision():   # all the vehicle received (talk() pumps too)
             veh.pump(0.05)
             return [m for m in veh.received if m.get_type() == "VISION_POSITION_ESTIMATE"]
