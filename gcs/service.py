@@ -16,13 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.camera import load_camera
-from estimator.detect import Detector
-from estimator.frames import camera_mount
-from estimator.tagmap import load_tagmap
-from gcs.pipeline import COASTING, INITIALIZING, LOST, TRACKING, WAITING, EstimatorCore, ned_from_config
+from estimator.core import COASTING, INITIALIZING, LOST, TRACKING, WAITING
+from estimator.types import ImuSample
+from gcs.assembly import build_audit, build_core, core_values, load_cameras, load_map, open_recorder
+from gcs.config import bus_config
+from gcs.recording import recorder_video
 from link.mavlink import MAVLINK2_OVERHEAD, SIGNATURE_LEN, payload_bytes
-from link.types import ImuSample
 
 log = logging.getLogger("tagnav.service")
 
@@ -35,7 +34,6 @@ WAIT_LOG_S = 5.0         # while not sending vision, say what is missing this of
 COAST_RATE_HZ = 25.0      # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
 IDLE_WAIT_S = 0.01        # the estimator thread's wait for a frame when a forecast is due or cannot go out
 IDLE_WAIT_MAX_S = 0.05    # ... and at most, so status and stop are seen
-FORECAST_SILENCE_S = 0.2  # no forecast sent after this long without telemetry (50 Hz: 10 messages)
 
 
 @dataclass(frozen=True)
@@ -82,47 +80,18 @@ class Service:
         self.cfg = cfg
         many = len(cfg.cameras) > 1
         # (name, Camera, T_cv) of each camera; the first is also self.camera / self.T_cv
-        self.cameras = []
-        for i, e in enumerate(cfg.cameras):
-            try:
-                cam = load_camera(cfg.resolve(e.calibration), name=e.calibration_name or None)
-            except ValueError as exc:
-                if not many:
-                    raise
-                raise ValueError(f"camera[{i}] ({e.name}): {exc}") from None
-            self.cameras.append((e.name, cam, camera_mount(e.position, e.rpy_deg)))
+        self.cameras = load_cameras(cfg)
         self.camera, self.T_cv = self.cameras[0][1], self.cameras[0][2]
-        self.tagmap = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
-        for warning in self.tagmap.warnings:
-            log.warning("map %s: %s", cfg.map.file, warning)
-        self.T_ned_map = ned_from_config(vars(cfg.map))
-        self.detector = Detector(family=self.tagmap.family, backend=cfg.detector.backend, refine=cfg.detector.refine)
-        self.core = EstimatorCore(self.camera, self.tagmap, self.T_cv, self.T_ned_map, vars(cfg.filter), self.detector,
-                                  roi_tracking=cfg.detector.roi_tracking, full_frame_every=cfg.detector.full_frame_every,
-                                  direct_tracking=cfg.detector.direct_tracking,
-                                  mount_sigma=(cfg.camera.mount_sigma_m, cfg.camera.mount_sigma_deg),
-                                  extra_cameras=self.cameras[1:], camera_name=self.cameras[0][0])
-        self.core.state = WAITING
+        self.tagmap = load_map(cfg)
+        self.core = build_core(core_values(cfg), self.cameras, self.tagmap, wait_for_link=True)
         if recorder is None and cfg.service.record:
-            from gcs.record import open_recorder, recorder_video
-
             recorder = open_recorder(cfg.resolve(cfg.service.record), cfg, video=recorder_video(cfg.video.source))
         self.recorder = recorder
         self._last_record_status = 0.0
-        self.audit = None
-        self._audit_q: queue.Queue | None = None
+        self.audit = build_audit(cfg, self.core)
+        self._audit_q: queue.Queue | None = None if self.audit is None else queue.Queue(maxsize=300)
         if cfg.audit.enabled and many:
-            # the audit's smoother models one camera between consecutive frames
             log.info("live tag audit off: it runs with one camera (%d configured)", len(cfg.cameras))
-        elif cfg.audit.enabled:
-            from estimator.smoother import OnlineAudit, with_tolerance
-
-            a = cfg.audit
-            audit_map = with_tolerance(self.tagmap, a.tolerance_m, a.tolerance_deg)
-            self.audit = OnlineAudit(self.camera, audit_map, self.T_cv, self.core.Sigma_w, cfg.filter.sigma_px,
-                                     level=cfg.audit.level, window_s=cfg.audit.window_s, every_s=cfg.audit.every_s,
-                                     min_frames=max(10, round(6.0 * cfg.audit.rate_hz)))   # about 5 s of frames
-            self._audit_q = queue.Queue(maxsize=300)
         self.audit_dropped = 0
         self._audit_pending: list = []          # segments of the frames left out since the last fed
         self._audit_last: tuple | None = None   # (time s, ids looking moved) of the last frame fed
@@ -139,9 +108,9 @@ class Service:
         self.bus = None
         self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
         self.sent = 0
-        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0, vehicle_silent=0, same_time=0)
-        self._last_frame_sent_us: int | None = None   # time of validity of the last frame estimate sent
-        self._last_twist_at = float("-inf")   # monotonic time the newest twist reached the estimator
+        # what the service itself withheld; the link counts what it withholds as it sends
+        # (a silent vehicle, an old clock: link.mavlink tx_*), the core what it never made
+        self.not_sent = dict(too_old=0, no_clock=0, lost=0, link_budget=0)
         self.max_vision_hz, self.send_odometry = 0.0, bool(cfg.mavlink.send_odometry)
         self._last_vision_at = float("-inf")
         self.latencies_ms: list[float] = []      # capture -> sent, on the vehicle clock
@@ -218,8 +187,6 @@ class Service:
                  c.mavlink.url, c.filter.mode, self.cfg.map.file, len(self.tagmap))
 
     def _bus_config(self):
-        from gcs.config import bus_config
-
         return bus_config(vars(self.cfg.bus), self.cfg.resolve)
 
     def _video_bus(self, source: str | None = None) -> dict:
@@ -309,7 +276,6 @@ class Service:
                 self.core.add_imu(tw)
                 continue
             self.core.add_twist(tw)
-            self._last_twist_at = time.monotonic()
             if self.recorder is not None:
                 self.recorder.twist(tw)
             if self.bus is not None and self.cfg.bus.publish_telemetry and time.monotonic() - self._last_telemetry > 0.1:
@@ -338,12 +304,8 @@ class Service:
         frame = self.video.latest(timeout=self._frame_wait_s())
         self._drain_twists()
         now = time.monotonic()
-        if self.core.state == WAITING:
-            if not self.link.connected or self.link.vehicle_time_us() is None:
-                self._periodic(now)
-                return  # no estimate without the autopilot's clock to stamp it
-            self._on_events([f"{WAITING} -> {INITIALIZING}: autopilot heartbeat and time sync"])
-            self.core.state = INITIALIZING
+        if not self._link_ready(now):
+            return
         if frame is not None and frame.arrival_time < self._clock_reset_at:
             self.frames_before_clock_reset += 1   # its capture time is on the old clock
             frame = None
@@ -353,6 +315,17 @@ class Service:
             return
         self._frame(frame, 0, now)
         self._periodic(now)
+
+    def _link_ready(self, now: float) -> bool:
+        """Whether the core may run: while it waits for the link, the autopilot's heartbeat and
+        clock end the wait (no estimate without the autopilot's clock to stamp it)."""
+        if self.core.state != WAITING:
+            return True
+        if not self.link.connected or self.link.vehicle_time_us() is None:
+            self._periodic(now)
+            return False
+        self._on_events(self.core.link_ready("autopilot heartbeat and time sync"))
+        return True
 
     def _step_cameras(self) -> None:
         """:meth:`_step` with several cameras: the newest frame of each, fused in capture order
@@ -364,12 +337,8 @@ class Service:
             time.sleep(0.002)
         self._drain_twists()
         now = time.monotonic()
-        if self.core.state == WAITING:
-            if not self.link.connected or self.link.vehicle_time_us() is None:
-                self._periodic(now)
-                return
-            self._on_events([f"{WAITING} -> {INITIALIZING}: autopilot heartbeat and time sync"])
-            self.core.state = INITIALIZING
+        if not self._link_ready(now):
+            return
         fresh = [(f, k) for f, k in frames if f.arrival_time >= self._clock_reset_at]
         self.frames_before_clock_reset += len(frames) - len(fresh)   # their capture times are on the old clock
         if not fresh:
@@ -377,20 +346,21 @@ class Service:
         order = sorted(fresh, key=lambda fk: (fk[0].capture_time_us, fk[1]))
         for i, (f, k) in enumerate(order):
             # cameras that capture together: one estimate, after the last of their frames
-            last = i + 1 == len(order) or order[i + 1][0].capture_time_us != f.capture_time_us
-            self._frame(f, k, now, send=last)
+            follows = i + 1 < len(order) and order[i + 1][0].capture_time_us == f.capture_time_us
+            self._frame(f, k, now, same_time_follows=follows)
         self._periodic(now)
 
-    def _frame(self, frame, k: int, now: float, send: bool = True) -> None:
-        """One frame of camera ``k``: the core, the estimate out (unless ``send`` is False: a
-        frame of another camera with the same capture time follows), the audit."""
+    def _frame(self, frame, k: int, now: float, same_time_follows: bool = False) -> None:
+        """One frame of camera ``k``: the core, the estimate out (none when ``same_time_follows``:
+        a frame of another camera with the same capture time follows), the audit."""
         if self._last_frame_at is not None and 0.0 < now - self._last_frame_at < 0.5:
             self._frame_interval_s += 0.05 * (now - self._last_frame_at - self._frame_interval_s)
         self._last_frame_at = now
         t_taken = time.perf_counter()
         if self.recorder is not None:
             self.recorder.frame(frame)
-        res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq, camera=k)
+        res = self.core.process_frame(frame.image, frame.capture_time_us, frame.seq, camera=k,
+                                      same_time_follows=same_time_follows)
         self._on_events(res.events)
         if self.core.frame_size_error and self.core.frame_size_error not in self.errors:
             self._error(f"video: {self.core.frame_size_error}")
@@ -398,9 +368,6 @@ class Service:
             if res.estimate is not None:
                 self.recorder.estimate(res.seq, res.estimate)
             self.recorder.detections(res)
-        if not send and res.estimate is not None:
-            self.not_sent["same_time"] += 1
-            res.estimate = None
         self._send(res, t_taken, arrival=frame.arrival_time)
         if self._audit_q is not None:
             self._feed_audit(res)
@@ -453,7 +420,9 @@ class Service:
         then at ``COAST_RATE_HZ``. A forecast is valid at the vehicle's "now" less the
         pipeline's usual latency (so ArduPilot's constant VISO_DELAY_MS fits it as it fits
         the frame estimates) and is judged on that clock: with telemetry stopped too, the
-        state still goes to lost after ``filter.max_coast_s``."""
+        state still goes to lost after ``filter.max_coast_s``. A vehicle that fell silent (it
+        may be rebooting: a forecast on the clock it had would reach it as it comes back) gets
+        none: the link withholds every estimate to it (link.mavlink ``tx_vehicle_silent``)."""
         if now < self._coast_due_at():
             return
         vnow = self.link.vehicle_time_us() if self.link is not None else None
@@ -467,20 +436,9 @@ class Service:
             if self.recorder is not None:
                 self.recorder.coast(t)
             self._on_events(res.events)
-            if res.estimate is not None and now - self._last_twist_at > FORECAST_SILENCE_S:
-                # Neither video nor telemetry: the vehicle may be rebooting, and a forecast
-                # stamped on a clock it no longer has would reach it as it comes back. The
-                # state machine still runs (lost after max_coast_s); nothing is sent.
-                self.not_sent["vehicle_silent"] += 1
-                res.estimate = None
             self._send(res, time.perf_counter())
 
     def _send(self, res, t_taken: float, arrival: float | None = None) -> None:
-        if res.estimate is not None and res.seq >= 0 and res.estimate.time_us == self._last_frame_sent_us:
-            # another camera's frame of the same capture time, after that estimate went out: the
-            # autopilot gets one estimate per time of validity (this frame's tags are in the next)
-            self.not_sent["same_time"] += 1
-            res.estimate = None
         if res.estimate is not None:
             vnow = self.link.vehicle_time_us()
             if vnow is None:
@@ -495,8 +453,6 @@ class Service:
                     # The filter's state is the pose alone: no velocity of its own to send as
                     # VISION_SPEED_ESTIMATE (echoing the autopilot's would be circular).
                     self._last_vision_at = time.monotonic()
-                    if res.seq >= 0:
-                        self._last_frame_sent_us = res.estimate.time_us
                     self.link.send_vision(res.estimate, odometry=self.send_odometry,
                                           max_age_ms=self.cfg.filter.max_age_ms)  # checked again on the wire
                     self.sent += 1
@@ -582,12 +538,12 @@ class Service:
             self.recorder.status(self.status())
 
     def _on_events(self, events) -> None:
+        """Log each StateChange and tell the autopilot's GCS (the link splits a long text in chunks)."""
         for ev in events:
             log.info("state %s", ev)
-            new = ev.split(" -> ", 1)[1].split(":", 1)[0]
-            sev = {LOST: SEV_CRITICAL, COASTING: SEV_WARNING, TRACKING: SEV_INFO}.get(new, SEV_NOTICE)
+            sev = {LOST: SEV_CRITICAL, COASTING: SEV_WARNING, TRACKING: SEV_INFO}.get(ev.new, SEV_NOTICE)
             try:
-                self.link.send_statustext(f"TagNav {ev}"[:50], sev)
+                self.link.send_statustext(f"TagNav {ev}", sev)
             except Exception as exc:  # pragma: no cover
                 self._error(f"statustext: {exc}")
 
