@@ -338,16 +338,58 @@ def test_clock_map_recovers_capture_times_on_another_epoch_with_drift(drift_ppm)
     assert abs(m.drift_ppm - drift_ppm) < 15
 
 
-@pytest.mark.parametrize("jump_s", [-100.0, 100.0])
-def test_clock_map_follows_a_vehicle_clock_jump(jump_s):
-    m = PtsClockMap()
-    caps = []
-    for k in range(300):
-        truth = 5e6 + k * 33_333 + (jump_s * 1e6 if k >= 150 else 0)  # the vehicle clock steps at frame 150
-        pts = 1_000_000 + k * 33_333
-        m.add(pts, int(truth + 4_000))
-        caps.append(m.capture_us(pts, int(truth + 4_000)) - truth)
-    assert m.resets == 1 and np.abs(caps[160:]).max() <= 4_000
+def test_clock_map_follows_a_vehicle_clock_going_back_and_refuses_one_going_ahead_until_reset():
+    """Back: no frame arrives before it was sent, so the old envelope is void at once. Ahead, the
+    lag rises as it does when the link holds the video: the offset does not follow (the frames
+    are stamped on the old clock, as old as they are on the new one: late) until ``reset()``,
+    which the source calls when the clock model's ``clock_epoch`` changes."""
+    for jump_s in (-100.0, 100.0):
+        m = PtsClockMap()
+        caps = []
+        for k in range(300):
+            if k == 250 and jump_s > 0:
+                m.reset()
+            truth = 5e6 + k * 33_333 + (jump_s * 1e6 if k >= 150 else 0)  # the vehicle clock steps at frame 150
+            pts = 1_000_000 + k * 33_333
+            m.add(pts, int(truth + 4_000))
+            caps.append(m.capture_us(pts, int(truth + 4_000)) - truth)
+        caps = np.array(caps)
+        if jump_s < 0:
+            assert m.resets == 1 and np.abs(caps[160:]).max() <= 4_000
+        else:
+            assert np.abs(caps[150:250] + jump_s * 1e6).max() <= 4_000, "stamped on the old clock"
+            assert m.latency_steps == 1 and m.resets == 1 and np.abs(caps[250:]).max() <= 4_000
+
+
+class OffsetClock:
+    """A vehicle clock ``offset_us`` ahead of the local monotonic clock."""
+
+    def __init__(self, offset_us: int):
+        self.offset_us = int(offset_us)
+
+    def to_vehicle_us(self, t: float) -> int:
+        return int(round(t * 1e6)) + self.offset_us
+
+
+class EpochClock(OffsetClock):
+    """A clock model that, like link.mavlink's, counts its resets in ``clock_epoch``."""
+
+    clock_epoch = 0
+
+
+def test_mapped_frames_follow_a_vehicle_clock_reset_of_the_clock_model():
+    epoch_us = 3600 * 1_000_000
+    clock = EpochClock(0)
+    with Run("rtp", timestamps="mapped", clock=clock, max_age_ms=250.0) as run:
+        run.frames(45, stamp=lambda t: t + epoch_us)
+        n = len(run.got)
+        clock.offset_us, clock.clock_epoch = 100_000_000, 1  # the vehicle clock 100 s ahead, a reset
+        run.frames(45, stamp=lambda t: t + epoch_us)
+        c = run.src.counters()
+    assert n >= 30 and len(run.got) - n >= 30 and c["clock_map"]["resets"] == 1, c
+    for f in run.got[n + 5:]:
+        truth = min(run.sent, key=lambda s: abs(s - f.source_pts * 100 / 9)) - epoch_us + 100_000_000
+        assert 0 <= f.capture_time_us - truth <= 50_000, (f.capture_time_us - truth)
 
 
 def test_clock_map_reset_follows_a_new_epoch():
@@ -376,16 +418,6 @@ def test_mapped_timestamps_put_a_camera_an_hour_ahead_on_the_vehicle_clock(conta
     assert errs_ms.min() >= -1.0 and np.median(errs_ms) <= 25.0, errs_ms
 
 
-class OffsetClock:
-    """A vehicle clock ``offset_us`` ahead of the local monotonic clock."""
-
-    def __init__(self, offset_us: int):
-        self.offset_us = int(offset_us)
-
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6)) + self.offset_us
-
-
 @pytest.mark.parametrize("container, bits", [("rtp", 32), ("mpegts", 33)])
 def test_a_vehicle_clock_past_the_stamps_wrap_reads_them_as_they_are(container, bits):
     """A vehicle up for longer than its camera's counter wraps (RTP 13.3 h, TS 26.5 h): the
@@ -407,6 +439,61 @@ def test_stream_timestamps_an_hour_ahead_are_refused_as_future():
         run.frames(20, stamp=lambda t: t + 3600 * 1_000_000)
         c = run.src.counters()
     assert not run.got and c["frames_future"] >= 18
+
+
+@pytest.mark.parametrize("delay_s, hold_s", [(0.5, 14.0), (1.5, 5.0)])
+def test_a_video_delay_that_sets_in_mid_stream_is_refused_not_absorbed_into_the_offset(delay_s, hold_s):
+    """A relay between camera and service (tagnav's link emulator, real UDP) passes the first
+    3 s untouched, then holds every datagram ``delay_s``. The least lag steps up by that much:
+    a latency change, not drift (100 ppm is 1.4 ms over 14 s). No frame is handed out as fresh
+    while it is ``max_age_ms`` old or more (the frame's time is what an estimate is stamped
+    with): the frames are late, counted, and the step is on the status; once the delay ends,
+    frames flow again on the old offset."""
+    from link.fakevehicle.netem import LinkModel, UdpRelay
+
+    epoch_us = 3600 * 1_000_000  # the camera's own epoch
+    max_age_ms = 250.0
+    got: list = []
+    src = open_video("rtp://127.0.0.1:0", timestamps="mapped", latency_ms=0.0, clock=LocalClock(),
+                     max_age_ms=max_age_ms, on_frame=got.append)
+    relay = UdpRelay(src.local_address, LinkModel(), name="video").start()
+    st = H264Streamer(f"udp://127.0.0.1:{relay.port}", W, H, container="rtp", gop=10)
+    sent: dict[int, int] = {}  # RTP timestamp (32 bits) -> true capture time, µs
+    phases: dict[str, dict] = {}
+    src.start()
+    try:
+        i, t_next = 0, time.monotonic()
+        for phase, seconds, model in (("good", 3.0, LinkModel()), ("delayed", hold_s, LinkModel(delay_ms=delay_s * 1e3)),
+                                      ("over", 3.0 + delay_s, LinkModel())):
+            relay.set_models(up=model)
+            for _ in range(int(seconds * 30)):
+                t = now_us()
+                sent[capture_us_to_pts(t + epoch_us) & 0xFFFFFFFF] = t
+                st.send(scene(i), t + epoch_us)
+                i += 1
+                t_next += 1 / 30
+                time.sleep(max(0.0, t_next - time.monotonic()))
+            phases[phase] = dict(src.counters(), handed_out=len(got))
+    finally:
+        st.close()
+        relay.stop()
+        src.stop()
+    assert phases["good"]["handed_out"] >= 60, phases["good"]
+    stale = []
+    for f in got:
+        truth = sent[f.source_pts & 0xFFFFFFFF]
+        age_ms = (f.arrival_time * 1e6 - truth) / 1e3
+        if age_ms >= max_age_ms:
+            stale.append((round(age_ms), round((f.arrival_time * 1e6 - f.capture_time_us) / 1e3)))
+    assert not stale, f"{len(stale)} frames handed out {max_age_ms} ms old or more (true age, stamped age ms): " \
+                      f"{stale[:5]}; {phases['delayed']}"
+    d, o = phases["delayed"], phases["over"]
+    assert d["late"] >= 30 * (hold_s - delay_s - 1), d  # the first delay_s of the phase is still on the way
+    cm = d["clock_map"]
+    assert cm["latency_steps"] == 1 and abs(cm["lag_excess_ms"] - delay_s * 1e3) < 100, cm
+    assert abs(cm["offset_s"] + 3600) < 0.05, cm  # the offset stayed where the good start put it
+    assert o["handed_out"] - d["handed_out"] >= 30, o  # back on the old offset once the delay ended
+    assert o["clock_map"]["lag_excess_ms"] < 50, o["clock_map"]
 
 
 # --------------------------------------------------------------------------------------

@@ -159,6 +159,10 @@ class _Channel:
         self._last_due = -math.inf
         self._jit = 0.0              # the jitter process, ms
         self._jit_t: float | None = None
+        self.set_model(model)
+
+    def set_model(self, model: LinkModel) -> None:
+        self.m = model
         # Gilbert-Elliott: P(bad -> good) = 1 / burst_len; P(good -> bad) such that the stationary
         # loss is m.loss = pi_bad * burst_loss.
         if model.burst_len:
@@ -268,6 +272,16 @@ class UdpRelay:
         as with a radio modem or router that stays up while the link or the vehicle behind it
         is down."""
         self.blackout = bool(down)
+
+    def set_models(self, up: LinkModel | None = None, down: LinkModel | None = None) -> None:
+        """Change a direction's link from the next datagram on (what is on the way keeps its
+        time): a link that turns bad mid-flight, e.g. a relay that starts holding every video
+        datagram 500 ms after a good start. The order of datagrams is kept (a FIFO link)."""
+        with self._lock:
+            if up is not None:
+                self.up.set_model(up)
+            if down is not None:
+                self.down.set_model(down)
 
     @property
     def address(self) -> tuple[str, int]:

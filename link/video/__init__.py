@@ -12,7 +12,10 @@ their capture time on the vehicle clock:
   mapped onto the vehicle clock by the lower envelope of (arrival - PTS), drift tracked, minus
   ``latency_ms`` (the link's fixed latency: capture to the first datagram's arrival of the
   fastest frames), see ``clock.PtsClockMap``; the default for ``rtsp://`` (an RTSP session's
-  RTP timestamps start at a random value);
+  RTP timestamps start at a random value). The offset rises no faster than the clocks can
+  drift: latency added on the link later makes frames late, never fresh (``clock_map`` in the
+  counters: ``lag_excess_ms``, ``latency_steps``); it starts again when the clock model's
+  ``clock_epoch`` changes (a vehicle clock reset);
 - ``timestamps="arrival"``: arrival time of the frame's first datagram minus ``latency_ms``,
   through ``clock.to_vehicle_us`` (local monotonic seconds, or nanoseconds when its first
   parameter is named ``*_ns`` as in ``link.mavlink``; local monotonic µs without a clock).

@@ -15,11 +15,21 @@
   vehicle clock. The offset is the lower envelope of (arrival on the vehicle clock - PTS):
   the frame that travelled fastest shows the offset plus the link's fixed latency. Minima per
   1 s bucket over a sliding 30 s window; the drift of the camera's crystal (tens of ppm) from
-  the fastest frame of each half of the window, the offset from the lowest of the last 10 s.
+  the fastest frame of each half of the window, the envelope from the lowest of the last 10 s.
   The same idea as NTP's clock filter (RFC 5905 section 10: the sample with the least delay is
   the most accurate) and ArduPilot's jitter correction (libraries/AP_RTC/JitterCorrection.cpp,
   ``JitterCorrection::correct_offboard_timestamp_usec``: the offset of the message with the
   least lag, re-taken from the minimum of each ``convergence_loops`` samples for drift).
+  The offset follows the envelope down at once (a frame that arrived faster proves the offset
+  lower: frames then look older, never fresher) but up only at ``max_drift_ppm``: two clocks
+  drift apart by that much at most, so a least lag that rises faster is the link's latency
+  rising (a relay holding the video, bufferbloat), not the clocks. Such frames keep the old
+  offset, so they are stamped when they were captured and come out as old as they are; a rise
+  of more than ``step_s`` that lasts ``step_buckets`` buckets is counted (``latency_steps``) and
+  its size kept (``lag_excess_us``). The map never re-anchors on the lag: only ``reset()``
+  (a timestamp step of the stream, a new session, a vehicle clock reset) does, and the caller
+  counts it. What the map cannot see is a latency present from the first frame on: it measures
+  changes of the least lag, never the lag itself.
 """
 from __future__ import annotations
 
@@ -142,48 +152,80 @@ class PtsClockMap:
 
     ``add(pts_us, arrival_us)`` with the arrival of the frame's first datagram on the vehicle
     clock, then ``capture_us(pts_us, arrival_us)`` = pts + offset(pts) - latency, never later
-    than arrival - latency. ``reset()`` on a PTS discontinuity (the new epoch is unrelated).
+    than arrival - latency. ``reset()`` on a PTS discontinuity (the new epoch is unrelated) or a
+    vehicle clock reset. Counters: ``resets``, ``latency_steps``; ``lag_excess_us``: how far the
+    least lag of the last complete bucket is above the offset (the latency added since the anchor).
     """
 
     def __init__(self, latency_us: float = 0.0, window_s: float = 30.0, bucket_s: float = 1.0,
-                 max_drift_ppm: float = 100.0, jump_s: float = 1.0, confirm_frames: int = 5) -> None:
+                 max_drift_ppm: float = 100.0, jump_s: float = 1.0, step_s: float = 0.05,
+                 step_buckets: int = 2) -> None:
         self.latency_us = float(latency_us)
         self.jump_us = jump_s * 1e6
-        self.confirm_frames = int(confirm_frames)
+        self.step_us = step_s * 1e6
+        self.step_buckets = int(step_buckets)
         self.window = max(1, int(round(window_s / bucket_s)))
         self.bucket_us = int(bucket_s * 1e6)
         self.max_drift = max_drift_ppm * 1e-6
         self.min_drift_span_us = 20e6  # a shorter baseline measures the link's jitter, not the crystal
         self.envelope_buckets = 10
         self.resets = 0
+        self.latency_steps = 0
         self.last_pts_us: int | None = None
         self.reset(count=False)
 
     def reset(self, count: bool = True) -> None:
         self._buckets: dict[int, tuple[float, float]] = {}  # bucket -> (pts_us at the minimum, min lag)
-        self._fit: tuple[float, float, float] | None = None  # (pts_ref, lag at pts_ref, drift)
-        self._above = 0  # frames in a row that lag the envelope by more than jump_s
+        self._fit: tuple[float, float, float] | None = None  # (pts_ref, offset at pts_ref, drift)
+        self.lag_excess_us = 0.0
+        self._high = 0         # complete buckets in a row whose least lag is above the offset by step_us
+        self.stepped = False   # a latency step is on now (counted once in latency_steps)
         self.resets += count
 
     def add(self, pts_us: int, arrival_us: int) -> None:
         self.last_pts_us = pts_us
         lag = float(arrival_us - pts_us)
         predicted = self.offset_us(pts_us)
-        if predicted is not None:
-            # the vehicle clock jumped (a reboot, time sync re-converged): the old envelope is void.
-            # Back: no frame arrives before it was sent, so at once; ahead: only once it persists,
-            # a link that stalls for a second delays a few frames by as much.
-            self._above = self._above + 1 if lag > predicted + self.jump_us else 0
-            if lag < predicted - self.jump_us or self._above >= self.confirm_frames:
-                self.reset()
+        # the vehicle clock went back (a reboot): no frame arrives before it was sent, so the old
+        # envelope is void at once. Ahead is no different, for the lag, from a latency step: only
+        # a reset says so (the source's on a vehicle clock reset)
+        if predicted is not None and lag < predicted - self.jump_us:
+            self.reset()
         b = int(pts_us // self.bucket_us)
         old = self._buckets.get(b)
         if old is None or lag < old[1]:
             self._buckets[b] = (float(pts_us), lag)
         if old is None:
+            prev = max((k for k in self._buckets if k < b), default=None)
+            if prev is not None:
+                self._judge(self._buckets[prev])
             for k in [k for k in self._buckets if k <= b - self.window]:
                 del self._buckets[k]
-        self._fit = self._refit() if old is None or lag < old[1] else self._fit
+        if old is None or lag < old[1]:
+            self._fit = self._bounded(self._refit())
+
+    def _judge(self, done: tuple[float, float]) -> None:
+        """A bucket is complete: is its least lag above the offset by a latency step?"""
+        off = self.offset_us(int(done[0]))
+        if off is None:
+            return
+        self.lag_excess_us = max(0.0, done[1] - off)
+        if self.lag_excess_us > self.step_us:
+            self._high += 1
+            if self._high >= self.step_buckets and not self.stepped:
+                self.stepped = True
+                self.latency_steps += 1
+        elif self.lag_excess_us <= self.step_us / 2:
+            self._high, self.stepped = 0, False
+
+    def _bounded(self, fit: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The new envelope, but the offset up by no more than the drift bound allows since the last."""
+        if self._fit is None:
+            return fit
+        ref, base, drift = fit
+        old_ref, old_base, _ = self._fit
+        allowed = old_base + self.max_drift * abs(ref - old_ref)
+        return ref, min(base, allowed), drift
 
     def _refit(self) -> tuple[float, float, float]:
         pts = sorted(self._buckets.values())

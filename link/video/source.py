@@ -124,6 +124,7 @@ class VideoSource:
         self._sock: socket.socket | None = None
         self._sub = None
         self._mapper = PtsClockMap(self.latency_ms * 1000.0)
+        self._clock_epoch: Any = None  # the clock model's clock_epoch the mapping was made on
         self._future_logged = False
         self.local_address: tuple[str, int] | None = None
         if self.kind in ("udp", "rtp"):
@@ -205,7 +206,9 @@ class VideoSource:
             m = self._mapper
             off = None if m.last_pts_us is None else m.offset_us(m.last_pts_us)
             c["clock_map"] = dict(offset_s=None if off is None else round(off / 1e6, 6),
-                                  drift_ppm=None if m.drift_ppm is None else round(m.drift_ppm, 1), resets=m.resets)
+                                  drift_ppm=None if m.drift_ppm is None else round(m.drift_ppm, 1), resets=m.resets,
+                                  lag_excess_ms=round(m.lag_excess_us / 1e3, 1), latency_steps=m.latency_steps,
+                                  latency_step_now=m.stepped)
         return c
 
     # -- frame delivery -------------------------------------------------------------------
@@ -236,8 +239,23 @@ class VideoSource:
             arrival_us = self._vehicle_us(first_arrival)
             if arrival_us is None:
                 return None
-            self._mapper.add(stream_us, arrival_us)
-            return self._mapper.capture_us(stream_us, arrival_us)
+            m = self._mapper
+            epoch = getattr(self.clock, "clock_epoch", None)  # link.mavlink: +1 at each vehicle clock reset
+            if epoch != self._clock_epoch:
+                if self._clock_epoch is not None:
+                    log.warning("video %s: the vehicle clock was reset (clock epoch %s): the camera's clock map "
+                                "starts again (clock_map.resets)", self.uri, epoch)
+                    m.reset()
+                self._clock_epoch = epoch
+            steps = m.latency_steps
+            m.add(stream_us, arrival_us)
+            if m.latency_steps != steps:
+                self.last_error = (f"clock map: the least lag rose {m.lag_excess_us / 1e6:+.3f} s above the "
+                                   f"camera's clock offset, faster than clocks drift ({m.max_drift * 1e6:g} ppm): "
+                                   f"latency added on the link, not absorbed; frames keep the old offset and "
+                                   f"are as old as they are (clock_map.latency_steps)")
+                log.warning("video %s: %s", self.uri, self.last_error)
+            return m.capture_us(stream_us, arrival_us)
         return self._vehicle_us(first_arrival - self.latency_ms / 1000.0)
 
     def _deliver(self, image: np.ndarray, stream_us: int | None, source_pts: int | None, first_arrival: float) -> str:
