@@ -476,6 +476,7 @@ class Service:
             self._send(res, time.perf_counter())
 
     def _send(self, res, t_taken: float, arrival: float | None = None) -> None:
+        sent_before = self.sent  # the pose's `sent`: went to the autopilot (not only estimated)
         if res.estimate is not None and res.seq >= 0 and res.estimate.time_us == self._last_frame_sent_us:
             # another camera's frame of the same capture time, after that estimate went out: the
             # autopilot gets one estimate per time of validity (this frame's tags are in the next)
@@ -509,7 +510,7 @@ class Service:
             self.not_sent["lost"] += 1
         if self.bus is not None:
             if res.pose is not None:
-                payload = self._pose_payload(res)
+                payload = dict(self._pose_payload(res), sent=self.sent > sent_before)
                 self._publish("pose", payload)
                 if self.ros2 is not None:
                     self._publish_ros2(payload)

@@ -248,7 +248,14 @@ def graph_tokens(domain_id: int, zid: str, node_name: str, namespace: str,
 # ---------------------------------------------------------------------------- publisher
 class Ros2Publisher:
     """Publishes each pose payload (``gcs.service`` ``_pose_payload``) as ROS 2 messages on a
-    ``link.bus.Bus``: ``messages`` of ``TOPICS``, ``layouts`` of ``LAYOUTS``."""
+    ``link.bus.Bus``: ``messages`` of ``TOPICS``, ``layouts`` of ``LAYOUTS``.
+
+    Only poses that went to the autopilot (``sent`` true) are published: neither message type
+    has a field for TagNav's verdict, and a ROS consumer (MAVROS ``vision_pose``, a planner)
+    takes whatever arrives as a measurement, so a pose TagNav withheld (lost, not confirmed,
+    too old, no vehicle clock) is counted in ``withheld`` and not published, and ROS 2 sees
+    what the autopilot sees. The JSON ``pose`` keeps every pose with its ``state`` and ``sent``.
+    """
 
     def __init__(self, bus, messages: Iterable[str] = ("pose", "odometry"), layouts: Iterable[str] = LAYOUTS,
                  namespace: str = "", domain_id: int = 0, frame_id: str = "map",
@@ -286,7 +293,7 @@ class Ros2Publisher:
             self.tokens = graph_tokens(self.domain_id, zid, node_name, self.namespace, pubs)
             for k in self.tokens:
                 bus.declare_token(k)
-        self.counters = {"published": 0, "no_stamp": 0, "errors": 0}
+        self.counters = {"published": 0, "withheld": 0, "no_stamp": 0, "errors": 0}
 
     def encode(self, pose: dict, stamp_ns: int) -> dict[str, bytes]:
         """The CDR bytes of each message for a pose payload (fields of docs/bus.md ``pose``)."""
@@ -299,7 +306,11 @@ class Ros2Publisher:
         return out
 
     def publish(self, pose: dict, stamp_ns: int | None) -> None:
-        """Publish ``pose`` with header stamp ``stamp_ns`` (None: no usable time, counted)."""
+        """Publish ``pose`` with header stamp ``stamp_ns`` (None: no usable time, counted); a pose
+        whose ``sent`` is not true (withheld from the autopilot, or not saying) is counted, not sent."""
+        if pose.get("sent") is not True:
+            self.counters["withheld"] += 1
+            return
         if stamp_ns is None:
             self.counters["no_stamp"] += 1
             return

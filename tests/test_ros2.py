@@ -277,3 +277,57 @@ def zenoh_session(port: int):
     import zenoh
 
     return zenoh.open(loopback_config(connect_ports=[port]).zenoh_config())
+
+
+@pytest.mark.parametrize("withhold", [False, True])
+def test_ros2_carries_only_the_poses_the_autopilot_got(withhold):
+    """A flight (fake vehicle, service, real Zenoh subscriber on the bridge key): every
+    PoseWithCovarianceStamped on ``tagnav/pose`` is an estimate the vehicle received over
+    MAVLink, stamped with its time of validity. With every estimate withheld
+    (``filter.max_position_sigma_m = 0.001``: lost), the JSON pose still tells each one
+    (``sent`` false), and ROS 2 gets nothing, as the autopilot."""
+    from gcs.demo import fly
+
+    cdr: list[bytes] = []
+    sub: dict = {}
+
+    def monitor(svc) -> None:
+        if not sub and svc.bus is not None:
+            port = int(svc.cfg.bus.listen[0].rsplit(":", 1)[1])
+            s = zenoh_session(port)
+            sub.update(session=s, handle=s.declare_subscriber("tagnav/pose", lambda m: cdr.append(m.payload.to_bytes())))
+
+    ov = {"bus.ros2": ["pose"], "bus.ros2_keys": ["bridge"], "bus.ros2_stamp": "vehicle", "audit.enabled": False}
+    if withhold:
+        ov["filter.max_position_sigma_m"] = 0.001
+    try:
+        res = fly("sls", duration=8.0, overrides=ov, subscribe=("pose",), monitor=monitor, log=lambda *a: None)
+    finally:
+        if sub:
+            sub["handle"].undeclare()
+            sub["session"].close()
+    poses = res["bus"]["pose"]
+    sent_us = {p["time_us"] for p in poses if p["sent"]}
+    received_us = set(res["trace"]["usec"])  # what the vehicle got over MAVLink
+    stamps_us = []
+    for data in cdr:
+        msg = TS.deserialize_cdr(data, ros2.POSE_TYPE)
+        stamps_us.append(msg.header.stamp.sec * 1_000_000 + msg.header.stamp.nanosec // 1000)
+    ros = res["service"]["ros2"]
+    assert len(poses) >= 30, len(poses)
+    if withhold:
+        assert not sent_us and not received_us, (len(sent_us), len(received_us))
+        assert not stamps_us and ros["published"] == 0 and ros["withheld"] >= len(poses), (len(stamps_us), ros)
+    else:
+        assert len(stamps_us) >= 30, (len(stamps_us), ros)
+        withheld_us = {p["time_us"] for p in poses if not p["sent"]}
+        assert not set(stamps_us) & withheld_us, sorted(set(stamps_us) & withheld_us)[:5]
+        # Published when TagNav hands the estimate to its MAVLink link; the link's own check as it
+        # leaves (its age on the wire, a silent vehicle, a clock reset) may still drop one, counted;
+        # and the vehicle stops listening at the end of its flight
+        mav = res["service"]["mavlink"]
+        dropped_on_the_wire = sum(mav.get(k, 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_old_clock",
+                                                          "tx_future", "tx_missed_slot"))
+        during = {t for t in stamps_us if t <= max(received_us)}
+        assert len(during - received_us) <= dropped_on_the_wire, (sorted(during - received_us)[:5], mav)
+        assert ros["withheld"] >= len(withheld_us), (ros, len(withheld_us))
