@@ -134,6 +134,23 @@ def test_rtsp_dead_or_hung_server_is_reported_not_hung():
     assert "only H.264 RTP is supported); the camera offers H265/90000" in err, err
 
 
+def test_an_sdp_with_a_megabyte_of_sprop_parameter_sets_is_refused_at_once():
+    """A hostile camera's DESCRIBE: 200 000 parameter sets in 1 MB (joined one by one, that kept
+    open() at 100 % of a core for half a minute, reopened every second): refused, named."""
+    sdp = ("v=0\r\nm=video 0 RTP/AVP 96\r\na=rtpmap:96 H264/90000\r\na=fmtp:96 packetization-mode=1;"
+           "sprop-parameter-sets=" + ",".join(["Z0IA"] * 200_000) + "\r\n")
+
+    def answer(req) -> bytes:
+        body = sdp if req["method"] == "DESCRIBE" else ""
+        return f"RTSP/1.0 200 OK\r\nCSeq: {req['cseq']}\r\nContent-Length: {len(body)}\r\n\r\n{body}".encode()
+
+    err = answered_by(answer)
+    assert "DESCRIBE: sprop-parameter-sets of 999999 characters in 200000 parts, above 8192" in err, err
+    assert sprop_annexb(",".join(["Z0IA"] * 1600)) == b"\x00\x00\x00\x01\x67\x42\x00" * 1600
+    with pytest.raises(ValueError, match="above 8192"):
+        sprop_annexb("Z0IA," * 1700)
+
+
 def answered_by(answer) -> str:
     """video_error of an rtsp:// source whose server answers each request with answer({method, cseq})."""
     lst = socket.create_server(("127.0.0.1", 0))

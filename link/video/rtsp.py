@@ -23,6 +23,7 @@ from link.video.rtp import parse_sdp_payload_type
 DEFAULT_PORT = 554
 MAX_HEADER = 64 << 10  # bytes of an RTSP response header
 TRANSPORTS = ("udp", "tcp")
+MAX_SPROP = 8192  # characters of an SDP's sprop-parameter-sets (H.264's SPS and PPS: tens of bytes each)
 
 
 class RTSPError(OSError):
@@ -59,16 +60,23 @@ def _sdp_fmtp(sdp: str, pt: int) -> dict[str, str]:
 
 
 def sprop_annexb(value: str) -> bytes:
-    """``sprop-parameter-sets`` (base64 SPS,PPS,...) as Annex-B bytes; undecodable parts skipped."""
-    out = b""
+    """``sprop-parameter-sets`` (base64 SPS,PPS,...) as Annex-B bytes; undecodable parts skipped.
+
+    ValueError above MAX_SPROP characters: a camera's SPS and PPS take tens of bytes each, and
+    the Annex-B result goes before every key frame that comes without them."""
+    if len(value) > MAX_SPROP:
+        raise ValueError(f"sprop-parameter-sets of {len(value)} characters in {value.count(',') + 1} parts, "
+                         f"above {MAX_SPROP}: not a camera's SPS and PPS")
+    out = []
     for part in value.split(","):
+        part = part.strip()
         try:
-            nal = base64.b64decode(part.strip() + "=" * (-len(part.strip()) % 4), validate=True)
+            nal = base64.b64decode(part + "=" * (-len(part) % 4), validate=True)
         except ValueError:
             continue
         if nal:
-            out += b"\x00\x00\x00\x01" + nal
-    return out
+            out.append(b"\x00\x00\x00\x01" + nal)
+    return b"".join(out)
 
 
 def _resolve(control: str | None, base: str) -> str:
@@ -258,7 +266,10 @@ class RTSPClient:
         if not 0 <= self.payload_type <= 127:
             raise RTSPError(f"RTSP {self.url}: DESCRIBE: H.264 on RTP payload type {self.payload_type}, "
                             f"expected 0..127")
-        self.sprop = sprop_annexb(_sdp_fmtp(sdp, self.payload_type).get("sprop-parameter-sets", ""))
+        try:
+            self.sprop = sprop_annexb(_sdp_fmtp(sdp, self.payload_type).get("sprop-parameter-sets", ""))
+        except ValueError as exc:
+            raise RTSPError(f"RTSP {self.url}: DESCRIBE: {exc}") from None
         base = h.get("content-base") or h.get("content-location") or self.url
         self._aggregate, self._control = sdp_controls(sdp, base)
         if self.transport == "udp":
