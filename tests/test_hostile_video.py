@@ -479,14 +479,22 @@ def test_a_video_delay_that_sets_in_mid_stream_is_refused_not_absorbed_into_the_
         relay.stop()
         src.stop()
     assert phases["good"]["handed_out"] >= 60, phases["good"]
+    # A frame's stamp is late by the least lag of the good start (encoding and loopback, a few ms,
+    # which latency_ms = 0 does not declare and mapped cannot see): that much, and no more
+    # (the first second's frames are stamped on the least lag seen so far, which the first frames,
+    # waiting for the encoder and the decoder to start, overstate)
+    lag0_ms = min(f.capture_time_us - sent[f.source_pts & 0xFFFFFFFF] for f in got) / 1e3
+    settled = min(sent.values()) + 1_000_000
     stale = []
     for f in got:
         truth = sent[f.source_pts & 0xFFFFFFFF]
         age_ms = (f.arrival_time * 1e6 - truth) / 1e3
-        if age_ms >= max_age_ms:
+        if age_ms >= max_age_ms + lag0_ms or (truth > settled and (f.capture_time_us - truth) / 1e3 > lag0_ms + 20):
             stale.append((round(age_ms), round((f.arrival_time * 1e6 - f.capture_time_us) / 1e3)))
-    assert not stale, f"{len(stale)} frames handed out {max_age_ms} ms old or more (true age, stamped age ms): " \
-                      f"{stale[:5]}; {phases['delayed']}"
+    assert 0 <= lag0_ms < 30, lag0_ms
+    assert not stale, f"{len(stale)} frames handed out {max_age_ms} ms old or more, or stamped more than 20 ms " \
+                      f"later than the start's {lag0_ms:.1f} ms (true age, stamped age ms): {stale[:5]}; " \
+                      f"{phases['delayed']}"
     d, o = phases["delayed"], phases["over"]
     assert d["late"] >= 30 * (hold_s - delay_s - 1), d  # the first delay_s of the phase is still on the way
     cm = d["clock_map"]
