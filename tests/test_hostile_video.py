@@ -19,6 +19,7 @@ import pytest
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import (ImageTooLarge, PtsClockMap, PtsTracker, jpeg_size, open_video, pack_image,
                         unpack_image)
+from tests.helpers import free_port, wait_for
 
 W, H = 320, 240
 VIDEO_PID = 0x100  # FFmpeg's mpegts muxer: the first elementary stream
@@ -622,6 +623,97 @@ def test_video_error_clears_when_a_real_stream_arrives():
         run.frames(30)
         c = run.src.counters()
     assert len(run.got) >= 20 and c["video_error"] is None and c["relocks"] == 0, c
+
+
+def _wav(path) -> None:
+    """One second of silence: a file FFmpeg opens, with no video stream in it."""
+    import av
+
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("pcm_s16le", rate=8000)
+        fr = av.AudioFrame.from_ndarray(np.zeros((1, 8000), np.int16), format="s16", layout="mono")
+        fr.sample_rate = 8000
+        for pkt in [*s.encode(fr), *s.encode(None)]:
+            out.mux(pkt)
+
+
+def _h264_file(path, n: int = 12) -> None:
+    import av
+    from fractions import Fraction
+
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.options = {"preset": "ultrafast", "tune": "zerolatency"}
+        for i in range(n):
+            fr = av.VideoFrame.from_ndarray(scene(i), format="gray").reformat(format="yuv420p")
+            fr.pts, fr.time_base = i, Fraction(1, 30)
+            for pkt in s.encode(fr):
+                out.mux(pkt)
+        for pkt in s.encode(None):
+            out.mux(pkt)
+
+
+@pytest.mark.parametrize("case", ["urandom", "no_video_stream", "text", "noise_mjpeg", "oversize"])
+def test_a_file_that_is_not_usable_video_ends_with_the_fault_on_the_status(case, tmp_path, monkeypatch):
+    """``file:`` sources of noise, audio only, text, or frames above max_image_pixels: the source
+    ends within seconds with ``video_error`` naming the file and what is wrong, nothing handed
+    out, and no thread dies with a traceback."""
+    import threading
+
+    died = []
+    monkeypatch.setattr(threading, "excepthook", lambda a: died.append(a))
+    path, kw = {"urandom": ("/dev/urandom", {}), "no_video_stream": (tmp_path / "tone.wav", {}),
+                "text": (tmp_path / "notes.mp4", {}), "noise_mjpeg": (tmp_path / "noise.mjpeg", {}), "oversize": (tmp_path / "clip.mkv", {"max_image_pixels": W * H - 1})
+                }[case]
+    if case == "no_video_stream":
+        _wav(path)
+    elif case == "text":
+        path.write_text("not a video\n" * 1000)
+    elif case == "oversize":
+        _h264_file(path)
+    elif case == "noise_mjpeg":  # FFmpeg takes it for an MJPEG stream by its name, and nothing decodes
+        path.write_bytes(random.Random(1).randbytes(4 << 20))
+    got = []
+    src = open_video(f"file:{path}", realtime=False, on_frame=got.append, max_age_ms=1e9, **kw)
+    with src:
+        assert wait_for(lambda: src.state == "ended", timeout=10.0), src.counters()
+        c = src.counters()
+    assert not died, [f"{a.exc_type.__name__}: {a.exc_value}" for a in died]
+    assert not got and c["decoded"] == 0, c
+    err = c["video_error"] or ""
+    expect = {"urandom": "file /dev/urandom: cannot open as video: ",
+              "no_video_stream": f"file {path}: no video stream (format wav, streams: audio)",
+              "text": f"file {path}: cannot open as video: ",
+              "noise_mjpeg": f"file {path}: ",
+              "oversize": f"file {path}: video of {W}x{H} pixels, above max_image_pixels = {W * H - 1}: not decoded"}[case]
+    assert err.startswith(expect) and (case != "noise_mjpeg" or "of mjpeg in mjpeg and no frame decoded" in err), err
+    assert c["unusable"] == 1, c
+
+
+def test_the_service_puts_a_video_file_of_noise_on_its_status(tmp_path):
+    """``video.source = "file:/dev/urandom"``: the status names it among its errors (not ``[]``)."""
+    from pathlib import Path
+
+    from gcs.config import load_config
+    from gcs.service import Service
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    p = tmp_path / "site.toml"
+    p.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_port()}"\n[video]\nsource = "file:/dev/urandom"\n'
+                 f'[camera]\ncalibration = "{root}/cameras/bebop2.yaml"\n[map]\nfile = "{root}/maps/lab3.toml"\n'
+                 '[bus]\nenabled = false\n[audit]\nenabled = false\n')
+    svc = Service(load_config(p))
+    svc.start()
+    try:
+        assert wait_for(lambda: any(e.startswith("video:") for e in svc.status()["errors"]), timeout=10.0), \
+            svc.status()["errors"]
+        st = svc.status()
+    finally:
+        svc.stop(timeout=2.0)
+    errors = [e for e in st["errors"] if e.startswith("video:")]
+    assert errors == [f"video: {st['video']['video_error']}"] and "/dev/urandom" in errors[0], st["errors"]
+    assert st["video_state"] == "ended"
 
 
 # --------------------------------------------------------------------------------------

@@ -35,6 +35,7 @@ RTSP_RETRY_S = 1.0
 # ends it otherwise (the last frame of a stream): a sender preempted in the middle of a frame
 # (a loaded camera or companion computer pauses for tens of milliseconds) must not cut it.
 TS_UNBOUNDED_QUIET_S = 0.25
+FILE_JUMP_S = 10.0  # a file's media time that jumps by more than this is played on, not waited for
 
 
 class VideoSource:
@@ -113,7 +114,8 @@ class VideoSource:
         self.video_error: str | None = None  # why the data received does not decode, while it does not
         self._counts = dict(received=0, decoded=0, dropped=0, late=0, corrupt=0, skipped=0, reconnects=0,
                             open_errors=0, callback_errors=0, no_clock=0, gaps=0, foreign_packets=0, relocks=0,
-                            pts_refused=0, pts_reanchors=0, frames_future=0, oversize=0, unusable=0)
+                            pts_refused=0, pts_reanchors=0, frames_future=0, oversize=0, unusable=0,
+                            thread_errors=0)
         self._cond = threading.Condition()
         self._slot: VideoFrame | None = None
         self._taken_seq = -1
@@ -149,7 +151,7 @@ class VideoSource:
             self._start_zenoh()
         target = {"udp": self._run_udp, "rtp": self._run_udp, "rtsp": self._run_rtsp, "file": self._run_av,
                   "v4l2": self._run_av, "zenoh": self._run_watchdog}[self.kind]
-        self._thread = threading.Thread(target=target, name=f"video:{self.uri}", daemon=True)
+        self._thread = threading.Thread(target=self._guarded, args=(target,), name=f"video:{self.uri}", daemon=True)
         self._thread.start()
         return self
 
@@ -210,6 +212,32 @@ class VideoSource:
                                   lag_excess_ms=round(m.lag_excess_us / 1e3, 1), latency_steps=m.latency_steps,
                                   latency_step_now=m.stepped)
         return c
+
+    def _guarded(self, target: Callable[[], None]) -> None:
+        """The video thread. A fault no handler foresaw (in this module or in FFmpeg's bindings)
+        is put on the status (``video_error``, counted in ``thread_errors``, logged with its
+        traceback once a kind) instead of ending the thread with a traceback and an empty
+        status; a file then ends, a live source starts again after RTSP_RETRY_S."""
+        logged: set[str] = set()
+        while not self._stop.is_set():
+            try:
+                target()
+                return
+            except Exception as exc:  # noqa: BLE001 - the point: whatever it is, say it
+                if self._stop.is_set():
+                    return
+                self._count("thread_errors")
+                kind = type(exc).__name__
+                log.error("video %s: the video thread failed: %s: %s", self.uri, kind, exc,
+                          exc_info=kind not in logged)
+                logged.add(kind)
+                self._set_video_error(f"video thread: {kind}: {exc}"[:300])
+                if self.kind == "file":
+                    self.state = "ended"
+                    return
+                if self.state == "streaming":
+                    self.state = "stalled"
+                self._stop.wait(RTSP_RETRY_S)
 
     # -- frame delivery -------------------------------------------------------------------
     def _count(self, key: str, n: int = 1) -> None:
@@ -549,6 +577,7 @@ class VideoSource:
     def _run_av(self) -> None:
         import av
 
+        what = f"{self.kind} {self.target}"
         while not self._stop.is_set():
             try:
                 if self.kind == "v4l2":
@@ -559,12 +588,13 @@ class VideoSource:
                 self.last_error = f"open {self.target}: {exc}"
                 self._count("open_errors")
                 if self.kind == "file":
+                    self._set_video_error(f"{what}: cannot open as video: {exc}")
                     self.state = "ended"
                     return
                 self._stop.wait(1.0)  # a camera may be plugged in later
                 continue
             try:
-                ended = self._demux_av(av, container)
+                ended = self._demux_av(av, container, what)
             finally:
                 container.close()
             if ended and self.kind == "file":
@@ -574,40 +604,83 @@ class VideoSource:
                 self.state = "stalled"
                 self._stop.wait(0.5)
 
-    def _demux_av(self, av, container) -> bool:
+    def _demux_av(self, av, container, what: str) -> bool:
+        """Decode a file's or a V4L2 device's video; True at the end of a file (or a fault that
+        ends it: ``video_error`` says which)."""
+        if not container.streams.video:
+            found = ", ".join(sorted({s.type for s in container.streams})) or "none"
+            self._set_video_error(f"{what}: no video stream (format {container.format.name}, streams: {found})")
+            return True
         stream = container.streams.video[0]
         stream.thread_type = "SLICE"  # frame threads would hold frames back
+        cc = stream.codec_context
+        if (cc.width or 0) * (cc.height or 0) > self.max_image_pixels:  # from the header, before decoding
+            self._count("oversize")
+            self._set_video_error(f"{what}: video of {cc.width}x{cc.height} pixels, above max_image_pixels = "
+                                  f"{self.max_image_pixels}: not decoded (oversize)")
+            return True
         tb = stream.time_base or Fraction(1, 1_000_000)
         t0_media = t0_wall = None
+        # data that never decodes (a file of noise that FFmpeg took for video): a file ends,
+        # a device is described, within UNUSABLE_AFTER_S of reading
+        bad_since: float | None = None
+        packets = corrupt = 0
+        decoded_any = False
         try:
             for packet in container.demux(stream):
                 if self._stop.is_set():
                     return False
                 arrival = time.monotonic()
                 self._count("received")
+                packets += 1
+                bad_since = arrival if bad_since is None else bad_since
                 try:
                     frames = packet.decode()
                 except av.FFmpegError as exc:
                     self.last_error = f"decode: {exc}"
                     self._count("corrupt")
-                    continue
+                    corrupt += 1
+                    frames = []
                 for frame in frames:
+                    bad_since, packets, corrupt, decoded_any = None, 0, 0, True
+                    if frame.width * frame.height > self.max_image_pixels:
+                        self._count("oversize")
+                        self._set_video_error(f"{what}: frames of {frame.width}x{frame.height} pixels, above "
+                                              f"max_image_pixels = {self.max_image_pixels}: not used (oversize)")
+                        continue
                     self._count("decoded")
+                    if self.video_error is not None:
+                        self._set_video_error(None)
                     stream_us = None if frame.pts is None else int(round(frame.pts * tb * 1_000_000))
                     if self.kind == "file" and self.realtime and stream_us is not None:
                         if t0_media is None:
                             t0_media, t0_wall = stream_us, time.monotonic()
                         delay = t0_wall + (stream_us - t0_media) / 1e6 - time.monotonic()
+                        if not -FILE_JUMP_S < delay < FILE_JUMP_S:  # the media time jumped: play on from here
+                            t0_media, t0_wall, delay = stream_us, time.monotonic(), 0.0
                         if delay > 0 and self._stop.wait(delay):
                             return False
                         arrival = time.monotonic()
                     if self.kind == "v4l2" and self.timestamps == "stream":
                         stream_us = None  # V4L2 stamps are the host's clock: treat as arrival
                     self._deliver(to_gray(frame), stream_us, frame.pts, arrival)
+                if bad_since is not None and time.monotonic() - bad_since >= UNUSABLE_AFTER_S:
+                    self._undecodable(what, packets, corrupt, stream, container)
+                    if self.kind == "file":
+                        return True
+                    bad_since, packets, corrupt = None, 0, 0
         except av.FFmpegError as exc:
             self.last_error = f"read {self.target}: {exc}"
-            return False
+            self._set_video_error(f"{what}: cannot read: {exc}")
+            return self.kind == "file"
+        if not decoded_any:  # a file that ended without one frame
+            self._undecodable(what, packets, corrupt, stream, container)
         return True
+
+    def _undecodable(self, what: str, packets: int, corrupt: int, stream, container) -> None:
+        self._set_video_error(f"{what}: {packets} packets of {stream.codec_context.name} in {container.format.name} "
+                              f"and no frame decoded ({corrupt} decode errors"
+                              + (f"; last: {self.last_error})" if corrupt else ")"))
 
     # -- Zenoh images ---------------------------------------------------------------------
     def _start_zenoh(self) -> None:
