@@ -5,6 +5,7 @@ as a camera does; the source maps it onto the "vehicle clock" (this host's monot
 from __future__ import annotations
 
 import contextlib
+import re
 import socket
 import threading
 import time
@@ -16,7 +17,7 @@ from gcs.config import ConfigError, load_config
 from link.fakevehicle.rtsp import RTSPServer
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import open_video
-from link.video.rtsp import sdp_controls, split_rtsp_uri, sprop_annexb
+from link.video.rtsp import digest_authorization, parse_challenges, sdp_controls, split_rtsp_uri, sprop_annexb
 from tests.helpers import free_port, wait_for
 
 W, H = 320, 240
@@ -114,6 +115,62 @@ def test_rtsp_digest_authentication():
             assert "DESCRIBE answered 401" in src.video_error, src.video_error
 
 
+def test_rtsp_digest_with_qop_is_taken_over_basic_and_the_password_never_goes_in_the_clear():
+    """A camera as IP cameras answer: a Basic challenge, then a Digest one with qop="auth,auth-int",
+    an opaque and a realm with a comma in it, in two WWW-Authenticate headers; the nonce count is
+    checked. TagNav answers Digest with qop=auth on every request, never Basic."""
+    with RTSPServer(width=W, height=H, gop=10, user="admin", password="s3cret", auth="digest-qop") as srv, \
+            Camera(srv.send):
+        url = srv.url.replace("rtsp://", "rtsp://admin:s3cret@")
+        with open_video(f"{url}?transport=tcp", clock=LocalClock(), max_age_ms=1e9) as src:
+            assert len(take(src, 3)) == 3, src.counters()
+        sent = list(srv.authorizations)
+    assert sent and all(a.startswith("Digest ") and "qop=auth," in a and 'realm="Camera 1, front"' in a
+                        for a in sent), sent
+    assert not any("s3cret" in a or a.startswith("Basic") for a in sent), sent
+    ncs = [re.search(r"nc=([0-9a-f]{8})", a).group(1) for a in sent]
+    assert ncs == [f"{k:08x}" for k in range(1, len(ncs) + 1)], ncs
+
+
+def test_rtsp_basic_authentication_is_refused_unless_the_url_allows_it():
+    with RTSPServer(width=W, height=H, gop=10, user="admin", password="s3cret", auth="basic") as srv, \
+            Camera(srv.send):
+        url = srv.url.replace("rtsp://", "rtsp://admin:s3cret@")
+        with open_video(url, rtsp_timeout=1.0) as src:
+            assert wait_for(lambda: src.video_error is not None, timeout=8.0)
+            err = src.video_error
+        assert srv.authorizations == [], "the password went out"
+        assert "DESCRIBE: the camera asks for Basic authentication" in err and "?auth=basic" in err, err
+        with open_video(f"{url}?transport=tcp&auth=basic", clock=LocalClock(), max_age_ms=1e9) as src:
+            assert len(take(src, 3)) == 3, src.counters()
+        assert srv.authorizations and all(a.startswith("Basic ") for a in srv.authorizations)
+    with pytest.raises(ValueError, match="auth='plain', expected digest"):
+        open_video("rtsp://cam/x?auth=plain")
+
+
+def test_digest_challenges_and_answers_as_the_rfcs_write_them():
+    ch = parse_challenges('Basic realm="cam", Digest realm="Cam, 2nd \\"floor\\"", nonce="n,1", '
+                          'qop="auth,auth-int", opaque="o", algorithm=MD5, stale=FALSE')
+    assert ch == [("basic", {"realm": "cam"}),
+                  ("digest", {"realm": 'Cam, 2nd "floor"', "nonce": "n,1", "qop": "auth,auth-int", "opaque": "o",
+                              "algorithm": "MD5", "stale": "FALSE"})]
+    # RFC 2617 section 3.5 and RFC 7616 section 3.9.1: their responses
+    a = digest_authorization(dict(realm="testrealm@host.com", qop="auth,auth-int",
+                                  nonce="dcd98b7102dd2f0e8b11d0f600bfb0c093", opaque="5ccc069c403ebaf9f0171e9517f40e41"),
+                             "Mufasa", "Circle Of Life", "GET", "/dir/index.html", 1, "0a4f113b")
+    assert 'response="6629fae49393a05397450978507c4ef1"' in a and "qop=auth, nc=00000001" in a
+    assert 'opaque="5ccc069c403ebaf9f0171e9517f40e41"' in a
+    ch7616 = dict(realm="http-auth@example.org", qop="auth, auth-int", nonce="7ypf/xlj9XXwfDPEoM4URrv/xwf94BcCAzFZH4GiTo0v",
+                  opaque="FQhe/qaU925kfnzjCev0ciny7QMkPqMAFRtzCUYo5tdS")
+    for algorithm, response in (("MD5", "8ca523f5e9506fed4657c9700eebdbec"),
+                                ("SHA-256", "753927fa0e85d155564e2e272a28d1802ca10daf4496794697cf8db5856cb6c1")):
+        a = digest_authorization(dict(ch7616, algorithm=algorithm), "Mufasa", "Circle of Life", "GET",
+                                 "/dir/index.html", 1, "f2/wE4q74E6zIJEtWaHKaf5wv/H5QzzpXusqGemxURZJ")
+        assert f'response="{response}"' in a and f"algorithm={algorithm}" in a, a
+    with pytest.raises(ValueError, match="Digest algorithm 'SHA-512-256'"):
+        digest_authorization(dict(nonce="n", algorithm="SHA-512-256"), "u", "p", "GET", "/", 1, "c")
+
+
 def test_rtsp_dead_or_hung_server_is_reported_not_hung():
     with open_video(f"rtsp://127.0.0.1:{free_port()}/video", rtsp_timeout=1.0) as src:
         assert wait_for(lambda: src.video_error is not None, timeout=8.0)
@@ -193,6 +250,7 @@ def test_rtsp_uri_config_and_sdp():
     assert split_rtsp_uri("rtsp://u:p@cam:8554/live/ch0?transport=tcp&ch=1") == \
         ("rtsp://cam:8554/live/ch0?ch=1", "tcp", ("cam", 8554), "u", "p")
     assert split_rtsp_uri("rtsp://10.0.0.2/s")[1:3] == ("udp", ("10.0.0.2", 554))
+    assert split_rtsp_uri("rtsp://cam/s?auth=basic&ch=2")[0] == "rtsp://cam/s?ch=2"  # ours, not the camera's
     for bad, word in [("rtsp://cam:8554/x?transport=sctp", "udp or tcp"), ("rtsp:///x", "HOST")]:
         with pytest.raises(ValueError, match=word):
             open_video(bad)

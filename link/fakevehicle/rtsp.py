@@ -22,6 +22,7 @@ import base64
 import hashlib
 import logging
 import random
+import re
 import socket
 import struct
 import threading
@@ -140,23 +141,32 @@ class RTSPServer:
     ``url`` is where clients find it. ``width``/``height``/``fps``/``bitrate``/``gop`` configure the
     encoder ``send`` uses. ``rtp_ts_base``: the RTP timestamp of capture time 0 (random by default).
     ``answer``: False makes a server that accepts connections and never answers (a hung camera).
-    ``user``/``password``: requests other than OPTIONS need Digest authentication (RFC 2617, as
-    IP cameras ask it).
+    ``user``/``password``: requests other than OPTIONS need authentication, of the kind ``auth``
+    says: ``digest`` (RFC 2069's Digest, no qop), ``digest-qop`` (RFC 7616: ``qop="auth,auth-int"``,
+    an ``opaque``, a realm with a comma in it, and a Basic challenge offered before the Digest one,
+    as IP cameras send them; the nonce count is checked), ``basic``. ``authorizations``: every
+    Authorization header received, to check what a client sent.
     Counters: ``access_units``, ``packets_sent``, ``sessions_played``.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, path: str = "/video", *, width: int = 856,
                  height: int = 480, fps: float = 30, bitrate: int = 4_000_000, gop: int | None = None,
                  rtp_ts_base: int | None = None, answer: bool = True, user: str | None = None,
-                 password: str = ""):
+                 password: str = "", auth: str = "digest"):
+        if auth not in ("digest", "digest-qop", "basic"):
+            raise ValueError(f"RTSPServer auth={auth!r}: expected digest, digest-qop or basic")
         self.path = "/" + path.strip("/")
         self._encoder_args = dict(width=width, height=height, fps=fps, bitrate=bitrate, gop=gop)
         self._encoder: _Encoder | None = None
         self.ts_base = random.randrange(1 << 32) if rtp_ts_base is None else int(rtp_ts_base) & 0xFFFFFFFF
         self.ssrc = random.randrange(1, 1 << 32)
         self.answer = answer
-        self.user, self.password = user, password
+        self.user, self.password, self.auth = user, password, auth
         self.nonce = f"{random.randrange(1 << 64):016x}"
+        self.realm = "Camera 1, front" if auth == "digest-qop" else "TagNav"
+        self.opaque = f"{random.randrange(1 << 64):016x}"
+        self.authorizations: list[str] = []
+        self._nc_seen: set[str] = set()
         self._listen = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._listen.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._listen.bind((host, port))
@@ -307,14 +317,38 @@ class RTSPServer:
                 f"a=fmtp:{pt} packetization-mode=1;profile-level-id={sps[1:4].hex()};sprop-parameter-sets={sprop}\r\n"
                 f"a=control:trackID=0\r\n")
 
+    def _challenges(self) -> list[str]:
+        if self.auth == "basic":
+            return [f'WWW-Authenticate: Basic realm="{self.realm}"']
+        if self.auth == "digest":
+            return [f'WWW-Authenticate: Digest realm="{self.realm}", nonce="{self.nonce}"']
+        return [f'WWW-Authenticate: Basic realm="{self.realm}"',
+                f'WWW-Authenticate: Digest realm="{self.realm}", qop="auth,auth-int", nonce="{self.nonce}", '
+                f'opaque="{self.opaque}", algorithm=MD5, stale=FALSE']
+
     def _authorized(self, method: str, url: str, h: dict) -> bool:
-        scheme, _, rest = h.get("authorization", "").partition(" ")
-        p = {k.strip().lower(): v.strip().strip('"') for k, _, v in (x.partition("=") for x in rest.split(","))}
-        if scheme.lower() != "digest" or p.get("username") != self.user or p.get("nonce") != self.nonce:
+        value = h.get("authorization", "")
+        if value:
+            self.authorizations.append(value)
+        scheme, _, rest = value.partition(" ")
+        if self.auth == "basic":
+            return scheme.lower() == "basic" and rest.strip() == base64.b64encode(
+                f"{self.user}:{self.password}".encode()).decode()
+        # name=value pairs, the value a token or a quoted string that may hold commas
+        p = {k.lower(): (v[1:-1].replace('\\"', '"') if v.startswith('"') else v)
+             for k, v in re.findall(r'([A-Za-z0-9_-]+)\s*=\s*("(?:[^"\\]|\\.)*"|[^,\s]+)', rest)}
+        if scheme.lower() != "digest" or p.get("username") != self.user or p.get("nonce") != self.nonce \
+                or p.get("realm") != self.realm:
             return False
         md5 = lambda text: hashlib.md5(text.encode()).hexdigest()  # noqa: E731
-        ha1, ha2 = md5(f"{self.user}:TagNav:{self.password}"), md5(f"{method}:{p.get('uri', url)}")
-        return p.get("response") == md5(f"{ha1}:{self.nonce}:{ha2}")
+        ha1, ha2 = md5(f"{self.user}:{self.realm}:{self.password}"), md5(f"{method}:{p.get('uri', url)}")
+        if self.auth == "digest":
+            return p.get("response") == md5(f"{ha1}:{self.nonce}:{ha2}")
+        nc, cnonce = p.get("nc", ""), p.get("cnonce", "")
+        if p.get("qop") != "auth" or not cnonce or p.get("opaque") != self.opaque or nc in self._nc_seen:
+            return False  # a replayed nonce count is refused
+        self._nc_seen.add(nc)
+        return p.get("response") == md5(f"{ha1}:{self.nonce}:{nc}:{cnonce}:auth:{ha2}")
 
     def _answer(self, conn: _Connection, request_line: str, h: dict) -> bytes:
         parts = request_line.split()
@@ -331,7 +365,7 @@ class RTSPServer:
 
         path = urlparse(url).path if "://" in url else url
         if self.user is not None and method != "OPTIONS" and not self._authorized(method, url, h):
-            extra.append(f'WWW-Authenticate: Digest realm="TagNav", nonce="{self.nonce}"')
+            extra.extend(self._challenges())
             return reply(401, "Unauthorized")
         if method == "OPTIONS":
             extra.append(f"Public: {PUBLIC}")

@@ -3,15 +3,21 @@ pinning, depacketizing and decoding as an ``rtp://`` source (``link.video.source
 
 OPTIONS, DESCRIBE (the SDP's H.264 payload type, control URL and ``sprop-parameter-sets``),
 SETUP (UDP unicast on a socket of our own, or TCP interleaved on the control connection), PLAY,
-GET_PARAMETER keep-alives at half the session timeout, TEARDOWN on close. Basic and Digest
-(RFC 2617, MD5) authentication from the URL's ``user:password@``. Every request has a timeout:
-a server that refuses, never answers or stops streaming raises ``RTSPError`` saying which,
-never a hang.
+GET_PARAMETER keep-alives at half the session timeout, TEARDOWN on close. Authentication
+from the URL's ``user:password@``: Digest (RFC 7616, which RFC 2326 takes from HTTP: MD5 or
+SHA-256, their ``-sess`` forms, ``qop="auth"`` with a client nonce and a nonce count, the
+server's ``opaque`` echoed), preferred whenever the camera offers it; Basic sends the password
+in the clear with every request, so it is refused unless the URL says ``?auth=basic``. The
+challenges are parsed as RFC 7235 writes them (several in one header or in several headers,
+quoted values with commas and escapes). Every request has a timeout: a server that refuses,
+never answers or stops streaming raises ``RTSPError`` saying which, never a hang.
 """
 from __future__ import annotations
 
 import base64
 import hashlib
+import os
+import re
 import select
 import socket
 import struct
@@ -30,10 +36,13 @@ class RTSPError(OSError):
     """An RTSP session could not be opened or was lost; the message says what happened."""
 
 
+AUTHS = ("digest", "basic")  # ?auth=: what TagNav may answer a camera's challenge with
+
+
 def split_rtsp_uri(uri: str) -> tuple[str, str, tuple[str, int], str | None, str | None]:
     """(URL sent to the camera, transport, (host, port), user, password) of an
-    ``rtsp://[USER:PASS@]HOST[:PORT]/PATH[?transport=udp|tcp]`` source; the ``transport``
-    query parameter is ours and removed, any other goes to the camera."""
+    ``rtsp://[USER:PASS@]HOST[:PORT]/PATH[?transport=udp|tcp][&auth=digest|basic]`` source; the
+    ``transport`` and ``auth`` query parameters are ours and removed, any other goes to the camera."""
     u = urlparse(uri)
     try:
         port = u.port or DEFAULT_PORT
@@ -45,9 +54,102 @@ def split_rtsp_uri(uri: str) -> tuple[str, str, tuple[str, int], str | None, str
     transport = (query.pop("transport", ["udp"])[0] or "udp").lower()
     if transport not in TRANSPORTS:
         raise ValueError(f"video uri {uri!r}: transport={transport!r}, expected udp or tcp")
+    auth_option(uri)
+    query.pop("auth", None)
     netloc = u.hostname if u.port is None else f"{u.hostname}:{u.port}"
     url = urlunparse(("rtsp", netloc, u.path or "/", u.params, urlencode(query, doseq=True), ""))
     return url, transport, (u.hostname, port), u.username, u.password
+
+
+def auth_option(uri: str) -> str:
+    """``?auth=`` of an rtsp:// URI: ``digest`` (the default: Digest only) or ``basic`` (Basic
+    allowed too, for a camera that offers nothing else on a network the user trusts)."""
+    values = parse_qs(urlparse(uri).query, keep_blank_values=True).get("auth", ["digest"])
+    auth = (values[0] or "digest").lower()
+    if auth not in AUTHS:
+        raise ValueError(f"video uri {uri!r}: auth={values[0]!r}, expected digest (the default) or basic "
+                         f"(allows Basic authentication, which sends the password in the clear)")
+    return auth
+
+
+# RFC 7235 section 2.1 / RFC 7230 section 3.2.6: challenge = auth-scheme [ 1*SP ( token68 / #auth-param ) ],
+# auth-param = token BWS "=" BWS ( token / quoted-string )
+_TOKEN = r"[!#$%&'*+\-.^_`|~0-9A-Za-z]+"
+_QUOTED = r'"(?:[^"\\]|\\.)*"'
+_PARAM = re.compile(rf"\s*({_TOKEN})\s*=\s*({_QUOTED}|{_TOKEN})\s*(?:,|$)")
+_SCHEME = re.compile(rf"\s*,?\s*({_TOKEN})(?:\s+|$)")
+
+
+def parse_challenges(header: str) -> list[tuple[str, dict[str, str]]]:
+    """The challenges of a WWW-Authenticate value (several may share one header, comma
+    separated) as [(scheme in lower case, {parameter in lower case: value unquoted})]; a quoted
+    value keeps its commas and loses its backslash escapes. ValueError if it does not parse."""
+    out: list[tuple[str, dict[str, str]]] = []
+    i, n = 0, len(header)
+    while i < n:
+        if not header[i:].strip(" \t,"):
+            break
+        m = _SCHEME.match(header, i)
+        if m is None:
+            raise ValueError(f"WWW-Authenticate {header[:120]!r}: no scheme at character {i}")
+        scheme, i, params = m.group(1).lower(), m.end(), {}
+        while i < n:
+            p = _PARAM.match(header, i)
+            # the next challenge starts with a scheme that is not followed by '='
+            if p is None:
+                break
+            v = p.group(2)
+            if v.startswith('"'):
+                v = re.sub(r"\\(.)", r"\1", v[1:-1])
+            params[p.group(1).lower()] = v
+            i = p.end()
+        if i < n and not params:  # a token68 (Basic's old form, or garbage): up to the next comma
+            j = header.find(",", i)
+            i = n if j < 0 else j
+        out.append((scheme, params))
+    return out
+
+
+_DIGEST_HASHES = {"md5": hashlib.md5, "md5-sess": hashlib.md5, "sha-256": hashlib.sha256,
+                  "sha-256-sess": hashlib.sha256}
+
+
+def _quote(value: str) -> str:
+    return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def digest_authorization(params: dict[str, str], user: str, password: str, method: str, uri: str,
+                         nc: int, cnonce: str) -> str:
+    """The ``Authorization: Digest ...`` value for a challenge's parameters (RFC 7616 section
+    3.4: MD5 / SHA-256 and their -sess forms; qop ``auth``, else ``auth-int`` over the empty body
+    of an RTSP request, else RFC 2069's form without qop). ValueError for an algorithm it has not."""
+    algorithm = params.get("algorithm", "MD5")
+    h = _DIGEST_HASHES.get(algorithm.lower())
+    if h is None:
+        raise ValueError(f"Digest algorithm {algorithm!r}, expected one of MD5, MD5-sess, SHA-256, SHA-256-sess")
+
+    def H(text: str) -> str:
+        return h(text.encode("utf-8")).hexdigest()
+
+    realm, nonce = params.get("realm", ""), params.get("nonce", "")
+    qops = [q.strip().lower() for q in params.get("qop", "").split(",") if q.strip()]
+    qop = "auth" if "auth" in qops else ("auth-int" if "auth-int" in qops else None)
+    ha1 = H(f"{user}:{realm}:{password}")
+    if algorithm.lower().endswith("-sess"):
+        ha1 = H(f"{ha1}:{nonce}:{cnonce}")
+    ha2 = H(f"{method}:{uri}" + (f":{H('')}" if qop == "auth-int" else ""))
+    fields = [f"username={_quote(user)}", f"realm={_quote(realm)}", f"nonce={_quote(nonce)}", f"uri={_quote(uri)}"]
+    if qop is None:
+        response = H(f"{ha1}:{nonce}:{ha2}")
+    else:
+        response = H(f"{ha1}:{nonce}:{nc:08x}:{cnonce}:{qop}:{ha2}")
+        fields += [f"qop={qop}", f"nc={nc:08x}", f"cnonce={_quote(cnonce)}"]
+    fields.append(f"response={_quote(response)}")
+    if "algorithm" in params:
+        fields.append(f"algorithm={algorithm}")
+    if "opaque" in params:
+        fields.append(f"opaque={_quote(params['opaque'])}")
+    return "Digest " + ", ".join(fields)
 
 
 def _sdp_fmtp(sdp: str, pt: int) -> dict[str, str]:
@@ -124,6 +226,9 @@ class RTSPClient:
         self._udp: socket.socket | None = None
         self._buf = b""
         self._auth: tuple[str, dict] | None = None
+        self._allow_basic = auth_option(uri) == "basic"
+        self._nc = 0            # Digest nonce count: requests sent with the current nonce
+        self._cnonce = ""
         self._control = self._aggregate = self.url
         self._last_keepalive = 0.0
         self._last_rtp = 0.0
@@ -179,7 +284,10 @@ class RTSPClient:
         headers: dict[str, str] = {}
         for line in lines[1:]:
             k, _, v = line.partition(":")
-            headers[k.strip().lower()] = v.strip()
+            k = k.strip().lower()
+            # a header given twice is one comma-separated list (RFC 7230 section 3.2.2): a camera
+            # offering Basic and Digest often sends one WWW-Authenticate each
+            headers[k] = f"{headers[k]}, {v.strip()}" if k in headers else v.strip()
         n = self._length(headers.get("content-length", "0"), what)
         try:
             body = self._read_exact(n, deadline).decode("utf-8", "replace")
@@ -202,11 +310,33 @@ class RTSPClient:
         user, pw = self._user or "", self._password or ""
         if scheme == "basic":
             return ["Authorization: Basic " + base64.b64encode(f"{user}:{pw}".encode()).decode()]
-        ha1 = hashlib.md5(f"{user}:{p.get('realm', '')}:{pw}".encode()).hexdigest()
-        ha2 = hashlib.md5(f"{method}:{url}".encode()).hexdigest()
-        resp = hashlib.md5(f"{ha1}:{p.get('nonce', '')}:{ha2}".encode()).hexdigest()
-        return [f'Authorization: Digest username="{user}", realm="{p.get("realm", "")}", '
-                f'nonce="{p.get("nonce", "")}", uri="{url}", response="{resp}"']
+        self._nc += 1
+        return ["Authorization: " + digest_authorization(p, user, pw, method, url, self._nc, self._cnonce)]
+
+    def _choose_auth(self, header: str, method: str) -> None:
+        """Take the best challenge TagNav may answer: Digest (SHA-256 before MD5), Basic only if
+        the URL allows it; RTSPError naming what the camera offered otherwise."""
+        try:
+            challenges = parse_challenges(header)
+        except ValueError as exc:
+            raise RTSPError(f"RTSP {self.url}: {method}: {exc}") from None
+        digests = [p for scheme, p in challenges if scheme == "digest" and
+                   p.get("algorithm", "MD5").lower() in _DIGEST_HASHES and "nonce" in p]
+        digests.sort(key=lambda p: 0 if p.get("algorithm", "MD5").lower().startswith("sha-256") else 1)
+        if digests:
+            self._auth = ("digest", digests[0])
+            self._nc, self._cnonce = 0, base64.b64encode(os.urandom(12)).decode()
+            return
+        offered = ", ".join(sorted({scheme.capitalize() for scheme, _ in challenges})) or "nothing"
+        if any(scheme == "basic" for scheme, _ in challenges):
+            if self._allow_basic:
+                self._auth = ("basic", {})
+                return
+            raise RTSPError(f"RTSP {self.url}: {method}: the camera asks for Basic authentication, which sends "
+                            f"the password in the clear with every request: refused (set the camera to Digest, "
+                            f"or add ?auth=basic to the URL on a network you trust)")
+        raise RTSPError(f"RTSP {self.url}: {method}: the camera asks for {offered} authentication; TagNav answers "
+                        f"Digest (MD5, SHA-256) and, with ?auth=basic, Basic")
 
     def request(self, method: str, url: str, headers: list[str] | None = None,
                 expect_ok: bool = True) -> tuple[int, dict, str]:
@@ -221,11 +351,9 @@ class RTSPClient:
             except OSError as exc:
                 raise RTSPError(f"RTSP {self.url}: {method}: cannot send: {exc}") from exc
             code, h, body, _ = self._read_response(time.monotonic() + self.timeout, method)
+            # the first challenge, or a new nonce (a Digest nonce gone stale): answered once
             if code == 401 and attempt == 0 and self._user is not None and "www-authenticate" in h:
-                scheme, _, rest = h["www-authenticate"].partition(" ")
-                params = {k.strip().lower(): v.strip().strip('"') for k, _, v in
-                          (p.partition("=") for p in rest.split(","))}
-                self._auth = (scheme.lower(), params)
+                self._choose_auth(h["www-authenticate"], method)
                 continue
             break
         if expect_ok and code != 200:
