@@ -625,6 +625,42 @@ def test_video_error_clears_when_a_real_stream_arrives():
     assert len(run.got) >= 20 and c["video_error"] is None and c["relocks"] == 0, c
 
 
+def test_a_flight_whose_video_link_starts_holding_the_video_sends_nothing_stamped_fresh():
+    """The service in flight (fake vehicle, camera PTS an hour off the vehicle clock,
+    ``timestamps = "mapped"``), its video through a relay that starts holding every datagram
+    500 ms once 30 estimates went out. Every frame is then 500 ms old, above ``max_age_ms``:
+    after the forecasts of ``filter.max_coast_s`` the vehicle receives no estimate (the relay's
+    delay absorbed into the clock offset made them resume, stamped fresh, about 10 s later)."""
+    from gcs.demo import fly
+    from link.fakevehicle.netem import LinkModel, UdpRelay
+
+    svc_port = free_port()
+    relay = UdpRelay(("127.0.0.1", svc_port), LinkModel(), name="video").start()
+    step: dict = {}
+
+    def monitor(svc) -> None:
+        if "vnow" not in step and svc.sent >= 30 and svc.link.vehicle_time_us() is not None:
+            relay.set_models(up=LinkModel(delay_ms=500.0))
+            step["vnow"] = svc.link.vehicle_time_us()
+
+    ov = {"video.source": f"udp://127.0.0.1:{svc_port}", "video.timestamps": "mapped", "video.latency_ms": 0.0,
+          "audit.enabled": False}
+    try:
+        res = fly("sls", duration=24.0, overrides=ov, monitor=monitor, log=lambda *a: None,
+                  vehicle_args=["--video", f"udp://127.0.0.1:{relay.port}", "--camera-pts-offset", "3600"])
+    finally:
+        relay.stop()
+    assert "vnow" in step, "30 estimates never went out"
+    usec = np.array(res["trace"]["usec"])
+    coast_us = (2.0 + 1.5) * 1e6  # filter.max_coast_s (default 2 s) and the frames on their way
+    after = usec[usec > step["vnow"] + coast_us]
+    v = res["service"]["video"]
+    assert (usec <= step["vnow"]).sum() >= 20, len(usec)
+    assert after.size == 0, (f"{after.size} estimates stamped {(after[0] - step['vnow']) / 1e6:.1f} s and more after "
+                             f"the video was held 500 ms", v)
+    assert v["late"] >= 100 and v["clock_map"]["latency_steps"] >= 1, v
+
+
 def _wav(path) -> None:
     """One second of silence: a file FFmpeg opens, with no video stream in it."""
     import av
