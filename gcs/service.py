@@ -439,6 +439,7 @@ class Service:
             self._send(res, time.perf_counter())
 
     def _send(self, res, t_taken: float, arrival: float | None = None) -> None:
+        sent_before = self.sent  # the pose's `sent`: went to the autopilot (not only estimated)
         if res.estimate is not None:
             vnow = self.link.vehicle_time_us()
             if vnow is None:
@@ -465,7 +466,7 @@ class Service:
             self.not_sent["lost"] += 1
         if self.bus is not None:
             if res.pose is not None:
-                payload = self._pose_payload(res)
+                payload = dict(self._pose_payload(res), sent=self.sent > sent_before)
                 self._publish("pose", payload)
                 if self.ros2 is not None:
                     self._publish_ros2(payload)

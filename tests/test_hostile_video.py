@@ -19,6 +19,7 @@ import pytest
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import (ImageTooLarge, PtsClockMap, PtsTracker, jpeg_size, open_video, pack_image,
                         unpack_image)
+from tests.helpers import free_port, wait_for
 
 W, H = 320, 240
 VIDEO_PID = 0x100  # FFmpeg's mpegts muxer: the first elementary stream
@@ -338,16 +339,58 @@ def test_clock_map_recovers_capture_times_on_another_epoch_with_drift(drift_ppm)
     assert abs(m.drift_ppm - drift_ppm) < 15
 
 
-@pytest.mark.parametrize("jump_s", [-100.0, 100.0])
-def test_clock_map_follows_a_vehicle_clock_jump(jump_s):
-    m = PtsClockMap()
-    caps = []
-    for k in range(300):
-        truth = 5e6 + k * 33_333 + (jump_s * 1e6 if k >= 150 else 0)  # the vehicle clock steps at frame 150
-        pts = 1_000_000 + k * 33_333
-        m.add(pts, int(truth + 4_000))
-        caps.append(m.capture_us(pts, int(truth + 4_000)) - truth)
-    assert m.resets == 1 and np.abs(caps[160:]).max() <= 4_000
+def test_clock_map_follows_a_vehicle_clock_going_back_and_refuses_one_going_ahead_until_reset():
+    """Back: no frame arrives before it was sent, so the old envelope is void at once. Ahead, the
+    lag rises as it does when the link holds the video: the offset does not follow (the frames
+    are stamped on the old clock, as old as they are on the new one: late) until ``reset()``,
+    which the source calls when the clock model's ``clock_epoch`` changes."""
+    for jump_s in (-100.0, 100.0):
+        m = PtsClockMap()
+        caps = []
+        for k in range(300):
+            if k == 250 and jump_s > 0:
+                m.reset()
+            truth = 5e6 + k * 33_333 + (jump_s * 1e6 if k >= 150 else 0)  # the vehicle clock steps at frame 150
+            pts = 1_000_000 + k * 33_333
+            m.add(pts, int(truth + 4_000))
+            caps.append(m.capture_us(pts, int(truth + 4_000)) - truth)
+        caps = np.array(caps)
+        if jump_s < 0:
+            assert m.resets == 1 and np.abs(caps[160:]).max() <= 4_000
+        else:
+            assert np.abs(caps[150:250] + jump_s * 1e6).max() <= 4_000, "stamped on the old clock"
+            assert m.latency_steps == 1 and m.resets == 1 and np.abs(caps[250:]).max() <= 4_000
+
+
+class OffsetClock:
+    """A vehicle clock ``offset_us`` ahead of the local monotonic clock."""
+
+    def __init__(self, offset_us: int):
+        self.offset_us = int(offset_us)
+
+    def to_vehicle_us(self, t: float) -> int:
+        return int(round(t * 1e6)) + self.offset_us
+
+
+class EpochClock(OffsetClock):
+    """A clock model that, like link.mavlink's, counts its resets in ``clock_epoch``."""
+
+    clock_epoch = 0
+
+
+def test_mapped_frames_follow_a_vehicle_clock_reset_of_the_clock_model():
+    epoch_us = 3600 * 1_000_000
+    clock = EpochClock(0)
+    with Run("rtp", timestamps="mapped", clock=clock, max_age_ms=250.0) as run:
+        run.frames(45, stamp=lambda t: t + epoch_us)
+        n = len(run.got)
+        clock.offset_us, clock.clock_epoch = 100_000_000, 1  # the vehicle clock 100 s ahead, a reset
+        run.frames(45, stamp=lambda t: t + epoch_us)
+        c = run.src.counters()
+    assert n >= 30 and len(run.got) - n >= 30 and c["clock_map"]["resets"] == 1, c
+    for f in run.got[n + 5:]:
+        truth = min(run.sent, key=lambda s: abs(s - f.source_pts * 100 / 9)) - epoch_us + 100_000_000
+        assert 0 <= f.capture_time_us - truth <= 50_000, (f.capture_time_us - truth)
 
 
 def test_clock_map_reset_follows_a_new_epoch():
@@ -376,16 +419,6 @@ def test_mapped_timestamps_put_a_camera_an_hour_ahead_on_the_vehicle_clock(conta
     assert errs_ms.min() >= -1.0 and np.median(errs_ms) <= 25.0, errs_ms
 
 
-class OffsetClock:
-    """A vehicle clock ``offset_us`` ahead of the local monotonic clock."""
-
-    def __init__(self, offset_us: int):
-        self.offset_us = int(offset_us)
-
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6)) + self.offset_us
-
-
 @pytest.mark.parametrize("container, bits", [("rtp", 32), ("mpegts", 33)])
 def test_a_vehicle_clock_past_the_stamps_wrap_reads_them_as_they_are(container, bits):
     """A vehicle up for longer than its camera's counter wraps (RTP 13.3 h, TS 26.5 h): the
@@ -407,6 +440,69 @@ def test_stream_timestamps_an_hour_ahead_are_refused_as_future():
         run.frames(20, stamp=lambda t: t + 3600 * 1_000_000)
         c = run.src.counters()
     assert not run.got and c["frames_future"] >= 18
+
+
+@pytest.mark.parametrize("delay_s, hold_s", [(0.5, 14.0), (1.5, 5.0)])
+def test_a_video_delay_that_sets_in_mid_stream_is_refused_not_absorbed_into_the_offset(delay_s, hold_s):
+    """A relay between camera and service (tagnav's link emulator, real UDP) passes the first
+    3 s untouched, then holds every datagram ``delay_s``. The least lag steps up by that much:
+    a latency change, not drift (100 ppm is 1.4 ms over 14 s). No frame is handed out as fresh
+    while it is ``max_age_ms`` old or more (the frame's time is what an estimate is stamped
+    with): the frames are late, counted, and the step is on the status; once the delay ends,
+    frames flow again on the old offset."""
+    from link.fakevehicle.netem import LinkModel, UdpRelay
+
+    epoch_us = 3600 * 1_000_000  # the camera's own epoch
+    max_age_ms = 250.0
+    got: list = []
+    src = open_video("rtp://127.0.0.1:0", timestamps="mapped", latency_ms=0.0, clock=LocalClock(),
+                     max_age_ms=max_age_ms, on_frame=got.append)
+    relay = UdpRelay(src.local_address, LinkModel(), name="video").start()
+    st = H264Streamer(f"udp://127.0.0.1:{relay.port}", W, H, container="rtp", gop=10)
+    sent: dict[int, int] = {}  # RTP timestamp (32 bits) -> true capture time, µs
+    phases: dict[str, dict] = {}
+    src.start()
+    try:
+        i, t_next = 0, time.monotonic()
+        for phase, seconds, model in (("good", 3.0, LinkModel()), ("delayed", hold_s, LinkModel(delay_ms=delay_s * 1e3)),
+                                      ("over", 3.0 + delay_s, LinkModel())):
+            relay.set_models(up=model)
+            for _ in range(int(seconds * 30)):
+                t = now_us()
+                sent[capture_us_to_pts(t + epoch_us) & 0xFFFFFFFF] = t
+                st.send(scene(i), t + epoch_us)
+                i += 1
+                t_next += 1 / 30
+                time.sleep(max(0.0, t_next - time.monotonic()))
+            phases[phase] = dict(src.counters(), handed_out=len(got))
+    finally:
+        st.close()
+        relay.stop()
+        src.stop()
+    assert phases["good"]["handed_out"] >= 60, phases["good"]
+    # A frame's stamp is late by the least lag of the good start (encoding and loopback, a few ms,
+    # which latency_ms = 0 does not declare and mapped cannot see): that much, and no more
+    # (the first second's frames are stamped on the least lag seen so far, which the first frames,
+    # waiting for the encoder and the decoder to start, overstate)
+    lag0_ms = min(f.capture_time_us - sent[f.source_pts & 0xFFFFFFFF] for f in got) / 1e3
+    settled = min(sent.values()) + 1_000_000
+    stale = []
+    for f in got:
+        truth = sent[f.source_pts & 0xFFFFFFFF]
+        age_ms = (f.arrival_time * 1e6 - truth) / 1e3
+        if age_ms >= max_age_ms + lag0_ms or (truth > settled and (f.capture_time_us - truth) / 1e3 > lag0_ms + 20):
+            stale.append((round(age_ms), round((f.arrival_time * 1e6 - f.capture_time_us) / 1e3)))
+    assert 0 <= lag0_ms < 30, lag0_ms
+    assert not stale, f"{len(stale)} frames handed out {max_age_ms} ms old or more, or stamped more than 20 ms " \
+                      f"later than the start's {lag0_ms:.1f} ms (true age, stamped age ms): {stale[:5]}; " \
+                      f"{phases['delayed']}"
+    d, o = phases["delayed"], phases["over"]
+    assert d["late"] >= 30 * (hold_s - delay_s - 1), d  # the first delay_s of the phase is still on the way
+    cm = d["clock_map"]
+    assert cm["latency_steps"] == 1 and abs(cm["lag_excess_ms"] - delay_s * 1e3) < 100, cm
+    assert abs(cm["offset_s"] + 3600) < 0.05, cm  # the offset stayed where the good start put it
+    assert o["handed_out"] - d["handed_out"] >= 30, o  # back on the old offset once the delay ended
+    assert o["clock_map"]["lag_excess_ms"] < 50, o["clock_map"]
 
 
 # --------------------------------------------------------------------------------------
@@ -527,6 +623,133 @@ def test_video_error_clears_when_a_real_stream_arrives():
         run.frames(30)
         c = run.src.counters()
     assert len(run.got) >= 20 and c["video_error"] is None and c["relocks"] == 0, c
+
+
+def test_a_flight_whose_video_link_starts_holding_the_video_sends_nothing_stamped_fresh():
+    """The service in flight (fake vehicle, camera PTS an hour off the vehicle clock,
+    ``timestamps = "mapped"``), its video through a relay that starts holding every datagram
+    500 ms once 30 estimates went out. Every frame is then 500 ms old, above ``max_age_ms``:
+    after the forecasts of ``filter.max_coast_s`` the vehicle receives no estimate (the relay's
+    delay absorbed into the clock offset made them resume, stamped fresh, about 10 s later)."""
+    from gcs.demo import fly
+    from link.fakevehicle.netem import LinkModel, UdpRelay
+
+    svc_port = free_port()
+    relay = UdpRelay(("127.0.0.1", svc_port), LinkModel(), name="video").start()
+    step: dict = {}
+
+    def monitor(svc) -> None:
+        if "vnow" not in step and svc.sent >= 30 and svc.link.vehicle_time_us() is not None:
+            relay.set_models(up=LinkModel(delay_ms=500.0))
+            step["vnow"] = svc.link.vehicle_time_us()
+
+    ov = {"video.source": f"udp://127.0.0.1:{svc_port}", "video.timestamps": "mapped", "video.latency_ms": 0.0,
+          "audit.enabled": False}
+    try:
+        res = fly("sls", duration=24.0, overrides=ov, monitor=monitor, log=lambda *a: None,
+                  vehicle_args=["--video", f"udp://127.0.0.1:{relay.port}", "--camera-pts-offset", "3600"])
+    finally:
+        relay.stop()
+    assert "vnow" in step, "30 estimates never went out"
+    usec = np.array(res["trace"]["usec"])
+    coast_us = (2.0 + 1.5) * 1e6  # filter.max_coast_s (default 2 s) and the frames on their way
+    after = usec[usec > step["vnow"] + coast_us]
+    v = res["service"]["video"]
+    assert (usec <= step["vnow"]).sum() >= 20, len(usec)
+    assert after.size == 0, (f"{after.size} estimates stamped {(after[0] - step['vnow']) / 1e6:.1f} s and more after "
+                             f"the video was held 500 ms", v)
+    assert v["late"] >= 100 and v["clock_map"]["latency_steps"] >= 1, v
+
+
+def _wav(path) -> None:
+    """One second of silence: a file FFmpeg opens, with no video stream in it."""
+    import av
+
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("pcm_s16le", rate=8000)
+        fr = av.AudioFrame.from_ndarray(np.zeros((1, 8000), np.int16), format="s16", layout="mono")
+        fr.sample_rate = 8000
+        for pkt in [*s.encode(fr), *s.encode(None)]:
+            out.mux(pkt)
+
+
+def _h264_file(path, n: int = 12) -> None:
+    import av
+    from fractions import Fraction
+
+    with av.open(str(path), "w") as out:
+        s = out.add_stream("libx264", rate=30)
+        s.width, s.height, s.pix_fmt = W, H, "yuv420p"
+        s.codec_context.options = {"preset": "ultrafast", "tune": "zerolatency"}
+        for i in range(n):
+            fr = av.VideoFrame.from_ndarray(scene(i), format="gray").reformat(format="yuv420p")
+            fr.pts, fr.time_base = i, Fraction(1, 30)
+            for pkt in s.encode(fr):
+                out.mux(pkt)
+        for pkt in s.encode(None):
+            out.mux(pkt)
+
+
+@pytest.mark.parametrize("case", ["urandom", "no_video_stream", "text", "noise_mjpeg", "oversize"])
+def test_a_file_that_is_not_usable_video_ends_with_the_fault_on_the_status(case, tmp_path, monkeypatch):
+    """``file:`` sources of noise, audio only, text, or frames above max_image_pixels: the source
+    ends within seconds with ``video_error`` naming the file and what is wrong, nothing handed
+    out, and no thread dies with a traceback."""
+    import threading
+
+    died = []
+    monkeypatch.setattr(threading, "excepthook", lambda a: died.append(a))
+    path, kw = {"urandom": ("/dev/urandom", {}), "no_video_stream": (tmp_path / "tone.wav", {}),
+                "text": (tmp_path / "notes.mp4", {}), "noise_mjpeg": (tmp_path / "noise.mjpeg", {}), "oversize": (tmp_path / "clip.mkv", {"max_image_pixels": W * H - 1})
+                }[case]
+    if case == "no_video_stream":
+        _wav(path)
+    elif case == "text":
+        path.write_text("not a video\n" * 1000)
+    elif case == "oversize":
+        _h264_file(path)
+    elif case == "noise_mjpeg":  # FFmpeg takes it for an MJPEG stream by its name, and nothing decodes
+        path.write_bytes(random.Random(1).randbytes(4 << 20))
+    got = []
+    src = open_video(f"file:{path}", realtime=False, on_frame=got.append, max_age_ms=1e9, **kw)
+    with src:
+        assert wait_for(lambda: src.state == "ended", timeout=10.0), src.counters()
+        c = src.counters()
+    assert not died, [f"{a.exc_type.__name__}: {a.exc_value}" for a in died]
+    assert not got and c["decoded"] == 0, c
+    err = c["video_error"] or ""
+    expect = {"urandom": "file /dev/urandom: cannot open as video: ",
+              "no_video_stream": f"file {path}: no video stream (format wav, streams: audio)",
+              "text": f"file {path}: cannot open as video: ",
+              "noise_mjpeg": f"file {path}: ",
+              "oversize": f"file {path}: video of {W}x{H} pixels, above max_image_pixels = {W * H - 1}: not decoded"}[case]
+    assert err.startswith(expect) and (case != "noise_mjpeg" or "of mjpeg in mjpeg and no frame decoded" in err), err
+    assert c["unusable"] == 1, c
+
+
+def test_the_service_puts_a_video_file_of_noise_on_its_status(tmp_path):
+    """``video.source = "file:/dev/urandom"``: the status names it among its errors (not ``[]``)."""
+    from pathlib import Path
+
+    from gcs.config import load_config
+    from gcs.service import Service
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    p = tmp_path / "site.toml"
+    p.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_port()}"\n[video]\nsource = "file:/dev/urandom"\n'
+                 f'[camera]\ncalibration = "{root}/cameras/bebop2.yaml"\n[map]\nfile = "{root}/maps/lab3.toml"\n'
+                 '[bus]\nenabled = false\n[audit]\nenabled = false\n')
+    svc = Service(load_config(p))
+    svc.start()
+    try:
+        assert wait_for(lambda: any(e.startswith("video:") for e in svc.status()["errors"]), timeout=10.0), \
+            svc.status()["errors"]
+        st = svc.status()
+    finally:
+        svc.stop(timeout=2.0)
+    errors = [e for e in st["errors"] if e.startswith("video:")]
+    assert errors == [f"video: {st['video']['video_error']}"] and "/dev/urandom" in errors[0], st["errors"]
+    assert st["video_state"] == "ended"
 
 
 # --------------------------------------------------------------------------------------

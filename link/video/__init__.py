@@ -12,7 +12,10 @@ their capture time on the vehicle clock:
   mapped onto the vehicle clock by the lower envelope of (arrival - PTS), drift tracked, minus
   ``latency_ms`` (the link's fixed latency: capture to the first datagram's arrival of the
   fastest frames), see ``clock.PtsClockMap``; the default for ``rtsp://`` (an RTSP session's
-  RTP timestamps start at a random value);
+  RTP timestamps start at a random value). The offset rises no faster than the clocks can
+  drift: latency added on the link later makes frames late, never fresh (``clock_map`` in the
+  counters: ``lag_excess_ms``, ``latency_steps``); it starts again when the clock model's
+  ``clock_epoch`` changes (a vehicle clock reset);
 - ``timestamps="arrival"``: arrival time of the frame's first datagram minus ``latency_ms``,
   through ``clock.to_vehicle_us`` (local monotonic seconds, or nanoseconds when its first
   parameter is named ``*_ns`` as in ``link.mavlink``; local monotonic µs without a clock).
@@ -40,8 +43,10 @@ open_errors, no_clock (frames withheld because the clock model has not converged
 foreign_packets (datagrams of streams other than the pinned one), relocks (the pinned stream
 went silent and another took its place), pts_refused (frames after an implausible timestamp
 step, before it persisted), pts_reanchors, frames_future (capture time ahead of the vehicle
-clock: not used), oversize (bus images above ``max_image_pixels``), unusable (times the data
-stopped decoding; ``video_error`` says what arrives while it lasts).
+clock: not used), oversize (bus images, and H.264 or file frames, above ``max_image_pixels``), unusable (times the data
+stopped decoding; ``video_error`` says what arrives while it lasts; a ``file:`` that does not open, has no
+video stream or decodes no frame ends with it), thread_errors (faults no handler foresaw: on ``video_error``
+too; a file ends, a live source starts again after a second).
 """
 from link.video.clock import PtsClockMap, PtsTracker, Unwrapper
 from link.video.frames import PTS_HZ, STATES, AccessUnit, VideoFrame
