@@ -8,6 +8,8 @@ video and telemetry in ``site.toml``, its camera's calibration, the surveyed tag
 """
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 
 CONFIG, CAMERA, MAP = "site.toml", "camera.yaml", "map.toml"
@@ -43,14 +45,32 @@ def write_site(folder: str | Path, force: bool = False) -> list[Path]:
     folder = Path(folder).expanduser()
     files = site_files()
     paths = [folder / name for name in files]
-    if not force:
-        for p in paths:
-            if p.exists():
-                raise FileExistsError(f"{p}: exists; expected a folder without {', '.join(files)} (or --force)")
+    for p in paths:
+        if p.is_symlink():   # exists() is False for a dangling one, and a write would follow it
+            raise FileExistsError(f"{p}: is a symbolic link (to {os.readlink(p)!r}); expected a folder without "
+                                  f"{', '.join(files)}, or a regular file there with --force")
+        if not force and p.exists():
+            raise FileExistsError(f"{p}: exists; expected a folder without {', '.join(files)} (or --force)")
     folder.mkdir(parents=True, exist_ok=True)
     for p, text in zip(paths, files.values()):
-        p.write_text(text, encoding="utf-8")
+        _write_new(p, text, force)
     return paths
+
+
+def _write_new(path: Path, text: str, force: bool) -> None:
+    """Write ``path`` without following a symbolic link put there since the check (O_NOFOLLOW),
+    and without --force only as a new file (O_EXCL)."""
+    flags = os.O_WRONLY | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | (os.O_TRUNC if force else os.O_EXCL)
+    try:
+        fd = os.open(path, flags, 0o644)
+    except FileExistsError:
+        raise FileExistsError(f"{path}: exists; expected a folder without it (or --force)") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise FileExistsError(f"{path}: is a symbolic link; expected a regular file or none") from None
+        raise
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
 
 
 def configure(parser) -> None:

@@ -260,3 +260,21 @@ def test_random_damage_is_a_clean_replay_or_exit_2(good, tmp_path, private_tmp, 
         outcomes[rc] += 1
     assert outcomes[2] > 0 and outcomes[0] > 0, outcomes
     assert list(private_tmp.iterdir()) == []
+
+
+# ------------------------------------------------------------------- tagnav init into a hostile folder
+@pytest.mark.parametrize("force", [False, True])
+def test_init_refuses_a_symbolic_link_where_a_site_file_goes(tmp_path, capsys, force):
+    """A dangling link at DIR/site.toml (exists() is False for it) must not be written through,
+    with or without --force; nothing is created at its target."""
+    site = tmp_path / "site"
+    site.mkdir()
+    target = tmp_path / "elsewhere" / "written-through-the-link"
+    target.parent.mkdir()
+    (site / "site.toml").symlink_to(target)
+    rc = main(["init", str(site)] + (["--force"] if force else []))
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("tagnav: error: ") and str(site / "site.toml") in err, err
+    assert "symbolic link" in err and "Traceback" not in err, err
+    assert not target.exists() and list(target.parent.iterdir()) == []
+    assert (site / "site.toml").is_symlink() and not (site / "map.toml").exists()
