@@ -27,7 +27,8 @@ and decodes the video channel alongside with a decoder made as the live one
 (``link.video.source._make_decoder``), so it feeds the core the very pixels it had live.
 
 A recording is input from outside: :func:`iter_messages` bounds every record before reading
-it, checks chunk sizes before decompressing, checks every channel's schema and every message
+it, checks chunk sizes before decompressing and decompresses no more than a chunk declares
+(zstd or lz4), checks every channel's schema and every message
 against what TagNav writes, and a file cut short ends after its last complete record with a
 warning. Nothing in a file is used as a path.
 """
@@ -308,7 +309,6 @@ def iter_messages(path, topics=None, warn=None):
     from mcap import records as R
     from mcap.data_stream import ReadDataStream
     from mcap.exceptions import McapError
-    from mcap.stream_reader import CRCValidationError, breakup_chunk
 
     path = Path(path)
     warn = warn or logging.getLogger("tagnav.record").warning
@@ -395,21 +395,88 @@ def iter_messages(path, topics=None, warn=None):
                     stream = ReadDataStream(io.BytesIO(body))
                     rec = cls.read(stream, length) if cls is R.Message else cls.read(stream)
                     if isinstance(rec, R.Chunk):
-                        if rec.compression not in ("", "zstd"):
-                            fail(f"chunk compression {rec.compression!r}; expected zstd or none")
+                        if rec.compression not in ("", "zstd", "lz4"):
+                            fail(f"chunk compression {rec.compression!r}; expected zstd, lz4 or none")
                         if rec.uncompressed_size > MAX_CHUNK_UNCOMPRESSED:
                             fail(f"chunk of {rec.uncompressed_size} bytes uncompressed; "
                                  f"at most {MAX_CHUNK_UNCOMPRESSED} allowed")
-                        recs = breakup_chunk(rec, validate_crc=True)
+                        recs = chunk_records(rec, fail)
                     else:
                         recs = [rec]
                 yield from parse(recs)
-            except (McapError, CRCValidationError, struct.error, UnicodeDecodeError, zstandard.ZstdError,
+            except (McapError, struct.error, UnicodeDecodeError, zstandard.ZstdError,
                     ValueError, KeyError, IndexError) as exc:
                 if isinstance(exc, RecordError):
                     raise
                 fail(f"malformed (opcode 0x{op:02x}): {type(exc).__name__}: {exc}")
             offset += 9 + length
+
+
+def decompress_chunk(rec, fail) -> bytes:
+    """A chunk's records as bytes, decompressed with its declared size as the cap: at most that
+    size + 1 bytes are ever produced (a zstd or lz4 frame header that declares more is not
+    believed; neither library is asked to allocate what the frame says), and a chunk that
+    decompresses to another size than it declares, or fails its CRC, is refused."""
+    import zlib
+
+    declared = rec.uncompressed_size
+    if rec.compression == "":
+        out = rec.data
+    else:
+        if rec.compression == "zstd":
+            import zstandard
+
+            # the window is what the decoder allocates: no more than the chunk's own size needs
+            window = max(1 << 20, 1 << max(declared - 1, 1).bit_length())
+            reader = zstandard.ZstdDecompressor(max_window_size=window).stream_reader(
+                io.BytesIO(rec.data), read_across_frames=True)
+        else:
+            import lz4.frame
+
+            reader = lz4.frame.LZ4FrameFile(io.BytesIO(rec.data), mode="rb")
+        parts, n = [], 0
+        try:
+            with reader:
+                while n <= declared:
+                    part = reader.read(declared + 1 - n)
+                    if not part:
+                        break
+                    parts.append(part)
+                    n += len(part)
+        except (RuntimeError, EOFError, OSError) as exc:   # lz4's errors (zstd's: zstandard.ZstdError)
+            fail(f"{rec.compression} chunk does not decompress ({type(exc).__name__}: {exc})")
+        out = b"".join(parts)
+        del parts
+    if len(out) > declared:
+        fail(f"{rec.compression} chunk decompresses to more than the {declared} bytes it declares "
+             "(its frame is not believed: the file is refused)")
+    if len(out) != declared:
+        fail(f"chunk decompresses to {len(out)} bytes; it declares {declared}")
+    if rec.uncompressed_crc and zlib.crc32(out) != rec.uncompressed_crc:
+        fail(f"chunk CRC mismatch (computed {zlib.crc32(out):#010x}, declared {rec.uncompressed_crc:#010x})")
+    return out
+
+
+def chunk_records(rec, fail):
+    """The schema, channel and message records of a chunk, one at a time (a chunk of a million
+    small messages is not a list of a million objects), each length checked against the chunk."""
+    from mcap import records as R
+    from mcap.data_stream import ReadDataStream
+
+    data = memoryview(decompress_chunk(rec, fail))
+    parsers = {0x03: R.Schema, 0x04: R.Channel, 0x05: R.Message}
+    pos = 0
+    while pos < len(data):
+        if len(data) - pos < 9:
+            fail(f"chunk ends inside a record header at chunk byte {pos}")
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if length > len(data) - pos - 9:
+            fail(f"record (opcode 0x{op:02x}) of {length} bytes at chunk byte {pos} runs past the chunk's end")
+        cls = parsers.get(op)
+        if cls is not None:
+            stream = ReadDataStream(io.BytesIO(data[pos + 9:pos + 9 + length]))
+            yield cls.read(stream, length) if cls is R.Message else cls.read(stream)
+        pos += 9 + length
 
 
 def _truncated(warn, path, offset: int, what: str) -> None:

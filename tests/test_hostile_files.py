@@ -278,3 +278,168 @@ def test_init_refuses_a_symbolic_link_where_a_site_file_goes(tmp_path, capsys, f
     assert "symbolic link" in err and "Traceback" not in err, err
     assert not target.exists() and list(target.parent.iterdir()) == []
     assert (site / "site.toml").is_symlink() and not (site / "map.toml").exists()
+
+
+# ------------------------------------------------------------------- MCAP: compressed chunks that lie
+MCAP_FRAMES = 3
+RSS_LIMIT = 256 << 20
+# tagnav ARGV in a child that reports its own peak RSS (ru_maxrss, kB on Linux) on stderr
+RSS_PROBE = ("import resource, sys\nfrom gcs.cli import main\nrc = main(sys.argv[1:])\n"
+             "print(f'maxrss_kb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}', file=sys.stderr)\n"
+             "sys.exit(rc)\n")
+
+
+def run_measured(*argv, timeout: float = 60) -> tuple[subprocess.CompletedProcess, int]:
+    """(the finished ``tagnav ARGV``, its peak RSS in bytes); the timeout bounds its time."""
+    import re
+
+    out = subprocess.run([sys.executable, "-c", RSS_PROBE, *map(str, argv)], capture_output=True, text=True,
+                         timeout=timeout, cwd=ROOT)
+    m = re.search(r"maxrss_kb=(\d+)", out.stderr)
+    assert m, out.stderr
+    return out, int(m.group(1)) * 1024
+
+
+def record_mcap(path: Path, n_frames: int = MCAP_FRAMES) -> Path:
+    """A real MCAP recording through the McapRecorder (frames as PNG), like ``record``."""
+    from gcs.mcap_record import McapRecorder
+
+    cfg = load_config()
+    cam = load_camera(cfg.resolve(cfg.camera.calibration))
+    rng = np.random.default_rng(0)
+    rec = McapRecorder(path, cfg, video="png")
+    for i in range(n_frames):
+        t = 1_000_000 + i * 66_000
+        rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
+        img = rng.integers(0, 255, (cam.height, cam.width), dtype=np.uint8)
+        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=img))
+    rec.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def good_mcap(tmp_path_factory) -> Path:
+    return record_mcap(tmp_path_factory.mktemp("mcap") / "flight.mcap")
+
+
+def mcap_top_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of the top-level records of an MCAP file."""
+    from gcs.mcap_record import MCAP_MAGIC
+
+    out, i = [], len(MCAP_MAGIC)
+    while i + 9 <= len(data) - len(MCAP_MAGIC):
+        op, length = struct.unpack("<BQ", data[i:i + 9])
+        out.append((i, op, length))
+        i += 9 + length
+    return out
+
+
+def chunk_record(compression: str, data: bytes, uncompressed_size: int, crc: int = 0) -> bytes:
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk
+
+    b = RecordBuilder()
+    Chunk(compression=compression, data=data, message_start_time=0, message_end_time=0, uncompressed_crc=crc,
+          uncompressed_size=uncompressed_size).write(b)
+    return b.end()
+
+
+def after_header(good: Path, record: bytes) -> tuple[bytes, int]:
+    """The recording with ``record`` inserted after its header record, and its byte offset."""
+    data = good.read_bytes()
+    off, op, length = mcap_top_records(data)[0]
+    assert op == 0x01
+    at = off + 9 + length
+    return data[:at] + record + data[at:], at
+
+
+def zeros_compressed(compression: str, size: int) -> bytes:
+    """``size`` zero bytes as one zstd or lz4 frame that declares its content size."""
+    import io
+
+    block = bytes(1 << 24)
+    if compression == "zstd":
+        import zstandard
+
+        buf = io.BytesIO()
+        w = zstandard.ZstdCompressor(level=1, write_content_size=True).stream_writer(buf, size=size, closefd=False)
+        for _ in range(size // len(block)):
+            w.write(block)
+        w.close()
+        return buf.getvalue()
+    import lz4.frame
+
+    c = lz4.frame.LZ4FrameCompressor(block_size=lz4.frame.BLOCKSIZE_MAX4MB)
+    parts = [c.begin(source_size=size)] + [c.compress(block) for _ in range(size // len(block))] + [c.flush()]
+    return b"".join(parts)
+
+
+@pytest.fixture(scope="module")
+def chunk_bombs() -> dict:
+    """A zstd frame of 2 GiB of zeros (65 kB) and an lz4 frame of 512 MiB (2 MB), each in a chunk
+    that declares 100 bytes uncompressed."""
+    return {c: chunk_record(c, zeros_compressed(c, n), 100) for c, n in (("zstd", 2 << 30), ("lz4", 512 << 20))}
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_a_chunk_whose_frame_declares_gigabytes_is_refused_within_256_mb(good_mcap, chunk_bombs, tmp_path,
+                                                                          compression):
+    data, at = after_header(good_mcap, chunk_bombs[compression])
+    bomb = tmp_path / "bomb.mcap"
+    bomb.write_bytes(data)
+    assert len(chunk_bombs[compression]) < 3 << 20   # a few MB at most on disk
+    for argv in (["replay", bomb], ["audit", bomb], ["convert", bomb, tmp_path / "out.mcap"]):
+        out, rss = run_measured(*argv)
+        assert out.returncode == 2, (argv, out.returncode, out.stderr[-2000:])
+        assert "Traceback" not in out.stderr and str(bomb) in out.stderr, out.stderr
+        if argv[0] != "convert":   # convert reads .tnrec only: it refuses the magic
+            assert f"MCAP record at byte {at}" in out.stderr and "more than the 100 bytes it declares" in out.stderr, \
+                out.stderr
+        assert rss < RSS_LIMIT, (argv, rss)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_a_chunk_that_decompresses_short_of_its_declared_size_is_refused(good_mcap, tmp_path, capsys, compression):
+    data, at = after_header(good_mcap, chunk_record(compression, _compress(compression, bytes(50)), 100))
+    bad = tmp_path / "short.mcap"
+    bad.write_bytes(data)
+    assert main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"MCAP record at byte {at}" in err and "decompresses to 50 bytes; it declares 100" in err, err
+
+
+def _compress(compression: str, data: bytes) -> bytes:
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdCompressor().compress(data)
+    import lz4.frame
+
+    return lz4.frame.compress(data)
+
+
+def test_a_recording_with_lz4_chunks_replays(good_mcap, tmp_path):
+    """lz4 is the other compression MCAP writers use (the mcap CLI, Foxglove): read with the same cap."""
+    import io
+    import zlib
+
+    import zstandard
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+
+    data = good_mcap.read_bytes()
+    out, last = [], 0
+    n = 0
+    for off, op, length in mcap_top_records(data):
+        if op != 0x06:
+            continue
+        ch = Chunk.read(ReadDataStream(io.BytesIO(data[off + 9:off + 9 + length])))
+        raw = zstandard.ZstdDecompressor().decompress(ch.data) if ch.compression == "zstd" else ch.data
+        out += [data[last:off], chunk_record("lz4", _compress("lz4", raw), len(raw), zlib.crc32(raw))]
+        last = off + 9 + length
+        n += 1
+    assert n > 0
+    lz = tmp_path / "lz4.mcap"
+    lz.write_bytes(b"".join(out) + data[last:])
+    res = replay(lz)
+    assert res["frames"] == MCAP_FRAMES and res["warnings"] == [], res
