@@ -45,8 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.record import (MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError, check_record,
-                        is_int, recorded_camera, recording_meta, reject_constant)
+from gcs.record import (MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError, check_image,
+                        check_record, image_limits, is_int, recorded_camera, recording_meta, reject_constant)
 from link.video.gray import to_gray
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -588,15 +588,20 @@ def records(path, warn=None):
 
     frames = None
     png = None
+    limits = None
     stream = iter_messages(path, topics=set(CORE_TOPICS) | {"/camera/image"}, warn=on_warning)
     for topic, msg, _ in stream:
         if topic == "meta":
+            limits = image_limits(msg, f"{path}: {META_NAME}")
             yield "M", msg, None
         elif topic == "/camera/image":
             png = _decode_b64(msg["data"], f"{path}: /camera/image", MAX_FRAME_PAYLOAD)
         elif topic == "/tagnav/frame":
             seq = msg["seq"]
             if msg["video"] == "png":
+                problem = None if png is None else check_image(png, limits)
+                if problem:   # from the PNG header, before a byte of it is decoded
+                    raise RecordError(f"{path}: frame {seq}: its /camera/image: {problem}")
                 img = None if png is None else cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
                 png = None
                 if img is None:

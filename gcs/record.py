@@ -238,6 +238,40 @@ def check_record(kind: bytes, header, payload: bytes) -> str | None:
     return None
 
 
+def image_limits(meta: dict, source: str = "<recording>") -> tuple:
+    """What a recorded frame's image may be, from a (checked) meta record: ``(size, max_pixels)``,
+    size the recorded calibration's ``(width, height)`` (None: it takes the stream's) and
+    max_pixels the recorded ``video.max_image_pixels``. A frame is held to them by its PNG
+    header, before anything is decoded."""
+    from gcs.config import SCHEMA
+
+    opt = SCHEMA["video"]["max_image_pixels"]
+    pixels = ((meta.get("config") or {}).get("video") or {}).get("max_image_pixels")
+    if not (is_int(pixels) and opt.minimum <= pixels <= opt.maximum):
+        pixels = opt.default   # the replay refuses such a config; until then, the default bound
+    try:
+        cam = recorded_camera(meta, source)
+    except (ValueError, KeyError, TypeError, AttributeError):   # refused when the replay builds its core
+        cam = None
+    return ((cam.width, cam.height) if cam is not None and cam.size_known else None), int(pixels)
+
+
+def check_image(payload: bytes, limits: tuple) -> str | None:
+    """What is wrong with a frame's PNG for a recording of these ``image_limits`` (None: nothing),
+    from its header alone: a PNG of 30000 x 30000 pixels is refused before it is decoded."""
+    if payload[:8] != _PNG_MAGIC or len(payload) < 24 or payload[12:16] != b"IHDR":
+        return "payload is not a PNG image"
+    w, h = struct.unpack(">II", payload[16:24])
+    size, pixels = limits
+    if not (0 < w <= MAX_IMAGE_SIDE and 0 < h <= MAX_IMAGE_SIDE):
+        return f"image of {w} x {h} pixels; expected each side in [1, {MAX_IMAGE_SIDE}]"
+    if size is not None and (w, h) != tuple(size):
+        return f"image of {w} x {h} pixels; expected the recorded calibration's {size[0]} x {size[1]}"
+    if w * h > pixels:
+        return f"image of {w} x {h} = {w * h} pixels; expected at most video.max_image_pixels = {pixels}"
+    return None
+
+
 def read_records(path, warn=None):
     """Yield (kind, header, payload) from a recording, every record checked (``check_record``).
 
@@ -253,6 +287,7 @@ def read_records(path, warn=None):
         if f.read(len(MAGIC)) != MAGIC:
             raise RecordError(f"{path}: not a TagNav recording (bad magic)")
         offset = len(MAGIC)
+        limits = None   # the frames' image bounds, from the meta record
 
         def truncated(what: str) -> None:
             warn(f"{path}: truncated at byte {offset} (inside a record's {what}): "
@@ -296,6 +331,10 @@ def read_records(path, warn=None):
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 fail(f"header is not valid JSON ({exc})")
             problem = check_record(kind, header, payload)
+            if not problem and kind == b"M":
+                limits = image_limits(header, f"{path}: meta.files['camera.calibration']")
+            elif not problem and kind == b"F" and limits is not None:
+                problem = check_image(payload, limits)
             if problem:
                 fail(problem)
             offset = f.tell()

@@ -443,3 +443,95 @@ def test_a_recording_with_lz4_chunks_replays(good_mcap, tmp_path):
     lz.write_bytes(b"".join(out) + data[last:])
     res = replay(lz)
     assert res["frames"] == MCAP_FRAMES and res["warnings"] == [], res
+
+
+# ------------------------------------------------------------------- frames whose PNG header says too much
+def rewrite_mcap(src: Path, dst: Path, edit) -> Path:
+    """``src`` written again message by message (the metadata first), each message's JSON passed
+    through ``edit(topic, msg, index on its topic)``, which returns the JSON to write."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        metadata = [(m.name, m.metadata) for m in reader.iter_metadata()]
+        messages = [(ch.topic, m.log_time, json.loads(m.data)) for _, ch, m in reader.iter_messages(log_time_order=False)]
+    with open(dst, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        ids = {}
+        for ch in summary.channels.values():
+            s = summary.schemas[ch.schema_id]
+            ids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding, w.register_schema(s.name, s.encoding,
+                                                                                             s.data))
+        for name, md in metadata:
+            w.add_metadata(name, md)
+        seen: dict[str, int] = {}
+        for topic, t, msg in messages:
+            k = seen[topic] = seen.get(topic, -1) + 1
+            data = json.dumps(edit(topic, msg, k)).encode()
+            w.add_message(ids[topic], log_time=t, data=data, publish_time=t)
+        w.finish()
+    return dst
+
+
+def png_of_zeros(width: int, height: int) -> bytes:
+    """A valid 1-bit grey PNG of zeros (small on disk, ``width x height`` bytes once decoded)."""
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    z = zlib.compressobj(9)
+    rows = (b"\x00" + bytes((width + 7) // 8)) * 1000
+    idat = b"".join(z.compress(rows) for _ in range(height // 1000)) + z.compress(
+        (b"\x00" + bytes((width + 7) // 8)) * (height % 1000)) + z.flush()
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0))
+            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def test_an_mcap_frame_of_30000_x_30000_is_refused_by_its_png_header_within_256_mb(good_mcap, tmp_path):
+    import base64
+
+    big = base64.b64encode(png_of_zeros(30000, 30000)).decode()
+
+    def edit(topic, msg, k):
+        return dict(msg, data=big) if topic == "/camera/image" and k == 1 else msg
+
+    bad = rewrite_mcap(good_mcap, tmp_path / "big.mcap", edit)
+    assert bad.stat().st_size < good_mcap.stat().st_size + (1 << 20)
+    for cmd in ("replay", "audit"):
+        out, rss = run_measured(cmd, bad)
+        assert out.returncode == 2, (cmd, out.returncode, out.stderr[-2000:])
+        assert str(bad) in out.stderr and "frame 1: its /camera/image: image of 30000 x 30000 pixels" in out.stderr, \
+            out.stderr
+        assert "Traceback" not in out.stderr and rss < RSS_LIMIT, (cmd, rss)
+
+
+def test_a_frame_of_another_size_than_the_recorded_calibration_is_refused(good, tmp_path, capsys):
+    """4000 x 3000 passes the per-side bound, but the recorded camera is 856 x 480: refused from
+    the PNG header (.tnrec: replay, audit and convert; MCAP: replay)."""
+    import base64
+
+    import cv2
+
+    png = cv2.imencode(".png", np.zeros((3000, 4000), np.uint8))[1].tobytes()
+    recs = raw_records(good)
+    frame_i = [i for i, r in enumerate(recs) if r[0] == b"F"][2]
+    recs[frame_i][2] = png
+    bad = write(tmp_path / "size.tnrec", recs)
+    offset = len(MAGIC) + sum(len(pack(*r)) for r in recs[:frame_i])
+    for argv in (["replay", bad], ["audit", bad], ["convert", bad, tmp_path / "out.mcap"]):
+        assert main([str(a) for a in argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert f"{bad}: frame record at byte {offset}: image of 4000 x 3000 pixels; expected the recorded " \
+               "calibration's 856 x 480" in err, err
+    mcap = tmp_path / "size.mcap"
+    record_mcap(mcap)
+    bad = rewrite_mcap(mcap, tmp_path / "size2.mcap", lambda topic, msg, k: dict(
+        msg, data=base64.b64encode(png).decode()) if topic == "/camera/image" and k == 2 else msg)
+    assert main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: frame 2: its /camera/image: image of 4000 x 3000 pixels; expected the recorded calibration's " \
+           "856 x 480" in err, err
