@@ -375,6 +375,12 @@ def _model_from_name(name, source: str, key: str, n_coeffs: int) -> str:
     return model
 
 
+#: A calibration file is a few kB (OpenCV's sample output with per-view image points ~50 kB)
+MAX_CALIBRATION_BYTES = 1 << 20
+MAX_CALIBRATION_ITEMS = 20_000   # values and lines: what bounds the parse time (estimator.tagmap.size_problem)
+MAX_FS_SEQUENCE = 2000           # items of one OpenCV FileStorage sequence (read in quadratic time)
+
+
 def _yaml_tree(text: str):
     """PyYAML with OpenCV's dialect: the ``%YAML:1.0`` directive (not YAML 1.1 syntax, so it
     is dropped) and ``!!opencv-matrix`` nodes (read as arrays)."""
@@ -382,31 +388,43 @@ def _yaml_tree(text: str):
 
     import yaml
 
-    class Loader(yaml.SafeLoader):
+    class Loader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):   # libyaml's: ~30x faster on a large file
         pass
 
     def cvmat(loader, node):
         m = loader.construct_mapping(node, deep=True)
-        a = np.asarray(m.get("data", []), dtype=float)
-        rows, cols = int(m.get("rows", 1)), int(m.get("cols", a.size))
-        return a.reshape(rows, cols, -1).squeeze(-1) if a.size == rows * cols else a.reshape(rows, cols, -1)
+        try:
+            a = np.asarray(m.get("data", []), dtype=float)
+            rows, cols = int(m.get("rows", 1)), int(m.get("cols", a.size))
+            return a.reshape(rows, cols, -1).squeeze(-1) if a.size == rows * cols else a.reshape(rows, cols, -1)
+        except (TypeError, ValueError) as exc:   # rows/cols/data that do not make a matrix
+            raise yaml.constructor.ConstructorError(None, None, f"opencv-matrix: {exc}", node.start_mark) from None
 
     Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", cvmat)
     body = re.sub(r"\A\s*%YAML[: ]\s*\d\.\d[^\n]*\n", "", text)
     return yaml.load(body, Loader=Loader)   # noqa: S506 - a SafeLoader subclass
 
 
-def _fs_value(n):
-    """cv2.FileNode -> plain Python (dicts, lists, numbers, strings, arrays for matrices)."""
+def _fs_value(n, budget=None):
+    """cv2.FileNode -> plain Python (dicts, lists, numbers, strings, arrays for matrices).
+    ``budget``: the nodes left to read ([count]); the binding reaches a sequence's item i in
+    O(i) steps, so sequences are bounded (MAX_FS_SEQUENCE) and so is the whole tree."""
+    budget = [MAX_CALIBRATION_ITEMS] if budget is None else budget
+    budget[0] -= max(1, n.size()) if n.isSeq() or n.isMap() else 1
+    if budget[0] < 0:
+        raise ValueError(f"more than {MAX_CALIBRATION_ITEMS} values")
     if n.isMap():
         keys = list(n.keys())
         if {"rows", "cols", "data"} <= set(keys):
             m = n.mat()
             if m is not None:
                 return np.asarray(m, dtype=float)
-        return {k: _fs_value(n.getNode(k)) for k in keys}
+        return {k: _fs_value(n.getNode(k), budget) for k in keys}
     if n.isSeq():
-        return [_fs_value(n.at(i)) for i in range(n.size())]
+        if n.size() > MAX_FS_SEQUENCE:
+            raise ValueError(f"a sequence of {n.size()} items; expected at most {MAX_FS_SEQUENCE} "
+                             "(a matrix is an opencv-matrix with rows, cols, data)")
+        return [_fs_value(n.at(i), budget) for i in range(n.size())]
     if n.isInt():
         return int(n.real())
     if n.isReal():
@@ -433,14 +451,25 @@ def _fs_tree(text: str, xml: bool):
 
 
 def _read_tree(text: str, source: str) -> dict:
-    import yaml
-
     head = text.lstrip()
     errors = []
+    try:
+        return _read_tree_checked(text, head, source, errors)
+    except RecursionError:
+        from estimator.tagmap import nesting_problem
+
+        raise CameraError(f"{source}: {nesting_problem(text) or 'nested more deeply than the parser can follow'}; "
+                          "expected a calibration") from None
+
+
+def _read_tree_checked(text: str, head: str, source: str, errors: list) -> dict:
+    import yaml
+
     if head.startswith("<"):
         try:
             tree = _fs_tree(text, xml=True)
         except Exception as exc:   # cv2.error or ValueError: say what the reader said
+            exc = exc.__cause__ or exc      # cv2's own error, under the binding's SystemError
             raise CameraError(f"{source}: not a valid OpenCV FileStorage XML file: {str(exc).strip()[-200:]}") from None
     else:
         try:
@@ -618,6 +647,11 @@ _LAYOUTS = (_camera_opencv_ros, _camera_kalibr, _camera_orbslam)
 def parse_camera(text: str, source: str = "<string>", name: str | None = None) -> Camera:
     """Parse a calibration text of any known layout (``FORMATS``); ``name`` picks one camera
     of a multi-camera file (Kalibr ``cam1``, ORB-SLAM3 ``Camera2``)."""
+    from estimator.tagmap import nesting_problem, size_problem
+
+    problem = size_problem(text, MAX_CALIBRATION_BYTES, MAX_CALIBRATION_ITEMS) or nesting_problem(text)
+    if problem:
+        raise CameraError(f"{source}: {problem} in a calibration")
     tree = _read_tree(text, source)
     for layout in _LAYOUTS:
         cam = layout(tree, source, name)
@@ -659,9 +693,11 @@ def load_camera(path, name: str | None = None) -> Camera:
     path = os.fspath(path)
     try:
         with open(path, "rb") as fh:
-            raw = fh.read()
+            raw = fh.read(MAX_CALIBRATION_BYTES + 1)   # more is refused by parse_camera
     except OSError as exc:
         raise CameraError(f"{path}: cannot read calibration: {exc.strerror}") from None
+    if len(raw) > MAX_CALIBRATION_BYTES:
+        raise CameraError(f"{path}: more than {MAX_CALIBRATION_BYTES} bytes; a calibration holds at most that")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

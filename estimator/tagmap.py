@@ -319,6 +319,8 @@ def parse_tagmap_toml(text: str, source: str = "<string>", family: str | None = 
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise TagMapError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise TagMapError(f"{source}: nested more deeply than the parser can follow; expected a tag map") from None
     top = {"family", "name", "default_size", "default_covariance", "tags"}
     unknown = set(doc) - top
     if unknown:
@@ -454,13 +456,59 @@ def parse_marker_map(text: str, source: str = "<string>", family: str | None = N
     return _finish(family, tags, source)
 
 
+#: Bounds of a map file's text, checked before it is parsed (characters; all 587 tag36h11 tags
+#: with covariances are ~0.6 MB).
+MAX_TAGMAP_BYTES = 1 << 20
+MAX_TAGMAP_ITEMS = 100_000   # values and lines (587 tags with 6x6 covariances are ~50 000)
+MAX_NESTING = 32   # brackets in a map, calibration or config (a 6x6 matrix is two)
+
+
+def nesting_problem(text: str, limit: int = MAX_NESTING) -> str | None:
+    """What is wrong with a text whose brackets nest deeper than ``limit`` (and on which line),
+    or None. Checked before parsing: PyYAML takes seconds on a few thousand nested flow
+    sequences before it runs out of recursion, and no map, calibration or config nests more
+    than a few levels."""
+    import re
+
+    depth = 0
+    for m in re.finditer(r"[\[\]{}]", text):
+        if m.group() in "[{":
+            depth += 1
+            if depth > limit:
+                line = text.count("\n", 0, m.start()) + 1
+                return f"line {line}: brackets nested more than {limit} levels deep"
+        else:
+            depth -= 1
+    return None
+
+
+def size_problem(text: str, max_chars: int, max_items: int) -> str | None:
+    """What is wrong with a text too large to parse in a few seconds, or None. The parsers' time
+    goes by the values (PyYAML and tomllib take 7-16 us each: a 2.5 M-number matrix ran for
+    minutes), counted here as commas and lines, which every list item and key needs."""
+    if len(text) > max_chars:
+        return f"{len(text)} characters; expected at most {max_chars}"
+    items = text.count(",") + text.count("\n")
+    if items > max_items:
+        return f"{items} values or lines (commas and line breaks); expected at most {max_items}"
+    return None
+
+
+def _check_nesting(text: str, source: str) -> None:
+    problem = size_problem(text, MAX_TAGMAP_BYTES, MAX_TAGMAP_ITEMS) or nesting_problem(text)
+    if problem:
+        raise TagMapError(f"{source}: {problem} in a tag map")
+
+
 def _yaml_load(text: str, source: str):
     import yaml
 
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))   # libyaml's when installed
     except yaml.YAMLError as exc:
         raise TagMapError(f"{source}: not valid YAML: {exc}") from None
+    except RecursionError:
+        raise TagMapError(f"{source}: nested more deeply than the parser can follow; expected a tag map") from None
 
 
 def _choose(options: dict, bundle, source: str, key: str, what: str):
@@ -733,6 +781,7 @@ def parse_tagmap(text: str, ext: str, source: str = "<string>", **kwargs) -> Tag
     ext = str(ext).lower()
     if ext not in _PARSERS:
         raise TagMapError(f"{source}: unknown tag map format {ext!r}; expected .toml, .txt, .map, .yaml or .yml")
+    _check_nesting(text, source)
     return _PARSERS[ext](text, source=source, **kwargs)
 
 
@@ -747,7 +796,7 @@ def load_tagmap(path, **kwargs) -> TagMap:
         raise TagMapError(f"{path}: unknown tag map format {ext!r}; expected .toml, .txt, .map, .yaml or .yml")
     try:
         with open(path, encoding="utf-8") as fh:
-            text = fh.read()
+            text = fh.read(MAX_TAGMAP_BYTES + 1)   # more is refused by parse_tagmap
     except OSError as exc:
         raise TagMapError(f"{path}: cannot read tag map: {exc.strerror}") from None
     except UnicodeDecodeError as exc:

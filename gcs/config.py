@@ -19,6 +19,8 @@ from tagnav_configs import shipped, shipped_dir
 
 SHIPPED = shipped_dir()                  # the installed configs/ folder (package tagnav_configs)
 DEFAULT_CONFIG = shipped("default.toml")
+MAX_CONFIG_BYTES = 256 << 10   # a config is a few kB
+MAX_CONFIG_ITEMS = 10_000      # values and lines (estimator.tagmap.size_problem)
 
 
 def resolve_path(value: str, base: Path | None) -> Path:
@@ -183,9 +185,19 @@ def _expected(opt: Opt) -> str:
             "bool": "true or false", "list[str]": "a list of strings", "vec3": "a list of 3 numbers"}[opt.kind] + rng
 
 
+def _short(value) -> str:
+    """``repr`` of a value from a file, bounded in length and depth (an error message must not
+    be the file's megabytes, nor recurse through its nesting)."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlevel, r.maxlist, r.maxdict, r.maxstring, r.maxother = 3, 8, 8, 80, 80
+    return r.repr(value)
+
+
 def _coerce(value, opt: Opt, where: str):
     def fail(msg: str = ""):
-        raise ConfigError(f"{where}: {msg or f'got {value!r}'}; expected {_expected(opt)}")
+        raise ConfigError(f"{where}: {msg or f'got {_short(value)}'}; expected {_expected(opt)}")
 
     if value is None or (opt.optional and value == ""):
         if opt.optional:
@@ -540,15 +552,26 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None, c
     """Read and validate a config file (default: configs/default.toml)."""
     p = Path(path) if path else DEFAULT_CONFIG
     try:
-        text = p.read_text(encoding="utf-8")
+        with open(p, "rb") as f:   # bounded: a device or a huge file is refused, not read to its end
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{p}: more than {MAX_CONFIG_BYTES} bytes; expected a TOML config (a few kB)")
+        text = raw.decode("utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read the config file ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: not a text file (byte {exc.start} is not UTF-8); expected a TOML config") from None
+    from estimator.tagmap import nesting_problem, size_problem
+
+    problem = size_problem(text, MAX_CONFIG_BYTES, MAX_CONFIG_ITEMS) or nesting_problem(text)
+    if problem:
+        raise ConfigError(f"{p}: {problem} in a TOML config")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: nested more deeply than the parser can follow; expected a TOML config") from None
     for dotted, value in (overrides or {}).items():
         if dotted == "camera" and isinstance(value, list):   # the whole [[camera]] list
             data["camera"] = value

@@ -523,9 +523,16 @@ def check_message(topic: str, msg) -> str | None:
         seqs = msg.get("seqs")
         if not (is_int(msg.get("index")) and is_int(msg.get("epoch"))):
             return "expected integer 'index' and 'epoch'"
+        if msg.get("pts") is not None and not is_int(msg["pts"]):
+            return f"pts: got {_short(msg['pts'])}, expected null or a 64-bit integer (90 kHz ticks)"
         if not (isinstance(seqs, list) and len(seqs) <= 64 and all(is_int(s) for s in seqs)):
             return f"seqs: got {seqs!r}, expected a list of at most 64 integers"
     return None
+
+
+def _short(value) -> str:
+    r = repr(value)
+    return r if len(r) <= 40 else r[:37] + "..."
 
 
 def _decode_b64(s: str, what: str, limit: int) -> bytes:

@@ -535,3 +535,82 @@ def test_a_frame_of_another_size_than_the_recorded_calibration_is_refused(good, 
     err = capsys.readouterr().err
     assert f"{bad}: frame 2: its /camera/image: image of 4000 x 3000 pixels; expected the recorded calibration's " \
            "856 x 480" in err, err
+
+
+# ------------------------------------------------------------------- values that broke the exit-code contract
+@pytest.mark.parametrize("pts", ["x", 2 ** 70, 1.5])
+def test_an_access_unit_pts_that_is_not_a_64_bit_integer_is_a_clear_error(tmp_path, capsys, pts):
+    from gcs.mcap_record import McapRecorder
+
+    cfg = load_config()
+    path = tmp_path / "h264.mcap"
+    rec = McapRecorder(path, cfg, video="h264")
+    for i in range(2):
+        t = 1_000_000 + i * 66_000
+        rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
+        rec.access_unit(b"\x00\x00\x00\x01\x09\xf0", 90 * i, t, [i], 0)
+        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=np.zeros((480, 856), np.uint8)))
+    rec.close()
+    bad = rewrite_mcap(path, tmp_path / "pts.mcap",
+                       lambda topic, msg, k: dict(msg, pts=pts) if topic == "/tagnav/video/au" and k == 0 else msg)
+    for cmd in ("replay", "audit"):
+        assert main([cmd, str(bad)]) == 2, cmd
+        err = capsys.readouterr().err
+        assert err.startswith("tagnav: error: ") and f"{bad}: MCAP record at byte " in err, err
+        assert f"/tagnav/video/au: pts: got {pts!r}, expected null or a 64-bit integer" in err, err
+
+
+DEEP = 50_000
+
+
+def _site(tmp_path: Path, **files: str) -> Path:
+    """A config (``site.toml``, its text ``config``) with the other files beside it."""
+    for name, text in files.items():
+        if name != "config":
+            (tmp_path / name.replace("_", ".")).write_text(text)
+    p = tmp_path / "site.toml"
+    p.write_text(files.get("config", ""))
+    return p
+
+
+NESTED = {
+    "calibration YAML": dict(cam_yaml="camera_matrix: " + "[" * DEEP + "]" * DEEP + "\n",
+                             config="[camera]\ncalibration = 'cam.yaml'\n"),
+    "calibration XML": dict(cam_xml='<?xml version="1.0"?>\n<opencv_storage>' + "<a>" * DEEP + "1" + "</a>" * DEEP
+                            + "</opencv_storage>\n", config="[camera]\ncalibration = 'cam.xml'\n"),
+    "map TOML": dict(map_toml="family = 'tag36h11'\n[[tags]]\nid = 0\nsize = 0.1\nposition = " + "[" * DEEP
+                     + "]" * DEEP + "\n", config="[map]\nfile = 'map.toml'\n"),
+    "map YAML": dict(map_yaml="layout: " + "[" * DEEP + "]" * DEEP + "\n", config="[map]\nfile = 'map.yaml'\n"),
+    "config": dict(config="[camera]\nposition = " + "[" * DEEP + "]" * DEEP + "\n"),
+}
+
+
+@pytest.mark.parametrize("name", list(NESTED))
+def test_50000_deep_nesting_is_a_clear_error(tmp_path, capsys, name):
+    cfg = _site(tmp_path, **NESTED[name])
+    assert main(["check-config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    file = {"calibration YAML": "cam.yaml", "calibration XML": "cam.xml", "map TOML": "map.toml",
+            "map YAML": "map.yaml", "config": "site.toml"}[name]
+    assert err.startswith("tagnav: error: ") and str(tmp_path / file) in err and "Traceback" not in err, err
+    assert "nested" in err.lower(), err
+
+
+def test_a_huge_calibration_or_matrix_is_refused_by_its_size(good, tmp_path):
+    """A 15 MB calibration in a recording's meta and a 2.5 M-number matrix in a map file: PyYAML
+    and tomllib took minutes; a size bound refuses them (the child's timeout bounds the time)."""
+    recs = raw_records(good)
+    meta = json.loads(recs[0][1])
+    meta["files"]["camera.calibration"]["text"] = "camera_matrix: [" + "1.5, " * 3_000_000 + "1]\n"
+    recs[0][1] = json.dumps(meta).encode()
+    big = write(tmp_path / "bigcal.tnrec", recs)
+    assert big.stat().st_size > 15_000_000
+    out, rss = run_measured("replay", big)
+    assert out.returncode == 2 and "meta.files['camera.calibration']" in out.stderr, out.stderr[-2000:]
+    assert "characters; expected at most" in out.stderr and rss < RSS_LIMIT, (out.stderr, rss)
+    cfg = _site(tmp_path, map_toml="family = 'tag36h11'\n[[tags]]\nid = 0\nsize = 0.1\nposition = [0, 0, 0]\n"
+                "rpy_deg = [0, 0, 0]\ncovariance = { matrix = [" + "0," * 2_500_000 + "0] }\n",
+                config="[map]\nfile = 'map.toml'\n")
+    out, rss = run_measured("check-config", cfg)
+    assert out.returncode == 2 and f"{tmp_path / 'map.toml'}: " in out.stderr, out.stderr[-2000:]
+    assert "expected at most" in out.stderr and rss < RSS_LIMIT, (out.stderr, rss)
