@@ -33,6 +33,8 @@ DISTORTION_MODELS = ("none", "radtan", "fisheye")
 # of view beyond ~170 degrees or below ~1 degree, i.e. a unit mistake, not a camera.
 MAX_IMAGE_SIDE = 16384
 FOCAL_PER_SIDE = (0.04, 50.0)
+#: A distortion coefficient beyond this is not a lens (OpenCV's rational model stays within tens)
+MAX_DISTORTION = 1000.0
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,10 @@ class Camera:
         d = np.asarray(self.dist, dtype=float).ravel()
         if not np.all(np.isfinite(d)):
             raise ValueError(f"camera {self.name!r}: distortion coefficients must be finite")
+        if d.size and np.max(np.abs(d)) > MAX_DISTORTION:
+            i = int(np.argmax(np.abs(d)))
+            raise ValueError(f"camera {self.name!r}: distortion coefficient {i} = {d[i]:.6g} is out of range; expected "
+                             f"each in [-{MAX_DISTORTION:g}, {MAX_DISTORTION:g}] (a lens model, not a calibration that diverged)")
         if self.model == "radtan":
             if d.size not in (4, 5, 8, 12, 14):
                 raise ValueError(f"camera {self.name!r}: radtan needs 4, 5, 8, 12 or 14 coefficients "

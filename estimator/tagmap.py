@@ -273,6 +273,11 @@ def _rotation_from_entry(entry: dict, source: str, where: str) -> np.ndarray:
     return lie.euler_zyx_to_rotation(*rpy)
 
 
+#: Bounds of a plausible site map: a tag's black square (m) and its distance from the map origin (m).
+MIN_TAG_SIZE_M, MAX_TAG_SIZE_M = 1e-3, 100.0
+MAX_POSITION_M = 1e5
+
+
 def _check_size(size, source: str, where: str) -> float:
     try:
         s = float(size)
@@ -280,6 +285,9 @@ def _check_size(size, source: str, where: str) -> float:
         _fail(source, where, f"size must be a number (m), got {size!r}")
     if not np.isfinite(s) or s <= 0:
         _fail(source, where, f"size must be > 0 (edge of the black square, m), got {size!r}")
+    if not MIN_TAG_SIZE_M <= s <= MAX_TAG_SIZE_M:
+        _fail(source, where, f"size {s:.6g} m is out of range; expected [{MIN_TAG_SIZE_M:g}, {MAX_TAG_SIZE_M:g}] m "
+              "(edge of the black square)")
     return s
 
 
@@ -302,7 +310,16 @@ def _entry_id(entry, source: str, where: str, expected: str) -> tuple[int, str]:
     return tid, _where(where, tid)
 
 
-def _add_tag(tags: dict, tag: Tag, source: str, where: str, first_where: dict):
+def _add_tag(tags: dict, tag: Tag, source: str, where: str, first_where: dict, family: str):
+    from estimator.tagfamily import family_info
+
+    ncodes = family_info(family).ncodes
+    if not 0 <= tag.id < ncodes:
+        _fail(source, where, f"tag id {tag.id} is out of range for {family}; expected 0..{ncodes - 1}")
+    t = tag.T_it[:3, 3]
+    if np.max(np.abs(t)) > MAX_POSITION_M:
+        _fail(source, where, f"position [{t[0]:.6g}, {t[1]:.6g}, {t[2]:.6g}] m is out of range; expected each "
+              f"coordinate in [-{MAX_POSITION_M:g}, {MAX_POSITION_M:g}] m (a site map)")
     if tag.id in tags:
         _fail(source, where, f"duplicate tag id {tag.id} (first defined at {first_where[tag.id]})")
     tags[tag.id] = tag
@@ -365,7 +382,7 @@ def parse_tagmap_toml(text: str, source: str = "<string>", family: str | None = 
             Sigma = parse_covariance(default_cov, T, source, f"default_covariance (applied to tag id {tid})")
         else:
             Sigma = np.zeros((6, 6))
-        _add_tag(tags, Tag(tid, size, T, Sigma), source, w, first)
+        _add_tag(tags, Tag(tid, size, T, Sigma), source, w, first, family)
     name = doc.get("name", source)
     return _finish(family, tags, str(name))
 
@@ -450,7 +467,7 @@ def parse_marker_map(text: str, source: str = "<string>", family: str | None = N
             _fail(source, where, "non-finite number")
         size = _check_size(nums[0], source, where)
         pose = nums[1:] + [0.0] * (6 - len(nums[1:]))
-        _add_tag(tags, Tag(tid, size, _euler_T(*pose), Sigma.copy()), source, where, first)
+        _add_tag(tags, Tag(tid, size, _euler_T(*pose), Sigma.copy()), source, where, first, family)
     if not tags:
         _fail(source, "file", "no tags found")
     return _finish(family, tags, source)
@@ -568,7 +585,7 @@ def _ros1_tagmap(doc: dict, source: str, family, bundle, Sigma) -> TagMap:
         tid, w = _entry_id(entry, source, f"standalone_tags[{idx}]", "a mapping")
         if "size" not in entry:
             _fail(source, f"{w}.size", "missing key")
-        _add_tag(tags, Tag(tid, _check_size(entry["size"], source, f"{w}.size"), np.eye(4), Sigma.copy()), source, w, first)
+        _add_tag(tags, Tag(tid, _check_size(entry["size"], source, f"{w}.size"), np.eye(4), Sigma.copy()), source, w, first, family)
         return _finish(family, tags, f"{source}:{choice}")
     layout, key = entry.get("layout"), f"tag_bundles[{idx}].layout"
     if not isinstance(layout, list) or not layout:
@@ -582,7 +599,7 @@ def _ros1_tagmap(doc: dict, source: str, family, bundle, Sigma) -> TagMap:
         q = _vector([e.get("qw", 1.0), e.get("qx", 0.0), e.get("qy", 0.0), e.get("qz", 0.0)], 4, source, f"{w}.qw/qx/qy/qz")
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = lie.quaternion_to_rotation(_unit_quaternion(q, source, f"{w}.qw/qx/qy/qz")), t
-        _add_tag(tags, Tag(tid, size, T, Sigma.copy()), source, w, first)
+        _add_tag(tags, Tag(tid, size, T, Sigma.copy()), source, w, first, family)
     return _finish(family, tags, f"{source}:{choice}")
 
 
@@ -631,7 +648,7 @@ def _ros2_tagmap(params: dict, source: str, family, bundle, Sigma) -> TagMap:
         w = f"{where}.tag (tag id {tid})"
         if val[1] is None:
             _fail(source, f"{w}.sizes", "no size for this tag and no default 'size'")
-        _add_tag(tags, Tag(tid, _check_size(val[1], source, f"{w}.sizes"), np.eye(4), Sigma.copy()), source, w, first)
+        _add_tag(tags, Tag(tid, _check_size(val[1], source, f"{w}.sizes"), np.eye(4), Sigma.copy()), source, w, first, family)
         return _finish(family, tags, f"{source}:{choice}")
     b = val
     key = f"{where}.tag_bundles.{choice}"
@@ -652,7 +669,7 @@ def _ros2_tagmap(params: dict, source: str, family, bundle, Sigma) -> TagMap:
             _fail(source, f"{w}.transforms[{k}]", f"expected \"x y z roll pitch yaw\", got {tf!r}")
         x, y, z, roll, pitch, yaw = nums
         _add_tag(tags, Tag(tid, _check_size(sz, source, f"{w}.sizes"), _euler_T(x, y, z, yaw, pitch, roll), Sigma.copy()),
-                 source, w, first)
+                 source, w, first, family)
     return _finish(family, tags, f"{source}:{choice}")
 
 
@@ -739,7 +756,7 @@ def _tagslam_tagmap(doc: dict, source: str, family, bundle, Sigma) -> TagMap:
         T_bt, S_tag = _tagslam_pose(e["pose"], source, f"{w}.pose")
         T = T_wb @ T_bt
         S = Sigma.copy() if S_tag is None else covariance_tag_to_world(T, S_tag)
-        _add_tag(tags, Tag(tid, _check_size(size, source, f"{w}.size"), T, 0.5 * (S + S.T)), source, w, first)
+        _add_tag(tags, Tag(tid, _check_size(size, source, f"{w}.size"), T, 0.5 * (S + S.T)), source, w, first, family)
     return _finish(family, tags, f"{source}:{choice}")
 
 

@@ -78,7 +78,7 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "send_delay_ms": Opt("float", 0.0, "Hold every estimate until its capture time + this (vehicle clock) before it is sent, so that it reaches the autopilot a constant time after the capture whatever the pipeline took (slower ones leave at once; status `mavlink.hold`). 0 = send at once. Over WiFi or a radio PX4 stamps estimates on arrival: set it to the pipeline's p95 (status `mavlink.queued_age_ms_p95`) and `EKF2_EV_DELAY` to what `mavlink.time_advice` says; ArduPilot needs less (its p50). Must be below `filter.max_age_ms` (docs/setup-px4.md, docs/setup-ardupilot.md).", minimum=0.0, maximum=1000.0),
         "origin_lat_deg": Opt("float", None, "If set (with lon/alt), send SET_GPS_GLOBAL_ORIGIN and SET_HOME_POSITION at start, until the vehicle confirms it (ArduPilot needs an origin without GPS).", optional=True, minimum=-90, maximum=90),
         "origin_lon_deg": Opt("float", None, "Origin longitude, degrees.", optional=True, minimum=-180, maximum=180),
-        "origin_alt_m": Opt("float", None, "Origin altitude (AMSL), metres.", optional=True),
+        "origin_alt_m": Opt("float", None, "Origin altitude (AMSL), metres.", optional=True, minimum=-1000, maximum=10000),
     },
     "video": {
         "source": Opt("str", "udp://127.0.0.1:5600", "Video URI: `udp://HOST:PORT` (H.264 in MPEG-TS or RTP, told apart by the first datagrams; `?format=ts` or `?format=rtp` fixes it), `rtp://HOST:PORT`, `rtsp://[USER:PASS@]HOST[:PORT]/PATH[?transport=udp|tcp]` (an IP camera; TagNav is the RTSP client, UDP by default), `file:PATH`, `v4l2:/dev/video0`, `zenoh:KEY`."),
@@ -89,8 +89,8 @@ SCHEMA: dict[str, dict[str, Opt]] = {
     "camera": {
         "calibration": Opt("path", "cameras/bebop2.yaml", "Camera calibration file: OpenCV FileStorage YAML/XML, ROS camera_info YAML, Kalibr / OpenVINS camchain YAML or ORB-SLAM2/3 settings (docs/calibration.md)."),
         "name": Opt("str", "", "Which camera of a multi-camera calibration: `cam1` of a Kalibr / OpenVINS chain, `Camera2` of ORB-SLAM3 settings. Unset: the first (`cam0`, `Camera1`).", optional=True),
-        "position": Opt("vec3", [0.0, 0.0, 0.0], "Camera position in the vehicle body frame (FRD), metres."),
-        "rpy_deg": Opt("vec3", [0.0, 0.0, 0.0], "Camera orientation w.r.t. the vehicle as ZYX roll, pitch, yaw (degrees); zeros = looking forward, pitch -20 = tilted 20 degrees down."),
+        "position": Opt("vec3", [0.0, 0.0, 0.0], "Camera position in the vehicle body frame (FRD), metres.", minimum=-10, maximum=10),
+        "rpy_deg": Opt("vec3", [0.0, 0.0, 0.0], "Camera orientation w.r.t. the vehicle as ZYX roll, pitch, yaw (degrees); zeros = looking forward, pitch -20 = tilted 20 degrees down.", minimum=-360, maximum=360),
         "mount_sigma_m": Opt("float", 0.0, "Uncertainty of the mount's position (1 sigma per axis of the camera frame), metres. With `filter.mode = \"schmidt\"` the filter carries it as a consider state, so a mount that is a little off does not make it over-confident (docs/schmidt.md).", minimum=0.0, maximum=0.5),
         "mount_sigma_deg": Opt("float", 0.0, "The same for the mount's orientation, degrees.", minimum=0.0, maximum=30.0),
     },
@@ -99,8 +99,8 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "family": Opt("str", "", "Tag family for maps that do not name it: an AprilTag family (`tag36h11`, `tagStandard41h12`, ...) or an OpenCV ArUco dictionary (`DICT_4X4_250`, Clover's). Required for marker-map text; for apriltag_ros 1 and TagSLAM the default is `tag36h11`; a map that names its family must agree.", optional=True),
         "bundle": Opt("str", "", "Which part of a YAML map is the map: an apriltag_ros bundle (or a standalone tag's name), a TagSLAM body. Unset: the only one (or TagSLAM's `default_body`).", optional=True),
         "ned_rotation": Opt("str", "enu", "Map -> NED rotation: `enu` (x_ned = y_map, y_ned = x_map, z_ned = -z_map) or `ned` (the map is already NED)."),
-        "ned_offset": Opt("vec3", [0.0, 0.0, 0.0], "Position of the map origin in NED, metres."),
-        "yaw_deg": Opt("float", 0.0, "Extra rotation of the map about the vertical before the NED swap (map heading), degrees."),
+        "ned_offset": Opt("vec3", [0.0, 0.0, 0.0], "Position of the map origin in NED, metres.", minimum=-100000, maximum=100000),
+        "yaw_deg": Opt("float", 0.0, "Extra rotation of the map about the vertical before the NED swap (map heading), degrees.", minimum=-360, maximum=360),
     },
     "detector": {
         "backend": Opt("choice", "opencv", "AprilTag detector: `opencv` (ArUco module) or `apriltag3` (pupil-apriltags, install `tagnav[apriltag3]`).", ("opencv", "apriltag3")),
@@ -235,6 +235,9 @@ def _coerce(value, opt: Opt, where: str):
         if (not isinstance(value, list) or len(value) != 3
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
             fail()
+        if any((opt.minimum is not None and v < opt.minimum) or (opt.maximum is not None and v > opt.maximum)
+               for v in value):
+            fail(f"{value!r} is out of range")
         return [float(v) for v in value]
     raise AssertionError(k)  # pragma: no cover
 
@@ -316,6 +319,7 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
     if out["mavlink"]["send_delay_ms"] and out["mavlink"]["send_delay_ms"] >= out["filter"]["max_age_ms"]:
         raise ConfigError(f"{source}: mavlink.send_delay_ms: {out['mavlink']['send_delay_ms']} ms would make every "
                           f"estimate older than filter.max_age_ms ({out['filter']['max_age_ms']} ms); expected less")
+    _check_vehicle_id(out["service"]["vehicle_id"], source)
     if out["map"]["ned_rotation"] not in ("enu", "ned"):
         raise ConfigError(f"{source}: map.ned_rotation: got {out['map']['ned_rotation']!r}; expected 'enu' or 'ned'")
     _check_endpoints(out, source)
@@ -331,6 +335,8 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
                 p = resolve_path(v, base)
                 if not p.is_file():
                     raise ConfigError(f"{source}: {where}: file {str(p)!r} does not exist; expected an existing file")
+        if out["service"]["record"]:
+            _check_record_path(resolve_path(out["service"]["record"], base), source)
         key_file = out["mavlink"]["signing_key_file"]
         if key_file:
             from link.mavlink import MavlinkError, load_signing_key
@@ -342,6 +348,35 @@ def validate(data: dict, source: str = "<config>", base: Path | None = None, che
     if out["bus"]["enabled"]:
         _check_bus(out["bus"], source, base or SHIPPED, check_files)
     return out
+
+
+def _check_vehicle_id(vid: str, source: str) -> None:
+    """One Zenoh key chunk (``tagnav/v1/<vehicle_id>/...``): the bus refuses anything else."""
+    bad = [c for c in vid if c in "/*$?#@" or not c.isprintable() or c.isspace()]
+    if not vid or bad or len(vid) > 64:
+        got = f"{vid!r} holds {bad[0]!r}" if bad else f"{_short(vid)} ({len(vid)} characters)"
+        raise ConfigError(f"{source}: service.vehicle_id: {got}; expected 1-64 printable characters without "
+                          "spaces or / * $ ? # @ (one key chunk of tagnav/v1/<vehicle_id>/...)")
+
+
+def _check_record_path(p: Path, source: str) -> None:
+    """``service.record``: a recording file that ``run`` can create, checked before it starts."""
+    import os
+
+    from gcs.record import RECORD_FORMATS
+
+    def fail(msg: str):
+        raise ConfigError(f"{source}: service.record: {msg}")
+
+    if p.suffix.lower() not in RECORD_FORMATS:
+        fail(f"{str(p)!r}: unknown recording format {p.suffix!r}; expected a file ending in "
+             f"{' or '.join(RECORD_FORMATS)}")
+    if not p.parent.is_dir():
+        fail(f"{str(p)!r}: the folder {str(p.parent)!r} does not exist; expected a file in an existing folder")
+    if p.exists() and not p.is_file():
+        fail(f"{str(p)!r} exists and is not a regular file (a device or a folder); expected a file to write")
+    if not os.access(p if p.exists() else p.parent, os.W_OK):
+        fail(f"{str(p)!r}: not writable by this user; expected a file the service can write")
 
 
 def _camera_entries(entries, out: dict, source: str) -> list[dict]:
@@ -463,9 +498,13 @@ def _check_bus(bus: dict, source: str, base: Path, check_files: bool) -> None:
         ros2.check_namespace(bus.get("ros2_namespace") or "")
     except ValueError as exc:
         fail("ros2_namespace", str(exc).split(": ", 1)[1])
+    import re
+
     for key in ("ros2_frame_id", "ros2_child_frame_id"):
         if not bus.get(key):
             fail(key, "empty; expected a frame name")
+        if not re.fullmatch(r"[A-Za-z0-9_./-]{1,256}", bus[key]):
+            fail(key, f"got {_short(bus[key])}; expected a frame name of 1-256 letters, digits, '_', '.', '/', '-'")
     if bus.get("config_file"):
         set_too = [k for k in ("listen", "connect", "tls_root_ca", "tls_certificate", "user", "users_file", "session_id")
                    if bus.get(k)] + (["mode"] if bus["mode"] != "peer" else []) \

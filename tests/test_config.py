@@ -199,3 +199,61 @@ def test_check_config_builds_the_service_but_writes_no_recording(tmp_path):
     out = _check_config(p)
     assert out.returncode == 0 and f"{p}: ok" in out.stdout, out.stderr
     assert not (tmp_path / "flight.tnrec").exists()
+
+
+# --------------------------------------------------------------- values no site has, refused with their range
+@pytest.mark.parametrize("text, needle", [
+    ("[camera]\nrpy_deg = [0, 0, 1e308]\n", "camera.rpy_deg: [0, 0, 1e+308] is out of range; expected a list of 3 "
+     "numbers in [-360, 360]"),
+    ("[camera]\nposition = [1e300, 0, 0]\n", "camera.position: [1e+300, 0, 0] is out of range; expected a list of 3 "
+     "numbers in [-10, 10]"),
+    ("[map]\nyaw_deg = 1e308\n", "map.yaw_deg: 1e+308 is out of range; expected a number in [-360, 360]"),
+    ("[map]\nned_offset = [0, 1e300, 0]\n", "map.ned_offset: [0, 1e+300, 0] is out of range; expected a list of 3 "
+     "numbers in [-100000, 100000]"),
+    ("[mavlink]\norigin_lat_deg = 43.0\norigin_lon_deg = 1.0\norigin_alt_m = 1e300\n",
+     "mavlink.origin_alt_m: 1e+300 is out of range; expected a number in [-1000, 10000]"),
+    ('[bus]\nros2_frame_id = "map\\nodom"\n', "bus.ros2_frame_id: got 'map\\nodom'; expected a frame name of 1-256 "
+     "letters, digits"),
+    ('[bus]\nros2_child_frame_id = "base link"\n', "bus.ros2_child_frame_id: got 'base link'; expected a frame name"),
+    ("[service]\nvehicle_id = 'uav/1'\n", "service.vehicle_id: 'uav/1' holds '/'; expected 1-64 printable characters"),
+    ("[service]\nvehicle_id = 'uav*'\n", "service.vehicle_id: 'uav*' holds '*'; expected"),
+    ("[service]\nrecord = 'no/such/folder/flight.mcap'\n", "/no/such/folder' does not exist; expected a file in an "
+     "existing folder"),
+    ("[service]\nrecord = '/dev/full'\n", "service.record: '/dev/full': unknown recording format ''; expected a file "
+     "ending in .tnrec or .mcap"),
+    ("[service]\nrecord = 'adir.mcap'\n", "adir.mcap' exists and is not a regular file"),
+])
+def test_check_config_refuses_values_out_of_any_sites_range(tmp_path, text, needle):
+    (tmp_path / "adir.mcap").mkdir()
+    p = _write(tmp_path, text)
+    out = _check_config(p)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert f"tagnav: error: {p}: " in out.stderr and needle in out.stderr, out.stderr
+
+
+
+
+@pytest.mark.parametrize("where, old, new, needle", [
+    ("map", "id = 0\nposition", "id = 0\nsize = 1e-300\nposition", "tags[0] (tag id 0).size: size 1e-300 m is out of "
+     "range; expected [0.001, 100] m"),
+    ("map", "id = 0\nposition", "id = 0\nsize = 1e300\nposition", "tags[0] (tag id 0).size: size 1e+300 m is out of "
+     "range"),
+    ("map", "position = [-1.0, 0.0, 1.5]", "position = [1e300, 0.0, 1.5]", "tags[0] (tag id 0): position [1e+300, 0, "
+     "1.5] m is out of range; expected each coordinate in [-100000, 100000] m"),
+    ("map", "id = 0\n", f"id = {2 ** 40}\n", f"tags[0] (tag id {2 ** 40}): tag id {2 ** 40} is out of range for "
+     "tag36h11; expected 0..586"),
+    ("map", "id = 0\n", "id = 5000\n", "tags[0] (tag id 5000): tag id 5000 is out of range for tag36h11; expected "
+     "0..586"),
+    ("camera", "data: [ 0.0030, -0.0095, 0., 0., 0. ]", "data: [ 1e10, -0.0095, 0., 0., 0. ]",
+     "distortion coefficient 0 = 1e+10 is out of range; expected each in [-1000, 1000]"),
+])
+def test_map_and_calibration_values_out_of_range_are_refused_with_the_key(tmp_path, where, old, new, needle):
+    name, src, key = (("m.toml", ROOT / "configs" / "maps" / "lab3.toml", "map.file") if where == "map" else
+                      ("c.yaml", ROOT / "configs" / "cameras" / "bebop2.yaml", "camera.calibration"))
+    text = src.read_text()
+    assert old in text
+    (tmp_path / name).write_text(text.replace(old, new, 1))
+    p = _write(tmp_path, f"[{key.split('.')[0]}]\n{key.split('.')[1]} = '{name}'\n")
+    out = _check_config(p)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+    assert f"{p}: {key}: {tmp_path / name}: " in out.stderr and needle in out.stderr, out.stderr
