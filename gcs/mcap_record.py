@@ -553,7 +553,11 @@ def video_frames(path, warn=None):
     from link.video.source import _make_decoder
 
     decoder, epoch, pending, n = None, None, None, 0
+    size = pixels = None
     for topic, msg, _ in iter_messages(path, topics=VIDEO_TOPICS, warn=warn or (lambda m: None)):
+        if topic == "meta":   # the frames the service used were of its calibration's size (if it has one)
+            size, pixels = image_limits(msg, f"{path}: {META_NAME}")
+            continue
         if topic == "/camera/h264":
             pending = _decode_b64(msg["data"], f"{path}: /camera/h264 message {n}", MAX_FRAME_PAYLOAD)
             continue
@@ -578,6 +582,12 @@ def video_frames(path, warn=None):
             if not (0 < fr.width <= MAX_IMAGE_SIDE and 0 < fr.height <= MAX_IMAGE_SIDE):
                 raise RecordError(f"{path}: frame {seq}: {fr.width} x {fr.height} pixels; expected each side "
                                   f"in [1, {MAX_IMAGE_SIDE}]")
+            if size is not None and (fr.width, fr.height) != tuple(size):
+                raise RecordError(f"{path}: frame {seq}: {fr.width} x {fr.height} pixels; expected the recorded "
+                                  f"calibration's {size[0]} x {size[1]}")
+            if fr.width * fr.height > pixels:
+                raise RecordError(f"{path}: frame {seq}: {fr.width} x {fr.height} pixels; expected at most "
+                                  f"video.max_image_pixels = {pixels}")
             yield seq, to_gray(fr)
 
 

@@ -614,3 +614,32 @@ def test_a_huge_calibration_or_matrix_is_refused_by_its_size(good, tmp_path):
     out, rss = run_measured("check-config", cfg)
     assert out.returncode == 2 and f"{tmp_path / 'map.toml'}: " in out.stderr, out.stderr[-2000:]
     assert "expected at most" in out.stderr and rss < RSS_LIMIT, (out.stderr, rss)
+
+
+def test_an_h264_frame_of_another_size_than_the_recorded_calibration_is_refused(tmp_path, capsys):
+    """The recorded video decodes to 320 x 240 while the recorded camera is 856 x 480: the
+    service never used such frames, so a recording that has them is refused by name."""
+    from fractions import Fraction
+
+    import av
+
+    from gcs.mcap_record import McapRecorder
+
+    enc = av.CodecContext.create("libx264", "w")
+    enc.width, enc.height, enc.pix_fmt, enc.time_base = 320, 240, "yuv420p", Fraction(1, 90000)
+    enc.options = {"tune": "zerolatency", "preset": "veryfast", "bf": "0"}
+    enc.open()
+    path = tmp_path / "small.mcap"
+    rec = McapRecorder(path, load_config(), video="h264")
+    for i in range(2):
+        t = 1_000_000 + i * 66_000
+        rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
+        vf = av.VideoFrame.from_ndarray(np.full((240, 320), 100, np.uint8), format="gray").reformat(format="yuv420p")
+        vf.pts = t * 9 // 100
+        (packet,) = enc.encode(vf)
+        rec.access_unit(bytes(packet), packet.pts, t, [i], 0)
+        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=np.zeros((240, 320), np.uint8)))
+    rec.close()
+    assert main(["replay", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: frame 0: 320 x 240 pixels; expected the recorded calibration's 856 x 480" in err, err
