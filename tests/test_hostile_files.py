@@ -283,10 +283,12 @@ def test_init_refuses_a_symbolic_link_where_a_site_file_goes(tmp_path, capsys, f
 # ------------------------------------------------------------------- MCAP: compressed chunks that lie
 MCAP_FRAMES = 3
 RSS_LIMIT = 256 << 20
-# tagnav ARGV in a child that reports its own peak RSS (ru_maxrss, kB on Linux) on stderr
-RSS_PROBE = ("import resource, sys\nfrom gcs.cli import main\nrc = main(sys.argv[1:])\n"
-             "print(f'maxrss_kb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}', file=sys.stderr)\n"
-             "sys.exit(rc)\n")
+# tagnav ARGV in a child that reports its own peak RSS in kB on stderr: VmHWM of its address
+# space (ru_maxrss would carry the forking test process's size across the exec)
+RSS_PROBE = ("import re, resource, sys\nfrom gcs.cli import main\nrc = main(sys.argv[1:])\n"
+             "try:\n    kb = int(re.search(r'VmHWM:\\s*(\\d+)', open('/proc/self/status').read()).group(1))\n"
+             "except (OSError, AttributeError):\n    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+             "print(f'maxrss_kb={kb}', file=sys.stderr)\nsys.exit(rc)\n")
 
 
 def run_measured(*argv, timeout: float = 60) -> tuple[subprocess.CompletedProcess, int]:
