@@ -426,8 +426,9 @@ def decompress_chunk(rec, fail) -> bytes:
         if rec.compression == "zstd":
             import zstandard
 
-            # the window is what the decoder allocates: no more than the chunk's own size needs
-            window = max(1 << 20, 1 << max(declared - 1, 1).bit_length())
+            # the window is what the decoder allocates: what the chunk's own size needs, or the
+            # 8 MiB a streaming encoder (Go's mcap writer) declares whatever the size
+            window = max(8 << 20, 1 << max(declared - 1, 1).bit_length())
             reader = zstandard.ZstdDecompressor(max_window_size=window).stream_reader(
                 io.BytesIO(rec.data), read_across_frames=True)
         else:

@@ -420,8 +420,23 @@ def _compress(compression: str, data: bytes) -> bytes:
     return lz4.frame.compress(data)
 
 
-def test_a_recording_with_lz4_chunks_replays(good_mcap, tmp_path):
-    """lz4 is the other compression MCAP writers use (the mcap CLI, Foxglove): read with the same cap."""
+def _zstd_streamed(data: bytes) -> bytes:
+    """zstd as a streaming encoder writes it (no content size; the window of its level, 8 MiB)."""
+    import io
+
+    import zstandard
+
+    buf = io.BytesIO()
+    w = zstandard.ZstdCompressor(level=19, write_content_size=False).stream_writer(buf, closefd=False)
+    w.write(data)
+    w.close()
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("compression", ["lz4", "zstd streamed"])
+def test_a_recording_with_lz4_or_streamed_zstd_chunks_replays(good_mcap, tmp_path, compression):
+    """lz4 is the other compression MCAP writers use (the mcap CLI, Foxglove), and a streaming zstd
+    encoder declares no content size and an 8 MiB window: both read with the same cap."""
     import io
     import zlib
 
@@ -437,7 +452,8 @@ def test_a_recording_with_lz4_chunks_replays(good_mcap, tmp_path):
             continue
         ch = Chunk.read(ReadDataStream(io.BytesIO(data[off + 9:off + 9 + length])))
         raw = zstandard.ZstdDecompressor().decompress(ch.data) if ch.compression == "zstd" else ch.data
-        out += [data[last:off], chunk_record("lz4", _compress("lz4", raw), len(raw), zlib.crc32(raw))]
+        packed = _compress("lz4", raw) if compression == "lz4" else _zstd_streamed(raw)
+        out += [data[last:off], chunk_record(compression.split()[0], packed, len(raw), zlib.crc32(raw))]
         last = off + 9 + length
         n += 1
     assert n > 0
