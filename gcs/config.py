@@ -354,7 +354,7 @@ def _check_vehicle_id(vid: str, source: str) -> None:
     """One Zenoh key chunk (``tagnav/v1/<vehicle_id>/...``): the bus refuses anything else."""
     bad = [c for c in vid if c in "/*$?#@" or not c.isprintable() or c.isspace()]
     if not vid or bad or len(vid) > 64:
-        got = f"{vid!r} holds {bad[0]!r}" if bad else f"{_short(vid)} ({len(vid)} characters)"
+        got = f"{_short(vid)} holds {bad[0]!r}" if bad else f"{_short(vid)} ({len(vid)} characters)"
         raise ConfigError(f"{source}: service.vehicle_id: {got}; expected 1-64 printable characters without "
                           "spaces or / * $ ? # @ (one key chunk of tagnav/v1/<vehicle_id>/...)")
 
