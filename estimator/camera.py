@@ -394,7 +394,7 @@ def _yaml_tree(text: str):
 
     import yaml
 
-    class Loader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):   # libyaml's: ~30x faster on a large file
+    class Loader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):   # libyaml's where installed: a large file in a fraction of the time
         pass
 
     def cvmat(loader, node):

@@ -501,7 +501,7 @@ def nesting_problem(text: str, limit: int = MAX_NESTING) -> str | None:
 
 def size_problem(text: str, max_chars: int, max_items: int) -> str | None:
     """What is wrong with a text too large to parse in a few seconds, or None. The parsers' time
-    goes by the values (PyYAML and tomllib take 7-16 us each: a 2.5 M-number matrix ran for
+    goes by the values (microseconds each in PyYAML and tomllib: a 2.5 M-number matrix ran for
     minutes), counted here as commas and lines, which every list item and key needs."""
     if len(text) > max_chars:
         return f"{len(text)} characters; expected at most {max_chars}"
