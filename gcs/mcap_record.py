@@ -45,8 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.record import (MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError, check_image,
-                        check_record, image_limits, is_int, recorded_camera, recording_meta, reject_constant)
+from gcs.record import (MAX_FRAME_PAYLOAD, MAX_HEADER, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError,
+                        check_image, check_record, image_limits, is_int, recorded_camera, recording_meta,
+                        reject_constant)
 from link.video.gray import to_gray
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -119,6 +120,7 @@ VIDEO_TOPICS = ("/camera/h264", "/tagnav/video/au")
 MAX_RECORD = MAX_FRAME_PAYLOAD + (1 << 20)      # one record (a chunk, an attachment, the metadata)
 MAX_CHUNK_UNCOMPRESSED = 128 << 20
 MAX_MESSAGE = 2 * MAX_FRAME_PAYLOAD              # base64 of a PNG or an access unit, plus JSON
+MAX_SMALL_MESSAGE = MAX_HEADER                   # a core or access-unit message (a .tnrec header's bound)
 MAX_CHANNELS = 256
 
 
@@ -335,10 +337,11 @@ def iter_messages(path, topics=None, warn=None):
                 fail(f"message on {topic} before the {META_NAME} metadata record")
             if topics is not None and topic not in topics:
                 return None
-            if len(rec.data) > MAX_MESSAGE:
-                fail(f"{topic}: message of {len(rec.data)} bytes; at most {MAX_MESSAGE} allowed")
+            limit = MAX_SMALL_MESSAGE if topic in CORE_TOPICS or topic == "/tagnav/video/au" else MAX_MESSAGE
+            if len(rec.data) > limit:
+                fail(f"{topic}: message of {len(rec.data)} bytes; at most {limit} allowed")
             try:
-                msg = json.loads(rec.data.decode("utf-8"), parse_constant=reject_constant)
+                msg = json.loads(str(rec.data, "utf-8"), parse_constant=reject_constant)
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 fail(f"{topic}: message is not valid JSON ({exc})")
             problem = check_message(topic, msg)
@@ -474,9 +477,14 @@ def chunk_records(rec, fail):
         if length > len(data) - pos - 9:
             fail(f"record (opcode 0x{op:02x}) of {length} bytes at chunk byte {pos} runs past the chunk's end")
         cls = parsers.get(op)
-        if cls is not None:
-            stream = ReadDataStream(io.BytesIO(data[pos + 9:pos + 9 + length]))
-            yield cls.read(stream, length) if cls is R.Message else cls.read(stream)
+        if cls is R.Message:   # its data a view into the chunk: not copied before its size is checked
+            if length < 22:
+                fail(f"message record of {length} bytes at chunk byte {pos}; expected at least 22")
+            channel_id, sequence, log_time, publish_time = struct.unpack_from("<HIQQ", data, pos + 9)
+            yield R.Message(channel_id=channel_id, log_time=log_time, data=data[pos + 31:pos + 9 + length],
+                            publish_time=publish_time, sequence=sequence)
+        elif cls is not None:
+            yield cls.read(ReadDataStream(io.BytesIO(data[pos + 9:pos + 9 + length])))
         pos += 9 + length
 
 

@@ -661,3 +661,29 @@ def test_an_h264_frame_of_another_size_than_the_recorded_calibration_is_refused(
     assert main(["replay", str(path)]) == 2
     err = capsys.readouterr().err
     assert f"{path}: frame 0: 320 x 240 pixels; expected the recorded calibration's 856 x 480" in err, err
+
+
+def test_a_core_message_of_64_mb_is_refused_before_it_is_parsed_within_256_mb(good_mcap, tmp_path):
+    """A /tagnav/twist message of 64 MiB of zeros in a chunk that tells its size truthfully
+    (a few kB compressed): parsed, its 32 M-number list alone took more than 256 MB."""
+    import zlib
+
+    from mcap.reader import make_reader
+
+    with open(good_mcap, "rb") as f:
+        channel = next(c.id for c in make_reader(f).get_summary().channels.values() if c.topic == "/tagnav/twist")
+    body = b'{"time_us": 1, "v_body": [' + b"0," * (32 << 20) + b'0], "w_body": [0, 0, 0], "source": "x"}'
+    record = struct.pack("<BQHIQQ", 0x05, 22 + len(body), channel, 1, 1, 1) + body
+    chunk = chunk_record("zstd", _compress("zstd", record), len(record), zlib.crc32(record))
+    n = len(body)
+    del body, record
+    data = good_mcap.read_bytes()
+    off, op, length = next(r for r in mcap_top_records(data) if r[1] == 0x06)   # after the first chunk (its channels)
+    at = off + 9 + length
+    bad = tmp_path / "big-twist.mcap"
+    bad.write_bytes(data[:at] + chunk + data[at:])
+    out, rss = run_measured("replay", bad)
+    assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
+    assert f"{bad}: MCAP record at byte {at}: /tagnav/twist: message of {n} bytes; at most 65536 allowed" \
+        in out.stderr, out.stderr
+    assert rss < RSS_LIMIT, rss
