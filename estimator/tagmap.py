@@ -273,6 +273,11 @@ def _rotation_from_entry(entry: dict, source: str, where: str) -> np.ndarray:
     return lie.euler_zyx_to_rotation(*rpy)
 
 
+#: Bounds of a plausible site map: a tag's black square (m) and its distance from the map origin (m).
+MIN_TAG_SIZE_M, MAX_TAG_SIZE_M = 1e-3, 100.0
+MAX_POSITION_M = 1e5
+
+
 def _check_size(size, source: str, where: str) -> float:
     try:
         s = float(size)
@@ -280,6 +285,9 @@ def _check_size(size, source: str, where: str) -> float:
         _fail(source, where, f"size must be a number (m), got {size!r}")
     if not np.isfinite(s) or s <= 0:
         _fail(source, where, f"size must be > 0 (edge of the black square, m), got {size!r}")
+    if not MIN_TAG_SIZE_M <= s <= MAX_TAG_SIZE_M:
+        _fail(source, where, f"size {s:.6g} m is out of range; expected [{MIN_TAG_SIZE_M:g}, {MAX_TAG_SIZE_M:g}] m "
+              "(edge of the black square)")
     return s
 
 
@@ -302,7 +310,16 @@ def _entry_id(entry, source: str, where: str, expected: str) -> tuple[int, str]:
     return tid, _where(where, tid)
 
 
-def _add_tag(tags: dict, tag: Tag, source: str, where: str, first_where: dict):
+def _add_tag(tags: dict, tag: Tag, source: str, where: str, first_where: dict, family: str):
+    from estimator.tagfamily import family_info
+
+    ncodes = family_info(family).ncodes
+    if not 0 <= tag.id < ncodes:
+        _fail(source, where, f"tag id {tag.id} is out of range for {family}; expected 0..{ncodes - 1}")
+    t = tag.T_it[:3, 3]
+    if np.max(np.abs(t)) > MAX_POSITION_M:
+        _fail(source, where, f"position [{t[0]:.6g}, {t[1]:.6g}, {t[2]:.6g}] m is out of range; expected each "
+              f"coordinate in [-{MAX_POSITION_M:g}, {MAX_POSITION_M:g}] m (a site map)")
     if tag.id in tags:
         _fail(source, where, f"duplicate tag id {tag.id} (first defined at {first_where[tag.id]})")
     tags[tag.id] = tag
@@ -319,6 +336,8 @@ def parse_tagmap_toml(text: str, source: str = "<string>", family: str | None = 
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise TagMapError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise TagMapError(f"{source}: nested more deeply than the parser can follow; expected a tag map") from None
     top = {"family", "name", "default_size", "default_covariance", "tags"}
     unknown = set(doc) - top
     if unknown:
@@ -363,7 +382,7 @@ def parse_tagmap_toml(text: str, source: str = "<string>", family: str | None = 
             Sigma = parse_covariance(default_cov, T, source, f"default_covariance (applied to tag id {tid})")
         else:
             Sigma = np.zeros((6, 6))
-        _add_tag(tags, Tag(tid, size, T, Sigma), source, w, first)
+        _add_tag(tags, Tag(tid, size, T, Sigma), source, w, first, family)
     name = doc.get("name", source)
     return _finish(family, tags, str(name))
 
@@ -448,19 +467,65 @@ def parse_marker_map(text: str, source: str = "<string>", family: str | None = N
             _fail(source, where, "non-finite number")
         size = _check_size(nums[0], source, where)
         pose = nums[1:] + [0.0] * (6 - len(nums[1:]))
-        _add_tag(tags, Tag(tid, size, _euler_T(*pose), Sigma.copy()), source, where, first)
+        _add_tag(tags, Tag(tid, size, _euler_T(*pose), Sigma.copy()), source, where, first, family)
     if not tags:
         _fail(source, "file", "no tags found")
     return _finish(family, tags, source)
+
+
+#: Bounds of a map file's text, checked before it is parsed (characters; all 587 tag36h11 tags
+#: with covariances are ~0.6 MB).
+MAX_TAGMAP_BYTES = 1 << 20
+MAX_TAGMAP_ITEMS = 100_000   # values and lines (587 tags with 6x6 covariances are ~50 000)
+MAX_NESTING = 32   # brackets in a map, calibration or config (a 6x6 matrix is two)
+
+
+def nesting_problem(text: str, limit: int = MAX_NESTING) -> str | None:
+    """What is wrong with a text whose brackets nest deeper than ``limit`` (and on which line),
+    or None. Checked before parsing: PyYAML takes seconds on a few thousand nested flow
+    sequences before it runs out of recursion, and no map, calibration or config nests more
+    than a few levels."""
+    import re
+
+    depth = 0
+    for m in re.finditer(r"[\[\]{}]", text):
+        if m.group() in "[{":
+            depth += 1
+            if depth > limit:
+                line = text.count("\n", 0, m.start()) + 1
+                return f"line {line}: brackets nested more than {limit} levels deep"
+        else:
+            depth -= 1
+    return None
+
+
+def size_problem(text: str, max_chars: int, max_items: int) -> str | None:
+    """What is wrong with a text too large to parse in a few seconds, or None. The parsers' time
+    goes by the values (microseconds each in PyYAML and tomllib: a 2.5 M-number matrix ran for
+    minutes), counted here as commas and lines, which every list item and key needs."""
+    if len(text) > max_chars:
+        return f"{len(text)} characters; expected at most {max_chars}"
+    items = text.count(",") + text.count("\n")
+    if items > max_items:
+        return f"{items} values or lines (commas and line breaks); expected at most {max_items}"
+    return None
+
+
+def _check_nesting(text: str, source: str) -> None:
+    problem = size_problem(text, MAX_TAGMAP_BYTES, MAX_TAGMAP_ITEMS) or nesting_problem(text)
+    if problem:
+        raise TagMapError(f"{source}: {problem} in a tag map")
 
 
 def _yaml_load(text: str, source: str):
     import yaml
 
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))   # libyaml's when installed
     except yaml.YAMLError as exc:
         raise TagMapError(f"{source}: not valid YAML: {exc}") from None
+    except RecursionError:
+        raise TagMapError(f"{source}: nested more deeply than the parser can follow; expected a tag map") from None
 
 
 def _choose(options: dict, bundle, source: str, key: str, what: str):
@@ -520,7 +585,7 @@ def _ros1_tagmap(doc: dict, source: str, family, bundle, Sigma) -> TagMap:
         tid, w = _entry_id(entry, source, f"standalone_tags[{idx}]", "a mapping")
         if "size" not in entry:
             _fail(source, f"{w}.size", "missing key")
-        _add_tag(tags, Tag(tid, _check_size(entry["size"], source, f"{w}.size"), np.eye(4), Sigma.copy()), source, w, first)
+        _add_tag(tags, Tag(tid, _check_size(entry["size"], source, f"{w}.size"), np.eye(4), Sigma.copy()), source, w, first, family)
         return _finish(family, tags, f"{source}:{choice}")
     layout, key = entry.get("layout"), f"tag_bundles[{idx}].layout"
     if not isinstance(layout, list) or not layout:
@@ -534,7 +599,7 @@ def _ros1_tagmap(doc: dict, source: str, family, bundle, Sigma) -> TagMap:
         q = _vector([e.get("qw", 1.0), e.get("qx", 0.0), e.get("qy", 0.0), e.get("qz", 0.0)], 4, source, f"{w}.qw/qx/qy/qz")
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = lie.quaternion_to_rotation(_unit_quaternion(q, source, f"{w}.qw/qx/qy/qz")), t
-        _add_tag(tags, Tag(tid, size, T, Sigma.copy()), source, w, first)
+        _add_tag(tags, Tag(tid, size, T, Sigma.copy()), source, w, first, family)
     return _finish(family, tags, f"{source}:{choice}")
 
 
@@ -583,7 +648,7 @@ def _ros2_tagmap(params: dict, source: str, family, bundle, Sigma) -> TagMap:
         w = f"{where}.tag (tag id {tid})"
         if val[1] is None:
             _fail(source, f"{w}.sizes", "no size for this tag and no default 'size'")
-        _add_tag(tags, Tag(tid, _check_size(val[1], source, f"{w}.sizes"), np.eye(4), Sigma.copy()), source, w, first)
+        _add_tag(tags, Tag(tid, _check_size(val[1], source, f"{w}.sizes"), np.eye(4), Sigma.copy()), source, w, first, family)
         return _finish(family, tags, f"{source}:{choice}")
     b = val
     key = f"{where}.tag_bundles.{choice}"
@@ -604,7 +669,7 @@ def _ros2_tagmap(params: dict, source: str, family, bundle, Sigma) -> TagMap:
             _fail(source, f"{w}.transforms[{k}]", f"expected \"x y z roll pitch yaw\", got {tf!r}")
         x, y, z, roll, pitch, yaw = nums
         _add_tag(tags, Tag(tid, _check_size(sz, source, f"{w}.sizes"), _euler_T(x, y, z, yaw, pitch, roll), Sigma.copy()),
-                 source, w, first)
+                 source, w, first, family)
     return _finish(family, tags, f"{source}:{choice}")
 
 
@@ -691,7 +756,7 @@ def _tagslam_tagmap(doc: dict, source: str, family, bundle, Sigma) -> TagMap:
         T_bt, S_tag = _tagslam_pose(e["pose"], source, f"{w}.pose")
         T = T_wb @ T_bt
         S = Sigma.copy() if S_tag is None else covariance_tag_to_world(T, S_tag)
-        _add_tag(tags, Tag(tid, _check_size(size, source, f"{w}.size"), T, 0.5 * (S + S.T)), source, w, first)
+        _add_tag(tags, Tag(tid, _check_size(size, source, f"{w}.size"), T, 0.5 * (S + S.T)), source, w, first, family)
     return _finish(family, tags, f"{source}:{choice}")
 
 
@@ -733,6 +798,7 @@ def parse_tagmap(text: str, ext: str, source: str = "<string>", **kwargs) -> Tag
     ext = str(ext).lower()
     if ext not in _PARSERS:
         raise TagMapError(f"{source}: unknown tag map format {ext!r}; expected .toml, .txt, .map, .yaml or .yml")
+    _check_nesting(text, source)
     return _PARSERS[ext](text, source=source, **kwargs)
 
 
@@ -747,7 +813,7 @@ def load_tagmap(path, **kwargs) -> TagMap:
         raise TagMapError(f"{path}: unknown tag map format {ext!r}; expected .toml, .txt, .map, .yaml or .yml")
     try:
         with open(path, encoding="utf-8") as fh:
-            text = fh.read()
+            text = fh.read(MAX_TAGMAP_BYTES + 1)   # more is refused by parse_tagmap
     except OSError as exc:
         raise TagMapError(f"{path}: cannot read tag map: {exc.strerror}") from None
     except UnicodeDecodeError as exc:

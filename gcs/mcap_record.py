@@ -27,7 +27,8 @@ and decodes the video channel alongside with a decoder made as the live one
 (``link.video.source._make_decoder``), so it feeds the core the very pixels it had live.
 
 A recording is input from outside: :func:`iter_messages` bounds every record before reading
-it, checks chunk sizes before decompressing, checks every channel's schema and every message
+it, checks chunk sizes before decompressing and decompresses no more than a chunk declares
+(zstd or lz4), checks every channel's schema and every message
 against what TagNav writes, and a file cut short ends after its last complete record with a
 warning. Nothing in a file is used as a path.
 """
@@ -43,8 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gcs.recording import (MAX_FRAME_PAYLOAD, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError, check_record,
-                           is_int, recorded_camera, recording_meta, reject_constant)
+from gcs.recording import (MAX_FRAME_PAYLOAD, MAX_HEADER, MAX_META_HEADER, META_FILES, QueuedWriter, RecordError,
+                           check_image, check_record, image_limits, is_int, recorded_camera, recording_meta,
+                           reject_constant)
 from link.video.gray import to_gray
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -117,6 +119,7 @@ VIDEO_TOPICS = ("/camera/h264", "/tagnav/video/au")
 MAX_RECORD = MAX_FRAME_PAYLOAD + (1 << 20)      # one record (a chunk, an attachment, the metadata)
 MAX_CHUNK_UNCOMPRESSED = 128 << 20
 MAX_MESSAGE = 2 * MAX_FRAME_PAYLOAD              # base64 of a PNG or an access unit, plus JSON
+MAX_SMALL_MESSAGE = MAX_HEADER                   # a core or access-unit message (a .tnrec header's bound)
 MAX_CHANNELS = 256
 
 
@@ -307,7 +310,6 @@ def iter_messages(path, topics=None, warn=None):
     from mcap import records as R
     from mcap.data_stream import ReadDataStream
     from mcap.exceptions import McapError
-    from mcap.stream_reader import CRCValidationError, breakup_chunk
 
     path = Path(path)
     warn = warn or logging.getLogger("tagnav.record").warning
@@ -334,10 +336,11 @@ def iter_messages(path, topics=None, warn=None):
                 fail(f"message on {topic} before the {META_NAME} metadata record")
             if topics is not None and topic not in topics:
                 return None
-            if len(rec.data) > MAX_MESSAGE:
-                fail(f"{topic}: message of {len(rec.data)} bytes; at most {MAX_MESSAGE} allowed")
+            limit = MAX_SMALL_MESSAGE if topic in CORE_TOPICS or topic == "/tagnav/video/au" else MAX_MESSAGE
+            if len(rec.data) > limit:
+                fail(f"{topic}: message of {len(rec.data)} bytes; at most {limit} allowed")
             try:
-                msg = json.loads(rec.data.decode("utf-8"), parse_constant=reject_constant)
+                msg = json.loads(str(rec.data, "utf-8"), parse_constant=reject_constant)
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 fail(f"{topic}: message is not valid JSON ({exc})")
             problem = check_message(topic, msg)
@@ -394,21 +397,94 @@ def iter_messages(path, topics=None, warn=None):
                     stream = ReadDataStream(io.BytesIO(body))
                     rec = cls.read(stream, length) if cls is R.Message else cls.read(stream)
                     if isinstance(rec, R.Chunk):
-                        if rec.compression not in ("", "zstd"):
-                            fail(f"chunk compression {rec.compression!r}; expected zstd or none")
+                        if rec.compression not in ("", "zstd", "lz4"):
+                            fail(f"chunk compression {rec.compression!r}; expected zstd, lz4 or none")
                         if rec.uncompressed_size > MAX_CHUNK_UNCOMPRESSED:
                             fail(f"chunk of {rec.uncompressed_size} bytes uncompressed; "
                                  f"at most {MAX_CHUNK_UNCOMPRESSED} allowed")
-                        recs = breakup_chunk(rec, validate_crc=True)
+                        recs = chunk_records(rec, fail)
                     else:
                         recs = [rec]
                 yield from parse(recs)
-            except (McapError, CRCValidationError, struct.error, UnicodeDecodeError, zstandard.ZstdError,
+            except (McapError, struct.error, UnicodeDecodeError, zstandard.ZstdError,
                     ValueError, KeyError, IndexError) as exc:
                 if isinstance(exc, RecordError):
                     raise
                 fail(f"malformed (opcode 0x{op:02x}): {type(exc).__name__}: {exc}")
             offset += 9 + length
+
+
+def decompress_chunk(rec, fail) -> bytes:
+    """A chunk's records as bytes, decompressed with its declared size as the cap: at most that
+    size + 1 bytes are ever produced (a zstd or lz4 frame header that declares more is not
+    believed; neither library is asked to allocate what the frame says), and a chunk that
+    decompresses to another size than it declares, or fails its CRC, is refused."""
+    import zlib
+
+    declared = rec.uncompressed_size
+    if rec.compression == "":
+        out = rec.data
+    else:
+        if rec.compression == "zstd":
+            import zstandard
+
+            # the window is what the decoder allocates: what the chunk's own size needs, or the
+            # 8 MiB a streaming encoder (Go's mcap writer) declares whatever the size
+            window = max(8 << 20, 1 << max(declared - 1, 1).bit_length())
+            reader = zstandard.ZstdDecompressor(max_window_size=window).stream_reader(
+                io.BytesIO(rec.data), read_across_frames=True)
+        else:
+            import lz4.frame
+
+            reader = lz4.frame.LZ4FrameFile(io.BytesIO(rec.data), mode="rb")
+        parts, n = [], 0
+        try:
+            with reader:
+                while n <= declared:
+                    part = reader.read(declared + 1 - n)
+                    if not part:
+                        break
+                    parts.append(part)
+                    n += len(part)
+        except (RuntimeError, EOFError, OSError) as exc:   # lz4's errors (zstd's: zstandard.ZstdError)
+            fail(f"{rec.compression} chunk does not decompress ({type(exc).__name__}: {exc})")
+        out = b"".join(parts)
+        del parts
+    if len(out) > declared:
+        fail(f"{rec.compression} chunk decompresses to more than the {declared} bytes it declares "
+             "(its frame is not believed: the file is refused)")
+    if len(out) != declared:
+        fail(f"chunk decompresses to {len(out)} bytes; it declares {declared}")
+    if rec.uncompressed_crc and zlib.crc32(out) != rec.uncompressed_crc:
+        fail(f"chunk CRC mismatch (computed {zlib.crc32(out):#010x}, declared {rec.uncompressed_crc:#010x})")
+    return out
+
+
+def chunk_records(rec, fail):
+    """The schema, channel and message records of a chunk, one at a time (a chunk of a million
+    small messages is not a list of a million objects), each length checked against the chunk."""
+    from mcap import records as R
+    from mcap.data_stream import ReadDataStream
+
+    data = memoryview(decompress_chunk(rec, fail))
+    parsers = {0x03: R.Schema, 0x04: R.Channel, 0x05: R.Message}
+    pos = 0
+    while pos < len(data):
+        if len(data) - pos < 9:
+            fail(f"chunk ends inside a record header at chunk byte {pos}")
+        op, length = struct.unpack_from("<BQ", data, pos)
+        if length > len(data) - pos - 9:
+            fail(f"record (opcode 0x{op:02x}) of {length} bytes at chunk byte {pos} runs past the chunk's end")
+        cls = parsers.get(op)
+        if cls is R.Message:   # its data a view into the chunk: not copied before its size is checked
+            if length < 22:
+                fail(f"message record of {length} bytes at chunk byte {pos}; expected at least 22")
+            channel_id, sequence, log_time, publish_time = struct.unpack_from("<HIQQ", data, pos + 9)
+            yield R.Message(channel_id=channel_id, log_time=log_time, data=data[pos + 31:pos + 9 + length],
+                            publish_time=publish_time, sequence=sequence)
+        elif cls is not None:
+            yield cls.read(ReadDataStream(io.BytesIO(data[pos + 9:pos + 9 + length])))
+        pos += 9 + length
 
 
 def _truncated(warn, path, offset: int, what: str) -> None:
@@ -455,9 +531,16 @@ def check_message(topic: str, msg) -> str | None:
         seqs = msg.get("seqs")
         if not (is_int(msg.get("index")) and is_int(msg.get("epoch"))):
             return "expected integer 'index' and 'epoch'"
+        if msg.get("pts") is not None and not is_int(msg["pts"]):
+            return f"pts: got {_short(msg['pts'])}, expected null or a 64-bit integer (90 kHz ticks)"
         if not (isinstance(seqs, list) and len(seqs) <= 64 and all(is_int(s) for s in seqs)):
             return f"seqs: got {seqs!r}, expected a list of at most 64 integers"
     return None
+
+
+def _short(value) -> str:
+    r = repr(value)
+    return r if len(r) <= 40 else r[:37] + "..."
 
 
 def _decode_b64(s: str, what: str, limit: int) -> bytes:
@@ -478,7 +561,11 @@ def video_frames(path, warn=None):
     from link.video.source import _make_decoder
 
     decoder, epoch, pending, n = None, None, None, 0
+    size = pixels = None
     for topic, msg, _ in iter_messages(path, topics=VIDEO_TOPICS, warn=warn or (lambda m: None)):
+        if topic == "meta":   # the frames the service used were of its calibration's size (if it has one)
+            size, pixels = image_limits(msg, f"{path}: {META_NAME}")
+            continue
         if topic == "/camera/h264":
             pending = _decode_b64(msg["data"], f"{path}: /camera/h264 message {n}", MAX_FRAME_PAYLOAD)
             continue
@@ -503,6 +590,12 @@ def video_frames(path, warn=None):
             if not (0 < fr.width <= MAX_IMAGE_SIDE and 0 < fr.height <= MAX_IMAGE_SIDE):
                 raise RecordError(f"{path}: frame {seq}: {fr.width} x {fr.height} pixels; expected each side "
                                   f"in [1, {MAX_IMAGE_SIDE}]")
+            if size is not None and (fr.width, fr.height) != tuple(size):
+                raise RecordError(f"{path}: frame {seq}: {fr.width} x {fr.height} pixels; expected the recorded "
+                                  f"calibration's {size[0]} x {size[1]}")
+            if fr.width * fr.height > pixels:
+                raise RecordError(f"{path}: frame {seq}: {fr.width} x {fr.height} pixels; expected at most "
+                                  f"video.max_image_pixels = {pixels}")
             yield seq, to_gray(fr)
 
 
@@ -520,15 +613,20 @@ def records(path, warn=None):
 
     frames = None
     png = None
+    limits = None
     stream = iter_messages(path, topics=set(CORE_TOPICS) | {"/camera/image"}, warn=on_warning)
     for topic, msg, _ in stream:
         if topic == "meta":
+            limits = image_limits(msg, f"{path}: {META_NAME}")
             yield "M", msg, None
         elif topic == "/camera/image":
             png = _decode_b64(msg["data"], f"{path}: /camera/image", MAX_FRAME_PAYLOAD)
         elif topic == "/tagnav/frame":
             seq = msg["seq"]
             if msg["video"] == "png":
+                problem = None if png is None else check_image(png, limits)
+                if problem:   # from the PNG header, before a byte of it is decoded
+                    raise RecordError(f"{path}: frame {seq}: its /camera/image: {problem}")
                 img = None if png is None else cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
                 png = None
                 if img is None:

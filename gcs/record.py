@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs.recording import (MAX_FRAME_PAYLOAD, MAX_HEADER, MAX_META_HEADER, QueuedWriter, RecordError,
-                           check_record, recording_meta, reject_constant)
+                           check_image, check_record, image_limits, recording_meta, reject_constant)
 
 MAGIC = b"TNREC1\n"
 
@@ -108,6 +108,7 @@ def read_records(path, warn=None):
         if f.read(len(MAGIC)) != MAGIC:
             raise RecordError(f"{path}: not a TagNav recording (bad magic)")
         offset = len(MAGIC)
+        limits = None   # the frames' image bounds, from the meta record
 
         def truncated(what: str) -> None:
             warn(f"{path}: truncated at byte {offset} (inside a record's {what}): "
@@ -151,6 +152,10 @@ def read_records(path, warn=None):
             except (UnicodeDecodeError, ValueError, RecursionError) as exc:
                 fail(f"header is not valid JSON ({exc})")
             problem = check_record(kind, header, payload)
+            if not problem and kind == b"M":
+                limits = image_limits(header, f"{path}: meta.files['camera.calibration']")
+            elif not problem and kind == b"F" and limits is not None:
+                problem = check_image(payload, limits)
             if problem:
                 fail(problem)
             offset = f.tell()

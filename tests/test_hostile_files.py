@@ -260,3 +260,430 @@ def test_random_damage_is_a_clean_replay_or_exit_2(good, tmp_path, private_tmp, 
         outcomes[rc] += 1
     assert outcomes[2] > 0 and outcomes[0] > 0, outcomes
     assert list(private_tmp.iterdir()) == []
+
+
+# ------------------------------------------------------------------- tagnav init into a hostile folder
+@pytest.mark.parametrize("force", [False, True])
+def test_init_refuses_a_symbolic_link_where_a_site_file_goes(tmp_path, capsys, force):
+    """A dangling link at DIR/site.toml (exists() is False for it) must not be written through,
+    with or without --force; nothing is created at its target."""
+    site = tmp_path / "site"
+    site.mkdir()
+    target = tmp_path / "elsewhere" / "written-through-the-link"
+    target.parent.mkdir()
+    (site / "site.toml").symlink_to(target)
+    rc = main(["init", str(site)] + (["--force"] if force else []))
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("tagnav: error: ") and str(site / "site.toml") in err, err
+    assert "symbolic link" in err and "Traceback" not in err, err
+    assert not target.exists() and list(target.parent.iterdir()) == []
+    assert (site / "site.toml").is_symlink() and not (site / "map.toml").exists()
+
+
+# ------------------------------------------------------------------- MCAP: compressed chunks that lie
+MCAP_FRAMES = 3
+RSS_LIMIT = 256 << 20
+# tagnav ARGV in a child that reports its own peak RSS in kB on stderr: VmHWM of its address
+# space (ru_maxrss would carry the forking test process's size across the exec)
+RSS_PROBE = ("import re, resource, sys\nfrom gcs.cli import main\nrc = main(sys.argv[1:])\n"
+             "try:\n    kb = int(re.search(r'VmHWM:\\s*(\\d+)', open('/proc/self/status').read()).group(1))\n"
+             "except (OSError, AttributeError):\n    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+             "print(f'maxrss_kb={kb}', file=sys.stderr)\nsys.exit(rc)\n")
+
+
+def run_measured(*argv, timeout: float = 60) -> tuple[subprocess.CompletedProcess, int]:
+    """(the finished ``tagnav ARGV``, its peak RSS in bytes); the timeout bounds its time."""
+    import re
+
+    out = subprocess.run([sys.executable, "-c", RSS_PROBE, *map(str, argv)], capture_output=True, text=True,
+                         timeout=timeout, cwd=ROOT)
+    m = re.search(r"maxrss_kb=(\d+)", out.stderr)
+    assert m, out.stderr
+    return out, int(m.group(1)) * 1024
+
+
+def record_mcap(path: Path, n_frames: int = MCAP_FRAMES) -> Path:
+    """A real MCAP recording through the McapRecorder (frames as PNG), like ``record``."""
+    from gcs.mcap_record import McapRecorder
+
+    cfg = load_config()
+    cam = load_camera(cfg.resolve(cfg.camera.calibration))
+    rng = np.random.default_rng(0)
+    rec = McapRecorder(path, cfg, video="png")
+    for i in range(n_frames):
+        t = 1_000_000 + i * 66_000
+        rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
+        img = rng.integers(0, 255, (cam.height, cam.width), dtype=np.uint8)
+        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=img))
+    rec.close()
+    return path
+
+
+@pytest.fixture(scope="module")
+def good_mcap(tmp_path_factory) -> Path:
+    return record_mcap(tmp_path_factory.mktemp("mcap") / "flight.mcap")
+
+
+def mcap_top_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of the top-level records of an MCAP file."""
+    from gcs.mcap_record import MCAP_MAGIC
+
+    out, i = [], len(MCAP_MAGIC)
+    while i + 9 <= len(data) - len(MCAP_MAGIC):
+        op, length = struct.unpack("<BQ", data[i:i + 9])
+        out.append((i, op, length))
+        i += 9 + length
+    return out
+
+
+def chunk_record(compression: str, data: bytes, uncompressed_size: int, crc: int = 0) -> bytes:
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk
+
+    b = RecordBuilder()
+    Chunk(compression=compression, data=data, message_start_time=0, message_end_time=0, uncompressed_crc=crc,
+          uncompressed_size=uncompressed_size).write(b)
+    return b.end()
+
+
+def after_header(good: Path, record: bytes) -> tuple[bytes, int]:
+    """The recording with ``record`` inserted after its header record, and its byte offset."""
+    data = good.read_bytes()
+    off, op, length = mcap_top_records(data)[0]
+    assert op == 0x01
+    at = off + 9 + length
+    return data[:at] + record + data[at:], at
+
+
+def zeros_compressed(compression: str, size: int) -> bytes:
+    """``size`` zero bytes as one zstd or lz4 frame that declares its content size."""
+    import io
+
+    block = bytes(1 << 24)
+    if compression == "zstd":
+        import zstandard
+
+        buf = io.BytesIO()
+        w = zstandard.ZstdCompressor(level=1, write_content_size=True).stream_writer(buf, size=size, closefd=False)
+        for _ in range(size // len(block)):
+            w.write(block)
+        w.close()
+        return buf.getvalue()
+    import lz4.frame
+
+    c = lz4.frame.LZ4FrameCompressor(block_size=lz4.frame.BLOCKSIZE_MAX4MB)
+    parts = [c.begin(source_size=size)] + [c.compress(block) for _ in range(size // len(block))] + [c.flush()]
+    return b"".join(parts)
+
+
+@pytest.fixture(scope="module")
+def chunk_bombs() -> dict:
+    """A zstd frame of 2 GiB of zeros (65 kB) and an lz4 frame of 512 MiB (2 MB), each in a chunk
+    that declares 100 bytes uncompressed."""
+    return {c: chunk_record(c, zeros_compressed(c, n), 100) for c, n in (("zstd", 2 << 30), ("lz4", 512 << 20))}
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_a_chunk_whose_frame_declares_gigabytes_is_refused_within_256_mb(good_mcap, chunk_bombs, tmp_path,
+                                                                          compression):
+    data, at = after_header(good_mcap, chunk_bombs[compression])
+    bomb = tmp_path / "bomb.mcap"
+    bomb.write_bytes(data)
+    assert len(chunk_bombs[compression]) < 3 << 20   # a few MB at most on disk
+    for argv in (["replay", bomb], ["audit", bomb], ["convert", bomb, tmp_path / "out.mcap"]):
+        out, rss = run_measured(*argv)
+        assert out.returncode == 2, (argv, out.returncode, out.stderr[-2000:])
+        assert "Traceback" not in out.stderr and str(bomb) in out.stderr, out.stderr
+        if argv[0] != "convert":   # convert reads .tnrec only: it refuses the magic
+            assert f"MCAP record at byte {at}" in out.stderr and "more than the 100 bytes it declares" in out.stderr, \
+                out.stderr
+        assert rss < RSS_LIMIT, (argv, rss)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_a_chunk_that_decompresses_short_of_its_declared_size_is_refused(good_mcap, tmp_path, capsys, compression):
+    data, at = after_header(good_mcap, chunk_record(compression, _compress(compression, bytes(50)), 100))
+    bad = tmp_path / "short.mcap"
+    bad.write_bytes(data)
+    assert main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"MCAP record at byte {at}" in err and "decompresses to 50 bytes; it declares 100" in err, err
+
+
+def _compress(compression: str, data: bytes) -> bytes:
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdCompressor().compress(data)
+    import lz4.frame
+
+    return lz4.frame.compress(data)
+
+
+def _zstd_streamed(data: bytes) -> bytes:
+    """zstd as a streaming encoder writes it (no content size; the window of its level, 8 MiB)."""
+    import io
+
+    import zstandard
+
+    buf = io.BytesIO()
+    w = zstandard.ZstdCompressor(level=19, write_content_size=False).stream_writer(buf, closefd=False)
+    w.write(data)
+    w.close()
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("compression", ["lz4", "zstd streamed"])
+def test_a_recording_with_lz4_or_streamed_zstd_chunks_replays(good_mcap, tmp_path, compression):
+    """lz4 is the other compression MCAP writers use (the mcap CLI, Foxglove), and a streaming zstd
+    encoder declares no content size and an 8 MiB window: both read with the same cap."""
+    import io
+    import zlib
+
+    import zstandard
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+
+    data = good_mcap.read_bytes()
+    out, last = [], 0
+    n = 0
+    for off, op, length in mcap_top_records(data):
+        if op != 0x06:
+            continue
+        ch = Chunk.read(ReadDataStream(io.BytesIO(data[off + 9:off + 9 + length])))
+        raw = zstandard.ZstdDecompressor().decompress(ch.data) if ch.compression == "zstd" else ch.data
+        packed = _compress("lz4", raw) if compression == "lz4" else _zstd_streamed(raw)
+        out += [data[last:off], chunk_record(compression.split()[0], packed, len(raw), zlib.crc32(raw))]
+        last = off + 9 + length
+        n += 1
+    assert n > 0
+    lz = tmp_path / "lz4.mcap"
+    lz.write_bytes(b"".join(out) + data[last:])
+    res = replay(lz)
+    assert res["frames"] == MCAP_FRAMES and res["warnings"] == [], res
+
+
+# ------------------------------------------------------------------- frames whose PNG header says too much
+def rewrite_mcap(src: Path, dst: Path, edit) -> Path:
+    """``src`` written again message by message (the metadata first), each message's JSON passed
+    through ``edit(topic, msg, index on its topic)``, which returns the JSON to write."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with open(src, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        metadata = [(m.name, m.metadata) for m in reader.iter_metadata()]
+        messages = [(ch.topic, m.log_time, json.loads(m.data)) for _, ch, m in reader.iter_messages(log_time_order=False)]
+    with open(dst, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        ids = {}
+        for ch in summary.channels.values():
+            s = summary.schemas[ch.schema_id]
+            ids[ch.topic] = w.register_channel(ch.topic, ch.message_encoding, w.register_schema(s.name, s.encoding,
+                                                                                             s.data))
+        for name, md in metadata:
+            w.add_metadata(name, md)
+        seen: dict[str, int] = {}
+        for topic, t, msg in messages:
+            k = seen[topic] = seen.get(topic, -1) + 1
+            data = json.dumps(edit(topic, msg, k)).encode()
+            w.add_message(ids[topic], log_time=t, data=data, publish_time=t)
+        w.finish()
+    return dst
+
+
+def png_of_zeros(width: int, height: int) -> bytes:
+    """A valid 1-bit grey PNG of zeros (small on disk, ``width x height`` bytes once decoded)."""
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    z = zlib.compressobj(9)
+    rows = (b"\x00" + bytes((width + 7) // 8)) * 1000
+    idat = b"".join(z.compress(rows) for _ in range(height // 1000)) + z.compress(
+        (b"\x00" + bytes((width + 7) // 8)) * (height % 1000)) + z.flush()
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0))
+            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def test_an_mcap_frame_of_30000_x_30000_is_refused_by_its_png_header_within_256_mb(good_mcap, tmp_path):
+    import base64
+
+    big = base64.b64encode(png_of_zeros(30000, 30000)).decode()
+
+    def edit(topic, msg, k):
+        return dict(msg, data=big) if topic == "/camera/image" and k == 1 else msg
+
+    bad = rewrite_mcap(good_mcap, tmp_path / "big.mcap", edit)
+    assert bad.stat().st_size < good_mcap.stat().st_size + (1 << 20)
+    for cmd in ("replay", "audit"):
+        out, rss = run_measured(cmd, bad)
+        assert out.returncode == 2, (cmd, out.returncode, out.stderr[-2000:])
+        assert str(bad) in out.stderr and "frame 1: its /camera/image: image of 30000 x 30000 pixels" in out.stderr, \
+            out.stderr
+        assert "Traceback" not in out.stderr and rss < RSS_LIMIT, (cmd, rss)
+
+
+def test_a_frame_of_another_size_than_the_recorded_calibration_is_refused(good, tmp_path, capsys):
+    """4000 x 3000 passes the per-side bound, but the recorded camera is 856 x 480: refused from
+    the PNG header (.tnrec: replay, audit and convert; MCAP: replay)."""
+    import base64
+
+    import cv2
+
+    png = cv2.imencode(".png", np.zeros((3000, 4000), np.uint8))[1].tobytes()
+    recs = raw_records(good)
+    frame_i = [i for i, r in enumerate(recs) if r[0] == b"F"][2]
+    recs[frame_i][2] = png
+    bad = write(tmp_path / "size.tnrec", recs)
+    offset = len(MAGIC) + sum(len(pack(*r)) for r in recs[:frame_i])
+    for argv in (["replay", bad], ["audit", bad], ["convert", bad, tmp_path / "out.mcap"]):
+        assert main([str(a) for a in argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert f"{bad}: frame record at byte {offset}: image of 4000 x 3000 pixels; expected the recorded " \
+               "calibration's 856 x 480" in err, err
+    mcap = tmp_path / "size.mcap"
+    record_mcap(mcap)
+    bad = rewrite_mcap(mcap, tmp_path / "size2.mcap", lambda topic, msg, k: dict(
+        msg, data=base64.b64encode(png).decode()) if topic == "/camera/image" and k == 2 else msg)
+    assert main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: frame 2: its /camera/image: image of 4000 x 3000 pixels; expected the recorded calibration's " \
+           "856 x 480" in err, err
+
+
+# ------------------------------------------------------------------- values that broke the exit-code contract
+@pytest.mark.parametrize("pts", ["x", 2 ** 70, 1.5])
+def test_an_access_unit_pts_that_is_not_a_64_bit_integer_is_a_clear_error(tmp_path, capsys, pts):
+    from gcs.mcap_record import McapRecorder
+
+    cfg = load_config()
+    path = tmp_path / "h264.mcap"
+    rec = McapRecorder(path, cfg, video="h264")
+    for i in range(2):
+        t = 1_000_000 + i * 66_000
+        rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
+        rec.access_unit(b"\x00\x00\x00\x01\x09\xf0", 90 * i, t, [i], 0)
+        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=np.zeros((480, 856), np.uint8)))
+    rec.close()
+    bad = rewrite_mcap(path, tmp_path / "pts.mcap",
+                       lambda topic, msg, k: dict(msg, pts=pts) if topic == "/tagnav/video/au" and k == 0 else msg)
+    for cmd in ("replay", "audit"):
+        assert main([cmd, str(bad)]) == 2, cmd
+        err = capsys.readouterr().err
+        assert err.startswith("tagnav: error: ") and f"{bad}: MCAP record at byte " in err, err
+        assert f"/tagnav/video/au: pts: got {pts!r}, expected null or a 64-bit integer" in err, err
+
+
+DEEP = 50_000
+
+
+def _site(tmp_path: Path, **files: str) -> Path:
+    """A config (``site.toml``, its text ``config``) with the other files beside it."""
+    for name, text in files.items():
+        if name != "config":
+            (tmp_path / name.replace("_", ".")).write_text(text)
+    p = tmp_path / "site.toml"
+    p.write_text(files.get("config", ""))
+    return p
+
+
+NESTED = {
+    "calibration YAML": dict(cam_yaml="camera_matrix: " + "[" * DEEP + "]" * DEEP + "\n",
+                             config="[camera]\ncalibration = 'cam.yaml'\n"),
+    "calibration XML": dict(cam_xml='<?xml version="1.0"?>\n<opencv_storage>' + "<a>" * DEEP + "1" + "</a>" * DEEP
+                            + "</opencv_storage>\n", config="[camera]\ncalibration = 'cam.xml'\n"),
+    "map TOML": dict(map_toml="family = 'tag36h11'\n[[tags]]\nid = 0\nsize = 0.1\nposition = " + "[" * DEEP
+                     + "]" * DEEP + "\n", config="[map]\nfile = 'map.toml'\n"),
+    "map YAML": dict(map_yaml="layout: " + "[" * DEEP + "]" * DEEP + "\n", config="[map]\nfile = 'map.yaml'\n"),
+    "config": dict(config="[camera]\nposition = " + "[" * DEEP + "]" * DEEP + "\n"),
+}
+
+
+@pytest.mark.parametrize("name", list(NESTED))
+def test_50000_deep_nesting_is_a_clear_error(tmp_path, capsys, name):
+    cfg = _site(tmp_path, **NESTED[name])
+    assert main(["check-config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    file = {"calibration YAML": "cam.yaml", "calibration XML": "cam.xml", "map TOML": "map.toml",
+            "map YAML": "map.yaml", "config": "site.toml"}[name]
+    assert err.startswith("tagnav: error: ") and str(tmp_path / file) in err and "Traceback" not in err, err
+    assert "nested" in err.lower(), err
+
+
+def test_a_huge_calibration_or_matrix_is_refused_by_its_size(good, tmp_path):
+    """A 15 MB calibration in a recording's meta and a 2.5 M-number matrix in a map file: PyYAML
+    and tomllib took minutes; a size bound refuses them (the child's timeout bounds the time)."""
+    recs = raw_records(good)
+    meta = json.loads(recs[0][1])
+    meta["files"]["camera.calibration"]["text"] = "camera_matrix: [" + "1.5, " * 3_000_000 + "1]\n"
+    recs[0][1] = json.dumps(meta).encode()
+    big = write(tmp_path / "bigcal.tnrec", recs)
+    assert big.stat().st_size > 15_000_000
+    out, rss = run_measured("replay", big)
+    assert out.returncode == 2 and "meta.files['camera.calibration']" in out.stderr, out.stderr[-2000:]
+    assert "characters; expected at most" in out.stderr and rss < RSS_LIMIT, (out.stderr, rss)
+    cfg = _site(tmp_path, map_toml="family = 'tag36h11'\n[[tags]]\nid = 0\nsize = 0.1\nposition = [0, 0, 0]\n"
+                "rpy_deg = [0, 0, 0]\ncovariance = { matrix = [" + "0," * 2_500_000 + "0] }\n",
+                config="[map]\nfile = 'map.toml'\n")
+    out, rss = run_measured("check-config", cfg)
+    assert out.returncode == 2 and f"{tmp_path / 'map.toml'}: " in out.stderr, out.stderr[-2000:]
+    assert "expected at most" in out.stderr and rss < RSS_LIMIT, (out.stderr, rss)
+
+
+def test_an_h264_frame_of_another_size_than_the_recorded_calibration_is_refused(tmp_path, capsys):
+    """The recorded video decodes to 320 x 240 while the recorded camera is 856 x 480: the
+    service never used such frames, so a recording that has them is refused by name."""
+    from fractions import Fraction
+
+    import av
+
+    from gcs.mcap_record import McapRecorder
+
+    enc = av.CodecContext.create("libx264", "w")
+    enc.width, enc.height, enc.pix_fmt, enc.time_base = 320, 240, "yuv420p", Fraction(1, 90000)
+    enc.options = {"tune": "zerolatency", "preset": "veryfast", "bf": "0"}
+    enc.open()
+    path = tmp_path / "small.mcap"
+    rec = McapRecorder(path, load_config(), video="h264")
+    for i in range(2):
+        t = 1_000_000 + i * 66_000
+        rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
+        vf = av.VideoFrame.from_ndarray(np.full((240, 320), 100, np.uint8), format="gray").reformat(format="yuv420p")
+        vf.pts = t * 9 // 100
+        (packet,) = enc.encode(vf)
+        rec.access_unit(bytes(packet), packet.pts, t, [i], 0)
+        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=np.zeros((240, 320), np.uint8)))
+    rec.close()
+    assert main(["replay", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{path}: frame 0: 320 x 240 pixels; expected the recorded calibration's 856 x 480" in err, err
+
+
+def test_a_core_message_of_64_mb_is_refused_before_it_is_parsed_within_256_mb(good_mcap, tmp_path):
+    """A /tagnav/twist message of 64 MiB of zeros in a chunk that tells its size truthfully
+    (a few kB compressed): parsed, its 32 M-number list alone took more than 256 MB."""
+    import zlib
+
+    from mcap.reader import make_reader
+
+    with open(good_mcap, "rb") as f:
+        channel = next(c.id for c in make_reader(f).get_summary().channels.values() if c.topic == "/tagnav/twist")
+    body = b'{"time_us": 1, "v_body": [' + b"0," * (32 << 20) + b'0], "w_body": [0, 0, 0], "source": "x"}'
+    record = struct.pack("<BQHIQQ", 0x05, 22 + len(body), channel, 1, 1, 1) + body
+    chunk = chunk_record("zstd", _compress("zstd", record), len(record), zlib.crc32(record))
+    n = len(body)
+    del body, record
+    data = good_mcap.read_bytes()
+    off, op, length = next(r for r in mcap_top_records(data) if r[1] == 0x06)   # after the first chunk (its channels)
+    at = off + 9 + length
+    bad = tmp_path / "big-twist.mcap"
+    bad.write_bytes(data[:at] + chunk + data[at:])
+    out, rss = run_measured("replay", bad)
+    assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
+    assert f"{bad}: MCAP record at byte {at}: /tagnav/twist: message of {n} bytes; at most 65536 allowed" \
+        in out.stderr, out.stderr
+    assert rss < RSS_LIMIT, rss
