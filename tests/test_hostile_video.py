@@ -486,11 +486,15 @@ def test_a_video_delay_that_sets_in_mid_stream_is_refused_not_absorbed_into_the_
     # waiting for the encoder and the decoder to start, overstate)
     lag0_ms = min(f.capture_time_us - sent[f.source_pts & 0xFFFFFFFF] for f in got) / 1e3
     settled = min(sent.values()) + 1_000_000
+    # the offset may rise at the clocks' drift bound (100 ppm: 1.4 ms over 14 s), so a frame's
+    # true age may pass max_age_ms by the start's lag plus that much
+    t0_us = min(sent.values())
     stale = []
     for f in got:
         truth = sent[f.source_pts & 0xFFFFFFFF]
         age_ms = (f.arrival_time * 1e6 - truth) / 1e3
-        if age_ms >= max_age_ms + lag0_ms or (truth > settled and (f.capture_time_us - truth) / 1e3 > lag0_ms + 20):
+        drift_ms = 100e-6 * (truth - t0_us) / 1e3
+        if age_ms >= max_age_ms + lag0_ms + drift_ms or (truth > settled and (f.capture_time_us - truth) / 1e3 > lag0_ms + 20):
             stale.append((round(age_ms), round((f.arrival_time * 1e6 - f.capture_time_us) / 1e3)))
     assert 0 <= lag0_ms < 30, lag0_ms
     assert not stale, f"{len(stale)} frames handed out {max_age_ms} ms old or more, or stamped more than 20 ms " \
