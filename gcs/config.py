@@ -359,11 +359,13 @@ def _check_vehicle_id(vid: str, source: str) -> None:
                           "spaces or / * $ ? # @ (one key chunk of tagnav/v1/<vehicle_id>/...)")
 
 
+#: The recording formats ``service.record`` takes, by file extension (gcs/record.py, gcs/mcap_record.py).
+RECORD_FORMATS = (".tnrec", ".mcap")
+
+
 def _check_record_path(p: Path, source: str) -> None:
     """``service.record``: a recording file that ``run`` can create, checked before it starts."""
     import os
-
-    from gcs.record import RECORD_FORMATS
 
     def fail(msg: str):
         raise ConfigError(f"{source}: service.record: {msg}")

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from estimator.camera import MAX_IMAGE_SIDE
+from gcs.config import SCHEMA  # the schema owns the formats service.record takes
 
 
 class RecordError(ValueError):
@@ -77,9 +78,6 @@ class QueuedWriter:
                 "%s: the recorder did not catch up within %.0f s; %s", self.path, timeout, self.unfinished)
             return
         self._finish()
-
-
-RECORD_FORMATS = (".tnrec", ".mcap")
 
 
 def recorder_video(source: str) -> str:
@@ -156,8 +154,6 @@ def image_limits(meta: dict, source: str = "<recording>") -> tuple:
     size the recorded calibration's ``(width, height)`` (None: it takes the stream's) and
     max_pixels the recorded ``video.max_image_pixels``. A frame is held to them by its PNG
     header, before anything is decoded."""
-    from gcs.config import SCHEMA
-
     opt = SCHEMA["video"]["max_image_pixels"]
     pixels = ((meta.get("config") or {}).get("video") or {}).get("max_image_pixels")
     if not (is_int(pixels) and opt.minimum <= pixels <= opt.maximum):
