@@ -17,7 +17,8 @@ from estimator.frames import camera_mount, ned_from_config
 from estimator.tagmap import load_tagmap
 from gcs.mcap_record import McapRecorder
 from gcs.record import Recorder
-from gcs.recording import RECORD_FORMATS, RecordError
+from gcs.config import RECORD_FORMATS
+from gcs.recording import RecordError
 
 log = logging.getLogger("tagnav.service")
 

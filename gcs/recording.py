@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from estimator.camera import MAX_IMAGE_SIDE
-from gcs.config import SCHEMA  # the schema owns the formats service.record takes
+from gcs.config import SCHEMA
 
 
 class RecordError(ValueError):
