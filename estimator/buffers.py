@@ -12,7 +12,14 @@ from estimator.types import ImuSample, Twist
 
 
 class TwistBuffer:
-    """Time-ordered body twists on the vehicle clock, integrated as a zero-order hold.
+    """Time-ordered body twists on the vehicle clock, integrated piecewise linearly.
+
+    A sample is the vehicle's twist at its time, so between two samples the twist is taken as
+    their linear interpolation (each piece gets its mean, the interpolant at its midpoint); a
+    zero-order hold instead lags the motion by half the sample interval (10 ms at 50 Hz: a
+    pitch error proportional to the pitch rate, and with it a height error at a distance).
+    After the newest sample, and across a gap longer than the timeout, the last sample is
+    held.
 
     The estimator prunes what it has integrated (:meth:`prune`); while it is not tracking
     (waiting for tags, lost) nothing is integrated, so :meth:`add` itself keeps no more than
@@ -50,19 +57,28 @@ class TwistBuffer:
     def segments(self, t0_us: int, t1_us: int, timeout_us: int):
         """Piecewise-constant twists over [t0, t1]: list of (dt_s, v, w, stale).
 
-        Each piece uses the latest sample at or before its start; a sample older than
-        ``timeout_us`` at that point is not held (stale: no motion assumed, the caller
-        inflates the noise).
+        The pieces are cut at the samples' times. Each piece takes the mean of the linear
+        interpolation between the samples around it (the interpolant at its midpoint), or the
+        latest sample at or before its start where no later one is within ``timeout_us`` of
+        it; a sample older than ``timeout_us`` at the piece's start is not held (stale: no
+        motion assumed, the caller inflates the noise).
         """
         if t1_us <= t0_us:
             return []
         cuts = [t0_us] + [t for t in self._t if t0_us < t < t1_us] + [t1_us]
         out = []
+        n = len(self._t)
         for a, b in zip(cuts[:-1], cuts[1:]):
             i = bisect.bisect_right(self._t, a) - 1
             if i >= 0 and a - self._t[i] <= timeout_us:
                 tw = self._tw[i]
-                out.append(((b - a) * 1e-6, tw.v_body, tw.w_body, False))
+                if i + 1 < n and 0 < self._t[i + 1] - self._t[i] <= timeout_us:
+                    nx = self._tw[i + 1]
+                    f = (0.5 * (a + b) - self._t[i]) / (self._t[i + 1] - self._t[i])
+                    out.append(((b - a) * 1e-6, tw.v_body + f * (nx.v_body - tw.v_body),
+                                tw.w_body + f * (nx.w_body - tw.w_body), False))
+                else:
+                    out.append(((b - a) * 1e-6, tw.v_body, tw.w_body, False))
             else:
                 out.append(((b - a) * 1e-6, np.zeros(3), np.zeros(3), True))
         return out

@@ -123,7 +123,7 @@ def test_repeated_and_late_frames_are_not_processed_twice():
     assert res2.estimate is None and core.counters["frames_repeated"] == 1 and core.counters["frames"] == n + 1
 
 
-def test_twist_buffer_zero_order_hold_and_staleness():
+def test_twist_buffer_interpolates_between_samples_and_holds_after_the_last():
     buf = TwistBuffer()
     buf.add(Twist(1_000_000, [1, 0, 0], [0, 0, 0.1], "a"))
     buf.add(Twist(1_500_000, [2, 0, 0], [0, 0, 0.2], "a"))
@@ -131,9 +131,42 @@ def test_twist_buffer_zero_order_hold_and_staleness():
     assert buf.out_of_order == 1
     segs = buf.segments(1_100_000, 1_600_000, timeout_us=500_000)
     assert [round(s[0], 6) for s in segs] == [0.1, 0.3, 0.1]
-    assert [s[1][0] for s in segs] == [1, 9, 2]
+    # [1.1, 1.2]: between 1 (t = 1.0) and 9 (t = 1.2), at its midpoint 1.15: 7; [1.2, 1.5]:
+    # between 9 and 2 at 1.35: 5.5; after the last sample, that sample held
+    np.testing.assert_allclose([s[1][0] for s in segs], [7.0, 5.5, 2.0], rtol=1e-12)
+    np.testing.assert_allclose([s[2][2] for s in segs], [0.025, 0.1, 0.2], rtol=1e-12)
+    # a gap longer than the timeout is not bridged: the sample before it is held
+    held = buf.segments(1_100_000, 1_200_000, timeout_us=150_000)
+    assert held[0][1][0] == 1 and not held[0][3]
     stale = buf.segments(2_000_001, 2_100_000, timeout_us=500_000)
     assert stale[0][3] and not np.any(stale[0][1])
+
+
+def test_twist_buffer_integrates_a_sampled_rate_without_the_hold_lag():
+    """A pitch rate of 1 rad/s at 2 Hz sampled at 50 Hz, as ATTITUDE streams it: the angle the
+    pieces integrate to over one frame interval matches the true integral to well under what
+    a zero-order hold gives (which lags the motion by half the sample interval, 10 ms)."""
+    f_hz, dt_us = 2.0, 20_000
+    buf = TwistBuffer()
+    for k in range(200):
+        t = 1_000_000 + k * dt_us
+        buf.add(Twist(t, [0, 0, 0], [0, np.sin(2 * np.pi * f_hz * t * 1e-6), 0], "ATTITUDE"))
+    errs, hold = [], []
+    for t0 in range(1_500_000, 4_500_000, 33_333):
+        t1 = t0 + 33_333
+        segs = buf.segments(t0, t1, timeout_us=100_000)
+        got = sum(dt * w[1] for dt, _, w, _ in segs)
+        w_ = 2 * np.pi * f_hz
+        true = (np.cos(w_ * t0 * 1e-6) - np.cos(w_ * t1 * 1e-6)) / w_
+        errs.append(got - true)
+        zoh = 0.0                                                    # the hold, for comparison
+        i0 = (t0 - 1_000_000) // dt_us
+        cuts = [t0] + [1_000_000 + k * dt_us for k in range(i0 + 1, 200) if t0 < 1_000_000 + k * dt_us < t1] + [t1]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            ts = 1_000_000 + ((a - 1_000_000) // dt_us) * dt_us
+            zoh += (b - a) * 1e-6 * np.sin(w_ * ts * 1e-6)
+        hold.append(zoh - true)
+    assert np.max(np.abs(errs)) < 0.1 * np.max(np.abs(hold)), (np.max(np.abs(errs)), np.max(np.abs(hold)))
 
 
 def test_twist_buffer_stays_bounded_without_pruning():
@@ -147,7 +180,7 @@ def test_twist_buffer_stays_bounded_without_pruning():
     t_end = buf.latest_time()
     segs = buf.segments(t_end - 1_000_000, t_end, timeout_us=100_000)
     assert len(segs) == 50 and not any(s[3] for s in segs)
-    assert abs(segs[0][1][0] - (29999 - 50) * 1e-4) < 1e-12
+    assert abs(segs[0][1][0] - (29999 - 50 + 0.5) * 1e-4) < 1e-12   # between samples 29949 and 29950
 
 
 def _fly_rendered(cores, sc, t0=2.0, t1=6.0, seed=0):
