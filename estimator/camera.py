@@ -394,7 +394,9 @@ def _yaml_tree(text: str):
 
     import yaml
 
-    class Loader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):   # libyaml's where installed: a large file in a fraction of the time
+    base: type = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml's where installed: a large file in a fraction of the time
+
+    class Loader(base):  # type: ignore[valid-type,misc]
         pass
 
     def cvmat(loader, node):
@@ -458,7 +460,7 @@ def _fs_tree(text: str, xml: bool):
 
 def _read_tree(text: str, source: str) -> dict:
     head = text.lstrip()
-    errors = []
+    errors: list[str] = []
     try:
         return _read_tree_checked(text, head, source, errors)
     except RecursionError:
@@ -475,8 +477,8 @@ def _read_tree_checked(text: str, head: str, source: str, errors: list) -> dict:
         try:
             tree = _fs_tree(text, xml=True)
         except Exception as exc:   # cv2.error or ValueError: say what the reader said
-            exc = exc.__cause__ or exc      # cv2's own error, under the binding's SystemError
-            raise CameraError(f"{source}: not a valid OpenCV FileStorage XML file: {str(exc).strip()[-200:]}") from None
+            why = exc.__cause__ or exc      # cv2's own error, under the binding's SystemError
+            raise CameraError(f"{source}: not a valid OpenCV FileStorage XML file: {str(why).strip()[-200:]}") from None
     else:
         try:
             tree = _yaml_tree(text)
