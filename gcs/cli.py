@@ -50,6 +50,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("gcs.replay", "replay a recorded flight through the estimator offline"),
     "convert": ("gcs.mcap_record", "convert a .tnrec recording to MCAP (Foxglove)"),
     "audit": ("gcs.study.audit", "estimate each tag's installation error from a flight"),
+    "survey": ("gcs.survey", "survey the tags' poses and their Sigma_tau from a walk-through (bundle adjustment)"),
+    "calibrate": ("gcs.calibrate", "calibrate the camera from a video, images or a recording of a board"),
 }
 
 

@@ -1,0 +1,155 @@
+"""tagnav survey on rendered truth: a 16-tag room whose installed tags are off the design by
+the paper's all-high level (link.fakevehicle.survey_site), a walk-through rendered with the
+project's renderer (radtan lens), the tags detected and bundle-adjusted
+(estimator/survey.py). Each tag must land within 1 cm and 0.5 deg of where it is installed,
+and its Sigma_tau must be honest: the tag errors normalised by it (NEES) within the
+chi-square band over all tags."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from estimator import lie
+from estimator.detect import Detector
+from estimator.stats import chi2_ppf
+from estimator.survey import Prior, SurveyError, survey
+from estimator.tagmap import Tag, TagMap, load_tagmap, tagmap_to_toml
+from link.fakevehicle import survey_site as ss
+
+N_TAGS, N_KEYFRAMES = 16, 120
+
+
+@pytest.fixture(scope="module")
+def site():
+    cam = ss.survey_camera()
+    design = ss.design_map(N_TAGS)
+    installed = ss.installed_map(design, seed=0)
+    T_ci = ss.walk(N_KEYFRAMES)
+    frames = ss.render_walk(cam, installed, T_ci, seed=0)
+    det = Detector("tag36h11")
+    keys = [{d.tag_id: d.corners for d in det.detect(f, camera=cam)} for f in frames]
+    return dict(cam=cam, design=design, installed=installed, frames=frames, keys=keys)
+
+
+def errors(result, truth: TagMap):
+    """Per tag: (centre error m, rotation error deg, world-frame left error eps (6,))."""
+    out = {}
+    for i, t in result.tags.items():
+        eps = lie.se3_log(truth[i].T_it @ lie.se3_inverse(t.T_it))
+        out[i] = (float(np.linalg.norm(truth[i].T_it[:3, 3] - t.T_it[:3, 3])), math.degrees(np.linalg.norm(eps[3:])), eps)
+    return out
+
+
+def nees_band(dof: int) -> tuple[float, float]:
+    return chi2_ppf(0.005, dof), chi2_ppf(0.995, dof)
+
+
+def test_all_high_site_is_recovered_with_an_honest_sigma(site):
+    inst = site["installed"]
+    # the site really is off its design: the all-high level moves tags by centimetres
+    design_err = [np.linalg.norm(inst[i].T_it[:3, 3] - site["design"][i].T_it[:3, 3]) for i in inst.ids]
+    assert max(design_err) > 0.05
+    res = survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)})
+    assert sorted(res.tags) == inst.ids and res.tags[0].role == "anchor"
+    assert res.unreached_tags == [] and res.few_views == []
+    err = errors(res, inst)
+    nees = 0.0
+    for i, (dp, dr, eps) in err.items():
+        print(f"tag {i}: {1000 * dp:.2f} mm, {dr:.3f} deg, sigma {res.tags[i].sigma_mm.round(2)} mm "
+              f"{res.tags[i].sigma_deg.round(3)} deg, views {res.tags[i].views}")
+        assert dp < 0.01 and dr < 0.5, (i, dp, dr)
+        if i != 0:
+            nees += float(eps @ np.linalg.solve(res.tags[i].Sigma, eps))
+    lo, hi = nees_band(6 * (N_TAGS - 1))
+    print(f"NEES {nees:.1f} for {6 * (N_TAGS - 1)} dof, band [{lo:.1f}, {hi:.1f}]; sigma_px {res.sigma_px:.3f}")
+    assert lo < nees < hi
+    # the map it writes is one the loader reads back, with the same poses and Sigma_tau
+    tm = res.tagmap("room")
+    back = load_tagmap_text(tagmap_to_toml(tm))
+    for i in inst.ids:
+        np.testing.assert_allclose(back[i].T_it, res.tags[i].T_it, atol=1e-12)
+        np.testing.assert_allclose(back[i].Sigma, res.tags[i].Sigma, atol=1e-15)
+
+
+def load_tagmap_text(text: str) -> TagMap:
+    from estimator.tagmap import parse_tagmap
+
+    return parse_tagmap(text, ".toml", source="survey.toml")
+
+
+def test_a_tag_that_moved_since_the_map_is_reported_and_released(site):
+    """The existing map: the installed poses with 3 mm / 0.2 deg (tag axes), except tag 5,
+    which the map puts 6 cm from where it now is. All map tags are priors (the gauge)."""
+    inst = site["installed"]
+    tags = {}
+    for i in inst.ids:
+        T = inst[i].T_it
+        if i == 5:
+            T = lie.se3_exp(np.array([0.04, -0.03, 0.03, 0, 0, 0])) @ T
+        tags[i] = Tag(i, inst[i].size, T)
+    existing = TagMap("tag36h11", tags, "old").with_sigma(np.diag([0.003] * 3 + [math.radians(0.2)] * 3) ** 2,
+                                                          frame="tag")
+    gauge = {i: Prior(existing[i].T_it, existing[i].Sigma) for i in existing.ids}
+    res = survey(site["cam"].K, site["keys"], ss.TAG_SIZE, gauge, existing=existing, progress=print)
+    assert res.moved == [5] and res.released == [5]
+    assert res.tags[5].role == "released"
+    assert abs(1000 * np.linalg.norm(res.tags[5].displacement) - 1000 * math.sqrt(0.04 ** 2 + 0.03 ** 2 + 0.03 ** 2)) < 10
+    for i, (dp, dr, _) in errors(res, inst).items():
+        assert dp < 0.01 and dr < 0.5, (i, dp, dr)
+
+
+def test_survey_needs_a_gauge_it_can_see(site):
+    with pytest.raises(SurveyError, match="no gauge"):
+        survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {})
+    with pytest.raises(SurveyError, match="none of the gauge tags"):
+        survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {99: Prior(np.eye(4), fixed=True)})
+    with pytest.raises(SurveyError, match="tag id 3: corners"):
+        survey(site["cam"].K, [{3: np.zeros((3, 2))}], ss.TAG_SIZE, {3: Prior(np.eye(4), fixed=True)})
+
+
+def test_tagnav_survey_on_an_image_folder(site, tmp_path, capsys):
+    from gcs.cli import main
+
+    cam, inst = site["cam"], site["installed"]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, img in enumerate(site["frames"][::2]):
+        cv2.imwrite(str(folder / f"{k:04d}.png"), img)
+    fs = cv2.FileStorage(str(tmp_path / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", cam.width)
+    fs.write("image_height", cam.height)
+    fs.write("camera_matrix", cam.K)
+    fs.write("distortion_coefficients", cam.dist[:5].reshape(1, -1))
+    fs.release()
+    T0 = inst[0].T_it
+    pose = [*T0[:3, 3], *np.degrees(lie.rotation_to_euler_zyx(T0[:3, :3]))]
+    out = tmp_path / "site.toml"
+    rc = main(["survey", str(folder), "--calibration", str(tmp_path / "camera.yaml"), "--anchor", "0",
+               "--anchor-pose", *[f"{v:.12f}" for v in pose], "--out", str(out),
+               "--report", str(tmp_path / "r.json"), "--png", str(tmp_path / "top.png"), "--size", str(ss.TAG_SIZE),
+               "--min-motion", "0"])
+    text = capsys.readouterr().out
+    print(text)
+    assert rc == 0, text
+    got = load_tagmap(out)
+    assert got.ids == inst.ids
+    for i in inst.ids:
+        # half the keyframes: sigma up to 1.6 cm; within 3 sigma of the installed centre
+        sigma = math.sqrt(max(np.linalg.eigvalsh(got[i].Sigma[:3, :3]).max(), 0.0))
+        assert np.linalg.norm(got[i].T_it[:3, 3] - inst[i].T_it[:3, 3]) < 3 * sigma + 1e-3
+        assert (i == 0) == (not np.any(got[i].Sigma))
+    assert (tmp_path / "top.png").stat().st_size > 10_000
+    assert "sigma x,y,z mm" in text and " MOVED" not in text
+
+
+def test_tagnav_survey_errors_name_the_problem(tmp_path, capsys):
+    from gcs.cli import main
+
+    (tmp_path / "empty").mkdir()
+    assert main(["survey", str(tmp_path / "empty"), "--calibration", "x.yaml", "--out", str(tmp_path / "m.toml")]) == 2
+    assert "no images" in capsys.readouterr().err
+    assert main(["survey", str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "m.toml")]) == 2
+    assert "missing.mp4" in capsys.readouterr().err

@@ -1,0 +1,85 @@
+"""Time of the survey's bundle adjustment (estimator/survey.py) for a walk-through of N
+keyframes around a room of M tags (link.fakevehicle.survey_site, all-high installation).
+
+    python tools/bench_survey.py                      # 300 keyframes, 20 tags
+    python tools/bench_survey.py --keyframes 100 300 --tags 20 --render
+
+Corners: the installed tags projected with Gaussian noise (``--sigma-px``), or with
+``--render`` rendered and detected (the detector's time is printed apart). Prints per run the
+adjustment's time, the worst tag error and the NEES of the tag errors against Sigma_tau.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from estimator import lie
+from estimator.survey import Prior, survey
+from estimator.tagmap import tag_corners
+from link.fakevehicle import survey_site as ss
+
+
+def simulated_keyframes(cam, installed, T_ci, sigma_px: float, rng) -> list:
+    keys = []
+    for T in T_ci:
+        obs = {}
+        for i in installed.ids:
+            p = lie.transform_points(T @ installed[i].T_it, tag_corners(installed[i].size))
+            normal = (T @ installed[i].T_it)[:3, 2]
+            if np.any(p[:, 2] < 0.2) or normal @ p.mean(axis=0) >= 0:
+                continue
+            uv = cam.project_ideal(p)
+            if np.all(cam.in_image(cam.distort(uv), margin=3)):
+                obs[i] = uv + rng.normal(0, sigma_px, uv.shape)
+        keys.append(obs)
+    return keys
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--keyframes", type=int, nargs="+", default=[300])
+    p.add_argument("--tags", type=int, nargs="+", default=[20])
+    p.add_argument("--sigma-px", type=float, default=0.1)
+    p.add_argument("--render", action="store_true", help="render and detect instead of simulating corners")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    cam = ss.survey_camera()
+    print(f"{'keyframes':>9} {'tags':>4} {'corners':>7} {'detect s':>8} {'survey s':>8} {'nfev':>5} "
+          f"{'max err mm':>10} {'max err deg':>11} {'NEES':>7} {'dof':>4}")
+    for n_tags in a.tags:
+        design = ss.design_map(n_tags)
+        inst = ss.installed_map(design, seed=a.seed)
+        for n_kf in a.keyframes:
+            T_ci = ss.walk(n_kf, seed=a.seed + 1)
+            t_det = 0.0
+            if a.render:
+                from estimator.detect import Detector
+
+                frames = ss.render_walk(cam, inst, T_ci, seed=a.seed)
+                det = Detector("tag36h11")
+                t0 = time.perf_counter()
+                keys = [{d.tag_id: d.corners for d in det.detect(f, camera=cam)} for f in frames]
+                t_det = time.perf_counter() - t0
+            else:
+                keys = simulated_keyframes(cam, inst, T_ci, a.sigma_px, np.random.default_rng(a.seed))
+            t0 = time.perf_counter()
+            res = survey(cam.K, keys, ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)},
+                         sigma_px_floor=0.1 if a.render else 0.0)
+            dt = time.perf_counter() - t0
+            worst_mm, worst_deg, nees = 0.0, 0.0, 0.0
+            for i, t in res.tags.items():
+                eps = lie.se3_log(inst[i].T_it @ lie.se3_inverse(t.T_it))
+                worst_mm = max(worst_mm, 1000 * float(np.linalg.norm(inst[i].T_it[:3, 3] - t.T_it[:3, 3])))
+                worst_deg = max(worst_deg, math.degrees(float(np.linalg.norm(eps[3:]))))
+                if t.role != "anchor":
+                    nees += float(eps @ np.linalg.solve(t.Sigma, eps))
+            print(f"{n_kf:9d} {n_tags:4d} {res.n_corners:7d} {t_det:8.2f} {dt:8.2f} {res.nfev:5d} "
+                  f"{worst_mm:10.2f} {worst_deg:11.3f} {nees:7.1f} {6 * (len(res.tags) - 1):4d}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
