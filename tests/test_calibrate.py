@@ -1,0 +1,127 @@
+"""tagnav calibrate on rendered truth: Kalibr's aprilgrid (with its corner squares) and a
+chessboard waved in front of a camera with a known K and lens distortion, radtan and
+equidistant (link/fakevehicle/boards.py traces every pixel through the true model).
+fx, fy, cx, cy must come back within 0.2 %, the distortion within 0.1 px over the image,
+and the written files must load through the project's calibration reader."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from estimator import lie
+from estimator.calibboard import (AprilGrid, BoardDetector, Chessboard, board_from_kalibr, calibrate,
+                                  distortion_difference_px)
+from estimator.camera import Camera, load_camera
+from link.fakevehicle.boards import BoardRenderer, aprilgrid_texture, chessboard_texture
+
+W, H = 640, 480
+CAMERAS = {
+    "radtan": Camera(K=np.array([[420.0, 0, 322.5], [0, 421.3, 237.8], [0, 0, 1]]), width=W, height=H,
+                     dist=np.array([-0.28, 0.09, 0.0012, -0.0007, -0.012]), model="radtan", name="truth"),
+    "fisheye": Camera(K=np.array([[300.0, 0, 321.0], [0, 300.8, 241.5], [0, 0, 1]]), width=W, height=H,
+                      dist=np.array([0.04, -0.012, 0.004, -0.001]), model="fisheye", name="truth"),
+}
+APRILGRID = AprilGrid(cols=6, rows=6, tag_size=0.04, tag_spacing=0.3)
+
+
+def waved_board(cam: Camera, texture, A, extent, n: int, near: float, far: float, seed: int = 0):
+    """``n`` frames of the board held at ``near``-``far`` m, tilted up to 40 degrees about
+    each axis, its centre anywhere over the image."""
+    rng = np.random.default_rng(seed)
+    rend = BoardRenderer(cam, texture, A, seed=seed)
+    bw, bh = extent
+    frames = []
+    for _ in range(n):
+        d = rng.uniform(near, far)
+        R = lie.so3_exp(rng.uniform([-0.7, -0.7, -0.5], [0.7, 0.7, 0.5])) @ np.diag([1.0, -1.0, -1.0])
+        u, v = rng.uniform(0.1, 0.9) * W, rng.uniform(0.1, 0.9) * H
+        ray = np.array([(u - cam.K[0, 2]) / cam.K[0, 0], (v - cam.K[1, 2]) / cam.K[1, 1], 1.0])
+        T_cb = lie.make_transform(R, ray / np.linalg.norm(ray) * d - R @ np.array([bw / 2, bh / 2, 0]))
+        frames.append(rend.render(T_cb))
+    return frames
+
+
+def check(truth: Camera, got: Camera, rel_tol: float = 0.002, dist_tol_px: float = 0.1):
+    rel = [got.K[0, 0] / truth.K[0, 0] - 1, got.K[1, 1] / truth.K[1, 1] - 1,
+           got.K[0, 2] / truth.K[0, 2] - 1, got.K[1, 2] / truth.K[1, 2] - 1]
+    dd = distortion_difference_px(truth, got)
+    print(f"fx fy cx cy off by {np.round(100 * np.array(rel), 4)} %, distortion {dd:.3f} px")
+    assert np.all(np.abs(rel) < rel_tol), rel
+    assert dd < dist_tol_px, dd
+
+
+@pytest.mark.parametrize("model", ["radtan", "fisheye"])
+def test_aprilgrid_calibration_through_the_command(model, tmp_path, capsys):
+    from gcs.cli import main
+
+    cam = CAMERAS[model]
+    tex, A = aprilgrid_texture(APRILGRID)
+    near, far = (0.35, 0.7) if model == "radtan" else (0.22, 0.45)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, img in enumerate(waved_board(cam, tex, A, APRILGRID.extent, 48, near, far)):
+        cv2.imwrite(str(folder / f"{k:03d}.png"), img)
+    (tmp_path / "april.yaml").write_text("target_type: 'aprilgrid'\ntagCols: 6\ntagRows: 6\ntagSize: 0.04\n"
+                                         "tagSpacing: 0.3\n")
+    out, ros, png = tmp_path / "camera.yaml", tmp_path / "camera_info.yaml", tmp_path / "calib.png"
+    rc = main(["calibrate", str(folder), "--target", str(tmp_path / "april.yaml"), "--model", model,
+               "--out", str(out), "--ros", str(ros), "--png", str(png), "--report", str(tmp_path / "r.json")])
+    text = capsys.readouterr().out
+    print(text)
+    assert rc == 0, text
+    got = load_camera(out)
+    assert got.model == model and (got.width, got.height) == (W, H)
+    check(cam, got)
+    back = load_camera(ros)
+    np.testing.assert_allclose(back.K, got.K, rtol=1e-12)
+    np.testing.assert_allclose(back.dist, got.dist, rtol=1e-12, atol=1e-15)
+    assert png.stat().st_size > 10_000
+    assert "RMS reprojection error" in text and "+-" in text
+    import json
+
+    std = json.loads((tmp_path / "r.json").read_text())["std"]
+    for n, (i, j) in {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}.items():
+        assert 0 < std[n] < 0.5 and abs(got.K[i, j] - cam.K[i, j]) < 5 * std[n], (n, std[n])
+
+
+def test_chessboard_calibration():
+    cam = CAMERAS["radtan"]
+    board = Chessboard(cols=9, rows=6, square=0.045)
+    tex, A = chessboard_texture(board)
+    extent = (8 * 0.045, 5 * 0.045)
+    det = BoardDetector(board)
+    views = [v for k, f in enumerate(waved_board(cam, tex, A, extent, 40, 0.45, 0.9, seed=2))
+             if (v := det.detect(f, k)) is not None]
+    assert len(views) >= 25
+    cal = calibrate(views, W, H, model="radtan")
+    print(f"RMS {cal.rms_px:.3f} px over {len(cal.used)} views")
+    # A chessboard counts only when all of it is in view, so the image's corners hold fewer
+    # points than with the aprilgrid and the distortion there is extrapolated: measured
+    # 0.01-0.19 % on K and 0.36 px of distortion at the corners (40 frames, this seed).
+    check(cam, cal.camera, rel_tol=0.003, dist_tol_px=0.5)
+    assert set(cal.std) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"}
+    assert 0 < cal.std["fx"] < 1.0
+
+
+def test_kalibr_targets_and_board_errors(tmp_path, capsys):
+    from gcs.cli import main
+
+    assert board_from_kalibr(dict(target_type="aprilgrid", tagCols=6, tagRows=6, tagSize=0.088, tagSpacing=0.3)) \
+        == AprilGrid(6, 6, 0.088, 0.3)
+    assert board_from_kalibr(dict(target_type="checkerboard", targetCols=9, targetRows=6, rowSpacingMeters=0.03,
+                                  colSpacingMeters=0.03)) == Chessboard(9, 6, 0.03)
+    with pytest.raises(ValueError, match="t.yaml: tagSize: missing key"):
+        board_from_kalibr(dict(target_type="aprilgrid", tagCols=6, tagRows=6, tagSpacing=0.3), source="t.yaml")
+    with pytest.raises(ValueError, match="'circlegrid' is not supported"):
+        board_from_kalibr(dict(target_type="circlegrid"), source="t.yaml")
+    # Kalibr's grid points (tests/test_aprilgrid.py): tag 7 of a 6-wide grid is column 1, row 1
+    np.testing.assert_allclose(APRILGRID.tag_corners(7)[3], [0.052, 0.052, 0.0])
+    (tmp_path / "f").mkdir()
+    cv2.imwrite(str(tmp_path / "f" / "0.png"), np.full((48, 64), 200, np.uint8))
+    assert main(["calibrate", str(tmp_path / "f"), "--board", "aprilgrid", "--cols", "6", "--rows", "6",
+                 "--out", str(tmp_path / "c.yaml")]) == 2
+    assert "--tag-size" in capsys.readouterr().err
+    assert main(["calibrate", str(tmp_path / "f"), "--board", "chessboard", "--cols", "9", "--rows", "6",
+                 "--square", "0.03", "--out", str(tmp_path / "c.yaml")]) == 2
+    assert "0 usable views" in capsys.readouterr().err
