@@ -153,3 +153,48 @@ def test_tagnav_survey_errors_name_the_problem(tmp_path, capsys):
     assert "no images" in capsys.readouterr().err
     assert main(["survey", str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "m.toml")]) == 2
     assert "missing.mp4" in capsys.readouterr().err
+
+
+def test_tagnav_survey_grows_a_partial_map_from_a_recording(site, tmp_path, capsys):
+    """A .tnrec (its meta record carries the calibration and the map the flight used: here
+    tags 0-7 of the site, 3 mm / 0.2 deg) walked through the whole site: the recorded map's
+    tags are the gauge (priors), the other eight are added, none is reported moved."""
+    import json
+    import struct
+
+    from gcs.cli import main
+    from gcs.record import MAGIC
+
+    cam, inst = site["cam"], site["installed"]
+    partial = TagMap("tag36h11", {i: inst[i] for i in range(8)}, "partial").with_sigma(
+        np.diag([0.003] * 3 + [math.radians(0.2)] * 3) ** 2, frame="tag")
+    fs = cv2.FileStorage(str(tmp_path / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", cam.width)
+    fs.write("image_height", cam.height)
+    fs.write("camera_matrix", cam.K)
+    fs.write("distortion_coefficients", cam.dist[:5].reshape(1, -1))
+    fs.release()
+    meta = dict(config=dict(camera=dict(name="")), files={
+        "camera.calibration": dict(path="camera.yaml", text=(tmp_path / "camera.yaml").read_text()),
+        "map.file": dict(path="map.toml", text=tagmap_to_toml(partial))})
+
+    def record(kind: bytes, header: dict, payload: bytes = b"") -> bytes:
+        h = json.dumps(header).encode()
+        return kind + struct.pack("<I", len(h)) + h + struct.pack("<I", len(payload)) + payload
+
+    blob = MAGIC + record(b"M", meta)
+    for k, img in enumerate(site["frames"]):
+        blob += record(b"F", dict(seq=k, capture_time_us=33_333 * k), cv2.imencode(".png", img)[1].tobytes())
+    (tmp_path / "walk.tnrec").write_bytes(blob)
+    out = tmp_path / "site.toml"
+    rc = main(["survey", str(tmp_path / "walk.tnrec"), "--out", str(out), "--min-motion", "0"])
+    text = capsys.readouterr().out
+    print(text)
+    assert rc == 0, text
+    got = load_tagmap(out)
+    assert got.ids == inst.ids
+    for i in inst.ids:
+        assert np.linalg.norm(got[i].T_it[:3, 3] - inst[i].T_it[:3, 3]) < 0.01, i
+        assert np.any(got[i].Sigma)
+    roles = {ln.split()[0]: ln.split()[1] for ln in text.splitlines() if ln.strip() and ln.split()[0].isdigit()}
+    assert [roles[str(i)] for i in inst.ids] == ["prior"] * 8 + ["free"] * 8
