@@ -213,3 +213,132 @@ def run(args) -> int:
             views=[dict(frame=v.frame, points=len(v.obj), sharpness=v.sharpness, rms_px=v.rms_px, used=v.used,
                         reason=v.reason) for v in cal.views]), indent=1))
     return 0
+
+
+# ============================================================================ printing the board
+BOARD_PAPER_MM = {"a4": (210.0, 297.0), "letter": (215.9, 279.4), "a3": (297.0, 420.0), "a2": (420.0, 594.0),
+                  "a1": (594.0, 841.0), "a0": (841.0, 1189.0)}
+BOARD_MARGIN_MM = 8.0
+BOARD_TEXT_MM = 22.0
+
+
+def board_page_figure(board, paper: str = "a4"):
+    """A matplotlib Figure of the board at its exact size (1 axis unit = 1 mm on paper),
+    black parts as vector rectangles, with a 100 mm scale bar and the board's numbers
+    (Kalibr's target yaml for an aprilgrid). ValueError when it does not fit on ``paper``."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
+
+    from estimator.calibboard import AprilGrid, Charuco, Chessboard
+    from estimator.tagfamily import tag_bitmap
+
+    if paper not in BOARD_PAPER_MM:
+        raise ValueError(f"paper must be one of {sorted(BOARD_PAPER_MM)}, got {paper!r}")
+    PW, PH = BOARD_PAPER_MM[paper]
+    if isinstance(board, AprilGrid):
+        bw, bh = board.extent
+        pad = board.tag_size * board.tag_spacing         # the corner squares reach this far out
+        w, h = 1000 * (bw + 2 * pad), 1000 * (bh + 2 * pad)
+        note = (f"target_type: 'aprilgrid'  tagCols: {board.cols}  tagRows: {board.rows}  "
+                f"tagSize: {board.tag_size:g}  tagSpacing: {board.tag_spacing:g}")
+    elif isinstance(board, Chessboard):
+        w, h = 1000 * board.square * (board.cols + 1), 1000 * board.square * (board.rows + 1)
+        pad = 0.0
+        note = (f"chessboard {board.cols + 1} x {board.rows + 1} squares ({board.cols} x {board.rows} inner corners), "
+                f"square {1000 * board.square:g} mm")
+    elif isinstance(board, Charuco):
+        w, h = 1000 * board.square * board.squares_x, 1000 * board.square * board.squares_y
+        pad = 0.0
+        note = (f"ChArUco {board.squares_x} x {board.squares_y}, square {1000 * board.square:g} mm, "
+                f"marker {1000 * board.marker:g} mm, {board.dictionary}")
+    else:
+        raise TypeError(f"unknown board {board!r}")
+    landscape = w > PW - 2 * BOARD_MARGIN_MM and w <= PH - 2 * BOARD_MARGIN_MM
+    if landscape:
+        PW, PH = PH, PW
+    if w > PW - 2 * BOARD_MARGIN_MM or h + BOARD_TEXT_MM > PH - 2 * BOARD_MARGIN_MM:
+        raise ValueError(f"board {w:.0f} x {h:.0f} mm does not fit on {paper.upper()} with {BOARD_MARGIN_MM:g} mm "
+                         f"margins; use a larger --paper-size (a3 ... a0) or a smaller board")
+    fig = Figure(figsize=(PW / 25.4, PH / 25.4))
+    ax = fig.add_axes((0, 0, 1, 1))
+    ax.set_xlim(0, PW)
+    ax.set_ylim(0, PH)
+    ax.set_axis_off()
+    x0, y0 = (PW - w) / 2, PH - BOARD_MARGIN_MM - h     # lower-left of the board's extent
+
+    def box(x, y, bw_, bh_):
+        ax.add_patch(Rectangle((x, y), bw_, bh_, facecolor="black", edgecolor="none", linewidth=0))
+
+    if isinstance(board, AprilGrid):
+        ox, oy = x0 + 1000 * pad, y0 + 1000 * pad       # board origin: tag 0's lower-left corner
+        cell = 1000 * board.tag_size / 10
+        sq = 1000 * pad
+        for i in range(board.cols * board.rows):
+            c = board.tag_corners(i)[3] * 1000            # lower-left corner, mm
+            bits = tag_bitmap("aprilgrid36h11", i)[1:-1, 1:-1]
+            for r in range(10):
+                cc = 0
+                while cc < 10:
+                    if bits[r, cc] < 128:
+                        c1 = cc
+                        while c1 < 10 and bits[r, c1] < 128:
+                            c1 += 1
+                        box(ox + c[0] + cc * cell, oy + c[1] + (9 - r) * cell, (c1 - cc) * cell, cell)
+                        cc = c1
+                    else:
+                        cc += 1
+            s = 1000 * board.tag_size
+            for dx, dy in ((-sq, -sq), (s, -sq), (s, s), (-sq, s)):
+                box(ox + c[0] + dx, oy + c[1] + dy, sq, sq)
+    elif isinstance(board, Chessboard):
+        s = 1000 * board.square
+        for r in range(board.rows + 1):
+            for c in range(board.cols + 1):
+                if (r + c) % 2 == 0:
+                    box(x0 + c * s, y0 + h - (r + 1) * s, s, s)
+    else:
+        px_per_mm = 10
+        img = board.board().generateImage((int(round(w * px_per_mm)), int(round(h * px_per_mm))))
+        ax.imshow(img, cmap="gray", vmin=0, vmax=255, extent=(x0, x0 + w, y0, y0 + h), interpolation="nearest")
+    yb = y0 - 8
+    xb = (PW - 100.0) / 2
+    ax.plot([xb, xb + 100.0], [yb, yb], color="black", linewidth=0.8)
+    for k in range(11):
+        ax.plot([xb + 10 * k, xb + 10 * k], [yb, yb + (2 if k % 5 else 3.5)], color="black", linewidth=0.5)
+    ax.text(PW / 2, yb - 3, "100 mm: check with a ruler (print at 100 %, no scaling); measure the printed "
+            + ("tagSize" if isinstance(board, AprilGrid) else "square") + " and give that to tagnav calibrate",
+            ha="center", va="top", fontsize=7)
+    ax.text(PW / 2, yb - 8, note, ha="center", va="top", fontsize=7, family="monospace")
+    return fig
+
+
+def write_board_pdf(board, out, paper: str = "a4") -> None:
+    from matplotlib.backends.backend_pdf import PdfPages
+
+    fig = board_page_figure(board, paper)
+    with PdfPages(out, metadata={"Title": f"TagNav calibration board: {board.kind}", "Creator": "tagnav tags"}) as pdf:
+        pdf.savefig(fig)
+
+
+def board_from_file(path):
+    """A board from a Kalibr target yaml file."""
+    import yaml
+
+    from estimator.calibboard import board_from_kalibr
+
+    return board_from_kalibr(yaml.safe_load(Path(path).read_text()), source=str(path))
+
+
+def board_command(args) -> int:
+    """``tagnav tags --board target.yaml --out board.pdf``."""
+    from gcs.cli import EXIT_USAGE, describe_os_error, error
+
+    try:
+        board = board_from_file(args.board)
+        write_board_pdf(board, args.out, args.paper_size)
+    except OSError as exc:
+        return error(f"tags: {describe_os_error(exc, args.board)}", EXIT_USAGE)
+    except ValueError as exc:
+        return error(f"tags: {exc}", EXIT_USAGE)
+    print(f"wrote the {board.kind} board of {args.board} to {args.out} ({args.paper_size.upper()}, exact size)")
+    return 0

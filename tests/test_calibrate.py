@@ -125,3 +125,36 @@ def test_kalibr_targets_and_board_errors(tmp_path, capsys):
     assert main(["calibrate", str(tmp_path / "f"), "--board", "chessboard", "--cols", "9", "--rows", "6",
                  "--square", "0.03", "--out", str(tmp_path / "c.yaml")]) == 2
     assert "0 usable views" in capsys.readouterr().err
+
+
+def test_tags_prints_the_board_at_exact_size(tmp_path, capsys):
+    """tagnav tags --board: the PDF's page drawn at 20 px/mm is detected as the aprilgrid, and
+    each tag's black square measures tagSize; the chessboard's squares likewise."""
+    from gcs.calibrate import board_page_figure
+    from gcs.cli import main
+
+    (tmp_path / "april.yaml").write_text("target_type: 'aprilgrid'\ntagCols: 4\ntagRows: 3\ntagSize: 0.03\n"
+                                         "tagSpacing: 0.3\n")
+    assert main(["tags", "--board", str(tmp_path / "april.yaml"), "--out", str(tmp_path / "b.pdf")]) == 0
+    assert (tmp_path / "b.pdf").read_bytes()[:5] == b"%PDF-"
+    board = AprilGrid(4, 3, 0.03, 0.3)
+    fig = board_page_figure(board, "a4")
+    px_mm = 20
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig.set_dpi(25.4 * px_mm)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    img = cv2.cvtColor(np.asarray(canvas.buffer_rgba()), cv2.COLOR_RGBA2GRAY)
+    v = BoardDetector(board).detect(cv2.GaussianBlur(img, (0, 0), 1.0))
+    assert v is not None and len(v.obj) == 4 * 12
+    d_img = np.linalg.norm(v.img[1:] - v.img[:-1], axis=1)
+    d_obj = 1000 * px_mm * np.linalg.norm(v.obj[1:] - v.obj[:-1], axis=1)
+    np.testing.assert_allclose(d_img, d_obj, atol=2.0)        # 0.1 mm at 20 px/mm, over 0.6-120 mm
+    (tmp_path / "big.yaml").write_text("target_type: 'aprilgrid'\ntagCols: 6\ntagRows: 6\ntagSize: 0.088\n"
+                                       "tagSpacing: 0.3\n")
+    assert main(["tags", "--board", str(tmp_path / "big.yaml"), "--out", str(tmp_path / "c.pdf")]) == 2
+    assert "does not fit on A4" in capsys.readouterr().err
+    assert main(["tags", "--board", str(tmp_path / "big.yaml"), "--out", str(tmp_path / "c.pdf"),
+                 "--paper-size", "a0"]) == 0        # 713 mm square
+    assert main(["tags", "--out", str(tmp_path / "c.pdf")]) == 2

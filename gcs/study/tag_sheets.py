@@ -116,9 +116,11 @@ def write_sheets(tagmap, out, paper: str = "a4", ids=None) -> int:
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--map", required=True, help="tag map file (e.g. configs/maps/lab3.toml)")
+    parser.add_argument("--map", default=None, help="tag map file (e.g. configs/maps/lab3.toml)")
+    parser.add_argument("--board", default=None, help="print a calibration board instead: Kalibr's target yaml "
+                        "(aprilgrid or checkerboard), at exact size (gcs/calibrate.py; on a4 ... a0)")
     parser.add_argument("--out", required=True, help="output PDF")
-    parser.add_argument("--paper-size", choices=sorted(PAPER_MM), default="a4",
+    parser.add_argument("--paper-size", choices=sorted(PAPER_MM) + ["a0", "a1", "a2", "a3"], default="a4",
                         help="paper the sheets are printed on, one tag a page (default a4)")
     # the earlier name, kept working (`tagnav montecarlo --paper` is the paper's study)
     parser.add_argument("--paper", dest="paper_size", choices=sorted(PAPER_MM), default=argparse.SUPPRESS,
@@ -132,6 +134,12 @@ def run(args) -> int:
     from estimator.tagmap import load_tagmap
     from gcs.cli import EXIT_USAGE, describe_os_error, error
 
+    if getattr(args, "board", None):
+        from gcs.calibrate import board_command
+
+        return board_command(args)
+    if args.map is None:
+        return error("tags: give --map (tag sheets) or --board (a calibration board)", EXIT_USAGE)
     try:
         tagmap = load_tagmap(args.map, family=getattr(args, "family", None), bundle=getattr(args, "bundle", None))
         pages = write_sheets(tagmap, args.out, args.paper_size, args.ids)
