@@ -326,7 +326,7 @@ def _solve(problem: _Problem, progress=None, max_nfev: int = 200):
 
     res = least_squares(problem.residual, np.zeros(problem.n), jac_sparsity=problem.sparsity(),
                         loss="huber", f_scale=HUBER_SCALE, x_scale="jac", tr_solver="lsmr",
-                        method="trf", max_nfev=max_nfev, tr_options=dict(atol=1e-12, btol=1e-12), xtol=1e-8, ftol=1e-8, gtol=1e-8,
+                        method="trf", max_nfev=max_nfev, tr_options=dict(atol=1e-10, btol=1e-10), xtol=1e-8, ftol=1e-8, gtol=1e-8,
                         verbose=0)
     if progress:
         progress(f"adjustment: {res.nfev} evaluations, cost {res.cost:.1f}, {res.message}")
