@@ -321,11 +321,11 @@ class _Problem:
         return S.tocsr()
 
 
-def _solve(problem: _Problem, progress=None, max_nfev: int = 200):
+def _solve(problem: _Problem, progress=None, max_nfev: int = 200, loss: str = "huber"):
     from scipy.optimize import least_squares
 
     res = least_squares(problem.residual, np.zeros(problem.n), jac_sparsity=problem.sparsity(),
-                        loss="huber", f_scale=HUBER_SCALE, x_scale="jac", tr_solver="lsmr",
+                        loss=loss, f_scale=HUBER_SCALE, x_scale="jac", tr_solver="lsmr",
                         method="trf", max_nfev=max_nfev, tr_options=dict(atol=1e-10, btol=1e-10), xtol=1e-8, ftol=1e-8, gtol=1e-8,
                         verbose=0)
     if progress:
@@ -435,14 +435,17 @@ def _adjust(K, frames, size_of, gauge, seen, views, sigma_px, floor, progress) -
     if progress:
         progress(f"adjustment: {len(tag_ids)} tags, {len(cam_ids)} keyframes "
                  f"({len(unreached_tags)} tags and {len(unreached_k)} keyframes not connected to the gauge)")
-    # Two rounds: the second re-centred on the first's solution, so that the Jacobian at its
-    # end is taken at d = 0 (the left perturbation of the final poses, eq. [16]).
+    # Two rounds. The first without the robust loss: from first guesses many residuals are
+    # beyond the Huber threshold, where the trust region (its LSMR steps) crawls; the second
+    # with it, from the first's solution (where the inliers are in its quadratic part), and
+    # re-centred there so that the Jacobian at its end is taken at d = 0 (the left
+    # perturbation of the final poses, eq. [16]).
     res = None
-    for max_nfev in (100, 30):
+    for loss, max_nfev in (("linear", 100), ("huber", 50)):
         prob = _Problem(K, frames, size_of, tag_ids, cam_ids, T_it0, T_ci0, gauge, sigma_px)
         if prob.m < prob.n:
             raise SurveyError(f"survey: {prob.m} residuals for {prob.n} unknowns: too few views")
-        res = _solve(prob, progress, max_nfev)
+        res = _solve(prob, progress, max_nfev, loss)
         T_it0, cams = prob.poses(res.x)
         T_ci0 = {k: cams[k] for k in cam_ids}
     prob = _Problem(K, frames, size_of, tag_ids, cam_ids, T_it0, T_ci0, gauge, sigma_px)

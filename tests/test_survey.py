@@ -198,3 +198,51 @@ def test_tagnav_survey_grows_a_partial_map_from_a_recording(site, tmp_path, caps
         assert np.any(got[i].Sigma)
     roles = {ln.split()[0]: ln.split()[1] for ln in text.splitlines() if ln.strip() and ln.split()[0].isdigit()}
     assert [roles[str(i)] for i in inst.ids] == ["prior"] * 8 + ["free"] * 8
+
+
+def test_sigma_is_the_inverse_information_and_matches_the_scatter():
+    """Simulated corners (Gaussian, 0.2 px, no detector): the per-tag Sigma is the tag block of
+    the dense (J^T J)^-1 (the Schur complement over the keyframes is exact), and over 6 draws
+    of the noise the tag errors normalised by it average 6 per tag (NEES in its band)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from bench_survey import simulated_keyframes
+    from scipy.optimize import least_squares  # noqa: F401 (the survey needs it)
+
+    from estimator import survey as sv
+
+    cam = ss.survey_camera()
+    inst = ss.installed_map(ss.design_map(14), seed=4)
+    T_ci = ss.walk(40, seed=5)
+    rng = np.random.default_rng(6)
+    nees, dof = 0.0, 0
+    for draw in range(6):
+        keys = simulated_keyframes(cam, inst, T_ci, 0.2, rng)
+        res = survey(cam.K, keys, ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)}, sigma_px=0.2, sigma_px_floor=0.0)
+        assert sorted(res.tags) == inst.ids
+        for i, t in res.tags.items():
+            if t.role == "anchor":
+                continue
+            eps = lie.se3_log(inst[i].T_it @ lie.se3_inverse(t.T_it))
+            nees += float(eps @ np.linalg.solve(t.Sigma, eps))
+            dof += 6
+        if draw == 0:   # the Schur complement against the dense inverse, same Jacobian
+            prob = sv._Problem(cam.K, keys, {i: ss.TAG_SIZE for i in inst.ids}, inst.ids[1:],
+                               sorted(res.T_ci), {i: t.T_it for i, t in res.tags.items()}, res.T_ci,
+                               {0: Prior(inst[0].T_it, fixed=True)}, 0.2)
+            from scipy.optimize._numdiff import approx_derivative
+
+            J = approx_derivative(prob.residual, np.zeros(prob.n), sparsity=prob.sparsity(), method="3-point")
+            Jd = J.toarray()
+            r = prob.residual(np.zeros(prob.n))
+            v = float(r @ r) / (prob.m - prob.n)
+            dense = v * np.linalg.inv(Jd.T @ Jd)[:prob.n_tag, :prob.n_tag]
+            schur = sv._tag_marginals(J, prob.n_tag, len(prob.cam_ids), prob.m_corner, v)
+            np.testing.assert_allclose(schur, dense, rtol=0, atol=1e-6 * np.abs(dense).max())
+            for n, i in enumerate(prob.tag_ids):
+                np.testing.assert_allclose(res.tags[i].Sigma, dense[6 * n:6 * n + 6, 6 * n:6 * n + 6], rtol=0.05)
+    lo, hi = nees_band(dof)
+    print(f"NEES {nees:.1f} for {dof} dof, band [{lo:.1f}, {hi:.1f}]")
+    assert lo < nees < hi
