@@ -58,10 +58,19 @@ def test_aprilgrid_calibration_through_the_command(model, tmp_path, capsys):
     cam = CAMERAS[model]
     tex, A = aprilgrid_texture(APRILGRID)
     near, far = (0.35, 0.7) if model == "radtan" else (0.22, 0.45)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for k, img in enumerate(waved_board(cam, tex, A, APRILGRID.extent, 48, near, far)):
-        cv2.imwrite(str(folder / f"{k:03d}.png"), img)
+    frames = waved_board(cam, tex, A, APRILGRID.extent, 48, near, far)
+    if model == "radtan":          # a video file (lossless FFV1), as ffmpeg records the stream
+        folder = tmp_path / "calib.mkv"
+        video = cv2.VideoWriter(str(folder), cv2.VideoWriter_fourcc(*"FFV1"), 10, (W, H), False)
+        assert video.isOpened()
+        for img in frames:
+            video.write(img)
+        video.release()
+    else:                          # a folder of images
+        folder = tmp_path / "frames"
+        folder.mkdir()
+        for k, img in enumerate(frames):
+            cv2.imwrite(str(folder / f"{k:03d}.png"), img)
     (tmp_path / "april.yaml").write_text("target_type: 'aprilgrid'\ntagCols: 6\ntagRows: 6\ntagSize: 0.04\n"
                                          "tagSpacing: 0.3\n")
     out, ros, png = tmp_path / "camera.yaml", tmp_path / "camera_info.yaml", tmp_path / "calib.png"
