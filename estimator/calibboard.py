@@ -31,6 +31,7 @@ import numpy as np
 from estimator.camera import Camera
 
 MIN_POINTS = 8             # a view with fewer board points is not used
+POINT_OUTLIER_SIGMAS = 5.0
 
 
 class CalibrationError(ValueError):
@@ -159,6 +160,7 @@ class BoardView:
     img: np.ndarray
     sharpness: float = 0.0
     rms_px: float = math.nan
+    dropped: int = 0
     used: bool = False
     reason: str = ""
 
@@ -378,22 +380,40 @@ def calibrate(views: list, width: int, height: int, model: str = "radtan", max_v
         raise CalibrationError(f"calibrate: {len(chosen)} usable views of the board (of {len(views)} with a board); "
                                "need at least 4, better 20 or more at various distances and tilts")
     size = (int(width), int(height))
-    for _ in range(4):
+    for _ in range(6):
         rms, K, D, rvecs, tvecs, std = _run_opencv(chosen, size, model, fix_k3)
         res = _view_errors(chosen, K, D, rvecs, tvecs, model)
+        # Points first: a corner refined onto the wrong feature (a steep view, a tag at the
+        # border) is one point, not its view; beyond POINT_OUTLIER_SIGMAS of the corner noise
+        # (the median residual of 2-D Gaussian noise is 1.18 sigma) it is dropped.
+        norms = np.concatenate([np.linalg.norm(r, axis=1) for r in res])
+        pt_limit = POINT_OUTLIER_SIGMAS * float(np.median(norms)) / 1.1774
+        dropped = 0
+        kept = []
+        for v, r in zip(chosen, res):
+            ok = np.linalg.norm(r, axis=1) <= pt_limit
+            if not ok.all():
+                dropped += int((~ok).sum())
+                v.obj, v.img = v.obj[ok], v.img[ok]
+                v.dropped += int((~ok).sum())
+            if len(v.obj) >= MIN_POINTS:
+                kept.append(v)
+            else:
+                v.reason = f"outlier (fewer than {MIN_POINTS} points left within {pt_limit:.2f} px)"
         per = np.array([math.sqrt(float(np.mean(np.sum(r ** 2, axis=1)))) for r in res])
         for v, e in zip(chosen, per):
             v.rms_px = float(e)
         limit = outlier_factor * float(np.median(per))
-        bad = [v for v, e in zip(chosen, per) if e > limit]
+        bad = [v for v, e in zip(chosen, per) if e > limit and v in kept]
         if progress:
             progress(f"calibration: {len(chosen)} views, RMS {rms:.3f} px"
+                     + (f"; {dropped} points beyond {pt_limit:.2f} px dropped" if dropped else "")
                      + (f"; {len(bad)} views above {limit:.2f} px rejected" if bad else ""))
-        if not bad or len(chosen) - len(bad) < 4:
+        if (not bad and not dropped) or len(kept) - len(bad) < 4:
             break
         for v in bad:
             v.reason = f"outlier (RMS {v.rms_px:.2f} px > {outlier_factor:g} x median)"
-        chosen = [v for v in chosen if v not in bad]
+        chosen = [v for v in kept if v not in bad]
     for v in chosen:
         v.used, v.reason = True, ""
     dist = D[:4] if model == "fisheye" else D[:5]

@@ -107,7 +107,7 @@ def test_chessboard_calibration():
     print(f"RMS {cal.rms_px:.3f} px over {len(cal.used)} views")
     # A chessboard counts only when all of it is in view, so the image's corners hold fewer
     # points than with the aprilgrid and the distortion there is extrapolated: measured
-    # 0.01-0.19 % on K and 0.36 px of distortion at the corners (40 frames, this seed).
+    # 0.04-0.12 % on K and 0.27 px of distortion at the corners (40 frames, this seed).
     check(cam, cal.camera, rel_tol=0.003, dist_tol_px=0.5)
     assert set(cal.std) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"}
     assert 0 < cal.std["fx"] < 1.0
