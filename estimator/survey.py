@@ -352,11 +352,13 @@ def _tag_marginals(J, n_tag: int, n_cam: int, corner_rows: int, v: float) -> np.
     blocks = np.empty((n_cam, 6, 6))
     for k in range(n_cam):
         blocks[k] = Hcc[6 * k:6 * k + 6, 6 * k:6 * k + 6].toarray()
-    inv = np.linalg.inv(blocks)
+    # pseudo-inverses: a keyframe whose corners the robust loss all but dropped has a
+    # (numerically) singular block, and carries no information on the tags
+    inv = np.linalg.pinv(blocks, rcond=1e-12, hermitian=True)
     Htc3 = Htc.reshape(n_tag, n_cam, 6)
     S = Htt - np.einsum("tki,kij,skj->ts", Htc3, inv, Htc3)
     S = 0.5 * (S + S.T)
-    return np.linalg.inv(S)
+    return np.linalg.pinv(S, rcond=1e-12, hermitian=True)
 
 
 def survey(K, keyframes: list, sizes, gauge: dict, family: str = "tag36h11", sigma_px: float = 0.5,

@@ -8,7 +8,8 @@ in the world frame, eq. [16]). ``ALL_HIGH`` is the paper's all-high level
 (configs/scenarios/sls.toml ``[install.all-high]``).
 
 ``python -m link.fakevehicle.survey_site --out DIR`` writes the rendered walk-through as PNG
-frames, its camera calibration, the design map and the installed (true) map, for
+frames, its camera calibration, the design map (with the all-high Sigma_tau it was drawn
+with) and the installed (true) map, for
 ``tagnav survey`` to be run on (docs/site-survey.md).
 """
 from __future__ import annotations
@@ -136,7 +137,8 @@ def main(argv=None) -> int:
     inst = installed_map(design, seed=a.seed)
     for k, img in enumerate(render_walk(cam, inst, walk(a.keyframes, seed=a.seed + 1), seed=a.seed, progress=print)):
         cv2.imwrite(str(out / "frames" / f"{k:04d}.png"), img)
-    (out / "design.toml").write_text(tagmap_to_toml(design))
+    # the plan's poses with the installation tolerance it states (the level drawn from)
+    (out / "design.toml").write_text(tagmap_to_toml(design.with_sigma(ALL_HIGH)))
     (out / "installed.toml").write_text(tagmap_to_toml(inst))
     fs = cv2.FileStorage(str(out / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
     fs.write("image_width", cam.width)
