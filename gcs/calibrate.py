@@ -122,7 +122,7 @@ def write_ros(path, cal) -> None:
 
 def draw(cal, path) -> None:
     """Left: the used points over the image (coverage), coloured by view. Middle: residual
-    vectors (x 50). Right: RMS per view, rejected views in red."""
+    vectors (magnified by a power of ten). Right: RMS per view, rejected views in red."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,10 +133,12 @@ def draw(cal, path) -> None:
     used = cal.used
     for n, v in enumerate(used):
         ax[0].plot(v.img[:, 0], v.img[:, 1], ".", ms=2, color=plt.cm.viridis(n / max(len(used) - 1, 1)))
+    norms = np.concatenate([np.linalg.norm(r, axis=1) for r in cal.residuals]) if cal.residuals else np.ones(1)
+    gain = float(10 ** np.floor(np.log10(20.0 / max(float(np.percentile(norms, 95)), 1e-6))))  # 95 % under ~20 px
     for v, r in zip(used, cal.residuals):
-        ax[1].quiver(v.img[:, 0], v.img[:, 1], r[:, 0], r[:, 1], angles="xy", scale_units="xy", scale=1 / 50,
+        ax[1].quiver(v.img[:, 0], v.img[:, 1], r[:, 0], r[:, 1], angles="xy", scale_units="xy", scale=1 / gain,
                      width=0.002, color="tab:blue")
-    for a, t in zip(ax[:2], ("coverage: the used board points", "residuals x 50")):
+    for a, t in zip(ax[:2], ("coverage: the used board points", f"residuals x {gain:g}")):
         a.set_xlim(0, cam.width)
         a.set_ylim(cam.height, 0)
         a.set_aspect("equal")
