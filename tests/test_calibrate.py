@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from estimator import lie
-from estimator.calibboard import (AprilGrid, BoardDetector, Chessboard, board_from_kalibr, calibrate,
+from estimator.calibboard import (AprilGrid, BoardDetector, Charuco, Chessboard, board_from_kalibr, calibrate,
                                   distortion_difference_px)
 from estimator.camera import Camera, load_camera
-from link.fakevehicle.boards import BoardRenderer, aprilgrid_texture, chessboard_texture
+from link.fakevehicle.boards import BoardRenderer, aprilgrid_texture, charuco_texture, chessboard_texture
 
 W, H = 640, 480
 CAMERAS = {
@@ -25,16 +25,19 @@ CAMERAS = {
 APRILGRID = AprilGrid(cols=6, rows=6, tag_size=0.04, tag_spacing=0.3)
 
 
-def waved_board(cam: Camera, texture, A, extent, n: int, near: float, far: float, seed: int = 0):
+def waved_board(cam: Camera, texture, A, extent, n: int, near: float, far: float, seed: int = 0,
+                y_down: bool = False):
     """``n`` frames of the board held at ``near``-``far`` m, tilted up to 40 degrees about
-    each axis, its centre anywhere over the image."""
+    each axis, its centre anywhere over the image (``y_down``: a board frame with y down the
+    board and z into it, OpenCV's ChArUco object frame)."""
     rng = np.random.default_rng(seed)
     rend = BoardRenderer(cam, texture, A, seed=seed)
     bw, bh = extent
     frames = []
     for _ in range(n):
         d = rng.uniform(near, far)
-        R = lie.so3_exp(rng.uniform([-0.7, -0.7, -0.5], [0.7, 0.7, 0.5])) @ np.diag([1.0, -1.0, -1.0])
+        R = lie.so3_exp(rng.uniform([-0.7, -0.7, -0.5], [0.7, 0.7, 0.5])) @ np.diag([1.0, 1.0, 1.0] if y_down
+                                                                                    else [1.0, -1.0, -1.0])
         u, v = rng.uniform(0.1, 0.9) * W, rng.uniform(0.1, 0.9) * H
         ray = np.array([(u - cam.K[0, 2]) / cam.K[0, 0], (v - cam.K[1, 2]) / cam.K[1, 1], 1.0])
         T_cb = lie.make_transform(R, ray / np.linalg.norm(ray) * d - R @ np.array([bw / 2, bh / 2, 0]))
@@ -111,6 +114,21 @@ def test_chessboard_calibration():
     check(cam, cal.camera, rel_tol=0.003, dist_tol_px=0.5)
     assert set(cal.std) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"}
     assert 0 < cal.std["fx"] < 1.0
+
+
+def test_charuco_calibration():
+    cam = CAMERAS["radtan"]
+    board = Charuco(squares_x=7, squares_y=5, square=0.04, marker=0.03, dictionary="DICT_4X4_50")
+    tex, A = charuco_texture(board)
+    det = BoardDetector(board)
+    views = [v for k, f in enumerate(waved_board(cam, tex, A, (0.28, 0.2), 30, 0.3, 0.6, seed=3, y_down=True))
+             if (v := det.detect(f, k)) is not None]
+    assert len(views) >= 25
+    cal = calibrate(views, W, H, model="radtan")
+    print(f"RMS {cal.rms_px:.3f} px over {len(cal.used)} views")
+    # measured (30 frames, this seed): K within 0.08 %, distortion 0.94 px at the image's very
+    # corners, which a 28 x 20 cm board at 0.3-0.6 m seldom reaches
+    check(cam, cal.camera, rel_tol=0.002, dist_tol_px=2.0)
 
 
 def test_kalibr_targets_and_board_errors(tmp_path, capsys):

@@ -116,3 +116,13 @@ class BoardRenderer:
         if self.noise_sigma > 0:
             acc += self._rng.standard_normal(acc.shape).astype(np.float32) * self.noise_sigma
         return np.clip(np.rint(acc), 0, 255).astype(np.uint8)
+
+
+def charuco_texture(board, px_per_square: int = 80):
+    """OpenCV's own drawing of a ChArUco board (``CharucoBoard.generateImage``, no margin); A
+    maps texture pixels to OpenCV's object frame of the board (origin at its top-left corner,
+    x right, y *down* the board, z into it: a camera sees it with R near identity)."""
+    W, H = board.squares_x * px_per_square, board.squares_y * px_per_square
+    img = board.board().generateImage((W, H), marginSize=0)
+    m = board.square / px_per_square
+    return img, np.array([[m, 0, 0.5 * m], [0, m, 0.5 * m], [0, 0, 1]])
