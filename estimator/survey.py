@@ -134,6 +134,10 @@ class SurveyResult:
     nfev: int
     status: int
     family: str = "tag36h11"
+    #: the joint covariance (6n, 6n) of the adjusted tags' errors in ``joint_ids`` order (the
+    #: map keeps each tag's own block; their correlations are here)
+    joint_ids: list = field(default_factory=list)
+    joint_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def tagmap(self, name: str = "survey") -> TagMap:
         """The surveyed map: each tag at its adjusted pose with its Sigma_tau (world frame)."""
@@ -475,7 +479,8 @@ def _adjust(K, frames, size_of, gauge, seen, views, sigma_px, floor, progress) -
                         n_corners=prob.m_corner // 2, outliers=outliers, unreached_tags=unreached_tags,
                         unreached_keyframes=unreached_k,
                         few_views=sorted(i for i in seen if views[i] < MIN_VIEWS),
-                        released=[], cost=float(res.cost), nfev=int(res.nfev), status=int(res.status))
+                        released=[], cost=float(res.cost), nfev=int(res.nfev), status=int(res.status),
+                        joint_ids=list(tag_ids), joint_cov=0.5 * (cov + cov.T))
 
 
 def _compare(result: SurveyResult, existing: TagMap, gauge: dict, level: float) -> None:

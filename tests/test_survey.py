@@ -64,8 +64,12 @@ def test_all_high_site_is_recovered_with_an_honest_sigma(site):
         if i != 0:
             nees += float(eps @ np.linalg.solve(res.tags[i].Sigma, eps))
     lo, hi = nees_band(6 * (N_TAGS - 1))
-    print(f"NEES {nees:.1f} for {6 * (N_TAGS - 1)} dof, band [{lo:.1f}, {hi:.1f}]; sigma_px {res.sigma_px:.3f}")
-    assert lo < nees < hi
+    # and all tags' errors at once against their joint covariance (they share chains of views)
+    e = np.concatenate([err[i][2] for i in res.joint_ids])
+    joint = float(e @ np.linalg.solve(res.joint_cov, e))
+    print(f"NEES {nees:.1f} (joint {joint:.1f}) for {6 * (N_TAGS - 1)} dof, band [{lo:.1f}, {hi:.1f}]; "
+          f"sigma_px {res.sigma_px:.3f}")
+    assert lo < nees < hi and lo < joint < hi
     # the map it writes is one the loader reads back, with the same poses and Sigma_tau
     tm = res.tagmap("room")
     back = load_tagmap_text(tagmap_to_toml(tm))

@@ -6,7 +6,8 @@ keyframes around a room of M tags (link.fakevehicle.survey_site, all-high instal
 
 Corners: the installed tags projected with Gaussian noise (``--sigma-px``), or with
 ``--render`` rendered and detected (the detector's time is printed apart). Prints per run the
-adjustment's time, the worst tag error and the NEES of the tag errors against Sigma_tau.
+adjustment's time, the worst tag error and the NEES of the tag errors: the sum of each tag's
+against its Sigma_tau, and all tags' against their joint covariance.
 """
 from __future__ import annotations
 
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     cam = ss.survey_camera()
     print(f"{'keyframes':>9} {'tags':>4} {'corners':>7} {'detect s':>8} {'survey s':>8} {'nfev':>5} "
-          f"{'max err mm':>10} {'max err deg':>11} {'NEES':>7} {'dof':>4}")
+          f"{'max err mm':>10} {'max err deg':>11} {'NEES':>7} {'joint':>7} {'dof':>4}")
     for n_tags in a.tags:
         design = ss.design_map(n_tags)
         inst = ss.installed_map(design, seed=a.seed)
@@ -76,8 +77,10 @@ def main(argv=None) -> int:
                 worst_deg = max(worst_deg, math.degrees(float(np.linalg.norm(eps[3:]))))
                 if t.role != "anchor":
                     nees += float(eps @ np.linalg.solve(t.Sigma, eps))
+            e = np.concatenate([lie.se3_log(inst[i].T_it @ lie.se3_inverse(res.tags[i].T_it)) for i in res.joint_ids])
+            joint = float(e @ np.linalg.solve(res.joint_cov, e))
             print(f"{n_kf:9d} {n_tags:4d} {res.n_corners:7d} {t_det:8.2f} {dt:8.2f} {res.nfev:5d} "
-                  f"{worst_mm:10.2f} {worst_deg:11.3f} {nees:7.1f} {6 * (len(res.tags) - 1):4d}", flush=True)
+                  f"{worst_mm:10.2f} {worst_deg:11.3f} {nees:7.1f} {joint:7.1f} {6 * (len(res.tags) - 1):4d}", flush=True)
     return 0
 
 
