@@ -340,10 +340,22 @@ def run(args) -> int:
     except SurveyError as exc:
         return error(str(exc))
     tm = result.tagmap(args.name)
+    # a tag placed so loosely that a map may not hold it (estimator.tagmap's bounds on Sigma_tau,
+    # world frame) is left out of the map, and said so
+    from estimator.tagmap import MAX_INSTALL_SIGMA_DEG, MAX_INSTALL_SIGMA_M, TagMap
+
+    sd = {i: np.sqrt(np.clip(np.diag(t.Sigma), 0, None)) for i, t in tm.tags.items()}
+    loose = sorted(i for i, v in sd.items() if v[:3].max() > MAX_INSTALL_SIGMA_M
+                   or np.degrees(v[3:]).max() > MAX_INSTALL_SIGMA_DEG)
+    if loose:
+        tm = TagMap(tm.family, {i: t for i, t in tm.tags.items() if i not in loose}, tm.name)
     out = Path(args.out)
     out.write_text(tagmap_to_toml(tm))
     for line in report_lines(result):
         print(line)
+    if loose:
+        print(f"left out of the map, their sigma beyond {MAX_INSTALL_SIGMA_M} m or {MAX_INSTALL_SIGMA_DEG:g} deg "
+              f"(seen too little): tag ids {loose}")
     print(f"map: {out}")
     if args.report:
         res = corner_residuals(camera.K, result, keys)
