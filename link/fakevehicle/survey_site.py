@@ -129,14 +129,30 @@ def main(argv=None) -> int:
     p.add_argument("--keyframes", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default="radtan", choices=("radtan", "fisheye"))
+    p.add_argument("--h264-crf", type=int, default=None,
+                   help="also write walk.mp4: the frames as H.264 (libx264 at this CRF, e.g. 23), as a stream is")
     a = p.parse_args(argv)
     out = Path(a.out)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     cam = survey_camera(model=a.model)
     design = design_map(a.tags)
     inst = installed_map(design, seed=a.seed)
-    for k, img in enumerate(render_walk(cam, inst, walk(a.keyframes, seed=a.seed + 1), seed=a.seed, progress=print)):
+    frames = render_walk(cam, inst, walk(a.keyframes, seed=a.seed + 1), seed=a.seed, progress=print)
+    for k, img in enumerate(frames):
         cv2.imwrite(str(out / "frames" / f"{k:04d}.png"), img)
+    if a.h264_crf is not None:
+        import av
+
+        video = av.open(str(out / "walk.mp4"), "w")
+        st = video.add_stream("libx264", rate=10)
+        st.width, st.height, st.pix_fmt = cam.width, cam.height, "yuv420p"
+        st.options = {"crf": str(a.h264_crf)}
+        for img in frames:
+            for pkt in st.encode(av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")):
+                video.mux(pkt)
+        for pkt in st.encode():
+            video.mux(pkt)
+        video.close()
     # the plan's poses with the installation tolerance it states (the level drawn from)
     (out / "design.toml").write_text(tagmap_to_toml(design.with_sigma(ALL_HIGH)))
     (out / "installed.toml").write_text(tagmap_to_toml(inst))
