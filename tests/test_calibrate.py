@@ -97,6 +97,24 @@ def test_aprilgrid_calibration_through_the_command(model, tmp_path, capsys):
         assert 0 < std[n] < 0.5 and abs(got.K[i, j] - cam.K[i, j]) < 5 * std[n], (n, std[n])
 
 
+def test_calibration_from_a_recording(tmp_path, capsys):
+    """A .tnrec's frames (its meta carries some earlier calibration, which is not used)."""
+    from gcs.cli import main
+    from tests.test_survey import write_tnrec
+
+    cam = CAMERAS["fisheye"]
+    tex, A = aprilgrid_texture(APRILGRID)
+    meta = dict(config=dict(camera=dict(name="")), files={
+        "camera.calibration": dict(path="old.yaml", text="camera_matrix: [300, 0, 320, 0, 300, 240, 0, 0, 1]\n"
+                                                         "distortion_coefficients: []\n"),
+        "map.file": dict(path="map.toml", text='family = "tag36h11"\n')})
+    write_tnrec(tmp_path / "calib.tnrec", meta, waved_board(cam, tex, A, APRILGRID.extent, 36, 0.22, 0.45, seed=5))
+    out = tmp_path / "camera.yaml"
+    assert main(["calibrate", str(tmp_path / "calib.tnrec"), "--board", "aprilgrid", "--cols", "6", "--rows", "6",
+                 "--tag-size", "0.04", "--model", "fisheye", "--out", str(out)]) == 0, capsys.readouterr()
+    check(cam, load_camera(out))
+
+
 def test_chessboard_calibration():
     cam = CAMERAS["radtan"]
     board = Chessboard(cols=9, rows=6, square=0.045)

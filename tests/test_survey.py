@@ -159,15 +159,28 @@ def test_tagnav_survey_errors_name_the_problem(tmp_path, capsys):
     assert "missing.mp4" in capsys.readouterr().err
 
 
+def write_tnrec(path, meta: dict, frames) -> None:
+    """A .tnrec of a meta record and one PNG frame record per image (gcs/record.py's format)."""
+    import json
+    import struct
+
+    from gcs.record import MAGIC
+
+    def record(kind: bytes, header: dict, payload: bytes = b"") -> bytes:
+        h = json.dumps(header).encode()
+        return kind + struct.pack("<I", len(h)) + h + struct.pack("<I", len(payload)) + payload
+
+    blob = MAGIC + record(b"M", meta)
+    for k, img in enumerate(frames):
+        blob += record(b"F", dict(seq=k, capture_time_us=33_333 * k), cv2.imencode(".png", img)[1].tobytes())
+    path.write_bytes(blob)
+
+
 def test_tagnav_survey_grows_a_partial_map_from_a_recording(site, tmp_path, capsys):
     """A .tnrec (its meta record carries the calibration and the map the flight used: here
     tags 0-7 of the site, 3 mm / 0.2 deg) walked through the whole site: the recorded map's
     tags are the gauge (priors), the other eight are added, none is reported moved."""
-    import json
-    import struct
-
     from gcs.cli import main
-    from gcs.record import MAGIC
 
     cam, inst = site["cam"], site["installed"]
     partial = TagMap("tag36h11", {i: inst[i] for i in range(8)}, "partial").with_sigma(
@@ -182,14 +195,7 @@ def test_tagnav_survey_grows_a_partial_map_from_a_recording(site, tmp_path, caps
         "camera.calibration": dict(path="camera.yaml", text=(tmp_path / "camera.yaml").read_text()),
         "map.file": dict(path="map.toml", text=tagmap_to_toml(partial))})
 
-    def record(kind: bytes, header: dict, payload: bytes = b"") -> bytes:
-        h = json.dumps(header).encode()
-        return kind + struct.pack("<I", len(h)) + h + struct.pack("<I", len(payload)) + payload
-
-    blob = MAGIC + record(b"M", meta)
-    for k, img in enumerate(site["frames"]):
-        blob += record(b"F", dict(seq=k, capture_time_us=33_333 * k), cv2.imencode(".png", img)[1].tobytes())
-    (tmp_path / "walk.tnrec").write_bytes(blob)
+    write_tnrec(tmp_path / "walk.tnrec", meta, site["frames"])
     out = tmp_path / "site.toml"
     rc = main(["survey", str(tmp_path / "walk.tnrec"), "--out", str(out), "--min-motion", "0"])
     text = capsys.readouterr().out
