@@ -1,0 +1,266 @@
+"""tagnav survey on rendered truth: a 16-tag room whose installed tags are off the design by
+the paper's all-high level (link.fakevehicle.survey_site), a walk-through rendered with the
+project's renderer (radtan lens), the tags detected and bundle-adjusted
+(estimator/survey.py). Each tag must land within 1 cm and 0.5 deg of where it is installed,
+and its Sigma_tau must be honest: the tag errors normalised by it (NEES) within the
+chi-square band over all tags."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from estimator import lie
+from estimator.detect import Detector
+from estimator.stats import chi2_ppf
+from estimator.survey import Prior, SurveyError, survey
+from estimator.tagmap import Tag, TagMap, load_tagmap, tagmap_to_toml
+from link.fakevehicle import survey_site as ss
+
+N_TAGS, N_KEYFRAMES = 16, 120
+
+
+@pytest.fixture(scope="module")
+def site():
+    cam = ss.survey_camera()
+    design = ss.design_map(N_TAGS)
+    installed = ss.installed_map(design, seed=0)
+    T_ci = ss.walk(N_KEYFRAMES)
+    frames = ss.render_walk(cam, installed, T_ci, seed=0)
+    det = Detector("tag36h11")
+    keys = [{d.tag_id: d.corners for d in det.detect(f, camera=cam)} for f in frames]
+    return dict(cam=cam, design=design, installed=installed, frames=frames, keys=keys)
+
+
+def errors(result, truth: TagMap):
+    """Per tag: (centre error m, rotation error deg, world-frame left error eps (6,))."""
+    out = {}
+    for i, t in result.tags.items():
+        eps = lie.se3_log(truth[i].T_it @ lie.se3_inverse(t.T_it))
+        out[i] = (float(np.linalg.norm(truth[i].T_it[:3, 3] - t.T_it[:3, 3])), math.degrees(np.linalg.norm(eps[3:])), eps)
+    return out
+
+
+def nees_band(dof: int) -> tuple[float, float]:
+    return chi2_ppf(0.005, dof), chi2_ppf(0.995, dof)
+
+
+def test_all_high_site_is_recovered_with_an_honest_sigma(site):
+    inst = site["installed"]
+    # the site really is off its design: the all-high level moves tags by centimetres
+    design_err = [np.linalg.norm(inst[i].T_it[:3, 3] - site["design"][i].T_it[:3, 3]) for i in inst.ids]
+    assert max(design_err) > 0.05
+    res = survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)})
+    assert sorted(res.tags) == inst.ids and res.tags[0].role == "anchor"
+    assert res.unreached_tags == [] and res.few_views == []
+    err = errors(res, inst)
+    nees = 0.0
+    for i, (dp, dr, eps) in err.items():
+        print(f"tag {i}: {1000 * dp:.2f} mm, {dr:.3f} deg, sigma {res.tags[i].sigma_mm.round(2)} mm "
+              f"{res.tags[i].sigma_deg.round(3)} deg, views {res.tags[i].views}")
+        assert dp < 0.01 and dr < 0.5, (i, dp, dr)
+        if i != 0:
+            nees += float(eps @ np.linalg.solve(res.tags[i].Sigma, eps))
+    lo, hi = nees_band(6 * (N_TAGS - 1))
+    # and all tags' errors at once against their joint covariance (they share chains of views)
+    e = np.concatenate([err[i][2] for i in res.joint_ids])
+    joint = float(e @ np.linalg.solve(res.joint_cov, e))
+    print(f"NEES {nees:.1f} (joint {joint:.1f}) for {6 * (N_TAGS - 1)} dof, band [{lo:.1f}, {hi:.1f}]; "
+          f"sigma_px {res.sigma_px:.3f}")
+    assert lo < nees < hi and lo < joint < hi
+    # the map it writes is one the loader reads back, with the same poses and Sigma_tau
+    tm = res.tagmap("room")
+    back = load_tagmap_text(tagmap_to_toml(tm))
+    for i in inst.ids:
+        np.testing.assert_allclose(back[i].T_it, res.tags[i].T_it, atol=1e-12)
+        np.testing.assert_allclose(back[i].Sigma, res.tags[i].Sigma, atol=1e-15)
+
+
+def load_tagmap_text(text: str) -> TagMap:
+    from estimator.tagmap import parse_tagmap
+
+    return parse_tagmap(text, ".toml", source="survey.toml")
+
+
+def test_a_tag_that_moved_since_the_map_is_reported_and_released(site):
+    """The existing map: the installed poses with 3 mm / 0.2 deg (tag axes), except tag 5,
+    which the map puts 6 cm from where it now is. All map tags are priors (the gauge)."""
+    inst = site["installed"]
+    tags = {}
+    for i in inst.ids:
+        T = inst[i].T_it
+        if i == 5:
+            T = lie.se3_exp(np.array([0.04, -0.03, 0.03, 0, 0, 0])) @ T
+        tags[i] = Tag(i, inst[i].size, T)
+    existing = TagMap("tag36h11", tags, "old").with_sigma(np.diag([0.003] * 3 + [math.radians(0.2)] * 3) ** 2,
+                                                          frame="tag")
+    gauge = {i: Prior(existing[i].T_it, existing[i].Sigma) for i in existing.ids}
+    res = survey(site["cam"].K, site["keys"], ss.TAG_SIZE, gauge, existing=existing, progress=print)
+    assert res.moved == [5] and res.released == [5]
+    assert res.tags[5].role == "released"
+    assert abs(1000 * np.linalg.norm(res.tags[5].displacement) - 1000 * math.sqrt(0.04 ** 2 + 0.03 ** 2 + 0.03 ** 2)) < 10
+    for i, (dp, dr, _) in errors(res, inst).items():
+        assert dp < 0.01 and dr < 0.5, (i, dp, dr)
+
+
+def test_survey_needs_a_gauge_it_can_see(site):
+    with pytest.raises(SurveyError, match="no gauge"):
+        survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {})
+    with pytest.raises(SurveyError, match="none of the gauge tags"):
+        survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {99: Prior(np.eye(4), fixed=True)})
+    with pytest.raises(SurveyError, match="tag id 3: corners"):
+        survey(site["cam"].K, [{3: np.zeros((3, 2))}], ss.TAG_SIZE, {3: Prior(np.eye(4), fixed=True)})
+
+
+def test_tagnav_survey_on_an_image_folder(site, tmp_path, capsys):
+    from gcs.cli import main
+
+    cam, inst = site["cam"], site["installed"]
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k, img in enumerate(site["frames"][::2]):
+        cv2.imwrite(str(folder / f"{k:04d}.png"), img)
+    fs = cv2.FileStorage(str(tmp_path / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", cam.width)
+    fs.write("image_height", cam.height)
+    fs.write("camera_matrix", cam.K)
+    fs.write("distortion_coefficients", cam.dist[:5].reshape(1, -1))
+    fs.release()
+    T0 = inst[0].T_it
+    pose = [*T0[:3, 3], *np.degrees(lie.rotation_to_euler_zyx(T0[:3, :3]))]
+    out = tmp_path / "site.toml"
+    rc = main(["survey", str(folder), "--calibration", str(tmp_path / "camera.yaml"), "--anchor", "0",
+               "--anchor-pose", *[f"{v:.12f}" for v in pose], "--out", str(out),
+               "--report", str(tmp_path / "r.json"), "--png", str(tmp_path / "top.png"), "--size", str(ss.TAG_SIZE),
+               "--min-motion", "0"])
+    text = capsys.readouterr().out
+    print(text)
+    assert rc == 0, text
+    got = load_tagmap(out)
+    assert got.ids == inst.ids
+    for i in inst.ids:
+        # half the keyframes: sigma up to 1.6 cm; within 3 sigma of the installed centre
+        sigma = math.sqrt(max(np.linalg.eigvalsh(got[i].Sigma[:3, :3]).max(), 0.0))
+        assert np.linalg.norm(got[i].T_it[:3, 3] - inst[i].T_it[:3, 3]) < 3 * sigma + 1e-3
+        assert (i == 0) == (not np.any(got[i].Sigma))
+    assert (tmp_path / "top.png").stat().st_size > 10_000
+    assert "sigma x,y,z mm" in text and " MOVED" not in text
+
+
+def test_tagnav_survey_errors_name_the_problem(tmp_path, capsys):
+    from gcs.cli import main
+
+    (tmp_path / "empty").mkdir()
+    assert main(["survey", str(tmp_path / "empty"), "--calibration", "x.yaml", "--out", str(tmp_path / "m.toml")]) == 2
+    assert "no images" in capsys.readouterr().err
+    assert main(["survey", str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "m.toml")]) == 2
+    assert "missing.mp4" in capsys.readouterr().err
+
+
+def write_tnrec(path, meta: dict, frames) -> None:
+    """A .tnrec of a meta record and one PNG frame record per image (gcs/record.py's format)."""
+    import json
+    import struct
+
+    from gcs.record import MAGIC
+
+    def record(kind: bytes, header: dict, payload: bytes = b"") -> bytes:
+        h = json.dumps(header).encode()
+        return kind + struct.pack("<I", len(h)) + h + struct.pack("<I", len(payload)) + payload
+
+    blob = MAGIC + record(b"M", meta)
+    for k, img in enumerate(frames):
+        blob += record(b"F", dict(seq=k, capture_time_us=33_333 * k), cv2.imencode(".png", img)[1].tobytes())
+    path.write_bytes(blob)
+
+
+def test_tagnav_survey_grows_a_partial_map_from_a_recording(site, tmp_path, capsys):
+    """A .tnrec (its meta record carries the calibration and the map the flight used: here
+    tags 0-7 of the site, 3 mm / 0.2 deg) walked through the whole site: the recorded map's
+    tags are the gauge (priors), the other eight are added, none is reported moved."""
+    from gcs.cli import main
+
+    cam, inst = site["cam"], site["installed"]
+    partial = TagMap("tag36h11", {i: inst[i] for i in range(8)}, "partial").with_sigma(
+        np.diag([0.003] * 3 + [math.radians(0.2)] * 3) ** 2, frame="tag")
+    fs = cv2.FileStorage(str(tmp_path / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", cam.width)
+    fs.write("image_height", cam.height)
+    fs.write("camera_matrix", cam.K)
+    fs.write("distortion_coefficients", cam.dist[:5].reshape(1, -1))
+    fs.release()
+    meta = dict(config=dict(camera=dict(name="")), files={
+        "camera.calibration": dict(path="camera.yaml", text=(tmp_path / "camera.yaml").read_text()),
+        "map.file": dict(path="map.toml", text=tagmap_to_toml(partial))})
+
+    write_tnrec(tmp_path / "walk.tnrec", meta, site["frames"])
+    out = tmp_path / "site.toml"
+    rc = main(["survey", str(tmp_path / "walk.tnrec"), "--out", str(out), "--min-motion", "0"])
+    text = capsys.readouterr().out
+    print(text)
+    assert rc == 0, text
+    got = load_tagmap(out)
+    assert got.ids == inst.ids
+    for i in inst.ids:
+        assert np.linalg.norm(got[i].T_it[:3, 3] - inst[i].T_it[:3, 3]) < 0.01, i
+        assert np.any(got[i].Sigma)
+    roles = {ln.split()[0]: ln.split()[1] for ln in text.splitlines() if ln.strip() and ln.split()[0].isdigit()}
+    assert [roles[str(i)] for i in inst.ids] == ["prior"] * 8 + ["free"] * 8
+    # the same walk as MCAP (tagnav convert, lossless PNG frames): the same map
+    from gcs.mcap_record import convert
+
+    convert(tmp_path / "walk.tnrec", tmp_path / "walk.mcap", video="png")
+    assert main(["survey", str(tmp_path / "walk.mcap"), "--out", str(tmp_path / "mcap.toml"), "--min-motion", "0"]) == 0
+    again = load_tagmap(tmp_path / "mcap.toml")
+    for i in inst.ids:
+        np.testing.assert_allclose(again[i].T_it, got[i].T_it, atol=1e-9)
+
+
+def test_sigma_is_the_inverse_information_and_matches_the_scatter():
+    """Simulated corners (Gaussian, 0.2 px, no detector): the per-tag Sigma is the tag block of
+    the dense (J^T J)^-1 (the Schur complement over the keyframes is exact), and over 6 draws
+    of the noise the tag errors normalised by it average 6 per tag (NEES in its band)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from bench_survey import simulated_keyframes
+    from scipy.optimize import least_squares  # noqa: F401 (the survey needs it)
+
+    from estimator import survey as sv
+
+    cam = ss.survey_camera()
+    inst = ss.installed_map(ss.design_map(14), seed=4)
+    T_ci = ss.walk(40, seed=5)
+    rng = np.random.default_rng(6)
+    nees, dof = 0.0, 0
+    for draw in range(6):
+        keys = simulated_keyframes(cam, inst, T_ci, 0.2, rng)
+        res = survey(cam.K, keys, ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)}, sigma_px=0.2, sigma_px_floor=0.0)
+        assert sorted(res.tags) == inst.ids
+        for i, t in res.tags.items():
+            if t.role == "anchor":
+                continue
+            eps = lie.se3_log(inst[i].T_it @ lie.se3_inverse(t.T_it))
+            nees += float(eps @ np.linalg.solve(t.Sigma, eps))
+            dof += 6
+        if draw == 0:   # the Schur complement against the dense inverse, same Jacobian
+            prob = sv._Problem(cam.K, keys, {i: ss.TAG_SIZE for i in inst.ids}, inst.ids[1:],
+                               sorted(res.T_ci), {i: t.T_it for i, t in res.tags.items()}, res.T_ci,
+                               {0: Prior(inst[0].T_it, fixed=True)}, 0.2)
+            from scipy.optimize._numdiff import approx_derivative
+
+            J = approx_derivative(prob.residual, np.zeros(prob.n), sparsity=prob.sparsity(), method="3-point")
+            Jd = J.toarray()
+            r = prob.residual(np.zeros(prob.n))
+            v = float(r @ r) / (prob.m - prob.n)
+            dense = v * np.linalg.inv(Jd.T @ Jd)[:prob.n_tag, :prob.n_tag]
+            schur = sv._tag_marginals(J, prob.n_tag, len(prob.cam_ids), prob.m_corner, v)
+            np.testing.assert_allclose(schur, dense, rtol=0, atol=1e-6 * np.abs(dense).max())
+            for n, i in enumerate(prob.tag_ids):
+                np.testing.assert_allclose(res.tags[i].Sigma, dense[6 * n:6 * n + 6, 6 * n:6 * n + 6], rtol=0.05)
+    lo, hi = nees_band(dof)
+    print(f"NEES {nees:.1f} for {dof} dof, band [{lo:.1f}, {hi:.1f}]")
+    assert lo < nees < hi
