@@ -111,7 +111,7 @@ def open_source(path, calibration=None, every: int = 1):
     path = Path(path)
     camera, map_text, map_label = None, None, None
     if path.suffix.lower() in RECORDING_EXTENSIONS:
-        from gcs.record import recorded_camera
+        from gcs.recording import recorded_camera
 
         meta, frames = recording_source(path)
         camera = recorded_camera(meta, source=f"{path}: meta camera.calibration")

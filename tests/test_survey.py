@@ -222,11 +222,6 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
     """Simulated corners (Gaussian, 0.2 px, no detector): the per-tag Sigma is the tag block of
     the dense (J^T J)^-1 (the Schur complement over the keyframes is exact), and over 6 draws
     of the noise the tag errors normalised by it average 6 per tag (NEES in its band)."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-    from bench_survey import simulated_keyframes
     from scipy.optimize import least_squares  # noqa: F401 (the survey needs it)
 
     from estimator import survey as sv
@@ -237,7 +232,7 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
     rng = np.random.default_rng(6)
     nees, dof = 0.0, 0
     for draw in range(6):
-        keys = simulated_keyframes(cam, inst, T_ci, 0.2, rng)
+        keys = ss.simulated_keyframes(cam, inst, T_ci, 0.2, rng)
         res = survey(cam.K, keys, ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)}, sigma_px=0.2, sigma_px_floor=0.0)
         assert sorted(res.tags) == inst.ids
         for i, t in res.tags.items():

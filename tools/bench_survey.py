@@ -19,24 +19,8 @@ import numpy as np
 
 from estimator import lie
 from estimator.survey import Prior, survey
-from estimator.tagmap import tag_corners
 from link.fakevehicle import survey_site as ss
-
-
-def simulated_keyframes(cam, installed, T_ci, sigma_px: float, rng) -> list:
-    keys = []
-    for T in T_ci:
-        obs = {}
-        for i in installed.ids:
-            p = lie.transform_points(T @ installed[i].T_it, tag_corners(installed[i].size))
-            normal = (T @ installed[i].T_it)[:3, 2]
-            if np.any(p[:, 2] < 0.2) or normal @ p.mean(axis=0) >= 0:
-                continue
-            uv = cam.project_ideal(p)
-            if np.all(cam.in_image(cam.distort(uv), margin=3)):
-                obs[i] = uv + rng.normal(0, sigma_px, uv.shape)
-        keys.append(obs)
-    return keys
+from link.fakevehicle.survey_site import simulated_keyframes
 
 
 def main(argv=None) -> int:

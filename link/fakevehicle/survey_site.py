@@ -22,7 +22,7 @@ import numpy as np
 
 from estimator import lie
 from estimator.camera import Camera
-from estimator.tagmap import Tag, TagMap
+from estimator.tagmap import Tag, TagMap, tag_corners
 
 #: The paper's all-high installation error (world frame, [rho; phi]): 5 cm in x and z, 5 deg about y.
 ALL_HIGH = np.diag([0.05 ** 2, 0.0, 0.05 ** 2, 0.0, math.radians(5.0) ** 2, 0.0])
@@ -167,5 +167,25 @@ def main(argv=None) -> int:
     return 0
 
 
+def simulated_keyframes(cam, installed, T_ci, sigma_px: float, rng) -> list:
+    """Keyframes of ideal corners (Gaussian noise ``sigma_px``, no renderer or detector) of the
+    installed tags seen from the camera poses ``T_ci``: what the survey adjusts, for its
+    statistics and its benchmark."""
+    keys = []
+    for T in T_ci:
+        obs = {}
+        for i in installed.ids:
+            p = lie.transform_points(T @ installed[i].T_it, tag_corners(installed[i].size))
+            normal = (T @ installed[i].T_it)[:3, 2]
+            if np.any(p[:, 2] < 0.2) or normal @ p.mean(axis=0) >= 0:
+                continue
+            uv = cam.project_ideal(p)
+            if np.all(cam.in_image(cam.distort(uv), margin=3)):
+                obs[i] = uv + rng.normal(0, sigma_px, uv.shape)
+        keys.append(obs)
+    return keys
+
+
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
+
