@@ -209,7 +209,7 @@ def test_tagnav_survey_grows_a_partial_map_from_a_recording(site, tmp_path, caps
     roles = {ln.split()[0]: ln.split()[1] for ln in text.splitlines() if ln.strip() and ln.split()[0].isdigit()}
     assert [roles[str(i)] for i in inst.ids] == ["prior"] * 8 + ["free"] * 8
     # the same walk as MCAP (tagnav convert, lossless PNG frames): the same map
-    from gcs.mcap_record import convert
+    from gcs.convert import convert
 
     convert(tmp_path / "walk.tnrec", tmp_path / "walk.mcap", video="png")
     assert main(["survey", str(tmp_path / "walk.mcap"), "--out", str(tmp_path / "mcap.toml"), "--min-motion", "0"]) == 0
