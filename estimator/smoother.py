@@ -269,7 +269,7 @@ def smooth_flight(camera, tagmap: TagMap, T_cv, times, motions, observations, T_
     converged = False
     it = 0
     cov = np.zeros((6 * n_t, 6 * n_t))
-    for it in range(1, iterations + 1):
+    for it in range(1, iterations + 1):  # noqa: B007 (the count is read after the loop)
         A, E, C, Dm, gp, gt, cost = linearise()
         # A pose seen by nothing but its motion factors is still definite; a tiny diagonal
         # keeps the Cholesky defined for a pose with no factor at all (K = 1, no tag).

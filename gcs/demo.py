@@ -309,7 +309,7 @@ def plot(res: dict, path: str) -> dict:
         lim = 1.2 * max(float(np.abs(e[settled]).max()), float(np.percentile(200 * sig[settled, k], 95)), 0.5)
         a.set_ylim(-lim, lim)
         ylims.append((-lim, lim))
-        for t0, t1, label, colour in marks:
+        for t0, t1, _label, colour in marks:
             if t1 is None:
                 a.axvline(t0, color=colour, ls="--", lw=0.8)
             else:

@@ -663,7 +663,7 @@ def validate(path) -> dict:
         if summary is None:
             raise RecordError(f"{path}: no MCAP summary section")
         counts: dict[str, int] = {}
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
+        for schema, channel, _message in reader.iter_messages(log_time_order=False):
             if schema is None or TOPICS.get(channel.topic) != schema.name or channel.message_encoding != "json":
                 raise RecordError(f"{path}: channel {channel.topic!r} with schema "
                                   f"{getattr(schema, 'name', None)!r}: not TagNav's")

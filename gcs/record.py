@@ -123,7 +123,7 @@ def read_records(path, warn=None):
                                   f"expected one of {', '.join(k.decode() for k in KINDS)}")
             name = KINDS[kind]
 
-            def fail(msg: str):
+            def fail(msg: str, name=name, offset=offset):
                 raise RecordError(f"{path}: {name} record at byte {offset}: {msg}") from None
 
             raw = f.read(4)

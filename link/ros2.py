@@ -164,8 +164,9 @@ NO_TWIST_COV[0, 0] = -1.0
 
 
 def encode_odometry(stamp_ns: int, frame_id: str, child_frame_id: str, position, q_xyzw, cov,
-                    twist=np.zeros(6), twist_cov=NO_TWIST_COV) -> bytes:
-    """``nav_msgs/msg/Odometry`` as CDR bytes; ``twist`` (linear, angular) in child_frame_id."""
+                    twist=None, twist_cov=NO_TWIST_COV) -> bytes:
+    """``nav_msgs/msg/Odometry`` as CDR bytes; ``twist`` (linear, angular) in child_frame_id (None: zero)."""
+    twist = np.zeros(6) if twist is None else twist
     w = CdrWriter()
     w.time(*_stamp(stamp_ns))
     w.string(frame_id)

@@ -127,7 +127,7 @@ def test_apriltag3_agrees_with_opencv(renderer):
     print(f"\napriltag3 corner error px: median {np.median(errors3):.3f} p99 {np.percentile(errors3, 99):.3f}")
     assert len(missed3) <= 2 and np.median(errors3) <= 0.25
     diffs = []
-    for d, ang, T_ci in random_views(25, seed=5):
+    for _d, _ang, T_ci in random_views(25, seed=5):
         img = renderer.render(T_ci)
         a = {x.tag_id: x.corners for x in ours.detect(img)}
         b = {x.tag_id: x.corners for x in at3.detect(img)}

@@ -37,8 +37,8 @@ def test_G_and_Eprime_against_finite_differences():
     for k in range(3):
         T_vi = lie.se3_exp(rng.normal(scale=0.1, size=6)) @ T_VI0
         _, G, E = measurement_model(T_vi, T_CV, CAM, T_it[k], sizes[k])
-        Gn = numerical_jacobian(lambda T: measurement_model(T, T_CV, CAM, T_it[k], sizes[k])[0], T_vi, perturb=left_se3)
-        En = numerical_jacobian(lambda T: measurement_model(T_vi, T_CV, CAM, T, sizes[k])[0], T_it[k], perturb=left_se3)
+        Gn = numerical_jacobian(lambda T, k=k: measurement_model(T, T_CV, CAM, T_it[k], sizes[k])[0], T_vi, perturb=left_se3)
+        En = numerical_jacobian(lambda T, k=k, T_vi=T_vi: measurement_model(T_vi, T_CV, CAM, T, sizes[k])[0], T_it[k], perturb=left_se3)
         np.testing.assert_allclose(G, Gn, atol=1e-5 * np.abs(Gn).max())
         np.testing.assert_allclose(E, En, atol=1e-5 * np.abs(En).max())
 
@@ -51,7 +51,7 @@ def test_pose_output_jacobian_against_finite_differences():
             Rm = np.eye(3) if R is None else R
             rpy0 = pose_outputs(T_vi, np.eye(6), R_ned_map=Rm)["rpy_ned"]
 
-            def f(T):
+            def f(T, Rm=Rm, rpy0=rpy0):
                 o = pose_outputs(T, np.eye(6), R_ned_map=Rm)
                 d = o["rpy_ned"] - rpy0                     # roll = 180 deg here: unwrap
                 return np.concatenate([o["position_ned"], (d + np.pi) % (2 * np.pi) - np.pi])
@@ -156,7 +156,7 @@ def test_motion_model_sign_prediction_only():
     truth = truth_trajectory(40, dt, v, w)
     f = TagEKF(CAM, MAP, T_CV, FilterConfig())
     f.initialize(T_VI0, np.eye(6) * 1e-4)
-    for k in range(40):
+    for _k in range(40):
         f.predict(dt, v, w, np.zeros((6, 6)))
     np.testing.assert_allclose(f.T_vi[0], truth[-1], atol=1e-9)
     # forward along FRD x from facing +y: the vehicle moved toward the wall (+y), turning right (yaw)

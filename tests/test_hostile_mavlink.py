@@ -60,7 +60,7 @@ def test_junk_senders_never_become_recipients():
             else:
                 s.close()
             if k % 100 == 99:     # paced, so that the kernel never drops one
-                assert wait_for(lambda: link.counters()["rx_datagrams"] > k + 2, 10.0, 0.002)
+                assert wait_for(lambda k=k: link.counters()["rx_datagrams"] > k + 2, 10.0, 0.002)
         assert wait_for(lambda: link.counters()["rx_datagrams"] > 2000, 5.0)
         n0 = len(peer.of_type("VISION_POSITION_ESTIMATE"))
         for _ in range(5):

@@ -117,7 +117,7 @@ def test_se3_left_jacobian_fd():
     rng = np.random.default_rng(4)
     for xi in _jac_points(rng):
         T = lie.se3_exp(xi)
-        f = lambda x: lie.se3_log(lie.se3_exp(x) @ lie.se3_inverse(T))  # noqa: E731
+        f = lambda x, T=T: lie.se3_log(lie.se3_exp(x) @ lie.se3_inverse(T))  # noqa: E731
         Jn = numerical_jacobian(f, xi)
         np.testing.assert_allclose(lie.se3_left_jacobian(xi), Jn, atol=1e-7)
         np.testing.assert_allclose(lie.se3_left_jacobian_inv(xi) @ lie.se3_left_jacobian(xi), np.eye(6), atol=1e-10)
@@ -128,7 +128,7 @@ def test_so3_left_jacobian_fd():
     for xi in _jac_points(rng):
         phi = xi[3:]
         C = lie.so3_exp(phi)
-        f = lambda x: lie.so3_log(lie.so3_exp(x) @ C.T)  # noqa: E731
+        f = lambda x, C=C: lie.so3_log(lie.so3_exp(x) @ C.T)  # noqa: E731
         np.testing.assert_allclose(lie.so3_left_jacobian(phi), numerical_jacobian(f, phi), atol=1e-7)
         np.testing.assert_allclose(lie.so3_left_jacobian_inv(phi) @ lie.so3_left_jacobian(phi), np.eye(3), atol=1e-12)
 

@@ -14,7 +14,10 @@ from tests.helpers import wait_for
 from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
 
 
-def make_estimate(t_us, rng=np.random.default_rng(3)):
+_RNG = np.random.default_rng(3)   # one stream across calls: every estimate gets its own covariance
+
+
+def make_estimate(t_us, rng=_RNG):
     A = rng.normal(size=(6, 6))
     return VisionEstimate(time_us=t_us, position_ned=[1.5, -2.25, -3.0], rpy=[0.05, -0.1, 2.0],
                           covariance=A @ A.T * 1e-3 + np.eye(6) * 1e-4, reset_counter=3, quality=77,
@@ -251,7 +254,7 @@ def test_pymavlink_outputs_decoded_by_mavsdk(mavsdk_pair):
     assert wait_for(lambda: len(fake.reports) >= n0 + 2 and all(fake.of_type(t) for t in (
         "SET_HOME_POSITION", "SET_GPS_GLOBAL_ORIGIN", "VISION_SPEED_ESTIMATE", "STATUSTEXT")), timeout=15.0)
     by_kind = {r.kind: r for r in fake.reports[n0:]}
-    for kind, r in by_kind.items():
+    for _kind, r in by_kind.items():
         assert r.estimate.time_us == t and r.estimate.reset_counter == 4
         np.testing.assert_allclose(r.position_error, 0, atol=1e-6)     # float32 on the wire
         assert r.rotation_error_rad < 1e-6

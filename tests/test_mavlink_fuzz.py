@@ -53,7 +53,7 @@ def test_fuzz_10000_frames_leave_link_running_and_counted():
             for p in payloads[i:i + 100]:
                 sock.sendto(p, dest)
             sent += len(payloads[i:i + 100])
-            assert wait_for(lambda: link.counters()["rx_datagrams"] >= sent, 5.0, 0.002), link.counters()
+            assert wait_for(lambda sent=sent: link.counters()["rx_datagrams"] >= sent, 5.0, 0.002), link.counters()
         after = link.counters()
         return {k: after[k] - before[k] for k in before if isinstance(before[k], int)}
 

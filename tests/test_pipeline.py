@@ -67,7 +67,7 @@ def test_tracks_sls_and_reports_ned():
     assert all(res.estimate is None for _, res, _ in out[:k0])
     R_nm = map_to_ned()[:3, :3]
     err = []
-    for t, res, T_vi in out[k0 + 15:]:
+    for _t, res, T_vi in out[k0 + 15:]:
         assert res.estimate is not None and res.state == TRACKING
         p_map = -T_vi[:3, :3].T @ T_vi[:3, 3]
         err.append(res.estimate.position_ned - R_nm @ p_map)

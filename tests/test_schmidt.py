@@ -129,7 +129,7 @@ def test_schmidt_corners_update_equals_hand_built_consider_update():
     y = _project_world(T, p_bar + mu)
     H = np.zeros((24, P.shape[0]))
     for j, s in enumerate(slots):
-        H[8 * j:8 * j + 8, :6] = numerical_jacobian(lambda Tv: _project_world(Tv, p_bar[j] + mu[j]), T,
+        H[8 * j:8 * j + 8, :6] = numerical_jacobian(lambda Tv, j=j: _project_world(Tv, p_bar[j] + mu[j]), T,
                                                     perturb=left_se3)
         H[8 * j:8 * j + 8, 6 + 12 * s:18 + 12 * s] = _corner_jacobian_fd(T, p_bar[j] + mu[j])
     P_ref, dx = _textbook_schmidt(P, H, (fl["c"][0, 0] - y).ravel())
@@ -459,7 +459,7 @@ def _dd2_reference(f, ids, y_meas, vis):
     for b in range(B):
         js = [j for j in range(M) if cand[b, j]]
 
-        def y(x):
+        def y(x, b=b, js=js):
             Tp = lie.se3_exp(x[:6]) @ T[b]
             return np.concatenate([SC.camera.project_ideal(lie.transform_points(
                 f.T_cv @ Tp, p_mean[j] + x[6 + 12 * slot[b, j]:18 + 12 * slot[b, j]].reshape(4, 3))).ravel()

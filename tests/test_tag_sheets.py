@@ -28,7 +28,7 @@ def test_page_has_exact_size_and_reference_pattern():
     cell = 165.0 / 8
     x0, top = x[:, 0].min() - cell, x[:, 3].max() + cell
     grid = np.full((10, 10), 255, np.uint8)
-    for a, b, c, d in x:
+    for a, _b, c, d in x:
         r = int(round((top - d) / cell))
         grid[r, int(round((a - x0) / cell)):int(round((c - x0) / cell))] = 0
     np.testing.assert_array_equal(grid, tag_bitmap("tag36h11", 5))
@@ -76,7 +76,7 @@ def test_registry_families_print_their_reference_bitmap(family):
     top = x[:, 3].max() + black_rows[0] * cell
     left = x[:, 0].min() - black_cols[0] * cell
     grid = np.full((n, n), 255, np.uint8)
-    for a, b, c, d in x:
+    for a, _b, c, d in x:
         r = int(round((top - d) / cell))
         grid[r, int(round((a - left) / cell)):int(round((c - left) / cell))] = 0
     np.testing.assert_array_equal(grid, ref)

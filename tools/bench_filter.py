@@ -83,8 +83,8 @@ def main(argv=None) -> int:
                 f.initialize(T_vi, np.eye(6) * 1e-4)
                 rep = max(20, args.repeat // (1 if B == 1 else 20))
                 res[B, "predict"] = _time(predict, rep)
-                res[B, "update 1 tag"] = _time(lambda: f.update([1], y[1:2]), rep)
-                res[B, "update 3 tags"] = _time(lambda: f.update([0, 1, 2], y), rep)
+                res[B, "update 1 tag"] = _time(lambda f=f: f.update([1], y[1:2]), rep)
+                res[B, "update 3 tags"] = _time(lambda f=f: f.update([0, 1, 2], y), rep)
                 res[B, "frame"] = res[B, "predict"] + res[B, "update 3 tags"]
             for op in ops:
                 s, b = res[1, op], res[args.batch, op]
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
         for ids in seen:                                    # fill the slots
             f.update(ids, measurement_model(T_vi, T_cv, cam, *wall.arrays(ids)[::2])[0])
 
-        def step():
+        def step(f=f, predict=predict):
             predict()
             f.update(view, y_view)
         us = _time(step, max(20, args.repeat // 4))

@@ -41,7 +41,7 @@ def main(argv=None) -> int:
         for n in (1, 100, 10_000):
             xi = rng.normal(size=(n, 6)) if n > 1 else rng.normal(size=6)
             T = lie.se3_exp(xi)
-            t = _median_time(lambda: op(xi, T), args.repeats)
+            t = _median_time(lambda op=op, xi=xi, T=T: op(xi, T), args.repeats)
             if n == 1:
                 single = t
             print(f"{name:8s} {n:7d} {t * 1e6:10.1f} us {t / n * 1e6:10.3f} us {t / single:13.1f}x")

@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     print(f"{'direct tracking':>15} {'CPU ms/frame':>12} {'full':>5} {'boxes':>5} {'tracked':>7} {'detections':>10} "
           f"{'estimates':>9}")
     best: dict = {}
-    for p in range(args.passes):
+    for _p in range(args.passes):
         for direct in (False, True):
             ms, c, est = run_pass(rec, images, direct, args.gap_ms * 1e-3, sweep=sweep)
             best[direct] = (min(ms, best[direct][0]) if direct in best else ms, c, est)

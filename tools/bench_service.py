@@ -108,7 +108,7 @@ def main(argv=None) -> int:
 
         threads = {}
 
-        def monitor(_svc):
+        def monitor(_svc, elapsed=elapsed, mem=mem, cpu=cpu, threads=threads, snaps=snaps):
             elapsed[0] += 0.5
             mem.append((elapsed[0], _rss_mb()))
             cpu.append((elapsed[0], time.monotonic(), time.process_time()))

@@ -623,7 +623,7 @@ def run_propagation_cell(spec: CellSpec, progress=None) -> dict:
            "imu_rate_hz": spec.imu_rate_hz, "imu_bias_scale": spec.imu_bias_scale,
            "imperfections": list(sc.imperfections), "runs": [list(r) for r in runs],
            "per_iteration": {}, "series": {}}
-    for m, model, inp in runs:
+    for m, _model, inp in runs:
         err = p_est[m][1:] - tr.p_true[1:, None]                          # (K, N, 3)
         rmse = rms_norm(err, axis=0)
         rmse = np.where(np.isfinite(rmse), rmse, np.inf)

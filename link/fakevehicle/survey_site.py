@@ -54,7 +54,7 @@ def design_map(n_tags: int = 20, size: float = TAG_SIZE, family: str = "tag36h11
     tags = {}
     for n in range(n_tags):
         s = (n + 0.5) * perimeter / n_tags
-        for point, yaw, length in walls:
+        for point, yaw, length in walls:  # noqa: B007 (the wall the loop stops at is used after it)
             if s <= length:
                 break
             s -= length
