@@ -51,7 +51,7 @@ class Attitude:
     roll: float
     pitch: float
     yaw: float
-    rates: np.ndarray
+    rates: tuple[float, float, float]   # rad/s
 
     def __post_init__(self):
         object.__setattr__(self, "rates", vec3(self.rates, "Attitude.rates"))

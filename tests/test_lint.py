@@ -1,5 +1,6 @@
-"""Lint and type check, as CI runs them: ``ruff check`` on the repository and ``mypy estimator``,
-both configured in pyproject.toml (both are in the test extra)."""
+"""Lint and type check, as CI runs them: ``ruff check`` on the repository and ``mypy`` on the
+files pyproject.toml names (the estimator and the MAVLink link), both configured there and in
+the test extra."""
 from __future__ import annotations
 
 import subprocess
@@ -18,6 +19,6 @@ def test_ruff_finds_nothing():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_mypy_on_the_estimator_finds_nothing(tmp_path):
-    out = _run("mypy", "--cache-dir", str(tmp_path / "mypy-cache"), "estimator")
+def test_mypy_on_the_typed_packages_finds_nothing(tmp_path):
+    out = _run("mypy", "--cache-dir", str(tmp_path / "mypy-cache"))
     assert out.returncode == 0 and "Success: no issues found" in out.stdout, out.stdout + out.stderr

@@ -124,7 +124,7 @@ class Telemetry:
         v_ned = np.array([vx, vy, vz])
         R_ned_body = lie.euler_zyx_to_rotation(a.roll, a.pitch, a.yaw)
         self._emit_twist(Twist(time_us=t_us, v_body=R_ned_body.T @ v_ned,
-                               w_body=a.rates, source="LOCAL_POSITION_NED+ATTITUDE"))
+                               w_body=np.asarray(a.rates), source="LOCAL_POSITION_NED+ATTITUDE"))
 
     def on_ODOMETRY(self, m) -> None:
         if m.child_frame_id != mavlink2.MAV_FRAME_BODY_FRD:
