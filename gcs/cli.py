@@ -50,6 +50,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("gcs.replay", "replay a recorded flight through the estimator offline"),
     "convert": ("gcs.mcap_record", "convert a .tnrec recording to MCAP (Foxglove)"),
     "audit": ("gcs.study.audit", "estimate each tag's installation error from a flight"),
+    "sitl": ("gcs.sitl", "fly a site against a real ArduCopter SITL (its EKF3) and score it against the truth"),
 }
 
 

@@ -1,0 +1,710 @@
+"""``tagnav sitl``: rehearse a site against a real ArduCopter SITL (its own EKF3).
+
+Given an ``arducopter`` SITL binary (``--arducopter`` or ``TAGNAV_ARDUCOPTER``) and a site
+config (a service config: camera, mount, map, origin), this command
+
+1. starts the SITL directly with the GPS-denied external-vision parameters of
+   docs/setup-ardupilot.md (link/sitl.py ``gps_denied_parameters``), its home at the site's
+   origin, SERIAL0 to this harness and SERIAL1 to TagNav, everything on 127.0.0.1;
+2. renders the site's camera from the SITL's truth (SIM_STATE) with the fake vehicle's
+   renderer and streams it on a camera clock of its own (``video.timestamps = "mapped"``);
+3. runs ``tagnav run`` against it (a subprocess, the site config with the ports, the origin
+   and the camera timing filled in);
+4. flies a mission in GUIDED: arm, take off, a pattern in view of the tags (position targets
+   with velocity feed-forward), a hold, land;
+5. prints EKF3's position (LOCAL_POSITION_NED) against the truth, the flown path against the
+   commanded one, TagNav's own error (its VISION_POSITION_ESTIMATEs, which the autopilot
+   routes to the harness' channel), EKF_STATUS_REPORT's test ratios and the STATUSTEXTs, and
+   draws a PNG.
+
+Everything is compared on the SITL's boot clock: the harness maps it onto this host's by the
+least arrival - ``time_boot_ms`` of ATTITUDE (link/sitl.py ``BootClock``).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_SITE = REPO / "configs" / "sites" / "sitl-wall.toml"
+
+
+def configure(parser) -> None:
+    from gcs.cli import positive_float
+
+    parser.add_argument("--arducopter", default=os.environ.get("TAGNAV_ARDUCOPTER"),
+                        help="the ArduCopter SITL binary (build/sitl/bin/arducopter; default: $TAGNAV_ARDUCOPTER)")
+    parser.add_argument("--site", default=str(DEFAULT_SITE), help="site config (a service config: camera, mount, "
+                        "map, origin; default configs/sites/sitl-wall.toml)")
+    parser.add_argument("--defaults", default=None,
+                        help="the SITL's copter defaults (default: Tools/autotest/default_params/copter.parm of the "
+                             "binary's source tree)")
+    parser.add_argument("--pattern-s", type=positive_float, default=60.0, help="length of the pattern (s, default 60)")
+    parser.add_argument("--speed", type=positive_float, default=None,
+                        help="fly the pattern as a pass along the wall at this speed (m/s) instead of the default "
+                             "figure (0.2-0.4 m/s)")
+    parser.add_argument("--height-source", choices=["vision", "baro"], default="vision",
+                        help="EK3_SRC1_POSZ: 6 ExternalNav (vision) or 1 Baro")
+    parser.add_argument("--viso-delay-ms", default="auto",
+                        help="VISO_DELAY_MS: a number, or 'auto' (boot with 100 ms so that EKF3 sizes its buffer for "
+                             "it, then set TagNav's mavlink.time_advice before arming)")
+    parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="tagnav-first",
+                        help="start TagNav before the SITL boots (as in the field) or after EKF3 has started")
+    parser.add_argument("--field-elevation", action="store_true",
+                        help="set BARO_FIELD_ELV to the origin altitude before TagNav sends the origin")
+    parser.add_argument("--video-gap", type=float, nargs=2, metavar=("AT_S", "LENGTH_S"), default=None,
+                        help="no camera frames for LENGTH_S seconds from AT_S into the pattern")
+    parser.add_argument("--restart-tagnav-at", type=float, default=None, metavar="S",
+                        help="restart tagnav run this many seconds into the pattern")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="an extra SITL parameter (repeatable), e.g. EK3_OGN_HGT_MASK=4")
+    parser.add_argument("--set", dest="service_set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a service config override (repeatable), e.g. filter.propagation=twist-bias")
+    parser.add_argument("--instance", type=int, default=0, help="SITL instance (-I, moves its ports; default 0)")
+    parser.add_argument("--plot", default="tagnav-sitl.png", help="PNG of the flight (empty: none)")
+    parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
+    parser.add_argument("--workdir", default=None, help="keep the SITL's and TagNav's files here (default: a temp dir)")
+
+
+# ------------------------------------------------------------------ config for the service
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, (str, Path)):
+        return json.dumps(str(v))
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def dump_toml(data: dict) -> str:
+    """A service config as TOML: tables of scalars and lists, and arrays of tables."""
+    out = []
+    for section, body in data.items():
+        if isinstance(body, list) and body and all(isinstance(e, dict) for e in body):
+            for e in body:
+                out.append(f"[[{section}]]")
+                out += [f"{k} = {_toml_value(v)}" for k, v in e.items() if not isinstance(v, dict)]
+                for k, v in e.items():
+                    if isinstance(v, dict):
+                        out.append(f"[{section}.{k}]")
+                        out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+            continue
+        out.append(f"[{section}]")
+        out += [f"{k} = {_toml_value(v)}" for k, v in body.items() if not isinstance(v, dict)]
+        for k, v in body.items():
+            if isinstance(v, dict):
+                out.append(f"[{section}.{k}]")
+                out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+        out.append("")
+    return "\n".join(out) + "\n"
+
+
+def _parse_value(text: str):
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def service_config(site: Path, ports: dict, origin: tuple, latency_ms: float, overrides: dict) -> dict:
+    """The site's config with this run's ports, origin and camera timing (paths made absolute)."""
+    data = tomllib.loads(site.read_text())
+    base = site.parent
+    for sec, key in (("camera", "calibration"), ("map", "file")):
+        if key in data.get(sec, {}):
+            data[sec][key] = str((base / data[sec][key]).resolve())
+    data.setdefault("service", {})
+    data.setdefault("mavlink", {}).update(url=f"udpin:127.0.0.1:{ports['tagnav']}", origin_lat_deg=origin[0],
+                                          origin_lon_deg=origin[1], origin_alt_m=origin[2])
+    data.setdefault("video", {}).update(source=f"udp://127.0.0.1:{ports['video']}", timestamps="mapped",
+                                        latency_ms=float(latency_ms))
+    data["bus"] = dict(data.get("bus", {}), enabled=True, mode="peer", listen=[f"tcp/127.0.0.1:{ports['bus']}"])
+    for dotted, value in overrides.items():
+        sec, key = dotted.split(".", 1)
+        data.setdefault(sec, {})[key] = value
+    return data
+
+
+def free_port(kind=socket.SOCK_DGRAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------------ the mission
+class Pattern:
+    """The commanded path in NED (from the EKF origin): a figure in front of the wall, or a
+    pass along it at a given speed; both face the wall (yaw ``yaw_rad``)."""
+
+    def __init__(self, centre_ned, duration_s: float, yaw_rad: float, speed: float | None = None,
+                 span_e: float = 0.4, span_n: float = 0.4, span_d: float = 0.15):
+        self.c = np.asarray(centre_ned, dtype=float)
+        self.T = float(duration_s)
+        self.yaw = float(yaw_rad)
+        self.speed = speed
+        self.span = np.array([span_n, span_e, span_d])
+
+    def at(self, t: float):
+        """(position, velocity) at t s into the pattern (held at the ends)."""
+        t = min(max(t, 0.0), self.T)
+        if self.speed:   # back and forth along the wall, min-jerk legs peaking at speed, 1 s holds
+            half = max(self.span[1], 1.0)
+            L = 2 * half
+            move = 1.875 * L / self.speed
+            k, u = divmod(t, move + 1.0)
+            s, ds = _ramp(u / move), _ramp_d(u / move) / move
+            sign = 1.0 if int(k) % 2 == 0 else -1.0
+            return self.c + np.array([0.0, sign * (s * L - half), 0.0]), np.array([0.0, sign * ds * L, 0.0])
+        w = 2 * math.pi / self.T
+        # a Lissajous figure: east 1 cycle, north 2, down 3 over the pattern, from and back to the centre
+        ph = np.array([2 * w, w, 3 * w])
+        p = self.c + self.span * np.sin(ph * t)
+        v = self.span * ph * np.cos(ph * t)
+        return p, v
+
+
+def _ramp(u: float) -> float:
+    u = min(max(u, 0.0), 1.0)
+    return u * u * u * (10 - 15 * u + 6 * u * u)
+
+
+def _ramp_d(u: float) -> float:
+    u = min(max(u, 0.0), 1.0)
+    return 30 * u * u * (1 - u) ** 2
+
+
+def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None, pattern_s: float = 60.0,
+        speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "tagnav-first",
+        field_elevation: bool = False, video_gap=None, restart_tagnav_at: float | None = None,
+        params: dict | None = None, service_overrides: dict | None = None, instance: int = 0,
+        workdir: str | None = None, log=print) -> dict:
+    """Fly the mission once; returns the result (``summary``, the series behind it, ``texts``)."""
+    from estimator.camera import load_camera
+    from estimator.frames import camera_mount
+    from estimator.tagmap import load_tagmap
+    from gcs.config import load_config
+    from gcs.pipeline import ned_from_config
+    from link.sitl import Home, SitlCamera, SitlLink, SitlProcess, default_parm_for, gps_denied_parameters, write_parm
+
+    site = Path(site).resolve()
+    cfg = load_config(site)
+    m = cfg.mavlink
+    if m.origin_lat_deg is None:
+        raise ValueError(f"{site}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: the SITL's home; set them")
+    home = Home(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m, 0.0)
+    binary = Path(binary)
+    copter_parm = Path(defaults) if defaults else default_parm_for(binary)
+    if copter_parm is None or not copter_parm.is_file():
+        raise FileNotFoundError(f"copter defaults {copter_parm or '(none found beside the binary)'}: give --defaults "
+                                "Tools/autotest/default_params/copter.parm")
+    work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="tagnav-sitl-"))
+    work.mkdir(parents=True, exist_ok=True)
+    auto_delay = str(viso_delay_ms) == "auto"
+    boot_delay = 100.0 if auto_delay else float(viso_delay_ms)
+    sitl_params = gps_denied_parameters(boot_delay, 6 if height_source == "vision" else 1, params)
+    extra = write_parm(work / "tagnav-extnav.parm", sitl_params)
+    ports = dict(harness=free_port(), tagnav=free_port(), video=free_port(), bus=free_port(socket.SOCK_STREAM))
+    cam_cfg = cfg.cameras[0]
+    camera = load_camera(cfg.resolve(cam_cfg.calibration), cam_cfg.calibration_name or None)
+    tagmap = load_tagmap(cfg.resolve(cfg.map.file))
+    T_cv = camera_mount(cam_cfg.position, cam_cfg.rpy_deg)
+    T_ned_map = ned_from_config(dict(ned_rotation=cfg.map.ned_rotation, yaw_deg=cfg.map.yaw_deg,
+                                     ned_offset=cfg.map.ned_offset))
+    hold_ms = 100.0
+    svc_data = service_config(site, ports, (home.lat_deg, home.lon_deg, home.alt_m), hold_ms, service_overrides or {})
+    svc_toml = work / "tagnav.toml"
+    svc_toml.write_text(dump_toml(svc_data))
+    load_config(svc_toml)   # fail here, not in the subprocess
+    result: dict = dict(site=str(site), work=str(work), binary=str(binary), height_source=height_source,
+                        order=order, params={k: v for k, v in (params or {}).items()},
+                        service_overrides=service_overrides or {}, pattern_s=pattern_s, speed=speed)
+
+    link = SitlLink(home, ports["harness"]).start()
+    sitl = SitlProcess(binary, home, [copter_parm, extra], ports["harness"], ports["tagnav"], work, instance)
+    tagnav = _Tagnav(svc_toml, work)
+    status: list[dict] = []
+    bus = None
+    camera_sim = None
+    stop_hb = threading.Event()
+    marks: dict = {}
+    commanded: list = []   # (boot s, n, e, d)
+
+    def heartbeats():
+        while not stop_hb.wait(1.0):
+            link.heartbeat()
+
+    try:
+        if order == "tagnav-first":
+            tagnav.start()
+            log(f"tagnav run started (log {tagnav.log_path})")
+            time.sleep(2.0)
+        sitl.start()
+        log(f"SITL started: {' '.join(sitl.command())}")
+        _wait(lambda: link.rec.heartbeat, 60, "no HEARTBEAT from the SITL (its log: %s)" % sitl.log_path, sitl)
+        threading.Thread(target=heartbeats, daemon=True).start()
+        from link.sitl import apm
+
+        for msg_id, hz in ((apm.MAVLINK_MSG_ID_ATTITUDE, 50), (apm.MAVLINK_MSG_ID_SIM_STATE, 50),
+                           (apm.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50), (apm.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 5)):
+            link.set_message_interval(msg_id, hz)
+        if field_elevation:
+            link.param_set("BARO_FIELD_ELV", home.alt_m)
+        _wait(lambda: link.truth.latest_t() is not None, 30, "no SIM_STATE from the SITL", sitl)
+        camera_sim = SitlCamera(link, camera, [(t.id, t.size, t.T_it) for t in tagmap.tags.values()], tagmap.family,
+                                T_cv, T_ned_map, f"udp://127.0.0.1:{ports['video']}", hold_s=hold_ms / 1e3)
+        camera_sim.start()
+        if order == "sitl-first":
+            _wait(lambda: any("EKF3 IMU0 initialised" in t for t in link.texts()), 60, "EKF3 did not start", sitl)
+            tagnav.start()
+            log(f"tagnav run started after EKF3 (log {tagnav.log_path})")
+        from link.bus import Bus, BusConfig
+
+        bus = Bus(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{ports['bus']}"]), cfg.service.vehicle_id)
+        bus.subscribe("status", lambda key, payload: status.append(payload) if isinstance(payload, dict) else None)
+        _wait(lambda: any("is using external nav data" in t for t in link.texts()), 90,
+              "EKF3 never said it uses external nav data", sitl, tagnav)
+        marks["extnav"] = link.boot_now()
+        log("EKF3 uses external nav data")
+        time.sleep(5.0)
+        if auto_delay:
+            adv = _latest(status, "mavlink", "time_advice", "viso_delay_ms")
+            if adv is not None:
+                value = 5 * round(adv / 5)
+                link.param_set("VISO_DELAY_MS", value)
+                result["viso_delay_ms"] = value
+                log(f"VISO_DELAY_MS = {value} (TagNav's advice {adv:.1f} ms)")
+        else:
+            result["viso_delay_ms"] = boot_delay
+        # arm in GUIDED (the IMU consistency checks hold the first arm ~20 s after boot)
+        t_end = time.monotonic() + 90
+        while not link.armed() and time.monotonic() < t_end:
+            link.set_mode("GUIDED")
+            time.sleep(0.5)
+            link.arm()
+            time.sleep(2.0)
+            if tagnav.proc.poll() is not None:
+                raise RuntimeError(f"tagnav run exited ({tagnav.proc.returncode}); its log: {tagnav.log_path}")
+        if not link.armed():
+            raise RuntimeError("the vehicle did not arm in 90 s: " + "; ".join(link.texts()[-8:]))
+        marks["armed"] = link.boot_now()
+        log("armed in GUIDED")
+        # the pattern's centre: 1.5 m from the wall's middle tag, at its height
+        centre_map, yaw_map = _pattern_centre(tagmap)
+        centre_ned = (T_ned_map @ np.append(centre_map, 1.0))[:3]
+        R_nm = T_ned_map[:3, :3]
+        f_ned = R_nm @ np.array([math.cos(yaw_map), math.sin(yaw_map), 0.0])
+        yaw_ned = math.atan2(f_ned[1], f_ned[0])
+        link.takeoff(-centre_ned[2])
+        _wait(lambda: _ekf_z(link) is not None and _ekf_z(link) < centre_ned[2] + 0.15, 30, "take-off did not climb",
+              sitl)
+        time.sleep(2.0)
+        # to the pattern's start, then the pattern with velocity feed-forward at 10 Hz
+        pat = Pattern(centre_ned, pattern_s, yaw_ned, speed=speed)
+        p0, _ = pat.at(0.0)
+        for _ in range(60):
+            link.goto_ned(p0, yaw_rad=yaw_ned)
+            time.sleep(0.1)
+        marks["pattern"] = link.boot_now()
+        log(f"pattern {pattern_s:.0f} s from {np.round(p0, 2).tolist()} (NED)")
+        h0 = time.monotonic()
+        gap = None
+        if video_gap is not None:
+            b0 = marks["pattern"] + video_gap[0]
+            gap = (b0, b0 + video_gap[1])
+            camera_sim.paused.append(gap)
+        restarted = False
+        while (t := time.monotonic() - h0) <= pattern_s:
+            p, v = pat.at(t)
+            link.goto_ned(p, v, yaw_ned)
+            commanded.append((link.boot_now(), *p))
+            if restart_tagnav_at is not None and not restarted and t >= restart_tagnav_at:
+                tagnav.restart()
+                restarted = True
+                marks["restart"] = link.boot_now()
+                log("tagnav run restarted")
+            time.sleep(0.1)
+        marks["hold"] = link.boot_now()
+        p_end, _ = pat.at(pattern_s)
+        for _ in range(50):
+            link.goto_ned(p_end, yaw_rad=yaw_ned)
+            commanded.append((link.boot_now(), *p_end))
+            time.sleep(0.1)
+        marks["land"] = link.boot_now()
+        log("landing")
+        link.set_mode("LAND")
+        t_end = time.monotonic() + 40
+        while link.armed() and time.monotonic() < t_end:
+            time.sleep(0.5)
+        result["landed"] = not link.armed()
+        marks["end"] = link.boot_now()
+        if gap is not None:
+            marks["gap"] = gap
+    finally:
+        stop_hb.set()
+        if camera_sim is not None:
+            camera_sim.stop()
+        final = tagnav.stop()
+        if bus is not None:
+            bus.close()
+        sitl.stop()
+        link.close()
+    result["marks"] = marks
+    result["tagnav_final_status"] = final
+    result["status_last"] = status[-1] if status else None
+    result.update(_analyse(link, camera_sim, np.array(commanded, dtype=float).reshape(-1, 4), marks))
+    return result
+
+
+def _pattern_centre(tagmap):
+    """A point 1.5 m in front of the tags' centroid, at its height, and the map yaw facing them."""
+    Ts = [t.T_it for t in tagmap.tags.values()]
+    c = np.mean([T[:3, 3] for T in Ts], axis=0)
+    n = np.mean([T[:3, 2] for T in Ts], axis=0)   # tag z: out of the printed face
+    n[2] = 0.0
+    n /= np.linalg.norm(n)
+    p = c + 1.5 * n
+    return p, math.atan2(-n[1], -n[0])
+
+
+def _ekf_z(link):
+    return link.rec.ekf_pos[-1][3] if link.rec.ekf_pos else None
+
+
+def _latest(status: list, *keys):
+    for s in reversed(status):
+        v = s
+        for k in keys:
+            v = v.get(k) if isinstance(v, dict) else None
+        if v is not None:
+            return v
+    return None
+
+
+def _wait(pred, timeout: float, what: str, *procs) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        for p in procs:
+            if not p.alive():
+                raise RuntimeError(f"{what}: {type(p).__name__} exited")
+        time.sleep(0.2)
+    raise RuntimeError(what)
+
+
+class _Tagnav:
+    """``tagnav run`` as a subprocess (its own process: the renderer here does not share its GIL)."""
+
+    def __init__(self, config: Path, work: Path):
+        self.config = config
+        self.log_path = work / "tagnav.log"
+        self.proc: subprocess.Popen | None = None
+        self._log = None
+
+    def start(self) -> None:
+        self._log = open(self.log_path, "a")
+        self.proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "--config", str(self.config)],
+                                     stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> dict | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._log.close()
+        for line in reversed(self.log_path.read_text(errors="replace").splitlines()):
+            if "final status: " in line:
+                try:
+                    return json.loads(line.split("final status: ", 1)[1])
+                except ValueError:
+                    return None
+        return None
+
+    def restart(self) -> None:
+        self.stop()
+        self.start()
+
+
+# ------------------------------------------------------------------ analysis
+def _rms(x) -> float | None:
+    x = np.asarray(x, dtype=float)
+    return float(np.sqrt(np.mean(x * x))) if x.size else None
+
+
+def _analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
+    rec = link.rec
+    truth = link.truth
+    out: dict = {}
+    a0, a1 = marks.get("pattern"), marks.get("land")
+    if a0 is None or a1 is None:
+        return dict(summary=None)
+    take = marks.get("armed", a0)
+
+    def truth_at(ts):
+        rows = []
+        for t in ts:
+            s = truth.at(t, max_extrapolate_s=0.0)
+            rows.append(s[0] if s is not None else (np.nan, np.nan, np.nan))
+        return np.array(rows, dtype=float).reshape(-1, 3)
+
+    ek = np.array(rec.ekf_pos, dtype=float).reshape(-1, 7)
+    sel = (ek[:, 0] >= a0) & (ek[:, 0] <= a1)
+    t_e = ek[sel, 0]
+    err = ek[sel, 1:4] - truth_at(t_e)
+    ok = np.all(np.isfinite(err), axis=1)
+    t_e, err = t_e[ok], err[ok]
+    sm = dict()
+    if len(err):
+        h = np.hypot(err[:, 0], err[:, 1])
+        sm["ekf_h_rmse_cm"] = 100 * _rms(h)
+        sm["ekf_h_max_cm"] = 100 * float(h.max())
+        sm["ekf_v_rmse_cm"] = 100 * _rms(err[:, 2])
+        sm["ekf_v_mean_cm"] = 100 * float(err[:, 2].mean())
+        sm["ekf_v_max_cm"] = 100 * float(np.abs(err[:, 2]).max())
+        sm["ekf_3d_max_cm"] = 100 * float(np.linalg.norm(err, axis=1).max())
+        sm["ekf_samples"] = int(len(err))
+    # on the ground, armed or not, before take-off: the height datum
+    gsel = (ek[:, 0] >= (marks.get("extnav") or 0) + 2.0) & (ek[:, 0] < take)
+    if gsel.any():
+        g = ek[gsel, 1:4] - truth_at(ek[gsel, 0])
+        g = g[np.all(np.isfinite(g), axis=1)]
+        if len(g):
+            sm["ekf_ground_v_mean_cm"] = 100 * float(g[:, 2].mean())
+    # flown vs commanded (the pattern only)
+    c = commanded[(commanded[:, 0] >= a0) & (commanded[:, 0] <= marks.get("hold", a1))] if len(commanded) else commanded
+    if len(c):
+        d = truth_at(c[:, 0]) - c[:, 1:4]
+        d = d[np.all(np.isfinite(d), axis=1)]
+        sm["path_rmse_cm"] = 100 * _rms(np.linalg.norm(d, axis=1))
+        sm["path_max_cm"] = 100 * float(np.linalg.norm(d, axis=1).max())
+    # TagNav's own estimates (routed to this channel), at their usec on the SITL clock
+    vi = np.array(rec.vision, dtype=float).reshape(-1, 12)
+    vsel = (vi[:, 0] >= a0) & (vi[:, 0] <= a1)
+    v_t = vi[vsel, 0]
+    verr = vi[vsel, 2:5] - truth_at(v_t)
+    vsig = vi[vsel, 8:11]
+    okv = np.all(np.isfinite(verr), axis=1)
+    if okv.any():
+        ve, vs = verr[okv], vsig[okv]
+        h = np.hypot(ve[:, 0], ve[:, 1])
+        sm["tagnav_h_rmse_mm"] = 1000 * _rms(h)
+        sm["tagnav_v_rmse_mm"] = 1000 * _rms(ve[:, 2])
+        sm["tagnav_3d_max_mm"] = 1000 * float(np.linalg.norm(ve, axis=1).max())
+        sm["tagnav_within_3sigma"] = [float(np.mean(np.abs(ve[:, k]) <= 3 * vs[:, k])) for k in range(3)]
+        sm["tagnav_sigma_median_mm"] = [1000 * float(np.nanmedian(vs[:, k])) for k in range(3)]
+        sm["tagnav_estimates"] = int(okv.sum())
+        sm["tagnav_rate_hz"] = float(okv.sum() / max(a1 - a0, 1e-3))
+        gaps = np.diff(v_t)
+        sm["tagnav_gap_max_ms"] = 1000 * float(gaps.max()) if len(gaps) else None
+        lag = vi[vsel, 1] - vi[vsel, 0]
+        lag = lag[np.isfinite(lag)]
+        if len(lag):
+            sm["tagnav_capture_to_autopilot_ms_min_p50"] = [1000 * float(lag.min()), 1000 * float(np.median(lag))]
+        # usec against the true capture of the nearest frame
+        if camera_sim is not None and camera_sim.frames:
+            fc = np.array([f[0] for f in camera_sim.frames])
+            j = np.clip(np.searchsorted(fc, v_t[okv]), 1, len(fc) - 1)
+            near = np.where(np.abs(fc[j] - v_t[okv]) < np.abs(fc[j - 1] - v_t[okv]), fc[j], fc[j - 1])
+            dt = (v_t[okv] - near) * 1000
+            dt = dt[np.abs(dt) < 16]
+            if len(dt):
+                sm["tagnav_usec_minus_capture_ms_median"] = float(np.median(dt))
+        sm["tagnav_resets"] = int(np.ptp(vi[vsel, 11])) if vsel.any() else 0
+    # EKF3's test ratios (EKF_STATUS_REPORT: the square roots of the innovation test ratios)
+    es = np.array([r for r in rec.ekf_status if r[0] is not None], dtype=float).reshape(-1, 7)
+    esel = (es[:, 0] >= take) & (es[:, 0] <= a1)
+    if esel.any():
+        names = ["velocity", "pos_horiz", "pos_vert", "compass(yaw)", "terrain"]
+        sm["ekf_test_ratio_max"] = {n: float(es[esel, 2 + k].max()) for k, n in enumerate(names)}
+        sm["ekf_test_ratio_p95"] = {n: float(np.percentile(es[esel, 2 + k], 95)) for k, n in enumerate(names)}
+        sm["ekf_flags_last"] = int(es[esel, 1][-1])
+    texts = [(t, s, x) for (t, s, x, _) in rec.statustext]
+    bad = [x for (_, _, x) in texts if any(k in x.lower() for k in ("innovation", "lane switch", "switch to lane",
+                                                                     "yaw reset", "variance", "failsafe"))]
+    sm["ekf_alerts"] = bad
+    if camera_sim is not None:
+        sm["camera_frames"] = len(camera_sim.frames)
+        sm["camera_render_ms_p50"] = float(np.median(camera_sim.render_ms)) if camera_sim.render_ms else None
+        sm["camera_late_frames"] = camera_sim.late
+    if rec.origin:
+        sm["origin_reported_alt_m"] = rec.origin[-1][3] / 1000.0
+    out["summary"] = sm
+    out["texts"] = [(None if t is None else round(t - (marks.get("extnav") or 0), 2), s, x) for t, s, x in texts]
+    out["series"] = dict(ekf=ek.tolist(), vision=vi.tolist(), commanded=commanded.tolist(),
+                         truth_t=truth.arrays()[0].tolist(), truth_p=truth.arrays()[1].tolist(),
+                         status=es.tolist())
+    return out
+
+
+def summary_table(res: dict) -> str:
+    s = res.get("summary") or {}
+
+    def f(key, fmt="{:.2f}"):
+        v = s.get(key)
+        return "n/a" if v is None else fmt.format(v)
+
+    rows = [
+        ("height source / order", f"{res['height_source']} / {res['order']}"
+         + (f" / params {res['params']}" if res["params"] else "")
+         + (f" / service {res['service_overrides']}" if res["service_overrides"] else "")),
+        ("VISO_DELAY_MS", str(res.get("viso_delay_ms"))),
+        ("EKF3 vs truth, horizontal RMSE / max", f"{f('ekf_h_rmse_cm')} / {f('ekf_h_max_cm')} cm"),
+        ("EKF3 vs truth, vertical RMSE / mean / max", f"{f('ekf_v_rmse_cm')} / {f('ekf_v_mean_cm', '{:+.2f}')} / "
+                                                      f"{f('ekf_v_max_cm')} cm"),
+        ("EKF3 vs truth, worst 3-D", f"{f('ekf_3d_max_cm')} cm"),
+        ("EKF3 height on the ground before take-off", f"{f('ekf_ground_v_mean_cm', '{:+.2f}')} cm (down +)"),
+        ("flown vs commanded RMSE / max", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
+        ("TagNav vs truth, horizontal / vertical RMSE", f"{f('tagnav_h_rmse_mm')} / {f('tagnav_v_rmse_mm')} mm, "
+                                                        f"max 3-D {f('tagnav_3d_max_mm', '{:.1f}')} mm"),
+        ("TagNav within 3 sigma N / E / D", " / ".join(f"{100 * x:.1f} %" for x in s.get("tagnav_within_3sigma", []))
+         or "n/a"),
+        ("TagNav sigma median N / E / D", " / ".join(f"{x:.1f}" for x in s.get("tagnav_sigma_median_mm", [])) + " mm"),
+        ("TagNav estimates, rate, longest gap", f"{s.get('tagnav_estimates', 'n/a')}, {f('tagnav_rate_hz', '{:.1f}')} Hz, "
+                                                f"{f('tagnav_gap_max_ms', '{:.0f}')} ms"),
+        ("TagNav usec - true capture (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),
+        ("EKF3 test ratios max (vel, pos h, pos v, yaw)",
+         ", ".join(f"{v:.2f}" for k, v in list((s.get("ekf_test_ratio_max") or {}).items())[:4]) or "n/a"),
+        ("EKF3 alerts in STATUSTEXT", "; ".join(s.get("ekf_alerts") or []) or "none"),
+        ("landed (disarmed)", str(res.get("landed"))),
+    ]
+    w = max(len(r[0]) for r in rows)
+    return "\n".join(f"  {k.ljust(w)}  {v}" for k, v in rows)
+
+
+def plot(res: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    se = res["series"]
+    mk = res["marks"]
+    ek = np.array(se["ekf"]).reshape(-1, 7)
+    vi = np.array(se["vision"]).reshape(-1, 12)
+    cm = np.array(se["commanded"]).reshape(-1, 4)
+    tt, tp = np.array(se["truth_t"]), np.array(se["truth_p"]).reshape(-1, 3)
+    t0 = mk.get("armed", tt[0] if len(tt) else 0.0)
+    fig = plt.figure(figsize=(13, 7))
+    ax = fig.add_subplot(1, 2, 1)
+    sel = (tt >= t0) & (tt <= mk.get("end", tt[-1]))
+    ax.plot(tp[sel, 1], tp[sel, 0], "k-", lw=1.2, label="truth (SIM_STATE)")
+    if len(cm):
+        ax.plot(cm[:, 2], cm[:, 1], "C2--", lw=1, label="commanded")
+    es = ek[(ek[:, 0] >= t0)]
+    ax.plot(es[:, 2], es[:, 1], "C1.", ms=1.5, label="EKF3 (LOCAL_POSITION_NED)")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8)
+    ax.set_title("top view (NED from the origin)")
+
+    def err_of(ts, ps):
+        out = []
+        for t, p in zip(ts, ps):
+            i = np.searchsorted(tt, t)
+            if 0 < i < len(tt):
+                a = (t - tt[i - 1]) / (tt[i] - tt[i - 1])
+                out.append(p - ((1 - a) * tp[i - 1] + a * tp[i]))
+            else:
+                out.append((np.nan,) * 3)
+        return np.array(out).reshape(-1, 3)
+
+    e_err = err_of(es[:, 0], es[:, 1:4]) * 100
+    vs = vi[vi[:, 0] >= t0]
+    v_err = err_of(vs[:, 0], vs[:, 2:5]) * 100
+    for k, name in enumerate("NED"):
+        a = fig.add_subplot(4, 2, 2 * (k + 1))
+        a.plot(es[:, 0] - t0, e_err[:, k], "C1", lw=0.8, label="EKF3 - truth")
+        a.plot(vs[:, 0] - t0, v_err[:, k], "C0", lw=0.6, alpha=0.8, label="TagNav - truth")
+        a.set_ylabel(f"{name} [cm]")
+        lim = np.nanpercentile(np.abs(np.concatenate([e_err[:, k], v_err[:, k]])), 99.5) * 1.3 + 0.2
+        a.set_ylim(-lim, lim)
+        for key in ("pattern", "hold", "land", "restart"):
+            if key in mk:
+                a.axvline(mk[key] - t0, color="0.5", ls="--", lw=0.7)
+        if "gap" in mk:
+            a.axvspan(mk["gap"][0] - t0, mk["gap"][1] - t0, color="C4", alpha=0.2)
+        if k == 0:
+            a.legend(fontsize=7, loc="upper right")
+            a.set_title("errors against the SITL's truth (dashed: pattern, hold, land)")
+    st = np.array(se["status"]).reshape(-1, 7)
+    a = fig.add_subplot(4, 2, 8)
+    st = st[st[:, 0] >= t0]
+    for k, name in enumerate(["vel", "pos h", "pos v", "yaw"]):
+        a.plot(st[:, 0] - t0, st[:, 2 + k], lw=0.8, label=name)
+    a.set_ylabel("test ratio")
+    a.set_xlabel("time from arming [s]")
+    a.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _pairs(items: list, what: str) -> dict:
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise ValueError(f"{what} {it!r}: expected NAME=VALUE")
+        k, v = it.split("=", 1)
+        out[k.strip()] = _parse_value(v.strip())
+    return out
+
+
+def run(args) -> int:
+    import logging
+
+    from gcs.cli import EXIT_FAILURE, EXIT_START, EXIT_USAGE, error
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if not args.arducopter:
+        return error("sitl: no ArduCopter SITL binary: give --arducopter or set TAGNAV_ARDUCOPTER", EXIT_USAGE)
+    try:
+        params = _pairs(args.param, "--param")
+        overrides = _pairs(args.service_set, "--set")
+        res = fly(args.arducopter, args.site, args.defaults, args.pattern_s, args.speed, args.height_source,
+                  args.viso_delay_ms, args.order, args.field_elevation, args.video_gap, args.restart_tagnav_at,
+                  params, overrides, args.instance, args.workdir)
+    except (ValueError, FileNotFoundError) as exc:
+        return error(f"sitl: {exc}", EXIT_USAGE)
+    except OSError as exc:
+        return error(f"sitl: cannot start: {exc}", EXIT_START)
+    except RuntimeError as exc:
+        return error(f"sitl: {exc}", EXIT_FAILURE)
+    print(f"\nTagNav against ArduCopter SITL: {Path(res['site']).name}, {res['pattern_s']:g} s pattern\n")
+    print(summary_table(res))
+    print("\n  STATUSTEXT (s from 'using external nav data'):")
+    for t, sev, text in res.get("texts", []):
+        print(f"    {'' if t is None else f'{t:8.2f}'}  [{sev}] {text}")
+    if args.plot and res.get("series"):
+        plot(res, args.plot)
+        print(f"\n  flight plot: {args.plot}")
+    if args.json_out:
+        keep = {k: v for k, v in res.items() if k != "series"}
+        Path(args.json_out).write_text(json.dumps(keep, indent=1, default=str))
+        print(f"  summary JSON: {args.json_out}")
+    print(f"  files: {res['work']}")
+    return 0

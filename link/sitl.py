@@ -1,0 +1,585 @@
+"""A real ArduCopter SITL as the vehicle: its process, its MAVLink, its truth, and a camera.
+
+``tagnav sitl`` (gcs/sitl.py) flies TagNav against ArduPilot's own EKF3. This module holds the
+parts that touch the SITL:
+
+- :class:`SitlProcess` starts the ``arducopter`` binary directly (no sim_vehicle.py, no
+  MAVProxy): ``--model quad --home LAT,LON,ALT,HDG --defaults copter.parm,extra.parm``, SERIAL0
+  to this harness and SERIAL1 to TagNav, both ``udpclient:127.0.0.1:PORT``; the other TCP
+  serial ports it would listen on are turned off (``none``).
+- :class:`SitlLink` is the harness' own MAVLink channel (SERIAL0): it maps the SITL's boot
+  clock onto this host's monotonic clock (the least arrival - ``time_boot_ms`` of ATTITUDE),
+  rebuilds the SITL's truth from SIM_STATE (108), records what EKF3 reports
+  (LOCAL_POSITION_NED, ATTITUDE, EKF_STATUS_REPORT, STATUSTEXT) and what TagNav sent (the
+  autopilot routes the VISION_POSITION_ESTIMATEs it receives on SERIAL1 to this channel
+  too), and commands the flight (mode, arm, take-off, position targets, land).
+- :class:`SitlCamera` renders the camera from that truth with the fake vehicle's renderer
+  and streams it as H.264 with the capture time on a camera clock of its own, as a real
+  camera does (the service runs with ``video.timestamps = "mapped"``).
+
+The harness parses MAVLink with its own ``ardupilotmega`` parser over a plain UDP socket, so
+pymavlink's process-wide dialect (link/mavlink.py owns it for the service) is not touched.
+
+SIM_STATE's truth (libraries/SITL/SITL.cpp ``SIM::sim_state_send``): ``lat_int`` / ``lon_int``
+are the SITL's ``Location`` (libraries/SITL/SIM_Aircraft.cpp ``Aircraft::update_position``:
+``location = origin; location.offset(position.x, position.y)``, and ``Location::offset_latlng``
+truncates the offset to whole 1e-7 degrees toward zero), ``alt`` is ``home.alt - position.z``
+truncated to whole centimetres; so positions come in steps of 1.11 cm north, 1.11 cm x
+cos(lat) east and 1 cm down. :class:`TruthTrack` keeps the continuous position inside the
+step the SITL reports by integrating SIM_STATE's velocity (continuous), pulled slowly toward
+the step's centre; its error is a few millimetres.
+"""
+from __future__ import annotations
+
+import bisect
+import math
+import os
+import socket
+import subprocess
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as apm  # noqa: E402
+
+#: libraries/AP_Math/definitions.h: metres per 1e-7 degree of latitude.
+LATLON_TO_M = 0.011131884502145034
+
+#: ArduCopter's flight modes (ArduCopter/mode.h ``Mode::Number``).
+COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
+
+
+def gps_denied_parameters(viso_delay_ms: float = 10.0, posz_source: int = 6, extra: dict | None = None) -> dict:
+    """The GPS-denied external-vision parameters of docs/setup-ardupilot.md, for a SITL.
+
+    ``posz_source``: ``EK3_SRC1_POSZ``, 6 (ExternalNav) or 1 (Baro). The serial ports: SERIAL0
+    (this harness) and SERIAL1 (TagNav) MAVLink 2.
+    """
+    p = {
+        "SERIAL0_PROTOCOL": 2, "SERIAL1_PROTOCOL": 2,
+        "AHRS_EKF_TYPE": 3, "EK2_ENABLE": 0, "EK3_ENABLE": 1,
+        "EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 0, "EK3_SRC1_POSZ": int(posz_source), "EK3_SRC1_VELZ": 0,
+        "EK3_SRC1_YAW": 6, "EK3_SRC_OPTIONS": 0,
+        "VISO_TYPE": 1, "VISO_DELAY_MS": float(viso_delay_ms), "VISO_POS_M_NSE": 0.1, "VISO_YAW_M_NSE": 0.05,
+        "VISO_POS_X": 0, "VISO_POS_Y": 0, "VISO_POS_Z": 0, "VISO_ORIENT": 0,
+        "GPS1_TYPE": 0, "SIM_GPS1_ENABLE": 0,
+        "COMPASS_USE": 0, "COMPASS_USE2": 0, "COMPASS_USE3": 0, "COMPASS_ENABLE": 0,
+        "ARMING_CHECK": 1,
+    }
+    p.update(extra or {})
+    return p
+
+
+def write_parm(path: Path, params: dict) -> Path:
+    path = Path(path)
+    path.write_text("".join(f"{k} {v}\n" for k, v in params.items()))
+    return path
+
+
+def default_parm_for(binary: Path) -> Path | None:
+    """Tools/autotest/default_params/copter.parm of the source tree ``binary`` was built in
+    (``<tree>/build/sitl/bin/arducopter``), if it is there."""
+    b = Path(binary).resolve()
+    for up in b.parents:
+        cand = up / "Tools" / "autotest" / "default_params" / "copter.parm"
+        if cand.is_file():
+            return cand
+    return None
+
+
+@dataclass
+class Home:
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    heading_deg: float = 0.0
+
+    @property
+    def arg(self) -> str:
+        return f"{self.lat_deg:.7f},{self.lon_deg:.7f},{self.alt_m:.2f},{self.heading_deg:g}"
+
+    @property
+    def lat_e7(self) -> int:
+        return int(round(self.lat_deg * 1e7))
+
+    @property
+    def lon_e7(self) -> int:
+        return int(round(self.lon_deg * 1e7))
+
+    @property
+    def lon_scale(self) -> float:
+        """libraries/AP_Common/Location.cpp ``Location::longitude_scale`` at home."""
+        return max(math.cos(self.lat_e7 * 1e-7 * math.pi / 180.0), 0.01)
+
+
+class SitlProcess:
+    """The ``arducopter`` SITL process, run in ``workdir`` (its eeprom.bin and logs)."""
+
+    def __init__(self, binary, home: Home, defaults: list, harness_port: int, tagnav_port: int,
+                 workdir: Path, instance: int = 0, speedup: float = 1.0):
+        self.binary = Path(binary)
+        self.home = home
+        self.defaults = [str(Path(d).resolve()) for d in defaults]
+        self.harness_port, self.tagnav_port = int(harness_port), int(tagnav_port)
+        self.workdir = Path(workdir)
+        self.instance = int(instance)
+        self.speedup = float(speedup)
+        self.proc: subprocess.Popen | None = None
+        self.log_path = self.workdir / "arducopter.log"
+
+    def command(self) -> list[str]:
+        cmd = [str(self.binary), "--model", "quad", "--home", self.home.arg, "--speedup", f"{self.speedup:g}",
+               "-I", str(self.instance), "-w", "--defaults", ",".join(self.defaults),
+               "--serial0", f"udpclient:127.0.0.1:{self.harness_port}",
+               "--serial1", f"udpclient:127.0.0.1:{self.tagnav_port}"]
+        for n in (2, 5, 6, 7, 8):   # SITL listens on TCP (all interfaces) for these unless told not to
+            cmd += [f"--serial{n}", "none"]
+        return cmd
+
+    def start(self) -> "SitlProcess":
+        if not self.binary.is_file() or not os.access(self.binary, os.X_OK):
+            raise FileNotFoundError(f"arducopter binary {self.binary}: not an executable file")
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self._log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(self.command(), cwd=self.workdir, stdout=self._log, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        return self
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout)
+        self._log.close()
+
+
+class TruthTrack:
+    """The SITL's true NED position (relative to home) and attitude from SIM_STATE, on the
+    SITL's clock (seconds since its boot); see the module doc for the quantisation it undoes."""
+
+    PULL_S = 1.0   # time constant of the pull toward the reported step's centre
+
+    def __init__(self, home: Home):
+        self.home = home
+        self.step = np.array([LATLON_TO_M, LATLON_TO_M * home.lon_scale, 0.01])
+        self.t: list[float] = []
+        self.p: list[np.ndarray] = []
+        self.v: list[np.ndarray] = []
+        self.q: list[np.ndarray] = []
+        self._est: np.ndarray | None = None
+        self._lock = threading.Lock()
+
+    def _interval(self, lat_int: int, lon_int: int, alt_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """[lo, hi] of the NED position that SITL reports as these: north and east offsets
+        truncated toward zero (``Location::offset_latlng``), the altitude in cm truncated
+        (``static_cast<int32_t>(home.alt - position.z * 100)``, positive: rounded down)."""
+        k = np.array([lat_int - self.home.lat_e7, lon_int - self.home.lon_e7], dtype=float)
+        lo = np.where(k > 0, k, np.where(k < 0, k - 1, -1.0)) * self.step[:2]
+        hi = np.where(k > 0, k + 1, np.where(k < 0, k, 1.0)) * self.step[:2]
+        up_cm = int(round(alt_m * 100.0)) - int(round(self.home.alt_m * 100.0))
+        return np.array([lo[0], lo[1], -(up_cm + 1) * 0.01]), np.array([hi[0], hi[1], -up_cm * 0.01])
+
+    def add(self, t: float, m) -> None:
+        lo, hi = self._interval(int(m.lat_int), int(m.lon_int), float(m.alt))
+        v = np.array([m.vn, m.ve, m.vd], dtype=float)
+        q = np.array([m.q1, m.q2, m.q3, m.q4], dtype=float)
+        with self._lock:
+            if self._est is None or not self.t:
+                est = 0.5 * (lo + hi)
+            else:
+                dt = max(0.0, t - self.t[-1])
+                est = self._est + 0.5 * (v + self.v[-1]) * dt
+                centre = 0.5 * (lo + hi)
+                est += (centre - est) * min(1.0, dt / self.PULL_S)
+                est = np.clip(est, lo, hi)
+            if self.t and t <= self.t[-1]:
+                return
+            self._est = est
+            self.t.append(t)
+            self.p.append(est)
+            self.v.append(v)
+            self.q.append(q / np.linalg.norm(q))
+
+    def latest_t(self) -> float | None:
+        with self._lock:
+            return self.t[-1] if self.t else None
+
+    def at(self, t: float, max_extrapolate_s: float = 0.1):
+        """(position NED (3,), velocity NED (3,), R_ned_body (3, 3)) at SITL time t, or None."""
+        with self._lock:
+            n = len(self.t)
+            if n < 2 or t < self.t[0] or t > self.t[-1] + max_extrapolate_s:
+                return None
+            i = min(max(bisect.bisect_right(self.t, t) - 1, 0), n - 2)
+            t0, t1 = self.t[i], self.t[i + 1]
+            p0, p1, v0, v1, q0, q1 = self.p[i], self.p[i + 1], self.v[i], self.v[i + 1], self.q[i], self.q[i + 1]
+        if t >= t1:   # after the last sample: along its velocity
+            return p1 + v1 * (t - t1), v1, quat_to_R(q1)
+        a = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+        # cubic Hermite with the velocities: exact for the smooth motion between 50 Hz samples
+        h = t1 - t0
+        h00, h10, h01, h11 = 2 * a**3 - 3 * a**2 + 1, a**3 - 2 * a**2 + a, -2 * a**3 + 3 * a**2, a**3 - a**2
+        p = h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1
+        if np.dot(q0, q1) < 0:
+            q1 = -q1
+        q = (1 - a) * q0 + a * q1
+        return p, (1 - a) * v0 + a * v1, quat_to_R(q / np.linalg.norm(q))
+
+    def arrays(self):
+        with self._lock:
+            return np.array(self.t), np.array(self.p), np.array(self.q)
+
+
+def quat_to_R(q) -> np.ndarray:
+    """(w, x, y, z) of body -> NED (MAVLink's q1..q4) -> R_ned_body (3, 3)."""
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+class BootClock:
+    """SITL boot time (s) <-> this host's ``time.monotonic()``: the least arrival - boot time of
+    the ATTITUDEs seen (a SITL run without a synthetic clock runs on the wall clock)."""
+
+    def __init__(self):
+        self.offset: float | None = None   # host - boot, least seen
+        self.n = 0
+
+    def observe(self, boot_s: float, host_s: float) -> None:
+        d = host_s - boot_s
+        if self.offset is None or d < self.offset:
+            self.offset = d
+        self.n += 1
+
+    def to_boot(self, host_s: float) -> float | None:
+        return None if self.offset is None else host_s - self.offset
+
+    def to_host(self, boot_s: float) -> float | None:
+        return None if self.offset is None else boot_s + self.offset
+
+
+@dataclass
+class Records:
+    """What the harness heard, each on the SITL's clock (s since boot)."""
+
+    ekf_pos: list = field(default_factory=list)       # (t, x, y, z, vx, vy, vz) LOCAL_POSITION_NED
+    ekf_att: list = field(default_factory=list)       # (t, roll, pitch, yaw) ATTITUDE
+    ekf_status: list = field(default_factory=list)    # (t, flags, vel, pos_h, pos_v, compass, terrain)
+    vision: list = field(default_factory=list)        # (t_usec, t_arrival, x, y, z, roll, pitch, yaw, sx, sy, sz, reset)
+    statustext: list = field(default_factory=list)    # (t, severity, text)
+    heartbeat: dict = field(default_factory=dict)     # last: custom_mode, armed, system_status
+    origin: list = field(default_factory=list)        # (t, lat, lon, alt_mm) GPS_GLOBAL_ORIGIN
+    home: list = field(default_factory=list)          # (t, lat, lon, alt_mm) HOME_POSITION
+    acks: list = field(default_factory=list)          # (t, command, result)
+    params: dict = field(default_factory=dict)        # name -> value (PARAM_VALUE)
+
+
+class SitlLink:
+    """The harness' MAVLink channel to the SITL's SERIAL0 (``udpclient`` to our port)."""
+
+    def __init__(self, home: Home, port: int = 0, system_id: int = 255, component_id: int = 190):
+        self.home = home
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", int(port)))
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.mav = apm.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.peer = None
+        self.target_system = 1
+        self.clock = BootClock()
+        self.truth = TruthTrack(home)
+        self.rec = Records()
+        self._last_att: tuple[float, float] | None = None   # (boot s, host arrival)
+        self._text_parts: dict = {}
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._loop, name="sitl-mavlink", daemon=True)
+        self.on_message = None   # optional callback(msg, host_s)
+
+    def start(self) -> "SitlLink":
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sock.close()
+
+    # ------------------------------------------------------------ receiving
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65536)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            host = time.monotonic()
+            self.peer = addr
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except apm.MAVError:
+                continue
+            for m in msgs:
+                self._handle(m, host)
+
+    def boot_now(self) -> float | None:
+        return self.clock.to_boot(time.monotonic())
+
+    def _handle(self, m, host: float) -> None:
+        t = m.get_type()
+        r = self.rec
+        if t == "ATTITUDE":
+            b = m.time_boot_ms * 1e-3
+            self.clock.observe(b, host)
+            self._last_att = (b, host)
+            r.ekf_att.append((b, m.roll, m.pitch, m.yaw))
+        elif t == "SIM_STATE":
+            # no timestamp of its own: the ATTITUDE sent beside it in the same burst dates it
+            la = self._last_att
+            if la is not None and host - la[1] < 0.004:
+                b = la[0]
+            else:
+                b = self.clock.to_boot(host)
+            if b is not None:
+                self.truth.add(b, m)
+        elif t == "LOCAL_POSITION_NED":
+            r.ekf_pos.append((m.time_boot_ms * 1e-3, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+        elif t == "EKF_STATUS_REPORT":
+            r.ekf_status.append((self.clock.to_boot(host), m.flags, m.velocity_variance, m.pos_horiz_variance,
+                                 m.pos_vert_variance, m.compass_variance, m.terrain_alt_variance))
+        elif t == "VISION_POSITION_ESTIMATE":
+            cov = list(getattr(m, "covariance", []) or [])
+            sig = [math.sqrt(cov[i]) if len(cov) == 21 and cov[i] == cov[i] and cov[i] >= 0 else math.nan
+                   for i in (0, 6, 11)]
+            r.vision.append((m.usec * 1e-6, self.clock.to_boot(host), m.x, m.y, m.z, m.roll, m.pitch, m.yaw,
+                             *sig, getattr(m, "reset_counter", 0)))
+        elif t == "STATUSTEXT":
+            key = (m.get_srcSystem(), m.get_srcComponent(), getattr(m, "id", 0))
+            text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+            text = text.rstrip("\x00")
+            if key[2]:   # a chunked text: join its chunks (MAVLink 2 id / chunk_seq)
+                self._text_parts.setdefault(key, []).append(text)
+                if len(text) < 50:
+                    text = "".join(self._text_parts.pop(key))
+                else:
+                    text = None
+            if text is not None:
+                r.statustext.append((self.clock.to_boot(host), m.severity, text, m.get_srcComponent()))
+        elif t == "HEARTBEAT" and m.get_srcComponent() == 1:
+            r.heartbeat = dict(custom_mode=m.custom_mode, armed=bool(m.base_mode & 128),
+                               system_status=m.system_status, host=host)
+            self.target_system = m.get_srcSystem()
+        elif t == "GPS_GLOBAL_ORIGIN":
+            r.origin.append((self.clock.to_boot(host), m.latitude, m.longitude, m.altitude))
+        elif t == "HOME_POSITION":
+            r.home.append((self.clock.to_boot(host), m.latitude, m.longitude, m.altitude))
+        elif t == "COMMAND_ACK":
+            r.acks.append((self.clock.to_boot(host), m.command, m.result))
+        elif t == "PARAM_VALUE":
+            name = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+            r.params[name.rstrip("\x00")] = m.param_value
+        if self.on_message is not None:
+            self.on_message(m, host)
+
+    # ------------------------------------------------------------ sending
+    def send(self, msg) -> None:
+        if self.peer is None:
+            return
+        with self._lock:
+            buf = msg.pack(self.mav)
+            self.mav.seq = (self.mav.seq + 1) % 256
+        try:
+            self.sock.sendto(buf, self.peer)
+        except OSError:
+            pass
+
+    def command_long(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(apm.MAVLink_command_long_message(self.target_system, 1, command, 0, *p))
+
+    def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
+        self.command_long(apm.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz if rate_hz > 0 else -1)
+
+    def request_message(self, msg_id: int) -> None:
+        self.command_long(apm.MAV_CMD_REQUEST_MESSAGE, msg_id)
+
+    def set_mode(self, name: str) -> None:
+        self.command_long(apm.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES[name])
+
+    def mode(self) -> int | None:
+        return self.rec.heartbeat.get("custom_mode")
+
+    def armed(self) -> bool:
+        return bool(self.rec.heartbeat.get("armed"))
+
+    def arm(self, arm: bool = True) -> None:
+        self.command_long(apm.MAV_CMD_COMPONENT_ARM_DISARM, 1 if arm else 0)
+
+    def takeoff(self, alt_m: float) -> None:
+        self.command_long(apm.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, alt_m)
+
+    def goto_ned(self, p_ned, v_ned=(0.0, 0.0, 0.0), yaw_rad: float = 0.0) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED: from the EKF origin): position,
+        velocity feed-forward and yaw."""
+        mask = (apm.POSITION_TARGET_TYPEMASK_AX_IGNORE | apm.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                | apm.POSITION_TARGET_TYPEMASK_AZ_IGNORE | apm.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+        b = self.boot_now() or 0.0
+        self.send(apm.MAVLink_set_position_target_local_ned_message(
+            int(b * 1e3) & 0xFFFFFFFF, self.target_system, 1, apm.MAV_FRAME_LOCAL_NED, mask,
+            float(p_ned[0]), float(p_ned[1]), float(p_ned[2]), float(v_ned[0]), float(v_ned[1]), float(v_ned[2]),
+            0, 0, 0, float(yaw_rad), 0))
+
+    def param_set(self, name: str, value: float) -> None:
+        self.send(apm.MAVLink_param_set_message(self.target_system, 1, name.encode(), float(value),
+                                                apm.MAV_PARAM_TYPE_REAL32))
+
+    def param_request(self, name: str) -> None:
+        self.send(apm.MAVLink_param_request_read_message(self.target_system, 1, name.encode(), -1))
+
+    def heartbeat(self) -> None:
+        self.send(apm.MAVLink_heartbeat_message(apm.MAV_TYPE_GCS, apm.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def texts(self) -> list[str]:
+        return [t for (_, _, t, _) in self.rec.statustext]
+
+
+class _HeldStreamer:
+    """An H264Streamer whose datagrams leave at a chosen time after the frame is encoded (a
+    camera with a fixed capture-to-wire latency)."""
+
+    def __init__(self, url: str, width: int, height: int, fps: float):
+        from link.fakevehicle.streamer import H264Streamer
+
+        outer = self
+
+        class _Streamer(H264Streamer):
+            def _transmit(self, datagram: bytes) -> None:
+                if outer._holding:
+                    outer._held.append(datagram)
+                else:
+                    super()._transmit(datagram)
+
+        self._holding = False
+        self._held: list[bytes] = []
+        self.streamer = _Streamer(url, width=width, height=height, fps=fps)
+
+    def send(self, image, pts_us: int, release_host_s: float) -> float:
+        """Encode now, send at ``release_host_s`` (or at once if later); returns the encode time (s)."""
+        t0 = time.monotonic()
+        self._holding = True
+        try:
+            self.streamer.send(image, pts_us)
+        finally:
+            self._holding = False
+        enc = time.monotonic() - t0
+        wait = release_host_s - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        held, self._held = self._held, []
+        for d in held:
+            self.streamer._transmit(d)
+        return enc
+
+    def close(self) -> None:
+        self.streamer.close()
+
+
+class SitlCamera:
+    """The vehicle's camera, rendered from the SITL's truth.
+
+    A frame captured at host time h shows the truth at the SITL time of h; the truth comes
+    ``truth_delay_s`` late (SIM_STATE at 50 Hz plus its way here), so the camera captures
+    ``truth_delay_s`` in the past and interpolates. Its datagrams leave ``hold_s`` after the
+    capture, so the capture-to-arrival latency is constant (set the service's
+    ``video.latency_ms`` to it); the stream's PTS is a camera clock of its own (0 at the first
+    frame), which the service maps (``video.timestamps = "mapped"``).
+    """
+
+    def __init__(self, link: SitlLink, camera, tags, family: str, T_cv, T_ned_map, video_url: str,
+                 rate_hz: float = 30.0, truth_delay_s: float = 0.03, hold_s: float = 0.1,
+                 noise_sigma: float = 2.0, seed: int = 0):
+        from link.fakevehicle.render import Renderer
+
+        self.link = link
+        self.renderer = Renderer(camera, tags, family=family, T_cv=T_cv, seed=seed, noise_sigma=noise_sigma)
+        self.T_map_ned = np.linalg.inv(T_ned_map)
+        self.rate_hz = float(rate_hz)
+        self.truth_delay_s = float(truth_delay_s)
+        self.hold_s = float(hold_s)
+        self.stream = _HeldStreamer(video_url, camera.width, camera.height, rate_hz)
+        self.frames: list[tuple[float, int]] = []   # (capture, SITL boot s; PTS us)
+        self.render_ms: list[float] = []
+        self.encode_ms: list[float] = []
+        self.late = 0          # frames whose datagrams left after capture + hold
+        self.paused: list[tuple[float, float]] = []  # (from, to) SITL boot s: no frames (a video gap)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="sitl-camera", daemon=True)
+        self._pts0: float | None = None
+
+    def start(self) -> "SitlCamera":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(3.0)
+        self.stream.close()
+
+    def T_vi(self, p_ned, R_ned_body) -> np.ndarray:
+        """Map -> vehicle (FRD) from the NED truth."""
+        T_ned_v = np.eye(4)
+        T_ned_v[:3, :3] = R_ned_body
+        T_ned_v[:3, 3] = p_ned
+        T_map_v = self.T_map_ned @ T_ned_v
+        return np.linalg.inv(T_map_v)
+
+    def _loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now < next_t:
+                time.sleep(next_t - now)
+                continue
+            next_t += period
+            if next_t < now:   # late: skip the frames missed, as a camera does
+                next_t = now + period
+            h_cap = now - self.truth_delay_s
+            b_cap = self.link.clock.to_boot(h_cap)
+            if b_cap is None:
+                continue
+            if any(a <= b_cap < z for a, z in self.paused):
+                continue
+            st = self.link.truth.at(b_cap)
+            if st is None:
+                continue
+            p, _, R = st
+            t0 = time.perf_counter()
+            img = self.renderer.render(self.T_vi(p, R))
+            self.render_ms.append((time.perf_counter() - t0) * 1e3)
+            if self._pts0 is None:
+                self._pts0 = h_cap
+            pts_us = int(round((h_cap - self._pts0) * 1e6))
+            try:
+                enc = self.stream.send(img, pts_us, h_cap + self.hold_s)
+            except OSError:
+                continue
+            self.encode_ms.append(enc * 1e3)
+            if time.monotonic() > h_cap + self.hold_s + 0.005:
+                self.late += 1
+            self.frames.append((b_cap, pts_us))

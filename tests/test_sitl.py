@@ -1,0 +1,104 @@
+"""``tagnav sitl``: the harness' own parts offline, and a real flight when a SITL binary is given.
+
+The flight needs an ArduCopter SITL built from ArduPilot's source (docs/setup-ardupilot.md,
+"Rehearsing in a real SITL"); CI cannot build it, so it runs only when ``TAGNAV_ARDUCOPTER``
+names the binary.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from gcs.config import load_config
+from gcs.sitl import DEFAULT_SITE, Pattern, dump_toml, service_config
+from link.sitl import LATLON_TO_M, Home, TruthTrack, gps_denied_parameters, quat_to_R
+
+ROOT = Path(__file__).resolve().parents[1]
+ARDUCOPTER = os.environ.get("TAGNAV_ARDUCOPTER")
+
+
+def _sim_state(home: Home, t: float):
+    """SIM_STATE as ArduPilot's SITL quantises it (SIM_Aircraft.cpp, Location::offset_latlng)."""
+    n, e, up = 0.3 * t + 0.1 * np.sin(t), -0.2 * t, 0.5 + 0.05 * np.sin(2 * t)
+    msg = SimpleNamespace(lat_int=home.lat_e7 + int(n / LATLON_TO_M),
+                          lon_int=home.lon_e7 + int(e / (LATLON_TO_M * home.lon_scale)),
+                          alt=np.float32(int(round(home.alt_m * 100) + up * 100) / 100.0),
+                          vn=0.3 + 0.1 * np.cos(t), ve=-0.2, vd=-0.1 * np.cos(2 * t), q1=1.0, q2=0.0, q3=0.0, q4=0.0)
+    return msg, np.array([n, e, -up])
+
+
+def test_the_truth_is_rebuilt_inside_the_sitls_centimetre_steps():
+    home = Home(47.397742, 8.545594, 488.0)
+    track = TruthTrack(home)
+    for k in range(500):
+        track.add(0.02 * k, _sim_state(home, 0.02 * k)[0])
+    err = np.array([track.at(t)[0] - _sim_state(home, t)[1] for t in np.arange(1.0, 9.9, 0.013)])
+    # the steps are 1.1 cm north, 0.75 cm east, 1 cm down: rebuilt to about a millimetre
+    assert np.abs(err.mean(axis=0)).max() < 0.5e-3
+    assert np.abs(err).max() < 2e-3
+
+
+def test_quaternion_is_body_to_ned():
+    yaw = np.radians(30)
+    R = quat_to_R([np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)])
+    assert np.allclose(R @ [1, 0, 0], [np.cos(yaw), np.sin(yaw), 0])
+
+
+def test_the_parameters_are_the_gps_denied_ones_of_the_setup_guide():
+    text = (ROOT / "docs" / "setup-ardupilot.md").read_text()
+    p = gps_denied_parameters(80, 6)
+    for name in ("EK3_SRC1_POSXY", "EK3_SRC1_YAW", "VISO_TYPE", "VISO_DELAY_MS", "GPS1_TYPE", "COMPASS_USE"):
+        assert f"`{name}`" in text
+    assert (p["EK3_SRC1_POSXY"], p["EK3_SRC1_YAW"], p["VISO_TYPE"], p["GPS1_TYPE"]) == (6, 6, 1, 0)
+    assert gps_denied_parameters(80, 1)["EK3_SRC1_POSZ"] == 1
+
+
+def test_the_service_config_written_for_a_run_validates(tmp_path):
+    ports = dict(tagnav=14999, video=5999, bus=7999)
+    data = service_config(DEFAULT_SITE, ports, (47.4, 8.5, 488.0), 100.0, {"filter.propagation": "twist-bias"})
+    path = tmp_path / "tagnav.toml"
+    path.write_text(dump_toml(data))
+    assert tomllib.loads(path.read_text()) == data
+    cfg = load_config(path)
+    assert cfg.video.timestamps == "mapped" and cfg.video.latency_ms == 100.0
+    assert cfg.mavlink.url == "udpin:127.0.0.1:14999" and cfg.mavlink.send_odometry is False
+    assert cfg.filter.propagation == "twist-bias"
+
+
+def test_the_pattern_starts_and_ends_at_its_centre_with_matching_velocity():
+    pat = Pattern([1.5, 0.0, -0.8], 60.0, 0.0)
+    for t in (0.0, 60.0):
+        assert np.allclose(pat.at(t)[0], [1.5, 0.0, -0.8])
+    ts = np.linspace(0, 60, 6001)
+    p = np.array([pat.at(t)[0] for t in ts])
+    v = np.array([pat.at(t)[1] for t in ts])
+    assert np.allclose(np.gradient(p, ts, axis=0)[1:-1], v[1:-1], atol=2e-3)
+    passes = Pattern([1.5, 0.0, -0.8], 20.0, 0.0, speed=2.0)
+    assert max(abs(passes.at(t)[1][1]) for t in np.linspace(0, 20, 2001)) == pytest.approx(2.0, rel=0.01)
+
+
+def test_sitl_without_a_binary_is_a_usage_error():
+    env = {k: v for k, v in os.environ.items() if k != "TAGNAV_ARDUCOPTER"}
+    out = subprocess.run([sys.executable, "-m", "gcs.cli", "sitl"], capture_output=True, text=True, timeout=60,
+                         cwd=ROOT, env=env)
+    assert out.returncode == 2
+    assert "TAGNAV_ARDUCOPTER" in out.stderr
+
+
+@pytest.mark.skipif(not ARDUCOPTER, reason="TAGNAV_ARDUCOPTER (an ArduCopter SITL binary) not set")
+def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
+    from gcs.sitl import fly
+
+    res = fly(ARDUCOPTER, pattern_s=30.0, workdir=str(tmp_path), log=lambda *a: None)
+    s = res["summary"]
+    assert res["landed"]
+    assert s["ekf_h_rmse_cm"] < 2.0 and s["ekf_3d_max_cm"] < 10.0
+    assert s["path_rmse_cm"] < 10.0
+    assert not s["ekf_alerts"]
