@@ -60,8 +60,9 @@ def configure(parser) -> None:
     parser.add_argument("--viso-delay-ms", default="auto",
                         help="VISO_DELAY_MS: a number, or 'auto' (boot with 100 ms so that EKF3 sizes its buffer for "
                              "it, then set TagNav's mavlink.time_advice before arming)")
-    parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="tagnav-first",
-                        help="start TagNav before the SITL boots (as in the field) or after EKF3 has started")
+    parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="sitl-first",
+                        help="start TagNav after EKF3 has started (default) or before the SITL boots, as in the field "
+                             "(an origin sent while EKF3 starts can be discarded by it: issue 30)")
     parser.add_argument("--field-elevation", action="store_true",
                         help="set BARO_FIELD_ELV to the origin altitude before TagNav sends the origin")
     parser.add_argument("--video-gap", type=float, nargs=2, metavar=("AT_S", "LENGTH_S"), default=None,
@@ -189,7 +190,7 @@ def _ramp_d(u: float) -> float:
 
 
 def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None, pattern_s: float = 60.0,
-        speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "tagnav-first",
+        speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "sitl-first",
         field_elevation: bool = False, video_gap=None, restart_tagnav_at: float | None = None,
         params: dict | None = None, service_overrides: dict | None = None, instance: int = 0,
         workdir: str | None = None, log=print) -> dict:
@@ -450,6 +451,11 @@ class _Tagnav:
 
 
 # ------------------------------------------------------------------ analysis
+#: STATUSTEXTs that say EKF3 did not take the flight in its stride (AP_NavEKF3*.cpp, ArduCopter/ekf_check.cpp)
+ALERTS = ("lane switch", "yaw reset", "forced reset", "stopped aiding", "fallback", "variance", "failsafe",
+          "innovation")
+
+
 def _rms(x) -> float | None:
     x = np.asarray(x, dtype=float)
     return float(np.sqrt(np.mean(x * x))) if x.size else None
@@ -543,8 +549,7 @@ def _analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         sm["ekf_test_ratio_p95"] = {n: float(np.percentile(es[esel, 2 + k], 95)) for k, n in enumerate(names)}
         sm["ekf_flags_last"] = int(es[esel, 1][-1])
     texts = [(t, s, x) for (t, s, x, _) in rec.statustext]
-    bad = [x for (_, _, x) in texts if any(k in x.lower() for k in ("innovation", "lane switch", "switch to lane",
-                                                                     "yaw reset", "variance", "failsafe"))]
+    bad = [x for (_, _, x) in texts if any(k in x.lower() for k in ALERTS)]
     sm["ekf_alerts"] = bad
     if camera_sim is not None:
         sm["camera_frames"] = len(camera_sim.frames)
