@@ -58,7 +58,7 @@ def configure(parser) -> None:
     parser.add_argument("--height-source", choices=["vision", "baro"], default="vision",
                         help="EK3_SRC1_POSZ: 6 ExternalNav (vision) or 1 Baro")
     parser.add_argument("--viso-delay-ms", default="auto",
-                        help="VISO_DELAY_MS: a number, or 'auto' (boot with 100 ms so that EKF3 sizes its buffer for "
+                        help="VISO_DELAY_MS: a number, or 'auto' (boot with 150 ms so that EKF3 sizes its buffer for "
                              "it, then set TagNav's mavlink.time_advice before arming)")
     parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="sitl-first",
                         help="start TagNav after EKF3 has started (default) or before the SITL boots, as in the field "
@@ -216,7 +216,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="tagnav-sitl-"))
     work.mkdir(parents=True, exist_ok=True)
     auto_delay = str(viso_delay_ms) == "auto"
-    boot_delay = 100.0 if auto_delay else float(viso_delay_ms)
+    boot_delay = 150.0 if auto_delay else float(viso_delay_ms)
     sitl_params = gps_denied_parameters(boot_delay, 6 if height_source == "vision" else 1, params)
     extra = write_parm(work / "tagnav-extnav.parm", sitl_params)
     ports = dict(harness=free_port(), tagnav=free_port(), video=free_port(), bus=free_port(socket.SOCK_STREAM))
@@ -365,6 +365,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         sitl.stop()
         link.close()
     result["marks"] = marks
+    result["sitl_clock_rate"] = link.clock.rate()
     result["tagnav_final_status"] = final
     result["status_last"] = status[-1] if status else None
     result.update(_analyse(link, camera_sim, np.array(commanded, dtype=float).reshape(-1, 4), marks))
@@ -595,6 +596,9 @@ def summary_table(res: dict) -> str:
          ", ".join(f"{v:.2f}" for k, v in list((s.get("ekf_test_ratio_max") or {}).items())[:4]) or "n/a"),
         ("EKF3 alerts in STATUSTEXT", "; ".join(s.get("ekf_alerts") or []) or "none"),
         ("landed (disarmed)", str(res.get("landed"))),
+        ("SITL clock rate / camera frames / render p50",
+         f"{res.get('sitl_clock_rate') or float('nan'):.3f} x real time / {s.get('camera_frames', 'n/a')} / "
+         f"{f('camera_render_ms_p50', '{:.0f}')} ms"),
     ]
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"  {k.ljust(w)}  {v}" for k, v in rows)

@@ -252,17 +252,38 @@ def quat_to_R(q) -> np.ndarray:
 
 class BootClock:
     """SITL boot time (s) <-> this host's ``time.monotonic()``: the least arrival - boot time of
-    the ATTITUDEs seen (a SITL run without a synthetic clock runs on the wall clock)."""
+    the ATTITUDEs of the last ``window_s`` (a SITL starved of CPU runs its clock slower than
+    the wall's; the window follows it). ``rate()`` is the SITL clock's rate against the host's
+    over the run (1.0: real time)."""
 
-    def __init__(self):
-        self.offset: float | None = None   # host - boot, least seen
+    def __init__(self, window_s: float = 2.0):
+        from collections import deque
+
+        self.window_s = float(window_s)
+        self._d: deque = deque()
+        self.offset: float | None = None   # host - boot, least in the window
         self.n = 0
+        self._first: tuple[float, float] | None = None
+        self._last: tuple[float, float] | None = None
 
     def observe(self, boot_s: float, host_s: float) -> None:
         d = host_s - boot_s
-        if self.offset is None or d < self.offset:
-            self.offset = d
+        q = self._d
+        while q and q[-1][1] >= d:
+            q.pop()
+        q.append((host_s, d))
+        while q[0][0] < host_s - self.window_s:
+            q.popleft()
+        self.offset = q[0][1]
         self.n += 1
+        if self._first is None:
+            self._first = (boot_s, host_s)
+        self._last = (boot_s, host_s)
+
+    def rate(self) -> float | None:
+        if self._first is None or self._last is None or self._last[1] - self._first[1] < 1.0:
+            return None
+        return (self._last[0] - self._first[0]) / (self._last[1] - self._first[1])
 
     def to_boot(self, host_s: float) -> float | None:
         return None if self.offset is None else host_s - self.offset
@@ -460,9 +481,12 @@ class SitlLink:
 
 class _HeldStreamer:
     """An H264Streamer whose datagrams leave at a chosen time after the frame is encoded (a
-    camera with a fixed capture-to-wire latency)."""
+    camera with a fixed capture-to-wire latency); a thread of its own sends them, so the next
+    frame renders meanwhile."""
 
     def __init__(self, url: str, width: int, height: int, fps: float):
+        import queue
+
         from link.fakevehicle.streamer import H264Streamer
 
         outer = self
@@ -477,6 +501,10 @@ class _HeldStreamer:
         self._holding = False
         self._held: list[bytes] = []
         self.streamer = _Streamer(url, width=width, height=height, fps=fps)
+        self._queue: queue.Queue = queue.Queue()
+        self.late = 0   # frames that left more than 5 ms after their release time
+        self._thread = threading.Thread(target=self._send_loop, name="sitl-camera-tx", daemon=True)
+        self._thread.start()
 
     def send(self, image, pts_us: int, release_host_s: float) -> float:
         """Encode now, send at ``release_host_s`` (or at once if later); returns the encode time (s)."""
@@ -486,16 +514,27 @@ class _HeldStreamer:
             self.streamer.send(image, pts_us)
         finally:
             self._holding = False
-        enc = time.monotonic() - t0
-        wait = release_host_s - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
         held, self._held = self._held, []
-        for d in held:
-            self.streamer._transmit(d)
-        return enc
+        self._queue.put((release_host_s, held))
+        return time.monotonic() - t0
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            release, held = item
+            wait = release - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            elif wait < -0.005:
+                self.late += 1
+            for d in held:
+                self.streamer._transmit(d)
 
     def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(2.0)
         self.streamer.close()
 
 
@@ -525,7 +564,7 @@ class SitlCamera:
         self.frames: list[tuple[float, int]] = []   # (capture, SITL boot s; PTS us)
         self.render_ms: list[float] = []
         self.encode_ms: list[float] = []
-        self.late = 0          # frames whose datagrams left after capture + hold
+        self.late = 0          # frames whose datagrams left more than 5 ms after capture + hold
         self.paused: list[tuple[float, float]] = []  # (from, to) SITL boot s: no frames (a video gap)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="sitl-camera", daemon=True)
@@ -580,6 +619,5 @@ class SitlCamera:
             except OSError:
                 continue
             self.encode_ms.append(enc * 1e3)
-            if time.monotonic() > h_cap + self.hold_s + 0.005:
-                self.late += 1
+            self.late = self.stream.late
             self.frames.append((b_cap, pts_us))
