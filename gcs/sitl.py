@@ -345,6 +345,8 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             link.goto_ned(p_end, yaw_rad=yaw_ned)
             commanded.append((link.boot_now(), *p_end))
             time.sleep(0.1)
+        link.request_message(apm.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+        link.request_message(apm.MAVLINK_MSG_ID_HOME_POSITION)
         marks["land"] = link.boot_now()
         log("landing")
         link.set_mode("LAND")
@@ -558,6 +560,15 @@ def _analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         sm["camera_late_frames"] = camera_sim.late
     if rec.origin:
         sm["origin_reported_alt_m"] = rec.origin[-1][3] / 1000.0
+    # the height datum reset of AP_Baro's automatic field elevation: EKF3's down position just
+    # before it is what its heights are off by afterwards (docs/setup-ardupilot.md section 5)
+    fe = [t for (t, _, x, _) in rec.statustext if t is not None and "Field Elevation Set" in x]
+    if fe and len(ek):
+        before = ek[ek[:, 0] < fe[0]]
+        if len(before):
+            tr = truth.at(before[-1, 0], max_extrapolate_s=0.0)
+            sm["ekf_d_at_field_elevation_cm"] = 100 * float(before[-1, 3])
+            sm["true_d_at_field_elevation_cm"] = None if tr is None else 100 * float(tr[0][2])
     out["summary"] = sm
     out["texts"] = [(None if t is None else round(t - (marks.get("extnav") or 0), 2), s, x) for t, s, x in texts]
     out["series"] = dict(ekf=ek.tolist(), vision=vi.tolist(), commanded=commanded.tolist(),
@@ -583,6 +594,9 @@ def summary_table(res: dict) -> str:
                                                       f"{f('ekf_v_max_cm')} cm"),
         ("EKF3 vs truth, worst 3-D", f"{f('ekf_3d_max_cm')} cm"),
         ("EKF3 height on the ground before take-off", f"{f('ekf_ground_v_mean_cm', '{:+.2f}')} cm (down +)"),
+        ("EKF3 / true down at the field-elevation reset", f"{f('ekf_d_at_field_elevation_cm', '{:+.2f}')} / "
+                                                          f"{f('true_d_at_field_elevation_cm', '{:+.2f}')} cm"),
+        ("GPS_GLOBAL_ORIGIN altitude echoed", f"{f('origin_reported_alt_m', '{:.3f}')} m"),
         ("flown vs commanded RMSE / max", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
         ("TagNav vs truth, horizontal / vertical RMSE", f"{f('tagnav_h_rmse_mm')} / {f('tagnav_v_rmse_mm')} mm, "
                                                         f"max 3-D {f('tagnav_3d_max_mm', '{:.1f}')} mm"),

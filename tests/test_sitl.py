@@ -102,3 +102,54 @@ def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
     assert s["ekf_h_rmse_cm"] < 2.0 and s["ekf_3d_max_cm"] < 10.0
     assert s["path_rmse_cm"] < 10.0
     assert not s["ekf_alerts"]
+
+
+def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
+    """The analysis on a synthetic recording: EKF3 4 cm low and 5 mm north, TagNav 2 mm off."""
+    import math
+
+    from gcs.sitl import _analyse, plot, summary_table
+    from link.sitl import SitlLink, apm
+
+    home = Home(47.397742, 8.545594, 488.0)
+    link = SitlLink(home)
+    link.close()
+
+    def path(b):
+        return np.array([1.5 + 0.2 * math.sin(b), 0.3 * math.sin(0.5 * b), -0.8 + 0.1 * math.sin(0.3 * b)])
+
+    for i in range(3000):
+        b = 10 + i * 0.02
+        p = path(b)
+        v = (path(b + 1e-4) - p) / 1e-4
+        link._handle(apm.MAVLink_attitude_message(int(b * 1000), 0, 0, 0, 0, 0, 0), 100 + b + 0.001)
+        m = apm.MAVLink_sim_state_message(1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, *v,
+                                          home.lat_e7 + int(p[0] / LATLON_TO_M),
+                                          home.lon_e7 + int(p[1] / (LATLON_TO_M * home.lon_scale)))
+        m.alt = math.floor(48800 - p[2] * 100) / 100
+        link._handle(m, 100 + b + 0.0015)
+        link._handle(apm.MAVLink_local_position_ned_message(int(b * 1000), p[0] + 0.005, p[1], p[2] + 0.04, 0, 0, 0),
+                     100 + b + 0.002)
+        if i % 2 == 0:
+            cov = [0.0] * 21
+            cov[0] = cov[6] = cov[11] = 1e-5
+            q = path(b - 0.1) + 0.002
+            link._handle(apm.MAVLink_vision_position_estimate_message(int((b - 0.1) * 1e6), *q, 0, 0, 0, cov, 0),
+                         100 + b)
+        if i % 10 == 0:
+            link._handle(apm.MAVLink_ekf_status_report_message(0x1FF, 0.1, 0.2, 0.3, 0.05, 0, 0), 100 + b)
+    link._handle(apm.MAVLink_statustext_message(2, b"EKF3 lane switch 1", 0, 0), 100 + 30)
+    marks = dict(extnav=12.0, armed=20.0, pattern=25.0, hold=60.0, land=65.0, end=70.0)
+    cmd = np.array([(b, *path(b)) for b in np.arange(25, 60, 0.1)])
+    res = dict(site="x", height_source="vision", order="sitl-first", params={}, service_overrides={},
+               pattern_s=35, marks=marks, landed=True)
+    res.update(_analyse(link, None, cmd, marks))
+    s = res["summary"]
+    assert s["ekf_v_mean_cm"] == pytest.approx(4.0, abs=0.1)
+    assert s["ekf_h_rmse_cm"] == pytest.approx(0.5, abs=0.1)
+    assert s["tagnav_h_rmse_mm"] == pytest.approx(2.0 * math.sqrt(2), abs=0.5)
+    assert s["path_rmse_cm"] < 0.2
+    assert s["ekf_alerts"] == ["EKF3 lane switch 1"]
+    assert "4.00" in summary_table(res)
+    plot(res, str(tmp_path / "f.png"))
+    assert (tmp_path / "f.png").stat().st_size > 10_000
