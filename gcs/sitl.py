@@ -239,6 +239,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     sitl = SitlProcess(binary, home, [copter_parm, extra], ports["harness"], ports["tagnav"], work, instance)
     tagnav = _Tagnav(svc_toml, work)
     status: list[dict] = []
+    poses: list[tuple] = []
     bus = None
     camera_sim = None
     stop_hb = threading.Event()
@@ -277,6 +278,15 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
 
         bus = Bus(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{ports['bus']}"]), cfg.service.vehicle_id)
         bus.subscribe("status", lambda key, payload: status.append(payload) if isinstance(payload, dict) else None)
+
+        def on_pose(key, payload):   # TagNav's estimates as it published them (if the autopilot routes none)
+            if isinstance(payload, dict) and payload.get("sent"):
+                c = np.asarray(payload["covariance_ned"], dtype=float)
+                sig = np.sqrt(np.clip(np.diag(c)[:3], 0, None)) if c.shape == (6, 6) else [math.nan] * 3
+                poses.append((payload["time_us"] * 1e-6, link.boot_now(), *payload["position_ned"],
+                              *payload["rpy_ned"], *sig, payload["reset_counter"]))
+
+        bus.subscribe("pose", on_pose)
         _wait(lambda: any("is using external nav data" in t for t in link.texts()), 90,
               "EKF3 never said it uses external nav data", sitl, tagnav)
         marks["extnav"] = link.boot_now()
@@ -370,6 +380,11 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     result["sitl_clock_rate"] = link.clock.rate()
     result["tagnav_final_status"] = final
     result["status_last"] = status[-1] if status else None
+    if not link.rec.vision and poses:
+        link.rec.vision.extend(poses)
+        result["tagnav_estimates_from"] = "bus pose (the autopilot routed no VISION_POSITION_ESTIMATE)"
+    else:
+        result["tagnav_estimates_from"] = "VISION_POSITION_ESTIMATE routed by the autopilot"
     result.update(_analyse(link, camera_sim, np.array(commanded, dtype=float).reshape(-1, 4), marks))
     return result
 
