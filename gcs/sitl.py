@@ -73,6 +73,9 @@ def configure(parser) -> None:
                         help="an extra SITL parameter (repeatable), e.g. EK3_OGN_HGT_MASK=4")
     parser.add_argument("--set", dest="service_set", action="append", default=[], metavar="KEY=VALUE",
                         help="a service config override (repeatable), e.g. filter.propagation=twist-bias")
+    parser.add_argument("--camera-hz", type=positive_float, default=15.0,
+                        help="camera frame rate (default 15: the renderer, the encoder and TagNav share this machine "
+                             "with the SITL)")
     parser.add_argument("--instance", type=int, default=0, help="SITL instance (-I, moves its ports; default 0)")
     parser.add_argument("--plot", default="tagnav-sitl.png", help="PNG of the flight (empty: none)")
     parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
@@ -193,7 +196,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "sitl-first",
         field_elevation: bool = False, video_gap=None, restart_tagnav_at: float | None = None,
         params: dict | None = None, service_overrides: dict | None = None, instance: int = 0,
-        workdir: str | None = None, log=print) -> dict:
+        workdir: str | None = None, log=print, camera_hz: float = 15.0) -> dict:
     """Fly the mission once; returns the result (``summary``, the series behind it, ``texts``)."""
     from estimator.camera import load_camera
     from estimator.frames import camera_mount
@@ -268,7 +271,8 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             link.param_set("BARO_FIELD_ELV", home.alt_m)
         _wait(lambda: link.truth.latest_t() is not None, 30, "no SIM_STATE from the SITL", sitl)
         camera_sim = SitlCamera(link, camera, [(t.id, t.size, t.T_it) for t in tagmap.tags.values()], tagmap.family,
-                                T_cv, T_ned_map, f"udp://127.0.0.1:{ports['video']}", hold_s=hold_ms / 1e3)
+                                T_cv, T_ned_map, f"udp://127.0.0.1:{ports['video']}", rate_hz=camera_hz,
+                                hold_s=hold_ms / 1e3)
         camera_sim.start()
         if order == "sitl-first":
             _wait(lambda: any("EKF3 IMU0 initialised" in t for t in link.texts()), 60, "EKF3 did not start", sitl)
@@ -276,7 +280,14 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             log(f"tagnav run started after EKF3 (log {tagnav.log_path})")
         from link.bus import Bus, BusConfig
 
-        bus = Bus(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{ports['bus']}"]), cfg.service.vehicle_id)
+        t_bus = time.monotonic() + 30
+        while bus is None:   # the service's listener comes up a few seconds after its start
+            try:
+                bus = Bus(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{ports['bus']}"]), cfg.service.vehicle_id)
+            except Exception:
+                if time.monotonic() > t_bus or not tagnav.alive():
+                    raise
+                time.sleep(1.0)
         bus.subscribe("status", lambda key, payload: status.append(payload) if isinstance(payload, dict) else None)
 
         def on_pose(key, payload):   # TagNav's estimates as it published them (if the autopilot routes none)
@@ -386,6 +397,8 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     else:
         result["tagnav_estimates_from"] = "VISION_POSITION_ESTIMATE routed by the autopilot"
     result.update(_analyse(link, camera_sim, np.array(commanded, dtype=float).reshape(-1, 4), marks))
+    if result.get("series"):
+        (work / "series.json").write_text(json.dumps(result["series"]))
     return result
 
 
@@ -518,6 +531,14 @@ def _analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         g = g[np.all(np.isfinite(g), axis=1)]
         if len(g):
             sm["ekf_ground_v_mean_cm"] = 100 * float(g[:, 2].mean())
+    vi_all = np.array(rec.vision, dtype=float).reshape(-1, 12)
+    gv = vi_all[(vi_all[:, 0] >= (marks.get("extnav") or 0) + 2.0) & (vi_all[:, 0] < take)]
+    if len(gv):
+        tg = truth_at(gv[:, 0])
+        ok_g = np.all(np.isfinite(tg), axis=1)
+        if ok_g.any():
+            sm["true_ground_d_cm"] = 100 * float(tg[ok_g, 2].mean())
+            sm["tagnav_ground_v_mean_cm"] = 100 * float((gv[ok_g, 4] - tg[ok_g, 2]).mean())
     # flown vs commanded (the pattern only)
     c = commanded[(commanded[:, 0] >= a0) & (commanded[:, 0] <= marks.get("hold", a1))] if len(commanded) else commanded
     if len(c):
@@ -608,7 +629,9 @@ def summary_table(res: dict) -> str:
         ("EKF3 vs truth, vertical RMSE / mean / max", f"{f('ekf_v_rmse_cm')} / {f('ekf_v_mean_cm', '{:+.2f}')} / "
                                                       f"{f('ekf_v_max_cm')} cm"),
         ("EKF3 vs truth, worst 3-D", f"{f('ekf_3d_max_cm')} cm"),
-        ("EKF3 height on the ground before take-off", f"{f('ekf_ground_v_mean_cm', '{:+.2f}')} cm (down +)"),
+        ("on the ground: true down / EKF3 - truth / TagNav - truth",
+         f"{f('true_ground_d_cm', '{:+.2f}')} / {f('ekf_ground_v_mean_cm', '{:+.2f}')} / "
+         f"{f('tagnav_ground_v_mean_cm', '{:+.2f}')} cm (down +)"),
         ("EKF3 / true down at the field-elevation reset", f"{f('ekf_d_at_field_elevation_cm', '{:+.2f}')} / "
                                                           f"{f('true_d_at_field_elevation_cm', '{:+.2f}')} cm"),
         ("GPS_GLOBAL_ORIGIN altitude echoed", f"{f('origin_reported_alt_m', '{:.3f}')} m"),
@@ -725,7 +748,7 @@ def run(args) -> int:
         overrides = _pairs(args.service_set, "--set")
         res = fly(args.arducopter, args.site, args.defaults, args.pattern_s, args.speed, args.height_source,
                   args.viso_delay_ms, args.order, args.field_elevation, args.video_gap, args.restart_tagnav_at,
-                  params, overrides, args.instance, args.workdir)
+                  params, overrides, args.instance, args.workdir, camera_hz=args.camera_hz)
     except (ValueError, FileNotFoundError) as exc:
         return error(f"sitl: {exc}", EXIT_USAGE)
     except OSError as exc:

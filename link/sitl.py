@@ -474,7 +474,7 @@ class SitlLink:
         self.send(apm.MAVLink_param_request_read_message(self.target_system, 1, name.encode(), -1))
 
     def heartbeat(self) -> None:
-        self.send(apm.MAVLink_heartbeat_message(apm.MAV_TYPE_GCS, apm.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+        self.send(apm.MAVLink_heartbeat_message(apm.MAV_TYPE_GCS, apm.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
 
     def texts(self) -> list[str]:
         return [t for (_, _, t, _) in self.rec.statustext]
