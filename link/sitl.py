@@ -56,8 +56,9 @@ COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 
 def gps_denied_parameters(viso_delay_ms: float = 10.0, posz_source: int = 6, extra: dict | None = None) -> dict:
     """The GPS-denied external-vision parameters of docs/setup-ardupilot.md, for a SITL.
 
-    ``posz_source``: ``EK3_SRC1_POSZ``, 6 (ExternalNav) or 1 (Baro). The serial ports: SERIAL0
-    (this harness) and SERIAL1 (TagNav) MAVLink 2.
+    ``posz_source``: ``EK3_SRC1_POSZ``, 6 (ExternalNav) or 1 (Baro); with 6, ``EK3_OGN_HGT_MASK``
+    = 4 keeps EKF3's heights on the ones it fuses (docs/setup-ardupilot.md section 5). The serial
+    ports: SERIAL0 (this harness) and SERIAL1 (TagNav) MAVLink 2.
     """
     p = {
         "SERIAL0_PROTOCOL": 2, "SERIAL1_PROTOCOL": 2,
@@ -70,6 +71,8 @@ def gps_denied_parameters(viso_delay_ms: float = 10.0, posz_source: int = 6, ext
         "COMPASS_USE": 0, "COMPASS_USE2": 0, "COMPASS_USE3": 0, "COMPASS_ENABLE": 0,
         "ARMING_CHECK": 1,
     }
+    if int(posz_source) == 6:
+        p["EK3_OGN_HGT_MASK"] = 4
     p.update(extra or {})
     return p
 
