@@ -220,7 +220,7 @@ def summary_table(res: dict) -> str:
         ("tags used / gated / unknown", f"{s['core']['tags_used']} / {s['core']['tags_gated']} / {s['core']['tags_unknown']}"),
         ("state after the last frame, resets", f"{s['state']}, reset_counter {s['reset_counter']}"),
     ]
-    if res.get("autopilot", "ideal") != "ideal" or res.get("propagation", "twist") != "twist":
+    if res.get("propagation") is not None:
         rows.insert(1, ("autopilot / propagation", f"{res.get('autopilot', 'ideal')} / {res.get('propagation')}"))
     ins = v.get("ins")
     if ins and ins.get("velocity_rmse_m_s") is not None:

@@ -399,9 +399,11 @@ class Service:
             self.audit_dropped += 1
 
     def _coast_due_at(self) -> float:
-        """When the next forecast is due (monotonic s): 2.5 frame intervals (50-90 ms) after the
-        last frame, and at most COAST_RATE_HZ."""
-        gap_s = min(0.09, max(0.05, 2.5 * self._frame_interval_s))
+        """When the next forecast is due (monotonic s): 2.5 frame intervals (50-150 ms) after the
+        last frame, and at most COAST_RATE_HZ. 150 ms keeps the first forecast inside both
+        autopilots' 200-300 ms vision timeouts, and lets a 15 Hz camera's late frame (2.5 x 67 ms)
+        arrive before the state flips to coasting and back."""
+        gap_s = min(0.15, max(0.05, 2.5 * self._frame_interval_s))
         return max(self._last_frame_at + gap_s, self._last_coast_at + 1.0 / COAST_RATE_HZ)
 
     def _frame_wait_s(self) -> float:
@@ -416,7 +418,7 @@ class Service:
         """No frame for a while: keep the autopilot fed with forecasts on the twists.
 
         Both autopilots call vision unhealthy after 200-300 ms without a sample, so the first
-        forecast goes out once a frame is clearly overdue (2.5 frame intervals, 50-90 ms) and
+        forecast goes out once a frame is clearly overdue (2.5 frame intervals, 50-150 ms) and
         then at ``COAST_RATE_HZ``. A forecast is valid at the vehicle's "now" less the
         pipeline's usual latency (so ArduPilot's constant VISO_DELAY_MS fits it as it fits
         the frame estimates) and is judged on that clock: with telemetry stopped too, the
