@@ -22,9 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def perfect(tmp_path_factory):
+    """The perfect-map flight, on the paper's motion model (``twist``: the body velocity as given),
+    the reference the all-high TIE-EKF flight is compared with; the shipped default
+    (``twist-bias``) flies in the link-profile, gps-denied and demo flights."""
     rec = tmp_path_factory.mktemp("rec") / "sls.tnrec"
     res = fly_steady("sls", duration=20.0, mode="tie", overrides={"service.record": str(rec)}, log=lambda *_: None,
-                     subscribe=("pose", "status", "audit", "truth"))
+                     subscribe=("pose", "status", "audit", "truth"), propagation="twist")
     res["recording"] = rec
     return res
 
@@ -103,7 +106,11 @@ def test_replay_reproduces_the_live_estimates(perfect):
 
 
 def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
-    res = fly_steady("sls", duration=20.0, mode="tie", install="all-high", seed=3, log=lambda *_: None)
+    # the paper's model (twist), as the reference: twist-bias's velocity-error state takes up
+    # part of a misplaced tag's error as a velocity bias, and its covariance covers more of it
+    # (66 % within 2 sigma against 12 % in `tagnav demo --install all-high --seed 3`)
+    res = fly_steady("sls", duration=20.0, mode="tie", install="all-high", seed=3, log=lambda *_: None,
+                     propagation="twist")
     v, p = res["vehicle"], perfect["vehicle"]
     print(json.dumps(dict(all_high=v, perfect=p), indent=1))
     assert res["service"]["core"]["lost"] == 0 and res["service"]["core"]["diverged"] == 0
