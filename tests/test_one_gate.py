@@ -4,6 +4,7 @@ silent vehicle (the service has none of its own), and a state change's STATUSTEX
 autopilot whole (the link splits it in chunks; the service does not cut it)."""
 from __future__ import annotations
 
+import contextlib
 import tempfile
 import time
 from collections import Counter
@@ -91,11 +92,11 @@ def _talking(svc, veh):
     return talk
 
 
-def test_one_estimate_per_time_of_validity_reaches_the_vehicle():
-    """Two cameras capture together; whether the service fuses their frames in one step (the
-    first held) or the second arrives in a later step, after the first one's estimate went out,
-    the vehicle gets one VISION_POSITION_ESTIMATE per time of validity."""
-    sc = load_scenario("two-cameras")
+@contextlib.contextmanager
+def _linked(scenario: str):
+    """The scenario's service on a real MAVLink link to a raw vehicle on loopback, the two
+    talking (time sync converged): yields (scenario, service, vehicle, talk); stops both."""
+    sc = load_scenario(scenario)
     port = free_udp_port()
     svc = _service(sc, port)
     svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist)
@@ -104,6 +105,17 @@ def test_one_estimate_per_time_of_validity_reaches_the_vehicle():
     try:
         talk = _talking(svc, veh)
         assert wait_for(talk, 5.0), svc.link.counters()
+        yield sc, svc, veh, talk
+    finally:
+        veh.close()
+        svc.link.stop()
+
+
+def test_one_estimate_per_time_of_validity_reaches_the_vehicle():
+    """Two cameras capture together; whether the service fuses their frames in one step (the
+    first held) or the second arrives in a later step, after the first one's estimate went out,
+    the vehicle gets one VISION_POSITION_ESTIMATE per time of validity."""
+    with _linked("two-cameras") as (sc, svc, veh, talk):
         svc._on_events(svc.core.link_ready("autopilot heartbeat and time sync"))
         # (the second camera's frame gives an estimate with or without tags: the first's keep it tracking)
         frames = _scene(sc, [(sc.camera, sc.T_cv)] + [(c.camera, c.T_cv) for c in sc.extra_cameras], min_tags=(2, 0))
@@ -125,9 +137,6 @@ def test_one_estimate_per_time_of_validity_reaches_the_vehicle():
         usec = Counter(m.usec for m in got)
         assert svc.sent >= 10 and max(usec.values()) == 1 and set(usec) <= set(times), usec
         assert svc.core.counters["same_time"] >= 10
-    finally:
-        veh.close()
-        svc.link.stop()
 
 
 def _vision(veh: RawVehicle, seconds: float, answer_timesync: bool = True) -> list:
@@ -138,15 +147,7 @@ def test_forecasts_to_a_silent_vehicle_are_withheld_by_the_link_alone():
     """The service tracks on a real link, then its vehicle falls silent: the core still forecasts
     (the state machine runs), and not one forecast reaches the vehicle: the link's gate holds them,
     counted there (tx_vehicle_silent); the service counts none of its own."""
-    sc = load_scenario("sls")
-    port = free_udp_port()
-    svc = _service(sc, port)
-    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist)
-    svc.link.start()
-    veh = RawVehicle(port, offset_us=100_000_000)
-    try:
-        talk = _talking(svc, veh)
-        assert wait_for(talk, 5.0), svc.link.counters()
+    with _linked("sls") as (sc, svc, veh, talk):
         for _ in range(10):
             talk()
         assert [str(e) for e in svc.core.link_ready("autopilot heartbeat and time sync")] == [
@@ -172,9 +173,6 @@ def test_forecasts_to_a_silent_vehicle_are_withheld_by_the_link_alone():
         assert wait_for(lambda: svc.link.counters()["tx_vehicle_silent"] >= 3, 2.0), svc.link.counters()
         assert not _vision(veh, 0.2, answer_timesync=False)
         assert set(svc.status()["estimates_not_sent"]) == {"too_old", "no_clock", "lost", "link_budget"}
-    finally:
-        veh.close()
-        svc.link.stop()
 
 
 def test_a_long_state_change_reaches_the_autopilot_whole():
