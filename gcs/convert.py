@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from estimator.timebase import us_to_ticks
+
 from gcs.cli import EXIT_USAGE, describe_os_error, error
 from gcs.mcap_record import McapRecorder
 from gcs.record import read_records
@@ -87,7 +89,7 @@ def _encode(enc, rec, frame, src) -> None:
         raise RecordError(f"{src}: frame {frame.seq} is {frame.image.shape[::-1]} pixels, the first was "
                           f"{(enc.width, enc.height)}; H.264 needs one size (use --video png)")
     vf = av.VideoFrame.from_ndarray(frame.image, format="gray").reformat(format="yuv420p")
-    vf.pts = (int(frame.capture_time_us) * 9) // 100
+    vf.pts = us_to_ticks(frame.capture_time_us)
     packets = enc.encode(vf)
     if len(packets) != 1:
         raise RecordError(f"{src}: frame {frame.seq}: the encoder gave {len(packets)} access units, expected 1")

@@ -16,6 +16,7 @@ import time
 import numpy as np
 import pytest
 
+from estimator.timebase import ns_to_us
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import (ImageTooLarge, PtsClockMap, PtsTracker, jpeg_size, open_video, pack_image,
                         unpack_image)
@@ -28,8 +29,8 @@ VIDEO_PID = 0x100  # FFmpeg's mpegts muxer: the first elementary stream
 class LocalClock:
     """The vehicle clock is the local monotonic clock (µs)."""
 
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6))
+    def to_vehicle_us(self, local_monotonic_ns: int) -> int:
+        return ns_to_us(local_monotonic_ns)
 
 
 def now_us() -> int:
@@ -368,8 +369,8 @@ class OffsetClock:
     def __init__(self, offset_us: int):
         self.offset_us = int(offset_us)
 
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6)) + self.offset_us
+    def to_vehicle_us(self, local_monotonic_ns: int) -> int:
+        return ns_to_us(local_monotonic_ns) + self.offset_us
 
 
 class EpochClock(OffsetClock):

@@ -15,6 +15,7 @@ import pytest
 
 from gcs.config import ConfigError, load_config
 from link.fakevehicle.rtsp import RTSPServer
+from estimator.timebase import ns_to_us
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import open_video
 from link.video.rtsp import digest_authorization, parse_challenges, sdp_controls, split_rtsp_uri, sprop_annexb
@@ -25,8 +26,8 @@ TS_BASE = 0x9ABC_DEF0  # the camera's RTP timestamp at capture time 0: hours awa
 
 
 class LocalClock:
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6))
+    def to_vehicle_us(self, local_monotonic_ns: int) -> int:
+        return ns_to_us(local_monotonic_ns)
 
 
 def scene(i: int) -> np.ndarray:

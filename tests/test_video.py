@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 
+from estimator.timebase import ns_to_us, s_to_us
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts, split_annexb
 from link.video import (RTPDepacketizer, TSDemuxer, Unwrapper, VideoSource, has_idr, open_video,
                         pack_image, parse_sdp_payload_type, unpack_image)
@@ -154,8 +155,8 @@ class AheadClock:
     def __init__(self, offset_s: float):
         self.offset_s = offset_s
 
-    def to_vehicle_us(self, t: float) -> int:
-        return int((t + self.offset_s) * 1e6)
+    def to_vehicle_us(self, local_monotonic_ns: int) -> int:
+        return ns_to_us(local_monotonic_ns) + s_to_us(self.offset_s)
 
 
 def test_frames_older_than_max_age_are_late_and_withheld():

@@ -30,6 +30,8 @@ import time
 import cv2
 import numpy as np
 
+from estimator.timebase import s_to_ticks
+
 from estimator.camera import Camera
 from estimator.detect import Detector
 from estimator.lie import make_transform
@@ -172,7 +174,7 @@ def h264_round_trip(frames, fps: float, kbit: float) -> tuple[list, float]:
 
     for k, img in enumerate(frames):
         fr = av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")
-        fr.pts = int(k * 90_000 / fps)
+        fr.pts = s_to_ticks(k / fps)
         take(enc.encode(fr))
     take(enc.encode(None))
     for f in dec.decode(None):

@@ -28,14 +28,16 @@ import time
 
 import numpy as np
 
+from estimator.timebase import ns_to_us, us_to_ticks
+
 from link.fakevehicle.rtsp import RTSPServer
 from link.fakevehicle.streamer import H264Streamer
 from link.video import ImageTooLarge, open_video, pack_image, unpack_image
 
 
 class LocalClock:
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6))
+    def to_vehicle_us(self, local_monotonic_ns: int) -> int:
+        return ns_to_us(local_monotonic_ns)
 
 
 def scene(i: int, w: int, h: int) -> np.ndarray:
@@ -274,7 +276,7 @@ def run_mapped(frames: int, w: int, h: int) -> dict:
             for i in range(frames):
                 t = now_us()
                 st.send(scene(i, w, h), t + epoch)
-                truth[(t + epoch) * 9 // 100] = t
+                truth[us_to_ticks(t + epoch)] = t
                 t_next += 1 / 30
                 time.sleep(max(0.0, t_next - time.monotonic()))
             time.sleep(0.3)

@@ -35,6 +35,8 @@ from urllib.parse import urlparse
 import av
 import numpy as np
 
+from estimator.timebase import us_to_ticks
+
 TS_PACKET = 188
 TS_PER_DATAGRAM = 7  # 1316 bytes: fits one Ethernet MTU, the usual choice of TS-over-UDP
 RTP_PAYLOAD_TYPE = 96
@@ -45,7 +47,7 @@ PTS_HZ = 90_000
 
 def capture_us_to_pts(capture_time_us: int) -> int:
     """Vehicle-clock microseconds -> 90 kHz stream ticks (unwrapped; the wire keeps 33/32 bits)."""
-    return (int(capture_time_us) * 9 + 50) // 100  # nearest tick
+    return us_to_ticks(capture_time_us)
 
 
 class CameraClock:

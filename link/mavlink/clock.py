@@ -14,6 +14,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from estimator.timebase import NS_PER_US, round_half_up
+
 from link.mavlink.timesync import (TIMESYNC_JUMP_MARGIN_NS, TIMESYNC_JUMP_SAMPLES, TIMESYNC_MAX_RTT_MS,
                                    TimesyncFilter)
 from link.mavlink.wire import Counters, Events, call
@@ -71,7 +73,7 @@ class VehicleClock:
         off = self.filter.offset_at(local_monotonic_ns)
         if off is None:
             return None
-        return int(round((local_monotonic_ns + off) / 1000.0))
+        return round_half_up((local_monotonic_ns + off) / NS_PER_US)
 
     def to_vehicle_ns(self, local_monotonic_ns: int) -> float | None:
         off = self.filter.offset_at(local_monotonic_ns)

@@ -17,8 +17,8 @@ their capture time on the vehicle clock:
   counters: ``lag_excess_ms``, ``latency_steps``); it starts again when the clock model's
   ``clock_epoch`` changes (a vehicle clock reset);
 - ``timestamps="arrival"``: arrival time of the frame's first datagram minus ``latency_ms``,
-  through ``clock.to_vehicle_us`` (local monotonic seconds, or nanoseconds when its first
-  parameter is named ``*_ns`` as in ``link.mavlink``; local monotonic µs without a clock).
+  through ``clock.to_vehicle_us`` (``estimator.timebase.VehicleClock``: local monotonic ns in,
+  vehicle µs out, as ``link.mavlink.MavlinkLink``; local monotonic µs without a clock).
 
 What a UDP port receives is not trusted: the stream first seen is pinned (``pin``) and other
 senders' datagrams are dropped; timestamp steps beyond a plausible bound are taken only once

@@ -33,10 +33,9 @@
 """
 from __future__ import annotations
 
-import inspect
-from typing import Any, Callable
+from typing import Callable
 
-from link.video.frames import PTS_HZ
+from estimator.timebase import VehicleClock, round_half_up, s_to_ticks, s_to_us, ticks_to_s, vehicle_us_at
 
 
 class Unwrapper:
@@ -69,8 +68,8 @@ class PtsTracker:
     def __init__(self, bits: int, max_forward_s: float = 2.0, max_backward_s: float = 0.25,
                  confirm_frames: int = 5) -> None:
         self.modulus = 1 << bits
-        self.max_forward = int(max_forward_s * PTS_HZ)
-        self.max_backward = int(max_backward_s * PTS_HZ)
+        self.max_forward = s_to_ticks(max_forward_s)
+        self.max_backward = s_to_ticks(max_backward_s)
         self.confirm_frames = int(confirm_frames)
         self.last: int | None = None  # unwrapped ticks of the last committed frame
         self._last_raw = 0
@@ -92,7 +91,7 @@ class PtsTracker:
 
     def _plausible(self, d: int, elapsed_s: float) -> bool:
         # a sender that went quiet for 20 s resumes 20 s later: the bound grows with the wall time
-        return -self.max_backward <= d <= self.max_forward + int(max(0.0, elapsed_s) * 1.1 * PTS_HZ)
+        return -self.max_backward <= d <= self.max_forward + s_to_ticks(max(0.0, elapsed_s) * 1.1)
 
     def propose(self, raw: int, arrival_s: float,
                 near: Callable[[], int | None] | None = None) -> tuple[int | None, str]:
@@ -111,7 +110,7 @@ class PtsTracker:
                 value = self._nearest(value, n)
             self._proposal = (raw, value, arrival_s, OK, n is not None)
             return value, OK
-        self.last_jump_s = d / PTS_HZ
+        self.last_jump_s = ticks_to_s(d)
         if self._cand is not None:
             c_raw, c_value, c_arrival, n = self._cand
             dc = self._step(raw, c_raw)
@@ -161,11 +160,11 @@ class PtsClockMap:
                  max_drift_ppm: float = 100.0, jump_s: float = 1.0, step_s: float = 0.05,
                  step_buckets: int = 2) -> None:
         self.latency_us = float(latency_us)
-        self.jump_us = jump_s * 1e6
-        self.step_us = step_s * 1e6
+        self.jump_us = s_to_us(jump_s)
+        self.step_us = s_to_us(step_s)
         self.step_buckets = int(step_buckets)
         self.window = max(1, int(round(window_s / bucket_s)))
-        self.bucket_us = int(bucket_s * 1e6)
+        self.bucket_us = s_to_us(bucket_s)
         self.max_drift = max_drift_ppm * 1e-6
         self.min_drift_span_us = 20e6  # a shorter baseline measures the link's jitter, not the crystal
         self.envelope_buckets = 10
@@ -262,23 +261,15 @@ class PtsClockMap:
         off = self.offset_us(pts_us)
         lag = float(arrival_us - pts_us)
         off = lag if off is None else min(off, lag)  # a frame never arrives before it was captured
-        return int(round(pts_us + off - self.latency_us))
+        return round_half_up(pts_us + off - self.latency_us)
 
 
-def vehicle_clock(clock: Any) -> Callable[[float], int | None] | None:
-    """``clock.to_vehicle_us`` as a function of local monotonic seconds.
-
-    The clock model may take seconds (``to_vehicle_us(local_monotonic_s)``) or, like
-    ``link.mavlink.MavlinkLink``, nanoseconds (first parameter named ``*_ns``); time.monotonic()
-    and time.monotonic_ns() read the same clock. It returns None until it has converged.
-    """
-    f = getattr(clock, "to_vehicle_us", None)
-    if f is None:
+def vehicle_clock(clock: VehicleClock | None) -> Callable[[float], int | None] | None:
+    """``clock.to_vehicle_us`` (``estimator.timebase.VehicleClock``: local monotonic ns in,
+    vehicle µs or None out) as a function of local monotonic seconds; None without a clock."""
+    if clock is None:
         return None
-    try:
-        first = next(iter(inspect.signature(f).parameters))
-    except (StopIteration, TypeError, ValueError):
-        first = ""
-    if first.endswith("_ns"):
-        return lambda t: (lambda v: None if v is None else int(v))(f(int(round(t * 1e9))))
-    return lambda t: (lambda v: None if v is None else int(v))(f(t))
+    if not isinstance(clock, VehicleClock):
+        raise TypeError(f"video clock {type(clock).__name__}: expected a to_vehicle_us(local_monotonic_ns) method "
+                        f"(estimator.timebase.VehicleClock)")
+    return vehicle_us_at(clock)

@@ -5,7 +5,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-PTS_HZ = 90_000
+from estimator.timebase import TICKS_HZ
+
+PTS_HZ = TICKS_HZ
 STATES = ("waiting", "streaming", "stalled", "ended")
 
 

@@ -13,6 +13,7 @@ from urllib.parse import parse_qs, urlparse
 
 import numpy as np
 
+from estimator.timebase import media_to_us, s_to_us, ticks_to_us, us_to_ticks
 from link.video.clock import REANCHOR, REFUSED, PtsClockMap, PtsTracker, vehicle_clock
 from link.video.diagnose import Diagnosis
 from link.video.frames import VideoFrame
@@ -246,7 +247,7 @@ class VideoSource:
 
     def _vehicle_us(self, t: float) -> int | None:
         """Local monotonic seconds on the vehicle clock (local µs without a clock model)."""
-        return int(round(t * 1e6)) if self._to_vehicle is None else self._to_vehicle(t)
+        return s_to_us(t) if self._to_vehicle is None else self._to_vehicle(t)
 
     def _near_ticks(self, first_arrival: float) -> int | None:
         """The vehicle's clock at a frame's arrival in 90 kHz ticks, to unwrap its stream stamp
@@ -257,7 +258,7 @@ class VideoSource:
         if self.timestamps not in ("stream", "mapped"):
             return None
         v = self._to_vehicle(first_arrival)
-        return None if v is None else (int(v) * 9) // 100
+        return None if v is None else us_to_ticks(v)
 
     def _capture_us(self, stream_us: int | None, first_arrival: float) -> int | None:
         if stream_us is not None and self.timestamps == "stream":
@@ -505,7 +506,7 @@ class VideoSource:
                     refused_logged = False
                     if verdict == REANCHOR:
                         self._mapper.reset()
-                    stream_us = (pts * 100 + 4) // 9  # round to nearest µs
+                    stream_us = ticks_to_us(pts)
                     outcome = self._deliver(to_gray(frame), stream_us, pts, au.first_arrival)
                     if outcome != "future":
                         if verdict == REANCHOR:
@@ -651,7 +652,7 @@ class VideoSource:
                     self._count("decoded")
                     if self.video_error is not None:
                         self._set_video_error(None)
-                    stream_us = None if frame.pts is None else int(round(frame.pts * tb * 1_000_000))
+                    stream_us = None if frame.pts is None else media_to_us(frame.pts, tb)
                     if self.kind == "file" and self.realtime and stream_us is not None:
                         if t0_media is None:
                             t0_media, t0_wall = stream_us, time.monotonic()
