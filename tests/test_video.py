@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from estimator.timebase import ns_to_us, s_to_us
+from estimator.timebase import ns_to_us, s_to_ns, s_to_us
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts, split_annexb
 from link.video import (RTPDepacketizer, TSDemuxer, Unwrapper, VideoSource, has_idr, open_video,
                         pack_image, parse_sdp_payload_type, unpack_image)
@@ -180,7 +180,7 @@ def test_arrival_timestamps_go_through_the_clock_model():
         # after the frame was sent and before it was decoded (no bound on the machine's load).
         t_sent = f.source_pts * 100 // 9  # the stream's 90 kHz stamp: the send time (local monotonic us)
         lo = min(sent, key=lambda s: abs(s - t_sent)) + 5_000_000 - 40_000
-        hi = clock.to_vehicle_us(f.arrival_time) - 40_000
+        hi = clock.to_vehicle_us(s_to_ns(f.arrival_time)) - 40_000
         assert lo - 1000 <= f.capture_time_us <= hi + 1000
 
 

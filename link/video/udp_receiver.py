@@ -1,0 +1,294 @@
+"""UDP video (MPEG-TS or RTP datagrams, an RTSP session's RTP): pin, demux or depacketize,
+unwrap the stream stamps and decode (``UdpReceiver``)."""
+from __future__ import annotations
+
+import functools
+import logging
+import socket
+import time
+
+from estimator.timebase import ticks_to_us
+from link.video.clock import REANCHOR, REFUSED, PtsTracker
+from link.video.diagnose import Diagnosis
+from link.video.gray import to_gray
+from link.video.pin import StreamPin
+from link.video.frames import AccessUnit
+from link.video.rtp import RTPDepacketizer, has_idr, rtp_header
+from link.video.rtsp import RTSPClient, RTSPError
+from link.video.ts import TSDemuxer, looks_like_ts
+from link.video.base import RTSP_RETRY_S, UNUSABLE_AFTER_S, SourceBase
+
+log = logging.getLogger("tagnav.video")
+
+# An MPEG-TS video PES of unknown length (PES_packet_length 0: frames above 64 KiB, and every
+# frame of muxers that omit it) ends where the next one starts. Only a sender silent this long
+# ends it otherwise (the last frame of a stream): a sender preempted in the middle of a frame
+# (a loaded camera or companion computer pauses for tens of milliseconds) must not cut it.
+TS_UNBOUNDED_QUIET_S = 0.25
+
+
+class UdpReceiver(SourceBase):
+    """The ``udp://``, ``rtp://`` and ``rtsp://`` kinds of ``VideoSource``."""
+
+    def _new_stream(self):
+        """Demuxer and timestamp tracker for a newly pinned stream."""
+        if self.transport == "mpegts":
+            return TSDemuxer(), PtsTracker(33, max_forward_s=self.max_jump_s)
+        return RTPDepacketizer(self.payload_type), PtsTracker(32, max_forward_s=self.max_jump_s)
+
+    def _run_udp(self, rtsp: RTSPClient | None = None) -> None:
+        """Demux, depacketize and decode what the UDP socket (or the RTSP session) receives."""
+        import av
+
+        sock = self._sock
+        # udp:// without ?format=: both pins listen until one confirms a stream (an RTP one only of a
+        # dynamic payload type, where H.264 is), which decides the transport
+        pins = {t: StreamPin("udp" if t == "mpegts" else "rtp", self.payload_type, relock_s=self.relock_s)
+                for t in ((self.transport,) if self.transport else ("mpegts", "rtp"))}
+        pin = pins[self.transport] if self.transport else None
+        diag = Diagnosis("udp" if self.transport != "rtp" else "rtp", self.payload_type, auto=self.transport is None)
+        demux, tracker = self._new_stream() if self.transport else (_Undecided(), None)
+        detected = self.transport is None
+        decoder, epoch = _make_decoder(av), self._epoch  # a new RTSP session starts a new decoder epoch
+        need_idr = True
+        bad_since: float | None = None  # first datagram since the last decoded frame
+        decode_errors, skipped, fed = 0, 0, 0
+        foreign_logged = refused_logged = False
+        last_rx = time.monotonic()  # the newest datagram's arrival
+        while not self._stop.is_set():
+            # an MPEG-TS frame of unknown length ends at the next frame's start, or after the sender was
+            # quiet for TS_UNBOUNDED_QUIET_S (a shorter pause is a preempted sender, and the frame cut
+            # there would decode concealed). An RTP frame ends at its marker bit (or the next timestamp):
+            # a pause within it is no end either, and without its last packet it would be incomplete
+            unbounded = self.transport == "mpegts" and demux.pending_unbounded()
+            wait = 0.05
+            now = time.monotonic()
+            try:
+                if rtsp is not None:
+                    data, addr = rtsp.recv(wait)
+                else:
+                    sock.settimeout(wait)
+                    data, addr = sock.recvfrom(65536)
+            except socket.timeout:
+                quiet = unbounded and time.monotonic() - last_rx >= TS_UNBOUNDED_QUIET_S
+                units = demux.flush() if quiet else []
+                self._check_stall()
+            except OSError:
+                if self._stop.is_set():
+                    return
+                raise
+            else:
+                now = last_rx = time.monotonic()
+                diag.datagram(data, now)
+                if bad_since is None:
+                    bad_since = now
+                if rtsp is not None and addr[0] != rtsp.server_ip:
+                    datagrams, relocked = [], False  # not the camera we play from
+                    if pin.pinned is not None:
+                        pin.foreign += 1
+                elif pin is None:
+                    datagrams, relocked = self._detect(pins, data, addr, now)
+                    if datagrams:
+                        pin = pins[self.transport]
+                        diag.kind = "udp" if self.transport == "mpegts" else "rtp"
+                        demux, tracker = self._new_stream()
+                        log.info("video %s: %s from %s", self.uri, "MPEG-TS" if self.transport == "mpegts" else
+                                 "RTP", pin.describe())
+                else:
+                    datagrams, relocked = pin.admit(data, addr, now)
+                if relocked:
+                    log.warning("video %s: the pinned stream fell silent: re-locked onto %s (relocks)", self.uri,
+                                pin.describe())
+                    demux, tracker = self._new_stream()
+                    self._mapper.reset()
+                    decoder, need_idr = _make_decoder(av), True
+                    epoch = self._epoch = epoch + 1
+                    foreign_logged = False
+                    self._count("relocks")
+                if not datagrams and not foreign_logged and pin is not None and pin.pinned is not None:
+                    log.warning("video %s: datagrams from %s:%d that are not the pinned stream (%s): dropped, "
+                                "counted (foreign_packets)", self.uri, addr[0], addr[1], pin.describe())
+                    foreign_logged = True
+                with self._cond:   # one lock a datagram
+                    self._counts["received"] += 1
+                    self._counts["foreign_packets"] = pin.foreign if pin is not None else 0
+                units = [u for d, t in datagrams for u in demux.feed(d, t)]
+            # a sender that stops mid-frame is a stall, not unusable video: only data that keeps coming counts
+            if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S and diag.datagrams >= 8 and \
+                    now - diag.last_arrival < 0.5:
+                msg = diag.describe(demux, decode_errors, self.last_error, skipped, fed)
+                if detected and self.transport and not msg.startswith(("RTP", "MPEG-TS")):  # what udp:// found
+                    msg = ("RTP (told from the datagrams; use an rtp:// source to take only RTP): "
+                           if self.transport == "rtp" else
+                           "MPEG-TS (told from the datagrams; use ?format=ts to take only MPEG-TS): ") + msg
+                if pin is not None and pin.foreign and pin.pinned is not None:
+                    msg += f"; {pin.foreign} datagrams so far from streams other than the pinned {pin.describe()}"
+                self._set_video_error(msg)
+                bad_since, decode_errors, skipped, fed = None, 0, 0, 0
+                diag.reset()
+            for au in units:
+                if self._sprop and not au.corrupt and has_idr(au.data) and not _has_sps(au.data):
+                    au = AccessUnit(self._sprop + au.data, au.pts, au.corrupt, au.first_arrival, au.after_gap)
+                if au.corrupt:
+                    self._count("corrupt")
+                    need_idr = True
+                    continue
+                if au.after_gap:
+                    self._count("gaps")
+                    need_idr = True
+                if need_idr:
+                    if not has_idr(au.data):
+                        self._count("skipped")
+                        skipped += 1
+                        continue
+                    need_idr = False
+                try:
+                    # the raw wire stamp: it is unwrapped only for a frame that decodes (PtsTracker)
+                    packet = av.Packet(au.data)
+                    packet.pts = au.pts
+                    fed += 1
+                    seq0 = self._seq
+                    frames = decoder.decode(packet)
+                except av.FFmpegError as exc:
+                    self.last_error = f"decode: {exc}"
+                    self._count("corrupt")
+                    decode_errors += 1
+                    need_idr = True
+                    self._access_unit(au, seq0, epoch)
+                    continue
+                for frame in frames:
+                    bad_since, decode_errors, skipped, fed = None, 0, 0, 0
+                    diag.reset()
+                    if frame.width * frame.height > self.max_image_pixels:  # its SPS said so: not used
+                        self._count("oversize")
+                        self._set_video_error(f"H.264 frames of {frame.width}x{frame.height} pixels, above "
+                                              f"max_image_pixels = {self.max_image_pixels}: not used (oversize)")
+                        continue
+                    self._count("decoded")
+                    if self.video_error is not None:
+                        self._set_video_error(None)
+                    raw = frame.pts if frame.pts is not None else au.pts
+                    if raw is None:
+                        self._deliver(to_gray(frame), None, None, au.first_arrival)
+                        continue
+                    pts, verdict = tracker.propose(int(raw), au.first_arrival,
+                                                   functools.partial(self._near_ticks, au.first_arrival))
+                    if verdict == REFUSED:
+                        self._count("pts_refused")
+                        if not refused_logged:
+                            log.warning("video %s: timestamp step of %+.3f s in the pinned stream: frames refused "
+                                        "until %d in a row agree (pts_refused)", self.uri, tracker.last_jump_s,
+                                        tracker.confirm_frames)
+                            refused_logged = True
+                        continue
+                    refused_logged = False
+                    if verdict == REANCHOR:
+                        self._mapper.reset()
+                    stream_us = ticks_to_us(pts)
+                    outcome = self._deliver(to_gray(frame), stream_us, pts, au.first_arrival)
+                    if outcome != "future":
+                        if verdict == REANCHOR:
+                            self._count("pts_reanchors")
+                            log.warning("video %s: timestamps re-anchored after a step of %+.3f s that persisted "
+                                        "for %d frames (pts_reanchors)", self.uri, tracker.last_jump_s,
+                                        tracker.confirm_frames)
+                        tracker.commit()
+                self._access_unit(au, seq0, epoch)
+
+    def _detect(self, pins: dict, data: bytes, addr, now: float) -> tuple[list, bool]:
+        """udp:// without ?format=: offer a datagram to the MPEG-TS and RTP pins; the first that
+        pins a stream sets ``self.transport`` and gets its datagrams."""
+        h = rtp_header(data)
+        for transport, p in pins.items():
+            if transport == "rtp" and (h is None or not 96 <= h[0] <= 127 or looks_like_ts(data)):
+                continue
+            datagrams, _ = p.admit(data, addr, now)
+            if datagrams:
+                self.transport = transport
+                return datagrams, False
+        return [], False
+
+    def _run_rtsp(self) -> None:
+        """Play the RTSP session; a lost one is opened again every ``RTSP_RETRY_S``."""
+        sessions = 0
+        while not self._stop.is_set():
+            client = RTSPClient(self.uri, timeout=self.rtsp_timeout, rcvbuf=self.rcvbuf)
+            try:
+                client.open()
+            except (RTSPError, ValueError, UnicodeError) as exc:  # whatever a camera answers, say what
+                self._count("open_errors")
+                self._set_video_error(str(exc) if isinstance(exc, RTSPError) else f"RTSP {self.uri}: {exc}")
+                if self.state == "streaming":
+                    self.state = "stalled"
+                self._stop.wait(RTSP_RETRY_S)
+                continue
+            self.payload_type, self._sprop = client.payload_type, client.sprop
+            if sessions:
+                self._mapper.reset()  # a new session: a new random timestamp base
+                self._epoch += 1
+            sessions += 1
+            log.info("video %s: playing over %s (payload type %d)", self.uri, client.transport.upper(),
+                     client.payload_type)
+            try:
+                self._run_udp(client)
+            except (RTSPError, ValueError, UnicodeError) as exc:
+                self._count("open_errors")
+                self._set_video_error(str(exc) if isinstance(exc, RTSPError) else f"RTSP {self.uri}: {exc}")
+                if self.state == "streaming":
+                    self.state = "stalled"
+            finally:
+                client.close()
+            self._stop.wait(0.2)
+
+    def _access_unit(self, au, seq0: int, epoch: int) -> None:
+        """``on_access_unit`` for an AU the decoder was fed; its frames are seq0 .. the newest
+        (only this thread hands out seqs)."""
+        if self.on_access_unit is None:
+            return
+        seqs = list(range(seq0, self._seq))
+        capture = self._slot.capture_time_us if seqs and self._slot is not None else None
+        try:
+            self.on_access_unit(bytes(au.data), au.pts, capture, seqs, epoch)
+        except Exception as exc:  # a consumer bug must not kill the video thread
+            self.last_error = f"on_access_unit: {exc!r}"
+            self._count("callback_errors")
+
+
+class _Undecided:
+    """The demuxer while ``udp://`` has not told MPEG-TS from RTP yet."""
+
+    video_pid = None
+    stream_types: dict = {}
+
+    def pending_unbounded(self) -> bool:
+        return False
+
+    def flush(self) -> list:
+        return []
+
+    def feed(self, data: bytes, arrival: float) -> list:
+        return []
+
+
+def _has_sps(annexb: bytes) -> bool:
+    """True if an SPS (NAL type 7) comes before the access unit's first slice."""
+    i = annexb.find(b"\x00\x00\x01")
+    while 0 <= i < len(annexb) - 3:
+        t = annexb[i + 3] & 0x1F
+        if t == 7:
+            return True
+        if 1 <= t <= 5:
+            return False
+        i = annexb.find(b"\x00\x00\x01", i + 3)
+    return False
+
+
+
+def _make_decoder(av):
+    ctx = av.CodecContext.create("h264", "r")
+    ctx.thread_type = "SLICE"  # frame threading delays output by thread_count - 1 frames
+    ctx.thread_count = 1
+    ctx.options = {"flags": "low_delay"}
+    return ctx
+
+
