@@ -43,7 +43,8 @@ open_errors, no_clock (frames withheld because the clock model has not converged
 foreign_packets (datagrams of streams other than the pinned one), relocks (the pinned stream
 went silent and another took its place), pts_refused (frames after an implausible timestamp
 step, before it persisted), pts_reanchors, frames_future (capture time ahead of the vehicle
-clock: not used), oversize (bus images, and H.264 or file frames, above ``max_image_pixels``), unusable (times the data
+clock: not used), oversize (bus images, and H.264 or file frames, above ``max_image_pixels``; an H.264 SPS that claims
+more is refused before decoding, and FFmpeg's ``max_pixels`` bounds the decoder), unusable (times the data
 stopped decoding; ``video_error`` says what arrives while it lasts; a ``file:`` that does not open, has no
 video stream or decodes no frame ends with it), thread_errors (faults no handler foresaw: on ``video_error``
 too; a file ends, a live source starts again after a second).

@@ -19,12 +19,14 @@ class ContainerReader(SourceBase):
         import av
 
         what = f"{self.kind} {self.target}"
+        # FFmpeg's max_pixels bounds the pictures the probe of the streams decodes (a crafted SPS)
+        options = {"max_pixels": str(self.max_image_pixels), **self.options}
         while not self._stop.is_set():
             try:
                 if self.kind == "v4l2":
-                    container = av.open(self.target, format="v4l2", options=self.options, timeout=2.0)
+                    container = av.open(self.target, format="v4l2", options=options, timeout=2.0)
                 else:
-                    container = av.open(self.target, options=self.options, timeout=2.0)
+                    container = av.open(self.target, options=options, timeout=2.0)
             except (av.FFmpegError, OSError) as exc:
                 self.last_error = f"open {self.target}: {exc}"
                 self._count("open_errors")

@@ -15,6 +15,8 @@ from link.video.pin import StreamPin
 from link.video.frames import AccessUnit
 from link.video.rtp import RTPDepacketizer, has_idr, rtp_header
 from link.video.rtsp import RTSPClient, RTSPError
+from link.video.image import MAX_IMAGE_PIXELS
+from link.video.sps import claimed_size
 from link.video.ts import TSDemuxer, looks_like_ts
 from link.video.base import RTSP_RETRY_S, UNUSABLE_AFTER_S, SourceBase
 
@@ -49,7 +51,7 @@ class UdpReceiver(SourceBase):
         diag = Diagnosis("udp" if self.transport != "rtp" else "rtp", self.payload_type, auto=self.transport is None)
         demux, tracker = self._new_stream() if self.transport else (_Undecided(), None)
         detected = self.transport is None
-        decoder, epoch = _make_decoder(av), self._epoch  # a new RTSP session starts a new decoder epoch
+        decoder, epoch = _make_decoder(av, self.max_image_pixels), self._epoch  # a new RTSP session starts a new decoder epoch
         need_idr = True
         bad_since: float | None = None  # first datagram since the last decoded frame
         decode_errors, skipped, fed = 0, 0, 0
@@ -101,7 +103,7 @@ class UdpReceiver(SourceBase):
                                 pin.describe())
                     demux, tracker = self._new_stream()
                     self._mapper.reset()
-                    decoder, need_idr = _make_decoder(av), True
+                    decoder, need_idr = _make_decoder(av, self.max_image_pixels), True
                     epoch = self._epoch = epoch + 1
                     foreign_logged = False
                     self._count("relocks")
@@ -142,6 +144,16 @@ class UdpReceiver(SourceBase):
                         skipped += 1
                         continue
                     need_idr = False
+                claimed = claimed_size(au.data) if _has_sps(au.data) else None
+                if claimed is not None and claimed[0] * claimed[1] > self.max_image_pixels:
+                    # refused before the decoder sees it (which max_pixels bounds as well)
+                    self._count("oversize")
+                    sender = pin.describe() if pin is not None else "none"
+                    self._set_video_error(f"H.264 stream {self.uri} from {sender}: its SPS claims {claimed[0]}x"
+                                          f"{claimed[1]} pixels, above max_image_pixels = {self.max_image_pixels}: "
+                                          f"not decoded (oversize)")
+                    bad_since, need_idr = None, True
+                    continue
                 try:
                     # the raw wire stamp: it is unwrapped only for a frame that decodes (PtsTracker)
                     packet = av.Packet(au.data)
@@ -284,11 +296,13 @@ def _has_sps(annexb: bytes) -> bool:
 
 
 
-def _make_decoder(av):
+def _make_decoder(av, max_pixels: int = MAX_IMAGE_PIXELS):
+    """The H.264 decoder of a stream; ``max_pixels`` bounds the picture an SPS may make it
+    allocate (FFmpeg's ``max_pixels``: a larger one is an error, not an allocation)."""
     ctx = av.CodecContext.create("h264", "r")
     ctx.thread_type = "SLICE"  # frame threading delays output by thread_count - 1 frames
     ctx.thread_count = 1
-    ctx.options = {"flags": "low_delay"}
+    ctx.options = {"flags": "low_delay", "max_pixels": str(int(max_pixels))}
     return ctx
 
 
