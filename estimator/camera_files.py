@@ -2,6 +2,8 @@
 Kalibr camchain and ORB-SLAM settings, each read into a checked ``Camera``."""
 from __future__ import annotations
 
+from typing import NoReturn
+
 import numpy as np
 
 from estimator.camera_model import Camera
@@ -15,7 +17,7 @@ class CameraError(ValueError):
     """A calibration that cannot be used; the message names the file and the key."""
 
 
-def _cfail(source: str, key: str, msg: str):
+def _cfail(source: str, key: str, msg: str) -> NoReturn:
     raise CameraError(f"{source}: {key}: {msg}")
 
 

@@ -224,6 +224,8 @@ class Camera:
 
     def in_image(self, uv, margin: float = 0.0) -> np.ndarray:
         """Boolean mask (...,) of pixels inside the image, ``margin`` pixels from the border."""
+        if self.width is None or self.height is None:
+            raise ValueError(f"camera {self.name!r}: in_image needs the image size (Camera.for_frame gives it)")
         uv = np.asarray(uv, dtype=float)
         return ((uv[..., 0] >= margin) & (uv[..., 0] <= self.width - 1 - margin)
                 & (uv[..., 1] >= margin) & (uv[..., 1] <= self.height - 1 - margin))

@@ -281,7 +281,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         q = base + edge[..., None] * normal[:, :, None, :]
         w = wsum
         last_ideal = camera is not None and it == iterations - 1
-        if last_ideal:
+        if last_ideal and camera is not None:
             # one undistortion for the edge points and the corners it started from (it is
             # per point, and its fixed cost per call dominates at these sizes)
             both = camera.undistort(np.concatenate([q.reshape(-1, 2), c.reshape(-1, 2)]))
@@ -313,7 +313,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, width_at_border: int,
         moved = np.linalg.norm(new - prev, axis=-1)
         ok &= moved < np.maximum(length[..., 0] / width_at_border, 1.0)
         ok_all &= ok.all(axis=-1)
-        if last_ideal:
+        if last_ideal and camera is not None:
             ideal = np.where(ok[..., None], new, prev)
             c = camera.distort(ideal)            # for the quality sampling in the raw image
         else:

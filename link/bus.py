@@ -18,7 +18,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -136,7 +136,7 @@ class BusConfig:
 _DEFAULT = BusConfig()
 
 
-def loopback_config(mode: str = "peer", listen_port: int | None = None, connect_ports: list[int] = (),
+def loopback_config(mode: str = "peer", listen_port: int | None = None, connect_ports: Sequence[int] = (),
                     gossip: bool = False) -> BusConfig:
     """A config that stays on 127.0.0.1 (tests, demo): explicit endpoints, no scouting."""
     return BusConfig(mode=mode, listen=[f"tcp/127.0.0.1:{listen_port}"] if listen_port else [],
@@ -195,7 +195,7 @@ class Bus:
             raise BusError(f"cannot open Zenoh session ({where}): {exc}") from exc
         self.zid = str(self.session.zid())
         self._lock = threading.Lock()
-        self._publishers: dict[str, Any] = {}
+        self._publishers: dict[tuple[str, ...], Any] = {}  # (topic, encoding) or ("key", key, encoding)
         self._handles: list[Any] = []
         self.counters = {"published": 0, "received": 0, "bad_payloads": 0, "callback_errors": 0,
                          "queries_served": 0, "query_errors": 0, "foreign_replies": 0, "impostor_replies": 0}

@@ -187,7 +187,7 @@ def _query(bus, key_expr: str, args: argparse.Namespace) -> int:
     try:
         # the route to a just-connected session takes a moment: ask until a reply or the deadline
         deadline = time.monotonic() + timeout
-        replies = []
+        replies: list[tuple[str, dict | bytes]] = []
         while not replies and time.monotonic() < deadline:
             replies = bus.query(key_expr, timeout=min(1.0, max(0.1, deadline - time.monotonic())), replier=args.zid)
         for key, payload in replies:

@@ -101,7 +101,7 @@ def run_core(sc, use: list[int], times, dets, tws, cfg: dict) -> dict:
         for j, k in enumerate(use):
             res = core.process_frame(None, t_us, seq=n, detections=dets[k][n], camera=j)
             events += len(res.events)
-            if res.estimate is not None and j == len(use) - 1:
+            if res.estimate is not None and res.pose is not None and j == len(use) - 1:
                 T_vi = sc.trajectory.pose(t)
                 p_true = -T_vi[:3, :3].T @ T_vi[:3, 3]
                 p_est = np.asarray(res.pose["position_map"], dtype=float)

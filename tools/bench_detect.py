@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import Any
 
 import cv2
 import numpy as np
@@ -83,7 +84,7 @@ def bench_real(threads: int = 1, repeat: int = 5, family: str = "tag36h11") -> d
         return {}
     ref = {name: {d.tag_id for d in backends["apriltag3"].detect(img)} for name, img in photos}
     n_ref = sum(len(v) for v in ref.values())
-    rows = {}
+    rows: dict[str, dict[str, Any]] = {}
     print(f"{len(photos)} photos, {n_ref} tags found by the reference (apriltag3, decimate 1, refine_edges)")
     print(f"{'backend':>18} {'recall':>8} {'found':>7} {'wrong ids':>9} {'t med ms':>9} {'t total ms':>10} {'vs at3':>7}")
     for bname, det in backends.items():
@@ -142,7 +143,10 @@ def gain_at(s: float) -> float:
 
 def render_effect(rend: Renderer, effect: str, s: float) -> np.ndarray:
     rolling, exposure, gain = EFFECTS[effect]
-    return rend.render_at(flight_pose, s, line_time_s=READOUT_S / (rend.camera.height - 1) if rolling else 0.0,
+    rows = rend.camera.height
+    if rows is None:
+        raise ValueError("render_effect: the camera needs its image size")
+    return rend.render_at(flight_pose, s, line_time_s=READOUT_S / (rows - 1) if rolling else 0.0,
                           exposure_s=exposure, subframes=SUBFRAMES if exposure else 1,
                           gain=gain_at(s) if gain else 1.0)
 
@@ -152,12 +156,15 @@ def h264_round_trip(frames, fps: float, kbit: float) -> tuple[list, float]:
     from fractions import Fraction
 
     import av
+    from av.video.codeccontext import VideoCodecContext
 
     from link.fakevehicle.streamer import encoder_options, pick_h264_encoder
 
     name = pick_h264_encoder()
     bit_rate, opts = encoder_options(name, bitrate_kbit_s=kbit)
     enc = av.CodecContext.create(name, "w")
+    if not isinstance(enc, VideoCodecContext):
+        raise ValueError(f"encoder {name!r} is not a video encoder")
     h, w = frames[0].shape
     enc.width, enc.height, enc.pix_fmt = w, h, "yuv420p"
     enc.time_base, enc.framerate = Fraction(1, 90_000), Fraction(fps).limit_denominator(1001)
@@ -222,16 +229,16 @@ def bench_realism(n_frames: int = 90, threads: int = 1, fps: float = 30.0, bitra
                   for s in times]
         for effect in EFFECTS:
             raw = [render_effect(rend, effect, s) for s in times]
-            videos = [("raw", None, raw)]
+            videos: list[tuple[str, float | None, list[np.ndarray]]] = [("raw", None, raw)]
             if effect in ("sharp", "all, 4ms"):
                 for kbit in bitrates:
                     dec, measured = h264_round_trip(raw, fps, kbit)
                     videos.append((f"h264 {kbit // 1000}M", measured, dec))
-            for video, measured, frames in videos:
+            for video, kbit_s, frames in videos:
                 for bname, det in backends.items():
                     r = score(det, frames, truths, {t.tag_id for t in rend.tags})
-                    rows.append(dict(frame=f"{w}x{h}", effect=effect, video=video, kbit_s=measured, backend=bname, **r))
-                    kb = f"{measured:7.0f}" if measured is not None else f"{'-':>7}"
+                    rows.append(dict(frame=f"{w}x{h}", effect=effect, video=video, kbit_s=kbit_s, backend=bname, **r))
+                    kb = f"{kbit_s:7.0f}" if kbit_s is not None else f"{'-':>7}"
                     print(f"{w}x{h:<5} {effect:>14} {video:>8} {kb} {bname:>10} {100 * r['recall']:>6.1f}% "
                           f"{r['wrong']:>5} {r['rms']:>7.3f} {r['p95']:>7.3f}", flush=True)
     return rows

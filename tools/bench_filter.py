@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -105,10 +106,10 @@ def main(argv=None) -> int:
     y_view = measurement_model(T_vi, T_cv, cam, *wall.arrays(view)[::2])[0]
     print("\none filter, 24-tag map, 8 tags held: predict + 3-tag update")
     print(f"{'filter':<28} {'propagation':<11} {'state':>6} {'us':>8}")
-    for (label, kw), prop in ((c, p) for c in (("tie", dict(mode="tie")),
-                                               ("schmidt, consider=pose", dict(mode="schmidt", consider="pose")),
-                                               ("schmidt, consider=corners", dict(mode="schmidt")))
-                              for p in PROPAGATIONS):
+    variants: tuple[tuple[str, dict[str, Any]], ...] = (
+        ("tie", dict(mode="tie")), ("schmidt, consider=pose", dict(mode="schmidt", consider="pose")),
+        ("schmidt, consider=corners", dict(mode="schmidt")))
+    for (label, kw), prop in ((c, p) for c in variants for p in PROPAGATIONS):
         f = TagEKF(cam, wall, T_cv, FilterConfig(**kw, propagation=prop), batch=1)
         predict = _predictor(f, prop, Sw, dt=1 / 30)
         f.initialize(T_vi, np.eye(6) * 1e-4)

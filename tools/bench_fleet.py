@@ -36,6 +36,7 @@ import threading
 import time
 import tomllib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -132,7 +133,7 @@ def _replay_vehicle_class():
 
             base, sid = ap.FakeAutopilot, self.system_id
 
-            class Pinned(base):
+            class Pinned(ap.FakeAutopilot):
                 def __init__(self, *a, **k):
                     k["system_id"] = sid
                     super().__init__(*a, **k)
@@ -140,11 +141,12 @@ def _replay_vehicle_class():
             self._boot = time.monotonic()
             # flight time is negative until the first frame: not a reboot's silence (the radio stays up)
             self._silent_until = -math.inf
-            ap.FakeAutopilot = Pinned
+            module: Any = ap   # the vehicle builds its autopilot by this name: patched for the start
+            module.FakeAutopilot = Pinned
             try:
                 super().start()
             finally:
-                ap.FakeAutopilot = base
+                module.FakeAutopilot = base
             if time.monotonic() > self._boot + BASE_S - 0.2:
                 raise RuntimeError(f"vehicle start took more than {BASE_S - 0.2:.1f} s")
             self._t0 = self._boot + BASE_S    # the recorded frames' clock
@@ -316,8 +318,8 @@ def main(argv=None) -> int:
 
     router_proc = spawn([sys.executable, "-m", "gcs.cli", "router", "--listen", router], "router")
     ids = [f"drone{k + 1}" for k in range(args.vehicles)]
-    heard = {v: [] for v in ids}
-    alive = set()
+    heard: dict[str, list[tuple[float, int, bool]]] = {v: [] for v in ids}
+    alive: set[str] = set()
     sub = None
     try:
         deadline = time.monotonic() + 20
@@ -328,8 +330,11 @@ def main(argv=None) -> int:
                 if time.monotonic() > deadline:
                     raise
                 time.sleep(0.3)
-        sub.subscribe("tagnav/v1/*/pose", lambda key, p: heard.get(key.split("/")[2], []).append(
-            (time.monotonic(), int(p["time_us"]), bool(p.get("sent")))))
+        def on_pose(key: str, p: dict | bytes) -> None:
+            if isinstance(p, dict):   # a JSON topic
+                heard.get(key.split("/")[2], []).append((time.monotonic(), int(p["time_us"]), bool(p.get("sent"))))
+
+        sub.subscribe("tagnav/v1/*/pose", on_pose)
         sub.watch_liveliness("tagnav/v1/*/alive/service", lambda key, up: (alive.add if up else alive.discard)(
             key.split("/")[2]))
         services = {}

@@ -46,6 +46,9 @@ def main(argv=None) -> int:
     renderer = FakeVehicle(sc, VehicleOptions(duration=sc.duration))._renderers[0][1]
     print(f"rendering {args.frames} frames of {sc.name} ...", file=sys.stderr)
     imgs = [renderer.render(sc.trajectory.pose(min(sc.duration, 2.0 + k / sc.rate_hz))) for k in range(args.frames)]
+    width, height = sc.camera.width, sc.camera.height
+    if width is None or height is None:
+        raise ValueError(f"{sc.name}: the camera needs its image size")
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
@@ -57,8 +60,8 @@ def main(argv=None) -> int:
             gop = max(1, round(key_s * sc.rate_hz))
             for br in args.bitrates.split(","):
                 rate = None if br == "default" else float(br)
-                st = H264Streamer(f"udp://127.0.0.1:{rx.getsockname()[1]}", width=sc.camera.width,
-                                  height=sc.camera.height, fps=sc.rate_hz, gop=gop, bitrate_kbit_s=rate,
+                st = H264Streamer(f"udp://127.0.0.1:{rx.getsockname()[1]}", width=width,
+                                  height=height, fps=sc.rate_hz, gop=gop, bitrate_kbit_s=rate,
                                   container="rtp")
                 sizes = []
                 for k, im in enumerate(imgs):

@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     }
     print(f"{'op':8s} {'batch':>7s} {'median/call':>12s} {'per element':>12s} {'batch / single':>15s}")
     for name, op in ops.items():
-        single = None
+        single = 1.0   # the n = 1 time, measured first
         for n in (1, 100, 10_000):
             xi = rng.normal(size=(n, 6)) if n > 1 else rng.normal(size=6)
             T = lie.se3_exp(xi)

@@ -35,6 +35,7 @@ import argparse
 import math
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -85,7 +86,7 @@ def run_one(profile: str, flavour: str, duration: float, seed: int, reboot_at: f
     vargs = []
     if reboot_at is not None:
         vargs += ["--reboot", str(reboot_at)]
-    overrides = {}
+    overrides: dict[str, Any] = {}
     if ev_delay_ms is not None:
         vargs += ["--ev-delay-ms", f"{ev_delay_ms:.1f}"]
     if send_delay_ms:
@@ -160,12 +161,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     send = _per_key(args.send_delay_ms, "--send-delay-ms")
     evd = _per_key(args.ev_delay_ms, "--ev-delay-ms")
-    common = dict(reboot_at=args.reboot_at, camera_offset=args.camera_offset,
+    common: dict[str, Any] = dict(reboot_at=args.reboot_at, camera_offset=args.camera_offset,
                   camera_timestamps=args.camera_timestamps, camera_latency_ms=args.camera_latency_ms)
     rows = []
     for p in args.profiles.split(","):
         for fl in args.flavours.split(","):
-            kw = dict(common, send_delay_ms=_lookup(send, p, fl), ev_delay_ms=_lookup(evd, p, fl))
+            kw: dict[str, Any] = dict(common, send_delay_ms=_lookup(send, p, fl), ev_delay_ms=_lookup(evd, p, fl))
             print(f"flying {args.duration:.0f} s: {p} / {fl} (send delay {kw['send_delay_ms'] or 0:.0f} ms, "
                   f"EV delay {_f(kw['ev_delay_ms'], '{:.0f}')} ms) ...", file=sys.stderr)
             try:

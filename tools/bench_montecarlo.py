@@ -16,6 +16,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -30,12 +31,13 @@ def _run(spec):
 
 
 def _propagation(a) -> int:
-    duration = 10.0 if a.quick else None
+    # --quick: 10 s trajectories; else each scenario's own duration (CellSpec's default)
+    short: dict[str, Any] = {"duration": 10.0} if a.quick else {}
     print(f"propagation study, filter {a.propagation_filter}, {a.iterations} iterations per cell")
     print(f"{'cell':<18} {'steps':>6} {'time (s)':>9} {'s per run':>10} {'k filter-steps/s':>17}")
     total = 0.0
     for e in mc.EXPERIMENTS:
-        spec = mc.CellSpec(e, "all-high", a.iterations, 7, duration=duration, filters=(a.propagation_filter,),
+        spec = mc.CellSpec(e, "all-high", a.iterations, 7, **short, filters=(a.propagation_filter,),
                            propagation=("twist", "twist-bias", "imu"))
         dt, steps = _run(spec)
         total += dt
@@ -60,6 +62,7 @@ def main(argv=None) -> int:
     if a.propagation:
         return _propagation(a)
     duration = 10.0 if a.quick else None
+    short: dict[str, Any] = {"duration": duration} if duration is not None else {}
     filters = tuple(x.strip() for x in a.filters.split(",") if x.strip())
     nf = len(filters)
     print(f"filters: {', '.join(filters)}")
@@ -76,7 +79,7 @@ def main(argv=None) -> int:
         print(f"--paper on 2 workers: about {total_t / 2:.0f} s (total / 2, cells balanced biggest first)\n")
     print(f"{'SLS/all-high N':<18} {'time (s)':>9} {'s per 100 it':>13} {'k filter-steps/s':>17}")
     for n in (int(x) for x in a.scaling.split(",")):
-        dt, steps = _run(mc.CellSpec("SLS", "all-high", n, 7, duration=duration, filters=filters))
+        dt, steps = _run(mc.CellSpec("SLS", "all-high", n, 7, **short, filters=filters))
         print(f"{n:<18} {dt:9.2f} {100 * dt / n:13.2f} {steps / dt / 1e3:17.1f}", flush=True)
     return 0
 

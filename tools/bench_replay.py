@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -55,8 +56,9 @@ def run_pass(rec: str, images: dict, direct: bool, gap_s: float = 0.0, corner_er
         predicted.update({i: uv for i, uv in (out or [])})
         return out
 
+    patched: Any = EstimatorCore   # the spy goes in for the run and out after it
     if corner_errors is not None:
-        EstimatorCore.predicted_corners = spy
+        patched.predicted_corners = spy
     cpu, n, est, core = 0.0, 0, {}, None
     try:
         for core, kind, h, _ in replay.core_events(rec):
@@ -84,7 +86,7 @@ def run_pass(rec: str, images: dict, direct: bool, gap_s: float = 0.0, corner_er
                 core.coast(h["time_us"])
     finally:
         cv2.imdecode = decode
-        EstimatorCore.predicted_corners = original
+        patched.predicted_corners = original
     return 1e3 * cpu / max(n, 1), dict(core.counters) if core else {}, est
 
 

@@ -21,6 +21,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -68,6 +69,8 @@ def scenario_at(width: int, height: int, work: Path) -> str:
     if (width, height) == (856, 480):
         return str(ROOT / "configs" / "scenarios" / "sls.toml")
     cam = load_camera(ROOT / "configs" / "cameras" / "bebop2.yaml")
+    if cam.width is None:
+        raise ValueError("configs/cameras/bebop2.yaml: expected the image size")
     K = cam.K.copy()
     K[:2] *= width / cam.width
     dist = cam.dist.tolist()
@@ -101,12 +104,12 @@ def main(argv=None) -> int:
     work = Path(tempfile.mkdtemp(prefix="tagnav-bench-"))
     for res_s in args.resolutions.split(","):
         w, h = (int(x) for x in res_s.lower().split("x"))
-        mem = []
-        cpu = []
+        mem: list[tuple[float, float]] = []
+        cpu: list[tuple[float, float, float]] = []
         elapsed = [0.0]
-        snaps = {}
+        snaps: dict[float, Any] = {}
 
-        threads = {}
+        threads: dict[str, tuple[float, dict]] = {}
 
         def monitor(_svc, elapsed=elapsed, mem=mem, cpu=cpu, threads=threads, snaps=snaps):
             elapsed[0] += 0.5

@@ -32,7 +32,7 @@ from estimator.timebase import ns_to_us, us_to_ticks
 
 from link.fakevehicle.rtsp import RTSPServer
 from link.fakevehicle.streamer import H264Streamer
-from link.video import ImageTooLarge, open_video, pack_image, unpack_image
+from link.video import ImageTooLarge, VideoFrame, open_video, pack_image, unpack_image
 
 
 class LocalClock:
@@ -58,9 +58,9 @@ def rtp(seq: int, ts: int, ssrc: int, payload: bytes, pt: int = 96) -> bytes:
 
 def run_latency(container: str, frames: int, w: int, h: int, scheme: str | None = None) -> dict:
     scheme = scheme or ("udp" if container == "mpegts" else "rtp")
-    lat = []
+    lat: list[float] = []
     with open_video(f"{scheme}://127.0.0.1:0") as src:
-        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", w, h, container=container) as st:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_port}", w, h, container=container) as st:
             t_next = time.monotonic()
             for i in range(frames):
                 st.send(scene(i, w, h), now_us())
@@ -70,9 +70,9 @@ def run_latency(container: str, frames: int, w: int, h: int, scheme: str | None 
                 t_next += 1 / 30
                 time.sleep(max(0.0, t_next - time.monotonic()))
             kbps = st.bytes_sent * 8 / 1000 / (frames / 30)
-    lat = np.array(lat)
-    return dict(container=container, frames=frames, got=len(lat) + 1, p50=np.median(lat), p95=np.percentile(lat, 95),
-                max=lat.max(), kbps=kbps, counters=src.counters())
+    ms = np.array(lat)
+    return dict(container=container, frames=frames, got=len(ms) + 1, p50=np.median(ms), p95=np.percentile(ms, 95),
+                max=ms.max(), kbps=kbps, counters=src.counters())
 
 
 CODE_BITS = 16
@@ -123,7 +123,8 @@ def run_rtsp(client: str, transport: str, frames: int, w: int, h: int) -> dict:
     """Latency capture -> decoded frame of an RTSP stream, TagNav's client or FFmpeg's demuxer."""
     import av
 
-    lat, first = [], None
+    lat: list[float] = []
+    first = None
     with RTSPServer(width=w, height=h) as srv:
         cam = CodedCamera(srv, w, h, frames + 60)
         t_open = time.monotonic()
@@ -155,9 +156,9 @@ def run_rtsp(client: str, transport: str, frames: int, w: int, h: int) -> dict:
             counters = {}
         cam.done.set()
         cam.thread.join()
-    lat = np.array(lat[30:])  # past the start (FFmpeg probes the stream first)
-    return dict(name=f"rtsp {transport} ({client})", got=len(lat), first_s=first, p50=np.median(lat),
-                p95=np.percentile(lat, 95), max=lat.max(), counters=counters)
+    ms = np.array(lat[30:])  # past the start (FFmpeg probes the stream first)
+    return dict(name=f"rtsp {transport} ({client})", got=len(ms), first_s=first, p50=np.median(ms),
+                p95=np.percentile(ms, 95), max=ms.max(), counters=counters)
 
 
 def run_rtsp_dead(kind: str) -> dict:
@@ -182,11 +183,12 @@ def run_rtsp_dead(kind: str) -> dict:
 
 def run_attack(name: str, container: str, frames: int, w: int, h: int) -> dict:
     scheme = "rtp" if container == "rtp" else "udp"
-    got, sent = [], {}
+    got: list[VideoFrame] = []
+    sent: dict[int, int] = {}
     rng = random.Random(1)
     evil = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     with open_video(f"{scheme}://127.0.0.1:0", on_frame=got.append, clock=LocalClock(), max_age_ms=1e9) as src:
-        dest = ("127.0.0.1", src.local_address[1])
+        dest = ("127.0.0.1", src.local_port)
         st = H264Streamer(f"udp://127.0.0.1:{dest[1]}", w, h, container=container, gop=15)
         other = H264Streamer(f"udp://127.0.0.1:{dest[1]}", w, h, container=container) if name == "second sender +1 h" \
             else None
@@ -255,7 +257,7 @@ def run_unusable(kind: str, w: int, h: int) -> dict:
     scheme, datagrams = unusable_datagrams(kind, w, h)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     with open_video(f"{scheme}://127.0.0.1:0") as src:
-        dest = ("127.0.0.1", src.local_address[1])
+        dest = ("127.0.0.1", src.local_port)
         t0 = time.monotonic()
         k = 0
         while src.video_error is None and time.monotonic() - t0 < 5.0:
@@ -268,10 +270,11 @@ def run_unusable(kind: str, w: int, h: int) -> dict:
 
 def run_mapped(frames: int, w: int, h: int) -> dict:
     epoch = 3600 * 1_000_000
-    got, truth = [], {}
+    got: list[VideoFrame] = []
+    truth: dict[int, int] = {}
     with open_video("rtp://127.0.0.1:0", timestamps="mapped", clock=LocalClock(), on_frame=got.append,
                     max_age_ms=1e9) as src:
-        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", w, h, container="rtp") as st:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_port}", w, h, container="rtp") as st:
             t_next = time.monotonic()
             for i in range(frames):
                 t = now_us()
@@ -281,11 +284,13 @@ def run_mapped(frames: int, w: int, h: int) -> dict:
                 time.sleep(max(0.0, t_next - time.monotonic()))
             time.sleep(0.3)
     keys = np.array(sorted(truth))
-    err = []
+    errs = []
     for f in got[30:]:
+        if f.source_pts is None:
+            continue
         k = keys[np.argmin(np.abs(keys - f.source_pts))]
-        err.append((f.capture_time_us - truth[int(k)]) / 1e3)
-    err = np.array(err)
+        errs.append((f.capture_time_us - truth[int(k)]) / 1e3)
+    err = np.array(errs)
     return dict(n=len(err), p50=np.median(err), p95=np.percentile(err, 95), min=err.min(), max=err.max(),
                 clock_map=src.counters()["clock_map"])
 

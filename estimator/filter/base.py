@@ -187,7 +187,7 @@ class FilterBase:
             yield
         finally:
             self.camera, self.T_cv = saved[0], saved[1]
-            if self.joint:
+            if self.joint and saved[2] is not None:
                 self._Ad_vc = saved[2]
 
     def _apply_correction(self, dx, T) -> None:

@@ -125,7 +125,7 @@ class UpdateResult:
     used: np.ndarray
     gated: np.ndarray
     nis: np.ndarray
-    behind: np.ndarray = None
+    behind: np.ndarray | None = None
     n_unknown: int = 0
     n_duplicate: int = 0
     initialized: bool = False

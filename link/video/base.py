@@ -119,6 +119,13 @@ class SourceBase:
 
 
     # -- frame delivery -------------------------------------------------------------------
+    @property
+    def local_port(self) -> int:
+        """The UDP port a ``udp://`` or ``rtp://`` source is bound to (``:0`` picks a free one)."""
+        if self.local_address is None:
+            raise ValueError(f"video source {self.uri!r}: not a UDP source, no local port")
+        return int(self.local_address[1])
+
     def _count(self, key: str, n: int = 1) -> None:
         with self._cond:
             self._counts[key] += n

@@ -63,7 +63,8 @@ class ContainerReader(SourceBase):
                                   f"{self.max_image_pixels}: not decoded (oversize)")
             return True
         tb = stream.time_base or Fraction(1, 1_000_000)
-        t0_media = t0_wall = None
+        t0_media: int | None = None
+        t0_wall = 0.0
         # data that never decodes (a file of noise that FFmpeg took for video): a file ends,
         # a device is described, within UNUSABLE_AFTER_S of reading
         bad_since: float | None = None

@@ -84,7 +84,7 @@ def unpack_image(payload: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[np
     if fmt == FORMAT_RAW:
         if len(body) != w * h * ch:
             raise ValueError(f"image payload: raw body of {len(body)} bytes, expected {w}x{h}x{ch}")
-        image = np.frombuffer(body, np.uint8).reshape((h, w, ch) if ch == 3 else (h, w))
+        image: np.ndarray = np.frombuffer(body, np.uint8).reshape((h, w, ch) if ch == 3 else (h, w))
     elif fmt == FORMAT_JPEG:
         import cv2
 
@@ -95,9 +95,10 @@ def unpack_image(payload: bytes, max_pixels: int = MAX_IMAGE_PIXELS) -> tuple[np
             raise ImageTooLarge(f"image payload: JPEG of {size[0]}x{size[1]} is above the limit of {max_pixels} pixels")
         if size != (w, h):
             raise ValueError(f"image payload: JPEG of {size[0]}x{size[1]}, header says {w}x{h}")
-        image = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_GRAYSCALE)
-        if image is None or image.shape[:2] != (h, w):
+        decoded = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_GRAYSCALE)
+        if decoded is None or decoded.shape[:2] != (h, w):
             raise ValueError(f"image payload: JPEG body does not decode to {w}x{h}")
+        image = np.asarray(decoded, dtype=np.uint8)
     else:
         raise ValueError(f"image payload: unknown format {fmt} (0 raw, 1 JPEG)")
     if image.ndim == 3:

@@ -68,6 +68,8 @@ class StreamPin:
     def _of_pinned(self, data: bytes, addr) -> bool:
         if self.kind == "rtp":
             h = rtp_header(data)
+            if self.pinned is None:
+                return False
             # a malformed datagram from the pinned address goes on to be counted as a bad packet
             return addr == self.pinned[0] and (h is None or h[3] == self.pinned[1])
         return (addr,) == self.pinned

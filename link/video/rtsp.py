@@ -234,6 +234,12 @@ class RTSPClient:
         self._last_rtp = 0.0
         self._rtp_channel = 0
 
+    def _conn(self) -> socket.socket:
+        """The control connection (open from ``open()`` to ``close()``)."""
+        if self._tcp is None:
+            raise RTSPError(f"RTSP {self.url}: not connected")
+        return self._tcp
+
     # -- requests --------------------------------------------------------------------------
     def _read_exact(self, n: int, deadline: float) -> bytes:
         while len(self._buf) < n:
@@ -245,9 +251,10 @@ class RTSPClient:
         left = deadline - time.monotonic()
         if left <= 0:
             raise socket.timeout()
-        self._tcp.settimeout(left)
+        conn = self._conn()
+        conn.settimeout(left)
         try:
-            chunk = self._tcp.recv(65536)
+            chunk = conn.recv(65536)
         except socket.timeout:
             raise
         except OSError as exc:
@@ -262,10 +269,10 @@ class RTSPClient:
         while True:
             try:
                 while self._buf[:1] == b"$":
-                    head = self._read_exact(4, deadline)
-                    n = struct.unpack_from("!H", head, 2)[0]
+                    frame = self._read_exact(4, deadline)
+                    n = struct.unpack_from("!H", frame, 2)[0]
                     pkt = self._read_exact(n, deadline)
-                    if head[1] == self._rtp_channel:
+                    if frame[1] == self._rtp_channel:
                         packets.append(pkt)
                 end = self._buf.find(b"\r\n\r\n")
                 if end >= 0 and not self._buf.startswith(b"$"):
@@ -347,7 +354,7 @@ class RTSPClient:
             if self.session:
                 lines.append(f"Session: {self.session}")
             try:
-                self._tcp.sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
+                self._conn().sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
             except OSError as exc:
                 raise RTSPError(f"RTSP {self.url}: {method}: cannot send: {exc}") from exc
             code, h, body, _ = self._read_response(time.monotonic() + self.timeout, method)
@@ -403,7 +410,7 @@ class RTSPClient:
         if self.transport == "udp":
             self._udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self._udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.rcvbuf)
-            self._udp.bind((self._tcp.getsockname()[0], 0))
+            self._udp.bind((self._conn().getsockname()[0], 0))
             p = self._udp.getsockname()[1]
             transport = f"RTP/AVP;unicast;client_port={p}-{p + 1}"
         else:
@@ -436,18 +443,21 @@ class RTSPClient:
         if now - self._last_rtp > self.silence_s:
             raise RTSPError(f"RTSP {self.url}: no RTP for {self.silence_s:g} s")
         if self.transport == "udp":
-            r, _, _ = select.select([self._udp, self._tcp], [], [], timeout)
-            if self._tcp in r:  # a keep-alive answer, or the server went away
+            udp, tcp = self._udp, self._conn()
+            if udp is None:
+                raise RTSPError(f"RTSP {self.url}: no RTP socket (SETUP did not run)")
+            r, _, _ = select.select([udp, tcp], [], [], timeout)
+            if tcp in r:  # a keep-alive answer, or the server went away
                 try:
-                    chunk = self._tcp.recv(65536)
+                    chunk = tcp.recv(65536)
                 except OSError as exc:
                     raise RTSPError(f"RTSP {self.url}: connection lost: {exc}") from exc
                 if not chunk:
                     raise RTSPError(f"RTSP {self.url}: the server closed the connection")
                 self._buf = b""  # only keep-alive answers come on it while playing
-            if self._udp not in r:
+            if udp not in r:
                 raise socket.timeout()
-            data, addr = self._udp.recvfrom(65536)
+            data, addr = udp.recvfrom(65536)
             self._last_rtp = time.monotonic()
             return data, addr
         deadline = time.monotonic() + timeout
@@ -479,7 +489,7 @@ class RTSPClient:
         lines = [f"GET_PARAMETER {self.url} RTSP/1.0", f"CSeq: {self._cseq}", f"Session: {self.session}"]
         lines += self._authorization("GET_PARAMETER", self.url)
         try:
-            self._tcp.sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
+            self._conn().sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
         except OSError as exc:
             raise RTSPError(f"RTSP {self.url}: keep-alive: {exc}") from exc
 

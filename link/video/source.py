@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Callable
+from typing import Any, Callable
 
 from link.video.frames import VideoFrame
 from link.video.rtsp import split_rtsp_uri
@@ -89,9 +89,9 @@ class VideoSource(UdpReceiver, ContainerReader, ZenohImages):
             self._taken_seq = self._slot.seq
             return self._slot
 
-    def counters(self) -> dict:
+    def counters(self) -> dict[str, Any]:
         with self._cond:
-            c = dict(self._counts)
+            c: dict[str, Any] = dict(self._counts)
         c["state"] = self.state
         c["video_error"] = self.video_error
         if self.kind in ("udp", "rtp"):  # what the datagrams turned out to carry

@@ -32,7 +32,7 @@ TS_UNBOUNDED_QUIET_S = 0.25
 class UdpReceiver(SourceBase):
     """The ``udp://``, ``rtp://`` and ``rtsp://`` kinds of ``VideoSource``."""
 
-    def _new_stream(self):
+    def _new_stream(self) -> tuple[TSDemuxer | RTPDepacketizer, PtsTracker]:
         """Demuxer and timestamp tracker for a newly pinned stream."""
         if self.transport == "mpegts":
             return TSDemuxer(), PtsTracker(33, max_forward_s=self.max_jump_s)
@@ -49,7 +49,10 @@ class UdpReceiver(SourceBase):
                 for t in ((self.transport,) if self.transport else ("mpegts", "rtp"))}
         pin = pins[self.transport] if self.transport else None
         diag = Diagnosis("udp" if self.transport != "rtp" else "rtp", self.payload_type, auto=self.transport is None)
-        demux, tracker = self._new_stream() if self.transport else (_Undecided(), None)
+        demux: TSDemuxer | RTPDepacketizer | _Undecided = _Undecided()
+        tracker: PtsTracker | None = None   # None until the transport is known (no access units before)
+        if self.transport:
+            demux, tracker = self._new_stream()
         detected = self.transport is None
         decoder, epoch = _make_decoder(av, self.max_image_pixels), self._epoch  # a new RTSP session starts a new decoder epoch
         need_idr = True
@@ -69,6 +72,7 @@ class UdpReceiver(SourceBase):
                 if rtsp is not None:
                     data, addr = rtsp.recv(wait)
                 else:
+                    assert sock is not None   # bound by __init__ for udp:// and rtp://; RTSP brings its client
                     sock.settimeout(wait)
                     data, addr = sock.recvfrom(65536)
             except socket.timeout:
@@ -84,13 +88,15 @@ class UdpReceiver(SourceBase):
                 diag.datagram(data, now)
                 if bad_since is None:
                     bad_since = now
+                datagrams: list[tuple[bytes, float]]
                 if rtsp is not None and addr[0] != rtsp.server_ip:
                     datagrams, relocked = [], False  # not the camera we play from
-                    if pin.pinned is not None:
+                    if pin is not None and pin.pinned is not None:
                         pin.foreign += 1
                 elif pin is None:
                     datagrams, relocked = self._detect(pins, data, addr, now)
                     if datagrams:
+                        assert self.transport is not None   # _detect set it
                         pin = pins[self.transport]
                         diag.kind = "udp" if self.transport == "mpegts" else "rtp"
                         demux, tracker = self._new_stream()
@@ -98,7 +104,7 @@ class UdpReceiver(SourceBase):
                                  "RTP", pin.describe())
                 else:
                     datagrams, relocked = pin.admit(data, addr, now)
-                if relocked:
+                if relocked and pin is not None:
                     log.warning("video %s: the pinned stream fell silent: re-locked onto %s (relocks)", self.uri,
                                 pin.describe())
                     demux, tracker = self._new_stream()
@@ -180,12 +186,12 @@ class UdpReceiver(SourceBase):
                     if self.video_error is not None:
                         self._set_video_error(None)
                     raw = frame.pts if frame.pts is not None else au.pts
-                    if raw is None:
+                    if raw is None or tracker is None:
                         self._deliver(to_gray(frame), None, None, au.first_arrival)
                         continue
                     pts, verdict = tracker.propose(int(raw), au.first_arrival,
                                                    functools.partial(self._near_ticks, au.first_arrival))
-                    if verdict == REFUSED:
+                    if verdict == REFUSED or pts is None:
                         self._count("pts_refused")
                         if not refused_logged:
                             log.warning("video %s: timestamp step of %+.3f s in the pinned stream: frames refused "
@@ -207,7 +213,8 @@ class UdpReceiver(SourceBase):
                         tracker.commit()
                 self._access_unit(au, seq0, epoch)
 
-    def _detect(self, pins: dict, data: bytes, addr, now: float) -> tuple[list, bool]:
+    def _detect(self, pins: dict[str, StreamPin], data: bytes, addr: tuple[str, int],
+                now: float) -> tuple[list[tuple[bytes, float]], bool]:
         """udp:// without ?format=: offer a datagram to the MPEG-TS and RTP pins; the first that
         pins a stream sets ``self.transport`` and gets its datagrams."""
         h = rtp_header(data)
