@@ -36,6 +36,7 @@ from estimator.detect import Detector  # noqa: E402
 from gcs.config import SCHEMA  # noqa: E402
 from estimator.core import TRACKING, EstimatorCore  # noqa: E402
 from estimator.frames import ned_from_config  # noqa: E402
+from estimator.timebase import s_to_us  # noqa: E402
 from link.fakevehicle.render import Renderer  # noqa: E402
 from link.fakevehicle.scenario import load_scenario  # noqa: E402
 from link.types import Twist  # noqa: E402
@@ -79,7 +80,7 @@ def twists(sc, duration: float, seed: int) -> list[Twist]:
     out = []
     for t in np.arange(int(round(duration * sc.twist_rate_hz)) + 1) / sc.twist_rate_hz:
         v, w = sc.trajectory.twist(t)
-        out.append(Twist(time_us=int(round(t * 1e6)), v_body=v + rng.normal(scale=sc.sigma_v, size=3),
+        out.append(Twist(time_us=s_to_us(t), v_body=v + rng.normal(scale=sc.sigma_v, size=3),
                          w_body=w + rng.normal(scale=sc.sigma_w, size=3), source="bench"))
     return out
 
@@ -94,7 +95,7 @@ def run_core(sc, use: list[int], times, dets, tws, cfg: dict) -> dict:
     err, tracking, sent, events = {}, 0, 0, 0
     i_tw = 0
     for n, t in enumerate(times):
-        t_us = int(round(t * 1e6))
+        t_us = s_to_us(t)
         while i_tw < len(tws) and tws[i_tw].time_us <= t_us:
             core.add_twist(tws[i_tw])
             i_tw += 1

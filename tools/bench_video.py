@@ -49,7 +49,7 @@ def scene(i: int, w: int, h: int) -> np.ndarray:
 
 
 def now_us() -> int:
-    return int(time.monotonic() * 1e6)
+    return ns_to_us(time.monotonic_ns())
 
 
 def rtp(seq: int, ts: int, ssrc: int, payload: bytes, pt: int = 96) -> bytes:
