@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from estimator.timebase import s_to_us, us_to_ticks
+from estimator.timebase import VehicleClock, s_to_us, us_to_ticks
 from link.video.clock import PtsClockMap, vehicle_clock
 from link.video.frames import VideoFrame
 from link.video.image import MAX_IMAGE_PIXELS
@@ -32,7 +32,7 @@ class SourceBase:
         uri: str,
         timestamps: str | None = None,
         latency_ms: float = 0.0,
-        clock: Any = None,
+        clock: VehicleClock | None = None,
         on_frame: Callable[[VideoFrame], None] | None = None,
         *,
         max_age_ms: float = 250.0,
