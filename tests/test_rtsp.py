@@ -286,7 +286,10 @@ def test_h264_frames_above_max_image_pixels_are_not_used():
     with open_video("rtp://127.0.0.1:0", max_image_pixels=W * H - 1, max_age_ms=1e9) as src:
         with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H, container="rtp", gop=10) as st, \
                 Camera(st.send, frames=30):
-            assert wait_for(lambda: src.counters()["oversize"] >= 5, timeout=10.0)
+            # each IDR's SPS is refused before decoding (the P frames after it wait for the next IDR)
+            assert wait_for(lambda: src.counters()["oversize"] >= 2, timeout=10.0)
         c = src.counters()
     assert c["decoded"] == 0 and src.latest(0.0) is None
-    assert c["video_error"] == f"H.264 frames of {W}x{H} pixels, above max_image_pixels = {W * H - 1}: not used (oversize)"
+    assert re.fullmatch(rf"H\.264 stream rtp://127\.0\.0\.1:0 from 127\.0\.0\.1:\d+ SSRC 0x[0-9a-f]{{8}}: its SPS claims "
+                        rf"{W}x{H} pixels, above max_image_pixels = {W * H - 1}: not decoded \(oversize\)",
+                        c["video_error"]), c["video_error"]

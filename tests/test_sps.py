@@ -69,6 +69,8 @@ def crafted_sps(sps: bytes, width: int, height: int) -> bytes:
     start = r.pos
     r.ue()
     r.ue()
+    assert r.u(1) == 1 and r.u(1) == 1 and r.u(1) == 0   # frame_mbs_only, direct_8x8, no cropping (64x48)
+    r.pos -= 3
     b = _bits(r.data)
     new = b[:start] + _ue(width // 16 - 1) + _ue(height // 16 - 1) + b[r.pos:].rstrip("0")
     new += "0" * (-len(new) % 8)
@@ -82,7 +84,8 @@ def crafted_stream(size: tuple[int, int] = HUGE) -> list[bytes]:
     return [aus[0].replace(sps, crafted_sps(sps, *size))] + aus[1:]
 
 
-@pytest.mark.parametrize("w,h,profile", [(64, 48, "baseline"), (320, 240, "high"), (1920, 1088, "main")])
+@pytest.mark.parametrize("w,h,profile", [(64, 48, "baseline"), (320, 240, "high"), (1920, 1080, "main"),
+                                         (100, 70, "high")])
 def test_the_size_read_from_an_encoders_sps_is_the_encoded_size(w, h, profile):
     assert claimed_size(encode(w, h, 1, profile)[0]) == (w, h)
 

@@ -64,8 +64,8 @@ def _skip_scaling_list(r: _Bits, size: int) -> None:
 
 
 def sps_size(sps_nal: bytes) -> tuple[int, int]:
-    """(width, height) in pixels, before cropping, of an SPS NAL unit (header byte included);
-    ValueError for one that cannot be read."""
+    """(width, height) in pixels of the pictures an SPS NAL unit (header byte included)
+    describes, after its frame cropping; ValueError for one that cannot be read."""
     r = _Bits(rbsp(sps_nal))
     profile = r.u(8)
     r.u(16)              # constraint flags, level_idc
@@ -73,8 +73,8 @@ def sps_size(sps_nal: bytes) -> tuple[int, int]:
     chroma = 1
     if profile in _HIGH_PROFILES:
         chroma = r.ue()
-        if chroma == 3:
-            r.u(1)       # separate_colour_plane_flag
+        if chroma == 3 and r.u(1):   # separate_colour_plane_flag: cropped as monochrome
+            chroma = 0
         r.ue()
         r.ue()           # bit depths
         r.u(1)           # qpprime_y_zero_transform_bypass_flag
@@ -97,7 +97,19 @@ def sps_size(sps_nal: bytes) -> tuple[int, int]:
     width_mbs = r.ue() + 1
     height_units = r.ue() + 1
     frame_mbs_only = r.u(1)
-    return 16 * width_mbs, 16 * height_units * (2 - frame_mbs_only)
+    width, height = 16 * width_mbs, 16 * height_units * (2 - frame_mbs_only)
+    if not frame_mbs_only:
+        r.u(1)           # mb_adaptive_frame_field_flag
+    r.u(1)               # direct_8x8_inference_flag
+    if r.u(1):           # frame_cropping_flag: the decoded picture is the cropped one (7.4.2.1.1)
+        left, right, top, bottom = r.ue(), r.ue(), r.ue(), r.ue()
+        unit_x = 2 if chroma in (1, 2) else 1
+        unit_y = (2 if chroma == 1 else 1) * (2 - frame_mbs_only)
+        width -= unit_x * (left + right)
+        height -= unit_y * (top + bottom)
+    if width <= 0 or height <= 0:
+        raise ValueError(f"SPS: cropped to {width}x{height}")
+    return width, height
 
 
 def claimed_size(annexb: bytes) -> tuple[int, int] | None:
