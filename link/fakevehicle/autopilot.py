@@ -34,7 +34,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator import lie
-from link.fakevehicle.timerules import PX4_TIMESYNC_RATE_HZ, TimeRules
+from link.autopilots import (AP_ERR_NORM_DEFAULT, AP_EXTNAV_INTERVAL_MIN_MS, AP_VISO_POS_M_NSE_MIN,
+                             AP_VISO_YAW_M_NSE_MIN, PX4_EV_MIN_OBS_INTERVAL_US, PX4_TIMESYNC_RATE_HZ,
+                             ardupilot_noise)
+from link.fakevehicle.timerules import TimeRules
 from link.types import VisionEstimate, VisionReport, upper_to_cov
 
 log = logging.getLogger(__name__)
@@ -77,6 +80,69 @@ class AutopilotCounters:
         return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
 
 
+class ExtNavIntake:
+    """Which external-vision samples the autopilot's EKF keeps, and with what noise (link/autopilots.py).
+
+    Pure bookkeeping on the fusion times the time rules assign (us, autopilot clock):
+
+    - ``ardupilot``: ``NavEKF3_core::writeExtNavData`` keeps a sample only when its (ms) time is
+      at least ``extNavIntervalMin_ms`` (20) after the last one it stored, as uint32 arithmetic
+      (an earlier one wraps and is kept); ODOMETRY only in MAV_FRAME_LOCAL_FRD / BODY_FRD
+      (``GCS_MAVLINK::handle_odometry``). The noise it fuses with: :func:`link.autopilots.ardupilot_noise`.
+    - ``px4``: ``EstimatorInterface::setExtVisionData`` keeps a sample only when its fusion time
+      is at least ``_min_obs_interval_us`` (10 ms with the defaults) after the newest one
+      buffered ("EV data too fast").
+    - ``ideal``: keeps everything.
+
+    :meth:`take` returns None (kept) or why it was dropped; ``fused`` / ``dropped`` count them.
+    """
+
+    def __init__(self, flavour: str, viso_pos_m_nse: float = AP_VISO_POS_M_NSE_MIN,
+                 viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_MIN, err_norm: str = AP_ERR_NORM_DEFAULT):
+        self.flavour = flavour
+        self.viso_pos_m_nse, self.viso_yaw_m_nse, self.err_norm = viso_pos_m_nse, viso_yaw_m_nse, err_norm
+        ardupilot_noise(np.eye(6), viso_pos_m_nse, viso_yaw_m_nse, err_norm)   # an unknown norm raises here
+        self.fused: dict[str, int] = {}
+        self.dropped: dict[str, int] = {}
+        self.reset()
+
+    def reset(self) -> None:
+        """A reboot: the EKF starts with nothing stored."""
+        self._last_ms: int | None = None     # EKF3 extNavMeasTime_ms
+        self._newest_us: int | None = None   # EKF2's newest buffered sample
+
+    def take(self, kind: str, assigned_us: int, fields: dict) -> str | None:
+        why = self._why_dropped(kind, int(assigned_us), fields)
+        book = self.dropped if why else self.fused
+        key = why or kind
+        book[key] = book.get(key, 0) + 1
+        return why
+
+    def _why_dropped(self, kind: str, t_us: int, f: dict) -> str | None:
+        if self.flavour == "ardupilot":
+            if kind == "ODOMETRY" and (int(f["frame_id"]), int(f["child_frame_id"])) != (20, 12):
+                return "odometry_frame"   # only MAV_FRAME_LOCAL_FRD / MAV_FRAME_BODY_FRD
+            t_ms = t_us // 1000
+            if self._last_ms is not None and (t_ms - self._last_ms) % 2 ** 32 < AP_EXTNAV_INTERVAL_MIN_MS:
+                return "too_soon"          # writeExtNavData: extNavIntervalMin_ms
+            self._last_ms = t_ms
+        elif self.flavour == "px4":
+            if self._newest_us is not None and t_us < self._newest_us + PX4_EV_MIN_OBS_INTERVAL_US:
+                return "too_soon"          # setExtVisionData: "EV data too fast"
+            self._newest_us = t_us
+        return None
+
+    def noise(self, covariance) -> dict | None:
+        """The noise EKF3 fuses a kept sample with (ArduPilot), None for the others."""
+        if self.flavour != "ardupilot":
+            return None
+        return ardupilot_noise(covariance, self.viso_pos_m_nse, self.viso_yaw_m_nse, self.err_norm)
+
+    def status(self) -> dict:
+        return dict(fused=dict(self.fused), dropped=dict(self.dropped), viso_pos_m_nse=self.viso_pos_m_nse,
+                    viso_yaw_m_nse=self.viso_yaw_m_nse, err_norm=self.err_norm)
+
+
 class FakeAutopilot:
     """MAVSDK-based autopilot of the fake vehicle.
 
@@ -98,6 +164,12 @@ class FakeAutopilot:
     the EKF starts this long after boot ("EKF3 IMU0 initialised") and discards an origin set
     before it (AP_NavEKF3_core.cpp ``InitialiseVariables``: ``validOrigin = false``); None: it
     started before anything arrived. A reboot forgets the origin and starts the EKF again.
+
+    What its EKF keeps of the estimates (:class:`ExtNavIntake`: ArduPilot's 20 ms, PX4's 10 ms,
+    the ODOMETRY frame; ``viso_pos_m_nse`` / ``viso_yaw_m_nse`` / ``err_norm``: ArduPilot's
+    parameters and covariance norm): each report's ``fields`` carry ``_fused`` (True, or False
+    with ``_dropped`` the reason) and, to ArduPilot, ``_ekf_noise`` (what EKF3 fuses it with);
+    :meth:`ext_nav_status` counts both.
     """
 
     def __init__(self, url: str = "udpout://127.0.0.1:14550", system_id: int = 1, flavour: str = "ardupilot",
@@ -107,7 +179,8 @@ class FakeAutopilot:
                  time_rules: str = "ideal", ev_delay_ms: float | None = None,
                  nav: Callable[[float], tuple] | None = None,
                  imu: Callable[[int, int], list] | None = None,
-                 ekf_start_s: float | None = None):
+                 ekf_start_s: float | None = None, viso_pos_m_nse: float = AP_VISO_POS_M_NSE_MIN,
+                 viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_MIN, err_norm: str = AP_ERR_NORM_DEFAULT):
         if flavour not in AUTOPILOT:
             raise ValueError(f"FakeAutopilot flavour: expected one of {sorted(AUTOPILOT)}, got {flavour!r}")
         if "://" not in url:
@@ -131,6 +204,8 @@ class FakeAutopilot:
         self._thread: threading.Thread | None = None
         self._sdk = None
         self.rules = TimeRules(time_rules, ev_delay_ms)
+        # the EKF's intake follows the time rules' flavour (an ideal autopilot keeps everything)
+        self.intake = ExtNavIntake(time_rules, viso_pos_m_nse, viso_yaw_m_nse, err_norm)
         self.rules_converged_at_us: int | None = None   # vehicle clock when PX4's filter converged
         if ekf_start_s is not None and not (math.isfinite(ekf_start_s) and ekf_start_s >= 0):
             raise ValueError(f"FakeAutopilot ekf_start_s: expected None or seconds >= 0, got {ekf_start_s}")
@@ -194,6 +269,7 @@ class FakeAutopilot:
         with self._lock:
             self._offset_us = int(round(dt_s * 1e6))
             self.rules.reboot()
+            self.intake.reset()
             self.rules_converged_at_us = None
             self._boot_us = int(self.clock())
             self._ekf_started = self.ekf_start_s is None
@@ -434,6 +510,8 @@ class FakeAutopilot:
                 usec = int(f["usec"] if name == "VISION_POSITION_ESTIMATE" else f["time_usec"])
                 with self._lock:
                     f["_assigned_us"] = self.rules.assign_us(usec, arrival_us)
+                    why = self.intake.take(name, f["_assigned_us"], f)
+                f["_fused"], f["_dropped"] = why is None, why
                 f["_arrival_us"] = arrival_us
                 self._report(name, f)
         except (KeyError, ValueError, TypeError):
@@ -445,6 +523,11 @@ class FakeAutopilot:
             out = self.rules.status()
         out["converged_at_us"] = self.rules_converged_at_us
         return out
+
+    def ext_nav_status(self) -> dict:
+        """What the EKF kept of the estimates (by message) and dropped (by reason)."""
+        with self._lock:
+            return self.intake.status()
 
     def of_type(self, name: str) -> list[dict]:
         with self._lock:
@@ -473,6 +556,8 @@ class FakeAutopilot:
         p, rpy = np.asarray(p, float), np.asarray(rpy, float)
         R_true = lie.euler_zyx_to_rotation(*rpy)
         rot_err = float(np.linalg.norm(lie.so3_log(lie.project_to_rotation(R_true.T @ R_est))))
+        if f.get("_fused"):
+            f["_ekf_noise"] = self.intake.noise(est.covariance)
         rep = VisionReport(kind=name, estimate=est, truth_position_ned=p, truth_rpy=rpy,
                            position_error=est.position_ned - p, rotation_error_rad=rot_err, fields=f)
         with self._lock:

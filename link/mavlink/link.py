@@ -13,6 +13,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from link.autopilots import (AP_ERR_NORM_DEFAULT, AP_ERR_NORMS, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN,
+                             AP_VISO_YAW_M_NSE_MAX, AP_VISO_YAW_M_NSE_MIN)
 from link.mavlink.clock import VehicleClock
 from link.mavlink.rates import MessageRates, check_rates
 from link.mavlink.telemetry import DEFAULT_MAX_RATE, DEFAULT_MAX_SPEED, Telemetry
@@ -45,7 +47,11 @@ class MavlinkLink:
     :meth:`vehicle_time_us` is None until the new clock is synchronised.
 
     ``send_delay_ms`` D > 0 holds every estimate until the vehicle clock reads its time of
-    validity + D (:class:`link.mavlink.vision.VisionOutput`).
+    validity + D (:class:`link.mavlink.vision.VisionOutput`). ``on_sent(estimate)`` is called
+    from the I/O thread for every estimate that really left (not for one the last checks drop).
+    ``viso_noise`` (ArduPilot's VISO_POS_M_NSE, VISO_YAW_M_NSE) and ``err_norm`` (its version's
+    covariance norm, link/autopilots.py) for the noise advice; ``link_kbit_s`` the telemetry
+    link's capacity (0: not limited), for the time advice.
     """
 
     COUNTERS = ("tx_dropped", "tx_no_vehicle")
@@ -66,7 +72,11 @@ class MavlinkLink:
                  origin_confirm_timeout_s: float = 30.0,
                  on_clock_reset: Callable[[int, str], None] | None = None,
                  on_raw: Callable[[bytes], None] | None = None,
-                 send_delay_ms: float = 0.0):
+                 send_delay_ms: float = 0.0,
+                 on_sent: Callable[[VisionEstimate], None] | None = None,
+                 viso_noise: tuple[float, float] = (AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MIN),
+                 err_norm: str = AP_ERR_NORM_DEFAULT,
+                 link_kbit_s: float = 0.0):
         device, kwargs = parse_url(url)
         self.url = url
         for name, ident in (("system_id", system_id), ("target_system", target_system),
@@ -83,6 +93,14 @@ class MavlinkLink:
         if not (np.isfinite(send_delay_ms) and 0.0 <= send_delay_ms <= SEND_DELAY_MAX_MS):
             raise MavlinkError(f"MAVLink send_delay_ms: expected 0 (off) to {SEND_DELAY_MAX_MS:.0f} ms, "
                                f"got {send_delay_ms}")
+        if not (np.isfinite(link_kbit_s) and link_kbit_s >= 0):
+            raise MavlinkError(f"MAVLink link_kbit_s: expected 0 (not limited) or a number > 0, got {link_kbit_s}")
+        if err_norm not in AP_ERR_NORMS:
+            raise MavlinkError(f"MAVLink err_norm: expected one of {', '.join(AP_ERR_NORMS)}, got {err_norm!r}")
+        for name, v, lo, hi in (("VISO_POS_M_NSE", viso_noise[0], AP_VISO_POS_M_NSE_MIN, AP_VISO_POS_M_NSE_MAX),
+                                ("VISO_YAW_M_NSE", viso_noise[1], AP_VISO_YAW_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX)):
+            if not (np.isfinite(v) and lo <= v <= hi):
+                raise MavlinkError(f"MAVLink viso_noise {name}: expected {lo}-{hi} (ArduPilot's range), got {v}")
         key = load_signing_key(signing_key_file) if signing_key_file else None
         self.events = Events(on_event)
         self.counters_own = Counters(*self.COUNTERS)
@@ -97,7 +115,8 @@ class MavlinkLink:
         self.telemetry = Telemetry(self.events, self.clock, max_speed_m_s, max_rate_rad_s,
                                    on_twist, on_attitude, on_imu)
         self.vision = VisionOutput(self.events, send, self.clock, self.telemetry, lambda: self.vehicle.autopilot,
-                                   int(round(float(send_delay_ms) * 1000.0)))
+                                   int(round(float(send_delay_ms) * 1000.0)), on_sent, viso_noise, err_norm,
+                                   link_kbit_s * 1000.0 / 8.0)
         self.rates = MessageRates(self.events, send, rates, key is not None)
         self.text = StatusText(send)
         self.origin = Origin(self.events, send, self.clock, origin_confirm_timeout_s)
@@ -345,9 +364,12 @@ class MavlinkLink:
             self.transport.send("heartbeat_send", mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
                                 mavlink2.MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE)
         self.clock.poll(now)
+        target = v.target_system
+        if target is None:   # _ready() said there is one
+            return
         if v.connected:
-            self.rates.poll(now, v.target_system, v.component)
-        self.origin.poll(now, v.target_system, v.component)
+            self.rates.poll(now, target, v.component)
+        self.origin.poll(now, target, v.component)
 
     def _drain_queue(self, now: float, ready: bool) -> None:
         for _ in range(QUEUE_SIZE):

@@ -95,7 +95,7 @@ class TimesyncFilter:
         sample = (t_mid, float(tc1_ns) - (float(ts1_ns) + float(now_ns)) / 2.0, rtt)
         if self._samples:
             best = min(r for _, _, r in self._samples)
-            dev = sample[1] - self.offset_at(t_mid)
+            dev = sample[1] - (self._a + self._b * (t_mid - self._t_ref))   # offset_at: samples exist
             bound = (rtt + best) / 2.0 + TIMESYNC_JUMP_MARGIN_NS + TIMESYNC_MAX_DRIFT * abs(t_mid - self._t_ref)
             if abs(dev) > bound:
                 self._suspects.append(sample)

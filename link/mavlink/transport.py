@@ -194,16 +194,19 @@ class Transport:
             if data:
                 self._datagram(data, None, on_frame)
             return
+        wake = self._wake_r
+        if wake is None:   # closed
+            return
         try:
             # straight from the socket: mavudp.recv would add the sender to its recipients
-            r, _, _ = select.select([conn.port, self._wake_r], [], [], timeout)
+            r, _, _ = select.select([conn.port, wake], [], [], timeout)
         except (OSError, ValueError) as e:
             self.last_error = f"recv: {e}"
             time.sleep(RECV_TIMEOUT_S)
             return
-        if self._wake_r in r:
+        if wake in r:
             try:
-                self._wake_r.recv(4096)
+                wake.recv(4096)
             except OSError:
                 pass
             if conn.port not in r:

@@ -15,9 +15,13 @@ import numpy as np
 
 from estimator import lie
 from estimator.outputs import euler_rate_matrix
+from link.autopilots import (AP_EKF3_VERT_NOISE_MIN_M, AP_EKF3_YAW_NOISE_MIN_RAD, AP_EXTNAV_INTERVAL_MIN_MS, AP_JITTER_CONVERGENCE_LOOPS, AP_VISO_DELAY_MS_MAX,
+                             AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX,
+                             AP_VISO_YAW_M_NSE_MIN, PX4_EV_MIN_OBS_INTERVAL_US, PX4_TIMESYNC_MAX_RTT_US,
+                             ardupilot_noise)
 from link.mavlink.clock import VehicleClock
 from link.mavlink.telemetry import TWIST_MAX_AGE_US, Telemetry
-from link.mavlink.wire import Counters, Events, mavlink2
+from link.mavlink.wire import Counters, Events, call, mavlink2, message_bytes
 from link.types import VisionEstimate, cov_to_upper
 
 ESTIMATE_FUTURE_US = 50_000    # an estimate stamped later than now + this is never sent
@@ -25,10 +29,18 @@ SEND_DELAY_MAX_MS = 1000.0     # longest configurable hold (mavlink.send_delay_m
 HOLD_EARLY_US = 300            # a held estimate leaves when its time is this close (timer granularity)
 ARRIVAL_LATE_MAX_US = 10_000   # to an autopilot that stamps on arrival, a held estimate later than its slot
                                # by more than this is not sent (it would be fused that much late)
-AP_LAG_BLOCK = 100             # ArduPilot's JitterCorrection convergence_loops: samples before its least lag settles
+AP_LAG_BLOCK = AP_JITTER_CONVERGENCE_LOOPS   # ArduPilot: samples before its least lag settles
 LATENCY_WINDOW = 300           # estimates the latency percentiles in the status are taken over
-PX4_MAX_RTT_MS = 10.0          # PX4 uses only TIMESYNC round trips below this (Timesync.hpp MAX_RTT_SAMPLE)
-VISO_DELAY_MAX_MS = 250.0      # ArduPilot: VISO_DELAY_MS range, and EKF3's buffer never reaches further
+PX4_MAX_RTT_MS = PX4_TIMESYNC_MAX_RTT_US / 1e3   # PX4 uses only TIMESYNC round trips below this
+VISO_DELAY_MAX_MS = float(AP_VISO_DELAY_MS_MAX)   # ArduPilot: the most VISO_DELAY_MS can be
+# The least time between two estimates each autopilot's EKF keeps (by their usec): closer ones are
+# not sent (tx_decimated), they would be dropped on arrival (link/autopilots.py)
+MIN_INTERVAL_US = {"ArduPilot": AP_EXTNAV_INTERVAL_MIN_MS * 1000, "PX4": PX4_EV_MIN_OBS_INTERVAL_US}
+# A VISION_POSITION_ESTIMATE frame is this much longer than the TIMESYNC request the one-way time
+# to the vehicle is measured with: on a link of limited byte rate it arrives that much later
+VPE_EXTRA_BYTES = message_bytes("VISION_POSITION_ESTIMATE") - message_bytes("TIMESYNC")
+DEGRADED_RATIO = 2.0           # the position sigma this many times its median of the window is a degradation
+RECENT = 10                    # estimates the "now" of the position sigma is the median of
 
 
 class HoldQueue:
@@ -104,13 +116,15 @@ def time_uncertainty_covariance(cov: np.ndarray, rpy, v_body, w_body, sigma_t_s:
 
 
 def send_time_advice(autopilot: str | None, send_delay_ms: float, sent_age_ms: tuple | None,
-                     rtt_ms_p50: float | None, rtt_ms_best: float | None) -> dict:
+                     rtt_ms_p50: float | None, rtt_ms_best: float | None, frame_extra_ms: float = 0.0) -> dict:
     """The autopilot's vision delay parameter for what this link measured (docs/setup-px4.md,
     docs/setup-ardupilot.md).
 
     ``sent_age_ms``: (min, p50, p95) of capture -> on the wire, vehicle clock; the round
     trips: TIMESYNC's median, and ``rtt_ms_best`` twice the least one-way time to the vehicle
-    (or the best round trip). One-way times are half of these.
+    (or the best round trip). One-way times are half of these. ``frame_extra_ms``: how much
+    longer a VISION_POSITION_ESTIMATE takes to the vehicle than the TIMESYNC request the one-way
+    time was measured with, on a link of limited byte rate (:data:`VPE_EXTRA_BYTES` at its rate).
 
     - PX4 converges its TIMESYNC only on round trips under 10 ms; then ``sync_stamp`` gives the
       time TagNav sent (the capture time) and ``EKF2_EV_DELAY`` is 0. Otherwise every estimate
@@ -118,17 +132,17 @@ def send_time_advice(autopilot: str | None, send_delay_ms: float, sent_age_ms: t
       age on the wire + half the median round trip (with a hold, the age is the hold).
     - ArduPilot maps each estimate by the least (arrival - usec) of the last 100: ``VISO_DELAY_MS``
       = the least age on the wire + the least one-way time (signed: measured on the clock the
-      estimates are stamped with), at least 0; above 250 ms it cannot be set.
+      estimates are stamped with) + ``frame_extra_ms``, at least 0; above 250 ms it cannot be set.
     """
-    out: dict = dict(send_delay_ms=send_delay_ms)
+    out: dict = dict(send_delay_ms=send_delay_ms, frame_extra_ms=round(frame_extra_ms, 1))
     if sent_age_ms is None or rtt_ms_p50 is None:
         out["note"] = "no estimate sent yet (or no TIMESYNC answer): nothing measured"
         return out
     age_min, age_p50, _ = sent_age_ms
     best = rtt_ms_best if rtt_ms_best is not None else rtt_ms_p50
     px4_converges = rtt_ms_p50 < PX4_MAX_RTT_MS
-    ev = 0.0 if px4_converges else age_p50 + rtt_ms_p50 / 2.0
-    viso = max(0.0, age_min + best / 2.0)
+    ev = 0.0 if px4_converges else age_p50 + rtt_ms_p50 / 2.0 + frame_extra_ms
+    viso = max(0.0, age_min + best / 2.0 + frame_extra_ms)
     out.update(px4_timesync_converges=px4_converges, ekf2_ev_delay_ms=round(ev, 1), viso_delay_ms=round(viso, 1))
     notes = []
     if autopilot in (None, "PX4", "generic") and not px4_converges:
@@ -157,15 +171,37 @@ class VisionOutput:
     pipeline took (one slower than D leaves at once, counted ``hold_late``). An autopilot
     that stamps on arrival (PX4 before its TIMESYNC converges) then sees only the link's
     jitter, and ArduPilot's least-lag mapping sees the same lag for every estimate.
+
+    What each autopilot keeps (link/autopilots.py): an estimate less than ``MIN_INTERVAL_US``
+    after the last one sent (by usec: EKF3's 20 ms, 50 Hz; EKF2's 10 ms) is not sent, counted
+    ``tx_decimated``. ``on_sent(estimate)`` is called (I/O thread) for each estimate that left.
+    ``viso_noise``: the (VISO_POS_M_NSE, VISO_YAW_M_NSE) ArduPilot is set to, and ``err_norm`` the
+    norm its version makes of the covariance: the status says what EKF3 fuses, advises both
+    parameters and says when the floor hides a degradation. ``link_bytes_per_s``: the link's
+    byte rate (0: not limited), for the time advice.
     """
 
-    COUNTERS = ("tx_old_clock", "tx_future", "tx_too_old", "tx_missed_slot", "tx_vehicle_silent")
+    COUNTERS = ("tx_old_clock", "tx_future", "tx_too_old", "tx_missed_slot", "tx_vehicle_silent", "tx_decimated")
 
     def __init__(self, events: Events, send: Callable, clock: VehicleClock, telemetry: Telemetry,
-                 autopilot: Callable[[], str | None], send_delay_us: int = 0):
+                 autopilot: Callable[[], str | None], send_delay_us: int = 0,
+                 on_sent: Callable[[VisionEstimate], None] | None = None,
+                 viso_noise: tuple[float, float] = (AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MIN),
+                 err_norm: str = "cbrt", link_bytes_per_s: float = 0.0):
         self.events, self._send, self.clock, self.telemetry = events, send, clock, telemetry
         self._autopilot = autopilot
         self.counters = Counters(*self.COUNTERS)
+        self.on_sent = on_sent
+        self.viso_noise = (float(viso_noise[0]), float(viso_noise[1]))
+        self.err_norm = err_norm
+        ardupilot_noise(np.eye(6), *self.viso_noise, norm=err_norm)   # an unknown norm raises here
+        self.frame_extra_ms = VPE_EXTRA_BYTES / link_bytes_per_s * 1e3 if link_bytes_per_s > 0 else 0.0
+        self._last_sent_us: int | None = None   # usec of the last estimate sent on this clock
+        self._pos_err: deque[float] = deque(maxlen=LATENCY_WINDOW)   # ArduPilot's posErr of each sent one
+        self._ang_err: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._pos_sigma: deque[float] = deque(maxlen=LATENCY_WINDOW)   # sqrt(mean of x y z variances)
+        self.floor_hides = False               # now: a degradation EKF3 does not see (status)
+        self.floor_hidden = 0                  # estimates sent while it was so
         self.send_delay_us = int(send_delay_us)
         self.held = HoldQueue(self.send_delay_us)   # estimates waiting for capture + send_delay
         self._held_dropped = 0                        # ... dropped by a vehicle clock reset
@@ -182,6 +218,7 @@ class VisionOutput:
             self._held_dropped += n
             self.counters.count("tx_old_clock", n)
         self.sent_on_clock = 0
+        self._last_sent_us = None
 
     def take(self, item: tuple) -> None:
         """An estimate handed to the link: held for its slot, or judged and sent now."""
@@ -241,6 +278,14 @@ class VisionOutput:
                                                "fuse it that late (raise mavlink.send_delay_ms above the pipeline's "
                                                "p95)")
             return
+        min_us = MIN_INTERVAL_US.get(self._autopilot() or "")
+        last = self._last_sent_us
+        if min_us is not None and last is not None and 0 <= est.time_us - last < min_us:
+            # EKF3 (writeExtNavData) / EKF2 (setExtVisionData) would drop it on arrival
+            count("tx_decimated")
+            self.events.once("tx_decimated", f"estimates less than {min_us / 1e3:.0f} ms apart not sent: "
+                                             f"{self._autopilot()}'s EKF keeps at most {1e6 / min_us:.0f} Hz")
+            return
         sigma_t_us = self.time_sigma(late_us if arrival else None)
         tw = self.telemetry.last_twist
         cov = est.covariance
@@ -250,7 +295,61 @@ class VisionOutput:
         self._tx_age_us.append(vnow - est.time_us)
         self._tx_age_max_us = max(self._tx_age_max_us, vnow - est.time_us)
         self.sent_on_clock += 1 + bool(odometry) + bool(speed and est.velocity_ned is not None)
+        self._last_sent_us = int(est.time_us)
         self._send_vision(est, odometry, speed, cov)
+        self._note_noise(cov)
+        if odometry and self._autopilot() in MIN_INTERVAL_US:
+            self.events.once("odometry_copy", "ODOMETRY beside VISION_POSITION_ESTIMATE with the same usec: "
+                                              f"{self._autopilot()}'s EKF drops the second copy "
+                                              "(mavlink.send_odometry = false sends one message per estimate)")
+        call(self.on_sent, est)
+
+    def _note_noise(self, cov) -> None:
+        """What ArduPilot makes of the covariance sent, and whether its floor hides a degradation:
+        the position sigma now (median of the last RECENT) above DEGRADED_RATIO times its median
+        of the window, while the posErr ArduPilot makes of it is still at or below VISO_POS_M_NSE."""
+        n = ardupilot_noise(cov, *self.viso_noise, norm=self.err_norm)
+        self._pos_err.append(n["pos_err_sent"])
+        self._ang_err.append(n["ang_err_sent"])
+        self._pos_sigma.append(math.sqrt(max(0.0, float(np.mean(np.diag(np.asarray(cov, float))[:3])))))
+        sig = np.asarray(self._pos_sigma)
+        recent = sig[-RECENT:]
+        hides = False
+        if self._autopilot() == "ArduPilot" and sig.size >= 3 * RECENT:
+            now, typical = float(np.median(recent)), float(np.median(sig))
+            err_now = float(np.median(np.asarray(self._pos_err)[-RECENT:]))
+            hides = now > DEGRADED_RATIO * typical and err_now <= self.viso_noise[0]
+        if hides and not self.floor_hides:
+            self.events.say(f"position sigma {float(np.median(recent)) * 100:.1f} cm, {DEGRADED_RATIO:.0f}x its "
+                            f"usual, below ArduPilot's floor VISO_POS_M_NSE {self.viso_noise[0]:.2f} m: EKF3 does not "
+                            "see the degradation", logging.WARNING)
+        self.floor_hides = hides
+        self.floor_hidden += hides
+
+    def noise_advice(self) -> dict:
+        """ArduPilot's view of the covariances sent (link/autopilots.py ``ardupilot_noise``): the norms
+        it makes of them, what EKF3 fuses with, the parameters to set, and whether the floor hides a
+        degradation now."""
+        pos_nse, yaw_nse = self.viso_noise
+        out: dict = dict(viso_pos_m_nse=pos_nse, viso_yaw_m_nse=yaw_nse, err_norm=self.err_norm,
+                         floor_hides_degradation=self.floor_hides, floor_hidden=self.floor_hidden)
+        if not self._pos_err:
+            out["note"] = "no estimate sent yet"
+            return out
+        pos = float(np.median(np.asarray(self._pos_err)))
+        ang = float(np.median(np.asarray(self._ang_err)))
+        rec_pos = min(max(pos, AP_VISO_POS_M_NSE_MIN), AP_VISO_POS_M_NSE_MAX)
+        rec_yaw = min(max(ang, AP_VISO_YAW_M_NSE_MIN), AP_VISO_YAW_M_NSE_MAX)
+        out.update(pos_err_sent_m_p50=round(pos, 4), ang_err_sent_rad_p50=round(ang, 4),
+                   position_sigma_m_p50=round(float(np.median(np.asarray(self._pos_sigma))), 4),
+                   ekf3_horizontal_m=round(max(pos, pos_nse), 4), ekf3_vertical_m=round(max(pos, pos_nse, AP_EKF3_VERT_NOISE_MIN_M), 4),
+                   ekf3_yaw_rad=round(max(ang, yaw_nse, AP_EKF3_YAW_NOISE_MIN_RAD), 4),
+                   recommended_viso_pos_m_nse=round(rec_pos, 3), recommended_viso_yaw_m_nse=round(rec_yaw, 3))
+        notes = [f"set VISO_POS_M_NSE = {rec_pos:.2f}, VISO_YAW_M_NSE = {rec_yaw:.2f}"]
+        if pos < pos_nse:
+            notes.append(f"EKF3 fuses every estimate at VISO_POS_M_NSE {pos_nse:.2f} m, not the {pos:.3f} m sent")
+        out["note"] = "; ".join(notes)
+        return out
 
     def time_sigma(self, late_us: int | None) -> float:
         """Standard deviation (us) of the time the autopilot will fuse an estimate at, about its capture time.
@@ -324,7 +423,7 @@ class VisionOutput:
         advice = send_time_advice(autopilot, self.send_delay_us / 1e3,
                                   None if age_p50 is None else (age_min, age_p50, age_p95),
                                   clock.filter.rtt_percentiles_ms()[0],
-                                  None if down_min is None else 2.0 * down_min)
+                                  None if down_min is None else 2.0 * down_min, self.frame_extra_ms)
         if advice.get("viso_delay_over_limit") and autopilot == "ArduPilot" and ages.size >= 100 \
                 and self.events.first("viso_limit"):
             self.events.say(advice["note"], logging.WARNING)
@@ -340,7 +439,7 @@ class VisionOutput:
             hold_late_ms_p95=None if not late.size else round(float(np.percentile(late, 95)), 3),
             # a held estimate's release after its due time: the I/O thread's wake-up precision
             hold_release_ms_p95=None if not release.size else round(float(np.percentile(release, 95)), 3),
-            time_advice=advice,
+            time_advice=advice, noise_advice=self.noise_advice(),
             # how well the autopilot will place an estimate in time (folded into its covariance)
             stamps_on_arrival=self.stamps_on_arrival, one_way_jitter_ms=round(clock.jitter_us / 1e3, 3),
             time_sigma_ms_p95=None if not self._time_sigma_us else round(

@@ -1,0 +1,102 @@
+"""What ArduPilot and PX4 do with TagNav's messages, as numbers: each one defined here once, with
+the source file it is read from, and imported by both the link (:mod:`link.mavlink`) and the fake
+autopilot (:mod:`link.fakevehicle`), so that CI checks the link against the same facts.
+
+Sources: ArduPilot master of 2025 (ArduPilot/ardupilot; 4.5 and 4.6 where said), PX4 main of
+2026 (PX4/PX4-Autopilot). docs/setup-ardupilot.md, docs/setup-px4.md and docs/mavlink-sharing.md
+say what each means for a user. Pure numbers and arithmetic: no sockets, no clock.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# ---------------------------------------------------------------------------------------- ArduPilot
+# libraries/AP_NavEKF3/AP_NavEKF3.h extNavIntervalMin_ms: NavEKF3_core::writeExtNavData
+# (AP_NavEKF3_Measurements.cpp) refuses a sample whose (jitter-corrected, ms) time is less than
+# this after the last one it stored: at most 50 Hz of ExtNav, a second message with the same
+# time is dropped.
+AP_EXTNAV_INTERVAL_MIN_MS = 20
+AP_EXTNAV_MAX_HZ = 1000.0 / AP_EXTNAV_INTERVAL_MIN_MS
+
+# libraries/AP_VisualOdom/AP_VisualOdom.cpp: VISO_POS_M_NSE (m) and VISO_YAW_M_NSE (rad),
+# @Range 0.1-10 and 0.05-1, default 0.2 each; AP_VisualOdom_MAV.cpp handle_pose_estimate:
+# posErr = constrain(posErr, VISO_POS_M_NSE, 100), angErr = constrain(angErr, VISO_YAW_M_NSE, 1.5).
+AP_VISO_POS_M_NSE_MIN, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_DEFAULT = 0.1, 10.0, 0.2
+AP_VISO_YAW_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX, AP_VISO_YAW_M_NSE_DEFAULT = 0.05, 1.0, 0.2
+AP_POS_ERR_MAX_M = 100.0
+AP_ANG_ERR_MAX_RAD = 1.5
+# AP_NavEKF3_PosVelFusion.cpp: horizontal R_OBS = sq(constrain(posErr, 0.01, 100)),
+# posDownObsNoise = sq(constrain(posErr, 0.1, 10)).
+AP_EKF3_HORIZ_NOISE_MIN_M = 0.01
+AP_EKF3_VERT_NOISE_MIN_M, AP_EKF3_VERT_NOISE_MAX_M = 0.1, 10.0
+# AP_NavEKF3_Measurements.cpp writeExtNavData: yawAngErr = MAX(angErr, radians(5.0f)).
+AP_EKF3_YAW_NOISE_MIN_RAD = math.radians(5.0)
+
+# libraries/AP_RTC/JitterCorrection.h (GCS_MAVLINK's lag_correction): max_lag_ms, convergence_loops.
+AP_JITTER_MAX_LAG_MS = 500
+AP_JITTER_CONVERGENCE_LOOPS = 100
+# libraries/AP_VisualOdom/AP_VisualOdom.cpp VISO_DELAY_MS: default 10, @Range 0-250 (EKF3's
+# buffer reaches no further back).
+AP_VISO_DELAY_MS_DEFAULT = 10
+AP_VISO_DELAY_MS_MAX = 250
+
+# The norm ArduPilot turns the sent covariance diagonal into (posErr from cov[0], cov[6], cov[11];
+# angErr from cov[15], cov[18], cov[20]): GCS_Common.cpp handle_common_vision_position_estimate_data
+# and handle_odometry. "cbrt": cbrtf(sq(a) + sq(b) + sq(c)) (4.5, 4.6 and the 2025 master read);
+# "sqrt": sqrtf(a + b + c) (later masters).
+AP_ERR_NORMS = ("cbrt", "sqrt")
+AP_ERR_NORM_DEFAULT = "cbrt"
+
+# ---------------------------------------------------------------------------------------------- PX4
+# src/lib/timesync/Timesync.hpp
+PX4_TIMESYNC_ALPHA_GAIN_INITIAL = 0.05
+PX4_TIMESYNC_BETA_GAIN_INITIAL = 0.05
+PX4_TIMESYNC_ALPHA_GAIN_FINAL = 0.003
+PX4_TIMESYNC_BETA_GAIN_FINAL = 0.003
+PX4_TIMESYNC_CONVERGENCE_WINDOW = 500        # samples before sync_stamp(usec) stops giving the arrival
+PX4_TIMESYNC_MAX_RTT_US = 10_000             # MAX_RTT_SAMPLE: a round trip this long or longer is not used
+PX4_TIMESYNC_MAX_DEVIATION_US = 100_000      # MAX_DEVIATION_SAMPLE
+PX4_TIMESYNC_MAX_CONSECUTIVE_HIGH_DEVIATION = 10
+# src/modules/mavlink/mavlink_main.cpp: onboard mode streams TIMESYNC requests at 10 Hz.
+PX4_TIMESYNC_RATE_HZ = 10.0
+# src/modules/ekf2/EKF/estimator_interface.cpp setExtVisionData: a sample whose fusion time is
+# less than _min_obs_interval_us after the newest one buffered is dropped ("EV data too fast").
+# _min_obs_interval_us = (imu time - delayed horizon) / (_obs_buffer_length - 1): with the
+# defaults (EKF2_PREDICT_US 10 ms, the longest sensor delay EKF2_GPS_DELAY 110 ms: 12 IMU
+# buffer slots, the observation buffer as long) 110 ms / 11 = 10 ms.
+PX4_EV_MIN_OBS_INTERVAL_US = 10_000
+
+
+def ardupilot_err(variances, norm: str = AP_ERR_NORM_DEFAULT) -> float:
+    """The one number ArduPilot makes of three variances of the sent diagonal (``norm``: "cbrt"
+    or "sqrt", :data:`AP_ERR_NORMS`); NaN in the first: 0 (no covariance: the floor applies)."""
+    a, b, c = (float(v) for v in variances)
+    if math.isnan(a):
+        return 0.0
+    if norm == "cbrt":
+        return float(np.cbrt(a * a + b * b + c * c))
+    if norm == "sqrt":
+        return math.sqrt(max(0.0, a + b + c))
+    raise ValueError(f"ArduPilot covariance norm: expected one of {', '.join(AP_ERR_NORMS)}, got {norm!r}")
+
+
+def ardupilot_noise(covariance, viso_pos_m_nse: float = AP_VISO_POS_M_NSE_DEFAULT,
+                    viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_DEFAULT,
+                    norm: str = AP_ERR_NORM_DEFAULT) -> dict:
+    """What EKF3 fuses of a sent 6x6 covariance (x y z roll pitch yaw): its own numbers and the sent ones.
+
+    ``pos_err_sent`` / ``ang_err_sent``: the norm of the diagonal (m, rad); ``horizontal_m``,
+    ``vertical_m``, ``yaw_rad``: the 1-sigma noise EKF3 fuses with, after VISO_POS_M_NSE /
+    VISO_YAW_M_NSE (AP_VisualOdom_MAV.cpp) and EKF3's own floors (0.01 m horizontal, 0.1 m
+    vertical, 5 deg yaw)."""
+    d = np.diag(np.asarray(covariance, dtype=float))
+    pos = ardupilot_err(d[:3], norm)
+    ang = ardupilot_err(d[3:], norm)
+    pos_used = min(max(pos, float(viso_pos_m_nse)), AP_POS_ERR_MAX_M)
+    ang_used = min(max(ang, float(viso_yaw_m_nse)), AP_ANG_ERR_MAX_RAD)
+    return dict(pos_err_sent=pos, ang_err_sent=ang,
+                horizontal_m=min(max(pos_used, AP_EKF3_HORIZ_NOISE_MIN_M), AP_POS_ERR_MAX_M),
+                vertical_m=min(max(pos_used, AP_EKF3_VERT_NOISE_MIN_M), AP_EKF3_VERT_NOISE_MAX_M),
+                yaw_rad=max(ang_used, AP_EKF3_YAW_NOISE_MIN_RAD))
