@@ -107,6 +107,8 @@ class Service:
         self._video_error_kinds: dict[int, str | None] = {}
         self.bus = None
         self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
+        self._ros2_wait: dict[int, dict | None] = {}   # usec -> pose handed to the link (None: it left first)
+        self._ros2_lock = threading.Lock()
         self.sent = 0
         # what the service itself withheld; the link counts what it withholds as it sends
         # (a silent vehicle, an old clock: link.mavlink tx_*), the core what it never made
@@ -162,7 +164,10 @@ class Service:
                                 on_twist=self._on_twist,  # the link logs its own events
                                 on_imu=self._on_imu if use_imu else None,
                                 on_clock_reset=self._on_clock_reset,
-                                on_raw=getattr(self.recorder, "mavlink", None))  # MCAP keeps the raw frames
+                                on_raw=getattr(self.recorder, "mavlink", None),  # MCAP keeps the raw frames
+                                on_sent=self._on_link_sent, link_kbit_s=c.mavlink.link_kbit_s,
+                                viso_noise=(c.mavlink.viso_pos_m_nse, c.mavlink.viso_yaw_m_nse),
+                                err_norm=c.mavlink.ardupilot_err_norm)
         self.link.start()
         if c.mavlink.origin_lat_deg is not None:
             self.link.set_origin(c.mavlink.origin_lat_deg, c.mavlink.origin_lon_deg, c.mavlink.origin_alt_m)
@@ -471,7 +476,10 @@ class Service:
                 payload = dict(self._pose_payload(res), sent=self.sent > sent_before)
                 self._publish("pose", payload)
                 if self.ros2 is not None:
-                    self._publish_ros2(payload)
+                    if payload["sent"]:   # published once the link sent it (its last checks may drop it)
+                        self._ros2_after_link(payload, int(res.estimate.time_us))
+                    else:
+                        self._publish_ros2(payload)
             if self.cfg.bus.publish_detections and res.seq >= 0:
                 self._publish("detections", dict(time_us=res.capture_time_us, frame_seq=res.seq,
                                                  detections=res.detections))
@@ -555,6 +563,30 @@ class Service:
             self.bus.publish(topic, payload)
         except Exception as exc:
             self._error(f"bus publish {topic}: {exc}")
+
+    def _ros2_after_link(self, pose: dict, usec: int) -> None:
+        """A pose handed to the link reaches ROS 2 once the link sent its estimate (:meth:`_on_link_sent`)."""
+        dropped = 0
+        with self._ros2_lock:
+            left = usec in self._ros2_wait and self._ros2_wait.pop(usec) is None
+            if not left:
+                self._ros2_wait[usec] = pose
+            while len(self._ros2_wait) > 64:   # the link's last checks dropped these: never published
+                dropped += self._ros2_wait.pop(next(iter(self._ros2_wait))) is not None
+        self.ros2.counters["withheld"] += dropped
+        if left:
+            self._publish_ros2(pose)
+
+    def _on_link_sent(self, est) -> None:
+        """The link's on_sent (its I/O thread): the estimate left for the autopilot, so ROS 2 gets its pose."""
+        if self.ros2 is None:
+            return
+        with self._ros2_lock:
+            pose = self._ros2_wait.pop(int(est.time_us), None)
+            if pose is None:   # it left before the pose was made
+                self._ros2_wait[int(est.time_us)] = None
+        if pose is not None:
+            self._publish_ros2(pose)
 
     def _publish_ros2(self, pose: dict) -> None:
         """The pose as ROS 2 messages, stamped with the capture time on the clock of

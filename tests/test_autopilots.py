@@ -277,3 +277,66 @@ def test_viso_delay_advice_matches_ardupilots_least_lag_on_the_radio_profile():
         fake.stop()
         relay.stop()
         link.stop()
+
+
+def test_ros2_gets_a_pose_only_once_the_link_sent_it():
+    """The service on a real link (raw pymavlink vehicle on loopback) with ROS 2 on a real Zenoh
+    session: two tracked frames reach the vehicle and ROS 2; then the vehicle falls silent, the
+    core forecasts, the service hands the forecasts to the link, the link's last check drops them
+    (tx_vehicle_silent), and ROS 2 publishes none of them either."""
+    import socket
+
+    from estimator.core import COASTING, TRACKING
+    from link.mavlink import MavlinkLink
+    from tests.mavlink_peer import RawVehicle
+    from tests.test_one_gate import _scene, _service, _talking, _vision
+
+    from link.fakevehicle.scenario import load_scenario
+    sc = load_scenario("sls")
+    port = free_udp_port()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        bus_port = s.getsockname()[1]
+    svc = _service(sc, port)
+    svc.cfg.bus.listen = [f"tcp/127.0.0.1:{bus_port}"]
+    svc.cfg.bus.ros2, svc.cfg.bus.ros2_keys, svc.cfg.bus.ros2_stamp = ["pose"], ["bridge"], "vehicle"
+    svc._start_bus()
+    assert svc.ros2 is not None, svc.errors
+    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist, on_sent=svc._on_link_sent)
+    svc.link.start()
+    veh = RawVehicle(port, offset_us=100_000_000)
+    try:
+        talk = _talking(svc, veh)
+        assert wait_for(talk, 5.0), svc.link.counters()
+        for _ in range(10):
+            talk()
+        svc._on_events(svc.core.link_ready("autopilot heartbeat and time sync"))
+        (frame,) = _scene(sc, [(sc.camera, sc.T_cv)], min_tags=(2,))
+        got = []
+        for seq in (1, 2, 3):
+            talk()
+            res = svc.core.process_frame(None, svc.link.vehicle_time_us() - 20_000, seq, detections=frame)
+            svc._send(res, time.perf_counter())
+            got += _vision(veh, 0.05)
+        assert res.state == TRACKING
+        assert wait_for(lambda: got.extend(_vision(veh, 0.02)) or len(got) >= svc.sent, 5.0), svc.link.counters()
+        assert wait_for(lambda: svc.ros2.counters["published"] == len(got) == svc.sent >= 2, 3.0), \
+            (svc.ros2.counters, len(got), svc.sent)
+        time.sleep(0.6)   # silent: no frame, no telemetry, TIMESYNC unanswered
+        veh.sock.settimeout(0.001)
+        while veh.pump(0.0, answer_timesync=False):
+            pass
+        handed = svc.sent
+        for _ in range(5):
+            time.sleep(0.05)
+            svc._coast_if_video_gap(time.monotonic())
+        assert svc.core.state == COASTING and svc.sent - handed >= 3, (svc.sent, handed)   # handed to the link ...
+        assert wait_for(lambda: svc.link.counters()["tx_vehicle_silent"] >= 3, 2.0), svc.link.counters()
+        assert not _vision(veh, 0.2, answer_timesync=False)                               # ... dropped there
+        time.sleep(0.2)
+        assert svc.ros2.counters["published"] == len(got), svc.ros2.counters            # and not on ROS 2
+    finally:
+        veh.close()
+        svc.link.stop()
+        if svc.bus is not None:
+            svc.bus.close()
