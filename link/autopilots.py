@@ -63,9 +63,10 @@ PX4_TIMESYNC_MAX_CONSECUTIVE_HIGH_DEVIATION = 10
 PX4_TIMESYNC_RATE_HZ = 10.0
 # src/modules/ekf2/EKF/estimator_interface.cpp setExtVisionData: a sample whose fusion time is
 # less than _min_obs_interval_us after the newest one buffered is dropped ("EV data too fast").
-# _min_obs_interval_us = (imu time - delayed horizon) / (_obs_buffer_length - 1): with the
-# defaults (EKF2_PREDICT_US 10 ms, the longest sensor delay EKF2_GPS_DELAY 110 ms: 12 IMU
-# buffer slots, the observation buffer as long) 110 ms / 11 = 10 ms.
+# _min_obs_interval_us = (imu time - delayed horizon) / (_obs_buffer_length - 1), the buffers
+# sized in initialise_interface: with the defaults (EKF2_PREDICT_US 10 ms, EKF2_DELAY_MAX 200 ms:
+# 20 IMU slots, the observation buffer min(30, 20) = 20) about 190 ms / 19 = 10 ms (older
+# versions sized them by the longest sensor delay, EKF2_GPS_DELAY 110 ms: 110 / 11, the same).
 PX4_EV_MIN_OBS_INTERVAL_US = 10_000
 
 

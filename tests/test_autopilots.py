@@ -240,7 +240,7 @@ def test_time_advice_adds_the_frame_size_at_the_link_rate():
     base = send_time_advice("ArduPilot", 0.0, (40.0, 50.0, 60.0), 300.0, 300.0)
     rate = 57_600 / 8.0
     extra = VPE_EXTRA_BYTES / rate * 1e3
-    assert 95 <= VPE_EXTRA_BYTES <= 105 and 13.0 < extra < 14.6      # ~100 bytes, 13.8 ms at 57.6 kbit/s
+    assert VPE_EXTRA_BYTES == 129 - 28 and extra == pytest.approx(14.03, abs=0.01)   # 101 bytes at 57.6 kbit/s
     adv = send_time_advice("ArduPilot", 0.0, (40.0, 50.0, 60.0), 300.0, 300.0, extra)
     assert adv["viso_delay_ms"] == pytest.approx(base["viso_delay_ms"] + extra, abs=0.1)
     assert adv["ekf2_ev_delay_ms"] == pytest.approx(base["ekf2_ev_delay_ms"] + extra, abs=0.1)
@@ -270,7 +270,7 @@ def test_viso_delay_advice_matches_ardupilots_least_lag_on_the_radio_profile():
         lag_ms = fake.time_status()["lag_offset_us"] / 1e3      # least (arrival - usec): what VISO_DELAY_MS must be
         adv = link.counters()["time_advice"]
         print(f"radio: least lag {lag_ms:.1f} ms, advice {adv['viso_delay_ms']} ms (frame {adv['frame_extra_ms']} ms)")
-        assert adv["frame_extra_ms"] == pytest.approx(13.8, abs=0.6)
+        assert adv["frame_extra_ms"] == pytest.approx(VPE_EXTRA_BYTES / 7.2, abs=0.1)   # 101 bytes: 14.0 ms
         assert abs(adv["viso_delay_ms"] - lag_ms) < 4.0, (adv, lag_ms)
         assert lag_ms - (adv["viso_delay_ms"] - adv["frame_extra_ms"]) > 9.0, (adv, lag_ms)   # the old advice
     finally:
