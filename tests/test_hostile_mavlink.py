@@ -63,8 +63,9 @@ def test_junk_senders_never_become_recipients():
                 assert wait_for(lambda k=k: link.counters()["rx_datagrams"] > k + 2, 10.0, 0.002)
         assert wait_for(lambda: link.counters()["rx_datagrams"] > 2000, 5.0)
         n0 = len(peer.of_type("VISION_POSITION_ESTIMATE"))
-        for _ in range(5):
-            link.send_vision(make_estimate(link.vehicle_time_us()))
+        t0 = link.vehicle_time_us() - 100_000
+        for k in range(5):   # 20 ms apart: EKF3 keeps each (the link decimates closer ones)
+            link.send_vision(make_estimate(t0 + 20_000 * k))
         assert wait_for(lambda: len(peer.of_type("VISION_POSITION_ESTIMATE")) >= n0 + 5, 10.0)
         assert received_nothing(junk.sock, 1.0)            # no heartbeat, no estimate, nothing
         assert sum(received_nothing(s, 0.0) for s in many) == 50

@@ -278,7 +278,7 @@ def test_held_estimates_leave_at_their_time_plus_the_delay_never_before():
         assert wait_for(lambda: (veh.pump(0.05), link.timesync_converged)[1], 5.0), link.counters()
         sent = {}
         for k in range(5):
-            t = link.vehicle_time_us() - 10_000 - k             # distinct usec per estimate
+            t = link.vehicle_time_us() - 10_000 - 25_000 * k    # > 20 ms apart: EKF3 keeps each (not decimated)
             sent[t] = "held"
             link.send_vision(_estimate(t))
         t_late = link.vehicle_time_us() - 400_000
