@@ -15,8 +15,8 @@ import numpy as np
 
 from estimator import lie
 from estimator.outputs import euler_rate_matrix
-from link.autopilots import (AP_EKF3_VERT_NOISE_MIN_M, AP_EKF3_YAW_NOISE_MIN_RAD, AP_EXTNAV_INTERVAL_MIN_MS, AP_JITTER_CONVERGENCE_LOOPS, AP_VISO_DELAY_MS_MAX,
-                             AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX,
+from link.autopilots import (AP_EKF3_VERT_NOISE_MIN_M, AP_EKF3_YAW_NOISE_MIN_RAD, AP_EXTNAV_INTERVAL_MIN_MS,
+                             AP_JITTER_CONVERGENCE_LOOPS, AP_VISO_DELAY_MS_MAX, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX,
                              AP_VISO_YAW_M_NSE_MIN, PX4_EV_MIN_OBS_INTERVAL_US, PX4_TIMESYNC_MAX_RTT_US,
                              ardupilot_noise)
 from link.mavlink.clock import VehicleClock
