@@ -98,7 +98,8 @@ class ExtNavIntake:
     """
 
     def __init__(self, flavour: str, viso_pos_m_nse: float = AP_VISO_POS_M_NSE_MIN,
-                 viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_MIN, err_norm: str = AP_ERR_NORM_DEFAULT):
+                 viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_MIN, err_norm: str = AP_ERR_NORM_DEFAULT,
+                 ext_nav: str | None = None):
         self.flavour = flavour
         self.viso_pos_m_nse, self.viso_yaw_m_nse, self.err_norm = viso_pos_m_nse, viso_yaw_m_nse, err_norm
         ardupilot_noise(np.eye(6), viso_pos_m_nse, viso_yaw_m_nse, err_norm)   # an unknown norm raises here
@@ -166,8 +167,8 @@ class FakeAutopilot:
     started before anything arrived. A reboot forgets the origin and starts the EKF again.
 
     What its EKF keeps of the estimates (:class:`ExtNavIntake`: ArduPilot's 20 ms, PX4's 10 ms,
-    the ODOMETRY frame; ``viso_pos_m_nse`` / ``viso_yaw_m_nse`` / ``err_norm``: ArduPilot's
-    parameters and covariance norm): each report's ``fields`` carry ``_fused`` (True, or False
+    the ODOMETRY frame; ``ext_nav``: whose, by default the time rules' flavour;
+    ``viso_pos_m_nse`` / ``viso_yaw_m_nse`` / ``err_norm``: ArduPilot's parameters and covariance norm): each report's ``fields`` carry ``_fused`` (True, or False
     with ``_dropped`` the reason) and, to ArduPilot, ``_ekf_noise`` (what EKF3 fuses it with);
     :meth:`ext_nav_status` counts both.
     """
@@ -180,7 +181,8 @@ class FakeAutopilot:
                  nav: Callable[[float], tuple] | None = None,
                  imu: Callable[[int, int], list] | None = None,
                  ekf_start_s: float | None = None, viso_pos_m_nse: float = AP_VISO_POS_M_NSE_MIN,
-                 viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_MIN, err_norm: str = AP_ERR_NORM_DEFAULT):
+                 viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_MIN, err_norm: str = AP_ERR_NORM_DEFAULT,
+                 ext_nav: str | None = None):
         if flavour not in AUTOPILOT:
             raise ValueError(f"FakeAutopilot flavour: expected one of {sorted(AUTOPILOT)}, got {flavour!r}")
         if "://" not in url:
@@ -204,8 +206,10 @@ class FakeAutopilot:
         self._thread: threading.Thread | None = None
         self._sdk = None
         self.rules = TimeRules(time_rules, ev_delay_ms)
-        # the EKF's intake follows the time rules' flavour (an ideal autopilot keeps everything)
-        self.intake = ExtNavIntake(time_rules, viso_pos_m_nse, viso_yaw_m_nse, err_norm)
+        # the EKF's intake: the time rules' flavour unless said (an ideal autopilot keeps everything)
+        if (ext_nav or time_rules) not in AUTOPILOT and (ext_nav or time_rules) != "ideal":
+            raise ValueError(f"FakeAutopilot ext_nav: expected ideal, ardupilot or px4, got {ext_nav!r}")
+        self.intake = ExtNavIntake(ext_nav or time_rules, viso_pos_m_nse, viso_yaw_m_nse, err_norm)
         self.rules_converged_at_us: int | None = None   # vehicle clock when PX4's filter converged
         if ekf_start_s is not None and not (math.isfinite(ekf_start_s) and ekf_start_s >= 0):
             raise ValueError(f"FakeAutopilot ekf_start_s: expected None or seconds >= 0, got {ekf_start_s}")
