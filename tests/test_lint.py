@@ -1,8 +1,9 @@
-"""Lint and type check, as CI runs them: ``ruff check`` on the repository and ``mypy`` on the
-files pyproject.toml names (the estimator and the MAVLink link), both configured there and in
-the test extra."""
+"""Lint and type check, as CI runs them: ``ruff check`` on the repository, ruff's complexity
+limit (C901, ``max-complexity`` in pyproject.toml) for every function but the ones listed below,
+and ``mypy`` on the files pyproject.toml names, all configured there and in the test extra."""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +18,56 @@ def _run(*argv: str) -> subprocess.CompletedProcess:
 def test_ruff_finds_nothing():
     out = _run("ruff", "check", "--no-cache", "--output-format", "concise", ".")
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+#: Functions over the complexity limit when it was set ("path::name"). The list may only shrink: a
+#: new function over the limit fails, and so does an entry that is no longer over it (remove it).
+OVER_THE_COMPLEXITY_LIMIT = {
+    "estimator/camera.py::__post_init__",
+    "estimator/core.py::process_frame",
+    "estimator/filter/config.py::__post_init__",
+    "estimator/init.py::init_from_pnp",
+    "estimator/smoother.py::audit_flight",
+    "estimator/smoother.py::smooth_flight",
+    "estimator/survey.py::survey",
+    "estimator/tagmap.py::_ros2_tagmap",
+    "gcs/calibrate.py::board_page_figure",
+    "gcs/config.py::_camera_entries",
+    "gcs/config.py::_check_bus",
+    "gcs/config.py::_coerce",
+    "gcs/config.py::validate",
+    "gcs/demo.py::fly",
+    "gcs/mcap_record.py::iter_messages",
+    "gcs/mcap_record.py::records",
+    "gcs/record.py::read_records",
+    "gcs/recording.py::check_record",
+    "gcs/sitl.py::_analyse",
+    "gcs/sitl.py::fly",
+    "gcs/study/montecarlo.py::run_propagation_cell",
+    "gcs/survey.py::run",
+    "link/bus.py::to_zenoh_json",
+    "link/fakevehicle/render.py::render_at",
+    "link/fakevehicle/rtsp.py::_answer",
+    "link/fakevehicle/scenario.py::parse_scenario",
+    "link/sitl.py::_handle",
+    "link/video/rtp.py::feed",
+    "link/video/source.py::_demux_av",
+    "link/video/source.py::_run_udp",
+    "link/video/ts.py::feed",
+    "tests/test_video.py::test_a_ts_frame_of_unknown_length_is_not_cut_by_a_pause_of_its_sender",
+    "tools/bench_fleet.py::main",
+}
+
+
+def test_no_new_function_over_the_complexity_limit():
+    out = _run("ruff", "check", "--no-cache", "--select", "C901", "--output-format", "concise", ".")
+    found = {f"{path}::{name}" for path, name in re.findall(r"^([^:\n]+):\d+:\d+: C901 `([^`]+)`", out.stdout, re.M)}
+    assert out.returncode in (0, 1) and (found or out.returncode == 0), out.stdout + out.stderr
+    new, gone = sorted(found - OVER_THE_COMPLEXITY_LIMIT), sorted(OVER_THE_COMPLEXITY_LIMIT - found)
+    assert not new, "over the complexity limit (split the function):\n" + "\n".join(
+        line for line in out.stdout.splitlines() if any(f"`{n.split('::')[1]}`" in line and line.startswith(n.split("::")[0])
+                                                      for n in new))
+    assert not gone, "no longer over the complexity limit: remove from OVER_THE_COMPLEXITY_LIMIT:\n" + "\n".join(gone)
 
 
 def test_mypy_on_the_typed_packages_finds_nothing(tmp_path):
