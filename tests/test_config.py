@@ -257,3 +257,25 @@ def test_map_and_calibration_values_out_of_range_are_refused_with_the_key(tmp_pa
     out = _check_config(p)
     assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
     assert f"{p}: {key}: {tmp_path / name}: " in out.stderr and needle in out.stderr, out.stderr
+
+
+def test_the_typed_sections_name_every_key_of_the_schema_with_its_kind():
+    import typing
+
+    from gcs import config as cfgmod
+
+    kinds = {"str": str, "choice": str, "path": str, "int": int, "float": float, "bool": bool,
+             "list[str]": list[str], "vec3": list[float]}
+    assert list(cfgmod.SECTIONS) == list(cfgmod.SCHEMA)
+    for section, cls in cfgmod.SECTIONS.items():
+        hints = typing.get_type_hints(cls)
+        assert list(hints) == list(cfgmod.SCHEMA[section]), section
+        for key, opt in cfgmod.SCHEMA[section].items():
+            want = kinds[opt.kind] | None if opt.optional else kinds[opt.kind]
+            assert hints[key] == want, f"{section}.{key}: {hints[key]} for {opt.kind}"
+    cfg = cfgmod.load_config()
+    for section, cls in cfgmod.SECTIONS.items():
+        assert isinstance(getattr(cfg, section), cls) and set(vars(getattr(cfg, section))) == set(cfgmod.SCHEMA[section])
+    entry = typing.get_type_hints(cfgmod.CameraEntry)
+    assert set(entry) == {*cfgmod.CAMERA_ENTRY, *cfgmod.CAMERA_MOUNT_KEYS, "video"}
+    assert set(vars(cfg.cameras[0])) == set(entry)

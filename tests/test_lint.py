@@ -33,7 +33,7 @@ OVER_THE_COMPLEXITY_LIMIT = {
     "estimator/tagmap.py::_ros2_tagmap",
     "gcs/calibrate.py::board_page_figure",
     "gcs/config.py::_camera_entries",
-    "gcs/config.py::_check_bus",
+    "gcs/config_bus.py::check_bus",
     "gcs/config.py::_coerce",
     "gcs/config.py::validate",
     "gcs/demo.py::fly",
