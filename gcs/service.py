@@ -16,24 +16,30 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.core import COASTING, INITIALIZING, LOST, TRACKING, WAITING
-from estimator.types import ImuSample
+from estimator.core import COASTING, LOST, TRACKING, WAITING
+from estimator.types import ImuSample, Twist
 from gcs.assembly import build_audit, build_core, core_values, load_cameras, load_map, open_recorder
-from gcs.config import bus_config
+from gcs.config import Config
+from gcs.link_budget import IMU_RATE_HZ, MAVLINK2_OVERHEAD, PAYLOAD_BYTES, link_budget, requested_rates
+from gcs.service_audit import AuditFeed
+from gcs.mcap_record import McapRecorder
+from gcs.pacing import COAST_RATE_HZ, FramePacing
+from gcs.record import Recorder
+from gcs.service_bus import open_bus, video_bus
+from gcs.service_status import StatusMixin
 from gcs.recording import recorder_video
-from link.mavlink import MAVLINK2_OVERHEAD, SIGNATURE_LEN, payload_bytes
+from link.bus import Bus
+from link.mavlink import MavlinkLink
+from link.ros2 import Ros2Publisher
+from link.video import VideoSource
+
+__all__ = ["COAST_RATE_HZ", "IMU_RATE_HZ", "MAVLINK2_OVERHEAD", "PAYLOAD_BYTES", "Service", "link_budget"]
 
 log = logging.getLogger("tagnav.service")
-
-#: HIGHRES_IMU rate requested for the imu propagation when mavlink.imu_rate_hz is 0.
-IMU_RATE_HZ = 200.0
 
 # MAVLink STATUSTEXT severities
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
 WAIT_LOG_S = 5.0         # while not sending vision, say what is missing this often
-COAST_RATE_HZ = 25.0      # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
-IDLE_WAIT_S = 0.01        # the estimator thread's wait for a frame when a forecast is due or cannot go out
-IDLE_WAIT_MAX_S = 0.05    # ... and at most, so status and stop are seen
 
 
 @dataclass(frozen=True)
@@ -44,39 +50,10 @@ class _ClockReset:
     at: float
 
 
-# MAVLink 2 frame sizes for the link budget: header 10 + checksum 2 (+ 13 when signed) +
-# payload (common.xml, extensions included; pymavlink's unpacker sizes, from link.mavlink).
-PAYLOAD_BYTES = {n: payload_bytes(n) for n in ("VISION_POSITION_ESTIMATE", "ODOMETRY", "ATTITUDE", "LOCAL_POSITION_NED",
-                                               "HIGHRES_IMU", "TIMESYNC", "HEARTBEAT", "STATUSTEXT")}
-UPLINK_SHARE, DOWNLINK_SHARE = 0.5, 0.6   # of a radio's capacity: room for retries, parameters, a GCS
-
-
-def link_budget(kbit_s: float, rates: dict[str, float], odometry: bool, signed: bool):
-    """Requested stream rates and vision output that fit a telemetry radio of ``kbit_s``.
-
-    Returns (rates, max_vision_hz, odometry): the streams scaled down together to use at most
-    ``UPLINK_SHARE`` of the link, and the estimates limited to ``DOWNLINK_SHARE`` after the
-    heartbeat, TIMESYNC (PX4 asks at 10 Hz; ours) and STATUSTEXT (<= 1/s); ODOMETRY is dropped
-    first when both would fall below 15 Hz. ``kbit_s`` 0: no limit."""
-    if not kbit_s:
-        return dict(rates), 0.0, odometry
-    cap = kbit_s * 1000.0 / 8.0
-    frame = {k: v + MAVLINK2_OVERHEAD + (SIGNATURE_LEN if signed else 0) for k, v in PAYLOAD_BYTES.items()}
-    up = sum(r * frame[k] for k, r in rates.items())
-    scale = min(1.0, UPLINK_SHARE * cap / up) if up > 0 else 1.0
-    fitted = {k: r * scale for k, r in rates.items()}
-    fixed = frame["HEARTBEAT"] + 12.0 * frame["TIMESYNC"] + frame["STATUSTEXT"]
-    room = max(0.0, DOWNLINK_SHARE * cap - fixed)
-    per = frame["VISION_POSITION_ESTIMATE"] + (frame["ODOMETRY"] if odometry else 0)
-    if odometry and room / per < 15.0:
-        odometry, per = False, frame["VISION_POSITION_ESTIMATE"]
-    return fitted, room / per, odometry
-
-
-class Service:
+class Service(StatusMixin):
     """``tagnav run``: start(), then stop() (or run_forever())."""
 
-    def __init__(self, cfg, recorder=None):
+    def __init__(self, cfg: Config, recorder: Recorder | McapRecorder | None = None):
         self.cfg = cfg
         many = len(cfg.cameras) > 1
         # (name, Camera, T_cv) of each camera; the first is also self.camera / self.T_cv
@@ -89,24 +66,22 @@ class Service:
         self.recorder = recorder
         self._last_record_status = 0.0
         self.audit = build_audit(cfg, self.core)
-        self._audit_q: queue.Queue | None = None if self.audit is None else queue.Queue(maxsize=300)
+        self.audit_feed = None if self.audit is None else AuditFeed(self.audit, cfg.audit.rate_hz, self._error,
+                                                                     self._publish_audit)
         if cfg.audit.enabled and many:
             log.info("live tag audit off: it runs with one camera (%d configured)", len(cfg.cameras))
-        self.audit_dropped = 0
-        self._audit_pending: list = []          # segments of the frames left out since the last fed
-        self._audit_last: tuple | None = None   # (time s, ids looking moved) of the last frame fed
         self.step_failures = 0
         self._last_failure = ""
-        self._twists: queue.SimpleQueue = queue.SimpleQueue()
+        self._twists: queue.SimpleQueue[Twist | ImuSample | _ClockReset] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._audit_thread: threading.Thread | None = None
-        self.link = None
-        self.video = None     # the first camera's source
-        self.videos: list = []   # one per camera, in the order of self.cameras
+        self.link: MavlinkLink | None = None
+        self.video: VideoSource | None = None     # the first camera's source
+        self.videos: list[VideoSource] = []   # one per camera, in the order of self.cameras
         self._video_error_kinds: dict[int, str | None] = {}
-        self.bus = None
-        self.ros2 = None  # link.ros2.Ros2Publisher with bus.ros2 set
+        self.bus: Bus | None = None
+        self.ros2: Ros2Publisher | None = None  # with bus.ros2 set
         self.sent = 0
         # what the service itself withheld; the link counts what it withholds as it sends
         # (a silent vehicle, an old clock: link.mavlink tx_*), the core what it never made
@@ -121,10 +96,8 @@ class Service:
         self.started = time.monotonic()
         self._last_status = 0.0
         self._last_telemetry = 0.0
-        self._state_published = None
-        self._last_frame_at = time.monotonic()
-        self._last_coast_at = 0.0
-        self._frame_interval_s = 1.0 / 30.0   # running estimate of the time between frames
+        self._state_published: str | None = None
+        self.pacing = FramePacing(time.monotonic())
         self._last_wait_log = time.monotonic()
         self._clock_reset_at = float("-inf")    # monotonic time of the last vehicle clock reset
         self.clock_resets = 0
@@ -132,22 +105,10 @@ class Service:
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
-        from link.mavlink import MavlinkLink
-        from link.video import VideoSource
-
         c = self.cfg
-        rates = {"ATTITUDE": c.mavlink.attitude_rate_hz, "LOCAL_POSITION_NED": c.mavlink.local_position_rate_hz}
         use_imu = c.filter.propagation == "imu"
-        if c.mavlink.imu_rate_hz > 0 or use_imu:   # the imu propagation needs 100-200 Hz
-            rates["HIGHRES_IMU"] = c.mavlink.imu_rate_hz or IMU_RATE_HZ
         key = c.resolve(c.mavlink.signing_key_file)
-        rates, self.max_vision_hz, self.send_odometry = link_budget(c.mavlink.link_kbit_s, rates,
-                                                                    c.mavlink.send_odometry, key is not None)
-        if c.mavlink.link_kbit_s:
-            log.info("telemetry link %.1f kbit/s: streams requested at %s, estimates at most %.1f Hz%s",
-                     c.mavlink.link_kbit_s, ", ".join(f"{k} {r:.0f} Hz" for k, r in rates.items()),
-                     self.max_vision_hz, "" if self.send_odometry or not c.mavlink.send_odometry
-                     else " (no ODOMETRY: it does not fit)")
+        rates, self.max_vision_hz, self.send_odometry = requested_rates(c.mavlink, use_imu, key is not None)
         self.link = MavlinkLink(c.mavlink.url, system_id=c.mavlink.system_id or None,
                                 component_id=c.mavlink.component_id,
                                 signing_key_file=str(key) if key else None, request_rates=rates,
@@ -164,8 +125,9 @@ class Service:
                                 on_clock_reset=self._on_clock_reset,
                                 on_raw=getattr(self.recorder, "mavlink", None))  # MCAP keeps the raw frames
         self.link.start()
-        if c.mavlink.origin_lat_deg is not None:
-            self.link.set_origin(c.mavlink.origin_lat_deg, c.mavlink.origin_lon_deg, c.mavlink.origin_alt_m)
+        lat, lon, alt = c.mavlink.origin_lat_deg, c.mavlink.origin_lon_deg, c.mavlink.origin_alt_m
+        if lat is not None and lon is not None and alt is not None:   # all three or none (validated)
+            self.link.set_origin(lat, lon, alt)
         if c.bus.enabled:
             self._start_bus()
         for e in c.cameras:
@@ -173,57 +135,22 @@ class Service:
             src = VideoSource(v.source, timestamps=v.timestamps, latency_ms=v.latency_ms,
                               clock=self.link, max_image_pixels=v.max_image_pixels,
                               on_access_unit=getattr(self.recorder, "access_unit", None),  # MCAP keeps the H.264
-                              **self._video_bus(v.source))
+                              **video_bus(c, self.bus, v.source))
             self.videos.append(src)
             src.start()
         self.video = self.videos[0]
         self._thread = threading.Thread(target=self._loop, name="tagnav-estimator", daemon=True)
         self._thread.start()
-        if self.audit is not None:
-            self._audit_thread = threading.Thread(target=self._audit_loop, name="tagnav-audit", daemon=True)
+        if self.audit_feed is not None:
+            self._audit_thread = threading.Thread(target=self.audit_feed.run, args=(self._stop,), name="tagnav-audit",
+                                                  daemon=True)
             self._audit_thread.start()
         log.info("service started: video %s, mavlink %s, filter %s, map %s (%d tags)",
                  ", ".join(f"{e.name} {e.video.source}" for e in c.cameras) if len(c.cameras) > 1 else c.video.source,
                  c.mavlink.url, c.filter.mode, self.cfg.map.file, len(self.tagmap))
 
-    def _bus_config(self):
-        return bus_config(vars(self.cfg.bus), self.cfg.resolve)
-
-    def _video_bus(self, source: str | None = None) -> dict:
-        """A ``zenoh:`` video source subscribes on the service's bus session, or on one opened from ``[bus]``."""
-        if not (source or self.cfg.video.source).startswith("zenoh:"):
-            return {}
-        if self.bus is not None:
-            return dict(bus=self.bus)
-        return dict(bus_config=self._bus_config(), vehicle_id=self.cfg.service.vehicle_id)
-
     def _start_bus(self) -> None:
-        from link.bus import Bus
-
-        try:
-            self.bus = Bus(self._bus_config(), self.cfg.service.vehicle_id)
-            self.bus.serve("status", self.status)
-            self.bus.serve("map", self._map_payload)
-            self.bus.liveliness_token("service")
-            self.bus.guard(on_impostor=self._error)  # another session answering for us: logged once, in the status
-            log.info("bus: Zenoh session id %s (consumers check query replies against it, docs/bus.md)", self.bus.zid)
-        except Exception as exc:  # the bus is an output; the vehicle still gets its vision
-            self._error(f"bus: cannot open Zenoh session ({exc}); continuing without the bus")
-            self.bus = None
-            return
-        b = self.cfg.bus
-        if b.ros2:
-            from link.ros2 import Ros2Publisher
-
-            try:
-                self.ros2 = Ros2Publisher(self.bus, b.ros2, b.ros2_keys, namespace=b.ros2_namespace or "",
-                                          domain_id=b.ros2_domain_id, frame_id=b.ros2_frame_id,
-                                          child_frame_id=b.ros2_child_frame_id)
-            except Exception as exc:  # the JSON bus stays up
-                self._error(f"bus: ROS 2 publisher: {exc}; continuing with JSON only")
-                return
-            log.info("bus: ROS 2 %s on %s", ", ".join(b.ros2),
-                     ", ".join(k for ks in self.ros2.info()["keys"].values() for k in ks))
+        self.bus, self.ros2 = open_bus(self.cfg, self.status, self._map_payload, self._error)
 
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()
@@ -301,7 +228,7 @@ class Service:
         if len(self.videos) > 1:
             self._step_cameras()
             return
-        frame = self.video.latest(timeout=self._frame_wait_s())
+        frame = self.videos[0].latest(timeout=self.pacing.frame_wait_s())
         self._drain_twists()
         now = time.monotonic()
         if not self._link_ready(now):
@@ -321,6 +248,7 @@ class Service:
         clock end the wait (no estimate without the autopilot's clock to stamp it)."""
         if self.core.state != WAITING:
             return True
+        assert self.link is not None   # start() opened it before the estimator thread
         if not self.link.connected or self.link.vehicle_time_us() is None:
             self._periodic(now)
             return False
@@ -353,9 +281,7 @@ class Service:
     def _frame(self, frame, k: int, now: float, same_time_follows: bool = False) -> None:
         """One frame of camera ``k``: the core, the estimate out (none when ``same_time_follows``:
         a frame of another camera with the same capture time follows), the audit."""
-        if self._last_frame_at is not None and 0.0 < now - self._last_frame_at < 0.5:
-            self._frame_interval_s += 0.05 * (now - self._last_frame_at - self._frame_interval_s)
-        self._last_frame_at = now
+        self.pacing.frame(now)
         t_taken = time.perf_counter()
         if self.recorder is not None:
             self.recorder.frame(frame)
@@ -369,50 +295,11 @@ class Service:
                 self.recorder.estimate(res.seq, res.estimate)
             self.recorder.detections(res)
         self._send(res, t_taken, arrival=frame.arrival_time)
-        if self._audit_q is not None:
-            self._feed_audit(res)
+        if self.audit_feed is not None:
+            self.audit_feed.feed(res, self.core.last_segments, self.core.tags_looking_moved())
         self.core.search_new_tags(frame.image, k)   # the periodic full-frame search, off the estimate's latency
         self.detect_ms.append(res.timing_ms.get("detect", 0.0))
         del self.detect_ms[:-2000]
-
-    def _feed_audit(self, res) -> None:
-        """Hand a tracking or coasting frame to the audit, at most audit.rate_hz a second: a frame
-        left out passes its prediction segments on to the next one fed, so the segments still
-        span the time between the frames the audit gets. Always fed: a frame with stale
-        telemetry and one where a tag starts looking moved (both restart the audit's window)."""
-        if res.state not in (TRACKING, COASTING):
-            self._audit_pending = []    # the next frame fed starts a new window (a gap), as it should
-            return
-        t_s = res.capture_time_us * 1e-6
-        segments = self._audit_pending + list(self.core.last_segments)
-        moved = self.core.tags_looking_moved()
-        last = self._audit_last
-        if (last is not None and not res.stale_telemetry and 0.0 <= t_s - last[0] < 0.75 / self.cfg.audit.rate_hz
-                and set(moved) <= last[1]):
-            self._audit_pending = segments
-            return
-        self._audit_pending = []
-        self._audit_last = (t_s, set(moved))
-        try:  # stale telemetry: the twists are not the motion, so the audit starts a new window
-            self._audit_q.put_nowait((t_s, segments, res.known, res.stale_telemetry, moved))
-        except queue.Full:  # the audit is behind: it skips frames, the vision feed does not wait
-            self.audit_dropped += 1
-
-    def _coast_due_at(self) -> float:
-        """When the next forecast is due (monotonic s): 2.5 frame intervals (50-150 ms) after the
-        last frame, and at most COAST_RATE_HZ. 150 ms keeps the first forecast inside both
-        autopilots' 200-300 ms vision timeouts, and lets a 15 Hz camera's late frame (2.5 x 67 ms)
-        arrive before the state flips to coasting and back."""
-        gap_s = min(0.15, max(0.05, 2.5 * self._frame_interval_s))
-        return max(self._last_frame_at + gap_s, self._last_coast_at + 1.0 / COAST_RATE_HZ)
-
-    def _frame_wait_s(self) -> float:
-        """How long the estimator thread waits for a frame: until a forecast would be due
-        (:meth:`_coast_if_video_gap`), at most IDLE_WAIT_MAX_S; IDLE_WAIT_S when one is due
-        already (or cannot go out). A frame ends the wait at once, so while frames flow the
-        thread wakes once a frame, not every IDLE_WAIT_S."""
-        wait = self._coast_due_at() - time.monotonic()
-        return IDLE_WAIT_S if wait < 1e-3 else min(IDLE_WAIT_MAX_S, wait)
 
     def _coast_if_video_gap(self, now: float) -> None:
         """No frame for a while: keep the autopilot fed with forecasts on the twists.
@@ -425,14 +312,14 @@ class Service:
         state still goes to lost after ``filter.max_coast_s``. A vehicle that fell silent (it
         may be rebooting: a forecast on the clock it had would reach it as it comes back) gets
         none: the link withholds every estimate to it (link.mavlink ``tx_vehicle_silent``)."""
-        if now < self._coast_due_at():
+        if now < self.pacing.coast_due_at():
             return
         vnow = self.link.vehicle_time_us() if self.link is not None else None
         if vnow is None:
             return
         lat_us = int(np.median(self.latencies_ms[-30:]) * 1e3) if self.latencies_ms else 0
         t = vnow - lat_us
-        self._last_coast_at = now
+        self.pacing.last_coast_at = now
         res = self.core.coast(t)
         if res is not None:
             if self.recorder is not None:
@@ -441,6 +328,7 @@ class Service:
             self._send(res, time.perf_counter())
 
     def _send(self, res, t_taken: float, arrival: float | None = None) -> None:
+        assert self.link is not None   # start() opened it before the estimator thread
         sent_before = self.sent  # the pose's `sent`: went to the autopilot (not only estimated)
         if res.estimate is not None:
             vnow = self.link.vehicle_time_us()
@@ -476,49 +364,6 @@ class Service:
                 self._publish("detections", dict(time_us=res.capture_time_us, frame_seq=res.seq,
                                                  detections=res.detections))
 
-    def _audit_loop(self) -> None:
-        """The live tag audit, in its own thread (a run takes ~0.3 s every audit.every_s)."""
-        while not self._stop.is_set():
-            try:
-                t_s, segments, dets, stale, looking_moved = self._audit_q.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if stale:
-                self.audit.frames.clear()
-                continue
-            try:
-                payload = self.audit.add_frame(t_s, segments, dets, looking_moved)
-            except Exception as exc:  # survive and say so
-                self._error(f"audit: {type(exc).__name__}: {exc}")
-                continue
-            if payload is not None:
-                if payload.get("moved"):
-                    log.warning("audit at t = %.1f s: tag(s) %s look moved", t_s, payload["moved"])
-                if self.bus is not None:
-                    self._publish("audit", payload)
-
-    def waiting_for(self) -> list[str]:
-        """What the service still waits for before it can send vision (empty when it sends)."""
-        if self.core.state in (TRACKING, COASTING):
-            return []
-        out = []
-        if self.link is None or not self.link.connected:
-            out.append(f"an autopilot heartbeat on {self.cfg.mavlink.url}")
-        elif self.link.vehicle_time_us() is None:
-            out.append("time sync with the vehicle (TIMESYNC answers)")
-        decoded = False
-        for e, src in zip(self.cfg.cameras, self.videos or [None]):
-            vc = src.counters() if src is not None else {}
-            decoded |= bool(vc.get("decoded"))
-            if not vc.get("decoded"):
-                out.append(f"video on {e.video.source}" + (f" (camera {e.name})" if len(self.cfg.cameras) > 1 else "")
-                           + (f" ({vc['video_error']})" if vc.get("video_error") else ""))
-        if decoded and self.core.state == INITIALIZING:
-            out.append(f"a frame with {self.cfg.filter.init_min_tags} known tag(s) of the map in view")
-        elif decoded and self.core.state == LOST:
-            out.append("tags in view to re-initialise")
-        return out
-
     def _periodic(self, now: float) -> None:
         if now - self._last_wait_log >= WAIT_LOG_S:
             self._last_wait_log = now
@@ -546,11 +391,18 @@ class Service:
             log.info("state %s", ev)
             sev = {LOST: SEV_CRITICAL, COASTING: SEV_WARNING, TRACKING: SEV_INFO}.get(ev.new, SEV_NOTICE)
             try:
+                assert self.link is not None
                 self.link.send_statustext(f"TagNav {ev}", sev)
             except Exception as exc:  # pragma: no cover
                 self._error(f"statustext: {exc}")
 
+    def _publish_audit(self, payload: dict) -> None:
+        if self.bus is not None:
+            self._publish("audit", payload)
+
     def _publish(self, topic: str, payload: dict) -> None:
+        if self.bus is None:
+            return
         try:
             self.bus.publish(topic, payload)
         except Exception as exc:
@@ -560,6 +412,9 @@ class Service:
         """The pose as ROS 2 messages, stamped with the capture time on the clock of
         ``bus.ros2_stamp`` (``unix``: the vehicle clock mapped through this host's now)."""
         t_us = pose["time_us"]
+        if self.ros2 is None:
+            return
+        stamp_ns: int | None
         if self.cfg.bus.ros2_stamp == "vehicle":
             stamp_ns = int(t_us) * 1000
         else:
@@ -576,52 +431,6 @@ class Service:
             log.warning(msg)
         if not self.errors or self.errors[-1] != msg:
             self.errors = (self.errors + [msg])[-20:]
-
-    # ---------------------------------------------------------------- outputs
-    def _pose_payload(self, res) -> dict:
-        p = res.pose
-        return dict(time_us=res.capture_time_us, frame_seq=res.seq, state=res.state,
-                    reset_counter=self.core.reset_counter,
-                    position_map=np.asarray(p["position_map"]).tolist(),
-                    position_ned=np.asarray(p["position_ned"]).tolist(),
-                    rpy_ned=np.asarray(p["rpy_ned"]).tolist(),
-                    q_ned=np.asarray(p["q_ned"]).tolist(),
-                    covariance_ned=np.asarray(p["cov_xyz_rpy_ned"]).tolist(),
-                    sent=res.estimate is not None,
-                    tags_used=[d["id"] for d in res.detections if d["used"]])
-
-    def _map_payload(self) -> dict:
-        return dict(family=self.tagmap.family, tags=[
-            dict(id=t.id, size=t.size, T_it=np.asarray(t.T_it).tolist(), Sigma=np.asarray(t.Sigma).tolist())
-            for t in self.tagmap.tags.values()])
-
-    def status(self) -> dict:
-        """What the service is doing, for the bus, logs and tests."""
-        lat = np.array(self.latencies_ms[-300:]) if self.latencies_ms else None
-        return dict(
-            state=self.core.state, waiting_for=self.waiting_for(), reset_counter=self.core.reset_counter,
-            mode=self.cfg.filter.mode,
-            uptime_s=round(time.monotonic() - self.started, 3), link_connected=bool(self.link and self.link.connected),
-            estimates_sent=self.sent, estimates_not_sent=dict(self.not_sent), core=dict(self.core.counters),
-            # the least latency: what ArduPilot's jitter correction anchors on (VISO_DELAY_MS, docs/setup-ardupilot.md)
-            latency_ms_min=None if lat is None else float(lat.min()),
-            latency_ms_p50=None if lat is None else float(np.percentile(lat, 50)),
-            latency_ms_p95=None if lat is None else float(np.percentile(lat, 95)),
-            video=self.video.counters() if self.video else None, video_state=getattr(self.video, "state", None),
-            cameras=[dict(name=ch.name, source=e.video.source, core=dict(ch.counters),
-                          video=self.videos[k].counters() if k < len(self.videos) else None,
-                          errors=[ch.frame_size_error] if ch.frame_size_error else [])
-                     for k, (ch, e) in enumerate(zip(self.core.channels, self.cfg.cameras))],
-            mavlink=self.link.counters() if self.link else None,
-            tags_looking_moved=sorted(set(self.core.tags_looking_moved()) | set(self.audit.moved if self.audit else [])),
-            audit=None if self.audit is None else dict(runs=self.audit.n_runs, failed=self.audit.n_failed,
-                                                      restarts=self.audit.n_restarts, gaps=self.audit.n_gaps,
-                                                      frames_skipped=self.audit_dropped, moved=self.audit.moved),
-            clock_resets=self.clock_resets, frames_before_clock_reset=self.frames_before_clock_reset,
-            errors=list(self.errors[-5:]), step_failures=self.step_failures,
-            bus=self.bus.info() if self.bus is not None else None,
-            ros2=self.ros2.info() if self.ros2 is not None else None,
-        )
 
     def run_forever(self, stop_event: threading.Event) -> None:
         while not stop_event.is_set() and not self._stop.is_set():

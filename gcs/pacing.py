@@ -1,0 +1,40 @@
+"""When the estimator thread forecasts: the running time between frames, and when a video gap
+calls for the next forecast (forecasts keep the autopilot fed while no frame comes)."""
+from __future__ import annotations
+
+import time
+
+COAST_RATE_HZ = 25.0      # forecasts during a video gap (>= 20 Hz: PX4 wants samples < 200 ms apart)
+IDLE_WAIT_S = 0.01        # the estimator thread's wait for a frame when a forecast is due or cannot go out
+IDLE_WAIT_MAX_S = 0.05    # ... and at most, so status and stop are seen
+
+
+class FramePacing:
+    """The frames' pace (monotonic seconds) and the forecasts' schedule during a gap."""
+
+    def __init__(self, now: float):
+        self.last_frame_at = now
+        self.last_coast_at = 0.0
+        self.frame_interval_s = 1.0 / 30.0   # running estimate of the time between frames
+
+    def frame(self, now: float) -> None:
+        """A frame is processed at ``now``."""
+        if 0.0 < now - self.last_frame_at < 0.5:
+            self.frame_interval_s += 0.05 * (now - self.last_frame_at - self.frame_interval_s)
+        self.last_frame_at = now
+
+    def coast_due_at(self) -> float:
+        """When the next forecast is due (monotonic s): 2.5 frame intervals (50-150 ms) after the
+        last frame, and at most COAST_RATE_HZ. 150 ms keeps the first forecast inside both
+        autopilots' 200-300 ms vision timeouts, and lets a 15 Hz camera's late frame (2.5 x 67 ms)
+        arrive before the state flips to coasting and back."""
+        gap_s = min(0.15, max(0.05, 2.5 * self.frame_interval_s))
+        return max(self.last_frame_at + gap_s, self.last_coast_at + 1.0 / COAST_RATE_HZ)
+
+    def frame_wait_s(self) -> float:
+        """How long the estimator thread waits for a frame: until a forecast would be due, at
+        most IDLE_WAIT_MAX_S; IDLE_WAIT_S when one is due already (or cannot go out). A frame
+        ends the wait at once, so while frames flow the thread wakes once a frame, not every
+        IDLE_WAIT_S."""
+        wait = self.coast_due_at() - time.monotonic()
+        return IDLE_WAIT_S if wait < 1e-3 else min(IDLE_WAIT_MAX_S, wait)
