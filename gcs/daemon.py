@@ -1,7 +1,9 @@
 """``tagnav run``: the localization daemon.
 
-Exit codes: 0 stopped by SIGINT/SIGTERM (clean), 2 configuration error, 3 could not start
-(a port in use, a device missing), 1 unexpected failure.
+Exit codes: 0 stopped by SIGINT/SIGTERM or ``--duration`` (clean), 2 configuration error or
+video files that are not usable video (every camera's source a ``file:`` that ended with
+``video_error``: there is nothing left to run on), 3 could not start (a port in use, a device
+missing), 1 unexpected failure.
 """
 from __future__ import annotations
 
@@ -11,9 +13,11 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 
 from gcs.cli import positive_float
-from gcs.config import ConfigError, load_config, parse_video_uri
+from gcs.config import Config, ConfigError, load_config, parse_video_uri
+from link.video import VideoSource
 
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG, EXIT_START = 0, 1, 2, 3
 
@@ -36,7 +40,7 @@ def setup_logging(fmt: str = "plain", level: str = "info") -> None:
     root.setLevel(level.upper())
 
 
-def ports_in_use(cfg) -> str | None:
+def ports_in_use(cfg: Config) -> str | None:
     """Which UDP port of ``mavlink.url`` (udpin) or ``video.source`` (udp://, rtp://) another
     process holds, if any. pymavlink binds with SO_REUSEADDR, with which Linux lets a second
     UDP socket share the port and steal its datagrams; a probe bound without it fails while
@@ -46,12 +50,12 @@ def ports_in_use(cfg) -> str | None:
 
     from link.mavlink import parse_url
 
-    wanted = []
+    wanted: list[tuple[str, str, str, int]] = []   # (key, value, host, port)
     device, _ = parse_url(cfg.mavlink.url)
     scheme, _, rest = device.partition(":")
     if scheme == "udpin":
-        host, _, port = rest.rpartition(":")
-        wanted.append(("mavlink.url", cfg.mavlink.url, host, int(port)))
+        host, _, port_text = rest.rpartition(":")
+        wanted.append(("mavlink.url", cfg.mavlink.url, host, int(port_text)))
     kind, target, _ = parse_video_uri(cfg.video.source)
     if kind in ("udp", "rtp"):
         wanted.append(("video.source", cfg.video.source, target[0], int(target[1])))
@@ -68,6 +72,14 @@ def ports_in_use(cfg) -> str | None:
         finally:
             probe.close()
     return None
+
+
+def video_files_failed(videos: Sequence[VideoSource]) -> str | None:
+    """Why the service has no video left, when every source is a ``file:`` that ended with an
+    error (``video_error``, named per camera); None while any source runs or ended cleanly."""
+    if not videos or not all(v.kind == "file" and v.state == "ended" and v.video_error for v in videos):
+        return None
+    return "; ".join(str(v.video_error) for v in videos)
 
 
 def configure(parser) -> None:
@@ -120,10 +132,12 @@ def run(args, record_to=None) -> int:
         svc.stop(timeout=1.0)
         return EXIT_START
     t_end = None if args.duration is None else time.monotonic() + args.duration
+    failed = None
     try:
         while not stop.is_set():
             stop.wait(0.2)
-            if t_end is not None and time.monotonic() >= t_end:
+            failed = video_files_failed(svc.videos)
+            if failed or (t_end is not None and time.monotonic() >= t_end):
                 break
     except Exception:  # pragma: no cover
         log.exception("unexpected failure")
@@ -132,4 +146,7 @@ def run(args, record_to=None) -> int:
     t0 = time.monotonic()
     svc.stop(timeout=1.5)
     log.info("stopped in %.2f s; final status: %s", time.monotonic() - t0, json.dumps(svc.status(), default=str))
+    if failed:
+        log.error("no usable video: %s", failed)
+        return EXIT_CONFIG
     return EXIT_OK

@@ -14,6 +14,7 @@ import queue
 import struct
 import threading
 from pathlib import Path
+from typing import BinaryIO, TypeGuard
 
 import numpy as np
 
@@ -50,6 +51,8 @@ class QueuedWriter:
     on ``None``) and may define ``_finish``; ``close`` ends the thread within a timeout."""
 
     thread_name = "tagnav-recorder"
+    path: Path         # the file written
+    _f: BinaryIO       # opened by the subclass
     #: what a file whose writer did not catch up ends without
     unfinished = "the recording ends with its last complete record"
 
@@ -100,7 +103,7 @@ def reject_constant(name: str):
     raise ValueError(f"{name} is not a number JSON allows")
 
 
-def is_int(v) -> bool:
+def is_int(v: object) -> TypeGuard[int]:
     """An int (not a bool) that fits 64 bits signed."""
     return isinstance(v, int) and not isinstance(v, bool) and -(1 << 63) <= v < (1 << 63)
 
@@ -110,7 +113,7 @@ def _is_vec(v, n: int) -> bool:
             and all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v))
 
 
-def check_record(kind: bytes, header, payload: bytes) -> str | None:
+def check_record(kind: bytes, header, payload: bytes | None) -> str | None:
     """What is wrong with one record (None: nothing), so that no field of a file reaches the
     core, the file system or an allocation unchecked."""
     if not isinstance(header, dict):
@@ -155,9 +158,11 @@ def image_limits(meta: dict, source: str = "<recording>") -> tuple:
     max_pixels the recorded ``video.max_image_pixels``. A frame is held to them by its PNG
     header, before anything is decoded."""
     opt = SCHEMA["video"]["max_image_pixels"]
-    pixels = ((meta.get("config") or {}).get("video") or {}).get("max_image_pixels")
-    if not (is_int(pixels) and opt.minimum <= pixels <= opt.maximum):
-        pixels = opt.default   # the replay refuses such a config; until then, the default bound
+    lo, hi = opt.minimum, opt.maximum
+    assert lo is not None and hi is not None   # the key has a range (gcs/config_schema.py)
+    recorded = ((meta.get("config") or {}).get("video") or {}).get("max_image_pixels")
+    # out of range: the replay refuses such a config; until then, the default bound
+    pixels: int = recorded if is_int(recorded) and lo <= recorded <= hi else opt.default
     try:
         cam = recorded_camera(meta, source)
     except (ValueError, KeyError, TypeError, AttributeError):   # refused when the replay builds its core

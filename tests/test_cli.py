@@ -225,6 +225,23 @@ def test_a_port_in_use_is_exit_3_for_the_service_too(tmp_path):
     assert out.returncode == 3 and f"cannot start: mavlink.url 'udpin:127.0.0.1:{port}'" in out.stderr, out.stderr
 
 
+def test_run_on_a_video_file_that_is_not_video_exits_2_naming_the_file(tmp_path):
+    """The only video source a file that ends in error: ``run`` stops at once (not at the end
+    of ``--duration``) and exits 2 with the file and the fault named, not 0."""
+    clip = tmp_path / "clip.mp4"
+    clip.write_text("not a video\n" * 1000)
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_tcp_port()}"\n'
+                   f'[video]\nsource = "file:{clip}"\n'
+                   f'[camera]\ncalibration = "{ROOT}/configs/cameras/bebop2.yaml"\n'
+                   f'[map]\nfile = "{ROOT}/configs/maps/lab3.toml"\n[bus]\nenabled = false\n[audit]\nenabled = false\n')
+    out = tagnav("run", "--config", cfg, "--duration", "60", timeout=50)
+    assert out.returncode == 2, (out.returncode, out.stderr)
+    line = next((x for x in out.stderr.splitlines() if "no usable video" in x), "")
+    assert f"file {clip}: cannot open as video" in line, out.stderr
+    assert "Traceback" not in out.stderr, out.stderr
+
+
 # ------------------------------------------------------------------------------ demo summary
 def test_demo_summary_never_shows_more_than_all_frames():
     from gcs.demo import summary_table
