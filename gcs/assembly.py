@@ -10,31 +10,32 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from estimator.camera import load_camera
+import numpy as np
+
+from estimator.camera import Camera, load_camera
 from estimator.core import EstimatorCore
 from estimator.detect import Detector
 from estimator.frames import camera_mount, ned_from_config
 from estimator.tagmap import load_tagmap
 from gcs.mcap_record import McapRecorder
 from gcs.record import Recorder
-from gcs.config import RECORD_FORMATS
+from gcs.config import RECORD_FORMATS, Config
 from gcs.recording import RecordError
 
 log = logging.getLogger("tagnav.service")
 
 
-def load_cameras(cfg) -> list[tuple]:
-    """(name, Camera, T_cv) of each of the config's cameras; an error names the camera entry
-    when there are several."""
+def load_cameras(cfg: Config) -> list[tuple[str, Camera, np.ndarray]]:
+    """(name, Camera, T_cv) of each of the config's cameras. An error names the config file and
+    the key: ``site.toml: camera.calibration: ...`` (``camera[i].calibration`` with several)."""
     many = len(cfg.cameras) > 1
     cameras = []
     for i, e in enumerate(cfg.cameras):
         try:
             cam = load_camera(cfg.resolve(e.calibration), name=e.calibration_name or None)
         except ValueError as exc:
-            if not many:
-                raise
-            raise ValueError(f"camera[{i}] ({e.name}): {exc}") from None
+            where = f"{cfg.path}: " if cfg.path else ""
+            raise ValueError(f"{where}camera{f'[{i}]' if many else ''}.calibration: {exc}") from None
         cameras.append((e.name, cam, camera_mount(e.position, e.rpy_deg)))
     return cameras
 

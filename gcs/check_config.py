@@ -27,22 +27,13 @@ def run(args) -> int:
         print(f"tagnav: error: {exc}", file=sys.stderr)
         return 2
     try:  # deeper checks: the calibration and the tag map load, the service's parts build
-        from estimator.camera import load_camera
-        from estimator.frames import camera_mount
         from estimator.tagfamily import check_backend
         from estimator.tagmap import load_tagmap
-        from gcs.assembly import build_audit, build_core, core_values
+        from gcs.assembly import build_audit, build_core, core_values, load_cameras
 
         many = len(cfg.cameras) > 1
-        cameras = []
-        for i, entry in enumerate(cfg.cameras):
-            try:
-                c = load_camera(cfg.resolve(entry.calibration), name=entry.calibration_name or None)
-            except ValueError as exc:
-                raise ValueError(f"{cfg.path}: camera{f'[{i}]' if many else ''}.calibration: {exc}") from None
-            cameras.append((entry.name, c, camera_mount(entry.position, entry.rpy_deg)))
-            if i == 0:
-                cam = c          # the first camera's, for the summary line
+        cameras = load_cameras(cfg)     # as the service loads them, with the same errors
+        cam = cameras[0][1]             # the first camera's, for the summary line
         try:
             tags = load_tagmap(cfg.resolve(cfg.map.file), family=cfg.map.family or None, bundle=cfg.map.bundle or None)
         except ValueError as exc:
