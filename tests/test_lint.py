@@ -43,7 +43,7 @@ OVER_THE_COMPLEXITY_LIMIT = {
     "gcs/recording.py::check_record",
     "gcs/sitl.py::_analyse",
     "gcs/sitl.py::fly",
-    "gcs/study/montecarlo.py::run_propagation_cell",
+    "gcs/study/mc_propagation.py::run_propagation_cell",
     "gcs/survey.py::run",
     "link/bus.py::to_zenoh_json",
     "link/fakevehicle/render.py::render_at",
