@@ -14,9 +14,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from estimator.core import StateChange
 
 
 def configure(parser) -> None:
@@ -85,7 +89,7 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     map_file.write_text(tagmap_to_toml(tagmap_with_install(sc.tagmap, sc.install[install] if install else None)))
     position, rpy_deg = mount_parameters(sc.T_cv)
     mav_port, video_port, bus_port = free_port(), free_port(), free_port(socket.SOCK_STREAM)
-    ov = {"mavlink.url": f"udpin:127.0.0.1:{mav_port}", "video.source": f"udp://127.0.0.1:{video_port}",
+    ov: dict[str, Any] = {"mavlink.url": f"udpin:127.0.0.1:{mav_port}", "video.source": f"udp://127.0.0.1:{video_port}",
           "filter.mode": mode, "bus.listen": [f"tcp/127.0.0.1:{bus_port}"], "map.file": str(map_file),
           "camera.position": [float(x) for x in position], "camera.rpy_deg": [float(x) for x in rpy_deg]}
     ov["camera.calibration"] = str(sc.camera_path)
@@ -103,14 +107,12 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     cfg = load_config(config, overrides=ov)
     svc = Service(cfg)
     state_log: list[tuple[int | None, str]] = []   # (vehicle time us, "a -> b: why") for the plot
-    on_events = svc._on_events
 
-    def log_events(events) -> None:
+    def log_events(events: Sequence[StateChange]) -> None:
         vnow = svc.link.vehicle_time_us() if svc.link is not None else None
         state_log.extend((vnow, str(ev)) for ev in events)
-        on_events(events)
 
-    svc._on_events = log_events
+    svc.event_hooks.append(log_events)
     svc.start()
     heard: dict[str, list] = {t: [] for t in subscribe}
     listener = None
@@ -119,7 +121,10 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
 
         listener = Bus(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{bus_port}"]), cfg.service.vehicle_id)
         for topic in subscribe:
-            listener.subscribe(topic, lambda key, payload, _t=topic: heard[_t].append(payload))
+            def hear(key: str, payload: Any, _t: str = topic) -> None:
+                heard[_t].append(payload)
+
+            listener.subscribe(topic, hear)
     report = work / "vehicle.json"
     cmd = [sys.executable, "-m", "gcs.cli", "fake-vehicle", "--scenario", scenario, "--duration", str(duration),
            "--mavlink", f"udpout:127.0.0.1:{mav_port}", "--video", f"udp://127.0.0.1:{video_port}",
@@ -289,7 +294,7 @@ def plot(res: dict, path: str) -> dict:
     for tag in sc.tagmap.tags.values():
         c = tag.corners_map()
         ax.plot(c[[0, 1], 0], c[[0, 1], 1], "C0-", lw=4)
-        ax.annotate(f"tag {tag.id}", tag.T_it[:2, 3], textcoords="offset points", xytext=(0, 6), ha="center")
+        ax.annotate(f"tag {tag.id}", (float(tag.T_it[0, 3]), float(tag.T_it[1, 3])), textcoords="offset points", xytext=(0, 6), ha="center")
     ax.set_xlabel("map x [m]")
     ax.set_ylabel("map y [m]")
     ax.set_aspect("equal")

@@ -12,11 +12,12 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.core import COASTING, LOST, TRACKING, WAITING
+from estimator.core import COASTING, LOST, TRACKING, WAITING, StateChange
 from estimator.types import ImuSample, Twist
 from gcs.assembly import build_audit, build_core, core_values, load_cameras, load_map, open_recorder
 from gcs.config import Config
@@ -102,6 +103,8 @@ class Service(StatusMixin):
         self._clock_reset_at = float("-inf")    # monotonic time of the last vehicle clock reset
         self.clock_resets = 0
         self.frames_before_clock_reset = 0
+        #: Called with each batch of the core's state changes (estimator thread), before they are logged.
+        self.event_hooks: list[Callable[[Sequence[StateChange]], None]] = []
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -385,8 +388,10 @@ class Service(StatusMixin):
             self._last_record_status = now
             self.recorder.status(self.status())
 
-    def _on_events(self, events) -> None:
+    def _on_events(self, events: Sequence[StateChange]) -> None:
         """Log each StateChange and tell the autopilot's GCS (the link splits a long text in chunks)."""
+        for hook in self.event_hooks:
+            hook(events)
         for ev in events:
             log.info("state %s", ev)
             sev = {LOST: SEV_CRITICAL, COASTING: SEV_WARNING, TRACKING: SEV_INFO}.get(ev.new, SEV_NOTICE)

@@ -1,17 +1,22 @@
 """One cell of the Monte Carlo study (gcs/study/montecarlo.py): its spec and random stream, the
 truth of its iterations (tag poses, mounts, trajectory, corner measurements), the filters run
 on it as one batch, and the per-filter statistics and record of its results."""
+from __future__ import annotations
 
 import math
 import time
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from estimator import stats
 from estimator.stats import nees_band, rms_norm
+
+if TYPE_CHECKING:
+    from link.fakevehicle.scenario import InstallSpec, Scenario
 
 EXPERIMENTS = {"SLS": "sls", "3DC": "3dc", "SLL": "sll"}
 PAPER_LEVELS = ("single-low", "single-high", "all-low", "all-high")
@@ -120,7 +125,7 @@ def _stream(spec: CellSpec) -> np.random.SeedSequence:
                                                             zlib.crc32(spec.scenario.encode())))
 
 
-def _load(spec: CellSpec):
+def _load(spec: CellSpec) -> Scenario:
     from link.fakevehicle.scenario import load_scenario
 
     sc = load_scenario(EXPERIMENTS.get(spec.experiment.upper(), spec.experiment))
@@ -237,7 +242,7 @@ class _TruthCorners:
         return np.where(visible[..., None, None], uv, 0.0), visible
 
 
-def mount_covariance(sc) -> np.ndarray | None:
+def mount_covariance(sc: Scenario) -> np.ndarray | None:
     """Sigma_mount the Schmidt filter is given for scenario ``sc``: diag(mount_error^2), or None
     when the scenario has no mount error. The scenario's mount error is one fixed vector (the
     same in every iteration, not sampled), so this is a 1-sigma equal to the actual error per
@@ -246,7 +251,7 @@ def mount_covariance(sc) -> np.ndarray | None:
     return np.diag(e * e) if np.any(e != 0) else None
 
 
-def draw_mounts(sc, n: int, rng: np.random.Generator) -> np.ndarray:
+def draw_mounts(sc: Scenario, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` true mounts exp(e^) T_cv (n, 4, 4), e ~ N(0, :func:`mount_covariance`): the truth of
     ``--mount-draws``, where the mount error is drawn per iteration from the distribution the
     Schmidt filter is told, so the NEES band applies to it (a fixed error shared by all
@@ -267,8 +272,8 @@ class _Truth:
     5 IMU, 6 INS (each used only by what needs it, so a run without them has the same numbers)."""
 
     spec: CellSpec
-    sc: object
-    inst: object
+    sc: Scenario
+    inst: InstallSpec | None
     N: int
     K: int
     dt: float
@@ -358,9 +363,10 @@ def run_filter_cell(spec: CellSpec, progress=None) -> dict:
     filters = {}
     for mode in spec.filters:
         # the per-tag NIS is only needed for the gate
+        # set only when given: estimator.filter is typed without Optional narrowing
+        mount: dict[str, Any] = {} if Sigma_mount is None or mode != "schmidt" else dict(Sigma_mount=Sigma_mount)
         cfg = FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating, nis=spec.gating,
-                           Sigma_mount=Sigma_mount if mode == "schmidt" else None,
-                           consider=spec.schmidt_consider)
+                           consider=spec.schmidt_consider, **mount)
         f = TagEKF(sc.camera, maps[mode], sc.T_cv, cfg, batch=N)
         f.initialize(T0, np.broadcast_to(sc.P0, (N, 6, 6)))
         filters[mode] = f
@@ -403,7 +409,7 @@ def run_filter_cell(spec: CellSpec, progress=None) -> dict:
             progress((k1 - k0) * N * len(filters))
 
     # ---- metrics: RMSE over the steps after the first update (k = 1..K)
-    out = {"spec": asdict(spec), "key": spec.key, "experiment": sc.name, "scenario": spec.scenario,
+    out: dict[str, Any] = {"spec": asdict(spec), "key": spec.key, "experiment": sc.name, "scenario": spec.scenario,
            "iterations": N, "steps": K, "rate_hz": sc.rate_hz, "duration_s": duration,
            "sigma_px_true": sc.sigma_px, "sigma_px_assumed": sigma_f, "gating": spec.gating,
            "imperfections": list(sc.imperfections), "per_iteration": {}, "series": {},

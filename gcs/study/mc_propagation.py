@@ -3,6 +3,7 @@ one filter with each motion model of ``FilterConfig.propagation`` on a cell's tr
 models on the paper's twist and on a GPS-denied autopilot's (its INS fed by the simulated IMU
 and the estimates: :mod:`estimator.imusim`), the "imu" model on that IMU; its record, outputs,
 table and markdown."""
+from __future__ import annotations
 
 import csv
 import json
@@ -10,6 +11,7 @@ import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -109,9 +111,11 @@ def run_propagation_cell(spec: CellSpec, progress=None) -> dict:
     Sigma_w = sc.Sigma_twist
     filters, pilots = {}, {}
     for label, model, inp in runs:
-        cfg = FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating, nis=spec.gating, Sigma_mount=Sigma_mount,
-                           consider=spec.schmidt_consider, propagation=model, R_ned_map=R_nm,
-                           imu=ICM42688P if model == "imu" else None)
+        # set only when given: estimator.filter is typed without Optional narrowing
+        given: dict[str, Any] = {k: v for k, v in (("Sigma_mount", Sigma_mount),
+                                                   ("imu", ICM42688P if model == "imu" else None)) if v is not None}
+        cfg = FilterConfig(mode=mode, sigma_px=sigma_f, gating=spec.gating, nis=spec.gating,
+                           consider=spec.schmidt_consider, propagation=model, R_ned_map=R_nm, **given)
         f = TagEKF(sc.camera, tagmap, sc.T_cv, cfg, batch=N)
         f.initialize(tr.T0, np.broadcast_to(sc.P0, (N, 6, 6)))
         if model == "imu":

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+from typing import Any
 from dataclasses import replace
 
 import numpy as np
@@ -71,7 +72,7 @@ class _OracleEKF(TagEKF):
     before each update: prediction h(T*) + G* log(T_hat T*^-1), Jacobians G*, E'* at T*, the
     correction applied to the filter's own pose. Diagnostics only (it needs the truth)."""
 
-    T_star = None
+    T_star: np.ndarray | None = None
 
     def update_joint(self, ids, y_meas, vis):
         T_hat, Ts = self.T_vi.copy(), self.T_star
@@ -312,7 +313,7 @@ def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, update: 
     for k in range(n):
         f.predict(dt, fl["v"][k], fl["w"][k], sc.Sigma_twist)
         T = fl["T_true"][k + 1]
-        if oracle:
+        if oracle and isinstance(f, _OracleEKF):
             f.T_star = np.broadcast_to(T, (B, 4, 4)).copy()
         f.update(ids, fl["c"][k], fl["vis"][k])
         e = lie.se3_log(T @ lie.se3_inverse(f.T_vi))
@@ -323,7 +324,7 @@ def nees_and_rmse(sc, cfg: FilterConfig, fl: dict, split: bool = False, update: 
             nees_r += q(e[:, 3:], P[:, 3:, 3:])
         p_est = -np.einsum("bji,bj->bi", f.T_vi[:, :3, :3], f.T_vi[:, :3, 3])
         se += ((p_est - (-T[:3, :3].T @ T[:3, 3])) ** 2).sum(-1)
-    out = (float((nees / n).mean()), float(np.sqrt(se / n).mean()))
+    out: tuple[float, ...] = (float((nees / n).mean()), float(np.sqrt(se / n).mean()))
     if split:
         out += (float((nees_p / n).mean()), float((nees_r / n).mean()))
     return out
@@ -337,7 +338,7 @@ def tag_frame_level(sc, sigma_xyz, sigma_rpy_deg) -> InstallSpec:
 
 
 #: The filters compared, by name: FilterConfig keywords.
-FILTERS = {"tie": dict(mode="tie"), "schmidt-pose": dict(mode="schmidt", consider="pose"),
+FILTERS: dict[str, dict[str, Any]] = {"tie": dict(mode="tie"), "schmidt-pose": dict(mode="schmidt", consider="pose"),
            "schmidt": dict(mode="schmidt"), "augmented": dict(mode="augmented")}
 
 CASES = {
