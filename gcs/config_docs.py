@@ -31,6 +31,10 @@ def markdown() -> str:
         lines += [f"## [{section}]", ""] + table(opts) + [""]
         if section == "camera":
             lines += _camera_entries_markdown(table)
+        if section == "mavlink":
+            lines += _telemetry_links_markdown()
+        if section == "audit":
+            lines += _audit_rate_markdown()
     lines += ["## Autopilot parameters", "",
               "Every parameter, with why: `docs/setup-ardupilot.md` and `docs/setup-px4.md`. In short,",
               "ArduPilot (EKF3 with external vision): `VISO_TYPE = 1` (MAVLink), `EK3_SRC1_POSXY = 6`,",
@@ -42,6 +46,32 @@ def markdown() -> str:
               "Both autopilots drop vision that stops for 300-400 ms: the service sends at every processed",
               "frame and never sends data older than `filter.max_age_ms`.", ""]
     return "\n".join(lines)
+
+
+def _telemetry_links_markdown() -> list[str]:
+    """What the [mavlink] rates and round trips come to on a link (the numbers of their help)."""
+    return ["### Telemetry links", "",
+            "Bandwidth of the streams, MAVLink 2 unsigned (`python -m gcs.link_budget`, from pymavlink's",
+            "message sizes):", "",
+            "| message | frame bytes | kbit/s at 50 Hz |", "|---|---|---|",
+            "| ATTITUDE | 40 | 16.0 |", "| LOCAL_POSITION_NED | 40 | 16.0 |", "| HIGHRES_IMU | 75 | 30.0 |",
+            "| VISION_POSITION_ESTIMATE | 129 | 51.6 |", "| ODOMETRY | 245 | 98.0 |", "",
+            "ATTITUDE and LOCAL_POSITION_NED at 50 Hz are 32 kbit/s; HIGHRES_IMU at 50 Hz adds 30 kbit/s,",
+            "more than a 57.6 kbit/s telemetry radio carries beside them, so `filter.propagation = \"imu\"`",
+            "needs a WiFi-class link. With `mavlink.link_kbit_s` set, the service scales the streams down to",
+            "fit (docs/service.md).", "",
+            "TIMESYNC round trips of the emulated links (`tagnav demo --link`, `link/fakevehicle/netem.py`,",
+            "`python tools/bench_link.py`): WiFi 30 ms each way (a 60 ms round trip), the telemetry radio",
+            "150 ms each way (300 ms, more while its queue fills). `mavlink.timesync_max_rtt_ms` must be",
+            "above the link's round trip.", ""]
+
+
+def _audit_rate_markdown() -> list[str]:
+    """Why `audit.rate_hz` is 3 (the numbers of its help)."""
+    return ["### The audit's frame rate", "",
+            "A run's time grows with the frames in its window: `python tools/bench_audit.py --rates 5,3,2",
+            "--seeds 3` gave 0.13-0.14 s a run at 3 frames a second against 0.27-0.36 s at 5 (and",
+            "0.6-1.06 s at 15), for a 30 s window, with the same flags and displacements.", ""]
 
 
 def _camera_entries_markdown(table) -> list[str]:

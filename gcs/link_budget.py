@@ -57,3 +57,16 @@ def requested_rates(m: MavlinkSection, use_imu: bool, signed: bool) -> tuple[dic
                  m.link_kbit_s, ", ".join(f"{k} {r:.0f} Hz" for k, r in rates.items()),
                  max_vision_hz, "" if odometry or not m.send_odometry else " (no ODOMETRY: it does not fit)")
     return rates, max_vision_hz, odometry
+
+
+def stream_table(rate_hz: float = 50.0, signed: bool = False) -> str:
+    """The telemetry streams' bandwidth at ``rate_hz`` (docs/configuration.md, "Telemetry links")."""
+    rows = ["| message | frame bytes | kbit/s at %g Hz |" % rate_hz, "|---|---|---|"]
+    for name in ("ATTITUDE", "LOCAL_POSITION_NED", "HIGHRES_IMU", "VISION_POSITION_ESTIMATE", "ODOMETRY"):
+        frame = PAYLOAD_BYTES[name] + MAVLINK2_OVERHEAD + (SIGNATURE_LEN if signed else 0)
+        rows.append(f"| {name} | {frame} | {frame * rate_hz * 8 / 1000:.1f} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(stream_table())

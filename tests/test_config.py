@@ -279,3 +279,16 @@ def test_the_typed_sections_name_every_key_of_the_schema_with_its_kind():
     entry = typing.get_type_hints(cfgmod.CameraEntry)
     assert set(entry) == {*cfgmod.CAMERA_ENTRY, *cfgmod.CAMERA_MOUNT_KEYS, "video"}
     assert set(vars(cfg.cameras[0])) == set(entry)
+
+
+def test_config_help_says_what_a_key_does_not_what_a_benchmark_measured():
+    """Measured numbers live in the docs with their command (docs/configuration.md sections,
+    docs/benchmarks.md), not in the help of a key."""
+    import re
+
+    from gcs.config import CAMERA_ENTRY, SCHEMA
+
+    measured = re.compile(r"~ ?\d|\btools/|\bgave\b|\bmeasured\b|\d(\.\d+)? ?kbit/s")
+    bad = [f"{section}.{key}: {opt.doc}" for section, opts in [*SCHEMA.items(), ("camera", CAMERA_ENTRY)]
+           for key, opt in opts.items() if measured.search(opt.doc)]
+    assert not bad, "\n".join(bad)

@@ -32,3 +32,10 @@ def test_57k6_radio_budget():
     assert not odo and 20.0 <= hz and hz * (PAYLOAD_BYTES["VISION_POSITION_ESTIMATE"] + MAVLINK2_OVERHEAD) <= 0.6 * cap
     _, hz_signed, _ = link_budget(57.6, rates, False, True)
     assert hz_signed < hz                                                  # signatures cost bytes too
+
+
+def test_the_configuration_docs_show_the_stream_bandwidth_the_link_budget_computes():
+    from gcs.config import markdown
+    from gcs.link_budget import stream_table
+
+    assert stream_table() in markdown()
