@@ -299,7 +299,7 @@ class Service(StatusMixin):
             self.recorder.detections(res)
         self._send(res, t_taken, arrival=frame.arrival_time)
         if self.audit_feed is not None:
-            self.audit_feed.feed(res, self.core.last_segments, self.core.tags_looking_moved())
+            self.audit_feed.feed(res, self.core)
         self.core.search_new_tags(frame.image, k)   # the periodic full-frame search, off the estimate's latency
         self.detect_ms.append(res.timing_ms.get("detect", 0.0))
         del self.detect_ms[:-2000]

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from estimator.smoother import OnlineAudit
-from estimator.core import COASTING, TRACKING, FrameResult
+from estimator.core import COASTING, TRACKING, EstimatorCore, FrameResult
 
 log = logging.getLogger("tagnav.service")
 
@@ -40,7 +40,7 @@ class AuditFeed:
         self._on_error = on_error
         self._publish = publish
 
-    def feed(self, res: FrameResult, segments: list, moved: list[int]) -> None:
+    def feed(self, res: FrameResult, core: EstimatorCore) -> None:
         """Hand a tracking or coasting frame to the audit, at most audit.rate_hz a second: a frame
         left out passes its prediction segments on to the next one fed, so the segments still
         span the time between the frames the audit gets. Always fed: a frame with stale
@@ -49,7 +49,8 @@ class AuditFeed:
             self._pending = []    # the next frame fed starts a new window (a gap), as it should
             return
         t_s = res.capture_time_us * 1e-6
-        segments = self._pending + list(segments)
+        segments = self._pending + list(core.last_segments)
+        moved = core.tags_looking_moved()
         last = self._last
         if (last is not None and not res.stale_telemetry and 0.0 <= t_s - last[0] < 0.75 / self.rate_hz
                 and set(moved) <= last[1]):
