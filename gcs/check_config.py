@@ -1,5 +1,5 @@
 """``tagnav check-config [FILE]``: validate a service config without starting anything: the
-schema (gcs/config.py), then what the service builds before it opens a socket (the cameras'
+schema (gcs/config.py, gcs/config_schema.py), then what the service builds before it opens a socket (the cameras'
 calibrations, the tag map, the detector backend, the core and the audit: gcs/assembly.py).
 """
 from __future__ import annotations

@@ -143,7 +143,7 @@ def write_outputs(result: AuditResult, tagmap, out_map=None, png=None, json_out=
 def configure(parser) -> None:
     from gcs.config import SCHEMA
 
-    # the live audit's settings are the defaults: one source (gcs/config.py SCHEMA, [audit])
+    # the live audit's settings are the defaults: one source (gcs/config_schema.py SCHEMA, [audit])
     audit = SCHEMA["audit"]
     parser.add_argument("file", help="recording (.mcap or .tnrec) written by tagnav record or service.record")
     parser.add_argument("--level", type=float, default=audit["level"].default,
