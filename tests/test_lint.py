@@ -23,14 +23,14 @@ def test_ruff_finds_nothing():
 #: Functions over the complexity limit when it was set ("path::name"). The list may only shrink: a
 #: new function over the limit fails, and so does an entry that is no longer over it (remove it).
 OVER_THE_COMPLEXITY_LIMIT = {
-    "estimator/camera.py::__post_init__",
+    "estimator/camera_model.py::__post_init__",
     "estimator/core.py::process_frame",
     "estimator/filter/config.py::__post_init__",
     "estimator/init.py::init_from_pnp",
     "estimator/smoother.py::audit_flight",
     "estimator/smoother.py::smooth_flight",
     "estimator/survey.py::survey",
-    "estimator/tagmap.py::_ros2_tagmap",
+    "estimator/tagmap_formats.py::_ros2_tagmap",
     "gcs/calibrate.py::board_page_figure",
     "gcs/config.py::_camera_entries",
     "gcs/config_bus.py::check_bus",
@@ -51,8 +51,8 @@ OVER_THE_COMPLEXITY_LIMIT = {
     "link/fakevehicle/scenario.py::parse_scenario",
     "link/sitl.py::_handle",
     "link/video/rtp.py::feed",
-    "link/video/source.py::_demux_av",
-    "link/video/source.py::_run_udp",
+    "link/video/container.py::_demux_av",
+    "link/video/udp_receiver.py::_run_udp",
     "link/video/ts.py::feed",
     "tests/test_video.py::test_a_ts_frame_of_unknown_length_is_not_cut_by_a_pause_of_its_sender",
     "tools/bench_fleet.py::main",
