@@ -20,10 +20,10 @@ from __future__ import annotations
 import inspect
 import os
 import re
-import subprocess
-import sys
 
 import pytest
+
+from tests.helpers import busy_loops
 
 _FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle)\(")
 _LOOPBACK = re.compile(r"\b(socket|free_port|Service|MavlinkLink|zenoh|subprocess|Popen|open_session|"
@@ -74,12 +74,5 @@ def pytest_itemcollected(item):
 
 @pytest.fixture(scope="session", autouse=True)
 def _busy_loops(request):
-    n = request.config.getoption("--busy-loops")
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(max(0, n))]
-    try:
+    with busy_loops(request.config.getoption("--busy-loops")) as procs:
         yield len(procs)
-    finally:
-        for p in procs:
-            p.kill()
-        for p in procs:
-            p.wait(timeout=5)

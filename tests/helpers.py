@@ -1,12 +1,17 @@
-"""Shared test helpers: the one finite-difference Jacobian checker of the project, and the
-loopback plumbing the socket tests share (a free TCP port, waiting for a condition).
+"""The suite's one test-support module: the finite-difference Jacobian checker of the project,
+the loopback plumbing the socket tests share (a free port, waiting for a condition, busy
+loops beside a test), the local clocks the video tests stamp with, the textured scene they
+stream, and the RTP packet builder the depacketizer and pinning tests craft datagrams with.
 
 Every analytic Jacobian (Lie group, measurement model, covariance transforms) is checked
 with :func:`numerical_jacobian`, on vector spaces or on SE(3) through a left perturbation.
 """
 from __future__ import annotations
 
+import contextlib
 import socket
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -79,6 +84,50 @@ def wait_for(pred, timeout: float = 5.0, step: float = 0.02):
             return v
         time.sleep(step)
     return pred()
+
+
+def now_us() -> int:
+    """The local monotonic clock in µs: the "vehicle clock" of the loopback video tests."""
+    return int(time.monotonic() * 1e6)
+
+
+class LocalClock:
+    """A vehicle clock that is this host's monotonic clock (µs), for a video source's ``clock``."""
+
+    def to_vehicle_us(self, t: float) -> int:
+        return int(round(t * 1e6))
+
+
+def scene(i: int, width: int, height: int, seed: int = 7) -> np.ndarray:
+    """Frame ``i`` of a textured gray scene that moves 3 px a frame (blocks of 8 px and a white
+    rectangle), like a render: what the video tests encode, stream and compare after decoding."""
+    rng = np.random.default_rng(seed)
+    tex = np.kron(rng.integers(0, 255, (height // 8 + 2, (width + 400) // 8 + 2)).astype(np.uint8),
+                  np.ones((8, 8), np.uint8))
+    k = i % 100
+    img = tex[:height, 3 * k: 3 * k + width].copy()
+    img[height // 8: height // 4, 40 + k: 120 + k] = 255
+    return img
+
+
+def rtp_packet(seq: int, ts: int, payload: bytes, ssrc: int = 1234, marker: bool = False, pt: int = 96) -> bytes:
+    """An RTP datagram (RFC 3550, version 2, no CSRC or extension): 12 header bytes, then ``payload``."""
+    return (bytes((0x80, (0x80 if marker else 0) | pt)) + (seq & 0xFFFF).to_bytes(2, "big")
+            + (ts & 0xFFFFFFFF).to_bytes(4, "big") + ssrc.to_bytes(4, "big") + payload)
+
+
+@contextlib.contextmanager
+def busy_loops(n: int):
+    """``n`` processes that spin while the block runs: the slow end of machine speed for one
+    test (``--busy-loops`` does it for the whole session). Stopped on exit, whatever happens."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(max(0, n))]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait(timeout=5)
 
 
 #: A fake vehicle whose camera paused this long was not run by the machine (its camera and

@@ -14,13 +14,11 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mav2  # noqa: E402
 
+from tests.helpers import free_port  # noqa: E402
 
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
+
+#: tests/helpers.free_port under the name the MAVLink tests import it by
+free_udp_port = free_port
 
 
 class PymavlinkAutopilot:

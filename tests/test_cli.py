@@ -17,6 +17,7 @@ import pytest
 
 from gcs import cli
 from gcs.config import SCHEMA
+from tests.helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PREFIX = "tagnav: error: "
@@ -40,12 +41,6 @@ def assert_one_error(out: subprocess.CompletedProcess, code: int, *needles: str)
         assert needle in lines[0], (needle, lines[0])
     assert "Traceback" not in out.stderr and "[Errno" not in out.stderr, out.stderr
     return lines[0]
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def subparsers() -> dict[str, argparse.ArgumentParser]:
@@ -185,7 +180,7 @@ def test_a_typo_in_a_map_key_gets_a_did_you_mean(tmp_path):
 
 # ------------------------------------------------------------------------------ the bus commands
 def test_echo_without_a_service_says_so_and_exits_3():
-    port = free_tcp_port()                  # nothing listens there
+    port = free_port()                  # nothing listens there
     out = tagnav("echo", "--connect", f"tcp/127.0.0.1:{port}", "pose", timeout=60)
     assert_one_error(out, 3, f"tcp/127.0.0.1:{port}", "is the service running")
     assert ".rs:" not in out.stderr and ".cargo" not in out.stderr, out.stderr
@@ -217,7 +212,7 @@ def test_a_port_in_use_is_exit_3_for_the_service_too(tmp_path):
         holder.bind(("127.0.0.1", 0))
         port = holder.getsockname()[1]
         cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{port}"\n'
-                       f'[video]\nsource = "udp://127.0.0.1:{free_tcp_port()}"\n'
+                       f'[video]\nsource = "udp://127.0.0.1:{free_port()}"\n'
                        f'[camera]\ncalibration = "{ROOT}/configs/cameras/bebop2.yaml"\n'
                        f'[map]\nfile = "{ROOT}/configs/maps/lab3.toml"\n[bus]\nenabled = false\n')
         out = tagnav("run", "--config", cfg, "--duration", "5", timeout=60)

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from gcs import config as C
+from tests.helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -155,18 +156,8 @@ def test_run_exits_2_for_a_config_error(tmp_path):
     assert out.returncode == 2 and "video.source" in out.stderr and str(p) in out.stderr, out.stderr
 
 
-def _free_udp() -> int:
-    import socket
-
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 def test_a_second_service_on_the_same_mavlink_or_video_port_exits_3(tmp_path):
-    mav, vid, other_mav, other_vid = (_free_udp() for _ in range(4))
+    mav, vid, other_mav, other_vid = (free_port() for _ in range(4))
 
     def config(name, m, v):
         return _write(tmp_path, f"[mavlink]\nurl = 'udpin:127.0.0.1:{m}'\n[video]\nsource = 'udp://127.0.0.1:{v}'\n"

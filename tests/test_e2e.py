@@ -15,7 +15,7 @@ from estimator.stats import within_k_sigma
 from gcs.config import SCHEMA
 from gcs.demo import fly
 from gcs.replay import replay
-from tests.helpers import fly_steady
+from tests.helpers import fly_steady, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -176,15 +176,13 @@ def test_bad_config_exits_with_the_documented_error(tmp_path):
 
 
 def test_daemon_stops_cleanly_on_sigterm(tmp_path):
-    from gcs.demo import free_port
-
     cfg = tmp_path / "svc.toml"
     base = (ROOT / "configs" / "default.toml").read_text()
     base = base.replace("calibration = \"cameras/bebop2.yaml\"", f"calibration = \"{ROOT}/configs/cameras/bebop2.yaml\"")
     base = base.replace("file = \"maps/lab3.toml\"", f"file = \"{ROOT}/configs/maps/lab3.toml\"")
     base = base.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{free_port()}")
     base = base.replace("udp://127.0.0.1:5600", f"udp://127.0.0.1:{free_port()}")
-    base = base.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{free_port(1)}")
+    base = base.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{free_port()}")
     cfg.write_text(base)
     proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "--config", str(cfg), "--log-format", "json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -244,14 +242,12 @@ def test_audit_of_a_recorded_flight_finds_the_displaced_tag(tmp_path):
 def test_port_in_use_exits_with_the_start_error(tmp_path):
     import socket
 
-    from gcs.demo import free_port
-
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", 0))
         port = taken.getsockname()[1]
         cfg = tmp_path / "busy.toml"
         cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{port}"\n[video]\nsource = "udp://127.0.0.1:{free_port()}"\n'
-                       f'[bus]\nlisten = ["tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"]\n')
+                       f'[bus]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
         out = subprocess.run([sys.executable, "-m", "gcs.cli", "run", "--config", str(cfg), "--duration", "5"],
                              capture_output=True, text=True, timeout=60)
     assert out.returncode == 3, out.stderr

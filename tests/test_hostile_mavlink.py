@@ -14,15 +14,16 @@ import time
 import numpy as np
 
 from link.mavlink import MavlinkLink
-from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle, free_udp_port
-from tests.test_mavlink import make_estimate, wait_for
+from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle
+from tests.helpers import free_port, wait_for
+from tests.test_mavlink import make_estimate
 
 KEY = bytes(range(32))
 RATES = {"ATTITUDE": 50.0, "LOCAL_POSITION_NED": 50.0}
 
 
 def start_pair(peer_kw=None, **link_kw):
-    port = free_udp_port()
+    port = free_port()
     twists, events = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
                        request_rates=RATES, **link_kw)
@@ -124,7 +125,7 @@ def test_forged_signature_with_huge_timestamp_does_not_lock_out(tmp_path):
 def test_replayed_signed_frame_is_rejected(tmp_path):
     key_file = tmp_path / "signing.key"
     key_file.write_bytes(KEY)
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", signing_key_file=str(key_file), request_rates={})
     link.start()
     veh = RawVehicle(port, key=KEY, link_id=3)
@@ -142,7 +143,7 @@ def test_replayed_signed_frame_is_rejected(tmp_path):
 
 
 def test_vehicle_ids_from_config_and_other_components_ignored():
-    port = free_udp_port()
+    port = free_port()
     twists, events = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", target_system=2, target_component=1, on_twist=twists.append,
                        on_event=events.append, request_rates={})
@@ -203,7 +204,7 @@ def test_second_autopilot_with_same_ids_and_a_clock_100s_ahead(caplog):
 
 
 def vehicle_link(**kw):
-    port = free_udp_port()
+    port = free_port()
     twists, events = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
                        request_rates={}, **kw)
@@ -312,7 +313,7 @@ def test_statustext_rate_limit_keeps_the_severe_text():
 
 def test_mavlink1_only_vehicle_is_reported_once(caplog):
     caplog.set_level(logging.WARNING, logger="link.mavlink")
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
     link.start()
     veh = RawVehicle(port, mavlink1=True)
@@ -377,7 +378,7 @@ def test_vehicle_address_relearnt_only_after_3s_of_silence():
 def test_two_clocks_answering_as_the_vehicle_behind_one_address():
     """Behind a MAVLink router a second autopilot with the vehicle's ids, 100 s ahead, shares the
     vehicle's address and answers every TIMESYNC request first: the clock stays the vehicle's."""
-    port = free_udp_port()
+    port = free_port()
     twists, resets = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_twist=twists.append,
                        on_clock_reset=lambda *a: resets.append(a))
@@ -409,7 +410,7 @@ def test_two_clocks_answering_as_the_vehicle_behind_one_address():
 def _replaced_by_the_autopilot(attacker_heartbeats: bool):
     """A heartbeat from system 42 before the autopilot (system 1) speaks, with vehicle_system_id = 0;
     then the real autopilot: heartbeats, TIMESYNC answers, the streams asked for."""
-    port = free_udp_port()
+    port = free_port()
     twists, events = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
                        request_rates=RATES)

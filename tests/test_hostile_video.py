@@ -19,29 +19,15 @@ import pytest
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import (ImageTooLarge, PtsClockMap, PtsTracker, jpeg_size, open_video, pack_image,
                         unpack_image)
-from tests.helpers import free_port, wait_for
+from tests.helpers import LocalClock, free_port, now_us, rtp_packet, wait_for
+from tests.helpers import scene as support_scene
 
 W, H = 320, 240
 VIDEO_PID = 0x100  # FFmpeg's mpegts muxer: the first elementary stream
 
 
-class LocalClock:
-    """The vehicle clock is the local monotonic clock (µs)."""
-
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6))
-
-
-def now_us() -> int:
-    return int(time.monotonic() * 1e6)
-
-
 def scene(i: int) -> np.ndarray:
-    rng = np.random.default_rng(11)
-    tex = np.kron(rng.integers(0, 255, (H // 8 + 2, (W + 400) // 8 + 2)).astype(np.uint8), np.ones((8, 8), np.uint8))
-    img = tex[:H, 3 * (i % 100): 3 * (i % 100) + W].copy()
-    img[60:120, 40 + i % 100: 120 + i % 100] = 255
-    return img
+    return support_scene(i, W, H)
 
 
 def attacker() -> socket.socket:
@@ -50,9 +36,9 @@ def attacker() -> socket.socket:
     return s
 
 
-def rtp_packet(seq: int, ts: int, ssrc: int, payload: bytes, marker: bool = True, pt: int = 96) -> bytes:
-    return bytes((0x80, (0x80 if marker else 0) | pt)) + struct.pack("!HII", seq & 0xFFFF, ts & 0xFFFFFFFF,
-                                                                       ssrc) + payload
+def _rtp(seq: int, ts: int, ssrc: int, payload: bytes, pt: int = 96) -> bytes:
+    """One whole-frame RTP datagram (marker set) of stream ``ssrc``."""
+    return rtp_packet(seq, ts, payload, ssrc=ssrc, marker=True, pt=pt)
 
 
 def pes_pts(pts: int) -> bytes:
@@ -129,7 +115,7 @@ def test_crafted_rtp_packets_with_random_ssrc_do_not_shift_timestamps(same_addre
         run.frames(15)
         base = capture_us_to_pts(now_us()) + (1 << 30)
         for k in range(4):  # timestamps stepping 2**30 from the stream's: four of them are one 32-bit wrap
-            pkt = rtp_packet(rng.randrange(1 << 16), base + k * (1 << 30), rng.randrange(1, 1 << 32),
+            pkt = _rtp(rng.randrange(1 << 16), base + k * (1 << 30), rng.randrange(1, 1 << 32),
                              b"\x65" + rng.randbytes(200))
             evil.sendto(pkt, ("127.0.0.1", run.port))
         run.frames(30)
@@ -184,7 +170,7 @@ def test_sixty_random_ssrc_packets_a_second_do_not_cut_delivery():
 
         def flood(i):
             for _ in range(2):  # 2 a frame at 30 fps
-                sock.sendto(rtp_packet(rng.randrange(1 << 16), rng.randrange(1 << 32), rng.randrange(1, 1 << 32),
+                sock.sendto(_rtp(rng.randrange(1 << 16), rng.randrange(1 << 32), rng.randrange(1, 1 << 32),
                                        b"\x41" + rng.randbytes(100)), ("127.0.0.1", run.port))
 
         run.frames(90, between=flood)
@@ -237,19 +223,19 @@ def test_stream_pin_on_simulated_time():
     pin = StreamPin("rtp", payload_type=96)
     rng = random.Random(8)
     assert pin.admit(rng.randbytes(300), evil, 0.0) == ([], False)  # not RTP: never pinned
-    assert pin.admit(rtp_packet(1, 0, 7, b"\x41"), cam, 0.01)[0] == []  # held until it proves to be a stream
-    assert pin.admit(rtp_packet(2, 0, 7, b"\x41"), cam, 0.02)[0] == []
-    out, relocked = pin.admit(rtp_packet(3, 0, 7, b"\x41"), cam, 0.03)
+    assert pin.admit(_rtp(1, 0, 7, b"\x41"), cam, 0.01)[0] == []  # held until it proves to be a stream
+    assert pin.admit(_rtp(2, 0, 7, b"\x41"), cam, 0.02)[0] == []
+    out, relocked = pin.admit(_rtp(3, 0, 7, b"\x41"), cam, 0.03)
     assert [t for _, t in out] == [0.01, 0.02, 0.03] and not relocked and pin.describe() == "127.0.0.1:5000 SSRC 0x00000007"
     for k in range(3):  # another sender's proper stream while the camera talks: dropped
-        assert pin.admit(rtp_packet(k, 0, 8, b"\x41"), evil, 0.04 + k / 100)[0] == []
-        assert pin.admit(rtp_packet(4 + k, 0, 7, b"\x41"), cam, 0.04 + k / 100)[0]
+        assert pin.admit(_rtp(k, 0, 8, b"\x41"), evil, 0.04 + k / 100)[0] == []
+        assert pin.admit(_rtp(4 + k, 0, 7, b"\x41"), cam, 0.04 + k / 100)[0]
     # the camera falls silent: the other stream takes over after relock_s, with its recent packets
-    assert pin.admit(rtp_packet(3, 0, 8, b"\x41"), evil, 0.5)[0] == []
-    out, relocked = pin.admit(rtp_packet(4, 0, 8, b"\x41"), evil, 1.1)
+    assert pin.admit(_rtp(3, 0, 8, b"\x41"), evil, 0.5)[0] == []
+    out, relocked = pin.admit(_rtp(4, 0, 8, b"\x41"), evil, 1.1)
     assert relocked and len(out) == 5 and pin.relocks == 1
     assert pin.foreign == 1  # dropped for good: the junk; the new stream's held packets were handed over
-    assert pin.admit(rtp_packet(5, 0, 8, b"\x41", pt=97), evil, 1.2)[0]  # the pinned stream's own bad packets go on
+    assert pin.admit(_rtp(5, 0, 8, b"\x41", pt=97), evil, 1.2)[0]  # the pinned stream's own bad packets go on
     rtcp_rr = bytes((0x81, 201)) + struct.pack("!HII", 7, 8, 99) + bytes(20)  # a receiver report
     assert pin.admit(rtcp_rr, cam, 1.3) == ([], False) and pin.foreign == 1
 
@@ -560,7 +546,7 @@ def _hevc_rtp_datagrams(n: int) -> list[bytes]:
                                           ((nal[0] >> 1) & 0x3F),)) + body[k:k + 1398]
                              for k in range(0, len(body), 1398)]
                 for part in parts:
-                    out.append(rtp_packet(seq, i * 3000, 0x265, part))
+                    out.append(_rtp(seq, i * 3000, 0x265, part))
                     seq += 1
     return out
 
@@ -593,14 +579,14 @@ def test_unusable_video_is_reported_with_what_was_received(case, uri, expect, ca
         elif case == "mjpeg_udp":
             datagrams = [_jpeg(i)[:60000] for i in range(45)]
         elif case == "mjpeg_rtp":  # RFC 2435: 8-byte JPEG header + scan data, payload type 26
-            datagrams = [rtp_packet(i, i * 3000, 77, b"\x00" * 8 + _jpeg(i)[600:1800], pt=26) for i in range(45)]
+            datagrams = [_rtp(i, i * 3000, 77, b"\x00" * 8 + _jpeg(i)[600:1800], pt=26) for i in range(45)]
         elif case == "garbage":
             datagrams = [bytes((0x13,)) + rng.randbytes(800) for _ in range(45)]
         elif case == "bad_h264":  # well-formed RTP and NAL headers, slices that are noise
-            datagrams = [rtp_packet(i, i * 3000, 99, (b"\x67\x42\x00\x1f" + rng.randbytes(30)) if i % 15 == 0 else
+            datagrams = [_rtp(i, i * 3000, 99, (b"\x67\x42\x00\x1f" + rng.randbytes(30)) if i % 15 == 0 else
                                     b"\x65" + rng.randbytes(900)) for i in range(45)]
         else:
-            datagrams = [rtp_packet(i, i * 3000, 5, b"\x65" + rng.randbytes(900)) for i in range(45)]
+            datagrams = [_rtp(i, i * 3000, 5, b"\x65" + rng.randbytes(900)) for i in range(45)]
         t_end = time.monotonic() + 8.0
         k = 0
         while time.monotonic() < t_end and src.video_error is None:  # a camera keeps sending
@@ -834,17 +820,10 @@ def test_the_service_reports_h265_video_in_its_status_errors(tmp_path):
     from gcs.config import load_config
     from gcs.service import Service
 
-    def free_udp_port() -> int:
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-        s.close()
-        return port
-
     root = Path(__file__).resolve().parents[1] / "configs"
-    video_port = free_udp_port()
+    video_port = free_port()
     p = tmp_path / "site.toml"
-    p.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_udp_port()}"\n[video]\nsource = "udp://127.0.0.1:{video_port}"\n'
+    p.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_port()}"\n[video]\nsource = "udp://127.0.0.1:{video_port}"\n'
                  f'[camera]\ncalibration = "{root}/cameras/bebop2.yaml"\n[map]\nfile = "{root}/maps/lab3.toml"\n'
                  '[bus]\nenabled = false\n[audit]\nenabled = false\n')
     svc = Service(load_config(p))

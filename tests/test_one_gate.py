@@ -19,8 +19,8 @@ from gcs.config import SCHEMA, load_config
 from gcs.service import Service
 from link.fakevehicle.scenario import load_scenario, simulate_measurements
 from link.mavlink import MavlinkLink
-from tests.helpers import wait_for
-from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle, free_udp_port
+from tests.helpers import free_port, wait_for
+from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle
 from tests.test_cameras import _Det, _synthetic_flight
 
 
@@ -63,7 +63,7 @@ def _service(sc, port: int) -> Service:
           "camera.calibration": str(sc.camera_path), "camera.position": [float(x) for x in position],
           "camera.rpy_deg": [float(x) for x in rpy_deg], "audit.enabled": False}
     if sc.extra_cameras:
-        ov["camera"] = sc.service_cameras(free_udp_port())
+        ov["camera"] = sc.service_cameras(free_port())
     return Service(load_config(None, overrides=ov))
 
 
@@ -97,7 +97,7 @@ def _linked(scenario: str):
     """The scenario's service on a real MAVLink link to a raw vehicle on loopback, the two
     talking (time sync converged): yields (scenario, service, vehicle, talk); stops both."""
     sc = load_scenario(scenario)
-    port = free_udp_port()
+    port = free_port()
     svc = _service(sc, port)
     svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist)
     svc.link.start()
@@ -179,7 +179,7 @@ def test_a_long_state_change_reaches_the_autopilot_whole():
     """A state change's STATUSTEXT longer than one message's 50 characters arrives whole at a
     MAVLink autopilot on loopback, in chunks of one id."""
     sc = load_scenario("sls")
-    port = free_udp_port()
+    port = free_port()
     svc = _service(sc, port)
     svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={})
     svc.link.start()

@@ -18,23 +18,15 @@ from link.fakevehicle.rtsp import RTSPServer
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import open_video
 from link.video.rtsp import digest_authorization, parse_challenges, sdp_controls, split_rtsp_uri, sprop_annexb
-from tests.helpers import free_port, wait_for
+from tests.helpers import LocalClock, free_port, now_us, wait_for
+from tests.helpers import scene as support_scene
 
 W, H = 320, 240
 TS_BASE = 0x9ABC_DEF0  # the camera's RTP timestamp at capture time 0: hours away from the vehicle clock
 
 
-class LocalClock:
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6))
-
-
 def scene(i: int) -> np.ndarray:
-    rng = np.random.default_rng(3)
-    tex = np.kron(rng.integers(0, 255, (H // 8 + 2, (W + 400) // 8 + 2)).astype(np.uint8), np.ones((8, 8), np.uint8))
-    img = tex[:H, 3 * i: 3 * i + W].copy()
-    img[60:120, 40 + 2 * i: 120 + 2 * i] = 255
-    return img
+    return support_scene(i, W, H)
 
 
 class Camera:
@@ -51,7 +43,7 @@ class Camera:
         for i in range(self.frames):
             if self._stop.is_set():
                 return
-            t = int(time.monotonic() * 1e6)
+            t = now_us()
             self.sent[(capture_us_to_pts(t) + self.ts_base) & 0xFFFFFFFF] = (i, t)
             self.send(scene(i), t)
             t_next += 1 / 30

@@ -10,8 +10,8 @@ import time
 import pytest
 
 from link.mavlink import MavlinkLink
-from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
-from tests.test_mavlink import wait_for
+from tests.mavlink_peer import PymavlinkAutopilot
+from tests.helpers import free_port, wait_for
 
 KEY = bytes(range(32))
 
@@ -24,7 +24,7 @@ def key_file(tmp_path):
 
 
 def run_pair(key_file, peer_key, sign_outgoing=True, seconds=1.0):
-    port = free_udp_port()
+    port = free_port()
     twists = []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", signing_key_file=key_file, on_twist=twists.append,
                        request_rates={"ATTITUDE": 20, "LOCAL_POSITION_NED": 20})

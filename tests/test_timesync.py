@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from link.mavlink import MavlinkLink, TimesyncFilter
-from tests.mavlink_peer import RawVehicle, free_udp_port
-from tests.test_mavlink import wait_for
+from tests.mavlink_peer import RawVehicle
+from tests.helpers import free_port, wait_for
 
 MS = 1_000_000
 
@@ -149,7 +149,7 @@ class DelayingVehicle(threading.Thread):
 
 
 def test_real_link_60ms_rtt_converges_and_reports_its_quality():
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
     link.start()
     veh = DelayingVehicle(port)
@@ -172,7 +172,7 @@ def test_real_link_60ms_rtt_converges_and_reports_its_quality():
 
 
 def clocked_link():
-    port = free_udp_port()
+    port = free_port()
     twists, resets = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_twist=twists.append,
                        on_clock_reset=lambda epoch, why: resets.append((epoch, why)))
@@ -269,7 +269,7 @@ def _estimate(time_us: int):
 def test_held_estimates_leave_at_their_time_plus_the_delay_never_before():
     """mavlink.send_delay_ms = 300: an estimate handed over 10 ms after its capture waits until
     capture + 300 ms on the vehicle clock; one handed over after 400 ms leaves at once (late)."""
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, send_delay_ms=300.0)
     link.start()
     veh = RawVehicle(port, offset_us=100_000_000)
@@ -342,7 +342,7 @@ def test_least_one_way_time_is_not_clipped_at_zero():
     loop's time, not on arrival): the offset sits between them, so the requests it stamped early
     arrive, on that offset, about 10 ms before they left, and so does what ArduPilot's least lag
     sees of an estimate stamped on it. The status says so instead of 0.0."""
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
     link.start()
     veh = RawVehicle(port)
@@ -373,7 +373,7 @@ def test_no_estimate_reaches_a_silent_vehicle(shown_by):
     """A vehicle that stops talking (rebooting, link down) gets no estimate: one stamped on its old
     clock would reach it booted on a new one (ArduPilot would take its lag as the least). Nor when
     it speaks again, until its clock is seen: two samples of a timed stream, or a TIMESYNC answer."""
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
     link.start()
     veh = RawVehicle(port, offset_us=100_000_000)

@@ -13,23 +13,14 @@ import pytest
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts, split_annexb
 from link.video import (RTPDepacketizer, TSDemuxer, Unwrapper, VideoSource, has_idr, open_video,
                         pack_image, parse_sdp_payload_type, unpack_image)
+from tests.helpers import now_us, rtp_packet
+from tests.helpers import scene as support_scene
 
 W, H = 856, 480
 
 
 def scene(i: int) -> np.ndarray:
-    """A textured frame with moving content (smooth noise + rectangles), like a render."""
-    rng = np.random.default_rng(7)
-    tex = rng.integers(0, 255, (H // 8 + 2, (W + 400) // 8 + 2)).astype(np.uint8)
-    tex = np.kron(tex, np.ones((8, 8), np.uint8))[:H, : W + 400]
-    img = tex[:, 3 * i: 3 * i + W].copy()
-    img[120:240, 100 + 4 * i: 260 + 4 * i] = 255
-    img[300:380, 500:600 - i % 50] = 0
-    return img
-
-
-def now_us() -> int:
-    return int(time.monotonic() * 1e6)
+    return support_scene(i, W, H)
 
 
 def stream(src: VideoSource, st: H264Streamer, n: int, first: int = 0, fps: float = 30.0, take: bool = True,
@@ -211,16 +202,12 @@ def test_rtp_depacketizer_rebuilds_fu_a_and_flags_gaps():
     nal_idr = bytes([0x65, 0x88]) + bytes(range(256)) * 20   # first_mb_in_slice 0
     sps = bytes([0x67, 1, 2, 3])
 
-    def rtp(seq, ts, payload, marker=False):
-        return bytes([0x80, (0x80 if marker else 0) | 96]) + seq.to_bytes(2, "big") + ts.to_bytes(4, "big") + \
-            (1234).to_bytes(4, "big") + payload
-
     body = nal_idr[1:]
     frags = [body[k:k + 1000] for k in range(0, len(body), 1000)]
-    pkts = [rtp(0, 9000, sps)]
+    pkts = [rtp_packet(0, 9000, sps)]
     for n, fr in enumerate(frags):
         fu = (0x80 if n == 0 else 0) | (0x40 if n == len(frags) - 1 else 0) | 5
-        pkts.append(rtp(n + 1, 9000, bytes([0x60 | 28, fu]) + fr, marker=n == len(frags) - 1))
+        pkts.append(rtp_packet(n + 1, 9000, bytes([0x60 | 28, fu]) + fr, marker=n == len(frags) - 1))
     d = RTPDepacketizer(96)
     units = [u for p in pkts for u in d.feed(p, 0.0)]
     assert len(units) == 1 and not units[0].corrupt and units[0].pts == 9000
@@ -276,14 +263,10 @@ def test_an_idr_that_lost_its_first_slice_is_not_a_restart_point():
 def test_a_unit_of_which_only_a_fragment_tail_arrived_is_still_a_loss():
     """Frames 50 and 51 lost but the last FU-A fragment of 51: nothing of 51 is usable, and the
     loss must still reach the decoder's gate, or frame 52 (a P-frame) decodes on missing references."""
-    def rtp(seq, ts, payload, marker=False):
-        return bytes([0x80, (0x80 if marker else 0) | 96]) + seq.to_bytes(2, "big") + ts.to_bytes(4, "big") + \
-            (1234).to_bytes(4, "big") + payload
-
     d = RTPDepacketizer(96)
-    units = d.feed(rtp(1, 3000, b"\x41\x9a" + bytes(50), marker=True), 0.0)        # frame 49, complete
-    units += d.feed(rtp(9, 9000, bytes([0x5C, 0x41]) + bytes(50), marker=True), 0.0)  # tail of 51's slice
-    units += d.feed(rtp(10, 12000, b"\x41\x9a" + bytes(50), marker=True), 0.0)      # frame 52, intact
+    units = d.feed(rtp_packet(1, 3000, b"\x41\x9a" + bytes(50), marker=True), 0.0)        # frame 49, complete
+    units += d.feed(rtp_packet(9, 9000, bytes([0x5C, 0x41]) + bytes(50), marker=True), 0.0)  # tail of 51's slice
+    units += d.feed(rtp_packet(10, 12000, b"\x41\x9a" + bytes(50), marker=True), 0.0)      # frame 52, intact
     assert [u.pts for u in units] == [3000, 9000, 12000]
     assert not units[0].corrupt and units[1].corrupt and not units[2].corrupt
 
