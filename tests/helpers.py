@@ -155,3 +155,26 @@ def fly_steady(*args, **kw):
                     f"(> {VEHICLE_STALL_S} s): the machine did not run the vehicle; the service ended "
                     f"{res.get('service', {}).get('state', '?')}", pytrace=False)
     return res
+
+
+def assert_frames_accounted(res: dict, slack: int = 2) -> None:
+    """Nothing vanishes between the decoder and the autopilot without a counter, whatever the
+    CPU: every decoded frame was processed by the core, superseded in the hand-off slot
+    (``video.dropped``: the pipeline was behind) or refused, by the video source (late, future,
+    no clock, a refused timestamp step) or by the core (older than its filter, repeated, of
+    the wrong size); every estimate the
+    core made went out or was counted not sent (too old, no clock, the radio's budget). These
+    are what an estimate ratio stands for on a machine of any speed (the ratio itself is the
+    CPU left: tools/bench_service.py). ``slack``: the frames and estimates in flight when the
+    status was read, one each for the video and the estimator threads."""
+    s = res["service"]
+    vid, core = s["video"], s["core"]
+    refused = ("dropped", "late", "frames_future", "no_clock", "pts_refused")
+    core_refused = ("frames_late", "frames_repeated", "frames_wrong_size")   # not in core["frames"]
+    handled = core["frames"] + sum(vid[k] for k in refused) + sum(core[k] for k in core_refused)
+    assert 0 <= vid["decoded"] - handled <= slack, dict(decoded=vid["decoded"], frames=core["frames"],
+                                                         **{k: vid[k] for k in refused},
+                                                         **{k: core[k] for k in core_refused})
+    out = s["estimates_sent"] + sum(v for k, v in s["estimates_not_sent"].items() if k != "lost")
+    assert 0 <= core["estimates"] - out <= slack, dict(estimates=core["estimates"], sent=s["estimates_sent"],
+                                                       not_sent=s["estimates_not_sent"])

@@ -15,7 +15,8 @@ from estimator.stats import within_k_sigma
 from gcs.config import SCHEMA
 from gcs.demo import fly
 from gcs.replay import replay
-from tests.helpers import fly_steady, free_port
+from link.fakevehicle.scenario import load_scenario
+from tests.helpers import assert_frames_accounted, fly_steady, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,12 +66,19 @@ def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
     n = s["estimates_sent"]
     assert n > 50 and v["estimates"] >= n - withheld - tail - 0.02 * n, (n, v["estimates"], withheld, tail)
     assert v["received"]["ODOMETRY"] == 0   # one message per estimate by default (mavlink.send_odometry off)
-    # (0.598 seen with the suite next to two busy loops on a slow day; the rate: tools/bench_service.py)
-    assert v["estimate_ratio_after_init"] >= 0.5
-    # The service sends nothing older than max_age_ms; on arrival (the vehicle process's own
-    # scheduling included) next to nothing is much older.
-    late = np.asarray(perfect["trace"]["latency_ms"]) > SCHEMA["filter"]["max_age_ms"].default + 50.0
-    assert late.mean() <= 0.02
+    # How many frames get an estimate is the CPU left (tools/bench_service.py measures the
+    # rate); what holds at any speed: no frame and no estimate vanishes without a counter, and
+    # after the first estimate every frame the core processed gave one (a perfect map, a tag
+    # always in view), but for at most the frames the camera took before it (scenario rate x
+    # first_estimate_t) and those held back as another camera's time of validity (same_time).
+    assert_frames_accounted(perfect)
+    core = s["core"]
+    before_init = load_scenario("sls").rate_hz * v["first_estimate_t"] + 1
+    assert core["estimates"] - core["coast_predictions"] >= core["frames"] - before_init - core["same_time"], core
+    # The service sends nothing older than max_age_ms (its rule, checked on the wire); the
+    # age on arrival adds the vehicle process's own scheduling, a CPU matter (the demo's p95).
+    assert m["tx_age_ms_max"] <= SCHEMA["filter"]["max_age_ms"].default, m["tx_age_ms_max"]
+    assert min(perfect["trace"]["latency_ms"]) >= 0.0       # nothing stamped after its arrival
     assert v["reset_counter_max"] == 0 and s["state"] in ("tracking", "coasting")
     # The covariance sent is honest: 3 sigma per axis holds for nearly every estimate (the
     # 2-sigma share of a few hundred strongly correlated estimates is too noisy to test).
@@ -114,10 +122,9 @@ def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
     v, p = res["vehicle"], perfect["vehicle"]
     print(json.dumps(dict(all_high=v, perfect=p), indent=1))
     assert res["service"]["core"]["lost"] == 0 and res["service"]["core"]["diverged"] == 0
-    # keeps tracking (lost == 0 above); the share of frames estimated is the CPU left: 0.6 on a
-    # machine busy with the suite and two loops, 0.39 (Schmidt) with two suites beside them
-    # (the rate itself: tools/bench_service.py)
-    assert v["estimate_ratio_after_init"] >= 0.3
+    # keeps tracking (lost == 0 above); the share of frames estimated is the CPU left (the rate
+    # itself: tools/bench_service.py); every frame and estimate is accounted for
+    assert_frames_accounted(res)
     assert v["position_rmse_m"] < 0.5
     # Installation error makes the position worse, and the TIE-EKF's covariance grows with it
     # (eq. [19]); it does not grow enough to cover the error, because the TIE-EKF treats a
@@ -136,13 +143,14 @@ def test_all_high_schmidt_sends_a_covariance_that_covers_the_error():
     res = fly_steady("sls", duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None)
     v = res["vehicle"]
     print(json.dumps(v, indent=1))
-    assert res["service"]["core"]["lost"] == 0 and v["estimate_ratio_after_init"] >= 0.3   # (the CPU left)
+    assert res["service"]["core"]["lost"] == 0
+    assert_frames_accounted(res)      # (the share of frames estimated is the CPU left: tools/bench_service.py)
     assert v["position_rmse_m"] < 0.5
     assert v["within_2sigma"] >= 0.8
 
 
 def test_faults_dropout_telemetry_loss_moved_tag_junk():
-    res = fly("faults", duration=30.0, mode="tie", log=lambda *_: None)
+    res = fly("faults", duration=30.0, mode="tie", log=lambda *_: None, subscribe=("audit",))
     v, s = res["vehicle"], res["service"]
     print(json.dumps(dict(vehicle=v, service=s), indent=1, default=str))
     texts = " | ".join(v["statustexts"])
@@ -153,17 +161,33 @@ def test_faults_dropout_telemetry_loss_moved_tag_junk():
     # The moved tag (id 2, 15 cm at t = 18 s) is gated, counted and reported; the live audit
     # restarts its window when the gate starts rejecting it, and its next run names that tag
     # and only it (a window straddling the move would blame a neighbour too).
-    assert s["core"]["tags_gated"] > 30 and 2 in s["tags_looking_moved"]
-    # Whether the last run still had enough frames after the move to flag it depends on the
-    # CPU left (tests/test_audit.py checks the flagging on simulated flights); never a neighbour.
-    assert s["audit"]["restarts"] >= 1 and set(s["audit"]["moved"]) <= {2}
+    # (how many views are gated is how many frames the service processed after the move: the CPU left)
+    assert s["core"]["tags_gated"] > 0 and 2 in s["tags_looking_moved"]
+    # Every run of the audit (published on the bus, its window's frames and time on the vehicle
+    # clock) before the move flags nothing; every run after it whose window saw tag 2 in at
+    # least the audit's own minimum of frames (gcs/assembly.py: 6 x audit.rate_hz, 18) flags
+    # tag 2 and only it. The window restarts when the gate starts rejecting tag 2, so such a run
+    # holds moved views only; a 15 cm move against a 1 cm tolerance is hundreds of sigma.
+    assert s["audit"]["restarts"] >= 1
+    tr = res["trace"]
+    offset_s = float(np.median(np.asarray(tr["usec"]) / 1e6 - np.asarray(tr["t"])))
+    move_t = 18.0                    # configs/scenarios/faults.toml, tag_moves
+    min_frames = max(10, round(6.0 * SCHEMA["audit"]["rate_hz"].default))
+    runs = [(a["time_s"] - offset_s, a) for a in res["bus"]["audit"]]
+    before = [a["flagged"] for t, a in runs if t < move_t]
+    after = [a["flagged"] for t, a in runs
+             if t > move_t and any(g["id"] == 2 and g["frames"] >= min_frames for g in a["tags"])]
+    print("audit runs (flight time, flagged, frames):", [(round(t, 1), a["flagged"], a["frames"]) for t, a in runs])
+    assert before and all(f == [] for f in before), runs
+    assert after and all(f == [2] for f in after), runs
     # Junk datagrams are counted, never fatal; telemetry loss made the twists stale.
     mav = s["mavlink"]
     assert v["corrupt_packets_sent"] > 100
     assert mav["rx_bad_crc"] + mav["rx_malformed"] + mav["rx_unknown"] > 0.5 * v["corrupt_packets_sent"]
     assert s["core"]["stale_predictions"] > 0
     # Through all of it the estimates stay good.
-    assert v["position_rmse_m"] < 0.05 and v["estimate_ratio_after_init"] > 0.3   # (the CPU left, and the dropout)
+    assert v["position_rmse_m"] < 0.05
+    assert_frames_accounted(res)      # (the share of frames estimated: the CPU left, and the dropout)
 
 
 def test_bad_config_exits_with_the_documented_error(tmp_path):

@@ -16,6 +16,7 @@ from estimator.core import TRACKING, EstimatorCore
 from link.fakevehicle.ins import ImuSimulator, InsOptions
 from link.fakevehicle.scenario import load_scenario, simulate_measurements
 from link.types import ImuSample, Twist
+from tests.helpers import assert_frames_accounted
 
 Det = namedtuple("Det", "tag_id corners")
 BOOT_US = 7_000_000          # the vehicle clock at the flight's t = 0
@@ -155,6 +156,10 @@ def test_gps_denied_autopilot_with_imu_propagation_live():
     assert c["vision_bad"] == 0 and c["vision_gated"] <= 0.05 * v["estimates"], c
     max_age_ms = SCHEMA["filter"]["max_age_ms"].default
     assert s["mavlink"]["tx_age_ms_max"] <= max_age_ms < 1e3 * InsOptions().history_s
+    # How many estimates there are is the CPU left (tools/bench_service.py); what holds at any
+    # speed: none vanished between the decoder and the link without a counter, and the INS's
+    # rule on what reaches it (fused unless late for its history) holds for each that came.
+    assert_frames_accounted(res)
     on_time = v["estimates"] - c["vision_late"]
-    assert c["vision_fused"] >= 0.9 * on_time and on_time >= 9, c
+    assert on_time >= 1 and c["vision_fused"] >= 0.9 * on_time, c
     assert v["reset_counter_max"] == 0

@@ -11,6 +11,7 @@ import heapq
 import random
 import threading
 import time
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -160,11 +161,18 @@ def test_real_link_60ms_rtt_converges_and_reports_its_quality():
         assert wait_for(lambda: link.counters()["timesync_samples"] >= 12, 10.0)
         err_ms = (link.vehicle_time_us() - veh.veh.clock_us()) / 1e3
         c = link.counters()
-        # within its own stated uncertainty (half the best round trip; a few ms when the machine
-        # is quiet, the simulated tests measure the accuracy)
-        assert 10_000 < c["timesync_uncertainty_us"] < 60_000
+        # within its own stated uncertainty: half the best round trip, so at most half the median
+        # one, and at least half the least of n draws of N(60, 8 sqrt 2) ms that a 1e-4 chance
+        # allows (about 5 ms at n = 20); the simulated tests measure the accuracy
+        n = c["timesync_samples"]
+        least_rtt_ms = 60.0 + 8.0 * np.sqrt(2.0) * NormalDist().inv_cdf(1e-4 / n)
+        assert least_rtt_ms / 2 * 1e3 <= c["timesync_uncertainty_us"] <= c["rtt_ms_p50"] / 2 * 1e3, (c, least_rtt_ms)
         assert abs(err_ms) <= c["timesync_uncertainty_us"] / 1e3 + 2.0, (err_ms, c)
-        assert 45 < c["rtt_ms_p50"] < 250 and c["rtt_ms_p95"] >= c["rtt_ms_p50"]   # 60 ms + scheduling
+        # the round trip is two N(30, 8) ms draws (DelayingVehicle.delay) plus scheduling, which
+        # only lengthens it: its median over n samples is at least 60 ms less 4 standard errors
+        # of a median (1.2533 x 8 sqrt 2 / sqrt n, 44 ms at n = 12); above, only the CPU bounds it
+        least_ms = 60.0 - 4 * 1.2533 * 8.0 * np.sqrt(2.0) / np.sqrt(n)
+        assert c["rtt_ms_p50"] >= least_ms and c["rtt_ms_p95"] >= c["rtt_ms_p50"], (c["rtt_ms_p50"], least_ms, n)
         assert c["timesync_rejected"] == 0 and c["clock_epoch"] == 0
     finally:
         veh.stop()

@@ -1,0 +1,88 @@
+"""The timed checks at both ends of machine speed, in the normal suite.
+
+One short SLS flight with a camera of a quarter of the pixels (428 x 240: the detector, the
+decoder and the renderer do about a quarter of the work, as on a machine about 4x faster),
+and one at the full 856 x 480 beside two busy loops started here (on two cores the service,
+the fake vehicle and the test share what the loops leave: a machine about half as fast). The
+same assertions hold at both ends: each is what the code guarantees (nothing vanishes
+without a counter, the age rule on the wire, the estimates at their capture time, the
+covariance honest), not what one machine's speed gave. ``tools/speed_ends.py`` runs the
+whole flight tier at both ends.
+"""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from gcs.config import SCHEMA
+from gcs.demo import fly
+from link.fakevehicle.scenario import scenario_path
+from tests.helpers import assert_frames_accounted, busy_loops
+
+ROOT = scenario_path("sls").parents[1]      # configs/
+FLIGHT_S = 10.0
+PIXEL_SCALE = 0.5                            # per axis: a quarter of the pixels
+
+
+def _scaled_camera(path, scale: float) -> str:
+    """bebop2.yaml with the image and the intrinsics scaled by ``scale`` (distortion unchanged)."""
+    text = (ROOT / "cameras" / "bebop2.yaml").read_text()
+    w, h = (int(re.search(rf"{k}: (\d+)", text).group(1)) for k in ("image_width", "image_height"))
+    text = text.replace(f"image_width: {w}", f"image_width: {round(w * scale)}")
+    text = text.replace(f"image_height: {h}", f"image_height: {round(h * scale)}")
+    fx, cx, fy, cy = 537.29, 427.33, 537.29, 240.18
+    old = f"data: [ {fx}, 0., {cx}, 0., {fy}, {cy}, 0., 0., 1. ]"
+    assert old in text, "configs/cameras/bebop2.yaml: camera_matrix changed; update this test"
+    # pixel centres: a pixel at u in the full image is at (u + 0.5) * scale - 0.5 in the scaled one
+    text = text.replace(old, f"data: [ {fx * scale}, 0., {(cx + 0.5) * scale - 0.5}, 0., {fy * scale}, "
+                             f"{(cy + 0.5) * scale - 0.5}, 0., 0., 1. ]")
+    path.write_text(text)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def fast_scenario(tmp_path_factory):
+    """configs/scenarios/sls.toml on the scaled camera, with absolute paths."""
+    d = tmp_path_factory.mktemp("fast")
+    text = scenario_path("sls").read_text()
+    text = text.replace('map = "../maps/lab3.toml"', f'map = "{ROOT / "maps" / "lab3.toml"}"')
+    text = text.replace('camera = "../cameras/bebop2.yaml"', f'camera = "{_scaled_camera(d / "cam.yaml", PIXEL_SCALE)}"')
+    assert str(ROOT) in text
+    out = d / "sls-fast.toml"
+    out.write_text(text)
+    return str(out)
+
+
+def _assert_holds_at_any_speed(res):
+    v, s = res["vehicle"], res["service"]
+    assert v["estimates"] > 0 and s["core"]["lost"] == 0, s["state"]
+    assert_frames_accounted(res)
+    m = s["mavlink"]
+    # every estimate sent reaches the autopilot on loopback, but for what the link withheld and
+    # counted and those still in flight when the vehicle stopped listening (its last 0.5 s)
+    withheld = sum(int(m.get(k) or 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_future", "tx_old_clock",
+                                                "tx_missed_slot", "tx_dropped", "tx_no_vehicle"))
+    tail = 0.5 * v["estimates"] / max(1e-9, v["duration_s"] - v["first_estimate_t"]) + 2
+    assert v["estimates"] >= s["estimates_sent"] - withheld - tail, (v["estimates"], s["estimates_sent"], withheld)
+    assert m["tx_age_ms_max"] <= SCHEMA["filter"]["max_age_ms"].default
+    ap = v["autopilot"]
+    assert ap["from_the_future"] == 0 and ap["wrong_time"] == 0, ap
+    assert v["position_rmse_m"] <= 0.03 and v["reset_counter_max"] == 0
+    tr = res["trace"]
+    use = np.asarray(tr["t"]) >= 1.0
+    err = np.abs(np.asarray(tr["est"]) - np.asarray(tr["truth"]))[use]
+    assert np.mean(np.all(err <= 3 * np.asarray(tr["sigma"])[use], axis=1)) >= 0.9
+
+
+def test_fast_end_a_quarter_of_the_pixels(fast_scenario):
+    res = fly(fast_scenario, duration=FLIGHT_S, log=lambda *_: None)
+    assert res["service"]["video"]["decoded"] > 0
+    _assert_holds_at_any_speed(res)
+
+
+def test_slow_end_beside_two_busy_loops():
+    with busy_loops(2):
+        res = fly("sls", duration=FLIGHT_S, log=lambda *_: None)
+    _assert_holds_at_any_speed(res)
