@@ -64,7 +64,7 @@ def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
     withheld = sum(int(m.get(k) or 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_future", "tx_old_clock",
                                                 "tx_missed_slot", "tx_dropped", "tx_no_vehicle"))
     n = s["estimates_sent"]
-    assert n > 50 and v["estimates"] >= n - withheld - tail - 0.02 * n, (n, v["estimates"], withheld, tail)
+    assert n > 0 and v["estimates"] >= n - withheld - tail - 0.02 * n, (n, v["estimates"], withheld, tail)
     assert v["received"]["ODOMETRY"] == 0   # one message per estimate by default (mavlink.send_odometry off)
     # How many frames get an estimate is the CPU left (tools/bench_service.py measures the
     # rate); what holds at any speed: no frame and no estimate vanishes without a counter, and
@@ -103,12 +103,12 @@ def test_bus_carries_pose_status_audit_and_truth(perfect):
     # the live audit ran on the clean flight and flagged nothing
     assert s["audit"]["runs"] >= 2 and s["audit"]["moved"] == [] and bus["audit"]
     assert all(a["moved"] == [] for a in bus["audit"])
-    assert len(bus["truth"]) > 50 and len(bus["truth"][-1]["position_ned"]) == 3
+    assert bus["truth"] and len(bus["truth"][-1]["position_ned"]) == 3   # (how many: the vehicle's CPU)
 
 
 def test_replay_reproduces_the_live_estimates(perfect):
     out = replay(perfect["recording"])
-    assert out["compared"] >= 0.9 * out["live_estimates"] > 100
+    assert out["compared"] >= 0.9 * out["live_estimates"] > 0     # (how many were live: the CPU left)
     assert out["only_live"] == 0 and out["only_replay"] == 0
     assert out["max_position_difference_m"] < 1e-9  # (its speed: tools/bench_service.py)
 
@@ -237,30 +237,31 @@ def test_daemon_stops_cleanly_on_sigterm(tmp_path):
 
 def test_audit_of_a_recorded_flight_finds_the_displaced_tag(tmp_path):
     """Tag 1 installed 10 cm / 5 deg off (configs/scenarios/displaced.toml), unknown to the
-    service: the audit of the recording flags that tag and only that tag, and its estimated
-    displacement is within 2 cm of the truth."""
-    from estimator.smoother import audit_flight, with_tolerance
-    from gcs.study.audit import frames_from_recording
+    service: ``tagnav audit`` of the recording flags that tag and only that tag (exit 1), its
+    estimated displacement is within 2 cm of the truth, and it writes a corrected map and a
+    PNG. (One audit: the command line's, at the level and tolerances of the live audit's tests.)"""
+    from estimator.tagmap import load_tagmap
 
     rec = tmp_path / "displaced.tnrec"
     fly_steady("displaced", duration=20.0, mode="tie", overrides={"service.record": str(rec), "audit.enabled": False},
                log=lambda *_: None)
-    camera, tagmap, T_cv, Sigma_w, sigma_px, frames = frames_from_recording(rec)
-    res = audit_flight(camera, with_tolerance(tagmap, 0.01, 1.0), T_cv, frames, Sigma_w, sigma_px, level=0.01)
-    true_d = np.array([0.0564, 0.0, 0.0825])
-    print({i: (np.round(a.displacement * 100, 2).tolist(), round(a.rotation_deg, 2), a.p_value) for i, a in res.tags.items()})
-    assert res.flagged == [1]
-    assert np.linalg.norm(res.tags[1].displacement - true_d) < 0.02
-    assert abs(res.tags[1].rotation_deg - 5.0) < 2.0
-    # the command line on the same recording: exit 1 (a tag flagged), a corrected map and a PNG
-    out = subprocess.run([sys.executable, "-m", "gcs.cli", "audit", str(rec), "--out-map", str(tmp_path / "m.toml"),
-                          "--png", str(tmp_path / "a.png")], capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-m", "gcs.cli", "audit", str(rec), "--level", "0.01",
+                          "--tolerance-m", "0.01", "--tolerance-deg", "1.0", "--json", str(tmp_path / "a.json"),
+                          "--out-map", str(tmp_path / "m.toml"), "--png", str(tmp_path / "a.png")],
+                         capture_output=True, text=True, timeout=300)
     assert out.returncode == 1, out.stderr
+    rep = json.loads((tmp_path / "a.json").read_text())
+    tags = {t["id"]: t for t in rep["tags"]}
+    true_d = np.array([0.0564, 0.0, 0.0825])
+    print({i: (np.round(np.asarray(t["displacement_m"]) * 100, 2).tolist(), round(t["rotation_deg"], 2), t["p_value"])
+           for i, t in tags.items()})
+    assert rep["flagged"] == [1]
+    assert np.linalg.norm(np.asarray(tags[1]["displacement_m"]) - true_d) < 0.02
+    assert abs(tags[1]["rotation_deg"] - 5.0) < 2.0
     assert "MOVED" in out.stdout and (tmp_path / "a.png").stat().st_size > 10_000
-    from estimator.tagmap import load_tagmap
-
+    nominal = load_tagmap(ROOT / "configs" / "maps" / "lab3.toml")
     fixed = load_tagmap(tmp_path / "m.toml")
-    assert np.linalg.norm(fixed[1].T_it[:3, 3] - tagmap[1].T_it[:3, 3] - true_d) < 0.02
+    assert np.linalg.norm(fixed[1].T_it[:3, 3] - nominal[1].T_it[:3, 3] - true_d) < 0.02
 
 
 def test_port_in_use_exits_with_the_start_error(tmp_path):

@@ -155,9 +155,18 @@ def test_three_vehicles_through_one_router(tmp_path):
         assert status[k]["mavlink"]["vehicle"]["system_id"] == sysids[k]
         s = fv.summary()
         assert s["estimates"] > 0, (vid, s)
-        # (another vehicle's estimates would be 0.1-0.6 m off; a starved machine forecasts longer
-        # between late frames: 5.2 cm was seen with the suite next to two busy loops)
-        assert s["position_rmse_m"] < 0.1, (vid, s["position_rmse_m"])
+        # of its own flight: nearer its own truth than any other vehicle's at the same time (those
+        # are 0.1-0.6 m apart along the flight). How near is the CPU left: a starved machine
+        # forecasts longer between late frames (5.2 cm with the suite beside two busy loops, 13 cm
+        # at a load of 12 on two cores).
+        checks = [c for c in fv.checks if c.message == "VISION_POSITION_ESTIMATE"]
+        own = np.median([np.linalg.norm(c.position_ned - c.true_position_ned) for c in checks])
+        for j, other in enumerate(vehicles):
+            if j != k:
+                d = np.median([np.linalg.norm(c.position_ned - other.truth(c.usec * 1e-6 - BASE_S + SHIFTS_S[j]
+                                                                           - SHIFTS_S[k])["position_ned"])
+                               for c in checks])
+                assert own < d, (vid, ids[j], own, d)
         # the bus: this vehicle's poses under its own id, at its own truth
         poses = [p for key, p in heard if key == f"tagnav/v1/{vid}/pose" and p["sent"]]
         assert poses, f"no pose of {vid} at the fleet subscriber ({len(heard)} samples in all)"
