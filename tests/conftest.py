@@ -13,7 +13,9 @@ Every test gets one marker, from what its code (and the module's fixtures it use
 ``--busy-loops N`` (or ``TAGNAV_TEST_BUSY_LOOPS=N``) runs N processes that spin for the whole
 session beside the tests: the slow end of machine speed, where the service, the fake vehicle
 and the test share what the busy loops leave. A bound that only holds on an idle or fast
-machine fails there (``tools/speed_ends.py`` runs the flights at both ends).
+machine fails there (``tools/speed_ends.py`` runs the flights at both ends). In the normal
+suite, ``tests/test_speed_ends.py`` flies once at each end: a quarter of the pixels, and beside
+two busy loops (``tests.helpers.busy_loops``).
 """
 from __future__ import annotations
 

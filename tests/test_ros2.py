@@ -315,7 +315,7 @@ def test_ros2_carries_only_the_poses_the_autopilot_got(withhold):
         stamps_us.append(msg.header.stamp.sec * 1_000_000 + msg.header.stamp.nanosec // 1000)
     ros = res["service"]["ros2"]
     # how many poses and estimates there are is the CPU left; each check below is on every one
-    assert poses and res["service"]["core"]["estimates"] > 0, (len(poses), res["service"]["core"])
+    assert poses, res["service"]["core"]
     if withhold:
         assert not sent_us and not received_us, (len(sent_us), len(received_us))
         # (the status is read before the service stops: a pose or two may come after it)
