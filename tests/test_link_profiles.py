@@ -13,7 +13,6 @@ trips up to 1 s, answers on the clock the estimates are stamped with, rates that
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from link.fakevehicle.netem import PROFILES
 from tests.helpers import assert_frames_accounted, fly_steady
@@ -203,23 +202,3 @@ def test_reboot_first_estimate_on_the_new_clock():
     assert rb["first_estimate_s"] is not None and rb["first_estimate_s"] <= 3.0 + 0.5, rb
     assert rb["old_clock_estimates"] == 0 and rb["max_error_5s_m"] <= 0.5, rb
     assert np.isfinite(v["position_rmse_m"])
-
-
-@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
-def test_no_link_time_rules_score_at_the_fusion_time(flavour):
-    """On loopback, each autopilot's rules: PX4 before convergence fuses at arrival, ArduPilot at the
-    smallest lag minus VISO_DELAY_MS; the fake vehicle scores at that time, not at usec."""
-    res = _fly(None, flavour=flavour, duration=8.0)
-    v = res["vehicle"]
-    ap = v["autopilot"]
-    assert v.get("estimates", 0) > 0
-    assert ap["time_rules"] == flavour
-    if flavour == "px4":
-        # not converged in 8 s (it takes 500 samples at 10 Hz, 50 s): every estimate fused at its arrival
-        assert ap["timesync_converged"] is False and ap["latency_ms_p95"] == pytest.approx(0.0, abs=1e-3)
-        # the loopback round trip passes PX4's gate, and the answers are on the vehicle clock
-        assert ap["timesync_samples"] > 0 and ap["answer_offset_ms_p50"] <= ap["answer_rtt_ms_p50"] / 2 + 2.0
-    else:
-        assert ap["lag_offset_us"] is not None and ap["lag_offset_us"] > 0
-    # fused at a time later than the capture by the latency: scored there, errors differ from usec's
-    assert ap["time_error_ms_p50"] > 0

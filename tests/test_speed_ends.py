@@ -3,11 +3,14 @@
 One short SLS flight with a camera of a quarter of the pixels (428 x 240: the detector, the
 decoder and the renderer do about a quarter of the work, as on a machine about 4x faster),
 and one at the full 856 x 480 beside two busy loops started here (on two cores the service,
-the fake vehicle and the test share what the loops leave: a machine about half as fast). The
-same assertions hold at both ends: each is what the code guarantees (nothing vanishes
+the fake vehicle and the test share what the loops leave: a machine about half as fast).
+The same assertions hold at both ends: each is what the code guarantees (nothing vanishes
 without a counter, the age rule on the wire, the estimates at their capture time, the
-covariance honest), not what one machine's speed gave. ``tools/speed_ends.py`` runs the
-whole flight tier at both ends.
+covariance honest), not what one machine's speed gave. Each flight also scores an
+autopilot's time rules on loopback, where the pipeline's own latency is all the lag there
+is: ArduPilot's least lag at the fast end (the end where a bound on it tied to a slow CPU
+fails), PX4's fusion at arrival at the slow end. ``tools/speed_ends.py`` runs the whole
+flight tier at both ends.
 """
 from __future__ import annotations
 
@@ -76,13 +79,33 @@ def _assert_holds_at_any_speed(res):
     assert np.mean(np.all(err <= 3 * np.asarray(tr["sigma"])[use], axis=1)) >= 0.9
 
 
+def _assert_time_rules(res, flavour: str):
+    """On loopback, each autopilot's rules: PX4 before convergence fuses at arrival, ArduPilot at
+    the smallest lag minus VISO_DELAY_MS; the fake vehicle scores at that time, not at usec."""
+    ap = res["vehicle"]["autopilot"]
+    assert ap["time_rules"] == flavour
+    if flavour == "px4":
+        # not converged in 10 s (it takes 500 samples at 10 Hz, 50 s): every estimate fused at its arrival
+        assert ap["timesync_converged"] is False and ap["latency_ms_p95"] == pytest.approx(0.0, abs=1e-3)
+        # the loopback round trip passes PX4's gate, and the answers are on the vehicle clock:
+        # off by at most half the round trip (the trips' asymmetry) and our clock's 2 ms
+        assert ap["timesync_samples"] > 0 and ap["answer_offset_ms_p50"] <= ap["answer_rtt_ms_p50"] / 2 + 2.0
+    else:
+        # the least (arrival - capture): the pipeline's latency, however fast, and never below 0
+        assert ap["lag_offset_us"] is not None and ap["lag_offset_us"] > 0
+    # fused at a time later than the capture by the latency: scored there, errors differ from usec's
+    assert ap["time_error_ms_p50"] > 0
+
+
 def test_fast_end_a_quarter_of_the_pixels(fast_scenario):
-    res = fly(fast_scenario, duration=FLIGHT_S, log=lambda *_: None)
+    res = fly(fast_scenario, duration=FLIGHT_S, log=lambda *_: None, flavour="ardupilot")
     assert res["service"]["video"]["decoded"] > 0
     _assert_holds_at_any_speed(res)
+    _assert_time_rules(res, "ardupilot")
 
 
 def test_slow_end_beside_two_busy_loops():
     with busy_loops(2):
-        res = fly("sls", duration=FLIGHT_S, log=lambda *_: None)
+        res = fly("sls", duration=FLIGHT_S, log=lambda *_: None, flavour="px4")
     _assert_holds_at_any_speed(res)
+    _assert_time_rules(res, "px4")
