@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from estimator import lie
+from estimator.timebase import ns_to_us
 
 
 def numerical_jacobian(f, x, eps: float = 1e-6, perturb=None) -> np.ndarray:
@@ -94,8 +95,8 @@ def now_us() -> int:
 class LocalClock:
     """A vehicle clock that is this host's monotonic clock (µs), for a video source's ``clock``."""
 
-    def to_vehicle_us(self, t: float) -> int:
-        return int(round(t * 1e6))
+    def to_vehicle_us(self, local_monotonic_ns: int) -> int:
+        return ns_to_us(local_monotonic_ns)
 
 
 def scene(i: int, width: int, height: int, seed: int = 7) -> np.ndarray:

@@ -17,8 +17,8 @@ their capture time on the vehicle clock:
   counters: ``lag_excess_ms``, ``latency_steps``); it starts again when the clock model's
   ``clock_epoch`` changes (a vehicle clock reset);
 - ``timestamps="arrival"``: arrival time of the frame's first datagram minus ``latency_ms``,
-  through ``clock.to_vehicle_us`` (local monotonic seconds, or nanoseconds when its first
-  parameter is named ``*_ns`` as in ``link.mavlink``; local monotonic µs without a clock).
+  through ``clock.to_vehicle_us`` (``estimator.timebase.VehicleClock``: local monotonic ns in,
+  vehicle µs out, as ``link.mavlink.MavlinkLink``; local monotonic µs without a clock).
 
 What a UDP port receives is not trusted: the stream first seen is pinned (``pin``) and other
 senders' datagrams are dropped; timestamp steps beyond a plausible bound are taken only once
@@ -43,7 +43,8 @@ open_errors, no_clock (frames withheld because the clock model has not converged
 foreign_packets (datagrams of streams other than the pinned one), relocks (the pinned stream
 went silent and another took its place), pts_refused (frames after an implausible timestamp
 step, before it persisted), pts_reanchors, frames_future (capture time ahead of the vehicle
-clock: not used), oversize (bus images, and H.264 or file frames, above ``max_image_pixels``), unusable (times the data
+clock: not used), oversize (bus images, and H.264 or file frames, above ``max_image_pixels``; an H.264 SPS that claims
+more is refused before decoding, and FFmpeg's ``max_pixels`` bounds the decoder), unusable (times the data
 stopped decoding; ``video_error`` says what arrives while it lasts; a ``file:`` that does not open, has no
 video stream or decodes no frame ends with it), thread_errors (faults no handler foresaw: on ``video_error``
 too; a file ends, a live source starts again after a second).
