@@ -62,7 +62,7 @@ def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
     tail = sum(1 for p in perfect["bus"]["pose"] if p["sent"] and p["time_us"] > cut_us)
     m = s["mavlink"]
     withheld = sum(int(m.get(k) or 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_future", "tx_old_clock",
-                                                "tx_missed_slot", "tx_dropped", "tx_no_vehicle"))
+                                                "tx_missed_slot", "tx_dropped", "tx_no_vehicle", "tx_decimated"))
     n = s["estimates_sent"]
     assert n > 0 and v["estimates"] >= n - withheld - tail - 0.02 * n, (n, v["estimates"], withheld, tail)
     assert v["received"]["ODOMETRY"] == 0   # one message per estimate by default (mavlink.send_odometry off)

@@ -329,7 +329,7 @@ def test_ros2_carries_only_the_poses_the_autopilot_got(withhold):
         # and the vehicle stops listening at the end of its flight
         mav = res["service"]["mavlink"]
         dropped_on_the_wire = sum(mav.get(k, 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_old_clock",
-                                                          "tx_future", "tx_missed_slot"))
+                                                          "tx_future", "tx_missed_slot", "tx_decimated"))
         during = {t for t in stamps_us if t <= max(received_us)}
         assert len(during - received_us) <= dropped_on_the_wire, (sorted(during - received_us)[:5], mav)
         assert ros["withheld"] >= len(withheld_us) - 5, (ros, len(withheld_us))

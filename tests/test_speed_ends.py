@@ -67,7 +67,7 @@ def _assert_holds_at_any_speed(res):
     # every estimate sent reaches the autopilot on loopback, but for what the link withheld and
     # counted and those still in flight when the vehicle stopped listening (its last 0.5 s)
     withheld = sum(int(m.get(k) or 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_future", "tx_old_clock",
-                                                "tx_missed_slot", "tx_dropped", "tx_no_vehicle"))
+                                                "tx_missed_slot", "tx_dropped", "tx_no_vehicle", "tx_decimated"))
     tail = 0.5 * v["estimates"] / max(1e-9, v["duration_s"] - v["first_estimate_t"]) + 2
     assert v["estimates"] >= s["estimates_sent"] - withheld - tail, (v["estimates"], s["estimates_sent"], withheld)
     assert m["tx_age_ms_max"] <= SCHEMA["filter"]["max_age_ms"].default
