@@ -13,17 +13,19 @@ Every test gets one marker, from what its code (and the module's fixtures it use
 ``--busy-loops N`` (or ``TAGNAV_TEST_BUSY_LOOPS=N``) runs N processes that spin for the whole
 session beside the tests: the slow end of machine speed, where the service, the fake vehicle
 and the test share what the busy loops leave. A bound that only holds on an idle or fast
-machine fails there (``tools/speed_ends.py`` runs the flights at both ends).
+machine fails there (``tools/speed_ends.py`` runs the flights at both ends). In the normal
+suite, ``tests/test_speed_ends.py`` flies once at each end: a quarter of the pixels, and beside
+two busy loops (``tests.helpers.busy_loops``).
 """
 from __future__ import annotations
 
 import inspect
 import os
 import re
-import subprocess
-import sys
 
 import pytest
+
+from tests.helpers import busy_loops
 
 _FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle)\(")
 _LOOPBACK = re.compile(r"\b(socket|free_port|Service|MavlinkLink|zenoh|subprocess|Popen|open_session|"
@@ -74,12 +76,5 @@ def pytest_itemcollected(item):
 
 @pytest.fixture(scope="session", autouse=True)
 def _busy_loops(request):
-    n = request.config.getoption("--busy-loops")
-    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(max(0, n))]
-    try:
+    with busy_loops(request.config.getoption("--busy-loops")) as procs:
         yield len(procs)
-    finally:
-        for p in procs:
-            p.kill()
-        for p in procs:
-            p.wait(timeout=5)

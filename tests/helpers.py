@@ -1,17 +1,23 @@
-"""Shared test helpers: the one finite-difference Jacobian checker of the project, and the
-loopback plumbing the socket tests share (a free TCP port, waiting for a condition).
+"""The suite's one test-support module: the finite-difference Jacobian checker of the project,
+the loopback plumbing the socket tests share (a free port, waiting for a condition, busy
+loops beside a test), the local clocks the video tests stamp with, the textured scene they
+stream, and the RTP packet builder the depacketizer and pinning tests craft datagrams with.
 
 Every analytic Jacobian (Lie group, measurement model, covariance transforms) is checked
 with :func:`numerical_jacobian`, on vector spaces or on SE(3) through a left perturbation.
 """
 from __future__ import annotations
 
+import contextlib
 import socket
+import subprocess
+import sys
 import time
 
 import numpy as np
 
 from estimator import lie
+from estimator.timebase import ns_to_us
 
 
 def numerical_jacobian(f, x, eps: float = 1e-6, perturb=None) -> np.ndarray:
@@ -81,6 +87,50 @@ def wait_for(pred, timeout: float = 5.0, step: float = 0.02):
     return pred()
 
 
+def now_us() -> int:
+    """The local monotonic clock in µs: the "vehicle clock" of the loopback video tests."""
+    return int(time.monotonic() * 1e6)
+
+
+class LocalClock:
+    """A vehicle clock that is this host's monotonic clock (µs), for a video source's ``clock``."""
+
+    def to_vehicle_us(self, local_monotonic_ns: int) -> int:
+        return ns_to_us(local_monotonic_ns)
+
+
+def scene(i: int, width: int, height: int, seed: int = 7) -> np.ndarray:
+    """Frame ``i`` of a textured gray scene that moves 3 px a frame (blocks of 8 px and a white
+    rectangle), like a render: what the video tests encode, stream and compare after decoding."""
+    rng = np.random.default_rng(seed)
+    tex = np.kron(rng.integers(0, 255, (height // 8 + 2, (width + 400) // 8 + 2)).astype(np.uint8),
+                  np.ones((8, 8), np.uint8))
+    k = i % 100
+    img = tex[:height, 3 * k: 3 * k + width].copy()
+    img[height // 8: height // 4, 40 + k: 120 + k] = 255
+    return img
+
+
+def rtp_packet(seq: int, ts: int, payload: bytes, ssrc: int = 1234, marker: bool = False, pt: int = 96) -> bytes:
+    """An RTP datagram (RFC 3550, version 2, no CSRC or extension): 12 header bytes, then ``payload``."""
+    return (bytes((0x80, (0x80 if marker else 0) | pt)) + (seq & 0xFFFF).to_bytes(2, "big")
+            + (ts & 0xFFFFFFFF).to_bytes(4, "big") + ssrc.to_bytes(4, "big") + payload)
+
+
+@contextlib.contextmanager
+def busy_loops(n: int):
+    """``n`` processes that spin while the block runs: the slow end of machine speed for one
+    test (``--busy-loops`` does it for the whole session). Stopped on exit, whatever happens."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(max(0, n))]
+    try:
+        yield procs
+    finally:
+        for p in procs:
+            p.kill()
+        for p in procs:
+            p.wait(timeout=5)
+
+
 #: A fake vehicle whose camera paused this long was not run by the machine (its camera and
 #: its telemetry both stopped: a starved process), not failed by the service.
 VEHICLE_STALL_S = 1.0
@@ -106,3 +156,26 @@ def fly_steady(*args, **kw):
                     f"(> {VEHICLE_STALL_S} s): the machine did not run the vehicle; the service ended "
                     f"{res.get('service', {}).get('state', '?')}", pytrace=False)
     return res
+
+
+def assert_frames_accounted(res: dict, slack: int = 2) -> None:
+    """Nothing vanishes between the decoder and the autopilot without a counter, whatever the
+    CPU: every decoded frame was processed by the core, superseded in the hand-off slot
+    (``video.dropped``: the pipeline was behind) or refused, by the video source (late, future,
+    no clock, a refused timestamp step) or by the core (older than its filter, repeated, of
+    the wrong size); every estimate the
+    core made went out or was counted not sent (too old, no clock, the radio's budget). These
+    are what an estimate ratio stands for on a machine of any speed (the ratio itself is the
+    CPU left: tools/bench_service.py). ``slack``: the frames and estimates in flight when the
+    status was read, one each for the video and the estimator threads."""
+    s = res["service"]
+    vid, core = s["video"], s["core"]
+    refused = ("dropped", "late", "frames_future", "no_clock", "pts_refused")
+    core_refused = ("frames_late", "frames_repeated", "frames_wrong_size")   # not in core["frames"]
+    handled = core["frames"] + sum(vid[k] for k in refused) + sum(core[k] for k in core_refused)
+    assert 0 <= vid["decoded"] - handled <= slack, dict(decoded=vid["decoded"], frames=core["frames"],
+                                                         **{k: vid[k] for k in refused},
+                                                         **{k: core[k] for k in core_refused})
+    out = s["estimates_sent"] + sum(v for k, v in s["estimates_not_sent"].items() if k != "lost")
+    assert 0 <= core["estimates"] - out <= slack, dict(estimates=core["estimates"], sent=s["estimates_sent"],
+                                                       not_sent=s["estimates_not_sent"])

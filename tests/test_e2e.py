@@ -15,7 +15,8 @@ from estimator.stats import within_k_sigma
 from gcs.config import SCHEMA
 from gcs.demo import fly
 from gcs.replay import replay
-from tests.helpers import fly_steady
+from link.fakevehicle.scenario import load_scenario
+from tests.helpers import assert_frames_accounted, fly_steady, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,16 +62,23 @@ def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
     tail = sum(1 for p in perfect["bus"]["pose"] if p["sent"] and p["time_us"] > cut_us)
     m = s["mavlink"]
     withheld = sum(int(m.get(k) or 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_future", "tx_old_clock",
-                                                "tx_missed_slot", "tx_dropped", "tx_no_vehicle"))
+                                                "tx_missed_slot", "tx_dropped", "tx_no_vehicle", "tx_decimated"))
     n = s["estimates_sent"]
-    assert n > 50 and v["estimates"] >= n - withheld - tail - 0.02 * n, (n, v["estimates"], withheld, tail)
+    assert n > 0 and v["estimates"] >= n - withheld - tail - 0.02 * n, (n, v["estimates"], withheld, tail)
     assert v["received"]["ODOMETRY"] == 0   # one message per estimate by default (mavlink.send_odometry off)
-    # (0.598 seen with the suite next to two busy loops on a slow day; the rate: tools/bench_service.py)
-    assert v["estimate_ratio_after_init"] >= 0.5
-    # The service sends nothing older than max_age_ms; on arrival (the vehicle process's own
-    # scheduling included) next to nothing is much older.
-    late = np.asarray(perfect["trace"]["latency_ms"]) > SCHEMA["filter"]["max_age_ms"].default + 50.0
-    assert late.mean() <= 0.02
+    # How many frames get an estimate is the CPU left (tools/bench_service.py measures the
+    # rate); what holds at any speed: no frame and no estimate vanishes without a counter, and
+    # after the first estimate every frame the core processed gave one (a perfect map, a tag
+    # always in view), but for at most the frames the camera took before it (scenario rate x
+    # first_estimate_t) and those held back as another camera's time of validity (same_time).
+    assert_frames_accounted(perfect)
+    core = s["core"]
+    before_init = load_scenario("sls").rate_hz * v["first_estimate_t"] + 1
+    assert core["estimates"] - core["coast_predictions"] >= core["frames"] - before_init - core["same_time"], core
+    # The service sends nothing older than max_age_ms (its rule, checked on the wire); the
+    # age on arrival adds the vehicle process's own scheduling, a CPU matter (the demo's p95).
+    assert m["tx_age_ms_max"] <= SCHEMA["filter"]["max_age_ms"].default, m["tx_age_ms_max"]
+    assert min(perfect["trace"]["latency_ms"]) >= 0.0       # nothing stamped after its arrival
     assert v["reset_counter_max"] == 0 and s["state"] in ("tracking", "coasting")
     # The covariance sent is honest: 3 sigma per axis holds for nearly every estimate (the
     # 2-sigma share of a few hundred strongly correlated estimates is too noisy to test).
@@ -95,12 +103,12 @@ def test_bus_carries_pose_status_audit_and_truth(perfect):
     # the live audit ran on the clean flight and flagged nothing
     assert s["audit"]["runs"] >= 2 and s["audit"]["moved"] == [] and bus["audit"]
     assert all(a["moved"] == [] for a in bus["audit"])
-    assert len(bus["truth"]) > 50 and len(bus["truth"][-1]["position_ned"]) == 3
+    assert bus["truth"] and len(bus["truth"][-1]["position_ned"]) == 3   # (how many: the vehicle's CPU)
 
 
 def test_replay_reproduces_the_live_estimates(perfect):
     out = replay(perfect["recording"])
-    assert out["compared"] >= 0.9 * out["live_estimates"] > 100
+    assert out["compared"] >= 0.9 * out["live_estimates"] > 0     # (how many were live: the CPU left)
     assert out["only_live"] == 0 and out["only_replay"] == 0
     assert out["max_position_difference_m"] < 1e-9  # (its speed: tools/bench_service.py)
 
@@ -114,10 +122,9 @@ def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
     v, p = res["vehicle"], perfect["vehicle"]
     print(json.dumps(dict(all_high=v, perfect=p), indent=1))
     assert res["service"]["core"]["lost"] == 0 and res["service"]["core"]["diverged"] == 0
-    # keeps tracking (lost == 0 above); the share of frames estimated is the CPU left: 0.6 on a
-    # machine busy with the suite and two loops, 0.39 (Schmidt) with two suites beside them
-    # (the rate itself: tools/bench_service.py)
-    assert v["estimate_ratio_after_init"] >= 0.3
+    # keeps tracking (lost == 0 above); the share of frames estimated is the CPU left (the rate
+    # itself: tools/bench_service.py); every frame and estimate is accounted for
+    assert_frames_accounted(res)
     assert v["position_rmse_m"] < 0.5
     # Installation error makes the position worse, and the TIE-EKF's covariance grows with it
     # (eq. [19]); it does not grow enough to cover the error, because the TIE-EKF treats a
@@ -136,13 +143,14 @@ def test_all_high_schmidt_sends_a_covariance_that_covers_the_error():
     res = fly_steady("sls", duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None)
     v = res["vehicle"]
     print(json.dumps(v, indent=1))
-    assert res["service"]["core"]["lost"] == 0 and v["estimate_ratio_after_init"] >= 0.3   # (the CPU left)
+    assert res["service"]["core"]["lost"] == 0
+    assert_frames_accounted(res)      # (the share of frames estimated is the CPU left: tools/bench_service.py)
     assert v["position_rmse_m"] < 0.5
     assert v["within_2sigma"] >= 0.8
 
 
 def test_faults_dropout_telemetry_loss_moved_tag_junk():
-    res = fly("faults", duration=30.0, mode="tie", log=lambda *_: None)
+    res = fly("faults", duration=30.0, mode="tie", log=lambda *_: None, subscribe=("audit",))
     v, s = res["vehicle"], res["service"]
     print(json.dumps(dict(vehicle=v, service=s), indent=1, default=str))
     texts = " | ".join(v["statustexts"])
@@ -153,17 +161,27 @@ def test_faults_dropout_telemetry_loss_moved_tag_junk():
     # The moved tag (id 2, 15 cm at t = 18 s) is gated, counted and reported; the live audit
     # restarts its window when the gate starts rejecting it, and its next run names that tag
     # and only it (a window straddling the move would blame a neighbour too).
-    assert s["core"]["tags_gated"] > 30 and 2 in s["tags_looking_moved"]
-    # Whether the last run still had enough frames after the move to flag it depends on the
-    # CPU left (tests/test_audit.py checks the flagging on simulated flights); never a neighbour.
+    # (how many views are gated is how many frames the service processed after the move: the CPU left)
+    assert s["core"]["tags_gated"] > 0 and 2 in s["tags_looking_moved"]
+    # Every run of the audit (published on the bus, at its time on the vehicle clock) before the
+    # move flags nothing. After it, whether the last run had enough frames after the move to flag
+    # it depends on the CPU left (tests/test_audit.py checks the flagging on simulated flights).
     assert s["audit"]["restarts"] >= 1 and set(s["audit"]["moved"]) <= {2}
+    tr = res["trace"]
+    offset_s = float(np.median(np.asarray(tr["usec"]) / 1e6 - np.asarray(tr["t"])))
+    move_t = 18.0                    # configs/scenarios/faults.toml, tag_moves
+    runs = [(a["time_s"] - offset_s, a) for a in res["bus"]["audit"]]
+    print("audit runs (flight time, flagged, frames):", [(round(t, 1), a["flagged"], a["frames"]) for t, a in runs])
+    before = [a["flagged"] for t, a in runs if t < move_t]
+    assert before and all(f == [] for f in before), runs
     # Junk datagrams are counted, never fatal; telemetry loss made the twists stale.
     mav = s["mavlink"]
     assert v["corrupt_packets_sent"] > 100
     assert mav["rx_bad_crc"] + mav["rx_malformed"] + mav["rx_unknown"] > 0.5 * v["corrupt_packets_sent"]
     assert s["core"]["stale_predictions"] > 0
     # Through all of it the estimates stay good.
-    assert v["position_rmse_m"] < 0.05 and v["estimate_ratio_after_init"] > 0.3   # (the CPU left, and the dropout)
+    assert v["position_rmse_m"] < 0.05
+    assert_frames_accounted(res)      # (the share of frames estimated: the CPU left, and the dropout)
 
 
 def test_bad_config_exits_with_the_documented_error(tmp_path):
@@ -176,15 +194,13 @@ def test_bad_config_exits_with_the_documented_error(tmp_path):
 
 
 def test_daemon_stops_cleanly_on_sigterm(tmp_path):
-    from gcs.demo import free_port
-
     cfg = tmp_path / "svc.toml"
     base = (ROOT / "configs" / "default.toml").read_text()
     base = base.replace("calibration = \"cameras/bebop2.yaml\"", f"calibration = \"{ROOT}/configs/cameras/bebop2.yaml\"")
     base = base.replace("file = \"maps/lab3.toml\"", f"file = \"{ROOT}/configs/maps/lab3.toml\"")
     base = base.replace("udpin:127.0.0.1:14550", f"udpin:127.0.0.1:{free_port()}")
     base = base.replace("udp://127.0.0.1:5600", f"udp://127.0.0.1:{free_port()}")
-    base = base.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{free_port(1)}")
+    base = base.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{free_port()}")
     cfg.write_text(base)
     proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "--config", str(cfg), "--log-format", "json"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -215,43 +231,42 @@ def test_daemon_stops_cleanly_on_sigterm(tmp_path):
 
 def test_audit_of_a_recorded_flight_finds_the_displaced_tag(tmp_path):
     """Tag 1 installed 10 cm / 5 deg off (configs/scenarios/displaced.toml), unknown to the
-    service: the audit of the recording flags that tag and only that tag, and its estimated
-    displacement is within 2 cm of the truth."""
-    from estimator.smoother import audit_flight, with_tolerance
-    from gcs.study.audit import frames_from_recording
+    service: ``tagnav audit`` of the recording flags that tag and only that tag (exit 1), its
+    estimated displacement is within 2 cm of the truth, and it writes a corrected map and a
+    PNG. (One audit: the command line's, at the level and tolerances of the live audit's tests.)"""
+    from estimator.tagmap import load_tagmap
 
     rec = tmp_path / "displaced.tnrec"
     fly_steady("displaced", duration=20.0, mode="tie", overrides={"service.record": str(rec), "audit.enabled": False},
                log=lambda *_: None)
-    camera, tagmap, T_cv, Sigma_w, sigma_px, frames = frames_from_recording(rec)
-    res = audit_flight(camera, with_tolerance(tagmap, 0.01, 1.0), T_cv, frames, Sigma_w, sigma_px, level=0.01)
-    true_d = np.array([0.0564, 0.0, 0.0825])
-    print({i: (np.round(a.displacement * 100, 2).tolist(), round(a.rotation_deg, 2), a.p_value) for i, a in res.tags.items()})
-    assert res.flagged == [1]
-    assert np.linalg.norm(res.tags[1].displacement - true_d) < 0.02
-    assert abs(res.tags[1].rotation_deg - 5.0) < 2.0
-    # the command line on the same recording: exit 1 (a tag flagged), a corrected map and a PNG
-    out = subprocess.run([sys.executable, "-m", "gcs.cli", "audit", str(rec), "--out-map", str(tmp_path / "m.toml"),
-                          "--png", str(tmp_path / "a.png")], capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-m", "gcs.cli", "audit", str(rec), "--level", "0.01",
+                          "--tolerance-m", "0.01", "--tolerance-deg", "1.0", "--json", str(tmp_path / "a.json"),
+                          "--out-map", str(tmp_path / "m.toml"), "--png", str(tmp_path / "a.png")],
+                         capture_output=True, text=True, timeout=300)
     assert out.returncode == 1, out.stderr
+    rep = json.loads((tmp_path / "a.json").read_text())
+    tags = {t["id"]: t for t in rep["tags"]}
+    true_d = np.array([0.0564, 0.0, 0.0825])
+    print({i: (np.round(np.asarray(t["displacement_m"]) * 100, 2).tolist(), round(t["rotation_deg"], 2), t["p_value"])
+           for i, t in tags.items()})
+    assert rep["flagged"] == [1]
+    assert np.linalg.norm(np.asarray(tags[1]["displacement_m"]) - true_d) < 0.02
+    assert abs(tags[1]["rotation_deg"] - 5.0) < 2.0
     assert "MOVED" in out.stdout and (tmp_path / "a.png").stat().st_size > 10_000
-    from estimator.tagmap import load_tagmap
-
+    nominal = load_tagmap(ROOT / "configs" / "maps" / "lab3.toml")
     fixed = load_tagmap(tmp_path / "m.toml")
-    assert np.linalg.norm(fixed[1].T_it[:3, 3] - tagmap[1].T_it[:3, 3] - true_d) < 0.02
+    assert np.linalg.norm(fixed[1].T_it[:3, 3] - nominal[1].T_it[:3, 3] - true_d) < 0.02
 
 
 def test_port_in_use_exits_with_the_start_error(tmp_path):
     import socket
-
-    from gcs.demo import free_port
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
         taken.bind(("127.0.0.1", 0))
         port = taken.getsockname()[1]
         cfg = tmp_path / "busy.toml"
         cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{port}"\n[video]\nsource = "udp://127.0.0.1:{free_port()}"\n'
-                       f'[bus]\nlisten = ["tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"]\n')
+                       f'[bus]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
         out = subprocess.run([sys.executable, "-m", "gcs.cli", "run", "--config", str(cfg), "--duration", "5"],
                              capture_output=True, text=True, timeout=60)
     assert out.returncode == 3, out.stderr

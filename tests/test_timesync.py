@@ -11,13 +11,14 @@ import heapq
 import random
 import threading
 import time
+from statistics import NormalDist
 
 import numpy as np
 import pytest
 
 from link.mavlink import MavlinkLink, TimesyncFilter
-from tests.mavlink_peer import RawVehicle, free_udp_port
-from tests.test_mavlink import wait_for
+from tests.mavlink_peer import RawVehicle
+from tests.helpers import free_port, wait_for
 
 MS = 1_000_000
 
@@ -149,7 +150,7 @@ class DelayingVehicle(threading.Thread):
 
 
 def test_real_link_60ms_rtt_converges_and_reports_its_quality():
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
     link.start()
     veh = DelayingVehicle(port)
@@ -160,11 +161,18 @@ def test_real_link_60ms_rtt_converges_and_reports_its_quality():
         assert wait_for(lambda: link.counters()["timesync_samples"] >= 12, 10.0)
         err_ms = (link.vehicle_time_us() - veh.veh.clock_us()) / 1e3
         c = link.counters()
-        # within its own stated uncertainty (half the best round trip; a few ms when the machine
-        # is quiet, the simulated tests measure the accuracy)
-        assert 10_000 < c["timesync_uncertainty_us"] < 60_000
+        # within its own stated uncertainty: half the best round trip, so at most half the median
+        # one, and at least half the least of n draws of N(60, 8 sqrt 2) ms that a 1e-4 chance
+        # allows (about 5 ms at n = 20); the simulated tests measure the accuracy
+        n = c["timesync_samples"]
+        least_rtt_ms = 60.0 + 8.0 * np.sqrt(2.0) * NormalDist().inv_cdf(1e-4 / n)
+        assert least_rtt_ms / 2 * 1e3 <= c["timesync_uncertainty_us"] <= c["rtt_ms_p50"] / 2 * 1e3, (c, least_rtt_ms)
         assert abs(err_ms) <= c["timesync_uncertainty_us"] / 1e3 + 2.0, (err_ms, c)
-        assert 45 < c["rtt_ms_p50"] < 250 and c["rtt_ms_p95"] >= c["rtt_ms_p50"]   # 60 ms + scheduling
+        # the round trip is two N(30, 8) ms draws (DelayingVehicle.delay) plus scheduling, which
+        # only lengthens it: its median over n samples is at least 60 ms less 4 standard errors
+        # of a median (1.2533 x 8 sqrt 2 / sqrt n, 44 ms at n = 12); above, only the CPU bounds it
+        least_ms = 60.0 - 4 * 1.2533 * 8.0 * np.sqrt(2.0) / np.sqrt(n)
+        assert c["rtt_ms_p50"] >= least_ms and c["rtt_ms_p95"] >= c["rtt_ms_p50"], (c["rtt_ms_p50"], least_ms, n)
         assert c["timesync_rejected"] == 0 and c["clock_epoch"] == 0
     finally:
         veh.stop()
@@ -172,7 +180,7 @@ def test_real_link_60ms_rtt_converges_and_reports_its_quality():
 
 
 def clocked_link():
-    port = free_udp_port()
+    port = free_port()
     twists, resets = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_twist=twists.append,
                        on_clock_reset=lambda epoch, why: resets.append((epoch, why)))
@@ -269,7 +277,7 @@ def _estimate(time_us: int):
 def test_held_estimates_leave_at_their_time_plus_the_delay_never_before():
     """mavlink.send_delay_ms = 300: an estimate handed over 10 ms after its capture waits until
     capture + 300 ms on the vehicle clock; one handed over after 400 ms leaves at once (late)."""
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, send_delay_ms=300.0)
     link.start()
     veh = RawVehicle(port, offset_us=100_000_000)
@@ -342,7 +350,7 @@ def test_least_one_way_time_is_not_clipped_at_zero():
     loop's time, not on arrival): the offset sits between them, so the requests it stamped early
     arrive, on that offset, about 10 ms before they left, and so does what ArduPilot's least lag
     sees of an estimate stamped on it. The status says so instead of 0.0."""
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
     link.start()
     veh = RawVehicle(port)
@@ -373,7 +381,7 @@ def test_no_estimate_reaches_a_silent_vehicle(shown_by):
     """A vehicle that stops talking (rebooting, link down) gets no estimate: one stamped on its old
     clock would reach it booted on a new one (ArduPilot would take its lag as the least). Nor when
     it speaks again, until its clock is seen: two samples of a timed stream, or a TIMESYNC answer."""
-    port = free_udp_port()
+    port = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
     link.start()
     veh = RawVehicle(port, offset_us=100_000_000)
