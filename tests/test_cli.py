@@ -226,7 +226,7 @@ def test_run_on_a_video_file_that_is_not_video_exits_2_naming_the_file(tmp_path)
     clip = tmp_path / "clip.mp4"
     clip.write_text("not a video\n" * 1000)
     cfg = tmp_path / "site.toml"
-    cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_tcp_port()}"\n'
+    cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_port()}"\n'
                    f'[video]\nsource = "file:{clip}"\n'
                    f'[camera]\ncalibration = "{ROOT}/configs/cameras/bebop2.yaml"\n'
                    f'[map]\nfile = "{ROOT}/configs/maps/lab3.toml"\n[bus]\nenabled = false\n[audit]\nenabled = false\n')
