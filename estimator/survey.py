@@ -15,8 +15,11 @@ eliminated by their Schur complement, and the corner noise scaled by the varianc
 the residuals show (sigma_px estimated, not assumed).
 
 The gauge (the map frame) is fixed by what is known: one anchor tag's pose (held fixed,
-Sigma = 0), or several tags of an existing map as priors ``N(T_bar, Sigma_tau)`` (their
-Sigma floored, as the audit does, so an "exact" tag can still be questioned). A prior tag
+Sigma = 0), several tags of an existing map as priors ``N(T_bar, Sigma_tau)`` (their
+Sigma floored, as the audit does, so an "exact" tag can still be questioned), or points
+the user measured (tape, laser, total station): a point of a tag (a corner) at map
+coordinates with their sigma, three or more of them not on a line, from two or more tags
+(:class:`MeasuredPoint`; each adds the residual ``(T_it p_tag - p_map) / sigma``). A prior tag
 that disagrees with the images beyond its Sigma (the audit's test, estimator.smoother
 .significance) has its prior released and the adjustment is run again, the most significant
 first, so one moved tag does not drag the map frame.
@@ -39,12 +42,13 @@ from estimator.tagmap import Tag, TagMap, tag_corners
 MIN_VIEWS = 3
 #: Huber threshold of the whitened corner residual (in sigma_px).
 HUBER_SCALE = 3.0
-#: Least corner noise (px) the covariance assumes. A tag's four corner errors are correlated
-#: (one edge fit each side, shared by two corners) and slightly biased, and the part of them
-#: that looks like a camera motion is absorbed by the keyframe's pose, so the residuals show
-#: less than there is: on rendered walk-throughs (tests/test_survey.py) the residuals give
-#: 0.07-0.09 px and the tag errors' NEES is consistent with 0.1 px.
-SIGMA_PX_FLOOR = 0.1
+#: Least corner noise (px) the covariance assumes, against a residual that a few corners
+#: make too small. On rendered walk-throughs at 1280x960 (tags 70-200 px across,
+#: tests/test_survey.py) the residuals give 0.045-0.047 px and the tag errors' NEES is
+#: consistent with them. At 640x480 (tags 30-80 px) the corner errors are larger than the
+#: residuals show (correlated along each edge fit, partly absorbed by the keyframe's pose):
+#: there Sigma_tau is optimistic by about 1.5x in variance (docs/site-survey.md).
+SIGMA_PX_FLOOR = 0.04
 
 
 class SurveyError(ValueError):
@@ -61,11 +65,48 @@ class Prior:
     fixed: bool = False
 
 
+@dataclass(frozen=True)
+class MeasuredPoint:
+    """A point of tag ``tag_id`` (``p_tag`` (3,), tag frame: a corner is
+    ``tag_corners(size)[k]``) that the user measured at ``p_map`` (3,) in the map frame, with
+    standard deviation ``sigma`` (m, per axis)."""
+
+    tag_id: int
+    p_tag: np.ndarray
+    p_map: np.ndarray
+    sigma: float
+
+
+def corner_point(tag_id: int, corner: int, size: float, p_map, sigma: float) -> MeasuredPoint:
+    """A measured corner ``corner`` (0-3, the order of estimator.tagmap.tag_corners) of a tag
+    of edge ``size``."""
+    if corner not in (0, 1, 2, 3):
+        raise SurveyError(f"survey: tag id {tag_id}: corner must be 0, 1, 2 or 3, got {corner}")
+    return MeasuredPoint(int(tag_id), tag_corners(float(size))[corner], np.asarray(p_map, float), float(sigma))
+
+
+def pose_from_points(points: list) -> np.ndarray | None:
+    """T_it of one tag from three or more of its measured points (Kabsch, no scale), or None
+    when they are fewer or on a line."""
+    if len(points) < 3:
+        return None
+    P = np.array([p.p_tag for p in points], float)
+    Q = np.array([p.p_map for p in points], float)
+    pc, qc = P.mean(axis=0), Q.mean(axis=0)
+    sv = np.linalg.svd(P - pc, compute_uv=False)
+    if sv[1] < 1e-3 * max(sv[0], 1e-12):
+        return None
+    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
+    R = Vt.T @ D @ U.T
+    return lie.make_transform(R, qc - R @ pc)
+
+
 @dataclass
 class SurveyTag:
     """One surveyed tag: pose ``T_it``, world-frame ``Sigma`` (eq. [16]), ``views`` (keyframes
     that saw it), ``rms_px`` (its corners' reprojection RMS), ``role`` ("anchor", "prior",
-    "released" or "free"), and against an existing map: ``displacement`` (3,) m,
+    "released", "measured" (points of it are in the gauge) or "free"), and against an existing map: ``displacement`` (3,) m,
     ``rotation_deg``, ``d2``/``dof``/``p_value`` and ``moved`` (None without a map entry)."""
 
     id: int
@@ -237,7 +278,8 @@ def _area(c: np.ndarray) -> float:
 class _Problem:
     """The stacked residual of the adjustment around reference poses (left perturbations)."""
 
-    def __init__(self, K, keyframes, sizes, tag_ids, cam_ids, T_it0, T_ci0, priors, sigma_px):
+    def __init__(self, K, keyframes, sizes, tag_ids, cam_ids, T_it0, T_ci0, priors, sigma_px, points=(),
+                 aux_scale: float = 1.0):
         self.K = np.asarray(K, float)
         self.tag_ids = list(tag_ids)              # free tags (optimised), in parameter order
         self.cam_ids = list(cam_ids)
@@ -246,6 +288,9 @@ class _Problem:
         self.T_it0 = {i: T_it0[i] for i in T_it0}     # every posed tag (fixed ones stay put)
         self.T_ci0 = {k: T_ci0[k] for k in self.cam_ids}
         self.sigma_px = float(sigma_px)
+        # the prior and point rows times this: sigma_px is only the corners' assumed noise, and
+        # these rows must weigh against the corners as their sigma against the corners' real one
+        self.aux_scale = float(aux_scale)
         self.priors = {i: p for i, p in priors.items() if i in self.tcol and not p.fixed}
         rows_t, rows_c, P, y, obs_id = [], [], [], [], []
         for k in self.cam_ids:
@@ -273,7 +318,12 @@ class _Problem:
             L = np.linalg.cholesky(0.5 * (S + S.T))
             self.W_prior[i] = np.linalg.inv(L)       # whitening: r = L^-1 log(T T_bar^-1)
         self.m_corner = 8 * len(self.obs)
-        self.m = self.m_corner + 6 * len(self.priors)
+        self.points = [p for p in points if p.tag_id in self.tcol]
+        self.pt_col = np.array([self.tcol[p.tag_id] for p in self.points], int)
+        self.pt_local = np.array([p.p_tag for p in self.points], float).reshape(-1, 3)
+        self.pt_map = np.array([p.p_map for p in self.points], float).reshape(-1, 3)
+        self.pt_sigma = np.array([p.sigma for p in self.points], float)
+        self.m = self.m_corner + 6 * len(self.priors) + 3 * len(self.points)
 
     def poses(self, x):
         dt = x[:self.n_tag].reshape(-1, 6)
@@ -300,14 +350,17 @@ class _Problem:
         u = K[0, 0] * p[..., 0] / p[..., 2] + K[0, 1] * p[..., 1] / p[..., 2] + K[0, 2]
         v = K[1, 1] * p[..., 1] / p[..., 2] + K[1, 2]
         r = (np.stack([u, v], axis=-1) - self.y).reshape(-1) / self.sigma_px
-        if not self.priors:
-            return r
-        rp = []
+        parts = [r]
         for i, prior in self.priors.items():
             n = self.tcol[i]
             T = Et[n] @ self.T_it0[i]
-            rp.append(self.W_prior[i] @ lie.se3_log(T @ lie.se3_inverse(prior.T_it, validate=False), validate=False))
-        return np.concatenate([r, np.concatenate(rp)])
+            parts.append(self.aux_scale * (self.W_prior[i] @ lie.se3_log(T @ lie.se3_inverse(prior.T_it, validate=False),
+                                                                          validate=False)))
+        if self.points:
+            T = Et[self.pt_col] @ np.array([self.T_it0[self.tag_ids[n]] for n in self.pt_col])
+            q = np.einsum("pij,pj->pi", T[:, :3, :3], self.pt_local) + T[:, :3, 3]
+            parts.append(self.aux_scale * ((q - self.pt_map) / self.pt_sigma[:, None]).reshape(-1))
+        return np.concatenate(parts) if len(parts) > 1 else r
 
     def sparsity(self):
         from scipy.sparse import lil_matrix
@@ -322,6 +375,9 @@ class _Problem:
                 S[rows, t:t + 6] = 1
         for n, i in enumerate(self.priors):
             S[self.m_corner + 6 * n:self.m_corner + 6 * n + 6, 6 * self.tcol[i]:6 * self.tcol[i] + 6] = 1
+        m0 = self.m_corner + 6 * len(self.priors)
+        for n, c in enumerate(self.pt_col):
+            S[m0 + 3 * n:m0 + 3 * n + 3, 6 * c:6 * c + 6] = 1
         return S.tocsr()
 
 
@@ -337,14 +393,15 @@ def _solve(problem: _Problem, progress=None, max_nfev: int = 200, loss: str = "h
     return res
 
 
-def _tag_marginals(J, n_tag: int, n_cam: int, corner_rows: int, v: float) -> np.ndarray:
+def _tag_marginals(J, n_tag: int, n_cam: int, corner_rows: int, v: float, aux_scale: float = 1.0) -> np.ndarray:
     """Tag-block covariance (n_tag, n_tag) of the whitened Jacobian J (sparse, m x n), the
-    corner rows' noise scaled by the variance factor v: the camera blocks eliminated by their
-    Schur complement (the cameras are independent given the tags)."""
+    corner rows' noise scaled by the variance factor v (the other rows, priors and points,
+    divided by the ``aux_scale`` they were weighted with): the camera blocks eliminated by
+    their Schur complement (the cameras are independent given the tags)."""
     from scipy import sparse
 
     J = sparse.csr_matrix(J)
-    scale = np.ones(J.shape[0])
+    scale = np.full(J.shape[0], 1.0 / aux_scale)
     scale[:corner_rows] = 1.0 / math.sqrt(v)
     J = sparse.diags(scale) @ J
     H = (J.T @ J).tocsr()
@@ -367,7 +424,7 @@ def _tag_marginals(J, n_tag: int, n_cam: int, corner_rows: int, v: float) -> np.
 
 def survey(K, keyframes: list, sizes, gauge: dict, family: str = "tag36h11", sigma_px: float = 0.5,
            existing: TagMap | None = None, level: float = 0.01, max_released: int | None = None,
-           sigma_px_floor: float = SIGMA_PX_FLOOR, progress=None) -> SurveyResult:
+           sigma_px_floor: float = SIGMA_PX_FLOOR, progress=None, points=()) -> SurveyResult:
     """Bundle-adjust the tag poses of ``keyframes`` (a list of ``{tag_id: corners (4, 2)}``,
     ideal pixels of intrinsics ``K``).
 
@@ -377,7 +434,9 @@ def survey(K, keyframes: list, sizes, gauge: dict, family: str = "tag36h11", sig
     prior tags that fail that test are released and the adjustment re-run, up to
     ``max_released`` of them, default all but one); ``sigma_px`` the corner noise assumed
     for the weights (the covariance uses the one the residuals show, at least
-    ``sigma_px_floor``); ``progress(msg)`` is told what runs.
+    ``sigma_px_floor``); ``progress(msg)`` is told what runs; ``points``: measured points
+    (:class:`MeasuredPoint`), a gauge of their own or beside ``gauge`` (then ``gauge`` may
+    be empty).
     """
     K = np.asarray(K, float)
     if K.shape != (3, 3):
@@ -399,11 +458,20 @@ def survey(K, keyframes: list, sizes, gauge: dict, family: str = "tag36h11", sig
             raise SurveyError(f"survey: tag id {missing[0]}: no size (give it or a default size)")
     else:
         size_of = {i: float(sizes) for i in seen}
-    if not gauge:
-        raise SurveyError("survey: no gauge: give one anchor tag's pose or tags of an existing map as priors")
+    points = list(points)
+    for p in points:
+        if not (np.shape(p.p_tag) == (3,) and np.shape(p.p_map) == (3,) and np.all(np.isfinite(p.p_map))
+                and np.isfinite(p.sigma) and p.sigma > 0):
+            raise SurveyError(f"survey: tag id {p.tag_id}: a measured point needs finite (3,) coordinates and a "
+                              f"sigma > 0, got {p.p_map!r} with sigma {p.sigma!r}")
+    if not gauge and not points:
+        raise SurveyError("survey: no gauge: give one anchor tag's pose, tags of an existing map as priors or "
+                          "measured points")
     gauge = {int(i): p for i, p in gauge.items()}
-    if not any(i in seen for i in gauge):
+    if gauge and not any(i in seen for i in gauge) and not points:
         raise SurveyError(f"survey: none of the gauge tags {sorted(gauge)} is seen in any keyframe (seen: {seen})")
+    if points:
+        _check_points(points, seen, gauge)
     for i in gauge:
         size_of.setdefault(i, existing[i].size if existing is not None and i in existing else 0.1)
     views = {i: sum(1 for f in frames if i in f) for i in seen}
@@ -412,7 +480,7 @@ def survey(K, keyframes: list, sizes, gauge: dict, family: str = "tag36h11", sig
         else int(max_released)
     while True:
         active = {i: p for i, p in gauge.items() if i not in released}
-        result = _adjust(K, frames, size_of, active, seen, views, sigma_px, sigma_px_floor, progress)
+        result = _adjust(K, frames, size_of, active, seen, views, sigma_px, sigma_px_floor, progress, points)
         result.family = family
         for i in released:
             if i in result.tags:
@@ -430,8 +498,36 @@ def survey(K, keyframes: list, sizes, gauge: dict, family: str = "tag36h11", sig
             progress(f"tag id {worst[0][1]}: disagrees with its prior (p = {worst[0][0]:.2g}); released, adjusting again")
 
 
-def _adjust(K, frames, size_of, gauge, seen, views, sigma_px, floor, progress) -> SurveyResult:
+def _check_points(points: list, seen: list, gauge: dict) -> None:
+    """Measured points must fix the frame alone (or with the other gauge): three or more of
+    them off a line on seen tags, one tag with three or more of its own to start from."""
+    by_tag: dict[int, list] = {}
+    for p in points:
+        by_tag.setdefault(p.tag_id, []).append(p)
+    unseen = sorted(i for i in by_tag if i not in seen)
+    if unseen:
+        raise SurveyError(f"survey: measured points on tag id {unseen[0]}, which no keyframe sees (seen: {seen})")
+    if gauge:
+        return
+    Q = np.array([p.p_map for p in points], float)
+    sv = np.linalg.svd(Q - Q.mean(axis=0), compute_uv=False) if len(Q) >= 3 else np.zeros(3)
+    if len(Q) < 3 or sv[1] < 1e-3 * max(sv[0], 1e-12):
+        raise SurveyError(f"survey: {len(Q)} measured points {'on a line ' if len(Q) >= 3 else ''}do not fix the map "
+                          "frame: give three or more, not on a line (e.g. the corners of two tags)")
+    if not any(pose_from_points(v) is not None for v in by_tag.values()):
+        raise SurveyError("survey: no tag has three measured points off a line to start from (measure three or "
+                          "four corners of one tag)")
+
+
+def _adjust(K, frames, size_of, gauge, seen, views, sigma_px, floor, progress, points=()) -> SurveyResult:
     seeds = {i: np.asarray(p.T_it, float) for i, p in gauge.items()}
+    by_tag: dict[int, list] = {}
+    for p in points:
+        by_tag.setdefault(p.tag_id, []).append(p)
+    for i, pts in by_tag.items():
+        T = pose_from_points(pts)
+        if T is not None and i not in seeds:
+            seeds[i] = T
     T_it0, T_ci0 = initial_poses(K, frames, size_of, seeds)
     unreached_tags = [i for i in seen if i not in T_it0]
     unreached_k = [k for k in range(len(frames)) if k not in T_ci0 and frames[k]]
@@ -446,21 +542,28 @@ def _adjust(K, frames, size_of, gauge, seen, views, sigma_px, floor, progress) -
     # with it, from the first's solution (where the inliers are in its quadratic part), and
     # re-centred there so that the Jacobian at its end is taken at d = 0 (the left
     # perturbation of the final poses, eq. [16]).
+    # With priors or measured points beside the corners, the second round weighs them against
+    # the corner noise the first round's residuals show (at least the floor), not the assumed one.
     res = None
+    aux = 1.0
     for loss, max_nfev in (("linear", 100), ("huber", 50)):
-        prob = _Problem(K, frames, size_of, tag_ids, cam_ids, T_it0, T_ci0, gauge, sigma_px)
+        prob = _Problem(K, frames, size_of, tag_ids, cam_ids, T_it0, T_ci0, gauge, sigma_px, points, aux)
         if prob.m < prob.n:
             raise SurveyError(f"survey: {prob.m} residuals for {prob.n} unknowns: too few views")
         res = _solve(prob, progress, max_nfev, loss)
         T_it0, cams = prob.poses(res.x)
         T_ci0 = {k: cams[k] for k in cam_ids}
-    prob = _Problem(K, frames, size_of, tag_ids, cam_ids, T_it0, T_ci0, gauge, sigma_px)
+        if prob.m > prob.m_corner:
+            rc = res.fun[:prob.m_corner]
+            v1 = float(np.sum(np.minimum(rc ** 2, HUBER_SCALE ** 2)) / max(prob.m - prob.n, 1))
+            aux = max(math.sqrt(v1), float(floor) / sigma_px)
+    prob = _Problem(K, frames, size_of, tag_ids, cam_ids, T_it0, T_ci0, gauge, sigma_px, points, aux)
     r = prob.residual(np.zeros(prob.n))
     rc = r[:prob.m_corner]
     outliers = int(np.sum(np.abs(rc) > HUBER_SCALE))
     v = float(np.sum(np.minimum(rc ** 2, HUBER_SCALE ** 2)) / max(prob.m - prob.n, 1))
     v_cov = max(v, (float(floor) / sigma_px) ** 2)
-    cov = _tag_marginals(res.jac, prob.n_tag, len(cam_ids), prob.m_corner, v_cov) if tag_ids else np.zeros((0, 0))
+    cov = _tag_marginals(res.jac, prob.n_tag, len(cam_ids), prob.m_corner, v_cov, aux) if tag_ids else np.zeros((0, 0))
     per_obs = (rc.reshape(-1, 8) * sigma_px) ** 2
     tags = {}
     for i in sorted(T_it0):
@@ -472,7 +575,8 @@ def _adjust(K, frames, size_of, gauge, seen, views, sigma_px, floor, progress) -
             S, role = np.zeros((6, 6)), "anchor"
         else:
             n = prob.tcol[i]
-            S, role = cov[6 * n:6 * n + 6, 6 * n:6 * n + 6], ("prior" if i in gauge else "free")
+            S = cov[6 * n:6 * n + 6, 6 * n:6 * n + 6]
+            role = "prior" if i in gauge else ("measured" if i in by_tag else "free")
         tags[i] = SurveyTag(i, size_of[i], T_it0[i], 0.5 * (S + S.T), views[i], rms, role)
     return SurveyResult(tags=tags, T_ci=T_ci0, sigma_px=sigma_px * math.sqrt(v),
                         rms_px=float(np.sqrt(np.mean((rc * sigma_px) ** 2))) if rc.size else math.nan,

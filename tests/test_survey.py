@@ -1,12 +1,16 @@
-"""tagnav survey on rendered truth: a 16-tag room whose installed tags are off the design by
-the paper's all-high level (link.fakevehicle.survey_site), a walk-through rendered with the
+"""tagnav survey on rendered truth: rooms whose installed tags are off the design by the
+paper's all-high level (link.fakevehicle.survey_site), walk-throughs rendered with the
 project's renderer (radtan lens), the tags detected and bundle-adjusted
-(estimator/survey.py). Each tag must land within 1 cm and 0.5 deg of where it is installed,
-and its Sigma_tau must be honest: the tag errors normalised by it (NEES) within the
-chi-square band over all tags."""
+(estimator/survey.py). On the issue's site (20 tags, the survey flight's 1280x960 camera)
+each tag must land within 1 cm and 0.5 deg of where it is installed, and its Sigma_tau must
+be honest: the tag errors normalised by it (NEES) within the chi-square band over all tags;
+with the gauge from one anchor or from measured corners. The command-line tests use a
+16-tag room at 640x480 (a drone's stream).
+"""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -22,16 +26,28 @@ from link.fakevehicle import survey_site as ss
 N_TAGS, N_KEYFRAMES = 16, 120
 
 
-@pytest.fixture(scope="module")
-def site():
-    cam = ss.survey_camera()
-    design = ss.design_map(N_TAGS)
-    installed = ss.installed_map(design, seed=0)
-    T_ci = ss.walk(N_KEYFRAMES)
-    frames = ss.render_walk(cam, installed, T_ci, seed=0)
+def rendered_site(n_tags: int, seed: int, resolution=(640, 480)) -> dict:
+    cam = ss.survey_camera(*resolution)
+    design = ss.design_map(n_tags)
+    installed = ss.installed_map(design, seed=seed)
+    T_ci = ss.walk(N_KEYFRAMES, seed=seed + 1)
+    frames = ss.render_walk(cam, installed, T_ci, seed=seed)
     det = Detector("tag36h11")
     keys = [{d.tag_id: d.corners for d in det.detect(f, camera=cam)} for f in frames]
     return dict(cam=cam, design=design, installed=installed, frames=frames, keys=keys)
+
+
+@pytest.fixture(scope="module")
+def survey_flight():
+    """The issue's site: 20 tags at all-high, the survey flight's camera (1280x960), seed 1
+    (the draw whose far tags the 640x480 stream put 25 mm off)."""
+    return rendered_site(20, seed=1, resolution=ss.SURVEY_RESOLUTION)
+
+
+@pytest.fixture(scope="module")
+def site():
+    """16 tags at all-high, 640x480 (a drone's stream), seed 0."""
+    return rendered_site(N_TAGS, seed=0)
 
 
 def errors(result, truth: TagMap):
@@ -47,35 +63,84 @@ def nees_band(dof: int) -> tuple[float, float]:
     return chi2_ppf(0.005, dof), chi2_ppf(0.995, dof)
 
 
-def test_all_high_site_is_recovered_with_an_honest_sigma(site):
+def check_site(res, site, n_fixed: int) -> None:
+    """Every tag within 1 cm and 0.5 deg of its installed pose; the NEES of the free tags'
+    errors within the 99 % chi-square band, alone and against their joint covariance."""
     inst = site["installed"]
-    # the site really is off its design: the all-high level moves tags by centimetres
-    design_err = [np.linalg.norm(inst[i].T_it[:3, 3] - site["design"][i].T_it[:3, 3]) for i in inst.ids]
-    assert max(design_err) > 0.05
-    res = survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)})
-    assert sorted(res.tags) == inst.ids and res.tags[0].role == "anchor"
+    assert sorted(res.tags) == inst.ids
     assert res.unreached_tags == [] and res.few_views == []
     err = errors(res, inst)
     nees = 0.0
     for i, (dp, dr, eps) in err.items():
         print(f"tag {i}: {1000 * dp:.2f} mm, {dr:.3f} deg, sigma {res.tags[i].sigma_mm.round(2)} mm "
-              f"{res.tags[i].sigma_deg.round(3)} deg, views {res.tags[i].views}")
+              f"{res.tags[i].sigma_deg.round(3)} deg, views {res.tags[i].views}, {res.tags[i].role}")
         assert dp < 0.01 and dr < 0.5, (i, dp, dr)
-        if i != 0:
+        if res.tags[i].role != "anchor":
             nees += float(eps @ np.linalg.solve(res.tags[i].Sigma, eps))
-    lo, hi = nees_band(6 * (N_TAGS - 1))
+    dof = 6 * (len(inst.ids) - n_fixed)
+    lo, hi = nees_band(dof)
     # and all tags' errors at once against their joint covariance (they share chains of views)
     e = np.concatenate([err[i][2] for i in res.joint_ids])
     joint = float(e @ np.linalg.solve(res.joint_cov, e))
-    print(f"NEES {nees:.1f} (joint {joint:.1f}) for {6 * (N_TAGS - 1)} dof, band [{lo:.1f}, {hi:.1f}]; "
-          f"sigma_px {res.sigma_px:.3f}")
+    print(f"worst {1000 * max(v[0] for v in err.values()):.2f} mm, {max(v[1] for v in err.values()):.3f} deg; "
+          f"NEES {nees:.1f} (joint {joint:.1f}) for {dof} dof, band [{lo:.1f}, {hi:.1f}]; sigma_px {res.sigma_px:.3f}")
     assert lo < nees < hi and lo < joint < hi
+
+
+def test_all_high_site_is_recovered_with_an_honest_sigma(survey_flight):
+    site = survey_flight
+    inst = site["installed"]
+    # the site really is off its design: the all-high level moves tags by centimetres
+    design_err = [np.linalg.norm(inst[i].T_it[:3, 3] - site["design"][i].T_it[:3, 3]) for i in inst.ids]
+    assert max(design_err) > 0.05
+    res = survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)})
+    assert res.tags[0].role == "anchor"
+    check_site(res, site, n_fixed=1)
     # the map it writes is one the loader reads back, with the same poses and Sigma_tau
     tm = res.tagmap("room")
     back = load_tagmap_text(tagmap_to_toml(tm))
     for i in inst.ids:
         np.testing.assert_allclose(back[i].T_it, res.tags[i].T_it, atol=1e-12)
         np.testing.assert_allclose(back[i].Sigma, res.tags[i].Sigma, atol=1e-15)
+
+
+def measured_corners(inst: TagMap, ids, sigma: float, rng) -> list:
+    """The four corners of each of ``ids`` as a tape or a total station gives them: the
+    installed corners plus N(0, sigma^2) per axis."""
+    from estimator.survey import corner_point
+    from estimator.tagmap import tag_corners
+
+    pts = []
+    for i in ids:
+        for k, c in enumerate(lie.transform_points(inst[i].T_it, tag_corners(inst[i].size))):
+            pts.append(corner_point(i, k, inst[i].size, c + rng.normal(0, sigma, 3), sigma))
+    return pts
+
+
+def test_the_gauge_from_measured_corners(survey_flight):
+    """No anchor: the corners of three tags around the room measured to 2 mm are the gauge.
+    Every tag within 1 cm and 0.5 deg, all 20 tags' Sigma_tau honest (none is held exact)."""
+    site = survey_flight
+    inst = site["installed"]
+    pts = measured_corners(inst, (0, 7, 13), 0.002, np.random.default_rng(11))
+    res = survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {}, points=pts)
+    assert {i for i, t in res.tags.items() if t.role == "measured"} == {0, 7, 13}
+    check_site(res, site, n_fixed=0)
+
+
+def test_measured_points_that_cannot_fix_the_frame_are_refused(survey_flight):
+    site = survey_flight
+    inst = site["installed"]
+    pts = measured_corners(inst, (0,), 0.002, np.random.default_rng(1))
+    with pytest.raises(SurveyError, match="2 measured points do not fix"):
+        survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {}, points=pts[:2])
+    line = [replace(p, p_map=np.array([0.1 * k, 2.0, 1.5])) for k, p in enumerate(pts[:3])]
+    with pytest.raises(SurveyError, match="on a line"):
+        survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {}, points=line)
+    with pytest.raises(SurveyError, match="tag id 99, which no keyframe sees"):
+        survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {}, points=[replace(p, tag_id=99) for p in pts])
+    with pytest.raises(SurveyError, match="tag id 0: a measured point needs"):
+        survey(site["cam"].K, site["keys"], ss.TAG_SIZE, {}, points=[replace(pts[0], sigma=0.0), *pts[1:]])
 
 
 def load_tagmap_text(text: str) -> TagMap:

@@ -3,6 +3,7 @@ keyframes around a room of M tags (link.fakevehicle.survey_site, all-high instal
 
     python tools/bench_survey.py                      # 300 keyframes, 20 tags
     python tools/bench_survey.py --keyframes 100 300 --tags 20 --render
+    python tools/bench_survey.py --keyframes 120 --tags 20 --render --resolution 1280 960 --seed 1
 
 Corners: the installed tags projected with Gaussian noise (``--sigma-px``), or with
 ``--render`` rendered and detected (the detector's time is printed apart). Prints per run the
@@ -18,7 +19,7 @@ import time
 import numpy as np
 
 from estimator import lie
-from estimator.survey import Prior, survey
+from estimator.survey import SIGMA_PX_FLOOR, Prior, survey
 from link.fakevehicle import survey_site as ss
 from link.fakevehicle.survey_site import simulated_keyframes
 
@@ -30,8 +31,10 @@ def main(argv=None) -> int:
     p.add_argument("--sigma-px", type=float, default=0.1)
     p.add_argument("--render", action="store_true", help="render and detect instead of simulating corners")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resolution", type=int, nargs=2, default=[640, 480], metavar=("W", "H"),
+                   help="camera image size (the survey flight's is 1280 960)")
     a = p.parse_args(argv)
-    cam = ss.survey_camera()
+    cam = ss.survey_camera(*a.resolution)
     print(f"{'keyframes':>9} {'tags':>4} {'corners':>7} {'detect s':>8} {'survey s':>8} {'nfev':>5} "
           f"{'max err mm':>10} {'max err deg':>11} {'NEES':>7} {'joint':>7} {'dof':>4}")
     for n_tags in a.tags:
@@ -52,7 +55,7 @@ def main(argv=None) -> int:
                 keys = simulated_keyframes(cam, inst, T_ci, a.sigma_px, np.random.default_rng(a.seed))
             t0 = time.perf_counter()
             res = survey(cam.K, keys, ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)},
-                         sigma_px_floor=0.1 if a.render else 0.0)
+                         sigma_px_floor=SIGMA_PX_FLOOR if a.render else 0.0)
             dt = time.perf_counter() - t0
             worst_mm, worst_deg, nees = 0.0, 0.0, 0.0
             for i, t in res.tags.items():

@@ -30,8 +30,15 @@ ROOM = (3.0, 2.5)          # half extents (m) of the room: walls at x = +-3, y =
 TAG_SIZE = 0.24
 
 
+#: The survey's camera: a 1.2 MP video (a phone's or an action camera's), where the site's
+#: 0.24 m tags are 70-200 px across along the walk; the 640x480 default of survey_camera is a
+#: drone's stream, where they are 30-80 px and the chain of views around the room drifts by
+#: up to 2.5 cm (docs/site-survey.md).
+SURVEY_RESOLUTION = (1280, 960)
+
+
 def survey_camera(width: int = 640, height: int = 480, model: str = "radtan") -> Camera:
-    """A small camera with real distortion (about 70 degrees across)."""
+    """A camera with real distortion (90 degrees across)."""
     f = 0.5 * width
     K = np.array([[f, 0, width / 2 - 3.5], [0, f * 1.002, height / 2 + 2.25], [0, 0, 1]])
     if model == "fisheye":
@@ -129,12 +136,14 @@ def main(argv=None) -> int:
     p.add_argument("--keyframes", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default="radtan", choices=("radtan", "fisheye"))
+    p.add_argument("--resolution", type=int, nargs=2, default=list(SURVEY_RESOLUTION), metavar=("W", "H"),
+                   help="the camera's image size (default: %(default)s)")
     p.add_argument("--h264-crf", type=int, default=None,
                    help="also write walk.mp4: the frames as H.264 (libx264 at this CRF, e.g. 23), as a stream is")
     a = p.parse_args(argv)
     out = Path(a.out)
     (out / "frames").mkdir(parents=True, exist_ok=True)
-    cam = survey_camera(model=a.model)
+    cam = survey_camera(*a.resolution, model=a.model)
     design = design_map(a.tags)
     inst = installed_map(design, seed=a.seed)
     frames = render_walk(cam, inst, walk(a.keyframes, seed=a.seed + 1), seed=a.seed, progress=print)
