@@ -45,6 +45,10 @@ def configure(parser) -> None:
                         help="the service's filter.propagation (default: the config's)")
     parser.add_argument("--record", default=None,
                         help="record the service side to this file (.mcap or .tnrec; replay it with tagnav replay)")
+    # tagnav demo --survey: gcs/survey.py (run_demo) flies it
+    parser.add_argument("--survey", action="store_true",
+                        help="first a survey flight and tagnav survey on its recording, then the flight on the "
+                             "surveyed map, the true installed map and the design map (--install, default all-high)")
 
 
 def free_port(kind=socket.SOCK_DGRAM) -> int:
@@ -344,6 +348,10 @@ def run(args) -> int:
     from link.mavlink import MavlinkError
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.survey:
+        from gcs.survey import run_demo
+
+        return run_demo(args)
     try:
         res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
                   link=args.link, flavour=args.flavour, autopilot=args.autopilot, propagation=args.propagation,

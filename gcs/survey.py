@@ -8,6 +8,8 @@ camera and tag poses (estimator/survey.py). The gauge, what fixes the map frame:
 
 - ``--anchor ID``: that tag's pose is exact, from ``--anchor-pose X Y Z ROLL PITCH YAW``
   (m, degrees, ZYX) or from ``--map`` (default: the tag's frame is the map frame);
+- ``--points FILE``: corners the user measured (CSV ``tag,corner,x,y,z,sigma``), three or
+  more off a line, e.g. the corners of two or three tags (then no anchor is needed);
 - otherwise the tags of ``--map`` (or of the recording's map) are priors with their Sigma_tau
   (``--priors ID ...`` picks some); a map tag the images disagree with is reported moved,
   and released from the gauge.
@@ -134,6 +136,24 @@ def open_source(path, calibration=None, every: int = 1):
 
 
 # ============================================================================ keyframes
+def _detect(detector, img, cam):
+    """(tag_id, ideal-pixel corners) of the tags in ``img``. A Kalibr aprilgrid's tags
+    (``aprilgrid36h11``) are refined on the board's X-junctions, as ``tagnav calibrate`` does
+    (estimator.calibboard): each tag corner touches a black corner square, which pulls the
+    detector's line fit of the edges (on real photos, tags 80 px across: the board's spacing
+    1.5 % long with the line fit, 0.1 % with the X-junctions, docs/calibration-howto.md)."""
+    if detector.family != "aprilgrid36h11":
+        return [(d.tag_id, d.corners) for d in detector.detect(img, camera=cam)]
+    from estimator.calibboard import _refine_xcorners
+
+    out = []
+    for d in detector.detect(img):
+        c = _refine_xcorners(img, d.corners)
+        if np.all(np.isfinite(c)):
+            out.append((d.tag_id, cam.undistort(c)))
+    return out
+
+
 def select_keyframes(frames, detector, camera, min_motion_px: float = 15.0, progress=None):
     """Detections ``{tag_id: ideal-pixel corners}`` of the keyframes: a frame is kept when it
     sees a tag the last keyframe did not, or its common tags moved by ``min_motion_px`` (the
@@ -146,13 +166,12 @@ def select_keyframes(frames, detector, camera, min_motion_px: float = 15.0, prog
         n_read += 1
         if not cam.size_known or (cam.width, cam.height) != (img.shape[1], img.shape[0]):
             cam = cam.for_frame(img.shape[1], img.shape[0])
-        dets = detector.detect(img, camera=cam)
         obs: dict[int, np.ndarray] = {}
         dup = set()
-        for d in dets:
-            if d.tag_id in obs:
-                dup.add(d.tag_id)
-            obs[d.tag_id] = d.corners
+        for tag_id, corners in _detect(detector, img, cam):
+            if tag_id in obs:
+                dup.add(tag_id)
+            obs[tag_id] = corners
         for i in dup:                # one id twice in a frame: which is which is unknown
             del obs[i]
         if not obs:
@@ -253,6 +272,9 @@ def configure(parser) -> None:
     parser.add_argument("--anchor", type=int, default=None, help="the tag whose pose fixes the map frame")
     parser.add_argument("--anchor-pose", type=float, nargs=6, default=None, metavar=("X", "Y", "Z", "ROLL", "PITCH", "YAW"),
                         help="the anchor's pose (m, degrees, ZYX; default: from --map, else the map frame)")
+    parser.add_argument("--points", default=None,
+                        help="measured points as the gauge (or beside it): a CSV of lines 'tag,corner,x,y,z,sigma' "
+                             "(corner 0-3: top-left, top-right, bottom-right, bottom-left as you face the tag; map metres; sigma in m)")
     parser.add_argument("--every", type=int, default=1, help="read every N-th frame")
     parser.add_argument("--min-motion", type=float, default=15.0, help="pixels the tags move between keyframes")
     parser.add_argument("--sigma-px", type=float, default=0.5, help="corner noise assumed for the weights (px)")
@@ -260,6 +282,34 @@ def configure(parser) -> None:
     parser.add_argument("--report", default=None, help="JSON report here")
     parser.add_argument("--png", default=None, help="top-down view here")
     parser.add_argument("--name", default="survey", help="the map's name")
+
+
+def read_points(path, size_of: dict) -> list:
+    """Measured corners from a CSV (``tag,corner,x,y,z,sigma``; '#' comments, an optional
+    header line): a list of estimator.survey.MeasuredPoint. Errors name the file and line."""
+    from estimator.survey import SurveyError, corner_point
+
+    pts = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line or (n == 1 and line.lower().startswith("tag")):
+            continue
+        parts = [x.strip() for x in line.split(",")]
+        try:
+            if len(parts) != 6:
+                raise ValueError(f"expected 6 fields (tag,corner,x,y,z,sigma), got {len(parts)}")
+            tag, corner = int(parts[0]), int(parts[1])
+            x, y, z, sigma = (float(v) for v in parts[2:])
+            if tag not in size_of:
+                raise ValueError(f"tag id {tag} is not seen in any keyframe")
+            if not (math.isfinite(sigma) and sigma > 0):
+                raise ValueError(f"sigma must be > 0 (m), got {parts[5]}")
+            pts.append(corner_point(tag, corner, size_of[tag], [x, y, z], sigma))
+        except (ValueError, SurveyError) as exc:
+            raise SourceError(f"{path}: line {n}: {exc}") from None
+    if not pts:
+        raise SourceError(f"{path}: no measured points")
+    return pts
 
 
 def _gauge(args, existing, size_of):
@@ -329,14 +379,17 @@ def run(args) -> int:
         else:
             return error(f"survey: tag id {i} is not in a map: give its size with --size (m)")
     try:
-        gauge = _gauge(args, existing, size_of)
+        points = read_points(args.points, size_of) if args.points else []
+        gauge = _gauge(args, existing, size_of) if (args.anchor is not None or not points) else {}
     except SourceError as exc:
         return error(f"survey: {exc}")
+    except OSError as exc:
+        return error(f"survey: {describe_os_error(exc)}")
     if gauge is None:
-        return error("survey: nothing fixes the map frame: give --anchor ID (and --anchor-pose) or --map")
+        return error("survey: nothing fixes the map frame: give --anchor ID (and --anchor-pose), --map or --points")
     try:
         result = survey(camera.K, keys, size_of, gauge, family=family, sigma_px=args.sigma_px, existing=existing,
-                        level=args.level, progress=lambda m: print(m, flush=True))
+                        level=args.level, progress=lambda m: print(m, flush=True), points=points)
     except SurveyError as exc:
         return error(str(exc))
     tm = result.tagmap(args.name)
@@ -375,3 +428,120 @@ def main(argv=None) -> int:  # pragma: no cover - `tagnav survey` is the entry p
     p = argparse.ArgumentParser(prog="tagnav survey")
     configure(p)
     return run(p.parse_args(argv))
+
+
+# ============================================================================ tagnav demo --survey
+def installed_tags(scenario, install: str, seed: int):
+    """The tags as the fake vehicle installs them for ``--install install --seed seed``
+    (link.fakevehicle.vehicle: one draw of eq. [16] from ``numpy.random.default_rng(seed)``):
+    the true map of that flight, Sigma_tau = 0."""
+    from estimator.tagmap import Tag, TagMap
+    from link.fakevehicle.scenario import sample_tag_poses
+
+    sc = scenario
+    ids = sc.tagmap.ids
+    Sig = np.stack([sc.install[install].Sigma_of(i) for i in ids])
+    T = sample_tag_poses(sc.tagmap, ids, Sig, np.random.default_rng(seed), 1)[0]
+    return TagMap(sc.tagmap.family, {i: Tag(i, sc.tagmap[i].size, T[k]) for k, i in enumerate(ids)}, "installed")
+
+
+def demo_on_surveyed_map(scenario: str = "sls", install: str = "all-high", duration: float = 20.0,
+                         survey_duration: float | None = None, anchor: int | None = None, seed: int = 0,
+                         mode: str = "tie", config: str | None = None, log=print, work=None) -> dict:
+    """``tagnav demo --survey``: a survey flight of the fake vehicle over the site (tags off
+    their design by ``install``), ``tagnav survey`` on the service's recording of it (the
+    gauge: ``anchor``, default the middle tag, at its installed pose: the tag that defines the
+    map frame), then the demo flight three times, the service given the surveyed map, the true
+    installed map (Sigma_tau = 0) and the design map (with the level's Sigma_tau, what a user
+    without a survey writes). Returns {"surveyed"|"true"|"design": the flight's summary, and
+    "survey": per tag its error against the installed pose (mm, deg) and sigma (mm)}. The
+    survey flight is the scenario's trajectory for ``survey_duration`` (default twice
+    ``duration``: the same path flown twice)."""
+    import math
+    import tempfile
+
+    from estimator import lie
+    from estimator.tagmap import load_tagmap, tagmap_to_toml
+    from gcs.cli import main as tagnav
+    from gcs.demo import fly
+    from link.fakevehicle.scenario import load_scenario, tagmap_with_install
+
+    sc = load_scenario(scenario)
+    if install not in sc.install:
+        raise ValueError(f"scenario {sc.name}: no install level {install!r}; expected one of {', '.join(sc.install)}")
+    work = Path(work or tempfile.mkdtemp(prefix="tagnav-survey-demo-"))
+    ids = sc.tagmap.ids
+    anchor = ids[len(ids) // 2] if anchor is None else int(anchor)
+    truth = installed_tags(sc, install, seed)
+    maps = {"true": work / "installed.toml", "design": work / "design.toml", "surveyed": work / "surveyed.toml"}
+    maps["true"].write_text(tagmap_to_toml(truth))
+    maps["design"].write_text(tagmap_to_toml(tagmap_with_install(sc.tagmap, sc.install[install])))
+    rec = work / "survey-flight.tnrec"
+    log(f"survey flight: {sc.name}, tags installed at {install} (seed {seed}), recorded to {rec}")
+    fly(scenario, survey_duration or 2 * duration, mode, install, config, seed, log=log,
+        overrides={"service.record": str(rec), "map.file": str(maps["design"])})
+    T = truth[anchor].T_it
+    pose = [*T[:3, 3], *np.degrees(lie.rotation_to_euler_zyx(T[:3, :3]))]
+    argv = ["survey", str(rec), "--out", str(maps["surveyed"]), "--anchor", str(anchor),
+            "--anchor-pose", *[f"{v:.12f}" for v in pose], "--report", str(work / "survey.json")]
+    log("tagnav " + " ".join(argv))
+    rc = tagnav(argv)
+    if rc not in (0, 1):          # 1: a tag is reported moved against the design (it is: all-high)
+        raise RuntimeError(f"tagnav survey failed (exit {rc})")
+    surveyed = load_tagmap(maps["surveyed"])
+    missing = [i for i in ids if i not in surveyed]
+    if missing:
+        raise RuntimeError(f"tagnav survey: tag ids {missing} not surveyed (seen too little on the survey flight)")
+    out: dict = {"survey": {}, "anchor": anchor, "work": str(work)}
+    for i in ids:
+        eps = lie.se3_log(truth[i].T_it @ lie.se3_inverse(surveyed[i].T_it))
+        sd = np.sqrt(np.clip(np.diag(surveyed[i].Sigma)[:3], 0, None))
+        out["survey"][i] = dict(error_mm=1000 * float(np.linalg.norm(truth[i].T_it[:3, 3] - surveyed[i].T_it[:3, 3])),
+                                error_deg=math.degrees(float(np.linalg.norm(eps[3:]))),
+                                sigma_mm=(1000 * sd).tolist())
+    for name in ("surveyed", "true", "design"):
+        log(f"demo flight on the {name} map")
+        res = fly(scenario, duration, mode, install, config, seed, log=log, overrides={"map.file": str(maps[name])})
+        out[name] = res["vehicle"]
+    return out
+
+
+def survey_demo_table(res: dict) -> str:
+    """The three flights side by side, and the survey's error per tag."""
+    def f(x, fmt):
+        return "n/a" if x is None else fmt.format(x)
+
+    rows = [f"  {'map':<10} {'position RMSE':>14} {'max error':>10} {'yaw RMS':>9} {'within 2 sigma':>15}"]
+    for name in ("surveyed", "true", "design"):
+        v = res[name]
+        rows.append(f"  {name:<10} {f(v.get('position_rmse_m'), '{:.4f} m'):>14} "
+                    f"{f(v.get('position_error_max_m'), '{:.3f} m'):>10} {f(v.get('yaw_error_rms_deg'), '{:.2f} deg'):>9} "
+                    f"{f(v.get('within_2sigma'), '{:.0%}'):>15}")
+    s, t, d = (res[k].get("position_rmse_m") for k in ("surveyed", "true", "design"))
+    if s is not None and t and d:
+        rows.append(f"  surveyed / true RMSE {s / t:.2f}; surveyed / design {s / d:.2f}")
+    rows.append(f"  survey (anchor tag {res['anchor']}), error against the installed pose:")
+    for i, e in res["survey"].items():
+        rows.append(f"    tag {i}: {e['error_mm']:.2f} mm, {e['error_deg']:.3f} deg "
+                    f"(sigma x, y, z {', '.join(f'{x:.2f}' for x in e['sigma_mm'])} mm)")
+    return "\n".join(rows)
+
+
+def run_demo(args) -> int:
+    """``tagnav demo --survey`` (gcs/demo.py hands its arguments here)."""
+    from gcs.cli import EXIT_FAILURE, EXIT_USAGE, error
+
+    try:
+        res = demo_on_surveyed_map(args.scenario, args.install or "all-high", args.duration, seed=args.seed,
+                                   mode=args.mode, config=args.config)
+    except ValueError as exc:
+        return error(str(exc), EXIT_USAGE)
+    except RuntimeError as exc:
+        return error(str(exc), EXIT_FAILURE)
+    print(f"\nTagNav demo on a surveyed map: {args.scenario}, tags at {args.install or 'all-high'}, "
+          f"{args.duration:g} s, filter {args.mode}\n")
+    print(survey_demo_table(res))
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(res, indent=1, default=str))
+        print(f"  summary JSON: {args.json_out}")
+    return 0

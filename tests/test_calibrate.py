@@ -5,6 +5,8 @@ fx, fy, cx, cy must come back within 0.2 %, the distortion within 0.1 px over th
 and the written files must load through the project's calibration reader."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -203,3 +205,40 @@ def test_tags_prints_the_board_at_exact_size(tmp_path, capsys):
     assert main(["tags", "--board", str(tmp_path / "big.yaml"), "--out", str(tmp_path / "c.pdf"),
                  "--paper-size", "a0"]) == 0        # 713 mm square
     assert main(["tags", "--out", str(tmp_path / "c.pdf")]) == 2
+
+
+REAL_APRILGRID = Path(__file__).parent / "data" / "real" / "aprilgrid"
+
+
+def test_real_photos_of_a_printed_aprilgrid(tmp_path, capsys):
+    """Five real photos of a printed Kalibr aprilgrid (6x6 tags of 0.088 m, tagSpacing 0.3;
+    tests/data/SOURCES): ``tagnav calibrate`` fits them to under 0.5 px, and ``tagnav
+    survey`` with that calibration, tag 0 the anchor, puts the neighbouring tags' centres
+    1.3 x 0.088 = 114.4 mm apart, on average within 0.5 mm (each pair within 1.5 mm)."""
+    from estimator.tagmap import load_tagmap
+    from gcs.cli import main
+
+    cal = tmp_path / "phone.yaml"
+    assert main(["calibrate", str(REAL_APRILGRID), "--out", str(cal), "--board", "aprilgrid", "--cols", "6",
+                 "--rows", "6", "--tag-size", "0.088", "--tag-spacing", "0.3"]) == 0
+    text = capsys.readouterr().out
+    print(text)
+    rms = float(text.split("RMS reprojection error ")[1].split()[0])
+    assert rms < 0.5
+    cam = load_camera(cal)
+    assert (cam.width, cam.height) == (768, 1020) and 600 < cam.K[0, 0] < 900
+    out = tmp_path / "board.toml"
+    rc = main(["survey", str(REAL_APRILGRID), "--calibration", str(cal), "--family", "aprilgrid36h11",
+               "--size", "0.088", "--anchor", "0", "--min-motion", "0", "--out", str(out)])
+    print(capsys.readouterr().out)
+    assert rc == 0
+    board = load_tagmap(out)
+    assert board.ids == list(range(36))
+    P = {i: board[i].T_it[:3, 3] for i in board.ids}
+    pairs = [np.linalg.norm(P[i + step] - P[i]) for i in board.ids for step in (1, 6)
+             if (step == 6 and i + 6 < 36) or (step == 1 and i % 6 < 5)]
+    d = 1000 * np.array(pairs)
+    print(f"{len(d)} neighbour spacings: mean {d.mean():.3f} mm, std {d.std():.3f}, "
+          f"worst {np.abs(d - 114.4).max():.3f} mm off 114.4")
+    assert len(d) == 60
+    assert abs(d.mean() - 114.4) < 0.5 and np.abs(d - 114.4).max() < 1.5

@@ -324,3 +324,35 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
     lo, hi = nees_band(dof)
     print(f"NEES {nees:.1f} for {dof} dof, band [{lo:.1f}, {hi:.1f}]")
     assert lo < nees < hi
+
+
+def test_demo_on_a_surveyed_map(tmp_path):
+    """tagnav demo --survey: a survey flight over the SLS wall (tags at all-high), tagnav
+    survey on its recording (the middle tag the anchor), then the flight on the surveyed map
+    as accurate as on the true installed map (RMSE within 20 %) and better than on the design
+    map. Four real-time flights (40 s and three of 20 s)."""
+    from gcs.survey import demo_on_surveyed_map, survey_demo_table
+
+    res = demo_on_surveyed_map("sls", "all-high", duration=20.0, work=tmp_path)
+    print(survey_demo_table(res))
+    for i, e in res["survey"].items():
+        assert e["error_mm"] < 10 and e["error_deg"] < 0.5, (i, e)
+    s, t, d = (res[k]["position_rmse_m"] for k in ("surveyed", "true", "design"))
+    assert s < 1.2 * t and s < 0.5 * d
+
+
+def test_measured_points_file_errors_name_the_line(tmp_path):
+    from gcs.survey import SourceError, read_points
+
+    f = tmp_path / "points.csv"
+    f.write_text("tag,corner,x,y,z,sigma\n3,0,0.1,2.5,1.4,0.002\n3,2,0.34,2.5,1.64,0.002  # by tape\n")
+    pts = read_points(f, {3: 0.24})
+    assert [p.tag_id for p in pts] == [3, 3]
+    np.testing.assert_allclose(pts[1].p_map, [0.34, 2.5, 1.64])
+    np.testing.assert_allclose(pts[1].p_tag, [0.12, -0.12, 0.0])   # corner 2 (bottom right) of a 0.24 m tag
+    for text, msg in [("3,0,0.1,2.5,1.4\n", "line 1: expected 6 fields"), ("9,0,0,0,0,0.002\n", "line 1: tag id 9"),
+                      ("3,4,0,0,0,0.002\n", "corner must be 0, 1, 2 or 3"), ("3,0,0,0,0,0\n", "sigma must be > 0"),
+                      ("3,0,x,0,0,0.002\n", "line 1: could not convert"), ("# nothing\n", "no measured points")]:
+        f.write_text(text)
+        with pytest.raises(SourceError, match=msg):
+            read_points(f, {3: 0.24})
