@@ -445,6 +445,40 @@ def installed_tags(scenario, install: str, seed: int):
     return TagMap(sc.tagmap.family, {i: Tag(i, sc.tagmap[i].size, T[k]) for k, i in enumerate(ids)}, "installed")
 
 
+def survey_scenario(scenario: str, work: Path, closer: float = 0.6) -> str:
+    """The survey flight's scenario: ``scenario``'s file with its files' paths made absolute
+    and, for a ``line`` trajectory along a wall, the line ``closer`` times as far from the
+    wall (the map's tags, their mean position) as the demo flies it: the tags larger in the
+    image, as a surveyor walks closer than a drone flies. Other trajectories are flown as
+    they are. Returns the path of the written scenario file."""
+    import re
+    import tomllib
+
+    from link.fakevehicle.scenario import load_scenario, scenario_path
+
+    src = scenario_path(scenario)
+    text = src.read_text()
+    sc = load_scenario(scenario)
+    doc = tomllib.loads(text)
+    for key, path in (("map", sc.map_path), ("camera", sc.camera_path)):
+        if path is not None:
+            text = re.sub(rf'(?m)^{key}\s*=\s*"[^"]*"', f'{key} = "{Path(path).resolve()}"', text, count=1)
+    traj = doc.get("trajectory", {})
+    if traj.get("kind") == "line":
+        centre = np.mean([sc.tagmap[i].T_it[:3, 3] for i in sc.tagmap.ids], axis=0)
+        head, _, tail = text.partition("[trajectory]")
+        for key in ("start", "end"):
+            p = np.asarray(traj[key], float)
+            q = p.copy()
+            q[:2] = centre[:2] + closer * (p[:2] - centre[:2])
+            tail = re.sub(rf"(?m)^{key}\s*=\s*\[[^\]]*\]", f"{key} = [{', '.join(f'{v:.4f}' for v in q)}]", tail,
+                          count=1)
+        text = head + "[trajectory]" + tail
+    out = work / f"survey-{src.stem}.toml"
+    out.write_text(text)
+    return str(out)
+
+
 def demo_on_surveyed_map(scenario: str = "sls", install: str = "all-high", duration: float = 20.0,
                          survey_duration: float | None = None, anchor: int | None = None, seed: int = 0,
                          mode: str = "tie", config: str | None = None, log=print, work=None) -> dict:
@@ -455,8 +489,8 @@ def demo_on_surveyed_map(scenario: str = "sls", install: str = "all-high", durat
     installed map (Sigma_tau = 0) and the design map (with the level's Sigma_tau, what a user
     without a survey writes). Returns {"surveyed"|"true"|"design": the flight's summary, and
     "survey": per tag its error against the installed pose (mm, deg) and sigma (mm)}. The
-    survey flight is the scenario's trajectory for ``survey_duration`` (default twice
-    ``duration``: the same path flown twice)."""
+    survey flight (:func:`survey_scenario`) is the scenario's line at 0.6 times its distance
+    from the wall, for ``survey_duration`` (default twice ``duration``)."""
     import math
     import tempfile
 
@@ -478,7 +512,7 @@ def demo_on_surveyed_map(scenario: str = "sls", install: str = "all-high", durat
     maps["design"].write_text(tagmap_to_toml(tagmap_with_install(sc.tagmap, sc.install[install])))
     rec = work / "survey-flight.tnrec"
     log(f"survey flight: {sc.name}, tags installed at {install} (seed {seed}), recorded to {rec}")
-    fly(scenario, survey_duration or 2 * duration, mode, install, config, seed, log=log,
+    fly(survey_scenario(scenario, work), survey_duration or 2 * duration, mode, install, config, seed, log=log,
         overrides={"service.record": str(rec), "map.file": str(maps["design"])})
     T = truth[anchor].T_it
     pose = [*T[:3, 3], *np.degrees(lie.rotation_to_euler_zyx(T[:3, :3]))]
