@@ -351,7 +351,7 @@ def run(args) -> int:
     if args.survey:
         from gcs.survey import run_demo
 
-        return run_demo(args)
+        return run_demo(args, fly)
     try:
         res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
                   link=args.link, flavour=args.flavour, autopilot=args.autopilot, propagation=args.propagation,

@@ -479,10 +479,11 @@ def survey_scenario(scenario: str, work: Path, closer: float = 0.6) -> str:
     return str(out)
 
 
-def demo_on_surveyed_map(scenario: str = "sls", install: str = "all-high", duration: float = 20.0,
+def demo_on_surveyed_map(fly, scenario: str = "sls", install: str = "all-high", duration: float = 20.0,
                          survey_duration: float | None = None, anchor: int | None = None, seed: int = 0,
                          mode: str = "tie", config: str | None = None, log=print, work=None) -> dict:
-    """``tagnav demo --survey``: a survey flight of the fake vehicle over the site (tags off
+    """``tagnav demo --survey`` (``fly``: gcs.demo.fly, one demo flight): a survey flight of
+    the fake vehicle over the site (tags off
     their design by ``install``), ``tagnav survey`` on the service's recording of it (the
     gauge: ``anchor``, default the middle tag, at its installed pose: the tag that defines the
     map frame), then the demo flight three times, the service given the surveyed map, the true
@@ -497,7 +498,6 @@ def demo_on_surveyed_map(scenario: str = "sls", install: str = "all-high", durat
     from estimator import lie
     from estimator.tagmap import load_tagmap, tagmap_to_toml
     from gcs.cli import main as tagnav
-    from gcs.demo import fly
     from link.fakevehicle.scenario import load_scenario, tagmap_with_install
 
     sc = load_scenario(scenario)
@@ -561,12 +561,12 @@ def survey_demo_table(res: dict) -> str:
     return "\n".join(rows)
 
 
-def run_demo(args) -> int:
-    """``tagnav demo --survey`` (gcs/demo.py hands its arguments here)."""
+def run_demo(args, fly) -> int:
+    """``tagnav demo --survey`` (gcs/demo.py hands its arguments and its ``fly`` here)."""
     from gcs.cli import EXIT_FAILURE, EXIT_USAGE, error
 
     try:
-        res = demo_on_surveyed_map(args.scenario, args.install or "all-high", args.duration, seed=args.seed,
+        res = demo_on_surveyed_map(fly, args.scenario, args.install or "all-high", args.duration, seed=args.seed,
                                    mode=args.mode, config=args.config)
     except ValueError as exc:
         return error(str(exc), EXIT_USAGE)

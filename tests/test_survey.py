@@ -332,9 +332,10 @@ def test_demo_on_a_surveyed_map(tmp_path):
     far better than on the design map (the all-high tags 5 cm and 5 deg off). Four real-time
     flights (40 s and three of 20 s). Against the true installed map the surveyed one gives
     1.4-1.5 x its RMSE (docs/site-survey.md), not yet the 20 % of the target."""
+    from gcs.demo import fly
     from gcs.survey import demo_on_surveyed_map, survey_demo_table
 
-    res = demo_on_surveyed_map("sls", "all-high", duration=20.0, work=tmp_path)
+    res = demo_on_surveyed_map(fly, "sls", "all-high", duration=20.0, work=tmp_path)
     print(survey_demo_table(res))
     for i, e in res["survey"].items():
         assert e["error_mm"] < 10 and e["error_deg"] < 0.5, (i, e)
