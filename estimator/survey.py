@@ -43,11 +43,11 @@ MIN_VIEWS = 3
 #: Huber threshold of the whitened corner residual (in sigma_px).
 HUBER_SCALE = 3.0
 #: Least corner noise (px) the covariance assumes, against a residual that a few corners
-#: make too small. On rendered walk-throughs at 1280x960 (tags 70-200 px across,
+#: make too small. On rendered walk-throughs at 1280x960 (tag edges 35-150 px, median 84;
 #: tests/test_survey.py) the residuals give 0.045-0.047 px and the tag errors' NEES is
-#: consistent with them. At 640x480 (tags 30-80 px) the corner errors are larger than the
+#: consistent with them. At 640x480 (tag edges 20-75 px, median 42) the corner errors exceed what the
 #: residuals show (correlated along each edge fit, partly absorbed by the keyframe's pose):
-#: there Sigma_tau is optimistic by about 1.5x in variance (docs/site-survey.md).
+#: there Sigma_tau is optimistic, by 2-4x in variance on the 20-tag room (docs/site-survey.md).
 SIGMA_PX_FLOOR = 0.04
 
 

@@ -31,6 +31,8 @@ def main(argv=None) -> int:
     p.add_argument("--sigma-px", type=float, default=0.1)
     p.add_argument("--render", action="store_true", help="render and detect instead of simulating corners")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sigma-px-floor", type=float, default=SIGMA_PX_FLOOR,
+                   help="with --render: the least corner noise the covariance assumes (default %(default)s px)")
     p.add_argument("--resolution", type=int, nargs=2, default=[640, 480], metavar=("W", "H"),
                    help="camera image size (the survey flight's is 1280 960)")
     a = p.parse_args(argv)
@@ -55,7 +57,7 @@ def main(argv=None) -> int:
                 keys = simulated_keyframes(cam, inst, T_ci, a.sigma_px, np.random.default_rng(a.seed))
             t0 = time.perf_counter()
             res = survey(cam.K, keys, ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)},
-                         sigma_px_floor=SIGMA_PX_FLOOR if a.render else 0.0)
+                         sigma_px_floor=a.sigma_px_floor if a.render else 0.0)
             dt = time.perf_counter() - t0
             worst_mm, worst_deg, nees = 0.0, 0.0, 0.0
             for i, t in res.tags.items():

@@ -31,8 +31,8 @@ TAG_SIZE = 0.24
 
 
 #: The survey's camera: a 1.2 MP video (a phone's or an action camera's), where the site's
-#: 0.24 m tags are 70-200 px across along the walk; the 640x480 default of survey_camera is a
-#: drone's stream, where they are 30-80 px and the chain of views around the room drifts by
+#: 0.24 m tags' edges are 35-150 px (median 84) along the walk; the 640x480 default of survey_camera is a
+#: drone's stream, where they are 20-75 px (median 42) and the chain of views around the room drifts by
 #: up to 2.5 cm (docs/site-survey.md).
 SURVEY_RESOLUTION = (1280, 960)
 
