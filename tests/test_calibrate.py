@@ -211,7 +211,7 @@ REAL_APRILGRID = Path(__file__).parent / "data" / "real" / "aprilgrid"
 
 
 def test_real_photos_of_a_printed_aprilgrid(tmp_path, capsys):
-    """Five real photos of a printed Kalibr aprilgrid (6x6 tags of 0.088 m, tagSpacing 0.3;
+    """Five real photos of a printed Kalibr aprilgrid (6x6 tags of nominally 0.088 m, tagSpacing 0.3;
     tests/data/SOURCES): ``tagnav calibrate`` fits them to under 0.5 px, and ``tagnav
     survey`` with that calibration, tag 0 the anchor, puts the neighbouring tags' centres
     1.3 x 0.088 = 114.4 mm apart, on average within 0.5 mm (each pair within 1.5 mm)."""
