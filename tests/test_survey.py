@@ -330,12 +330,12 @@ def test_demo_on_a_surveyed_map(tmp_path):
     """tagnav demo --survey: a survey flight over the SLS wall (tags at all-high), tagnav
     survey on its recording (the middle tag the anchor), then the flight on the surveyed map
     far better than on the design map (the all-high tags 5 cm and 5 deg off). Four real-time
-    flights (40 s and three of 20 s). Against the true installed map the surveyed one gives
+    flights (16 s and three of 8 s). Against the true installed map the surveyed one gives
     1.4-1.5 x its RMSE (docs/site-survey.md), not yet the 20 % of the target."""
     from gcs.demo import fly
     from gcs.survey import demo_on_surveyed_map, survey_demo_table
 
-    res = demo_on_surveyed_map(fly, "sls", "all-high", duration=20.0, work=tmp_path)
+    res = demo_on_surveyed_map(fly, "sls", "all-high", duration=8.0, work=tmp_path)
     print(survey_demo_table(res))
     for i, e in res["survey"].items():
         assert e["error_mm"] < 10 and e["error_deg"] < 0.5, (i, e)
