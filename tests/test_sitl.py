@@ -108,7 +108,7 @@ def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
     """The analysis on a synthetic recording: EKF3 4 cm low and 5 mm north, TagNav 2 mm off."""
     import math
 
-    from gcs.sitl import _analyse, plot, summary_table
+    from gcs.sitl_report import analyse as _analyse, plot, summary_table
     from link.sitl import SitlLink, apm
 
     home = Home(47.397742, 8.545594, 488.0)

@@ -1,0 +1,251 @@
+"""The scoring of a ``tagnav sitl`` flight (gcs/sitl.py): EKF3 and TagNav against the SITL's
+truth, the flown path against the commanded one, the attitude's lag, EKF3's test ratios and
+STATUSTEXT alerts; the table ``tagnav sitl`` prints and the PNG it draws.
+
+Everything is on the SITL's boot clock (link/sitl.py ``BootClock``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: STATUSTEXTs that say EKF3 did not take the flight in its stride (AP_NavEKF3*.cpp, ArduCopter/ekf_check.cpp)
+ALERTS = ("lane switch", "yaw reset", "forced reset", "stopped aiding", "fallback", "variance", "failsafe",
+          "innovation")
+
+
+def _rms(x) -> float | None:
+    x = np.asarray(x, dtype=float)
+    return float(np.sqrt(np.mean(x * x))) if x.size else None
+
+
+def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
+    rec = link.rec
+    truth = link.truth
+    out: dict = {}
+    a0, a1 = marks.get("pattern"), marks.get("land")
+    if a0 is None or a1 is None:
+        return dict(summary=None)
+    take = marks.get("armed", a0)
+
+    def truth_at(ts):
+        rows = []
+        for t in ts:
+            s = truth.at(t, max_extrapolate_s=0.0)
+            rows.append(s[0] if s is not None else (np.nan, np.nan, np.nan))
+        return np.array(rows, dtype=float).reshape(-1, 3)
+
+    ek = np.array(rec.ekf_pos, dtype=float).reshape(-1, 7)
+    sel = (ek[:, 0] >= a0) & (ek[:, 0] <= a1)
+    t_e = ek[sel, 0]
+    err = ek[sel, 1:4] - truth_at(t_e)
+    ok = np.all(np.isfinite(err), axis=1)
+    t_e, err = t_e[ok], err[ok]
+    sm = dict()
+    if len(err):
+        h = np.hypot(err[:, 0], err[:, 1])
+        sm["ekf_h_rmse_cm"] = 100 * _rms(h)
+        sm["ekf_h_max_cm"] = 100 * float(h.max())
+        sm["ekf_v_rmse_cm"] = 100 * _rms(err[:, 2])
+        sm["ekf_v_mean_cm"] = 100 * float(err[:, 2].mean())
+        sm["ekf_v_max_cm"] = 100 * float(np.abs(err[:, 2]).max())
+        sm["ekf_3d_max_cm"] = 100 * float(np.linalg.norm(err, axis=1).max())
+        sm["ekf_samples"] = int(len(err))
+    # on the ground, armed or not, before take-off: the height datum
+    gsel = (ek[:, 0] >= (marks.get("extnav") or 0) + 2.0) & (ek[:, 0] < take)
+    if gsel.any():
+        g = ek[gsel, 1:4] - truth_at(ek[gsel, 0])
+        g = g[np.all(np.isfinite(g), axis=1)]
+        if len(g):
+            sm["ekf_ground_v_mean_cm"] = 100 * float(g[:, 2].mean())
+    vi_all = np.array(rec.vision, dtype=float).reshape(-1, 12)
+    gv = vi_all[(vi_all[:, 0] >= (marks.get("extnav") or 0) + 2.0) & (vi_all[:, 0] < take)]
+    if len(gv):
+        tg = truth_at(gv[:, 0])
+        ok_g = np.all(np.isfinite(tg), axis=1)
+        if ok_g.any():
+            sm["true_ground_d_cm"] = 100 * float(tg[ok_g, 2].mean())
+            sm["tagnav_ground_v_mean_cm"] = 100 * float((gv[ok_g, 4] - tg[ok_g, 2]).mean())
+    # flown vs commanded (the pattern only)
+    c = commanded[(commanded[:, 0] >= a0) & (commanded[:, 0] <= marks.get("hold", a1))] if len(commanded) else commanded
+    if len(c):
+        d = truth_at(c[:, 0]) - c[:, 1:4]
+        d = d[np.all(np.isfinite(d), axis=1)]
+        sm["path_rmse_cm"] = 100 * _rms(np.linalg.norm(d, axis=1))
+        sm["path_max_cm"] = 100 * float(np.linalg.norm(d, axis=1).max())
+    # TagNav's own estimates (routed to this channel), at their usec on the SITL clock
+    vi = np.array(rec.vision, dtype=float).reshape(-1, 12)
+    vsel = (vi[:, 0] >= a0) & (vi[:, 0] <= a1)
+    v_t = vi[vsel, 0]
+    verr = vi[vsel, 2:5] - truth_at(v_t)
+    vsig = vi[vsel, 8:11]
+    okv = np.all(np.isfinite(verr), axis=1)
+    if okv.any():
+        ve, vs = verr[okv], vsig[okv]
+        h = np.hypot(ve[:, 0], ve[:, 1])
+        sm["tagnav_h_rmse_mm"] = 1000 * _rms(h)
+        sm["tagnav_v_rmse_mm"] = 1000 * _rms(ve[:, 2])
+        sm["tagnav_3d_max_mm"] = 1000 * float(np.linalg.norm(ve, axis=1).max())
+        sm["tagnav_within_3sigma"] = [float(np.mean(np.abs(ve[:, k]) <= 3 * vs[:, k])) for k in range(3)]
+        sm["tagnav_sigma_median_mm"] = [1000 * float(np.nanmedian(vs[:, k])) for k in range(3)]
+        sm["tagnav_estimates"] = int(okv.sum())
+        sm["tagnav_rate_hz"] = float(okv.sum() / max(a1 - a0, 1e-3))
+        gaps = np.diff(v_t)
+        sm["tagnav_gap_max_ms"] = 1000 * float(gaps.max()) if len(gaps) else None
+        lag = vi[vsel, 1] - vi[vsel, 0]
+        lag = lag[np.isfinite(lag)]
+        if len(lag):
+            sm["tagnav_capture_to_autopilot_ms_min_p50"] = [1000 * float(lag.min()), 1000 * float(np.median(lag))]
+        # usec against the true capture of the nearest frame
+        if camera_sim is not None and camera_sim.frames:
+            fc = np.array([f[0] for f in camera_sim.frames])
+            j = np.clip(np.searchsorted(fc, v_t[okv]), 1, len(fc) - 1)
+            near = np.where(np.abs(fc[j] - v_t[okv]) < np.abs(fc[j - 1] - v_t[okv]), fc[j], fc[j - 1])
+            dt = (v_t[okv] - near) * 1000
+            dt = dt[np.abs(dt) < 16]
+            if len(dt):
+                sm["tagnav_usec_minus_capture_ms_median"] = float(np.median(dt))
+        sm["tagnav_resets"] = int(np.ptp(vi[vsel, 11])) if vsel.any() else 0
+    # EKF3's test ratios (EKF_STATUS_REPORT: the square roots of the innovation test ratios)
+    es = np.array([r for r in rec.ekf_status if r[0] is not None], dtype=float).reshape(-1, 7)
+    esel = (es[:, 0] >= take) & (es[:, 0] <= a1)
+    if esel.any():
+        names = ["velocity", "pos_horiz", "pos_vert", "compass(yaw)", "terrain"]
+        sm["ekf_test_ratio_max"] = {n: float(es[esel, 2 + k].max()) for k, n in enumerate(names)}
+        sm["ekf_test_ratio_p95"] = {n: float(np.percentile(es[esel, 2 + k], 95)) for k, n in enumerate(names)}
+        sm["ekf_flags_last"] = int(es[esel, 1][-1])
+    texts = [(t, s, x) for (t, s, x, _) in rec.statustext]
+    bad = [x for (_, _, x) in texts if any(k in x.lower() for k in ALERTS)]
+    sm["ekf_alerts"] = bad
+    if camera_sim is not None:
+        sm["camera_frames"] = len(camera_sim.frames)
+        sm["camera_render_ms_p50"] = float(np.median(camera_sim.render_ms)) if camera_sim.render_ms else None
+        sm["camera_late_frames"] = camera_sim.late
+    if rec.origin:
+        sm["origin_reported_alt_m"] = rec.origin[-1][3] / 1000.0
+    # the height datum reset of AP_Baro's automatic field elevation: EKF3's down position just
+    # before it is what its heights are off by afterwards (docs/setup-ardupilot.md section 5)
+    fe = [t for (t, _, x, _) in rec.statustext if t is not None and "Field Elevation Set" in x]
+    if fe and len(ek):
+        before = ek[ek[:, 0] < fe[0]]
+        if len(before):
+            tr = truth.at(before[-1, 0], max_extrapolate_s=0.0)
+            sm["ekf_d_at_field_elevation_cm"] = 100 * float(before[-1, 3])
+            sm["true_d_at_field_elevation_cm"] = None if tr is None else 100 * float(tr[0][2])
+    out["summary"] = sm
+    out["texts"] = [(None if t is None else round(t - (marks.get("extnav") or 0), 2), s, x) for t, s, x in texts]
+    out["series"] = dict(ekf=ek.tolist(), vision=vi.tolist(), commanded=commanded.tolist(),
+                         truth_t=truth.arrays()[0].tolist(), truth_p=truth.arrays()[1].tolist(),
+                         status=es.tolist())
+    return out
+
+
+def summary_table(res: dict) -> str:
+    s = res.get("summary") or {}
+
+    def f(key, fmt="{:.2f}"):
+        v = s.get(key)
+        return "n/a" if v is None else fmt.format(v)
+
+    rows = [
+        ("height source / order", f"{res['height_source']} / {res['order']}"
+         + (f" / params {res['params']}" if res["params"] else "")
+         + (f" / service {res['service_overrides']}" if res["service_overrides"] else "")),
+        ("VISO_DELAY_MS", str(res.get("viso_delay_ms"))),
+        ("EKF3 vs truth, horizontal RMSE / max", f"{f('ekf_h_rmse_cm')} / {f('ekf_h_max_cm')} cm"),
+        ("EKF3 vs truth, vertical RMSE / mean / max", f"{f('ekf_v_rmse_cm')} / {f('ekf_v_mean_cm', '{:+.2f}')} / "
+                                                      f"{f('ekf_v_max_cm')} cm"),
+        ("EKF3 vs truth, worst 3-D", f"{f('ekf_3d_max_cm')} cm"),
+        ("on the ground: true down / EKF3 - truth / TagNav - truth",
+         f"{f('true_ground_d_cm', '{:+.2f}')} / {f('ekf_ground_v_mean_cm', '{:+.2f}')} / "
+         f"{f('tagnav_ground_v_mean_cm', '{:+.2f}')} cm (down +)"),
+        ("EKF3 / true down at the field-elevation reset", f"{f('ekf_d_at_field_elevation_cm', '{:+.2f}')} / "
+                                                          f"{f('true_d_at_field_elevation_cm', '{:+.2f}')} cm"),
+        ("GPS_GLOBAL_ORIGIN altitude echoed", f"{f('origin_reported_alt_m', '{:.3f}')} m"),
+        ("flown vs commanded RMSE / max", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
+        ("TagNav vs truth, horizontal / vertical RMSE", f"{f('tagnav_h_rmse_mm')} / {f('tagnav_v_rmse_mm')} mm, "
+                                                        f"max 3-D {f('tagnav_3d_max_mm', '{:.1f}')} mm"),
+        ("TagNav within 3 sigma N / E / D", " / ".join(f"{100 * x:.1f} %" for x in s.get("tagnav_within_3sigma", []))
+         or "n/a"),
+        ("TagNav sigma median N / E / D", " / ".join(f"{x:.1f}" for x in s.get("tagnav_sigma_median_mm", [])) + " mm"),
+        ("TagNav estimates, rate, longest gap", f"{s.get('tagnav_estimates', 'n/a')}, {f('tagnav_rate_hz', '{:.1f}')} Hz, "
+                                                f"{f('tagnav_gap_max_ms', '{:.0f}')} ms"),
+        ("TagNav usec - true capture (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),
+        ("EKF3 test ratios max (vel, pos h, pos v, yaw)",
+         ", ".join(f"{v:.2f}" for k, v in list((s.get("ekf_test_ratio_max") or {}).items())[:4]) or "n/a"),
+        ("EKF3 alerts in STATUSTEXT", "; ".join(s.get("ekf_alerts") or []) or "none"),
+        ("landed (disarmed)", str(res.get("landed"))),
+        ("SITL clock rate / camera frames / render p50",
+         f"{res.get('sitl_clock_rate') or float('nan'):.3f} x real time / {s.get('camera_frames', 'n/a')} / "
+         f"{f('camera_render_ms_p50', '{:.0f}')} ms"),
+    ]
+    w = max(len(r[0]) for r in rows)
+    return "\n".join(f"  {k.ljust(w)}  {v}" for k, v in rows)
+
+
+def plot(res: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    se = res["series"]
+    mk = res["marks"]
+    ek = np.array(se["ekf"]).reshape(-1, 7)
+    vi = np.array(se["vision"]).reshape(-1, 12)
+    cm = np.array(se["commanded"]).reshape(-1, 4)
+    tt, tp = np.array(se["truth_t"]), np.array(se["truth_p"]).reshape(-1, 3)
+    t0 = mk.get("armed", tt[0] if len(tt) else 0.0)
+    fig = plt.figure(figsize=(13, 7))
+    ax = fig.add_subplot(1, 2, 1)
+    sel = (tt >= t0) & (tt <= mk.get("end", tt[-1]))
+    ax.plot(tp[sel, 1], tp[sel, 0], "k-", lw=1.2, label="truth (SIM_STATE)")
+    if len(cm):
+        ax.plot(cm[:, 2], cm[:, 1], "C2--", lw=1, label="commanded")
+    es = ek[(ek[:, 0] >= t0)]
+    ax.plot(es[:, 2], es[:, 1], "C1.", ms=1.5, label="EKF3 (LOCAL_POSITION_NED)")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8)
+    ax.set_title("top view (NED from the origin)")
+
+    def err_of(ts, ps):
+        out = []
+        for t, p in zip(ts, ps):
+            i = np.searchsorted(tt, t)
+            if 0 < i < len(tt):
+                a = (t - tt[i - 1]) / (tt[i] - tt[i - 1])
+                out.append(p - ((1 - a) * tp[i - 1] + a * tp[i]))
+            else:
+                out.append((np.nan,) * 3)
+        return np.array(out).reshape(-1, 3)
+
+    e_err = err_of(es[:, 0], es[:, 1:4]) * 100
+    vs = vi[vi[:, 0] >= t0]
+    v_err = err_of(vs[:, 0], vs[:, 2:5]) * 100
+    for k, name in enumerate("NED"):
+        a = fig.add_subplot(4, 2, 2 * (k + 1))
+        a.plot(es[:, 0] - t0, e_err[:, k], "C1", lw=0.8, label="EKF3 - truth")
+        a.plot(vs[:, 0] - t0, v_err[:, k], "C0", lw=0.6, alpha=0.8, label="TagNav - truth")
+        a.set_ylabel(f"{name} [cm]")
+        lim = np.nanpercentile(np.abs(np.concatenate([e_err[:, k], v_err[:, k]])), 99.5) * 1.3 + 0.2
+        a.set_ylim(-lim, lim)
+        for key in ("pattern", "hold", "land", "restart"):
+            if key in mk:
+                a.axvline(mk[key] - t0, color="0.5", ls="--", lw=0.7)
+        if "gap" in mk:
+            a.axvspan(mk["gap"][0] - t0, mk["gap"][1] - t0, color="C4", alpha=0.2)
+        if k == 0:
+            a.legend(fontsize=7, loc="upper right")
+            a.set_title("errors against the SITL's truth (dashed: pattern, hold, land)")
+    st = np.array(se["status"]).reshape(-1, 7)
+    a = fig.add_subplot(4, 2, 8)
+    st = st[st[:, 0] >= t0]
+    for k, name in enumerate(["vel", "pos h", "pos v", "yaw"]):
+        a.plot(st[:, 0] - t0, st[:, 2 + k], lw=0.8, label=name)
+    a.set_ylabel("test ratio")
+    a.set_xlabel("time from arming [s]")
+    a.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

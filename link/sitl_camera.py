@@ -1,0 +1,156 @@
+"""The vehicle's camera in ``tagnav sitl``: rendered from a real SITL's truth (link/sitl.py
+``SitlLink``) with the fake vehicle's renderer, streamed as H.264 on a camera clock of its own
+with a fixed capture-to-wire latency, as a real camera does (the service runs with
+``video.timestamps = "mapped"``).
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from link.sitl import SitlLink
+
+class _HeldStreamer:
+    """An H264Streamer whose datagrams leave at a chosen time after the frame is encoded (a
+    camera with a fixed capture-to-wire latency); a thread of its own sends them, so the next
+    frame renders meanwhile."""
+
+    def __init__(self, url: str, width: int, height: int, fps: float):
+        import queue
+
+        from link.fakevehicle.streamer import H264Streamer
+
+        outer = self
+
+        class _Streamer(H264Streamer):
+            def _transmit(self, datagram: bytes) -> None:
+                if outer._holding:
+                    outer._held.append(datagram)
+                else:
+                    super()._transmit(datagram)
+
+        self._holding = False
+        self._held: list[bytes] = []
+        self.streamer = _Streamer(url, width=width, height=height, fps=fps)
+        self._queue: queue.Queue = queue.Queue()
+        self.late = 0   # frames that left more than 5 ms after their release time
+        self._thread = threading.Thread(target=self._send_loop, name="sitl-camera-tx", daemon=True)
+        self._thread.start()
+
+    def send(self, image, pts_us: int, release_host_s: float) -> float:
+        """Encode now, send at ``release_host_s`` (or at once if later); returns the encode time (s)."""
+        t0 = time.monotonic()
+        self._holding = True
+        try:
+            self.streamer.send(image, pts_us)
+        finally:
+            self._holding = False
+        held, self._held = self._held, []
+        self._queue.put((release_host_s, held))
+        return time.monotonic() - t0
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            release, held = item
+            wait = release - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            elif wait < -0.005:
+                self.late += 1
+            for d in held:
+                self.streamer._transmit(d)
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(2.0)
+        self.streamer.close()
+
+
+class SitlCamera:
+    """The vehicle's camera, rendered from the SITL's truth.
+
+    A frame captured at host time h shows the truth at the SITL time of h; the truth comes
+    ``truth_delay_s`` late (SIM_STATE at 50 Hz plus its way here), so the camera captures
+    ``truth_delay_s`` in the past and interpolates. Its datagrams leave ``hold_s`` after the
+    capture, so the capture-to-arrival latency is constant (set the service's
+    ``video.latency_ms`` to it); the stream's PTS is a camera clock of its own (0 at the first
+    frame), which the service maps (``video.timestamps = "mapped"``).
+    """
+
+    def __init__(self, link: SitlLink, camera, tags, family: str, T_cv, T_ned_map, video_url: str,
+                 rate_hz: float = 30.0, truth_delay_s: float = 0.03, hold_s: float = 0.1,
+                 noise_sigma: float = 2.0, seed: int = 0):
+        from link.fakevehicle.render import Renderer
+
+        self.link = link
+        self.renderer = Renderer(camera, tags, family=family, T_cv=T_cv, seed=seed, noise_sigma=noise_sigma)
+        self.T_map_ned = np.linalg.inv(T_ned_map)
+        self.rate_hz = float(rate_hz)
+        self.truth_delay_s = float(truth_delay_s)
+        self.hold_s = float(hold_s)
+        self.stream = _HeldStreamer(video_url, camera.width, camera.height, rate_hz)
+        self.frames: list[tuple[float, int]] = []   # (capture, SITL boot s; PTS us)
+        self.render_ms: list[float] = []
+        self.encode_ms: list[float] = []
+        self.late = 0          # frames whose datagrams left more than 5 ms after capture + hold
+        self.paused: list[tuple[float, float]] = []  # (from, to) SITL boot s: no frames (a video gap)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="sitl-camera", daemon=True)
+        self._pts0: float | None = None
+
+    def start(self) -> "SitlCamera":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(3.0)
+        self.stream.close()
+
+    def T_vi(self, p_ned, R_ned_body) -> np.ndarray:
+        """Map -> vehicle (FRD) from the NED truth."""
+        T_ned_v = np.eye(4)
+        T_ned_v[:3, :3] = R_ned_body
+        T_ned_v[:3, 3] = p_ned
+        T_map_v = self.T_map_ned @ T_ned_v
+        return np.linalg.inv(T_map_v)
+
+    def _loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now < next_t:
+                time.sleep(next_t - now)
+                continue
+            next_t += period
+            if next_t < now:   # late: skip the frames missed, as a camera does
+                next_t = now + period
+            h_cap = now - self.truth_delay_s
+            b_cap = self.link.clock.to_boot(h_cap)
+            if b_cap is None:
+                continue
+            if any(a <= b_cap < z for a, z in self.paused):
+                continue
+            st = self.link.truth.at(b_cap)
+            if st is None:
+                continue
+            p, _, R = st
+            t0 = time.perf_counter()
+            img = self.renderer.render(self.T_vi(p, R))
+            self.render_ms.append((time.perf_counter() - t0) * 1e3)
+            if self._pts0 is None:
+                self._pts0 = h_cap
+            pts_us = int(round((h_cap - self._pts0) * 1e6))
+            try:
+                enc = self.stream.send(img, pts_us, h_cap + self.hold_s)
+            except OSError:
+                continue
+            self.encode_ms.append(enc * 1e3)
+            self.late = self.stream.late
+            self.frames.append((b_cap, pts_us))
