@@ -105,6 +105,7 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
             if len(dt):
                 sm["tagnav_usec_minus_capture_ms_median"] = float(np.median(dt))
         sm["tagnav_resets"] = int(np.ptp(vi[vsel, 11])) if vsel.any() else 0
+        sm.update(attitude_lag(truth, v_t[okv], vi[vsel][okv, 5:7]))
     # EKF3's test ratios (EKF_STATUS_REPORT: the square roots of the innovation test ratios)
     es = np.array([r for r in rec.ekf_status if r[0] is not None], dtype=float).reshape(-1, 7)
     esel = (es[:, 0] >= take) & (es[:, 0] <= a1)
@@ -135,7 +136,39 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
     out["texts"] = [(None if t is None else round(t - (marks.get("extnav") or 0), 2), s, x) for t, s, x in texts]
     out["series"] = dict(ekf=ek.tolist(), vision=vi.tolist(), commanded=commanded.tolist(),
                          truth_t=truth.arrays()[0].tolist(), truth_p=truth.arrays()[1].tolist(),
+                         truth_q=truth.arrays()[2].tolist(),
                          status=es.tolist())
+    return out
+
+
+def euler_of(R) -> tuple[float, float]:
+    """(roll, pitch) of R_ned_body (ZYX Euler angles, MAVLink's ATTITUDE convention)."""
+    return float(np.arctan2(R[2, 1], R[2, 2])), float(np.arcsin(np.clip(-R[2, 0], -1.0, 1.0)))
+
+
+def attitude_lag(truth, t, roll_pitch, dt: float = 0.01) -> dict:
+    """TagNav's roll and pitch against the truth's at the estimates' ``usec`` (t, SITL s), and
+    their errors against the true rates: the correlation and the lag (ms) the regression of
+    error on rate gives (a lag L makes the error -L x rate; L > 0: TagNav behind the truth)."""
+    rows = []
+    for k, tk in enumerate(t):
+        a, b, c = (truth.at(tk + d, max_extrapolate_s=0.0) for d in (-dt, 0.0, dt))
+        if a is None or b is None or c is None:
+            continue
+        (r0, p0), (r1, p1), (r2, p2) = euler_of(a[2]), euler_of(b[2]), euler_of(c[2])
+        rows.append((roll_pitch[k, 0] - r1, roll_pitch[k, 1] - p1, (r2 - r0) / (2 * dt), (p2 - p0) / (2 * dt)))
+    out: dict = {}
+    if len(rows) < 10:
+        return out
+    e = np.array(rows, dtype=float)
+    e[:, :2] = (e[:, :2] + np.pi) % (2 * np.pi) - np.pi
+    for name, ke, kr in (("roll", 0, 2), ("pitch", 1, 3)):
+        err, rate = e[:, ke] - e[:, ke].mean(), e[:, kr] - e[:, kr].mean()
+        if np.std(rate) < 1e-6 or np.std(err) < 1e-12:
+            continue
+        out[f"tagnav_{name}_rate_corr"] = float(np.corrcoef(err, rate)[0, 1])
+        out[f"tagnav_{name}_lag_ms"] = float(-1e3 * np.dot(err, rate) / np.dot(rate, rate))
+        out[f"tagnav_{name}_rmse_deg"] = float(np.degrees(np.sqrt(np.mean(e[:, ke] ** 2))))
     return out
 
 
@@ -164,11 +197,14 @@ def summary_table(res: dict) -> str:
         ("flown vs commanded RMSE / max", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
         ("TagNav vs truth, horizontal / vertical RMSE", f"{f('tagnav_h_rmse_mm')} / {f('tagnav_v_rmse_mm')} mm, "
                                                         f"max 3-D {f('tagnav_3d_max_mm', '{:.1f}')} mm"),
-        ("TagNav within 3 sigma N / E / D", " / ".join(f"{100 * x:.1f} %" for x in s.get("tagnav_within_3sigma", []))
+        ("TagNav within 3 sigma N / E / D (airborne)", " / ".join(f"{100 * x:.1f} %" for x in s.get("tagnav_within_3sigma", []))
          or "n/a"),
         ("TagNav sigma median N / E / D", " / ".join(f"{x:.1f}" for x in s.get("tagnav_sigma_median_mm", [])) + " mm"),
         ("TagNav estimates, rate, longest gap", f"{s.get('tagnav_estimates', 'n/a')}, {f('tagnav_rate_hz', '{:.1f}')} Hz, "
                                                 f"{f('tagnav_gap_max_ms', '{:.0f}')} ms"),
+        ("TagNav pitch / roll error vs true rate: corr, lag",
+         " / ".join(f"{f(f'tagnav_{a}_rate_corr', '{:+.2f}')}, {f(f'tagnav_{a}_lag_ms', '{:+.1f}')} ms"
+                    for a in ("pitch", "roll"))),
         ("TagNav usec - true capture (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),
         ("EKF3 test ratios max (vel, pos h, pos v, yaw)",
          ", ".join(f"{v:.2f}" for k, v in list((s.get("ekf_test_ratio_max") or {}).items())[:4]) or "n/a"),

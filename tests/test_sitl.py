@@ -153,3 +153,31 @@ def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
     assert "4.00" in summary_table(res)
     plot(res, str(tmp_path / "f.png"))
     assert (tmp_path / "f.png").stat().st_size > 10_000
+
+
+def test_the_attitude_lag_is_measured_against_the_true_rate():
+    """TagNav's pitch 15 ms behind a 1 Hz pitch swing gives a lag of 15 ms and a correlation
+    near -1; on time (noise only) it gives no correlation."""
+    import math
+
+    from gcs.sitl_report import attitude_lag
+
+    def R_of(t):
+        p = 0.1 * math.sin(2 * math.pi * t)
+        r = 0.05 * math.sin(2 * math.pi * 0.7 * t)
+        cr, sr, cp, sp = math.cos(r), math.sin(r), math.cos(p), math.sin(p)
+        Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        return Ry @ Rx, (r, p)
+
+    truth = SimpleNamespace(at=lambda t, max_extrapolate_s=0.0: (None, None, R_of(t)[0]))
+    t = np.arange(0.0, 20.0, 1 / 15)
+    late = np.array([R_of(tk - 0.015)[1] for tk in t])
+    out = attitude_lag(truth, t, late)
+    assert out["tagnav_pitch_lag_ms"] == pytest.approx(15.0, abs=1.0)
+    assert out["tagnav_roll_lag_ms"] == pytest.approx(15.0, abs=1.0)
+    assert out["tagnav_pitch_rate_corr"] < -0.95
+    rng = np.random.default_rng(0)
+    on_time = np.array([R_of(tk)[1] for tk in t]) + rng.normal(0, 0.002, (len(t), 2))
+    out = attitude_lag(truth, t, on_time)
+    assert abs(out["tagnav_pitch_rate_corr"]) < 0.2 and abs(out["tagnav_pitch_lag_ms"]) < 2.0
