@@ -69,6 +69,10 @@ def configure(parser) -> None:
                         help="set BARO_FIELD_ELV to the origin altitude before TagNav sends the origin")
     parser.add_argument("--video-gap", type=float, nargs=2, metavar=("AT_S", "LENGTH_S"), default=None,
                         help="no camera frames for LENGTH_S seconds from AT_S into the pattern")
+    parser.add_argument("--link", dest="link_profile", default="none",
+                        choices=["none", *sorted(_link_profiles())],
+                        help="a link profile of link/fakevehicle/netem.py between TagNav and the SITL (its MAVLink both "
+                             "ways and the camera's video), e.g. wifi (default none: loopback)")
     parser.add_argument("--restart-tagnav-at", type=float, default=None, metavar="S",
                         help="restart tagnav run this many seconds into the pattern")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -82,6 +86,12 @@ def configure(parser) -> None:
     parser.add_argument("--plot", default="tagnav-sitl.png", help="PNG of the flight (empty: none)")
     parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
     parser.add_argument("--workdir", default=None, help="keep the SITL's and TagNav's files here (default: a temp dir)")
+
+
+def _link_profiles() -> dict:
+    from link.fakevehicle.netem import PROFILES
+
+    return PROFILES
 
 
 # ------------------------------------------------------------------ config for the service
@@ -198,7 +208,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "sitl-first",
         field_elevation: bool = False, video_gap=None, restart_tagnav_at: float | None = None,
         params: dict | None = None, service_overrides: dict | None = None, instance: int = 0,
-        workdir: str | None = None, log=print, camera_hz: float = 15.0) -> dict:
+        workdir: str | None = None, log=print, camera_hz: float = 15.0, link_profile: str = "none") -> dict:
     """Fly the mission once; returns the result (``summary``, the series behind it, ``texts``)."""
     from estimator.camera import load_camera
     from estimator.frames import camera_mount
@@ -239,10 +249,12 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     load_config(svc_toml)   # fail here, not in the subprocess
     result: dict = dict(site=str(site), work=str(work), binary=str(binary), height_source=height_source,
                         order=order, params={k: v for k, v in (params or {}).items()},
-                        service_overrides=service_overrides or {}, pattern_s=pattern_s, speed=speed)
+                        service_overrides=service_overrides or {}, pattern_s=pattern_s, speed=speed,
+                        link_profile=link_profile)
 
+    relays = _Relays(link_profile, ports)
     link = SitlLink(home, ports["harness"]).start()
-    sitl = SitlProcess(binary, home, [copter_parm, extra], ports["harness"], ports["tagnav"], work, instance)
+    sitl = SitlProcess(binary, home, [copter_parm, extra], ports["harness"], relays.mavlink_port, work, instance)
     tagnav = _Tagnav(svc_toml, work)
     status: list[dict] = []
     poses: list[tuple] = []
@@ -274,8 +286,9 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             link.param_set("BARO_FIELD_ELV", home.alt_m)
         _wait(lambda: link.truth.latest_t() is not None, 30, "no SIM_STATE from the SITL", sitl)
         camera_sim = SitlCamera(link, camera, [(t.id, t.size, t.T_it) for t in tagmap.tags.values()], tagmap.family,
-                                T_cv, T_ned_map, f"udp://127.0.0.1:{ports['video']}", rate_hz=camera_hz,
-                                hold_s=hold_ms / 1e3)
+                                T_cv, T_ned_map, f"udp://127.0.0.1:{relays.video_port}", rate_hz=camera_hz,
+                                hold_s=hold_ms / 1e3, keyframe_s=relays.keyframe_s,
+                                bitrate_kbit_s=relays.bitrate_kbit_s)
         camera_sim.start()
         if order == "sitl-first":
             _wait(lambda: any("EKF3 IMU0 initialised" in t for t in link.texts()), 60, "EKF3 did not start", sitl)
@@ -315,6 +328,8 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
                 log(f"VISO_DELAY_MS = {value} (TagNav's advice {adv:.1f} ms)")
         else:
             result["viso_delay_ms"] = boot_delay
+        if height_source == "baro":
+            result["baro_alt_offset_m"] = _baro_alt_offset(link, log)
         # arm in GUIDED (the IMU consistency checks hold the first arm ~20 s after boot)
         t_end = time.monotonic() + 90
         while not link.armed() and time.monotonic() < t_end:
@@ -390,6 +405,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             bus.close()
         sitl.stop()
         link.close()
+        result["link_stats"] = relays.stop()
     result["marks"] = marks
     result["sitl_clock_rate"] = link.clock.rate()
     result["tagnav_final_status"] = final
@@ -403,6 +419,58 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     if result.get("series"):
         (work / "series.json").write_text(json.dumps(result["series"]))
     return result
+
+
+class _Relays:
+    """The link profile's relays between TagNav and the SITL (none: the SITL and the camera
+    send to TagNav's ports directly)."""
+
+    def __init__(self, name: str, ports: dict):
+        self.keyframe_s = self.bitrate_kbit_s = None
+        self.link = None
+        self.mavlink_port, self.video_port = ports["tagnav"], ports["video"]
+        if name and name != "none":
+            from link.fakevehicle.netem import EmulatedLink
+
+            prof = _link_profiles()[name]
+            self.link = EmulatedLink(prof, ("127.0.0.1", ports["tagnav"]), ("127.0.0.1", ports["video"])).start()
+            self.mavlink_port, self.video_port = self.link.mavlink_address[1], self.link.video_address[1]
+            self.keyframe_s, self.bitrate_kbit_s = prof.camera_keyframe_s, prof.camera_bitrate_kbit_s
+
+    def stop(self) -> dict | None:
+        if self.link is None:
+            return None
+        stats = self.link.stats()
+        self.link.stop()
+        return stats
+
+
+def _baro_alt_offset(link, log, settle_s: float = 30.0) -> float | None:
+    """With the barometer as EKF3's height source its zero is where the body origin stood at
+    the barometer's last calibration (the datum reset of the automatic field elevation,
+    AP_Baro::update_field_elevation -> NavEKF3_core::resetHeightDatum), not the map's origin.
+    ``BARO_ALT_OFFSET`` (added to every baro altitude, AP_Baro::update; zeroed at each boot
+    calibration) moves it there: set to the height TagNav reads for the vehicle standing on
+    the ground, after the datum reset and before arming. Returns the offset set (m)."""
+    t_end = time.monotonic() + 15
+    while not any("Field Elevation Set" in x for x in link.texts()) and time.monotonic() < t_end:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    now = link.boot_now() or 0.0
+    z = [r[4] for r in link.rec.vision if r[0] is not None and r[0] > now - 2.0]
+    if len(z) < 5:
+        log("BARO_ALT_OFFSET not set: too few estimates from TagNav on the ground")
+        return None
+    h = -float(np.median(z))
+    link.param_set("BARO_ALT_OFFSET", round(h, 3))
+    log(f"BARO_ALT_OFFSET = {h:.3f} m (TagNav's height of the vehicle on the ground)")
+    t_end = time.monotonic() + settle_s   # AP_Baro slews to it at 2 % a 10 Hz update, then steps
+    while time.monotonic() < t_end:
+        ez = _ekf_z(link)
+        if ez is not None and abs(ez + h) < 0.005:
+            break
+        time.sleep(0.5)
+    return h
 
 
 def _pattern_centre(tagmap):
@@ -507,7 +575,8 @@ def run(args) -> int:
         overrides = _pairs(args.service_set, "--set")
         res = fly(args.arducopter, args.site, args.defaults, args.pattern_s, args.speed, args.height_source,
                   args.viso_delay_ms, args.order, args.field_elevation, args.video_gap, args.restart_tagnav_at,
-                  params, overrides, args.instance, args.workdir, camera_hz=args.camera_hz)
+                  params, overrides, args.instance, args.workdir, camera_hz=args.camera_hz,
+                  link_profile=args.link_profile)
     except (ValueError, FileNotFoundError) as exc:
         return error(f"sitl: {exc}", EXIT_USAGE)
     except OSError as exc:

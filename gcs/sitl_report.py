@@ -181,9 +181,12 @@ def summary_table(res: dict) -> str:
 
     rows = [
         ("height source / order", f"{res['height_source']} / {res['order']}"
+         + (f" / link {res['link_profile']}" if res.get("link_profile", "none") != "none" else "")
          + (f" / params {res['params']}" if res["params"] else "")
          + (f" / service {res['service_overrides']}" if res["service_overrides"] else "")),
         ("VISO_DELAY_MS", str(res.get("viso_delay_ms"))),
+        *([("BARO_ALT_OFFSET (TagNav's height on the ground)", f"{res['baro_alt_offset_m']:.3f} m")]
+          if res.get("baro_alt_offset_m") is not None else []),
         ("EKF3 vs truth, horizontal RMSE / max", f"{f('ekf_h_rmse_cm')} / {f('ekf_h_max_cm')} cm"),
         ("EKF3 vs truth, vertical RMSE / mean / max", f"{f('ekf_v_rmse_cm')} / {f('ekf_v_mean_cm', '{:+.2f}')} / "
                                                       f"{f('ekf_v_max_cm')} cm"),

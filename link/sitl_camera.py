@@ -17,7 +17,8 @@ class _HeldStreamer:
     camera with a fixed capture-to-wire latency); a thread of its own sends them, so the next
     frame renders meanwhile."""
 
-    def __init__(self, url: str, width: int, height: int, fps: float):
+    def __init__(self, url: str, width: int, height: int, fps: float, gop: int | None = None,
+                 bitrate_kbit_s: float | None = None):
         import queue
 
         from link.fakevehicle.streamer import H264Streamer
@@ -33,7 +34,7 @@ class _HeldStreamer:
 
         self._holding = False
         self._held: list[bytes] = []
-        self.streamer = _Streamer(url, width=width, height=height, fps=fps)
+        self.streamer = _Streamer(url, width=width, height=height, fps=fps, gop=gop, bitrate_kbit_s=bitrate_kbit_s)
         self._queue: queue.Queue = queue.Queue()
         self.late = 0   # frames that left more than 5 ms after their release time
         self._thread = threading.Thread(target=self._send_loop, name="sitl-camera-tx", daemon=True)
@@ -84,7 +85,8 @@ class SitlCamera:
 
     def __init__(self, link: SitlLink, camera, tags, family: str, T_cv, T_ned_map, video_url: str,
                  rate_hz: float = 30.0, truth_delay_s: float = 0.03, hold_s: float = 0.1,
-                 noise_sigma: float = 2.0, seed: int = 0):
+                 noise_sigma: float = 2.0, seed: int = 0, keyframe_s: float | None = None,
+                 bitrate_kbit_s: float | None = None):
         from link.fakevehicle.render import Renderer
 
         self.link = link
@@ -93,7 +95,8 @@ class SitlCamera:
         self.rate_hz = float(rate_hz)
         self.truth_delay_s = float(truth_delay_s)
         self.hold_s = float(hold_s)
-        self.stream = _HeldStreamer(video_url, camera.width, camera.height, rate_hz)
+        gop = max(1, round(keyframe_s * rate_hz)) if keyframe_s else None
+        self.stream = _HeldStreamer(video_url, camera.width, camera.height, rate_hz, gop, bitrate_kbit_s)
         self.frames: list[tuple[float, int]] = []   # (capture, SITL boot s; PTS us)
         self.render_ms: list[float] = []
         self.encode_ms: list[float] = []
