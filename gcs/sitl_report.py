@@ -121,6 +121,10 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         sm["camera_frames"] = len(camera_sim.frames)
         sm["camera_render_ms_p50"] = float(np.median(camera_sim.render_ms)) if camera_sim.render_ms else None
         sm["camera_late_frames"] = camera_sim.late
+    att = np.array(rec.ekf_att, dtype=float).reshape(-1, 5)
+    if len(att) > 100:   # the SITL's clock against this host's: arrival - boot beyond its least
+        d = att[:, 4] - att[:, 0]
+        sm["sitl_arrival_lag_ms_p50_p95"] = [1e3 * float(np.percentile(d - d.min(), q)) for q in (50, 95)]
     if rec.origin:
         sm["origin_reported_alt_m"] = rec.origin[-1][3] / 1000.0
     # the height datum reset of AP_Baro's automatic field elevation: EKF3's down position just
