@@ -34,6 +34,7 @@ import threading
 import time
 import tomllib
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 
@@ -218,14 +219,14 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     from link.sitl import Home, SitlLink, SitlProcess, default_parm_for, gps_denied_parameters, write_parm
     from link.sitl_camera import SitlCamera
 
-    site = Path(site).resolve()
-    cfg = load_config(site)
+    site_path = Path(site).resolve()
+    cfg: Any = load_config(site_path)   # its sections are attributes made at load time
     m = cfg.mavlink
     if m.origin_lat_deg is None:
-        raise ValueError(f"{site}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: the SITL's home; set them")
+        raise ValueError(f"{site_path}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: the SITL's home; set them")
     home = Home(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m, 0.0)
-    binary = Path(binary)
-    copter_parm = Path(defaults) if defaults else default_parm_for(binary)
+    binary_path = Path(binary)
+    copter_parm = Path(defaults) if defaults else default_parm_for(binary_path)
     if copter_parm is None or not copter_parm.is_file():
         raise FileNotFoundError(f"copter defaults {copter_parm or '(none found beside the binary)'}: give --defaults "
                                 "Tools/autotest/default_params/copter.parm")
@@ -243,18 +244,18 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     T_ned_map = ned_from_config(dict(ned_rotation=cfg.map.ned_rotation, yaw_deg=cfg.map.yaw_deg,
                                      ned_offset=cfg.map.ned_offset))
     hold_ms = 100.0
-    svc_data = service_config(site, ports, (home.lat_deg, home.lon_deg, home.alt_m), hold_ms, service_overrides or {})
+    svc_data = service_config(site_path, ports, (home.lat_deg, home.lon_deg, home.alt_m), hold_ms, service_overrides or {})
     svc_toml = work / "tagnav.toml"
     svc_toml.write_text(dump_toml(svc_data))
     load_config(svc_toml)   # fail here, not in the subprocess
-    result: dict = dict(site=str(site), work=str(work), binary=str(binary), height_source=height_source,
+    result: dict = dict(site=str(site_path), work=str(work), binary=str(binary_path), height_source=height_source,
                         order=order, params={k: v for k, v in (params or {}).items()},
                         service_overrides=service_overrides or {}, pattern_s=pattern_s, speed=speed,
                         link_profile=link_profile)
 
     relays = _Relays(link_profile, ports)
     link = SitlLink(home, ports["harness"]).start()
-    sitl = SitlProcess(binary, home, [copter_parm, extra], ports["harness"], relays.mavlink_port, work, instance)
+    sitl = SitlProcess(binary_path, home, [copter_parm, extra], ports["harness"], relays.mavlink_port, work, instance)
     tagnav = _Tagnav(svc_toml, work)
     status: list[dict] = []
     poses: list[tuple] = []
@@ -517,7 +518,7 @@ class _Tagnav:
         self.config = config
         self.log_path = work / "tagnav.log"
         self.proc: subprocess.Popen | None = None
-        self._log = None
+        self._log: IO[str] | None = None
 
     def start(self) -> None:
         self._log = open(self.log_path, "a")
@@ -538,7 +539,8 @@ class _Tagnav:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
-        self._log.close()
+        if self._log is not None:
+            self._log.close()
         for line in reversed(self.log_path.read_text(errors="replace").splitlines()):
             if "final status: " in line:
                 try:

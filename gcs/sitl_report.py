@@ -6,6 +6,8 @@ Everything is on the SITL's boot clock (link/sitl.py ``BootClock``).
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 #: STATUSTEXTs that say EKF3 did not take the flight in its stride (AP_NavEKF3*.cpp, ArduCopter/ekf_check.cpp)
@@ -40,7 +42,7 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
     err = ek[sel, 1:4] - truth_at(t_e)
     ok = np.all(np.isfinite(err), axis=1)
     t_e, err = t_e[ok], err[ok]
-    sm = dict()
+    sm: dict[str, Any] = {}
     if len(err):
         h = np.hypot(err[:, 0], err[:, 1])
         sm["ekf_h_rmse_cm"] = 100 * _rms(h)
