@@ -61,7 +61,7 @@ def configure(parser) -> None:
     parser.add_argument("--height-source", choices=["vision", "baro"], default="vision",
                         help="EK3_SRC1_POSZ: 6 ExternalNav (vision) or 1 Baro")
     parser.add_argument("--viso-delay-ms", default="auto",
-                        help="VISO_DELAY_MS: a number, or 'auto' (boot with 150 ms so that EKF3 sizes its buffer for "
+                        help="VISO_DELAY_MS: a number, or 'auto' (boot with 250 ms so that EKF3 sizes its buffer for "
                              "it, then set TagNav's mavlink.time_advice before arming)")
     parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="sitl-first",
                         help="start TagNav after EKF3 has started (default) or before the SITL boots, as in the field "
@@ -233,7 +233,10 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="tagnav-sitl-"))
     work.mkdir(parents=True, exist_ok=True)
     auto_delay = str(viso_delay_ms) == "auto"
-    boot_delay = 150.0 if auto_delay else float(viso_delay_ms)
+    # EKF3 sizes its buffers at start for the longest sensor delay (VISO capped at 250 ms,
+    # NavEKF3_core::setup_core): booted with 250 it fuses every estimate up to 250 ms old at its
+    # capture time, whatever VISO_DELAY_MS is set to before arming
+    boot_delay = 250.0 if auto_delay else float(viso_delay_ms)
     sitl_params = gps_denied_parameters(boot_delay, 6 if height_source == "vision" else 1, params)
     extra = write_parm(work / "tagnav-extnav.parm", sitl_params)
     ports = dict(harness=free_port(), tagnav=free_port(), video=free_port(), bus=free_port(socket.SOCK_STREAM))
