@@ -94,14 +94,22 @@ def test_sitl_without_a_binary_is_a_usage_error():
 
 @pytest.mark.skipif(not ARDUCOPTER, reason="TAGNAV_ARDUCOPTER (an ArduCopter SITL binary) not set")
 def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
+    """The real-autopilot done-when, with TagNav up before the SITL boots (as in the field):
+    EKF3 within 1 cm RMSE horizontally and 2 cm vertically of the truth, 5 cm at worst, the
+    flown path within 5 cm RMSE of the command, no EKF3 alert, landed, the origin reported
+    by the vehicle to the end, TagNav's airborne heights within 3 sigma and its pitch error
+    not following the pitch rate."""
     from gcs.sitl import fly
 
-    res = fly(ARDUCOPTER, pattern_s=30.0, workdir=str(tmp_path), log=lambda *a: None)
+    res = fly(ARDUCOPTER, order="tagnav-first", workdir=str(tmp_path), log=lambda *a: None)
     s = res["summary"]
     assert res["landed"]
-    assert s["ekf_h_rmse_cm"] < 2.0 and s["ekf_3d_max_cm"] < 10.0
-    assert s["path_rmse_cm"] < 10.0
     assert not s["ekf_alerts"]
+    assert s["ekf_h_rmse_cm"] <= 1.0 and s["ekf_v_rmse_cm"] <= 2.0 and s["ekf_3d_max_cm"] <= 5.0
+    assert s["path_rmse_cm"] <= 5.0
+    assert res["tagnav_final_status"]["mavlink"]["origin"] == "confirmed"
+    assert s["tagnav_within_3sigma"][2] >= 0.99
+    assert abs(s["tagnav_pitch_rate_corr"]) < 0.3
 
 
 def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
