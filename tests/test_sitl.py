@@ -189,3 +189,18 @@ def test_the_attitude_lag_is_measured_against_the_true_rate():
     on_time = np.array([R_of(tk)[1] for tk in t]) + rng.normal(0, 0.002, (len(t), 2))
     out = attitude_lag(truth, t, on_time)
     assert abs(out["tagnav_pitch_rate_corr"]) < 0.2 and abs(out["tagnav_pitch_lag_ms"]) < 2.0
+
+
+def test_baro_heights_are_moved_to_tagnavs_height_on_the_ground():
+    """With the barometer as EKF3's height source the harness sets BARO_ALT_OFFSET to the
+    height TagNav reads on the ground, after the field-elevation datum reset."""
+    from gcs.sitl import _baro_alt_offset
+
+    sent = []
+    rec = SimpleNamespace(vision=[(10.0 + 0.05 * i, None, 0.0, 0.0, -0.105 + 0.001 * (i % 3 - 1)) for i in range(60)],
+                          ekf_pos=[(13.0, 0.0, 0.0, -0.104)])
+    link = SimpleNamespace(rec=rec, texts=lambda: ["Field Elevation Set: 488m"], boot_now=lambda: 13.0,
+                           param_set=lambda name, value: sent.append((name, value)))
+    h = _baro_alt_offset(link, log=lambda *a: None, settle_s=1.0)
+    assert h == pytest.approx(0.105, abs=1e-6)
+    assert sent == [("BARO_ALT_OFFSET", 0.105)]
