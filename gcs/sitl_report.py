@@ -143,7 +143,8 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
     out["series"] = dict(ekf=ek.tolist(), vision=vi.tolist(), commanded=commanded.tolist(),
                          truth_t=truth.arrays()[0].tolist(), truth_p=truth.arrays()[1].tolist(),
                          truth_q=truth.arrays()[2].tolist(),
-                         status=es.tolist())
+                         status=es.tolist(), att=att.tolist(),
+                         frames=[] if camera_sim is None else [list(f) for f in camera_sim.frames])
     return out
 
 
