@@ -123,10 +123,13 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         sm["camera_frames"] = len(camera_sim.frames)
         sm["camera_render_ms_p50"] = float(np.median(camera_sim.render_ms)) if camera_sim.render_ms else None
         sm["camera_late_frames"] = camera_sim.late
-    att = np.array(rec.ekf_att, dtype=float).reshape(-1, 5)
+    att = np.array(rec.ekf_att, dtype=float).reshape(-1, 8)
     if len(att) > 100:   # the SITL's clock against this host's: arrival - boot beyond its least
         d = att[:, 4] - att[:, 0]
         sm["sitl_arrival_lag_ms_p50_p95"] = [1e3 * float(np.percentile(d - d.min(), q)) for q in (50, 95)]
+        # ATTITUDE's pitch rate (ArduPilot's filtered gyro) against the truth's, airborne: its lag
+        asel = (att[:, 0] >= a0) & (att[:, 0] <= a1)
+        sm.update(rate_lag(truth, att[asel, 0], att[asel, 6]))
     if rec.origin:
         sm["origin_reported_alt_m"] = rec.origin[-1][3] / 1000.0
     # the height datum reset of AP_Baro's automatic field elevation: EKF3's down position just
@@ -179,6 +182,31 @@ def attitude_lag(truth, t, roll_pitch, dt: float = 0.01) -> dict:
     return out
 
 
+def rate_lag(truth, t, q_rate, dt: float = 0.01) -> dict:
+    """The lag (ms) of ATTITUDE's pitch rate behind the truth's: the shift that best lines the
+    two up (searched over -10..40 ms in 1 ms steps); ArduPilot's rates are its low-passed gyro
+    (INS_GYRO_FILTER)."""
+    def true_rate(tt):
+        a, c = truth.at(tt - dt, max_extrapolate_s=0.0), truth.at(tt + dt, max_extrapolate_s=0.0)
+        if a is None or c is None:
+            return np.nan
+        return (euler_of(c[2])[1] - euler_of(a[2])[1]) / (2 * dt)
+
+    if len(t) < 50:
+        return {}
+    t, q_rate = np.asarray(t)[::2], np.asarray(q_rate)[::2]
+    best = None
+    for lag_ms in range(-10, 41):
+        tr = np.array([true_rate(tk - lag_ms * 1e-3) for tk in t])
+        ok = np.isfinite(tr)
+        if ok.sum() < 20:
+            continue
+        r = float(np.sqrt(np.mean((q_rate[ok] - tr[ok]) ** 2)))
+        if best is None or r < best[1]:
+            best = (lag_ms, r)
+    return {} if best is None else dict(attitude_rate_lag_ms=float(best[0]), attitude_rate_rms_at_lag=best[1])
+
+
 def summary_table(res: dict) -> str:
     s = res.get("summary") or {}
 
@@ -215,6 +243,9 @@ def summary_table(res: dict) -> str:
         ("TagNav pitch / roll error vs true rate: corr, lag",
          " / ".join(f"{f(f'tagnav_{a}_rate_corr', '{:+.2f}')}, {f(f'tagnav_{a}_lag_ms', '{:+.1f}')} ms"
                     for a in ("pitch", "roll"))),
+        ("ATTITUDE pitch rate behind the truth (best shift)", f"{f('attitude_rate_lag_ms', '{:.0f}')} ms"),
+        ("SITL arrival lag beyond its least p50 / p95",
+         " / ".join(f"{x:.1f}" for x in s.get("sitl_arrival_lag_ms_p50_p95", [])) + " ms"),
         ("TagNav usec - true capture (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),
         ("EKF3 test ratios max (vel, pos h, pos v, yaw)",
          ", ".join(f"{v:.2f}" for k, v in list((s.get("ekf_test_ratio_max") or {}).items())[:4]) or "n/a"),

@@ -300,7 +300,7 @@ class Records:
     """What the harness heard, each on the SITL's clock (s since boot)."""
 
     ekf_pos: list = field(default_factory=list)       # (t, x, y, z, vx, vy, vz) LOCAL_POSITION_NED
-    ekf_att: list = field(default_factory=list)       # (t, roll, pitch, yaw, host arrival) ATTITUDE
+    ekf_att: list = field(default_factory=list)       # (t, roll, pitch, yaw, host arrival, p, q, r) ATTITUDE
     ekf_status: list = field(default_factory=list)    # (t, flags, vel, pos_h, pos_v, compass, terrain)
     vision: list = field(default_factory=list)        # (t_usec, t_arrival, x, y, z, roll, pitch, yaw, sx, sy, sz, reset)
     statustext: list = field(default_factory=list)    # (t, severity, text)
@@ -372,7 +372,7 @@ class SitlLink:
             b = m.time_boot_ms * 1e-3
             self.clock.observe(b, host)
             self._last_att = (b, host)
-            r.ekf_att.append((b, m.roll, m.pitch, m.yaw, host))
+            r.ekf_att.append((b, m.roll, m.pitch, m.yaw, host, m.rollspeed, m.pitchspeed, m.yawspeed))
         elif t == "SIM_STATE":
             # no timestamp of its own: the ATTITUDE sent beside it in the same burst dates it
             la = self._last_att
