@@ -126,7 +126,8 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
     att = np.array(rec.ekf_att, dtype=float).reshape(-1, 8)
     if len(att) > 100:   # the SITL's clock against this host's: arrival - boot beyond its least
         d = att[:, 4] - att[:, 0]
-        sm["sitl_arrival_lag_ms_p50_p95"] = [1e3 * float(np.percentile(d - d.min(), q)) for q in (50, 95)]
+        beyond = d - np.array([d[(att[:, 4] >= h - 2.0) & (att[:, 4] <= h)].min() for h in att[:, 4]])
+        sm["sitl_arrival_lag_ms_p50_p95"] = [1e3 * float(np.percentile(beyond, q)) for q in (50, 95)]
         # ATTITUDE's pitch rate (ArduPilot's filtered gyro) against the truth's, airborne: its lag
         asel = (att[:, 0] >= a0) & (att[:, 0] <= a1)
         sm.update(rate_lag(truth, att[asel, 0], att[asel, 6]))
@@ -244,7 +245,7 @@ def summary_table(res: dict) -> str:
          " / ".join(f"{f(f'tagnav_{a}_rate_corr', '{:+.2f}')}, {f(f'tagnav_{a}_lag_ms', '{:+.1f}')} ms"
                     for a in ("pitch", "roll"))),
         ("ATTITUDE pitch rate behind the truth (best shift)", f"{f('attitude_rate_lag_ms', '{:.0f}')} ms"),
-        ("SITL arrival lag beyond its least p50 / p95",
+        ("SITL arrival lag beyond its 2 s least p50 / p95",
          " / ".join(f"{x:.1f}" for x in s.get("sitl_arrival_lag_ms_p50_p95", [])) + " ms"),
         ("TagNav usec - true capture (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),
         ("EKF3 test ratios max (vel, pos h, pos v, yaw)",

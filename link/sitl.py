@@ -8,7 +8,8 @@ parts that touch the SITL:
   to this harness and SERIAL1 to TagNav, both ``udpclient:127.0.0.1:PORT``; the other TCP
   serial ports it would listen on are turned off (``none``).
 - :class:`SitlLink` is the harness' own MAVLink channel (SERIAL0): it maps the SITL's boot
-  clock onto this host's monotonic clock (the least arrival - ``time_boot_ms`` of ATTITUDE),
+  clock onto this host's monotonic clock (the least arrival - ``time_boot_ms`` of ATTITUDE;
+  the SITL's present time from the last one),
   rebuilds the SITL's truth from SIM_STATE (108), records what EKF3 reports
   (LOCAL_POSITION_NED, ATTITUDE, EKF_STATUS_REPORT, STATUSTEXT) and what TagNav sent (the
   autopilot routes the VISION_POSITION_ESTIMATEs it receives on SERIAL1 to this channel
@@ -288,6 +289,17 @@ class BootClock:
             return None
         return (self._last[0] - self._first[0]) / (self._last[1] - self._first[1])
 
+    def present(self, host_s: float) -> float | None:
+        """The SITL's own time at host time ``host_s``: the last ATTITUDE's boot time plus the
+        host time since it arrived. A SITL short of CPU falls behind the wall clock and
+        catches up (``tagnav sitl`` prints how far its messages arrive beyond the least lag);
+        what its physics and its EKF3 are at is this, not the least-lag mapping of
+        :meth:`to_boot`, which is the SITL at its most punctual."""
+        last = self._last
+        if last is None or host_s - last[1] > 0.25:
+            return self.to_boot(host_s)
+        return last[0] + (host_s - last[1])
+
     def to_boot(self, host_s: float) -> float | None:
         return None if self.offset is None else host_s - self.offset
 
@@ -363,7 +375,7 @@ class SitlLink:
                 self._handle(m, host)
 
     def boot_now(self) -> float | None:
-        return self.clock.to_boot(time.monotonic())
+        return self.clock.present(time.monotonic())
 
     def _handle(self, m, host: float) -> None:
         t = m.get_type()

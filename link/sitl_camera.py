@@ -135,7 +135,7 @@ class SitlCamera:
             if next_t < now:   # late: skip the frames missed, as a camera does
                 next_t = now + period
             h_cap = now - self.truth_delay_s
-            b_cap = self.link.clock.to_boot(h_cap)
+            b_cap = self.link.clock.present(h_cap)   # the SITL's own time at the capture
             if b_cap is None:
                 continue
             if any(a <= b_cap < z for a, z in self.paused):

@@ -204,3 +204,18 @@ def test_baro_heights_are_moved_to_tagnavs_height_on_the_ground():
     h = _baro_alt_offset(link, log=lambda *a: None, settle_s=1.0)
     assert h == pytest.approx(0.105, abs=1e-6)
     assert sent == [("BARO_ALT_OFFSET", 0.105)]
+
+
+def test_the_sitls_present_follows_its_lag_where_the_least_lag_does_not():
+    """A SITL that falls 10 ms behind the wall clock: the least-lag mapping keeps its punctual
+    moments, the present is where the SITL is."""
+    from link.sitl import BootClock
+
+    c = BootClock()
+    for i in range(100):   # punctual: boot b arrives at host 100 + b
+        c.observe(i * 0.02, 100.0 + i * 0.02)
+    for i in range(100, 110):   # behind by 10 ms
+        c.observe(i * 0.02, 100.01 + i * 0.02)
+    h = 100.01 + 109 * 0.02 + 0.005
+    assert c.to_boot(h) == pytest.approx(109 * 0.02 + 0.015, abs=1e-9)
+    assert c.present(h) == pytest.approx(109 * 0.02 + 0.005, abs=1e-9)
