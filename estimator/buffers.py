@@ -24,9 +24,17 @@ class TwistBuffer:
     The estimator prunes what it has integrated (:meth:`prune`); while it is not tracking
     (waiting for tags, lost) nothing is integrated, so :meth:`add` itself keeps no more than
     ``2 horizon_s`` behind the newest sample (plus the one held at that cut): telemetry
-    streaming for hours with no tag in view takes bounded memory."""
+    streaming for hours with no tag in view takes bounded memory.
 
-    def __init__(self, horizon_s: float = 5.0):
+    ``rates_delay_s``: how far the body rates lag the motion they describe (an autopilot
+    reports its low-passed gyro: ArduPilot's ``INS_GYRO_FILTER``, a second-order Butterworth,
+    delays by sqrt(2) / (2 pi f_c), 11 ms at 20 Hz). A piece then takes the rates interpolated
+    that much after it (held after the newest sample); the velocities are taken as they are."""
+
+    def __init__(self, horizon_s: float = 5.0, rates_delay_s: float = 0.0):
+        if not (np.isfinite(rates_delay_s) and 0.0 <= rates_delay_s <= 0.2):
+            raise ValueError(f"TwistBuffer rates_delay_s: expected 0-0.2 s, got {rates_delay_s}")
+        self.rates_delay_us = int(round(rates_delay_s * 1e6))
         self._t: list[int] = []
         self._tw: list[Twist] = []
         self.horizon_us = int(horizon_s * 1e6)
@@ -75,13 +83,26 @@ class TwistBuffer:
                 if i + 1 < n and 0 < self._t[i + 1] - self._t[i] <= timeout_us:
                     nx = self._tw[i + 1]
                     f = (0.5 * (a + b) - self._t[i]) / (self._t[i + 1] - self._t[i])
-                    out.append(((b - a) * 1e-6, tw.v_body + f * (nx.v_body - tw.v_body),
-                                tw.w_body + f * (nx.w_body - tw.w_body), False))
+                    v, w = tw.v_body + f * (nx.v_body - tw.v_body), tw.w_body + f * (nx.w_body - tw.w_body)
                 else:
-                    out.append(((b - a) * 1e-6, tw.v_body, tw.w_body, False))
+                    v, w = tw.v_body, tw.w_body
+                if self.rates_delay_us:
+                    w = self._rates_at(0.5 * (a + b) + self.rates_delay_us, i, timeout_us)
+                out.append(((b - a) * 1e-6, v, w, False))
             else:
                 out.append(((b - a) * 1e-6, np.zeros(3), np.zeros(3), True))
         return out
+
+    def _rates_at(self, t: float, i0: int, timeout_us: int) -> np.ndarray:
+        """The body rates interpolated at ``t`` (from sample ``i0`` on; the last one reached
+        is held across a gap longer than the timeout and after the newest sample)."""
+        n = len(self._t)
+        i = max(i0, bisect.bisect_right(self._t, t) - 1)
+        tw = self._tw[i]
+        if i + 1 < n and 0 < self._t[i + 1] - self._t[i] <= timeout_us:
+            f = min(1.0, (t - self._t[i]) / (self._t[i + 1] - self._t[i]))
+            return tw.w_body + f * (self._tw[i + 1].w_body - tw.w_body)
+        return tw.w_body
 
 
 class ImuBuffer:

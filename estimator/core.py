@@ -153,7 +153,7 @@ class EstimatorCore:
         self._confirm_pending = False   # initialised, not yet confirmed by a second frame
         self.frame_size_error: str | None = None
         self._last_channel: CameraChannel | None = None   # the camera of the last frame fused
-        self.twists = TwistBuffer()
+        self.twists = TwistBuffer(rates_delay_s=1e-3 * float(self.cfg.get("rates_delay_ms", 0.0)))
         sv, sw = self.cfg["sigma_v"], np.radians(self.cfg["sigma_w_deg"])
         self.Sigma_w = np.diag([sv * sv] * 3 + [sw * sw] * 3)
         ss = self.cfg["stale_sigma_v"]
@@ -567,7 +567,7 @@ class EstimatorCore:
         the last frame, and re-initialises from the next frames (reset_counter + 1 then).
         Returns the state-change events."""
         events: list[StateChange] = []
-        self.twists = TwistBuffer(self.twists.horizon_us * 1e-6)
+        self.twists = TwistBuffer(self.twists.horizon_us * 1e-6, self.twists.rates_delay_us * 1e-6)
         self.imu = ImuBuffer()
         self._coast_cache = None
         self.t_filter_us = None

@@ -114,6 +114,7 @@ SCHEMA: dict[str, dict[str, Opt]] = {
         "sigma_px": Opt("float", 1.0, "Pixel noise of a detected corner, pixels (1 sigma).", minimum=0.01, maximum=50.0),
         "sigma_v": Opt("float", 0.05, "Noise of the body velocity input, m/s per axis.", minimum=0.0, maximum=10.0),
         "sigma_w_deg": Opt("float", 0.5, "Noise of the body rate input, deg/s per axis.", minimum=0.0, maximum=100.0),
+        "rates_delay_ms": Opt("float", 0.0, "How far the autopilot's body rates lag the motion (its low-passed gyro; ArduPilot: a second-order filter at `INS_GYRO_FILTER` Hz delays by sqrt(2) / (2 pi INS_GYRO_FILTER), 11 ms at 20 Hz): the rates are integrated this much earlier than their time stamps. 0 = as stamped.", minimum=0.0, maximum=200.0),
         "gating": Opt("bool", True, "Reject a tag whose normalised innovation fails the chi-square test."),
         "gate_prob": Opt("float", 0.999, "Chi-square gate probability (8 degrees of freedom per tag).", minimum=0.5, maximum=0.999999),
         "init_min_tags": Opt("int", 2, "Initialise by PnP only from a frame with at least this many known tags: one small tag has two nearly equally good poses (the planar ambiguity).", minimum=1, maximum=20),

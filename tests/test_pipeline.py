@@ -6,6 +6,7 @@ machine, the twist buffer and the filter wiring are checked against ground truth
 from collections import namedtuple
 
 import numpy as np
+import pytest
 
 from estimator.frames import map_to_ned
 from gcs.config import SCHEMA
@@ -140,6 +141,36 @@ def test_twist_buffer_interpolates_between_samples_and_holds_after_the_last():
     assert held[0][1][0] == 1 and not held[0][3]
     stale = buf.segments(2_000_001, 2_100_000, timeout_us=500_000)
     assert stale[0][3] and not np.any(stale[0][1])
+
+
+def test_twist_buffer_takes_rates_that_lag_the_motion_at_the_time_they_describe():
+    """Rates reported 11 ms late (a low-passed gyro: ATTITUDE's ``time_boot_ms`` is when it was
+    sent, its rates the motion 11 ms before): with ``rates_delay_s`` the integral over a frame
+    interval matches the true one to a tenth of the error of the rates as stamped; velocities
+    are not shifted; with no delay the buffer is what it was."""
+    f_hz, dt_us, lag_us = 2.0, 20_000, 11_000
+    w_ = 2 * np.pi * f_hz
+    late, plain = TwistBuffer(rates_delay_s=0.011), TwistBuffer()
+    for k in range(200):
+        t = 1_000_000 + k * dt_us
+        tw = Twist(t, [t * 1e-6, 0, 0], [0, np.sin(w_ * (t - lag_us) * 1e-6), 0], "ATTITUDE")
+        late.add(tw)
+        plain.add(tw)
+    errs, as_stamped = [], []
+    for t0 in range(1_500_000, 4_500_000, 33_333):
+        t1 = t0 + 33_333
+        true = (np.cos(w_ * t0 * 1e-6) - np.cos(w_ * t1 * 1e-6)) / w_
+        segs = late.segments(t0, t1, timeout_us=100_000)
+        errs.append(sum(dt * w[1] for dt, _, w, _ in segs) - true)
+        as_stamped.append(sum(dt * w[1] for dt, _, w, _ in plain.segments(t0, t1, timeout_us=100_000)) - true)
+        np.testing.assert_allclose([v[0] for _, v, _, _ in segs], [v[0] for _, v, _, _ in plain.segments(
+            t0, t1, timeout_us=100_000)], rtol=1e-12)
+    assert np.max(np.abs(errs)) < 0.1 * np.max(np.abs(as_stamped)), (np.max(np.abs(errs)), np.max(np.abs(as_stamped)))
+    # after the newest sample the newest rate is held
+    last = late.segments(4_990_000, 5_050_000, timeout_us=100_000)
+    assert last[-1][2][1] == pytest.approx(np.sin(w_ * (1_000_000 + 199 * dt_us - lag_us) * 1e-6))
+    with pytest.raises(ValueError, match="rates_delay_s"):
+        TwistBuffer(rates_delay_s=-0.01)
 
 
 def test_twist_buffer_integrates_a_sampled_rate_without_the_hold_lag():
