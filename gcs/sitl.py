@@ -63,9 +63,9 @@ def configure(parser) -> None:
     parser.add_argument("--viso-delay-ms", default="auto",
                         help="VISO_DELAY_MS: a number, or 'auto' (boot with 250 ms so that EKF3 sizes its buffer for "
                              "it, then set TagNav's mavlink.time_advice before arming)")
-    parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="sitl-first",
-                        help="start TagNav after EKF3 has started (default) or before the SITL boots, as in the field "
-                             "(an origin sent while EKF3 starts can be discarded by it: issue 30)")
+    parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="tagnav-first",
+                        help="start TagNav before the SITL boots, as in the field (default: EKF3's start discards an "
+                             "origin sent before it, and TagNav sends it again), or after EKF3 has started")
     parser.add_argument("--field-elevation", action="store_true",
                         help="set BARO_FIELD_ELV to the origin altitude before TagNav sends the origin")
     parser.add_argument("--video-gap", type=float, nargs=2, metavar=("AT_S", "LENGTH_S"), default=None,
@@ -206,7 +206,7 @@ def _ramp_d(u: float) -> float:
 
 
 def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None, pattern_s: float = 60.0,
-        speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "sitl-first",
+        speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "tagnav-first",
         field_elevation: bool = False, video_gap=None, restart_tagnav_at: float | None = None,
         params: dict | None = None, service_overrides: dict | None = None, instance: int = 0,
         workdir: str | None = None, log=print, camera_hz: float = 15.0, link_profile: str = "none") -> dict:
