@@ -253,7 +253,7 @@ def summary_table(res: dict) -> str:
         ("EKF3 alerts in STATUSTEXT", "; ".join(s.get("ekf_alerts") or []) or "none"),
         ("landed (disarmed)", str(res.get("landed"))),
         ("SITL clock rate / camera frames / render p50",
-         f"{res.get('sitl_clock_rate') or float('nan'):.3f} x real time / {s.get('camera_frames', 'n/a')} / "
+         f"{res.get('sitl_clock_rate') or float('nan'):.5f} x real time / {s.get('camera_frames', 'n/a')} / "
          f"{f('camera_render_ms_p50', '{:.0f}')} ms"),
     ]
     w = max(len(r[0]) for r in rows)

@@ -80,7 +80,10 @@ class SitlCamera:
     ``truth_delay_s`` in the past and interpolates. Its datagrams leave ``hold_s`` after the
     capture, so the capture-to-arrival latency is constant (set the service's
     ``video.latency_ms`` to it); the stream's PTS is a camera clock of its own (0 at the first
-    frame), which the service maps (``video.timestamps = "mapped"``).
+    frame), which the service maps (``video.timestamps = "mapped"``). That clock counts the
+    SITL's time, not this host's: a real camera's crystal and the autopilot's agree within
+    about 100 ppm (the bound the service's clock map assumes), whereas a SITL short of CPU runs
+    its clock some hundreds of ppm slow against the host (``tagnav sitl`` prints the rate).
     """
 
     def __init__(self, link: SitlLink, camera, tags, family: str, T_cv, T_ned_map, video_url: str,
@@ -148,8 +151,10 @@ class SitlCamera:
             img = self.renderer.render(self.T_vi(p, R))
             self.render_ms.append((time.perf_counter() - t0) * 1e3)
             if self._pts0 is None:
-                self._pts0 = h_cap
-            pts_us = int(round((h_cap - self._pts0) * 1e6))
+                self._pts0 = b_cap
+            pts_us = int(round((b_cap - self._pts0) * 1e6))
+            if self.frames and pts_us <= self.frames[-1][1]:
+                continue   # the SITL's clock stood still since the last frame
             try:
                 enc = self.stream.send(img, pts_us, h_cap + self.hold_s)
             except OSError:
