@@ -118,6 +118,14 @@ class SitlCamera:
         self._thread.join(3.0)
         self.stream.close()
 
+    def pts_us(self, b_cap: float) -> int | None:
+        """The stream stamp of a frame captured at SITL time ``b_cap``: the SITL's clock from
+        the first frame (None if it is not after the last frame's)."""
+        if self._pts0 is None:
+            self._pts0 = b_cap
+        pts = int(round((b_cap - self._pts0) * 1e6))
+        return None if self.frames and pts <= self.frames[-1][1] else pts
+
     def T_vi(self, p_ned, R_ned_body) -> np.ndarray:
         """Map -> vehicle (FRD) from the NED truth."""
         T_ned_v = np.eye(4)
@@ -150,10 +158,8 @@ class SitlCamera:
             t0 = time.perf_counter()
             img = self.renderer.render(self.T_vi(p, R))
             self.render_ms.append((time.perf_counter() - t0) * 1e3)
-            if self._pts0 is None:
-                self._pts0 = b_cap
-            pts_us = int(round((b_cap - self._pts0) * 1e6))
-            if self.frames and pts_us <= self.frames[-1][1]:
+            pts_us = self.pts_us(b_cap)
+            if pts_us is None:
                 continue   # the SITL's clock stood still since the last frame
             try:
                 enc = self.stream.send(img, pts_us, h_cap + self.hold_s)

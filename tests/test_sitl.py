@@ -230,3 +230,21 @@ def test_the_patterns_acceleration_is_its_velocitys_rate():
     v = np.array([passes.at(t)[1][1] for t in ts])
     assert np.max(np.abs(np.cumsum(a) * 0.001 - (v - v[0]))) < 0.02
     assert np.max(np.abs(a)) > 3.0
+
+
+def test_the_cameras_stamps_count_the_sitls_clock():
+    """A SITL running 400 ppm slow against the host: the camera's stamps advance with the
+    SITL's time, not the host's (a real camera and autopilot agree within 100 ppm, the bound
+    of the service's clock map), and a frame whose SITL time did not advance gets none."""
+    from link.sitl_camera import SitlCamera
+
+    cam = SimpleNamespace(_pts0=None, frames=[])
+    b = [5.0 + k * (1 / 15) * (1 - 400e-6) for k in range(900)]   # 60 s of host time at 15 Hz
+    pts = []
+    for bk in b:
+        p = SitlCamera.pts_us(cam, bk)
+        pts.append(p)
+        cam.frames.append((bk, p))
+    assert pts[-1] == pytest.approx((b[-1] - b[0]) * 1e6, abs=1)
+    assert pts[-1] < 899 / 15 * 1e6 - 20_000   # the host's clock would be 24 ms further
+    assert SitlCamera.pts_us(cam, b[-1]) is None
