@@ -195,12 +195,6 @@ class Pattern:
         return p, v
 
 
-    def accel(self, t: float, h: float = 0.005) -> np.ndarray:
-        """The acceleration at t (the velocity's central difference): the feed-forward the
-        position controller needs to follow the pattern without trailing it."""
-        return (self.at(t + h)[1] - self.at(t - h)[1]) / (2 * h)
-
-
 def _ramp(u: float) -> float:
     u = min(max(u, 0.0), 1.0)
     return u * u * u * (10 - 15 * u + 6 * u * u)
@@ -380,7 +374,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         restarted = False
         while (t := time.monotonic() - h0) <= pattern_s:
             p, v = pat.at(t)
-            link.goto_ned(p, v, yaw_ned, pat.accel(t))
+            link.goto_ned(p, v, yaw_ned)
             commanded.append((link.boot_now(), *p))
             if restart_tagnav_at is not None and not restarted and t >= restart_tagnav_at:
                 tagnav.restart()

@@ -221,17 +221,6 @@ def test_the_sitls_present_follows_its_lag_where_the_least_lag_does_not():
     assert c.present(h) == pytest.approx(109 * 0.02 + 0.005, abs=1e-9)
 
 
-def test_the_patterns_acceleration_is_its_velocitys_rate():
-    """The feed-forward sent with each target: the pass's acceleration integrates to its
-    velocity (a copter given only position and velocity trails a 2 m/s pass by its limits)."""
-    passes = Pattern([1.5, 0.0, -0.8], 20.0, 0.0, speed=2.0)
-    ts = np.arange(0.0, 20.0, 0.001)
-    a = np.array([passes.accel(t)[1] for t in ts])
-    v = np.array([passes.at(t)[1][1] for t in ts])
-    assert np.max(np.abs(np.cumsum(a) * 0.001 - (v - v[0]))) < 0.02
-    assert np.max(np.abs(a)) > 3.0
-
-
 def test_the_cameras_stamps_count_the_sitls_clock():
     """A SITL running 400 ppm slow against the host: the camera's stamps advance with the
     SITL's time, not the host's (a real camera and autopilot agree within 100 ppm, the bound
