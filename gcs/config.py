@@ -174,6 +174,7 @@ class FilterSection(_Section):
     sigma_px: float
     sigma_v: float
     sigma_w_deg: float
+    rates_delay_ms: float
     gating: bool
     gate_prob: float
     init_min_tags: int

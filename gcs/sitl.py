@@ -34,8 +34,11 @@ import threading
 import time
 import tomllib
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
+
+from gcs.sitl_report import analyse, plot, summary_table
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_SITE = REPO / "configs" / "sites" / "sitl-wall.toml"
@@ -58,15 +61,19 @@ def configure(parser) -> None:
     parser.add_argument("--height-source", choices=["vision", "baro"], default="vision",
                         help="EK3_SRC1_POSZ: 6 ExternalNav (vision) or 1 Baro")
     parser.add_argument("--viso-delay-ms", default="auto",
-                        help="VISO_DELAY_MS: a number, or 'auto' (boot with 150 ms so that EKF3 sizes its buffer for "
+                        help="VISO_DELAY_MS: a number, or 'auto' (boot with 250 ms so that EKF3 sizes its buffer for "
                              "it, then set TagNav's mavlink.time_advice before arming)")
-    parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="sitl-first",
-                        help="start TagNav after EKF3 has started (default) or before the SITL boots, as in the field "
-                             "(an origin sent while EKF3 starts can be discarded by it: issue 30)")
+    parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="tagnav-first",
+                        help="start TagNav before the SITL boots, as in the field (default: EKF3's start discards an "
+                             "origin sent before it, and TagNav sends it again), or after EKF3 has started")
     parser.add_argument("--field-elevation", action="store_true",
                         help="set BARO_FIELD_ELV to the origin altitude before TagNav sends the origin")
     parser.add_argument("--video-gap", type=float, nargs=2, metavar=("AT_S", "LENGTH_S"), default=None,
                         help="no camera frames for LENGTH_S seconds from AT_S into the pattern")
+    parser.add_argument("--link", dest="link_profile", default="none",
+                        choices=["none", *sorted(_link_profiles())],
+                        help="a link profile of link/fakevehicle/netem.py between TagNav and the SITL (its MAVLink both "
+                             "ways and the camera's video), e.g. wifi (default none: loopback)")
     parser.add_argument("--restart-tagnav-at", type=float, default=None, metavar="S",
                         help="restart tagnav run this many seconds into the pattern")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -80,6 +87,12 @@ def configure(parser) -> None:
     parser.add_argument("--plot", default="tagnav-sitl.png", help="PNG of the flight (empty: none)")
     parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
     parser.add_argument("--workdir", default=None, help="keep the SITL's and TagNav's files here (default: a temp dir)")
+
+
+def _link_profiles() -> dict:
+    from link.fakevehicle.netem import PROFILES
+
+    return PROFILES
 
 
 # ------------------------------------------------------------------ config for the service
@@ -193,33 +206,37 @@ def _ramp_d(u: float) -> float:
 
 
 def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None, pattern_s: float = 60.0,
-        speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "sitl-first",
+        speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "tagnav-first",
         field_elevation: bool = False, video_gap=None, restart_tagnav_at: float | None = None,
         params: dict | None = None, service_overrides: dict | None = None, instance: int = 0,
-        workdir: str | None = None, log=print, camera_hz: float = 15.0) -> dict:
+        workdir: str | None = None, log=print, camera_hz: float = 15.0, link_profile: str = "none") -> dict:
     """Fly the mission once; returns the result (``summary``, the series behind it, ``texts``)."""
     from estimator.camera import load_camera
     from estimator.frames import camera_mount
     from estimator.tagmap import load_tagmap
     from gcs.config import load_config
     from estimator.frames import ned_from_config
-    from link.sitl import Home, SitlCamera, SitlLink, SitlProcess, default_parm_for, gps_denied_parameters, write_parm
+    from link.sitl import Home, SitlLink, SitlProcess, default_parm_for, gps_denied_parameters, write_parm
+    from link.sitl_camera import SitlCamera
 
-    site = Path(site).resolve()
-    cfg = load_config(site)
+    site_path = Path(site).resolve()
+    cfg: Any = load_config(site_path)   # its sections are attributes made at load time
     m = cfg.mavlink
     if m.origin_lat_deg is None:
-        raise ValueError(f"{site}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: the SITL's home; set them")
+        raise ValueError(f"{site_path}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: the SITL's home; set them")
     home = Home(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m, 0.0)
-    binary = Path(binary)
-    copter_parm = Path(defaults) if defaults else default_parm_for(binary)
+    binary_path = Path(binary)
+    copter_parm = Path(defaults) if defaults else default_parm_for(binary_path)
     if copter_parm is None or not copter_parm.is_file():
         raise FileNotFoundError(f"copter defaults {copter_parm or '(none found beside the binary)'}: give --defaults "
                                 "Tools/autotest/default_params/copter.parm")
     work = Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="tagnav-sitl-"))
     work.mkdir(parents=True, exist_ok=True)
     auto_delay = str(viso_delay_ms) == "auto"
-    boot_delay = 150.0 if auto_delay else float(viso_delay_ms)
+    # EKF3 sizes its buffers at start for the longest sensor delay (VISO capped at 250 ms,
+    # NavEKF3_core::setup_core): booted with 250 it fuses every estimate up to 250 ms old at its
+    # capture time, whatever VISO_DELAY_MS is set to before arming
+    boot_delay = 250.0 if auto_delay else float(viso_delay_ms)
     sitl_params = gps_denied_parameters(boot_delay, 6 if height_source == "vision" else 1, params)
     extra = write_parm(work / "tagnav-extnav.parm", sitl_params)
     ports = dict(harness=free_port(), tagnav=free_port(), video=free_port(), bus=free_port(socket.SOCK_STREAM))
@@ -230,16 +247,18 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     T_ned_map = ned_from_config(dict(ned_rotation=cfg.map.ned_rotation, yaw_deg=cfg.map.yaw_deg,
                                      ned_offset=cfg.map.ned_offset))
     hold_ms = 100.0
-    svc_data = service_config(site, ports, (home.lat_deg, home.lon_deg, home.alt_m), hold_ms, service_overrides or {})
+    svc_data = service_config(site_path, ports, (home.lat_deg, home.lon_deg, home.alt_m), hold_ms, service_overrides or {})
     svc_toml = work / "tagnav.toml"
     svc_toml.write_text(dump_toml(svc_data))
     load_config(svc_toml)   # fail here, not in the subprocess
-    result: dict = dict(site=str(site), work=str(work), binary=str(binary), height_source=height_source,
+    result: dict = dict(site=str(site_path), work=str(work), binary=str(binary_path), height_source=height_source,
                         order=order, params={k: v for k, v in (params or {}).items()},
-                        service_overrides=service_overrides or {}, pattern_s=pattern_s, speed=speed)
+                        service_overrides=service_overrides or {}, pattern_s=pattern_s, speed=speed,
+                        link_profile=link_profile)
 
+    relays = _Relays(link_profile, ports)
     link = SitlLink(home, ports["harness"]).start()
-    sitl = SitlProcess(binary, home, [copter_parm, extra], ports["harness"], ports["tagnav"], work, instance)
+    sitl = SitlProcess(binary_path, home, [copter_parm, extra], ports["harness"], relays.mavlink_port, work, instance)
     tagnav = _Tagnav(svc_toml, work)
     status: list[dict] = []
     poses: list[tuple] = []
@@ -271,8 +290,9 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             link.param_set("BARO_FIELD_ELV", home.alt_m)
         _wait(lambda: link.truth.latest_t() is not None, 30, "no SIM_STATE from the SITL", sitl)
         camera_sim = SitlCamera(link, camera, [(t.id, t.size, t.T_it) for t in tagmap.tags.values()], tagmap.family,
-                                T_cv, T_ned_map, f"udp://127.0.0.1:{ports['video']}", rate_hz=camera_hz,
-                                hold_s=hold_ms / 1e3)
+                                T_cv, T_ned_map, f"udp://127.0.0.1:{relays.video_port}", rate_hz=camera_hz,
+                                hold_s=hold_ms / 1e3, keyframe_s=relays.keyframe_s,
+                                bitrate_kbit_s=relays.bitrate_kbit_s)
         camera_sim.start()
         if order == "sitl-first":
             _wait(lambda: any("EKF3 IMU0 initialised" in t for t in link.texts()), 60, "EKF3 did not start", sitl)
@@ -312,6 +332,8 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
                 log(f"VISO_DELAY_MS = {value} (TagNav's advice {adv:.1f} ms)")
         else:
             result["viso_delay_ms"] = boot_delay
+        if height_source == "baro":
+            result["baro_alt_offset_m"] = _baro_alt_offset(link, log)
         # arm in GUIDED (the IMU consistency checks hold the first arm ~20 s after boot)
         t_end = time.monotonic() + 90
         while not link.armed() and time.monotonic() < t_end:
@@ -319,7 +341,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             time.sleep(0.5)
             link.arm()
             time.sleep(2.0)
-            if tagnav.proc.poll() is not None:
+            if tagnav.proc is not None and tagnav.proc.poll() is not None:
                 raise RuntimeError(f"tagnav run exited ({tagnav.proc.returncode}); its log: {tagnav.log_path}")
         if not link.armed():
             raise RuntimeError("the vehicle did not arm in 90 s: " + "; ".join(link.texts()[-8:]))
@@ -387,6 +409,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             bus.close()
         sitl.stop()
         link.close()
+        result["link_stats"] = relays.stop()
     result["marks"] = marks
     result["sitl_clock_rate"] = link.clock.rate()
     result["tagnav_final_status"] = final
@@ -396,10 +419,62 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         result["tagnav_estimates_from"] = "bus pose (the autopilot routed no VISION_POSITION_ESTIMATE)"
     else:
         result["tagnav_estimates_from"] = "VISION_POSITION_ESTIMATE routed by the autopilot"
-    result.update(_analyse(link, camera_sim, np.array(commanded, dtype=float).reshape(-1, 4), marks))
+    result.update(analyse(link, camera_sim, np.array(commanded, dtype=float).reshape(-1, 4), marks))
     if result.get("series"):
         (work / "series.json").write_text(json.dumps(result["series"]))
     return result
+
+
+class _Relays:
+    """The link profile's relays between TagNav and the SITL (none: the SITL and the camera
+    send to TagNav's ports directly)."""
+
+    def __init__(self, name: str, ports: dict):
+        self.keyframe_s = self.bitrate_kbit_s = None
+        self.link = None
+        self.mavlink_port, self.video_port = ports["tagnav"], ports["video"]
+        if name and name != "none":
+            from link.fakevehicle.netem import EmulatedLink
+
+            prof = _link_profiles()[name]
+            self.link = EmulatedLink(prof, ("127.0.0.1", ports["tagnav"]), ("127.0.0.1", ports["video"])).start()
+            self.mavlink_port, self.video_port = self.link.mavlink_address[1], self.link.video_address[1]
+            self.keyframe_s, self.bitrate_kbit_s = prof.camera_keyframe_s, prof.camera_bitrate_kbit_s
+
+    def stop(self) -> dict | None:
+        if self.link is None:
+            return None
+        stats = self.link.stats()
+        self.link.stop()
+        return stats
+
+
+def _baro_alt_offset(link, log, settle_s: float = 30.0) -> float | None:
+    """With the barometer as EKF3's height source its zero is where the body origin stood at
+    the barometer's last calibration (the datum reset of the automatic field elevation,
+    AP_Baro::update_field_elevation -> NavEKF3_core::resetHeightDatum), not the map's origin.
+    ``BARO_ALT_OFFSET`` (added to every baro altitude, AP_Baro::update; zeroed at each boot
+    calibration) moves it there: set to the height TagNav reads for the vehicle standing on
+    the ground, after the datum reset and before arming. Returns the offset set (m)."""
+    t_end = time.monotonic() + 15
+    while not any("Field Elevation Set" in x for x in link.texts()) and time.monotonic() < t_end:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    now = link.boot_now() or 0.0
+    z = [r[4] for r in link.rec.vision if r[0] is not None and r[0] > now - 2.0]
+    if len(z) < 5:
+        log("BARO_ALT_OFFSET not set: too few estimates from TagNav on the ground")
+        return None
+    h = -float(np.median(z))
+    link.param_set("BARO_ALT_OFFSET", round(h, 3))
+    log(f"BARO_ALT_OFFSET = {h:.3f} m (TagNav's height of the vehicle on the ground)")
+    t_end = time.monotonic() + settle_s   # AP_Baro slews to it at 2 % a 10 Hz update, then steps
+    while time.monotonic() < t_end:
+        ez = _ekf_z(link)
+        if ez is not None and abs(ez + h) < 0.005:
+            break
+        time.sleep(0.5)
+    return h
 
 
 def _pattern_centre(tagmap):
@@ -446,7 +521,7 @@ class _Tagnav:
         self.config = config
         self.log_path = work / "tagnav.log"
         self.proc: subprocess.Popen | None = None
-        self._log = None
+        self._log: IO[str] | None = None
 
     def start(self) -> None:
         self._log = open(self.log_path, "a")
@@ -467,7 +542,8 @@ class _Tagnav:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(5)
-        self._log.close()
+        if self._log is not None:
+            self._log.close()
         for line in reversed(self.log_path.read_text(errors="replace").splitlines()):
             if "final status: " in line:
                 try:
@@ -479,250 +555,6 @@ class _Tagnav:
     def restart(self) -> None:
         self.stop()
         self.start()
-
-
-# ------------------------------------------------------------------ analysis
-#: STATUSTEXTs that say EKF3 did not take the flight in its stride (AP_NavEKF3*.cpp, ArduCopter/ekf_check.cpp)
-ALERTS = ("lane switch", "yaw reset", "forced reset", "stopped aiding", "fallback", "variance", "failsafe",
-          "innovation")
-
-
-def _rms(x) -> float | None:
-    x = np.asarray(x, dtype=float)
-    return float(np.sqrt(np.mean(x * x))) if x.size else None
-
-
-def _analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
-    rec = link.rec
-    truth = link.truth
-    out: dict = {}
-    a0, a1 = marks.get("pattern"), marks.get("land")
-    if a0 is None or a1 is None:
-        return dict(summary=None)
-    take = marks.get("armed", a0)
-
-    def truth_at(ts):
-        rows = []
-        for t in ts:
-            s = truth.at(t, max_extrapolate_s=0.0)
-            rows.append(s[0] if s is not None else (np.nan, np.nan, np.nan))
-        return np.array(rows, dtype=float).reshape(-1, 3)
-
-    ek = np.array(rec.ekf_pos, dtype=float).reshape(-1, 7)
-    sel = (ek[:, 0] >= a0) & (ek[:, 0] <= a1)
-    t_e = ek[sel, 0]
-    err = ek[sel, 1:4] - truth_at(t_e)
-    ok = np.all(np.isfinite(err), axis=1)
-    t_e, err = t_e[ok], err[ok]
-    sm = dict()
-    if len(err):
-        h = np.hypot(err[:, 0], err[:, 1])
-        sm["ekf_h_rmse_cm"] = 100 * _rms(h)
-        sm["ekf_h_max_cm"] = 100 * float(h.max())
-        sm["ekf_v_rmse_cm"] = 100 * _rms(err[:, 2])
-        sm["ekf_v_mean_cm"] = 100 * float(err[:, 2].mean())
-        sm["ekf_v_max_cm"] = 100 * float(np.abs(err[:, 2]).max())
-        sm["ekf_3d_max_cm"] = 100 * float(np.linalg.norm(err, axis=1).max())
-        sm["ekf_samples"] = int(len(err))
-    # on the ground, armed or not, before take-off: the height datum
-    gsel = (ek[:, 0] >= (marks.get("extnav") or 0) + 2.0) & (ek[:, 0] < take)
-    if gsel.any():
-        g = ek[gsel, 1:4] - truth_at(ek[gsel, 0])
-        g = g[np.all(np.isfinite(g), axis=1)]
-        if len(g):
-            sm["ekf_ground_v_mean_cm"] = 100 * float(g[:, 2].mean())
-    vi_all = np.array(rec.vision, dtype=float).reshape(-1, 12)
-    gv = vi_all[(vi_all[:, 0] >= (marks.get("extnav") or 0) + 2.0) & (vi_all[:, 0] < take)]
-    if len(gv):
-        tg = truth_at(gv[:, 0])
-        ok_g = np.all(np.isfinite(tg), axis=1)
-        if ok_g.any():
-            sm["true_ground_d_cm"] = 100 * float(tg[ok_g, 2].mean())
-            sm["tagnav_ground_v_mean_cm"] = 100 * float((gv[ok_g, 4] - tg[ok_g, 2]).mean())
-    # flown vs commanded (the pattern only)
-    c = commanded[(commanded[:, 0] >= a0) & (commanded[:, 0] <= marks.get("hold", a1))] if len(commanded) else commanded
-    if len(c):
-        d = truth_at(c[:, 0]) - c[:, 1:4]
-        d = d[np.all(np.isfinite(d), axis=1)]
-        sm["path_rmse_cm"] = 100 * _rms(np.linalg.norm(d, axis=1))
-        sm["path_max_cm"] = 100 * float(np.linalg.norm(d, axis=1).max())
-    # TagNav's own estimates (routed to this channel), at their usec on the SITL clock
-    vi = np.array(rec.vision, dtype=float).reshape(-1, 12)
-    vsel = (vi[:, 0] >= a0) & (vi[:, 0] <= a1)
-    v_t = vi[vsel, 0]
-    verr = vi[vsel, 2:5] - truth_at(v_t)
-    vsig = vi[vsel, 8:11]
-    okv = np.all(np.isfinite(verr), axis=1)
-    if okv.any():
-        ve, vs = verr[okv], vsig[okv]
-        h = np.hypot(ve[:, 0], ve[:, 1])
-        sm["tagnav_h_rmse_mm"] = 1000 * _rms(h)
-        sm["tagnav_v_rmse_mm"] = 1000 * _rms(ve[:, 2])
-        sm["tagnav_3d_max_mm"] = 1000 * float(np.linalg.norm(ve, axis=1).max())
-        sm["tagnav_within_3sigma"] = [float(np.mean(np.abs(ve[:, k]) <= 3 * vs[:, k])) for k in range(3)]
-        sm["tagnav_sigma_median_mm"] = [1000 * float(np.nanmedian(vs[:, k])) for k in range(3)]
-        sm["tagnav_estimates"] = int(okv.sum())
-        sm["tagnav_rate_hz"] = float(okv.sum() / max(a1 - a0, 1e-3))
-        gaps = np.diff(v_t)
-        sm["tagnav_gap_max_ms"] = 1000 * float(gaps.max()) if len(gaps) else None
-        lag = vi[vsel, 1] - vi[vsel, 0]
-        lag = lag[np.isfinite(lag)]
-        if len(lag):
-            sm["tagnav_capture_to_autopilot_ms_min_p50"] = [1000 * float(lag.min()), 1000 * float(np.median(lag))]
-        # usec against the true capture of the nearest frame
-        if camera_sim is not None and camera_sim.frames:
-            fc = np.array([f[0] for f in camera_sim.frames])
-            j = np.clip(np.searchsorted(fc, v_t[okv]), 1, len(fc) - 1)
-            near = np.where(np.abs(fc[j] - v_t[okv]) < np.abs(fc[j - 1] - v_t[okv]), fc[j], fc[j - 1])
-            dt = (v_t[okv] - near) * 1000
-            dt = dt[np.abs(dt) < 16]
-            if len(dt):
-                sm["tagnav_usec_minus_capture_ms_median"] = float(np.median(dt))
-        sm["tagnav_resets"] = int(np.ptp(vi[vsel, 11])) if vsel.any() else 0
-    # EKF3's test ratios (EKF_STATUS_REPORT: the square roots of the innovation test ratios)
-    es = np.array([r for r in rec.ekf_status if r[0] is not None], dtype=float).reshape(-1, 7)
-    esel = (es[:, 0] >= take) & (es[:, 0] <= a1)
-    if esel.any():
-        names = ["velocity", "pos_horiz", "pos_vert", "compass(yaw)", "terrain"]
-        sm["ekf_test_ratio_max"] = {n: float(es[esel, 2 + k].max()) for k, n in enumerate(names)}
-        sm["ekf_test_ratio_p95"] = {n: float(np.percentile(es[esel, 2 + k], 95)) for k, n in enumerate(names)}
-        sm["ekf_flags_last"] = int(es[esel, 1][-1])
-    texts = [(t, s, x) for (t, s, x, _) in rec.statustext]
-    bad = [x for (_, _, x) in texts if any(k in x.lower() for k in ALERTS)]
-    sm["ekf_alerts"] = bad
-    if camera_sim is not None:
-        sm["camera_frames"] = len(camera_sim.frames)
-        sm["camera_render_ms_p50"] = float(np.median(camera_sim.render_ms)) if camera_sim.render_ms else None
-        sm["camera_late_frames"] = camera_sim.late
-    if rec.origin:
-        sm["origin_reported_alt_m"] = rec.origin[-1][3] / 1000.0
-    # the height datum reset of AP_Baro's automatic field elevation: EKF3's down position just
-    # before it is what its heights are off by afterwards (docs/setup-ardupilot.md section 5)
-    fe = [t for (t, _, x, _) in rec.statustext if t is not None and "Field Elevation Set" in x]
-    if fe and len(ek):
-        before = ek[ek[:, 0] < fe[0]]
-        if len(before):
-            tr = truth.at(before[-1, 0], max_extrapolate_s=0.0)
-            sm["ekf_d_at_field_elevation_cm"] = 100 * float(before[-1, 3])
-            sm["true_d_at_field_elevation_cm"] = None if tr is None else 100 * float(tr[0][2])
-    out["summary"] = sm
-    out["texts"] = [(None if t is None else round(t - (marks.get("extnav") or 0), 2), s, x) for t, s, x in texts]
-    out["series"] = dict(ekf=ek.tolist(), vision=vi.tolist(), commanded=commanded.tolist(),
-                         truth_t=truth.arrays()[0].tolist(), truth_p=truth.arrays()[1].tolist(),
-                         status=es.tolist())
-    return out
-
-
-def summary_table(res: dict) -> str:
-    s = res.get("summary") or {}
-
-    def f(key, fmt="{:.2f}"):
-        v = s.get(key)
-        return "n/a" if v is None else fmt.format(v)
-
-    rows = [
-        ("height source / order", f"{res['height_source']} / {res['order']}"
-         + (f" / params {res['params']}" if res["params"] else "")
-         + (f" / service {res['service_overrides']}" if res["service_overrides"] else "")),
-        ("VISO_DELAY_MS", str(res.get("viso_delay_ms"))),
-        ("EKF3 vs truth, horizontal RMSE / max", f"{f('ekf_h_rmse_cm')} / {f('ekf_h_max_cm')} cm"),
-        ("EKF3 vs truth, vertical RMSE / mean / max", f"{f('ekf_v_rmse_cm')} / {f('ekf_v_mean_cm', '{:+.2f}')} / "
-                                                      f"{f('ekf_v_max_cm')} cm"),
-        ("EKF3 vs truth, worst 3-D", f"{f('ekf_3d_max_cm')} cm"),
-        ("on the ground: true down / EKF3 - truth / TagNav - truth",
-         f"{f('true_ground_d_cm', '{:+.2f}')} / {f('ekf_ground_v_mean_cm', '{:+.2f}')} / "
-         f"{f('tagnav_ground_v_mean_cm', '{:+.2f}')} cm (down +)"),
-        ("EKF3 / true down at the field-elevation reset", f"{f('ekf_d_at_field_elevation_cm', '{:+.2f}')} / "
-                                                          f"{f('true_d_at_field_elevation_cm', '{:+.2f}')} cm"),
-        ("GPS_GLOBAL_ORIGIN altitude echoed", f"{f('origin_reported_alt_m', '{:.3f}')} m"),
-        ("flown vs commanded RMSE / max", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
-        ("TagNav vs truth, horizontal / vertical RMSE", f"{f('tagnav_h_rmse_mm')} / {f('tagnav_v_rmse_mm')} mm, "
-                                                        f"max 3-D {f('tagnav_3d_max_mm', '{:.1f}')} mm"),
-        ("TagNav within 3 sigma N / E / D", " / ".join(f"{100 * x:.1f} %" for x in s.get("tagnav_within_3sigma", []))
-         or "n/a"),
-        ("TagNav sigma median N / E / D", " / ".join(f"{x:.1f}" for x in s.get("tagnav_sigma_median_mm", [])) + " mm"),
-        ("TagNav estimates, rate, longest gap", f"{s.get('tagnav_estimates', 'n/a')}, {f('tagnav_rate_hz', '{:.1f}')} Hz, "
-                                                f"{f('tagnav_gap_max_ms', '{:.0f}')} ms"),
-        ("TagNav usec - true capture (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),
-        ("EKF3 test ratios max (vel, pos h, pos v, yaw)",
-         ", ".join(f"{v:.2f}" for k, v in list((s.get("ekf_test_ratio_max") or {}).items())[:4]) or "n/a"),
-        ("EKF3 alerts in STATUSTEXT", "; ".join(s.get("ekf_alerts") or []) or "none"),
-        ("landed (disarmed)", str(res.get("landed"))),
-        ("SITL clock rate / camera frames / render p50",
-         f"{res.get('sitl_clock_rate') or float('nan'):.3f} x real time / {s.get('camera_frames', 'n/a')} / "
-         f"{f('camera_render_ms_p50', '{:.0f}')} ms"),
-    ]
-    w = max(len(r[0]) for r in rows)
-    return "\n".join(f"  {k.ljust(w)}  {v}" for k, v in rows)
-
-
-def plot(res: dict, path: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    se = res["series"]
-    mk = res["marks"]
-    ek = np.array(se["ekf"]).reshape(-1, 7)
-    vi = np.array(se["vision"]).reshape(-1, 12)
-    cm = np.array(se["commanded"]).reshape(-1, 4)
-    tt, tp = np.array(se["truth_t"]), np.array(se["truth_p"]).reshape(-1, 3)
-    t0 = mk.get("armed", tt[0] if len(tt) else 0.0)
-    fig = plt.figure(figsize=(13, 7))
-    ax = fig.add_subplot(1, 2, 1)
-    sel = (tt >= t0) & (tt <= mk.get("end", tt[-1]))
-    ax.plot(tp[sel, 1], tp[sel, 0], "k-", lw=1.2, label="truth (SIM_STATE)")
-    if len(cm):
-        ax.plot(cm[:, 2], cm[:, 1], "C2--", lw=1, label="commanded")
-    es = ek[(ek[:, 0] >= t0)]
-    ax.plot(es[:, 2], es[:, 1], "C1.", ms=1.5, label="EKF3 (LOCAL_POSITION_NED)")
-    ax.set_xlabel("east [m]")
-    ax.set_ylabel("north [m]")
-    ax.set_aspect("equal")
-    ax.legend(fontsize=8)
-    ax.set_title("top view (NED from the origin)")
-
-    def err_of(ts, ps):
-        out = []
-        for t, p in zip(ts, ps):
-            i = np.searchsorted(tt, t)
-            if 0 < i < len(tt):
-                a = (t - tt[i - 1]) / (tt[i] - tt[i - 1])
-                out.append(p - ((1 - a) * tp[i - 1] + a * tp[i]))
-            else:
-                out.append((np.nan,) * 3)
-        return np.array(out).reshape(-1, 3)
-
-    e_err = err_of(es[:, 0], es[:, 1:4]) * 100
-    vs = vi[vi[:, 0] >= t0]
-    v_err = err_of(vs[:, 0], vs[:, 2:5]) * 100
-    for k, name in enumerate("NED"):
-        a = fig.add_subplot(4, 2, 2 * (k + 1))
-        a.plot(es[:, 0] - t0, e_err[:, k], "C1", lw=0.8, label="EKF3 - truth")
-        a.plot(vs[:, 0] - t0, v_err[:, k], "C0", lw=0.6, alpha=0.8, label="TagNav - truth")
-        a.set_ylabel(f"{name} [cm]")
-        lim = np.nanpercentile(np.abs(np.concatenate([e_err[:, k], v_err[:, k]])), 99.5) * 1.3 + 0.2
-        a.set_ylim(-lim, lim)
-        for key in ("pattern", "hold", "land", "restart"):
-            if key in mk:
-                a.axvline(mk[key] - t0, color="0.5", ls="--", lw=0.7)
-        if "gap" in mk:
-            a.axvspan(mk["gap"][0] - t0, mk["gap"][1] - t0, color="C4", alpha=0.2)
-        if k == 0:
-            a.legend(fontsize=7, loc="upper right")
-            a.set_title("errors against the SITL's truth (dashed: pattern, hold, land)")
-    st = np.array(se["status"]).reshape(-1, 7)
-    a = fig.add_subplot(4, 2, 8)
-    st = st[st[:, 0] >= t0]
-    for k, name in enumerate(["vel", "pos h", "pos v", "yaw"]):
-        a.plot(st[:, 0] - t0, st[:, 2 + k], lw=0.8, label=name)
-    a.set_ylabel("test ratio")
-    a.set_xlabel("time from arming [s]")
-    a.legend(fontsize=7, ncol=4)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def _pairs(items: list, what: str) -> dict:
@@ -748,7 +580,8 @@ def run(args) -> int:
         overrides = _pairs(args.service_set, "--set")
         res = fly(args.arducopter, args.site, args.defaults, args.pattern_s, args.speed, args.height_source,
                   args.viso_delay_ms, args.order, args.field_elevation, args.video_gap, args.restart_tagnav_at,
-                  params, overrides, args.instance, args.workdir, camera_hz=args.camera_hz)
+                  params, overrides, args.instance, args.workdir, camera_hz=args.camera_hz,
+                  link_profile=args.link_profile)
     except (ValueError, FileNotFoundError) as exc:
         return error(f"sitl: {exc}", EXIT_USAGE)
     except OSError as exc:

@@ -8,12 +8,13 @@ parts that touch the SITL:
   to this harness and SERIAL1 to TagNav, both ``udpclient:127.0.0.1:PORT``; the other TCP
   serial ports it would listen on are turned off (``none``).
 - :class:`SitlLink` is the harness' own MAVLink channel (SERIAL0): it maps the SITL's boot
-  clock onto this host's monotonic clock (the least arrival - ``time_boot_ms`` of ATTITUDE),
+  clock onto this host's monotonic clock (the least arrival - ``time_boot_ms`` of ATTITUDE;
+  the SITL's present time from the last one),
   rebuilds the SITL's truth from SIM_STATE (108), records what EKF3 reports
   (LOCAL_POSITION_NED, ATTITUDE, EKF_STATUS_REPORT, STATUSTEXT) and what TagNav sent (the
   autopilot routes the VISION_POSITION_ESTIMATEs it receives on SERIAL1 to this channel
   too), and commands the flight (mode, arm, take-off, position targets, land).
-- :class:`SitlCamera` renders the camera from that truth with the fake vehicle's renderer
+- ``link/sitl_camera.py`` ``SitlCamera`` renders the camera from that truth with the fake vehicle's renderer
   and streams it as H.264 with the capture time on a camera clock of its own, as a real
   camera does (the service runs with ``video.timestamps = "mapped"``).
 
@@ -57,7 +58,8 @@ def gps_denied_parameters(viso_delay_ms: float = 10.0, posz_source: int = 6, ext
     """The GPS-denied external-vision parameters of docs/setup-ardupilot.md, for a SITL.
 
     ``posz_source``: ``EK3_SRC1_POSZ``, 6 (ExternalNav) or 1 (Baro); with 6, ``EK3_OGN_HGT_MASK``
-    = 4 keeps EKF3's heights on the ones it fuses (docs/setup-ardupilot.md section 5). The serial
+    = 4 keeps EKF3's heights on the ones it fuses (docs/setup-ardupilot.md section 5).
+    ``VISO_POS_M_NSE`` 0.02 m: a few times TagNav's sigma (section 3). The serial
     ports: SERIAL0 (this harness) and SERIAL1 (TagNav) MAVLink 2.
     """
     p = {
@@ -65,7 +67,7 @@ def gps_denied_parameters(viso_delay_ms: float = 10.0, posz_source: int = 6, ext
         "AHRS_EKF_TYPE": 3, "EK2_ENABLE": 0, "EK3_ENABLE": 1,
         "EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 0, "EK3_SRC1_POSZ": int(posz_source), "EK3_SRC1_VELZ": 0,
         "EK3_SRC1_YAW": 6, "EK3_SRC_OPTIONS": 0,
-        "VISO_TYPE": 1, "VISO_DELAY_MS": float(viso_delay_ms), "VISO_POS_M_NSE": 0.1, "VISO_YAW_M_NSE": 0.05,
+        "VISO_TYPE": 1, "VISO_DELAY_MS": float(viso_delay_ms), "VISO_POS_M_NSE": 0.02, "VISO_YAW_M_NSE": 0.05,
         "VISO_POS_X": 0, "VISO_POS_Y": 0, "VISO_POS_Z": 0, "VISO_ORIENT": 0,
         "GPS1_TYPE": 0, "SIM_GPS1_ENABLE": 0,
         "COMPASS_USE": 0, "COMPASS_USE2": 0, "COMPASS_USE3": 0, "COMPASS_ENABLE": 0,
@@ -288,6 +290,17 @@ class BootClock:
             return None
         return (self._last[0] - self._first[0]) / (self._last[1] - self._first[1])
 
+    def present(self, host_s: float) -> float | None:
+        """The SITL's own time at host time ``host_s``: the last ATTITUDE's boot time plus the
+        host time since it arrived. A SITL short of CPU falls behind the wall clock and
+        catches up (``tagnav sitl`` prints how far its messages arrive beyond the least lag);
+        what its physics and its EKF3 are at is this, not the least-lag mapping of
+        :meth:`to_boot`, which is the SITL at its most punctual."""
+        last = self._last
+        if last is None or host_s - last[1] > 0.25:
+            return self.to_boot(host_s)
+        return last[0] + (host_s - last[1])
+
     def to_boot(self, host_s: float) -> float | None:
         return None if self.offset is None else host_s - self.offset
 
@@ -300,7 +313,7 @@ class Records:
     """What the harness heard, each on the SITL's clock (s since boot)."""
 
     ekf_pos: list = field(default_factory=list)       # (t, x, y, z, vx, vy, vz) LOCAL_POSITION_NED
-    ekf_att: list = field(default_factory=list)       # (t, roll, pitch, yaw) ATTITUDE
+    ekf_att: list = field(default_factory=list)       # (t, roll, pitch, yaw, host arrival, p, q, r) ATTITUDE
     ekf_status: list = field(default_factory=list)    # (t, flags, vel, pos_h, pos_v, compass, terrain)
     vision: list = field(default_factory=list)        # (t_usec, t_arrival, x, y, z, roll, pitch, yaw, sx, sy, sz, reset)
     statustext: list = field(default_factory=list)    # (t, severity, text)
@@ -363,7 +376,7 @@ class SitlLink:
                 self._handle(m, host)
 
     def boot_now(self) -> float | None:
-        return self.clock.to_boot(time.monotonic())
+        return self.clock.present(time.monotonic())
 
     def _handle(self, m, host: float) -> None:
         t = m.get_type()
@@ -372,7 +385,7 @@ class SitlLink:
             b = m.time_boot_ms * 1e-3
             self.clock.observe(b, host)
             self._last_att = (b, host)
-            r.ekf_att.append((b, m.roll, m.pitch, m.yaw))
+            r.ekf_att.append((b, m.roll, m.pitch, m.yaw, host, m.rollspeed, m.pitchspeed, m.yawspeed))
         elif t == "SIM_STATE":
             # no timestamp of its own: the ATTITUDE sent beside it in the same burst dates it
             la = self._last_att
@@ -481,147 +494,3 @@ class SitlLink:
 
     def texts(self) -> list[str]:
         return [t for (_, _, t, _) in self.rec.statustext]
-
-
-class _HeldStreamer:
-    """An H264Streamer whose datagrams leave at a chosen time after the frame is encoded (a
-    camera with a fixed capture-to-wire latency); a thread of its own sends them, so the next
-    frame renders meanwhile."""
-
-    def __init__(self, url: str, width: int, height: int, fps: float):
-        import queue
-
-        from link.fakevehicle.streamer import H264Streamer
-
-        outer = self
-
-        class _Streamer(H264Streamer):
-            def _transmit(self, datagram: bytes) -> None:
-                if outer._holding:
-                    outer._held.append(datagram)
-                else:
-                    super()._transmit(datagram)
-
-        self._holding = False
-        self._held: list[bytes] = []
-        self.streamer = _Streamer(url, width=width, height=height, fps=fps)
-        self._queue: queue.Queue = queue.Queue()
-        self.late = 0   # frames that left more than 5 ms after their release time
-        self._thread = threading.Thread(target=self._send_loop, name="sitl-camera-tx", daemon=True)
-        self._thread.start()
-
-    def send(self, image, pts_us: int, release_host_s: float) -> float:
-        """Encode now, send at ``release_host_s`` (or at once if later); returns the encode time (s)."""
-        t0 = time.monotonic()
-        self._holding = True
-        try:
-            self.streamer.send(image, pts_us)
-        finally:
-            self._holding = False
-        held, self._held = self._held, []
-        self._queue.put((release_host_s, held))
-        return time.monotonic() - t0
-
-    def _send_loop(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            release, held = item
-            wait = release - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            elif wait < -0.005:
-                self.late += 1
-            for d in held:
-                self.streamer._transmit(d)
-
-    def close(self) -> None:
-        self._queue.put(None)
-        self._thread.join(2.0)
-        self.streamer.close()
-
-
-class SitlCamera:
-    """The vehicle's camera, rendered from the SITL's truth.
-
-    A frame captured at host time h shows the truth at the SITL time of h; the truth comes
-    ``truth_delay_s`` late (SIM_STATE at 50 Hz plus its way here), so the camera captures
-    ``truth_delay_s`` in the past and interpolates. Its datagrams leave ``hold_s`` after the
-    capture, so the capture-to-arrival latency is constant (set the service's
-    ``video.latency_ms`` to it); the stream's PTS is a camera clock of its own (0 at the first
-    frame), which the service maps (``video.timestamps = "mapped"``).
-    """
-
-    def __init__(self, link: SitlLink, camera, tags, family: str, T_cv, T_ned_map, video_url: str,
-                 rate_hz: float = 30.0, truth_delay_s: float = 0.03, hold_s: float = 0.1,
-                 noise_sigma: float = 2.0, seed: int = 0):
-        from link.fakevehicle.render import Renderer
-
-        self.link = link
-        self.renderer = Renderer(camera, tags, family=family, T_cv=T_cv, seed=seed, noise_sigma=noise_sigma)
-        self.T_map_ned = np.linalg.inv(T_ned_map)
-        self.rate_hz = float(rate_hz)
-        self.truth_delay_s = float(truth_delay_s)
-        self.hold_s = float(hold_s)
-        self.stream = _HeldStreamer(video_url, camera.width, camera.height, rate_hz)
-        self.frames: list[tuple[float, int]] = []   # (capture, SITL boot s; PTS us)
-        self.render_ms: list[float] = []
-        self.encode_ms: list[float] = []
-        self.late = 0          # frames whose datagrams left more than 5 ms after capture + hold
-        self.paused: list[tuple[float, float]] = []  # (from, to) SITL boot s: no frames (a video gap)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="sitl-camera", daemon=True)
-        self._pts0: float | None = None
-
-    def start(self) -> "SitlCamera":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(3.0)
-        self.stream.close()
-
-    def T_vi(self, p_ned, R_ned_body) -> np.ndarray:
-        """Map -> vehicle (FRD) from the NED truth."""
-        T_ned_v = np.eye(4)
-        T_ned_v[:3, :3] = R_ned_body
-        T_ned_v[:3, 3] = p_ned
-        T_map_v = self.T_map_ned @ T_ned_v
-        return np.linalg.inv(T_map_v)
-
-    def _loop(self) -> None:
-        period = 1.0 / self.rate_hz
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if now < next_t:
-                time.sleep(next_t - now)
-                continue
-            next_t += period
-            if next_t < now:   # late: skip the frames missed, as a camera does
-                next_t = now + period
-            h_cap = now - self.truth_delay_s
-            b_cap = self.link.clock.to_boot(h_cap)
-            if b_cap is None:
-                continue
-            if any(a <= b_cap < z for a, z in self.paused):
-                continue
-            st = self.link.truth.at(b_cap)
-            if st is None:
-                continue
-            p, _, R = st
-            t0 = time.perf_counter()
-            img = self.renderer.render(self.T_vi(p, R))
-            self.render_ms.append((time.perf_counter() - t0) * 1e3)
-            if self._pts0 is None:
-                self._pts0 = h_cap
-            pts_us = int(round((h_cap - self._pts0) * 1e6))
-            try:
-                enc = self.stream.send(img, pts_us, h_cap + self.hold_s)
-            except OSError:
-                continue
-            self.encode_ms.append(enc * 1e3)
-            self.late = self.stream.late
-            self.frames.append((b_cap, pts_us))

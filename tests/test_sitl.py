@@ -94,21 +94,29 @@ def test_sitl_without_a_binary_is_a_usage_error():
 
 @pytest.mark.skipif(not ARDUCOPTER, reason="TAGNAV_ARDUCOPTER (an ArduCopter SITL binary) not set")
 def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
+    """The real-autopilot done-when, with TagNav up before the SITL boots (as in the field):
+    EKF3 within 1 cm RMSE horizontally and 2 cm vertically of the truth, 5 cm at worst, the
+    flown path within 5 cm RMSE of the command, no EKF3 alert, landed, the origin reported
+    by the vehicle to the end, TagNav's airborne heights within 3 sigma and its pitch error
+    not following the pitch rate."""
     from gcs.sitl import fly
 
-    res = fly(ARDUCOPTER, pattern_s=30.0, workdir=str(tmp_path), log=lambda *a: None)
+    res = fly(ARDUCOPTER, order="tagnav-first", workdir=str(tmp_path), log=lambda *a: None)
     s = res["summary"]
     assert res["landed"]
-    assert s["ekf_h_rmse_cm"] < 2.0 and s["ekf_3d_max_cm"] < 10.0
-    assert s["path_rmse_cm"] < 10.0
     assert not s["ekf_alerts"]
+    assert s["ekf_h_rmse_cm"] <= 1.0 and s["ekf_v_rmse_cm"] <= 2.0 and s["ekf_3d_max_cm"] <= 5.0
+    assert s["path_rmse_cm"] <= 5.0
+    assert res["tagnav_final_status"]["mavlink"]["origin"] == "confirmed"
+    assert s["tagnav_within_3sigma"][2] >= 0.99
+    assert abs(s["tagnav_pitch_rate_corr"]) < 0.3
 
 
 def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
     """The analysis on a synthetic recording: EKF3 4 cm low and 5 mm north, TagNav 2 mm off."""
     import math
 
-    from gcs.sitl import _analyse, plot, summary_table
+    from gcs.sitl_report import analyse as _analyse, plot, summary_table
     from link.sitl import SitlLink, apm
 
     home = Home(47.397742, 8.545594, 488.0)
@@ -153,3 +161,79 @@ def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
     assert "4.00" in summary_table(res)
     plot(res, str(tmp_path / "f.png"))
     assert (tmp_path / "f.png").stat().st_size > 10_000
+
+
+def test_the_attitude_lag_is_measured_against_the_true_rate():
+    """TagNav's pitch 15 ms behind a 1 Hz pitch swing gives a lag of 15 ms and a correlation
+    near -1; on time (noise only) it gives no correlation."""
+    import math
+
+    from gcs.sitl_report import attitude_lag
+
+    def R_of(t):
+        p = 0.1 * math.sin(2 * math.pi * t)
+        r = 0.05 * math.sin(2 * math.pi * 0.7 * t)
+        cr, sr, cp, sp = math.cos(r), math.sin(r), math.cos(p), math.sin(p)
+        Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+        Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+        return Ry @ Rx, (r, p)
+
+    truth = SimpleNamespace(at=lambda t, max_extrapolate_s=0.0: (None, None, R_of(t)[0]))
+    t = np.arange(0.0, 20.0, 1 / 15)
+    late = np.array([R_of(tk - 0.015)[1] for tk in t])
+    out = attitude_lag(truth, t, late)
+    assert out["tagnav_pitch_lag_ms"] == pytest.approx(15.0, abs=1.0)
+    assert out["tagnav_roll_lag_ms"] == pytest.approx(15.0, abs=1.0)
+    assert out["tagnav_pitch_rate_corr"] < -0.95
+    rng = np.random.default_rng(0)
+    on_time = np.array([R_of(tk)[1] for tk in t]) + rng.normal(0, 0.002, (len(t), 2))
+    out = attitude_lag(truth, t, on_time)
+    assert abs(out["tagnav_pitch_rate_corr"]) < 0.2 and abs(out["tagnav_pitch_lag_ms"]) < 2.0
+
+
+def test_baro_heights_are_moved_to_tagnavs_height_on_the_ground():
+    """With the barometer as EKF3's height source the harness sets BARO_ALT_OFFSET to the
+    height TagNav reads on the ground, after the field-elevation datum reset."""
+    from gcs.sitl import _baro_alt_offset
+
+    sent = []
+    rec = SimpleNamespace(vision=[(10.0 + 0.05 * i, None, 0.0, 0.0, -0.105 + 0.001 * (i % 3 - 1)) for i in range(60)],
+                          ekf_pos=[(13.0, 0.0, 0.0, -0.104)])
+    link = SimpleNamespace(rec=rec, texts=lambda: ["Field Elevation Set: 488m"], boot_now=lambda: 13.0,
+                           param_set=lambda name, value: sent.append((name, value)))
+    h = _baro_alt_offset(link, log=lambda *a: None, settle_s=1.0)
+    assert h == pytest.approx(0.105, abs=1e-6)
+    assert sent == [("BARO_ALT_OFFSET", 0.105)]
+
+
+def test_the_sitls_present_follows_its_lag_where_the_least_lag_does_not():
+    """A SITL that falls 10 ms behind the wall clock: the least-lag mapping keeps its punctual
+    moments, the present is where the SITL is."""
+    from link.sitl import BootClock
+
+    c = BootClock()
+    for i in range(100):   # punctual: boot b arrives at host 100 + b
+        c.observe(i * 0.02, 100.0 + i * 0.02)
+    for i in range(100, 110):   # behind by 10 ms
+        c.observe(i * 0.02, 100.01 + i * 0.02)
+    h = 100.01 + 109 * 0.02 + 0.005
+    assert c.to_boot(h) == pytest.approx(109 * 0.02 + 0.015, abs=1e-9)
+    assert c.present(h) == pytest.approx(109 * 0.02 + 0.005, abs=1e-9)
+
+
+def test_the_cameras_stamps_count_the_sitls_clock():
+    """A SITL running 400 ppm slow against the host: the camera's stamps advance with the
+    SITL's time, not the host's (a real camera and autopilot agree within 100 ppm, the bound
+    of the service's clock map), and a frame whose SITL time did not advance gets none."""
+    from link.sitl_camera import SitlCamera
+
+    cam = SimpleNamespace(_pts0=None, frames=[])
+    b = [5.0 + k * (1 / 15) * (1 - 400e-6) for k in range(900)]   # 60 s of host time at 15 Hz
+    pts = []
+    for bk in b:
+        p = SitlCamera.pts_us(cam, bk)
+        pts.append(p)
+        cam.frames.append((bk, p))
+    assert pts[-1] == pytest.approx((b[-1] - b[0]) * 1e6, abs=1)
+    assert pts[-1] < 899 / 15 * 1e6 - 20_000   # the host's clock would be 24 ms further
+    assert SitlCamera.pts_us(cam, b[-1]) is None
