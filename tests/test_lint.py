@@ -41,7 +41,7 @@ OVER_THE_COMPLEXITY_LIMIT = {
     "gcs/mcap_read.py::records",
     "gcs/record.py::read_records",
     "gcs/recording.py::check_record",
-    "gcs/sitl.py::_analyse",
+    "gcs/sitl_report.py::analyse",
     "gcs/sitl.py::fly",
     "gcs/study/mc_propagation.py::run_propagation_cell",
     "gcs/survey.py::run",
