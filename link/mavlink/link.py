@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from link.autopilots import (AP_ERR_NORM_DEFAULT, AP_ERR_NORMS, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN,
+from link.autopilots import (AP_ERR_NORM_DEFAULT, AP_ERR_NORMS, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_POS_M_NSE_USABLE_MIN,
                              AP_VISO_YAW_M_NSE_MAX, AP_VISO_YAW_M_NSE_MIN)
 from link.mavlink.clock import VehicleClock
 from link.mavlink.rates import MessageRates, check_rates
@@ -97,10 +97,10 @@ class MavlinkLink:
             raise MavlinkError(f"MAVLink link_kbit_s: expected 0 (not limited) or a number > 0, got {link_kbit_s}")
         if err_norm not in AP_ERR_NORMS:
             raise MavlinkError(f"MAVLink err_norm: expected one of {', '.join(AP_ERR_NORMS)}, got {err_norm!r}")
-        for name, v, lo, hi in (("VISO_POS_M_NSE", viso_noise[0], AP_VISO_POS_M_NSE_MIN, AP_VISO_POS_M_NSE_MAX),
+        for name, v, lo, hi in (("VISO_POS_M_NSE", viso_noise[0], AP_VISO_POS_M_NSE_USABLE_MIN, AP_VISO_POS_M_NSE_MAX),
                                 ("VISO_YAW_M_NSE", viso_noise[1], AP_VISO_YAW_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX)):
             if not (np.isfinite(v) and lo <= v <= hi):
-                raise MavlinkError(f"MAVLink viso_noise {name}: expected {lo}-{hi} (ArduPilot's range), got {v}")
+                raise MavlinkError(f"MAVLink viso_noise {name}: expected {lo}-{hi} (what ArduPilot takes), got {v}")
         key = load_signing_key(signing_key_file) if signing_key_file else None
         self.events = Events(on_event)
         self.counters_own = Counters(*self.COUNTERS)

@@ -16,7 +16,7 @@ import numpy as np
 from estimator import lie
 from estimator.outputs import euler_rate_matrix
 from link.autopilots import (AP_EKF3_VERT_NOISE_MIN_M, AP_EKF3_YAW_NOISE_MIN_RAD, AP_EXTNAV_INTERVAL_MIN_MS,
-                             AP_JITTER_CONVERGENCE_LOOPS, AP_VISO_DELAY_MS_MAX, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX,
+                             AP_JITTER_CONVERGENCE_LOOPS, AP_VISO_DELAY_MS_MAX, AP_VISO_POS_M_NSE_ADVICE_MIN, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX,
                              AP_VISO_YAW_M_NSE_MIN, PX4_EV_MIN_OBS_INTERVAL_US, PX4_TIMESYNC_MAX_RTT_US,
                              ardupilot_noise)
 from link.mavlink.clock import VehicleClock
@@ -338,10 +338,13 @@ class VisionOutput:
             return out
         pos = float(np.median(np.asarray(self._pos_err)))
         ang = float(np.median(np.asarray(self._ang_err)))
-        rec_pos = min(max(pos, AP_VISO_POS_M_NSE_MIN), AP_VISO_POS_M_NSE_MAX)
+        sigma_p50 = float(np.median(np.asarray(self._pos_sigma)))
+        # a floor a few times TagNav's own sigma (room for what it does not model), never
+        # below what was rehearsed with EKF3
+        rec_pos = min(max(pos, 3.0 * sigma_p50, AP_VISO_POS_M_NSE_ADVICE_MIN), AP_VISO_POS_M_NSE_MAX)
         rec_yaw = min(max(ang, AP_VISO_YAW_M_NSE_MIN), AP_VISO_YAW_M_NSE_MAX)
         out.update(pos_err_sent_m_p50=round(pos, 4), ang_err_sent_rad_p50=round(ang, 4),
-                   position_sigma_m_p50=round(float(np.median(np.asarray(self._pos_sigma))), 4),
+                   position_sigma_m_p50=round(sigma_p50, 4),
                    ekf3_horizontal_m=round(max(pos, pos_nse), 4), ekf3_vertical_m=round(max(pos, pos_nse, AP_EKF3_VERT_NOISE_MIN_M), 4),
                    ekf3_yaw_rad=round(max(ang, yaw_nse, AP_EKF3_YAW_NOISE_MIN_RAD), 4),
                    recommended_viso_pos_m_nse=round(rec_pos, 3), recommended_viso_yaw_m_nse=round(rec_yaw, 3))
