@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import random
 import socket
+from dataclasses import dataclass
 from fractions import Fraction
 from urllib.parse import urlparse
 
@@ -137,6 +138,17 @@ def split_annexb(data: bytes) -> list[bytes]:
     return nals
 
 
+@dataclass(frozen=True)
+class EncodedPacket:
+    """One H.264 packet of :meth:`H264Streamer.encode`: its bytes, whether it is a key frame,
+    and its PTS / DTS as offsets (90 kHz ticks) from the PTS of the frame whose encoding gave it."""
+
+    data: bytes
+    keyframe: bool
+    pts_offset: int = 0
+    dts_offset: int = 0
+
+
 class _DatagramWriter:
     """File-like sink for the MPEG-TS muxer: slices its output into TS-aligned datagrams."""
 
@@ -199,6 +211,7 @@ class H264Streamer:
         if self._own_sock:
             self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
         self._muting_frame = False
+        self._capture: list[EncodedPacket] | None = None
         self.encoder = pick_h264_encoder()
         gop = int(gop if gop is not None else round(self.fps))  # one IDR a second bounds recovery
         bitrate, opts = encoder_options(self.encoder, bitrate, bitrate_kbit_s)
@@ -261,7 +274,77 @@ class H264Streamer:
             self.frames_sent += 1
         self._emit(self._ctx.encode(frame) if self._out is None else self._stream.encode(frame))
 
+    def encode(self, image: np.ndarray, capture_time_us: int) -> list[EncodedPacket]:
+        """Encode one frame as :meth:`send` does, and return its packets instead of sending them
+        (for :meth:`send_encoded` later; the encoder's output does not depend on the PTS values)."""
+        self._capture = []
+        try:
+            self.send(image, capture_time_us)
+            return self._capture
+        finally:
+            self.frames_sent -= 1
+            self._capture = None
+
+    def flush_encoded(self) -> list[EncodedPacket]:
+        """The encoder's last packets (those :meth:`close` would send), then close."""
+        self._capture = []
+        try:
+            self.close()
+            return self._capture
+        finally:
+            self._capture = None
+
+    def send_encoded(self, packets: list[EncodedPacket], capture_time_us: int) -> None:
+        """Send one frame that :meth:`encode` encoded, stamped with ``capture_time_us``: the same
+        datagrams :meth:`send` gives for that image and time (packetizing and muxing only)."""
+        if self._closed:
+            raise RuntimeError("H264Streamer.send_encoded after close()")
+        pts = capture_us_to_pts(capture_time_us)
+        if self._last_pts is not None and pts <= self._last_pts:
+            raise ValueError(
+                f"H264Streamer.send_encoded capture_time_us={capture_time_us}: not after the previous frame "
+                f"(stream timestamps must increase by >= 1/90 ms)"
+            )
+        self._last_pts = pts
+        self._muting_frame = self.muted
+        if self.muted:
+            self.frames_muted += 1
+        else:
+            self.frames_sent += 1
+        self._emit_encoded(packets, pts)
+
+    def close_encoded(self, packets: list[EncodedPacket]) -> None:
+        """:meth:`close` for a stream sent with :meth:`send_encoded`: its flush packets
+        (``flush_encoded``), stamped from the last frame's PTS."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._muting_frame = self.muted
+            self._emit_encoded(packets, self._last_pts or 0)
+            if self._out is not None:
+                self._out.close()
+        finally:
+            if self._own_sock:
+                self._sock.close()
+
+    def _emit_encoded(self, packets: list[EncodedPacket], pts: int) -> None:
+        out = []
+        for ep in packets:
+            pkt = av.Packet(ep.data)
+            pkt.pts, pkt.dts = pts + ep.pts_offset, pts + ep.dts_offset
+            pkt.time_base = Fraction(1, PTS_HZ)
+            pkt.is_keyframe = ep.keyframe
+            if self._out is not None:
+                pkt.stream = self._stream
+            out.append(pkt)
+        self._emit(out)
+
     def _emit(self, packets) -> None:
+        if self._capture is not None:   # encode(): kept, not sent
+            self._capture.extend(EncodedPacket(bytes(p), bool(p.is_keyframe), int(p.pts) - (self._last_pts or 0),
+                                               int(p.dts) - (self._last_pts or 0)) for p in packets)
+            return
         for packet in packets:
             self.encoded_bytes += packet.size
             if self._out is not None:

@@ -32,22 +32,32 @@ the video, emulate the link's delay, jitter, loss and bandwidth; without, it is 
 from __future__ import annotations
 
 import bisect
-import json
 import logging
 import math
 import socket
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from estimator import lie
 from estimator.frames import map_to_ned
-from estimator.stats import rms_norm, within_k_sigma
-from link.fakevehicle.render import Renderer
+from link.fakevehicle.camera import VehicleCamera, extra_video_url, in_intervals
+from link.fakevehicle.camera import url_target as _url_target
 from link.fakevehicle.scenario import Scenario, sample_tag_poses
-from link.fakevehicle.streamer import CameraClock
+from link.fakevehicle.score import Check, VehicleReport
+from link.fakevehicle.render import Renderer
+from link.fakevehicle.streamer import CameraClock, H264Streamer
+
+if TYPE_CHECKING:
+    from link.fakevehicle.autopilot import FakeAutopilot
+    from link.fakevehicle.ins import GpsDeniedIns
+    from link.fakevehicle.netem import EmulatedLink, UdpRelay
+    from link.fakevehicle.prerender import PreEncodedVideo
+
+__all__ = ["AUTOPILOTS", "Check", "FakeVehicle", "VIDEO_CACHE_ENV", "VehicleOptions", "extra_video_url"]
 
 log = logging.getLogger("tagnav.fakevehicle")
 
@@ -67,47 +77,6 @@ def _mavsdk_url(url: str) -> str:
 
 def _wrap(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-@dataclass
-class Check:
-    """One estimate received by the autopilot side, compared with the truth."""
-
-    t: float                 # flight time of validity, s
-    usec: int
-    position_ned: np.ndarray
-    true_position_ned: np.ndarray
-    yaw_error_deg: float
-    latency_ms: float
-    sigma_ned: np.ndarray    # 1-sigma of x, y, z from the sent covariance
-    reset_counter: int
-    message: str
-    t_assigned: float = math.nan       # flight time the autopilot fuses it at
-    t_arrival: float = math.nan
-    t_capture: float | None = None     # capture time of the frame usec points at
-    time_error_ms: float = 0.0         # fusion time - true time of validity
-    wrong_time: bool = False
-    assigned_position_error: np.ndarray | None = None   # estimate - truth at the fusion time
-    assigned_latency_ms: float = 0.0   # arrival - fusion time, what the autopilot compensates
-
-
-def _url_target(url: str, what: str) -> tuple[str, int]:
-    """``udpout:HOST:PORT``, ``udpout://HOST:PORT`` or ``udp://HOST:PORT`` -> (HOST, PORT)."""
-    rest = url.split("://", 1)[1] if "://" in url else url.split(":", 1)[1]
-    host, _, port = rest.rpartition(":")
-    if not port.isdigit() or not host:
-        raise ValueError(f"fake vehicle {what} url {url!r}: expected SCHEME:HOST:PORT or SCHEME://HOST:PORT")
-    return host, int(port)
-
-
-def extra_video_url(scenario: Scenario, options: "VehicleOptions", k: int) -> str:
-    """Where the scenario's extra camera ``k`` (0-based in its [[cameras]]) streams to: its
-    ``options.camera_videos`` entry, else the first camera's URL with the port + its offset."""
-    c = scenario.extra_cameras[k]
-    if c.name in options.camera_videos:
-        return options.camera_videos[c.name]
-    host, port = _url_target(options.video_url, "video")
-    return f"{options.video_url.split('://', 1)[0]}://{host}:{port + c.port_offset}"
 
 
 @dataclass
@@ -133,10 +102,20 @@ class VehicleOptions:
     reboots: tuple[float, ...] = ()               # flight times of extra reboots (with the scenario's)
     reboot_silence_s: float = 0.5                 # the vehicle sends nothing for this long after a reboot
     autopilot: str = "ideal"                      # ideal: truth + white noise; gps-denied: its INS (ins.py)
-    camera_videos: dict = field(default_factory=dict)  # extra camera name -> stream URL (default: port + offset)
+    camera_videos: dict[str, str] = field(default_factory=dict)  # extra camera name -> stream URL (default: port + offset)
+    preencode: bool = False                       # render and encode the whole video before take-off (camera.py)
+    video_cache: str | None = None                # folder of pre-encoded videos (prerender.py); implies preencode
 
 
-class FakeVehicle:
+#: A folder of pre-encoded flight videos: when set, ``tagnav fake-vehicle`` pre-encodes with it.
+VIDEO_CACHE_ENV = "TAGNAV_VIDEO_CACHE"
+
+
+class FakeVehicle(VehicleCamera, VehicleReport):
+    """The simulated drone (module doc): the camera side is :class:`~link.fakevehicle.camera.VehicleCamera`,
+    the report :class:`~link.fakevehicle.score.VehicleReport`; here the clocks, the truth, the
+    autopilot, the faults and what comes back."""
+
     def __init__(self, scenario: Scenario, options: VehicleOptions | None = None):
         self.sc = scenario
         self.opt = options or VehicleOptions()
@@ -162,7 +141,7 @@ class FakeVehicle:
             raise ValueError(f"scenario {scenario.name}: no extra camera {unknown[0]!r}; expected one of "
                              f"{', '.join(c.name for c in scenario.extra_cameras) or '(none)'}")
         # per camera (the first, then the extra ones): (flight time from which it holds, Renderer)
-        self._cam_renderers: list[list] = [[(0.0, self._renderer(self.true_T_it, k))]
+        self._cam_renderers: list[list[tuple[float, Renderer]]] = [[(0.0, self._renderer(self.true_T_it, k))]
                                            for k in range(1 + len(scenario.extra_cameras))]
         moved = dict(self.true_T_it)
         for (t_move, tag_id, xi) in sorted(scenario.faults.tag_moves, key=lambda m: m[0]):
@@ -171,8 +150,11 @@ class FakeVehicle:
             for k, rs in enumerate(self._cam_renderers):
                 rs.append((float(t_move), self._renderer(moved, k)))
         self._renderers = self._cam_renderers[0]
-        self.extra_streamers: list = []
-        self._extra_socks: list = []
+        self.extra_streamers: list[H264Streamer] = []
+        self._extra_socks: list[socket.socket] = []
+        self.video: PreEncodedVideo | None = None     # the pre-encoded flight video (prepare())
+        self.video_prepare: dict[str, Any] | None = None
+        self.encoder_restarts = 0
         self.frames_sent_by_camera = {c: 0 for c in [scenario.camera_name] + [c.name for c in scenario.extra_cameras]}
         self._boot = time.monotonic()
         self._t0: float | None = None
@@ -184,8 +166,8 @@ class FakeVehicle:
         self.frames_sent = 0
         self.frames_dropped_by_fault = 0
         self.corrupt_sent = 0
-        self.autopilot = None
-        self.streamer = None
+        self.autopilot: FakeAutopilot | None = None
+        self.streamer: H264Streamer | None = None
         self.received = dict(VISION_POSITION_ESTIMATE=0, ODOMETRY=0, VISION_SPEED_ESTIMATE=0, STATUSTEXT=0)
         self.render_ms: list[float] = []
         self.frame_times: list[float] = []   # flight times of the frames streamed
@@ -208,23 +190,16 @@ class FakeVehicle:
         self._stream_lock = threading.Lock()
         self.frames_dropped_by_reboot = 0
         self.received_while_booting = 0   # estimates that reached the autopilot while it rebooted
-        self.link = None
-        self._radio = None
+        self.link: EmulatedLink | None = None
+        self._radio: UdpRelay | None = None
         # gps-denied: what the autopilot reports is its INS (IMU + the vision it receives)
         if o.autopilot not in AUTOPILOTS:
             raise ValueError(f"fake vehicle autopilot: expected one of {', '.join(AUTOPILOTS)}, got {o.autopilot!r}")
-        self.ins = None
-        self._ins_checks: list[tuple] = []   # (t, INS position error, velocity error) at each vision fused
+        self.ins: GpsDeniedIns | None = None
+        self._ins_checks: list[tuple[float, np.ndarray, np.ndarray]] = []   # (t, INS position error, velocity error) at each vision fused
         if o.autopilot == "gps-denied":
             from link.fakevehicle.ins import GpsDeniedIns
             self.ins = GpsDeniedIns(scenario.trajectory, self.duration, self.T_ned_map, seed=o.seed)
-
-    def _renderer(self, T_it: dict, k: int = 0) -> Renderer:
-        """What camera ``k`` (0: the first, then the scenario's extra cameras) sees of the tags at ``T_it``."""
-        tags = [(i, self.sc.tagmap[i].size, T_it[i]) for i in self.sc.tagmap.ids]
-        cam = self.sc if k == 0 else self.sc.extra_cameras[k - 1]
-        return Renderer(cam.camera, tags, family=self.sc.tagmap.family, T_cv=cam.T_cv_true,
-                        seed=self.opt.seed + 1000 * k, noise_sigma=self.opt.noise_sigma)
 
     # ---------------------------------------------------------------- clocks and truth
     def true_clock_us(self) -> int:
@@ -287,39 +262,22 @@ class FakeVehicle:
         return tr
 
     # ---------------------------------------------------------------- lifecycle
-    def _new_streamer(self, sock=None):
-        from link.fakevehicle.streamer import H264Streamer
+    def prepare(self) -> None:
+        """Pre-encoded flights (``preencode`` or ``video_cache``): render and encode the whole
+        video now, or read it from the cache; ``video_prepare`` says which and how long."""
+        if self.video is not None or not (self.opt.preencode or self.opt.video_cache):
+            return
+        from link.fakevehicle.prerender import load_or_encode
 
-        cam = self.sc.camera
-        return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz, sock=sock,
-                            **self._encoder_settings())
-
-    def _encoder_settings(self) -> dict:
-        """The camera's bitrate and key-frame interval: the scenario's [camera_realism], else what the
-        emulated link's profile says a camera on that link is set to, else the streamer's defaults."""
-        cr = self.sc.camera_realism
-        lp = None
-        if self.opt.link is not None:
-            from link.fakevehicle.netem import profile
-            lp = profile(self.opt.link)
-        rate = cr.bitrate_kbit_s if cr.bitrate_kbit_s is not None else (lp and lp.camera_bitrate_kbit_s)
-        key_s = cr.keyframe_s if cr.keyframe_s is not None else (lp and lp.camera_keyframe_s)
-        return dict(bitrate_kbit_s=rate, gop=None if not key_s else max(1, round(key_s * self.sc.rate_hz)))
-
-    def extra_video_url(self, k: int) -> str:
-        """Where extra camera ``k`` (0-based in the scenario's [[cameras]]) streams to."""
-        return extra_video_url(self.sc, self.opt, k)
-
-    def _new_extra_streamers(self, socks) -> list:
-        from link.fakevehicle.streamer import H264Streamer
-
-        return [H264Streamer(self.extra_video_url(k), width=c.camera.width, height=c.camera.height,
-                             fps=self.sc.rate_hz, sock=socks[k], **self._encoder_settings())
-                for k, c in enumerate(self.sc.extra_cameras)]
+        self.video, self.video_prepare = load_or_encode(self, self.opt.video_cache)
+        self.render_ms = list(self.video.render_ms)
+        log.info("video pre-encoded: %d frames, cache %s, %.1f s", len(self.video.frames),
+                 self.video_prepare["cache"], self.video_prepare["seconds"])
 
     def start(self) -> None:
         from link.fakevehicle.autopilot import FakeAutopilot
 
+        self.prepare()
         self._video_url = self.opt.video_url
         mav_url = _mavsdk_url(self.opt.mavlink_url)
         from link.fakevehicle.netem import EmulatedLink, LinkModel, UdpRelay, profile
@@ -340,13 +298,7 @@ class FakeVehicle:
         else:
             self._radio = UdpRelay(mav_target, LinkModel(), LinkModel(), name="radio").start()
         mav_url = f"udpout://127.0.0.1:{self._radio.port}"
-        self._video_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._video_sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-        self.streamer = self._new_streamer(self._video_sock)
-        self._extra_socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in self.sc.extra_cameras]
-        for sk in self._extra_socks:
-            sk.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-        self.extra_streamers = self._new_extra_streamers(self._extra_socks)
+        self._open_video()
         gps_denied = self.ins is not None
         self.autopilot = FakeAutopilot(mav_url, system_id=1, flavour=self.opt.flavour,
                                        truth=self._ground_truth if gps_denied else self._autopilot_truth,
@@ -379,84 +331,13 @@ class FakeVehicle:
             th.join(timeout)
         if self.autopilot is not None:
             self.autopilot.stop(timeout=timeout)
-        if self.streamer is not None:
-            with self._stream_lock:
-                self.streamer.close()
-                for st in self.extra_streamers:
-                    st.close()
-            self._video_sock.close()
-            for sk in self._extra_socks:
-                sk.close()
+        self._close_video()
         if self.link is not None:
             self.link.stop()
         elif self._radio is not None:
             self._radio.stop()
 
     # ---------------------------------------------------------------- loops
-    def _in(self, intervals, t: float) -> bool:
-        return any(a <= t < b for a, b in intervals)
-
-    def _camera_loop(self) -> None:
-        period = 1.0 / self.sc.rate_hz
-        k = 0
-        while not self._stop.is_set():
-            t_due = self._t0 + k * period
-            delay = t_due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            t = time.monotonic() - self._t0
-            if t > self.duration:
-                break
-            k = int(t / period) + 1  # skip frames we are late for, as a real camera would
-            with self._stream_lock:   # the clock and the encoder it stamps for, together
-                true_us = self.true_clock_us()
-                capture_us = self.vehicle_time_us()
-                streamer_at_capture = self.streamer
-                extra_at_capture = list(self.extra_streamers)
-            if self._in(self.sc.faults.video_dropouts, t):
-                self.frames_dropped_by_fault += 1
-                continue
-            if t < self._silent_until:
-                self.frames_dropped_by_reboot += 1
-                continue
-            renderer = [r for (tm, r) in self._renderers if tm <= t][-1]
-            tr = self.truth(t)
-            t_r = time.perf_counter()
-            cr = self.sc.camera_realism   # rolling shutter, exposure, gain: rendered from the pose of time
-            img = cr.render(renderer, lambda s: self.sc.trajectory.pose(min(max(s, 0.0), self.duration)), t) \
-                if cr.renders else renderer.render(tr["T_vi"])
-            self.render_ms.append((time.perf_counter() - t_r) * 1e3)
-            try:
-                with self._stream_lock:
-                    if streamer_at_capture is not self.streamer:
-                        # a reboot restarted the encoder while this frame rendered: its capture
-                        # time is on the old clock, as a real camera's frame in flight would be
-                        self.frames_dropped_by_reboot += 1
-                        continue
-                    self.streamer.send(img, self.camera_clock.pts_time_us(capture_us, true_us))
-                self.frames_sent += 1
-                self.frames_sent_by_camera[self.sc.camera_name] += 1
-                with self._lock:
-                    self.frame_times.append(t)
-            except OSError as exc:  # nobody listening yet (ICMP unreachable): a real link drops it too
-                log.debug("video send: %s", exc)
-            for j, st in enumerate(extra_at_capture):   # the other cameras, same capture time
-                c = self.sc.extra_cameras[j]
-                r_k = [r for (tm, r) in self._cam_renderers[j + 1] if tm <= t][-1]
-                img_k = cr.render(r_k, lambda s: self.sc.trajectory.pose(min(max(s, 0.0), self.duration)), t) \
-                    if cr.renders else r_k.render(tr["T_vi"])
-                try:
-                    with self._stream_lock:
-                        if st is not self.extra_streamers[j]:
-                            continue   # restarted by a reboot while it rendered
-                        st.send(img_k, self.camera_clock.pts_time_us(capture_us, true_us))
-                    self.frames_sent_by_camera[c.name] += 1
-                except OSError as exc:
-                    log.debug("video send (camera %s): %s", c.name, exc)
-            if self.opt.bus is not None and k % 3 == 0:
-                self._publish("truth", dict(time_us=capture_us, t=t, position_ned=tr["position_ned"].tolist(),
-                                            rpy_ned=tr["rpy"].tolist(), velocity_ned=tr["velocity_ned"].tolist()))
-
     def _fault_loop(self) -> None:
         f = self.sc.faults
         jumps = sorted(f.clock_jumps)
@@ -473,7 +354,7 @@ class FakeVehicle:
             while reboots and reboots[0] <= t:
                 reboots.pop(0)
                 self._reboot(t)
-            loss = self._in(f.telemetry_losses, t) or t < self._silent_until
+            loss = in_intervals(f.telemetry_losses, t) or t < self._silent_until
             if loss != loss_on and self._radio is not None:
                 self._radio.set_blackout(loss)
                 loss_on = loss
@@ -507,11 +388,7 @@ class FakeVehicle:
             self._clock_offset_us = -self.true_clock_us()
             if not self.camera_clock.independent:
                 # PTS on the vehicle clock goes back with it: the encoder restarts (same source address)
-                old, self.streamer = self.streamer, self._new_streamer(self._video_sock)
-                old.close()
-                olds, self.extra_streamers = self.extra_streamers, self._new_extra_streamers(self._extra_socks)
-                for st in olds:
-                    st.close()
+                self._restart_encoders()
         self.autopilot.reboot(self._clock_offset_us * 1e-6)
         with self._lock:
             self.reboot_times.append(t)
@@ -581,151 +458,3 @@ class FakeVehicle:
             self.opt.bus.publish(topic, payload)
         except Exception as exc:  # the bus is optional for the vehicle
             log.debug("bus: %s", exc)
-
-    # ---------------------------------------------------------------- summary
-    def summary(self, settle_s: float = 1.0) -> dict:
-        """Errors as the autopilot saw them (VISION_POSITION_ESTIMATE), metres and degrees."""
-        with self._lock:
-            checks = [c for c in self.checks if c.message == "VISION_POSITION_ESTIMATE"]
-        flown = min(self.duration, self.flight_time()) if self._t0 else 0.0
-        expected = self.frames_sent
-        cc = self.camera_clock
-        with self._lock:
-            ft = list(self.frame_times)
-        # the camera's longest pause (a starved machine: the vehicle's own thread did not run),
-        # from the flight's start to its first frame, between frames, and from its last to the end
-        edges = [0.0] + ft + [flown]
-        gaps = np.diff(edges) if len(edges) > 1 else np.zeros(1)
-        k_gap = int(np.argmax(gaps))
-        out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
-                   frames_sent=self.frames_sent, frames_sent_by_camera=dict(self.frames_sent_by_camera),
-                   frames_dropped_by_fault=self.frames_dropped_by_fault,
-                   frames_dropped_by_reboot=self.frames_dropped_by_reboot, received_while_booting=self.received_while_booting,
-                   received=dict(self.received), corrupt_packets_sent=self.corrupt_sent,
-                   statustexts=self._statustexts()[-20:],
-                   render_ms_p50=float(np.median(self.render_ms)) if self.render_ms else None,
-                   camera_gap_max_s=round(float(gaps[k_gap]), 3), camera_gap_at_s=round(edges[k_gap], 3),
-                   flavour=self.opt.flavour, time_rules=self.opt.time_rules,
-                   camera_clock=dict(offset_s=cc.offset_us / 1e6, start_s=None if cc.start_us is None else cc.start_us / 1e6,
-                                     drift_ppm=cc.drift * 1e6),
-                   # the vehicle clock is CLOCK_MONOTONIC - boot + offset: lets a peer on this machine
-                   # compute the true offset of its own monotonic clock to the vehicle's
-                   clock=dict(boot_monotonic_s=self._boot, t0_monotonic_s=self._t0, offset_us=self._clock_offset_us),
-                   link=self.link.stats() if self.link is not None else None,
-                   reboot_times=list(self.reboot_times))
-        if self.autopilot is not None:
-            out["autopilot_counters"] = self.autopilot.counters.as_dict()
-        if not checks:
-            out.update(estimates=0, estimate_ratio=0.0)
-            return out
-        use = [c for c in checks if c.t >= settle_s] or checks
-        err = np.array([c.position_ned - c.true_position_ned for c in use])
-        yaw = np.array([c.yaw_error_deg for c in use])
-        lat = np.array([c.latency_ms for c in checks])
-        sig = np.array([c.sigma_ned for c in use])
-        span = max(1e-9, checks[-1].t - checks[0].t)
-        t_first = checks[0].t
-        after = sum(1 for ft in self.frame_times if ft >= t_first - 1e-6)
-        out.update(
-            estimates=len(checks), estimate_ratio=len(checks) / max(1, expected),
-            first_estimate_t=t_first,
-            estimate_ratio_after_init=sum(1 for c in checks if c.usec >= 0) / max(1, after),
-            rate_hz=(len(checks) - 1) / span if len(checks) > 1 else 0.0,
-            position_rmse_m=float(rms_norm(err)),
-            position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
-            yaw_error_rms_deg=float(np.sqrt(np.mean(yaw ** 2))), yaw_error_max_deg=float(np.max(np.abs(yaw))),
-            latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
-            sigma_ned_median_m=np.median(sig, axis=0).tolist(),
-            within_2sigma=float(within_k_sigma(err, sig, 2)),
-            within_3sigma=float(within_k_sigma(err, sig, 3)),
-            reset_counter_max=int(max(c.reset_counter for c in checks)),
-            settle_s=settle_s,
-        )
-        out["autopilot"] = self._autopilot_summary(checks, use)
-        if self.ins is not None:
-            out["ins"] = self._ins_summary(settle_s)
-        out["reboots"] = self._reboot_summary(checks)
-        return out
-
-    def _autopilot_summary(self, checks: list, use: list) -> dict:
-        """Errors as the autopilot fuses them: at its time (time rules), wrong times, its latency."""
-        err = np.array([c.assigned_position_error for c in use])
-        terr = np.abs([c.time_error_ms for c in checks])
-        lat = np.array([c.assigned_latency_ms for c in checks])
-        wrong = sum(c.wrong_time for c in checks)
-        ts = self.autopilot.time_status() if self.autopilot is not None else {}
-        conv = ts.get("converged_at_us")
-        t_conv = None if conv is None else self.flight_time(conv)
-        after = [c for c in checks if t_conv is not None and c.t_arrival >= t_conv]
-        if after:   # PX4 once its own timesync converged: sync_stamp instead of arrival
-            e = np.array([c.assigned_position_error for c in after])
-            ts["after_convergence"] = dict(estimates=len(after), wrong_time=int(sum(c.wrong_time for c in after)),
-                                           position_rmse_m=float(rms_norm(e)),
-                                           time_error_ms_p95=float(np.percentile(
-                                               np.abs([c.time_error_ms for c in after]), 95)))
-        sig = np.array([c.sigma_ned for c in use])
-        return dict(
-            time_rules=self.opt.time_rules, wrong_time_ms=self.opt.wrong_time_ms,
-            position_rmse_m=float(rms_norm(err)),
-            # the sent sigma against the error at the fusion time: does it cover the time error too?
-            within_2sigma=float(within_k_sigma(err, sig, 2)),
-            within_3sigma=float(within_k_sigma(err, sig, 3)),
-            position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
-            wrong_time=int(wrong), wrong_time_ratio=wrong / len(checks),
-            from_the_future=int(sum(c.t > c.t_arrival + 1e-3 for c in checks)),
-            time_error_ms_p50=float(np.percentile(terr, 50)), time_error_ms_p95=float(np.percentile(terr, 95)),
-            latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
-            converged_at_s=t_conv, **{
-                k: v for k, v in ts.items() if k not in ("converged_at_us", "flavour")})
-
-    def _ins_summary(self, settle_s: float) -> dict:
-        """The gps-denied autopilot's own errors (what it reports) right after each vision it fused."""
-        with self._lock:
-            rows = [r for r in self._ins_checks if r[0] >= settle_s]
-        out = dict(counters={k: v for k, v in self.ins.counters.as_dict().items() if k != "last"},
-                   imu_rate_hz=self.ins.opt.imu_rate_hz)
-        if rows:
-            pe, ve = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
-            out.update(position_rmse_m=float(rms_norm(pe)),
-                       velocity_rmse_m_s=float(rms_norm(ve)),
-                       velocity_error_max_m_s=float(np.max(np.linalg.norm(ve, axis=1))))
-        return out
-
-    def _reboot_summary(self, checks: list) -> list[dict]:
-        """Per reboot: the first estimate on the new clock (s after the reboot), the worst error in the next 5 s."""
-        out = []
-        with self._lock:
-            times = list(self.reboot_times)
-        for k, t_r in enumerate(times):
-            t_next = times[k + 1] if k + 1 < len(times) else math.inf
-            after = [c for c in checks if t_r <= c.t_arrival < t_next]
-            new_clock = [c for c in after if t_r <= c.t <= c.t_arrival + 1e-3]
-            window = [c for c in after if c.t_arrival < t_r + 5.0]
-            errs = [float(np.linalg.norm(c.assigned_position_error)) for c in window]
-            stale = [c for c in after if not t_r <= c.t <= c.t_arrival + 1e-3]
-            out.append(dict(t=t_r, first_estimate_s=(new_clock[0].t_arrival - t_r) if new_clock else None,
-                            estimates_in_5s=len(window), old_clock_estimates=len(stale),
-                            # the first few, to tell an old-clock stamp (t before the reboot or far
-                            # ahead) from a new-clock one a little in the future
-                            old_clock_samples=[dict(message=c.message, usec=c.usec, t=round(c.t, 4),
-                                                    t_arrival=round(c.t_arrival, 4)) for c in stale[:5]],
-                            wrong_time_in_5s=int(sum(c.wrong_time for c in window)),
-                            max_error_5s_m=max(errs) if errs else None))
-        return out
-
-    def _statustexts(self) -> list[str]:
-        msgs = self.autopilot.of_type("STATUSTEXT") if self.autopilot is not None else []
-        return [m.get("text", "") if isinstance(m, dict) else str(m) for m in msgs]
-
-    def trace(self) -> dict:
-        """Per-estimate arrays for plots: flight time, estimate, truth, 1-sigma (NED)."""
-        with self._lock:
-            checks = [c for c in self.checks if c.message == "VISION_POSITION_ESTIMATE"]
-        return dict(t=[c.t for c in checks], usec=[c.usec for c in checks], est=[c.position_ned.tolist() for c in checks],
-                    truth=[c.true_position_ned.tolist() for c in checks], sigma=[c.sigma_ned.tolist() for c in checks],
-                    latency_ms=[c.latency_ms for c in checks], t_assigned=[c.t_assigned for c in checks],
-                    time_error_ms=[c.time_error_ms for c in checks], wrong_time=[c.wrong_time for c in checks])
-
-    def write_report(self, path) -> None:
-        with open(path, "w") as f:
-            json.dump(dict(summary=self.summary(), trace=self.trace()), f)
