@@ -43,6 +43,9 @@ def configure(parser) -> None:
                              "by its IMU and the estimates it receives)")
     parser.add_argument("--propagation", choices=["twist", "twist-bias", "imu"], default=None,
                         help="the service's filter.propagation (default: the config's)")
+    parser.add_argument("--preencode", action="store_true",
+                        help="the fake vehicle renders and encodes the whole video before take-off (tagnav "
+                             "fake-vehicle --preencode), so its flight does not share the CPU with the service")
     parser.add_argument("--record", default=None,
                         help="record the service side to this file (.mcap or .tnrec; replay it with tagnav replay)")
 
@@ -76,6 +79,7 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     from gcs.config import load_config
     from gcs.service import Service
     from link.fakevehicle.scenario import load_scenario, tagmap_with_install
+    from link.fakevehicle.vehicle import VIDEO_CACHE_ENV
 
     sc = load_scenario(scenario)
     work = Path(tempfile.mkdtemp(prefix="tagnav-demo-"))
@@ -138,7 +142,10 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     t0 = time.monotonic()
     out_f, err_f = open(work / "vehicle.out", "w+"), open(work / "vehicle.err", "w+")
     proc = subprocess.Popen(cmd, stdout=out_f, stderr=err_f, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    deadline = t0 + duration + startup_timeout
+    # a vehicle that pre-encodes its video (a flag, or a cache folder in the environment) renders
+    # the whole flight before take-off: up to about the flight's length again, loaded, uncached
+    preencodes = bool(os.environ.get(VIDEO_CACHE_ENV)) or bool({"--preencode", "--video-cache"} & set(vehicle_args))
+    deadline = t0 + duration * (2 if preencodes else 1) + startup_timeout
     try:
         while proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.5)
@@ -147,7 +154,7 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
-            raise RuntimeError(f"fake vehicle did not finish within {duration + startup_timeout:.0f} s:\n"
+            raise RuntimeError(f"fake vehicle did not finish within {deadline - t0:.0f} s:\n"
                                f"{(work / 'vehicle.err').read_text()[-2000:]}")
         status = svc.status()
         timing = dict(proc_ms=list(svc.proc_ms), pipeline_ms=list(svc.pipeline_ms), detect_ms=list(svc.detect_ms))
@@ -347,6 +354,7 @@ def run(args) -> int:
     try:
         res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
                   link=args.link, flavour=args.flavour, autopilot=args.autopilot, propagation=args.propagation,
+                  vehicle_args=("--preencode",) if args.preencode else (),
                   overrides={"service.record": str(Path(args.record).resolve())} if args.record else None)
     except ValueError as exc:        # a scenario, install level or config that does not load
         return error(str(exc), EXIT_USAGE)

@@ -81,6 +81,7 @@ class VehicleCamera:
     frames_dropped_by_fault: int
     frames_dropped_by_reboot: int
     frame_times: list[float]
+    frame_sent_at: list[float]
     render_ms: list[float]
 
     def true_clock_us(self) -> int:  # pragma: no cover - the vehicle's
@@ -278,8 +279,10 @@ class VehicleCamera:
             self.frames_sent_by_camera[name] += 1
             if camera == 0:
                 self.frames_sent += 1
+                sent_at = time.monotonic() - (self._t0 or 0.0)
                 with self._lock:
                     self.frame_times.append(t)
+                    self.frame_sent_at.append(sent_at)
         except OSError as exc:  # nobody listening yet (ICMP unreachable): a real link drops it too
             log.debug("video send (camera %s): %s", name, exc)
         return True

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -48,11 +49,17 @@ def configure(parser) -> None:
     parser.add_argument("--vehicle-id", default="drone1",
                         help="vehicle id of the truth it publishes on the bus: tagnav/v1/<id>/truth (default drone1)")
     parser.add_argument("--report", default=None, help="write the summary and per-estimate trace as JSON here")
+    parser.add_argument("--preencode", action="store_true",
+                        help="render and encode the whole flight's video before take-off, then only send it at the "
+                             "capture times (the flight does not depend on this machine's CPU)")
+    parser.add_argument("--video-cache", default=None, metavar="DIR",
+                        help="folder of pre-encoded flight videos, keyed by what determines them (implies --preencode; "
+                             "default: $TAGNAV_VIDEO_CACHE)")
 
 
 def run(args) -> int:
     from link.fakevehicle.scenario import ScenarioError, load_scenario
-    from link.fakevehicle.vehicle import FakeVehicle, VehicleOptions
+    from link.fakevehicle.vehicle import VIDEO_CACHE_ENV, FakeVehicle, VehicleOptions
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
@@ -89,9 +96,11 @@ def run(args) -> int:
                           ev_delay_ms=args.ev_delay_ms, link=None if args.link == "none" else args.link,
                           camera_pts_offset_s=args.camera_pts_offset, camera_pts_start_s=args.camera_pts_start,
                           camera_drift_ppm=args.camera_drift_ppm, reboots=tuple(args.reboot),
-                          reboot_silence_s=args.reboot_silence, autopilot=args.autopilot, camera_videos=videos)
+                          reboot_silence_s=args.reboot_silence, autopilot=args.autopilot, camera_videos=videos,
+                          preencode=args.preencode, video_cache=args.video_cache or os.environ.get(VIDEO_CACHE_ENV) or None)
     try:
         fv = FakeVehicle(sc, opts)
+        fv.prepare()
     except ValueError as exc:
         print(f"tagnav: error: {exc}", file=sys.stderr)
         return 2

@@ -171,7 +171,7 @@ def _write(path: Path, video: PreEncodedVideo) -> None:
 
     index = [[put(f) for f in cam] for cam in video.packets]
     flush = [[put(f) for f in cam] for cam in video.flush]
-    header = json.dumps(dict(format=CACHE_FORMAT, key=video.key, render_ms=video.render_ms,
+    header = json.dumps(dict(format=CACHE_FORMAT, key=video.key, render_ms=video.render_ms, blob_bytes=len(blob),
                              frames=[[f.t, f.segment, f.dropped] for f in video.frames],
                              packets=index, flush=flush)).encode()
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", dir=path.parent)
@@ -195,7 +195,8 @@ def _read(path: Path, key: str) -> PreEncodedVideo | None:
         header = json.loads(data[start:start + n])
     except ValueError:
         return None
-    if header.get("format") != CACHE_FORMAT or header.get("key") != key:
+    if header.get("format") != CACHE_FORMAT or header.get("key") != key or \
+            header.get("blob_bytes") != len(data) - start - n:
         return None
     blob = memoryview(data)[start + n:]
 

@@ -77,6 +77,7 @@ class VehicleReport:
     corrupt_sent: int
     render_ms: list[float]
     frame_times: list[float]
+    frame_sent_at: list[float]
     reboot_times: list[float]
     video_prepare: dict[str, Any] | None
 
@@ -92,9 +93,11 @@ class VehicleReport:
         cc = self.camera_clock
         with self._lock:
             ft = list(self.frame_times)
+            sent_at = list(self.frame_sent_at)
         # the camera's longest pause (a starved machine: the vehicle's own thread did not run),
-        # from the flight's start to its first frame, between frames, and from its last to the end
-        edges = [0.0] + ft + [flown]
+        # from the flight's start to its first frame, between frames, and from its last to the end;
+        # pre-encoded, between the times the frames left (their capture times are the grid)
+        edges = [0.0] + (sent_at if self.video_prepare is not None else ft) + [flown]
         gaps = np.diff(edges) if len(edges) > 1 else np.zeros(1)
         k_gap = int(np.argmax(gaps))
         out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
@@ -113,6 +116,8 @@ class VehicleReport:
                    clock=dict(boot_monotonic_s=self._boot, t0_monotonic_s=self._t0, offset_us=self._clock_offset_us),
                    link=self.link.stats() if self.link is not None else None,
                    reboot_times=list(self.reboot_times), preencoded=self.video_prepare)
+        if self.video_prepare is not None and ft:   # how late the frames left against their capture
+            out["camera_late_max_s"] = round(max(s - t for s, t in zip(sent_at, ft, strict=True)), 4)
         if self.autopilot is not None:
             out["autopilot_counters"] = self.autopilot.counters.as_dict()
         if not checks:

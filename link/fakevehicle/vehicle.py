@@ -170,7 +170,8 @@ class FakeVehicle(VehicleCamera, VehicleReport):
         self.streamer: H264Streamer | None = None
         self.received = dict(VISION_POSITION_ESTIMATE=0, ODOMETRY=0, VISION_SPEED_ESTIMATE=0, STATUSTEXT=0)
         self.render_ms: list[float] = []
-        self.frame_times: list[float] = []   # flight times of the frames streamed
+        self.frame_times: list[float] = []   # flight times of the frames streamed (their capture)
+        self.frame_sent_at: list[float] = []   # flight times they left at
         cc = scenario.camera_clock
         o = self.opt
         self.camera_clock = CameraClock(
