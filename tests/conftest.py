@@ -47,6 +47,26 @@ def pytest_configure(config):
         config.addinivalue_line("markers", f"{name}: {text}")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _video_cache(request, tmp_path_factory):
+    """The fake vehicles of the flights pre-encode their video (link/fakevehicle/prerender.py)
+    into a folder of pytest's cache, kept between sessions (keyed by what determines it): a
+    flight's vehicle then only sends its frames, and does not take the CPU from the service.
+    ``TAGNAV_VIDEO_CACHE`` set already wins (empty: the live camera)."""
+    from link.fakevehicle.vehicle import VIDEO_CACHE_ENV
+
+    if VIDEO_CACHE_ENV in os.environ:
+        yield os.environ[VIDEO_CACHE_ENV]
+        return
+    cache = getattr(request.config, "cache", None)   # None with -p no:cacheprovider
+    folder = cache.mkdir("tagnav-video") if cache is not None else tmp_path_factory.mktemp("tagnav-video")
+    os.environ[VIDEO_CACHE_ENV] = str(folder)
+    try:
+        yield str(folder)
+    finally:
+        os.environ.pop(VIDEO_CACHE_ENV, None)
+
+
 def _source(obj) -> str:
     try:
         return inspect.getsource(obj)
