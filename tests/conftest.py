@@ -14,10 +14,6 @@ Every test gets one marker, from what its code (and the module's fixtures it use
 session beside the tests: the slow end of machine speed, where the service, the fake vehicle
 and the test share what the busy loops leave. A bound that only holds on an idle or fast
 machine fails there (``tools/speed_ends.py`` runs the flights at both ends).
-
-The fake vehicles of the flights pre-encode their video (``TAGNAV_VIDEO_CACHE``, set to a
-folder of pytest's cache unless set already; empty: the live camera), so a flight's vehicle
-only sends its frames and the service does not share the CPU with its renderer.
 """
 from __future__ import annotations
 
@@ -107,19 +103,3 @@ def _busy_loops(request):
             p.kill()
         for p in procs:
             p.wait(timeout=5)
-
-
-@pytest.fixture(scope="session", autouse=True)
-def _video_cache(request, tmp_path_factory):
-    from link.fakevehicle.vehicle import VIDEO_CACHE_ENV
-
-    if VIDEO_CACHE_ENV in os.environ:
-        yield os.environ[VIDEO_CACHE_ENV]
-        return
-    cache = getattr(request.config, "cache", None)   # None with -p no:cacheprovider
-    folder = cache.mkdir("tagnav-video") if cache is not None else tmp_path_factory.mktemp("tagnav-video")
-    os.environ[VIDEO_CACHE_ENV] = str(folder)
-    try:
-        yield str(folder)
-    finally:
-        os.environ.pop(VIDEO_CACHE_ENV, None)
