@@ -1,7 +1,8 @@
 """Statistics of estimates against truth, and the chi-square distribution without scipy at run time.
 
 The one home of the error statistics that the fake vehicle's report, the Monte Carlo, the
-benchmarks and the tests compute (:func:`rms_norm`, :func:`within_k_sigma`, :func:`nees`),
+benchmarks and the tests compute (:func:`rms_norm`, :func:`within_k_sigma`, :func:`nees`,
+:func:`sqrt_psd` to sample a covariance),
 and of the chi-square functions for the filter's innovation gate and PnP check, the tag
 audit's significance test and the Monte Carlo's NEES band. For an even number of degrees of freedom
 k <= :data:`CLOSED_FORM_MAX_DOF` the CDF is closed form,
@@ -15,7 +16,7 @@ import math
 import numpy as np
 
 __all__ = ["chi2_cdf", "chi2_sf", "chi2_ppf", "nees_band", "CLOSED_FORM_MAX_DOF",
-           "rms_norm", "within_k_sigma", "nees"]
+           "rms_norm", "within_k_sigma", "nees", "sqrt_psd"]
 
 
 def rms_norm(err, axis: int = 0):
@@ -37,6 +38,13 @@ def nees(err, P):
     """Normalised estimation error squared e^T P^-1 e of errors (..., n) with covariances (..., n, n)."""
     e = np.asarray(err, dtype=float)
     return np.einsum("...i,...i->...", e, np.linalg.solve(P, e[..., None])[..., 0])
+
+
+def sqrt_psd(Sigma):
+    """L with L L^T = Sigma for positive semi-definite (possibly singular: zero axes) Sigma
+    (..., n, n), from its eigen-decomposition (negative rounding of zero eigenvalues clipped)."""
+    w, V = np.linalg.eigh(np.asarray(Sigma, dtype=float))
+    return V * np.sqrt(np.clip(w, 0.0, None))[..., None, :]
 
 #: Largest even dof evaluated by the closed-form sum (its terms stay far from overflow).
 CLOSED_FORM_MAX_DOF = 100

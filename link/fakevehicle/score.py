@@ -138,7 +138,7 @@ class VehicleReport:
             rate_hz=(len(checks) - 1) / span if len(checks) > 1 else 0.0,
             position_rmse_m=float(rms_norm(err)),
             position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
-            yaw_error_rms_deg=float(np.sqrt(np.mean(yaw ** 2))), yaw_error_max_deg=float(np.max(np.abs(yaw))),
+            yaw_error_rms_deg=float(rms_norm(yaw[:, None])), yaw_error_max_deg=float(np.max(np.abs(yaw))),
             latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
             sigma_ned_median_m=np.median(sig, axis=0).tolist(),
             within_2sigma=float(within_k_sigma(err, sig, 2)),
