@@ -16,6 +16,7 @@ import numpy as np
 
 from estimator.camera import Camera
 from estimator.tagfamily import tag_bitmap
+from link.fakevehicle.render import image_size
 
 PAPER, INK = 225, 25
 
@@ -86,13 +87,14 @@ class BoardRenderer:
         self.blur = float(blur)
         self.background = int(background)
         self._rng = np.random.default_rng(seed)
-        W, H = camera.width, camera.height
+        W, H = image_size(camera)
+        self.size = (W, H)
         s = int(supersample)
         offs = (np.arange(s) + 0.5) / s - 0.5
         self._ideal = []
         for dy in offs:
             for dx in offs:
-                u, v = np.meshgrid(np.arange(W, dtype=float) + dx, np.arange(H, dtype=float) + dy)
+                u, v = np.meshgrid(np.arange(W, dtype=np.float64) + dx, np.arange(H, dtype=np.float64) + dy)
                 self._ideal.append(camera.undistort(np.stack([u, v], axis=-1)))
 
     def render(self, T_cb) -> np.ndarray:
@@ -100,7 +102,7 @@ class BoardRenderer:
         T = np.asarray(T_cb, float)
         H_bi = np.linalg.inv(K @ np.column_stack([T[:3, 0], T[:3, 1], T[:3, 3]]))   # ideal px -> board
         M = self.A_inv @ H_bi
-        acc = np.zeros((self.camera.height, self.camera.width), np.float32)
+        acc = np.zeros((self.size[1], self.size[0]), np.float32)
         for ideal in self._ideal:
             x, y = ideal[..., 0], ideal[..., 1]
             w = M[2, 0] * x + M[2, 1] * y + M[2, 2]
@@ -111,11 +113,10 @@ class BoardRenderer:
             acc += cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                              borderValue=self.background).astype(np.float32)
         acc /= len(self._ideal)
-        if self.blur > 0:       # the lens' blur: also parts the corner squares where they touch a tag
-            acc = cv2.GaussianBlur(acc, (0, 0), self.blur)
-        if self.noise_sigma > 0:
-            acc += self._rng.standard_normal(acc.shape).astype(np.float32) * self.noise_sigma
-        return np.clip(np.rint(acc), 0, 255).astype(np.uint8)
+        img = cv2.GaussianBlur(acc, (0, 0), self.blur) if self.blur > 0 else acc   # the lens' blur: also parts
+        if self.noise_sigma > 0:                                  # the corner squares where they touch a tag
+            img = img + self._rng.standard_normal(img.shape).astype(np.float32) * self.noise_sigma
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
 def charuco_texture(board, px_per_square: int = 80):

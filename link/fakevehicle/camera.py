@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from link.fakevehicle.render import Renderer
+from link.fakevehicle.render import Renderer, image_size
 from link.fakevehicle.streamer import CameraClock, EncodedPacket, H264Streamer
 
 if TYPE_CHECKING:
@@ -132,7 +132,7 @@ class VehicleCamera:
 
     def camera_sizes(self) -> list[tuple[int, int]]:
         """(width, height) of each camera, the first one first."""
-        return [(c.width, c.height) for c in [self.sc.camera] + [e.camera for e in self.sc.extra_cameras]]
+        return [image_size(c) for c in [self.sc.camera] + [e.camera for e in self.sc.extra_cameras]]
 
     def _new_streamer(self, sock: socket.socket | None = None) -> H264Streamer:
         w, h = self.camera_sizes()[0]

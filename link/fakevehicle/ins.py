@@ -257,7 +257,7 @@ class GpsDeniedIns:
         self._raw: deque = deque(maxlen=int(4 * o.imu_rate_hz))     # (t, acc, gyro) for HIGHRES_IMU
         self._hist: deque[_Step] = deque(maxlen=max(2, int(math.ceil(o.history_s * o.imu_rate_hz)) + 1))
         self._last_fused_t = -math.inf
-        self._reset_counter = None
+        self._reset_counter: int | None = None
         n = o.noise
         # (density^2, per-sample std^2): the step's variance is density^2 dt + (std dt)^2
         self._Qc, self._Qs = np.zeros(15), np.zeros(15)

@@ -396,11 +396,17 @@ class EmulatedLink:
 
     @property
     def mavlink_address(self) -> tuple[str, int]:
-        return self.mavlink.address
+        return self._started(self.mavlink).address
 
     @property
     def video_address(self) -> tuple[str, int]:
-        return self.video.address
+        return self._started(self.video).address
+
+    @staticmethod
+    def _started(relay: UdpRelay | None) -> UdpRelay:
+        if relay is None:
+            raise RuntimeError("EmulatedLink: not started (call start() first)")
+        return relay
 
     def stats(self) -> dict:
         return dict(profile=self.profile.name, mavlink=self.mavlink.stats() if self.mavlink else None,

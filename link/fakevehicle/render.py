@@ -150,6 +150,13 @@ def _as_pose(T, what: str) -> np.ndarray:
     return T
 
 
+def image_size(camera: Camera) -> tuple[int, int]:
+    """(width, height) of a camera that renders frames: a calibration without an image size cannot."""
+    if camera.width is None or camera.height is None:
+        raise ValueError(f"camera {camera.name!r}: no image size (width, height); a rendered camera needs one")
+    return int(camera.width), int(camera.height)
+
+
 def _background(kind, height: int, width: int, rng: np.random.Generator) -> np.ndarray:
     if isinstance(kind, np.ndarray):
         bg = np.asarray(kind)
@@ -164,11 +171,10 @@ def _background(kind, height: int, width: int, rng: np.random.Generator) -> np.n
     # does not form tag-like quads.
     acc = np.zeros((height, width), np.float32)
     for sigma, weight in ((40.0, 1.0), (10.0, 0.6), (2.5, 0.35), (0.8, 0.2)):
-        n = rng.standard_normal((height, width), dtype=np.float32)
-        n = cv2.GaussianBlur(n, (0, 0), sigma)
+        n = cv2.GaussianBlur(rng.standard_normal((height, width), dtype=np.float32), (0, 0), sigma)
         acc += weight * n / (n.std() + 1e-9)
-    acc = 125.0 + 25.0 * acc / (acc.std() + 1e-9)
-    return np.clip(acc, 50, 200).astype(np.uint8)
+    out = 125.0 + 25.0 * acc / (acc.std() + 1e-9)
+    return np.clip(out, 50, 200).astype(np.uint8)
 
 
 class Renderer:
@@ -186,6 +192,7 @@ class Renderer:
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be an estimator.camera.Camera, got {type(camera).__name__}")
         self.camera = camera
+        self.size = image_size(camera)
         if isinstance(tags, TagMap):
             family = tags.family
             tags = list(tags.tags.values())
@@ -230,14 +237,14 @@ class Renderer:
     # ------------------------------------------------------------------ geometry
     def _setup_canvas(self) -> None:
         cam = self.camera
-        W, H = cam.width, cam.height
+        W, H = self.size
         if not cam.has_distortion:
             self._offset = np.zeros(2)
             self._canvas_w, self._canvas_h = W, H
             self._maps = None
             return
         # Each distorted output pixel samples the ideal canvas at undistort(pixel).
-        u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         ideal = cam.undistort(np.stack([u, v], axis=-1))
         if not np.all(np.isfinite(ideal)):
             raise ValueError(f"camera {cam.name!r}: distortion model not invertible over the image")
@@ -285,7 +292,8 @@ class Renderer:
             xn = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
             with np.errstate(all="ignore"):
                 r = cam.project(xn)[..., 1]
-            rows = np.clip(np.nan_to_num(r, nan=(cam.height - 1) / 2), 0, cam.height - 1).astype(np.float32)
+            H = self.size[1]
+            rows = np.clip(np.nan_to_num(r, nan=(H - 1) / 2), 0, H - 1).astype(np.float32)
         self._rows = rows
         return rows
 
@@ -308,7 +316,7 @@ class Renderer:
                              f"(got {line_time_s}, {exposure_s}, {gain})")
         if isinstance(subframes, bool) or not isinstance(subframes, (int, np.integer)) or subframes < 1:
             raise ValueError(f"render_at subframes: expected an integer >= 1, got {subframes!r}")
-        H = self.camera.height
+        H = self.size[1]
         rows = self._canvas_rows()
         row_dt = ((rows - np.float32((H - 1) / 2)) * np.float32(line_time_s)) if line_time_s > 0 else None
         offsets = ((np.arange(subframes) + 0.5) / subframes - 0.5) * exposure_s if subframes > 1 else np.zeros(1)

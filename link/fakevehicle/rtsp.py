@@ -404,14 +404,14 @@ class RTSPServer:
             extra.append(f"Session: {sid};timeout={SESSION_TIMEOUT_S}")
             return reply(200, "OK")
         with self._lock:
-            session = self._sessions.get(sid)
-        if session is None and method != "GET_PARAMETER":
+            found = self._sessions.get(sid)
+        if found is None and method != "GET_PARAMETER":
             return reply(454, "Session Not Found")
-        if session is not None:
+        if found is not None:
             extra.append(f"Session: {sid}")
-        if method == "PLAY":
-            extra += ["Range: npt=0.000-", f"RTP-Info: url={self.url}/trackID=0;seq={session.seq}"]
-            session.playing = True
+        if method == "PLAY" and found is not None:   # (PLAY without a session: 454 above)
+            extra += ["Range: npt=0.000-", f"RTP-Info: url={self.url}/trackID=0;seq={found.seq}"]
+            found.playing = True
             self.sessions_played += 1
         elif method == "TEARDOWN":
             with self._lock:

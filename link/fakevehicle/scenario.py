@@ -275,6 +275,7 @@ def _trajectory(tab: _Table, duration: float) -> Trajectory:
         yaw = dict(yaw_deg=tab.get("yaw_deg", 0.0, float))
         if "look_at" in tab.data:
             yaw["look_at"] = tab.vec("look_at", 3)
+    traj: Trajectory
     if kind == "line":
         legs = tab.get("legs", 4, int)
         if legs < 1:
@@ -345,7 +346,7 @@ def parse_scenario(text: str, path) -> Scenario:
                                   np.radians(mount.vec("error_rpy_deg", 3, (0.0, 0.0, 0.0)))])
     mount.done()
     camera_name = top.get("camera_name", "camera", str)
-    extra = []
+    extra: list[ExtraCamera] = []
     raw = top.get("cameras", [])
     if not (isinstance(raw, list) and all(isinstance(c, dict) for c in raw)):
         raise top.err("cameras", "expected [[cameras]] tables (name, position, rpy_deg, port_offset, camera)")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -43,7 +43,8 @@ class Check:
     t_capture: float | None = None     # capture time of the frame usec points at
     time_error_ms: float = 0.0         # fusion time - true time of validity
     wrong_time: bool = False
-    assigned_position_error: np.ndarray | None = None   # estimate - truth at the fusion time
+    # estimate - truth at the fusion time
+    assigned_position_error: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     assigned_latency_ms: float = 0.0   # arrival - fusion time, what the autopilot compensates
 
 
@@ -100,7 +101,7 @@ class VehicleReport:
         edges = [0.0] + (sent_at if self.video_prepare is not None else ft) + [flown]
         gaps = np.diff(edges) if len(edges) > 1 else np.zeros(1)
         k_gap = int(np.argmax(gaps))
-        out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
+        out: dict[str, Any] = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
                    frames_sent=self.frames_sent, frames_sent_by_camera=dict(self.frames_sent_by_camera),
                    frames_dropped_by_fault=self.frames_dropped_by_fault,
                    frames_dropped_by_reboot=self.frames_dropped_by_reboot, received_while_booting=self.received_while_booting,
@@ -148,7 +149,7 @@ class VehicleReport:
         )
         out["autopilot"] = self._autopilot_summary(checks, use)
         if self.ins is not None:
-            out["ins"] = self._ins_summary(settle_s)
+            out["ins"] = self._ins_summary(self.ins, settle_s)
         out["reboots"] = self._reboot_summary(checks)
         return out
 
@@ -183,12 +184,12 @@ class VehicleReport:
             converged_at_s=t_conv, **{
                 k: v for k, v in ts.items() if k not in ("converged_at_us", "flavour")})
 
-    def _ins_summary(self, settle_s: float) -> dict[str, Any]:
+    def _ins_summary(self, ins: GpsDeniedIns, settle_s: float) -> dict[str, Any]:
         """The gps-denied autopilot's own errors (what it reports) right after each vision it fused."""
         with self._lock:
             rows = [r for r in self._ins_checks if r[0] >= settle_s]
-        out = dict(counters={k: v for k, v in self.ins.counters.as_dict().items() if k != "last"},
-                   imu_rate_hz=self.ins.opt.imu_rate_hz)
+        out: dict[str, Any] = dict(counters={k: v for k, v in ins.counters.as_dict().items() if k != "last"},
+                                   imu_rate_hz=ins.opt.imu_rate_hz)
         if rows:
             pe, ve = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
             out.update(position_rmse_m=float(rms_norm(pe)),

@@ -35,6 +35,9 @@ from urllib.parse import urlparse
 
 import av
 import numpy as np
+from av.container import OutputContainer
+from av.video.codeccontext import VideoCodecContext
+from av.video.stream import VideoStream
 
 TS_PACKET = 188
 TS_PER_DATAGRAM = 7  # 1316 bytes: fits one Ethernet MTU, the usual choice of TS-over-UDP
@@ -217,6 +220,9 @@ class H264Streamer:
         bitrate, opts = encoder_options(self.encoder, bitrate, bitrate_kbit_s)
         self._rtp_seq = self._rng.randrange(1 << 16)
         self._rtp_ssrc = self._rng.randrange(1, 1 << 32)
+        self._out: OutputContainer | None = None
+        self._stream: VideoStream | None = None
+        ctx: VideoCodecContext
         if container == "mpegts":
             self._out = av.open(
                 _DatagramWriter(self), "w", format="mpegts",
@@ -225,12 +231,15 @@ class H264Streamer:
                 options={"mpegts_copyts": "1", "omit_video_pes_length": "0", "flush_packets": "1"},
                 buffer_size=TS_PACKET * TS_PER_DATAGRAM * 8,
             )
-            self._stream = self._out.add_stream(self.encoder, rate=Fraction(self.fps).limit_denominator(1001))
-            self._stream.time_base = Fraction(1, PTS_HZ)
-            ctx = self._stream.codec_context
+            stream = self._out.add_stream(self.encoder, rate=Fraction(self.fps).limit_denominator(1001))
+            assert isinstance(stream, VideoStream)
+            stream.time_base = Fraction(1, PTS_HZ)
+            self._stream = stream
+            ctx = stream.codec_context
         else:
-            self._out = None
-            ctx = av.CodecContext.create(self.encoder, "w")
+            created = av.CodecContext.create(self.encoder, "w")
+            assert isinstance(created, VideoCodecContext)
+            ctx = created
             ctx.framerate = Fraction(self.fps).limit_denominator(1001)
         ctx.width, ctx.height, ctx.pix_fmt = self.width, self.height, "yuv420p"
         ctx.time_base = Fraction(1, PTS_HZ)
@@ -272,7 +281,7 @@ class H264Streamer:
             self.frames_muted += 1
         else:
             self.frames_sent += 1
-        self._emit(self._ctx.encode(frame) if self._out is None else self._stream.encode(frame))
+        self._emit(self._ctx.encode(frame) if self._stream is None else self._stream.encode(frame))
 
     def encode(self, image: np.ndarray, capture_time_us: int) -> list[EncodedPacket]:
         """Encode one frame as :meth:`send` does, and return its packets instead of sending them
@@ -335,7 +344,7 @@ class H264Streamer:
             pkt.pts, pkt.dts = pts + ep.pts_offset, pts + ep.dts_offset
             pkt.time_base = Fraction(1, PTS_HZ)
             pkt.is_keyframe = ep.keyframe
-            if self._out is not None:
+            if self._stream is not None:
                 pkt.stream = self._stream
             out.append(pkt)
         self._emit(out)
@@ -404,7 +413,7 @@ class H264Streamer:
         self._closed = True
         try:
             self._muting_frame = self.muted
-            if self._out is not None:
+            if self._out is not None and self._stream is not None:
                 self._emit(self._stream.encode(None))
                 self._out.close()
             else:

@@ -122,6 +122,7 @@ def main(argv=None) -> int:
     import cv2
 
     from estimator.tagmap import tagmap_to_toml
+    from link.fakevehicle.render import image_size
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="folder: frames/NNNN.png, camera.yaml, design.toml, installed.toml")
@@ -145,7 +146,8 @@ def main(argv=None) -> int:
 
         video = av.open(str(out / "walk.mp4"), "w")
         st = video.add_stream("libx264", rate=10)
-        st.width, st.height, st.pix_fmt = cam.width, cam.height, "yuv420p"
+        st.width, st.height = image_size(cam)
+        st.pix_fmt = "yuv420p"
         st.options = {"crf": str(a.h264_crf)}
         for img in frames:
             for pkt in st.encode(av.VideoFrame.from_ndarray(img, format="gray").reformat(format="yuv420p")):
@@ -157,8 +159,9 @@ def main(argv=None) -> int:
     (out / "design.toml").write_text(tagmap_to_toml(design.with_sigma(ALL_HIGH)))
     (out / "installed.toml").write_text(tagmap_to_toml(inst))
     fs = cv2.FileStorage(str(out / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
-    fs.write("image_width", cam.width)
-    fs.write("image_height", cam.height)
+    width, height = image_size(cam)
+    fs.write("image_width", width)
+    fs.write("image_height", height)
     fs.write("camera_matrix", cam.K)
     fs.write("distortion_model", "fisheye" if a.model == "fisheye" else "radtan")
     fs.write("distortion_coefficients", cam.dist[:4] if a.model == "fisheye" else cam.dist[:5].reshape(1, -1))

@@ -216,7 +216,7 @@ class TimeRules:
         """Fusion time on the autopilot's clock of a sample stamped ``usec`` that arrived at ``arrival_us``."""
         if self.flavour == "ideal":
             return int(usec)
-        delay_us = int(round(self.ev_delay_ms * 1000))
+        delay_us = int(round((self.ev_delay_ms or 0.0) * 1000))   # set by __post_init__
         if self.flavour == "px4":
             return self.timesync.sync_stamp(usec, arrival_us) - delay_us
         # ms resolution: correct_offboard_timestamp_usec_to_ms returns ms since boot

@@ -38,7 +38,7 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -79,6 +79,12 @@ def _wrap(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
+class Publisher(Protocol):
+    """Where the vehicle publishes its truth and checks (a :class:`link.bus.Bus`)."""
+
+    def publish(self, topic: str, payload: dict[str, Any]) -> Any: ...
+
+
 @dataclass
 class VehicleOptions:
     mavlink_url: str = "udpout:127.0.0.1:14550"   # where the autopilot sends (the service's udpin)
@@ -89,7 +95,7 @@ class VehicleOptions:
     duration: float | None = None                 # default: the scenario's
     noise_sigma: float = 2.0                      # sensor noise of the rendered frames (grey levels)
     vehicle_id: str = "drone1"
-    bus: object | None = None                     # a link.bus.Bus to publish truth and checks on
+    bus: Publisher | None = None                  # a link.bus.Bus to publish truth and checks on
     corrupt_target: tuple[str, int] | None = None  # where corrupted packets go (the service's port)
     time_rules: str = "ideal"                     # when the autopilot fuses an estimate: ideal, px4, ardupilot
     ev_delay_ms: float | None = None              # EKF2_EV_DELAY / VISO_DELAY_MS (default: the autopilot's)
@@ -242,17 +248,29 @@ class FakeVehicle(VehicleCamera, VehicleReport):
         tr = self.truth(self._true_flight_s(t_true_s))
         return tr["position_ned"], tr["velocity_ned"], tr["rpy"], tr["rates"]
 
+    def _gps_denied_ins(self) -> GpsDeniedIns:
+        if self.ins is None:
+            raise RuntimeError("fake vehicle: no INS (the autopilot is not gps-denied)")
+        return self.ins
+
+    def _started_autopilot(self) -> FakeAutopilot:
+        if self.autopilot is None:
+            raise RuntimeError("fake vehicle: not started (its autopilot does not run)")
+        return self.autopilot
+
     def _ins_nav(self, t_true_s: float):
         """The gps-denied autopilot's belief: its INS advanced to now (t_true_s is now)."""
-        self.ins.advance_to(min(self._true_flight_s(t_true_s), self.duration))
-        st = self.ins.state()
+        ins = self._gps_denied_ins()
+        ins.advance_to(min(self._true_flight_s(t_true_s), self.duration))
+        st = ins.state()
         return st["position_ned"], st["velocity_ned"], st["rpy"], st["rates"]
 
     def _ins_imu(self, after_us: int, until_us: int) -> list:
         """Its IMU samples in (after_us, until_us] on the true clock."""
         base = (self._t0 - self._boot) if self._t0 else 0.0
-        self.ins.advance_to(min(until_us * 1e-6 - base, self.duration))
-        return [(int(round((base + t) * 1e6)), a, g) for t, a, g in self.ins.imu_since(after_us * 1e-6 - base)
+        ins = self._gps_denied_ins()
+        ins.advance_to(min(until_us * 1e-6 - base, self.duration))
+        return [(int(round((base + t) * 1e6)), a, g) for t, a, g in ins.imu_since(after_us * 1e-6 - base)
                 if (base + t) * 1e6 <= until_us]
 
     def autopilot_state(self, t: float | None = None) -> dict:
@@ -291,14 +309,15 @@ class FakeVehicle(VehicleCamera, VehicleReport):
         if self.opt.link is not None:
             self.link = EmulatedLink(profile(self.opt.link), mav_target, _url_target(self.opt.video_url, "video"),
                                      seed=self.opt.seed).start()
-            self._radio = self.link.mavlink
+            self._radio = EmulatedLink._started(self.link.mavlink)
             vs = self.opt.video_url.split("://", 1)[0]
             self._video_url = f"{vs}://127.0.0.1:{self.link.video_address[1]}"
             log.info("link %s: MAVLink via 127.0.0.1:%d, video via 127.0.0.1:%d", self.opt.link,
                      self.link.mavlink_address[1], self.link.video_address[1])
+            radio = self._radio
         else:
-            self._radio = UdpRelay(mav_target, LinkModel(), LinkModel(), name="radio").start()
-        mav_url = f"udpout://127.0.0.1:{self._radio.port}"
+            radio = self._radio = UdpRelay(mav_target, LinkModel(), LinkModel(), name="radio").start()
+        mav_url = f"udpout://127.0.0.1:{radio.port}"
         self._open_video()
         gps_denied = self.ins is not None
         self.autopilot = FakeAutopilot(mav_url, system_id=1, flavour=self.opt.flavour,
@@ -343,7 +362,8 @@ class FakeVehicle(VehicleCamera, VehicleReport):
         f = self.sc.faults
         jumps = sorted(f.clock_jumps)
         sock = None
-        if f.corrupt_packet_rate > 0 and self.opt.corrupt_target:
+        target = self.opt.corrupt_target
+        if f.corrupt_packet_rate > 0 and target:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         loss_on = False
         next_corrupt = 0.0
@@ -362,9 +382,9 @@ class FakeVehicle(VehicleCamera, VehicleReport):
             while jumps and jumps[0][0] <= t:
                 _, dt = jumps.pop(0)
                 self._clock_offset_us += int(dt * 1e6)
-                self.autopilot.set_clock_offset(self._clock_offset_us * 1e-6)
+                self._started_autopilot().set_clock_offset(self._clock_offset_us * 1e-6)
                 log.info("clock jump of %+.3f s at t = %.1f s", dt, t)
-            if sock is not None and t >= next_corrupt:
+            if sock is not None and target is not None and t >= next_corrupt:
                 # corrupt_packet_rate: junk datagrams per telemetry message (~150 messages/s)
                 n = max(1, int(round(f.corrupt_packet_rate * 150 * 0.05)))
                 for _ in range(n):
@@ -373,7 +393,7 @@ class FakeVehicle(VehicleCamera, VehicleReport):
                     if rng.random() < 0.5:
                         junk = b"\xfd" + junk  # looks like the start of a MAVLink 2 frame
                     try:
-                        sock.sendto(junk, self.opt.corrupt_target)
+                        sock.sendto(junk, target)
                         self.corrupt_sent += 1
                     except OSError:
                         pass
@@ -390,7 +410,7 @@ class FakeVehicle(VehicleCamera, VehicleReport):
             if not self.camera_clock.independent:
                 # PTS on the vehicle clock goes back with it: the encoder restarts (same source address)
                 self._restart_encoders()
-        self.autopilot.reboot(self._clock_offset_us * 1e-6)
+        self._started_autopilot().reboot(self._clock_offset_us * 1e-6)
         with self._lock:
             self.reboot_times.append(t)
         log.info("reboot at t = %.1f s: vehicle clock back to 0, silent for %.1f s", t, self.opt.reboot_silence_s)
@@ -454,7 +474,9 @@ class FakeVehicle(VehicleCamera, VehicleReport):
         best = min(near, key=lambda x: abs(x - t))
         return best if abs(best - t) <= self.opt.capture_match_ms * 1e-3 else None
 
-    def _publish(self, topic: str, payload: dict) -> None:
+    def _publish(self, topic: str, payload: dict[str, Any]) -> None:
+        if self.opt.bus is None:
+            return
         try:
             self.opt.bus.publish(topic, payload)
         except Exception as exc:  # the bus is optional for the vehicle
