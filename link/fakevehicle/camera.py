@@ -15,17 +15,18 @@ import logging
 import socket
 import threading
 import time
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from link.fakevehicle.render import Renderer, image_size
+from link.fakevehicle.scenario import in_intervals
 from link.fakevehicle.streamer import CameraClock, EncodedPacket, H264Streamer
 
 if TYPE_CHECKING:
-    from link.fakevehicle.prerender import PreEncodedVideo
+    from link.fakevehicle.options import VehicleOptions
     from link.fakevehicle.scenario import Scenario
-    from link.fakevehicle.vehicle import VehicleOptions
 
 log = logging.getLogger("tagnav.fakevehicle")
 
@@ -49,8 +50,26 @@ def extra_video_url(scenario: Scenario, options: VehicleOptions, k: int) -> str:
     return f"{options.video_url.split('://', 1)[0]}://{host}:{port + c.port_offset}"
 
 
-def in_intervals(intervals, t: float) -> bool:
-    return any(a <= t < b for a, b in intervals)
+@dataclass(frozen=True)
+class PlannedFrame:
+    """One frame of the camera grid: flight time, encoder segment (restarts by reboots), and
+    ``dropped``: ``"fault"`` (a video dropout), ``"reboot"`` (a reboot's silence) or None."""
+
+    t: float
+    segment: int
+    dropped: str | None = None
+
+
+@dataclass
+class PreEncodedVideo:
+    """A flight's encoded video: ``packets[camera][frame]`` (empty for a dropped frame) and
+    ``flush[camera][segment]`` (the encoder's last packets at each restart and at the end)."""
+
+    key: str
+    frames: list[PlannedFrame]
+    packets: list[list[list[EncodedPacket]]]
+    flush: list[list[list[EncodedPacket]]]
+    render_ms: list[float]
 
 
 class VehicleCamera:
@@ -69,6 +88,7 @@ class VehicleCamera:
     extra_streamers: list[H264Streamer]
     video: PreEncodedVideo | None
     encoder_restarts: int
+    reboot_plan: list[float]
     _t0: float | None
     _boot: float
     _clock_offset_us: int

@@ -28,18 +28,15 @@ import os
 import struct
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import av
 import numpy as np
 
-from link.fakevehicle.camera import in_intervals
+from link.fakevehicle.camera import PlannedFrame, PreEncodedVideo, VehicleCamera
+from link.fakevehicle.scenario import in_intervals
 from link.fakevehicle.streamer import EncodedPacket, H264Streamer, pick_h264_encoder
-
-if TYPE_CHECKING:
-    from link.fakevehicle.vehicle import FakeVehicle
 
 log = logging.getLogger("tagnav.fakevehicle")
 
@@ -54,29 +51,7 @@ _CODE = ("link/fakevehicle/render.py", "link/fakevehicle/streamer.py", "link/fak
          "estimator/frames.py")
 
 
-@dataclass(frozen=True)
-class PlannedFrame:
-    """One frame of the camera grid: flight time, encoder segment (restarts by reboots), and
-    ``dropped``: ``"fault"`` (a video dropout), ``"reboot"`` (a reboot's silence) or None."""
-
-    t: float
-    segment: int
-    dropped: str | None = None
-
-
-@dataclass
-class PreEncodedVideo:
-    """A flight's encoded video: ``packets[camera][frame]`` (empty for a dropped frame) and
-    ``flush[camera][segment]`` (the encoder's last packets at each restart and at the end)."""
-
-    key: str
-    frames: list[PlannedFrame]
-    packets: list[list[list[EncodedPacket]]]
-    flush: list[list[list[EncodedPacket]]]
-    render_ms: list[float]
-
-
-def frame_plan(fv: FakeVehicle) -> list[PlannedFrame]:
+def frame_plan(fv: VehicleCamera) -> list[PlannedFrame]:
     """The flight's camera grid with what the scenario and the options drop (module doc)."""
     rate = fv.sc.rate_hz
     n = int(np.floor(fv.duration * rate + 1e-9))
@@ -101,7 +76,7 @@ def _file_digest(path: Path | None) -> str | None:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def cache_key(fv: FakeVehicle) -> str:
+def cache_key(fv: VehicleCamera) -> str:
     """SHA-256 of everything that determines a flight's pixels and encoding (module doc)."""
     sc, o = fv.sc, fv.opt
     root = Path(__file__).resolve().parents[2]
@@ -128,7 +103,7 @@ def cache_key(fv: FakeVehicle) -> str:
     return h.hexdigest()
 
 
-def encode_flight(fv: FakeVehicle, key: str = "") -> PreEncodedVideo:
+def encode_flight(fv: VehicleCamera, key: str = "") -> PreEncodedVideo:
     """Render and encode the whole flight's video, every camera, in the live path's order."""
     frames = frame_plan(fv)
     sizes = fv.camera_sizes()
@@ -208,7 +183,7 @@ def _read(path: Path, key: str) -> PreEncodedVideo | None:
                            [[get(f) for f in cam] for cam in header["flush"]], list(header["render_ms"]))
 
 
-def load_or_encode(fv: FakeVehicle, cache_dir: str | os.PathLike[str] | None) -> tuple[PreEncodedVideo, dict[str, Any]]:
+def load_or_encode(fv: VehicleCamera, cache_dir: str | os.PathLike[str] | None) -> tuple[PreEncodedVideo, dict[str, Any]]:
     """The flight's pre-encoded video, from ``cache_dir`` when it holds it (else encoded and
     stored there; None: no cache), and what it took: dict(cache=hit|miss|off, seconds=, key=)."""
     t0 = time.perf_counter()

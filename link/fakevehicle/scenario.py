@@ -45,6 +45,11 @@ class ScenarioError(ValueError):
     """A scenario file is malformed; the message names the file and the key."""
 
 
+def in_intervals(intervals, t: float) -> bool:
+    """Whether flight time ``t`` lies in one of the ``[t_start, t_end)`` intervals (faults)."""
+    return any(a <= t < b for a, b in intervals)
+
+
 # =========================================================================== scenario
 @dataclass(frozen=True)
 class InstallSpec:

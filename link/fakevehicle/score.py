@@ -22,7 +22,7 @@ if TYPE_CHECKING:
     from link.fakevehicle.ins import GpsDeniedIns
     from link.fakevehicle.netem import EmulatedLink
     from link.fakevehicle.scenario import Scenario
-    from link.fakevehicle.vehicle import VehicleOptions
+    from link.fakevehicle.options import VehicleOptions
 
 
 @dataclass

@@ -37,35 +37,28 @@ import math
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from estimator import lie
 from estimator.frames import map_to_ned
-from link.fakevehicle.camera import VehicleCamera, extra_video_url, in_intervals
+from link.fakevehicle.camera import PreEncodedVideo, VehicleCamera, extra_video_url
 from link.fakevehicle.camera import url_target as _url_target
-from link.fakevehicle.scenario import Scenario, sample_tag_poses
-from link.fakevehicle.score import Check, VehicleReport
+from link.fakevehicle.options import AUTOPILOTS, VIDEO_CACHE_ENV, Publisher, VehicleOptions
 from link.fakevehicle.render import Renderer
+from link.fakevehicle.scenario import Scenario, in_intervals, sample_tag_poses
+from link.fakevehicle.score import Check, VehicleReport
 from link.fakevehicle.streamer import CameraClock, H264Streamer
 
 if TYPE_CHECKING:
     from link.fakevehicle.autopilot import FakeAutopilot
     from link.fakevehicle.ins import GpsDeniedIns
     from link.fakevehicle.netem import EmulatedLink, UdpRelay
-    from link.fakevehicle.prerender import PreEncodedVideo
 
-__all__ = ["AUTOPILOTS", "Check", "FakeVehicle", "VIDEO_CACHE_ENV", "VehicleOptions", "extra_video_url"]
+__all__ = ["AUTOPILOTS", "Check", "FakeVehicle", "Publisher", "VIDEO_CACHE_ENV", "VehicleOptions", "extra_video_url"]
 
 log = logging.getLogger("tagnav.fakevehicle")
-
-#: What the autopilot reports: ``ideal`` the truth plus the scenario's white velocity and rate
-#: noise (the paper's setting); ``gps-denied`` its INS (link/fakevehicle/ins.py) fed by its IMU
-#: and the vision estimates it receives, and its IMU samples in HIGHRES_IMU.
-AUTOPILOTS = ("ideal", "gps-denied")
-
 
 def _mavsdk_url(url: str) -> str:
     """pymavlink-style ``udpout:HOST:PORT`` -> MAVSDK's ``udpout://HOST:PORT`` (either is accepted)."""
@@ -77,44 +70,6 @@ def _mavsdk_url(url: str) -> str:
 
 def _wrap(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-class Publisher(Protocol):
-    """Where the vehicle publishes its truth and checks (a :class:`link.bus.Bus`)."""
-
-    def publish(self, topic: str, payload: dict[str, Any]) -> Any: ...
-
-
-@dataclass
-class VehicleOptions:
-    mavlink_url: str = "udpout:127.0.0.1:14550"   # where the autopilot sends (the service's udpin)
-    video_url: str = "udp://127.0.0.1:5600"
-    install_level: str | None = None              # scenario install spec to apply ("all-high", ...)
-    seed: int = 0
-    flavour: str = "ardupilot"
-    duration: float | None = None                 # default: the scenario's
-    noise_sigma: float = 2.0                      # sensor noise of the rendered frames (grey levels)
-    vehicle_id: str = "drone1"
-    bus: Publisher | None = None                  # a link.bus.Bus to publish truth and checks on
-    corrupt_target: tuple[str, int] | None = None  # where corrupted packets go (the service's port)
-    time_rules: str = "ideal"                     # when the autopilot fuses an estimate: ideal, px4, ardupilot
-    ev_delay_ms: float | None = None              # EKF2_EV_DELAY / VISO_DELAY_MS (default: the autopilot's)
-    wrong_time_ms: float = 20.0                   # fusion time this far off the truth: "at a wrong time"
-    capture_match_ms: float = 3.0                 # an estimate this close to a frame's capture is that frame's
-    link: str | None = None                       # emulated link profile (netem.PROFILES) or None
-    camera_pts_offset_s: float | None = None      # camera clock: None = the scenario's
-    camera_pts_start_s: float | None = None
-    camera_drift_ppm: float | None = None
-    reboots: tuple[float, ...] = ()               # flight times of extra reboots (with the scenario's)
-    reboot_silence_s: float = 0.5                 # the vehicle sends nothing for this long after a reboot
-    autopilot: str = "ideal"                      # ideal: truth + white noise; gps-denied: its INS (ins.py)
-    camera_videos: dict[str, str] = field(default_factory=dict)  # extra camera name -> stream URL (default: port + offset)
-    preencode: bool = False                       # render and encode the whole video before take-off (camera.py)
-    video_cache: str | None = None                # folder of pre-encoded videos (prerender.py); implies preencode
-
-
-#: A folder of pre-encoded flight videos: when set, ``tagnav fake-vehicle`` pre-encodes with it.
-VIDEO_CACHE_ENV = "TAGNAV_VIDEO_CACHE"
 
 
 class FakeVehicle(VehicleCamera, VehicleReport):
