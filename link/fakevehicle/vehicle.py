@@ -245,6 +245,7 @@ class FakeVehicle(VehicleCamera, VehicleReport):
 
         self.video, self.video_prepare = load_or_encode(self, self.opt.video_cache)
         self.render_ms = list(self.video.render_ms)
+        self._boot = time.monotonic()   # the vehicle powers on with its video ready, as live
         log.info("video pre-encoded: %d frames, cache %s, %.1f s", len(self.video.frames),
                  self.video_prepare["cache"], self.video_prepare["seconds"])
 
