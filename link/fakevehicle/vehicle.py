@@ -1,8 +1,9 @@
 """The fake vehicle: flies a scenario, streams rendered H.264 video and MAVLink telemetry
 like a real drone, and checks every estimate the service sends back against the truth.
 
-Clocks: the vehicle clock is microseconds since this object's "boot" (plus any injected
-clock jump; a reboot sets it back to 0); flight time t = 0 at :meth:`FakeVehicle.start`.
+Clocks: the vehicle clock is microseconds since this object's "boot" (its creation, or the
+end of :meth:`FakeVehicle.prepare` for a pre-encoded flight; plus any injected clock jump; a
+reboot sets it back to 0); flight time t = 0 at :meth:`FakeVehicle.start`.
 Video frames carry their capture time in the stream timestamps, on the vehicle clock or on a
 camera clock of its own (``camera_clock`` in the scenario, ``camera_*`` options: another
 epoch, drift); the autopilot side (MAVSDK) stamps its messages with the vehicle clock and
@@ -19,8 +20,9 @@ to a frame up to half a frame period away it was scored up to 16 ms off), or whe
 ``usec`` lies after its arrival (from the future). A time-of-validity error of TagNav's own
 beyond 3 ms shows in the position error at ``usec``.
 
-Cameras: a scenario's extra cameras (``[[cameras]]``) are rendered at the same capture
-instants as the first one, each from its own mount (with the same camera realism), and each
+Cameras (:mod:`link.fakevehicle.camera`; rendered live, or pre-encoded before take-off by
+:mod:`link.fakevehicle.prerender`): a scenario's extra cameras (``[[cameras]]``) are rendered
+at the same capture instants as the first one, each from its own mount (with the same camera realism), and each
 streamed on its own UDP port (the video port + its ``port_offset``, or ``camera_videos``),
 straight to the service (the link emulation carries the first camera's stream only).
 
@@ -28,6 +30,9 @@ Link: MAVLink always leaves through a relay on loopback (:mod:`link.fakevehicle.
 the vehicle's radio: its address stays the same through telemetry losses and reboots, as a
 radio modem's or a router's does. With ``link`` (a netem profile) that relay, and one for
 the video, emulate the link's delay, jitter, loss and bandwidth; without, it is ideal.
+
+The report (summary, trace) is :mod:`link.fakevehicle.score`'s; the options
+:mod:`link.fakevehicle.options`'s.
 """
 from __future__ import annotations
 
