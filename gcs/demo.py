@@ -56,6 +56,11 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
         return s.getsockname()[1]
 
 
+#: How long a fake vehicle may take before take-off (rendering and encoding a pre-encoded
+#: flight's video on a loaded machine: up to a few seconds per second of flight).
+PREPARE_TIMEOUT_S = 600.0
+
+
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
         config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
         startup_timeout: float = 30.0, log=print, monitor=None, subscribe=(), link: str | None = None,
@@ -79,7 +84,6 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
     from gcs.config import load_config
     from gcs.service import Service
     from link.fakevehicle.scenario import load_scenario, tagmap_with_install
-    from link.fakevehicle.vehicle import VIDEO_CACHE_ENV
 
     sc = load_scenario(scenario)
     work = Path(tempfile.mkdtemp(prefix="tagnav-demo-"))
@@ -137,18 +141,23 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
         cmd += ["--flavour", flavour, "--time-rules", flavour]
     if autopilot != "ideal":
         cmd += ["--autopilot", autopilot]
+    ready = work / "vehicle.ready"
+    cmd += ["--ready-file", str(ready)]
     log(f"flying {scenario} for {duration:.0f} s with the {mode} filter ... "
         f"(watch it: tagnav echo --connect tcp/127.0.0.1:{bus_port} pose)")
     t0 = time.monotonic()
     out_f, err_f = open(work / "vehicle.out", "w+"), open(work / "vehicle.err", "w+")
     proc = subprocess.Popen(cmd, stdout=out_f, stderr=err_f, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    # a vehicle that pre-encodes its video (a flag, or a cache folder in the environment) renders
-    # the whole flight before take-off: up to about the flight's length again, loaded, uncached
-    preencodes = bool(os.environ.get(VIDEO_CACHE_ENV)) or bool({"--preencode", "--video-cache"} & set(vehicle_args))
-    deadline = t0 + duration * (2 if preencodes else 1) + startup_timeout
+    # the flight's time runs from the vehicle's take-off (its ready file): a vehicle that
+    # pre-encodes its video renders the whole flight first, for up to PREPARE_TIMEOUT_S
+    deadline = t0 + PREPARE_TIMEOUT_S + startup_timeout
+    flying = False
     try:
         while proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.5)
+            if not flying and ready.exists():
+                flying = True
+                deadline = time.monotonic() + duration + startup_timeout
             if monitor is not None:
                 monitor(svc)
         if proc.poll() is None:

@@ -49,6 +49,8 @@ def configure(parser) -> None:
     parser.add_argument("--vehicle-id", default="drone1",
                         help="vehicle id of the truth it publishes on the bus: tagnav/v1/<id>/truth (default drone1)")
     parser.add_argument("--report", default=None, help="write the summary and per-estimate trace as JSON here")
+    parser.add_argument("--ready-file", default=None, metavar="PATH",
+                        help="create this file at take-off (after a pre-encoded flight's video is ready)")
     parser.add_argument("--preencode", action="store_true",
                         help="render and encode the whole flight's video before take-off, then only send it at the "
                              "capture times (the flight does not depend on this machine's CPU)")
@@ -108,6 +110,9 @@ def run(args) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     fv.start()
+    if args.ready_file:
+        with open(args.ready_file, "w") as f:
+            f.write(f"{fv.flight_time():.3f}\n")
     while not stop.is_set() and not fv.wait(timeout=0.2):
         pass
     fv.stop()
