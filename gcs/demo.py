@@ -47,6 +47,9 @@ def configure(parser) -> None:
                              "by its IMU and the estimates it receives)")
     parser.add_argument("--propagation", choices=["twist", "twist-bias", "imu"], default=None,
                         help="the service's filter.propagation (default: the config's)")
+    parser.add_argument("--preencode", action="store_true",
+                        help="the fake vehicle renders and encodes the whole video before take-off (tagnav "
+                             "fake-vehicle --preencode), so its flight does not share the CPU with the service")
     parser.add_argument("--record", default=None,
                         help="record the service side to this file (.mcap or .tnrec; replay it with tagnav replay)")
     # tagnav demo --survey: gcs/survey.py (run_demo) flies it
@@ -59,6 +62,11 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+#: How long a fake vehicle may take before take-off (rendering and encoding a pre-encoded
+#: flight's video on a loaded machine: up to a few seconds per second of flight).
+PREPARE_TIMEOUT_S = 600.0
 
 
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
@@ -142,21 +150,29 @@ def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", instal
         cmd += ["--flavour", flavour, "--time-rules", flavour]
     if autopilot != "ideal":
         cmd += ["--autopilot", autopilot]
+    ready = work / "vehicle.ready"
+    cmd += ["--ready-file", str(ready)]
     log(f"flying {scenario} for {duration:.0f} s with the {mode} filter ... "
         f"(watch it: tagnav echo --connect tcp/127.0.0.1:{bus_port} pose)")
     t0 = time.monotonic()
     out_f, err_f = open(work / "vehicle.out", "w+"), open(work / "vehicle.err", "w+")
     proc = subprocess.Popen(cmd, stdout=out_f, stderr=err_f, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    deadline = t0 + duration + startup_timeout
+    # the flight's time runs from the vehicle's take-off (its ready file): a vehicle that
+    # pre-encodes its video renders the whole flight first, for up to PREPARE_TIMEOUT_S
+    deadline = t0 + PREPARE_TIMEOUT_S + startup_timeout
+    flying = False
     try:
         while proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.5)
+            if not flying and ready.exists():
+                flying = True
+                deadline = time.monotonic() + duration + startup_timeout
             if monitor is not None:
                 monitor(svc)
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
-            raise RuntimeError(f"fake vehicle did not finish within {duration + startup_timeout:.0f} s:\n"
+            raise RuntimeError(f"fake vehicle did not finish within {deadline - t0:.0f} s:\n"
                                f"{(work / 'vehicle.err').read_text()[-2000:]}")
         status = svc.status()
         timing = dict(proc_ms=list(svc.proc_ms), pipeline_ms=list(svc.pipeline_ms), detect_ms=list(svc.detect_ms))
@@ -360,6 +376,7 @@ def run(args) -> int:
     try:
         res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
                   link=args.link, flavour=args.flavour, autopilot=args.autopilot, propagation=args.propagation,
+                  vehicle_args=("--preencode",) if args.preencode else (),
                   overrides={"service.record": str(Path(args.record).resolve())} if args.record else None)
     except ValueError as exc:        # a scenario, install level or config that does not load
         return error(str(exc), EXIT_USAGE)

@@ -408,11 +408,11 @@ class SitlLink:
                              *sig, getattr(m, "reset_counter", 0)))
         elif t == "STATUSTEXT":
             key = (m.get_srcSystem(), m.get_srcComponent(), getattr(m, "id", 0))
-            text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
-            text = text.rstrip("\x00")
+            raw = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+            text: str | None = raw.rstrip("\x00")
             if key[2]:   # a chunked text: join its chunks (MAVLink 2 id / chunk_seq)
-                self._text_parts.setdefault(key, []).append(text)
-                if len(text) < 50:
+                self._text_parts.setdefault(key, []).append(raw.rstrip("\x00"))
+                if len(raw.rstrip("\x00")) < 50:
                     text = "".join(self._text_parts.pop(key))
                 else:
                     text = None

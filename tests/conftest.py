@@ -36,6 +36,9 @@ def pytest_addoption(parser):
     parser.addoption("--busy-loops", type=int, default=int(os.environ.get("TAGNAV_TEST_BUSY_LOOPS", "0") or 0),
                      help="processes that spin beside the tests for the whole session (the slow end of "
                           "machine speed); default TAGNAV_TEST_BUSY_LOOPS or 0")
+    parser.addoption("--video-cache", action="store_true", default=False,
+                     help="the flights' fake vehicles pre-encode their video into pytest's cache "
+                          "(link/fakevehicle/prerender.py): faster on a warm cache, slower on a fresh clone")
 
 
 def pytest_configure(config):
@@ -43,6 +46,28 @@ def pytest_configure(config):
                        ("loopback", "real peers on 127.0.0.1, no flight"),
                        ("flight", "a whole loop of fake vehicle and service, seconds of wall time")):
         config.addinivalue_line("markers", f"{name}: {text}")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _video_cache(request, tmp_path_factory):
+    """``--video-cache``: the fake vehicles of the flights pre-encode their video
+    (link/fakevehicle/prerender.py) into a folder of pytest's cache, kept between sessions
+    (keyed by what determines it), so that a flight's vehicle only sends its frames and does not
+    take the CPU from the service. Off by default: on a fresh clone (CI) every video is encoded
+    before its flight, which costs more time than the warm cache saves. ``TAGNAV_VIDEO_CACHE``
+    set already wins (empty: the live camera)."""
+    from link.fakevehicle.vehicle import VIDEO_CACHE_ENV
+
+    if VIDEO_CACHE_ENV in os.environ or not request.config.getoption("video_cache"):
+        yield os.environ.get(VIDEO_CACHE_ENV)
+        return
+    cache = getattr(request.config, "cache", None)   # None with -p no:cacheprovider
+    folder = cache.mkdir("tagnav-video") if cache is not None else tmp_path_factory.mktemp("tagnav-video")
+    os.environ[VIDEO_CACHE_ENV] = str(folder)
+    try:
+        yield str(folder)
+    finally:
+        os.environ.pop(VIDEO_CACHE_ENV, None)
 
 
 def _source(obj) -> str:

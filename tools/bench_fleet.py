@@ -73,7 +73,7 @@ def encode_flight(scenario: str, duration: float, seed: int, out: Path) -> dict:
     sc = load_scenario(scenario)
     fv = FakeVehicle(sc, VehicleOptions(seed=seed, duration=duration))
     fv._video_url = fv.opt.video_url
-    cap = _Capture()
+    cap: Any = _Capture()   # a socket's sendto, recorded
     streamer = fv._new_streamer(cap)
     period = 1.0 / sc.rate_hz
     frames = []

@@ -30,6 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -191,7 +192,7 @@ class FakeAutopilot:
         self.truth = truth or hover_truth
         self.nav, self.imu = nav, imu
         self._imu_last_us: int | None = None
-        self._t0 = None
+        self._t0: int | None = None
         self.clock = clock or (lambda: (time.monotonic_ns() - self._t0) // 1000)
         self.on_vision = on_vision
         self.supported = set(supported_streams)
@@ -204,7 +205,7 @@ class FakeAutopilot:
         self._offset_us = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._sdk = None
+        self._sdk: Any = None   # mavsdk's objects (a ctypes binding without types)
         self.rules = TimeRules(time_rules, ev_delay_ms)
         # the EKF's intake: the time rules' flavour unless said (an ideal autopilot keeps everything)
         if (ext_nav or time_rules) not in AUTOPILOT and (ext_nav or time_rules) != "ideal":
@@ -539,8 +540,8 @@ class FakeAutopilot:
 
     def _report(self, name: str, f: dict) -> None:
         if name == "VISION_POSITION_ESTIMATE":
-            est = VisionEstimate(time_us=int(f["usec"]), position_ned=[f["x"], f["y"], f["z"]],
-                                 rpy=[f["roll"], f["pitch"], f["yaw"]],
+            est = VisionEstimate(time_us=int(f["usec"]), position_ned=np.array([f["x"], f["y"], f["z"]], float),
+                                 rpy=np.array([f["roll"], f["pitch"], f["yaw"]], float),
                                  covariance=upper_to_cov([_nan(c) for c in f["covariance"]]),
                                  reset_counter=int(f["reset_counter"]))
             R_est = lie.euler_zyx_to_rotation(*est.rpy)
@@ -549,7 +550,7 @@ class FakeAutopilot:
             R_est = lie.quaternion_to_rotation(q / np.linalg.norm(q))
             R_ned_body = R_est
             vb = np.array([_nan(f["vx"]), _nan(f["vy"]), _nan(f["vz"])])
-            est = VisionEstimate(time_us=int(f["time_usec"]), position_ned=[f["x"], f["y"], f["z"]],
+            est = VisionEstimate(time_us=int(f["time_usec"]), position_ned=np.array([f["x"], f["y"], f["z"]], float),
                                  rpy=lie.rotation_to_euler_zyx(R_est),
                                  covariance=upper_to_cov([_nan(c) for c in f["pose_covariance"]]),
                                  reset_counter=int(f["reset_counter"]), quality=int(f["quality"]),

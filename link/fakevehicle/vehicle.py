@@ -1,8 +1,9 @@
 """The fake vehicle: flies a scenario, streams rendered H.264 video and MAVLink telemetry
 like a real drone, and checks every estimate the service sends back against the truth.
 
-Clocks: the vehicle clock is microseconds since this object's "boot" (plus any injected
-clock jump; a reboot sets it back to 0); flight time t = 0 at :meth:`FakeVehicle.start`.
+Clocks: the vehicle clock is microseconds since this object's "boot" (its creation, or the
+end of :meth:`FakeVehicle.prepare` for a pre-encoded flight; plus any injected clock jump; a
+reboot sets it back to 0); flight time t = 0 at :meth:`FakeVehicle.start`.
 Video frames carry their capture time in the stream timestamps, on the vehicle clock or on a
 camera clock of its own (``camera_clock`` in the scenario, ``camera_*`` options: another
 epoch, drift); the autopilot side (MAVSDK) stamps its messages with the vehicle clock and
@@ -19,8 +20,9 @@ to a frame up to half a frame period away it was scored up to 16 ms off), or whe
 ``usec`` lies after its arrival (from the future). A time-of-validity error of TagNav's own
 beyond 3 ms shows in the position error at ``usec``.
 
-Cameras: a scenario's extra cameras (``[[cameras]]``) are rendered at the same capture
-instants as the first one, each from its own mount (with the same camera realism), and each
+Cameras (:mod:`link.fakevehicle.camera`; rendered live, or pre-encoded before take-off by
+:mod:`link.fakevehicle.prerender`): a scenario's extra cameras (``[[cameras]]``) are rendered
+at the same capture instants as the first one, each from its own mount (with the same camera realism), and each
 streamed on its own UDP port (the video port + its ``port_offset``, or ``camera_videos``),
 straight to the service (the link emulation carries the first camera's stream only).
 
@@ -28,34 +30,40 @@ Link: MAVLink always leaves through a relay on loopback (:mod:`link.fakevehicle.
 the vehicle's radio: its address stays the same through telemetry losses and reboots, as a
 radio modem's or a router's does. With ``link`` (a netem profile) that relay, and one for
 the video, emulate the link's delay, jitter, loss and bandwidth; without, it is ideal.
+
+The report (summary, trace) is :mod:`link.fakevehicle.score`'s; the options
+:mod:`link.fakevehicle.options`'s.
 """
 from __future__ import annotations
 
 import bisect
-import json
 import logging
 import math
 import socket
 import threading
 import time
-from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from estimator import lie
 from estimator.frames import map_to_ned
-from estimator.stats import rms_norm, within_k_sigma
+from link.fakevehicle.camera import PreEncodedVideo, VehicleCamera, extra_video_url
+from link.fakevehicle.camera import url_target as _url_target
+from link.fakevehicle.options import AUTOPILOTS, VIDEO_CACHE_ENV, Publisher, VehicleOptions
 from link.fakevehicle.render import Renderer
-from link.fakevehicle.scenario import Scenario, sample_tag_poses
-from link.fakevehicle.streamer import CameraClock
+from link.fakevehicle.scenario import Scenario, in_intervals, sample_tag_poses
+from link.fakevehicle.score import Check, VehicleReport
+from link.fakevehicle.streamer import CameraClock, H264Streamer
+
+if TYPE_CHECKING:
+    from link.fakevehicle.autopilot import FakeAutopilot
+    from link.fakevehicle.ins import GpsDeniedIns
+    from link.fakevehicle.netem import EmulatedLink, UdpRelay
+
+__all__ = ["AUTOPILOTS", "Check", "FakeVehicle", "Publisher", "VIDEO_CACHE_ENV", "VehicleOptions", "extra_video_url"]
 
 log = logging.getLogger("tagnav.fakevehicle")
-
-#: What the autopilot reports: ``ideal`` the truth plus the scenario's white velocity and rate
-#: noise (the paper's setting); ``gps-denied`` its INS (link/fakevehicle/ins.py) fed by its IMU
-#: and the vision estimates it receives, and its IMU samples in HIGHRES_IMU.
-AUTOPILOTS = ("ideal", "gps-denied")
-
 
 def _mavsdk_url(url: str) -> str:
     """pymavlink-style ``udpout:HOST:PORT`` -> MAVSDK's ``udpout://HOST:PORT`` (either is accepted)."""
@@ -69,74 +77,11 @@ def _wrap(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
-@dataclass
-class Check:
-    """One estimate received by the autopilot side, compared with the truth."""
+class FakeVehicle(VehicleCamera, VehicleReport):
+    """The simulated drone (module doc): the camera side is :class:`~link.fakevehicle.camera.VehicleCamera`,
+    the report :class:`~link.fakevehicle.score.VehicleReport`; here the clocks, the truth, the
+    autopilot, the faults and what comes back."""
 
-    t: float                 # flight time of validity, s
-    usec: int
-    position_ned: np.ndarray
-    true_position_ned: np.ndarray
-    yaw_error_deg: float
-    latency_ms: float
-    sigma_ned: np.ndarray    # 1-sigma of x, y, z from the sent covariance
-    reset_counter: int
-    message: str
-    t_assigned: float = math.nan       # flight time the autopilot fuses it at
-    t_arrival: float = math.nan
-    t_capture: float | None = None     # capture time of the frame usec points at
-    time_error_ms: float = 0.0         # fusion time - true time of validity
-    wrong_time: bool = False
-    assigned_position_error: np.ndarray | None = None   # estimate - truth at the fusion time
-    assigned_latency_ms: float = 0.0   # arrival - fusion time, what the autopilot compensates
-
-
-def _url_target(url: str, what: str) -> tuple[str, int]:
-    """``udpout:HOST:PORT``, ``udpout://HOST:PORT`` or ``udp://HOST:PORT`` -> (HOST, PORT)."""
-    rest = url.split("://", 1)[1] if "://" in url else url.split(":", 1)[1]
-    host, _, port = rest.rpartition(":")
-    if not port.isdigit() or not host:
-        raise ValueError(f"fake vehicle {what} url {url!r}: expected SCHEME:HOST:PORT or SCHEME://HOST:PORT")
-    return host, int(port)
-
-
-def extra_video_url(scenario: Scenario, options: "VehicleOptions", k: int) -> str:
-    """Where the scenario's extra camera ``k`` (0-based in its [[cameras]]) streams to: its
-    ``options.camera_videos`` entry, else the first camera's URL with the port + its offset."""
-    c = scenario.extra_cameras[k]
-    if c.name in options.camera_videos:
-        return options.camera_videos[c.name]
-    host, port = _url_target(options.video_url, "video")
-    return f"{options.video_url.split('://', 1)[0]}://{host}:{port + c.port_offset}"
-
-
-@dataclass
-class VehicleOptions:
-    mavlink_url: str = "udpout:127.0.0.1:14550"   # where the autopilot sends (the service's udpin)
-    video_url: str = "udp://127.0.0.1:5600"
-    install_level: str | None = None              # scenario install spec to apply ("all-high", ...)
-    seed: int = 0
-    flavour: str = "ardupilot"
-    duration: float | None = None                 # default: the scenario's
-    noise_sigma: float = 2.0                      # sensor noise of the rendered frames (grey levels)
-    vehicle_id: str = "drone1"
-    bus: object | None = None                     # a link.bus.Bus to publish truth and checks on
-    corrupt_target: tuple[str, int] | None = None  # where corrupted packets go (the service's port)
-    time_rules: str = "ideal"                     # when the autopilot fuses an estimate: ideal, px4, ardupilot
-    ev_delay_ms: float | None = None              # EKF2_EV_DELAY / VISO_DELAY_MS (default: the autopilot's)
-    wrong_time_ms: float = 20.0                   # fusion time this far off the truth: "at a wrong time"
-    capture_match_ms: float = 3.0                 # an estimate this close to a frame's capture is that frame's
-    link: str | None = None                       # emulated link profile (netem.PROFILES) or None
-    camera_pts_offset_s: float | None = None      # camera clock: None = the scenario's
-    camera_pts_start_s: float | None = None
-    camera_drift_ppm: float | None = None
-    reboots: tuple[float, ...] = ()               # flight times of extra reboots (with the scenario's)
-    reboot_silence_s: float = 0.5                 # the vehicle sends nothing for this long after a reboot
-    autopilot: str = "ideal"                      # ideal: truth + white noise; gps-denied: its INS (ins.py)
-    camera_videos: dict = field(default_factory=dict)  # extra camera name -> stream URL (default: port + offset)
-
-
-class FakeVehicle:
     def __init__(self, scenario: Scenario, options: VehicleOptions | None = None):
         self.sc = scenario
         self.opt = options or VehicleOptions()
@@ -162,7 +107,7 @@ class FakeVehicle:
             raise ValueError(f"scenario {scenario.name}: no extra camera {unknown[0]!r}; expected one of "
                              f"{', '.join(c.name for c in scenario.extra_cameras) or '(none)'}")
         # per camera (the first, then the extra ones): (flight time from which it holds, Renderer)
-        self._cam_renderers: list[list] = [[(0.0, self._renderer(self.true_T_it, k))]
+        self._cam_renderers: list[list[tuple[float, Renderer]]] = [[(0.0, self._renderer(self.true_T_it, k))]
                                            for k in range(1 + len(scenario.extra_cameras))]
         moved = dict(self.true_T_it)
         for (t_move, tag_id, xi) in sorted(scenario.faults.tag_moves, key=lambda m: m[0]):
@@ -171,8 +116,11 @@ class FakeVehicle:
             for k, rs in enumerate(self._cam_renderers):
                 rs.append((float(t_move), self._renderer(moved, k)))
         self._renderers = self._cam_renderers[0]
-        self.extra_streamers: list = []
-        self._extra_socks: list = []
+        self.extra_streamers: list[H264Streamer] = []
+        self._extra_socks: list[socket.socket] = []
+        self.video: PreEncodedVideo | None = None     # the pre-encoded flight video (prepare())
+        self.video_prepare: dict[str, Any] | None = None
+        self.encoder_restarts = 0
         self.frames_sent_by_camera = {c: 0 for c in [scenario.camera_name] + [c.name for c in scenario.extra_cameras]}
         self._boot = time.monotonic()
         self._t0: float | None = None
@@ -184,11 +132,12 @@ class FakeVehicle:
         self.frames_sent = 0
         self.frames_dropped_by_fault = 0
         self.corrupt_sent = 0
-        self.autopilot = None
-        self.streamer = None
+        self.autopilot: FakeAutopilot | None = None
+        self.streamer: H264Streamer | None = None
         self.received = dict(VISION_POSITION_ESTIMATE=0, ODOMETRY=0, VISION_SPEED_ESTIMATE=0, STATUSTEXT=0)
         self.render_ms: list[float] = []
-        self.frame_times: list[float] = []   # flight times of the frames streamed
+        self.frame_times: list[float] = []   # flight times of the frames streamed (their capture)
+        self.frame_sent_at: list[float] = []   # flight times they left at
         cc = scenario.camera_clock
         o = self.opt
         self.camera_clock = CameraClock(
@@ -208,23 +157,16 @@ class FakeVehicle:
         self._stream_lock = threading.Lock()
         self.frames_dropped_by_reboot = 0
         self.received_while_booting = 0   # estimates that reached the autopilot while it rebooted
-        self.link = None
-        self._radio = None
+        self.link: EmulatedLink | None = None
+        self._radio: UdpRelay | None = None
         # gps-denied: what the autopilot reports is its INS (IMU + the vision it receives)
         if o.autopilot not in AUTOPILOTS:
             raise ValueError(f"fake vehicle autopilot: expected one of {', '.join(AUTOPILOTS)}, got {o.autopilot!r}")
-        self.ins = None
-        self._ins_checks: list[tuple] = []   # (t, INS position error, velocity error) at each vision fused
+        self.ins: GpsDeniedIns | None = None
+        self._ins_checks: list[tuple[float, np.ndarray, np.ndarray]] = []   # (t, INS position error, velocity error) at each vision fused
         if o.autopilot == "gps-denied":
             from link.fakevehicle.ins import GpsDeniedIns
             self.ins = GpsDeniedIns(scenario.trajectory, self.duration, self.T_ned_map, seed=o.seed)
-
-    def _renderer(self, T_it: dict, k: int = 0) -> Renderer:
-        """What camera ``k`` (0: the first, then the scenario's extra cameras) sees of the tags at ``T_it``."""
-        tags = [(i, self.sc.tagmap[i].size, T_it[i]) for i in self.sc.tagmap.ids]
-        cam = self.sc if k == 0 else self.sc.extra_cameras[k - 1]
-        return Renderer(cam.camera, tags, family=self.sc.tagmap.family, T_cv=cam.T_cv_true,
-                        seed=self.opt.seed + 1000 * k, noise_sigma=self.opt.noise_sigma)
 
     # ---------------------------------------------------------------- clocks and truth
     def true_clock_us(self) -> int:
@@ -266,17 +208,29 @@ class FakeVehicle:
         tr = self.truth(self._true_flight_s(t_true_s))
         return tr["position_ned"], tr["velocity_ned"], tr["rpy"], tr["rates"]
 
+    def _gps_denied_ins(self) -> GpsDeniedIns:
+        if self.ins is None:
+            raise RuntimeError("fake vehicle: no INS (the autopilot is not gps-denied)")
+        return self.ins
+
+    def _started_autopilot(self) -> FakeAutopilot:
+        if self.autopilot is None:
+            raise RuntimeError("fake vehicle: not started (its autopilot does not run)")
+        return self.autopilot
+
     def _ins_nav(self, t_true_s: float):
         """The gps-denied autopilot's belief: its INS advanced to now (t_true_s is now)."""
-        self.ins.advance_to(min(self._true_flight_s(t_true_s), self.duration))
-        st = self.ins.state()
+        ins = self._gps_denied_ins()
+        ins.advance_to(min(self._true_flight_s(t_true_s), self.duration))
+        st = ins.state()
         return st["position_ned"], st["velocity_ned"], st["rpy"], st["rates"]
 
     def _ins_imu(self, after_us: int, until_us: int) -> list:
         """Its IMU samples in (after_us, until_us] on the true clock."""
         base = (self._t0 - self._boot) if self._t0 else 0.0
-        self.ins.advance_to(min(until_us * 1e-6 - base, self.duration))
-        return [(int(round((base + t) * 1e6)), a, g) for t, a, g in self.ins.imu_since(after_us * 1e-6 - base)
+        ins = self._gps_denied_ins()
+        ins.advance_to(min(until_us * 1e-6 - base, self.duration))
+        return [(int(round((base + t) * 1e6)), a, g) for t, a, g in ins.imu_since(after_us * 1e-6 - base)
                 if (base + t) * 1e6 <= until_us]
 
     def autopilot_state(self, t: float | None = None) -> dict:
@@ -287,39 +241,23 @@ class FakeVehicle:
         return tr
 
     # ---------------------------------------------------------------- lifecycle
-    def _new_streamer(self, sock=None):
-        from link.fakevehicle.streamer import H264Streamer
+    def prepare(self) -> None:
+        """Pre-encoded flights (``preencode`` or ``video_cache``): render and encode the whole
+        video now, or read it from the cache; ``video_prepare`` says which and how long."""
+        if self.video is not None or not (self.opt.preencode or self.opt.video_cache):
+            return
+        from link.fakevehicle.prerender import load_or_encode
 
-        cam = self.sc.camera
-        return H264Streamer(self._video_url, width=cam.width, height=cam.height, fps=self.sc.rate_hz, sock=sock,
-                            **self._encoder_settings())
-
-    def _encoder_settings(self) -> dict:
-        """The camera's bitrate and key-frame interval: the scenario's [camera_realism], else what the
-        emulated link's profile says a camera on that link is set to, else the streamer's defaults."""
-        cr = self.sc.camera_realism
-        lp = None
-        if self.opt.link is not None:
-            from link.fakevehicle.netem import profile
-            lp = profile(self.opt.link)
-        rate = cr.bitrate_kbit_s if cr.bitrate_kbit_s is not None else (lp and lp.camera_bitrate_kbit_s)
-        key_s = cr.keyframe_s if cr.keyframe_s is not None else (lp and lp.camera_keyframe_s)
-        return dict(bitrate_kbit_s=rate, gop=None if not key_s else max(1, round(key_s * self.sc.rate_hz)))
-
-    def extra_video_url(self, k: int) -> str:
-        """Where extra camera ``k`` (0-based in the scenario's [[cameras]]) streams to."""
-        return extra_video_url(self.sc, self.opt, k)
-
-    def _new_extra_streamers(self, socks) -> list:
-        from link.fakevehicle.streamer import H264Streamer
-
-        return [H264Streamer(self.extra_video_url(k), width=c.camera.width, height=c.camera.height,
-                             fps=self.sc.rate_hz, sock=socks[k], **self._encoder_settings())
-                for k, c in enumerate(self.sc.extra_cameras)]
+        self.video, self.video_prepare = load_or_encode(self, self.opt.video_cache)
+        self.render_ms = list(self.video.render_ms)
+        self._boot = time.monotonic()   # the vehicle powers on with its video ready, as live
+        log.info("video pre-encoded: %d frames, cache %s, %.1f s", len(self.video.frames),
+                 self.video_prepare["cache"], self.video_prepare["seconds"])
 
     def start(self) -> None:
         from link.fakevehicle.autopilot import FakeAutopilot
 
+        self.prepare()
         self._video_url = self.opt.video_url
         mav_url = _mavsdk_url(self.opt.mavlink_url)
         from link.fakevehicle.netem import EmulatedLink, LinkModel, UdpRelay, profile
@@ -332,21 +270,16 @@ class FakeVehicle:
         if self.opt.link is not None:
             self.link = EmulatedLink(profile(self.opt.link), mav_target, _url_target(self.opt.video_url, "video"),
                                      seed=self.opt.seed).start()
-            self._radio = self.link.mavlink
+            self._radio = EmulatedLink._started(self.link.mavlink)
             vs = self.opt.video_url.split("://", 1)[0]
             self._video_url = f"{vs}://127.0.0.1:{self.link.video_address[1]}"
             log.info("link %s: MAVLink via 127.0.0.1:%d, video via 127.0.0.1:%d", self.opt.link,
                      self.link.mavlink_address[1], self.link.video_address[1])
+            radio = self._radio
         else:
-            self._radio = UdpRelay(mav_target, LinkModel(), LinkModel(), name="radio").start()
-        mav_url = f"udpout://127.0.0.1:{self._radio.port}"
-        self._video_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._video_sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-        self.streamer = self._new_streamer(self._video_sock)
-        self._extra_socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in self.sc.extra_cameras]
-        for sk in self._extra_socks:
-            sk.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
-        self.extra_streamers = self._new_extra_streamers(self._extra_socks)
+            radio = self._radio = UdpRelay(mav_target, LinkModel(), LinkModel(), name="radio").start()
+        mav_url = f"udpout://127.0.0.1:{radio.port}"
+        self._open_video()
         gps_denied = self.ins is not None
         self.autopilot = FakeAutopilot(mav_url, system_id=1, flavour=self.opt.flavour,
                                        truth=self._ground_truth if gps_denied else self._autopilot_truth,
@@ -379,89 +312,19 @@ class FakeVehicle:
             th.join(timeout)
         if self.autopilot is not None:
             self.autopilot.stop(timeout=timeout)
-        if self.streamer is not None:
-            with self._stream_lock:
-                self.streamer.close()
-                for st in self.extra_streamers:
-                    st.close()
-            self._video_sock.close()
-            for sk in self._extra_socks:
-                sk.close()
+        self._close_video()
         if self.link is not None:
             self.link.stop()
         elif self._radio is not None:
             self._radio.stop()
 
     # ---------------------------------------------------------------- loops
-    def _in(self, intervals, t: float) -> bool:
-        return any(a <= t < b for a, b in intervals)
-
-    def _camera_loop(self) -> None:
-        period = 1.0 / self.sc.rate_hz
-        k = 0
-        while not self._stop.is_set():
-            t_due = self._t0 + k * period
-            delay = t_due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            t = time.monotonic() - self._t0
-            if t > self.duration:
-                break
-            k = int(t / period) + 1  # skip frames we are late for, as a real camera would
-            with self._stream_lock:   # the clock and the encoder it stamps for, together
-                true_us = self.true_clock_us()
-                capture_us = self.vehicle_time_us()
-                streamer_at_capture = self.streamer
-                extra_at_capture = list(self.extra_streamers)
-            if self._in(self.sc.faults.video_dropouts, t):
-                self.frames_dropped_by_fault += 1
-                continue
-            if t < self._silent_until:
-                self.frames_dropped_by_reboot += 1
-                continue
-            renderer = [r for (tm, r) in self._renderers if tm <= t][-1]
-            tr = self.truth(t)
-            t_r = time.perf_counter()
-            cr = self.sc.camera_realism   # rolling shutter, exposure, gain: rendered from the pose of time
-            img = cr.render(renderer, lambda s: self.sc.trajectory.pose(min(max(s, 0.0), self.duration)), t) \
-                if cr.renders else renderer.render(tr["T_vi"])
-            self.render_ms.append((time.perf_counter() - t_r) * 1e3)
-            try:
-                with self._stream_lock:
-                    if streamer_at_capture is not self.streamer:
-                        # a reboot restarted the encoder while this frame rendered: its capture
-                        # time is on the old clock, as a real camera's frame in flight would be
-                        self.frames_dropped_by_reboot += 1
-                        continue
-                    self.streamer.send(img, self.camera_clock.pts_time_us(capture_us, true_us))
-                self.frames_sent += 1
-                self.frames_sent_by_camera[self.sc.camera_name] += 1
-                with self._lock:
-                    self.frame_times.append(t)
-            except OSError as exc:  # nobody listening yet (ICMP unreachable): a real link drops it too
-                log.debug("video send: %s", exc)
-            for j, st in enumerate(extra_at_capture):   # the other cameras, same capture time
-                c = self.sc.extra_cameras[j]
-                r_k = [r for (tm, r) in self._cam_renderers[j + 1] if tm <= t][-1]
-                img_k = cr.render(r_k, lambda s: self.sc.trajectory.pose(min(max(s, 0.0), self.duration)), t) \
-                    if cr.renders else r_k.render(tr["T_vi"])
-                try:
-                    with self._stream_lock:
-                        if st is not self.extra_streamers[j]:
-                            continue   # restarted by a reboot while it rendered
-                        st.send(img_k, self.camera_clock.pts_time_us(capture_us, true_us))
-                    self.frames_sent_by_camera[c.name] += 1
-                except OSError as exc:
-                    log.debug("video send (camera %s): %s", c.name, exc)
-            if self.opt.bus is not None and k % 3 == 0:
-                self._publish("truth", dict(time_us=capture_us, t=t, position_ned=tr["position_ned"].tolist(),
-                                            rpy_ned=tr["rpy"].tolist(), velocity_ned=tr["velocity_ned"].tolist()))
-
     def _fault_loop(self) -> None:
         f = self.sc.faults
         jumps = sorted(f.clock_jumps)
         sock = None
-        if f.corrupt_packet_rate > 0 and self.opt.corrupt_target:
+        target = self.opt.corrupt_target
+        if f.corrupt_packet_rate > 0 and target:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         loss_on = False
         next_corrupt = 0.0
@@ -473,16 +336,16 @@ class FakeVehicle:
             while reboots and reboots[0] <= t:
                 reboots.pop(0)
                 self._reboot(t)
-            loss = self._in(f.telemetry_losses, t) or t < self._silent_until
+            loss = in_intervals(f.telemetry_losses, t) or t < self._silent_until
             if loss != loss_on and self._radio is not None:
                 self._radio.set_blackout(loss)
                 loss_on = loss
             while jumps and jumps[0][0] <= t:
                 _, dt = jumps.pop(0)
                 self._clock_offset_us += int(dt * 1e6)
-                self.autopilot.set_clock_offset(self._clock_offset_us * 1e-6)
+                self._started_autopilot().set_clock_offset(self._clock_offset_us * 1e-6)
                 log.info("clock jump of %+.3f s at t = %.1f s", dt, t)
-            if sock is not None and t >= next_corrupt:
+            if sock is not None and target is not None and t >= next_corrupt:
                 # corrupt_packet_rate: junk datagrams per telemetry message (~150 messages/s)
                 n = max(1, int(round(f.corrupt_packet_rate * 150 * 0.05)))
                 for _ in range(n):
@@ -491,7 +354,7 @@ class FakeVehicle:
                     if rng.random() < 0.5:
                         junk = b"\xfd" + junk  # looks like the start of a MAVLink 2 frame
                     try:
-                        sock.sendto(junk, self.opt.corrupt_target)
+                        sock.sendto(junk, target)
                         self.corrupt_sent += 1
                     except OSError:
                         pass
@@ -507,12 +370,8 @@ class FakeVehicle:
             self._clock_offset_us = -self.true_clock_us()
             if not self.camera_clock.independent:
                 # PTS on the vehicle clock goes back with it: the encoder restarts (same source address)
-                old, self.streamer = self.streamer, self._new_streamer(self._video_sock)
-                old.close()
-                olds, self.extra_streamers = self.extra_streamers, self._new_extra_streamers(self._extra_socks)
-                for st in olds:
-                    st.close()
-        self.autopilot.reboot(self._clock_offset_us * 1e-6)
+                self._restart_encoders()
+        self._started_autopilot().reboot(self._clock_offset_us * 1e-6)
         with self._lock:
             self.reboot_times.append(t)
         log.info("reboot at t = %.1f s: vehicle clock back to 0, silent for %.1f s", t, self.opt.reboot_silence_s)
@@ -576,156 +435,10 @@ class FakeVehicle:
         best = min(near, key=lambda x: abs(x - t))
         return best if abs(best - t) <= self.opt.capture_match_ms * 1e-3 else None
 
-    def _publish(self, topic: str, payload: dict) -> None:
+    def _publish(self, topic: str, payload: dict[str, Any]) -> None:
+        if self.opt.bus is None:
+            return
         try:
             self.opt.bus.publish(topic, payload)
         except Exception as exc:  # the bus is optional for the vehicle
             log.debug("bus: %s", exc)
-
-    # ---------------------------------------------------------------- summary
-    def summary(self, settle_s: float = 1.0) -> dict:
-        """Errors as the autopilot saw them (VISION_POSITION_ESTIMATE), metres and degrees."""
-        with self._lock:
-            checks = [c for c in self.checks if c.message == "VISION_POSITION_ESTIMATE"]
-        flown = min(self.duration, self.flight_time()) if self._t0 else 0.0
-        expected = self.frames_sent
-        cc = self.camera_clock
-        with self._lock:
-            ft = list(self.frame_times)
-        # the camera's longest pause (a starved machine: the vehicle's own thread did not run),
-        # from the flight's start to its first frame, between frames, and from its last to the end
-        edges = [0.0] + ft + [flown]
-        gaps = np.diff(edges) if len(edges) > 1 else np.zeros(1)
-        k_gap = int(np.argmax(gaps))
-        out = dict(scenario=self.sc.name, install_level=self.opt.install_level, duration_s=round(flown, 3),
-                   frames_sent=self.frames_sent, frames_sent_by_camera=dict(self.frames_sent_by_camera),
-                   frames_dropped_by_fault=self.frames_dropped_by_fault,
-                   frames_dropped_by_reboot=self.frames_dropped_by_reboot, received_while_booting=self.received_while_booting,
-                   received=dict(self.received), corrupt_packets_sent=self.corrupt_sent,
-                   statustexts=self._statustexts()[-20:],
-                   render_ms_p50=float(np.median(self.render_ms)) if self.render_ms else None,
-                   camera_gap_max_s=round(float(gaps[k_gap]), 3), camera_gap_at_s=round(edges[k_gap], 3),
-                   flavour=self.opt.flavour, time_rules=self.opt.time_rules,
-                   camera_clock=dict(offset_s=cc.offset_us / 1e6, start_s=None if cc.start_us is None else cc.start_us / 1e6,
-                                     drift_ppm=cc.drift * 1e6),
-                   # the vehicle clock is CLOCK_MONOTONIC - boot + offset: lets a peer on this machine
-                   # compute the true offset of its own monotonic clock to the vehicle's
-                   clock=dict(boot_monotonic_s=self._boot, t0_monotonic_s=self._t0, offset_us=self._clock_offset_us),
-                   link=self.link.stats() if self.link is not None else None,
-                   reboot_times=list(self.reboot_times))
-        if self.autopilot is not None:
-            out["autopilot_counters"] = self.autopilot.counters.as_dict()
-        if not checks:
-            out.update(estimates=0, estimate_ratio=0.0)
-            return out
-        use = [c for c in checks if c.t >= settle_s] or checks
-        err = np.array([c.position_ned - c.true_position_ned for c in use])
-        yaw = np.array([c.yaw_error_deg for c in use])
-        lat = np.array([c.latency_ms for c in checks])
-        sig = np.array([c.sigma_ned for c in use])
-        span = max(1e-9, checks[-1].t - checks[0].t)
-        t_first = checks[0].t
-        after = sum(1 for ft in self.frame_times if ft >= t_first - 1e-6)
-        out.update(
-            estimates=len(checks), estimate_ratio=len(checks) / max(1, expected),
-            first_estimate_t=t_first,
-            estimate_ratio_after_init=sum(1 for c in checks if c.usec >= 0) / max(1, after),
-            rate_hz=(len(checks) - 1) / span if len(checks) > 1 else 0.0,
-            position_rmse_m=float(rms_norm(err)),
-            position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
-            yaw_error_rms_deg=float(np.sqrt(np.mean(yaw ** 2))), yaw_error_max_deg=float(np.max(np.abs(yaw))),
-            latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
-            sigma_ned_median_m=np.median(sig, axis=0).tolist(),
-            within_2sigma=float(within_k_sigma(err, sig, 2)),
-            within_3sigma=float(within_k_sigma(err, sig, 3)),
-            reset_counter_max=int(max(c.reset_counter for c in checks)),
-            settle_s=settle_s,
-        )
-        out["autopilot"] = self._autopilot_summary(checks, use)
-        if self.ins is not None:
-            out["ins"] = self._ins_summary(settle_s)
-        out["reboots"] = self._reboot_summary(checks)
-        return out
-
-    def _autopilot_summary(self, checks: list, use: list) -> dict:
-        """Errors as the autopilot fuses them: at its time (time rules), wrong times, its latency."""
-        err = np.array([c.assigned_position_error for c in use])
-        terr = np.abs([c.time_error_ms for c in checks])
-        lat = np.array([c.assigned_latency_ms for c in checks])
-        wrong = sum(c.wrong_time for c in checks)
-        ts = self.autopilot.time_status() if self.autopilot is not None else {}
-        conv = ts.get("converged_at_us")
-        t_conv = None if conv is None else self.flight_time(conv)
-        after = [c for c in checks if t_conv is not None and c.t_arrival >= t_conv]
-        if after:   # PX4 once its own timesync converged: sync_stamp instead of arrival
-            e = np.array([c.assigned_position_error for c in after])
-            ts["after_convergence"] = dict(estimates=len(after), wrong_time=int(sum(c.wrong_time for c in after)),
-                                           position_rmse_m=float(rms_norm(e)),
-                                           time_error_ms_p95=float(np.percentile(
-                                               np.abs([c.time_error_ms for c in after]), 95)))
-        sig = np.array([c.sigma_ned for c in use])
-        return dict(
-            time_rules=self.opt.time_rules, wrong_time_ms=self.opt.wrong_time_ms,
-            position_rmse_m=float(rms_norm(err)),
-            # the sent sigma against the error at the fusion time: does it cover the time error too?
-            within_2sigma=float(within_k_sigma(err, sig, 2)),
-            within_3sigma=float(within_k_sigma(err, sig, 3)),
-            position_error_max_m=float(np.max(np.linalg.norm(err, axis=1))),
-            wrong_time=int(wrong), wrong_time_ratio=wrong / len(checks),
-            from_the_future=int(sum(c.t > c.t_arrival + 1e-3 for c in checks)),
-            time_error_ms_p50=float(np.percentile(terr, 50)), time_error_ms_p95=float(np.percentile(terr, 95)),
-            latency_ms_p50=float(np.percentile(lat, 50)), latency_ms_p95=float(np.percentile(lat, 95)),
-            converged_at_s=t_conv, **{
-                k: v for k, v in ts.items() if k not in ("converged_at_us", "flavour")})
-
-    def _ins_summary(self, settle_s: float) -> dict:
-        """The gps-denied autopilot's own errors (what it reports) right after each vision it fused."""
-        with self._lock:
-            rows = [r for r in self._ins_checks if r[0] >= settle_s]
-        out = dict(counters={k: v for k, v in self.ins.counters.as_dict().items() if k != "last"},
-                   imu_rate_hz=self.ins.opt.imu_rate_hz)
-        if rows:
-            pe, ve = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
-            out.update(position_rmse_m=float(rms_norm(pe)),
-                       velocity_rmse_m_s=float(rms_norm(ve)),
-                       velocity_error_max_m_s=float(np.max(np.linalg.norm(ve, axis=1))))
-        return out
-
-    def _reboot_summary(self, checks: list) -> list[dict]:
-        """Per reboot: the first estimate on the new clock (s after the reboot), the worst error in the next 5 s."""
-        out = []
-        with self._lock:
-            times = list(self.reboot_times)
-        for k, t_r in enumerate(times):
-            t_next = times[k + 1] if k + 1 < len(times) else math.inf
-            after = [c for c in checks if t_r <= c.t_arrival < t_next]
-            new_clock = [c for c in after if t_r <= c.t <= c.t_arrival + 1e-3]
-            window = [c for c in after if c.t_arrival < t_r + 5.0]
-            errs = [float(np.linalg.norm(c.assigned_position_error)) for c in window]
-            stale = [c for c in after if not t_r <= c.t <= c.t_arrival + 1e-3]
-            out.append(dict(t=t_r, first_estimate_s=(new_clock[0].t_arrival - t_r) if new_clock else None,
-                            estimates_in_5s=len(window), old_clock_estimates=len(stale),
-                            # the first few, to tell an old-clock stamp (t before the reboot or far
-                            # ahead) from a new-clock one a little in the future
-                            old_clock_samples=[dict(message=c.message, usec=c.usec, t=round(c.t, 4),
-                                                    t_arrival=round(c.t_arrival, 4)) for c in stale[:5]],
-                            wrong_time_in_5s=int(sum(c.wrong_time for c in window)),
-                            max_error_5s_m=max(errs) if errs else None))
-        return out
-
-    def _statustexts(self) -> list[str]:
-        msgs = self.autopilot.of_type("STATUSTEXT") if self.autopilot is not None else []
-        return [m.get("text", "") if isinstance(m, dict) else str(m) for m in msgs]
-
-    def trace(self) -> dict:
-        """Per-estimate arrays for plots: flight time, estimate, truth, 1-sigma (NED)."""
-        with self._lock:
-            checks = [c for c in self.checks if c.message == "VISION_POSITION_ESTIMATE"]
-        return dict(t=[c.t for c in checks], usec=[c.usec for c in checks], est=[c.position_ned.tolist() for c in checks],
-                    truth=[c.true_position_ned.tolist() for c in checks], sigma=[c.sigma_ned.tolist() for c in checks],
-                    latency_ms=[c.latency_ms for c in checks], t_assigned=[c.t_assigned for c in checks],
-                    time_error_ms=[c.time_error_ms for c in checks], wrong_time=[c.wrong_time for c in checks])
-
-    def write_report(self, path) -> None:
-        with open(path, "w") as f:
-            json.dump(dict(summary=self.summary(), trace=self.trace()), f)
