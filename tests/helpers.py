@@ -179,3 +179,17 @@ def assert_frames_accounted(res: dict, slack: int = 2) -> None:
     out = s["estimates_sent"] + sum(v for k, v in s["estimates_not_sent"].items() if k != "lost")
     assert 0 <= core["estimates"] - out <= slack, dict(estimates=core["estimates"], sent=s["estimates_sent"],
                                                        not_sent=s["estimates_not_sent"])
+
+
+def mcap_top_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of the top-level records of an MCAP file."""
+    import struct
+
+    from gcs.mcap_record import MCAP_MAGIC
+
+    out, i = [], len(MCAP_MAGIC)
+    while i + 9 <= len(data) - len(MCAP_MAGIC):
+        op, length = struct.unpack("<BQ", data[i:i + 9])
+        out.append((i, op, length))
+        i += 9 + length
+    return out

@@ -19,18 +19,20 @@ from gcs.cli import main
 from gcs.config import load_config
 from gcs.record import MAGIC, Recorder, read_records
 from gcs.replay import replay
+from tests.helpers import mcap_top_records
 from link.types import Twist
 
 ROOT = Path(__file__).resolve().parents[1]
 N_FRAMES = 5
 
 
-def record(path: Path, n_frames: int = N_FRAMES) -> Path:
-    """A real recording through the Recorder: twists and grey frames of the camera's size."""
+def record(path: Path, n_frames: int = N_FRAMES, recorder=None) -> Path:
+    """A real recording through the Recorder (or ``recorder(path, cfg)``, e.g. the MCAP one):
+    twists and grey frames of the camera's size."""
     cfg = load_config()
     cam = load_camera(cfg.resolve(cfg.camera.calibration))
     rng = np.random.default_rng(0)
-    rec = Recorder(path, cfg)
+    rec = (recorder or Recorder)(path, cfg)
     for i in range(n_frames):
         t = 1_000_000 + i * 66_000
         rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
@@ -306,34 +308,12 @@ def record_mcap(path: Path, n_frames: int = MCAP_FRAMES) -> Path:
     """A real MCAP recording through the McapRecorder (frames as PNG), like ``record``."""
     from gcs.mcap_record import McapRecorder
 
-    cfg = load_config()
-    cam = load_camera(cfg.resolve(cfg.camera.calibration))
-    rng = np.random.default_rng(0)
-    rec = McapRecorder(path, cfg, video="png")
-    for i in range(n_frames):
-        t = 1_000_000 + i * 66_000
-        rec.twist(Twist(t - 1000, [0.1, 0.0, 0.0], [0.0, 0.0, 0.01], "LOCAL_POSITION_NED+ATTITUDE"))
-        img = rng.integers(0, 255, (cam.height, cam.width), dtype=np.uint8)
-        rec.frame(SimpleNamespace(seq=i, capture_time_us=t, image=img))
-    rec.close()
-    return path
+    return record(path, n_frames, recorder=lambda p, cfg: McapRecorder(p, cfg, video="png"))
 
 
 @pytest.fixture(scope="module")
 def good_mcap(tmp_path_factory) -> Path:
     return record_mcap(tmp_path_factory.mktemp("mcap") / "flight.mcap")
-
-
-def mcap_top_records(data: bytes) -> list[tuple[int, int, int]]:
-    """(offset, opcode, length) of the top-level records of an MCAP file."""
-    from gcs.mcap_record import MCAP_MAGIC
-
-    out, i = [], len(MCAP_MAGIC)
-    while i + 9 <= len(data) - len(MCAP_MAGIC):
-        op, length = struct.unpack("<BQ", data[i:i + 9])
-        out.append((i, op, length))
-        i += 9 + length
-    return out
 
 
 def chunk_record(compression: str, data: bytes, uncompressed_size: int, crc: int = 0) -> bytes:

@@ -14,6 +14,7 @@ from gcs.cli import main
 from gcs.mcap_record import MCAP_MAGIC, TOPICS, iter_messages, validate
 from gcs.recording import RecordError
 from gcs.replay import replay
+from tests.helpers import mcap_top_records
 
 FLIGHT_S = 10.0
 
@@ -25,16 +26,6 @@ def flight(tmp_path_factory):
     path = tmp_path_factory.mktemp("mcap") / "flight.mcap"
     res = fly("sls", duration=FLIGHT_S, seed=2, overrides={"service.record": str(path)}, log=lambda *_: None)
     return dict(path=path, res=res, live=replay(path))
-
-
-def top_records(data: bytes) -> list[tuple[int, int, int]]:
-    """(offset, opcode, length) of the top-level records of an MCAP file."""
-    out, i = [], len(MCAP_MAGIC)
-    while i + 9 <= len(data) - len(MCAP_MAGIC):
-        op, length = struct.unpack("<BQ", data[i:i + 9])
-        out.append((i, op, length))
-        i += 9 + length
-    return out
 
 
 def test_replay_of_the_recorded_h264_reproduces_the_live_estimates(flight):
@@ -129,7 +120,7 @@ def test_audit_reads_the_mcap_recording(flight, tmp_path, capsys):
 @pytest.mark.parametrize("where", ["in a record header", "in a chunk", "in the last chunk", "in the summary"])
 def test_a_truncated_mcap_ends_cleanly_at_its_last_complete_record(flight, tmp_path, capsys, where):
     data = flight["path"].read_bytes()
-    recs = top_records(data)
+    recs = mcap_top_records(data)
     chunks = [r for r in recs if r[1] == 0x06]
     mid = chunks[len(chunks) // 2]
     off, _, length = {"in a record header": mid, "in a chunk": mid,
@@ -159,7 +150,7 @@ def _patched(data: bytes, at: int, new: bytes) -> bytes:
 
 def _mutations(data: bytes) -> dict:
     """name -> (bytes, what the error must say)."""
-    recs = top_records(data)
+    recs = mcap_top_records(data)
     chunk = next(r for r in recs if r[1] == 0x06)
     meta = next(r for r in recs if r[1] == 0x0C)
     # a chunk's body: start, end times (8+8), uncompressed size (8), crc (4), compression (4 + n), records
