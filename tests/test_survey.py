@@ -26,6 +26,16 @@ from link.fakevehicle import survey_site as ss
 N_TAGS, N_KEYFRAMES = 16, 120
 
 
+def write_calibration(cam, path) -> None:
+    """The camera as an OpenCV FileStorage YAML, as ``tagnav calibrate`` writes it."""
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", cam.width)
+    fs.write("image_height", cam.height)
+    fs.write("camera_matrix", cam.K)
+    fs.write("distortion_coefficients", cam.dist[:5].reshape(1, -1))
+    fs.release()
+
+
 def rendered_site(n_tags: int, seed: int, resolution=(640, 480)) -> dict:
     cam = ss.survey_camera(*resolution)
     design = ss.design_map(n_tags)
@@ -187,12 +197,7 @@ def test_tagnav_survey_on_an_image_folder(site, tmp_path, capsys):
     folder.mkdir()
     for k, img in enumerate(site["frames"][::2]):
         cv2.imwrite(str(folder / f"{k:04d}.png"), img)
-    fs = cv2.FileStorage(str(tmp_path / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
-    fs.write("image_width", cam.width)
-    fs.write("image_height", cam.height)
-    fs.write("camera_matrix", cam.K)
-    fs.write("distortion_coefficients", cam.dist[:5].reshape(1, -1))
-    fs.release()
+    write_calibration(cam, tmp_path / "camera.yaml")
     T0 = inst[0].T_it
     pose = [*T0[:3, 3], *np.degrees(lie.rotation_to_euler_zyx(T0[:3, :3]))]
     out = tmp_path / "site.toml"
@@ -250,12 +255,7 @@ def test_tagnav_survey_grows_a_partial_map_from_a_recording(site, tmp_path, caps
     cam, inst = site["cam"], site["installed"]
     partial = TagMap("tag36h11", {i: inst[i] for i in range(8)}, "partial").with_sigma(
         np.diag([0.003] * 3 + [math.radians(0.2)] * 3) ** 2, frame="tag")
-    fs = cv2.FileStorage(str(tmp_path / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
-    fs.write("image_width", cam.width)
-    fs.write("image_height", cam.height)
-    fs.write("camera_matrix", cam.K)
-    fs.write("distortion_coefficients", cam.dist[:5].reshape(1, -1))
-    fs.release()
+    write_calibration(cam, tmp_path / "camera.yaml")
     meta = dict(config=dict(camera=dict(name="")), files={
         "camera.calibration": dict(path="camera.yaml", text=(tmp_path / "camera.yaml").read_text()),
         "map.file": dict(path="map.toml", text=tagmap_to_toml(partial))})
