@@ -453,15 +453,15 @@ class EstimatorCore:
                 self.counters["tags_gated"] += int(gated.sum())
                 ch.counters["tags_used"] += n_used
                 ch.counters["tags_gated"] += int(gated.sum())
-                by_id = {int(d.tag_id): k for k, d in enumerate(known)}
+                by_id = {int(d.tag_id): j for j, d in enumerate(known)}
                 for d in det_out:
-                    k = by_id.get(d["id"])
-                    if k is not None:
-                        d.update(used=bool(used[k]), gated=bool(gated[k]), nis=float(nis[k]) if np.isfinite(nis[k]) else None)
+                    j = by_id.get(d["id"])
+                    if j is not None:
+                        d.update(used=bool(used[j]), gated=bool(gated[j]), nis=float(nis[j]) if np.isfinite(nis[j]) else None)
                         st = self.tag_stats.setdefault(d["id"], dict(seen=0, gated=0, recent=[]))
                         st["seen"] += 1
-                        st["gated"] += int(gated[k])
-                        st["recent"] = (st["recent"] + [bool(gated[k])])[-30:]
+                        st["gated"] += int(gated[j])
+                        st["recent"] = (st["recent"] + [bool(gated[j])])[-30:]
             timing["update"] = (time.perf_counter() - t2) * 1e3
             if self._confirm_pending and known:
                 if n_used:

@@ -100,9 +100,16 @@ def ardupilot_noise(covariance, viso_pos_m_nse: float = AP_VISO_POS_M_NSE_DEFAUL
     d = np.diag(np.asarray(covariance, dtype=float))
     pos = ardupilot_err(d[:3], norm)
     ang = ardupilot_err(d[3:], norm)
-    pos_used = min(max(pos, float(viso_pos_m_nse)), AP_POS_ERR_MAX_M)
-    ang_used = min(max(ang, float(viso_yaw_m_nse)), AP_ANG_ERR_MAX_RAD)
-    return dict(pos_err_sent=pos, ang_err_sent=ang,
-                horizontal_m=min(max(pos_used, AP_EKF3_HORIZ_NOISE_MIN_M), AP_POS_ERR_MAX_M),
+    return dict(pos_err_sent=pos, ang_err_sent=ang, **ardupilot_fused(pos, ang, viso_pos_m_nse, viso_yaw_m_nse))
+
+
+def ardupilot_fused(pos_err: float, ang_err: float, viso_pos_m_nse: float = AP_VISO_POS_M_NSE_DEFAULT,
+                    viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_DEFAULT) -> dict:
+    """The 1-sigma noise EKF3 fuses an estimate with, from the position and angle errors
+    ArduPilot made of its covariance (:func:`ardupilot_err`): ``horizontal_m``, ``vertical_m``,
+    ``yaw_rad``."""
+    pos_used = min(max(pos_err, float(viso_pos_m_nse)), AP_POS_ERR_MAX_M)
+    ang_used = min(max(ang_err, float(viso_yaw_m_nse)), AP_ANG_ERR_MAX_RAD)
+    return dict(horizontal_m=min(max(pos_used, AP_EKF3_HORIZ_NOISE_MIN_M), AP_POS_ERR_MAX_M),
                 vertical_m=min(max(pos_used, AP_EKF3_VERT_NOISE_MIN_M), AP_EKF3_VERT_NOISE_MAX_M),
                 yaw_rad=max(ang_used, AP_EKF3_YAW_NOISE_MIN_RAD))

@@ -166,7 +166,7 @@ class VehicleClock:
         standard deviation for a normal jitter, robust to the odd queued trip), or while fewer
         than JITTER_MIN_SAMPLES are in, of the round trips over sqrt 2 (up and down jitter alike)."""
         down = np.asarray(self.down_ns, dtype=float)
-        rtts = np.asarray(self.filter._rtts, dtype=float)
+        rtts = np.asarray(self.filter.rtts_ns(), dtype=float)
         if down.size >= JITTER_MIN_SAMPLES:
             lo, hi = np.percentile(down, [16, 84])
             self.jitter_us = float(hi - lo) / 2e3

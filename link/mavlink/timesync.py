@@ -76,6 +76,10 @@ class TimesyncFilter:
         kept by :meth:`_fit` (every message the link judges asks for it), None after a reset."""
         return self._uncertainty_ns
 
+    def rtts_ns(self) -> list[int]:
+        """The answered round trips of the window (ns), oldest first."""
+        return list(self._rtts)
+
     def rtt_percentiles_ms(self) -> tuple[float | None, float | None]:
         if not self._rtts:
             return None, None

@@ -15,10 +15,10 @@ import numpy as np
 
 from estimator import lie
 from estimator.outputs import euler_rate_matrix
-from link.autopilots import (AP_EKF3_VERT_NOISE_MIN_M, AP_EKF3_YAW_NOISE_MIN_RAD, AP_EXTNAV_INTERVAL_MIN_MS,
+from link.autopilots import (AP_EXTNAV_INTERVAL_MIN_MS,
                              AP_JITTER_CONVERGENCE_LOOPS, AP_VISO_DELAY_MS_MAX, AP_VISO_POS_M_NSE_ADVICE_MIN, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX,
                              AP_VISO_YAW_M_NSE_MIN, PX4_EV_MIN_OBS_INTERVAL_US, PX4_TIMESYNC_MAX_RTT_US,
-                             ardupilot_noise)
+                             ardupilot_fused, ardupilot_noise)
 from link.mavlink.clock import VehicleClock
 from link.mavlink.telemetry import TWIST_MAX_AGE_US, Telemetry
 from link.mavlink.wire import Counters, Events, call, mavlink2, message_bytes
@@ -343,10 +343,11 @@ class VisionOutput:
         # below what was rehearsed with EKF3
         rec_pos = min(max(pos, 3.0 * sigma_p50, AP_VISO_POS_M_NSE_ADVICE_MIN), AP_VISO_POS_M_NSE_MAX)
         rec_yaw = min(max(ang, AP_VISO_YAW_M_NSE_MIN), AP_VISO_YAW_M_NSE_MAX)
+        fused = ardupilot_fused(pos, ang, pos_nse, yaw_nse)
         out.update(pos_err_sent_m_p50=round(pos, 4), ang_err_sent_rad_p50=round(ang, 4),
                    position_sigma_m_p50=round(sigma_p50, 4),
-                   ekf3_horizontal_m=round(max(pos, pos_nse), 4), ekf3_vertical_m=round(max(pos, pos_nse, AP_EKF3_VERT_NOISE_MIN_M), 4),
-                   ekf3_yaw_rad=round(max(ang, yaw_nse, AP_EKF3_YAW_NOISE_MIN_RAD), 4),
+                   ekf3_horizontal_m=round(fused["horizontal_m"], 4), ekf3_vertical_m=round(fused["vertical_m"], 4),
+                   ekf3_yaw_rad=round(fused["yaw_rad"], 4),
                    recommended_viso_pos_m_nse=round(rec_pos, 3), recommended_viso_yaw_m_nse=round(rec_yaw, 3))
         notes = [f"set VISO_POS_M_NSE = {rec_pos:.2f}, VISO_YAW_M_NSE = {rec_yaw:.2f}"]
         if pos < pos_nse:
