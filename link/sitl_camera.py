@@ -35,6 +35,9 @@ class _HeldStreamer:
         self._holding = False
         self._held: list[bytes] = []
         self.streamer = _Streamer(url, width=width, height=height, fps=fps, gop=gop, bitrate_kbit_s=bitrate_kbit_s)
+        # the send thread puts the held datagrams on the wire past the hold (the override
+        # would hold them again while the next frame is being encoded)
+        self._send_now = lambda d: H264Streamer._transmit(self.streamer, d)
         self._queue: queue.Queue = queue.Queue()
         self.late = 0   # frames that left more than 5 ms after their release time
         self._thread = threading.Thread(target=self._send_loop, name="sitl-camera-tx", daemon=True)
@@ -64,7 +67,7 @@ class _HeldStreamer:
             elif wait < -0.005:
                 self.late += 1
             for d in held:
-                self.streamer._transmit(d)
+                self._send_now(d)
 
     def close(self) -> None:
         self._queue.put(None)

@@ -29,7 +29,8 @@ from tests.helpers import busy_loops
 
 _FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle)\(")
 _LOOPBACK = re.compile(r"\b(socket|free_port|Service|MavlinkLink|zenoh|subprocess|Popen|open_session|"
-                       r"Ros2Publisher|Bus|RtspServer|serve|in_process|tagnav)\b")
+                       r"Ros2Publisher|Bus|RtspServer|RTSPServer|open_video|H264Streamer|RawVehicle|PymavlinkAutopilot|"
+                       r"serve|in_process|tagnav)\b")
 
 
 def pytest_addoption(parser):

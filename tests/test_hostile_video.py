@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from estimator.timebase import ns_to_us
+from gcs.config_schema import SCHEMA
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import (ImageTooLarge, PtsClockMap, PtsTracker, jpeg_size, open_video, pack_image,
                         unpack_image)
@@ -643,7 +644,7 @@ def test_a_flight_whose_video_link_starts_holding_the_video_sends_nothing_stampe
         relay.stop()
     assert "vnow" in step, "30 estimates never went out"
     usec = np.array(res["trace"]["usec"])
-    coast_us = (2.0 + 1.5) * 1e6  # filter.max_coast_s (default 2 s) and the frames on their way
+    coast_us = (SCHEMA["filter"]["max_coast_s"].default + 1.5) * 1e6  # and the frames on their way
     after = usec[usec > step["vnow"] + coast_us]
     v = res["service"]["video"]
     assert (usec <= step["vnow"]).sum() >= 20, len(usec)
