@@ -193,3 +193,21 @@ def mcap_top_records(data: bytes) -> list[tuple[int, int, int]]:
         out.append((i, op, length))
         i += 9 + length
     return out
+
+
+TX_WITHHELD = ("tx_too_old", "tx_vehicle_silent", "tx_future", "tx_old_clock", "tx_missed_slot", "tx_dropped",
+               "tx_no_vehicle", "tx_decimated")
+
+
+def tx_withheld(mavlink_status: dict) -> int:
+    """Estimates the link withheld and counted (its last checks before the wire)."""
+    return sum(int(mavlink_status.get(k) or 0) for k in TX_WITHHELD)
+
+
+def trace_within_k_sigma(trace: dict, k: float, settle_s: float = 1.0) -> float:
+    """Share of a flight's estimates (after ``settle_s``) whose NED error is within k sigma on every axis."""
+    from estimator.stats import within_k_sigma
+
+    use = np.asarray(trace["t"]) >= settle_s
+    err = np.asarray(trace["est"]) - np.asarray(trace["truth"])
+    return float(within_k_sigma(err[use], np.asarray(trace["sigma"])[use], k))

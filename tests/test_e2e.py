@@ -11,12 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimator.stats import within_k_sigma
 from gcs.config import SCHEMA
 from gcs.demo import fly
 from gcs.replay import replay
 from link.fakevehicle.scenario import load_scenario
-from tests.helpers import assert_frames_accounted, fly_steady, free_port
+from tests.helpers import assert_frames_accounted, trace_within_k_sigma, tx_withheld, fly_steady, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,11 +32,7 @@ def perfect(tmp_path_factory):
     return res
 
 
-def _within(trace, k: float, settle_s: float = 1.0) -> float:
-    """Share of the estimates (after ``settle_s``) whose NED error is within k sigma on every axis."""
-    use = np.asarray(trace["t"]) >= settle_s
-    err = np.asarray(trace["est"]) - np.asarray(trace["truth"])
-    return float(within_k_sigma(err[use], np.asarray(trace["sigma"])[use], k))
+_within = trace_within_k_sigma
 
 
 def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
@@ -61,8 +56,7 @@ def test_sls_perfect_map_accuracy_rate_and_frames(perfect):
     cut_us = off_us + (v["duration_s"] - 0.5) * 1e6
     tail = sum(1 for p in perfect["bus"]["pose"] if p["sent"] and p["time_us"] > cut_us)
     m = s["mavlink"]
-    withheld = sum(int(m.get(k) or 0) for k in ("tx_too_old", "tx_vehicle_silent", "tx_future", "tx_old_clock",
-                                                "tx_missed_slot", "tx_dropped", "tx_no_vehicle", "tx_decimated"))
+    withheld = tx_withheld(m)
     n = s["estimates_sent"]
     assert n > 0 and v["estimates"] >= n - withheld - tail - 0.02 * n, (n, v["estimates"], withheld, tail)
     assert v["received"]["ODOMETRY"] == 0   # one message per estimate by default (mavlink.send_odometry off)
