@@ -474,6 +474,8 @@ def _baro_alt_offset(link, log, settle_s: float = 30.0) -> float | None:
         if ez is not None and abs(ez + h) < 0.005:
             break
         time.sleep(0.5)
+    else:
+        log(f"BARO_ALT_OFFSET: EKF3's height not within 5 mm of {h:.3f} m after {settle_s:.0f} s")
     return h
 
 

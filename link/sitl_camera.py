@@ -106,7 +106,6 @@ class SitlCamera:
         self.frames: list[tuple[float, int]] = []   # (capture, SITL boot s; PTS us)
         self.render_ms: list[float] = []
         self.encode_ms: list[float] = []
-        self.late = 0          # frames whose datagrams left more than 5 ms after capture + hold
         self.paused: list[tuple[float, float]] = []  # (from, to) SITL boot s: no frames (a video gap)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="sitl-camera", daemon=True)
@@ -120,6 +119,11 @@ class SitlCamera:
         self._stop.set()
         self._thread.join(3.0)
         self.stream.close()
+
+    @property
+    def late(self) -> int:
+        """Frames whose datagrams left more than 5 ms after capture + hold."""
+        return self.stream.late
 
     def pts_us(self, b_cap: float) -> int | None:
         """The stream stamp of a frame captured at SITL time ``b_cap``: the SITL's clock from
@@ -169,5 +173,4 @@ class SitlCamera:
             except OSError:
                 continue
             self.encode_ms.append(enc * 1e3)
-            self.late = self.stream.late
             self.frames.append((b_cap, pts_us))
