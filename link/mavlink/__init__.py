@@ -20,7 +20,7 @@ One module per capability, as MAVSDK splits plugins over one connection: :mod:`.
 """
 from link.mavlink.clock import (DOWN_WINDOW, JITTER_MIN_SAMPLES, STREAM_BACK_SAMPLES, STREAM_BACK_US,
                                 TIMESYNC_FAST_PERIOD_S, TIMESYNC_PENDING, TIMESYNC_PERIOD_S, TWIST_FUTURE_US,
-                                VEHICLE_RESUME_S, VEHICLE_SILENT_S, VehicleClock)
+                                VEHICLE_RESUME_S, VEHICLE_SILENT_S, ClockSync)
 from link.mavlink.link import QUEUE_SIZE, MavlinkLink
 from link.mavlink.rates import ACK_ATTEMPTS, ACK_TIMEOUT_S, DEFAULT_RATES, MessageRates
 from link.mavlink.telemetry import (DEFAULT_MAX_RATE, DEFAULT_MAX_SPEED, IMU_SOURCE_TIMEOUT_S, IMU_SOURCES, MG,
@@ -50,7 +50,7 @@ __all__ = [
     "TIMESYNC_DRIFT_MIN_SPAN_NS", "TIMESYNC_FAST_PERIOD_S", "TIMESYNC_JUMP_MARGIN_NS", "TIMESYNC_JUMP_SAMPLES",
     "TIMESYNC_MAX_DRIFT", "TIMESYNC_MAX_RTT_MS", "TIMESYNC_PENDING", "TIMESYNC_PERIOD_S", "TIMESYNC_WINDOW",
     "TWIST_FUTURE_US", "TWIST_MAX_AGE_US", "VEHICLE_RESUME_S", "VEHICLE_SILENT_S", "VISO_DELAY_MAX_MS",
-    "HoldQueue", "MavlinkError", "MavlinkLink", "MessageRates", "Origin", "StatusText", "Telemetry",
-    "TimesyncFilter", "Transport", "Vehicle", "VehicleClock", "VisionOutput", "load_signing_key", "mavlink2",
+    "ClockSync", "HoldQueue", "MavlinkError", "MavlinkLink", "MessageRates", "Origin", "StatusText", "Telemetry",
+    "TimesyncFilter", "Transport", "Vehicle", "VisionOutput", "load_signing_key", "mavlink2",
     "mavutil", "message_bytes", "parse_destination", "parse_url", "payload_bytes", "send_time_advice",
     "time_uncertainty_covariance"]

@@ -1,7 +1,7 @@
 """The vehicle clock: TIMESYNC requests and answers, clock epochs (reboots, jumps), the boot time of
 each timed stream, and whether the vehicle is silent or back without its clock seen again.
 
-Every input and output of the link is on this clock. A reboot or a jump bumps :attr:`VehicleClock.epoch`:
+Every input and output of the link is on this clock. A reboot or a jump bumps :attr:`ClockSync.epoch`:
 whatever was stamped on the old clock is void (the other capabilities are told first, then the user).
 """
 from __future__ import annotations
@@ -35,8 +35,10 @@ VEHICLE_RESUME_S = 0.2         # ... nor in this long after it is heard again, n
 FAST_AFTER_DOUBT_S = 2.0       # TIMESYNC at the fast period this long after the clock looked wrong
 
 
-class VehicleClock:
-    """Offset, epoch and liveness of the vehicle's clock (nanoseconds local: time.monotonic_ns)."""
+class ClockSync:
+    """The link's synchronisation with the vehicle's clock: its offset (TIMESYNC), epoch and
+    liveness (nanoseconds local: time.monotonic_ns). A vehicle clock in the sense of
+    ``estimator.timebase.VehicleClock`` (``to_vehicle_us``)."""
 
     COUNTERS = ("timesync_samples", "timesync_rejected", "timesync_suspect", "timesync_unsolicited",
                 "timesync_duplicates", "timesync_conflicts", "timesync_resets", "rx_time_back")

@@ -15,7 +15,7 @@ import numpy as np
 
 from link.autopilots import (AP_ERR_NORM_DEFAULT, AP_ERR_NORMS, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_POS_M_NSE_USABLE_MIN,
                              AP_VISO_YAW_M_NSE_MAX, AP_VISO_YAW_M_NSE_MIN)
-from link.mavlink.clock import VehicleClock
+from link.mavlink.clock import ClockSync
 from link.mavlink.rates import MessageRates, check_rates
 from link.mavlink.telemetry import DEFAULT_MAX_RATE, DEFAULT_MAX_SPEED, Telemetry
 from link.mavlink.text import Origin, StatusText
@@ -111,7 +111,7 @@ class MavlinkLink:
         self.transport = Transport(self.events, device, kwargs, url, self.vehicle,
                                    [parse_destination(d) for d in destinations], key, signing_link_id, on_raw)
         send = self.transport.send
-        self.clock = VehicleClock(self.events, send, timesync_max_rtt_ms, on_clock_reset)
+        self.clock = ClockSync(self.events, send, timesync_max_rtt_ms, on_clock_reset)
         self.telemetry = Telemetry(self.events, self.clock, max_speed_m_s, max_rate_rad_s,
                                    on_twist, on_attitude, on_imu)
         self.vision = VisionOutput(self.events, send, self.clock, self.telemetry, lambda: self.vehicle.autopilot,

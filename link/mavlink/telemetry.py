@@ -10,7 +10,7 @@ from collections.abc import Callable
 import numpy as np
 
 from estimator import lie
-from link.mavlink.clock import TWIST_FUTURE_US, VehicleClock
+from link.mavlink.clock import TWIST_FUTURE_US, ClockSync
 from link.mavlink.wire import Counters, Events, call, mavlink2
 from link.types import Attitude, ImuSample, Twist
 
@@ -30,7 +30,7 @@ class Telemetry:
                 "twists_rejected_future", "twists_rejected_age")
     STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "ODOMETRY") + IMU_SOURCES
 
-    def __init__(self, events: Events, clock: VehicleClock, max_speed_m_s: float = DEFAULT_MAX_SPEED,
+    def __init__(self, events: Events, clock: ClockSync, max_speed_m_s: float = DEFAULT_MAX_SPEED,
                  max_rate_rad_s: float = DEFAULT_MAX_RATE,
                  on_twist: Callable[[Twist], None] | None = None,
                  on_attitude: Callable[[Attitude], None] | None = None,

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from link.mavlink.clock import VehicleClock
+from link.mavlink.clock import ClockSync
 from link.mavlink.wire import Counters, Events, mavlink2
 
 STATUSTEXT_LEN = 50
@@ -83,7 +83,7 @@ class Origin:
     report: only asked for from then on, and sent again after a reboot or an EKF start).
     """
 
-    def __init__(self, events: Events, send: Callable, clock: VehicleClock, confirm_timeout_s: float = 30.0):
+    def __init__(self, events: Events, send: Callable, clock: ClockSync, confirm_timeout_s: float = 30.0):
         self.events, self._send, self.clock = events, send, clock
         self.confirm_timeout_s = float(confirm_timeout_s)
         self._origin: tuple[float, float, float] | None = None

@@ -19,7 +19,7 @@ from link.autopilots import (AP_EXTNAV_INTERVAL_MIN_MS,
                              AP_JITTER_CONVERGENCE_LOOPS, AP_VISO_DELAY_MS_MAX, AP_VISO_POS_M_NSE_ADVICE_MIN, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MAX,
                              AP_VISO_YAW_M_NSE_MIN, PX4_EV_MIN_OBS_INTERVAL_US, PX4_TIMESYNC_MAX_RTT_US,
                              ardupilot_fused, ardupilot_noise)
-from link.mavlink.clock import VehicleClock
+from link.mavlink.clock import ClockSync
 from link.mavlink.telemetry import TWIST_MAX_AGE_US, Telemetry
 from link.mavlink.wire import Counters, Events, call, mavlink2, message_bytes
 from link.types import VisionEstimate, cov_to_upper
@@ -183,7 +183,7 @@ class VisionOutput:
 
     COUNTERS = ("tx_old_clock", "tx_future", "tx_too_old", "tx_missed_slot", "tx_vehicle_silent", "tx_decimated")
 
-    def __init__(self, events: Events, send: Callable, clock: VehicleClock, telemetry: Telemetry,
+    def __init__(self, events: Events, send: Callable, clock: ClockSync, telemetry: Telemetry,
                  autopilot: Callable[[], str | None], send_delay_us: int = 0,
                  on_sent: Callable[[VisionEstimate], None] | None = None,
                  viso_noise: tuple[float, float] = (AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MIN),
