@@ -17,21 +17,22 @@ asks, :meth:`EstimatorCore.wait_for_link`, :meth:`EstimatorCore.link_ready`, :me
 """
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
 
-from estimator.buffers import ImuBuffer, TwistBuffer
-from estimator.camera import Camera
 from estimator.filter import FilterConfig, TagEKF
 from estimator.imu import ImuNoise
 from estimator.init import init_from_pnp
 from estimator.outputs import pose_outputs
-from estimator.tagmap import tag_corners
+from estimator.propagator import Propagator
+from estimator.tracking import TRACK_BORDER_PX, CameraChannel, TagTracker
 from estimator.types import ImuSample, Twist, VisionEstimate
+
+__all__ = ["COASTING", "INITIALIZING", "LOST", "SEEING_US", "STATES", "TRACKING", "TRACK_BORDER_PX", "WAITING",
+           "CameraChannel", "EstimatorCore", "FrameResult", "State", "StateChange"]
 
 
 class State(StrEnum):
@@ -82,29 +83,6 @@ class FrameResult:
 #: camera's frames have none (a few frame periods: cameras take turns, none is required).
 SEEING_US = 200_000
 
-#: Direct tracking takes a tag whose predicted corners are at least this far inside the image
-#: (OpenCV's ArUco minDistanceToBorder, 3 px); one nearer the border is searched in its box.
-TRACK_BORDER_PX = 3.0
-
-
-@dataclass
-class CameraChannel:
-    """One camera of the vehicle: its model, mount (T_cv, vehicle -> camera), what its last
-    frames found (ROI tracking) and its counters."""
-
-    name: str
-    camera: Camera
-    T_cv: np.ndarray
-    prev_ids: set = field(default_factory=set)   # known tags found in its previous frame
-    frames_since_full: int = 0
-    full_pending: bool = False                    # the periodic full-frame search is due (search_new_tags)
-    frame_shape: tuple | None = None              # (height, width) the camera was checked for
-    frame_size_error: str | None = None
-    last_seq: int | None = None
-    last_seen_us: int | None = None               # capture time of its last frame with a tag accepted
-    counters: dict = field(default_factory=lambda: dict(frames=0, frames_late=0, frames_repeated=0, detections=0,
-                                                        tags_used=0, tags_gated=0, frames_wrong_size=0))
-
 
 class EstimatorCore:
     """Twists + frames in, estimates out. One instance per vehicle.
@@ -142,22 +120,12 @@ class EstimatorCore:
                                  R_ned_map=self.T_ned_map[:3, :3],
                                  imu=ImuNoise() if self.cfg.get("propagation") == "imu" else None)
         self.use_imu = self.fcfg.propagation == "imu"
-        self.imu = ImuBuffer()
-        self._coast_cache: tuple | None = None   # imu: (filter key, time, forecast filter) of the last forecast
+        self.motion = Propagator(self.cfg, self.use_imu)
         self.filter = TagEKF(camera, tagmap, self.T_cv, self.fcfg, batch=1)
-        self.detector = detector
-        self.roi_tracking = bool(roi_tracking)
-        self.direct_tracking = bool(direct_tracking)
-        self.full_frame_every = max(1, int(full_frame_every))
         self.last_segments: list = []
         self._confirm_pending = False   # initialised, not yet confirmed by a second frame
         self.frame_size_error: str | None = None
         self._last_channel: CameraChannel | None = None   # the camera of the last frame fused
-        self.twists = TwistBuffer(rates_delay_s=1e-3 * float(self.cfg.get("rates_delay_ms", 0.0)))
-        sv, sw = self.cfg["sigma_v"], np.radians(self.cfg["sigma_w_deg"])
-        self.Sigma_w = np.diag([sv * sv] * 3 + [sw * sw] * 3)
-        ss = self.cfg["stale_sigma_v"]
-        self.Sigma_w_stale = np.diag([ss * ss] * 3 + [max(sw, np.radians(30.0)) ** 2] * 3)
         self.state: State = WAITING if wait_for_link else INITIALIZING
         self.reset_counter = 0
         self._initialised_once = False
@@ -172,145 +140,51 @@ class EstimatorCore:
                              detect_full=0, detect_boxes=0, detect_tracked=0, detect_full_after=0, clock_resets=0,
                              frames_wrong_size=0, init_refused=0, init_unconfirmed=0, same_time=0)
         self.tag_stats: dict[int, dict] = {}
+        self.tracker = TagTracker(detector, tagmap, self.counters, roi_tracking, full_frame_every, direct_tracking)
+
+    # ---------------------------------------------------------------- its parts, by their old names
+    @property
+    def twists(self):
+        """The buffered twists (:attr:`motion`)."""
+        return self.motion.twists
+
+    @property
+    def imu(self):
+        """The buffered IMU samples (:attr:`motion`)."""
+        return self.motion.imu
+
+    @property
+    def Sigma_w(self) -> np.ndarray:
+        """The twists' process noise (:attr:`motion`)."""
+        return self.motion.Sigma_w
+
+    @property
+    def detector(self):
+        return self.tracker.detector
+
+    @property
+    def direct_tracking(self) -> bool:
+        return self.tracker.direct_tracking
+
+    @direct_tracking.setter
+    def direct_tracking(self, on: bool) -> None:
+        self.tracker.direct_tracking = bool(on)
+
+    def _tracking(self) -> bool:
+        return self.state in (TRACKING, COASTING)
 
     # ---------------------------------------------------------------- inputs
     def add_twist(self, tw: Twist) -> None:
-        self.twists.add(tw)
+        self.motion.add_twist(tw)
 
     def add_imu(self, s: ImuSample) -> None:
         """An IMU sample on the vehicle clock (``imu`` propagation; ignored by the others)."""
-        if self.use_imu:
-            self.imu.add(s)
-
-    # IMU samples either side of the interval: the state's IMU time is the frame's plus the
-    # time-offset estimate (its prior is 50 ms), and the first and last samples are held beyond.
-    IMU_MARGIN_US = 100_000
-
-    def _predict_imu(self, time_us: int, t_from_us: int | None) -> bool:
-        """``predict_imu`` to the frame stamped ``time_us``; True if the IMU is stale (no sample
-        within ``telemetry_timeout_s`` of the frame: the last one is held)."""
-        t0 = time_us if t_from_us is None else t_from_us
-        samples = self.imu.window(t0 - self.IMU_MARGIN_US, time_us + self.IMU_MARGIN_US)
-        if samples is None:
-            return True
-        self.filter.predict_imu(time_us * 1e-6, samples)
-        return time_us - self.imu.latest_time() > self.cfg["telemetry_timeout_s"] * 1e6
-
-    def _predict_to(self, time_us: int) -> bool:
-        """Predict the filter from its time to ``time_us`` on the buffered twists (or IMU
-        samples with the ``imu`` propagation); True if stale."""
-        if self.use_imu:
-            stale = self._predict_imu(time_us, self.t_filter_us)
-            # the twists still describe the motion for the live tag audit
-            self.last_segments = [(dt, v, w) for dt, v, w, _ in self.twists.segments(
-                self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))]
-            self.t_filter_us = time_us
-            self.twists.prune(time_us)
-            self.imu.prune(time_us)
-            return stale
-        stale = False
-        segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
-        for dt, v, w, is_stale in segs:
-            self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w, measured=not is_stale)
-            stale |= is_stale
-        self.last_segments = [(dt, v, w) for dt, v, w, _ in segs]   # for the live tag audit
-        self.t_filter_us = time_us
-        self.twists.prune(time_us)
-        return stale
+        self.motion.add_imu(s)
 
     def predicted_corners(self, ids, camera: int = 0, border: list | None = None):
-        """Where the filter expects tags ``ids`` in the (distorted) image of camera ``camera``:
-        (id, (4, 2) corners) of those in view. A tag predicted across the image border makes
-        it None (search the full frame instead), or with ``border`` (a list), is appended
-        there instead of to the result."""
-        ch = self.channels[camera]
-        cam = ch.camera
-        tags = [self.tagmap[i] for i in sorted(ids)]
-        if not tags:
-            return []
-        T_ct = (ch.T_cv @ self.filter.T_vi[0]) @ np.stack([t.T_it for t in tags])         # (M, 4, 4)
-        corners = np.stack([tag_corners(t.size) for t in tags])                              # (M, 4, 3)
-        p_c = np.einsum("mij,mkj->mki", T_ct[:, :3, :3], corners) + T_ct[:, None, :3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):   # a tag behind the camera: skipped below
-            uv_all = cam.project(p_c)                                                        # all tags at once
-        # behind the camera or seen from the back: not visible
-        hidden = (p_c[..., 2] < 0.05).any(axis=1) | (np.einsum("mi,mi->m", T_ct[:, :3, 2], T_ct[:, :3, 3]) >= 0)
-        out = []
-        for n, tag in enumerate(tags):
-            if hidden[n]:
-                continue
-            uv = uv_all[n]
-            lo, hi = uv.min(axis=0), uv.max(axis=0)
-            if hi[0] < 0 or hi[1] < 0 or lo[0] > cam.width - 1 or lo[1] > cam.height - 1:
-                continue  # outside the image
-            # with ``border`` (direct tracking), a tag nearer the border than OpenCV's marker
-            # search takes one (minDistanceToBorder) is left to that search in its box too
-            margin = 0.0 if border is None else TRACK_BORDER_PX
-            if not (cam.in_image(lo, margin) and cam.in_image(hi, margin)):
-                if border is None:
-                    return None  # entering or leaving the image: the full frame decides
-                border.append((tag.id, uv))
-                continue
-            out.append((tag.id, uv))
-        return out
-
-    @staticmethod
-    def _boxes(predicted, margin_px: float = 20.0, grow: float = 0.5):
-        """(id, (x0, y0, x1, y1)) around predicted corners, grown by ``grow`` of the size plus ``margin_px``."""
-        boxes = []
-        for tag_id, uv in predicted:
-            lo, hi = uv.min(axis=0), uv.max(axis=0)
-            m = grow * float((hi - lo).max()) + margin_px
-            boxes.append((tag_id, (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m)))
-        return boxes
-
-    def _detect(self, image, k: int = 0):
-        """Full-frame detection, or, while tracking, only the tags of camera ``k``'s previous
-        frame where the filter now predicts them: with ``direct_tracking`` refined straight from
-        the predicted corners and checked against their codes (Detector.track), a marker search
-        in a box around each tag that fails that (or around all, without). After one of those
-        tags was not found again, the whole frame is searched; and every ``full_frame_every``-th
-        frame, for new tags: with direct tracking after the frame's estimate is out
-        (:meth:`search_new_tags`), else in its place."""
-        ch = self.channels[k]
-        pred = None
-        border: list | None = [] if self.direct_tracking else None
-        tracking = self.roi_tracking and self.state in (TRACKING, COASTING) and bool(ch.prev_ids)
-        due = ch.frames_since_full >= self.full_frame_every - 1
-        if tracking and due and self.direct_tracking and not ch.full_pending:
-            # the periodic search for new tags waits until this frame's estimate is out
-            # (search_new_tags); for a caller that does not ask for it, it is the next frame's
-            ch.full_pending, due = True, False
-        if tracking and not due:
-            pred = self.predicted_corners(ch.prev_ids, camera=k, border=border)
-        if not pred:
-            ch.frames_since_full = 0
-            ch.full_pending = False
-            self.counters["detect_full"] += 1
-            dets = self.detector.detect(image, camera=ch.camera)
-            ch.prev_ids = {int(d.tag_id) for d in dets if int(d.tag_id) in self.tagmap}
-            return dets
-        ch.frames_since_full += 1
-        if self.direct_tracking:
-            dets, missed = self.detector.track(image, dict(pred), camera=ch.camera)
-            self.counters["detect_tracked"] += len(dets)
-        else:
-            dets, missed = [], [i for i, _ in pred]
-        # a tag leaving the image (predicted across its border) is searched in its box, and
-        # not missed when it is gone: new tags come in with the full frames
-        if missed or border:
-            self.counters["detect_boxes"] += 1
-            lost = set(missed)
-            boxes = self._boxes([(i, uv) for i, uv in pred if i in lost] + (border or []))
-            have = {d.tag_id for d in dets}
-            dets = dets + [d for d in self.detector.detect(image, camera=ch.camera, rois=[b for _, b in boxes])
-                           if d.tag_id not in have]
-            dets.sort(key=lambda d: d.tag_id)
-        found = {int(d.tag_id) for d in dets}
-        # A tag lost from its box (occluded, left the image, or the prediction is off): say so
-        # by leaving the set empty, so the next frame searches everywhere.
-        ch.prev_ids = found if {i for i, _ in pred} <= found else set()
-        return dets
+        """Where the filter expects tags ``ids`` in the (distorted) image of camera ``camera``
+        (:meth:`estimator.tracking.TagTracker.predicted_corners`)."""
+        return self.tracker.predicted_corners(self.channels[camera], self.filter.T_vi[0], ids, border)
 
     def search_new_tags(self, image, camera: int = 0) -> int:
         """The periodic full-frame search of a tracking camera, after its frame's estimate is out
@@ -319,19 +193,7 @@ class EstimatorCore:
         the known tags this search finds that the camera does not track yet are tracked from the
         next frame on. The full-frame search (6-8 ms at 856x480) stays off the estimate's
         latency. Returns how many tags it added; does nothing when no search is due."""
-        ch = self.channels[camera]
-        if not ch.full_pending:
-            return 0
-        ch.full_pending = False
-        ch.frames_since_full = 0
-        if image is None or self.state not in (TRACKING, COASTING) or not ch.prev_ids:
-            return 0        # lost meanwhile: the next frame searches the whole frame anyway
-        self.counters["detect_full"] += 1
-        self.counters["detect_full_after"] += 1
-        found = {int(d.tag_id) for d in self.detector.detect(image, camera=ch.camera)}
-        new = {i for i in found if i in self.tagmap} - ch.prev_ids
-        ch.prev_ids |= new
-        return len(new)
+        return self.tracker.search_new_tags(image, self.channels[camera], self._tracking())
 
     def _set_state(self, new: State, events: list[StateChange], why: str = "") -> None:
         if new != self.state:
@@ -359,46 +221,21 @@ class EstimatorCore:
         timing = {}
         k = int(camera)
         ch = self.channels[k]
-        if image is not None and image.shape[:2] != ch.frame_shape:
-            try:  # a calibration without an image size takes the stream's; another size is refused
-                cam = ch.camera.for_frame(image.shape[1], image.shape[0])
-            except ValueError as exc:
-                self.counters["frames_wrong_size"] += 1
-                ch.counters["frames_wrong_size"] += 1
-                # the service reports it (status errors, log)
-                ch.frame_size_error = self.frame_size_error = (f"camera {ch.name}: {exc}" if k else str(exc))
-                return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
-            ch.camera = cam
-            if k == 0:
-                self.camera = self.filter.camera = cam
-            ch.frame_shape = image.shape[:2]
-            ch.frame_size_error = None
-            self.frame_size_error = next((c.frame_size_error for c in self.channels if c.frame_size_error), None)
-        if ch.last_seq is not None and seq == ch.last_seq:
-            self.counters["frames_repeated"] += 1
-            ch.counters["frames_repeated"] += 1
+        if not self._admit(image, capture_time_us, seq, k):
             return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
-        if self.t_filter_us is not None and (capture_time_us < self.t_filter_us or (
-                capture_time_us == self.t_filter_us and ch is self._last_channel)):
-            # older than the filter: cannot be used causally (another camera's frame at the
-            # same capture time can: the prediction between them is zero)
-            self.counters["frames_late"] += 1
-            ch.counters["frames_late"] += 1
-            return FrameResult(seq, capture_time_us, self.state, None, None, [], events=events)
-        ch.last_seq = self.last_seq = seq
-        self._last_channel = ch
-        self.counters["frames"] += 1
-        ch.counters["frames"] += 1
         stale = False
-        tracking = self.state in (TRACKING, COASTING)
-        if tracking:  # predict first: the prediction also says where to look for the tags
-            stale = self._predict_to(capture_time_us)
+        t_from = self.t_filter_us
+        # tracking: initialised, so the filter has a time (else the frame initialises it)
+        tracking = self._tracking() and t_from is not None
+        if tracking and t_from is not None:  # predict first: the prediction also says where to look for the tags
+            stale, self.last_segments = self.motion.predict(self.filter, t_from, capture_time_us)
+            self.t_filter_us = capture_time_us
             if stale:
                 self.counters["stale_predictions"] += 1
             timing["predict"] = (time.perf_counter() - t_start) * 1e3
         t1 = time.perf_counter()
         if detections is None:
-            detections = self._detect(image, k)
+            detections = self.tracker.detect(image, ch, self.filter.T_vi[0], self._tracking())
         timing["detect"] = (time.perf_counter() - t1) * 1e3
         self.counters["detections"] += len(detections)
         ch.counters["detections"] += len(detections)
@@ -407,80 +244,14 @@ class EstimatorCore:
         self.counters["tags_unknown"] += n_unknown
         det_out = [dict(id=int(d.tag_id), corners=np.asarray(d.corners).round(3).tolist(), used=False,
                         gated=False, nis=None, known=int(d.tag_id) in self.tagmap) for d in detections]
-
         if not tracking:
-            self.last_segments = []
-            if known and self._init_first_seen_us is None:
-                self._init_first_seen_us = capture_time_us
-            waited = 0.0 if self._init_first_seen_us is None else (capture_time_us - self._init_first_seen_us) * 1e-6
-            if known and (len(known) >= self.cfg["init_min_tags"] or waited >= self.cfg["init_wait_s"]):
-                init = init_from_pnp(ch.camera, self.tagmap, ch.T_cv, [int(d.tag_id) for d in known],
-                                     np.stack([np.asarray(d.corners, dtype=float) for d in known]), self.fcfg,
-                                     reject_ambiguous=True)
-                if init is None:
-                    self.counters["init_refused"] += 1   # no PnP, a failed test, or two poses that both fit
-                if init is not None:
-                    T_vi, P = init
-                    if self.use_imu:   # the IMU state starts at this frame (records its time)
-                        self.filter = TagEKF(self.camera, self.tagmap, self.T_cv, self.fcfg, batch=1)
-                        self._predict_imu(capture_time_us, None)
-                    self.filter.initialize(T_vi, P)
-                    self.t_filter_us = capture_time_us
-                    self.last_tag_time_us = ch.last_seen_us = capture_time_us
-                    self.counters["inits"] += 1
-                    if self._initialised_once:
-                        self.reset_counter += 1
-                        self.counters["resets"] += 1
-                    self._initialised_once = True
-                    self._confirm_pending = True   # no estimate is sent until a second frame agrees
-                    self._init_first_seen_us = None
-                    self._set_state(TRACKING, events, f"initialised from {len(known)} tag(s) by PnP"
-                                    + (f" (camera {ch.name})" if len(self.channels) > 1 else "")
-                                    + (f", reset_counter {self.reset_counter}" if self.reset_counter else ""))
-                    for d in det_out:
-                        d["used"] = d["known"]
+            self._initialise(ch, capture_time_us, known, det_out, events)
         else:
             t2 = time.perf_counter()
-            n_used = 0
-            if known:
-                res = (self.filter.update_detections(known, camera=ch.camera, T_cv=ch.T_cv) if k
-                       else self.filter.update_detections(known))
-                used = np.asarray(res.used).reshape(-1)
-                gated = np.asarray(res.gated).reshape(-1)
-                nis = np.asarray(res.nis).reshape(-1)
-                n_used = int(used.sum())
-                self.counters["tags_used"] += n_used
-                self.counters["tags_gated"] += int(gated.sum())
-                ch.counters["tags_used"] += n_used
-                ch.counters["tags_gated"] += int(gated.sum())
-                by_id = {int(d.tag_id): j for j, d in enumerate(known)}
-                for d in det_out:
-                    j = by_id.get(d["id"])
-                    if j is not None:
-                        d.update(used=bool(used[j]), gated=bool(gated[j]), nis=float(nis[j]) if np.isfinite(nis[j]) else None)
-                        st = self.tag_stats.setdefault(d["id"], dict(seen=0, gated=0, recent=[]))
-                        st["seen"] += 1
-                        st["gated"] += int(gated[j])
-                        st["recent"] = (st["recent"] + [bool(gated[j])])[-30:]
+            self._measure(ch, k, capture_time_us, known, det_out, events)
             timing["update"] = (time.perf_counter() - t2) * 1e3
-            if self._confirm_pending and known:
-                if n_used:
-                    self._confirm_pending = False   # a second frame agrees with the initial pose
-                else:
-                    # every tag of the frame after the initialisation fails the gate: the
-                    # initial pose was wrong (a damaged frame, a misread id); start again
-                    self.counters["init_unconfirmed"] += 1
-                    self._set_state(INITIALIZING, events, "initial pose not confirmed by the next frame")
-                    n_used = -1
-            if n_used > 0:
-                self.last_tag_time_us = ch.last_seen_us = capture_time_us
-                self._set_state(TRACKING, events)
-            elif n_used == 0 and not any(
-                    c is not ch and c.last_seen_us is not None and 0 <= capture_time_us - c.last_seen_us <= SEEING_US
-                    for c in self.channels):   # another camera that sees tags keeps it tracking
-                self._set_state(COASTING, events, "no known tag accepted in view")
 
-        pose, estimate = self._output(capture_time_us, events)
+        pose, estimate = self._output(self.filter, capture_time_us, events)
         if estimate is not None and (same_time_follows or capture_time_us == self._last_estimate_us):
             self.counters["same_time"] += 1
             estimate = None
@@ -491,32 +262,150 @@ class EstimatorCore:
         return FrameResult(seq, capture_time_us, self.state, estimate, pose, det_out, n_unknown, stale, events, timing,
                            known=known)
 
-    def _output(self, time_us: int, events: list[StateChange]):
-        """Pose outputs and the estimate to send, or (pose, None) when it is not trustworthy."""
+    def _count(self, ch: CameraChannel, key: str) -> None:
+        self.counters[key] += 1
+        ch.counters[key] += 1
+
+    def _admit(self, image, capture_time_us: int, seq: int, k: int) -> bool:
+        """Whether camera ``k``'s frame can be fused: of the camera's size (a calibration without
+        an image size takes the stream's), not a repeat of its last, not older than the filter.
+        A frame admitted is counted and becomes the camera's last."""
+        ch = self.channels[k]
+        if image is not None and image.shape[:2] != ch.frame_shape:
+            try:  # a calibration without an image size takes the stream's; another size is refused
+                cam = ch.camera.for_frame(image.shape[1], image.shape[0])
+            except ValueError as exc:
+                self._count(ch, "frames_wrong_size")
+                # the service reports it (status errors, log)
+                ch.frame_size_error = self.frame_size_error = (f"camera {ch.name}: {exc}" if k else str(exc))
+                return False
+            ch.camera = cam
+            if k == 0:
+                self.camera = self.filter.camera = cam
+            ch.frame_shape = image.shape[:2]
+            ch.frame_size_error = None
+            self.frame_size_error = next((c.frame_size_error for c in self.channels if c.frame_size_error), None)
+        if ch.last_seq is not None and seq == ch.last_seq:
+            self._count(ch, "frames_repeated")
+            return False
+        if self.t_filter_us is not None and (capture_time_us < self.t_filter_us or (
+                capture_time_us == self.t_filter_us and ch is self._last_channel)):
+            # older than the filter: cannot be used causally (another camera's frame at the
+            # same capture time can: the prediction between them is zero)
+            self._count(ch, "frames_late")
+            return False
+        ch.last_seq = self.last_seq = seq
+        self._last_channel = ch
+        self._count(ch, "frames")
+        return True
+
+    def _initialise(self, ch: CameraChannel, capture_time_us: int, known: list, det_out: list[dict],
+                    events: list[StateChange]) -> None:
+        """Not tracking: initialise the filter by PnP from the frame's known tags, once there are
+        ``init_min_tags`` of them or after ``init_wait_s`` with fewer."""
+        self.last_segments = []
+        if known and self._init_first_seen_us is None:
+            self._init_first_seen_us = capture_time_us
+        waited = 0.0 if self._init_first_seen_us is None else (capture_time_us - self._init_first_seen_us) * 1e-6
+        if not (known and (len(known) >= self.cfg["init_min_tags"] or waited >= self.cfg["init_wait_s"])):
+            return
+        init = init_from_pnp(ch.camera, self.tagmap, ch.T_cv, [int(d.tag_id) for d in known],
+                             np.stack([np.asarray(d.corners, dtype=float) for d in known]), self.fcfg,
+                             reject_ambiguous=True)
+        if init is None:
+            self.counters["init_refused"] += 1   # no PnP, a failed test, or two poses that both fit
+            return
+        T_vi, P = init
+        if self.use_imu:   # the IMU state starts at this frame (records its time)
+            self.filter = TagEKF(self.camera, self.tagmap, self.T_cv, self.fcfg, batch=1)
+            self.motion.predict_imu(self.filter, capture_time_us, None)
+        self.filter.initialize(T_vi, P)
+        self.t_filter_us = capture_time_us
+        self.last_tag_time_us = ch.last_seen_us = capture_time_us
+        self.counters["inits"] += 1
+        if self._initialised_once:
+            self.reset_counter += 1
+            self.counters["resets"] += 1
+        self._initialised_once = True
+        self._confirm_pending = True   # no estimate is sent until a second frame agrees
+        self._init_first_seen_us = None
+        self._set_state(TRACKING, events, f"initialised from {len(known)} tag(s) by PnP"
+                        + (f" (camera {ch.name})" if len(self.channels) > 1 else "")
+                        + (f", reset_counter {self.reset_counter}" if self.reset_counter else ""))
+        for d in det_out:
+            d["used"] = d["known"]
+
+    def _measure(self, ch: CameraChannel, k: int, capture_time_us: int, known: list, det_out: list[dict],
+                 events: list[StateChange]) -> None:
+        """Tracking: update the filter with the frame's known tags (gated), and the state with
+        what they said: tracking while a tag is accepted (by this camera or, recently, another),
+        else coasting; back to initialising when the frame after the initialisation accepts none."""
+        n_used = 0
+        if known:
+            res = (self.filter.update_detections(known, camera=ch.camera, T_cv=ch.T_cv) if k
+                   else self.filter.update_detections(known))
+            used = np.asarray(res.used).reshape(-1)
+            gated = np.asarray(res.gated).reshape(-1)
+            nis = np.asarray(res.nis).reshape(-1)
+            n_used = int(used.sum())
+            self.counters["tags_used"] += n_used
+            self.counters["tags_gated"] += int(gated.sum())
+            ch.counters["tags_used"] += n_used
+            ch.counters["tags_gated"] += int(gated.sum())
+            by_id = {int(d.tag_id): j for j, d in enumerate(known)}
+            for d in det_out:
+                j = by_id.get(d["id"])
+                if j is not None:
+                    d.update(used=bool(used[j]), gated=bool(gated[j]), nis=float(nis[j]) if np.isfinite(nis[j]) else None)
+                    st = self.tag_stats.setdefault(d["id"], dict(seen=0, gated=0, recent=[]))
+                    st["seen"] += 1
+                    st["gated"] += int(gated[j])
+                    st["recent"] = (st["recent"] + [bool(gated[j])])[-30:]
+        if self._confirm_pending and known:
+            if n_used:
+                self._confirm_pending = False   # a second frame agrees with the initial pose
+            else:
+                # every tag of the frame after the initialisation fails the gate: the
+                # initial pose was wrong (a damaged frame, a misread id); start again
+                self.counters["init_unconfirmed"] += 1
+                self._set_state(INITIALIZING, events, "initial pose not confirmed by the next frame")
+                return
+        if n_used > 0:
+            self.last_tag_time_us = ch.last_seen_us = capture_time_us
+            self._set_state(TRACKING, events)
+        elif n_used == 0 and not any(
+                c is not ch and c.last_seen_us is not None and 0 <= capture_time_us - c.last_seen_us <= SEEING_US
+                for c in self.channels):   # another camera that sees tags keeps it tracking
+            self._set_state(COASTING, events, "no known tag accepted in view")
+
+    def _output(self, flt: TagEKF, time_us: int, events: list[StateChange]):
+        """Pose outputs of filter ``flt`` and the estimate to send, or (pose, None) when it is not
+        trustworthy; (None, None) while not tracking."""
+        if not self._tracking() or self.last_tag_time_us is None:
+            return None, None
         pose = None
         estimate = None
-        if self.state in (TRACKING, COASTING):
-            P = self.filter.P[0]
-            if not (np.all(np.isfinite(P)) and np.all(np.isfinite(self.filter.T_vi[0]))):
-                self.counters["diverged"] += 1
-                self._lose(events, "filter diverged (non-finite state)")
-            else:
-                pose = pose_outputs(self.filter.T_vi[0], P, self.T_ned_map[:3, :3], self.T_ned_map[:3, 3])
-                cov = np.asarray(pose["cov_xyz_rpy_ned"])
-                sigma_pos = float(np.sqrt(np.max(np.diag(cov)[:3])))
-                coast_s = (time_us - self.last_tag_time_us) * 1e-6
-                if coast_s > self.cfg["max_coast_s"]:
-                    self._lose(events, f"coasting for {coast_s:.1f} s > filter.max_coast_s")
-                elif self._confirm_pending:
-                    pass   # one frame is not enough evidence to send: pose published, no estimate
-                elif sigma_pos > self.cfg["max_position_sigma_m"]:
-                    self._lose(events, f"position sigma {sigma_pos:.2f} m > filter.max_position_sigma_m")
-                else:
-                    quality = int(np.clip(round(100 * (1 - sigma_pos / self.cfg["max_position_sigma_m"])), 0, 100))
-                    estimate = VisionEstimate(time_us=int(time_us),
-                                              position_ned=np.asarray(pose["position_ned"], dtype=float),
-                                              rpy=np.asarray(pose["rpy_ned"], dtype=float), covariance=cov,
-                                              reset_counter=self.reset_counter, quality=quality)
+        P = flt.P[0]
+        if not (np.all(np.isfinite(P)) and np.all(np.isfinite(flt.T_vi[0]))):
+            self.counters["diverged"] += 1
+            self._lose(events, "filter diverged (non-finite state)")
+            return None, None
+        pose = pose_outputs(flt.T_vi[0], P, self.T_ned_map[:3, :3], self.T_ned_map[:3, 3])
+        cov = np.asarray(pose["cov_xyz_rpy_ned"])
+        sigma_pos = float(np.sqrt(np.max(np.diag(cov)[:3])))
+        coast_s = (time_us - self.last_tag_time_us) * 1e-6
+        if coast_s > self.cfg["max_coast_s"]:
+            self._lose(events, f"coasting for {coast_s:.1f} s > filter.max_coast_s")
+        elif self._confirm_pending:
+            pass   # one frame is not enough evidence to send: pose published, no estimate
+        elif sigma_pos > self.cfg["max_position_sigma_m"]:
+            self._lose(events, f"position sigma {sigma_pos:.2f} m > filter.max_position_sigma_m")
+        else:
+            quality = int(np.clip(round(100 * (1 - sigma_pos / self.cfg["max_position_sigma_m"])), 0, 100))
+            estimate = VisionEstimate(time_us=int(time_us),
+                                      position_ned=np.asarray(pose["position_ned"], dtype=float),
+                                      rpy=np.asarray(pose["rpy_ned"], dtype=float), covariance=cov,
+                                      reset_counter=self.reset_counter, quality=quality)
         return pose, estimate
 
     def coast(self, time_us: int) -> FrameResult | None:
@@ -529,36 +418,16 @@ class EstimatorCore:
         tag, judged at ``time_us`` (the caller's clock, so also when telemetry stops), the
         state goes to lost.
         """
-        if self.state not in (TRACKING, COASTING) or self.t_filter_us is None or time_us <= self.t_filter_us:
+        t_real = self.t_filter_us
+        if not self._tracking() or t_real is None or time_us <= t_real:
             return None
         events: list[StateChange] = []
-        real, t_real, segs_real = self.filter, self.t_filter_us, self.last_segments
-        # imu: a forecast continues the previous one while the filter has not moved (the same
-        # forecast, cheaper: a gap's IMU samples are integrated once, not again at every forecast)
-        key = (id(real), t_real, self.counters["frames"], self.reset_counter)
-        cache = self._coast_cache if self.use_imu else None
-        if cache is not None and cache[0] == key and cache[1] <= time_us:
-            self.filter, t_from = cache[2], cache[1]
-        else:
-            self.filter = copy.deepcopy(real, memo={id(real.camera): real.camera, id(real.tagmap): real.tagmap})
-            t_from = t_real
-        try:
-            if self.use_imu:
-                stale = self._predict_imu(time_us, t_from)
-                self._coast_cache = (key, time_us, self.filter)
-            else:
-                segs = self.twists.segments(self.t_filter_us, time_us, int(self.cfg["telemetry_timeout_s"] * 1e6))
-                stale = False
-                for dt, v, w, is_stale in segs:
-                    self.filter.predict(dt, v, w, self.Sigma_w_stale if is_stale else self.Sigma_w,
-                                        measured=not is_stale)
-                    stale |= is_stale
-            self.counters["coast_predictions"] += 1
-            self._set_state(COASTING, events, "no video")
-            pose, estimate = self._output(time_us, events)
-            self.counters["estimates"] += estimate is not None
-        finally:
-            self.filter, self.t_filter_us, self.last_segments = real, t_real, segs_real
+        key = (id(self.filter), t_real, self.counters["frames"], self.reset_counter)
+        flt, stale = self.motion.forecast(self.filter, t_real, time_us, key)
+        self.counters["coast_predictions"] += 1
+        self._set_state(COASTING, events, "no video")
+        pose, estimate = self._output(flt, time_us, events)
+        self.counters["estimates"] += estimate is not None
         return FrameResult(-1, time_us, self.state, estimate, pose, [], 0, stale, events)
 
     def reset(self, why: str, to_state: State = INITIALIZING) -> list[StateChange]:
@@ -567,9 +436,7 @@ class EstimatorCore:
         the last frame, and re-initialises from the next frames (reset_counter + 1 then).
         Returns the state-change events."""
         events: list[StateChange] = []
-        self.twists = TwistBuffer(self.twists.horizon_us * 1e-6, self.twists.rates_delay_us * 1e-6)
-        self.imu = ImuBuffer()
-        self._coast_cache = None
+        self.motion.reset()
         self.t_filter_us = None
         self.last_seq = None
         self._last_estimate_us = None

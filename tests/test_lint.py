@@ -24,7 +24,6 @@ def test_ruff_finds_nothing():
 #: new function over the limit fails, and so does an entry that is no longer over it (remove it).
 OVER_THE_COMPLEXITY_LIMIT = {
     "estimator/camera_model.py::__post_init__",
-    "estimator/core.py::process_frame",
     "estimator/filter/config.py::__post_init__",
     "estimator/init.py::init_from_pnp",
     "estimator/smoother.py::audit_flight",
