@@ -34,12 +34,16 @@ from typing import Any
 
 import numpy as np
 
-from estimator import lie
-from link.autopilots import (AP_ERR_NORM_DEFAULT, AP_EXTNAV_INTERVAL_MIN_MS, AP_VISO_POS_M_NSE_MIN,
-                             AP_VISO_YAW_M_NSE_MIN, PX4_EV_MIN_OBS_INTERVAL_US, PX4_TIMESYNC_RATE_HZ,
-                             ardupilot_noise)
+from link.autopilots import AP_ERR_NORM_DEFAULT, AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MIN, PX4_TIMESYNC_RATE_HZ
+from link.fakevehicle.ekf_origin import EkfOrigin
+from link.fakevehicle.extnav import ExtNavIntake
+from link.fakevehicle.reports import vision_report
+from link.fakevehicle.streams import GRAVITY_NED, STATE_MESSAGES, imu_sample_fields, state_fields
 from link.fakevehicle.timerules import TimeRules
-from link.types import VisionEstimate, VisionReport, upper_to_cov
+from link.types import VisionReport
+
+__all__ = ["AUTOPILOT", "GRAVITY_NED", "MSG_ID", "TICK_S", "AutopilotCounters", "EkfOrigin", "ExtNavIntake",
+           "FakeAutopilot", "hover_truth"]
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +55,6 @@ MAV_RESULT_ACCEPTED, MAV_RESULT_DENIED, MAV_RESULT_UNSUPPORTED = 0, 2, 3
 MAV_SEVERITY_INFO = 6
 MAV_TYPE_QUADROTOR = 2
 AUTOPILOT = {"ardupilot": 3, "px4": 12}  # MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4
-GRAVITY_NED = np.array([0.0, 0.0, 9.80665])
 TICK_S = 0.002
 
 
@@ -59,10 +62,6 @@ def hover_truth(t_s: float):
     """Default truth: hovering 1.5 m up, yaw 30 deg, still."""
     z = np.zeros(3)
     return np.array([0.0, 0.0, -1.5]), z, np.array([0.0, 0.0, math.radians(30)]), z, z
-
-
-def _nan(v) -> float:
-    return float("nan") if v is None else float(v)
 
 
 @dataclass
@@ -81,70 +80,6 @@ class AutopilotCounters:
         return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
 
 
-class ExtNavIntake:
-    """Which external-vision samples the autopilot's EKF keeps, and with what noise (link/autopilots.py).
-
-    Pure bookkeeping on the fusion times the time rules assign (us, autopilot clock):
-
-    - ``ardupilot``: ``NavEKF3_core::writeExtNavData`` keeps a sample only when its (ms) time is
-      at least ``extNavIntervalMin_ms`` (20) after the last one it stored, as uint32 arithmetic
-      (an earlier one wraps and is kept); ODOMETRY only in MAV_FRAME_LOCAL_FRD / BODY_FRD
-      (``GCS_MAVLINK::handle_odometry``). The noise it fuses with: :func:`link.autopilots.ardupilot_noise`.
-    - ``px4``: ``EstimatorInterface::setExtVisionData`` keeps a sample only when its fusion time
-      is at least ``_min_obs_interval_us`` (10 ms with the defaults) after the newest one
-      buffered ("EV data too fast").
-    - ``ideal``: keeps everything.
-
-    :meth:`take` returns None (kept) or why it was dropped; ``fused`` / ``dropped`` count them.
-    """
-
-    def __init__(self, flavour: str, viso_pos_m_nse: float = AP_VISO_POS_M_NSE_MIN,
-                 viso_yaw_m_nse: float = AP_VISO_YAW_M_NSE_MIN, err_norm: str = AP_ERR_NORM_DEFAULT,
-                 ext_nav: str | None = None):
-        self.flavour = flavour
-        self.viso_pos_m_nse, self.viso_yaw_m_nse, self.err_norm = viso_pos_m_nse, viso_yaw_m_nse, err_norm
-        ardupilot_noise(np.eye(6), viso_pos_m_nse, viso_yaw_m_nse, err_norm)   # an unknown norm raises here
-        self.fused: dict[str, int] = {}
-        self.dropped: dict[str, int] = {}
-        self.reset()
-
-    def reset(self) -> None:
-        """A reboot: the EKF starts with nothing stored."""
-        self._last_ms: int | None = None     # EKF3 extNavMeasTime_ms
-        self._newest_us: int | None = None   # EKF2's newest buffered sample
-
-    def take(self, kind: str, assigned_us: int, fields: dict) -> str | None:
-        why = self._why_dropped(kind, int(assigned_us), fields)
-        book = self.dropped if why else self.fused
-        key = why or kind
-        book[key] = book.get(key, 0) + 1
-        return why
-
-    def _why_dropped(self, kind: str, t_us: int, f: dict) -> str | None:
-        if self.flavour == "ardupilot":
-            if kind == "ODOMETRY" and (int(f["frame_id"]), int(f["child_frame_id"])) != (20, 12):
-                return "odometry_frame"   # only MAV_FRAME_LOCAL_FRD / MAV_FRAME_BODY_FRD
-            t_ms = t_us // 1000
-            if self._last_ms is not None and (t_ms - self._last_ms) % 2 ** 32 < AP_EXTNAV_INTERVAL_MIN_MS:
-                return "too_soon"          # writeExtNavData: extNavIntervalMin_ms
-            self._last_ms = t_ms
-        elif self.flavour == "px4":
-            if self._newest_us is not None and t_us < self._newest_us + PX4_EV_MIN_OBS_INTERVAL_US:
-                return "too_soon"          # setExtVisionData: "EV data too fast"
-            self._newest_us = t_us
-        return None
-
-    def noise(self, covariance) -> dict | None:
-        """The noise EKF3 fuses a kept sample with (ArduPilot), None for the others."""
-        if self.flavour != "ardupilot":
-            return None
-        return ardupilot_noise(covariance, self.viso_pos_m_nse, self.viso_yaw_m_nse, self.err_norm)
-
-    def status(self) -> dict:
-        return dict(fused=dict(self.fused), dropped=dict(self.dropped), viso_pos_m_nse=self.viso_pos_m_nse,
-                    viso_yaw_m_nse=self.viso_yaw_m_nse, err_norm=self.err_norm)
-
-
 class FakeAutopilot:
     """MAVSDK-based autopilot of the fake vehicle.
 
@@ -159,13 +94,12 @@ class FakeAutopilot:
     in (after_us, until_us]; with it HIGHRES_IMU carries those samples (decimated to the
     requested interval, each with its own time_usec) instead of one made from truth.
 
-    The EKF origin, as ArduPilot keeps it: SET_GPS_GLOBAL_ORIGIN is taken only while there is
-    no origin (GCS_Common.cpp ``set_ekf_origin``), with its altitude in cm (``altitude / 10``),
-    said ("EKF3 IMU0 origin set") and echoed as GPS_GLOBAL_ORIGIN; MAV_CMD_REQUEST_MESSAGE for
-    GPS_GLOBAL_ORIGIN is answered only while there is one (``send_ekf_origin``). ``ekf_start_s``:
-    the EKF starts this long after boot ("EKF3 IMU0 initialised") and discards an origin set
-    before it (AP_NavEKF3_core.cpp ``InitialiseVariables``: ``validOrigin = false``); None: it
-    started before anything arrived. A reboot forgets the origin and starts the EKF again.
+    The EKF origin, as ArduPilot keeps it (:class:`link.fakevehicle.ekf_origin.EkfOrigin`): a
+    SET_GPS_GLOBAL_ORIGIN it takes is said ("EKF3 IMU0 origin set") and echoed as
+    GPS_GLOBAL_ORIGIN; MAV_CMD_REQUEST_MESSAGE for GPS_GLOBAL_ORIGIN is answered only while
+    there is one (``send_ekf_origin``). ``ekf_start_s``: the EKF starts this long after boot
+    ("EKF3 IMU0 initialised") and discards an origin set before it; None: it started before
+    anything arrived. A reboot forgets the origin and starts the EKF again.
 
     What its EKF keeps of the estimates (:class:`ExtNavIntake`: ArduPilot's 20 ms, PX4's 10 ms,
     the ODOMETRY frame; ``ext_nav``: whose, by default the time rules' flavour;
@@ -193,7 +127,7 @@ class FakeAutopilot:
         self.nav, self.imu = nav, imu
         self._imu_last_us: int | None = None
         self._t0: int | None = None
-        self.clock = clock or (lambda: (time.monotonic_ns() - self._t0) // 1000)
+        self.clock = clock or self._since_start_us
         self.on_vision = on_vision
         self.supported = set(supported_streams)
         self.intervals_s: dict[str, float] = {}
@@ -212,13 +146,21 @@ class FakeAutopilot:
             raise ValueError(f"FakeAutopilot ext_nav: expected ideal, ardupilot or px4, got {ext_nav!r}")
         self.intake = ExtNavIntake(ext_nav or time_rules, viso_pos_m_nse, viso_yaw_m_nse, err_norm)
         self.rules_converged_at_us: int | None = None   # vehicle clock when PX4's filter converged
-        if ekf_start_s is not None and not (math.isfinite(ekf_start_s) and ekf_start_s >= 0):
-            raise ValueError(f"FakeAutopilot ekf_start_s: expected None or seconds >= 0, got {ekf_start_s}")
-        self.ekf_start_s = ekf_start_s
-        self.origin: tuple[int, int, int] | None = None   # (lat degE7, lon degE7, alt mm) the EKF has
-        self.origin_log: list[tuple[int, str]] = []       # (true clock us, "set" | "wiped" | "ignored" | "rebooted")
-        self._boot_us = 0                                 # true clock at the last boot
-        self._ekf_started = ekf_start_s is None
+        self.ekf = EkfOrigin(lambda: int(self.clock()), ekf_start_s)
+
+    def _since_start_us(self) -> int:
+        """The default clock: us since start() (0 before)."""
+        return 0 if self._t0 is None else (time.monotonic_ns() - self._t0) // 1000
+
+    @property
+    def origin(self) -> tuple[int, int, int] | None:
+        """(lat degE7, lon degE7, alt mm) the EKF has, or None."""
+        return self.ekf.current()
+
+    @property
+    def origin_log(self) -> list[tuple[int, str]]:
+        """(true clock us, "set" | "wiped" | "ignored" | "rebooted") of the origin's changes."""
+        return self.ekf.status()["log"]
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "FakeAutopilot":
@@ -226,7 +168,7 @@ class FakeAutopilot:
         from mavsdk.plugins.mavlink_direct_server import MavlinkDirectServer
 
         self._t0 = time.monotonic_ns()
-        self._boot_us = int(self.clock())
+        self.ekf.boot()
         cfg = Configuration.create_manual(self.system_id, 1, False)
         self._sdk = Mavsdk(cfg)
         cfg.destroy()
@@ -276,18 +218,11 @@ class FakeAutopilot:
             self.rules.reboot()
             self.intake.reset()
             self.rules_converged_at_us = None
-            self._boot_us = int(self.clock())
-            self._ekf_started = self.ekf_start_s is None
-            if self.origin is not None:
-                self.origin = None
-                self.origin_log.append((self._boot_us, "rebooted"))
+        self.ekf.boot()
 
     def forget_origin(self) -> None:
         """The EKF loses its origin without a word (what TagNav can only see by asking for it)."""
-        with self._lock:
-            if self.origin is not None:
-                self.origin = None
-                self.origin_log.append((int(self.clock()), "wiped"))
+        self.ekf.forget()
 
     def inject_garbage(self, count: int, seed: int = 0) -> int:
         """Corrupted packets: ``count`` junk datagrams (random bytes, 0xFD-prefixed junk) to the service's port."""
@@ -335,50 +270,25 @@ class FakeAutopilot:
         a = np.asarray(out[4], dtype=float) if len(out) > 4 else np.zeros(3)
         return t_true_us + self._offset_us, p, v, rpy, w, a
 
-    def _stream_imu(self, interval_s: float) -> None:
+    def _stream_imu(self, imu: Callable[[int, int], list], interval_s: float) -> None:
         """HIGHRES_IMU from the IMU samples since the last one sent, one per requested interval."""
         now_us = int(self.clock())
         step_us = interval_s * 1e6
-        if self._imu_last_us is None:
-            self._imu_last_us = int(now_us - step_us)
-        for t_us, acc, gyro in self.imu(self._imu_last_us, now_us):
-            if t_us - self._imu_last_us < step_us - 500:      # decimate to the requested rate
+        last_us = int(now_us - step_us) if self._imu_last_us is None else self._imu_last_us
+        for t_us, acc, gyro in imu(last_us, now_us):
+            if t_us - last_us < step_us - 500:      # decimate to the requested rate
                 continue
-            self._imu_last_us = int(t_us)
-            self._send("HIGHRES_IMU", {"time_usec": int(t_us) + self._offset_us, "xacc": acc[0], "yacc": acc[1],
-                                       "zacc": acc[2], "xgyro": gyro[0], "ygyro": gyro[1], "zgyro": gyro[2],
-                                       "xmag": 0.2, "ymag": 0.0, "zmag": 0.4, "abs_pressure": 1013.25,
-                                       "diff_pressure": 0.0, "pressure_alt": 0.0, "temperature": 20.0,
-                                       "fields_updated": 0x003F, "id": 0})
+            self._imu_last_us = last_us = int(t_us)
+            self._send("HIGHRES_IMU", imu_sample_fields(int(t_us) + self._offset_us, acc, gyro))
 
     def _stream(self, name: str) -> None:
         if name == "HIGHRES_IMU" and self.imu is not None:
             with self._lock:
                 interval = self.intervals_s.get(name, 0.1)
-            self._stream_imu(interval)
+            self._stream_imu(self.imu, interval)
             return
-        t_us, p, v, rpy, w, a = self._truth_now()
-        if name == "ATTITUDE":
-            self._send(name, {"time_boot_ms": t_us // 1000, "roll": rpy[0], "pitch": rpy[1], "yaw": rpy[2],
-                              "rollspeed": w[0], "pitchspeed": w[1], "yawspeed": w[2]})
-        elif name == "LOCAL_POSITION_NED":
-            self._send(name, {"time_boot_ms": t_us // 1000, "x": p[0], "y": p[1], "z": p[2],
-                              "vx": v[0], "vy": v[1], "vz": v[2]})
-        elif name == "HIGHRES_IMU":
-            R_ned_body = lie.euler_zyx_to_rotation(*rpy)
-            f_body = R_ned_body.T @ (a - GRAVITY_NED)  # specific force: an IMU at rest reads -g
-            self._send(name, {"time_usec": t_us, "xacc": f_body[0], "yacc": f_body[1], "zacc": f_body[2],
-                              "xgyro": w[0], "ygyro": w[1], "zgyro": w[2], "xmag": 0.2, "ymag": 0.0,
-                              "zmag": 0.4, "abs_pressure": 1013.25, "diff_pressure": 0.0,
-                              "pressure_alt": -p[2], "temperature": 20.0, "fields_updated": 0x1FFF, "id": 0})
-        elif name == "ODOMETRY":
-            R = lie.euler_zyx_to_rotation(*rpy)
-            vb = R.T @ v
-            self._send(name, {"time_usec": t_us, "frame_id": 1, "child_frame_id": 12, "x": p[0], "y": p[1],
-                              "z": p[2], "q": [float(c) for c in lie.rotation_to_quaternion(R)],
-                              "vx": vb[0], "vy": vb[1], "vz": vb[2], "rollspeed": w[0], "pitchspeed": w[1],
-                              "yawspeed": w[2], "pose_covariance": [0.0] * 21, "velocity_covariance": [0.0] * 21,
-                              "reset_counter": 0, "estimator_type": 2, "quality": 100})
+        if name in STATE_MESSAGES:
+            self._send(name, state_fields(name, *self._truth_now()))
 
     def _run(self) -> None:
         next_hb = 0.0
@@ -413,22 +323,14 @@ class FakeAutopilot:
     # ------------------------------------------------------------------ the EKF origin
     def _ekf_step(self) -> None:
         """The EKF starts ``ekf_start_s`` after boot and discards an origin set before it."""
-        with self._lock:
-            if self._ekf_started or self.ekf_start_s is None \
-                    or int(self.clock()) - self._boot_us < self.ekf_start_s * 1e6:
-                return
-            self._ekf_started = True
-            if self.origin is not None:
-                self.origin = None
-                self.origin_log.append((int(self.clock()), "wiped"))
-        self._text("EKF3 IMU0 initialised")
+        if self.ekf.step():
+            self._text("EKF3 IMU0 initialised")
 
     def _text(self, text: str) -> None:
         self._send("STATUSTEXT", {"severity": MAV_SEVERITY_INFO, "text": text, "id": 0, "chunk_seq": 0})
 
     def _send_origin(self) -> None:
-        with self._lock:
-            o = self.origin
+        o = self.ekf.current()
         if o is not None:
             self._send("GPS_GLOBAL_ORIGIN", {"latitude": o[0], "longitude": o[1], "altitude": o[2],
                                              "time_usec": self.vehicle_time_us()})
@@ -438,15 +340,9 @@ class FakeAutopilot:
         if int(f.get("target_system", 0)) not in (0, self.system_id) \
                 or not (abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000):
             return
-        with self._lock:
-            if self.origin is not None:   # set_ekf_origin: an origin once set stays
-                self.origin_log.append((int(self.clock()), "ignored"))
-                return
-            alt_cm = int(int(f["altitude"]) / 10)   # C integer division: toward zero
-            self.origin = (lat, lon, alt_cm * 10)
-            self.origin_log.append((int(self.clock()), "set"))
-        self._text("EKF3 IMU0 origin set")
-        self._send_origin()
+        if self.ekf.take(lat, lon, int(f["altitude"])):
+            self._text("EKF3 IMU0 origin set")
+            self._send_origin()
 
     def _on_request_message(self, msg, _ud=None) -> None:
         f = json.loads(msg.fields_json)
@@ -460,8 +356,7 @@ class FakeAutopilot:
             self._send_origin()
 
     def origin_status(self) -> dict:
-        with self._lock:
-            return dict(origin=self.origin, ekf_started=self._ekf_started, log=list(self.origin_log))
+        return self.ekf.status()
 
     # ------------------------------------------------------------------ receiving (MAVSDK callback thread)
     def _on_set_interval(self, msg, _ud=None) -> None:
@@ -539,32 +434,7 @@ class FakeAutopilot:
             return list(self.received.get(name, []))
 
     def _report(self, name: str, f: dict) -> None:
-        if name == "VISION_POSITION_ESTIMATE":
-            est = VisionEstimate(time_us=int(f["usec"]), position_ned=np.array([f["x"], f["y"], f["z"]], float),
-                                 rpy=np.array([f["roll"], f["pitch"], f["yaw"]], float),
-                                 covariance=upper_to_cov([_nan(c) for c in f["covariance"]]),
-                                 reset_counter=int(f["reset_counter"]))
-            R_est = lie.euler_zyx_to_rotation(*est.rpy)
-        else:
-            q = np.array([_nan(c) for c in f["q"]])
-            R_est = lie.quaternion_to_rotation(q / np.linalg.norm(q))
-            R_ned_body = R_est
-            vb = np.array([_nan(f["vx"]), _nan(f["vy"]), _nan(f["vz"])])
-            est = VisionEstimate(time_us=int(f["time_usec"]), position_ned=np.array([f["x"], f["y"], f["z"]], float),
-                                 rpy=lie.rotation_to_euler_zyx(R_est),
-                                 covariance=upper_to_cov([_nan(c) for c in f["pose_covariance"]]),
-                                 reset_counter=int(f["reset_counter"]), quality=int(f["quality"]),
-                                 velocity_ned=None if not np.isfinite(vb).all() else R_ned_body @ vb)
-        # time of validity on the reported clock -> true time
-        t_true_s = (est.time_us - self._offset_us) / 1e6
-        p, _, rpy, *_ = self.truth(t_true_s)
-        p, rpy = np.asarray(p, float), np.asarray(rpy, float)
-        R_true = lie.euler_zyx_to_rotation(*rpy)
-        rot_err = float(np.linalg.norm(lie.so3_log(lie.project_to_rotation(R_true.T @ R_est))))
-        if f.get("_fused"):
-            f["_ekf_noise"] = self.intake.noise(est.covariance)
-        rep = VisionReport(kind=name, estimate=est, truth_position_ned=p, truth_rpy=rpy,
-                           position_error=est.position_ned - p, rotation_error_rad=rot_err, fields=f)
+        rep = vision_report(name, f, self.truth, self._offset_us, self.intake.noise)
         with self._lock:
             self.reports.append(rep)
         if self.on_vision is not None:
