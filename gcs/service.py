@@ -26,7 +26,7 @@ from gcs.service_audit import AuditFeed
 from gcs.mcap_record import McapRecorder
 from gcs.pacing import COAST_RATE_HZ, FramePacing
 from gcs.record import Recorder
-from gcs.service_bus import Ros2Handoff, open_bus, video_bus
+from gcs.service_bus import BusOutputs, Ros2Handoff, open_bus, video_bus
 from gcs.service_status import StatusMixin
 from gcs.recording import recorder_video
 from link.bus import Bus
@@ -51,7 +51,7 @@ class _ClockReset:
     at: float
 
 
-class Service(StatusMixin):
+class Service(StatusMixin, BusOutputs):
     """``tagnav run``: start(), then stop() (or run_forever())."""
 
     def __init__(self, cfg: Config, recorder: Recorder | McapRecorder | None = None):
@@ -361,18 +361,7 @@ class Service(StatusMixin):
                     del self.latencies_ms[:-2000], self.proc_ms[:-2000], self.pipeline_ms[:-2000]
         elif res.state == LOST:
             self.not_sent["lost"] += 1
-        if self.bus is not None:
-            if res.pose is not None:
-                payload = dict(self._pose_payload(res), sent=self.sent > sent_before)
-                self._publish("pose", payload)
-                if self.ros2 is not None:
-                    if payload["sent"]:   # published once the link sent it (its last checks may drop it)
-                        self._ros2_after_link(payload, int(res.estimate.time_us))
-                    else:
-                        self._publish_ros2(payload)
-            if self.cfg.bus.publish_detections and res.seq >= 0:
-                self._publish("detections", dict(time_us=res.capture_time_us, frame_seq=res.seq,
-                                                 detections=res.detections))
+        self._publish_result(res, sent=self.sent > sent_before)
 
     def _periodic(self, now: float) -> None:
         if now - self._last_wait_log >= WAIT_LOG_S:
@@ -407,46 +396,6 @@ class Service(StatusMixin):
                 self.link.send_statustext(f"TagNav {ev}", sev)
             except Exception as exc:  # pragma: no cover
                 self._error(f"statustext: {exc}")
-
-    def _publish_audit(self, payload: dict) -> None:
-        if self.bus is not None:
-            self._publish("audit", payload)
-
-    def _publish(self, topic: str, payload: dict) -> None:
-        if self.bus is None:
-            return
-        try:
-            self.bus.publish(topic, payload)
-        except Exception as exc:
-            self._error(f"bus publish {topic}: {exc}")
-
-    def _ros2_after_link(self, pose: dict, usec: int) -> None:
-        """A pose handed to the link reaches ROS 2 once the link sent its estimate."""
-        if self.ros2 is not None:
-            self._ros2_handoff.handed(pose, usec, self.ros2)
-
-    def _on_link_sent(self, est) -> None:
-        """The link's on_sent (its I/O thread): the estimate left for the autopilot."""
-        if self.ros2 is not None:
-            self._ros2_handoff.sent(int(est.time_us))
-
-    def _publish_ros2(self, pose: dict) -> None:
-        """The pose as ROS 2 messages, stamped with the capture time on the clock of
-        ``bus.ros2_stamp`` (``unix``: the vehicle clock mapped through this host's now)."""
-        t_us = pose["time_us"]
-        if self.ros2 is None:
-            return
-        stamp_ns: int | None
-        if self.cfg.bus.ros2_stamp == "vehicle":
-            stamp_ns = int(t_us) * 1000
-        else:
-            vnow = self.link.vehicle_time_us() if self.link is not None else None
-            stamp_ns = None if vnow is None else time.time_ns() - (int(vnow) - int(t_us)) * 1000
-        try:
-            self.ros2.publish(pose, stamp_ns)
-        except Exception as exc:
-            self.ros2.counters["errors"] += 1
-            self._error(f"bus publish ROS 2 pose: {exc}")
 
     def _error(self, msg: str, quiet: bool = False) -> None:
         if not quiet:

@@ -1,15 +1,18 @@
-"""The service's outputs on Zenoh: the session of ``[bus]`` with its queryables and guard, and
-the ROS 2 publisher of ``bus.ros2``. Both are outputs: a failure to open one is reported and
-the service runs on without it."""
+"""The service's outputs on Zenoh: the session of ``[bus]`` with its queryables and guard, the
+ROS 2 publisher of ``bus.ros2``, and what the service publishes on them (:class:`BusOutputs`).
+Both are outputs: a failure to open one is reported and the service runs on without it."""
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
+from estimator.core import FrameResult
 from gcs.config import Config, bus_config
 from link.bus import Bus, BusConfig
+from link.mavlink import MavlinkLink
 from link.ros2 import Ros2Publisher
 
 log = logging.getLogger("tagnav.service")
@@ -92,3 +95,73 @@ class Ros2Handoff:
                 self._wait[usec] = None
         if pose is not None:
             self._publish(pose)
+
+
+class BusOutputs:
+    """What :class:`gcs.service.Service` publishes on the bus and ROS 2 (the attributes below are
+    the service's): each frame's pose and detections, the audit, and the ROS 2 pose once the
+    link sent its estimate. A failed publish is reported (``_error``) and the service goes on."""
+
+    cfg: Config
+    link: MavlinkLink | None
+    bus: Bus | None
+    ros2: Ros2Publisher | None
+    _ros2_handoff: Ros2Handoff
+    _error: Callable[..., None]
+    _pose_payload: Callable[[FrameResult], dict[str, Any]]
+
+    def _publish_result(self, res: FrameResult, sent: bool) -> None:
+        """A frame's (or forecast's) pose, ``sent``: its estimate went to the autopilot; and its detections."""
+        if self.bus is None:
+            return
+        if res.pose is not None:
+            payload = dict(self._pose_payload(res), sent=sent)
+            self._publish("pose", payload)
+            if self.ros2 is not None:
+                if payload["sent"] and res.estimate is not None:   # published once the link sent it
+                    self._ros2_after_link(payload, int(res.estimate.time_us))   # (its last checks may drop it)
+                else:
+                    self._publish_ros2(payload)
+        if self.cfg.bus.publish_detections and res.seq >= 0:
+            self._publish("detections", dict(time_us=res.capture_time_us, frame_seq=res.seq,
+                                             detections=res.detections))
+
+    def _publish_audit(self, payload: dict) -> None:
+        if self.bus is not None:
+            self._publish("audit", payload)
+
+    def _publish(self, topic: str, payload: dict) -> None:
+        if self.bus is None:
+            return
+        try:
+            self.bus.publish(topic, payload)
+        except Exception as exc:
+            self._error(f"bus publish {topic}: {exc}")
+
+    def _ros2_after_link(self, pose: dict, usec: int) -> None:
+        """A pose handed to the link reaches ROS 2 once the link sent its estimate."""
+        if self.ros2 is not None:
+            self._ros2_handoff.handed(pose, usec, self.ros2)
+
+    def _on_link_sent(self, est) -> None:
+        """The link's on_sent (its I/O thread): the estimate left for the autopilot."""
+        if self.ros2 is not None:
+            self._ros2_handoff.sent(int(est.time_us))
+
+    def _publish_ros2(self, pose: dict) -> None:
+        """The pose as ROS 2 messages, stamped with the capture time on the clock of
+        ``bus.ros2_stamp`` (``unix``: the vehicle clock mapped through this host's now)."""
+        t_us = pose["time_us"]
+        if self.ros2 is None:
+            return
+        stamp_ns: int | None
+        if self.cfg.bus.ros2_stamp == "vehicle":
+            stamp_ns = int(t_us) * 1000
+        else:
+            vnow = self.link.vehicle_time_us() if self.link is not None else None
+            stamp_ns = None if vnow is None else time.time_ns() - (int(vnow) - int(t_us)) * 1000
+        try:
+            self.ros2.publish(pose, stamp_ns)
+        except Exception as exc:
+            self.ros2.counters["errors"] += 1
+            self._error(f"bus publish ROS 2 pose: {exc}")
