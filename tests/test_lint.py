@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,6 +68,40 @@ def test_no_new_function_over_the_complexity_limit():
         line for line in out.stdout.splitlines() if any(f"`{n.split('::')[1]}`" in line and line.startswith(n.split("::")[0])
                                                       for n in new))
     assert not gone, "no longer over the complexity limit: remove from OVER_THE_COMPLEXITY_LIMIT:\n" + "\n".join(gone)
+
+
+#: Modules mypy may still check without strict optional (pyproject.toml's override with
+#: ``strict_optional = false``). The list may only shrink: a module added there fails.
+NOT_YET_STRICT_OPTIONAL = frozenset({
+    "estimator.calibboard",
+    "estimator.survey",
+    "gcs.survey",
+})
+
+
+def not_strict_optional(pyproject: dict) -> set[str]:
+    """The modules of the mypy overrides in ``pyproject`` (parsed) that turn strict optional off."""
+    out: set[str] = set()
+    for o in pyproject.get("tool", {}).get("mypy", {}).get("overrides", []):
+        if o.get("strict_optional") is False:
+            mods = o.get("module", [])
+            out |= {mods} if isinstance(mods, str) else set(mods)
+    return out
+
+
+def test_not_strict_optional_reads_every_override():
+    doc = tomllib.loads('[tool.mypy]\nstrict_optional = true\n'
+                        '[[tool.mypy.overrides]]\nmodule = ["a.b", "c"]\nstrict_optional = false\n'
+                        '[[tool.mypy.overrides]]\nmodule = "d"\nstrict_optional = false\n'
+                        '[[tool.mypy.overrides]]\nmodule = ["e"]\nignore_missing_imports = true\n')
+    assert not_strict_optional(doc) == {"a.b", "c", "d"}
+
+
+def test_the_modules_without_strict_optional_may_only_shrink():
+    listed = not_strict_optional(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8")))
+    new = sorted(listed - NOT_YET_STRICT_OPTIONAL)
+    assert not new, ("pyproject.toml turns strict optional off for modules that had it: "
+                     f"{new}; narrow their Optional values instead")
 
 
 def test_mypy_on_the_typed_packages_finds_nothing(tmp_path):
