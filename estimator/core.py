@@ -14,6 +14,12 @@ States (docs/service.md): waiting_for_link -> initializing -> tracking <-> coast
 -> initializing (re-initialised with reset_counter + 1). Every change is a
 :class:`StateChange` in the result that made it; only the core changes its state (a caller
 asks, :meth:`EstimatorCore.wait_for_link`, :meth:`EstimatorCore.link_ready`, :meth:`EstimatorCore.reset`).
+
+The core's parts, each with one job: :mod:`estimator.tracking` (where to look for the tags in
+a frame: each camera's channel, ROI and direct tracking), :mod:`estimator.propagator` (the
+motion between frames: the buffered twists or IMU samples, the prediction and the forecast),
+the filter (:mod:`estimator.filter`); the core itself admits each frame, initialises, fuses
+the measurements and runs the state machine.
 """
 from __future__ import annotations
 
