@@ -5,9 +5,11 @@ from __future__ import annotations
 import logging
 
 from gcs.config import MavlinkSection
+from link.autopilots import PX4_TIMESYNC_RATE_HZ
 from link.mavlink import MAVLINK2_OVERHEAD, SIGNATURE_LEN, payload_bytes
+from link.mavlink.clock import TIMESYNC_PERIOD_S
 
-__all__ = ["DOWNLINK_SHARE", "IMU_RATE_HZ", "MAVLINK2_OVERHEAD", "PAYLOAD_BYTES", "UPLINK_SHARE", "link_budget",
+__all__ = ["DOWNLINK_SHARE", "IMU_RATE_HZ", "MAVLINK2_OVERHEAD", "PAYLOAD_BYTES", "TIMESYNC_FRAMES_HZ", "UPLINK_SHARE", "link_budget",
            "requested_rates"]
 
 log = logging.getLogger("tagnav.service")
@@ -20,6 +22,10 @@ IMU_RATE_HZ = 200.0
 PAYLOAD_BYTES = {n: payload_bytes(n) for n in ("VISION_POSITION_ESTIMATE", "ODOMETRY", "ATTITUDE", "LOCAL_POSITION_NED",
                                                "HIGHRES_IMU", "TIMESYNC", "HEARTBEAT", "STATUSTEXT")}
 UPLINK_SHARE, DOWNLINK_SHARE = 0.5, 0.6   # of a radio's capacity: room for retries, parameters, a GCS
+# TIMESYNC frames TagNav sends each second once its clock has converged: its own requests and its
+# answers to PX4's. The fast requests until convergence (and for FAST_AFTER_DOUBT_S after a doubt)
+# are a transient of a few seconds that the share left above absorbs.
+TIMESYNC_FRAMES_HZ = 1.0 / TIMESYNC_PERIOD_S + PX4_TIMESYNC_RATE_HZ
 
 
 def link_budget(kbit_s: float, rates: dict[str, float], odometry: bool,
@@ -28,7 +34,7 @@ def link_budget(kbit_s: float, rates: dict[str, float], odometry: bool,
 
     Returns (rates, max_vision_hz, odometry): the streams scaled down together to use at most
     ``UPLINK_SHARE`` of the link, and the estimates limited to ``DOWNLINK_SHARE`` after the
-    heartbeat, TIMESYNC (PX4 asks at 10 Hz; ours) and STATUSTEXT (<= 1/s); ODOMETRY is dropped
+    heartbeat, TIMESYNC (``TIMESYNC_FRAMES_HZ``) and STATUSTEXT (<= 1/s); ODOMETRY is dropped
     first when both would fall below 15 Hz. ``kbit_s`` 0: no limit."""
     if not kbit_s:
         return dict(rates), 0.0, odometry
@@ -37,7 +43,7 @@ def link_budget(kbit_s: float, rates: dict[str, float], odometry: bool,
     up = sum(r * frame[k] for k, r in rates.items())
     scale = min(1.0, UPLINK_SHARE * cap / up) if up > 0 else 1.0
     fitted = {k: r * scale for k, r in rates.items()}
-    fixed = frame["HEARTBEAT"] + 12.0 * frame["TIMESYNC"] + frame["STATUSTEXT"]
+    fixed = frame["HEARTBEAT"] + TIMESYNC_FRAMES_HZ * frame["TIMESYNC"] + frame["STATUSTEXT"]
     room = max(0.0, DOWNLINK_SHARE * cap - fixed)
     per = frame["VISION_POSITION_ESTIMATE"] + (frame["ODOMETRY"] if odometry else 0)
     if odometry and room / per < 15.0:

@@ -30,6 +30,16 @@ def test_57k6_radio_budget():
     up = sum(r * (PAYLOAD_BYTES[k] + MAVLINK2_OVERHEAD) for k, r in fitted.items())
     assert up <= 0.5 * cap + 1e-6 and fitted["ATTITUDE"] == fitted["LOCAL_POSITION_NED"]
     assert not odo and 20.0 <= hz and hz * (PAYLOAD_BYTES["VISION_POSITION_ESTIMATE"] + MAVLINK2_OVERHEAD) <= 0.6 * cap
+    # the downlink's share holds the estimates and what TagNav sends beside them each second once its
+    # clock has converged: TIMESYNC (its requests at the steady period and its answers to PX4's), a
+    # heartbeat and a STATUSTEXT, and no more is left unused than one estimate
+    from gcs.link_budget import TIMESYNC_FRAMES_HZ
+    from link.autopilots import PX4_TIMESYNC_RATE_HZ
+    from link.mavlink.clock import TIMESYNC_PERIOD_S
+    assert TIMESYNC_FRAMES_HZ == 1 / TIMESYNC_PERIOD_S + PX4_TIMESYNC_RATE_HZ
+    frame = {k: PAYLOAD_BYTES[k] + MAVLINK2_OVERHEAD for k in PAYLOAD_BYTES}
+    beside = TIMESYNC_FRAMES_HZ * frame["TIMESYNC"] + frame["HEARTBEAT"] + frame["STATUSTEXT"]
+    assert 0 <= 0.6 * cap - beside - hz * frame["VISION_POSITION_ESTIMATE"] < 1e-6 * cap
     _, hz_signed, _ = link_budget(57.6, rates, False, True)
     assert hz_signed < hz                                                  # signatures cost bytes too
 
