@@ -67,6 +67,10 @@ def test_wifi_estimates_on_the_vehicle_clock():
     in_relay = 3      # frames still in the relay's 30 ms + jitter when the vehicle stopped
     assert vid["decoded"] + vid["corrupt"] + vid["skipped"] + lost >= v["frames_sent"] - in_relay, (vid, lost)
     assert vid["decoded"] > 0 and v["estimates"] > 0
+    # the status says what the loss cost: the frames refused of the last 10 s, and the camera's
+    # key frame every 1/3 s (10 frames at 30 Hz) that bounds each loss's cost
+    r = vid["refused_after_loss"]
+    assert r["refused"] > 0 and r["units"] > r["refused"] and r["key_frame_interval"] == 10, r
     assert_frames_accounted(res)
 
 

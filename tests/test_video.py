@@ -126,6 +126,82 @@ def test_sender_restart_and_packet_loss_are_survived():
         assert src.counters()["relocks"] == 1
 
 
+def _stream_with_loss(loss_rate: float, n: int = 90, gop: int = 10) -> tuple[dict, list[tuple[bool, bool]]]:
+    """n frames over RTP, datagrams dropped at random by the sender (seeded); returns the source's
+    counters and, per frame, whether the sender dropped any of its datagrams, and some but not all."""
+    lost: list[tuple[bool, bool]] = []
+    with open_video("rtp://127.0.0.1:0", max_age_ms=1e9) as src:
+        with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H, container="rtp", gop=gop,
+                          loss_rate=loss_rate, seed=11) as st:
+            t_next = time.monotonic()
+            for i in range(n):
+                before, sent_before = st.datagrams_lost, st.datagrams_sent
+                st.send(scene(i), now_us())
+                some = st.datagrams_lost > before
+                lost.append((some, some and st.datagrams_sent > sent_before))
+                src.latest(0.05)
+                t_next += 1 / 30
+                time.sleep(max(0.0, t_next - time.monotonic()))
+        c = src.counters()
+        for _ in range(50):   # the last datagrams on their way through the receiver
+            time.sleep(0.02)
+            c = src.counters()
+            if c["refused_after_loss"]["units"] == c["decoded"] + c["corrupt"] + c["skipped"]:
+                break
+    return c, lost
+
+
+def test_frames_refused_after_lost_datagrams_are_a_share_on_the_status():
+    """What a lossy link costs the video is said on the status: of the access units of the last
+    10 s, how many the decoder gate refused (the damaged frame and every frame after it until the
+    next key frame), the key-frame interval the stream shows, and from a tenth on a note that says
+    why and what helps. Real H.264 over RTP on loopback, the sender dropping datagrams (seeded):
+    the refused frames are at least the frames that lost some of their datagrams (an IDR that
+    lost only its SPS or PPS still decodes on the ones it had, and the last frame's loss shows
+    only in the next frame) and at most the frames from the first loss of a GOP to its end; a
+    clean stream shows none."""
+    gop = 10
+    clean, _ = _stream_with_loss(0.0, n=40, gop=gop)
+    r = clean["refused_after_loss"]
+    assert r["refused"] == 0 and r["share"] == 0.0 and "note" not in r, r
+    assert r["units"] == clean["decoded"] > 0 and r["key_frame_interval"] == gop, (r, clean["decoded"])
+
+    c, lost = _stream_with_loss(0.02, gop=gop)
+    r = c["refused_after_loss"]
+    assert r["refused"] == c["corrupt"] + c["skipped"], (r, c)
+    assert r["units"] == c["decoded"] + c["corrupt"] + c["skipped"], (r, c)
+    assert r["key_frame_interval"] == gop, r
+    damaged = [i for i, (_, part) in enumerate(lost) if part]          # arrived, in part
+    hit = [i for i, (any_lost, _) in enumerate(lost) if any_lost]       # arrived in part, or not at all
+    idr_damaged = [i for i in damaged if i % gop == 0]
+    most = sum(gop - min(i for i in hit if i // gop == g) % gop for g in {i // gop for i in hit})
+    assert damaged and len(damaged) - len(idr_damaged) - 1 <= r["refused"] <= most, (r, damaged, hit)
+    assert r["share"] == round(r["refused"] / r["units"], 3)
+    assert ("note" in r) == (r["share"] >= 0.1 and r["units"] >= 30), r
+    if "note" in r:
+        assert f"one every {gop} frames" in r["note"] and "key-frame interval" in r["note"], r["note"]
+
+
+def test_the_refused_share_forgets_what_left_its_window_and_keeps_the_usual_key_frame_interval():
+    """RefusedShare over explicit arrival times: units older than the window leave the share; a
+    key frame lost whole (an interval of 20 among intervals of 10) does not move the interval."""
+    from link.video.base import RefusedShare
+
+    r = RefusedShare(window_s=10.0)
+    t = 0.0
+    for i in range(60):                       # 2 s at 30 Hz, a key frame every 10, frames 5-9 refused
+        r.note(t, refused=5 <= i < 10, idr=i % 10 == 0 and i != 30)   # the IDR of frame 30 lost whole
+        t += 1 / 30
+    s = r.summary()
+    assert (s["units"], s["refused"], s["key_frame_interval"]) == (60, 5, 10), s
+    assert "note" not in s    # 5 of 60 is under a tenth
+    for i in range(60, 360):                  # 10 s more, all decoded: the refused ones leave the window
+        r.note(t, refused=False, idr=i % 10 == 0)
+        t += 1 / 30
+    s = r.summary()
+    assert s["refused"] == 0 and 299 <= s["units"] <= 301 and s["key_frame_interval"] == 10, s   # 10 s at 30 Hz
+
+
 def test_latest_hands_out_only_the_newest_and_counts_dropped():
     with open_video("udp://127.0.0.1:0", max_age_ms=1e9) as src:
         with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H) as st:

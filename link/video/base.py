@@ -8,6 +8,7 @@ import logging
 import socket
 import threading
 import time
+from collections import deque
 from typing import Any, Callable
 
 import numpy as np
@@ -22,6 +23,56 @@ log = logging.getLogger("tagnav.video")
 
 UNUSABLE_AFTER_S = 1.5  # data but no frame for this long: say why (a GOP of up to 1.5 s is normal)
 RTSP_RETRY_S = 1.0
+REFUSED_WINDOW_S = 10.0  # the status's share of access units the decoder gate refused, over this long
+REFUSED_NOTE_SHARE = 0.1  # ... said in words (``loss_note``) from this share on,
+REFUSED_NOTE_UNITS = 30   # ... over at least this many access units
+
+
+class RefusedShare:
+    """What datagram loss costs a stream: of the H.264 access units of the last ``window_s``,
+    the share the decoder gate refused (damaged by a lost datagram, or decodable only from a
+    damaged reference: every frame up to the next key frame), and the key-frame interval the
+    stream shows (access units from one IDR to the next, the median of the last 8 intervals: a
+    key frame lost whole doubles one of them). Over a lossy link these refused
+    frames are most of TagNav's error: the service forecasts on the twists in between
+    (docs/service.md, "TagNav's own error over a lossy link")."""
+
+    def __init__(self, window_s: float = REFUSED_WINDOW_S) -> None:
+        self.window_s = float(window_s)
+        self._units: deque[tuple[float, bool]] = deque()   # (arrival s, refused)
+        self._refused = 0
+        self._since_idr: int | None = None
+        self._intervals: deque[int] = deque(maxlen=8)
+
+    @property
+    def key_frame_interval(self) -> int | None:
+        return sorted(self._intervals)[(len(self._intervals) - 1) // 2] if self._intervals else None
+
+    def note(self, t: float, refused: bool, idr: bool) -> None:
+        """One access unit that arrived at ``t`` (monotonic s): refused or fed to the decoder; an IDR?"""
+        if idr:
+            if self._since_idr is not None:
+                self._intervals.append(self._since_idr)
+            self._since_idr = 0
+        if self._since_idr is not None:
+            self._since_idr += 1
+        self._units.append((t, bool(refused)))
+        self._refused += bool(refused)
+        while self._units and self._units[0][0] < t - self.window_s:
+            self._refused -= self._units.popleft()[1]
+
+    def summary(self) -> dict[str, Any]:
+        n = len(self._units)
+        share = self._refused / n if n else 0.0
+        out: dict[str, Any] = dict(window_s=self.window_s, units=n, refused=self._refused, share=round(share, 3),
+                                   key_frame_interval=self.key_frame_interval)
+        if n >= REFUSED_NOTE_UNITS and share >= REFUSED_NOTE_SHARE:
+            every = (f", one every {self.key_frame_interval} frames here" if self.key_frame_interval else "")
+            out["note"] = (f"{share:.0%} of the last {n} frames refused after lost datagrams (a damaged frame and "
+                           f"every frame after it until the next key frame{every}): the service forecasts in "
+                           f"between, so its error grows; a shorter key-frame interval, FEC or a cleaner link "
+                           f"keeps more of them (docs/video-pipelines.md)")
+        return out
 
 
 class SourceBase:
@@ -101,6 +152,7 @@ class SourceBase:
         self._sock: socket.socket | None = None
         self._sub = None
         self._mapper = PtsClockMap(self.latency_ms * 1000.0)
+        self._refused_share = RefusedShare()   # udp://, rtp://, rtsp://: what the decoder gate refused
         self._clock_epoch: Any = None  # the clock model's clock_epoch the mapping was made on
         self._future_logged = False
         self.local_address: tuple[str, int] | None = None
@@ -129,6 +181,11 @@ class SourceBase:
     def _count(self, key: str, n: int = 1) -> None:
         with self._cond:
             self._counts[key] += n
+
+    def _note_unit(self, refused: bool, idr: bool) -> None:
+        """An access unit the decoder gate refused (lost datagrams, a broken reference) or fed."""
+        with self._cond:
+            self._refused_share.note(time.monotonic(), refused, idr)
 
     def _vehicle_us(self, t: float) -> int | None:
         """Local monotonic seconds on the vehicle clock (local µs without a clock model)."""

@@ -92,6 +92,8 @@ class VideoSource(UdpReceiver, ContainerReader, ZenohImages):
     def counters(self) -> dict[str, Any]:
         with self._cond:
             c: dict[str, Any] = dict(self._counts)
+            if self.kind in ("udp", "rtp", "rtsp"):
+                c["refused_after_loss"] = self._refused_share.summary()
         c["state"] = self.state
         c["video_error"] = self.video_error
         if self.kind in ("udp", "rtp"):  # what the datagrams turned out to carry

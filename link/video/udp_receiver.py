@@ -137,16 +137,19 @@ class UdpReceiver(SourceBase):
             for au in units:
                 if self._sprop and not au.corrupt and has_idr(au.data) and not _has_sps(au.data):
                     au = AccessUnit(self._sprop + au.data, au.pts, au.corrupt, au.first_arrival, au.after_gap)
+                idr = bool(au.data) and has_idr(au.data)
                 if au.corrupt:
                     self._count("corrupt")
+                    self._note_unit(True, idr)
                     need_idr = True
                     continue
                 if au.after_gap:
                     self._count("gaps")
                     need_idr = True
                 if need_idr:
-                    if not has_idr(au.data):
+                    if not idr:
                         self._count("skipped")
+                        self._note_unit(True, idr)
                         skipped += 1
                         continue
                     need_idr = False
@@ -170,10 +173,12 @@ class UdpReceiver(SourceBase):
                 except av.FFmpegError as exc:
                     self.last_error = f"decode: {exc}"
                     self._count("corrupt")
+                    self._note_unit(True, idr)
                     decode_errors += 1
                     need_idr = True
                     self._access_unit(au, seq0, epoch)
                     continue
+                self._note_unit(False, idr)
                 for frame in frames:
                     bad_since, decode_errors, skipped, fed = None, 0, 0, 0
                     diag.reset()
