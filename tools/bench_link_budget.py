@@ -1,6 +1,6 @@
 """TagNav's own error over the wifi link profile, one impairment at a time.
 
-    python tools/bench_link_budget.py [--duration 15] [--runs 3] [--scenario sls]
+    python tools/bench_link_budget.py [--duration 15] [--runs 3] [--first-seed 1] [--scenario sls]
                                       [--variants loopback,wifi,loss0,jitter0,delay0,camera-loopback,
                                                   loss-only,camera-only,video-clean,telemetry-clean]
 
@@ -17,9 +17,10 @@ removed or kept alone:
   camera's settings);
 - ``video-clean`` (the video link ideal, MAVLink as wifi), ``telemetry-clean`` (MAVLink ideal).
 
-Each variant flies ``--runs`` times (seeds 1..runs). Per flight, every estimate the autopilot
-side received is compared with the truth at its own time of validity (``usec``), horizontally
-(north, east) and vertically; an estimate is a *frame* estimate when its ``usec`` is the
+Each variant flies ``--runs`` times (seeds ``--first-seed`` on, 1 by default; the variants in
+turn, so that a change of the machine's load reaches all of them). Per flight, every estimate
+the autopilot side received is compared with the truth at its own time of validity (``usec``),
+horizontally (north, east) and vertically; an estimate is a *frame* estimate when its ``usec`` is the
 capture time of a frame the core processed, else a *forecast* (the service's coast between
 frames, ``gcs/service.py`` ``_coast_if_video_gap``). The table gives the mean and the spread
 (min-max) over the runs of the horizontal RMSE, the RMSE of frame estimates and of forecasts,
@@ -160,6 +161,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=15.0)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=1, help="the runs fly seeds first-seed .. first-seed + runs - 1")
     ap.add_argument("--scenario", default="sls")
     ap.add_argument("--variants", default=",".join(VARIANTS))
     ap.add_argument("--json", default=None, help="also write every flight's numbers here")
@@ -172,7 +174,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="tagnav-link-budget-") as tmp:
         site = Path(tmp)
         (site / "sitecustomize.py").write_text(_SITECUSTOMIZE)
-        for seed in range(1, args.runs + 1):   # the variants interleaved: a change of the machine's load hits all
+        for seed in range(args.first_seed, args.first_seed + args.runs):   # the variants in turn
             for n in names:
                 print(f"flying {args.scenario} {args.duration:.0f} s: {n}, seed {seed} ...", file=sys.stderr)
                 try:
