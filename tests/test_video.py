@@ -200,6 +200,7 @@ def test_the_refused_share_forgets_what_left_its_window_and_keeps_the_usual_key_
         t += 1 / 30
     s = r.summary()
     assert s["refused"] == 0 and 299 <= s["units"] <= 301 and s["key_frame_interval"] == 10, s   # 10 s at 30 Hz
+    assert r.summary(now=t + 10.5)["units"] == 0    # the stream stopped: after 10 s nothing is left to say
 
 
 def test_latest_hands_out_only_the_newest_and_counts_dropped():

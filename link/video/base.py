@@ -58,10 +58,17 @@ class RefusedShare:
             self._since_idr += 1
         self._units.append((t, bool(refused)))
         self._refused += bool(refused)
-        while self._units and self._units[0][0] < t - self.window_s:
+        self._forget(t)
+
+    def _forget(self, now: float) -> None:
+        while self._units and self._units[0][0] < now - self.window_s:
             self._refused -= self._units.popleft()[1]
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self, now: float | None = None) -> dict[str, Any]:
+        """The window's counts (those older than ``window_s`` before ``now`` forgotten: a stream
+        that stopped shows nothing after a while) and the note."""
+        if now is not None:
+            self._forget(now)
         n = len(self._units)
         share = self._refused / n if n else 0.0
         out: dict[str, Any] = dict(window_s=self.window_s, units=n, refused=self._refused, share=round(share, 3),

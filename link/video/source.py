@@ -93,7 +93,7 @@ class VideoSource(UdpReceiver, ContainerReader, ZenohImages):
         with self._cond:
             c: dict[str, Any] = dict(self._counts)
             if self.kind in ("udp", "rtp", "rtsp"):
-                c["refused_after_loss"] = self._refused_share.summary()
+                c["refused_after_loss"] = self._refused_share.summary(time.monotonic())
         c["state"] = self.state
         c["video_error"] = self.video_error
         if self.kind in ("udp", "rtp"):  # what the datagrams turned out to carry
