@@ -39,6 +39,13 @@ AP_EKF3_VERT_NOISE_MIN_M, AP_EKF3_VERT_NOISE_MAX_M = 0.1, 10.0
 # AP_NavEKF3_Measurements.cpp writeExtNavData: yawAngErr = MAX(angErr, radians(5.0f)).
 AP_EKF3_YAW_NOISE_MIN_RAD = math.radians(5.0)
 
+# libraries/AP_VisualOdom/AP_VisualOdom.h AP_VISUALODOM_TIMEOUT_MS: vision is reported unhealthy
+# (SYS_STATUS, MAV_SYS_STATUS_SENSOR_VISION_POSITION) when no sample arrived for this long.
+AP_VISUALODOM_TIMEOUT_MS = 300
+# AP_NavEKF3_PosVelFusion.cpp selectHeightForFusion: ExtNav is a usable height source while its
+# newest sample is less than this old (extNavDataIsFresh); older, EKF3 takes another source.
+AP_EKF3_EXTNAV_FRESH_MS = 500
+
 # libraries/AP_RTC/JitterCorrection.h (GCS_MAVLINK's lag_correction): max_lag_ms, convergence_loops.
 AP_JITTER_MAX_LAG_MS = 500
 AP_JITTER_CONVERGENCE_LOOPS = 100
@@ -73,6 +80,11 @@ PX4_TIMESYNC_RATE_HZ = 10.0
 # 20 IMU slots, the observation buffer min(30, 20) = 20) about 190 ms / 19 = 10 ms (older
 # versions sized them by the longest sensor delay, EKF2_GPS_DELAY 110 ms: 110 / 11, the same).
 PX4_EV_MIN_OBS_INTERVAL_US = 10_000
+# src/modules/ekf2/EKF/common.h EV_MAX_INTERVAL: EKF2 starts vision fusion on samples less than this
+# apart, and aid_sources/external_vision/ev_control.cpp stops it when the newest is older than
+# 2 x EV_MAX_INTERVAL (isRecent(_time_last_ext_vision_buffer_push, 2 * EV_MAX_INTERVAL)).
+PX4_EV_MAX_INTERVAL_US = 200_000
+PX4_EV_TIMEOUT_US = 2 * PX4_EV_MAX_INTERVAL_US
 
 
 def ardupilot_err(variances, norm: str = AP_ERR_NORM_DEFAULT) -> float:
