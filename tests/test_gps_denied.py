@@ -163,3 +163,46 @@ def test_gps_denied_autopilot_with_imu_propagation_live():
     on_time = v["estimates"] - c["vision_late"]
     assert on_time >= 1 and c["vision_fused"] >= 0.9 * on_time, c
     assert v["reset_counter_max"] == 0
+
+
+def test_the_gps_denied_ins_fuses_only_what_the_ekfs_intake_keeps():
+    """Two VISION_POSITION_ESTIMATEs 10 ms apart, real MAVLink bytes to the fake ArduPilot on
+    loopback: EKF3's intake keeps the first and drops the second (``writeExtNavData``'s 20 ms),
+    and the gps-denied INS fuses the first only."""
+    import time
+
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+    from pymavlink import mavutil
+
+    from link.fakevehicle.autopilot import FakeAutopilot
+    from link.fakevehicle.vehicle import FakeVehicle, VehicleOptions
+    from tests.helpers import wait_for
+    from tests.mavlink_peer import free_udp_port
+
+    fv = FakeVehicle(load_scenario("sls"), VehicleOptions(autopilot="gps-denied", duration=10.0))
+    assert fv.ins is not None
+    port = free_udp_port()
+    service = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, dialect="ardupilotmega")
+    fake = FakeAutopilot(f"udpout://127.0.0.1:{port}", flavour="ardupilot", time_rules="ideal", ext_nav="ardupilot",
+                         clock=fv.true_clock_us, on_vision=fv._on_vision).start()
+    try:
+        fv._t0 = time.monotonic()   # the flight starts now (what FakeVehicle.start sets)
+        assert service.recv_match(type="HEARTBEAT", blocking=True, timeout=5.0) is not None
+        time.sleep(0.3)             # some IMU history for the INS
+        t0 = fv.vehicle_time_us() - 50_000
+        for k in range(2):
+            usec = t0 + k * 10_000
+            tr = fv.truth(fv.flight_time(usec))
+            p, rpy = tr["position_ned"], tr["rpy"]
+            cov = [0.0] * 21
+            for i, j in ((0, 0), (1, 6), (2, 11), (3, 15), (4, 18), (5, 20)):
+                cov[j] = 1e-4 if i < 3 else 1e-3
+            service.mav.send(apm.MAVLink_vision_position_estimate_message(
+                usec, float(p[0]), float(p[1]), float(p[2]), float(rpy[0]), float(rpy[1]), float(rpy[2]), cov, 0))
+        assert wait_for(lambda: len(fake.reports) >= 2, 5.0)
+        assert [r.fields["_dropped"] for r in fake.reports] == [None, "too_soon"]
+        assert fv.received["VISION_POSITION_ESTIMATE"] == 2
+        assert fv.ins.counters.vision_fused == 1, fv.ins.counters.as_dict()
+    finally:
+        fake.stop()
+        service.close()

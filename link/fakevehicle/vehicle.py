@@ -411,8 +411,9 @@ class FakeVehicle(VehicleCamera, VehicleReport):
                     assigned_latency_ms=(arrival_us - assigned_us) * 1e-3)
         with self._lock:
             self.checks.append(chk)
-        if self.ins is not None and name == "VISION_POSITION_ESTIMATE":
-            # the autopilot fuses it at its own time of validity (its time rules), then reports the result
+        if self.ins is not None and name == "VISION_POSITION_ESTIMATE" and report.fields.get("_fused"):
+            # the autopilot fuses what its EKF's intake kept (ExtNavIntake: EKF3's 20 ms rule, EKF2's
+            # 10 ms) at its own time of validity (its time rules), then reports the result
             self.ins.advance_to(min(self.flight_time(), self.duration))
             self.ins.fuse_vision(t_asg, pos, est.rpy, cov, int(est.reset_counter or 0))
             st = self.ins.state()
