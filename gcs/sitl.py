@@ -32,12 +32,13 @@ import sys
 import tempfile
 import threading
 import time
-import tomllib
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
+from gcs.sitl_config import _parse_value, dump_toml, free_port, service_config
+from gcs.sitl_mission import Pattern, horizontal_limits, pattern_centre
 from gcs.sitl_report import analyse, plot, summary_table
 
 REPO = Path(__file__).resolve().parent.parent
@@ -93,116 +94,6 @@ def _link_profiles() -> dict:
     from link.fakevehicle.netem import PROFILES
 
     return PROFILES
-
-
-# ------------------------------------------------------------------ config for the service
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(float(v)) if isinstance(v, float) else str(v)
-    if isinstance(v, (str, Path)):
-        return json.dumps(str(v))
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} as TOML")
-
-
-def dump_toml(data: dict) -> str:
-    """A service config as TOML: tables of scalars and lists, and arrays of tables."""
-    out = []
-    for section, body in data.items():
-        if isinstance(body, list) and body and all(isinstance(e, dict) for e in body):
-            for e in body:
-                out.append(f"[[{section}]]")
-                out += [f"{k} = {_toml_value(v)}" for k, v in e.items() if not isinstance(v, dict)]
-                for k, v in e.items():
-                    if isinstance(v, dict):
-                        out.append(f"[{section}.{k}]")
-                        out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
-            continue
-        out.append(f"[{section}]")
-        out += [f"{k} = {_toml_value(v)}" for k, v in body.items() if not isinstance(v, dict)]
-        for k, v in body.items():
-            if isinstance(v, dict):
-                out.append(f"[{section}.{k}]")
-                out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
-        out.append("")
-    return "\n".join(out) + "\n"
-
-
-def _parse_value(text: str):
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
-def service_config(site: Path, ports: dict, origin: tuple, latency_ms: float, overrides: dict) -> dict:
-    """The site's config with this run's ports, origin and camera timing (paths made absolute)."""
-    data = tomllib.loads(site.read_text())
-    base = site.parent
-    for sec, key in (("camera", "calibration"), ("map", "file")):
-        if key in data.get(sec, {}):
-            data[sec][key] = str((base / data[sec][key]).resolve())
-    data.setdefault("service", {})
-    data.setdefault("mavlink", {}).update(url=f"udpin:127.0.0.1:{ports['tagnav']}", origin_lat_deg=origin[0],
-                                          origin_lon_deg=origin[1], origin_alt_m=origin[2])
-    data.setdefault("video", {}).update(source=f"udp://127.0.0.1:{ports['video']}", timestamps="mapped",
-                                        latency_ms=float(latency_ms))
-    data["bus"] = dict(data.get("bus", {}), enabled=True, mode="peer", listen=[f"tcp/127.0.0.1:{ports['bus']}"])
-    for dotted, value in overrides.items():
-        sec, key = dotted.split(".", 1)
-        data.setdefault(sec, {})[key] = value
-    return data
-
-
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-# ------------------------------------------------------------------ the mission
-class Pattern:
-    """The commanded path in NED (from the EKF origin): a figure in front of the wall, or a
-    pass along it at a given speed; both face the wall (yaw ``yaw_rad``)."""
-
-    def __init__(self, centre_ned, duration_s: float, yaw_rad: float, speed: float | None = None,
-                 span_e: float = 0.4, span_n: float = 0.4, span_d: float = 0.15):
-        self.c = np.asarray(centre_ned, dtype=float)
-        self.T = float(duration_s)
-        self.yaw = float(yaw_rad)
-        self.speed = speed
-        self.span = np.array([span_n, span_e, span_d])
-
-    def at(self, t: float):
-        """(position, velocity) at t s into the pattern (held at the ends)."""
-        t = min(max(t, 0.0), self.T)
-        if self.speed:   # back and forth along the wall, min-jerk legs peaking at speed, 1 s holds
-            half = max(self.span[1], 1.0)
-            L = 2 * half
-            move = 1.875 * L / self.speed
-            k, u = divmod(t, move + 1.0)
-            s, ds = _ramp(u / move), _ramp_d(u / move) / move
-            sign = 1.0 if int(k) % 2 == 0 else -1.0
-            return self.c + np.array([0.0, sign * (s * L - half), 0.0]), np.array([0.0, sign * ds * L, 0.0])
-        w = 2 * math.pi / self.T
-        # a Lissajous figure: east 1 cycle, north 2, down 3 over the pattern, from and back to the centre
-        ph = np.array([2 * w, w, 3 * w])
-        p = self.c + self.span * np.sin(ph * t)
-        v = self.span * ph * np.cos(ph * t)
-        return p, v
-
-
-def _ramp(u: float) -> float:
-    u = min(max(u, 0.0), 1.0)
-    return u * u * u * (10 - 15 * u + 6 * u * u)
-
-
-def _ramp_d(u: float) -> float:
-    u = min(max(u, 0.0), 1.0)
-    return 30 * u * u * (1 - u) ** 2
 
 
 def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None, pattern_s: float = 60.0,
@@ -348,7 +239,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         marks["armed"] = link.boot_now()
         log("armed in GUIDED")
         # the pattern's centre: 1.5 m from the wall's middle tag, at its height
-        centre_map, yaw_map = _pattern_centre(tagmap)
+        centre_map, yaw_map = pattern_centre(tagmap)
         centre_ned = (T_ned_map @ np.append(centre_map, 1.0))[:3]
         R_nm = T_ned_map[:3, :3]
         f_ned = R_nm @ np.array([math.cos(yaw_map), math.sin(yaw_map), 0.0])
@@ -358,7 +249,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
               sitl)
         time.sleep(2.0)
         # to the pattern's start, then the pattern with velocity feed-forward at 10 Hz
-        pat = Pattern(centre_ned, pattern_s, yaw_ned, speed=speed)
+        pat = Pattern(centre_ned, pattern_s, yaw_ned, speed=speed, limits=horizontal_limits(sitl_params))
         p0, _ = pat.at(0.0)
         for _ in range(60):
             link.goto_ned(p0, yaw_rad=yaw_ned)
@@ -373,15 +264,16 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             camera_sim.paused.append(gap)
         restarted = False
         while (t := time.monotonic() - h0) <= pattern_s:
-            p, v = pat.at(t)
-            link.goto_ned(p, v, yaw_ned)
+            p, v, acc = pat.state(t)
+            # the pass: its whole kinematic target (GUIDED advances it between messages), at 20 Hz
+            link.goto_ned(p, v, yaw_ned, acc if speed else None)
             commanded.append((link.boot_now(), *p))
             if restart_tagnav_at is not None and not restarted and t >= restart_tagnav_at:
                 tagnav.restart()
                 restarted = True
                 marks["restart"] = link.boot_now()
                 log("tagnav run restarted")
-            time.sleep(0.1)
+            time.sleep(0.05 if speed else 0.1)
         marks["hold"] = link.boot_now()
         p_end, _ = pat.at(pattern_s)
         for _ in range(50):
@@ -477,17 +369,6 @@ def _baro_alt_offset(link, log, settle_s: float = 30.0) -> float | None:
     else:
         log(f"BARO_ALT_OFFSET: EKF3's height not within 5 mm of {h:.3f} m after {settle_s:.0f} s")
     return h
-
-
-def _pattern_centre(tagmap):
-    """A point 1.5 m in front of the tags' centroid, at its height, and the map yaw facing them."""
-    Ts = [t.T_it for t in tagmap.tags.values()]
-    c = np.mean([T[:3, 3] for T in Ts], axis=0)
-    n = np.mean([T[:3, 2] for T in Ts], axis=0)   # tag z: out of the printed face
-    n[2] = 0.0
-    n /= np.linalg.norm(n)
-    p = c + 1.5 * n
-    return p, math.atan2(-n[1], -n[0])
 
 
 def _ekf_z(link):

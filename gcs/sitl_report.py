@@ -21,6 +21,20 @@ def _rms(x) -> float:
     return float(np.sqrt(np.mean(x * x)))
 
 
+def cross_track(points: np.ndarray, path: np.ndarray) -> np.ndarray:
+    """Distance (m) of each of ``points`` (n, 3) to the polyline ``path`` (m, 3): the nearest
+    point on any of its segments."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
+    out = np.empty(len(points))
+    for k in range(0, len(points), 256):
+        p = points[k:k + 256, None, :]
+        u = np.clip(np.einsum("nij,ij->ni", p - a[None], ab) / L2, 0.0, 1.0)
+        out[k:k + 256] = np.linalg.norm(p - (a[None] + u[..., None] * ab[None]), axis=2).min(axis=1)
+    return out
+
+
 def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
     rec = link.rec
     truth = link.truth
@@ -75,6 +89,13 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         d = d[np.all(np.isfinite(d), axis=1)]
         sm["path_rmse_cm"] = 100 * _rms(np.linalg.norm(d, axis=1))
         sm["path_max_cm"] = 100 * float(np.linalg.norm(d, axis=1).max())
+        # cross-track: each flown (true) point's distance to the commanded path's geometry, lag aside
+        tf = ek[(ek[:, 0] >= c[0, 0]) & (ek[:, 0] <= c[-1, 0]), 0]
+        flown = truth_at(tf)
+        flown = flown[np.all(np.isfinite(flown), axis=1)]
+        if len(flown) and len(c) > 1:
+            x = cross_track(flown, c[:, 1:4])
+            sm["path_cross_rmse_cm"], sm["path_cross_max_cm"] = 100 * _rms(x), 100 * float(x.max())
     # TagNav's own estimates (routed to this channel), at their usec on the SITL clock
     vi = np.array(rec.vision, dtype=float).reshape(-1, 12)
     vsel = (vi[:, 0] >= a0) & (vi[:, 0] <= a1)
@@ -234,7 +255,9 @@ def summary_table(res: dict) -> str:
         ("EKF3 / true down at the field-elevation reset", f"{f('ekf_d_at_field_elevation_cm', '{:+.2f}')} / "
                                                           f"{f('true_d_at_field_elevation_cm', '{:+.2f}')} cm"),
         ("GPS_GLOBAL_ORIGIN altitude echoed", f"{f('origin_reported_alt_m', '{:.3f}')} m"),
-        ("flown vs commanded RMSE / max", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
+        ("flown vs commanded RMSE / max (at the same time)", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
+        ("flown off the commanded path RMSE / max (cross-track)",
+         f"{f('path_cross_rmse_cm')} / {f('path_cross_max_cm')} cm"),
         ("TagNav vs truth, horizontal / vertical RMSE", f"{f('tagnav_h_rmse_mm')} / {f('tagnav_v_rmse_mm')} mm, "
                                                         f"max 3-D {f('tagnav_3d_max_mm', '{:.1f}')} mm"),
         ("TagNav within 3 sigma N / E / D (airborne)", " / ".join(f"{100 * x:.1f} %" for x in s.get("tagnav_within_3sigma", []))

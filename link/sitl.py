@@ -471,16 +471,20 @@ class SitlLink:
     def takeoff(self, alt_m: float) -> None:
         self.command_long(apm.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, alt_m)
 
-    def goto_ned(self, p_ned, v_ned=(0.0, 0.0, 0.0), yaw_rad: float = 0.0) -> None:
+    def goto_ned(self, p_ned, v_ned=(0.0, 0.0, 0.0), yaw_rad: float = 0.0, a_ned=None) -> None:
         """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED: from the EKF origin): position,
-        velocity feed-forward and yaw."""
-        mask = (apm.POSITION_TARGET_TYPEMASK_AX_IGNORE | apm.POSITION_TARGET_TYPEMASK_AY_IGNORE
-                | apm.POSITION_TARGET_TYPEMASK_AZ_IGNORE | apm.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+        velocity feed-forward, the acceleration if given (GUIDED then takes the three as one
+        kinematic target, ``ModeGuided::set_destination_posvelaccel``) and yaw."""
+        mask = apm.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+        if a_ned is None:
+            a_ned = (0.0, 0.0, 0.0)
+            mask |= (apm.POSITION_TARGET_TYPEMASK_AX_IGNORE | apm.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                     | apm.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
         b = self.boot_now() or 0.0
         self.send(apm.MAVLink_set_position_target_local_ned_message(
             int(b * 1e3) & 0xFFFFFFFF, self.target_system, 1, apm.MAV_FRAME_LOCAL_NED, mask,
             float(p_ned[0]), float(p_ned[1]), float(p_ned[2]), float(v_ned[0]), float(v_ned[1]), float(v_ned[2]),
-            0, 0, 0, float(yaw_rad), 0))
+            float(a_ned[0]), float(a_ned[1]), float(a_ned[2]), float(yaw_rad), 0))
 
     def param_set(self, name: str, value: float) -> None:
         self.send(apm.MAVLink_param_set_message(self.target_system, 1, name.encode(), float(value),

@@ -18,6 +18,7 @@ import pytest
 
 from gcs.config import load_config
 from gcs.sitl import DEFAULT_SITE, Pattern, dump_toml, service_config
+from gcs.sitl_mission import horizontal_limits
 from link.sitl import LATLON_TO_M, Home, TruthTrack, gps_denied_parameters, quat_to_R
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -80,8 +81,33 @@ def test_the_pattern_starts_and_ends_at_its_centre_with_matching_velocity():
     p = np.array([pat.at(t)[0] for t in ts])
     v = np.array([pat.at(t)[1] for t in ts])
     assert np.allclose(np.gradient(p, ts, axis=0)[1:-1], v[1:-1], atol=2e-3)
-    passes = Pattern([1.5, 0.0, -0.8], 20.0, 0.0, speed=2.0)
+    passes = Pattern([1.5, 0.0, -0.8], 20.0, 0.0, speed=2.0, limits=(5.0, 10.0))
     assert max(abs(passes.at(t)[1][1]) for t in np.linspace(0, 20, 2001)) == pytest.approx(2.0, rel=0.01)
+
+
+def test_the_pass_is_a_target_guided_follows_within_its_limits():
+    """The 2 m/s pass as ArduCopter's GUIDED takes it: position, velocity and acceleration agree
+    (each the integral of the next), the acceleration and jerk stay within the shaping limits,
+    it ends at rest, and a pass those limits cannot fly over its 2 m is refused, saying why."""
+    accel, jerk = horizontal_limits({"WPNAV_ACCEL": 500, "PSC_JERK_XY": 10})
+    assert (accel, jerk) == (5.0, 10.0)
+    assert horizontal_limits({}) == pytest.approx((2.5, 5.0))   # ArduPilot's defaults
+    assert horizontal_limits({"WPNAV_ACCEL": 500, "PSC_JERK_XY": 20})[1] == pytest.approx(15.34, abs=0.01)   # snap cap
+    passes = Pattern([1.5, 0.0, -0.8], 40.0, 0.0, speed=2.0, limits=(accel, jerk))
+    dt = 1e-3
+    ts = np.arange(0.0, 40.0, dt)
+    st = [passes.state(t) for t in ts]
+    p = np.array([x[0][1] for x in st])
+    v = np.array([x[1][1] for x in st])
+    a = np.array([x[2][1] for x in st])
+    assert np.max(np.abs(np.cumsum(v[:-1]) * dt + p[0] - p[1:])) < 5e-3
+    assert np.max(np.abs(np.cumsum(a[:-1]) * dt + v[0] - v[1:])) < 2e-2
+    assert np.max(np.abs(v)) == pytest.approx(2.0, rel=1e-3)
+    assert np.max(np.abs(a)) <= accel + 1e-9 and np.max(np.abs(np.diff(a))) / dt <= jerk * 1.001
+    assert np.ptp(p) == pytest.approx(2.0, abs=1e-6)
+    assert abs(v[-1]) < 1e-9 and abs(a[-1]) < 1e-9 and abs(p[-1]) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="needs 2.6"):   # the defaults: 2.5 m/s^2, 5 m/s^3
+        Pattern([1.5, 0.0, -0.8], 40.0, 0.0, speed=2.0, limits=horizontal_limits({}))
 
 
 def test_sitl_without_a_binary_is_a_usage_error():
@@ -156,7 +182,7 @@ def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
     assert s["ekf_v_mean_cm"] == pytest.approx(4.0, abs=0.1)
     assert s["ekf_h_rmse_cm"] == pytest.approx(0.5, abs=0.1)
     assert s["tagnav_h_rmse_mm"] == pytest.approx(2.0 * math.sqrt(2), abs=0.5)
-    assert s["path_rmse_cm"] < 0.2
+    assert s["path_rmse_cm"] < 0.2 and s["path_cross_rmse_cm"] <= s["path_rmse_cm"] + 1e-9
     assert s["ekf_alerts"] == ["EKF3 lane switch 1"]
     assert "4.00" in summary_table(res)
     plot(res, str(tmp_path / "f.png"))
@@ -237,3 +263,16 @@ def test_the_cameras_stamps_count_the_sitls_clock():
     assert pts[-1] == pytest.approx((b[-1] - b[0]) * 1e6, abs=1)
     assert pts[-1] < 899 / 15 * 1e6 - 20_000   # the host's clock would be 24 ms further
     assert SitlCamera.pts_us(cam, b[-1]) is None
+
+
+def test_cross_track_is_the_distance_to_the_paths_geometry_not_to_its_time():
+    """A vehicle 0.4 s behind a 2 m/s pass and 1 cm beside it: 80 cm from the command at the
+    same time, 1 cm from the commanded path (cross-track); off the ends, the distance to the end."""
+    from gcs.sitl_report import cross_track
+
+    t = np.arange(0.0, 1.0, 0.01)
+    cmd = np.stack([np.zeros_like(t), -1.0 + 2.0 * t, np.full_like(t, -0.8)], axis=1)
+    flown = np.stack([np.full_like(t, 0.01), -1.0 + 2.0 * np.clip(t - 0.4, 0, None), np.full_like(t, -0.8)], axis=1)
+    assert np.linalg.norm(flown - cmd, axis=1)[50] == pytest.approx(0.8, abs=1e-3)
+    assert np.allclose(cross_track(flown, cmd), 0.01, atol=1e-9)
+    assert cross_track(np.array([[0.0, 1.98 + 0.03, -0.8]]), cmd)[0] == pytest.approx(0.03 + 1.98 - cmd[-1, 1], abs=1e-9)
