@@ -75,9 +75,11 @@ class Pattern:
     pass along it at a given speed; both face the wall (yaw ``yaw_rad``).
 
     The pass goes back and forth over 2 m along the wall with 1 s holds, each leg the
-    jerk-limited profile of ``limits`` (acceleration m/s^2, jerk m/s^3: :func:`horizontal_limits`)."""
+    jerk-limited profile of ``MARGIN`` x ``limits`` (GUIDED's acceleration m/s^2 and jerk m/s^3:
+    :func:`horizontal_limits`)."""
 
     HOLD_S = 1.0
+    MARGIN = 0.6   # of the shaping's limits: the rest is the controller's to correct its errors with
 
     def __init__(self, centre_ned, duration_s: float, yaw_rad: float, speed: float | None = None,
                  span_e: float = 0.4, span_n: float = 0.4, span_d: float = 0.15,
@@ -91,7 +93,11 @@ class Pattern:
         self.legs = None
         if speed:
             accel, jerk = limits or horizontal_limits({})
-            self.legs = scurve(2 * self.half, speed, accel, jerk)
+            try:
+                self.legs = scurve(2 * self.half, speed, self.MARGIN * accel, self.MARGIN * jerk)
+            except ValueError as exc:
+                raise ValueError(f"--speed {speed:g}: {exc} (the pass keeps to {self.MARGIN:g} of GUIDED's "
+                                 f"{accel:g} m/s^2 and {jerk:.3g} m/s^3)") from None
             self.leg_s = sum(d for d, _ in self.legs)
             # whole legs only: the pass ends at rest at one end
             n_legs = max(1, math.floor((self.T + self.HOLD_S) / (self.leg_s + self.HOLD_S)))

@@ -81,7 +81,7 @@ def test_the_pattern_starts_and_ends_at_its_centre_with_matching_velocity():
     p = np.array([pat.at(t)[0] for t in ts])
     v = np.array([pat.at(t)[1] for t in ts])
     assert np.allclose(np.gradient(p, ts, axis=0)[1:-1], v[1:-1], atol=2e-3)
-    passes = Pattern([1.5, 0.0, -0.8], 20.0, 0.0, speed=2.0, limits=(5.0, 10.0))
+    passes = Pattern([1.5, 0.0, -0.8], 20.0, 0.0, speed=2.0, limits=(5.0, 15.0))
     assert max(abs(passes.at(t)[1][1]) for t in np.linspace(0, 20, 2001)) == pytest.approx(2.0, rel=0.01)
 
 
@@ -93,7 +93,9 @@ def test_the_pass_is_a_target_guided_follows_within_its_limits():
     assert (accel, jerk) == (5.0, 10.0)
     assert horizontal_limits({}) == pytest.approx((2.5, 5.0))   # ArduPilot's defaults
     assert horizontal_limits({"WPNAV_ACCEL": 500, "PSC_JERK_XY": 20})[1] == pytest.approx(15.34, abs=0.01)   # snap cap
+    accel, jerk = horizontal_limits({"WPNAV_ACCEL": 500, "PSC_JERK_XY": 20})
     passes = Pattern([1.5, 0.0, -0.8], 40.0, 0.0, speed=2.0, limits=(accel, jerk))
+    accel, jerk = Pattern.MARGIN * accel, Pattern.MARGIN * jerk
     dt = 1e-3
     ts = np.arange(0.0, 40.0, dt)
     st = [passes.state(t) for t in ts]
@@ -106,7 +108,7 @@ def test_the_pass_is_a_target_guided_follows_within_its_limits():
     assert np.max(np.abs(a)) <= accel + 1e-9 and np.max(np.abs(np.diff(a))) / dt <= jerk * 1.001
     assert np.ptp(p) == pytest.approx(2.0, abs=1e-6)
     assert abs(v[-1]) < 1e-9 and abs(a[-1]) < 1e-9 and abs(p[-1]) == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="needs 2.6"):   # the defaults: 2.5 m/s^2, 5 m/s^3
+    with pytest.raises(ValueError, match="needs 3.67 m.*GUIDED.s 2.5 m.s\\^2 and 5 m.s\\^3"):   # the defaults: 0.6 x (2.5 m/s^2, 5 m/s^3)
         Pattern([1.5, 0.0, -0.8], 40.0, 0.0, speed=2.0, limits=horizontal_limits({}))
 
 
