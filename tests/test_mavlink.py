@@ -419,3 +419,41 @@ def test_origin_state_follows_what_the_vehicle_reports():
     assert link.origin_state == "confirmed"          # its own report of the origin is no loss
     link._on_STATUSTEXT(ekf_start)
     assert link.origin_state == "lost" and link.counters()["origin_losses"] == 3
+
+
+def test_a_streaming_autopilot_is_asked_for_its_heartbeat():
+    """TagNav started while the autopilot flies: the vehicle streams ATTITUDE but its next
+    heartbeat is up to a second away. The link asks for it (MAV_CMD_REQUEST_MESSAGE to the
+    frame's sender) and pins the vehicle from the answer; an autopilot that sends heartbeats
+    only when asked is connected at all only so."""
+    import threading
+
+    from pymavlink import mavutil
+
+    port = free_udp_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}")
+    link.start()
+    ap = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1,
+                                    dialect="common")
+    asked: list = []
+    stop = threading.Event()
+
+    def autopilot():
+        while not stop.is_set():
+            ap.mav.attitude_send(int(time.monotonic() * 1e3) & 0xFFFFFFFF, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            m = ap.recv_match(type="COMMAND_LONG", blocking=True, timeout=0.02)
+            if m is not None and m.command == mavlink2.MAV_CMD_REQUEST_MESSAGE and int(m.param1) == 0:
+                asked.append((m.target_system, m.target_component))
+                ap.mav.heartbeat_send(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0)
+
+    th = threading.Thread(target=autopilot, daemon=True)
+    th.start()
+    try:
+        assert wait_for(lambda: link.connected, 5.0), link.counters()
+        assert asked and asked[0] == (1, 1)
+        assert link.target_system == 1 and link.autopilot == "ArduPilot"
+    finally:
+        stop.set()
+        th.join(2.0)
+        link.stop()
+        ap.close()

@@ -132,6 +132,7 @@ class MavlinkLink:
         self._thread: threading.Thread | None = None
         self._was_connected = False
         self._next_hb = 0.0
+        self._next_hb_ask = 0.0
 
     # ------------------------------------------------------------------ public API
     def start(self) -> None:
@@ -395,7 +396,26 @@ class MavlinkLink:
         self.clock.reset(reason)
         self.rates.restart()
 
+    def _ask_heartbeat(self, m, addr) -> None:
+        """An autopilot streams but its heartbeat has not pinned it (TagNav started while it flies):
+        ask for the heartbeat now (MAV_CMD_REQUEST_MESSAGE, which ArduPilot's
+        ``GCS_MAVLINK::handle_command_request_message`` and PX4 answer) rather than wait up to
+        its 1 s period; at most once a second. The pin itself is still the heartbeat's."""
+        src, comp = m.get_srcSystem(), m.get_srcComponent()
+        now = time.monotonic()
+        if comp != mavlink2.MAV_COMP_ID_AUTOPILOT1 or now < self._next_hb_ask \
+                or self.vehicle._config_system not in (None, src):
+            return
+        self._next_hb_ask = now + HEARTBEAT_PERIOD_S
+        args = (src, comp, mavlink2.MAV_CMD_REQUEST_MESSAGE, 0, mavlink2.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0)
+        if addr is not None and self.transport.udp:
+            self.transport.send_to(addr, "command_long_send", *args)
+        else:
+            self.transport.send("command_long_send", *args)
+
     def _on_frame(self, m, t: str, addr) -> None:
+        if t != "HEARTBEAT" and not self.vehicle.connected:
+            self._ask_heartbeat(m, addr)
         if not self.vehicle.admit(m, t, addr):
             return
         self.clock.heard(time.monotonic())

@@ -80,6 +80,7 @@ class Transport:
         self.udp = device.startswith("udp")
         self.conn: Any = None                  # pymavlink's connection (untyped)
         self._udpout_addr: tuple[str, int] | None = None
+        self._only: tuple[str, int] | None = None   # send_to's one address
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
         self._sig_reason: str | None = None
@@ -164,8 +165,16 @@ class Transport:
             self.last_error = f"send {name}: {e}"
             self.counters.count("tx_errors")
 
+    def send_to(self, addr, name: str, *args) -> None:
+        """:meth:`send` to one UDP address only (a vehicle not pinned yet is no recipient)."""
+        self._only = addr
+        try:
+            self.send(name, *args)
+        finally:
+            self._only = None
+
     def _udp_write(self, buf) -> None:
-        for addr in self.recipients:
+        for addr in [self._only] if self._only is not None else self.recipients:
             try:
                 self.conn.port.sendto(buf, addr)
             except OSError as e:  # ECONNREFUSED from an ICMP of a previous datagram, buffer full
