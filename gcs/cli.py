@@ -98,7 +98,9 @@ def _load(module: str):
         raise
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or of ``only`` that one (its module alone is imported: a
+    ``tagnav run`` started in flight does not wait for the other commands' imports)."""
     parser = Parser(
         prog="tagnav",
         description="TagNav: AprilTag-based localization for drones without GPS (TIE-EKF, MAVLink, Zenoh).",
@@ -107,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"tagnav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name, (module, help_text) in COMMANDS.items():
+        if only is not None and name != only:
+            continue
         mod = _load(module)
         if mod is None:
             continue
@@ -116,8 +120,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The command ``argv`` names, if no option before it asks for the whole help."""
+    for a in argv:
+        if a in ("-h", "--help"):
+            return None
+        if not a.startswith("-"):
+            return a if a in COMMANDS else None
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(only=_command_of(argv))
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):  # no command: a usage error, with the help to fix it
         parser.print_help(sys.stderr)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -82,6 +83,19 @@ def video_files_failed(videos: Sequence[VideoSource]) -> str | None:
     return "; ".join(str(v.video_error) for v in videos)
 
 
+def process_age_s() -> float | None:
+    """Seconds since this process started (Linux /proc; None elsewhere): the interpreter's start
+    and the imports before the first log line."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def configure(parser) -> None:
     parser.add_argument("--config", default=None, help="config file (default: configs/default.toml)")
     parser.add_argument("--log-format", choices=["plain", "json"], default=None, help="override service.log_format")
@@ -97,6 +111,12 @@ def run(args, record_to=None) -> int:
         return EXIT_CONFIG
     setup_logging(args.log_format or cfg.service.log_format, cfg.service.log_level)
     log = logging.getLogger("tagnav")
+    age = process_age_s()
+    # where a start's time goes (a restart in flight is a gap in the estimates): the imports,
+    # the core, the link / bus / video; the link and the service log the vehicle, clock and video
+    log.info("starting: pid %d, %s after the process started (interpreter and imports)", os.getpid(),
+             "?" if age is None else f"{age:.2f} s")
+    t_start = time.monotonic()
     stop = threading.Event()
 
     def _on_signal(signum, _frame):
@@ -118,6 +138,8 @@ def run(args, record_to=None) -> int:
     except (ValueError, OSError) as exc:  # a calibration or map that does not load
         log.error("%s", exc)
         return EXIT_CONFIG
+    t_built = time.monotonic()
+    log.info("service built (camera, map, detector, filter) in %.2f s", t_built - t_start)
     from link.mavlink import MavlinkError
 
     busy = ports_in_use(cfg)
@@ -131,6 +153,7 @@ def run(args, record_to=None) -> int:
         log.error("cannot start: %s", exc)
         svc.stop(timeout=1.0)
         return EXIT_START
+    log.info("MAVLink, bus and video started in %.2f s", time.monotonic() - t_built)
     t_end = None if args.duration is None else time.monotonic() + args.duration
     failed = None
     try:
