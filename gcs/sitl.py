@@ -84,6 +84,9 @@ def configure(parser) -> None:
     parser.add_argument("--camera-hz", type=positive_float, default=15.0,
                         help="camera frame rate (default 15: the renderer, the encoder and TagNav share this machine "
                              "with the SITL)")
+    parser.add_argument("--keyframe-s", type=positive_float, default=None,
+                        help="the camera's key-frame interval (s; default: the link profile's, else one a second): "
+                             "a (re)started TagNav decodes from the next key frame")
     parser.add_argument("--instance", type=int, default=0, help="SITL instance (-I, moves its ports; default 0)")
     parser.add_argument("--plot", default="tagnav-sitl.png", help="PNG of the flight (empty: none)")
     parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
@@ -100,7 +103,8 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         speed: float | None = None, height_source: str = "vision", viso_delay_ms="auto", order: str = "tagnav-first",
         field_elevation: bool = False, video_gap=None, restart_tagnav_at: float | None = None,
         params: dict | None = None, service_overrides: dict | None = None, instance: int = 0,
-        workdir: str | None = None, log=print, camera_hz: float = 15.0, link_profile: str = "none") -> dict:
+        workdir: str | None = None, log=print, camera_hz: float = 15.0, link_profile: str = "none",
+        keyframe_s: float | None = None) -> dict:
     """Fly the mission once; returns the result (``summary``, the series behind it, ``texts``)."""
     from estimator.camera import load_camera
     from estimator.frames import camera_mount
@@ -145,7 +149,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     result: dict = dict(site=str(site_path), work=str(work), binary=str(binary_path), height_source=height_source,
                         order=order, params={k: v for k, v in (params or {}).items()},
                         service_overrides=service_overrides or {}, pattern_s=pattern_s, speed=speed,
-                        link_profile=link_profile)
+                        link_profile=link_profile, keyframe_s=keyframe_s)
 
     relays = _Relays(link_profile, ports)
     link = SitlLink(home, ports["harness"]).start()
@@ -182,7 +186,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         _wait(lambda: link.truth.latest_t() is not None, 30, "no SIM_STATE from the SITL", sitl)
         camera_sim = SitlCamera(link, camera, [(t.id, t.size, t.T_it) for t in tagmap.tags.values()], tagmap.family,
                                 T_cv, T_ned_map, f"udp://127.0.0.1:{relays.video_port}", rate_hz=camera_hz,
-                                hold_s=hold_ms / 1e3, keyframe_s=relays.keyframe_s,
+                                hold_s=hold_ms / 1e3, keyframe_s=keyframe_s or relays.keyframe_s,
                                 bitrate_kbit_s=relays.bitrate_kbit_s)
         camera_sim.start()
         if order == "sitl-first":
@@ -464,7 +468,7 @@ def run(args) -> int:
         res = fly(args.arducopter, args.site, args.defaults, args.pattern_s, args.speed, args.height_source,
                   args.viso_delay_ms, args.order, args.field_elevation, args.video_gap, args.restart_tagnav_at,
                   params, overrides, args.instance, args.workdir, camera_hz=args.camera_hz,
-                  link_profile=args.link_profile)
+                  link_profile=args.link_profile, keyframe_s=args.keyframe_s)
     except (ValueError, FileNotFoundError) as exc:
         return error(f"sitl: {exc}", EXIT_USAGE)
     except OSError as exc:

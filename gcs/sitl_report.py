@@ -89,6 +89,21 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         d = d[np.all(np.isfinite(d), axis=1)]
         sm["path_rmse_cm"] = 100 * _rms(np.linalg.norm(d, axis=1))
         sm["path_max_cm"] = 100 * float(np.linalg.norm(d, axis=1).max())
+        # how far behind the command the vehicle flies: the shift (0-500 ms, to 5 ms) that fits it best
+        with truth._lock:
+            tt, tp = np.array(truth.t, dtype=float), np.array(truth.p, dtype=float).reshape(-1, 3)
+
+        def misfit(sh):   # the truth interpolated linearly between its 50 Hz samples (0.2 mm at 3 m/s^2)
+            tq = c[:, 0] + sh
+            ok = (tq >= tt[0]) & (tq <= tt[-1]) if len(tt) > 1 else np.zeros(len(tq), bool)
+            if not ok.any():
+                return np.inf
+            dd = np.stack([np.interp(tq[ok], tt, tp[:, i]) for i in range(3)], axis=1) - c[ok, 1:4]
+            return _rms(np.linalg.norm(dd, axis=1))
+
+        coarse = min(np.arange(0.0, 0.501, 0.025), key=misfit)
+        fine = np.arange(max(coarse - 0.025, 0.0), coarse + 0.0251, 0.005)
+        sm["path_lag_ms"] = round(1e3 * float(min(fine, key=misfit)), 1)
         # cross-track: each flown (true) point's distance to the commanded path's geometry, lag aside
         tf = ek[(ek[:, 0] >= c[0, 0]) & (ek[:, 0] <= c[-1, 0]), 0]
         flown = truth_at(tf)
@@ -258,6 +273,7 @@ def summary_table(res: dict) -> str:
         ("flown vs commanded RMSE / max (at the same time)", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
         ("flown off the commanded path RMSE / max (cross-track)",
          f"{f('path_cross_rmse_cm')} / {f('path_cross_max_cm')} cm"),
+        ("the vehicle behind its command (best fit)", f"{f('path_lag_ms', '{:.0f}')} ms"),
         ("TagNav vs truth, horizontal / vertical RMSE", f"{f('tagnav_h_rmse_mm')} / {f('tagnav_v_rmse_mm')} mm, "
                                                         f"max 3-D {f('tagnav_3d_max_mm', '{:.1f}')} mm"),
         ("TagNav within 3 sigma N / E / D (airborne)", " / ".join(f"{100 * x:.1f} %" for x in s.get("tagnav_within_3sigma", []))

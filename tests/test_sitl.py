@@ -185,6 +185,9 @@ def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
     assert s["ekf_h_rmse_cm"] == pytest.approx(0.5, abs=0.1)
     assert s["tagnav_h_rmse_mm"] == pytest.approx(2.0 * math.sqrt(2), abs=0.5)
     assert s["path_rmse_cm"] < 0.2 and s["path_cross_rmse_cm"] <= s["path_rmse_cm"] + 1e-9
+    assert s["path_lag_ms"] == 0.0
+    ahead = _analyse(link, None, np.array([(b, *path(b + 0.12)) for b in np.arange(25, 60, 0.1)]), marks)["summary"]
+    assert ahead["path_lag_ms"] == pytest.approx(120.0) and ahead["path_rmse_cm"] > 3 * ahead["path_cross_rmse_cm"]
     assert s["ekf_alerts"] == ["EKF3 lane switch 1"]
     assert "4.00" in summary_table(res)
     plot(res, str(tmp_path / "f.png"))
@@ -278,3 +281,41 @@ def test_cross_track_is_the_distance_to_the_paths_geometry_not_to_its_time():
     assert np.linalg.norm(flown - cmd, axis=1)[50] == pytest.approx(0.8, abs=1e-3)
     assert np.allclose(cross_track(flown, cmd), 0.01, atol=1e-9)
     assert cross_track(np.array([[0.0, 1.98 + 0.03, -0.8]]), cmd)[0] == pytest.approx(0.03 + 1.98 - cmd[-1, 1], abs=1e-9)
+
+
+def test_ctrl_c_ends_tagnav_sitl_with_its_sitl_and_its_service(tmp_path):
+    """SIGINT to ``tagnav sitl`` (Ctrl-C: the SITL and ``tagnav run`` are in sessions of their own,
+    so only the harness gets it) while it waits for the SITL: it stops the SITL and the service
+    and exits with 130, leaving no process behind. The SITL is a stand-in that never speaks."""
+    import signal
+    import time
+
+    fake = tmp_path / "arducopter"
+    fake.write_text("#!/bin/sh\necho $$ > sitl.pid\nexec sleep 600\n")   # its cwd is the workdir
+    fake.chmod(0o755)
+    parm = tmp_path / "copter.parm"
+    parm.write_text("")
+    work = tmp_path / "work"
+    proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "sitl", "--arducopter", str(fake), "--defaults", str(parm),
+                             "--workdir", str(work), "--plot", ""], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 90
+        log = work / "tagnav.log"
+        while time.monotonic() < deadline and not ((work / "sitl.pid").exists() and log.exists()
+                                                     and "service started" in log.read_text()):
+            assert proc.poll() is None, proc.communicate()[0]
+            time.sleep(0.2)
+        sitl_pid = int((work / "sitl.pid").read_text())
+        tagnav_pid = int(log.read_text().split("starting: pid ", 1)[1].split(",", 1)[0])
+        t_int = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+        print(f"tagnav sitl ended {time.monotonic() - t_int:.2f} s after SIGINT")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out
+    assert "signal SIGINT: shutting down" in log.read_text()
+    for pid in (sitl_pid, tagnav_pid):
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text(), pid
