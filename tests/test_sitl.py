@@ -134,7 +134,7 @@ def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
     assert res["landed"]
     assert not s["ekf_alerts"]
     assert s["ekf_h_rmse_cm"] <= 1.0 and s["ekf_v_rmse_cm"] <= 2.0 and s["ekf_3d_max_cm"] <= 5.0
-    assert s["path_rmse_cm"] <= 5.0
+    assert s["path_rmse_cm"] <= 5.0 and s["path_cross_rmse_cm"] <= 5.0
     assert res["tagnav_final_status"]["mavlink"]["origin"] == "confirmed"
     assert s["tagnav_within_3sigma"][2] >= 0.99
     assert abs(s["tagnav_pitch_rate_corr"]) < 0.3
