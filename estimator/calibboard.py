@@ -325,8 +325,9 @@ def _run_opencv(views, size, model: str, fix_k3: bool):
         std = _fisheye_std(obj, img, K, D, rvecs, tvecs)
         return float(rms), K, D.ravel(), rvecs, tvecs, std
     flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
-    rms, K, D, rvecs, tvecs, sd_int, _, _ = cv2.calibrateCameraExtended(obj, img, size, None, None, flags=flags,
-                                                                         criteria=crit)
+    # without CALIB_USE_INTRINSIC_GUESS OpenCV starts from its own guess; these are only the outputs' shapes
+    rms, K, D, rvecs, tvecs, sd_int, _, _ = cv2.calibrateCameraExtended(obj, img, size, np.eye(3), np.zeros(5),
+                                                                         flags=flags, criteria=crit)
     sd = np.ravel(sd_int)
     std = dict(zip(("fx", "fy", "cx", "cy") + RADTAN_NAMES, (float(x) for x in sd[:9])))
     return float(rms), K, D.ravel()[:5], rvecs, tvecs, std
@@ -424,6 +425,8 @@ def calibrate(views: list, width: int, height: int, model: str = "radtan", max_v
 def distortion_difference_px(a: Camera, b: Camera, n: int = 40) -> float:
     """Largest difference (px, at a's focal length) between the distortions of ``a`` and ``b``
     over a's image: both applied to the same normalised rays, the rays of a grid of a's pixels."""
+    if a.width is None or a.height is None:
+        raise ValueError(f"camera {a.name!r}: its image size is not known, so there is no image to compare over")
     u, v = np.meshgrid(np.linspace(0, a.width - 1, n), np.linspace(0, a.height - 1, n))
     ideal = a.undistort(np.stack([u, v], axis=-1).reshape(-1, 2))
     ok = np.all(np.isfinite(ideal), axis=1)

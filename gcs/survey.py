@@ -177,7 +177,7 @@ def select_keyframes(frames, detector, camera, min_motion_px: float = 15.0, prog
         if not obs:
             continue
         keep = last is None or bool(set(obs) - set(last))
-        if not keep:
+        if not keep and last is not None:
             common = [i for i in obs if i in last]
             moved = np.median([np.linalg.norm(obs[i] - last[i], axis=1).mean() for i in common]) if common else 0
             keep = moved >= min_motion_px

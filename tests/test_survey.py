@@ -289,7 +289,7 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
     of the noise the tag errors normalised by it average 6 per tag (NEES in its band)."""
     from scipy.optimize import least_squares  # noqa: F401 (the survey needs it)
 
-    from estimator import survey as sv
+    from estimator import survey_adjust as sv
 
     cam = ss.survey_camera()
     inst = ss.installed_map(ss.design_map(14), seed=4)
@@ -307,9 +307,9 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
             nees += float(eps @ np.linalg.solve(t.Sigma, eps))
             dof += 6
         if draw == 0:   # the Schur complement against the dense inverse, same Jacobian
-            prob = sv._Problem(cam.K, keys, {i: ss.TAG_SIZE for i in inst.ids}, inst.ids[1:],
-                               sorted(res.T_ci), {i: t.T_it for i, t in res.tags.items()}, res.T_ci,
-                               {0: Prior(inst[0].T_it, fixed=True)}, 0.2)
+            prob = sv.Problem(cam.K, keys, {i: ss.TAG_SIZE for i in inst.ids}, inst.ids[1:],
+                              sorted(res.T_ci), {i: t.T_it for i, t in res.tags.items()}, res.T_ci,
+                              {0: Prior(inst[0].T_it, fixed=True)}, 0.2)
             from scipy.optimize._numdiff import approx_derivative
 
             J = approx_derivative(prob.residual, np.zeros(prob.n), sparsity=prob.sparsity(), method="3-point")
@@ -317,7 +317,7 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
             r = prob.residual(np.zeros(prob.n))
             v = float(r @ r) / (prob.m - prob.n)
             dense = v * np.linalg.inv(Jd.T @ Jd)[:prob.n_tag, :prob.n_tag]
-            schur = sv._tag_marginals(J, prob.n_tag, len(prob.cam_ids), prob.m_corner, v)
+            schur = sv.tag_marginals(J, prob.n_tag, len(prob.cam_ids), prob.m_corner, v)
             np.testing.assert_allclose(schur, dense, rtol=0, atol=1e-6 * np.abs(dense).max())
             for n, i in enumerate(prob.tag_ids):
                 np.testing.assert_allclose(res.tags[i].Sigma, dense[6 * n:6 * n + 6, 6 * n:6 * n + 6], rtol=0.05)
