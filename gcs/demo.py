@@ -52,7 +52,7 @@ def configure(parser) -> None:
                              "fake-vehicle --preencode), so its flight does not share the CPU with the service")
     parser.add_argument("--record", default=None,
                         help="record the service side to this file (.mcap or .tnrec; replay it with tagnav replay)")
-    # tagnav demo --survey: gcs/survey.py (run_demo) flies it
+    # tagnav demo --survey: gcs/survey_demo.py (run_demo) flies it
     parser.add_argument("--survey", action="store_true",
                         help="first a survey flight and tagnav survey on its recording, then the flight on the "
                              "surveyed map, the true installed map and the design map (--install, default all-high)")
@@ -370,7 +370,7 @@ def run(args) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.survey:
-        from gcs.survey import run_demo
+        from gcs.survey_demo import run_demo
 
         return run_demo(args, fly)
     try:

@@ -326,6 +326,26 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
     assert lo < nees < hi
 
 
+def test_the_survey_flight_sees_every_edge_across_the_pixel_grid(tmp_path):
+    """tagnav demo --survey's survey flight (the SLS wall, all-high, seed 0), rendered offline
+    and streamed through H.264: with the camera turned toward the tags and tilting, the edge
+    fit's error at each edge's sub-pixel phase averages out over the keyframes, and each free
+    tag's error is what its Sigma_tau says (NEES of the two free tags in the 12-dof band). Flown
+    level and facing the wall, the same flight gave NEES 140 (tools/bench_survey.py --flight)."""
+    from gcs.survey_demo import render_survey_flight, survey_frames
+
+    cam, truth, frames = render_survey_flight("sls", "all-high", seed=0, duration=20.0, work=tmp_path)
+    res, err = survey_frames(cam, truth, frames)
+    for i, e in err.items():
+        print(f"tag {i}: {e['error_mm']:.2f} mm, {e['error_deg']:.3f} deg, NEES {e['nees']:.1f}; "
+              f"sigma {res.tags[i].sigma_mm.round(2)} mm {res.tags[i].sigma_deg.round(3)} deg")
+        assert e["error_mm"] < 10 and e["error_deg"] < 0.5, (i, e)
+    nees, dof = sum(e["nees"] for e in err.values()), 6 * len(err)
+    lo, hi = nees_band(dof)
+    print(f"{len(res.T_ci)} keyframes, sigma_px {res.sigma_px:.3f}; NEES {nees:.1f} for {dof} dof, band [{lo:.1f}, {hi:.1f}]")
+    assert sorted(err) == [0, 2] and lo < nees < hi
+
+
 def test_demo_on_a_surveyed_map(tmp_path):
     """tagnav demo --survey: a survey flight over the SLS wall (tags at all-high), tagnav
     survey on its recording (the middle tag the anchor), then the flight on the surveyed map
@@ -333,7 +353,7 @@ def test_demo_on_a_surveyed_map(tmp_path):
     flights (16 s and three of 8 s). Against the true installed map the surveyed one gives
     1.4-1.5 x its RMSE (docs/site-survey.md), not yet the 20 % of the target."""
     from gcs.demo import fly
-    from gcs.survey import demo_on_surveyed_map, survey_demo_table
+    from gcs.survey_demo import demo_on_surveyed_map, survey_demo_table
 
     res = demo_on_surveyed_map(fly, "sls", "all-high", duration=8.0, work=tmp_path)
     print(survey_demo_table(res))

@@ -4,11 +4,17 @@ keyframes around a room of M tags (link.fakevehicle.survey_site, all-high instal
     python tools/bench_survey.py                      # 300 keyframes, 20 tags
     python tools/bench_survey.py --keyframes 100 300 --tags 20 --render
     python tools/bench_survey.py --keyframes 120 --tags 20 --render --resolution 1280 960 --seed 1
+    python tools/bench_survey.py --flight --seed 0 1 2     # tagnav demo --survey's survey flight, offline
 
 Corners: the installed tags projected with Gaussian noise (``--sigma-px``), or with
 ``--render`` rendered and detected (the detector's time is printed apart). Prints per run the
 adjustment's time, the worst tag error and the NEES of the tag errors: the sum of each tag's
 against its Sigma_tau, and all tags' against their joint covariance.
+
+``--flight``: the survey flight of ``tagnav demo --survey`` (SLS wall, all-high) rendered
+offline by gcs.survey_demo.render_survey_flight, with the camera level and facing the wall
+(``level``) and turned toward the tags and tilting (``tilted``, the demo's), raw and through
+H.264; per tag its error against the installed pose and its NEES (6 dof, 99 % band 0.68-18.5).
 """
 from __future__ import annotations
 
@@ -30,31 +36,35 @@ def main(argv=None) -> int:
     p.add_argument("--tags", type=int, nargs="+", default=[20])
     p.add_argument("--sigma-px", type=float, default=0.1)
     p.add_argument("--render", action="store_true", help="render and detect instead of simulating corners")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, nargs="+", default=[0])
     p.add_argument("--sigma-px-floor", type=float, default=SIGMA_PX_FLOOR,
                    help="with --render: the least corner noise the covariance assumes (default %(default)s px)")
     p.add_argument("--resolution", type=int, nargs=2, default=[640, 480], metavar=("W", "H"),
                    help="camera image size (the survey flight's is 1280 960)")
+    p.add_argument("--flight", action="store_true", help="the survey flight of tagnav demo --survey, rendered offline")
+    p.add_argument("--duration", type=float, default=40.0, help="with --flight: its length (s; the demo's is 40)")
     a = p.parse_args(argv)
+    if a.flight:
+        return flight(a.seed, a.duration)
     cam = ss.survey_camera(*a.resolution)
     print(f"{'keyframes':>9} {'tags':>4} {'corners':>7} {'detect s':>8} {'survey s':>8} {'nfev':>5} "
           f"{'max err mm':>10} {'max err deg':>11} {'NEES':>7} {'joint':>7} {'dof':>4}")
     for n_tags in a.tags:
         design = ss.design_map(n_tags)
-        inst = ss.installed_map(design, seed=a.seed)
+        inst = ss.installed_map(design, seed=a.seed[0])
         for n_kf in a.keyframes:
-            T_ci = ss.walk(n_kf, seed=a.seed + 1)
+            T_ci = ss.walk(n_kf, seed=a.seed[0] + 1)
             t_det = 0.0
             if a.render:
                 from estimator.detect import Detector
 
-                frames = ss.render_walk(cam, inst, T_ci, seed=a.seed)
+                frames = ss.render_walk(cam, inst, T_ci, seed=a.seed[0])
                 det = Detector("tag36h11")
                 t0 = time.perf_counter()
                 keys = [{d.tag_id: d.corners for d in det.detect(f, camera=cam)} for f in frames]
                 t_det = time.perf_counter() - t0
             else:
-                keys = simulated_keyframes(cam, inst, T_ci, a.sigma_px, np.random.default_rng(a.seed))
+                keys = simulated_keyframes(cam, inst, T_ci, a.sigma_px, np.random.default_rng(a.seed[0]))
             t0 = time.perf_counter()
             res = survey(cam.K, keys, ss.TAG_SIZE, {0: Prior(inst[0].T_it, fixed=True)},
                          sigma_px_floor=a.sigma_px_floor if a.render else 0.0)
@@ -70,6 +80,26 @@ def main(argv=None) -> int:
             joint = float(e @ np.linalg.solve(res.joint_cov, e))
             print(f"{n_kf:9d} {n_tags:4d} {res.n_corners:7d} {t_det:8.2f} {dt:8.2f} {res.nfev:5d} "
                   f"{worst_mm:10.2f} {worst_deg:11.3f} {nees:7.1f} {joint:7.1f} {6 * (len(res.tags) - 1):4d}", flush=True)
+    return 0
+
+
+def flight(seeds, duration: float) -> int:
+    from gcs.survey_demo import render_survey_flight, survey_frames
+
+    print(f"{'seed':>4} {'path':>6} {'video':>5} {'keyframes':>9} {'sigma_px':>8} {'tag':>3} {'err mm':>6} "
+          f"{'err deg':>7} {'sigma deg (tag x, y)':>20} {'NEES':>6}")
+    for seed in seeds:
+        for tilt in (False, True):
+            cam, truth, frames = render_survey_flight(seed=seed, duration=duration, tilt=tilt, h264=False)
+            for video in ("raw", "h264"):
+                if video == "h264":
+                    cam, truth, frames = render_survey_flight(seed=seed, duration=duration, tilt=tilt)
+                res, err = survey_frames(cam, truth, frames)
+                for i, e in err.items():
+                    sd = res.tags[i].sigma_deg
+                    print(f"{seed:4d} {'tilted' if tilt else 'level':>6} {video:>5} {len(res.T_ci):9d} {res.sigma_px:8.3f} "
+                          f"{i:3d} {e['error_mm']:6.2f} {e['error_deg']:7.3f} {sd[0]:9.3f} {sd[1]:9.3f}  {e['nees']:6.1f}",
+                          flush=True)
     return 0
 
 
