@@ -98,14 +98,9 @@ def render_survey_flight(scenario: str = "sls", install: str = "all-high", seed:
     through PyAV, link.fakevehicle.streamer's encoder settings: 4 Mbit/s, an IDR a second).
     Returns (camera, installed TagMap, list of grey frames)."""
     import tempfile
-    from fractions import Fraction
-
-    import av
-    from av.video.codeccontext import VideoCodecContext
 
     from link.fakevehicle.render import Renderer
     from link.fakevehicle.scenario import load_scenario
-    from link.fakevehicle.streamer import encoder_options, pick_h264_encoder
 
     base = load_scenario(scenario)
     truth = installed_tags(base, install, seed)
@@ -114,17 +109,28 @@ def render_survey_flight(scenario: str = "sls", install: str = "all-high", seed:
     renderer = Renderer(sc.camera, tags, family=truth.family, T_cv=sc.T_cv_true, seed=seed + 1, noise_sigma=noise_sigma)
     n = int(round(duration * sc.rate_hz))
     frames = [renderer.render(np.asarray(sc.trajectory.pose(k / sc.rate_hz))) for k in range(n)]
-    if not h264:
-        return sc.camera, truth, frames
+    return sc.camera, truth, through_h264(frames, sc.rate_hz) if h264 else frames
+
+
+def through_h264(frames: list, rate_hz: float) -> list:
+    """``frames`` (grey) encoded and decoded as the fake camera streams them: libx264 through
+    PyAV with link.fakevehicle.streamer's encoder settings (4 Mbit/s, low delay, an IDR a second)."""
+    from fractions import Fraction
+
+    import av
+    from av.video.codeccontext import VideoCodecContext
+
+    from link.fakevehicle.streamer import encoder_options, pick_h264_encoder
+
     name = pick_h264_encoder()
     enc = av.CodecContext.create(name, "w")
     if not isinstance(enc, VideoCodecContext):
         raise RuntimeError(f"{name}: not a video encoder")
-    rate = Fraction(sc.rate_hz).limit_denominator(1001)
+    rate = Fraction(rate_hz).limit_denominator(1001)
     enc.width, enc.height, enc.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
     enc.time_base, enc.framerate = 1 / rate, rate
     enc.bit_rate, enc.options = encoder_options(name)
-    enc.gop_size, enc.max_b_frames = int(round(sc.rate_hz)), 0
+    enc.gop_size, enc.max_b_frames = int(round(rate_hz)), 0
     dec = av.CodecContext.create("h264", "r")
     out: list[np.ndarray] = []
     for k, img in enumerate([*frames, None]):
@@ -137,7 +143,7 @@ def render_survey_flight(scenario: str = "sls", install: str = "all-high", seed:
     out.extend(f.to_ndarray(format="gray") for f in dec.decode(None))
     if len(out) != len(frames):
         raise RuntimeError(f"H.264 round trip: {len(frames)} frames encoded, {len(out)} decoded")
-    return sc.camera, truth, out
+    return out
 
 
 def survey_frames(camera, truth, frames, anchor: int | None = None, min_motion_px: float = 15.0):
@@ -283,7 +289,8 @@ def survey_demo_table(res: dict) -> str:
     if me:
         rows.append(f"  the map's own error along the flight (exact corners, no filter): surveyed "
                     f"{me['surveyed']:.2f} mm, design {me['design']:.1f} mm")
-    rows.append(f"  survey (anchor tag {res['anchor']}), error against the installed pose:")
+    rows.append(f"  survey (anchor tag {res['anchor']}; maps, recording and report in {res['work']}), "
+                "error against the installed pose:")
     for i, e in res["survey"].items():
         nees = "" if e.get("nees") is None else f", NEES {e['nees']:.1f} (6 dof)"
         rows.append(f"    tag {i}: {e['error_mm']:.2f} mm, {e['error_deg']:.3f} deg "

@@ -5,6 +5,7 @@ keyframes around a room of M tags (link.fakevehicle.survey_site, all-high instal
     python tools/bench_survey.py --keyframes 100 300 --tags 20 --render
     python tools/bench_survey.py --keyframes 120 --tags 20 --render --resolution 1280 960 --seed 1
     python tools/bench_survey.py --flight --seed 0 1 2     # tagnav demo --survey's survey flight, offline
+    python tools/bench_survey.py --fly DIR --seed 1 --repeat 3   # the demo flight again on DIR's maps
 
 Corners: the installed tags projected with Gaussian noise (``--sigma-px``), or with
 ``--render`` rendered and detected (the detector's time is printed apart). Prints per run the
@@ -14,7 +15,15 @@ against its Sigma_tau, and all tags' against their joint covariance.
 ``--flight``: the survey flight of ``tagnav demo --survey`` (SLS wall, all-high) rendered
 offline by gcs.survey_demo.render_survey_flight, with the camera level and facing the wall
 (``level``) and turned toward the tags and tilting (``tilted``, the demo's), raw and through
-H.264; per tag its error against the installed pose and its NEES (6 dof, 99 % band 0.68-18.5).
+H.264; per tag its error against the installed pose and its NEES (6 dof, 99 % band 0.68-18.5),
+and per survey the position error its map alone causes along the 20 s demo flight
+(gcs.survey_demo.map_induced_rmse), of the whole map and of its positions or rotations alone.
+
+``--fly DIR``: the 20 s demo flight (SLS, all-high, ``--seed``) flown ``--repeat`` times on
+each map of a ``tagnav demo --survey`` folder (its ``surveyed.toml`` and ``installed.toml``,
+``--maps``; ``surveyed-no-sigma``: the surveyed map with Sigma_tau = 0), the maps in turn,
+printing each flight's RMSE and per map the mean and standard deviation: real-time flights,
+whose RMSE varies from run to run with the machine's load.
 """
 from __future__ import annotations
 
@@ -43,9 +52,18 @@ def main(argv=None) -> int:
                    help="camera image size (the survey flight's is 1280 960)")
     p.add_argument("--flight", action="store_true", help="the survey flight of tagnav demo --survey, rendered offline")
     p.add_argument("--duration", type=float, default=40.0, help="with --flight: its length (s; the demo's is 40)")
+    p.add_argument("--video", nargs="+", choices=("raw", "h264"), default=["raw", "h264"],
+                   help="with --flight: the rendered frames as they are, and through H.264")
+    p.add_argument("--fly", default=None, metavar="DIR", help="fly the demo on the maps of a tagnav demo --survey folder")
+    p.add_argument("--maps", nargs="+", default=["surveyed", "installed"],
+                   choices=("surveyed", "installed", "design", "surveyed-no-sigma"), help="with --fly: the maps")
+    p.add_argument("--repeat", type=int, default=3, help="with --fly: flights per map")
+    p.add_argument("--flight-duration", type=float, default=20.0, help="with --fly: seconds per flight")
     a = p.parse_args(argv)
+    if a.fly:
+        return fly_maps(a.fly, a.maps, a.repeat, a.seed[0], a.flight_duration)
     if a.flight:
-        return flight(a.seed, a.duration)
+        return flight(a.seed, a.duration, a.video)
     cam = ss.survey_camera(*a.resolution)
     print(f"{'keyframes':>9} {'tags':>4} {'corners':>7} {'detect s':>8} {'survey s':>8} {'nfev':>5} "
           f"{'max err mm':>10} {'max err deg':>11} {'NEES':>7} {'joint':>7} {'dof':>4}")
@@ -83,24 +101,83 @@ def main(argv=None) -> int:
     return 0
 
 
-def flight(seeds, duration: float) -> int:
-    from gcs.survey_demo import render_survey_flight, survey_frames
+def flight(seeds, duration: float, videos=("raw", "h264")) -> int:
+    from gcs.survey_demo import render_survey_flight, survey_frames, through_h264
+    from link.fakevehicle.scenario import load_scenario
+
+    rate_hz = load_scenario("sls").rate_hz
 
     print(f"{'seed':>4} {'path':>6} {'video':>5} {'keyframes':>9} {'sigma_px':>8} {'tag':>3} {'err mm':>6} "
           f"{'err deg':>7} {'sigma deg (tag x, y)':>20} {'NEES':>6}")
     for seed in seeds:
         for tilt in (False, True):
-            cam, truth, frames = render_survey_flight(seed=seed, duration=duration, tilt=tilt, h264=False)
-            for video in ("raw", "h264"):
-                if video == "h264":
-                    cam, truth, frames = render_survey_flight(seed=seed, duration=duration, tilt=tilt)
+            cam, truth, raw = render_survey_flight(seed=seed, duration=duration, tilt=tilt, h264=False)
+            for video in videos:
+                frames = raw if video == "raw" else through_h264(raw, rate_hz)
                 res, err = survey_frames(cam, truth, frames)
+                cost = map_cost(truth, res.tagmap())
                 for i, e in err.items():
                     sd = res.tags[i].sigma_deg
                     print(f"{seed:4d} {'tilted' if tilt else 'level':>6} {video:>5} {len(res.T_ci):9d} {res.sigma_px:8.3f} "
                           f"{i:3d} {e['error_mm']:6.2f} {e['error_deg']:7.3f} {sd[0]:9.3f} {sd[1]:9.3f}  {e['nees']:6.1f}",
                           flush=True)
+                print(f"{'':>22} the map's own error along the demo flight: {cost[0]:.2f} mm (positions only "
+                      f"{cost[1]:.2f}, rotations only {cost[2]:.2f})", flush=True)
     return 0
+
+
+def fly_maps(folder: str, maps, repeat: int, seed: int, duration: float) -> int:
+    from pathlib import Path
+
+    from estimator.tagmap import Tag, TagMap, load_tagmap, tagmap_to_toml
+    from gcs.demo import fly
+
+    work = Path(folder)
+    files = {}
+    for name in maps:
+        if name == "surveyed-no-sigma":
+            m = load_tagmap(work / "surveyed.toml")
+            files[name] = work / "surveyed-no-sigma.toml"
+            files[name].write_text(tagmap_to_toml(TagMap(m.family, {i: Tag(i, m[i].size, m[i].T_it) for i in m.ids}, m.name)))
+        else:
+            files[name] = work / f"{name}.toml"
+    rmse: dict[str, list[float]] = {name: [] for name in maps}
+    for n in range(repeat):
+        for name in maps:
+            res = fly("sls", duration, "tie", "all-high", None, seed, log=lambda *a, **k: None,
+                      overrides={"map.file": str(files[name])})
+            v = res["vehicle"]
+            rmse[name].append(1000 * v["position_rmse_m"])
+            print(f"flight {n + 1} on {name}: RMSE {rmse[name][-1]:.2f} mm, largest error "
+                  f"{1000 * v['position_error_max_m']:.1f} mm", flush=True)
+    for name, r in rmse.items():
+        sd = float(np.std(r, ddof=1)) if len(r) > 1 else float("nan")
+        print(f"{name}: RMSE {np.mean(r):.2f} +- {sd:.2f} mm over {len(r)} flights (median {np.median(r):.2f})")
+    return 0
+
+
+def map_cost(truth, surveyed) -> tuple[float, float, float]:
+    """gcs.survey_demo.map_induced_rmse along the SLS demo flight (20 s) of the surveyed map, of
+    the true map with the surveyed positions and of the true map with the surveyed rotations (mm)."""
+    from estimator.tagmap import Tag, TagMap
+    from gcs.survey_demo import map_induced_rmse
+    from link.fakevehicle.scenario import load_scenario
+
+    sc = load_scenario("sls")
+
+    def mix(position: bool, rotation: bool) -> TagMap:
+        tags = {}
+        for i in truth.ids:
+            T = truth[i].T_it.copy()
+            if position:
+                T[:3, 3] = surveyed[i].T_it[:3, 3]
+            if rotation:
+                T[:3, :3] = surveyed[i].T_it[:3, :3]
+            tags[i] = Tag(i, truth[i].size, T)
+        return TagMap(truth.family, tags, "mixed")
+
+    return (map_induced_rmse(sc, truth, mix(True, True), 20.0), map_induced_rmse(sc, truth, mix(True, False), 20.0),
+            map_induced_rmse(sc, truth, mix(False, True), 20.0))
 
 
 if __name__ == "__main__":
