@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 def installed_tags(scenario, install: str, seed: int):
     """The tags as the fake vehicle installs them for ``--install install --seed seed``
     (link.fakevehicle.vehicle: one draw of eq. [16] from ``numpy.random.default_rng(seed)``):
