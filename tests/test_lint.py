@@ -70,15 +70,6 @@ def test_no_new_function_over_the_complexity_limit():
     assert not gone, "no longer over the complexity limit: remove from OVER_THE_COMPLEXITY_LIMIT:\n" + "\n".join(gone)
 
 
-#: Modules mypy may still check without strict optional (pyproject.toml's override with
-#: ``strict_optional = false``). The list may only shrink: a module added there fails.
-NOT_YET_STRICT_OPTIONAL = frozenset({
-    "estimator.calibboard",
-    "estimator.survey",
-    "gcs.survey",
-})
-
-
 def not_strict_optional(pyproject: dict) -> set[str]:
     """The modules of the mypy overrides in ``pyproject`` (parsed) that turn strict optional off."""
     out: set[str] = set()
@@ -97,11 +88,10 @@ def test_not_strict_optional_reads_every_override():
     assert not_strict_optional(doc) == {"a.b", "c", "d"}
 
 
-def test_the_modules_without_strict_optional_may_only_shrink():
-    listed = not_strict_optional(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8")))
-    new = sorted(listed - NOT_YET_STRICT_OPTIONAL)
-    assert not new, ("pyproject.toml turns strict optional off for modules that had it: "
-                     f"{new}; narrow their Optional values instead")
+def test_no_module_turns_strict_optional_off():
+    listed = sorted(not_strict_optional(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))))
+    assert not listed, ("pyproject.toml turns strict optional off for modules that had it: "
+                        f"{listed}; narrow their Optional values instead")
 
 
 def test_mypy_on_the_typed_packages_finds_nothing(tmp_path):

@@ -289,7 +289,7 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
     of the noise the tag errors normalised by it average 6 per tag (NEES in its band)."""
     from scipy.optimize import least_squares  # noqa: F401 (the survey needs it)
 
-    from estimator import survey as sv
+    from estimator import survey_adjust as sv
 
     cam = ss.survey_camera()
     inst = ss.installed_map(ss.design_map(14), seed=4)
@@ -307,9 +307,9 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
             nees += float(eps @ np.linalg.solve(t.Sigma, eps))
             dof += 6
         if draw == 0:   # the Schur complement against the dense inverse, same Jacobian
-            prob = sv._Problem(cam.K, keys, {i: ss.TAG_SIZE for i in inst.ids}, inst.ids[1:],
-                               sorted(res.T_ci), {i: t.T_it for i, t in res.tags.items()}, res.T_ci,
-                               {0: Prior(inst[0].T_it, fixed=True)}, 0.2)
+            prob = sv.Problem(cam.K, keys, {i: ss.TAG_SIZE for i in inst.ids}, inst.ids[1:],
+                              sorted(res.T_ci), {i: t.T_it for i, t in res.tags.items()}, res.T_ci,
+                              {0: Prior(inst[0].T_it, fixed=True)}, 0.2)
             from scipy.optimize._numdiff import approx_derivative
 
             J = approx_derivative(prob.residual, np.zeros(prob.n), sparsity=prob.sparsity(), method="3-point")
@@ -317,7 +317,7 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
             r = prob.residual(np.zeros(prob.n))
             v = float(r @ r) / (prob.m - prob.n)
             dense = v * np.linalg.inv(Jd.T @ Jd)[:prob.n_tag, :prob.n_tag]
-            schur = sv._tag_marginals(J, prob.n_tag, len(prob.cam_ids), prob.m_corner, v)
+            schur = sv.tag_marginals(J, prob.n_tag, len(prob.cam_ids), prob.m_corner, v)
             np.testing.assert_allclose(schur, dense, rtol=0, atol=1e-6 * np.abs(dense).max())
             for n, i in enumerate(prob.tag_ids):
                 np.testing.assert_allclose(res.tags[i].Sigma, dense[6 * n:6 * n + 6, 6 * n:6 * n + 6], rtol=0.05)
@@ -326,21 +326,48 @@ def test_sigma_is_the_inverse_information_and_matches_the_scatter():
     assert lo < nees < hi
 
 
+def test_the_survey_flight_sees_every_edge_across_the_pixel_grid(tmp_path):
+    """tagnav demo --survey's survey flight (the SLS wall, all-high, seed 0), rendered offline
+    and streamed through H.264: with the camera turned toward the tags and tilting, the edge
+    fit's error at each edge's sub-pixel phase averages out over the keyframes, and each free
+    tag's error is what its Sigma_tau says (NEES of the two free tags in the 12-dof band). Flown
+    level and facing the wall, the same flight gave NEES 140 (tools/bench_survey.py --flight)."""
+    from gcs.survey_demo import render_survey_flight, survey_frames
+
+    cam, truth, frames = render_survey_flight("sls", "all-high", seed=0, duration=20.0, work=tmp_path)
+    res, err = survey_frames(cam, truth, frames)
+    for i, e in err.items():
+        print(f"tag {i}: {e['error_mm']:.2f} mm, {e['error_deg']:.3f} deg, NEES {e['nees']:.1f}; "
+              f"sigma {res.tags[i].sigma_mm.round(2)} mm {res.tags[i].sigma_deg.round(3)} deg")
+        assert e["error_mm"] < 10 and e["error_deg"] < 0.5, (i, e)
+    nees, dof = sum(e["nees"] for e in err.values()), 6 * len(err)
+    lo, hi = nees_band(dof)
+    print(f"{len(res.T_ci)} keyframes, sigma_px {res.sigma_px:.3f}; NEES {nees:.1f} for {dof} dof, band [{lo:.1f}, {hi:.1f}]")
+    assert sorted(err) == [0, 2] and lo < nees < hi
+
+
 def test_demo_on_a_surveyed_map(tmp_path):
     """tagnav demo --survey: a survey flight over the SLS wall (tags at all-high), tagnav
     survey on its recording (the middle tag the anchor), then the flight on the surveyed map
     far better than on the design map (the all-high tags 5 cm and 5 deg off). Four real-time
-    flights (16 s and three of 8 s). Against the true installed map the surveyed one gives
-    1.4-1.5 x its RMSE (docs/site-survey.md), not yet the 20 % of the target."""
+    flights (16 s and three of 8 s). The survey's tags are as far off as their Sigma_tau says
+    (NEES of the two free tags in the 12-dof band), and the surveyed map's own error along the
+    flight (exact corners, no filter) is at most 0.66 x the true map's flight RMSE: added in
+    quadrature, within 20 % of it. The flights' RMSE ratio itself varies by tens of per cent
+    from run to run on a loaded machine (docs/site-survey.md), so it is printed, not asserted."""
     from gcs.demo import fly
-    from gcs.survey import demo_on_surveyed_map, survey_demo_table
+    from gcs.survey_demo import demo_on_surveyed_map, survey_demo_table
 
     res = demo_on_surveyed_map(fly, "sls", "all-high", duration=8.0, work=tmp_path)
     print(survey_demo_table(res))
     for i, e in res["survey"].items():
         assert e["error_mm"] < 10 and e["error_deg"] < 0.5, (i, e)
+    free = [e["nees"] for e in res["survey"].values() if e["nees"] is not None]
+    lo, hi = nees_band(6 * len(free))
     s, t, d = (res[k]["position_rmse_m"] for k in ("surveyed", "true", "design"))
-    print(f"RMSE surveyed / true {s / t:.2f}, surveyed / design {s / d:.2f}")
+    print(f"RMSE surveyed / true {s / t:.2f}, surveyed / design {s / d:.2f}; NEES {sum(free):.1f}")
+    assert len(free) == 2 and lo < sum(free) < hi
+    assert res["map_error_mm"]["surveyed"] < 0.66 * 1000 * t
     assert s < 0.25 * d and t < 0.25 * d
 
 
