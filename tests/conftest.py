@@ -10,15 +10,23 @@ Every test gets one marker, from what its code (and the module's fixtures it use
 
 ``pytest -m unit`` is the quick tier (seconds), ``-m "not flight"`` leaves out the flights.
 
+The suite runs on two worker processes (pytest-xdist, ``-n 2 --dist loadgroup`` in
+pyproject.toml): a flight is real time, so two side by side take the wall time of one, and
+their bounds do not depend on the CPU left. ``-n 0`` runs it in one process, and so does ``-s``
+(a worker's output is not shown). Tests that share a module-scoped fixture of their module (a
+flight several tests read) are one ``xdist_group``, so that the fixture is made once.
+
 ``--busy-loops N`` (or ``TAGNAV_TEST_BUSY_LOOPS=N``) runs N processes that spin for the whole
-session beside the tests: the slow end of machine speed, where the service, the fake vehicle
-and the test share what the busy loops leave. A bound that only holds on an idle or fast
-machine fails there (``tools/speed_ends.py`` runs the flights at both ends). In the normal
-suite, ``tests/test_speed_ends.py`` flies once at each end: a quarter of the pixels, and beside
-two busy loops (``tests.helpers.busy_loops``).
+session beside the tests (N in all, however many workers): the slow end of machine speed,
+where the service, the fake vehicle and the test share what the busy loops leave. A bound that
+only holds on an idle or fast machine fails there (``tools/speed_ends.py`` runs the flights at
+both ends). In the normal suite, ``tests/test_speed_ends.py`` flies once at each end: a quarter
+of the pixels, and beside two busy loops (``tests.helpers.busy_loops``, less those of
+``--busy-loops``).
 """
 from __future__ import annotations
 
+import contextlib
 import inspect
 import os
 import re
@@ -26,6 +34,8 @@ import re
 import pytest
 
 from tests.helpers import busy_loops
+
+_BUSY = pytest.StashKey[contextlib.ExitStack]()
 
 _FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle)\(")
 _LOOPBACK = re.compile(r"\b(socket|free_port|Service|MavlinkLink|zenoh|subprocess|Popen|open_session|"
@@ -42,7 +52,18 @@ def pytest_addoption(parser):
                           "(link/fakevehicle/prerender.py): faster on a warm cache, slower on a fresh clone")
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """``-s``: one process, so that what the tests print is shown (xdist's workers swallow it)."""
+    if config.getoption("capture", "fd") == "no" and getattr(config.option, "numprocesses", None):
+        config.option.numprocesses = 0
+
+
 def pytest_configure(config):
+    if not hasattr(config, "workerinput") and not config.getoption("collectonly"):   # the controller (or the only process): the session's busy loops
+        stack = contextlib.ExitStack()
+        stack.enter_context(busy_loops(config.getoption("--busy-loops")))
+        config.stash[_BUSY] = stack
     for name, text in (("unit", "computation only"),
                        ("loopback", "real peers on 127.0.0.1, no flight"),
                        ("flight", "a whole loop of fake vehicle and service, seconds of wall time")):
@@ -100,7 +121,42 @@ def pytest_itemcollected(item):
         item.add_marker(getattr(pytest.mark, _tier(item)))
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _busy_loops(request):
-    with busy_loops(request.config.getoption("--busy-loops")) as procs:
-        yield len(procs)
+def pytest_unconfigure(config):
+    stack = config.stash.get(_BUSY, None)
+    if stack is not None:
+        stack.close()
+
+
+def _shared_fixtures(item) -> list[str]:
+    """The module-, class- or package-scoped fixtures of the test's own module that it uses."""
+    info = getattr(item, "_fixtureinfo", None)
+    module = getattr(getattr(item, "module", None), "__name__", None)
+    if info is None or module is None:
+        return []
+    return sorted(name for name in info.names_closure
+                  for d in info.name2fixturedefs.get(name, ())
+                  if d.scope in ("module", "class", "package") and getattr(d.func, "__module__", None) == module)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """One ``xdist_group`` for the tests that share a module fixture (directly or through another
+    test of the group), so that ``--dist loadgroup`` makes each such fixture once, on one worker."""
+    parent: dict[str, str] = {}
+
+    def root(k: str) -> str:
+        while parent.setdefault(k, k) != k:
+            k = parent[k]
+        return k
+
+    keys = {}
+    for item in items:
+        if any(item.iter_markers(name="xdist_group")):
+            continue
+        names = [f"{item.module.__name__}::{n}" for n in _shared_fixtures(item)]
+        if names:
+            keys[item] = names
+            for n in names[1:]:
+                parent[root(n)] = root(names[0])
+    for item, names in keys.items():
+        item.add_marker(pytest.mark.xdist_group(root(names[0])))

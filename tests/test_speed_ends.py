@@ -97,13 +97,20 @@ def _assert_time_rules(res, flavour: str):
 
 def test_fast_end_a_quarter_of_the_pixels(fast_scenario):
     res = fly(fast_scenario, duration=FLIGHT_S, log=lambda *_: None, flavour="ardupilot")
-    assert res["service"]["video"]["decoded"] > 0
+    vid, core = res["service"]["video"], res["service"]["core"]
+    print(dict(decoded=vid["decoded"], core_frames=core["frames"], dropped=vid["dropped"], late=vid["late"]))
+    # the fast end is fast: at a quarter of the pixels the core keeps up with most frames (it
+    # takes about 4x less than a full frame's work), also beside two busy loops; a service
+    # several times slower than that drops most of them (video.dropped) and fails here
+    assert vid["decoded"] > 0 and core["frames"] >= 0.5 * vid["decoded"], dict(decoded=vid["decoded"], **core)
     _assert_holds_at_any_speed(res)
     _assert_time_rules(res, "ardupilot")
 
 
-def test_slow_end_beside_two_busy_loops():
-    with busy_loops(2):
+def test_slow_end_beside_two_busy_loops(request):
+    # two in all: those of the session (--busy-loops) count. On two workers the other one's test
+    # runs beside them too, as every test does in a suite run beside two busy loops.
+    with busy_loops(max(0, 2 - request.config.getoption("--busy-loops"))):
         res = fly("sls", duration=FLIGHT_S, log=lambda *_: None, flavour="px4")
     _assert_holds_at_any_speed(res)
     _assert_time_rules(res, "px4")
