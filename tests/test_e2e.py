@@ -1,7 +1,9 @@
 """End to end on loopback: the fake vehicle (MAVSDK autopilot, rendered H.264 over UDP, Zenoh)
 against the service (pymavlink, PyAV decoding, TIE-EKF), errors measured by the vehicle's
 autopilot side against its ground truth at each estimate's time of validity."""
+import inspect
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -11,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from estimator.core import EstimatorCore
 from gcs.config import SCHEMA
 from gcs.demo import fly
 from gcs.replay import replay
@@ -95,16 +98,31 @@ def test_bus_carries_pose_status_audit_and_truth(perfect):
     assert len(both) >= 0.9 * len(got)
     assert max(max(abs(a - b) for a, b in zip(x, y)) for x, y in both) < 1e-5
     states = [m["state"] for m in bus["status"]]
-    assert "tracking" in states and bus["status"][-1]["estimates_sent"] > 0
+    # the status on the bus is the service's, in order: its count of estimates sent only grows
+    # (how many there are is the CPU left: the poses above are counted against it)
+    heard_sent = [m["estimates_sent"] for m in bus["status"]]
+    assert "tracking" in states and heard_sent[-1] > 0 and heard_sent == sorted(heard_sent)
     # the live audit ran on the clean flight and flagged nothing
     assert s["audit"]["runs"] >= 2 and s["audit"]["moved"] == [] and bus["audit"]
     assert all(a["moved"] == [] for a in bus["audit"])
-    assert bus["truth"] and len(bus["truth"][-1]["position_ned"]) == 3   # (how many: the vehicle's CPU)
+    # the vehicle publishes its truth with every third frame it sends (link/fakevehicle/camera.py),
+    # and the subscriber hears each on loopback: how many frames were sent is the vehicle's CPU,
+    # a third of them reaching the bus is not
+    v = perfect["vehicle"]
+    assert len(bus["truth"]) >= v["frames_sent"] / 3 - 2, (len(bus["truth"]), v["frames_sent"])
+    assert len(bus["truth"][-1]["position_ned"]) == 3
 
 
 def test_replay_reproduces_the_live_estimates(perfect):
     out = replay(perfect["recording"])
-    assert out["compared"] >= 0.9 * out["live_estimates"] > 0     # (how many were live: the CPU left)
+    core = perfect["service"]["core"]
+    print({k: out[k] for k in ("frames", "estimates", "live_estimates", "compared")},
+          dict(frames=core["frames"], estimates=core["estimates"], coasts=core["coast_predictions"]))
+    # how many frames the live core processed is the CPU left; the recording holds each of them
+    # (and those after the status was read), and the replay processes every one it holds
+    assert out["frames"] >= core["frames"] - 2, (out["frames"], core["frames"])
+    assert out["live_estimates"] >= core["estimates"] - core["coast_predictions"] - 2, (out, core)
+    assert out["compared"] >= 0.9 * out["live_estimates"] > 0
     assert out["only_live"] == 0 and out["only_replay"] == 0
     assert out["max_position_difference_m"] < 1e-9  # (its speed: tools/bench_service.py)
 
@@ -157,8 +175,13 @@ def test_faults_dropout_telemetry_loss_moved_tag_junk():
     # The moved tag (id 2, 15 cm at t = 18 s) is gated, counted and reported; the live audit
     # restarts its window when the gate starts rejecting it, and its next run names that tag
     # and only it (a window straddling the move would blame a neighbour too).
-    # (how many views are gated is how many frames the service processed after the move: the CPU left)
-    assert s["core"]["tags_gated"] > 0 and 2 in s["tags_looking_moved"]
+    # How many views are gated is how many frames the service processed after the move (the CPU
+    # left); that tag 2 looks moved says at least how many: the core names a tag gated in more
+    # than `share` of its last `min_seen` or more sightings, and the audit's window restarts on
+    # that name (estimator/core.py, tags_looking_moved)
+    rule = inspect.signature(EstimatorCore.tags_looking_moved).parameters
+    least = math.floor(rule["share"].default * rule["min_seen"].default) + 1
+    assert 2 in s["tags_looking_moved"] and s["core"]["tags_gated"] >= least, (s["core"]["tags_gated"], least)
     # Every run of the audit (published on the bus, at its time on the vehicle clock) before the
     # move flags nothing. After it, whether the last run had enough frames after the move to flag
     # it depends on the CPU left (tests/test_audit.py checks the flagging on simulated flights).

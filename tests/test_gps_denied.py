@@ -16,7 +16,7 @@ from estimator.core import TRACKING, EstimatorCore
 from link.fakevehicle.ins import ImuSimulator, InsOptions
 from link.fakevehicle.scenario import load_scenario, simulate_measurements
 from link.types import ImuSample, Twist
-from tests.helpers import assert_frames_accounted
+from tests.helpers import assert_frames_accounted, tx_withheld
 
 Det = namedtuple("Det", "tag_id corners")
 BOOT_US = 7_000_000          # the vehicle clock at the flight's t = 0
@@ -160,6 +160,20 @@ def test_gps_denied_autopilot_with_imu_propagation_live():
     # speed: none vanished between the decoder and the link without a counter, and the INS's
     # rule on what reaches it (fused unless late for its history) holds for each that came.
     assert_frames_accounted(res)
+    # every estimate sent reaches the autopilot on loopback, but for what the link withheld and
+    # counted and those in flight when the vehicle stopped listening (its last 0.5 s)
+    tail = 0.5 * v["estimates"] / max(1e-9, v["duration_s"] - v["first_estimate_t"]) + 2
+    assert v["estimates"] >= s["estimates_sent"] - tx_withheld(s["mavlink"]) - tail, (v["estimates"], s["estimates_sent"])
+    # Late for the INS is its history (history_s) passed by the time its MAVLink callback ran (the
+    # INS is advanced to the wall clock): the vehicle process's scheduling. The trace has when
+    # each callback ran (latency_ms, from usec) and the time it was fused at (t_assigned): every
+    # estimate whose callback ran within half the history of that time is on time (the other
+    # half: what the callback does before it fuses, and the telemetry threads advancing the INS
+    # meanwhile), however many the CPU left.
+    tr = res["trace"]
+    callback_age_s = np.asarray(tr["t"]) + np.asarray(tr["latency_ms"]) / 1e3 - np.asarray(tr["t_assigned"])
+    in_time = int(np.sum(callback_age_s <= InsOptions().history_s / 2))
     on_time = v["estimates"] - c["vision_late"]
-    assert on_time >= 1 and c["vision_fused"] >= 0.9 * on_time, c
+    print("in time for the INS:", in_time, "of", len(callback_age_s), "on time:", on_time)
+    assert on_time >= max(1, in_time) and c["vision_fused"] >= 0.9 * on_time, (in_time, c)
     assert v["reset_counter_max"] == 0
