@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from estimator.stats import within_k_sigma
 from tests.helpers import free_port, wait_for
 
 FPS = 15.0            # every other frame of the 30 fps scenario: a light test
@@ -167,6 +168,14 @@ def test_three_vehicles_through_one_router(tmp_path):
                                                                            - SHIFTS_S[k])["position_ned"])
                                for c in checks])
                 assert own < d, (vid, ids[j], own, d)
+        # and honest about how near: each vehicle's error within 3 sigma of the covariance sent
+        # with it (after its first second), as for a single vehicle; a starved service forecasts
+        # longer, with the covariance grown to match, so this holds at any CPU speed
+        settled = [c for c in checks if c.t >= checks[0].t + 1.0]
+        err = np.array([c.position_ned - c.true_position_ned for c in settled])
+        within = within_k_sigma(err, np.array([c.sigma_ned for c in settled]), 3.0)
+        print(vid, f"{len(settled)} estimates, median error {own * 1e3:.1f} mm, {within:.0%} within 3 sigma")
+        assert within >= 0.9, (vid, within, len(settled))
         # the bus: this vehicle's poses under its own id, at its own truth
         poses = [p for key, p in heard if key == f"tagnav/v1/{vid}/pose" and p["sent"]]
         assert poses, f"no pose of {vid} at the fleet subscriber ({len(heard)} samples in all)"

@@ -12,6 +12,8 @@ trips up to 1 s, answers on the clock the estimates are stamped with, rates that
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from link.fakevehicle.netem import PROFILES
@@ -101,16 +103,25 @@ def test_wifi_px4_timesync_answers_are_on_the_vehicle_clock():
     # PX4 places each estimate within the link's one-way jitter (8 ms in the profile) of its
     # capture once EKF2_EV_DELAY is set: the sigma sent says so (the time sigma folded in), and
     # covers the error at the time PX4 fuses it
-    # one_way_jitter_ms is half the 16-84 % spread of the one-way trips to the vehicle, the down
-    # link's jitter (sd 8 ms) plus what the machine's scheduling adds. Over n trips the estimate's
-    # standard error is up to 1.52 sd / sqrt(n) (a normal's 84th percentile), and TIMESYNC asks
-    # at 1 Hz once converged: about 20 trips in 10 s, for which the model bounds it by
-    # sd * (1 - 4 * 1.52 / sqrt(n)) < 0 below and nothing above (scheduling only adds). So the
-    # flight checks that it is measured and folded into the time sigma sent, and that the sigma
-    # covers the error at the time PX4 fuses it (below). Each estimate's sigma folds in the
-    # jitter known when it left, and that estimate moves as trips come in (and with the load),
-    # so the status's last jitter is no bound on the window's p95 sigma.
-    assert m["stamps_on_arrival"] and m["one_way_jitter_ms"] > 0.0, m["one_way_jitter_ms"]
+    # one_way_jitter_ms is half the 16-84 % spread of the last one-way trips to the vehicle
+    # (link/mavlink/clock.py): for the profile's normal jitter (sd 8 ms down) an estimate of the
+    # sd, whose standard error over n trips is 0.96 sd / sqrt(n) (the two sample quantiles'
+    # variances p (1 - p) / (n f^2) and their covariance p^2 / (n f^2), at p = 0.16), times
+    # sqrt((1 + rho) / (1 - rho)) for trips 100 ms apart (TIMESYNC's rate until it converges) on
+    # a jitter correlated over jitter_tau_ms. The machine's scheduling only adds to the trips, so
+    # it only widens the spread: the bound is below, 3 standard errors under the sd (a chance of
+    # about 1 in 700 of a false failure; 19 trips in this 10 s flight: 1.9 ms), none above.
+    # Each estimate's sigma folds in the jitter known when it left, and that estimate moves as
+    # trips come in (and with the load), so the status's last jitter is no bound on the
+    # window's p95 sigma; that sigma covers the error at the time PX4 fuses it (below).
+    from link.mavlink.clock import DOWN_WINDOW, JITTER_MIN_SAMPLES, TIMESYNC_FAST_PERIOD_S
+
+    down = PROFILES["wifi"].mavlink_down
+    trips = min(m["timesync_samples"], DOWN_WINDOW)
+    rho = math.exp(-TIMESYNC_FAST_PERIOD_S * 1e3 / down.jitter_tau_ms)
+    se = 0.96 * down.jitter_ms / math.sqrt(max(1, trips)) * math.sqrt((1 + rho) / (1 - rho))
+    assert m["stamps_on_arrival"] and trips >= JITTER_MIN_SAMPLES, (trips, m["stamps_on_arrival"])
+    assert m["one_way_jitter_ms"] >= down.jitter_ms - 3 * se, (m["one_way_jitter_ms"], trips, se)
     assert m["time_sigma_ms_p95"] > 0.0
     assert ap["within_3sigma"] >= 0.9, ap
 
