@@ -321,7 +321,10 @@ def test_ros2_carries_only_the_poses_the_autopilot_got(withhold):
         # (the status is read before the service stops: a pose or two may come after it)
         assert not stamps_us and ros["published"] == 0 and ros["withheld"] >= len(poses) - 5, (len(stamps_us), ros)
     else:
-        assert stamps_us, ros  # how many depends on the load: too old ones are withheld
+        # how many depends on the load (too old ones are withheld); ROS 2 gets each estimate that
+        # left on the MAVLink wire, so nearly every one the vehicle received
+        assert stamps_us and len(set(stamps_us) & received_us) >= 0.9 * len(received_us), \
+            (len(stamps_us), len(received_us), len(sent_us), ros)
         withheld_us = {p["time_us"] for p in poses if not p["sent"]}
         assert not set(stamps_us) & withheld_us, sorted(set(stamps_us) & withheld_us)[:5]
         # Published when TagNav hands the estimate to its MAVLink link; the link's own check as it
