@@ -105,11 +105,12 @@ def test_bus_carries_pose_status_audit_and_truth(perfect):
     # the live audit ran on the clean flight and flagged nothing
     assert s["audit"]["runs"] >= 2 and s["audit"]["moved"] == [] and bus["audit"]
     assert all(a["moved"] == [] for a in bus["audit"])
-    # the vehicle publishes its truth with every third frame it sends (link/fakevehicle/camera.py),
-    # and the subscriber hears each on loopback: how many frames were sent is the vehicle's CPU,
-    # a third of them reaching the bus is not
+    # the vehicle publishes its truth with each frame it sends whose index is a multiple of 3
+    # (link/fakevehicle/camera.py; the frames a late camera skips fall on any index), and the
+    # subscriber hears each on loopback: how many frames were sent is the vehicle's CPU, about a
+    # third of them reaching the bus is not
     v = perfect["vehicle"]
-    assert len(bus["truth"]) >= v["frames_sent"] / 3 - 2, (len(bus["truth"]), v["frames_sent"])
+    assert len(bus["truth"]) >= 0.9 * v["frames_sent"] / 3 - 2, (len(bus["truth"]), v["frames_sent"])
     assert len(bus["truth"][-1]["position_ned"]) == 3
 
 
