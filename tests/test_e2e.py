@@ -18,7 +18,8 @@ from gcs.config import SCHEMA
 from gcs.demo import fly
 from gcs.replay import replay
 from link.fakevehicle.scenario import load_scenario
-from tests.helpers import assert_frames_accounted, trace_within_k_sigma, tx_withheld, fly_steady, free_port
+from tests.helpers import (assert_frames_accounted, fly_steady, frame_capture_times, frame_estimates_within_k_sigma,
+                           free_port, trace_within_k_sigma, tx_withheld)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -132,13 +133,14 @@ def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
     # the paper's model (twist), as the reference: twist-bias's velocity-error state takes up
     # part of a misplaced tag's error as a velocity bias, and its covariance covers more of it
     # (66 % within 2 sigma against 12 % in `tagnav demo --install all-high --seed 3`)
+    frames, monitor = frame_capture_times()
     res = fly_steady("sls", duration=20.0, mode="tie", install="all-high", seed=3, log=lambda *_: None,
-                     propagation="twist")
+                     propagation="twist", monitor=monitor)
     v, p = res["vehicle"], perfect["vehicle"]
     print(json.dumps(dict(all_high=v, perfect=p), indent=1))
-    assert res["service"]["core"]["lost"] == 0 and res["service"]["core"]["diverged"] == 0
-    # keeps tracking (lost == 0 above); the share of frames estimated is the CPU left (the rate
-    # itself: tools/bench_service.py); every frame and estimate is accounted for
+    assert_lost_only_by_coasting(res)
+    # the share of frames estimated is the CPU left (the rate itself: tools/bench_service.py);
+    # every frame and estimate is accounted for
     assert_frames_accounted(res)
     assert v["position_rmse_m"] < 0.5
     # Installation error makes the position worse, and the TIE-EKF's covariance grows with it
@@ -150,18 +152,37 @@ def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
           f"within 2 sigma {v['within_2sigma']:.0%}; perfect: RMSE {p['position_rmse_m']:.4f} m, "
           f"sigma {p['sigma_ned_median_m']}, within 2 sigma {p['within_2sigma']:.0%}; sigma grew x{grow:.2f}")
     assert grow > 1.2
-    assert v["within_2sigma"] < 0.5  # the TIE-EKF is over-confident here ...
+    # the TIE-EKF is over-confident here ... (judged on the estimates made from frames: the
+    # forecasts between frames, whose number is the CPU left, carry a grown covariance)
+    within, n = frame_estimates_within_k_sigma(res["trace"], frames, 2)
+    print(f"frame estimates within 2 sigma {within:.0%} of {n}")
+    assert n > 0 and within < 0.5
 
 
 def test_all_high_schmidt_sends_a_covariance_that_covers_the_error():
     """... the consider (Schmidt) filter, which knows a misplaced tag stays misplaced, is not."""
-    res = fly_steady("sls", duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None)
+    frames, monitor = frame_capture_times()
+    res = fly_steady("sls", duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None,
+                     monitor=monitor)
     v = res["vehicle"]
     print(json.dumps(v, indent=1))
-    assert res["service"]["core"]["lost"] == 0
+    assert_lost_only_by_coasting(res)
     assert_frames_accounted(res)      # (the share of frames estimated is the CPU left: tools/bench_service.py)
     assert v["position_rmse_m"] < 0.5
-    assert v["within_2sigma"] >= 0.8
+    within, n = frame_estimates_within_k_sigma(res["trace"], frames, 2)
+    print(f"frame estimates within 2 sigma {within:.0%} of {n}")
+    assert n > 0 and within >= 0.8
+
+
+def assert_lost_only_by_coasting(res: dict) -> None:
+    """Tracking holds: the filter never diverged nor let its sigma run past
+    ``filter.max_position_sigma_m``. A service that processed no frame for ``filter.max_coast_s``
+    (the CPU left it none) goes lost and re-initialises, which is right; any other loss fails."""
+    core, texts = res["service"]["core"], res["vehicle"]["statustexts"]
+    assert core["diverged"] == 0, core
+    losses = [t for t in texts if "-> lost" in t]
+    assert len(losses) >= min(1, core["lost"]), (core["lost"], texts)
+    assert all("filter.max_coast_s" in t for t in losses), losses
 
 
 def test_faults_dropout_telemetry_loss_moved_tag_junk():
