@@ -312,8 +312,8 @@ class Service(StatusMixin, BusOutputs):
         """No frame for a while: keep the autopilot fed with forecasts on the twists.
 
         ArduPilot calls vision unhealthy after 300 ms without a sample and PX4 stops fusing it
-        after 400 ms, so the first forecast goes out ``gcs.pacing.COAST_AFTER_S`` (200 ms) after
-        the last frame, then at ``COAST_RATE_HZ``; a shorter gap is left to the autopilot's IMU. A forecast is valid at the vehicle's "now" less the
+        after 400 ms, so the first forecast goes out once a frame is clearly overdue (2.5 frame
+        intervals, 50-150 ms: ``gcs.pacing``) and then at ``COAST_RATE_HZ``. A forecast is valid at the vehicle's "now" less the
         pipeline's usual latency (so ArduPilot's constant VISO_DELAY_MS fits it as it fits
         the frame estimates) and is judged on that clock: with telemetry stopped too, the
         state still goes to lost after ``filter.max_coast_s``. A vehicle that fell silent (it

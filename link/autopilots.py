@@ -42,9 +42,6 @@ AP_EKF3_YAW_NOISE_MIN_RAD = math.radians(5.0)
 # libraries/AP_VisualOdom/AP_VisualOdom.h AP_VISUALODOM_TIMEOUT_MS: vision is reported unhealthy
 # (SYS_STATUS, MAV_SYS_STATUS_SENSOR_VISION_POSITION) when no sample arrived for this long.
 AP_VISUALODOM_TIMEOUT_MS = 300
-# AP_NavEKF3_PosVelFusion.cpp selectHeightForFusion: ExtNav is a usable height source while its
-# newest sample is less than this old (extNavDataIsFresh); older, EKF3 takes another source.
-AP_EKF3_EXTNAV_FRESH_MS = 500
 
 # libraries/AP_RTC/JitterCorrection.h (GCS_MAVLINK's lag_correction): max_lag_ms, convergence_loops.
 AP_JITTER_MAX_LAG_MS = 500

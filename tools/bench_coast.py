@@ -4,7 +4,7 @@
 
 Flies the `faults` scenario (a 3 s video dropout from t = 8 s; telemetry keeps coming)
 and reads what the autopilot side received: how long after the last frame estimate the
-first forecast arrived (gcs.pacing.COAST_AFTER_S: inside ArduPilot's 300 ms and PX4's 400 ms), the rate
+first forecast arrived (gcs.pacing: inside ArduPilot's 300 ms and PX4's 400 ms), the rate
 of forecasts in the gap, when the service stopped sending (``filter.max_coast_s``), and
 whether the forecasts' covariance covered their error (share within 3 sigma per axis).
 Prints a row per flight and the median.
