@@ -160,3 +160,9 @@ def pytest_collection_modifyitems(config, items):
                 parent[root(n)] = root(names[0])
     for item, names in keys.items():
         item.add_marker(pytest.mark.xdist_group(root(names[0])))
+    # The flights first, then the loopback tests, then the unit tests (stable within each): the
+    # workers start on the long real-time flights and end on short tests, so that neither waits
+    # on the other's last flight. Order-free already: with two workers a module's tests run in
+    # either order.
+    rank = {"flight": 0, "loopback": 1, "unit": 2}
+    items.sort(key=lambda it: min((rank[n] for n in rank if any(it.iter_markers(name=n))), default=2))
