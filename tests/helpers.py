@@ -158,7 +158,7 @@ def fly_steady(*args, **kw):
     return res
 
 
-def assert_frames_accounted(res: dict, slack: int = 2) -> None:
+def assert_frames_accounted(res: dict, slack: int = 3) -> None:
     """Nothing vanishes between the decoder and the autopilot without a counter, whatever the
     CPU: every decoded frame was processed by the core, superseded in the hand-off slot
     (``video.dropped``: the pipeline was behind) or refused, by the video source (late, future,
@@ -167,7 +167,9 @@ def assert_frames_accounted(res: dict, slack: int = 2) -> None:
     core made went out or was counted not sent (too old, no clock, the radio's budget). These
     are what an estimate ratio stands for on a machine of any speed (the ratio itself is the
     CPU left: tools/bench_service.py). ``slack``: the frames and estimates in flight when the
-    status was read, one each for the video and the estimator threads."""
+    status was read: a frame counted decoded that the video thread is still handing over, one in
+    the hand-off slot and one the estimator thread has taken but not yet counted (estimates: one
+    made and not yet judged by the link, one in its hold)."""
     s = res["service"]
     vid, core = s["video"], s["core"]
     refused = ("dropped", "late", "frames_future", "no_clock", "pts_refused")

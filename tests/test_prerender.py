@@ -105,8 +105,11 @@ def test_a_preencoded_flight_sends_the_live_paths_frames_at_their_capture_times(
         live.send(twin.image(0, t, twin.truth(t)["T_vi"]), clock.pts_time_us(s, s))
     live.close()
     assert live_rx.drain() == got
-    assert np.diff([p for p, _ in frames]).max() - np.diff([p for p, _ in frames]).min() <= 1
-    assert abs(np.mean(np.diff([p for p, _ in frames])) - PTS_HZ / sc.rate_hz) < 1
+    # each stamp is rounded twice (s -> us -> ticks: at most 0.5 us = 0.045 tick, then 0.5 tick),
+    # so a step is the exact 3000 ticks +- 1.09: 2999, 3000 or 3001
+    steps = np.diff([p for p, _ in frames])
+    assert np.all(np.abs(steps - PTS_HZ / sc.rate_hz) <= 1), steps
+    assert abs(np.mean(steps) - PTS_HZ / sc.rate_hz) < 1
 
 
 def test_the_plan_drops_what_live_drops_and_restarts_the_encoder_after_a_reboot(tmp_path):
