@@ -20,25 +20,26 @@ def _toml_value(v) -> str:
     raise TypeError(f"cannot write {v!r} as TOML")
 
 
+def _table(header: str, name: str, body: dict) -> list[str]:
+    """One table (``[name]`` or ``[[name]]``) of scalars and lists, then its sub-tables."""
+    out = [header]
+    out += [f"{k} = {_toml_value(v)}" for k, v in body.items() if not isinstance(v, dict)]
+    for k, v in body.items():
+        if isinstance(v, dict):
+            out.append(f"[{name}.{k}]")
+            out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+    return out
+
+
 def dump_toml(data: dict) -> str:
     """A service config as TOML: tables of scalars and lists, and arrays of tables."""
     out = []
     for section, body in data.items():
         if isinstance(body, list) and body and all(isinstance(e, dict) for e in body):
             for e in body:
-                out.append(f"[[{section}]]")
-                out += [f"{k} = {_toml_value(v)}" for k, v in e.items() if not isinstance(v, dict)]
-                for k, v in e.items():
-                    if isinstance(v, dict):
-                        out.append(f"[{section}.{k}]")
-                        out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+                out += _table(f"[[{section}]]", section, e)
             continue
-        out.append(f"[{section}]")
-        out += [f"{k} = {_toml_value(v)}" for k, v in body.items() if not isinstance(v, dict)]
-        for k, v in body.items():
-            if isinstance(v, dict):
-                out.append(f"[{section}.{k}]")
-                out += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+        out += _table(f"[{section}]", section, body)
         out.append("")
     return "\n".join(out) + "\n"
 
