@@ -92,6 +92,26 @@ def test_heavy_tailed_delays_never_look_like_a_jump():
     assert abs(f.offset_at(sim.t) - sim.true_offset(sim.t)) < f.uncertainty_ns
 
 
+def test_answers_late_in_their_round_trip_after_answers_early_in_theirs_are_the_same_clock():
+    """A vehicle that answered at once while our side read late (theta below the offset by half
+    each round trip), then answers late while we read at once (theta above it): as far apart as
+    the round trips allow, never a clock jump (seen on a loaded machine: a reset and a vision-delay
+    advice 22 ms short). The estimate is within half the largest round trip it was made from."""
+    f, off, t = TimesyncFilter(), 5_000_000_000, 10 ** 12
+    for k in range(12):
+        t += 100 * MS
+        if k % 4 == 0:    # a fast trip, answered half-way
+            r = f.update(t + 50 * MS + off, t, t + 100 * MS)
+        else:             # a slow trip, answered 1 ms after the request left
+            r = f.update(t + 1 * MS + off, t, t + 202 * MS)
+        assert r == "ok", (k, r)
+    assert f.offset_ns - off == pytest.approx(-75 * MS, abs=1 * MS)
+    for k in range(10):   # now answered 1 ms before ours read it
+        t += 100 * MS
+        assert f.update(t + 99 * MS + off, t, t + 100 * MS) == "ok", k
+    assert f.resets == 0 and abs(f.offset_ns - off) <= 101 * MS
+
+
 @pytest.mark.parametrize("jump_s", [10.0, -3.0, 0.5])
 def test_clock_jump_resets_on_the_third_sample(jump_s):
     sim, f = SimLink(seed=4, loss=0.0), TimesyncFilter()
@@ -309,7 +329,9 @@ def test_held_estimates_leave_at_their_time_plus_the_delay_never_before():
         assert c["hold"] == dict(held=5, late=1, dropped_clock_reset=0)
         assert c["tx_age_ms_min"] >= 300.0 - 0.3 and c["send_delay_ms"] == 300.0
         assert c["queued_age_ms_p50"] < 300.0 - 0.3 <= c["tx_age_ms_p50"]
-        assert c["time_advice"]["viso_delay_ms"] >= 300.0 - 0.3    # the least lag ArduPilot will see
+        # the least lag ArduPilot will see: measured on our estimate of the vehicle clock, as the
+        # hold is, so off by that estimate's error as the arrivals are
+        assert c["time_advice"]["viso_delay_ms"] >= 300.0 - 0.3 - unc_us / 1000
     finally:
         veh.close()
         link.stop()

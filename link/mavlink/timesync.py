@@ -23,7 +23,8 @@ class TimesyncFilter:
     [theta - delta/2, theta + delta/2], so the samples with the smallest delta are the most
     trustworthy (RFC 5905 section 10, the clock filter). The estimate comes from the lower-delay
     half of a sliding window of TIMESYNC_WINDOW samples (see _fit), with the drift tracked.
-    Its uncertainty is half the best round trip in the window. A sample outside its own error bound around the estimate is a suspect;
+    Its uncertainty is half the best round trip in the window. A sample whose error interval
+    cannot meet the estimate's (half the largest round trip the estimate was made from) is a suspect;
     TIMESYNC_JUMP_SAMPLES consecutive suspects that agree among themselves are a clock jump
     and restart the filter from them.
 
@@ -42,6 +43,7 @@ class TimesyncFilter:
         self._b = 0.0          # drift (ns per ns)
         self._t_ref = 0
         self._uncertainty_ns: float | None = None   # half the window's best round trip (set by _fit)
+        self._fit_bound_ns = 0.0   # half the largest round trip among the samples of the fit (set by _fit)
         self.samples = 0       # accepted since the last reset
         self.resets = 0
 
@@ -51,6 +53,7 @@ class TimesyncFilter:
         self._suspects.clear()
         self._a, self._b, self.samples = 0.0, 0.0, 0
         self._uncertainty_ns = None
+        self._fit_bound_ns = 0.0
 
     @property
     def offset_ns(self) -> float | None:
@@ -98,9 +101,13 @@ class TimesyncFilter:
         t_mid = (int(ts1_ns) + int(now_ns)) // 2
         sample = (t_mid, float(tc1_ns) - (float(ts1_ns) + float(now_ns)) / 2.0, rtt)
         if self._samples:
-            best = min(r for _, _, r in self._samples)
+            # On one clock every sample's theta is within half its round trip of the true offset
+            # (the answer left the vehicle between ts1 and now), so the estimate, a mean of such
+            # samples, is within half the largest of their round trips: a sample further off than
+            # both halves (and the margin) cannot be on the clock the estimate was made on.
             dev = sample[1] - (self._a + self._b * (t_mid - self._t_ref))   # offset_at: samples exist
-            bound = (rtt + best) / 2.0 + TIMESYNC_JUMP_MARGIN_NS + TIMESYNC_MAX_DRIFT * abs(t_mid - self._t_ref)
+            bound = (rtt / 2.0 + self._fit_bound_ns + TIMESYNC_JUMP_MARGIN_NS
+                     + TIMESYNC_MAX_DRIFT * abs(t_mid - self._t_ref))
             if abs(dev) > bound:
                 self._suspects.append(sample)
                 del self._suspects[:-TIMESYNC_JUMP_SAMPLES]
@@ -147,6 +154,7 @@ class TimesyncFilter:
         sel = [x for x in by_rtt if x[2] <= limit]
         if len(sel) < 3:
             sel = by_rtt[:3]
+        self._fit_bound_ns = max(x[2] for x in sel) / 2.0
         t = np.array([x[0] for x in sel], dtype=float) - self._t_ref
         th = np.array([x[1] for x in sel], dtype=float)
         if len(sel) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
