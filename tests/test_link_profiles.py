@@ -217,3 +217,27 @@ def test_reboot_first_estimate_on_the_new_clock():
     assert rb["first_estimate_s"] is not None and rb["first_estimate_s"] <= 3.0 + 0.5, rb
     assert rb["old_clock_estimates"] == 0 and rb["max_error_5s_m"] <= 0.5, rb
     assert np.isfinite(v["position_rmse_m"])
+
+
+def test_reboot_summary_tells_an_old_clock_stamp_from_a_new_one_a_little_ahead():
+    """After a reboot at 5 s: a stamp of the old clock read on the new one leads its arrival by
+    seconds (old), one on the new clock leads by the new offset's error (100 ms under load: new),
+    one before the reboot is old."""
+    import threading
+
+    from link.fakevehicle.score import Check, VehicleReport
+
+    class Report(VehicleReport):
+        def __init__(self):
+            self._lock, self.reboot_times = threading.Lock(), [5.0]
+
+    def check(t, t_arrival):
+        return Check(t=t, usec=0, position_ned=np.zeros(3), true_position_ned=np.zeros(3), yaw_error_deg=0.0,
+                     latency_ms=0.0, sigma_ned=np.ones(3), reset_counter=0, message="VISION_POSITION_ESTIMATE",
+                     t_arrival=t_arrival, assigned_position_error=np.zeros(3))
+    old_read_on_new = check(5.0 + 5.2 - 0.1, 5.6)        # usec 5.1 s of the old boot clock, arriving 0.6 s after
+    ahead = check(5.7 + 0.1, 5.7)                       # new clock, 100 ms ahead of its arrival
+    before = check(4.9, 5.8)
+    (rb,) = Report()._reboot_summary([ahead, old_read_on_new, before])
+    assert rb["old_clock_estimates"] == 2 and abs(rb["first_estimate_s"] - 0.7) < 1e-9
+    assert {s["t"] for s in rb["old_clock_samples"]} == {round(old_read_on_new.t, 4), 4.9}

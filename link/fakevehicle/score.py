@@ -17,6 +17,14 @@ import numpy as np
 from estimator.stats import rms_norm, within_k_sigma
 from link.fakevehicle.streamer import CameraClock
 
+#: How far an estimate's time on the new boot clock may lead its arrival after a reboot and still
+#: count as stamped on that clock (s). Right after a reboot the sender's offset comes from a few
+#: TIMESYNC round trips and is off by up to half of one (a loaded machine: 100 ms and more), on
+#: top of the 50 ms a link lets an estimate lead (link.mavlink.vision.ESTIMATE_FUTURE_US). A stamp
+#: of the old clock, read on the new one, leads by the old clock's time at the reboot less the
+#: time since it: seconds for a reboot after the first seconds of a flight.
+NEW_CLOCK_LEAD_S = 0.5
+
 if TYPE_CHECKING:
     from link.fakevehicle.autopilot import FakeAutopilot
     from link.fakevehicle.ins import GpsDeniedIns
@@ -205,10 +213,10 @@ class VehicleReport:
         for k, t_r in enumerate(times):
             t_next = times[k + 1] if k + 1 < len(times) else math.inf
             after = [c for c in checks if t_r <= c.t_arrival < t_next]
-            new_clock = [c for c in after if t_r <= c.t <= c.t_arrival + 1e-3]
+            new_clock = [c for c in after if t_r <= c.t <= c.t_arrival + NEW_CLOCK_LEAD_S]
             window = [c for c in after if c.t_arrival < t_r + 5.0]
             errs = [float(np.linalg.norm(c.assigned_position_error)) for c in window]
-            stale = [c for c in after if not t_r <= c.t <= c.t_arrival + 1e-3]
+            stale = [c for c in after if not t_r <= c.t <= c.t_arrival + NEW_CLOCK_LEAD_S]
             out.append(dict(t=t_r, first_estimate_s=(new_clock[0].t_arrival - t_r) if new_clock else None,
                             estimates_in_5s=len(window), old_clock_estimates=len(stale),
                             # the first few, to tell an old-clock stamp (t before the reboot or far
