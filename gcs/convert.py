@@ -1,5 +1,6 @@
 """``tagnav convert SRC DST``: a ``.tnrec`` recording (gcs/record.py) as MCAP (gcs/mcap_record.py),
-for Foxglove; the converted file replays like one recorded as MCAP.
+for Foxglove; the converted file replays like one recorded as MCAP. An MCAP recording is read
+as well (gcs/recording_read.py), to re-encode its frames (``--video png`` or ``h264``).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from estimator.timebase import us_to_ticks
 
 from gcs.cli import EXIT_USAGE, describe_os_error, error
 from gcs.mcap_record import McapRecorder
-from gcs.record import read_records
+from gcs.recording_read import read_recording
 from gcs.recording import RecordError
 
 
@@ -23,19 +24,14 @@ def convert(src, dst, video: str = "h264", warn=None) -> dict:
     the frames as lossless PNG, whose replay is exact."""
     from types import SimpleNamespace
 
-    import cv2
-
     rec = enc = None
     counts = dict(frames=0, twists=0, estimates=0, coasts=0)
     try:
-        for kind, h, payload in read_records(src, warn=warn):
+        for kind, h, img in read_recording(src, warn=warn):
             if kind == "M":
-                if rec is not None:
-                    raise RecordError(f"{src}: a second meta record")
                 rec = McapRecorder(dst, None, video=video, meta=h)
                 continue
-            if rec is None:
-                raise RecordError(f"{src}: the first record must be the meta record")
+            assert rec is not None   # read_recording yields the meta record first
             if kind == "T":
                 rec.twist(SimpleNamespace(time_us=h["time_us"], v_body=np.asarray(h["v_body"], float),
                                           w_body=np.asarray(h["w_body"], float), source=h["source"]))
@@ -48,9 +44,6 @@ def convert(src, dst, video: str = "h264", warn=None) -> dict:
                                                                            "covariance", "reset_counter")}))
                 counts["estimates"] += 1
             elif kind == "F":
-                img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_GRAYSCALE)
-                if img is None:
-                    raise RecordError(f"{src}: frame {h['seq']} does not decode")
                 frame = SimpleNamespace(seq=h["seq"], capture_time_us=h["capture_time_us"], image=img)
                 if video == "h264":
                     enc = enc or _encoder(img.shape, src)
@@ -60,8 +53,7 @@ def convert(src, dst, video: str = "h264", warn=None) -> dict:
     finally:
         if rec is not None:
             rec.close()
-    if rec is None:
-        raise RecordError(f"{src}: no meta record")
+    assert rec is not None   # read_recording raises on a recording without a meta record
     return dict(counts, video=video, bytes_in=Path(src).stat().st_size, bytes_out=Path(dst).stat().st_size)
 
 

@@ -47,37 +47,19 @@ def core_events(path, mode: str | None = None, warn=None):
     feed it the recorded twists; yields ``(core, kind, header, data)`` for the other records in
     order: ``"F"`` frames (data: the decoded grey image), ``"C"`` coast steps and ``"E"`` live
     estimates (data: None)."""
-    import cv2
-
     from estimator.types import Twist
-    from gcs.mcap_record import is_mcap
-    from gcs.mcap_record import records as mcap_records
-    from gcs.record import read_records
+    from gcs.recording_read import read_recording
 
     core = None
-    mcap = is_mcap(path) or Path(path).suffix.lower() == ".mcap"
-    source = mcap_records(path, warn=warn) if mcap else read_records(path, warn=warn)
-    for kind, h, payload in source:
+    for kind, h, img in read_recording(path, warn=warn):
         if kind == "M":
-            if core is not None:
-                raise RecordError(f"{path}: a second meta record")
             core = core_from_meta(h, mode, source=str(path))
-        elif core is None:
-            raise RecordError(f"{path}: the first record must be the meta record")
-        elif kind == "T":
+            continue
+        assert core is not None   # read_recording yields the meta record first
+        if kind == "T":
             core.add_twist(Twist(h["time_us"], h["v_body"], h["w_body"], h["source"]))
-        elif kind == "F":
-            if isinstance(payload, np.ndarray):  # MCAP: decoded already
-                yield core, kind, h, payload
-                continue
-            img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise RecordError(f"{path}: frame {h['seq']} does not decode")
-            yield core, kind, h, img
         else:
-            yield core, kind, h, None
-    if core is None:
-        raise RecordError(f"{path}: no meta record")
+            yield core, kind, h, img
 
 
 def replay(path, mode: str | None = None, on_result=None, warn=None) -> dict:

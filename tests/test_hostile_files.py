@@ -197,8 +197,12 @@ def mutations(good):
 def test_a_malformed_recording_is_a_clear_error_with_exit_2(mutations, tmp_path, private_tmp, capsys, name):
     recs, tail, magic, needle = mutations[name]
     bad = write(tmp_path / "bad.tnrec", recs, tail, magic)
-    for cmd in ("replay", "audit"):
-        assert main([cmd, str(bad)]) == 2, cmd
+    # one reader (gcs/recording_read.py) for every command; convert copies the meta record as it
+    # is, so only the service's commands judge the meta record's contents
+    reader_level = not name.startswith(("meta", "calibration", "map"))
+    for cmd in ("replay", "audit") + (("convert",) if reader_level else ()):
+        args = [cmd, str(bad)] + ([str(tmp_path / "out.mcap")] if cmd == "convert" else [])
+        assert main(args) == 2, cmd
         err = capsys.readouterr().err
         assert err.startswith("tagnav: error: ") and str(bad) in err and needle in err, (cmd, err)
         assert "Traceback" not in err
