@@ -69,6 +69,29 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
 PREPARE_TIMEOUT_S = 600.0
 
 
+def frame_capture_times() -> tuple[set[int], Any]:
+    """``(times, monitor)``: pass ``monitor`` to :func:`fly`; ``times`` then holds the capture
+    time (vehicle us) of every frame the service's core processed, so that a flight's estimates
+    made from a frame can be told from its forecasts (the service's coast between frames, whose
+    covariance grows with the gap: their share is the CPU left)."""
+    times: set[int] = set()
+    hooked: list[bool] = []
+
+    def monitor(svc) -> None:   # called from the first second on: hook the core once
+        if hooked:
+            return
+        hooked.append(True)
+        process = svc.core.process_frame
+
+        def process_frame(image, capture_time_us, *args, **kw):
+            times.add(int(capture_time_us))
+            return process(image, capture_time_us, *args, **kw)
+
+        svc.core.process_frame = process_frame
+
+    return times, monitor
+
+
 def fly(scenario: str = "sls", duration: float = 20.0, mode: str = "tie", install: str | None = None,
         config: str | None = None, seed: int = 0, overrides: dict | None = None, vehicle_args=(),
         startup_timeout: float = 30.0, log=print, monitor=None, subscribe=(), link: str | None = None,

@@ -215,29 +215,6 @@ def trace_within_k_sigma(trace: dict, k: float, settle_s: float = 1.0) -> float:
     return float(within_k_sigma(err[use], np.asarray(trace["sigma"])[use], k))
 
 
-def frame_capture_times():
-    """``(times, monitor)``: pass ``monitor`` to ``gcs.demo.fly``; ``times`` then holds the capture
-    time (vehicle us) of every frame the service's core processed, so that a flight's estimates
-    made from a frame can be told from its forecasts (the service's coast between frames, whose
-    covariance grows with the gap: their share is the CPU left)."""
-    times: set[int] = set()
-    hooked: list[bool] = []
-
-    def monitor(svc) -> None:
-        if hooked:
-            return
-        hooked.append(True)
-        process = svc.core.process_frame
-
-        def process_frame(image, capture_time_us, *args, **kw):
-            times.add(int(capture_time_us))
-            return process(image, capture_time_us, *args, **kw)
-
-        svc.core.process_frame = process_frame
-
-    return times, monitor
-
-
 def frame_estimates_within_k_sigma(trace: dict, frame_times: set[int], k: float, settle_s: float = 1.0) -> tuple[float, int]:
     """Share of a flight's frame estimates (those stamped with a processed frame's capture time,
     after ``settle_s``) whose NED error is within k sigma on every axis, and how many there were."""

@@ -15,10 +15,10 @@ import pytest
 
 from estimator.core import EstimatorCore
 from gcs.config import SCHEMA
-from gcs.demo import fly
+from gcs.demo import fly, frame_capture_times
 from gcs.replay import replay
 from link.fakevehicle.scenario import load_scenario
-from tests.helpers import (assert_frames_accounted, fly_steady, frame_capture_times, frame_estimates_within_k_sigma,
+from tests.helpers import (assert_frames_accounted, fly_steady, frame_estimates_within_k_sigma,
                            free_port, trace_within_k_sigma, tx_withheld)
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -92,28 +92,13 @@ def apply_variant(spec: dict[str, Any]) -> None:
 
 def fly_variant(name: str, seed: int, duration: float, scenario: str, site: Path) -> dict[str, Any]:
     """One flight of variant ``name``; the per-estimate errors split into frame estimates and forecasts."""
-    from gcs.demo import fly
+    from gcs.demo import fly, frame_capture_times
     from link.fakevehicle import netem
 
     link, spec = VARIANTS[name]
     original = netem.PROFILES["wifi"]
     env_before = {k: os.environ.get(k) for k in (VARIANT_ENV, "PYTHONPATH")}
-    frame_times: set[int] = set()
-    hooked: list[bool] = []
-
-    def monitor(svc) -> None:   # the first call, right after the service started: note every frame the core takes
-        if hooked:
-            return
-        hooked.append(True)
-        core = svc.core
-        process = core.process_frame
-
-        def process_frame(image, capture_time_us, seq, **kw):
-            frame_times.add(int(capture_time_us))
-            return process(image, capture_time_us, seq, **kw)
-
-        core.process_frame = process_frame
-
+    frame_times, monitor = frame_capture_times()
     try:
         if spec:
             os.environ[VARIANT_ENV] = json.dumps(spec)
