@@ -148,7 +148,10 @@ class VehicleCamera:
             lp = profile(self.opt.link)
             rate = rate if rate is not None else lp.camera_bitrate_kbit_s
             key_s = key_s if key_s is not None else lp.camera_keyframe_s
-        return dict(bitrate_kbit_s=rate, gop=None if not key_s else max(1, round(key_s * self.sc.rate_hz)))
+        out: dict[str, Any] = dict(bitrate_kbit_s=rate, gop=None if not key_s else max(1, round(key_s * self.sc.rate_hz)))
+        if cr.intra_refresh:
+            out["intra_refresh"] = True
+        return out
 
     def camera_sizes(self) -> list[tuple[int, int]]:
         """(width, height) of each camera, the first one first."""

@@ -64,7 +64,10 @@ class CameraRealism:
     """What a real camera adds to the rendered frames and their stream (all off by default).
 
     ``bitrate_kbit_s``: the H.264 encoder's bitrate cap (None: the streamer's default rate
-    control); ``keyframe_s``: seconds between IDR frames (None: one a second); ``line_time_us``: rolling-shutter row period (0: global shutter);
+    control); ``keyframe_s``: seconds between IDR frames (None: one a second); ``intra_refresh``:
+    no IDR after the first, a column of intra blocks sweeping the picture once per ``keyframe_s``
+    instead, with a recovery point SEI where each sweep starts (x264's intra refresh, as many
+    drone and FPV encoders send); ``line_time_us``: rolling-shutter row period (0: global shutter);
     ``exposure_ms`` and ``subframes``: the exposure averaged over that many sub-exposures
     (motion blur; ``subframes`` 1: none); ``gain_curve``: ``((t, gain), ...)`` sorted by flight
     time t (s), gain interpolated linearly between them and held outside (empty: gain 1).
@@ -72,6 +75,7 @@ class CameraRealism:
 
     bitrate_kbit_s: float | None = None
     keyframe_s: float | None = None
+    intra_refresh: bool = False
     line_time_us: float = 0.0
     exposure_ms: float = 0.0
     subframes: int = 1
@@ -87,6 +91,8 @@ class CameraRealism:
             raise ValueError(f"camera_realism.bitrate_kbit_s: expected 50..100000 kbit/s, got {self.bitrate_kbit_s!r}")
         if self.keyframe_s is not None and not 0.03 <= num("keyframe_s", self.keyframe_s) <= 60:
             raise ValueError(f"camera_realism.keyframe_s: expected 0.03..60 s between key frames, got {self.keyframe_s!r}")
+        if not isinstance(self.intra_refresh, bool):
+            raise ValueError(f"camera_realism.intra_refresh: expected true or false, got {self.intra_refresh!r}")
         if not 0 <= num("line_time_us", self.line_time_us) <= 1000:
             raise ValueError(f"camera_realism.line_time_us: expected 0..1000 us per row, got {self.line_time_us!r}")
         if not 0 <= num("exposure_ms", self.exposure_ms) <= 100:

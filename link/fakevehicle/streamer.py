@@ -177,7 +177,9 @@ class H264Streamer:
     ``send(image, capture_time_us)``: image (H, W) uint8 gray or (H, W, 3) uint8 BGR of the
     configured size; capture times must increase. Counters: ``frames_sent``,
     ``frames_muted``, ``datagrams_sent``, ``datagrams_lost`` (injected), ``bytes_sent``,
-    ``encoded_bytes`` (H.264 access units, muted frames included).
+    ``encoded_bytes`` (H.264 access units, muted frames included). ``gop``: frames between IDRs
+    (default one a second); with ``intra_refresh`` no IDR after the first, an intra sweep every
+    ``gop`` frames instead (libx264 only).
     """
 
     def __init__(
@@ -193,6 +195,7 @@ class H264Streamer:
         seed: int | None = None,
         sock: socket.socket | None = None,
         bitrate_kbit_s: float | None = None,
+        intra_refresh: bool = False,
     ):
         if container not in ("mpegts", "rtp"):
             raise ValueError(f"H264Streamer container {container!r}: expected 'mpegts' or 'rtp'")
@@ -220,6 +223,12 @@ class H264Streamer:
         self.encoder = pick_h264_encoder()
         gop = int(gop if gop is not None else round(self.fps))  # one IDR a second bounds recovery
         bitrate, opts = encoder_options(self.encoder, bitrate, bitrate_kbit_s)
+        if intra_refresh:
+            # no IDR after the first: a column of intra blocks sweeps the picture every gop frames,
+            # each sweep's start a recovery point SEI (with SPS/PPS repeated before it)
+            if self.encoder != "libx264":
+                raise ValueError(f"H264Streamer intra_refresh: needs libx264, this PyAV build offers {self.encoder}")
+            opts = dict(opts, **{"x264-params": "intra-refresh=1"})
         self._rtp_seq = self._rng.randrange(1 << 16)
         self._rtp_ssrc = self._rng.randrange(1, 1 << 32)
         self._out: OutputContainer | None = None

@@ -148,7 +148,7 @@ class SourceBase:
         self._counts = dict(received=0, decoded=0, dropped=0, late=0, corrupt=0, skipped=0, reconnects=0,
                             open_errors=0, callback_errors=0, no_clock=0, gaps=0, foreign_packets=0, relocks=0,
                             pts_refused=0, pts_reanchors=0, frames_future=0, oversize=0, unusable=0,
-                            thread_errors=0)
+                            thread_errors=0, recovery_points=0, recovering=0)
         self._cond = threading.Condition()
         self._slot: VideoFrame | None = None
         self._taken_seq = -1

@@ -113,9 +113,87 @@ class RTPDepacketizer:
         return [au]
 
 
+def _rbsp(nal: bytes) -> bytes:
+    """A NAL unit's bytes without its emulation-prevention bytes (00 00 03 -> 00 00)."""
+    out, zeros = bytearray(), 0
+    for b in nal:
+        if zeros >= 2 and b == 3:
+            zeros = 0
+            continue
+        out.append(b)
+        zeros = zeros + 1 if b == 0 else 0
+    return bytes(out)
+
+
+def _ue(data: bytes, bit: int = 0) -> int:
+    """The unsigned Exp-Golomb code at ``bit`` of ``data``; ValueError if it runs past the end."""
+    def at(k: int) -> int:
+        if k >= 8 * len(data):
+            raise ValueError("Exp-Golomb code past the end")
+        return (data[k >> 3] >> (7 - (k & 7))) & 1
+    n = 0
+    while not at(bit + n):
+        n += 1
+    v = 0
+    for k in range(n):
+        v = (v << 1) | at(bit + n + 1 + k)
+    return (1 << n) - 1 + v
+
+
+def recovery_frame_cnt(sei: bytes) -> int | None:
+    """``recovery_frame_cnt`` of the recovery point message (payloadType 6, H.264 D.1.7) in an
+    SEI NAL unit (type 6, its header byte first); None when it has none or is cut short."""
+    d = _rbsp(sei[1:])
+    i = 0
+    while i < len(d) and d[i] != 0x80:   # rbsp_trailing_bits after the last message
+        fields = []
+        for _ in range(2):               # payloadType, then payloadSize: 0xFF bytes add 255 each
+            v = 0
+            while i < len(d) and d[i] == 0xFF:
+                v, i = v + 255, i + 1
+            if i >= len(d):
+                return None
+            fields.append(v + d[i])
+            i += 1
+        ptype, size = fields
+        if i + size > len(d):
+            return None
+        if ptype == 6:
+            try:
+                return _ue(d[i:i + size])
+            except ValueError:
+                return None
+        i += size
+    return None
+
+
+def restart_point(annexb: bytes) -> int | None:
+    """How many frames after this access unit decoding that (re)starts here is exact: 0 at an
+    IDR (:func:`has_idr`); ``recovery_frame_cnt`` at a unit that carries a recovery point SEI,
+    the random access point of a stream without IDRs after its first (x264's and most hardware
+    encoders' intra refresh: a column of intra blocks sweeps the picture instead of whole key
+    frames); None if decoding cannot restart here. As for an IDR, the unit's first slice must
+    start at macroblock 0 (a unit that lost its first slices is no restart point)."""
+    recovery = None
+    i = annexb.find(b"\x00\x00\x01")
+    while 0 <= i < len(annexb) - 3:
+        j = annexb.find(b"\x00\x00\x01", i + 3)
+        nal = annexb[i + 3:j if j >= 0 else len(annexb)]
+        t = nal[0] & 0x1F
+        if t == 6 and recovery is None:
+            recovery = recovery_frame_cnt(nal)
+        elif 1 <= t <= 5:
+            starts_at_0 = len(nal) > 1 and bool(nal[1] & 0x80)
+            if t == 5:
+                return 0 if starts_at_0 else None
+            return recovery if starts_at_0 and t == 1 else None
+        i = j
+    return None
+
+
 def has_idr(annexb: bytes) -> bool:
-    """True if decoding can (re)start at this access unit: its first slice is an IDR slice (NAL
-    type 5) that starts at macroblock 0.
+    """True if decoding can (re)start at this access unit at a key frame: its first slice is an
+    IDR slice (NAL type 5) that starts at macroblock 0.
 
     An encoder may cut a frame into several slices (x264's sliced threads do). After a loss
     that ends just before a unit, the unit may lack its first slices: its remaining IDR slices
@@ -123,15 +201,7 @@ def has_idr(annexb: bytes) -> bool:
     reference that picture. ``first_mb_in_slice`` is the slice header's first field, an
     Exp-Golomb code whose value 0 is the single bit 1.
     """
-    i = annexb.find(b"\x00\x00\x01")
-    while 0 <= i < len(annexb) - 3:
-        t = annexb[i + 3] & 0x1F
-        if t == 5:
-            return i + 4 < len(annexb) and bool(annexb[i + 4] & 0x80)
-        if 1 <= t <= 4:
-            return False
-        i = annexb.find(b"\x00\x00\x01", i + 3)
-    return False
+    return restart_point(annexb) == 0
 
 
 def parse_sdp_payload_type(text: str, where: str = "sdp") -> int:

@@ -13,7 +13,7 @@ from link.video.diagnose import Diagnosis
 from link.video.gray import to_gray
 from link.video.pin import StreamPin
 from link.video.frames import AccessUnit
-from link.video.rtp import RTPDepacketizer, has_idr, rtp_header
+from link.video.rtp import RTPDepacketizer, restart_point, rtp_header
 from link.video.rtsp import RTSPClient, RTSPError
 from link.video.image import MAX_IMAGE_PIXELS
 from link.video.sps import claimed_size
@@ -55,7 +55,7 @@ class UdpReceiver(SourceBase):
             demux, tracker = self._new_stream()
         detected = self.transport is None
         decoder, epoch = _make_decoder(av, self.max_image_pixels), self._epoch  # a new RTSP session starts a new decoder epoch
-        need_idr = True
+        need_idr, recovering = True, 0   # recovering: units to feed before a frame is shown
         bad_since: float | None = None  # first datagram since the last decoded frame
         decode_errors, skipped, fed = 0, 0, 0
         foreign_logged = refused_logged = False
@@ -135,9 +135,10 @@ class UdpReceiver(SourceBase):
                 bad_since, decode_errors, skipped, fed = None, 0, 0, 0
                 diag.reset()
             for au in units:
-                if self._sprop and not au.corrupt and has_idr(au.data) and not _has_sps(au.data):
+                restart = restart_point(au.data) if au.data else None   # 0: an IDR; n: a recovery point
+                if self._sprop and not au.corrupt and restart is not None and not _has_sps(au.data):
                     au = AccessUnit(self._sprop + au.data, au.pts, au.corrupt, au.first_arrival, au.after_gap)
-                idr = bool(au.data) and has_idr(au.data)
+                idr = restart is not None
                 if au.corrupt:
                     self._count("corrupt")
                     self._note_unit(True, idr)
@@ -147,12 +148,18 @@ class UdpReceiver(SourceBase):
                     self._count("gaps")
                     need_idr = True
                 if need_idr:
-                    if not idr:
+                    if restart is None:
                         self._count("skipped")
                         self._note_unit(True, idr)
                         skipped += 1
                         continue
-                    need_idr = False
+                    need_idr, recovering = False, restart
+                    if restart:
+                        # an intra-refresh stream's recovery point: a new decoder, so that no reference
+                        # from before the loss is used, and no frame shown until the refresh has swept
+                        # the picture (FFmpeg's decoder holds those back as well)
+                        decoder = _make_decoder(av, self.max_image_pixels)
+                        self._count("recovery_points")
                 claimed = claimed_size(au.data) if _has_sps(au.data) else None
                 if claimed is not None and claimed[0] * claimed[1] > self.max_image_pixels:
                     # refused before the decoder sees it (which max_pixels bounds as well)
@@ -179,6 +186,11 @@ class UdpReceiver(SourceBase):
                     self._access_unit(au, seq0, epoch)
                     continue
                 self._note_unit(False, idr)
+                if recovering:
+                    recovering -= 1
+                    if frames:
+                        self._count("recovering", len(frames))
+                    continue
                 for frame in frames:
                     bad_since, decode_errors, skipped, fed = None, 0, 0, 0
                     diag.reset()
