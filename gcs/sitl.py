@@ -93,6 +93,33 @@ def configure(parser) -> None:
     parser.add_argument("--workdir", default=None, help="keep the SITL's and TagNav's files here (default: a temp dir)")
 
 
+#: SERIALn_BAUD of a port whose bytes come over UDP at once (2 Mbaud: 5 us a byte)
+UDP_BAUD = 2000
+
+
+def serial_bauds(link_profile: str = "none") -> dict:
+    """SERIAL0_BAUD (this harness) and SERIAL1_BAUD (TagNav) for the SITL.
+
+    ArduPilot dates what arrives on a serial port by the time its bytes would take at the
+    port's baud rate: ``UARTDriver::receive_time_constraint_us`` (AP_HAL_SITL/UARTDriver.cpp)
+    is the read time less 10 bits a byte at ``SERIALn_BAUD`` over the message and all still
+    buffered behind it. That dates TIMESYNC's answer (``GCS_MAVLINK::timesync_receive_timestamp_ns``,
+    GCS_Common.cpp) and every estimate's arrival for the least-lag mapping
+    (``correct_offboard_timestamp_usec_to_ms``). Right on a real UART; over the SITL's UDP
+    socket, where a datagram arrives whole, Copter's default ``SERIAL1_BAUD`` 57 (57600) moves
+    TIMESYNC's answer 5 ms (its own 28 bytes) to 27 ms (a VISION_POSITION_ESTIMATE buffered
+    behind it) early: TagNav's clock then runs behind the vehicle's and its estimates are
+    stamped that much before their capture. The ports are set to what the link carries: a link
+    profile's byte rate where it has one (a radio's UART), 2 Mbaud where the bytes come at once.
+    """
+    mav_rate = 0.0
+    if link_profile and link_profile != "none":
+        prof = _link_profiles()[link_profile]
+        mav_rate = max(prof.mavlink_up.rate_bps, prof.mavlink_down.rate_bps)
+    # values above 2000 are taken as bits/s (AP_SerialManager::map_baudrate)
+    return {"SERIAL0_BAUD": UDP_BAUD, "SERIAL1_BAUD": int(mav_rate) if mav_rate > UDP_BAUD else UDP_BAUD}
+
+
 def _link_profiles() -> dict:
     from link.fakevehicle.netem import PROFILES
 
@@ -132,7 +159,8 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     # NavEKF3_core::setup_core): booted with 250 it fuses every estimate up to 250 ms old at its
     # capture time, whatever VISO_DELAY_MS is set to before arming
     boot_delay = 250.0 if auto_delay else float(viso_delay_ms)
-    sitl_params = gps_denied_parameters(boot_delay, 6 if height_source == "vision" else 1, params)
+    sitl_params = gps_denied_parameters(boot_delay, 6 if height_source == "vision" else 1,
+                                        {**serial_bauds(link_profile), **(params or {})})
     extra = write_parm(work / "tagnav-extnav.parm", sitl_params)
     ports = dict(harness=free_port(), tagnav=free_port(), video=free_port(), bus=free_port(socket.SOCK_STREAM))
     cam_cfg = cfg.cameras[0]

@@ -35,6 +35,56 @@ def cross_track(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     return out
 
 
+def truth_positions(tt: np.ndarray, tp: np.ndarray, tv: np.ndarray, t) -> np.ndarray:
+    """The truth's position (n, 3) at the times ``t`` (inside ``tt``): the cubic Hermite of
+    link/sitl.py ``TruthTrack.at`` on its samples ``tt``, ``tp``, ``tv``, for many times at once."""
+    t = np.asarray(t, dtype=float)
+    i = np.clip(np.searchsorted(tt, t, side="right") - 1, 0, len(tt) - 2)
+    t0, h = tt[i], np.maximum(tt[i + 1] - tt[i], 1e-9)
+    a = np.clip((t - t0) / h, 0.0, 1.0)[:, None]
+    h = h[:, None]
+    return ((2 * a**3 - 3 * a**2 + 1) * tp[i] + (a**3 - 2 * a**2 + a) * h * tv[i]
+            + (-2 * a**3 + 3 * a**2) * tp[i + 1] + (a**3 - a**2) * h * tv[i + 1])
+
+
+def time_offset_fit(tt: np.ndarray, tp: np.ndarray, tv: np.ndarray, t, pos, max_s: float = 0.08,
+                    step_s: float = 0.0005) -> tuple[float, float] | None:
+    """The shift d (s, within +-``max_s``) that makes positions ``pos`` (n, 3), stamped ``t``,
+    best match the truth at ``t + d`` (least horizontal RMSE): the time they are valid at is
+    their stamp + d. Returns (d, the horizontal RMSE at d, m), or None without samples inside
+    the truth. In a pass at speed v an error of the time of validity is v d along the track,
+    which the shift removes; at rest d is not observable (any shift fits)."""
+    t, pos = np.asarray(t, dtype=float), np.asarray(pos, dtype=float).reshape(-1, 3)
+    if len(tt) < 2:
+        return None
+    ok = (t - max_s >= tt[0]) & (t + max_s <= tt[-1]) & np.all(np.isfinite(pos), axis=1)
+    if ok.sum() < 10:
+        return None
+    t, pos = t[ok], pos[ok]
+
+    def misfit(d: float) -> float:
+        e = pos[:, :2] - truth_positions(tt, tp, tv, t + d)[:, :2]
+        return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+
+    shifts = np.arange(-max_s, max_s + step_s / 2, step_s)
+    errs = [misfit(d) for d in shifts]
+    k = int(np.argmin(errs))
+    return float(shifts[k]), float(errs[k])
+
+
+def along_track_over_speed(tv_at: np.ndarray, err: np.ndarray, min_speed: float = 0.3) -> float | None:
+    """The horizontal errors ``err`` (n, 2) along the track over the speed (s): the regression
+    of the along-track error on the speed (true horizontal velocity ``tv_at`` (n, 2)), over
+    samples faster than ``min_speed``; > 0: the estimate is where the truth is that long after
+    its stamp (ahead along the track). None when too few samples move."""
+    sp = np.hypot(tv_at[:, 0], tv_at[:, 1])
+    m = sp > min_speed
+    if m.sum() < 10:
+        return None
+    along = np.sum(err[m] * tv_at[m], axis=1) / sp[m]
+    return float(np.sum(along * sp[m]) / np.sum(sp[m] ** 2))
+
+
 def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
     rec = link.rec
     truth = link.truth
@@ -67,6 +117,12 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         sm["ekf_v_max_cm"] = 100 * float(np.abs(err[:, 2]).max())
         sm["ekf_3d_max_cm"] = 100 * float(np.linalg.norm(err, axis=1).max())
         sm["ekf_samples"] = int(len(err))
+        with truth._lock:
+            tt_, tp_ = np.array(truth.t, dtype=float), np.array(truth.p, dtype=float).reshape(-1, 3)
+            tv_ = np.array(truth.v, dtype=float).reshape(-1, 3)
+        efit = time_offset_fit(tt_, tp_, tv_, t_e, ek[sel][ok, 1:4])
+        if efit is not None:   # a fusion-time error of EKF3 shows as a shift that removes its error
+            sm["ekf_valid_minus_time_ms"], sm["ekf_h_rmse_at_shift_cm"] = 1000 * efit[0], 100 * efit[1]
     # on the ground, armed or not, before take-off: the height datum
     gsel = (ek[:, 0] >= (marks.get("extnav") or 0) + 2.0) & (ek[:, 0] < take)
     if gsel.any():
@@ -134,15 +190,32 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         lag = lag[np.isfinite(lag)]
         if len(lag):
             sm["tagnav_capture_to_autopilot_ms_min_p50"] = [1000 * float(lag.min()), 1000 * float(np.median(lag))]
-        # usec against the true capture of the nearest frame
+        # the time TagNav's estimates are valid at against their usec: the shift that best
+        # explains their error (along the track in a pass), then each estimate's own frame (the
+        # capture nearest to usec + that shift: unambiguous, where the nearest to usec alone is
+        # not once the stamp is off by more than half a frame interval)
+        with truth._lock:
+            tt = np.array(truth.t, dtype=float)
+            tp, tv = np.array(truth.p, dtype=float).reshape(-1, 3), np.array(truth.v, dtype=float).reshape(-1, 3)
+        fit = time_offset_fit(tt, tp, tv, v_t[okv], vi[vsel][okv, 2:5])
+        shift = 0.0
+        if fit is not None:
+            shift = fit[0]
+            sm["tagnav_valid_minus_usec_ms"] = 1000 * fit[0]
+            sm["tagnav_h_rmse_at_valid_mm"] = 1000 * fit[1]
+            lag = along_track_over_speed(np.array([np.interp(v_t[okv], tt, tv[:, k]) for k in range(2)]).T, ve[:, :2])
+            sm["tagnav_along_track_ms"] = None if lag is None else 1000 * lag
+        sm["tagnav_v_mean_mm"] = 1000 * float(ve[:, 2].mean())
         if camera_sim is not None and camera_sim.frames:
             fc = np.array([f[0] for f in camera_sim.frames])
-            j = np.clip(np.searchsorted(fc, v_t[okv]), 1, len(fc) - 1)
-            near = np.where(np.abs(fc[j] - v_t[okv]) < np.abs(fc[j - 1] - v_t[okv]), fc[j], fc[j - 1])
-            dt = (v_t[okv] - near) * 1000
-            dt = dt[np.abs(dt) < 16]
-            if len(dt):
-                sm["tagnav_usec_minus_capture_ms_median"] = float(np.median(dt))
+            period = float(np.median(np.diff(fc))) if len(fc) > 1 else 1.0
+            tv_ = v_t[okv] + shift
+            j = np.clip(np.searchsorted(fc, tv_), 1, len(fc) - 1)
+            own = np.where(np.abs(fc[j] - tv_) < np.abs(fc[j - 1] - tv_), fc[j], fc[j - 1])
+            made = np.abs(own - tv_) < period / 4   # forecasts between frames belong to none
+            if made.any():
+                sm["tagnav_usec_minus_capture_ms_median"] = float(np.median(1000 * (v_t[okv][made] - own[made])))
+                sm["tagnav_frame_estimates"] = int(made.sum())
         sm["tagnav_resets"] = int(np.ptp(vi[vsel, 11])) if vsel.any() else 0
         sm.update(attitude_lag(truth, v_t[okv], vi[vsel][okv, 5:7]))
     # EKF3's test ratios (EKF_STATUS_REPORT: the square roots of the innovation test ratios)
@@ -217,6 +290,7 @@ def attitude_lag(truth, t, roll_pitch, dt: float = 0.01) -> dict:
         out[f"tagnav_{name}_rate_corr"] = float(np.corrcoef(err, rate)[0, 1])
         out[f"tagnav_{name}_lag_ms"] = float(-1e3 * np.dot(err, rate) / np.dot(rate, rate))
         out[f"tagnav_{name}_rmse_deg"] = float(np.degrees(np.sqrt(np.mean(e[:, ke] ** 2))))
+        out[f"tagnav_{name}_mean_err_deg"] = float(np.degrees(np.mean(e[:, ke])))
     return out
 
 
@@ -284,10 +358,18 @@ def summary_table(res: dict) -> str:
         ("TagNav pitch / roll error vs true rate: corr, lag",
          " / ".join(f"{f(f'tagnav_{a}_rate_corr', '{:+.2f}')}, {f(f'tagnav_{a}_lag_ms', '{:+.1f}')} ms"
                     for a in ("pitch", "roll"))),
+        ("TagNav pitch / roll mean error", f"{f('tagnav_pitch_mean_err_deg', '{:+.3f}')} / "
+                                           f"{f('tagnav_roll_mean_err_deg', '{:+.3f}')} deg"),
         ("ATTITUDE pitch rate behind the truth (best shift)", f"{f('attitude_rate_lag_ms', '{:.0f}')} ms"),
         ("SITL arrival lag beyond its 2 s least p50 / p95",
          " / ".join(f"{x:.1f}" for x in s.get("sitl_arrival_lag_ms_p50_p95", [])) + " ms"),
-        ("TagNav usec - true capture (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),
+        ("TagNav usec - true capture of its frame (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),
+        ("TagNav valid at usec + (best-fit shift) / h RMSE there", f"{f('tagnav_valid_minus_usec_ms', '{:+.1f}')} ms / "
+                                                                   f"{f('tagnav_h_rmse_at_valid_mm')} mm"),
+        ("TagNav along-track error / speed (moving) / vertical mean", f"{f('tagnav_along_track_ms', '{:+.1f}')} ms / "
+                                                            f"{f('tagnav_v_mean_mm', '{:+.1f}')} mm (down +)"),
+        ("EKF3 best-fit shift / h RMSE there", f"{f('ekf_valid_minus_time_ms', '{:+.1f}')} ms / "
+                                               f"{f('ekf_h_rmse_at_shift_cm')} cm"),
         ("EKF3 test ratios max (vel, pos h, pos v, yaw)",
          ", ".join(f"{v:.2f}" for k, v in list((s.get("ekf_test_ratio_max") or {}).items())[:4]) or "n/a"),
         ("EKF3 alerts in STATUSTEXT", "; ".join(s.get("ekf_alerts") or []) or "none"),

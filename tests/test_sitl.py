@@ -61,6 +61,29 @@ def test_the_parameters_are_the_gps_denied_ones_of_the_setup_guide():
     assert gps_denied_parameters(80, 1)["EK3_SRC1_POSZ"] == 1
 
 
+def test_the_sitls_serial_ports_date_a_datagram_within_a_millisecond():
+    """ArduPilot dates a message on a serial port by its bytes' time at SERIALn_BAUD (10 bits a
+    byte over the message and what is buffered behind it: AP_HAL_SITL UARTDriver::
+    receive_time_constraint_us). Over the SITL's UDP a datagram arrives whole, so TIMESYNC's
+    answer with a VISION_POSITION_ESTIMATE behind it must be dated within 1 ms (Copter's default
+    57600 baud: 27 ms early); through a radio profile the port runs at the radio's rate."""
+    from gcs.sitl import serial_bauds
+    from link.fakevehicle.netem import PROFILES
+
+    def bits_per_s(value):   # AP_SerialManager::map_baudrate
+        table = {57: 57600, 115: 115200, 230: 230400, 460: 460800, 921: 921600, 1500: 1500000, 2000: 2000000}
+        return value if value > 2000 else table.get(value, value * 1000)
+
+    def early_us(baud_value, nbytes=28, behind=129):   # TIMESYNC, a VISION_POSITION_ESTIMATE behind it
+        return 1e6 * 10 / bits_per_s(baud_value) * (nbytes + behind)
+
+    assert early_us(57) > 25_000   # the default the SITL would take
+    p = gps_denied_parameters(80, 6, serial_bauds())
+    assert early_us(p["SERIAL1_BAUD"]) < 1000 and early_us(p["SERIAL0_BAUD"]) < 1000
+    assert bits_per_s(serial_bauds("radio")["SERIAL1_BAUD"]) == PROFILES["radio"].mavlink_up.rate_bps
+    assert early_us(serial_bauds("wifi")["SERIAL1_BAUD"]) < 1000
+
+
 def test_the_service_config_written_for_a_run_validates(tmp_path):
     ports = dict(tagnav=14999, video=5999, bus=7999)
     data = service_config(DEFAULT_SITE, ports, (47.4, 8.5, 488.0), 100.0, {"filter.propagation": "twist-bias"})
@@ -192,6 +215,52 @@ def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):
     assert "4.00" in summary_table(res)
     plot(res, str(tmp_path / "f.png"))
     assert (tmp_path / "f.png").stat().st_size > 10_000
+
+
+def test_the_time_of_validity_is_read_from_each_estimates_own_frame():
+    """A 2 m/s pass along east, frames every 33 ms (30 Hz), TagNav's estimates right for the
+    frame's capture but stamped 19 ms before it. The capture nearest to the stamp is the frame
+    before (14 ms earlier): the report must find the frame each estimate was made from (-19 ms),
+    the shift that makes them valid (+19 ms), and nothing left once it is applied."""
+    import math
+
+    from gcs.sitl_report import analyse as _analyse
+    from link.sitl import SitlLink, apm
+
+    home = Home(47.397742, 8.545594, 488.0)
+    link = SitlLink(home)
+    link.close()
+
+    def path(b):   # back and forth over 2 m at up to 2 m/s, 1.5 m north, 0.8 m up
+        return np.array([1.5, (2.0 / math.pi) * math.sin(math.pi * b), -0.8])
+
+    for i in range(2000):
+        b = 10 + i * 0.02
+        p = path(b)
+        v = (path(b + 1e-5) - path(b - 1e-5)) / 2e-5
+        link._handle(apm.MAVLink_attitude_message(int(round(b * 1000)), 0, 0, 0, 0, 0, 0), 100 + b + 0.001)
+        m = apm.MAVLink_sim_state_message(1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, *v,
+                                          home.lat_e7 + int(p[0] / LATLON_TO_M),
+                                          home.lon_e7 + int(p[1] / (LATLON_TO_M * home.lon_scale)))
+        m.alt = math.floor(48800 - p[2] * 100) / 100
+        link._handle(m, 100 + b + 0.0015)
+    frames = [(10.5 + k / 30, k * 33333) for k in range(1000)]
+    cov = [0.0] * 21
+    cov[0] = cov[6] = cov[11] = 1e-6
+    for cap, _ in frames:
+        q = path(cap)
+        link._handle(apm.MAVLink_vision_position_estimate_message(int(round((cap - 0.019) * 1e6)), *q, 0, 0, 0, cov, 0),
+                     100 + cap + 0.1)
+    camera = SimpleNamespace(frames=frames, render_ms=[], late=0)
+    marks = dict(extnav=10.2, armed=10.4, pattern=11.0, hold=40.0, land=42.0, end=45.0)
+    s = _analyse(link, camera, np.zeros((0, 4)), marks)["summary"]
+    assert s["tagnav_usec_minus_capture_ms_median"] == pytest.approx(-19.0, abs=0.5)
+    assert s["tagnav_valid_minus_usec_ms"] == pytest.approx(19.0, abs=1.0)
+    assert s["tagnav_along_track_ms"] == pytest.approx(19.0, abs=1.0)
+    assert s["tagnav_h_rmse_mm"] > 15.0   # 19 ms at up to 2 m/s, at the stamp
+    # what is left is the truth's own rebuild inside SIM_STATE's 1 cm steps at 2 m/s
+    assert s["tagnav_h_rmse_at_valid_mm"] < 0.2 * s["tagnav_h_rmse_mm"]
+    assert s["tagnav_frame_estimates"] >= 0.95 * len([f for f in frames if 11.0 <= f[0] - 0.019 <= 42.0])
 
 
 def test_the_attitude_lag_is_measured_against_the_true_rate():
