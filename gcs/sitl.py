@@ -249,7 +249,9 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         if auto_delay:
             adv = _latest(status, "mavlink", "time_advice", "viso_delay_ms")
             if adv is not None:
-                value = 5 * round(adv / 5)
+                # to the millisecond the advice's note gives: at 2 m/s EKF3's along-track error moves
+                # by 2 mm a millisecond of its fusion time
+                value = int(round(adv))
                 link.param_set("VISO_DELAY_MS", value)
                 result["viso_delay_ms"] = value
                 log(f"VISO_DELAY_MS = {value} (TagNav's advice {adv:.1f} ms)")
