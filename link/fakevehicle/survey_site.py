@@ -11,6 +11,11 @@ in the world frame, eq. [16]). ``ALL_HIGH`` is the paper's all-high level
 frames, its camera calibration, the design map (with the all-high Sigma_tau it was drawn
 with) and the installed (true) map, for
 ``tagnav survey`` to be run on (docs/site-survey.md).
+
+The 20-tag room is also a flight scenario (configs/scenarios/room20.toml); its map,
+configs/maps/room20.toml, is :func:`design_map` written by :func:`design_map_toml`
+(``python -m link.fakevehicle.survey_site --design-map configs/maps/room20.toml``;
+tests/test_survey.py checks that the shipped file is what this module draws).
 """
 from __future__ import annotations
 
@@ -73,6 +78,29 @@ def design_map(n_tags: int = 20, size: float = TAG_SIZE, family: str = "tag36h11
     return TagMap(family, tags, "design")
 
 
+def design_map_toml(n_tags: int = 20) -> str:
+    """:func:`design_map` as a map TOML file (docs/tag-map.md): each tag's centre and its
+    ``rpy_deg`` (ZYX: ``[90, 0, yaw]``, a tag upright on a wall), floats written to round trip."""
+    design = design_map(n_tags)
+    lines = [
+        f"# The survey site's room (link/fakevehicle/survey_site.py, design_map({n_tags})): {n_tags} tag36h11 tags of",
+        f"# {TAG_SIZE} m on the four walls of a {2 * ROOM[0]:g} x {2 * ROOM[1]:g} m room (walls at x = +-{ROOM[0]:g}, "
+        f"y = +-{ROOM[1]:g}), at 1.2-1.8 m,",
+        "# faces toward the room. The design: where the plan puts the tags (Sigma_tau = 0 here; the",
+        "# scenario configs/scenarios/room20.toml says how far they are installed from it).",
+        "# Written by: python -m link.fakevehicle.survey_site --design-map configs/maps/room20.toml",
+        f'family = "{design.family}"',
+        f'name = "room{n_tags}"',
+        f"default_size = {TAG_SIZE!r}",
+    ]
+    for i in design.ids:
+        T = design[i].T_it
+        rpy = [round(math.degrees(a), 9) + 0.0 for a in lie.rotation_to_euler_zyx(T[:3, :3])]
+        lines += ["", "[[tags]]", f"id = {i}", f"position = [{', '.join(repr(round(float(v), 12) + 0.0) for v in T[:3, 3])}]",
+                  f"rpy_deg = [{', '.join(repr(v) for v in rpy)}]"]
+    return "\n".join(lines) + "\n"
+
+
 def installed_map(design: TagMap, Sigma=ALL_HIGH, seed: int = 0) -> TagMap:
     """The design perturbed by ``Sigma`` (world frame, eq. [16]), one draw per tag."""
     from link.fakevehicle.scenario import sample_tag_poses
@@ -132,7 +160,8 @@ def main(argv=None) -> int:
     from link.fakevehicle.render import image_size
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True, help="folder: frames/NNNN.png, camera.yaml, design.toml, installed.toml")
+    p.add_argument("--out", help="folder: frames/NNNN.png, camera.yaml, design.toml, installed.toml")
+    p.add_argument("--design-map", metavar="FILE", help="only write the design map of --tags tags to FILE (TOML)")
     p.add_argument("--tags", type=int, default=20)
     p.add_argument("--keyframes", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
@@ -142,6 +171,12 @@ def main(argv=None) -> int:
     p.add_argument("--h264-crf", type=int, default=None,
                    help="also write walk.mp4: the frames as H.264 (libx264 at this CRF, e.g. 23), as a stream is")
     a = p.parse_args(argv)
+    if a.design_map:
+        Path(a.design_map).write_text(design_map_toml(a.tags))
+        print(f"{a.design_map}: the design map of {a.tags} tags")
+        return 0
+    if not a.out:
+        p.error("--out (or --design-map) is required")
     out = Path(a.out)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     cam = survey_camera(a.resolution[0], a.resolution[1], model=a.model)
