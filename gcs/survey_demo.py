@@ -1,9 +1,13 @@
-"""``tagnav demo --survey``: a survey flight of the fake vehicle, ``tagnav survey`` on its
-recording, then the demo flown on the surveyed, the true installed and the design map
-(docs/site-survey.md, "From printed tags to a flight on a surveyed map").
+"""``tagnav demo --survey``: a survey of the site, ``tagnav survey`` on it, then the demo
+flown on the surveyed, the true installed and the design map (docs/site-survey.md, "From
+printed tags to a flight on a surveyed map").
 
-:func:`survey_scenario` is the survey flight (the demo's line closer to the wall, the camera
-turned toward the tags and tilting); :func:`render_survey_flight` renders that flight's frames
+The survey is one of two routes. On the survey site's room (configs/scenarios/room20.toml,
+link.fakevehicle.survey_site) it is a walk-through filmed with a 1280x960 camera, as a user
+surveys a room (:func:`survey_walk`: survey_site's walk rendered offline, written as photos
+with their calibration). On a wall (SLS) it is a survey flight of the fake vehicle recorded by
+the service: :func:`survey_scenario` is that flight (the demo's line closer to the wall, the
+camera turned toward the tags and tilting); :func:`render_survey_flight` renders its frames
 offline (the fake vehicle's renderer, through H.264 as its camera streams them), for the tests
 and tools/bench_survey.py to survey without a real-time flight.
 """
@@ -174,6 +178,43 @@ def survey_frames(camera, truth, frames, anchor: int | None = None, min_motion_p
     return res, errors
 
 
+def is_survey_site(scenario) -> bool:
+    """Whether ``scenario``'s map (a link.fakevehicle.scenario.Scenario) is the survey site's
+    room, link.fakevehicle.survey_site.design_map (configs/maps/room20.toml): then its survey is
+    the walk-through (:func:`survey_walk`)."""
+    from link.fakevehicle import survey_site as ss
+
+    tm = scenario.tagmap
+    design = ss.design_map(len(tm.ids))
+    return tm.ids == design.ids and tm.family == design.family and all(
+        tm[i].size == design[i].size and np.allclose(tm[i].T_it, design[i].T_it, rtol=0, atol=1e-9) for i in tm.ids)
+
+
+#: The survey walk of the room: keyframes (two laps, link.fakevehicle.survey_site.walk).
+WALK_KEYFRAMES = 120
+
+
+def survey_walk(truth, folder: Path, seed: int = 0, frames=None) -> tuple[Path, Path]:
+    """The walk-through of the survey site's room as a surveyor films it: the tags installed at
+    ``truth``, link.fakevehicle.survey_site's walk (:data:`WALK_KEYFRAMES` views, two laps 1.6 m
+    from the walls, seed ``seed + 1``) rendered (sensor noise seed ``seed``) by its 1280x960
+    camera (``SURVEY_RESOLUTION``, radtan lens), written to ``folder`` as ``frames/NNNN.png`` and
+    the camera's calibration ``camera.yaml``. ``frames``: the rendered images, if already made
+    (the same walk). Returns (frames folder, calibration file)."""
+    import cv2
+
+    from link.fakevehicle import survey_site as ss
+
+    cam = ss.survey_camera(*ss.SURVEY_RESOLUTION)
+    if frames is None:
+        frames = ss.render_walk(cam, truth, ss.walk(WALK_KEYFRAMES, seed=seed + 1), seed=seed)
+    (folder / "frames").mkdir(parents=True, exist_ok=True)
+    for k, img in enumerate(frames):
+        cv2.imwrite(str(folder / "frames" / f"{k:04d}.png"), img)
+    ss.write_calibration(cam, folder / "camera.yaml")
+    return folder / "frames", folder / "camera.yaml"
+
+
 def map_induced_rmse(scenario, truth, tagmap, duration: float) -> float:
     """The position error (RMS, mm) that ``tagmap``'s error alone causes along ``scenario``'s
     flight (a link.fakevehicle.scenario.Scenario) of ``duration`` s: at each frame the camera
@@ -212,17 +253,23 @@ def map_induced_rmse(scenario, truth, tagmap, duration: float) -> float:
 
 def demo_on_surveyed_map(fly, scenario: str = "sls", install: str = "all-high", duration: float = 20.0,
                          survey_duration: float | None = None, anchor: int | None = None, seed: int = 0,
-                         mode: str = "tie", config: str | None = None, log=print, work=None) -> dict:
-    """``tagnav demo --survey`` (``fly``: gcs.demo.fly, one demo flight): a survey flight of
-    the fake vehicle over the site (tags off
-    their design by ``install``), ``tagnav survey`` on the service's recording of it (the
-    gauge: ``anchor``, default the middle tag, at its installed pose: the tag that defines the
-    map frame), then the demo flight three times, the service given the surveyed map, the true
-    installed map (Sigma_tau = 0) and the design map (with the level's Sigma_tau, what a user
-    without a survey writes). Returns {"surveyed"|"true"|"design": the flight's summary, and
-    "survey": per tag its error against the installed pose (mm, deg) and sigma (mm)}. The
-    survey flight (:func:`survey_scenario`) is the scenario's line at 0.6 times its distance
-    from the wall, for ``survey_duration`` (default twice ``duration``)."""
+                         mode: str = "tie", config: str | None = None, log=print, work=None,
+                         maps=("surveyed", "true", "design"), walk_frames=None) -> dict:
+    """``tagnav demo --survey`` (``fly``: gcs.demo.fly, one demo flight): a survey of the site
+    (tags off their design by ``install``, drawn with ``seed``), ``tagnav survey`` on it (the
+    gauge: ``anchor`` at its installed pose, the tag that defines the map frame), then the demo
+    flight once per map of ``maps``, the service given the surveyed map, the true installed map
+    (Sigma_tau = 0) and the design map (with the level's Sigma_tau, what a user without a survey
+    writes). Returns {"surveyed"|"true"|"design": the flight's summary, "survey": per tag its
+    error against the installed pose (mm, deg), sigma (mm) and NEES, "map_error_mm": per map
+    its own error along the flight (:func:`map_induced_rmse`), "route": "walk" | "flight"}.
+
+    On the survey site's room (:func:`is_survey_site`) the survey is the walk-through
+    (:func:`survey_walk`, ``walk_frames`` its rendered images if already made) surveyed as
+    photos with their calibration, ``anchor`` default tag 0. Elsewhere it is a survey flight
+    of the fake vehicle recorded by the service and surveyed from that recording (
+    :func:`survey_scenario`: the scenario's line at 0.6 times its distance from the wall, for
+    ``survey_duration``, default twice ``duration``), ``anchor`` default the middle tag."""
     import tempfile
 
     from estimator import lie
@@ -233,30 +280,49 @@ def demo_on_surveyed_map(fly, scenario: str = "sls", install: str = "all-high", 
     sc = load_scenario(scenario)
     if install not in sc.install:
         raise ValueError(f"scenario {sc.name}: no install level {install!r}; expected one of {', '.join(sc.install)}")
+    bad = [m for m in maps if m not in ("surveyed", "true", "design")]
+    if bad:
+        raise ValueError(f"maps: expected surveyed, true or design, got {', '.join(bad)}")
     work = Path(work or tempfile.mkdtemp(prefix="tagnav-survey-demo-"))
+    work.mkdir(parents=True, exist_ok=True)
     ids = sc.tagmap.ids
-    anchor = ids[len(ids) // 2] if anchor is None else int(anchor)
+    walk = is_survey_site(sc)
+    anchor = (ids[0] if walk else ids[len(ids) // 2]) if anchor is None else int(anchor)
+    if anchor not in ids:
+        raise ValueError(f"scenario {sc.name}: anchor tag {anchor} is not in its map (ids {ids})")
     truth = installed_tags(sc, install, seed)
-    maps = {"true": work / "installed.toml", "design": work / "design.toml", "surveyed": work / "surveyed.toml"}
-    maps["true"].write_text(tagmap_to_toml(truth))
-    maps["design"].write_text(tagmap_to_toml(tagmap_with_install(sc.tagmap, sc.install[install])))
-    rec = work / "survey-flight.tnrec"
-    log(f"survey flight: {sc.name}, tags installed at {install} (seed {seed}), recorded to {rec}")
-    fly(survey_scenario(scenario, work), survey_duration or 2 * duration, mode, install, config, seed, log=log,
-        overrides={"service.record": str(rec), "map.file": str(maps["design"])})
+    files = {"true": work / "installed.toml", "design": work / "design.toml", "surveyed": work / "surveyed.toml"}
+    files["true"].write_text(tagmap_to_toml(truth))
+    files["design"].write_text(tagmap_to_toml(tagmap_with_install(sc.tagmap, sc.install[install])))
     T = truth[anchor].T_it
     pose = [*T[:3, 3], *np.degrees(lie.rotation_to_euler_zyx(T[:3, :3]))]
-    argv = ["survey", str(rec), "--out", str(maps["surveyed"]), "--anchor", str(anchor),
+    if walk:
+        frames, calibration = survey_walk(truth, work / "walk", seed, walk_frames)
+        log(f"survey walk: {sc.name}, tags installed at {install} (seed {seed}), {WALK_KEYFRAMES} photos at "
+            f"1280x960 in {frames}")
+        sizes = {truth[i].size for i in ids}
+        if len(sizes) != 1:
+            raise ValueError(f"scenario {sc.name}: the walk's survey takes one tag size, the map has {sorted(sizes)}")
+        source = [str(frames), "--calibration", str(calibration), "--size", f"{sizes.pop():g}",
+                  "--family", truth.family]
+    else:
+        rec = work / "survey-flight.tnrec"
+        log(f"survey flight: {sc.name}, tags installed at {install} (seed {seed}), recorded to {rec}")
+        fly(survey_scenario(scenario, work), survey_duration or 2 * duration, mode, install, config, seed, log=log,
+            overrides={"service.record": str(rec), "map.file": str(files["design"])})
+        source = [str(rec)]
+    argv = ["survey", *source, "--out", str(files["surveyed"]), "--anchor", str(anchor),
             "--anchor-pose", *[f"{v:.12f}" for v in pose], "--report", str(work / "survey.json")]
     log("tagnav " + " ".join(argv))
     rc = tagnav(argv)
     if rc not in (0, 1):          # 1: a tag is reported moved against the design (it is: all-high)
         raise RuntimeError(f"tagnav survey failed (exit {rc})")
-    surveyed = load_tagmap(maps["surveyed"])
+    surveyed = load_tagmap(files["surveyed"])
     missing = [i for i in ids if i not in surveyed]
     if missing:
-        raise RuntimeError(f"tagnav survey: tag ids {missing} not surveyed (seen too little on the survey flight)")
-    out: dict = {"survey": {}, "anchor": anchor, "work": str(work)}
+        raise RuntimeError(f"tagnav survey: tag ids {missing} not surveyed (seen too little on the survey "
+                           f"{'walk' if walk else 'flight'})")
+    out: dict = {"survey": {}, "anchor": anchor, "work": str(work), "route": "walk" if walk else "flight"}
     for i in ids:
         eps = lie.se3_log(truth[i].T_it @ lie.se3_inverse(surveyed[i].T_it))
         sd = np.sqrt(np.clip(np.diag(surveyed[i].Sigma)[:3], 0, None))
@@ -264,10 +330,10 @@ def demo_on_surveyed_map(fly, scenario: str = "sls", install: str = "all-high", 
                                 error_deg=math.degrees(float(np.linalg.norm(eps[3:]))),
                                 sigma_mm=(1000 * sd).tolist(),
                                 nees=float(eps @ np.linalg.solve(surveyed[i].Sigma, eps)) if i != anchor else None)
-    out["map_error_mm"] = {name: map_induced_rmse(sc, truth, load_tagmap(maps[name]), duration) for name in ("surveyed", "design")}
-    for name in ("surveyed", "true", "design"):
+    out["map_error_mm"] = {name: map_induced_rmse(sc, truth, load_tagmap(files[name]), duration) for name in ("surveyed", "design")}
+    for name in maps:
         log(f"demo flight on the {name} map")
-        res = fly(scenario, duration, mode, install, config, seed, log=log, overrides={"map.file": str(maps[name])})
+        res = fly(scenario, duration, mode, install, config, seed, log=log, overrides={"map.file": str(files[name])})
         out[name] = res["vehicle"]
     return out
 
@@ -279,18 +345,21 @@ def survey_demo_table(res: dict) -> str:
 
     rows = [f"  {'map':<10} {'position RMSE':>14} {'max error':>10} {'yaw RMS':>9} {'within 2 sigma':>15}"]
     for name in ("surveyed", "true", "design"):
+        if name not in res:
+            continue
         v = res[name]
         rows.append(f"  {name:<10} {f(v.get('position_rmse_m'), '{:.4f} m'):>14} "
                     f"{f(v.get('position_error_max_m'), '{:.3f} m'):>10} {f(v.get('yaw_error_rms_deg'), '{:.2f} deg'):>9} "
                     f"{f(v.get('within_2sigma'), '{:.0%}'):>15}")
-    s, t, d = (res[k].get("position_rmse_m") for k in ("surveyed", "true", "design"))
+    s, t, d = (res.get(k, {}).get("position_rmse_m") for k in ("surveyed", "true", "design"))
     if s is not None and t and d:
         rows.append(f"  surveyed / true RMSE {s / t:.2f}; surveyed / design {s / d:.2f}")
     me = res.get("map_error_mm", {})
     if me:
         rows.append(f"  the map's own error along the flight (exact corners, no filter): surveyed "
                     f"{me['surveyed']:.2f} mm, design {me['design']:.1f} mm")
-    rows.append(f"  survey (anchor tag {res['anchor']}; maps, recording and report in {res['work']}), "
+    route = "the walk's photos" if res.get("route") == "walk" else "recording"
+    rows.append(f"  survey (anchor tag {res['anchor']}; maps, {route} and report in {res['work']}), "
                 "error against the installed pose:")
     for i, e in res["survey"].items():
         nees = "" if e.get("nees") is None else f", NEES {e['nees']:.1f} (6 dof)"

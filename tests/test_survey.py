@@ -347,28 +347,26 @@ def test_the_survey_flight_sees_every_edge_across_the_pixel_grid(tmp_path):
 
 
 def test_demo_on_a_surveyed_map(tmp_path):
-    """tagnav demo --survey: a survey flight over the SLS wall (tags at all-high), tagnav
-    survey on its recording (the middle tag the anchor), then the flight on the surveyed map
-    far better than on the design map (the all-high tags 5 cm and 5 deg off). Four real-time
-    flights (16 s and three of 8 s). The survey's tags are as far off as their Sigma_tau says
-    (NEES of the two free tags in the 12-dof band), and the surveyed map's own error along the
-    flight (exact corners, no filter) is at most 0.66 x the true map's flight RMSE: added in
-    quadrature, within 20 % of it. The flights' RMSE ratio itself varies by tens of per cent
-    from run to run on a loaded machine (docs/site-survey.md), so it is printed, not asserted."""
+    """tagnav demo --survey on a wall (SLS, tags at all-high): its survey route is a survey
+    flight of the fake vehicle (16 s, real time), recorded by the service, and tagnav survey on
+    that recording (the middle tag the anchor). The survey's tags are within 1 cm and 0.5 deg
+    and as far off as their Sigma_tau says (NEES of the two free tags in the 12-dof band), and
+    the surveyed map's own error along the demo flight (exact corners, no filter) a small part
+    of the design map's (the all-high tags 5 cm and 5 deg off). The flights on the surveyed, the
+    true and the design map are test_demo_on_the_surveyed_room's, on the 20-tag room."""
     from gcs.demo import fly
     from gcs.survey_demo import demo_on_surveyed_map, survey_demo_table
 
-    res = demo_on_surveyed_map(fly, "sls", "all-high", duration=8.0, work=tmp_path)
+    res = demo_on_surveyed_map(fly, "sls", "all-high", duration=8.0, work=tmp_path, maps=())
     print(survey_demo_table(res))
+    assert res["route"] == "flight" and res["anchor"] == 1
     for i, e in res["survey"].items():
         assert e["error_mm"] < 10 and e["error_deg"] < 0.5, (i, e)
     free = [e["nees"] for e in res["survey"].values() if e["nees"] is not None]
     lo, hi = nees_band(6 * len(free))
-    s, t, d = (res[k]["position_rmse_m"] for k in ("surveyed", "true", "design"))
-    print(f"RMSE surveyed / true {s / t:.2f}, surveyed / design {s / d:.2f}; NEES {sum(free):.1f}")
+    print(f"NEES {sum(free):.1f}")
     assert len(free) == 2 and lo < sum(free) < hi
-    assert res["map_error_mm"]["surveyed"] < 0.66 * 1000 * t
-    assert s < 0.25 * d and t < 0.25 * d
+    assert res["map_error_mm"]["surveyed"] < 0.02 * res["map_error_mm"]["design"]
 
 
 def test_measured_points_file_errors_name_the_line(tmp_path):
@@ -386,3 +384,63 @@ def test_measured_points_file_errors_name_the_line(tmp_path):
         f.write_text(text)
         with pytest.raises(SourceError, match=msg):
             read_points(f, {3: 0.24})
+
+
+def test_the_room_scenario_flies_the_survey_site():
+    """configs/scenarios/room20.toml is survey_site's room: its map is the file design_map_toml
+    writes (one source), its all-high level the one survey_site draws the site with, so that
+    ``--install all-high --seed N`` installs the tags as installed_map(design, seed=N); and its
+    loop sees every tag, installed at all-high, for half a second or more, on five draws."""
+    from gcs.survey_demo import installed_tags, is_survey_site
+    from link.fakevehicle.scenario import load_scenario, simulate_measurements
+
+    sc = load_scenario("room20")
+    assert sc.map_path is not None and sc.map_path.read_text() == ss.design_map_toml(20)
+    design = ss.design_map(20)
+    assert sc.tagmap.ids == design.ids and is_survey_site(sc) and not is_survey_site(load_scenario("sls"))
+    for i in design.ids:
+        np.testing.assert_allclose(sc.tagmap[i].T_it, design[i].T_it, rtol=0, atol=1e-9)
+        assert sc.tagmap[i].size == design[i].size
+        np.testing.assert_array_equal(sc.install["all-high"].Sigma_of(i), ss.ALL_HIGH)
+    times = np.arange(int(round(sc.duration * sc.rate_hz))) / sc.rate_hz
+    T_vi = np.stack([np.asarray(sc.trajectory.pose(t)) for t in times])
+    for seed in range(5):
+        truth = installed_tags(sc, "all-high", seed)
+        drawn = ss.installed_map(design, seed=seed)
+        for i in design.ids:
+            np.testing.assert_allclose(truth[i].T_it, drawn[i].T_it, rtol=0, atol=1e-9)
+        _, seen = simulate_measurements(sc.camera, sc.T_cv_true, T_vi, np.stack([truth[i].T_it for i in truth.ids]),
+                                        np.full(20, ss.TAG_SIZE), 0.0, np.random.default_rng(0))
+        print(f"seed {seed}: frames per tag {seen.sum(axis=0).min()}-{seen.sum(axis=0).max()}, "
+              f"tags per frame {seen.sum(axis=1).mean():.2f}")
+        assert seen.sum(axis=0).min() >= 0.5 * sc.rate_hz
+
+
+def test_demo_on_the_surveyed_room(survey_flight, tmp_path):
+    """tagnav demo --survey --scenario room20: the room's walk-through (the survey_flight
+    fixture's frames: seed 1, 1280x960, what survey_walk renders for it), tagnav survey on the
+    photos with tag 0 the anchor, then the room's demo flight (10 s along the wall across the
+    room from the anchor: the tags at the end of the longest chains of views) on the surveyed,
+    the true installed and the design map; real-time flights. Every tag within 1 cm and 0.5 deg
+    and as far off as its Sigma_tau says (NEES of the 19 free tags in the 114-dof band); the
+    surveyed map's own error along the flight (exact corners, no filter) at most 0.66 x the true
+    map's flight RMSE (added in quadrature, within 20 % of it); and on the surveyed and the true
+    map the flight far better than on the design map (the all-high tags up to decimetres off).
+    The flights' RMSE ratio itself varies by tens of per cent from run to run on a loaded machine
+    (docs/site-survey.md), so it is printed, not asserted."""
+    from gcs.demo import fly
+    from gcs.survey_demo import demo_on_surveyed_map, survey_demo_table
+
+    res = demo_on_surveyed_map(fly, "room20", "all-high", duration=10.0, seed=1, work=tmp_path,
+                               walk_frames=survey_flight["frames"])
+    print(survey_demo_table(res))
+    assert res["route"] == "walk" and res["anchor"] == 0 and sorted(res["survey"]) == list(range(20))
+    for i, e in res["survey"].items():
+        assert e["error_mm"] < 10 and e["error_deg"] < 0.5, (i, e)
+    free = [e["nees"] for e in res["survey"].values() if e["nees"] is not None]
+    lo, hi = nees_band(6 * len(free))
+    s, t, d = (res[k]["position_rmse_m"] for k in ("surveyed", "true", "design"))
+    print(f"RMSE surveyed / true {s / t:.2f}, surveyed / design {s / d:.2f}; NEES {sum(free):.1f}")
+    assert len(free) == 19 and lo < sum(free) < hi
+    assert res["map_error_mm"]["surveyed"] < 0.66 * 1000 * t
+    assert s < 0.25 * d and t < 0.25 * d

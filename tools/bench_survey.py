@@ -6,6 +6,8 @@ keyframes around a room of M tags (link.fakevehicle.survey_site, all-high instal
     python tools/bench_survey.py --keyframes 120 --tags 20 --render --resolution 1280 960 --seed 1
     python tools/bench_survey.py --flight --seed 0 1 2     # tagnav demo --survey's survey flight, offline
     python tools/bench_survey.py --fly DIR --seed 1 --repeat 3   # the demo flight again on DIR's maps
+    python tools/bench_survey.py --walk --seed 0 1 2     # tagnav demo --survey --scenario room20's survey, offline
+    python tools/bench_survey.py --fly DIR --scenario room20 --seed 1 --flight-duration 30
 
 Corners: the installed tags projected with Gaussian noise (``--sigma-px``), or with
 ``--render`` rendered and detected (the detector's time is printed apart). Prints per run the
@@ -19,7 +21,13 @@ H.264; per tag its error against the installed pose and its NEES (6 dof, 99 % ba
 and per survey the position error its map alone causes along the 20 s demo flight
 (gcs.survey_demo.map_induced_rmse), of the whole map and of its positions or rotations alone.
 
-``--fly DIR``: the 20 s demo flight (SLS, all-high, ``--seed``) flown ``--repeat`` times on
+``--walk``: the survey of ``tagnav demo --survey --scenario room20`` (the 20-tag room at
+all-high, ``--seed``): survey_site's walk-through rendered at 1280x960 (gcs.survey_demo.survey_walk's
+frames) and surveyed with tag 0 the anchor; per seed the worst tag, the NEES of the 19 free tags
+(114 dof, 99 % band 79-157) and the position error the surveyed and the design map alone cause
+along the room20 demo flight of ``--flight-duration`` s (gcs.survey_demo.map_induced_rmse).
+
+``--fly DIR``: the 20 s demo flight (``--scenario``, default SLS, all-high, ``--seed``) flown ``--repeat`` times on
 each map of a ``tagnav demo --survey`` folder (its ``surveyed.toml`` and ``installed.toml``,
 ``--maps``; ``surveyed-no-sigma``: the surveyed map with Sigma_tau = 0), the maps in turn,
 printing each flight's RMSE and per map the mean and standard deviation: real-time flights,
@@ -58,10 +66,14 @@ def main(argv=None) -> int:
     p.add_argument("--maps", nargs="+", default=["surveyed", "installed"],
                    choices=("surveyed", "installed", "design", "surveyed-no-sigma"), help="with --fly: the maps")
     p.add_argument("--repeat", type=int, default=3, help="with --fly: flights per map")
-    p.add_argument("--flight-duration", type=float, default=20.0, help="with --fly: seconds per flight")
+    p.add_argument("--flight-duration", type=float, default=20.0, help="with --fly or --walk: seconds per flight")
+    p.add_argument("--scenario", default="sls", help="with --fly: the demo's scenario (sls, room20)")
+    p.add_argument("--walk", action="store_true", help="the room20 demo's survey walk, offline")
     a = p.parse_args(argv)
     if a.fly:
-        return fly_maps(a.fly, a.maps, a.repeat, a.seed[0], a.flight_duration)
+        return fly_maps(a.fly, a.maps, a.repeat, a.seed[0], a.flight_duration, a.scenario)
+    if a.walk:
+        return walk(a.seed, a.flight_duration)
     if a.flight:
         return flight(a.seed, a.duration, a.video)
     cam = ss.survey_camera(*a.resolution)
@@ -126,7 +138,29 @@ def flight(seeds, duration: float, videos=("raw", "h264")) -> int:
     return 0
 
 
-def fly_maps(folder: str, maps, repeat: int, seed: int, duration: float) -> int:
+def walk(seeds, duration: float) -> int:
+    from gcs.survey_demo import WALK_KEYFRAMES, installed_tags, map_induced_rmse, survey_frames
+    from link.fakevehicle.scenario import load_scenario, tagmap_with_install
+
+    sc = load_scenario("room20")
+    design = tagmap_with_install(sc.tagmap, sc.install["all-high"])
+    cam = ss.survey_camera(*ss.SURVEY_RESOLUTION)
+    print(f"{'seed':>4} {'keyframes':>9} {'sigma_px':>8} {'worst mm':>8} {'worst deg':>9} {'NEES':>6} {'dof':>4} "
+          f"{'map error mm, surveyed':>22} {'design':>7}")
+    for seed in seeds:
+        truth = installed_tags(sc, "all-high", seed)
+        frames = ss.render_walk(cam, truth, ss.walk(WALK_KEYFRAMES, seed=seed + 1), seed=seed)
+        res, err = survey_frames(cam, truth, frames, anchor=0)
+        worst_mm = max(e["error_mm"] for e in err.values())
+        worst_deg = max(e["error_deg"] for e in err.values())
+        nees = sum(e["nees"] for e in err.values())
+        surveyed = map_induced_rmse(sc, truth, res.tagmap(), duration)
+        print(f"{seed:4d} {len(res.T_ci):9d} {res.sigma_px:8.3f} {worst_mm:8.2f} {worst_deg:9.3f} {nees:6.1f} "
+              f"{6 * len(err):4d} {surveyed:22.2f} {map_induced_rmse(sc, truth, design, duration):7.1f}", flush=True)
+    return 0
+
+
+def fly_maps(folder: str, maps, repeat: int, seed: int, duration: float, scenario: str = "sls") -> int:
     from pathlib import Path
 
     from estimator.tagmap import Tag, TagMap, load_tagmap, tagmap_to_toml
@@ -144,7 +178,7 @@ def fly_maps(folder: str, maps, repeat: int, seed: int, duration: float) -> int:
     rmse: dict[str, list[float]] = {name: [] for name in maps}
     for n in range(repeat):
         for name in maps:
-            res = fly("sls", duration, "tie", "all-high", None, seed, log=lambda *a, **k: None,
+            res = fly(scenario, duration, "tie", "all-high", None, seed, log=lambda *a, **k: None,
                       overrides={"map.file": str(files[name])})
             v = res["vehicle"]
             rmse[name].append(1000 * v["position_rmse_m"])

@@ -202,16 +202,27 @@ def main(argv=None) -> int:
     # the plan's poses with the installation tolerance it states (the level drawn from)
     (out / "design.toml").write_text(tagmap_to_toml(design.with_sigma(ALL_HIGH)))
     (out / "installed.toml").write_text(tagmap_to_toml(inst))
-    fs = cv2.FileStorage(str(out / "camera.yaml"), cv2.FILE_STORAGE_WRITE)
+    write_calibration(cam, out / "camera.yaml")
+    print(f"{out}: {a.keyframes} frames of {a.tags} tags; design.toml, installed.toml (truth), camera.yaml")
+    return 0
+
+
+def write_calibration(cam: Camera, path) -> None:
+    """``cam`` as an OpenCV FileStorage YAML (what ``tagnav calibrate`` writes and
+    ``camera.calibration`` and ``tagnav survey --calibration`` read)."""
+    import cv2
+
+    from link.fakevehicle.render import image_size
+
+    fisheye = cam.model == "fisheye"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
     width, height = image_size(cam)
     fs.write("image_width", width)
     fs.write("image_height", height)
     fs.write("camera_matrix", cam.K)
-    fs.write("distortion_model", "fisheye" if a.model == "fisheye" else "radtan")
-    fs.write("distortion_coefficients", cam.dist[:4] if a.model == "fisheye" else cam.dist[:5].reshape(1, -1))
+    fs.write("distortion_model", "fisheye" if fisheye else "radtan")
+    fs.write("distortion_coefficients", cam.dist[:4] if fisheye else cam.dist[:5].reshape(1, -1))
     fs.release()
-    print(f"{out}: {a.keyframes} frames of {a.tags} tags; design.toml, installed.toml (truth), camera.yaml")
-    return 0
 
 
 def simulated_keyframes(cam, installed, T_ci, sigma_px: float, rng) -> list:
