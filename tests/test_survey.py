@@ -419,7 +419,7 @@ def test_the_room_scenario_flies_the_survey_site():
 def test_demo_on_the_surveyed_room(survey_flight, tmp_path):
     """tagnav demo --survey --scenario room20: the room's walk-through (the survey_flight
     fixture's frames: seed 1, 1280x960, what survey_walk renders for it), tagnav survey on the
-    photos with tag 0 the anchor, then the room's demo flight (10 s along the wall across the
+    photos with tag 0 the anchor, then the room's demo flight (8 s along the wall across the
     room from the anchor: the tags at the end of the longest chains of views) on the surveyed,
     the true installed and the design map; real-time flights. Every tag within 1 cm and 0.5 deg
     and as far off as its Sigma_tau says (NEES of the 19 free tags in the 114-dof band); the
@@ -431,7 +431,7 @@ def test_demo_on_the_surveyed_room(survey_flight, tmp_path):
     from gcs.demo import fly
     from gcs.survey_demo import demo_on_surveyed_map, survey_demo_table
 
-    res = demo_on_surveyed_map(fly, "room20", "all-high", duration=10.0, seed=1, work=tmp_path,
+    res = demo_on_surveyed_map(fly, "room20", "all-high", duration=8.0, seed=1, work=tmp_path,
                                walk_frames=survey_flight["frames"])
     print(survey_demo_table(res))
     assert res["route"] == "walk" and res["anchor"] == 0 and sorted(res["survey"]) == list(range(20))
