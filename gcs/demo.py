@@ -26,7 +26,7 @@ from estimator.core import StateChange
 def configure(parser) -> None:
     from gcs.cli import positive_float
 
-    parser.add_argument("--scenario", default="sls", help="sls, 3dc, sll or a scenario TOML file")
+    parser.add_argument("--scenario", default="sls", help="sls, 3dc, sll, room20 or a scenario TOML file")
     parser.add_argument("--duration", type=positive_float, default=20.0, help="seconds to fly (> 0, default 20)")
     parser.add_argument("--mode", choices=["tie", "ekf", "schmidt"], default="tie",
                         help="filter: TIE-EKF, the plain EKF, or the Schmidt consider TIE filter")
@@ -50,11 +50,15 @@ def configure(parser) -> None:
     parser.add_argument("--preencode", action="store_true",
                         help="the fake vehicle renders and encodes the whole video before take-off (tagnav "
                              "fake-vehicle --preencode), so its flight does not share the CPU with the service")
+    parser.add_argument("--map", default=None,
+                        help="the service's tag map (default: the scenario's, with --install's Sigma_tau), e.g. a "
+                             "surveyed one; the fake vehicle's tags are the scenario's, installed as --install says")
     parser.add_argument("--record", default=None,
                         help="record the service side to this file (.mcap or .tnrec; replay it with tagnav replay)")
     # tagnav demo --survey: gcs/survey_demo.py (run_demo) flies it
     parser.add_argument("--survey", action="store_true",
-                        help="first a survey flight and tagnav survey on its recording, then the flight on the "
+                        help="first a survey (on the room20 site the walk-through filmed at 1280x960, elsewhere a "
+                             "survey flight recorded by the service) and tagnav survey on it, then the flight on the "
                              "surveyed map, the true installed map and the design map (--install, default all-high)")
 
 
@@ -361,6 +365,18 @@ def plot(res: dict, path: str) -> dict:
     return dict(marks=[m[2] for m in marks], settled_s=t_settled, ylim_cm=ylims)
 
 
+def demo_overrides(args) -> dict | None:
+    """The service's config overrides of ``tagnav demo``'s ``--record`` and ``--map``."""
+    ov = {}
+    if args.record:
+        ov["service.record"] = str(Path(args.record).resolve())
+    if args.map:
+        if not Path(args.map).is_file():
+            raise ValueError(f"--map: no such file {args.map}")
+        ov["map.file"] = str(Path(args.map).resolve())
+    return ov or None
+
+
 def run(args) -> int:
     import logging
 
@@ -377,7 +393,7 @@ def run(args) -> int:
         res = fly(args.scenario, args.duration, args.mode, args.install, args.config, args.seed,
                   link=args.link, flavour=args.flavour, autopilot=args.autopilot, propagation=args.propagation,
                   vehicle_args=("--preencode",) if args.preencode else (),
-                  overrides={"service.record": str(Path(args.record).resolve())} if args.record else None)
+                  overrides=demo_overrides(args))
     except ValueError as exc:        # a scenario, install level or config that does not load
         return error(str(exc), EXIT_USAGE)
     except OSError as exc:           # a port or device the service cannot open

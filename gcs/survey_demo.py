@@ -372,6 +372,9 @@ def run_demo(args, fly) -> int:
     """``tagnav demo --survey`` (gcs/demo.py hands its arguments and its ``fly`` here)."""
     from gcs.cli import EXIT_FAILURE, EXIT_USAGE, error
 
+    if getattr(args, "map", None):
+        return error("--map: tagnav demo --survey flies on the maps it makes (surveyed, true, design); "
+                     "fly a map of your own with tagnav demo --map", EXIT_USAGE)
     try:
         res = demo_on_surveyed_map(fly, args.scenario, args.install or "all-high", args.duration, seed=args.seed,
                                    mode=args.mode, config=args.config)

@@ -444,3 +444,16 @@ def test_demo_on_the_surveyed_room(survey_flight, tmp_path):
     assert len(free) == 19 and lo < sum(free) < hi
     assert res["map_error_mm"]["surveyed"] < 0.66 * 1000 * t
     assert s < 0.25 * d and t < 0.25 * d
+
+
+def test_demo_map_errors_name_the_option(tmp_path, capsys):
+    """tagnav demo --map flies the service on a map of one's own (a surveyed one); a missing file
+    is a usage error, and --survey, which makes its own maps, refuses it."""
+    from gcs.cli import main
+
+    missing = tmp_path / "site.toml"
+    assert main(["demo", "--scenario", "room20", "--map", str(missing), "--plot", ""]) == 2
+    assert f"--map: no such file {missing}" in capsys.readouterr().err
+    missing.write_text(tagmap_to_toml(ss.design_map(20)))
+    assert main(["demo", "--survey", "--scenario", "room20", "--map", str(missing)]) == 2
+    assert "--map: tagnav demo --survey flies on the maps it makes" in capsys.readouterr().err
