@@ -31,7 +31,9 @@ along the room20 demo flight of ``--flight-duration`` s (gcs.survey_demo.map_ind
 each map of a ``tagnav demo --survey`` folder (its ``surveyed.toml`` and ``installed.toml``,
 ``--maps``; ``surveyed-no-sigma``: the surveyed map with Sigma_tau = 0), the maps in turn,
 printing each flight's RMSE and per map the mean and standard deviation: real-time flights,
-whose RMSE varies from run to run with the machine's load.
+whose RMSE varies from run to run with the machine's load (``--preencode``: the fake vehicle
+renders and encodes the video before take-off, so that its flight does not share the CPU with
+the service).
 """
 from __future__ import annotations
 
@@ -69,9 +71,11 @@ def main(argv=None) -> int:
     p.add_argument("--flight-duration", type=float, default=20.0, help="with --fly or --walk: seconds per flight")
     p.add_argument("--scenario", default="sls", help="with --fly: the demo's scenario (sls, room20)")
     p.add_argument("--walk", action="store_true", help="the room20 demo's survey walk, offline")
+    p.add_argument("--preencode", action="store_true",
+                   help="with --fly: the fake vehicle renders and encodes each flight's video before take-off")
     a = p.parse_args(argv)
     if a.fly:
-        return fly_maps(a.fly, a.maps, a.repeat, a.seed[0], a.flight_duration, a.scenario)
+        return fly_maps(a.fly, a.maps, a.repeat, a.seed[0], a.flight_duration, a.scenario, a.preencode)
     if a.walk:
         return walk(a.seed, a.flight_duration)
     if a.flight:
@@ -160,7 +164,8 @@ def walk(seeds, duration: float) -> int:
     return 0
 
 
-def fly_maps(folder: str, maps, repeat: int, seed: int, duration: float, scenario: str = "sls") -> int:
+def fly_maps(folder: str, maps, repeat: int, seed: int, duration: float, scenario: str = "sls",
+             preencode: bool = False) -> int:
     from pathlib import Path
 
     from estimator.tagmap import Tag, TagMap, load_tagmap, tagmap_to_toml
@@ -179,7 +184,7 @@ def fly_maps(folder: str, maps, repeat: int, seed: int, duration: float, scenari
     for n in range(repeat):
         for name in maps:
             res = fly(scenario, duration, "tie", "all-high", None, seed, log=lambda *a, **k: None,
-                      overrides={"map.file": str(files[name])})
+                      overrides={"map.file": str(files[name])}, vehicle_args=("--preencode",) if preencode else ())
             v = res["vehicle"]
             rmse[name].append(1000 * v["position_rmse_m"])
             print(f"flight {n + 1} on {name}: RMSE {rmse[name][-1]:.2f} mm, largest error "
