@@ -23,8 +23,9 @@ and per survey the position error its map alone causes along the 20 s demo fligh
 
 ``--walk``: the survey of ``tagnav demo --survey --scenario room20`` (the 20-tag room at
 all-high, ``--seed``): survey_site's walk-through rendered at 1280x960 (gcs.survey_demo.survey_walk's
-frames) and surveyed with tag 0 the anchor; per seed the worst tag, the NEES of the 19 free tags
-(114 dof, 99 % band 79-157) and the position error the surveyed and the design map alone cause
+frames) and surveyed with tag 0 (``--anchor``) the anchor; per seed the worst tag, the NEES of the 19 free tags
+(the sum of each tag's against its Sigma_tau, and all tags' against their joint covariance; 114
+dof, 99 % band 79-157) and the position error the surveyed and the design map alone cause
 along the room20 demo flight of ``--flight-duration`` s (gcs.survey_demo.map_induced_rmse).
 
 ``--fly DIR``: the 20 s demo flight (``--scenario``, default SLS, all-high, ``--seed``) flown ``--repeat`` times on
@@ -71,13 +72,14 @@ def main(argv=None) -> int:
     p.add_argument("--flight-duration", type=float, default=20.0, help="with --fly or --walk: seconds per flight")
     p.add_argument("--scenario", default="sls", help="with --fly: the demo's scenario (sls, room20)")
     p.add_argument("--walk", action="store_true", help="the room20 demo's survey walk, offline")
+    p.add_argument("--anchor", type=int, default=0, help="with --walk: the anchor tag (default %(default)s)")
     p.add_argument("--preencode", action="store_true",
                    help="with --fly: the fake vehicle renders and encodes each flight's video before take-off")
     a = p.parse_args(argv)
     if a.fly:
         return fly_maps(a.fly, a.maps, a.repeat, a.seed[0], a.flight_duration, a.scenario, a.preencode)
     if a.walk:
-        return walk(a.seed, a.flight_duration)
+        return walk(a.seed, a.flight_duration, a.anchor)
     if a.flight:
         return flight(a.seed, a.duration, a.video)
     cam = ss.survey_camera(*a.resolution)
@@ -142,24 +144,26 @@ def flight(seeds, duration: float, videos=("raw", "h264")) -> int:
     return 0
 
 
-def walk(seeds, duration: float) -> int:
+def walk(seeds, duration: float, anchor: int = 0) -> int:
     from gcs.survey_demo import WALK_KEYFRAMES, installed_tags, map_induced_rmse, survey_frames
     from link.fakevehicle.scenario import load_scenario, tagmap_with_install
 
     sc = load_scenario("room20")
     design = tagmap_with_install(sc.tagmap, sc.install["all-high"])
     cam = ss.survey_camera(*ss.SURVEY_RESOLUTION)
-    print(f"{'seed':>4} {'keyframes':>9} {'sigma_px':>8} {'worst mm':>8} {'worst deg':>9} {'NEES':>6} {'dof':>4} "
+    print(f"{'seed':>4} {'keyframes':>9} {'sigma_px':>8} {'worst mm':>8} {'worst deg':>9} {'NEES':>6} {'joint':>6} {'dof':>4} "
           f"{'map error mm, surveyed':>22} {'design':>7}")
     for seed in seeds:
         truth = installed_tags(sc, "all-high", seed)
         frames = ss.render_walk(cam, truth, ss.walk(WALK_KEYFRAMES, seed=seed + 1), seed=seed)
-        res, err = survey_frames(cam, truth, frames, anchor=0)
+        res, err = survey_frames(cam, truth, frames, anchor=anchor)
         worst_mm = max(e["error_mm"] for e in err.values())
         worst_deg = max(e["error_deg"] for e in err.values())
         nees = sum(e["nees"] for e in err.values())
+        e = np.concatenate([lie.se3_log(truth[i].T_it @ lie.se3_inverse(res.tags[i].T_it)) for i in res.joint_ids])
+        joint = float(e @ np.linalg.solve(res.joint_cov, e))
         surveyed = map_induced_rmse(sc, truth, res.tagmap(), duration)
-        print(f"{seed:4d} {len(res.T_ci):9d} {res.sigma_px:8.3f} {worst_mm:8.2f} {worst_deg:9.3f} {nees:6.1f} "
+        print(f"{seed:4d} {len(res.T_ci):9d} {res.sigma_px:8.3f} {worst_mm:8.2f} {worst_deg:9.3f} {nees:6.1f} {joint:6.1f} "
               f"{6 * len(err):4d} {surveyed:22.2f} {map_induced_rmse(sc, truth, design, duration):7.1f}", flush=True)
     return 0
 
