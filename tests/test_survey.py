@@ -5,7 +5,9 @@ project's renderer (radtan lens), the tags detected and bundle-adjusted
 each tag must land within 1 cm and 0.5 deg of where it is installed, and its Sigma_tau must
 be honest: the tag errors normalised by it (NEES) within the chi-square band over all tags;
 with the gauge from one anchor or from measured corners. The command-line tests use a
-16-tag room at 640x480 (a drone's stream).
+16-tag room at 640x480 (a drone's stream). tagnav demo --survey is flown on the 20-tag room
+(configs/scenarios/room20.toml, its survey the fixture's walk) and, its survey flight only, on
+the SLS wall.
 """
 from __future__ import annotations
 
