@@ -38,31 +38,26 @@ class SourceError(ValueError):
 
 # ============================================================================ frame sources
 def recording_source(path):
-    """(meta, frames) of a recording: frames yields (index, grey image)."""
-    from gcs.mcap_record import is_mcap
-    from gcs.mcap_record import records as mcap_records
-    from gcs.record import read_records
+    """(meta, frames) of a recording (gcs/recording_read.py, either format): frames yields
+    (index, grey image)."""
+    from gcs.recording import RecordError
+    from gcs.recording_read import read_meta, read_recording
 
     path = Path(path)
-    mcap = is_mcap(path) or path.suffix.lower() == ".mcap"
-    first = next(iter(mcap_records(path) if mcap else read_records(path)), None)
-    if first is None or first[0] != "M":
-        raise SourceError(f"{path}: the first record must be the meta record")
-    meta = first[1]
+    try:
+        meta = read_meta(path)
+    except RecordError as exc:
+        raise SourceError(str(exc)) from None
 
     def frames():
-        import cv2
-
         n = 0
-        for kind, h, payload in (mcap_records(path) if mcap else read_records(path)):
-            if kind != "F":
-                continue
-            img = payload if isinstance(payload, np.ndarray) else \
-                cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_GRAYSCALE)
-            if img is None:
-                raise SourceError(f"{path}: frame {h.get('seq')} does not decode")
-            yield n, img
-            n += 1
+        try:
+            for kind, _, img in read_recording(path):
+                if kind == "F":
+                    yield n, img
+                    n += 1
+        except RecordError as exc:
+            raise SourceError(str(exc)) from None
 
     return meta, frames()
 
