@@ -218,8 +218,9 @@ def run(args) -> int:
 
 
 # ============================================================================ printing the board
-BOARD_PAPER_MM = {"a4": (210.0, 297.0), "letter": (215.9, 279.4), "a3": (297.0, 420.0), "a2": (420.0, 594.0),
-                  "a1": (594.0, 841.0), "a0": (841.0, 1189.0)}
+#: Paper sizes (mm, portrait) of the printed boards and tag sheets (gcs/study/tag_sheets.py).
+PAPER_MM = {"a4": (210.0, 297.0), "letter": (215.9, 279.4), "a3": (297.0, 420.0), "a2": (420.0, 594.0),
+            "a1": (594.0, 841.0), "a0": (841.0, 1189.0)}
 BOARD_MARGIN_MM = 8.0
 BOARD_TEXT_MM = 22.0
 
@@ -234,9 +235,9 @@ def board_page_figure(board, paper: str = "a4"):
     from estimator.calibboard import AprilGrid, Charuco, Chessboard
     from estimator.tagfamily import tag_bitmap
 
-    if paper not in BOARD_PAPER_MM:
-        raise ValueError(f"paper must be one of {sorted(BOARD_PAPER_MM)}, got {paper!r}")
-    PW, PH = BOARD_PAPER_MM[paper]
+    if paper not in PAPER_MM:
+        raise ValueError(f"paper must be one of {sorted(PAPER_MM)}, got {paper!r}")
+    PW, PH = PAPER_MM[paper]
     if isinstance(board, AprilGrid):
         bw, bh = board.extent
         pad = board.tag_size * board.tag_spacing         # the corner squares reach this far out

@@ -95,3 +95,19 @@ def test_cli_marker_map_needs_and_takes_the_family(tmp_path, capsys):
     small.write_text("1 0.1 0 0 0\n2 0.1 1 0 0\n")
     assert main(["tags", "--map", str(small), "--out", str(out), "--family", "DICT_4X4_250", "--ids", "1"]) == 0
     assert len(re.findall(rb"/Type\s*/Page\b", out.read_bytes())) == 1
+
+
+def test_a_room_tag_of_24_cm_prints_on_a2(tmp_path):
+    """0.24 m tags (the room20 map): 300 mm with the white ring, wider than A4 and A3 (297 mm),
+    printed on A2 at exact size."""
+    for paper in ("a4", "a3"):
+        with pytest.raises(ValueError, match=f"does not fit on {paper.upper()}"):
+            tag_page_figure(Tag(0, 0.24, np.eye(4)), "tag36h11", paper)
+    fig = tag_page_figure(Tag(0, 0.24, np.eye(4)), "tag36h11", "a2", "room20")
+    np.testing.assert_allclose(fig.get_size_inches() * 25.4, [420.0, 594.0])
+    cells = [p for p in fig.axes[0].patches if p.get_gid() == "tagcell"]
+    x = np.array([[p.get_x(), p.get_x() + p.get_width()] for p in cells])
+    assert x[:, 1].max() - x[:, 0].min() == pytest.approx(240.0, abs=1e-9)
+    out = tmp_path / "room.pdf"
+    assert main(["tags", "--map", "configs/maps/room20.toml", "--out", str(out), "--paper-size", "a2"]) == 0
+    assert len(re.findall(rb"/Type\s*/Page\b", out.read_bytes())) == 20

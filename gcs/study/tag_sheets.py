@@ -1,6 +1,6 @@
 """Printable AprilTag sheets for a tag map: ``tagnav tags --map MAP --out tags.pdf``.
 
-One page per tag (A4 or Letter), the tag at its exact printed size: the reference image
+One page per tag (A4, Letter or A3 to A0), the tag at its exact printed size: the reference image
 (estimator.tagfamily, the family registry: bit-for-bit the AprilTag reference library's
 image incl. its white ring, or OpenCV's ArUco marker plus a white ring) drawn as vector squares, so no printer or viewer resampling can shift an edge. Each
 page carries the id and family, the black-square edge s, a 100 mm scale bar to check the
@@ -14,8 +14,8 @@ import argparse
 import numpy as np
 
 from estimator.tagfamily import bitmap_width, family_info, tag_bitmap
+from gcs.calibrate import PAPER_MM
 
-PAPER_MM = {"a4": (210.0, 297.0), "letter": (215.9, 279.4)}
 MARGIN_MM = 12.0        # left margin of the text
 PRINT_MARGIN_MM = 5.0   # printers leave this unprinted: the black square must stay inside
 TEXT_MM = 60.0          # space reserved below the tag for the scale bar and text
@@ -120,7 +120,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--board", default=None, help="print a calibration board instead: Kalibr's target yaml "
                         "(aprilgrid or checkerboard), at exact size (gcs/calibrate.py; on a4 ... a0)")
     parser.add_argument("--out", required=True, help="output PDF")
-    parser.add_argument("--paper-size", choices=sorted(PAPER_MM) + ["a0", "a1", "a2", "a3"], default="a4",
+    parser.add_argument("--paper-size", choices=sorted(PAPER_MM), default="a4",
                         help="paper the sheets are printed on, one tag a page (default a4)")
     # the earlier name, kept working (`tagnav montecarlo --paper` is the paper's study)
     parser.add_argument("--paper", dest="paper_size", choices=sorted(PAPER_MM), default=argparse.SUPPRESS,
