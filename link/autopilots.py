@@ -31,10 +31,11 @@ AP_ANG_ERR_MAX_RAD = 1.5
 # posDownObsNoise = sq(constrain(posErr, 0.1, 10)).
 AP_EKF3_HORIZ_NOISE_MIN_M = 0.01
 # VISO_POS_M_NSE's documented 0.1 m minimum is not enforced (AP_VisualOdom_MAV.cpp takes
-# constrain_float(posErr, VISO_POS_M_NSE, 100)): what bounds it is EKF3's 0.01 m. The least
-# value rehearsed in the SITL (docs/setup-ardupilot.md, section 9) is 0.02 m, the least advised.
+# constrain_float(posErr, VISO_POS_M_NSE, 100)): what bounds it is EKF3's 0.01 m, the least
+# advised, and flown in the SITL (docs/setup-ardupilot.md, section 9: better than 0.02 m in every
+# condition flown).
 AP_VISO_POS_M_NSE_USABLE_MIN = AP_EKF3_HORIZ_NOISE_MIN_M
-AP_VISO_POS_M_NSE_ADVICE_MIN = 0.02
+AP_VISO_POS_M_NSE_ADVICE_MIN = AP_EKF3_HORIZ_NOISE_MIN_M
 AP_EKF3_VERT_NOISE_MIN_M, AP_EKF3_VERT_NOISE_MAX_M = 0.1, 10.0
 # AP_NavEKF3_Measurements.cpp writeExtNavData: yawAngErr = MAX(angErr, radians(5.0f)).
 AP_EKF3_YAW_NOISE_MIN_RAD = math.radians(5.0)

@@ -59,7 +59,7 @@ def gps_denied_parameters(viso_delay_ms: float = 10.0, posz_source: int = 6, ext
 
     ``posz_source``: ``EK3_SRC1_POSZ``, 6 (ExternalNav) or 1 (Baro); with 6, ``EK3_OGN_HGT_MASK``
     = 4 keeps EKF3's heights on the ones it fuses (docs/setup-ardupilot.md section 5).
-    ``VISO_POS_M_NSE`` 0.02 m: a few times TagNav's sigma (section 3). The serial
+    ``VISO_POS_M_NSE`` 0.01 m: EKF3's own floor, about the norm of TagNav's sigmas (section 3). The serial
     ports: SERIAL0 (this harness) and SERIAL1 (TagNav) MAVLink 2.
     """
     p = {
@@ -67,7 +67,7 @@ def gps_denied_parameters(viso_delay_ms: float = 10.0, posz_source: int = 6, ext
         "AHRS_EKF_TYPE": 3, "EK2_ENABLE": 0, "EK3_ENABLE": 1,
         "EK3_SRC1_POSXY": 6, "EK3_SRC1_VELXY": 0, "EK3_SRC1_POSZ": int(posz_source), "EK3_SRC1_VELZ": 0,
         "EK3_SRC1_YAW": 6, "EK3_SRC_OPTIONS": 0,
-        "VISO_TYPE": 1, "VISO_DELAY_MS": float(viso_delay_ms), "VISO_POS_M_NSE": 0.02, "VISO_YAW_M_NSE": 0.05,
+        "VISO_TYPE": 1, "VISO_DELAY_MS": float(viso_delay_ms), "VISO_POS_M_NSE": 0.01, "VISO_YAW_M_NSE": 0.05,
         "VISO_POS_X": 0, "VISO_POS_Y": 0, "VISO_POS_Z": 0, "VISO_ORIENT": 0,
         "GPS1_TYPE": 0, "SIM_GPS1_ENABLE": 0,
         "COMPASS_USE": 0, "COMPASS_USE2": 0, "COMPASS_USE3": 0, "COMPASS_ENABLE": 0,

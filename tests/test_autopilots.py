@@ -197,7 +197,7 @@ def test_noise_advice_and_the_floor_hiding_a_degradation(ardupilot_pair):
     _send_series(link, fake, 40, 30_000, sigma=0.01)
     assert wait_for(lambda: link.counters()["noise_advice"].get("pos_err_sent_m_p50") is not None, 5.0)
     adv = link.counters()["noise_advice"]
-    assert adv["recommended_viso_pos_m_nse"] == 0.03   # 3 x the 1 cm sigma
+    assert adv["recommended_viso_pos_m_nse"] == 0.017   # the norm of three 1 cm sigmas
     assert adv["recommended_viso_yaw_m_nse"] == 0.05
     assert adv["ekf3_horizontal_m"] == 0.1 and adv["ekf3_yaw_rad"] == pytest.approx(math.radians(5), abs=1e-4)
     assert adv["floor_hides_degradation"] is False

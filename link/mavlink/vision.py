@@ -339,9 +339,9 @@ class VisionOutput:
         pos = float(np.median(np.asarray(self._pos_err)))
         ang = float(np.median(np.asarray(self._ang_err)))
         sigma_p50 = float(np.median(np.asarray(self._pos_sigma)))
-        # a floor a few times TagNav's own sigma (room for what it does not model), never
-        # below what was rehearsed with EKF3
-        rec_pos = min(max(pos, 3.0 * sigma_p50, AP_VISO_POS_M_NSE_ADVICE_MIN), AP_VISO_POS_M_NSE_MAX)
+        # a floor at the norm of TagNav's three position sigmas (sqrt of the trace, what a later
+        # ArduPilot master makes of the covariance), never below EKF3's own 0.01 m
+        rec_pos = min(max(pos, math.sqrt(3.0) * sigma_p50, AP_VISO_POS_M_NSE_ADVICE_MIN), AP_VISO_POS_M_NSE_MAX)
         rec_yaw = min(max(ang, AP_VISO_YAW_M_NSE_MIN), AP_VISO_YAW_M_NSE_MAX)
         fused = ardupilot_fused(pos, ang, pos_nse, yaw_nse)
         out.update(pos_err_sent_m_p50=round(pos, 4), ang_err_sent_rad_p50=round(ang, 4),
