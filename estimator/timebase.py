@@ -13,6 +13,12 @@ and seconds, all with one rounding rule.
 - **The vehicle-clock protocol** (``VehicleClock``): ``to_vehicle_us(local_monotonic_ns)``,
   the vehicle's clock in µs at a local monotonic time, or None while unknown.
   ``link.mavlink.MavlinkLink`` is one; a test's or a tool's clock is another.
+- **The clock time-based rules read** (``MonotonicClock``): ``monotonic()`` (s) and
+  ``monotonic_ns()``, ``SYSTEM_CLOCK`` (``time.monotonic`` / ``time.monotonic_ns``) by default.
+  A rule that fires after a time (a video stream silent long enough to give its port to
+  another sender, a vehicle silent long enough to get no estimate, a resend period) takes
+  the clock as a constructor argument, so that a test can move it instead of sleeping.
+  Reading the clock is not I/O; the clock itself is the caller's.
 
 Pure computation, so it lives in ``estimator`` (the bottom layer): the video receiver, the
 fake vehicle's streamer, the link and the tools use the same functions.
@@ -20,6 +26,7 @@ fake vehicle's streamer, the link and the tools use the same functions.
 from __future__ import annotations
 
 import math
+import time
 from fractions import Fraction
 from typing import Callable, Protocol, runtime_checkable
 
@@ -108,3 +115,28 @@ def vehicle_us_at(clock: VehicleClock) -> Callable[[float], int | None]:
         v = clock.to_vehicle_us(s_to_ns(t))
         return None if v is None else int(v)
     return at
+
+
+class MonotonicClock(Protocol):
+    """The local monotonic clock a time-based rule reads (see the module docstring)."""
+
+    def monotonic(self) -> float:
+        """Seconds, as ``time.monotonic()``."""
+        ...
+
+    def monotonic_ns(self) -> int:
+        """The same clock in integer ns, as ``time.monotonic_ns()``."""
+        ...
+
+
+class SystemClock:
+    """This host's monotonic clock: ``time.monotonic`` and ``time.monotonic_ns``."""
+
+    def monotonic(self) -> float:
+        return time.monotonic()
+
+    def monotonic_ns(self) -> int:
+        return time.monotonic_ns()
+
+
+SYSTEM_CLOCK = SystemClock()   # the default of every rule's ``local_clock``

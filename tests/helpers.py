@@ -1,7 +1,8 @@
 """The suite's one test-support module: the finite-difference Jacobian checker of the project,
 the loopback plumbing the socket tests share (a free port, waiting for a condition, busy
-loops beside a test), the local clocks the video tests stamp with, the textured scene they
-stream, and the RTP packet builder the depacketizer and pinning tests craft datagrams with.
+loops beside a test), the local clocks the video tests stamp with and the textured scene they
+stream, the RTP packet builder the depacketizer and pinning tests craft datagrams with, and
+the manual clock that moves a time-based rule on instead of a sleep.
 
 Every analytic Jacobian (Lie group, measurement model, covariance transforms) is checked
 with :func:`numerical_jacobian`, on vector spaces or on SE(3) through a left perturbation.
@@ -90,6 +91,29 @@ def wait_for(pred, timeout: float = 5.0, step: float = 0.02):
 def now_us() -> int:
     """The local monotonic clock in µs: the "vehicle clock" of the loopback video tests."""
     return int(time.monotonic() * 1e6)
+
+
+class ManualClock:
+    """A ``estimator.timebase.MonotonicClock`` for a time-based rule under test: this host's
+    monotonic clock plus what the test moved it on by (:meth:`advance`). A silence the rule
+    waits for (a video stream's relock, a vehicle's silence, a resend period) is skipped, not
+    slept; the peers on the other end of the socket (a real sender, a real vehicle) keep their
+    own real time, so everything else the code reads (its socket timeouts, the TIMESYNC
+    stamps) is unchanged. It only goes forward, as a monotonic clock does."""
+
+    def __init__(self) -> None:
+        self.offset_ns = 0
+
+    def advance(self, seconds: float) -> None:
+        if seconds < 0:
+            raise ValueError(f"ManualClock.advance({seconds}): a monotonic clock does not go back")
+        self.offset_ns += int(round(seconds * 1e9))
+
+    def monotonic_ns(self) -> int:
+        return time.monotonic_ns() + self.offset_ns
+
+    def monotonic(self) -> float:
+        return self.monotonic_ns() / 1e9
 
 
 class LocalClock:

@@ -211,7 +211,8 @@ def test_an_encoder_restarted_on_the_same_socket_is_followed_at_once():
         new._sock, old._sock = old._sock, socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the same source address
         old.close()
         run.st = new
-        time.sleep(0.2)  # the new SSRC takes over once the old one is quiet for a few frames, not 1 s
+        # no wait: the old SSRC has been quiet since frames() returned (0.2 s), longer than the
+        # few frames (relock_same_address_s) after which a new SSRC of its address takes over, not 1 s
         run.frames(15)
         got = run.check_times(since_index=15)
         c = run.src.counters()
@@ -611,7 +612,8 @@ def test_video_error_clears_when_a_real_stream_arrives():
             sock.sendto(b"\xff\xd8\xff" + bytes(500), ("127.0.0.1", run.port))
             time.sleep(0.02)
         assert run.src.video_error is not None
-        time.sleep(1.1)  # the JPEG sender went quiet: the camera may take the port
+        # no wait: the JPEG datagrams are neither RTP nor MPEG-TS, never pinned, so the camera
+        # takes the port at once (no relock)
         run.frames(30)
         c = run.src.counters()
     assert len(run.got) >= 20 and c["video_error"] is None and c["relocks"] == 0, c

@@ -14,7 +14,7 @@ from estimator.timebase import ns_to_us, s_to_ns, s_to_us
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts, split_annexb
 from link.video import (RTPDepacketizer, TSDemuxer, Unwrapper, VideoSource, has_idr, open_video,
                         pack_image, parse_sdp_payload_type, unpack_image)
-from tests.helpers import now_us, rtp_packet
+from tests.helpers import ManualClock, now_us, rtp_packet, wait_for
 from tests.helpers import scene as support_scene
 
 W, H = 856, 480
@@ -110,7 +110,8 @@ def test_interrupted_stream_recovers_after_2s():
 
 
 def test_sender_restart_and_packet_loss_are_survived():
-    with open_video("rtp://127.0.0.1:0", max_age_ms=1e9) as src:
+    clock = ManualClock()
+    with open_video("rtp://127.0.0.1:0", max_age_ms=1e9, local_clock=clock) as src:
         url = f"udp://127.0.0.1:{src.local_address[1]}"
         with H264Streamer(url, W, H, container="rtp", gop=10, loss_rate=0.01, seed=3) as st:
             sent, got = stream(src, st, 40, wait=0.05)
@@ -118,7 +119,9 @@ def test_sender_restart_and_packet_loss_are_survived():
         for f in got:  # damaged units are never shown
             assert_image(f, match(sent, f))
         assert src.counters()["corrupt"] >= 1
-        time.sleep(src.relock_s)  # the pinned stream is silent long enough: another sender may take its place
+        # every datagram of the old stream in, then its silence (not slept: the source's clock moved on)
+        assert wait_for(lambda: src.counters()["received"] == st.datagrams_sent, 5.0), src.counters()
+        clock.advance(src.relock_s)  # the pinned stream is silent long enough: another sender may take its place
         with H264Streamer(url, W, H, container="rtp") as st:  # new SSRC, new sequence numbers
             sent, got = stream(src, st, 10, first=40)
         # the restarted sender's first frame is an IDR: decoded despite the sequence gap

@@ -7,13 +7,12 @@ from __future__ import annotations
 import logging
 import socket
 import threading
-import time
 from collections import deque
 from typing import Any, Callable
 
 import numpy as np
 
-from estimator.timebase import VehicleClock, s_to_us, us_to_ticks
+from estimator.timebase import SYSTEM_CLOCK, MonotonicClock, VehicleClock, s_to_us, us_to_ticks
 from link.video.clock import PtsClockMap, vehicle_clock
 from link.video.frames import VideoFrame
 from link.video.image import MAX_IMAGE_PIXELS
@@ -107,6 +106,7 @@ class SourceBase:
         max_image_pixels: int = MAX_IMAGE_PIXELS,
         on_access_unit: Callable[[bytes, int | None, int | None, list, int], None] | None = None,
         rtsp_timeout: float = 2.0,
+        local_clock: MonotonicClock = SYSTEM_CLOCK,
     ):
         if timestamps is not None and timestamps not in TIMESTAMPS:
             raise ValueError(f"VideoSource timestamps={timestamps!r}: expected one of {', '.join(TIMESTAMPS)}")
@@ -118,6 +118,9 @@ class SourceBase:
         self.latency_ms = float(latency_ms)
         self.clock = clock
         self._to_vehicle = vehicle_clock(clock)
+        # arrivals, and the rules on them (pinning and relock, stall, unusable video), read this
+        # clock; the vehicle clock maps its times (``estimator.timebase.MonotonicClock``)
+        self.local_clock = local_clock
         self.on_frame = on_frame
         # udp:// and rtp:// only: every H.264 access unit fed to the decoder, as
         # (annex_b_bytes, wire_pts, capture_time_us, seqs of the frames it yielded, decoder epoch),
@@ -192,7 +195,7 @@ class SourceBase:
     def _note_unit(self, refused: bool, idr: bool) -> None:
         """An access unit the decoder gate refused (lost datagrams, a broken reference) or fed."""
         with self._cond:
-            self._refused_share.note(time.monotonic(), refused, idr)
+            self._refused_share.note(self.local_clock.monotonic(), refused, idr)
 
     def _vehicle_us(self, t: float) -> int | None:
         """Local monotonic seconds on the vehicle clock (local µs without a clock model)."""
@@ -238,7 +241,7 @@ class SourceBase:
 
     def _deliver(self, image: np.ndarray, stream_us: int | None, source_pts: int | None, first_arrival: float) -> str:
         """Stamp and hand out a decoded frame; returns "used", "late", "future" or "no_clock"."""
-        now = time.monotonic()
+        now = self.local_clock.monotonic()
         capture = self._capture_us(stream_us, first_arrival)
         self._note_frame(now)
         if capture is None:  # arrival stamps need the clock model, which has not converged yet
@@ -285,7 +288,7 @@ class SourceBase:
 
     def _check_stall(self) -> None:
         if self.state == "streaming" and self._last_frame_time is not None and \
-                time.monotonic() - self._last_frame_time > self.stall_timeout:
+                self.local_clock.monotonic() - self._last_frame_time > self.stall_timeout:
             self.state = "stalled"
 
     def _set_video_error(self, msg: str | None) -> None:

@@ -74,7 +74,7 @@ class ContainerReader(SourceBase):
             for packet in container.demux(stream):
                 if self._stop.is_set():
                     return False
-                arrival = time.monotonic()
+                arrival = self.local_clock.monotonic()
                 self._count("received")
                 packets += 1
                 bad_since = arrival if bad_since is None else bad_since
@@ -104,11 +104,11 @@ class ContainerReader(SourceBase):
                             t0_media, t0_wall, delay = stream_us, time.monotonic(), 0.0
                         if delay > 0 and self._stop.wait(delay):
                             return False
-                        arrival = time.monotonic()
+                        arrival = self.local_clock.monotonic()
                     if self.kind == "v4l2" and self.timestamps == "stream":
                         stream_us = None  # V4L2 stamps are the host's clock: treat as arrival
                     self._deliver(to_gray(frame), stream_us, frame.pts, arrival)
-                if bad_since is not None and time.monotonic() - bad_since >= UNUSABLE_AFTER_S:
+                if bad_since is not None and self.local_clock.monotonic() - bad_since >= UNUSABLE_AFTER_S:
                     self._undecodable(what, packets, corrupt, stream, container)
                     if self.kind == "file":
                         return True

@@ -33,7 +33,9 @@ class VideoSource(UdpReceiver, ContainerReader, ZenohImages):
     ``v4l2:/dev/videoN`` (``options`` passed to FFmpeg's v4l2 demuxer), ``zenoh:KEY``
     (frames published with ``pack_image``; ``bus``: a ``link.bus.Bus`` or a ``zenoh.Session``
     to subscribe with, else ``bus_config``: a ``link.bus.BusConfig`` or a ``zenoh.Config`` for
-    a session of its own).
+    a session of its own). ``local_clock`` (``estimator.timebase.MonotonicClock``, the system's
+    by default) is the clock arrivals are stamped on and the time-based rules read: pinning and
+    relock, stall, unusable video.
     """
 
     # -- public ---------------------------------------------------------------------------
@@ -93,7 +95,7 @@ class VideoSource(UdpReceiver, ContainerReader, ZenohImages):
         with self._cond:
             c: dict[str, Any] = dict(self._counts)
             if self.kind in ("udp", "rtp", "rtsp"):
-                c["refused_after_loss"] = self._refused_share.summary(time.monotonic())
+                c["refused_after_loss"] = self._refused_share.summary(self.local_clock.monotonic())
         c["state"] = self.state
         c["video_error"] = self.video_error
         if self.kind in ("udp", "rtp"):  # what the datagrams turned out to carry

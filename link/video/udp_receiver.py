@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import logging
 import socket
-import time
 
 from estimator.timebase import ticks_to_us
 from link.video.clock import REANCHOR, REFUSED, PtsTracker
@@ -59,7 +58,7 @@ class UdpReceiver(SourceBase):
         bad_since: float | None = None  # first datagram since the last decoded frame
         decode_errors, skipped, fed = 0, 0, 0
         foreign_logged = refused_logged = False
-        last_rx = time.monotonic()  # the newest datagram's arrival
+        last_rx = self.local_clock.monotonic()  # the newest datagram's arrival
         while not self._stop.is_set():
             # an MPEG-TS frame of unknown length ends at the next frame's start, or after the sender was
             # quiet for TS_UNBOUNDED_QUIET_S (a shorter pause is a preempted sender, and the frame cut
@@ -67,7 +66,7 @@ class UdpReceiver(SourceBase):
             # a pause within it is no end either, and without its last packet it would be incomplete
             unbounded = self.transport == "mpegts" and demux.pending_unbounded()
             wait = 0.05
-            now = time.monotonic()
+            now = self.local_clock.monotonic()
             try:
                 if rtsp is not None:
                     data, addr = rtsp.recv(wait)
@@ -76,7 +75,7 @@ class UdpReceiver(SourceBase):
                     sock.settimeout(wait)
                     data, addr = sock.recvfrom(65536)
             except socket.timeout:
-                quiet = unbounded and time.monotonic() - last_rx >= TS_UNBOUNDED_QUIET_S
+                quiet = unbounded and self.local_clock.monotonic() - last_rx >= TS_UNBOUNDED_QUIET_S
                 units = demux.flush() if quiet else []
                 self._check_stall()
             except OSError:
@@ -84,7 +83,7 @@ class UdpReceiver(SourceBase):
                     return
                 raise
             else:
-                now = last_rx = time.monotonic()
+                now = last_rx = self.local_clock.monotonic()
                 diag.datagram(data, now)
                 if bad_since is None:
                     bad_since = now

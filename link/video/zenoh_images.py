@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import logging
-import time
 
 from link.video.image import ImageTooLarge, unpack_image
 from link.video.base import SourceBase
@@ -35,7 +34,7 @@ class ZenohImages(SourceBase):
             self._sub = bus.declare_subscriber(self.target, on_sample)
 
     def _on_zenoh(self, key: str, payload) -> None:
-        arrival = time.monotonic()
+        arrival = self.local_clock.monotonic()
         self._count("received")
         try:
             if not isinstance(payload, (bytes, bytearray)):
