@@ -18,7 +18,7 @@ import pytest
 
 from link.mavlink import MavlinkLink, TimesyncFilter
 from tests.mavlink_peer import RawVehicle
-from tests.helpers import free_port, wait_for
+from tests.helpers import ManualClock, free_port, wait_for
 
 MS = 1_000_000
 
@@ -404,7 +404,8 @@ def test_no_estimate_reaches_a_silent_vehicle(shown_by):
     clock would reach it booted on a new one (ArduPilot would take its lag as the least). Nor when
     it speaks again, until its clock is seen: two samples of a timed stream, or a TIMESYNC answer."""
     port = free_port()
-    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={})
+    clock = ManualClock()   # the link's rules read it: a silence is skipped, not slept
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, local_clock=clock)
     link.start()
     veh = RawVehicle(port, offset_us=100_000_000)
     try:
@@ -418,7 +419,7 @@ def test_no_estimate_reaches_a_silent_vehicle(shown_by):
             talk()
         link.send_vision(_estimate(link.vehicle_time_us() - 5_000))
         assert wait_for(lambda: [m for m in veh.pump(0.02) if m.get_type() == "VISION_POSITION_ESTIMATE"], 10.0)
-        time.sleep(1.5)                            # silent: nothing sent, TIMESYNC unanswered
+        clock.advance(1.5)                         # silent: nothing sent, TIMESYNC unanswered
         veh.sock.settimeout(0.001)
         while veh.pump(0.0, answer_timesync=False):
             pass
@@ -427,10 +428,10 @@ def test_no_estimate_reaches_a_silent_vehicle(shown_by):
         assert not [m for m in veh.pump(0.1, answer_timesync=False) if m.get_type() == "VISION_POSITION_ESTIMATE"]
         # It speaks again, heartbeats only (a rebooting autopilot's first frames), for longer than
         # VEHICLE_RESUME_S: its clock is not seen yet, so still nothing
-        t_end = time.monotonic() + 0.5
-        while time.monotonic() < t_end:
+        for _ in range(10):                        # 0.5 s on the link's clock, each gap a short one
             veh.heartbeat()
             veh.pump(0.02, answer_timesync=False)
+            clock.advance(0.05)
         link.send_vision(_estimate(link.vehicle_time_us() - 5_000))
         assert wait_for(lambda: link.counters()["tx_vehicle_silent"] == 2, 2.0), link.counters()
         assert not [m for m in veh.pump(0.1, answer_timesync=False) if m.get_type() == "VISION_POSITION_ESTIMATE"]

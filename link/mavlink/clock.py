@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from estimator.timebase import NS_PER_US, round_half_up
+from estimator.timebase import NS_PER_US, SYSTEM_CLOCK, MonotonicClock, round_half_up
 
 from link.mavlink.timesync import (TIMESYNC_JUMP_MARGIN_NS, TIMESYNC_JUMP_SAMPLES, TIMESYNC_MAX_RTT_MS,
                                    TimesyncFilter)
@@ -38,14 +38,22 @@ FAST_AFTER_DOUBT_S = 2.0       # TIMESYNC at the fast period this long after the
 class ClockSync:
     """The link's synchronisation with the vehicle's clock: its offset (TIMESYNC), epoch and
     liveness (nanoseconds local: time.monotonic_ns). A vehicle clock in the sense of
-    ``estimator.timebase.VehicleClock`` (``to_vehicle_us``)."""
+    ``estimator.timebase.VehicleClock`` (``to_vehicle_us``).
+
+    The time-based rules (the vehicle's silence and resume, the TIMESYNC request schedule, the
+    fast period after a doubt, the no-reset window after a conflict) read ``local_clock``
+    (``estimator.timebase.MonotonicClock``, the system's by default); the TIMESYNC stamps the
+    offset is measured on are this host's ``time.monotonic_ns()``, the timebase of every
+    capture time the link maps to the vehicle clock."""
 
     COUNTERS = ("timesync_samples", "timesync_rejected", "timesync_suspect", "timesync_unsolicited",
                 "timesync_duplicates", "timesync_conflicts", "timesync_resets", "rx_time_back")
 
     def __init__(self, events: Events, send: Callable, max_rtt_ms: float = TIMESYNC_MAX_RTT_MS,
-                 on_clock_reset: Callable[[int, str], None] | None = None):
+                 on_clock_reset: Callable[[int, str], None] | None = None,
+                 local_clock: MonotonicClock = SYSTEM_CLOCK):
         self.events = events
+        self.local_clock = local_clock
         self._send = send                      # transport.send(name, *args)
         self.counters = Counters(*self.COUNTERS)
         self.filter = TimesyncFilter(max_rtt_ns=int(max_rtt_ms * 1e6))
@@ -66,6 +74,7 @@ class ClockSync:
         self._last_rx_local: float | None = None   # monotonic time of the vehicle's last frame
         self._rx_gap_s: float | None = None
         self._resumed_at = -1e9                    # when the vehicle was heard again after a silence
+        self._resumed_ns = -(1 << 62)              # ... as a TIMESYNC stamp (time.monotonic_ns)
         self._clock_unseen = False                 # heard again, but its clock not seen since (a reboot?)
         self._clock_seen: dict[str, int] = {}      # ... samples per timed stream since it spoke again
 
@@ -92,7 +101,7 @@ class ClockSync:
 
     def ask_soon(self, now: float | None = None) -> None:
         """The clock may have changed: TIMESYNC at the fast period for a while."""
-        self._fast_until = (time.monotonic() if now is None else now) + FAST_AFTER_DOUBT_S
+        self._fast_until = (self.local_clock.monotonic() if now is None else now) + FAST_AFTER_DOUBT_S
 
     # ------------------------------------------------------------------ TIMESYNC
     def poll(self, now: float) -> None:
@@ -133,14 +142,14 @@ class ClockSync:
             theta0, rtt0 = self._answered[ts1]
             if abs(theta - theta0) > (rtt + rtt0) / 2.0 + TIMESYNC_JUMP_MARGIN_NS:
                 count("timesync_conflicts")
-                self._conflict_until = time.monotonic() + 10.0
+                self._conflict_until = self.local_clock.monotonic() + 10.0
                 self.events.once("ts_conflict", f"two systems answer TIMESYNC as the vehicle, clocks "
                                                 f"{(theta - theta0) / 1e9:+.3f} s apart (a second autopilot or a "
                                                 "spoofer on the vehicle's address); no TIMESYNC clock reset for 10 s")
         else:   # an answer to nothing we asked
             count("timesync_unsolicited")
             return
-        allow_reset = time.monotonic() >= self._conflict_until
+        allow_reset = self.local_clock.monotonic() >= self._conflict_until
         r = self.filter.update(tc1, ts1, now, allow_reset=allow_reset)
         if r == "rejected":
             count("timesync_rejected")
@@ -159,7 +168,7 @@ class ClockSync:
             off = self.filter.offset_at((ts1 + now) // 2)
             if off is not None:
                 self.down_ns.append(rtt / 2.0 + (theta - off))
-            if ts1 >= self._resumed_at * 1e9:   # asked after the vehicle spoke again (ts1: monotonic_ns)
+            if ts1 >= self._resumed_ns:   # asked after the vehicle spoke again
                 self._clock_unseen = False
         self._update_jitter()
 
@@ -234,7 +243,7 @@ class ClockSync:
         after a silence (then maybe on a new clock: asked for at once)."""
         if self._last_rx_local is not None:   # the vehicle's usual gap between frames (EWMA)
             if self._silence_s(now) > 0:
-                self._resumed_at = now
+                self._resumed_at, self._resumed_ns = now, time.monotonic_ns()
                 self._clock_unseen, self._clock_seen = True, {}
                 self.ask_soon(now)
             gap = min(now - self._last_rx_local, 1.0)
@@ -246,7 +255,7 @@ class ClockSync:
         or heard again less than VEHICLE_RESUME_S ago, or heard again without its clock seen since
         (a rebooted vehicle's first frames may be heartbeats: time alone would let an estimate on
         the old clock out before its timed streams show the reboot, on a loaded machine or a slow link)."""
-        now = time.monotonic() if now is None else now
+        now = self.local_clock.monotonic() if now is None else now
         return self._silence_s(now) > 0 or now - self._resumed_at < VEHICLE_RESUME_S or self._clock_unseen
 
     def _silence_s(self, now: float) -> float:

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import queue
 import threading
-import time
 from collections.abc import Callable
 
 import numpy as np
 
+from estimator.timebase import SYSTEM_CLOCK, MonotonicClock
 from link.autopilots import (AP_ERR_NORM_DEFAULT, AP_ERR_NORMS, AP_VISO_POS_M_NSE_MAX, AP_VISO_POS_M_NSE_MIN, AP_VISO_POS_M_NSE_USABLE_MIN,
                              AP_VISO_YAW_M_NSE_MAX, AP_VISO_YAW_M_NSE_MIN)
 from link.mavlink.clock import ClockSync
@@ -51,7 +51,10 @@ class MavlinkLink:
     from the I/O thread for every estimate that really left (not for one the last checks drop).
     ``viso_noise`` (ArduPilot's VISO_POS_M_NSE, VISO_YAW_M_NSE) and ``err_norm`` (its version's
     covariance norm, link/autopilots.py) for the noise advice; ``link_kbit_s`` the telemetry
-    link's capacity (0: not limited), for the time advice.
+    link's capacity (0: not limited), for the time advice. ``local_clock``
+    (``estimator.timebase.MonotonicClock``, the system's by default) is the clock the time-based
+    rules read: the vehicle's silence and resume, the heartbeat timeout, the periods of what is
+    due to the vehicle (heartbeat, TIMESYNC, rates, origin, STATUSTEXT).
     """
 
     COUNTERS = ("tx_dropped", "tx_no_vehicle")
@@ -76,7 +79,8 @@ class MavlinkLink:
                  on_sent: Callable[[VisionEstimate], None] | None = None,
                  viso_noise: tuple[float, float] = (AP_VISO_POS_M_NSE_MIN, AP_VISO_YAW_M_NSE_MIN),
                  err_norm: str = AP_ERR_NORM_DEFAULT,
-                 link_kbit_s: float = 0.0):
+                 link_kbit_s: float = 0.0,
+                 local_clock: MonotonicClock = SYSTEM_CLOCK):
         device, kwargs = parse_url(url)
         self.url = url
         for name, ident in (("system_id", system_id), ("target_system", target_system),
@@ -107,11 +111,12 @@ class MavlinkLink:
         self.vehicle = Vehicle(self.events, None if system_id is None else int(system_id), int(component_id),
                                None if target_system is None else int(target_system),
                                None if target_component is None else int(target_component), device.startswith("udp"),
-                               on_repin=self._on_repin)
+                               on_repin=self._on_repin, local_clock=local_clock)
         self.transport = Transport(self.events, device, kwargs, url, self.vehicle,
                                    [parse_destination(d) for d in destinations], key, signing_link_id, on_raw)
         send = self.transport.send
-        self.clock = ClockSync(self.events, send, timesync_max_rtt_ms, on_clock_reset)
+        self.local_clock = local_clock
+        self.clock = ClockSync(self.events, send, timesync_max_rtt_ms, on_clock_reset, local_clock)
         self.telemetry = Telemetry(self.events, self.clock, max_speed_m_s, max_rate_rad_s,
                                    on_twist, on_attitude, on_imu)
         self.vision = VisionOutput(self.events, send, self.clock, self.telemetry, lambda: self.vehicle.autopilot,
@@ -331,7 +336,7 @@ class MavlinkLink:
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
-                now = time.monotonic()
+                now = self.local_clock.monotonic()
                 ready = self._ready()
                 if ready:
                     self._poll(now)
@@ -402,7 +407,7 @@ class MavlinkLink:
         ``GCS_MAVLINK::handle_command_request_message`` and PX4 answer) rather than wait up to
         its 1 s period; at most once a second. The pin itself is still the heartbeat's."""
         src, comp = m.get_srcSystem(), m.get_srcComponent()
-        now = time.monotonic()
+        now = self.local_clock.monotonic()
         if comp != mavlink2.MAV_COMP_ID_AUTOPILOT1 or now < self._next_hb_ask \
                 or self.vehicle._config_system not in (None, src):
             return
@@ -418,7 +423,7 @@ class MavlinkLink:
             self._ask_heartbeat(m, addr)
         if not self.vehicle.admit(m, t, addr):
             return
-        self.clock.heard(time.monotonic())
+        self.clock.heard(self.local_clock.monotonic())
         handler = self._handlers.get(t)
         if handler is not None:
             try:

@@ -4,7 +4,6 @@ clock and through plausibility gates, turned into :class:`Attitude`, :class:`Imu
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -35,7 +34,7 @@ class Telemetry:
                  on_twist: Callable[[Twist], None] | None = None,
                  on_attitude: Callable[[Attitude], None] | None = None,
                  on_imu: Callable[[ImuSample], None] | None = None):
-        self.events, self.clock = events, clock
+        self.events, self.clock = events, clock   # the IMU source timeout reads clock.local_clock
         self.counters = Counters(*self.COUNTERS)
         self.max_speed = float(max_speed_m_s)
         self.max_rate = float(max_rate_rad_s)
@@ -97,7 +96,7 @@ class Telemetry:
         """One IMU sample to ``on_imu``, from the best stream the vehicle sends: HIGHRES_IMU, else
         SCALED_IMU, else RAW_IMU (a lesser one is used only while the better one is silent for
         IMU_SOURCE_TIMEOUT_S, so a vehicle streaming several does not send each sample twice)."""
-        now = time.monotonic()
+        now = self.clock.local_clock.monotonic()
         best = self._imu_source
         rank = IMU_SOURCES.index(kind)
         if best is not None and best[0] != kind and IMU_SOURCES.index(best[0]) < rank \

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import re
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -164,7 +163,7 @@ class Origin:
         # ArduPilot keeps the altitude in cm (handle_set_gps_global_origin: altitude / 10)
         if abs(m.latitude - lat_e7) <= 1 and abs(m.longitude - lon_e7) <= 1 and abs(m.altitude - alt_mm) <= 10:
             self.reports += 1
-            self._seen_at = time.monotonic()
+            self._seen_at = self.clock.local_clock.monotonic()
             if self.state != "confirmed":
                 self.state = "confirmed"
                 self.confirmations += 1
@@ -203,4 +202,4 @@ class Origin:
         return dict(origin=self.state, origin_sends=self.sends, origin_reports=self.reports,
                     origin_confirmations=self.confirmations, origin_losses=self.losses,
                     origin_lost_reason=self.lost_reason,
-                    origin_seen_s_ago=None if seen is None else round(time.monotonic() - seen, 3))
+                    origin_seen_s_ago=None if seen is None else round(self.clock.local_clock.monotonic() - seen, 3))

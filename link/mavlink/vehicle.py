@@ -11,10 +11,10 @@ vehicle out (issue 27 item 6). The status lists the pins replaced and why.
 from __future__ import annotations
 
 import logging
-import time
 from collections import deque
 from collections.abc import Callable
 
+from estimator.timebase import SYSTEM_CLOCK, MonotonicClock
 from link.mavlink.wire import Counters, Events, call, mavlink2
 
 HEARTBEAT_TIMEOUT_S = 3.0
@@ -41,8 +41,9 @@ class Vehicle:
 
     def __init__(self, events: Events, system_id: int | None, component_id: int,
                  target_system: int | None, target_component: int | None, udp: bool,
-                 on_repin: Callable[[str], None] | None = None):
+                 on_repin: Callable[[str], None] | None = None, local_clock: MonotonicClock = SYSTEM_CLOCK):
         self.events = events
+        self.local_clock = local_clock         # the heartbeat timeout and the pin's proof read it
         self.counters = Counters(*self.COUNTERS)
         self.system_id = system_id             # our own (None: the vehicle's, once known)
         self._own_id_configured = system_id is not None
@@ -65,7 +66,7 @@ class Vehicle:
     def connected(self) -> bool:
         """An autopilot heartbeat was seen in the last 3 s."""
         t = self._last_hb_local
-        return t is not None and time.monotonic() - t < HEARTBEAT_TIMEOUT_S
+        return t is not None and self.local_clock.monotonic() - t < HEARTBEAT_TIMEOUT_S
 
     @property
     def provisional(self) -> bool:
@@ -126,12 +127,12 @@ class Vehicle:
                 self.pinned_by = "heartbeat"
             self.target_system, self.target_component = src, comp
             self.address = addr
-            self._pinned_at = time.monotonic()
+            self._pinned_at = self.local_clock.monotonic()
             where = "" if addr is None else f" at {addr[0]}:{addr[1]}"
             self.events.say(f"vehicle: system {src} component {comp}{where} (from its heartbeat; pinned)")
             return
         if (src, comp) != (self.target_system, self.target_component) and self.provisional:
-            now = time.monotonic()
+            now = self.local_clock.monotonic()
             if not self.connected:
                 why = f"no heartbeat from it for {HEARTBEAT_TIMEOUT_S:.0f} s"
             elif self._pinned_at is not None and now - self._pinned_at >= PIN_PROVE_S:
@@ -154,7 +155,7 @@ class Vehicle:
         self.replaced.append(gone)
         self.counters.count("vehicle_repins")
         self.target_system, self.target_component, self.address = src, comp, addr
-        self._pinned_at = time.monotonic()
+        self._pinned_at = self.local_clock.monotonic()
         self._last_hb_local = None
         self.autopilot = None
         self.streams_seen = False
@@ -169,7 +170,7 @@ class Vehicle:
     def on_HEARTBEAT(self, m) -> None:
         if not is_autopilot(m):
             return
-        self._last_hb_local = time.monotonic()
+        self._last_hb_local = self.local_clock.monotonic()
         # MAVSDK-based vehicles also send a generic heartbeat: keep the specific flavour once known.
         name = AUTOPILOT_NAMES.get(m.autopilot, f"autopilot {m.autopilot}")
         if self.autopilot in (None, "generic"):
