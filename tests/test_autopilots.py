@@ -17,7 +17,7 @@ from link.fakevehicle.autopilot import ExtNavIntake, FakeAutopilot
 from link.mavlink import MavlinkLink, send_time_advice
 from link.mavlink.vision import VPE_EXTRA_BYTES
 from link.types import VisionEstimate
-from tests.helpers import wait_for
+from tests.helpers import ManualClock, wait_for
 from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -307,7 +307,9 @@ def test_ros2_gets_a_pose_only_once_the_link_sent_it():
     svc.cfg.bus.ros2, svc.cfg.bus.ros2_keys, svc.cfg.bus.ros2_stamp = ["pose"], ["bridge"], "vehicle"
     svc._start_bus()
     assert svc.ros2 is not None, svc.errors
-    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist, on_sent=svc._on_link_sent)
+    clock = ManualClock()   # the link's rules read it: the vehicle's silence is skipped, not slept
+    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist, on_sent=svc._on_link_sent,
+                           local_clock=clock)
     svc.link.start()
     veh = RawVehicle(port, offset_us=100_000_000)
     try:
@@ -331,14 +333,14 @@ def test_ros2_gets_a_pose_only_once_the_link_sent_it():
             svc.link.counters()
         assert wait_for(lambda: svc.ros2.counters["published"] == len(got) >= 1, 3.0), \
             (svc.ros2.counters, len(got), svc.sent)
-        time.sleep(0.6)   # silent: no frame, no telemetry, TIMESYNC unanswered
+        clock.advance(0.6)   # silent: no frame, no telemetry, TIMESYNC unanswered
         veh.sock.settimeout(0.001)
         while veh.pump(0.0, answer_timesync=False):
             pass
         handed = svc.sent
-        for _ in range(5):
-            time.sleep(0.05)
-            svc._coast_if_video_gap(time.monotonic())
+        for _ in range(5):   # the service's video gap rule, at the coast rate on the same clock
+            clock.advance(0.05)
+            svc._coast_if_video_gap(clock.monotonic())
         assert svc.core.state == COASTING and svc.sent - handed >= 3, (svc.sent, handed)   # handed to the link ...
         assert wait_for(lambda: svc.link.counters()["tx_vehicle_silent"] >= 3, 2.0), svc.link.counters()
         assert not _vision(veh, 0.2, answer_timesync=False)                               # ... dropped there

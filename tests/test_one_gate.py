@@ -19,7 +19,7 @@ from gcs.config import SCHEMA, load_config
 from gcs.service import Service
 from link.fakevehicle.scenario import load_scenario, simulate_measurements
 from link.mavlink import MavlinkLink
-from tests.helpers import free_port, wait_for
+from tests.helpers import ManualClock, free_port, wait_for
 from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle
 from tests.test_cameras import _Det, _synthetic_flight
 
@@ -93,13 +93,15 @@ def _talking(svc, veh):
 
 
 @contextlib.contextmanager
-def _linked(scenario: str):
+def _linked(scenario: str, local_clock=None):
     """The scenario's service on a real MAVLink link to a raw vehicle on loopback, the two
-    talking (time sync converged): yields (scenario, service, vehicle, talk); stops both."""
+    talking (time sync converged): yields (scenario, service, vehicle, talk); stops both.
+    ``local_clock``: the clock the link's rules read (a ``ManualClock`` skips a silence)."""
     sc = load_scenario(scenario)
     port = free_port()
     svc = _service(sc, port)
-    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist)
+    svc.link = MavlinkLink(svc.cfg.mavlink.url, request_rates={}, on_twist=svc._on_twist,
+                           **({} if local_clock is None else dict(local_clock=local_clock)))
     svc.link.start()
     veh = RawVehicle(port, offset_us=100_000_000)
     try:
@@ -147,7 +149,8 @@ def test_forecasts_to_a_silent_vehicle_are_withheld_by_the_link_alone():
     """The service tracks on a real link, then its vehicle falls silent: the core still forecasts
     (the state machine runs), and not one forecast reaches the vehicle: the link's gate holds them,
     counted there (tx_vehicle_silent); the service counts none of its own."""
-    with _linked("sls") as (sc, svc, veh, talk):
+    clock = ManualClock()
+    with _linked("sls", clock) as (sc, svc, veh, talk):
         for _ in range(10):
             talk()
         assert [str(e) for e in svc.core.link_ready("autopilot heartbeat and time sync")] == [
@@ -160,15 +163,15 @@ def test_forecasts_to_a_silent_vehicle_are_withheld_by_the_link_alone():
             svc._send(res, time.perf_counter())
         assert res.state == TRACKING and res.estimate is not None
         assert wait_for(lambda: _vision(veh, 0.02), 5.0), svc.link.counters()
-        # silent: no frame, no telemetry, TIMESYNC unanswered
-        time.sleep(0.6)
+        # silent: no frame, no telemetry, TIMESYNC unanswered (skipped on the link's clock, not slept)
+        clock.advance(0.6)
         veh.sock.settimeout(0.001)
         while veh.pump(0.0, answer_timesync=False):
             pass
         made = svc.core.counters["estimates"]
-        for _ in range(5):
-            time.sleep(0.05)
-            svc._coast_if_video_gap(time.monotonic())
+        for _ in range(5):   # the service's video gap rule, at the coast rate on the same clock
+            clock.advance(0.05)
+            svc._coast_if_video_gap(clock.monotonic())
         assert svc.core.state == COASTING and svc.core.counters["estimates"] - made >= 3, svc.core.counters
         assert wait_for(lambda: svc.link.counters()["tx_vehicle_silent"] >= 3, 2.0), svc.link.counters()
         assert not _vision(veh, 0.2, answer_timesync=False)
