@@ -10,7 +10,7 @@ import pytest
 from estimator import lie
 from link.mavlink import MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, mavlink2, parse_url
 from link.types import VisionEstimate, cov_to_upper, upper_to_cov
-from tests.helpers import wait_for
+from tests.helpers import ManualClock, wait_for
 from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
 
 
@@ -43,7 +43,7 @@ def pair():
     port = free_udp_port()
     twists, events = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
-                       request_rates=ALL_RATES)
+                       request_rates=ALL_RATES, local_clock=ManualClock())
     link.start()
     peer = PymavlinkAutopilot(port).start()
     try:
@@ -112,10 +112,15 @@ def test_outputs_decoded_by_peer_field_by_field(pair):
     assert (g.latitude, g.longitude, g.altitude) == (473977419, 85455938, 488250)
     assert (h.latitude, h.longitude, h.altitude) == (473977419, 85455938, 488250)
     assert wait_for(lambda: link.origin_state == "confirmed")   # the peer echoed GPS_GLOBAL_ORIGIN
-    n = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN"))
-    time.sleep(1.3)
+    n, sends = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")), link.counters()["origin_sends"]
+    for _ in range(2):   # past the resend period on the link's clock (not slept), each time until a poll ran
+        hb = len(peer.of_type("HEARTBEAT"))
+        link.local_clock.advance(1.3)
+        assert wait_for(lambda hb=hb: len(peer.of_type("HEARTBEAT")) > hb, 3.0)   # due at once, sent by that poll
     assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == n <= 2   # confirmed: no more resends
+    assert link.counters()["origin_sends"] == sends
     assert link.counters()["origin"] == "confirmed"
+    assert wait_for(lambda: not link.clock.vehicle_silent(), 3.0)   # heard again after the skipped time
 
 
 def test_disconnect_is_seen_and_reported(pair):
