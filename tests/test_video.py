@@ -515,8 +515,8 @@ def test_file_source_reads_all_frames_with_their_times(tmp_path):
 
 def test_missing_v4l2_device_is_retried_not_fatal():
     with open_video("v4l2:/dev/video-does-not-exist") as src:
-        time.sleep(0.3)
-        assert src.latest(0.05) is None
+        assert wait_for(lambda: src.counters()["open_errors"] >= 1, 5.0)   # the first attempt failed ...
+        assert src.latest(0.05) is None                                      # ... and the source lives on
         c = src.counters()
     assert c["open_errors"] >= 1 and c["state"] == "waiting"
     assert "video-does-not-exist" in src.last_error
