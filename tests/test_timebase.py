@@ -69,3 +69,34 @@ def test_the_vehicle_clock_protocol_takes_nanoseconds():
     assert vehicle_clock(None) is None
     with pytest.raises(TypeError, match="_Seconds: expected a to_vehicle_us"):
         vehicle_clock(_Seconds())
+
+
+def test_the_rules_read_the_system_clock_unless_given_another():
+    """The one seam for time-based rules: by default the system's monotonic clock (behaviour as
+    ``time.monotonic``), one clock per video source and per link, shared by the link's parts; a
+    test's ManualClock is that clock moved on, never back."""
+    import time
+
+    from estimator.timebase import SYSTEM_CLOCK
+    from link.mavlink import MavlinkLink
+    from link.video import open_video
+    from tests.helpers import ManualClock
+
+    a = time.monotonic_ns()
+    b, s = SYSTEM_CLOCK.monotonic_ns(), SYSTEM_CLOCK.monotonic()
+    c = time.monotonic_ns()
+    assert a <= b <= c and a / 1e9 <= s <= c / 1e9
+    link = MavlinkLink("udpin:127.0.0.1:0")
+    assert link.local_clock is link.clock.local_clock is link.vehicle.local_clock is SYSTEM_CLOCK
+    src = open_video("udp://127.0.0.1:0")
+    assert src.local_clock is SYSTEM_CLOCK
+    src.stop()
+    clock = ManualClock()
+    link = MavlinkLink("udpin:127.0.0.1:0", local_clock=clock)
+    assert link.clock.local_clock is link.vehicle.local_clock is clock
+    t0 = clock.monotonic_ns()
+    clock.advance(1.5)
+    moved = clock.monotonic_ns() - t0
+    assert 1_500_000_000 <= moved < 1_500_000_000 + (time.monotonic_ns() - a)
+    with pytest.raises(ValueError, match="does not go back"):
+        clock.advance(-0.1)
