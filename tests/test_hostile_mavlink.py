@@ -15,7 +15,7 @@ import numpy as np
 
 from link.mavlink import MavlinkLink
 from tests.mavlink_peer import PymavlinkAutopilot, RawVehicle
-from tests.helpers import free_port, wait_for
+from tests.helpers import ManualClock, free_port, wait_for
 from tests.test_mavlink import make_estimate
 
 KEY = bytes(range(32))
@@ -356,7 +356,9 @@ def test_origin_resent_until_confirmed_or_timeout():
 def test_vehicle_address_relearnt_only_after_3s_of_silence():
     """A vehicle that reconnects from a new port (a radio bridge restarting) is followed, but only
     once its old address fell silent: while it is heard, the same ids elsewhere are an impostor."""
-    link, veh, twists, events = vehicle_link()
+    from link.mavlink import HEARTBEAT_TIMEOUT_S
+    clock = ManualClock()   # the link's rules read it: the 3 s of silence are skipped, not waited for
+    link, veh, twists, events = vehicle_link(local_clock=clock)
     moved = RawVehicle(link.port)                    # same ids, another socket
     try:
         moved.heartbeat()
@@ -365,7 +367,9 @@ def test_vehicle_address_relearnt_only_after_3s_of_silence():
         assert link.vehicle_address == veh.address and link.counters()["rx_other_address"] >= 1
         assert received_nothing(moved.sock, 0.3)
         # the old address stops; after 3 s without a heartbeat the link is disconnected ...
-        assert wait_for(lambda: not link.connected, 6.0)
+        assert link.connected
+        clock.advance(HEARTBEAT_TIMEOUT_S)
+        assert not link.connected
         moved.heartbeat()                            # ... and the vehicle's next heartbeat moves it
         assert wait_for(lambda: link.vehicle_address == moved.address, 10.0)
         assert wait_for(lambda: any(m.get_type() == "HEARTBEAT" for m in moved.pump(0.1)), 10.0)
@@ -411,10 +415,12 @@ def test_two_clocks_answering_as_the_vehicle_behind_one_address():
 def _replaced_by_the_autopilot(attacker_heartbeats: bool):
     """A heartbeat from system 42 before the autopilot (system 1) speaks, with vehicle_system_id = 0;
     then the real autopilot: heartbeats, TIMESYNC answers, the streams asked for."""
+    from link.mavlink import HEARTBEAT_TIMEOUT_S, PIN_PROVE_S
     port = free_port()
     twists, events = [], []
+    clock = ManualClock()   # the link's rules read it: the pin's time runs out on it, not in sleeps
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
-                       request_rates=RATES)
+                       request_rates=RATES, local_clock=clock)
     link.start()
     spoof = RawVehicle(port, system_id=42)
     peer = None
@@ -423,6 +429,17 @@ def _replaced_by_the_autopilot(attacker_heartbeats: bool):
         assert wait_for(lambda: link.target_system == 42, 5.0), link.counters()
         c = link.counters()["vehicle"]
         assert c["pinned_by"] == "heartbeat" and not c["streams_seen"] and c["replaced"] == []
+        if attacker_heartbeats:   # PIN_PROVE_S of heartbeats, each within the heartbeat timeout of the last
+            step = HEARTBEAT_TIMEOUT_S * 0.8
+            for _ in range(int(PIN_PROVE_S // step) + 1):
+                n = link.counters()["rx_handled"]
+                clock.advance(step)
+                spoof.heartbeat()
+                assert wait_for(lambda n=n: link.counters()["rx_handled"] > n, 5.0), link.counters()
+            assert link.connected and link.target_system == 42
+        else:                     # its one heartbeat times out
+            clock.advance(HEARTBEAT_TIMEOUT_S)
+            assert not link.connected
         peer = PymavlinkAutopilot(port).start()
 
         def real_vehicle_flying() -> bool:
