@@ -348,9 +348,11 @@ def test_origin_wiped_by_the_ekf_start_is_noticed_and_sent_again():
     an origin the vehicle then loses without a word is found gone by asking for it, and sent again;
     after a reboot (the vehicle clock reset) it is sent again, and again after the new EKF start."""
     from link.fakevehicle.autopilot import FakeAutopilot
+    from link.mavlink.text import ORIGIN_LOST_S
     port = free_udp_port()
     events: list[str] = []
-    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_event=events.append)
+    clock = ManualClock()   # the link's rules read it: the origin's time without a report is skipped
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_event=events.append, local_clock=clock)
     link.start()
     link.set_origin(*ORIGIN)
     fake = None
@@ -372,6 +374,7 @@ def test_origin_wiped_by_the_ekf_start_is_noticed_and_sent_again():
         assert any(e.startswith("origin lost: the vehicle says 'EKF3 IMU0 initialised'") for e in events)
 
         fake.forget_origin()   # gone without a STATUSTEXT: only the periodic request can tell
+        clock.advance(ORIGIN_LOST_S)   # not reported for that long (the vehicle answers nothing now)
         assert wait_for(lambda: link.counters()["origin_losses"] == 2, 15.0), (link.counters(), fake.origin_status())
         assert "not reported it" in link.counters()["origin_lost_reason"]
         assert wait_for(lambda: fake.origin == ORIGIN_E7 and link.origin_state == "confirmed", 10.0), \
