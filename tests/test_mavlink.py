@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from estimator import lie
-from link.mavlink import MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, mavlink2, parse_url
+from link.mavlink import HEARTBEAT_TIMEOUT_S, MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, mavlink2, parse_url
 from link.types import VisionEstimate, cov_to_upper, upper_to_cov
 from tests.helpers import ManualClock, wait_for
 from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
@@ -212,7 +212,7 @@ def mavsdk_pair():
     port = free_udp_port()
     twists, events, imu = [], [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
-                       on_imu=imu.append, request_rates=ALL_RATES)
+                       on_imu=imu.append, request_rates=ALL_RATES, local_clock=ManualClock())
     link.start()
     fake = FakeAutopilot(f"udpout://127.0.0.1:{port}", truth=moving_truth, flavour="px4").start()
     try:
@@ -291,10 +291,13 @@ def test_mavsdk_faults_clock_jump_and_telemetry_loss(mavsdk_pair):
                     and abs(link.vehicle_time_us() - fake.vehicle_time_us()) < 2000, 5.0)
     fake.inject_garbage(200, seed=5)
     fake.set_telemetry_loss(True)
+    link.local_clock.advance(HEARTBEAT_TIMEOUT_S)   # no heartbeat for that long: skipped on the link's clock
     assert wait_for(lambda: not link.connected, 5.0)
     assert wait_for(lambda: any("lost" in e for e in events), 10.0)
-    c = link.counters()
-    assert c["rx_bad_crc"] + c["rx_malformed"] + c["rx_unknown"] >= 200 and link.running
+    def garbage() -> int:   # every injected frame read and counted, the I/O thread still up
+        c = link.counters()
+        return c["rx_bad_crc"] + c["rx_malformed"] + c["rx_unknown"]
+    assert wait_for(lambda: garbage() >= 200, 5.0) and link.running, link.counters()
     fake.set_telemetry_loss(False)
     n = len(twists)
     assert wait_for(lambda: link.connected and len(twists) > n, 5.0)
