@@ -21,7 +21,7 @@ from gcs.config_schema import SCHEMA
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts
 from link.video import (ImageTooLarge, PtsClockMap, PtsTracker, jpeg_size, open_video, pack_image,
                         unpack_image)
-from tests.helpers import LocalClock, free_port, now_us, rtp_packet, wait_for
+from tests.helpers import LocalClock, ManualClock, free_port, now_us, rtp_packet, wait_for
 from tests.helpers import scene as support_scene
 
 W, H = 320, 240
@@ -573,7 +573,8 @@ def test_unusable_video_is_reported_with_what_was_received(case, uri, expect, ca
     caplog.set_level(logging.ERROR, logger="tagnav.video")
     rng = random.Random(6)
     sock = attacker()
-    with open_video(f"{uri}://127.0.0.1:0") as src:
+    clock = ManualClock()   # the source's rules read it: UNUSABLE_AFTER_S of data passes in fewer datagrams
+    with open_video(f"{uri}://127.0.0.1:0", local_clock=clock) as src:
         dest = ("127.0.0.1", src.local_address[1])
         if case == "hevc_ts":
             datagrams = _hevc_ts_datagrams(45)
@@ -596,6 +597,7 @@ def test_unusable_video_is_reported_with_what_was_received(case, uri, expect, ca
             sock.sendto(datagrams[k % len(datagrams)], dest)
             k += 1
             time.sleep(0.02)
+            clock.advance(0.08)   # 0.1 s between datagrams on the source's clock
         err = src.video_error
         c = src.counters()
     assert err is not None and expect in err, err
@@ -606,11 +608,13 @@ def test_unusable_video_is_reported_with_what_was_received(case, uri, expect, ca
 
 def test_video_error_clears_when_a_real_stream_arrives():
     sock = attacker()
-    with Run("mpegts") as run:
+    clock = ManualClock()   # the source's rules read it: UNUSABLE_AFTER_S of data passes in fewer datagrams
+    with Run("mpegts", local_clock=clock) as run:
         deadline = time.monotonic() + 8.0
         while run.src.video_error is None and time.monotonic() < deadline:
             sock.sendto(b"\xff\xd8\xff" + bytes(500), ("127.0.0.1", run.port))
             time.sleep(0.02)
+            clock.advance(0.08)   # 0.1 s between datagrams on the source's clock
         assert run.src.video_error is not None
         # no wait: the JPEG datagrams are neither RTP nor MPEG-TS, never pinned, so the camera
         # takes the port at once (no relock)
