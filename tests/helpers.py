@@ -99,18 +99,25 @@ class ManualClock:
     waits for (a video stream's relock, a vehicle's silence, a resend period) is skipped, not
     slept; the peers on the other end of the socket (a real sender, a real vehicle) keep their
     own real time, so everything else the code reads (its socket timeouts, the TIMESYNC
-    stamps) is unchanged. It only goes forward, as a monotonic clock does."""
+    stamps) is unchanged. It only goes forward, as a monotonic clock does. :meth:`freeze`
+    stops it (then only :meth:`advance` moves it): a window the rule must not see pass on a
+    loaded machine stays open until the test moves on."""
 
     def __init__(self) -> None:
         self.offset_ns = 0
+        self._frozen_ns: int | None = None
 
     def advance(self, seconds: float) -> None:
         if seconds < 0:
             raise ValueError(f"ManualClock.advance({seconds}): a monotonic clock does not go back")
         self.offset_ns += int(round(seconds * 1e9))
 
+    def freeze(self) -> None:
+        if self._frozen_ns is None:
+            self._frozen_ns = time.monotonic_ns()
+
     def monotonic_ns(self) -> int:
-        return time.monotonic_ns() + self.offset_ns
+        return (time.monotonic_ns() if self._frozen_ns is None else self._frozen_ns) + self.offset_ns
 
     def monotonic(self) -> float:
         return self.monotonic_ns() / 1e9

@@ -273,38 +273,55 @@ def test_estimates_stale_or_in_the_future_are_not_sent():
         link.stop()
 
 
+def _texts(veh) -> list[str]:
+    return [m.text for m in veh.received if m.get_type() == "STATUSTEXT"]
+
+
 def test_statustext_at_most_one_a_second():
-    link, veh, *_ = vehicle_link()
+    from link.mavlink.text import STATUSTEXT_MIN_INTERVAL_S
+    clock = ManualClock()   # the link's rules read it: the rate limit's window passes on it, not in a wait
+    link, veh, *_ = vehicle_link(local_clock=clock)
     try:
         veh.pump(0.0)
         veh.received.clear()
-        t0 = time.monotonic()
+        clock.freeze()   # no window passes while the 30 are handed over, however slow the machine
         for k in range(30):
             link.send_statustext(f"TagNav state {k}")
             veh.pump(0.02)
-        elapsed = time.monotonic() - t0
-        veh.pump(1.5)
-        texts = [m.text for m in veh.received if m.get_type() == "STATUSTEXT"]
-        # one at once, then at most one per started second; the newest always gets out
-        assert 1 <= len(texts) <= 2 + int(elapsed) and texts[-1] == "TagNav state 29", (texts, elapsed)
+        assert wait_for(lambda: sum(link.counters()[k] for k in ("statustext_sent", "statustext_suppressed")) == 29,
+                        5.0), link.counters()   # all queued: the first sent, 28 replaced, the newest waiting
+        veh.pump(0.1)
+        assert _texts(veh) == ["TagNav state 0"]                     # one at once ...
+        clock.advance(STATUSTEXT_MIN_INTERVAL_S)
+        assert wait_for(lambda: len((veh.pump(0.02), _texts(veh))[1]) >= 2, 5.0), _texts(veh)
+        veh.pump(0.1)
+        assert _texts(veh) == ["TagNav state 0", "TagNav state 29"]   # ... then the newest, a window later
         c = link.counters()
-        assert c["statustext_sent"] == len(texts) and c["statustext_suppressed"] == 30 - len(texts)
+        assert c["statustext_sent"] == 2 and c["statustext_suppressed"] == 28
     finally:
         veh.close()
         link.stop()
 
 
 def test_statustext_rate_limit_keeps_the_severe_text():
-    link, veh, *_ = vehicle_link()
+    from link.mavlink.text import STATUSTEXT_MIN_INTERVAL_S
+    clock = ManualClock()   # the link's rules read it: each window passes on it, not in a wait
+    link, veh, *_ = vehicle_link(local_clock=clock)
     try:
         veh.pump(0.0)
+        clock.freeze()   # the window stays open until the test moves the clock, however slow the machine
         link.send_statustext("TagNav warming up", 6)            # goes out at once, opens the 1 s window
         assert wait_for(lambda: [m for m in veh.pump(0.02) + veh.received if m.get_type() == "STATUSTEXT"], 10.0)
         link.send_statustext("TagNav coasting -> lost", 2)      # critical: waits for the window
         for k in range(5):
             link.send_statustext(f"TagNav lost -> initializing {k}", 5)
-        veh.pump(3.5)
-        texts = [m.text for m in veh.received if m.get_type() == "STATUSTEXT"]
+        assert wait_for(lambda: link.counters()["statustext_suppressed"] == 4, 5.0)   # queued, 4 replaced ...
+        veh.pump(0.1)
+        assert _texts(veh) == ["TagNav warming up"]                                  # ... none sent in the window
+        for n in (2, 3):   # a window each: the critical text, then the newest of the others
+            clock.advance(STATUSTEXT_MIN_INTERVAL_S)
+            assert wait_for(lambda n=n: len((veh.pump(0.02), _texts(veh))[1]) >= n, 5.0), _texts(veh)
+        texts = _texts(veh)
         assert texts == ["TagNav warming up", "TagNav coasting -> lost", "TagNav lost -> initializing 4"], texts
         assert link.counters()["statustext_suppressed"] == 4
     finally:
@@ -333,19 +350,33 @@ def test_mavlink1_only_vehicle_is_reported_once(caplog):
 
 def test_origin_resent_until_confirmed_or_timeout():
     """A vehicle that never reports GPS_GLOBAL_ORIGIN back (test_mavlink covers the one that does)."""
-    link, peer, *_ = start_pair(peer_kw=dict(echo_origin=False), origin_confirm_timeout_s=2.5)
+    from link.mavlink.text import ORIGIN_CHECK_S, ORIGIN_RESEND_S
+    clock = ManualClock()   # the link's rules read it: the resend periods and the timeout pass on it
+    link, peer, *_ = start_pair(peer_kw=dict(echo_origin=False), origin_confirm_timeout_s=2.5, local_clock=clock)
     try:
-        link.set_origin(47.3977419, 8.5455938, 488.25)
-        assert wait_for(lambda: len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) >= 2, 10.0)
-        assert link.origin_state == "sending"
-        assert wait_for(lambda: link.origin_state == "unconfirmed", 5.0)
-        n = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN"))
-
         def requests() -> int:
             return sum(1 for c in peer.of_type("COMMAND_LONG") if c.command == 512 and int(c.param1) == 49)
 
+        def step(dt: float) -> None:   # the link's clock on by dt, until the poll that made due sent its request
+            r = requests()
+            clock.advance(dt)
+            assert wait_for(lambda: requests() > r, 5.0), link.counters()
+
+        link.set_origin(47.3977419, 8.5455938, 488.25)
+        assert wait_for(lambda: len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) >= 1 and requests() >= 1, 10.0)
+        step(ORIGIN_RESEND_S)
+        assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) >= 2 and link.origin_state == "sending"
+        for _ in range(3):   # past the 2.5 s confirm timeout
+            if link.origin_state == "unconfirmed":
+                break
+            step(ORIGIN_RESEND_S)
+        assert link.origin_state == "unconfirmed"
+        n = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN"))
         assert requests() >= n                         # GPS_GLOBAL_ORIGIN asked for with each send ...
-        assert wait_for(lambda: requests() > n + 1, 6.0)   # ... and still, every 2 s, after giving up
+        r = requests()
+        step(ORIGIN_CHECK_S)                           # ... and still, every 2 s, after giving up
+        step(ORIGIN_CHECK_S)
+        assert requests() >= r + 2
         assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == n and 2 <= n <= 4   # but no more sends
         assert link.origin_state == "unconfirmed" and link.counters()["origin_reports"] == 0
     finally:

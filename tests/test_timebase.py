@@ -100,3 +100,9 @@ def test_the_rules_read_the_system_clock_unless_given_another():
     assert 1_500_000_000 <= moved < 1_500_000_000 + (time.monotonic_ns() - a)
     with pytest.raises(ValueError, match="does not go back"):
         clock.advance(-0.1)
+    clock.freeze()
+    held = clock.monotonic_ns()
+    time.sleep(0.01)   # real time passes ...
+    assert clock.monotonic_ns() == held   # ... a frozen clock does not
+    clock.advance(0.25)
+    assert clock.monotonic_ns() == held + 250_000_000 and clock.monotonic() == (held + 250_000_000) / 1e9
