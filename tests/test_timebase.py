@@ -102,7 +102,9 @@ def test_the_rules_read_the_system_clock_unless_given_another():
         clock.advance(-0.1)
     clock.freeze()
     held = clock.monotonic_ns()
-    time.sleep(0.01)   # real time passes ...
+    t = time.monotonic_ns()
+    while time.monotonic_ns() == t:   # real time passes ...
+        pass
     assert clock.monotonic_ns() == held   # ... a frozen clock does not
     clock.advance(0.25)
     assert clock.monotonic_ns() == held + 250_000_000 and clock.monotonic() == (held + 250_000_000) / 1e9
