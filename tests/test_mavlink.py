@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from estimator import lie
-from link.mavlink import MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, mavlink2, parse_url
+from link.mavlink import HEARTBEAT_TIMEOUT_S, MavlinkError, MavlinkLink, TimesyncFilter, load_signing_key, mavlink2, parse_url
 from link.types import VisionEstimate, cov_to_upper, upper_to_cov
-from tests.helpers import wait_for
+from tests.helpers import ManualClock, wait_for
 from tests.mavlink_peer import PymavlinkAutopilot, free_udp_port
 
 
@@ -43,7 +43,7 @@ def pair():
     port = free_udp_port()
     twists, events = [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
-                       request_rates=ALL_RATES)
+                       request_rates=ALL_RATES, local_clock=ManualClock())
     link.start()
     peer = PymavlinkAutopilot(port).start()
     try:
@@ -112,10 +112,15 @@ def test_outputs_decoded_by_peer_field_by_field(pair):
     assert (g.latitude, g.longitude, g.altitude) == (473977419, 85455938, 488250)
     assert (h.latitude, h.longitude, h.altitude) == (473977419, 85455938, 488250)
     assert wait_for(lambda: link.origin_state == "confirmed")   # the peer echoed GPS_GLOBAL_ORIGIN
-    n = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN"))
-    time.sleep(1.3)
+    n, sends = len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")), link.counters()["origin_sends"]
+    for _ in range(2):   # past the resend period on the link's clock (not slept), each time until a poll ran
+        hb = len(peer.of_type("HEARTBEAT"))
+        link.local_clock.advance(1.3)
+        assert wait_for(lambda hb=hb: len(peer.of_type("HEARTBEAT")) > hb, 3.0)   # due at once, sent by that poll
     assert len(peer.of_type("SET_GPS_GLOBAL_ORIGIN")) == n <= 2   # confirmed: no more resends
+    assert link.counters()["origin_sends"] == sends
     assert link.counters()["origin"] == "confirmed"
+    assert wait_for(lambda: not link.clock.vehicle_silent(), 3.0)   # heard again after the skipped time
 
 
 def test_disconnect_is_seen_and_reported(pair):
@@ -207,7 +212,7 @@ def mavsdk_pair():
     port = free_udp_port()
     twists, events, imu = [], [], []
     link = MavlinkLink(f"udpin:127.0.0.1:{port}", on_twist=twists.append, on_event=events.append,
-                       on_imu=imu.append, request_rates=ALL_RATES)
+                       on_imu=imu.append, request_rates=ALL_RATES, local_clock=ManualClock())
     link.start()
     fake = FakeAutopilot(f"udpout://127.0.0.1:{port}", truth=moving_truth, flavour="px4").start()
     try:
@@ -286,10 +291,13 @@ def test_mavsdk_faults_clock_jump_and_telemetry_loss(mavsdk_pair):
                     and abs(link.vehicle_time_us() - fake.vehicle_time_us()) < 2000, 5.0)
     fake.inject_garbage(200, seed=5)
     fake.set_telemetry_loss(True)
+    link.local_clock.advance(HEARTBEAT_TIMEOUT_S)   # no heartbeat for that long: skipped on the link's clock
     assert wait_for(lambda: not link.connected, 5.0)
     assert wait_for(lambda: any("lost" in e for e in events), 10.0)
-    c = link.counters()
-    assert c["rx_bad_crc"] + c["rx_malformed"] + c["rx_unknown"] >= 200 and link.running
+    def garbage() -> int:   # every injected frame read and counted, the I/O thread still up
+        c = link.counters()
+        return c["rx_bad_crc"] + c["rx_malformed"] + c["rx_unknown"]
+    assert wait_for(lambda: garbage() >= 200, 5.0) and link.running, link.counters()
     fake.set_telemetry_loss(False)
     n = len(twists)
     assert wait_for(lambda: link.connected and len(twists) > n, 5.0)
@@ -343,9 +351,11 @@ def test_origin_wiped_by_the_ekf_start_is_noticed_and_sent_again():
     an origin the vehicle then loses without a word is found gone by asking for it, and sent again;
     after a reboot (the vehicle clock reset) it is sent again, and again after the new EKF start."""
     from link.fakevehicle.autopilot import FakeAutopilot
+    from link.mavlink.text import ORIGIN_LOST_S
     port = free_udp_port()
     events: list[str] = []
-    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_event=events.append)
+    clock = ManualClock()   # the link's rules read it: the origin's time without a report is skipped
+    link = MavlinkLink(f"udpin:127.0.0.1:{port}", request_rates={}, on_event=events.append, local_clock=clock)
     link.start()
     link.set_origin(*ORIGIN)
     fake = None
@@ -367,6 +377,7 @@ def test_origin_wiped_by_the_ekf_start_is_noticed_and_sent_again():
         assert any(e.startswith("origin lost: the vehicle says 'EKF3 IMU0 initialised'") for e in events)
 
         fake.forget_origin()   # gone without a STATUSTEXT: only the periodic request can tell
+        clock.advance(ORIGIN_LOST_S)   # not reported for that long (the vehicle answers nothing now)
         assert wait_for(lambda: link.counters()["origin_losses"] == 2, 15.0), (link.counters(), fake.origin_status())
         assert "not reported it" in link.counters()["origin_lost_reason"]
         assert wait_for(lambda: fake.origin == ORIGIN_E7 and link.origin_state == "confirmed", 10.0), \
