@@ -154,8 +154,11 @@ def test_token_bucket_limits_throughput_and_drops_when_the_queue_is_full():
     assert 0.4 * 50_000 / 500 * 0.8 <= n <= (0.4 * 50_000 + 1000) / 500 + 2
     t = np.array([g[2] for g in got])
     if n > 5:
-        thr = sum(g[3] for g in got[1:]) / (t[-1] - t[0])
-        assert thr <= 50_000 * 1.1                # never faster than the rate; slower only under load
+        # never faster than the rate, slower only under load: the slope of the bytes received
+        # against their arrival, fitted over all of them (the span's two ends alone give a
+        # receiver that read the first datagram a few ms late a rate above the link's)
+        thr = np.polyfit(t - t[0], np.cumsum([g[3] for g in got]), 1)[0]
+        assert thr <= 50_000 * 1.1, thr
     d = np.array([(r - s) * 1e3 for _, s, r, _ in got])
     assert d.max() >= 300.0                       # the queue made the last ones wait
 
