@@ -142,6 +142,18 @@ def scene(i: int, width: int, height: int, seed: int = 7) -> np.ndarray:
     return img
 
 
+def emulation_prevention(payload: bytes) -> bytes:
+    """An H.264 RBSP as its NAL unit carries it: 03 after every 00 00 that a byte 00-03 follows."""
+    out, zeros = bytearray(), 0
+    for b in payload:
+        if zeros >= 2 and b <= 3:
+            out.append(3)
+            zeros = 0
+        out.append(b)
+        zeros = zeros + 1 if b == 0 else 0
+    return bytes(out)
+
+
 def rtp_packet(seq: int, ts: int, payload: bytes, ssrc: int = 1234, marker: bool = False, pt: int = 96) -> bytes:
     """An RTP datagram (RFC 3550, version 2, no CSRC or extension): 12 header bytes, then ``payload``."""
     return (bytes((0x80, (0x80 if marker else 0) | pt)) + (seq & 0xFFFF).to_bytes(2, "big")

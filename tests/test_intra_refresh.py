@@ -16,7 +16,7 @@ import numpy as np
 from link.fakevehicle.streamer import H264Streamer, capture_us_to_pts, split_annexb
 from link.video import open_video
 from link.video.rtp import recovery_frame_cnt, restart_point
-from tests.helpers import free_port, now_us
+from tests.helpers import emulation_prevention, free_port, now_us
 from tests.helpers import scene as support_scene
 
 W, H, GOP = 320, 240, 15
@@ -64,22 +64,15 @@ def test_the_recovery_point_is_read_past_emulation_prevention_and_other_messages
     """An SEI NAL unit whose first message (user data, payloadType 5, 20 bytes with zeros that the
     encoder escaped as 00 00 03) comes before the recovery point (payloadType 6, cnt 14: ue 0001111)."""
     user = bytes(16) + b"\x00\x00\x00\x01"                 # uuid of zeros, then zeros again
-    escaped = bytearray()
-    zeros = 0
-    for b in user:
-        if zeros >= 2 and b <= 3:
-            escaped.append(3)
-            zeros = 0
-        escaped.append(b)
-        zeros = zeros + 1 if b == 0 else 0
+    escaped = emulation_prevention(user)
     rec = bytes([0b00011110, 0b00000000])                  # ue(14) = 0001111, then flags, padded
-    sei = bytes([0x06, 5, len(user)]) + bytes(escaped) + bytes([6, len(rec)]) + rec + b"\x80"
+    sei = bytes([0x06, 5, len(user)]) + escaped + bytes([6, len(rec)]) + rec + b"\x80"
     assert recovery_frame_cnt(sei) == 14
     assert recovery_frame_cnt(bytes([0x06, 5, 2, 1, 2, 0x80])) is None          # no recovery point
     assert recovery_frame_cnt(bytes([0x06, 6, 9, 0x1E])) is None                 # cut short: no answer
 
 
-def _stream(port: int, first: int, n: int, st: H264Streamer, sent: dict, src=None, got=None, mute=()) -> None:
+def _stream(first: int, n: int, st: H264Streamer, sent: dict, src=None, got=None, mute=()) -> None:
     t_next = time.monotonic()
     for i in range(first, first + n):
         st.muted = i in mute
@@ -108,15 +101,15 @@ def test_a_receiver_that_joins_an_intra_refresh_stream_late_and_loses_a_frame_de
     has covered the picture (every shown frame equals the sent one)."""
     port, sent, got = free_port(), {}, []
     with H264Streamer(f"udp://127.0.0.1:{port}", W, H, container="rtp", gop=GOP, intra_refresh=True) as st:
-        _stream(port, 0, 20, st, sent)                      # nobody listens yet: the IDR is gone
+        _stream(0, 20, st, sent)                      # nobody listens yet: the IDR is gone
         with open_video(f"rtp://127.0.0.1:{port}", max_age_ms=1e9) as src:
-            _stream(port, 20, 40, st, sent, src, got)
+            _stream(20, 40, st, sent, src, got)
             joined = [_clean(f, sent) for f in got]
             c = src.counters()
             assert joined and min(joined) >= 2 * GOP, (joined, c)     # the first recovery point after 20 is 30
             assert c["recovery_points"] >= 1 and c["skipped"] >= 1, c
             got.clear()
-            _stream(port, 60, 60, st, sent, src, got, mute={70})
+            _stream(60, 60, st, sent, src, got, mute={70})
             after = [_clean(f, sent) for f in got]
             c = src.counters()
     assert c["gaps"] >= 1 and c["recovery_points"] >= 2, c

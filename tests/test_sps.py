@@ -13,8 +13,8 @@ import pytest
 from estimator.timebase import s_to_us, us_to_ticks
 from link.video import open_video
 from link.video.source import _make_decoder
-from link.video.sps import _Bits, claimed_size, nal_units, rbsp, sps_size
-from tests.helpers import wait_for
+from link.video.sps import Bits, claimed_size, nal_units, rbsp, sps_size
+from tests.helpers import emulation_prevention, wait_for
 
 W, H = 64, 48
 HUGE = (8192, 4096)   # 33.5 Mpixels, twice the default max_image_pixels
@@ -44,20 +44,9 @@ def _ue(v: int) -> str:
     return "0" * (n - 1) + format(v + 1, "b")
 
 
-def _emulation_prevention(payload: bytes) -> bytes:
-    out, zeros = bytearray(), 0
-    for b in payload:
-        if zeros >= 2 and b <= 3:
-            out.append(3)
-            zeros = 0
-        out.append(b)
-        zeros = zeros + 1 if b == 0 else 0
-    return bytes(out)
-
-
 def crafted_sps(sps: bytes, width: int, height: int) -> bytes:
     """A baseline SPS with its picture size replaced (every other field as it was)."""
-    r = _Bits(rbsp(sps))
+    r = Bits(rbsp(sps))
     assert r.u(8) == 66   # baseline: no chroma / scaling fields before the size
     r.u(16)
     r.ue()
@@ -74,7 +63,7 @@ def crafted_sps(sps: bytes, width: int, height: int) -> bytes:
     b = _bits(r.data)
     new = b[:start] + _ue(width // 16 - 1) + _ue(height // 16 - 1) + b[r.pos:].rstrip("0")
     new += "0" * (-len(new) % 8)
-    return sps[:1] + _emulation_prevention(bytes(int(new[i:i + 8], 2) for i in range(0, len(new), 8)))
+    return sps[:1] + emulation_prevention(bytes(int(new[i:i + 8], 2) for i in range(0, len(new), 8)))
 
 
 def crafted_stream(size: tuple[int, int] = HUGE) -> list[bytes]:

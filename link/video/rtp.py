@@ -4,6 +4,7 @@ from __future__ import annotations
 import struct
 
 from link.video.frames import AccessUnit
+from link.video.sps import Bits, rbsp
 
 
 def rtp_header(pkt: bytes) -> tuple[int, int, int, int] | None:
@@ -113,37 +114,10 @@ class RTPDepacketizer:
         return [au]
 
 
-def _rbsp(nal: bytes) -> bytes:
-    """A NAL unit's bytes without its emulation-prevention bytes (00 00 03 -> 00 00)."""
-    out, zeros = bytearray(), 0
-    for b in nal:
-        if zeros >= 2 and b == 3:
-            zeros = 0
-            continue
-        out.append(b)
-        zeros = zeros + 1 if b == 0 else 0
-    return bytes(out)
-
-
-def _ue(data: bytes, bit: int = 0) -> int:
-    """The unsigned Exp-Golomb code at ``bit`` of ``data``; ValueError if it runs past the end."""
-    def at(k: int) -> int:
-        if k >= 8 * len(data):
-            raise ValueError("Exp-Golomb code past the end")
-        return (data[k >> 3] >> (7 - (k & 7))) & 1
-    n = 0
-    while not at(bit + n):
-        n += 1
-    v = 0
-    for k in range(n):
-        v = (v << 1) | at(bit + n + 1 + k)
-    return (1 << n) - 1 + v
-
-
 def recovery_frame_cnt(sei: bytes) -> int | None:
     """``recovery_frame_cnt`` of the recovery point message (payloadType 6, H.264 D.1.7) in an
     SEI NAL unit (type 6, its header byte first); None when it has none or is cut short."""
-    d = _rbsp(sei[1:])
+    d = rbsp(sei)
     i = 0
     while i < len(d) and d[i] != 0x80:   # rbsp_trailing_bits after the last message
         fields = []
@@ -160,7 +134,7 @@ def recovery_frame_cnt(sei: bytes) -> int | None:
             return None
         if ptype == 6:
             try:
-                return _ue(d[i:i + size])
+                return Bits(d[i:i + size]).ue()
             except ValueError:
                 return None
         i += size
@@ -178,12 +152,11 @@ def restart_point(annexb: bytes) -> int | None:
     i = annexb.find(b"\x00\x00\x01")
     while 0 <= i < len(annexb) - 3:
         j = annexb.find(b"\x00\x00\x01", i + 3)
-        nal = annexb[i + 3:j if j >= 0 else len(annexb)]
-        t = nal[0] & 0x1F
+        t = annexb[i + 3] & 0x1F   # the header byte; only an SEI is copied out (a slice is read in place)
         if t == 6 and recovery is None:
-            recovery = recovery_frame_cnt(nal)
+            recovery = recovery_frame_cnt(annexb[i + 3:j if j >= 0 else len(annexb)])
         elif 1 <= t <= 5:
-            starts_at_0 = len(nal) > 1 and bool(nal[1] & 0x80)
+            starts_at_0 = i + 4 < len(annexb) and bool(annexb[i + 4] & 0x80)
             if t == 5:
                 return 0 if starts_at_0 else None
             return recovery if starts_at_0 and t == 1 else None

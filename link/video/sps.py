@@ -29,7 +29,9 @@ def rbsp(nal: bytes) -> bytes:
     return bytes(out)
 
 
-class _Bits:
+class Bits:
+    """An H.264 RBSP read bit by bit: ``u(n)``, ``ue()`` and ``se()`` (section 9.1); ValueError past the end."""
+
     def __init__(self, data: bytes) -> None:
         self.data, self.pos = data, 0
 
@@ -37,7 +39,7 @@ class _Bits:
         v = 0
         for _ in range(n):
             if self.pos >= 8 * len(self.data):
-                raise ValueError("SPS ends early")
+                raise ValueError("the RBSP ends early")
             v = (v << 1) | ((self.data[self.pos >> 3] >> (7 - (self.pos & 7))) & 1)
             self.pos += 1
         return v
@@ -47,7 +49,7 @@ class _Bits:
         while self.u(1) == 0:
             zeros += 1
             if zeros > 31:
-                raise ValueError("SPS: an Exp-Golomb code longer than 32 bits")
+                raise ValueError("an Exp-Golomb code longer than 32 bits")
         return (1 << zeros) - 1 + self.u(zeros)
 
     def se(self) -> int:
@@ -55,7 +57,7 @@ class _Bits:
         return (k + 1) // 2 if k % 2 else -(k // 2)
 
 
-def _skip_scaling_list(r: _Bits, size: int) -> None:
+def _skip_scaling_list(r: Bits, size: int) -> None:
     last = nxt = 8
     for _ in range(size):
         if nxt:
@@ -66,7 +68,7 @@ def _skip_scaling_list(r: _Bits, size: int) -> None:
 def sps_size(sps_nal: bytes) -> tuple[int, int]:
     """(width, height) in pixels of the pictures an SPS NAL unit (header byte included)
     describes, after its frame cropping; ValueError for one that cannot be read."""
-    r = _Bits(rbsp(sps_nal))
+    r = Bits(rbsp(sps_nal))
     profile = r.u(8)
     r.u(16)              # constraint flags, level_idc
     r.ue()               # seq_parameter_set_id
