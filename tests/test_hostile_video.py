@@ -671,11 +671,14 @@ def _wav(path) -> None:
             out.mux(pkt)
 
 
-def _h264_file(path, n: int = 12) -> None:
+def _h264_file(path, n: int = 12, title: str | None = None) -> None:
+    """``n`` frames of ``scene`` in H.264; ``title``: a container tag written in latin-1."""
     import av
     from fractions import Fraction
 
-    with av.open(str(path), "w") as out:
+    with av.open(str(path), "w", metadata_encoding="latin-1") as out:
+        if title is not None:
+            out.metadata["title"] = title
         s = out.add_stream("libx264", rate=30)
         s.width, s.height, s.pix_fmt = W, H, "yuv420p"
         s.codec_context.options = {"preset": "ultrafast", "tune": "zerolatency"}
@@ -688,7 +691,7 @@ def _h264_file(path, n: int = 12) -> None:
             out.mux(pkt)
 
 
-@pytest.mark.parametrize("case", ["urandom", "no_video_stream", "text", "noise_mjpeg", "oversize"])
+@pytest.mark.parametrize("case", ["urandom", "noise_tags", "no_video_stream", "text", "noise_mjpeg", "oversize"])
 def test_a_file_that_is_not_usable_video_ends_with_the_fault_on_the_status(case, tmp_path, monkeypatch):
     """``file:`` sources of noise, audio only, text, or frames above max_image_pixels: the source
     ends within seconds with ``video_error`` naming the file and what is wrong, nothing handed
@@ -697,7 +700,7 @@ def test_a_file_that_is_not_usable_video_ends_with_the_fault_on_the_status(case,
 
     died = []
     monkeypatch.setattr(threading, "excepthook", lambda a: died.append(a))
-    path, kw = {"urandom": ("/dev/urandom", {}), "no_video_stream": (tmp_path / "tone.wav", {}),
+    path, kw = {"urandom": ("/dev/urandom", {}), "noise_tags": (tmp_path / "noise_tags.bin", {}), "no_video_stream": (tmp_path / "tone.wav", {}),
                 "text": (tmp_path / "notes.mp4", {}), "noise_mjpeg": (tmp_path / "noise.mjpeg", {}), "oversize": (tmp_path / "clip.mkv", {"max_image_pixels": W * H - 1})
                 }[case]
     if case == "no_video_stream":
@@ -708,6 +711,8 @@ def test_a_file_that_is_not_usable_video_ends_with_the_fault_on_the_status(case,
         _h264_file(path)
     elif case == "noise_mjpeg":  # FFmpeg takes it for an MJPEG stream by its name, and nothing decodes
         path.write_bytes(random.Random(1).randbytes(4 << 20))
+    elif case == "noise_tags":  # noise FFmpeg probes as a container whose tags are not UTF-8 (PyAV raised
+        path.write_bytes(random.Random(2700).randbytes(1 << 16))   # UnicodeDecodeError from av.open, on /dev/urandom too)
     got = []
     src = open_video(f"file:{path}", realtime=False, on_frame=got.append, max_age_ms=1e9, **kw)
     with src:
@@ -716,13 +721,30 @@ def test_a_file_that_is_not_usable_video_ends_with_the_fault_on_the_status(case,
     assert not died, [f"{a.exc_type.__name__}: {a.exc_value}" for a in died]
     assert not got and c["decoded"] == 0, c
     err = c["video_error"] or ""
-    expect = {"urandom": "file /dev/urandom: cannot open as video: ",
+    expect = {"urandom": "file /dev/urandom: ", "noise_tags": f"file {path}: ",
               "no_video_stream": f"file {path}: no video stream (format wav, streams: audio)",
               "text": f"file {path}: cannot open as video: ",
               "noise_mjpeg": f"file {path}: ",
               "oversize": f"file {path}: video of {W}x{H} pixels, above max_image_pixels = {W * H - 1}: not decoded"}[case]
     assert err.startswith(expect) and (case != "noise_mjpeg" or "of mjpeg in mjpeg and no frame decoded" in err), err
     assert c["unusable"] == 1, c
+
+
+def test_a_clip_whose_tags_are_not_utf8_plays(tmp_path):
+    """A container tag in latin-1 (a camera's title "Bühne 3"): every frame is handed out, the
+    title is not a reason to refuse the file."""
+    import av
+
+    path = tmp_path / "buehne.mkv"
+    _h264_file(path, n=12, title="B\u00fchne 3")
+    with pytest.raises(UnicodeDecodeError), av.open(str(path)):   # what PyAV's default reading does with it
+        pass
+    got = []
+    src = open_video(f"file:{path}", realtime=False, on_frame=got.append, max_age_ms=1e9)
+    with src:
+        assert wait_for(lambda: src.state == "ended", timeout=10.0), src.counters()
+        c = src.counters()
+    assert c["video_error"] is None and c["decoded"] == 12 and len(got) == 12, c
 
 
 def test_the_service_puts_a_video_file_of_noise_on_its_status(tmp_path):

@@ -21,12 +21,15 @@ class ContainerReader(SourceBase):
         what = f"{self.kind} {self.target}"
         # FFmpeg's max_pixels bounds the pictures the probe of the streams decodes (a crafted SPS)
         options = {"max_pixels": str(self.max_image_pixels), **self.options}
+        # a container's tags are text in any encoding (a camera's latin-1 title, or noise FFmpeg
+        # took for a header): read as UTF-8 with the rest replaced, never a reason to refuse the video
+        text = {"metadata_encoding": "utf-8", "metadata_errors": "replace"}
         while not self._stop.is_set():
             try:
                 if self.kind == "v4l2":
-                    container = av.open(self.target, format="v4l2", options=options, timeout=2.0)
+                    container = av.open(self.target, format="v4l2", options=options, timeout=2.0, **text)
                 else:
-                    container = av.open(self.target, options=options, timeout=2.0)
+                    container = av.open(self.target, options=options, timeout=2.0, **text)
             except (av.FFmpegError, OSError) as exc:
                 self.last_error = f"open {self.target}: {exc}"
                 self._count("open_errors")
