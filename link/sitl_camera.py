@@ -1,7 +1,9 @@
 """The vehicle's camera in ``tagnav sitl``: rendered from a real SITL's truth (link/sitl.py
-``SitlLink``) with the fake vehicle's renderer, streamed as H.264 on a camera clock of its own
-with a fixed capture-to-wire latency, as a real camera does (the service runs with
-``video.timestamps = "mapped"``).
+``SitlLink``) with the fake vehicle's renderer, streamed as H.264 over RTP (RFC 6184, what a
+drone's IP camera sends to port 5600, and what QGroundControl plays there) on a camera clock of
+its own with a fixed capture-to-wire latency, as a real camera does (the service runs with
+``video.timestamps = "mapped"``). It answers the service's key-frame requests (RTCP PLI) with an
+IDR on the next frame it encodes.
 """
 from __future__ import annotations
 
@@ -13,9 +15,13 @@ import numpy as np
 from link.sitl import SitlLink
 
 class _HeldStreamer:
-    """An H264Streamer whose datagrams leave at a chosen time after the frame is encoded (a
-    camera with a fixed capture-to-wire latency); a thread of its own sends them, so the next
-    frame renders meanwhile."""
+    """An H264Streamer sending RTP whose frames are encoded and sent a chosen time after their
+    capture: a camera whose capture-to-wire latency lies before its encoder (exposure, readout,
+    the ISP), so that a receiver's key-frame request (RTCP PLI, answered by
+    ``H264Streamer``) reaches the next frame the encoder takes. A thread of its own encodes
+    (``ENCODE_LEAD_S`` before the release time) and sends, so the next frame renders meanwhile."""
+
+    ENCODE_LEAD_S = 0.02   # the encoder starts this long before the datagrams are due (a frame takes a few ms)
 
     def __init__(self, url: str, width: int, height: int, fps: float, gop: int | None = None,
                  bitrate_kbit_s: float | None = None):
@@ -34,40 +40,45 @@ class _HeldStreamer:
 
         self._holding = False
         self._held: list[bytes] = []
-        self.streamer = _Streamer(url, width=width, height=height, fps=fps, gop=gop, bitrate_kbit_s=bitrate_kbit_s)
-        # the send thread puts the held datagrams on the wire past the hold (the override
-        # would hold them again while the next frame is being encoded)
-        self._send_now = lambda d: H264Streamer._transmit(self.streamer, d)
+        self.streamer = _Streamer(url, width=width, height=height, fps=fps, gop=gop, bitrate_kbit_s=bitrate_kbit_s,
+                                  container="rtp")
         self._queue: queue.Queue = queue.Queue()
         self.late = 0   # frames that left more than 5 ms after their release time
+        self.encode_ms: list[float] = []
         self._thread = threading.Thread(target=self._send_loop, name="sitl-camera-tx", daemon=True)
         self._thread.start()
 
-    def send(self, image, pts_us: int, release_host_s: float) -> float:
-        """Encode now, send at ``release_host_s`` (or at once if later); returns the encode time (s)."""
-        t0 = time.monotonic()
-        self._holding = True
-        try:
-            self.streamer.send(image, pts_us)
-        finally:
-            self._holding = False
-        held, self._held = self._held, []
-        self._queue.put((release_host_s, held))
-        return time.monotonic() - t0
+    def send(self, image, pts_us: int, release_host_s: float) -> None:
+        """Encode at ``release_host_s - ENCODE_LEAD_S`` and send at ``release_host_s`` (at once if later)."""
+        self._queue.put((release_host_s, image, pts_us))
 
     def _send_loop(self) -> None:
         while True:
             item = self._queue.get()
             if item is None:
                 return
-            release, held = item
+            release, image, pts_us = item
+            wait = release - self.ENCODE_LEAD_S - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            t0 = time.monotonic()
+            self._holding = True
+            try:
+                self.streamer.send(image, pts_us)
+            except OSError:
+                self._held = []
+                continue
+            finally:
+                self._holding = False
+            self.encode_ms.append((time.monotonic() - t0) * 1e3)
+            held, self._held = self._held, []
             wait = release - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
             elif wait < -0.005:
                 self.late += 1
             for d in held:
-                self._send_now(d)
+                self.streamer._transmit(d)
 
     def close(self) -> None:
         self._queue.put(None)
@@ -105,7 +116,7 @@ class SitlCamera:
         self.stream = _HeldStreamer(video_url, camera.width, camera.height, rate_hz, gop, bitrate_kbit_s)
         self.frames: list[tuple[float, int]] = []   # (capture, SITL boot s; PTS us)
         self.render_ms: list[float] = []
-        self.encode_ms: list[float] = []
+        self.encode_ms = self.stream.encode_ms
         self.paused: list[tuple[float, float]] = []  # (from, to) SITL boot s: no frames (a video gap)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="sitl-camera", daemon=True)
@@ -168,9 +179,5 @@ class SitlCamera:
             pts_us = self.pts_us(b_cap)
             if pts_us is None:
                 continue   # the SITL's clock stood still since the last frame
-            try:
-                enc = self.stream.send(img, pts_us, h_cap + self.hold_s)
-            except OSError:
-                continue
-            self.encode_ms.append(enc * 1e3)
+            self.stream.send(img, pts_us, h_cap + self.hold_s)
             self.frames.append((b_cap, pts_us))

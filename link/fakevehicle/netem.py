@@ -5,7 +5,8 @@ Linux ``tc netem`` + ``tbf`` would sit on a real interface, but without root and
 port. The vehicle sends to the relay's ``listen`` port; the relay forwards to ``target``
 from its own ephemeral socket, and whatever the target answers to that socket goes back
 to the last vehicle address seen (the service's ``udpin`` replies to its sender, so
-MAVLink flows both ways through one relay; video only flows up).
+MAVLink flows both ways through one relay; on the video relay what comes back is an RTP
+receiver's RTCP, its key-frame requests, to the camera's socket).
 
 Each direction has its own :class:`LinkModel`:
 
@@ -84,7 +85,8 @@ class LinkModel:
 
 @dataclass(frozen=True)
 class LinkProfile:
-    """A named pair of links (MAVLink telemetry and video), each with its up (vehicle -> GCS) and down model."""
+    """A named pair of links (MAVLink telemetry and video), each with its up (vehicle -> GCS) and down model
+    (``video_down`` None: the video link's way back, which carries RTCP, is ``video_up``'s model)."""
 
     name: str
     mavlink_up: LinkModel
@@ -96,6 +98,7 @@ class LinkProfile:
     # (1 - loss)^n, so lossy links want short key-frame intervals and a lower bitrate (small IDRs).
     camera_keyframe_s: float | None = None
     camera_bitrate_kbit_s: float | None = None
+    video_down: LinkModel | None = None
 
 
 _WIFI = LinkModel(delay_ms=30.0, jitter_ms=8.0, loss=0.01)
@@ -373,7 +376,8 @@ class UdpRelay:
 
 @dataclass
 class EmulatedLink:
-    """The relays of one profile: MAVLink (both ways) and video (up), started and stopped together.
+    """The relays of one profile: MAVLink and video (both ways: RTCP goes back to the camera),
+    started and stopped together.
 
     ``mavlink_target`` / ``video_target``: the service's ports. The vehicle sends to
     :attr:`mavlink_address` / :attr:`video_address` instead.
@@ -390,7 +394,7 @@ class EmulatedLink:
         p = self.profile
         self.mavlink = UdpRelay(self.mavlink_target, p.mavlink_up, p.mavlink_down, seed=self.seed,
                                 name=f"{p.name}-mavlink").start()
-        self.video = UdpRelay(self.video_target, p.video_up, None, seed=self.seed + 1,
+        self.video = UdpRelay(self.video_target, p.video_up, p.video_down or p.video_up, seed=self.seed + 1,
                               name=f"{p.name}-video").start()
         return self
 

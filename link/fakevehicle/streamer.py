@@ -21,6 +21,13 @@ VBV cap (``maxrate`` = the bitrate, ``bufsize`` = half a second of it), so an ID
 cannot burst past what the radio carries; the encoder then raises the quantiser.
 ``encoded_bytes`` counts the H.264 bytes produced (what the bitrate is measured on).
 
+Key-frame requests (``container="rtp"``): the sender reads RTCP from its own socket (where a
+receiver's feedback comes with symmetric RTP, RFC 4961) before each frame, and answers a
+Picture Loss Indication for its SSRC (RFC 4585 section 6.3.1) by encoding that frame as an IDR,
+as GStreamer's ``x264enc`` does on ``force-key-unit`` (``pli_received``, ``idr_forced``). An
+intra-refresh stream does not answer (its sweeps are its recovery points), nor does a stream
+sent pre-encoded (:meth:`send_encoded`).
+
 Fault injection (used by the fake vehicle's dropout scenarios): while ``muted`` is true frames
 are encoded but not transmitted, as in a radio dropout, so the receiver sees a real gap in
 continuity counters / sequence numbers; ``loss_rate`` drops single datagrams at random.
@@ -37,9 +44,11 @@ import av
 import numpy as np
 from av.container import OutputContainer
 from av.video.codeccontext import VideoCodecContext
+from av.video.frame import PictureType
 from av.video.stream import VideoStream
 
 from estimator.timebase import us_to_ticks
+from link.video.rtp import pli_media_ssrcs
 
 TS_PACKET = 188
 TS_PER_DATAGRAM = 7  # 1316 bytes: fits one Ethernet MTU, the usual choice of TS-over-UDP
@@ -177,9 +186,10 @@ class H264Streamer:
     ``send(image, capture_time_us)``: image (H, W) uint8 gray or (H, W, 3) uint8 BGR of the
     configured size; capture times must increase. Counters: ``frames_sent``,
     ``frames_muted``, ``datagrams_sent``, ``datagrams_lost`` (injected), ``bytes_sent``,
-    ``encoded_bytes`` (H.264 access units, muted frames included). ``gop``: frames between IDRs
-    (default one a second); with ``intra_refresh`` no IDR after the first, an intra sweep every
-    ``gop`` frames instead (libx264 only).
+    ``encoded_bytes`` (H.264 access units, muted frames included), ``pli_received``,
+    ``idr_forced``. ``gop``: frames between IDRs (default one a second); with ``intra_refresh``
+    no IDR after the first, an intra sweep every ``gop`` frames instead (libx264 only).
+    ``answer_pli`` (RTP): a receiver's key-frame request makes the next frame an IDR.
     """
 
     def __init__(
@@ -196,6 +206,7 @@ class H264Streamer:
         sock: socket.socket | None = None,
         bitrate_kbit_s: float | None = None,
         intra_refresh: bool = False,
+        answer_pli: bool = True,
     ):
         if container not in ("mpegts", "rtp"):
             raise ValueError(f"H264Streamer container {container!r}: expected 'mpegts' or 'rtp'")
@@ -211,6 +222,9 @@ class H264Streamer:
         self.frames_sent = self.frames_muted = 0
         self.datagrams_sent = self.datagrams_lost = self.bytes_sent = 0
         self.encoded_bytes = 0
+        self.pli_received = self.idr_forced = 0
+        self.answer_pli = bool(answer_pli) and container == "rtp" and not intra_refresh
+        self._key_frame_asked = False
         self._last_pts: int | None = None
         # ``sock``: keep sending from a previous streamer's socket (same source address), e.g. when
         # the encoder restarts after a reboot; the caller then owns it
@@ -229,6 +243,8 @@ class H264Streamer:
             if self.encoder != "libx264":
                 raise ValueError(f"H264Streamer intra_refresh: needs libx264, this PyAV build offers {self.encoder}")
             opts = dict(opts, **{"x264-params": "intra-refresh=1"})
+        elif self.encoder == "libx264" and self.answer_pli:
+            opts = dict(opts, **{"forced-idr": "1"})   # a frame forced to I is an IDR, not an open-GOP I frame
         self._rtp_seq = self._rng.randrange(1 << 16)
         self._rtp_ssrc = self._rng.randrange(1, 1 << 32)
         self._out: OutputContainer | None = None
@@ -287,12 +303,39 @@ class H264Streamer:
         frame = frame.reformat(format="yuv420p")
         frame.pts = pts
         frame.time_base = Fraction(1, PTS_HZ)
+        self.read_feedback()
+        if self._key_frame_asked and self._capture is None:
+            frame.pict_type = PictureType.I
+            self._key_frame_asked = False
+            self.idr_forced += 1
         self._muting_frame = self.muted
         if self.muted:
             self.frames_muted += 1
         else:
             self.frames_sent += 1
         self._emit(self._ctx.encode(frame) if self._stream is None else self._stream.encode(frame))
+
+    def read_feedback(self) -> int:
+        """Take the RTCP that receivers sent to this sender's socket; a PLI for this stream's SSRC
+        makes the next frame :meth:`send` encodes an IDR (``answer_pli``). Returns the PLIs read."""
+        if self.container != "rtp" or self._closed:
+            return 0
+        n = 0
+        for _ in range(64):
+            try:
+                data, _ = self._sock.recvfrom(2048, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                break
+            except ConnectionRefusedError:   # ICMP port unreachable of an earlier datagram: read on
+                continue
+            except OSError:   # e.g. a socket not bound yet: nothing to read
+                break
+            ours = [s for s in pli_media_ssrcs(data) if s == self._rtp_ssrc]
+            if ours:
+                n += 1
+                self.pli_received += 1
+                self._key_frame_asked = self._key_frame_asked or self.answer_pli
+        return n
 
     def encode(self, image: np.ndarray, capture_time_us: int) -> list[EncodedPacket]:
         """Encode one frame as :meth:`send` does, and return its packets instead of sending them

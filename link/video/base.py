@@ -16,7 +16,8 @@ from estimator.timebase import SYSTEM_CLOCK, MonotonicClock, VehicleClock, s_to_
 from link.video.clock import PtsClockMap, vehicle_clock
 from link.video.frames import VideoFrame
 from link.video.image import MAX_IMAGE_PIXELS
-from link.video.uri import TIMESTAMPS, UDP_FORMATS, _rtp_payload_type, check_timestamps, default_timestamps, parse_uri
+from link.video.uri import (TIMESTAMPS, UDP_FORMATS, _rtp_payload_type, check_timestamps, default_timestamps, parse_uri,
+                            rtcp_feedback)
 
 log = logging.getLogger("tagnav.video")
 
@@ -138,6 +139,8 @@ class SourceBase:
         self.future_ms = float(future_ms)
         self.max_image_pixels = int(max_image_pixels)
         self.payload_type = _rtp_payload_type(self.query, uri) if self.kind == "rtp" else None
+        # udp:// and rtp:// carrying RTP: where key-frame requests go (``?rtcp=``, link.video.uri.rtcp_feedback)
+        self.rtcp_feedback = rtcp_feedback(self.query, uri) if self.kind in ("udp", "rtp") else "off"
         # what the UDP datagrams carry: "mpegts", "rtp", or None until the first ones tell
         self.transport: str | None = {"rtp": "rtp", "rtsp": "rtp"}.get(self.kind)
         if self.kind == "udp" and "format" in self.query:
@@ -151,7 +154,8 @@ class SourceBase:
         self._counts = dict(received=0, decoded=0, dropped=0, late=0, corrupt=0, skipped=0, reconnects=0,
                             open_errors=0, callback_errors=0, no_clock=0, gaps=0, foreign_packets=0, relocks=0,
                             pts_refused=0, pts_reanchors=0, frames_future=0, oversize=0, unusable=0,
-                            thread_errors=0, recovery_points=0, recovering=0)
+                            thread_errors=0, recovery_points=0, recovering=0, pli_sent=0,
+                            pli_errors=0)
         self._cond = threading.Condition()
         self._slot: VideoFrame | None = None
         self._taken_seq = -1

@@ -22,14 +22,16 @@ class ContainerReader(SourceBase):
         # FFmpeg's max_pixels bounds the pictures the probe of the streams decodes (a crafted SPS)
         options = {"max_pixels": str(self.max_image_pixels), **self.options}
         # a container's tags are text in any encoding (a camera's latin-1 title, or noise FFmpeg
-        # took for a header): read as UTF-8 with the rest replaced, never a reason to refuse the video
-        text = {"metadata_encoding": "utf-8", "metadata_errors": "replace"}
+        # took for a header): read as UTF-8 with the rest replaced (metadata_errors), never a reason
+        # to refuse the video
         while not self._stop.is_set():
             try:
                 if self.kind == "v4l2":
-                    container = av.open(self.target, format="v4l2", options=options, timeout=2.0, **text)
+                    container = av.open(self.target, format="v4l2", options=options, timeout=2.0,
+                                        metadata_errors="replace")
                 else:
-                    container = av.open(self.target, options=options, timeout=2.0, **text)
+                    container = av.open(self.target, options=options, timeout=2.0,
+                                        metadata_errors="replace")
             except (av.FFmpegError, OSError) as exc:
                 self.last_error = f"open {self.target}: {exc}"
                 self._count("open_errors")

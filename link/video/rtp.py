@@ -186,3 +186,33 @@ def parse_sdp_payload_type(text: str, where: str = "sdp") -> int:
     raise ValueError(f"{where}: no 'a=rtpmap:<pt> H264/90000' line (only H.264 RTP is supported)")
 
 
+
+
+# RTCP feedback (RFC 4585 section 6.3.1): a receiver that lost part of the picture asks the
+# sender for a key frame with a Picture Loss Indication, payload type 206 (PSFB), FMT 1.
+RTCP_RR, RTCP_PSFB, PSFB_PLI = 201, 206, 1
+
+
+def pli_packet(sender_ssrc: int, media_ssrc: int) -> bytes:
+    """A compound RTCP packet asking ``media_ssrc`` for a key frame: an empty receiver report
+    (RFC 3550 section 6.4.2: every compound packet starts with one) and a PLI (RFC 4585
+    section 6.3.1: no feedback control information, length 2 words)."""
+    rr = struct.pack("!BBHI", 0x80, RTCP_RR, 1, sender_ssrc & 0xFFFFFFFF)
+    pli = struct.pack("!BBHII", 0x80 | PSFB_PLI, RTCP_PSFB, 2, sender_ssrc & 0xFFFFFFFF, media_ssrc & 0xFFFFFFFF)
+    return rr + pli
+
+
+def pli_media_ssrcs(data: bytes) -> list[int]:
+    """The media SSRCs that the PLIs of a (compound, or RFC 5506 reduced-size) RTCP packet ask
+    for a key frame; [] for anything else (an RTP packet, a malformed or unrelated datagram)."""
+    out: list[int] = []
+    i = 0
+    while i + 4 <= len(data):
+        first, pt, words = struct.unpack_from("!BBH", data, i)
+        size = 4 * (words + 1)
+        if first >> 6 != 2 or not 192 <= pt <= 223 or i + size > len(data):   # not RTCP (RFC 5761 section 4)
+            return out
+        if pt == RTCP_PSFB and first & 0x1F == PSFB_PLI and size >= 12:
+            out.append(struct.unpack_from("!I", data, i + 8)[0])
+        i += size
+    return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import random
 import socket
 
 from estimator.timebase import ticks_to_us
@@ -12,7 +13,7 @@ from link.video.diagnose import Diagnosis
 from link.video.gray import to_gray
 from link.video.pin import StreamPin
 from link.video.frames import AccessUnit
-from link.video.rtp import RTPDepacketizer, restart_point, rtp_header
+from link.video.rtp import RTPDepacketizer, pli_packet, restart_point, rtp_header
 from link.video.rtsp import RTSPClient, RTSPError
 from link.video.image import MAX_IMAGE_PIXELS
 from link.video.sps import claimed_size
@@ -26,6 +27,11 @@ log = logging.getLogger("tagnav.video")
 # ends it otherwise (the last frame of a stream): a sender preempted in the middle of a frame
 # (a loaded camera or companion computer pauses for tens of milliseconds) must not cut it.
 TS_UNBOUNDED_QUIET_S = 0.25
+
+# An RTP receiver that lost part of the picture asks the sender for a key frame (RTCP PLI, RFC 4585
+# section 6.3.1) at once, and again while it still waits, at most this often: about a round trip
+# of a WiFi link plus a frame, the time the answer takes (a camera's next frame as an IDR).
+PLI_MIN_INTERVAL_S = 0.1
 
 
 class UdpReceiver(SourceBase):
@@ -59,6 +65,8 @@ class UdpReceiver(SourceBase):
         decode_errors, skipped, fed = 0, 0, 0
         foreign_logged = refused_logged = False
         last_rx = self.local_clock.monotonic()  # the newest datagram's arrival
+        self._pli_last, self._pli_logged, seq_errors = -float("inf"), False, 0
+        self._rtcp_ssrc = random.randrange(1, 1 << 32)   # this receiver's SSRC in its RTCP
         while not self._stop.is_set():
             # an MPEG-TS frame of unknown length ends at the next frame's start, or after the sender was
             # quiet for TS_UNBOUNDED_QUIET_S (a shorter pause is a preempted sender, and the frame cut
@@ -78,6 +86,11 @@ class UdpReceiver(SourceBase):
                 quiet = unbounded and self.local_clock.monotonic() - last_rx >= TS_UNBOUNDED_QUIET_S
                 units = demux.flush() if quiet else []
                 self._check_stall()
+            except ConnectionRefusedError:
+                # ICMP port unreachable for a key-frame request sent where nobody listens, on a system
+                # that reports it on an unconnected socket's next receive: not a video fault
+                self._count("pli_errors")
+                units = []
             except OSError:
                 if self._stop.is_set():
                     return
@@ -120,6 +133,9 @@ class UdpReceiver(SourceBase):
                     self._counts["received"] += 1
                     self._counts["foreign_packets"] = pin.foreign if pin is not None else 0
                 units = [u for d, t in datagrams for u in demux.feed(d, t)]
+                if isinstance(demux, RTPDepacketizer) and demux.seq_errors != seq_errors:
+                    seq_errors = demux.seq_errors   # a datagram lost: ask for a key frame before the unit ends
+                    self._request_key_frame(pin, rtsp, now)
             # a sender that stops mid-frame is a stall, not unusable video: only data that keeps coming counts
             if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S and diag.datagrams >= 8 and \
                     now - diag.last_arrival < 0.5:
@@ -142,6 +158,7 @@ class UdpReceiver(SourceBase):
                     self._count("corrupt")
                     self._note_unit(True, idr)
                     need_idr = True
+                    self._request_key_frame(pin, rtsp, now)
                     continue
                 if au.after_gap:
                     self._count("gaps")
@@ -151,6 +168,7 @@ class UdpReceiver(SourceBase):
                         self._count("skipped")
                         self._note_unit(True, idr)
                         skipped += 1
+                        self._request_key_frame(pin, rtsp, now)
                         continue
                     need_idr, recovering = False, restart
                     if restart:
@@ -182,6 +200,7 @@ class UdpReceiver(SourceBase):
                     self._note_unit(True, idr)
                     decode_errors += 1
                     need_idr = True
+                    self._request_key_frame(pin, rtsp, now)
                     self._access_unit(au, seq0, epoch)
                     continue
                 self._note_unit(False, idr)
@@ -228,6 +247,29 @@ class UdpReceiver(SourceBase):
                                         tracker.confirm_frames)
                         tracker.commit()
                 self._access_unit(au, seq0, epoch)
+
+    def _request_key_frame(self, pin: StreamPin | None, rtsp: RTSPClient | None, now: float) -> None:
+        """Ask the pinned RTP sender for a key frame: an RTCP PLI (``link.video.rtp.pli_packet``)
+        from the receiving socket to ``self.rtcp_feedback`` (``?rtcp=``), at most every
+        ``PLI_MIN_INTERVAL_S``; counted (``pli_sent``, ``pli_errors``). A sender that does not
+        answer costs nothing: decoding restarts at its next periodic key frame."""
+        if (self.transport != "rtp" or rtsp is not None or self.rtcp_feedback == "off" or self._sock is None
+                or pin is None or pin.pinned is None or now - self._pli_last < PLI_MIN_INTERVAL_S):
+            return
+        self._pli_last = now
+        (host, port), ssrc = pin.pinned[0][:2], pin.pinned[1]
+        fb = self.rtcp_feedback
+        dest = (host, port) if fb == "source" else (host, port + 1) if fb == "source+1" else fb
+        try:
+            self._sock.sendto(pli_packet(self._rtcp_ssrc, ssrc), dest)
+        except OSError as exc:
+            self._count("pli_errors")
+            if not self._pli_logged:
+                log.warning("video %s: key-frame request (RTCP PLI) to %s:%s failed: %s (pli_errors)", self.uri,
+                            dest[0], dest[1], exc)
+                self._pli_logged = True
+            return
+        self._count("pli_sent")
 
     def _detect(self, pins: dict[str, StreamPin], data: bytes, addr: tuple[str, int],
                 now: float) -> tuple[list[tuple[bytes, float]], bool]:

@@ -41,6 +41,7 @@ def parse_uri(uri: str) -> tuple[str, Any, dict]:
         if u.scheme == "udp" and "format" in query and query["format"][0].lower() not in UDP_FORMATS:
             raise ValueError(f"video uri {uri!r}: format={query['format'][0]!r}, expected ts or rtp (leave it out "
                              f"to tell them apart by the first datagrams)")
+        rtcp_feedback(query, uri)
         return u.scheme, (u.hostname, port), query
     if uri.startswith("rtsp://"):
         _, transport, address, _, _ = split_rtsp_uri(uri)
@@ -57,6 +58,21 @@ def parse_uri(uri: str) -> tuple[str, Any, dict]:
     if "://" in uri:
         raise ValueError(f"video uri {uri!r}: unknown scheme (udp://, rtp://, rtsp://, file:, v4l2:, zenoh:)")
     return "file", uri, {}
+
+
+def rtcp_feedback(query: dict, uri: str) -> str | tuple[str, int]:
+    """Where an RTP stream's receiver sends its key-frame requests (RTCP PLI, RFC 4585), from
+    ``?rtcp=``: ``source`` (the default: the address the RTP comes from, symmetric RTP with
+    RTCP on the same port, RFC 4961 and RFC 5761), ``source+1`` (the port above it, RFC 3550's
+    pair), ``HOST:PORT``, or ``off``."""
+    value = query.get("rtcp", ["source"])[0].strip().lower()
+    if value in ("source", "source+1", "off"):
+        return value
+    host, _, port = value.rpartition(":")
+    if host and port.isdigit() and 0 < int(port) < 65536:
+        return host, int(port)
+    raise ValueError(f"video uri {uri!r}: rtcp={query['rtcp'][0]!r}, expected source, source+1, HOST:PORT or off "
+                     f"(where the RTP receiver sends its key-frame requests)")
 
 
 def _rtp_payload_type(query: dict, uri: str) -> int | None:
