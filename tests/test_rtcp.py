@@ -129,25 +129,37 @@ def test_a_lost_datagram_is_answered_by_an_idr_on_the_next_frame(via):
 
 
 def test_requests_come_at_most_every_100_ms_and_not_at_all_with_rtcp_off():
-    """The receiver's clock is frozen: however many frames it refuses, one request goes out until
-    the clock moves on past 100 ms; ``?rtcp=off`` sends none (decoding waits for the periodic key frame)."""
+    """The receiver's clock is frozen and the camera does not answer: a loss sends one request;
+    frames refused after it repeat it only once the clock has moved on 250 ms (an answer on its
+    way is not asked for twice); a new loss within 100 ms of a request is held back and goes out
+    when the 100 ms have passed. ``?rtcp=off`` sends none (decoding waits for the periodic key
+    frame)."""
     clock = ManualClock()
     port, sent, got = free_port(), {}, []
     with open_video(f"rtp://127.0.0.1:{port}", max_age_ms=1e9, local_clock=clock, on_frame=got.append) as src, \
             _LossyStreamer(f"rtp://127.0.0.1:{port}", W, H, container="rtp", gop=GOP, answer_pli=False) as st:
+        def refused(i: int) -> int:
+            """Send frame i and wait until the gate has refused it; the requests sent so far."""
+            n = src.counters()["skipped"] + src.counters()["corrupt"]
+            _send(st, i, sent)
+            assert wait_for(lambda: src.counters()["skipped"] + src.counters()["corrupt"] > n, 5.0), src.counters()
+            return src.counters()["pli_sent"]
+
         for i in range(5):
             _send(st, i, sent)
         assert wait_for(lambda: 4 in _shown(got, sent), 5.0), _shown(got, sent)
         clock.freeze()
         st.drop = {st.n}
-        for i in range(5, 12):                         # each refused: no key frame comes (answer_pli off)
-            _send(st, i, sent)
-        assert wait_for(lambda: src.counters()["skipped"] >= 6, 5.0), src.counters()
-        assert src.counters()["pli_sent"] == 1
+        assert [refused(i) for i in range(5, 12)] == [1] * 7
         clock.advance(0.11)
-        _send(st, 12, sent)
-        assert wait_for(lambda: src.counters()["pli_sent"] == 2, 5.0), src.counters()
-        assert wait_for(lambda: st.read_feedback() > 0 and st.pli_received == 2, 5.0), st.pli_received
+        assert refused(12) == 1                         # no new loss: not repeated within 250 ms
+        clock.advance(0.15)
+        assert refused(13) == 2                         # 260 ms on: repeated
+        st.drop = {st.n}
+        assert refused(14) == 2                         # a new loss at once: held back
+        clock.advance(0.11)
+        assert refused(15) == 3                         # ...and sent 110 ms on
+        assert wait_for(lambda: st.read_feedback() >= 0 and st.pli_received == 3, 5.0), st.pli_received
         assert st.idr_forced == 0
     port, sent, got = free_port(), {}, []
     with open_video(f"rtp://127.0.0.1:{port}?rtcp=off", max_age_ms=1e9, on_frame=got.append) as src, \

@@ -131,9 +131,11 @@ def test_sender_restart_and_packet_loss_are_survived():
 
 def _stream_with_loss(loss_rate: float, n: int = 90, gop: int = 10) -> tuple[dict, list[tuple[bool, bool]]]:
     """n frames over RTP, datagrams dropped at random by the sender (seeded); returns the source's
-    counters and, per frame, whether the sender dropped any of its datagrams, and some but not all."""
+    counters and, per frame, whether the sender dropped any of its datagrams, and some but not all.
+    The receiver sends no key-frame requests (``?rtcp=off``): decoding restarts at the periodic
+    key frames (tests/test_rtcp.py has the requests)."""
     lost: list[tuple[bool, bool]] = []
-    with open_video("rtp://127.0.0.1:0", max_age_ms=1e9) as src:
+    with open_video("rtp://127.0.0.1:0?rtcp=off", max_age_ms=1e9) as src:
         with H264Streamer(f"udp://127.0.0.1:{src.local_address[1]}", W, H, container="rtp", gop=gop,
                           loss_rate=loss_rate, seed=11) as st:
             t_next = time.monotonic()

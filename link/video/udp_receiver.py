@@ -28,10 +28,14 @@ log = logging.getLogger("tagnav.video")
 # (a loaded camera or companion computer pauses for tens of milliseconds) must not cut it.
 TS_UNBOUNDED_QUIET_S = 0.25
 
-# An RTP receiver that lost part of the picture asks the sender for a key frame (RTCP PLI, RFC 4585
-# section 6.3.1) at once, and again while it still waits, at most this often: about a round trip
-# of a WiFi link plus a frame, the time the answer takes (a camera's next frame as an IDR).
+# An RTP receiver that loses a datagram asks the sender for a key frame (RTCP PLI, RFC 4585
+# section 6.3.1) at once, and again for each later loss (the key frame itself may be hit), at most
+# this often: about a round trip of a WiFi link plus a frame, the time the answer takes (a
+# camera's next frame as an IDR).
 PLI_MIN_INTERVAL_S = 0.1
+# Without a new loss (a request or its answer lost whole, a receiver that joins mid-stream), frames
+# still refused repeat the request this often: an answer on its way is not asked for twice.
+PLI_REPEAT_S = 0.25
 
 
 class UdpReceiver(SourceBase):
@@ -65,7 +69,7 @@ class UdpReceiver(SourceBase):
         decode_errors, skipped, fed = 0, 0, 0
         foreign_logged = refused_logged = False
         last_rx = self.local_clock.monotonic()  # the newest datagram's arrival
-        self._pli_last, self._pli_logged, seq_errors = -float("inf"), False, 0
+        self._pli_last, self._pli_logged, self._pli_pending, seq_errors = -float("inf"), False, False, 0
         self._rtcp_ssrc = random.randrange(1, 1 << 32)   # this receiver's SSRC in its RTCP
         while not self._stop.is_set():
             # an MPEG-TS frame of unknown length ends at the next frame's start, or after the sender was
@@ -135,7 +139,9 @@ class UdpReceiver(SourceBase):
                 units = [u for d, t in datagrams for u in demux.feed(d, t)]
                 if isinstance(demux, RTPDepacketizer) and demux.seq_errors != seq_errors:
                     seq_errors = demux.seq_errors   # a datagram lost: ask for a key frame before the unit ends
-                    self._request_key_frame(pin, rtsp, now)
+                    self._request_key_frame(pin, rtsp, now, loss=True)
+            if self._pli_pending:   # a loss's request the interval held back: due now perhaps
+                self._request_key_frame(pin, rtsp, now, loss=True)
             # a sender that stops mid-frame is a stall, not unusable video: only data that keeps coming counts
             if bad_since is not None and now - bad_since >= UNUSABLE_AFTER_S and diag.datagrams >= 8 and \
                     now - diag.last_arrival < 0.5:
@@ -171,6 +177,7 @@ class UdpReceiver(SourceBase):
                         self._request_key_frame(pin, rtsp, now)
                         continue
                     need_idr, recovering = False, restart
+                    self._pli_pending = False   # decoding restarts: what a held-back request would ask for has come
                     if restart:
                         # an intra-refresh stream's recovery point: a new decoder, so that no reference
                         # from before the loss is used, and no frame shown until the refresh has swept
@@ -248,15 +255,21 @@ class UdpReceiver(SourceBase):
                         tracker.commit()
                 self._access_unit(au, seq0, epoch)
 
-    def _request_key_frame(self, pin: StreamPin | None, rtsp: RTSPClient | None, now: float) -> None:
+    def _request_key_frame(self, pin: StreamPin | None, rtsp: RTSPClient | None, now: float,
+                           loss: bool = False) -> None:
         """Ask the pinned RTP sender for a key frame: an RTCP PLI (``link.video.rtp.pli_packet``)
-        from the receiving socket to ``self.rtcp_feedback`` (``?rtcp=``), at most every
-        ``PLI_MIN_INTERVAL_S``; counted (``pli_sent``, ``pli_errors``). A sender that does not
-        answer costs nothing: decoding restarts at its next periodic key frame."""
+        from the receiving socket to ``self.rtcp_feedback`` (``?rtcp=``). For a new loss at most
+        every ``PLI_MIN_INTERVAL_S``, one the interval holds back going out once it has passed
+        unless decoding restarted at a key frame by then; for frames refused with no new loss, every
+        ``PLI_REPEAT_S``. Counted (``pli_sent``, ``pli_errors``). A sender that does not answer
+        costs nothing: decoding restarts at its next periodic key frame."""
         if (self.transport != "rtp" or rtsp is not None or self.rtcp_feedback == "off" or self._sock is None
-                or pin is None or pin.pinned is None or now - self._pli_last < PLI_MIN_INTERVAL_S):
+                or pin is None or pin.pinned is None):
             return
-        self._pli_last = now
+        if now - self._pli_last < (PLI_MIN_INTERVAL_S if loss else PLI_REPEAT_S):
+            self._pli_pending = self._pli_pending or loss
+            return
+        self._pli_last, self._pli_pending = now, False
         (host, port), ssrc = pin.pinned[0][:2], pin.pinned[1]
         fb = self.rtcp_feedback
         dest = (host, port) if fb == "source" else (host, port + 1) if fb == "source+1" else fb
