@@ -47,6 +47,11 @@ def pytest_addoption(parser):
     parser.addoption("--busy-loops", type=int, default=int(os.environ.get("TAGNAV_TEST_BUSY_LOOPS", "0") or 0),
                      help="processes that spin beside the tests for the whole session (the slow end of "
                           "machine speed); default TAGNAV_TEST_BUSY_LOOPS or 0")
+    parser.addoption("--camera-scale", type=float,
+                     default=float(os.environ.get("TAGNAV_TEST_CAMERA_SCALE", "1") or 1),
+                     help="the flights' camera (configs/cameras) scaled by this per axis, e.g. 0.5 for a quarter "
+                          "of the pixels (the fast end of machine speed, for -m flight); default "
+                          "TAGNAV_TEST_CAMERA_SCALE or 1")
     parser.addoption("--video-cache", action="store_true", default=False,
                      help="the flights' fake vehicles pre-encode their video into pytest's cache "
                           "(link/fakevehicle/prerender.py): faster on a warm cache, slower on a fresh clone")
@@ -59,7 +64,45 @@ def pytest_cmdline_main(config):
         config.option.numprocesses = 0
 
 
+def _scale_the_cameras(config) -> None:
+    """``--camera-scale S``: every scenario named (``"sls"``) is read from a copy of configs/
+    whose cameras are scaled by S (``tests.helpers.scaled_configs``), in this process and in the
+    fake vehicle ``gcs.demo.fly`` starts (it is given the copy's path). In every process of the
+    session (each xdist worker makes its own copy)."""
+    import functools
+    import tempfile
+
+    import gcs.demo
+    import link.fakevehicle.scenario as scenario
+
+    from tests.helpers import scaled_configs
+
+    scale = config.getoption("--camera-scale")
+    if scale == 1.0:
+        return
+    if not 0.05 <= scale <= 4.0:
+        raise pytest.UsageError(f"--camera-scale {scale}: expected a factor per axis between 0.05 and 4")
+    folder = tempfile.mkdtemp(prefix="tagnav-camera-scale-")
+    shipped_dir, shipped_fly = scenario.SCENARIO_DIR, gcs.demo.fly
+
+    @functools.wraps(shipped_fly)
+    def fly(scenario_name="sls", *args, **kw):
+        return shipped_fly(str(scenario.scenario_path(scenario_name)), *args, **kw)
+
+    scenario.SCENARIO_DIR = scaled_configs(folder, scale)
+    gcs.demo.fly = fly
+
+    def restore() -> None:
+        import shutil
+
+        scenario.SCENARIO_DIR, gcs.demo.fly = shipped_dir, shipped_fly
+        shutil.rmtree(folder, ignore_errors=True)
+
+    config.add_cleanup(restore)
+
+
 def pytest_configure(config):
+    _scale_the_cameras(config)
     if not hasattr(config, "workerinput") and not config.getoption("collectonly"):   # the controller (or the only process): the session's busy loops
         stack = contextlib.ExitStack()
         stack.enter_context(busy_loops(config.getoption("--busy-loops")))

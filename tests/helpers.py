@@ -174,6 +174,61 @@ def busy_loops(n: int):
             p.wait(timeout=5)
 
 
+def scaled_camera_yaml(text: str, scale: float) -> str:
+    """A camera calibration (OpenCV FileStorage YAML, as configs/cameras/) with its image and
+    intrinsics scaled by ``scale`` per axis, the distortion unchanged: the same lens at another
+    resolution. Pixel centres map as ``(u + 0.5) * scale - 0.5``."""
+    import re
+
+    def field(k: str) -> int:
+        m = re.search(rf"^{k}: (\d+)$", text, re.M)
+        if m is None:
+            raise ValueError(f"camera calibration: no {k}")
+        return int(m.group(1))
+
+    w, h = field("image_width"), field("image_height")
+    m = re.search(r"(camera_matrix:[^\[]*\[)([^\]]*)\]", text)
+    if m is None:
+        raise ValueError("camera calibration: no camera_matrix data")
+    k = [float(x) for x in m.group(2).split(",")]
+    if len(k) != 9:
+        raise ValueError(f"camera calibration: camera_matrix has {len(k)} numbers, not 9")
+    fx, cx, fy, cy = k[0] * scale, (k[2] + 0.5) * scale - 0.5, k[4] * scale, (k[5] + 0.5) * scale - 0.5
+    out = text.replace(f"image_width: {w}", f"image_width: {round(w * scale)}")
+    out = out.replace(f"image_height: {h}", f"image_height: {round(h * scale)}")
+    return out[:m.start(2)] + f" {fx!r}, {k[1]!r}, {cx!r}, {k[3]!r}, {fy!r}, {cy!r}, {k[6]!r}, {k[7]!r}, {k[8]!r} " \
+        + out[m.end(2):]
+
+
+def scaled_configs(folder, scale: float):
+    """A copy of configs/ in ``folder`` whose cameras (configs/cameras/*.yaml) are scaled by
+    ``scale`` (:func:`scaled_camera_yaml`) and whose scenarios refer to them, as the shipped
+    ones do (``../cameras/``); every other file is the shipped one (a symbolic link). Returns
+    the copy's scenarios folder, for ``link.fakevehicle.scenario.SCENARIO_DIR``."""
+    from pathlib import Path
+
+    from link.fakevehicle.scenario import SCENARIO_DIR
+
+    src, dst = Path(SCENARIO_DIR).parent, Path(folder)
+    for entry in src.iterdir():
+        if entry.name == "cameras":
+            (dst / "cameras").mkdir(parents=True, exist_ok=True)
+            for cam in entry.iterdir():
+                target = dst / "cameras" / cam.name
+                if cam.suffix in (".yaml", ".yml"):
+                    target.write_text(scaled_camera_yaml(cam.read_text(), scale))
+                else:
+                    target.symlink_to(cam.resolve())
+        elif entry.name == "scenarios":
+            (dst / "scenarios").mkdir(parents=True, exist_ok=True)
+            for f in entry.iterdir():
+                if f.is_file():
+                    (dst / "scenarios" / f.name).write_text(f.read_text())
+        else:
+            (dst / entry.name).symlink_to(entry.resolve())
+    return dst / "scenarios"
+
+
 #: A fake vehicle whose camera paused this long was not run by the machine (its camera and
 #: its telemetry both stopped: a starved process), not failed by the service.
 VEHICLE_STALL_S = 1.0

@@ -14,15 +14,14 @@ flight tier at both ends.
 """
 from __future__ import annotations
 
-import re
-
 import numpy as np
 import pytest
 
 from gcs.config import SCHEMA
 from gcs.demo import fly
 from link.fakevehicle.scenario import scenario_path
-from tests.helpers import assert_frames_accounted, busy_loops, trace_within_k_sigma, tx_withheld
+from tests.helpers import (assert_frames_accounted, busy_loops, scaled_camera_yaml, trace_within_k_sigma,
+                           tx_withheld)
 
 ROOT = scenario_path("sls").parents[1]      # configs/
 FLIGHT_S = 10.0
@@ -30,18 +29,8 @@ PIXEL_SCALE = 0.5                            # per axis: a quarter of the pixels
 
 
 def _scaled_camera(path, scale: float) -> str:
-    """bebop2.yaml with the image and the intrinsics scaled by ``scale`` (distortion unchanged)."""
-    text = (ROOT / "cameras" / "bebop2.yaml").read_text()
-    w, h = (int(re.search(rf"{k}: (\d+)", text).group(1)) for k in ("image_width", "image_height"))
-    text = text.replace(f"image_width: {w}", f"image_width: {round(w * scale)}")
-    text = text.replace(f"image_height: {h}", f"image_height: {round(h * scale)}")
-    fx, cx, fy, cy = 537.29, 427.33, 537.29, 240.18
-    old = f"data: [ {fx}, 0., {cx}, 0., {fy}, {cy}, 0., 0., 1. ]"
-    assert old in text, "configs/cameras/bebop2.yaml: camera_matrix changed; update this test"
-    # pixel centres: a pixel at u in the full image is at (u + 0.5) * scale - 0.5 in the scaled one
-    text = text.replace(old, f"data: [ {fx * scale}, 0., {(cx + 0.5) * scale - 0.5}, 0., {fy * scale}, "
-                             f"{(cy + 0.5) * scale - 0.5}, 0., 0., 1. ]")
-    path.write_text(text)
+    """The scenario's camera (configs/cameras/bebop2.yaml) scaled by ``scale`` per axis."""
+    path.write_text(scaled_camera_yaml((ROOT / "cameras" / "bebop2.yaml").read_text(), scale))
     return str(path)
 
 
