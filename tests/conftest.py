@@ -3,7 +3,7 @@
 Every test gets one marker, from what its code (and the module's fixtures it uses) runs:
 
 - ``flight``: a whole loop (fake vehicle, service, links) for seconds of wall time: ``fly``,
-  ``fly_steady``, a ``FakeVehicle``, ``tagnav demo``;
+  ``fly_steady``, a ``FakeVehicle``, ``tagnav demo``, ``demo_on_surveyed_map``;
 - ``loopback``: real peers on 127.0.0.1 (sockets, Zenoh sessions, MAVLink links, a service,
   a subprocess), no flight;
 - ``unit``: computation only.
@@ -37,7 +37,7 @@ from tests.helpers import busy_loops
 
 _BUSY = pytest.StashKey[contextlib.ExitStack]()
 
-_FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle)\(")
+_FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle|demo_on_surveyed_map)\(")
 _LOOPBACK = re.compile(r"\b(socket|free_port|Service|MavlinkLink|zenoh|subprocess|Popen|open_session|"
                        r"Ros2Publisher|Bus|RtspServer|RTSPServer|open_video|H264Streamer|RawVehicle|PymavlinkAutopilot|"
                        r"serve|in_process|tagnav)\b")
