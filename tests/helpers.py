@@ -200,6 +200,15 @@ def scaled_camera_yaml(text: str, scale: float) -> str:
         + out[m.end(2):]
 
 
+def shipped_scenario(name: str) -> str:
+    """The shipped scenario file configs/scenarios/NAME.toml, whatever ``--camera-scale`` (which
+    makes a named scenario read from a copy with scaled cameras): for the flights whose checks
+    are set by the shipped camera's resolution, not by the CPU."""
+    from tagnav_configs import shipped
+
+    return str(shipped("scenarios") / f"{name}.toml")
+
+
 def scaled_configs(folder, scale: float):
     """A copy of configs/ in ``folder`` whose cameras (configs/cameras/*.yaml) are scaled by
     ``scale`` (:func:`scaled_camera_yaml`) and whose scenarios refer to them, as the shipped
@@ -207,9 +216,9 @@ def scaled_configs(folder, scale: float):
     the copy's scenarios folder, for ``link.fakevehicle.scenario.SCENARIO_DIR``."""
     from pathlib import Path
 
-    from link.fakevehicle.scenario import SCENARIO_DIR
+    from tagnav_configs import shipped
 
-    src, dst = Path(SCENARIO_DIR).parent, Path(folder)
+    src, dst = Path(shipped("scenarios")).parent, Path(folder)
     for entry in src.iterdir():
         if entry.name == "cameras":
             (dst / "cameras").mkdir(parents=True, exist_ok=True)

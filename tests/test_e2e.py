@@ -19,9 +19,10 @@ from gcs.demo import fly, frame_capture_times
 from gcs.replay import replay
 from link.fakevehicle.scenario import load_scenario
 from tests.helpers import (assert_frames_accounted, fly_steady, frame_estimates_within_k_sigma,
-                           free_port, trace_within_k_sigma, tx_withheld)
+                           free_port, shipped_scenario, trace_within_k_sigma, tx_withheld)
 
 ROOT = Path(__file__).resolve().parents[1]
+SLS = shipped_scenario("sls")   # the perfect-map and all-high flights (their resolution: below)
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +31,10 @@ def perfect(tmp_path_factory):
     the reference the all-high TIE-EKF flight is compared with; the shipped default
     (``twist-bias``) flies in the link-profile, gps-denied and demo flights."""
     rec = tmp_path_factory.mktemp("rec") / "sls.tnrec"
-    res = fly_steady("sls", duration=20.0, mode="tie", overrides={"service.record": str(rec)}, log=lambda *_: None,
+    # the shipped camera, whatever --camera-scale: the all-high flights compare with this one, and
+    # at a quarter of the pixels the all-high flight first sees a second tag too late to start
+    # from two (it starts from one after filter.init_wait_s and goes lost on its sigma)
+    res = fly_steady(SLS, duration=20.0, mode="tie", overrides={"service.record": str(rec)}, log=lambda *_: None,
                      subscribe=("pose", "status", "audit", "truth"), propagation="twist")
     res["recording"] = rec
     return res
@@ -134,7 +138,7 @@ def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
     # part of a misplaced tag's error as a velocity bias, and its covariance covers more of it
     # (66 % within 2 sigma against 12 % in `tagnav demo --install all-high --seed 3`)
     frames, monitor = frame_capture_times()
-    res = fly_steady("sls", duration=20.0, mode="tie", install="all-high", seed=3, log=lambda *_: None,
+    res = fly_steady(SLS, duration=20.0, mode="tie", install="all-high", seed=3, log=lambda *_: None,
                      propagation="twist", monitor=monitor)
     v, p = res["vehicle"], perfect["vehicle"]
     print(json.dumps(dict(all_high=v, perfect=p), indent=1))
@@ -162,7 +166,7 @@ def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
 def test_all_high_schmidt_sends_a_covariance_that_covers_the_error():
     """... the consider (Schmidt) filter, which knows a misplaced tag stays misplaced, is not."""
     frames, monitor = frame_capture_times()
-    res = fly_steady("sls", duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None,
+    res = fly_steady(SLS, duration=20.0, mode="schmidt", install="all-high", seed=3, log=lambda *_: None,
                      monitor=monitor)
     v = res["vehicle"]
     print(json.dumps(v, indent=1))

@@ -14,6 +14,7 @@ from gcs.cli import main
 from gcs.mcap_record import MCAP_MAGIC, TOPICS, iter_messages, validate
 from gcs.recording import RecordError
 from gcs.replay import replay
+from link.fakevehicle.scenario import load_scenario
 from tests.helpers import mcap_top_records
 
 FLIGHT_S = 10.0
@@ -76,7 +77,8 @@ def test_the_mcap_reader_reads_every_message_as_foxglove_schemas(flight):
     assert idr and all(7 in nal_types(a) for a in idr)
     dec = av.CodecContext.create("h264", "r")
     shapes = {(fr.height, fr.width) for a in aus for fr in dec.decode(av.Packet(a))}
-    assert shapes == {(480, 856)}
+    cam = load_scenario("sls").camera   # the scenario's camera (scaled by --camera-scale)
+    assert shapes == {(cam.height, cam.width)}
     # poses: the estimates sent, unit quaternions, in the NED frame
     est = {e["time_us"]: e for _, e in msgs["/tagnav/estimate"]}
     poses = [p for _, p in msgs["/tagnav/pose"]]

@@ -359,7 +359,11 @@ def test_demo_on_a_surveyed_map(tmp_path):
     from gcs.demo import fly
     from gcs.survey_demo import demo_on_surveyed_map, survey_demo_table
 
-    res = demo_on_surveyed_map(fly, "sls", "all-high", duration=8.0, work=tmp_path, maps=())
+    from tests.helpers import shipped_scenario
+
+    # the shipped camera, whatever --camera-scale: the NEES band is the survey's at its pixels
+    # (at a quarter of them its corner noise is not the survey's model: NEES 45 for 12 dof)
+    res = demo_on_surveyed_map(fly, shipped_scenario("sls"), "all-high", duration=8.0, work=tmp_path, maps=())
     print(survey_demo_table(res))
     assert res["route"] == "flight" and res["anchor"] == 1
     for i, e in res["survey"].items():
