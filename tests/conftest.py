@@ -16,12 +16,27 @@ their bounds do not depend on the CPU left. ``-n 0`` runs it in one process, and
 (a worker's output is not shown). Tests that share a module-scoped fixture of their module (a
 flight several tests read) are one ``xdist_group``, so that the fixture is made once.
 
-``--busy-loops N`` (or ``TAGNAV_TEST_BUSY_LOOPS=N``) runs N processes that spin for the whole
-session beside the tests (N in all, however many workers): the slow end of machine speed,
-where the service, the fake vehicle and the test share what the busy loops leave. A bound that
-only holds on an idle or fast machine fails there (``tools/speed_ends.py`` runs the flights at
-both ends). In the normal suite, ``tests/test_speed_ends.py`` flies once at each end: a quarter
-of the pixels, and beside two busy loops (``tests.helpers.busy_loops``, less those of
+The two ends of machine speed (``tools/speed_ends.py`` runs the flight tier at both and prints
+which tests hold where):
+
+- the slow end: ``--busy-loops N`` (or ``TAGNAV_TEST_BUSY_LOOPS=N``) runs N processes that spin
+  for the whole session beside the tests (N in all, however many workers), so that the
+  service, the fake vehicle and the test share what the busy loops leave. A bound that only
+  holds on an idle or fast machine fails there.
+- the fast end: ``--video-cache`` (below: the fake vehicles only send pre-encoded video, so a
+  flight's service has the CPU that the renderer and the encoder took) and ``--camera-scale S``
+  (or ``TAGNAV_TEST_CAMERA_SCALE=S``): every scenario named by a test (``"sls"``) is read from a
+  copy of configs/ whose cameras are scaled by S per axis, in the test's process and in the
+  fake vehicle ``gcs.demo.fly`` starts; at 0.5 the decoder and the detector do about a quarter
+  of the work. ``pytest -m flight --video-cache --camera-scale 0.5`` is a machine several times
+  faster than this 2-core one, where a bound that only holds on a slow machine (a least
+  latency, a flight's RMSE, a count of dropped frames) fails. A flight whose checks are set by
+  the shipped camera's resolution (what a detector sees at 856 x 480), not by the CPU, flies
+  ``tests.helpers.shipped_scenario(name)``, the shipped file, at either end. For ``-m flight``:
+  unit tests that read a shipped scenario's camera read the scaled one.
+
+In the normal suite, ``tests/test_speed_ends.py`` flies once at each end: a quarter of the
+pixels, and beside two busy loops (``tests.helpers.busy_loops``, less those of
 ``--busy-loops``).
 """
 from __future__ import annotations
