@@ -1,6 +1,6 @@
 """Run the suite's timed tests at the ends of machine speed and print which hold where.
 
-    python tools/speed_ends.py [--marker flight] [--ends fast,slow] [-k EXPR] [-- PYTEST ARGS]
+    python tools/speed_ends.py [--marker flight] [--ends fast,slow] [-k EXPR] [--output DIR] [-- PYTEST ARGS]
 
 Each end runs ``pytest -m MARKER`` once (``tests/conftest.py`` has the options):
 
@@ -49,7 +49,7 @@ def end_args(end: str) -> list[str]:
     raise SystemExit(f"speed_ends: --ends: expected fast, slow or a number of busy loops, got {end!r}")
 
 
-def run(marker: str, end: str, k: str | None, extra: list[str]) -> tuple[dict, float, str]:
+def run(marker: str, end: str, k: str | None, extra: list[str], output: Path | None = None) -> tuple[dict, float, str]:
     with tempfile.TemporaryDirectory() as tmp:
         xml = Path(tmp) / "junit.xml"
         cmd = [sys.executable, "-m", "pytest", "-q", "-m", marker, *end_args(end), f"--junitxml={xml}", *extra]
@@ -60,7 +60,12 @@ def run(marker: str, end: str, k: str | None, extra: list[str]) -> tuple[dict, f
         load0 = os.getloadavg()[0]
         t0 = time.monotonic()
         print(f"[{end}] {' '.join(cmd[1:])}", flush=True)
-        subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if output is None:
+            subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        else:
+            output.mkdir(parents=True, exist_ok=True)
+            with open(output / f"{end}.txt", "w") as f:
+                subprocess.run(cmd + ["-rfE"], cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
         wall = time.monotonic() - t0
         load = f"load {load0:.1f} -> {os.getloadavg()[0]:.1f}"
         out: dict[str, tuple[str, float]] = {}
@@ -89,11 +94,12 @@ def main(argv=None) -> int:
                     help="the runs, comma-separated: fast, slow or a number of busy loops (default: fast,slow)")
     ap.add_argument("--loads", default=None, help="busy loops per run, comma-separated (as --ends with numbers)")
     ap.add_argument("-k", default=None, help="pytest -k expression")
+    ap.add_argument("--output", default=None, metavar="DIR", help="keep each run's pytest output as DIR/END.txt")
     args = ap.parse_args(argv)
     ends = [x for x in re.split(r"[,\s]+", (args.loads or args.ends).strip()) if x]
     for end in ends:
         end_args(end)
-    runs = {n: run(args.marker, n, args.k, extra) for n in ends}
+    runs = {n: run(args.marker, n, args.k, extra, Path(args.output) if args.output else None) for n in ends}
     names = sorted(set().union(*(r[0].keys() for r in runs.values())))
     width = max([len(n) for n in names] + [10])
     print("\n" + f"{'test':<{width}} " + " ".join(f"{n:>14}" for n in ends))
