@@ -3,7 +3,7 @@
 Every test gets one marker, from what its code (and the module's fixtures it uses) runs:
 
 - ``flight``: a whole loop (fake vehicle, service, links) for seconds of wall time: ``fly``,
-  ``fly_steady``, a ``FakeVehicle``, ``tagnav demo``;
+  ``fly_steady``, a ``FakeVehicle``, ``tagnav demo``, ``demo_on_surveyed_map``;
 - ``loopback``: real peers on 127.0.0.1 (sockets, Zenoh sessions, MAVLink links, a service,
   a subprocess), no flight;
 - ``unit``: computation only.
@@ -16,12 +16,27 @@ their bounds do not depend on the CPU left. ``-n 0`` runs it in one process, and
 (a worker's output is not shown). Tests that share a module-scoped fixture of their module (a
 flight several tests read) are one ``xdist_group``, so that the fixture is made once.
 
-``--busy-loops N`` (or ``TAGNAV_TEST_BUSY_LOOPS=N``) runs N processes that spin for the whole
-session beside the tests (N in all, however many workers): the slow end of machine speed,
-where the service, the fake vehicle and the test share what the busy loops leave. A bound that
-only holds on an idle or fast machine fails there (``tools/speed_ends.py`` runs the flights at
-both ends). In the normal suite, ``tests/test_speed_ends.py`` flies once at each end: a quarter
-of the pixels, and beside two busy loops (``tests.helpers.busy_loops``, less those of
+The two ends of machine speed (``tools/speed_ends.py`` runs the flight tier at both and prints
+which tests hold where):
+
+- the slow end: ``--busy-loops N`` (or ``TAGNAV_TEST_BUSY_LOOPS=N``) runs N processes that spin
+  for the whole session beside the tests (N in all, however many workers), so that the
+  service, the fake vehicle and the test share what the busy loops leave. A bound that only
+  holds on an idle or fast machine fails there.
+- the fast end: ``--video-cache`` (below: the fake vehicles only send pre-encoded video, so a
+  flight's service has the CPU that the renderer and the encoder took) and ``--camera-scale S``
+  (or ``TAGNAV_TEST_CAMERA_SCALE=S``): every scenario named by a test (``"sls"``) is read from a
+  copy of configs/ whose cameras are scaled by S per axis, in the test's process and in the
+  fake vehicle ``gcs.demo.fly`` starts; at 0.5 the decoder and the detector do about a quarter
+  of the work. ``pytest -m flight --video-cache --camera-scale 0.5`` is a machine several times
+  faster than this 2-core one, where a bound that only holds on a slow machine (a least
+  latency, a flight's RMSE, a count of dropped frames) fails. A flight whose checks are set by
+  the shipped camera's resolution (what a detector sees at 856 x 480), not by the CPU, flies
+  ``tests.helpers.shipped_scenario(name)``, the shipped file, at either end. For ``-m flight``:
+  unit tests that read a shipped scenario's camera read the scaled one.
+
+In the normal suite, ``tests/test_speed_ends.py`` flies once at each end: a quarter of the
+pixels, and beside two busy loops (``tests.helpers.busy_loops``, less those of
 ``--busy-loops``).
 """
 from __future__ import annotations
@@ -37,7 +52,7 @@ from tests.helpers import busy_loops
 
 _BUSY = pytest.StashKey[contextlib.ExitStack]()
 
-_FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle)\(")
+_FLIGHT = re.compile(r"\b(fly|fly_steady|_fly|FakeVehicle|replay_vehicle|demo_on_surveyed_map)\(")
 _LOOPBACK = re.compile(r"\b(socket|free_port|Service|MavlinkLink|zenoh|subprocess|Popen|open_session|"
                        r"Ros2Publisher|Bus|RtspServer|RTSPServer|open_video|H264Streamer|RawVehicle|PymavlinkAutopilot|"
                        r"serve|in_process|tagnav)\b")
@@ -47,6 +62,11 @@ def pytest_addoption(parser):
     parser.addoption("--busy-loops", type=int, default=int(os.environ.get("TAGNAV_TEST_BUSY_LOOPS", "0") or 0),
                      help="processes that spin beside the tests for the whole session (the slow end of "
                           "machine speed); default TAGNAV_TEST_BUSY_LOOPS or 0")
+    parser.addoption("--camera-scale", type=float,
+                     default=float(os.environ.get("TAGNAV_TEST_CAMERA_SCALE", "1") or 1),
+                     help="the flights' camera (configs/cameras) scaled by this per axis, e.g. 0.5 for a quarter "
+                          "of the pixels (the fast end of machine speed, for -m flight); default "
+                          "TAGNAV_TEST_CAMERA_SCALE or 1")
     parser.addoption("--video-cache", action="store_true", default=False,
                      help="the flights' fake vehicles pre-encode their video into pytest's cache "
                           "(link/fakevehicle/prerender.py): faster on a warm cache, slower on a fresh clone")
@@ -59,7 +79,45 @@ def pytest_cmdline_main(config):
         config.option.numprocesses = 0
 
 
+def _scale_the_cameras(config) -> None:
+    """``--camera-scale S``: every scenario named (``"sls"``) is read from a copy of configs/
+    whose cameras are scaled by S (``tests.helpers.scaled_configs``), in this process and in the
+    fake vehicle ``gcs.demo.fly`` starts (it is given the copy's path). In every process of the
+    session (each xdist worker makes its own copy)."""
+    import functools
+    import tempfile
+
+    import gcs.demo
+    import link.fakevehicle.scenario as scenario
+
+    from tests.helpers import scaled_configs
+
+    scale = config.getoption("--camera-scale")
+    if scale == 1.0:
+        return
+    if not 0.05 <= scale <= 4.0:
+        raise pytest.UsageError(f"--camera-scale {scale}: expected a factor per axis between 0.05 and 4")
+    folder = tempfile.mkdtemp(prefix="tagnav-camera-scale-")
+    shipped_dir, shipped_fly = scenario.SCENARIO_DIR, gcs.demo.fly
+
+    @functools.wraps(shipped_fly)
+    def fly(scenario_name="sls", *args, **kw):
+        return shipped_fly(str(scenario.scenario_path(scenario_name)), *args, **kw)
+
+    scenario.SCENARIO_DIR = scaled_configs(folder, scale)
+    gcs.demo.fly = fly
+
+    def restore() -> None:
+        import shutil
+
+        scenario.SCENARIO_DIR, gcs.demo.fly = shipped_dir, shipped_fly
+        shutil.rmtree(folder, ignore_errors=True)
+
+    config.add_cleanup(restore)
+
+
 def pytest_configure(config):
+    _scale_the_cameras(config)
     if not hasattr(config, "workerinput") and not config.getoption("collectonly"):   # the controller (or the only process): the session's busy loops
         stack = contextlib.ExitStack()
         stack.enter_context(busy_loops(config.getoption("--busy-loops")))
