@@ -14,8 +14,6 @@ import importlib
 import sys
 import traceback
 
-from gcs import __version__
-
 # One meaning per code in every command (gcs/daemon.py uses the same numbers for `run`).
 EXIT_OK = 0
 EXIT_FAILURE = 1   # the command ran and failed (audit: tags flagged; echo --query: no reply) or a bug
@@ -98,6 +96,19 @@ def _load(module: str):
         raise
 
 
+class _Version(argparse.Action):
+    """``--version``, the package's version read only when asked for (``gcs.__version__``)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings=option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import gcs
+
+        print(f"tagnav {gcs.__version__}")
+        parser.exit()
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser of every command, or of ``only`` that one (its module alone is imported: a
     ``tagnav run`` started in flight does not wait for the other commands' imports)."""
@@ -106,7 +117,7 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
         description="TagNav: AprilTag-based localization for drones without GPS (TIE-EKF, MAVLink, Zenoh).",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--version", action="version", version=f"tagnav {__version__}")
+    parser.add_argument("--version", action=_Version, help="show the program's version number and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for name, (module, help_text) in COMMANDS.items():
         if only is not None and name != only:

@@ -21,6 +21,7 @@ from gcs.config import Config, ConfigError, load_config, parse_video_uri
 from link.video import VideoSource
 
 EXIT_OK, EXIT_FAILURE, EXIT_CONFIG, EXIT_START = 0, 1, 2, 3
+STOP_POLL_S = 0.05   # how often the main loop looks for a signal (a restart waits on it)
 
 
 class _JsonFormatter(logging.Formatter):
@@ -96,11 +97,66 @@ def process_age_s() -> float | None:
         return None
 
 
+def load_reset_counter(path: str, log: logging.Logger) -> int | None:
+    """The ``reset_counter`` a previous run left in its ``--state`` file; None when there is
+    none (a first start) or it cannot be read (said in the log: the run then starts at 0)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        log.warning("--state %s: cannot read it (%s); reset_counter starts at 0", path, exc)
+        return None
+    n = data.get("reset_counter") if isinstance(data, dict) else None
+    if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 255:
+        log.warning("--state %s: reset_counter %r is not a count 0-255; reset_counter starts at 0", path, n)
+        return None
+    return n
+
+
+def save_reset_counter(path: str, n: int) -> None:
+    """Write the ``--state`` file (a whole file or none: a crash mid-write leaves the old one)."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(dict(reset_counter=int(n)), f)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def _carry_reset_counter(core, path: str, log: logging.Logger) -> bool:
+    """Start ``core`` at the count the previous run left in ``path`` and write it back; False
+    when the file cannot be written (said in the log)."""
+    # its first initialisation does not increment the count, so the autopilot sees no change
+    # (ArduPilot resets its position on a change) unless this run re-initialises after `lost`
+    # as the previous one would have
+    carried = load_reset_counter(path, log)
+    if carried is not None:
+        core.reset_counter = carried
+        log.info("reset_counter %d carried over from %s", carried, path)
+    try:
+        save_reset_counter(path, core.reset_counter)
+    except OSError as exc:
+        log.error("cannot start: --state %s: %s", path, exc)
+        return False
+    return True
+
+
+def _save_state(path: str, n: int, log: logging.Logger) -> None:
+    try:
+        save_reset_counter(path, n)
+    except OSError as exc:   # the service keeps running; the next start may reset the autopilot's position
+        log.error("--state %s: cannot write reset_counter %d: %s", path, n, exc)
+
+
 def configure(parser) -> None:
     parser.add_argument("--config", default=None, help="config file (default: configs/default.toml)")
     parser.add_argument("--log-format", choices=["plain", "json"], default=None, help="override service.log_format")
     parser.add_argument("--duration", type=positive_float, default=None,
                         help="stop by itself after this many seconds (> 0)")
+    parser.add_argument("--state", default=None, metavar="FILE",
+                        help="keep reset_counter in FILE across restarts (a restart then does not reset "
+                             "the autopilot's position: docs/service.md, 'Restarts')")
 
 
 def run(args, record_to=None) -> int:
@@ -117,11 +173,14 @@ def run(args, record_to=None) -> int:
     log.info("starting: pid %d, %s after the process started (interpreter and imports)", os.getpid(),
              "?" if age is None else f"{age:.2f} s")
     t_start = time.monotonic()
-    stop = threading.Event()
+    idle = threading.Event()   # never set: the main loop's sleep
+    received: list[int] = []
 
     def _on_signal(signum, _frame):
-        log.info("signal %s: shutting down", signal.Signals(signum).name)
-        stop.set()
+        # only a list append: the handler runs between two bytecodes of the main thread, which
+        # may hold a lock at that moment (Event.wait holds its condition's while it returns;
+        # Event.set here waited on it for ever, a hang until systemd's SIGKILL)
+        received.append(signum)
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
@@ -140,6 +199,11 @@ def run(args, record_to=None) -> int:
         return EXIT_CONFIG
     t_built = time.monotonic()
     log.info("service built (camera, map, detector, filter) in %.2f s", t_built - t_start)
+    state = getattr(args, "state", None)
+    if state and not _carry_reset_counter(svc.core, state, log):
+        svc.stop(timeout=1.0)
+        return EXIT_START
+    saved = svc.core.reset_counter
     from link.mavlink import MavlinkError
 
     busy = ports_in_use(cfg)
@@ -157,8 +221,11 @@ def run(args, record_to=None) -> int:
     t_end = None if args.duration is None else time.monotonic() + args.duration
     failed = None
     try:
-        while not stop.is_set():
-            stop.wait(0.2)
+        while not received:
+            idle.wait(STOP_POLL_S)
+            if state and svc.core.reset_counter != saved:
+                saved = svc.core.reset_counter
+                _save_state(state, saved, log)
             failed = video_files_failed(svc.videos)
             if failed or (t_end is not None and time.monotonic() >= t_end):
                 break
@@ -166,8 +233,12 @@ def run(args, record_to=None) -> int:
         log.exception("unexpected failure")
         svc.stop()
         return EXIT_FAILURE
+    if received:
+        log.info("signal %s: shutting down", signal.Signals(received[0]).name)
     t0 = time.monotonic()
     svc.stop(timeout=1.5)
+    if state and svc.core.reset_counter != saved:
+        _save_state(state, svc.core.reset_counter, log)
     log.info("stopped in %.2f s; final status: %s", time.monotonic() - t0, json.dumps(svc.status(), default=str))
     if failed:
         log.error("no usable video: %s", failed)

@@ -39,7 +39,7 @@ import numpy as np
 
 from gcs.sitl_config import _parse_value, dump_toml, free_port, service_config
 from gcs.sitl_mission import Pattern, horizontal_limits, pattern_centre
-from gcs.sitl_report import analyse, plot, summary_table
+from gcs.sitl_report import analyse, plot, restart_table, restart_timeline, summary_table
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_SITE = REPO / "configs" / "sites" / "sitl-wall.toml"
@@ -303,9 +303,12 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             link.goto_ned(p, v, yaw_ned, acc if speed else None)
             commanded.append((link.boot_now(), *p))
             if restart_tagnav_at is not None and not restarted and t >= restart_tagnav_at:
-                tagnav.restart()
+                wall_to_boot = (link.boot_now() or math.nan) - time.time()
+                walls = tagnav.restart()
                 restarted = True
                 marks["restart"] = link.boot_now()
+                result["restart"] = dict(wall_to_boot_s=wall_to_boot,
+                                         **{k: v + wall_to_boot for k, v in walls.items()})
                 log("tagnav run restarted")
             time.sleep(0.05 if speed else 0.1)
         marks["hold"] = link.boot_now()
@@ -346,6 +349,9 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     else:
         result["tagnav_estimates_from"] = "VISION_POSITION_ESTIMATE routed by the autopilot"
     result.update(analyse(link, camera_sim, np.array(commanded, dtype=float).reshape(-1, 4), marks))
+    if "restart" in result:
+        result["restart"]["timeline"] = restart_timeline(tagnav.log_path.read_text(errors="replace").splitlines(),
+                                                         result["restart"], link.rec.vision)
     if result.get("series"):
         (work / "series.json").write_text(json.dumps(result["series"]))
     return result
@@ -437,12 +443,14 @@ class _Tagnav:
     def __init__(self, config: Path, work: Path):
         self.config = config
         self.log_path = work / "tagnav.log"
+        self.state_path = work / "tagnav-state.json"   # reset_counter across a restart
         self.proc: subprocess.Popen | None = None
         self._log: IO[str] | None = None
 
     def start(self) -> None:
         self._log = open(self.log_path, "a")
-        self.proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "--config", str(self.config)],
+        self.proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "--config", str(self.config),
+                                      "--state", str(self.state_path)],
                                      stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                      env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
 
@@ -469,9 +477,14 @@ class _Tagnav:
                     return None
         return None
 
-    def restart(self) -> None:
+    def restart(self) -> dict:
+        """Stop it as systemd's restart does (SIGINT, wait for the exit), start it again; the
+        wall-clock times (s) of the signal, the exit and the new process's start."""
+        t_signal = time.time()
         self.stop()
+        t_exited = time.time()
         self.start()
+        return dict(signal=t_signal, exited=t_exited, spawned=time.time())
 
 
 def _pairs(items: list, what: str) -> dict:
@@ -507,6 +520,9 @@ def run(args) -> int:
         return error(f"sitl: {exc}", EXIT_FAILURE)
     print(f"\nTagNav against ArduCopter SITL: {Path(res['site']).name}, {res['pattern_s']:g} s pattern\n")
     print(summary_table(res))
+    if (rt := restart_table(res)):
+        print("\n  the restart of tagnav run (ms since the old run's last estimate was captured, + since the line before):")
+        print(rt)
     print("\n  STATUSTEXT (s from 'using external nav data'):")
     for t, sev, text in res.get("texts", []):
         print(f"    {'' if t is None else f'{t:8.2f}'}  [{sev}] {text}")

@@ -319,6 +319,77 @@ def rate_lag(truth, t, q_rate, dt: float = 0.01) -> dict:
     return {} if best is None else dict(attitude_rate_lag_ms=float(best[0]), attitude_rate_rms_at_lag=best[1])
 
 
+#: what the new ``tagnav run``'s log says on its way to the first estimate, in its order
+RESTART_LOG_EVENTS = (
+    ("starting: pid", "new run: interpreter and imports done"),
+    ("service built", "new run: service built (camera, map, detector, filter)"),
+    ("service started", "new run: MAVLink, bus and video open"),
+    ("vehicle: system", "new run: the vehicle's heartbeat"),
+    ("tagnav.video: video", "new run: the first video datagram"),
+    ("initialised from", "new run: filter initialised by PnP (a key frame decoded)"),
+)
+
+
+def _log_wall_s(line: str) -> float | None:
+    """The wall-clock time of a ``tagnav run`` log line (logging's asctime, local time)."""
+    from datetime import datetime
+
+    try:
+        return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+    except ValueError:
+        return None
+
+
+def restart_timeline(log_lines: list[str], restart: dict, vision: list) -> list[tuple[str, float]]:
+    """Where a restart's gap in the estimates goes: (event, SITL boot s) in time order, from the
+    last estimate of the old run to the first of the new one. ``restart`` holds the harness's
+    ``signal`` / ``exited`` / ``spawned`` times on the boot clock and ``wall_to_boot_s``;
+    ``vision``: the vehicle's (usec s, arrival boot s, ...) of every estimate."""
+    w2b = float(restart["wall_to_boot_s"])
+    t_sig, t_exit = float(restart["signal"]), float(restart["exited"])
+    vi = np.array([r[:2] for r in vision], dtype=float).reshape(-1, 2)
+    before, after = vi[vi[:, 1] <= t_sig], vi[vi[:, 1] > t_exit]
+    events: list[tuple[str, float]] = []
+    if len(before):
+        last = before[np.argmax(before[:, 0])]
+        events += [("old run: last estimate, its capture (usec)", float(last[0])),
+                   ("old run: last estimate, its arrival", float(last[1]))]
+    events.append(("harness: SIGINT to the old run", t_sig))
+    starts = [i for i, ln in enumerate(log_lines) if "tagnav: starting: pid" in ln]
+    new_at = starts[1] if len(starts) > 1 else len(log_lines)
+    for ln in log_lines[:new_at]:
+        if "tagnav: stopped in" in ln and (t := _log_wall_s(ln)) is not None and t + w2b >= t_sig - 1.0:
+            events.append(("old run: service stopped (its log)", t + w2b))
+    events += [("harness: the old run exited", t_exit), ("harness: new run spawned", float(restart["spawned"]))]
+    seen = set()
+    for ln in log_lines[new_at:]:
+        for key, name in RESTART_LOG_EVENTS:
+            if key in ln and name not in seen and (t := _log_wall_s(ln)) is not None:
+                seen.add(name)
+                events.append((name, t + w2b))
+    if len(after):
+        first = after[np.argmin(after[:, 0])]
+        events += [("new run: first estimate, its capture (usec)", float(first[0])),
+                   ("new run: first estimate, its arrival", float(first[1]))]
+    return sorted(events, key=lambda e: e[1])
+
+
+def restart_table(res: dict) -> str:
+    """The restart's timeline, each event with the time since the previous one and since the
+    old run's last estimate was captured."""
+    tl = (res.get("restart") or {}).get("timeline") or []
+    if not tl:
+        return ""
+    t0 = next((t for name, t in tl if name.startswith("old run: last estimate, its capture")), tl[0][1])
+    w = max(len(name) for name, _ in tl)
+    out, prev = [], None
+    for name, t in tl:
+        step = "" if prev is None else f"+{1000 * (t - prev):6.0f} ms"
+        out.append(f"    {name.ljust(w)}  {1000 * (t - t0):7.0f} ms  {step}")
+        prev = t
+    return "\n".join(out)
+
+
 def summary_table(res: dict) -> str:
     s = res.get("summary") or {}
 

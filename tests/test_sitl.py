@@ -388,3 +388,38 @@ def test_ctrl_c_ends_tagnav_sitl_with_its_sitl_and_its_service(tmp_path):
     assert "signal SIGINT: shutting down" in log.read_text()
     for pid in (sitl_pid, tagnav_pid):
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text(), pid
+
+
+def test_a_restarts_timeline_runs_from_the_old_runs_last_estimate_to_the_new_runs_first():
+    from datetime import datetime
+
+    from gcs.sitl_report import restart_table, restart_timeline
+
+    w2b = 100.0 - datetime(2026, 1, 2, 3, 4, 5).timestamp()   # wall 03:04:05.000 is boot 100 s
+
+    def line(ms: int, text: str) -> str:
+        return f"2026-01-02 03:04:{5 + ms // 1000:02d},{ms % 1000:03d} INFO {text}"
+
+    log = [line(-60000, "tagnav: starting: pid 1, 0.70 s after the process started (interpreter and imports)"),
+           line(-59000, "tagnav.service: state initializing -> tracking: initialised from 3 tag(s) by PnP"),
+           line(20, "tagnav: signal SIGINT: shutting down"), line(140, "tagnav: stopped in 0.12 s; final status: {}"),
+           line(1300, "tagnav: starting: pid 2, 0.90 s after the process started (interpreter and imports)"),
+           line(1550, "tagnav: service built (camera, map, detector, filter) in 0.25 s"),
+           line(1560, "tagnav.service: service started: video udp://127.0.0.1:1"),
+           line(1590, "link.mavlink: mavlink: vehicle: system 1 component 1 at 127.0.0.1:2 (from its heartbeat; pinned)"),
+           line(2300, "tagnav.video: video udp://127.0.0.1:1: MPEG-TS from 127.0.0.1:3"),
+           line(2400, "tagnav.service: state initializing -> tracking: initialised from 3 tag(s) by PnP")]
+    vision = [(99.80 + 0.066 * k, 99.92 + 0.066 * k) for k in range(3)] + [(102.33, 102.45), (102.40, 102.52)]
+    restart = dict(wall_to_boot_s=w2b, signal=100.06, exited=100.35, spawned=100.40)
+    tl = restart_timeline(log, restart, vision)
+    names = [n for n, _ in tl]
+    assert names[0] == "old run: last estimate, its capture (usec)" and names[-1] == "new run: first estimate, its arrival"
+    at = dict(tl)
+    assert at["old run: last estimate, its capture (usec)"] == 99.80 + 0.132
+    assert abs(at["old run: service stopped (its log)"] - 100.14) < 1e-6   # the old run's first start is not its stop
+    assert abs(at["new run: interpreter and imports done"] - 101.30) < 1e-6   # the second start, not the first
+    assert abs(at["new run: filter initialised by PnP (a key frame decoded)"] - 102.40) < 1e-6
+    assert at["new run: first estimate, its capture (usec)"] == 102.33
+    assert [t for _, t in tl] == sorted(t for _, t in tl)
+    table = restart_table(dict(restart=dict(restart, timeline=tl)))
+    assert "new run: the first video datagram" in table and "2398 ms" in table   # 102.33 - 99.932

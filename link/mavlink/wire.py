@@ -9,12 +9,36 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
 
 os.environ["MAVLINK20"] = "1"  # before mavutil: covariance/reset_counter are MAVLink 2 extensions
-from pymavlink import mavutil  # noqa: E402
+
+
+def _import_mavutil():
+    """pymavlink's mavutil without the dialects the link never uses. At import it loads the
+    dialect named by MAVLINK_DIALECT ("all" when unset: every message of every dialect) and,
+    for PyInstaller's sake, the MAVLink 1 "all" dialect; the connection is then opened on
+    ``common`` (``Transport.open``). Unset, MAVLINK_DIALECT becomes ``common``, and the MAVLink 1
+    import fails into mavutil's own ``except`` (a ``None`` entry in ``sys.modules``, removed after).
+    Both are most of pymavlink's import time, which a service restarted in flight waits through
+    (docs/service.md, "Start-up time")."""
+    os.environ.setdefault("MAVLINK_DIALECT", "common")
+    v1_all = "pymavlink.dialects.v10.all"
+    skip_v1 = v1_all not in sys.modules
+    if skip_v1:
+        sys.modules[v1_all] = None   # type: ignore[assignment]
+    try:
+        from pymavlink import mavutil as mod
+    finally:
+        if skip_v1 and sys.modules.get(v1_all, 0) is None:
+            del sys.modules[v1_all]
+    return mod
+
+
+mavutil = _import_mavutil()
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 log = logging.getLogger("link.mavlink")
