@@ -51,6 +51,9 @@ class _ClockReset:
     at: float
 
 
+AUDIT_STOP_WAIT_S = 0.05   # how long stop() waits for the audit thread (it ends between runs at once)
+
+
 class Service(StatusMixin, BusOutputs):
     """``tagnav run``: start(), then stop() (or run_forever())."""
 
@@ -162,9 +165,15 @@ class Service(StatusMixin, BusOutputs):
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()
         deadline = time.monotonic() + timeout
-        for th in (self._thread, self._audit_thread):
-            if th is not None:
-                th.join(max(0.1, deadline - time.monotonic()))
+        if self.audit_feed is not None:
+            self.audit_feed.wake()
+        if self._thread is not None:
+            self._thread.join(max(0.1, deadline - time.monotonic()))
+        if self._audit_thread is not None:
+            # an audit run (~0.3 s, more on a loaded host) is not waited for: the service stops,
+            # and a restart starts, that much sooner; the run's result goes unsaid (the thread
+            # is a daemon)
+            self._audit_thread.join(AUDIT_STOP_WAIT_S)
         for part in (*self.videos, self.link):
             if part is not None:
                 try:

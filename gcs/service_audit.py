@@ -34,7 +34,7 @@ class AuditFeed:
         self.audit = audit
         self.rate_hz = rate_hz
         self.dropped = 0
-        self._q: queue.Queue[AuditItem] = queue.Queue(maxsize=300)
+        self._q: queue.Queue[AuditItem | None] = queue.Queue(maxsize=300)   # None: look at the stop event
         self._pending: list = []                          # segments of the frames left out since the last fed
         self._last: tuple[float, set[int]] | None = None  # (time s, ids looking moved) of the last frame fed
         self._on_error = on_error
@@ -70,6 +70,8 @@ class AuditFeed:
                 item = self._q.get(timeout=0.2)
             except queue.Empty:
                 continue
+            if item is None:
+                continue
             if item.stale_telemetry:
                 self.audit.frames.clear()
                 continue
@@ -78,10 +80,18 @@ class AuditFeed:
             except Exception as exc:  # survive and say so
                 self._on_error(f"audit: {type(exc).__name__}: {exc}")
                 continue
-            if payload is not None:
+            if payload is not None and not stop.is_set():   # a run that ends after the stop goes unsaid
                 if payload.get("moved"):
                     log.warning("audit at t = %.1f s: tag(s) %s look moved", item.t_s, payload["moved"])
                 self._publish(payload)
+
+    def wake(self) -> None:
+        """End :meth:`run`'s wait for a frame (it then sees its stop event); a full queue means it
+        is not waiting."""
+        try:
+            self._q.put_nowait(None)
+        except queue.Full:
+            pass
 
     def status(self) -> dict[str, Any]:
         a = self.audit

@@ -144,3 +144,49 @@ def test_a_signal_that_lands_inside_the_main_loops_wait_stops_the_service(tmp_pa
         raise AssertionError(f"tagnav run still running 30 s after its SIGINT:\n{err[-2000:]}") from None
     assert proc.returncode == 0, err[-2000:]
     assert "signal SIGINT: shutting down" in err and "final status" in err
+
+
+def _udp_port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def test_the_service_closes_its_ports_without_waiting_for_an_audit_run():
+    import threading
+
+    from gcs.config import load_config
+    from gcs.service import Service
+    from gcs.service_audit import AuditItem
+    from tests.helpers import wait_for
+
+    video_port = free_port()
+    cfg = load_config(overrides={"mavlink.url": f"udpin:127.0.0.1:{free_port()}",
+                                 "video.source": f"udp://127.0.0.1:{video_port}",
+                                 "bus.listen": [f"tcp/127.0.0.1:{free_port()}"]})
+    svc = Service(cfg)
+    assert svc.audit is not None and svc.audit_feed is not None   # the shipped config audits
+    svc.start()
+    running, seen = threading.Event(), {}
+    real_run = svc.audit.add_frame
+
+    def a_long_run(*args, **kw):   # an audit run that lasts until the video port is free again
+        running.set()
+        seen["port_freed_during_the_run"] = wait_for(lambda: _udp_port_free(video_port), timeout=20)
+        return real_run(*args, **kw)
+
+    svc.audit.add_frame = a_long_run
+    try:
+        svc.audit_feed._q.put(AuditItem(1.0, [], [], False, []))
+        assert running.wait(10)
+    finally:
+        svc.stop(timeout=30)
+    assert svc._audit_thread is not None
+    svc._audit_thread.join(30)
+    # a restarted service binds the port while the old one's audit run is still going
+    assert seen["port_freed_during_the_run"]
