@@ -296,21 +296,27 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             b0 = marks["pattern"] + video_gap[0]
             gap = (b0, b0 + video_gap[1])
             camera_sim.paused.append(gap)
-        restarted = False
+        restarter: threading.Thread | None = None
+
+        def restart() -> None:
+            wall_to_boot = (link.boot_now() or math.nan) - time.time()
+            walls = tagnav.restart()
+            marks["restart"] = link.boot_now()
+            result["restart"] = dict(wall_to_boot_s=wall_to_boot, **{k: v + wall_to_boot for k, v in walls.items()})
+            log("tagnav run restarted")
+
         while (t := time.monotonic() - h0) <= pattern_s:
             p, v, acc = pat.state(t)
             # the pass: its whole kinematic target (GUIDED advances it between messages), at 20 Hz
             link.goto_ned(p, v, yaw_ned, acc if speed else None)
             commanded.append((link.boot_now(), *p))
-            if restart_tagnav_at is not None and not restarted and t >= restart_tagnav_at:
-                wall_to_boot = (link.boot_now() or math.nan) - time.time()
-                walls = tagnav.restart()
-                restarted = True
-                marks["restart"] = link.boot_now()
-                result["restart"] = dict(wall_to_boot_s=wall_to_boot,
-                                         **{k: v + wall_to_boot for k, v in walls.items()})
-                log("tagnav run restarted")
+            if restart_tagnav_at is not None and restarter is None and t >= restart_tagnav_at:
+                # beside the targets: they go on at their rate while the old run stops
+                restarter = threading.Thread(target=restart, name="tagnav-restart", daemon=True)
+                restarter.start()
             time.sleep(0.05 if speed else 0.1)
+        if restarter is not None:
+            restarter.join(30)
         marks["hold"] = link.boot_now()
         p_end, _ = pat.at(pattern_s)
         for _ in range(50):
