@@ -339,3 +339,21 @@ def test_run_refuses_a_duration_that_is_not_above_zero(capsys):
     with pytest.raises(SystemExit) as exc:
         cli.build_parser().parse_args(["run", "--duration", "-5"])
     assert exc.value.code == 2 and "run: argument --duration: -5 must be a number above 0" in capsys.readouterr().err
+
+
+def test_the_systemd_unit_runs_tagnav_with_options_it_takes():
+    """configs/tagnav.service: its ExecStart is a ``tagnav run`` that the CLI parses (a typo in
+    the unit would stop the service at boot), keeps reset_counter in the unit's StateDirectory, and
+    it restarts a crash but not a configuration error."""
+    import configparser
+    import shlex
+
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.optionxform = str   # systemd keys are case-sensitive
+    unit.read(Path(__file__).resolve().parents[1] / "configs" / "tagnav.service")
+    svc = unit["Service"]
+    argv = shlex.split(svc["ExecStart"])
+    assert Path(argv[0]).name == "tagnav" and argv[1] == "run", argv
+    ns = cli.build_parser("run").parse_args(argv[1:])
+    assert ns.state is not None and Path(ns.state).parent == Path("/var/lib") / svc["StateDirectory"], ns.state
+    assert svc["Restart"] == "on-failure" and svc["RestartPreventExitStatus"] == str(cli.EXIT_USAGE)
