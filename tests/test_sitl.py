@@ -365,7 +365,8 @@ def test_ctrl_c_ends_tagnav_sitl_with_its_sitl_and_its_service(tmp_path):
     parm = tmp_path / "copter.parm"
     parm.write_text("")
     work = tmp_path / "work"
-    proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "sitl", "--arducopter", str(fake), "--defaults", str(parm),
+    # -X faulthandler: a harness that does not end is sent SIGABRT, and every thread's stack is in the failure
+    proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "gcs.cli", "sitl", "--arducopter", str(fake), "--defaults", str(parm),
                              "--workdir", str(work), "--plot", ""], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, cwd=ROOT)
     try:
@@ -379,7 +380,11 @@ def test_ctrl_c_ends_tagnav_sitl_with_its_sitl_and_its_service(tmp_path):
         tagnav_pid = int(log.read_text().split("starting: pid ", 1)[1].split(",", 1)[0])
         t_int = time.monotonic()
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
+        try:
+            out, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            pytest.fail("tagnav sitl still running 60 s after SIGINT; its threads:\n" + proc.communicate(timeout=10)[0])
         print(f"tagnav sitl ended {time.monotonic() - t_int:.2f} s after SIGINT")
     finally:
         if proc.poll() is None:
