@@ -187,7 +187,6 @@ def parse_sdp_payload_type(text: str, where: str = "sdp") -> int:
 
 
 
-
 # RTCP feedback (RFC 4585 section 6.3.1): a receiver that lost part of the picture asks the
 # sender for a key frame with a Picture Loss Indication, payload type 206 (PSFB), FMT 1.
 RTCP_RR, RTCP_PSFB, PSFB_PLI = 201, 206, 1
