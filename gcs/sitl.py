@@ -509,6 +509,11 @@ def run(args) -> int:
     from gcs.cli import EXIT_FAILURE, EXIT_START, EXIT_USAGE, error
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C (SIGINT) ends the flight, the SITL and the service however the harness was
+        # started: a background job of a script inherits SIGINT ignored, and Python then never
+        # raises KeyboardInterrupt (the harness waited out its 60 s for a heartbeat instead)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     if not args.arducopter:
         return error("sitl: no ArduCopter SITL binary: give --arducopter or set TAGNAV_ARDUCOPTER", EXIT_USAGE)
     try:

@@ -365,10 +365,11 @@ def test_ctrl_c_ends_tagnav_sitl_with_its_sitl_and_its_service(tmp_path):
     parm = tmp_path / "copter.parm"
     parm.write_text("")
     work = tmp_path / "work"
-    # -X faulthandler: a harness that does not end is sent SIGABRT, and every thread's stack is in the failure
+    # -X faulthandler: a harness that does not end is sent SIGABRT, and every thread's stack is in the failure.
+    # Started with SIGINT ignored, as a background job of a script (or of this suite's runner) starts it
     proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "gcs.cli", "sitl", "--arducopter", str(fake), "--defaults", str(parm),
                              "--workdir", str(work), "--plot", ""], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, cwd=ROOT)
+                            text=True, cwd=ROOT, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         deadline = time.monotonic() + 90
         log = work / "tagnav.log"
