@@ -23,20 +23,16 @@ import tempfile
 import time
 from pathlib import Path
 
+from gcs.sitl_config import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _config(work: Path) -> Path:
     cfg = work / "svc.toml"
-    cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{_free_port()}"\n'
-                   f'[video]\nsource = "udp://127.0.0.1:{_free_port()}"\n'
-                   f'[bus]\nlisten = ["tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"]\n')
+    cfg.write_text(f'[mavlink]\nurl = "udpin:127.0.0.1:{free_port()}"\n'
+                   f'[video]\nsource = "udp://127.0.0.1:{free_port()}"\n'
+                   f'[bus]\nlisten = ["tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"]\n')
     return cfg
 
 
