@@ -140,6 +140,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     from estimator.frames import ned_from_config
     from link.sitl import Home, SitlLink, SitlProcess, default_parm_for, gps_denied_parameters, write_parm
     from link.sitl_camera import SitlCamera
+    from link.sitl_log import SimLogFollower
 
     site_path = Path(site).resolve()
     cfg: Any = load_config(site_path)   # its sections are attributes made at load time
@@ -159,8 +160,9 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     # NavEKF3_core::setup_core): booted with 250 it fuses every estimate up to 250 ms old at its
     # capture time, whatever VISO_DELAY_MS is set to before arming
     boot_delay = 250.0 if auto_delay else float(viso_delay_ms)
+    # LOG_DISARMED: the SITL's log, and the exact truth in it (link/sitl_log.py), from its boot
     sitl_params = gps_denied_parameters(boot_delay, 6 if height_source == "vision" else 1,
-                                        {**serial_bauds(link_profile), **(params or {})})
+                                        {**serial_bauds(link_profile), "LOG_DISARMED": 1, **(params or {})})
     extra = write_parm(work / "tagnav-extnav.parm", sitl_params)
     ports = dict(harness=free_port(), tagnav=free_port(), video=free_port(), bus=free_port(socket.SOCK_STREAM))
     cam_cfg = cfg.cameras[0]
@@ -183,6 +185,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     link = SitlLink(home, ports["harness"]).start()
     sitl = SitlProcess(binary_path, home, [copter_parm, extra], ports["harness"], relays.mavlink_port, work, instance)
     tagnav = _Tagnav(svc_toml, work)
+    exact = SimLogFollower(work / "logs", link.truth.add_exact)
     status: list[dict] = []
     poses: list[tuple] = []
     bus = None
@@ -201,6 +204,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             log(f"tagnav run started (log {tagnav.log_path})")
             time.sleep(2.0)
         sitl.start()
+        exact.start()
         log(f"SITL started: {' '.join(sitl.command())}")
         _wait(lambda: link.rec.heartbeat, 60, "no HEARTBEAT from the SITL (its log: %s)" % sitl.log_path, sitl)
         threading.Thread(target=heartbeats, daemon=True).start()
@@ -342,9 +346,20 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         final = tagnav.stop()
         if bus is not None:
             bus.close()
+        # the log's last SIM2 reaches the file within 2 s (AP_Logger_File::io_timer)
+        t_log = time.monotonic() + 3.0
+        while ("end" in marks and sitl.alive() and time.monotonic() < t_log
+               and (exact.last_t is None or exact.last_t < marks["end"])):
+            time.sleep(0.1)
         sitl.stop()
+        exact.stop()
         link.close()
         result["link_stats"] = relays.stop()
+    link.truth.finalise()
+    result["truth"] = dict(log=None if exact.path is None else str(exact.path), sim2_samples=exact.samples,
+                           exact_from=link.truth.xt[0] if link.truth.xt else None,
+                           exact_until=link.truth.exact_until(), error=exact.error,
+                           rebuilt_error=link.truth.rebuilt_error)
     result["marks"] = marks
     result["sitl_clock_rate"] = link.clock.rate()
     result["tagnav_final_status"] = final

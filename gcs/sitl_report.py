@@ -390,6 +390,19 @@ def restart_table(res: dict) -> str:
     return "\n".join(out)
 
 
+def truth_line(tr: dict | None) -> str:
+    """Where the truth came from: SIM2 of the SITL's log (exact) or SIM_STATE alone (rebuilt
+    from 1.1 cm steps, link/sitl.py TruthTrack)."""
+    if not tr or not tr.get("sim2_samples"):
+        why = (tr or {}).get("error") or "no SIM2 in the SITL's log"
+        return f"SIM_STATE rebuilt from its 1.1 cm steps ({why})"
+    out = f"SIM2 of the SITL's log, exact ({tr['sim2_samples']} samples from {tr['exact_from']:.1f} s)"
+    rb = tr.get("rebuilt_error")
+    if rb:
+        out += " / SIM_STATE rebuilt off by N/E/D RMSE " + "/".join(f"{x:.1f}" for x in rb["rmse_mm"]) + " mm"
+    return out
+
+
 def summary_table(res: dict) -> str:
     s = res.get("summary") or {}
 
@@ -403,6 +416,7 @@ def summary_table(res: dict) -> str:
          + (f" / params {res['params']}" if res["params"] else "")
          + (f" / service {res['service_overrides']}" if res["service_overrides"] else "")),
         ("VISO_DELAY_MS", str(res.get("viso_delay_ms"))),
+        ("truth", truth_line(res.get("truth"))),
         *([("BARO_ALT_OFFSET (TagNav's height on the ground)", f"{res['baro_alt_offset_m']:.3f} m")]
           if res.get("baro_alt_offset_m") is not None else []),
         ("EKF3 vs truth, horizontal RMSE / max", f"{f('ekf_h_rmse_cm')} / {f('ekf_h_max_cm')} cm"),
@@ -469,7 +483,7 @@ def plot(res: dict, path: str) -> None:
     fig = plt.figure(figsize=(13, 7))
     ax = fig.add_subplot(1, 2, 1)
     sel = (tt >= t0) & (tt <= mk.get("end", tt[-1]))
-    ax.plot(tp[sel, 1], tp[sel, 0], "k-", lw=1.2, label="truth (SIM_STATE)")
+    ax.plot(tp[sel, 1], tp[sel, 0], "k-", lw=1.2, label="truth")
     if len(cm):
         ax.plot(cm[:, 2], cm[:, 1], "C2--", lw=1, label="commanded")
     es = ek[(ek[:, 0] >= t0)]

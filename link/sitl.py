@@ -28,7 +28,10 @@ truncates the offset to whole 1e-7 degrees toward zero), ``alt`` is ``home.alt -
 truncated to whole centimetres; so positions come in steps of 1.11 cm north, 1.11 cm x
 cos(lat) east and 1 cm down. :class:`TruthTrack` keeps the continuous position inside the
 step the SITL reports by integrating SIM_STATE's velocity (continuous), pulled slowly toward
-the step's centre; its error is a few millimetres.
+the step's centre; in flight that is still 5-7 mm off in each axis. So the exact truth comes
+from the SITL's own log instead (link/sitl_log.py: SIM2, the position in doubles at 400 Hz,
+0.1-0.2 s late), carried forward to the present on SIM_STATE's velocity; the rebuilt one
+stands in only where the log has not come (the first seconds after boot).
 """
 from __future__ import annotations
 
@@ -175,6 +178,7 @@ class TruthTrack:
     SITL's clock (seconds since its boot); see the module doc for the quantisation it undoes."""
 
     PULL_S = 1.0   # time constant of the pull toward the reported step's centre
+    CARRY_S = 1.0  # the longest the exact truth (SIM2) is carried forward on SIM_STATE's velocity
 
     def __init__(self, home: Home):
         self.home = home
@@ -185,6 +189,11 @@ class TruthTrack:
         self.q: list[np.ndarray] = []
         self._est: np.ndarray | None = None
         self._lock = threading.Lock()
+        # the exact truth from the SITL's log (link/sitl_log.py), when it comes
+        self.xt: list[float] = []
+        self.xp: list[tuple] = []
+        self.xv: list[tuple] = []
+        self.rebuilt_error: dict | None = None   # what the rebuilt truth was off by (finalise)
 
     def _interval(self, lat_int: int, lon_int: int, alt_m: float) -> tuple[np.ndarray, np.ndarray]:
         """[lo, hi] of the NED position that SITL reports as these: north and east offsets
@@ -217,6 +226,80 @@ class TruthTrack:
             self.v.append(v)
             self.q.append(q / np.linalg.norm(q))
 
+    def add_exact(self, t: float, p, v) -> None:
+        """The SITL's exact state at SITL time ``t`` (SIM2: NED position from home, velocity)."""
+        with self._lock:
+            if self.xt and t <= self.xt[-1]:
+                return
+            self.xt.append(float(t))
+            self.xp.append(tuple(float(x) for x in p))
+            self.xv.append(tuple(float(x) for x in v))
+
+    def exact_until(self) -> float | None:
+        with self._lock:
+            return self.xt[-1] if self.xt else None
+
+    def _exact_at(self, t: float):
+        """(p, v) from the exact samples at t, carried forward from the last one on SIM_STATE's
+        velocity for up to CARRY_S; None outside them. Call with the lock held."""
+        xt = self.xt
+        if not xt or t < xt[0]:
+            return None
+        if t <= xt[-1]:
+            i = min(max(bisect.bisect_right(xt, t) - 1, 0), len(xt) - 2) if len(xt) > 1 else 0
+            if len(xt) == 1:
+                return np.array(self.xp[0]), np.array(self.xv[0])
+            t0, t1 = xt[i], xt[i + 1]
+            a = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+            p0, p1 = np.array(self.xp[i]), np.array(self.xp[i + 1])
+            v0, v1 = np.array(self.xv[i]), np.array(self.xv[i + 1])
+            h = t1 - t0
+            h00, h10, h01, h11 = 2 * a**3 - 3 * a**2 + 1, a**3 - 2 * a**2 + a, -2 * a**3 + 3 * a**2, a**3 - a**2
+            return h00 * p0 + h10 * h * v0 + h01 * p1 + h11 * h * v1, (1 - a) * v0 + a * v1
+        if t - xt[-1] > self.CARRY_S or not self.t:
+            return None
+        return np.array(self.xp[-1]) + self._integral_v(xt[-1], t, np.array(self.xv[-1])), self._v_at(t)
+
+    def _v_at(self, t: float) -> np.ndarray:
+        """SIM_STATE's velocity at t, linear between samples, the last one beyond them."""
+        ts = self.t
+        if t >= ts[-1]:
+            return self.v[-1]
+        if t <= ts[0]:
+            return self.v[0]
+        i = bisect.bisect_right(ts, t) - 1
+        a = (t - ts[i]) / (ts[i + 1] - ts[i])
+        return (1 - a) * self.v[i] + a * self.v[i + 1]
+
+    def _integral_v(self, a: float, b: float, v_a: np.ndarray) -> np.ndarray:
+        """The integral of the velocity from a to b: SIM_STATE's, linear between its samples,
+        starting from ``v_a`` (the exact one at a)."""
+        knots = [a] + [x for x in self.t[bisect.bisect_right(self.t, a):] if x < b] + [b]
+        vs = [v_a] + [self._v_at(x) for x in knots[1:]]
+        out = np.zeros(3)
+        for k in range(len(knots) - 1):
+            out += 0.5 * (vs[k] + vs[k + 1]) * (knots[k + 1] - knots[k])
+        return out
+
+    def finalise(self) -> None:
+        """After the flight: every SIM_STATE sample inside the exact truth takes the exact
+        position and velocity (the report reads these), and ``rebuilt_error`` records what the
+        truth rebuilt from SIM_STATE was off by there (mm: RMSE north, east, down)."""
+        with self._lock:
+            if len(self.xt) < 2:
+                return
+            err, n = [], 0
+            for i, t in enumerate(self.t):
+                if self.xt[0] <= t <= self.xt[-1]:
+                    p, v = self._exact_at(t)
+                    err.append(self.p[i] - p)
+                    self.p[i], self.v[i] = p, v
+                    n += 1
+            if err:
+                e = np.array(err)
+                self.rebuilt_error = dict(samples=n, rmse_mm=[1000 * float(np.sqrt(np.mean(e[:, k] ** 2)))
+                                                              for k in range(3)])
+
     def latest_t(self) -> float | None:
         with self._lock:
             return self.t[-1] if self.t else None
@@ -230,7 +313,10 @@ class TruthTrack:
             i = min(max(bisect.bisect_right(self.t, t) - 1, 0), n - 2)
             t0, t1 = self.t[i], self.t[i + 1]
             p0, p1, v0, v1, q0, q1 = self.p[i], self.p[i + 1], self.v[i], self.v[i + 1], self.q[i], self.q[i + 1]
+        exact = self._exact_at(t) if self.xt else None
         if t >= t1:   # after the last sample: along its velocity
+            if exact is not None:
+                return exact[0], exact[1], quat_to_R(q1)
             return p1 + v1 * (t - t1), v1, quat_to_R(q1)
         a = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
         # cubic Hermite with the velocities: exact for the smooth motion between 50 Hz samples
@@ -240,6 +326,8 @@ class TruthTrack:
         if np.dot(q0, q1) < 0:
             q1 = -q1
         q = (1 - a) * q0 + a * q1
+        if exact is not None:
+            return exact[0], exact[1], quat_to_R(q / np.linalg.norm(q))
         return p, (1 - a) * v0 + a * v1, quat_to_R(q / np.linalg.norm(q))
 
     def arrays(self):
