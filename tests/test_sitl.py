@@ -154,6 +154,10 @@ def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
 
     res = fly(ARDUCOPTER, order="tagnav-first", workdir=str(tmp_path), log=lambda *a: None)
     s = res["summary"]
+    # scored against the SITL's exact state (SIM2 of its log) over the whole flight
+    tr = res["truth"]
+    assert tr["error"] is None and tr["sim2_samples"] > 1000
+    assert tr["exact_from"] <= res["marks"]["extnav"] and tr["exact_until"] >= res["marks"]["end"]
     assert res["landed"]
     assert not s["ekf_alerts"]
     assert s["ekf_h_rmse_cm"] <= 1.0 and s["ekf_v_rmse_cm"] <= 2.0 and s["ekf_3d_max_cm"] <= 5.0
