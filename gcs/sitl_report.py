@@ -241,6 +241,10 @@ def analyse(link, camera_sim, commanded: np.ndarray, marks: dict) -> dict:
         # ATTITUDE's pitch rate (ArduPilot's filtered gyro) against the truth's, airborne: its lag
         asel = (att[:, 0] >= a0) & (att[:, 0] <= a1)
         sm.update(rate_lag(truth, att[asel, 0], att[asel, 6]))
+        # what no delay takes off: the body rates' error at that shift, per axis (what
+        # filter.sigma_w_deg has to cover), over the whole flight and over the pattern
+        lag_s = 1e-3 * sm.get("attitude_rate_lag_ms", 0.0)
+        sm["attitude_rates_rms_at_lag_deg_s"] = body_rate_rms(truth, att[asel, 0], att[asel, 5:8], lag_s)
     if rec.origin:
         sm["origin_reported_alt_m"] = rec.origin[-1][3] / 1000.0
     # the height datum reset of AP_Baro's automatic field elevation: EKF3's down position just
@@ -317,6 +321,24 @@ def rate_lag(truth, t, q_rate, dt: float = 0.01) -> dict:
         if best is None or r < best[1]:
             best = (lag_ms, r)
     return {} if best is None else dict(attitude_rate_lag_ms=float(best[0]), attitude_rate_rms_at_lag=best[1])
+
+
+def body_rate_rms(truth, t, pqr, lag_s: float, dt: float = 0.01) -> list[float] | None:
+    """RMS (deg/s) per body axis of ATTITUDE's rates (roll, pitch, yaw speed) against the
+    truth's body rates ``lag_s`` earlier (the log of R(t - dt)^T R(t + dt), over 2 dt)."""
+    from estimator import lie
+
+    errs = []
+    for tk, w in zip(np.asarray(t)[::2], np.asarray(pqr)[::2]):
+        a = truth.at(tk - lag_s - dt, max_extrapolate_s=0.0)
+        c = truth.at(tk - lag_s + dt, max_extrapolate_s=0.0)
+        if a is None or c is None:
+            continue
+        errs.append(w - lie.so3_log(a[2].T @ c[2]) / (2 * dt))
+    if len(errs) < 20:
+        return None
+    e = np.degrees(np.array(errs))
+    return [float(x) for x in np.sqrt(np.mean(e ** 2, axis=0))]
 
 
 #: what the new ``tagnav run``'s log says on its way to the first estimate, in its order
@@ -446,6 +468,9 @@ def summary_table(res: dict) -> str:
         ("TagNav pitch / roll mean error", f"{f('tagnav_pitch_mean_err_deg', '{:+.3f}')} / "
                                            f"{f('tagnav_roll_mean_err_deg', '{:+.3f}')} deg"),
         ("ATTITUDE pitch rate behind the truth (best shift)", f"{f('attitude_rate_lag_ms', '{:.0f}')} ms"),
+        ("ATTITUDE rates - truth at that shift, RMS roll / pitch / yaw",
+         " / ".join(f"{x:.2f}" for x in s["attitude_rates_rms_at_lag_deg_s"]) + " deg/s (filter.sigma_w_deg covers it)"
+         if s.get("attitude_rates_rms_at_lag_deg_s") else "n/a"),
         ("SITL arrival lag beyond its 2 s least p50 / p95",
          " / ".join(f"{x:.1f}" for x in s.get("sitl_arrival_lag_ms_p50_p95", [])) + " ms"),
         ("TagNav usec - true capture of its frame (median)", f"{f('tagnav_usec_minus_capture_ms_median', '{:+.1f}')} ms"),

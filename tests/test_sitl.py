@@ -433,3 +433,24 @@ def test_a_restarts_timeline_runs_from_the_old_runs_last_estimate_to_the_new_run
     assert [t for _, t in tl] == sorted(t for _, t in tl)
     table = restart_table(dict(restart=dict(restart, timeline=tl)))
     assert "new run: the first video datagram" in table and "2398 ms" in table   # 102.33 - 99.932
+
+
+def test_the_attitude_rates_error_is_measured_per_axis_after_the_best_shift():
+    """ATTITUDE's rates against the truth's body rates: a vehicle rolling at 1 rad/s x sin(2t),
+    its rates reported 12 ms late with 0.02 rad/s of noise on the roll axis alone."""
+    from gcs.sitl_report import body_rate_rms
+
+    def R_of(tk):
+        roll = -0.5 * np.cos(2 * tk)   # d roll / dt = sin(2 t)
+        c, s = np.cos(roll), np.sin(roll)
+        return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+    truth = SimpleNamespace(at=lambda tk, max_extrapolate_s=0.0: (None, None, R_of(tk)))
+    rng = np.random.default_rng(4)
+    t = np.arange(1.0, 21.0, 0.02)
+    pqr = np.column_stack([np.sin(2 * (t - 0.012)) + rng.normal(0, 0.02, len(t)), np.zeros(len(t)), np.zeros(len(t))])
+    rms = body_rate_rms(truth, t, pqr, 0.012)
+    assert rms[0] == pytest.approx(np.degrees(0.02), rel=0.15)
+    assert rms[1] < 0.01 and rms[2] < 0.01
+    late = body_rate_rms(truth, t, pqr, 0.0)   # the 12 ms not taken off: 0.012 x 2 cos(2 t) more
+    assert late[0] == pytest.approx(np.hypot(rms[0], np.degrees(0.012 * 2 / np.sqrt(2))), rel=0.1)
