@@ -448,3 +448,30 @@ def test_no_estimate_reaches_a_silent_vehicle(shown_by):
     finally:
         veh.close()
         link.stop()
+
+
+def test_the_least_one_way_time_is_on_the_offset_of_now_not_of_its_first_trips():
+    """Two first answers whose requests took 12 ms to the vehicle (a busy host) pull the offset
+    of the first few samples 6 ms ahead; the fast trips after them take it back. The least
+    one-way time ArduPilot's mapping sees (the time advice's) is a fast trip's, about 0, not
+    what a fast trip measured against that early offset (-3 ms)."""
+    from types import SimpleNamespace
+
+    from link.mavlink.clock import ClockSync
+    from link.mavlink.wire import Events
+
+    requests: list[int] = []
+    clock = ClockSync(Events(), lambda name, *a: requests.append(a[1]) if name == "timesync_send" else None)
+    offset_ns = 5_000_000_000
+    for k in range(14):
+        clock.poll(1000.0 + k)   # a request now (each call far past the last's schedule)
+        ts1 = requests[-1]
+        up_ns = 12_000_000 if k < 2 else 0
+        tc1 = ts1 + up_ns + offset_ns   # the vehicle's clock as the request arrives
+        while time.monotonic_ns() < ts1 + up_ns:
+            time.sleep(0.001)
+        clock.on_TIMESYNC(SimpleNamespace(tc1=tc1, ts1=ts1))
+    assert clock.filter.converged
+    assert abs(clock.filter.offset_ns - offset_ns) < 1_000_000   # within a fast trip's scheduling
+    assert clock.one_way_ms_min() > -1.0
+    assert max(clock.down_ns) >= 11_000_000   # the slow trips' own up leg, 12 ms, as it was

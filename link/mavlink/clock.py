@@ -68,7 +68,8 @@ class ClockSync:
         self._next_request = 0.0
         self._stream_last: dict[str, int] = {}
         self._stream_back: dict[str, int] = {}
-        self.down_ns: deque[float] = deque(maxlen=DOWN_WINDOW)   # one-way times to the vehicle
+        # our requests' trips to the vehicle (mid time, theta, round trip), for the one-way times
+        self._trips: deque[tuple[int, float, int]] = deque(maxlen=DOWN_WINDOW)
         self.jitter_us = 0.0                   # spread of the one-way time to the vehicle (see _update_jitter)
         self.rtt_p50_ms: float | None = None
         self._last_rx_local: float | None = None   # monotonic time of the vehicle's last frame
@@ -162,15 +163,26 @@ class ClockSync:
             self.reset("vehicle clock jumped: TIMESYNC off by more than its round trip "
                        f"in {TIMESYNC_JUMP_SAMPLES} samples; timesync offset reset", keep_timesync=True)
         else:
-            # our request's trip to the vehicle: tc1 is its arrival on the vehicle clock, so
-            # down = rtt / 2 + (theta - offset); the least of these is what ArduPilot's least-lag
-            # mapping sees on top of an estimate's age (a half round trip overstates it)
-            off = self.filter.offset_at((ts1 + now) // 2)
-            if off is not None:
-                self.down_ns.append(rtt / 2.0 + (theta - off))
+            self._trips.append(((ts1 + now) // 2, theta, rtt))   # its one-way time: down_ns
             if ts1 >= self._resumed_ns:   # asked after the vehicle spoke again
                 self._clock_unseen = False
         self._update_jitter()
+
+    @property
+    def down_ns(self) -> list[float]:
+        """The one-way times of our last DOWN_WINDOW requests to the vehicle (ns), on the offset
+        estimate of now. tc1 is a request's arrival on the vehicle clock, so down = rtt / 2 +
+        (theta - offset); the least of these is what ArduPilot's least-lag mapping sees on top
+        of an estimate's age (a half round trip overstates it). Each is taken against the
+        offset the estimates are stamped with now, not the one of its own time: the first
+        trips, against an offset of a few samples, would keep the error of those in the least
+        for DOWN_WINDOW trips."""
+        out = []
+        for mid, theta, rtt in self._trips:
+            off = self.filter.offset_at(mid)
+            if off is not None:
+                out.append(rtt / 2.0 + (theta - off))
+        return out
 
     def _update_jitter(self) -> None:
         """The one-way jitter to the vehicle: half the 16-84 % spread of the one-way times (their
@@ -198,6 +210,8 @@ class ClockSync:
             self.filter.reset()
         self._pending.clear()          # answers in flight are on the old clock
         self._answered.clear()
+        self._trips.clear()            # their thetas are on the old clock (a jump: the filter's
+                                       # samples are already the new clock's)
         self.ask_soon()
         self._stream_last.clear()
         self._stream_back.clear()
