@@ -45,7 +45,7 @@ def rescore(result_path: Path) -> dict:
     def at(t, ts, ps):
         return np.stack([np.interp(t, ts, ps[:, k]) for k in range(3)], axis=1)
 
-    out = {}
+    out: dict = {}
     for name, key, cols in (("EKF3", "ekf", slice(1, 4)), ("TagNav", "vision", slice(2, 5))):
         rows = np.array(series[key], dtype=float)
         t = rows[:, 0]
