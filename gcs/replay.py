@@ -18,17 +18,23 @@ from gcs.config import validate
 from gcs.recording import RecordError, recorded_camera
 
 
-def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recording>"):
+def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recording>", overrides: dict | None = None):
     """An EstimatorCore built exactly as the live service built it, from the meta record.
 
     The recorded config goes through the same validation as a config file, and the recorded
     calibration and map texts are parsed from memory: a path in the file is only a label in
-    messages (its extension picks the map format), never a place to read or write."""
+    messages (its extension picks the map format), never a place to read or write.
+    ``overrides`` ({section: {key: value}}) replace recorded settings before the validation."""
     from estimator.frames import camera_mount
     from estimator.tagmap import parse_tagmap
     from gcs.assembly import build_core
 
-    cfg = validate(meta["config"], source=f"{source}: meta.config", check_files=False)
+    config = meta["config"]
+    if overrides:
+        config = {sec: dict(body) if isinstance(body, dict) else body for sec, body in config.items()}
+        for sec, body in overrides.items():
+            config.setdefault(sec, {}).update(body)
+    cfg = validate(config, source=f"{source}: meta.config", check_files=False)
     files = meta["files"]
 
     def label(key: str) -> str:
@@ -42,7 +48,7 @@ def core_from_meta(meta: dict, mode: str | None = None, source: str = "<recordin
     return build_core(cfg, [(cfg["camera"].get("name") or "camera", camera, T_cv)], tagmap, mode=mode)
 
 
-def core_events(path, mode: str | None = None, warn=None):
+def core_events(path, mode: str | None = None, warn=None, overrides: dict | None = None):
     """Rebuild the core from a recording (``.tnrec`` or MCAP, told apart by magic or name) and
     feed it the recorded twists; yields ``(core, kind, header, data)`` for the other records in
     order: ``"F"`` frames (data: the decoded grey image), ``"C"`` coast steps and ``"E"`` live
@@ -53,7 +59,7 @@ def core_events(path, mode: str | None = None, warn=None):
     core = None
     for kind, h, img in read_recording(path, warn=warn):
         if kind == "M":
-            core = core_from_meta(h, mode, source=str(path))
+            core = core_from_meta(h, mode, source=str(path), overrides=overrides)
             continue
         assert core is not None   # read_recording yields the meta record first
         if kind == "T":
@@ -62,9 +68,10 @@ def core_events(path, mode: str | None = None, warn=None):
             yield core, kind, h, img
 
 
-def replay(path, mode: str | None = None, on_result=None, warn=None) -> dict:
+def replay(path, mode: str | None = None, on_result=None, warn=None, overrides: dict | None = None) -> dict:
     """Run the recording through the core; the summary says how it compares with the live run
-    (``warnings``: e.g. a truncated tail, which ends the replay at the last complete record)."""
+    (``warnings``: e.g. a truncated tail, which ends the replay at the last complete record).
+    ``overrides``: settings other than the recorded ones (:func:`core_from_meta`)."""
     warnings: list[str] = []
 
     def on_warning(msg: str) -> None:
@@ -77,7 +84,7 @@ def replay(path, mode: str | None = None, on_result=None, warn=None) -> dict:
     results = {}
     t0 = time.perf_counter()
     first_us = last_us = None
-    for core, kind, h, img in core_events(path, mode, warn=on_warning):
+    for core, kind, h, img in core_events(path, mode, warn=on_warning, overrides=overrides):
         if kind == "F":
             res = core.process_frame(img, h["capture_time_us"], h["seq"])
             core.search_new_tags(img)   # as the service does after each frame

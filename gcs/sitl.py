@@ -133,11 +133,9 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         workdir: str | None = None, log=print, camera_hz: float = 15.0, link_profile: str = "none",
         keyframe_s: float | None = None) -> dict:
     """Fly the mission once; returns the result (``summary``, the series behind it, ``texts``)."""
-    from estimator.camera import load_camera
-    from estimator.frames import camera_mount
-    from estimator.tagmap import load_tagmap
-    from gcs.config import load_config
     from estimator.frames import ned_from_config
+    from gcs.assembly import load_cameras, load_map
+    from gcs.config import load_config
     from link.sitl import Home, SitlLink, SitlProcess, default_parm_for, gps_denied_parameters, write_parm
     from link.sitl_camera import SitlCamera
     from link.sitl_log import SimLogFollower
@@ -165,12 +163,9 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
                                         {**serial_bauds(link_profile), "LOG_DISARMED": 1, **(params or {})})
     extra = write_parm(work / "tagnav-extnav.parm", sitl_params)
     ports = dict(harness=free_port(), tagnav=free_port(), video=free_port(), bus=free_port(socket.SOCK_STREAM))
-    cam_cfg = cfg.cameras[0]
-    camera = load_camera(cfg.resolve(cam_cfg.calibration), cam_cfg.calibration_name or None)
-    tagmap = load_tagmap(cfg.resolve(cfg.map.file))
-    T_cv = camera_mount(cam_cfg.position, cam_cfg.rpy_deg)
-    T_ned_map = ned_from_config(dict(ned_rotation=cfg.map.ned_rotation, yaw_deg=cfg.map.yaw_deg,
-                                     ned_offset=cfg.map.ned_offset))
+    _, camera, T_cv = load_cameras(cfg)[0]
+    tagmap = load_map(cfg)
+    T_ned_map = ned_from_config(vars(cfg.map))
     hold_ms = 100.0
     svc_data = service_config(site_path, ports, (home.lat_deg, home.lon_deg, home.alt_m), hold_ms, service_overrides or {})
     svc_toml = work / "tagnav.toml"

@@ -37,14 +37,14 @@ def cross_track(points: np.ndarray, path: np.ndarray) -> np.ndarray:
 
 def truth_positions(tt: np.ndarray, tp: np.ndarray, tv: np.ndarray, t) -> np.ndarray:
     """The truth's position (n, 3) at the times ``t`` (inside ``tt``): the cubic Hermite of
-    link/sitl.py ``TruthTrack.at`` on its samples ``tt``, ``tp``, ``tv``, for many times at once."""
+    link/sitl_truth.py ``TruthTrack.at`` on its samples ``tt``, ``tp``, ``tv``, for many times at once."""
+    from link.sitl_truth import hermite
+
     t = np.asarray(t, dtype=float)
     i = np.clip(np.searchsorted(tt, t, side="right") - 1, 0, len(tt) - 2)
     t0, h = tt[i], np.maximum(tt[i + 1] - tt[i], 1e-9)
     a = np.clip((t - t0) / h, 0.0, 1.0)[:, None]
-    h = h[:, None]
-    return ((2 * a**3 - 3 * a**2 + 1) * tp[i] + (a**3 - 2 * a**2 + a) * h * tv[i]
-            + (-2 * a**3 + 3 * a**2) * tp[i + 1] + (a**3 - a**2) * h * tv[i + 1])
+    return hermite(a, h[:, None], tp[i], tv[i], tp[i + 1], tv[i + 1])
 
 
 def time_offset_fit(tt: np.ndarray, tp: np.ndarray, tv: np.ndarray, t, pos, max_s: float = 0.08,
@@ -414,7 +414,7 @@ def restart_table(res: dict) -> str:
 
 def truth_line(tr: dict | None) -> str:
     """Where the truth came from: SIM2 of the SITL's log (exact) or SIM_STATE alone (rebuilt
-    from 1.1 cm steps, link/sitl.py TruthTrack)."""
+    from 1.1 cm steps, link/sitl_truth.py TruthTrack)."""
     if not tr or not tr.get("sim2_samples"):
         why = (tr or {}).get("error") or "no SIM2 in the SITL's log"
         return f"SIM_STATE rebuilt from its 1.1 cm steps ({why})"

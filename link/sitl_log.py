@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
+
 HEAD = b"\xa3\x95"
 FMT_TYPE = 128
 FMT_STRUCT = struct.Struct("<BB4s16s64s")   # type, length, name, format, columns
@@ -149,3 +151,9 @@ class SimLogFollower:
         finally:
             if f is not None:
                 f.close()
+
+
+def read_sim2(path) -> np.ndarray:
+    """Every SIM2 of a finished log: (n, 7) rows of t (SITL s), N, E, D (m from home), vN, vE, vD."""
+    rows = [(t, *p, *v) for t, p, v in DataflashParser().feed(Path(path).read_bytes())]
+    return np.array(rows, dtype=float).reshape(-1, 7)

@@ -133,6 +133,16 @@ def test_replay_reproduces_the_live_estimates(perfect):
     assert out["max_position_difference_m"] < 1e-9  # (its speed: tools/bench_service.py)
 
 
+def test_replay_with_other_settings_runs_them_and_refuses_a_bad_one(perfect):
+    """``overrides`` (tools/sitl_replay.py's variants): the same frames under another rate noise
+    give other estimates; a key the schema does not know is refused, named."""
+    out = replay(perfect["recording"], overrides={"filter": {"sigma_w_deg": 5.0}})
+    assert out["frames"] > 0 and out["compared"] > 0
+    assert out["max_position_difference_m"] > 1e-6   # not the live run's filter
+    with pytest.raises(ValueError, match="sigma_w_degg"):
+        replay(perfect["recording"], overrides={"filter": {"sigma_w_degg": 5.0}})
+
+
 def test_all_high_keeps_tracking_and_covariance_covers_error(perfect):
     # the paper's model (twist), as the reference: twist-bias's velocity-error state takes up
     # part of a misplaced tag's error as a velocity bias, and its covariance covers more of it

@@ -19,7 +19,8 @@ import pytest
 from gcs.config import load_config
 from gcs.sitl import DEFAULT_SITE, Pattern, dump_toml, service_config
 from gcs.sitl_mission import horizontal_limits
-from link.sitl import LATLON_TO_M, Home, TruthTrack, gps_denied_parameters, quat_to_R
+from link.sitl import Home, gps_denied_parameters
+from link.sitl_truth import LATLON_TO_M, TruthTrack, quat_to_R
 
 ROOT = Path(__file__).resolve().parents[1]
 ARDUCOPTER = os.environ.get("TAGNAV_ARDUCOPTER")

@@ -14,7 +14,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from link.sitl import LATLON_TO_M, Home, TruthTrack
+from link.sitl import Home
+from link.sitl_truth import LATLON_TO_M, TruthTrack
 from link.sitl_log import DataflashParser, SimLogFollower
 
 SIM2_TYPE, ATT_TYPE = 201, 35

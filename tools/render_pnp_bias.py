@@ -25,10 +25,9 @@ sys.path.insert(0, str(ROOT))
 def main(argv=None) -> int:
     import cv2
 
-    from estimator.camera import load_camera
     from estimator.detect import Detector
-    from estimator.frames import camera_mount, ned_from_config
-    from estimator.tagmap import load_tagmap
+    from estimator.frames import ned_from_config
+    from gcs.assembly import load_cameras, load_map
     from gcs.config import load_config
     from link.fakevehicle.render import Renderer
 
@@ -41,12 +40,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     cfg = load_config(a.site)
-    cc = cfg.cameras[0]
-    camera = load_camera(cfg.resolve(cc.calibration), cc.calibration_name or None)
-    tagmap = load_tagmap(cfg.resolve(cfg.map.file))
-    T_cv = camera_mount(cc.position, cc.rpy_deg)
-    T_ned_map = ned_from_config(dict(ned_rotation=cfg.map.ned_rotation, yaw_deg=cfg.map.yaw_deg,
-                                     ned_offset=cfg.map.ned_offset))
+    _, camera, T_cv = load_cameras(cfg)[0]
+    tagmap = load_map(cfg)
+    T_ned_map = ned_from_config(vars(cfg.map))
     tags = [(t.id, t.size, t.T_it) for t in tagmap.tags.values()]
     T_ned_v = np.eye(4)
     T_ned_v[:3, 3] = a.ned

@@ -9,15 +9,15 @@ Fly with a recording, then replay it as often as you like:
         --variant filter.sigma_w_deg=0.5 --variant filter.sigma_w_deg=3 \\
         --variant "filter.sigma_w_deg=3,filter.rates_delay_ms=0"
 
-A variant is KEY=VALUE[,KEY=VALUE...] over the recorded service config (values as TOML/JSON:
-numbers, true/false, "strings"); "live" replays it as recorded. The table gives, for the
-pattern and for the hold after it, the estimates' mean error north / east / down and their
-horizontal and vertical RMSE against SIM2 at their time of validity.
+A variant is SECTION.KEY=VALUE[,...] over the recorded service config (values as JSON:
+numbers, true/false, "strings"), replayed by gcs.replay with those settings; "live" replays it
+as recorded. The table gives, for the pattern and for the hold after it, the estimates' mean
+error north / east / down and their horizontal and vertical RMSE against SIM2 at their time of
+validity.
 """
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import sys
 from pathlib import Path
@@ -35,8 +35,9 @@ def _value(text: str):
         return text
 
 
-def apply_variant(config: dict, variant: str) -> dict:
-    out = copy.deepcopy(config)
+def overrides_of(variant: str) -> dict:
+    """{section: {key: value}} of a variant (empty for "live")."""
+    out: dict = {}
     if variant == "live":
         return out
     for part in variant.split(","):
@@ -48,58 +49,42 @@ def apply_variant(config: dict, variant: str) -> dict:
     return out
 
 
-def sim2_truth(log_path: Path) -> np.ndarray:
-    from link.sitl_log import DataflashParser
-
-    parser = DataflashParser()
-    rows = [(t, *p) for t, p, _ in parser.feed(log_path.read_bytes())]
-    if not rows:
-        raise SystemExit(f"{log_path}: no SIM2 in this log")
-    return np.array(rows)
-
-
-def replay_estimates(records: list, meta: dict, variant: str) -> np.ndarray:
+def replay_estimates(recording: Path, variant: str) -> np.ndarray:
     """(t_s, n, e, d) of every estimate the core makes from the recording under ``variant``."""
-    from estimator.types import Twist
-    from gcs.replay import core_from_meta
+    from gcs.replay import replay
 
-    core = core_from_meta(dict(meta, config=apply_variant(meta["config"], variant)), source=variant)
-    out = []
-    for kind, h, img in records:
-        if kind == "T":
-            core.add_twist(Twist(h["time_us"], h["v_body"], h["w_body"], h["source"]))
-        elif kind == "F":
-            res = core.process_frame(img, h["capture_time_us"], h["seq"])
-            core.search_new_tags(img)
-            if res.estimate is not None:
-                out.append((res.estimate.time_us * 1e-6, *res.estimate.position_ned))
-        elif kind == "C":
-            core.coast(h["time_us"])
-    return np.array(out).reshape(-1, 4)
+    out: list[tuple] = []
+
+    def keep(res) -> None:
+        if res.estimate is not None:
+            out.append((res.estimate.time_us * 1e-6, *res.estimate.position_ned))
+
+    replay(recording, on_result=keep, overrides=overrides_of(variant))
+    return np.array(out, dtype=float).reshape(-1, 4)
 
 
 def main(argv=None) -> int:
-    from gcs.recording_read import read_recording
+    from link.sitl_log import read_sim2
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("recording", type=Path, help="the flight's service.record file")
     ap.add_argument("--result", type=Path, required=True, help="the flight's tagnav sitl --json file")
     ap.add_argument("--log", type=Path, help="the SITL's log (default: the one the result names)")
-    ap.add_argument("--variant", action="append", default=None, help="KEY=VALUE[,...] or live (repeatable)")
+    ap.add_argument("--variant", action="append", default=None, help="SECTION.KEY=VALUE[,...] or live (repeatable)")
     a = ap.parse_args(argv)
     res = json.loads(a.result.read_text())
     log = a.log or Path((res.get("truth") or {}).get("log") or "")
     if not log.is_file():
         raise SystemExit(f"{a.result}: names no SITL log ({log}); give --log")
+    S = read_sim2(log)
+    if not len(S):
+        raise SystemExit(f"{log}: no SIM2 in this log")
     marks = res["marks"]
-    S = sim2_truth(log)
-    recs = list(read_recording(a.recording))
-    meta, records = recs[0][1], recs[1:]
     phases = {"pattern": (marks["pattern"] + 2.0, marks["hold"]), "hold": (marks["hold"], marks["land"])}
-    print(f"{a.recording}: {sum(1 for r in records if r[0] == 'F')} frames; truth {log} ({len(S)} SIM2)")
+    print(f"{a.recording}; truth {log} ({len(S)} SIM2)")
     print(f"{'variant':44s} {'phase':8s} {'n':>5s}  {'mean N / E / D (mm)':>24s}  {'h / v RMSE (mm)':>16s}")
     for variant in a.variant or ["live"]:
-        est = replay_estimates(records, meta, variant)
+        est = replay_estimates(a.recording, variant)
         for name, (t0, t1) in phases.items():
             sel = (est[:, 0] > t0) & (est[:, 0] < t1)
             if not sel.any():

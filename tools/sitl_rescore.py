@@ -28,7 +28,7 @@ def _rms_h_v(err: np.ndarray) -> tuple[float, float]:
 
 
 def rescore(result_path: Path) -> dict:
-    from link.sitl_log import DataflashParser
+    from link.sitl_log import read_sim2
 
     res = json.loads(result_path.read_text())
     work = Path(res["work"])
@@ -36,7 +36,7 @@ def rescore(result_path: Path) -> dict:
     logs = sorted((work / "logs").glob("*.BIN"), key=lambda p: p.stat().st_mtime)
     if not logs:
         raise SystemExit(f"{work}/logs: no SITL log")
-    S = np.array([(t, *p) for t, p, _ in DataflashParser().feed(logs[-1].read_bytes())])
+    S = read_sim2(logs[-1])[:, :4]
     if not len(S):
         raise SystemExit(f"{logs[-1]}: no SIM2")
     tt, tp = np.array(series["truth_t"]), np.array(series["truth_p"]).reshape(-1, 3)
