@@ -342,7 +342,8 @@ def test_ros2_gets_a_pose_only_once_the_link_sent_it():
             clock.advance(0.05)
             svc._coast_if_video_gap(clock.monotonic())
         assert svc.core.state == COASTING and svc.sent - handed >= 3, (svc.sent, handed)   # handed to the link ...
-        assert wait_for(lambda: svc.link.counters()["tx_vehicle_silent"] >= 3, 2.0), svc.link.counters()
+        assert wait_for(lambda: svc.link.counters()["tx_vehicle_silent"] >= 3, 2.0), \
+            {k: v for k, v in svc.link.counters().items() if k.startswith("tx_")}   # the drops, not cut off
         assert not _vision(veh, 0.2, answer_timesync=False)                               # ... dropped there
         time.sleep(0.2)
         assert svc.ros2.counters["published"] == len(got), svc.ros2.counters            # and not on ROS 2
