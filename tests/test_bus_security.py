@@ -221,8 +221,14 @@ def test_only_the_vehicles_own_session_answers_its_queries(fleet):
     assert vehicle.info()["zid"] == str(vehicle.session.zid()) != impostor.zid
     key = "tagnav/v1/uav1/status"
     # both queryables are reachable: an unchecked query may get either answer
-    assert wait_for(lambda: len(gcs.query(key, timeout=0.5, replier=vehicle.zid)) == 1
-                    and gcs.counters["foreign_replies"] > 0, 10.0)
+
+    def both_reached() -> bool:
+        try:
+            return len(gcs.query(key, timeout=0.5, replier=vehicle.zid)) == 1 and gcs.counters["foreign_replies"] > 0
+        except BusError:  # the impostor's queryable reached the router before the vehicle's
+            return False
+
+    assert wait_for(both_reached, 10.0)
     for _ in range(5):
         ((k, status),) = gcs.query(key, timeout=1.0, replier=vehicle.zid)
         assert k == key and status["state"] == "tracking" and status["bus"]["zid"] == vehicle.zid
