@@ -50,7 +50,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "audit": ("gcs.study.audit", "estimate each tag's installation error from a flight"),
     "survey": ("gcs.survey", "survey the tags' poses and their Sigma_tau from a walk-through (bundle adjustment)"),
     "calibrate": ("gcs.calibrate", "calibrate the camera from a video, images or a recording of a board"),
-    "sitl": ("gcs.sitl", "fly a site against a real ArduCopter SITL (its EKF3) and score it against the truth"),
+    "sitl": ("gcs.sitl", "fly a site against a real ArduCopter SITL (its EKF3) or PX4 SITL (EKF2) and score it against the truth"),
 }
 
 

@@ -27,19 +27,19 @@ import math
 import os
 import signal
 import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
-from gcs.sitl_config import _parse_value, dump_toml, free_port, service_config
+from gcs.sitl_config import dump_toml, free_port, service_config
 from gcs.sitl_mission import Pattern, horizontal_limits, pattern_centre
-from gcs.sitl_report import analyse, plot, restart_table, restart_timeline, summary_table
+from gcs.sitl_report import plot, restart_table, summary_table
+from gcs.sitl_service import (ServiceWatch, TagnavRun, arm_in, hold_at, latest, pairs, pattern_and_hold, score,
+                              wait_landed, wait_until)
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_SITE = REPO / "configs" / "sites" / "sitl-wall.toml"
@@ -48,6 +48,10 @@ DEFAULT_SITE = REPO / "configs" / "sites" / "sitl-wall.toml"
 def configure(parser) -> None:
     from gcs.cli import positive_float
 
+    parser.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot",
+                        help="the SITL to fly against: ArduCopter (EKF3, default) or PX4 with SIH (EKF2)")
+    parser.add_argument("--px4", default=os.environ.get("TAGNAV_PX4"),
+                        help="the PX4 SITL binary (build/px4_sitl_default/bin/px4; default: $TAGNAV_PX4)")
     parser.add_argument("--arducopter", default=os.environ.get("TAGNAV_ARDUCOPTER"),
                         help="the ArduCopter SITL binary (build/sitl/bin/arducopter; default: $TAGNAV_ARDUCOPTER)")
     parser.add_argument("--site", default=str(DEFAULT_SITE), help="site config (a service config: camera, mount, "
@@ -63,7 +67,8 @@ def configure(parser) -> None:
                         help="EK3_SRC1_POSZ: 6 ExternalNav (vision) or 1 Baro")
     parser.add_argument("--viso-delay-ms", default="auto",
                         help="VISO_DELAY_MS: a number, or 'auto' (boot with 250 ms so that EKF3 sizes its buffer for "
-                             "it, then set TagNav's mavlink.time_advice before arming)")
+                             "it, then set TagNav's mavlink.time_advice before arming); with --autopilot px4, "
+                             "EKF2_EV_DELAY (auto: TagNav's advice, 0 once PX4's TIMESYNC has converged)")
     parser.add_argument("--order", choices=["tagnav-first", "sitl-first"], default="tagnav-first",
                         help="start TagNav before the SITL boots, as in the field (default: EKF3's start discards an "
                              "origin sent before it, and TagNav sends it again), or after EKF3 has started")
@@ -87,7 +92,8 @@ def configure(parser) -> None:
     parser.add_argument("--keyframe-s", type=positive_float, default=None,
                         help="the camera's key-frame interval (s; default: the link profile's, else one a second): "
                              "a (re)started TagNav decodes from the next key frame")
-    parser.add_argument("--instance", type=int, default=0, help="SITL instance (-I, moves its ports; default 0)")
+    parser.add_argument("--instance", type=int, default=0,
+                        help="SITL instance (ArduPilot -I, PX4 -i: moves its ports; default 0)")
     parser.add_argument("--plot", default="tagnav-sitl.png", help="PNG of the flight (empty: none)")
     parser.add_argument("--json", dest="json_out", default=None, help="write the summary as JSON here")
     parser.add_argument("--workdir", default=None, help="keep the SITL's and TagNav's files here (default: a temp dir)")
@@ -179,11 +185,10 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
     relays = _Relays(link_profile, ports)
     link = SitlLink(home, ports["harness"]).start()
     sitl = SitlProcess(binary_path, home, [copter_parm, extra], ports["harness"], relays.mavlink_port, work, instance)
-    tagnav = _Tagnav(svc_toml, work)
+    tagnav = TagnavRun(svc_toml, work)
     exact = SimLogFollower(work / "logs", link.truth.add_exact)
     status: list[dict] = []
-    poses: list[tuple] = []
-    bus = None
+    watch = None
     camera_sim = None
     stop_hb = threading.Event()
     marks: dict = {}
@@ -201,7 +206,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         sitl.start()
         exact.start()
         log(f"SITL started: {' '.join(sitl.command())}")
-        _wait(lambda: link.rec.heartbeat, 60, "no HEARTBEAT from the SITL (its log: %s)" % sitl.log_path, sitl)
+        wait_until(lambda: link.rec.heartbeat, 60, "no HEARTBEAT from the SITL (its log: %s)" % sitl.log_path, sitl)
         threading.Thread(target=heartbeats, daemon=True).start()
         from link.sitl import apm
 
@@ -210,43 +215,25 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
             link.set_message_interval(msg_id, hz)
         if field_elevation:
             link.param_set("BARO_FIELD_ELV", home.alt_m)
-        _wait(lambda: link.truth.latest_t() is not None, 30, "no SIM_STATE from the SITL", sitl)
+        wait_until(lambda: link.truth.latest_t() is not None, 30, "no SIM_STATE from the SITL", sitl)
         camera_sim = SitlCamera(link, camera, [(t.id, t.size, t.T_it) for t in tagmap.tags.values()], tagmap.family,
                                 T_cv, T_ned_map, f"udp://127.0.0.1:{relays.video_port}", rate_hz=camera_hz,
                                 hold_s=hold_ms / 1e3, keyframe_s=keyframe_s or relays.keyframe_s,
                                 bitrate_kbit_s=relays.bitrate_kbit_s)
         camera_sim.start()
         if order == "sitl-first":
-            _wait(lambda: any("EKF3 IMU0 initialised" in t for t in link.texts()), 60, "EKF3 did not start", sitl)
+            wait_until(lambda: any("EKF3 IMU0 initialised" in t for t in link.texts()), 60, "EKF3 did not start", sitl)
             tagnav.start()
             log(f"tagnav run started after EKF3 (log {tagnav.log_path})")
-        from link.bus import Bus, BusConfig
-
-        t_bus = time.monotonic() + 30
-        while bus is None:   # the service's listener comes up a few seconds after its start
-            try:
-                bus = Bus(BusConfig(mode="client", connect=[f"tcp/127.0.0.1:{ports['bus']}"]), cfg.service.vehicle_id)
-            except Exception:
-                if time.monotonic() > t_bus or not tagnav.alive():
-                    raise
-                time.sleep(1.0)
-        bus.subscribe("status", lambda key, payload: status.append(payload) if isinstance(payload, dict) else None)
-
-        def on_pose(key, payload):   # TagNav's estimates as it published them (if the autopilot routes none)
-            if isinstance(payload, dict) and payload.get("sent"):
-                c = np.asarray(payload["covariance_ned"], dtype=float)
-                sig = np.sqrt(np.clip(np.diag(c)[:3], 0, None)) if c.shape == (6, 6) else [math.nan] * 3
-                poses.append((payload["time_us"] * 1e-6, link.boot_now(), *payload["position_ned"],
-                              *payload["rpy_ned"], *sig, payload["reset_counter"]))
-
-        bus.subscribe("pose", on_pose)
-        _wait(lambda: any("is using external nav data" in t for t in link.texts()), 90,
-              "EKF3 never said it uses external nav data", sitl, tagnav)
+        watch = ServiceWatch(ports["bus"], cfg.service.vehicle_id, link, tagnav)
+        status = watch.status
+        wait_until(lambda: any("is using external nav data" in t for t in link.texts()), 90,
+                   "EKF3 never said it uses external nav data", sitl, tagnav)
         marks["extnav"] = link.boot_now()
         log("EKF3 uses external nav data")
         time.sleep(5.0)
         if auto_delay:
-            adv = _latest(status, "mavlink", "time_advice", "viso_delay_ms")
+            adv = latest(status, "mavlink", "time_advice", "viso_delay_ms")
             if adv is not None:
                 # to the millisecond the advice's note gives: at 2 m/s EKF3's along-track error moves
                 # by 2 mm a millisecond of its fusion time
@@ -259,16 +246,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         if height_source == "baro":
             result["baro_alt_offset_m"] = _baro_alt_offset(link, log)
         # arm in GUIDED (the IMU consistency checks hold the first arm ~20 s after boot)
-        t_end = time.monotonic() + 90
-        while not link.armed() and time.monotonic() < t_end:
-            link.set_mode("GUIDED")
-            time.sleep(0.5)
-            link.arm()
-            time.sleep(2.0)
-            if tagnav.proc is not None and tagnav.proc.poll() is not None:
-                raise RuntimeError(f"tagnav run exited ({tagnav.proc.returncode}); its log: {tagnav.log_path}")
-        if not link.armed():
-            raise RuntimeError("the vehicle did not arm in 90 s: " + "; ".join(link.texts()[-8:]))
+        arm_in(link, "GUIDED", tagnav)
         marks["armed"] = link.boot_now()
         log("armed in GUIDED")
         # the pattern's centre: 1.5 m from the wall's middle tag, at its height
@@ -278,69 +256,28 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         f_ned = R_nm @ np.array([math.cos(yaw_map), math.sin(yaw_map), 0.0])
         yaw_ned = math.atan2(f_ned[1], f_ned[0])
         link.takeoff(-centre_ned[2])
-        _wait(lambda: _ekf_z(link) is not None and _ekf_z(link) < centre_ned[2] + 0.15, 30, "take-off did not climb",
-              sitl)
+        wait_until(lambda: _ekf_z(link) is not None and _ekf_z(link) < centre_ned[2] + 0.15, 30,
+                   "take-off did not climb", sitl)
         time.sleep(2.0)
         # to the pattern's start, then the pattern with velocity feed-forward at 10 Hz
         pat = Pattern(centre_ned, pattern_s, yaw_ned, speed=speed, limits=horizontal_limits(sitl_params))
         p0, _ = pat.at(0.0)
-        for _ in range(60):
-            link.goto_ned(p0, yaw_rad=yaw_ned)
-            time.sleep(0.1)
-        marks["pattern"] = link.boot_now()
-        log(f"pattern {pattern_s:.0f} s from {np.round(p0, 2).tolist()} (NED)")
-        h0 = time.monotonic()
-        gap = None
-        if video_gap is not None:
-            b0 = marks["pattern"] + video_gap[0]
-            gap = (b0, b0 + video_gap[1])
-            camera_sim.paused.append(gap)
-        restarter: threading.Thread | None = None
-
-        def restart() -> None:
-            wall_to_boot = (link.boot_now() or math.nan) - time.time()
-            walls = tagnav.restart()
-            marks["restart"] = link.boot_now()
-            result["restart"] = dict(wall_to_boot_s=wall_to_boot, **{k: v + wall_to_boot for k, v in walls.items()})
-            log("tagnav run restarted")
-
-        while (t := time.monotonic() - h0) <= pattern_s:
-            p, v, acc = pat.state(t)
-            # the pass: its whole kinematic target (GUIDED advances it between messages), at 20 Hz
-            link.goto_ned(p, v, yaw_ned, acc if speed else None)
-            commanded.append((link.boot_now(), *p))
-            if restart_tagnav_at is not None and restarter is None and t >= restart_tagnav_at:
-                # beside the targets: they go on at their rate while the old run stops
-                restarter = threading.Thread(target=restart, name="tagnav-restart", daemon=True)
-                restarter.start()
-            time.sleep(0.05 if speed else 0.1)
-        if restarter is not None:
-            restarter.join(30)
-        marks["hold"] = link.boot_now()
-        p_end, _ = pat.at(pattern_s)
-        for _ in range(50):
-            link.goto_ned(p_end, yaw_rad=yaw_ned)
-            commanded.append((link.boot_now(), *p_end))
-            time.sleep(0.1)
+        hold_at(link, p0, yaw_ned, 6.0)
+        pattern_and_hold(link, camera_sim, tagnav, pat, yaw_ned, pattern_s, speed, commanded, marks, result,
+                         video_gap, restart_tagnav_at, log)
         link.request_message(apm.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
         link.request_message(apm.MAVLINK_MSG_ID_HOME_POSITION)
         marks["land"] = link.boot_now()
         log("landing")
         link.set_mode("LAND")
-        t_end = time.monotonic() + 40
-        while link.armed() and time.monotonic() < t_end:
-            time.sleep(0.5)
-        result["landed"] = not link.armed()
-        marks["end"] = link.boot_now()
-        if gap is not None:
-            marks["gap"] = gap
+        wait_landed(link, marks, result)
     finally:
         stop_hb.set()
         if camera_sim is not None:
             camera_sim.stop()
         final = tagnav.stop()
-        if bus is not None:
-            bus.close()
+        if watch is not None:
+            watch.close()
         # the log's last SIM2 reaches the file within 2 s (AP_Logger_File::io_timer)
         t_log = time.monotonic() + 3.0
         while ("end" in marks and sitl.alive() and time.monotonic() < t_log
@@ -355,22 +292,7 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
                            exact_from=link.truth.xt[0] if link.truth.xt else None,
                            exact_until=link.truth.exact_until(), error=exact.error,
                            rebuilt_error=link.truth.rebuilt_error)
-    result["marks"] = marks
-    result["sitl_clock_rate"] = link.clock.rate()
-    result["tagnav_final_status"] = final
-    result["status_last"] = status[-1] if status else None
-    if not link.rec.vision and poses:
-        link.rec.vision.extend(poses)
-        result["tagnav_estimates_from"] = "bus pose (the autopilot routed no VISION_POSITION_ESTIMATE)"
-    else:
-        result["tagnav_estimates_from"] = "VISION_POSITION_ESTIMATE routed by the autopilot"
-    result.update(analyse(link, camera_sim, np.array(commanded, dtype=float).reshape(-1, 4), marks))
-    if "restart" in result:
-        result["restart"]["timeline"] = restart_timeline(tagnav.log_path.read_text(errors="replace").splitlines(),
-                                                         result["restart"], link.rec.vision)
-    if result.get("series"):
-        (work / "series.json").write_text(json.dumps(result["series"]))
-    return result
+    return score(result, link, camera_sim, commanded, marks, tagnav, watch, final, work)
 
 
 class _Relays:
@@ -431,88 +353,6 @@ def _ekf_z(link):
     return link.rec.ekf_pos[-1][3] if link.rec.ekf_pos else None
 
 
-def _latest(status: list, *keys):
-    for s in reversed(status):
-        v = s
-        for k in keys:
-            v = v.get(k) if isinstance(v, dict) else None
-        if v is not None:
-            return v
-    return None
-
-
-def _wait(pred, timeout: float, what: str, *procs) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        for p in procs:
-            if not p.alive():
-                raise RuntimeError(f"{what}: {type(p).__name__} exited")
-        time.sleep(0.2)
-    raise RuntimeError(what)
-
-
-class _Tagnav:
-    """``tagnav run`` as a subprocess (its own process: the renderer here does not share its GIL)."""
-
-    def __init__(self, config: Path, work: Path):
-        self.config = config
-        self.log_path = work / "tagnav.log"
-        self.state_path = work / "tagnav-state.json"   # reset_counter across a restart
-        self.proc: subprocess.Popen | None = None
-        self._log: IO[str] | None = None
-
-    def start(self) -> None:
-        self._log = open(self.log_path, "a")
-        self.proc = subprocess.Popen([sys.executable, "-m", "gcs.cli", "run", "--config", str(self.config),
-                                      "--state", str(self.state_path)],
-                                     stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                     env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
-
-    def alive(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def stop(self) -> dict | None:
-        if self.proc is None:
-            return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        if self._log is not None:
-            self._log.close()
-        for line in reversed(self.log_path.read_text(errors="replace").splitlines()):
-            if "final status: " in line:
-                try:
-                    return json.loads(line.split("final status: ", 1)[1])
-                except ValueError:
-                    return None
-        return None
-
-    def restart(self) -> dict:
-        """Stop it as systemd's restart does (SIGINT, wait for the exit), start it again; the
-        wall-clock times (s) of the signal, the exit and the new process's start."""
-        t_signal = time.time()
-        self.stop()
-        t_exited = time.time()
-        self.start()
-        return dict(signal=t_signal, exited=t_exited, spawned=time.time())
-
-
-def _pairs(items: list, what: str) -> dict:
-    out = {}
-    for it in items:
-        if "=" not in it:
-            raise ValueError(f"{what} {it!r}: expected NAME=VALUE")
-        k, v = it.split("=", 1)
-        out[k.strip()] = _parse_value(v.strip())
-    return out
-
-
 def run(args) -> int:
     import logging
 
@@ -524,22 +364,43 @@ def run(args) -> int:
         # started: a background job of a script inherits SIGINT ignored, and Python then never
         # raises KeyboardInterrupt (the harness waited out its 60 s for a heartbeat instead)
         signal.signal(signal.SIGINT, signal.default_int_handler)
-    if not args.arducopter:
+    px4 = args.autopilot == "px4"
+    if px4:
+        if not args.px4:
+            return error("sitl: no PX4 SITL binary: give --px4 (build/px4_sitl_default/bin/px4) or set TAGNAV_PX4",
+                         EXIT_USAGE)
+        unsupported = [opt for opt, used in (("--link", args.link_profile != "none"),
+                                             ("--order sitl-first", args.order != "tagnav-first"),
+                                             ("--height-source baro", args.height_source != "vision"),
+                                             ("--field-elevation", args.field_elevation),
+                                             ("--defaults", args.defaults is not None)) if used]
+        if unsupported:
+            return error(f"sitl: {', '.join(unsupported)}: ArduPilot's only (--autopilot px4 flies the "
+                         "vision-height set-up on loopback)", EXIT_USAGE)
+    elif not args.arducopter:
         return error("sitl: no ArduCopter SITL binary: give --arducopter or set TAGNAV_ARDUCOPTER", EXIT_USAGE)
     try:
-        params = _pairs(args.param, "--param")
-        overrides = _pairs(args.service_set, "--set")
-        res = fly(args.arducopter, args.site, args.defaults, args.pattern_s, args.speed, args.height_source,
-                  args.viso_delay_ms, args.order, args.field_elevation, args.video_gap, args.restart_tagnav_at,
-                  params, overrides, args.instance, args.workdir, camera_hz=args.camera_hz,
-                  link_profile=args.link_profile, keyframe_s=args.keyframe_s)
+        params = pairs(args.param, "--param")
+        overrides = pairs(args.service_set, "--set")
+        if px4:
+            from gcs.sitl_px4 import fly_px4
+
+            res = fly_px4(args.px4, args.site, args.pattern_s, args.speed, args.viso_delay_ms, args.video_gap,
+                          args.restart_tagnav_at, params, overrides, args.instance, args.workdir,
+                          camera_hz=args.camera_hz, keyframe_s=args.keyframe_s)
+        else:
+            res = fly(args.arducopter, args.site, args.defaults, args.pattern_s, args.speed, args.height_source,
+                      args.viso_delay_ms, args.order, args.field_elevation, args.video_gap, args.restart_tagnav_at,
+                      params, overrides, args.instance, args.workdir, camera_hz=args.camera_hz,
+                      link_profile=args.link_profile, keyframe_s=args.keyframe_s)
     except (ValueError, FileNotFoundError) as exc:
         return error(f"sitl: {exc}", EXIT_USAGE)
     except OSError as exc:
         return error(f"sitl: cannot start: {exc}", EXIT_START)
     except RuntimeError as exc:
         return error(f"sitl: {exc}", EXIT_FAILURE)
-    print(f"\nTagNav against ArduCopter SITL: {Path(res['site']).name}, {res['pattern_s']:g} s pattern\n")
+    what = "PX4 SITL (SIH)" if px4 else "ArduCopter SITL"
+    print(f"\nTagNav against {what}: {Path(res['site']).name}, {res['pattern_s']:g} s pattern\n")
     print(summary_table(res))
     if (rt := restart_table(res)):
         print("\n  the restart of tagnav run (ms since the old run's last estimate was captured, + since the line before):")

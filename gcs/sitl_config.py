@@ -51,15 +51,18 @@ def _parse_value(text: str):
         return text
 
 
-def service_config(site: Path, ports: dict, origin: tuple, latency_ms: float, overrides: dict) -> dict:
-    """The site's config with this run's ports, origin and camera timing (paths made absolute)."""
+def service_config(site: Path, ports: dict, origin: tuple, latency_ms: float, overrides: dict,
+                   mavlink_url: str | None = None) -> dict:
+    """The site's config with this run's ports, origin and camera timing (paths made absolute).
+    ``mavlink_url``: where TagNav's MAVLink goes (default: ``udpin`` on ``ports['tagnav']``, where
+    ArduPilot's SITL sends)."""
     data = tomllib.loads(site.read_text())
     base = site.parent
     for sec, key in (("camera", "calibration"), ("map", "file")):
         if key in data.get(sec, {}):
             data[sec][key] = str((base / data[sec][key]).resolve())
     data.setdefault("service", {})
-    data.setdefault("mavlink", {}).update(url=f"udpin:127.0.0.1:{ports['tagnav']}", origin_lat_deg=origin[0],
+    data.setdefault("mavlink", {}).update(url=mavlink_url or f"udpin:127.0.0.1:{ports['tagnav']}", origin_lat_deg=origin[0],
                                           origin_lon_deg=origin[1], origin_alt_m=origin[2])
     data.setdefault("video", {}).update(source=f"udp://127.0.0.1:{ports['video']}", timestamps="mapped",
                                         latency_ms=float(latency_ms))

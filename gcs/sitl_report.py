@@ -413,20 +413,26 @@ def restart_table(res: dict) -> str:
 
 
 def truth_line(tr: dict | None) -> str:
-    """Where the truth came from: SIM2 of the SITL's log (exact) or SIM_STATE alone (rebuilt
-    from 1.1 cm steps, link/sitl_truth.py TruthTrack)."""
+    """Where the truth came from: the SITL's log (exact: ArduPilot's SIM2, PX4's
+    ``vehicle_local_position_groundtruth``) or its MAVLink truth alone (SIM_STATE /
+    HIL_STATE_QUATERNION, rebuilt from 1.1 cm steps, link/sitl_truth.py TruthTrack)."""
+    px4 = bool(tr and tr.get("source"))
+    exact, sent = (f"{tr['source']} of PX4's ULog", "HIL_STATE_QUATERNION") if px4 and tr else ("SIM2 of the SITL's log",
+                                                                                               "SIM_STATE")
     if not tr or not tr.get("sim2_samples"):
-        why = (tr or {}).get("error") or "no SIM2 in the SITL's log"
-        return f"SIM_STATE rebuilt from its 1.1 cm steps ({why})"
-    out = f"SIM2 of the SITL's log, exact ({tr['sim2_samples']} samples from {tr['exact_from']:.1f} s)"
+        why = (tr or {}).get("error") or f"no {exact}"
+        return f"{sent} rebuilt from its 1.1 cm steps ({why})"
+    out = f"{exact}, exact ({tr['sim2_samples']} samples from {tr['exact_from']:.1f} s)"
     rb = tr.get("rebuilt_error")
     if rb:
-        out += " / SIM_STATE rebuilt off by N/E/D RMSE " + "/".join(f"{x:.1f}" for x in rb["rmse_mm"]) + " mm"
+        out += f" / {sent} rebuilt off by N/E/D RMSE " + "/".join(f"{x:.1f}" for x in rb["rmse_mm"]) + " mm"
     return out
 
 
 def summary_table(res: dict) -> str:
     s = res.get("summary") or {}
+    px4 = res.get("autopilot") == "PX4"
+    ekf = "EKF2" if px4 else "EKF3"
 
     def f(key, fmt="{:.2f}"):
         v = s.get(key)
@@ -437,18 +443,21 @@ def summary_table(res: dict) -> str:
          + (f" / link {res['link_profile']}" if res.get("link_profile", "none") != "none" else "")
          + (f" / params {res['params']}" if res["params"] else "")
          + (f" / service {res['service_overrides']}" if res["service_overrides"] else "")),
-        ("VISO_DELAY_MS", str(res.get("viso_delay_ms"))),
+        ("EKF2_EV_DELAY" if px4 else "VISO_DELAY_MS", str(res.get("ev_delay_ms" if px4 else "viso_delay_ms"))),
+        *([("EKF2 dates TagNav's estimates before their arrival (p50)",
+            f"{res['ev_dated_before_arrival_ms_p50']:.1f} ms (PX4's TIMESYNC converged)")]
+          if px4 and res.get("ev_dated_before_arrival_ms_p50") is not None else []),
         ("truth", truth_line(res.get("truth"))),
         *([("BARO_ALT_OFFSET (TagNav's height on the ground)", f"{res['baro_alt_offset_m']:.3f} m")]
           if res.get("baro_alt_offset_m") is not None else []),
-        ("EKF3 vs truth, horizontal RMSE / max", f"{f('ekf_h_rmse_cm')} / {f('ekf_h_max_cm')} cm"),
-        ("EKF3 vs truth, vertical RMSE / mean / max", f"{f('ekf_v_rmse_cm')} / {f('ekf_v_mean_cm', '{:+.2f}')} / "
+        (f"{ekf} vs truth, horizontal RMSE / max", f"{f('ekf_h_rmse_cm')} / {f('ekf_h_max_cm')} cm"),
+        (f"{ekf} vs truth, vertical RMSE / mean / max", f"{f('ekf_v_rmse_cm')} / {f('ekf_v_mean_cm', '{:+.2f}')} / "
                                                       f"{f('ekf_v_max_cm')} cm"),
-        ("EKF3 vs truth, worst 3-D", f"{f('ekf_3d_max_cm')} cm"),
-        ("on the ground: true down / EKF3 - truth / TagNav - truth",
+        (f"{ekf} vs truth, worst 3-D", f"{f('ekf_3d_max_cm')} cm"),
+        (f"on the ground: true down / {ekf} - truth / TagNav - truth",
          f"{f('true_ground_d_cm', '{:+.2f}')} / {f('ekf_ground_v_mean_cm', '{:+.2f}')} / "
          f"{f('tagnav_ground_v_mean_cm', '{:+.2f}')} cm (down +)"),
-        ("EKF3 / true down at the field-elevation reset", f"{f('ekf_d_at_field_elevation_cm', '{:+.2f}')} / "
+        (f"{ekf} / true down at the field-elevation reset", f"{f('ekf_d_at_field_elevation_cm', '{:+.2f}')} / "
                                                           f"{f('true_d_at_field_elevation_cm', '{:+.2f}')} cm"),
         ("GPS_GLOBAL_ORIGIN altitude echoed", f"{f('origin_reported_alt_m', '{:.3f}')} m"),
         ("flown vs commanded RMSE / max (at the same time)", f"{f('path_rmse_cm')} / {f('path_max_cm')} cm"),
@@ -478,11 +487,11 @@ def summary_table(res: dict) -> str:
                                                                    f"{f('tagnav_h_rmse_at_valid_mm')} mm"),
         ("TagNav along-track error / speed (moving) / vertical mean", f"{f('tagnav_along_track_ms', '{:+.1f}')} ms / "
                                                             f"{f('tagnav_v_mean_mm', '{:+.1f}')} mm (down +)"),
-        ("EKF3 best-fit shift / h RMSE there", f"{f('ekf_valid_minus_time_ms', '{:+.1f}')} ms / "
+        (f"{ekf} best-fit shift / h RMSE there", f"{f('ekf_valid_minus_time_ms', '{:+.1f}')} ms / "
                                                f"{f('ekf_h_rmse_at_shift_cm')} cm"),
-        ("EKF3 test ratios max (vel, pos h, pos v, yaw)",
+        (f"{ekf} test ratios max (vel, pos h, pos v, yaw)",
          ", ".join(f"{v:.2f}" for k, v in list((s.get("ekf_test_ratio_max") or {}).items())[:4]) or "n/a"),
-        ("EKF3 alerts in STATUSTEXT", "; ".join(s.get("ekf_alerts") or []) or "none"),
+        (f"{ekf} alerts in STATUSTEXT", "; ".join(s.get("ekf_alerts") or []) or "none"),
         ("landed (disarmed)", str(res.get("landed"))),
         ("SITL clock rate / camera frames / render p50",
          f"{res.get('sitl_clock_rate') or float('nan'):.5f} x real time / {s.get('camera_frames', 'n/a')} / "

@@ -241,7 +241,7 @@ class SitlLink:
         self.port = self.sock.getsockname()[1]
         self.mav = apm.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
-        self.peer = None
+        self.peer: tuple[str, int] | None = None
         self.target_system = 1
         self.clock = BootClock()
         self.truth = TruthTrack(home)

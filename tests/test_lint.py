@@ -42,7 +42,6 @@ OVER_THE_COMPLEXITY_LIMIT = {
     "gcs/record.py::read_records",
     "gcs/recording.py::check_record",
     "gcs/sitl_report.py::analyse",
-    "gcs/sitl.py::fly",
     "gcs/study/mc_propagation.py::run_propagation_cell",
     "gcs/survey.py::run",
     "link/bus.py::to_zenoh_json",

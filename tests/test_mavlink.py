@@ -432,6 +432,35 @@ def test_origin_state_follows_what_the_vehicle_reports():
     assert link.origin_state == "lost" and link.counters()["origin_losses"] == 3
 
 
+def test_a_starting_px4_gets_the_origin_only_once_its_ekf2_runs():
+    """PX4 takes an origin sent while it boots, before EKF2's filter starts, and every height
+    after is off by the origin's altitude (PX4's SITL: LOCAL_POSITION_NED z +488 m, the vehicle
+    climbed away in OFFBOARD). So a PX4 whose heartbeat says MAV_STATE_UNINIT (its pre-flight
+    checks not yet passed) and whose clock reads under 10 s gets none; at STANDBY it does. An
+    ArduPilot gets it at once whatever its state."""
+    def hb(autopilot, state):
+        return _wire(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, autopilot, 0, 0, state, 3))
+
+    link = MavlinkLink("udpin:127.0.0.1:0")
+    link.set_origin(*ORIGIN)
+    link._on_HEARTBEAT(hb(mavlink2.MAV_AUTOPILOT_PX4, mavlink2.MAV_STATE_UNINIT))
+    assert link.vehicle.autopilot == "PX4"
+    for k in range(5):
+        link.origin.poll(float(k), 1, 1)
+    c = link.counters()
+    assert c["origin_sends"] == 0 and c["origin"] == "sending" and "EKF2" in c["origin_held_for"], c
+    link._on_HEARTBEAT(hb(mavlink2.MAV_AUTOPILOT_PX4, mavlink2.MAV_STATE_STANDBY))
+    link.origin.poll(10.0, 1, 1)
+    c = link.counters()
+    assert c["origin_sends"] == 1 and c["origin_held_for"] is None, c
+
+    other = MavlinkLink("udpin:127.0.0.1:0")
+    other.set_origin(*ORIGIN)
+    other._on_HEARTBEAT(hb(mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink2.MAV_STATE_UNINIT))
+    other.origin.poll(0.0, 1, 1)
+    assert other.counters()["origin_sends"] == 1
+
+
 def test_a_streaming_autopilot_is_asked_for_its_heartbeat():
     """TagNav started while the autopilot flies: the vehicle streams ATTITUDE but its next
     heartbeat is up to a second away. The link asks for it (MAV_CMD_REQUEST_MESSAGE to the

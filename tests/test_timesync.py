@@ -123,6 +123,35 @@ def test_clock_jump_resets_on_the_third_sample(jump_s):
     assert f.resets == 1 and not f.converged                      # starts over from the three samples
 
 
+@pytest.mark.parametrize("rate", [0.991, 1.02])
+def test_a_simulators_clock_at_another_rate_is_tracked_not_taken_as_jumps(rate):
+    """PX4's SIH in lockstep runs at 0.99x real time (measured here against PX4's own SITL): the
+    offset moves 9 ms a second, a crystal's bound (500 ppm) cannot follow it, and a window's
+    mean fell 20 ms behind within seconds: a "clock jump" every 5 s, each a new clock epoch.
+    Its rate is taken once a line explains the suspects; the offset then holds to the truth,
+    and a real jump on that clock still resets it."""
+    sim, f = SimLink(seed=5, drift=rate - 1.0, d_mean=0.3 * MS, d_sd=0.1 * MS, loss=0.0), TimesyncFilter()
+    results = [r for r, _ in sim.run(f, 120.0, period_s=1.0)]
+    assert "reset" not in results and f.resets == 0 and results.count("rate") == 1, results
+    assert f.drift_ppm == pytest.approx((rate - 1.0) * 1e6, abs=50)
+    errs = [abs(f.offset_at(now) - sim.true_offset(now)) / MS for _, now in sim.run(f, 30.0, period_s=1.0)]
+    assert max(errs) < 1.0, max(errs)
+    t = sim.t + 900 * MS   # between samples the rate carries the estimate
+    assert abs(f.offset_at(t) - sim.true_offset(t)) / MS < 1.0
+    sim.offset += 2_000_000_000   # the simulator restarts its clock: still a jump
+    assert [r for r, _ in sim.run(f, 0.3)] == ["suspect", "suspect", "reset"]
+
+
+def test_a_small_jump_on_a_steady_clock_is_a_jump_not_a_rate():
+    """25 ms, just past the jump margin, after a minute on a crystal's clock: no line with the
+    samples of that minute meets the samples after it."""
+    sim, f = SimLink(seed=6, drift=20e-6, d_mean=0.3 * MS, d_sd=0.1 * MS, loss=0.0), TimesyncFilter()
+    list(sim.run(f, 60.0, period_s=1.0))
+    sim.offset += 25 * MS
+    results = [r for r, _ in sim.run(f, 0.3)]
+    assert results == ["suspect", "suspect", "reset"], results
+
+
 def test_round_trip_limit_is_configurable():
     f = TimesyncFilter(max_rtt_ns=100 * MS)
     assert f.update(5 * 10 ** 9, 0, 150 * MS) == "rejected" and f.offset_ns is None

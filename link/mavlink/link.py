@@ -124,7 +124,7 @@ class MavlinkLink:
                                    link_kbit_s * 1000.0 / 8.0)
         self.rates = MessageRates(self.events, send, rates, key is not None)
         self.text = StatusText(send)
-        self.origin = Origin(self.events, send, self.clock, origin_confirm_timeout_s)
+        self.origin = Origin(self.events, send, self.clock, origin_confirm_timeout_s, self.vehicle)
         self._handlers: dict[str, Callable] = {
             "HEARTBEAT": self.vehicle.on_HEARTBEAT, "TIMESYNC": self.clock.on_TIMESYNC,
             "COMMAND_ACK": self.rates.on_COMMAND_ACK, "GPS_GLOBAL_ORIGIN": self.origin.on_GPS_GLOBAL_ORIGIN,

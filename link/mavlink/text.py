@@ -18,6 +18,15 @@ ORIGIN_CHECK_S = 2.0         # confirmed (or given up): GPS_GLOBAL_ORIGIN asked 
 ORIGIN_LOST_S = 5.0          # confirmed, then no matching report for this long (two requests unanswered): lost
 # An EKF (re)starting (AP_NavEKF3_core.cpp InitialiseFilterBootstrap; EKF2 alike): discards the origin
 EKF_START_TEXT = re.compile(r"EKF\d? IMU\d+ initialised")
+#: PX4 takes an origin before EKF2's filter has started (EKF2.cpp: VEHICLE_CMD_SET_GPS_GLOBAL_ORIGIN ->
+#: Ekf::setAltOrigin), and the height it then starts with is local, not above that origin: every
+#: LOCAL_POSITION_NED z after is off by the origin's altitude (seen against PX4's SITL: +488 m, and
+#: an OFFBOARD take-off climbed 16 m before its failsafe). So a PX4 gets the origin once its heartbeat
+#: says its pre-flight checks pass (MAV_STATE_STANDBY or later: EKF2 running), or once it has been up
+#: this long (EKF2 starts within 2 s of boot; a vehicle whose checks never pass still gets it).
+PX4_ORIGIN_UPTIME_US = 10_000_000
+PX4_READY_STATES = (mavlink2.MAV_STATE_STANDBY, mavlink2.MAV_STATE_ACTIVE, mavlink2.MAV_STATE_CRITICAL,
+                    mavlink2.MAV_STATE_EMERGENCY)
 
 
 class StatusText:
@@ -82,8 +91,10 @@ class Origin:
     report: only asked for from then on, and sent again after a reboot or an EKF start).
     """
 
-    def __init__(self, events: Events, send: Callable, clock: ClockSync, confirm_timeout_s: float = 30.0):
+    def __init__(self, events: Events, send: Callable, clock: ClockSync, confirm_timeout_s: float = 30.0,
+                 vehicle=None):
         self.events, self._send, self.clock = events, send, clock
+        self.vehicle = vehicle      # link/mavlink/vehicle.py Vehicle: which autopilot, its MAV_STATE
         self.confirm_timeout_s = float(confirm_timeout_s)
         self._origin: tuple[float, float, float] | None = None
         self.state = "none"
@@ -121,8 +132,22 @@ class Origin:
         self._again("lost")
         self.events.say(f"origin lost: {reason}; sending it again", logging.WARNING)
 
+    def held_for(self) -> str | None:
+        """Why the origin waits (a PX4 whose EKF2 has not started: PX4_ORIGIN_UPTIME_US), or None."""
+        v = self.vehicle
+        if v is None or v.autopilot != "PX4" or v.system_status in PX4_READY_STATES:
+            return None
+        up = self.clock.now_us()
+        if up is not None and up >= PX4_ORIGIN_UPTIME_US:
+            return None
+        return "PX4 starting (its EKF2 would take the origin's altitude as an offset of every height)"
+
     def poll(self, now: float, target_system: int, target_component: int) -> None:
         if self._origin is None or now < self._next:
+            return
+        if self.state in ("sending", "lost") and (why := self.held_for()) is not None:
+            self.events.once("origin_held", f"origin held until the vehicle is ready: {why}")
+            self._next = now + 0.2
             return
         if self.state == "confirmed" and self._seen_at is not None and now - self._seen_at > ORIGIN_LOST_S:
             self._lose(f"the vehicle has not reported it for {now - self._seen_at:.1f} s (GPS_GLOBAL_ORIGIN "
@@ -202,4 +227,5 @@ class Origin:
         return dict(origin=self.state, origin_sends=self.sends, origin_reports=self.reports,
                     origin_confirmations=self.confirmations, origin_losses=self.losses,
                     origin_lost_reason=self.lost_reason,
+                    origin_held_for=self.held_for() if self.state in ("sending", "lost") else None,
                     origin_seen_s_ago=None if seen is None else round(self.clock.local_clock.monotonic() - seen, 3))

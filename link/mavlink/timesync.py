@@ -13,6 +13,16 @@ TIMESYNC_JUMP_MARGIN_NS = 20_000_000   # beyond a sample's own error bound: a cl
 TIMESYNC_JUMP_SAMPLES = 3      # consecutive such samples, agreeing among themselves, reset the filter
 TIMESYNC_MAX_DRIFT = 5e-4      # |d offset / dt| bound (crystals are ~50 ppm)
 TIMESYNC_DRIFT_MIN_SPAN_NS = 30_000_000_000   # drift is fitted only over at least 30 s of samples
+#: A vehicle clock up to this far from ours in rate is a simulator's, not a crystal's: PX4's SIH in
+#: lockstep runs at 0.99x real time (src/modules/simulation/simulator_sih/sih.cpp ``lockstep_loop``
+#: sleeps a step's interval less its compute, and every sleep overshoots). Its offset moves 10 ms
+#: a second; a window's mean lags it past the jump margin within seconds. Suspects that one line of
+#: such a slope explains, with the window, are that rate (:meth:`TimesyncFilter.update`), not a jump.
+TIMESYNC_MAX_RATE = 0.05
+TIMESYNC_RATE_MIN_SPAN_NS = 2_000_000_000   # the rate is taken from at least this span of samples
+#: ... each within its half round trip and this of the line: a simulator's clock advances in its
+#: steps (SIH: 2.5 ms), which TIMESYNC's answers carry
+TIMESYNC_RATE_FIT_NS = 5_000_000
 
 
 class TimesyncFilter:
@@ -44,6 +54,7 @@ class TimesyncFilter:
         self._t_ref = 0
         self._uncertainty_ns: float | None = None   # half the window's best round trip (set by _fit)
         self._fit_bound_ns = 0.0   # half the largest round trip among the samples of the fit (set by _fit)
+        self._free_rate = False    # a rate beyond a crystal's was shown: fitted from every window
         self.samples = 0       # accepted since the last reset
         self.resets = 0
 
@@ -54,6 +65,7 @@ class TimesyncFilter:
         self._a, self._b, self.samples = 0.0, 0.0, 0
         self._uncertainty_ns = None
         self._fit_bound_ns = 0.0
+        self._free_rate = False
 
     @property
     def offset_ns(self) -> float | None:
@@ -90,7 +102,8 @@ class TimesyncFilter:
         return float(np.percentile(r, 50)), float(np.percentile(r, 95))
 
     def update(self, tc1_ns: int, ts1_ns: int, now_ns: int, allow_reset: bool = True) -> str:
-        """Feed one answered request; returns "ok", "rejected" (round trip), "suspect" or "reset"
+        """Feed one answered request; returns "ok", "rejected" (round trip), "suspect", "rate" (the
+        suspects are the vehicle clock running at another rate: tracked from now on) or "reset"
         (only with ``allow_reset``; otherwise suspects stay suspects)."""
         rtt = int(now_ns) - int(ts1_ns)
         if rtt < 0:
@@ -111,6 +124,13 @@ class TimesyncFilter:
             if abs(dev) > bound:
                 self._suspects.append(sample)
                 del self._suspects[:-TIMESYNC_JUMP_SAMPLES]
+                if len(self._suspects) >= TIMESYNC_JUMP_SAMPLES and self._a_rate_explains(self._suspects):
+                    self._samples.extend(self._suspects)
+                    self.samples += len(self._suspects)
+                    self._suspects.clear()
+                    self._free_rate = True
+                    self._fit()
+                    return "rate"
                 if (len(self._suspects) < TIMESYNC_JUMP_SAMPLES or not self._agree(self._suspects)
                         or not allow_reset):
                     return "suspect"
@@ -127,6 +147,23 @@ class TimesyncFilter:
         self._fit()
         return "ok"
 
+    def _a_rate_explains(self, suspects) -> bool:
+        """One line through the window and the suspects, its slope within TIMESYNC_MAX_RATE,
+        with every sample within its half round trip + TIMESYNC_RATE_FIT_NS of it, over at least
+        TIMESYNC_RATE_MIN_SPAN_NS: a clock of another rate. A jump leaves the samples before it
+        and after it on two lines a line through both cannot meet."""
+        pts = list(self._samples) + list(suspects)
+        t = np.array([p[0] for p in pts], dtype=float)
+        if len(pts) < 5 or np.ptp(t) < TIMESYNC_RATE_MIN_SPAN_NS:
+            return False
+        th = np.array([p[1] for p in pts], dtype=float)
+        r = np.array([p[2] for p in pts], dtype=float)
+        A = np.column_stack([np.ones_like(t), t - t[-1]])
+        coef = np.linalg.lstsq(A, th, rcond=None)[0]
+        if abs(coef[1]) > TIMESYNC_MAX_RATE:
+            return False
+        return bool(np.all(np.abs(th - A @ coef) <= r / 2.0 + TIMESYNC_RATE_FIT_NS))
+
     @staticmethod
     def _agree(samples) -> bool:
         """The suspects bound one offset: their error intervals overlap (up to the margin)."""
@@ -137,7 +174,8 @@ class TimesyncFilter:
     def _fit(self) -> None:
         """The lower-delay half of the window (and none slower than twice the best round trip):
         their mean offset, or once they span 30 s a line through them (offset at the newest
-        sample and drift, bounded to 500 ppm).
+        sample and drift, bounded to 500 ppm); a line at once, bounded to TIMESYNC_MAX_RATE,
+        once the clock was shown to run at another rate.
 
         Why half and not NTP's single best sample: with symmetric jitter the error (up - down) / 2
         does not depend on the round trip up + down, so averaging many samples is what helps;
@@ -157,7 +195,11 @@ class TimesyncFilter:
         self._fit_bound_ns = max(x[2] for x in sel) / 2.0
         t = np.array([x[0] for x in sel], dtype=float) - self._t_ref
         th = np.array([x[1] for x in sel], dtype=float)
-        if len(sel) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
+        if self._free_rate and len(sel) >= 3 and np.ptp(t) > 0:   # a simulator's rate (update)
+            A = np.column_stack([np.ones_like(t), t])
+            _, b = np.linalg.lstsq(A, th, rcond=None)[0]
+            self._b = float(np.clip(b, -TIMESYNC_MAX_RATE, TIMESYNC_MAX_RATE))
+        elif len(sel) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
             A = np.column_stack([np.ones_like(t), t])
             _, b = np.linalg.lstsq(A, th, rcond=None)[0]
             self._b = float(np.clip(b, -TIMESYNC_MAX_DRIFT, TIMESYNC_MAX_DRIFT))

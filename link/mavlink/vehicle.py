@@ -60,6 +60,7 @@ class Vehicle:
         self.address: tuple[str, int] | None = None
         self.pinned_by: str | None = "config" if target_system is not None else None
         self.autopilot: str | None = None
+        self.system_status: int | None = None   # MAV_STATE of the last autopilot heartbeat
         self._last_hb_local: float | None = None
 
     @property
@@ -171,6 +172,7 @@ class Vehicle:
         if not is_autopilot(m):
             return
         self._last_hb_local = self.local_clock.monotonic()
+        self.system_status = int(m.system_status)
         # MAVSDK-based vehicles also send a generic heartbeat: keep the specific flavour once known.
         name = AUTOPILOT_NAMES.get(m.autopilot, f"autopilot {m.autopilot}")
         if self.autopilot in (None, "generic"):

@@ -1,0 +1,211 @@
+"""``tagnav sitl --autopilot px4``: rehearse a site against a real PX4 SITL (SIH, its own EKF2).
+
+The same flight as against ArduPilot (gcs/sitl.py), in PX4's terms:
+
+1. starts ``px4`` (SIH quadx) with the external-vision parameters of docs/setup-px4.md
+   (link/sitl_px4.py ``ev_parameters``), SIH's origin at the site's; this harness on PX4's
+   ground-station port, TagNav on its Onboard link (``udpin`` on 14540 + instance);
+2. renders the site's camera from SIH's truth (its ULog's ``vehicle_local_position_groundtruth``,
+   carried over the log's delay on HIL_STATE_QUATERNION) and streams it on a camera clock of
+   its own (``video.timestamps = "mapped"``);
+3. runs ``tagnav run`` against it;
+4. waits for PX4's TIMESYNC to converge (500 samples at 10 Hz: before that PX4 stamps every
+   estimate on arrival, ``Timesync::sync_stamp``), seen in the log as EKF2's
+   ``vehicle_visual_odometry`` samples dated before their arrival by the camera's latency;
+5. flies the mission in OFFBOARD (position targets with velocity and, in a pass, acceleration
+   feed-forward: take-off, a pattern in view of the tags, a hold), lands in AUTO.LAND;
+6. prints EKF2's position (LOCAL_POSITION_NED) against the truth, the flown path, TagNav's own
+   error (its bus poses: PX4 routes no VISION_POSITION_ESTIMATE to other links), ESTIMATOR_STATUS's
+   test ratios and the STATUSTEXTs, and draws a PNG.
+"""
+from __future__ import annotations
+
+import math
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gcs.sitl_config import dump_toml, free_port, service_config
+from gcs.sitl_mission import Pattern, horizontal_limits, pattern_centre
+from gcs.sitl_service import (ServiceWatch, TagnavRun, arm_in, hold_at, latest, pattern_and_hold, score, wait_landed,
+                              wait_until)
+
+#: The pass's limits (acceleration m/s^2, jerk m/s^3): OFFBOARD follows the whole kinematic
+#: target as given (no shaping of its own), so the pass is the one flown against ArduPilot
+#: with ``WPNAV_ACCEL=500`` and ``PSC_JERK_XY=20``.
+PASS_LIMITS = horizontal_limits({"WPNAV_ACCEL": 500, "PSC_JERK_XY": 20})
+#: The truth the harness reads from PX4's log, and EKF2's view of TagNav's estimates.
+TRUTH_TOPIC = "vehicle_local_position_groundtruth"
+EV_TOPIC = "vehicle_visual_odometry"
+
+
+class _Px4Log:
+    """PX4's ULog while it is written: the exact truth into ``link.truth``, and how long before
+    its arrival EKF2 dates each external-vision sample (``timestamp - timestamp_sample``: 0
+    while PX4 stamps on arrival, the capture-to-arrival time once its TIMESYNC converged)."""
+
+    def __init__(self, log_dir: Path, truth):
+        from link.sitl_ulog import ULogFollower
+
+        self.truth = truth
+        self.truth_samples = 0
+        self.ev_age_ms: list[tuple[float, float]] = []   # (PX4 s, timestamp - timestamp_sample ms)
+        self.follower = ULogFollower(log_dir, self._sink, topics=[TRUTH_TOPIC, EV_TOPIC])
+
+    def _sink(self, name: str, multi_id: int, d: dict) -> None:
+        if name == TRUTH_TOPIC and multi_id == 0:
+            self.truth_samples += 1
+            self.truth.add_exact(d["timestamp_sample"] * 1e-6, (d["x"], d["y"], d["z"]), (d["vx"], d["vy"], d["vz"]))
+        elif name == EV_TOPIC:
+            self.ev_age_ms.append((d["timestamp"] * 1e-6, (d["timestamp"] - d["timestamp_sample"]) * 1e-3))
+
+    def synced(self, min_age_ms: float, n: int = 20) -> bool:
+        last = self.ev_age_ms[-n:]
+        return len(last) == n and all(a >= min_age_ms for _, a in last)
+
+
+def fly_px4(binary: str, site: str, pattern_s: float = 60.0, speed: float | None = None,
+            ev_delay_ms="auto", video_gap=None, restart_tagnav_at: float | None = None,
+            params: dict | None = None, service_overrides: dict | None = None, instance: int = 0,
+            workdir: str | None = None, log=print, camera_hz: float = 15.0, keyframe_s: float | None = None,
+            sync_timeout_s: float = 120.0) -> dict:
+    """Fly the mission once against PX4; returns the result (``summary``, the series behind it, ``texts``)."""
+    from estimator.frames import ned_from_config
+    from gcs.assembly import load_cameras, load_map
+    from gcs.config import load_config
+    from link.sitl import apm
+    from link.sitl_camera import SitlCamera
+    from link.sitl_px4 import Px4Link, Px4Process, ev_parameters, sih_home
+
+    site_path = Path(site).resolve()
+    cfg: Any = load_config(site_path)
+    m = cfg.mavlink
+    if m.origin_lat_deg is None:
+        raise ValueError(f"{site_path}: mavlink.origin_lat_deg/origin_lon_deg/origin_alt_m: SIH's origin; set them")
+    home = sih_home(m.origin_lat_deg, m.origin_lon_deg, m.origin_alt_m)
+    work = (Path(workdir) if workdir else Path(tempfile.mkdtemp(prefix="tagnav-sitl-px4-"))).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    auto_delay = str(ev_delay_ms) == "auto"
+    px4_params = ev_parameters(0.0 if auto_delay else float(ev_delay_ms), params)
+    px4 = Px4Process(binary, home, px4_params, work, instance)
+    ports = dict(video=free_port(), bus=free_port(socket.SOCK_STREAM))
+    _, camera, T_cv = load_cameras(cfg)[0]
+    tagmap = load_map(cfg)
+    T_ned_map = ned_from_config(vars(cfg.map))
+    hold_ms = 100.0
+    svc_data = service_config(site_path, ports, (home.lat_deg, home.lon_deg, home.alt_m), hold_ms,
+                              service_overrides or {}, mavlink_url=f"udpin:127.0.0.1:{px4.onboard_port}")
+    svc_toml = work / "tagnav.toml"
+    svc_toml.write_text(dump_toml(svc_data))
+    load_config(svc_toml)   # fail here, not in the subprocess
+    result: dict = dict(autopilot="PX4", site=str(site_path), work=str(work), binary=str(px4.binary),
+                        height_source="vision", order="tagnav-first", params=dict(params or {}),
+                        service_overrides=service_overrides or {}, pattern_s=pattern_s, speed=speed,
+                        link_profile="none", keyframe_s=keyframe_s)
+    link = Px4Link(home, px4.gcs_port)
+    tagnav = TagnavRun(svc_toml, work)
+    px4log = _Px4Log(px4.log_dir, link.truth)
+    watch = None
+    camera_sim = None
+    stop_hb = threading.Event()
+    marks: dict = {}
+    commanded: list = []
+
+    def heartbeats():
+        while not stop_hb.wait(1.0):
+            link.heartbeat()
+
+    try:
+        tagnav.start()
+        log(f"tagnav run started (log {tagnav.log_path})")
+        time.sleep(2.0)
+        px4.start()
+        px4log.follower.start()
+        link.start()
+        threading.Thread(target=heartbeats, daemon=True).start()
+        log(f"PX4 started: {' '.join(px4.command())} (console {px4.log_path})")
+        wait_until(lambda: link.rec.heartbeat, 60, f"no HEARTBEAT from PX4 (its console: {px4.log_path})", px4)
+        for msg_id, hz in ((apm.MAVLINK_MSG_ID_ATTITUDE, 50), (apm.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 50),
+                           (apm.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50), (apm.MAVLINK_MSG_ID_ESTIMATOR_STATUS, 5)):
+            link.set_message_interval(msg_id, hz)
+        wait_until(lambda: link.truth.exact_until() is not None and link.truth.latest_t() is not None, 30,
+                   f"no ground truth from PX4's log under {px4.log_dir} ({px4log.follower.error or 'none written'})",
+                   px4)
+        camera_sim = SitlCamera(link, camera, [(t.id, t.size, t.T_it) for t in tagmap.tags.values()], tagmap.family,
+                                T_cv, T_ned_map, f"udp://127.0.0.1:{ports['video']}", rate_hz=camera_hz,
+                                hold_s=hold_ms / 1e3, keyframe_s=keyframe_s or 1.0)
+        camera_sim.start()
+        watch = ServiceWatch(ports["bus"], cfg.service.vehicle_id, link, tagnav)
+        wait_until(lambda: len(px4log.ev_age_ms) > 0, 90, "EKF2 got no external vision (vehicle_visual_odometry)",
+                   px4, tagnav)
+        marks["extnav"] = link.boot_now()
+        log("EKF2 receives TagNav's estimates")
+        # PX4 dates them on arrival until its TIMESYNC has 500 samples (50 s at 10 Hz)
+        wait_until(lambda: px4log.synced(0.5 * hold_ms), sync_timeout_s,
+                   f"PX4's TIMESYNC did not converge in {sync_timeout_s:.0f} s (EKF2 still dates TagNav's estimates "
+                   "on arrival)", px4, tagnav)
+        marks["synced"] = link.boot_now()
+        log(f"PX4's TIMESYNC converged: EKF2 dates each estimate {px4log.ev_age_ms[-1][1]:.0f} ms before its arrival")
+        time.sleep(5.0)
+        if auto_delay:
+            adv = latest(watch.status, "mavlink", "time_advice", "ekf2_ev_delay_ms")
+            value = 0.0 if adv is None else float(adv)
+            if value:
+                link.param_set("EKF2_EV_DELAY", value)
+            result["ev_delay_ms"] = value
+            log(f"EKF2_EV_DELAY = {value:g} (TagNav's advice {adv})")
+        else:
+            result["ev_delay_ms"] = float(ev_delay_ms)
+        centre_map, yaw_map = pattern_centre(tagmap)
+        centre_ned = (T_ned_map @ np.append(centre_map, 1.0))[:3]
+        f_ned = T_ned_map[:3, :3] @ np.array([math.cos(yaw_map), math.sin(yaw_map), 0.0])
+        yaw_ned = math.atan2(f_ned[1], f_ned[0])
+        pat = Pattern(centre_ned, pattern_s, yaw_ned, speed=speed, limits=PASS_LIMITS)
+        p0, _ = pat.at(0.0)
+        start = link.truth.at(link.boot_now() or 0.0)
+        here = np.zeros(3) if start is None else start[0]
+        climb = np.array([here[0], here[1], p0[2]])
+        # OFFBOARD takes a target stream first; then arm (the preflight checks may hold it a while)
+        hold_at(link, climb, yaw_ned, 1.0)
+        arm_in(link, "OFFBOARD", tagnav)
+        marks["armed"] = link.boot_now()
+        log("armed in OFFBOARD")
+        wait_until(lambda: bool(link.rec.ekf_pos) and link.rec.ekf_pos[-1][3] < p0[2] + 0.15, 30,
+                   "take-off did not climb", px4)
+        hold_at(link, climb, yaw_ned, 2.0)
+        hold_at(link, p0, yaw_ned, 6.0)
+        pattern_and_hold(link, camera_sim, tagnav, pat, yaw_ned, pattern_s, speed, commanded, marks, result,
+                         video_gap, restart_tagnav_at, log)
+        marks["land"] = link.boot_now()
+        log("landing")
+        link.release_targets()
+        link.set_mode("LAND")
+        wait_landed(link, marks, result)
+    finally:
+        stop_hb.set()
+        if camera_sim is not None:
+            camera_sim.stop()
+        final = tagnav.stop()
+        if watch is not None:
+            watch.close()
+        t_log = time.monotonic() + 3.0
+        while ("end" in marks and px4.alive() and time.monotonic() < t_log
+               and (link.truth.exact_until() or 0.0) < marks["end"]):
+            time.sleep(0.1)
+        px4.stop()
+        px4log.follower.stop()
+        link.close()
+    link.truth.finalise()
+    fol = px4log.follower
+    result["truth"] = dict(log=None if fol.path is None else str(fol.path), sim2_samples=px4log.truth_samples,
+                           exact_from=link.truth.xt[0] if link.truth.xt else None,
+                           exact_until=link.truth.exact_until(), error=fol.error,
+                           rebuilt_error=link.truth.rebuilt_error, source=TRUTH_TOPIC)
+    result["ev_dated_before_arrival_ms_p50"] = (float(np.median([a for t, a in px4log.ev_age_ms if t >= marks["synced"]]))
+                                                if "synced" in marks else None)
+    return score(result, link, camera_sim, commanded, marks, tagnav, watch, final, work)
