@@ -19,6 +19,9 @@ config (a service config: camera, mount, map, origin), this command
 
 Everything is compared on the SITL's boot clock: the harness maps it onto this host's by the
 least arrival - ``time_boot_ms`` of ATTITUDE (link/sitl.py ``BootClock``).
+
+``--autopilot px4`` flies the same mission against PX4's SITL (gcs/sitl_px4.py); the steps both
+share (``tagnav run``, the bus, the pattern, the scoring) are gcs/sitl_service.py.
 """
 from __future__ import annotations
 

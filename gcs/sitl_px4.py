@@ -208,4 +208,40 @@ def fly_px4(binary: str, site: str, pattern_s: float = 60.0, speed: float | None
                            rebuilt_error=link.truth.rebuilt_error, source=TRUTH_TOPIC)
     result["ev_dated_before_arrival_ms_p50"] = (float(np.median([a for t, a in px4log.ev_age_ms if t >= marks["synced"]]))
                                                 if "synced" in marks else None)
+    if px4log.follower.path is not None and "pattern" in marks and "land" in marks:
+        result["ekf2_given"] = ev_given(px4log.follower.path, marks["pattern"], marks["land"])
     return score(result, link, camera_sim, commanded, marks, tagnav, watch, final, work)
+
+
+def ev_given(ulog: Path, t0: float, t1: float) -> dict | None:
+    """What EKF2 was given, from PX4's own log: each ``vehicle_visual_odometry`` sample (TagNav's
+    estimate as PX4 took it, at the ``timestamp_sample`` PX4 dated it to) against SIH's truth at
+    that time, between PX4 times ``t0`` and ``t1``: RMSE per axis (mm) and the shift (ms, within
+    +-50) that fits them best. Where EKF2's own error is far above these, its error is its own."""
+    from link.sitl_truth import hermite
+    from link.sitl_ulog import read_ulog
+
+    d = read_ulog(ulog, [TRUTH_TOPIC, EV_TOPIC])
+    if TRUTH_TOPIC not in d or EV_TOPIC not in d:
+        return None
+    gt, ev = d[TRUTH_TOPIC], d[EV_TOPIC]
+    tg = gt["timestamp_sample"] * 1e-6
+    p = np.stack([gt[k] for k in "xyz"], 1).astype(float)
+    v = np.stack([gt[k] for k in ("vx", "vy", "vz")], 1).astype(float)
+    te = ev["timestamp_sample"] * 1e-6
+    sel = (te >= max(t0, tg[0])) & (te <= min(t1, tg[-1]))
+    if sel.sum() < 10:
+        return None
+    pe = np.stack([ev[f"position[{k}]"] for k in range(3)], 1).astype(float)[sel]
+
+    def truth(t):
+        i = np.clip(np.searchsorted(tg, t) - 1, 0, len(tg) - 2)
+        h = tg[i + 1] - tg[i]
+        a = ((t - tg[i]) / h)[:, None]
+        return hermite(a, h[:, None], p[i], v[i], p[i + 1], v[i + 1])
+
+    err = pe - truth(te[sel])
+    shifts = np.arange(-0.05, 0.0501, 0.001)
+    best = min(shifts, key=lambda sh: float(np.mean(np.sum((pe - truth(te[sel] + sh))[:, :2] ** 2, axis=1))))
+    return dict(samples=int(sel.sum()), rmse_mm=[1e3 * float(np.sqrt(np.mean(err[:, k] ** 2))) for k in range(3)],
+                best_shift_ms=round(1e3 * float(best), 1))

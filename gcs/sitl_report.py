@@ -447,6 +447,10 @@ def summary_table(res: dict) -> str:
         *([("EKF2 dates TagNav's estimates before their arrival (p50)",
             f"{res['ev_dated_before_arrival_ms_p50']:.1f} ms (PX4's TIMESYNC converged)")]
           if px4 and res.get("ev_dated_before_arrival_ms_p50") is not None else []),
+        *([("what EKF2 was given: its EV samples - truth, N / E / D RMSE",
+            " / ".join(f"{x:.1f}" for x in res["ekf2_given"]["rmse_mm"])
+            + f" mm at the time PX4 dated them (best fit {res['ekf2_given']['best_shift_ms']:+.0f} ms)")]
+          if px4 and res.get("ekf2_given") else []),
         ("truth", truth_line(res.get("truth"))),
         *([("BARO_ALT_OFFSET (TagNav's height on the ground)", f"{res['baro_alt_offset_m']:.3f} m")]
           if res.get("baro_alt_offset_m") is not None else []),

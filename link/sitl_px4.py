@@ -62,6 +62,10 @@ def ev_parameters(ev_delay_ms: float = 0.0, extra: dict | None = None) -> dict:
         "EKF2_EVP_NOISE": 0.01, "EKF2_EVA_NOISE": 0.05,   # the floors under the sent covariance (default 0.1)
         "EKF2_RNG_CTRL": 0,          # SIH carries a range finder; the height is the tags'
         "EKF2_EV_DELAY": float(ev_delay_ms),
+        # SIH's IMU when its motors turn (sih.cpp reconstruct_sensors_signals): white noise of 0.14 /
+        # 0.07 / 0.03 rad/s and 0.5 / 1.7 / 1.4 m/s^2 a sample (fixed-wing aerobatics' levels), ten
+        # times EKF2's defaults (0.015, 0.35): at them EKF2's tilt was 1.2 deg off, at these 0.3-0.6
+        "EKF2_GYR_NOISE": 0.1, "EKF2_ACC_NOISE": 1.0,
         "COM_RC_IN_MODE": 4,
         "SDLOG_MODE": 2,
     }
@@ -148,7 +152,8 @@ class Px4Link(SitlLink):
     """The harness' MAVLink channel to PX4's ground-station port (it speaks first: PX4 sends
     to whoever last sent to it)."""
 
-    KEEP_S = 0.1   # OFFBOARD needs a target at least every COM_OF_LOSS_T (1 s); resent this often
+    KEEP_S = 0.3   # OFFBOARD needs a target at least every COM_OF_LOSS_T (1 s): the last is resent after this
+    # long without one (longer than the pattern's 10 Hz: a resend between its targets would drop their velocity)
 
     def __init__(self, home: Home, gcs_port: int):
         super().__init__(home, 0)

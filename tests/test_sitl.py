@@ -24,6 +24,7 @@ from link.sitl_truth import LATLON_TO_M, TruthTrack, quat_to_R
 
 ROOT = Path(__file__).resolve().parents[1]
 ARDUCOPTER = os.environ.get("TAGNAV_ARDUCOPTER")
+PX4 = os.environ.get("TAGNAV_PX4")
 
 
 def _sim_state(home: Home, t: float):
@@ -144,6 +145,49 @@ def test_sitl_without_a_binary_is_a_usage_error():
     assert "TAGNAV_ARDUCOPTER" in out.stderr
 
 
+def test_sitl_px4_without_its_binary_or_with_ardupilots_options_is_a_usage_error(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "TAGNAV_PX4"}
+    out = subprocess.run([sys.executable, "-m", "gcs.cli", "sitl", "--autopilot", "px4"], capture_output=True,
+                         text=True, timeout=60, cwd=ROOT, env=env)
+    assert out.returncode == 2 and "TAGNAV_PX4" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "gcs.cli", "sitl", "--autopilot", "px4", "--px4", str(tmp_path / "px4"),
+                          "--link", "wifi", "--height-source", "baro"], capture_output=True, text=True, timeout=60,
+                         cwd=ROOT, env=env)
+    assert out.returncode == 2 and "--link" in out.stderr and "--height-source baro" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "gcs.cli", "sitl", "--autopilot", "px4", "--px4", str(tmp_path / "px4"),
+                          "--workdir", str(tmp_path / "w")], capture_output=True, text=True, timeout=60, cwd=ROOT, env=env)
+    assert out.returncode == 2 and "px4" in out.stderr and "not a file" in out.stderr, out.stderr
+
+
+def test_px4s_truth_and_modes_on_the_wire():
+    """HIL_STATE_QUATERNION (lat/lon in 1e-7 deg, altitude in mm, velocity in cm/s) lands in the
+    truth in metres; ESTIMATOR_STATUS's ratios in the test-ratio records; PX4's mode numbers are
+    its px4_custom_mode.h (main mode in byte 2, sub mode in byte 3)."""
+    from pymavlink.dialects.v20 import ardupilotmega as apm
+
+    from link.sitl_px4 import Px4Link, px4_custom_mode, sih_home
+
+    home = sih_home(47.397742, 8.545594, 488.0)
+    link = Px4Link(home, 18570)
+    try:
+        link.clock.observe(10.0, 100.0)   # boot 10 s at host 100 s
+        n_e7 = 90   # 1.0 m north
+        for k in range(3):
+            m = apm.MAVLink_hil_state_quaternion_message(0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, home.lat_e7 + n_e7,
+                                                         home.lon_e7, int(home.alt_m * 1000) + 1500, 50, -20, 10,
+                                                         0, 0, 0, 0, 0)
+            link._handle(m, 100.0 + 0.02 * k)
+        p, v, R = link.truth.at(10.02)
+        assert p[0] == pytest.approx(n_e7 * LATLON_TO_M, abs=0.012) and p[2] == pytest.approx(-1.5, abs=0.011)
+        assert v == pytest.approx([0.5, -0.2, 0.1]) and R == pytest.approx(np.eye(3))
+        link._handle(apm.MAVLink_estimator_status_message(0, 831, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.0, 0.0), 100.1)
+        assert link.rec.ekf_status[-1][1:] == (831, pytest.approx(0.1), pytest.approx(0.2), pytest.approx(0.3),
+                                              pytest.approx(0.4), pytest.approx(0.5))
+    finally:
+        link.sock.close()
+    assert px4_custom_mode("OFFBOARD") == 6 << 16 and px4_custom_mode("LAND") == (4 << 16) | (6 << 24)
+
+
 @pytest.mark.skipif(not ARDUCOPTER, reason="TAGNAV_ARDUCOPTER (an ArduCopter SITL binary) not set")
 def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
     """The real-autopilot done-when, with TagNav up before the SITL boots (as in the field):
@@ -166,6 +210,26 @@ def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
     assert res["tagnav_final_status"]["mavlink"]["origin"] == "confirmed"
     assert s["tagnav_within_3sigma"][2] >= 0.99
     assert abs(s["tagnav_pitch_rate_corr"]) < 0.3
+
+
+@pytest.mark.skipif(not PX4, reason="TAGNAV_PX4 (a PX4 px4_sitl_default binary) not set")
+def test_a_real_px4_takes_tagnavs_estimates_at_their_capture_time(tmp_path):
+    """PX4's own SITL (SIH) with TagNav up before it boots: PX4's TIMESYNC converges (EKF2
+    dates each estimate at its capture, 100 ms and more before its arrival), what EKF2 was given
+    is within 5 mm of SIH's truth at that time, the origin it took leaves its heights right,
+    TagNav within 1 cm, and the vehicle flies the pattern in OFFBOARD and lands. EKF2's own
+    error is bounded at 10 cm: SIH's IMU noise (sih.cpp) sets it, docs/setup-px4.md section 6."""
+    from gcs.sitl_px4 import fly_px4
+
+    res = fly_px4(PX4, str(DEFAULT_SITE), pattern_s=30.0, workdir=str(tmp_path), log=lambda *a: None)
+    s = res["summary"]
+    assert res["truth"]["error"] is None and res["truth"]["sim2_samples"] > 1000
+    assert res["landed"] and not s["ekf_alerts"]
+    assert res["ev_dated_before_arrival_ms_p50"] >= 100.0
+    assert max(res["ekf2_given"]["rmse_mm"][:2]) <= 5.0
+    assert s["tagnav_h_rmse_mm"] <= 10.0 and s["tagnav_v_rmse_mm"] <= 10.0
+    assert s["ekf_h_rmse_cm"] <= 10.0 and abs(s["ekf_v_mean_cm"]) <= 2.0
+    assert res["tagnav_final_status"]["mavlink"]["origin"] == "confirmed"
 
 
 def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):

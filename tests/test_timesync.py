@@ -142,6 +142,53 @@ def test_a_simulators_clock_at_another_rate_is_tracked_not_taken_as_jumps(rate):
     assert [r for r, _ in sim.run(f, 0.3)] == ["suspect", "suspect", "reset"]
 
 
+def test_a_simulators_pace_that_changes_with_its_load_is_followed():
+    """SIH's pace follows its load: 0.993x at rest, 0.991x once the flight loads the machine
+    (seen as a clock jump 30 s into a pass before the line was fitted to the last 20 s only)."""
+    sim = SimLink(seed=8, drift=-0.007, d_mean=0.3 * MS, d_sd=0.1 * MS, loss=0.0)
+    f = TimesyncFilter()
+    results = [r for r, _ in sim.run(f, 90.0, period_s=1.0)]
+    t_change = sim.t
+    base = sim.vehicle
+
+    def slower(t_ns):   # from here on 0.2 % slower still, eased in over 10 s
+        x = max(0.0, t_ns - t_change)
+        ramp = min(x, 10e9)
+        return base(t_ns) - 0.002 * (ramp / 2 if x <= 10e9 else x - 5e9)
+
+    sim.vehicle = slower
+    results += [r for r, _ in sim.run(f, 120.0, period_s=1.0)]
+    assert "reset" not in results and f.resets == 0, results
+    errs = [abs(f.offset_at(now) - (sim.vehicle(now) - now)) / MS for _, now in sim.run(f, 20.0, period_s=1.0)]
+    assert max(errs) < 2.0, max(errs)
+
+
+def test_a_lockstep_simulators_stall_is_followed_not_a_reboot():
+    """A lockstep SITL held up by its host stops its clock and goes on from there: its offset
+    steps back by the stall for good (seen against PX4's SIH right after it took the origin).
+    On a clock at a simulator's pace a step of 60 ms is followed without a reset, the rate kept;
+    one of 2 s (a restart) still resets; on a crystal's clock 60 ms is still a jump."""
+    sim = SimLink(seed=9, drift=-0.009, d_mean=0.3 * MS, d_sd=0.1 * MS, loss=0.0)
+    f = TimesyncFilter()
+    results = [r for r, _ in sim.run(f, 40.0, period_s=1.0)]
+    assert "rate" in results and "reset" not in results
+    drift = f.drift_ppm
+    sim.offset -= 60 * MS
+    after = [r for r, _ in sim.run(f, 0.3)]
+    assert after == ["suspect", "suspect", "slew"] and f.resets == 0 and f.slews == 1 and f.converged
+    assert f.drift_ppm == pytest.approx(drift, abs=1.0)
+    errs = [abs(f.offset_at(now) - sim.true_offset(now)) / MS for _, now in sim.run(f, 30.0, period_s=1.0)]
+    assert max(errs) < 2.0, max(errs)
+    sim.offset -= 2_000_000_000
+    assert [r for r, _ in sim.run(f, 0.3)] == ["suspect", "suspect", "reset"]
+
+    crystal = SimLink(seed=9, drift=20e-6, d_mean=0.3 * MS, d_sd=0.1 * MS, loss=0.0)
+    g = TimesyncFilter()
+    list(crystal.run(g, 40.0, period_s=1.0))
+    crystal.offset -= 60 * MS
+    assert [r for r, _ in crystal.run(g, 0.3)] == ["suspect", "suspect", "reset"]
+
+
 def test_a_small_jump_on_a_steady_clock_is_a_jump_not_a_rate():
     """25 ms, just past the jump margin, after a minute on a crystal's clock: no line with the
     samples of that minute meets the samples after it."""

@@ -46,7 +46,8 @@ class ClockSync:
     offset is measured on are this host's ``time.monotonic_ns()``, the timebase of every
     capture time the link maps to the vehicle clock."""
 
-    COUNTERS = ("timesync_samples", "timesync_rejected", "timesync_suspect", "timesync_rate_found", "timesync_unsolicited",
+    COUNTERS = ("timesync_samples", "timesync_rejected", "timesync_suspect", "timesync_rate_found", "timesync_slews",
+                "timesync_unsolicited",
                 "timesync_duplicates", "timesync_conflicts", "timesync_resets", "rx_time_back")
 
     def __init__(self, events: Events, send: Callable, max_rtt_ms: float = TIMESYNC_MAX_RTT_MS,
@@ -163,6 +164,10 @@ class ClockSync:
             self.reset("vehicle clock jumped: TIMESYNC off by more than its round trip "
                        f"in {TIMESYNC_JUMP_SAMPLES} samples; timesync offset reset", keep_timesync=True)
         else:
+            if r == "slew":
+                count("timesync_slews")
+                self.events.once("ts_slew", "vehicle clock stepped on a simulator's pace (a lockstep SITL held up "
+                                            "by its host): followed, not taken as a reboot")
             if r == "rate":
                 count("timesync_rate_found")
                 self.events.once("ts_rate", f"vehicle clock runs at {1 + self.filter.drift_ppm * 1e-6:.4f}x ours "

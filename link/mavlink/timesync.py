@@ -23,6 +23,14 @@ TIMESYNC_RATE_MIN_SPAN_NS = 2_000_000_000   # the rate is taken from at least th
 #: ... each within its half round trip and this of the line: a simulator's clock advances in its
 #: steps (SIH: 2.5 ms), which TIMESYNC's answers carry
 TIMESYNC_RATE_FIT_NS = 5_000_000
+#: ... and the rate is a simulator's pace, which follows its load (SIH: 0.991-0.993x as the flight
+#: begins): only the samples of this last span make the line
+TIMESYNC_RATE_WINDOW_NS = 20_000_000_000
+#: A simulator in lockstep (PX4's SIH) stops its clock while its process is held up and goes on
+#: from there: its offset steps back by the stall for good (tens of ms on a loaded host), where a
+#: real clock only jumps at a reboot. On a clock shown to run at a simulator's pace, a step up to
+#: this is followed (the window starts again from the suspects, the rate kept) without a reset.
+TIMESYNC_SLEW_MAX_NS = 250_000_000
 
 
 class TimesyncFilter:
@@ -57,6 +65,7 @@ class TimesyncFilter:
         self._free_rate = False    # a rate beyond a crystal's was shown: fitted from every window
         self.samples = 0       # accepted since the last reset
         self.resets = 0
+        self.slews = 0         # a simulator's clock steps followed (TIMESYNC_SLEW_MAX_NS)
 
     def reset(self) -> None:
         """Forget the vehicle clock (a reboot): offset unknown until the next sample."""
@@ -103,8 +112,9 @@ class TimesyncFilter:
 
     def update(self, tc1_ns: int, ts1_ns: int, now_ns: int, allow_reset: bool = True) -> str:
         """Feed one answered request; returns "ok", "rejected" (round trip), "suspect", "rate" (the
-        suspects are the vehicle clock running at another rate: tracked from now on) or "reset"
-        (only with ``allow_reset``; otherwise suspects stay suspects)."""
+        suspects are the vehicle clock running at another rate: tracked from now on), "slew" (a
+        simulator's clock stepped: followed, TIMESYNC_SLEW_MAX_NS) or "reset" (only with
+        ``allow_reset``; otherwise suspects stay suspects)."""
         rtt = int(now_ns) - int(ts1_ns)
         if rtt < 0:
             return "rejected"
@@ -135,6 +145,14 @@ class TimesyncFilter:
                         or not allow_reset):
                     return "suspect"
                 fresh = list(self._suspects)
+                if self._free_rate and abs(dev) <= TIMESYNC_SLEW_MAX_NS:
+                    self._samples.clear()
+                    self._suspects.clear()
+                    self._samples.extend(fresh)
+                    self.samples += len(fresh)
+                    self.slews += 1
+                    self._fit()
+                    return "slew"
                 self.reset()
                 self.resets += 1
                 self._samples.extend(fresh)
@@ -150,9 +168,11 @@ class TimesyncFilter:
     def _a_rate_explains(self, suspects) -> bool:
         """One line through the window and the suspects, its slope within TIMESYNC_MAX_RATE,
         with every sample within its half round trip + TIMESYNC_RATE_FIT_NS of it, over at least
-        TIMESYNC_RATE_MIN_SPAN_NS: a clock of another rate. A jump leaves the samples before it
+        TIMESYNC_RATE_MIN_SPAN_NS, from the window's last TIMESYNC_RATE_WINDOW_NS: a clock of
+        another rate. A jump leaves the samples before it
         and after it on two lines a line through both cannot meet."""
-        pts = list(self._samples) + list(suspects)
+        t_new = suspects[-1][0]
+        pts = [x for x in self._samples if x[0] >= t_new - TIMESYNC_RATE_WINDOW_NS] + list(suspects)
         t = np.array([p[0] for p in pts], dtype=float)
         if len(pts) < 5 or np.ptp(t) < TIMESYNC_RATE_MIN_SPAN_NS:
             return False
@@ -183,6 +203,8 @@ class TimesyncFilter:
         """
         allv = list(self._samples)
         self._t_ref = allv[-1][0]
+        if self._free_rate:   # a simulator's pace: its recent samples only (TIMESYNC_RATE_WINDOW_NS)
+            allv = [x for x in allv if x[0] >= self._t_ref - TIMESYNC_RATE_WINDOW_NS]
         self._uncertainty_ns = min(r for _, _, r in allv) / 2.0
         by_rtt = sorted(allv, key=lambda x: x[2])
         # at most twice the best round trip (+2 ms): with a few fast samples among slow ones
@@ -195,11 +217,11 @@ class TimesyncFilter:
         self._fit_bound_ns = max(x[2] for x in sel) / 2.0
         t = np.array([x[0] for x in sel], dtype=float) - self._t_ref
         th = np.array([x[1] for x in sel], dtype=float)
-        if self._free_rate and len(sel) >= 3 and np.ptp(t) > 0:   # a simulator's rate (update)
+        if self._free_rate and len(sel) >= 3 and np.ptp(t) >= TIMESYNC_RATE_MIN_SPAN_NS:   # a simulator's rate
             A = np.column_stack([np.ones_like(t), t])
             _, b = np.linalg.lstsq(A, th, rcond=None)[0]
             self._b = float(np.clip(b, -TIMESYNC_MAX_RATE, TIMESYNC_MAX_RATE))
-        elif len(sel) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
+        elif not self._free_rate and len(sel) >= 8 and np.ptp(t) >= TIMESYNC_DRIFT_MIN_SPAN_NS:
             A = np.column_stack([np.ones_like(t), t])
             _, b = np.linalg.lstsq(A, th, rcond=None)[0]
             self._b = float(np.clip(b, -TIMESYNC_MAX_DRIFT, TIMESYNC_MAX_DRIFT))
