@@ -1,4 +1,4 @@
-"""The scoring of a ``tagnav sitl`` flight (gcs/sitl.py): EKF3 and TagNav against the SITL's
+"""The scoring of a ``tagnav sitl`` flight (gcs/sitl.py, gcs/sitl_px4.py): EKF3 (EKF2) and TagNav against the SITL's
 truth, the flown path against the commanded one, the attitude's lag, EKF3's test ratios and
 STATUSTEXT alerts; the table ``tagnav sitl`` prints and the PNG it draws.
 
@@ -525,7 +525,8 @@ def plot(res: dict, path: str) -> None:
     if len(cm):
         ax.plot(cm[:, 2], cm[:, 1], "C2--", lw=1, label="commanded")
     es = ek[(ek[:, 0] >= t0)]
-    ax.plot(es[:, 2], es[:, 1], "C1.", ms=1.5, label="EKF3 (LOCAL_POSITION_NED)")
+    ekf = "EKF2" if res.get("autopilot") == "PX4" else "EKF3"
+    ax.plot(es[:, 2], es[:, 1], "C1.", ms=1.5, label=f"{ekf} (LOCAL_POSITION_NED)")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.set_aspect("equal")
@@ -548,7 +549,7 @@ def plot(res: dict, path: str) -> None:
     v_err = err_of(vs[:, 0], vs[:, 2:5]) * 100
     for k, name in enumerate("NED"):
         a = fig.add_subplot(4, 2, 2 * (k + 1))
-        a.plot(es[:, 0] - t0, e_err[:, k], "C1", lw=0.8, label="EKF3 - truth")
+        a.plot(es[:, 0] - t0, e_err[:, k], "C1", lw=0.8, label=f"{ekf} - truth")
         a.plot(vs[:, 0] - t0, v_err[:, k], "C0", lw=0.6, alpha=0.8, label="TagNav - truth")
         a.set_ylabel(f"{name} [cm]")
         lim = np.nanpercentile(np.abs(np.concatenate([e_err[:, k], v_err[:, k]])), 99.5) * 1.3 + 0.2
