@@ -83,6 +83,14 @@ PX4_EV_MIN_OBS_INTERVAL_US = 10_000
 # 2 x EV_MAX_INTERVAL (isRecent(_time_last_ext_vision_buffer_push, 2 * EV_MAX_INTERVAL)).
 PX4_EV_MAX_INTERVAL_US = 200_000
 PX4_EV_TIMEOUT_US = 2 * PX4_EV_MAX_INTERVAL_US
+# src/modules/ekf2/EKF2.cpp: VEHICLE_CMD_SET_GPS_GLOBAL_ORIGIN -> Ekf::setEkfGlobalOrigin, taken
+# even before the filter has started; EKF/ekf_helper.cpp setAltOrigin then moves only the origin
+# (its first branch, which resets the height above it, needs a valid local height), so the height
+# the filter starts with is local and every LOCAL_POSITION_NED z after is off by the origin's
+# altitude (PX4's SITL: +488 m). EKF2 starts within 2 s of boot (SITL: the height valid at 1.6 s);
+# a PX4 is sent the origin once its heartbeat says its pre-flight checks pass (MAV_STATE_STANDBY,
+# streams/HEARTBEAT.hpp) or once its clock reads this (link/mavlink/text.py Origin.held_for).
+PX4_ORIGIN_UPTIME_US = 10_000_000
 
 
 def ardupilot_err(variances, norm: str = AP_ERR_NORM_DEFAULT) -> float:

@@ -410,6 +410,11 @@ def test_origin_state_follows_what_the_vehicle_reports():
     link = MavlinkLink("udpin:127.0.0.1:0")          # not started: messages fed as decoded bytes
     assert link.counters()["origin"] == "none"
     link.set_origin(*ORIGIN)
+    link.origin.poll(0.0, 1, 1)                      # no heartbeat yet: which autopilot is not known
+    assert link.counters()["origin_sends"] == 0 and "no heartbeat" in link.counters()["origin_held_for"]
+    link._on_HEARTBEAT(_wire(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR,
+                                                              mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 4, 3)))
+    link.origin._next = 0.0
     ekf_start = _wire(mavlink2.MAVLink_statustext_message(6, b"EKF3 IMU0 initialised", 0, 0))
     link._on_STATUSTEXT(ekf_start)
     assert link.origin_state == "sending" and link.counters()["origin_losses"] == 0
@@ -453,6 +458,10 @@ def test_a_starting_px4_gets_the_origin_only_once_its_ekf2_runs():
     link.origin.poll(10.0, 1, 1)
     c = link.counters()
     assert c["origin_sends"] == 1 and c["origin_held_for"] is None, c
+    link.clock.reset("vehicle reboot: test")           # its STANDBY was before the reboot
+    link.origin.poll(20.0, 1, 1)
+    c = link.counters()
+    assert c["origin_sends"] == 1 and c["origin"] == "sending" and "EKF2" in c["origin_held_for"], c
 
     other = MavlinkLink("udpin:127.0.0.1:0")
     other.set_origin(*ORIGIN)

@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from link.autopilots import PX4_ORIGIN_UPTIME_US
 from link.mavlink.clock import ClockSync
 from link.mavlink.wire import Counters, Events, mavlink2
 
@@ -18,13 +19,8 @@ ORIGIN_CHECK_S = 2.0         # confirmed (or given up): GPS_GLOBAL_ORIGIN asked 
 ORIGIN_LOST_S = 5.0          # confirmed, then no matching report for this long (two requests unanswered): lost
 # An EKF (re)starting (AP_NavEKF3_core.cpp InitialiseFilterBootstrap; EKF2 alike): discards the origin
 EKF_START_TEXT = re.compile(r"EKF\d? IMU\d+ initialised")
-#: PX4 takes an origin before EKF2's filter has started (EKF2.cpp: VEHICLE_CMD_SET_GPS_GLOBAL_ORIGIN ->
-#: Ekf::setAltOrigin), and the height it then starts with is local, not above that origin: every
-#: LOCAL_POSITION_NED z after is off by the origin's altitude (seen against PX4's SITL: +488 m, and
-#: an OFFBOARD take-off climbed 16 m before its failsafe). So a PX4 gets the origin once its heartbeat
-#: says its pre-flight checks pass (MAV_STATE_STANDBY or later: EKF2 running), or once it has been up
-#: this long (EKF2 starts within 2 s of boot; a vehicle whose checks never pass still gets it).
-PX4_ORIGIN_UPTIME_US = 10_000_000
+#: A PX4 gets the origin once its heartbeat says one of these (its pre-flight checks pass: EKF2 is
+#: running) or once it has been up PX4_ORIGIN_UPTIME_US (link/autopilots.py: why).
 PX4_READY_STATES = (mavlink2.MAV_STATE_STANDBY, mavlink2.MAV_STATE_ACTIVE, mavlink2.MAV_STATE_CRITICAL,
                     mavlink2.MAV_STATE_EMERGENCY)
 
@@ -135,7 +131,11 @@ class Origin:
     def held_for(self) -> str | None:
         """Why the origin waits (a PX4 whose EKF2 has not started: PX4_ORIGIN_UPTIME_US), or None."""
         v = self.vehicle
-        if v is None or v.autopilot != "PX4" or v.system_status in PX4_READY_STATES:
+        if v is None:
+            return None
+        if v.autopilot is None:   # a pinned vehicle before its first heartbeat: which autopilot is not known
+            return "no heartbeat from the vehicle yet (a PX4 takes an origin sent while it starts wrongly)"
+        if v.autopilot != "PX4" or v.system_status in PX4_READY_STATES:
             return None
         up = self.clock.now_us()
         if up is not None and up >= PX4_ORIGIN_UPTIME_US:
@@ -215,6 +215,8 @@ class Origin:
             self._again("lost" if self.state == "lost" else "sending")
 
     def _on_clock_reset(self) -> None:
+        if self.vehicle is not None:   # a reboot: its state before says nothing of the EKF now starting
+            self.vehicle.system_status = None
         if self._origin is None or not self.sends:
             return
         if self.state == "confirmed":

@@ -28,8 +28,8 @@ TIMESYNC_RATE_FIT_NS = 5_000_000
 TIMESYNC_RATE_WINDOW_NS = 20_000_000_000
 #: A simulator in lockstep (PX4's SIH) stops its clock while its process is held up and goes on
 #: from there: its offset steps back by the stall for good (tens of ms on a loaded host), where a
-#: real clock only jumps at a reboot. On a clock shown to run at a simulator's pace, a step up to
-#: this is followed (the window starts again from the suspects, the rate kept) without a reset.
+#: real clock only jumps at a reboot. On a clock shown to run at a simulator's pace, a step back of
+#: up to this is followed (the window starts again from the suspects, the rate kept), not a reset.
 TIMESYNC_SLEW_MAX_NS = 250_000_000
 
 
@@ -134,7 +134,8 @@ class TimesyncFilter:
             if abs(dev) > bound:
                 self._suspects.append(sample)
                 del self._suspects[:-TIMESYNC_JUMP_SAMPLES]
-                if len(self._suspects) >= TIMESYNC_JUMP_SAMPLES and self._a_rate_explains(self._suspects):
+                if (len(self._suspects) >= TIMESYNC_JUMP_SAMPLES and allow_reset
+                        and self._a_rate_explains(self._suspects)):
                     self._samples.extend(self._suspects)
                     self.samples += len(self._suspects)
                     self._suspects.clear()
@@ -145,7 +146,7 @@ class TimesyncFilter:
                         or not allow_reset):
                     return "suspect"
                 fresh = list(self._suspects)
-                if self._free_rate and abs(dev) <= TIMESYNC_SLEW_MAX_NS:
+                if self._free_rate and -TIMESYNC_SLEW_MAX_NS <= dev < 0:   # a stall loses time, never gains it
                     self._samples.clear()
                     self._suspects.clear()
                     self._samples.extend(fresh)
@@ -166,23 +167,30 @@ class TimesyncFilter:
         return "ok"
 
     def _a_rate_explains(self, suspects) -> bool:
-        """One line through the window and the suspects, its slope within TIMESYNC_MAX_RATE,
-        with every sample within its half round trip + TIMESYNC_RATE_FIT_NS of it, over at least
-        TIMESYNC_RATE_MIN_SPAN_NS, from the window's last TIMESYNC_RATE_WINDOW_NS: a clock of
-        another rate. A jump leaves the samples before it
-        and after it on two lines a line through both cannot meet."""
+        """One line through the window's last TIMESYNC_RATE_WINDOW_NS and the suspects, its slope
+        within TIMESYNC_MAX_RATE, with every fast sample (round trip within twice the best + 2 ms)
+        within half the best round trip + TIMESYNC_RATE_FIT_NS of it: a clock of another rate.
+        The window's own samples must span half TIMESYNC_RATE_MIN_SPAN_NS, and all of them the
+        whole, so that a jump,
+        which leaves the samples before it and after it on two lines, shows as a line no fit
+        meets: two tight clusters (just after a reset or a slew) would always fit one."""
         t_new = suspects[-1][0]
-        pts = [x for x in self._samples if x[0] >= t_new - TIMESYNC_RATE_WINDOW_NS] + list(suspects)
-        t = np.array([p[0] for p in pts], dtype=float)
-        if len(pts) < 5 or np.ptp(t) < TIMESYNC_RATE_MIN_SPAN_NS:
+        window = [x for x in self._samples if x[0] >= t_new - TIMESYNC_RATE_WINDOW_NS]
+        if len(window) < 2 or window[-1][0] - window[0][0] < TIMESYNC_RATE_MIN_SPAN_NS / 2:
             return False
+        pts = window + list(suspects)
+        best = min(p[2] for p in pts)
+        pts = [p for p in pts if p[2] <= 2 * best + 2_000_000]
+        if (len(pts) < 5 or not any(p in pts for p in suspects)
+                or pts[-1][0] - pts[0][0] < TIMESYNC_RATE_MIN_SPAN_NS):
+            return False
+        t = np.array([p[0] for p in pts], dtype=float)
         th = np.array([p[1] for p in pts], dtype=float)
-        r = np.array([p[2] for p in pts], dtype=float)
         A = np.column_stack([np.ones_like(t), t - t[-1]])
         coef = np.linalg.lstsq(A, th, rcond=None)[0]
         if abs(coef[1]) > TIMESYNC_MAX_RATE:
             return False
-        return bool(np.all(np.abs(th - A @ coef) <= r / 2.0 + TIMESYNC_RATE_FIT_NS))
+        return bool(np.all(np.abs(th - A @ coef) <= best / 2.0 + TIMESYNC_RATE_FIT_NS))
 
     @staticmethod
     def _agree(samples) -> bool:

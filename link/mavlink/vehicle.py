@@ -159,6 +159,7 @@ class Vehicle:
         self._pinned_at = self.local_clock.monotonic()
         self._last_hb_local = None
         self.autopilot = None
+        self.system_status = None
         self.streams_seen = False
         if not self._own_id_configured:
             self.system_id = None              # ours follows the vehicle's (set again when ready)
