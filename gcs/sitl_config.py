@@ -51,7 +51,7 @@ def _parse_value(text: str):
         return text
 
 
-def service_config(site: Path, ports: dict, origin: tuple, latency_ms: float, overrides: dict,
+def service_config(site: Path, ports: dict, origin: tuple | None, latency_ms: float, overrides: dict,
                    mavlink_url: str | None = None) -> dict:
     """The site's config with this run's ports, origin and camera timing (paths made absolute).
     ``mavlink_url``: where TagNav's MAVLink goes (default: ``udpin`` on ``ports['tagnav']``, where
@@ -62,8 +62,13 @@ def service_config(site: Path, ports: dict, origin: tuple, latency_ms: float, ov
         if key in data.get(sec, {}):
             data[sec][key] = str((base / data[sec][key]).resolve())
     data.setdefault("service", {})
-    data.setdefault("mavlink", {}).update(url=mavlink_url or f"udpin:127.0.0.1:{ports['tagnav']}", origin_lat_deg=origin[0],
-                                          origin_lon_deg=origin[1], origin_alt_m=origin[2])
+    mav = data.setdefault("mavlink", {})
+    mav["url"] = mavlink_url or f"udpin:127.0.0.1:{ports['tagnav']}"
+    if origin is None:   # none sent (PX4 with vision height: docs/setup-px4.md section 4)
+        for k in ("origin_lat_deg", "origin_lon_deg", "origin_alt_m"):
+            mav.pop(k, None)
+    else:
+        mav.update(origin_lat_deg=origin[0], origin_lon_deg=origin[1], origin_alt_m=origin[2])
     data.setdefault("video", {}).update(source=f"udp://127.0.0.1:{ports['video']}", timestamps="mapped",
                                         latency_ms=float(latency_ms))
     data["bus"] = dict(data.get("bus", {}), enabled=True, mode="peer", listen=[f"tcp/127.0.0.1:{ports['bus']}"])

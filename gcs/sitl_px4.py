@@ -98,7 +98,9 @@ def fly_px4(binary: str, site: str, pattern_s: float = 60.0, speed: float | None
     tagmap = load_map(cfg)
     T_ned_map = ned_from_config(vars(cfg.map))
     hold_ms = 100.0
-    svc_data = service_config(site_path, ports, (home.lat_deg, home.lon_deg, home.alt_m), hold_ms,
+    # no origin for TagNav to send: with vision height, EKF2 puts every height it resets to the
+    # vision off by the origin's altitude (docs/setup-px4.md section 4); --set can give one
+    svc_data = service_config(site_path, ports, None, hold_ms,
                               service_overrides or {}, mavlink_url=f"udpin:127.0.0.1:{px4.onboard_port}")
     svc_toml = work / "tagnav.toml"
     svc_toml.write_text(dump_toml(svc_data))

@@ -91,6 +91,11 @@ PX4_EV_TIMEOUT_US = 2 * PX4_EV_MAX_INTERVAL_US
 # a PX4 is sent the origin once its heartbeat says its pre-flight checks pass (MAV_STATE_STANDBY,
 # streams/HEARTBEAT.hpp) or once its clock reads this (link/mavlink/text.py Origin.held_for).
 PX4_ORIGIN_UPTIME_US = 10_000_000
+# ... and an origin sent again in flight, after an outage of the vision (PX4's SITL: tagnav run
+# restarted, 1.4 s without estimates, EKF2 dead-reckoning), put every z after it 487 m off in the
+# same way. A PX4 that has an origin reports it (streams/GPS_GLOBAL_ORIGIN.hpp, on request): each
+# attempt asks this long first, and sends the origin only if the vehicle reports none that matches.
+PX4_ORIGIN_ASK_US = 2_000_000
 
 
 def ardupilot_err(variances, norm: str = AP_ERR_NORM_DEFAULT) -> float:

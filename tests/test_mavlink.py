@@ -441,8 +441,10 @@ def test_a_starting_px4_gets_the_origin_only_once_its_ekf2_runs():
     """PX4 takes an origin sent while it boots, before EKF2's filter starts, and every height
     after is off by the origin's altitude (PX4's SITL: LOCAL_POSITION_NED z +488 m, the vehicle
     climbed away in OFFBOARD). So a PX4 whose heartbeat says MAV_STATE_UNINIT (its pre-flight
-    checks not yet passed) and whose clock reads under 10 s gets none; at STANDBY it does. An
-    ArduPilot gets it at once whatever its state."""
+    checks not yet passed) and whose clock reads under 10 s gets none; at STANDBY it does, after
+    2 s of asking whether it has one; one that reports it (a service restarted in flight, where a
+    second origin did the same to EKF2's heights) is not sent it again. An ArduPilot gets it at
+    once whatever its state."""
     def hb(autopilot, state):
         return _wire(mavlink2.MAVLink_heartbeat_message(mavlink2.MAV_TYPE_QUADROTOR, autopilot, 0, 0, state, 3))
 
@@ -455,13 +457,29 @@ def test_a_starting_px4_gets_the_origin_only_once_its_ekf2_runs():
     c = link.counters()
     assert c["origin_sends"] == 0 and c["origin"] == "sending" and "EKF2" in c["origin_held_for"], c
     link._on_HEARTBEAT(hb(mavlink2.MAV_AUTOPILOT_PX4, mavlink2.MAV_STATE_STANDBY))
-    link.origin.poll(10.0, 1, 1)
+    link.origin.poll(10.0, 1, 1)                       # first it asks whether the vehicle has one
+    link.origin.poll(11.0, 1, 1)
     c = link.counters()
-    assert c["origin_sends"] == 1 and c["origin_held_for"] is None, c
+    assert c["origin_sends"] == 0 and c["origin_held_for"] is None, c
+    link.origin.poll(12.0, 1, 1)                       # none reported in 2 s: sent
+    c = link.counters()
+    assert c["origin_sends"] == 1, c
     link.clock.reset("vehicle reboot: test")           # its STANDBY was before the reboot
     link.origin.poll(20.0, 1, 1)
     c = link.counters()
     assert c["origin_sends"] == 1 and c["origin"] == "sending" and "EKF2" in c["origin_held_for"], c
+
+    restarted = MavlinkLink("udpin:127.0.0.1:0")     # a service restarted in flight: the PX4 has it
+    restarted.set_origin(*ORIGIN)
+    restarted._on_HEARTBEAT(hb(mavlink2.MAV_AUTOPILOT_PX4, mavlink2.MAV_STATE_ACTIVE))
+    restarted.origin.poll(0.0, 1, 1)
+    lat, lon, alt = ORIGIN
+    restarted._on_GPS_GLOBAL_ORIGIN(_wire(mavlink2.MAVLink_gps_global_origin_message(
+        int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), 0)))
+    for k in range(1, 6):
+        restarted.origin.poll(float(k), 1, 1)
+    c = restarted.counters()
+    assert c["origin"] == "confirmed" and c["origin_sends"] == 0, c
 
     other = MavlinkLink("udpin:127.0.0.1:0")
     other.set_origin(*ORIGIN)

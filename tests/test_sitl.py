@@ -214,14 +214,16 @@ def test_a_real_ekf3_flies_on_tagnav_alone(tmp_path):
 
 @pytest.mark.skipif(not PX4, reason="TAGNAV_PX4 (a PX4 px4_sitl_default binary) not set")
 def test_a_real_px4_takes_tagnavs_estimates_at_their_capture_time(tmp_path):
-    """PX4's own SITL (SIH) with TagNav up before it boots: PX4's TIMESYNC converges (EKF2
-    dates each estimate at its capture, 100 ms and more before its arrival), what EKF2 was given
-    is within 5 mm of SIH's truth at that time, the origin it took leaves its heights right,
-    TagNav within 1 cm, and the vehicle flies the pattern in OFFBOARD and lands. EKF2's own
-    error is bounded at 10 cm: SIH's IMU noise (sih.cpp) sets it, docs/setup-px4.md section 6."""
+    """PX4's own SITL (SIH) with TagNav up before it boots and restarted in the pattern: PX4's
+    TIMESYNC converges (EKF2 dates each estimate at its capture, 100 ms and more before its
+    arrival), what EKF2 was given is within 5 mm of SIH's truth at that time, its heights stay
+    right through the restart's vision reset (no origin: docs/setup-px4.md section 4), TagNav
+    within 1 cm, and the vehicle flies the pattern in OFFBOARD and lands. EKF2's own error is
+    bounded at 10 cm: SIH's IMU noise (sih.cpp) sets it, docs/setup-px4.md section 6."""
     from gcs.sitl_px4 import fly_px4
 
-    res = fly_px4(PX4, str(DEFAULT_SITE), pattern_s=30.0, workdir=str(tmp_path), log=lambda *a: None)
+    res = fly_px4(PX4, str(DEFAULT_SITE), pattern_s=30.0, restart_tagnav_at=15.0, workdir=str(tmp_path),
+                  log=lambda *a: None)
     s = res["summary"]
     assert res["truth"]["error"] is None and res["truth"]["sim2_samples"] > 1000
     assert res["landed"] and not s["ekf_alerts"]
@@ -229,7 +231,8 @@ def test_a_real_px4_takes_tagnavs_estimates_at_their_capture_time(tmp_path):
     assert max(res["ekf2_given"]["rmse_mm"][:2]) <= 5.0
     assert s["tagnav_h_rmse_mm"] <= 10.0 and s["tagnav_v_rmse_mm"] <= 10.0
     assert s["ekf_h_rmse_cm"] <= 10.0 and abs(s["ekf_v_mean_cm"]) <= 2.0
-    assert res["tagnav_final_status"]["mavlink"]["origin"] == "confirmed"
+    assert res["tagnav_final_status"]["mavlink"]["origin"] == "none"   # docs/setup-px4.md section 4
+    assert res["restart"]["timeline"] and res["summary"]["tagnav_gap_max_ms"] <= 3000.0
 
 
 def test_the_scoring_finds_an_ekf_height_offset_and_tagnavs_error(tmp_path):

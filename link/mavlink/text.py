@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from link.autopilots import PX4_ORIGIN_UPTIME_US
+from link.autopilots import PX4_ORIGIN_ASK_US, PX4_ORIGIN_UPTIME_US
 from link.mavlink.clock import ClockSync
 from link.mavlink.wire import Counters, Events, mavlink2
 
@@ -101,7 +101,7 @@ class Origin:
         self.lost_reason: str | None = None
         self._sends_at_confirm = 0
         self._seen_at: float | None = None   # monotonic time of the last matching report
-        self._first: float | None = None     # when the current attempt began (its first send)
+        self._first: float | None = None     # when the current attempt began (its first send, or ask)
         self._next = 0.0
         clock.reset_listeners.append(self._on_clock_reset)
 
@@ -145,6 +145,12 @@ class Origin:
     def poll(self, now: float, target_system: int, target_component: int) -> None:
         if self._origin is None or now < self._next:
             return
+        if self.vehicle is not None and self.vehicle.autopilot == "PX4":
+            self.events.once("origin_px4", "origin configured for a PX4: with vision height (EKF2_HGT_REF 3) its EKF2 "
+                                           "sets the height to the vision's at every reset of it (a reset_counter "
+                                           "change, the vision back after 0.4 s) without the origin's altitude, and "
+                                           "every LOCAL_POSITION_NED z after is off by that altitude "
+                                           "(docs/setup-px4.md section 4)", logging.WARNING)
         if self.state in ("sending", "lost") and (why := self.held_for()) is not None:
             self.events.once("origin_held", f"origin held until the vehicle is ready: {why}")
             self._next = now + 0.2
@@ -161,7 +167,11 @@ class Origin:
                                 f"{self.sends} sends in {self.confirm_timeout_s:.0f} s; asking for it every "
                                 f"{ORIGIN_CHECK_S:.0f} s", logging.WARNING)
         lat_e7, lon_e7, alt_mm = self._ints()
-        if self.state in ("sending", "lost"):
+        asking = (self.state in ("sending", "lost") and self._first is not None and self.vehicle is not None
+                  and self.vehicle.autopilot == "PX4" and now - self._first < PX4_ORIGIN_ASK_US * 1e-6)
+        if asking:   # does it have it already? (a restarted service): then it is not sent again
+            period = ORIGIN_RESEND_S
+        elif self.state in ("sending", "lost"):
             t_us = self.clock.now_us() or 0
             self._send("set_gps_global_origin_send", target_system, lat_e7, lon_e7, alt_mm, t_us)
             self._send("set_home_position_send", target_system, lat_e7, lon_e7, alt_mm,
