@@ -150,7 +150,7 @@ class Origin:
                                            "sets the height to the vision's at every reset of it (a reset_counter "
                                            "change, the vision back after 0.4 s) without the origin's altitude, and "
                                            "every LOCAL_POSITION_NED z after is off by that altitude "
-                                           "(docs/setup-px4.md section 4)", logging.WARNING)
+                                           "(docs/setup-px4.md section 4)")
         if self.state in ("sending", "lost") and (why := self.held_for()) is not None:
             self.events.once("origin_held", f"origin held until the vehicle is ready: {why}")
             self._next = now + 0.2
