@@ -42,7 +42,7 @@ from gcs.sitl_config import dump_toml, free_port, service_config
 from gcs.sitl_mission import Pattern, horizontal_limits, pattern_centre
 from gcs.sitl_report import plot, restart_table, summary_table
 from gcs.sitl_service import (ServiceWatch, TagnavRun, arm_in, hold_at, latest, pairs, pattern_and_hold, score,
-                              wait_landed, wait_until)
+                              wait_landed, wait_until, wind_down)
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_SITE = REPO / "configs" / "sites" / "sitl-wall.toml"
@@ -276,16 +276,8 @@ def fly(binary: str, site: str = str(DEFAULT_SITE), defaults: str | None = None,
         wait_landed(link, marks, result)
     finally:
         stop_hb.set()
-        if camera_sim is not None:
-            camera_sim.stop()
-        final = tagnav.stop()
-        if watch is not None:
-            watch.close()
         # the log's last SIM2 reaches the file within 2 s (AP_Logger_File::io_timer)
-        t_log = time.monotonic() + 3.0
-        while ("end" in marks and sitl.alive() and time.monotonic() < t_log
-               and (exact.last_t is None or exact.last_t < marks["end"])):
-            time.sleep(0.1)
+        final = wind_down(camera_sim, tagnav, watch, link, sitl, marks)
         sitl.stop()
         exact.stop()
         link.close()

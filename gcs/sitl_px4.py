@@ -33,7 +33,7 @@ import numpy as np
 from gcs.sitl_config import dump_toml, free_port, service_config
 from gcs.sitl_mission import Pattern, horizontal_limits, pattern_centre
 from gcs.sitl_service import (ServiceWatch, TagnavRun, arm_in, hold_at, latest, pattern_and_hold, score, wait_landed,
-                              wait_until)
+                              wait_until, wind_down)
 
 #: The pass's limits (acceleration m/s^2, jerk m/s^3): OFFBOARD follows the whole kinematic
 #: target as given (no shaping of its own), so the pass is the one flown against ArduPilot
@@ -190,15 +190,7 @@ def fly_px4(binary: str, site: str, pattern_s: float = 60.0, speed: float | None
         wait_landed(link, marks, result)
     finally:
         stop_hb.set()
-        if camera_sim is not None:
-            camera_sim.stop()
-        final = tagnav.stop()
-        if watch is not None:
-            watch.close()
-        t_log = time.monotonic() + 3.0
-        while ("end" in marks and px4.alive() and time.monotonic() < t_log
-               and (link.truth.exact_until() or 0.0) < marks["end"]):
-            time.sleep(0.1)
+        final = wind_down(camera_sim, tagnav, watch, link, px4, marks)
         px4.stop()
         px4log.follower.stop()
         link.close()
@@ -220,7 +212,7 @@ def ev_given(ulog: Path, t0: float, t1: float) -> dict | None:
     estimate as PX4 took it, at the ``timestamp_sample`` PX4 dated it to) against SIH's truth at
     that time, between PX4 times ``t0`` and ``t1``: RMSE per axis (mm) and the shift (ms, within
     +-50) that fits them best. Where EKF2's own error is far above these, its error is its own."""
-    from link.sitl_truth import hermite
+    from gcs.sitl_report import time_offset_fit, truth_positions
     from link.sitl_ulog import read_ulog
 
     d = read_ulog(ulog, [TRUTH_TOPIC, EV_TOPIC])
@@ -235,15 +227,7 @@ def ev_given(ulog: Path, t0: float, t1: float) -> dict | None:
     if sel.sum() < 10:
         return None
     pe = np.stack([ev[f"position[{k}]"] for k in range(3)], 1).astype(float)[sel]
-
-    def truth(t):
-        i = np.clip(np.searchsorted(tg, t) - 1, 0, len(tg) - 2)
-        h = tg[i + 1] - tg[i]
-        a = ((t - tg[i]) / h)[:, None]
-        return hermite(a, h[:, None], p[i], v[i], p[i + 1], v[i + 1])
-
-    err = pe - truth(te[sel])
-    shifts = np.arange(-0.05, 0.0501, 0.001)
-    best = min(shifts, key=lambda sh: float(np.mean(np.sum((pe - truth(te[sel] + sh))[:, :2] ** 2, axis=1))))
+    err = pe - truth_positions(tg, p, v, te[sel])
+    fit = time_offset_fit(tg, p, v, te[sel], pe, max_s=0.05, step_s=0.001)
     return dict(samples=int(sel.sum()), rmse_mm=[1e3 * float(np.sqrt(np.mean(err[:, k] ** 2))) for k in range(3)],
-                best_shift_ms=round(1e3 * float(best), 1))
+                best_shift_ms=None if fit is None else round(1e3 * fit[0], 1))

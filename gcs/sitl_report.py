@@ -449,7 +449,9 @@ def summary_table(res: dict) -> str:
           if px4 and res.get("ev_dated_before_arrival_ms_p50") is not None else []),
         *([("what EKF2 was given: its EV samples - truth, N / E / D RMSE",
             " / ".join(f"{x:.1f}" for x in res["ekf2_given"]["rmse_mm"])
-            + f" mm at the time PX4 dated them (best fit {res['ekf2_given']['best_shift_ms']:+.0f} ms)")]
+            + " mm at the time PX4 dated them"
+            + (f" (best fit {res['ekf2_given']['best_shift_ms']:+.0f} ms)"
+               if res["ekf2_given"].get("best_shift_ms") is not None else ""))]
           if px4 and res.get("ekf2_given") else []),
         ("truth", truth_line(res.get("truth"))),
         *([("BARO_ALT_OFFSET (TagNav's height on the ground)", f"{res['baro_alt_offset_m']:.3f} m")]

@@ -209,6 +209,22 @@ def wait_landed(link, marks: dict, result: dict, timeout: float = 40.0) -> None:
     marks["end"] = link.boot_now()
 
 
+def wind_down(camera_sim, tagnav: "TagnavRun", watch, link, sitl, marks: dict) -> dict | None:
+    """After the flight, in this order: the camera, ``tagnav run`` (its final status, returned)
+    and the bus watch stop; then up to 3 s for the SITL's log to reach the landing (``marks['end']``:
+    its exact truth is written 0.1-2 s late), while the SITL (``sitl.alive()``) runs."""
+    if camera_sim is not None:
+        camera_sim.stop()
+    final = tagnav.stop()
+    if watch is not None:
+        watch.close()
+    t_log = time.monotonic() + 3.0
+    while ("end" in marks and sitl.alive() and time.monotonic() < t_log
+           and (link.truth.exact_until() or 0.0) < marks["end"]):
+        time.sleep(0.1)
+    return final
+
+
 def score(result: dict, link, camera_sim, commanded: list, marks: dict, tagnav: "TagnavRun", watch,
           final: dict | None, work: Path) -> dict:
     """The flight's result: TagNav's estimates (routed back by the autopilot, else the bus's

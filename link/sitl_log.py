@@ -94,25 +94,29 @@ class DataflashParser:
         return out
 
 
-class SimLogFollower:
-    """Follows the newest ``*.BIN`` in ``log_dir`` written since ``since`` (wall time), and
-    hands every SIM2 in it to ``sink(t, p, v)`` as it is written."""
+class LogFollower:
+    """Follows the newest log file matching ``pattern`` under ``log_dir`` (``recursive``: in its
+    sub-folders too) modified since ``since`` (wall time), feeding what is appended to it to
+    ``parser.feed`` as it is written, and each item the parser returns to :meth:`_deliver`. A
+    thread of its own; an exception in it ends the following and is kept in ``error`` (the flight
+    goes on without the log's truth; the report says so). Subclasses: :class:`SimLogFollower`
+    here, link/sitl_ulog.py ``ULogFollower``."""
 
-    def __init__(self, log_dir: Path, sink: Callable[[float, tuple, tuple], None], since: float | None = None,
-                 poll_s: float = 0.02):
+    def __init__(self, log_dir: Path, parser, pattern: str, recursive: bool = False, since: float | None = None,
+                 poll_s: float = 0.02, name: str = "sitl-log"):
         self.log_dir = Path(log_dir)
-        self.sink = sink
+        self.parser = parser
+        self.pattern, self.recursive = pattern, bool(recursive)
         self.since = time.time() - 1.0 if since is None else float(since)
         self.poll_s = float(poll_s)
-        self.parser = DataflashParser()
         self.path: Path | None = None
         self.samples = 0
         self.last_t: float | None = None
         self.error: str | None = None
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="sitl-log", daemon=True)
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
 
-    def start(self) -> "SimLogFollower":
+    def start(self):
         self._thread.start()
         return self
 
@@ -121,12 +125,16 @@ class SimLogFollower:
         if self._thread.is_alive():
             self._thread.join(2.0)
 
+    def _deliver(self, item) -> None:
+        raise NotImplementedError
+
     def _find(self) -> Path | None:
         try:
-            cands = [p for p in self.log_dir.glob("*.BIN") if p.stat().st_mtime >= self.since]
+            found = self.log_dir.rglob(self.pattern) if self.recursive else self.log_dir.glob(self.pattern)
+            cands = [(m, p) for p in found if (m := p.stat().st_mtime) >= self.since]
         except OSError:
             return None
-        return max(cands, key=lambda p: p.stat().st_mtime) if cands else None
+        return max(cands)[1] if cands else None
 
     def _loop(self) -> None:
         f = None
@@ -138,19 +146,33 @@ class SimLogFollower:
                         self._stop.wait(0.2)
                         continue
                     f = open(self.path, "rb")
-                data = f.read()
+                data = f.read(1 << 20)   # in pieces, for stop() to stay quick on a long log
                 if not data:
                     self._stop.wait(self.poll_s)
                     continue
-                for t, p, v in self.parser.feed(data):
+                for item in self.parser.feed(data):
                     self.samples += 1
-                    self.last_t = t
-                    self.sink(t, p, v)
-        except Exception as e:   # the flight goes on with SIM_STATE's truth alone; the report says so
+                    self._deliver(item)
+        except Exception as e:
             self.error = f"{self.path}: {type(e).__name__}: {e}"
         finally:
             if f is not None:
                 f.close()
+
+
+class SimLogFollower(LogFollower):
+    """Follows the newest ``*.BIN`` in ``log_dir`` written since ``since`` (wall time), and
+    hands every SIM2 in it to ``sink(t, p, v)`` as it is written."""
+
+    def __init__(self, log_dir: Path, sink: Callable[[float, tuple, tuple], None], since: float | None = None,
+                 poll_s: float = 0.02):
+        super().__init__(log_dir, DataflashParser(), "*.BIN", since=since, poll_s=poll_s)
+        self.sink = sink
+
+    def _deliver(self, item) -> None:
+        t, p, v = item
+        self.last_t = t
+        self.sink(t, p, v)
 
 
 def read_sim2(path) -> np.ndarray:

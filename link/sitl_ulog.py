@@ -20,12 +20,12 @@ and the struct packed little-endian, 'S' (sync, every 0.5 s: ``Logger::run``) ma
 from __future__ import annotations
 
 import struct
-import threading
-import time
 from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
+
+from link.sitl_log import LogFollower
 
 MAGIC = b"ULog\x01\x12\x35"
 SYNC = b"\x2f\x73\x13\x20\x25\x0c\xbb\x12"
@@ -176,63 +176,20 @@ class ULogParser:
         return True
 
 
-class ULogFollower:
+class ULogFollower(LogFollower):
     """Follows the newest ``*.ulg`` under ``log_dir`` (in its dated folders) modified since ``since``
     (wall time), and hands every message of ``topics`` in it to ``sink(topic, multi_id, fields)``."""
 
     def __init__(self, log_dir: Path, sink: Callable[[str, int, dict], None], topics: Iterable[str],
                  since: float | None = None, poll_s: float = 0.02):
-        self.log_dir = Path(log_dir)
+        super().__init__(log_dir, ULogParser(topics), "*.ulg", recursive=True, since=since, poll_s=poll_s,
+                         name="sitl-ulog")
         self.sink = sink
-        self.since = time.time() - 1.0 if since is None else float(since)
-        self.poll_s = float(poll_s)
-        self.parser = ULogParser(topics)
-        self.path: Path | None = None
-        self.samples = 0
-        self.last_t: float | None = None
-        self.error: str | None = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="sitl-ulog", daemon=True)
 
-    def start(self) -> "ULogFollower":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
-
-    def _find(self) -> Path | None:
-        try:
-            cands = [(m, p) for p in self.log_dir.rglob("*.ulg") if (m := p.stat().st_mtime) >= self.since]
-        except OSError:
-            return None
-        return max(cands)[1] if cands else None
-
-    def _loop(self) -> None:
-        f = None
-        try:
-            while not self._stop.is_set():
-                if f is None:
-                    self.path = self._find()
-                    if self.path is None:
-                        self._stop.wait(0.2)
-                        continue
-                    f = open(self.path, "rb")
-                data = f.read(1 << 20)   # in pieces, for stop() to stay quick on a long log
-                if not data:
-                    self._stop.wait(self.poll_s)
-                    continue
-                for name, multi, d in self.parser.feed(data):
-                    self.samples += 1
-                    self.last_t = d.get("timestamp_sample", d.get("timestamp", 0)) * 1e-6
-                    self.sink(name, multi, d)
-        except Exception as e:   # the flight goes on without the log's truth; the report says so
-            self.error = f"{self.path}: {type(e).__name__}: {e}"
-        finally:
-            if f is not None:
-                f.close()
+    def _deliver(self, item) -> None:
+        name, multi, d = item
+        self.last_t = d.get("timestamp_sample", d.get("timestamp", 0)) * 1e-6
+        self.sink(name, multi, d)
 
 
 def read_ulog(path, topics: Iterable[str]) -> dict[str, dict[str, np.ndarray]]:
